@@ -1,0 +1,149 @@
+"""The ``ssr-synth`` hydra app (also ``python experiments/synthesize.py``).
+
+With no arguments it runs the paper's linear case study. Results go to the hydra run directory:
+``result.json``, ``arrays.npz``, ``satisfaction.png`` and ``run.rrd`` (see README.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from . import __version__
+from .config import register_configs
+from .errors import InputError
+from .grid import Grid
+from .pipeline import SolverOptions, build_abstraction, synthesize
+from .results import staged_outputs, write_json
+from .spec import make_regions
+from .systems import GaussianNoise, LinearParametricSystem, ParameterSet
+from . import tracking
+
+__all__ = ["main", "run", "system_from_config"]
+
+log = logging.getLogger("ssr_torch")
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+def _plain(node):
+    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+
+
+def system_from_config(cfg) -> LinearParametricSystem:
+    """Build the model of ``system=linear`` from its config node, validating every field."""
+    s = cfg.system
+    if s.name != "linear":
+        raise InputError("system.name", f"unknown system {s.name!r} (available: linear)")
+    for key in ("A", "B", "noise_cov", "theta0", "input_lo", "input_hi"):
+        if s[key] is None:
+            raise InputError(f"system.{key}", "is required")
+    if s.theta_vertices is not None:
+        theta = ParameterSet.from_vertices(_plain(s.theta_vertices))
+    elif s.theta_H is not None:
+        theta = ParameterSet.from_halfspaces(_plain(s.theta_H), _plain(s.theta_b))
+    elif s.theta_lo is not None and s.theta_hi is not None:
+        theta = ParameterSet.box(_plain(s.theta_lo), _plain(s.theta_hi))
+    else:
+        raise InputError("system.theta_lo", "Θ is required: give theta_lo/theta_hi, "
+                         "theta_vertices or theta_H/theta_b")
+    return LinearParametricSystem(
+        A=_plain(s.A), B=_plain(s.B), E=_plain(s.E), C=_plain(s.C),
+        noise=GaussianNoise(_plain(s.noise_cov)), theta_set=theta, theta0=_plain(s.theta0),
+        input_lo=_plain(s.input_lo), input_hi=_plain(s.input_hi),
+    )
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """Run one synthesis from a composed config and write its results into ``run_dir``."""
+    t0 = time.perf_counter()
+    system = system_from_config(cfg)
+    grid = Grid(_plain(cfg.grid.lo), _plain(cfg.grid.hi), _plain(cfg.grid.cells))
+    regions = make_regions(_plain(cfg.spec.regions) or {}, system.output_dim)
+    solver = SolverOptions(**_plain(cfg.solver))
+    abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
+                                    _plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver)
+    log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA states",
+             abstraction.delta1, abstraction.stage2.eps2, abstraction.stage2.rho,
+             abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
+             abstraction.dfa.n_states)
+    result = synthesize(abstraction, solver)
+    sol = result.solution
+    seconds = dict(result.seconds)
+
+    shape = grid.cells
+    sat = sol.satisfaction[0].cpu().double().numpy().reshape(shape)
+    value = sol.value[0].cpu().double().numpy().reshape(-1, *shape)
+    policy = sol.policy[0].cpu().numpy().reshape(-1, *shape)
+    delta = abstraction.delta.cpu().double().numpy().reshape(-1, *shape)
+    summary = {
+        "version": __version__,
+        "system": cfg.system.name,
+        "formula": cfg.spec.formula,
+        "certified": True,
+        "delta1": abstraction.delta1,
+        "delta2_max": abstraction.stage2.delta2,
+        "delta_max": float(delta.max()),
+        "eps": abstraction.eps,
+        "eps2": abstraction.stage2.eps2,
+        "rho": abstraction.stage2.rho,
+        "rounding_radius": abstraction.stage2.r,
+        "contraction": abstraction.stage2.contraction,
+        "grid_cells": list(shape),
+        "n_states": grid.n_cells,
+        "n_inputs": len(abstraction.inputs),
+        "dfa_states": abstraction.dfa.n_states,
+        "iterations": sol.iterations,
+        "residual": sol.residual,
+        "converged": sol.converged,
+        "satisfaction_max": float(sat.max()),
+        "satisfaction_mean": float(sat.mean()),
+        "lost_mass_max": abstraction.kernel.lost_mass_max,
+        "rounding_margin": abstraction.kernel.rounding_margin,
+        "backend": solver.backend,
+        "dtype": solver.dtype,
+        "device": solver.device,
+    }
+    with staged_outputs(run_dir) as stage:
+        t = time.perf_counter()
+        axes = {f"axis{d}": grid.axis(d) for d in range(grid.dim)}
+        np.savez_compressed(stage / "arrays.npz", satisfaction=sat, value=value, policy=policy,
+                            inputs=abstraction.inputs, delta=delta, **axes)
+        if cfg.tracking.enabled:
+            tracking.plot_map(stage / cfg.tracking.figure, list(axes.values()), sat, regions,
+                              f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
+                              f"δ = {float(delta.max()):.4f}")
+            tracking.write_recording(stage / cfg.tracking.rrd, sat, value, sol.residuals)
+        seconds["outputs"] = time.perf_counter() - t
+        seconds["total"] = time.perf_counter() - t0
+        summary["seconds"] = seconds
+        write_json(stage / "result.json", summary)
+    log.info("S max %.4f mean %.4f after %d sweeps (residual %.2e, converged %s) in %.2f s",
+             summary["satisfaction_max"], summary["satisfaction_mean"], sol.iterations,
+             sol.residual, sol.converged, seconds["total"])
+    return summary
+
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def _hydra_main(cfg: DictConfig) -> None:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        run(cfg, run_dir)
+    except InputError as err:
+        print(f"ssr-synth: error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+def main() -> None:
+    """Console entry point ``ssr-synth``."""
+    _hydra_main()

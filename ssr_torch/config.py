@@ -1,0 +1,86 @@
+"""Structured configuration of the ``ssr-synth`` hydra app (schema for ``conf/``).
+
+Each group of ``conf/`` (system, spec, grid, abstraction, solver, tracking) is typed by one
+dataclass here; hydra checks overrides against it before the run starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+from hydra.core.config_store import ConfigStore
+
+__all__ = ["SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
+           "TrackingConfig", "Config", "register_configs"]
+
+
+@dataclass
+class SystemConfig:
+    """x⁺ = A x + B u + E θ + w, y = C x (``system=linear``)."""
+
+    name: str = "linear"
+    A: Any = None
+    B: Any = None
+    E: Any = None  # default: identity
+    C: Any = None  # default: identity
+    noise_cov: Any = None
+    theta_lo: Any = None  # Θ as a box [theta_lo, theta_hi] ...
+    theta_hi: Any = None
+    theta_vertices: Any = None  # ... or as the convex hull of vertices ...
+    theta_H: Any = None  # ... or as {θ : theta_H θ ≤ theta_b}
+    theta_b: Any = None
+    theta0: Any = None
+    input_lo: Any = None
+    input_hi: Any = None
+
+
+@dataclass
+class SpecConfig:
+    formula: str = "!p2 U p1"
+    regions: Dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class GridConfig:
+    lo: Any = None
+    hi: Any = None
+    cells: Any = None
+    inputs_per_axis: Any = 3
+
+
+@dataclass
+class AbstractionConfig:
+    eps2: Optional[float] = None  # null: the smallest ε2 with δ2 = 0
+
+
+@dataclass
+class SolverConfig:
+    backend: str = "exact"
+    tol: float = 1e-6
+    max_iter: int = 10_000
+    device: str = "cpu"
+    dtype: str = "float64"
+    window_mass: float = 1e-9
+
+
+@dataclass
+class TrackingConfig:
+    enabled: bool = True
+    rrd: str = "run.rrd"
+    figure: str = "satisfaction.png"
+
+
+@dataclass
+class Config:
+    system: SystemConfig = field(default_factory=SystemConfig)
+    spec: SpecConfig = field(default_factory=SpecConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+    abstraction: AbstractionConfig = field(default_factory=AbstractionConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+
+
+def register_configs() -> None:
+    """Register the schema as ``base_config`` (first entry of ``conf/config.yaml``'s defaults)."""
+    ConfigStore.instance().store(name="base_config", node=Config)

@@ -1,0 +1,122 @@
+"""Uniform grids of a box of states and finite input sets (stage 2, DESIGN §4).
+
+The grid of X = ∏[lo_d, hi_d] has n_d cells of width h_d = (hi_d − lo_d)/n_d per axis; the
+abstract states are the cell centres. Cells are numbered in C order (axis 0 slowest), so a
+value tensor [..., N] reshapes to [..., n_0, ..., n_{d-1}]. Π maps a point to the centre of its
+cell; a point outside X goes to the absorbing "outside" state, index −1, whose value is 0.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .errors import InputError
+from .systems import as_vector
+
+__all__ = ["Grid", "input_levels"]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A uniform grid of the box [lo, hi] with ``cells[d]`` cells along axis d."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    cells: tuple
+
+    def __post_init__(self) -> None:
+        try:
+            raw = np.atleast_1d(np.asarray(self.cells, dtype=np.float64))
+        except (TypeError, ValueError):
+            raise InputError("grid.cells", f"must be a list of positive integers, got {self.cells}") from None
+        if raw.ndim != 1 or np.any(raw != np.round(raw)) or np.any(raw <= 0):
+            raise InputError("grid.cells", f"every entry must be a positive integer, got {list(self.cells)}")
+        cells = tuple(int(c) for c in raw)
+        lo = as_vector(self.lo, "grid.lo", len(cells))
+        hi = as_vector(self.hi, "grid.hi", len(cells))
+        if np.any(hi <= lo):
+            d = int(np.nonzero(hi <= lo)[0][0])
+            raise InputError("grid.hi", f"entry {d} ({hi[d]:g}) must exceed grid.lo[{d}] ({lo[d]:g})")
+        object.__setattr__(self, "lo", lo)
+        object.__setattr__(self, "hi", hi)
+        object.__setattr__(self, "cells", cells)
+
+    @property
+    def dim(self) -> int:
+        return len(self.cells)
+
+    @property
+    def n_cells(self) -> int:
+        return int(np.prod(self.cells))
+
+    @property
+    def width(self) -> np.ndarray:
+        """Cell widths h, [d]."""
+        return (self.hi - self.lo) / np.asarray(self.cells, dtype=np.float64)
+
+    def axis(self, d: int) -> np.ndarray:
+        """Cell centres along axis d, [n_d]."""
+        return self.lo[d] + (np.arange(self.cells[d]) + 0.5) * self.width[d]
+
+    def edges(self, d: int) -> np.ndarray:
+        """Cell edges along axis d, [n_d + 1]."""
+        return self.lo[d] + np.arange(self.cells[d] + 1) * self.width[d]
+
+    def centres(self, dtype=torch.float64, device=None) -> torch.Tensor:
+        """All cell centres in C order, [N, d]."""
+        axes = [torch.as_tensor(self.axis(d), dtype=dtype, device=device) for d in range(self.dim)]
+        mesh = torch.meshgrid(*axes, indexing="ij")
+        return torch.stack([m.reshape(-1) for m in mesh], dim=-1)
+
+    def locate(self, z: torch.Tensor) -> torch.Tensor:
+        """Flat index of the cell holding each point (Π), −1 outside the box.
+
+        Args:
+            z: [..., d] points.
+        Returns:
+            LongTensor [...]. Cells are half open [a, b) except the last one along each axis,
+            which is closed so that X itself is covered.
+        """
+        lo = torch.as_tensor(self.lo, dtype=z.dtype, device=z.device)
+        hi = torch.as_tensor(self.hi, dtype=z.dtype, device=z.device)
+        h = torch.as_tensor(self.width, dtype=z.dtype, device=z.device)
+        n = torch.as_tensor(self.cells, device=z.device)
+        idx = torch.floor((z - lo) / h).long()
+        idx = torch.minimum(idx, n - 1)  # z == hi belongs to the last cell
+        inside = ((z >= lo) & (z <= hi)).all(dim=-1)
+        strides = torch.as_tensor(
+            [int(np.prod(self.cells[d + 1:])) for d in range(self.dim)], device=z.device
+        )
+        flat = (idx.clamp(min=0) * strides).sum(dim=-1)
+        return torch.where(inside, flat, torch.full_like(flat, -1))
+
+    def rounding_vertices(self) -> np.ndarray:
+        """Corners of the rounding-error box [−h/2, h/2]^d of Π, [2^d, d]."""
+        half = self.width / 2.0
+        return np.array(list(itertools.product(*[(-x, x) for x in half])), dtype=np.float64)
+
+
+def input_levels(lo: Sequence[float], hi: Sequence[float], per_axis) -> np.ndarray:
+    """The finite input set Ũ: ``per_axis`` levels per input axis including both bounds.
+
+    Args:
+        lo, hi: input box bounds, [m] each.
+        per_axis: an int (same on every axis) or a list of m ints ≥ 1 (1 gives the midpoint).
+    Returns:
+        [U, m] inputs in C order (last input axis fastest).
+    """
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    levels = np.broadcast_to(np.atleast_1d(np.asarray(per_axis)), lo.shape)
+    if any(int(k) != k or k < 1 for k in levels):
+        raise InputError("grid.inputs_per_axis", f"must be positive integers, got {per_axis}")
+    axes = [
+        np.array([(l + h) / 2.0]) if int(k) == 1 else np.linspace(l, h, int(k))
+        for l, h, k in zip(lo, hi, levels)
+    ]
+    return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, len(lo))

@@ -1,0 +1,115 @@
+"""The exact backend: per-axis Gaussian CDF differences over a window around each mean.
+
+Rows r = (u, n) of the kernel are separable: P(j | r) = ∏_d F_d[r, j_d] (DESIGN §4). The factor
+of axis d depends only on the mean's component m_d(r), so rows are deduplicated per axis and the
+expectation is contracted one axis at a time:
+
+    stage d-1:  T[..., j_0..j_{d-2}, g] = Σ_j F_{d-1}[g, j] · V[..., j_0..j_{d-2}, j]     (a GEMM)
+    stage k:    T[..., j_0..j_{k-1}, g] = Σ_j F_k[a_k(g), j] · T[..., j_0..j_{k-1}, j, tail_k(g)]
+
+where g runs over the distinct tuples (m_k(r), …, m_{d-1}(r)). When the dynamics are separable
+per axis (A diagonal) only a few thousand tuples exist and a sweep costs milliseconds; in general
+the cost is that of one GEMM of the N values with the distinct last-axis factors.
+
+Each factor row keeps only the cells within ``w_d`` cells of the one holding the mean; the rest
+is set to zero (mass lost, which is sound). ``w_d`` is the smallest window with two-sided tail
+mass at most ``window_mass / d`` per axis, so the mass lost per row is below ``window_mass``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from scipy.stats import norm
+
+from ..errors import InputError
+from . import Kernel, axis_factors, interval_mass, register
+
+__all__ = ["ExactKernel", "window_halfwidth"]
+
+
+def window_halfwidth(sigma: float, h: float, tail: float) -> int:
+    """Smallest w with 2Φ(−w·h/σ) ≤ tail: the mean is at least w·h from each window edge."""
+    z = -norm.ppf(tail / 2.0)
+    return max(1, int(math.ceil(z * sigma / h)))
+
+
+@register("exact")
+class ExactKernel(Kernel):
+    """Windowed exact kernel. Options: ``window_mass`` (default 1e-9), ``chunk`` (columns per
+    gather, default 2**16)."""
+
+    def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None,
+                 window_mass: float = 1e-9, chunk: int = 1 << 16, **options) -> None:
+        super().__init__(grid, means, sigma, dtype=dtype, device=device)
+        if not (0.0 < window_mass < 1.0):
+            raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
+        U, N, d = means.shape
+        self.chunk = int(chunk)
+        flat = means.reshape(U * N, d).to(self.device, torch.float64)
+        h = grid.width
+        lo = torch.as_tensor(grid.lo, dtype=torch.float64, device=self.device)
+        self.halfwidth = [window_halfwidth(float(self.sigma[a]), float(h[a]), window_mass / d)
+                          for a in range(d)]
+
+        kept = torch.ones(U * N, dtype=torch.float64, device=self.device)
+        self.factors, inverses = [], []
+        for a in range(d):
+            vals, inv = torch.unique(flat[:, a], return_inverse=True)
+            F = axis_factors(grid, a, vals, float(self.sigma[a]))  # [M_a, n_a]
+            centre = torch.floor((vals - lo[a]) / h[a])
+            w = self.halfwidth[a]
+            j = torch.arange(grid.cells[a], device=self.device, dtype=torch.float64)
+            F = torch.where((j[None, :] - centre[:, None]).abs() <= w, F, torch.zeros_like(F))
+            # mass kept by the window (unclipped by the grid) for the lost-mass report
+            a_edge = (lo[a] + (centre - w) * h[a] - vals) / self.sigma[a]
+            b_edge = (lo[a] + (centre + w + 1) * h[a] - vals) / self.sigma[a]
+            kept = kept * interval_mass(a_edge, b_edge)[inv]
+            self.factors.append(F.to(dtype))
+            inverses.append(inv)
+        self.lost_mass_max = float((1.0 - kept).max().clamp(min=0.0))
+        self.terms_per_row = math.prod(min(n, 2 * w + 1) for n, w in zip(grid.cells, self.halfwidth))
+
+        # distinct tuples (m_k, ..., m_{d-1}) for k = d-1 down to 0
+        self.heads, self.tails = [None] * d, [None] * d
+        ids = inverses[d - 1]
+        self.heads[d - 1] = torch.arange(self.factors[d - 1].shape[0], device=self.device)
+        for k in range(d - 2, -1, -1):
+            pairs = torch.stack([inverses[k], ids], dim=1)
+            uniq, ids = torch.unique(pairs, dim=0, return_inverse=True)
+            self.heads[k], self.tails[k] = uniq[:, 0], uniq[:, 1]
+        self.row_ids = ids  # [U·N] → tuple index of stage 0
+        self.stage_sizes = [int(h_.shape[0]) for h_ in self.heads]
+        # Per stage k < d-1: when the product of distinct factors × distinct tails is not much
+        # larger than the tuples actually used, one GEMM over all pairs beats a gather.
+        self.full_product, self.gathered = [False] * d, [None] * d
+        for k in range(d - 1):
+            pairs = self.factors[k].shape[0] * self.stage_sizes[k + 1]
+            self.full_product[k] = pairs <= 8 * self.stage_sizes[k]
+            if not self.full_product[k]:
+                self.gathered[k] = self.factors[k][self.heads[k]].T.contiguous()  # [n_k, G_k]
+
+    def expect(self, values: torch.Tensor) -> torch.Tensor:
+        grid, d = self.grid, self.grid.dim
+        lead = values.shape[:-1]
+        L = int(math.prod(lead)) if lead else 1
+        V = values.reshape(L, *grid.cells).to(self.dtype)
+        # stage d-1: GEMM over the last axis
+        T = V.reshape(-1, grid.cells[-1]) @ self.factors[d - 1].T
+        T = T.reshape(L, *grid.cells[:-1], -1)
+        for k in range(d - 2, -1, -1):
+            if self.full_product[k]:
+                # [..., n_k, G_{k+1}] → [..., M_k, G_{k+1}] by one GEMM, then pick the pairs used
+                P = torch.matmul(self.factors[k], T)
+                T = P.reshape(*P.shape[:-2], -1)[..., self.heads[k] * P.shape[-1] + self.tails[k]]
+                continue
+            Fk = self.gathered[k]
+            G = Fk.shape[1]
+            out = T.new_empty(*T.shape[:-2], G)
+            for s in range(0, G, self.chunk):
+                e = min(G, s + self.chunk)
+                out[..., s:e] = torch.einsum("...jg,jg->...g", T[..., self.tails[k][s:e]], Fk[:, s:e])
+            T = out
+        E = T.reshape(L, -1)[:, self.row_ids]
+        return E.reshape(*lead, self.n_inputs, self.n_cells)

@@ -1,0 +1,167 @@
+"""The whole pipeline of DESIGN §1 as one function: model, grid, spec → certified satisfaction map.
+
+    M(θ) --(Thm 1: δ1, ε1 = 0)--> M̂ --(grid: ε2, δ2)--> M̃;  scLTL → DFA;  ε-labels;
+    robust value iteration with ε = ε1 + ε2, δ = δ1 + δ2 (Thm 3, Prop. 1).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Dict, Mapping, Optional
+
+import numpy as np
+import torch
+
+from .errors import InputError
+from .grid import Grid, input_levels
+from .kernels import Kernel, make_kernel
+from .similarity import Stage2, compose, delta1_linear, stage2_linear
+from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
+from .synthesis import ValueIterationResult, robust_value_iteration
+from .systems import LinearParametricSystem
+
+__all__ = ["SolverOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize"]
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Knobs of the robust value iteration (``solver.*``)."""
+
+    backend: str = "exact"
+    tol: float = 1e-6
+    max_iter: int = 10_000
+    device: str = "cpu"
+    dtype: str = "float64"
+    window_mass: float = 1e-9
+
+    def __post_init__(self) -> None:
+        if self.dtype not in _DTYPES:
+            raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
+        if not (self.tol > 0):
+            raise InputError("solver.tol", f"must be positive, got {self.tol}")
+        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
+            raise InputError("solver.max_iter", f"must be a positive integer, got {self.max_iter}")
+        try:
+            dev = torch.device(self.device)
+        except RuntimeError:
+            raise InputError("solver.device", f"unknown device {self.device!r}") from None
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise InputError("solver.device", "CUDA was asked for but no GPU is available")
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return _DTYPES[self.dtype]
+
+
+@dataclass
+class Abstraction:
+    """The grid model M̃ with its DFA product structure and certificate (ε, δ).
+
+    Attributes:
+        inputs: [U, m] the finite input set Ũ.
+        kernel: expectation operator of M̃.
+        dfa: the specification automaton.
+        successors: [Q, Q, N] bool, τ̄(q, x̃) from the ε-inflated labels.
+        delta: [U, N] δ(x̃, ũ) = δ1 + δ2 used by the robust operator.
+        eps: ε = ε1 + ε2.
+    """
+
+    system: LinearParametricSystem
+    grid: Grid
+    inputs: np.ndarray
+    kernel: Kernel
+    dfa: DFA
+    successors: torch.Tensor
+    delta1: float
+    stage2: Stage2
+    eps: float
+    delta: torch.Tensor
+    seconds: Dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class SynthesisResult:
+    abstraction: Abstraction
+    solution: ValueIterationResult
+    seconds: Dict[str, float] = field(default_factory=dict)
+
+
+def build_abstraction(
+    system: LinearParametricSystem,
+    grid: Grid,
+    formula: str,
+    regions: Mapping,
+    inputs_per_axis=3,
+    eps2: Optional[float] = None,
+    solver: SolverOptions = SolverOptions(),
+) -> Abstraction:
+    """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration)."""
+    seconds: Dict[str, float] = {}
+    if grid.dim != system.state_dim:
+        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
+                         f"{system.state_dim}")
+    dev, dt = torch.device(solver.device), solver.torch_dtype
+
+    t = time.perf_counter()
+    formula_ast = parse(formula)
+    aps = atoms(formula_ast)
+    missing = [p for p in aps if p not in regions]
+    if missing:
+        raise InputError("spec.regions", f"atomic proposition {missing[0]!r} has no region "
+                         f"(defined: {sorted(regions)})")
+    dfa = formula_to_dfa(formula_ast, aps)
+    seconds["spec"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    delta1 = delta1_linear(system)
+    seconds["stage1"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    if not system.noise.is_diagonal:
+        raise InputError("system.noise_cov", "the grid kernels need a diagonal covariance; "
+                         "apply the whitening change of coordinates z = L⁻¹x first (DESIGN §2)")
+    st2 = stage2_linear(system, grid, eps2)
+    eps, delta_total = compose(0.0, delta1, st2.eps2, st2.delta2)
+    seconds["stage2"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    U = input_levels(system.input_lo, system.input_hi, inputs_per_axis)
+    centres = grid.centres(dtype=torch.float64, device=dev)
+    u = torch.as_tensor(U, dtype=torch.float64, device=dev)
+    means = system.nominal_mean(centres[None], u[:, None, :])  # [U, N, n]
+    kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt, device=dev,
+                         window_mass=solver.window_mass)
+    seconds["kernel"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    outputs = system.output(centres)
+    status = ap_status(outputs, eps, regions, aps)
+    successors = successor_masks(dfa, letter_masks(status)).to(dev)
+    seconds["labels"] = time.perf_counter() - t
+
+    delta = torch.full((len(U), grid.n_cells), float(delta_total), dtype=dt, device=dev)
+    return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps, delta, seconds)
+
+
+def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions(),
+               callback=None) -> SynthesisResult:
+    """Robust value iteration on an abstraction (Prop. 1)."""
+    t = time.perf_counter()
+    dfa = abstraction.dfa
+    sol = robust_value_iteration(
+        abstraction.kernel,
+        abstraction.successors,
+        torch.tensor(dfa.accepting),
+        abstraction.delta,
+        initial=dfa.initial,
+        sink=dfa.sink,
+        tol=solver.tol,
+        max_iter=int(solver.max_iter),
+        callback=callback,
+    )
+    seconds = dict(abstraction.seconds)
+    seconds["value_iteration"] = time.perf_counter() - t
+    return SynthesisResult(abstraction, sol, seconds)

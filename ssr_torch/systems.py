@@ -1,0 +1,274 @@
+"""Parametric stochastic models x⁺ = f(x, u; θ) + w, their noise and their parameter sets.
+
+The paper (Sec. IV-A, eq. (lti_uncertain)) writes the linear model as x⁺ = Ax + Bu + w + θ;
+this module allows a general input matrix E for θ (x⁺ = Ax + Bu + Eθ + w, E = I by default).
+Noise is w ~ N(0, Σ) with Σ = L Lᵀ; every δ is computed in the whitened norm ‖v‖_Σ = ‖L⁻¹v‖₂
+(DESIGN §2).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+from scipy.optimize import linprog
+
+from .errors import InputError
+
+__all__ = [
+    "GaussianNoise",
+    "ParameterSet",
+    "LinearParametricSystem",
+    "as_matrix",
+    "as_vector",
+    "box_vertices",
+]
+
+
+def as_matrix(value, name: str, shape: Optional[tuple] = None) -> np.ndarray:
+    """A finite 2-D float64 array from nested lists, or an :class:`InputError` naming ``name``."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(name, "must be a matrix of numbers (a list of equal-length rows)") from None
+    if arr.ndim != 2:
+        raise InputError(name, f"must be a matrix (list of rows), got an array of shape {arr.shape}")
+    if shape is not None:
+        want = tuple(arr.shape[i] if s is None else s for i, s in enumerate(shape))
+        if arr.shape != want:
+            raise InputError(name, f"must have shape {want}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(name, "must contain only finite numbers")
+    return arr
+
+
+def as_vector(value, name: str, length: Optional[int] = None) -> np.ndarray:
+    """A finite 1-D float64 array (a scalar is a vector of length 1)."""
+    try:
+        arr = np.atleast_1d(np.asarray(value, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise InputError(name, "must be a list of numbers") from None
+    if arr.ndim != 1:
+        raise InputError(name, f"must be a list of numbers, got an array of shape {arr.shape}")
+    if length is not None and arr.shape[0] != length:
+        raise InputError(name, f"must have {length} entries, got {arr.shape[0]}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(name, "must contain only finite numbers")
+    return arr
+
+
+@dataclass(frozen=True)
+class GaussianNoise:
+    """Additive noise w ~ N(0, Σ).
+
+    Attributes:
+        cov: Σ, [n, n], symmetric positive definite.
+        chol: L with Σ = L Lᵀ (lower triangular), [n, n].
+    """
+
+    cov: np.ndarray
+    chol: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        cov = as_matrix(self.cov, "system.noise_cov")
+        n = cov.shape[0]
+        if cov.shape != (n, n):
+            raise InputError("system.noise_cov", f"must be square, got shape {cov.shape}")
+        if not np.allclose(cov, cov.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(cov).max())):
+            raise InputError("system.noise_cov", "must be symmetric")
+        try:
+            chol = np.linalg.cholesky(cov)
+        except np.linalg.LinAlgError:
+            raise InputError("system.noise_cov", "must be positive definite") from None
+        object.__setattr__(self, "cov", cov)
+        object.__setattr__(self, "chol", chol)
+
+    @property
+    def dim(self) -> int:
+        return self.cov.shape[0]
+
+    @property
+    def is_diagonal(self) -> bool:
+        return bool(np.all(self.cov == np.diag(np.diag(self.cov))))
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Per-axis standard deviations √Σ_dd, [n]."""
+        return np.sqrt(np.diag(self.cov))
+
+    def whiten(self, v: np.ndarray) -> np.ndarray:
+        """L⁻¹ v for v of shape [..., n]."""
+        v = np.asarray(v, dtype=np.float64)
+        sol = np.linalg.solve(self.chol, v.reshape(-1, self.dim).T).T
+        return sol.reshape(v.shape)
+
+    def norm(self, v: np.ndarray) -> np.ndarray:
+        """Whitened norm ‖L⁻¹v‖₂ over the last axis, [...]."""
+        return np.linalg.norm(self.whiten(v), axis=-1)
+
+
+@dataclass(frozen=True)
+class ParameterSet:
+    """A bounded convex polytope Θ ⊂ R^m, stored by its vertices.
+
+    Build it with :meth:`box`, :meth:`from_vertices` or :meth:`from_halfspaces`.
+
+    Attributes:
+        vertices: [V, m] points whose convex hull is Θ (for a box, its 2^m corners).
+        lo, hi: the bounding box of Θ, [m] each.
+        is_box: whether Θ is exactly the box [lo, hi].
+    """
+
+    vertices: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    is_box: bool = False
+
+    @property
+    def dim(self) -> int:
+        return self.vertices.shape[1]
+
+    @staticmethod
+    def box(lo, hi, name: str = "system.theta") -> "ParameterSet":
+        lo = as_vector(lo, f"{name}_lo")
+        hi = as_vector(hi, f"{name}_hi", len(lo))
+        bad = np.nonzero(lo > hi)[0]
+        if bad.size:
+            i = int(bad[0])
+            raise InputError(
+                f"{name}_lo", f"entry {i} is {lo[i]:g} > {name}_hi[{i}] = {hi[i]:g}: Θ would be empty"
+            )
+        return ParameterSet(np.unique(box_vertices(lo, hi), axis=0), lo, hi, True)
+
+    @staticmethod
+    def from_vertices(vertices, name: str = "system.theta_vertices") -> "ParameterSet":
+        v = as_matrix(vertices, name)
+        if v.shape[0] == 0:
+            raise InputError(name, "needs at least one vertex: Θ would be empty")
+        return ParameterSet(v, v.min(axis=0), v.max(axis=0), False)
+
+    @staticmethod
+    def from_halfspaces(H, b, name: str = "system.theta") -> "ParameterSet":
+        """Θ = {θ : Hθ ≤ b}; vertices are enumerated (small m only)."""
+        H = as_matrix(H, f"{name}_H")
+        b = as_vector(b, f"{name}_b", H.shape[0])
+        m = H.shape[1]
+        # Bounded and non-empty: an LP in each direction ±e_i must be finite.
+        lo, hi = np.empty(m), np.empty(m)
+        for i in range(m):
+            for sign, out in ((1.0, lo), (-1.0, hi)):
+                c = np.zeros(m)
+                c[i] = sign
+                res = linprog(c, A_ub=H, b_ub=b, bounds=[(None, None)] * m, method="highs")
+                if res.status == 2:
+                    raise InputError(f"{name}_H", "Hθ ≤ b has no solution: Θ is empty")
+                if res.status == 3:
+                    raise InputError(f"{name}_H", "Hθ ≤ b is unbounded: Θ must be bounded")
+                out[i] = sign * res.fun
+        verts = []
+        scale = 1e-9 * (1.0 + np.abs(b).max())
+        for rows in itertools.combinations(range(H.shape[0]), m):
+            Hs = H[list(rows)]
+            if abs(np.linalg.det(Hs)) < 1e-12:
+                continue
+            v = np.linalg.solve(Hs, b[list(rows)])
+            if np.all(H @ v <= b + scale):
+                verts.append(v)
+        if not verts:
+            raise InputError(f"{name}_H", "Θ = {θ : Hθ ≤ b} has no vertices (not full-dimensional)")
+        verts = np.unique(np.round(np.array(verts), 12), axis=0)
+        return ParameterSet(verts, lo, hi, False)
+
+    def contains(self, theta, tol: float = 1e-9) -> bool:
+        """Whether θ ∈ conv(vertices) (LP feasibility of a convex combination)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        if self.is_box:
+            return bool(np.all(theta >= self.lo - tol) and np.all(theta <= self.hi + tol))
+        V = self.vertices
+        A_eq = np.vstack([V.T, np.ones((1, V.shape[0]))])
+        b_eq = np.concatenate([theta, [1.0]])
+        res = linprog(np.zeros(V.shape[0]), A_eq=A_eq, b_eq=b_eq, bounds=[(0, None)] * V.shape[0],
+                      method="highs")
+        return res.status == 0
+
+
+@dataclass(frozen=True)
+class LinearParametricSystem:
+    """x⁺ = A x + B u + E θ + w,  y = C x,  w ~ N(0, Σ),  θ ∈ Θ,  u ∈ [u_lo, u_hi].
+
+    Shapes: A [n, n], B [n, m], E [n, k] (default I, then k = n), C [p, n] (default I),
+    θ0 [k], input bounds [m]. The nominal model (stage 1) uses θ0 (paper eq. (lti_nom)).
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    noise: GaussianNoise
+    theta_set: ParameterSet
+    theta0: np.ndarray
+    input_lo: np.ndarray
+    input_hi: np.ndarray
+    E: Optional[np.ndarray] = None
+    C: Optional[np.ndarray] = None
+
+    def __post_init__(self) -> None:
+        A = as_matrix(self.A, "system.A")
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise InputError("system.A", f"must be square, got shape {A.shape}")
+        B = as_matrix(self.B, "system.B", (n, None))
+        E = np.eye(n) if self.E is None else as_matrix(self.E, "system.E", (n, None))
+        C = np.eye(n) if self.C is None else as_matrix(self.C, "system.C", (None, n))
+        if self.noise.dim != n:
+            raise InputError("system.noise_cov", f"must be {n}x{n} to match system.A, got "
+                             f"{self.noise.dim}x{self.noise.dim}")
+        if self.theta_set.dim != E.shape[1]:
+            raise InputError("system.theta_lo", f"Θ has dimension {self.theta_set.dim}, but system.E "
+                             f"takes {E.shape[1]} parameters")
+        theta0 = as_vector(self.theta0, "system.theta0", E.shape[1])
+        if not self.theta_set.contains(theta0):
+            raise InputError("system.theta0", f"{theta0.tolist()} is outside Θ")
+        ulo = as_vector(self.input_lo, "system.input_lo", B.shape[1])
+        uhi = as_vector(self.input_hi, "system.input_hi", B.shape[1])
+        bad = np.nonzero(ulo > uhi)[0]
+        if bad.size:
+            raise InputError("system.input_lo", f"entry {int(bad[0])} exceeds system.input_hi")
+        for k, v in dict(A=A, B=B, E=E, C=C, theta0=theta0, input_lo=ulo, input_hi=uhi).items():
+            object.__setattr__(self, k, v)
+
+    @property
+    def state_dim(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def input_dim(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def output_dim(self) -> int:
+        return self.C.shape[0]
+
+    def nominal_mean(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """f(x, u; θ0) for x [..., n] and u [..., m] (broadcast), returns [..., n]."""
+        A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
+        B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
+        c = torch.as_tensor(self.E @ self.theta0, dtype=x.dtype, device=x.device)
+        return x @ A.T + u @ B.T + c
+
+    def mean(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """f(x, u; θ) for x [..., n], u [..., m], θ [..., k] (broadcast), returns [..., n]."""
+        A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
+        B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
+        E = torch.as_tensor(self.E, dtype=x.dtype, device=x.device)
+        return x @ A.T + u @ B.T + theta @ E.T
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """y = C x for x [..., n], returns [..., p]."""
+        return x @ torch.as_tensor(self.C, dtype=x.dtype, device=x.device).T
+
+
+def box_vertices(lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
+    """The 2^d corners of the box [lo, hi], [2^d, d]."""
+    return np.array(list(itertools.product(*zip(lo, hi))), dtype=np.float64)

@@ -1,0 +1,92 @@
+"""Figures and rerun recordings of a synthesis run.
+
+Entity paths of ``run.rrd``:
+    ``satisfaction``         the certified satisfaction map S as a colour-mapped image
+                             (rows = axis 1 from top to bottom high→low, columns = axis 0)
+    ``satisfaction/raw``     the same values as a tensor (float)
+    ``value/q{k}``           V(q_k, ·) for each DFA state, colour-mapped images
+    ``solver/residual``      max |V_l − V_{l−1}| per sweep, time line ``iteration``
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Optional, Sequence
+
+import numpy as np
+
+__all__ = ["plot_map", "write_recording", "to_image"]
+
+
+def _slice2d(values: np.ndarray) -> np.ndarray:
+    """A 2-D view of a map over d ≥ 1 axes: d = 1 as one row, d > 2 the central slice."""
+    if values.ndim == 1:
+        return values[:, None]
+    while values.ndim > 2:
+        values = values[..., values.shape[-1] // 2]
+    return values
+
+
+def to_image(values: np.ndarray, cmap: str = "viridis") -> np.ndarray:
+    """Colour-map a [n0, n1] map in [0, 1] to an RGB uint8 image [n1, n0, 3], axis 1 upwards."""
+    import matplotlib
+
+    rgba = matplotlib.colormaps[cmap](np.clip(_slice2d(values), 0.0, 1.0).T[::-1])
+    return (rgba[..., :3] * 255).astype(np.uint8)
+
+
+def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions: Mapping,
+             title: str, label: str = "satisfaction lower bound") -> None:
+    """Save a PNG of a map over the grid with a colour bar and the region outlines (2-D)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    if len(axes) >= 2:
+        v = _slice2d(values)
+        ext = [axes[0][0], axes[0][-1], axes[1][0], axes[1][-1]]
+        im = ax.imshow(v.T, origin="lower", extent=ext, vmin=0.0, vmax=1.0, aspect="auto",
+                       cmap="viridis", interpolation="nearest")
+        fig.colorbar(im, ax=ax, label=label)
+        for name, reg in regions.items():
+            lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
+            if lo is None:
+                continue
+            lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+            ax.add_patch(plt.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
+                                       edgecolor="white", linewidth=1.2))
+            ax.text(lo[0], hi[1], f" {name}", color="white", va="top", fontsize=9)
+        ax.set_xlabel("x1")
+        ax.set_ylabel("x2")
+    else:
+        ax.plot(axes[0], values)
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("x1")
+        ax.set_ylabel(label)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
+                    residuals: Sequence[float], spawn: bool = False,
+                    labels: Optional[Sequence[str]] = None) -> None:
+    """Write a rerun recording (``rerun-sdk`` 0.41) of one run to ``path``."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("ssr_torch")
+    if spawn:
+        rec.spawn()
+    rec.save(str(path))
+    rec.log("satisfaction", rr.Image(to_image(satisfaction)), static=True)
+    rec.log("satisfaction/raw", rr.Tensor(np.ascontiguousarray(satisfaction)), static=True)
+    for q in range(value.shape[0]):
+        rec.log(f"value/q{q}", rr.Image(to_image(value[q])), static=True)
+    for i, r in enumerate(residuals, start=1):
+        rec.set_time("iteration", sequence=i)
+        rec.log("solver/residual", rr.Scalars(float(r)))
+    rec.flush()
+    rec.disconnect()

@@ -1,0 +1,105 @@
+"""The hydra app end to end (a coarse case study) and its answers to bad input."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_app(tmp_path, *overrides):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), f"hydra.run.dir={out}",
+         *overrides], capture_output=True, text=True, timeout=300)
+    return proc, out
+
+
+@pytest.fixture(scope="module")
+def coarse_run(tmp_path_factory):
+    proc, out = run_app(tmp_path_factory.mktemp("coarse"), "grid.cells=[100,100]")
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_coarse_case_study_outputs(coarse_run):
+    res = json.loads((coarse_run / "result.json").read_text())
+    for key in ["delta1", "delta2_max", "delta_max", "eps", "grid_cells", "n_states", "n_inputs",
+                "dfa_states", "iterations", "residual", "converged", "satisfaction_max",
+                "satisfaction_mean", "seconds", "lost_mass_max"]:
+        assert key in res, key
+    # independent closed forms: δ1 for Σ = 0.5 I, Θ = [−0.09, 0.09]², and ε2 for δ2 = 0
+    from scipy.stats import norm
+
+    g = np.hypot(0.09, 0.09) / np.sqrt(0.5)
+    assert res["delta1"] == pytest.approx(1 - 2 * norm.cdf(-g / 2), abs=1e-12)
+    h = 20 / 100
+    r = 0.5 * np.sqrt(2) * h / np.sqrt(0.5)
+    assert res["eps"] == pytest.approx(r / 0.1 * np.sqrt(0.5))
+    assert res["delta2_max"] == 0 and res["delta_max"] == pytest.approx(res["delta1"])
+    assert res["grid_cells"] == [100, 100] and res["n_states"] == 10000 and res["n_inputs"] == 9
+    assert res["dfa_states"] == 3 and res["converged"] and res["residual"] < 1e-6
+    assert res["lost_mass_max"] <= 1e-9
+    assert 0.0 < res["satisfaction_mean"] < res["satisfaction_max"] <= 1.0
+
+    arr = np.load(coarse_run / "arrays.npz")
+    assert arr["satisfaction"].shape == (100, 100)
+    assert arr["value"].shape == (3, 100, 100) and arr["policy"].shape == (3, 100, 100)
+    assert arr["inputs"].shape == (9, 2)
+    assert np.allclose(arr["axis0"], np.linspace(-10 + h / 2, 10 - h / 2, 100))
+    assert arr["satisfaction"].max() == pytest.approx(res["satisfaction_max"])
+    # inside p1 = [4, 10] × [−4, 0] the specification already holds
+    x0, x1 = np.meshgrid(arr["axis0"], arr["axis1"], indexing="ij")
+    inside = (x0 > 4 + res["eps"]) & (x0 < 10 - res["eps"]) & (x1 > -4 + res["eps"]) & (
+        x1 < 0 - res["eps"])
+    assert np.all(arr["satisfaction"][inside] == 1.0)
+    # inside p2 (the avoid region, deeper than ε) it fails
+    bad = (x0 > 4 + res["eps"]) & (x0 < 10 - res["eps"]) & (x1 > res["eps"]) & (x1 < 4 - res["eps"])
+    assert np.all(arr["satisfaction"][bad] == 0.0)
+    pol = arr["policy"][0]
+    assert pol.min() >= 0 and pol.max() < 9
+    assert (coarse_run / "satisfaction.png").stat().st_size > 1000
+
+
+def test_recording_holds_the_satisfaction_map(coarse_run):
+    from rerun.chunk import RrdReader
+
+    res = json.loads((coarse_run / "result.json").read_text())
+    chunks = list(RrdReader(str(coarse_run / "run.rrd")).stream())
+    paths = {str(c.entity_path) for c in chunks}
+    assert {"/satisfaction", "/satisfaction/raw", "/value/q0", "/solver/residual"} <= paths
+    rows = sum(c.num_rows for c in chunks if str(c.entity_path) == "/solver/residual")
+    assert rows == res["iterations"]
+
+
+BAD = [
+    ("system.noise_cov=[[1,2],[2,1]]", "system.noise_cov"),
+    ("system.noise_cov=[[1,0,0],[0,1,0]]", "system.noise_cov"),
+    ("system.theta_lo=[0.1,0.1]", "system.theta_lo"),
+    ("system.theta0=[0.5,0]", "system.theta0"),
+    ("grid.cells=[0,10]", "grid.cells"),
+    ("grid.cells=[-3,10]", "grid.cells"),
+    ("spec.formula='p1 U (p2'", "spec.formula"),
+    ("spec.formula='G p1'", "spec.formula"),
+    ("spec.formula='!(p1 & p2)'", "spec.formula"),
+    ("spec.formula='p1 U p3'", "spec.regions"),
+    ("system.A=[[1.1,0],[0,1.1]]", "abstraction.eps2"),
+    ("abstraction.eps2=0.01", "abstraction.eps2"),
+]
+
+
+@pytest.mark.parametrize("override, field", BAD, ids=[b[0] for b in BAD])
+def test_bad_input_gives_one_line_and_no_results(tmp_path, override, field):
+    proc, out = run_app(tmp_path, "grid.cells=[20,20]" if "grid.cells" not in override else
+                        "solver.tol=1e-6", override)
+    assert proc.returncode != 0
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert not (out / "result.json").exists()
+    assert not (out / "arrays.npz").exists() and not (out / "run.rrd").exists()

@@ -1,0 +1,150 @@
+"""Robust value iteration against hand-solved MDPs, monotonicity and backend agreement."""
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch import Grid, formula_to_dfa, make_kernel, parse, robust_value_iteration
+from ssr_torch.kernels import Kernel
+from ssr_torch.spec import Box, ap_status, letter_masks, successor_masks
+
+
+class MatrixKernel(Kernel):
+    """A test double: a kernel given by an explicit matrix P [U, N, N]."""
+
+    def __init__(self, P, dtype=torch.float64, device="cpu"):
+        P = torch.as_tensor(P, dtype=dtype, device=device)
+        self.matrix = P
+        self.n_inputs, self.n_cells = P.shape[0], P.shape[1]
+        self.dtype, self.device = dtype, torch.device(device)
+        self.lost_mass_max, self.terms_per_row = 0.0, self.n_cells
+
+    def expect(self, values):
+        return torch.einsum("unj,...j->...un", self.matrix, values.to(self.dtype))
+
+
+def reach_masks(target):
+    """successors for `F p` with p true exactly on the cells in `target` (ε = 0)."""
+    dfa = formula_to_dfa(parse("F p"), ["p"])
+    N = len(target)
+    status = torch.tensor([[2 if t else 0 for t in target]], dtype=torch.int8)
+    return dfa, successor_masks(dfa, letter_masks(status))
+
+
+# 3 cells: 0 start, 1 intermediate, 2 target (labelled p).
+# input a: 0 → {0: ½, 2: ½};   1 → {1: 1}
+# input b: 0 → {1: 1};         1 → {2: 0.9, lost: 0.1}
+P3 = np.zeros((2, 3, 3))
+P3[0, 0, 0] = P3[0, 0, 2] = 0.5
+P3[0, 1, 1] = 1.0
+P3[1, 0, 1] = 1.0
+P3[1, 1, 2] = 0.9
+P3[:, 2, 2] = 1.0
+
+
+@pytest.mark.parametrize("delta", [0.0, 0.01, 0.05])
+def test_three_state_closed_form(delta, dtype, device):
+    dfa, succ = reach_masks([False, False, True])
+    res = robust_value_iteration(MatrixKernel(P3, dtype, device), succ,
+                                 torch.tensor(dfa.accepting), torch.tensor(delta, dtype=torch.float64),
+                                 initial=dfa.initial, sink=dfa.sink, tol=1e-12 if dtype ==
+                                 torch.float64 else 1e-7, max_iter=100_000)
+    # V(1) = max(V(1) − δ [a], 0.9 − δ [b]) = 0.9 − δ
+    # V(0) = max(½ + ½V(0) − δ [a] → 1 − 2δ,  V(1) − δ [b] → 0.9 − 2δ) = 1 − 2δ
+    q0 = dfa.initial
+    tol = 1e-9 if dtype == torch.float64 else 2e-5
+    assert res.converged
+    v = res.value[0, q0].double().cpu().numpy()
+    assert v[0] == pytest.approx(1 - 2 * delta, abs=tol)
+    assert v[1] == pytest.approx(0.9 - delta, abs=tol)
+    assert res.policy[0, q0, 0].item() == 0 and res.policy[0, q0, 1].item() == 1
+    # S reads the label of the initial cell: cell 2 is already accepting
+    s = res.satisfaction[0].double().cpu().numpy()
+    assert s[2] == 1.0
+    assert s[0] == pytest.approx(1 - 2 * delta, abs=tol)
+    # the bound never exceeds the true value (rounding margin included)
+    assert v[0] <= 1 - 2 * delta + 1e-12 and v[1] <= 0.9 - delta + 1e-12
+
+
+def test_float32_delta_is_rounded_up():
+    """A float64 δ used by a float32 solver is rounded up, and the rounding margin covers the
+    float32 sweeps: the bound stays below the true value 1 − 2δ."""
+    dfa, succ = reach_masks([False, False, True])
+    res = robust_value_iteration(MatrixKernel(P3, torch.float32), succ,
+                                 torch.tensor(dfa.accepting), torch.tensor(0.01, dtype=torch.float64),
+                                 tol=1e-9, max_iter=5000)
+    assert res.value[0, 0, 0].item() <= 1 - 2 * 0.01
+    assert res.value[0, 0, 0].item() > 1 - 2 * 0.01 - 1e-4
+
+
+def test_check_catches_a_wrong_delta():
+    """The closed-form comparison above has teeth: ignoring δ changes the value."""
+    dfa, succ = reach_masks([False, False, True])
+    res = robust_value_iteration(MatrixKernel(P3), succ, torch.tensor(dfa.accepting),
+                                 torch.tensor(0.0), tol=1e-12)
+    assert abs(res.value[0, 0, 0].item() - (1 - 2 * 0.05)) > 0.05
+
+
+def test_finite_horizon_values():
+    """V_l is the l-step robust reachability value: hand-computed for l = 1, 2, 3."""
+    dfa, succ = reach_masks([False, False, True])
+    d = 0.01
+    v1 = [0.5 - d, 0.9 - d]
+    v2 = [max(0.5 + 0.5 * v1[0] - d, v1[1] - d), max(v1[1] - d, 0.9 - d)]
+    v3 = [max(0.5 + 0.5 * v2[0] - d, v2[1] - d), max(v2[1] - d, 0.9 - d)]
+    for l, expected in [(1, v1), (2, v2), (3, v3)]:
+        res = robust_value_iteration(MatrixKernel(P3), succ, torch.tensor(dfa.accepting),
+                                     torch.tensor(d, dtype=torch.float64), max_iter=l, tol=1e-300)
+        assert res.iterations == l and not res.converged
+        assert res.value[0, 0, :2].numpy() == pytest.approx(expected, abs=1e-12)
+
+
+def small_problem(backend, cells=(14, 12), formula="!p2 U p1", eps=0.3):
+    g = Grid([-3, -3], [3, 3], cells)
+    U = torch.tensor([[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0]], dtype=torch.float64)
+    A = torch.tensor([[0.85, 0.1], [-0.1, 0.85]], dtype=torch.float64)
+    x = g.centres()
+    means = (x @ A.T)[None] + 0.6 * U[:, None, :]
+    k = make_kernel(backend, g, means, [0.5, 0.4])
+    regions = {"p1": Box((1.0, -2.0), (3.0, 0.0)), "p2": Box((1.0, 0.0), (3.0, 2.0))}
+    dfa = formula_to_dfa(parse(formula), ["p1", "p2"])
+    succ = successor_masks(dfa, letter_masks(ap_status(x, eps, regions, ["p1", "p2"])))
+    return k, dfa, succ
+
+
+def test_iterates_increase_monotonically():
+    k, dfa, succ = small_problem("exact")
+    prev = None
+    for l in [1, 2, 3, 5, 8, 13, 40]:
+        res = robust_value_iteration(k, succ, torch.tensor(dfa.accepting), torch.tensor(0.02),
+                                     sink=dfa.sink, max_iter=l, tol=1e-300)
+        if prev is not None:
+            assert torch.all(res.value >= prev - 1e-15)
+        prev = res.value
+    assert prev.max() > 0.3
+
+
+def test_dense_and_exact_backends_agree():
+    out = []
+    for backend in ["dense", "exact"]:
+        k, dfa, succ = small_problem(backend)
+        res = robust_value_iteration(k, succ, torch.tensor(dfa.accepting), torch.tensor(0.01),
+                                     sink=dfa.sink, tol=1e-12)
+        out.append(res)
+    assert out[0].satisfaction.max() > 0.5
+    assert torch.allclose(out[0].value, out[1].value, atol=1e-8)
+    assert torch.equal(out[0].policy, out[1].policy) or (
+        (out[0].value - out[1].value).abs().max() < 1e-8)
+
+
+def test_batched_deltas_equal_separate_runs():
+    k, dfa, succ = small_problem("exact")
+    deltas = torch.tensor([0.0, 0.02, 0.05]).reshape(3, 1, 1)
+    batch = robust_value_iteration(k, succ, torch.tensor(dfa.accepting), deltas, sink=dfa.sink,
+                                   tol=1e-10)
+    for b in range(3):
+        single = robust_value_iteration(k, succ, torch.tensor(dfa.accepting), deltas[b],
+                                        sink=dfa.sink, tol=1e-10)
+        assert torch.allclose(batch.satisfaction[b], single.satisfaction[0], atol=1e-9)
+    assert torch.all(batch.satisfaction[0] >= batch.satisfaction[1])
+    assert torch.all(batch.satisfaction[1] >= batch.satisfaction[2])
