@@ -37,6 +37,9 @@ class Grid:
         if raw.ndim != 1 or np.any(raw != np.round(raw)) or np.any(raw <= 0):
             raise InputError("grid.cells", f"every entry must be a positive integer, got {list(self.cells)}")
         cells = tuple(int(c) for c in raw)
+        if np.size(self.lo) != len(cells) or np.size(self.hi) != len(cells):
+            raise InputError("grid.cells", f"has {len(cells)} entries but grid.lo/grid.hi have "
+                             f"{np.size(self.lo)}/{np.size(self.hi)}: one entry per state axis")
         lo = as_vector(self.lo, "grid.lo", len(cells))
         hi = as_vector(self.hi, "grid.hi", len(cells))
         if np.any(hi <= lo):
