@@ -71,7 +71,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
                                     _plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver)
     log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA states",
-             abstraction.delta1, abstraction.stage2.eps2, abstraction.stage2.rho,
+             float(abstraction.delta1[0]), abstraction.stage2.eps2, abstraction.stage2.rho,
              abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
              abstraction.dfa.n_states)
     result = synthesize(abstraction, solver)
@@ -82,13 +82,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     sat = sol.satisfaction[0].cpu().double().numpy().reshape(shape)
     value = sol.value[0].cpu().double().numpy().reshape(-1, *shape)
     policy = sol.policy[0].cpu().numpy().reshape(-1, *shape)
-    delta = abstraction.delta.cpu().double().numpy().reshape(-1, *shape)
+    delta = abstraction.delta[0].cpu().double().numpy().reshape(-1, *shape)
     summary = {
         "version": __version__,
         "system": cfg.system.name,
         "formula": cfg.spec.formula,
         "certified": True,
-        "delta1": abstraction.delta1,
+        "delta1": float(abstraction.delta1[0]),
         "delta2_max": abstraction.stage2.delta2,
         "delta_max": float(delta.max()),
         "eps": abstraction.eps,
@@ -103,6 +103,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "iterations": sol.iterations,
         "residual": sol.residual,
         "converged": sol.converged,
+        "interrupted": sol.interrupted,
+        "memory": sol.memory.as_dict(),
+        "snap": solver.snap_order,
+        "snap_radius": abstraction.stage2.r_s,
         "satisfaction_max": float(sat.max()),
         "satisfaction_mean": float(sat.mean()),
         "lost_mass_max": abstraction.kernel.lost_mass_max,
@@ -125,6 +129,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         seconds["total"] = time.perf_counter() - t0
         summary["seconds"] = seconds
         write_json(stage / "result.json", summary)
+    if sol.interrupted:
+        log.warning("interrupted after %d sweeps: the stored iterate is still a sound lower bound "
+                    "(converged: false)", sol.iterations)
     log.info("S max %.4f mean %.4f after %d sweeps (residual %.2e, converged %s) in %.2f s",
              summary["satisfaction_max"], summary["satisfaction_mean"], sol.iterations,
              sol.residual, sol.converged, seconds["total"])

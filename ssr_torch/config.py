@@ -62,6 +62,10 @@ class SolverConfig:
     device: str = "cpu"
     dtype: str = "float64"
     window_mass: float = 1e-9
+    snap: int = 1
+    conv_method: str = "auto"
+    memory_budget: Optional[str] = None
+    progress: Optional[bool] = None
 
 
 @dataclass

@@ -98,9 +98,12 @@ class Grid:
         flat = (idx.clamp(min=0) * strides).sum(dim=-1)
         return torch.where(inside, flat, torch.full_like(flat, -1))
 
-    def rounding_vertices(self) -> np.ndarray:
-        """Corners of the rounding-error box [−h/2, h/2]^d of Π, [2^d, d]."""
-        half = self.width / 2.0
+    def rounding_vertices(self, fraction: float = 1.0) -> np.ndarray:
+        """Corners of the rounding-error box [−f·h/2, f·h/2]^d, [2^d, d].
+
+        f = 1 is the error of Π; f = 1/s that of snapping a mean to the lattice of spacing h/s.
+        """
+        half = fraction * self.width / 2.0
         return np.array(list(itertools.product(*[(-x, x) for x in half])), dtype=np.float64)
 
 

@@ -6,9 +6,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Dict, Mapping, Optional
+from typing import Dict, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -16,10 +17,10 @@ import torch
 from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .similarity import Stage2, compose, delta1_linear, stage2_linear
+from .similarity import Stage2, compose, delta1_linear, rounding_radius, stage2_linear
 from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
-from .systems import LinearParametricSystem
+from .systems import LinearParametricSystem, ParameterSet
 
 __all__ = ["SolverOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize"]
 
@@ -36,8 +37,13 @@ class SolverOptions:
     device: str = "cpu"
     dtype: str = "float64"
     window_mass: float = 1e-9
+    snap: int = 1
+    conv_method: str = "auto"
+    memory_budget: Optional[str] = None
+    progress: Optional[bool] = None
 
     def __post_init__(self) -> None:
+        parse_bytes(self.memory_budget)
         if self.dtype not in _DTYPES:
             raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
         if not (self.tol > 0):
@@ -55,6 +61,37 @@ class SolverOptions:
     def torch_dtype(self) -> torch.dtype:
         return _DTYPES[self.dtype]
 
+    @property
+    def budget_bytes(self) -> Optional[int]:
+        return parse_bytes(self.memory_budget)
+
+    @property
+    def snap_order(self) -> Optional[int]:
+        """The snapping order s of the kernel (None for unsnapped backends)."""
+        return int(self.snap) if self.backend == "conv" else None
+
+
+_UNITS = {"": 1, "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "TB": 10**12,
+          "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
+
+
+def parse_bytes(text) -> Optional[int]:
+    """'4GiB', '500MB', 1e9 or None → bytes (``solver.memory_budget``)."""
+    if text is None:
+        return None
+    if isinstance(text, (int, float)):
+        value, unit = float(text), ""
+    else:
+        import re
+
+        m = re.fullmatch(r"\s*([0-9.]+(?:[eE][0-9]+)?)\s*([A-Za-z]*)\s*", str(text))
+        if not m or m.group(2).upper() not in _UNITS:
+            raise InputError("solver.memory_budget", f"must be a size such as 4GiB or 500MB, got {text!r}")
+        value, unit = float(m.group(1)), m.group(2).upper()
+    if not value > 0:
+        raise InputError("solver.memory_budget", f"must be positive, got {text!r}")
+    return int(value * _UNITS[unit])
+
 
 @dataclass
 class Abstraction:
@@ -65,8 +102,10 @@ class Abstraction:
         kernel: expectation operator of M̃.
         dfa: the specification automaton.
         successors: [Q, Q, N] bool, τ̄(q, x̃) from the ε-inflated labels.
-        delta: [U, N] δ(x̃, ũ) = δ1 + δ2 used by the robust operator.
+        delta1: [B] δ1 per uncertainty set of the batch (Thm 1).
+        delta: [B, U, N] δ(x̃, ũ) = δ1 + δ2 used by the robust operator.
         eps: ε = ε1 + ε2.
+        theta_sets: the B uncertainty sets; they share the kernel, only δ differs.
     """
 
     system: LinearParametricSystem
@@ -75,10 +114,11 @@ class Abstraction:
     kernel: Kernel
     dfa: DFA
     successors: torch.Tensor
-    delta1: float
+    delta1: np.ndarray
     stage2: Stage2
     eps: float
     delta: torch.Tensor
+    theta_sets: tuple = ()
     seconds: Dict[str, float] = field(default_factory=dict)
 
 
@@ -97,8 +137,15 @@ def build_abstraction(
     inputs_per_axis=3,
     eps2: Optional[float] = None,
     solver: SolverOptions = SolverOptions(),
+    theta_sets: Optional[Sequence[ParameterSet]] = None,
 ) -> Abstraction:
-    """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration)."""
+    """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration).
+
+    Args:
+        theta_sets: a batch of uncertainty sets (default: ``[system.theta_set]``), each holding
+            θ0. The nominal model, and so the kernel, is the same for all; δ1 differs, and one
+            value iteration solves them all (δ has shape [B, U, N]).
+    """
     seconds: Dict[str, float] = {}
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
@@ -116,14 +163,19 @@ def build_abstraction(
     seconds["spec"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    delta1 = delta1_linear(system)
+    theta_sets = tuple(theta_sets) if theta_sets else (system.theta_set,)
+    delta1 = np.array([delta1_linear(system if th is system.theta_set else
+                                     dataclasses.replace(system, theta_set=th))
+                       for th in theta_sets])
     seconds["stage1"] = time.perf_counter() - t
 
     t = time.perf_counter()
     if not system.noise.is_diagonal:
         raise InputError("system.noise_cov", "the grid kernels need a diagonal covariance; "
                          "apply the whitening change of coordinates z = L⁻¹x first (DESIGN §2)")
-    st2 = stage2_linear(system, grid, eps2)
+    snap = solver.snap_order
+    r_s = 0.0 if snap is None else rounding_radius(grid, system.noise.chol, 1.0 / snap)
+    st2 = stage2_linear(system, grid, eps2, r_s=r_s)
     eps, delta_total = compose(0.0, delta1, st2.eps2, st2.delta2)
     seconds["stage2"] = time.perf_counter() - t
 
@@ -133,7 +185,8 @@ def build_abstraction(
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
     means = system.nominal_mean(centres[None], u[:, None, :])  # [U, N, n]
     kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt, device=dev,
-                         window_mass=solver.window_mass)
+                         window_mass=solver.window_mass, snap=solver.snap,
+                         method=solver.conv_method)
     seconds["kernel"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -142,8 +195,10 @@ def build_abstraction(
     successors = successor_masks(dfa, letter_masks(status)).to(dev)
     seconds["labels"] = time.perf_counter() - t
 
-    delta = torch.full((len(U), grid.n_cells), float(delta_total), dtype=dt, device=dev)
-    return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps, delta, seconds)
+    delta = torch.as_tensor(delta_total, dtype=torch.float64, device=dev).reshape(-1, 1, 1)
+    delta = delta.expand(-1, len(U), grid.n_cells)  # [B, U, N], a view: no copy per cell
+    return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps, delta,
+                       theta_sets, seconds)
 
 
 def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions(),
@@ -160,6 +215,8 @@ def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions()
         sink=dfa.sink,
         tol=solver.tol,
         max_iter=int(solver.max_iter),
+        memory_budget=solver.budget_bytes,
+        progress=solver.progress,
         callback=callback,
     )
     seconds = dict(abstraction.seconds)

@@ -17,7 +17,7 @@ from .errors import InfeasibleError, InputError
 from .grid import Grid
 from .systems import LinearParametricSystem
 
-__all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose"]
+__all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius"]
 
 
 def tv_gaussian(g):
@@ -62,9 +62,12 @@ class Stage2:
     contraction: float
 
 
-def rounding_radius(grid: Grid, chol: np.ndarray) -> float:
-    """max over the rounding box [−h/2, h/2]^d of ‖L⁻¹e‖₂ (a convex function: at a corner)."""
-    corners = grid.rounding_vertices()
+def rounding_radius(grid: Grid, chol: np.ndarray, fraction: float = 1.0) -> float:
+    """max over the box [−f·h/2, f·h/2]^d of ‖L⁻¹e‖₂ (a convex function: at a corner).
+
+    f = 1 gives r (the rounding of Π); f = 1/s gives r_s (snapping of order s).
+    """
+    corners = grid.rounding_vertices(fraction)
     return float(np.max(np.linalg.norm(np.linalg.solve(chol, corners.T), axis=0)))
 
 

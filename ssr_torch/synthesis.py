@@ -8,22 +8,30 @@ For DFA states q that are neither accepting nor the sink, with V_0 = 0:
 where τ̄(q, x') holds the successors under every letter of the ε-ball around the output of x'
 and m is the kernel's floating-point rounding margin. The operator is monotone and V_0 = 0 is
 below its fixed point, so the iterates increase and every V_l is a sound lower bound: a run
-stopped by ``max_iter`` (or interrupted) still certifies its last iterate.
+stopped by ``max_iter`` or interrupted (SIGINT) still certifies its last iterate.
 
 Satisfaction from x0 in cell n: S(n) = min_{q̄ ∈ τ̄(q0, n)} max(1_F(q̄), V(q̄, n)).
+
+Shapes: batch B (uncertainty sets sharing one kernel, only δ differs) × DFA states Q × inputs U
+× cells N. Inputs are processed in chunks sized to ``memory_budget``.
 """
 
 from __future__ import annotations
 
+import signal
+import sys
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional
+from typing import Callable, Iterator, List, Optional
 
 import torch
 
+from .errors import InputError
 from .kernels import Kernel
 
-__all__ = ["ValueIterationResult", "robust_value_iteration"]
+__all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration"]
 
 
 @dataclass(frozen=True)
@@ -38,8 +46,10 @@ class ValueIterationResult:
         iterations: number of Bellman sweeps done.
         residual: max |V_l − V_{l−1}| of the last sweep.
         converged: whether the residual fell below ``tol``.
+        interrupted: whether SIGINT stopped the iteration (the iterate is still sound).
         residuals: the residual of every sweep.
         seconds: wall time of the iteration.
+        memory: the :class:`MemoryPlan` used.
     """
 
     value: torch.Tensor
@@ -48,8 +58,57 @@ class ValueIterationResult:
     iterations: int
     residual: float
     converged: bool
+    interrupted: bool = False
     residuals: List[float] = field(default_factory=list)
     seconds: float = 0.0
+    memory: Optional["MemoryPlan"] = None
+
+
+@dataclass(frozen=True)
+class MemoryPlan:
+    """Estimated bytes of a run and the input chunk that fits the budget."""
+
+    budget: Optional[int]
+    estimate: int
+    input_chunk: int
+    fixed: int
+    per_input: int
+
+    def as_dict(self) -> dict:
+        return {"budget_bytes": self.budget, "estimate_bytes": self.estimate,
+                "input_chunk": self.input_chunk, "fixed_bytes": self.fixed,
+                "per_input_bytes": self.per_input}
+
+
+def plan_memory(kernel: Kernel, B: int, Q: int, Qa: int,
+                budget: Optional[int] = None) -> MemoryPlan:
+    """Bytes needed by the iteration and the largest input chunk within ``budget``.
+
+    fixed: the kernel, the correlations of one sweep ([B·Qa] value vectors), the value, policy
+    and successor tensors and δ; per input: the expectation, backup and comparison buffers of one
+    input for every (b, q, n). Raises :class:`InputError` when even one input per chunk does
+    not fit.
+    """
+    N, U, e = kernel.n_cells, kernel.n_inputs, kernel.element_size
+    L = B * Qa
+    state = (B * Q * N + 3 * L * N + L * Q * N) * e + 2 * L * N * 8 + Q * Q * N + B * U * N * e
+    fixed = kernel.static_bytes() + kernel.prepared_bytes(L) + state
+    per_input = 3 * L * N * e
+    if budget is None:
+        chunk = U
+    else:
+        chunk = min(U, (int(budget) - fixed) // per_input) if budget > fixed else 0
+        if chunk < 1:
+            need = fixed + per_input
+            raise InputError(
+                "solver.memory_budget",
+                f"the run needs at least {need / 2**20:.1f} MiB ({fixed / 2**20:.1f} MiB fixed + "
+                f"{per_input / 2**20:.1f} MiB per input chunk of one input) but the budget is "
+                f"{budget / 2**20:.1f} MiB; raise solver.memory_budget, coarsen grid.cells, "
+                "use float32 or batch fewer Θ",
+            )
+    return MemoryPlan(None if budget is None else int(budget), fixed + chunk * per_input, chunk,
+                      fixed, per_input)
 
 
 def _round_up(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -69,9 +128,35 @@ def _worst_successor(successors: torch.Tensor, vt: torch.Tensor) -> torch.Tensor
     Returns:
         [B, Qs, N].
     """
-    big = torch.ones((), dtype=vt.dtype, device=vt.device) * 2.0
-    masked = torch.where(successors[None], vt[:, None], big)  # [B, Qs, Q, N]
-    return masked.amin(dim=2)
+    big = torch.full((), 2.0, dtype=vt.dtype, device=vt.device)
+    return torch.where(successors[None], vt[:, None], big).amin(dim=2)
+
+
+@contextmanager
+def _sigint_stops() -> Iterator[dict]:
+    """Turn SIGINT into a flag checked between sweeps (main thread only)."""
+    flag = {"set": False}
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum, frame):
+        flag["set"] = True
+
+    old = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def _progress(max_iter: int, show: Optional[bool]):
+    from tqdm import tqdm
+
+    if show is None:
+        show = sys.stderr.isatty()
+    return tqdm(total=max_iter, disable=not show, desc="value iteration", unit="sweep",
+                leave=False)
 
 
 def robust_value_iteration(
@@ -84,6 +169,8 @@ def robust_value_iteration(
     sink: Optional[int] = None,
     tol: float = 1e-6,
     max_iter: int = 10_000,
+    memory_budget: Optional[int] = None,
+    progress: Optional[bool] = None,
     callback: Optional[Callable[[int, float], None]] = None,
 ) -> ValueIterationResult:
     """Iterate the (ε, δ)-robust operator from V_0 = 0.
@@ -95,7 +182,10 @@ def robust_value_iteration(
         delta: δ(x̃, ũ) broadcastable to [B, U, N] (B = batch of uncertainty sets).
         initial: the DFA's initial state q0.
         sink: the rejecting trap state, if any (its value stays 0 and it is not iterated).
-        tol, max_iter: stop when max |V_{l+1} − V_l| < tol or after max_iter sweeps.
+        tol, max_iter: stop when max |V_{l+1} − V_l| < tol or after max_iter sweeps
+            (``tol=0`` runs exactly ``max_iter`` sweeps: the max_iter-step bound V_H).
+        memory_budget: bytes the iteration may use (None: no limit, all inputs at once).
+        progress: show a progress bar (default: when stderr is a terminal).
         callback: called as ``callback(l, residual)`` after every sweep.
     """
     dev, dt = kernel.device, kernel.dtype
@@ -105,49 +195,61 @@ def robust_value_iteration(
     delta = _round_up(torch.as_tensor(delta, device=dev), dt)
     while delta.ndim < 3:
         delta = delta.unsqueeze(0)
-    delta = delta.expand(-1, U, N) if delta.shape[1:] != (U, N) else delta
+    delta = delta.expand(delta.shape[0], U, N)
     B = delta.shape[0]
     active = ~accepting
     if sink is not None:
         active[sink] = False
     act_idx = torch.nonzero(active).flatten()
+    Qa = len(act_idx)
+    plan = plan_memory(kernel, B, Q, Qa, memory_budget)
     margin = kernel.rounding_margin
 
     vt = torch.zeros(B, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
-    V = torch.zeros(B, len(act_idx), N, dtype=dt, device=dev)
-    policy = torch.zeros(B, len(act_idx), N, dtype=torch.long, device=dev)
+    V = torch.zeros(B, Qa, N, dtype=dt, device=dev)
+    policy = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
     succ_act = successors[act_idx]
     residuals: List[float] = []
-    converged = False
+    converged = interrupted = False
     start = time.perf_counter()
     it = 0
-    for it in range(1, max_iter + 1):
-        if len(act_idx) == 0:
-            converged = True
-            it = 0
-            break
-        W = _worst_successor(succ_act, vt)  # [B, Qa, N]
-        E = kernel.expect(W)  # [B, Qa, U, N]
-        backup = (E - delta[:, None] - margin).clamp_(0.0, 1.0)
-        V_new, policy = backup.max(dim=2)
-        res = float((V_new - V).abs().max())
-        V = V_new
-        vt[:, act_idx] = V
-        residuals.append(res)
-        if callback is not None:
-            callback(it, res)
-        if res < tol:
-            converged = True
-            break
+    with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
+        while Qa and it < max_iter and not stop["set"]:
+            W = _worst_successor(succ_act, vt).reshape(B * Qa, N)
+            prepared = kernel.prepare(W)
+            best = torch.full((B, Qa, N), -1.0, dtype=dt, device=dev)
+            for u0 in range(0, U, plan.input_chunk):
+                u1 = min(U, u0 + plan.input_chunk)
+                E = kernel.gather(prepared, slice(u0, u1)).reshape(B, Qa, u1 - u0, N)
+                backup = (E - delta[:, None, u0:u1] - margin).clamp_(0.0, 1.0)
+                val, arg = backup.max(dim=2)
+                better = val > best
+                best = torch.where(better, val, best)
+                policy = torch.where(better, arg + u0, policy)
+            del prepared
+            res = float((best - V).abs().max())
+            V = best
+            vt[:, act_idx] = V
+            it += 1
+            residuals.append(res)
+            bar.update(1)
+            bar.set_postfix(residual=f"{res:.2e}")
+            if callback is not None:
+                callback(it, res)
+            if res < tol:
+                converged = True
+                break
+        interrupted = stop["set"] and not converged
+    if not Qa:
+        converged = True
     seconds = time.perf_counter() - start
 
-    value = vt.clone()
     pol_full = torch.full((B, Q, N), -1, dtype=torch.long, device=dev)
-    pol_full[:, act_idx] = policy if len(act_idx) else pol_full[:, act_idx]
+    pol_full[:, act_idx] = policy
     sat = _worst_successor(successors[initial:initial + 1], vt)[:, 0]
     return ValueIterationResult(
-        value=value, policy=pol_full, satisfaction=sat, iterations=it,
+        value=vt, policy=pol_full, satisfaction=sat, iterations=it,
         residual=residuals[-1] if residuals else 0.0, converged=converged,
-        residuals=residuals, seconds=seconds,
+        interrupted=interrupted, residuals=residuals, seconds=seconds, memory=plan,
     )

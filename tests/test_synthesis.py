@@ -19,8 +19,11 @@ class MatrixKernel(Kernel):
         self.dtype, self.device = dtype, torch.device(device)
         self.lost_mass_max, self.terms_per_row = 0.0, self.n_cells
 
-    def expect(self, values):
-        return torch.einsum("unj,...j->...un", self.matrix, values.to(self.dtype))
+    def prepare(self, values):
+        return values
+
+    def gather(self, prepared, inputs):
+        return torch.einsum("unj,lj->lun", self.matrix[inputs], prepared)
 
 
 def reach_masks(target):

@@ -87,15 +87,49 @@ class Kernel(ABC):
         u = torch.finfo(self.dtype).eps / 2.0
         return 4.0 * self.terms_per_row * u
 
+    @property
+    def element_size(self) -> int:
+        return torch.empty((), dtype=self.dtype).element_size()
+
+    def static_bytes(self) -> int:
+        """Bytes held by the kernel itself (factors, indices, matrices)."""
+        return 0
+
+    def prepared_bytes(self, L: int) -> int:
+        """Bytes of :meth:`prepare`'s result (and its peak temporaries) for L value vectors."""
+        return 2 * L * self.n_cells * self.element_size
+
     @abstractmethod
-    def expect(self, values: torch.Tensor) -> torch.Tensor:
-        """E[values(x̃⁺) | x̃_n, ũ_u].
+    def prepare(self, values: torch.Tensor):
+        """The work of one sweep that all inputs share.
 
         Args:
-            values: [..., N] values on the grid cells (0 is implied for the outside state).
+            values: [L, N] values on the grid cells, in the kernel's dtype and device.
         Returns:
-            [..., U, N].
+            an object that :meth:`gather` reads (backend specific).
         """
+
+    @abstractmethod
+    def gather(self, prepared, inputs: slice) -> torch.Tensor:
+        """Expectations for a contiguous range of inputs.
+
+        Returns:
+            [L, len(range), N]: E[values(x̃⁺) | x̃_n, ũ_u] for u in ``inputs``.
+        """
+
+    def expect(self, values: torch.Tensor, inputs: slice = slice(None)) -> torch.Tensor:
+        """E[values(x̃⁺) | x̃_n, ũ_u] (0 is implied for the outside state).
+
+        Args:
+            values: [..., N].
+            inputs: which inputs (default all).
+        Returns:
+            [..., U', N] with U' the number of inputs selected.
+        """
+        lead = values.shape[:-1]
+        flat = values.reshape(-1, self.n_cells).to(device=self.device, dtype=self.dtype)
+        out = self.gather(self.prepare(flat), inputs)
+        return out.reshape(*lead, out.shape[-2], self.n_cells)
 
 
 def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> Kernel:
@@ -119,4 +153,4 @@ def axis_factors(grid: Grid, d: int, mu: torch.Tensor, sigma: float) -> torch.Te
     return interval_mass(z[:, :-1], z[:, 1:])
 
 
-from . import dense, exact  # noqa: E402,F401  (registers the backends)
+from . import conv, dense, exact  # noqa: E402,F401  (registers the backends)

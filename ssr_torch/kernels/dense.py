@@ -35,8 +35,11 @@ class DenseKernel(Kernel):
         self.matrix = P.reshape(U, N, N).to(dtype)
         self.terms_per_row = N
 
-    def expect(self, values: torch.Tensor) -> torch.Tensor:
-        lead = values.shape[:-1]
-        flat = values.reshape(-1, self.n_cells).to(self.matrix.dtype)  # [L, N]
-        out = torch.einsum("unj,lj->lun", self.matrix, flat)
-        return out.reshape(*lead, self.n_inputs, self.n_cells)
+    def static_bytes(self) -> int:
+        return self.matrix.numel() * self.element_size
+
+    def prepare(self, values: torch.Tensor) -> torch.Tensor:
+        return values
+
+    def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
+        return torch.einsum("unj,lj->lun", self.matrix[inputs], prepared)

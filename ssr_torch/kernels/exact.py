@@ -90,11 +90,27 @@ class ExactKernel(Kernel):
             if not self.full_product[k]:
                 self.gathered[k] = self.factors[k][self.heads[k]].T.contiguous()  # [n_k, G_k]
 
-    def expect(self, values: torch.Tensor) -> torch.Tensor:
+    def static_bytes(self) -> int:
+        n = sum(F.numel() for F in self.factors) + sum(
+            g.numel() for g in self.gathered if g is not None)
+        idx = self.row_ids.numel() + sum(h.numel() for h in self.heads) + sum(
+            t.numel() for t in self.tails if t is not None)
+        return n * self.element_size + 8 * idx
+
+    def prepared_bytes(self, L: int) -> int:
+        cells = self.grid.cells
+        widest = max([self.stage_sizes[-1] * math.prod(cells[:-1])] + [
+            self.stage_sizes[k] * math.prod(cells[:k]) * (1 if self.full_product[k] else 2)
+            + (self.factors[k].shape[0] * self.stage_sizes[k + 1] * math.prod(cells[:k])
+               if self.full_product[k] else min(self.chunk, self.stage_sizes[k]) * math.prod(cells[:k + 1]))
+            for k in range(self.grid.dim - 1)])
+        return 2 * L * widest * self.element_size
+
+    def prepare(self, values: torch.Tensor) -> torch.Tensor:
+        """Contract every axis; returns [L, G_0], the expectation of each distinct row tuple."""
         grid, d = self.grid, self.grid.dim
-        lead = values.shape[:-1]
-        L = int(math.prod(lead)) if lead else 1
-        V = values.reshape(L, *grid.cells).to(self.dtype)
+        L = values.shape[0]
+        V = values.reshape(L, *grid.cells)
         # stage d-1: GEMM over the last axis
         T = V.reshape(-1, grid.cells[-1]) @ self.factors[d - 1].T
         T = T.reshape(L, *grid.cells[:-1], -1)
@@ -111,5 +127,9 @@ class ExactKernel(Kernel):
                 e = min(G, s + self.chunk)
                 out[..., s:e] = torch.einsum("...jg,jg->...g", T[..., self.tails[k][s:e]], Fk[:, s:e])
             T = out
-        E = T.reshape(L, -1)[:, self.row_ids]
-        return E.reshape(*lead, self.n_inputs, self.n_cells)
+        return T.reshape(L, -1)
+
+    def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
+        u0, u1, _ = inputs.indices(self.n_inputs)
+        rows = self.row_ids[u0 * self.n_cells:u1 * self.n_cells]
+        return prepared[:, rows].reshape(prepared.shape[0], u1 - u0, self.n_cells)

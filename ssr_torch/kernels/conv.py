@@ -1,0 +1,188 @@
+"""The snapped-convolution backend (``solver.backend=conv``, order ``solver.snap`` = s ≥ 1).
+
+DESIGN §4: the mean m = f0(x̃, ũ) is first rounded to the lattice c_0 + k·h/s (c_0 the centre of
+cell 0). Write k = s·j + φ with phase φ ∈ {0, …, s−1}: the snapped mean sits φh/s beyond the
+centre of cell j, so the per-axis probability of landing in cell j + δ depends only on (δ, φ):
+
+    K_φ[δ] = Φ((δh + h/2 − φh/s)/σ) − Φ((δh − h/2 − φh/s)/σ),   |δ| ≤ w.
+
+E[V(x̃⁺) | x̃, ũ] is then the correlation C_φ(j) = Σ_δ ∏_d K_{φ_d}[δ_d] V(j + δ) of V with one of
+s^d separable kernels, read at the snapped index j of the row. Each sweep computes every C_φ
+once, axis by axis (by FFT or direct 1-D convolution, whichever the window size favours), on
+the grid padded by w cells of zeros (the outside state), and then gathers one entry per
+(input, cell). The cost per sweep is O(s^d · N log n) plus the O(U · N) gather.
+
+The snapping moves the mean by at most h/(2s) per axis; that error, r_s in the whitened norm,
+enters ε2/δ2 (``similarity.stage2_linear(..., r_s=...)``), so the certificate stays sound.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import List
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from . import Kernel, interval_mass, register
+from .exact import window_halfwidth
+
+__all__ = ["ConvKernel", "snap_means"]
+
+#: direct 1-D convolution when the window has at most this many taps, FFT above
+DIRECT_MAX_TAPS = 48
+
+
+def snap_means(grid, means: torch.Tensor, snap: int) -> tuple:
+    """Round means to the lattice c_0 + k·h/s.
+
+    Args:
+        means: [..., d].
+    Returns:
+        (snapped means [..., d] float64, cell index j [..., d] long, phase φ [..., d] long).
+    """
+    h = torch.as_tensor(grid.width, dtype=torch.float64, device=means.device)
+    c0 = torch.as_tensor(grid.lo, dtype=torch.float64, device=means.device) + h / 2
+    k = torch.round((means.to(torch.float64) - c0) / (h / snap)).long()
+    j = torch.div(k, snap, rounding_mode="floor")
+    phase = k - snap * j
+    return c0 + k.to(torch.float64) * (h / snap), j, phase
+
+
+def _fast_length(n: int) -> int:
+    """Smallest 2^a·3^b·5^c ≥ n (FFT-friendly)."""
+    best = 1 << max(0, (n - 1).bit_length())
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            p = p35
+            while p < n:
+                p *= 2
+            best = min(best, p)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
+@register("conv")
+class ConvKernel(Kernel):
+    """Snapped-convolution kernel. Options: ``snap`` (s, default 1), ``window_mass`` (default
+    1e-9), ``method`` (``auto`` | ``fft`` | ``direct``)."""
+
+    def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None, snap: int = 1,
+                 window_mass: float = 1e-9, method: str = "auto", **options) -> None:
+        super().__init__(grid, means, sigma, dtype=dtype, device=device)
+        if int(snap) != snap or snap < 1:
+            raise InputError("solver.snap", f"must be a positive integer, got {snap}")
+        if not (0.0 < window_mass < 1.0):
+            raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
+        if method not in ("auto", "fft", "direct"):
+            raise InputError("solver.conv_method", f"must be auto, fft or direct, got {method!r}")
+        self.snap = s = int(snap)
+        U, N, d = means.shape
+        h = grid.width
+        # +1: the snapped mean may sit up to h(s−1)/s beyond the centre of its cell
+        self.halfwidth = [window_halfwidth(float(self.sigma[a]), float(h[a]), window_mass / d) + 1
+                          for a in range(d)]
+        self.padded = [n + 2 * w for n, w in zip(grid.cells, self.halfwidth)]
+        self.methods: List[str] = []
+        self.taps: List[torch.Tensor] = []  # per axis [s, 2w+1]: K_φ[δ], δ = −w..w
+        self.spectra: List[torch.Tensor] = []  # per axis [s, nfft//2+1] (FFT axes only)
+        self.nfft: List[int] = []
+        kept = 1.0
+        for a in range(d):
+            w, sig = self.halfwidth[a], float(self.sigma[a])
+            delta = torch.arange(-w, w + 1, dtype=torch.float64, device=self.device)
+            phi = torch.arange(s, dtype=torch.float64, device=self.device)[:, None]
+            lo_z = (delta * h[a] - h[a] / 2 - phi * h[a] / s) / sig
+            K = interval_mass(lo_z, lo_z + h[a] / sig)  # [s, 2w+1]
+            window = interval_mass((-w * h[a] - h[a] / 2 - phi[:, 0] * h[a] / s) / sig,
+                                   (w * h[a] + h[a] / 2 - phi[:, 0] * h[a] / s) / sig)
+            kept *= float(window.min())
+            taps = 2 * w + 1
+            m = method if method != "auto" else ("direct" if taps <= DIRECT_MAX_TAPS else "fft")
+            self.methods.append(m)
+            self.taps.append(K.to(dtype))
+            L = _fast_length(grid.cells[a] + 2 * w)
+            self.nfft.append(L)
+            if m == "fft":
+                # full convolution with g[t] = K[w − t]: y[m] = C(m − w), m = 0 .. n+2w−1
+                self.spectra.append(torch.fft.rfft(K.flip(-1), n=L).to(
+                    torch.complex128 if dtype == torch.float64 else torch.complex64))
+            else:
+                self.spectra.append(None)
+        self.lost_mass_max = max(0.0, 1.0 - kept)
+        self.terms_per_row = math.prod(min(n, 2 * w + 1) for n, w in zip(grid.cells, self.halfwidth))
+
+        flat = means.reshape(U * N, d).to(self.device)
+        _, j, phase = snap_means(grid, flat, s)
+        w_t = torch.as_tensor(self.halfwidth, device=self.device)
+        P_t = torch.as_tensor(self.padded, device=self.device)
+        pos = j + w_t  # index into the padded output, valid in [0, n + 2w)
+        valid = ((pos >= 0) & (pos < P_t)).all(dim=-1)
+        strides = [math.prod(self.padded[a + 1:]) for a in range(d)]
+        spatial = (pos.clamp(min=0) * torch.as_tensor(strides, device=self.device)).sum(-1)
+        phase_id = (phase * torch.as_tensor([s ** (d - 1 - a) for a in range(d)],
+                                            device=self.device)).sum(-1)
+        size = math.prod(self.padded)
+        self.phase_count = s ** d
+        self.zero_slot = self.phase_count * size
+        self.index = torch.where(valid, phase_id * size + spatial,
+                                 torch.full_like(spatial, self.zero_slot))  # [U·N]
+
+    def static_bytes(self) -> int:
+        return 8 * self.index.numel()
+
+    def prepared_bytes(self, L: int) -> int:
+        out = L * self.phase_count * math.prod(self.padded)
+        # peak of the axis passes: complex spectra of the widest pass (16 B per complex128)
+        peak = max(L * self.snap ** (a + 1) * math.prod(self.padded[:a]) *
+                   math.prod(self.grid.cells[a + 1:]) * (self.nfft[a] // 2 + 1) * 2
+                   for a in range(self.grid.dim))
+        return (out + peak) * self.element_size
+
+    @property
+    def rounding_margin(self) -> float:
+        """4·K·u of the direct sum plus, per FFT axis, the FFT convolution error bound
+        c·u·log2(L)·‖x‖₂‖g‖₂ with ‖x‖₂ ≤ √n (values in [0, 1]) and ‖g‖₂ ≤ 1, c = 16."""
+        u = torch.finfo(self.dtype).eps / 2.0
+        fft = sum(16.0 * u * math.log2(L) * math.sqrt(n)
+                  for L, n, m in zip(self.nfft, self.grid.cells, self.methods) if m == "fft")
+        return super().rounding_margin + fft
+
+    def _axis_pass(self, X: torch.Tensor, a: int) -> torch.Tensor:
+        """Full 1-D convolution of X along axis ``a + 2`` with the s phase kernels of axis a.
+
+        X: [L, F, P_0..P_{a-1}, n_a, n_{a+1}..]  →  [L, F·s, P_0..P_a, n_{a+1}..].
+        """
+        n, w, s = self.grid.cells[a], self.halfwidth[a], self.snap
+        ax = a + 2
+        Xm = X.movedim(ax, -1)
+        shape = Xm.shape
+        rows = Xm.reshape(-1, n)
+        if self.methods[a] == "fft":
+            L = self.nfft[a]
+            Y = torch.fft.irfft(torch.fft.rfft(rows, n=L)[:, None, :] * self.spectra[a][None], n=L)
+            Y = Y[..., : n + 2 * w]
+        else:
+            padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
+            Y = torch.nn.functional.conv1d(padded, self.taps[a][:, None, :])
+        Y = Y.reshape(*shape[:-1], s, n + 2 * w)  # [L, F, ..., (rest), s, P_a]
+        Y = Y.movedim(-1, ax).movedim(-1, 2)  # [L, F, s, P.., P_a, rest..]
+        return Y.reshape(Y.shape[0], Y.shape[1] * s, *Y.shape[3:])
+
+    def prepare(self, values: torch.Tensor) -> torch.Tensor:
+        """All s^d correlations C_φ on the padded grid, flattened, plus a zero slot: [L, S + 1]."""
+        L = values.shape[0]
+        X = values.reshape(L, 1, *self.grid.cells)
+        for a in range(self.grid.dim):
+            X = self._axis_pass(X, a)
+        flat = X.reshape(L, -1)
+        return torch.cat([flat, flat.new_zeros(L, 1)], dim=1)
+
+    def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
+        u0, u1, _ = inputs.indices(self.n_inputs)
+        idx = self.index[u0 * self.n_cells:u1 * self.n_cells]
+        return prepared[:, idx].reshape(prepared.shape[0], u1 - u0, self.n_cells)
