@@ -82,7 +82,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     sat = sol.satisfaction[0].cpu().double().numpy().reshape(shape)
     value = sol.value[0].cpu().double().numpy().reshape(-1, *shape)
     policy = sol.policy[0].cpu().numpy().reshape(-1, *shape)
-    delta = abstraction.delta[0].cpu().double().numpy().reshape(-1, *shape)
+    delta = np.broadcast_to(abstraction.delta[0].cpu().double().numpy(),
+                            (len(abstraction.inputs), grid.n_cells)).reshape(-1, *shape)
     summary = {
         "version": __version__,
         "system": cfg.system.name,

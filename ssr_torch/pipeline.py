@@ -46,8 +46,8 @@ class SolverOptions:
         parse_bytes(self.memory_budget)
         if self.dtype not in _DTYPES:
             raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
-        if not (self.tol > 0):
-            raise InputError("solver.tol", f"must be positive, got {self.tol}")
+        if not (self.tol >= 0):
+            raise InputError("solver.tol", f"must be ≥ 0 (0: run exactly max_iter sweeps), got {self.tol}")
         if int(self.max_iter) != self.max_iter or self.max_iter < 1:
             raise InputError("solver.max_iter", f"must be a positive integer, got {self.max_iter}")
         try:
@@ -103,7 +103,8 @@ class Abstraction:
         dfa: the specification automaton.
         successors: [Q, Q, N] bool, τ̄(q, x̃) from the ε-inflated labels.
         delta1: [B] δ1 per uncertainty set of the batch (Thm 1).
-        delta: [B, U, N] δ(x̃, ũ) = δ1 + δ2 used by the robust operator.
+        delta: δ(x̃, ũ) = δ1 + δ2 used by the robust operator, broadcastable to [B, U, N]
+            ([B, 1, 1] when it is a constant per uncertainty set).
         eps: ε = ε1 + ε2.
         theta_sets: the B uncertainty sets; they share the kernel, only δ differs.
     """
@@ -195,8 +196,8 @@ def build_abstraction(
     successors = successor_masks(dfa, letter_masks(status)).to(dev)
     seconds["labels"] = time.perf_counter() - t
 
+    # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
     delta = torch.as_tensor(delta_total, dtype=torch.float64, device=dev).reshape(-1, 1, 1)
-    delta = delta.expand(-1, len(U), grid.n_cells)  # [B, U, N], a view: no copy per cell
     return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps, delta,
                        theta_sets, seconds)
 

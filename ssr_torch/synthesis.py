@@ -195,7 +195,8 @@ def robust_value_iteration(
     delta = _round_up(torch.as_tensor(delta, device=dev), dt)
     while delta.ndim < 3:
         delta = delta.unsqueeze(0)
-    delta = delta.expand(delta.shape[0], U, N)
+    if delta.shape[1] not in (1, U) or delta.shape[2] not in (1, N):
+        raise ValueError(f"delta must broadcast to [B, {U}, {N}], got {tuple(delta.shape)}")
     B = delta.shape[0]
     active = ~accepting
     if sink is not None:
@@ -203,7 +204,8 @@ def robust_value_iteration(
     act_idx = torch.nonzero(active).flatten()
     Qa = len(act_idx)
     plan = plan_memory(kernel, B, Q, Qa, memory_budget)
-    margin = kernel.rounding_margin
+    # δ + m, rounded up, broadcastable to [B, 1, U, N]; kept compact when δ is a constant
+    penalty = _round_up(delta.to(torch.float64) + kernel.rounding_margin, dt)[:, None]
 
     vt = torch.zeros(B, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
@@ -218,15 +220,24 @@ def robust_value_iteration(
         while Qa and it < max_iter and not stop["set"]:
             W = _worst_successor(succ_act, vt).reshape(B * Qa, N)
             prepared = kernel.prepare(W)
-            best = torch.full((B, Qa, N), -1.0, dtype=dt, device=dev)
+            best = policy_new = None
             for u0 in range(0, U, plan.input_chunk):
                 u1 = min(U, u0 + plan.input_chunk)
                 E = kernel.gather(prepared, slice(u0, u1)).reshape(B, Qa, u1 - u0, N)
-                backup = (E - delta[:, None, u0:u1] - margin).clamp_(0.0, 1.0)
-                val, arg = backup.max(dim=2)
-                better = val > best
-                best = torch.where(better, val, best)
-                policy = torch.where(better, arg + u0, policy)
+                if penalty.shape[2] == 1:  # same penalty for every input: subtract after the max
+                    val, arg = E.max(dim=2)
+                    val = val.sub_(penalty[:, :, 0])
+                else:
+                    val, arg = E.sub_(penalty[:, :, u0:u1]).max(dim=2)
+                # (the clamp to [0, 1] commutes with the max: done once below)
+                if best is None:
+                    best, policy_new = val, arg
+                else:
+                    better = val > best
+                    best = torch.where(better, val, best)
+                    policy_new = torch.where(better, arg + u0, policy_new)
+            best.clamp_(0.0, 1.0)
+            policy = policy_new
             del prepared
             res = float((best - V).abs().max())
             V = best

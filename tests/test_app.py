@@ -103,3 +103,29 @@ def test_bad_input_gives_one_line_and_no_results(tmp_path, override, field):
     assert "Traceback" not in proc.stderr + proc.stdout
     assert not (out / "result.json").exists()
     assert not (out / "arrays.npz").exists() and not (out / "run.rrd").exists()
+
+
+def test_sigint_writes_the_current_iterate(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), f"hydra.run.dir={out}",
+         "grid.cells=[100,100]", "solver.tol=0", "solver.max_iter=10000000",
+         "tracking.enabled=false"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "app.log"
+    deadline = time.time() + 120
+    while time.time() < deadline:  # wait until the value iteration has started
+        if log.exists() and "δ1 =" in log.read_text():
+            break
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    res = json.loads((out / "result.json").read_text())
+    assert res["interrupted"] is True and res["converged"] is False
+    assert res["iterations"] > 0 and res["satisfaction_max"] > 0
+    arr = np.load(out / "arrays.npz")
+    assert arr["satisfaction"].max() == pytest.approx(res["satisfaction_max"])

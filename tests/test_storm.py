@@ -6,12 +6,12 @@ import torch
 
 from ssr_torch import Grid, formula_to_dfa, make_kernel, parse, robust_value_iteration
 from ssr_torch.spec import Box, ap_status, letter_masks, successor_masks
-from ssr_torch.storm import export_drn
+from ssr_torch.storm import export_drn, kernel_triplets
 
 stormpy = pytest.importorskip("stormpy")
 
 
-def problem(formula):
+def problem(formula, backend="dense"):
     # grid edges at multiples of 0.5 and region bounds on edges: ε = 0 labels are exact
     g = Grid([-3, -3], [3, 3], (12, 12))
     U = torch.tensor([[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [0.0, 0.0]],
@@ -19,7 +19,7 @@ def problem(formula):
     A = torch.tensor([[0.9, 0.15], [-0.1, 0.85]], dtype=torch.float64)
     x = g.centres()
     means = (x @ A.T)[None] + 0.6 * U[:, None, :]
-    k = make_kernel("dense", g, means, [0.45, 0.35])
+    k = make_kernel(backend, g, means, [0.45, 0.35])
     regions = {"p1": Box((1.0, -2.0), (3.0, 0.0)), "p2": Box((1.0, 0.0), (3.0, 2.0)),
                "p3": Box((-3.0, -3.0), (-1.0, -1.0))}
     aps = ["p1", "p2", "p3"]
@@ -38,13 +38,16 @@ def storm_values(path):
     return np.array(result.get_value_vector())
 
 
-@pytest.mark.parametrize("formula", ["!p2 U p1", "F p1 & F p3", "(!p2 U p1) | X p3"])
-def test_agrees_with_storm(tmp_path, formula):
-    g, k, dfa, succ = problem(formula)
+@pytest.mark.parametrize("formula, backend", [("!p2 U p1", "dense"), ("F p1 & F p3", "dense"),
+                                             ("(!p2 U p1) | X p3", "dense"),
+                                             ("!p2 U p1", "exact")])
+def test_agrees_with_storm(tmp_path, formula, backend):
+    g, k, dfa, succ = problem(formula, backend)
     assert bool(torch.all(succ.sum(dim=1) == 1)), "labels must be exact for this test"
     res = robust_value_iteration(k, succ, torch.tensor(dfa.accepting), torch.tensor(0.0),
                                  initial=dfa.initial, sink=dfa.sink, tol=1e-13, max_iter=100_000)
-    active = export_drn(tmp_path / "product.drn", k.matrix, succ, dfa.accepting, dfa.sink)
+    active = export_drn(tmp_path / "product.drn", kernel_triplets(k), k.n_inputs, k.n_cells, succ,
+                        dfa.accepting, dfa.sink)
     storm = storm_values(tmp_path / "product.drn")
     N = g.n_cells
     ours = res.value[0, torch.as_tensor(active)].reshape(-1).numpy()
@@ -55,7 +58,8 @@ def test_agrees_with_storm(tmp_path, formula):
 def test_check_catches_a_wrong_kernel(tmp_path):
     """Storm on the true model disagrees with our iteration on a perturbed one."""
     g, k, dfa, succ = problem("!p2 U p1")
-    export_drn(tmp_path / "product.drn", k.matrix, succ, dfa.accepting, dfa.sink)
+    export_drn(tmp_path / "product.drn", kernel_triplets(k), k.n_inputs, k.n_cells, succ,
+               dfa.accepting, dfa.sink)
     storm = storm_values(tmp_path / "product.drn")
     x = g.centres()
     U = torch.tensor([[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [0.0, 0.0]],

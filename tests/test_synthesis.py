@@ -151,3 +151,66 @@ def test_batched_deltas_equal_separate_runs():
         assert torch.allclose(batch.satisfaction[b], single.satisfaction[0], atol=1e-9)
     assert torch.all(batch.satisfaction[0] >= batch.satisfaction[1])
     assert torch.all(batch.satisfaction[1] >= batch.satisfaction[2])
+
+
+def test_input_chunks_give_identical_results():
+    k, dfa, succ = small_problem("exact")
+    args = (k, succ, torch.tensor(dfa.accepting), torch.tensor(0.01, dtype=torch.float64))
+    whole = robust_value_iteration(*args, sink=dfa.sink, tol=1e-10)
+    from ssr_torch.synthesis import plan_memory
+
+    plan = plan_memory(k, 1, dfa.n_states, 1)
+    budget = plan.fixed + plan.per_input  # room for one input at a time
+    chunked = robust_value_iteration(*args, sink=dfa.sink, tol=1e-10, memory_budget=budget)
+    assert chunked.memory.input_chunk == 1 and whole.memory.input_chunk == k.n_inputs
+    assert torch.equal(whole.value, chunked.value)
+    assert torch.equal(whole.policy, chunked.policy)
+
+
+def test_memory_budget_too_small_is_a_clear_error():
+    from ssr_torch import InputError
+
+    k, dfa, succ = small_problem("exact")
+    with pytest.raises(InputError, match="MiB") as err:
+        robust_value_iteration(k, succ, torch.tensor(dfa.accepting), torch.tensor(0.0),
+                               sink=dfa.sink, memory_budget=1000)
+    assert err.value.field == "solver.memory_budget"
+
+
+def test_memory_estimate_linear_in_cells_not_inputs():
+    from ssr_torch.synthesis import plan_memory
+
+    est = {}
+    for cells in [(20, 20), (40, 40)]:
+        for u in [4, 16]:
+            g = Grid([-3, -3], [3, 3], cells)
+            U = torch.randn(u, 2, dtype=torch.float64)
+            means = (0.9 * g.centres())[None] + 0.3 * U[:, None, :]
+            k = make_kernel("conv", g, means, [0.5, 0.5])
+            est[cells, u] = plan_memory(k, 1, 3, 1, budget=None).fixed - k.static_bytes()
+    # per-sweep memory: ~linear in cells (the padding adds a little), independent of inputs
+    # beyond the O(cells × inputs) δ tensor
+    growth = est[(40, 40), 4] / est[(20, 20), 4]
+    assert 1.5 < growth < 4.5
+    extra_inputs = est[(40, 40), 16] - est[(40, 40), 4]
+    assert extra_inputs <= 12 * 1600 * 8 + 1  # the δ tensor only
+
+
+def test_sigint_stops_with_a_sound_iterate():
+    import os
+    import signal
+
+    k, dfa, succ = small_problem("exact")
+    args = (k, succ, torch.tensor(dfa.accepting), torch.tensor(0.01, dtype=torch.float64))
+
+    def interrupt(l, res):
+        if l == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    res = robust_value_iteration(*args, sink=dfa.sink, tol=1e-300, max_iter=1000,
+                                 callback=interrupt)
+    assert res.interrupted and not res.converged and res.iterations == 3
+    three = robust_value_iteration(*args, sink=dfa.sink, tol=1e-300, max_iter=3)
+    assert torch.equal(res.value, three.value)
+    # the handler is gone afterwards
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -185,4 +185,7 @@ class ConvKernel(Kernel):
     def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
         u0, u1, _ = inputs.indices(self.n_inputs)
         idx = self.index[u0 * self.n_cells:u1 * self.n_cells]
-        return prepared[:, idx].reshape(prepared.shape[0], u1 - u0, self.n_cells)
+        out = prepared.new_empty(prepared.shape[0], idx.numel())
+        for row, dst in zip(prepared, out):  # one flat take per value vector (fast on CPU)
+            torch.take(row, idx, out=dst)
+        return out.reshape(prepared.shape[0], u1 - u0, self.n_cells)

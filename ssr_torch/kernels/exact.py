@@ -68,6 +68,7 @@ class ExactKernel(Kernel):
             kept = kept * interval_mass(a_edge, b_edge)[inv]
             self.factors.append(F.to(dtype))
             inverses.append(inv)
+        self._axis_inverses = inverses
         self.lost_mass_max = float((1.0 - kept).max().clamp(min=0.0))
         self.terms_per_row = math.prod(min(n, 2 * w + 1) for n, w in zip(grid.cells, self.halfwidth))
 
@@ -129,7 +130,29 @@ class ExactKernel(Kernel):
             T = out
         return T.reshape(L, -1)
 
+    def row_factors(self):
+        """Explicit windowed rows: (flat cell indices [R, W], probabilities [R, W]) as numpy,
+        R = U·N rows in (u, n) order, W = ∏ window widths (entries outside the grid have p = 0).
+        For exports and cross-checks of small grids only."""
+        cells, d = self.grid.cells, self.grid.dim
+        inverses = self._axis_inverses
+        idx = torch.zeros(len(inverses[0]), 1, dtype=torch.long, device=self.device)
+        val = torch.ones(len(inverses[0]), 1, dtype=torch.float64, device=self.device)
+        for a in range(d):
+            W = min(cells[a], 2 * self.halfwidth[a] + 1)
+            F = self.factors[a].double()
+            start = (F > 0).float().argmax(dim=1).clamp(max=cells[a] - W)  # first kept cell
+            cols = start[:, None] + torch.arange(W, device=self.device)  # [M_a, W]
+            vals = torch.gather(F, 1, cols)
+            c, v = cols[inverses[a]], vals[inverses[a]]  # [R, W]
+            idx = (idx[:, :, None] * cells[a] + c[:, None, :]).reshape(len(c), -1)
+            val = (val[:, :, None] * v[:, None, :]).reshape(len(c), -1)
+        return idx.cpu().numpy(), val.cpu().numpy()
+
     def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
         u0, u1, _ = inputs.indices(self.n_inputs)
         rows = self.row_ids[u0 * self.n_cells:u1 * self.n_cells]
-        return prepared[:, rows].reshape(prepared.shape[0], u1 - u0, self.n_cells)
+        out = prepared.new_empty(prepared.shape[0], rows.numel())
+        for row, dst in zip(prepared, out):  # one flat take per value vector (fast on CPU)
+            torch.take(row, rows, out=dst)
+        return out.reshape(prepared.shape[0], u1 - u0, self.n_cells)

@@ -108,3 +108,13 @@ def test_check_catches_a_wrong_kernel():
     wrong = make_kernel("dense", g, means, sigma * 1.01)
     want = scipy_matrix(g, means.numpy(), sigma)
     assert np.abs(wrong.matrix.numpy() - want).max() > 1e-4
+
+
+def test_exact_row_factors_rebuild_the_rows():
+    g, U, means, sigma = setup(COUPLED, cells=(9, 11))
+    ke = make_kernel("exact", g, means, sigma)
+    kd = make_kernel("dense", g, means, sigma)
+    idx, val = ke.row_factors()
+    P = np.zeros((len(U) * g.n_cells, g.n_cells))
+    np.add.at(P, (np.repeat(np.arange(P.shape[0]), idx.shape[1]), idx.reshape(-1)), val.reshape(-1))
+    assert np.abs(P - kd.matrix.numpy().reshape(P.shape)).max() <= ke.lost_mass_max + 1e-13

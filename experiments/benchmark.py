@@ -1,0 +1,220 @@
+"""Scale benchmark of the robust value iteration: exact vs conv backends, and Storm.
+
+    python experiments/benchmark.py                      # the full table (about 15 min on 2 cores)
+    python experiments/benchmark.py --grids 150 600 --inputs 9 --ratios 5 45 --storm-grids 20
+    python experiments/benchmark.py --device cuda --dtype float32   # what gpu_check.py runs
+
+Problem: the linear case study's dynamics (x⁺ = 0.9x + 0.7u + w on [−10, 10]², `!p2 U p1`),
+with σ = ratio · h so that σ/h is the same on every grid. Each configuration runs in its own
+subprocess so that its peak memory (RSS, or CUDA max allocated) is its own. Reported per
+configuration: kernel build time, median seconds per Bellman sweep, the share of a conv sweep
+spent in the bare FFT correlations, sweeps to converge (tol 1e-6, capped by
+``--converge-seconds``), peak memory and the solver's own estimate. Then, for small grids, the
+same abstraction (ε = 0, δ = 0 labels and operator) solved by us (exact backend) and by Storm
+(stormpy: load the exported DRN file and solve Pmax=? [F "goal"]).
+
+Prints a table and saves everything as JSON (``--out``, default benchmark.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def problem(n: int, inputs: int, ratio: float, backend: str, device: str, dtype: str,
+            eps: float = None):
+    """Kernel, DFA and successor masks of the benchmark problem on an n × n grid."""
+    from ssr_torch import Grid, formula_to_dfa, input_levels, make_kernel, parse
+    from ssr_torch.spec import ap_status, letter_masks, make_regions, successor_masks
+
+    g = Grid([-10.0, -10.0], [10.0, 10.0], (n, n))
+    h = 20.0 / n
+    levels = int(round(math.sqrt(inputs)))
+    U = torch.tensor(input_levels([-1, -1], [1, 1], levels), dtype=torch.float64, device=device)
+    x = g.centres(device=device)
+    means = 0.9 * x[None] + 0.7 * U[:, None, :]
+    dt = {"float64": torch.float64, "float32": torch.float32}[dtype]
+    t = time.perf_counter()
+    k = make_kernel(backend, g, means, [ratio * h] * 2, dtype=dt, device=device)
+    build = time.perf_counter() - t
+    regions = make_regions({"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}, 2)
+    dfa = formula_to_dfa(parse("!p2 U p1"), ["p1", "p2"])
+    if eps is None:
+        eps = 0.5 * math.sqrt(2) * h  # a relation of radius ~ one cell
+    succ = successor_masks(dfa, letter_masks(ap_status(x, eps, regions, ["p1", "p2"])))
+    return k, dfa, succ, build
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def worker(cfg: dict) -> dict:
+    """One configuration, in this (fresh) process."""
+    from ssr_torch import robust_value_iteration
+    from ssr_torch.synthesis import plan_memory
+
+    dev = cfg["device"]
+    k, dfa, succ, build = problem(cfg["n"], cfg["inputs"], cfg["ratio"], cfg["backend"], dev,
+                                  cfg["dtype"])
+    acc = torch.tensor(dfa.accepting)
+    delta = torch.tensor(0.01, dtype=torch.float64)
+    # timed sweeps (one warm-up)
+    times = []
+    for l in range(cfg["sweeps"] + 1):
+        _sync(dev)
+        t = time.perf_counter()
+        robust_value_iteration(k, succ, acc, delta, sink=dfa.sink, tol=0.0, max_iter=1,
+                               progress=False)
+        _sync(dev)
+        if l:
+            times.append(time.perf_counter() - t)
+    per_sweep = statistics.median(times)
+    # the bare correlations a conv sweep is built from
+    bare = None
+    if cfg["backend"] == "conv":
+        W = torch.rand(1, k.n_cells, dtype=k.dtype, device=dev)
+        ts = []
+        for _ in range(cfg["sweeps"] + 1):
+            _sync(dev)
+            t = time.perf_counter()
+            k.prepare(W)
+            _sync(dev)
+            ts.append(time.perf_counter() - t)
+        bare = statistics.median(ts[1:])
+    max_iter = max(1, min(5000, int(cfg["converge_seconds"] / max(per_sweep, 1e-6))))
+    t = time.perf_counter()
+    res = robust_value_iteration(k, succ, acc, delta, sink=dfa.sink, tol=1e-6, max_iter=max_iter,
+                                 progress=False)
+    solve = time.perf_counter() - t
+    plan = plan_memory(k, 1, dfa.n_states, 1)
+    if dev.startswith("cuda"):
+        peak = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return dict(cfg, build_s=build, sweep_s=per_sweep, bare_fft_s=bare,
+                overhead=None if bare is None else per_sweep / bare,
+                sweeps=res.iterations, converged=res.converged, solve_s=solve,
+                peak_mib=peak, estimate_mib=plan.estimate / 2**20,
+                lost_mass_max=k.lost_mass_max)
+
+
+def storm_compare(n: int, ratio: float, inputs: int) -> dict:
+    """Our exact backend vs Storm on the same abstraction (ε = 0, δ = 0)."""
+    import stormpy
+
+    from ssr_torch import robust_value_iteration
+    from ssr_torch.storm import export_drn, kernel_triplets
+
+    t = time.perf_counter()
+    k, dfa, succ, _ = problem(n, inputs, ratio, "exact", "cpu", "float64", eps=0.0)
+    res = robust_value_iteration(k, succ, torch.tensor(dfa.accepting),
+                                 torch.tensor(0.0, dtype=torch.float64), sink=dfa.sink, tol=1e-6,
+                                 progress=False)
+    ours = time.perf_counter() - t
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "product.drn"
+        trip = kernel_triplets(k)
+        t = time.perf_counter()
+        active = export_drn(path, trip, k.n_inputs, k.n_cells, succ, dfa.accepting, dfa.sink)
+        export = time.perf_counter() - t
+        t = time.perf_counter()
+        model = stormpy.build_model_from_drn(str(path))
+        load = time.perf_counter() - t
+        prop = stormpy.parse_properties('Pmax=? [F "goal"]')[0]
+        t = time.perf_counter()
+        out = stormpy.model_checking(model, prop, only_initial_states=False)
+        solve = time.perf_counter() - t
+        storm = np.array(out.get_value_vector())[: len(active) * k.n_cells]
+    ours_v = res.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    return dict(n=n, ratio=ratio, inputs=inputs, transitions=int(len(trip[0])),
+                ours_s=ours, storm_load_s=load, storm_solve_s=solve, export_s=export,
+                speedup=(load + solve) / ours, max_abs_diff=float(np.abs(storm - ours_v).max()))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--grids", type=int, nargs="+", default=[150, 600, 1000, 2000])
+    ap.add_argument("--inputs", type=int, nargs="+", default=[9, 49])
+    ap.add_argument("--ratios", type=float, nargs="+", default=[5, 15, 45], help="σ/h")
+    ap.add_argument("--backends", nargs="+", default=["exact", "conv"])
+    ap.add_argument("--sweeps", type=int, default=3, help="timed sweeps per configuration")
+    ap.add_argument("--converge-seconds", type=float, default=60.0)
+    ap.add_argument("--exact-max-rows", type=float, default=2e7,
+                    help="skip the exact backend above this many rows (U·N)")
+    ap.add_argument("--storm-grids", type=int, nargs="*", default=[20, 40, 60])
+    ap.add_argument("--storm-ratio", type=float, default=1.0)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--dtype", default="float64")
+    ap.add_argument("--out", default="benchmark.json")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return
+
+    rows = []
+    print(f"{'backend':<7} {'grid':>6} {'U':>3} {'σ/h':>4} {'build s':>8} {'sweep s':>9} "
+          f"{'fft share':>9} {'sweeps':>7} {'peak MiB':>9} {'est MiB':>8}")
+    for n in args.grids:
+        for inputs in args.inputs:
+            for ratio in args.ratios:
+                for backend in args.backends:
+                    cfg = dict(n=n, inputs=inputs, ratio=ratio, backend=backend,
+                               device=args.device, dtype=args.dtype, sweeps=args.sweeps,
+                               converge_seconds=args.converge_seconds)
+                    if backend == "exact" and n * n * inputs > args.exact_max_rows:
+                        rows.append(dict(cfg, skipped="exact backend: too many rows"))
+                        print(f"{backend:<7} {n:>5}² {inputs:>3} {ratio:>4g}   skipped (rows > "
+                              f"{args.exact_max_rows:.0e})")
+                        continue
+                    proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)],
+                                          capture_output=True, text=True,
+                                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+                    if proc.returncode != 0:
+                        err = (proc.stderr.strip().splitlines() or ["?"])[-1]
+                        rows.append(dict(cfg, failed=err))
+                        print(f"{backend:<7} {n:>5}² {inputs:>3} {ratio:>4g}   failed: {err}")
+                        continue
+                    r = json.loads(proc.stdout.strip().splitlines()[-1])
+                    rows.append(r)
+                    share = "" if r["bare_fft_s"] is None else f"{r['bare_fft_s'] / r['sweep_s']:.0%}"
+                    conv = "" if r["converged"] else "+"
+                    print(f"{backend:<7} {n:>5}² {inputs:>3} {ratio:>4g} {r['build_s']:8.2f} "
+                          f"{r['sweep_s']:9.4f} {share:>9} {r['sweeps']:>6}{conv:1} "
+                          f"{r['peak_mib']:9.0f} {r['estimate_mib']:8.0f}")
+    storm = []
+    if args.storm_grids:
+        print(f"\nStorm on the same abstraction (ε = 0, δ = 0, σ/h = {args.storm_ratio:g}, 9 inputs)")
+        print(f"{'grid':>6} {'transitions':>12} {'ours s':>8} {'storm load':>10} {'storm solve':>11} "
+              f"{'speed-up':>8} {'max |Δ|':>9}")
+        for n in args.storm_grids:
+            r = storm_compare(n, args.storm_ratio, 9)
+            storm.append(r)
+            print(f"{n:>5}² {r['transitions']:>12} {r['ours_s']:8.3f} {r['storm_load_s']:10.3f} "
+                  f"{r['storm_solve_s']:11.3f} {r['speedup']:7.1f}x {r['max_abs_diff']:9.1e}")
+    report = dict(device=args.device, dtype=args.dtype, threads=torch.get_num_threads(),
+                  torch=torch.__version__, rows=rows, storm=storm)
+    Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"\nsaved {args.out} ('+' after sweeps: not converged within --converge-seconds)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,63 @@
+"""The pipeline as a library: batched uncertainty sets share one abstraction."""
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch import (GaussianNoise, Grid, LinearParametricSystem, ParameterSet, SolverOptions,
+                       build_abstraction, delta1_linear, make_regions, synthesize)
+from ssr_torch.errors import InputError
+from ssr_torch.pipeline import parse_bytes
+
+REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
+
+
+def system(radius=0.09):
+    return LinearParametricSystem(
+        A=np.eye(2) * 0.9, B=np.eye(2) * 0.7, noise=GaussianNoise(np.eye(2) * 0.5),
+        theta_set=ParameterSet.box([-radius] * 2, [radius] * 2), theta0=[0, 0],
+        input_lo=[-1, -1], input_hi=[1, 1])
+
+
+@pytest.mark.parametrize("backend", ["exact", "conv"])
+def test_batched_theta_equals_separate_runs(backend):
+    grid = Grid([-10, -10], [10, 10], (60, 60))
+    regions = make_regions(REGIONS, 2)
+    # a fixed number of sweeps: with a tolerance the batch stops on its largest residual
+    solver = SolverOptions(backend=backend, tol=0.0, max_iter=60)
+    radii = [0.0, 0.05, 0.15]
+    sets = [ParameterSet.box([-r] * 2, [r] * 2) for r in radii]
+    ab = build_abstraction(system(), grid, "!p2 U p1", regions, 3, 0.8, solver, theta_sets=sets)
+    assert ab.delta.shape == (3, 1, 1)
+    batch = synthesize(ab, solver).solution
+    for b, r in enumerate(radii):
+        one = build_abstraction(system(r), grid, "!p2 U p1", regions, 3, 0.8, solver)
+        assert ab.delta1[b] == pytest.approx(delta1_linear(system(r)))
+        single = synthesize(one, solver).solution
+        assert torch.allclose(batch.satisfaction[b], single.satisfaction[0], atol=1e-12, rtol=0)
+    # more uncertainty, lower bound
+    assert torch.all(batch.satisfaction[0] >= batch.satisfaction[1])
+    assert torch.all(batch.satisfaction[1] >= batch.satisfaction[2])
+    assert batch.satisfaction[0].max() > batch.satisfaction[2].max() - 1e-12
+
+
+def test_conv_backend_pays_snapping_in_eps():
+    grid = Grid([-10, -10], [10, 10], (100, 100))
+    regions = make_regions(REGIONS, 2)
+    exact = build_abstraction(system(), grid, "!p2 U p1", regions, 3, None, SolverOptions())
+    for s in [1, 2]:
+        conv = build_abstraction(system(), grid, "!p2 U p1", regions, 3, None,
+                                 SolverOptions(backend="conv", snap=s))
+        assert conv.eps == pytest.approx(exact.eps * (1 + 1 / s))
+
+
+@pytest.mark.parametrize("text, want", [("4GiB", 4 * 2**30), ("500MB", 500 * 10**6),
+                                        ("1e9", 10**9), (None, None), (2048, 2048)])
+def test_parse_bytes(text, want):
+    assert parse_bytes(text) == want
+
+
+@pytest.mark.parametrize("text", ["lots", "-1GB", "4 parsecs"])
+def test_parse_bytes_rejects(text):
+    with pytest.raises(InputError):
+        parse_bytes(text)
