@@ -1,9 +1,9 @@
 # ssr-synth: certified controller synthesis. Every knob is documented in README.md.
 defaults:
   - base_config
-  - system: linear        # the case study: model, specification, grid and ε2
   - solver: default
   - tracking: default
+  - system: linear        # the case study: model, specification, grid, ε2 (and solver choices)
   - _self_
 
 hydra:

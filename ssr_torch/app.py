@@ -6,6 +6,7 @@ With no arguments it runs the paper's linear case study. Results go to the hydra
 
 from __future__ import annotations
 
+import importlib
 import logging
 import sys
 import time
@@ -24,7 +25,8 @@ from .grid import Grid
 from .pipeline import SolverOptions, build_abstraction, synthesize
 from .results import staged_outputs, write_json
 from .spec import make_regions
-from .systems import GaussianNoise, LinearParametricSystem, ParameterSet
+from .models import get_model
+from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 from . import tracking
 
 __all__ = ["main", "run", "system_from_config"]
@@ -37,28 +39,48 @@ def _plain(node):
     return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
 
 
-def system_from_config(cfg) -> LinearParametricSystem:
-    """Build the model of ``system=linear`` from its config node, validating every field."""
+def _theta_set(s) -> ParameterSet:
+    if s.theta_vertices is not None:
+        return ParameterSet.from_vertices(_plain(s.theta_vertices))
+    if s.theta_H is not None:
+        return ParameterSet.from_halfspaces(_plain(s.theta_H), _plain(s.theta_b))
+    if s.theta_lo is not None and s.theta_hi is not None:
+        return ParameterSet.box(_plain(s.theta_lo), _plain(s.theta_hi))
+    raise InputError("system.theta_lo", "Θ is required: give theta_lo/theta_hi, "
+                     "theta_vertices or theta_H/theta_b")
+
+
+def system_from_config(cfg):
+    """Build the model of ``system=...`` from its config node, validating every field.
+
+    ``system.name: linear`` gives a :class:`LinearParametricSystem` (A, B, E, C); any other name
+    a :class:`NonlinearParametricSystem` whose f is the registered model ``system.model``
+    (default: the name), after importing ``system.module`` if given.
+    """
     s = cfg.system
-    if s.name != "linear":
-        raise InputError("system.name", f"unknown system {s.name!r} (available: linear)")
-    for key in ("A", "B", "noise_cov", "theta0", "input_lo", "input_hi"):
+    required = ["noise_cov", "theta0", "input_lo", "input_hi"]
+    if s.name == "linear":
+        required = ["A", "B"] + required
+    for key in required:
         if s[key] is None:
             raise InputError(f"system.{key}", "is required")
-    if s.theta_vertices is not None:
-        theta = ParameterSet.from_vertices(_plain(s.theta_vertices))
-    elif s.theta_H is not None:
-        theta = ParameterSet.from_halfspaces(_plain(s.theta_H), _plain(s.theta_b))
-    elif s.theta_lo is not None and s.theta_hi is not None:
-        theta = ParameterSet.box(_plain(s.theta_lo), _plain(s.theta_hi))
-    else:
-        raise InputError("system.theta_lo", "Θ is required: give theta_lo/theta_hi, "
-                         "theta_vertices or theta_H/theta_b")
-    return LinearParametricSystem(
-        A=_plain(s.A), B=_plain(s.B), E=_plain(s.E), C=_plain(s.C),
-        noise=GaussianNoise(_plain(s.noise_cov)), theta_set=theta, theta0=_plain(s.theta0),
-        input_lo=_plain(s.input_lo), input_hi=_plain(s.input_hi),
-    )
+    noise = GaussianNoise(_plain(s.noise_cov))
+    theta = _theta_set(s)
+    if s.name == "linear":
+        return LinearParametricSystem(
+            A=_plain(s.A), B=_plain(s.B), E=_plain(s.E), C=_plain(s.C), noise=noise,
+            theta_set=theta, theta0=_plain(s.theta0), input_lo=_plain(s.input_lo),
+            input_hi=_plain(s.input_hi))
+    if s.module:
+        try:
+            importlib.import_module(s.module)
+        except ImportError as err:
+            raise InputError("system.module", f"cannot import {s.module!r}: {err}") from None
+    spec = get_model(s.model or s.name)
+    return NonlinearParametricSystem(
+        f=spec.fn, state_dim=spec.state_dim, input_dim=spec.input_dim, noise=noise,
+        theta_set=theta, theta0=_plain(s.theta0), input_lo=_plain(s.input_lo),
+        input_hi=_plain(s.input_hi), C=_plain(s.C), params=_plain(s.params) or {}, name=spec.name)
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
@@ -69,7 +91,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     regions = make_regions(_plain(cfg.spec.regions) or {}, system.output_dim)
     solver = SolverOptions(**_plain(cfg.solver))
     abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
-                                    _plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver)
+                                    _plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver,
+                                    delta1_mode=cfg.abstraction.delta1_mode,
+                                    per_input_bounds=cfg.abstraction.per_input_bounds)
     log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA states",
              float(abstraction.delta1[0]), abstraction.stage2.eps2, abstraction.stage2.rho,
              abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
@@ -82,15 +106,31 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     sat = sol.satisfaction[0].cpu().double().numpy().reshape(shape)
     value = sol.value[0].cpu().double().numpy().reshape(-1, *shape)
     policy = sol.policy[0].cpu().numpy().reshape(-1, *shape)
+    n_in = len(abstraction.inputs)
     delta = np.broadcast_to(abstraction.delta[0].cpu().double().numpy(),
-                            (len(abstraction.inputs), grid.n_cells)).reshape(-1, *shape)
+                            (n_in, grid.n_cells)).reshape(-1, *shape)
+    bounds = abstraction.bounds
+    if bounds is None:  # LTI: constants
+        d1 = np.full(shape, float(abstraction.delta1[0]))
+        d2 = np.full(shape, abstraction.stage2.delta2)
+        certified, method = True, "closed form (Thm 1)"
+    else:  # the worst input per cell, for the maps
+        d1 = bounds.delta1.amax(0).numpy().reshape(shape)
+        d2 = bounds.delta2.amax(0).numpy().reshape(shape)
+        certified, method = bounds.certified, bounds.method
     summary = {
         "version": __version__,
         "system": cfg.system.name,
         "formula": cfg.spec.formula,
-        "certified": True,
-        "delta1": float(abstraction.delta1[0]),
-        "delta2_max": abstraction.stage2.delta2,
+        "certified": certified,
+        "delta1": float(d1.max()),
+        "delta1_mean": float(d1.mean()),
+        "delta1_method": method,
+        "delta1_certified": certified,
+        "delta2_max": float(d2.max()),
+        "delta2_mean": float(d2.mean()),
+        "delta2_min": float(d2.min()),
+        "delta2_certified": certified,
         "delta_max": float(delta.max()),
         "eps": abstraction.eps,
         "eps2": abstraction.stage2.eps2,
@@ -120,12 +160,21 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         t = time.perf_counter()
         axes = {f"axis{d}": grid.axis(d) for d in range(grid.dim)}
         np.savez_compressed(stage / "arrays.npz", satisfaction=sat, value=value, policy=policy,
-                            inputs=abstraction.inputs, delta=delta, **axes)
+                            inputs=abstraction.inputs, delta=delta, delta1=d1, delta2=d2, **axes)
         if cfg.tracking.enabled:
-            tracking.plot_map(stage / cfg.tracking.figure, list(axes.values()), sat, regions,
+            ax = list(axes.values())
+            note = "" if certified else "  (NOT certified)"
+            tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions,
                               f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
-                              f"δ = {float(delta.max()):.4f}")
-            tracking.write_recording(stage / cfg.tracking.rrd, sat, value, sol.residuals)
+                              f"δ ≤ {float(delta.max()):.4f}{note}")
+            if bounds is not None:
+                tracking.plot_map(stage / "delta1.png", ax, d1, regions, f"δ1 ({method}){note}",
+                                  label="δ1", vmax=None, cmap="magma")
+                tracking.plot_map(stage / "delta2.png", ax, d2, regions,
+                                  f"δ2 at ε2 = {abstraction.stage2.eps2:g}", label="δ2",
+                                  vmax=None, cmap="magma")
+            tracking.write_recording(stage / cfg.tracking.rrd, sat, value, sol.residuals,
+                                     maps={"delta/delta1": d1, "delta/delta2": d2})
         seconds["outputs"] = time.perf_counter() - t
         seconds["total"] = time.perf_counter() - t0
         summary["seconds"] = seconds

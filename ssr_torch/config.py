@@ -17,7 +17,8 @@ __all__ = ["SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "Sol
 
 @dataclass
 class SystemConfig:
-    """x⁺ = A x + B u + E θ + w, y = C x (``system=linear``)."""
+    """``system=linear``: x⁺ = A x + B u + E θ + w, y = C x; ``system=vanderpol`` or another
+    registered model: x⁺ = f(x, u; θ) + w, y = C x."""
 
     name: str = "linear"
     A: Any = None
@@ -33,6 +34,9 @@ class SystemConfig:
     theta0: Any = None
     input_lo: Any = None
     input_hi: Any = None
+    model: Optional[str] = None  # nonlinear: registered model name (default: system.name)
+    module: Optional[str] = None  # nonlinear: module to import first (registers user models)
+    params: Dict[str, Any] = field(default_factory=dict)  # nonlinear: keyword arguments of f
 
 
 @dataclass
@@ -51,7 +55,9 @@ class GridConfig:
 
 @dataclass
 class AbstractionConfig:
-    eps2: Optional[float] = None  # null: the smallest ε2 with δ2 = 0
+    eps2: Optional[float] = None  # null: the smallest ε2 with δ2 = 0 (LTI only)
+    delta1_mode: str = "cell"  # nonlinear: cell (sound) | pointwise (paper's figure, uncertified)
+    per_input_bounds: bool = False  # nonlinear: bound δ per (cell, input) instead of per cell
 
 
 @dataclass

@@ -113,7 +113,6 @@ __all__ = [
     "matmul_const",
 ]
 
-Number = Union[int, float]
 _INF = float("inf")
 _TRIG_LIMIT = 2.0 ** 20      # beyond this |x| sin/cos give [-1, 1]
 _LIB_ULPS = 8.0              # assumed worst error of torch's transcendental functions, in ulps

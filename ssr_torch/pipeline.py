@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Dict, Mapping, Optional, Sequence
+from typing import Dict, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -17,10 +17,13 @@ import torch
 from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .similarity import Stage2, compose, delta1_linear, rounding_radius, stage2_linear
+from .similarity import (CellBounds, Stage2, cell_bounds, delta1_linear, rounding_radius,
+                         stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
-from .systems import LinearParametricSystem, ParameterSet
+from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+
+System = Union[LinearParametricSystem, NonlinearParametricSystem]
 
 __all__ = ["SolverOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize"]
 
@@ -107,9 +110,10 @@ class Abstraction:
             ([B, 1, 1] when it is a constant per uncertainty set).
         eps: ε = ε1 + ε2.
         theta_sets: the B uncertainty sets; they share the kernel, only δ differs.
+        bounds: the per-cell δ1/δ2 maps of a nonlinear system (None for LTI: constants).
     """
 
-    system: LinearParametricSystem
+    system: "System"
     grid: Grid
     inputs: np.ndarray
     kernel: Kernel
@@ -120,6 +124,7 @@ class Abstraction:
     eps: float
     delta: torch.Tensor
     theta_sets: tuple = ()
+    bounds: Optional[CellBounds] = None
     seconds: Dict[str, float] = field(default_factory=dict)
 
 
@@ -131,7 +136,7 @@ class SynthesisResult:
 
 
 def build_abstraction(
-    system: LinearParametricSystem,
+    system: System,
     grid: Grid,
     formula: str,
     regions: Mapping,
@@ -139,19 +144,32 @@ def build_abstraction(
     eps2: Optional[float] = None,
     solver: SolverOptions = SolverOptions(),
     theta_sets: Optional[Sequence[ParameterSet]] = None,
+    delta1_mode: str = "cell",
+    per_input_bounds: bool = False,
 ) -> Abstraction:
     """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration).
 
     Args:
+        system: a :class:`LinearParametricSystem` (Thm 1, constant δ) or a
+            :class:`NonlinearParametricSystem` (Thm 2, δ per cell and input).
         theta_sets: a batch of uncertainty sets (default: ``[system.theta_set]``), each holding
             θ0. The nominal model, and so the kernel, is the same for all; δ1 differs, and one
             value iteration solves them all (δ has shape [B, U, N]).
+        delta1_mode, per_input_bounds: nonlinear systems only, see
+            :func:`ssr_torch.similarity.cell_bounds`.
     """
     seconds: Dict[str, float] = {}
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")
+    if not system.noise.is_diagonal:
+        raise InputError("system.noise_cov", "the grid kernels need a diagonal covariance; "
+                         "apply the whitening change of coordinates z = L⁻¹x first (DESIGN §2)")
     dev, dt = torch.device(solver.device), solver.torch_dtype
+    theta_sets = tuple(theta_sets) if theta_sets else (system.theta_set,)
+    for b, th in enumerate(theta_sets):
+        if not th.contains(system.theta0):
+            raise InputError("sweep.theta", f"uncertainty set {b} does not contain θ0")
 
     t = time.perf_counter()
     formula_ast = parse(formula)
@@ -163,28 +181,37 @@ def build_abstraction(
     dfa = formula_to_dfa(formula_ast, aps)
     seconds["spec"] = time.perf_counter() - t
 
-    t = time.perf_counter()
-    theta_sets = tuple(theta_sets) if theta_sets else (system.theta_set,)
-    delta1 = np.array([delta1_linear(system if th is system.theta_set else
-                                     dataclasses.replace(system, theta_set=th))
-                       for th in theta_sets])
-    seconds["stage1"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    if not system.noise.is_diagonal:
-        raise InputError("system.noise_cov", "the grid kernels need a diagonal covariance; "
-                         "apply the whitening change of coordinates z = L⁻¹x first (DESIGN §2)")
-    snap = solver.snap_order
-    r_s = 0.0 if snap is None else rounding_radius(grid, system.noise.chol, 1.0 / snap)
-    st2 = stage2_linear(system, grid, eps2, r_s=r_s)
-    eps, delta_total = compose(0.0, delta1, st2.eps2, st2.delta2)
-    seconds["stage2"] = time.perf_counter() - t
-
-    t = time.perf_counter()
     U = input_levels(system.input_lo, system.input_hi, inputs_per_axis)
     centres = grid.centres(dtype=torch.float64, device=dev)
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
-    means = system.nominal_mean(centres[None], u[:, None, :])  # [U, N, n]
+    means = nominal_means(system, grid, centres, u)  # [U, N, n]
+
+    snap = solver.snap_order
+    r_s = 0.0 if snap is None else rounding_radius(grid, system.noise.chol, 1.0 / snap)
+    if isinstance(system, LinearParametricSystem):
+        t = time.perf_counter()
+        delta1 = np.array([delta1_linear(dataclasses.replace(system, theta_set=th))
+                           for th in theta_sets])
+        seconds["stage1"] = time.perf_counter() - t
+        t = time.perf_counter()
+        st2 = stage2_linear(system, grid, eps2, r_s=r_s)
+        seconds["stage2"] = time.perf_counter() - t
+        # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
+        delta = torch.as_tensor(delta1 + st2.delta2, dtype=torch.float64).reshape(-1, 1, 1)
+        bounds = None
+    else:
+        t = time.perf_counter()
+        rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, r_s)
+        per_set = [cell_bounds(dataclasses.replace(system, theta_set=th), grid, centres, u, rho,
+                               r, r_s, delta1_mode, per_input_bounds) for th in theta_sets]
+        bounds = per_set[0]
+        seconds["stage1_stage2"] = time.perf_counter() - t
+        delta1 = np.array([float(cb.delta1.max()) for cb in per_set])
+        st2 = Stage2(rho, eps2, float(bounds.delta2.max()), r, r_s, float(bounds.kappa.max()))
+        delta = torch.stack([cb.delta1 + cb.delta2 for cb in per_set])  # [B, U or 1, N]
+    eps = 0.0 + st2.eps2  # ε1 = 0 (Thm 1, 2); Thm 3
+
+    t = time.perf_counter()
     kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt, device=dev,
                          window_mass=solver.window_mass, snap=solver.snap,
                          method=solver.conv_method)
@@ -196,10 +223,29 @@ def build_abstraction(
     successors = successor_masks(dfa, letter_masks(status)).to(dev)
     seconds["labels"] = time.perf_counter() - t
 
-    # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
-    delta = torch.as_tensor(delta_total, dtype=torch.float64, device=dev).reshape(-1, 1, 1)
-    return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps, delta,
-                       theta_sets, seconds)
+    return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps,
+                       delta.to(dev), theta_sets, bounds, seconds)
+
+
+def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+    """f0(x̃_n, ũ_u) for every cell and input, [U, N, n]; refuses wrong shapes and NaN/inf."""
+    U, N, n = inputs.shape[0], centres.shape[0], system.state_dim
+    try:
+        # full leading shapes: model code need not broadcast between its output components
+        means = system.nominal_mean(centres[None].expand(U, N, n),
+                                    inputs[:, None, :].expand(U, N, inputs.shape[1]))
+    except Exception as err:  # user model code
+        raise InputError("system.model", f"f failed on the grid: {err}") from None
+    if not isinstance(means, torch.Tensor) or tuple(means.shape) != (U, N, n):
+        shape = tuple(means.shape) if isinstance(means, torch.Tensor) else type(means).__name__
+        raise InputError("system.model", f"f(x [1, {N}, {n}], u [{U}, 1, m], θ0) must return "
+                         f"[{U}, {N}, {n}], got {shape}")
+    bad = ~torch.isfinite(means).all(dim=-1)
+    if bool(bad.any()):
+        ui, ni = (int(i) for i in torch.nonzero(bad)[0])
+        raise InputError("system.model", f"f is not finite at cell {ni} (x = "
+                         f"{centres[ni].tolist()}) with input u = {inputs[ui].tolist()}")
+    return means
 
 
 def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions(),

@@ -17,7 +17,9 @@ from .errors import InfeasibleError, InputError
 from .grid import Grid
 from .systems import LinearParametricSystem
 
-__all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius"]
+__all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
+           "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
+           "gamma_norm_bound", "jacobian_norm_bound"]
 
 
 def tv_gaussian(g):
@@ -118,3 +120,240 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
 def compose(eps1: float, delta1, eps2: float, delta2):
     """Thm 3: (ε, δ) = (ε1 + ε2, δ1 + δ2); δ may be arrays that broadcast."""
     return eps1 + eps2, np.asarray(delta1) + np.asarray(delta2)
+
+
+# --------------------------------------------------------------------------------------------
+# Nonlinear systems (Thm 2, DESIGN §3–§4): state-dependent δ1 and δ2 from sound box bounds.
+# --------------------------------------------------------------------------------------------
+
+#: rows (cell × input pairs) per chunk of the interval evaluations
+BOUND_CHUNK = 1 << 16
+
+
+@dataclass(frozen=True)
+class CellBounds:
+    """Per (input, cell) bounds of a nonlinear system.
+
+    Attributes:
+        delta1: [U or 1, N] δ1(x̃, ũ) = sup over the cell's relation box of sup_θ tv(‖γ‖_Σ).
+        delta2: [U or 1, N] δ2(x̃, ũ) of DESIGN §4.
+        kappa: [U or 1, N] upper bound of ‖L⁻¹ ∂f0/∂x L‖₂ over the box.
+        certified: whether every bound came from interval arithmetic over the whole box.
+        method: how δ1 was obtained: ``interval`` (cell mode), ``pointwise`` or ``sampled``.
+    """
+
+    delta1: "torch.Tensor"
+    delta2: "torch.Tensor"
+    kappa: "torch.Tensor"
+    certified: bool
+    method: str
+
+
+def relation_halfwidth(chol: np.ndarray, rho: float) -> np.ndarray:
+    """Half-widths of the bounding box of {v : ‖L⁻¹v‖₂ ≤ ρ}: ρ·‖L_{i,:}‖₂ per axis, [n]."""
+    return rho * np.linalg.norm(chol, axis=1)
+
+
+def _theta_box(system):
+    import torch
+
+    from . import intervals as I
+
+    ts = system.theta_set
+    return I.Interval(torch.as_tensor(ts.lo, dtype=torch.float64),
+                      torch.as_tensor(ts.hi, dtype=torch.float64))
+
+
+def _rows(centres, inputs):
+    """(x [U·N, n], u [U·N, m]) for every (input, cell) pair, input-major."""
+    U, N = inputs.shape[0], centres.shape[0]
+    x = centres[None].expand(U, N, -1).reshape(U * N, -1)
+    u = inputs[:, None].expand(U, N, -1).reshape(U * N, -1)
+    return x, u
+
+
+def _chunk(u, s: int):
+    """Rows s.. of per-row inputs, or a shared input box (Interval [1, m]) as it is."""
+    from . import intervals as I
+
+    return u if isinstance(u, I.Interval) else u[s:s + BOUND_CHUNK].double()
+
+
+def runs_on_intervals(system) -> bool:
+    """Whether the model evaluates on interval arguments (a probe on one small box)."""
+    import torch
+
+    from . import intervals as I
+
+    n = system.state_dim
+    x = I.Interval(torch.zeros(1, n, dtype=torch.float64), torch.full((1, n), 1e-3, dtype=torch.float64))
+    u = I.Interval(torch.as_tensor(system.input_lo, dtype=torch.float64)[None],
+                   torch.as_tensor(system.input_hi, dtype=torch.float64)[None])
+    try:
+        out = I.bound(lambda xx, uu, tt: system.mean(xx, uu, tt), x, u, _theta_box(system))
+        I.jacobian_bound(lambda xx, uu: system.mean(xx, uu, torch.as_tensor(
+            system.theta0, dtype=torch.float64)), x, u)
+    except (TypeError, NotImplementedError, AttributeError, ValueError, RuntimeError):
+        return False
+    return isinstance(out, I.Interval) and tuple(out.shape) == (1, n)
+
+
+def gamma_norm_bound(system, x, u, half) -> "torch.Tensor":
+    """Sound upper bound of sup ‖L⁻¹γ(x', u', θ)‖₂ over x' ∈ x ± half, θ ∈ Θ (its bounding box)
+    and u' = u (per row) or u' in a shared input box (an Interval [1, m]).
+
+    γ = f(x', u; θ) − f(x', u; θ0) is enclosed in mean-value form (∂f/∂θ over the boxes times
+    Θ − θ0), which is exact for models affine in θ. Args: x [R, n], u [R, m], half [n] ≥ 0.
+    Returns [R].
+    """
+    import torch
+
+    from . import intervals as I
+
+    Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
+    h = torch.as_tensor(half, dtype=torch.float64)
+    th = _theta_box(system)
+    th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
+    f_theta = lambda t, xx, uu: system.mean(xx, uu, t)  # noqa: E731
+    out = torch.empty(x.shape[0], dtype=torch.float64)
+    for s in range(0, x.shape[0], BOUND_CHUNK):
+        xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
+        box = I.Interval(xs - h, xs + h) if float(h.abs().max()) > 0 else xs
+        g = I.difference_bound(f_theta, th, th0, box, us)
+        out[s:s + BOUND_CHUNK] = I.norm_upper(I.matmul_const(Linv, g))
+    return out
+
+
+def gamma_norm_sampled(system, x, u, half, samples: int = 16, seed: int = 0) -> "torch.Tensor":
+    """An estimate (not a bound) of the same sup by sampling the box and the vertices of Θ."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
+    h = torch.as_tensor(half, dtype=torch.float64)
+    verts = torch.as_tensor(system.theta_set.vertices, dtype=torch.float64)
+    th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
+    best = torch.zeros(x.shape[0], dtype=torch.float64)
+    for _ in range(samples):
+        xs = x.double() + (2 * torch.rand(x.shape, generator=gen, dtype=torch.float64) - 1) * h
+        f0 = system.mean(xs, u.double(), th0.expand(x.shape[0], -1))
+        for v in verts:
+            g = system.mean(xs, u.double(), v.expand(x.shape[0], -1)) - f0
+            best = torch.maximum(best, torch.linalg.vector_norm(g @ Linv.T, dim=-1))
+    return best
+
+
+def jacobian_norm_bound(system, x, u, half) -> "torch.Tensor":
+    """Sound upper bound of sup ‖L⁻¹ ∂f0/∂x(x') L‖₂ over x' ∈ x ± half (nominal θ0). Returns [R]."""
+    import torch
+
+    from . import intervals as I
+
+    L = torch.as_tensor(system.noise.chol, dtype=torch.float64)
+    Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
+    h = torch.as_tensor(half, dtype=torch.float64)
+    th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
+    f0 = lambda xx, uu: system.mean(xx, uu, th0)  # noqa: E731
+    out = torch.empty(x.shape[0], dtype=torch.float64)
+    for s in range(0, x.shape[0], BOUND_CHUNK):
+        xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
+        J = I.jacobian_bound(f0, I.Interval(xs - h, xs + h), us)  # [r, n, n]
+        JL = I.matmul_const(L.T, J)  # (J L)_{ij}
+        M = I.matmul_const(Linv, JL.mT).mT  # L⁻¹ J L
+        out[s:s + BOUND_CHUNK] = I.spectral_norm_upper(M)
+    return out
+
+
+def jacobian_norm_sampled(system, x, u, half, samples: int = 8, seed: int = 0,
+                          step: float = 1e-6) -> "torch.Tensor":
+    """An estimate (not a bound) of the same sup by central differences at sampled points."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    L = torch.as_tensor(system.noise.chol, dtype=torch.float64)
+    Linv = torch.linalg.inv(L)
+    h = torch.as_tensor(half, dtype=torch.float64)
+    th0 = torch.as_tensor(system.theta0, dtype=torch.float64).expand(x.shape[0], -1)
+    n = x.shape[1]
+    best = torch.zeros(x.shape[0], dtype=torch.float64)
+    for _ in range(samples):
+        xs = x.double() + (2 * torch.rand(x.shape, generator=gen, dtype=torch.float64) - 1) * h
+        cols = []
+        for j in range(n):
+            e = torch.zeros(n, dtype=torch.float64)
+            e[j] = step
+            cols.append((system.mean(xs + e, u.double(), th0) - system.mean(xs - e, u.double(), th0))
+                        / (2 * step))
+        J = torch.stack(cols, dim=-1)
+        best = torch.maximum(best, torch.linalg.matrix_norm(Linv @ J @ L, ord=2))
+    return best
+
+
+def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float = 0.0):
+    """ρ, ε2 and the rounding terms of stage 2 for a nonlinear model (ε2 must be given)."""
+    if eps2 is None:
+        raise InputError("abstraction.eps2", "must be a number for nonlinear systems "
+                         "(δ2 is state dependent; null, the δ2 = 0 search, is for LTI models)")
+    eps2 = float(eps2)
+    if not math.isfinite(eps2) or eps2 <= 0:
+        raise InputError("abstraction.eps2", f"must be a positive number, got {eps2}")
+    L = system.noise.chol
+    out_gain = float(np.linalg.norm(system.C @ L, 2))
+    r = rounding_radius(grid, L)
+    rho = eps2 / out_gain
+    if rho < r + r_s:
+        raise InputError(
+            "abstraction.eps2",
+            f"{eps2:.4g} is smaller than the grid's rounding error {(r + r_s) * out_gain:.4g} "
+            "(refine grid.cells or raise abstraction.eps2)")
+    return rho, eps2, r, r_s
+
+
+def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: float,
+                mode: str = "cell", per_input: bool = False) -> CellBounds:
+    """δ1 and δ2 per (input, cell) for a nonlinear model (Thm 2 and DESIGN §4, Thm 3).
+
+    mode ``cell`` (default, sound): bounds over the bounding box of the cell's relation ball
+    {x̂ : ‖x̂ − x̃‖_Σ ≤ ρ}; ``pointwise``: δ1 at the cell centre only, as the paper's Fig. 2 —
+    not a certificate, reported as ``certified: false``. When the model cannot run on intervals,
+    δ1 and κ fall back to sampled estimates, also reported as not certified.
+
+    per_input: bound each (input, cell) pair separately (U·N interval evaluations); by default
+    one bound per cell holds for the whole input box at once (N evaluations) — equal when the
+    model's γ and Jacobian do not depend on u (e.g. input-affine models such as Van der Pol).
+
+    Returns delta1, delta2, kappa shaped [U, N], or [1, N] without ``per_input``.
+    """
+    import torch
+
+    from . import intervals as I
+
+    if mode not in ("cell", "pointwise"):
+        raise InputError("abstraction.delta1_mode", f"must be cell or pointwise, got {mode!r}")
+    centres, inputs = centres.cpu().double(), inputs.cpu().double()
+    U, N = inputs.shape[0], centres.shape[0]
+    if per_input:
+        x, u = _rows(centres, inputs)
+    else:
+        x = centres
+        u = I.Interval(torch.as_tensor(system.input_lo, dtype=torch.float64)[None],
+                       torch.as_tensor(system.input_hi, dtype=torch.float64)[None])
+    rows = U if per_input else 1
+    half = relation_halfwidth(system.noise.chol, rho)
+    half1 = half if mode == "cell" else 0.0 * half
+    certified = mode == "cell"
+    if runs_on_intervals(system):
+        kappa = jacobian_norm_bound(system, x, u, half)
+        g = gamma_norm_bound(system, x, u, half1)
+        method = "interval" if mode == "cell" else "pointwise"
+    else:
+        xs, us = _rows(centres, inputs)  # estimates on plain tensors, every input
+        kappa = jacobian_norm_sampled(system, xs, us, half).reshape(U, N).amax(0)
+        g = gamma_norm_sampled(system, xs, us, half1).reshape(U, N).amax(0)
+        if per_input:
+            kappa, g = kappa.expand(U, N).reshape(-1), g.expand(U, N).reshape(-1)
+        method, certified = "sampled", False
+    delta1 = torch.as_tensor(tv_gaussian(g.numpy())).reshape(rows, N)
+    mismatch = torch.clamp(kappa * rho - (rho - r - r_s), min=0.0)
+    delta2 = torch.as_tensor(tv_gaussian(mismatch.numpy())).reshape(rows, N)
+    return CellBounds(delta1, delta2, kappa.reshape(rows, N), certified, method)

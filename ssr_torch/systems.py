@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
@@ -22,6 +22,7 @@ __all__ = [
     "GaussianNoise",
     "ParameterSet",
     "LinearParametricSystem",
+    "NonlinearParametricSystem",
     "as_matrix",
     "as_vector",
     "box_vertices",
@@ -272,3 +273,74 @@ class LinearParametricSystem:
 def box_vertices(lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:
     """The 2^d corners of the box [lo, hi], [2^d, d]."""
     return np.array(list(itertools.product(*zip(lo, hi))), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class NonlinearParametricSystem:
+    """x⁺ = f(x, u; θ) + w,  y = C x,  w ~ N(0, Σ),  θ ∈ Θ,  u ∈ [u_lo, u_hi] (paper eq. (nonlinear_sys)).
+
+    ``f`` is a vectorised function f(x [..., n], u [..., m], θ [..., k]) → [..., n] written so
+    that it also runs on :class:`ssr_torch.intervals.Interval` arguments (see
+    :mod:`ssr_torch.models`); ``params`` are passed to it as keyword arguments. The nominal
+    model (stage 1) uses θ0 (paper eq. (nonlinear_nom)).
+    """
+
+    f: Callable
+    state_dim: int
+    input_dim: int
+    noise: GaussianNoise
+    theta_set: ParameterSet
+    theta0: np.ndarray
+    input_lo: np.ndarray
+    input_hi: np.ndarray
+    C: Optional[np.ndarray] = None
+    params: Mapping[str, Any] = field(default_factory=dict)
+    name: str = "nonlinear"
+
+    def __post_init__(self) -> None:
+        n, m = int(self.state_dim), int(self.input_dim)
+        if self.noise.dim != n:
+            raise InputError("system.noise_cov", f"must be {n}x{n} for a {n}-state model, got "
+                             f"{self.noise.dim}x{self.noise.dim}")
+        C = np.eye(n) if self.C is None else as_matrix(self.C, "system.C", (None, n))
+        theta0 = as_vector(self.theta0, "system.theta0", self.theta_set.dim)
+        if not self.theta_set.contains(theta0):
+            raise InputError("system.theta0", f"{theta0.tolist()} is outside Θ")
+        ulo = as_vector(self.input_lo, "system.input_lo", m)
+        uhi = as_vector(self.input_hi, "system.input_hi", m)
+        if np.any(ulo > uhi):
+            raise InputError("system.input_lo", f"entry {int(np.argmax(ulo > uhi))} exceeds system.input_hi")
+        for k, v in dict(C=C, theta0=theta0, input_lo=ulo, input_hi=uhi, params=dict(self.params),
+                         state_dim=n, input_dim=m).items():
+            object.__setattr__(self, k, v)
+        # probe: f must map [2, n], [2, m], [2, k] to [2, n]
+        x = torch.zeros(2, n, dtype=torch.float64)
+        u = torch.as_tensor(np.stack([ulo, uhi]), dtype=torch.float64)
+        th = torch.as_tensor(np.stack([theta0, theta0]), dtype=torch.float64)
+        try:
+            out = self.mean(x, u, th)
+        except Exception as err:  # user code: report, do not crash with a trace
+            raise InputError("system.model", f"f(x, u, θ) failed on a probe input: {err}") from None
+        if not isinstance(out, torch.Tensor) or tuple(out.shape) != (2, n):
+            shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise InputError("system.model", f"f(x [2, {n}], u [2, {m}], θ [2, {th.shape[1]}]) must "
+                             f"return a tensor [2, {n}], got {shape}")
+
+    @property
+    def output_dim(self) -> int:
+        return self.C.shape[0]
+
+    def mean(self, x, u, theta):
+        """f(x, u; θ) (tensors or intervals, broadcast over leading dims), [..., n]."""
+        return self.f(x, u, theta, **self.params)
+
+    def nominal_mean(self, x, u):
+        """f(x, u; θ0), [..., n]."""
+        th = torch.as_tensor(self.theta0, dtype=torch.float64)
+        if isinstance(x, torch.Tensor):
+            th = th.to(dtype=x.dtype, device=x.device)
+        return self.mean(x, u, th)
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """y = C x for x [..., n], returns [..., p]."""
+        return x @ torch.as_tensor(self.C, dtype=x.dtype, device=x.device).T

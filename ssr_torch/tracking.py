@@ -5,6 +5,7 @@ Entity paths of ``run.rrd``:
                              (rows = axis 1 from top to bottom high→low, columns = axis 0)
     ``satisfaction/raw``     the same values as a tensor (float)
     ``value/q{k}``           V(q_k, ·) for each DFA state, colour-mapped images
+    ``delta/delta1``, ``delta/delta2``  the δ1 and δ2 maps (worst input per cell)
     ``solver/residual``      max |V_l − V_{l−1}| per sweep, time line ``iteration``
 """
 
@@ -27,16 +28,18 @@ def _slice2d(values: np.ndarray) -> np.ndarray:
     return values
 
 
-def to_image(values: np.ndarray, cmap: str = "viridis") -> np.ndarray:
-    """Colour-map a [n0, n1] map in [0, 1] to an RGB uint8 image [n1, n0, 3], axis 1 upwards."""
+def to_image(values: np.ndarray, cmap: str = "viridis", vmax: float = 1.0) -> np.ndarray:
+    """Colour-map a [n0, n1] map in [0, vmax] to an RGB uint8 image [n1, n0, 3], axis 1 upwards."""
     import matplotlib
 
-    rgba = matplotlib.colormaps[cmap](np.clip(_slice2d(values), 0.0, 1.0).T[::-1])
+    scale = vmax if vmax and vmax > 0 else 1.0
+    rgba = matplotlib.colormaps[cmap](np.clip(_slice2d(values) / scale, 0.0, 1.0).T[::-1])
     return (rgba[..., :3] * 255).astype(np.uint8)
 
 
 def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions: Mapping,
-             title: str, label: str = "satisfaction lower bound") -> None:
+             title: str, label: str = "satisfaction lower bound", vmax: Optional[float] = 1.0,
+             cmap: str = "viridis") -> None:
     """Save a PNG of a map over the grid with a colour bar and the region outlines (2-D)."""
     import matplotlib
 
@@ -47,8 +50,8 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
     if len(axes) >= 2:
         v = _slice2d(values)
         ext = [axes[0][0], axes[0][-1], axes[1][0], axes[1][-1]]
-        im = ax.imshow(v.T, origin="lower", extent=ext, vmin=0.0, vmax=1.0, aspect="auto",
-                       cmap="viridis", interpolation="nearest")
+        im = ax.imshow(v.T, origin="lower", extent=ext, vmin=0.0, vmax=vmax, aspect="auto",
+                       cmap=cmap, interpolation="nearest")
         fig.colorbar(im, ax=ax, label=label)
         for name, reg in regions.items():
             lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
@@ -62,7 +65,7 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
         ax.set_ylabel("x2")
     else:
         ax.plot(axes[0], values)
-        ax.set_ylim(0, 1)
+        ax.set_ylim(0, vmax)
         ax.set_xlabel("x1")
         ax.set_ylabel(label)
     ax.set_title(title)
@@ -73,7 +76,7 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
 
 def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
                     residuals: Sequence[float], spawn: bool = False,
-                    labels: Optional[Sequence[str]] = None) -> None:
+                    maps: Optional[Mapping[str, np.ndarray]] = None) -> None:
     """Write a rerun recording (``rerun-sdk`` 0.41) of one run to ``path``."""
     import rerun as rr
 
@@ -85,6 +88,8 @@ def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
     rec.log("satisfaction/raw", rr.Tensor(np.ascontiguousarray(satisfaction)), static=True)
     for q in range(value.shape[0]):
         rec.log(f"value/q{q}", rr.Image(to_image(value[q])), static=True)
+    for name, m in (maps or {}).items():
+        rec.log(name, rr.Image(to_image(m, "magma", float(np.max(m)))), static=True)
     for i, r in enumerate(residuals, start=1):
         rec.set_time("iteration", sequence=i)
         rec.log("solver/residual", rr.Scalars(float(r)))

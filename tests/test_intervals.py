@@ -184,9 +184,10 @@ def test_directed_rounding_primitives_against_exact_rationals(dtype, device, ema
     rng = np.random.default_rng(12)
     k = _consts(dtype)
     n = 400
-    e_lim = min(emax, (1024 if dtype == torch.float64 else 128) + 30)
+    top = 1024 if dtype == torch.float64 else 128            # |x| < 2**top: finite in dtype
+    lo_e, hi_e = (-emax, emax) if emax < top else (-top - 20, top)   # incl. subnormals
     def rnd():
-        x = np.ldexp(rng.uniform(-2, 2, n), rng.integers(-e_lim, e_lim, n))
+        x = np.ldexp(rng.uniform(-1, 1, n), rng.integers(lo_e, hi_e, n))
         x[:20] = 0.0
         x[20:40] = rng.integers(-5, 5, 20)
         return torch.tensor(x).to(dtype).to(device)

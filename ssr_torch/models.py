@@ -1,0 +1,82 @@
+"""Registry of nonlinear models f(x, u; θ) that a config can pick by name (``system.model``).
+
+A model is a vectorised function ``f(x, u, theta, **params) -> x⁺ mean`` with x [..., n],
+u [..., m], θ [..., k] broadcast over leading dimensions. Write it with ``+ - * / **``,
+indexing and the functions of :mod:`ssr_torch.intervals` (``I.stack``, ``I.sin``, …) so that the
+same code also runs on interval tensors: that is how the package bounds γ and the Jacobian over
+boxes soundly (DESIGN §3). Register it once::
+
+    from ssr_torch import intervals as I
+    from ssr_torch.models import register_model
+
+    @register_model("pendulum", state_dim=2, input_dim=1, param_dim=1)
+    def pendulum(x, u, theta, tau=0.05):
+        x1, x2 = x[..., 0], x[..., 1]
+        return I.stack([x1 + tau * x2, x2 + tau * (-theta[..., 0] * I.sin(x1) + u[..., 0])], dim=-1)
+
+and run ``ssr-synth system=nonlinear system.module=my_package.models system.model=pendulum ...``
+(``system.module`` is imported first so that its decorators run).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Dict
+
+from . import intervals as I
+from .errors import InputError
+
+__all__ = ["ModelSpec", "register_model", "get_model", "available_models", "vanderpol"]
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """A registered model and its dimensions (state n, input m, parameter k)."""
+
+    name: str
+    fn: Callable
+    state_dim: int
+    input_dim: int
+    param_dim: int
+
+
+_MODELS: Dict[str, ModelSpec] = {}
+
+
+def register_model(name: str, *, state_dim: int, input_dim: int, param_dim: int):
+    """Decorator: register ``fn`` under ``name``."""
+
+    def deco(fn: Callable) -> Callable:
+        _MODELS[name] = ModelSpec(name, fn, int(state_dim), int(input_dim), int(param_dim))
+        return fn
+
+    return deco
+
+
+def get_model(name: str) -> ModelSpec:
+    if name not in _MODELS:
+        raise InputError("system.model", f"unknown model {name!r}; registered: {available_models()} "
+                         "(set system.module to import yours)")
+    return _MODELS[name]
+
+
+def available_models() -> list:
+    return sorted(_MODELS)
+
+
+@register_model("vanderpol", state_dim=2, input_dim=1, param_dim=1)
+def vanderpol(x, u, theta, tau: float = 0.1):
+    """Discrete-time Van der Pol oscillator (paper Sec. V-B):
+
+        x1⁺ = x1 + τ x2,   x2⁺ = x2 + (−x1 + θ(1 − x1²) x2) τ + u.
+    """
+    x1, x2 = x[..., 0], x[..., 1]
+    return I.stack([x1 + tau * x2,
+                    x2 + (-x1 + theta[..., 0] * (1 - x1 ** 2) * x2) * tau + u[..., 0]], dim=-1)
+
+
+@register_model("linear2", state_dim=2, input_dim=2, param_dim=2)
+def linear2(x, u, theta, a: float = 0.9, b: float = 0.7):
+    """x⁺ = a·x + b·u + θ in 2-D: the linear case study written as a nonlinear model."""
+    return I.stack([a * x[..., 0] + b * u[..., 0] + theta[..., 0],
+                    a * x[..., 1] + b * u[..., 1] + theta[..., 1]], dim=-1)
