@@ -1,6 +1,7 @@
-"""Benchmark of the default case study (linear, 150×150, 9 inputs): seconds per stage, peak memory.
+"""Benchmark of a case study end to end: seconds per stage, peak memory.
 
     python experiments/benchmark_core.py [--repeats 3] [--out benchmark_core.json] [overrides ...]
+    python experiments/benchmark_core.py --repeats 1 system=vanderpol     # Van der Pol 600×600
 
 Runs the pipeline in-process (median over repeats, per stage) and once more as the real
 ``ssr-synth`` command (wall time including interpreter start-up and result files). Prints a
@@ -40,7 +41,9 @@ def once(cfg) -> dict:
     regions = make_regions(c["spec"]["regions"], system.output_dim)
     solver = SolverOptions(**c["solver"])
     ab = build_abstraction(system, grid, c["spec"]["formula"], regions,
-                           c["grid"]["inputs_per_axis"], c["abstraction"]["eps2"], solver)
+                           c["grid"]["inputs_per_axis"], c["abstraction"]["eps2"], solver,
+                           delta1_mode=c["abstraction"]["delta1_mode"],
+                           per_input_bounds=c["abstraction"]["per_input_bounds"])
     res = synthesize(ab, solver)
     out = dict(res.seconds)
     out["pipeline_total"] = time.perf_counter() - t0
@@ -82,10 +85,12 @@ def main() -> None:
         "peak_rss_mib": peak_mib,
         "cli_wall_seconds": cli_wall,
     }
-    print(f"case study {report['grid_cells']} backend={report['backend']} dtype={report['dtype']} "
+    print(f"case study {cfg.system.name} {report['grid_cells']} backend={report['backend']} dtype={report['dtype']} "
           f"threads={report['threads']}")
-    for k in ["spec", "stage1", "stage2", "kernel", "labels", "value_iteration", "pipeline_total"]:
-        print(f"  {k:<16} {stages[k]:8.3f} s")
+    for k in ["spec", "stage1", "stage2", "stage1_stage2", "kernel", "labels", "value_iteration",
+              "pipeline_total"]:
+        if k in stages:
+            print(f"  {k:<16} {stages[k]:8.3f} s")
     print(f"  {'sweeps':<16} {int(stages['iterations']):8d}   ({stages['per_sweep'] * 1e3:.2f} ms each)")
     print(f"  {'peak RSS':<16} {peak_mib:8.0f} MiB")
     print(f"  {'ssr-synth wall':<16} {cli_wall:8.3f} s  (start-up, synthesis, figures, run.rrd)")

@@ -129,3 +129,54 @@ def test_sigint_writes_the_current_iterate(tmp_path):
     assert res["iterations"] > 0 and res["satisfaction_max"] > 0
     arr = np.load(out / "arrays.npz")
     assert arr["satisfaction"].max() == pytest.approx(res["satisfaction_max"])
+
+
+@pytest.fixture(scope="module")
+def vdp_run(tmp_path_factory):
+    proc, out = run_app(tmp_path_factory.mktemp("vdp"), "system=vanderpol", "grid.cells=[60,60]",
+                        "solver.backend=exact")
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_vanderpol_coarse_outputs(vdp_run):
+    res = json.loads((vdp_run / "result.json").read_text())
+    assert res["system"] == "vanderpol" and res["certified"] and res["delta1_certified"]
+    assert res["delta1_method"] == "interval"
+    assert res["eps"] == pytest.approx(0.1)
+    arr = np.load(vdp_run / "arrays.npz")
+    assert arr["delta1"].shape == (60, 60) and arr["delta2"].shape == (60, 60)
+    assert arr["delta"].shape == (5, 60, 60)
+    assert res["delta1"] == pytest.approx(arr["delta1"].max())
+    assert res["delta2_min"] <= res["delta2_mean"] <= res["delta2_max"]
+    # δ1 vanishes where (1 − x1²)x2 does not grow: small near the x2 = 0 axis, large at corners
+    assert arr["delta1"][0, 0] > 0.4 and arr["delta1"][:, 29:31].max() < 0.05
+    assert 0 < res["satisfaction_mean"] < res["satisfaction_max"] == 1.0
+    for name in ["satisfaction.png", "delta1.png", "delta2.png", "run.rrd"]:
+        assert (vdp_run / name).stat().st_size > 1000
+
+
+def test_vanderpol_pointwise_mode_is_labelled_uncertified(tmp_path, vdp_run):
+    proc, out = run_app(tmp_path, "system=vanderpol", "grid.cells=[60,60]", "solver.backend=exact",
+                        "abstraction.delta1_mode=pointwise", "tracking.enabled=false")
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads((out / "result.json").read_text())
+    cell = json.loads((vdp_run / "result.json").read_text())
+    assert res["certified"] is False and res["delta1_certified"] is False
+    assert res["delta1_mean"] < cell["delta1_mean"]
+    assert res["satisfaction_mean"] >= cell["satisfaction_mean"]
+
+
+@pytest.mark.parametrize("override, field", [
+    ("system.theta0=[1.5]", "system.theta0"),
+    ("abstraction.eps2=0.05", "abstraction.eps2"),
+    ("system.model=nope", "system.model"),
+    ("abstraction.delta1_mode=centre", "abstraction.delta1_mode"),
+])
+def test_vanderpol_bad_input(tmp_path, override, field):
+    proc, out = run_app(tmp_path, "system=vanderpol", "grid.cells=[60,60]",
+                        "solver.backend=exact", override)
+    assert proc.returncode != 0
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"ssr-synth: error: {field}:"), proc.stderr
+    assert not (out / "result.json").exists()
