@@ -3,6 +3,7 @@ defaults:
   - base_config
   - solver: default
   - tracking: default
+  - validate: default
   - system: linear        # the case study: model, specification, grid, ε2 (and solver choices)
   - _self_
 

@@ -23,7 +23,9 @@ from .config import register_configs
 from .errors import InputError
 from .grid import Grid
 from .pipeline import SolverOptions, build_abstraction, synthesize
+from .refinement import Controller
 from .results import staged_outputs, write_json
+from .validate import validate
 from .spec import make_regions
 from .models import get_model
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
@@ -83,9 +85,8 @@ def system_from_config(cfg):
         input_hi=_plain(s.input_hi), C=_plain(s.C), params=_plain(s.params) or {}, name=spec.name)
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
-    """Run one synthesis from a composed config and write its results into ``run_dir``."""
-    t0 = time.perf_counter()
+def abstraction_from_config(cfg):
+    """(system, abstraction, regions) of a composed config: everything before the iteration."""
     system = system_from_config(cfg)
     grid = Grid(_plain(cfg.grid.lo), _plain(cfg.grid.hi), _plain(cfg.grid.cells))
     regions = make_regions(_plain(cfg.spec.regions) or {}, system.output_dim)
@@ -94,6 +95,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                     _plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver,
                                     delta1_mode=cfg.abstraction.delta1_mode,
                                     per_input_bounds=cfg.abstraction.per_input_bounds)
+    return system, abstraction, regions
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """Run one synthesis from a composed config and write its results into ``run_dir``."""
+    t0 = time.perf_counter()
+    system, abstraction, regions = abstraction_from_config(cfg)
+    grid = abstraction.grid
+    solver = SolverOptions(**_plain(cfg.solver))
     log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA states",
              float(abstraction.delta1[0]), abstraction.stage2.eps2, abstraction.stage2.rho,
              abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
@@ -156,8 +166,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "dtype": solver.dtype,
         "device": solver.device,
     }
+    controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
+    traj = rows = None
+    if cfg.validate.enabled:
+        t = time.perf_counter()
+        summary["validation"], rows, traj = validate(cfg.validate, system, abstraction, controller)
+        seconds["validation"] = time.perf_counter() - t
     with staged_outputs(run_dir) as stage:
         t = time.perf_counter()
+        controller.save(stage / "controller.npz")
         axes = {f"axis{d}": grid.axis(d) for d in range(grid.dim)}
         np.savez_compressed(stage / "arrays.npz", satisfaction=sat, value=value, policy=policy,
                             inputs=abstraction.inputs, delta=delta, delta1=d1, delta2=d2, **axes)
@@ -173,8 +190,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                 tracking.plot_map(stage / "delta2.png", ax, d2, regions,
                                   f"δ2 at ε2 = {abstraction.stage2.eps2:g}", label="δ2",
                                   vmax=None, cmap="magma")
+            if rows is not None:
+                tracking.plot_validation(stage / "validation.png", rows, summary["validation"])
+            if traj is not None:
+                tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj)
             tracking.write_recording(stage / cfg.tracking.rrd, sat, value, sol.residuals,
-                                     maps={"delta/delta1": d1, "delta/delta2": d2})
+                                     maps={"delta/delta1": d1, "delta/delta2": d2},
+                                     trajectories=traj, grid=grid)
         seconds["outputs"] = time.perf_counter() - t
         seconds["total"] = time.perf_counter() - t0
         summary["seconds"] = seconds

@@ -12,7 +12,7 @@ from typing import Any, Dict, List, Optional
 from hydra.core.config_store import ConfigStore
 
 __all__ = ["SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
-           "TrackingConfig", "Config", "register_configs"]
+           "TrackingConfig", "ValidateConfig", "Config", "register_configs"]
 
 
 @dataclass
@@ -82,6 +82,22 @@ class TrackingConfig:
 
 
 @dataclass
+class ValidateConfig:
+    """Monte Carlo check of the certificate (DESIGN §7)."""
+
+    enabled: bool = False
+    horizon: int = 30  # H: the check compares P(accept within H steps) with the H-step bound
+    random_thetas: int = 4  # interior θ in addition to the vertices of Θ
+    thetas: Optional[List[List[float]]] = None  # extra θ to test (outside Θ only with allow_outside)
+    allow_outside: bool = False
+    cells: int = 20  # initial cells (with positive bound) per θ
+    trajectories: int = 500  # closed loops per cell and θ
+    alpha: float = 0.01  # overall confidence 1 − α (Bonferroni over all checks)
+    seed: int = 0
+    plot_trajectories: int = 20
+
+
+@dataclass
 class Config:
     system: SystemConfig = field(default_factory=SystemConfig)
     spec: SpecConfig = field(default_factory=SpecConfig)
@@ -89,6 +105,7 @@ class Config:
     abstraction: AbstractionConfig = field(default_factory=AbstractionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    validate: ValidateConfig = field(default_factory=ValidateConfig)
 
 
 def register_configs() -> None:

@@ -26,7 +26,7 @@ from typing import Callable, Dict
 from . import intervals as I
 from .errors import InputError
 
-__all__ = ["ModelSpec", "register_model", "get_model", "available_models", "vanderpol"]
+__all__ = ["ModelSpec", "register_model", "get_model", "name_of", "available_models", "vanderpol"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +58,14 @@ def get_model(name: str) -> ModelSpec:
         raise InputError("system.model", f"unknown model {name!r}; registered: {available_models()} "
                          "(set system.module to import yours)")
     return _MODELS[name]
+
+
+def name_of(fn: Callable):
+    """The registered name of a model function, or None."""
+    for spec in _MODELS.values():
+        if spec.fn is fn:
+            return spec.name
+    return None
 
 
 def available_models() -> list:

@@ -7,6 +7,8 @@ Entity paths of ``run.rrd``:
     ``value/q{k}``           V(q_k, ·) for each DFA state, colour-mapped images
     ``delta/delta1``, ``delta/delta2``  the δ1 and δ2 maps (worst input per cell)
     ``solver/residual``      max |V_l − V_{l−1}| per sweep, time line ``iteration``
+    ``satisfaction/trajectories``  closed-loop trajectories (line strips in image pixels)
+    ``trajectories/dfa_state/{t}`` DFA state of loop t over the time line ``step``
 """
 
 from __future__ import annotations
@@ -26,6 +28,13 @@ def _slice2d(values: np.ndarray) -> np.ndarray:
     while values.ndim > 2:
         values = values[..., values.shape[-1] // 2]
     return values
+
+
+def _extent(axes) -> list:
+    """imshow extent [x0 lo, x0 hi, x1 lo, x1 hi] of cell centres: the cell edges."""
+    h0 = axes[0][1] - axes[0][0] if len(axes[0]) > 1 else 1.0
+    h1 = axes[1][1] - axes[1][0] if len(axes[1]) > 1 else 1.0
+    return [axes[0][0] - h0 / 2, axes[0][-1] + h0 / 2, axes[1][0] - h1 / 2, axes[1][-1] + h1 / 2]
 
 
 def to_image(values: np.ndarray, cmap: str = "viridis", vmax: float = 1.0) -> np.ndarray:
@@ -49,7 +58,7 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
     fig, ax = plt.subplots(figsize=(6, 5))
     if len(axes) >= 2:
         v = _slice2d(values)
-        ext = [axes[0][0], axes[0][-1], axes[1][0], axes[1][-1]]
+        ext = _extent(axes)
         im = ax.imshow(v.T, origin="lower", extent=ext, vmin=0.0, vmax=vmax, aspect="auto",
                        cmap=cmap, interpolation="nearest")
         fig.colorbar(im, ax=ax, label=label)
@@ -74,9 +83,69 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
     plt.close(fig)
 
 
+def plot_validation(path: Path, rows, report: dict) -> None:
+    """Bound V_H vs Monte Carlo estimate (with its upper confidence bound) per checked cell."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    for r in rows:
+        ax.errorbar(r["bound"], r["estimate"], yerr=[np.zeros_like(r["estimate"]),
+                                                      r["upper"] - r["estimate"]],
+                    fmt="o", ms=3, alpha=0.6, label=f"θ #{r['theta']}")
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="estimate = bound")
+    ax.set_xlabel(f"certified bound V_H (H = {report['horizon']})")
+    ax.set_ylabel("Monte Carlo estimate (bar: upper confidence bound)")
+    ax.set_xlim(-0.02, 1.02)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{report['checks']} checks, {report['violations']} violations "
+                 f"(α = {report['alpha']:g})")
+    if len(rows) <= 10:
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mapping, traj) -> None:
+    """Closed-loop trajectories over the satisfaction map (2-D state spaces)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if len(axes) < 2:
+        return
+    fig, ax = plt.subplots(figsize=(6, 5))
+    ext = _extent(axes)
+    im = ax.imshow(_slice2d(satisfaction).T, origin="lower", extent=ext, vmin=0, vmax=1,
+                   aspect="auto", cmap="viridis", interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="satisfaction lower bound")
+    x = traj.x.numpy()
+    for t in range(x.shape[1]):
+        end = int(traj.accepted_at[t]) if traj.accepted_at[t] >= 0 else x.shape[0] - 1
+        ax.plot(x[: end + 1, t, 0], x[: end + 1, t, 1], "-", lw=0.8,
+                color="white" if traj.accepted_at[t] >= 0 else "red")
+        ax.plot(x[0, t, 0], x[0, t, 1], "o", ms=3, color="white")
+    for name, reg in regions.items():
+        lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
+        if lo is not None:
+            ax.add_patch(plt.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
+                                       edgecolor="white", linewidth=1.2))
+    ax.set_title("closed loop (white: accepted, red: not within H)")
+    ax.set_xlabel("x1")
+    ax.set_ylabel("x2")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
                     residuals: Sequence[float], spawn: bool = False,
-                    maps: Optional[Mapping[str, np.ndarray]] = None) -> None:
+                    maps: Optional[Mapping[str, np.ndarray]] = None, trajectories=None,
+                    grid=None) -> None:
     """Write a rerun recording (``rerun-sdk`` 0.41) of one run to ``path``."""
     import rerun as rr
 
@@ -93,5 +162,17 @@ def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
     for i, r in enumerate(residuals, start=1):
         rec.set_time("iteration", sequence=i)
         rec.log("solver/residual", rr.Scalars(float(r)))
+    if trajectories is not None and grid is not None and grid.dim >= 2:
+        # image pixel coordinates: column = axis 0, row = axis 1 from the top
+        x = trajectories.x.numpy()
+        px = (x[..., 0] - grid.lo[0]) / grid.width[0]
+        py = (grid.hi[1] - x[..., 1]) / grid.width[1]
+        strips = [np.stack([px[:, t], py[:, t]], -1) for t in range(x.shape[1])]
+        rec.log("satisfaction/trajectories", rr.LineStrips2D(strips), static=True)
+        q = trajectories.q.numpy()
+        for k in range(q.shape[0]):
+            rec.set_time("step", sequence=k)
+            for t in range(q.shape[1]):
+                rec.log(f"trajectories/dfa_state/{t}", rr.Scalars(float(q[k, t])))
     rec.flush()
     rec.disconnect()

@@ -180,3 +180,53 @@ def test_vanderpol_bad_input(tmp_path, override, field):
     lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
     assert len(lines) == 1 and lines[0].startswith(f"ssr-synth: error: {field}:"), proc.stderr
     assert not (out / "result.json").exists()
+
+
+@pytest.fixture(scope="module")
+def validated_run(tmp_path_factory):
+    proc, out = run_app(tmp_path_factory.mktemp("val"), "grid.cells=[100,100]",
+                        "validate.enabled=true", "validate.trajectories=200", "validate.cells=10",
+                        "validate.horizon=15", "validate.thetas=[[0.0,0.2]]",
+                        "validate.allow_outside=true")
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_validation_in_the_run(validated_run):
+    res = json.loads((validated_run / "result.json").read_text())
+    v = res["validation"]
+    assert v["checks"] == 10 * 8 and v["violations"] == 0 and v["worst_margin"] >= 0
+    outside = [p for p in v["per_theta"] if not p["inside"]]
+    assert len(outside) == 1 and outside[0]["theta"] == [0.0, 0.2]
+    for name in ["validation.png", "trajectories.png", "controller.npz"]:
+        assert (validated_run / name).stat().st_size > 1000
+    from rerun.chunk import RrdReader
+
+    paths = {str(c.entity_path) for c in RrdReader(str(validated_run / "run.rrd")).stream()}
+    assert "/satisfaction/trajectories" in paths and "/trajectories/dfa_state/0" in paths
+
+
+def test_ssr_validate_cli(validated_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "copy"
+    shutil.copytree(validated_run, run)
+    proc = subprocess.run([sys.executable, "-m", "ssr_torch.validate", str(run),
+                           "validate.trajectories=100", "validate.cells=5", "validate.horizon=10"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads((run / "result.json").read_text())
+    assert res["validation"]["checks"] == 5 * 8 and res["validation"]["trajectories"] == 100
+    (run / "controller.npz").unlink()
+    proc = subprocess.run([sys.executable, "-m", "ssr_torch.validate", str(run)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().startswith("ssr-validate: error: run_dir:") and "Traceback" not in proc.stderr
+
+
+def test_theta_outside_needs_the_flag(tmp_path):
+    proc, out = run_app(tmp_path, "grid.cells=[100,100]", "validate.enabled=true",
+                        "validate.thetas=[[0.0,0.2]]")
+    assert proc.returncode == 2
+    assert proc.stderr.strip().startswith("ssr-synth: error: validate.thetas:")
+    assert not (out / "result.json").exists()

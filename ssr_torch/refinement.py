@@ -1,0 +1,356 @@
+"""The refined controller, closed-loop simulation and the Monte Carlo check (DESIGN §7).
+
+Controller C = (μ*, state mappings, interface), batched over T closed loops:
+
+* stage 1 (Thm 1/2, relation R1 = identity): x̂_k = x_k, so the nominal state is the measured one;
+* stage 2 (relation ‖x̂ − x̃‖_Σ ≤ ρ): with Δ = f0(x̂, ũ) − f0(x̃, ũ), c = Δ·min(1, (ρ−r−r_s)/‖Δ‖_Σ)
+  and m̃ = snap(f0(x̃, ũ)) (m̃ = f0(x̃, ũ) without snapping), the grid state follows
+  x̃⁺ = Π(m̃ + ŵ + Δ − c) = Π(x⁺ − c − (f0(x̃, ũ) − m̃)), ŵ = x̂⁺ − f0(x̂, û) the nominal noise.
+  Then ‖x̂⁺ − x̃⁺‖_Σ ≤ ‖c‖_Σ + r_s + r ≤ ρ always; the shift γ2 = Δ − c of the noise is what δ2
+  pays for (DESIGN §4);
+* the DFA reads the label of the real output y = Cx; ũ = μ*(x̃, q), û = ũ, u = û.
+
+The controller never reads θ. :func:`simulate` runs C × M(θ) for any θ; :func:`monte_carlo_check`
+compares the empirical satisfaction with the H-step bound V_H.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from . import __version__
+from .errors import InputError
+from .grid import Grid
+from .kernels.conv import snap_means
+from .spec import Box, Polytope, formula_to_dfa, make_regions, parse
+
+__all__ = ["Controller", "Trajectories", "simulate", "clopper_pearson_upper", "sample_thetas",
+           "monte_carlo_check"]
+
+CONTROLLER_FORMAT = 1
+
+
+def _region_spec(region) -> dict:
+    if isinstance(region, Box):
+        return {"lo": list(region.lo), "hi": list(region.hi)}
+    if isinstance(region, Polytope):
+        return {"H": [list(r) for r in region.H], "b": list(region.b)}
+    raise TypeError(type(region).__name__)
+
+
+def system_spec(system) -> dict:
+    """JSON description of the nominal model the controller needs (no θ beyond θ0)."""
+    from .systems import LinearParametricSystem
+
+    if isinstance(system, LinearParametricSystem):
+        return {"kind": "linear", "A": system.A.tolist(), "B": system.B.tolist(),
+                "E": system.E.tolist(), "C": system.C.tolist(), "theta0": system.theta0.tolist()}
+    from .models import name_of
+
+    return {"kind": "nonlinear", "model": name_of(system.f), "params": dict(system.params),
+            "C": system.C.tolist(), "theta0": system.theta0.tolist()}
+
+
+def nominal_from_spec(spec: dict):
+    """f0(x, u) from :func:`system_spec`'s description."""
+    theta0 = torch.as_tensor(spec["theta0"], dtype=torch.float64)
+    if spec["kind"] == "linear":
+        A, B, E = (torch.as_tensor(spec[k], dtype=torch.float64) for k in ("A", "B", "E"))
+        c = E @ theta0
+        return lambda x, u: x @ A.to(x).T + u @ B.to(x).T + c.to(x)
+    from .models import get_model
+
+    fn, params = get_model(spec["model"]).fn, spec["params"]
+    return lambda x, u: fn(x, u, theta0.to(x).expand(*x.shape[:-1], -1), **params)
+
+
+@dataclass
+class Controller:
+    """The refined controller of a synthesis result, for T closed loops at once.
+
+    Build it with :meth:`from_abstraction`; use ``reset(x0)`` then ``u = step(x)`` at every step
+    (``step`` reads the current real state; its first call after ``reset`` uses x0).
+
+    Attributes (fixed): grid, inputs [U, m], policy [Q, N] (input index, −1 where none),
+    dfa_delta [Q, 2^k], accepting [Q], aps, regions, rho, r, r_s, snap, chol (L), C, system_spec.
+    Attributes (state, after ``reset``): x [T, n] (= x̂), cell [T] (grid state, −1 outside),
+    q [T] (DFA state), k (steps taken), relation [T] (‖x̂ − x̃‖_Σ, always ≤ ρ).
+    """
+
+    grid: Grid
+    inputs: torch.Tensor
+    policy: torch.Tensor
+    dfa_delta: torch.Tensor
+    accepting: torch.Tensor
+    initial: int
+    aps: tuple
+    regions: Dict[str, Any]
+    formula: str
+    rho: float
+    r: float
+    r_s: float
+    snap: Optional[int]
+    chol: np.ndarray
+    C: np.ndarray
+    system_spec: dict
+    nominal: Optional[Any] = None  # f0(x, u); built from system_spec when not given
+
+    def __post_init__(self) -> None:
+        if self.nominal is None:
+            self.nominal = nominal_from_spec(self.system_spec)
+        self._Linv = torch.as_tensor(np.linalg.inv(self.chol), dtype=torch.float64)
+        self._centres = self.grid.centres()
+        self._C = torch.as_tensor(self.C, dtype=torch.float64)
+        self.x = self.cell = self.q = None
+        self.k = 0
+
+    # ------------------------------------------------------------------ construction, files
+    @staticmethod
+    def from_abstraction(abstraction, solution, formula: str, regions: Mapping,
+                         batch: int = 0) -> "Controller":
+        st2, dfa = abstraction.stage2, abstraction.dfa
+        kernel = abstraction.kernel
+        return Controller(
+            grid=abstraction.grid, inputs=torch.as_tensor(abstraction.inputs, dtype=torch.float64),
+            policy=solution.policy[batch].cpu(), dfa_delta=dfa.delta_tensor().cpu(),
+            accepting=torch.tensor(dfa.accepting), initial=dfa.initial, aps=tuple(dfa.aps),
+            regions=dict(regions), formula=formula, rho=st2.rho, r=st2.r, r_s=st2.r_s,
+            snap=getattr(kernel, "snap", None) if kernel.name == "conv" else None,
+            chol=abstraction.system.noise.chol, C=abstraction.system.C,
+            system_spec=system_spec(abstraction.system), nominal=abstraction.system.nominal_mean)
+
+    def save(self, path: Path) -> None:
+        """Write ``path`` (.npz: policy, inputs, DFA table; JSON metadata inside)."""
+        if self.system_spec["kind"] == "nonlinear" and self.system_spec["model"] is None:
+            raise InputError("system.model", "only registered models can be saved with a "
+                             "controller (ssr_torch.models.register_model)")
+        meta = {
+            "format": CONTROLLER_FORMAT, "version": __version__, "formula": self.formula,
+            "aps": list(self.aps), "regions": {k: _region_spec(v) for k, v in self.regions.items()},
+            "grid": {"lo": self.grid.lo.tolist(), "hi": self.grid.hi.tolist(),
+                     "cells": list(self.grid.cells)},
+            "rho": self.rho, "r": self.r, "r_s": self.r_s, "snap": self.snap,
+            "chol": np.asarray(self.chol).tolist(), "C": np.asarray(self.C).tolist(),
+            "system": self.system_spec, "initial": self.initial,
+        }
+        with open(path, "wb") as fh:
+            np.savez_compressed(fh, policy=self.policy.numpy(), inputs=self.inputs.numpy(),
+                                dfa_delta=self.dfa_delta.numpy(),
+                                accepting=self.accepting.numpy(), meta=np.array(json.dumps(meta)))
+
+    @staticmethod
+    def load(path: Path) -> "Controller":
+        """Read a file written by :meth:`save`; refuses other formats and versions."""
+        path = Path(path)
+        if not path.exists():
+            raise InputError("controller", f"no controller file at {path}")
+        try:
+            data = np.load(path, allow_pickle=False)
+            meta = json.loads(str(data["meta"]))
+        except Exception as err:
+            raise InputError("controller", f"{path} is not a controller file ({err})") from None
+        if meta.get("format") != CONTROLLER_FORMAT or meta.get("version") != __version__:
+            raise InputError("controller", f"{path} was written by ssr_torch {meta.get('version')} "
+                             f"(format {meta.get('format')}); this is {__version__} "
+                             f"(format {CONTROLLER_FORMAT}): synthesize again")
+        dfa = formula_to_dfa(parse(meta["formula"]), meta["aps"])
+        if not np.array_equal(dfa.delta_tensor().numpy(), data["dfa_delta"]):
+            raise InputError("controller", "the stored automaton does not match its formula")
+        g = meta["grid"]
+        return Controller(
+            grid=Grid(g["lo"], g["hi"], g["cells"]), inputs=torch.as_tensor(data["inputs"]),
+            policy=torch.as_tensor(data["policy"]), dfa_delta=torch.as_tensor(data["dfa_delta"]),
+            accepting=torch.as_tensor(data["accepting"]), initial=meta["initial"],
+            aps=tuple(meta["aps"]), regions=make_regions(meta["regions"], len(meta["C"])),
+            formula=meta["formula"], rho=meta["rho"], r=meta["r"], r_s=meta["r_s"],
+            snap=meta["snap"], chol=np.asarray(meta["chol"]), C=np.asarray(meta["C"]),
+            system_spec=meta["system"])
+
+    # ------------------------------------------------------------------ running
+    def letters(self, x: torch.Tensor) -> torch.Tensor:
+        """Letter (bitmask over ``aps``) of the real output y = Cx, [T]."""
+        y = x @ self._C.T
+        out = torch.zeros(x.shape[0], dtype=torch.long)
+        for i, name in enumerate(self.aps):
+            out |= self.regions[name].contains(y).long() << i
+        return out
+
+    def reset(self, x0: torch.Tensor) -> None:
+        """Start T closed loops at x0 [T, n] (inside the grid: x̃0 = Π(x0), x̂0 = x0)."""
+        x0 = torch.as_tensor(x0, dtype=torch.float64)
+        if x0.ndim != 2 or x0.shape[1] != self.grid.dim:
+            raise InputError("x0", f"must be [T, {self.grid.dim}], got {tuple(x0.shape)}")
+        cell = self.grid.locate(x0)
+        if bool((cell < 0).any()):
+            i = int(torch.nonzero(cell < 0)[0])
+            raise InputError("x0", f"initial state {x0[i].tolist()} is outside the grid domain")
+        self.x, self.cell, self.k = x0.clone(), cell, 0
+        self.q = self.dfa_delta[self.initial, self.letters(x0)]
+        self._pending = False
+
+    def observe(self, x_next: torch.Tensor) -> None:
+        """State mappings after the plant moved to x_{k+1} [T, n] (stage 1: x̂ = x; stage 2
+        coupling; DFA on the real label). ``step`` calls it itself when it was not called."""
+        if not self._pending:
+            raise RuntimeError("observe() follows a step()")
+        x_next = torch.as_tensor(x_next, dtype=torch.float64)
+        inside = self.cell >= 0
+        xt = self._centres[self.cell.clamp(min=0)]
+        u = self._u
+        m = self.nominal(xt, u)  # f0(x̃, ũ)
+        m_snap = snap_means(self.grid, m, self.snap)[0] if self.snap else m
+        delta = self.nominal(self.x, u) - m  # Δ = f0(x̂, ũ) − f0(x̃, ũ)
+        budget = self.rho - self.r - self.r_s
+        norm = torch.linalg.vector_norm(delta @ self._Linv.T, dim=-1, keepdim=True)
+        c = delta * torch.clamp(budget / norm.clamp(min=1e-300), max=1.0)
+        target = x_next - c - (m - m_snap)
+        cell = self.grid.locate(target)
+        self.cell = torch.where(inside, cell, torch.full_like(cell, -1))
+        self.x = x_next.clone()
+        self.q = self.dfa_delta[self.q, self.letters(x_next)]
+        self.k += 1
+        self._pending = False
+
+    def step(self, x: torch.Tensor) -> torch.Tensor:
+        """Read the current real state x_k [T, n] and return u_k [T, m] (never reads θ)."""
+        if self.q is None:
+            raise RuntimeError("call reset(x0) first")
+        x = torch.as_tensor(x, dtype=torch.float64)
+        if self._pending:
+            self.observe(x)
+        idx = self.policy[self.q, self.cell.clamp(min=0)].clamp(min=0)  # −1 (done/outside) → 0
+        self._u = self.inputs[idx]
+        self._pending = True
+        return self._u.clone()
+
+    @property
+    def relation(self) -> torch.Tensor:
+        """‖x̂ − x̃‖_Σ per loop (inf where the grid state left the grid)."""
+        xt = self._centres[self.cell.clamp(min=0)]
+        d = torch.linalg.vector_norm((self.x - xt) @ self._Linv.T, dim=-1)
+        return torch.where(self.cell >= 0, d, torch.full_like(d, float("inf")))
+
+    @property
+    def done(self) -> torch.Tensor:
+        """Loops whose DFA state is accepting, [T] bool."""
+        return self.accepting[self.q]
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """x [H+1, T, n], u [H, T, m], q [H+1, T], accepted_at [T] (first k with q_k accepting, −1)."""
+
+    x: torch.Tensor
+    u: torch.Tensor
+    q: torch.Tensor
+    accepted_at: torch.Tensor
+
+    @property
+    def accepted(self) -> torch.Tensor:
+        return self.accepted_at >= 0
+
+
+def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tensor,
+             horizon: int, seed: int = 0) -> Trajectories:
+    """Closed loop C × M(θ): x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), for T loops and H steps.
+
+    Args:
+        x0: [T, n]; theta: [T, k] or [k] (the true parameters: only the plant sees them).
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    x = torch.as_tensor(x0, dtype=torch.float64)
+    T, n = x.shape
+    th = torch.as_tensor(theta, dtype=torch.float64).expand(T, -1)
+    L = torch.as_tensor(system.noise.chol, dtype=torch.float64)
+    controller.reset(x)
+    xs, us, qs = [x], [], [controller.q.clone()]
+    accepted_at = torch.where(controller.done, 0, -1)
+    for k in range(horizon):
+        u = controller.step(x)
+        x = system.mean(x, u, th) + torch.randn(T, n, generator=gen, dtype=torch.float64) @ L.T
+        controller.observe(x)
+        xs.append(x)
+        us.append(u)
+        qs.append(controller.q.clone())
+        accepted_at = torch.where((accepted_at < 0) & controller.done, k + 1, accepted_at)
+    return Trajectories(torch.stack(xs), torch.stack(us), torch.stack(qs), accepted_at)
+
+
+def clopper_pearson_upper(successes: np.ndarray, trials: int, alpha: float) -> np.ndarray:
+    """One-sided (1 − α) Clopper–Pearson upper confidence bound of a binomial proportion."""
+    from scipy.stats import beta
+
+    s = np.asarray(successes)
+    out = beta.ppf(1.0 - alpha, s + 1, np.maximum(trials - s, 1e-300))
+    return np.where(s >= trials, 1.0, out)
+
+
+def sample_thetas(theta_set, count: int, seed: int = 0) -> np.ndarray:
+    """Random interior points of Θ: Dirichlet(1) combinations of its vertices, [count, k]."""
+    rng = np.random.default_rng(seed)
+    w = rng.dirichlet(np.ones(len(theta_set.vertices)), size=count)
+    return w @ theta_set.vertices
+
+
+def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, thetas: np.ndarray,
+                      *, horizon: int, cells: int = 20, trajectories: int = 500,
+                      alpha: float = 0.01, seed: int = 0, inside: Optional[Sequence[bool]] = None,
+                      chunk: int = 200_000) -> dict:
+    """Estimate P(accept within H steps) and check it against the H-step bound V_H.
+
+    For every θ and each of ``cells`` cells with a positive bound, ``trajectories`` loops start
+    at uniform points of the cell. The certificate claims P ≥ V_H(cell). A check fails when the
+    one-sided Clopper–Pearson *upper* confidence bound of P, at level α/m (Bonferroni over the m
+    checks), lies below V_H: then the data contradict the certificate with confidence 1 − α
+    overall. The margin of a check is (that upper bound) − V_H.
+
+    Args:
+        bound_H: [N] the H-step satisfaction bound per cell.
+        thetas: [M, k] parameters to test (vertices of Θ and interior points).
+        inside: per θ, whether it lies in Θ (checks outside Θ are reported, not counted).
+    """
+    grid = controller.grid
+    rng = np.random.default_rng(seed)
+    positive = np.nonzero(bound_H > 0)[0]
+    if len(positive) == 0:
+        return {"checks": 0, "violations": 0, "worst_margin": None, "per_theta": [],
+                "note": "no cell has a positive bound"}
+    chosen = rng.choice(positive, size=min(cells, len(positive)), replace=False)
+    inside = [True] * len(thetas) if inside is None else list(inside)
+    m = int(sum(inside)) * len(chosen)
+    level = alpha / max(m, 1)
+    centres = grid.centres().numpy()[chosen]
+    per_theta, rows = [], []
+    for i, th in enumerate(np.atleast_2d(thetas)):
+        succ = np.zeros(len(chosen))
+        x0 = (centres[:, None, :] + (rng.uniform(-0.5, 0.5, size=(len(chosen), trajectories,
+                                                                 grid.dim)) * grid.width))
+        x0 = x0.reshape(-1, grid.dim)
+        acc = []
+        for s in range(0, len(x0), chunk):
+            tr = simulate(system, controller, torch.as_tensor(x0[s:s + chunk]), torch.as_tensor(th),
+                          horizon, seed=seed + 7919 * i + s)
+            acc.append(tr.accepted.numpy())
+        succ = np.concatenate(acc).reshape(len(chosen), trajectories).sum(axis=1)
+        est = succ / trajectories
+        upper = clopper_pearson_upper(succ, trajectories, level)
+        margin = upper - bound_H[chosen]
+        viol = int((margin < 0).sum()) if inside[i] else 0
+        per_theta.append({"theta": np.asarray(th).tolist(), "inside": bool(inside[i]),
+                          "violations": viol, "worst_margin": float(margin.min()),
+                          "mean_estimate": float(est.mean()),
+                          "mean_bound": float(bound_H[chosen].mean())})
+        rows.append({"theta": i, "bound": bound_H[chosen], "estimate": est, "upper": upper})
+    counted = [p for p in per_theta if p["inside"]]
+    return {
+        "checks": m, "violations": int(sum(p["violations"] for p in counted)),
+        "worst_margin": float(min(p["worst_margin"] for p in counted)) if counted else None,
+        "alpha": alpha, "horizon": horizon, "trajectories": trajectories,
+        "cells": [int(c) for c in chosen], "per_theta": per_theta, "_rows": rows,
+    }

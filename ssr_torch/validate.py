@@ -1,0 +1,121 @@
+"""The Monte Carlo check of a run's certificate: ``validate.enabled=true`` or ``ssr-validate RUN_DIR``.
+
+For the vertices of Θ, ``validate.random_thetas`` random interior θ and any ``validate.thetas``,
+closed loops of the refined controller with M(θ) start in cells with a positive bound; the
+empirical P(accept within H steps) is checked against the H-step bound V_H (DESIGN §7,
+:func:`ssr_torch.refinement.monte_carlo_check`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import InputError
+from .refinement import Controller, monte_carlo_check, sample_thetas, simulate
+from .synthesis import robust_value_iteration
+
+__all__ = ["validation_thetas", "validate", "main"]
+
+log = logging.getLogger("ssr_torch")
+
+
+def validation_thetas(vcfg, system):
+    """θ to test: vertices of Θ, random interior points, extra ones; and whether each is in Θ."""
+    ts = system.theta_set
+    thetas = [v for v in ts.vertices] + list(sample_thetas(ts, int(vcfg.random_thetas), vcfg.seed))
+    extra = [] if vcfg.thetas is None else [np.asarray(t, dtype=float) for t in vcfg.thetas]
+    for t in extra:
+        if t.shape != (ts.dim,):
+            raise InputError("validate.thetas", f"each θ needs {ts.dim} entries, got {t.tolist()}")
+        if not ts.contains(t) and not vcfg.allow_outside:
+            raise InputError("validate.thetas", f"{t.tolist()} is outside Θ: the certificate does "
+                             "not cover it (set validate.allow_outside=true to simulate anyway)")
+    thetas += extra
+    inside = [True] * (len(thetas) - len(extra)) + [bool(ts.contains(t)) for t in extra]
+    return np.array(thetas, dtype=float).reshape(len(thetas), ts.dim), inside
+
+
+def validate(vcfg, system, abstraction, controller: Controller):
+    """Run the check; returns (report for result.json, rows for the plot, sample trajectories)."""
+    dfa = abstraction.dfa
+    H = int(vcfg.horizon)
+    if H < 1:
+        raise InputError("validate.horizon", f"must be a positive integer, got {vcfg.horizon}")
+    thetas, inside = validation_thetas(vcfg, system)
+    solH = robust_value_iteration(abstraction.kernel, abstraction.successors,
+                                  torch.tensor(dfa.accepting), abstraction.delta[:1],
+                                  initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
+                                  progress=False)
+    bound_H = solH.satisfaction[0].cpu().double().numpy()
+    report = monte_carlo_check(system, controller, bound_H, thetas, horizon=H,
+                               cells=int(vcfg.cells), trajectories=int(vcfg.trajectories),
+                               alpha=float(vcfg.alpha), seed=int(vcfg.seed), inside=inside)
+    rows = report.pop("_rows", [])
+    # a few loops from the vertex θ of the first check, to draw
+    traj = None
+    if report["checks"] and vcfg.plot_trajectories:
+        grid = controller.grid
+        cells = np.array(report["cells"])[: int(vcfg.plot_trajectories)]
+        x0 = grid.centres()[torch.as_tensor(cells)]
+        traj = simulate(system, controller, x0, torch.as_tensor(thetas[0]), H, seed=vcfg.seed)
+    log.info("validation: %d checks, %d violations, worst margin %s (H = %d, %d θ)",
+             report["checks"], report["violations"], report["worst_margin"], H, len(thetas))
+    return report, rows, traj
+
+
+def main(argv=None) -> None:
+    """``ssr-validate RUN_DIR``: check a finished run's certificate by Monte Carlo."""
+    from omegaconf import OmegaConf
+
+    from . import tracking
+    from .app import abstraction_from_config
+    from .results import staged_outputs, write_json
+
+    ap = argparse.ArgumentParser(prog="ssr-validate", description=main.__doc__)
+    ap.add_argument("run_dir", type=Path)
+    ap.add_argument("overrides", nargs="*", help="validate.* settings, e.g. validate.trajectories=2000")
+    args = ap.parse_args(argv)
+    run_dir = args.run_dir
+    try:
+        cfg_path = run_dir / ".hydra" / "config.yaml"
+        for need in (cfg_path, run_dir / "result.json", run_dir / "controller.npz"):
+            if not need.exists():
+                raise InputError("run_dir", f"{run_dir} is not a complete ssr-synth run: "
+                                 f"{need.name} is missing")
+        cfg = OmegaConf.load(cfg_path)
+        for o in args.overrides:
+            if not o.startswith("validate."):
+                raise InputError(o.split("=")[0], "only validate.* may be overridden here")
+            key, _, val = o.partition("=")
+            OmegaConf.update(cfg, key, OmegaConf.create({"v": val})["v"] if val else None,
+                             force_add=True)
+        result = json.loads((run_dir / "result.json").read_text())
+        from . import __version__
+
+        if result.get("version") != __version__:
+            raise InputError("run_dir", f"the run was made by ssr_torch {result.get('version')}, "
+                             f"this is {__version__}: synthesize again")
+        controller = Controller.load(run_dir / "controller.npz")
+        system, abstraction, _ = abstraction_from_config(cfg)
+        report, rows, traj = validate(cfg.validate, system, abstraction, controller)
+        result["validation"] = report
+        with staged_outputs(run_dir) as stage:
+            tracking.plot_validation(stage / "validation.png", rows, report)
+            write_json(stage / "result.json", result)
+    except InputError as err:
+        print(f"ssr-validate: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    print(f"{report['checks']} checks, {report['violations']} violations, worst margin "
+          f"{report['worst_margin']}")
+    sys.exit(1 if report["violations"] else 0)
+
+
+if __name__ == "__main__":
+    main()

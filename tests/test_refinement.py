@@ -1,0 +1,159 @@
+"""The refined controller, closed-loop simulation and the Monte Carlo check of the certificate."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch import (GaussianNoise, Grid, InputError, LinearParametricSystem, ParameterSet,
+                       SolverOptions, build_abstraction, make_regions, synthesize)
+from ssr_torch.models import get_model
+from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo_check,
+                                  sample_thetas, simulate)
+from ssr_torch.synthesis import robust_value_iteration
+from ssr_torch.systems import NonlinearParametricSystem
+
+REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
+H = 20
+
+
+def linear(radius=0.09, cov=0.5):
+    return LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7,
+                                  noise=GaussianNoise(np.eye(2) * cov),
+                                  theta_set=ParameterSet.box([-radius] * 2, [radius] * 2),
+                                  theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
+
+
+def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, regions=REGIONS,
+          formula="!p2 U p1", lo=(-10, -10), hi=(10, 10), inputs=3):
+    g = Grid(lo, hi, cells)
+    regions = make_regions(regions, 2)
+    solver = SolverOptions(backend=backend)
+    ab = build_abstraction(system, g, formula, regions, inputs, eps2, solver)
+    if zero_delta:
+        ab.delta = torch.zeros_like(ab.delta)
+    sol = synthesize(ab, solver).solution
+    dfa = ab.dfa
+    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(dfa.accepting), ab.delta,
+                                  initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H)
+    ctl = Controller.from_abstraction(ab, sol, formula, regions)
+    return ab, ctl, solH.satisfaction[0].numpy()
+
+
+@pytest.fixture(scope="module")
+def linear_case():
+    return synth(linear())
+
+
+def thetas_of(system, n_random=3):
+    return np.vstack([system.theta_set.vertices, sample_thetas(system.theta_set, n_random)])
+
+
+def test_linear_closed_loop_has_no_violations(linear_case):
+    ab, ctl, bound = linear_case
+    system = linear()
+    res = monte_carlo_check(system, ctl, bound, thetas_of(system), horizon=H, cells=15,
+                            trajectories=300)
+    assert res["checks"] == 15 * 7
+    assert res["violations"] == 0 and res["worst_margin"] >= 0
+
+
+def test_relation_is_kept_along_the_closed_loop(linear_case):
+    ab, ctl, _ = linear_case
+    system = linear()
+    x0 = torch.tensor(np.random.default_rng(0).uniform(-9, 9, size=(400, 2)))
+    ctl.reset(x0)
+    x = x0
+    gen = torch.Generator().manual_seed(1)
+    L = torch.as_tensor(system.noise.chol)
+    theta = torch.tensor([0.09, -0.09], dtype=torch.float64)
+    for _ in range(15):
+        u = ctl.step(x)
+        # the input only depends on (x̃, q): the controller holds no θ
+        assert torch.all((u.abs() <= 1.0 + 1e-12))
+        x = system.mean(x, u, theta) + torch.randn(400, 2, generator=gen, dtype=torch.float64) @ L.T
+        ctl.observe(x)
+        rel = ctl.relation
+        inside = torch.isfinite(rel)
+        assert torch.all(rel[inside] <= ab.stage2.rho * (1 + 1e-9))
+    assert not any("theta" in f.name for f in dataclasses.fields(Controller) if f.name != "system_spec")
+
+
+def test_teeth_delta_forced_to_zero_with_a_large_theta():
+    ab, ctl, bound = synth(linear(), zero_delta=True)
+    truth = linear(radius=1.0)  # the plant's real Θ is far larger than what δ = 0 stands for
+    res = monte_carlo_check(truth, ctl, bound, truth.theta_set.vertices, horizon=H, cells=15,
+                            trajectories=300)
+    assert res["violations"] > 0 and res["worst_margin"] < -0.1
+
+
+def test_teeth_wrong_noise_scale():
+    """A certificate computed for Σ = 0.05 I (Θ = {0}, δ = 0) fails for a plant with Σ = 3 I."""
+    ab, ctl, bound = synth(linear(radius=0.0, cov=0.05), eps2=None, cells=(100, 100))
+    truth = linear(radius=0.0, cov=3.0)
+    res = monte_carlo_check(truth, ctl, bound, truth.theta_set.vertices, horizon=H, cells=15,
+                            trajectories=300)
+    assert res["violations"] > 0
+    same = monte_carlo_check(linear(radius=0.0, cov=0.05), ctl, bound,
+                             truth.theta_set.vertices, horizon=H, cells=15, trajectories=300)
+    assert same["violations"] == 0
+
+
+def test_save_and_load_give_identical_actions(tmp_path, linear_case):
+    _, ctl, _ = linear_case
+    ctl.save(tmp_path / "controller.npz")
+    back = Controller.load(tmp_path / "controller.npz")
+    system = linear()
+    x0 = torch.tensor(np.random.default_rng(3).uniform(-9, 9, size=(200, 2)))
+    a = simulate(system, ctl, x0, torch.tensor([0.05, 0.0]), 10, seed=5)
+    b = simulate(system, back, x0, torch.tensor([0.05, 0.0]), 10, seed=5)
+    assert torch.equal(a.u, b.u) and torch.equal(a.x, b.x) and torch.equal(a.q, b.q)
+
+
+def test_simulation_is_seeded(linear_case):
+    _, ctl, _ = linear_case
+    x0 = torch.zeros(50, 2, dtype=torch.float64)
+    a = simulate(linear(), ctl, x0, torch.zeros(2), 5, seed=1)
+    b = simulate(linear(), ctl, x0, torch.zeros(2), 5, seed=1)
+    c = simulate(linear(), ctl, x0, torch.zeros(2), 5, seed=2)
+    assert torch.equal(a.x, b.x) and not torch.equal(a.x, c.x)
+
+
+def test_bad_input(tmp_path, linear_case):
+    _, ctl, _ = linear_case
+    with pytest.raises(InputError) as err:
+        ctl.reset(torch.tensor([[20.0, 0.0]]))
+    assert err.value.field == "x0"
+    with pytest.raises(InputError, match="no controller file"):
+        Controller.load(tmp_path / "missing.npz")
+    ctl.save(tmp_path / "c.npz")
+    data = dict(np.load(tmp_path / "c.npz"))
+    meta = str(data["meta"]).replace('"version": "', '"version": "0.0.0-')
+    data["meta"] = np.array(meta)
+    np.savez(tmp_path / "old.npz", **data)
+    with pytest.raises(InputError, match="synthesize again"):
+        Controller.load(tmp_path / "old.npz")
+
+
+def test_clopper_pearson_against_exact_binomial():
+    from scipy.stats import binom
+
+    for n, k, a in [(100, 37, 0.05), (500, 499, 0.01), (50, 0, 0.1)]:
+        up = float(clopper_pearson_upper(np.array(k), n, a))
+        # P(X ≤ k | p = up) = α at the upper bound (exact definition of the CP bound)
+        assert binom.cdf(k, n, up) == pytest.approx(a, rel=1e-6)
+    assert float(clopper_pearson_upper(np.array(10), 10, 0.05)) == 1.0
+
+
+def test_vanderpol_closed_loop_has_no_violations():
+    spec = get_model("vanderpol")
+    vdp = NonlinearParametricSystem(spec.fn, 2, 1, GaussianNoise(np.eye(2) * 0.2),
+                                    ParameterSet.box([0.7], [1.3]), [1.0], [-1], [1])
+    regions = {"p1": {"lo": [-3, -3], "hi": [3, 3]}, "p2": {"lo": [2, -1], "hi": [3, 1]}}
+    ab, ctl, bound = synth(vdp, cells=(60, 60), eps2=0.1, regions=regions, formula="p1 U p2",
+                           lo=(-3, -3), hi=(3, 3), inputs=5)
+    assert bound.max() > 0.5
+    res = monte_carlo_check(vdp, ctl, bound, thetas_of(vdp, 2), horizon=H, cells=15,
+                            trajectories=300)
+    assert res["checks"] == 15 * 4 and res["violations"] == 0
