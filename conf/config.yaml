@@ -10,5 +10,11 @@ defaults:
 hydra:
   run:
     dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    summary:
+      _target_: ssr_torch.sweep.SummaryCallback

@@ -16,6 +16,7 @@ import hydra
 import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from . import __version__
@@ -41,7 +42,18 @@ def _plain(node):
     return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
 
 
-def _theta_set(s) -> ParameterSet:
+def _theta_set(s, radius=None) -> ParameterSet:
+    """Θ from the config: a radius around θ0 (``system.theta_radius`` or a sweep entry), the
+    vertices, the halfspaces or the box, in this order of precedence."""
+    radius = s.theta_radius if radius is None else radius
+    if radius is not None:
+        if s.theta0 is None:
+            raise InputError("system.theta0", "is required with system.theta_radius")
+        th0 = np.asarray(_plain(s.theta0), dtype=float).reshape(-1)
+        rad = np.broadcast_to(np.asarray(_plain(radius), dtype=float), th0.shape)
+        if np.any(rad < 0) or not np.all(np.isfinite(rad)):
+            raise InputError("system.theta_radius", f"must be finite and ≥ 0, got {_plain(radius)}")
+        return ParameterSet.box(th0 - rad, th0 + rad)
     if s.theta_vertices is not None:
         return ParameterSet.from_vertices(_plain(s.theta_vertices))
     if s.theta_H is not None:
@@ -86,48 +98,56 @@ def system_from_config(cfg):
 
 
 def abstraction_from_config(cfg):
-    """(system, abstraction, regions) of a composed config: everything before the iteration."""
+    """(system, abstraction, regions) of a composed config: everything before the iteration.
+
+    With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
+    around θ0), solved together by the batched value iteration.
+    """
     system = system_from_config(cfg)
+    radii = _plain(cfg.sweep.theta_radii)
+    theta_sets = None if not radii else [_theta_set(cfg.system, r) for r in radii]
     grid = Grid(_plain(cfg.grid.lo), _plain(cfg.grid.hi), _plain(cfg.grid.cells))
     regions = make_regions(_plain(cfg.spec.regions) or {}, system.output_dim)
     solver = SolverOptions(**_plain(cfg.solver))
     abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
                                     _plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver,
+                                    theta_sets=theta_sets,
                                     delta1_mode=cfg.abstraction.delta1_mode,
                                     per_input_bounds=cfg.abstraction.per_input_bounds)
     return system, abstraction, regions
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
-    """Run one synthesis from a composed config and write its results into ``run_dir``."""
-    t0 = time.perf_counter()
-    system, abstraction, regions = abstraction_from_config(cfg)
-    grid = abstraction.grid
-    solver = SolverOptions(**_plain(cfg.solver))
-    log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA states",
-             float(abstraction.delta1[0]), abstraction.stage2.eps2, abstraction.stage2.rho,
-             abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
-             abstraction.dfa.n_states)
-    result = synthesize(abstraction, solver)
-    sol = result.solution
-    seconds = dict(result.seconds)
+#: the per-Θ fields of a sweep listed in the top-level result.json
+SWEEP_KEYS = ("delta1", "delta_max", "eps", "satisfaction_max", "satisfaction_mean",
+              "satisfaction_at")
 
+
+def _batch_summary(cfg, abstraction, sol, solver, b: int):
+    """(result.json fields, arrays.npz arrays) of batch entry b (one uncertainty set)."""
+    grid = abstraction.grid
     shape = grid.cells
-    sat = sol.satisfaction[0].cpu().double().numpy().reshape(shape)
-    value = sol.value[0].cpu().double().numpy().reshape(-1, *shape)
-    policy = sol.policy[0].cpu().numpy().reshape(-1, *shape)
+    sat = sol.satisfaction[b].cpu().double().numpy().reshape(shape)
+    value = sol.value[b].cpu().double().numpy().reshape(-1, *shape)
+    policy = sol.policy[b].cpu().numpy().reshape(-1, *shape)
     n_in = len(abstraction.inputs)
-    delta = np.broadcast_to(abstraction.delta[0].cpu().double().numpy(),
+    delta = np.broadcast_to(abstraction.delta[b].cpu().double().numpy(),
                             (n_in, grid.n_cells)).reshape(-1, *shape)
-    bounds = abstraction.bounds
-    if bounds is None:  # LTI: constants
-        d1 = np.full(shape, float(abstraction.delta1[0]))
+    if abstraction.bounds is None:  # LTI: constants
+        d1 = np.full(shape, float(abstraction.delta1[b]))
         d2 = np.full(shape, abstraction.stage2.delta2)
         certified, method = True, "closed form (Thm 1)"
     else:  # the worst input per cell, for the maps
-        d1 = bounds.delta1.amax(0).numpy().reshape(shape)
-        d2 = bounds.delta2.amax(0).numpy().reshape(shape)
-        certified, method = bounds.certified, bounds.method
+        cb = abstraction.bounds[b]
+        d1 = cb.delta1.amax(0).numpy().reshape(shape)
+        d2 = cb.delta2.amax(0).numpy().reshape(shape)
+        certified, method = cb.certified, cb.method
+    points = _plain(cfg.tracking.points) or []
+    at = []
+    for p in points:
+        cell = int(grid.locate(torch.as_tensor([p], dtype=torch.float64))[0])
+        if cell < 0 or len(p) != grid.dim:
+            raise InputError("tracking.points", f"{p} is not a point of the grid domain")
+        at.append({"x": list(map(float, p)), "value": float(sat.reshape(-1)[cell])})
     summary = {
         "version": __version__,
         "system": cfg.system.name,
@@ -149,7 +169,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "contraction": abstraction.stage2.contraction,
         "grid_cells": list(shape),
         "n_states": grid.n_cells,
-        "n_inputs": len(abstraction.inputs),
+        "n_inputs": n_in,
         "dfa_states": abstraction.dfa.n_states,
         "iterations": sol.iterations,
         "residual": sol.residual,
@@ -160,12 +180,40 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "snap_radius": abstraction.stage2.r_s,
         "satisfaction_max": float(sat.max()),
         "satisfaction_mean": float(sat.mean()),
+        "satisfaction_at": at,
         "lost_mass_max": abstraction.kernel.lost_mass_max,
         "rounding_margin": abstraction.kernel.rounding_margin,
         "backend": solver.backend,
         "dtype": solver.dtype,
         "device": solver.device,
     }
+    arrays = dict(satisfaction=sat, value=value, policy=policy, delta=delta, delta1=d1, delta2=d2)
+    return summary, arrays
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """Run one synthesis from a composed config and write its results into ``run_dir``."""
+    t0 = time.perf_counter()
+    system, abstraction, regions = abstraction_from_config(cfg)
+    grid = abstraction.grid
+    solver = SolverOptions(**_plain(cfg.solver))
+    log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA states",
+             float(abstraction.delta1[0]), abstraction.stage2.eps2, abstraction.stage2.rho,
+             abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
+             abstraction.dfa.n_states)
+    result = synthesize(abstraction, solver)
+    sol = result.solution
+    seconds = dict(result.seconds)
+
+    summary, arrays = _batch_summary(cfg, abstraction, sol, solver, 0)
+    batch = [] if not _plain(cfg.sweep.theta_radii) else [
+        _batch_summary(cfg, abstraction, sol, solver, b) for b in range(len(abstraction.theta_sets))]
+    if batch:
+        summary["sweep"] = [dict(theta_radius=r, **{k: s_[k] for k in SWEEP_KEYS})
+                            for r, (s_, _) in zip(_plain(cfg.sweep.theta_radii), batch)]
+    sat, value, delta, d1, d2 = (arrays[k] for k in ("satisfaction", "value", "delta", "delta1",
+                                                      "delta2"))
+    certified, method = summary["certified"], summary["delta1_method"]
     controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
     traj = rows = None
     if cfg.validate.enabled:
@@ -176,15 +224,19 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         t = time.perf_counter()
         controller.save(stage / "controller.npz")
         axes = {f"axis{d}": grid.axis(d) for d in range(grid.dim)}
-        np.savez_compressed(stage / "arrays.npz", satisfaction=sat, value=value, policy=policy,
-                            inputs=abstraction.inputs, delta=delta, delta1=d1, delta2=d2, **axes)
+        np.savez_compressed(stage / "arrays.npz", inputs=abstraction.inputs, **arrays, **axes)
+        for b, (s_b, arr_b) in enumerate(batch):  # one result per Θ of the sweep
+            sub = stage / f"theta_{b:02d}"
+            sub.mkdir()
+            np.savez_compressed(sub / "arrays.npz", inputs=abstraction.inputs, **arr_b, **axes)
+            write_json(sub / "result.json", dict(s_b, theta_radius=_plain(cfg.sweep.theta_radii)[b]))
         if cfg.tracking.enabled:
             ax = list(axes.values())
             note = "" if certified else "  (NOT certified)"
             tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions,
                               f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
                               f"δ ≤ {float(delta.max()):.4f}{note}")
-            if bounds is not None:
+            if abstraction.bounds is not None:
                 tracking.plot_map(stage / "delta1.png", ax, d1, regions, f"δ1 ({method}){note}",
                                   label="δ1", vmax=None, cmap="magma")
                 tracking.plot_map(stage / "delta2.png", ax, d2, regions,
@@ -196,7 +248,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                 tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj)
             tracking.write_recording(stage / cfg.tracking.rrd, sat, value, sol.residuals,
                                      maps={"delta/delta1": d1, "delta/delta2": d2},
-                                     trajectories=traj, grid=grid)
+                                     trajectories=traj, grid=grid, regions=regions,
+                                     spawn=cfg.tracking.spawn)
         seconds["outputs"] = time.perf_counter() - t
         seconds["total"] = time.perf_counter() - t0
         summary["seconds"] = seconds
@@ -215,11 +268,15 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def _hydra_main(cfg: DictConfig) -> None:
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hc = HydraConfig.get()
+    run_dir = Path(hc.runtime.output_dir)
     try:
         run(cfg, run_dir)
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
+        if hc.mode == RunMode.MULTIRUN:  # keep the other jobs going; the summary reports it
+            write_json(run_dir / "error.json", {"error": str(err), "field": err.field})
+            return
         sys.exit(2)
 
 

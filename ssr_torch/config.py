@@ -7,12 +7,12 @@ dataclass here; hydra checks overrides against it before the run starts.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Optional
 
 from hydra.core.config_store import ConfigStore
 
 __all__ = ["SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
-           "TrackingConfig", "ValidateConfig", "Config", "register_configs"]
+           "TrackingConfig", "ValidateConfig", "SweepConfig", "Config", "register_configs"]
 
 
 @dataclass
@@ -32,6 +32,7 @@ class SystemConfig:
     theta_H: Any = None  # ... or as {θ : theta_H θ ≤ theta_b}
     theta_b: Any = None
     theta0: Any = None
+    theta_radius: Any = None  # Θ = θ0 ± radius (a scalar or per axis); overrides the others
     input_lo: Any = None
     input_hi: Any = None
     model: Optional[str] = None  # nonlinear: registered model name (default: system.name)
@@ -79,6 +80,8 @@ class TrackingConfig:
     enabled: bool = True
     rrd: str = "run.rrd"
     figure: str = "satisfaction.png"
+    spawn: bool = False  # also open a live rerun viewer
+    points: Any = None  # initial states whose bound result.json reports
 
 
 @dataclass
@@ -88,13 +91,20 @@ class ValidateConfig:
     enabled: bool = False
     horizon: int = 30  # H: the check compares P(accept within H steps) with the H-step bound
     random_thetas: int = 4  # interior θ in addition to the vertices of Θ
-    thetas: Optional[List[List[float]]] = None  # extra θ to test (outside Θ only with allow_outside)
+    thetas: Any = None  # extra θ to test (outside Θ only with allow_outside)
     allow_outside: bool = False
     cells: int = 20  # initial cells (with positive bound) per θ
     trajectories: int = 500  # closed loops per cell and θ
     alpha: float = 0.01  # overall confidence 1 − α (Bonferroni over all checks)
     seed: int = 0
     plot_trajectories: int = 20
+
+
+@dataclass
+class SweepConfig:
+    """Uncertainty sets solved together by the batched value iteration, in one run."""
+
+    theta_radii: Any = None  # boxes θ0 ± r sharing one abstraction
 
 
 @dataclass
@@ -106,6 +116,7 @@ class Config:
     solver: SolverConfig = field(default_factory=SolverConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
 
 
 def register_configs() -> None:

@@ -17,7 +17,7 @@ import torch
 from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .similarity import (CellBounds, Stage2, cell_bounds, delta1_linear, rounding_radius,
+from .similarity import (Stage2, cell_bounds, delta1_linear, rounding_radius,
                          stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
@@ -110,7 +110,8 @@ class Abstraction:
             ([B, 1, 1] when it is a constant per uncertainty set).
         eps: ε = ε1 + ε2.
         theta_sets: the B uncertainty sets; they share the kernel, only δ differs.
-        bounds: the per-cell δ1/δ2 maps of a nonlinear system (None for LTI: constants).
+        bounds: per uncertainty set, the :class:`CellBounds` (δ1/δ2 maps) of a nonlinear
+            system (None for LTI: constants).
     """
 
     system: "System"
@@ -124,7 +125,7 @@ class Abstraction:
     eps: float
     delta: torch.Tensor
     theta_sets: tuple = ()
-    bounds: Optional[CellBounds] = None
+    bounds: Optional[tuple] = None
     seconds: Dict[str, float] = field(default_factory=dict)
 
 
@@ -204,10 +205,11 @@ def build_abstraction(
         rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, r_s)
         per_set = [cell_bounds(dataclasses.replace(system, theta_set=th), grid, centres, u, rho,
                                r, r_s, delta1_mode, per_input_bounds) for th in theta_sets]
-        bounds = per_set[0]
+        bounds = tuple(per_set)
         seconds["stage1_stage2"] = time.perf_counter() - t
         delta1 = np.array([float(cb.delta1.max()) for cb in per_set])
-        st2 = Stage2(rho, eps2, float(bounds.delta2.max()), r, r_s, float(bounds.kappa.max()))
+        st2 = Stage2(rho, eps2, float(per_set[0].delta2.max()), r, r_s,
+                     float(per_set[0].kappa.max()))
         delta = torch.stack([cb.delta1 + cb.delta2 for cb in per_set])  # [B, U or 1, N]
     eps = 0.0 + st2.eps2  # ε1 = 0 (Thm 1, 2); Thm 3
 

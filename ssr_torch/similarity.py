@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
@@ -142,9 +143,9 @@ class CellBounds:
         method: how δ1 was obtained: ``interval`` (cell mode), ``pointwise`` or ``sampled``.
     """
 
-    delta1: "torch.Tensor"
-    delta2: "torch.Tensor"
-    kappa: "torch.Tensor"
+    delta1: torch.Tensor
+    delta2: torch.Tensor
+    kappa: torch.Tensor
     certified: bool
     method: str
 
@@ -155,8 +156,6 @@ def relation_halfwidth(chol: np.ndarray, rho: float) -> np.ndarray:
 
 
 def _theta_box(system):
-    import torch
-
     from . import intervals as I
 
     ts = system.theta_set
@@ -181,8 +180,6 @@ def _chunk(u, s: int):
 
 def runs_on_intervals(system) -> bool:
     """Whether the model evaluates on interval arguments (a probe on one small box)."""
-    import torch
-
     from . import intervals as I
 
     n = system.state_dim
@@ -198,7 +195,7 @@ def runs_on_intervals(system) -> bool:
     return isinstance(out, I.Interval) and tuple(out.shape) == (1, n)
 
 
-def gamma_norm_bound(system, x, u, half) -> "torch.Tensor":
+def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     """Sound upper bound of sup ‖L⁻¹γ(x', u', θ)‖₂ over x' ∈ x ± half, θ ∈ Θ (its bounding box)
     and u' = u (per row) or u' in a shared input box (an Interval [1, m]).
 
@@ -206,8 +203,6 @@ def gamma_norm_bound(system, x, u, half) -> "torch.Tensor":
     Θ − θ0), which is exact for models affine in θ. Args: x [R, n], u [R, m], half [n] ≥ 0.
     Returns [R].
     """
-    import torch
-
     from . import intervals as I
 
     Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
@@ -224,10 +219,8 @@ def gamma_norm_bound(system, x, u, half) -> "torch.Tensor":
     return out
 
 
-def gamma_norm_sampled(system, x, u, half, samples: int = 16, seed: int = 0) -> "torch.Tensor":
+def gamma_norm_sampled(system, x, u, half, samples: int = 16, seed: int = 0) -> torch.Tensor:
     """An estimate (not a bound) of the same sup by sampling the box and the vertices of Θ."""
-    import torch
-
     gen = torch.Generator().manual_seed(seed)
     Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
     h = torch.as_tensor(half, dtype=torch.float64)
@@ -243,10 +236,8 @@ def gamma_norm_sampled(system, x, u, half, samples: int = 16, seed: int = 0) -> 
     return best
 
 
-def jacobian_norm_bound(system, x, u, half) -> "torch.Tensor":
+def jacobian_norm_bound(system, x, u, half) -> torch.Tensor:
     """Sound upper bound of sup ‖L⁻¹ ∂f0/∂x(x') L‖₂ over x' ∈ x ± half (nominal θ0). Returns [R]."""
-    import torch
-
     from . import intervals as I
 
     L = torch.as_tensor(system.noise.chol, dtype=torch.float64)
@@ -265,10 +256,8 @@ def jacobian_norm_bound(system, x, u, half) -> "torch.Tensor":
 
 
 def jacobian_norm_sampled(system, x, u, half, samples: int = 8, seed: int = 0,
-                          step: float = 1e-6) -> "torch.Tensor":
+                          step: float = 1e-6) -> torch.Tensor:
     """An estimate (not a bound) of the same sup by central differences at sampled points."""
-    import torch
-
     gen = torch.Generator().manual_seed(seed)
     L = torch.as_tensor(system.noise.chol, dtype=torch.float64)
     Linv = torch.linalg.inv(L)
@@ -324,8 +313,6 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
 
     Returns delta1, delta2, kappa shaped [U, N], or [1, N] without ``per_input``.
     """
-    import torch
-
     from . import intervals as I
 
     if mode not in ("cell", "pointwise"):

@@ -13,7 +13,6 @@ so grids of a few thousand cells export without a dense [U, N, N] matrix.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Optional, Tuple
 

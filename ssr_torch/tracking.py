@@ -7,7 +7,9 @@ Entity paths of ``run.rrd``:
     ``value/q{k}``           V(q_k, ·) for each DFA state, colour-mapped images
     ``delta/delta1``, ``delta/delta2``  the δ1 and δ2 maps (worst input per cell)
     ``solver/residual``      max |V_l − V_{l−1}| per sweep, time line ``iteration``
+    ``satisfaction/regions`` the region outlines (line strips in image pixels)
     ``satisfaction/trajectories``  closed-loop trajectories (line strips in image pixels)
+    ``surface``              the satisfaction map as a 3-D mesh (x0, x1, S)
     ``trajectories/dfa_state/{t}`` DFA state of loop t over the time line ``step``
 """
 
@@ -142,21 +144,78 @@ def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mappi
     plt.close(fig)
 
 
+def surface_mesh(grid, values: np.ndarray, max_side: int = 200):
+    """A 3-D surface (x0, x1, S) of a 2-D map, subsampled to at most max_side² vertices."""
+    import matplotlib
+
+    v = _slice2d(values)
+    step = [max(1, int(np.ceil(n / max_side))) for n in v.shape]
+    a0, a1 = grid.axis(0)[:: step[0]], grid.axis(1)[:: step[1]]
+    z = v[:: step[0], :: step[1]]
+    X, Y = np.meshgrid(a0, a1, indexing="ij")
+    pos = np.stack([X.ravel(), Y.ravel(), z.ravel() * float(np.ptp(a0) or 1.0) / 2], -1)
+    n0, n1 = z.shape
+    idx = np.arange(n0 * n1).reshape(n0, n1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel()
+    tri = np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)])
+    colors = (matplotlib.colormaps["viridis"](np.clip(z.ravel(), 0, 1))[:, :3] * 255).astype(np.uint8)
+    return pos.astype(np.float32), tri.astype(np.uint32), colors
+
+
+def blueprint(n_dfa: int):
+    """Layout of run.rrd: maps and trajectories, δ maps, the 3-D surface, the residual."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Vertical(rrb.Spatial2DView(origin="/satisfaction", name="satisfaction + trajectories"),
+                     rrb.Horizontal(*[rrb.Spatial2DView(origin=f"/value/q{q}", name=f"V(q{q})")
+                                      for q in range(n_dfa)])),
+        rrb.Vertical(rrb.Spatial3DView(origin="/surface", name="satisfaction surface"),
+                     rrb.Horizontal(rrb.Spatial2DView(origin="/delta/delta1", name="δ1"),
+                                    rrb.Spatial2DView(origin="/delta/delta2", name="δ2")),
+                     rrb.TimeSeriesView(origin="/solver", name="residual"),
+                     rrb.TimeSeriesView(origin="/trajectories", name="DFA state")),
+    ))
+
+
+def _outline_strips(grid, regions) -> list:
+    """Box regions as closed line strips in image pixel coordinates."""
+    out = []
+    for reg in regions.values():
+        lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
+        if lo is None or len(lo) < 2:
+            continue
+        px = [(lo[0] - grid.lo[0]) / grid.width[0], (hi[0] - grid.lo[0]) / grid.width[0]]
+        py = [(grid.hi[1] - lo[1]) / grid.width[1], (grid.hi[1] - hi[1]) / grid.width[1]]
+        out.append(np.array([[px[0], py[0]], [px[1], py[0]], [px[1], py[1]], [px[0], py[1]],
+                             [px[0], py[0]]]))
+    return out
+
+
 def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
                     residuals: Sequence[float], spawn: bool = False,
                     maps: Optional[Mapping[str, np.ndarray]] = None, trajectories=None,
-                    grid=None) -> None:
-    """Write a rerun recording (``rerun-sdk`` 0.41) of one run to ``path``."""
+                    grid=None, regions: Optional[Mapping] = None) -> None:
+    """Write a rerun recording (``rerun-sdk`` 0.41) of one run to ``path``; ``spawn`` also
+    opens a live viewer."""
     import rerun as rr
 
     rec = rr.RecordingStream("ssr_torch")
+    bp = blueprint(value.shape[0])
     if spawn:
-        rec.spawn()
-    rec.save(str(path))
+        rec.spawn(default_blueprint=bp)
+    rec.save(str(path), default_blueprint=bp)
     rec.log("satisfaction", rr.Image(to_image(satisfaction)), static=True)
     rec.log("satisfaction/raw", rr.Tensor(np.ascontiguousarray(satisfaction)), static=True)
     for q in range(value.shape[0]):
         rec.log(f"value/q{q}", rr.Image(to_image(value[q])), static=True)
+    if grid is not None and grid.dim >= 2:
+        pos, tri, col = surface_mesh(grid, satisfaction)
+        rec.log("surface", rr.Mesh3D(vertex_positions=pos, triangle_indices=tri,
+                                     vertex_colors=col), static=True)
+        if regions:
+            rec.log("satisfaction/regions", rr.LineStrips2D(_outline_strips(grid, regions),
+                                                             labels=list(regions)), static=True)
     for name, m in (maps or {}).items():
         rec.log(name, rr.Image(to_image(m, "magma", float(np.max(m)))), static=True)
     for i, r in enumerate(residuals, start=1):

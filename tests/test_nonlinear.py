@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from scipy.stats import norm
 
 from ssr_torch import (GaussianNoise, Grid, InputError, LinearParametricSystem, ParameterSet,
                        SolverOptions, build_abstraction, input_levels, make_regions, synthesize)

@@ -29,7 +29,6 @@ class MatrixKernel(Kernel):
 def reach_masks(target):
     """successors for `F p` with p true exactly on the cells in `target` (ε = 0)."""
     dfa = formula_to_dfa(parse("F p"), ["p"])
-    N = len(target)
     status = torch.tensor([[2 if t else 0 for t in target]], dtype=torch.int8)
     return dfa, successor_masks(dfa, letter_masks(status))
 

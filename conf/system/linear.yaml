@@ -22,3 +22,5 @@ grid:
   inputs_per_axis: 3
 abstraction:
   eps2: null   # null: the smallest ε2 with δ2 = 0
+tracking:
+  points: [[6.0, -6.0], [0.0, 0.0]]   # initial states whose bound result.json reports

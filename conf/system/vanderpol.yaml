@@ -26,3 +26,5 @@ abstraction:
   delta1_mode: cell   # cell: sound sup over each cell's relation ball; pointwise: centre only
 solver:
   backend: conv
+tracking:
+  points: [[-1.0, 1.0]]   # initial states whose bound result.json reports

@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 from typing import List
 
-import numpy as np
 import torch
 
 from ..errors import InputError
@@ -155,7 +154,8 @@ class ConvKernel(Kernel):
     def _axis_pass(self, X: torch.Tensor, a: int) -> torch.Tensor:
         """Full 1-D convolution of X along axis ``a + 2`` with the s phase kernels of axis a.
 
-        X: [L, F, P_0..P_{a-1}, n_a, n_{a+1}..]  →  [L, F·s, P_0..P_a, n_{a+1}..].
+        X: [L, F, P_0..P_{a-1}, n_a, n_{a+1}..]  →  [L, F, s, P_0..P_a, n_{a+1}..] (a view:
+        the caller merges F and s, copying once).
         """
         n, w, s = self.grid.cells[a], self.halfwidth[a], self.snap
         ax = a + 2
@@ -170,17 +170,20 @@ class ConvKernel(Kernel):
             padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
             Y = torch.nn.functional.conv1d(padded, self.taps[a][:, None, :])
         Y = Y.reshape(*shape[:-1], s, n + 2 * w)  # [L, F, ..., (rest), s, P_a]
-        Y = Y.movedim(-1, ax).movedim(-1, 2)  # [L, F, s, P.., P_a, rest..]
-        return Y.reshape(Y.shape[0], Y.shape[1] * s, *Y.shape[3:])
+        return Y.movedim(-1, ax).movedim(-1, 2)  # [L, F, s, P.., P_a, rest..]
 
     def prepare(self, values: torch.Tensor) -> torch.Tensor:
         """All s^d correlations C_φ on the padded grid, flattened, plus a zero slot: [L, S + 1]."""
-        L = values.shape[0]
+        L, d = values.shape[0], self.grid.dim
         X = values.reshape(L, 1, *self.grid.cells)
-        for a in range(self.grid.dim):
-            X = self._axis_pass(X, a)
-        flat = X.reshape(L, -1)
-        return torch.cat([flat, flat.new_zeros(L, 1)], dim=1)
+        for a in range(d - 1):
+            Y = self._axis_pass(X, a)
+            X = Y.reshape(L, Y.shape[1] * Y.shape[2], *Y.shape[3:])
+        Y = self._axis_pass(X, d - 1)  # [L, F, s, P_0..P_{d-1}]
+        out = values.new_empty(L, self.zero_slot + 1)
+        out[:, -1] = 0.0  # the outside state
+        out[:, :-1].view(Y.shape).copy_(Y)  # one copy into the flat layout of the index
+        return out
 
     def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
         u0, u1, _ = inputs.indices(self.n_inputs)

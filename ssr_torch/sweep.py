@@ -1,0 +1,144 @@
+"""Hydra multirun support: the end-of-sweep summary (``summary.csv``, ``summary.png``,
+``summary.rrd``) collected from every job's ``result.json``.
+
+``conf/config.yaml`` registers :class:`SummaryCallback`; it runs after every multirun, e.g.
+
+    ssr-synth -m system.theta_radius=0.0,0.03,0.06,0.09 grid.cells=[100,100],[150,150]
+
+A job that failed on bad input leaves ``error.json`` (field, reason) instead of a result; the
+summary lists it as failed, keeps the other jobs, and the command exits non-zero.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any, List
+
+import numpy as np
+import yaml
+from hydra.experimental.callback import Callback
+
+__all__ = ["SummaryCallback", "collect", "write_summary"]
+
+log = logging.getLogger("ssr_torch")
+
+COLUMNS = ["job", "overrides", "status", "theta_radius", "grid_cells", "satisfaction_at_x0",
+           "satisfaction_max", "satisfaction_mean", "delta_max", "eps", "converged", "iterations",
+           "seconds", "error"]
+
+
+def _job_rows(job: Path) -> List[dict]:
+    hydra_dir = job / ".hydra"
+    overrides = yaml.safe_load((hydra_dir / "overrides.yaml").read_text()) or []
+    cfg = yaml.safe_load((hydra_dir / "config.yaml").read_text()) or {}
+    base = {"job": job.name, "overrides": " ".join(overrides),
+            "theta_radius": (cfg.get("system") or {}).get("theta_radius")}
+    res_path, err_path = job / "result.json", job / "error.json"
+    if not res_path.exists():
+        err = json.loads(err_path.read_text()) if err_path.exists() else {"error": "no result"}
+        return [dict(base, status="failed", error=err.get("error"))]
+    res = json.loads(res_path.read_text())
+    entries = [(base["theta_radius"], res)]
+    if res.get("sweep"):  # a batched Θ sweep inside the job: one row per uncertainty set
+        entries = [(s["theta_radius"], dict(res, **s)) for s in res["sweep"]]
+    rows = []
+    for radius, r in entries:
+        at = r.get("satisfaction_at") or []
+        rows.append(dict(base, status="ok", theta_radius=radius,
+                         grid_cells="x".join(map(str, r["grid_cells"])),
+                         satisfaction_at_x0=at[0]["value"] if at else None,
+                         satisfaction_max=r["satisfaction_max"],
+                         satisfaction_mean=r["satisfaction_mean"], delta_max=r["delta_max"],
+                         eps=r["eps"], converged=r["converged"], iterations=r["iterations"],
+                         seconds=r["seconds"]["total"], error=None))
+    return rows
+
+
+def collect(sweep_dir: Path) -> List[dict]:
+    """One row per job (per uncertainty set for batched jobs), in job order."""
+    jobs = sorted((p for p in Path(sweep_dir).iterdir() if (p / ".hydra").is_dir()),
+                  key=lambda p: (len(p.name), p.name))
+    return [row for job in jobs for row in _job_rows(job)]
+
+
+def write_summary(sweep_dir: Path, rows: List[dict]) -> None:
+    sweep_dir = Path(sweep_dir)
+    with open(sweep_dir / "summary.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k) for k in COLUMNS})
+    ok = [r for r in rows if r["status"] == "ok"]
+    _plot(sweep_dir / "summary.png", ok)
+    _record(sweep_dir / "summary.rrd", ok)
+
+
+def _series(rows):
+    by_grid: dict = {}
+    for r in rows:
+        x = r["theta_radius"] if r["theta_radius"] is not None else float("nan")
+        by_grid.setdefault(r["grid_cells"], []).append((x, r))
+    return {g: sorted(v, key=lambda t: t[0]) for g, v in by_grid.items()}
+
+
+def _plot(path: Path, rows: List[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for grid, pts in _series(rows).items():
+        x = [p[0] for p in pts]
+        for key, style in [("satisfaction_at_x0", "-o"), ("satisfaction_max", ":^"),
+                           ("satisfaction_mean", "--s")]:
+            y = [p[1][key] for p in pts]
+            if all(v is not None for v in y):
+                axes[0].plot(x, y, style, label=f"{key.replace('satisfaction_', '')} {grid}")
+        axes[1].plot(x, [p[1]["delta_max"] for p in pts], "-o", label=grid)
+        axes[2].plot(x, [p[1]["eps"] for p in pts], "-o", label=grid)
+    for ax, title in zip(axes, ["satisfaction bound", "δ (max)", "ε"]):
+        ax.set_xlabel("Θ radius")
+        ax.set_title(title)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _record(path: Path, rows: List[dict]) -> None:
+    import rerun as rr
+
+    rec = rr.RecordingStream("ssr_torch_sweep")
+    rec.save(str(path))
+    for grid, pts in _series(rows).items():
+        for i, (radius, r) in enumerate(pts):
+            rec.set_time("theta_radius_index", sequence=i)
+            for key in ("satisfaction_mean", "satisfaction_max", "delta_max", "eps"):
+                rec.log(f"sweep/{grid}/{key}", rr.Scalars(float(r[key])))
+            if r["satisfaction_at_x0"] is not None:
+                rec.log(f"sweep/{grid}/satisfaction_at_x0", rr.Scalars(float(r["satisfaction_at_x0"])))
+    rec.flush()
+    rec.disconnect()
+
+
+class SummaryCallback(Callback):
+    """Writes the sweep summary at the end of a multirun; exits non-zero if a job failed."""
+
+    def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
+        sweep_dir = Path(config.hydra.sweep.dir)
+        if not sweep_dir.exists():
+            return
+        rows = collect(sweep_dir)
+        write_summary(sweep_dir, rows)
+        failed = [r for r in rows if r["status"] != "ok"]
+        log.info("sweep summary: %d rows, %d failed → %s", len(rows), len(failed),
+                 sweep_dir / "summary.csv")
+        if failed:
+            print(f"ssr-synth: {len(failed)} of {len(rows)} sweep jobs failed "
+                  f"(see {sweep_dir / 'summary.csv'})", file=sys.stderr)
+            sys.exit(1)
