@@ -75,17 +75,19 @@ def worker(cfg: dict) -> dict:
                                   cfg["dtype"])
     acc = torch.tensor(dfa.accepting)
     delta = torch.tensor(0.01, dtype=torch.float64)
-    # timed sweeps (one warm-up)
-    times = []
-    for l in range(cfg["sweeps"] + 1):
+    # seconds per sweep: (time of k + 1 sweeps − time of 1 sweep) / k, so that the one-off set-up
+    # of a call (memory plan, masks) is not counted; median over three tries
+    def run(n):
         _sync(dev)
         t = time.perf_counter()
-        robust_value_iteration(k, succ, acc, delta, sink=dfa.sink, tol=0.0, max_iter=1,
+        robust_value_iteration(k, succ, acc, delta, sink=dfa.sink, tol=0.0, max_iter=n,
                                progress=False)
         _sync(dev)
-        if l:
-            times.append(time.perf_counter() - t)
-    per_sweep = statistics.median(times)
+        return time.perf_counter() - t
+
+    run(1)  # warm-up
+    per_sweep = statistics.median(
+        (run(cfg["sweeps"] + 1) - run(1)) / cfg["sweeps"] for _ in range(3))
     # the bare correlations a conv sweep is built from
     bare = None
     if cfg["backend"] == "conv":
@@ -154,7 +156,7 @@ def main() -> None:
     ap.add_argument("--inputs", type=int, nargs="+", default=[9, 49])
     ap.add_argument("--ratios", type=float, nargs="+", default=[5, 15, 45], help="σ/h")
     ap.add_argument("--backends", nargs="+", default=["exact", "conv"])
-    ap.add_argument("--sweeps", type=int, default=3, help="timed sweeps per configuration")
+    ap.add_argument("--sweeps", type=int, default=5, help="timed sweeps per configuration")
     ap.add_argument("--converge-seconds", type=float, default=60.0)
     ap.add_argument("--exact-max-rows", type=float, default=2e7,
                     help="skip the exact backend above this many rows (U·N)")

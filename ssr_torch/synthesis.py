@@ -211,14 +211,17 @@ def robust_value_iteration(
     vt[:, accepting] = 1.0
     V = torch.zeros(B, Qa, N, dtype=dt, device=dev)
     policy = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
-    succ_act = successors[act_idx]
+    # W(q, ·) = min(fixed part over accepting (1) and sink (0) successors, min over active ones)
+    succ_act = successors[act_idx]  # [Qa, Q, N]
+    fixed = _worst_successor(succ_act & ~active[None, :, None], vt[:1])[0]  # [Qa, N], 2 = none
+    active_succ = succ_act[:, act_idx]  # [Qa, Qa, N]
     residuals: List[float] = []
     converged = interrupted = False
     start = time.perf_counter()
     it = 0
     with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
         while Qa and it < max_iter and not stop["set"]:
-            W = _worst_successor(succ_act, vt).reshape(B * Qa, N)
+            W = torch.minimum(_worst_successor(active_succ, V), fixed).reshape(B * Qa, N)
             prepared = kernel.prepare(W)
             best = policy_new = None
             for u0 in range(0, U, plan.input_chunk):

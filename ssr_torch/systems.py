@@ -14,7 +14,6 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
-from scipy.optimize import linprog
 
 from .errors import InputError
 
@@ -154,6 +153,8 @@ class ParameterSet:
     @staticmethod
     def from_halfspaces(H, b, name: str = "system.theta") -> "ParameterSet":
         """Θ = {θ : Hθ ≤ b}; vertices are enumerated (small m only)."""
+        from scipy.optimize import linprog  # imported on use: it is slow to import
+
         H = as_matrix(H, f"{name}_H")
         b = as_vector(b, f"{name}_b", H.shape[0])
         m = H.shape[1]
@@ -188,6 +189,8 @@ class ParameterSet:
         theta = np.asarray(theta, dtype=np.float64)
         if self.is_box:
             return bool(np.all(theta >= self.lo - tol) and np.all(theta <= self.hi + tol))
+        from scipy.optimize import linprog
+
         V = self.vertices
         A_eq = np.vstack([V.T, np.ones((1, V.shape[0]))])
         b_eq = np.concatenate([theta, [1.0]])

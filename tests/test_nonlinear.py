@@ -119,7 +119,7 @@ def test_linear_system_written_as_nonlinear_gives_the_same_certificate():
         ab = build_abstraction(system, g, "!p2 U p1", regions, 3, 1.0, solver)
         out.append((ab, synthesize(ab, solver).solution))
     (a_lin, s_lin), (a_nl, s_nl) = out
-    assert a_nl.bounds.certified
+    assert a_nl.bounds[0].certified
     d_lin = a_lin.delta.expand(1, 9, g.n_cells)
     d_nl = a_nl.delta.expand(1, 9, g.n_cells)
     assert torch.allclose(d_lin, d_nl, atol=1e-12, rtol=0)

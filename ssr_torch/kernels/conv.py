@@ -31,6 +31,8 @@ __all__ = ["ConvKernel", "snap_means"]
 
 #: direct 1-D convolution when the window has at most this many taps, FFT above
 DIRECT_MAX_TAPS = 48
+#: rows (input × cell pairs) per chunk when building the gather index
+INDEX_CHUNK = 1 << 21
 
 
 def snap_means(grid, means: torch.Tensor, snap: int) -> tuple:
@@ -115,21 +117,24 @@ class ConvKernel(Kernel):
         self.lost_mass_max = max(0.0, 1.0 - kept)
         self.terms_per_row = math.prod(min(n, 2 * w + 1) for n, w in zip(grid.cells, self.halfwidth))
 
-        flat = means.reshape(U * N, d).to(self.device)
-        _, j, phase = snap_means(grid, flat, s)
+        # the gather index, built in chunks of rows so that its temporaries stay small
         w_t = torch.as_tensor(self.halfwidth, device=self.device)
         P_t = torch.as_tensor(self.padded, device=self.device)
-        pos = j + w_t  # index into the padded output, valid in [0, n + 2w)
-        valid = ((pos >= 0) & (pos < P_t)).all(dim=-1)
-        strides = [math.prod(self.padded[a + 1:]) for a in range(d)]
-        spatial = (pos.clamp(min=0) * torch.as_tensor(strides, device=self.device)).sum(-1)
-        phase_id = (phase * torch.as_tensor([s ** (d - 1 - a) for a in range(d)],
-                                            device=self.device)).sum(-1)
+        strides = torch.as_tensor([math.prod(self.padded[a + 1:]) for a in range(d)],
+                                  device=self.device)
+        phase_w = torch.as_tensor([s ** (d - 1 - a) for a in range(d)], device=self.device)
         size = math.prod(self.padded)
         self.phase_count = s ** d
         self.zero_slot = self.phase_count * size
-        self.index = torch.where(valid, phase_id * size + spatial,
-                                 torch.full_like(spatial, self.zero_slot))  # [U·N]
+        flat = means.reshape(U * N, d)
+        self.index = torch.empty(U * N, dtype=torch.long, device=self.device)
+        for r0 in range(0, U * N, INDEX_CHUNK):
+            rows = flat[r0:r0 + INDEX_CHUNK].to(self.device)
+            _, j, phase = snap_means(grid, rows, s)
+            pos = j + w_t  # index into the padded output, valid in [0, n + 2w)
+            valid = ((pos >= 0) & (pos < P_t)).all(dim=-1)
+            flat_idx = (phase * phase_w).sum(-1) * size + (pos.clamp(min=0) * strides).sum(-1)
+            self.index[r0:r0 + INDEX_CHUNK] = torch.where(valid, flat_idx, self.zero_slot)
 
     def static_bytes(self) -> int:
         return 8 * self.index.numel()

@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 
 import torch
-from scipy.stats import norm
 
 from ..errors import InputError
 from . import Kernel, axis_factors, interval_mass, register
@@ -31,7 +30,7 @@ __all__ = ["ExactKernel", "window_halfwidth"]
 
 def window_halfwidth(sigma: float, h: float, tail: float) -> int:
     """Smallest w with 2Φ(−w·h/σ) ≤ tail: the mean is at least w·h from each window edge."""
-    z = -norm.ppf(tail / 2.0)
+    z = -float(torch.special.ndtri(torch.tensor(tail / 2.0, dtype=torch.float64)))
     return max(1, int(math.ceil(z * sigma / h)))
 
 
