@@ -244,7 +244,6 @@ def robust_value_iteration(
             del prepared
             res = float((best - V).abs().max())
             V = best
-            vt[:, act_idx] = V
             it += 1
             residuals.append(res)
             bar.update(1)
@@ -257,6 +256,7 @@ def robust_value_iteration(
         interrupted = stop["set"] and not converged
     if not Qa:
         converged = True
+    vt[:, act_idx] = V
     seconds = time.perf_counter() - start
 
     pol_full = torch.full((B, Q, N), -1, dtype=torch.long, device=dev)

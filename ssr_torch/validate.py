@@ -102,8 +102,8 @@ def main(argv=None) -> None:
         if result.get("version") != __version__:
             raise InputError("run_dir", f"the run was made by ssr_torch {result.get('version')}, "
                              f"this is {__version__}: synthesize again")
+        system, abstraction, _ = abstraction_from_config(cfg)  # imports system.module first
         controller = Controller.load(run_dir / "controller.npz")
-        system, abstraction, _ = abstraction_from_config(cfg)
         report, rows, traj = validate(cfg.validate, system, abstraction, controller)
         result["validation"] = report
         with staged_outputs(run_dir) as stage:

@@ -132,6 +132,23 @@ class Kernel(ABC):
         return out.reshape(*lead, out.shape[-2], self.n_cells)
 
 
+def take_rows(prepared: torch.Tensor, index: torch.Tensor, inputs: slice, n_inputs: int,
+              n_cells: int) -> torch.Tensor:
+    """The gather shared by backends whose ``prepare`` yields one value per distinct row.
+
+    Args:
+        prepared: [L, S] per value vector; index: [U·N] position in S of every (input, cell) row.
+    Returns:
+        [L, u1 − u0, N] for the inputs in ``inputs``.
+    """
+    u0, u1, _ = inputs.indices(n_inputs)
+    idx = index[u0 * n_cells:u1 * n_cells]
+    out = prepared.new_empty(prepared.shape[0], idx.numel())
+    for row, dst in zip(prepared, out):  # one flat take per value vector: fastest on CPU
+        torch.take(row, idx, out=dst)
+    return out.reshape(prepared.shape[0], u1 - u0, n_cells)
+
+
 def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> Kernel:
     """Build the backend registered as ``name`` (``solver.backend``)."""
     if name not in _REGISTRY:

@@ -24,7 +24,7 @@ from typing import List
 import torch
 
 from ..errors import InputError
-from . import Kernel, interval_mass, register
+from . import Kernel, interval_mass, register, take_rows
 from .exact import window_halfwidth
 
 __all__ = ["ConvKernel", "snap_means"]
@@ -191,9 +191,4 @@ class ConvKernel(Kernel):
         return out
 
     def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
-        u0, u1, _ = inputs.indices(self.n_inputs)
-        idx = self.index[u0 * self.n_cells:u1 * self.n_cells]
-        out = prepared.new_empty(prepared.shape[0], idx.numel())
-        for row, dst in zip(prepared, out):  # one flat take per value vector (fast on CPU)
-            torch.take(row, idx, out=dst)
-        return out.reshape(prepared.shape[0], u1 - u0, self.n_cells)
+        return take_rows(prepared, self.index, inputs, self.n_inputs, self.n_cells)

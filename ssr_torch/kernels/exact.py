@@ -23,7 +23,7 @@ import math
 import torch
 
 from ..errors import InputError
-from . import Kernel, axis_factors, interval_mass, register
+from . import Kernel, axis_factors, interval_mass, register, take_rows
 
 __all__ = ["ExactKernel", "window_halfwidth"]
 
@@ -149,9 +149,4 @@ class ExactKernel(Kernel):
         return idx.cpu().numpy(), val.cpu().numpy()
 
     def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
-        u0, u1, _ = inputs.indices(self.n_inputs)
-        rows = self.row_ids[u0 * self.n_cells:u1 * self.n_cells]
-        out = prepared.new_empty(prepared.shape[0], rows.numel())
-        for row, dst in zip(prepared, out):  # one flat take per value vector (fast on CPU)
-            torch.take(row, rows, out=dst)
-        return out.reshape(prepared.shape[0], u1 - u0, self.n_cells)
+        return take_rows(prepared, self.row_ids, inputs, self.n_inputs, self.n_cells)
