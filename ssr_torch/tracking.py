@@ -7,7 +7,8 @@ Entity paths of ``run.rrd``:
     ``value/q{k}``           V(q_k, ·) for each DFA state, colour-mapped images
     ``delta/delta1``, ``delta/delta2``  the δ1 and δ2 maps (worst input per cell)
     ``solver/residual``      max |V_l − V_{l−1}| per sweep, time line ``iteration``
-    ``satisfaction/regions`` the region outlines (line strips in image pixels)
+    ``satisfaction/regions`` the region outlines (line strips in image pixels), likewise
+                             ``value/q{k}/regions`` and ``delta/delta{1,2}/regions``
     ``satisfaction/trajectories``  closed-loop trajectories (line strips in image pixels)
     ``surface``              the satisfaction map as a 3-D mesh (x0, x1, S)
     ``trajectories/dfa_state/{t}`` DFA state of loop t over the time line ``step``
@@ -214,8 +215,10 @@ def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
         rec.log("surface", rr.Mesh3D(vertex_positions=pos, triangle_indices=tri,
                                      vertex_colors=col), static=True)
         if regions:
-            rec.log("satisfaction/regions", rr.LineStrips2D(_outline_strips(grid, regions),
-                                                             labels=list(regions)), static=True)
+            outlines = rr.LineStrips2D(_outline_strips(grid, regions), labels=list(regions))
+            for img in ["satisfaction"] + [f"value/q{q}" for q in range(value.shape[0])] + list(
+                    maps or {}):
+                rec.log(f"{img}/regions", outlines, static=True)
     for name, m in (maps or {}).items():
         rec.log(name, rr.Image(to_image(m, "magma", float(np.max(m)))), static=True)
     for i, r in enumerate(residuals, start=1):

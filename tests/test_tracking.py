@@ -96,7 +96,8 @@ def test_batched_sweep_in_one_run(tmp_path):
 
     chunks = {str(c.entity_path): c for c in RrdReader(str(out / "run.rrd")).stream()}
     for e in ["/satisfaction", "/satisfaction/raw", "/satisfaction/regions", "/surface",
-              "/value/q0", "/delta/delta1", "/delta/delta2", "/solver/residual"]:
+              "/value/q0", "/value/q0/regions", "/delta/delta1", "/delta/delta2",
+              "/delta/delta1/regions", "/solver/residual"]:
         assert e in chunks, e
     fmt = chunks["/satisfaction"].to_record_batch().column("Image:format").to_pylist()[0][0]
     assert (fmt["width"], fmt["height"]) == (100, 100)
