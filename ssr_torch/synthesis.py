@@ -219,30 +219,35 @@ def robust_value_iteration(
     converged = interrupted = False
     start = time.perf_counter()
     it = 0
+    def backup(V: torch.Tensor, with_policy: bool):
+        """T(V) (and its maximising inputs), inputs in chunks that fit the memory plan."""
+        W = torch.minimum(_worst_successor(active_succ, V), fixed).reshape(B * Qa, N)
+        prepared = kernel.prepare(W)
+        best = arg_best = None
+        for u0 in range(0, U, plan.input_chunk):
+            u1 = min(U, u0 + plan.input_chunk)
+            E = kernel.gather(prepared, slice(u0, u1)).reshape(B, Qa, u1 - u0, N)
+            if penalty.shape[2] != 1:
+                E.sub_(penalty[:, :, u0:u1])
+            if with_policy:
+                val, arg = E.max(dim=2)
+            else:
+                val, arg = E.amax(dim=2), None
+            if penalty.shape[2] == 1:  # the same penalty for every input: subtract after the max
+                val = val.sub_(penalty[:, :, 0])
+            if best is None:
+                best, arg_best = val, (None if arg is None else arg + u0)
+            else:
+                better = val > best
+                best = torch.where(better, val, best)
+                if with_policy:
+                    arg_best = torch.where(better, arg + u0, arg_best)
+        return best.clamp_(0.0, 1.0), arg_best  # the clamp commutes with the max
+
     with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
         while Qa and it < max_iter and not stop["set"]:
-            W = torch.minimum(_worst_successor(active_succ, V), fixed).reshape(B * Qa, N)
-            prepared = kernel.prepare(W)
-            best = policy_new = None
-            for u0 in range(0, U, plan.input_chunk):
-                u1 = min(U, u0 + plan.input_chunk)
-                E = kernel.gather(prepared, slice(u0, u1)).reshape(B, Qa, u1 - u0, N)
-                if penalty.shape[2] == 1:  # same penalty for every input: subtract after the max
-                    val, arg = E.max(dim=2)
-                    val = val.sub_(penalty[:, :, 0])
-                else:
-                    val, arg = E.sub_(penalty[:, :, u0:u1]).max(dim=2)
-                # (the clamp to [0, 1] commutes with the max: done once below)
-                if best is None:
-                    best, policy_new = val, arg
-                else:
-                    better = val > best
-                    best = torch.where(better, val, best)
-                    policy_new = torch.where(better, arg + u0, policy_new)
-            best.clamp_(0.0, 1.0)
-            policy = policy_new
-            del prepared
-            res = float((best - V).abs().max())
+            best, _ = backup(V, with_policy=False)
+            res = float((best - V).abs_().max())
             V = best
             it += 1
             residuals.append(res)
@@ -254,6 +259,10 @@ def robust_value_iteration(
                 converged = True
                 break
         interrupted = stop["set"] and not converged
+    if Qa:
+        # the stationary policy μ* = argmax of T(V) at the final iterate (Prop. 1); V itself is
+        # kept (it is the certified bound), T(V) ≥ V only adds the inputs that attain it
+        _, policy = backup(V, with_policy=True)
     if not Qa:
         converged = True
     vt[:, act_idx] = V
