@@ -172,6 +172,7 @@ def robust_value_iteration(
     memory_budget: Optional[int] = None,
     progress: Optional[bool] = None,
     callback: Optional[Callable[[int, float], None]] = None,
+    policy: Optional[torch.Tensor] = None,
 ) -> ValueIterationResult:
     """Iterate the (ε, δ)-robust operator from V_0 = 0.
 
@@ -187,6 +188,9 @@ def robust_value_iteration(
         memory_budget: bytes the iteration may use (None: no limit, all inputs at once).
         progress: show a progress bar (default: when stderr is a terminal).
         callback: called as ``callback(l, residual)`` after every sweep.
+        policy: [B or 1, Q, N] a fixed stationary policy (input indices) to *evaluate* instead of
+            maximising: V_l is then the l-step robust value of that policy (e.g. the H-step
+            bound of a synthesised controller, which the Monte Carlo check compares against).
     """
     dev, dt = kernel.device, kernel.dtype
     Q, N, U = successors.shape[0], kernel.n_cells, kernel.n_inputs
@@ -210,7 +214,6 @@ def robust_value_iteration(
     vt = torch.zeros(B, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
     V = torch.zeros(B, Qa, N, dtype=dt, device=dev)
-    policy = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
     # W(q, ·) = min(fixed part over accepting (1) and sink (0) successors, min over active ones)
     succ_act = successors[act_idx]  # [Qa, Q, N]
     fixed = _worst_successor(succ_act & ~active[None, :, None], vt[:1])[0]  # [Qa, N], 2 = none
@@ -219,6 +222,9 @@ def robust_value_iteration(
     converged = interrupted = False
     start = time.perf_counter()
     it = 0
+    fixed_pol = None if policy is None else (
+        torch.as_tensor(policy, device=dev).long()[:, act_idx].expand(B, Qa, N))
+
     def backup(V: torch.Tensor, with_policy: bool):
         """T(V) (and its maximising inputs), inputs in chunks that fit the memory plan."""
         W = torch.minimum(_worst_successor(active_succ, V), fixed).reshape(B * Qa, N)
@@ -229,6 +235,15 @@ def robust_value_iteration(
             E = kernel.gather(prepared, slice(u0, u1)).reshape(B, Qa, u1 - u0, N)
             if penalty.shape[2] != 1:
                 E.sub_(penalty[:, :, u0:u1])
+            if fixed_pol is not None:  # evaluate the given policy: pick its input, no max
+                pick = E.gather(2, (fixed_pol - u0).clamp(0, u1 - u0 - 1)[:, :, None])[:, :, 0]
+                mine = (fixed_pol >= u0) & (fixed_pol < u1)
+                if penalty.shape[2] == 1:
+                    pick = pick - penalty[:, :, 0]
+                best = torch.where(mine, pick, best if best is not None else
+                                   torch.full_like(pick, -1.0))
+                arg_best = fixed_pol
+                continue
             if with_policy:
                 val, arg = E.max(dim=2)
             else:
@@ -259,17 +274,18 @@ def robust_value_iteration(
                 converged = True
                 break
         interrupted = stop["set"] and not converged
+    chosen = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
     if Qa:
         # the stationary policy μ* = argmax of T(V) at the final iterate (Prop. 1); V itself is
         # kept (it is the certified bound), T(V) ≥ V only adds the inputs that attain it
-        _, policy = backup(V, with_policy=True)
+        _, chosen = backup(V, with_policy=True)
     if not Qa:
         converged = True
     vt[:, act_idx] = V
     seconds = time.perf_counter() - start
 
     pol_full = torch.full((B, Q, N), -1, dtype=torch.long, device=dev)
-    pol_full[:, act_idx] = policy
+    pol_full[:, act_idx] = chosen
     sat = _worst_successor(successors[initial:initial + 1], vt)[:, 0]
     return ValueIterationResult(
         value=vt, policy=pol_full, satisfaction=sat, iterations=it,

@@ -49,10 +49,12 @@ def validate(vcfg, system, abstraction, controller: Controller):
     if H < 1:
         raise InputError("validate.horizon", f"must be a positive integer, got {vcfg.horizon}")
     thetas, inside = validation_thetas(vcfg, system)
+    # the H-step robust value of the controller's own stationary policy (not of the H-step
+    # optimal, time-varying one): what the closed loop is guaranteed within H steps
     solH = robust_value_iteration(abstraction.kernel, abstraction.successors,
                                   torch.tensor(dfa.accepting), abstraction.delta[:1],
                                   initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
-                                  progress=False)
+                                  progress=False, policy=controller.policy[None])
     bound_H = solH.satisfaction[0].cpu().double().numpy()
     report = monte_carlo_check(system, controller, bound_H, thetas, horizon=H,
                                cells=int(vcfg.cells), trajectories=int(vcfg.trajectories),

@@ -26,7 +26,7 @@ def linear(radius=0.09, cov=0.5):
 
 
 def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, regions=REGIONS,
-          formula="!p2 U p1", lo=(-10, -10), hi=(10, 10), inputs=3):
+          formula="!p2 U p1", lo=(-10, -10), hi=(10, 10), inputs=3, horizon=H):
     g = Grid(lo, hi, cells)
     regions = make_regions(regions, 2)
     solver = SolverOptions(backend=backend)
@@ -36,7 +36,8 @@ def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, r
     sol = synthesize(ab, solver).solution
     dfa = ab.dfa
     solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(dfa.accepting), ab.delta,
-                                  initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H)
+                                  initial=dfa.initial, sink=dfa.sink, tol=0.0,
+                                  max_iter=horizon, policy=sol.policy)
     ctl = Controller.from_abstraction(ab, sol, formula, regions)
     return ab, ctl, solH.satisfaction[0].numpy()
 
@@ -89,14 +90,14 @@ def test_teeth_delta_forced_to_zero_with_a_large_theta():
 
 
 def test_teeth_wrong_noise_scale():
-    """A certificate computed for Σ = 0.05 I (Θ = {0}, δ = 0) fails for a plant with Σ = 3 I."""
-    ab, ctl, bound = synth(linear(radius=0.0, cov=0.05), eps2=None, cells=(100, 100))
-    truth = linear(radius=0.0, cov=3.0)
-    res = monte_carlo_check(truth, ctl, bound, truth.theta_set.vertices, horizon=H, cells=15,
+    """A certificate computed for Σ = 0.02 I (Θ = {0}, δ = 0) fails for a plant with Σ = 2 I."""
+    ab, ctl, bound = synth(linear(radius=0.0, cov=0.02), eps2=None, cells=(150, 150), horizon=40)
+    truth = linear(radius=0.0, cov=2.0)
+    res = monte_carlo_check(truth, ctl, bound, truth.theta_set.vertices, horizon=40, cells=15,
                             trajectories=300)
     assert res["violations"] > 0
-    same = monte_carlo_check(linear(radius=0.0, cov=0.05), ctl, bound,
-                             truth.theta_set.vertices, horizon=H, cells=15, trajectories=300)
+    same = monte_carlo_check(linear(radius=0.0, cov=0.02), ctl, bound,
+                             truth.theta_set.vertices, horizon=40, cells=15, trajectories=300)
     assert same["violations"] == 0
 
 

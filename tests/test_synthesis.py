@@ -213,3 +213,22 @@ def test_sigint_stops_with_a_sound_iterate():
     assert torch.equal(res.value, three.value)
     # the handler is gone afterwards
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_policy_evaluation_mode():
+    """With a fixed policy the iteration evaluates it: hand-computed for the 3-state MDP."""
+    dfa, succ = reach_masks([False, False, True])
+    d = 0.01
+    acc = torch.tensor(dfa.accepting)
+    delta = torch.tensor(d, dtype=torch.float64)
+    # always input b: V(1) = 0.9 − δ, V(0) = V(1) − δ, whatever the horizon ≥ 2
+    pol_b = torch.ones(1, dfa.n_states, 3, dtype=torch.long)
+    res = robust_value_iteration(MatrixKernel(P3), succ, acc, delta, tol=1e-300, max_iter=5,
+                                 policy=pol_b)
+    assert res.value[0, 0, :2].numpy() == pytest.approx([0.9 - 2 * d, 0.9 - d], abs=1e-12)
+    # the optimal policy evaluated equals the optimal value iteration
+    opt = robust_value_iteration(MatrixKernel(P3), succ, acc, delta, tol=1e-13)
+    ev = robust_value_iteration(MatrixKernel(P3), succ, acc, delta, tol=1e-13, policy=opt.policy)
+    assert torch.allclose(ev.value, opt.value, atol=1e-10)
+    # and any fixed policy is never better than the optimum
+    assert torch.all(res.value <= opt.value + 1e-12)
