@@ -205,12 +205,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     sol = result.solution
     seconds = dict(result.seconds)
 
-    summary, arrays = _batch_summary(cfg, abstraction, sol, solver, 0)
-    batch = [] if not _plain(cfg.sweep.theta_radii) else [
-        _batch_summary(cfg, abstraction, sol, solver, b) for b in range(len(abstraction.theta_sets))]
+    radii = _plain(cfg.sweep.theta_radii) or []
+    per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
+               for b in range(len(abstraction.theta_sets))]
+    # one result per Θ of a sweep (copies: the top-level summary gets more fields below)
+    batch = [(dict(s_, theta_radius=r), arr) for r, (s_, arr) in zip(radii, per_set)]
+    summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
     if batch:
-        summary["sweep"] = [dict(theta_radius=r, **{k: s_[k] for k in SWEEP_KEYS})
-                            for r, (s_, _) in zip(_plain(cfg.sweep.theta_radii), batch)]
+        summary["sweep"] = [{k: s_[k] for k in ("theta_radius",) + SWEEP_KEYS} for s_, _ in batch]
     sat, value, delta, d1, d2 = (arrays[k] for k in ("satisfaction", "value", "delta", "delta1",
                                                       "delta2"))
     certified, method = summary["certified"], summary["delta1_method"]
@@ -229,7 +231,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             sub = stage / f"theta_{b:02d}"
             sub.mkdir()
             np.savez_compressed(sub / "arrays.npz", inputs=abstraction.inputs, **arr_b, **axes)
-            write_json(sub / "result.json", dict(s_b, theta_radius=_plain(cfg.sweep.theta_radii)[b]))
+            write_json(sub / "result.json", s_b)
         if cfg.tracking.enabled:
             ax = list(axes.values())
             note = "" if certified else "  (NOT certified)"
