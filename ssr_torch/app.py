@@ -113,7 +113,11 @@ def abstraction_from_config(cfg):
                                     _plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver,
                                     theta_sets=theta_sets,
                                     delta1_mode=cfg.abstraction.delta1_mode,
-                                    per_input_bounds=cfg.abstraction.per_input_bounds)
+                                    per_input_bounds=cfg.abstraction.per_input_bounds,
+                                    interface=cfg.abstraction.interface,
+                                    feedback=_plain(cfg.abstraction.feedback),
+                                    K=_plain(cfg.abstraction.K),
+                                    relation_D=_plain(cfg.abstraction.relation_D))
     return system, abstraction, regions
 
 
@@ -178,6 +182,10 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
         "memory": sol.memory.as_dict(),
         "snap": solver.snap_order,
         "snap_radius": abstraction.stage2.r_s,
+        "interface": cfg.abstraction.interface,
+        "K": None if abstraction.stage2.K is None else abstraction.stage2.K.tolist(),
+        "feedback_max": (None if abstraction.stage2.feedback is None
+                         else abstraction.stage2.feedback.tolist()),
         "satisfaction_max": float(sat.max()),
         "satisfaction_mean": float(sat.mean()),
         "satisfaction_at": at,

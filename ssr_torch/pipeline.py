@@ -17,8 +17,8 @@ import torch
 from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .similarity import (Stage2, cell_bounds, delta1_linear, rounding_radius,
-                         stage2_linear, stage2_nonlinear_rho)
+from .similarity import (Stage2, cell_bounds, delta1_linear, feedback_gain_linear,
+                         rounding_radius, stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
 from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
@@ -147,6 +147,10 @@ def build_abstraction(
     theta_sets: Optional[Sequence[ParameterSet]] = None,
     delta1_mode: str = "cell",
     per_input_bounds: bool = False,
+    interface: str = "direct",
+    feedback=0.4,
+    K=None,
+    relation_D=None,
 ) -> Abstraction:
     """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration).
 
@@ -158,6 +162,12 @@ def build_abstraction(
             value iteration solves them all (δ has shape [B, U, N]).
         delta1_mode, per_input_bounds: nonlinear systems only, see
             :func:`ssr_torch.similarity.cell_bounds`.
+        interface: ``direct`` (û = ũ) or ``feedback`` (û = ũ + K(x̂ − x̃), LTI models): the
+            fraction ``feedback`` of each input's half range is reserved for K(x̂ − x̃) and the
+            abstract inputs are gridded on the rest; K is given or chosen
+            (:func:`ssr_torch.similarity.feedback_gain_linear`).
+        relation_D: the shape D of the relation ‖x̂ − x̃‖_M ≤ ρ in whitened coordinates
+            (LTI models; None: the ball).
     """
     seconds: Dict[str, float] = {}
     if grid.dim != system.state_dim:
@@ -182,7 +192,25 @@ def build_abstraction(
     dfa = formula_to_dfa(formula_ast, aps)
     seconds["spec"] = time.perf_counter() - t
 
-    U = input_levels(system.input_lo, system.input_hi, inputs_per_axis)
+    if interface not in ("direct", "feedback"):
+        raise InputError("abstraction.interface", f"must be direct or feedback, got {interface!r}")
+    half = (np.asarray(system.input_hi) - np.asarray(system.input_lo)) / 2.0
+    budget = None
+    if interface == "feedback":
+        if not isinstance(system, LinearParametricSystem):
+            raise InputError("abstraction.interface", "the feedback interface is built for "
+                             "linear systems only so far")
+        frac = np.broadcast_to(np.asarray(feedback, dtype=np.float64), half.shape)
+        if np.any(frac <= 0) or np.any(frac >= 1):
+            raise InputError("abstraction.feedback", f"must lie strictly between 0 and 1 (a "
+                             f"fraction of each input's half range), got {feedback}: "
+                             "1 leaves no abstract inputs")
+        budget = frac * half
+    elif K is not None:
+        raise InputError("abstraction.K", "a gain needs abstraction.interface=feedback")
+    lo_u = np.asarray(system.input_lo) + (0 if budget is None else budget)
+    hi_u = np.asarray(system.input_hi) - (0 if budget is None else budget)
+    U = input_levels(lo_u, hi_u, inputs_per_axis)
     centres = grid.centres(dtype=torch.float64, device=dev)
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
     means = nominal_means(system, grid, centres, u)  # [U, N, n]
@@ -195,13 +223,18 @@ def build_abstraction(
                            for th in theta_sets])
         seconds["stage1"] = time.perf_counter() - t
         t = time.perf_counter()
-        st2 = stage2_linear(system, grid, eps2, r_s=r_s)
+        if budget is not None and K is None:
+            K, _ = feedback_gain_linear(system, grid, eps2, budget, snap, relation_D)
+        st2 = stage2_linear(system, grid, eps2, snap=snap, K=K, D=relation_D, budget=budget)
         seconds["stage2"] = time.perf_counter() - t
         # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
         delta = torch.as_tensor(delta1 + st2.delta2, dtype=torch.float64).reshape(-1, 1, 1)
         bounds = None
     else:
         t = time.perf_counter()
+        if relation_D is not None:
+            raise InputError("abstraction.relation_D", "ellipsoidal relations are built for "
+                             "linear systems only so far")
         rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, r_s)
         per_set = [cell_bounds(dataclasses.replace(system, theta_set=th), grid, centres, u, rho,
                                r, r_s, delta1_mode, per_input_bounds) for th in theta_sets]

@@ -78,7 +78,8 @@ class Controller:
     (``step`` reads the current real state; its first call after ``reset`` uses x0).
 
     Attributes (fixed): grid, inputs [U, m], policy [Q, N] (input index, −1 where none),
-    dfa_delta [Q, 2^k], accepting [Q], aps, regions, rho, r, r_s, snap, chol (L), C, system_spec.
+    dfa_delta [Q, 2^k], accepting [Q], aps, regions, rho, r, r_s, snap, chol (L), C, system_spec,
+    K (feedback gain or None), D (relation shape or None).
     Attributes (state, after ``reset``): x [T, n] (= x̂), cell [T] (grid state, −1 outside),
     q [T] (DFA state), k (steps taken), relation [T] (‖x̂ − x̃‖_Σ, always ≤ ρ).
     """
@@ -100,11 +101,18 @@ class Controller:
     C: np.ndarray
     system_spec: dict
     nominal: Optional[Any] = None  # f0(x, u); built from system_spec when not given
+    K: Optional[np.ndarray] = None  # feedback interface û = ũ + K(x̂ − x̃); None: û = ũ
+    D: Optional[np.ndarray] = None  # relation shape in whitened coordinates; None: the ball
 
     def __post_init__(self) -> None:
         if self.nominal is None:
             self.nominal = nominal_from_spec(self.system_spec)
-        self._Linv = torch.as_tensor(np.linalg.inv(self.chol), dtype=torch.float64)
+        Linv = np.linalg.inv(self.chol)
+        if self.D is not None:  # the relation's metric ‖v‖_M = ‖D^{1/2} L⁻¹ v‖
+            w, V = np.linalg.eigh(np.asarray(self.D, dtype=np.float64))
+            Linv = (V * np.sqrt(w)) @ V.T @ Linv
+        self._Linv = torch.as_tensor(Linv, dtype=torch.float64)
+        self._K = None if self.K is None else torch.as_tensor(np.asarray(self.K), dtype=torch.float64)
         self._centres = self.grid.centres()
         self._C = torch.as_tensor(self.C, dtype=torch.float64)
         self.x = self.cell = self.q = None
@@ -123,7 +131,8 @@ class Controller:
             regions=dict(regions), formula=formula, rho=st2.rho, r=st2.r, r_s=st2.r_s,
             snap=getattr(kernel, "snap", None) if kernel.name == "conv" else None,
             chol=abstraction.system.noise.chol, C=abstraction.system.C,
-            system_spec=system_spec(abstraction.system), nominal=abstraction.system.nominal_mean)
+            system_spec=system_spec(abstraction.system), nominal=abstraction.system.nominal_mean,
+            K=st2.K, D=st2.D)
 
     def save(self, path: Path) -> None:
         """Write ``path`` (.npz: policy, inputs, DFA table; JSON metadata inside)."""
@@ -138,6 +147,8 @@ class Controller:
             "rho": self.rho, "r": self.r, "r_s": self.r_s, "snap": self.snap,
             "chol": np.asarray(self.chol).tolist(), "C": np.asarray(self.C).tolist(),
             "system": self.system_spec, "initial": self.initial,
+            "K": None if self.K is None else np.asarray(self.K).tolist(),
+            "D": None if self.D is None else np.asarray(self.D).tolist(),
         }
         with open(path, "wb") as fh:
             np.savez_compressed(fh, policy=self.policy.numpy(), inputs=self.inputs.numpy(),
@@ -170,7 +181,8 @@ class Controller:
             aps=tuple(meta["aps"]), regions=make_regions(meta["regions"], len(meta["C"])),
             formula=meta["formula"], rho=meta["rho"], r=meta["r"], r_s=meta["r_s"],
             snap=meta["snap"], chol=np.asarray(meta["chol"]), C=np.asarray(meta["C"]),
-            system_spec=meta["system"])
+            system_spec=meta["system"], K=None if meta["K"] is None else np.asarray(meta["K"]),
+            D=None if meta["D"] is None else np.asarray(meta["D"]))
 
     # ------------------------------------------------------------------ running
     def letters(self, x: torch.Tensor) -> torch.Tensor:
@@ -202,10 +214,9 @@ class Controller:
         x_next = torch.as_tensor(x_next, dtype=torch.float64)
         inside = self.cell >= 0
         xt = self._centres[self.cell.clamp(min=0)]
-        u = self._u
-        m = self.nominal(xt, u)  # f0(x̃, ũ)
+        m = self.nominal(xt, self._ut)  # f0(x̃, ũ)
         m_snap = snap_means(self.grid, m, self.snap)[0] if self.snap else m
-        delta = self.nominal(self.x, u) - m  # Δ = f0(x̂, ũ) − f0(x̃, ũ)
+        delta = self.nominal(self.x, self._u) - m  # Δ = f0(x̂, û) − f0(x̃, ũ)
         budget = self.rho - self.r - self.r_s
         norm = torch.linalg.vector_norm(delta @ self._Linv.T, dim=-1, keepdim=True)
         c = delta * torch.clamp(budget / norm.clamp(min=1e-300), max=1.0)
@@ -225,13 +236,18 @@ class Controller:
         if self._pending:
             self.observe(x)
         idx = self.policy[self.q, self.cell.clamp(min=0)].clamp(min=0)  # −1 (done/outside) → 0
-        self._u = self.inputs[idx]
+        self._ut = self.inputs[idx]  # ũ = μ*(x̃, q)
+        self._u = self._ut
+        if self._K is not None:  # û = ũ + K(x̂ − x̃), x̂ = x; where x̃ left the grid: ũ only
+            xt = self._centres[self.cell.clamp(min=0)]
+            fb = (x - xt) @ self._K.T
+            self._u = self._ut + torch.where((self.cell >= 0)[:, None], fb, torch.zeros_like(fb))
         self._pending = True
         return self._u.clone()
 
     @property
     def relation(self) -> torch.Tensor:
-        """‖x̂ − x̃‖_Σ per loop (inf where the grid state left the grid)."""
+        """‖x̂ − x̃‖_M per loop (the relation's metric; inf where the grid state left the grid)."""
         xt = self._centres[self.cell.clamp(min=0)]
         d = torch.linalg.vector_norm((self.x - xt) @ self._Linv.T, dim=-1)
         return torch.where(self.cell >= 0, d, torch.full_like(d, float("inf")))

@@ -49,12 +49,16 @@ class Stage2:
     """Result of the stage-2 analysis (grid model M̃ against the nominal model M̂).
 
     Attributes:
-        rho: radius of the relation R2 = {‖x̂ − x̃‖_Σ ≤ ρ}.
-        eps2: sup over R2 of the output distance, ρ·‖C L‖₂.
+        rho: radius of the relation R2 = {‖x̂ − x̃‖_M ≤ ρ}, ‖v‖_M = ‖D^{1/2} L⁻¹ v‖₂
+            (D = I: the whitened ball).
+        eps2: sup over R2 of the output distance, ρ·‖C L D^{-1/2}‖₂.
         delta2: δ2 (a constant for an LTI nominal model).
-        r: max whitened norm of the rounding error of Π (half the whitened cell diagonal).
-        r_s: max whitened norm of the mean snapping (0 for the exact kernel).
-        contraction: ‖L⁻¹ A L‖₂.
+        r: max ‖·‖_M of the rounding error of Π.
+        r_s: max ‖·‖_M of the mean snapping (0 for the exact kernel).
+        contraction: κ = ‖D^{1/2} L⁻¹ (A + BK) L D^{-1/2}‖₂.
+        K: the feedback gain of the interface û = ũ + K(x̂ − x̃) (None: û = ũ).
+        D: the relation's shape in whitened coordinates (None: identity).
+        feedback: per input axis, sup over R2 of |K(x̂ − x̃)| (None without feedback).
     """
 
     rho: float
@@ -63,59 +67,140 @@ class Stage2:
     r: float
     r_s: float
     contraction: float
+    K: Optional[np.ndarray] = None
+    D: Optional[np.ndarray] = None
+    feedback: Optional[np.ndarray] = None
 
 
-def rounding_radius(grid: Grid, chol: np.ndarray, fraction: float = 1.0) -> float:
-    """max over the box [−f·h/2, f·h/2]^d of ‖L⁻¹e‖₂ (a convex function: at a corner).
+def _relation_metric(chol: np.ndarray, D: Optional[np.ndarray]):
+    """(Q, Q⁻¹) with Q = D^{1/2} (symmetric), checking D; the metric is ‖v‖_M = ‖Q L⁻¹ v‖."""
+    n = chol.shape[0]
+    if D is None:
+        return np.eye(n), np.eye(n)
+    D = np.asarray(D, dtype=np.float64)
+    if D.shape != (n, n) or not np.allclose(D, D.T):
+        raise InputError("abstraction.relation_D", f"must be a symmetric {n}x{n} matrix")
+    w, V = np.linalg.eigh(D)
+    if w.min() <= 0:
+        raise InputError("abstraction.relation_D", "must be positive definite")
+    return (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
 
-    f = 1 gives r (the rounding of Π); f = 1/s gives r_s (snapping of order s).
+
+def rounding_radius(grid: Grid, chol: np.ndarray, fraction: float = 1.0,
+                    Q: Optional[np.ndarray] = None) -> float:
+    """max over the box [−f·h/2, f·h/2]^d of ‖Q L⁻¹e‖₂ (a convex function: at a corner).
+
+    f = 1 gives r (the rounding of Π); f = 1/s gives r_s (snapping of order s); Q = D^{1/2}
+    (default I) is the relation's shape.
     """
     corners = grid.rounding_vertices(fraction)
-    return float(np.max(np.linalg.norm(np.linalg.solve(chol, corners.T), axis=0)))
+    z = np.linalg.solve(chol, corners.T)
+    if Q is not None:
+        z = Q @ z
+    return float(np.max(np.linalg.norm(z, axis=0)))
+
+
+def _feedback_terms(system, K, Q, Qinv):
+    """κ, ‖C L Q⁻¹‖, ‖Q⁻¹‖ and the per-axis gains ‖K_i L Q⁻¹‖ of a gain K (or None)."""
+    L = system.noise.chol
+    Acl = system.A if K is None else system.A + system.B @ K
+    kappa = float(np.linalg.norm(Q @ np.linalg.solve(L, Acl @ L) @ Qinv, 2))
+    out_gain = float(np.linalg.norm(system.C @ L @ Qinv, 2))
+    gains = None if K is None else np.linalg.norm(K @ L @ Qinv, axis=1)
+    return kappa, out_gain, float(np.linalg.norm(Qinv, 2)), gains
 
 
 def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[float],
-                  r_s: float = 0.0) -> Stage2:
-    """ε2/δ2 of the gridding of the LTI nominal model (DESIGN §4).
+                  r_s: float = 0.0, *, snap: Optional[int] = None, K=None, D=None,
+                  budget=None) -> Stage2:
+    """ε2/δ2 of the gridding of the LTI nominal model (DESIGN §4), with an optional feedback
+    interface û = ũ + K(x̂ − x̃) and an ellipsoidal relation ‖x̂ − x̃‖_M ≤ ρ.
 
-    With ŵ = w̃ + γ2 where γ2 shrinks the mean mismatch Δ = A(x̂ − x̃) just enough,
-    δ2 = tv(max(0, κρ − (ρ − r − r_s))), κ = ‖L⁻¹AL‖₂, because sup_{R2} ‖Δ‖_Σ ≤ κρ.
+    With ŵ = w̃ + γ2 where γ2 shrinks the mean mismatch Δ = (A + BK)(x̂ − x̃) radially (in the
+    M-norm) just enough, ‖L⁻¹γ2‖ ≤ ‖D^{-1/2}‖₂ (‖Δ‖_M − (ρ − r − r_s))⁺ and ‖Δ‖_M ≤ κρ, so
+
+        δ2 = tv(‖D^{-1/2}‖₂ · max(0, κρ − (ρ − r − r_s))).
+
+    D = I and K = None give the plain ball and interface: δ2 = tv(max(0, κρ − (ρ − r − r_s))).
 
     Args:
-        eps2: the output error ε2 to allow (then ρ = ε2/‖CL‖₂ and δ2 follows), or ``None`` for
-            the smallest ε2 with δ2 = 0, ρ = (r + r_s)/(1 − κ).
-        r_s: the extra rounding of a snapped kernel (0 for the exact and dense kernels).
+        eps2: the output error ε2 to allow (then ρ = ε2/‖CLD^{-1/2}‖₂ and δ2 follows), or
+            ``None`` for the smallest ε2 with δ2 = 0, ρ = (r + r_s)/(1 − κ).
+        r_s: the snapping error for D = I (ignored when ``snap`` is given: then r_s is the
+            M-norm radius of the h/(2s) box).
+        K: [m, n] feedback gain; budget: [m] the most |K(x̂ − x̃)| may reach per input axis
+            (checked over the whole relation).
     Raises:
-        InputError: ε2 below the grid's rounding error (no relation can hold).
+        InputError: ε2 below the grid's rounding error, a K that breaks the budget, a bad D.
         InfeasibleError: δ2 = 0 asked for but κ ≥ 1.
     """
     L = system.noise.chol
-    Linv = np.linalg.inv(L)
-    kappa = float(np.linalg.norm(Linv @ system.A @ L, 2))
-    out_gain = float(np.linalg.norm(system.C @ L, 2))
-    r = rounding_radius(grid, L)
+    Q, Qinv = _relation_metric(L, D)
+    K = None if K is None else np.asarray(K, dtype=np.float64)
+    if K is not None and K.shape != (system.input_dim, system.state_dim):
+        raise InputError("abstraction.K", f"must be {system.input_dim}x{system.state_dim}, "
+                         f"got {K.shape}")
+    kappa, out_gain, qinv, gains = _feedback_terms(system, K, Q, Qinv)
+    r = rounding_radius(grid, L, 1.0, Q)
+    if snap is not None:
+        r_s = rounding_radius(grid, L, 1.0 / snap, Q)
     need = r + r_s
     if eps2 is None:
         if kappa >= 1.0:
             raise InfeasibleError(
                 "abstraction.eps2",
-                f"δ2 = 0 is unreachable: ‖L⁻¹AL‖₂ = {kappa:.4g} ≥ 1 (no contraction); "
-                "set abstraction.eps2 to a number to get δ2 > 0",
+                f"δ2 = 0 is unreachable: the contraction κ = {kappa:.4g} ≥ 1; "
+                "set abstraction.eps2 to a number to get δ2 > 0 (or use a feedback interface)",
             )
-        rho = need / (1.0 - kappa)
-        return Stage2(rho, rho * out_gain, 0.0, r, r_s, kappa)
-    eps2 = float(eps2)
-    if not math.isfinite(eps2) or eps2 <= 0:
-        raise InputError("abstraction.eps2", f"must be a positive number or null, got {eps2}")
-    rho = eps2 / out_gain
-    if rho < need:
-        raise InputError(
-            "abstraction.eps2",
-            f"{eps2:.4g} is smaller than the grid's rounding error {need * out_gain:.4g} "
-            "(refine grid.cells or raise abstraction.eps2)",
-        )
-    delta2 = tv_gaussian(max(0.0, kappa * rho - (rho - need)))
-    return Stage2(rho, eps2, delta2, r, r_s, kappa)
+        rho, delta2 = need / (1.0 - kappa), 0.0
+    else:
+        eps2 = float(eps2)
+        if not math.isfinite(eps2) or eps2 <= 0:
+            raise InputError("abstraction.eps2", f"must be a positive number or null, got {eps2}")
+        rho = eps2 / out_gain
+        if rho < need:
+            raise InputError(
+                "abstraction.eps2",
+                f"{eps2:.4g} is smaller than the grid's rounding error {need * out_gain:.4g} "
+                "(refine grid.cells or raise abstraction.eps2)",
+            )
+        delta2 = tv_gaussian(qinv * max(0.0, kappa * rho - (rho - need)))
+    feedback = None if K is None else rho * gains
+    if feedback is not None and budget is not None:
+        budget = np.asarray(budget, dtype=np.float64)
+        over = np.nonzero(feedback > budget * (1 + 1e-12))[0]
+        if over.size:
+            i = int(over[0])
+            raise InputError("abstraction.K", f"K(x̂ − x̃) reaches {feedback[i]:.4g} on input "
+                             f"axis {i} over the relation, above its budget {budget[i]:.4g}")
+    return Stage2(rho, rho * out_gain if eps2 is None else eps2, delta2, r, r_s, kappa, K,
+                  None if D is None else np.asarray(D, dtype=np.float64), feedback)
+
+
+def feedback_gain_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[float],
+                         budget, snap: Optional[int] = None, D=None, steps: int = 2001):
+    """A gain K for the feedback interface of an LTI model, within the budget.
+
+    K(t) = −t·B⁺A, t ∈ [0, 1] (B⁺ the pseudo-inverse: for an invertible B, t = 1 makes
+    A + BK = 0, the exact optimum); the t that minimises ε2 (δ2 = 0 requested) or δ2 (ε2 given)
+    while sup over the relation of |K(x̂ − x̃)| stays within ``budget`` per input axis.
+    Every returned K is then analysed exactly by :func:`stage2_linear`.
+    """
+    base = -np.linalg.pinv(system.B) @ system.A
+    budget = np.asarray(budget, dtype=np.float64)
+    best, best_t = None, 0.0
+    for t in np.linspace(0.0, 1.0, steps):
+        try:
+            st = stage2_linear(system, grid, eps2, snap=snap, K=t * base, D=D, budget=budget)
+        except InputError:
+            continue
+        key = st.eps2 if eps2 is None else st.delta2
+        if best is None or key < best[0] - 1e-15:
+            best, best_t = (key, st), t
+    if best is None:
+        raise InfeasibleError("abstraction.feedback", "no feedback gain fits the budget with a "
+                              "valid relation; raise abstraction.feedback or abstraction.eps2")
+    return best_t * base, best[1]
 
 
 def compose(eps1: float, delta1, eps2: float, delta2):

@@ -1,0 +1,186 @@
+"""The feedback interface û = ũ + K(x̂ − x̃) and ellipsoidal relations (LTI)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch import (GaussianNoise, Grid, InfeasibleError, InputError, LinearParametricSystem,
+                       ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize,
+                       tv_gaussian)
+from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, simulate
+from ssr_torch.similarity import feedback_gain_linear, rounding_radius, stage2_linear
+from ssr_torch.synthesis import robust_value_iteration
+
+REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
+
+
+def linear(A=None, B=None, cov=0.5, radius=0.09):
+    return LinearParametricSystem(A=np.eye(2) * 0.9 if A is None else A,
+                                  B=np.eye(2) * 0.7 if B is None else B,
+                                  noise=GaussianNoise(np.eye(2) * cov),
+                                  theta_set=ParameterSet.box([-radius] * 2, [radius] * 2),
+                                  theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
+
+
+GRID = Grid([-10, -10], [10, 10], (150, 150))
+
+
+def test_deadbeat_gain_closed_form():
+    s = linear()
+    K = -np.linalg.inv(s.B) @ s.A
+    st = stage2_linear(s, GRID, None, K=K, budget=[0.4, 0.4])
+    r = 0.5 * math.sqrt(2) * (20 / 150) / math.sqrt(0.5)
+    assert st.contraction == pytest.approx(0.0, abs=1e-12)
+    assert st.rho == pytest.approx(r) and st.eps2 == pytest.approx(r * math.sqrt(0.5))
+    assert st.feedback == pytest.approx(r * np.linalg.norm(K @ s.noise.chol, axis=1))
+    # the chosen gain is the deadbeat one when the budget allows it
+    K_auto, st_auto = feedback_gain_linear(s, GRID, None, [0.4, 0.4])
+    assert np.allclose(K_auto, K) and st_auto.eps2 == pytest.approx(st.eps2)
+    # and the smallest ε2 with δ2 = 0 falls tenfold against û = ũ
+    assert st.eps2 < stage2_linear(s, GRID, None).eps2 / 9
+
+
+def test_tight_budget_scales_the_gain_down():
+    s = linear()
+    K, st = feedback_gain_linear(s, GRID, None, [0.02, 0.02])
+    assert np.all(st.feedback <= 0.02 * (1 + 1e-9))
+    assert 0 < st.contraction < 0.9 and st.eps2 < stage2_linear(s, GRID, None).eps2
+
+
+def test_non_invertible_input_matrix():
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    s = LinearParametricSystem(A=A, B=np.array([[0.0], [1.0]]), noise=GaussianNoise(np.eye(2) * 0.5),
+                               theta_set=ParameterSet.box([-0.05] * 2, [0.05] * 2), theta0=[0, 0],
+                               input_lo=[-1], input_hi=[1])
+    with pytest.raises(InfeasibleError):
+        stage2_linear(s, GRID, None)  # ‖A‖ > 1: no δ2 = 0 without feedback
+    direct = stage2_linear(s, GRID, 1.0)
+    K, st = feedback_gain_linear(s, GRID, 1.0, [0.5])
+    assert st.delta2 <= direct.delta2 and np.all(st.feedback <= 0.5 + 1e-12)
+
+
+def sample_ellipse(Q_inv, L, rho, n=20000, seed=0):
+    z = np.random.default_rng(seed).normal(size=(n, 2))
+    z = z / np.linalg.norm(z, axis=1, keepdims=True) * rho  # ‖Q L⁻¹ v‖ = ρ on the boundary
+    return z @ (L @ Q_inv).T
+
+
+def test_ellipsoidal_relation_formulas_hold_on_samples():
+    s = linear(A=np.array([[0.8, 0.3], [-0.2, 0.7]]))
+    D = np.array([[3.0, 0.5], [0.5, 1.0]])
+    w, V = np.linalg.eigh(D)
+    Q, Qinv = (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
+    L = s.noise.chol
+    K = np.array([[-0.5, -0.2], [0.1, -0.6]])
+    st = stage2_linear(s, GRID, 0.8, K=K, D=D, budget=[1.0, 1.0])
+    v = sample_ellipse(Qinv, L, st.rho)
+    M = lambda x: np.linalg.norm(x @ np.linalg.solve(L, np.eye(2)).T @ Q.T, axis=1)  # noqa: E731
+    assert np.allclose(M(v), st.rho)
+    assert np.linalg.norm(v, axis=1).max() <= st.eps2 * (1 + 1e-9)  # output distance (C = I)
+    dv = v @ (s.A + s.B @ K).T
+    assert M(dv).max() <= st.contraction * st.rho * (1 + 1e-9)
+    assert np.abs(v @ K.T).max(0) == pytest.approx(st.feedback, rel=1e-3)
+    # rounding radius in the M-norm: corners of the cell box
+    h = GRID.width / 2
+    corners = np.array([[a, b] for a in (-h[0], h[0]) for b in (-h[1], h[1])])
+    assert st.r == pytest.approx(M(corners).max())
+    # the δ2 bound: ‖L⁻¹γ2‖ ≤ ‖Q⁻¹‖(‖Δ‖_M − a)⁺ for the radial shrink used by the controller
+    a = st.rho - st.r - st.r_s
+    g = dv * np.clip(1 - a / M(dv), 0, None)[:, None]
+    tv_needed = tv_gaussian(np.linalg.norm(np.linalg.solve(L, g.T).T, axis=1).max())
+    assert tv_needed <= st.delta2 + 1e-12
+    # a D that is not positive definite is refused
+    with pytest.raises(InputError) as err:
+        stage2_linear(s, GRID, 0.8, D=np.array([[1.0, 2.0], [2.0, 1.0]]))
+    assert err.value.field == "abstraction.relation_D"
+
+
+def test_bad_feedback_settings():
+    s = linear()
+    regions = make_regions(REGIONS, 2)
+    with pytest.raises(InputError) as err:
+        build_abstraction(s, GRID, "!p2 U p1", regions, 3, None, interface="feedback", feedback=1.0)
+    assert err.value.field == "abstraction.feedback"
+    with pytest.raises(InputError) as err:
+        build_abstraction(s, GRID, "!p2 U p1", regions, 3, None, interface="feedback",
+                          feedback=0.01, K=(-np.linalg.inv(s.B) @ s.A).tolist())
+    assert err.value.field == "abstraction.K"
+    with pytest.raises(InputError) as err:
+        build_abstraction(s, GRID, "!p2 U p1", regions, 3, None, K=[[-1.0, 0.0], [0.0, -1.0]])
+    assert err.value.field == "abstraction.K"
+
+
+@pytest.fixture(scope="module")
+def feedback_case():
+    g = Grid([-10, -10], [10, 10], (100, 100))
+    regions = make_regions(REGIONS, 2)
+    ab = build_abstraction(linear(), g, "!p2 U p1", regions, 3, None, SolverOptions(),
+                           interface="feedback", feedback=0.2)
+    sol = synthesize(ab).solution
+    return ab, sol, Controller.from_abstraction(ab, sol, "!p2 U p1", regions), regions
+
+
+def test_feedback_beats_direct_and_passes_the_monte_carlo_check(feedback_case):
+    ab, sol, ctl, regions = feedback_case
+    direct = build_abstraction(linear(), ab.grid, "!p2 U p1", regions, 3, None, SolverOptions())
+    sol_d = synthesize(direct).solution
+    assert ab.eps < direct.eps / 9
+    assert sol.satisfaction.mean() > 1.5 * sol_d.satisfaction.mean()
+    H = 20
+    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(ab.dfa.accepting),
+                                  ab.delta, initial=ab.dfa.initial, sink=ab.dfa.sink, tol=0.0,
+                                  max_iter=H, policy=sol.policy)
+    system = linear()
+    thetas = np.vstack([system.theta_set.vertices, sample_thetas(system.theta_set, 2)])
+    res = monte_carlo_check(system, ctl, solH.satisfaction[0].numpy(), thetas, horizon=H,
+                            cells=15, trajectories=300)
+    assert res["checks"] == 15 * 6 and res["violations"] == 0
+
+
+def test_relation_and_budget_hold_along_the_loop(feedback_case, tmp_path):
+    ab, sol, ctl, _ = feedback_case
+    system = linear()
+    x = torch.tensor(np.random.default_rng(0).uniform(-9, 9, size=(300, 2)))
+    ctl.reset(x)
+    L = torch.as_tensor(system.noise.chol)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(12):
+        u = ctl.step(x)
+        assert torch.all((u - ctl._ut).abs() <= torch.as_tensor(ab.stage2.feedback) * (1 + 1e-9))
+        assert torch.all(u.abs() <= 1 + 1e-12)
+        x = system.mean(x, u, torch.tensor([0.09, -0.09], dtype=torch.float64)) + torch.randn(
+            300, 2, generator=gen, dtype=torch.float64) @ L.T
+        ctl.observe(x)
+        r = ctl.relation
+        assert torch.all(r[torch.isfinite(r)] <= ab.stage2.rho * (1 + 1e-9))
+    # save/load keeps the gain: identical closed loops
+    ctl.save(tmp_path / "c.npz")
+    back = Controller.load(tmp_path / "c.npz")
+    x0 = torch.tensor(np.random.default_rng(1).uniform(-9, 9, size=(100, 2)))
+    a = simulate(system, ctl, x0, torch.zeros(2), 8, seed=3)
+    b = simulate(system, back, x0, torch.zeros(2), 8, seed=3)
+    assert torch.equal(a.u, b.u) and np.allclose(back.K, ab.stage2.K)
+
+
+def test_tradeoff_script(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, str(root / "experiments" / "tradeoff.py"), "--eps2",
+                           "0.4", "0.8", "--out", str(tmp_path), "grid.cells=[100,100]",
+                           "abstraction.feedback=0.2"], capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads((tmp_path / "tradeoff.json").read_text())["rows"]
+    by = {(r["interface"], r["eps2"]): r for r in rows}
+    for e in (0.4, 0.8):
+        assert by["feedback", e]["delta2_max"] <= by["direct", e]["delta2_max"]
+        assert by["direct", e]["delta2_max"] > 0
+    assert by["direct", 0.4]["delta2_max"] > by["direct", 0.8]["delta2_max"]  # the trade-off
+    assert (tmp_path / "tradeoff.png").stat().st_size > 5000
+    assert (tmp_path / "tradeoff.rrd").exists()
