@@ -276,10 +276,13 @@ def robust_value_iteration(
         interrupted = stop["set"] and not converged
     chosen = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
     if Qa:
-        # the stationary policy μ* = argmax of T(V) at the final iterate (Prop. 1); V itself is
-        # kept (it is the certified bound), T(V) ≥ V only adds the inputs that attain it
+        # The stationary policy μ* = argmax of T(V) at the final iterate (Prop. 1); V itself is
+        # kept as the bound. It certifies μ*: V ≤ T(V) = T^μ*(V), so V ≤ lim (T^μ*)^k(V), and
+        # that limit is the robust value of μ* because T^μ* has a unique fixed point: every
+        # backup subtracts a penalty δ + m > 0 (m the rounding margin), so no closed set of
+        # cells can keep a positive value without reaching F.
         _, chosen = backup(V, with_policy=True)
-    if not Qa:
+    else:
         converged = True
     vt[:, act_idx] = V
     seconds = time.perf_counter() - start
