@@ -117,7 +117,8 @@ def abstraction_from_config(cfg):
                                     interface=cfg.abstraction.interface,
                                     feedback=_plain(cfg.abstraction.feedback),
                                     K=_plain(cfg.abstraction.K),
-                                    relation_D=_plain(cfg.abstraction.relation_D))
+                                    relation_D=_plain(cfg.abstraction.relation_D),
+                                    lqr_weight=cfg.abstraction.lqr_weight)
     return system, abstraction, regions
 
 

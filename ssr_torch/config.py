@@ -62,7 +62,8 @@ class AbstractionConfig:
     interface: str = "direct"  # direct: û = ũ; feedback: û = ũ + K(x̂ − x̃) (LTI)
     feedback: Any = 0.4  # feedback: fraction of each input's half range reserved for K(x̂ − x̃)
     K: Any = None  # feedback: the gain [m, n]; null: chosen within the budget
-    relation_D: Any = None  # relation shape D in whitened coordinates (LTI); null: the ball
+    relation_D: Any = None  # relation shape D in whitened coordinates; null: the ball (or LQR's)
+    lqr_weight: float = 1000.0  # nonlinear feedback: LQR input weight at the grid centre
 
 
 @dataclass

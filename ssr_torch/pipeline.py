@@ -17,8 +17,9 @@ import torch
 from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .similarity import (Stage2, cell_bounds, delta1_linear, feedback_gain_linear,
-                         rounding_radius, stage2_linear, stage2_nonlinear_rho)
+from .similarity import (Stage2, _relation_metric, cell_bounds, delta1_linear,
+                         feedback_gain_linear, nonlinear_feedback, rounding_radius, stage2_linear,
+                         stage2_nonlinear_rho)
 from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
 from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
@@ -112,6 +113,8 @@ class Abstraction:
         theta_sets: the B uncertainty sets; they share the kernel, only δ differs.
         bounds: per uncertainty set, the :class:`CellBounds` (δ1/δ2 maps) of a nonlinear
             system (None for LTI: constants).
+        feedback_gains: [N, m, n] the gain per cell of a nonlinear feedback interface (LTI
+            models use the single ``stage2.K``).
     """
 
     system: "System"
@@ -126,6 +129,7 @@ class Abstraction:
     delta: torch.Tensor
     theta_sets: tuple = ()
     bounds: Optional[tuple] = None
+    feedback_gains: Optional[torch.Tensor] = None
     seconds: Dict[str, float] = field(default_factory=dict)
 
 
@@ -151,6 +155,7 @@ def build_abstraction(
     feedback=0.4,
     K=None,
     relation_D=None,
+    lqr_weight: float = 1e3,
 ) -> Abstraction:
     """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration).
 
@@ -162,12 +167,14 @@ def build_abstraction(
             value iteration solves them all (δ has shape [B, U, N]).
         delta1_mode, per_input_bounds: nonlinear systems only, see
             :func:`ssr_torch.similarity.cell_bounds`.
-        interface: ``direct`` (û = ũ) or ``feedback`` (û = ũ + K(x̂ − x̃), LTI models): the
-            fraction ``feedback`` of each input's half range is reserved for K(x̂ − x̃) and the
-            abstract inputs are gridded on the rest; K is given or chosen
-            (:func:`ssr_torch.similarity.feedback_gain_linear`).
+        interface: ``direct`` (û = ũ) or ``feedback`` (û = ũ + K(x̂ − x̃)): the fraction
+            ``feedback`` of each input's half range is reserved for K(x̂ − x̃) and the abstract
+            inputs are gridded on the rest. LTI: one K, given or chosen
+            (:func:`ssr_torch.similarity.feedback_gain_linear`); input-affine nonlinear models:
+            a K per cell and a relation shape (:func:`ssr_torch.similarity.nonlinear_feedback`).
         relation_D: the shape D of the relation ‖x̂ − x̃‖_M ≤ ρ in whitened coordinates
-            (LTI models; None: the ball).
+            (None: the ball, or the LQR shape with a nonlinear feedback interface).
+        lqr_weight: nonlinear feedback: the input weight of the LQR design at the grid centre.
     """
     seconds: Dict[str, float] = {}
     if grid.dim != system.state_dim:
@@ -197,9 +204,6 @@ def build_abstraction(
     half = (np.asarray(system.input_hi) - np.asarray(system.input_lo)) / 2.0
     budget = None
     if interface == "feedback":
-        if not isinstance(system, LinearParametricSystem):
-            raise InputError("abstraction.interface", "the feedback interface is built for "
-                             "linear systems only so far")
         frac = np.broadcast_to(np.asarray(feedback, dtype=np.float64), half.shape)
         if np.any(frac <= 0) or np.any(frac >= 1):
             raise InputError("abstraction.feedback", f"must lie strictly between 0 and 1 (a "
@@ -208,6 +212,9 @@ def build_abstraction(
         budget = frac * half
     elif K is not None:
         raise InputError("abstraction.K", "a gain needs abstraction.interface=feedback")
+    if K is not None and not isinstance(system, LinearParametricSystem):
+        raise InputError("abstraction.K", "nonlinear systems get a gain per cell; a given K is "
+                         "for linear systems")
     lo_u = np.asarray(system.input_lo) + (0 if budget is None else budget)
     hi_u = np.asarray(system.input_hi) - (0 if budget is None else budget)
     U = input_levels(lo_u, hi_u, inputs_per_axis)
@@ -229,20 +236,29 @@ def build_abstraction(
         seconds["stage2"] = time.perf_counter() - t
         # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
         delta = torch.as_tensor(delta1 + st2.delta2, dtype=torch.float64).reshape(-1, 1, 1)
-        bounds = None
+        bounds = gains = None
     else:
         t = time.perf_counter()
-        if relation_D is not None:
-            raise InputError("abstraction.relation_D", "ellipsoidal relations are built for "
-                             "linear systems only so far")
-        rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, r_s)
+        Q = K_cells = B_in = D = feedback_max = None
+        if budget is not None:
+            D, Q, K_cells, B_in, rho, r, r_s, feedback_max = nonlinear_feedback(
+                system, grid, centres, eps2, budget, snap, relation_D, lqr_weight)
+            eps2 = float(eps2)
+        else:
+            if relation_D is not None:
+                Q = _relation_metric(system.noise.chol, relation_D)[0]
+                D = np.asarray(relation_D, dtype=np.float64)
+            rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, r_s, Q=Q,
+                                                     snap=snap if Q is not None else None)
         per_set = [cell_bounds(dataclasses.replace(system, theta_set=th), grid, centres, u, rho,
-                               r, r_s, delta1_mode, per_input_bounds) for th in theta_sets]
+                               r, r_s, delta1_mode, per_input_bounds, Q=Q, K_cells=K_cells,
+                               B=B_in) for th in theta_sets]
         bounds = tuple(per_set)
         seconds["stage1_stage2"] = time.perf_counter() - t
         delta1 = np.array([float(cb.delta1.max()) for cb in per_set])
         st2 = Stage2(rho, eps2, float(per_set[0].delta2.max()), r, r_s,
-                     float(per_set[0].kappa.max()))
+                     float(per_set[0].kappa.max()), D=D, feedback=feedback_max)
+        gains = K_cells
         delta = torch.stack([cb.delta1 + cb.delta2 for cb in per_set])  # [B, U or 1, N]
     eps = 0.0 + st2.eps2  # ε1 = 0 (Thm 1, 2); Thm 3
 
@@ -259,7 +275,7 @@ def build_abstraction(
     seconds["labels"] = time.perf_counter() - t
 
     return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps,
-                       delta.to(dev), theta_sets, bounds, seconds)
+                       delta.to(dev), theta_sets, bounds, gains, seconds)
 
 
 def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:

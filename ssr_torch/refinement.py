@@ -103,6 +103,7 @@ class Controller:
     nominal: Optional[Any] = None  # f0(x, u); built from system_spec when not given
     K: Optional[np.ndarray] = None  # feedback interface û = ũ + K(x̂ − x̃); None: û = ũ
     D: Optional[np.ndarray] = None  # relation shape in whitened coordinates; None: the ball
+    K_cells: Optional[np.ndarray] = None  # [N, m, n] a gain per grid cell (nonlinear feedback)
 
     def __post_init__(self) -> None:
         if self.nominal is None:
@@ -113,6 +114,8 @@ class Controller:
             Linv = (V * np.sqrt(w)) @ V.T @ Linv
         self._Linv = torch.as_tensor(Linv, dtype=torch.float64)
         self._K = None if self.K is None else torch.as_tensor(np.asarray(self.K), dtype=torch.float64)
+        self._Kc = (None if self.K_cells is None else
+                    torch.as_tensor(np.asarray(self.K_cells), dtype=torch.float64))
         self._centres = self.grid.centres()
         self._C = torch.as_tensor(self.C, dtype=torch.float64)
         self.x = self.cell = self.q = None
@@ -132,7 +135,9 @@ class Controller:
             snap=getattr(kernel, "snap", None) if kernel.name == "conv" else None,
             chol=abstraction.system.noise.chol, C=abstraction.system.C,
             system_spec=system_spec(abstraction.system), nominal=abstraction.system.nominal_mean,
-            K=st2.K, D=st2.D)
+            K=st2.K, D=st2.D,
+            K_cells=None if abstraction.feedback_gains is None else
+            abstraction.feedback_gains.cpu().numpy())
 
     def save(self, path: Path) -> None:
         """Write ``path`` (.npz: policy, inputs, DFA table; JSON metadata inside)."""
@@ -150,10 +155,12 @@ class Controller:
             "K": None if self.K is None else np.asarray(self.K).tolist(),
             "D": None if self.D is None else np.asarray(self.D).tolist(),
         }
+        extra = {} if self.K_cells is None else {"K_cells": np.asarray(self.K_cells)}
         with open(path, "wb") as fh:
             np.savez_compressed(fh, policy=self.policy.numpy(), inputs=self.inputs.numpy(),
                                 dfa_delta=self.dfa_delta.numpy(),
-                                accepting=self.accepting.numpy(), meta=np.array(json.dumps(meta)))
+                                accepting=self.accepting.numpy(), meta=np.array(json.dumps(meta)),
+                                **extra)
 
     @staticmethod
     def load(path: Path) -> "Controller":
@@ -182,7 +189,8 @@ class Controller:
             formula=meta["formula"], rho=meta["rho"], r=meta["r"], r_s=meta["r_s"],
             snap=meta["snap"], chol=np.asarray(meta["chol"]), C=np.asarray(meta["C"]),
             system_spec=meta["system"], K=None if meta["K"] is None else np.asarray(meta["K"]),
-            D=None if meta["D"] is None else np.asarray(meta["D"]))
+            D=None if meta["D"] is None else np.asarray(meta["D"]),
+            K_cells=data["K_cells"] if "K_cells" in data.files else None)
 
     # ------------------------------------------------------------------ running
     def letters(self, x: torch.Tensor) -> torch.Tensor:
@@ -238,9 +246,13 @@ class Controller:
         idx = self.policy[self.q, self.cell.clamp(min=0)].clamp(min=0)  # −1 (done/outside) → 0
         self._ut = self.inputs[idx]  # ũ = μ*(x̃, q)
         self._u = self._ut
-        if self._K is not None:  # û = ũ + K(x̂ − x̃), x̂ = x; where x̃ left the grid: ũ only
+        if self._K is not None or self._Kc is not None:
+            # û = ũ + K(x̂ − x̃), x̂ = x; where x̃ left the grid: ũ only
             xt = self._centres[self.cell.clamp(min=0)]
-            fb = (x - xt) @ self._K.T
+            if self._Kc is not None:  # the gain of the current grid cell
+                fb = torch.einsum("tmn,tn->tm", self._Kc[self.cell.clamp(min=0)], x - xt)
+            else:
+                fb = (x - xt) @ self._K.T
             self._u = self._ut + torch.where((self.cell >= 0)[:, None], fb, torch.zeros_like(fb))
         self._pending = True
         return self._u.clone()

@@ -20,7 +20,8 @@ from .systems import LinearParametricSystem
 
 __all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
            "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
-           "gamma_norm_bound", "jacobian_norm_bound"]
+           "gamma_norm_bound", "jacobian_norm_bound", "nonlinear_feedback",
+           "constant_input_matrix", "feedback_gain_linear"]
 
 
 def tv_gaussian(g):
@@ -235,9 +236,10 @@ class CellBounds:
     method: str
 
 
-def relation_halfwidth(chol: np.ndarray, rho: float) -> np.ndarray:
-    """Half-widths of the bounding box of {v : ‖L⁻¹v‖₂ ≤ ρ}: ρ·‖L_{i,:}‖₂ per axis, [n]."""
-    return rho * np.linalg.norm(chol, axis=1)
+def relation_halfwidth(chol: np.ndarray, rho: float, Qinv: Optional[np.ndarray] = None) -> np.ndarray:
+    """Half-widths of the bounding box of {v : ‖Q L⁻¹v‖₂ ≤ ρ}: ρ·‖(L Q⁻¹)_{i,:}‖₂ per axis, [n]."""
+    M = chol if Qinv is None else chol @ Qinv
+    return rho * np.linalg.norm(M, axis=1)
 
 
 def _theta_box(system):
@@ -321,12 +323,15 @@ def gamma_norm_sampled(system, x, u, half, samples: int = 16, seed: int = 0) -> 
     return best
 
 
-def jacobian_norm_bound(system, x, u, half) -> torch.Tensor:
-    """Sound upper bound of sup ‖L⁻¹ ∂f0/∂x(x') L‖₂ over x' ∈ x ± half (nominal θ0). Returns [R]."""
+def jacobian_norm_bound(system, x, u, half, Q=None, BK=None) -> torch.Tensor:
+    """Sound upper bound of sup ‖Q L⁻¹ (∂f0/∂x(x') + BK) L Q⁻¹‖₂ over x' ∈ x ± half (nominal
+    θ0; Q = I and BK = 0 by default; BK [R, n, n] per row: the feedback of each cell).
+    Returns [R]."""
     from . import intervals as I
 
-    L = torch.as_tensor(system.noise.chol, dtype=torch.float64)
-    Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
+    Qm = np.eye(system.state_dim) if Q is None else np.asarray(Q)
+    L = torch.as_tensor(system.noise.chol @ np.linalg.inv(Qm), dtype=torch.float64)  # L Q⁻¹
+    Linv = torch.as_tensor(Qm @ np.linalg.inv(system.noise.chol), dtype=torch.float64)  # Q L⁻¹
     h = torch.as_tensor(half, dtype=torch.float64)
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
     f0 = lambda xx, uu: system.mean(xx, uu, th0)  # noqa: E731
@@ -334,8 +339,10 @@ def jacobian_norm_bound(system, x, u, half) -> torch.Tensor:
     for s in range(0, x.shape[0], BOUND_CHUNK):
         xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
         J = I.jacobian_bound(f0, I.Interval(xs - h, xs + h), us)  # [r, n, n]
-        JL = I.matmul_const(L.T, J)  # (J L)_{ij}
-        M = I.matmul_const(Linv, JL.mT).mT  # L⁻¹ J L
+        if BK is not None:
+            J = J + BK[s:s + BOUND_CHUNK].double()
+        JL = I.matmul_const(L.T, J)  # (J L Q⁻¹)_{ij}
+        M = I.matmul_const(Linv, JL.mT).mT  # Q L⁻¹ J L Q⁻¹
         out[s:s + BOUND_CHUNK] = I.spectral_norm_upper(M)
     return out
 
@@ -363,8 +370,11 @@ def jacobian_norm_sampled(system, x, u, half, samples: int = 8, seed: int = 0,
     return best
 
 
-def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float = 0.0):
-    """ρ, ε2 and the rounding terms of stage 2 for a nonlinear model (ε2 must be given)."""
+def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float = 0.0,
+                         Q: Optional[np.ndarray] = None, snap: Optional[int] = None):
+    """ρ, ε2 and the rounding terms of stage 2 for a nonlinear model (ε2 must be given), in the
+    relation's metric ‖v‖_M = ‖Q L⁻¹ v‖ (Q = I: the whitened ball; with ``snap`` r_s is the
+    M-norm radius of the h/(2s) box)."""
     if eps2 is None:
         raise InputError("abstraction.eps2", "must be a number for nonlinear systems "
                          "(δ2 is state dependent; null, the δ2 = 0 search, is for LTI models)")
@@ -372,8 +382,11 @@ def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float =
     if not math.isfinite(eps2) or eps2 <= 0:
         raise InputError("abstraction.eps2", f"must be a positive number, got {eps2}")
     L = system.noise.chol
-    out_gain = float(np.linalg.norm(system.C @ L, 2))
-    r = rounding_radius(grid, L)
+    Qinv = np.eye(L.shape[0]) if Q is None else np.linalg.inv(Q)
+    out_gain = float(np.linalg.norm(system.C @ L @ Qinv, 2))
+    r = rounding_radius(grid, L, 1.0, Q)
+    if snap is not None:
+        r_s = rounding_radius(grid, L, 1.0 / snap, Q)
     rho = eps2 / out_gain
     if rho < r + r_s:
         raise InputError(
@@ -384,7 +397,8 @@ def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float =
 
 
 def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: float,
-                mode: str = "cell", per_input: bool = False) -> CellBounds:
+                mode: str = "cell", per_input: bool = False, Q=None, K_cells=None,
+                B=None) -> CellBounds:
     """δ1 and δ2 per (input, cell) for a nonlinear model (Thm 2 and DESIGN §4, Thm 3).
 
     mode ``cell`` (default, sound): bounds over the bounding box of the cell's relation ball
@@ -395,6 +409,10 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
     per_input: bound each (input, cell) pair separately (U·N interval evaluations); by default
     one bound per cell holds for the whole input box at once (N evaluations) — equal when the
     model's γ and Jacobian do not depend on u (e.g. input-affine models such as Van der Pol).
+
+    Q, K_cells [N, m, n], B [n, m]: the feedback interface of :func:`nonlinear_feedback` (the
+    relation ‖x̂ − x̃‖_M ≤ ρ, ‖v‖_M = ‖Q L⁻¹v‖, and û = ũ + K_cell(x̂ − x̃) for input-affine
+    models): κ bounds ‖Q L⁻¹(∂f0/∂x + B K_cell) L Q⁻¹‖₂ and δ2 = tv(‖Q⁻¹‖₂ max(0, κρ − (ρ − r − r_s))).
 
     Returns delta1, delta2, kappa shaped [U, N], or [1, N] without ``per_input``.
     """
@@ -411,14 +429,24 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
         u = I.Interval(torch.as_tensor(system.input_lo, dtype=torch.float64)[None],
                        torch.as_tensor(system.input_hi, dtype=torch.float64)[None])
     rows = U if per_input else 1
-    half = relation_halfwidth(system.noise.chol, rho)
+    Qinv = None if Q is None else np.linalg.inv(Q)
+    qinv_norm = 1.0 if Q is None else float(np.linalg.norm(Qinv, 2))
+    BK = None
+    if K_cells is not None:
+        BK = torch.as_tensor(B, dtype=torch.float64) @ torch.as_tensor(K_cells).double()  # [N, n, n]
+        if per_input:
+            BK = BK[None].expand(U, -1, -1, -1).reshape(U * N, *BK.shape[1:])
+    half = relation_halfwidth(system.noise.chol, rho, Qinv)
     half1 = half if mode == "cell" else 0.0 * half
     certified = mode == "cell"
     if runs_on_intervals(system):
-        kappa = jacobian_norm_bound(system, x, u, half)
+        kappa = jacobian_norm_bound(system, x, u, half, Q, BK)
         g = gamma_norm_bound(system, x, u, half1)
         method = "interval" if mode == "cell" else "pointwise"
     else:
+        if K_cells is not None:
+            raise InputError("abstraction.interface", "feedback needs a model that runs on "
+                             "intervals (certified Jacobian bounds)")
         xs, us = _rows(centres, inputs)  # estimates on plain tensors, every input
         kappa = jacobian_norm_sampled(system, xs, us, half).reshape(U, N).amax(0)
         g = gamma_norm_sampled(system, xs, us, half1).reshape(U, N).amax(0)
@@ -426,6 +454,82 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
             kappa, g = kappa.expand(U, N).reshape(-1), g.expand(U, N).reshape(-1)
         method, certified = "sampled", False
     delta1 = torch.as_tensor(tv_gaussian(g.numpy())).reshape(rows, N)
-    mismatch = torch.clamp(kappa * rho - (rho - r - r_s), min=0.0)
+    mismatch = qinv_norm * torch.clamp(kappa * rho - (rho - r - r_s), min=0.0)
     delta2 = torch.as_tensor(tv_gaussian(mismatch.numpy())).reshape(rows, N)
     return CellBounds(delta1, delta2, kappa.reshape(rows, N), certified, method)
+
+
+def constant_input_matrix(system, grid: Grid) -> np.ndarray:
+    """B with f(x, u; θ0) = g(x) + B u on the grid box and input box, or an InputError.
+
+    The feedback interface relies on Δ = f0(x̂, ũ + Ke) − f0(x̃, ũ) = (J̄ + BK)e, which holds when
+    ∂f0/∂u is one constant matrix: checked soundly with an interval Jacobian over both boxes.
+    """
+    from . import intervals as I
+
+    x = I.Interval(torch.as_tensor(grid.lo, dtype=torch.float64)[None],
+                   torch.as_tensor(grid.hi, dtype=torch.float64)[None])
+    u = I.Interval(torch.as_tensor(system.input_lo, dtype=torch.float64)[None],
+                   torch.as_tensor(system.input_hi, dtype=torch.float64)[None])
+    th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
+    try:
+        Ju = I.jacobian_bound(lambda uu, xx: system.mean(xx, uu, th0), u, x)[0]  # [n, m]
+    except (TypeError, NotImplementedError, AttributeError, ValueError, RuntimeError):
+        raise InputError("abstraction.interface", "feedback needs a model that runs on "
+                         "intervals (certified Jacobian bounds)") from None
+    if not torch.equal(Ju.lo, Ju.hi):
+        raise InputError("abstraction.interface", "feedback for nonlinear models needs f affine "
+                         "in u with a constant input matrix (∂f/∂u varies over the boxes)")
+    return Ju.lo.numpy()
+
+
+def point_jacobians(system, x: torch.Tensor) -> torch.Tensor:
+    """∂f0/∂x at the points x [N, n] (any input: the model is input affine), [N, n, n]."""
+    th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
+    u = torch.as_tensor((system.input_lo + system.input_hi) / 2, dtype=torch.float64)
+    xs = x.detach().double().clone().requires_grad_(True)
+    out = system.mean(xs, u.expand(x.shape[0], -1), th0.expand(x.shape[0], -1))
+    rows = [torch.autograd.grad(out[:, i].sum(), xs, retain_graph=i + 1 < out.shape[1])[0]
+            for i in range(out.shape[1])]
+    return torch.stack(rows, dim=1).detach()
+
+
+def nonlinear_feedback(system, grid: Grid, centres: torch.Tensor, eps2: float, budget,
+                       snap: Optional[int] = None, D=None, lqr_weight: float = 1e3):
+    """The feedback interface of an input-affine nonlinear model: a relation shape D and a gain
+    per cell, computed as one batched program.
+
+    In whitened coordinates A_w = L⁻¹JL, B_w = L⁻¹B: an LQR gain K_w0 of the linearisation at
+    the grid's centre (weights I, ``lqr_weight``·I) and its Riccati matrix P give D = P/λ_min(P)
+    (so ‖D^{-1/2}‖₂ = 1) unless D is given; each cell's gain cancels the difference of its
+    Jacobian at the centre: K_w = K_w0 + B_w⁺(A_w0 − A_w(x̃)), then K = K_w L⁻¹, scaled down
+    per cell so that sup over the relation of |K(x̂ − x̃)| stays within ``budget``. Soundness does
+    not depend on these choices: :func:`cell_bounds` bounds κ for whatever K and D result.
+
+    Returns (D [n, n], Q = D^{1/2}, K_cells [N, m, n], B [n, m], rho, r, r_s, feedback [m]).
+    """
+    from scipy.linalg import solve_discrete_are
+
+    B = constant_input_matrix(system, grid)
+    L = system.noise.chol
+    Linv = np.linalg.inv(L)
+    mid = torch.as_tensor((grid.lo + grid.hi) / 2, dtype=torch.float64)[None]
+    Aw0 = Linv @ point_jacobians(system, mid)[0].numpy() @ L
+    Bw = Linv @ B
+    m = B.shape[1]
+    P = solve_discrete_are(Aw0, Bw, np.eye(system.state_dim), lqr_weight * np.eye(m))
+    P = (P + P.T) / 2
+    Kw0 = -np.linalg.solve(lqr_weight * np.eye(m) + Bw.T @ P @ Bw, Bw.T @ P @ Aw0)
+    if D is None:
+        D = P / np.linalg.eigvalsh(P).min()
+    Q, Qinv = _relation_metric(L, D)
+    rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, 0.0, Q=Q, snap=snap)
+    Aw = torch.as_tensor(Linv) @ point_jacobians(system, centres.cpu()) @ torch.as_tensor(L)
+    Kw = torch.as_tensor(Kw0) + torch.as_tensor(np.linalg.pinv(Bw)) @ (torch.as_tensor(Aw0) - Aw)
+    K = Kw @ torch.as_tensor(Linv)  # [N, m, n]
+    gains = rho * torch.linalg.vector_norm(K @ torch.as_tensor(L @ Qinv), dim=-1)  # [N, m]
+    b = torch.as_tensor(np.broadcast_to(np.asarray(budget, dtype=np.float64), (m,)).copy())
+    scale = torch.clamp(b / gains.clamp(min=1e-300), max=1.0).amin(dim=-1)  # [N]
+    K = K * scale[:, None, None]
+    feedback = (gains * scale[:, None]).amax(dim=0).numpy()
+    return np.asarray(D), Q, K, B, rho, r, r_s, feedback

@@ -184,3 +184,91 @@ def test_tradeoff_script(tmp_path):
     assert by["direct", 0.4]["delta2_max"] > by["direct", 0.8]["delta2_max"]  # the trade-off
     assert (tmp_path / "tradeoff.png").stat().st_size > 5000
     assert (tmp_path / "tradeoff.rrd").exists()
+
+
+# ----------------------------------------------------------------- nonlinear (input-affine)
+
+def vanderpol():
+    from ssr_torch.models import get_model
+    from ssr_torch.systems import NonlinearParametricSystem
+
+    spec = get_model("vanderpol")
+    return NonlinearParametricSystem(spec.fn, 2, 1, GaussianNoise(np.eye(2) * 0.2),
+                                     ParameterSet.box([0.7], [1.3]), [1.0], [-1], [1])
+
+
+def test_nonlinear_feedback_bounds_are_sound_and_within_budget():
+    from ssr_torch.similarity import cell_bounds, nonlinear_feedback, point_jacobians
+
+    s = vanderpol()
+    g = Grid([-3, -3], [3, 3], (300, 300))
+    idx = torch.as_tensor(np.random.default_rng(0).choice(g.n_cells, 400, replace=False))
+    c = g.centres()[idx]
+    D, Q, K, B, rho, r, r_s, fb = nonlinear_feedback(s, g, c, 0.1, [0.4], snap=2)
+    assert np.all(np.linalg.eigvalsh(D) > 0)
+    L = s.noise.chol
+    Qinv = np.linalg.inv(Q)
+    gains = rho * np.linalg.norm(K.numpy() @ (L @ Qinv), axis=-1)  # sup |K(x̂ − x̃)| per cell
+    assert np.all(gains <= 0.4 * (1 + 1e-9)) and fb == pytest.approx(gains.max(0))
+    U = torch.tensor([[0.0]], dtype=torch.float64)
+    cb = cell_bounds(s, g, c, U, rho, r, r_s, Q=Q, K_cells=K, B=B)
+    # κ bounds ‖Q L⁻¹(J + BK)L Q⁻¹‖₂ at points of each cell's relation box
+    from ssr_torch.similarity import relation_halfwidth
+
+    half = relation_halfwidth(L, rho, Qinv)
+    rng = np.random.default_rng(1)
+    M = Q @ np.linalg.inv(L)
+    for _ in range(5):
+        x = c + torch.as_tensor(rng.uniform(-1, 1, size=c.shape) * half)
+        J = point_jacobians(s, x).numpy() + B @ K.numpy()
+        norms = np.linalg.norm(M @ J @ L @ Qinv, ord=2, axis=(1, 2))
+        assert np.all(cb.kappa[0].numpy() >= norms - 1e-12)
+    # a model whose input enters nonlinearly is refused
+    from ssr_torch.models import register_model
+    from ssr_torch.similarity import constant_input_matrix
+    from ssr_torch.systems import NonlinearParametricSystem
+
+    @register_model("test_u_squared", state_dim=2, input_dim=1, param_dim=1)
+    def f(x, u, th):
+        from ssr_torch import intervals as I
+
+        return I.stack([x[..., 0], x[..., 1] + 0.1 * u[..., 0] ** 2 * th[..., 0]], -1)
+
+    bad = NonlinearParametricSystem(f, 2, 1, GaussianNoise(np.eye(2) * 0.2),
+                                    ParameterSet.box([0.7], [1.3]), [1.0], [-1], [1])
+    with pytest.raises(InputError) as err:
+        constant_input_matrix(bad, g)
+    assert err.value.field == "abstraction.interface"
+
+
+def test_vanderpol_feedback_closed_loop():
+    s = vanderpol()
+    regions = make_regions({"p1": {"lo": [-3, -3], "hi": [3, 3]},
+                            "p2": {"lo": [2, -1], "hi": [3, 1]}}, 2)
+    g = Grid([-3, -3], [3, 3], (200, 200))
+    solver = SolverOptions(backend="conv", snap=3)
+    ab = build_abstraction(s, g, "p1 U p2", regions, 5, 0.1, solver, interface="feedback")
+    assert ab.feedback_gains.shape == (g.n_cells, 1, 2)
+    sol = synthesize(ab, solver).solution
+    ctl = Controller.from_abstraction(ab, sol, "p1 U p2", regions)
+    H = 20
+    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(ab.dfa.accepting),
+                                  ab.delta, initial=ab.dfa.initial, sink=ab.dfa.sink, tol=0.0,
+                                  max_iter=H, policy=sol.policy)
+    thetas = np.vstack([s.theta_set.vertices, sample_thetas(s.theta_set, 1)])
+    res = monte_carlo_check(s, ctl, solH.satisfaction[0].numpy(), thetas, horizon=H, cells=12,
+                            trajectories=200)
+    assert res["checks"] == 12 * 3 and res["violations"] == 0
+    # along the loops: the relation and the budget hold
+    x = torch.tensor(np.random.default_rng(2).uniform(-2.5, 2.5, size=(200, 2)))
+    ctl.reset(x)
+    L = torch.as_tensor(s.noise.chol)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(10):
+        u = ctl.step(x)
+        assert torch.all((u - ctl._ut).abs() <= 0.4 + 1e-9)
+        x = s.mean(x, u, torch.tensor([1.3], dtype=torch.float64).expand(200, 1)) + torch.randn(
+            200, 2, generator=gen, dtype=torch.float64) @ L.T
+        ctl.observe(x)
+        rel = ctl.relation
+        assert torch.all(rel[torch.isfinite(rel)] <= ab.stage2.rho * (1 + 1e-9))
