@@ -1,12 +1,12 @@
 """The ε–δ trade-off of stage 2: sweep ε2, plot δ2 (max, mean) and the satisfaction bound at the
 case study's ``tracking.points``, with and without the feedback interface.
 
-    python experiments/tradeoff.py [--eps2 0.2 0.4 0.8 1.2] [--out tradeoff] [overrides ...]
-    python experiments/tradeoff.py system=vanderpol grid.cells=[200,200] --no-feedback
+    python experiments/tradeoff.py [--out tradeoff] [overrides ...] [--eps2 0.2 0.4 0.8 1.2]
+    python experiments/tradeoff.py system=vanderpol grid.cells=[300,300] solver.snap=2 --eps2 0.1 0.2
 
 Writes OUT/tradeoff.png, OUT/tradeoff.json and OUT/tradeoff.rrd (one time series per
-interface, on the timeline ``eps2_index``). The feedback interface is built for LTI models only,
-so nonlinear case studies run without it.
+interface, on the timeline ``eps2_index``). ε2 values that the grid cannot support (below its
+rounding error) are skipped with a message.
 """
 
 from __future__ import annotations
@@ -44,8 +44,7 @@ def main() -> None:
         base = compose("config", overrides=args.overrides)
     eps_list = args.eps2 or ([0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5] if base.system.name == "linear"
                              else [0.06, 0.08, 0.1, 0.15, 0.2, 0.3])
-    interfaces = ["direct"] if args.no_feedback or base.system.name != "linear" else [
-        "direct", "feedback"]
+    interfaces = ["direct"] if args.no_feedback else ["direct", "feedback"]
     points = [list(p) for p in (base.tracking.points or [])]
     rows = []
     for iface in interfaces:
