@@ -15,9 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
-
-from ssr_torch.app import CONF_DIR, abstraction_from_config
+from ssr_torch.app import abstraction_from_config, compose_config
 from ssr_torch.pipeline import SolverOptions, synthesize
 from ssr_torch.refinement import Controller, simulate
 
@@ -29,8 +27,7 @@ def main() -> None:
     ap.add_argument("--out", default="benchmark_closed_loop.json")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=args.overrides)
+    cfg = compose_config(args.overrides)
     system, ab, regions = abstraction_from_config(cfg)
     sol = synthesize(ab, SolverOptions(**cfg.solver)).solution
     ctl = Controller.from_abstraction(ab, sol, cfg.spec.formula, regions)

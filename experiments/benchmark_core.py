@@ -22,29 +22,18 @@ import time
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from ssr_torch.app import CONF_DIR, system_from_config
-from ssr_torch.grid import Grid
-from ssr_torch.pipeline import SolverOptions, build_abstraction, synthesize
-from ssr_torch.spec import make_regions
+from ssr_torch.app import abstraction_from_config, compose_config
+from ssr_torch.pipeline import SolverOptions, synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def once(cfg) -> dict:
     t0 = time.perf_counter()
-    system = system_from_config(cfg)
-    c = OmegaConf.to_container(cfg, resolve=True)
-    grid = Grid(c["grid"]["lo"], c["grid"]["hi"], c["grid"]["cells"])
-    regions = make_regions(c["spec"]["regions"], system.output_dim)
-    solver = SolverOptions(**c["solver"])
-    ab = build_abstraction(system, grid, c["spec"]["formula"], regions,
-                           c["grid"]["inputs_per_axis"], c["abstraction"]["eps2"], solver,
-                           delta1_mode=c["abstraction"]["delta1_mode"],
-                           per_input_bounds=c["abstraction"]["per_input_bounds"])
-    res = synthesize(ab, solver)
+    _, ab, _ = abstraction_from_config(cfg)
+    res = synthesize(ab, SolverOptions(**OmegaConf.to_container(cfg.solver, resolve=True)))
     out = dict(res.seconds)
     out["pipeline_total"] = time.perf_counter() - t0
     out["iterations"] = res.solution.iterations
@@ -59,8 +48,7 @@ def main() -> None:
     ap.add_argument("--out", default="benchmark_core.json")
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("config", overrides=args.overrides)
+    cfg = compose_config(args.overrides)
     runs = [once(cfg) for _ in range(args.repeats)]
     stages = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -17,9 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
-
-from ssr_torch.app import CONF_DIR, abstraction_from_config
+from ssr_torch.app import abstraction_from_config, compose_config
 from ssr_torch.errors import InputError
 from ssr_torch.pipeline import SolverOptions, synthesize
 
@@ -40,8 +38,7 @@ def main() -> None:
     ap.add_argument("overrides", nargs="*")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        base = compose("config", overrides=args.overrides)
+    base = compose_config(args.overrides)
     eps_list = args.eps2 or ([0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.5] if base.system.name == "linear"
                              else [0.06, 0.08, 0.1, 0.15, 0.2, 0.3])
     interfaces = ["direct"] if args.no_feedback else ["direct", "feedback"]
@@ -49,9 +46,8 @@ def main() -> None:
     rows = []
     for iface in interfaces:
         for e in eps_list:
-            with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-                cfg = compose("config", overrides=args.overrides + [
-                    f"abstraction.eps2={e}", f"abstraction.interface={iface}"])
+            cfg = compose_config(args.overrides + [f"abstraction.eps2={e}",
+                                                   f"abstraction.interface={iface}"])
             try:
                 system, ab, _ = abstraction_from_config(cfg)
             except InputError as err:

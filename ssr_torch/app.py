@@ -32,7 +32,7 @@ from .models import get_model
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 from . import tracking
 
-__all__ = ["main", "run", "system_from_config"]
+__all__ = ["main", "run", "system_from_config", "abstraction_from_config", "compose_config"]
 
 log = logging.getLogger("ssr_torch")
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
@@ -95,6 +95,14 @@ def system_from_config(cfg):
         f=spec.fn, state_dim=spec.state_dim, input_dim=spec.input_dim, noise=noise,
         theta_set=theta, theta0=_plain(s.theta0), input_lo=_plain(s.input_lo),
         input_hi=_plain(s.input_hi), C=_plain(s.C), params=_plain(s.params) or {}, name=spec.name)
+
+
+def compose_config(overrides=()) -> DictConfig:
+    """The app's composed config for a list of overrides (for scripts and notebooks)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=list(overrides))
 
 
 def abstraction_from_config(cfg):
