@@ -17,8 +17,8 @@ import torch
 from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .similarity import (Stage2, _relation_metric, cell_bounds, delta1_linear,
-                         feedback_gain_linear, nonlinear_feedback, rounding_radius, stage2_linear,
+from .similarity import (Stage2, cell_bounds, compose, delta1_linear, feedback_gain_linear,
+                         nonlinear_feedback, relation_metric, stage2_linear,
                          stage2_nonlinear_rho)
 from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
@@ -223,7 +223,6 @@ def build_abstraction(
     means = nominal_means(system, grid, centres, u)  # [U, N, n]
 
     snap = solver.snap_order
-    r_s = 0.0 if snap is None else rounding_radius(grid, system.noise.chol, 1.0 / snap)
     if isinstance(system, LinearParametricSystem):
         t = time.perf_counter()
         delta1 = np.array([delta1_linear(dataclasses.replace(system, theta_set=th))
@@ -234,8 +233,9 @@ def build_abstraction(
             K, _ = feedback_gain_linear(system, grid, eps2, budget, snap, relation_D)
         st2 = stage2_linear(system, grid, eps2, snap=snap, K=K, D=relation_D, budget=budget)
         seconds["stage2"] = time.perf_counter() - t
+        eps, delta = compose(0.0, delta1, st2.eps2, st2.delta2)  # Thm 3 (ε1 = 0, Thm 1)
         # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
-        delta = torch.as_tensor(delta1 + st2.delta2, dtype=torch.float64).reshape(-1, 1, 1)
+        delta = torch.as_tensor(delta, dtype=torch.float64).reshape(-1, 1, 1)
         bounds = gains = None
     else:
         t = time.perf_counter()
@@ -246,10 +246,9 @@ def build_abstraction(
             eps2 = float(eps2)
         else:
             if relation_D is not None:
-                Q = _relation_metric(system.noise.chol, relation_D)[0]
+                Q = relation_metric(system.noise.chol, relation_D)[0]
                 D = np.asarray(relation_D, dtype=np.float64)
-            rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, r_s, Q=Q,
-                                                     snap=snap if Q is not None else None)
+            rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, Q=Q, snap=snap)
         per_set = [cell_bounds(dataclasses.replace(system, theta_set=th), grid, centres, u, rho,
                                r, r_s, delta1_mode, per_input_bounds, Q=Q, K_cells=K_cells,
                                B=B_in) for th in theta_sets]
@@ -259,8 +258,9 @@ def build_abstraction(
         st2 = Stage2(rho, eps2, float(per_set[0].delta2.max()), r, r_s,
                      float(per_set[0].kappa.max()), D=D, feedback=feedback_max)
         gains = K_cells
-        delta = torch.stack([cb.delta1 + cb.delta2 for cb in per_set])  # [B, U or 1, N]
-    eps = 0.0 + st2.eps2  # ε1 = 0 (Thm 1, 2); Thm 3
+        eps = st2.eps2  # ε1 = 0 (Thm 2)
+        # Thm 3 per cell and set: δ = δ1 + δ2, [B, U or 1, N]
+        delta = torch.stack([compose(0.0, cb.delta1, eps2, cb.delta2)[1] for cb in per_set])
 
     t = time.perf_counter()
     kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt, device=dev,

@@ -21,7 +21,7 @@ from .systems import LinearParametricSystem
 __all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
            "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
            "gamma_norm_bound", "jacobian_norm_bound", "nonlinear_feedback",
-           "constant_input_matrix", "feedback_gain_linear"]
+           "constant_input_matrix", "feedback_gain_linear", "relation_metric"]
 
 
 def tv_gaussian(g):
@@ -73,7 +73,7 @@ class Stage2:
     feedback: Optional[np.ndarray] = None
 
 
-def _relation_metric(chol: np.ndarray, D: Optional[np.ndarray]):
+def relation_metric(chol: np.ndarray, D: Optional[np.ndarray]):
     """(Q, Q⁻¹) with Q = D^{1/2} (symmetric), checking D; the metric is ‖v‖_M = ‖Q L⁻¹ v‖."""
     n = chol.shape[0]
     if D is None:
@@ -99,6 +99,20 @@ def rounding_radius(grid: Grid, chol: np.ndarray, fraction: float = 1.0,
     if Q is not None:
         z = Q @ z
     return float(np.max(np.linalg.norm(z, axis=0)))
+
+
+def _rho_from_eps2(eps2, out_gain: float, need: float) -> tuple:
+    """(ρ, ε2) for a requested ε2: ρ = ε2/out_gain, refused when ρ < r + r_s (``need``)."""
+    eps2 = float(eps2)
+    if not math.isfinite(eps2) or eps2 <= 0:
+        raise InputError("abstraction.eps2", f"must be a positive number, got {eps2}")
+    rho = eps2 / out_gain
+    if rho < need:
+        raise InputError(
+            "abstraction.eps2",
+            f"{eps2:.4g} is smaller than the grid's rounding error {need * out_gain:.4g} "
+            "(refine grid.cells or raise abstraction.eps2)")
+    return rho, eps2
 
 
 def _feedback_terms(system, K, Q, Qinv):
@@ -136,7 +150,7 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
         InfeasibleError: δ2 = 0 asked for but κ ≥ 1.
     """
     L = system.noise.chol
-    Q, Qinv = _relation_metric(L, D)
+    Q, Qinv = relation_metric(L, D)
     K = None if K is None else np.asarray(K, dtype=np.float64)
     if K is not None and K.shape != (system.input_dim, system.state_dim):
         raise InputError("abstraction.K", f"must be {system.input_dim}x{system.state_dim}, "
@@ -155,16 +169,7 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
             )
         rho, delta2 = need / (1.0 - kappa), 0.0
     else:
-        eps2 = float(eps2)
-        if not math.isfinite(eps2) or eps2 <= 0:
-            raise InputError("abstraction.eps2", f"must be a positive number or null, got {eps2}")
-        rho = eps2 / out_gain
-        if rho < need:
-            raise InputError(
-                "abstraction.eps2",
-                f"{eps2:.4g} is smaller than the grid's rounding error {need * out_gain:.4g} "
-                "(refine grid.cells or raise abstraction.eps2)",
-            )
+        rho, eps2 = _rho_from_eps2(eps2, out_gain, need)
         delta2 = tv_gaussian(qinv * max(0.0, kappa * rho - (rho - need)))
     feedback = None if K is None else rho * gains
     if feedback is not None and budget is not None:
@@ -205,8 +210,8 @@ def feedback_gain_linear(system: LinearParametricSystem, grid: Grid, eps2: Optio
 
 
 def compose(eps1: float, delta1, eps2: float, delta2):
-    """Thm 3: (ε, δ) = (ε1 + ε2, δ1 + δ2); δ may be arrays that broadcast."""
-    return eps1 + eps2, np.asarray(delta1) + np.asarray(delta2)
+    """Thm 3: (ε, δ) = (ε1 + ε2, δ1 + δ2); δ may be numbers, arrays or tensors that broadcast."""
+    return eps1 + eps2, delta1 + delta2
 
 
 # --------------------------------------------------------------------------------------------
@@ -224,7 +229,8 @@ class CellBounds:
     Attributes:
         delta1: [U or 1, N] δ1(x̃, ũ) = sup over the cell's relation box of sup_θ tv(‖γ‖_Σ).
         delta2: [U or 1, N] δ2(x̃, ũ) of DESIGN §4.
-        kappa: [U or 1, N] upper bound of ‖L⁻¹ ∂f0/∂x L‖₂ over the box.
+        kappa: [U or 1, N] upper bound of ‖Q L⁻¹ (∂f0/∂x + BK) L Q⁻¹‖₂ over the box (Q = I,
+            K = 0 without a feedback interface).
         certified: whether every bound came from interval arithmetic over the whole box.
         method: how δ1 was obtained: ``interval`` (cell mode), ``pointwise`` or ``sampled``.
     """
@@ -378,21 +384,13 @@ def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float =
     if eps2 is None:
         raise InputError("abstraction.eps2", "must be a number for nonlinear systems "
                          "(δ2 is state dependent; null, the δ2 = 0 search, is for LTI models)")
-    eps2 = float(eps2)
-    if not math.isfinite(eps2) or eps2 <= 0:
-        raise InputError("abstraction.eps2", f"must be a positive number, got {eps2}")
     L = system.noise.chol
     Qinv = np.eye(L.shape[0]) if Q is None else np.linalg.inv(Q)
     out_gain = float(np.linalg.norm(system.C @ L @ Qinv, 2))
     r = rounding_radius(grid, L, 1.0, Q)
     if snap is not None:
         r_s = rounding_radius(grid, L, 1.0 / snap, Q)
-    rho = eps2 / out_gain
-    if rho < r + r_s:
-        raise InputError(
-            "abstraction.eps2",
-            f"{eps2:.4g} is smaller than the grid's rounding error {(r + r_s) * out_gain:.4g} "
-            "(refine grid.cells or raise abstraction.eps2)")
+    rho, eps2 = _rho_from_eps2(eps2, out_gain, r + r_s)
     return rho, eps2, r, r_s
 
 
@@ -522,7 +520,7 @@ def nonlinear_feedback(system, grid: Grid, centres: torch.Tensor, eps2: float, b
     Kw0 = -np.linalg.solve(lqr_weight * np.eye(m) + Bw.T @ P @ Bw, Bw.T @ P @ Aw0)
     if D is None:
         D = P / np.linalg.eigvalsh(P).min()
-    Q, Qinv = _relation_metric(L, D)
+    Q, Qinv = relation_metric(L, D)
     rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, 0.0, Q=Q, snap=snap)
     Aw = torch.as_tensor(Linv) @ point_jacobians(system, centres.cpu()) @ torch.as_tensor(L)
     Kw = torch.as_tensor(Kw0) + torch.as_tensor(np.linalg.pinv(Bw)) @ (torch.as_tensor(Aw0) - Aw)

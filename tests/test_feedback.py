@@ -139,22 +139,30 @@ def test_feedback_beats_direct_and_passes_the_monte_carlo_check(feedback_case):
     assert res["checks"] == 15 * 6 and res["violations"] == 0
 
 
+def assert_loop_keeps_relation_and_budget(ctl, system, theta, x0, steps, rho, budget):
+    """Closed loops of ctl with system at θ: |u − ũ| ≤ budget, u ∈ U, ‖x − x̃‖_M ≤ ρ at every step."""
+    x = torch.as_tensor(x0, dtype=torch.float64)
+    T = x.shape[0]
+    th = torch.as_tensor(theta, dtype=torch.float64).expand(T, -1)
+    L = torch.as_tensor(system.noise.chol)
+    gen = torch.Generator().manual_seed(0)
+    ctl.reset(x)
+    for _ in range(steps):
+        u = ctl.step(x)
+        assert torch.all((u - ctl._ut).abs() <= torch.as_tensor(budget) * (1 + 1e-9))
+        assert torch.all(u.abs() <= 1 + 1e-12)
+        x = system.mean(x, u, th) + torch.randn(T, 2, generator=gen, dtype=torch.float64) @ L.T
+        ctl.observe(x)
+        rel = ctl.relation
+        assert torch.all(rel[torch.isfinite(rel)] <= rho * (1 + 1e-9))
+
+
 def test_relation_and_budget_hold_along_the_loop(feedback_case, tmp_path):
     ab, sol, ctl, _ = feedback_case
     system = linear()
-    x = torch.tensor(np.random.default_rng(0).uniform(-9, 9, size=(300, 2)))
-    ctl.reset(x)
-    L = torch.as_tensor(system.noise.chol)
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(12):
-        u = ctl.step(x)
-        assert torch.all((u - ctl._ut).abs() <= torch.as_tensor(ab.stage2.feedback) * (1 + 1e-9))
-        assert torch.all(u.abs() <= 1 + 1e-12)
-        x = system.mean(x, u, torch.tensor([0.09, -0.09], dtype=torch.float64)) + torch.randn(
-            300, 2, generator=gen, dtype=torch.float64) @ L.T
-        ctl.observe(x)
-        r = ctl.relation
-        assert torch.all(r[torch.isfinite(r)] <= ab.stage2.rho * (1 + 1e-9))
+    assert_loop_keeps_relation_and_budget(
+        ctl, system, [0.09, -0.09], np.random.default_rng(0).uniform(-9, 9, size=(300, 2)), 12,
+        ab.stage2.rho, ab.stage2.feedback)
     # save/load keeps the gain: identical closed loops
     ctl.save(tmp_path / "c.npz")
     back = Controller.load(tmp_path / "c.npz")
@@ -260,15 +268,6 @@ def test_vanderpol_feedback_closed_loop():
                             trajectories=200)
     assert res["checks"] == 12 * 3 and res["violations"] == 0
     # along the loops: the relation and the budget hold
-    x = torch.tensor(np.random.default_rng(2).uniform(-2.5, 2.5, size=(200, 2)))
-    ctl.reset(x)
-    L = torch.as_tensor(s.noise.chol)
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(10):
-        u = ctl.step(x)
-        assert torch.all((u - ctl._ut).abs() <= 0.4 + 1e-9)
-        x = s.mean(x, u, torch.tensor([1.3], dtype=torch.float64).expand(200, 1)) + torch.randn(
-            200, 2, generator=gen, dtype=torch.float64) @ L.T
-        ctl.observe(x)
-        rel = ctl.relation
-        assert torch.all(rel[torch.isfinite(rel)] <= ab.stage2.rho * (1 + 1e-9))
+    assert_loop_keeps_relation_and_budget(
+        ctl, s, [1.3], np.random.default_rng(2).uniform(-2.5, 2.5, size=(200, 2)), 10,
+        ab.stage2.rho, [0.4])
