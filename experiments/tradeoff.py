@@ -57,12 +57,19 @@ def main() -> None:
             d2 = (ab.bounds[0].delta2 if ab.bounds is not None else
                   torch.tensor([[ab.stage2.delta2]])).double()
             sat = sol.satisfaction[0].double()
-            row = {"interface": iface, "eps2": e, "delta2_max": float(d2.max()),
-                   "delta2_mean": float(d2.mean()), "satisfaction_mean": float(sat.mean()),
-                   "satisfaction_at": point_values(ab, sat, points)}
+            d1 = (ab.bounds[0].delta1 if ab.bounds is not None else
+                  torch.tensor([[float(ab.delta1[0])]])).double()
+            row = {"interface": iface, "eps2": e, "eps2_used": float(ab.eps),
+                   "delta1_mean": float(d1.mean()), "delta2_min": float(d2.min()),
+                   "delta2_max": float(d2.max()), "delta2_mean": float(d2.mean()),
+                   "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
+                   "satisfaction_at": point_values(ab, sat, points),
+                   "seconds": round(sum(ab.seconds.values()), 2)}
             rows.append(row)
-            print(f"{iface:8s} ε2 = {e:<5g} δ2 max {row['delta2_max']:.4f} mean "
-                  f"{row['delta2_mean']:.4f}  S mean {row['satisfaction_mean']:.4f}  "
+            print(f"{iface:8s} ε2 = {e:<5g} (used {row['eps2_used']:.4g}) δ1 mean "
+                  f"{row['delta1_mean']:.4f} δ2 min/mean/max {row['delta2_min']:.4f}/"
+                  f"{row['delta2_mean']:.4f}/{row['delta2_max']:.4f}  S max "
+                  f"{row['satisfaction_max']:.4f} mean {row['satisfaction_mean']:.4f}  "
                   f"S at points {np.round(row['satisfaction_at'], 4).tolist()}")
     (args.out / "tradeoff.json").write_text(json.dumps({"points": points, "rows": rows}, indent=2))
     _plot(args.out / "tradeoff.png", rows, points)

@@ -126,7 +126,8 @@ def abstraction_from_config(cfg):
                                     feedback=_plain(cfg.abstraction.feedback),
                                     K=_plain(cfg.abstraction.K),
                                     relation_D=_plain(cfg.abstraction.relation_D),
-                                    lqr_weight=cfg.abstraction.lqr_weight)
+                                    lqr_weight=cfg.abstraction.lqr_weight,
+                                    design=cfg.abstraction.design)
     return system, abstraction, regions
 
 
@@ -192,6 +193,8 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
         "snap": solver.snap_order,
         "snap_radius": abstraction.stage2.r_s,
         "interface": cfg.abstraction.interface,
+        "design": cfg.abstraction.design if cfg.abstraction.interface == "feedback" else None,
+        "relation_D": None if abstraction.stage2.D is None else abstraction.stage2.D.tolist(),
         "K": None if abstraction.stage2.K is None else abstraction.stage2.K.tolist(),
         "feedback_max": (None if abstraction.stage2.feedback is None
                          else abstraction.stage2.feedback.tolist()),

@@ -63,7 +63,8 @@ class AbstractionConfig:
     feedback: Any = 0.4  # feedback: fraction of each input's half range reserved for K(x̂ − x̃)
     K: Any = None  # feedback: the gain [m, n]; null: chosen within the budget
     relation_D: Any = None  # relation shape D in whitened coordinates; null: the ball (or LQR's)
-    lqr_weight: float = 1000.0  # nonlinear feedback: LQR input weight at the grid centre
+    design: str = "lmi"  # feedback: lmi (convex program) | pinv (LTI: −t·B⁺A) | lqr (nonlinear)
+    lqr_weight: float = 1000.0  # nonlinear feedback with design=lqr: LQR input weight
 
 
 @dataclass

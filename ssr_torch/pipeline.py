@@ -17,9 +17,9 @@ import torch
 from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .similarity import (Stage2, cell_bounds, compose, delta1_linear, feedback_gain_linear,
-                         nonlinear_feedback, relation_metric, stage2_linear,
-                         stage2_nonlinear_rho)
+from .feedback import feedback_gain_linear, nonlinear_feedback
+from .similarity import (Stage2, cell_bounds, compose, delta1_linear, relation_metric,
+                         stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
 from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
@@ -156,6 +156,7 @@ def build_abstraction(
     K=None,
     relation_D=None,
     lqr_weight: float = 1e3,
+    design: str = "lmi",
 ) -> Abstraction:
     """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration).
 
@@ -170,11 +171,13 @@ def build_abstraction(
         interface: ``direct`` (û = ũ) or ``feedback`` (û = ũ + K(x̂ − x̃)): the fraction
             ``feedback`` of each input's half range is reserved for K(x̂ − x̃) and the abstract
             inputs are gridded on the rest. LTI: one K, given or chosen
-            (:func:`ssr_torch.similarity.feedback_gain_linear`); input-affine nonlinear models:
-            a K per cell and a relation shape (:func:`ssr_torch.similarity.nonlinear_feedback`).
+            (:func:`ssr_torch.feedback.feedback_gain_linear`); input-affine nonlinear models:
+            a K per cell and a relation shape (:func:`ssr_torch.feedback.nonlinear_feedback`).
         relation_D: the shape D of the relation ‖x̂ − x̃‖_M ≤ ρ in whitened coordinates
             (None: the ball, or the LQR shape with a nonlinear feedback interface).
         lqr_weight: nonlinear feedback: the input weight of the LQR design at the grid centre.
+        design: how K (and D, unless given) are chosen: ``lmi`` (the convex program, default),
+            ``pinv`` (LTI) or ``lqr`` (nonlinear); see :mod:`ssr_torch.feedback`.
     """
     seconds: Dict[str, float] = {}
     if grid.dim != system.state_dim:
@@ -199,6 +202,9 @@ def build_abstraction(
     dfa = formula_to_dfa(formula_ast, aps)
     seconds["spec"] = time.perf_counter() - t
 
+    if design not in ("lmi", "pinv", "lqr"):
+        raise InputError("abstraction.design", f"must be lmi, pinv (linear) or lqr (nonlinear), "
+                         f"got {design!r}")
     if interface not in ("direct", "feedback"):
         raise InputError("abstraction.interface", f"must be direct or feedback, got {interface!r}")
     half = (np.asarray(system.input_hi) - np.asarray(system.input_lo)) / 2.0
@@ -230,8 +236,11 @@ def build_abstraction(
         seconds["stage1"] = time.perf_counter() - t
         t = time.perf_counter()
         if budget is not None and K is None:
-            K, _ = feedback_gain_linear(system, grid, eps2, budget, snap, relation_D)
-        st2 = stage2_linear(system, grid, eps2, snap=snap, K=K, D=relation_D, budget=budget)
+            # the design's own exact analysis: its relation shape and, with ε2 given, possibly
+            # a smaller ε2 than allowed (a relation shrunk to keep K within the budget)
+            K, st2 = feedback_gain_linear(system, grid, eps2, budget, snap, relation_D, design)
+        else:
+            st2 = stage2_linear(system, grid, eps2, snap=snap, K=K, D=relation_D, budget=budget)
         seconds["stage2"] = time.perf_counter() - t
         eps, delta = compose(0.0, delta1, st2.eps2, st2.delta2)  # Thm 3 (ε1 = 0, Thm 1)
         # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
@@ -242,7 +251,7 @@ def build_abstraction(
         Q = K_cells = B_in = D = feedback_max = None
         if budget is not None:
             D, Q, K_cells, B_in, rho, r, r_s, feedback_max = nonlinear_feedback(
-                system, grid, centres, eps2, budget, snap, relation_D, lqr_weight)
+                system, grid, centres, eps2, budget, snap, relation_D, lqr_weight, design)
             eps2 = float(eps2)
         else:
             if relation_D is not None:

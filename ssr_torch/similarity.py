@@ -20,8 +20,7 @@ from .systems import LinearParametricSystem
 
 __all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
            "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
-           "gamma_norm_bound", "jacobian_norm_bound", "nonlinear_feedback",
-           "constant_input_matrix", "feedback_gain_linear", "relation_metric"]
+           "gamma_norm_bound", "jacobian_norm_bound", "relation_metric"]
 
 
 def tv_gaussian(g):
@@ -181,32 +180,6 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
                              f"axis {i} over the relation, above its budget {budget[i]:.4g}")
     return Stage2(rho, rho * out_gain if eps2 is None else eps2, delta2, r, r_s, kappa, K,
                   None if D is None else np.asarray(D, dtype=np.float64), feedback)
-
-
-def feedback_gain_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[float],
-                         budget, snap: Optional[int] = None, D=None, steps: int = 2001):
-    """A gain K for the feedback interface of an LTI model, within the budget.
-
-    K(t) = −t·B⁺A, t ∈ [0, 1] (B⁺ the pseudo-inverse: for an invertible B, t = 1 makes
-    A + BK = 0, the exact optimum); the t that minimises ε2 (δ2 = 0 requested) or δ2 (ε2 given)
-    while sup over the relation of |K(x̂ − x̃)| stays within ``budget`` per input axis.
-    Every returned K is then analysed exactly by :func:`stage2_linear`.
-    """
-    base = -np.linalg.pinv(system.B) @ system.A
-    budget = np.asarray(budget, dtype=np.float64)
-    best, best_t = None, 0.0
-    for t in np.linspace(0.0, 1.0, steps):
-        try:
-            st = stage2_linear(system, grid, eps2, snap=snap, K=t * base, D=D, budget=budget)
-        except InputError:
-            continue
-        key = st.eps2 if eps2 is None else st.delta2
-        if best is None or key < best[0] - 1e-15:
-            best, best_t = (key, st), t
-    if best is None:
-        raise InfeasibleError("abstraction.feedback", "no feedback gain fits the budget with a "
-                              "valid relation; raise abstraction.feedback or abstraction.eps2")
-    return best_t * base, best[1]
 
 
 def compose(eps1: float, delta1, eps2: float, delta2):
@@ -455,79 +428,3 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
     mismatch = qinv_norm * torch.clamp(kappa * rho - (rho - r - r_s), min=0.0)
     delta2 = torch.as_tensor(tv_gaussian(mismatch.numpy())).reshape(rows, N)
     return CellBounds(delta1, delta2, kappa.reshape(rows, N), certified, method)
-
-
-def constant_input_matrix(system, grid: Grid) -> np.ndarray:
-    """B with f(x, u; θ0) = g(x) + B u on the grid box and input box, or an InputError.
-
-    The feedback interface relies on Δ = f0(x̂, ũ + Ke) − f0(x̃, ũ) = (J̄ + BK)e, which holds when
-    ∂f0/∂u is one constant matrix: checked soundly with an interval Jacobian over both boxes.
-    """
-    from . import intervals as I
-
-    x = I.Interval(torch.as_tensor(grid.lo, dtype=torch.float64)[None],
-                   torch.as_tensor(grid.hi, dtype=torch.float64)[None])
-    u = I.Interval(torch.as_tensor(system.input_lo, dtype=torch.float64)[None],
-                   torch.as_tensor(system.input_hi, dtype=torch.float64)[None])
-    th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
-    try:
-        Ju = I.jacobian_bound(lambda uu, xx: system.mean(xx, uu, th0), u, x)[0]  # [n, m]
-    except (TypeError, NotImplementedError, AttributeError, ValueError, RuntimeError):
-        raise InputError("abstraction.interface", "feedback needs a model that runs on "
-                         "intervals (certified Jacobian bounds)") from None
-    if not torch.equal(Ju.lo, Ju.hi):
-        raise InputError("abstraction.interface", "feedback for nonlinear models needs f affine "
-                         "in u with a constant input matrix (∂f/∂u varies over the boxes)")
-    return Ju.lo.numpy()
-
-
-def point_jacobians(system, x: torch.Tensor) -> torch.Tensor:
-    """∂f0/∂x at the points x [N, n] (any input: the model is input affine), [N, n, n]."""
-    th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
-    u = torch.as_tensor((system.input_lo + system.input_hi) / 2, dtype=torch.float64)
-    xs = x.detach().double().clone().requires_grad_(True)
-    out = system.mean(xs, u.expand(x.shape[0], -1), th0.expand(x.shape[0], -1))
-    rows = [torch.autograd.grad(out[:, i].sum(), xs, retain_graph=i + 1 < out.shape[1])[0]
-            for i in range(out.shape[1])]
-    return torch.stack(rows, dim=1).detach()
-
-
-def nonlinear_feedback(system, grid: Grid, centres: torch.Tensor, eps2: float, budget,
-                       snap: Optional[int] = None, D=None, lqr_weight: float = 1e3):
-    """The feedback interface of an input-affine nonlinear model: a relation shape D and a gain
-    per cell, computed as one batched program.
-
-    In whitened coordinates A_w = L⁻¹JL, B_w = L⁻¹B: an LQR gain K_w0 of the linearisation at
-    the grid's centre (weights I, ``lqr_weight``·I) and its Riccati matrix P give D = P/λ_min(P)
-    (so ‖D^{-1/2}‖₂ = 1) unless D is given; each cell's gain cancels the difference of its
-    Jacobian at the centre: K_w = K_w0 + B_w⁺(A_w0 − A_w(x̃)), then K = K_w L⁻¹, scaled down
-    per cell so that sup over the relation of |K(x̂ − x̃)| stays within ``budget``. Soundness does
-    not depend on these choices: :func:`cell_bounds` bounds κ for whatever K and D result.
-
-    Returns (D [n, n], Q = D^{1/2}, K_cells [N, m, n], B [n, m], rho, r, r_s, feedback [m]).
-    """
-    from scipy.linalg import solve_discrete_are
-
-    B = constant_input_matrix(system, grid)
-    L = system.noise.chol
-    Linv = np.linalg.inv(L)
-    mid = torch.as_tensor((grid.lo + grid.hi) / 2, dtype=torch.float64)[None]
-    Aw0 = Linv @ point_jacobians(system, mid)[0].numpy() @ L
-    Bw = Linv @ B
-    m = B.shape[1]
-    P = solve_discrete_are(Aw0, Bw, np.eye(system.state_dim), lqr_weight * np.eye(m))
-    P = (P + P.T) / 2
-    Kw0 = -np.linalg.solve(lqr_weight * np.eye(m) + Bw.T @ P @ Bw, Bw.T @ P @ Aw0)
-    if D is None:
-        D = P / np.linalg.eigvalsh(P).min()
-    Q, Qinv = relation_metric(L, D)
-    rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, 0.0, Q=Q, snap=snap)
-    Aw = torch.as_tensor(Linv) @ point_jacobians(system, centres.cpu()) @ torch.as_tensor(L)
-    Kw = torch.as_tensor(Kw0) + torch.as_tensor(np.linalg.pinv(Bw)) @ (torch.as_tensor(Aw0) - Aw)
-    K = Kw @ torch.as_tensor(Linv)  # [N, m, n]
-    gains = rho * torch.linalg.vector_norm(K @ torch.as_tensor(L @ Qinv), dim=-1)  # [N, m]
-    b = torch.as_tensor(np.broadcast_to(np.asarray(budget, dtype=np.float64), (m,)).copy())
-    scale = torch.clamp(b / gains.clamp(min=1e-300), max=1.0).amin(dim=-1)  # [N]
-    K = K * scale[:, None, None]
-    feedback = (gains * scale[:, None]).amax(dim=0).numpy()
-    return np.asarray(D), Q, K, B, rho, r, r_s, feedback

@@ -10,7 +10,8 @@ from ssr_torch import (GaussianNoise, Grid, InfeasibleError, InputError, LinearP
                        ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize,
                        tv_gaussian)
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, simulate
-from ssr_torch.similarity import feedback_gain_linear, rounding_radius, stage2_linear
+from ssr_torch.feedback import feedback_gain_linear
+from ssr_torch.similarity import rounding_radius, stage2_linear
 from ssr_torch.synthesis import robust_value_iteration
 
 REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
@@ -35,9 +36,12 @@ def test_deadbeat_gain_closed_form():
     assert st.contraction == pytest.approx(0.0, abs=1e-12)
     assert st.rho == pytest.approx(r) and st.eps2 == pytest.approx(r * math.sqrt(0.5))
     assert st.feedback == pytest.approx(r * np.linalg.norm(K @ s.noise.chol, axis=1))
-    # the chosen gain is the deadbeat one when the budget allows it
-    K_auto, st_auto = feedback_gain_linear(s, GRID, None, [0.4, 0.4])
+    # the chosen gain is the deadbeat one when the budget allows it: exactly for the closed
+    # form, to the interior-point solver's accuracy for the convex program
+    K_auto, st_auto = feedback_gain_linear(s, GRID, None, [0.4, 0.4], method="pinv")
     assert np.allclose(K_auto, K) and st_auto.eps2 == pytest.approx(st.eps2)
+    K_lmi, st_lmi = feedback_gain_linear(s, GRID, None, [0.4, 0.4], method="lmi")
+    assert np.allclose(K_lmi, K, rtol=1e-3) and st_lmi.eps2 == pytest.approx(st.eps2, rel=1e-3)
     # and the smallest ε2 with δ2 = 0 falls tenfold against û = ũ
     assert st.eps2 < stage2_linear(s, GRID, None).eps2 / 9
 
@@ -110,6 +114,98 @@ def test_bad_feedback_settings():
     with pytest.raises(InputError) as err:
         build_abstraction(s, GRID, "!p2 U p1", regions, 3, None, K=[[-1.0, 0.0], [0.0, -1.0]])
     assert err.value.field == "abstraction.K"
+
+
+def double_integrator():
+    return LinearParametricSystem(A=np.array([[1.0, 0.1], [0.0, 1.0]]), B=np.array([[0.0], [1.0]]),
+                                  noise=GaussianNoise(np.eye(2) * 0.5),
+                                  theta_set=ParameterSet.box([-0.05] * 2, [0.05] * 2),
+                                  theta0=[0, 0], input_lo=[-1], input_hi=[1])
+
+
+def test_convex_program_inequalities_hold():
+    """Each LMI candidate's claims, recomputed directly: ‖A + BK‖ in E ≤ κ, corners in E ≤ β,
+    budget and output bounds over E (sampled boundary and closed forms)."""
+    from ssr_torch.feedback import _whitened, lmi_candidates
+
+    s = double_integrator()
+    Aw, Bw, corners, out = _whitened(s, s.A, s.B, GRID, None)
+    for eps2 in (None, 2.0):
+        cands = lmi_candidates(Aw, Bw, corners, np.array([0.5]), out, eps2, [0.85, 0.9, 1.1])
+        assert len(cands) >= 2
+        for c in cands:
+            w, V = np.linalg.eigh(c.P)
+            S = (V * np.sqrt(w)) @ V.T  # E = S·(unit ball)
+            Acl = Aw + Bw @ c.Kw
+            assert np.linalg.norm(np.linalg.solve(S, Acl @ S), 2) <= c.kappa * (1 + 1e-5)
+            beta = max(math.sqrt(x @ np.linalg.solve(c.P, x)) for x in corners)
+            lim = 1 - c.kappa if eps2 is None else math.sqrt(c.value)
+            assert beta <= lim * (1 + 1e-5) + 1e-9
+            assert np.all(np.linalg.norm(c.Kw @ S, axis=1) <= 0.5 * (1 + 1e-5))
+            bound = c.value if eps2 is None else eps2 ** 2
+            assert np.linalg.norm(out @ S, 2) ** 2 <= bound * (1 + 1e-5)
+
+
+def test_convex_program_beats_brute_force_and_the_closed_form():
+    """Non-invertible B: −t·B⁺A finds no δ2 = 0 relation within the budget; the convex program
+    does, and no (K, D) of a brute-force search does better than it."""
+    s = double_integrator()
+    with pytest.raises(InfeasibleError) as err:
+        feedback_gain_linear(s, GRID, None, [0.5], method="pinv")
+    assert err.value.field == "abstraction.feedback"
+    K, st = feedback_gain_linear(s, GRID, None, [0.5], method="lmi")
+    assert st.delta2 == 0.0 and st.feedback[0] <= 0.5 and st.contraction < 1
+    # the certificate is the exact analysis of (K, D)
+    again = stage2_linear(s, GRID, None, K=K, D=st.D, budget=[0.5])
+    assert again.eps2 == pytest.approx(st.eps2) and again.rho == pytest.approx(st.rho)
+    # brute force over (D = R diag(1, a) Rᵀ, K): random starts, then Nelder–Mead from the best
+    from scipy.optimize import minimize
+
+    def eps2_of(p):
+        la, ang, k1, k2 = p
+        R = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+        try:
+            return stage2_linear(s, GRID, None, K=np.array([[k1, k2]]),
+                                 D=R @ np.diag([1.0, math.exp(la)]) @ R.T, budget=[0.5]).eps2
+        except (InputError, InfeasibleError):
+            return 1e3
+
+    rng = np.random.default_rng(0)
+    starts = rng.uniform([0, 0, -1.5, -1.5], [6, math.pi, 0.5, 0.5], size=(1500, 4))
+    vals = np.array([eps2_of(p) for p in starts])
+    best = min(minimize(eps2_of, starts[i], method="Nelder-Mead",
+                        options=dict(maxiter=600, xatol=1e-6, fatol=1e-8)).fun
+               for i in np.argsort(vals)[:4])
+    assert best < 1.05 * st.eps2  # the search is not vacuous: it gets close
+    assert st.eps2 <= best * (1 + 1e-3)
+
+
+def test_convex_program_with_eps2_given_and_fixed_shape():
+    s = double_integrator()
+    direct = stage2_linear(s, GRID, 2.0)
+    K, st = feedback_gain_linear(s, GRID, 2.0, [0.5])
+    assert st.eps2 <= 2.0 and st.delta2 < direct.delta2 / 10
+    again = stage2_linear(s, GRID, st.eps2, K=K, D=st.D, budget=[0.5])
+    assert again.delta2 == pytest.approx(st.delta2)
+    # a given shape D is kept; only K (and the radius) are designed
+    D = np.array([[2.0, 0.3], [0.3, 1.0]])
+    K2, st2 = feedback_gain_linear(s, GRID, 2.0, [0.5], D=D)
+    assert np.allclose(st2.D, D) and st2.delta2 <= direct.delta2
+
+
+def test_infeasible_convex_program_and_unknown_design():
+    s = linear(A=np.eye(2) * 1.2)
+    with pytest.raises(InfeasibleError) as err:
+        feedback_gain_linear(s, GRID, None, [1e-4, 1e-4])
+    assert err.value.field == "abstraction.feedback"
+    regions = make_regions(REGIONS, 2)
+    with pytest.raises(InputError) as err:
+        build_abstraction(linear(), GRID, "!p2 U p1", regions, 3, None, interface="feedback",
+                          design="simplex")
+    assert err.value.field == "abstraction.design"
+    with pytest.raises(InputError) as err:
+        feedback_gain_linear(linear(), GRID, None, [0.4, 0.4], method="lqr")
+    assert err.value.field == "abstraction.design"
 
 
 @pytest.fixture(scope="module")
@@ -206,7 +302,8 @@ def vanderpol():
 
 
 def test_nonlinear_feedback_bounds_are_sound_and_within_budget():
-    from ssr_torch.similarity import cell_bounds, nonlinear_feedback, point_jacobians
+    from ssr_torch.feedback import nonlinear_feedback, point_jacobians
+    from ssr_torch.similarity import cell_bounds
 
     s = vanderpol()
     g = Grid([-3, -3], [3, 3], (300, 300))
@@ -233,7 +330,7 @@ def test_nonlinear_feedback_bounds_are_sound_and_within_budget():
         assert np.all(cb.kappa[0].numpy() >= norms - 1e-12)
     # a model whose input enters nonlinearly is refused
     from ssr_torch.models import register_model
-    from ssr_torch.similarity import constant_input_matrix
+    from ssr_torch.feedback import constant_input_matrix
     from ssr_torch.systems import NonlinearParametricSystem
 
     @register_model("test_u_squared", state_dim=2, input_dim=1, param_dim=1)
@@ -271,3 +368,35 @@ def test_vanderpol_feedback_closed_loop():
     assert_loop_keeps_relation_and_budget(
         ctl, s, [1.3], np.random.default_rng(2).uniform(-2.5, 2.5, size=(200, 2)), 10,
         ab.stage2.rho, [0.4])
+
+
+def test_nonlinear_convex_design_beats_lqr():
+    """Van der Pol: the convex program's shape and gains give a smaller sound δ2 than the LQR
+    design at the same ε2 and budget (both bounded by interval arithmetic)."""
+    from ssr_torch.feedback import nonlinear_feedback
+    from ssr_torch.similarity import cell_bounds
+
+    s = vanderpol()
+    g = Grid([-3, -3], [3, 3], (300, 300))
+    idx = torch.as_tensor(np.random.default_rng(3).choice(g.n_cells, 400, replace=False))
+    c = g.centres()[idx]
+    U = torch.tensor([[0.0]], dtype=torch.float64)
+    mean = {}
+    for method in ("lmi", "lqr"):
+        D, Q, K, B, rho, r, r_s, fb = nonlinear_feedback(s, g, c, 0.1, [0.15], snap=2,
+                                                         method=method)
+        assert np.all(fb <= 0.15 * (1 + 1e-9))
+        mean[method] = float(cell_bounds(s, g, c, U, rho, r, r_s, Q=Q, K_cells=K,
+                                         B=B).delta2.mean())
+    direct = cell_bounds(s, g, c, U, *_direct_rho(s, g, 0.1, 2)).delta2.mean()
+    assert mean["lmi"] < mean["lqr"] and mean["lmi"] < 0.5 * float(direct)
+    with pytest.raises(InputError) as err:
+        nonlinear_feedback(s, g, c, 0.1, [0.15], method="pinv")
+    assert err.value.field == "abstraction.design"
+
+
+def _direct_rho(s, g, eps2, snap):
+    from ssr_torch.similarity import stage2_nonlinear_rho
+
+    rho, _, r, r_s = stage2_nonlinear_rho(s, g, eps2, snap=snap)
+    return rho, r, r_s
