@@ -13,7 +13,7 @@ stopped by ``max_iter`` or interrupted (SIGINT) still certifies its last iterate
 Satisfaction from x0 in cell n: S(n) = min_{q̄ ∈ τ̄(q0, n)} max(1_F(q̄), V(q̄, n)).
 
 Shapes: batch B (uncertainty sets sharing one kernel, only δ differs) × DFA states Q × inputs U
-× cells N. Inputs are processed in chunks sized to ``memory_budget``.
+× cells N. Each backup runs over blocks of cells × inputs sized to ``memory_budget``.
 """
 
 from __future__ import annotations
@@ -64,36 +64,42 @@ class ValueIterationResult:
     memory: Optional["MemoryPlan"] = None
 
 
+#: cells per block of the backup (gather and max stay in cache); the memory plan may lower it
+CELL_CHUNK = 1 << 17
+
+
 @dataclass(frozen=True)
 class MemoryPlan:
-    """Estimated bytes of a run and the input chunk that fits the budget."""
+    """Estimated bytes of a run and the block of cells × inputs that fits the budget."""
 
     budget: Optional[int]
     estimate: int
     input_chunk: int
     fixed: int
     per_input: int
+    cell_chunk: int = CELL_CHUNK
 
     def as_dict(self) -> dict:
         return {"budget_bytes": self.budget, "estimate_bytes": self.estimate,
-                "input_chunk": self.input_chunk, "fixed_bytes": self.fixed,
-                "per_input_bytes": self.per_input}
+                "input_chunk": self.input_chunk, "cell_chunk": self.cell_chunk,
+                "fixed_bytes": self.fixed, "per_input_bytes": self.per_input}
 
 
 def plan_memory(kernel: Kernel, B: int, Q: int, Qa: int,
                 budget: Optional[int] = None) -> MemoryPlan:
-    """Bytes needed by the iteration and the largest input chunk within ``budget``.
+    """Bytes needed by the iteration and the largest block within ``budget``.
 
     fixed: the kernel, the correlations of one sweep ([B·Qa] value vectors), the value, policy
-    and successor tensors and δ; per input: the expectation, backup and comparison buffers of one
-    input for every (b, q, n). Raises :class:`InputError` when even one input per chunk does
-    not fit.
+    and successor tensors and δ; per input: the expectation and comparison buffers of one input
+    for every (b, q) over a block of ``cell_chunk`` cells. Raises :class:`InputError` when even
+    one input per block does not fit.
     """
     N, U, e = kernel.n_cells, kernel.n_inputs, kernel.element_size
     L = B * Qa
+    C = min(N, CELL_CHUNK)
     state = (B * Q * N + 3 * L * N + L * Q * N) * e + 2 * L * N * 8 + Q * Q * N + B * U * N * e
     fixed = kernel.static_bytes() + kernel.prepared_bytes(L) + state
-    per_input = 3 * L * N * e
+    per_input = 3 * L * C * e
     if budget is None:
         chunk = U
     else:
@@ -108,7 +114,7 @@ def plan_memory(kernel: Kernel, B: int, Q: int, Qa: int,
                 "use float32 or batch fewer Θ",
             )
     return MemoryPlan(None if budget is None else int(budget), fixed + chunk * per_input, chunk,
-                      fixed, per_input)
+                      fixed, per_input, C)
 
 
 def _round_up(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -226,38 +232,57 @@ def robust_value_iteration(
         torch.as_tensor(policy, device=dev).long()[:, act_idx].expand(B, Qa, N))
 
     def backup(V: torch.Tensor, with_policy: bool):
-        """T(V) (and its maximising inputs), inputs in chunks that fit the memory plan."""
-        W = torch.minimum(_worst_successor(active_succ, V), fixed).reshape(B * Qa, N)
+        """T(V) (and its maximising inputs), in blocks of cells × inputs that fit the memory
+        plan: the expectations of one block stay in cache between the gather and the max."""
+        # W = min(fixed, min over active successors q' of V(q')): a loop over the (few) DFA
+        # states instead of a [B, Qa, Qa, N] temporary
+        W = fixed.expand(B, Qa, N)
+        for j in range(Qa):
+            W = torch.where(active_succ[None, :, j], torch.minimum(W, V[:, j:j + 1]), W)
+        W = W.reshape(B * Qa, N)
         prepared = kernel.prepare(W)
-        best = arg_best = None
-        for u0 in range(0, U, plan.input_chunk):
-            u1 = min(U, u0 + plan.input_chunk)
-            E = kernel.gather(prepared, slice(u0, u1)).reshape(B, Qa, u1 - u0, N)
-            if penalty.shape[2] != 1:
-                E.sub_(penalty[:, :, u0:u1])
-            if fixed_pol is not None:  # evaluate the given policy: pick its input, no max
-                pick = E.gather(2, (fixed_pol - u0).clamp(0, u1 - u0 - 1)[:, :, None])[:, :, 0]
-                mine = (fixed_pol >= u0) & (fixed_pol < u1)
-                if penalty.shape[2] == 1:
-                    pick = pick - penalty[:, :, 0]
-                best = torch.where(mine, pick, best if best is not None else
-                                   torch.full_like(pick, -1.0))
-                arg_best = fixed_pol
-                continue
-            if with_policy:
-                val, arg = E.max(dim=2)
-            else:
-                val, arg = E.amax(dim=2), None
-            if penalty.shape[2] == 1:  # the same penalty for every input: subtract after the max
-                val = val.sub_(penalty[:, :, 0])
-            if best is None:
-                best, arg_best = val, (None if arg is None else arg + u0)
-            else:
-                better = val > best
-                best = torch.where(better, val, best)
+        best = torch.empty(B, Qa, N, dtype=dt, device=dev)
+        arg_best = (torch.empty(B, Qa, N, dtype=torch.long, device=dev) if with_policy
+                    else None)
+        for c0 in range(0, N, plan.cell_chunk):
+            cs = slice(c0, min(N, c0 + plan.cell_chunk))
+            pen = penalty if penalty.shape[3] == 1 else penalty[..., cs]
+            blk = arg = None
+            for u0 in range(0, U, plan.input_chunk):
+                u1 = min(U, u0 + plan.input_chunk)
+                E = kernel.gather(prepared, slice(u0, u1), cs).reshape(B, Qa, u1 - u0, -1)
+                if pen.shape[2] != 1:
+                    E.sub_(pen[:, :, u0:u1])
+                if fixed_pol is not None:  # evaluate the given policy: pick its input, no max
+                    fp = fixed_pol[..., cs]
+                    pick = E.gather(2, (fp - u0).clamp(0, u1 - u0 - 1)[:, :, None])[:, :, 0]
+                    mine = (fp >= u0) & (fp < u1)
+                    if pen.shape[2] == 1:
+                        pick = pick - pen[:, :, 0]
+                    blk = torch.where(mine, pick, blk if blk is not None else
+                                      torch.full_like(pick, -1.0))
+                    arg = fp
+                    continue
                 if with_policy:
-                    arg_best = torch.where(better, arg + u0, arg_best)
-        return best.clamp_(0.0, 1.0), arg_best  # the clamp commutes with the max
+                    val, a = E.max(dim=2)
+                    a = a + u0
+                else:
+                    val, a = E.amax(dim=2), None
+                if pen.shape[2] == 1:  # the same penalty for every input: subtract after the max
+                    val = val.sub_(pen[:, :, 0])
+                if blk is None:
+                    blk, arg = val, a
+                else:
+                    better = val > blk
+                    blk = torch.where(better, val, blk)
+                    if with_policy:
+                        arg = torch.where(better, a, arg)
+            best[..., cs] = blk.clamp_(0.0, 1.0)  # the clamp commutes with the max
+            if with_policy or fixed_pol is not None:
+                if arg_best is None:
+                    arg_best = torch.empty(B, Qa, N, dtype=torch.long, device=dev)
+                arg_best[..., cs] = arg
+        return best, arg_best
 
     with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
         while Qa and it < max_iter and not stop["set"]:

@@ -22,8 +22,8 @@ class MatrixKernel(Kernel):
     def prepare(self, values):
         return values
 
-    def gather(self, prepared, inputs):
-        return torch.einsum("unj,lj->lun", self.matrix[inputs], prepared)
+    def gather(self, prepared, inputs, cells=slice(None)):
+        return torch.einsum("unj,lj->lun", self.matrix[inputs, cells], prepared)
 
 
 def reach_masks(target):
@@ -164,6 +164,31 @@ def test_input_chunks_give_identical_results():
     assert chunked.memory.input_chunk == 1 and whole.memory.input_chunk == k.n_inputs
     assert torch.equal(whole.value, chunked.value)
     assert torch.equal(whole.policy, chunked.policy)
+
+
+@pytest.mark.parametrize("backend", ["exact", "conv", "dense"])
+def test_cell_blocks_give_identical_results(backend, monkeypatch):
+    """Backups over blocks of cells (uneven last block, per-input δ, the policy and the
+    policy-evaluation mode) equal the one-block backup exactly."""
+    import ssr_torch.synthesis as syn
+
+    k, dfa, succ = small_problem(backend)
+    delta = torch.rand(1, k.n_inputs, k.n_cells, dtype=torch.float64,
+                       generator=torch.Generator().manual_seed(0)) * 0.02
+    args = (k, succ, torch.tensor(dfa.accepting), delta)
+    whole = robust_value_iteration(*args, sink=dfa.sink, tol=1e-10)
+    evaluated = robust_value_iteration(*args, sink=dfa.sink, tol=0, max_iter=7,
+                                       policy=whole.policy)
+    monkeypatch.setattr(syn, "CELL_CHUNK", 37)
+    blocks = robust_value_iteration(*args, sink=dfa.sink, tol=1e-10)
+    assert blocks.memory.cell_chunk == 37 and whole.memory.cell_chunk == k.n_cells
+    again = robust_value_iteration(*args, sink=dfa.sink, tol=0, max_iter=7, policy=whole.policy)
+    if backend == "dense":  # a matrix product over a slice may sum in another order
+        assert torch.allclose(whole.value, blocks.value, rtol=0, atol=1e-13)
+        assert torch.allclose(evaluated.value, again.value, rtol=0, atol=1e-13)
+        return
+    assert torch.equal(whole.value, blocks.value) and torch.equal(whole.policy, blocks.policy)
+    assert torch.equal(evaluated.value, again.value)
 
 
 def test_memory_budget_too_small_is_a_clear_error():

@@ -110,11 +110,12 @@ class Kernel(ABC):
         """
 
     @abstractmethod
-    def gather(self, prepared, inputs: slice) -> torch.Tensor:
-        """Expectations for a contiguous range of inputs.
+    def gather(self, prepared, inputs: slice, cells: slice = slice(None)) -> torch.Tensor:
+        """Expectations for a contiguous range of inputs and of cells.
 
         Returns:
-            [L, len(range), N]: E[values(x̃⁺) | x̃_n, ũ_u] for u in ``inputs``.
+            [L, len(inputs), len(cells)]: E[values(x̃⁺) | x̃_n, ũ_u] for u in ``inputs``, n in
+            ``cells``.
         """
 
     def expect(self, values: torch.Tensor, inputs: slice = slice(None)) -> torch.Tensor:
@@ -128,25 +129,27 @@ class Kernel(ABC):
         """
         lead = values.shape[:-1]
         flat = values.reshape(-1, self.n_cells).to(device=self.device, dtype=self.dtype)
-        out = self.gather(self.prepare(flat), inputs)
+        out = self.gather(self.prepare(flat), inputs, slice(None))
         return out.reshape(*lead, out.shape[-2], self.n_cells)
 
 
 def take_rows(prepared: torch.Tensor, index: torch.Tensor, inputs: slice, n_inputs: int,
-              n_cells: int) -> torch.Tensor:
+              n_cells: int, cells: slice = slice(None)) -> torch.Tensor:
     """The gather shared by backends whose ``prepare`` yields one value per distinct row.
 
     Args:
-        prepared: [L, S] per value vector; index: [U·N] position in S of every (input, cell) row.
+        prepared: [L, S] per value vector; index: [U·N] position in S of every (input, cell) row
+            (input-major).
     Returns:
-        [L, u1 − u0, N] for the inputs in ``inputs``.
+        [L, u1 − u0, c1 − c0] for the inputs in ``inputs`` and the cells in ``cells``.
     """
     u0, u1, _ = inputs.indices(n_inputs)
-    idx = index[u0 * n_cells:u1 * n_cells]
-    out = prepared.new_empty(prepared.shape[0], idx.numel())
+    c0, c1, _ = cells.indices(n_cells)
+    idx = index.view(n_inputs, n_cells)[u0:u1, c0:c1]
+    out = prepared.new_empty(prepared.shape[0], u1 - u0, c1 - c0)
     for row, dst in zip(prepared, out):  # one flat take per value vector: fastest on CPU
         torch.take(row, idx, out=dst)
-    return out.reshape(prepared.shape[0], u1 - u0, n_cells)
+    return out
 
 
 def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> Kernel:

@@ -190,5 +190,5 @@ class ConvKernel(Kernel):
         out[:, :-1].view(Y.shape).copy_(Y)  # one copy into the flat layout of the index
         return out
 
-    def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
-        return take_rows(prepared, self.index, inputs, self.n_inputs, self.n_cells)
+    def gather(self, prepared: torch.Tensor, inputs: slice, cells: slice = slice(None)) -> torch.Tensor:
+        return take_rows(prepared, self.index, inputs, self.n_inputs, self.n_cells, cells)

@@ -41,5 +41,5 @@ class DenseKernel(Kernel):
     def prepare(self, values: torch.Tensor) -> torch.Tensor:
         return values
 
-    def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
-        return torch.einsum("unj,lj->lun", self.matrix[inputs], prepared)
+    def gather(self, prepared: torch.Tensor, inputs: slice, cells: slice = slice(None)) -> torch.Tensor:
+        return torch.einsum("unj,lj->lun", self.matrix[inputs, cells], prepared)

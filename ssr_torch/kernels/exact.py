@@ -148,5 +148,5 @@ class ExactKernel(Kernel):
             val = (val[:, :, None] * v[:, None, :]).reshape(len(c), -1)
         return idx.cpu().numpy(), val.cpu().numpy()
 
-    def gather(self, prepared: torch.Tensor, inputs: slice) -> torch.Tensor:
-        return take_rows(prepared, self.row_ids, inputs, self.n_inputs, self.n_cells)
+    def gather(self, prepared: torch.Tensor, inputs: slice, cells: slice = slice(None)) -> torch.Tensor:
+        return take_rows(prepared, self.row_ids, inputs, self.n_inputs, self.n_cells, cells)
