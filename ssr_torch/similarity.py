@@ -29,10 +29,10 @@ def tv_gaussian(g):
     tv(g) = 1 − 2Φ(−g/2) = erf(g / (2√2)) (paper eq. (global_delta)). Works on floats and arrays.
     """
     g = np.asarray(g, dtype=np.float64)
-    from scipy.special import erf
-
-    out = erf(g / (2.0 * math.sqrt(2.0)))
-    return float(out) if out.ndim == 0 else out
+    if g.ndim == 0:
+        return math.erf(float(g) / (2.0 * math.sqrt(2.0)))
+    # torch's erf (already loaded) rather than scipy.special, whose import costs ~0.3 s
+    return torch.special.erf(torch.from_numpy(g / (2.0 * math.sqrt(2.0)))).numpy()
 
 
 def delta1_linear(system: LinearParametricSystem) -> float:

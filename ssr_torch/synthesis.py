@@ -64,7 +64,8 @@ class ValueIterationResult:
     memory: Optional["MemoryPlan"] = None
 
 
-#: cells per block of the backup (gather and max stay in cache); the memory plan may lower it
+#: cells per block of the backup on the CPU (the gathered expectations stay in cache until
+#: their max is taken)
 CELL_CHUNK = 1 << 17
 
 
@@ -96,7 +97,8 @@ def plan_memory(kernel: Kernel, B: int, Q: int, Qa: int,
     """
     N, U, e = kernel.n_cells, kernel.n_inputs, kernel.element_size
     L = B * Qa
-    C = min(N, CELL_CHUNK)
+    # blocks help a CPU's caches; a GPU streams whole rows faster with fewer launches
+    C = N if kernel.device.type == "cuda" else min(N, CELL_CHUNK)
     state = (B * Q * N + 3 * L * N + L * Q * N) * e + 2 * L * N * 8 + Q * Q * N + B * U * N * e
     fixed = kernel.static_bytes() + kernel.prepared_bytes(L) + state
     per_input = 3 * L * C * e
