@@ -174,8 +174,8 @@ def build_abstraction(
             (:func:`ssr_torch.feedback.feedback_gain_linear`); input-affine nonlinear models:
             a K per cell and a relation shape (:func:`ssr_torch.feedback.nonlinear_feedback`).
         relation_D: the shape D of the relation ‖x̂ − x̃‖_M ≤ ρ in whitened coordinates
-            (None: the ball, or the LQR shape with a nonlinear feedback interface).
-        lqr_weight: nonlinear feedback: the input weight of the LQR design at the grid centre.
+            (None: the ball, or the design's shape with a feedback interface).
+        lqr_weight: nonlinear feedback with ``design="lqr"``: the LQR input weight.
         design: how K (and D, unless given) are chosen: ``lmi`` (the convex program, default),
             ``pinv`` (LTI) or ``lqr`` (nonlinear); see :mod:`ssr_torch.feedback`.
     """

@@ -89,6 +89,7 @@ BAD = [
     ("spec.formula='p1 U p3'", "spec.regions"),
     ("system.A=[[1.1,0],[0,1.1]]", "abstraction.eps2"),
     ("abstraction.eps2=0.01", "abstraction.eps2"),
+    ("abstraction.design=simplex", "abstraction.design"),
 ]
 
 

@@ -25,6 +25,14 @@ def test_tv_matches_numerical_integral(g):
     assert tv_gaussian(g) == pytest.approx(val, abs=1e-9)
 
 
+def test_tv_on_arrays_matches_the_closed_form():
+    g = np.linspace(0.0, 30.0, 301).reshape(7, 43)
+    got = tv_gaussian(g)
+    assert got.shape == g.shape and isinstance(got, np.ndarray)
+    assert np.allclose(got, 1 - 2 * norm.cdf(-g / 2), rtol=0, atol=1e-15)
+    assert isinstance(tv_gaussian(np.float64(0.3)), float)
+
+
 def mahalanobis(d, cov):
     return math.sqrt(d @ np.linalg.solve(cov, d))
 
