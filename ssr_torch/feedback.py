@@ -61,8 +61,7 @@ class LmiCandidate:
 def lmi_candidates(A: np.ndarray, B: np.ndarray, corners: np.ndarray, budget: np.ndarray,
                    out: np.ndarray, eps2: Optional[float], kappas: Sequence[float],
                    shape: Optional[np.ndarray] = None) -> List[LmiCandidate]:
-    """Feedback gain and relation shape as a convex program, one per κ (DESIGN §4, item 3 of the
-    feedback issue).
+    """Feedback gain and relation shape as a convex program, one per κ (extends DESIGN §4).
 
     In whitened coordinates z = L⁻¹x let E = {z : zᵀP⁻¹z ≤ 1} be the relation (its radius
     absorbed in P = ρ²D⁻¹) and Y = K_w P. For a fixed κ every requirement is a linear matrix
@@ -190,7 +189,7 @@ def _lti_lmi(system: LinearParametricSystem, grid: Grid, eps2, budget, snap, D, 
     bw = 0.999 * np.asarray(budget)  # the solver's tolerance must not break the exact check
     best = None
     kappas = _kappa_grid(eps2)
-    for rnd in range(2):
+    for _ in range(2):  # a coarse grid of κ, then a finer one around the best
         for cand in lmi_candidates(Aw, Bw, corners, bw, out, eps2, kappas, shape=D):
             K = cand.Kw @ np.linalg.inv(system.noise.chol)
             st = _lti_evaluate(system, grid, eps2, snap, K, cand.shape() if D is None else D,

@@ -11,7 +11,7 @@ from ssr_torch import (GaussianNoise, Grid, InfeasibleError, InputError, LinearP
                        tv_gaussian)
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, simulate
 from ssr_torch.feedback import feedback_gain_linear
-from ssr_torch.similarity import rounding_radius, stage2_linear
+from ssr_torch.similarity import stage2_linear
 from ssr_torch.synthesis import robust_value_iteration
 
 REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
