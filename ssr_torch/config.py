@@ -59,7 +59,7 @@ class AbstractionConfig:
     eps2: Optional[float] = None  # null: the smallest ε2 with δ2 = 0 (LTI only)
     delta1_mode: str = "cell"  # nonlinear: cell (sound) | pointwise (paper's figure, uncertified)
     per_input_bounds: bool = False  # nonlinear: bound δ per (cell, input) instead of per cell
-    interface: str = "direct"  # direct: û = ũ; feedback: û = ũ + K(x̂ − x̃) (LTI)
+    interface: str = "direct"  # direct: û = ũ; feedback: û = ũ + K(x̂ − x̃)
     feedback: Any = 0.4  # feedback: fraction of each input's half range reserved for K(x̂ − x̃)
     K: Any = None  # feedback: the gain [m, n]; null: chosen within the budget
     relation_D: Any = None  # relation shape D in whitened coordinates; null: the ball (or LQR's)

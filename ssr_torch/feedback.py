@@ -137,9 +137,7 @@ def _whitened(system, A: np.ndarray, B: np.ndarray, grid: Grid, snap: Optional[i
     L = system.noise.chol
     Linv = np.linalg.inv(L)
     corners = grid.rounding_vertices(1.0 + (0.0 if snap is None else 1.0 / snap))
-    C = getattr(system, "C", None)
-    C = np.eye(L.shape[0]) if C is None else C
-    return Linv @ A @ L, Linv @ B, corners @ Linv.T, C @ L
+    return Linv @ A @ L, Linv @ B, corners @ Linv.T, system.C @ L
 
 
 def _kappa_grid(eps2) -> np.ndarray:
@@ -302,7 +300,7 @@ def _centre_lmi(system, grid, eps2, budget, snap, D, J0, B, lqr_weight):
     lin = LinearParametricSystem(A=J0, B=B, noise=system.noise,
                                  theta_set=ParameterSet.box(np.zeros(n), np.zeros(n)),
                                  theta0=np.zeros(n), input_lo=system.input_lo,
-                                 input_hi=system.input_hi, C=getattr(system, "C", None))
+                                 input_hi=system.input_hi, C=system.C)
     try:
         K0, st = _lti_lmi(lin, grid, eps2, budget, snap, D, shrink=False)
     except InfeasibleError:

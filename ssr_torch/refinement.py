@@ -3,12 +3,13 @@
 Controller C = (μ*, state mappings, interface), batched over T closed loops:
 
 * stage 1 (Thm 1/2, relation R1 = identity): x̂_k = x_k, so the nominal state is the measured one;
-* stage 2 (relation ‖x̂ − x̃‖_Σ ≤ ρ): with Δ = f0(x̂, ũ) − f0(x̃, ũ), c = Δ·min(1, (ρ−r−r_s)/‖Δ‖_Σ)
-  and m̃ = snap(f0(x̃, ũ)) (m̃ = f0(x̃, ũ) without snapping), the grid state follows
-  x̃⁺ = Π(m̃ + ŵ + Δ − c) = Π(x⁺ − c − (f0(x̃, ũ) − m̃)), ŵ = x̂⁺ − f0(x̂, û) the nominal noise.
-  Then ‖x̂⁺ − x̃⁺‖_Σ ≤ ‖c‖_Σ + r_s + r ≤ ρ always; the shift γ2 = Δ − c of the noise is what δ2
-  pays for (DESIGN §4);
-* the DFA reads the label of the real output y = Cx; ũ = μ*(x̃, q), û = ũ, u = û.
+* stage 2 (relation ‖x̂ − x̃‖_M ≤ ρ, ‖v‖_M = ‖D^{1/2}L⁻¹v‖, D = I by default): with
+  Δ = f0(x̂, û) − f0(x̃, ũ), c = Δ·min(1, (ρ−r−r_s)/‖Δ‖_M) and m̃ = snap(f0(x̃, ũ)) (m̃ = f0(x̃, ũ)
+  without snapping), the grid state follows x̃⁺ = Π(m̃ + ŵ + Δ − c) = Π(x⁺ − c − (f0(x̃, ũ) − m̃)),
+  ŵ = x̂⁺ − f0(x̂, û) the nominal noise. Then ‖x̂⁺ − x̃⁺‖_M ≤ ‖c‖_M + r_s + r ≤ ρ always; the
+  shift γ2 = Δ − c of the noise is what δ2 pays for (DESIGN §4);
+* the DFA reads the label of the real output y = Cx; ũ = μ*(x̃, q), û = ũ + K(x̂ − x̃) with the
+  feedback interface (û = ũ without), u = û.
 
 The controller never reads θ. :func:`simulate` runs C × M(θ) for any θ; :func:`monte_carlo_check`
 compares the empirical satisfaction with the H-step bound V_H.
@@ -28,6 +29,7 @@ from . import __version__
 from .errors import InputError
 from .grid import Grid
 from .kernels.conv import snap_means
+from .similarity import relation_metric
 from .spec import Box, Polytope, formula_to_dfa, make_regions, parse
 
 __all__ = ["Controller", "Trajectories", "simulate", "clopper_pearson_upper", "sample_thetas",
@@ -108,11 +110,8 @@ class Controller:
     def __post_init__(self) -> None:
         if self.nominal is None:
             self.nominal = nominal_from_spec(self.system_spec)
-        Linv = np.linalg.inv(self.chol)
-        if self.D is not None:  # the relation's metric ‖v‖_M = ‖D^{1/2} L⁻¹ v‖
-            w, V = np.linalg.eigh(np.asarray(self.D, dtype=np.float64))
-            Linv = (V * np.sqrt(w)) @ V.T @ Linv
-        self._Linv = torch.as_tensor(Linv, dtype=torch.float64)
+        Q, _ = relation_metric(self.chol, self.D)  # the relation's metric ‖v‖_M = ‖Q L⁻¹ v‖
+        self._Linv = torch.as_tensor(Q @ np.linalg.inv(self.chol), dtype=torch.float64)
         self._K = None if self.K is None else torch.as_tensor(np.asarray(self.K), dtype=torch.float64)
         self._Kc = (None if self.K_cells is None else
                     torch.as_tensor(np.asarray(self.K_cells), dtype=torch.float64))
@@ -356,7 +355,6 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
     centres = grid.centres().numpy()[chosen]
     per_theta, rows = [], []
     for i, th in enumerate(np.atleast_2d(thetas)):
-        succ = np.zeros(len(chosen))
         x0 = (centres[:, None, :] + (rng.uniform(-0.5, 0.5, size=(len(chosen), trajectories,
                                                                  grid.dim)) * grid.width))
         x0 = x0.reshape(-1, grid.dim)

@@ -18,7 +18,6 @@ import sys
 from pathlib import Path
 from typing import Any, List
 
-import numpy as np
 import yaml
 from hydra.experimental.callback import Callback
 

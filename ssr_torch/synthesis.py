@@ -127,17 +127,25 @@ def _round_up(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return torch.where(low, torch.nextafter(y, torch.full_like(y, float("inf"))), y)
 
 
-def _worst_successor(successors: torch.Tensor, vt: torch.Tensor) -> torch.Tensor:
-    """min over q' with successors[q, q', n] of vt[b, q', n].
+def _worst_successor(successors: torch.Tensor, vt: torch.Tensor,
+                     start: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """min over q' with successors[q, q', n] of vt[b, q', n], and of ``start`` when given.
+
+    A loop over the (few) DFA states q', so no [B, Qs, Q, N] temporary is built.
 
     Args:
-        successors: [Qs, Q, N] bool, every row has at least one True per n.
+        successors: [Qs, Q, N] bool.
         vt: [B, Q, N] values with accepting states set to 1.
+        start: broadcastable to [B, Qs, N] (default 2: above every value, "no successor").
     Returns:
         [B, Qs, N].
     """
-    big = torch.full((), 2.0, dtype=vt.dtype, device=vt.device)
-    return torch.where(successors[None], vt[:, None], big).amin(dim=2)
+    B, (Qs, Q, N) = vt.shape[0], successors.shape
+    W = (torch.full((), 2.0, dtype=vt.dtype, device=vt.device) if start is None
+         else start).expand(B, Qs, N)
+    for j in range(Q):
+        W = torch.where(successors[None, :, j], torch.minimum(W, vt[:, j:j + 1]), W)
+    return W
 
 
 @contextmanager
@@ -236,12 +244,7 @@ def robust_value_iteration(
     def backup(V: torch.Tensor, with_policy: bool):
         """T(V) (and its maximising inputs), in blocks of cells × inputs that fit the memory
         plan: the expectations of one block stay in cache between the gather and the max."""
-        # W = min(fixed, min over active successors q' of V(q')): a loop over the (few) DFA
-        # states instead of a [B, Qa, Qa, N] temporary
-        W = fixed.expand(B, Qa, N)
-        for j in range(Qa):
-            W = torch.where(active_succ[None, :, j], torch.minimum(W, V[:, j:j + 1]), W)
-        W = W.reshape(B * Qa, N)
+        W = _worst_successor(active_succ, V, start=fixed).reshape(B * Qa, N)
         prepared = kernel.prepare(W)
         best = torch.empty(B, Qa, N, dtype=dt, device=dev)
         arg_best = (torch.empty(B, Qa, N, dtype=torch.long, device=dev) if with_policy

@@ -49,6 +49,21 @@ def to_image(values: np.ndarray, cmap: str = "viridis", vmax: float = 1.0) -> np
     return (rgba[..., :3] * 255).astype(np.uint8)
 
 
+def _draw_regions(ax, regions: Mapping, names: bool) -> None:
+    """White outlines of the box regions (2-D), with their names when ``names``."""
+    import matplotlib.pyplot as plt
+
+    for name, reg in regions.items():
+        lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
+        if lo is None:
+            continue
+        lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        ax.add_patch(plt.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
+                                   edgecolor="white", linewidth=1.2))
+        if names:
+            ax.text(lo[0], hi[1], f" {name}", color="white", va="top", fontsize=9)
+
+
 def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions: Mapping,
              title: str, label: str = "satisfaction lower bound", vmax: Optional[float] = 1.0,
              cmap: str = "viridis") -> None:
@@ -65,14 +80,7 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
         im = ax.imshow(v.T, origin="lower", extent=ext, vmin=0.0, vmax=vmax, aspect="auto",
                        cmap=cmap, interpolation="nearest")
         fig.colorbar(im, ax=ax, label=label)
-        for name, reg in regions.items():
-            lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
-            if lo is None:
-                continue
-            lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
-            ax.add_patch(plt.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
-                                       edgecolor="white", linewidth=1.2))
-            ax.text(lo[0], hi[1], f" {name}", color="white", va="top", fontsize=9)
+        _draw_regions(ax, regions, names=True)
         ax.set_xlabel("x1")
         ax.set_ylabel("x2")
     else:
@@ -132,11 +140,7 @@ def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mappi
         ax.plot(x[: end + 1, t, 0], x[: end + 1, t, 1], "-", lw=0.8,
                 color="white" if traj.accepted_at[t] >= 0 else "red")
         ax.plot(x[0, t, 0], x[0, t, 1], "o", ms=3, color="white")
-    for name, reg in regions.items():
-        lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
-        if lo is not None:
-            ax.add_patch(plt.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
-                                       edgecolor="white", linewidth=1.2))
+    _draw_regions(ax, regions, names=False)
     ax.set_title("closed loop (white: accepted, red: not within H)")
     ax.set_xlabel("x1")
     ax.set_ylabel("x2")

@@ -13,7 +13,7 @@ the grid padded by w cells of zeros (the outside state), and then gathers one en
 (input, cell). The cost per sweep is O(s^d · N log n) plus the O(U · N) gather.
 
 The snapping moves the mean by at most h/(2s) per axis; that error, r_s in the whitened norm,
-enters ε2/δ2 (``similarity.stage2_linear(..., r_s=...)``), so the certificate stays sound.
+enters ε2/δ2 (``similarity.stage2_linear(..., snap=s)``), so the certificate stays sound.
 """
 
 from __future__ import annotations
