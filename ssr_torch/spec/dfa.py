@@ -4,9 +4,11 @@ A state is a normalised formula (what remains to be satisfied); reading letter �
 prog(φ, α). States are memoised in a canonical form, the minimal DNF over the temporal
 subformulas of the input (Prop, !Prop, X·, ·U·), so the state set is finite. State 0 is the
 formula itself, before any letter: the paper's DFA reads the label of x0 first
-(S(x0) = min over q̄0 ∈ τ̄(q0, x0)). The only accepting state is ``true`` (absorbing); every
+(S(x0) = min over q̄0 ∈ τ̄(q0, x0)). A state is accepting iff its formula is valid (equivalent
+to ``true``: every path from it reaches ``true``, e.g. ``!a | a``), so a finite word is accepted
+as soon as it is a good prefix; the accepting states are merged into one absorbing state. Every
 non-accepting state that cannot reach it is merged into one absorbing ``sink``. Finally,
-language-equivalent states are merged (Moore partition refinement), which only shrinks Q.
+language-equivalent states are merged (Moore partition refinement), so Q is minimal.
 
 The alphabet is 2^AP, a letter is an int bitmask over ``aps``: bit i set ⇔ ``aps[i]`` holds.
 For a co-safe formula an infinite word satisfies φ iff some finite prefix drives the DFA to the
@@ -210,7 +212,7 @@ class DFA:
         n_states: Q.
         initial: q0 (always 0, the formula before any letter).
         delta: τ as a tuple of Q rows of 2^len(aps) successor indices.
-        accepting: length-Q flags of F (at most one state, absorbing).
+        accepting: length-Q flags of F (at most one state, absorbing, label "true").
         sink: index of the absorbing rejecting trap, or None if every state can still accept.
         labels: the remaining formula of each state, for display (sink: "false").
     """
@@ -310,8 +312,51 @@ def _explore(init: Formula, used: tuple[str, ...]) -> tuple[list[Dnf], list[list
     return states, rows
 
 
+def _valid_states(rows: list[list[int]], accepting: list[bool]) -> list[bool]:
+    """States from which every infinite path reaches an accepting state (least fixpoint).
+
+    For a DFA by progression this is exactly "the remaining formula is valid" (every ω-word
+    satisfies it), i.e. the prefix read so far is a good prefix: if every path reaches F, every
+    word satisfies the formula; conversely a satisfying word progresses to ``true`` after finitely
+    many letters. Such a state, e.g. ``!a | a``, is equivalent to ``true``: accepting it at once
+    is exact, not an approximation, and saves the δ of the steps it would otherwise still pay.
+    Computed as the attractor of F: a state joins once all its successors have.
+    """
+    n = len(rows)
+    valid = list(accepting)
+    succ = [set(r) for r in rows]
+    waiting = [len(succ[q]) for q in range(n)]  # successors not (yet) known to be valid
+    preds: list[list[int]] = [[] for _ in range(n)]
+    for q in range(n):
+        for t in succ[q]:
+            preds[t].append(q)
+    stack = [q for q in range(n) if valid[q]]
+    while stack:
+        t = stack.pop()
+        for q in preds[t]:
+            waiting[q] -= 1
+            if not valid[q] and waiting[q] == 0:
+                valid[q] = True
+                stack.append(q)
+    return valid
+
+
+def _reachable(rows: list[list[int]]) -> list[int]:
+    """States reachable from state 0, in BFS order."""
+    order, seen = [0], {0}
+    for q in order:
+        for t in rows[q]:
+            if t not in seen:
+                seen.add(t)
+                order.append(t)
+    return order
+
+
 def _minimise(rows: list[list[int]], accepting: list[bool], trap: list[bool]) -> list[int]:
-    """Moore partition refinement; returns the block of every state (blocks numbered by BFS)."""
+    """Moore partition refinement; returns the block of every state (blocks numbered by BFS).
+
+    Every state must be reachable from state 0.
+    """
     n = len(rows)
     block = [0 if accepting[q] else (1 if trap[q] else 2) for q in range(n)]
     while True:
@@ -350,8 +395,15 @@ def formula_to_dfa(formula: Union[Formula, str], aps: Optional[Sequence[str]] = 
     aps = _check_aps(formula, aps)
     used = atoms(formula)
     states, rows = _explore(normalise(formula), used)
+    accepting = _valid_states(rows, [f == _D_TRUE for f in states])
+    # accepting states become absorbing; drop what is then unreachable
+    rows = [[q] * len(row) if accepting[q] else row for q, row in enumerate(rows)]
+    keep = _reachable(rows)
+    renum = {q: i for i, q in enumerate(keep)}
+    states = [states[q] for q in keep]
+    accepting = [accepting[q] for q in keep]
+    rows = [[renum[t] for t in rows[q]] for q in keep]
     n = len(states)
-    accepting = [f == _D_TRUE for f in states]
     # co-reachability of the accepting state: reverse graph search
     can_accept = list(accepting)
     preds: list[set[int]] = [set() for _ in range(n)]
@@ -380,7 +432,8 @@ def formula_to_dfa(formula: Union[Formula, str], aps: Optional[Sequence[str]] = 
                   for b in range(q_count))
     sink_blocks = {block[q] for q in range(n) if trap[q]}
     sink = sink_blocks.pop() if sink_blocks else None
-    labels = tuple("false" if b == sink else str(from_dnf(states[rep[b]])) for b in range(q_count))
+    labels = tuple("false" if b == sink else "true" if accepting[rep[b]]
+                   else str(from_dnf(states[rep[b]])) for b in range(q_count))
     return DFA(aps=aps, n_states=q_count, initial=0, delta=delta,
                accepting=tuple(accepting[rep[b]] for b in range(q_count)), sink=sink,
                labels=labels)

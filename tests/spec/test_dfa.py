@@ -205,3 +205,57 @@ def test_state_cap(monkeypatch):
     monkeypatch.setattr(dfa_mod, "MAX_STATES", 3)
     with pytest.raises(InputError, match="exceeds 3 states"):
         dfa_mod.formula_to_dfa("X X X a")
+
+
+# ---- finite words: accepted ⇔ good prefix (every continuation satisfies) ---------------------
+
+GOOD_PREFIX_FORMULAS = [
+    "X a | X !a",  # valid: accepted before any letter
+    "X X a | X X !a",
+    "a U b | X !b",  # valid after one letter
+    "X (a | !b) | X (b & !a)",
+    "F a",
+    "a U b",
+    "X a & F b",
+    "(a | X b) U X !a",
+    "F (a & X !a) | X X a",
+    "!a U (b | X a)",
+    "a & X (b | X !b)",
+    "X a | X X !a",
+]
+
+
+def lasso_witness(f, word, aps, max_prefix=2, max_loop=2):
+    """A lasso continuation word·u·v^ω violating f, or None if none of the small ones does."""
+    for u, v in lassos(1 << len(aps), max_prefix, max_loop):
+        if not lasso_holds(f, tuple(word) + u, v, aps):
+            return u, v
+    return None
+
+
+@pytest.mark.parametrize("text", GOOD_PREFIX_FORMULAS)
+def test_finite_acceptance_is_good_prefix(text):
+    """dfa.accepts(w) ⇔ w is a good prefix, by brute force over lasso continuations.
+
+    Accepted: every small continuation satisfies f (a violating one would disprove it).
+    Rejected: a violating continuation is exhibited (so w is provably not a good prefix; an
+    automaton that accepts one step late fails here, e.g. on "X a | X !a").
+    """
+    f = parse(text)
+    aps = ("a", "b")
+    dfa = formula_to_dfa(f, aps)
+    for n in range(4):
+        for w in itertools.product(range(4), repeat=n):
+            witness = lasso_witness(f, w, aps)
+            assert dfa.accepts(w) == (witness is None), (text, w, witness)
+
+
+def test_valid_states_accept_at_once():
+    # after the letter {a}, "a U b | X !b" leaves "!b | a U b", which is valid: accepting
+    dfa = formula_to_dfa("a U b | X !b", ["a", "b"])
+    assert dfa.accepting[dfa.step(0, 1)] and dfa.labels[dfa.step(0, 1)] == "true"
+    assert not dfa.accepting[0] and not dfa.accepting[dfa.step(0, 0)]  # {} leaves "!b"
+    # the formula itself is valid: one accepting state, no sink
+    dfa = formula_to_dfa("X a | X !a")
+    assert dfa.n_states == 1 and dfa.accepting == (True,) and dfa.sink is None
+    assert dfa.accepts([])
