@@ -21,12 +21,12 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import __version__
 from .config import register_configs
-from .errors import InputError
+from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
 from .grid import Grid
 from .pipeline import SolverOptions, build_abstraction, synthesize
 from .refinement import Controller
 from .results import staged_outputs, write_json
-from .validate import validate
+from .validate import apply_validation, validate
 from .spec import make_regions
 from .models import get_model
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
@@ -235,13 +235,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         summary["sweep"] = [{k: s_[k] for k in ("theta_radius",) + SWEEP_KEYS} for s_, _ in batch]
     sat, value, delta, d1, d2 = (arrays[k] for k in ("satisfaction", "value", "delta", "delta1",
                                                       "delta2"))
-    certified, method = summary["certified"], summary["delta1_method"]
     controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
     traj = rows = None
     if cfg.validate.enabled:
         t = time.perf_counter()
-        summary["validation"], rows, traj = validate(cfg.validate, system, abstraction, controller)
+        report, rows, traj = validate(cfg.validate, system, abstraction, controller)
+        apply_validation(summary, report)
         seconds["validation"] = time.perf_counter() - t
+    certified, method = summary["certified"], summary["delta1_method"]
     with staged_outputs(run_dir) as stage:
         t = time.perf_counter()
         controller.save(stage / "controller.npz")
@@ -292,14 +293,29 @@ register_configs()
 def _hydra_main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
+    multirun = hc.mode == RunMode.MULTIRUN
     try:
-        run(cfg, run_dir)
+        summary = run(cfg, run_dir)
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
-        if hc.mode == RunMode.MULTIRUN:  # keep the other jobs going; the summary reports it
+        if multirun:  # keep the other jobs going; the summary reports it
             write_json(run_dir / "error.json", {"error": str(err), "field": err.field})
             return
-        sys.exit(2)
+        sys.exit(EXIT_INPUT)
+    except KeyboardInterrupt:  # before or after the value iteration: nothing was written
+        print("ssr-synth: interrupted before the value iteration finished its setup; "
+              "no results written", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
+    print(f"ssr-synth: results in {run_dir}", file=sys.stderr)
+    if multirun:  # the sweep summary reports refuted and interrupted jobs
+        return
+    if summary.get("interrupted"):
+        sys.exit(EXIT_INTERRUPTED)
+    if not summary.get("validation", {}).get("passed", True):
+        print(f"ssr-synth: the Monte Carlo check refuted the certificate "
+              f"({summary['validation']['violations']} violations); certified: false",
+              file=sys.stderr)
+        sys.exit(EXIT_REFUTED)
 
 
 def main() -> None:

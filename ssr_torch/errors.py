@@ -7,6 +7,13 @@ with a non-zero status; library users get an ordinary exception.
 
 from __future__ import annotations
 
+#: exit status of the command-line entry points: bad input (one line on stderr, no results)
+EXIT_INPUT = 2
+#: the run's own Monte Carlo check refuted its certificate (results written, ``certified: false``)
+EXIT_REFUTED = 3
+#: interrupted by SIGINT (during the value iteration the iterate is written; before it, nothing)
+EXIT_INTERRUPTED = 130
+
 
 class SsrError(Exception):
     """Base class of every error ssr_torch raises on purpose."""

@@ -6,7 +6,9 @@
     ssr-synth -m system.theta_radius=0.0,0.03,0.06,0.09 grid.cells=[100,100],[150,150]
 
 A job that failed on bad input leaves ``error.json`` (field, reason) instead of a result; the
-summary lists it as failed, keeps the other jobs, and the command exits non-zero.
+summary lists it as failed, keeps the other jobs, and the command exits 1. A job whose Monte
+Carlo check refuted its certificate is listed as ``refuted`` (exit 3 when no job failed), an
+interrupted one as ``interrupted`` (exit 130).
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from typing import Any, List
 
 import yaml
 from hydra.experimental.callback import Callback
+
+from .errors import EXIT_INTERRUPTED, EXIT_REFUTED
 
 __all__ = ["SummaryCallback", "collect", "write_summary"]
 
@@ -44,10 +48,15 @@ def _job_rows(job: Path) -> List[dict]:
     entries = [(base["theta_radius"], res)]
     if res.get("sweep"):  # a batched Θ sweep inside the job: one row per uncertainty set
         entries = [(s["theta_radius"], dict(res, **s)) for s in res["sweep"]]
+    status = "ok"
+    if not (res.get("validation") or {}).get("passed", True):
+        status = "refuted"
+    elif res.get("interrupted"):
+        status = "interrupted"
     rows = []
     for radius, r in entries:
         at = r.get("satisfaction_at") or []
-        rows.append(dict(base, status="ok", theta_radius=radius,
+        rows.append(dict(base, status=status, theta_radius=radius,
                          grid_cells="x".join(map(str, r["grid_cells"])),
                          satisfaction_at_x0=at[0]["value"] if at else None,
                          satisfaction_max=r["satisfaction_max"],
@@ -71,7 +80,7 @@ def write_summary(sweep_dir: Path, rows: List[dict]) -> None:
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k) for k in COLUMNS})
-    ok = [r for r in rows if r["status"] == "ok"]
+    ok = [r for r in rows if r["status"] != "failed"]
     _plot(sweep_dir / "summary.png", ok)
     _record(sweep_dir / "summary.rrd", ok)
 
@@ -134,10 +143,17 @@ class SummaryCallback(Callback):
             return
         rows = collect(sweep_dir)
         write_summary(sweep_dir, rows)
-        failed = [r for r in rows if r["status"] != "ok"]
-        log.info("sweep summary: %d rows, %d failed → %s", len(rows), len(failed),
-                 sweep_dir / "summary.csv")
-        if failed:
-            print(f"ssr-synth: {len(failed)} of {len(rows)} sweep jobs failed "
-                  f"(see {sweep_dir / 'summary.csv'})", file=sys.stderr)
+        bad = {s: [r for r in rows if r["status"] == s] for s in ("failed", "refuted",
+                                                                   "interrupted")}
+        log.info("sweep summary: %d rows, %s → %s", len(rows),
+                 ", ".join(f"{len(v)} {k}" for k, v in bad.items()), sweep_dir / "summary.csv")
+        for status, these in bad.items():
+            if these:
+                print(f"ssr-synth: {len(these)} of {len(rows)} sweep jobs {status} "
+                      f"(see {sweep_dir / 'summary.csv'})", file=sys.stderr)
+        if bad["failed"]:
             sys.exit(1)
+        if bad["refuted"]:
+            sys.exit(EXIT_REFUTED)
+        if bad["interrupted"]:
+            sys.exit(EXIT_INTERRUPTED)

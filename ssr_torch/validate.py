@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .errors import InputError
+from .errors import EXIT_INPUT, EXIT_REFUTED, InputError
 from .refinement import Controller, monte_carlo_check, sample_thetas, simulate
 from .synthesis import robust_value_iteration
 
-__all__ = ["validation_thetas", "validate", "main"]
+__all__ = ["validation_thetas", "validate", "apply_validation", "main"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -60,6 +60,7 @@ def validate(vcfg, system, abstraction, controller: Controller):
                                cells=int(vcfg.cells), trajectories=int(vcfg.trajectories),
                                alpha=float(vcfg.alpha), seed=int(vcfg.seed), inside=inside)
     rows = report.pop("_rows", [])
+    report["passed"] = report["violations"] == 0
     # a few loops from the vertex θ of the first check, to draw
     traj = None
     if report["checks"] and vcfg.plot_trajectories:
@@ -69,7 +70,18 @@ def validate(vcfg, system, abstraction, controller: Controller):
         traj = simulate(system, controller, x0, torch.as_tensor(thetas[0]), H, seed=vcfg.seed)
     log.info("validation: %d checks, %d violations, worst margin %s (H = %d, %d θ)",
              report["checks"], report["violations"], report["worst_margin"], H, len(thetas))
+    if not report["passed"]:
+        log.warning("the Monte Carlo check REFUTES the certificate: %d of %d checks violated "
+                    "(confidence 1 − %g); the result is marked certified: false",
+                    report["violations"], report["checks"], report["alpha"])
     return report, rows, traj
+
+
+def apply_validation(summary: dict, report: dict) -> None:
+    """Record a check in a result: ``validation``, and ``certified: false`` if it failed."""
+    summary["validation"] = report
+    if not report["passed"]:
+        summary["certified"] = False
 
 
 def main(argv=None) -> None:
@@ -107,16 +119,16 @@ def main(argv=None) -> None:
         system, abstraction, _ = abstraction_from_config(cfg)  # imports system.module first
         controller = Controller.load(run_dir / "controller.npz")
         report, rows, traj = validate(cfg.validate, system, abstraction, controller)
-        result["validation"] = report
+        apply_validation(result, report)
         with staged_outputs(run_dir) as stage:
             tracking.plot_validation(stage / "validation.png", rows, report)
             write_json(stage / "result.json", result)
     except InputError as err:
         print(f"ssr-validate: error: {err}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(EXIT_INPUT)
     print(f"{report['checks']} checks, {report['violations']} violations, worst margin "
           f"{report['worst_margin']}")
-    sys.exit(1 if report["violations"] else 0)
+    sys.exit(EXIT_REFUTED if not report["passed"] else 0)
 
 
 if __name__ == "__main__":

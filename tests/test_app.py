@@ -124,7 +124,7 @@ def test_sigint_writes_the_current_iterate(tmp_path):
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
+    assert proc.returncode == 130, err  # EXIT_INTERRUPTED, after writing the iterate
     res = json.loads((out / "result.json").read_text())
     assert res["interrupted"] is True and res["converged"] is False
     assert res["iterations"] > 0 and res["satisfaction_max"] > 0
@@ -231,3 +231,58 @@ def test_theta_outside_needs_the_flag(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("ssr-synth: error: validate.thetas:")
     assert not (out / "result.json").exists()
+
+
+def test_sigint_before_the_iteration_is_one_line_and_130(tmp_path):
+    """Van der Pol spends seconds on interval bounds before the iteration: interrupt there."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), f"hydra.run.dir={out}",
+         "system=vanderpol", "tracking.enabled=false"], stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "app.log").exists():
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1 and "interrupted" in lines[0], err
+    assert "Traceback" not in err
+    assert not (out / "result.json").exists()
+
+
+# A wrong certificate, injected: δ forced to 0 while the plant's Θ is [−1, 1]² (the check's
+# teeth in test_refinement); the run's own Monte Carlo check must refute it loudly.
+_REFUTE = """
+import dataclasses, sys, torch
+import ssr_torch.app as app
+from ssr_torch.systems import ParameterSet
+real = app.abstraction_from_config
+def wrong(cfg):
+    system, ab, regions = real(cfg)
+    ab.delta = torch.zeros_like(ab.delta)
+    system = dataclasses.replace(system, theta_set=ParameterSet.box([-1.0, -1.0], [1.0, 1.0]))
+    return system, ab, regions
+app.abstraction_from_config = wrong
+sys.argv = ["ssr-synth"] + sys.argv[1:]
+app.main()
+"""
+
+
+def test_a_refuted_certificate_exits_3_and_says_so(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-c", _REFUTE, f"hydra.run.dir={out}", "grid.cells=[80,80]",
+         "abstraction.eps2=1.0", "validate.enabled=true", "validate.cells=15",
+         "validate.trajectories=300", "validate.horizon=20", "validate.random_thetas=0",
+         "tracking.enabled=false"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 3, proc.stderr  # EXIT_REFUTED
+    assert "refuted" in proc.stderr
+    res = json.loads((out / "result.json").read_text())
+    assert res["validation"]["violations"] > 0 and res["validation"]["passed"] is False
+    assert res["certified"] is False
