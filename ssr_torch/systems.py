@@ -152,36 +152,79 @@ class ParameterSet:
 
     @staticmethod
     def from_halfspaces(H, b, name: str = "system.theta") -> "ParameterSet":
-        """Θ = {θ : Hθ ≤ b}; vertices are enumerated (small m only)."""
+        """Θ = {θ : Hθ ≤ b}; its vertices are enumerated (small k only).
+
+        Scale invariant: rows are normalised and θ is mapped to the LP bounding box's unit
+        coordinates before the k-row subsystems are solved, so a row's scale or an axis's
+        length does not decide which vertices survive. Works for lower-dimensional Θ too (a
+        point, a segment: every vertex of a bounded polyhedron is the solution of k linearly
+        independent active rows). The result is checked: the vertices' bounding box must equal
+        the LP bounding box; lo/hi are the outward union of both.
+        """
         from scipy.optimize import linprog  # imported on use: it is slow to import
 
         H = as_matrix(H, f"{name}_H")
         b = as_vector(b, f"{name}_b", H.shape[0])
-        m = H.shape[1]
-        # Bounded and non-empty: an LP in each direction ±e_i must be finite.
-        lo, hi = np.empty(m), np.empty(m)
-        for i in range(m):
-            for sign, out in ((1.0, lo), (-1.0, hi)):
-                c = np.zeros(m)
-                c[i] = sign
-                res = linprog(c, A_ub=H, b_ub=b, bounds=[(None, None)] * m, method="highs")
-                if res.status == 2:
-                    raise InputError(f"{name}_H", "Hθ ≤ b has no solution: Θ is empty")
-                if res.status == 3:
-                    raise InputError(f"{name}_H", "Hθ ≤ b is unbounded: Θ must be bounded")
-                out[i] = sign * res.fun
-        verts = []
-        scale = 1e-9 * (1.0 + np.abs(b).max())
-        for rows in itertools.combinations(range(H.shape[0]), m):
-            Hs = H[list(rows)]
-            if abs(np.linalg.det(Hs)) < 1e-12:
-                continue
-            v = np.linalg.solve(Hs, b[list(rows)])
-            if np.all(H @ v <= b + scale):
-                verts.append(v)
-        if not verts:
-            raise InputError(f"{name}_H", "Θ = {θ : Hθ ≤ b} has no vertices (not full-dimensional)")
-        verts = np.unique(np.round(np.array(verts), 12), axis=0)
+        k = H.shape[1]
+        norms = np.linalg.norm(H, axis=1)
+        if np.any((norms == 0) & (b < 0)):
+            raise InputError(f"{name}_H", "Hθ ≤ b has no solution: Θ is empty (a zero row with b < 0)")
+        keep = norms > 0
+        H, b = H[keep] / norms[keep, None], b[keep] / norms[keep]
+
+        def lp_box(Hs, bs):
+            lo, hi = np.empty(k), np.empty(k)
+            for i in range(k):
+                for sign, out in ((1.0, lo), (-1.0, hi)):
+                    c = np.zeros(k)
+                    c[i] = sign
+                    res = linprog(c, A_ub=Hs, b_ub=bs, bounds=[(None, None)] * k, method="highs")
+                    if res.status == 2:
+                        raise InputError(f"{name}_H", "Hθ ≤ b has no solution: Θ is empty")
+                    if res.status == 3 or (res.status == 0 and not np.isfinite(res.fun)):
+                        raise InputError(f"{name}_H", "Hθ ≤ b is unbounded: Θ must be bounded")
+                    if res.status != 0:
+                        raise InputError(f"{name}_H", f"the LP for Θ's bounding box failed: {res.message}")
+                    out[i] = sign * res.fun
+            return lo, hi
+
+        if H.shape[0] < k:
+            raise InputError(f"{name}_H", "Hθ ≤ b is unbounded: Θ must be bounded")
+        # unit coordinates φ of the LP box: θ = c + s·φ (s > 0 even on a degenerate axis);
+        # twice, as HiGHS' absolute tolerances only fit once the coordinates are well scaled
+        c, s, Hp, bp = np.zeros(k), np.ones(k), H, b
+        for _ in range(2):
+            lo_p, hi_p = lp_box(Hp, bp)
+            lo, hi = c + s * lo_p, c + s * hi_p
+            c = (lo + hi) / 2
+            s = np.maximum((hi - lo) / 2, 1e-9 * max(1.0, float(np.abs(c).max())) + 1e-300)
+            Hp, bp = H * s, b - H @ c
+            n2 = np.linalg.norm(Hp, axis=1)
+            Hp, bp = Hp / n2[:, None], bp / n2
+        lo_p, hi_p = lp_box(Hp, bp)
+        combos = np.array(list(itertools.combinations(range(Hp.shape[0]), k)))
+        if len(combos) > 2_000_000:
+            raise InputError(f"{name}_H", f"{Hp.shape[0]} rows in {k} dimensions are too many "
+                             "to enumerate vertices; give Θ by system.theta_vertices")
+        A, rhs = Hp[combos], bp[combos]  # [C, k, k], [C, k]
+        sv = np.linalg.svd(A, compute_uv=False)
+        cond = sv[:, 0] / np.maximum(sv[:, -1], 1e-300)
+        ok = cond < 1e10
+        V = np.linalg.solve(A[ok], rhs[ok][..., None])[..., 0]
+        # a solve's error grows with its condition number: accept slight violations (outwards)
+        tol = (1e-9 + 1e-14 * cond[ok])[:, None]
+        V = V[np.all(V @ Hp.T <= bp + tol, axis=1)]
+        if len(V) == 0:
+            raise InputError(f"{name}_H", "no vertex of Θ = {θ : Hθ ≤ b} was found")
+        # the same vertex from several row sets: merge copies closer than 1e-12 (unit coords)
+        close = np.abs(V[:, None] - V[None]).max(-1) <= 1e-12
+        V = V[~np.tril(close, -1).any(1)]
+        if (np.abs(V.min(0) - lo_p).max() > 1e-6 or np.abs(V.max(0) - hi_p).max() > 1e-6):
+            raise InputError(f"{name}_H", "the enumerated vertices do not span Θ's bounding box "
+                             "(ill-conditioned rows?); give Θ by system.theta_vertices")
+        verts = c + s * V
+        lo = np.minimum(verts.min(0), c + s * lo_p)
+        hi = np.maximum(verts.max(0), c + s * hi_p)
         return ParameterSet(verts, lo, hi, False)
 
     def contains(self, theta, tol: float = 1e-9) -> bool:

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -69,3 +71,49 @@ def test_vertex_set_membership():
     P = ParameterSet.from_vertices([[0, 0], [1, 0], [0, 1]])
     assert P.contains([0.3, 0.3])
     assert not P.contains([0.6, 0.6])
+
+
+def test_halfspace_vertices_do_not_depend_on_row_scaling():
+    # [−1, 1]² with rows scaled by 1e-6 and 1e-7: the old absolute determinant cutoff (1e-12)
+    # dropped (±1, 1) and gave δ1 = 0.5205
+    from ssr_torch.similarity import delta1_linear
+
+    H = [[1e-6, 0], [-1e-6, 0], [0, 1e-7], [0, -1]]
+    P = ParameterSet.from_halfspaces(H, [1e-6, 1e-6, 1e-7, 1])
+    assert sorted(map(tuple, P.vertices.round(12))) == [(-1, -1), (-1, 1), (1, -1), (1, 1)]
+    assert np.allclose(P.lo, [-1, -1], rtol=0, atol=1e-12)
+    assert np.allclose(P.hi, [1, 1], rtol=0, atol=1e-12)
+    s = make(theta_set=P, theta0=[0.0, -1.0])
+    # worst vertex (±1, 1): ‖(±1, 2)‖/√0.5 = √10, tv = erf(√10 / (2√2))
+    assert delta1_linear(s) == pytest.approx(math.erf(math.sqrt(10) / (2 * math.sqrt(2))), abs=1e-12)
+    assert delta1_linear(s) == pytest.approx(0.88615, abs=1e-5)
+
+
+def test_halfspace_vertices_of_random_polytopes_with_random_scales():
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        k = 2 + trial % 2
+        pts = rng.normal(size=(12, k)) * 10.0 ** rng.uniform(-6, 3, size=k)  # axes of any length
+        hull = ConvexHull(pts)
+        H, b = hull.equations[:, :-1], -hull.equations[:, -1]
+        scale = 10.0 ** rng.uniform(-9, 4, size=len(b))  # rows of any scale
+        P = ParameterSet.from_halfspaces(H * scale[:, None], b * scale)
+        want = pts[hull.vertices]
+        size = np.abs(pts).max(0)
+        d = np.abs((P.vertices[:, None] - want[None]) / size).max(-1)  # to the axis' scale
+        assert d.min(0).max() < 1e-9  # every true vertex is found
+        assert d.min(1).max() < 1e-9  # and nothing else (up to copies of a vertex)
+        assert np.allclose(P.lo, want.min(0), rtol=1e-9, atol=0)
+        assert np.allclose(P.hi, want.max(0), rtol=1e-9, atol=0)
+
+
+def test_halfspace_point_and_segment():
+    # the point (2e-13, 0): the old rounding to 12 decimals moved it to (0, 0), off Θ
+    P = ParameterSet.from_halfspaces([[1, 0], [-1, 0], [0, 1], [0, -1]], [2e-13, -2e-13, 0, 0])
+    assert P.vertices.shape == (1, 2) and P.vertices[0, 0] == pytest.approx(2e-13, rel=1e-9, abs=0)
+    # the segment θ1 = θ2 ∈ [−1, 1] (lower dimensional: no interior point)
+    P = ParameterSet.from_halfspaces([[1, -1], [-1, 1], [1, 0], [-1, 0]], [0, 0, 1, 1])
+    assert sorted(map(tuple, P.vertices.round(12))) == [(-1, -1), (1, 1)]
+    assert P.contains([0.5, 0.5]) and not P.contains([0.5, 0.4])
