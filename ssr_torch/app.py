@@ -20,7 +20,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from . import __version__
-from .config import register_configs
+from .config import CONF_DIR, register_configs
 from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
 from .grid import Grid
 from .pipeline import SolverOptions, build_abstraction, synthesize
@@ -35,7 +35,6 @@ from . import tracking
 __all__ = ["main", "run", "system_from_config", "abstraction_from_config", "compose_config"]
 
 log = logging.getLogger("ssr_torch")
-CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
 
 def _plain(node):

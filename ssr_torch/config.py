@@ -7,12 +7,28 @@ dataclass here; hydra checks overrides against it before the run starts.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Dict, Optional
 
 from hydra.core.config_store import ConfigStore
 
-__all__ = ["SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
+__all__ = ["CONF_DIR", "SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
            "TrackingConfig", "ValidateConfig", "SweepConfig", "Config", "register_configs"]
+
+
+
+def _conf_dir() -> str:
+    """``conf/``: inside the package in a wheel (``ssr_torch/conf``), beside it in a checkout."""
+    here = Path(__file__).resolve().parent
+    for cand in (here / "conf", here.parent / "conf"):
+        if (cand / "config.yaml").is_file():
+            return str(cand)
+    raise RuntimeError(f"ssr_torch's configs (conf/config.yaml) are missing next to {here}: "
+                       "reinstall the package")
+
+
+#: the directory of the app's hydra configs
+CONF_DIR = _conf_dir()
 
 
 @dataclass
