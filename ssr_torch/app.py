@@ -27,7 +27,8 @@ from .pipeline import SolverOptions, build_abstraction, synthesize
 from .refinement import Controller
 from .results import staged_outputs, write_json
 from .validate import apply_validation, validate
-from .spec import make_regions
+from .spec import make_regions, parse
+from .diagnostics import label_warnings, limits, zero_map_warning
 from .models import get_model
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 from . import tracking
@@ -220,9 +221,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
              float(abstraction.delta1[0]), abstraction.stage2.eps2, abstraction.stage2.rho,
              abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
              abstraction.dfa.n_states)
+    for msg in label_warnings(parse(cfg.spec.formula), abstraction.label_status,
+                              abstraction.dfa.aps, regions, abstraction.eps):
+        log.warning(msg)
     result = synthesize(abstraction, solver)
     sol = result.solution
     seconds = dict(result.seconds)
+    zero = zero_map_warning(float(sol.satisfaction[0].max()), abstraction)
+    if zero:
+        log.warning(zero)
 
     radii = _plain(cfg.sweep.theta_radii) or []
     per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
@@ -241,6 +248,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         report, rows, traj = validate(cfg.validate, system, abstraction, controller)
         apply_validation(summary, report)
         seconds["validation"] = time.perf_counter() - t
+    if cfg.solver.limits and not sol.interrupted:
+        t = time.perf_counter()
+        summary["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions)
+        seconds["limits"] = time.perf_counter() - t
+        log.info("why the bound is low (limits, not certificates): mean %.4f certified, "
+                 "%.4f with δ = 0, %.4f with ε = 0", summary["satisfaction_mean"],
+                 summary["limits"]["mean_delta0"], summary["limits"]["mean_eps0"])
     certified, method = summary["certified"], summary["delta1_method"]
     with staged_outputs(run_dir) as stage:
         t = time.perf_counter()

@@ -95,6 +95,7 @@ class SolverConfig:
     conv_method: str = "auto"
     memory_budget: Optional[str] = None
     progress: Optional[bool] = None
+    limits: bool = True  # also solve with δ = 0 and with ε = 0 (limits, not certificates)
 
 
 @dataclass

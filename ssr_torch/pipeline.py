@@ -45,6 +45,7 @@ class SolverOptions:
     conv_method: str = "auto"
     memory_budget: Optional[str] = None
     progress: Optional[bool] = None
+    limits: bool = True
 
     def __post_init__(self) -> None:
         parse_bytes(self.memory_budget)
@@ -115,6 +116,7 @@ class Abstraction:
             system (None for LTI: constants).
         feedback_gains: [N, m, n] the gain per cell of a nonlinear feedback interface (LTI
             models use the single ``stage2.K``).
+        label_status: [k, N] int8 status (NONE/MAY/MUST) of each atom of ``dfa.aps`` per cell.
     """
 
     system: "System"
@@ -131,6 +133,7 @@ class Abstraction:
     bounds: Optional[tuple] = None
     feedback_gains: Optional[torch.Tensor] = None
     seconds: Dict[str, float] = field(default_factory=dict)
+    label_status: Optional[torch.Tensor] = None
 
 
 @dataclass
@@ -284,7 +287,7 @@ def build_abstraction(
     seconds["labels"] = time.perf_counter() - t
 
     return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps,
-                       delta.to(dev), theta_sets, bounds, gains, seconds)
+                       delta.to(dev), theta_sets, bounds, gains, seconds, label_status=status)
 
 
 def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:

@@ -49,3 +49,7 @@ def test_wheel_installs_and_runs_the_case_study(tmp_path):
     assert proc.returncode == 0, proc.stderr
     res = json.loads((out / "result.json").read_text())
     assert res["grid_cells"] == [40, 40] and res["converged"]
+    # at 40² ε = 3.5 swallows p1: the run says so before the iteration, and why the map is 0
+    log = proc.stdout + proc.stderr
+    assert "region 'p1'" in log and "0 everywhere" in log
+    assert res["satisfaction_max"] == 0 and res["limits"]["mean_eps0"] > 0

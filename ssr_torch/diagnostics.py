@@ -1,0 +1,120 @@
+"""Telling the user why a bound is low: degenerate labels, an all-zero map, and the limits.
+
+Nothing here is a certificate. :func:`label_warnings` runs before the value iteration and names
+every region that the ε-labels make unreachable; :func:`zero_map_warning` explains a map that is
+zero everywhere; :func:`limits` solves the same abstraction twice more, once with δ = 0 and once
+with ε = 0 (exact labels at the cell centres), so a user sees whether the per-step δ or the
+ε-shrinkage of the regions costs more. Both limits overstate the certificate and are labelled so.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import List, Optional
+
+import numpy as np
+import torch
+
+from .spec import MUST, NONE, Box, Prop, ap_status, letter_masks, successor_masks
+from .synthesis import robust_value_iteration
+
+__all__ = ["positive_atoms", "label_warnings", "zero_map_warning", "limits"]
+
+_KNOBS = ("a finer grid (grid.cells), a smaller abstraction.eps2, or "
+          "abstraction.interface=feedback")
+
+
+def positive_atoms(formula) -> set:
+    """Names of the atomic propositions that occur un-negated in a (negation normal) formula."""
+    if isinstance(formula, Prop):
+        return {formula.name}
+    out: set = set()
+    if dataclasses.is_dataclass(formula):
+        for f in dataclasses.fields(formula):
+            child = getattr(formula, f.name)
+            for c in child if isinstance(child, tuple) else (child,):
+                if dataclasses.is_dataclass(c):
+                    out |= positive_atoms(c)
+    return out
+
+
+def _shrunk(region, eps: float) -> str:
+    if isinstance(region, Box):
+        lo, hi = np.asarray(region.lo, dtype=float), np.asarray(region.hi, dtype=float)
+        if np.any(hi - lo <= 2 * eps):
+            widths = ", ".join(f"{w:.4g}" for w in hi - lo)
+            return f"widths {widths} against 2ε = {2 * eps:.4g}: shrunk by ε it is empty"
+        sides = " × ".join(f"[{a:.4g}, {b:.4g}]" for a, b in zip(lo + eps, hi - eps))
+        return f"shrunk by ε it is {sides}, which holds no cell centre of the grid"
+    return "no ε-ball around a cell centre fits inside it"
+
+
+def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float) -> List[str]:
+    """Warnings for regions the ε-labels make useless (DESIGN §5), before the value iteration.
+
+    Args:
+        formula: the parsed specification (to know which atoms must hold somewhere).
+        status: [k, N] int8 AP status per cell (:func:`ssr_torch.spec.ap_status`).
+        aps: the k atom names in status order.
+        regions: name → region.
+        eps: the ε of the labels.
+    Returns:
+        one message per degenerate region: an atom that occurs un-negated but holds for certain
+        in no cell (its region is swallowed by ε, has zero width or lies outside the grid), or an
+        atom whose region covers every cell's ε-ball so that its negation never holds.
+    """
+    msgs = []
+    positive = positive_atoms(formula)
+    for i, a in enumerate(aps):
+        row = status[i]
+        if a in positive and not bool((row == MUST).any()):
+            msgs.append(f"region {a!r}: no grid cell lies inside it with margin ε = {eps:.4g} "
+                        f"({_shrunk(regions[a], eps)}), so the bound is 0 wherever {a} must "
+                        f"hold; try {_KNOBS}")
+        if a not in positive and not bool((row == NONE).any()):
+            msgs.append(f"region {a!r}: every grid cell lies within ε = {eps:.4g} of it, so "
+                        f"!{a} holds for certain nowhere; try {_KNOBS}")
+    return msgs
+
+
+def zero_map_warning(satisfaction_max: float, abstraction) -> Optional[str]:
+    """A message when the certified map is zero everywhere, with the likely cause."""
+    if satisfaction_max > 0:
+        return None
+    dmin = float(abstraction.delta.min())
+    why = (f"δ ≥ {dmin:.3g} per step everywhere" if dmin >= 0.5 else
+           f"no cell reaches acceptance with ε = {abstraction.eps:.4g} and δ ≥ {dmin:.3g}")
+    return f"the certified satisfaction map is 0 everywhere ({why}); try {_KNOBS}"
+
+
+def limits(abstraction, solver, formula_aps, regions) -> dict:
+    """Mean bound of the first uncertainty set with δ = 0 and with ε = 0: limits, not certificates.
+
+    Args:
+        abstraction: a built :class:`ssr_torch.pipeline.Abstraction`.
+        solver: its :class:`ssr_torch.pipeline.SolverOptions` (tol, max_iter, memory budget).
+        formula_aps: the atom names in letter order (``abstraction.dfa.aps``).
+        regions: name → region.
+    Returns:
+        ``{"mean_delta0": …, "mean_eps0": …, "note": …}``: the mean of S over the grid when δ
+        is dropped (labels still ε-shrunk) and when ε is dropped (δ kept), each an upper
+        estimate of what removing that cost alone could give.
+    """
+    dfa = abstraction.dfa
+    grid = abstraction.grid
+    accepting = torch.tensor(dfa.accepting)
+
+    def mean(successors, delta) -> float:
+        sol = robust_value_iteration(abstraction.kernel, successors, accepting, delta,
+                                     initial=dfa.initial, sink=dfa.sink, tol=solver.tol,
+                                     max_iter=int(solver.max_iter),
+                                     memory_budget=solver.budget_bytes, progress=False)
+        return float(sol.satisfaction[0].double().mean())
+
+    delta = abstraction.delta[:1]
+    centres = grid.centres(dtype=torch.float64, device=abstraction.successors.device)
+    status0 = ap_status(abstraction.system.output(centres), 0.0, regions, formula_aps)
+    succ0 = successor_masks(dfa, letter_masks(status0)).to(abstraction.successors.device)
+    return {"mean_delta0": mean(abstraction.successors, torch.zeros_like(delta)),
+            "mean_eps0": mean(succ0, delta),
+            "note": "limits, not certificates: the mean bound if δ (resp. ε) were 0"}

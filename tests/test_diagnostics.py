@@ -1,0 +1,64 @@
+"""Warnings for degenerate labels and maps, and the δ = 0 / ε = 0 limits."""
+
+import numpy as np
+import pytest
+
+from ssr_torch import (GaussianNoise, Grid, LinearParametricSystem, ParameterSet, SolverOptions,
+                       build_abstraction, make_regions, parse, synthesize)
+from ssr_torch.diagnostics import label_warnings, limits, positive_atoms, zero_map_warning
+
+REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
+SOLVER = SolverOptions()
+
+
+def linear(radius=0.09):
+    return LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7,
+                                  noise=GaussianNoise(np.eye(2) * 0.5),
+                                  theta_set=ParameterSet.box([-radius] * 2, [radius] * 2),
+                                  theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
+
+
+def build(cells, radius=0.09, formula="!p2 U p1"):
+    regions = make_regions(REGIONS, 2)
+    ab = build_abstraction(linear(radius), Grid([-10, -10], [10, 10], cells), formula, regions,
+                           3, None, SOLVER)
+    return ab, regions
+
+
+def test_positive_atoms():
+    assert positive_atoms(parse("!p2 U p1")) == {"p1"}
+    assert positive_atoms(parse("F (a & !b) | X c")) == {"a", "c"}
+
+
+def test_swallowed_target_is_named_and_the_zero_map_explained():
+    ab, regions = build((40, 40))  # ε = 3.54 > half of p1's 4-wide side
+    msgs = label_warnings(parse("!p2 U p1"), ab.label_status, ab.dfa.aps, regions, ab.eps)
+    assert len(msgs) == 1 and "'p1'" in msgs[0] and "empty" in msgs[0]
+    assert f"{ab.eps:.4g}" in msgs[0] and "grid.cells" in msgs[0]
+    sol = synthesize(ab, SOLVER).solution
+    assert float(sol.satisfaction.max()) == 0.0
+    assert "0 everywhere" in zero_map_warning(0.0, ab)
+
+
+def test_no_warning_for_a_healthy_case():
+    ab, regions = build((100, 100))
+    assert label_warnings(parse("!p2 U p1"), ab.label_status, ab.dfa.aps, regions, ab.eps) == []
+    assert zero_map_warning(0.3, ab) is None
+    # an avoided region that covers every cell: its negation never holds
+    big = make_regions({"p1": REGIONS["p1"], "p2": {"lo": [-30, -30], "hi": [30, 30]}}, 2)
+    ab2 = build_abstraction(linear(), Grid([-10, -10], [10, 10], (100, 100)), "!p2 U p1", big,
+                            3, None, SOLVER)
+    msgs = label_warnings(parse("!p2 U p1"), ab2.label_status, ab2.dfa.aps, big, ab2.eps)
+    assert len(msgs) == 1 and "!p2" in msgs[0]
+
+
+def test_limits_against_independent_runs():
+    ab, regions = build((100, 100))
+    lim = limits(ab, SOLVER, ab.dfa.aps, regions)
+    certified = float(synthesize(ab, SOLVER).solution.satisfaction[0].mean())
+    # δ = 0 is what Θ = {θ0} gives for this LTI model (δ1 = 0, δ2 = 0): the same kernel and ε
+    nominal, _ = build((100, 100), radius=0.0)
+    assert float(nominal.delta.max()) == 0.0 and nominal.eps == pytest.approx(ab.eps)
+    exact = float(synthesize(nominal, SOLVER).solution.satisfaction[0].mean())
+    assert lim["mean_delta0"] == pytest.approx(exact, abs=1e-9)
+    assert lim["mean_delta0"] > certified + 0.01 and lim["mean_eps0"] > certified + 0.01
