@@ -27,8 +27,8 @@ import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
-from .similarity import (Stage2, relation_metric, rounding_radius, stage2_linear,
-                         stage2_nonlinear_rho)
+from .similarity import (Stage2, relation_halfwidth, relation_metric, rounding_radius,
+                         stage2_linear, stage2_nonlinear_rho)
 from .systems import LinearParametricSystem, ParameterSet
 
 __all__ = ["LmiCandidate", "lmi_candidates", "feedback_gain_linear", "nonlinear_feedback",
@@ -247,16 +247,21 @@ def feedback_gain_linear(system: LinearParametricSystem, grid: Grid, eps2: Optio
 # --------------------------------------------------------------------------------------------
 
 
-def constant_input_matrix(system, grid: Grid) -> np.ndarray:
-    """B with f(x, u; θ0) = g(x) + B u on the grid box and input box, or an InputError.
+def constant_input_matrix(system, grid: Grid, half=None) -> np.ndarray:
+    """B with f(x, u; θ0) = g(x) + B u on the grid box enlarged by ``half`` [n] (the half-widths
+    of the relation's bounding box: every x̂ related to a cell) and the input box, or an
+    InputError.
 
-    The feedback interface relies on Δ = f0(x̂, ũ + Ke) − f0(x̃, ũ) = (J̄ + BK)e, which holds when
-    ∂f0/∂u is one constant matrix: checked soundly with an interval Jacobian over both boxes.
+    The feedback interface relies on Δ = f0(x̂, ũ + Ke) − f0(x̃, ũ) = g(x̂) − g(x̃) + BKe
+    (DESIGN §4), which holds when ∂f0/∂u is one constant matrix on a convex set holding every
+    x̂ and x̃: checked soundly with an interval Jacobian over both boxes (its width must be
+    exactly zero).
     """
     from . import intervals as I
 
-    x = I.Interval(torch.as_tensor(grid.lo, dtype=torch.float64)[None],
-                   torch.as_tensor(grid.hi, dtype=torch.float64)[None])
+    pad = np.zeros(system.state_dim) if half is None else np.asarray(half, dtype=np.float64)
+    x = I.Interval(torch.as_tensor(grid.lo - pad, dtype=torch.float64)[None],
+                   torch.as_tensor(grid.hi + pad, dtype=torch.float64)[None])
     u = I.Interval(torch.as_tensor(system.input_lo, dtype=torch.float64)[None],
                    torch.as_tensor(system.input_hi, dtype=torch.float64)[None])
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
@@ -350,6 +355,7 @@ def nonlinear_feedback(system, grid: Grid, centres: torch.Tensor, eps2: float, b
                                       J0, B, lqr_weight)
     Q, Qinv = relation_metric(L, D)
     rho, eps2, r, r_s = stage2_nonlinear_rho(system, grid, eps2, 0.0, Q=Q, snap=snap)
+    constant_input_matrix(system, grid, relation_halfwidth(L, rho, Qinv))  # x̂ beyond the grid
 
     T = lambda a: torch.as_tensor(a, dtype=torch.float64)  # noqa: E731
     J = point_jacobians(system, centres.cpu())  # [N, n, n]

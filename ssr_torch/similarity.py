@@ -238,10 +238,13 @@ def _rows(centres, inputs):
 
 
 def _chunk(u, s: int):
-    """Rows s.. of per-row inputs, or a shared input box (Interval [1, m]) as it is."""
+    """Rows s.. of per-row inputs (points [R, m] or an Interval [R, m]), or a shared input box
+    (an Interval [1, m]) as it is."""
     from . import intervals as I
 
-    return u if isinstance(u, I.Interval) else u[s:s + BOUND_CHUNK].double()
+    if isinstance(u, I.Interval):
+        return u if u.shape[0] == 1 else u[s:s + BOUND_CHUNK]
+    return u[s:s + BOUND_CHUNK].double()
 
 
 def runs_on_intervals(system) -> bool:
@@ -262,12 +265,20 @@ def runs_on_intervals(system) -> bool:
 
 
 def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
-    """Sound upper bound of sup ‖L⁻¹γ(x', u', θ)‖₂ over x' ∈ x ± half, θ ∈ Θ (its bounding box)
-    and u' = u (per row) or u' in a shared input box (an Interval [1, m]).
+    """Sound upper bound of sup ‖L⁻¹γ(x', u', θ)‖₂ over x' ∈ x ± half, θ ∈ Θ (the polytope,
+    not only its bounding box; DESIGN §3) and u' = u (points [R, m]), u' ∈ u (an Interval
+    [R, m] per row) or u' in a shared input box (an Interval [1, m]).
 
-    γ = f(x', u; θ) − f(x', u; θ0) is enclosed in mean-value form (∂f/∂θ over the boxes times
-    Θ − θ0), which is exact for models affine in θ. Args: x [R, n], u [R, m], half [n] ≥ 0.
-    Returns [R].
+    γ = f(x', u'; θ) − f(x', u'; θ0) = M(θ − θ0) with M the mean of ∂f/∂θ on the segment
+    [θ0, θ] ⊂ Θ, so M lies in J, the interval enclosure of ∂f/∂θ over the boxes × Θ's bounding
+    box. For a fixed M, ‖L⁻¹M(θ − θ0)‖ is convex in θ and peaks at a vertex v of Θ, hence
+
+        sup ≤ max_v sup_{M ∈ J} ‖L⁻¹M(v − θ0)‖,
+
+    sound for every model and exact up to the box enclosure for models affine in θ (J then does
+    not depend on θ). The enclosure over the whole box Θ's bounding box (mean-value form ∩ the
+    naive difference, as :func:`ssr_torch.intervals.difference_bound`) is also sound; the
+    smaller of the two is returned. Args: x [R, n], half [n] ≥ 0. Returns [R].
     """
     from . import intervals as I
 
@@ -275,13 +286,20 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     h = torch.as_tensor(half, dtype=torch.float64)
     th = _theta_box(system)
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
+    dv = torch.as_tensor(system.theta_set.vertices, dtype=torch.float64) - th0  # [V, k]
     f_theta = lambda t, xx, uu: system.mean(xx, uu, t)  # noqa: E731
     out = torch.empty(x.shape[0], dtype=torch.float64)
     for s in range(0, x.shape[0], BOUND_CHUNK):
         xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
         box = I.Interval(xs - h, xs + h) if float(h.abs().max()) > 0 else xs
-        g = I.difference_bound(f_theta, th, th0, box, us)
-        out[s:s + BOUND_CHUNK] = I.norm_upper(I.matmul_const(Linv, g))
+        J = I.jacobian_bound(f_theta, th, box, us)  # [r, n, k] over the boxes × hull(Θ)
+        mv = (J * (th - th0).unsqueeze(-2)).sum(-1)  # [r, n]
+        naive = I.bound(f_theta, th, box, us) - I.bound(f_theta, th0, box, us)
+        g = I.Interval(torch.maximum(mv.lo, naive.lo), torch.minimum(mv.hi, naive.hi))
+        whole = I.norm_upper(I.matmul_const(Linv, g))  # [r]
+        per_v = (J.unsqueeze(-3) * dv[:, None, :]).sum(-1)  # [r, V, n]
+        verts = I.norm_upper(I.matmul_const(Linv, per_v)).amax(-1)  # [r]
+        out[s:s + BOUND_CHUNK] = torch.minimum(whole, verts)
     return out
 
 
@@ -367,6 +385,24 @@ def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float =
     return rho, eps2, r, r_s
 
 
+def _plant_inputs(system, u: torch.Tensor, K_cells: torch.Tensor, rho: float, Qinv, U: int):
+    """Per (input, cell) row the box of inputs û = ũ + K_cell(x̂ − x̃) the plant can receive
+    over the relation ‖x̂ − x̃‖_M ≤ ρ, within the input box: an Interval [U·N, m].
+
+    sup over the relation of |(K e)_i| = ρ‖(K L Q⁻¹)_i‖₂ (DESIGN §4, feedback interface), taken
+    with a relative margin of 1e-9 for the rounding of this float computation.
+    """
+    from . import intervals as I
+
+    LQ = torch.as_tensor(system.noise.chol @ (np.eye(system.state_dim) if Qinv is None else Qinv),
+                         dtype=torch.float64)
+    reach = rho * torch.linalg.vector_norm(K_cells @ LQ, dim=-1) * (1 + 1e-9)  # [N, m]
+    reach = reach[None].expand(U, -1, -1).reshape(-1, reach.shape[-1])  # input-major rows
+    lo = torch.as_tensor(system.input_lo, dtype=torch.float64)
+    hi = torch.as_tensor(system.input_hi, dtype=torch.float64)
+    return I.Interval(torch.maximum(u - reach, lo), torch.minimum(u + reach, hi))
+
+
 def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: float,
                 mode: str = "cell", per_input: bool = False, Q=None, K_cells=None,
                 B=None) -> CellBounds:
@@ -384,6 +420,9 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
     Q, K_cells [N, m, n], B [n, m]: the feedback interface of :func:`nonlinear_feedback` (the
     relation ‖x̂ − x̃‖_M ≤ ρ, ‖v‖_M = ‖Q L⁻¹v‖, and û = ũ + K_cell(x̂ − x̃) for input-affine
     models): κ bounds ‖Q L⁻¹(∂f0/∂x + B K_cell) L Q⁻¹‖₂ and δ2 = tv(‖Q⁻¹‖₂ max(0, κρ − (ρ − r − r_s))).
+    With ``per_input`` the plant's input is û, not ũ: δ1 and κ of a pair are bounded over
+    every û the feedback can produce from ũ (:func:`_plant_inputs`), since stage 1 compares
+    M(θ) with M̂ at the plant's input.
 
     Returns delta1, delta2, kappa shaped [U, N], or [1, N] without ``per_input``.
     """
@@ -404,9 +443,11 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
     qinv_norm = 1.0 if Q is None else float(np.linalg.norm(Qinv, 2))
     BK = None
     if K_cells is not None:
-        BK = torch.as_tensor(B, dtype=torch.float64) @ torch.as_tensor(K_cells).double()  # [N, n, n]
+        Kc = torch.as_tensor(K_cells).cpu().double()  # [N, m, n]
+        BK = torch.as_tensor(B, dtype=torch.float64) @ Kc  # [N, n, n]
         if per_input:
             BK = BK[None].expand(U, -1, -1, -1).reshape(U * N, *BK.shape[1:])
+            u = _plant_inputs(system, u, Kc, rho, Qinv, U)
     half = relation_halfwidth(system.noise.chol, rho, Qinv)
     half1 = half if mode == "cell" else 0.0 * half
     certified = mode == "cell"

@@ -400,3 +400,68 @@ def _direct_rho(s, g, eps2, snap):
 
     rho, _, r, r_s = stage2_nonlinear_rho(s, g, eps2, snap=snap)
     return rho, r, r_s
+
+
+def _theta_through_u():
+    """x⁺ = 0.8x − 0.4 + u + 100·θ·u² + w (issue 11 item 1): input affine at θ0 = 0 only."""
+    from ssr_torch import intervals as I
+    from ssr_torch.models import register_model
+    from ssr_torch.systems import NonlinearParametricSystem
+
+    @register_model("test_theta_u2", state_dim=1, input_dim=1, param_dim=1)
+    def f(x, u, th):
+        return I.stack([0.8 * x[..., 0] - 0.4 + u[..., 0] + 100 * th[..., 0] * u[..., 0] ** 2], -1)
+
+    return NonlinearParametricSystem(f, 1, 1, GaussianNoise(np.eye(1) * 0.01),
+                                     ParameterSet.box([0.0], [1.0]), [0.0], [-1], [1])
+
+
+def test_per_input_feedback_bounds_delta1_at_the_plants_input():
+    # δ1 used to be bounded at ũ only, while the plant gets û = ũ + K(x̂ − x̃): a mean bound of
+    # 0.90 that Monte Carlo with θ = 1 refuted (about 20 violations in 56 checks)
+    s = _theta_through_u()
+    g = Grid([-3], [1], (20,))
+    regions = make_regions({"p1": {"lo": [-3], "hi": [1]}, "p2": {"lo": [-2.5], "hi": [-1.5]}}, 1)
+    solver = SolverOptions()
+    ab = build_abstraction(s, g, "p1 U p2", regions, 1, 0.1, solver, per_input_bounds=True,
+                           interface="feedback", feedback=0.5, design="lqr", lqr_weight=1e-4)
+    # independently: γ = 100·θ·û² at points of each relation ball with û = ũ + K(x̂ − x̃)
+    K = ab.feedback_gains[:, 0, 0].numpy()  # [N]
+    c = g.centres().numpy()[:, 0]
+    e = np.linspace(-1, 1, 201)[:, None] * ab.stage2.rho * 0.1  # ‖e‖_Σ ≤ ρ (σ = 0.1, D = 1)
+    uh = ab.inputs[0, 0] + K[None] * e  # [201, N]
+    assert np.abs(uh).max() > 0.01  # the feedback is used
+    want = tv_gaussian(np.abs(100 * uh ** 2).max(0) / 0.1)
+    assert np.all(ab.bounds[0].delta1[0].numpy() >= want - 1e-15)
+    sol = synthesize(ab, solver).solution
+    ctl = Controller.from_abstraction(ab, sol, "p1 U p2", regions)
+    H = 20
+    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(ab.dfa.accepting),
+                                  ab.delta, initial=ab.dfa.initial, sink=ab.dfa.sink, tol=0.0,
+                                  max_iter=H, policy=sol.policy)
+    res = monte_carlo_check(s, ctl, solH.satisfaction[0].numpy(), np.array([[0.0], [0.5], [1.0]]),
+                            horizon=H, cells=20, trajectories=300)
+    assert res["checks"] > 0 and res["violations"] == 0
+
+
+def test_feedback_needs_a_constant_input_matrix_beyond_the_grid():
+    # ∂f0/∂u = 1 + max(x − 1, 0) is constant on the grid [−3, 1] but not on the relation's
+    # x̂ beyond it, where Δ = f0(x̂, û) − f0(x̃, ũ) is no longer g(x̂) − g(x̃) + BK(x̂ − x̃)
+    from ssr_torch import intervals as I
+    from ssr_torch.feedback import constant_input_matrix
+    from ssr_torch.models import register_model
+    from ssr_torch.systems import NonlinearParametricSystem
+
+    @register_model("test_u_gain_beyond_grid", state_dim=1, input_dim=1, param_dim=1)
+    def f(x, u, th):
+        return I.stack([0.5 * x[..., 0] + th[..., 0] + u[..., 0] * (1 + I.maximum(x[..., 0] - 1, 0))], -1)
+
+    s = NonlinearParametricSystem(f, 1, 1, GaussianNoise(np.eye(1) * 0.01),
+                                  ParameterSet.box([0.0], [0.1]), [0.0], [-1], [1])
+    g = Grid([-3], [1], (20,))
+    assert constant_input_matrix(s, g) == pytest.approx(np.eye(1))  # on the grid it is
+    regions = make_regions({"p1": {"lo": [-3], "hi": [1]}, "p2": {"lo": [-2.5], "hi": [-1.5]}}, 1)
+    with pytest.raises(InputError) as err:
+        build_abstraction(s, g, "p1 U p2", regions, 3, 0.15, SolverOptions(), interface="feedback",
+                          feedback=0.3, design="lqr")
+    assert err.value.field == "abstraction.interface"

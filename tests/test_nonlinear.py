@@ -185,3 +185,50 @@ def test_user_registered_model_with_interval_ops_is_certified():
     c = g.centres().numpy()
     want = tv_gaussian(0.05 * 0.2 * np.abs(np.sin(c[:, 0])) / math.sqrt(0.1))
     assert np.all(cb.delta1[0].numpy() >= want - 1e-15)
+
+
+DIAMOND = ParameterSet.from_vertices([[0.09, 0], [-0.09, 0], [0, 0.09], [0, -0.09]])
+
+
+def test_delta1_over_a_polytope_is_taken_at_its_vertices():
+    # the linear case study as a nonlinear model with Θ = {|θ1| + |θ2| ≤ 0.09}: δ1 must be the
+    # LTI value max_v tv(‖v‖_Σ) = tv(0.09/√0.5) = 0.0507, not the bounding box's 0.0717
+    noise = GaussianNoise(np.eye(2) * 0.5)
+    lin = LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7, noise=noise,
+                                 theta_set=DIAMOND, theta0=[0, 0], input_lo=[-1, -1],
+                                 input_hi=[1, 1])
+    nl = NonlinearParametricSystem(get_model("linear2").fn, 2, 2, noise, DIAMOND, [0, 0],
+                                   [-1, -1], [1, 1])
+    from ssr_torch.similarity import delta1_linear
+
+    want = tv_gaussian(0.09 / math.sqrt(0.5))
+    assert delta1_linear(lin) == pytest.approx(want, abs=1e-15)
+    assert want == pytest.approx(0.0507, abs=1e-4)
+    g = Grid([-10, -10], [10, 10], (60, 60))
+    regions = make_regions(REGIONS, 2)
+    solver = SolverOptions(tol=1e-9)
+    a_lin = build_abstraction(lin, g, "!p2 U p1", regions, 3, 1.0, solver)
+    a_nl = build_abstraction(nl, g, "!p2 U p1", regions, 3, 1.0, solver)
+    assert a_nl.bounds[0].certified
+    assert float(a_nl.bounds[0].delta1.min()) >= want  # sound
+    assert torch.allclose(a_nl.delta.expand(1, 9, g.n_cells), a_lin.delta.expand(1, 9, g.n_cells),
+                          atol=1e-12, rtol=0)
+
+
+def test_polytope_bound_is_sound_for_a_model_not_affine_in_theta():
+    # γ = (θ1·θ2, 0) vanishes at every vertex of the diamond |θ1| + |θ2| ≤ 1 but reaches 1/4
+    # at (½, ½): evaluating γ at the vertices alone would certify δ1 = 0
+    @register_model("test_bilinear_theta", state_dim=2, input_dim=1, param_dim=2)
+    def f(x, u, th):
+        return I.stack([0.5 * x[..., 0] + th[..., 0] * th[..., 1],
+                        0.5 * x[..., 1] + u[..., 0]], dim=-1)
+
+    diamond = ParameterSet.from_vertices([[1, 0], [-1, 0], [0, 1], [0, -1]])
+    s = NonlinearParametricSystem(f, 2, 1, GaussianNoise(np.eye(2) * 0.25), diamond, [0, 0],
+                                  [-1], [1])
+    x = torch.zeros(3, 2, dtype=torch.float64)
+    got = gamma_norm_bound(s, x, torch.zeros(3, 1, dtype=torch.float64), np.zeros(2))
+    a = np.linspace(-1, 1, 200001)  # the edges θ = (a, ±(1 − |a|)) hold the sup of |θ1θ2|
+    brute = np.max(np.abs(a * (1 - np.abs(a))))
+    assert brute == pytest.approx(0.25)
+    assert np.all(got.numpy() >= brute / 0.5)  # σ = 0.5
