@@ -9,8 +9,18 @@ gets a status:
 
 Soundness: a status may be MAY where the exact answer is MUST or NONE (the letter set then
 grows, which only makes τ̄ larger and the robust value smaller), never the converse.
-Boxes are decided exactly; for a polytope MUST is exact (H_i·y + ε‖H_i‖ ≤ b_i ∀i) and NONE
-is claimed only when the ball lies outside one half-space (∃i: H_i·y − ε‖H_i‖ > b_i).
+Boxes are decided exactly. For a polytope P = {z : Hz ≤ b}, MUST is exact
+(H_i·y + ε‖H_i‖ ≤ b_i ∀i), and NONE is decided by a dual certificate: for every λ ≥ 0,
+
+    dist(y, P) ≥ λᵀ(Hy − b) / ‖Hᵀλ‖
+
+(for z ∈ P, λᵀH(y − z) ≥ λᵀ(Hy − b) and λᵀH(y − z) ≤ ‖Hᵀλ‖‖y − z‖), with equality for the KKT
+multipliers of the projection of y on P. Those are supported on at most p linearly independent
+rows S, where λ_S = (H_S H_Sᵀ)⁺(H_S y − b_S); so the maximum of the bound over all row sets
+|S| ≤ min(p, m), clamped to λ ≥ 0, is the exact distance. Whatever the rounding of λ, the bound
+holds for the λ actually used, so only its evaluation needs a slack. This runs on the cells the
+single-half-space tests leave open, for polytopes with at most :data:`MAX_FACE_SETS` row sets
+(otherwise those cells stay MAY).
 
 All comparisons run in float64 and must clear a slack of ``(p + 8)·eps(dtype of y)`` times the
 magnitudes involved, so points that are (numerically) on a boundary get MAY. Consequently, with
@@ -19,6 +29,8 @@ magnitudes involved, so points that are (numerically) on a boundary get MAY. Con
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 from typing import Mapping, Sequence
 
@@ -28,12 +40,14 @@ from ssr_torch.errors import InputError
 from ssr_torch.spec.dfa import DFA
 from ssr_torch.spec.regions import Box, Polytope, Region
 
-__all__ = ["NONE", "MAY", "MUST", "ap_status", "letter_masks", "successor_masks"]
+__all__ = ["NONE", "MAY", "MUST", "MAX_FACE_SETS", "ap_status", "letter_masks", "successor_masks"]
 
 NONE, MAY, MUST = 0, 1, 2
 
 _CHUNK_POINTS = 1 << 20  # points per chunk of ap_status (float64 temporaries ~ chunk · p · 8 B)
 _CHUNK_ELEMS = 1 << 25  # elements per chunk of successor_masks' float32 product
+_CHUNK_CERT = 1 << 22  # elements (points · row sets · p) per chunk of the distance certificate
+MAX_FACE_SETS = 4096  # row sets |S| ≤ min(p, m) of a polytope for the exact NONE test
 
 
 def _check_eps(eps: float) -> float:
@@ -58,6 +72,73 @@ def _box_status(y: torch.Tensor, eps: float, box: Box, rtol: float) -> tuple[tor
     return must, none
 
 
+def _n_row_sets(poly: Polytope) -> int:
+    m = len(poly.H)
+    return sum(math.comb(m, t) for t in range(1, min(poly.dim, m) + 1))
+
+
+@functools.lru_cache(maxsize=64)
+def _row_sets(poly: Polytope) -> tuple[torch.Tensor, torch.Tensor]:
+    """All row sets S, |S| ≤ s = min(p, m), padded to s: idx [K, s], M [K, s, s] (float64, CPU).
+
+    M = (H_S H_Sᵀ)⁺ in the leading |S| × |S| block, zero elsewhere (padded rows get λ = 0).
+    """
+    m, p = len(poly.H), poly.dim
+    s = min(p, m)
+    sets = [c for t in range(1, s + 1) for c in itertools.combinations(range(m), t)]
+    H = torch.tensor(poly.H, dtype=torch.float64)
+    idx = torch.tensor([c + (c[0],) * (s - len(c)) for c in sets], dtype=torch.long)
+    M = torch.zeros(len(sets), s, s, dtype=torch.float64)
+    for k, c in enumerate(sets):
+        hs = H[list(c)]
+        M[k, :len(c), :len(c)] = torch.linalg.pinv(hs @ hs.T)
+    return idx, M
+
+
+def _certified_miss(y: torch.Tensor, eps: float, poly: Polytope, rtol: float) -> torch.Tensor:
+    """BoolTensor [n]: max_S λ_Sᵀ(Hy − b) − ε‖Hᵀλ_S‖ clears its rounding slack (see module doc).
+
+    y: float64 points [n, p]. Temporaries [chunk, K] per row of S, K row sets.
+    """
+    out = torch.zeros(y.shape[0], dtype=torch.bool, device=y.device)
+    if y.shape[0] == 0 or _n_row_sets(poly) > MAX_FACE_SETS:
+        return out
+    idx, M = (t.to(y.device) for t in _row_sets(poly))
+    H, b = poly.matrices(y)  # [m, p], [m]
+    nrm = torch.linalg.vector_norm(H, dim=-1)  # [m]
+    K, s = idx.shape
+    Hs = H[idx]  # [K, s, p]
+    # loops over s and p only: every operand is a [c, K] slice
+    chunk = max(1, _CHUNK_CERT // (K * s))
+    for start in range(0, y.shape[0], chunk):
+        yc = y[start:start + chunk]
+        res = yc @ H.T - b  # [c, m]
+        mag = yc.abs() @ H.abs().T + b.abs() + eps * nrm  # [c, m]
+        r = [res[:, idx[:, j]] for j in range(s)]  # s × [c, K]
+        lam = [sum(M[:, i, j] * r[j] for j in range(s)).clamp_(min=0.0) for i in range(s)]
+        num = sum(lam[i] * r[i] for i in range(s))  # λᵀ(Hy − b)
+        den = sum(sum(lam[i] * Hs[:, i, d] for i in range(s)) ** 2
+                  for d in range(H.shape[1])).sqrt_()  # ‖Hᵀλ‖
+        slack = rtol * sum(lam[i] * mag[:, idx[:, i]] for i in range(s))
+        out[start:start + chunk] = (num - eps * den > slack).any(dim=-1)
+    return out
+
+
+def _visibly_met(y: torch.Tensor, eps: float, poly: Polytope) -> torch.Tensor:
+    """BoolTensor [n]: y ∈ P, or y's projection on one facet's plane lies in P within ε.
+
+    Then dist(y, P) ≤ ε (up to rounding), no certificate can exist, and the cell stays MAY;
+    this only saves work (a wrong answer here could only leave a cell MAY, which is sound).
+    """
+    H, b = poly.matrices(y)  # [m, p], [m]
+    res = y @ H.T - b  # [n, m]
+    sq = (H * H).sum(-1)  # [m]
+    z = y[:, None, :] - (res / sq)[:, :, None] * H  # projections on the planes, [n, m, p]
+    on_face = ((z @ H.T - b) <= 1e-12 * (1 + b.abs())).all(-1)  # [n, m]
+    near = res.abs() <= eps * sq.sqrt()  # ‖y − z‖ ≤ ε
+    return (res <= 0).all(-1) | (on_face & near).any(-1)
+
+
 def _poly_status(y: torch.Tensor, eps: float, poly: Polytope,
                  rtol: float) -> tuple[torch.Tensor, ...]:
     """(must, none) BoolTensors [n] for float64 points y [n, p]."""
@@ -67,6 +148,9 @@ def _poly_status(y: torch.Tensor, eps: float, poly: Polytope,
     tol = rtol * (y.abs() @ H.abs().T + b.abs() + eps * nrm)
     must = (b - s - eps * nrm >= tol).all(dim=-1)
     none = (s - eps * nrm - b > tol).any(dim=-1)
+    open_ = (~must & ~none).nonzero().squeeze(-1)
+    open_ = open_[~_visibly_met(y[open_], eps, poly)]
+    none[open_] = _certified_miss(y[open_], eps, poly, rtol)
     return must, none
 
 

@@ -100,8 +100,12 @@ def test_polytope_hand_cases(dtype):
                      dtype=dtype)
     got = [ap_status(y[i:i + 1], e, tri, ["t"]).item()
            for i, e in enumerate([0.1, 0.3, 0.5, 0.8, 1.2])]
-    # last: exactly NONE (distance √2 > 1.2) but each half-space alone is met: MAY is allowed
-    assert got == [MUST, MAY, NONE, MAY, MAY]
+    # last: each half-space alone is met, but the distance √2 exceeds 1.2: NONE
+    assert got == [MUST, MAY, NONE, MAY, NONE]
+    # near the vertex (0, 0): distance exactly 1 touches (MAY), 0.999 misses (NONE)
+    y = torch.tensor([[-0.6, -0.8]], dtype=dtype)
+    assert ap_status(y, 1.0, tri, ["t"]).item() == MAY
+    assert ap_status(y, 0.999, tri, ["t"]).item() == NONE
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -247,3 +251,75 @@ def test_all_status_combinations_two_aps():
     lm = letter_masks(st)
     assert lm.sum(dim=0).tolist() == [2 ** sum(s == MAY for s in c) for c in combos]
     assert torch.equal(lm, brute_letters(st))
+
+
+# ---- polytopes decided exactly: against an independent distance ------------------------------
+
+
+def primal_distance(y, H, b):
+    """dist(y, {Hz ≤ b}) [N] by brute force: the projection of y is the projection onto the
+    affine hull {H_S z = b_S} of some face (|S| ≤ p independent rows) that lies in the polytope,
+    so the distance is the least ‖y − z‖ over those candidates z that are feasible."""
+    m, p = H.shape
+    best = np.full(len(y), np.inf)
+    for t in range(1, p + 1):
+        for S in itertools.combinations(range(m), t):
+            hs = H[list(S)]
+            G = hs @ hs.T
+            if np.linalg.matrix_rank(G) < t:
+                continue
+            z = y - np.linalg.solve(G, (y @ hs.T - b[list(S)]).T).T @ hs
+            feasible = (z @ H.T <= b + 1e-12).all(axis=1)
+            best = np.where(feasible, np.minimum(best, np.linalg.norm(z - y, axis=1)), best)
+    return np.where((y @ H.T <= b).all(axis=1), 0.0, best)
+
+
+def test_primal_distance_against_a_qp():
+    """The brute-force distance agrees with a convex QP (cvxpy), so it can referee below."""
+    cp = pytest.importorskip("cvxpy")
+    gen = torch.Generator().manual_seed(5)
+    poly = random_polytope(3, 7, gen)
+    H, b = np.array(poly.H), np.array(poly.b)
+    y = np.random.default_rng(5).uniform(-2, 2, size=(40, 3))
+    z, yp = cp.Variable(3), cp.Parameter(3)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(z - yp)), [H @ z <= b])
+    ref = []
+    for yi in y:
+        yp.value = yi
+        prob.solve()
+        ref.append(np.linalg.norm(z.value - yi))
+    assert np.allclose(primal_distance(y, H, b), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("p, m", [(2, 5), (2, 7), (3, 7)])
+def test_polytope_none_is_exact(dtype, p, m):
+    """4000 random balls: NONE ⇔ dist(y, P) > ε outside a 1e-9 band, and never NONE when met.
+
+    The old test (one separating half-space) left 3–27 missing balls per case MAY.
+    """
+    gen = torch.Generator().manual_seed(100 + 10 * p + m)
+    poly = random_polytope(p, m, gen)
+    y = (torch.rand(4000, p, generator=gen, dtype=torch.float64) * 4 - 2).to(dtype)
+    H, b = np.array(poly.H), np.array(poly.b)
+    for eps in (0.1, 0.3, 0.7):
+        st = ap_status(y, eps, {"q": poly}, ["q"])[0].numpy()
+        d = primal_distance(y.double().numpy(), H, b)
+        assert not ((st == NONE) & (d <= eps)).any()  # sound
+        miss = d > eps + 1e-9
+        assert miss.sum() > 500
+        assert (st[miss] == NONE).all()  # exact
+
+
+def test_polytope_thin_wedge_and_cap(monkeypatch):
+    """A thin wedge (ill-conditioned vertex), and the fallback above MAX_FACE_SETS."""
+    wedge = Polytope([[0.01, -1.0], [0.01, 1.0], [-1.0, 0.0]], [0.0, 0.0, 1.0])
+    y = torch.tensor(np.random.default_rng(1).uniform(-1.5, 1.5, size=(3000, 2)))
+    d = primal_distance(y.numpy(), np.array(wedge.H), np.array(wedge.b))
+    st = ap_status(y, 0.2, {"w": wedge}, ["w"])[0].numpy()
+    assert not ((st == NONE) & (d <= 0.2)).any()
+    assert (st[d > 0.2 + 1e-9] == NONE).all()
+    monkeypatch.setattr(labels_mod, "MAX_FACE_SETS", 5)  # the wedge has 6 row sets
+    capped = ap_status(y, 0.2, {"w": wedge}, ["w"])[0].numpy()
+    assert ((capped == MAY) & (st == NONE)).any()  # falls back to single half-spaces: sound
+    assert ((capped == NONE) <= (st == NONE)).all() and (capped[st == MUST] == MUST).all()
