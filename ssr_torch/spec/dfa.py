@@ -2,7 +2,8 @@
 
 A state is a normalised formula (what remains to be satisfied); reading letter α moves φ to
 prog(φ, α). States are memoised in a canonical form, the minimal DNF over the temporal
-subformulas of the input (Prop, !Prop, X·, ·U·), so the state set is finite. State 0 is the
+subformulas of the input (Prop, !Prop, X·, ·U·, and the bounded X[k], U[<=k], G[<=k] with their
+counters k decreasing), so the state set is finite. State 0 is the
 formula itself, before any letter: the paper's DFA reads the label of x0 first
 (S(x0) = min over q̄0 ∈ τ̄(q0, x0)). A state is accepting iff its formula is valid (equivalent
 to ``true``: every path from it reaches ``true``, e.g. ``!a | a``), so a finite word is accepted
@@ -23,8 +24,8 @@ from typing import Optional, Sequence, Union
 import torch
 
 from ssr_torch.errors import InputError
-from ssr_torch.spec.formula import (FALSE, TRUE, And, Const, Formula, Next, NotProp, Or, Prop,
-                                    Until, atoms, parse)
+from ssr_torch.spec.formula import (FALSE, TRUE, And, Const, Formula, Globally, Next, NotProp, Or,
+                                    Prop, Until, atoms, parse)
 
 __all__ = ["DFA", "formula_to_dfa", "normalise", "progress", "MAX_STATES", "MAX_APS"]
 
@@ -80,7 +81,9 @@ def normalise(f: Formula) -> Formula:
     """A simplified, semantically equivalent form of ``f`` (on infinite words).
 
     Besides the Boolean rules of :func:`_mk_junction`: a U true = true, a U false = false,
-    false U b = b, a U a = a, X true = true, X false = false.
+    false U b = b, a U a = a (bounded or not), X true = true, X false = false,
+    X[j] X[k] a = X[j+k] a, G[<=k] true = true, G[<=k] false = false, and the bound-0 cases
+    a U[<=0] b = b, G[<=0] a = a, X[0] a = a (DESIGN §9).
     """
     if isinstance(f, (Const, Prop, NotProp)):
         return f
@@ -88,19 +91,25 @@ def normalise(f: Formula) -> Formula:
         return _mk_junction(type(f), [normalise(a) for a in f.args])
     if isinstance(f, Until):
         left, right = normalise(f.left), normalise(f.right)
-        if right in (TRUE, FALSE) or left == FALSE or left == right:
+        if right in (TRUE, FALSE) or left == FALSE or left == right or f.bound == 0:
             return right
-        return Until(left, right)
+        return Until(left, right, f.bound)
     if isinstance(f, Next):
         arg = normalise(f.arg)
-        return arg if isinstance(arg, Const) else Next(arg)
+        if isinstance(arg, Const) or f.steps == 0:
+            return arg
+        return Next(arg.arg, arg.steps + f.steps) if isinstance(arg, Next) else Next(arg, f.steps)
+    if isinstance(f, Globally):
+        arg = normalise(f.arg)
+        return arg if isinstance(arg, Const) or f.bound == 0 else Globally(arg, f.bound)
     raise TypeError(f"not a formula: {f!r}")
 
 
 # A progressed formula is kept in canonical form: a minimal DNF over "temporal atoms" (Prop,
-# NotProp, Next, Until nodes of the normalised input), i.e. a frozenset of terms, each a
-# frozenset of atoms.
-# Every atom that progression creates is a subformula of the input, so there are finitely many
+# NotProp, Next, Until, Globally nodes of the normalised input), i.e. a frozenset of terms, each
+# a frozenset of atoms.
+# Every atom that progression creates is a subformula of the input, up to a smaller counter of a
+# bounded operator, so there are finitely many
 # minimal DNFs and the exploration terminates; equal Boolean functions of the atoms get equal keys.
 Dnf = frozenset  # frozenset[frozenset[Formula]]
 _D_TRUE: Dnf = frozenset({frozenset()})
@@ -167,10 +176,15 @@ class _Progressor:
             elif isinstance(f, NotProp):
                 out = _D_FALSE if f.name in letter else _D_TRUE
             elif isinstance(f, Next):
-                out = to_dnf(f.arg)
+                out = to_dnf(f.arg if f.steps == 1 else Next(f.arg, f.steps - 1))
             elif isinstance(f, Until):
+                # the bounded forms unroll their counter: the remainder has bound k − 1
+                rest = f if f.bound is None else normalise(Until(f.left, f.right, f.bound - 1))
                 out = _d_or(self.dnf(to_dnf(f.right), letter),
-                            _d_and(self.dnf(to_dnf(f.left), letter), frozenset({frozenset({f})})))
+                            _d_and(self.dnf(to_dnf(f.left), letter), to_dnf(rest)))
+            elif isinstance(f, Globally):
+                rest = normalise(Globally(f.arg, f.bound - 1))
+                out = _d_and(self.dnf(to_dnf(f.arg), letter), to_dnf(rest))
             else:
                 raise TypeError(f"not a temporal atom: {f!r}")
             self.memo[key] = out
@@ -193,8 +207,10 @@ class _Progressor:
 def progress(f: Formula, letter: frozenset[str]) -> Formula:
     """prog(f, α), α the set of APs that hold; the result is normalised (minimal DNF).
 
-    prog(p) = [p ∈ α]; prog(!p) = [p ∉ α]; prog distributes over & and |; prog(X a) = a;
-    prog(a U b) = prog(b) | (prog(a) & (a U b)). Then w ⊨ f iff w[1:] ⊨ prog(f, w0).
+    prog(p) = [p ∈ α]; prog(!p) = [p ∉ α]; prog distributes over & and |; prog(X a) = a,
+    prog(X[k] a) = X[k-1] a; prog(a U b) = prog(b) | (prog(a) & (a U b)),
+    prog(a U[<=k] b) = prog(b) | (prog(a) & a U[<=k-1] b), prog(G[<=k] a) = prog(a) & G[<=k-1] a
+    (bound 0: see :func:`normalise`). Then w ⊨ f iff w[1:] ⊨ prog(f, w0).
     """
     return from_dnf(_Progressor().dnf(to_dnf(normalise(f)), frozenset(letter)))
 
@@ -353,25 +369,50 @@ def _reachable(rows: list[list[int]]) -> list[int]:
 
 
 def _minimise(rows: list[list[int]], accepting: list[bool], trap: list[bool]) -> list[int]:
-    """Moore partition refinement; returns the block of every state (blocks numbered by BFS).
-
-    Every state must be reachable from state 0.
+    """Hopcroft's partition refinement (O(|Σ| n log n); a bounded operator's counter makes a
+    chain that Moore's rounds would split one state at a time). Returns the block of every
+    state, blocks numbered in BFS order from state 0 (which must reach every state).
     """
-    n = len(rows)
-    block = [0 if accepting[q] else (1 if trap[q] else 2) for q in range(n)]
-    while True:
-        sig = [(block[q], tuple(block[t] for t in rows[q])) for q in range(n)]
-        ids: dict = {}
-        new = [ids.setdefault(s, len(ids)) for s in sig]
-        if len(ids) == len(set(block)):
-            break
-        block = new
+    n, n_letters = len(rows), len(rows[0])
+    inv: list[list[list[int]]] = [[[] for _ in range(n)] for _ in range(n_letters)]
+    for q, row in enumerate(rows):
+        for a, t in enumerate(row):
+            inv[a][t].append(q)
+    groups: dict = {}
+    for q in range(n):
+        groups.setdefault((accepting[q], trap[q]), set()).add(q)
+    blocks = list(groups.values())
+    block = [0] * n
+    for b, members in enumerate(blocks):
+        for q in members:
+            block[q] = b
+    waiting, queued = list(range(len(blocks))), [True] * len(blocks)
+    while waiting:
+        splitter = list(blocks[waiting[-1]])
+        queued[waiting.pop()] = False
+        for a in range(n_letters):
+            hit: dict[int, list[int]] = {}
+            for t in splitter:
+                for q in inv[a][t]:
+                    hit.setdefault(block[q], []).append(q)
+            for b, inside in hit.items():
+                if len(inside) == len(blocks[b]):
+                    continue
+                new = set(inside)
+                blocks[b] -= new
+                blocks.append(new)
+                nb = len(blocks) - 1
+                for q in new:
+                    block[q] = nb
+                # keep both halves waiting if b was; otherwise the smaller one suffices
+                c = nb if queued[b] or len(new) <= len(blocks[b]) else b
+                queued.append(False)
+                queued[c] = True
+                waiting.append(c)
     # renumber in BFS order from state 0 so that q0 = 0 and the numbering is deterministic
-    order: dict[int, int] = {}
+    order: dict[int, int] = {block[0]: 0}
     queue = [0]
-    order[block[0]] = 0
-    while queue:
-        q = queue.pop(0)
+    for q in queue:
         for t in rows[q]:
             if block[t] not in order:
                 order[block[t]] = len(order)

@@ -5,9 +5,15 @@ Grammar (loosest binding first)::
     formula := or
     or      := and  (('|' | '||') and)*
     and     := until (('&' | '&&') until)*
-    until   := unary ['U' until]                      (right-associative)
-    unary   := ('!' | '~') unary | 'X' unary | 'F' unary | primary
+    until   := unary [('U' | 'U[<=k]') until]         (right-associative)
+    unary   := ('!' | '~') unary | ('X' | 'X[k]' | 'F' | 'F[<=k]' | 'G[<=k]') unary | primary
     primary := AP | 'true' | 'false' | '(' formula ')'
+
+Bounded operators (DESIGN §9), k a non-negative integer (at most :data:`MAX_BOUND`), positions
+counted from the current one: ``F[<=k] a`` — a within the next k steps (a | X F[<=k-1] a);
+``G[<=k] a`` — a at the current and the next k positions (a & X G[<=k-1] a);
+``a U[<=k] b`` — b within k steps, a until then (b | (a & X (a U[<=k-1] b))); at k = 0 they are
+``a``, ``a`` and ``b``. ``X[k] a`` is k nested X (``X[0] a`` is ``a``). All are co-safe.
 
 An atomic proposition (AP) is an identifier ``[A-Za-z_][A-Za-z0-9_]*`` other than the keywords
 ``true false U X F G R W`` (so ``Fa`` and ``Xp`` are APs, not ``F a`` / ``X p``).
@@ -16,9 +22,10 @@ An atomic proposition (AP) is an identifier ``[A-Za-z_][A-Za-z0-9_]*`` other tha
 Everything outside the syntactically co-safe fragment is refused with
 :class:`~ssr_torch.errors.InputError` on field ``spec.formula``; the one-line reason names the
 1-based column (character offset + 1) and quotes the text, e.g.
-``"G (globally) is not co-safe at column 1 in 'G p1'"``. Refused: ``G``, ``R``, ``W``,
+``"G (globally) is not co-safe at column 1 in 'G p1'"``. Refused: unbounded ``G``, ``R``, ``W``,
 ``->``/``=>``/``<->``/``<=>``, negation of a compound formula (``!(a & b)``, ``!X a``), unbalanced
-parentheses, trailing input, an empty formula and unknown characters.
+parentheses, trailing input, an empty formula, unknown characters, and a bound that is
+missing, negative, not an integer, too large or of the wrong form (``F[3]``, ``X[<=3]``).
 
 Negation of a literal or a constant simplifies: ``!true`` → ``false``, ``!false`` → ``true``,
 ``!!p`` → ``p``, ``!(p)`` → ``!p``.
@@ -28,7 +35,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Union
+from typing import Optional, Union
 
 from ssr_torch.errors import InputError
 
@@ -41,15 +48,18 @@ __all__ = [
     "Or",
     "Until",
     "Next",
+    "Globally",
     "TRUE",
     "FALSE",
     "KEYWORDS",
+    "MAX_BOUND",
     "parse",
     "atoms",
     "is_ap_name",
 ]
 
 FIELD = "spec.formula"
+MAX_BOUND = 1_000_000
 
 #: Identifiers that are not atomic propositions.
 KEYWORDS = frozenset({"true", "false", "U", "X", "F", "G", "R", "W"})
@@ -118,28 +128,46 @@ class Or:
 
 @dataclass(frozen=True)
 class Until:
-    """``left U right``: right holds at some j ≥ i and left at every k ∈ {i, …, j−1}."""
+    """``left U right``: right holds at some j ≥ i and left at every l ∈ {i, …, j−1}.
+
+    With ``bound`` k (``left U[<=k] right``, ``F[<=k] right`` if left is true): also j ≤ i + k.
+    """
 
     left: "Formula"
     right: "Formula"
+    bound: Optional[int] = None
 
     def __str__(self) -> str:
+        b = "" if self.bound is None else f"[<={self.bound}]"
         if self.left == TRUE:
-            return f"F {_wrap(self.right, 3)}"
-        return f"{_wrap(self.left, 3)} U {_wrap(self.right, 2)}"
+            return f"F{b} {_wrap(self.right, 3)}"
+        return f"{_wrap(self.left, 3)} U{b} {_wrap(self.right, 2)}"
 
 
 @dataclass(frozen=True)
 class Next:
-    """``X arg``: arg holds at the next position."""
+    """``X arg`` (steps = 1) or ``X[steps] arg``: arg holds ``steps`` ≥ 1 positions later."""
 
     arg: "Formula"
+    steps: int = 1
 
     def __str__(self) -> str:
-        return f"X {_wrap(self.arg, 3)}"
+        return f"X {_wrap(self.arg, 3)}" if self.steps == 1 else \
+            f"X[{self.steps}] {_wrap(self.arg, 3)}"
 
 
-Formula = Union[Const, Prop, NotProp, And, Or, Until, Next]
+@dataclass(frozen=True)
+class Globally:
+    """``G[<=bound] arg``: arg holds at positions i, i+1, …, i+bound (bounded, so co-safe)."""
+
+    arg: "Formula"
+    bound: int
+
+    def __str__(self) -> str:
+        return f"G[<={self.bound}] {_wrap(self.arg, 3)}"
+
+
+Formula = Union[Const, Prop, NotProp, And, Or, Until, Next, Globally]
 
 TRUE = Const(True)
 FALSE = Const(False)
@@ -152,7 +180,7 @@ def _strength(f: Formula) -> int:
         return 1
     if isinstance(f, Until) and f.left != TRUE:
         return 2
-    return 3  # atoms, constants, !p, X a, F a
+    return 3  # atoms, constants, !p, X a, F a, G[<=k] a
 
 
 def _wrap(f: Formula, need: int) -> str:
@@ -172,7 +200,7 @@ def atoms(formula: Formula) -> tuple[str, ...]:
             stack.extend(f.args)
         elif isinstance(f, Until):
             stack.extend((f.left, f.right))
-        elif isinstance(f, Next):
+        elif isinstance(f, (Next, Globally)):
             stack.append(f.arg)
     return tuple(sorted(found))
 
@@ -189,6 +217,7 @@ _TOKENS = [
     (re.compile(r"[!~]"), "NOT"),
     (re.compile(r"\("), "LPAR"),
     (re.compile(r"\)"), "RPAR"),
+    (re.compile(r"\[[^\]]*\]?"), "BOUND"),  # checked by the operator it follows
     (_IDENT, "IDENT"),
 ]
 
@@ -279,11 +308,44 @@ class _Parser:
             args.append(self.parse_until())
         return args[0] if len(args) == 1 else And(tuple(args))
 
+    def bound(self, op: _Tok, upto: bool) -> Optional[int]:
+        """The bound after operator ``op``, if a ``[...]`` follows: ``[<=k]`` (upto) or ``[k]``."""
+        t = self.tok
+        if t.kind != "BOUND":
+            return None
+        self.i += 1
+        form = f"{op.text}[<=k]" if upto else f"{op.text}[k]"
+        if not t.text.endswith("]"):
+            raise self.fail(f"unclosed '[' in the bound of {op.text}", t.col)
+        inner = t.text[1:-1]
+        body = inner.lstrip()
+        if not body:
+            raise self.fail(f"missing bound in {form}", t.col)
+        if upto != body.startswith("<="):
+            raise self.fail(f"the bound of {op.text} must have the form {form}", t.col)
+        if upto:
+            body = body[2:].lstrip()
+        value = body.rstrip()
+        col = t.col + 1 + len(inner) - len(body)  # column of the value (or of ']')
+        if not value:
+            raise self.fail(f"missing bound in {form}", col)
+        if re.fullmatch(r"-\d+", value):
+            raise self.fail(f"the bound k of {form} must be non-negative, got {value}", col)
+        if not re.fullmatch(r"\d+", value):
+            raise self.fail(f"the bound k of {form} must be a non-negative integer, "
+                            f"got {value!r}", col)
+        if len(value.lstrip("0")) > 7 or int(value) > MAX_BOUND:
+            raise self.fail(f"the bound k of {form} exceeds {MAX_BOUND}", col)
+        return int(value)
+
     def parse_until(self) -> Formula:
         left = self.parse_unary()
         if self.tok.kind == "U":
+            op = self.tok
             self.i += 1
-            return Until(left, self.parse_until())
+            k = self.bound(op, upto=True)
+            right = self.parse_until()
+            return right if k == 0 else Until(left, right, k)
         return left
 
     def parse_unary(self) -> Formula:
@@ -300,12 +362,17 @@ class _Parser:
             raise self.fail(
                 "negation of a compound formula is not co-safe (negate atomic propositions only)",
                 t.col)
-        if t.kind == "X":
+        if t.kind in ("X", "F", "G"):
             self.i += 1
-            return Next(self.parse_unary())
-        if t.kind == "F":
-            self.i += 1
-            return Until(TRUE, self.parse_unary())
+            k = self.bound(t, upto=t.kind != "X")
+            if t.kind == "G" and k is None:
+                raise self.fail(_REFUSED["G"] + " (a bounded G[<=k] is)", t.col)
+            arg = self.parse_unary()
+            if k == 0:
+                return arg
+            if t.kind == "X":
+                return Next(arg, 1 if k is None else k)
+            return Until(TRUE, arg, k) if t.kind == "F" else Globally(arg, k)
         return self.parse_primary()
 
     def parse_primary(self) -> Formula:

@@ -259,3 +259,30 @@ def test_valid_states_accept_at_once():
     dfa = formula_to_dfa("X a | X !a")
     assert dfa.n_states == 1 and dfa.accepting == (True,) and dfa.sink is None
     assert dfa.accepts([])
+
+
+@pytest.mark.parametrize("text", FORMULAS + GOOD_PREFIX_FORMULAS
+                         + ["F[<=3] a & F[<=2] b | G[<=2] c", "G[<=2] (a | b) & F[<=2] (a & b)",
+                            "F[<=2] a | X F[<=1] a", "(a U[<=2] b) | X[2] (c U b)"])
+def test_minimal(text):
+    """Every two states are distinguished by some word (pair fixpoint), so Q is minimal."""
+    aps = ("p1", "p2") if "p1" in text else ("a", "b", "c")
+    dfa = formula_to_dfa(text, aps)
+    n = dfa.n_states
+    dist = {(p, q) for p in range(n) for q in range(n) if dfa.accepting[p] != dfa.accepting[q]}
+    changed = True
+    while changed:
+        changed = False
+        for p, q in itertools.product(range(n), repeat=2):
+            if (p, q) not in dist and any((dfa.delta[p][x], dfa.delta[q][x]) in dist
+                                          for x in range(dfa.n_letters)):
+                dist.add((p, q))
+                changed = True
+    assert all((p, q) in dist for p in range(n) for q in range(n) if p != q)
+
+
+def test_long_counter_chain():
+    # F[<=2000] a: 2001 counter states, true and the sink (Moore's rounds were O(n²) here)
+    dfa = formula_to_dfa("F[<=2000] a")
+    assert dfa.n_states == 2003 and dfa.accepts([0] * 2000 + [1])
+    assert not dfa.accepts([0] * 2001 + [1])
