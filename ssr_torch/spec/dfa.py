@@ -273,7 +273,8 @@ class DFA:
     def accepts(self, word: Sequence[int]) -> bool:
         """Finite-word acceptance: the state reached after the whole word is accepting.
 
-        Accepting states are absorbing, so this equals "some prefix reaches F".
+        Accepting states are absorbing, so this equals "some prefix reaches F"; it holds iff
+        the word is a good prefix (every continuation satisfies the formula).
         """
         return self.accepting[self.run(word)]
 
