@@ -6,13 +6,18 @@ dataclass here; hydra checks overrides against it before the run starts.
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional, Sequence
 
 from hydra.core.config_store import ConfigStore
 
-__all__ = ["CONF_DIR", "SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
+from .errors import InputError
+
+__all__ = ["CONF_DIR", "compose_config", "check_overrides", "SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
            "TrackingConfig", "ValidateConfig", "SweepConfig", "Config", "register_configs"]
 
 
@@ -33,10 +38,11 @@ CONF_DIR = _conf_dir()
 
 @dataclass
 class SystemConfig:
-    """``system=linear``: x⁺ = A x + B u + E θ + w, y = C x; ``system=vanderpol`` or another
-    registered model: x⁺ = f(x, u; θ) + w, y = C x."""
+    """``system.kind=linear``: x⁺ = A x + B u + E θ + w, y = C x; ``system.kind=model``: the
+    registered model ``system.model``, x⁺ = f(x, u; θ) + w, y = C x."""
 
-    name: str = "linear"
+    kind: str = "linear"  # linear: A, B, E, C | model: a registered f (system.model)
+    name: str = "linear"  # a label for results and summaries
     A: Any = None
     B: Any = None
     E: Any = None  # default: identity
@@ -51,15 +57,15 @@ class SystemConfig:
     theta_radius: Any = None  # Θ = θ0 ± radius (a scalar or per axis); overrides the others
     input_lo: Any = None
     input_hi: Any = None
-    model: Optional[str] = None  # nonlinear: registered model name (default: system.name)
+    model: Optional[str] = None  # kind=model: the registered model's name
     module: Optional[str] = None  # nonlinear: module to import first (registers user models)
-    params: Dict[str, Any] = field(default_factory=dict)  # nonlinear: keyword arguments of f
+    params: Any = None  # nonlinear: keyword arguments of f (a mapping)
 
 
 @dataclass
 class SpecConfig:
     formula: str = "!p2 U p1"
-    regions: Dict[str, Any] = field(default_factory=dict)
+    regions: Any = None
 
 
 @dataclass
@@ -145,3 +151,83 @@ class Config:
 def register_configs() -> None:
     """Register the schema as ``base_config`` (first entry of ``conf/config.yaml``'s defaults)."""
     ConfigStore.instance().store(name="base_config", node=Config)
+
+
+#: fields whose value is a mapping the user owns: sub-keys are free, and assigning the field
+#: (``spec.regions={goal: …}``) replaces it instead of merging into the case study's
+_FREE_MAPPINGS = ("spec.regions", "system.params")
+#: command-line flags of hydra that take a value (the value is not an override)
+_FLAGS_WITH_VALUE = {"-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir",
+                     "--experimental-rerun", "-c", "--cfg", "-p", "--package", "--info"}
+
+
+def _schema_keys(cls=None, prefix: str = "") -> List[str]:
+    """Every dotted key of the schema (``grid.cells``, ``solver.tol``, …)."""
+    cls = cls or Config
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = prefix + f.name
+        out.append(key)
+        if dataclasses.is_dataclass(hints[f.name]):
+            out += _schema_keys(hints[f.name], key + ".")
+    return out
+
+
+def _check_key(key: str, known: Sequence[str]) -> None:
+    if key in known or any(key.startswith(m + ".") for m in _FREE_MAPPINGS):
+        return
+    parent = key.rpartition(".")[0]
+    if parent and parent not in known:  # report the first unknown component
+        _check_key(parent, known)
+    siblings = {k.rpartition(".")[2]: k for k in known if k.rpartition(".")[0] == parent}
+    near = difflib.get_close_matches(key.rpartition(".")[2], list(siblings), n=1, cutoff=0.6)
+    hint = f"; did you mean {siblings[near[0]]}?" if near else ""
+    raise InputError(key, f"unknown configuration key{hint} (README: Configuration)")
+
+
+def check_overrides(overrides: Sequence[str]) -> List[str]:
+    """Validate command-line overrides against the schema; return them as hydra should see them.
+
+    * Unknown keys are refused with the nearest valid name, with or without hydra's ``+`` (a
+      typo such as ``+grid.cell=…`` would otherwise run the default grid silently).
+    * ``spec.regions=…`` and ``system.params=…`` (also with ``+``) replace the mapping instead
+      of merging into the case study's; ``spec.regions.NAME=…`` adds or replaces one region.
+    * Group choices (``system=vanderpol``), ``hydra.*`` and flags pass through unchanged.
+
+    Raises:
+        InputError: naming the key and the nearest valid one.
+    """
+    known = _schema_keys()
+    out: List[str] = []
+    skip = False
+    for arg in overrides:
+        if skip or arg.startswith("-"):
+            skip = not skip and arg in _FLAGS_WITH_VALUE
+            out.append(arg)
+            continue
+        key, eq, value = arg.partition("=")
+        bare = key.lstrip("+~")
+        if not eq and not key.startswith("~"):
+            out.append(arg)
+            continue
+        if bare.startswith("hydra") or "/" in bare or "." not in bare:
+            out.append(arg)  # hydra's own settings, config groups (system=…, hydra/launcher=…)
+            continue
+        _check_key(bare, known)
+        if bare in _FREE_MAPPINGS and eq and not key.startswith("~"):
+            out += [f"{bare}=null", f"{bare}={value}"]
+        elif any(bare.startswith(m + ".") for m in _FREE_MAPPINGS) and eq:
+            out.append(f"++{bare}={value}")  # one entry of the mapping: add or replace it
+        else:
+            out.append(arg)
+    return out
+
+
+def compose_config(overrides: Sequence[str] = ()):
+    """The app's composed config for a list of overrides (for scripts and notebooks)."""
+    from hydra import compose, initialize_config_dir
+
+    register_configs()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose("config", overrides=check_overrides(list(overrides)))

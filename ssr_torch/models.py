@@ -14,7 +14,7 @@ boxes soundly (DESIGN §3). Register it once::
         x1, x2 = x[..., 0], x[..., 1]
         return I.stack([x1 + tau * x2, x2 + tau * (-theta[..., 0] * I.sin(x1) + u[..., 0])], dim=-1)
 
-and run ``ssr-synth system=nonlinear system.module=my_package.models system.model=pendulum ...``
+and run ``ssr-synth system=vanderpol system.module=my_package.models system.model=pendulum ...``
 (``system.module`` is imported first so that its decorators run).
 """
 

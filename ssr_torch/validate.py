@@ -89,7 +89,7 @@ def main(argv=None) -> None:
     from omegaconf import OmegaConf
 
     from . import tracking
-    from .app import abstraction_from_config
+    from .builders import abstraction_from_config
     from .results import staged_outputs, write_json
 
     ap = argparse.ArgumentParser(prog="ssr-validate", description=main.__doc__)

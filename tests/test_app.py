@@ -260,17 +260,18 @@ def test_sigint_before_the_iteration_is_one_line_and_130(tmp_path):
 # teeth in test_refinement); the run's own Monte Carlo check must refute it loudly.
 _REFUTE = """
 import dataclasses, sys, torch
-import ssr_torch.app as app
+import ssr_torch.runner as runner
+from ssr_torch.app import main
 from ssr_torch.systems import ParameterSet
-real = app.abstraction_from_config
+real = runner.abstraction_from_config
 def wrong(cfg):
     system, ab, regions = real(cfg)
     ab.delta = torch.zeros_like(ab.delta)
     system = dataclasses.replace(system, theta_set=ParameterSet.box([-1.0, -1.0], [1.0, 1.0]))
     return system, ab, regions
-app.abstraction_from_config = wrong
+runner.abstraction_from_config = wrong
 sys.argv = ["ssr-synth"] + sys.argv[1:]
-app.main()
+main()
 """
 
 

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from ssr_torch.app import CONF_DIR
+from ssr_torch.config import CONF_DIR, register_configs
 
 ROOT = Path(__file__).resolve().parents[1]
+register_configs()  # the schema (base_config) that conf/config.yaml builds on
 
 
 @pytest.mark.parametrize("overrides", [

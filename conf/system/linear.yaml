@@ -1,6 +1,7 @@
 # @package _global_
 # Linear case study of the paper (Sec. V-A, Fig. 1): x⁺ = Ax + Bu + θ + w, y = x.
 system:
+  kind: linear
   name: linear
   A: [[0.9, 0.0], [0.0, 0.9]]
   B: [[0.7, 0.0], [0.0, 0.7]]

@@ -2,6 +2,7 @@
 # Van der Pol case study of the paper (Sec. V-B, Figs. 2-3):
 #   x1⁺ = x1 + τ x2 + w1,  x2⁺ = x2 + (−x1 + θ(1 − x1²) x2) τ + u + w2,  y = x.
 system:
+  kind: model
   name: vanderpol
   model: vanderpol
   params: {tau: 0.1}

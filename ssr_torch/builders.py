@@ -1,0 +1,117 @@
+"""From a composed configuration to the library's objects: the system, Θ, the abstraction.
+
+The command-line app, ``ssr-validate``, the experiments and notebooks all build through here
+(DESIGN §8); nothing here writes files or parses the command line.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from .errors import InputError
+from .grid import Grid
+from .models import get_model
+from .pipeline import SolverOptions, build_abstraction
+from .spec import make_regions
+from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+
+__all__ = ["system_from_config", "abstraction_from_config", "theta_set_from_config", "plain"]
+
+
+def plain(node):
+    """A config node as plain Python containers (other values unchanged)."""
+    return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+
+
+def theta_set_from_config(s, radius=None) -> ParameterSet:
+    """Θ from the config: a radius around θ0 (``system.theta_radius`` or a sweep entry), the
+    vertices, the halfspaces or the box, in this order of precedence."""
+    radius = s.theta_radius if radius is None else radius
+    if radius is not None:
+        if s.theta0 is None:
+            raise InputError("system.theta0", "is required with system.theta_radius")
+        th0 = np.asarray(plain(s.theta0), dtype=float).reshape(-1)
+        rad = np.broadcast_to(np.asarray(plain(radius), dtype=float), th0.shape)
+        if np.any(rad < 0) or not np.all(np.isfinite(rad)):
+            raise InputError("system.theta_radius", f"must be finite and ≥ 0, got {plain(radius)}")
+        return ParameterSet.box(th0 - rad, th0 + rad)
+    if s.theta_vertices is not None:
+        return ParameterSet.from_vertices(plain(s.theta_vertices))
+    if s.theta_H is not None:
+        return ParameterSet.from_halfspaces(plain(s.theta_H), plain(s.theta_b))
+    if s.theta_lo is not None and s.theta_hi is not None:
+        return ParameterSet.box(plain(s.theta_lo), plain(s.theta_hi))
+    raise InputError("system.theta_lo", "Θ is required: give theta_lo/theta_hi, "
+                     "theta_vertices or theta_H/theta_b")
+
+
+def system_from_config(cfg):
+    """Build the model of ``system=...`` from its config node, validating every field.
+
+    ``system.kind: linear`` gives a :class:`LinearParametricSystem` (A, B, E, C);
+    ``system.kind: model`` a :class:`NonlinearParametricSystem` whose f is the registered model
+    ``system.model``, after importing ``system.module`` if given.
+    """
+    s = cfg.system
+    if s.kind not in ("linear", "model"):
+        raise InputError("system.kind", f"must be linear (A, B, E, C) or model (a registered f, "
+                         f"system.model), got {s.kind!r}")
+    required = ["noise_cov", "theta0", "input_lo", "input_hi"]
+    required = (["A", "B"] if s.kind == "linear" else ["model"]) + required
+    for key in required:
+        if s[key] is None:
+            raise InputError(f"system.{key}", f"is required with system.kind={s.kind}")
+    if s.kind == "model":
+        for key in ("A", "B", "E"):
+            if s[key] is not None:
+                raise InputError(f"system.{key}", "is for system.kind=linear; a model's dynamics "
+                                 "are its registered f")
+    noise = GaussianNoise(plain(s.noise_cov))
+    theta = theta_set_from_config(s)
+    if s.kind == "linear":
+        return LinearParametricSystem(
+            A=plain(s.A), B=plain(s.B), E=plain(s.E), C=plain(s.C), noise=noise,
+            theta_set=theta, theta0=plain(s.theta0), input_lo=plain(s.input_lo),
+            input_hi=plain(s.input_hi))
+    if s.module:
+        try:
+            importlib.import_module(s.module)
+        except ImportError as err:
+            raise InputError("system.module", f"cannot import {s.module!r}: {err}") from None
+    spec = get_model(s.model)
+    return NonlinearParametricSystem(
+        f=spec.fn, state_dim=spec.state_dim, input_dim=spec.input_dim, noise=noise,
+        theta_set=theta, theta0=plain(s.theta0), input_lo=plain(s.input_lo),
+        input_hi=plain(s.input_hi), C=plain(s.C), params=plain(s.params) or {}, name=spec.name)
+
+
+def abstraction_from_config(cfg):
+    """(system, abstraction, regions) of a composed config: everything before the iteration.
+
+    With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
+    around θ0), solved together by the batched value iteration.
+    """
+    system = system_from_config(cfg)
+    radii = plain(cfg.sweep.theta_radii)
+    theta_sets = None if not radii else [theta_set_from_config(cfg.system, r) for r in radii]
+    grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+    regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
+    solver = SolverOptions(**plain(cfg.solver))
+    abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
+                                    plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver,
+                                    theta_sets=theta_sets,
+                                    delta1_mode=cfg.abstraction.delta1_mode,
+                                    per_input_bounds=cfg.abstraction.per_input_bounds,
+                                    interface=cfg.abstraction.interface,
+                                    feedback=plain(cfg.abstraction.feedback),
+                                    K=plain(cfg.abstraction.K),
+                                    relation_D=plain(cfg.abstraction.relation_D),
+                                    lqr_weight=cfg.abstraction.lqr_weight,
+                                    design=cfg.abstraction.design)
+    return system, abstraction, regions
+
+
+#: the per-Θ fields of a sweep listed in the top-level result.json
