@@ -83,7 +83,14 @@ class Controller:
     dfa_delta [Q, 2^k], accepting [Q], aps, regions, rho, r, r_s, snap, chol (L), C, system_spec,
     K (feedback gain or None), D (relation shape or None).
     Attributes (state, after ``reset``): x [T, n] (= x̂), cell [T] (grid state, −1 outside),
-    q [T] (DFA state), k (steps taken), relation [T] (‖x̂ − x̃‖_Σ, always ≤ ρ).
+    q [T] (DFA state), k (steps taken), relation [T] (‖x̂ − x̃‖_Σ, always ≤ ρ),
+    out_of_domain [T] bool (after ``step``: the loops that got ``fallback_input``).
+
+    Outside its domain — the grid state has left the grid, or the DFA state is accepting (the
+    task is done) or the sink (it has failed) — the controller has no certified action and
+    returns ``fallback_input``, the centre of the abstract input box, and flags the loop in
+    ``out_of_domain``. The certificate is unaffected: it counts leaving the grid as failure
+    and ends at acceptance.
     """
 
     grid: Grid
@@ -117,7 +124,10 @@ class Controller:
                     torch.as_tensor(np.asarray(self.K_cells), dtype=torch.float64))
         self._centres = self.grid.centres()
         self._C = torch.as_tensor(self.C, dtype=torch.float64)
-        self.x = self.cell = self.q = None
+        # applied where there is no certified action (see ``out_of_domain``): the centre of the
+        # abstract input box, with no feedback term
+        self.fallback_input = (self.inputs.amin(0) + self.inputs.amax(0)) / 2
+        self.x = self.cell = self.q = self.out_of_domain = None
         self.k = 0
 
     # ------------------------------------------------------------------ construction, files
@@ -242,8 +252,11 @@ class Controller:
         x = torch.as_tensor(x, dtype=torch.float64)
         if self._pending:
             self.observe(x)
-        idx = self.policy[self.q, self.cell.clamp(min=0)].clamp(min=0)  # −1 (done/outside) → 0
-        self._ut = self.inputs[idx]  # ũ = μ*(x̃, q)
+        idx = self.policy[self.q, self.cell.clamp(min=0)]
+        # no certified action: the grid state left the grid, or q is accepting or the sink
+        self.out_of_domain = (self.cell < 0) | (idx < 0)
+        ut = self.inputs[idx.clamp(min=0)]  # ũ = μ*(x̃, q)
+        self._ut = torch.where(self.out_of_domain[:, None], self.fallback_input, ut)
         self._u = self._ut
         if self._K is not None or self._Kc is not None:
             # û = ũ + K(x̂ − x̃), x̂ = x; where x̃ left the grid: ũ only
@@ -252,7 +265,7 @@ class Controller:
                 fb = torch.einsum("tmn,tn->tm", self._Kc[self.cell.clamp(min=0)], x - xt)
             else:
                 fb = (x - xt) @ self._K.T
-            self._u = self._ut + torch.where((self.cell >= 0)[:, None], fb, torch.zeros_like(fb))
+            self._u = self._ut + torch.where(self.out_of_domain[:, None], torch.zeros_like(fb), fb)
         self._pending = True
         return self._u.clone()
 

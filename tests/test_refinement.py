@@ -158,3 +158,17 @@ def test_vanderpol_closed_loop_has_no_violations():
     res = monte_carlo_check(vdp, ctl, bound, thetas_of(vdp, 2), horizon=H, cells=15,
                             trajectories=300)
     assert res["checks"] == 15 * 4 and res["violations"] == 0
+
+
+def test_outside_its_domain_the_controller_says_so(linear_case):
+    """Off the grid, after acceptance and in the sink: the documented fallback and the flag."""
+    ab, ctl, _ = linear_case
+    x0 = torch.tensor([[7.0, -2.0], [-5.0, -5.0], [7.0, 2.0]])  # in p1 (accepted), free, in p2
+    ctl.reset(x0)
+    u = ctl.step(x0)
+    centre = (ctl.inputs.amin(0) + ctl.inputs.amax(0)) / 2
+    assert ctl.out_of_domain.tolist() == [True, False, True]  # accepting, inside, sink
+    assert torch.equal(u[0], centre) and torch.equal(u[2], centre)
+    assert torch.equal(u[1], ctl.inputs[ctl.policy[ctl.q[1], ctl.cell[1]]])
+    ctl.step(torch.tensor([[7.0, -2.0], [50.0, 50.0], [7.0, 2.0]]))  # loop 1 leaves the grid
+    assert ctl.cell[1] == -1 and ctl.out_of_domain[1]
