@@ -8,10 +8,12 @@ exit codes.
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import hydra
+import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
@@ -31,6 +33,8 @@ def _hydra_main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
+    if multirun and cfg.solver.threads is None:
+        _share_cores(hc)
     try:
         summary = run(cfg, run_dir)
     except InputError as err:
@@ -53,6 +57,16 @@ def _hydra_main(cfg: DictConfig) -> None:
               f"({summary['validation']['violations']} violations); certified: false",
               file=sys.stderr)
         sys.exit(EXIT_REFUTED)
+
+
+def _share_cores(hc) -> None:
+    """Parallel sweep jobs (joblib launcher): torch threads per job = cores // parallel jobs, so
+    that jobs do not oversubscribe the cores (solver.threads overrides it)."""
+    n_jobs = (hc.launcher.get("n_jobs") if "n_jobs" in hc.launcher else None) or 1
+    cores = os.cpu_count() or 1
+    n_jobs = cores if n_jobs < 0 else min(n_jobs, cores)
+    if n_jobs > 1:
+        torch.set_num_threads(max(1, cores // n_jobs))
 
 
 def main() -> None:

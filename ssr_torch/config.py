@@ -102,6 +102,7 @@ class SolverConfig:
     memory_budget: Optional[str] = None
     progress: Optional[bool] = None
     limits: bool = True  # also solve with δ = 0 and with ε = 0 (limits, not certificates)
+    threads: Optional[int] = None  # torch threads; null: torch's default (parallel sweeps share)
 
 
 @dataclass

@@ -46,6 +46,7 @@ class SolverOptions:
     memory_budget: Optional[str] = None
     progress: Optional[bool] = None
     limits: bool = True
+    threads: Optional[int] = None
 
     def __post_init__(self) -> None:
         parse_bytes(self.memory_budget)
@@ -53,6 +54,9 @@ class SolverOptions:
             raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
         if not (self.tol >= 0):
             raise InputError("solver.tol", f"must be ≥ 0 (0: run exactly max_iter sweeps), got {self.tol}")
+        if self.threads is not None and (int(self.threads) != self.threads or self.threads < 1):
+            raise InputError("solver.threads", f"must be a positive integer or null, got "
+                             f"{self.threads}")
         if int(self.max_iter) != self.max_iter or self.max_iter < 1:
             raise InputError("solver.max_iter", f"must be a positive integer, got {self.max_iter}")
         try:

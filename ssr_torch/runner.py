@@ -104,6 +104,7 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
         "backend": solver.backend,
         "dtype": solver.dtype,
         "device": solver.device,
+        "threads": torch.get_num_threads(),
     }
     arrays = dict(satisfaction=sat, value=value, policy=policy, delta=delta, delta1=d1, delta2=d2)
     return summary, arrays
@@ -112,6 +113,8 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """Run one synthesis from a composed config and write its results into ``run_dir``."""
     t0 = time.perf_counter()
+    if cfg.solver.threads is not None:
+        torch.set_num_threads(int(cfg.solver.threads))
     system, abstraction, regions = abstraction_from_config(cfg)
     grid = abstraction.grid
     solver = SolverOptions(**plain(cfg.solver))

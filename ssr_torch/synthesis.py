@@ -18,6 +18,7 @@ Shapes: batch B (uncertainty sets sharing one kernel, only δ differs) × DFA st
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import threading
@@ -167,12 +168,23 @@ def _sigint_stops() -> Iterator[dict]:
 
 
 def _progress(max_iter: int, show: Optional[bool]):
-    from tqdm import tqdm
+    from tqdm.auto import tqdm  # a widget in Jupyter, text in a terminal
 
     if show is None:
         show = sys.stderr.isatty()
-    return tqdm(total=max_iter, disable=not show, desc="value iteration", unit="sweep",
-                leave=False)
+    return tqdm(total=None, disable=not show, desc="value iteration", unit="sweep", leave=False)
+
+
+def _advance(bar, residuals: list, tol: float, max_iter: int) -> None:
+    """One sweep done; size the bar by the sweeps the residual's geometric decay predicts."""
+    bar.update(1)
+    res = residuals[-1]
+    bar.set_postfix(residual=f"{res:.2e}")
+    if len(residuals) >= 2 and 0 < res < residuals[-2] and tol > 0:
+        ratio = res / residuals[-2]
+        left = math.log(tol / res) / math.log(ratio) if res > tol else 0.0
+        bar.total = min(max_iter, len(residuals) + max(0, math.ceil(left)))
+        bar.refresh()
 
 
 def robust_value_iteration(
@@ -296,8 +308,7 @@ def robust_value_iteration(
             V = best
             it += 1
             residuals.append(res)
-            bar.update(1)
-            bar.set_postfix(residual=f"{res:.2e}")
+            _advance(bar, residuals, tol, max_iter)
             if callback is not None:
                 callback(it, res)
             if res < tol:

@@ -114,3 +114,18 @@ def test_paper_figures_script_quick(tmp_path):
     for fig in ["fig1_linear_satisfaction.png", "fig2_vanderpol_delta1.png",
                 "fig2_vanderpol_delta2.png", "fig3_vanderpol_satisfaction.png"]:
         assert (tmp_path / fig).stat().st_size > 5000
+
+
+def test_parallel_sweep_jobs_share_the_cores(tmp_path):
+    """hydra/launcher=local (joblib, 2 jobs): each job gets cores // 2 torch threads."""
+    import os
+
+    sweep = tmp_path / "sweep"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), "-m",
+         "hydra/launcher=local", f"hydra.sweep.dir={sweep}", "system.theta_radius=0.0,0.09",
+         "grid.cells=[60,60]", "tracking.enabled=false", "solver.limits=false"],
+        capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    threads = [json.loads((sweep / j / "result.json").read_text())["threads"] for j in "01"]
+    assert threads == [max(1, (os.cpu_count() or 1) // 2)] * 2

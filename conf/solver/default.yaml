@@ -9,4 +9,5 @@ snap: 1             # conv backend: snapping order s (means rounded to the latti
 conv_method: auto   # conv backend: auto | fft | direct (1-D correlations)
 memory_budget: null # e.g. 4GiB: inputs are processed in chunks that fit; null: no limit
 progress: null      # progress bar: null = when stderr is a terminal
+threads: null       # torch threads; null: torch's default, or cores // jobs in parallel sweeps
 limits: true        # result.json "limits": mean bound with δ = 0 and with ε = 0 (not certificates)
