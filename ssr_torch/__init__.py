@@ -5,23 +5,40 @@ The public API is listed here; everything else is private and may change.
 
 __version__ = "0.1.0"
 
-from .errors import InfeasibleError, InputError, SsrError
+from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InfeasibleError, InputError, SsrError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
+from .models import register_model
 from .pipeline import Abstraction, SolverOptions, SynthesisResult, build_abstraction, synthesize
+from .refinement import Controller, Trajectories, monte_carlo_check, simulate
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
 from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
 from .synthesis import ValueIterationResult, robust_value_iteration
-from .systems import GaussianNoise, LinearParametricSystem, ParameterSet
+from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+
+# the configuration layer imports hydra: loaded on first use, so ``import ssr_torch`` stays light
+_LAZY = {"compose_config": "config", "run": "runner", "abstraction_from_config": "builders",
+         "system_from_config": "builders"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'ssr_torch' has no attribute {name!r}")
 
 __all__ = [
     "__version__",
-    "SsrError", "InputError", "InfeasibleError",
-    "GaussianNoise", "ParameterSet", "LinearParametricSystem",
+    "SsrError", "InputError", "InfeasibleError", "EXIT_INPUT", "EXIT_REFUTED", "EXIT_INTERRUPTED",
+    "GaussianNoise", "ParameterSet", "LinearParametricSystem", "NonlinearParametricSystem",
+    "register_model",
     "Grid", "input_levels",
     "Kernel", "make_kernel",
     "tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose",
     "parse", "formula_to_dfa", "DFA", "Box", "Polytope", "make_regions",
     "robust_value_iteration", "ValueIterationResult",
     "SolverOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize",
+    "Controller", "Trajectories", "simulate", "monte_carlo_check",
+    "compose_config", "run", "abstraction_from_config", "system_from_config",
 ]

@@ -93,17 +93,41 @@ BAD = [
 ]
 
 
+def run_in_process(tmp_path, *overrides):
+    """compose + run as the CLI does, without a subprocess: (InputError or None, run dir)."""
+    from ssr_torch import InputError, compose_config, run
+
+    out = tmp_path / "run"
+    try:
+        run(compose_config(list(overrides)), out)
+    except InputError as err:
+        return err, out
+    return None, out
+
+
+def assert_no_results(out):
+    assert not (out / "result.json").exists()
+    assert not (out / "arrays.npz").exists() and not (out / "run.rrd").exists()
+
+
 @pytest.mark.parametrize("override, field", BAD, ids=[b[0] for b in BAD])
-def test_bad_input_gives_one_line_and_no_results(tmp_path, override, field):
-    proc, out = run_app(tmp_path, "grid.cells=[20,20]" if "grid.cells" not in override else
-                        "solver.tol=1e-6", override)
-    assert proc.returncode != 0
+def test_bad_input_is_refused_naming_the_field(tmp_path, override, field):
+    err, out = run_in_process(tmp_path, "grid.cells=[20,20]" if "grid.cells" not in override
+                              else "solver.tol=1e-6", override)
+    assert err is not None and err.field == field, err
+    assert "\n" not in str(err)
+    assert_no_results(out)
+
+
+@pytest.mark.parametrize("override, field", [BAD[0], BAD[7], ("grid.cell=[3,3]", "grid.cell")])
+def test_bad_input_on_the_command_line_gives_one_line_and_exit_2(tmp_path, override, field):
+    proc, out = run_app(tmp_path, "grid.cells=[20,20]", override)
+    assert proc.returncode == 2
     lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
     assert "Traceback" not in proc.stderr + proc.stdout
-    assert not (out / "result.json").exists()
-    assert not (out / "arrays.npz").exists() and not (out / "run.rrd").exists()
+    assert_no_results(out)
 
 
 def test_sigint_writes_the_current_iterate(tmp_path):
@@ -175,12 +199,10 @@ def test_vanderpol_pointwise_mode_is_labelled_uncertified(tmp_path, vdp_run):
     ("abstraction.delta1_mode=centre", "abstraction.delta1_mode"),
 ])
 def test_vanderpol_bad_input(tmp_path, override, field):
-    proc, out = run_app(tmp_path, "system=vanderpol", "grid.cells=[60,60]",
-                        "solver.backend=exact", override)
-    assert proc.returncode != 0
-    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
-    assert len(lines) == 1 and lines[0].startswith(f"ssr-synth: error: {field}:"), proc.stderr
-    assert not (out / "result.json").exists()
+    err, out = run_in_process(tmp_path, "system=vanderpol", "grid.cells=[60,60]",
+                              "solver.backend=exact", override)
+    assert err is not None and err.field == field, err
+    assert_no_results(out)
 
 
 @pytest.fixture(scope="module")
