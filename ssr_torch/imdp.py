@@ -1,0 +1,684 @@
+"""The interval-MDP abstraction and its robust value iteration (DESIGN §10), beside the SSR one.
+
+For every cell n, input u and successor cell j the abstraction holds sound bounds
+
+    P̲(j | n, u) ≤ P(x⁺ ∈ cell j | x, u, θ) ≤ P̄(j | n, u)    for all x ∈ cell n, θ ∈ Θ,
+
+with x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), Σ diagonal. The mean f(x, u; θ) ranges over a box
+[m̲, m̄] (interval arithmetic of :mod:`ssr_torch.intervals` over cell × bounding box of Θ; exact
+for affine f), and P = ∏_d p_d(m_d) with p_d(m) = Φ((b_{j,d} − m)/σ_d) − Φ((a_{j,d} − m)/σ_d).
+p_d is unimodal in m with its peak at the centre of j's interval, so over [m̲_d, m̄_d] its
+minimum is at an end and its maximum at the clamped centre; products of per-axis bounds bound
+the product. Per axis only a window of cells around the mean range is kept; everything else
+(the rest of the grid and the outside of X) is one absorbing *outside* state with value 0 and
+the interval [1 − P̄_R, 1 − P̲_R] ∩ [0, 1], where P_R is the probability of the window box R
+(itself bounded per axis like a cell). Window slabs whose lower bound is 0 are lumped into the
+outside state as well (their upper mass is added to its upper bound): then every listed
+transition has P̲ > 0, which Storm's robust model checker needs, and the model solved here is
+the one exported by :func:`ssr_torch.storm.export_imdp_drn`.
+
+Labels are exact on cells (a cell has p only if all of it lies in p's region, lacks p only if
+none of it meets the region, otherwise both letters are possible), and δ = 0.
+
+Robust backup (the adversary, nature, minimises the expectation over the interval polytope):
+O-maximisation (Givan et al.; IntervalMDP.jl): sort successors by value ascending, start from P̲
+and give the remaining mass 1 − ΣP̲ in that order, each up to P̄ (``method="sort"``, exact).
+For large grids ``method="dual"`` uses LP duality instead: for any level λ,
+
+    D(λ) = λ + Σ_j [P̲_j (v_j − λ)⁺ − P̄_j (λ − v_j)⁺]  ≤  min_{P̲ ≤ p ≤ P̄, Σp = 1} p·v,
+
+with equality at the optimal λ; (v − λ)⁺ and (λ − v)⁺ are value vectors on the grid, so D is two
+separable contractions per level (like the exact SSR kernel) and the max over a set of levels
+(0 and quantiles of the current values) is a sound lower bound of the exact backup.
+
+Shapes: rows r = u·N + n (input-major, like the SSR kernels), N cells, U inputs, window W_d per
+axis, S = ∏_d W_d listed successors per row, Q DFA states.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import Callable, Dict, List, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from . import intervals as I
+from .errors import InputError
+from .grid import Grid, input_levels
+from .kernels import interval_mass
+from .kernels.exact import window_halfwidth
+from .spec import (MAY, MUST, NONE, Box, Polytope, atoms, formula_to_dfa, letter_masks, parse,
+                   successor_masks)
+from .synthesis import ValueIterationResult, _progress, _sigint_stops, _worst_successor
+
+__all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_bounds",
+           "cell_status", "imdp_successors", "o_maximise", "imdp_value_iteration",
+           "synthesize_imdp", "best_of"]
+
+#: rows × successors × value vectors per block of the sort backup (elements of one temporary)
+SORT_BLOCK = 1 << 22
+#: rows per block of the interval evaluation of f
+BOUND_CHUNK = 1 << 15
+
+
+@dataclass
+class IntervalKernel:
+    """Interval transition bounds of the IMDP, stored as per-axis factors of windowed rows.
+
+    Row r = u·N + n. Along axis d, row r uses axis-row ``rows[d][r]`` (rows with the same mean
+    range share one), whose window starts at cell ``starts[d][a]`` and holds W_d cells.
+    P̲(j | r) = ∏_d lower[d][rows[d][r], j_d − starts[d][...]] for j in the window box, likewise
+    P̄ with ``upper``; every other cell and the outside of the grid form the outside state.
+
+    Attributes:
+        grid, inputs: the grid and the finite inputs [U, m].
+        rows: per axis, LongTensor [U·N] → axis-row index.
+        starts: per axis, LongTensor [R_d] first window cell of each axis-row.
+        lower, upper: per axis, [R_d, W_d] factor bounds (0 ≤ lower ≤ upper ≤ 1; lower = 0 ⇒
+            upper = 0: such slabs are lumped into the outside state).
+        out_lower, out_upper: [U·N] the outside state's interval.
+        mean_lo, mean_hi: [U, N, n] the mean boxes the bounds were computed from.
+    """
+
+    grid: Grid
+    inputs: np.ndarray
+    rows: List[torch.Tensor]
+    starts: List[torch.Tensor]
+    lower: List[torch.Tensor]
+    upper: List[torch.Tensor]
+    out_lower: torch.Tensor
+    out_upper: torch.Tensor
+    mean_lo: torch.Tensor
+    mean_hi: torch.Tensor
+    window_mass: float = 1e-9
+    _plan: Optional[dict] = field(default=None, repr=False)
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.inputs.shape[0])
+
+    @property
+    def n_cells(self) -> int:
+        return self.grid.n_cells
+
+    @property
+    def window(self) -> tuple:
+        """W_d per axis."""
+        return tuple(int(f.shape[1]) for f in self.lower)
+
+    @property
+    def successors_per_row(self) -> int:
+        """S = ∏ W_d listed successors per row (plus the outside state)."""
+        return math.prod(self.window)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.lower[0].dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.lower[0].device
+
+    @property
+    def rounding_margin(self) -> float:
+        """Bound on the floating-point error of one backup of values in [0, 1].
+
+        A backup sums about 3(S + 1) products of at most d + 1 numbers in [0, 1] (P̲·v, the
+        given mass times v, the cumulative sums of the gaps); each carries a relative error of
+        a few units of round-off u, so 8·(S + d + 2)·u bounds it generously. Subtracted from
+        every backup, so rounding cannot overstate a bound.
+        """
+        u = torch.finfo(self.dtype).eps / 2.0
+        return 8.0 * (self.successors_per_row + self.grid.dim + 2) * u
+
+    def row_successors(self, r: torch.Tensor):
+        """The explicit rows r [C]: (flat cell index [C, S], P̲ [C, S], P̄ [C, S])."""
+        cells = self.grid.cells
+        C = r.shape[0]
+        idx = torch.zeros(C, 1, dtype=torch.long, device=self.device)
+        lo = torch.ones(C, 1, dtype=self.dtype, device=self.device)
+        hi = torch.ones(C, 1, dtype=self.dtype, device=self.device)
+        for d in range(self.grid.dim):
+            a = self.rows[d][r]
+            W = self.lower[d].shape[1]
+            col = self.starts[d][a][:, None] + torch.arange(W, device=self.device)
+            idx = (idx[:, :, None] * cells[d] + col[:, None, :]).reshape(C, -1)
+            lo = (lo[:, :, None] * self.lower[d][a][:, None, :]).reshape(C, -1)
+            hi = (hi[:, :, None] * self.upper[d][a][:, None, :]).reshape(C, -1)
+        return idx, lo, hi
+
+    def dense_axis(self, d: int, which: str) -> torch.Tensor:
+        """[R_d, n_d] the factors of axis d scattered into the full axis (zeros elsewhere)."""
+        F = self.lower[d] if which == "lower" else self.upper[d]
+        R, W = F.shape
+        out = torch.zeros(R, self.grid.cells[d], dtype=F.dtype, device=F.device)
+        col = self.starts[d][:, None] + torch.arange(W, device=F.device)
+        return out.scatter_(1, col, F)
+
+    def contract(self, values: torch.Tensor, which: str) -> torch.Tensor:
+        """Σ_j P(j | r) values[l, j] for every row with P = P̲ (``lower``) or P̄ (``upper``).
+
+        Separable: one axis at a time, as the exact SSR kernel does (DESIGN §4).
+
+        Args:
+            values: [L, N]. Returns: [L, U·N].
+        """
+        plan = self._separable_plan()
+        grid, dim = self.grid, self.grid.dim
+        L = values.shape[0]
+        M = plan[which]
+        T = values.reshape(-1, grid.cells[-1]) @ M[-1].T
+        T = T.reshape(L, *grid.cells[:-1], -1)
+        for k in range(dim - 2, -1, -1):
+            heads, tails = plan["heads"][k], plan["tails"][k]
+            if plan["full"][k]:
+                P = torch.matmul(M[k], T)
+                T = P.reshape(*P.shape[:-2], -1)[..., heads * P.shape[-1] + tails]
+            else:
+                Fk = M[k][heads].T  # [n_k, G]
+                out = T.new_empty(*T.shape[:-2], Fk.shape[1])
+                for s in range(0, Fk.shape[1], 1 << 14):
+                    e = min(Fk.shape[1], s + (1 << 14))
+                    out[..., s:e] = torch.einsum("...jg,jg->...g", T[..., tails[s:e]], Fk[:, s:e])
+                T = out
+        return T.reshape(L, -1)[:, plan["ids"]]
+
+    def _separable_plan(self) -> dict:
+        if self._plan is None:
+            dim = self.grid.dim
+            plan = {"lower": [self.dense_axis(d, "lower") for d in range(dim)],
+                    "upper": [self.dense_axis(d, "upper") for d in range(dim)],
+                    "heads": [None] * dim, "tails": [None] * dim, "full": [False] * dim}
+            ids = self.rows[dim - 1]
+            sizes = [0] * dim
+            sizes[dim - 1] = self.lower[dim - 1].shape[0]
+            for k in range(dim - 2, -1, -1):
+                pairs = torch.stack([self.rows[k], ids], dim=1)
+                uniq, ids = torch.unique(pairs, dim=0, return_inverse=True)
+                plan["heads"][k], plan["tails"][k] = uniq[:, 0], uniq[:, 1]
+                sizes[k] = uniq.shape[0]
+                plan["full"][k] = self.lower[k].shape[0] * sizes[k + 1] <= 8 * sizes[k]
+            plan["ids"] = ids
+            self._plan = plan
+        return self._plan
+
+
+# ------------------------------------------------------------------------------ bounds
+
+def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_CHUNK):
+    """Boxes enclosing f(cell n, u; Θ) for every input and cell: (lo, hi), each [U, N, n].
+
+    By :func:`ssr_torch.intervals.bound` over the cell box × the bounding box of Θ (sound for a
+    polytope Θ too; exact for affine f, whose variables each appear once).
+    """
+    U, N, n = inputs.shape[0], grid.n_cells, grid.dim
+    centres = grid.centres(dtype=torch.float64)
+    half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
+    th = I.Interval(torch.as_tensor(system.theta_set.lo, dtype=torch.float64),
+                    torch.as_tensor(system.theta_set.hi, dtype=torch.float64))
+    x_rows = centres[None].expand(U, N, n).reshape(U * N, n)
+    u_rows = inputs.double().cpu()[:, None].expand(U, N, -1).reshape(U * N, -1)
+    lo = torch.empty(U * N, n, dtype=torch.float64)
+    hi = torch.empty(U * N, n, dtype=torch.float64)
+    for s in range(0, U * N, chunk):
+        xs = x_rows[s:s + chunk]
+        # the cell [c − h/2, c + h/2], rounded outwards (c ± h/2 may round inwards)
+        box = I.Interval(torch.nextafter(xs - half, torch.tensor(-math.inf, dtype=torch.float64)),
+                         torch.nextafter(xs + half, torch.tensor(math.inf, dtype=torch.float64)))
+        try:
+            out = I.bound(lambda x, u, t: system.mean(x, u, t), box, u_rows[s:s + chunk], th)
+        except (TypeError, NotImplementedError, AttributeError, ValueError, RuntimeError) as err:
+            raise InputError("system.model", "the IMDP abstraction needs f written with "
+                             f"ssr_torch.intervals operations (interval evaluation failed: {err})"
+                             ) from None
+        if tuple(out.shape) != (xs.shape[0], n):
+            raise InputError("system.model", f"f on intervals returned shape {tuple(out.shape)}")
+        lo[s:s + chunk], hi[s:s + chunk] = out.lo, out.hi
+    if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+        raise InputError("system.model", "f is not finite on some cell (interval bound)")
+    return lo.reshape(U, N, n), hi.reshape(U, N, n)
+
+
+def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                 sigma: float, slack: torch.Tensor):
+    """min and max over m ∈ [lo, hi] of Φ((b − m)/σ) − Φ((a − m)/σ), widened by ``slack``.
+
+    Unimodal in m with its peak at (a + b)/2: the minimum is at an end, the maximum at the
+    centre clamped to [lo, hi] (a, b [R, W] or [R]; lo, hi broadcastable).
+    """
+    def p(m):
+        return interval_mass((a - m) / sigma, (b - m) / sigma)
+
+    p_lo, p_hi = p(lo), p(hi)
+    p_c = p(torch.minimum(torch.maximum((a + b) / 2.0, lo), hi))
+    low = (torch.minimum(p_lo, p_hi) - slack).clamp_(min=0.0)
+    up = (torch.maximum(torch.maximum(p_lo, p_hi), p_c) + slack).clamp_(max=1.0)
+    return low, up
+
+
+def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
+                dtype: torch.dtype = torch.float64, device=None,
+                means: Optional[tuple] = None) -> IntervalKernel:
+    """The IMDP abstraction of ``system`` on ``grid`` with inputs [U, m] (DESIGN §10).
+
+    Args:
+        system: a linear or nonlinear parametric system with diagonal Σ.
+        inputs: [U, m] the finite inputs (e.g. :func:`ssr_torch.grid.input_levels`).
+        window_mass: the most Gaussian mass per axis (two tails together, split over the d
+            axes) that a window may leave out around the mean range; what it leaves out goes to
+            the outside state (sound whatever its value).
+        means: optional (lo, hi) [U, N, n] mean boxes (default :func:`mean_boxes`).
+    Returns:
+        the :class:`IntervalKernel`; the bounds are computed in float64 and stored in ``dtype``
+        (lower bounds rounded down, upper bounds up).
+    """
+    if not system.noise.is_diagonal:
+        raise InputError("system.noise_cov", "the IMDP abstraction needs a diagonal covariance")
+    if grid.dim != system.state_dim:
+        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
+                         f"{system.state_dim}")
+    if not (0.0 < window_mass < 1.0):
+        raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    u = torch.as_tensor(np.asarray(inputs), dtype=torch.float64)
+    U, N, n = u.shape[0], grid.n_cells, grid.dim
+    lo, hi = mean_boxes(system, grid, u) if means is None else means
+    lo = lo.reshape(U * N, n).to(dev, torch.float64)
+    hi = hi.reshape(U * N, n).to(dev, torch.float64)
+    sigma = system.noise.sigma
+    h = grid.width
+    eps = torch.finfo(torch.float64).eps
+    rows, starts, lowers, uppers = [], [], [], []
+    out_lo_prod = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d max P_R,d
+    out_hi_prod = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d min P_R,d
+    kept_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (after lumping)
+    full_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (before)
+    for d in range(n):
+        key, inv = torch.unique(torch.stack([lo[:, d], hi[:, d]], dim=1), dim=0,
+                                return_inverse=True)
+        mlo, mhi = key[:, 0], key[:, 1]
+        edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=dev)
+        nd = grid.cells[d]
+        w = window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n)
+        k_lo = torch.floor((mlo - grid.lo[d]) / h[d]).long() - w
+        k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w
+        W = int(min(nd, max(1, int((k_hi - k_lo).max()) + 1)))
+        start = k_lo.clamp(min=0, max=nd - W)
+        col = start[:, None] + torch.arange(W, device=dev)
+        # rounding of the edges, of the means and of Φ: absolute slack on each factor
+        scale = float(edges.abs().max()) + float(torch.maximum(mlo.abs(), mhi.abs()).max())
+        slack = torch.tensor(eps * (16.0 + 4.0 * scale / float(sigma[d])), dtype=torch.float64)
+        low, up = _mass_bounds(edges[col], edges[col + 1], mlo[:, None], mhi[:, None],
+                               float(sigma[d]), slack)
+        full_hi = full_hi * up.sum(dim=1)[inv]
+        up = torch.where(low > 0, up, torch.zeros_like(up))  # lump P̲ = 0 slabs into outside
+        kept_hi = kept_hi * up.sum(dim=1)[inv]
+        r_lo, r_hi = _mass_bounds(edges[start], edges[start + W], mlo, mhi, float(sigma[d]),
+                                  slack)
+        out_hi_prod = out_hi_prod * r_lo[inv]
+        out_lo_prod = out_lo_prod * r_hi[inv]
+        rows.append(inv)
+        starts.append(start)
+        lowers.append(_round(low, dtype, down=True))
+        uppers.append(_round(up, dtype, down=False))
+    tiny = 8 * n * eps
+    out_lo = (1.0 - out_lo_prod - tiny).clamp(0.0, 1.0)
+    # the lumped slabs' upper mass, rounded up
+    lumped = ((full_hi - kept_hi) * (1 + tiny) + tiny).clamp(min=0.0)
+    out_hi = (1.0 - out_hi_prod + tiny + lumped).clamp(0.0, 1.0)
+    return IntervalKernel(grid, np.asarray(inputs, dtype=np.float64), rows, starts, lowers,
+                          uppers, _round(out_lo, dtype, True), _round(out_hi, dtype, False),
+                          lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass)
+
+
+def _round(x: torch.Tensor, dtype: torch.dtype, down: bool) -> torch.Tensor:
+    """Cast to dtype, rounding down (lower bounds) or up (upper bounds)."""
+    y = x.to(dtype)
+    if dtype == x.dtype:
+        return y
+    bad = (y.double() > x) if down else (y.double() < x)
+    step = torch.full_like(y, -math.inf if down else math.inf)
+    return torch.where(bad, torch.nextafter(y, step), y)
+
+
+# ------------------------------------------------------------------------------ labels
+
+def _exact_axis_status(grid: Grid, d: int, lo: float, hi: float):
+    """Per cell of axis d (half-open [e_k, e_{k+1}), the last one closed): (inside, meets)
+    of the closed interval [lo, hi], decided in exact rational arithmetic."""
+    n = grid.cells[d]
+    a, b = Fraction(float(grid.lo[d])), Fraction(float(grid.hi[d]))
+    e = [a + (b - a) * k / n for k in range(n + 1)]
+    L, H = Fraction(lo), Fraction(hi)
+    inside = [e[k] >= L and e[k + 1] <= H for k in range(n)]
+    meets = [e[k] <= H and (e[k + 1] > L or (k == n - 1 and e[k + 1] >= L)) for k in range(n)]
+    return torch.tensor(inside), torch.tensor(meets)
+
+
+def cell_status(system, grid: Grid, regions: Mapping, aps: Sequence[str]) -> torch.Tensor:
+    """Status of every AP on every whole cell: MUST (all of the cell's outputs lie in the
+    region), NONE (none does), MAY otherwise; Int8Tensor [k, N] like
+    :func:`ssr_torch.spec.ap_status`.
+
+    Box regions with y = x are decided exactly (rational arithmetic on the cell edges), so a
+    region whose bounds lie on cell edges gives one letter per cell. Otherwise (polytopes,
+    y = Cx) the affine bounds over the cell box are compared with a rounding slack (MAY near
+    boundaries: sound).
+    """
+    N, n = grid.n_cells, grid.dim
+    C = np.asarray(system.C, dtype=np.float64)
+    identity = C.shape == (n, n) and np.array_equal(C, np.eye(n))
+    out = torch.full((len(aps), N), MAY, dtype=torch.int8)
+    centres = grid.centres(dtype=torch.float64)
+    half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
+    for i, name in enumerate(aps):
+        region = regions[name]
+        if isinstance(region, Box) and identity:
+            inside = torch.ones(grid.cells, dtype=torch.bool)
+            meets = torch.ones(grid.cells, dtype=torch.bool)
+            for d in range(n):
+                ins, mts = _exact_axis_status(grid, d, region.lo[d], region.hi[d])
+                shape = [1] * n
+                shape[d] = -1
+                inside = inside & ins.reshape(shape)
+                meets = meets & mts.reshape(shape)
+            inside, meets = inside.reshape(-1), meets.reshape(-1)
+        else:
+            if isinstance(region, Box):
+                p = region.dim
+                H = np.vstack([np.eye(p), -np.eye(p)])
+                b = np.concatenate([region.hi, -np.asarray(region.lo)])
+            elif isinstance(region, Polytope):
+                H, b = np.asarray(region.H), np.asarray(region.b)
+            else:
+                raise InputError(f"spec.regions.{name}", f"not a region: {type(region).__name__}")
+            G = torch.as_tensor(H @ C, dtype=torch.float64)  # rows over the state
+            bb = torch.as_tensor(b, dtype=torch.float64)
+            mid = centres @ G.T
+            rad = half @ G.abs().T
+            slack = 64 * torch.finfo(torch.float64).eps * (centres.abs() @ G.abs().T + rad
+                                                           + bb.abs() + 1.0)
+            inside = (mid + rad + slack <= bb).all(dim=1)
+            meets = ~(mid - rad - slack > bb).any(dim=1)
+        row = out[i]
+        row[~meets] = NONE
+        row[inside] = MUST
+    return out
+
+
+def imdp_successors(system, grid: Grid, regions: Mapping, dfa) -> torch.Tensor:
+    """τ̄ on whole cells: [Q, Q, N] bool (q' ∈ τ̄(q, n) ⇔ some letter of cell n leads there)."""
+    status = cell_status(system, grid, regions, dfa.aps)
+    return successor_masks(dfa, letter_masks(status))
+
+
+# ------------------------------------------------------------------------------ backups
+
+def o_maximise(values: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+               out_lower: torch.Tensor, out_upper: torch.Tensor) -> torch.Tensor:
+    """min_p Σ_j p_j v_j over {P̲ ≤ p ≤ P̄, p_out ∈ [o̲, ō], Σ p = 1} with v_out = 0.
+
+    O-maximisation: start from the lower bounds, give the rest 1 − ΣP̲ − o̲ to the outside state
+    first (value 0), then to the successors by ascending value, each up to its P̄. Values must
+    be ≥ 0 (they are: values of the product).
+
+    Args:
+        values: [L, R, S]; lower, upper: [R, S]; out_lower, out_upper: [R].
+    Returns:
+        [L, R].
+    """
+    base = (values * lower).sum(dim=-1)
+    rest = (1.0 - lower.sum(dim=-1) - out_lower).clamp(min=0.0)
+    rest = (rest - (out_upper - out_lower)).clamp(min=0.0)  # what the outside cannot take
+    v, perm = torch.sort(values, dim=-1)
+    gap = (upper - lower).expand_as(values).gather(-1, perm)
+    before = torch.cumsum(gap, dim=-1) - gap
+    give = torch.minimum((rest[..., None] - before).clamp(min=0.0), gap)
+    return base + (give * v).sum(dim=-1)
+
+
+def _levels(Wv: torch.Tensor, count: int) -> torch.Tensor:
+    """[L, K] levels λ for the dual bound: 0 and order statistics of each value vector."""
+    s, _ = torch.sort(Wv, dim=1)
+    N = s.shape[1]
+    pos = ((torch.arange(count - 1, device=Wv.device) + 0.5) * N / max(count - 1, 1)).long()
+    lv = s[:, pos.clamp(max=N - 1)]
+    return torch.cat([torch.zeros_like(lv[:, :1]), lv], dim=1)
+
+
+@dataclass
+class ImdpSynthesis:
+    """The IMDP certificate: abstraction, DFA product and solution.
+
+    Attributes:
+        solution: a :class:`ssr_torch.synthesis.ValueIterationResult` with batch B = 1:
+            value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
+            satisfaction [1, N].
+        satisfaction_map: [*grid.cells] numpy, the certified lower bound per initial cell.
+        method: the backup used (``sort`` exact O-maximisation or ``dual`` levels).
+    """
+
+    system: object
+    grid: Grid
+    inputs: np.ndarray
+    kernel: IntervalKernel
+    dfa: object
+    successors: torch.Tensor
+    solution: ValueIterationResult
+    method: str
+    seconds: Dict[str, float] = field(default_factory=dict)
+
+    @property
+    def satisfaction_map(self) -> np.ndarray:
+        return self.solution.satisfaction[0].cpu().double().numpy().reshape(self.grid.cells)
+
+
+def imdp_value_iteration(
+    kernel: IntervalKernel,
+    successors: torch.Tensor,
+    accepting,
+    *,
+    initial: int = 0,
+    sink: Optional[int] = None,
+    tol: float = 1e-6,
+    max_iter: int = 10_000,
+    method: str = "auto",
+    levels: int = 16,
+    block: int = SORT_BLOCK,
+    progress: Optional[bool] = None,
+    callback: Optional[Callable[[int, float], None]] = None,
+    policy: Optional[torch.Tensor] = None,
+) -> ValueIterationResult:
+    """Robust value iteration over the IMDP × DFA product from V_0 = 0 (DESIGN §6, §10).
+
+        W(q, j)       = min_{q' ∈ τ̄(q, j)} max(1_F(q'), V(q', j)),   W(q, outside) = 0
+        V_{l+1}(q, n) = max_u clamp(min_{p ∈ P(n, u)} Σ_j p_j W(q, j) − m, 0, 1)
+
+    with P(n, u) the interval polytope of row (u, n) and m the rounding margin. The operator is
+    monotone and V_0 = 0 lies below its fixed point, so the iterates increase and each is a
+    sound lower bound; the ``dual`` backup is below the exact one, so it is sound too.
+
+    Args:
+        kernel: the :class:`IntervalKernel`.
+        successors: [Q, Q, N] bool τ̄ on whole cells (:func:`imdp_successors`).
+        accepting: [Q] bool.
+        method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
+            ``dual`` (levels; separable, cost ∝ levels × an SSR exact-kernel sweep) or ``auto``
+            (sort when U·N·S ≤ 2·10⁷).
+        levels: number of levels λ of the dual backup (0 and levels − 1 order statistics).
+        block: elements per temporary of the sort backup (memory: about 6 such tensors).
+        policy: [1 or B, Q, N] a stationary policy to evaluate instead of maximising (for the
+            H-step bound of a controller with ``tol=0, max_iter=H``).
+    Returns:
+        a :class:`ValueIterationResult` with B = 1 (value [1, Q, N], policy, satisfaction
+        [1, N], ...), ``memory`` None.
+    """
+    dev, dt = kernel.device, kernel.dtype
+    U, N = kernel.n_inputs, kernel.n_cells
+    S = kernel.successors_per_row
+    if method == "auto":
+        method = "sort" if U * N * S <= 2 * 10**7 else "dual"
+    if method not in ("sort", "dual"):
+        raise InputError("abstraction.imdp_method", f"must be sort, dual or auto, got {method!r}")
+    if levels < 1:
+        raise InputError("abstraction.imdp_levels", f"must be ≥ 1, got {levels}")
+    successors = successors.to(dev)
+    Q = successors.shape[0]
+    accepting = torch.as_tensor(accepting, device=dev).bool()
+    active = ~accepting
+    if sink is not None:
+        active[sink] = False
+    act_idx = torch.nonzero(active).flatten()
+    Qa = len(act_idx)
+    margin = kernel.rounding_margin
+    vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
+    vt[:, accepting] = 1.0
+    succ_act = successors[act_idx]
+    fixed = _worst_successor(succ_act & ~active[None, :, None], vt)[0]  # [Qa, N], 2 = none
+    active_succ = succ_act[:, act_idx]
+    fixed_pol = None if policy is None else (
+        torch.as_tensor(policy, device=dev).long()[0, act_idx])  # [Qa, N]
+    out_lo = kernel.out_lower.reshape(U, N)
+    out_hi = kernel.out_upper.reshape(U, N)
+    cells_per_block = max(1, block // max(1, U * S * Qa))
+
+    def expectations_sort(Wv: torch.Tensor, cs: slice) -> torch.Tensor:
+        """[Qa, U, C] exact robust expectations of the rows (u, n ∈ cs)."""
+        c0, c1 = cs.start, cs.stop
+        n = torch.arange(c0, c1, device=dev)
+        r = (torch.arange(U, device=dev)[:, None] * N + n[None]).reshape(-1)
+        idx, lo, hi = kernel.row_successors(r)
+        vals = Wv[:, idx]  # [Qa, U·C, S]
+        E = o_maximise(vals, lo, hi, kernel.out_lower[r], kernel.out_upper[r])
+        return E.reshape(Qa, U, c1 - c0)
+
+    def expectations_dual(Wv: torch.Tensor) -> torch.Tensor:
+        """[Qa, U, N] D(λ) maximised over the levels (a lower bound of the exact backup)."""
+        lam = _levels(Wv, levels)  # [Qa, K]
+        K = lam.shape[1]
+        A = (Wv[:, None, :] - lam[:, :, None]).clamp(min=0.0).reshape(Qa * K, N)
+        B = (lam[:, :, None] - Wv[:, None, :]).clamp(min=0.0).reshape(Qa * K, N)
+        D = kernel.contract(A, "lower") - kernel.contract(B, "upper")  # [Qa·K, U·N]
+        D = D.reshape(Qa, K, U, N) + lam[:, :, None, None] * (1.0 - out_hi)[None, None]
+        return D.amax(dim=1)
+
+    def backup(V: torch.Tensor, with_policy: bool):
+        Wv = _worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
+        if method == "dual":
+            E = expectations_dual(Wv)
+        else:
+            E = torch.empty(Qa, U, N, dtype=dt, device=dev)
+            for c0 in range(0, N, cells_per_block):
+                cs = slice(c0, min(N, c0 + cells_per_block))
+                E[:, :, cs] = expectations_sort(Wv, cs)
+        if fixed_pol is not None:
+            best = E.gather(1, fixed_pol[:, None].clamp(min=0))[:, 0]
+            arg = fixed_pol
+        else:
+            best, arg = E.max(dim=1)
+        return (best - margin).clamp_(0.0, 1.0)[None], arg[None]
+
+    V = torch.zeros(1, Qa, N, dtype=dt, device=dev)
+    residuals: List[float] = []
+    converged = interrupted = False
+    start = time.perf_counter()
+    it = 0
+    with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
+        while Qa and it < max_iter and not stop["set"]:
+            best, _ = backup(V, False)
+            res = float((best - V).abs_().max())
+            V = best
+            it += 1
+            residuals.append(res)
+            bar.update(1)
+            if callback is not None:
+                callback(it, res)
+            if res < tol:
+                converged = True
+                break
+        interrupted = stop["set"] and not converged
+    chosen = torch.zeros(1, Qa, N, dtype=torch.long, device=dev)
+    if Qa:
+        # μ* = argmax of T(V) at the final iterate: V ≤ T(V) = T^μ*(V), so μ* is certified by V
+        # (as in synthesis.robust_value_iteration; the margin m > 0 makes T^μ*'s fixed point
+        # unique).
+        _, chosen = backup(V, True)
+    else:
+        converged = True
+    vt[:, act_idx] = V
+    pol = torch.full((1, Q, N), -1, dtype=torch.long, device=dev)
+    pol[:, act_idx] = chosen
+    sat = _worst_successor(successors[initial:initial + 1], vt)[:, 0]
+    return ValueIterationResult(
+        value=vt, policy=pol, satisfaction=sat, iterations=it,
+        residual=residuals[-1] if residuals else 0.0, converged=converged,
+        interrupted=interrupted, residuals=residuals, seconds=time.perf_counter() - start)
+
+
+def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
+                    inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
+                    tol: float = 1e-6, max_iter: int = 10_000, method: str = "auto",
+                    levels: int = 16, window_mass: float = 1e-9,
+                    dtype: torch.dtype = torch.float64, device=None,
+                    progress: Optional[bool] = None, callback=None) -> ImdpSynthesis:
+    """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
+
+    Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
+    ([U, m]); the other arguments are those of :func:`imdp_bounds` and
+    :func:`imdp_value_iteration`.
+    """
+    seconds: Dict[str, float] = {}
+    t = time.perf_counter()
+    ast = parse(formula)
+    aps = atoms(ast)
+    missing = [p for p in aps if p not in regions]
+    if missing:
+        raise InputError("spec.regions", f"atomic proposition {missing[0]!r} has no region "
+                         f"(defined: {sorted(regions)})")
+    dfa = formula_to_dfa(ast, aps)
+    U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
+        else np.asarray(inputs, dtype=np.float64)
+    succ = imdp_successors(system, grid, regions, dfa)
+    seconds["spec_labels"] = time.perf_counter() - t
+    t = time.perf_counter()
+    kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype, device=device)
+    seconds["bounds"] = time.perf_counter() - t
+    S = kernel.successors_per_row
+    chosen = method if method != "auto" else (
+        "sort" if len(U) * grid.n_cells * S <= 2 * 10**7 else "dual")
+    t = time.perf_counter()
+    sol = imdp_value_iteration(kernel, succ, torch.tensor(dfa.accepting), initial=dfa.initial,
+                               sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
+                               levels=levels, progress=progress, callback=callback)
+    seconds["value_iteration"] = time.perf_counter() - t
+    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, sol, chosen, seconds)
+
+
+@dataclass(frozen=True)
+class BestOf:
+    """Per initial cell, the higher of two sound bounds (DESIGN §10, last line).
+
+    Attributes:
+        satisfaction: [*grid] max(S_ssr, S_imdp).
+        use_imdp: [*grid] bool, True where the IMDP controller is the one to run.
+    """
+
+    satisfaction: np.ndarray
+    use_imdp: np.ndarray
+
+
+def best_of(ssr_result, imdp_result: ImdpSynthesis, batch: int = 0) -> BestOf:
+    """Combine an SSR :class:`ssr_torch.pipeline.SynthesisResult` with an IMDP result on the
+    same grid: from x0 in cell n, run the controller whose certified bound is higher."""
+    grid = imdp_result.grid
+    ab = ssr_result.abstraction
+    if tuple(ab.grid.cells) != tuple(grid.cells) or not (
+            np.allclose(ab.grid.lo, grid.lo) and np.allclose(ab.grid.hi, grid.hi)):
+        raise InputError("grid.cells", "best_of needs the SSR and IMDP results on the same grid")
+    s = ssr_result.solution.satisfaction[batch].cpu().double().numpy().reshape(grid.cells)
+    i = imdp_result.satisfaction_map
+    return BestOf(np.maximum(s, i), i > s)
