@@ -287,6 +287,11 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     th = _theta_box(system)
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
     dv = torch.as_tensor(system.theta_set.vertices, dtype=torch.float64) - th0  # [V, k]
+    diag = torch.diagonal(Linv)
+    if torch.equal(Linv, torch.diag(diag)):  # diagonal Σ: L⁻¹ scales the axes (exact per axis)
+        whiten = lambda iv: iv * diag  # noqa: E731
+    else:
+        whiten = lambda iv: I.matmul_const(Linv, iv)  # noqa: E731
     f_theta = lambda t, xx, uu: system.mean(xx, uu, t)  # noqa: E731
     out = torch.empty(x.shape[0], dtype=torch.float64)
     for s in range(0, x.shape[0], BOUND_CHUNK):
@@ -296,9 +301,9 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
         mv = (J * (th - th0).unsqueeze(-2)).sum(-1)  # [r, n]
         naive = I.bound(f_theta, th, box, us) - I.bound(f_theta, th0, box, us)
         g = I.Interval(torch.maximum(mv.lo, naive.lo), torch.minimum(mv.hi, naive.hi))
-        whole = I.norm_upper(I.matmul_const(Linv, g))  # [r]
+        whole = I.norm_upper(whiten(g))  # [r]
         per_v = (J.unsqueeze(-3) * dv[:, None, :]).sum(-1)  # [r, V, n]
-        verts = I.norm_upper(I.matmul_const(Linv, per_v)).amax(-1)  # [r]
+        verts = I.norm_upper(whiten(per_v)).amax(-1)  # [r]
         out[s:s + BOUND_CHUNK] = torch.minimum(whole, verts)
     return out
 
