@@ -270,13 +270,13 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     [R, m] per row) or u' in a shared input box (an Interval [1, m]).
 
     γ = f(x', u'; θ) − f(x', u'; θ0) = M(θ − θ0) with M the mean of ∂f/∂θ on the segment
-    [θ0, θ] ⊂ Θ, so M lies in J, the interval enclosure of ∂f/∂θ over the boxes × Θ's bounding
-    box. For a fixed M, ‖L⁻¹M(θ − θ0)‖ is convex in θ and peaks at a vertex v of Θ, hence
+    [θ0, θ], so M lies in J, the interval enclosure of ∂f/∂θ over the boxes × the bounding box
+    of Θ and θ0. For a fixed M, ‖L⁻¹M(θ − θ0)‖ is convex in θ and peaks at a vertex v of Θ, hence
 
         sup ≤ max_v sup_{M ∈ J} ‖L⁻¹M(v − θ0)‖,
 
     sound for every model and exact up to the box enclosure for models affine in θ (J then does
-    not depend on θ). The enclosure over the whole box Θ's bounding box (mean-value form ∩ the
+    not depend on θ). The enclosure over all of Θ's bounding box (mean-value form ∩ the
     naive difference, as :func:`ssr_torch.intervals.difference_bound`) is also sound; the
     smaller of the two is returned. Args: x [R, n], half [n] ≥ 0. Returns [R].
     """
@@ -286,6 +286,7 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     h = torch.as_tensor(half, dtype=torch.float64)
     th = _theta_box(system)
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
+    seg = I.hull(th, th0)  # holds every segment [θ0, θ] (θ0 ∈ Θ up to the check's tolerance)
     dv = torch.as_tensor(system.theta_set.vertices, dtype=torch.float64) - th0  # [V, k]
     diag = torch.diagonal(Linv)
     if torch.equal(Linv, torch.diag(diag)):  # diagonal Σ: L⁻¹ scales the axes (exact per axis)
@@ -297,7 +298,7 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     for s in range(0, x.shape[0], BOUND_CHUNK):
         xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
         box = I.Interval(xs - h, xs + h) if float(h.abs().max()) > 0 else xs
-        J = I.jacobian_bound(f_theta, th, box, us)  # [r, n, k] over the boxes × hull(Θ)
+        J = I.jacobian_bound(f_theta, seg, box, us)  # [r, n, k] over the boxes × hull(Θ, θ0)
         mv = (J * (th - th0).unsqueeze(-2)).sum(-1)  # [r, n]
         naive = I.bound(f_theta, th, box, us) - I.bound(f_theta, th0, box, us)
         g = I.Interval(torch.maximum(mv.lo, naive.lo), torch.minimum(mv.hi, naive.hi))
