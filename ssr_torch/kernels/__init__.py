@@ -14,8 +14,11 @@ solvers. Add one by subclassing :class:`Kernel` and decorating it with :func:`re
 
 from __future__ import annotations
 
+import functools
+import math
 from abc import ABC, abstractmethod
-from typing import Callable, Dict, Type
+from contextlib import contextmanager
+from typing import Callable, Dict, Iterable, Iterator, Type
 
 import numpy as np
 import torch
@@ -23,7 +26,109 @@ import torch
 from ..errors import InputError
 from ..grid import Grid
 
-__all__ = ["Kernel", "register", "make_kernel", "available", "axis_factors"]
+__all__ = ["Kernel", "register", "make_kernel", "available", "axis_factors", "full_fp32",
+           "unit_roundoff", "gamma", "factor_error", "compose_errors"]
+
+#: absolute error of one float64 ``torch.special.ndtr`` evaluation, in units of u64 = 2^-53:
+#: measured ≤ 1 against mpmath on z ∈ [−40, 40] (tests/kernels/test_rounding.py) — torch's ndtr is
+#: *absolutely*, not relatively, accurate in the left tail — plus ≤ ½ for the rounding of
+#: z = (edge − m)/σ (|Δz| ≤ 2u|z| moves Φ by ≤ 2u·|z|φ(z) ≤ ½u), doubled for safety.
+NDTR_ERROR_ULPS = 3.0
+
+#: (backend, op) pairs of the fp32-precision API whose TF32/BF16 modes ``full_fp32`` turns off
+_FP32_OPS = (("cuda", "matmul"), ("cuda", "conv"), ("cuda", "rnn"), ("mkldnn", "matmul"),
+             ("mkldnn", "conv"))
+
+
+@contextmanager
+def full_fp32() -> Iterator[None]:
+    """Run float32 matmuls and convolutions in full IEEE float32 (no TF32, no BF16), then restore.
+
+    The rounding margins (:attr:`Kernel.rounding_margin`) assume IEEE arithmetic; PyTorch runs
+    cuDNN convolutions in TF32 by default (10-bit mantissa) and a user may have asked for TF32 or
+    BF16 matmuls. Both APIs are set so that they agree (torch ≥ 2.9 raises on a mix):
+    the legacy ``torch.set_float32_matmul_precision("highest")`` (= ``cuda.matmul.allow_tf32 =
+    False``) and ``cudnn.allow_tf32 = False``, and the per-op ``fp32_precision = "ieee"`` of
+    cuda/mkldnn matmul, conv and rnn. On exit every value read on entry is written back (a legacy
+    flag that cannot be read because the caller mixed the APIs is left at its full-precision
+    value; the per-op values are restored all the same).
+    """
+    C = torch._C
+    get = getattr(C, "_get_fp32_precision_getter", None)
+    put = getattr(C, "_set_fp32_precision_setter", None)
+
+    def read(fn):
+        try:
+            return fn()
+        except RuntimeError:  # the caller mixed legacy and per-op settings
+            return None
+
+    matmul = read(torch.get_float32_matmul_precision)
+    cudnn = read(C._get_cudnn_allow_tf32)
+    ops = [get(b, o) for b, o in _FP32_OPS] if get is not None else []
+    try:
+        torch.set_float32_matmul_precision("highest")
+        C._set_cudnn_allow_tf32(False)
+        if put is not None:
+            for b, o in _FP32_OPS:
+                put(b, o, "ieee")
+        yield
+    finally:
+        if matmul is not None:
+            torch.set_float32_matmul_precision(matmul)
+        if cudnn is not None:
+            C._set_cudnn_allow_tf32(cudnn)
+        for (b, o), value in zip(_FP32_OPS, ops):
+            put(b, o, "none")  # inherit when that reproduces the value read (the default)
+            if get(b, o) != value:
+                put(b, o, value)
+
+
+def _in_full_fp32(fn: Callable) -> Callable:
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with full_fp32():
+            return fn(*args, **kwargs)
+
+    wrapper._full_fp32 = True
+    return wrapper
+
+
+def unit_roundoff(dtype: torch.dtype) -> float:
+    """u = 2^-t of a floating dtype (2^-24 for float32, 2^-53 for float64)."""
+    return torch.finfo(dtype).eps / 2.0
+
+
+def gamma(k: int, u: float) -> float:
+    """Higham's γ_k = k·u / (1 − k·u) (∞ when k·u ≥ 1): a sum of k products of non-negative
+    numbers, in any order and with or without FMA, errs by at most γ_k times its exact value
+    (Higham, Accuracy and Stability of Numerical Algorithms, 2nd ed., §3.1, eq. (3.5))."""
+    return math.inf if k * u >= 1.0 else k * u / (1.0 - k * u)
+
+
+def factor_error(k: int) -> float:
+    """Bound on Σ_j |F̂_j − F_j| over a row of k float64 factors F̂_j = Φ(b_j) − Φ(a_j).
+
+    Each factor is the difference of two ndtr values, each off by ≤ NDTR_ERROR_ULPS·u64
+    absolutely, and the difference is rounded (relative u64, Σ_j F_j ≤ 1); the clamp at 0 and the
+    zeros outside a window only move factors towards their exact value or remove mass.
+    """
+    u64 = unit_roundoff(torch.float64)
+    return (2.0 * NDTR_ERROR_ULPS * k + 1.0) * u64
+
+
+def compose_errors(stages: Iterable[float]) -> float:
+    """Error of a chain of contractions X_a = K_a ⋆ X_{a−1} of values in [0, 1].
+
+    If stage a, applied to computed inputs bounded by 1 + E_{a−1}, errs by at most
+    s_a·(1 + E_{a−1}) (its rounding and the error of its factors) and its exact factors sum to
+    at most 1 (so input errors pass through unamplified), then 1 + E_a ≤ (1 + E_{a−1})(1 + s_a):
+    the expectation errs by at most ∏_a (1 + s_a) − 1.
+    """
+    out = 1.0
+    for s in stages:
+        out *= 1.0 + s
+    return out - 1.0
 
 _REGISTRY: Dict[str, Type["Kernel"]] = {}
 
@@ -57,11 +162,22 @@ class Kernel(ABC):
         n_inputs (U), n_cells (N).
         lost_mass_max: the largest probability mass per row dropped by numerical truncation
             (windows), not counting mass that leaves the grid. Dropping mass is sound.
-        terms_per_row: the number of non-zero products summed per expectation, K, used for the
-            rounding margin.
+        terms_per_row: the number of non-zero products summed per expectation, K (the default
+            :attr:`expectation_error` of a kernel given by exact matrix entries).
+
+    Every subclass's ``prepare`` and ``gather`` run inside :func:`full_fp32` (wrapped when the
+    class is defined), so no matmul or convolution behind a certificate uses TF32.
     """
 
     name: str = "?"
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        for attr in ("prepare", "gather"):
+            fn = cls.__dict__.get(attr)
+            if fn is not None and not getattr(fn, "__isabstractmethod__", False) \
+                    and not getattr(fn, "_full_fp32", False):
+                setattr(cls, attr, _in_full_fp32(fn))
 
     def __init__(self, grid: Grid, means: torch.Tensor, sigma, *, dtype=torch.float64,
                  device=None, **options) -> None:
@@ -77,15 +193,29 @@ class Kernel(ABC):
         self.terms_per_row = grid.n_cells
 
     @property
-    def rounding_margin(self) -> float:
-        """A bound on the floating-point error of one expectation of values in [0, 1].
+    def expectation_error(self) -> float:
+        """Bound on |computed − exact| of one expectation of values in [0, 1] (exact: the kernel
+        of exact Gaussian masses at the float64 means, DESIGN §4).
 
-        A sum of K products of numbers in [0, 1], each factor carrying a relative error of a few
-        units of round-off u, errs by at most about K·u; we use 4·K·u, subtracted from every
-        backup so that rounding cannot overstate a bound (DESIGN §6).
+        Default, for a kernel given by exact entries in its dtype whose rows sum to ≤ 1:
+        γ_K with K = ``terms_per_row`` (a sum of K non-negative products, :func:`gamma`).
+        Backends override it from their own order of operations.
         """
-        u = torch.finfo(self.dtype).eps / 2.0
-        return 4.0 * self.terms_per_row * u
+        return gamma(self.terms_per_row, unit_roundoff(self.dtype))
+
+    @property
+    def rounding_margin(self) -> float:
+        """m subtracted from every backup, clamp(E − δ − m, 0, 1) (DESIGN §6), so that rounding
+        cannot overstate a bound: the expectation error E_err plus the rounding of the
+        subtraction itself.
+
+        The backup computes fl(Ê − p) with p = δ + m rounded up in the kernel's dtype. When
+        Ê − p ≤ 0 the rounded difference is ≤ 0 too and the clamp gives 0 (sound); otherwise
+        0 < Ê − p < Ê ≤ 1 + E_err, so rounding adds at most u·(1 + E_err). The clamp and the max
+        over inputs are exact. Hence m = E_err + u·(1 + E_err).
+        """
+        e = self.expectation_error
+        return e + unit_roundoff(self.dtype) * (1.0 + e)
 
     @property
     def element_size(self) -> int:
@@ -160,7 +290,9 @@ def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> 
 
 
 def interval_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """Φ(hi) − Φ(lo) elementwise for lo ≤ hi, accurate in both tails."""
+    """Φ(hi) − Φ(lo) elementwise for lo ≤ hi (the difference of the two values nearer 0 in
+    the right tail). Each term errs by ≤ ``NDTR_ERROR_ULPS``·u64 absolutely (torch's ndtr is not
+    relatively accurate in the far left tail), which :func:`factor_error` accounts for."""
     upper = torch.special.ndtr(-lo) - torch.special.ndtr(-hi)  # right tail: no cancellation
     lower = torch.special.ndtr(hi) - torch.special.ndtr(lo)
     return torch.where(lo > 0, upper, lower).clamp_(min=0.0)

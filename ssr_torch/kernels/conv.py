@@ -24,15 +24,38 @@ from typing import List
 import torch
 
 from ..errors import InputError
-from . import Kernel, interval_mass, register, take_rows
+from . import (Kernel, compose_errors, factor_error, gamma, interval_mass, register, take_rows,
+               unit_roundoff)
 from .exact import window_halfwidth
 
-__all__ = ["ConvKernel", "snap_means"]
+__all__ = ["ConvKernel", "snap_means", "fft_error"]
 
 #: direct 1-D convolution when the window has at most this many taps, FFT above
 DIRECT_MAX_TAPS = 48
 #: rows (input × cell pairs) per chunk when building the gather index
 INDEX_CHUNK = 1 << 21
+#: assumed accuracy of the FFT libraries' twiddle factors, in units of u (``fft_error``)
+TWIDDLE_ULPS = 8.0
+#: γ_c of one radix-2 level of the FFT error bound (Higham's butterfly needs c = 4; ``fft_error``)
+BUTTERFLY_GAMMA = 10
+
+
+def fft_error(L: int, dtype: torch.dtype) -> float:
+    """Relative 2-norm error ε_L of a length-L FFT (or inverse) computed in ``dtype``.
+
+    Higham, Accuracy and Stability of Numerical Algorithms (2nd ed.), Thm 24.2: radix-2
+    Cooley–Tukey satisfies ‖ŷ − y‖₂ ≤ ε_L‖y‖₂ with ε_L = log2(L)·η / (1 − log2(L)·η),
+    η = µ + γ_4(√2 + µ), µ the error of the computed twiddle factors. Assumptions for pocketfft
+    (CPU) and cuFFT (CUDA) on our lengths 2^a·3^b·5^c: each radix-r pass counts as log2(r)
+    levels with γ_4 widened to γ_10 — a radix-r pass computed as r-point DFTs of r products errs
+    by ≤ √r·γ_{r+2} in the 2-norm, ≤ log2(r)·γ_10·√2 for r ≤ 5 — and twiddles are accurate
+    to µ = 8u (pocketfft computes them in higher precision, µ ≈ u). The real transforms
+    (rfft/irfft) are assumed to obey the same bound; experiments/gpu_check.py measures cuFFT.
+    """
+    u = unit_roundoff(dtype)
+    mu = TWIDDLE_ULPS * u
+    x = math.log2(max(L, 2)) * (mu + gamma(BUTTERFLY_GAMMA, u) * (math.sqrt(2.0) + mu))
+    return math.inf if x >= 1.0 else x / (1.0 - x)
 
 
 def snap_means(grid, means: torch.Tensor, snap: int) -> tuple:
@@ -148,13 +171,50 @@ class ConvKernel(Kernel):
         return (out + peak) * self.element_size
 
     @property
-    def rounding_margin(self) -> float:
-        """4·K·u of the direct sum plus, per FFT axis, the FFT convolution error bound
-        c·u·log2(L)·‖x‖₂‖g‖₂ with ‖x‖₂ ≤ √n (values in [0, 1]) and ‖g‖₂ ≤ 1, c = 16."""
-        u = torch.finfo(self.dtype).eps / 2.0
-        fft = sum(16.0 * u * math.log2(L) * math.sqrt(n)
-                  for L, n, m in zip(self.nfft, self.grid.cells, self.methods) if m == "fft")
-        return super().rounding_margin + fft
+    def expectation_error(self) -> float:
+        """Rounding bound from the axis passes of :meth:`prepare` (DESIGN §6).
+
+        Pass a correlates each line x (n_a entries, bounded by 1 + E_{a−1}) with the float64
+        taps g of one phase (2w_a + 1 masses, ℓ1 error e_a = ``factor_error(2w_a + 1)`` against
+        the exact ones, so ‖g‖₁ ≤ 1 + e_a); :func:`compose_errors` chains the passes with
+        s_a = (rounding of the pass per unit of input bound) + e_a. The gather is exact.
+
+        Direct pass: taps rounded to the dtype (relative u, e_a += u(1 + e_a)), each output a
+        sum of k = min(n_a, 2w_a + 1) non-negative products (padding zeros are exact): rounding
+        ≤ γ_k·(1 + e_a). On CUDA the sum is done tap by tap (not by cuDNN, whose FFT and
+        Winograd algorithms would break this componentwise bound).
+
+        FFT pass: z = IFFT(X ⊙ Ĝ), X = FFT(x) of length L, Ĝ the spectrum of g computed in
+        float64 and rounded to the dtype. With ε = ``fft_error(L, dtype)``, ε64 its float64
+        value, ‖G‖∞ ≤ ‖g‖₁ = g1 and ‖ΔĜ‖∞ ≤ ‖ΔĜ‖₂ ≤ ε64·√L·g1 (+ u·|Ĝ| from the cast) =: dG,
+        Gm = g1 + dG, c = √2·γ_2 (a complex product, Higham Lemma 3.5): since ‖IFFT(v)‖∞ ≤
+        ‖v‖₂/√L and ‖X‖₂ = √L‖x‖₂,
+
+            ‖ẑ − z‖∞ ≤ ‖x‖₂·[(ε + u(1 + ε))(1 + c)·Gm(1 + ε) + c·Gm(1 + ε) + Gm·ε + dG]
+
+        (inverse transform with its 1/L scaling; product; forward transform; spectrum), and
+        ‖x‖₂ ≤ √n_a·(1 + E_{a−1}): a per-entry bound from Higham's 2-norm bound. The output
+        length n_a + 2w_a ≤ L, so the circular correlation does not wrap.
+        """
+        u = unit_roundoff(self.dtype)
+        f64 = self.dtype == torch.float64
+        c = math.sqrt(2.0) * gamma(2, u)
+        stages = []
+        for n, w, L, m in zip(self.grid.cells, self.halfwidth, self.nfft, self.methods):
+            e = factor_error(2 * w + 1)
+            g1 = 1.0 + e
+            if m == "fft":
+                eps, eps64 = fft_error(L, self.dtype), fft_error(L, torch.float64)
+                dG = eps64 * math.sqrt(L) * g1
+                dG = dG if f64 else dG + u * (g1 + dG)
+                Gm = g1 + dG
+                per_norm = ((eps + u * (1.0 + eps)) * (1.0 + c) * Gm * (1.0 + eps)
+                            + c * Gm * (1.0 + eps) + Gm * eps + dG)
+                stages.append(math.sqrt(n) * per_norm + e)
+            else:
+                e = e if f64 else e + u * (1.0 + e)
+                stages.append(gamma(min(n, 2 * w + 1), u) * (1.0 + e) + e)
+        return compose_errors(stages)
 
     def _axis_pass(self, X: torch.Tensor, a: int) -> torch.Tensor:
         """Full 1-D convolution of X along axis ``a + 2`` with the s phase kernels of axis a.
@@ -171,6 +231,12 @@ class ConvKernel(Kernel):
             L = self.nfft[a]
             Y = torch.fft.irfft(torch.fft.rfft(rows, n=L)[:, None, :] * self.spectra[a][None], n=L)
             Y = Y[..., : n + 2 * w]
+        elif rows.is_cuda:  # tap by tap: a known order of summation (see expectation_error)
+            padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
+            K, m = self.taps[a], n + 2 * w
+            Y = padded[..., :m] * K[:, :1]
+            for t in range(1, 2 * w + 1):
+                Y.add_(padded[..., t:t + m] * K[:, t:t + 1])
         else:
             padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
             Y = torch.nn.functional.conv1d(padded, self.taps[a][:, None, :])

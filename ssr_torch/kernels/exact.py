@@ -23,7 +23,8 @@ import math
 import torch
 
 from ..errors import InputError
-from . import Kernel, axis_factors, interval_mass, register, take_rows
+from . import (Kernel, axis_factors, compose_errors, factor_error, gamma, interval_mass, register,
+               take_rows, unit_roundoff)
 
 __all__ = ["ExactKernel", "window_halfwidth"]
 
@@ -89,6 +90,30 @@ class ExactKernel(Kernel):
             self.full_product[k] = pairs <= 8 * self.stage_sizes[k]
             if not self.full_product[k]:
                 self.gathered[k] = self.factors[k][self.heads[k]].T.contiguous()  # [n_k, G_k]
+
+    @property
+    def expectation_error(self) -> float:
+        """Rounding bound from the order of operations of :meth:`prepare` (DESIGN §6).
+
+        Axis a is contracted by dot products over n_a entries of which at most
+        k_a = min(n_a, 2w_a + 1) are non-zero (the window); the exact zeros add nothing, so in
+        any order, GEMM blocking or FMA, an output errs by ≤ γ_{k_a}·Σ_j F̂[g, j]·|T̂_j|
+        (Higham §3.1; all terms are non-negative). The factors F̂ are float64 masses off by
+        ``factor_error(k_a)`` per row, then rounded to the dtype (relative u): a row of F̂
+        differs from the exact one by e_a ≤ factor_error(k_a) + u·(1 + factor_error(k_a)) in
+        ℓ1, so ‖F̂ row‖₁ ≤ 1 + e_a. Stage a thus errs by s_a·(1 + E_{a−1}) with
+        s_a = γ_{k_a}·(1 + e_a) + e_a, and :func:`compose_errors` chains the d stages. The
+        gather (``take``) and the selection of the used (head, tail) pairs are exact.
+        """
+        u = unit_roundoff(self.dtype)
+        cast = 0.0 if self.dtype == torch.float64 else u
+        stages = []
+        for n, w in zip(self.grid.cells, self.halfwidth):
+            k = min(n, 2 * w + 1)
+            e = factor_error(k)
+            e = e + cast * (1.0 + e)
+            stages.append(gamma(k, u) * (1.0 + e) + e)
+        return compose_errors(stages)
 
     def static_bytes(self) -> int:
         n = sum(F.numel() for F in self.factors) + sum(
