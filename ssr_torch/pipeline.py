@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .errors import InputError
+from .coordinates import whiten, whitened_grid
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
 from .feedback import feedback_gain_linear, nonlinear_feedback
@@ -121,6 +122,8 @@ class Abstraction:
         feedback_gains: [N, m, n] the gain per cell of a nonlinear feedback interface (LTI
             models use the single ``stage2.K``).
         label_status: [k, N] int8 status (NONE/MAY/MUST) of each atom of ``dfa.aps`` per cell.
+        to_grid: [n, n] T with z = T x when Σ is full: then ``system`` and ``grid`` are those
+            of the whitened coordinates z = L⁻¹x (:mod:`ssr_torch.coordinates`); None otherwise.
     """
 
     system: "System"
@@ -138,6 +141,7 @@ class Abstraction:
     feedback_gains: Optional[torch.Tensor] = None
     seconds: Dict[str, float] = field(default_factory=dict)
     label_status: Optional[torch.Tensor] = None
+    to_grid: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -190,9 +194,10 @@ def build_abstraction(
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")
-    if not system.noise.is_diagonal:
-        raise InputError("system.noise_cov", "the grid kernels need a diagonal covariance; "
-                         "apply the whitening change of coordinates z = L⁻¹x first (DESIGN §2)")
+    to_grid = None
+    if not system.noise.is_diagonal:  # the grid and the model live in z = L⁻¹x (DESIGN §2)
+        system, to_grid = whiten(system)
+        grid = whitened_grid(grid, to_grid)
     dev, dt = torch.device(solver.device), solver.torch_dtype
     theta_sets = tuple(theta_sets) if theta_sets else (system.theta_set,)
     for b, th in enumerate(theta_sets):
@@ -291,7 +296,8 @@ def build_abstraction(
     seconds["labels"] = time.perf_counter() - t
 
     return Abstraction(system, grid, U, kernel, dfa, successors, delta1, st2, eps,
-                       delta.to(dev), theta_sets, bounds, gains, seconds, label_status=status)
+                       delta.to(dev), theta_sets, bounds, gains, seconds, label_status=status,
+                       to_grid=to_grid)
 
 
 def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:

@@ -113,6 +113,7 @@ class Controller:
     K: Optional[np.ndarray] = None  # feedback interface û = ũ + K(x̂ − x̃); None: û = ũ
     D: Optional[np.ndarray] = None  # relation shape in whitened coordinates; None: the ball
     K_cells: Optional[np.ndarray] = None  # [N, m, n] a gain per grid cell (nonlinear feedback)
+    to_grid: Optional[np.ndarray] = None  # [n, n] T: the grid's coordinates z = T x (full Σ)
 
     def __post_init__(self) -> None:
         if self.nominal is None:
@@ -124,11 +125,23 @@ class Controller:
                     torch.as_tensor(np.asarray(self.K_cells), dtype=torch.float64))
         self._centres = self.grid.centres()
         self._C = torch.as_tensor(self.C, dtype=torch.float64)
+        self._T = None if self.to_grid is None else torch.as_tensor(np.asarray(self.to_grid),
+                                                                      dtype=torch.float64)
         # applied where there is no certified action (see ``out_of_domain``): the centre of the
         # abstract input box, with no feedback term
         self.fallback_input = (self.inputs.amin(0) + self.inputs.amax(0)) / 2
         self.x = self.cell = self.q = self.out_of_domain = None
         self.k = 0
+
+    def grid_state(self, x) -> torch.Tensor:
+        """The plant's state x [T, n] in the grid's coordinates (z = T x for a full Σ, DESIGN §2)."""
+        x = torch.as_tensor(x, dtype=torch.float64)
+        return x if self._T is None else x @ self._T.T
+
+    def plant_state(self, z) -> torch.Tensor:
+        """Inverse of :meth:`grid_state`: points [T, n] of the grid's coordinates as plant states."""
+        z = torch.as_tensor(z, dtype=torch.float64)
+        return z if self._T is None else torch.linalg.solve(self._T, z.T).T
 
     # ------------------------------------------------------------------ construction, files
     @staticmethod
@@ -146,7 +159,7 @@ class Controller:
             system_spec=system_spec(abstraction.system), nominal=abstraction.system.nominal_mean,
             K=st2.K, D=st2.D,
             K_cells=None if abstraction.feedback_gains is None else
-            abstraction.feedback_gains.cpu().numpy())
+            abstraction.feedback_gains.cpu().numpy(), to_grid=abstraction.to_grid)
 
     def save(self, path: Path) -> None:
         """Write ``path`` (.npz: policy, inputs, DFA table; JSON metadata inside)."""
@@ -163,6 +176,7 @@ class Controller:
             "system": self.system_spec, "initial": self.initial,
             "K": None if self.K is None else np.asarray(self.K).tolist(),
             "D": None if self.D is None else np.asarray(self.D).tolist(),
+            "to_grid": None if self.to_grid is None else np.asarray(self.to_grid).tolist(),
         }
         extra = {} if self.K_cells is None else {"K_cells": np.asarray(self.K_cells)}
         with open(path, "wb") as fh:
@@ -199,7 +213,8 @@ class Controller:
             snap=meta["snap"], chol=np.asarray(meta["chol"]), C=np.asarray(meta["C"]),
             system_spec=meta["system"], K=None if meta["K"] is None else np.asarray(meta["K"]),
             D=None if meta["D"] is None else np.asarray(meta["D"]),
-            K_cells=data["K_cells"] if "K_cells" in data.files else None)
+            K_cells=data["K_cells"] if "K_cells" in data.files else None,
+            to_grid=None if meta.get("to_grid") is None else np.asarray(meta["to_grid"]))
 
     # ------------------------------------------------------------------ running
     def letters(self, x: torch.Tensor) -> torch.Tensor:
@@ -212,7 +227,7 @@ class Controller:
 
     def reset(self, x0: torch.Tensor) -> None:
         """Start T closed loops at x0 [T, n] (inside the grid: x̃0 = Π(x0), x̂0 = x0)."""
-        x0 = torch.as_tensor(x0, dtype=torch.float64)
+        x0 = self.grid_state(x0)
         if x0.ndim != 2 or x0.shape[1] != self.grid.dim:
             raise InputError("x0", f"must be [T, {self.grid.dim}], got {tuple(x0.shape)}")
         cell = self.grid.locate(x0)
@@ -228,7 +243,7 @@ class Controller:
         coupling; DFA on the real label). ``step`` calls it itself when it was not called."""
         if not self._pending:
             raise RuntimeError("observe() follows a step()")
-        x_next = torch.as_tensor(x_next, dtype=torch.float64)
+        x_next = self.grid_state(x_next)
         inside = self.cell >= 0
         xt = self._centres[self.cell.clamp(min=0)]
         m = self.nominal(xt, self._ut)  # f0(x̃, ũ)
@@ -249,7 +264,7 @@ class Controller:
         """Read the current real state x_k [T, n] and return u_k [T, m] (never reads θ)."""
         if self.q is None:
             raise RuntimeError("call reset(x0) first")
-        x = torch.as_tensor(x, dtype=torch.float64)
+        x = self.grid_state(x)
         if self._pending:
             self.observe(x)
         idx = self.policy[self.q, self.cell.clamp(min=0)]
@@ -370,7 +385,7 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
     for i, th in enumerate(np.atleast_2d(thetas)):
         x0 = (centres[:, None, :] + (rng.uniform(-0.5, 0.5, size=(len(chosen), trajectories,
                                                                  grid.dim)) * grid.width))
-        x0 = x0.reshape(-1, grid.dim)
+        x0 = controller.plant_state(x0.reshape(-1, grid.dim)).numpy()
         acc = []
         for s in range(0, len(x0), chunk):
             tr = simulate(system, controller, torch.as_tensor(x0[s:s + chunk]), torch.as_tensor(th),

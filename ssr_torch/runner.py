@@ -56,7 +56,10 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
     points = plain(cfg.tracking.points) or []
     at = []
     for p in points:
-        cell = int(grid.locate(torch.as_tensor([p], dtype=torch.float64))[0])
+        z = np.asarray([p], dtype=float)
+        if abstraction.to_grid is not None and z.shape[1] == grid.dim:  # full Σ: z = T x
+            z = z @ abstraction.to_grid.T
+        cell = int(grid.locate(torch.as_tensor(z, dtype=torch.float64))[0])
         if cell < 0 or len(p) != grid.dim:
             raise InputError("tracking.points", f"{p} is not a point of the grid domain")
         at.append({"x": list(map(float, p)), "value": float(sat.reshape(-1)[cell])})

@@ -9,6 +9,7 @@ empirical P(accept within H steps) is checked against the H-step bound V_H (DESI
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -66,8 +67,11 @@ def validate(vcfg, system, abstraction, controller: Controller):
     if report["checks"] and vcfg.plot_trajectories:
         grid = controller.grid
         cells = np.array(report["cells"])[: int(vcfg.plot_trajectories)]
-        x0 = grid.centres()[torch.as_tensor(cells)]
+        x0 = controller.plant_state(grid.centres()[torch.as_tensor(cells)])
         traj = simulate(system, controller, x0, torch.as_tensor(thetas[0]), H, seed=vcfg.seed)
+        if controller.to_grid is not None:  # drawn over the grid's coordinates
+            traj = dataclasses.replace(traj, x=controller.grid_state(
+                traj.x.reshape(-1, grid.dim)).reshape(traj.x.shape))
     log.info("validation: %d checks, %d violations, worst margin %s (H = %d, %d θ)",
              report["checks"], report["violations"], report["worst_margin"], H, len(thetas))
     if not report["passed"]:

@@ -172,3 +172,27 @@ def test_outside_its_domain_the_controller_says_so(linear_case):
     assert torch.equal(u[1], ctl.inputs[ctl.policy[ctl.q[1], ctl.cell[1]]])
     ctl.step(torch.tensor([[7.0, -2.0], [50.0, 50.0], [7.0, 2.0]]))  # loop 1 leaves the grid
     assert ctl.cell[1] == -1 and ctl.out_of_domain[1]
+
+
+def test_full_covariance_by_whitening():
+    """Σ with correlation (DESIGN §2): δ1 is the closed form and the Monte Carlo check passes,
+    simulated on the plant in its own coordinates x (the controller maps x to z = L⁻¹x)."""
+    from scipy.stats import norm
+
+    S = np.array([[0.5, 0.3], [0.3, 0.5]])
+    plant = LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7, noise=GaussianNoise(S),
+                                   theta_set=ParameterSet.box([-0.09] * 2, [0.09] * 2),
+                                   theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
+    ab, ctl, bound = synth(plant)
+    L = np.linalg.cholesky(S)
+    g = max(np.linalg.norm(np.linalg.solve(L, v)) for v in ParameterSet.box([-0.09] * 2,
+                                                                               [0.09] * 2).vertices)
+    assert float(ab.delta1[0]) == pytest.approx(1 - 2 * norm.cdf(-g / 2), rel=1e-12)
+    assert np.allclose(ab.to_grid @ L, np.eye(2))
+    assert np.allclose(ab.system.noise.cov, np.eye(2))
+    res = monte_carlo_check(plant, ctl, bound, thetas_of(plant, 2), horizon=H, cells=15,
+                            trajectories=300)
+    assert res["checks"] > 0 and res["violations"] == 0
+    # the controller reads x: an x0 in p1 is accepted at once, whatever z it maps to
+    ctl.reset(torch.tensor([[7.0, -2.0]]))
+    assert bool(ctl.done[0])

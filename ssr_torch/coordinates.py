@@ -1,0 +1,46 @@
+"""The whitening change of coordinates for a full noise covariance (DESIGN §2).
+
+With Σ = L Lᵀ (Cholesky) and z = T x, T = L⁻¹, the linear model x⁺ = Ax + Bu + Eθ + w becomes
+
+    z⁺ = (L⁻¹AL) z + (L⁻¹B) u + (L⁻¹E) θ + L⁻¹w,   L⁻¹w ~ N(0, I),   y = (CL) z,
+
+a model with diagonal (identity) noise that the grid kernels handle natively. The output y, and
+so the regions and the output metric of ε, are unchanged: only the state is re-coordinated. The
+grid lives in z; its box is the bounding box of T·X (X the user's box), with the same number of
+cells per axis. The controller reads the plant's x and maps it to z itself (``Controller.to_grid``),
+so it never needs the user to change coordinates.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from .errors import InputError
+from .grid import Grid
+from .systems import GaussianNoise, LinearParametricSystem
+
+__all__ = ["whiten", "whitened_grid"]
+
+
+def whiten(system) -> tuple:
+    """(the system in z = L⁻¹x, T = L⁻¹ [n, n]) for a full Σ; refuses nonlinear models."""
+    if not isinstance(system, LinearParametricSystem):
+        raise InputError("system.noise_cov", "a full (non-diagonal) covariance is supported for "
+                         "linear models; for a registered model, write f in the whitened "
+                         "coordinates z = L⁻¹x with Σ = I")
+    L = np.asarray(system.noise.chol, dtype=np.float64)
+    T = np.linalg.inv(L)
+    z_system = LinearParametricSystem(
+        A=T @ system.A @ L, B=T @ system.B, E=T @ system.E, C=system.C @ L,
+        noise=GaussianNoise(np.eye(system.state_dim)), theta_set=system.theta_set,
+        theta0=system.theta0, input_lo=system.input_lo, input_hi=system.input_hi)
+    return z_system, T
+
+
+def whitened_grid(grid: Grid, T: np.ndarray) -> Grid:
+    """The bounding box of T·X (X = the grid's box), with the grid's cells per axis."""
+    corners = np.array(list(itertools.product(*zip(grid.lo, grid.hi))), dtype=np.float64)
+    z = corners @ T.T
+    return Grid(z.min(0), z.max(0), grid.cells)
