@@ -18,7 +18,7 @@ transition has P̲ > 0, which Storm's robust model checker needs, and the model 
 the one exported by :func:`ssr_torch.storm.export_imdp_drn`.
 
 Labels are exact on cells (a cell has p only if all of it lies in p's region, lacks p only if
-none of it meets the region, otherwise both letters are possible), and δ = 0.
+its interior misses the region, otherwise both letters are possible), and δ = 0.
 
 Robust backup (the adversary, nature, minimises the expectation over the interval polytope):
 O-maximisation (Givan et al.; IntervalMDP.jl): sort successors by value ascending, start from P̲
@@ -348,26 +348,29 @@ def _round(x: torch.Tensor, dtype: torch.dtype, down: bool) -> torch.Tensor:
 # ------------------------------------------------------------------------------ labels
 
 def _exact_axis_status(grid: Grid, d: int, lo: float, hi: float):
-    """Per cell of axis d (half-open [e_k, e_{k+1}), the last one closed): (inside, meets)
-    of the closed interval [lo, hi], decided in exact rational arithmetic."""
+    """Per cell of axis d: (inside, meets) of the open cell (e_k, e_{k+1}) and the closed
+    interval [lo, hi], decided in exact rational arithmetic on the cell edges."""
     n = grid.cells[d]
     a, b = Fraction(float(grid.lo[d])), Fraction(float(grid.hi[d]))
     e = [a + (b - a) * k / n for k in range(n + 1)]
     L, H = Fraction(lo), Fraction(hi)
     inside = [e[k] >= L and e[k + 1] <= H for k in range(n)]
-    meets = [e[k] <= H and (e[k + 1] > L or (k == n - 1 and e[k + 1] >= L)) for k in range(n)]
+    meets = [e[k] < H and e[k + 1] > L for k in range(n)]
     return torch.tensor(inside), torch.tensor(meets)
 
 
 def cell_status(system, grid: Grid, regions: Mapping, aps: Sequence[str]) -> torch.Tensor:
-    """Status of every AP on every whole cell: MUST (all of the cell's outputs lie in the
-    region), NONE (none does), MAY otherwise; Int8Tensor [k, N] like
-    :func:`ssr_torch.spec.ap_status`.
+    """Status of every AP on the interior of every cell: MUST (every output of the cell lies
+    in the region), NONE (no output of the open cell does), MAY otherwise; Int8Tensor [k, N]
+    like :func:`ssr_torch.spec.ap_status`.
 
-    Box regions with y = x are decided exactly (rational arithmetic on the cell edges), so a
-    region whose bounds lie on cell edges gives one letter per cell. Otherwise (polytopes,
-    y = Cx) the affine bounds over the cell box are compared with a rounding slack (MAY near
-    boundaries: sound).
+    The open cell is used because cell boundaries are a null set: a successor x⁺ = f + w
+    lands on one with probability 0, so the IMDP's values hold for almost every trajectory,
+    and the satisfaction bound of cell n holds for initial states in its interior. Box regions
+    with y = x are decided exactly (rational arithmetic on the cell edges), so a region whose
+    bounds lie on cell edges gives one letter per cell. Otherwise (polytopes, y = Cx) the
+    affine bounds over the cell box are compared with a rounding slack (MAY near boundaries,
+    sound; NONE only when the cell misses one half-space).
     """
     N, n = grid.n_cells, grid.dim
     C = np.asarray(system.C, dtype=np.float64)
@@ -403,7 +406,7 @@ def cell_status(system, grid: Grid, regions: Mapping, aps: Sequence[str]) -> tor
             slack = 64 * torch.finfo(torch.float64).eps * (centres.abs() @ G.abs().T + rad
                                                            + bb.abs() + 1.0)
             inside = (mid + rad + slack <= bb).all(dim=1)
-            meets = ~(mid - rad - slack > bb).any(dim=1)
+            meets = ~(mid - rad - slack >= bb).any(dim=1)
         row = out[i]
         row[~meets] = NONE
         row[inside] = MUST
