@@ -1,14 +1,17 @@
 """Cross-check of the value iteration with Storm (via stormpy) on an exported product MDP."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from ssr_torch import Grid, formula_to_dfa, make_kernel, parse, robust_value_iteration
 from ssr_torch.spec import Box, ap_status, letter_masks, successor_masks
-from ssr_torch.storm import export_drn, kernel_triplets
+from ssr_torch.storm import export_drn, kernel_triplets, product_model, to_stormpy
 
 stormpy = pytest.importorskip("stormpy")
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def problem(formula, backend="dense"):
@@ -28,14 +31,19 @@ def problem(formula, backend="dense"):
     return g, k, dfa, succ
 
 
-def storm_values(path):
-    model = stormpy.build_model_from_drn(str(path))
+def storm_values(path_or_model, only_initial=False):
+    model = (stormpy.build_model_from_drn(str(path_or_model))
+             if isinstance(path_or_model, (str, type(ROOT))) else path_or_model)
     prop = stormpy.parse_properties('Pmax=? [F "goal"]')[0]
     env = stormpy.Environment()
     minmax = env.solver().min_max()  # a reference into env (stormpy 2.0)
     minmax.method = stormpy.developer._core.MinMaxMethod.POLICY_ITERATION
     result = stormpy.model_checking(model, prop, environment=env, only_initial_states=False)
-    return np.array(result.get_value_vector())
+    values = np.array(result.get_value_vector())
+    if only_initial:
+        (init,) = model.initial_states
+        return float(values[init])
+    return values
 
 
 @pytest.mark.parametrize("formula, backend", [("!p2 U p1", "dense"), ("F p1 & F p3", "dense"),
@@ -46,9 +54,14 @@ def test_agrees_with_storm(tmp_path, formula, backend):
     assert bool(torch.all(succ.sum(dim=1) == 1)), "labels must be exact for this test"
     res = robust_value_iteration(k, succ, torch.tensor(dfa.accepting), torch.tensor(0.0),
                                  initial=dfa.initial, sink=dfa.sink, tol=1e-13, max_iter=100_000)
-    active = export_drn(tmp_path / "product.drn", kernel_triplets(k), k.n_inputs, k.n_cells, succ,
-                        dfa.accepting, dfa.sink)
-    storm = storm_values(tmp_path / "product.drn")
+    if backend == "dense":  # built in memory with stormpy's sparse builder
+        model = product_model(kernel_triplets(k), k.n_inputs, k.n_cells, succ, dfa.accepting,
+                              dfa.sink)
+        active, storm = model.active, storm_values(to_stormpy(model))
+    else:  # through the DRN text Storm's own command line reads
+        active = export_drn(tmp_path / "product.drn", kernel_triplets(k), k.n_inputs,
+                            k.n_cells, succ, dfa.accepting, dfa.sink)
+        storm = storm_values(tmp_path / "product.drn")
     N = g.n_cells
     ours = res.value[0, torch.as_tensor(active)].reshape(-1).numpy()
     assert ours.max() > 0.2  # the problem is not trivial
@@ -70,3 +83,49 @@ def test_check_catches_a_wrong_kernel(tmp_path):
                                  sink=dfa.sink, tol=1e-12)
     ours = res.value[0, 0].numpy()
     assert np.abs(storm[: g.n_cells] - ours).max() > 1e-3
+
+
+def test_ssr_export_writes_drn_and_prism_with_the_initial_state(tmp_path):
+    """ssr-export of the linear case study: Storm's Pmax=? [F "goal"] at the ``init`` state, read
+    from the DRN and from PRISM's explicit files, equals our δ = 0, ε = 0 value at x0."""
+    from ssr_torch import compose_config
+    from ssr_torch.builders import abstraction_from_config
+    from ssr_torch.export import export
+
+    overrides = ["grid.cells=[16,16]", "tracking.points=[[6.0,-6.0]]"]
+    info = export(compose_config(overrides), tmp_path / "lin")
+    text = (tmp_path / "lin.drn").read_text()
+    assert "eps = " in text.split("@type")[0] and "NOT the certificate" in text
+    _, ab, regions = abstraction_from_config(compose_config(overrides))
+    dfa, g = ab.dfa, ab.grid
+    succ = successor_masks(dfa, letter_masks(ap_status(g.centres(), 0.0, regions, dfa.aps)))
+    res = robust_value_iteration(ab.kernel, succ, torch.tensor(dfa.accepting), torch.tensor(0.0),
+                                 initial=dfa.initial, sink=dfa.sink, tol=1e-13, max_iter=100_000)
+    cell = int(g.locate(torch.tensor([[6.0, -6.0]]))[0])
+    ours = float(res.satisfaction[0, cell])
+    assert ours > 0.05
+    assert storm_values(tmp_path / "lin.drn", only_initial=True) == pytest.approx(ours, abs=1e-6)
+    # PRISM's .tra opens with "states choices transitions"; Storm's explicit format with the
+    # model type: the same transition lines read by Storm
+    head, *rows = (tmp_path / "lin.tra").read_text().splitlines()
+    n_states, n_choices, n_trans = map(int, head.split())
+    assert n_states == info["states"] and n_trans == len(rows) == info["transitions"]
+    (tmp_path / "storm.tra").write_text("\n".join(["mdp", *rows]) + "\n")
+    lab = (tmp_path / "lin.lab").read_text().splitlines()
+    names = dict(item.split("=") for item in lab[0].split())
+    storm_lab = ["#DECLARATION", " ".join(v.strip('"') for v in names.values()), "#END"]
+    storm_lab += [f"{st.rstrip(':')} " + " ".join(names[i].strip('"') for i in ids)
+                  for st, *ids in (line.split() for line in lab[1:])]
+    (tmp_path / "storm.lab").write_text("\n".join(storm_lab) + "\n")
+    prism = stormpy.build_model_from_explicit(tmp_path / "storm.tra", tmp_path / "storm.lab")
+    assert storm_values(prism, only_initial=True) == pytest.approx(ours, abs=1e-6)
+    assert info["initial"] is not None
+
+
+def test_ssr_export_refuses_the_conv_backend(tmp_path):
+    from ssr_torch import InputError, compose_config
+    from ssr_torch.export import export
+
+    with pytest.raises(InputError) as err:
+        export(compose_config(["grid.cells=[16,16]", "solver.backend=conv"]), tmp_path / "x")
+    assert err.value.field == "solver.backend" and not list(tmp_path.iterdir())
