@@ -175,7 +175,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             note = "" if certified else "  (NOT certified)"
             tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions,
                               f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
-                              f"δ ≤ {float(delta.max()):.4f}{note}")
+                              f"max δ = {float(delta.max()):.4f}{note}")
             if abstraction.bounds is not None:
                 tracking.plot_map(stage / "delta1.png", ax, d1, regions, f"δ1 ({method}){note}",
                                   label="δ1", vmax=None, cmap="magma")

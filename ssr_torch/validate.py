@@ -72,7 +72,8 @@ def validate(vcfg, system, abstraction, controller: Controller):
         if controller.to_grid is not None:  # drawn over the grid's coordinates
             traj = dataclasses.replace(traj, x=controller.grid_state(
                 traj.x.reshape(-1, grid.dim)).reshape(traj.x.shape))
-    log.info("validation: %d checks, %d violations, worst margin %s (H = %d, %d θ)",
+    log.info("validation: %d checks, %d violations, worst margin %s (upper confidence bound − "
+             "certified bound; < 0 refutes) (H = %d, %d θ)",
              report["checks"], report["violations"], report["worst_margin"], H, len(thetas))
     if not report["passed"]:
         log.warning("the Monte Carlo check REFUTES the certificate: %d of %d checks violated "
@@ -131,6 +132,7 @@ def main(argv=None) -> None:
         print(f"ssr-validate: error: {err}", file=sys.stderr)
         sys.exit(EXIT_INPUT)
     print(f"{report['checks']} checks, {report['violations']} violations, worst margin "
+          "(upper confidence bound − certified bound; < 0 refutes) "
           f"{report['worst_margin']}")
     sys.exit(EXIT_REFUTED if not report["passed"] else 0)
 
