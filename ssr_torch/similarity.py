@@ -396,7 +396,8 @@ def _plant_inputs(system, u: torch.Tensor, K_cells: torch.Tensor, rho: float, Qi
     over the relation ‖x̂ − x̃‖_M ≤ ρ, within the input box: an Interval [U·N, m].
 
     sup over the relation of |(K e)_i| = ρ‖(K L Q⁻¹)_i‖₂ (DESIGN §4, feedback interface), taken
-    with a relative margin of 1e-9 for the rounding of this float computation.
+    with a relative margin of 1e-9 for the rounding of this float computation and ũ ± reach
+    rounded outwards.
     """
     from . import intervals as I
 
@@ -406,7 +407,9 @@ def _plant_inputs(system, u: torch.Tensor, K_cells: torch.Tensor, rho: float, Qi
     reach = reach[None].expand(U, -1, -1).reshape(-1, reach.shape[-1])  # input-major rows
     lo = torch.as_tensor(system.input_lo, dtype=torch.float64)
     hi = torch.as_tensor(system.input_hi, dtype=torch.float64)
-    return I.Interval(torch.maximum(u - reach, lo), torch.minimum(u + reach, hi))
+    inf = torch.tensor(float("inf"), dtype=torch.float64)
+    return I.Interval(torch.maximum(torch.nextafter(u - reach, -inf), lo),  # one ulp outwards
+                      torch.minimum(torch.nextafter(u + reach, inf), hi))
 
 
 def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: float,
