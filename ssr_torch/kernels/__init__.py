@@ -212,10 +212,12 @@ class Kernel(ABC):
         The backup computes fl(Ê − p) with p = δ + m rounded up in the kernel's dtype. When
         Ê − p ≤ 0 the rounded difference is ≤ 0 too and the clamp gives 0 (sound); otherwise
         0 < Ê − p < Ê ≤ 1 + E_err, so rounding adds at most u·(1 + E_err). The clamp and the max
-        over inputs are exact. Hence m = E_err + u·(1 + E_err).
+        over inputs are exact. The sum δ + m is formed in float64 before the upward cast, which
+        may lose u64·(δ + m) ≤ 2·u64 (δ ≤ 1; for δ > 1 the backup is 0 anyway). Hence
+        m = E_err + u·(1 + E_err) + 2·u64.
         """
         e = self.expectation_error
-        return e + unit_roundoff(self.dtype) * (1.0 + e)
+        return e + unit_roundoff(self.dtype) * (1.0 + e) + 2.0 * unit_roundoff(torch.float64)
 
     @property
     def element_size(self) -> int:

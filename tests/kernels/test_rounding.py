@@ -52,14 +52,12 @@ def build(case, backend, snap, dtype, device="cpu"):
 
 
 @pytest.mark.parametrize("case", list(CASES))
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("snap", [1, 3])
+@pytest.mark.parametrize("backend,snap", [(b, s) for b in BACKENDS
+                                          for s in ([1, 3] if b.startswith("conv") else [1])])
 def test_measured_error_below_the_margin(case, backend, snap, dtype, device):
     """Every backend × dtype × snap order: |computed − reference| ≤ the backend's bound on
     adversarial values. Reference: Σ_j P_j v_j in extended precision with the dense float64
     matrix of the same means, itself within ``ref.expectation_error`` of the exact masses."""
-    if snap > 1 and not backend.startswith("conv"):
-        pytest.skip("snap applies to the conv backend only")
     g, k, ref = build(case, backend, snap, dtype, device)
     V = adversarial_values(CASES[case][0])
     P = ref.matrix.numpy().astype(np.longdouble)  # [U, N, N]
