@@ -29,7 +29,7 @@ For large grids ``method="dual"`` uses LP duality instead: for any level λ,
 
 with equality at the optimal λ; (v − λ)⁺ and (λ − v)⁺ are value vectors on the grid, so D is two
 separable contractions per level (like the exact SSR kernel) and the max over a set of levels
-(0 and quantiles of the current values) is a sound lower bound of the exact backup.
+(evenly spaced on [0, max v]) is a sound lower bound of the exact backup.
 
 Shapes: rows r = u·N + n (input-major, like the SSR kernels), N cells, U inputs, window W_d per
 axis, S = ∏_d W_d listed successors per row, Q DFA states.
@@ -57,7 +57,7 @@ from .synthesis import ValueIterationResult, _progress, _sigint_stops, _worst_su
 
 __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_bounds",
            "cell_status", "imdp_successors", "o_maximise", "imdp_value_iteration",
-           "synthesize_imdp", "best_of"]
+           "synthesize_imdp", "best_of", "closed_loop"]
 
 #: rows × successors × value vectors per block of the sort backup (elements of one temporary)
 SORT_BLOCK = 1 << 22
@@ -445,12 +445,12 @@ def o_maximise(values: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
 
 
 def _levels(Wv: torch.Tensor, count: int) -> torch.Tensor:
-    """[L, K] levels λ for the dual bound: 0 and order statistics of each value vector."""
-    s, _ = torch.sort(Wv, dim=1)
-    N = s.shape[1]
-    pos = ((torch.arange(count - 1, device=Wv.device) + 0.5) * N / max(count - 1, 1)).long()
-    lv = s[:, pos.clamp(max=N - 1)]
-    return torch.cat([torch.zeros_like(lv[:, :1]), lv], dim=1)
+    """[L, K] levels λ of the dual bound: K points evenly spaced on [0, max W] (λ_0 = 0).
+
+    Any λ gives a sound bound; evenly spaced levels did better than quantiles of W in
+    experiments (quantiles crowd the flat 0/1 regions)."""
+    top = Wv.amax(dim=1, keepdim=True)
+    return torch.linspace(0.0, 1.0, count, dtype=Wv.dtype, device=Wv.device)[None] * top
 
 
 @dataclass
@@ -490,7 +490,7 @@ def imdp_value_iteration(
     tol: float = 1e-6,
     max_iter: int = 10_000,
     method: str = "auto",
-    levels: int = 16,
+    levels: int = 32,
     block: int = SORT_BLOCK,
     progress: Optional[bool] = None,
     callback: Optional[Callable[[int, float], None]] = None,
@@ -512,7 +512,7 @@ def imdp_value_iteration(
         method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
             ``dual`` (levels; separable, cost ∝ levels × an SSR exact-kernel sweep) or ``auto``
             (sort when U·N·S ≤ 2·10⁷).
-        levels: number of levels λ of the dual backup (0 and levels − 1 order statistics).
+        levels: number of levels λ of the dual backup (evenly spaced on [0, max W]).
         block: elements per temporary of the sort backup (memory: about 6 such tensors).
         policy: [1 or B, Q, N] a stationary policy to evaluate instead of maximising (for the
             H-step bound of a controller with ``tol=0, max_iter=H``).
@@ -561,12 +561,14 @@ def imdp_value_iteration(
 
     def expectations_dual(Wv: torch.Tensor) -> torch.Tensor:
         """[Qa, U, N] D(λ) maximised over the levels (a lower bound of the exact backup)."""
-        lam = _levels(Wv, levels)  # [Qa, K]
+        lam = _levels(Wv, levels)  # [Qa, K], λ_0 = 0
         K = lam.shape[1]
         A = (Wv[:, None, :] - lam[:, :, None]).clamp(min=0.0).reshape(Qa * K, N)
-        B = (lam[:, :, None] - Wv[:, None, :]).clamp(min=0.0).reshape(Qa * K, N)
-        D = kernel.contract(A, "lower") - kernel.contract(B, "upper")  # [Qa·K, U·N]
-        D = D.reshape(Qa, K, U, N) + lam[:, :, None, None] * (1.0 - out_hi)[None, None]
+        D = kernel.contract(A, "lower").reshape(Qa, K, U, N)  # [Qa, K, U, N]
+        if K > 1:  # (λ − W)⁺ = 0 at λ = 0
+            B = (lam[:, 1:, None] - Wv[:, None, :]).clamp(min=0.0).reshape(Qa * (K - 1), N)
+            D[:, 1:] -= kernel.contract(B, "upper").reshape(Qa, K - 1, U, N)
+            D[:, 1:] += lam[:, 1:, None, None] * (1.0 - out_hi)[None, None]
         return D.amax(dim=1)
 
     def backup(V: torch.Tensor, with_policy: bool):
@@ -625,7 +627,7 @@ def imdp_value_iteration(
 def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                     inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
                     tol: float = 1e-6, max_iter: int = 10_000, method: str = "auto",
-                    levels: int = 16, window_mass: float = 1e-9,
+                    levels: int = 32, window_mass: float = 1e-9,
                     dtype: torch.dtype = torch.float64, device=None,
                     progress: Optional[bool] = None, callback=None) -> ImdpSynthesis:
     """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
@@ -685,3 +687,52 @@ def best_of(ssr_result, imdp_result: ImdpSynthesis, batch: int = 0) -> BestOf:
     s = ssr_result.solution.satisfaction[batch].cpu().double().numpy().reshape(grid.cells)
     i = imdp_result.satisfaction_map
     return BestOf(np.maximum(s, i), i > s)
+
+
+def closed_loop(result: ImdpSynthesis, regions: Mapping, x0: torch.Tensor, theta,
+                horizon: int, *, seed: int = 0) -> torch.Tensor:
+    """Simulate the IMDP controller on the true plant: whether each loop accepts within H.
+
+    The controller reads the DFA letter of the real output (q0 → τ(q0, L(x0)) first), applies
+    u = inputs[policy(q, cell of x)], and the plant moves x⁺ = f(x, u; θ) + w. A loop that
+    leaves the grid counts as not accepting (the IMDP gives the outside value 0).
+
+    Args:
+        x0: [T, n] initial states inside the grid; theta: [k] or [T, k] the true parameters.
+    Returns:
+        BoolTensor [T].
+    """
+    system, grid, dfa = result.system, result.grid, result.dfa
+    gen = torch.Generator().manual_seed(int(seed))
+    x = torch.as_tensor(x0, dtype=torch.float64).clone()
+    T, n = x.shape
+    th = torch.as_tensor(np.asarray(theta), dtype=torch.float64).expand(T, -1)
+    chol = torch.as_tensor(system.noise.chol, dtype=torch.float64)
+    C = torch.as_tensor(system.C, dtype=torch.float64)
+    delta = dfa.delta_tensor()
+    acc = torch.as_tensor(dfa.accepting)
+    policy = result.solution.policy[0].cpu()  # [Q, N]
+    inputs = torch.as_tensor(result.inputs, dtype=torch.float64)
+
+    def letters(z):
+        y = z @ C.T
+        out = torch.zeros(T, dtype=torch.long)
+        for i, name in enumerate(dfa.aps):
+            out |= regions[name].contains(y).long() << i
+        return out
+
+    q = delta[dfa.initial, letters(x)]
+    alive = grid.locate(x) >= 0
+    done = acc[q]
+    for _ in range(horizon):
+        run = alive & ~done
+        if not bool(run.any()):
+            break
+        cell = grid.locate(x).clamp(min=0)
+        a = policy[q, cell].clamp(min=0)
+        x = torch.where(run[:, None], system.mean(x, inputs[a], th)
+                        + torch.randn(T, n, generator=gen, dtype=torch.float64) @ chol.T, x)
+        alive = alive & (grid.locate(x) >= 0)
+        q = torch.where(run & alive, delta[q, letters(x)], q)
+        done = done | (alive & acc[q])
+    return done

@@ -1,0 +1,268 @@
+"""The interval-MDP certificate (DESIGN §10): bounds, adversary, Storm, closed loop."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import linprog
+from scipy.stats import norm
+
+from ssr_torch.grid import Grid, input_levels
+from ssr_torch.imdp import (best_of, cell_status, closed_loop, imdp_bounds, imdp_value_iteration,
+                            o_maximise, synthesize_imdp)
+from ssr_torch.models import get_model
+from ssr_torch.refinement import clopper_pearson_upper
+from ssr_torch.spec import MAY, MUST, NONE, Box
+from ssr_torch.systems import (GaussianNoise, LinearParametricSystem, NonlinearParametricSystem,
+                               ParameterSet)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # small tensors: a second thread only adds contention on a shared machine
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def linear_case(n, radius=0.09):
+    """conf/system/linear.yaml on an n × n grid (region bounds on cell edges for n = 10, 20)."""
+    s = LinearParametricSystem(0.9 * np.eye(2), 0.7 * np.eye(2), GaussianNoise(0.5 * np.eye(2)),
+                               ParameterSet.box([-radius] * 2, [radius] * 2), [0, 0], [-1, -1],
+                               [1, 1])
+    regions = {"p1": Box((4.0, -4.0), (10.0, 0.0)), "p2": Box((4.0, 0.0), (10.0, 4.0))}
+    return s, Grid([-10, -10], [10, 10], (n, n)), "!p2 U p1", regions, 3
+
+
+def vanderpol_case(n):
+    """conf/system/vanderpol.yaml on an n × n grid."""
+    s = NonlinearParametricSystem(get_model("vanderpol").fn, 2, 1, GaussianNoise(0.2 * np.eye(2)),
+                                  ParameterSet.box([0.7], [1.3]), [1.0], [-1.0], [1.0],
+                                  params={"tau": 0.1})
+    regions = {"p1": Box((-3.0, -3.0), (3.0, 3.0)), "p2": Box((2.0, -1.0), (3.0, 1.0))}
+    return s, Grid([-3, -3], [3, 3], (n, n)), "p1 U p2", regions, 5
+
+
+def sampled_probabilities(system, grid, kernel, rows, samples, rng):
+    """Exact P(x⁺ ∈ cell j) (scipy normal CDFs) for x uniform in the row's cell and θ uniform in
+    Θ's box and at its vertices, for the listed successors j of each row, plus the outside."""
+    U, N = kernel.n_inputs, kernel.n_cells
+    idx, _, _ = kernel.row_successors(torch.as_tensor(rows))
+    centres = grid.centres().numpy()
+    sigma = system.noise.sigma
+    ts = system.theta_set
+    out = []
+    for k, r in enumerate(rows):
+        u, n = divmod(int(r), N)
+        x = centres[n] + (rng.uniform(-0.5, 0.5, (samples, grid.dim)) * grid.width)
+        th = np.concatenate([rng.uniform(ts.lo, ts.hi, (samples - len(ts.vertices), ts.dim)),
+                             ts.vertices])
+        m = system.mean(torch.as_tensor(x), torch.as_tensor(kernel.inputs[u]).expand(samples, -1),
+                        torch.as_tensor(th)).numpy()  # [samples, n]
+        j = idx[k].numpy()
+        P = np.ones((samples, len(j)))
+        for d in range(grid.dim):
+            jd = (j // int(np.prod(grid.cells[d + 1:]))) % grid.cells[d]
+            e = grid.edges(d)
+            P *= (norm.cdf((e[jd + 1][None] - m[:, d:d + 1]) / sigma[d])
+                  - norm.cdf((e[jd][None] - m[:, d:d + 1]) / sigma[d]))
+        out.append((P, 1.0 - P.sum(axis=1)))
+    return out
+
+
+def containment_violations(system, grid, kernel, seed=0, n_rows=40, samples=64):
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(kernel.n_inputs * kernel.n_cells, size=n_rows, replace=False)
+    _, lo, hi = kernel.row_successors(torch.as_tensor(rows))
+    bad = 0
+    for k, (P, out) in enumerate(sampled_probabilities(system, grid, kernel, rows, samples, rng)):
+        l, h = lo[k].numpy(), hi[k].numpy()
+        # listed successors with P̲ = 0 are lumped into the outside state (their P̄ is 0)
+        lumped = (P * (l == 0)[None]).sum(axis=1)
+        listed = np.where((l == 0)[None], 0.0, P)
+        bad += int((listed < l[None]).sum() + (listed > h[None]).sum())
+        o = out + lumped
+        tol = 1e-13  # the test's own rounding of 1 − Σ P
+        bad += int((o < float(kernel.out_lower[rows[k]]) - tol).sum()
+                   + (o > float(kernel.out_upper[rows[k]]) + tol).sum())
+    return bad
+
+
+@pytest.mark.parametrize("case", [linear_case(10), linear_case(40), vanderpol_case(12),
+                                  vanderpol_case(30)], ids=["lin10", "lin40", "vdp12", "vdp30"])
+def test_bounds_contain_sampled_probabilities(case):
+    system, grid, _, _, ipa = case
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    assert containment_violations(system, grid, k) == 0
+    # the bounds are not vacuous: most listed rows have real mass bounds
+    assert float(k.lower[0].sum(dim=1).max()) > 0.3
+
+
+def test_containment_catches_a_smaller_theta():
+    """An IMDP built for Θ = {0} does not contain the transitions of θ ∈ [−0.09, 0.09]²."""
+    system, grid, *_ = linear_case(40)
+    small, *_ = linear_case(40, radius=0.0)
+    k = imdp_bounds(small, grid, input_levels(system.input_lo, system.input_hi, 3))
+    assert containment_violations(system, grid, k) > 0
+
+
+def test_exact_cell_labels():
+    system, grid, _, regions, _ = linear_case(10)  # h = 2: region bounds on cell edges
+    st = cell_status(system, grid, regions, ["p1"]).reshape(10, 10)
+    # p1 = [4, 10] × [−4, 0]: cells 7..9 along axis 0, 3..4 along axis 1 lie inside
+    want = torch.full((10, 10), NONE, dtype=torch.int8)
+    want[7:, 3:5] = MUST
+    assert torch.equal(st, want)
+    g2 = Grid([-10, -10], [10, 10], (15, 15))  # edges off the region bounds: partial cells
+    st2 = cell_status(system, g2, regions, ["p1"]).reshape(15, 15)
+    c = g2.centres().reshape(15, 15, 2)
+    inside = (c[..., 0] > 4) & (c[..., 1] < 0) & (c[..., 1] > -4)
+    assert bool((st2[~inside] != MUST).all())
+    assert int((st2 == MAY).sum()) > 0 and int((st2 == MUST).sum()) > 0
+
+
+def lp_minimum(v, lo, hi, olo, ohi):
+    c = np.concatenate([v, [0.0]])
+    res = linprog(c, A_eq=np.ones((1, len(c))), b_eq=[1.0],
+                  bounds=list(zip(np.r_[lo, olo], np.r_[hi, ohi])), method="highs")
+    assert res.status == 0
+    return res.fun
+
+
+def test_o_maximise_against_lp():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        S = int(rng.integers(1, 9))
+        p = rng.dirichlet(np.ones(S + 1))  # a feasible point: bounds around it
+        lo = np.clip(p[:-1] - rng.uniform(0, 0.3, S), 0, 1)
+        hi = np.clip(p[:-1] + rng.uniform(0, 0.3, S), 0, 1)
+        olo, ohi = max(0.0, p[-1] - rng.uniform(0, 0.2)), min(1.0, p[-1] + rng.uniform(0, 0.2))
+        v = rng.uniform(0, 1, S)
+        v[rng.uniform(size=S) < 0.2] = 0.0  # ties with the outside state
+        got = o_maximise(torch.tensor(v)[None, None], torch.tensor(lo)[None],
+                         torch.tensor(hi)[None], torch.tensor([olo]), torch.tensor([ohi]))
+        assert abs(float(got) - lp_minimum(v, lo, hi, olo, ohi)) < 1e-9
+
+
+def test_o_maximise_against_vertex_enumeration():
+    """Brute force: the minimum of a linear function over {P̲ ≤ p ≤ P̄, Σp = 1} is at a vertex,
+    where all but one coordinate sit at a bound."""
+    import itertools
+
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        S = 4
+        p = rng.dirichlet(np.ones(S + 1))
+        lo = np.clip(p - rng.uniform(0, 0.4, S + 1), 0, 1)
+        hi = np.clip(p + rng.uniform(0, 0.4, S + 1), 0, 1)
+        v = np.r_[rng.uniform(0, 1, S), 0.0]  # the last one is the outside state
+        best = np.inf
+        for free in range(S + 1):
+            others = [i for i in range(S + 1) if i != free]
+            for pick in itertools.product((0, 1), repeat=S):
+                q = np.empty(S + 1)
+                q[others] = np.where(np.array(pick) == 0, lo[others], hi[others])
+                q[free] = 1.0 - q[others].sum()
+                if lo[free] - 1e-12 <= q[free] <= hi[free] + 1e-12:
+                    best = min(best, float(q @ v))
+        got = o_maximise(torch.tensor(v[:S])[None, None], torch.tensor(lo[:S])[None],
+                         torch.tensor(hi[:S])[None], torch.tensor(lo[S:]), torch.tensor(hi[S:]))
+        assert abs(float(got) - best) < 1e-9
+
+
+def test_dual_levels_below_exact_and_tight_with_many_levels():
+    system, grid, f, regions, ipa = linear_case(20)
+    exact = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+                            tol=0, max_iter=15).satisfaction_map
+    few = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="dual",
+                          levels=4, tol=0, max_iter=15).satisfaction_map
+    many = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="dual",
+                           levels=4000, tol=0, max_iter=15).satisfaction_map
+    assert (few <= exact + 1e-12).all() and (many <= exact + 1e-12).all()
+    assert (exact - few).max() > 1e-3  # few levels do lose something
+    assert (exact - many).max() < 1e-3
+
+
+stormpy = pytest.importorskip("stormpy")
+
+
+@pytest.mark.parametrize("case", [linear_case(10), vanderpol_case(12)], ids=["lin10", "vdp12"])
+def test_agrees_with_storm(tmp_path, case):
+    from ssr_torch.storm import export_imdp_drn, storm_imdp_values
+
+    system, grid, f, regions, ipa = case
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+                        tol=1e-10, max_iter=100_000)
+    assert r.solution.converged
+    active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
+                             r.dfa.sink)
+    storm = storm_imdp_values(tmp_path / "imdp.drn")
+    ours = r.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    assert ours.max() > 0.15  # not trivial
+    assert np.abs(storm[: len(ours)] - ours).max() < 1e-6
+
+
+def test_storm_catches_a_wrong_kernel(tmp_path):
+    """Storm on the IMDP for Θ = [−0.09, 0.09]² disagrees with our iteration for Θ = {0}."""
+    from ssr_torch.storm import export_imdp_drn, storm_imdp_values
+
+    system, grid, f, regions, ipa = linear_case(10)
+    small, *_ = linear_case(10, radius=0.0)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10)
+    wrong = synthesize_imdp(small, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10)
+    active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
+                             r.dfa.sink)
+    storm = storm_imdp_values(tmp_path / "imdp.drn")
+    ours = wrong.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    assert np.abs(storm[: len(ours)] - ours).max() > 1e-3
+
+
+def monte_carlo(certified_for, plant, thetas, H=20, cells=12, loops=400, alpha=0.01, seed=0):
+    """(violations, checks): Clopper–Pearson upper bounds of P(accept within H) below V_H."""
+    system, grid, f, regions, ipa = certified_for
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-6,
+                        max_iter=60)
+    ev = imdp_value_iteration(r.kernel, r.successors, torch.tensor(r.dfa.accepting),
+                              initial=r.dfa.initial, sink=r.dfa.sink, tol=0, max_iter=H,
+                              method="sort", policy=r.solution.policy)
+    bound = ev.satisfaction[0].numpy()
+    rng = np.random.default_rng(seed)
+    chosen = rng.choice(np.nonzero(bound > 0.05)[0], size=cells, replace=False)
+    level = alpha / (cells * len(thetas))
+    centres = grid.centres().numpy()[chosen]
+    violations = 0
+    for i, th in enumerate(thetas):
+        x0 = (centres[:, None] + rng.uniform(-0.5, 0.5, (cells, loops, 2)) * grid.width)
+        acc = closed_loop(r, regions, torch.as_tensor(x0.reshape(-1, 2)), th, H,
+                          seed=seed + i).reshape(cells, loops).numpy()
+        upper = clopper_pearson_upper(acc.sum(axis=1), loops, level)
+        violations += int((upper < bound[chosen]).sum())
+    return violations, cells * len(thetas)
+
+
+def test_monte_carlo_linear_controller():
+    case = linear_case(20)
+    thetas = list(case[0].theta_set.vertices) + [np.zeros(2)]
+    violations, checks = monte_carlo(case, case[0], thetas)
+    assert checks == 60 and violations == 0
+
+
+def test_monte_carlo_catches_a_plant_outside_theta():
+    """A certificate for Θ = {0} fails on plants with θ far outside it."""
+    case = linear_case(20, radius=0.0)
+    thetas = [np.array([-1.5, 1.5]), np.array([-1.5, -1.5])]
+    violations, _ = monte_carlo(case, case[0], thetas)
+    assert violations > 0
+
+
+def test_best_of_takes_the_higher_bound():
+    from ssr_torch.pipeline import build_abstraction, synthesize
+
+    system, grid, f, regions, ipa = linear_case(20)
+    ssr = synthesize(build_abstraction(system, grid, f, regions, ipa))
+    imdp = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+                           tol=0, max_iter=30)
+    b = best_of(ssr, imdp)
+    s = ssr.solution.satisfaction[0].numpy().reshape(grid.cells)
+    assert np.array_equal(b.satisfaction, np.maximum(s, imdp.satisfaction_map))
+    assert np.array_equal(b.use_imdp, imdp.satisfaction_map > s)
