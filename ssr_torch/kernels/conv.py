@@ -24,7 +24,7 @@ from typing import List
 import torch
 
 from ..errors import InputError
-from . import (Kernel, compose_errors, factor_error, gamma, interval_mass, register, take_rows,
+from . import (Kernel, factor_error, gamma, interval_mass, register, take_rows,
                unit_roundoff)
 from .exact import window_halfwidth
 
@@ -114,6 +114,7 @@ class ConvKernel(Kernel):
         self.methods: List[str] = []
         self.taps: List[torch.Tensor] = []  # per axis [s, 2w+1]: K_φ[δ], δ = −w..w
         self.spectra: List[torch.Tensor] = []  # per axis [s, nfft//2+1] (FFT axes only)
+        self.half_mass: List[torch.Tensor] = []  # per axis [s, n+2w]: ½·(K_φ ⋆ 1_grid) (FFT axes)
         self.nfft: List[int] = []
         kept = 1.0
         for a in range(d):
@@ -135,8 +136,16 @@ class ConvKernel(Kernel):
                 # full convolution with g[t] = K[w − t]: y[m] = C(m − w), m = 0 .. n+2w−1
                 self.spectra.append(torch.fft.rfft(K.flip(-1), n=L).to(
                     torch.complex128 if dtype == torch.float64 else torch.complex64))
+                # the FFT correlates x − ½ (half the 2-norm, so half the FFT error bound) and
+                # adds back ½ times the correlation of the grid's indicator (a direct float64
+                # sum, on the CPU: cuDNN might pick an FFT algorithm)
+                ones = torch.ones(1, 1, grid.cells[a], dtype=torch.float64)
+                B = torch.nn.functional.conv1d(torch.nn.functional.pad(ones, (2 * w, 2 * w)),
+                                               K.cpu()[:, None, :])[0]
+                self.half_mass.append((0.5 * B).to(device=self.device, dtype=dtype))
             else:
                 self.spectra.append(None)
+                self.half_mass.append(None)
         self.lost_mass_max = max(0.0, 1.0 - kept)
         self.terms_per_row = math.prod(min(n, 2 * w + 1) for n, w in zip(grid.cells, self.halfwidth))
 
@@ -174,32 +183,37 @@ class ConvKernel(Kernel):
     def expectation_error(self) -> float:
         """Rounding bound from the axis passes of :meth:`prepare` (DESIGN §6).
 
-        Pass a correlates each line x (n_a entries, bounded by 1 + E_{a−1}) with the float64
-        taps g of one phase (2w_a + 1 masses, ℓ1 error e_a = ``factor_error(2w_a + 1)`` against
-        the exact ones, so ‖g‖₁ ≤ 1 + e_a); :func:`compose_errors` chains the passes with
-        s_a = (rounding of the pass per unit of input bound) + e_a. The gather is exact.
+        Pass a correlates each line x (n_a entries with |x − x*| ≤ E, x* ∈ [0, 1] the exact
+        values) with the float64 taps g of one phase (2w_a + 1 masses, ℓ1 error
+        e = ``factor_error(2w_a + 1)`` against the exact ones, ‖g‖₁ ≤ 1 + e). The exact taps
+        sum to ≤ 1, so the input error passes through unamplified: E_a = E + (error of the
+        pass). The gather is exact.
 
-        Direct pass: taps rounded to the dtype (relative u, e_a += u(1 + e_a)), each output a
-        sum of k = min(n_a, 2w_a + 1) non-negative products (padding zeros are exact): rounding
-        ≤ γ_k·(1 + e_a). On CUDA the sum is done tap by tap (not by cuDNN, whose FFT and
-        Winograd algorithms would break this componentwise bound).
+        Direct pass: taps rounded to the dtype (e' = e + u(1 + e)), each output a sum of
+        k = min(n_a, 2w_a + 1) non-negative products (padding zeros are exact):
+        E_a = E + (1 + E)·(γ_k·(1 + e') + e'). On CUDA the sum is done tap by tap (not by cuDNN,
+        whose FFT and Winograd algorithms would break this componentwise bound).
 
-        FFT pass: z = IFFT(X ⊙ Ĝ), X = FFT(x) of length L, Ĝ the spectrum of g computed in
-        float64 and rounded to the dtype. With ε = ``fft_error(L, dtype)``, ε64 its float64
-        value, ‖G‖∞ ≤ ‖g‖₁ = g1 and ‖ΔĜ‖∞ ≤ ‖ΔĜ‖₂ ≤ ε64·√L·g1 (+ u·|Ĝ| from the cast) =: dG,
-        Gm = g1 + dG, c = √2·γ_2 (a complex product, Higham Lemma 3.5): since ‖IFFT(v)‖∞ ≤
-        ‖v‖₂/√L and ‖X‖₂ = √L‖x‖₂,
+        FFT pass: x' = fl(x − ½) (error ≤ u(½ + E)), z = IFFT(X ⊙ Ĝ) with X = FFT(x') of
+        length L and Ĝ the spectrum of g computed in float64 and rounded to the dtype, then
+        y = fl(z + ½B̂) with B̂ = ½·(g ⋆ 1_grid) from a float64 direct sum (error dB =
+        γ_{2w+1}(u64)(1 + e) + u(1 + e)(1 + γ)). With ε = ``fft_error(L, dtype)``, ε64 its float64
+        value, ‖G‖∞ ≤ ‖g‖₁ = g1, ‖ΔĜ‖∞ ≤ ‖ΔĜ‖₂ ≤ ε64·√L·g1 (+ u·|Ĝ| from the cast) =: dG,
+        Gm = g1 + dG, c = √2·γ_2 (a complex product, Higham Lemma 3.5), ‖IFFT(v)‖∞ ≤
+        ‖v‖₂/√L and ‖X‖₂ = √L‖x'‖₂:
 
-            ‖ẑ − z‖∞ ≤ ‖x‖₂·[(ε + u(1 + ε))(1 + c)·Gm(1 + ε) + c·Gm(1 + ε) + Gm·ε + dG]
+            ‖ẑ − g ⋆ x'‖∞ ≤ ‖x'‖₂·[(ε + u(1 + ε))(1 + c)·Gm(1 + ε) + c·Gm(1 + ε) + Gm·ε + dG]
 
-        (inverse transform with its 1/L scaling; product; forward transform; spectrum), and
-        ‖x‖₂ ≤ √n_a·(1 + E_{a−1}): a per-entry bound from Higham's 2-norm bound. The output
-        length n_a + 2w_a ≤ L, so the circular correlation does not wrap.
+        (inverse transform with its 1/L scaling; product; forward transform; spectrum) and
+        ‖x'‖₂ ≤ √n_a·(½ + E)(1 + u): a per-entry bound from Higham's 2-norm bound. Adding
+        the taps' error e(1 + E), ½dB, the error of x' through g and the rounding of the
+        final sum (≤ 2u(1 + E)) gives E_a. The output length n_a + 2w_a ≤ L, so the circular
+        correlation does not wrap.
         """
-        u = unit_roundoff(self.dtype)
+        u, u64 = unit_roundoff(self.dtype), unit_roundoff(torch.float64)
         f64 = self.dtype == torch.float64
         c = math.sqrt(2.0) * gamma(2, u)
-        stages = []
+        E = 0.0
         for n, w, L, m in zip(self.grid.cells, self.halfwidth, self.nfft, self.methods):
             e = factor_error(2 * w + 1)
             g1 = 1.0 + e
@@ -210,11 +224,14 @@ class ConvKernel(Kernel):
                 Gm = g1 + dG
                 per_norm = ((eps + u * (1.0 + eps)) * (1.0 + c) * Gm * (1.0 + eps)
                             + c * Gm * (1.0 + eps) + Gm * eps + dG)
-                stages.append(math.sqrt(n) * per_norm + e)
+                gam = gamma(2 * w + 1, u64)
+                dB = gam * g1 + (0.0 if f64 else u * g1 * (1.0 + gam))
+                E = (E + e * (1.0 + E) + 2.0 * u * (1.0 + E) + 0.5 * dB
+                     + (0.5 + E) * ((1.0 + u) * math.sqrt(n) * per_norm + g1 * u))
             else:
                 e = e if f64 else e + u * (1.0 + e)
-                stages.append(gamma(min(n, 2 * w + 1), u) * (1.0 + e) + e)
-        return compose_errors(stages)
+                E = E + (1.0 + E) * (gamma(min(n, 2 * w + 1), u) * (1.0 + e) + e)
+        return E
 
     def _axis_pass(self, X: torch.Tensor, a: int) -> torch.Tensor:
         """Full 1-D convolution of X along axis ``a + 2`` with the s phase kernels of axis a.
@@ -229,8 +246,9 @@ class ConvKernel(Kernel):
         rows = Xm.reshape(-1, n)
         if self.methods[a] == "fft":
             L = self.nfft[a]
-            Y = torch.fft.irfft(torch.fft.rfft(rows, n=L)[:, None, :] * self.spectra[a][None], n=L)
-            Y = Y[..., : n + 2 * w]
+            X = torch.fft.rfft(rows - 0.5, n=L)  # zero padding beyond n: the outside state
+            Y = torch.fft.irfft(X[:, None, :] * self.spectra[a][None], n=L)[..., : n + 2 * w]
+            Y = Y + self.half_mass[a]
         elif rows.is_cuda:  # tap by tap: a known order of summation (see expectation_error)
             padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
             K, m = self.taps[a], n + 2 * w
