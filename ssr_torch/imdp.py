@@ -511,7 +511,7 @@ def imdp_value_iteration(
         accepting: [Q] bool.
         method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
             ``dual`` (levels; separable, cost ∝ levels × an SSR exact-kernel sweep) or ``auto``
-            (sort when U·N·S ≤ 2·10⁷).
+            (sort when U·N·S ≤ 2·10⁶).
         levels: number of levels λ of the dual backup (evenly spaced on [0, max W]).
         block: elements per temporary of the sort backup (memory: about 6 such tensors).
         policy: [1 or B, Q, N] a stationary policy to evaluate instead of maximising (for the
@@ -524,7 +524,7 @@ def imdp_value_iteration(
     U, N = kernel.n_inputs, kernel.n_cells
     S = kernel.successors_per_row
     if method == "auto":
-        method = "sort" if U * N * S <= 2 * 10**7 else "dual"
+        method = "sort" if U * N * S <= 2 * 10**6 else "dual"
     if method not in ("sort", "dual"):
         raise InputError("abstraction.imdp_method", f"must be sort, dual or auto, got {method!r}")
     if levels < 1:
@@ -654,7 +654,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     seconds["bounds"] = time.perf_counter() - t
     S = kernel.successors_per_row
     chosen = method if method != "auto" else (
-        "sort" if len(U) * grid.n_cells * S <= 2 * 10**7 else "dual")
+        "sort" if len(U) * grid.n_cells * S <= 2 * 10**6 else "dual")
     t = time.perf_counter()
     sol = imdp_value_iteration(kernel, succ, torch.tensor(dfa.accepting), initial=dfa.initial,
                                sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
