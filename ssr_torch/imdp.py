@@ -226,9 +226,10 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     hi = torch.empty(U * N, n, dtype=torch.float64)
     for s in range(0, U * N, chunk):
         xs = x_rows[s:s + chunk]
-        # the cell [c − h/2, c + h/2], rounded outwards (c ± h/2 may round inwards)
-        box = I.Interval(torch.nextafter(xs - half, torch.tensor(-math.inf, dtype=torch.float64)),
-                         torch.nextafter(xs + half, torch.tensor(math.inf, dtype=torch.float64)))
+        # the cell [c − h/2, c + h/2] widened by a few ulps: c and h are rounded, the true
+        # edges are lo + k·(hi − lo)/n
+        pad = 8 * torch.finfo(torch.float64).eps * (xs.abs() + half)
+        box = I.Interval(xs - half - pad, xs + half + pad)
         try:
             out = I.bound(lambda x, u, t: system.mean(x, u, t), box, u_rows[s:s + chunk], th)
         except (TypeError, NotImplementedError, AttributeError, ValueError, RuntimeError) as err:
