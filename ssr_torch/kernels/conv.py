@@ -248,7 +248,7 @@ class ConvKernel(Kernel):
             L = self.nfft[a]
             X = torch.fft.rfft(rows - 0.5, n=L)  # zero padding beyond n: the outside state
             Y = torch.fft.irfft(X[:, None, :] * self.spectra[a][None], n=L)[..., : n + 2 * w]
-            Y = Y + self.half_mass[a]
+            Y.add_(self.half_mass[a])
         elif rows.is_cuda:  # tap by tap: a known order of summation (see expectation_error)
             padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
             K, m = self.taps[a], n + 2 * w
