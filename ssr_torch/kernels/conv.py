@@ -196,8 +196,8 @@ class ConvKernel(Kernel):
 
         FFT pass: x' = fl(x − ½) (error ≤ u(½ + E)), z = IFFT(X ⊙ Ĝ) with X = FFT(x') of
         length L and Ĝ the spectrum of g computed in float64 and rounded to the dtype, then
-        y = fl(z + ½B̂) with B̂ = ½·(g ⋆ 1_grid) from a float64 direct sum (error dB =
-        γ_{2w+1}(u64)(1 + e) + u(1 + e)(1 + γ)). With ε = ``fft_error(L, dtype)``, ε64 its float64
+        y = fl(z + ½B̂) with B̂ = g ⋆ 1_grid from a float64 direct sum, rounded to the dtype
+        (|B̂ − g ⋆ 1_grid| ≤ dB = γ_{2w+1}(u64)(1 + e) + u(1 + e)(1 + γ)). With ε = ``fft_error(L, dtype)``, ε64 its float64
         value, ‖G‖∞ ≤ ‖g‖₁ = g1, ‖ΔĜ‖∞ ≤ ‖ΔĜ‖₂ ≤ ε64·√L·g1 (+ u·|Ĝ| from the cast) =: dG,
         Gm = g1 + dG, c = √2·γ_2 (a complex product, Higham Lemma 3.5), ‖IFFT(v)‖∞ ≤
         ‖v‖₂/√L and ‖X‖₂ = √L‖x'‖₂:
