@@ -20,7 +20,7 @@ from .systems import LinearParametricSystem
 
 __all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
            "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
-           "gamma_norm_bound", "jacobian_norm_bound", "relation_metric"]
+           "gamma_norm_bound", "jacobian_norm_bound", "relation_metric", "ellipsoid_shift_norm"]
 
 
 def tv_gaussian(g):
@@ -36,12 +36,28 @@ def tv_gaussian(g):
 
 
 def delta1_linear(system: LinearParametricSystem) -> float:
-    """δ1 of Thm 1 for x⁺ = Ax + Bu + Eθ + w: max over the vertices v of Θ of tv(‖E(v − θ0)‖_Σ).
+    """δ1 of Thm 1 for x⁺ = Ax + Bu + Eθ + w: sup over Θ of tv(‖E(θ − θ0)‖_Σ).
 
-    ‖E(θ − θ0)‖_Σ is convex in θ, so its sup over the polytope Θ sits at a vertex.
+    Polytope Θ: ‖E(θ − θ0)‖_Σ is convex in θ, so its sup sits at a vertex. Ellipsoid Θ =
+    {c + W z : ‖z‖ ≤ 1}, W = r·M^{-1/2} (DESIGN §11): the sup is ‖L⁻¹E(c − θ0) + L⁻¹EW z‖ over
+    the unit ball, exactly r·‖L⁻¹E M^{-1/2}‖₂ when θ0 = c and at most ‖L⁻¹E(c − θ0)‖ + that
+    otherwise (triangle inequality); a relative 1e-9 covers the rounding of M^{-1/2} and the SVD.
     """
-    shifts = (system.theta_set.vertices - system.theta0) @ system.E.T  # [V, n]
+    ts = system.theta_set
+    if ts.kind == "ellipsoid":
+        return float(tv_gaussian(ellipsoid_shift_norm(system.E, system.noise.chol, ts, system.theta0)))
+    shifts = (ts.vertices - system.theta0) @ system.E.T  # [V, n]
     return float(np.max(tv_gaussian(system.noise.norm(shifts))))
+
+
+def ellipsoid_shift_norm(E: np.ndarray, chol: np.ndarray, theta_set, theta0) -> float:
+    """sup over the ellipsoid Θ of ‖L⁻¹E(θ − θ0)‖₂ (upper bound, exact when θ0 = c).
+
+    E [n, k], chol L [n, n]; see :func:`delta1_linear`. Returns a float.
+    """
+    LE = np.linalg.solve(chol, E)  # L⁻¹E [n, k]
+    off = float(np.linalg.norm(LE @ (theta_set.center - np.asarray(theta0, dtype=np.float64))))
+    return (off + float(np.linalg.norm(LE @ theta_set.half_axes, 2))) * (1 + 1e-9)
 
 
 @dataclass(frozen=True)
@@ -279,6 +295,15 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     not depend on θ). The enclosure over all of Θ's bounding box (mean-value form ∩ the
     naive difference, as :func:`ssr_torch.intervals.difference_bound`) is also sound; the
     smaller of the two is returned. Args: x [R, n], half [n] ≥ 0. Returns [R].
+
+    An ellipsoid Θ = {c + W z : ‖z‖ ≤ 1} (DESIGN §11) has no vertices; its support function
+    takes their place: θ − θ0 = (c − θ0) + W z, so for every M ∈ J
+
+        ‖L⁻¹M(θ − θ0)‖ ≤ ‖L⁻¹M(c − θ0)‖ + ‖L⁻¹M W‖₂,
+
+    and sup over M ∈ J is bounded by the interval enclosures of L⁻¹J(c − θ0) (:func:`norm_upper`)
+    and of L⁻¹J W (an interval matrix holding every L⁻¹MW, M ∈ J, bounded by the sound
+    :func:`spectral_norm_upper`). For θ0 = c and J a point matrix this is √c·‖L⁻¹J M^{-1/2}‖₂.
     """
     from . import intervals as I
 
@@ -287,7 +312,12 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     th = _theta_box(system)
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
     seg = I.hull(th, th0)  # holds every segment [θ0, θ] (θ0 ∈ Θ up to the check's tolerance)
-    dv = torch.as_tensor(system.theta_set.vertices, dtype=torch.float64) - th0  # [V, k]
+    ts = system.theta_set
+    if ts.kind == "ellipsoid":
+        W = torch.as_tensor(ts.half_axes, dtype=torch.float64)  # [k, k], symmetric
+        off = torch.as_tensor(ts.center, dtype=torch.float64) - th0  # [k]
+    else:
+        dv = torch.as_tensor(ts.vertices, dtype=torch.float64) - th0  # [V, k]
     diag = torch.diagonal(Linv)
     if torch.equal(Linv, torch.diag(diag)):  # diagonal Σ: L⁻¹ scales the axes (exact per axis)
         whiten = lambda iv: iv * diag  # noqa: E731
@@ -303,18 +333,29 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
         naive = I.bound(f_theta, th, box, us) - I.bound(f_theta, th0, box, us)
         g = I.Interval(torch.maximum(mv.lo, naive.lo), torch.minimum(mv.hi, naive.hi))
         whole = I.norm_upper(whiten(g))  # [r]
-        per_v = (J.unsqueeze(-3) * dv[:, None, :]).sum(-1)  # [r, V, n]
-        verts = I.norm_upper(whiten(per_v)).amax(-1)  # [r]
+        if ts.kind == "ellipsoid":
+            LJ = whiten(J.mT).mT  # L⁻¹J, [r, n, k]
+            centre = I.norm_upper(I.matmul_const(off[None], LJ)[..., 0])  # ‖L⁻¹J(c − θ0)‖
+            # + sup ‖L⁻¹JW‖₂; the relative 1e-9 covers the rounding of W = r·M^{-1/2}
+            verts = (centre + I.spectral_norm_upper(I.matmul_const(W, LJ))) * (1 + 1e-9)
+        else:
+            per_v = (J.unsqueeze(-3) * dv[:, None, :]).sum(-1)  # [r, V, n]
+            verts = I.norm_upper(whiten(per_v)).amax(-1)  # [r]
         out[s:s + BOUND_CHUNK] = torch.minimum(whole, verts)
     return out
 
 
 def gamma_norm_sampled(system, x, u, half, samples: int = 16, seed: int = 0) -> torch.Tensor:
-    """An estimate (not a bound) of the same sup by sampling the box and the vertices of Θ."""
+    """An estimate (not a bound) of the same sup by sampling the box and the vertices of Θ
+    (an ellipsoid: 2k + 8 points of its boundary, :func:`ssr_torch.refinement.sample_thetas`)."""
+    from .refinement import sample_thetas
+
     gen = torch.Generator().manual_seed(seed)
     Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
     h = torch.as_tensor(half, dtype=torch.float64)
-    verts = torch.as_tensor(system.theta_set.vertices, dtype=torch.float64)
+    ts = system.theta_set
+    pts = sample_thetas(ts, 2 * ts.dim + 8, seed) if ts.kind == "ellipsoid" else ts.vertices
+    verts = torch.as_tensor(pts, dtype=torch.float64)
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
     best = torch.zeros(x.shape[0], dtype=torch.float64)
     for _ in range(samples):

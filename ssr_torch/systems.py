@@ -9,6 +9,7 @@ Noise is w ~ N(0, Σ) with Σ = L Lᵀ; every δ is computed in the whitened nor
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -112,24 +113,73 @@ class GaussianNoise:
 
 @dataclass(frozen=True)
 class ParameterSet:
-    """A bounded convex polytope Θ ⊂ R^m, stored by its vertices.
+    """A bounded convex set Θ ⊂ R^k: a polytope stored by its vertices, or an ellipsoid.
 
-    Build it with :meth:`box`, :meth:`from_vertices` or :meth:`from_halfspaces`.
+    Build it with :meth:`box`, :meth:`from_vertices`, :meth:`from_halfspaces` or
+    :meth:`ellipsoid` (Θ = {θ : (θ − c)ᵀ M (θ − c) ≤ r²}, the confidence sets of DESIGN §11).
 
     Attributes:
-        vertices: [V, m] points whose convex hull is Θ (for a box, its 2^m corners).
-        lo, hi: the bounding box of Θ, [m] each.
+        vertices: [V, m] points whose convex hull is Θ (for a box, its 2^m corners). An
+            ellipsoid has none: reading it raises, so that no bound silently uses sample points.
+        lo, hi: the bounding box of Θ, [m] each (for an ellipsoid rounded outwards).
         is_box: whether Θ is exactly the box [lo, hi].
+        center, shape, radius2: an ellipsoid's c [k], M [k, k] (symmetric positive definite)
+            and r² ≥ 0; None for a polytope.
     """
 
-    vertices: np.ndarray
+    _vertices: Optional[np.ndarray]
     lo: np.ndarray
     hi: np.ndarray
     is_box: bool = False
+    center: Optional[np.ndarray] = None
+    shape: Optional[np.ndarray] = None
+    radius2: Optional[float] = None
 
     @property
     def dim(self) -> int:
-        return self.vertices.shape[1]
+        return self.lo.shape[0]
+
+    @property
+    def kind(self) -> str:
+        """``box``, ``polytope`` or ``ellipsoid``."""
+        return "ellipsoid" if self.shape is not None else ("box" if self.is_box else "polytope")
+
+    @property
+    def vertices(self) -> np.ndarray:
+        if self.shape is not None:
+            raise InputError("system.theta", "an ellipsoidal Θ has no vertices (use its "
+                             "half_axes for bounds, refinement.sample_thetas for Monte Carlo)")
+        return self._vertices
+
+    @property
+    def half_axes(self) -> np.ndarray:
+        """An ellipsoid's W = r·M^{-1/2} [k, k] (symmetric): Θ = {c + W z : ‖z‖₂ ≤ 1}."""
+        if self.shape is None:
+            raise InputError("system.theta", f"a {self.kind} Θ has no half axes")
+        w, V = np.linalg.eigh(self.shape)
+        return (V * np.sqrt(self.radius2 / w)) @ V.T
+
+    @staticmethod
+    def ellipsoid(center, M, radius2, name: str = "system.theta") -> "ParameterSet":
+        """Θ = {θ : (θ − c)ᵀ M (θ − c) ≤ r²} with c [k], M [k, k] symmetric positive definite,
+        r² = ``radius2`` ≥ 0 (DESIGN §11). Its bounding box c ± r·√diag(M⁻¹) is widened by a
+        relative 1e-9 (and one ulp) so that it soundly contains Θ despite rounding."""
+        c = as_vector(center, f"{name}_center")
+        M = as_matrix(M, f"{name}_shape", (len(c), len(c)))
+        if not np.allclose(M, M.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(M).max())):
+            raise InputError(f"{name}_shape", "must be symmetric")
+        M = (M + M.T) / 2
+        w = np.linalg.eigvalsh(M)
+        if w.min() <= 1e-12 * w.max() or w.min() <= 0:
+            raise InputError(f"{name}_shape", "must be positive definite (a bounded ellipsoid); "
+                             f"its eigenvalues span [{w.min():.3g}, {w.max():.3g}]")
+        r2 = float(radius2)
+        if not math.isfinite(r2) or r2 < 0:
+            raise InputError(f"{name}_radius2", f"must be finite and ≥ 0, got {radius2}")
+        half = np.sqrt(r2 * np.diag(np.linalg.inv(M))) * (1 + 1e-9)
+        lo = np.nextafter(c - half, -np.inf)
+        hi = np.nextafter(c + half, np.inf)
+        return ParameterSet(None, lo, hi, False, c, M, r2)
 
     @staticmethod
     def box(lo, hi, name: str = "system.theta") -> "ParameterSet":
@@ -228,10 +278,14 @@ class ParameterSet:
         return ParameterSet(verts, lo, hi, False)
 
     def contains(self, theta, tol: float = 1e-9) -> bool:
-        """Whether θ ∈ conv(vertices) (LP feasibility of a convex combination)."""
+        """Whether θ ∈ Θ: the box test, (θ − c)ᵀM(θ − c) ≤ r²(1 + tol) + tol for an ellipsoid,
+        or LP feasibility of a convex combination of the vertices."""
         theta = np.asarray(theta, dtype=np.float64)
         if self.is_box:
             return bool(np.all(theta >= self.lo - tol) and np.all(theta <= self.hi + tol))
+        if self.shape is not None:
+            d = theta - self.center
+            return bool(d @ self.shape @ d <= self.radius2 * (1 + tol) + tol)
         from scipy.optimize import linprog
 
         V = self.vertices

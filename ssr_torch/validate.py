@@ -28,9 +28,11 @@ log = logging.getLogger("ssr_torch")
 
 
 def validation_thetas(vcfg, system):
-    """θ to test: vertices of Θ, random interior points, extra ones; and whether each is in Θ."""
+    """θ to test: vertices of Θ and random interior points (an ellipsoid: points of its boundary),
+    extra ones; and whether each is in Θ."""
     ts = system.theta_set
-    thetas = [v for v in ts.vertices] + list(sample_thetas(ts, int(vcfg.random_thetas), vcfg.seed))
+    corners = [] if ts.kind == "ellipsoid" else list(ts.vertices)  # ellipsoid: boundary samples
+    thetas = corners + list(sample_thetas(ts, int(vcfg.random_thetas), vcfg.seed))
     extra = [] if vcfg.thetas is None else [np.asarray(t, dtype=float) for t in vcfg.thetas]
     for t in extra:
         if t.shape != (ts.dim,):
