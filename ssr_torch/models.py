@@ -16,12 +16,17 @@ boxes soundly (DESIGN §3). Register it once::
 
 and run ``ssr-synth system=vanderpol system.module=my_package.models system.model=pendulum ...``
 (``system.module`` is imported first so that its decorators run).
+
+A model that is linear in θ, f(x, u; θ) = f0(x, u) + G(x, u) θ, may declare it with
+``theta_linear=(f0, G)``: f0(x, u, **params) → [..., n] and G(x, u, **params) → [..., n, k]
+(plain tensors suffice). That is what :mod:`ssr_torch.learn` needs to estimate θ from data by
+least squares (DESIGN §11).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict
+from typing import Callable, Dict, Optional, Tuple
 
 from . import intervals as I
 from .errors import InputError
@@ -31,23 +36,27 @@ __all__ = ["ModelSpec", "register_model", "get_model", "name_of", "available_mod
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """A registered model and its dimensions (state n, input m, parameter k)."""
+    """A registered model and its dimensions (state n, input m, parameter k); ``theta_linear``
+    is (f0, G) when the model declares f = f0(x, u) + G(x, u) θ (else None)."""
 
     name: str
     fn: Callable
     state_dim: int
     input_dim: int
     param_dim: int
+    theta_linear: Optional[Tuple[Callable, Callable]] = None
 
 
 _MODELS: Dict[str, ModelSpec] = {}
 
 
-def register_model(name: str, *, state_dim: int, input_dim: int, param_dim: int):
-    """Decorator: register ``fn`` under ``name``."""
+def register_model(name: str, *, state_dim: int, input_dim: int, param_dim: int,
+                   theta_linear: Optional[Tuple[Callable, Callable]] = None):
+    """Decorator: register ``fn`` under ``name`` (``theta_linear``: its (f0, G), see above)."""
 
     def deco(fn: Callable) -> Callable:
-        _MODELS[name] = ModelSpec(name, fn, int(state_dim), int(input_dim), int(param_dim))
+        _MODELS[name] = ModelSpec(name, fn, int(state_dim), int(input_dim), int(param_dim),
+                                  theta_linear)
         return fn
 
     return deco
@@ -72,7 +81,20 @@ def available_models() -> list:
     return sorted(_MODELS)
 
 
-@register_model("vanderpol", state_dim=2, input_dim=1, param_dim=1)
+def _vanderpol_f0(x, u, tau: float = 0.1):
+    """Van der Pol's θ-free part f0 = [x1 + τx2, x2 − τx1 + u], [..., 2]."""
+    x1, x2 = x[..., 0], x[..., 1]
+    return I.stack([x1 + tau * x2, x2 - x1 * tau + u[..., 0]], dim=-1)
+
+
+def _vanderpol_G(x, u, tau: float = 0.1):
+    """Van der Pol's ∂f/∂θ = [0, τ(1 − x1²)x2]ᵀ, [..., 2, 1]."""
+    x1, x2 = x[..., 0], x[..., 1]
+    return I.stack([0 * x1, tau * (1 - x1 ** 2) * x2], dim=-1)[..., None]
+
+
+@register_model("vanderpol", state_dim=2, input_dim=1, param_dim=1,
+                theta_linear=(_vanderpol_f0, _vanderpol_G))
 def vanderpol(x, u, theta, tau: float = 0.1):
     """Discrete-time Van der Pol oscillator (paper Sec. V-B):
 
@@ -83,8 +105,20 @@ def vanderpol(x, u, theta, tau: float = 0.1):
                     x2 + (-x1 + theta[..., 0] * (1 - x1 ** 2) * x2) * tau + u[..., 0]], dim=-1)
 
 
-@register_model("linear2", state_dim=2, input_dim=2, param_dim=2)
+def _linear2_f0(x, u, a: float = 0.9, b: float = 0.7):
+    return a * x + b * u
+
+
+def _linear2_G(x, u, a: float = 0.9, b: float = 0.7):
+    import torch
+
+    return torch.eye(2, dtype=x.dtype).expand(*x.shape[:-1], 2, 2)
+
+
+@register_model("linear2", state_dim=2, input_dim=2, param_dim=2,
+                theta_linear=(_linear2_f0, _linear2_G))
 def linear2(x, u, theta, a: float = 0.9, b: float = 0.7):
     """x⁺ = a·x + b·u + θ in 2-D: the linear case study written as a nonlinear model."""
     return I.stack([a * x[..., 0] + b * u[..., 0] + theta[..., 0],
                     a * x[..., 1] + b * u[..., 1] + theta[..., 1]], dim=-1)
+
