@@ -167,6 +167,11 @@ class IntervalKernel:
         Args:
             values: [L, N]. Returns: [L, U·N].
         """
+        return self.contract_tuples(values, which)[:, self._separable_plan()["ids"]]
+
+    def contract_tuples(self, values: torch.Tensor, which: str) -> torch.Tensor:
+        """:meth:`contract` per distinct tuple of axis-rows, [L, G]; row r is column
+        ``tuple_ids[r]`` (rows with equal tuples have equal bounds)."""
         plan = self._separable_plan()
         grid, dim = self.grid, self.grid.dim
         L = values.shape[0]
@@ -177,7 +182,9 @@ class IntervalKernel:
             heads, tails = plan["heads"][k], plan["tails"][k]
             if plan["full"][k]:
                 P = torch.matmul(M[k], T)
-                T = P.reshape(*P.shape[:-2], -1)[..., heads * P.shape[-1] + tails]
+                T = P.reshape(*P.shape[:-2], -1)
+                if plan["pick"][k] is not None:
+                    T = T[..., plan["pick"][k]]
             else:
                 Fk = M[k][heads].T  # [n_k, G]
                 out = T.new_empty(*T.shape[:-2], Fk.shape[1])
@@ -185,14 +192,20 @@ class IntervalKernel:
                     e = min(Fk.shape[1], s + (1 << 14))
                     out[..., s:e] = torch.einsum("...jg,jg->...g", T[..., tails[s:e]], Fk[:, s:e])
                 T = out
-        return T.reshape(L, -1)[:, plan["ids"]]
+        return T.reshape(L, -1)
+
+    @property
+    def tuple_ids(self) -> torch.Tensor:
+        """[U·N] the column of each row in :meth:`contract_tuples`."""
+        return self._separable_plan()["ids"]
 
     def _separable_plan(self) -> dict:
         if self._plan is None:
             dim = self.grid.dim
             plan = {"lower": [self.dense_axis(d, "lower") for d in range(dim)],
                     "upper": [self.dense_axis(d, "upper") for d in range(dim)],
-                    "heads": [None] * dim, "tails": [None] * dim, "full": [False] * dim}
+                    "heads": [None] * dim, "tails": [None] * dim, "full": [False] * dim,
+                    "pick": [None] * dim}
             ids = self.rows[dim - 1]
             sizes = [0] * dim
             sizes[dim - 1] = self.lower[dim - 1].shape[0]
@@ -201,7 +214,12 @@ class IntervalKernel:
                 uniq, ids = torch.unique(pairs, dim=0, return_inverse=True)
                 plan["heads"][k], plan["tails"][k] = uniq[:, 0], uniq[:, 1]
                 sizes[k] = uniq.shape[0]
-                plan["full"][k] = self.lower[k].shape[0] * sizes[k + 1] <= 8 * sizes[k]
+                full = self.lower[k].shape[0] * sizes[k + 1]
+                plan["full"][k] = full <= 8 * sizes[k]
+                pick = uniq[:, 0] * sizes[k + 1] + uniq[:, 1]
+                # all pairs used: torch.unique's sorted pairs are the GEMM's own layout
+                if not (full == sizes[k] and torch.equal(pick, torch.arange(full, device=pick.device))):
+                    plan["pick"][k] = pick
             plan["ids"] = ids
             self._plan = plan
         return self._plan
@@ -549,6 +567,9 @@ def imdp_value_iteration(
     out_lo = kernel.out_lower.reshape(U, N)
     out_hi = kernel.out_upper.reshape(U, N)
     cells_per_block = max(1, block // max(1, U * S * Qa))
+    if method == "dual":  # the outside upper bound per tuple (equal for rows of one tuple)
+        out_hi_t = kernel.out_upper.new_empty(int(kernel.tuple_ids.max()) + 1)
+        out_hi_t[kernel.tuple_ids] = kernel.out_upper
 
     def expectations_sort(Wv: torch.Tensor, cs: slice) -> torch.Tensor:
         """[Qa, U, C] exact robust expectations of the rows (u, n ∈ cs)."""
@@ -565,12 +586,13 @@ def imdp_value_iteration(
         lam = _levels(Wv, levels)  # [Qa, K], λ_0 = 0
         K = lam.shape[1]
         A = (Wv[:, None, :] - lam[:, :, None]).clamp(min=0.0).reshape(Qa * K, N)
-        D = kernel.contract(A, "lower").reshape(Qa, K, U, N)  # [Qa, K, U, N]
+        D = kernel.contract_tuples(A, "lower")
+        D = D.reshape(Qa, K, D.shape[-1])  # [Qa, K, G] per distinct tuple of axis-rows
         if K > 1:  # (λ − W)⁺ = 0 at λ = 0
             B = (lam[:, 1:, None] - Wv[:, None, :]).clamp(min=0.0).reshape(Qa * (K - 1), N)
-            D[:, 1:] -= kernel.contract(B, "upper").reshape(Qa, K - 1, U, N)
-            D[:, 1:] += lam[:, 1:, None, None] * (1.0 - out_hi)[None, None]
-        return D.amax(dim=1)
+            D[:, 1:] -= kernel.contract_tuples(B, "upper").reshape(Qa, K - 1, -1)
+            D[:, 1:] += lam[:, 1:, None] * (1.0 - out_hi_t)[None, None]
+        return D.amax(dim=1)[:, kernel.tuple_ids].reshape(Qa, U, N)
 
     def backup(V: torch.Tensor, with_policy: bool):
         Wv = _worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
