@@ -277,6 +277,10 @@ def fit(data: Transitions, system, field: str = FIELD) -> Estimate:
     if data.x.shape[1:] != (n,) or data.u.shape[1:] != (m,) or data.x_next.shape != data.x.shape:
         raise InputError(field, f"{src}: transitions of shapes x {data.x.shape}, u {data.u.shape}, "
                          f"x_next {data.x_next.shape} do not fit a system with n = {n}, m = {m}")
+    for name, a in (("x", data.x), ("u", data.u), ("x_next", data.x_next)):
+        if not np.all(np.isfinite(a)):
+            r = int(np.argwhere(~np.isfinite(a))[0, 0])
+            raise InputError(field, f"{src}, row {r + 1}: {name} is not finite")
     f0, G = theta_linear_form(system)
     p = system.theta_set.dim
     N = data.size

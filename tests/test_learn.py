@@ -1,0 +1,337 @@
+"""Θ from data (DESIGN §11): estimator, confidence sets, ellipsoidal Θ, data I/O, CLI."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import chi2, norm
+
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
+                       ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize)
+from ssr_torch.errors import EXIT_INPUT
+from ssr_torch.learn import (Transitions, confidence_set, confidence_sets, fit, main,
+                             read_transitions, simulate_transitions, theta_set_from_record,
+                             write_transitions)
+from ssr_torch.models import get_model, register_model
+from ssr_torch import intervals as I
+from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas
+from ssr_torch.similarity import delta1_linear, gamma_norm_bound, tv_gaussian
+from ssr_torch.synthesis import robust_value_iteration
+from ssr_torch.systems import NonlinearParametricSystem
+
+THETA_STAR = np.array([0.03, -0.02])
+
+
+def linear(theta_set=None, cov=(0.5, 0.5), E=None):
+    ts = theta_set or ParameterSet.box([-0.09] * 2, [0.09] * 2)
+    return LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7, E=E,
+                                  noise=GaussianNoise(np.diag(cov)), theta_set=ts,
+                                  theta0=ts.center if ts.kind == "ellipsoid" else [0.0] * ts.dim,
+                                  input_lo=[-1, -1], input_hi=[1, 1])
+
+
+def vanderpol(theta_set=None):
+    spec = get_model("vanderpol")
+    ts = theta_set or ParameterSet.box([0.7], [1.3])
+    return NonlinearParametricSystem(f=spec.fn, state_dim=2, input_dim=1,
+                                     noise=GaussianNoise(np.eye(2) * 0.2), theta_set=ts,
+                                     theta0=ts.center if ts.kind == "ellipsoid" else [1.0],
+                                     input_lo=[-1], input_hi=[1], params={"tau": 0.1},
+                                     name="vanderpol")
+
+
+# ------------------------------------------------------------------ estimator (closed forms)
+
+def test_gls_matches_hand_formula_scalar_theta():
+    """E = [1, 2]ᵀ, Σ = diag(s1, s2): θ̂ = Σ_k (r_k1/s1 + 2 r_k2/s2) / (N (1/s1 + 4/s2))."""
+    s1, s2 = 0.5, 2.0
+    sys_ = linear(ParameterSet.box([-1], [1]), cov=(s1, s2), E=[[1.0], [2.0]])
+    rng = np.random.default_rng(3)
+    x, u = rng.normal(size=(7, 2)), rng.uniform(-1, 1, size=(7, 2))
+    xn = rng.normal(size=(7, 2))
+    r = xn - x * 0.9 - u * 0.7
+    want = (r[:, 0] / s1 + 2 * r[:, 1] / s2).sum() / (7 * (1 / s1 + 4 / s2))
+    est = fit(Transitions(x, u, xn), sys_)
+    assert est.theta_hat[0] == pytest.approx(want, rel=1e-12)
+    assert est.M[0, 0] == pytest.approx(7 * (1 / s1 + 4 / s2), rel=1e-12)
+    assert est.dof == 13
+
+
+def test_gls_vanderpol_closed_form_and_noise_free_exactness():
+    """G_k = [0, τ(1 − x1²)x2]ᵀ: θ̂ = Σ g_k r_k / Σ g_k² with r_k the x2 residual; without noise
+    θ̂ = θ* exactly."""
+    sys_ = vanderpol()
+    rng = np.random.default_rng(0)
+    x, u = rng.uniform(-3, 3, size=(50, 2)), rng.uniform(-1, 1, size=(50, 1))
+    tau, th = 0.1, 1.1
+    x1, x2 = x[:, 0], x[:, 1]
+    clean = np.stack([x1 + tau * x2, x2 + (-x1 + th * (1 - x1 ** 2) * x2) * tau + u[:, 0]], 1)
+    assert fit(Transitions(x, u, clean), sys_).theta_hat[0] == pytest.approx(th, rel=1e-12)
+    noisy = clean + rng.normal(size=clean.shape) * math.sqrt(0.2)
+    g = tau * (1 - x1 ** 2) * x2
+    r = noisy[:, 1] - (x2 + (-x1) * tau + u[:, 0])
+    est = fit(Transitions(x, u, noisy), sys_)
+    assert est.theta_hat[0] == pytest.approx((g * r).sum() / (g * g).sum(), rel=1e-10)
+    assert est.M[0, 0] == pytest.approx((g * g).sum() / 0.2, rel=1e-12)
+
+
+# ------------------------------------------------------------------ confidence sets
+
+def test_chi2_coverage_500_repetitions_at_N100():
+    """θ* ∈ Θ̂ in a fraction ≥ 1 − α within 3 binomial standard errors (and not far above: the
+    χ² set is exact). A χ²_1 radius for p = 2 would cover only ≈ 85%."""
+    sys_ = linear()
+    for alpha in (0.05, 0.01):
+        hits = 0
+        for rep in range(500):
+            data, _ = simulate_transitions(sys_, THETA_STAR, 100, [-10, -10], [10, 10], seed=rep)
+            hits += confidence_set(fit(data, sys_), alpha).contains(THETA_STAR, tol=0.0)
+        se = math.sqrt(alpha * (1 - alpha) / 500)
+        assert 1 - alpha - 3 * se <= hits / 500 <= 1 - alpha + 3 * se + 1 / 500, (alpha, hits)
+
+
+def test_martingale_coverage_on_trajectories_and_chi2_refused():
+    """Trajectory data (regressors depend on past noise): the martingale set covers θ* in ≥ 1 − α
+    of 200 repetitions; the χ² radius is refused."""
+    sys_ = vanderpol()
+    hits, alpha = 0, 0.05
+    for rep in range(200):
+        # short trajectories: under random u ∈ [−1, 1] per step Van der Pol's x2 diverges
+        data, _ = simulate_transitions(sys_, [1.1], 100, [-2, -2], [2, 2], seed=rep,
+                                       trajectory_length=10)
+        est = fit(data, sys_)
+        ts = confidence_set(est, alpha, "martingale", lam=1.0, prior_radius=2.0)
+        hits += ts.contains([1.1], tol=0.0)
+    assert hits / 200 >= 1 - alpha - 3 * math.sqrt(alpha * (1 - alpha) / 200)
+    with pytest.raises(InputError, match="martingale"):
+        confidence_set(est, alpha, "chi2")
+
+
+def test_martingale_radius_formula_p1():
+    """p = 1: V = M + λ, centre (b + λθ_p)/V, β = √(2 log(√(V/λ)/α)) + √λ S (AY 2011, Thm 2)."""
+    x = np.array([[0.5, 1.0], [0.2, -1.0], [-0.5, 0.3], [1.5, 2.0]])
+    est = fit(Transitions(x, np.zeros((4, 1)), x * 1.3), vanderpol())
+    lam, S, tp, a = 0.5, 3.0, 0.7, 0.1
+    ts = confidence_set(est, a, "martingale", lam=lam, prior_radius=S, prior_center=[tp])
+    V = est.M[0, 0] + lam
+    assert ts.center[0] == pytest.approx((est.b[0] + lam * tp) / V, rel=1e-12)
+    beta = math.sqrt(2 * math.log(math.sqrt(V / lam) / a)) + math.sqrt(lam) * S
+    assert ts.radius2 == pytest.approx(beta ** 2, rel=1e-12)
+    with pytest.raises(InputError, match="theta_prior_radius"):
+        confidence_set(est, a, "martingale")
+
+
+def test_confidence_sets_batch_share_centre_and_grow():
+    data, _ = simulate_transitions(linear(), THETA_STAR, 200, [-10, -10], [10, 10], seed=1)
+    est = fit(data, linear())
+    a, b = confidence_sets(est, [0.05, 0.01])
+    np.testing.assert_array_equal(a.center, b.center)
+    assert a.radius2 == pytest.approx(chi2.ppf(0.95, 2)) and b.radius2 == pytest.approx(chi2.ppf(0.99, 2))
+    with pytest.raises(InputError, match="theta_confidence"):
+        confidence_set(est, 1.0)
+
+
+# ------------------------------------------------------------------ ellipsoidal Θ
+
+def ellipse():
+    return ParameterSet.ellipsoid([0.03, -0.02], [[4e3, 1.5e3], [1.5e3, 2e3]], 5.99)
+
+
+def test_ellipsoid_set_basics():
+    ts = ellipse()
+    pts = sample_thetas(ts, 400, seed=2)
+    d = pts - ts.center
+    np.testing.assert_allclose(np.einsum("ij,jk,ik->i", d, ts.shape, d), 5.99, rtol=1e-10)
+    assert np.all(pts >= ts.lo) and np.all(pts <= ts.hi)
+    # the bounding box is tight: the axis extremes c ± r√(M⁻¹)_ii are reached
+    half = np.sqrt(5.99 * np.diag(np.linalg.inv(ts.shape)))
+    np.testing.assert_allclose(ts.hi - ts.center, half, rtol=1e-8)
+    assert ts.contains(ts.center) and not ts.contains(ts.hi)
+    with pytest.raises(InputError, match="no vertices"):
+        ts.vertices
+    with pytest.raises(InputError, match="positive definite"):
+        ParameterSet.ellipsoid([0, 0], [[1, 2], [2, 1]], 1.0)
+
+
+def test_delta1_linear_ellipsoid_closed_form_and_dense_boundary():
+    """δ1 = tv(√c‖L⁻¹E M^{-1/2}‖₂) (DESIGN §11) against 20 000 boundary points: never below
+    their max, and within 1e-6 of it."""
+    ts = ellipse()
+    for cov, E in (((0.5, 0.5), None), ((0.3, 1.2), [[1.0, 0.5], [-0.2, 2.0]])):
+        sys_ = linear(ts, cov=cov, E=E)
+        d1 = delta1_linear(sys_)
+        pts = sample_thetas(ts, 20000, seed=0)
+        sampled = float(np.max(tv_gaussian(sys_.noise.norm((pts - ts.center) @ sys_.E.T))))
+        assert sampled <= d1 <= sampled + 1e-6
+        # independent closed form for E = I, Σ = σ²I: √c / (σ √λ_min(M))
+        if E is None:
+            want = math.sqrt(5.99 / (0.5 * np.linalg.eigvalsh(ts.shape).min()))
+            assert d1 == pytest.approx(tv_gaussian(want), rel=1e-8)
+    # θ0 off the centre: a triangle bound, still above every boundary point
+    sys_ = dataclasses.replace(linear(ts), theta0=ts.center + np.array([0.005, 0.0]))
+    pts = sample_thetas(ts, 20000, seed=1)
+    assert float(np.max(tv_gaussian(sys_.noise.norm(pts - sys_.theta0)))) <= delta1_linear(sys_)
+
+
+@register_model("_bilinear_test", state_dim=2, input_dim=1, param_dim=2)
+def _bilinear(x, u, theta):
+    """A model with a θ-dependent ∂f/∂θ (not affine in θ): tests the interval reasoning."""
+    return I.stack([x[..., 0] + 0.3 * theta[..., 0] * theta[..., 1] + u[..., 0],
+                    x[..., 1] + 0.2 * theta[..., 1] * theta[..., 1] * x[..., 0]], dim=-1)
+
+
+@pytest.mark.parametrize("off", [0.0, 0.1])
+def test_gamma_norm_bound_ellipsoid_is_sound(off):
+    """The nonlinear δ1 bound over an ellipsoid is ≥ ‖L⁻¹γ‖ at dense samples of the x-box and
+    Θ's boundary, with θ0 at the centre and off it."""
+    ts = ParameterSet.ellipsoid([0.5, 1.0], [[30.0, 8.0], [8.0, 12.0]], 2.0)
+    spec = get_model("_bilinear_test")
+    th0 = ts.center + np.array([off * 0.1, -off * 0.2])
+    assert ts.contains(th0)
+    sys_ = NonlinearParametricSystem(f=spec.fn, state_dim=2, input_dim=1,
+                                     noise=GaussianNoise([[0.3, 0.1], [0.1, 0.2]]), theta_set=ts,
+                                     theta0=th0, input_lo=[-1], input_hi=[1])
+    x = torch.tensor([[0.5, -1.0], [2.0, 0.3]], dtype=torch.float64)
+    half = np.array([0.2, 0.1])
+    u = I.Interval(torch.tensor([[-1.0]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64))
+    bound = gamma_norm_bound(sys_, x, u, half)
+    rng = np.random.default_rng(0)
+    th = torch.as_tensor(sample_thetas(ts, 2000, seed=3))
+    Linv = torch.linalg.inv(torch.as_tensor(sys_.noise.chol))
+    for r in range(2):
+        xs = x[r] + torch.as_tensor(rng.uniform(-1, 1, size=(2000, 2)) * half)
+        us = torch.as_tensor(rng.uniform(-1, 1, size=(2000, 1)))
+        g = sys_.mean(xs, us, th) - sys_.mean(xs, us, torch.as_tensor(th0).expand(2000, -1))
+        sampled = torch.linalg.vector_norm(g @ Linv.T, dim=-1).max()
+        assert sampled <= bound[r]
+        assert bound[r] <= 3 * sampled  # and not vacuous
+
+
+def test_gamma_norm_bound_ellipsoid_exact_for_constant_G():
+    """linear2 (G = I): the nonlinear bound equals the LTI closed form √c‖L⁻¹M^{-1/2}‖₂."""
+    ts = ellipse()
+    spec = get_model("linear2")
+    sys_ = NonlinearParametricSystem(f=spec.fn, state_dim=2, input_dim=2,
+                                     noise=GaussianNoise(np.eye(2) * 0.5), theta_set=ts,
+                                     theta0=ts.center, input_lo=[-1, -1], input_hi=[1, 1])
+    x = torch.zeros(3, 2, dtype=torch.float64)
+    g = gamma_norm_bound(sys_, x, torch.zeros(3, 2, dtype=torch.float64), np.array([0.1, 0.1]))
+    W = ts.half_axes
+    want = np.linalg.norm(np.linalg.solve(sys_.noise.chol, W), 2)
+    np.testing.assert_allclose(g.numpy(), want, rtol=1e-6)
+
+
+# ------------------------------------------------------------------ pipeline with learned Θ
+
+def test_pipeline_batch_of_confidence_levels_and_monte_carlo_at_theta_star():
+    """Θ̂ at α = 0.05 and 0.01 in one abstraction (shared θ0 = θ̂ and kernel): δ1 per set is the
+    closed form, the smaller α gives a pointwise lower map, and the 0.05 certificate holds at θ*
+    in a Monte Carlo check."""
+    data, _ = simulate_transitions(linear(), THETA_STAR, 1000, [-10, -10], [10, 10], seed=10)
+    est = fit(data, linear())
+    sets = confidence_sets(est, [0.05, 0.01])
+    assert sets[0].contains(THETA_STAR)
+    system = linear(sets[0])
+    regions = make_regions({"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}, 2)
+    solver = SolverOptions(backend="exact")
+    ab = build_abstraction(system, Grid((-10, -10), (10, 10), (60, 60)), "!p2 U p1", regions,
+                           inputs_per_axis=3, options=AbstractionOptions(eps2=1.0), solver=solver,
+                           theta_sets=sets)
+    for b, ts in enumerate(sets):
+        want = tv_gaussian(math.sqrt(ts.radius2 / (0.5 * np.linalg.eigvalsh(ts.shape).min())))
+        assert ab.delta1[b] == pytest.approx(want, rel=1e-8)
+    sol = synthesize(ab, solver).solution
+    sat = sol.satisfaction.cpu().numpy()
+    assert np.all(sat[1] <= sat[0] + 1e-12) and sat[0].max() > 0.5
+    H = 20
+    dfa = ab.dfa
+    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(dfa.accepting),
+                                  ab.delta[:1], initial=dfa.initial, sink=dfa.sink, tol=0.0,
+                                  max_iter=H, policy=sol.policy[:1])
+    ctl = Controller.from_abstraction(ab, sol, "!p2 U p1", regions)
+    thetas = np.vstack([THETA_STAR, sample_thetas(sets[0], 4, seed=0)])
+    res = monte_carlo_check(system, ctl, solH.satisfaction[0].cpu().numpy(), thetas, horizon=H,
+                            cells=10, trajectories=200)
+    assert res["violations"] == 0
+
+
+# ------------------------------------------------------------------ data files
+
+def write_csv(path, header, rows):
+    path.write_text("\n".join([header] + rows) + "\n")
+    return path
+
+
+def test_csv_npz_round_trip_and_trajectories(tmp_path):
+    data, _ = simulate_transitions(linear(), THETA_STAR, 30, [-10, -10], [10, 10], seed=0)
+    for name in ("d.csv", "d.npz"):
+        write_transitions(tmp_path / name, data)
+        back = read_transitions(tmp_path / name, 2, 2)
+        np.testing.assert_array_equal(back.x_next, data.x_next)
+        assert not back.trajectory and len(back.sha256) == 64
+    np.savez(tmp_path / "m.npz", x=data.x, u=data.u, x_next=data.x_next)  # 2-D arrays
+    np.testing.assert_array_equal(read_transitions(tmp_path / "m.npz", 2, 2).u, data.u)
+    tr, (X, U, t) = simulate_transitions(vanderpol(), [1.1], 25, [-3, -3], [3, 3], seed=0,
+                                         trajectory_length=10)  # 3 trajectories: 10 + 10 + 5
+    write_transitions(tmp_path / "t.csv", Transitions(X, U, X), t)
+    back = read_transitions(tmp_path / "t.csv", 2, 1)
+    assert back.trajectory and back.size == 25 == tr.size
+    np.testing.assert_array_equal(back.x_next, tr.x_next)
+
+
+@pytest.mark.parametrize("header, rows, match", [
+    ("x0,x1,u0,u1,x0_next,x1_next", ["1,2,0,0,1,2", "1,2,0,0,1"], r"row 2 \(line 3\): has 5 columns"),
+    ("x0,x1,u0,u1,x0_next,x1_next", ["1,2,0,0,1,2", "1,nan,0,0,1,2"], r"row 2 \(line 3\): column x1 is nan"),
+    ("x0,x1,u0,u1,x0_next,x1_next", ["1,2,0,0,1,abc"], r"row 1 \(line 2\): column x1_next is 'abc'"),
+    ("x0,x1,u0,x0_next,x1_next", ["1,2,0,1,2"], "lacks column u1"),
+    ("x0,x1,u0,u1,x0_next,x1_next,w", ["1,2,0,0,1,2,3"], "unknown column 'w'"),
+    ("t,x0,x1,u0,u1", ["0,1,2,0,0", "1,1,2,0,0", "3,1,2,0,0"], r"row 3 \(line 4\): t goes from 1 to 3"),
+])
+def test_bad_csv_names_file_and_row(tmp_path, header, rows, match):
+    p = write_csv(tmp_path / "bad.csv", header, rows)
+    with pytest.raises(InputError, match=match) as err:
+        read_transitions(p, 2, 2)
+    assert err.value.field == "system.theta_data" and str(p) in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_too_few_rows_and_singular_design(tmp_path):
+    p = write_csv(tmp_path / "few.csv", "x0,x1,u0,x0_next,x1_next", [])
+    with pytest.raises(InputError, match="0 transitions give 0 equations for 1 parameters"):
+        fit(read_transitions(p, 2, 1), vanderpol())
+    # Van der Pol with x2 = 0 everywhere: G = 0, θ not identifiable
+    p = write_csv(tmp_path / "sing.csv", "x0,x1,u0,x0_next,x1_next",
+                  ["0.5,0,0.1,0.5,0.2", "-1,0,0.3,-1,0.4"])
+    with pytest.raises(InputError, match="singular") as err:
+        fit(read_transitions(p, 2, 1), vanderpol())
+    assert str(p) in str(err.value)
+    # the linear case study (p = 2, n = 2): one row gives 2 equations, enough; none is not
+    p = write_csv(tmp_path / "one.csv", "x0,x1,u0,u1,x0_next,x1_next", ["1,2,0,0,1,2"])
+    fit(read_transitions(p, 2, 2), linear())
+    np.savez(tmp_path / "bad.npz", x0=np.zeros(3), x1=np.zeros(2))
+    with pytest.raises(InputError, match="column x1 has 2 rows"):
+        read_transitions(tmp_path / "bad.npz", 2, 1)
+    with pytest.raises(InputError, match="no such file"):
+        read_transitions(tmp_path / "missing.csv", 2, 1)
+
+
+def test_cli_simulate_fit_and_bad_input(tmp_path, capsys):
+    data = tmp_path / "d.csv"
+    assert main(["simulate", "--theta-star", "1.1", "--n", "300", "--out", str(data),
+                 "system=vanderpol"]) == 0
+    out = tmp_path / "theta.json"
+    assert main(["fit", str(data), "--alpha", "0.05", "0.01", "--out", str(out),
+                 "system=vanderpol"]) == 0
+    rec = json.loads(out.read_text())["sets"]
+    assert [r["confidence"] for r in rec] == [0.95, 0.99] and rec[0]["radius_kind"] == "chi2"
+    assert rec[0]["data"]["transitions"] == 300
+    ts = theta_set_from_record(rec[1])
+    assert ts.kind == "ellipsoid" and ts.radius2 == pytest.approx(chi2.ppf(0.99, 1))
+    capsys.readouterr()
+    write_csv(tmp_path / "bad.csv", "x0,x1,u0,x0_next,x1_next", ["1,2,3,4"])
+    assert main(["fit", str(tmp_path / "bad.csv"), "system=vanderpol"]) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "bad.csv, row 1" in err
