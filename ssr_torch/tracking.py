@@ -3,34 +3,115 @@
 Entity paths of ``run.rrd``:
     ``satisfaction``         the certified satisfaction map S as a colour-mapped image
                              (rows = axis 1 from top to bottom high→low, columns = axis 0)
-    ``satisfaction/raw``     the same values as a tensor (float)
+    ``satisfaction/raw``     the full n-D map as a tensor with dimensions named x1 … xd
+    ``value/raw``            V as a tensor with dimensions q, x1 … xd
     ``value/q{k}``           V(q_k, ·) for each DFA state, colour-mapped images
     ``delta/delta1``, ``delta/delta2``  the δ1 and δ2 maps (worst input per cell)
     ``solver/residual``      max |V_l − V_{l−1}| per sweep, time line ``iteration``
     ``satisfaction/regions`` the region outlines (line strips in image pixels), likewise
                              ``value/q{k}/regions`` and ``delta/delta{1,2}/regions``
     ``satisfaction/trajectories``  closed-loop trajectories (line strips in image pixels)
-    ``surface``              the satisfaction map as a 3-D mesh (x0, x1, S)
+    ``surface``              the satisfaction map as a 3-D mesh (x_i, x_j, S)
+
+Images, outlines, the surface and the trajectories of an n-D grid (n > 2) show the 2-D slice
+``tracking.slice`` ({axes: [i, j], at: [values of the other axes]}; default: axes 0 and 1
+through the central cells), columns = axis i, rows = axis j; the figures' titles name the
+fixed coordinates.
     ``trajectories/dfa_state/{t}`` DFA state of loop t over the time line ``step``
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from dataclasses import dataclass
 from typing import Mapping, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["plot_map", "write_recording", "to_image"]
+__all__ = ["plot_map", "write_recording", "to_image", "make_slice", "Slice"]
 
 
-def _slice2d(values: np.ndarray) -> np.ndarray:
-    """A 2-D view of a map over d ≥ 1 axes: d = 1 as one row, d > 2 the central slice."""
+@dataclass(frozen=True)
+class Slice:
+    """A 2-D slice of an n-D grid map: the axes drawn and the cell index of every other axis.
+
+    Attributes:
+        axes: (i, j), the state axes drawn as columns (i) and rows (j) of the figure.
+        index: per state axis, the cell index held fixed (None for i and j).
+        at: per state axis, the fixed coordinate (the cell centre used; None for i and j).
+    """
+
+    axes: tuple
+    index: tuple
+    at: tuple
+
+    def take(self, values: np.ndarray) -> np.ndarray:
+        """values [n_0, …, n_{d−1}] → [n_i, n_j] (a 1-D map becomes one row [n_0, 1])."""
+        if values.ndim == 1:
+            return values[:, None]
+        sub = values[tuple(slice(None) if k is None else k for k in self.index)]
+        return sub if self.axes[0] < self.axes[1] else sub.T
+
+    def suffix(self) -> str:
+        """The fixed coordinates as a title suffix, e.g. ``  (x3 = 33.04, x4 = 33.04)``."""
+        fixed = [f"x{d + 1} = {v:.4g}" for d, v in enumerate(self.at) if v is not None]
+        return f"  ({', '.join(fixed)})" if fixed else ""
+
+
+def make_slice(axes: Sequence[np.ndarray], spec=None) -> Slice:
+    """Resolve ``tracking.slice`` ({axes: [i, j], at: [values of the other axes, in order]})
+    against the grid's cell centres ``axes`` (one [n_d] array per state axis).
+
+    ``at`` values snap to the nearest cell centre; None (or no ``at``) takes the central cell
+    of every other axis. For d ≤ 2 without a spec: axes (0, 1), nothing fixed.
+
+    Raises:
+        InputError: bad axes, the wrong number of ``at`` values, a value outside the grid.
+    """
+    from .errors import InputError
+
+    d = len(axes)
+    spec = dict(spec or {})
+    unknown = set(spec) - {"axes", "at"}
+    if unknown:
+        raise InputError("tracking.slice", f"unknown key {sorted(unknown)[0]!r}; give "
+                         "{axes: [i, j], at: [values of the other axes]}")
+    ij = spec.get("axes", [0, 1] if d >= 2 else [0])
+    ij = [int(a) for a in ij] if isinstance(ij, (list, tuple)) else None
+    if d >= 2 and (ij is None or len(ij) != 2 or ij[0] == ij[1]
+                   or not all(0 <= a < d for a in ij)):
+        raise InputError("tracking.slice", f"axes must be two distinct state axes in 0..{d - 1}, "
+                         f"got {spec.get('axes')}")
+    others = [a for a in range(d) if a not in ij]
+    at = spec.get("at")
+    if at is not None:
+        at = [float(v) for v in np.atleast_1d(np.asarray(at, dtype=float))]
+        if len(at) != len(others):
+            raise InputError("tracking.slice", f"at needs {len(others)} values (axes {others}), "
+                             f"got {len(at)}")
+    index, fixed = [None] * d, [None] * d
+    for k, a in enumerate(others):
+        c = np.asarray(axes[a], dtype=float)
+        if at is None:
+            i = len(c) // 2
+        else:
+            h = c[1] - c[0] if len(c) > 1 else 1.0
+            if not (c[0] - h / 2 <= at[k] <= c[-1] + h / 2):
+                raise InputError("tracking.slice", f"at[{k}] = {at[k]:g} is outside axis {a}'s "
+                                 f"range [{c[0] - h / 2:g}, {c[-1] + h / 2:g}]")
+            i = int(np.argmin(np.abs(c - at[k])))
+        index[a], fixed[a] = i, float(c[i])
+    return Slice(tuple(ij if d >= 2 else (0, 1)), tuple(index), tuple(fixed))
+
+
+def _slice2d(values: np.ndarray, sl: Optional[Slice] = None) -> np.ndarray:
+    """A 2-D view of a map over d ≥ 1 axes: d = 1 as one row, d > 2 the slice ``sl`` (default:
+    the central cell of every axis beyond the first two)."""
     if values.ndim == 1:
         return values[:, None]
-    while values.ndim > 2:
-        values = values[..., values.shape[-1] // 2]
-    return values
+    if sl is None:
+        sl = make_slice([np.arange(n, dtype=float) for n in values.shape])
+    return sl.take(values)
 
 
 def _extent(axes) -> list:
@@ -40,24 +121,42 @@ def _extent(axes) -> list:
     return [axes[0][0] - h0 / 2, axes[0][-1] + h0 / 2, axes[1][0] - h1 / 2, axes[1][-1] + h1 / 2]
 
 
-def to_image(values: np.ndarray, cmap: str = "viridis", vmax: float = 1.0) -> np.ndarray:
-    """Colour-map a [n0, n1] map in [0, vmax] to an RGB uint8 image [n1, n0, 3], axis 1 upwards."""
+def to_image(values: np.ndarray, cmap: str = "viridis", vmax: float = 1.0,
+             sl: Optional[Slice] = None) -> np.ndarray:
+    """Colour-map a map in [0, vmax] to an RGB uint8 image [n_j, n_i, 3] of its slice ``sl``
+    (default: axes 0, 1 and the central cells of the others), axis j upwards."""
     import matplotlib
 
     scale = vmax if vmax and vmax > 0 else 1.0
-    rgba = matplotlib.colormaps[cmap](np.clip(_slice2d(values) / scale, 0.0, 1.0).T[::-1])
+    rgba = matplotlib.colormaps[cmap](np.clip(_slice2d(values, sl) / scale, 0.0, 1.0).T[::-1])
     return (rgba[..., :3] * 255).astype(np.uint8)
 
 
-def _draw_regions(ax, regions: Mapping, names: bool) -> None:
-    """White outlines of the box regions (2-D), with their names when ``names``."""
-    import matplotlib.pyplot as plt
+def _region_boxes(regions: Mapping, sl: Optional[Slice]):
+    """(name, lo, hi) of the box regions met by the slice, in the slice's axes (i, j).
 
+    Regions live in output space; as elsewhere in the figures, output coordinate k is drawn
+    on state axis k. A region is skipped when the slice's fixed coordinates miss it.
+    """
+    i, j = sl.axes if sl is not None else (0, 1)
     for name, reg in regions.items():
         lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
         if lo is None:
             continue
         lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        if max(i, j) >= len(lo):
+            continue
+        if sl is not None and any(v is not None and a < len(lo) and not lo[a] <= v <= hi[a]
+                                  for a, v in enumerate(sl.at)):
+            continue
+        yield name, lo[[i, j]], hi[[i, j]]
+
+
+def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None) -> None:
+    """White outlines of the box regions in the slice ``sl``, with their names when ``names``."""
+    import matplotlib.pyplot as plt
+
+    for name, lo, hi in _region_boxes(regions, sl):
         ax.add_patch(plt.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
                                    edgecolor="white", linewidth=1.2))
         if names:
@@ -66,8 +165,13 @@ def _draw_regions(ax, regions: Mapping, names: bool) -> None:
 
 def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions: Mapping,
              title: str, label: str = "satisfaction lower bound", vmax: Optional[float] = 1.0,
-             cmap: str = "viridis") -> None:
-    """Save a PNG of a map over the grid with a colour bar and the region outlines (2-D)."""
+             cmap: str = "viridis", slice_spec=None) -> None:
+    """Save a PNG of a map over the grid with a colour bar and the region outlines.
+
+    values: [n_0, …, n_{d−1}] over the cell centres ``axes``. For d > 2 the figure is the 2-D
+    slice ``slice_spec`` (``tracking.slice``: {axes: [i, j], at: [...]}, default the central
+    cells), and the title names the fixed coordinates.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -75,14 +179,17 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
 
     fig, ax = plt.subplots(figsize=(6, 5))
     if len(axes) >= 2:
-        v = _slice2d(values)
-        ext = _extent(axes)
+        sl = make_slice(axes, slice_spec)
+        i, j = sl.axes
+        v = _slice2d(values, sl)
+        ext = _extent([axes[i], axes[j]])
         im = ax.imshow(v.T, origin="lower", extent=ext, vmin=0.0, vmax=vmax, aspect="auto",
                        cmap=cmap, interpolation="nearest")
         fig.colorbar(im, ax=ax, label=label)
-        _draw_regions(ax, regions, names=True)
-        ax.set_xlabel("x1")
-        ax.set_ylabel("x2")
+        _draw_regions(ax, regions, names=True, sl=sl)
+        ax.set_xlabel(f"x{i + 1}")
+        ax.set_ylabel(f"x{j + 1}")
+        title += sl.suffix()
     else:
         ax.plot(axes[0], values)
         ax.set_ylim(0, vmax)
@@ -120,8 +227,10 @@ def plot_validation(path: Path, rows, report: dict) -> None:
     plt.close(fig)
 
 
-def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mapping, traj) -> None:
-    """Closed-loop trajectories over the satisfaction map (2-D state spaces)."""
+def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mapping, traj,
+                      slice_spec=None) -> None:
+    """Closed-loop trajectories over the satisfaction map (d ≥ 2; for d > 2 over the slice
+    ``slice_spec``, trajectories projected onto its axes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -129,33 +238,38 @@ def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mappi
 
     if len(axes) < 2:
         return
+    sl = make_slice(axes, slice_spec)
+    i, j = sl.axes
     fig, ax = plt.subplots(figsize=(6, 5))
-    ext = _extent(axes)
-    im = ax.imshow(_slice2d(satisfaction).T, origin="lower", extent=ext, vmin=0, vmax=1,
+    ext = _extent([axes[i], axes[j]])
+    im = ax.imshow(_slice2d(satisfaction, sl).T, origin="lower", extent=ext, vmin=0, vmax=1,
                    aspect="auto", cmap="viridis", interpolation="nearest")
     fig.colorbar(im, ax=ax, label="satisfaction lower bound")
     x = traj.x.numpy()
     for t in range(x.shape[1]):
         end = int(traj.accepted_at[t]) if traj.accepted_at[t] >= 0 else x.shape[0] - 1
-        ax.plot(x[: end + 1, t, 0], x[: end + 1, t, 1], "-", lw=0.8,
+        ax.plot(x[: end + 1, t, i], x[: end + 1, t, j], "-", lw=0.8,
                 color="white" if traj.accepted_at[t] >= 0 else "red")
-        ax.plot(x[0, t, 0], x[0, t, 1], "o", ms=3, color="white")
-    _draw_regions(ax, regions, names=False)
-    ax.set_title("closed loop (white: accepted, red: not within H)")
-    ax.set_xlabel("x1")
-    ax.set_ylabel("x2")
+        ax.plot(x[0, t, i], x[0, t, j], "o", ms=3, color="white")
+    _draw_regions(ax, regions, names=False, sl=sl)
+    title = "closed loop (white: accepted, red: not within H)"
+    ax.set_title(title + (f"\nmap{sl.suffix()}, trajectories projected" if len(axes) > 2 else ""))
+    ax.set_xlabel(f"x{i + 1}")
+    ax.set_ylabel(f"x{j + 1}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-def surface_mesh(grid, values: np.ndarray, max_side: int = 200):
-    """A 3-D surface (x0, x1, S) of a 2-D map, subsampled to at most max_side² vertices."""
+def surface_mesh(grid, values: np.ndarray, max_side: int = 200, sl: Optional[Slice] = None):
+    """A 3-D surface (x_i, x_j, S) of the slice ``sl`` of a map (default axes 0, 1, central
+    cells of the others), subsampled to at most max_side² vertices."""
     import matplotlib
 
-    v = _slice2d(values)
+    v = _slice2d(values, sl)
+    i, j = sl.axes if sl is not None else (0, 1)
     step = [max(1, int(np.ceil(n / max_side))) for n in v.shape]
-    a0, a1 = grid.axis(0)[:: step[0]], grid.axis(1)[:: step[1]]
+    a0, a1 = grid.axis(i)[:: step[0]], grid.axis(j)[:: step[1]]
     z = v[:: step[0], :: step[1]]
     X, Y = np.meshgrid(a0, a1, indexing="ij")
     pos = np.stack([X.ravel(), Y.ravel(), z.ravel() * float(np.ptp(a0) or 1.0) / 2], -1)
@@ -183,56 +297,71 @@ def blueprint(n_dfa: int):
     ))
 
 
-def _outline_strips(grid, regions) -> list:
-    """Box regions as closed line strips in image pixel coordinates."""
-    out = []
-    for reg in regions.values():
-        lo, hi = getattr(reg, "lo", None), getattr(reg, "hi", None)
-        if lo is None or len(lo) < 2:
-            continue
-        px = [(lo[0] - grid.lo[0]) / grid.width[0], (hi[0] - grid.lo[0]) / grid.width[0]]
-        py = [(grid.hi[1] - lo[1]) / grid.width[1], (grid.hi[1] - hi[1]) / grid.width[1]]
+def _outline_strips(grid, regions, sl: Optional[Slice] = None) -> tuple:
+    """(closed line strips in image pixel coordinates, names) of the box regions in the slice."""
+    out, names = [], []
+    i, j = sl.axes if sl is not None else (0, 1)
+    for name, lo, hi in _region_boxes(regions, sl):
+        px = [(lo[0] - grid.lo[i]) / grid.width[i], (hi[0] - grid.lo[i]) / grid.width[i]]
+        py = [(grid.hi[j] - lo[1]) / grid.width[j], (grid.hi[j] - hi[1]) / grid.width[j]]
         out.append(np.array([[px[0], py[0]], [px[1], py[0]], [px[1], py[1]], [px[0], py[1]],
                              [px[0], py[0]]]))
-    return out
+        names.append(name)
+    return out, names
 
 
 def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
                     residuals: Sequence[float], spawn: bool = False,
                     maps: Optional[Mapping[str, np.ndarray]] = None, trajectories=None,
-                    grid=None, regions: Optional[Mapping] = None) -> None:
+                    grid=None, regions: Optional[Mapping] = None, slice_spec=None) -> None:
     """Write a rerun recording (``rerun-sdk`` 0.41) of one run to ``path``; ``spawn`` also
-    opens a live viewer."""
+    opens a live viewer.
+
+    satisfaction: [n_0, …, n_{d−1}]; value: [Q, n_0, …]. The images, the surface and the
+    outlines show the 2-D slice ``slice_spec`` (``tracking.slice``) of an n-D grid; the tensors
+    ``satisfaction/raw`` and ``value/raw`` hold the full maps with named dimensions
+    (``x1`` … ``xd``, and ``q`` for the DFA state), which the viewer slices interactively.
+    """
     import rerun as rr
 
+    d = satisfaction.ndim
+    sl = None
+    if grid is not None and grid.dim >= 2:
+        sl = make_slice([grid.axis(a) for a in range(grid.dim)], slice_spec)
+    names = [f"x{a + 1}" for a in range(d)]
     rec = rr.RecordingStream("ssr_torch")
     bp = blueprint(value.shape[0])
     if spawn:
         rec.spawn(default_blueprint=bp)
     rec.save(str(path), default_blueprint=bp)
-    rec.log("satisfaction", rr.Image(to_image(satisfaction)), static=True)
-    rec.log("satisfaction/raw", rr.Tensor(np.ascontiguousarray(satisfaction)), static=True)
+    rec.log("satisfaction", rr.Image(to_image(satisfaction, sl=sl)), static=True)
+    rec.log("satisfaction/raw", rr.Tensor(np.ascontiguousarray(satisfaction), dim_names=names),
+            static=True)
+    rec.log("value/raw", rr.Tensor(np.ascontiguousarray(value), dim_names=["q"] + names),
+            static=True)
     for q in range(value.shape[0]):
-        rec.log(f"value/q{q}", rr.Image(to_image(value[q])), static=True)
+        rec.log(f"value/q{q}", rr.Image(to_image(value[q], sl=sl)), static=True)
     if grid is not None and grid.dim >= 2:
-        pos, tri, col = surface_mesh(grid, satisfaction)
+        pos, tri, col = surface_mesh(grid, satisfaction, sl=sl)
         rec.log("surface", rr.Mesh3D(vertex_positions=pos, triangle_indices=tri,
                                      vertex_colors=col), static=True)
-        if regions:
-            outlines = rr.LineStrips2D(_outline_strips(grid, regions), labels=list(regions))
+        strips, labels = _outline_strips(grid, regions or {}, sl)
+        if strips:
+            outlines = rr.LineStrips2D(strips, labels=labels)
             for img in ["satisfaction"] + [f"value/q{q}" for q in range(value.shape[0])] + list(
                     maps or {}):
                 rec.log(f"{img}/regions", outlines, static=True)
     for name, m in (maps or {}).items():
-        rec.log(name, rr.Image(to_image(m, "magma", float(np.max(m)))), static=True)
+        rec.log(name, rr.Image(to_image(m, "magma", float(np.max(m)), sl=sl)), static=True)
     for i, r in enumerate(residuals, start=1):
         rec.set_time("iteration", sequence=i)
         rec.log("solver/residual", rr.Scalars(float(r)))
     if trajectories is not None and grid is not None and grid.dim >= 2:
-        # image pixel coordinates: column = axis 0, row = axis 1 from the top
+        # image pixel coordinates: column = axis i, row = axis j from the top
         x = trajectories.x.numpy()
-        px = (x[..., 0] - grid.lo[0]) / grid.width[0]
-        py = (grid.hi[1] - x[..., 1]) / grid.width[1]
+        i, j = sl.axes
+        px = (x[..., i] - grid.lo[i]) / grid.width[i]
+        py = (grid.hi[j] - x[..., j]) / grid.width[j]
         strips = [np.stack([px[:, t], py[:, t]], -1) for t in range(x.shape[1])]
         rec.log("satisfaction/trajectories", rr.LineStrips2D(strips), static=True)
         q = trajectories.q.numpy()

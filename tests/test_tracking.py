@@ -17,11 +17,12 @@ register_configs()  # the schema (base_config) that conf/config.yaml builds on
 
 
 @pytest.mark.parametrize("overrides", [
-    [], ["system=linear"], ["system=vanderpol"], ["solver=default", "solver.backend=conv"],
-    ["tracking=default", "tracking.enabled=false"], ["validate=default", "validate.enabled=true"],
+    [], ["system=linear"], ["system=vanderpol"], ["solver.backend=conv"],
+    ["tracking=default", "tracking.enabled=false"], ["validate.enabled=true"],
     ["sweep.theta_radii=[0,0.05]"], ["system.theta_radius=0.03"],
 ])
 def test_every_config_group_composes(overrides):
+    """(solver.* and validate.* have no yaml: their schema, from the options classes, is it)"""
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     assert cfg.system.name in ("linear", "vanderpol")
@@ -129,3 +130,112 @@ def test_parallel_sweep_jobs_share_the_cores(tmp_path):
     assert proc.returncode == 0, proc.stderr
     threads = [json.loads((sweep / j / "result.json").read_text())["threads"] for j in "01"]
     assert threads == [max(1, (os.cpu_count() or 1) // 2)] * 2
+
+
+# --- n-D figures: 2-D slices through chosen axes (issue 12 item 2) ---------------------------
+
+def _grid_axes(cells, lo=0.0):
+    """Cell centres lo + k + 0.5 per axis (unit cells)."""
+    return [lo + np.arange(n) + 0.5 for n in cells]
+
+
+def test_slice_picks_the_requested_cells_and_names_them():
+    from ssr_torch import tracking
+
+    cells = (3, 4, 5, 6)
+    axes = _grid_axes(cells)
+    v = np.random.default_rng(0).random(cells)
+    # axes (1, 3) through x1 = 2.2 → centre 2.5 (index 2) and x3 = 0.9 → centre 0.5 (index 0)
+    sl = tracking.make_slice(axes, {"axes": [1, 3], "at": [2.2, 0.9]})
+    assert sl.axes == (1, 3) and sl.index == (2, None, 0, None)
+    np.testing.assert_array_equal(tracking._slice2d(v, sl), v[2, :, 0, :])
+    assert sl.suffix() == "  (x1 = 2.5, x3 = 0.5)"
+    # reversed axes: columns are still axis i (here 3), rows axis j (here 1)
+    sl = tracking.make_slice(axes, {"axes": [3, 1], "at": [2.2, 0.9]})
+    np.testing.assert_array_equal(tracking._slice2d(v, sl), v[2, :, 0, :].T)
+    # no spec: axes 0, 1 through the central cells, named too (no longer silent)
+    sl = tracking.make_slice(axes)
+    np.testing.assert_array_equal(tracking._slice2d(v, sl), v[:, :, 2, 3])
+    assert sl.suffix() == "  (x3 = 2.5, x4 = 3.5)"
+    # 2-D: nothing fixed; 1-D: one row
+    assert tracking.make_slice(axes[:2]).suffix() == ""
+    assert tracking._slice2d(v[:, 0, 0, 0]).shape == (3, 1)
+
+
+@pytest.mark.parametrize("spec, msg", [
+    ({"axes": [0, 0], "at": [0.5, 0.5]}, "distinct"),
+    ({"axes": [0, 4], "at": [0.5, 0.5]}, "distinct"),
+    ({"axes": [0, 1], "at": [0.5]}, "needs 2 values"),
+    ({"axes": [0, 1], "at": [0.5, 9.0]}, "outside axis 3"),
+    ({"axis": [0, 1]}, "unknown key"),
+])
+def test_bad_slice_is_refused_naming_the_field(spec, msg):
+    from ssr_torch import tracking
+    from ssr_torch.errors import InputError
+
+    with pytest.raises(InputError, match=msg) as err:
+        tracking.make_slice(_grid_axes((3, 4, 5, 6)), spec)
+    assert err.value.field == "tracking.slice"
+
+
+def test_plot_map_draws_the_slice_titled_with_its_coordinates(tmp_path, monkeypatch):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.axes
+
+    from ssr_torch import tracking
+    from ssr_torch.spec import make_regions
+
+    seen = {}
+    orig_imshow, orig_title = matplotlib.axes.Axes.imshow, matplotlib.axes.Axes.set_title
+    monkeypatch.setattr(matplotlib.axes.Axes, "imshow",
+                        lambda self, X, **kw: seen.setdefault("image", (X, kw)) and
+                        orig_imshow(self, X, **kw))
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_title",
+                        lambda self, t, **kw: seen.setdefault("title", t) and
+                        orig_title(self, t, **kw))
+    cells = (4, 5, 6)
+    axes = _grid_axes(cells)
+    v = np.random.default_rng(1).random(cells)
+    # a region that the slice x2 = 1.5 meets (drawn) and one it misses (not drawn)
+    regions = make_regions({"hit": {"lo": [0, 0, 0], "hi": [2, 2, 2]},
+                            "miss": {"lo": [0, 3, 0], "hi": [2, 5, 2]}}, 3)
+    tracking.plot_map(tmp_path / "m.png", axes, v, regions, "S",
+                      slice_spec={"axes": [0, 2], "at": [1.4]})
+    X, kw = seen["image"]
+    np.testing.assert_array_equal(X, v[:, 1, :].T)  # imshow gets [rows = x3, cols = x1]
+    assert kw["extent"] == [0.0, 4.0, 0.0, 6.0]
+    assert seen["title"] == "S  (x2 = 1.5)"
+    assert (tmp_path / "m.png").stat().st_size > 1000
+    names = [n for n, _, _ in tracking._region_boxes(
+        regions, tracking.make_slice(axes, {"axes": [0, 2], "at": [1.4]}))]
+    assert names == ["hit"]
+
+
+def test_recording_holds_the_full_tensor_with_named_dimensions(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from ssr_torch import tracking
+    from ssr_torch.grid import Grid
+    from ssr_torch.spec import make_regions
+
+    g = Grid([0.0, 0.0, 0.0, 0.0], [3.0, 4.0, 5.0, 6.0], (3, 4, 5, 6))
+    sat = np.random.default_rng(2).random(g.cells)
+    value = np.stack([sat, 1 - sat])
+    regions = make_regions({"a": {"lo": [0, 0, 0, 0], "hi": [1, 2, 3, 4]}}, 4)
+    tracking.write_recording(tmp_path / "r.rrd", sat, value, [0.5, 0.1], grid=g,
+                             regions=regions, slice_spec={"axes": [1, 3], "at": [0.5, 2.5]})
+    chunks = {str(c.entity_path): c for c in RrdReader(str(tmp_path / "r.rrd")).stream()}
+    for entity, names, data in [("/satisfaction/raw", ["x1", "x2", "x3", "x4"], sat),
+                                ("/value/raw", ["q", "x1", "x2", "x3", "x4"], value)]:
+        t = chunks[entity].to_record_batch().column("Tensor:data").to_pylist()[0][0]
+        assert list(t["shape"]) == list(data.shape) and list(t["names"]) == names
+        buf = next(iter(t["buffer"].values())) if isinstance(t["buffer"], dict) else t["buffer"]
+        np.testing.assert_array_equal(np.asarray(buf, dtype=np.float64).reshape(data.shape), data)
+    # the image is the slice x1 = 0.5, x3 = 2.5 through axes (x2, x4): width n_x2, height n_x4
+    fmt = chunks["/satisfaction"].to_record_batch().column("Image:format").to_pylist()[0][0]
+    assert (fmt["width"], fmt["height"]) == (4, 6)
+    np.testing.assert_array_equal(tracking.to_image(sat, sl=tracking.make_slice(
+        [g.axis(d) for d in range(4)], {"axes": [1, 3], "at": [0.5, 2.5]})),
+        tracking.to_image(sat[0, :, 2, :]))
+    assert "/satisfaction/regions" in chunks  # region "a" contains x1 = 0.5, x3 = 2.5

@@ -1,0 +1,42 @@
+# @package _global_
+# Building automation system, 4-D (ARCH-COMP 2019 stochastic category, CS1BAS; StocHy's case
+# study 1): Δ = 15 min, x⁺ = A x + B u + Q + Σ_w w, w ~ N(0, I), so the noise covariance is
+# Σ_w² (Σ_w is a gain, not a covariance). x1, x2 zone temperatures, x3, x4 radiator/wall
+# temperatures; u ∈ [15, 22] the supply air temperature. Safety: (x1, x2) ∈ [19.5, 20.5]² at
+# steps 0..6 (6 transitions; the first letter is x0's label). Published: StocHy ≥ 0.99 (0.43 s),
+# AMYTISS 0.99 (0.16 s), SReachTools 0.9978.
+# The constant Q enters as E θ with E = I and θ0 = Q; Θ = {Q} here (δ1 = 0). Parametric version:
+# the zone offsets Q1, Q2 unknown within ±0.1: system.theta_radius=[0.1,0.1,0,0].
+# x3, x4 are not constrained but must be gridded: [30, 36]² holds their one-step means from the
+# safe set (32.0–34.0) with > 6σ to spare; leaving the grid counts as failure (sound).
+system:
+  kind: linear
+  name: bas4
+  A: [[0.6682, 0.0, 0.02632, 0.0], [0.0, 0.6830, 0.0, 0.02096],
+      [1.0005, 0.0, -0.000499, 0.0], [0.0, 0.8004, 0.0, 0.1996]]
+  B: [[0.1320], [0.1402], [0.0], [0.0]]
+  E: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+  C: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]]
+  # Σ_w² = diag(0.0774², 0.0774², 0.3872², 0.3098²)
+  noise_cov: [[0.00599076, 0.0, 0.0, 0.0], [0.0, 0.00599076, 0.0, 0.0],
+              [0.0, 0.0, 0.14992384, 0.0], [0.0, 0.0, 0.0, 0.09597604]]
+  theta_lo: [3.3378, 2.9272, 13.0207, 10.4166]
+  theta_hi: [3.3378, 2.9272, 13.0207, 10.4166]
+  theta0: [3.3378, 2.9272, 13.0207, 10.4166]
+  input_lo: [15.0]
+  input_hi: [22.0]
+spec:
+  formula: "G[<=6] safe"
+  regions:
+    safe: {lo: [19.5, 19.5], hi: [20.5, 20.5]}
+grid:
+  lo: [19.5, 19.5, 30.0, 30.0]
+  hi: [20.5, 20.5, 36.0, 36.0]
+  cells: [40, 40, 25, 25]
+  inputs_per_axis: 8
+abstraction:
+  eps2: null   # κ < 1: the smallest ε2 with δ2 = 0
+solver:
+  backend: conv
+tracking:
+  points: [[20.0, 20.0, 33.0, 33.0]]

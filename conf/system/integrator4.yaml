@@ -1,0 +1,36 @@
+# @package _global_
+# Integrator chain, n = 4 (ARCH-COMP 2020 stochastic category, "IC"; SReachTools' chain of
+# integrators): τ = 0.1, x_i⁺ = x_i + Σ_{j>i} τ^(j−i)/(j−i)!·x_j + τ^(n−i+1)/(n−i+1)!·u + w_i,
+# w ~ N(0, 0.01 I) (0.01 is the covariance: σ = 0.1 per axis), u ∈ [−1, 1].
+# Reach-avoid with a terminal time: x_0..x_4 ∈ [−10, 10]^4 and x_5 ∈ [−8, 8]^4 (the first letter
+# is x0's label). Published: 0.9999 for every n (SReachTools, open loop, a lower bound).
+# Non-parametric here (Θ = {θ0}, δ1 = 0). Parametric version: an unknown drift θ ∈ [−0.05, 0.05]
+# on the last integrator (E = e_n): system.theta_radius=0.05.
+system:
+  kind: linear
+  name: integrator4
+  A: [[1.0, 0.1, 0.005000000000000001, 0.00016666666666666672], [0.0, 1.0, 0.1, 0.005000000000000001], [0.0, 0.0, 1.0, 0.1], [0.0, 0.0, 0.0, 1.0]]
+  B: [[4.166666666666668e-06], [0.00016666666666666672], [0.005000000000000001], [0.1]]
+  E: [[0.0], [0.0], [0.0], [1.0]]
+  noise_cov: [[0.01, 0.0, 0.0, 0.0], [0.0, 0.01, 0.0, 0.0], [0.0, 0.0, 0.01, 0.0], [0.0, 0.0, 0.0, 0.01]]
+  theta_lo: [0.0]
+  theta_hi: [0.0]
+  theta0: [0.0]
+  input_lo: [-1.0]
+  input_hi: [1.0]
+spec:
+  formula: "G[<=4] safe & X[5] target"
+  regions:
+    safe: {lo: [-10.0, -10.0, -10.0, -10.0], hi: [10.0, 10.0, 10.0, 10.0]}
+    target: {lo: [-8.0, -8.0, -8.0, -8.0], hi: [8.0, 8.0, 8.0, 8.0]}
+grid:
+  lo: [-10.0, -10.0, -10.0, -10.0]
+  hi: [10.0, 10.0, 10.0, 10.0]
+  cells: [32, 32, 32, 32]
+  inputs_per_axis: 5
+abstraction:
+  eps2: 1.0   # κ = ‖A‖ > 1: δ2 = 0 is out of reach, so ε2 is given and δ2 follows
+solver:
+  backend: conv
+tracking:
+  points: [[0.0, 0.0, 0.0, 0.0]]
