@@ -79,7 +79,7 @@ def test_margins_are_sums_not_products():
     means = g.centres()[None]
     k = make_kernel("conv", g, means, [0.2 ** 0.5] * 2, dtype=torch.float32)
     assert k.methods == ["fft", "fft"]
-    assert k.rounding_margin < 2e-3
+    assert k.rounding_margin < 1e-3  # 6.7e-4: two FFT passes of ½·√600·(2ε + …)
     kd = make_kernel("conv", g, means, [0.2 ** 0.5] * 2, dtype=torch.float32, method="direct")
     assert kd.rounding_margin < 1e-4  # γ_559 per axis, ≈ 2·559·u
 
