@@ -317,9 +317,11 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     kept_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (after lumping)
     full_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (before)
     for d in range(n):
-        key, inv = torch.unique(torch.stack([lo[:, d], hi[:, d]], dim=1), dim=0,
-                                return_inverse=True)
-        mlo, mhi = key[:, 0], key[:, 1]
+        # distinct (m̲_d, m̄_d) pairs: two 1-D uniques and one of the combined code (fast)
+        vlo, ilo = torch.unique(lo[:, d], return_inverse=True)
+        vhi, ihi = torch.unique(hi[:, d], return_inverse=True)
+        code, inv = torch.unique(ilo * len(vhi) + ihi, return_inverse=True)
+        mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
         edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=dev)
         nd = grid.cells[d]
         w = window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n)
