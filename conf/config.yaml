@@ -1,9 +1,7 @@
 # ssr-synth: certified controller synthesis. Every knob is documented in README.md.
 defaults:
   - base_config
-  - solver: default
   - tracking: default
-  - validate: default
   - system: linear        # the case study: model, specification, grid, ε2 (and solver choices)
   - _self_
 

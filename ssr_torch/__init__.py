@@ -9,7 +9,8 @@ from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InfeasibleError,
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
 from .models import register_model
-from .pipeline import Abstraction, SolverOptions, SynthesisResult, build_abstraction, synthesize
+from .options import AbstractionOptions, SolverOptions
+from .pipeline import Abstraction, SynthesisResult, build_abstraction, synthesize
 from .refinement import Controller, Trajectories, monte_carlo_check, simulate
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
 from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
@@ -38,7 +39,7 @@ __all__ = [
     "tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose",
     "parse", "formula_to_dfa", "DFA", "Box", "Polytope", "make_regions",
     "robust_value_iteration", "ValueIterationResult",
-    "SolverOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize",
+    "SolverOptions", "AbstractionOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize",
     "Controller", "Trajectories", "simulate", "monte_carlo_check",
     "compose_config", "run", "abstraction_from_config", "system_from_config",
 ]

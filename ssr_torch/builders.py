@@ -14,7 +14,8 @@ from omegaconf import OmegaConf
 from .errors import InputError
 from .grid import Grid
 from .models import get_model
-from .pipeline import SolverOptions, build_abstraction
+from .options import AbstractionOptions, SolverOptions
+from .pipeline import build_abstraction
 from .spec import make_regions
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
@@ -101,16 +102,9 @@ def abstraction_from_config(cfg):
     regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
     solver = SolverOptions(**plain(cfg.solver))
     abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
-                                    plain(cfg.grid.inputs_per_axis), cfg.abstraction.eps2, solver,
-                                    theta_sets=theta_sets,
-                                    delta1_mode=cfg.abstraction.delta1_mode,
-                                    per_input_bounds=cfg.abstraction.per_input_bounds,
-                                    interface=cfg.abstraction.interface,
-                                    feedback=plain(cfg.abstraction.feedback),
-                                    K=plain(cfg.abstraction.K),
-                                    relation_D=plain(cfg.abstraction.relation_D),
-                                    lqr_weight=cfg.abstraction.lqr_weight,
-                                    design=cfg.abstraction.design)
+                                    inputs_per_axis=plain(cfg.grid.inputs_per_axis),
+                                    options=AbstractionOptions(**plain(cfg.abstraction)),
+                                    solver=solver, theta_sets=theta_sets)
     return system, abstraction, regions
 
 

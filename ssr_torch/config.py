@@ -16,6 +16,7 @@ from typing import Any, Dict, List, Optional, Sequence
 from hydra.core.config_store import ConfigStore
 
 from .errors import InputError
+from .options import AbstractionOptions, SolverOptions
 
 __all__ = ["CONF_DIR", "compose_config", "check_overrides", "SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
            "TrackingConfig", "ValidateConfig", "SweepConfig", "Config", "register_configs"]
@@ -76,33 +77,18 @@ class GridConfig:
     inputs_per_axis: Any = 3
 
 
-@dataclass
-class AbstractionConfig:
-    eps2: Optional[float] = None  # null: the smallest ε2 with δ2 = 0 (LTI only)
-    delta1_mode: str = "cell"  # nonlinear: cell (sound) | pointwise (paper's figure, uncertified)
-    per_input_bounds: bool = False  # nonlinear: bound δ per (cell, input) instead of per cell
-    interface: str = "direct"  # direct: û = ũ; feedback: û = ũ + K(x̂ − x̃)
-    feedback: Any = 0.4  # feedback: fraction of each input's half range reserved for K(x̂ − x̃)
-    K: Any = None  # feedback: the gain [m, n]; null: chosen within the budget
-    relation_D: Any = None  # relation shape D in whitened coordinates; null: the ball (or LQR's)
-    design: str = "lmi"  # feedback: lmi (convex program) | pinv (LTI: −t·B⁺A) | lqr (nonlinear)
-    lqr_weight: float = 1000.0  # nonlinear feedback with design=lqr: LQR input weight
+def _schema_of(options_cls, name: str):
+    """A hydra schema with the fields, types and defaults of a library options class (the one
+    source of those defaults; the class validates, the schema only types the config)."""
+    hints = typing.get_type_hints(options_cls)
+    return dataclasses.make_dataclass(name, [(f.name, hints[f.name], field(default=f.default))
+                                             for f in dataclasses.fields(options_cls)])
 
 
-@dataclass
-class SolverConfig:
-    backend: str = "exact"
-    tol: float = 1e-6
-    max_iter: int = 10_000
-    device: str = "cpu"
-    dtype: str = "float64"
-    window_mass: float = 1e-9
-    snap: int = 1
-    conv_method: str = "auto"
-    memory_budget: Optional[str] = None
-    progress: Optional[bool] = None
-    limits: bool = True  # also solve with δ = 0 and with ε = 0 (limits, not certificates)
-    threads: Optional[int] = None  # torch threads; null: torch's default (parallel sweeps share)
+#: ``abstraction.*`` (:class:`ssr_torch.options.AbstractionOptions`)
+AbstractionConfig = _schema_of(AbstractionOptions, "AbstractionConfig")
+#: ``solver.*`` (:class:`ssr_torch.options.SolverOptions`)
+SolverConfig = _schema_of(SolverOptions, "SolverConfig")
 
 
 @dataclass
@@ -112,6 +98,7 @@ class TrackingConfig:
     figure: str = "satisfaction.png"
     spawn: bool = False  # also open a live rerun viewer
     points: Any = None  # initial states whose bound result.json reports
+    slice: Any = None  # n > 2: {axes: [i, j], at: [values of the other axes]}; null: central
 
 
 @dataclass

@@ -315,6 +315,22 @@ def _centre_lmi(system, grid, eps2, budget, snap, D, J0, B, lqr_weight):
     return K0, st.D if st.D is not None else np.eye(n)
 
 
+@dataclass(frozen=True)
+class NonlinearFeedback:
+    """The relation and gains of :func:`nonlinear_feedback`: D [n, n] and Q = D^{1/2}, K_cells
+    [N, m, n], the constant input matrix B [n, m], ρ, the rounding radii r and r_s, and
+    feedback [m] (sup over the relation of |K(x̂ − x̃)| per input)."""
+
+    D: np.ndarray
+    Q: np.ndarray
+    K_cells: torch.Tensor
+    B: np.ndarray
+    rho: float
+    r: float
+    r_s: float
+    feedback: np.ndarray
+
+
 #: nonlinear design methods of K0 and D at the grid centre
 NONLINEAR_DESIGNS: Dict[str, Callable] = {"lmi": _centre_lmi, "lqr": _centre_lqr}
 
@@ -337,8 +353,18 @@ def nonlinear_feedback(system, grid: Grid, centres: torch.Tensor, eps2: float, b
     does not depend on these choices: :func:`ssr_torch.similarity.cell_bounds` bounds κ over
     each cell's relation box for whatever K and D result.
 
-    Args: centres [N, n]; budget [m]. Returns (D [n, n], Q = D^{1/2}, K_cells [N, m, n],
-    B [n, m], rho, r, r_s, feedback [m]).
+    Args:
+        system: an input-affine nonlinear model (constant ∂f/∂u, checked).
+        grid: the state grid.
+        centres: [N, n] the cell centres.
+        eps2: the ε2 allowed.
+        budget: [m] the part of each input's half range reserved for K(x̂ − x̃).
+        snap: the kernel's snapping order (None: unsnapped).
+        D: a given relation shape (None: the design's).
+        lqr_weight: the input weight of ``method="lqr"``.
+        method: ``lmi`` or ``lqr``.
+    Returns:
+        a :class:`NonlinearFeedback`.
     """
     if method not in NONLINEAR_DESIGNS:
         raise InputError("abstraction.design", f"must be one of {sorted(NONLINEAR_DESIGNS)} for "
@@ -379,4 +405,4 @@ def nonlinear_feedback(system, grid: Grid, centres: torch.Tensor, eps2: float, b
     scale = torch.clamp(bt / gains.clamp(min=1e-300), max=1.0).amin(dim=-1)  # [N]
     K = K * scale[:, None, None]
     feedback = (gains * scale[:, None]).amax(dim=0).numpy()
-    return np.asarray(D), Q, K, B, rho, r, r_s, feedback
+    return NonlinearFeedback(np.asarray(D), Q, K, B, rho, r, r_s, feedback)

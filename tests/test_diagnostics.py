@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from ssr_torch import (GaussianNoise, Grid, LinearParametricSystem, ParameterSet, SolverOptions,
-                       build_abstraction, make_regions, parse, synthesize)
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, LinearParametricSystem,
+                       ParameterSet, SolverOptions, build_abstraction, make_regions, parse,
+                       synthesize)
 from ssr_torch.diagnostics import label_warnings, limits, positive_atoms, zero_map_warning
 
 REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
@@ -21,7 +22,7 @@ def linear(radius=0.09):
 def build(cells, radius=0.09, formula="!p2 U p1"):
     regions = make_regions(REGIONS, 2)
     ab = build_abstraction(linear(radius), Grid([-10, -10], [10, 10], cells), formula, regions,
-                           3, None, SOLVER)
+                           inputs_per_axis=3, solver=SOLVER)
     return ab, regions
 
 
@@ -47,7 +48,7 @@ def test_no_warning_for_a_healthy_case():
     # an avoided region that covers every cell: its negation never holds
     big = make_regions({"p1": REGIONS["p1"], "p2": {"lo": [-30, -30], "hi": [30, 30]}}, 2)
     ab2 = build_abstraction(linear(), Grid([-10, -10], [10, 10], (100, 100)), "!p2 U p1", big,
-                            3, None, SOLVER)
+                            inputs_per_axis=3, solver=SOLVER)
     msgs = label_warnings(parse("!p2 U p1"), ab2.label_status, ab2.dfa.aps, big, ab2.eps)
     assert len(msgs) == 1 and "!p2" in msgs[0]
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (GaussianNoise, Grid, InfeasibleError, InputError, LinearParametricSystem,
-                       ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize,
-                       tv_gaussian)
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InfeasibleError, InputError,
+                       LinearParametricSystem, ParameterSet, SolverOptions, build_abstraction,
+                       make_regions, synthesize, tv_gaussian)
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, simulate
 from ssr_torch.feedback import feedback_gain_linear
 from ssr_torch.similarity import stage2_linear
@@ -105,14 +105,16 @@ def test_bad_feedback_settings():
     s = linear()
     regions = make_regions(REGIONS, 2)
     with pytest.raises(InputError) as err:
-        build_abstraction(s, GRID, "!p2 U p1", regions, 3, None, interface="feedback", feedback=1.0)
+        build_abstraction(s, GRID, "!p2 U p1", regions, inputs_per_axis=3,
+                          options=AbstractionOptions(interface="feedback", feedback=1.0))
     assert err.value.field == "abstraction.feedback"
     with pytest.raises(InputError) as err:
-        build_abstraction(s, GRID, "!p2 U p1", regions, 3, None, interface="feedback",
-                          feedback=0.01, K=(-np.linalg.inv(s.B) @ s.A).tolist())
+        build_abstraction(s, GRID, "!p2 U p1", regions, inputs_per_axis=3,
+                          options=AbstractionOptions(interface="feedback", feedback=0.01, K=(-np.linalg.inv(s.B) @ s.A).tolist()))
     assert err.value.field == "abstraction.K"
     with pytest.raises(InputError) as err:
-        build_abstraction(s, GRID, "!p2 U p1", regions, 3, None, K=[[-1.0, 0.0], [0.0, -1.0]])
+        build_abstraction(s, GRID, "!p2 U p1", regions, inputs_per_axis=3,
+                          options=AbstractionOptions(K=[[-1.0, 0.0], [0.0, -1.0]]))
     assert err.value.field == "abstraction.K"
 
 
@@ -200,8 +202,8 @@ def test_infeasible_convex_program_and_unknown_design():
     assert err.value.field == "abstraction.feedback"
     regions = make_regions(REGIONS, 2)
     with pytest.raises(InputError) as err:
-        build_abstraction(linear(), GRID, "!p2 U p1", regions, 3, None, interface="feedback",
-                          design="simplex")
+        build_abstraction(linear(), GRID, "!p2 U p1", regions, inputs_per_axis=3,
+                          options=AbstractionOptions(interface="feedback", design="simplex"))
     assert err.value.field == "abstraction.design"
     with pytest.raises(InputError) as err:
         feedback_gain_linear(linear(), GRID, None, [0.4, 0.4], method="lqr")
@@ -212,15 +214,17 @@ def test_infeasible_convex_program_and_unknown_design():
 def feedback_case():
     g = Grid([-10, -10], [10, 10], (100, 100))
     regions = make_regions(REGIONS, 2)
-    ab = build_abstraction(linear(), g, "!p2 U p1", regions, 3, None, SolverOptions(),
-                           interface="feedback", feedback=0.2)
+    ab = build_abstraction(linear(), g, "!p2 U p1", regions, inputs_per_axis=3,
+                           options=AbstractionOptions(interface="feedback", feedback=0.2),
+                           solver=SolverOptions())
     sol = synthesize(ab).solution
     return ab, sol, Controller.from_abstraction(ab, sol, "!p2 U p1", regions), regions
 
 
 def test_feedback_beats_direct_and_passes_the_monte_carlo_check(feedback_case):
     ab, sol, ctl, regions = feedback_case
-    direct = build_abstraction(linear(), ab.grid, "!p2 U p1", regions, 3, None, SolverOptions())
+    direct = build_abstraction(linear(), ab.grid, "!p2 U p1", regions, inputs_per_axis=3,
+                               solver=SolverOptions())
     sol_d = synthesize(direct).solution
     assert ab.eps < direct.eps / 9
     assert sol.satisfaction.mean() > 1.5 * sol_d.satisfaction.mean()
@@ -309,7 +313,9 @@ def test_nonlinear_feedback_bounds_are_sound_and_within_budget():
     g = Grid([-3, -3], [3, 3], (300, 300))
     idx = torch.as_tensor(np.random.default_rng(0).choice(g.n_cells, 400, replace=False))
     c = g.centres()[idx]
-    D, Q, K, B, rho, r, r_s, fb = nonlinear_feedback(s, g, c, 0.1, [0.4], snap=2)
+    nf = nonlinear_feedback(s, g, c, 0.1, [0.4], snap=2)
+    D, Q, K, B, rho, r, r_s, fb = (nf.D, nf.Q, nf.K_cells, nf.B, nf.rho, nf.r, nf.r_s,
+                                   nf.feedback)
     assert np.all(np.linalg.eigvalsh(D) > 0)
     L = s.noise.chol
     Qinv = np.linalg.inv(Q)
@@ -352,7 +358,9 @@ def test_vanderpol_feedback_closed_loop():
                             "p2": {"lo": [2, -1], "hi": [3, 1]}}, 2)
     g = Grid([-3, -3], [3, 3], (200, 200))
     solver = SolverOptions(backend="conv", snap=3)
-    ab = build_abstraction(s, g, "p1 U p2", regions, 5, 0.1, solver, interface="feedback")
+    ab = build_abstraction(s, g, "p1 U p2", regions, inputs_per_axis=5,
+                           options=AbstractionOptions(interface="feedback", eps2=0.1),
+                           solver=solver)
     assert ab.feedback_gains.shape == (g.n_cells, 1, 2)
     sol = synthesize(ab, solver).solution
     ctl = Controller.from_abstraction(ab, sol, "p1 U p2", regions)
@@ -383,11 +391,10 @@ def test_nonlinear_convex_design_beats_lqr():
     U = torch.tensor([[0.0]], dtype=torch.float64)
     mean = {}
     for method in ("lmi", "lqr"):
-        D, Q, K, B, rho, r, r_s, fb = nonlinear_feedback(s, g, c, 0.1, [0.15], snap=2,
-                                                         method=method)
-        assert np.all(fb <= 0.15 * (1 + 1e-9))
-        mean[method] = float(cell_bounds(s, g, c, U, rho, r, r_s, Q=Q, K_cells=K,
-                                         B=B).delta2.mean())
+        nf = nonlinear_feedback(s, g, c, 0.1, [0.15], snap=2, method=method)
+        assert np.all(nf.feedback <= 0.15 * (1 + 1e-9))
+        mean[method] = float(cell_bounds(s, g, c, U, nf.rho, nf.r, nf.r_s, Q=nf.Q,
+                                         K_cells=nf.K_cells, B=nf.B).delta2.mean())
     direct = cell_bounds(s, g, c, U, *_direct_rho(s, g, 0.1, 2)).delta2.mean()
     assert mean["lmi"] < mean["lqr"] and mean["lmi"] < 0.5 * float(direct)
     with pytest.raises(InputError) as err:
@@ -423,8 +430,9 @@ def test_per_input_feedback_bounds_delta1_at_the_plants_input():
     g = Grid([-3], [1], (20,))
     regions = make_regions({"p1": {"lo": [-3], "hi": [1]}, "p2": {"lo": [-2.5], "hi": [-1.5]}}, 1)
     solver = SolverOptions()
-    ab = build_abstraction(s, g, "p1 U p2", regions, 1, 0.1, solver, per_input_bounds=True,
-                           interface="feedback", feedback=0.5, design="lqr", lqr_weight=1e-4)
+    ab = build_abstraction(s, g, "p1 U p2", regions, inputs_per_axis=1,
+                           options=AbstractionOptions(per_input_bounds=True, interface="feedback", feedback=0.5, design="lqr", lqr_weight=1e-4, eps2=0.1),
+                           solver=solver)
     # independently: γ = 100·θ·û² at points of each relation ball with û = ũ + K(x̂ − x̃)
     K = ab.feedback_gains[:, 0, 0].numpy()  # [N]
     c = g.centres().numpy()[:, 0]
@@ -462,6 +470,7 @@ def test_feedback_needs_a_constant_input_matrix_beyond_the_grid():
     assert constant_input_matrix(s, g) == pytest.approx(np.eye(1))  # on the grid it is
     regions = make_regions({"p1": {"lo": [-3], "hi": [1]}, "p2": {"lo": [-2.5], "hi": [-1.5]}}, 1)
     with pytest.raises(InputError) as err:
-        build_abstraction(s, g, "p1 U p2", regions, 3, 0.15, SolverOptions(), interface="feedback",
-                          feedback=0.3, design="lqr")
+        build_abstraction(s, g, "p1 U p2", regions, inputs_per_axis=3,
+                          options=AbstractionOptions(interface="feedback", feedback=0.3, design="lqr", eps2=0.15),
+                          solver=SolverOptions())
     assert err.value.field == "abstraction.interface"

@@ -259,7 +259,7 @@ def test_best_of_takes_the_higher_bound():
     from ssr_torch.pipeline import build_abstraction, synthesize
 
     system, grid, f, regions, ipa = linear_case(20)
-    ssr = synthesize(build_abstraction(system, grid, f, regions, ipa))
+    ssr = synthesize(build_abstraction(system, grid, f, regions, inputs_per_axis=ipa))
     imdp = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
                            tol=0, max_iter=30)
     b = best_of(ssr, imdp)

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (GaussianNoise, Grid, InputError, LinearParametricSystem, ParameterSet,
-                       SolverOptions, build_abstraction, input_levels, make_regions, synthesize)
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
+                       ParameterSet, SolverOptions, build_abstraction, input_levels, make_regions,
+                       synthesize)
 from ssr_torch import intervals as I
 from ssr_torch.models import get_model, register_model
 from ssr_torch.similarity import (cell_bounds, gamma_norm_bound, jacobian_norm_bound,
@@ -116,7 +117,8 @@ def test_linear_system_written_as_nonlinear_gives_the_same_certificate():
     solver = SolverOptions(tol=1e-9)
     out = []
     for system in (lin, nl):
-        ab = build_abstraction(system, g, "!p2 U p1", regions, 3, 1.0, solver)
+        ab = build_abstraction(system, g, "!p2 U p1", regions, inputs_per_axis=3,
+                               options=AbstractionOptions(eps2=1.0), solver=solver)
         out.append((ab, synthesize(ab, solver).solution))
     (a_lin, s_lin), (a_nl, s_nl) = out
     assert a_nl.bounds[0].certified
@@ -144,7 +146,8 @@ def test_bad_models_are_refused():
     s = NonlinearParametricSystem(blows_up, 2, 1, noise, theta, [1.0], [-1], [1])
     g = Grid([0.25, 0], [0.75, 1], (1, 2))  # cell 0 has its centre at x1 = 0.5: division by zero
     with pytest.raises(InputError, match="not finite at cell 0") as err:
-        build_abstraction(s, g, "F p", make_regions({"p": {"lo": [0, 0], "hi": [1, 1]}}, 2), 1, 0.9)
+        build_abstraction(s, g, "F p", make_regions({"p": {"lo": [0, 0], "hi": [1, 1]}}, 2),
+                          inputs_per_axis=1, options=AbstractionOptions(eps2=0.9))
     assert err.value.field == "system.model"
     with pytest.raises(InputError) as err:
         vdp(theta0=1.5)
@@ -207,8 +210,10 @@ def test_delta1_over_a_polytope_is_taken_at_its_vertices():
     g = Grid([-10, -10], [10, 10], (60, 60))
     regions = make_regions(REGIONS, 2)
     solver = SolverOptions(tol=1e-9)
-    a_lin = build_abstraction(lin, g, "!p2 U p1", regions, 3, 1.0, solver)
-    a_nl = build_abstraction(nl, g, "!p2 U p1", regions, 3, 1.0, solver)
+    a_lin = build_abstraction(lin, g, "!p2 U p1", regions, inputs_per_axis=3,
+                              options=AbstractionOptions(eps2=1.0), solver=solver)
+    a_nl = build_abstraction(nl, g, "!p2 U p1", regions, inputs_per_axis=3,
+                             options=AbstractionOptions(eps2=1.0), solver=solver)
     assert a_nl.bounds[0].certified
     assert float(a_nl.bounds[0].delta1.min()) >= want  # sound
     assert torch.allclose(a_nl.delta.expand(1, 9, g.n_cells), a_lin.delta.expand(1, 9, g.n_cells),

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (GaussianNoise, Grid, LinearParametricSystem, ParameterSet, SolverOptions,
-                       build_abstraction, delta1_linear, make_regions, synthesize)
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, LinearParametricSystem,
+                       ParameterSet, SolverOptions, build_abstraction, delta1_linear, make_regions,
+                       synthesize)
 from ssr_torch.errors import InputError
 from ssr_torch.pipeline import parse_bytes
 
@@ -27,11 +28,14 @@ def test_batched_theta_equals_separate_runs(backend):
     solver = SolverOptions(backend=backend, tol=0.0, max_iter=60)
     radii = [0.0, 0.05, 0.15]
     sets = [ParameterSet.box([-r] * 2, [r] * 2) for r in radii]
-    ab = build_abstraction(system(), grid, "!p2 U p1", regions, 3, 0.8, solver, theta_sets=sets)
+    ab = build_abstraction(system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
+                           options=AbstractionOptions(eps2=0.8), theta_sets=sets,
+                           solver=solver)
     assert ab.delta.shape == (3, 1, 1)
     batch = synthesize(ab, solver).solution
     for b, r in enumerate(radii):
-        one = build_abstraction(system(r), grid, "!p2 U p1", regions, 3, 0.8, solver)
+        one = build_abstraction(system(r), grid, "!p2 U p1", regions, inputs_per_axis=3,
+                                options=AbstractionOptions(eps2=0.8), solver=solver)
         assert ab.delta1[b] == pytest.approx(delta1_linear(system(r)))
         single = synthesize(one, solver).solution
         assert torch.allclose(batch.satisfaction[b], single.satisfaction[0], atol=1e-12, rtol=0)
@@ -44,10 +48,11 @@ def test_batched_theta_equals_separate_runs(backend):
 def test_conv_backend_pays_snapping_in_eps():
     grid = Grid([-10, -10], [10, 10], (100, 100))
     regions = make_regions(REGIONS, 2)
-    exact = build_abstraction(system(), grid, "!p2 U p1", regions, 3, None, SolverOptions())
+    exact = build_abstraction(system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
+                              solver=SolverOptions())
     for s in [1, 2]:
-        conv = build_abstraction(system(), grid, "!p2 U p1", regions, 3, None,
-                                 SolverOptions(backend="conv", snap=s))
+        conv = build_abstraction(system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
+                                 solver=SolverOptions(backend="conv", snap=s))
         assert conv.eps == pytest.approx(exact.eps * (1 + 1 / s))
 
 

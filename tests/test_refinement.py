@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (GaussianNoise, Grid, InputError, LinearParametricSystem, ParameterSet,
-                       SolverOptions, build_abstraction, make_regions, synthesize)
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
+                       ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize)
 from ssr_torch.models import get_model
 from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo_check,
                                   sample_thetas, simulate)
@@ -30,7 +30,8 @@ def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, r
     g = Grid(lo, hi, cells)
     regions = make_regions(regions, 2)
     solver = SolverOptions(backend=backend)
-    ab = build_abstraction(system, g, formula, regions, inputs, eps2, solver)
+    ab = build_abstraction(system, g, formula, regions, inputs_per_axis=inputs,
+                           options=AbstractionOptions(eps2=eps2), solver=solver)
     if zero_delta:
         ab.delta = torch.zeros_like(ab.delta)
     sol = synthesize(ab, solver).solution

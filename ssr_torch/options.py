@@ -1,0 +1,143 @@
+"""Options objects of the pipeline: one immutable dataclass per config group, with its checks.
+
+These are the single source of the defaults: the hydra schema (``ssr_torch.config``) is derived
+from them, so ``solver.*`` and ``abstraction.*`` default to exactly what the library does.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import numpy as np
+import torch
+
+from .errors import InputError
+
+__all__ = ["SolverOptions", "AbstractionOptions", "parse_bytes"]
+
+_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Knobs of the robust value iteration (``solver.*``)."""
+
+    backend: str = "exact"
+    tol: float = 1e-6
+    max_iter: int = 10_000
+    device: str = "cpu"
+    dtype: str = "float64"
+    window_mass: float = 1e-9
+    snap: int = 1
+    conv_method: str = "auto"
+    memory_budget: Optional[str] = None
+    progress: Optional[bool] = None
+    limits: bool = True
+    threads: Optional[int] = None
+
+    def __post_init__(self) -> None:
+        parse_bytes(self.memory_budget)
+        if self.dtype not in _DTYPES:
+            raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
+        if not (self.tol >= 0):
+            raise InputError("solver.tol", f"must be ≥ 0 (0: run exactly max_iter sweeps), got {self.tol}")
+        if self.threads is not None and (int(self.threads) != self.threads or self.threads < 1):
+            raise InputError("solver.threads", f"must be a positive integer or null, got "
+                             f"{self.threads}")
+        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
+            raise InputError("solver.max_iter", f"must be a positive integer, got {self.max_iter}")
+        try:
+            dev = torch.device(self.device)
+        except RuntimeError:
+            raise InputError("solver.device", f"unknown device {self.device!r}") from None
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise InputError("solver.device", "CUDA was asked for but no GPU is available")
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return _DTYPES[self.dtype]
+
+    @property
+    def budget_bytes(self) -> Optional[int]:
+        return parse_bytes(self.memory_budget)
+
+    @property
+    def snap_order(self) -> Optional[int]:
+        """The snapping order s of the kernel (None for unsnapped backends)."""
+        return int(self.snap) if self.backend == "conv" else None
+
+
+_UNITS = {"": 1, "B": 1, "KB": 10**3, "MB": 10**6, "GB": 10**9, "TB": 10**12,
+          "KIB": 2**10, "MIB": 2**20, "GIB": 2**30, "TIB": 2**40}
+
+
+def parse_bytes(text) -> Optional[int]:
+    """'4GiB', '500MB', 1e9 or None → bytes (``solver.memory_budget``)."""
+    if text is None:
+        return None
+    if isinstance(text, (int, float)):
+        value, unit = float(text), ""
+    else:
+        m = re.fullmatch(r"\s*([0-9.]+(?:[eE][0-9]+)?)\s*([A-Za-z]*)\s*", str(text))
+        if not m or m.group(2).upper() not in _UNITS:
+            raise InputError("solver.memory_budget", f"must be a size such as 4GiB or 500MB, got {text!r}")
+        value, unit = float(m.group(1)), m.group(2).upper()
+    if not value > 0:
+        raise InputError("solver.memory_budget", f"must be positive, got {text!r}")
+    return int(value * _UNITS[unit])
+
+
+
+@dataclass(frozen=True)
+class AbstractionOptions:
+    """How the grid model and its relation are built (``abstraction.*``; README: Configuration).
+
+    Attributes:
+        eps2: ε2 to allow (then δ2 follows); None: the smallest ε2 with δ2 = 0 (LTI only).
+        delta1_mode: nonlinear: ``cell`` (sound sup over each cell's relation ball) or
+            ``pointwise`` (centre only, uncertified); see :func:`ssr_torch.similarity.cell_bounds`.
+        per_input_bounds: nonlinear: bound δ per (cell, input) instead of once per cell.
+        interface: ``direct`` (û = ũ) or ``feedback`` (û = ũ + K(x̂ − x̃)).
+        feedback: with the feedback interface, the fraction of each input's half range reserved
+            for K(x̂ − x̃) (a number or one per input axis, in (0, 1)).
+        K: a given gain [m, n] (LTI, feedback interface); None: designed.
+        relation_D: the relation's shape D in whitened coordinates; None: the ball (or the
+            design's shape with the feedback interface).
+        design: how K (and D) are chosen: ``lmi``, ``pinv`` (LTI) or ``lqr`` (nonlinear).
+        lqr_weight: nonlinear feedback with ``design="lqr"``: the LQR input weight.
+    """
+
+    eps2: Optional[float] = None
+    delta1_mode: str = "cell"
+    per_input_bounds: bool = False
+    interface: str = "direct"
+    feedback: Any = 0.4
+    K: Any = None
+    relation_D: Any = None
+    design: str = "lmi"
+    lqr_weight: float = 1000.0
+
+    def __post_init__(self) -> None:
+        if self.design not in ("lmi", "pinv", "lqr"):
+            raise InputError("abstraction.design", f"must be lmi, pinv (linear) or lqr "
+                             f"(nonlinear), got {self.design!r}")
+        if self.interface not in ("direct", "feedback"):
+            raise InputError("abstraction.interface", f"must be direct or feedback, got "
+                             f"{self.interface!r}")
+        if self.interface == "feedback":
+            frac = np.asarray(self.feedback, dtype=np.float64)
+            if np.any(frac <= 0) or np.any(frac >= 1):
+                raise InputError("abstraction.feedback", f"must lie strictly between 0 and 1 "
+                                 f"(a fraction of each input's half range), got {self.feedback}: "
+                                 "1 leaves no abstract inputs")
+        elif self.K is not None:
+            raise InputError("abstraction.K", "a gain needs abstraction.interface=feedback")
+
+    def budget(self, half_range: np.ndarray) -> Optional[np.ndarray]:
+        """[m] the part of each input's half range reserved for K(x̂ − x̃) (None: direct)."""
+        if self.interface != "feedback":
+            return None
+        return np.broadcast_to(np.asarray(self.feedback, dtype=np.float64),
+                               half_range.shape) * half_range
