@@ -55,6 +55,9 @@ def system_from_config(cfg):
     ``system.kind: linear`` gives a :class:`LinearParametricSystem` (A, B, E, C);
     ``system.kind: model`` a :class:`NonlinearParametricSystem` whose f is the registered model
     ``system.model``, after importing ``system.module`` if given.
+
+    Args:
+        cfg: a composed configuration (its ``system`` node is read).
     """
     s = cfg.system
     if s.kind not in ("linear", "model"):
@@ -91,6 +94,9 @@ def system_from_config(cfg):
 
 def abstraction_from_config(cfg):
     """(system, abstraction, regions) of a composed config: everything before the iteration.
+
+    Args:
+        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
 
     With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
     around θ0), solved together by the batched value iteration.

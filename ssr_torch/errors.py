@@ -34,4 +34,7 @@ class InputError(SsrError, ValueError):
 
 
 class InfeasibleError(InputError):
-    """A requested certificate cannot be reached with the given settings (e.g. δ2 = 0)."""
+    """A requested certificate cannot be reached with the given settings (e.g. δ2 = 0).
+
+    Args: as :class:`InputError`: field (the setting to change) and reason.
+    """

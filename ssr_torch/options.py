@@ -22,7 +22,22 @@ _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 @dataclass(frozen=True)
 class SolverOptions:
-    """Knobs of the robust value iteration (``solver.*``)."""
+    """Knobs of the kernel and the robust value iteration (``solver.*``; README: Configuration).
+
+    Attributes:
+        backend: the kernel, ``exact``, ``conv`` or ``dense`` (:func:`ssr_torch.make_kernel`).
+        tol: stop when max |V_{l+1} − V_l| < tol (0: run exactly ``max_iter`` sweeps).
+        max_iter: the most sweeps.
+        device: ``cpu``, ``cuda``, ``cuda:1`` …
+        dtype: ``float64`` or ``float32`` (the kernel's rounding margin covers either).
+        window_mass: exact/conv: the most probability mass a row's window may drop (sound).
+        snap: conv: the snapping order s (means rounded to the lattice h/s).
+        conv_method: conv: ``fft``, ``direct`` or ``auto``.
+        memory_budget: e.g. ``"4GiB"``: the iteration works in chunks that fit; None: no limit.
+        progress: show a progress bar (None: when stderr is a terminal).
+        limits: also solve with δ = 0 and with ε = 0 (``ssr_torch.diagnostics.limits``).
+        threads: torch threads for the run (None: torch's default).
+    """
 
     backend: str = "exact"
     tol: float = 1e-6

@@ -49,6 +49,7 @@ class Abstraction:
             system (None for LTI: constants).
         feedback_gains: [N, m, n] the gain per cell of a nonlinear feedback interface (LTI
             models use the single ``stage2.K``).
+        seconds: wall-clock seconds per stage (spec, stage1_stage2, kernel, labels).
         label_status: [k, N] int8 status (NONE/MAY/MUST) of each atom of ``dfa.aps`` per cell.
         to_grid: [n, n] T with z = T x when Σ is full: then ``system`` and ``grid`` are those
             of the whitened coordinates z = L⁻¹x (:mod:`ssr_torch.coordinates`); None otherwise.
@@ -249,7 +250,15 @@ def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tenso
 
 def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions(),
                callback=None) -> SynthesisResult:
-    """Robust value iteration on an abstraction (Prop. 1)."""
+    """Robust value iteration on an abstraction (Prop. 1).
+
+    Args:
+        abstraction: from :func:`build_abstraction`.
+        solver: tol, max_iter, memory budget and progress bar (:class:`SolverOptions`).
+        callback: called as ``callback(sweep, residual)`` after every sweep, or None.
+    Returns:
+        a :class:`SynthesisResult` (the value, policy and satisfaction map in ``solution``).
+    """
     t = time.perf_counter()
     dfa = abstraction.dfa
     sol = robust_value_iteration(

@@ -80,8 +80,10 @@ class Controller:
     (``step`` reads the current real state; its first call after ``reset`` uses x0).
 
     Attributes (fixed): grid, inputs [U, m], policy [Q, N] (input index, −1 where none),
-    dfa_delta [Q, 2^k], accepting [Q], aps, regions, rho, r, r_s, snap, chol (L), C, system_spec,
-    K (feedback gain or None), D (relation shape or None).
+    dfa_delta [Q, 2^k], accepting [Q], initial (the DFA's initial state), aps, regions, formula,
+    rho, r, r_s, snap, chol (L), C, system_spec, nominal (f0(x, u), built from system_spec when
+    None), K (feedback gain or None), D (relation shape or None), K_cells ([N, m, n] a gain per
+    cell, nonlinear feedback), to_grid ([n, n] T with z = T x for a full Σ, or None).
     Attributes (state, after ``reset``): x [T, n] (= x̂), cell [T] (grid state, −1 outside),
     q [T] (DFA state), k (steps taken), relation [T] (‖x̂ − x̃‖_Σ, always ≤ ρ),
     out_of_domain [T] bool (after ``step``: the loops that got ``fallback_input``).
@@ -316,7 +318,14 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
     """Closed loop C × M(θ): x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), for T loops and H steps.
 
     Args:
-        x0: [T, n]; theta: [T, k] or [k] (the true parameters: only the plant sees them).
+        system: the plant M(θ) (its f, Σ and C).
+        controller: the refined controller (it never reads θ).
+        x0: [T, n] initial states.
+        theta: [T, k] or [k], the true parameters: only the plant sees them.
+        horizon: H, the steps simulated.
+        seed: of the noise.
+    Returns:
+        the :class:`Trajectories`.
     """
     gen = torch.Generator().manual_seed(int(seed))
     x = torch.as_tensor(x0, dtype=torch.float64)
@@ -379,9 +388,17 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
     overall. The margin of a check is (that upper bound) − V_H.
 
     Args:
+        system: the plant M(θ).
+        controller: the refined controller of the certificate.
         bound_H: [N] the H-step satisfaction bound per cell.
         thetas: [M, k] parameters to test (vertices of Θ and interior points).
+        horizon: H.
+        cells: initial cells with a positive bound, per θ.
+        trajectories: closed loops per cell and θ.
+        alpha: the overall confidence 1 − alpha (Bonferroni over the checks).
+        seed: of the initial points and the noise.
         inside: per θ, whether it lies in Θ (checks outside Θ are reported, not counted).
+        chunk: loops simulated at once (memory).
     """
     grid = controller.grid
     rng = np.random.default_rng(seed)

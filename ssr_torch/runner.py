@@ -114,7 +114,17 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
-    """Run one synthesis from a composed config and write its results into ``run_dir``."""
+    """Run one synthesis from a composed config and write its results into ``run_dir``.
+
+    Args:
+        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
+        run_dir: where the result files go (README: Results in the run directory); written
+            atomically, nothing is left there when the run fails.
+    Returns:
+        the contents of ``result.json``.
+    Raises:
+        InputError: any input that cannot be used, naming its field.
+    """
     t0 = time.perf_counter()
     if cfg.solver.threads is not None:
         torch.set_num_threads(int(cfg.solver.threads))

@@ -162,7 +162,11 @@ def make_region(name: str, spec: Union[Mapping[str, Any], Region]) -> Region:
 def make_regions(mapping: Mapping[str, Any], dim: int) -> dict[str, Region]:
     """Regions by AP name, each of output dimension ``dim``.
 
-    Names must be valid atomic propositions (identifiers, not scLTL keywords).
+    Args:
+        mapping: name → ``{lo: [...], hi: [...]}`` (a box) or ``{H: [[...]], b: [...]}`` (a
+            polytope), or a region object. Names must be valid atomic propositions
+            (identifiers, not scLTL keywords).
+        dim: the output dimension p.
     """
     if not isinstance(mapping, Mapping):
         raise InputError(FIELD, f"regions must be a mapping name -> region, "
