@@ -1,6 +1,6 @@
 """SSR certificate vs interval-MDP certificate on the linear case study, in one process.
 
-    python experiments/compare_methods.py [--cells 150] [--levels 32] [--method dual]
+    python experiments/compare_methods.py [--cells 150] [--levels 16] [--method dual]
                                           [--threads 2] [--out compare_methods.json]
 
 Both run on the same machine and thread count: the SSR route through
@@ -40,7 +40,7 @@ def linear_case(n: int):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", type=int, default=150)
-    ap.add_argument("--levels", type=int, default=32)
+    ap.add_argument("--levels", type=int, default=16)
     ap.add_argument("--method", default="auto", choices=["auto", "sort", "dual"])
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--tol", type=float, default=1e-6)

@@ -511,7 +511,7 @@ def imdp_value_iteration(
     tol: float = 1e-6,
     max_iter: int = 10_000,
     method: str = "auto",
-    levels: int = 32,
+    levels: int = 16,
     block: int = SORT_BLOCK,
     progress: Optional[bool] = None,
     callback: Optional[Callable[[int, float], None]] = None,
@@ -652,7 +652,7 @@ def imdp_value_iteration(
 def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                     inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
                     tol: float = 1e-6, max_iter: int = 10_000, method: str = "auto",
-                    levels: int = 32, window_mass: float = 1e-9,
+                    levels: int = 16, window_mass: float = 1e-9,
                     dtype: torch.dtype = torch.float64, device=None,
                     progress: Optional[bool] = None, callback=None) -> ImdpSynthesis:
     """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
