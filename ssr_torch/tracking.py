@@ -214,12 +214,14 @@ def plot_validation(path: Path, rows, report: dict) -> None:
                                                       r["upper"] - r["estimate"]],
                     fmt="o", ms=3, alpha=0.6, label=f"θ #{r['theta']}")
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="estimate = bound")
-    ax.set_xlabel(f"certified bound V_H (H = {report['horizon']})")
+    ax.set_xlabel(f"certified bound V_H (H = {report.get('horizon', '?')})")
     ax.set_ylabel("Monte Carlo estimate (bar: upper confidence bound)")
     ax.set_xlim(-0.02, 1.02)
     ax.set_ylim(-0.02, 1.02)
+    # a check with no positive cell reports only a note (and no horizon or α)
     ax.set_title(f"{report['checks']} checks, {report['violations']} violations "
-                 f"(α = {report['alpha']:g})")
+                 + (f"(α = {report['alpha']:g})" if "alpha" in report else
+                    f"({report.get('note', 'nothing checked')})"))
     if len(rows) <= 10:
         ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()

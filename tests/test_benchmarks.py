@@ -149,3 +149,154 @@ def test_storm_agrees_on_a_3d_product(tmp_path):
     ours = res.value[0, torch.as_tensor(active)].reshape(-1).numpy()
     assert ours.max() > 0.2
     assert np.abs(storm[: len(active) * g.n_cells] - ours).max() < 1e-6
+
+
+# --- ARCH-COMP benchmark configs (issue 12 item 3) ------------------------------------------
+
+def _compose(overrides):
+    from ssr_torch.config import compose_config
+
+    return compose_config(overrides)
+
+
+def _run(tmp_path, overrides):
+    from ssr_torch.runner import run
+
+    cfg = _compose(overrides)
+    summary = run(cfg, tmp_path / "run")
+    return cfg, summary, json.loads((tmp_path / "run" / "result.json").read_text())
+
+
+@pytest.mark.parametrize("n", [2, 3, 4])
+def test_integrator_chain_config_is_the_discretised_chain(n):
+    """A and B of integrator{n}.yaml are the exact sampling (τ = 0.1) of ẋ_i = x_{i+1},
+    ẋ_n = u: expm of the augmented matrix, computed independently with scipy."""
+    from scipy.linalg import expm
+
+    from ssr_torch.builders import system_from_config
+
+    cfg = _compose([f"system=integrator{n}"])
+    system = system_from_config(cfg)
+    M = np.zeros((n + 1, n + 1))
+    M[np.arange(n), np.arange(1, n + 1)] = 1.0  # shift: ẋ_i = x_{i+1}, ẋ_n = u
+    Phi = expm(0.1 * M)
+    np.testing.assert_allclose(system.A, Phi[:n, :n], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(system.B, Phi[:n, n:], rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(system.noise.sigma, np.full(n, 0.1))  # covariance 0.01 I
+    assert system.theta_set.vertices.tolist() == [[0.0]]
+    assert cfg.grid.cells and len(cfg.grid.cells) == n
+
+
+@pytest.mark.parametrize("n, cells, sigma, eps2, formula", [
+    (2, [40, 40], 1.0, 0.36, None),
+    (3, [14, 14, 14], 1.0, 1.3, "G[<=1] safe & X[1] target"),
+    (4, [7, 7, 7, 7], 2.0, 3.0, "X[1] target"),
+])
+def test_integrator_chain_runs_and_its_bound_holds_in_closed_loop(tmp_path, n, cells, sigma,
+                                                                  eps2, formula):
+    """The chain on a coarse grid, run by the runner end to end (figures of the central slice,
+    n-D tensors in run.rrd). The published σ = 0.1 gives a zero map on any coarse grid (δ2 ≈ 1
+    per step), so σ is raised (and for n = 3, 4 the horizon shortened) until the coarse bound is
+    positive; then the refined controller's closed loops bound it from above (Monte Carlo,
+    Clopper–Pearson, 0 violations)."""
+    cov = (sigma ** 2 * np.eye(n)).tolist()
+    extra = [] if formula is None else [f"spec.formula='{formula}'"]
+    cfg, summary, res = _run(tmp_path, [
+        f"system=integrator{n}", f"grid.cells={cells}", f"system.noise_cov={cov}",
+        f"abstraction.eps2={eps2}", "solver.backend=exact", "solver.limits=false",
+        "validate.enabled=true", "validate.horizon=5", "validate.cells=6",
+        "validate.trajectories=300", "validate.random_thetas=0"] + extra)
+    assert res["satisfaction_max"] > 0.05, res["satisfaction_max"]
+    assert res["validation"]["violations"] == 0 and res["validation"]["checks"] > 0
+    sat = np.load(tmp_path / "run" / "arrays.npz")["satisfaction"]
+    assert sat.shape == tuple(cells)
+    assert (tmp_path / "run" / "satisfaction.png").stat().st_size > 1000
+    from rerun.chunk import RrdReader
+
+    chunks = {str(c.entity_path): c for c in RrdReader(str(tmp_path / "run" / "run.rrd")).stream()}
+    t = chunks["/satisfaction/raw"].to_record_batch().column("Tensor:data").to_pylist()[0][0]
+    assert list(t["shape"]) == cells and list(t["names"]) == [f"x{d + 1}" for d in range(n)]
+
+
+def test_integrator_chain_bound_is_bracketed_by_independent_limits():
+    """n = 2, Θ = {θ0}, σ = 1, 40²: the certified value near x0 = 0 lies (a) below a closed-form
+    bound for every controller: |u| ≤ 1 moves x2 by ≤ 0.5 in 5 steps, so P ≤ P(|x2_5| ≤ 8.5)
+    with x2_5 − x2_0 ~ N(0, 5) centred (the centred normal maximises a symmetric interval);
+    (b) between the δ = 0 value of the same abstraction and that value minus 5δ (each of the
+    5 steps costs at most δ)."""
+    from ssr_torch.builders import abstraction_from_config
+    from ssr_torch.pipeline import synthesize as synth
+
+    cfg = _compose(["system=integrator2", "grid.cells=[40,40]", "system.noise_cov=[[1,0],[0,1]]",
+                    "abstraction.eps2=0.36", "solver.backend=exact", "solver.limits=false"])
+    system, ab, regions = abstraction_from_config(cfg)
+    centre = (slice(19, 21), slice(19, 21))  # the 4 cells around x0 = 0
+    sol = synth(ab, SolverOptions(backend="exact")).solution
+    s0 = sol.satisfaction[0].reshape(40, 40)[centre].numpy()
+    assert s0.min() > 0.05 and s0.max() <= 2 * norm.cdf(8.5 / math.sqrt(5.0)) - 1
+    d0 = dataclasses_replace_delta(ab, 0.0)
+    s_d0 = synth(d0, SolverOptions(backend="exact")).solution.satisfaction[0] \
+        .reshape(40, 40)[centre].numpy()
+    delta = float(ab.delta.max())
+    assert delta > 0.05  # the published-chain regime: δ2 > 0 since κ = ‖A‖ > 1
+    assert np.all(s0 <= s_d0 + 1e-9) and np.all(s0 >= s_d0 - 5 * delta - 1e-9)
+
+
+def dataclasses_replace_delta(ab, value: float):
+    import dataclasses
+
+    return dataclasses.replace(ab, delta=torch.full_like(ab.delta, value))
+
+
+def test_bas_config_is_the_published_model():
+    """Noise covariance Σ_w² (Σ_w a gain), Q as θ0, output (x1, x2), and a grid for x3, x4
+    that holds their one-step means from the safe set with > 6σ to spare."""
+    from ssr_torch.builders import system_from_config
+
+    cfg = _compose(["system=bas4"])
+    s = system_from_config(cfg)
+    gains = np.array([0.0774, 0.0774, 0.3872, 0.3098])
+    np.testing.assert_allclose(s.noise.sigma, gains, rtol=1e-12)
+    np.testing.assert_allclose(s.theta0, [3.3378, 2.9272, 13.0207, 10.4166])
+    np.testing.assert_array_equal(s.C, np.eye(4)[:2])
+    lo, hi = np.array(cfg.grid.lo), np.array(cfg.grid.hi)
+    corners = np.array(np.meshgrid(*[[lo[a], hi[a]] for a in range(4)], indexing="ij"))
+    corners = corners.reshape(4, -1).T
+    corners[:, :2] = np.clip(corners[:, :2], 19.5, 20.5)  # safe zone temperatures
+    means = [corners @ s.A.T + u * s.B[:, 0] + s.theta0 for u in (15.0, 22.0)]
+    m = np.concatenate(means)
+    assert np.all(m[:, 2:] - 6 * gains[2:] >= lo[2:]) and np.all(m[:, 2:] + 6 * gains[2:] <= hi[2:])
+
+
+def test_bas_runs_and_its_parametric_delta1_is_the_closed_form(tmp_path):
+    """BAS 4-D end to end on a coarse grid (figures of the central slice, 4-D tensors), and the
+    parametric version's δ1 = 1 − 2Φ(−½‖L⁻¹(0.1, 0.1, 0, 0)‖) (Thm 1), computed here."""
+    cfg, summary, res = _run(tmp_path, ["system=bas4", "grid.cells=[8,8,4,4]",
+                                        "system.theta_radius=[0.1,0.1,0,0]",
+                                        "solver.limits=false"])
+    w = np.linalg.norm([0.1 / 0.0774, 0.1 / 0.0774])
+    assert res["delta1"] == pytest.approx(1 - 2 * norm.cdf(-w / 2), rel=1e-9)
+    assert res["grid_cells"] == [8, 8, 4, 4] and 0 <= res["satisfaction_max"] <= 1
+    assert (tmp_path / "run" / "satisfaction.png").stat().st_size > 1000
+
+
+def test_anaesthesia_model_is_the_published_matrices_and_certified(tmp_path):
+    """The registered model equals A x + θ B u (numpy, published matrices) at random points;
+    the parametric run (θ ∈ [0.8, 1.2]) is certified with δ1 at least the exact
+    sup over u ∈ [0, 7] of tv(‖L⁻¹(θ − 1) B u‖) = tv(0.2 · 7 ‖B‖ / σ), and at most 2 % above."""
+    from ssr_torch.models import get_model
+
+    A = np.array([[0.8192, 0.03412, 0.01265], [0.01646, 0.9822, 0.0001],
+                  [0.0009, 0.00002, 0.9989]])
+    B = np.array([0.01883, 0.0002, 0.00001])
+    f = get_model("anaesthesia").fn
+    rng = np.random.default_rng(0)
+    x, u, th = rng.uniform(0, 10, (50, 3)), rng.uniform(0, 7, (50, 1)), rng.uniform(0.8, 1.2, (50, 1))
+    got = f(torch.as_tensor(x), torch.as_tensor(u), torch.as_tensor(th)).numpy()
+    np.testing.assert_allclose(got, x @ A.T + th * u * B, rtol=0, atol=1e-12)
+    cfg, summary, res = _run(tmp_path, ["system=anaesthesia", "grid.cells=[10,10,10]",
+                                        "abstraction.eps2=4.0", "system.theta_radius=0.2",
+                                        "solver.limits=false"])
+    exact = 2 * norm.cdf(0.5 * 0.2 * 7 * np.linalg.norm(B) / math.sqrt(1e-3)) - 1
+    # (1e-12: the reference itself is computed in float64)
+    assert res["certified"] and exact * (1 - 1e-12) <= res["delta1"] <= 1.02 * exact

@@ -239,3 +239,14 @@ def test_recording_holds_the_full_tensor_with_named_dimensions(tmp_path):
         [g.axis(d) for d in range(4)], {"axes": [1, 3], "at": [0.5, 2.5]})),
         tracking.to_image(sat[0, :, 2, :]))
     assert "/satisfaction/regions" in chunks  # region "a" contains x1 = 0.5, x3 = 2.5
+
+
+def test_validation_plot_of_a_check_with_nothing_to_check(tmp_path):
+    """A zero map gives a report with only a note (no horizon, no α): the figure still draws
+    (it raised KeyError: 'horizon', failing the run after the synthesis)."""
+    from ssr_torch import tracking
+
+    report = {"checks": 0, "violations": 0, "worst_margin": None, "per_theta": [],
+              "note": "no cell has a positive bound", "passed": True}
+    tracking.plot_validation(tmp_path / "v.png", [], report)
+    assert (tmp_path / "v.png").stat().st_size > 1000

@@ -29,7 +29,7 @@ grid:
   cells: [200, 200]
   inputs_per_axis: 5
 abstraction:
-  eps2: 1.0   # κ = ‖A‖ > 1: δ2 = 0 is out of reach, so ε2 is given and δ2 follows
+  eps2: 0.15   # κ = ‖A‖ > 1: δ2 = 0 is out of reach; ε2 just above the rounding error r + r_s (in y), which minimises δ2 = tv(κ(r + r_s))
 solver:
   backend: conv
 tracking:
