@@ -155,6 +155,10 @@ def build_abstraction(
     reserved = 0 if budget is None else budget
     U = input_levels(np.asarray(system.input_lo) + reserved,
                      np.asarray(system.input_hi) - reserved, inputs_per_axis)
+    _check_memory(estimate_bytes(grid.n_cells, len(U), system.state_dim, dfa.n_states,
+                                 batch=len(theta_sets),
+                                 per_input_delta=not linear and options.per_input_bounds,
+                                 dtype_bytes=torch.empty((), dtype=dt).element_size()), solver)
     centres = grid.centres(dtype=torch.float64, device=dev)
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
     means = nominal_means(system, grid, centres, u)  # [U, N, n]
@@ -227,25 +231,81 @@ def _nonlinear_bounds(system, grid, centres, inputs, theta_sets, opts: Abstracti
                    per_set, None if fb is None else fb.K_cells)
 
 
+#: bytes of model temporaries per block of inputs while the nominal means are computed
+_MEANS_BLOCK_BYTES = 2**28
+
+
 def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
-    """f0(x̃_n, ũ_u) for every cell and input, [U, N, n]; refuses wrong shapes and NaN/inf."""
+    """f0(x̃_n, ũ_u) for every cell and input, [U, N, n]; refuses wrong shapes and NaN/inf.
+
+    Computed over blocks of inputs, so the model's temporaries stay near ``_MEANS_BLOCK_BYTES``
+    however large the grid.
+    """
     U, N, n = inputs.shape[0], centres.shape[0], system.state_dim
-    try:
-        # full leading shapes: model code need not broadcast between its output components
-        means = system.nominal_mean(centres[None].expand(U, N, n),
-                                    inputs[:, None, :].expand(U, N, inputs.shape[1]))
-    except Exception as err:  # user model code
-        raise InputError("system.model", f"f failed on the grid: {err}") from None
-    if not isinstance(means, torch.Tensor) or tuple(means.shape) != (U, N, n):
-        shape = tuple(means.shape) if isinstance(means, torch.Tensor) else type(means).__name__
-        raise InputError("system.model", f"f(x [1, {N}, {n}], u [{U}, 1, m], θ0) must return "
-                         f"[{U}, {N}, {n}], got {shape}")
+    means = torch.empty(U, N, n, dtype=torch.float64, device=centres.device)
+    step = max(1, _MEANS_BLOCK_BYTES // max(1, 8 * N * (n + inputs.shape[1])))
+    for a in range(0, U, step):
+        k = min(step, U - a)
+        try:
+            # full leading shapes: model code need not broadcast between its output components
+            block = system.nominal_mean(centres[None].expand(k, N, n),
+                                        inputs[a:a + k, None, :].expand(k, N, inputs.shape[1]))
+        except Exception as err:  # user model code
+            raise InputError("system.model", f"f failed on the grid: {err}") from None
+        if not isinstance(block, torch.Tensor) or tuple(block.shape) != (k, N, n):
+            shape = tuple(block.shape) if isinstance(block, torch.Tensor) else type(block).__name__
+            raise InputError("system.model", f"f(x [1, {N}, {n}], u [{U}, 1, m], θ0) must return "
+                             f"[{U}, {N}, {n}], got {shape}")
+        means[a:a + k] = block
     bad = ~torch.isfinite(means).all(dim=-1)
     if bool(bad.any()):
         ui, ni = (int(i) for i in torch.nonzero(bad)[0])
         raise InputError("system.model", f"f is not finite at cell {ni} (x = "
                          f"{centres[ni].tolist()}) with input u = {inputs[ui].tolist()}")
     return means
+
+
+def _available_bytes() -> Optional[int]:
+    """The machine's available memory (Linux /proc/meminfo), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def estimate_bytes(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int, *,
+                   batch: int = 1, per_input_delta: bool = False, dtype_bytes: int = 8) -> int:
+    """A lower estimate of a run's peak bytes, before anything large is allocated (DESIGN §6).
+
+    Counts the nominal means [U, N, n] with one block of model temporaries, the gather index
+    [U, N], δ ([B, U, N] or [B, 1, N]) and the iteration's state (value, policy, successors and
+    the correlations of one sweep), as :func:`ssr_torch.synthesis.plan_memory` counts them; the
+    kernel's own factors come on top (the exact backend's are small, the dense one's are N²·U).
+    """
+    N, U, Q, B = int(n_cells), int(n_inputs), int(dfa_states), int(batch)
+    L = B * Q
+    means = 8 * U * N * state_dim + min(_MEANS_BLOCK_BYTES, 3 * 8 * U * N * state_dim)
+    index = 8 * U * N
+    delta = 8 * B * (U if per_input_delta else 1) * N
+    state = (B * Q * N + 3 * L * N + L * Q * N) * dtype_bytes + 2 * L * N * 8 + Q * Q * N
+    return means + index + delta + state
+
+
+def _check_memory(estimate: int, solver: SolverOptions) -> None:
+    """Refuse a run whose estimate exceeds the budget or the machine's available memory."""
+    budget, free = solver.budget_bytes, _available_bytes()
+    limit, what = ((budget, f"solver.memory_budget = {budget / 2**30:.2f} GiB")
+                   if budget is not None else (free, f"the {free / 2**30:.2f} GiB of memory "
+                                               "available" if free else ""))
+    if limit is not None and estimate > limit:
+        raise InputError("solver.memory_budget" if budget is not None else "grid.cells",
+                         f"the run needs at least {estimate / 2**30:.2f} GiB, more than {what}; "
+                         "fewer cells (grid.cells), fewer inputs (grid.inputs_per_axis), "
+                         "solver.dtype=float32 or a larger solver.memory_budget help")
 
 
 def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions(),

@@ -66,3 +66,38 @@ def test_parse_bytes(text, want):
 def test_parse_bytes_rejects(text):
     with pytest.raises(InputError):
         parse_bytes(text)
+
+
+def test_a_run_that_cannot_fit_is_refused_before_allocation(monkeypatch):
+    """5000² with a 2 GiB budget: the nominal means alone (9 × 25e6 × 2 × 8 B = 3.4 GiB) exceed
+    it, so the run is refused with its estimate before the means are computed."""
+    import re
+
+    import ssr_torch.pipeline as pl
+
+    regions = make_regions(REGIONS, 2)
+    grid = Grid([-10, -10], [10, 10], (5000, 5000))
+    called = []
+    monkeypatch.setattr(pl, "nominal_means", lambda *a: called.append(1))
+    with pytest.raises(InputError) as err:
+        build_abstraction(system(), grid, "!p2 U p1", regions,
+                          solver=SolverOptions(memory_budget="2GiB"))
+    assert err.value.field == "solver.memory_budget" and not called
+    need = float(re.search(r"at least ([0-9.]+) GiB", str(err.value)).group(1))
+    assert need * 2**30 >= 9 * 5000**2 * 2 * 8 and "grid.cells" in str(err.value)
+    # without a budget, the machine's available memory is the limit
+    monkeypatch.setattr(pl, "_available_bytes", lambda: 2**30)
+    with pytest.raises(InputError) as err:
+        build_abstraction(system(), grid, "!p2 U p1", regions)
+    assert err.value.field == "grid.cells" and not called
+
+
+def test_means_in_blocks_equal_one_block(monkeypatch):
+    import ssr_torch.pipeline as pl
+
+    g = Grid([-10, -10], [10, 10], (30, 30))
+    u = torch.tensor([[-1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
+    whole = pl.nominal_means(system(), g, g.centres(), u)
+    monkeypatch.setattr(pl, "_MEANS_BLOCK_BYTES", 1)  # one input per block
+    assert torch.equal(pl.nominal_means(system(), g, g.centres(), u), whole)
+    assert torch.allclose(whole[2], 0.9 * g.centres().double() + 0.7 * u[2])
