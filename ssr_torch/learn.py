@@ -53,7 +53,7 @@ from .errors import EXIT_INPUT, InputError
 from .systems import LinearParametricSystem, ParameterSet
 
 __all__ = ["Transitions", "Estimate", "read_transitions", "write_transitions", "theta_linear_form",
-           "fit", "confidence_set", "confidence_sets", "confidence_record", "theta_set_from_record",
+           "fit", "learn_theta", "confidence_set", "confidence_sets", "confidence_record", "theta_set_from_record",
            "simulate_transitions", "CERTIFICATE", "main"]
 
 #: the certificate's wording for README and result.json ({conf} = 1 − α, in percent)
@@ -282,12 +282,14 @@ def fit(data: Transitions, system, field: str = FIELD) -> Estimate:
             r = int(np.argwhere(~np.isfinite(a))[0, 0])
             raise InputError(field, f"{src}, row {r + 1}: {name} is not finite")
     f0, G = theta_linear_form(system)
-    p = system.theta_set.dim
     N = data.size
+    x, u, xn = (torch.as_tensor(a, dtype=torch.float64) for a in (data.x, data.u, data.x_next))
+    Gk = torch.as_tensor(G(x[:1], u[:1]) if N else G(torch.zeros(1, n, dtype=torch.float64),
+                         torch.zeros(1, m, dtype=torch.float64)), dtype=torch.float64)
+    p = int(Gk.shape[-1])  # from G, not from system.theta_set (a placeholder is fine)
     if N * n < p or N == 0:
         raise InputError(field, f"{src}: {N} transitions give {N * n} equations for {p} "
                          "parameters; record more rows")
-    x, u, xn = (torch.as_tensor(a, dtype=torch.float64) for a in (data.x, data.u, data.x_next))
     Linv = torch.linalg.inv(torch.as_tensor(system.noise.chol, dtype=torch.float64))
     Gw = Linv @ torch.as_tensor(G(x, u), dtype=torch.float64).reshape(N, n, p)  # L⁻¹G_k [N, n, p]
     yw = (xn - f0(x, u)) @ Linv.T  # L⁻¹(x⁺ − f0) [N, n]
@@ -371,6 +373,29 @@ def confidence_record(est: Estimate, theta_set: ParameterSet, alpha: float, kind
 def theta_set_from_record(rec: dict) -> ParameterSet:
     """The ellipsoid of a :func:`confidence_record` (or of ``ssr-learn fit``'s JSON)."""
     return ParameterSet.ellipsoid(rec["theta0"], rec["shape"], rec["radius2"])
+
+
+def learn_theta(system, path, confidences: Sequence[float] = (0.95,), kind: str = "auto", *,
+                lam: float = 1.0, prior_center=None, prior_radius: Optional[float] = None,
+                field: str = FIELD):
+    """Θ̂ from a data file in one call: (system with Θ = Θ̂ of the first confidence and θ0 its
+    centre, [Θ̂ per confidence] — a batch for ``build_abstraction(theta_sets=...)`` —, [their
+    :func:`confidence_record`]). ``system``'s own Θ and θ0 are ignored (a placeholder, e.g. a
+    point box, is fine). kind ``auto``: chi2 for one-step transitions, martingale for
+    trajectories."""
+    import dataclasses
+
+    data = read_transitions(path, system.state_dim, system.input_dim, field)
+    est = fit(data, system, field)
+    if kind == "auto":
+        kind = "martingale" if data.trajectory else "chi2"
+    alphas = [1.0 - float(c) for c in confidences]
+    if not alphas:
+        raise InputError("system.theta_confidence", "needs at least one confidence level")
+    sets = confidence_sets(est, alphas, kind, lam=lam, prior_center=prior_center,
+                           prior_radius=prior_radius)
+    records = [confidence_record(est, ts, a, kind) for ts, a in zip(sets, alphas)]
+    return dataclasses.replace(system, theta_set=sets[0], theta0=sets[0].center), sets, records
 
 
 def simulate_transitions(system, theta_star, n: int, state_lo, state_hi, *, seed: int = 0,

@@ -12,7 +12,7 @@ from scipy.stats import chi2, norm
 from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
                        ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize)
 from ssr_torch.errors import EXIT_INPUT
-from ssr_torch.learn import (Transitions, confidence_set, confidence_sets, fit, main,
+from ssr_torch.learn import (Transitions, confidence_set, confidence_sets, fit, learn_theta, main,
                              read_transitions, simulate_transitions, theta_set_from_record,
                              write_transitions)
 from ssr_torch.models import get_model, register_model
@@ -335,3 +335,23 @@ def test_cli_simulate_fit_and_bad_input(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "bad.csv"), "system=vanderpol"]) == EXIT_INPUT
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "bad.csv, row 1" in err
+
+
+def test_learn_theta_one_call_with_placeholder_theta(tmp_path):
+    """learn_theta: the system's Θ is only a placeholder; Θ̂ replaces it with θ0 = its centre;
+    kind auto picks martingale for a trajectory file (and needs the prior radius)."""
+    data, _ = simulate_transitions(linear(), THETA_STAR, 400, [-10, -10], [10, 10], seed=10)
+    write_transitions(tmp_path / "d.npz", data)
+    placeholder = linear(ParameterSet.box([0.0, 0.0], [0.0, 0.0]))
+    sys_, sets, recs = learn_theta(placeholder, tmp_path / "d.npz", [0.95, 0.99])
+    assert sys_.theta_set is sets[0] and np.array_equal(sys_.theta0, sets[0].center)
+    assert [r["radius_kind"] for r in recs] == ["chi2", "chi2"]
+    assert recs[1]["confidence"] == pytest.approx(0.99) and recs[0]["data"]["transitions"] == 400
+    assert delta1_linear(sys_) > 0
+    _, (X, U, t) = simulate_transitions(vanderpol(), [1.1], 60, [-2, -2], [2, 2], seed=0,
+                                        trajectory_length=10)
+    write_transitions(tmp_path / "t.csv", Transitions(X, U, X), t)
+    with pytest.raises(InputError, match="theta_prior_radius"):
+        learn_theta(vanderpol(), tmp_path / "t.csv")
+    _, sets, recs = learn_theta(vanderpol(), tmp_path / "t.csv", prior_radius=2.0)
+    assert recs[0]["radius_kind"] == "martingale" and recs[0]["data"]["trajectory"]
