@@ -17,7 +17,7 @@ import torch
 from .coordinates import whiten, whitened_grid
 from .errors import InputError
 from .grid import Grid, input_levels
-from .kernels import Kernel, make_kernel
+from .kernels import Kernel, make_kernel, options_of
 from .feedback import feedback_gain_linear, nonlinear_feedback
 from .options import AbstractionOptions, SolverOptions, parse_bytes  # noqa: F401 (re-exported)
 from .similarity import (Stage2, cell_bounds, compose, delta1_linear, relation_metric,
@@ -169,9 +169,9 @@ def build_abstraction(
     seconds["stage1_stage2"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    knobs = dict(window_mass=solver.window_mass, snap=solver.snap, method=solver.conv_method)
     kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt, device=dev,
-                         window_mass=solver.window_mass, snap=solver.snap,
-                         method=solver.conv_method)
+                         **{k: v for k, v in knobs.items() if k in options_of(solver.backend)})
     seconds["kernel"] = time.perf_counter() - t
 
     t = time.perf_counter()

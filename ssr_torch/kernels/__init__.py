@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import math
+import inspect
 from abc import ABC, abstractmethod
 from contextlib import contextmanager
 from typing import Callable, Dict, Iterable, Iterator, Type
@@ -26,7 +27,7 @@ import torch
 from ..errors import InputError
 from ..grid import Grid
 
-__all__ = ["Kernel", "register", "make_kernel", "available", "axis_factors", "full_fp32",
+__all__ = ["Kernel", "register", "make_kernel", "options_of", "available", "axis_factors", "full_fp32",
            "unit_roundoff", "gamma", "factor_error", "compose_errors"]
 
 #: absolute error of one float64 ``torch.special.ndtr`` evaluation, in units of u64 = 2^-53:
@@ -284,10 +285,31 @@ def take_rows(prepared: torch.Tensor, index: torch.Tensor, inputs: slice, n_inpu
     return out
 
 
+def options_of(name: str) -> tuple:
+    """The keyword options the backend ``name`` takes (besides dtype and device)."""
+    params = inspect.signature(_REGISTRY[name].__init__).parameters
+    return tuple(p for p, v in params.items()
+                 if v.kind == v.KEYWORD_ONLY and p not in ("dtype", "device"))
+
+
 def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> Kernel:
-    """Build the backend registered as ``name`` (``solver.backend``)."""
+    """Build the backend registered as ``name`` (``solver.backend``).
+
+    Args:
+        name: ``exact``, ``conv``, ``dense`` or another registered backend.
+        grid: the state grid (N cells).
+        means: [U, N, d] nominal successor means f0(x̃_n, ũ_u).
+        sigma: [d] per-axis noise standard deviations.
+        kwargs: ``dtype``, ``device`` and the backend's own options (:func:`options_of`);
+            an option the backend does not take is refused, not ignored.
+    """
     if name not in _REGISTRY:
         raise InputError("solver.backend", f"unknown backend {name!r}; choose one of {list(available())}")
+    takes = options_of(name)
+    for key in kwargs:
+        if key not in takes and key not in ("dtype", "device"):
+            raise InputError(f"solver.{key}", f"is not an option of the {name} backend "
+                             f"(it takes {', '.join(takes) or 'none'})")
     return _REGISTRY[name](grid, means, sigma, **kwargs)
 
 

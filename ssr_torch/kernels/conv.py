@@ -96,7 +96,7 @@ class ConvKernel(Kernel):
     1e-9), ``method`` (``auto`` | ``fft`` | ``direct``)."""
 
     def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None, snap: int = 1,
-                 window_mass: float = 1e-9, method: str = "auto", **options) -> None:
+                 window_mass: float = 1e-9, method: str = "auto") -> None:
         super().__init__(grid, means, sigma, dtype=dtype, device=device)
         if int(snap) != snap or snap < 1:
             raise InputError("solver.snap", f"must be a positive integer, got {snap}")

@@ -21,7 +21,7 @@ class DenseKernel(Kernel):
     ``self.matrix`` is [U, N, N]; ``expect`` is one batched matrix product.
     """
 
-    def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None, **options) -> None:
+    def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None) -> None:
         super().__init__(grid, means, sigma, dtype=dtype, device=device)
         U, N, d = means.shape
         if U * N * N > MAX_ENTRIES:

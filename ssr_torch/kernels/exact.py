@@ -41,7 +41,7 @@ class ExactKernel(Kernel):
     gather, default 2**16)."""
 
     def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None,
-                 window_mass: float = 1e-9, chunk: int = 1 << 16, **options) -> None:
+                 window_mass: float = 1e-9, chunk: int = 1 << 16) -> None:
         super().__init__(grid, means, sigma, dtype=dtype, device=device)
         if not (0.0 < window_mass < 1.0):
             raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")

@@ -118,3 +118,18 @@ def test_exact_row_factors_rebuild_the_rows():
     P = np.zeros((len(U) * g.n_cells, g.n_cells))
     np.add.at(P, (np.repeat(np.arange(P.shape[0]), idx.shape[1]), idx.reshape(-1)), val.reshape(-1))
     assert np.abs(P - kd.matrix.numpy().reshape(P.shape)).max() <= ke.lost_mass_max + 1e-13
+
+
+def test_unknown_kernel_options_are_refused():
+    """A typo (windw_mass) or an option of another backend is refused, not silently ignored."""
+    from ssr_torch import InputError
+    from ssr_torch.kernels import options_of
+
+    g = Grid([0.0], [1.0], (4,))
+    means = g.centres()[None].double()
+    assert "window_mass" in options_of("exact") and "snap" in options_of("conv")
+    for name, bad in [("exact", "windw_mass"), ("exact", "snap"), ("dense", "window_mass")]:
+        with pytest.raises(InputError) as err:
+            make_kernel(name, g, means, [0.3], **{bad: 1e-6})
+        assert err.value.field == f"solver.{bad}"
+    make_kernel("exact", g, means, [0.3], window_mass=1e-6)  # a real option still works
