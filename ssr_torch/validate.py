@@ -28,11 +28,13 @@ log = logging.getLogger("ssr_torch")
 
 
 def validation_thetas(vcfg, system):
-    """θ to test: vertices of Θ and random interior points (an ellipsoid: points of its boundary),
-    extra ones; and whether each is in Θ."""
+    """θ to test: vertices of Θ and random interior points (an ellipsoid: its axes' ends and
+    random points of its boundary), extra ones; and whether each is in Θ."""
     ts = system.theta_set
-    corners = [] if ts.kind == "ellipsoid" else list(ts.vertices)  # ellipsoid: boundary samples
-    thetas = corners + list(sample_thetas(ts, int(vcfg.random_thetas), vcfg.seed))
+    if ts.kind == "ellipsoid":  # no vertices: the 2k ends of its axes, then boundary points
+        thetas = list(sample_thetas(ts, 2 * ts.dim + int(vcfg.random_thetas), vcfg.seed))
+    else:
+        thetas = list(ts.vertices) + list(sample_thetas(ts, int(vcfg.random_thetas), vcfg.seed))
     extra = [] if vcfg.thetas is None else [np.asarray(t, dtype=float) for t in vcfg.thetas]
     for t in extra:
         if t.shape != (ts.dim,):

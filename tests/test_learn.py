@@ -355,3 +355,18 @@ def test_learn_theta_one_call_with_placeholder_theta(tmp_path):
         learn_theta(vanderpol(), tmp_path / "t.csv")
     _, sets, recs = learn_theta(vanderpol(), tmp_path / "t.csv", prior_radius=2.0)
     assert recs[0]["radius_kind"] == "martingale" and recs[0]["data"]["trajectory"]
+
+
+def test_validation_thetas_on_an_ellipsoid():
+    """ssr-validate's θ list for an ellipsoid: the 2k axis ends plus random boundary points (it
+    used to read .vertices, which an ellipsoid refuses)."""
+    from types import SimpleNamespace as NS
+
+    from ssr_torch.validate import validation_thetas
+
+    ts = ellipse()
+    th, inside = validation_thetas(NS(random_thetas=3, seed=0, thetas=None, allow_outside=False),
+                                   NS(theta_set=ts))
+    assert th.shape == (7, 2) and all(inside)
+    d = th - ts.center
+    np.testing.assert_allclose(np.einsum("ij,jk,ik->i", d, ts.shape, d), ts.radius2, rtol=1e-10)
