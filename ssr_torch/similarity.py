@@ -42,6 +42,8 @@ def delta1_linear(system: LinearParametricSystem) -> float:
     {c + W z : ‖z‖ ≤ 1}, W = r·M^{-1/2} (DESIGN §11): the sup is ‖L⁻¹E(c − θ0) + L⁻¹EW z‖ over
     the unit ball, exactly r·‖L⁻¹E M^{-1/2}‖₂ when θ0 = c and at most ‖L⁻¹E(c − θ0)‖ + that
     otherwise (triangle inequality); a relative 1e-9 covers the rounding of M^{-1/2} and the SVD.
+
+    Args: system: the LTI model (its E, Σ, Θ and θ0). Returns δ1 as a float.
     """
     ts = system.theta_set
     if ts.kind == "ellipsoid":
@@ -53,7 +55,8 @@ def delta1_linear(system: LinearParametricSystem) -> float:
 def ellipsoid_shift_norm(E: np.ndarray, chol: np.ndarray, theta_set, theta0) -> float:
     """sup over the ellipsoid Θ of ‖L⁻¹E(θ − θ0)‖₂ (upper bound, exact when θ0 = c).
 
-    E [n, k], chol L [n, n]; see :func:`delta1_linear`. Returns a float.
+    Args: E [n, k]; chol: L [n, n]; theta_set: the ellipsoid; theta0: θ0 [k]. See
+    :func:`delta1_linear`. Returns a float.
     """
     LE = np.linalg.solve(chol, E)  # L⁻¹E [n, k]
     off = float(np.linalg.norm(LE @ (theta_set.center - np.asarray(theta0, dtype=np.float64))))
