@@ -124,3 +124,24 @@ def linear2(x, u, theta, a: float = 0.9, b: float = 0.7):
     return I.stack([a * x[..., 0] + b * u[..., 0] + theta[..., 0],
                     a * x[..., 1] + b * u[..., 1] + theta[..., 1]], dim=-1)
 
+
+# ARCH-COMP benchmark models (issue 12; conf/system/anaesthesia.yaml). Appended: keep at the end.
+
+#: anaesthesia delivery (ARCH-COMP 2019 stochastic category, 3-D): x⁺ = A x + B u + w
+ANAESTHESIA_A = ((0.8192, 0.03412, 0.01265), (0.01646, 0.9822, 0.0001), (0.0009, 0.00002, 0.9989))
+ANAESTHESIA_B = (0.01883, 0.0002, 0.00001)
+
+
+@register_model("anaesthesia", state_dim=3, input_dim=1, param_dim=1)
+def anaesthesia(x, u, theta):
+    """Anaesthesia delivery with an uncertain pump gain θ: x⁺ = A x + θ·B u (ARCH-COMP 2019).
+
+    θ multiplies the infused propofol rate u; θ = 1 is the published model. Written row by row
+    with + and * so that it runs on intervals (certified δ1 and Jacobian bounds, DESIGN §3).
+    Shapes: x [..., 3], u [..., 1], θ [..., 1] → [..., 3].
+    """
+    x0, x1, x2 = x[..., 0], x[..., 1], x[..., 2]
+    tu = theta[..., 0] * u[..., 0]
+    A, B = ANAESTHESIA_A, ANAESTHESIA_B
+    return I.stack([A[i][0] * x0 + A[i][1] * x1 + A[i][2] * x2 + B[i] * tu for i in range(3)],
+                   dim=-1)
