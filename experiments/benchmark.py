@@ -3,6 +3,7 @@
     python experiments/benchmark.py                      # the full table (about 15 min on 2 cores)
     python experiments/benchmark.py --grids 150 600 --inputs 9 --ratios 5 45 --storm-grids 20
     python experiments/benchmark.py --device cuda --dtype float32   # what gpu_check.py runs
+    python experiments/benchmark.py --nd --out benchmark_nd.json    # n = 2, 3, 4 rows (configs)
 
 Problem: the linear case study's dynamics (x⁺ = 0.9x + 0.7u + w on [−10, 10]², `!p2 U p1`),
 with σ = ratio · h so that σ/h is the same on every grid. Each configuration runs in its own
@@ -117,6 +118,82 @@ def worker(cfg: dict) -> dict:
                 lost_mass_max=k.lost_mass_max)
 
 
+#: --nd: the integrator chain at a fixed cell width h = 0.5 (40 cells per axis on [−10, 10]),
+#: n = 2, 3, 4, and the two ≥ 10⁶-cell targets of issue 12 item 4 (chain n = 3, BAS 4-D)
+ND_CASES = [
+    ("integrator2", [40, 40], ["abstraction.eps2=3.0"]),
+    ("integrator3", [40, 40, 40], ["abstraction.eps2=3.5"]),
+    ("integrator4", [40, 40, 40, 40], ["abstraction.eps2=4.0"]),
+    ("integrator3", [100, 100, 100], []),
+    ("bas4", [50, 50, 20, 20], []),
+]
+
+
+def nd_worker(cfg: dict) -> dict:
+    """One n-D configuration in this (fresh) process: the abstraction from its config, seconds
+    per sweep of its own product (DFA × grid, its δ), the full solve, peak RSS."""
+    from ssr_torch import robust_value_iteration
+    from ssr_torch.builders import abstraction_from_config
+    from ssr_torch.config import compose_config
+
+    t0 = time.perf_counter()
+    conf = compose_config([f"system={cfg['config']}", f"grid.cells={cfg['cells']}",
+                           f"solver.dtype={cfg['dtype']}", f"solver.device={cfg['device']}"]
+                          + cfg["overrides"])
+    t = time.perf_counter()
+    _, ab, _ = abstraction_from_config(conf)
+    build = time.perf_counter() - t
+    dfa = ab.dfa
+    acc = torch.tensor(dfa.accepting)
+
+    def run(n, tol=0.0):
+        t = time.perf_counter()
+        r = robust_value_iteration(ab.kernel, ab.successors, acc, ab.delta, initial=dfa.initial,
+                                   sink=dfa.sink, tol=tol, max_iter=n, progress=False)
+        return time.perf_counter() - t, r
+
+    run(1)
+    per_sweep = statistics.median((run(cfg["sweeps"] + 1)[0] - run(1)[0]) / cfg["sweeps"]
+                                  for _ in range(2))
+    solve, res = run(10_000, 1e-6)
+    return dict(cfg, n_cells=ab.grid.n_cells, inputs=len(ab.inputs), dfa_states=dfa.n_states,
+                build_s=build, kernel_s=ab.seconds.get("kernel"), sweep_s=per_sweep,
+                sweeps=res.iterations, solve_s=solve, total_s=time.perf_counter() - t0,
+                padded=getattr(ab.kernel, "padded", None), eps=ab.eps,
+                delta=float(ab.delta.max()), s_max=float(res.satisfaction.max()),
+                peak_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
+
+
+def nd_table(args) -> list:
+    """The --nd rows: each configuration in its own process (peak memory of its own)."""
+    rows = []
+    print(f"{'config':<12} {'grid':>16} {'cells':>9} {'U':>2} {'build s':>8} {'sweep s':>8} "
+          f"{'sweeps':>6} {'solve s':>8} {'total s':>8} {'peak GB':>8}  padded")
+    for config, cells, overrides in ND_CASES:
+        cfg = dict(config=config, cells=cells, overrides=overrides, sweeps=args.sweeps,
+                   device=args.device, dtype=args.dtype)
+        try:
+            proc = subprocess.run([sys.executable, __file__, "--nd-worker", json.dumps(cfg)],
+                                  capture_output=True, text=True, timeout=args.nd_timeout,
+                                  env=dict(os.environ, PYTHONPATH=str(ROOT)))
+            ok = proc.returncode == 0
+            err = None if ok else (proc.stderr.strip().splitlines() or
+                                   [f"exit {proc.returncode}"])[-1]
+        except subprocess.TimeoutExpired:
+            ok, err = False, f"timed out after {args.nd_timeout:.0f} s"
+        grid = "×".join(map(str, cells))
+        if not ok:
+            rows.append(dict(cfg, failed=err))
+            print(f"{config:<12} {grid:>16}   failed: {err[:150]}")
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        rows.append(r)
+        print(f"{config:<12} {grid:>16} {r['n_cells']:>9} {r['inputs']:>2} {r['build_s']:8.2f} "
+              f"{r['sweep_s']:8.3f} {r['sweeps']:>6} {r['solve_s']:8.2f} {r['total_s']:8.2f} "
+              f"{r['peak_gb']:8.2f}  {r['padded']}", flush=True)
+    return rows
+
+
 def storm_compare(n: int, ratio: float, inputs: int) -> dict:
     """Our exact backend vs Storm on the same abstraction (ε = 0, δ = 0)."""
     import stormpy
@@ -165,11 +242,26 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="float64")
     ap.add_argument("--out", default="benchmark.json")
+    ap.add_argument("--nd", action="store_true",
+                    help="only the n-D rows (integrator chain n = 2, 3, 4 at h = 0.5; 10⁶-cell "
+                         "chain n = 3 and BAS 4-D)")
+    ap.add_argument("--nd-timeout", type=float, default=600.0, help="seconds per n-D row")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--nd-worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
 
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
+        return
+    if args.nd_worker:
+        print(json.dumps(nd_worker(json.loads(args.nd_worker))))
+        return
+    if args.nd:
+        rows = nd_table(args)
+        report = dict(device=args.device, dtype=args.dtype, threads=torch.get_num_threads(),
+                      torch=torch.__version__, nd=rows)
+        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"\nsaved {args.out}")
         return
 
     rows = []

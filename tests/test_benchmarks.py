@@ -50,7 +50,7 @@ def test_kernel_expectation_in_n_dimensions(n, backend, snap):
     shift = torch.as_tensor(rng.uniform(-1.5, 1.5, (2, 1, n)))  # 2 inputs, some mass leaves
     means = (x @ torch.as_tensor(A).T)[None] + shift
     sigma = rng.uniform(0.3, 0.8, n)
-    k = make_kernel(backend, g, means, sigma, snap=snap)
+    k = make_kernel(backend, g, means, sigma, **({"snap": snap} if backend == "conv" else {}))
     mu = means.numpy() if backend != "conv" else snap_means(g, means, snap)[0].numpy()
     P = brute_force_kernel(g, mu, sigma)
     V = torch.as_tensor(rng.random((3, g.n_cells)))
@@ -250,7 +250,7 @@ def dataclasses_replace_delta(ab, value: float):
 
 def test_bas_config_is_the_published_model():
     """Noise covariance Σ_w² (Σ_w a gain), Q as θ0, output (x1, x2), and a grid for x3, x4
-    that holds their one-step means from the safe set with > 6σ to spare."""
+    that holds their one-step means from the safe set with ≥ 3.5σ to spare."""
     from ssr_torch.builders import system_from_config
 
     cfg = _compose(["system=bas4"])
@@ -265,7 +265,8 @@ def test_bas_config_is_the_published_model():
     corners[:, :2] = np.clip(corners[:, :2], 19.5, 20.5)  # safe zone temperatures
     means = [corners @ s.A.T + u * s.B[:, 0] + s.theta0 for u in (15.0, 22.0)]
     m = np.concatenate(means)
-    assert np.all(m[:, 2:] - 6 * gains[2:] >= lo[2:]) and np.all(m[:, 2:] + 6 * gains[2:] <= hi[2:])
+    assert np.all(m[:, 2:] - 3.5 * gains[2:] >= lo[2:])
+    assert np.all(m[:, 2:] + 3.5 * gains[2:] <= hi[2:])
 
 
 def test_bas_runs_and_its_parametric_delta1_is_the_closed_form(tmp_path):

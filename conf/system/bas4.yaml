@@ -7,8 +7,11 @@
 # AMYTISS 0.99 (0.16 s), SReachTools 0.9978.
 # The constant Q enters as E θ with E = I and θ0 = Q; Θ = {Q} here (δ1 = 0). Parametric version:
 # the zone offsets Q1, Q2 unknown within ±0.1: system.theta_radius=[0.1,0.1,0,0].
-# x3, x4 are not constrained but must be gridded: [30, 36]² holds their one-step means from the
-# safe set (32.0–34.0) with > 6σ to spare; leaving the grid counts as failure (sound).
+# x3, x4 are not constrained but must be gridded: [31, 35]² holds their one-step means from the
+# safe set (x3: 32.53–33.53, x4: 32.22–33.82) with ≥ 3.5σ to spare; leaving the grid counts as
+# failure (sound, costs ≤ 5e-4 per step). The relation is an ellipsoid, D = diag(1, 1, 0.1, 0.1)
+# in whitened coordinates: x3, x4 do not enter the output, so their rounding is weighted less
+# (ε2 0.56 → 0.26 at the default grid; the ball leaves no safe cell at any affordable grid).
 system:
   kind: linear
   name: bas4
@@ -30,12 +33,13 @@ spec:
   regions:
     safe: {lo: [19.5, 19.5], hi: [20.5, 20.5]}
 grid:
-  lo: [19.5, 19.5, 30.0, 30.0]
-  hi: [20.5, 20.5, 36.0, 36.0]
-  cells: [40, 40, 25, 25]
+  lo: [19.5, 19.5, 31.0, 31.0]
+  hi: [20.5, 20.5, 35.0, 35.0]
+  cells: [40, 40, 10, 10]
   inputs_per_axis: 8
 abstraction:
   eps2: null   # κ < 1: the smallest ε2 with δ2 = 0
+  relation_D: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.1, 0.0], [0.0, 0.0, 0.0, 0.1]]
 solver:
   backend: conv
 tracking:

@@ -1,0 +1,201 @@
+"""ARCH-COMP stochastic benchmarks (integrator chain, building automation, anaesthesia) against
+the published numbers (issue 12 item 3).
+
+    python experiments/arch_comp.py                        # every case (about 10–15 min, 2 cores)
+    python experiments/arch_comp.py --cases ic2 bas4       # some of them
+    python experiments/arch_comp.py --quick                # coarse grids (a smoke run, ~1 min)
+    python experiments/arch_comp.py --imdp                 # also the IMDP route (ssr_torch.imdp)
+
+Each case runs ``ssr_torch.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
+own process, with the Monte Carlo check enabled, so that its seconds (end to end, composing
+the config to the last result file) and its peak RSS are its own. Per case: grid, inputs, ε, δ,
+the certified maximum, the value at the named initial state (``tracking.points``), the mean
+over the cells whose centre lies in the safe set, the Monte Carlo check, seconds, peak memory,
+and the published numbers. Prints a Markdown table and saves JSON (``--out``, default
+``figures/arch_comp.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: published results (ARCH-COMP 2019/2020 stochastic category reports), quoted as given there
+PUBLISHED = {
+    "integrator": "SReachTools 0.9999 (open loop, a lower bound), 5.1 s (n = 2) – 12.0 s (n = 7)",
+    "bas4": "StocHy ≥ 0.99 (0.43 s); AMYTISS 0.99 (0.16 s); SReachTools 0.9978",
+    "anaesthesia": "StocHy ≥ 0.994 (85.8 s); AMYTISS 0.99982 (2.3 s); SReachTools 0.9999",
+}
+
+#: name → (config, overrides, published key); the parametric versions add Θ
+CASES = {
+    "ic2": ("integrator2", ["grid.cells=[1000,1000]", "solver.snap=3", "abstraction.eps2=0.02"],
+            "integrator"),
+    "ic2-param": ("integrator2", ["grid.cells=[1000,1000]", "solver.snap=3",
+                                  "abstraction.eps2=0.02", "system.theta_radius=0.05"],
+                  "integrator"),
+    "ic3": ("integrator3", [], "integrator"),
+    "ic3-param": ("integrator3", ["system.theta_radius=0.05"], "integrator"),
+    "ic4": ("integrator4", [], "integrator"),
+    "bas4": ("bas4", [], "bas4"),
+    "bas4-param": ("bas4", ["system.theta_radius=[0.1,0.1,0,0]"], "bas4"),
+    "anaesthesia": ("anaesthesia", [], "anaesthesia"),
+    "anaesthesia-param": ("anaesthesia", ["system.theta_radius=0.2"], "anaesthesia"),
+}
+
+#: --quick: coarse grids (a smoke run of the script)
+QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
+         "integrator3": ["grid.cells=[20,20,20]", "abstraction.eps2=1.8"],
+         "integrator4": ["grid.cells=[8,8,8,8]", "abstraction.eps2=5.0"],
+         "bas4": ["grid.cells=[16,16,4,4]"], "anaesthesia": ["grid.cells=[20,20,20]",
+                                                           "abstraction.eps2=0.8"]}
+
+VALIDATE = ["validate.enabled=true", "validate.horizon=11", "validate.cells=20",
+            "validate.trajectories=500", "validate.random_thetas=2"]
+
+
+def safe_mean(run_dir: Path, cfg) -> float:
+    """Mean of the certified map over the cells whose centre's output lies in ``safe``."""
+    import numpy as np
+    import torch
+
+    from ssr_torch.builders import plain, system_from_config
+    from ssr_torch.grid import Grid
+
+    arr = np.load(run_dir / "arrays.npz")
+    sat = arr["satisfaction"].reshape(-1)
+    grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+    y = system_from_config(cfg).output(grid.centres()).numpy()
+    reg = plain(cfg.spec.regions)["safe"]
+    inside = np.all((y >= np.asarray(reg["lo"])) & (y <= np.asarray(reg["hi"])), axis=1)
+    return float(sat[inside].mean())
+
+
+def worker(spec: dict) -> dict:
+    """One case in this (fresh) process: the runner end to end, then the summary row."""
+    t0 = time.perf_counter()
+    from ssr_torch.config import compose_config
+    from ssr_torch.runner import run
+
+    cfg = compose_config([f"system={spec['config']}"] + spec["overrides"] + VALIDATE)
+    run_dir = Path(spec["out"])
+    res = run(cfg, run_dir)
+    wall = time.perf_counter() - t0
+    v = res.get("validation", {})
+    row = {
+        "case": spec["name"], "config": spec["config"], "overrides": spec["overrides"],
+        "grid": res["grid_cells"], "cells": res["n_states"], "inputs": res["n_inputs"],
+        "eps": res["eps"], "delta1": res["delta1"], "delta2": res["delta2_max"],
+        "delta": res["delta_max"], "certified": res["certified"],
+        "max": res["satisfaction_max"],
+        "at": res["satisfaction_at"][0] if res["satisfaction_at"] else None,
+        "safe_mean": safe_mean(run_dir, cfg), "iterations": res["iterations"],
+        "mc_checks": v.get("checks"), "mc_violations": v.get("violations"),
+        "seconds_run": res["seconds"]["total"], "seconds_process": wall,
+        "seconds": {k: round(x, 3) for k, x in res["seconds"].items()},
+        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "memory_estimate": res.get("memory"),
+    }
+    if spec.get("imdp"):
+        row["imdp"] = imdp_row(cfg)
+    return row
+
+
+def imdp_row(cfg) -> dict:
+    """The IMDP route (:func:`ssr_torch.imdp.synthesize_imdp`) on the same grid and inputs."""
+    import numpy as np
+    import torch
+
+    try:
+        from ssr_torch.builders import plain, system_from_config
+        from ssr_torch.grid import Grid
+        from ssr_torch.imdp import synthesize_imdp
+        from ssr_torch.spec import make_regions
+
+        system = system_from_config(cfg)
+        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+        regions = make_regions(plain(cfg.spec.regions), system.output_dim)
+        t = time.perf_counter()
+        r = synthesize_imdp(system, grid, cfg.spec.formula, regions,
+                            inputs_per_axis=plain(cfg.grid.inputs_per_axis), progress=False)
+        sat = r.satisfaction_map
+        p = plain(cfg.tracking.points)[0]
+        cell = int(grid.locate(torch.as_tensor([p], dtype=torch.float64))[0])
+        return {"max": float(sat.max()), "mean": float(sat.mean()),
+                "at": float(sat.reshape(-1)[cell]), "seconds": time.perf_counter() - t}
+    except Exception as err:  # report, do not lose the SSR row
+        return {"error": f"{type(err).__name__}: {err}"[:300]}
+
+
+def fmt_row(r: dict) -> str:
+    if "error" in r:
+        return f"| {r['case']} | — | failed: {r['error'][:120]} |"
+    at = r["at"]
+    at_s = f"{at['value']:.4f} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
+    mc = f"{r['mc_violations']}/{r['mc_checks']}"
+    grid = "×".join(map(str, r["grid"]))
+    out = (f"| {r['case']} | {grid} ({r['cells']:.2g}) | {r['inputs']} | {r['eps']:.3g} | "
+           f"{r['delta1']:.3g} + {r['delta2']:.3g} | {r['max']:.4f} | {at_s} | "
+           f"{r['safe_mean']:.4f} | {mc} | {r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | "
+           f"{r['peak_rss_gb']:.2f} | {PUBLISHED[r['published']]} |")
+    if "imdp" in r:
+        i = r["imdp"]
+        out += (f" IMDP: {i['error']}" if "error" in i else
+                f" IMDP: max {i['max']:.4f}, at x0 {i['at']:.4f}, {i['seconds']:.1f} s")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--quick", action="store_true", help="coarse grids (smoke run)")
+    ap.add_argument("--imdp", action="store_true", help="also run ssr_torch.imdp on each case")
+    ap.add_argument("--timeout", type=float, default=900.0, help="seconds per case")
+    ap.add_argument("--out", default=str(ROOT / "figures" / "arch_comp.json"))
+    ap.add_argument("--runs", default=str(ROOT / "outputs" / "arch_comp"),
+                    help="where each case's run directory goes")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        print("ROW " + json.dumps(worker(json.loads(args.worker))))
+        return
+    rows = []
+    print("| case | grid (cells) | inputs | ε | δ1 + δ2 | certified max | value at x0 | "
+          "mean over safe set | MC violations/checks | seconds end to end (in run) | "
+          "peak RSS GB | published |")
+    print("| --- " * 12 + "|")
+    for name in args.cases:
+        config, overrides, pub = CASES[name]
+        overrides = list(overrides)
+        if args.quick:
+            overrides = [o for o in overrides if not o.startswith(("grid.cells", "abstraction.eps2",
+                                                                   "solver.snap"))]
+            overrides += QUICK[config]
+        spec = {"name": name, "config": config, "overrides": overrides, "imdp": args.imdp,
+                "out": str(Path(args.runs) / name)}
+        try:
+            proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)],
+                                  capture_output=True, text=True, timeout=args.timeout)
+            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
+            row = json.loads(lines[-1][4:]) if lines else {
+                "case": name, "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
+        except subprocess.TimeoutExpired:
+            row = {"case": name, "error": f"timed out after {args.timeout:.0f} s"}
+        row["published"] = pub
+        rows.append(row)
+        print(fmt_row(row), flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"rows": rows, "published": PUBLISHED}, indent=1))
+    print(f"saved {args.out}")
+
+
+if __name__ == "__main__":
+    main()
