@@ -8,6 +8,7 @@ __version__ = "0.1.0"
 from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InfeasibleError, InputError, SsrError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
+from .imdp import ImdpSynthesis, best_of, synthesize_imdp
 from .models import register_model
 from .options import AbstractionOptions, SolverOptions
 from .pipeline import Abstraction, SynthesisResult, build_abstraction, synthesize
@@ -41,5 +42,6 @@ __all__ = [
     "robust_value_iteration", "ValueIterationResult",
     "SolverOptions", "AbstractionOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize",
     "Controller", "Trajectories", "simulate", "monte_carlo_check",
+    "synthesize_imdp", "ImdpSynthesis", "best_of",
     "compose_config", "run", "abstraction_from_config", "system_from_config",
 ]

@@ -81,6 +81,9 @@ def zero_map_warning(satisfaction_max: float, abstraction) -> Optional[str]:
     """A message when the certified map is zero everywhere, with the likely cause."""
     if satisfaction_max > 0:
         return None
+    if not hasattr(abstraction, "delta"):  # an interval MDP (or both): no ε, no δ
+        return ("the certified satisfaction map is 0 everywhere; try a finer grid (grid.cells) "
+                "or more inputs (grid.inputs_per_axis)")
     dmin = float(abstraction.delta.min())
     why = (f"δ ≥ {dmin:.3g} per step everywhere" if dmin >= 0.5 else
            f"no cell reaches acceptance with ε = {abstraction.eps:.4g} and δ ≥ {dmin:.3g}")

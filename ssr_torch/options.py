@@ -122,6 +122,12 @@ class AbstractionOptions:
             design's shape with the feedback interface).
         design: how K (and D) are chosen: ``lmi``, ``pinv`` (LTI) or ``lqr`` (nonlinear).
         lqr_weight: nonlinear feedback with ``design="lqr"``: the LQR input weight.
+        method: the certificate: ``ssr`` (sub-simulation relations, the paper), ``imdp`` (an
+            interval MDP, DESIGN §10, :mod:`ssr_torch.imdp`) or ``best`` (both; from each x0 the
+            one whose bound is higher).
+        imdp_method: ``imdp``/``best``: the robust backup, ``sort`` (exact), ``dual`` (a sound
+            LP-dual bound with ``imdp_levels`` levels) or ``auto`` (sort on small grids).
+        imdp_levels: the levels K of the ``dual`` backup.
     """
 
     eps2: Optional[float] = None
@@ -133,8 +139,14 @@ class AbstractionOptions:
     relation_D: Any = None
     design: str = "lmi"
     lqr_weight: float = 1000.0
+    method: str = "ssr"
+    imdp_method: str = "auto"
+    imdp_levels: int = 16
 
     def __post_init__(self) -> None:
+        if self.method not in ("ssr", "imdp", "best"):
+            raise InputError("abstraction.method", f"must be ssr, imdp or best, got "
+                             f"{self.method!r}")
         if self.design not in ("lmi", "pinv", "lqr"):
             raise InputError("abstraction.design", f"must be lmi, pinv (linear) or lqr "
                              f"(nonlinear), got {self.design!r}")

@@ -32,7 +32,7 @@ from .kernels.conv import snap_means
 from .similarity import relation_metric
 from .spec import Box, Polytope, formula_to_dfa, make_regions, parse
 
-__all__ = ["Controller", "Trajectories", "simulate", "clopper_pearson_upper", "sample_thetas",
+__all__ = ["Controller", "BestOfController", "Trajectories", "simulate", "clopper_pearson_upper", "sample_thetas",
            "monte_carlo_check"]
 
 CONTROLLER_FORMAT = 1
@@ -162,6 +162,19 @@ class Controller:
             K=st2.K, D=st2.D,
             K_cells=None if abstraction.feedback_gains is None else
             abstraction.feedback_gains.cpu().numpy(), to_grid=abstraction.to_grid)
+
+    @staticmethod
+    def from_imdp(result, formula: str, regions: Mapping) -> "Controller":
+        """The controller of an IMDP certificate (:func:`ssr_torch.imdp.synthesize_imdp`): the
+        grid state is the cell holding x (ρ = r = r_s = 0, no snapping) and û = ũ."""
+        dfa, system = result.dfa, result.system
+        return Controller(
+            grid=result.grid, inputs=torch.as_tensor(result.inputs, dtype=torch.float64),
+            policy=result.solution.policy[0].cpu(), dfa_delta=dfa.delta_tensor().cpu(),
+            accepting=torch.tensor(dfa.accepting), initial=dfa.initial, aps=tuple(dfa.aps),
+            regions=dict(regions), formula=formula, rho=0.0, r=0.0, r_s=0.0, snap=None,
+            chol=system.noise.chol, C=system.C, system_spec=system_spec(system),
+            nominal=system.nominal_mean)
 
     def save(self, path: Path) -> None:
         """Write ``path`` (.npz: policy, inputs, DFA table; JSON metadata inside)."""
@@ -297,6 +310,42 @@ class Controller:
     def done(self) -> torch.Tensor:
         """Loops whose DFA state is accepting, [T] bool."""
         return self.accepting[self.q]
+
+
+class BestOfController:
+    """Two certified controllers for the same plant; from each x0 the one whose bound is higher
+    (``use_second`` per grid cell of the first) runs the whole loop (issue: the best of both).
+
+    It has the interface :func:`simulate` and :func:`monte_carlo_check` use: ``grid``,
+    ``reset``, ``step``, ``observe``, ``q``, ``done``, ``plant_state``.
+    """
+
+    def __init__(self, first: Controller, second: Controller, use_second: torch.Tensor) -> None:
+        self.first, self.second = first, second
+        self.use_second = torch.as_tensor(use_second, dtype=torch.bool).reshape(-1)
+        self.grid, self.to_grid = first.grid, first.to_grid
+        self.plant_state, self.grid_state = first.plant_state, first.grid_state
+        self._pick = None
+
+    def reset(self, x0: torch.Tensor) -> None:
+        self.first.reset(x0)
+        self.second.reset(x0)
+        self._pick = self.use_second[self.grid.locate(self.first.grid_state(x0)).clamp(min=0)]
+
+    def step(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.where(self._pick[:, None], self.second.step(x), self.first.step(x))
+
+    def observe(self, x_next: torch.Tensor) -> None:
+        self.first.observe(x_next)
+        self.second.observe(x_next)
+
+    @property
+    def q(self) -> torch.Tensor:
+        return torch.where(self._pick, self.second.q, self.first.q)
+
+    @property
+    def done(self) -> torch.Tensor:
+        return torch.where(self._pick, self.second.done, self.first.done)
 
 
 @dataclass(frozen=True)

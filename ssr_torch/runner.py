@@ -16,13 +16,15 @@ import torch
 from omegaconf import DictConfig
 
 from . import __version__, tracking
-from .builders import abstraction_from_config, plain
+from .builders import abstraction_from_config, plain, system_from_config
+from .grid import Grid
+from .imdp import synthesize_imdp
 from .diagnostics import label_warnings, limits, zero_map_warning
 from .errors import InputError
 from .pipeline import SolverOptions, synthesize
-from .refinement import Controller
+from .refinement import BestOfController, Controller
 from .results import staged_outputs, write_json
-from .spec import parse
+from .spec import make_regions, parse
 from .validate import apply_validation, validate
 
 __all__ = ["run", "SWEEP_KEYS"]
@@ -53,20 +55,11 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
         d1 = cb.delta1.amax(0).numpy().reshape(shape)
         d2 = cb.delta2.amax(0).numpy().reshape(shape)
         certified, method = cb.certified, cb.method
-    points = plain(cfg.tracking.points) or []
-    at = []
-    for p in points:
-        z = np.asarray([p], dtype=float)
-        if abstraction.to_grid is not None and z.shape[1] == grid.dim:  # full Σ: z = T x
-            z = z @ abstraction.to_grid.T
-        cell = int(grid.locate(torch.as_tensor(z, dtype=torch.float64))[0])
-        if cell < 0 or len(p) != grid.dim:
-            raise InputError("tracking.points", f"{p} is not a point of the grid domain")
-        at.append({"x": list(map(float, p)), "value": float(sat.reshape(-1)[cell])})
     summary = {
         "version": __version__,
         "system": cfg.system.name,
         "formula": cfg.spec.formula,
+        "method": "ssr",
         "certified": certified,
         "delta1": float(d1.max()),
         "delta1_mean": float(d1.mean()),
@@ -101,7 +94,6 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
                          else abstraction.stage2.feedback.tolist()),
         "satisfaction_max": float(sat.max()),
         "satisfaction_mean": float(sat.mean()),
-        "satisfaction_at": at,
         "lost_mass_max": abstraction.kernel.lost_mass_max,
         "rounding_margin": abstraction.kernel.rounding_margin,
         "backend": solver.backend,
@@ -109,6 +101,7 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
         "device": solver.device,
         "threads": torch.get_num_threads(),
     }
+    _points(summary, cfg, grid, sat, abstraction.to_grid)
     arrays = dict(satisfaction=sat, value=value, policy=policy, delta=delta, delta1=d1, delta2=d2)
     return summary, arrays
 
@@ -128,82 +121,84 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     t0 = time.perf_counter()
     if cfg.solver.threads is not None:
         torch.set_num_threads(int(cfg.solver.threads))
-    system, abstraction, regions = abstraction_from_config(cfg)
-    grid = abstraction.grid
+    method = cfg.abstraction.method
     solver = SolverOptions(**plain(cfg.solver))
-    log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA states",
-             float(abstraction.delta1[0]), abstraction.stage2.eps2, abstraction.stage2.rho,
-             abstraction.stage2.delta2, grid.n_cells, len(abstraction.inputs),
-             abstraction.dfa.n_states)
-    for msg in label_warnings(parse(cfg.spec.formula), abstraction.label_status,
-                              abstraction.dfa.aps, regions, abstraction.eps):
-        log.warning(msg)
-    result = synthesize(abstraction, solver)
-    sol = result.solution
-    seconds = dict(result.seconds)
-    zero = zero_map_warning(float(sol.satisfaction[0].max()), abstraction)
+    if method == "imdp":
+        system = system_from_config(cfg)
+        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+        regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
+        imdp = _imdp(cfg, system, grid, regions, solver)
+        sol, seconds = imdp.solution, dict(imdp.seconds)
+        summary, arrays = _imdp_summary(cfg, imdp, sol)
+        controller = Controller.from_imdp(imdp, cfg.spec.formula, regions)
+        certificate, batch, maps, title = imdp, [], {}, f"{cfg.spec.formula}:  interval MDP"
+    else:
+        system, abstraction, regions = abstraction_from_config(cfg)
+        grid = abstraction.grid
+        log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA "
+                 "states", float(abstraction.delta1[0]), abstraction.stage2.eps2,
+                 abstraction.stage2.rho, abstraction.stage2.delta2, grid.n_cells,
+                 len(abstraction.inputs), abstraction.dfa.n_states)
+        for msg in label_warnings(parse(cfg.spec.formula), abstraction.label_status,
+                                  abstraction.dfa.aps, regions, abstraction.eps):
+            log.warning(msg)
+        result = synthesize(abstraction, solver)
+        sol = result.solution
+        seconds = dict(result.seconds)
+        radii = plain(cfg.sweep.theta_radii) or []
+        per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
+                   for b in range(len(abstraction.theta_sets))]
+        # one result per Θ of a sweep (copies: the top-level summary gets more fields below)
+        batch = [(dict(s_, theta_radius=r), arr) for r, (s_, arr) in zip(radii, per_set)]
+        summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
+        if batch:
+            summary["sweep"] = [{k: s_[k] for k in ("theta_radius",) + SWEEP_KEYS}
+                                for s_, _ in batch]
+        controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
+        certificate = abstraction
+        maps = {} if abstraction.bounds is None else {
+            "delta/delta1": (arrays["delta1"], f"δ1 ({summary['delta1_method']})"),
+            "delta/delta2": (arrays["delta2"], f"δ2 at ε2 = {abstraction.stage2.eps2:g}")}
+        title = (f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
+                 f"max δ = {float(arrays['delta'].max()):.4f}")
+        if cfg.solver.limits and not sol.interrupted:
+            t = time.perf_counter()
+            summary["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions)
+            seconds["limits"] = time.perf_counter() - t
+            log.info("why the bound is low (limits, not certificates): mean %.4f certified, "
+                     "%.4f with δ = 0, %.4f with ε = 0", summary["satisfaction_mean"],
+                     summary["limits"]["mean_delta0"], summary["limits"]["mean_eps0"])
+        if method == "best":  # both certificates; from each x0 the higher one (issue 14)
+            imdp = _imdp(cfg, system, grid, regions, solver)
+            seconds.update({f"imdp_{k}": v for k, v in imdp.seconds.items()})
+            s_imdp = imdp.solution.satisfaction[0].cpu().double().numpy().reshape(grid.cells)
+            use_imdp = s_imdp > arrays["satisfaction"]
+            arrays.update(satisfaction_ssr=arrays["satisfaction"], satisfaction_imdp=s_imdp,
+                          use_imdp=use_imdp,
+                          satisfaction=np.maximum(arrays["satisfaction"], s_imdp))
+            summary.update(method="best", satisfaction_ssr_mean=summary["satisfaction_mean"],
+                           satisfaction_imdp_mean=float(s_imdp.mean()),
+                           share_imdp_higher=float(use_imdp.mean()),
+                           share_ssr_higher=float((arrays["satisfaction_ssr"] > s_imdp).mean()),
+                           satisfaction_max=float(arrays["satisfaction"].max()),
+                           satisfaction_mean=float(arrays["satisfaction"].mean()))
+            _points(summary, cfg, grid, arrays["satisfaction"], abstraction.to_grid)
+            controller = BestOfController(controller, Controller.from_imdp(
+                imdp, cfg.spec.formula, regions), torch.as_tensor(use_imdp.reshape(-1)))
+            certificate = (abstraction, imdp)
+            title = f"{cfg.spec.formula}:  best of SSR and IMDP"
+            maps["maps/use_imdp"] = (use_imdp.astype(float), "IMDP's bound is higher (1)")
+    zero = zero_map_warning(float(arrays["satisfaction"].max()), certificate)
     if zero:
         log.warning(zero)
-
-    radii = plain(cfg.sweep.theta_radii) or []
-    per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
-               for b in range(len(abstraction.theta_sets))]
-    # one result per Θ of a sweep (copies: the top-level summary gets more fields below)
-    batch = [(dict(s_, theta_radius=r), arr) for r, (s_, arr) in zip(radii, per_set)]
-    summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
-    if batch:
-        summary["sweep"] = [{k: s_[k] for k in ("theta_radius",) + SWEEP_KEYS} for s_, _ in batch]
-    sat, value, delta, d1, d2 = (arrays[k] for k in ("satisfaction", "value", "delta", "delta1",
-                                                      "delta2"))
-    controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
     traj = rows = None
     if cfg.validate.enabled:
         t = time.perf_counter()
-        report, rows, traj = validate(cfg.validate, system, abstraction, controller)
+        report, rows, traj = validate(cfg.validate, system, certificate, controller)
         apply_validation(summary, report)
         seconds["validation"] = time.perf_counter() - t
-    if cfg.solver.limits and not sol.interrupted:
-        t = time.perf_counter()
-        summary["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions)
-        seconds["limits"] = time.perf_counter() - t
-        log.info("why the bound is low (limits, not certificates): mean %.4f certified, "
-                 "%.4f with δ = 0, %.4f with ε = 0", summary["satisfaction_mean"],
-                 summary["limits"]["mean_delta0"], summary["limits"]["mean_eps0"])
-    certified, method = summary["certified"], summary["delta1_method"]
-    with staged_outputs(run_dir) as stage:
-        t = time.perf_counter()
-        controller.save(stage / "controller.npz")
-        axes = {f"axis{d}": grid.axis(d) for d in range(grid.dim)}
-        np.savez_compressed(stage / "arrays.npz", inputs=abstraction.inputs, **arrays, **axes)
-        for b, (s_b, arr_b) in enumerate(batch):  # one result per Θ of the sweep
-            sub = stage / f"theta_{b:02d}"
-            sub.mkdir()
-            np.savez_compressed(sub / "arrays.npz", inputs=abstraction.inputs, **arr_b, **axes)
-            write_json(sub / "result.json", s_b)
-        if cfg.tracking.enabled:
-            ax = list(axes.values())
-            note = "" if certified else "  (NOT certified)"
-            tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions,
-                              f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
-                              f"max δ = {float(delta.max()):.4f}{note}")
-            if abstraction.bounds is not None:
-                tracking.plot_map(stage / "delta1.png", ax, d1, regions, f"δ1 ({method}){note}",
-                                  label="δ1", vmax=None, cmap="magma")
-                tracking.plot_map(stage / "delta2.png", ax, d2, regions,
-                                  f"δ2 at ε2 = {abstraction.stage2.eps2:g}", label="δ2",
-                                  vmax=None, cmap="magma")
-            if rows is not None:
-                tracking.plot_validation(stage / "validation.png", rows, summary["validation"])
-            if traj is not None:
-                tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj)
-            tracking.write_recording(stage / cfg.tracking.rrd, sat, value, sol.residuals,
-                                     maps={"delta/delta1": d1, "delta/delta2": d2},
-                                     trajectories=traj, grid=grid, regions=regions,
-                                     spawn=cfg.tracking.spawn)
-        seconds["outputs"] = time.perf_counter() - t
-        seconds["total"] = time.perf_counter() - t0
-        summary["seconds"] = seconds
-        write_json(stage / "result.json", summary)
+    _write(run_dir, cfg, summary, arrays, controller, grid, regions, sol.residuals, title, maps,
+           rows, traj, batch, seconds, t0)
     if sol.interrupted:
         log.warning("interrupted after %d sweeps: the stored iterate is still a sound lower bound "
                     "(converged: false)", sol.iterations)
@@ -211,3 +206,92 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
              summary["satisfaction_max"], summary["satisfaction_mean"], sol.iterations,
              sol.residual, sol.converged, seconds["total"])
     return summary
+
+
+def _write(run_dir, cfg, summary, arrays, controller, grid, regions, residuals, title, maps,
+           rows, traj, batch, seconds, t0) -> None:
+    """Every result file, atomically (README: Results in the run directory)."""
+    inputs = controller.first.inputs if isinstance(controller, BestOfController) \
+        else controller.inputs
+    with staged_outputs(run_dir) as stage:
+        t = time.perf_counter()
+        if isinstance(controller, BestOfController):
+            controller.first.save(stage / "controller.npz")
+            controller.second.save(stage / "controller_imdp.npz")
+        else:
+            controller.save(stage / "controller.npz")
+        axes = {f"axis{d}": grid.axis(d) for d in range(grid.dim)}
+        np.savez_compressed(stage / "arrays.npz", inputs=inputs.numpy(), **arrays, **axes)
+        for b, (s_b, arr_b) in enumerate(batch):  # one result per Θ of the sweep
+            sub = stage / f"theta_{b:02d}"
+            sub.mkdir()
+            np.savez_compressed(sub / "arrays.npz", inputs=inputs.numpy(), **arr_b, **axes)
+            write_json(sub / "result.json", s_b)
+        if cfg.tracking.enabled:
+            ax = list(axes.values())
+            note = "" if summary["certified"] else "  (NOT certified)"
+            sat = arrays["satisfaction"]
+            tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions, title + note)
+            for path, (values, label) in maps.items():  # rerun entity path → PNG name
+                name = path.rpartition("/")[2]
+                tracking.plot_map(stage / f"{name}.png", ax, values, regions, label + note,
+                                  label=name, vmax=None, cmap="magma")
+            if rows is not None:
+                tracking.plot_validation(stage / "validation.png", rows, summary["validation"])
+            if traj is not None:
+                tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj)
+            tracking.write_recording(stage / cfg.tracking.rrd, sat, arrays["value"], residuals,
+                                     maps={k: v for k, (v, _) in maps.items()},
+                                     trajectories=traj, grid=grid, regions=regions,
+                                     spawn=cfg.tracking.spawn)
+        seconds["outputs"] = time.perf_counter() - t
+        seconds["total"] = time.perf_counter() - t0
+        summary["seconds"] = seconds
+        write_json(stage / "result.json", summary)
+
+
+def _imdp(cfg, system, grid, regions, solver):
+    """The interval-MDP certificate of the config (:func:`ssr_torch.imdp.synthesize_imdp`)."""
+    return synthesize_imdp(system, grid, cfg.spec.formula, regions,
+                           inputs_per_axis=plain(cfg.grid.inputs_per_axis), tol=solver.tol,
+                           max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
+                           levels=int(cfg.abstraction.imdp_levels),
+                           window_mass=solver.window_mass, dtype=solver.torch_dtype,
+                           device=solver.device, progress=solver.progress)
+
+
+def _imdp_summary(cfg, imdp, sol):
+    """(result.json fields, arrays.npz arrays) of an IMDP run."""
+    grid = imdp.grid
+    sat = imdp.satisfaction_map
+    summary = {"version": __version__, "system": cfg.system.name, "formula": cfg.spec.formula,
+               "method": "imdp", "imdp_method": imdp.method, "certified": True,
+               "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
+               "n_states": grid.n_cells, "n_inputs": len(imdp.inputs),
+               "dfa_states": imdp.dfa.n_states, "iterations": sol.iterations,
+               "residual": sol.residual, "converged": sol.converged,
+               "interrupted": sol.interrupted, "rounding_margin": imdp.kernel.rounding_margin,
+               "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
+               "dtype": cfg.solver.dtype, "device": cfg.solver.device,
+               "threads": torch.get_num_threads()}
+    _points(summary, cfg, grid, sat, None)
+    shape = grid.cells
+    arrays = dict(satisfaction=sat,
+                  value=sol.value[0].cpu().double().numpy().reshape(-1, *shape),
+                  policy=sol.policy[0].cpu().numpy().reshape(-1, *shape))
+    return summary, arrays
+
+
+def _points(summary, cfg, grid, sat, to_grid) -> None:
+    """``satisfaction_at``: the bound at each ``tracking.points`` (given in x)."""
+    at = []
+    for p in plain(cfg.tracking.points) or []:
+        z = np.asarray([p], dtype=float)
+        if to_grid is not None and z.shape[1] == grid.dim:  # full Σ: z = T x
+            z = z @ to_grid.T
+        cell = int(grid.locate(torch.as_tensor(z, dtype=torch.float64))[0]) \
+            if z.shape[1] == grid.dim else -1
+        if cell < 0:
+            raise InputError("tracking.points", f"{p} is not a point of the grid domain")
+        at.append({"x": list(map(float, p)), "value": float(sat.reshape(-1)[cell])})
+    summary["satisfaction_at"] = at

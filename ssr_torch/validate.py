@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from .errors import EXIT_INPUT, EXIT_REFUTED, InputError
-from .refinement import Controller, monte_carlo_check, sample_thetas, simulate
+from .imdp import ImdpSynthesis, imdp_value_iteration
+from .refinement import BestOfController, Controller, monte_carlo_check, sample_thetas, simulate
 from .synthesis import robust_value_iteration
 
 __all__ = ["validation_thetas", "validate", "apply_validation", "main"]
@@ -47,20 +48,47 @@ def validation_thetas(vcfg, system):
     return np.array(thetas, dtype=float).reshape(len(thetas), ts.dim), inside
 
 
+def horizon_bound(certificate, controller, H: int) -> np.ndarray:
+    """[N] the H-step robust value of the controller's own stationary policy (not of the H-step
+    optimal, time-varying one): what the closed loop is guaranteed within H steps.
+
+    Args:
+        certificate: an SSR :class:`~ssr_torch.pipeline.Abstraction`, an
+            :class:`~ssr_torch.imdp.ImdpSynthesis`, or both as a pair (``abstraction.method=best``).
+        controller: its controller (a :class:`~ssr_torch.refinement.BestOfController` for a pair).
+        H: the horizon.
+    """
+    if isinstance(controller, BestOfController):
+        first = horizon_bound(certificate[0], controller.first, H)
+        second = horizon_bound(certificate[1], controller.second, H)
+        return np.where(controller.use_second.numpy(), second, first)
+    dfa, policy = certificate.dfa, controller.policy[None]
+    if isinstance(certificate, ImdpSynthesis):
+        sol = imdp_value_iteration(certificate.kernel, certificate.successors, dfa.accepting,
+                                   initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
+                                   progress=False, policy=policy)
+    else:
+        sol = robust_value_iteration(certificate.kernel, certificate.successors,
+                                     torch.tensor(dfa.accepting), certificate.delta[:1],
+                                     initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
+                                     progress=False, policy=policy)
+    return sol.satisfaction[0].cpu().double().numpy()
+
+
 def validate(vcfg, system, abstraction, controller: Controller):
-    """Run the check; returns (report for result.json, rows for the plot, sample trajectories)."""
-    dfa = abstraction.dfa
+    """Run the check; returns (report for result.json, rows for the plot, sample trajectories).
+
+    Args:
+        vcfg: the ``validate`` config node.
+        system: the plant M(θ).
+        abstraction: the certificate (see :func:`horizon_bound`).
+        controller: its controller.
+    """
     H = int(vcfg.horizon)
     if H < 1:
         raise InputError("validate.horizon", f"must be a positive integer, got {vcfg.horizon}")
     thetas, inside = validation_thetas(vcfg, system)
-    # the H-step robust value of the controller's own stationary policy (not of the H-step
-    # optimal, time-varying one): what the closed loop is guaranteed within H steps
-    solH = robust_value_iteration(abstraction.kernel, abstraction.successors,
-                                  torch.tensor(dfa.accepting), abstraction.delta[:1],
-                                  initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
-                                  progress=False, policy=controller.policy[None])
-    bound_H = solH.satisfaction[0].cpu().double().numpy()
+    bound_H = horizon_bound(abstraction, controller, H)
     report = monte_carlo_check(system, controller, bound_H, thetas, horizon=H,
                                cells=int(vcfg.cells), trajectories=int(vcfg.trajectories),
                                alpha=float(vcfg.alpha), seed=int(vcfg.seed), inside=inside)

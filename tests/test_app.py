@@ -309,3 +309,27 @@ def test_a_refuted_certificate_exits_3_and_says_so(tmp_path):
     res = json.loads((out / "result.json").read_text())
     assert res["validation"]["violations"] > 0 and res["validation"]["passed"] is False
     assert res["certified"] is False
+
+
+@pytest.mark.slow
+def test_imdp_and_best_of_both_from_the_config(tmp_path):
+    """abstraction.method=imdp and best: both pass their Monte Carlo check, and best's map is
+    the pointwise maximum of the SSR and IMDP maps computed in separate runs."""
+    from ssr_torch import compose_config, run
+
+    common = ["grid.cells=[30,30]", "abstraction.eps2=1.5", "tracking.enabled=false",
+              "solver.max_iter=60",  # a stopped iterate is still a sound bound
+              "solver.limits=false"]
+    check = ["validate.enabled=true", "validate.cells=8", "validate.trajectories=200",
+             "validate.horizon=20", "validate.random_thetas=1"]
+    res = {m: run(compose_config(common + [f"abstraction.method={m}"]
+                                 + (check if m != "ssr" else [])), tmp_path / m)
+           for m in ("ssr", "imdp", "best")}
+    maps = {m: np.load(tmp_path / m / "arrays.npz")["satisfaction"] for m in res}
+    assert np.array_equal(maps["best"], np.maximum(maps["ssr"], maps["imdp"]))
+    for m in ("imdp", "best"):
+        assert res[m]["method"] == m and res[m]["certified"]
+        assert res[m]["validation"]["checks"] > 0 and res[m]["validation"]["violations"] == 0
+    assert res["best"]["share_imdp_higher"] > 0 and (tmp_path / "best" / "controller_imdp.npz").exists()
+    err, _ = run_in_process(tmp_path / "bad", "abstraction.method=both")
+    assert err.field == "abstraction.method"
