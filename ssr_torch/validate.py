@@ -153,6 +153,9 @@ def main(argv=None) -> None:
         if result.get("version") != __version__:
             raise InputError("run_dir", f"the run was made by ssr_torch {result.get('version')}, "
                              f"this is {__version__}: synthesize again")
+        if cfg.abstraction.get("method", "ssr") != "ssr":
+            raise InputError("abstraction.method", f"ssr-validate checks ssr runs; check a "
+                             f"{cfg.abstraction.method} run with validate.enabled=true")
         system, abstraction, _ = abstraction_from_config(cfg)  # imports system.module first
         controller = Controller.load(run_dir / "controller.npz")
         report, rows, traj = validate(cfg.validate, system, abstraction, controller)
