@@ -479,6 +479,11 @@ class ImdpSynthesis:
     """The IMDP certificate: abstraction, DFA product and solution.
 
     Attributes:
+        system, grid: the plant and the grid.
+        inputs: [U, m] the finite inputs.
+        kernel: the :class:`IntervalKernel`.
+        dfa: the specification automaton; successors: [Q, Q, N] its τ̄ from the exact labels.
+        seconds: wall-clock seconds per stage.
         solution: a :class:`ssr_torch.synthesis.ValueIterationResult` with batch B = 1:
             value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
             satisfaction [1, N].
@@ -658,8 +663,16 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
 
     Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
-    ([U, m]); the other arguments are those of :func:`imdp_bounds` and
-    :func:`imdp_value_iteration`.
+    ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device)
+    and :func:`imdp_value_iteration` (tol, max_iter, method, levels, progress, callback).
+
+    Args:
+        system: the plant (diagonal Σ; a nonlinear f must run on intervals).
+        grid: the state grid.
+        formula: the scLTL specification.
+        regions: name → region.
+    Returns:
+        an :class:`ImdpSynthesis`.
     """
     seconds: Dict[str, float] = {}
     t = time.perf_counter()
@@ -703,7 +716,13 @@ class BestOf:
 
 def best_of(ssr_result, imdp_result: ImdpSynthesis, batch: int = 0) -> BestOf:
     """Combine an SSR :class:`ssr_torch.pipeline.SynthesisResult` with an IMDP result on the
-    same grid: from x0 in cell n, run the controller whose certified bound is higher."""
+    same grid: from x0 in cell n, run the controller whose certified bound is higher.
+
+    Args:
+        ssr_result: the SSR synthesis.
+        imdp_result: the IMDP synthesis (:func:`synthesize_imdp`).
+        batch: which uncertainty set of a batched SSR result.
+    """
     grid = imdp_result.grid
     ab = ssr_result.abstraction
     if tuple(ab.grid.cells) != tuple(grid.cells) or not (
