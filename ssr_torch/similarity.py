@@ -157,6 +157,7 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
     D = I and K = None give the plain ball and interface: δ2 = tv(max(0, κρ − (ρ − r − r_s))).
 
     Args:
+        system: the LTI model; grid: its grid.
         eps2: the output error ε2 to allow (then ρ = ε2/‖CLD^{-1/2}‖₂ and δ2 follows), or
             ``None`` for the smallest ε2 with δ2 = 0, ρ = (r + r_s)/(1 − κ).
         r_s: the snapping error for D = I (ignored when ``snap`` is given: then r_s is the
@@ -202,7 +203,12 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
 
 
 def compose(eps1: float, delta1, eps2: float, delta2):
-    """Thm 3: (ε, δ) = (ε1 + ε2, δ1 + δ2); δ may be numbers, arrays or tensors that broadcast."""
+    """Thm 3: (ε, δ) = (ε1 + ε2, δ1 + δ2); δ may be numbers, arrays or tensors that broadcast.
+
+    Args:
+        eps1, delta1: the first relation's ε and δ (stage 1).
+        eps2, delta2: the second's (stage 2).
+    """
     return eps1 + eps2, delta1 + delta2
 
 

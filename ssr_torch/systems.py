@@ -302,6 +302,12 @@ class LinearParametricSystem:
 
     Shapes: A [n, n], B [n, m], E [n, k] (default I, then k = n), C [p, n] (default I),
     θ0 [k], input bounds [m]. The nominal model (stage 1) uses θ0 (paper eq. (lti_nom)).
+
+    Args:
+        A, B, E, C: the matrices above.
+        noise: the :class:`GaussianNoise` w ~ N(0, Σ).
+        theta_set: Θ (:class:`ParameterSet`); theta0: the nominal θ0 ∈ Θ.
+        input_lo, input_hi: the input box U.
     """
 
     A: np.ndarray
@@ -383,6 +389,15 @@ class NonlinearParametricSystem:
     that it also runs on :class:`ssr_torch.intervals.Interval` arguments (see
     :mod:`ssr_torch.models`); ``params`` are passed to it as keyword arguments. The nominal
     model (stage 1) uses θ0 (paper eq. (nonlinear_nom)).
+
+    Args:
+        f: the model; state_dim, input_dim: n and m.
+        noise: the :class:`GaussianNoise` w ~ N(0, Σ).
+        theta_set: Θ (:class:`ParameterSet`); theta0: the nominal θ0 ∈ Θ.
+        input_lo, input_hi: the input box U.
+        C: the output matrix [p, n] (default I).
+        params: keyword arguments of f.
+        name: a label (the registered model's name).
     """
 
     f: Callable
