@@ -169,7 +169,8 @@ def nd_table(args) -> list:
     rows = []
     print(f"{'config':<12} {'grid':>16} {'cells':>9} {'U':>2} {'build s':>8} {'sweep s':>8} "
           f"{'sweeps':>6} {'solve s':>8} {'total s':>8} {'peak GB':>8}  padded")
-    for config, cells, overrides in ND_CASES:
+    picked = ND_CASES if args.nd_rows is None else [ND_CASES[i] for i in args.nd_rows]
+    for config, cells, overrides in picked:
         cfg = dict(config=config, cells=cells, overrides=overrides, sweeps=args.sweeps,
                    device=args.device, dtype=args.dtype)
         try:
@@ -246,6 +247,7 @@ def main() -> None:
                     help="only the n-D rows (integrator chain n = 2, 3, 4 at h = 0.5; 10⁶-cell "
                          "chain n = 3 and BAS 4-D)")
     ap.add_argument("--nd-timeout", type=float, default=600.0, help="seconds per n-D row")
+    ap.add_argument("--nd-rows", type=int, nargs="*", help="indices into ND_CASES (default all)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--nd-worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
