@@ -32,3 +32,4 @@ solver:
   backend: conv
 tracking:
   points: [[4.0, 5.0, 5.0]]
+  slice: {axes: [0, 1], at: [5.0]}   # figures: x1, x2 at x3 = 5

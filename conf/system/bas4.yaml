@@ -44,3 +44,4 @@ solver:
   backend: conv
 tracking:
   points: [[20.0, 20.0, 33.0, 33.0]]
+  slice: {axes: [0, 1], at: [33.0, 33.0]}   # figures: the zone temperatures at x3 = x4 = 33
