@@ -231,19 +231,22 @@ def _write(run_dir, cfg, summary, arrays, controller, grid, regions, residuals, 
             ax = list(axes.values())
             note = "" if summary["certified"] else "  (NOT certified)"
             sat = arrays["satisfaction"]
-            tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions, title + note)
+            sl = plain(cfg.tracking.slice)
+            tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions, title + note,
+                              slice_spec=sl)
             for path, (values, label) in maps.items():  # rerun entity path → PNG name
                 name = path.rpartition("/")[2]
                 tracking.plot_map(stage / f"{name}.png", ax, values, regions, label + note,
-                                  label=name, vmax=None, cmap="magma")
+                                  label=name, vmax=None, cmap="magma", slice_spec=sl)
             if rows is not None:
                 tracking.plot_validation(stage / "validation.png", rows, summary["validation"])
             if traj is not None:
-                tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj)
+                tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj,
+                                           slice_spec=sl)
             tracking.write_recording(stage / cfg.tracking.rrd, sat, arrays["value"], residuals,
                                      maps={k: v for k, (v, _) in maps.items()},
                                      trajectories=traj, grid=grid, regions=regions,
-                                     spawn=cfg.tracking.spawn)
+                                     spawn=cfg.tracking.spawn, slice_spec=sl)
         seconds["outputs"] = time.perf_counter() - t
         seconds["total"] = time.perf_counter() - t0
         summary["seconds"] = seconds
