@@ -90,7 +90,7 @@ def zero_map_warning(satisfaction_max: float, abstraction) -> Optional[str]:
     return f"the certified satisfaction map is 0 everywhere ({why}); try {_KNOBS}"
 
 
-def limits(abstraction, solver, formula_aps, regions) -> dict:
+def limits(abstraction, solver, formula_aps, regions, max_iter: Optional[int] = None) -> dict:
     """Mean bound of the first uncertainty set with δ = 0 and with ε = 0: limits, not certificates.
 
     Args:
@@ -98,26 +98,32 @@ def limits(abstraction, solver, formula_aps, regions) -> dict:
         solver: its :class:`ssr_torch.pipeline.SolverOptions` (tol, max_iter, memory budget).
         formula_aps: the atom names in letter order (``abstraction.dfa.aps``).
         regions: name → region.
+        max_iter: the most sweeps per limit (default ``solver.max_iter``): without δ the
+            iteration converges far slower than the certificate's, so the app caps it; a capped
+            limit is reported with ``converged: false`` (its mean is then itself a lower value).
     Returns:
-        ``{"mean_delta0": …, "mean_eps0": …, "note": …}``: the mean of S over the grid when δ
-        is dropped (labels still ε-shrunk) and when ε is dropped (δ kept), each an upper
-        estimate of what removing that cost alone could give.
+        ``{"mean_delta0": …, "mean_eps0": …, "converged_delta0": …, "converged_eps0": …,
+        "note": …}``: the mean of S over the grid when δ is dropped (labels still ε-shrunk)
+        and when ε is dropped (δ kept), each an upper estimate of what removing that cost
+        alone could give.
     """
     dfa = abstraction.dfa
     grid = abstraction.grid
     accepting = torch.tensor(dfa.accepting)
 
-    def mean(successors, delta) -> float:
+    def mean(successors, delta):
         sol = robust_value_iteration(abstraction.kernel, successors, accepting, delta,
                                      initial=dfa.initial, sink=dfa.sink, tol=solver.tol,
-                                     max_iter=int(solver.max_iter),
+                                     max_iter=int(max_iter or solver.max_iter),
                                      memory_budget=solver.budget_bytes, progress=False)
-        return float(sol.satisfaction[0].double().mean())
+        return float(sol.satisfaction[0].double().mean()), sol.converged
 
     delta = abstraction.delta[:1]
     centres = grid.centres(dtype=torch.float64, device=abstraction.successors.device)
     status0 = ap_status(abstraction.system.output(centres), 0.0, regions, formula_aps)
     succ0 = successor_masks(dfa, letter_masks(status0)).to(abstraction.successors.device)
-    return {"mean_delta0": mean(abstraction.successors, torch.zeros_like(delta)),
-            "mean_eps0": mean(succ0, delta),
+    d0, c_d0 = mean(abstraction.successors, torch.zeros_like(delta))
+    e0, c_e0 = mean(succ0, delta)
+    return {"mean_delta0": d0, "mean_eps0": e0, "converged_delta0": c_d0,
+            "converged_eps0": c_e0,
             "note": "limits, not certificates: the mean bound if δ (resp. ε) were 0"}

@@ -25,7 +25,7 @@ from .pipeline import SolverOptions, synthesize
 from .refinement import BestOfController, Controller
 from .results import staged_outputs, write_json
 from .spec import make_regions, parse
-from .validate import apply_validation, validate
+from .validate import apply_validation, validate, validation_thetas
 
 __all__ = ["run", "SWEEP_KEYS"]
 
@@ -123,6 +123,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         torch.set_num_threads(int(cfg.solver.threads))
     method = cfg.abstraction.method
     solver = SolverOptions(**plain(cfg.solver))
+    if cfg.validate.enabled and int(cfg.validate.horizon) < 1:
+        raise InputError("validate.horizon", f"must be a positive integer, got "
+                         f"{cfg.validate.horizon}")
     if method == "imdp":
         system = system_from_config(cfg)
         grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
@@ -142,6 +145,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         for msg in label_warnings(parse(cfg.spec.formula), abstraction.label_status,
                                   abstraction.dfa.aps, regions, abstraction.eps):
             log.warning(msg)
+        if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
+            validation_thetas(cfg.validate, system)
         result = synthesize(abstraction, solver)
         sol = result.solution
         seconds = dict(result.seconds)
@@ -156,14 +161,19 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                 for s_, _ in batch]
         controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
         certificate = abstraction
-        maps = {} if abstraction.bounds is None else {
-            "delta/delta1": (arrays["delta1"], f"δ1 ({summary['delta1_method']})"),
-            "delta/delta2": (arrays["delta2"], f"δ2 at ε2 = {abstraction.stage2.eps2:g}")}
+        # (values, figure title or None: recorded only); LTI δ are constants: no figure
+        figure = abstraction.bounds is not None
+        maps = {"delta/delta1": (arrays["delta1"],
+                                 f"δ1 ({summary['delta1_method']})" if figure else None),
+                "delta/delta2": (arrays["delta2"],
+                                 f"δ2 at ε2 = {abstraction.stage2.eps2:g}" if figure else None)}
         title = (f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
                  f"max δ = {float(arrays['delta'].max()):.4f}")
         if cfg.solver.limits and not sol.interrupted:
             t = time.perf_counter()
-            summary["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions)
+            # capped: without δ the iteration converges far slower than the certificate's
+            summary["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions,
+                                       max_iter=max(100, 3 * sol.iterations))
             seconds["limits"] = time.perf_counter() - t
             log.info("why the bound is low (limits, not certificates): mean %.4f certified, "
                      "%.4f with δ = 0, %.4f with ε = 0", summary["satisfaction_mean"],
@@ -235,6 +245,8 @@ def _write(run_dir, cfg, summary, arrays, controller, grid, regions, residuals, 
             tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions, title + note,
                               slice_spec=sl)
             for path, (values, label) in maps.items():  # rerun entity path → PNG name
+                if label is None:
+                    continue
                 name = path.rpartition("/")[2]
                 tracking.plot_map(stage / f"{name}.png", ax, values, regions, label + note,
                                   label=name, vmax=None, cmap="magma", slice_spec=sl)

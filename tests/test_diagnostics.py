@@ -19,10 +19,10 @@ def linear(radius=0.09):
                                   theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
 
 
-def build(cells, radius=0.09, formula="!p2 U p1"):
+def build(cells, radius=0.09, formula="!p2 U p1", solver=SOLVER):
     regions = make_regions(REGIONS, 2)
     ab = build_abstraction(linear(radius), Grid([-10, -10], [10, 10], cells), formula, regions,
-                           inputs_per_axis=3, solver=SOLVER)
+                           inputs_per_axis=3, solver=solver)
     return ab, regions
 
 
@@ -54,12 +54,13 @@ def test_no_warning_for_a_healthy_case():
 
 
 def test_limits_against_independent_runs():
-    ab, regions = build((100, 100))
-    lim = limits(ab, SOLVER, ab.dfa.aps, regions)
-    certified = float(synthesize(ab, SOLVER).solution.satisfaction[0].mean())
+    conv = SolverOptions(backend="conv", snap=3)  # any backend; this one is fast
+    ab, regions = build((150, 150), solver=conv)
+    lim = limits(ab, conv, ab.dfa.aps, regions)
+    certified = float(synthesize(ab, conv).solution.satisfaction[0].mean())
     # δ = 0 is what Θ = {θ0} gives for this LTI model (δ1 = 0, δ2 = 0): the same kernel and ε
-    nominal, _ = build((100, 100), radius=0.0)
+    nominal, _ = build((150, 150), radius=0.0, solver=conv)
     assert float(nominal.delta.max()) == 0.0 and nominal.eps == pytest.approx(ab.eps)
-    exact = float(synthesize(nominal, SOLVER).solution.satisfaction[0].mean())
+    exact = float(synthesize(nominal, conv).solution.satisfaction[0].mean())
     assert lim["mean_delta0"] == pytest.approx(exact, abs=1e-9)
     assert lim["mean_delta0"] > certified + 0.01 and lim["mean_eps0"] > certified + 0.01
