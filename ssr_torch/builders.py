@@ -104,6 +104,12 @@ def abstraction_from_config(cfg):
     system = system_from_config(cfg)
     radii = plain(cfg.sweep.theta_radii)
     theta_sets = None if not radii else [theta_set_from_config(cfg.system, r) for r in radii]
+    records = None
+    if cfg.system.theta_data:
+        if radii:
+            raise InputError("sweep.theta_radii", "a learned Θ (system.theta_data) batches over "
+                             "system.theta_confidence instead")
+        system, theta_sets, records = theta_from_data(cfg.system, system)
     grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
     regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
     solver = SolverOptions(**plain(cfg.solver))
@@ -111,7 +117,30 @@ def abstraction_from_config(cfg):
                                     inputs_per_axis=plain(cfg.grid.inputs_per_axis),
                                     options=AbstractionOptions(**plain(cfg.abstraction)),
                                     solver=solver, theta_sets=theta_sets)
+    abstraction.provenance = records
     return system, abstraction, regions
+
+
+def theta_from_data(s, system):
+    """Θ̂ from ``system.theta_data`` (DESIGN §11, :func:`ssr_torch.learn.learn_theta`): the
+    system with Θ = Θ̂ of the first confidence and θ0 its centre, the Θ̂ per confidence (a
+    batch), and their records for result.json. The config's own Θ and θ0 are replaced.
+
+    Args:
+        s: the ``system`` config node.
+        system: the system built from it (its Θ is a placeholder here).
+    """
+    from .learn import learn_theta
+
+    levels = plain(s.theta_confidence)
+    levels = [levels] if np.ndim(levels) == 0 else list(levels)
+    for c in levels:
+        if not 0 < float(c) < 1:
+            raise InputError("system.theta_confidence", f"must lie strictly between 0 and 1, "
+                             f"got {c}")
+    return learn_theta(system, s.theta_data, [float(c) for c in levels], s.theta_radius_kind,
+                       lam=float(s.theta_lambda), prior_center=plain(s.theta_prior_center),
+                       prior_radius=s.theta_prior_radius, field="system.theta_data")
 
 
 #: the per-Θ fields of a sweep listed in the top-level result.json

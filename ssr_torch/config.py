@@ -56,6 +56,12 @@ class SystemConfig:
     theta_b: Any = None
     theta0: Any = None
     theta_radius: Any = None  # Θ = θ0 ± radius (a scalar or per axis); overrides the others
+    theta_data: Optional[str] = None  # Θ̂ learned from this transitions file (CSV/NPZ); overrides
+    theta_confidence: Any = 0.95  # with theta_data: 1 − α, or a list (a batch of Θ̂)
+    theta_radius_kind: str = "auto"  # with theta_data: auto | chi2 | martingale
+    theta_lambda: float = 1.0  # martingale radius: the regulariser λ
+    theta_prior_center: Any = None  # martingale radius: θ_p (null: zeros)
+    theta_prior_radius: Optional[float] = None  # martingale radius: S ≥ ‖θ* − θ_p‖ (required)
     input_lo: Any = None
     input_hi: Any = None
     model: Optional[str] = None  # kind=model: the registered model's name

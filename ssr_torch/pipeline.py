@@ -53,6 +53,8 @@ class Abstraction:
         label_status: [k, N] int8 status (NONE/MAY/MUST) of each atom of ``dfa.aps`` per cell.
         to_grid: [n, n] T with z = T x when Σ is full: then ``system`` and ``grid`` are those
             of the whitened coordinates z = L⁻¹x (:mod:`ssr_torch.coordinates`); None otherwise.
+        provenance: per uncertainty set, where Θ came from (the record of a Θ̂ learned from
+            data, :func:`ssr_torch.learn.confidence_record`), or None.
     """
 
     system: "System"
@@ -71,6 +73,7 @@ class Abstraction:
     seconds: Dict[str, float] = field(default_factory=dict)
     label_status: Optional[torch.Tensor] = None
     to_grid: Optional[np.ndarray] = None
+    provenance: Optional[list] = None
 
 
 @dataclass

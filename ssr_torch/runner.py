@@ -102,6 +102,8 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
         "threads": torch.get_num_threads(),
     }
     _points(summary, cfg, grid, sat, abstraction.to_grid)
+    if abstraction.provenance:
+        summary["theta_learned"] = abstraction.provenance[b]
     arrays = dict(satisfaction=sat, value=value, policy=policy, delta=delta, delta1=d1, delta2=d2)
     return summary, arrays
 
@@ -150,7 +152,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         result = synthesize(abstraction, solver)
         sol = result.solution
         seconds = dict(result.seconds)
-        radii = plain(cfg.sweep.theta_radii) or []
+        radii = plain(cfg.sweep.theta_radii) or (
+            [r["confidence"] for r in abstraction.provenance] if abstraction.provenance and
+            len(abstraction.provenance) > 1 else [])
         per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
                    for b in range(len(abstraction.theta_sets))]
         # one result per Θ of a sweep (copies: the top-level summary gets more fields below)

@@ -370,3 +370,23 @@ def test_validation_thetas_on_an_ellipsoid():
     assert th.shape == (7, 2) and all(inside)
     d = th - ts.center
     np.testing.assert_allclose(np.einsum("ij,jk,ik->i", d, ts.shape, d), ts.radius2, rtol=1e-10)
+
+
+def test_theta_from_data_through_the_config(tmp_path):
+    """system.theta_data + a list of confidences: one batched run whose result.json states the
+    confidence and the data; the wider 0.99 set gives the larger δ1 and the lower map."""
+    from ssr_torch import compose_config, run
+    from ssr_torch.builders import system_from_config
+    from ssr_torch.learn import simulate_transitions, write_transitions
+
+    system = system_from_config(compose_config([]))
+    data, _ = simulate_transitions(system, [0.03, -0.02], 300, [-10, -10], [10, 10], seed=3)
+    write_transitions(tmp_path / "d.csv", data)
+    res = run(compose_config(["grid.cells=[60,60]", f"system.theta_data={tmp_path / 'd.csv'}",
+                              "system.theta_confidence=[0.95,0.99]", "abstraction.eps2=2.0",
+                              "tracking.enabled=false", "solver.limits=false"]), tmp_path / "r")
+    rec = res["theta_learned"]
+    assert rec["confidence"] == 0.95 and rec["data"]["transitions"] == 300
+    assert rec["radius_kind"] == "chi2" and len(rec["data"]["sha256"]) == 64
+    s95, s99 = res["sweep"]
+    assert s99["delta1"] > s95["delta1"] and s99["satisfaction_mean"] <= s95["satisfaction_mean"]
