@@ -51,9 +51,9 @@ from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import interval_mass
 from .kernels.exact import window_halfwidth
-from .spec import (MAY, MUST, NONE, Box, Polytope, atoms, formula_to_dfa, letter_masks, parse,
-                   successor_masks)
-from .synthesis import ValueIterationResult, _progress, _sigint_stops, _worst_successor
+from .spec import MAY, MUST, NONE, Box, Polytope, letter_masks, spec_dfa, successor_masks
+from .synthesis import (ValueIterationResult, _advance, _progress, _sigint_stops,
+                        _worst_successor)
 
 __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_bounds",
            "cell_status", "imdp_successors", "o_maximise", "imdp_value_iteration",
@@ -571,8 +571,6 @@ def imdp_value_iteration(
     active_succ = succ_act[:, act_idx]
     fixed_pol = None if policy is None else (
         torch.as_tensor(policy, device=dev).long()[0, act_idx])  # [Qa, N]
-    out_lo = kernel.out_lower.reshape(U, N)
-    out_hi = kernel.out_upper.reshape(U, N)
     cells_per_block = max(1, block // max(1, U * S * Qa))
     if method == "dual":  # the outside upper bound per tuple (equal for rows of one tuple)
         out_hi_t = kernel.out_upper.new_empty(int(kernel.tuple_ids.max()) + 1)
@@ -629,7 +627,7 @@ def imdp_value_iteration(
             V = best
             it += 1
             residuals.append(res)
-            bar.update(1)
+            _advance(bar, residuals, tol, max_iter)
             if callback is not None:
                 callback(it, res)
             if res < tol:
@@ -676,13 +674,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     """
     seconds: Dict[str, float] = {}
     t = time.perf_counter()
-    ast = parse(formula)
-    aps = atoms(ast)
-    missing = [p for p in aps if p not in regions]
-    if missing:
-        raise InputError("spec.regions", f"atomic proposition {missing[0]!r} has no region "
-                         f"(defined: {sorted(regions)})")
-    dfa = formula_to_dfa(ast, aps)
+    dfa = spec_dfa(formula, regions)
     U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
         else np.asarray(inputs, dtype=np.float64)
     succ = imdp_successors(system, grid, regions, dfa)

@@ -22,7 +22,7 @@ from .feedback import feedback_gain_linear, nonlinear_feedback
 from .options import AbstractionOptions, SolverOptions, parse_bytes  # noqa: F401 (re-exported)
 from .similarity import (Stage2, cell_bounds, compose, delta1_linear, relation_metric,
                          stage2_linear, stage2_nonlinear_rho)
-from .spec import DFA, ap_status, atoms, formula_to_dfa, letter_masks, parse, successor_masks
+from .spec import DFA, ap_status, letter_masks, spec_dfa, successor_masks
 from .synthesis import ValueIterationResult, robust_value_iteration
 from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
@@ -141,13 +141,8 @@ def build_abstraction(
             raise InputError("sweep.theta", f"uncertainty set {b} does not contain θ0")
 
     t = time.perf_counter()
-    formula_ast = parse(formula)
-    aps = atoms(formula_ast)
-    missing = [p for p in aps if p not in regions]
-    if missing:
-        raise InputError("spec.regions", f"atomic proposition {missing[0]!r} has no region "
-                         f"(defined: {sorted(regions)})")
-    dfa = formula_to_dfa(formula_ast, aps)
+    dfa = spec_dfa(formula, regions)
+    aps = dfa.aps
     seconds["spec"] = time.perf_counter() - t
 
     linear = isinstance(system, LinearParametricSystem)

@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, LinearParametricSystem,
-                       ParameterSet, SolverOptions, build_abstraction, make_regions, parse,
-                       synthesize)
+from ssr_torch import (GaussianNoise, Grid, LinearParametricSystem, ParameterSet, SolverOptions,
+                       build_abstraction, make_regions, parse, synthesize)
 from ssr_torch.diagnostics import label_warnings, limits, positive_atoms, zero_map_warning
 
 REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}

@@ -5,13 +5,13 @@
         →  successor_masks(dfa, letters)  (τ̄ of DESIGN §6 as a [Q, Q, N] mask)
 """
 
-from ssr_torch.spec.dfa import DFA, formula_to_dfa
+from ssr_torch.spec.dfa import DFA, formula_to_dfa, spec_dfa
 from ssr_torch.spec.formula import (FALSE, TRUE, And, Const, Formula, Globally, Next, NotProp, Or,
                                     Prop, Until, atoms, parse)
 from ssr_torch.spec.labels import MAY, MUST, NONE, ap_status, letter_masks, successor_masks
 from ssr_torch.spec.regions import Box, Polytope, Region, make_region, make_regions
 
-__all__ = ["DFA", "formula_to_dfa", "Formula", "Const", "Prop", "NotProp", "And", "Or", "Until",
+__all__ = ["DFA", "formula_to_dfa", "spec_dfa", "Formula", "Const", "Prop", "NotProp", "And", "Or", "Until",
            "Next", "Globally", "TRUE", "FALSE", "atoms", "parse", "Box", "Polytope", "Region",
            "make_region", "make_regions", "NONE", "MAY", "MUST", "ap_status", "letter_masks",
            "successor_masks"]

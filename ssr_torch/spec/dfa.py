@@ -479,3 +479,24 @@ def formula_to_dfa(formula: Union[Formula, str], aps: Optional[Sequence[str]] = 
     return DFA(aps=aps, n_states=q_count, initial=0, delta=delta,
                accepting=tuple(accepting[rep[b]] for b in range(q_count)), sink=sink,
                labels=labels)
+
+
+def spec_dfa(formula: str, regions) -> DFA:
+    """The DFA of a specification whose atoms all have a region (``spec.formula``, DESIGN §5).
+
+    Args:
+        formula: the scLTL text.
+        regions: name → region; every atom of the formula needs one.
+    Raises:
+        InputError: a parse error (``spec.formula``) or an atom without a region
+            (``spec.regions``).
+    """
+    from ssr_torch.spec.formula import atoms, parse
+
+    ast = parse(formula)
+    aps = atoms(ast)
+    missing = [p for p in aps if p not in regions]
+    if missing:
+        raise InputError("spec.regions", f"atomic proposition {missing[0]!r} has no region "
+                         f"(defined: {sorted(regions)})")
+    return formula_to_dfa(ast, aps)
