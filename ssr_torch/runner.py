@@ -104,6 +104,10 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
     _points(summary, cfg, grid, sat, abstraction.to_grid)
     if abstraction.provenance:
         summary["theta_learned"] = abstraction.provenance[b]
+    if abstraction.to_grid is not None:  # a full Σ: the grid and the maps are over z = T x
+        summary["grid_coordinates"] = {"z = T x, T": abstraction.to_grid.tolist(),
+                                       "lo": abstraction.grid.lo.tolist(),
+                                       "hi": abstraction.grid.hi.tolist()}
     arrays = dict(satisfaction=sat, value=value, policy=policy, delta=delta, delta1=d1, delta2=d2)
     return summary, arrays
 
