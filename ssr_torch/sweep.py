@@ -94,12 +94,10 @@ def _series(rows):
 
 
 def _plot(path: Path, rows: List[dict]) -> None:
-    import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    fig = Figure(figsize=(14, 4))
+    axes = fig.subplots(1, 3)
     for grid, pts in _series(rows).items():
         x = [p[0] for p in pts]
         for key, style in [("satisfaction_at_x0", "-o"), ("satisfaction_max", ":^"),
@@ -115,7 +113,6 @@ def _plot(path: Path, rows: List[dict]) -> None:
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _record(path: Path, rows: List[dict]) -> None:

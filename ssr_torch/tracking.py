@@ -153,31 +153,47 @@ def _region_boxes(regions: Mapping, sl: Optional[Slice]):
 
 
 def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None) -> None:
-    """White outlines of the box regions in the slice ``sl``, with their names when ``names``."""
-    import matplotlib.pyplot as plt
+    """Outlines of the box regions in the slice ``sl`` (white with a dark edge, readable on
+    bright and dark maps alike), with their names when ``names``."""
+    from matplotlib import patheffects
+    from matplotlib.patches import Rectangle
 
+    halo = [patheffects.withStroke(linewidth=2.6, foreground="black")]
     for name, lo, hi in _region_boxes(regions, sl):
-        ax.add_patch(plt.Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
-                                   edgecolor="white", linewidth=1.2))
+        ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
+                               edgecolor="white", linewidth=1.2, path_effects=halo))
         if names:
-            ax.text(lo[0], hi[1], f" {name}", color="white", va="top", fontsize=9)
+            ax.text(lo[0], hi[1], f" {name}", color="white", va="top", fontsize=9,
+                    path_effects=halo)
+
+
+def _figure(size):
+    """A figure of matplotlib's object API: no pyplot, so no global backend switch or state
+    (notebooks keep their backend; the caller may display the returned Figure)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size)
+    return fig, fig.subplots()
+
+
+def _title(text: str, width: int = 64) -> str:
+    """Long titles (formulas) wrapped onto several lines."""
+    import textwrap
+
+    return "\n".join(textwrap.fill(part, width) for part in text.split("\n"))
 
 
 def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions: Mapping,
              title: str, label: str = "satisfaction lower bound", vmax: Optional[float] = 1.0,
-             cmap: str = "viridis", slice_spec=None) -> None:
-    """Save a PNG of a map over the grid with a colour bar and the region outlines.
+             cmap: str = "viridis", slice_spec=None):
+    """Save a PNG of a map over the grid with a colour bar and the region outlines; returns
+    the matplotlib Figure.
 
     values: [n_0, …, n_{d−1}] over the cell centres ``axes``. For d > 2 the figure is the 2-D
     slice ``slice_spec`` (``tracking.slice``: {axes: [i, j], at: [...]}, default the central
     cells), and the title names the fixed coordinates.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = _figure((6, 5))
     if len(axes) >= 2:
         sl = make_slice(axes, slice_spec)
         i, j = sl.axes
@@ -195,24 +211,23 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
         ax.set_ylim(0, vmax)
         ax.set_xlabel("x1")
         ax.set_ylabel(label)
-    ax.set_title(title)
+    ax.set_title(_title(title), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
-def plot_validation(path: Path, rows, report: dict) -> None:
-    """Bound V_H vs Monte Carlo estimate (with its upper confidence bound) per checked cell."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.5, 5))
+def plot_validation(path: Path, rows, report: dict):
+    """Bound V_H vs Monte Carlo estimate (with its upper confidence bound) per checked cell;
+    returns the matplotlib Figure."""
+    fig, ax = _figure((5.5, 5))
+    thetas = [p["theta"] for p in report.get("per_theta", [])]
     for r in rows:
+        th = thetas[r["theta"]] if r["theta"] < len(thetas) else r["theta"]
+        name = "θ = (" + ", ".join(f"{v:.3g}" for v in np.atleast_1d(th)) + ")"
         ax.errorbar(r["bound"], r["estimate"], yerr=[np.zeros_like(r["estimate"]),
                                                       r["upper"] - r["estimate"]],
-                    fmt="o", ms=3, alpha=0.6, label=f"θ #{r['theta']}")
+                    fmt="o", ms=3, alpha=0.6, label=name)
     ax.plot([0, 1], [0, 1], "k--", lw=1, label="estimate = bound")
     ax.set_xlabel(f"certified bound V_H (H = {report.get('horizon', '?')})")
     ax.set_ylabel("Monte Carlo estimate (bar: upper confidence bound)")
@@ -226,23 +241,18 @@ def plot_validation(path: Path, rows, report: dict) -> None:
         ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mapping, traj,
-                      slice_spec=None) -> None:
+                      slice_spec=None):
     """Closed-loop trajectories over the satisfaction map (d ≥ 2; for d > 2 over the slice
-    ``slice_spec``, trajectories projected onto its axes)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    ``slice_spec``, trajectories projected onto its axes); returns the Figure (None for d = 1)."""
     if len(axes) < 2:
-        return
+        return None
     sl = make_slice(axes, slice_spec)
     i, j = sl.axes
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, ax = _figure((6, 5))
     ext = _extent([axes[i], axes[j]])
     im = ax.imshow(_slice2d(satisfaction, sl).T, origin="lower", extent=ext, vmin=0, vmax=1,
                    aspect="auto", cmap="viridis", interpolation="nearest")
@@ -260,7 +270,7 @@ def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mappi
     ax.set_ylabel(f"x{j + 1}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
 
 
 def surface_mesh(grid, values: np.ndarray, max_side: int = 200, sl: Optional[Slice] = None):

@@ -250,3 +250,24 @@ def test_validation_plot_of_a_check_with_nothing_to_check(tmp_path):
               "note": "no cell has a positive bound", "passed": True}
     tracking.plot_validation(tmp_path / "v.png", [], report)
     assert (tmp_path / "v.png").stat().st_size > 1000
+
+
+def test_plots_return_their_figure_and_leave_the_backend_alone(tmp_path):
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    from ssr_torch import tracking
+
+    before = matplotlib.get_backend()
+    ax = [np.linspace(-1, 1, 5), np.linspace(-1, 1, 4)]
+    long = " & ".join(f"F[<={k}] p{k}" for k in range(12))
+    fig = tracking.plot_map(tmp_path / "m.png", ax, np.full((5, 4), 0.5), {}, long)
+    assert isinstance(fig, Figure) and (tmp_path / "m.png").stat().st_size > 1000
+    assert "\n" in fig.axes[0].get_title()  # the long formula is wrapped
+    rows = [{"theta": 0, "bound": np.array([0.5]), "estimate": np.array([0.6]),
+             "upper": np.array([0.7])}]
+    fig = tracking.plot_validation(tmp_path / "v.png", rows, {
+        "checks": 1, "violations": 0, "alpha": 0.01, "horizon": 5,
+        "per_theta": [{"theta": [0.09, -0.09]}]})
+    assert "θ = (0.09, -0.09)" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert matplotlib.get_backend() == before
