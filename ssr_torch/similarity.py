@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -423,8 +423,19 @@ def jacobian_norm_sampled(system, x, u, half, samples: int = 8, seed: int = 0,
     return best
 
 
+class RelationRadii(NamedTuple):
+    """Stage 2 of a nonlinear model in the relation's metric: ρ, the ε2 it gives, and the
+    rounding radii r (gridding) and r_s (snapping)."""
+
+    rho: float
+    eps2: float
+    r: float
+    r_s: float
+
+
 def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float = 0.0,
-                         Q: Optional[np.ndarray] = None, snap: Optional[int] = None):
+                         Q: Optional[np.ndarray] = None, snap: Optional[int] = None
+                         ) -> RelationRadii:
     """ρ, ε2 and the rounding terms of stage 2 for a nonlinear model (ε2 must be given), in the
     relation's metric ‖v‖_M = ‖Q L⁻¹ v‖ (Q = I: the whitened ball; with ``snap`` r_s is the
     M-norm radius of the h/(2s) box)."""
@@ -438,7 +449,7 @@ def stage2_nonlinear_rho(system, grid: Grid, eps2: Optional[float], r_s: float =
     if snap is not None:
         r_s = rounding_radius(grid, L, 1.0 / snap, Q)
     rho, eps2 = _rho_from_eps2(eps2, out_gain, r + r_s)
-    return rho, eps2, r, r_s
+    return RelationRadii(rho, eps2, r, r_s)
 
 
 def _plant_inputs(system, u: torch.Tensor, K_cells: torch.Tensor, rho: float, Qinv, U: int):
