@@ -262,6 +262,18 @@ def _rows(centres, inputs):
     return x, u
 
 
+def _chunk_starts(rows: int, desc: str):
+    """Start rows of the chunks of an interval evaluation, with a progress bar on a terminal
+    (the interval bounds are the longest stage of a nonlinear run)."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    starts = range(0, rows, BOUND_CHUNK)
+    return tqdm(starts, desc=desc, unit="chunk", leave=False,
+                disable=len(starts) < 2 or not sys.stderr.isatty())
+
+
 def _chunk(u, s: int):
     """Rows s.. of per-row inputs (points [R, m] or an Interval [R, m]), or a shared input box
     (an Interval [1, m]) as it is."""
@@ -334,7 +346,7 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
         whiten = lambda iv: I.matmul_const(Linv, iv)  # noqa: E731
     f_theta = lambda t, xx, uu: system.mean(xx, uu, t)  # noqa: E731
     out = torch.empty(x.shape[0], dtype=torch.float64)
-    for s in range(0, x.shape[0], BOUND_CHUNK):
+    for s in _chunk_starts(x.shape[0], "δ1 bounds"):
         xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
         box = I.Interval(xs - h, xs + h) if float(h.abs().max()) > 0 else xs
         J = I.jacobian_bound(f_theta, seg, box, us)  # [r, n, k] over the boxes × hull(Θ, θ0)
@@ -389,7 +401,7 @@ def jacobian_norm_bound(system, x, u, half, Q=None, BK=None) -> torch.Tensor:
     th0 = torch.as_tensor(system.theta0, dtype=torch.float64)
     f0 = lambda xx, uu: system.mean(xx, uu, th0)  # noqa: E731
     out = torch.empty(x.shape[0], dtype=torch.float64)
-    for s in range(0, x.shape[0], BOUND_CHUNK):
+    for s in _chunk_starts(x.shape[0], "δ2 bounds"):
         xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
         J = I.jacobian_bound(f0, I.Interval(xs - h, xs + h), us)  # [r, n, n]
         if BK is not None:
