@@ -52,8 +52,7 @@ from .grid import Grid, input_levels
 from .kernels import interval_mass
 from .kernels.exact import window_halfwidth
 from .spec import MAY, MUST, NONE, Box, Polytope, letter_masks, spec_dfa, successor_masks
-from .synthesis import (ValueIterationResult, _advance, _progress, _sigint_stops,
-                        _worst_successor)
+from .synthesis import ValueIterationResult, _iterate, _worst_successor
 
 __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_bounds",
            "cell_status", "imdp_successors", "o_maximise", "imdp_value_iteration",
@@ -617,23 +616,9 @@ def imdp_value_iteration(
 
     V = torch.zeros(1, Qa, N, dtype=dt, device=dev)
     residuals: List[float] = []
-    converged = interrupted = False
     start = time.perf_counter()
-    it = 0
-    with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
-        while Qa and it < max_iter and not stop["set"]:
-            best, _ = backup(V, False)
-            res = float((best - V).abs_().max())
-            V = best
-            it += 1
-            residuals.append(res)
-            _advance(bar, residuals, tol, max_iter)
-            if callback is not None:
-                callback(it, res)
-            if res < tol:
-                converged = True
-                break
-        interrupted = stop["set"] and not converged
+    V, it, converged, interrupted = _iterate(lambda v: backup(v, False)[0], V, bool(Qa), tol,
+                                             max_iter, progress, callback, residuals)
     chosen = torch.zeros(1, Qa, N, dtype=torch.long, device=dev)
     if Qa:
         # μ* = argmax of T(V) at the final iterate: V ≤ T(V) = T^μ*(V), so μ* is certified by V

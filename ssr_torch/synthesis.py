@@ -149,6 +149,29 @@ def _worst_successor(successors: torch.Tensor, vt: torch.Tensor,
     return W
 
 
+def _iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback,
+             residuals: list):
+    """V ← step(V) until max|ΔV| < tol, max_iter sweeps or SIGINT (Prop. 1's iteration, shared by
+    the SSR and IMDP solvers); appends each residual. Returns (V, sweeps, converged,
+    interrupted)."""
+    it, converged = 0, False
+    with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
+        while active and it < max_iter and not stop["set"]:
+            best = step(V)
+            res = float((best - V).abs_().max())
+            V = best
+            it += 1
+            residuals.append(res)
+            _advance(bar, residuals, tol, max_iter)
+            if callback is not None:
+                callback(it, res)
+            if res < tol:
+                converged = True
+                break
+        interrupted = stop["set"] and not converged
+    return V, it, converged, interrupted
+
+
 @contextmanager
 def _sigint_stops() -> Iterator[dict]:
     """Turn SIGINT into a flag checked between sweeps (main thread only)."""
@@ -247,9 +270,7 @@ def robust_value_iteration(
     fixed = _worst_successor(succ_act & ~active[None, :, None], vt[:1])[0]  # [Qa, N], 2 = none
     active_succ = succ_act[:, act_idx]  # [Qa, Qa, N]
     residuals: List[float] = []
-    converged = interrupted = False
     start = time.perf_counter()
-    it = 0
     fixed_pol = None if policy is None else (
         torch.as_tensor(policy, device=dev).long()[:, act_idx].expand(B, Qa, N))
 
@@ -301,20 +322,9 @@ def robust_value_iteration(
                 arg_best[..., cs] = arg
         return best, arg_best
 
-    with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
-        while Qa and it < max_iter and not stop["set"]:
-            best, _ = backup(V, with_policy=False)
-            res = float((best - V).abs_().max())
-            V = best
-            it += 1
-            residuals.append(res)
-            _advance(bar, residuals, tol, max_iter)
-            if callback is not None:
-                callback(it, res)
-            if res < tol:
-                converged = True
-                break
-        interrupted = stop["set"] and not converged
+    V, it, converged, interrupted = _iterate(lambda v: backup(v, with_policy=False)[0], V,
+                                             bool(Qa), tol, max_iter, progress, callback,
+                                             residuals)
     chosen = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
     if Qa:
         # The stationary policy μ* = argmax of T(V) at the final iterate (Prop. 1); V itself is
