@@ -435,7 +435,6 @@ def test_per_input_feedback_bounds_delta1_at_the_plants_input():
                            solver=solver)
     # independently: γ = 100·θ·û² at points of each relation ball with û = ũ + K(x̂ − x̃)
     K = ab.feedback_gains[:, 0, 0].numpy()  # [N]
-    c = g.centres().numpy()[:, 0]
     e = np.linspace(-1, 1, 201)[:, None] * ab.stage2.rho * 0.1  # ‖e‖_Σ ≤ ρ (σ = 0.1, D = 1)
     uh = ab.inputs[0, 0] + K[None] * e  # [201, N]
     assert np.abs(uh).max() > 0.01  # the feedback is used

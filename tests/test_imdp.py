@@ -46,7 +46,7 @@ def vanderpol_case(n):
 def sampled_probabilities(system, grid, kernel, rows, samples, rng):
     """Exact P(x⁺ ∈ cell j) (scipy normal CDFs) for x uniform in the row's cell and θ uniform in
     Θ's box and at its vertices, for the listed successors j of each row, plus the outside."""
-    U, N = kernel.n_inputs, kernel.n_cells
+    N = kernel.n_cells
     idx, _, _ = kernel.row_successors(torch.as_tensor(rows))
     centres = grid.centres().numpy()
     sigma = system.noise.sigma

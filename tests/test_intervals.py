@@ -519,7 +519,7 @@ def test_vdp_gamma_norm_bound(dtype):
 def vdp_jac_closed(x1, x2, th):
     """Exact Jacobian ∂f/∂x (long double)."""
     t = LD(TAU)
-    one, zero = np.ones_like(x1), np.zeros_like(x1)
+    one = np.ones_like(x1)
     return np.stack([np.stack([one, t * one], -1),
                      np.stack([t * (-1 - 2 * th * x1 * x2), 1 + t * th * (1 - x1 ** 2)], -1)], -2)
 

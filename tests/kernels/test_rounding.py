@@ -139,7 +139,7 @@ def precision_state():
     def read(fn):
         try:
             return fn()
-        except RuntimeError as e:  # a mixed legacy/new state reads as an error
+        except RuntimeError:  # a mixed legacy/new state reads as an error
             return "error"
 
     get = torch._C._get_fp32_precision_getter
