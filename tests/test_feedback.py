@@ -12,7 +12,7 @@ from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InfeasibleError,
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, simulate
 from ssr_torch.feedback import feedback_gain_linear
 from ssr_torch.similarity import stage2_linear
-from ssr_torch.synthesis import robust_value_iteration
+from ssr_torch.validate import horizon_bound
 
 REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
 
@@ -229,12 +229,9 @@ def test_feedback_beats_direct_and_passes_the_monte_carlo_check(feedback_case):
     assert ab.eps < direct.eps / 9
     assert sol.satisfaction.mean() > 1.5 * sol_d.satisfaction.mean()
     H = 20
-    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(ab.dfa.accepting),
-                                  ab.delta, initial=ab.dfa.initial, sink=ab.dfa.sink, tol=0.0,
-                                  max_iter=H, policy=sol.policy)
     system = linear()
     thetas = np.vstack([system.theta_set.vertices, sample_thetas(system.theta_set, 2)])
-    res = monte_carlo_check(system, ctl, solH.satisfaction[0].numpy(), thetas, horizon=H,
+    res = monte_carlo_check(system, ctl, horizon_bound(ab, ctl, H), thetas, horizon=H,
                             cells=15, trajectories=300)
     assert res["checks"] == 15 * 6 and res["violations"] == 0
 
@@ -365,11 +362,8 @@ def test_vanderpol_feedback_closed_loop():
     sol = synthesize(ab, solver).solution
     ctl = Controller.from_abstraction(ab, sol, "p1 U p2", regions)
     H = 20
-    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(ab.dfa.accepting),
-                                  ab.delta, initial=ab.dfa.initial, sink=ab.dfa.sink, tol=0.0,
-                                  max_iter=H, policy=sol.policy)
     thetas = np.vstack([s.theta_set.vertices, sample_thetas(s.theta_set, 1)])
-    res = monte_carlo_check(s, ctl, solH.satisfaction[0].numpy(), thetas, horizon=H, cells=12,
+    res = monte_carlo_check(s, ctl, horizon_bound(ab, ctl, H), thetas, horizon=H, cells=12,
                             trajectories=200)
     assert res["checks"] == 12 * 3 and res["violations"] == 0
     # along the loops: the relation and the budget hold
@@ -443,10 +437,7 @@ def test_per_input_feedback_bounds_delta1_at_the_plants_input():
     sol = synthesize(ab, solver).solution
     ctl = Controller.from_abstraction(ab, sol, "p1 U p2", regions)
     H = 20
-    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(ab.dfa.accepting),
-                                  ab.delta, initial=ab.dfa.initial, sink=ab.dfa.sink, tol=0.0,
-                                  max_iter=H, policy=sol.policy)
-    res = monte_carlo_check(s, ctl, solH.satisfaction[0].numpy(), np.array([[0.0], [0.5], [1.0]]),
+    res = monte_carlo_check(s, ctl, horizon_bound(ab, ctl, H), np.array([[0.0], [0.5], [1.0]]),
                             horizon=H, cells=20, trajectories=300)
     assert res["checks"] > 0 and res["violations"] == 0
 

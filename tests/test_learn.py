@@ -19,8 +19,8 @@ from ssr_torch.models import get_model, register_model
 from ssr_torch import intervals as I
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas
 from ssr_torch.similarity import delta1_linear, gamma_norm_bound, tv_gaussian
-from ssr_torch.synthesis import robust_value_iteration
 from ssr_torch.systems import NonlinearParametricSystem
+from ssr_torch.validate import horizon_bound
 
 THETA_STAR = np.array([0.03, -0.02])
 
@@ -247,13 +247,9 @@ def test_pipeline_batch_of_confidence_levels_and_monte_carlo_at_theta_star():
     sat = sol.satisfaction.cpu().numpy()
     assert np.all(sat[1] <= sat[0] + 1e-12) and sat[0].max() > 0.5
     H = 20
-    dfa = ab.dfa
-    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(dfa.accepting),
-                                  ab.delta[:1], initial=dfa.initial, sink=dfa.sink, tol=0.0,
-                                  max_iter=H, policy=sol.policy[:1])
     ctl = Controller.from_abstraction(ab, sol, "!p2 U p1", regions)
     thetas = np.vstack([THETA_STAR, sample_thetas(sets[0], 4, seed=0)])
-    res = monte_carlo_check(system, ctl, solH.satisfaction[0].cpu().numpy(), thetas, horizon=H,
+    res = monte_carlo_check(system, ctl, horizon_bound(ab, ctl, H), thetas, horizon=H,
                             cells=10, trajectories=200)
     assert res["violations"] == 0
 

@@ -11,8 +11,8 @@ from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, Line
 from ssr_torch.models import get_model
 from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo_check,
                                   sample_thetas, simulate)
-from ssr_torch.synthesis import robust_value_iteration
 from ssr_torch.systems import NonlinearParametricSystem
+from ssr_torch.validate import horizon_bound
 
 REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
 H = 20
@@ -35,12 +35,8 @@ def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, r
     if zero_delta:
         ab.delta = torch.zeros_like(ab.delta)
     sol = synthesize(ab, solver).solution
-    dfa = ab.dfa
-    solH = robust_value_iteration(ab.kernel, ab.successors, torch.tensor(dfa.accepting), ab.delta,
-                                  initial=dfa.initial, sink=dfa.sink, tol=0.0,
-                                  max_iter=horizon, policy=sol.policy)
     ctl = Controller.from_abstraction(ab, sol, formula, regions)
-    return ab, ctl, solH.satisfaction[0].numpy()
+    return ab, ctl, horizon_bound(ab, ctl, horizon)
 
 
 @pytest.fixture(scope="module")
