@@ -64,6 +64,23 @@ class ProductModel:
     initial: Optional[int] = None
 
 
+def _product_states(successors: torch.Tensor, accepting, sink: Optional[int], N: int):
+    """The numbering of a product's states: (nxt [Q, N] the DFA state after reading cell n's
+    label, accepting [Q] bool, the active DFA states (neither accepting nor the sink), pos [Q]
+    their rank (−1 otherwise), goal, fail); state (active[i], n) is i·N + n."""
+    succ = successors.detach().cpu().numpy()
+    acc = np.asarray(accepting, dtype=bool)
+    if not np.all(succ.sum(axis=1) == 1):
+        raise ValueError("successors must be deterministic (one letter per cell, ε = 0 labels) "
+                         "for the export")
+    Q = succ.shape[0]
+    active = np.array([q for q in range(Q) if not acc[q] and q != sink], dtype=np.int64)
+    pos = np.full(Q, -1)
+    pos[active] = np.arange(len(active))
+    goal = len(active) * N
+    return succ.argmax(axis=1), acc, active, pos, goal, goal + 1
+
+
 def product_model(triplets, n_inputs: int, n_cells: int, successors: torch.Tensor, accepting,
                   sink: Optional[int] = None, initial_cell: Optional[int] = None,
                   initial_q: int = 0) -> ProductModel:
@@ -83,16 +100,7 @@ def product_model(triplets, n_inputs: int, n_cells: int, successors: torch.Tenso
     """
     u, n, j, p = (np.asarray(a) for a in triplets)
     U, N = int(n_inputs), int(n_cells)
-    succ = successors.detach().cpu().numpy()
-    acc = np.asarray(accepting, dtype=bool)
-    if not np.all(succ.sum(axis=1) == 1):
-        raise ValueError("successors must be deterministic (ε = 0 labels) for the export")
-    nxt = succ.argmax(axis=1)  # [Q, N]: DFA state after reading cell n's label
-    Q = succ.shape[0]
-    active = np.array([q for q in range(Q) if not acc[q] and q != sink], dtype=np.int64)
-    pos = np.full(Q, -1)
-    pos[active] = np.arange(len(active))
-    goal, fail = len(active) * N, len(active) * N + 1
+    nxt, acc, active, pos, goal, fail = _product_states(successors, accepting, sink, N)
     S = goal + 2
 
     def state_of(q2, cell):  # product state after moving to `cell` in DFA state q2
@@ -222,16 +230,7 @@ def export_imdp_drn(path: Path, kernel, successors: torch.Tensor, accepting,
         the active DFA states in export order (state (active[i], n) has index i·N + n).
     """
     U, N = kernel.n_inputs, kernel.n_cells
-    succ = successors.detach().cpu().numpy()
-    acc = np.asarray(accepting, dtype=bool)
-    if not np.all(succ.sum(axis=1) == 1):
-        raise ValueError("successors must be deterministic (one letter per cell) for the export")
-    nxt = succ.argmax(axis=1)  # [Q, N]
-    Q = succ.shape[0]
-    active = np.array([q for q in range(Q) if not acc[q] and q != sink], dtype=np.int64)
-    pos = np.full(Q, -1)
-    pos[active] = np.arange(len(active))
-    goal, fail = len(active) * N, len(active) * N + 1
+    nxt, acc, active, pos, goal, fail = _product_states(successors, accepting, sink, N)
     T = goal + 2
     idx, lo, hi = kernel.row_successors(torch.arange(U * N, device=kernel.device))
     idx, lo, hi = idx.cpu().numpy(), lo.double().cpu().numpy(), hi.double().cpu().numpy()
