@@ -43,9 +43,8 @@ def _hydra_main(cfg: DictConfig) -> None:
             write_json(run_dir / "error.json", {"error": str(err), "field": err.field})
             return
         sys.exit(EXIT_INPUT)
-    except KeyboardInterrupt:  # before or after the value iteration: nothing was written
-        print("ssr-synth: interrupted before the value iteration finished its setup; "
-              "no results written", file=sys.stderr)
+    except KeyboardInterrupt:  # outside the value iteration (which stops itself and writes)
+        print("ssr-synth: interrupted; no results written", file=sys.stderr)
         sys.exit(EXIT_INTERRUPTED)
     print(f"ssr-synth: results in {run_dir}", file=sys.stderr)
     if multirun:  # the sweep summary reports refuted and interrupted jobs
