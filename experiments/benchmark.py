@@ -4,6 +4,7 @@
     python experiments/benchmark.py --grids 150 600 --inputs 9 --ratios 5 45 --storm-grids 20
     python experiments/benchmark.py --device cuda --dtype float32   # what gpu_check.py runs
     python experiments/benchmark.py --nd --out benchmark_nd.json    # n = 2, 3, 4 rows (configs)
+    python experiments/benchmark.py --imdp --out benchmark_imdp.json  # IMDP vs SSR iteration
 
 Problem: the linear case study's dynamics (x⁺ = 0.9x + 0.7u + w on [−10, 10]², `!p2 U p1`),
 with σ = ratio · h so that σ/h is the same on every grid. Each configuration runs in its own
@@ -13,6 +14,10 @@ spent in the bare FFT correlations, sweeps to converge (tol 1e-6, capped by
 ``--converge-seconds``), peak memory and the solver's own estimate. Then, for small grids, the
 same abstraction (ε = 0, δ = 0 labels and operator) solved by us (exact backend) and by Storm
 (stormpy: load the exported DRN file and solve Pmax=? [F "goal"]).
+
+``--imdp``: the interval-MDP row of issue 14 — the linear case study (conf/system/linear.yaml,
+150² by default), its SSR value iteration and its IMDP value iteration (DESIGN §10) timed in
+one process (median of ``--imdp-repeats``), and their ratio (target: IMDP within 10×).
 
 Prints a table and saves everything as JSON (``--out``, default benchmark.json).
 """
@@ -195,6 +200,102 @@ def nd_table(args) -> list:
     return rows
 
 
+def imdp_worker(cfg: dict) -> dict:
+    """--imdp: the linear case study (conf/system/linear.yaml) on an n × n grid in this (fresh)
+    process: the SSR value iteration and the IMDP value iteration (DESIGN §10, its config's
+    backup and levels), each run ``repeats`` times from V_0 = 0 to the config's tol; medians,
+    their ratio (issue 14's target: IMDP within 10× of SSR), sweeps and S means."""
+    from ssr_torch.builders import abstraction_from_config, plain
+    from ssr_torch.config import compose_config
+    from ssr_torch.imdp import imdp_successors, imdp_value_iteration, imdp_bounds
+    from ssr_torch.grid import Grid, input_levels
+    from ssr_torch.pipeline import synthesize
+    from ssr_torch.options import SolverOptions
+    from ssr_torch.spec import make_regions, spec_dfa
+
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg["threads"]))
+    conf = compose_config(["system=linear", f"grid.cells=[{cfg['n']},{cfg['n']}]",
+                           "solver.limits=false", "tracking.enabled=false",
+                           "solver.progress=false", f"abstraction.imdp_levels={cfg['levels']}"])
+    solver = SolverOptions(**plain(conf.solver))
+    t = time.perf_counter()
+    system, ab, regions = abstraction_from_config(conf)
+    ssr_build = time.perf_counter() - t
+    ssr_t, ssr = [], None
+    for _ in range(cfg["repeats"]):
+        ssr = synthesize(ab, solver)
+        ssr_t.append(ssr.seconds["value_iteration"])
+    grid = Grid(plain(conf.grid.lo), plain(conf.grid.hi), plain(conf.grid.cells))
+    t = time.perf_counter()
+    dfa = spec_dfa(conf.spec.formula, regions)
+    succ = imdp_successors(system, grid, regions, dfa)
+    U = input_levels(system.input_lo, system.input_hi, plain(conf.grid.inputs_per_axis))
+    kernel = imdp_bounds(system, grid, U, window_mass=solver.window_mass)
+    imdp_build = time.perf_counter() - t
+    imdp_t, res = [], None
+    for _ in range(cfg["repeats"]):
+        t = time.perf_counter()
+        res = imdp_value_iteration(kernel, succ, torch.tensor(dfa.accepting),
+                                   initial=dfa.initial, sink=dfa.sink, tol=solver.tol,
+                                   max_iter=int(solver.max_iter),
+                                   method=conf.abstraction.imdp_method,
+                                   levels=int(conf.abstraction.imdp_levels), progress=False)
+        imdp_t.append(time.perf_counter() - t)
+    s_ssr, s_imdp = statistics.median(ssr_t), statistics.median(imdp_t)
+    method = conf.abstraction.imdp_method
+    S = kernel.successors_per_row
+    if method == "auto":  # as imdp_value_iteration decides
+        method = "sort" if len(U) * grid.n_cells * S <= 2 * 10**6 else "dual"
+    return dict(cfg, threads_used=torch.get_num_threads(), imdp_method=method,
+                window=list(kernel.window),
+                ssr_build_s=ssr_build, ssr_iteration_s=ssr_t, ssr_sweeps=ssr.solution.iterations,
+                ssr_s_mean=float(ssr.solution.satisfaction[0].double().mean()),
+                imdp_build_s=imdp_build, imdp_iteration_s=imdp_t, imdp_sweeps=res.iterations,
+                imdp_converged=res.converged,
+                imdp_s_mean=float(res.satisfaction[0].double().mean()),
+                ssr_sweep_s=s_ssr / max(1, ssr.solution.iterations),
+                imdp_sweep_s=s_imdp / max(1, res.iterations),
+                ratio=s_imdp / s_ssr,
+                ratio_per_sweep=(s_imdp / max(1, res.iterations))
+                / (s_ssr / max(1, ssr.solution.iterations)),
+                peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                loadavg=_loadavg())
+
+
+def _loadavg():
+    try:
+        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return None
+
+
+def imdp_table(args) -> list:
+    """The --imdp rows: one process per (grid, levels), the SSR and IMDP iterations in it."""
+    rows = []
+    print(f"{'grid':>6} {'K':>3} {'SSR iter s':>10} {'sweeps':>6} {'IMDP iter s':>11} "
+          f"{'sweeps':>6} {'ratio':>6} {'per sweep':>9} {'S SSR':>6} {'S IMDP':>6}  load")
+    for n in args.imdp_cells:
+        for levels in args.imdp_levels:
+            cfg = dict(n=n, levels=levels, repeats=args.imdp_repeats, threads=args.imdp_threads)
+            proc = subprocess.run([sys.executable, __file__, "--imdp-worker", json.dumps(cfg)],
+                                  capture_output=True, text=True,
+                                  env=dict(os.environ, PYTHONPATH=str(ROOT)))
+            if proc.returncode != 0:
+                err = (proc.stderr.strip().splitlines() or ["?"])[-1]
+                rows.append(dict(cfg, failed=err))
+                print(f"{n:>5}² {levels:>3}   failed: {err}")
+                continue
+            r = json.loads(proc.stdout.strip().splitlines()[-1])
+            rows.append(r)
+            conv = "" if r["imdp_converged"] else "+"
+            print(f"{n:>5}² {levels:>3} {statistics.median(r['ssr_iteration_s']):10.3f} "
+                  f"{r['ssr_sweeps']:>6} {statistics.median(r['imdp_iteration_s']):11.3f} "
+                  f"{r['imdp_sweeps']:>5}{conv:1} {r['ratio']:5.1f}x {r['ratio_per_sweep']:8.1f}x "
+                  f"{r['ssr_s_mean']:6.3f} {r['imdp_s_mean']:6.3f}  {r['loadavg']}", flush=True)
+    return rows
+
+
 def storm_compare(n: int, ratio: float, inputs: int) -> dict:
     """Our exact backend vs Storm on the same abstraction (ε = 0, δ = 0)."""
     import stormpy
@@ -248,6 +349,15 @@ def main() -> None:
                          "chain n = 3 and BAS 4-D)")
     ap.add_argument("--nd-timeout", type=float, default=600.0, help="seconds per n-D row")
     ap.add_argument("--nd-rows", type=int, nargs="*", help="indices into ND_CASES (default all)")
+    ap.add_argument("--imdp", action="store_true",
+                    help="only the IMDP row: linear case study, IMDP vs SSR value iteration in "
+                         "one process (issue 14 target: within 10x)")
+    ap.add_argument("--imdp-cells", type=int, nargs="+", default=[150])
+    ap.add_argument("--imdp-levels", type=int, nargs="+", default=[16],
+                    help="levels K of the dual backup (one row each)")
+    ap.add_argument("--imdp-repeats", type=int, default=3, help="timed solves (median)")
+    ap.add_argument("--imdp-threads", type=int, default=None, help="torch threads")
+    ap.add_argument("--imdp-worker", help=argparse.SUPPRESS)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--nd-worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -257,6 +367,15 @@ def main() -> None:
         return
     if args.nd_worker:
         print(json.dumps(nd_worker(json.loads(args.nd_worker))))
+        return
+    if args.imdp_worker:
+        print(json.dumps(imdp_worker(json.loads(args.imdp_worker))))
+        return
+    if args.imdp:
+        rows = imdp_table(args)
+        report = dict(device="cpu", dtype="float64", torch=torch.__version__, imdp=rows)
+        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"\nsaved {args.out} ('+' after sweeps: not converged)")
         return
     if args.nd:
         rows = nd_table(args)
