@@ -1,26 +1,18 @@
 """Warnings for degenerate labels and maps, and the δ = 0 / ε = 0 limits."""
 
-import numpy as np
 import pytest
 
-from ssr_torch import (GaussianNoise, Grid, LinearParametricSystem, ParameterSet, SolverOptions,
-                       build_abstraction, make_regions, parse, synthesize)
+from ssr_torch import Grid, SolverOptions, build_abstraction, make_regions, parse, synthesize
 from ssr_torch.diagnostics import label_warnings, limits, positive_atoms, zero_map_warning
 
-REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
+from cases import LINEAR_REGIONS, linear_system
+
 SOLVER = SolverOptions()
 
 
-def linear(radius=0.09):
-    return LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7,
-                                  noise=GaussianNoise(np.eye(2) * 0.5),
-                                  theta_set=ParameterSet.box([-radius] * 2, [radius] * 2),
-                                  theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
-
-
 def build(cells, radius=0.09, formula="!p2 U p1", solver=SOLVER):
-    regions = make_regions(REGIONS, 2)
-    ab = build_abstraction(linear(radius), Grid([-10, -10], [10, 10], cells), formula, regions,
+    regions = make_regions(LINEAR_REGIONS, 2)
+    ab = build_abstraction(linear_system(radius), Grid([-10, -10], [10, 10], cells), formula, regions,
                            inputs_per_axis=3, solver=solver)
     return ab, regions
 
@@ -45,8 +37,8 @@ def test_no_warning_for_a_healthy_case():
     assert label_warnings(parse("!p2 U p1"), ab.label_status, ab.dfa.aps, regions, ab.eps) == []
     assert zero_map_warning(0.3, ab) is None
     # an avoided region that covers every cell: its negation never holds
-    big = make_regions({"p1": REGIONS["p1"], "p2": {"lo": [-30, -30], "hi": [30, 30]}}, 2)
-    ab2 = build_abstraction(linear(), Grid([-10, -10], [10, 10], (100, 100)), "!p2 U p1", big,
+    big = make_regions({"p1": LINEAR_REGIONS["p1"], "p2": {"lo": [-30, -30], "hi": [30, 30]}}, 2)
+    ab2 = build_abstraction(linear_system(), Grid([-10, -10], [10, 10], (100, 100)), "!p2 U p1", big,
                             inputs_per_axis=3, solver=SOLVER)
     msgs = label_warnings(parse("!p2 U p1"), ab2.label_status, ab2.dfa.aps, big, ab2.eps)
     assert len(msgs) == 1 and "!p2" in msgs[0]

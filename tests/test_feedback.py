@@ -14,22 +14,15 @@ from ssr_torch.feedback import feedback_gain_linear
 from ssr_torch.similarity import stage2_linear
 from ssr_torch.validate import horizon_bound
 
-REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
+from cases import LINEAR_REGIONS, linear_system, vanderpol_system
 
-
-def linear(A=None, B=None, cov=0.5, radius=0.09):
-    return LinearParametricSystem(A=np.eye(2) * 0.9 if A is None else A,
-                                  B=np.eye(2) * 0.7 if B is None else B,
-                                  noise=GaussianNoise(np.eye(2) * cov),
-                                  theta_set=ParameterSet.box([-radius] * 2, [radius] * 2),
-                                  theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
 
 
 GRID = Grid([-10, -10], [10, 10], (150, 150))
 
 
 def test_deadbeat_gain_closed_form():
-    s = linear()
+    s = linear_system()
     K = -np.linalg.inv(s.B) @ s.A
     st = stage2_linear(s, GRID, None, K=K, budget=[0.4, 0.4])
     r = 0.5 * math.sqrt(2) * (20 / 150) / math.sqrt(0.5)
@@ -47,7 +40,7 @@ def test_deadbeat_gain_closed_form():
 
 
 def test_tight_budget_scales_the_gain_down():
-    s = linear()
+    s = linear_system()
     K, st = feedback_gain_linear(s, GRID, None, [0.02, 0.02])
     assert np.all(st.feedback <= 0.02 * (1 + 1e-9))
     assert 0 < st.contraction < 0.9 and st.eps2 < stage2_linear(s, GRID, None).eps2
@@ -72,7 +65,7 @@ def sample_ellipse(Q_inv, L, rho, n=20000, seed=0):
 
 
 def test_ellipsoidal_relation_formulas_hold_on_samples():
-    s = linear(A=np.array([[0.8, 0.3], [-0.2, 0.7]]))
+    s = linear_system(A=np.array([[0.8, 0.3], [-0.2, 0.7]]))
     D = np.array([[3.0, 0.5], [0.5, 1.0]])
     w, V = np.linalg.eigh(D)
     Q, Qinv = (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
@@ -102,8 +95,8 @@ def test_ellipsoidal_relation_formulas_hold_on_samples():
 
 
 def test_bad_feedback_settings():
-    s = linear()
-    regions = make_regions(REGIONS, 2)
+    s = linear_system()
+    regions = make_regions(LINEAR_REGIONS, 2)
     with pytest.raises(InputError) as err:
         build_abstraction(s, GRID, "!p2 U p1", regions, inputs_per_axis=3,
                           options=AbstractionOptions(interface="feedback", feedback=1.0))
@@ -196,25 +189,25 @@ def test_convex_program_with_eps2_given_and_fixed_shape():
 
 
 def test_infeasible_convex_program_and_unknown_design():
-    s = linear(A=np.eye(2) * 1.2)
+    s = linear_system(A=np.eye(2) * 1.2)
     with pytest.raises(InfeasibleError) as err:
         feedback_gain_linear(s, GRID, None, [1e-4, 1e-4])
     assert err.value.field == "abstraction.feedback"
-    regions = make_regions(REGIONS, 2)
+    regions = make_regions(LINEAR_REGIONS, 2)
     with pytest.raises(InputError) as err:
-        build_abstraction(linear(), GRID, "!p2 U p1", regions, inputs_per_axis=3,
+        build_abstraction(linear_system(), GRID, "!p2 U p1", regions, inputs_per_axis=3,
                           options=AbstractionOptions(interface="feedback", design="simplex"))
     assert err.value.field == "abstraction.design"
     with pytest.raises(InputError) as err:
-        feedback_gain_linear(linear(), GRID, None, [0.4, 0.4], method="lqr")
+        feedback_gain_linear(linear_system(), GRID, None, [0.4, 0.4], method="lqr")
     assert err.value.field == "abstraction.design"
 
 
 @pytest.fixture(scope="module")
 def feedback_case():
     g = Grid([-10, -10], [10, 10], (100, 100))
-    regions = make_regions(REGIONS, 2)
-    ab = build_abstraction(linear(), g, "!p2 U p1", regions, inputs_per_axis=3,
+    regions = make_regions(LINEAR_REGIONS, 2)
+    ab = build_abstraction(linear_system(), g, "!p2 U p1", regions, inputs_per_axis=3,
                            options=AbstractionOptions(interface="feedback", feedback=0.2),
                            solver=SolverOptions())
     sol = synthesize(ab).solution
@@ -223,13 +216,13 @@ def feedback_case():
 
 def test_feedback_beats_direct_and_passes_the_monte_carlo_check(feedback_case):
     ab, sol, ctl, regions = feedback_case
-    direct = build_abstraction(linear(), ab.grid, "!p2 U p1", regions, inputs_per_axis=3,
+    direct = build_abstraction(linear_system(), ab.grid, "!p2 U p1", regions, inputs_per_axis=3,
                                solver=SolverOptions())
     sol_d = synthesize(direct).solution
     assert ab.eps < direct.eps / 9
     assert sol.satisfaction.mean() > 1.5 * sol_d.satisfaction.mean()
     H = 20
-    system = linear()
+    system = linear_system()
     thetas = np.vstack([system.theta_set.vertices, sample_thetas(system.theta_set, 2)])
     res = monte_carlo_check(system, ctl, horizon_bound(ab, ctl, H), thetas, horizon=H,
                             cells=15, trajectories=300)
@@ -256,7 +249,7 @@ def assert_loop_keeps_relation_and_budget(ctl, system, theta, x0, steps, rho, bu
 
 def test_relation_and_budget_hold_along_the_loop(feedback_case, tmp_path):
     ab, sol, ctl, _ = feedback_case
-    system = linear()
+    system = linear_system()
     assert_loop_keeps_relation_and_budget(
         ctl, system, [0.09, -0.09], np.random.default_rng(0).uniform(-9, 9, size=(300, 2)), 12,
         ab.stage2.rho, ab.stage2.feedback)
@@ -293,20 +286,11 @@ def test_tradeoff_script(tmp_path):
 
 # ----------------------------------------------------------------- nonlinear (input-affine)
 
-def vanderpol():
-    from ssr_torch.models import get_model
-    from ssr_torch.systems import NonlinearParametricSystem
-
-    spec = get_model("vanderpol")
-    return NonlinearParametricSystem(spec.fn, 2, 1, GaussianNoise(np.eye(2) * 0.2),
-                                     ParameterSet.box([0.7], [1.3]), [1.0], [-1], [1])
-
-
 def test_nonlinear_feedback_bounds_are_sound_and_within_budget():
     from ssr_torch.feedback import nonlinear_feedback, point_jacobians
     from ssr_torch.similarity import cell_bounds
 
-    s = vanderpol()
+    s = vanderpol_system()
     g = Grid([-3, -3], [3, 3], (300, 300))
     idx = torch.as_tensor(np.random.default_rng(0).choice(g.n_cells, 400, replace=False))
     c = g.centres()[idx]
@@ -350,7 +334,7 @@ def test_nonlinear_feedback_bounds_are_sound_and_within_budget():
 
 
 def test_vanderpol_feedback_closed_loop():
-    s = vanderpol()
+    s = vanderpol_system()
     regions = make_regions({"p1": {"lo": [-3, -3], "hi": [3, 3]},
                             "p2": {"lo": [2, -1], "hi": [3, 1]}}, 2)
     g = Grid([-3, -3], [3, 3], (200, 200))
@@ -378,7 +362,7 @@ def test_nonlinear_convex_design_beats_lqr():
     from ssr_torch.feedback import nonlinear_feedback
     from ssr_torch.similarity import cell_bounds
 
-    s = vanderpol()
+    s = vanderpol_system()
     g = Grid([-3, -3], [3, 3], (300, 300))
     idx = torch.as_tensor(np.random.default_rng(3).choice(g.n_cells, 400, replace=False))
     c = g.centres()[idx]

@@ -9,8 +9,8 @@ import pytest
 import torch
 from scipy.stats import chi2
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
-                       ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize)
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, ParameterSet,
+                       SolverOptions, build_abstraction, make_regions, synthesize)
 from ssr_torch.errors import EXIT_INPUT
 from ssr_torch.learn import (Transitions, confidence_set, confidence_sets, fit, learn_theta, main,
                              read_transitions, simulate_transitions, theta_set_from_record,
@@ -22,25 +22,9 @@ from ssr_torch.similarity import delta1_linear, gamma_norm_bound, tv_gaussian
 from ssr_torch.systems import NonlinearParametricSystem
 from ssr_torch.validate import horizon_bound
 
+from cases import linear_system, vanderpol_system
+
 THETA_STAR = np.array([0.03, -0.02])
-
-
-def linear(theta_set=None, cov=(0.5, 0.5), E=None):
-    ts = theta_set or ParameterSet.box([-0.09] * 2, [0.09] * 2)
-    return LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7, E=E,
-                                  noise=GaussianNoise(np.diag(cov)), theta_set=ts,
-                                  theta0=ts.center if ts.kind == "ellipsoid" else [0.0] * ts.dim,
-                                  input_lo=[-1, -1], input_hi=[1, 1])
-
-
-def vanderpol(theta_set=None):
-    spec = get_model("vanderpol")
-    ts = theta_set or ParameterSet.box([0.7], [1.3])
-    return NonlinearParametricSystem(f=spec.fn, state_dim=2, input_dim=1,
-                                     noise=GaussianNoise(np.eye(2) * 0.2), theta_set=ts,
-                                     theta0=ts.center if ts.kind == "ellipsoid" else [1.0],
-                                     input_lo=[-1], input_hi=[1], params={"tau": 0.1},
-                                     name="vanderpol")
 
 
 # ------------------------------------------------------------------ estimator (closed forms)
@@ -48,7 +32,7 @@ def vanderpol(theta_set=None):
 def test_gls_matches_hand_formula_scalar_theta():
     """E = [1, 2]ᵀ, Σ = diag(s1, s2): θ̂ = Σ_k (r_k1/s1 + 2 r_k2/s2) / (N (1/s1 + 4/s2))."""
     s1, s2 = 0.5, 2.0
-    sys_ = linear(ParameterSet.box([-1], [1]), cov=(s1, s2), E=[[1.0], [2.0]])
+    sys_ = linear_system(theta_set=ParameterSet.box([-1], [1]), cov=(s1, s2), E=[[1.0], [2.0]])
     rng = np.random.default_rng(3)
     x, u = rng.normal(size=(7, 2)), rng.uniform(-1, 1, size=(7, 2))
     xn = rng.normal(size=(7, 2))
@@ -63,7 +47,7 @@ def test_gls_matches_hand_formula_scalar_theta():
 def test_gls_vanderpol_closed_form_and_noise_free_exactness():
     """G_k = [0, τ(1 − x1²)x2]ᵀ: θ̂ = Σ g_k r_k / Σ g_k² with r_k the x2 residual; without noise
     θ̂ = θ* exactly."""
-    sys_ = vanderpol()
+    sys_ = vanderpol_system()
     rng = np.random.default_rng(0)
     x, u = rng.uniform(-3, 3, size=(50, 2)), rng.uniform(-1, 1, size=(50, 1))
     tau, th = 0.1, 1.1
@@ -83,7 +67,7 @@ def test_gls_vanderpol_closed_form_and_noise_free_exactness():
 def test_chi2_coverage_500_repetitions_at_N100():
     """θ* ∈ Θ̂ in a fraction ≥ 1 − α within 3 binomial standard errors (and not far above: the
     χ² set is exact). A χ²_1 radius for p = 2 would cover only ≈ 85%."""
-    sys_ = linear()
+    sys_ = linear_system()
     for alpha in (0.05, 0.01):
         hits = 0
         for rep in range(500):
@@ -96,7 +80,7 @@ def test_chi2_coverage_500_repetitions_at_N100():
 def test_martingale_coverage_on_trajectories_and_chi2_refused():
     """Trajectory data (regressors depend on past noise): the martingale set covers θ* in ≥ 1 − α
     of 200 repetitions; the χ² radius is refused."""
-    sys_ = vanderpol()
+    sys_ = vanderpol_system()
     hits, alpha = 0, 0.05
     for rep in range(200):
         # short trajectories: under random u ∈ [−1, 1] per step Van der Pol's x2 diverges
@@ -113,7 +97,7 @@ def test_martingale_coverage_on_trajectories_and_chi2_refused():
 def test_martingale_radius_formula_p1():
     """p = 1: V = M + λ, centre (b + λθ_p)/V, β = √(2 log(√(V/λ)/α)) + √λ S (AY 2011, Thm 2)."""
     x = np.array([[0.5, 1.0], [0.2, -1.0], [-0.5, 0.3], [1.5, 2.0]])
-    est = fit(Transitions(x, np.zeros((4, 1)), x * 1.3), vanderpol())
+    est = fit(Transitions(x, np.zeros((4, 1)), x * 1.3), vanderpol_system())
     lam, S, tp, a = 0.5, 3.0, 0.7, 0.1
     ts = confidence_set(est, a, "martingale", lam=lam, prior_radius=S, prior_center=[tp])
     V = est.M[0, 0] + lam
@@ -125,8 +109,8 @@ def test_martingale_radius_formula_p1():
 
 
 def test_confidence_sets_batch_share_centre_and_grow():
-    data, _ = simulate_transitions(linear(), THETA_STAR, 200, [-10, -10], [10, 10], seed=1)
-    est = fit(data, linear())
+    data, _ = simulate_transitions(linear_system(), THETA_STAR, 200, [-10, -10], [10, 10], seed=1)
+    est = fit(data, linear_system())
     a, b = confidence_sets(est, [0.05, 0.01])
     np.testing.assert_array_equal(a.center, b.center)
     assert a.radius2 == pytest.approx(chi2.ppf(0.95, 2)) and b.radius2 == pytest.approx(chi2.ppf(0.99, 2))
@@ -161,7 +145,7 @@ def test_delta1_linear_ellipsoid_closed_form_and_dense_boundary():
     their max, and within 1e-6 of it."""
     ts = ellipse()
     for cov, E in (((0.5, 0.5), None), ((0.3, 1.2), [[1.0, 0.5], [-0.2, 2.0]])):
-        sys_ = linear(ts, cov=cov, E=E)
+        sys_ = linear_system(theta_set=ts, cov=cov, E=E)
         d1 = delta1_linear(sys_)
         pts = sample_thetas(ts, 20000, seed=0)
         sampled = float(np.max(tv_gaussian(sys_.noise.norm((pts - ts.center) @ sys_.E.T))))
@@ -171,7 +155,7 @@ def test_delta1_linear_ellipsoid_closed_form_and_dense_boundary():
             want = math.sqrt(5.99 / (0.5 * np.linalg.eigvalsh(ts.shape).min()))
             assert d1 == pytest.approx(tv_gaussian(want), rel=1e-8)
     # θ0 off the centre: a triangle bound, still above every boundary point
-    sys_ = dataclasses.replace(linear(ts), theta0=ts.center + np.array([0.005, 0.0]))
+    sys_ = dataclasses.replace(linear_system(theta_set=ts), theta0=ts.center + np.array([0.005, 0.0]))
     pts = sample_thetas(ts, 20000, seed=1)
     assert float(np.max(tv_gaussian(sys_.noise.norm(pts - sys_.theta0)))) <= delta1_linear(sys_)
 
@@ -230,11 +214,11 @@ def test_pipeline_batch_of_confidence_levels_and_monte_carlo_at_theta_star():
     """Θ̂ at α = 0.05 and 0.01 in one abstraction (shared θ0 = θ̂ and kernel): δ1 per set is the
     closed form, the smaller α gives a pointwise lower map, and the 0.05 certificate holds at θ*
     in a Monte Carlo check."""
-    data, _ = simulate_transitions(linear(), THETA_STAR, 1000, [-10, -10], [10, 10], seed=10)
-    est = fit(data, linear())
+    data, _ = simulate_transitions(linear_system(), THETA_STAR, 1000, [-10, -10], [10, 10], seed=10)
+    est = fit(data, linear_system())
     sets = confidence_sets(est, [0.05, 0.01])
     assert sets[0].contains(THETA_STAR)
-    system = linear(sets[0])
+    system = linear_system(theta_set=sets[0])
     regions = make_regions({"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}, 2)
     solver = SolverOptions(backend="exact")
     ab = build_abstraction(system, Grid((-10, -10), (10, 10), (60, 60)), "!p2 U p1", regions,
@@ -262,7 +246,7 @@ def write_csv(path, header, rows):
 
 
 def test_csv_npz_round_trip_and_trajectories(tmp_path):
-    data, _ = simulate_transitions(linear(), THETA_STAR, 30, [-10, -10], [10, 10], seed=0)
+    data, _ = simulate_transitions(linear_system(), THETA_STAR, 30, [-10, -10], [10, 10], seed=0)
     for name in ("d.csv", "d.npz"):
         write_transitions(tmp_path / name, data)
         back = read_transitions(tmp_path / name, 2, 2)
@@ -270,7 +254,7 @@ def test_csv_npz_round_trip_and_trajectories(tmp_path):
         assert not back.trajectory and len(back.sha256) == 64
     np.savez(tmp_path / "m.npz", x=data.x, u=data.u, x_next=data.x_next)  # 2-D arrays
     np.testing.assert_array_equal(read_transitions(tmp_path / "m.npz", 2, 2).u, data.u)
-    tr, (X, U, t) = simulate_transitions(vanderpol(), [1.1], 25, [-3, -3], [3, 3], seed=0,
+    tr, (X, U, t) = simulate_transitions(vanderpol_system(), [1.1], 25, [-3, -3], [3, 3], seed=0,
                                          trajectory_length=10)  # 3 trajectories: 10 + 10 + 5
     write_transitions(tmp_path / "t.csv", Transitions(X, U, X), t)
     back = read_transitions(tmp_path / "t.csv", 2, 1)
@@ -297,16 +281,16 @@ def test_bad_csv_names_file_and_row(tmp_path, header, rows, match):
 def test_too_few_rows_and_singular_design(tmp_path):
     p = write_csv(tmp_path / "few.csv", "x0,x1,u0,x0_next,x1_next", [])
     with pytest.raises(InputError, match="0 transitions give 0 equations for 1 parameters"):
-        fit(read_transitions(p, 2, 1), vanderpol())
+        fit(read_transitions(p, 2, 1), vanderpol_system())
     # Van der Pol with x2 = 0 everywhere: G = 0, θ not identifiable
     p = write_csv(tmp_path / "sing.csv", "x0,x1,u0,x0_next,x1_next",
                   ["0.5,0,0.1,0.5,0.2", "-1,0,0.3,-1,0.4"])
     with pytest.raises(InputError, match="singular") as err:
-        fit(read_transitions(p, 2, 1), vanderpol())
+        fit(read_transitions(p, 2, 1), vanderpol_system())
     assert str(p) in str(err.value)
-    # the linear case study (p = 2, n = 2): one row gives 2 equations, enough; none is not
+    # the linear_system case study (p = 2, n = 2): one row gives 2 equations, enough; none is not
     p = write_csv(tmp_path / "one.csv", "x0,x1,u0,u1,x0_next,x1_next", ["1,2,0,0,1,2"])
-    fit(read_transitions(p, 2, 2), linear())
+    fit(read_transitions(p, 2, 2), linear_system())
     np.savez(tmp_path / "bad.npz", x0=np.zeros(3), x1=np.zeros(2))
     with pytest.raises(InputError, match="column x1 has 2 rows"):
         read_transitions(tmp_path / "bad.npz", 2, 1)
@@ -336,20 +320,20 @@ def test_cli_simulate_fit_and_bad_input(tmp_path, capsys):
 def test_learn_theta_one_call_with_placeholder_theta(tmp_path):
     """learn_theta: the system's Θ is only a placeholder; Θ̂ replaces it with θ0 = its centre;
     kind auto picks martingale for a trajectory file (and needs the prior radius)."""
-    data, _ = simulate_transitions(linear(), THETA_STAR, 400, [-10, -10], [10, 10], seed=10)
+    data, _ = simulate_transitions(linear_system(), THETA_STAR, 400, [-10, -10], [10, 10], seed=10)
     write_transitions(tmp_path / "d.npz", data)
-    placeholder = linear(ParameterSet.box([0.0, 0.0], [0.0, 0.0]))
+    placeholder = linear_system(theta_set=ParameterSet.box([0.0, 0.0], [0.0, 0.0]))
     sys_, sets, recs = learn_theta(placeholder, tmp_path / "d.npz", [0.95, 0.99])
     assert sys_.theta_set is sets[0] and np.array_equal(sys_.theta0, sets[0].center)
     assert [r["radius_kind"] for r in recs] == ["chi2", "chi2"]
     assert recs[1]["confidence"] == pytest.approx(0.99) and recs[0]["data"]["transitions"] == 400
     assert delta1_linear(sys_) > 0
-    _, (X, U, t) = simulate_transitions(vanderpol(), [1.1], 60, [-2, -2], [2, 2], seed=0,
+    _, (X, U, t) = simulate_transitions(vanderpol_system(), [1.1], 60, [-2, -2], [2, 2], seed=0,
                                         trajectory_length=10)
     write_transitions(tmp_path / "t.csv", Transitions(X, U, X), t)
     with pytest.raises(InputError, match="theta_prior_radius"):
-        learn_theta(vanderpol(), tmp_path / "t.csv")
-    _, sets, recs = learn_theta(vanderpol(), tmp_path / "t.csv", prior_radius=2.0)
+        learn_theta(vanderpol_system(), tmp_path / "t.csv")
+    _, sets, recs = learn_theta(vanderpol_system(), tmp_path / "t.csv", prior_radius=2.0)
     assert recs[0]["radius_kind"] == "martingale" and recs[0]["data"]["trajectory"]
 
 

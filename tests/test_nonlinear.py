@@ -15,24 +15,18 @@ from ssr_torch.similarity import (cell_bounds, gamma_norm_bound, jacobian_norm_b
                                   relation_halfwidth, stage2_nonlinear_rho, tv_gaussian)
 from ssr_torch.systems import NonlinearParametricSystem
 
-SIGMA2 = 0.2
+from cases import VDP_SIGMA2, vanderpol_system
 
-
-def vdp(theta=(0.7, 1.3), theta0=1.0, **kw):
-    spec = get_model("vanderpol")
-    return NonlinearParametricSystem(spec.fn, 2, 1, GaussianNoise(np.eye(2) * SIGMA2),
-                                     ParameterSet.box([theta[0]], [theta[1]]), [theta0], [-1], [1],
-                                     params={"tau": 0.1}, **kw)
 
 
 def closed_form_gamma(x, theta=(0.7, 1.3), theta0=1.0, tau=0.1):
     """sup_θ ‖γ‖_Σ = τ·max|θ − θ0|·|(1 − x1²)x2| / σ (paper Sec. V-B)."""
     dth = max(abs(theta[0] - theta0), abs(theta[1] - theta0))
-    return tau * dth * np.abs((1 - x[..., 0] ** 2) * x[..., 1]) / math.sqrt(SIGMA2)
+    return tau * dth * np.abs((1 - x[..., 0] ** 2) * x[..., 1]) / math.sqrt(VDP_SIGMA2)
 
 
 def test_pointwise_delta1_is_the_closed_form():
-    s = vdp()
+    s = vanderpol_system()
     g = Grid([-3, -3], [3, 3], (30, 30))
     rho, _, r, r_s = stage2_nonlinear_rho(s, g, 0.5)
     U = torch.tensor(input_levels([-1], [1], 3))
@@ -44,7 +38,7 @@ def test_pointwise_delta1_is_the_closed_form():
 
 
 def test_cell_delta1_never_below_the_closed_form_in_the_ball():
-    s = vdp()
+    s = vanderpol_system()
     g = Grid([-3, -3], [3, 3], (20, 20))
     rho, _, r, r_s = stage2_nonlinear_rho(s, g, 0.5)
     U = torch.tensor(input_levels([-1], [1], 3))
@@ -67,7 +61,7 @@ def test_cell_delta1_never_below_the_closed_form_in_the_ball():
 
 
 def test_bounds_dominate_dense_samples_and_are_tight():
-    s = vdp()
+    s = vanderpol_system()
     rng = np.random.default_rng(0)
     x = torch.tensor(rng.uniform(-3, 3, size=(200, 2)))
     u = torch.tensor(rng.uniform(-1, 1, size=(200, 1)))
@@ -94,7 +88,7 @@ def test_bounds_dominate_dense_samples_and_are_tight():
 
 def test_check_catches_a_bound_that_is_too_small():
     """The sampling check above has teeth: the centre value alone is below the sampled sup."""
-    s = vdp()
+    s = vanderpol_system()
     x = torch.tensor([[2.0, 2.0]], dtype=torch.float64)
     u = torch.zeros(1, 1, dtype=torch.float64)
     at_centre = gamma_norm_bound(s, x, u, np.zeros(2)).item()
@@ -150,10 +144,10 @@ def test_bad_models_are_refused():
                           inputs_per_axis=1, options=AbstractionOptions(eps2=0.9))
     assert err.value.field == "system.model"
     with pytest.raises(InputError) as err:
-        vdp(theta0=1.5)
+        vanderpol_system(theta0=1.5)
     assert err.value.field == "system.theta0"
     with pytest.raises(InputError, match="rounding") as err:
-        stage2_nonlinear_rho(vdp(), Grid([-3, -3], [3, 3], (60, 60)), 0.05)
+        stage2_nonlinear_rho(vanderpol_system(), Grid([-3, -3], [3, 3], (60, 60)), 0.05)
     assert err.value.field == "abstraction.eps2"
 
 

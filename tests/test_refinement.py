@@ -14,18 +14,12 @@ from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo
 from ssr_torch.systems import NonlinearParametricSystem
 from ssr_torch.validate import horizon_bound
 
-REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
+from cases import LINEAR_REGIONS, linear_system
+
 H = 20
 
 
-def linear(radius=0.09, cov=0.5):
-    return LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7,
-                                  noise=GaussianNoise(np.eye(2) * cov),
-                                  theta_set=ParameterSet.box([-radius] * 2, [radius] * 2),
-                                  theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
-
-
-def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, regions=REGIONS,
+def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, regions=LINEAR_REGIONS,
           formula="!p2 U p1", lo=(-10, -10), hi=(10, 10), inputs=3, horizon=H):
     g = Grid(lo, hi, cells)
     regions = make_regions(regions, 2)
@@ -41,7 +35,7 @@ def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, r
 
 @pytest.fixture(scope="module")
 def linear_case():
-    return synth(linear())
+    return synth(linear_system())
 
 
 def thetas_of(system, n_random=3):
@@ -50,7 +44,7 @@ def thetas_of(system, n_random=3):
 
 def test_linear_closed_loop_has_no_violations(linear_case):
     ab, ctl, bound = linear_case
-    system = linear()
+    system = linear_system()
     res = monte_carlo_check(system, ctl, bound, thetas_of(system), horizon=H, cells=15,
                             trajectories=300)
     assert res["checks"] == 15 * 7
@@ -59,7 +53,7 @@ def test_linear_closed_loop_has_no_violations(linear_case):
 
 def test_relation_is_kept_along_the_closed_loop(linear_case):
     ab, ctl, _ = linear_case
-    system = linear()
+    system = linear_system()
     x0 = torch.tensor(np.random.default_rng(0).uniform(-9, 9, size=(400, 2)))
     ctl.reset(x0)
     x = x0
@@ -79,8 +73,8 @@ def test_relation_is_kept_along_the_closed_loop(linear_case):
 
 
 def test_teeth_delta_forced_to_zero_with_a_large_theta():
-    ab, ctl, bound = synth(linear(), zero_delta=True)
-    truth = linear(radius=1.0)  # the plant's real Θ is far larger than what δ = 0 stands for
+    ab, ctl, bound = synth(linear_system(), zero_delta=True)
+    truth = linear_system(radius=1.0)  # the plant's real Θ is far larger than what δ = 0 stands for
     res = monte_carlo_check(truth, ctl, bound, truth.theta_set.vertices, horizon=H, cells=15,
                             trajectories=300)
     assert res["violations"] > 0 and res["worst_margin"] < -0.1
@@ -88,12 +82,12 @@ def test_teeth_delta_forced_to_zero_with_a_large_theta():
 
 def test_teeth_wrong_noise_scale():
     """A certificate computed for Σ = 0.02 I (Θ = {0}, δ = 0) fails for a plant with Σ = 2 I."""
-    ab, ctl, bound = synth(linear(radius=0.0, cov=0.02), eps2=None, cells=(150, 150), horizon=40)
-    truth = linear(radius=0.0, cov=2.0)
+    ab, ctl, bound = synth(linear_system(radius=0.0, cov=0.02), eps2=None, cells=(150, 150), horizon=40)
+    truth = linear_system(radius=0.0, cov=2.0)
     res = monte_carlo_check(truth, ctl, bound, truth.theta_set.vertices, horizon=40, cells=15,
                             trajectories=300)
     assert res["violations"] > 0
-    same = monte_carlo_check(linear(radius=0.0, cov=0.02), ctl, bound,
+    same = monte_carlo_check(linear_system(radius=0.0, cov=0.02), ctl, bound,
                              truth.theta_set.vertices, horizon=40, cells=15, trajectories=300)
     assert same["violations"] == 0
 
@@ -102,7 +96,7 @@ def test_save_and_load_give_identical_actions(tmp_path, linear_case):
     _, ctl, _ = linear_case
     ctl.save(tmp_path / "controller.npz")
     back = Controller.load(tmp_path / "controller.npz")
-    system = linear()
+    system = linear_system()
     x0 = torch.tensor(np.random.default_rng(3).uniform(-9, 9, size=(200, 2)))
     a = simulate(system, ctl, x0, torch.tensor([0.05, 0.0]), 10, seed=5)
     b = simulate(system, back, x0, torch.tensor([0.05, 0.0]), 10, seed=5)
@@ -112,9 +106,9 @@ def test_save_and_load_give_identical_actions(tmp_path, linear_case):
 def test_simulation_is_seeded(linear_case):
     _, ctl, _ = linear_case
     x0 = torch.zeros(50, 2, dtype=torch.float64)
-    a = simulate(linear(), ctl, x0, torch.zeros(2), 5, seed=1)
-    b = simulate(linear(), ctl, x0, torch.zeros(2), 5, seed=1)
-    c = simulate(linear(), ctl, x0, torch.zeros(2), 5, seed=2)
+    a = simulate(linear_system(), ctl, x0, torch.zeros(2), 5, seed=1)
+    b = simulate(linear_system(), ctl, x0, torch.zeros(2), 5, seed=1)
+    c = simulate(linear_system(), ctl, x0, torch.zeros(2), 5, seed=2)
     assert torch.equal(a.x, b.x) and not torch.equal(a.x, c.x)
 
 
