@@ -211,7 +211,7 @@ def imdp_worker(cfg: dict) -> dict:
     from ssr_torch.grid import Grid, input_levels
     from ssr_torch.pipeline import synthesize
     from ssr_torch.options import SolverOptions
-    from ssr_torch.spec import make_regions, spec_dfa
+    from ssr_torch.spec import spec_dfa
 
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
