@@ -1,87 +1,351 @@
-"""SSR certificate vs interval-MDP certificate on the linear case study, in one process.
+"""SSR certificates (direct and feedback interface) beside the interval-MDP one, side by side.
 
-    python experiments/compare_methods.py [--cells 150] [--levels 16] [--method dual]
-                                          [--threads 2] [--out compare_methods.json]
+    python experiments/compare_methods.py                       # the whole study (long)
+    python experiments/compare_methods.py --cases linear --cells 40 --theta-scales 1
+    python experiments/compare_methods.py --cases vanderpol --cells 200 400 --timeout 1800
 
-Both run on the same machine and thread count: the SSR route through
-``ssr_torch.pipeline.build_abstraction`` / ``synthesize`` (exact backend, the defaults of
-conf/system/linear.yaml) and the IMDP route through ``ssr_torch.imdp.synthesize_imdp``
-(DESIGN §10). Prints seconds (abstraction, value iteration), sweeps, satisfaction max/mean
-and the pointwise best of both (``best_of``), and saves them as JSON.
+For each case study (``conf/system/linear.yaml`` at 150², ``conf/system/vanderpol.yaml`` at
+200², 400², 600²) and each Θ = θ0 ± scale · r0, with r0 the half-width of the paper's Θ
+(scales 0.5, 1, 2 by default: linear r0 = 0.09 per axis, Van der Pol r0 = 0.3), three
+certificates of the same specification on the same grid, each computed in its own subprocess
+(so that its peak RSS is its own):
+
+- ``ssr_direct``: the SSR certificate of the case study's config (û = ũ; the paper's setting);
+- ``ssr_feedback``: the README's feedback setting of that case study (``FEEDBACK`` below:
+  linear ``abstraction.feedback=0.1`` with δ2 = 0, the best S mean of the README's feedback
+  table; Van der Pol ``solver.snap=3 abstraction.eps2=0.08 abstraction.feedback=0.15``, its
+  "tighter certified maps" setting);
+- ``imdp``: the interval MDP of DESIGN §10 (:func:`ssr_torch.imdp.synthesize_imdp`, mean
+  boxes from ``ssr_torch.intervals`` over cell × Θ, the config's ``abstraction.imdp_method`` /
+  ``imdp_levels``).
+
+The best-of map is the pointwise maximum of the three (each is a sound lower bound for its own
+controller; choosing the controller at t = 0 from x0 certifies the maximum, DESIGN §10 last
+line; ``abstraction.method=best`` does this for one SSR interface and the IMDP). Reported per
+configuration: mean and max of S, seconds (abstraction = everything before the iteration;
+iteration), sweeps and convergence, peak RSS; per (case, grid, Θ): the best-of mean and max and
+the share of cells where each certificate is the strictly highest. A configuration that fails
+(time limit, memory) is kept in the table with its reason. The saved maps (``--out`` dir,
+``maps/*.npy``) let anyone recompute the best-of; one figure per case (SSR = the higher of
+direct and feedback, IMDP, and their difference; paper's Θ, the largest grid run) goes to
+``--figures`` as ``compare_<case>.png``.
+
+Saves ``compare_methods.json`` in ``--out`` (default ``compare_methods/``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import resource
+import subprocess
+import sys
 import time
+from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
-import torch
 
-from ssr_torch.grid import Grid
-from ssr_torch.imdp import best_of, synthesize_imdp
-from ssr_torch.pipeline import SolverOptions, build_abstraction, synthesize
-from ssr_torch.spec import Box
-from ssr_torch.systems import GaussianNoise, LinearParametricSystem, ParameterSet
+ROOT = Path(__file__).resolve().parents[1]
 
-
-def linear_case(n: int):
-    """conf/system/linear.yaml on an n × n grid."""
-    system = LinearParametricSystem(0.9 * np.eye(2), 0.7 * np.eye(2),
-                                    GaussianNoise(0.5 * np.eye(2)),
-                                    ParameterSet.box([-0.09] * 2, [0.09] * 2), [0, 0],
-                                    [-1, -1], [1, 1])
-    regions = {"p1": Box((4.0, -4.0), (10.0, 0.0)), "p2": Box((4.0, 0.0), (10.0, 4.0))}
-    return system, Grid([-10, -10], [10, 10], (n, n)), "!p2 U p1", regions
+#: the case studies: config, default grids (cells per axis)
+CASES = {"linear": {"config": "linear", "cells": [150]},
+         "vanderpol": {"config": "vanderpol", "cells": [200, 400, 600]}}
+#: the README's feedback settings ("Feedback interface") per case study
+FEEDBACK = {"linear": ["abstraction.interface=feedback", "abstraction.feedback=0.1"],
+            "vanderpol": ["abstraction.interface=feedback", "abstraction.feedback=0.15",
+                          "solver.snap=3", "abstraction.eps2=0.08"]}
+METHODS = ("ssr_direct", "ssr_feedback", "imdp")
+LOAD_START = None
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cells", type=int, default=150)
-    ap.add_argument("--levels", type=int, default=16)
-    ap.add_argument("--method", default="auto", choices=["auto", "sort", "dual"])
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--tol", type=float, default=1e-6)
-    ap.add_argument("--out", default="compare_methods.json")
-    args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    system, grid, formula, regions = linear_case(args.cells)
+def _loadavg():
+    """The 1, 5, 15-minute load averages (None where /proc is missing)."""
+    try:
+        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return None
 
+
+def paper_theta(case: str):
+    """(θ0, r0): the centre and half-width of the case study's Θ box (its config)."""
+    from ssr_torch.builders import plain
+    from ssr_torch.config import compose_config
+
+    s = compose_config([f"system={CASES[case]['config']}"]).system
+    lo, hi = np.asarray(plain(s.theta_lo), float), np.asarray(plain(s.theta_hi), float)
+    th0 = np.asarray(plain(s.theta0), float)
+    if not np.allclose((lo + hi) / 2, th0):
+        raise ValueError(f"{case}: Θ is not centred at θ0; scale it by hand")
+    return th0, (hi - lo) / 2
+
+
+def overrides(case: str, cells: int, scale: float, method: str, extra=()) -> list:
+    """The hydra overrides of one configuration (``extra``: the user's ``--set``, last)."""
+    _, r0 = paper_theta(case)
+    rad = [float(f"{v:.12g}") for v in scale * r0]
+    out = [f"system={CASES[case]['config']}", f"grid.cells=[{cells},{cells}]",
+           f"system.theta_radius={rad}", "solver.limits=false", "tracking.enabled=false",
+           "solver.progress=false"]
+    if method == "ssr_feedback":
+        out += FEEDBACK[case]
+    return out + list(extra)
+
+
+def worker(job: dict) -> dict:
+    """One configuration in this (fresh) process; saves its map to job["map"]."""
+    import torch
+
+    from ssr_torch.builders import abstraction_from_config, plain, system_from_config
+    from ssr_torch.config import compose_config
+    from ssr_torch.grid import Grid
+    from ssr_torch.imdp import synthesize_imdp
+    from ssr_torch.pipeline import synthesize
+    from ssr_torch.options import SolverOptions
+    from ssr_torch.spec import make_regions
+
+    if job.get("threads"):
+        torch.set_num_threads(int(job["threads"]))
+    extra = [f"solver.max_iter={job['max_iter']}"] if job.get("max_iter") else []
+    cfg = compose_config(job["overrides"] + extra)
+    base_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    solver = SolverOptions(**plain(cfg.solver))
+    out = {}
+    if job["method"] == "imdp":
+        t = time.perf_counter()
+        system = system_from_config(cfg)
+        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+        regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
+        res = synthesize_imdp(system, grid, cfg.spec.formula, regions,
+                              inputs_per_axis=plain(cfg.grid.inputs_per_axis), tol=solver.tol,
+                              max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
+                              levels=int(cfg.abstraction.imdp_levels),
+                              window_mass=solver.window_mass, dtype=solver.torch_dtype,
+                              device=solver.device, progress=False)
+        total = time.perf_counter() - t
+        sol, sat = res.solution, res.satisfaction_map
+        out.update(abstraction_s=total - res.seconds["value_iteration"],
+                   iteration_s=res.seconds["value_iteration"], imdp_method=res.method,
+                   imdp_levels=int(cfg.abstraction.imdp_levels) if res.method == "dual" else None,
+                   window=list(res.kernel.window), n_inputs=len(res.inputs))
+    else:
+        t = time.perf_counter()
+        _, ab, _ = abstraction_from_config(cfg)
+        t_ab = time.perf_counter() - t
+        result = synthesize(ab, solver)
+        sol = result.solution
+        sat = sol.satisfaction[0].cpu().double().numpy().reshape(ab.grid.cells)
+        out.update(abstraction_s=t_ab, iteration_s=result.seconds["value_iteration"],
+                   eps=ab.eps, delta_max=float(ab.delta.max()), n_inputs=len(ab.inputs),
+                   backend=solver.backend, snap=solver.snap_order)
+    np.save(job["map"], sat)
+    out.update(sweeps=sol.iterations, converged=bool(sol.converged), residual=sol.residual,
+               s_mean=float(sat.mean()), s_max=float(sat.max()),
+               peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+               baseline_mib=base_mib, threads=torch.get_num_threads())
+    return out
+
+
+def run_job(job: dict, timeout: float, lock: str = None) -> dict:
+    """``worker(job)`` in a subprocess: its result, or {"failed": reason}. With ``lock`` (a
+    file path) the subprocess runs under an exclusive flock of that file, so that timed runs of
+    several users of one machine do not overlap (one configuration per lock)."""
+    if job.get("in_process"):  # one process for all: quick, but peak RSS is not its own
+        t = time.perf_counter()
+        try:
+            return dict(worker(job), wall_s=time.perf_counter() - t, loadavg=_loadavg())
+        except Exception as err:  # kept in the table like a failed subprocess
+            return {"failed": f"{type(err).__module__}.{type(err).__name__}: {err}",
+                    "wall_s": time.perf_counter() - t, "loadavg": _loadavg()}
+    if lock:
+        import fcntl
+
+        with open(lock, "a") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                return run_job(job, timeout)
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+    load = _loadavg()
     t = time.perf_counter()
-    ab = build_abstraction(system, grid, formula, regions, inputs_per_axis=3)
-    t_ab = time.perf_counter() - t
-    ssr = synthesize(ab, SolverOptions(tol=args.tol))
-    t_ssr = ssr.solution.seconds
-    s_ssr = ssr.solution.satisfaction[0].double().numpy()
+    try:
+        proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(job)],
+                              capture_output=True, text=True, timeout=timeout,
+                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    except subprocess.TimeoutExpired:
+        return {"failed": f"timed out after {timeout:.0f} s", "wall_s": time.perf_counter() - t,
+                "loadavg": load}
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        lines = proc.stderr.strip().splitlines()
+        why = lines[-1] if lines else ""
+        if proc.returncode < 0:  # a signal: -9 is the kernel's OOM killer (or a user)
+            why = f"killed by signal {-proc.returncode} (-9: out of memory?) {why}".strip()
+        return {"failed": why or f"exit {proc.returncode}", "wall_s": wall, "loadavg": load}
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]), wall_s=wall, loadavg=load)
 
-    imdp = synthesize_imdp(system, grid, formula, regions, inputs_per_axis=3, tol=args.tol,
-                           method=args.method, levels=args.levels)
-    s_imdp = imdp.satisfaction_map.reshape(-1)
-    best = best_of(ssr, imdp)
 
-    report = {
-        "grid_cells": [args.cells, args.cells], "inputs": 9, "threads": torch.get_num_threads(),
-        "machine": f"{platform.processor() or platform.machine()}, torch {torch.__version__}",
-        "ssr": {"abstraction_s": t_ab, "value_iteration_s": t_ssr,
-                "sweeps": ssr.solution.iterations, "converged": ssr.solution.converged,
-                "satisfaction_max": float(s_ssr.max()), "satisfaction_mean": float(s_ssr.mean())},
-        "imdp": {"method": imdp.method, "levels": args.levels if imdp.method == "dual" else None,
-                 "window": list(imdp.kernel.window), "bounds_s": imdp.seconds["bounds"],
-                 "value_iteration_s": imdp.solution.seconds,
-                 "sweeps": imdp.solution.iterations, "converged": imdp.solution.converged,
-                 "rounding_margin": imdp.kernel.rounding_margin,
-                 "satisfaction_max": float(s_imdp.max()),
-                 "satisfaction_mean": float(s_imdp.mean())},
-        "best_of": {"satisfaction_mean": float(best.satisfaction.mean()),
-                    "imdp_cells": int(best.use_imdp.sum())},
-        "value_iteration_ratio_imdp_over_ssr": imdp.solution.seconds / max(t_ssr, 1e-12),
-    }
-    print(json.dumps(report, indent=2))
-    with open(args.out, "w") as fh:
-        json.dump(report, fh, indent=2)
+def combine(maps: dict) -> dict:
+    """Best-of and shares of the maps {method: [*grid]} that exist (DESIGN §10).
+
+    ``best`` = pointwise max; ``share_<m>_highest`` = cells where m is strictly above every
+    other map; ``share_equal`` = cells where the top value is attained by several maps;
+    ``share_imdp_above_ssr`` / ``share_ssr_above_imdp``: IMDP against the higher SSR map.
+    """
+    names = [m for m in METHODS if m in maps]
+    if not names:
+        return {}
+    stack = np.stack([maps[m] for m in names])
+    best = stack.max(axis=0)
+    top = stack == best[None]
+    out = {"best_mean": float(best.mean()), "best_max": float(best.max()),
+           "share_equal": float((top.sum(axis=0) > 1).mean())}
+    for i, m in enumerate(names):
+        out[f"share_{m}_highest"] = float((top[i] & (top.sum(axis=0) == 1)).mean())
+    ssr = [maps[m] for m in ("ssr_direct", "ssr_feedback") if m in maps]
+    if ssr and "imdp" in maps:
+        s = np.maximum.reduce(ssr)
+        out["share_imdp_above_ssr"] = float((maps["imdp"] > s).mean())
+        out["share_ssr_above_imdp"] = float((s > maps["imdp"]).mean())
+    return out
+
+
+def figure(path: Path, case: str, cells: int, scale: float, maps: dict, extra=()) -> None:
+    """SSR (higher of direct and feedback), IMDP and IMDP − SSR on the grid (object API)."""
+    from matplotlib.figure import Figure
+
+    from ssr_torch.builders import plain
+    from ssr_torch.config import compose_config
+    from ssr_torch.grid import Grid
+    from ssr_torch.tracking import _draw_regions  # the outline style of the run figures
+    from ssr_torch.spec import make_regions
+
+    cfg = compose_config(overrides(case, cells, scale, "ssr_direct", extra))
+    grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+    regions = make_regions(plain(cfg.spec.regions) or {}, 2)
+    ssr_names = [m for m in ("ssr_direct", "ssr_feedback") if m in maps]
+    ssr = np.maximum.reduce([maps[m] for m in ssr_names])
+    imdp = maps["imdp"]
+    ext = [grid.lo[0], grid.hi[0], grid.lo[1], grid.hi[1]]
+    fig = Figure(figsize=(15, 4.6))
+    axes = fig.subplots(1, 3)
+    diff = imdp - ssr
+    lim = max(float(np.abs(diff).max()), 1e-12)
+    label = " / ".join(m.replace("ssr_", "") for m in ssr_names)
+    panels = [(ssr, f"SSR (max of {label}), mean {ssr.mean():.3f}", "viridis", 0.0, 1.0),
+              (imdp, f"IMDP, mean {imdp.mean():.3f}", "viridis", 0.0, 1.0),
+              (diff, "IMDP − SSR", "RdBu", -lim, lim)]
+    for ax, (v, title, cmap, lo, hi) in zip(axes, panels):
+        im = ax.imshow(v.T, origin="lower", extent=ext, vmin=lo, vmax=hi, cmap=cmap,
+                       aspect="auto", interpolation="nearest")
+        fig.colorbar(im, ax=ax)
+        _draw_regions(ax, regions, names=True)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x1")
+        ax.set_ylabel("x2")
+    fig.suptitle(f"{case}, {cells}², Θ = θ0 ± {scale:g}·r0: lower bounds on "
+                 f"P({cfg.spec.formula})", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--cells", type=int, nargs="+", default=None,
+                    help="cells per axis (default: linear 150, Van der Pol 200 400 600)")
+    ap.add_argument("--theta-scales", type=float, nargs="+", default=[0.5, 1.0, 2.0],
+                    help="Θ = θ0 ± scale · (the paper's half-width)")
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    ap.add_argument("--threads", type=int, default=None, help="torch threads per worker")
+    ap.add_argument("--max-iter", type=int, default=None, help="sweeps cap (default config's)")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per configuration")
+    ap.add_argument("--set", nargs="+", default=[], metavar="OVERRIDE",
+                    help="hydra overrides added to every configuration (e.g. solver.tol=1e-4)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="run every configuration in this process (quick look; peak memory is "
+                         "then the whole run's)")
+    ap.add_argument("--lock", default=None,
+                    help="run each configuration under an exclusive flock of this file "
+                         "(e.g. /tmp/ssr_timing.lock on a shared machine)")
+    ap.add_argument("--out", default="compare_methods", help="directory for JSON and maps")
+    ap.add_argument("--figures", default=None, help="directory of the figures (default --out)")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return
+
+    global LOAD_START
+    LOAD_START = _loadavg()
+    out = Path(args.out)
+    (out / "maps").mkdir(parents=True, exist_ok=True)
+    figdir = Path(args.figures) if args.figures else out
+    figdir.mkdir(parents=True, exist_ok=True)
+    rows, groups = [], []
+    print(f"{'case':<10} {'grid':>5} {'Θ×':>4} {'method':<12} {'S mean':>7} {'S max':>6} "
+          f"{'abstr s':>8} {'iter s':>8} {'sweeps':>6} {'peak MiB':>8}")
+    for case in args.cases:
+        th0, r0 = paper_theta(case)
+        for cells in (args.cells or CASES[case]["cells"]):
+            for scale in args.theta_scales:
+                maps = {}
+                for method in args.methods:
+                    key = f"{case}_{cells}_{scale:g}_{method}"
+                    job = dict(method=method,
+                               overrides=overrides(case, cells, scale, method, args.set),
+                               map=str(out / "maps" / f"{key}.npy"), threads=args.threads,
+                               max_iter=args.max_iter, in_process=args.in_process)
+                    r = dict(case=case, cells=cells, theta_scale=scale,
+                             theta_radius=(scale * r0).tolist(), method=method,
+                             overrides=job["overrides"], map=f"maps/{key}.npy",
+                             **run_job(job, args.timeout, args.lock))
+                    rows.append(r)
+                    head = f"{case:<10} {cells:>4}² {scale:>4g} {method:<12}"
+                    if "failed" in r:
+                        print(f"{head} failed: {r['failed'][:120]}", flush=True)
+                        continue
+                    maps[method] = np.load(job["map"])
+                    conv = "" if r["converged"] else "+"
+                    print(f"{head} {r['s_mean']:7.4f} {r['s_max']:6.3f} {r['abstraction_s']:8.2f} "
+                          f"{r['iteration_s']:8.2f} {r['sweeps']:>5}{conv:1} "
+                          f"{r['peak_mib']:8.0f}", flush=True)
+                g = dict(case=case, cells=cells, theta_scale=scale, **combine(maps))
+                groups.append(g)
+                if "best_mean" in g:
+                    shares = ", ".join(f"{m} {g[f'share_{m}_highest']:.1%}" for m in maps)
+                    print(f"{'':<10} {'':>5} {'':>4} {'best-of':<12} {g['best_mean']:7.4f} "
+                          f"{g['best_max']:6.3f}   highest: {shares}, equal "
+                          f"{g['share_equal']:.1%}", flush=True)
+        # the figure: the paper's Θ (else the first scale) on the largest grid run
+        done = [(g["cells"], g["theta_scale"]) for g in groups if g["case"] == case]
+        pick = [c for c in done if c[1] == 1.0] or done
+        if pick:
+            cells, scale = max(pick)
+            maps = {m: np.load(out / "maps" / f"{case}_{cells}_{scale:g}_{m}.npy")
+                    for m in METHODS
+                    if (out / "maps" / f"{case}_{cells}_{scale:g}_{m}.npy").exists()
+                    and any(r["case"] == case and r["cells"] == cells and r["method"] == m
+                            and r["theta_scale"] == scale and "failed" not in r for r in rows)}
+            if "imdp" in maps and len(maps) > 1:
+                path = figdir / f"compare_{case}.png"
+                figure(path, case, cells, scale, maps, args.set)
+                print(f"figure {path}")
+    import torch
+
+    report = dict(date=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                  machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+                  torch=torch.__version__, threads=args.threads or torch.get_num_threads(),
+                  loadavg_start=LOAD_START, feedback=FEEDBACK, extra_overrides=args.set,
+                  in_process=args.in_process, lock=args.lock,
+                  note="best = pointwise max of the certificates run; shares are of grid cells; "
+                       "peak_mib is the worker's peak RSS (includes the interpreter + torch)",
+                  rows=rows, groups=groups)
+    report["loadavg_end"] = _loadavg()
+    (out / "compare_methods.json").write_text(json.dumps(report, indent=2) + "\n")
+    print(f"saved {out / 'compare_methods.json'}")
 
 
 if __name__ == "__main__":

@@ -299,3 +299,49 @@ def test_anaesthesia_model_is_the_published_matrices_and_certified(tmp_path):
     exact = 2 * norm.cdf(0.5 * 0.2 * 7 * np.linalg.norm(B) / math.sqrt(1e-3)) - 1
     # (1e-12: the reference itself is computed in float64)
     assert res["certified"] and exact * (1 - 1e-12) <= res["delta1"] <= 1.02 * exact
+
+
+# --- SSR vs IMDP side by side (issue 14 item 4) ----------------------------------------------
+
+def test_compare_methods_best_of_is_the_pointwise_max_and_failures_are_kept(tmp_path):
+    """experiments/compare_methods.py at a tiny size, in-process: the best-of mean and shares
+    recomputed from the saved maps (pointwise max; every cell counted once), each map sound-
+    looking (in [0, 1], S = 1 somewhere), a larger Θ never raises a bound (pointwise: the
+    same kernel with a larger δ1 / wider intervals; the iterates are monotone in both), and a
+    bad Θ scale kept as a failed row naming its field instead of silently dropped."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("compare_methods",
+                                                  root / "experiments" / "compare_methods.py")
+    cm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cm)
+    out = tmp_path / "cmp"
+    # ε2 = 1 (δ2 > 0) so that the SSR map is not 0 on a 24² grid; 40 sweeps cap the IMDP's
+    # slow convergence on a coarse grid (a stopped iterate is still a lower bound)
+    cm.main(["--cases", "linear", "--cells", "24", "--theta-scales", "1", "2", "-1",
+             "--methods", "ssr_direct", "imdp", "--set", "abstraction.eps2=1.0",
+             "--max-iter", "40", "--in-process", "--out", str(out), "--threads", "1"])
+    rep = json.loads((out / "compare_methods.json").read_text())
+    ok = {(r["theta_scale"], r["method"]): r for r in rep["rows"] if "failed" not in r}
+    bad = [r for r in rep["rows"] if "failed" in r]
+    assert set(ok) == {(1.0, "ssr_direct"), (1.0, "imdp"), (2.0, "ssr_direct"), (2.0, "imdp")}
+    assert len(bad) == 2 and all("system.theta_radius" in r["failed"] for r in bad)
+    maps = {k: np.load(out / r["map"]) for k, r in ok.items()}
+    for k, m in maps.items():
+        assert m.shape == (24, 24) and m.min() >= 0 and m.max() == pytest.approx(1.0)
+        assert ok[k]["s_mean"] == pytest.approx(m.mean(), rel=1e-12)
+    for scale in (1.0, 2.0):
+        g = next(g for g in rep["groups"] if g["theta_scale"] == scale)
+        s, i = maps[scale, "ssr_direct"], maps[scale, "imdp"]
+        best = np.maximum(s, i)
+        assert g["best_mean"] == pytest.approx(best.mean(), rel=1e-12)
+        assert g["best_mean"] >= max(s.mean(), i.mean())
+        assert g["share_imdp_highest"] == pytest.approx((i > s).mean())
+        assert g["share_ssr_direct_highest"] == pytest.approx((s > i).mean())
+        assert g["share_equal"] == pytest.approx((s == i).mean())
+    for method in ("ssr_direct", "imdp"):
+        assert np.all(maps[2.0, method] <= maps[1.0, method] + 1e-12)
+        assert maps[2.0, method].mean() < maps[1.0, method].mean()
+    assert (out / "compare_linear.png").stat().st_size > 5000
