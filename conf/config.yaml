@@ -1,7 +1,6 @@
 # ssr-synth: certified controller synthesis. Every knob is documented in README.md.
 defaults:
   - base_config
-  - tracking: default
   - system: linear        # the case study: model, specification, grid, ε2 (and solver choices)
   - _self_
 

@@ -99,12 +99,20 @@ SolverConfig = _schema_of(SolverOptions, "SolverConfig")
 
 @dataclass
 class TrackingConfig:
+    """``tracking.*``: what a run records beside result.json (no yaml: these are the defaults).
+
+    enabled: write the rerun recording and the PNG figure; rrd, figure: their file names in the
+    run directory; spawn: also open a live rerun viewer (needs a display); points: initial
+    states whose certified bound result.json reports, e.g. ``[[-1, 1]]``; slice: for n > 2 the
+    2-D slice drawn, ``{axes: [i, j], at: [values of the other axes]}`` (null: the central one).
+    """
+
     enabled: bool = True
     rrd: str = "run.rrd"
     figure: str = "satisfaction.png"
-    spawn: bool = False  # also open a live rerun viewer
-    points: Any = None  # initial states whose bound result.json reports
-    slice: Any = None  # n > 2: {axes: [i, j], at: [values of the other axes]}; null: central
+    spawn: bool = False
+    points: Any = None
+    slice: Any = None
 
 
 @dataclass

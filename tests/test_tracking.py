@@ -18,11 +18,12 @@ register_configs()  # the schema (base_config) that conf/config.yaml builds on
 
 @pytest.mark.parametrize("overrides", [
     [], ["system=linear"], ["system=vanderpol"], ["solver.backend=conv"],
-    ["tracking=default", "tracking.enabled=false"], ["validate.enabled=true"],
+    ["tracking.enabled=false", "tracking.slice={axes: [0, 1], at: []}"], ["validate.enabled=true"],
     ["sweep.theta_radii=[0,0.05]"], ["system.theta_radius=0.03"],
 ])
 def test_every_config_group_composes(overrides):
-    """(solver.* and validate.* have no yaml: their schema, from the options classes, is it)"""
+    """(solver.*, validate.* and tracking.* have no yaml: their schema is the one source of
+    their defaults)"""
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose("config", overrides=overrides)
     assert cfg.system.name in ("linear", "vanderpol")
