@@ -156,17 +156,18 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         result = synthesize(abstraction, solver)
         sol = result.solution
         seconds = dict(result.seconds)
-        radii = plain(cfg.sweep.theta_radii) or (
-            [r["confidence"] for r in abstraction.provenance] if abstraction.provenance and
-            len(abstraction.provenance) > 1 else [])
+        # a batched sweep is over box radii (sweep.theta_radii) or over the confidence levels
+        # of a learned Θ (system.theta_confidence=[…]); each result names its own key
+        key, levels = "theta_radius", plain(cfg.sweep.theta_radii) or []
+        if not levels and abstraction.provenance and len(abstraction.provenance) > 1:
+            key, levels = "theta_confidence", [r["confidence"] for r in abstraction.provenance]
         per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
                    for b in range(len(abstraction.theta_sets))]
         # one result per Θ of a sweep (copies: the top-level summary gets more fields below)
-        batch = [(dict(s_, theta_radius=r), arr) for r, (s_, arr) in zip(radii, per_set)]
+        batch = [(dict(s_, **{key: v}), arr) for v, (s_, arr) in zip(levels, per_set)]
         summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
         if batch:
-            summary["sweep"] = [{k: s_[k] for k in ("theta_radius",) + SWEEP_KEYS}
-                                for s_, _ in batch]
+            summary["sweep"] = [{k: s_[k] for k in (key,) + SWEEP_KEYS} for s_, _ in batch]
         controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
         certificate = abstraction
         # (values, figure title or None: recorded only); LTI δ are constants: no figure

@@ -29,7 +29,8 @@ __all__ = ["SummaryCallback", "collect", "write_summary"]
 
 log = logging.getLogger("ssr_torch")
 
-COLUMNS = ["job", "overrides", "status", "theta_radius", "grid_cells", "satisfaction_at_x0",
+COLUMNS = ["job", "overrides", "status", "theta_radius", "theta_confidence", "grid_cells",
+           "satisfaction_at_x0",
            "satisfaction_max", "satisfaction_mean", "delta_max", "eps", "converged", "iterations",
            "seconds", "error"]
 
@@ -38,25 +39,29 @@ def _job_rows(job: Path) -> List[dict]:
     hydra_dir = job / ".hydra"
     overrides = yaml.safe_load((hydra_dir / "overrides.yaml").read_text()) or []
     cfg = yaml.safe_load((hydra_dir / "config.yaml").read_text()) or {}
+    system = cfg.get("system") or {}
+    confidence = system.get("theta_confidence") if system.get("theta_data") else None
     base = {"job": job.name, "overrides": " ".join(overrides),
-            "theta_radius": (cfg.get("system") or {}).get("theta_radius")}
+            "theta_radius": system.get("theta_radius"),
+            "theta_confidence": None if isinstance(confidence, list) else confidence}
     res_path, err_path = job / "result.json", job / "error.json"
     if not res_path.exists():
         err = json.loads(err_path.read_text()) if err_path.exists() else {"error": "no result"}
         return [dict(base, status="failed", error=err.get("error"))]
     res = json.loads(res_path.read_text())
-    entries = [(base["theta_radius"], res)]
+    entries = [({}, res)]
     if res.get("sweep"):  # a batched Θ sweep inside the job: one row per uncertainty set
-        entries = [(s["theta_radius"], dict(res, **s)) for s in res["sweep"]]
+        entries = [({k: s[k] for k in ("theta_radius", "theta_confidence") if k in s},
+                    dict(res, **s)) for s in res["sweep"]]
     status = "ok"
     if not (res.get("validation") or {}).get("passed", True):
         status = "refuted"
     elif res.get("interrupted"):
         status = "interrupted"
     rows = []
-    for radius, r in entries:
+    for level, r in entries:
         at = r.get("satisfaction_at") or []
-        rows.append(dict(base, status=status, theta_radius=radius,
+        rows.append(dict(base, **level, status=status,
                          grid_cells="x".join(map(str, r["grid_cells"])),
                          satisfaction_at_x0=at[0]["value"] if at else None,
                          satisfaction_max=r["satisfaction_max"],
@@ -85,10 +90,17 @@ def write_summary(sweep_dir: Path, rows: List[dict]) -> None:
     _record(sweep_dir / "summary.rrd", ok)
 
 
+def _level_key(rows) -> str:
+    """The swept Θ level: box radii, unless only learned-Θ confidences are given."""
+    has = lambda k: any(r.get(k) is not None for r in rows)  # noqa: E731
+    return "theta_confidence" if has("theta_confidence") and not has("theta_radius") \
+        else "theta_radius"
+
+
 def _series(rows):
-    by_grid: dict = {}
+    key, by_grid = _level_key(rows), {}
     for r in rows:
-        x = r["theta_radius"] if r["theta_radius"] is not None else float("nan")
+        x = r.get(key) if r.get(key) is not None else float("nan")
         by_grid.setdefault(r["grid_cells"], []).append((x, r))
     return {g: sorted(v, key=lambda t: t[0]) for g, v in by_grid.items()}
 
@@ -108,7 +120,8 @@ def _plot(path: Path, rows: List[dict]) -> None:
         axes[1].plot(x, [p[1]["delta_max"] for p in pts], "-o", label=grid)
         axes[2].plot(x, [p[1]["eps"] for p in pts], "-o", label=grid)
     for ax, title in zip(axes, ["satisfaction bound", "δ (max)", "ε"]):
-        ax.set_xlabel("Θ radius")
+        ax.set_xlabel({"theta_radius": "Θ radius", "theta_confidence": "Θ confidence 1 − α"}
+                      [_level_key(rows)])
         ax.set_title(title)
         ax.legend(fontsize=7)
     fig.tight_layout()

@@ -369,4 +369,6 @@ def test_theta_from_data_through_the_config(tmp_path):
     assert rec["confidence"] == 0.95 and rec["data"]["transitions"] == 300
     assert rec["radius_kind"] == "chi2" and len(rec["data"]["sha256"]) == 64
     s95, s99 = res["sweep"]
+    assert (s95["theta_confidence"], s99["theta_confidence"]) == (0.95, 0.99)
+    assert "theta_radius" not in s95  # a learned Θ is not a box of some radius
     assert s99["delta1"] > s95["delta1"] and s99["satisfaction_mean"] <= s95["satisfaction_mean"]

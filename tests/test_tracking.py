@@ -79,6 +79,28 @@ def test_multirun_writes_a_summary_and_survives_a_failing_job(tmp_path):
     assert "/sweep/100x100/satisfaction_mean" in paths
 
 
+def test_sweep_summary_rows_name_the_swept_level(tmp_path):
+    """A learned Θ swept over confidence levels fills `theta_confidence`, not `theta_radius`."""
+    from ssr_torch.sweep import collect, write_summary
+
+    job = tmp_path / "0"
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "overrides.yaml").write_text("- system.theta_confidence=[0.9,0.99]\n")
+    (job / ".hydra" / "config.yaml").write_text(
+        "system: {theta_data: d.csv, theta_confidence: [0.9, 0.99], theta_radius: null}\n")
+    entry = {"satisfaction_max": 0.9, "satisfaction_mean": 0.5, "delta_max": 0.1, "eps": 1.0,
+             "converged": True, "iterations": 10, "grid_cells": [10, 10], "seconds": {"total": 1}}
+    res = dict(entry, sweep=[dict(entry, theta_confidence=0.9),
+                             dict(entry, theta_confidence=0.99, satisfaction_mean=0.4)])
+    (job / "result.json").write_text(json.dumps(res))
+    rows = collect(tmp_path)
+    assert [(r["theta_confidence"], r["theta_radius"], r["satisfaction_mean"]) for r in rows] \
+        == [(0.9, None, 0.5), (0.99, None, 0.4)]
+    write_summary(tmp_path, rows)
+    assert [r["theta_confidence"] for r in csv.DictReader(open(tmp_path / "summary.csv"))] \
+        == ["0.9", "0.99"]
+
+
 def test_batched_sweep_in_one_run(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
