@@ -40,6 +40,7 @@ import json
 import os
 import platform
 import resource
+import signal
 import subprocess
 import sys
 import time
@@ -59,6 +60,17 @@ FEEDBACK = {"linear": ["abstraction.interface=feedback", "abstraction.feedback=0
                           "solver.snap=3", "abstraction.eps2=0.08"]}
 METHODS = ("ssr_direct", "ssr_feedback", "imdp")
 LOAD_START = None
+
+
+def _available_gb():
+    """MemAvailable of /proc/meminfo in GiB (None where it is missing)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return None
 
 
 def _loadavg():
@@ -108,8 +120,20 @@ def worker(job: dict) -> dict:
 
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
+    if job.get("memory_limit_gb"):  # an allocation past it fails with a message, no OOM kill
+        lim = int(float(job["memory_limit_gb"]) * 2**30)
+        resource.setrlimit(resource.RLIMIT_AS, (lim, lim))
     extra = [f"solver.max_iter={job['max_iter']}"] if job.get("max_iter") else []
     cfg = compose_config(job["overrides"] + extra)
+    t_job = time.perf_counter()
+    budget = job.get("budget_s")
+
+    def stop_when_over_budget(sweep, residual):
+        """After a sweep: past the budget, SIGINT ourselves; the solver stops after this sweep
+        and keeps the iterate (sound, ``converged`` false, ``interrupted`` true)."""
+        if budget and time.perf_counter() - t_job > budget:
+            os.kill(os.getpid(), signal.SIGINT)
+
     base_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     solver = SolverOptions(**plain(cfg.solver))
     out = {}
@@ -123,7 +147,8 @@ def worker(job: dict) -> dict:
                               max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
                               levels=int(cfg.abstraction.imdp_levels),
                               window_mass=solver.window_mass, dtype=solver.torch_dtype,
-                              device=solver.device, progress=False)
+                              device=solver.device, progress=False,
+                              callback=stop_when_over_budget)
         total = time.perf_counter() - t
         sol, sat = res.solution, res.satisfaction_map
         out.update(abstraction_s=total - res.seconds["value_iteration"],
@@ -134,7 +159,7 @@ def worker(job: dict) -> dict:
         t = time.perf_counter()
         _, ab, _ = abstraction_from_config(cfg)
         t_ab = time.perf_counter() - t
-        result = synthesize(ab, solver)
+        result = synthesize(ab, solver, callback=stop_when_over_budget)
         sol = result.solution
         sat = sol.satisfaction[0].cpu().double().numpy().reshape(ab.grid.cells)
         out.update(abstraction_s=t_ab, iteration_s=result.seconds["value_iteration"],
@@ -142,6 +167,7 @@ def worker(job: dict) -> dict:
                    backend=solver.backend, snap=solver.snap_order)
     np.save(job["map"], sat)
     out.update(sweeps=sol.iterations, converged=bool(sol.converged), residual=sol.residual,
+               interrupted=bool(sol.interrupted), budget_s=budget,
                s_mean=float(sat.mean()), s_max=float(sat.max()),
                peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                baseline_mib=base_mib, threads=torch.get_num_threads())
@@ -261,12 +287,21 @@ def main(argv=None) -> None:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--threads", type=int, default=None, help="torch threads per worker")
     ap.add_argument("--max-iter", type=int, default=None, help="sweeps cap (default config's)")
-    ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per configuration")
+    ap.add_argument("--timeout", type=float, default=3600.0,
+                    help="seconds per configuration before its process is killed (no map)")
+    ap.add_argument("--budget", nargs="+", default=None, metavar="[METHOD=]S",
+                    help="seconds per configuration after which its iteration stops at the next "
+                         "sweep and keeps the iterate (a sound lower bound, marked not "
+                         "converged), e.g. --budget imdp=600 or --budget 900")
     ap.add_argument("--set", nargs="+", default=[], metavar="OVERRIDE",
                     help="hydra overrides added to every configuration (e.g. solver.tol=1e-4)")
     ap.add_argument("--in-process", action="store_true",
                     help="run every configuration in this process (quick look; peak memory is "
                          "then the whole run's)")
+    ap.add_argument("--memory-limit-gb", type=float, default=None,
+                    help="address-space limit of each worker (default: 80%% of the memory "
+                         "available at the start); past it a configuration fails with the "
+                         "allocator's message instead of being killed")
     ap.add_argument("--lock", default=None,
                     help="run each configuration under an exclusive flock of this file "
                          "(e.g. /tmp/ssr_timing.lock on a shared machine)")
@@ -280,6 +315,11 @@ def main(argv=None) -> None:
 
     global LOAD_START
     LOAD_START = _loadavg()
+    budgets = {}
+    for item in args.budget or []:
+        key, _, val = item.rpartition("=")
+        budgets[key or "*"] = float(val)
+    mem_limit = args.memory_limit_gb or (_available_gb() or 20.0) * 0.8
     out = Path(args.out)
     (out / "maps").mkdir(parents=True, exist_ok=True)
     figdir = Path(args.figures) if args.figures else out
@@ -297,7 +337,9 @@ def main(argv=None) -> None:
                     job = dict(method=method,
                                overrides=overrides(case, cells, scale, method, args.set),
                                map=str(out / "maps" / f"{key}.npy"), threads=args.threads,
-                               max_iter=args.max_iter, in_process=args.in_process)
+                               max_iter=args.max_iter, in_process=args.in_process,
+                               memory_limit_gb=None if args.in_process else mem_limit,
+                               budget_s=budgets.get(method, budgets.get("*")))
                     r = dict(case=case, cells=cells, theta_scale=scale,
                              theta_radius=(scale * r0).tolist(), method=method,
                              overrides=job["overrides"], map=f"maps/{key}.npy",
@@ -308,7 +350,7 @@ def main(argv=None) -> None:
                         print(f"{head} failed: {r['failed'][:120]}", flush=True)
                         continue
                     maps[method] = np.load(job["map"])
-                    conv = "" if r["converged"] else "+"
+                    conv = "" if r["converged"] else "!" if r.get("interrupted") else "+"
                     print(f"{head} {r['s_mean']:7.4f} {r['s_max']:6.3f} {r['abstraction_s']:8.2f} "
                           f"{r['iteration_s']:8.2f} {r['sweeps']:>5}{conv:1} "
                           f"{r['peak_mib']:8.0f}", flush=True)
@@ -339,13 +381,14 @@ def main(argv=None) -> None:
                   machine=f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
                   torch=torch.__version__, threads=args.threads or torch.get_num_threads(),
                   loadavg_start=LOAD_START, feedback=FEEDBACK, extra_overrides=args.set,
-                  in_process=args.in_process, lock=args.lock,
+                  in_process=args.in_process, lock=args.lock, memory_limit_gb=mem_limit,
                   note="best = pointwise max of the certificates run; shares are of grid cells; "
                        "peak_mib is the worker's peak RSS (includes the interpreter + torch)",
                   rows=rows, groups=groups)
     report["loadavg_end"] = _loadavg()
     (out / "compare_methods.json").write_text(json.dumps(report, indent=2) + "\n")
-    print(f"saved {out / 'compare_methods.json'}")
+    print(f"saved {out / 'compare_methods.json'} (after sweeps: + the sweeps cap, ! the budget "
+          "stopped the iteration; either way the stored iterate is a sound lower bound)")
 
 
 if __name__ == "__main__":
