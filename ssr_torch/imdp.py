@@ -12,10 +12,12 @@ minimum is at an end and its maximum at the clamped centre; products of per-axis
 the product. Per axis only a window of cells around the mean range is kept; everything else
 (the rest of the grid and the outside of X) is one absorbing *outside* state with value 0 and
 the interval [1 − P̄_R, 1 − P̲_R] ∩ [0, 1], where P_R is the probability of the window box R
-(itself bounded per axis like a cell). Window slabs whose lower bound is 0 are lumped into the
-outside state as well (their upper mass is added to its upper bound): then every listed
-transition has P̲ > 0, which Storm's robust model checker needs, and the model solved here is
-the one exported by :func:`ssr_torch.storm.export_imdp_drn`.
+(itself bounded per axis like a cell). With ``lump=True`` window slabs whose lower bound is 0
+are lumped into the outside state as well (their upper mass is added to its upper bound): then
+every listed transition has P̲ > 0, which Storm's robust model checker needs, and the model
+solved here is the one exported by :func:`ssr_torch.storm.export_imdp_drn` (which drops listed
+successors with P̲ = 0, so export only lumped kernels). Lumping is sound but loose (nature may
+send up to P̄ of a neighbour to the value-0 outside), so the solver's default keeps them.
 
 Labels are exact on cells (a cell has p only if all of it lies in p's region, lacks p only if
 its interior misses the region, otherwise both letters are possible), and δ = 0.
@@ -56,10 +58,13 @@ from .synthesis import ValueIterationResult, _iterate, _worst_successor
 
 __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_bounds",
            "cell_status", "imdp_successors", "o_maximise", "imdp_value_iteration",
+           "plan_backup", "BackupPlan",
            "synthesize_imdp", "best_of", "closed_loop"]
 
 #: rows × successors × value vectors per block of the sort backup (elements of one temporary)
 SORT_BLOCK = 1 << 22
+#: elements per gathered temporary of one contraction step
+STEP_BLOCK = 1 << 22
 #: rows per block of the interval evaluation of f
 BOUND_CHUNK = 1 << 15
 
@@ -77,8 +82,8 @@ class IntervalKernel:
         grid, inputs: the grid and the finite inputs [U, m].
         rows: per axis, LongTensor [U·N] → axis-row index.
         starts: per axis, LongTensor [R_d] first window cell of each axis-row.
-        lower, upper: per axis, [R_d, W_d] factor bounds (0 ≤ lower ≤ upper ≤ 1; lower = 0 ⇒
-            upper = 0: such slabs are lumped into the outside state).
+        lower, upper: per axis, [R_d, W_d] factor bounds (0 ≤ lower ≤ upper ≤ 1; with
+            ``lumped``, lower = 0 ⇒ upper = 0: such slabs are in the outside state).
         out_lower, out_upper: [U·N] the outside state's interval.
         mean_lo, mean_hi: [U, N, n] the mean boxes the bounds were computed from.
     """
@@ -94,6 +99,7 @@ class IntervalKernel:
     mean_lo: torch.Tensor
     mean_hi: torch.Tensor
     window_mass: float = 1e-9
+    lumped: bool = False
     _plan: Optional[dict] = field(default=None, repr=False)
 
     @property
@@ -134,6 +140,18 @@ class IntervalKernel:
         u = torch.finfo(self.dtype).eps / 2.0
         return 8.0 * (self.successors_per_row + self.grid.dim + 2) * u
 
+    @property
+    def dual_margin(self) -> float:
+        """The rounding margin of the ``dual`` backup: D(λ) = λ + ΣP̲(v − λ)⁺ − ΣP̄(λ − v)⁺
+        adds S + 1 products of d + 1 factors whose sum is at most 1 + max_r ΣP̄ (the upper
+        bounds of a row may sum to more than 1), so the margin of :attr:`rounding_margin`
+        scales with that sum."""
+        tot = None
+        for d in range(self.grid.dim):
+            s = self.upper[d].double().sum(dim=1)[self.rows[d]]
+            tot = s if tot is None else tot * s
+        return self.rounding_margin * (2.0 + float(tot.max()))
+
     def row_successors(self, r: torch.Tensor):
         """The explicit rows r [C]: (flat cell index [C, S], P̲ [C, S], P̄ [C, S])."""
         cells = self.grid.cells
@@ -150,78 +168,224 @@ class IntervalKernel:
             hi = (hi[:, :, None] * self.upper[d][a][:, None, :]).reshape(C, -1)
         return idx, lo, hi
 
-    def dense_axis(self, d: int, which: str) -> torch.Tensor:
-        """[R_d, n_d] the factors of axis d scattered into the full axis (zeros elsewhere)."""
-        F = self.lower[d] if which == "lower" else self.upper[d]
+    def contract(self, values: torch.Tensor, which: str, *,
+                 budget: Optional[int] = None) -> torch.Tensor:
+        """Σ_j P(j | r) values[l, j] for every row with P = P̲ (``lower``) or P̄ (``upper``).
+
+        Args:
+            values: [L, N]. Returns: [L, U·N].
+        """
+        return self.contract_tuples(values, which, budget=budget)[:, self.tuple_ids]
+
+    def contract_tuples(self, values: torch.Tensor, which: str, *,
+                        budget: Optional[int] = None) -> torch.Tensor:
+        """:meth:`contract` per distinct tuple of axis-rows, [L, G]; row r is column
+        ``tuple_ids[r]`` (rows with equal tuples have equal bounds)."""
+        return self.contract_columns(values.T.contiguous(), which, budget=budget).T
+
+    def contract_columns(self, values: torch.Tensor, which: str, *,
+                         budget: Optional[int] = None) -> torch.Tensor:
+        """Σ_j ∏_d F_d(j_d | r) values[j, l] per distinct tuple of axis-rows: [N, L] → [G, L].
+
+        The contraction follows :meth:`plan`: first axis by axis over tuples of axis-rows
+        (each step gathers only the W_k cells of the window, never the whole axis), then, for
+        the axes left, one gather of the window box per distinct tuple. Columns (the L value
+        vectors) are processed in chunks that fit ``budget`` bytes (None: all at once).
+        """
+        plan = self.plan()
+        N, L = values.shape
+        F = self.lower if which == "lower" else self.upper
+        per_col = plan["bytes_per_column"]
+        cols = L if budget is None else max(1, min(L, int(budget) // max(1, per_col)))
+        if cols >= L:
+            return self._contract_block(values, F, plan)
+        out = values.new_empty(plan["groups"], L)
+        for c0 in range(0, L, cols):
+            out[:, c0:c0 + cols] = self._contract_block(values[:, c0:c0 + cols], F, plan)
+        return out
+
+    def _contract_block(self, values: torch.Tensor, F: List[torch.Tensor], plan: dict):
+        cells = list(self.grid.cells)
+        Lc = values.shape[1]
+        T = values.reshape(*cells, 1, Lc)  # [remaining axes..., G = 1, L]
+        rem = list(range(self.grid.dim))
+        for st in plan["steps"]:
+            k = st["axis"]
+            pos = rem.index(k)
+            heads, cols, W = st["heads"], st["cols"], st["window"]
+            Gn = heads.shape[0]
+            if st["dense"] is not None:  # most pairs used: one GEMM over the whole axis
+                lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
+                n_k, G = T.shape[pos], T.shape[-2]
+                D = self.dense_axis(k, F is self.upper)  # [R_k, n_k]
+                full = D @ T.movedim(pos, 0).reshape(n_k, -1)  # [R_k, P·G·L]
+                P = math.prod(lead)
+                full = full.reshape(-1, P, G, Lc).transpose(0, 1).reshape(P, -1, Lc)
+                out = full if st["dense"] is True else full.index_select(1, st["dense"])
+                del full
+                rem.pop(pos)
+                T = out.reshape(*lead, Gn, Lc)
+                continue
+            T = T.movedim(pos, -3)  # [..., n_k, G, L]
+            lead = T.shape[:-3]
+            n_k, G = T.shape[-3], T.shape[-2]
+            T = T.reshape(-1, n_k * G, Lc)
+            out = T.new_empty(T.shape[0], Gn, Lc)
+            f = F[k][heads]  # [G', W]
+            step = max(1, STEP_BLOCK // max(1, T.shape[0] * Lc))
+            for s in range(0, Gn, step):
+                e = min(Gn, s + step)
+                o = out[:, s:e]
+                torch.mul(T.index_select(1, cols[s:e, 0]), f[None, s:e, 0, None], out=o)
+                for w in range(1, W):  # [P, c, L] row gathers and one fused multiply-add each
+                    o.addcmul_(T.index_select(1, cols[s:e, w]), f[None, s:e, w, None])
+            rem.pop(pos)
+            T = out.reshape(*lead, Gn, Lc)
+        if plan["box"] is None:
+            return T.reshape(-1, Lc)
+        box = plan["box"]
+        flat = T.reshape(-1, Lc)  # [∏ n_rem · G_t, L]
+        G = box["heads"].shape[0]
+        S = box["size"]
+        out = flat.new_empty(G, Lc)
+        step = max(1, STEP_BLOCK // max(1, S * max(Lc, 8)))
+        for s in range(0, G, step):
+            e = min(G, s + step)
+            idx, fac = self._box_rows(box, F, s, e)  # [c, S]
+            torch.bmm(fac[:, None, :], flat[idx], out=out[s:e, None])
+        return out
+
+    def _box_rows(self, box: dict, F: List[torch.Tensor], s: int, e: int):
+        """(flat index [c, S], factor product [c, S]) of the window boxes of tuples s..e."""
+        heads = box["heads"][s:e]  # [c, len(axes) + 1]: axis-rows, then the tuple index g_t
+        c = heads.shape[0]
+        idx = heads[:, -1:].clone()
+        fac = torch.ones(c, 1, dtype=F[0].dtype, device=F[0].device)
+        # the flat layout of T: remaining axes in order, then G_t
+        G_t = box["groups_before"]
+        for i, d in enumerate(box["axes"]):
+            stride = G_t * math.prod(self.grid.cells[a] for a in box["axes"][i + 1:])
+            a = heads[:, i]
+            W = F[d].shape[1]
+            col = self.starts[d][a][:, None] + torch.arange(W, device=a.device)
+            idx = (idx[:, :, None] + (col * stride)[:, None, :]).reshape(c, -1)
+            fac = (fac[:, :, None] * F[d][a][:, None, :]).reshape(c, -1)
+        return idx, fac
+
+    def dense_axis(self, d: int, upper: bool) -> torch.Tensor:
+        """[R_d, n_d] the factors of axis d scattered into the whole axis (zeros elsewhere)."""
+        F = self.upper[d] if upper else self.lower[d]
         R, W = F.shape
         out = torch.zeros(R, self.grid.cells[d], dtype=F.dtype, device=F.device)
         col = self.starts[d][:, None] + torch.arange(W, device=F.device)
         return out.scatter_(1, col, F)
 
-    def contract(self, values: torch.Tensor, which: str) -> torch.Tensor:
-        """Σ_j P(j | r) values[l, j] for every row with P = P̲ (``lower``) or P̄ (``upper``).
-
-        Separable: one axis at a time, as the exact SSR kernel does (DESIGN §4).
-
-        Args:
-            values: [L, N]. Returns: [L, U·N].
-        """
-        return self.contract_tuples(values, which)[:, self._separable_plan()["ids"]]
-
-    def contract_tuples(self, values: torch.Tensor, which: str) -> torch.Tensor:
-        """:meth:`contract` per distinct tuple of axis-rows, [L, G]; row r is column
-        ``tuple_ids[r]`` (rows with equal tuples have equal bounds)."""
-        plan = self._separable_plan()
-        grid, dim = self.grid, self.grid.dim
-        L = values.shape[0]
-        M = plan[which]
-        T = values.reshape(-1, grid.cells[-1]) @ M[-1].T
-        T = T.reshape(L, *grid.cells[:-1], -1)
-        for k in range(dim - 2, -1, -1):
-            heads, tails = plan["heads"][k], plan["tails"][k]
-            if plan["full"][k]:
-                P = torch.matmul(M[k], T)
-                T = P.reshape(*P.shape[:-2], -1)
-                if plan["pick"][k] is not None:
-                    T = T[..., plan["pick"][k]]
-            else:
-                Fk = M[k][heads].T  # [n_k, G]
-                out = T.new_empty(*T.shape[:-2], Fk.shape[1])
-                for s in range(0, Fk.shape[1], 1 << 14):
-                    e = min(Fk.shape[1], s + (1 << 14))
-                    out[..., s:e] = torch.einsum("...jg,jg->...g", T[..., tails[s:e]], Fk[:, s:e])
-                T = out
-        return T.reshape(L, -1)
-
     @property
     def tuple_ids(self) -> torch.Tensor:
         """[U·N] the column of each row in :meth:`contract_tuples`."""
-        return self._separable_plan()["ids"]
+        return self.plan()["ids"]
 
-    def _separable_plan(self) -> dict:
-        if self._plan is None:
-            dim = self.grid.dim
-            plan = {"lower": [self.dense_axis(d, "lower") for d in range(dim)],
-                    "upper": [self.dense_axis(d, "upper") for d in range(dim)],
-                    "heads": [None] * dim, "tails": [None] * dim, "full": [False] * dim,
-                    "pick": [None] * dim}
-            ids = self.rows[dim - 1]
-            sizes = [0] * dim
-            sizes[dim - 1] = self.lower[dim - 1].shape[0]
-            for k in range(dim - 2, -1, -1):
-                pairs = torch.stack([self.rows[k], ids], dim=1)
-                uniq, ids = torch.unique(pairs, dim=0, return_inverse=True)
-                plan["heads"][k], plan["tails"][k] = uniq[:, 0], uniq[:, 1]
-                sizes[k] = uniq.shape[0]
-                full = self.lower[k].shape[0] * sizes[k + 1]
-                plan["full"][k] = full <= 8 * sizes[k]
-                pick = uniq[:, 0] * sizes[k + 1] + uniq[:, 1]
-                # all pairs used: torch.unique's sorted pairs are the GEMM's own layout
-                if not (full == sizes[k] and torch.equal(pick, torch.arange(full, device=pick.device))):
-                    plan["pick"][k] = pick
-            plan["ids"] = ids
-            self._plan = plan
+    def plan(self) -> dict:
+        """The contraction order of :meth:`contract_columns` (computed once, cached).
+
+        Greedy: among the axes left, contract next the one whose step costs least, P·G'·W_k
+        multiply-adds per value vector (P the cells of the other axes left, G' the distinct
+        tuples of axis-rows after the step); after each step, compare with finishing the
+        remaining axes by one window-box gather per distinct tuple (G_final · ∏ W of the axes
+        left) and keep the cheapest split. Coupled dynamics (every mean coordinate depends on
+        every state coordinate) make every row its own tuple and the box gather wins; the
+        integrator chain and BAS share axis-rows and the steps win.
+
+        Returns a dict: ``steps`` (axis, heads, cols, window), ``box`` (or None), ``ids`` [U·N],
+        ``groups``, ``cost`` (multiply-adds per value vector), ``bytes_per_column``.
+        """
+        if self._plan is not None:
+            return self._plan
+        dim, cells = self.grid.dim, list(self.grid.cells)
+        dev = self.device
+        Wd = [int(f.shape[1]) for f in self.lower]
+        R = self.n_inputs * self.n_cells
+        all_rows = torch.stack(self.rows, dim=1)  # [U·N, d]
+        final, final_ids = torch.unique(all_rows, dim=0, return_inverse=True)
+        G_final = final.shape[0]
+        # greedy sequence of steps
+        ids = torch.zeros(R, dtype=torch.long, device=dev)
+        G = 1
+        rem = list(range(dim))
+        seq = []  # (axis, uniq pairs, new ids, G_new, cost)
+        while rem:
+            best = None
+            for k in rem:
+                pairs = self.rows[k] * G + ids
+                uniq, inv = torch.unique(pairs, return_inverse=True)
+                P = math.prod(cells[a] for a in rem if a != k)
+                cost = _step_cost(P, uniq.shape[0], Wd[k], self.lower[k].shape[0], G, cells[k])
+                if best is None or cost < best[4]:
+                    best = (k, uniq, inv, G, cost)
+            k, uniq, inv, G_prev, cost = best
+            seq.append(best)
+            rem.remove(k)
+            ids, G = inv, uniq.shape[0]
+        # the cheapest split: t steps, then the box gather over the axes left
+        acc, best_t, best_cost = 0, None, None
+        for t in range(dim + 1):
+            left = sorted(set(range(dim)) - {s[0] for s in seq[:t]})
+            box_cost = G_final * math.prod(Wd[a] for a in left) if left else 0
+            total = acc + box_cost
+            if best_cost is None or total < best_cost:
+                best_t, best_cost = t, total
+            if t < dim:
+                acc += seq[t][4]
+        steps, ids, G = [], torch.zeros(R, dtype=torch.long, device=dev), 1
+        mem = self.n_cells  # elements per value vector of the largest live tensors
+        rem = list(range(dim))
+        for k, uniq, inv, G_prev, cost in seq[:best_t]:
+            heads, tails = uniq // G_prev, uniq % G_prev
+            cols = (self.starts[k][heads][:, None] + torch.arange(Wd[k], device=dev)) * G_prev \
+                + tails[:, None]  # [G', W] into the flattened (n_k, G) of the step's input
+            P = math.prod(cells[a] for a in rem if a != k)
+            R_k = self.lower[k].shape[0]
+            dense = _dense_step(uniq.shape[0], Wd[k], R_k, G_prev, cells[k])
+            mem = max(mem, P * cells[k] * G_prev * 2 + P * uniq.shape[0]
+                      + (P * R_k * G_prev if dense else 0))
+            if dense and uniq.shape[0] == R_k * G_prev:  # every pair used, in GEMM order
+                dense = True
+            elif dense:
+                dense = uniq
+            steps.append({"axis": k, "heads": heads, "cols": cols, "window": Wd[k],
+                          "dense": dense if dense is not False else None})
+            rem.remove(k)
+            ids, G = inv, uniq.shape[0]
+        box = None
+        if rem:
+            # per final tuple: its axis-rows on the axes left and its index after the steps
+            g_t = torch.empty(G_final, dtype=torch.long, device=dev)
+            g_t[final_ids] = ids
+            heads = torch.cat([final[:, rem], g_t[:, None]], dim=1)
+            box = {"axes": rem, "heads": heads, "groups_before": G,
+                   "size": math.prod(Wd[a] for a in rem)}
+            mem = max(mem, math.prod(cells[a] for a in rem) * G + G_final)
+            ids, G = final_ids, G_final
+        self._plan = {"steps": steps, "box": box, "ids": ids, "groups": G, "cost": best_cost,
+                      "bytes_per_column": 8 * (mem + STEP_BLOCK // 64)}
         return self._plan
+
+
+#: a GEMM multiply-add costs about this fraction of a gathered one (2-core CPU, float64)
+GEMM_SPEEDUP = 32
+
+
+def _dense_step(G_new: int, W: int, R: int, G: int, n: int) -> bool:
+    """Whether a contraction step is cheaper as one GEMM over the whole axis ([R, n] times
+    [n, G], then the G_new used pairs of R·G) than as W row gathers per used pair."""
+    return R * G <= 8 * G_new and R * G * n <= GEMM_SPEEDUP * G_new * W
+
+
+def _step_cost(P: int, G_new: int, W: int, R: int, G: int, n: int) -> float:
+    """Multiply-adds per value vector of one step, in gathered-multiply-add units."""
+    if _dense_step(G_new, W, R, G, n):
+        return P * R * G * n / GEMM_SPEEDUP
+    return P * G_new * W
 
 
 # ------------------------------------------------------------------------------ bounds
@@ -280,7 +444,7 @@ def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.T
 
 def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
                 dtype: torch.dtype = torch.float64, device=None,
-                means: Optional[tuple] = None) -> IntervalKernel:
+                means: Optional[tuple] = None, lump: bool = False) -> IntervalKernel:
     """The IMDP abstraction of ``system`` on ``grid`` with inputs [U, m] (DESIGN §10).
 
     Args:
@@ -290,6 +454,12 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
             axes) that a window may leave out around the mean range; what it leaves out goes to
             the outside state (sound whatever its value).
         means: optional (lo, hi) [U, N, n] mean boxes (default :func:`mean_boxes`).
+        lump: move the window slabs whose lower bound is 0 into the outside state (their upper
+            mass is added to its upper bound), so that every listed transition has P̲ > 0, as
+            :func:`ssr_torch.storm.export_imdp_drn` and Storm's robust model checker need.
+            Sound but loose: nature may then send that mass to the value-0 outside state
+            instead of the neighbouring cells (on the integrator chain at 20³ it turns every
+            bound into 0). Off by default; on for the Storm cross-checks.
     Returns:
         the :class:`IntervalKernel`; the bounds are computed in float64 and stored in ``dtype``
         (lower bounds rounded down, upper bounds up).
@@ -335,7 +505,8 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         low, up = _mass_bounds(edges[col], edges[col + 1], mlo[:, None], mhi[:, None],
                                float(sigma[d]), slack)
         full_hi = full_hi * up.sum(dim=1)[inv]
-        up = torch.where(low > 0, up, torch.zeros_like(up))  # lump P̲ = 0 slabs into outside
+        if lump:  # lump P̲ = 0 slabs into outside
+            up = torch.where(low > 0, up, torch.zeros_like(up))
         kept_hi = kept_hi * up.sum(dim=1)[inv]
         r_lo, r_hi = _mass_bounds(edges[start], edges[start + W], mlo, mhi, float(sigma[d]),
                                   slack)
@@ -352,7 +523,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     out_hi = (1.0 - out_hi_prod + tiny + lumped).clamp(0.0, 1.0)
     return IntervalKernel(grid, np.asarray(inputs, dtype=np.float64), rows, starts, lowers,
                           uppers, _round(out_lo, dtype, True), _round(out_hi, dtype, False),
-                          lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass)
+                          lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass, lumped=lump)
 
 
 def _round(x: torch.Tensor, dtype: torch.dtype, down: bool) -> torch.Tensor:
@@ -505,6 +676,94 @@ class ImdpSynthesis:
         return self.solution.satisfaction[0].cpu().double().numpy().reshape(self.grid.cells)
 
 
+#: seconds per unit of :func:`plan_backup`'s cost models (measured on the loaded 2-core CPU,
+#: float64; only their ratio matters, for ``method="auto"``)
+SORT_COST, DUAL_COST = 1.0e-7, 1.2e-8
+
+
+@dataclass(frozen=True)
+class BackupPlan:
+    """The chosen backup of an IMDP value iteration and its memory plan.
+
+    Attributes:
+        method: ``sort`` or ``dual``.
+        seconds_sort, seconds_dual: rough seconds per sweep of each (cost models
+            :data:`SORT_COST`, :data:`DUAL_COST`; inf for one that does not fit).
+        bytes: the estimated peak of the iteration (state + the chosen backup's blocks).
+        sort_cells: cells per block of the sort backup; dual_states: DFA states per block of
+            the dual backup.
+    """
+
+    method: str
+    seconds_sort: float
+    seconds_dual: float
+    bytes: int
+    sort_cells: int
+    dual_states: int
+
+
+def _budget(memory_budget: Optional[int]) -> Optional[int]:
+    if memory_budget is not None:
+        return int(memory_budget)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024 * 3 // 4
+    except OSError:
+        pass
+    return None
+
+
+def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "auto",
+                levels: int = 16, memory_budget: Optional[int] = None) -> BackupPlan:
+    """Choose the backup and size its blocks to ``memory_budget`` bytes (None: 3/4 of the
+    available memory), or refuse before allocating anything with the estimate.
+
+    Memory: the state (values, W, the expectations [Qa, U, N]) is fixed; the sort backup
+    needs about 8 temporaries of Qa·U·S·C elements per block of C cells (C ≥ 1); the dual one
+    (2K − 1 value vectors per DFA state, :meth:`IntervalKernel.plan`) needs its level vectors
+    [N, K], its outputs [G, K] and one step's intermediates per DFA state of a block.
+    Cost (per sweep): sort ∝ Qa·U·N·S (gathers, a sort, cumulative sums), dual ∝
+    (2K − 1)·Qa·(the plan's multiply-adds per vector).
+    """
+    U, N, S = kernel.n_inputs, kernel.n_cells, kernel.successors_per_row
+    Qa = max(1, int(active_states))
+    e = 8
+    fixed = e * (4 * Qa * N + 2 * Qa * U * N) + e * (len(kernel.rows) + 2) * U * N
+    budget = _budget(memory_budget)
+    room = None if budget is None else budget - fixed
+    # sort
+    per_cell = 8 * e * Qa * U * S
+    sort_cells = N if room is None else min(N, room // per_cell, max(1, SORT_BLOCK // (Qa * U * S)))
+    sort_s = SORT_COST * Qa * U * N * S if sort_cells >= 1 else math.inf
+    sort_cells = max(1, min(N, SORT_BLOCK // max(1, Qa * U * S))) if room is None else sort_cells
+    # dual
+    K = int(levels)
+    dual_s, dual_states, per_state = math.inf, 0, 0
+    if method in ("auto", "dual"):
+        p = kernel.plan()
+        per_state = e * (2 * N * K + 2 * p["groups"] * K) + p["bytes_per_column"] * K
+        dual_states = Qa if room is None else int(min(Qa, room // max(1, per_state)))
+        if dual_states >= 1:
+            dual_s = DUAL_COST * (2 * K - 1) * Qa * p["cost"]
+    if method == "auto":
+        method = "sort" if sort_s <= dual_s else "dual"
+    if method not in ("sort", "dual"):
+        raise InputError("abstraction.imdp_method", f"must be sort, dual or auto, got {method!r}")
+    fits = sort_s < math.inf if method == "sort" else dual_s < math.inf
+    need = fixed + (per_cell if method == "sort" else per_state)
+    if not fits:
+        raise InputError("solver.memory_budget",
+                         f"the IMDP iteration ({method}) needs at least {need / 2**30:.2f} GiB "
+                         f"({fixed / 2**30:.2f} GiB state + one block) but "
+                         f"{budget / 2**30:.2f} GiB are allowed; fewer cells (grid.cells), "
+                         "fewer inputs (grid.inputs_per_axis), fewer levels "
+                         "(abstraction.imdp_levels) or a larger solver.memory_budget help")
+    used = fixed + (sort_cells * per_cell if method == "sort" else dual_states * per_state)
+    return BackupPlan(method, sort_s, dual_s, int(used), int(sort_cells), int(dual_states))
+
+
 def imdp_value_iteration(
     kernel: IntervalKernel,
     successors: torch.Tensor,
@@ -520,6 +779,7 @@ def imdp_value_iteration(
     progress: Optional[bool] = None,
     callback: Optional[Callable[[int, float], None]] = None,
     policy: Optional[torch.Tensor] = None,
+    memory_budget: Optional[int] = None,
 ) -> ValueIterationResult:
     """Robust value iteration over the IMDP × DFA product from V_0 = 0 (DESIGN §6, §10).
 
@@ -535,12 +795,15 @@ def imdp_value_iteration(
         successors: [Q, Q, N] bool τ̄ on whole cells (:func:`imdp_successors`).
         accepting: [Q] bool.
         method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
-            ``dual`` (levels; separable, cost ∝ levels × an SSR exact-kernel sweep) or ``auto``
-            (sort when U·N·S ≤ 2·10⁶).
+            ``dual`` (levels; cost ∝ levels × :meth:`IntervalKernel.plan`'s multiply-adds) or
+            ``auto`` (the cheaper of the two by :func:`plan_backup`'s cost models).
         levels: number of levels λ of the dual backup (evenly spaced on [0, max W]).
-        block: elements per temporary of the sort backup (memory: about 6 such tensors).
+        block: elements per temporary of the sort backup (at most; the memory plan may use
+            fewer).
         policy: [1 or B, Q, N] a stationary policy to evaluate instead of maximising (for the
             H-step bound of a controller with ``tol=0, max_iter=H``).
+        memory_budget: bytes the iteration may use (None: 3/4 of the available memory); a run
+            that cannot fit is refused before the iteration (:func:`plan_backup`).
     Returns:
         a :class:`ValueIterationResult` with B = 1 (value [1, Q, N], policy, satisfaction
         [1, N], ...), ``memory`` None.
@@ -548,9 +811,7 @@ def imdp_value_iteration(
     dev, dt = kernel.device, kernel.dtype
     U, N = kernel.n_inputs, kernel.n_cells
     S = kernel.successors_per_row
-    if method == "auto":
-        method = "sort" if U * N * S <= 2 * 10**6 else "dual"
-    if method not in ("sort", "dual"):
+    if method not in ("sort", "dual", "auto"):
         raise InputError("abstraction.imdp_method", f"must be sort, dual or auto, got {method!r}")
     if levels < 1:
         raise InputError("abstraction.imdp_levels", f"must be ≥ 1, got {levels}")
@@ -562,7 +823,9 @@ def imdp_value_iteration(
         active[sink] = False
     act_idx = torch.nonzero(active).flatten()
     Qa = len(act_idx)
-    margin = kernel.rounding_margin
+    bplan = plan_backup(kernel, Qa, method=method, levels=levels, memory_budget=memory_budget)
+    method = bplan.method
+    margin = kernel.rounding_margin if method == "sort" else kernel.dual_margin
     vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
     succ_act = successors[act_idx]
@@ -570,9 +833,9 @@ def imdp_value_iteration(
     active_succ = succ_act[:, act_idx]
     fixed_pol = None if policy is None else (
         torch.as_tensor(policy, device=dev).long()[0, act_idx])  # [Qa, N]
-    cells_per_block = max(1, block // max(1, U * S * Qa))
+    cells_per_block = max(1, min(bplan.sort_cells, block // max(1, U * S * Qa)))
     if method == "dual":  # the outside upper bound per tuple (equal for rows of one tuple)
-        out_hi_t = kernel.out_upper.new_empty(int(kernel.tuple_ids.max()) + 1)
+        out_hi_t = kernel.out_upper.new_empty(kernel.plan()["groups"])
         out_hi_t[kernel.tuple_ids] = kernel.out_upper
 
     def expectations_sort(Wv: torch.Tensor, cs: slice) -> torch.Tensor:
@@ -586,17 +849,28 @@ def imdp_value_iteration(
         return E.reshape(Qa, U, c1 - c0)
 
     def expectations_dual(Wv: torch.Tensor) -> torch.Tensor:
-        """[Qa, U, N] D(λ) maximised over the levels (a lower bound of the exact backup)."""
-        lam = _levels(Wv, levels)  # [Qa, K], λ_0 = 0
-        K = lam.shape[1]
-        A = (Wv[:, None, :] - lam[:, :, None]).clamp(min=0.0).reshape(Qa * K, N)
-        D = kernel.contract_tuples(A, "lower")
-        D = D.reshape(Qa, K, D.shape[-1])  # [Qa, K, G] per distinct tuple of axis-rows
-        if K > 1:  # (λ − W)⁺ = 0 at λ = 0
-            B = (lam[:, 1:, None] - Wv[:, None, :]).clamp(min=0.0).reshape(Qa * (K - 1), N)
-            D[:, 1:] -= kernel.contract_tuples(B, "upper").reshape(Qa, K - 1, -1)
-            D[:, 1:] += lam[:, 1:, None] * (1.0 - out_hi_t)[None, None]
-        return D.amax(dim=1)[:, kernel.tuple_ids].reshape(Qa, U, N)
+        """[Qa, U, N] D(λ) maximised over the levels (a lower bound of the exact backup),
+        DFA states in blocks of ``bplan.dual_states``."""
+        lam_all = _levels(Wv, levels)  # [Qa, K], λ_0 = 0
+        K = lam_all.shape[1]
+        ids = kernel.tuple_ids
+        E = Wv.new_empty(Qa, U * N)
+        for q0 in range(0, Qa, bplan.dual_states):
+            q1 = min(Qa, q0 + bplan.dual_states)
+            qs = q1 - q0
+            WT = Wv[q0:q1].T  # [N, qs]
+            lam = lam_all[q0:q1]  # [qs, K]
+            A = (WT[:, :, None] - lam[None]).clamp_(min=0.0).reshape(N, qs * K)
+            D = kernel.contract_columns(A, "lower", budget=None).reshape(-1, qs, K)
+            del A
+            if K > 1:  # (λ − W)⁺ = 0 at λ = 0
+                B = (lam[None, :, 1:] - WT[:, :, None]).clamp_(min=0.0).reshape(N, qs * (K - 1))
+                D[:, :, 1:] -= kernel.contract_columns(B, "upper", budget=None).reshape(
+                    -1, qs, K - 1)
+                del B
+                D[:, :, 1:] += lam[None, :, 1:] * (1.0 - out_hi_t)[:, None, None]
+            E[q0:q1] = D.amax(dim=2)[ids].T  # [qs, U·N]
+        return E.reshape(Qa, U, N)
 
     def backup(V: torch.Tensor, with_policy: bool):
         Wv = _worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
@@ -642,12 +916,16 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                     tol: float = 1e-6, max_iter: int = 10_000, method: str = "auto",
                     levels: int = 16, window_mass: float = 1e-9,
                     dtype: torch.dtype = torch.float64, device=None,
-                    progress: Optional[bool] = None, callback=None) -> ImdpSynthesis:
+                    progress: Optional[bool] = None, callback=None,
+                    memory_budget: Optional[int] = None, lump: bool = False) -> ImdpSynthesis:
     """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
 
     Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
-    ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device)
-    and :func:`imdp_value_iteration` (tol, max_iter, method, levels, progress, callback).
+    ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device,
+    lump)
+    and :func:`imdp_value_iteration` (tol, max_iter, method, levels, progress, callback,
+    memory_budget: bytes, None for 3/4 of the available memory; ``method="auto"`` picks the
+    cheaper backup by :func:`plan_backup`).
 
     Args:
         system: the plant (diagonal Σ; a nonlinear f must run on intervals).
@@ -665,15 +943,18 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     succ = imdp_successors(system, grid, regions, dfa)
     seconds["spec_labels"] = time.perf_counter() - t
     t = time.perf_counter()
-    kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype, device=device)
+    kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype, device=device,
+                         lump=lump)
     seconds["bounds"] = time.perf_counter() - t
-    S = kernel.successors_per_row
-    chosen = method if method != "auto" else (
-        "sort" if len(U) * grid.n_cells * S <= 2 * 10**6 else "dual")
     t = time.perf_counter()
-    sol = imdp_value_iteration(kernel, succ, torch.tensor(dfa.accepting), initial=dfa.initial,
+    acc = torch.tensor(dfa.accepting)
+    Qa = int((~acc).sum()) - (0 if dfa.sink is None or bool(acc[dfa.sink]) else 1)
+    chosen = plan_backup(kernel, Qa, method=method, levels=levels,
+                         memory_budget=memory_budget).method
+    sol = imdp_value_iteration(kernel, succ, acc, initial=dfa.initial,
                                sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
-                               levels=levels, progress=progress, callback=callback)
+                               levels=levels, progress=progress, callback=callback,
+                               memory_budget=memory_budget)
     seconds["value_iteration"] = time.perf_counter() - t
     return ImdpSynthesis(system, grid, U, kernel, dfa, succ, sol, chosen, seconds)
 

@@ -77,9 +77,10 @@ def containment_violations(system, grid, kernel, seed=0, n_rows=40, samples=64):
     bad = 0
     for k, (P, out) in enumerate(sampled_probabilities(system, grid, kernel, rows, samples, rng)):
         l, h = lo[k].numpy(), hi[k].numpy()
-        # listed successors with P̲ = 0 are lumped into the outside state (their P̄ is 0)
-        lumped = (P * (l == 0)[None]).sum(axis=1)
-        listed = np.where((l == 0)[None], 0.0, P)
+        # with kernel.lumped, listed successors with P̲ = 0 are in the outside state (P̄ = 0)
+        gone = (l == 0) & (h == 0) if kernel.lumped else np.zeros(len(l), dtype=bool)
+        lumped = (P * gone[None]).sum(axis=1)
+        listed = np.where(gone[None], 0.0, P)
         bad += int((listed < l[None]).sum() + (listed > h[None]).sum())
         o = out + lumped
         tol = 1e-13  # the test's own rounding of 1 − Σ P
@@ -90,9 +91,10 @@ def containment_violations(system, grid, kernel, seed=0, n_rows=40, samples=64):
 
 @pytest.mark.parametrize("case", [linear_case(10), linear_case(40), vanderpol_case(12),
                                   vanderpol_case(30)], ids=["lin10", "lin40", "vdp12", "vdp30"])
-def test_bounds_contain_sampled_probabilities(case):
+@pytest.mark.parametrize("lump", [False, True], ids=["kept", "lumped"])
+def test_bounds_contain_sampled_probabilities(case, lump):
     system, grid, _, _, ipa = case
-    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa), lump=lump)
     assert containment_violations(system, grid, k) == 0
     # the bounds are not vacuous: most listed rows have real mass bounds
     assert float(k.lower[0].sum(dim=1).max()) > 0.3
@@ -192,7 +194,7 @@ def test_agrees_with_storm(tmp_path, case):
 
     system, grid, f, regions, ipa = case
     r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
-                        tol=1e-10, max_iter=100_000)
+                        tol=1e-10, max_iter=100_000, lump=True)  # the export needs P̲ > 0
     assert r.solution.converged
     active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
                              r.dfa.sink)
@@ -208,8 +210,10 @@ def test_storm_catches_a_wrong_kernel(tmp_path):
 
     system, grid, f, regions, ipa = linear_case(10)
     small, *_ = linear_case(10, radius=0.0)
-    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10)
-    wrong = synthesize_imdp(small, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10,
+                        lump=True)
+    wrong = synthesize_imdp(small, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10,
+                            lump=True)
     active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
                              r.dfa.sink)
     storm = storm_imdp_values(tmp_path / "imdp.drn")
