@@ -7,10 +7,19 @@ centre of cell j, so the per-axis probability of landing in cell j + δ depends 
     K_φ[δ] = Φ((δh + h/2 − φh/s)/σ) − Φ((δh − h/2 − φh/s)/σ),   |δ| ≤ w.
 
 E[V(x̃⁺) | x̃, ũ] is then the correlation C_φ(j) = Σ_δ ∏_d K_{φ_d}[δ_d] V(j + δ) of V with one of
-s^d separable kernels, read at the snapped index j of the row. Each sweep computes every C_φ
-once, axis by axis (by FFT or direct 1-D convolution, whichever the window size favours), on
-the grid padded by w cells of zeros (the outside state), and then gathers one entry per
-(input, cell). The cost per sweep is O(s^d · N log n) plus the O(U · N) gather.
+s^d separable kernels, read at the snapped index j of the row. Each sweep computes the C_φ
+axis by axis and then gathers one entry per (input, cell). Values outside the grid are 0 (the
+outside state), so C_φ(j) is only non-zero for −w ≤ j < n + w (the padded range).
+
+Only the indices that some row reads are computed: per axis a, the snapped indices of all rows
+lie in [j_lo, j_hi] (rounding is monotone, so these are the indices of the extreme means), and
+pass a produces C along axis a on that sub-range only, R_a = j_hi − j_lo + 1 entries (clipped to
+the padded range) per phase. The means of a bounded or contracting system hit a small part of
+the padded range (BAS at 50·50·20·20 cells: R = 85·85·6·9 of 102·102·48·42). Pass a is either
+a GEMM with the banded Toeplitz matrix T_a [s·R_a, n_a] (``direct``: exact sums of the window's
+non-negative products) or an FFT correlation computed in chunks of lines (``fft``: long
+windows); ``auto`` picks the cheaper by a measured cost model. The prepared tensor is
+[L, ∏_a s·R_a] with axis a's coordinate φ_a·R_a + (j_a + w_a − r0_a).
 
 The snapping moves the mean by at most h/(2s) per axis; that error, r_s in the whitened norm,
 enters ε2/δ2 (``similarity.stage2_linear(..., snap=s)``), so the certificate stays sound.
@@ -19,7 +28,8 @@ enters ε2/δ2 (``similarity.stage2_linear(..., snap=s)``), so the certificate s
 from __future__ import annotations
 
 import math
-from typing import List
+from dataclasses import dataclass
+from typing import List, Optional, Tuple
 
 import torch
 
@@ -28,12 +38,17 @@ from . import (Kernel, factor_error, gamma, interval_mass, register, take_rows,
                unit_roundoff)
 from .exact import window_halfwidth
 
-__all__ = ["ConvKernel", "snap_means", "fft_error"]
+__all__ = ["ConvKernel", "snap_means", "fft_error", "ConvLayout", "conv_layout"]
 
-#: direct 1-D convolution when the window has at most this many taps, FFT above
-DIRECT_MAX_TAPS = 48
 #: rows (input × cell pairs) per chunk when building the gather index
-INDEX_CHUNK = 1 << 21
+INDEX_CHUNK = 1 << 19
+#: bytes of FFT temporaries per chunk of lines in an FFT axis pass
+FFT_CHUNK_BYTES = 1 << 27
+#: cost model of ``auto`` (seconds, measured on the 2-core CPU, float64; experiments/benchmark.py):
+#: a GEMM pass costs about GEMM_NS_PER_FMA·n·s·R per line, an FFT pass
+#: FFT_NS_PER_POINT·(1 + s)·L·log2(L) (one forward, s inverse transforms of length L)
+GEMM_NS_PER_FMA = 0.06
+FFT_NS_PER_POINT = 2.0
 #: assumed accuracy of the FFT libraries' twiddle factors, in units of u (``fft_error``)
 TWIDDLE_ULPS = 8.0
 #: γ_c of one radix-2 level of the FFT error bound (Higham's butterfly needs c = 4; ``fft_error``)
@@ -58,6 +73,18 @@ def fft_error(L: int, dtype: torch.dtype) -> float:
     return math.inf if x >= 1.0 else x / (1.0 - x)
 
 
+def _lattice(grid, means: torch.Tensor, snap: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """k = round((m − c_0)/(h/s)) as float64 (exact integers), with c_0 and h/s, [..., d].
+
+    The one formula of the snapping: :func:`snap_means` (and so the controller's coupling,
+    :mod:`ssr_torch.refinement`) and the kernel's gather index both use it. Every step
+    (subtraction, division by a positive constant, rounding) is monotone in m.
+    """
+    h = torch.as_tensor(grid.width, dtype=torch.float64, device=means.device)
+    c0 = torch.as_tensor(grid.lo, dtype=torch.float64, device=means.device) + h / 2
+    return torch.round((means.to(torch.float64) - c0) / (h / snap)), c0, h
+
+
 def snap_means(grid, means: torch.Tensor, snap: int) -> tuple:
     """Round means to the lattice c_0 + k·h/s.
 
@@ -66,9 +93,8 @@ def snap_means(grid, means: torch.Tensor, snap: int) -> tuple:
     Returns:
         (snapped means [..., d] float64, cell index j [..., d] long, phase φ [..., d] long).
     """
-    h = torch.as_tensor(grid.width, dtype=torch.float64, device=means.device)
-    c0 = torch.as_tensor(grid.lo, dtype=torch.float64, device=means.device) + h / 2
-    k = torch.round((means.to(torch.float64) - c0) / (h / snap)).long()
+    kf, c0, h = _lattice(grid, means, snap)
+    k = kf.long()
     j = torch.div(k, snap, rounding_mode="floor")
     phase = k - snap * j
     return c0 + k.to(torch.float64) * (h / snap), j, phase
@@ -90,6 +116,97 @@ def _fast_length(n: int) -> int:
     return best
 
 
+@dataclass(frozen=True)
+class ConvLayout:
+    """Sizes of a conv kernel, known before anything large is allocated (:func:`conv_layout`).
+
+    Attributes (one entry per axis a):
+        halfwidth: w_a; padded: n_a + 2w_a; start: r0_a, the first padded index computed;
+        extent: R_a, the padded indices computed per phase; methods: ``direct`` or ``fft``;
+        nfft: FFT length of the axis.
+    """
+
+    cells: tuple
+    snap: int
+    halfwidth: tuple
+    padded: tuple
+    start: tuple
+    extent: tuple
+    methods: tuple
+    nfft: tuple
+    n_rows: int
+    order: tuple
+
+    @property
+    def out_sizes(self) -> list:
+        """[d + 1] sizes per value vector of X_i, the tensor after the first i passes in
+        ``order`` (X_0 = the values)."""
+        sizes = list(self.cells)
+        out = [math.prod(sizes)]
+        for a in self.order:
+            sizes[a] = self.snap * self.extent[a]
+            out.append(math.prod(sizes))
+        return out
+
+    def prepared_entries(self) -> int:
+        """Entries per value vector of the prepared tensor: ∏ s·R_a plus the zero slot."""
+        return self.out_sizes[-1] + 1
+
+    def pass_peak_entries(self) -> int:
+        """The most entries per value vector alive during :meth:`ConvKernel.prepare`: input and
+        output of a pass (FFT passes: plus their transposed copies; the chunked transforms'
+        temporaries are counted by :meth:`ConvKernel.prepared_bytes`), then X_d and the
+        prepared copy."""
+        X = self.out_sizes
+        peak = X[-1] + self.prepared_entries()
+        for i, a in enumerate(self.order):
+            peak = max(peak, (2 if self.methods[a] == "fft" else 1) * (X[i] + X[i + 1]))
+        return peak
+
+
+def conv_layout(grid, means: torch.Tensor, sigma, *, snap: int = 1, window_mass: float = 1e-9,
+                method: str = "auto") -> ConvLayout:
+    """The window, the computed index range and the method of every axis (cheap: one min and
+    max over the means, [U, N, d]); :class:`ConvKernel` and the memory estimate share it."""
+    if int(snap) != snap or snap < 1:
+        raise InputError("solver.snap", f"must be a positive integer, got {snap}")
+    if not (0.0 < window_mass < 1.0):
+        raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
+    if method not in ("auto", "fft", "direct"):
+        raise InputError("solver.conv_method", f"must be auto, fft or direct, got {method!r}")
+    s = int(snap)
+    U, N, d = means.shape
+    h = grid.width
+    # +1: the snapped mean may sit up to h(s−1)/s beyond the centre of its cell
+    halfwidth = [window_halfwidth(float(sigma[a]), float(h[a]), window_mass / d) + 1
+                 for a in range(d)]
+    padded = [n + 2 * w for n, w in zip(grid.cells, halfwidth)]
+    flat = means.reshape(-1, d)
+    ext = torch.stack([flat.amin(0), flat.amax(0)]) if flat.shape[0] else torch.zeros(2, d)
+    kf, _, _ = _lattice(grid, ext, s)
+    jlo, jhi = torch.floor(kf / s).tolist()  # exact: |k| < 2^52
+    start, extent, methods, nfft = [], [], [], []
+    for a in range(d):
+        P, w, n = padded[a], halfwidth[a], grid.cells[a]
+        r0 = int(min(max(jlo[a] + w, 0), P - 1))
+        r1 = int(max(min(jhi[a] + w, P - 1), r0)) + 1
+        start.append(r0)
+        extent.append(r1 - r0)
+        L = _fast_length(n + 2 * w)
+        nfft.append(L)
+        if method != "auto":
+            methods.append(method)
+        else:
+            gemm = GEMM_NS_PER_FMA * n * s * (r1 - r0)
+            fft = FFT_NS_PER_POINT * (1 + s) * L * math.log2(max(L, 2))
+            methods.append("direct" if gemm <= fft else "fft")
+    # the passes that shrink the tensor most (s·R_a / n_a smallest) first: every later pass
+    # then works on fewer lines (BAS 50·50·20·20: x3, x4 first, 20× less work than in order)
+    order = sorted(range(d), key=lambda a: (s * extent[a] / grid.cells[a], a))
+    return ConvLayout(tuple(grid.cells), s, tuple(halfwidth), tuple(padded), tuple(start),
+                      tuple(extent), tuple(methods), tuple(nfft), U * N, tuple(order))
+
+
 @register("conv")
 class ConvKernel(Kernel):
     """Snapped-convolution kernel. Options: ``snap`` (s, default 1), ``window_mass`` (default
@@ -98,27 +215,23 @@ class ConvKernel(Kernel):
     def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None, snap: int = 1,
                  window_mass: float = 1e-9, method: str = "auto") -> None:
         super().__init__(grid, means, sigma, dtype=dtype, device=device)
-        if int(snap) != snap or snap < 1:
-            raise InputError("solver.snap", f"must be a positive integer, got {snap}")
-        if not (0.0 < window_mass < 1.0):
-            raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
-        if method not in ("auto", "fft", "direct"):
-            raise InputError("solver.conv_method", f"must be auto, fft or direct, got {method!r}")
-        self.snap = s = int(snap)
+        lay = conv_layout(grid, means, self.sigma, snap=snap, window_mass=window_mass,
+                          method=method)
+        self.layout = lay
+        self.snap = s = lay.snap
         U, N, d = means.shape
         h = grid.width
-        # +1: the snapped mean may sit up to h(s−1)/s beyond the centre of its cell
-        self.halfwidth = [window_halfwidth(float(self.sigma[a]), float(h[a]), window_mass / d) + 1
-                          for a in range(d)]
-        self.padded = [n + 2 * w for n, w in zip(grid.cells, self.halfwidth)]
-        self.methods: List[str] = []
+        self.halfwidth, self.padded = list(lay.halfwidth), list(lay.padded)
+        self.methods: List[str] = list(lay.methods)
+        self.nfft: List[int] = list(lay.nfft)
         self.taps: List[torch.Tensor] = []  # per axis [s, 2w+1]: K_φ[δ], δ = −w..w
-        self.spectra: List[torch.Tensor] = []  # per axis [s, nfft//2+1] (FFT axes only)
-        self.half_mass: List[torch.Tensor] = []  # per axis [s, n+2w]: ½·(K_φ ⋆ 1_grid) (FFT axes)
-        self.nfft: List[int] = []
+        self.toeplitz: List[Optional[torch.Tensor]] = []  # direct axes: [s·R, n]
+        self.spectra: List[Optional[torch.Tensor]] = []  # FFT axes: [s, nfft//2+1]
+        self.half_mass: List[Optional[torch.Tensor]] = []  # FFT axes: [s, R], ½·(K_φ ⋆ 1_grid)
         kept = 1.0
         for a in range(d):
-            w, sig = self.halfwidth[a], float(self.sigma[a])
+            w, sig, n = self.halfwidth[a], float(self.sigma[a]), grid.cells[a]
+            r0, R = lay.start[a], lay.extent[a]
             delta = torch.arange(-w, w + 1, dtype=torch.float64, device=self.device)
             phi = torch.arange(s, dtype=torch.float64, device=self.device)[:, None]
             lo_z = (delta * h[a] - h[a] / 2 - phi * h[a] / s) / sig
@@ -126,58 +239,75 @@ class ConvKernel(Kernel):
             window = interval_mass((-w * h[a] - h[a] / 2 - phi[:, 0] * h[a] / s) / sig,
                                    (w * h[a] + h[a] / 2 - phi[:, 0] * h[a] / s) / sig)
             kept *= float(window.min())
-            taps = 2 * w + 1
-            m = method if method != "auto" else ("direct" if taps <= DIRECT_MAX_TAPS else "fft")
-            self.methods.append(m)
-            self.taps.append(K.to(dtype))
-            L = _fast_length(grid.cells[a] + 2 * w)
-            self.nfft.append(L)
-            if m == "fft":
+            Kd = K.to(dtype)
+            self.taps.append(Kd)
+            if self.methods[a] == "fft":
+                L = self.nfft[a]
                 # full convolution with g[t] = K[w − t]: y[m] = C(m − w), m = 0 .. n+2w−1
                 self.spectra.append(torch.fft.rfft(K.flip(-1), n=L).to(
                     torch.complex128 if dtype == torch.float64 else torch.complex64))
                 # the FFT correlates x − ½ (half the 2-norm, so half the FFT error bound) and
                 # adds back ½ times the correlation of the grid's indicator (a direct float64
                 # sum, on the CPU: cuDNN might pick an FFT algorithm)
-                ones = torch.ones(1, 1, grid.cells[a], dtype=torch.float64)
+                ones = torch.ones(1, 1, n, dtype=torch.float64)
                 B = torch.nn.functional.conv1d(torch.nn.functional.pad(ones, (2 * w, 2 * w)),
                                                K.cpu()[:, None, :])[0]
-                self.half_mass.append((0.5 * B).to(device=self.device, dtype=dtype))
+                self.half_mass.append((0.5 * B[:, r0:r0 + R]).to(device=self.device, dtype=dtype))
+                self.toeplitz.append(None)
             else:
+                # T[φ, m, i] = K_φ[i − (r0 + m) + 2w]: output m (padded index r0 + m) sums the
+                # window's values V[i], i ∈ [r0 + m − 2w, r0 + m] ∩ [0, n) (zeros elsewhere)
+                t = (torch.arange(n, device=self.device)[None, :]
+                     - torch.arange(r0, r0 + R, device=self.device)[:, None] + 2 * w)
+                inside = (t >= 0) & (t <= 2 * w)
+                T = torch.where(inside[None], Kd[:, t.clamp(0, 2 * w)], Kd.new_zeros(()))
+                self.toeplitz.append(T.reshape(s * R, n))
                 self.spectra.append(None)
                 self.half_mass.append(None)
         self.lost_mass_max = max(0.0, 1.0 - kept)
         self.terms_per_row = math.prod(min(n, 2 * w + 1) for n, w in zip(grid.cells, self.halfwidth))
+        self._build_index(means)
 
-        # the gather index, built in chunks of rows so that its temporaries stay small
-        w_t = torch.as_tensor(self.halfwidth, device=self.device)
-        P_t = torch.as_tensor(self.padded, device=self.device)
-        strides = torch.as_tensor([math.prod(self.padded[a + 1:]) for a in range(d)],
-                                  device=self.device)
-        phase_w = torch.as_tensor([s ** (d - 1 - a) for a in range(d)], device=self.device)
-        size = math.prod(self.padded)
-        self.phase_count = s ** d
-        self.zero_slot = self.phase_count * size
+    def _build_index(self, means: torch.Tensor) -> None:
+        """Gather index [U·N]: the flat position of each row's (phase, snapped index) in the
+        prepared tensor, or the zero slot (value 0) when the window misses the grid. Built in
+        chunks of rows so that its temporaries stay small."""
+        lay, s, d = self.layout, self.snap, self.grid.dim
+        U, N = means.shape[0], means.shape[1]
+        f = dict(dtype=torch.float64, device=self.device)
+        shift = torch.as_tensor([w - r0 for w, r0 in zip(lay.halfwidth, lay.start)], **f)
+        R = torch.as_tensor(lay.extent, **f)
+        sizes = [s * r for r in lay.extent]
+        strides = torch.as_tensor([math.prod(sizes[a + 1:]) for a in range(d)], **f)
+        self.zero_slot = math.prod(sizes)
         flat = means.reshape(U * N, d)
         self.index = torch.empty(U * N, dtype=torch.long, device=self.device)
         for r0 in range(0, U * N, INDEX_CHUNK):
-            rows = flat[r0:r0 + INDEX_CHUNK].to(self.device)
-            _, j, phase = snap_means(grid, rows, s)
-            pos = j + w_t  # index into the padded output, valid in [0, n + 2w)
-            valid = ((pos >= 0) & (pos < P_t)).all(dim=-1)
-            flat_idx = (phase * phase_w).sum(-1) * size + (pos.clamp(min=0) * strides).sum(-1)
-            self.index[r0:r0 + INDEX_CHUNK] = torch.where(valid, flat_idx, self.zero_slot)
+            kf, _, _ = _lattice(self.grid, flat[r0:r0 + INDEX_CHUNK].to(self.device), s)
+            j = torch.floor(kf / s)  # exact (|k| < 2^52), the same j as snap_means
+            pos = j + shift  # position in the computed range of each axis, valid in [0, R)
+            valid = ((pos >= 0) & (pos < R)).all(dim=-1)
+            coord = (kf - s * j) * R + pos  # φ·R + pos, exact integers in float64
+            flat_idx = (coord * strides).sum(-1)  # < 2^53: exact
+            self.index[r0:r0 + INDEX_CHUNK] = torch.where(
+                valid, flat_idx, float(self.zero_slot)).long()
+
+    @classmethod
+    def estimate(cls, grid, means, sigma, L: int, *, dtype=torch.float64, snap: int = 1,
+                 window_mass: float = 1e-9, method: str = "auto") -> dict:
+        """Bytes of the kernel before it is built: ``static`` (index, Toeplitz matrices,
+        spectra), ``build`` (temporaries of the constructor beyond the static part) and
+        ``prepared`` (:meth:`prepared_bytes` for L value vectors)."""
+        lay = conv_layout(grid, means, sigma, snap=snap, window_mass=window_mass, method=method)
+        e = torch.empty((), dtype=dtype).element_size()
+        return dict(static=_static_bytes(lay, e), build=_build_bytes(lay, len(grid.cells)),
+                    prepared=_prepared_bytes(lay, L, e))
 
     def static_bytes(self) -> int:
-        return 8 * self.index.numel()
+        return _static_bytes(self.layout, self.element_size)
 
     def prepared_bytes(self, L: int) -> int:
-        out = L * self.phase_count * math.prod(self.padded)
-        # peak of the axis passes: complex spectra of the widest pass (16 B per complex128)
-        peak = max(L * self.snap ** (a + 1) * math.prod(self.padded[:a]) *
-                   math.prod(self.grid.cells[a + 1:]) * (self.nfft[a] // 2 + 1) * 2
-                   for a in range(self.grid.dim))
-        return (out + peak) * self.element_size
+        return _prepared_bytes(self.layout, L, self.element_size)
 
     @property
     def expectation_error(self) -> float:
@@ -187,12 +317,14 @@ class ConvKernel(Kernel):
         values) with the float64 taps g of one phase (2w_a + 1 masses, ℓ1 error
         e = ``factor_error(2w_a + 1)`` against the exact ones, ‖g‖₁ ≤ 1 + e). The exact taps
         sum to ≤ 1, so the input error passes through unamplified: E_a = E + (error of the
-        pass). The gather is exact.
+        pass), composed in the order the passes run (``layout.order``). The gather is exact,
+        and so is computing only a sub-range of the outputs.
 
-        Direct pass: taps rounded to the dtype (e' = e + u(1 + e)), each output a sum of
-        k = min(n_a, 2w_a + 1) non-negative products (padding zeros are exact):
-        E_a = E + (1 + E)·(γ_k·(1 + e') + e'). On CUDA the sum is done tap by tap (not by cuDNN,
-        whose FFT and Winograd algorithms would break this componentwise bound).
+        Direct pass (a GEMM with the banded Toeplitz matrix T_a of the taps rounded to the
+        dtype, e' = e + u(1 + e)): each output is a dot product over n_a entries of which at
+        most k = min(n_a, 2w_a + 1) are non-zero; the exact zeros add nothing in any order,
+        blocking or FMA (0·x + y = y exactly), so it errs by ≤ γ_k·Σ|T̂||x̂| (Higham §3.1):
+        E_a = E + (1 + E)·(γ_k·(1 + e') + e').
 
         FFT pass: x' = fl(x − ½) (error ≤ u(½ + E)), z = IFFT(X ⊙ Ĝ) with X = FFT(x') of
         length L and Ĝ the spectrum of g computed in float64 and rounded to the dtype, then
@@ -214,7 +346,8 @@ class ConvKernel(Kernel):
         f64 = self.dtype == torch.float64
         c = math.sqrt(2.0) * gamma(2, u)
         E = 0.0
-        for n, w, L, m in zip(self.grid.cells, self.halfwidth, self.nfft, self.methods):
+        for a in self.layout.order:  # the passes' bounds compose in the order they run
+            n, w, L, m = self.grid.cells[a], self.halfwidth[a], self.nfft[a], self.methods[a]
             e = factor_error(2 * w + 1)
             g1 = 1.0 + e
             if m == "fft":
@@ -234,45 +367,72 @@ class ConvKernel(Kernel):
         return E
 
     def _axis_pass(self, X: torch.Tensor, a: int) -> torch.Tensor:
-        """Full 1-D convolution of X along axis ``a + 2`` with the s phase kernels of axis a.
-
-        X: [L, F, P_0..P_{a-1}, n_a, n_{a+1}..]  →  [L, F, s, P_0..P_a, n_{a+1}..] (a view:
-        the caller merges F and s, copying once).
-        """
-        n, w, s = self.grid.cells[a], self.halfwidth[a], self.snap
-        ax = a + 2
-        Xm = X.movedim(ax, -1)
-        shape = Xm.shape
-        rows = Xm.reshape(-1, n)
-        if self.methods[a] == "fft":
-            L = self.nfft[a]
-            X = torch.fft.rfft(rows - 0.5, n=L)  # zero padding beyond n: the outside state
-            Y = torch.fft.irfft(X[:, None, :] * self.spectra[a][None], n=L)[..., : n + 2 * w]
-            Y.add_(self.half_mass[a])
-        elif rows.is_cuda:  # tap by tap: a known order of summation (see expectation_error)
-            padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
-            K, m = self.taps[a], n + 2 * w
-            Y = padded[..., :m] * K[:, :1]
-            for t in range(1, 2 * w + 1):
-                Y.add_(padded[..., t:t + m] * K[:, t:t + 1])
-        else:
-            padded = torch.nn.functional.pad(rows, (2 * w, 2 * w))[:, None, :]
-            Y = torch.nn.functional.conv1d(padded, self.taps[a][:, None, :])
-        Y = Y.reshape(*shape[:-1], s, n + 2 * w)  # [L, F, ..., (rest), s, P_a]
-        return Y.movedim(-1, ax).movedim(-1, 2)  # [L, F, s, P.., P_a, rest..]
+        """Correlate axis ``a + 1`` of X with the s phase kernels of axis a, on the computed
+        range: X [L, M_0.., n_a, ..M_{d−1}] → [L, M_0.., s·R_a, ..M_{d−1}], M_b = s·R_b for
+        the axes done before (``layout.order``), n_b for the others."""
+        n, s, R = self.grid.cells[a], self.snap, self.layout.extent[a]
+        lead, tail = X.shape[:a + 1], X.shape[a + 2:]
+        A, Bt = math.prod(lead), math.prod(tail)
+        if self.methods[a] == "direct":
+            T = self.toeplitz[a]
+            if Bt == 1:
+                Y = X.reshape(A, n) @ T.T  # [A, s·R]
+            else:
+                Y = T @ X.reshape(A, n, Bt)  # [A, s·R, Bt] (T broadcast over A)
+            return Y.reshape(*lead, s * R, *tail)
+        L, w, r0 = self.nfft[a], self.layout.halfwidth[a], self.layout.start[a]
+        lines = X.reshape(A, n, Bt).transpose(1, 2).reshape(A * Bt, n)  # a copy unless Bt = 1
+        out = X.new_empty(A * Bt, s, R)
+        per_line = (L // 2 + 1) * 16 * (1 + s) + s * L * 8
+        step = max(1, FFT_CHUNK_BYTES // per_line)
+        spec, half = self.spectra[a], self.half_mass[a]
+        for c0 in range(0, A * Bt, step):
+            Z = torch.fft.rfft(lines[c0:c0 + step] - 0.5, n=L)  # zeros beyond n: outside state
+            Yc = torch.fft.irfft(Z[:, None, :] * spec[None], n=L)
+            torch.add(Yc[..., r0:r0 + R], half, out=out[c0:c0 + step])
+        out = out.reshape(A, Bt, s * R)
+        return (out if Bt == 1 else out.transpose(1, 2).contiguous()).reshape(*lead, s * R, *tail)
 
     def prepare(self, values: torch.Tensor) -> torch.Tensor:
-        """All s^d correlations C_φ on the padded grid, flattened, plus a zero slot: [L, S + 1]."""
+        """All s^d correlations C_φ on the computed ranges, flattened, plus a zero slot:
+        [L, ∏_a s·R_a + 1]."""
         L, d = values.shape[0], self.grid.dim
-        X = values.reshape(L, 1, *self.grid.cells)
-        for a in range(d - 1):
-            Y = self._axis_pass(X, a)
-            X = Y.reshape(L, Y.shape[1] * Y.shape[2], *Y.shape[3:])
-        Y = self._axis_pass(X, d - 1)  # [L, F, s, P_0..P_{d-1}]
+        X = values.reshape(L, *self.grid.cells)
+        for a in self.layout.order:
+            X = self._axis_pass(X, a)
         out = values.new_empty(L, self.zero_slot + 1)
         out[:, -1] = 0.0  # the outside state
-        out[:, :-1].view(Y.shape).copy_(Y)  # one copy into the flat layout of the index
+        out[:, :-1].copy_(X.reshape(L, -1))
         return out
 
     def gather(self, prepared: torch.Tensor, inputs: slice, cells: slice = slice(None)) -> torch.Tensor:
         return take_rows(prepared, self.index, inputs, self.n_inputs, self.n_cells, cells)
+
+
+def _static_bytes(lay: ConvLayout, e: int) -> int:
+    """Index (8 B per row) and the per-axis tables (Toeplitz, spectra, half masses, taps)."""
+    s = lay.snap
+    tables = 0
+    for n, w, R, m, L in zip(lay.cells, lay.halfwidth, lay.extent, lay.methods, lay.nfft):
+        tables += s * (2 * w + 1) * e + (s * R * n * e if m == "direct"
+                                         else s * (L // 2 + 1) * 2 * e + s * R * e)
+    return 8 * lay.n_rows + tables
+
+
+def _build_bytes(lay: ConvLayout, d: int) -> int:
+    """Temporaries of the constructor: the index chunks (about six [chunk, d] float64 tensors)
+    and the Toeplitz construction (long offsets, mask and gathered taps per entry)."""
+    chunk = min(INDEX_CHUNK, lay.n_rows)
+    toe = max([lay.snap * R * n * 17 for R, n, m in zip(lay.extent, lay.cells, lay.methods)
+               if m == "direct"] + [0])
+    return 6 * 8 * chunk * d + toe
+
+
+def _prepared_bytes(lay: ConvLayout, L: int, e: int) -> int:
+    """Peak bytes of :meth:`ConvKernel.prepare` for L value vectors (the values themselves
+    not counted): the largest pass (input, output and, for FFT passes, the transposed copies)
+    plus one chunk of FFT temporaries."""
+    fft = FFT_CHUNK_BYTES if "fft" in lay.methods else 0
+    if e == 4 and fft:
+        fft //= 2
+    return L * lay.pass_peak_entries() * e + fft

@@ -77,7 +77,7 @@ def test_margins_are_sums_not_products():
     is of order Σ_d, not ∏_d (2w_d + 1)·u: 0.0755 with the old 4·K·u rule."""
     g = Grid([-3.0, -3.0], [3.0, 3.0], (600, 600))
     means = g.centres()[None]
-    k = make_kernel("conv", g, means, [0.2 ** 0.5] * 2, dtype=torch.float32)
+    k = make_kernel("conv", g, means, [0.2 ** 0.5] * 2, dtype=torch.float32, method="fft")
     assert k.methods == ["fft", "fft"]
     assert k.rounding_margin < 1e-3  # 6.7e-4: two FFT passes of ½·√600·(2ε + …)
     kd = make_kernel("conv", g, means, [0.2 ** 0.5] * 2, dtype=torch.float32, method="direct")
@@ -115,7 +115,7 @@ def test_float32_synthesis_tracks_float64():
     g, means, dfa, succ = reach_problem((64, 64))
     S = {}
     for dt, tol in [(torch.float64, 1e-7), (torch.float32, 1e-6)]:
-        k = make_kernel("conv", g, means, [0.6, 0.6], dtype=dt)
+        k = make_kernel("conv", g, means, [0.6, 0.6], dtype=dt, method="fft")
         assert k.methods == ["fft", "fft"]
         res = robust_value_iteration(k, succ, torch.tensor(dfa.accepting),
                                      torch.tensor(1e-3, dtype=torch.float64), initial=dfa.initial,
@@ -181,7 +181,7 @@ def user_allows_tf32():
 SPIES = {  # backend → the (module, attribute) doing its contraction
     "dense": (torch, "einsum"),
     "exact": (torch.Tensor, "__matmul__"),
-    "conv-direct": (torch.nn.functional, "conv1d"),
+    "conv-direct": (torch.Tensor, "__matmul__"),  # the banded Toeplitz GEMM
     "conv-fft": (torch.fft, "irfft"),
 }
 
