@@ -17,7 +17,7 @@ import torch
 from .coordinates import whiten, whitened_grid
 from .errors import InputError
 from .grid import Grid, input_levels
-from .kernels import Kernel, make_kernel, options_of
+from .kernels import Kernel, available, estimate_kernel, make_kernel, options_of
 from .feedback import feedback_gain_linear, nonlinear_feedback
 from .options import AbstractionOptions, SolverOptions, parse_bytes  # noqa: F401 (re-exported)
 from .similarity import (Stage2, cell_bounds, compose, delta1_linear, relation_metric,
@@ -160,6 +160,20 @@ def build_abstraction(
     centres = grid.centres(dtype=torch.float64, device=dev)
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
     means = nominal_means(system, grid, centres, u)  # [U, N, n]
+    if solver.backend not in available():
+        raise InputError("solver.backend", f"unknown backend {solver.backend!r}; choose one of "
+                         f"{list(available())}")
+    knobs = dict(window_mass=solver.window_mass, snap=solver.snap, method=solver.conv_method)
+    knobs = {k: v for k, v in knobs.items() if k in options_of(solver.backend)}
+    # the kernel's own bytes (its tables, build temporaries, one sweep's correlations), from
+    # the means, before it is built
+    kernel_bytes = estimate_kernel(solver.backend, grid, means, system.noise.sigma,
+                                   len(theta_sets) * dfa.n_states, dtype=dt, **knobs)
+    _check_memory(estimate_bytes(grid.n_cells, len(U), system.state_dim, dfa.n_states,
+                                 batch=len(theta_sets),
+                                 per_input_delta=not linear and options.per_input_bounds,
+                                 dtype_bytes=torch.empty((), dtype=dt).element_size(),
+                                 kernel=kernel_bytes), solver, kernel_bytes, solver.backend)
 
     t = time.perf_counter()
     build = _linear_bounds if linear else _nonlinear_bounds
@@ -167,9 +181,9 @@ def build_abstraction(
     seconds["stage1_stage2"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    knobs = dict(window_mass=solver.window_mass, snap=solver.snap, method=solver.conv_method)
     kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt, device=dev,
-                         **{k: v for k, v in knobs.items() if k in options_of(solver.backend)})
+                         **knobs)
+    del means  # [U, N, n] float64: not needed once the kernel holds its index
     seconds["kernel"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -276,34 +290,55 @@ def _available_bytes() -> Optional[int]:
 
 
 def estimate_bytes(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int, *,
-                   batch: int = 1, per_input_delta: bool = False, dtype_bytes: int = 8) -> int:
+                   batch: int = 1, per_input_delta: bool = False, dtype_bytes: int = 8,
+                   kernel: Optional[Mapping[str, int]] = None) -> int:
     """A lower estimate of a run's peak bytes, before anything large is allocated (DESIGN §6).
 
-    Counts the nominal means [U, N, n] with one block of model temporaries, the gather index
-    [U, N], δ ([B, U, N] or [B, 1, N]) and the iteration's state (value, policy, successors and
-    the correlations of one sweep), as :func:`ssr_torch.synthesis.plan_memory` counts them; the
-    kernel's own factors come on top (the exact backend's are small, the dense one's are N²·U).
+    Counts the nominal means [U, N, n] with one block of model temporaries, δ ([B, U, N] or
+    [B, 1, N]), the iteration's state (value, policy, successors and the values of one sweep,
+    as :func:`ssr_torch.synthesis.plan_memory` counts them) and the kernel: without ``kernel``
+    only its gather index [U, N] (8 B per row, before the means exist); with ``kernel`` (from
+    :func:`ssr_torch.kernels.estimate_kernel`) its static bytes plus the larger of its build
+    temporaries and one sweep's correlations (``prepared``), which never coexist.
     """
     N, U, Q, B = int(n_cells), int(n_inputs), int(dfa_states), int(batch)
     L = B * Q
     means = 8 * U * N * state_dim + min(_MEANS_BLOCK_BYTES, 3 * 8 * U * N * state_dim)
-    index = 8 * U * N
+    own = (8 * U * N if kernel is None
+           else kernel["static"] + max(kernel["build"], kernel["prepared"]))
     delta = 8 * B * (U if per_input_delta else 1) * N
     state = (B * Q * N + 3 * L * N + L * Q * N) * dtype_bytes + 2 * L * N * 8 + Q * Q * N
-    return means + index + delta + state
+    return means + own + delta + state
 
 
-def _check_memory(estimate: int, solver: SolverOptions) -> None:
-    """Refuse a run whose estimate exceeds the budget or the machine's available memory."""
+#: knobs that shrink each backend's own memory, named in the refusal
+_KERNEL_KNOBS = {
+    "conv": "a smaller solver.snap (s^d phases), a larger solver.window_mass",
+    "exact": "solver.backend=conv (the exact backend keeps one factor row per distinct mean)",
+    "dense": "solver.backend=conv or exact (dense holds U·N² entries)",
+}
+
+
+def _check_memory(estimate: int, solver: SolverOptions, kernel: Optional[Mapping] = None,
+                  backend: str = "") -> None:
+    """Refuse a run whose estimate exceeds the budget or the machine's available memory, with
+    the estimate, the kernel's share (when known) and the knobs that help."""
     budget, free = solver.budget_bytes, _available_bytes()
     limit, what = ((budget, f"solver.memory_budget = {budget / 2**30:.2f} GiB")
                    if budget is not None else (free, f"the {free / 2**30:.2f} GiB of memory "
                                                "available" if free else ""))
     if limit is not None and estimate > limit:
+        share, knobs = "", ""
+        if kernel is not None:
+            share = (f" (the {backend} kernel: {kernel['static'] / 2**30:.2f} GiB held, "
+                     f"{kernel['build'] / 2**30:.2f} GiB to build, "
+                     f"{kernel['prepared'] / 2**30:.2f} GiB per sweep)")
+            knobs = f"{_KERNEL_KNOBS[backend]}, " if backend in _KERNEL_KNOBS else ""
         raise InputError("solver.memory_budget" if budget is not None else "grid.cells",
-                         f"the run needs at least {estimate / 2**30:.2f} GiB, more than {what}; "
-                         "fewer cells (grid.cells), fewer inputs (grid.inputs_per_axis), "
-                         "solver.dtype=float32 or a larger solver.memory_budget help")
+                         f"the run needs at least {estimate / 2**30:.2f} GiB{share}, more than "
+                         f"{what}; fewer cells (grid.cells), fewer inputs "
+                         f"(grid.inputs_per_axis), {knobs}solver.dtype=float32 or a larger "
+                         "solver.memory_budget help")
 
 
 def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions(),

@@ -101,3 +101,37 @@ def test_means_in_blocks_equal_one_block(monkeypatch):
     monkeypatch.setattr(pl, "_MEANS_BLOCK_BYTES", 1)  # one input per block
     assert torch.equal(pl.nominal_means(system(), g, g.centres(), u), whole)
     assert torch.allclose(whole[2], 0.9 * g.centres().double() + 0.7 * u[2])
+
+
+def test_a_kernel_that_cannot_fit_is_refused_before_it_is_built(monkeypatch):
+    """4-D, conv with s = 4: the means and the iteration fit the budget but the kernel's s^4
+    phases of correlations do not. The check (kernel estimate from the means) refuses the run
+    before the kernel is built, naming the kernel's share and solver.snap; with s = 1 the same
+    budget is enough (the check does not refuse everything)."""
+    import ssr_torch.pipeline as pl
+    from ssr_torch.kernels import estimate_kernel
+
+    sys4 = LinearParametricSystem(
+        A=np.eye(4) * 0.6, B=np.ones((4, 1)) * 0.2, noise=GaussianNoise(np.eye(4) * 0.02),
+        theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0], E=np.zeros((4, 1)),
+        input_lo=[-1], input_hi=[1])
+    grid = Grid([-1.0] * 4, [1.0] * 4, (12, 12, 12, 12))
+    regions = make_regions({"p": {"lo": [0.0] * 4, "hi": [0.5] * 4}}, 4)
+    U = torch.tensor([[-1.0], [0.0], [1.0]], dtype=torch.float64)
+    means = pl.nominal_means(sys4, grid, grid.centres(), U)
+    base = pl.estimate_bytes(grid.n_cells, 3, 4, 2)
+    k4 = estimate_kernel("conv", grid, means, sys4.noise.sigma, 2, snap=4)
+    k1 = estimate_kernel("conv", grid, means, sys4.noise.sigma, 2, snap=1)
+    assert k4["prepared"] > 100 * k1["prepared"]  # 4^4 phases
+    budget = base + k4["static"] + k4["prepared"] // 2
+    built = []
+    real = pl.make_kernel
+    monkeypatch.setattr(pl, "make_kernel", lambda *a, **kw: built.append(1) or real(*a, **kw))
+    solver = SolverOptions(backend="conv", snap=4, memory_budget=budget)
+    with pytest.raises(InputError) as err:
+        build_abstraction(sys4, grid, "F p", regions, solver=solver)
+    assert err.value.field == "solver.memory_budget" and not built
+    assert "conv kernel" in str(err.value) and "solver.snap" in str(err.value)
+    ab = build_abstraction(sys4, grid, "F p", regions, solver=SolverOptions(
+        backend="conv", snap=1, memory_budget=budget))
+    assert built and ab.kernel.prepared_bytes(2) == k1["prepared"]

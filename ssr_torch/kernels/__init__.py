@@ -27,7 +27,7 @@ import torch
 from ..errors import InputError
 from ..grid import Grid
 
-__all__ = ["Kernel", "register", "make_kernel", "options_of", "available", "axis_factors", "full_fp32",
+__all__ = ["Kernel", "register", "make_kernel", "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
            "unit_roundoff", "gamma", "factor_error", "compose_errors"]
 
 #: absolute error of one float64 ``torch.special.ndtr`` evaluation, in units of u64 = 2^-53:
@@ -224,6 +224,20 @@ class Kernel(ABC):
     def element_size(self) -> int:
         return torch.empty((), dtype=self.dtype).element_size()
 
+    @classmethod
+    def estimate(cls, grid: Grid, means: torch.Tensor, sigma, L: int, *, dtype=torch.float64,
+                 **options) -> Dict[str, int]:
+        """Bytes of a kernel of this backend, before it is built (the memory check of
+        :func:`ssr_torch.pipeline.build_abstraction` refuses a grid that cannot fit with it).
+
+        Returns:
+            ``static`` (what the kernel holds: :meth:`static_bytes`), ``build`` (temporaries of
+            the constructor on top of that) and ``prepared`` (:meth:`prepared_bytes` for L
+            value vectors). Backends override it; this default counts two value-sized tensors.
+        """
+        e = torch.empty((), dtype=dtype).element_size()
+        return dict(static=0, build=0, prepared=2 * int(L) * grid.n_cells * e)
+
     def static_bytes(self) -> int:
         """Bytes held by the kernel itself (factors, indices, matrices)."""
         return 0
@@ -291,6 +305,27 @@ def options_of(name: str) -> tuple:
                  if v.kind == v.KEYWORD_ONLY and p not in ("dtype", "device"))
 
 
+def _check_options(name: str, kwargs) -> None:
+    if name not in _REGISTRY:
+        raise InputError("solver.backend", f"unknown backend {name!r}; choose one of {list(available())}")
+    takes = options_of(name)
+    for key in kwargs:
+        if key not in takes and key not in ("dtype", "device"):
+            raise InputError(f"solver.{key}", f"is not an option of the {name} backend "
+                             f"(it takes {', '.join(takes) or 'none'})")
+
+
+def estimate_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, L: int,
+                    **kwargs) -> Dict[str, int]:
+    """:meth:`Kernel.estimate` of the backend ``name``: bytes (``static``, ``build``,
+    ``prepared`` for L value vectors) of the kernel :func:`make_kernel` would build from the
+    same arguments (``device`` is accepted and ignored)."""
+    _check_options(name, kwargs)
+    kwargs = {k: v for k, v in kwargs.items() if k != "device"}
+    return _REGISTRY[name].estimate(grid, means, np.asarray(sigma, dtype=np.float64), int(L),
+                                    **kwargs)
+
+
 def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> Kernel:
     """Build the backend registered as ``name`` (``solver.backend``).
 
@@ -302,13 +337,7 @@ def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> 
         kwargs: ``dtype``, ``device`` and the backend's own options (:func:`options_of`);
             an option the backend does not take is refused, not ignored.
     """
-    if name not in _REGISTRY:
-        raise InputError("solver.backend", f"unknown backend {name!r}; choose one of {list(available())}")
-    takes = options_of(name)
-    for key in kwargs:
-        if key not in takes and key not in ("dtype", "device"):
-            raise InputError(f"solver.{key}", f"is not an option of the {name} backend "
-                             f"(it takes {', '.join(takes) or 'none'})")
+    _check_options(name, kwargs)
     return _REGISTRY[name](grid, means, sigma, **kwargs)
 
 

@@ -37,6 +37,17 @@ class DenseKernel(Kernel):
         self.matrix = P.reshape(U, N, N).to(dtype)
         self.terms_per_row = N
 
+    @classmethod
+    def estimate(cls, grid, means, sigma, L, *, dtype=torch.float64) -> dict:
+        """The matrix U·N² in the dtype (static); while it is built, the float64 product of
+        the first d − 1 axes [U·N, N/n_last], the last axis' factors [U·N, n_last] and, for a
+        dtype other than float64, the float64 matrix before the cast (build)."""
+        U, N = int(means.shape[0]), grid.n_cells
+        e = torch.empty((), dtype=dtype).element_size()
+        last = grid.cells[-1]
+        build = 8 * U * N * (N // last + last) + (0 if e == 8 else 8 * U * N * N)
+        return dict(static=U * N * N * e, build=build, prepared=0)
+
     @property
     def expectation_error(self) -> float:
         """Rounding bound of ``einsum(P, v)`` with P built as ∏_d F_d in float64 (DESIGN §6).

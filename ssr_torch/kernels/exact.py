@@ -115,6 +115,25 @@ class ExactKernel(Kernel):
             stages.append(gamma(k, u) * (1.0 + e) + e)
         return compose_errors(stages)
 
+    @classmethod
+    def estimate(cls, grid, means, sigma, L, *, dtype=torch.float64, window_mass: float = 1e-9,
+                 chunk: int = 1 << 16) -> dict:
+        """Bytes that the build certainly allocates, from the distinct means per axis M_a (one
+        ``unique`` per axis): static, the factors [M_a, n_a] in the dtype, the row and axis
+        indices (8 B per row and axis); build, the float64 factors with their windowed copy
+        and the (axis, tuple) pairs with their ``unique`` (about 64 B per row); prepared, the
+        first stage's GEMM output [L·N/n_last, M_last] (twice, as :meth:`prepared_bytes`).
+        The stage tuples of the later stages come on top (at most U·N each)."""
+        U, N, d = (int(x) for x in means.shape)
+        e = torch.empty((), dtype=dtype).element_size()
+        flat = means.reshape(-1, d)
+        M = [int(torch.unique(flat[:, a]).numel()) for a in range(d)]
+        cells = grid.cells
+        static = sum(m * n for m, n in zip(M, cells)) * e + 8 * U * N * (d + 1)
+        build = max(2 * 8 * m * n for m, n in zip(M, cells)) + 64 * U * N
+        prepared = 2 * int(L) * (N // cells[-1]) * M[-1] * e
+        return dict(static=static, build=build, prepared=prepared)
+
     def static_bytes(self) -> int:
         n = sum(F.numel() for F in self.factors) + sum(
             g.numel() for g in self.gathered if g is not None)
