@@ -30,7 +30,8 @@ the share of cells where each certificate is the strictly highest. A configurati
 direct and feedback, IMDP, and their difference; paper's Θ, the largest grid run) goes to
 ``--figures`` as ``compare_<case>.png``.
 
-Saves ``compare_methods.json`` in ``--out`` (default ``compare_methods/``).
+Saves ``compare_methods.json`` and the table as ``compare_methods.md`` in ``--out`` (default
+``compare_methods/``).
 """
 
 from __future__ import annotations
@@ -277,6 +278,36 @@ def figure(path: Path, case: str, cells: int, scale: float, maps: dict, extra=()
     fig.savefig(path, dpi=100)
 
 
+def markdown(rows: list, groups: list) -> str:
+    """The side-by-side table in Markdown: one line per (case, grid, Θ scale)."""
+    def cell(r, fmt):
+        if r is None:
+            return "—"
+        if "failed" in r:
+            return f"failed: {r['failed'][:60]}"
+        mark = "" if r["converged"] else " (stopped)"
+        return fmt(r) + mark
+
+    lines = ["| case, grid | Θ scale | S mean / max: SSR direct | SSR feedback | IMDP | best-of "
+             "| cells IMDP > SSR / SSR > IMDP | seconds abstraction + iteration (sweeps): "
+             "direct | feedback | IMDP | peak RSS MiB d / f / i |",
+             "|" + " --- |" * 12]
+    for g in groups:
+        by = {r["method"]: r for r in rows if (r["case"], r["cells"], r["theta_scale"])
+              == (g["case"], g["cells"], g["theta_scale"])}
+        s = [cell(by.get(m), lambda r: f"{r['s_mean']:.3f} / {r['s_max']:.3f}") for m in METHODS]
+        t = [cell(by.get(m), lambda r: f"{r['abstraction_s']:.1f} + {r['iteration_s']:.1f} "
+                                       f"({r['sweeps']})") for m in METHODS]
+        mem = " / ".join(f"{by[m]['peak_mib']:.0f}" if m in by and "failed" not in by[m]
+                         else "—" for m in METHODS)
+        best = f"{g['best_mean']:.3f} / {g['best_max']:.3f}" if "best_mean" in g else "—"
+        share = (f"{g['share_imdp_above_ssr']:.1%} / {g['share_ssr_above_imdp']:.1%}"
+                 if "share_imdp_above_ssr" in g else "—")
+        lines.append(f"| {g['case']} {g['cells']}² | {g['theta_scale']:g} | " + " | ".join(s)
+                     + f" | {best} | {share} | " + " | ".join(t) + f" | {mem} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
@@ -387,6 +418,7 @@ def main(argv=None) -> None:
                   rows=rows, groups=groups)
     report["loadavg_end"] = _loadavg()
     (out / "compare_methods.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "compare_methods.md").write_text(markdown(rows, groups))
     print(f"saved {out / 'compare_methods.json'} (after sweeps: + the sweeps cap, ! the budget "
           "stopped the iteration; either way the stored iterate is a sound lower bound)")
 
