@@ -279,9 +279,9 @@ class Controller:
         """Read the current real state x_k [T, n] and return u_k [T, m] (never reads θ)."""
         if self.q is None:
             raise RuntimeError("call reset(x0) first")
-        x = self.grid_state(x)
         if self._pending:
-            self.observe(x)
+            self.observe(x)  # the plant's x: observe maps it to grid coordinates itself
+        x = self.grid_state(x)
         idx = self.policy[self.q, self.cell.clamp(min=0)]
         # no certified action: the grid state left the grid, or q is accepting or the sink
         self.out_of_domain = (self.cell < 0) | (idx < 0)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
-                       ParameterSet, SolverOptions, build_abstraction, make_regions, synthesize)
+from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, ParameterSet,
+                       SolverOptions, build_abstraction, make_regions, synthesize)
 from ssr_torch.models import get_model
 from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo_check,
                                   sample_thetas, simulate)
@@ -171,9 +171,7 @@ def test_full_covariance_by_whitening():
     from scipy.stats import norm
 
     S = np.array([[0.5, 0.3], [0.3, 0.5]])
-    plant = LinearParametricSystem(A=np.eye(2) * 0.9, B=np.eye(2) * 0.7, noise=GaussianNoise(S),
-                                   theta_set=ParameterSet.box([-0.09] * 2, [0.09] * 2),
-                                   theta0=[0, 0], input_lo=[-1, -1], input_hi=[1, 1])
+    plant = linear_system(cov=S)
     ab, ctl, bound = synth(plant)
     L = np.linalg.cholesky(S)
     g = max(np.linalg.norm(np.linalg.solve(L, v)) for v in ParameterSet.box([-0.09] * 2,
@@ -187,3 +185,25 @@ def test_full_covariance_by_whitening():
     # the controller reads x: an x0 in p1 is accepted at once, whatever z it maps to
     ctl.reset(torch.tensor([[7.0, -2.0]]))
     assert bool(ctl.done[0])
+    # `u = step(x)` alone (observe called by step) is the same loop as step + observe: both
+    # map the plant's x to z once (a step that whitened twice applied other inputs from k = 1)
+    explicit, implicit = (_inputs_along(ctl, plant, observe) for observe in (True, False))
+    assert torch.equal(explicit, implicit)
+    assert len(torch.unique(explicit.reshape(-1, 2), dim=0)) > 1  # the policy does vary
+
+
+def _inputs_along(ctl, plant, observe: bool, steps: int = 12, loops: int = 40) -> torch.Tensor:
+    """Inputs [steps, loops, m] of closed loops from x0 = (0, −2) under θ = 0, fixed noise."""
+    gen = torch.Generator().manual_seed(5)
+    L = torch.tensor(plant.noise.chol)
+    A, B = torch.tensor(plant.A), torch.tensor(plant.B)
+    x = torch.tensor([[0.0, -2.0]], dtype=torch.float64).repeat(loops, 1)
+    ctl.reset(x)
+    us = []
+    for _ in range(steps):
+        u = ctl.step(x)
+        us.append(u)
+        x = x @ A.T + u @ B.T + torch.randn(x.shape, generator=gen, dtype=torch.float64) @ L.T
+        if observe:
+            ctl.observe(x)
+    return torch.stack(us)
