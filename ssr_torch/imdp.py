@@ -285,7 +285,7 @@ class IntervalKernel:
         """[U·N] the column of each row in :meth:`contract_tuples`."""
         return self.plan()["ids"]
 
-    def plan(self) -> dict:
+    def plan(self, split: Optional[int] = None) -> dict:
         """The contraction order of :meth:`contract_columns` (computed once, cached).
 
         Greedy: among the axes left, contract next the one whose step costs least, P·G'·W_k
@@ -296,10 +296,14 @@ class IntervalKernel:
         every state coordinate) make every row its own tuple and the box gather wins; the
         integrator chain and BAS share axis-rows and the steps win.
 
-        Returns a dict: ``steps`` (axis, heads, cols, window), ``box`` (or None), ``ids`` [U·N],
-        ``groups``, ``cost`` (multiply-adds per value vector), ``bytes_per_column``.
+        Args:
+            split: force this many axis steps (0…d) instead of the cheapest (for tests); such
+                a plan is returned, not cached.
+        Returns a dict: ``steps`` (axis, heads, cols, window, dense), ``box`` (or None),
+        ``ids`` [U·N], ``groups``, ``cost`` (multiply-adds per value vector),
+        ``bytes_per_column``.
         """
-        if self._plan is not None:
+        if self._plan is not None and split is None:
             return self._plan
         dim, cells = self.grid.dim, list(self.grid.cells)
         dev = self.device
@@ -332,7 +336,7 @@ class IntervalKernel:
             left = sorted(set(range(dim)) - {s[0] for s in seq[:t]})
             box_cost = G_final * math.prod(Wd[a] for a in left) if left else 0
             total = acc + box_cost
-            if best_cost is None or total < best_cost:
+            if (best_cost is None or total < best_cost) if split is None else t == split:
                 best_t, best_cost = t, total
             if t < dim:
                 acc += seq[t][4]
@@ -366,9 +370,11 @@ class IntervalKernel:
                    "size": math.prod(Wd[a] for a in rem)}
             mem = max(mem, math.prod(cells[a] for a in rem) * G + G_final)
             ids, G = final_ids, G_final
-        self._plan = {"steps": steps, "box": box, "ids": ids, "groups": G, "cost": best_cost,
-                      "bytes_per_column": 8 * (mem + STEP_BLOCK // 64)}
-        return self._plan
+        plan = {"steps": steps, "box": box, "ids": ids, "groups": G, "cost": best_cost,
+                "bytes_per_column": 8 * (mem + STEP_BLOCK // 64)}
+        if split is None:
+            self._plan = plan
+        return plan
 
 
 #: a GEMM multiply-add costs about this fraction of a gathered one (2-core CPU, float64)

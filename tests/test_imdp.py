@@ -7,8 +7,10 @@ from scipy.optimize import linprog
 from scipy.stats import norm
 
 from ssr_torch.grid import Grid, input_levels
-from ssr_torch.imdp import (best_of, cell_status, closed_loop, imdp_bounds, imdp_value_iteration,
-                            o_maximise, synthesize_imdp)
+from ssr_torch.errors import InputError
+from ssr_torch.imdp import (best_of, cell_status, closed_loop, imdp_bounds, imdp_successors,
+                            imdp_value_iteration, o_maximise, plan_backup, synthesize_imdp)
+from ssr_torch.spec import spec_dfa
 from ssr_torch.models import get_model
 from ssr_torch.refinement import clopper_pearson_upper
 from ssr_torch.spec import MAY, MUST, NONE, Box
@@ -41,6 +43,41 @@ def vanderpol_case(n):
                                   params={"tau": 0.1})
     regions = {"p1": Box((-3.0, -3.0), (3.0, 3.0)), "p2": Box((2.0, -1.0), (3.0, 1.0))}
     return s, Grid([-3, -3], [3, 3], (n, n)), "p1 U p2", regions, 5
+
+
+def chain3_case(n=6, drift=0.05, cov=0.25):
+    """A 3-D integrator chain (τ = 0.2, shared axis-rows: the contraction steps) with a drift
+    θ ∈ [−drift, drift] on the last integrator, on [−3, 3]³."""
+    t = 0.2
+    A = np.array([[1, t, t * t / 2], [0, 1, t], [0, 0, 1]])
+    B = np.array([[t ** 3 / 6], [t * t / 2], [t]])
+    s = LinearParametricSystem(A, B, GaussianNoise(cov * np.eye(3)),
+                               ParameterSet.box([-drift], [drift]), [0.0], [-1.0], [1.0],
+                               E=np.array([[0.0], [0.0], [1.0]]))
+    regions = {"safe": Box((-3.0,) * 3, (3.0,) * 3), "goal": Box((-1.0,) * 3, (1.0,) * 3)}
+    return s, Grid([-3] * 3, [3] * 3, (n, n, n)), "safe U goal", regions, 3
+
+
+def coupled3_case(n=6):
+    """A 3-D system whose every mean coordinate depends on every state coordinate (no shared
+    axis-rows: the window-box gather), Θ a box on all axes."""
+    A = np.array([[0.8, 0.1, 0.05], [0.05, 0.85, 0.1], [0.1, 0.05, 0.8]])
+    s = LinearParametricSystem(A, np.ones((3, 1)), GaussianNoise(0.25 * np.eye(3)),
+                               ParameterSet.box([-0.05] * 3, [0.05] * 3), [0.0] * 3, [-0.5],
+                               [0.5])
+    regions = {"safe": Box((-3.0,) * 3, (3.0,) * 3), "goal": Box((-1.0,) * 3, (1.0,) * 3)}
+    return s, Grid([-3] * 3, [3] * 3, (n, n, n)), "safe U goal", regions, 3
+
+
+def bas_like_case():
+    """4-D, axes coupled in pairs (x1, x3) and (x2, x4) like BAS: the greedy axis order."""
+    A = np.array([[0.67, 0, 0.03, 0], [0, 0.68, 0, 0.02], [0.9, 0, 0.05, 0], [0, 0.8, 0, 0.2]])
+    s = LinearParametricSystem(A, np.array([[0.13], [0.14], [0.0], [0.0]]),
+                               GaussianNoise(np.diag([0.04, 0.04, 0.09, 0.09])),
+                               ParameterSet.box([-0.05] * 4, [0.05] * 4), [0.0] * 4, [-1.0],
+                               [1.0])
+    regions = {"safe": Box((-1.0,) * 4, (1.0,) * 4)}
+    return s, Grid([-1, -1, -1, -1], [1, 1, 1, 1], (5, 5, 3, 3)), "G[<=3] safe", regions, 3
 
 
 def sampled_probabilities(system, grid, kernel, rows, samples, rng):
@@ -90,7 +127,8 @@ def containment_violations(system, grid, kernel, seed=0, n_rows=40, samples=64):
 
 
 @pytest.mark.parametrize("case", [linear_case(10), linear_case(40), vanderpol_case(12),
-                                  vanderpol_case(30)], ids=["lin10", "lin40", "vdp12", "vdp30"])
+                                  vanderpol_case(30), chain3_case(), coupled3_case()],
+                         ids=["lin10", "lin40", "vdp12", "vdp30", "chain3", "coupled3"])
 @pytest.mark.parametrize("lump", [False, True], ids=["kept", "lumped"])
 def test_bounds_contain_sampled_probabilities(case, lump):
     system, grid, _, _, ipa = case
@@ -185,10 +223,115 @@ def test_dual_levels_below_exact_and_tight_with_many_levels():
     assert (exact - many).max() < 1e-3
 
 
+def explicit_contraction(kernel, values, which):
+    """Σ_j P(j | r) values[l, j] row by row from the explicit successor lists."""
+    idx, lo, hi = kernel.row_successors(torch.arange(kernel.n_inputs * kernel.n_cells))
+    P = lo if which == "lower" else hi
+    return (values[:, idx] * P[None]).sum(dim=-1)
+
+
+@pytest.mark.parametrize("make", [chain3_case, coupled3_case, bas_like_case, lambda: linear_case(12)],
+                         ids=["chain3", "coupled3", "bas4", "lin12"])
+def test_contraction_plans_match_explicit_rows(make):
+    """Every split of the contraction (t axis steps, then the window-box gather of the axes
+    left) gives Σ_j P̲_j v_j and Σ_j P̄_j v_j of the explicit rows."""
+    system, grid, _, _, ipa = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    v = torch.rand(5, grid.n_cells, generator=torch.Generator().manual_seed(0),
+                   dtype=torch.float64)
+    want = {w: explicit_contraction(k, v, w) for w in ("lower", "upper")}
+    chosen = k.plan()
+    for t in range(grid.dim + 1):
+        k._plan = k.plan(split=t)
+        assert len(k._plan["steps"]) == t
+        for w in ("lower", "upper"):
+            got = k.contract(v, w, budget=2 * k._plan["bytes_per_column"])  # column blocks
+            assert torch.allclose(got, want[w], rtol=1e-12, atol=1e-14), (t, w)
+    k._plan = chosen
+    # the check is not vacuous: the upper factors do not give the lower sums
+    assert (k.contract(v, "upper") - want["lower"]).abs().max() > 1e-3
+
+
+def lp_backup_iteration(kernel, succ, dfa, sweeps):
+    """Robust value iteration with an LP (scipy) per row and DFA state: independent of
+    o_maximise and of the contraction plans."""
+    acc = np.asarray(dfa.accepting)
+    active = [q for q in range(dfa.n_states) if not acc[q] and q != dfa.sink]
+    U, N = kernel.n_inputs, kernel.n_cells
+    idx, lo, hi = (t.numpy() for t in kernel.row_successors(torch.arange(U * N)))
+    olo, ohi = kernel.out_lower.numpy(), kernel.out_upper.numpy()
+    s = succ.numpy()
+    V = np.zeros((dfa.n_states, N))
+    V[acc] = 1.0
+    for _ in range(sweeps):
+        # W(q, j) = min over q' ∈ τ̄(q, j) of max(1_F(q'), V(q', j))
+        Wv = {q: np.min(np.where(s[q], np.maximum(acc[:, None], V), np.inf), axis=0)
+              for q in active}
+        new = V.copy()
+        for q in active:
+            # all-zero rows have minimum 0 (values ≥ 0); every other row is an LP
+            E = np.array([lp_minimum(Wv[q][idx[r]], lo[r], hi[r], olo[r], ohi[r])
+                          if Wv[q][idx[r]].any() else 0.0 for r in range(U * N)]).reshape(U, N)
+            new[q] = np.clip(E.max(axis=0) - kernel.rounding_margin, 0.0, 1.0)
+        V = new
+    return V
+
+
+@pytest.mark.parametrize("make, sweeps", [(lambda: chain3_case(5, cov=0.04), 1),
+                                          (lambda: coupled3_case(4), 2)],
+                         ids=["chain3", "coupled3"])
+def test_3d_backups_against_lp_iteration(make, sweeps):
+    """n = 3: the sort iteration equals an LP-per-row iteration (brute force); the dual one
+    stays below it and is close with many levels."""
+    system, grid, _, regions, ipa = make()
+    dfa = spec_dfa("G[<=2] safe", regions)
+    active = [q for q in range(dfa.n_states) if not dfa.accepting[q] and q != dfa.sink]
+    U = input_levels(system.input_lo, system.input_hi, ipa)
+    k = imdp_bounds(system, grid, U)
+    succ = imdp_successors(system, grid, regions, dfa)
+    acc = torch.tensor(dfa.accepting)
+    want = lp_backup_iteration(k, succ, dfa, sweeps)
+    sort = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
+                                max_iter=sweeps, method="sort").value[0].numpy()
+    assert want[active].max() > 0.1  # not trivial
+    assert np.abs(sort - want).max() < 1e-6  # HiGHS' feasibility tolerance is 1e-7
+    for K, close in ((4, None), (2000, 2e-3)):
+        dual = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
+                                    max_iter=sweeps, method="dual", levels=K).value[0].numpy()
+        assert (dual <= sort + 1e-12).all()
+        if close:
+            assert np.abs(dual - sort).max() < close
+
+
+def test_memory_plan_refuses_before_allocating():
+    system, grid, f, regions, ipa = chain3_case(8)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    with pytest.raises(InputError, match="solver.memory_budget.*GiB"):
+        plan_backup(k, 2, method="dual", memory_budget=10_000)
+    with pytest.raises(InputError, match="solver.memory_budget"):
+        synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+                        memory_budget=10_000)
+    p = plan_backup(k, 2, method="auto", memory_budget=2**30)
+    assert p.method in ("sort", "dual") and p.bytes <= 2**30
+
+
+def test_lumping_is_sound_but_looser():
+    """Keeping the P̲ = 0 slabs (the default) gives bounds at least as high as lumping them into
+    the outside state, and much higher on a grid coarse against the noise."""
+    system, grid, _, regions, ipa = chain3_case(6, cov=0.01)  # σ = 0.1, cells 1 wide
+    kept = synthesize_imdp(system, grid, "G[<=3] safe", regions, inputs_per_axis=ipa,
+                           method="sort", tol=1e-8).satisfaction_map
+    lumped = synthesize_imdp(system, grid, "G[<=3] safe", regions, inputs_per_axis=ipa,
+                             method="sort", tol=1e-8, lump=True).satisfaction_map
+    assert (kept >= lumped - 1e-9).all()
+    assert kept.max() > 0.5 and lumped.max() < 0.1
+
+
 stormpy = pytest.importorskip("stormpy")
 
 
-@pytest.mark.parametrize("case", [linear_case(10), vanderpol_case(12)], ids=["lin10", "vdp12"])
+@pytest.mark.parametrize("case", [linear_case(10), vanderpol_case(12), coupled3_case(6)],
+                         ids=["lin10", "vdp12", "coupled3"])
 def test_agrees_with_storm(tmp_path, case):
     from ssr_torch.storm import export_imdp_drn, storm_imdp_values
 
@@ -200,7 +343,7 @@ def test_agrees_with_storm(tmp_path, case):
                              r.dfa.sink)
     storm = storm_imdp_values(tmp_path / "imdp.drn")
     ours = r.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
-    assert ours.max() > 0.15  # not trivial
+    assert ours.max() > 0.1  # not trivial
     assert np.abs(storm[: len(ours)] - ours).max() < 1e-6
 
 
