@@ -288,11 +288,12 @@ class IntervalKernel:
     def plan(self, split: Optional[int] = None) -> dict:
         """The contraction order of :meth:`contract_columns` (computed once, cached).
 
-        Greedy: among the axes left, contract next the one whose step costs least, P·G'·W_k
-        multiply-adds per value vector (P the cells of the other axes left, G' the distinct
-        tuples of axis-rows after the step); after each step, compare with finishing the
-        remaining axes by one window-box gather per distinct tuple (G_final · ∏ W of the axes
-        left) and keep the cheapest split. Coupled dynamics (every mean coordinate depends on
+        A step contracting axis k costs P·G'·W_k multiply-adds per value vector (P the cells of
+        the other axes left, G' the distinct tuples of axis-rows of the axes contracted so far,
+        which does not depend on their order; a GEMM over the whole axis where most pairs are
+        used), and the axes left after the steps are finished by one window-box gather per
+        distinct tuple (G_final · ∏ W of the axes left). The cheapest sequence is found by
+        dynamic programming over the 2^d subsets of axes. Coupled dynamics (every mean coordinate depends on
         every state coordinate) make every row its own tuple and the box gather wins; the
         integrator chain and BAS share axis-rows and the steps win.
 
@@ -312,34 +313,48 @@ class IntervalKernel:
         all_rows = torch.stack(self.rows, dim=1)  # [U·N, d]
         final, final_ids = torch.unique(all_rows, dim=0, return_inverse=True)
         G_final = final.shape[0]
-        # greedy sequence of steps
-        ids = torch.zeros(R, dtype=torch.long, device=dev)
-        G = 1
-        rem = list(range(dim))
-        seq = []  # (axis, uniq pairs, new ids, G_new, cost)
-        while rem:
-            best = None
-            for k in rem:
-                pairs = self.rows[k] * G + ids
-                uniq, inv = torch.unique(pairs, return_inverse=True)
-                P = math.prod(cells[a] for a in rem if a != k)
-                cost = _step_cost(P, uniq.shape[0], Wd[k], self.lower[k].shape[0], G, cells[k])
-                if best is None or cost < best[4]:
-                    best = (k, uniq, inv, G, cost)
-            k, uniq, inv, G_prev, cost = best
-            seq.append(best)
-            rem.remove(k)
+        # the distinct tuples of axis-rows of every subset of axes (the order of the steps
+        # does not change them), then the cheapest path over the subsets (dynamic programming)
+        count = {0: 1}
+        for mask in range(1, 1 << dim):
+            axes = [a for a in range(dim) if mask >> a & 1]
+            count[mask] = int(torch.unique(all_rows[:, axes], dim=0).shape[0]) \
+                if len(axes) > 1 else int(self.lower[axes[0]].shape[0])
+        best = {0: (0.0, None)}  # mask → (cost, previous mask)
+        for mask in sorted(range(1 << dim), key=lambda m: bin(m).count("1")):
+            if mask not in best:
+                continue
+            left = [a for a in range(dim) if not mask >> a & 1]
+            for k in left:
+                P = math.prod(cells[a] for a in left if a != k)
+                nxt = mask | 1 << k
+                c = best[mask][0] + _step_cost(P, count[nxt], Wd[k], self.lower[k].shape[0],
+                                               count[mask], cells[k])
+                if nxt not in best or c < best[nxt][0]:
+                    best[nxt] = (c, mask)
+
+        def total(mask):
+            left = [a for a in range(dim) if not mask >> a & 1]
+            return best[mask][0] + (G_final * math.prod(Wd[a] for a in left) if left else 0)
+
+        if split is None:
+            end = min(best, key=total)
+        else:  # the cheapest way to contract ``split`` axes by steps
+            end = min((m for m in best if bin(m).count("1") == split), key=lambda m: best[m][0])
+        best_cost = total(end)
+        path, m = [], end
+        while m:
+            prev = best[m][1]
+            path.append((m ^ prev).bit_length() - 1)
+            m = prev
+        path.reverse()
+        seq = []
+        ids, G = torch.zeros(R, dtype=torch.long, device=dev), 1
+        for k in path:
+            uniq, inv = torch.unique(self.rows[k] * G + ids, return_inverse=True)
+            seq.append((k, uniq, inv, G, None))
             ids, G = inv, uniq.shape[0]
-        # the cheapest split: t steps, then the box gather over the axes left
-        acc, best_t, best_cost = 0, None, None
-        for t in range(dim + 1):
-            left = sorted(set(range(dim)) - {s[0] for s in seq[:t]})
-            box_cost = G_final * math.prod(Wd[a] for a in left) if left else 0
-            total = acc + box_cost
-            if (best_cost is None or total < best_cost) if split is None else t == split:
-                best_t, best_cost = t, total
-            if t < dim:
-                acc += seq[t][4]
+        best_t = len(path)
         steps, ids, G = [], torch.zeros(R, dtype=torch.long, device=dev), 1
         mem = self.n_cells  # elements per value vector of the largest live tensors
         rem = list(range(dim))
