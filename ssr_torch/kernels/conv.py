@@ -282,15 +282,20 @@ class ConvKernel(Kernel):
         self.zero_slot = math.prod(sizes)
         flat = means.reshape(U * N, d)
         self.index = torch.empty(U * N, dtype=torch.long, device=self.device)
+        top = R - 1
         for r0 in range(0, U * N, INDEX_CHUNK):
             kf, _, _ = _lattice(self.grid, flat[r0:r0 + INDEX_CHUNK].to(self.device), s)
-            j = torch.floor(kf / s)  # exact (|k| < 2^52), the same j as snap_means
-            pos = j + shift  # position in the computed range of each axis, valid in [0, R)
-            valid = ((pos >= 0) & (pos < R)).all(dim=-1)
-            coord = (kf - s * j) * R + pos  # φ·R + pos, exact integers in float64
-            flat_idx = (coord * strides).sum(-1)  # < 2^53: exact
-            self.index[r0:r0 + INDEX_CHUNK] = torch.where(
-                valid, flat_idx, float(self.zero_slot)).long()
+            if s > 1:
+                j = torch.floor(kf / s)  # exact (|k| < 2^52), the same j as snap_means
+                coord = kf.sub_(j * s).mul_(R)  # φ·R (in place of k)
+            else:
+                j, coord = kf, None
+            pos = j.add_(shift)  # position in the computed range of each axis, valid in [0, R)
+            outside = torch.maximum(pos.neg(), pos - top).amax(dim=-1) > 0
+            coord = pos if coord is None else coord.add_(pos)  # φ·R + pos, exact integers
+            flat_idx = coord @ strides  # < 2^53: exact in float64
+            self.index[r0:r0 + INDEX_CHUNK] = flat_idx.masked_fill_(
+                outside, float(self.zero_slot)).long()
 
     @classmethod
     def estimate(cls, grid, means, sigma, L: int, *, dtype=torch.float64, snap: int = 1,
