@@ -388,7 +388,7 @@ class ConvKernel(Kernel):
         L, w, r0 = self.nfft[a], self.layout.halfwidth[a], self.layout.start[a]
         lines = X.reshape(A, n, Bt).transpose(1, 2).reshape(A * Bt, n)  # a copy unless Bt = 1
         out = X.new_empty(A * Bt, s, R)
-        per_line = (L // 2 + 1) * 16 * (1 + s) + s * L * 8
+        per_line = (L // 2 + 1) * 16 * (1 + s) + s * L * 8 + n * 8  # x − ½, X̂, X̂·Ĝ, y
         step = max(1, FFT_CHUNK_BYTES // per_line)
         spec, half = self.spectra[a], self.half_mass[a]
         for c0 in range(0, A * Bt, step):
