@@ -31,6 +31,8 @@ def adversarial_values(cells, seed=0):
 CASES = {  # cells, A, σ: wide windows (σ/h up to 6) so that many terms are summed
     "1d": ((120,), [[0.95]], [0.5]),
     "2d": ((40, 36), [[0.9, 0.2], [-0.1, 0.85]], [0.6, 0.45]),
+    # axes contracted differently: the conv passes run in a shrinking-first order, not 0, 1, 2
+    "3d": ((10, 9, 8), [[0.9, 0.1, 0.0], [0.0, 0.3, 0.1], [0.05, 0.0, 0.6]], [0.5, 0.6, 0.4]),
 }
 BACKENDS = ["dense", "exact", "conv-fft", "conv-direct"]
 
