@@ -269,8 +269,8 @@ def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tenso
             raise InputError("system.model", f"f(x [1, {N}, {n}], u [{U}, 1, m], θ0) must return "
                              f"[{U}, {N}, {n}], got {shape}")
         means[a:a + k] = block
-    bad = ~torch.isfinite(means).all(dim=-1)
-    if bool(bad.any()):
+    if not bool(torch.isfinite(means).all()):  # locate the first bad row only then
+        bad = ~torch.isfinite(means).all(dim=-1)
         ui, ni = (int(i) for i in torch.nonzero(bad)[0])
         raise InputError("system.model", f"f is not finite at cell {ni} (x = "
                          f"{centres[ni].tolist()}) with input u = {inputs[ui].tolist()}")
