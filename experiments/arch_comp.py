@@ -5,6 +5,7 @@ the published numbers (issue 12 item 3).
     python experiments/arch_comp.py --cases ic2 bas4       # some of them
     python experiments/arch_comp.py --quick                # coarse grids (a smoke run, ~1 min)
     python experiments/arch_comp.py --imdp                 # also the IMDP route (ssr_torch.imdp)
+    python experiments/arch_comp.py --methods imdp --cases bas4 bas4-param   # IMDP rows only
 
 Each case runs ``ssr_torch.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
 own process, with the Monte Carlo check enabled, so that its seconds (end to end, composing
@@ -45,11 +46,21 @@ CASES = {
     "ic3": ("integrator3", [], "integrator"),
     "ic3-param": ("integrator3", ["system.theta_radius=0.05"], "integrator"),
     "ic4": ("integrator4", [], "integrator"),
+    "ic4-param": ("integrator4", ["system.theta_radius=0.05"], "integrator"),
     "bas4": ("bas4", [], "bas4"),
     "bas4-param": ("bas4", ["system.theta_radius=[0.1,0.1,0,0]"], "bas4"),
     "anaesthesia": ("anaesthesia", [], "anaesthesia"),
     "anaesthesia-param": ("anaesthesia", ["system.theta_radius=0.2"], "anaesthesia"),
 }
+
+#: the IMDP route's grid per config (--imdp): the largest that ran in a few minutes and < 8 GB
+#: on the loaded 2-core CPU (its cost grows with cells × window, DESIGN §10; the SSR grids
+#: above are out of its reach)
+IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
+             "integrator3": ["grid.cells=[40,40,40]"],
+             "integrator4": ["grid.cells=[16,16,16,16]"],
+             "bas4": ["grid.cells=[20,20,5,5]"],
+             "anaesthesia": ["grid.cells=[30,30,30]"]}
 
 #: --quick: coarse grids (a smoke run of the script)
 QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
@@ -91,73 +102,48 @@ def worker(spec: dict) -> dict:
     wall = time.perf_counter() - t0
     v = res.get("validation", {})
     row = {
-        "case": spec["name"], "config": spec["config"], "overrides": spec["overrides"],
+        "case": spec["name"], "method": spec.get("method", "ssr"), "config": spec["config"],
+        "overrides": spec["overrides"],
         "grid": res["grid_cells"], "cells": res["n_states"], "inputs": res["n_inputs"],
-        "eps": res["eps"], "delta1": res["delta1"], "delta2": res["delta2_max"],
-        "delta": res["delta_max"], "certified": res["certified"],
-        "max": res["satisfaction_max"],
+        "eps": res["eps"], "delta1": res.get("delta1", 0.0),
+        "delta2": res.get("delta2_max", 0.0), "delta": res["delta_max"],
+        "certified": res["certified"], "max": res["satisfaction_max"],
         "at": res["satisfaction_at"][0] if res["satisfaction_at"] else None,
         "safe_mean": safe_mean(run_dir, cfg), "iterations": res["iterations"],
+        "converged": res.get("converged"), "imdp_method": res.get("imdp_method"),
         "mc_checks": v.get("checks"), "mc_violations": v.get("violations"),
         "seconds_run": res["seconds"]["total"], "seconds_process": wall,
         "seconds": {k: round(x, 3) for k, x in res["seconds"].items()},
         "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
         "memory_estimate": res.get("memory"),
     }
-    if spec.get("imdp"):
-        row["imdp"] = imdp_row(cfg)
     return row
 
 
-def imdp_row(cfg) -> dict:
-    """The IMDP route (:func:`ssr_torch.imdp.synthesize_imdp`) on the same grid and inputs."""
-    import numpy as np
-    import torch
-
-    try:
-        from ssr_torch.builders import plain, system_from_config
-        from ssr_torch.grid import Grid
-        from ssr_torch.imdp import synthesize_imdp
-        from ssr_torch.spec import make_regions
-
-        system = system_from_config(cfg)
-        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
-        regions = make_regions(plain(cfg.spec.regions), system.output_dim)
-        t = time.perf_counter()
-        r = synthesize_imdp(system, grid, cfg.spec.formula, regions,
-                            inputs_per_axis=plain(cfg.grid.inputs_per_axis), progress=False)
-        sat = r.satisfaction_map
-        p = plain(cfg.tracking.points)[0]
-        cell = int(grid.locate(torch.as_tensor([p], dtype=torch.float64))[0])
-        return {"max": float(sat.max()), "mean": float(sat.mean()),
-                "at": float(sat.reshape(-1)[cell]), "seconds": time.perf_counter() - t}
-    except Exception as err:  # report, do not lose the SSR row
-        return {"error": f"{type(err).__name__}: {err}"[:300]}
-
-
 def fmt_row(r: dict) -> str:
+    name = f"{r['case']} ({r.get('method', 'ssr')})"
     if "error" in r:
-        return f"| {r['case']} | — | failed: {r['error'][:120]} |"
+        return f"| {name} | — | failed: {r['error'][:200]} |"
     at = r["at"]
     at_s = f"{at['value']:.4f} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
     mc = f"{r['mc_violations']}/{r['mc_checks']}"
     grid = "×".join(map(str, r["grid"]))
-    out = (f"| {r['case']} | {grid} ({r['cells']:.2g}) | {r['inputs']} | {r['eps']:.3g} | "
-           f"{r['delta1']:.3g} + {r['delta2']:.3g} | {r['max']:.4f} | {at_s} | "
-           f"{r['safe_mean']:.4f} | {mc} | {r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | "
-           f"{r['peak_rss_gb']:.2f} | {PUBLISHED[r['published']]} |")
-    if "imdp" in r:
-        i = r["imdp"]
-        out += (f" IMDP: {i['error']}" if "error" in i else
-                f" IMDP: max {i['max']:.4f}, at x0 {i['at']:.4f}, {i['seconds']:.1f} s")
-    return out
+    how = f", {r['imdp_method']}" if r.get("imdp_method") else ""
+    return (f"| {name} | {grid} ({r['cells']:.2g}{how}) | {r['inputs']} | {r['eps']:.3g} | "
+            f"{r['delta1']:.3g} + {r['delta2']:.3g} | {r['max']:.4f} | {at_s} | "
+            f"{r['safe_mean']:.4f} | {mc} | {r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | "
+            f"{r['peak_rss_gb']:.2f} | {PUBLISHED[r['published']]} |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
     ap.add_argument("--quick", action="store_true", help="coarse grids (smoke run)")
-    ap.add_argument("--imdp", action="store_true", help="also run ssr_torch.imdp on each case")
+    ap.add_argument("--imdp", action="store_true",
+                    help="also run the IMDP route (abstraction.method=imdp) on each case, on "
+                         "IMDP_GRID's grid")
+    ap.add_argument("--methods", nargs="*", default=None, choices=["ssr", "imdp"],
+                    help="which routes to run (default: ssr, plus imdp with --imdp)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per case")
     ap.add_argument("--out", default=str(ROOT / "figures" / "arch_comp.json"))
     ap.add_argument("--runs", default=str(ROOT / "outputs" / "arch_comp"),
@@ -172,15 +158,21 @@ def main() -> None:
           "mean over safe set | MC violations/checks | seconds end to end (in run) | "
           "peak RSS GB | published |")
     print("| --- " * 12 + "|")
+    methods = args.methods or (["ssr", "imdp"] if args.imdp else ["ssr"])
     for name in args.cases:
+      for method in methods:
         config, overrides, pub = CASES[name]
         overrides = list(overrides)
+        if method == "imdp":
+            overrides = [o for o in overrides if not o.startswith(
+                ("grid.cells", "abstraction.eps2", "solver.snap"))]
+            overrides += IMDP_GRID[config] + ["abstraction.method=imdp"]
         if args.quick:
             overrides = [o for o in overrides if not o.startswith(("grid.cells", "abstraction.eps2",
                                                                    "solver.snap"))]
             overrides += QUICK[config]
-        spec = {"name": name, "config": config, "overrides": overrides, "imdp": args.imdp,
-                "out": str(Path(args.runs) / name)}
+        spec = {"name": name, "method": method, "config": config, "overrides": overrides,
+                "out": str(Path(args.runs) / f"{name}-{method}")}
         try:
             proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)],
                                   capture_output=True, text=True, timeout=args.timeout)
@@ -190,10 +182,17 @@ def main() -> None:
         except subprocess.TimeoutExpired:
             row = {"case": name, "error": f"timed out after {args.timeout:.0f} s"}
         row["published"] = pub
+        row.setdefault("method", method)
         rows.append(row)
         print(fmt_row(row), flush=True)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"rows": rows, "published": PUBLISHED}, indent=1))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # merge: a row replaces the saved row of the same case and method, the others stay
+    old = json.loads(out.read_text())["rows"] if out.exists() and not args.quick else []
+    key = lambda r: (r["case"], r.get("method", "ssr"))  # noqa: E731
+    new = {key(r) for r in rows}
+    merged = [r for r in old if key(r) not in new] + rows
+    out.write_text(json.dumps({"rows": merged, "published": PUBLISHED}, indent=1))
     print(f"saved {args.out}")
 
 

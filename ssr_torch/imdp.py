@@ -310,16 +310,26 @@ class IntervalKernel:
         dev = self.device
         Wd = [int(f.shape[1]) for f in self.lower]
         R = self.n_inputs * self.n_cells
-        all_rows = torch.stack(self.rows, dim=1)  # [U·N, d]
-        final, final_ids = torch.unique(all_rows, dim=0, return_inverse=True)
-        G_final = final.shape[0]
+        def tuples(axes):
+            """(distinct count, inverse [U·N]) of the tuples of axis-rows on ``axes`` (1-D
+            uniques of pair codes, faster than a unique over rows)."""
+            ids, G = torch.zeros(R, dtype=torch.long, device=dev), 1
+            for a in axes:
+                uniq, ids = torch.unique(self.rows[a] * G + ids, return_inverse=True)
+                G = uniq.shape[0]
+            return G, ids
+
+        G_final, final_ids = tuples(range(dim))
+        # one row per final tuple: its axis-rows
+        first = torch.full((G_final,), R, dtype=torch.long, device=dev)
+        first.scatter_reduce_(0, final_ids, torch.arange(R, device=dev), reduce="amin")
+        final = torch.stack([self.rows[a][first] for a in range(dim)], dim=1)  # [G_final, d]
         # the distinct tuples of axis-rows of every subset of axes (the order of the steps
         # does not change them), then the cheapest path over the subsets (dynamic programming)
         count = {0: 1}
         for mask in range(1, 1 << dim):
             axes = [a for a in range(dim) if mask >> a & 1]
-            count[mask] = int(torch.unique(all_rows[:, axes], dim=0).shape[0]) \
-                if len(axes) > 1 else int(self.lower[axes[0]].shape[0])
+            count[mask] = tuples(axes)[0] if len(axes) > 1 else int(self.lower[axes[0]].shape[0])
         best = {0: (0.0, None)}  # mask → (cost, previous mask)
         for mask in sorted(range(1 << dim), key=lambda m: bin(m).count("1")):
             if mask not in best:
