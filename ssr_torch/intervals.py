@@ -1315,6 +1315,26 @@ def _point_norm_bound(C: Tensor) -> Tensor:
 def spectral_norm_upper(J: Any) -> Tensor:
     """Sound upper bound of sup ‖M‖₂ over all matrices M in the interval matrix ``J``.
 
+    Same as :func:`_spectral_norm_upper` (below); when every matrix of the batch is the same
+    interval matrix (a model linear in x has one Jacobian for all cells: anaesthesia), the bound
+    is computed once and broadcast — each batch entry's bound depends on its own matrix only.
+    """
+    box = _as_box(J)
+    if not isinstance(box, Interval):
+        box = Interval.point(torch.as_tensor(box))
+    lead, (m, n) = box.lo.shape[:-2], box.lo.shape[-2:]
+    count = math.prod(lead)
+    if count > 1:
+        lo, hi = box.lo.reshape(count, m, n), box.hi.reshape(count, m, n)
+        if bool((lo == lo[:1]).all()) and bool((hi == hi[:1]).all()):  # NaN: never equal
+            one = _spectral_norm_upper(Interval._make(lo[:1], hi[:1]))  # [1]
+            return one.expand(count).reshape(lead).clone()
+    return _spectral_norm_upper(box)
+
+
+def _spectral_norm_upper(J: Any) -> Tensor:
+    """Sound upper bound of sup ‖M‖₂ over all matrices M in the interval matrix ``J``.
+
     J: Interval [..., m, n] (a tensor is a point). Returns [...]: a value ≥ ‖M‖₂ for *every*
     M with J.lo ≤ M ≤ J.hi, the minimum of four sound bounds, each evaluated with directed
     rounding (A = entrywise max |M| = J.mag):

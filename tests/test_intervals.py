@@ -665,3 +665,26 @@ def test_dual_shape_ops_and_constants(dtype):
     assert Z.shape == (4, 2, 3) and bool((Z.lo == 0).all() & (Z.hi == 0).all())
     with pytest.raises(ValueError):
         I.jacobian_bound(lambda x: 1.0 / (x - 0.25), box)
+
+
+def test_spectral_norm_of_a_repeated_matrix_is_computed_once():
+    """A batch of one repeated interval matrix (a model linear in x: one Jacobian for every
+    cell) gets exactly the bound of the full batched computation; a batch with one different
+    entry takes the full path and still bounds the brute-force norms of its vertices."""
+    import itertools
+
+    from ssr_torch.intervals import _spectral_norm_upper
+
+    g = torch.Generator().manual_seed(3)
+    lo = torch.rand(3, 3, generator=g, dtype=torch.float64) - 0.5
+    J = Interval(lo.expand(50, 3, 3), (lo + 0.1).expand(50, 3, 3))
+    fast = I.spectral_norm_upper(J)
+    assert fast.shape == (50,) and torch.equal(fast, _spectral_norm_upper(J))
+    other = Interval(J.lo.clone(), J.hi.clone())
+    other.hi[7] += 0.5  # one cell differs: no shortcut
+    out = I.spectral_norm_upper(other)
+    assert torch.equal(out, _spectral_norm_upper(other)) and out[7] > out[0]
+    signs = torch.tensor(list(itertools.product([0.0, 1.0], repeat=9)),
+                         dtype=torch.float64).reshape(-1, 3, 3)
+    verts = other.lo[7] + signs * (other.hi[7] - other.lo[7])  # the box's vertices
+    assert torch.linalg.matrix_norm(verts, ord=2).max() <= out[7]
