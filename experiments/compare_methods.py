@@ -279,22 +279,23 @@ def figure(path: Path, case: str, cells: int, scale: float, maps: dict, extra=()
 
 
 def markdown(rows: list, groups: list) -> str:
-    """The side-by-side table in Markdown: one line per (case, grid, Θ scale)."""
+    """The side-by-side tables in Markdown, one line per (case, grid, Θ scale): the bounds
+    (mean / max of S, best-of, shares of cells), then seconds, sweeps and peak RSS."""
     def cell(r, fmt):
         if r is None:
             return "—"
         if "failed" in r:
-            return f"failed: {r['failed'][:60]}"
-        mark = "" if r["converged"] else " (stopped)"
-        return fmt(r) + mark
+            return f"failed: {r['failed'][:90]}"
+        return fmt(r) + ("" if r["converged"] else " (stopped)")
 
-    lines = ["| case, grid | Θ scale | S mean / max: SSR direct | SSR feedback | IMDP | best-of "
-             "| cells IMDP > SSR / SSR > IMDP | seconds abstraction + iteration (sweeps): "
-             "direct | feedback | IMDP | peak RSS MiB d / f / i |",
-             "|" + " --- |" * 12]
+    head1 = ["| case, grid | Θ scale | SSR direct | SSR feedback | IMDP | best-of "
+             "| cells IMDP > SSR / SSR > IMDP |", "|" + " --- |" * 7]
+    head2 = ["| case, grid | Θ scale | SSR direct | SSR feedback | IMDP "
+             "| peak RSS MiB direct / feedback / IMDP |", "|" + " --- |" * 6]
     for g in groups:
         by = {r["method"]: r for r in rows if (r["case"], r["cells"], r["theta_scale"])
               == (g["case"], g["cells"], g["theta_scale"])}
+        key = f"| {g['case']} {g['cells']}² | {g['theta_scale']:g} | "
         s = [cell(by.get(m), lambda r: f"{r['s_mean']:.3f} / {r['s_max']:.3f}") for m in METHODS]
         t = [cell(by.get(m), lambda r: f"{r['abstraction_s']:.1f} + {r['iteration_s']:.1f} "
                                        f"({r['sweeps']})") for m in METHODS]
@@ -303,9 +304,10 @@ def markdown(rows: list, groups: list) -> str:
         best = f"{g['best_mean']:.3f} / {g['best_max']:.3f}" if "best_mean" in g else "—"
         share = (f"{g['share_imdp_above_ssr']:.1%} / {g['share_ssr_above_imdp']:.1%}"
                  if "share_imdp_above_ssr" in g else "—")
-        lines.append(f"| {g['case']} {g['cells']}² | {g['theta_scale']:g} | " + " | ".join(s)
-                     + f" | {best} | {share} | " + " | ".join(t) + f" | {mem} |")
-    return "\n".join(lines) + "\n"
+        head1.append(key + " | ".join(s) + f" | {best} | {share} |")
+        head2.append(key + " | ".join(t) + f" | {mem} |")
+    return ("S mean / max\n\n" + "\n".join(head1) + "\n\nseconds: abstraction + iteration "
+            "(sweeps)\n\n" + "\n".join(head2) + "\n")
 
 
 def main(argv=None) -> None:
