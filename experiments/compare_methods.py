@@ -40,6 +40,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import resource
 import signal
 import subprocess
@@ -210,6 +211,10 @@ def run_job(job: dict, timeout: float, lock: str = None) -> dict:
         why = lines[-1] if lines else ""
         if proc.returncode < 0:  # a signal: -9 is the kernel's OOM killer (or a user)
             why = f"killed by signal {-proc.returncode} (-9: out of memory?) {why}".strip()
+        m = re.search(r"tried to allocate (\d+) bytes", why)
+        if m:  # the allocator's message, short: what one allocation asked past the limit
+            why = (f"out of memory: an allocation of {int(m.group(1)) / 2**30:.1f} GiB failed "
+                   f"under the {job.get('memory_limit_gb') or 0:.0f} GiB address-space limit")
         return {"failed": why or f"exit {proc.returncode}", "wall_s": wall, "loadavg": load}
     return dict(json.loads(proc.stdout.strip().splitlines()[-1]), wall_s=wall, loadavg=load)
 
