@@ -159,21 +159,36 @@ def nd_worker(cfg: dict) -> dict:
 
     run(1)
     per_sweep = statistics.median((run(cfg["sweeps"] + 1)[0] - run(1)[0]) / cfg["sweeps"]
-                                  for _ in range(2))
+                                  for _ in range(3))
+    # the correlations alone (conv: the axis passes), for L = the active DFA states
+    Qa = int((~acc).sum()) - (dfa.sink is not None and not dfa.accepting[dfa.sink])
+    W = torch.rand(max(1, Qa) * ab.delta.shape[0], ab.kernel.n_cells, dtype=ab.kernel.dtype)
+    ts = []
+    for _ in range(4):
+        t = time.perf_counter()
+        ab.kernel.prepare(W)
+        ts.append(time.perf_counter() - t)
     solve, res = run(10_000, 1e-6)
+    lay = getattr(ab.kernel, "layout", None)
     return dict(cfg, n_cells=ab.grid.n_cells, inputs=len(ab.inputs), dfa_states=dfa.n_states,
                 build_s=build, kernel_s=ab.seconds.get("kernel"), sweep_s=per_sweep,
+                prepare_s=statistics.median(ts[1:]),
                 sweeps=res.iterations, solve_s=solve, total_s=time.perf_counter() - t0,
-                padded=getattr(ab.kernel, "padded", None), eps=ab.eps,
+                padded=getattr(ab.kernel, "padded", None),
+                computed=None if lay is None else list(lay.extent),
+                methods=getattr(ab.kernel, "methods", None), eps=ab.eps,
                 delta=float(ab.delta.max()), s_max=float(res.satisfaction.max()),
-                peak_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
+                estimate_gb=res.memory.estimate / 2**30 if res.memory else None,
+                peak_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+                load=open("/proc/loadavg").read().split()[0])
 
 
 def nd_table(args) -> list:
     """The --nd rows: each configuration in its own process (peak memory of its own)."""
     rows = []
     print(f"{'config':<12} {'grid':>16} {'cells':>9} {'U':>2} {'build s':>8} {'sweep s':>8} "
-          f"{'sweeps':>6} {'solve s':>8} {'total s':>8} {'peak GB':>8}  padded")
+          f"{'corr s':>7} {'sweeps':>6} {'solve s':>8} {'total s':>8} {'peak GB':>8} {'load':>5}"
+          f"  padded → computed")
     picked = ND_CASES if args.nd_rows is None else [ND_CASES[i] for i in args.nd_rows]
     for config, cells, overrides in picked:
         cfg = dict(config=config, cells=cells, overrides=overrides, sweeps=args.sweeps,
@@ -195,8 +210,9 @@ def nd_table(args) -> list:
         r = json.loads(proc.stdout.strip().splitlines()[-1])
         rows.append(r)
         print(f"{config:<12} {grid:>16} {r['n_cells']:>9} {r['inputs']:>2} {r['build_s']:8.2f} "
-              f"{r['sweep_s']:8.3f} {r['sweeps']:>6} {r['solve_s']:8.2f} {r['total_s']:8.2f} "
-              f"{r['peak_gb']:8.2f}  {r['padded']}", flush=True)
+              f"{r['sweep_s']:8.3f} {r['prepare_s']:7.3f} {r['sweeps']:>6} {r['solve_s']:8.2f} "
+              f"{r['total_s']:8.2f} {r['peak_gb']:8.2f} {r['load']:>5}  {r['padded']} → "
+              f"{r['computed']}", flush=True)
     return rows
 
 
