@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import Grid, formula_to_dfa, make_kernel, parse, robust_value_iteration
+from ssr_torch import (Grid, formula_to_dfa, input_levels, make_kernel, parse,
+                       robust_value_iteration)
 from ssr_torch.kernels import Kernel
 from ssr_torch.spec import Box, ap_status, letter_masks, successor_masks
 
@@ -208,7 +209,9 @@ def test_memory_estimate_linear_in_cells_not_inputs():
     for cells in [(20, 20), (40, 40)]:
         for u in [4, 16]:
             g = Grid([-3, -3], [3, 3], cells)
-            U = torch.randn(u, 2, dtype=torch.float64)
+            # the same input box for 4 and 16 inputs: the conv kernel computes its correlations
+            # on the hull of the means, which then does not depend on the number of inputs
+            U = torch.tensor(input_levels([-1, -1], [1, 1], int(u ** 0.5)))
             means = (0.9 * g.centres())[None] + 0.3 * U[:, None, :]
             k = make_kernel("conv", g, means, [0.5, 0.5])
             est[cells, u] = plan_memory(k, 1, 3, 1, budget=None).fixed - k.static_bytes()
