@@ -44,9 +44,11 @@ __all__ = ["ConvKernel", "snap_means", "fft_error", "ConvLayout", "conv_layout"]
 INDEX_CHUNK = 1 << 19
 #: bytes of FFT temporaries per chunk of lines in an FFT axis pass
 FFT_CHUNK_BYTES = 1 << 27
-#: cost model of ``auto`` (seconds, measured on the 2-core CPU, float64; experiments/benchmark.py):
-#: a GEMM pass costs about GEMM_NS_PER_FMA·n·s·R per line, an FFT pass
-#: FFT_NS_PER_POINT·(1 + s)·L·log2(L) (one forward, s inverse transforms of length L)
+#: cost model of ``auto`` (nanoseconds per line of an axis; timed per line on the 2-core CPU,
+#: float64, load ~4, for n = 50…2000 and w = 5…285): a GEMM pass costs about
+#: GEMM_NS_PER_FMA·n·s·R (0.05 ns per multiply-add for n ≥ 400, up to 0.3 for n = 50), an FFT
+#: pass FFT_NS_PER_POINT·(1 + s)·L·log2(L) (one forward, s inverse transforms of length L);
+#: the GEMM wins up to n ≈ 1000 at σ/h ≈ 45, the FFT for long axes with short windows
 GEMM_NS_PER_FMA = 0.06
 FFT_NS_PER_POINT = 2.0
 #: assumed accuracy of the FFT libraries' twiddle factors, in units of u (``fft_error``)
