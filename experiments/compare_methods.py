@@ -244,7 +244,8 @@ def combine(maps: dict) -> dict:
     return out
 
 
-def figure(path: Path, case: str, cells: int, scale: float, maps: dict, extra=()) -> None:
+def figure(path: Path, case: str, cells: int, scale: float, maps: dict, extra=(),
+           imdp_note: str = "") -> None:
     """SSR (higher of direct and feedback), IMDP and IMDP − SSR on the grid (object API)."""
     from matplotlib.figure import Figure
 
@@ -267,7 +268,7 @@ def figure(path: Path, case: str, cells: int, scale: float, maps: dict, extra=()
     lim = max(float(np.abs(diff).max()), 1e-12)
     label = " / ".join(m.replace("ssr_", "") for m in ssr_names)
     panels = [(ssr, f"SSR (max of {label}), mean {ssr.mean():.3f}", "viridis", 0.0, 1.0),
-              (imdp, f"IMDP, mean {imdp.mean():.3f}", "viridis", 0.0, 1.0),
+              (imdp, f"IMDP{imdp_note}, mean {imdp.mean():.3f}", "viridis", 0.0, 1.0),
               (diff, "IMDP − SSR", "RdBu", -lim, lim)]
     for ax, (v, title, cmap, lo, hi) in zip(axes, panels):
         im = ax.imshow(v.T, origin="lower", extent=ext, vmin=lo, vmax=hi, cmap=cmap,
@@ -411,7 +412,11 @@ def main(argv=None) -> None:
                             and r["theta_scale"] == scale and "failed" not in r for r in rows)}
             if "imdp" in maps and len(maps) > 1:
                 path = figdir / f"compare_{case}.png"
-                figure(path, case, cells, scale, maps, args.set)
+                stopped = any(r["case"] == case and r["cells"] == cells and r["method"] == "imdp"
+                              and r["theta_scale"] == scale and not r.get("converged", True)
+                              for r in rows)
+                figure(path, case, cells, scale, maps, args.set,
+                       " (iteration stopped: a lower bound)" if stopped else "")
                 print(f"figure {path}")
     import torch
 
