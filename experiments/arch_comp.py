@@ -4,11 +4,12 @@ the published numbers (issue 12 item 3).
     python experiments/arch_comp.py                        # every case (about 10–15 min, 2 cores)
     python experiments/arch_comp.py --cases ic2 bas4       # some of them
     python experiments/arch_comp.py --quick                # coarse grids (a smoke run, ~1 min)
-    python experiments/arch_comp.py --imdp                 # also the IMDP route (ssr_torch.imdp)
+    python experiments/arch_comp.py --imdp                 # also the IMDP route (about 1 h more)
     python experiments/arch_comp.py --methods imdp --cases bas4 bas4-param   # IMDP rows only
 
 Each case runs ``ssr_torch.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
-own process, with the Monte Carlo check enabled, so that its seconds (end to end, composing
+own process, with the Monte Carlo check enabled; an IMDP row is the same with
+``abstraction.method=imdp`` on the grid of ``IMDP_GRID``, so that its seconds (end to end, composing
 the config to the last result file) and its peak RSS are its own. Per case: grid, inputs, ε, δ,
 the certified maximum, the value at the named initial state (``tracking.points``), the mean
 over the cells whose centre lies in the safe set, the Monte Carlo check, seconds, peak memory,
@@ -23,7 +24,6 @@ import json
 import resource
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -57,10 +57,10 @@ CASES = {
 #: on the loaded 2-core CPU (its cost grows with cells × window, DESIGN §10; the SSR grids
 #: above are out of its reach)
 IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
-             "integrator3": ["grid.cells=[40,40,40]"],
-             "integrator4": ["grid.cells=[16,16,16,16]"],
-             "bas4": ["grid.cells=[20,20,5,5]"],
-             "anaesthesia": ["grid.cells=[30,30,30]"]}
+             "integrator3": ["grid.cells=[30,30,30]"],
+             "integrator4": ["grid.cells=[18,18,18,18]"],
+             "bas4": ["grid.cells=[16,16,4,4]"],
+             "anaesthesia": ["grid.cells=[20,20,20]"]}
 
 #: --quick: coarse grids (a smoke run of the script)
 QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
@@ -76,7 +76,6 @@ VALIDATE = ["validate.enabled=true", "validate.horizon=11", "validate.cells=20",
 def safe_mean(run_dir: Path, cfg) -> float:
     """Mean of the certified map over the cells whose centre's output lies in ``safe``."""
     import numpy as np
-    import torch
 
     from ssr_torch.builders import plain, system_from_config
     from ssr_torch.grid import Grid
