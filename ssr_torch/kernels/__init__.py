@@ -292,10 +292,13 @@ def take_rows(prepared: torch.Tensor, index: torch.Tensor, inputs: slice, n_inpu
     """
     u0, u1, _ = inputs.indices(n_inputs)
     c0, c1, _ = cells.indices(n_cells)
-    idx = index.view(n_inputs, n_cells)[u0:u1, c0:c1].reshape(-1)  # a copy of one block
-    # one index_select over all value vectors: 2× faster on the CPU than a take per vector
-    out = prepared.index_select(1, idx)
-    return out.view(prepared.shape[0], u1 - u0, c1 - c0)
+    idx = index.view(n_inputs, n_cells)[u0:u1, c0:c1]
+    out = prepared.new_empty(prepared.shape[0], u1 - u0, c1 - c0)
+    # one flat take per value vector: on the 2-core CPU at load 1.5 it beats one index_select
+    # over all vectors (chain 100³, L = 6: 0.063 vs 0.112 s per sweep; BAS 10⁶: 0.20 vs 0.29 s)
+    for row, dst in zip(prepared, out):
+        torch.take(row, idx, out=dst)
+    return out
 
 
 def options_of(name: str) -> tuple:
