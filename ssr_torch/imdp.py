@@ -15,8 +15,9 @@ the interval [1 − P̄_R, 1 − P̲_R] ∩ [0, 1], where P_R is the probability
 (itself bounded per axis like a cell). With ``lump=True`` window slabs whose lower bound is 0
 are lumped into the outside state as well (their upper mass is added to its upper bound): then
 every listed transition has P̲ > 0, which Storm's robust model checker needs, and the model
-solved here is the one exported by :func:`ssr_torch.storm.export_imdp_drn` (which drops listed
-successors with P̲ = 0, so export only lumped kernels). Lumping is sound but loose (nature may
+solved here is the one exported by :func:`ssr_torch.storm.export_imdp_drn` (which folds listed
+successors with P̲ = 0 into its fail state: exporting a kept kernel gives the lumped model's
+value, a lower bound of the kept one). Lumping is sound but loose (nature may
 send up to P̄ of a neighbour to the value-0 outside), so the solver's default keeps them.
 
 Labels are exact on cells (a cell has p only if all of it lies in p's region, lacks p only if
@@ -487,7 +488,8 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         means: optional (lo, hi) [U, N, n] mean boxes (default :func:`mean_boxes`).
         lump: move the window slabs whose lower bound is 0 into the outside state (their upper
             mass is added to its upper bound), so that every listed transition has P̲ > 0, as
-            :func:`ssr_torch.storm.export_imdp_drn` and Storm's robust model checker need.
+            Storm's robust model checker needs (:func:`ssr_torch.storm.export_imdp_drn` folds
+            them into its fail state itself, so a kept kernel exports as the lumped one).
             Sound but loose: nature may then send that mass to the value-0 outside state
             instead of the neighbouring cells (on the integrator chain at 20³ it turns every
             bound into 0). Off by default; on for the Storm cross-checks.

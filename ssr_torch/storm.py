@@ -215,16 +215,23 @@ def export_imdp_drn(path: Path, kernel, successors: torch.Tensor, accepting,
 
     States are (q, n) for the active DFA states q (neither accepting nor the sink), then
     ``goal`` and ``fail``; under input u, (q, n) moves to (τ(q, L(j)), j) with probability in
-    [P̲(j | n, u), P̄(j | n, u)] for the listed successors j (all have P̲ > 0). Successors that
+    [P̲(j | n, u), P̄(j | n, u)] for the listed successors j with P̲ > 0. Successors that
     enter an accepting DFA state are one transition to ``goal``, those that enter the sink
     and the outside state one transition to ``fail``: lumping successors of equal value is
     exact for interval polytopes (the group sums range over exactly the summed intervals).
+    A listed successor with P̲ = 0 < P̄ (a kernel built with ``lump=False``, the solver's
+    default) is folded into ``fail`` too, its P̄ added to fail's upper bound: nature may then
+    send that mass to value 0 instead of to j, so Storm's value is a lower bound of the
+    kernel's robust value (sound), and equals the value of the same kernel built with
+    ``lump=True``. Dropping such a successor instead would take a choice away from nature and
+    could overstate the bound.
     Storm's robust until needs every listed lower bound positive (graph preservation); the
     ``fail`` group's lower bound is raised to min(upper, 1 − Σ other lower bounds), the mass
     that the minimising nature gives it anyway (value 0 is the smallest), so the robust
     Bellman operator is unchanged. ``Pmax=? [F "goal"]`` under
     ``UncertaintyResolutionMode.ROBUST`` then equals V(q, n) of
-    :func:`ssr_torch.imdp.imdp_value_iteration`. Labels must be exact (one letter per cell).
+    :func:`ssr_torch.imdp.imdp_value_iteration` for a lumped kernel (and is at most V for a
+    kept one). Labels must be exact (one letter per cell).
 
     Returns:
         the active DFA states in export order (state (active[i], n) has index i·N + n).
@@ -234,9 +241,10 @@ def export_imdp_drn(path: Path, kernel, successors: torch.Tensor, accepting,
     T = goal + 2
     idx, lo, hi = kernel.row_successors(torch.arange(U * N, device=kernel.device))
     idx, lo, hi = idx.cpu().numpy(), lo.double().cpu().numpy(), hi.double().cpu().numpy()
-    keep = lo > 0
+    keep = hi > 0  # P̲ = P̄ = 0: not a successor
     rows = np.broadcast_to(np.arange(U * N)[:, None], idx.shape)[keep]
     j, lo, hi = idx[keep], lo[keep], hi[keep]
+    folded = lo <= 0  # P̲ = 0 < P̄: into fail (see above)
     out_lo = kernel.out_lower.double().cpu().numpy()
     out_hi = kernel.out_upper.double().cpu().numpy()
     action = (rows % N) * U + rows // N  # (cell, input) order
@@ -246,7 +254,8 @@ def export_imdp_drn(path: Path, kernel, successors: torch.Tensor, accepting,
              "@nr_states", str(T), "@nr_choices", str(len(active) * N * U + 2), "@model"]
     for q in active:
         q2 = nxt[q, j]
-        tgt = np.where(acc[q2], goal, np.where(q2 == sink, fail, pos[q2] * N + j))
+        tgt = np.where(acc[q2] & ~folded, goal,
+                       np.where((q2 == sink) | folded, fail, pos[q2] * N + j))
         a_all = np.concatenate([action, out_action])
         t_all = np.concatenate([tgt, np.full(U * N, fail)])
         key, inv = np.unique(a_all * T + t_all, return_inverse=True)

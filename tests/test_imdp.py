@@ -347,6 +347,27 @@ def test_agrees_with_storm(tmp_path, case):
     assert np.abs(storm[: len(ours)] - ours).max() < 1e-6
 
 
+def test_storm_export_of_a_kept_kernel_is_a_lower_bound(tmp_path):
+    """A kernel with P̲ = 0 < P̄ successors (the solver's default, lump=False) exports with
+    those successors folded into fail: Storm's value is the lumped kernel's (sound, below the
+    kept one's), never above what the kept kernel certifies."""
+    from ssr_torch.storm import export_imdp_drn, storm_imdp_values
+
+    system, grid, _, regions, ipa = chain3_case(6, cov=0.01)  # kept ≫ lumped here
+    kw = dict(inputs_per_axis=ipa, method="sort", tol=1e-10, max_iter=100_000)
+    kept = synthesize_imdp(system, grid, "G[<=3] safe", regions, **kw)
+    lumped = synthesize_imdp(system, grid, "G[<=3] safe", regions, lump=True, **kw)
+    assert not kept.kernel.lumped and any(bool((lo == 0).any()) for lo in kept.kernel.lower)
+    active = export_imdp_drn(tmp_path / "kept.drn", kept.kernel, kept.successors,
+                             kept.dfa.accepting, kept.dfa.sink)
+    storm = storm_imdp_values(tmp_path / "kept.drn")
+    v_kept = kept.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    v_lumped = lumped.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    assert v_kept.max() > 0.5 and v_lumped.max() < 0.1  # the two kernels differ
+    assert np.abs(storm[: len(v_kept)] - v_lumped).max() < 1e-6
+    assert (storm[: len(v_kept)] <= v_kept + 1e-9).all()
+
+
 def test_storm_catches_a_wrong_kernel(tmp_path):
     """Storm on the IMDP for Θ = [−0.09, 0.09]² disagrees with our iteration for Θ = {0}."""
     from ssr_torch.storm import export_imdp_drn, storm_imdp_values
