@@ -281,7 +281,8 @@ def _imdp(cfg, system, grid, regions, solver):
                            max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
                            levels=int(cfg.abstraction.imdp_levels),
                            window_mass=solver.window_mass, dtype=solver.torch_dtype,
-                           device=solver.device, progress=solver.progress)
+                           device=solver.device, progress=solver.progress,
+                           memory_budget=solver.budget_bytes)
 
 
 def _imdp_summary(cfg, imdp, sol):

@@ -333,3 +333,13 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
     assert res["best"]["share_imdp_higher"] > 0 and (tmp_path / "best" / "controller_imdp.npz").exists()
     err, _ = run_in_process(tmp_path / "bad", "abstraction.method=both")
     assert err.field == "abstraction.method"
+
+
+def test_imdp_run_keeps_to_the_memory_budget(tmp_path):
+    """abstraction.method=imdp plans its backup within solver.memory_budget: a budget too small
+    for it is refused before the iteration, naming the field, and leaves no results."""
+    err, out = run_in_process(tmp_path, "abstraction.method=imdp", "grid.cells=[20,20]",
+                              "solver.memory_budget=64KiB", "tracking.enabled=false",
+                              "solver.limits=false")
+    assert err is not None and err.field == "solver.memory_budget", err
+    assert_no_results(out)
