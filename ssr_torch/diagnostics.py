@@ -90,7 +90,8 @@ def zero_map_warning(satisfaction_max: float, abstraction) -> Optional[str]:
     return f"the certified satisfaction map is 0 everywhere ({why}); try {_KNOBS}"
 
 
-def limits(abstraction, solver, formula_aps, regions, max_iter: Optional[int] = None) -> dict:
+def limits(abstraction, solver, formula_aps, regions, max_iter: Optional[int] = None,
+           certified=None) -> dict:
     """Mean bound of the first uncertainty set with δ = 0 and with ε = 0: limits, not certificates.
 
     Args:
@@ -101,6 +102,9 @@ def limits(abstraction, solver, formula_aps, regions, max_iter: Optional[int] = 
         max_iter: the most sweeps per limit (default ``solver.max_iter``): without δ the
             iteration converges far slower than the certificate's, so the app caps it; a capped
             limit is reported with ``converged: false`` (its mean is then itself a lower value).
+        certified: the certificate's own converged :class:`ssr_torch.synthesis.Solution`, if
+            at hand: a limit whose change is void (δ already 0 everywhere, or ε = 0) is then
+            that solution's mean instead of the same solve again.
     Returns:
         ``{"mean_delta0": …, "mean_eps0": …, "converged_delta0": …, "converged_eps0": …,
         "note": …}``: the mean of S over the grid when δ is dropped (labels still ε-shrunk)
@@ -119,11 +123,20 @@ def limits(abstraction, solver, formula_aps, regions, max_iter: Optional[int] = 
         return float(sol.satisfaction[0].double().mean()), sol.converged
 
     delta = abstraction.delta[:1]
-    centres = grid.centres(dtype=torch.float64, device=abstraction.successors.device)
-    status0 = ap_status(abstraction.system.output(centres), 0.0, regions, formula_aps)
-    succ0 = successor_masks(dfa, letter_masks(status0)).to(abstraction.successors.device)
-    d0, c_d0 = mean(abstraction.successors, torch.zeros_like(delta))
-    e0, c_e0 = mean(succ0, delta)
+    same = None
+    if certified is not None and certified.converged:
+        same = (float(certified.satisfaction[0].double().mean()), True)
+    if same and not bool(delta.any()):
+        d0, c_d0 = same  # δ is 0 already: the δ = 0 limit is the certificate
+    else:
+        d0, c_d0 = mean(abstraction.successors, torch.zeros_like(delta))
+    if same and abstraction.eps == 0:
+        e0, c_e0 = same
+    else:
+        centres = grid.centres(dtype=torch.float64, device=abstraction.successors.device)
+        status0 = ap_status(abstraction.system.output(centres), 0.0, regions, formula_aps)
+        succ0 = successor_masks(dfa, letter_masks(status0)).to(abstraction.successors.device)
+        e0, c_e0 = mean(succ0, delta)
     return {"mean_delta0": d0, "mean_eps0": e0, "converged_delta0": c_d0,
             "converged_eps0": c_e0,
             "note": "limits, not certificates: the mean bound if δ (resp. ε) were 0"}

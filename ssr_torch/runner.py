@@ -182,7 +182,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             t = time.perf_counter()
             # capped: without δ the iteration converges far slower than the certificate's
             summary["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions,
-                                       max_iter=max(100, 3 * sol.iterations))
+                                       max_iter=max(100, 3 * sol.iterations), certified=sol)
             seconds["limits"] = time.perf_counter() - t
             log.info("why the bound is low (limits, not certificates): mean %.4f certified, "
                      "%.4f with δ = 0, %.4f with ε = 0", summary["satisfaction_mean"],

@@ -55,3 +55,23 @@ def test_limits_against_independent_runs():
     exact = float(synthesize(nominal, conv).solution.satisfaction[0].mean())
     assert lim["mean_delta0"] == pytest.approx(exact, abs=1e-9)
     assert lim["mean_delta0"] > certified + 0.01 and lim["mean_eps0"] > certified + 0.01
+
+
+def test_a_void_limit_reuses_the_certificate(monkeypatch):
+    """With δ = 0 already (Θ = {θ0}), the δ = 0 limit is the certificate's mean, not a second
+    solve of the same problem; the ε = 0 limit is still solved."""
+    import ssr_torch.diagnostics as diag
+
+    conv = SolverOptions(backend="conv", snap=3)
+    nominal, regions = build((100, 100), radius=0.0, solver=conv)
+    sol = synthesize(nominal, conv).solution
+    calls = []
+    real = diag.robust_value_iteration
+    monkeypatch.setattr(diag, "robust_value_iteration",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    lim = limits(nominal, conv, nominal.dfa.aps, regions, certified=sol)
+    assert len(calls) == 1  # only ε = 0
+    assert lim["mean_delta0"] == float(sol.satisfaction[0].double().mean())
+    assert lim["converged_delta0"] and lim["mean_eps0"] > lim["mean_delta0"]
+    again = limits(nominal, conv, nominal.dfa.aps, regions)  # without it: both solved
+    assert len(calls) == 3 and again["mean_delta0"] == pytest.approx(lim["mean_delta0"], abs=1e-9)
