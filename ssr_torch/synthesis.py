@@ -132,7 +132,8 @@ def _worst_successor(successors: torch.Tensor, vt: torch.Tensor,
                      start: Optional[torch.Tensor] = None) -> torch.Tensor:
     """min over q' with successors[q, q', n] of vt[b, q', n], and of ``start`` when given.
 
-    A loop over the (few) DFA states q', so no [B, Qs, Q, N] temporary is built.
+    A loop over the (q, q') pairs that have a successor somewhere (BAS's counter DFA: 6 of
+    49), in place on [B, N] slices: no [B, Qs, Q, N] or per-q' [B, Qs, N] temporary is built.
 
     Args:
         successors: [Qs, Q, N] bool.
@@ -142,10 +143,13 @@ def _worst_successor(successors: torch.Tensor, vt: torch.Tensor,
         [B, Qs, N].
     """
     B, (Qs, Q, N) = vt.shape[0], successors.shape
-    W = (torch.full((), 2.0, dtype=vt.dtype, device=vt.device) if start is None
-         else start).expand(B, Qs, N)
-    for j in range(Q):
-        W = torch.where(successors[None, :, j], torch.minimum(W, vt[:, j:j + 1]), W)
+    W = (torch.full((B, Qs, N), 2.0, dtype=vt.dtype, device=vt.device) if start is None
+         else start.expand(B, Qs, N).clone())
+    used = successors.any(dim=2).cpu()  # [Qs, Q]
+    for q in range(Qs):
+        Wq = W[:, q]
+        for j in torch.nonzero(used[q]).flatten().tolist():
+            torch.where(successors[q, j], torch.minimum(Wq, vt[:, j]), Wq, out=Wq)
     return W
 
 

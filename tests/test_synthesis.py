@@ -260,3 +260,26 @@ def test_policy_evaluation_mode():
     assert torch.allclose(ev.value, opt.value, atol=1e-10)
     # and any fixed policy is never better than the optimum
     assert torch.all(res.value <= opt.value + 1e-12)
+
+
+@pytest.mark.parametrize("with_start", [False, True])
+def test_worst_successor_is_the_masked_min(with_start):
+    """min over q' with successors[q, q', n] of vt[b, q', n] (and of start), against a
+    brute-force masked min over the full [B, Qs, Q, N] tensor; rows without successors
+    keep the "none" value 2 (or start)."""
+    from ssr_torch.synthesis import _worst_successor
+
+    gen = torch.Generator().manual_seed(0)
+    B, Qs, Q, N = 3, 4, 5, 37
+    succ = torch.rand(Qs, Q, N, generator=gen) < 0.3
+    succ[1] = False  # a DFA state with no successor anywhere
+    succ[2, :, :5] = False  # cells without successors
+    vt = torch.rand(B, Q, N, generator=gen, dtype=torch.float64)
+    start = torch.rand(Qs, N, generator=gen, dtype=torch.float64) if with_start else None
+    masked = torch.where(succ[None], vt[:, None], torch.tensor(2.0, dtype=torch.float64))
+    want = masked.amin(dim=2)
+    if with_start:
+        want = torch.minimum(want, start[None])
+    got = _worst_successor(succ, vt, start=start)
+    assert got.shape == (B, Qs, N) and torch.equal(got, want)
+    assert bool((got[:, 1] == (start[1] if with_start else 2.0)).all())
