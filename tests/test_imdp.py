@@ -11,11 +11,12 @@ from ssr_torch.errors import InputError
 from ssr_torch.imdp import (best_of, cell_status, closed_loop, imdp_bounds, imdp_successors,
                             imdp_value_iteration, o_maximise, plan_backup, synthesize_imdp)
 from ssr_torch.spec import spec_dfa
-from ssr_torch.models import get_model
 from ssr_torch.refinement import clopper_pearson_upper
-from ssr_torch.spec import MAY, MUST, NONE, Box
-from ssr_torch.systems import (GaussianNoise, LinearParametricSystem, NonlinearParametricSystem,
-                               ParameterSet)
+from ssr_torch.spec import MAY, MUST, NONE, Box, make_regions
+from ssr_torch.systems import GaussianNoise, LinearParametricSystem, ParameterSet
+
+from cases import (LINEAR_REGIONS, VDP_REGIONS, linear_grid, linear_system, vanderpol_grid,
+                   vanderpol_system)
 
 
 @pytest.fixture(autouse=True)
@@ -29,20 +30,12 @@ def one_thread():
 
 def linear_case(n, radius=0.09):
     """conf/system/linear.yaml on an n × n grid (region bounds on cell edges for n = 10, 20)."""
-    s = LinearParametricSystem(0.9 * np.eye(2), 0.7 * np.eye(2), GaussianNoise(0.5 * np.eye(2)),
-                               ParameterSet.box([-radius] * 2, [radius] * 2), [0, 0], [-1, -1],
-                               [1, 1])
-    regions = {"p1": Box((4.0, -4.0), (10.0, 0.0)), "p2": Box((4.0, 0.0), (10.0, 4.0))}
-    return s, Grid([-10, -10], [10, 10], (n, n)), "!p2 U p1", regions, 3
+    return linear_system(radius), linear_grid(n), "!p2 U p1", make_regions(LINEAR_REGIONS, 2), 3
 
 
 def vanderpol_case(n):
     """conf/system/vanderpol.yaml on an n × n grid."""
-    s = NonlinearParametricSystem(get_model("vanderpol").fn, 2, 1, GaussianNoise(0.2 * np.eye(2)),
-                                  ParameterSet.box([0.7], [1.3]), [1.0], [-1.0], [1.0],
-                                  params={"tau": 0.1})
-    regions = {"p1": Box((-3.0, -3.0), (3.0, 3.0)), "p2": Box((2.0, -1.0), (3.0, 1.0))}
-    return s, Grid([-3, -3], [3, 3], (n, n)), "p1 U p2", regions, 5
+    return vanderpol_system(), vanderpol_grid(n), "p1 U p2", make_regions(VDP_REGIONS, 2), 5
 
 
 def chain3_case(n=6, drift=0.05, cov=0.25):
