@@ -156,7 +156,8 @@ def build_abstraction(
     _check_memory(estimate_bytes(grid.n_cells, len(U), system.state_dim, dfa.n_states,
                                  batch=len(theta_sets),
                                  per_input_delta=not linear and options.per_input_bounds,
-                                 dtype_bytes=torch.empty((), dtype=dt).element_size()), solver)
+                                 dtype_bytes=torch.empty((), dtype=dt).element_size(),
+                                 cell_bounds=not linear), solver)
     centres = grid.centres(dtype=torch.float64, device=dev)
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
     means = nominal_means(system, grid, centres, u)  # [U, N, n]
@@ -173,7 +174,8 @@ def build_abstraction(
                                  batch=len(theta_sets),
                                  per_input_delta=not linear and options.per_input_bounds,
                                  dtype_bytes=torch.empty((), dtype=dt).element_size(),
-                                 kernel=kernel_bytes), solver, kernel_bytes, solver.backend)
+                                 kernel=kernel_bytes, cell_bounds=not linear), solver,
+                  kernel_bytes, solver.backend)
 
     t = time.perf_counter()
     build = _linear_bounds if linear else _nonlinear_bounds
@@ -291,11 +293,13 @@ def _available_bytes() -> Optional[int]:
 
 def estimate_bytes(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int, *,
                    batch: int = 1, per_input_delta: bool = False, dtype_bytes: int = 8,
-                   kernel: Optional[Mapping[str, int]] = None) -> int:
+                   kernel: Optional[Mapping[str, int]] = None, cell_bounds: bool = False) -> int:
     """A lower estimate of a run's peak bytes, before anything large is allocated (DESIGN §6).
 
     Counts the nominal means [U, N, n] with one block of model temporaries, δ ([B, U, N] or
-    [B, 1, N]), the iteration's state (value, policy, successors and the values of one sweep,
+    [B, 1, N]; with ``cell_bounds``, a nonlinear model's, also the δ1, δ2 and κ that the
+    abstraction keeps per set, each of δ's size; the interval evaluations themselves run in
+    chunks of ``similarity.BOUND_CHUNK`` rows), the iteration's state (value, policy, successors and the values of one sweep,
     as :func:`ssr_torch.synthesis.plan_memory` counts them) and the kernel: without ``kernel``
     only its gather index [U, N] (8 B per row, before the means exist); with ``kernel`` (from
     :func:`ssr_torch.kernels.estimate_kernel`) its static bytes plus the larger of its build
@@ -306,7 +310,7 @@ def estimate_bytes(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int,
     means = 8 * U * N * state_dim + min(_MEANS_BLOCK_BYTES, 3 * 8 * U * N * state_dim)
     own = (8 * U * N if kernel is None
            else kernel["static"] + max(kernel["build"], kernel["prepared"]))
-    delta = 8 * B * (U if per_input_delta else 1) * N
+    delta = 8 * B * (U if per_input_delta else 1) * N * (4 if cell_bounds else 1)
     state = (B * Q * N + 3 * L * N + L * Q * N) * dtype_bytes + 2 * L * N * 8 + Q * Q * N
     return means + own + delta + state
 

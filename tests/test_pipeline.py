@@ -135,3 +135,26 @@ def test_a_kernel_that_cannot_fit_is_refused_before_it_is_built(monkeypatch):
     ab = build_abstraction(sys4, grid, "F p", regions, solver=SolverOptions(
         backend="conv", snap=1, memory_budget=budget))
     assert built and ab.kernel.prepared_bytes(2) == k1["prepared"]
+
+
+@pytest.mark.parametrize("per_input", [False, True])
+def test_the_estimate_counts_the_cell_bounds_a_nonlinear_abstraction_keeps(per_input):
+    """δ and the per-set δ1, δ2, κ of a nonlinear model are all in the estimate (the δ term
+    alone would miss three of the four arrays)."""
+    import ssr_torch.pipeline as pl
+    from cases import VDP_REGIONS, vanderpol_grid, vanderpol_system
+
+    grid = vanderpol_grid(24)
+    sets = [ParameterSet.box([0.9], [1.1]), ParameterSet.box([0.7], [1.3])]
+    ab = build_abstraction(vanderpol_system(), grid, "p1 U p2", make_regions(VDP_REGIONS, 2),
+                           inputs_per_axis=3, theta_sets=sets,
+                           options=AbstractionOptions(eps2=0.3, per_input_bounds=per_input))
+    held = ab.delta.numel() * 8 + sum(8 * (cb.delta1.numel() + cb.delta2.numel()
+                                           + cb.kappa.numel()) for cb in ab.bounds)
+    U, N, B = len(ab.inputs), grid.n_cells, len(sets)
+    args = (N, U, 2, ab.dfa.n_states)
+    kw = dict(batch=B, per_input_delta=per_input)
+    counted = pl.estimate_bytes(*args, **kw, cell_bounds=True) - pl.estimate_bytes(*args, **kw)
+    delta_only = 8 * B * (U if per_input else 1) * N
+    assert held > delta_only  # what the estimate missed before
+    assert counted + delta_only >= held
