@@ -35,7 +35,7 @@ spec:
 grid:
   lo: [19.5, 19.5, 31.0, 31.0]
   hi: [20.5, 20.5, 35.0, 35.0]
-  cells: [40, 40, 10, 10]
+  cells: [50, 50, 20, 20]   # 10⁶ cells (issue 12 item 4: ~15 s end to end on 2 cores)
   inputs_per_axis: 8
 abstraction:
   eps2: null   # κ < 1: the smallest ε2 with δ2 = 0
