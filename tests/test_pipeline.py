@@ -10,33 +10,26 @@ from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, LinearParametric
 from ssr_torch.errors import InputError
 from ssr_torch.pipeline import parse_bytes
 
-REGIONS = {"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}
-
-
-def system(radius=0.09):
-    return LinearParametricSystem(
-        A=np.eye(2) * 0.9, B=np.eye(2) * 0.7, noise=GaussianNoise(np.eye(2) * 0.5),
-        theta_set=ParameterSet.box([-radius] * 2, [radius] * 2), theta0=[0, 0],
-        input_lo=[-1, -1], input_hi=[1, 1])
+from cases import LINEAR_REGIONS, linear_system
 
 
 @pytest.mark.parametrize("backend", ["exact", "conv"])
 def test_batched_theta_equals_separate_runs(backend):
     grid = Grid([-10, -10], [10, 10], (60, 60))
-    regions = make_regions(REGIONS, 2)
+    regions = make_regions(LINEAR_REGIONS, 2)
     # a fixed number of sweeps: with a tolerance the batch stops on its largest residual
     solver = SolverOptions(backend=backend, tol=0.0, max_iter=60)
     radii = [0.0, 0.05, 0.15]
     sets = [ParameterSet.box([-r] * 2, [r] * 2) for r in radii]
-    ab = build_abstraction(system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
+    ab = build_abstraction(linear_system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
                            options=AbstractionOptions(eps2=0.8), theta_sets=sets,
                            solver=solver)
     assert ab.delta.shape == (3, 1, 1)
     batch = synthesize(ab, solver).solution
     for b, r in enumerate(radii):
-        one = build_abstraction(system(r), grid, "!p2 U p1", regions, inputs_per_axis=3,
+        one = build_abstraction(linear_system(r), grid, "!p2 U p1", regions, inputs_per_axis=3,
                                 options=AbstractionOptions(eps2=0.8), solver=solver)
-        assert ab.delta1[b] == pytest.approx(delta1_linear(system(r)))
+        assert ab.delta1[b] == pytest.approx(delta1_linear(linear_system(r)))
         single = synthesize(one, solver).solution
         assert torch.allclose(batch.satisfaction[b], single.satisfaction[0], atol=1e-12, rtol=0)
     # more uncertainty, lower bound
@@ -47,11 +40,11 @@ def test_batched_theta_equals_separate_runs(backend):
 
 def test_conv_backend_pays_snapping_in_eps():
     grid = Grid([-10, -10], [10, 10], (100, 100))
-    regions = make_regions(REGIONS, 2)
-    exact = build_abstraction(system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
+    regions = make_regions(LINEAR_REGIONS, 2)
+    exact = build_abstraction(linear_system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
                               solver=SolverOptions())
     for s in [1, 2]:
-        conv = build_abstraction(system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
+        conv = build_abstraction(linear_system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
                                  solver=SolverOptions(backend="conv", snap=s))
         assert conv.eps == pytest.approx(exact.eps * (1 + 1 / s))
 
@@ -75,12 +68,12 @@ def test_a_run_that_cannot_fit_is_refused_before_allocation(monkeypatch):
 
     import ssr_torch.pipeline as pl
 
-    regions = make_regions(REGIONS, 2)
+    regions = make_regions(LINEAR_REGIONS, 2)
     grid = Grid([-10, -10], [10, 10], (5000, 5000))
     called = []
     monkeypatch.setattr(pl, "nominal_means", lambda *a: called.append(1))
     with pytest.raises(InputError) as err:
-        build_abstraction(system(), grid, "!p2 U p1", regions,
+        build_abstraction(linear_system(), grid, "!p2 U p1", regions,
                           solver=SolverOptions(memory_budget="2GiB"))
     assert err.value.field == "solver.memory_budget" and not called
     need = float(re.search(r"at least ([0-9.]+) GiB", str(err.value)).group(1))
@@ -88,7 +81,7 @@ def test_a_run_that_cannot_fit_is_refused_before_allocation(monkeypatch):
     # without a budget, the machine's available memory is the limit
     monkeypatch.setattr(pl, "_available_bytes", lambda: 2**30)
     with pytest.raises(InputError) as err:
-        build_abstraction(system(), grid, "!p2 U p1", regions)
+        build_abstraction(linear_system(), grid, "!p2 U p1", regions)
     assert err.value.field == "grid.cells" and not called
 
 
@@ -97,9 +90,9 @@ def test_means_in_blocks_equal_one_block(monkeypatch):
 
     g = Grid([-10, -10], [10, 10], (30, 30))
     u = torch.tensor([[-1.0, 0.0], [0.0, 1.0], [1.0, 1.0]], dtype=torch.float64)
-    whole = pl.nominal_means(system(), g, g.centres(), u)
+    whole = pl.nominal_means(linear_system(), g, g.centres(), u)
     monkeypatch.setattr(pl, "_MEANS_BLOCK_BYTES", 1)  # one input per block
-    assert torch.equal(pl.nominal_means(system(), g, g.centres(), u), whole)
+    assert torch.equal(pl.nominal_means(linear_system(), g, g.centres(), u), whole)
     assert torch.allclose(whole[2], 0.9 * g.centres().double() + 0.7 * u[2])
 
 
