@@ -66,6 +66,21 @@ def problem(n: int, inputs: int, ratio: float, backend: str, device: str, dtype:
     return k, dfa, succ, build
 
 
+def run_worker(flag: str, cfg: dict, timeout: float = None):
+    """Run this script with ``flag`` (``--worker``, ``--nd-worker``, ``--imdp-worker``) on
+    ``cfg`` in its own process (so its peak memory is its own): (row, None) from the worker's
+    last stdout line, or (None, the error's last line)."""
+    try:
+        proc = subprocess.run([sys.executable, __file__, flag, json.dumps(cfg)],
+                              capture_output=True, text=True, timeout=timeout,
+                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    except subprocess.TimeoutExpired:
+        return None, f"timed out after {timeout:.0f} s"
+    if proc.returncode != 0:
+        return None, (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+    return json.loads(proc.stdout.strip().splitlines()[-1]), None
+
+
 def _sync(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
@@ -193,21 +208,12 @@ def nd_table(args) -> list:
     for config, cells, overrides in picked:
         cfg = dict(config=config, cells=cells, overrides=overrides, sweeps=args.sweeps,
                    device=args.device, dtype=args.dtype)
-        try:
-            proc = subprocess.run([sys.executable, __file__, "--nd-worker", json.dumps(cfg)],
-                                  capture_output=True, text=True, timeout=args.nd_timeout,
-                                  env=dict(os.environ, PYTHONPATH=str(ROOT)))
-            ok = proc.returncode == 0
-            err = None if ok else (proc.stderr.strip().splitlines() or
-                                   [f"exit {proc.returncode}"])[-1]
-        except subprocess.TimeoutExpired:
-            ok, err = False, f"timed out after {args.nd_timeout:.0f} s"
+        r, err = run_worker("--nd-worker", cfg, timeout=args.nd_timeout)
         grid = "×".join(map(str, cells))
-        if not ok:
+        if err is not None:
             rows.append(dict(cfg, failed=err))
             print(f"{config:<12} {grid:>16}   failed: {err[:150]}")
             continue
-        r = json.loads(proc.stdout.strip().splitlines()[-1])
         rows.append(r)
         print(f"{config:<12} {grid:>16} {r['n_cells']:>9} {r['inputs']:>2} {r['build_s']:8.2f} "
               f"{r['sweep_s']:8.3f} {r['prepare_s']:7.3f} {r['sweeps']:>6} {r['solve_s']:8.2f} "
@@ -294,15 +300,11 @@ def imdp_table(args) -> list:
     for n in args.imdp_cells:
         for levels in args.imdp_levels:
             cfg = dict(n=n, levels=levels, repeats=args.imdp_repeats, threads=args.imdp_threads)
-            proc = subprocess.run([sys.executable, __file__, "--imdp-worker", json.dumps(cfg)],
-                                  capture_output=True, text=True,
-                                  env=dict(os.environ, PYTHONPATH=str(ROOT)))
-            if proc.returncode != 0:
-                err = (proc.stderr.strip().splitlines() or ["?"])[-1]
+            r, err = run_worker("--imdp-worker", cfg)
+            if err is not None:
                 rows.append(dict(cfg, failed=err))
                 print(f"{n:>5}² {levels:>3}   failed: {err}")
                 continue
-            r = json.loads(proc.stdout.strip().splitlines()[-1])
             rows.append(r)
             conv = "" if r["imdp_converged"] else "+"
             print(f"{n:>5}² {levels:>3} {statistics.median(r['ssr_iteration_s']):10.3f} "
@@ -416,15 +418,11 @@ def main() -> None:
                         print(f"{backend:<7} {n:>5}² {inputs:>3} {ratio:>4g}   skipped (rows > "
                               f"{args.exact_max_rows:.0e})")
                         continue
-                    proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(cfg)],
-                                          capture_output=True, text=True,
-                                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
-                    if proc.returncode != 0:
-                        err = (proc.stderr.strip().splitlines() or ["?"])[-1]
+                    r, err = run_worker("--worker", cfg)
+                    if err is not None:
                         rows.append(dict(cfg, failed=err))
                         print(f"{backend:<7} {n:>5}² {inputs:>3} {ratio:>4g}   failed: {err}")
                         continue
-                    r = json.loads(proc.stdout.strip().splitlines()[-1])
                     rows.append(r)
                     share = "" if r["bare_fft_s"] is None else f"{r['bare_fft_s'] / r['sweep_s']:.0%}"
                     conv = "" if r["converged"] else "+"
