@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Dict, Mapping, Optional, Sequence, Union
@@ -153,11 +154,13 @@ def build_abstraction(
     reserved = 0 if budget is None else budget
     U = input_levels(np.asarray(system.input_lo) + reserved,
                      np.asarray(system.input_hi) - reserved, inputs_per_axis)
-    _check_memory(estimate_bytes(grid.n_cells, len(U), system.state_dim, dfa.n_states,
-                                 batch=len(theta_sets),
+    # the run's size; checked once before the means exist and again with the kernel's bytes
+    estimate = functools.partial(estimate_bytes, grid.n_cells, len(U), system.state_dim,
+                                 dfa.n_states, batch=len(theta_sets),
                                  per_input_delta=not linear and options.per_input_bounds,
                                  dtype_bytes=torch.empty((), dtype=dt).element_size(),
-                                 cell_bounds=not linear), solver)
+                                 cell_bounds=not linear)
+    _check_memory(estimate(), solver)
     centres = grid.centres(dtype=torch.float64, device=dev)
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
     means = nominal_means(system, grid, centres, u)  # [U, N, n]
@@ -170,12 +173,7 @@ def build_abstraction(
     # the means, before it is built
     kernel_bytes = estimate_kernel(solver.backend, grid, means, system.noise.sigma,
                                    len(theta_sets) * dfa.n_states, dtype=dt, **knobs)
-    _check_memory(estimate_bytes(grid.n_cells, len(U), system.state_dim, dfa.n_states,
-                                 batch=len(theta_sets),
-                                 per_input_delta=not linear and options.per_input_bounds,
-                                 dtype_bytes=torch.empty((), dtype=dt).element_size(),
-                                 kernel=kernel_bytes, cell_bounds=not linear), solver,
-                  kernel_bytes, solver.backend)
+    _check_memory(estimate(kernel=kernel_bytes), solver, kernel_bytes, solver.backend)
 
     t = time.perf_counter()
     build = _linear_bounds if linear else _nonlinear_bounds
