@@ -17,7 +17,9 @@ same abstraction (ε = 0, δ = 0 labels and operator) solved by us (exact backen
 
 ``--imdp``: the interval-MDP row of issue 14 — the linear case study (conf/system/linear.yaml,
 150² by default), its SSR value iteration and its IMDP value iteration (DESIGN §10) timed in
-one process (median of ``--imdp-repeats``), and their ratio (target: IMDP within 10×).
+one process (median of ``--imdp-repeats``), and their ratio (target: IMDP within 10×); one row
+per backup of ``--imdp-methods`` (``product``, the default one, and ``dual`` at each of
+``--imdp-levels``).
 
 Prints a table and saves everything as JSON (``--out``, default benchmark.json).
 """
@@ -229,7 +231,7 @@ def imdp_worker(cfg: dict) -> dict:
     their ratio (issue 14's target: IMDP within 10× of SSR), sweeps and S means."""
     from ssr_torch.builders import abstraction_from_config, plain
     from ssr_torch.config import compose_config
-    from ssr_torch.imdp import imdp_successors, imdp_value_iteration, imdp_bounds
+    from ssr_torch.imdp import imdp_bounds, imdp_successors, imdp_value_iteration, plan_backup
     from ssr_torch.grid import Grid, input_levels
     from ssr_torch.pipeline import synthesize
     from ssr_torch.options import SolverOptions
@@ -239,7 +241,8 @@ def imdp_worker(cfg: dict) -> dict:
         torch.set_num_threads(int(cfg["threads"]))
     conf = compose_config(["system=linear", f"grid.cells=[{cfg['n']},{cfg['n']}]",
                            "solver.limits=false", "tracking.enabled=false",
-                           "solver.progress=false", f"abstraction.imdp_levels={cfg['levels']}"])
+                           "solver.progress=false", f"abstraction.imdp_levels={cfg['levels']}",
+                           f"abstraction.imdp_method={cfg.get('method', 'auto')}"])
     solver = SolverOptions(**plain(conf.solver))
     t = time.perf_counter()
     system, ab, regions = abstraction_from_config(conf)
@@ -265,10 +268,10 @@ def imdp_worker(cfg: dict) -> dict:
                                    levels=int(conf.abstraction.imdp_levels), progress=False)
         imdp_t.append(time.perf_counter() - t)
     s_ssr, s_imdp = statistics.median(ssr_t), statistics.median(imdp_t)
-    method = conf.abstraction.imdp_method
-    S = kernel.successors_per_row
-    if method == "auto":  # as imdp_value_iteration decides
-        method = "sort" if len(U) * grid.n_cells * S <= 2 * 10**6 else "dual"
+    acc = torch.tensor(dfa.accepting)
+    Qa = int((~acc).sum()) - (0 if dfa.sink is None or bool(acc[dfa.sink]) else 1)
+    method = plan_backup(kernel, Qa, method=conf.abstraction.imdp_method,
+                         levels=int(conf.abstraction.imdp_levels)).method  # as the solver does
     return dict(cfg, threads_used=torch.get_num_threads(), imdp_method=method,
                 window=list(kernel.window),
                 ssr_build_s=ssr_build, ssr_iteration_s=ssr_t, ssr_sweeps=ssr.solution.iterations,
@@ -293,21 +296,25 @@ def _loadavg():
 
 
 def imdp_table(args) -> list:
-    """The --imdp rows: one process per (grid, levels), the SSR and IMDP iterations in it."""
+    """The --imdp rows: one process per (grid, backup), the SSR and IMDP iterations in it."""
     rows = []
-    print(f"{'grid':>6} {'K':>3} {'SSR iter s':>10} {'sweeps':>6} {'IMDP iter s':>11} "
+    runs = [(m, K) for m in args.imdp_methods
+            for K in (args.imdp_levels if m == "dual" else [args.imdp_levels[0]])]
+    print(f"{'grid':>6} {'backup':>8} {'SSR iter s':>10} {'sweeps':>6} {'IMDP iter s':>11} "
           f"{'sweeps':>6} {'ratio':>6} {'per sweep':>9} {'S SSR':>6} {'S IMDP':>6}  load")
     for n in args.imdp_cells:
-        for levels in args.imdp_levels:
-            cfg = dict(n=n, levels=levels, repeats=args.imdp_repeats, threads=args.imdp_threads)
+        for method, levels in runs:
+            cfg = dict(n=n, method=method, levels=levels, repeats=args.imdp_repeats,
+                       threads=args.imdp_threads)
+            name = f"dual{levels}" if method == "dual" else method
             r, err = run_worker("--imdp-worker", cfg)
             if err is not None:
                 rows.append(dict(cfg, failed=err))
-                print(f"{n:>5}² {levels:>3}   failed: {err}")
+                print(f"{n:>5}² {name:>8}   failed: {err}")
                 continue
             rows.append(r)
             conv = "" if r["imdp_converged"] else "+"
-            print(f"{n:>5}² {levels:>3} {statistics.median(r['ssr_iteration_s']):10.3f} "
+            print(f"{n:>5}² {name:>8} {statistics.median(r['ssr_iteration_s']):10.3f} "
                   f"{r['ssr_sweeps']:>6} {statistics.median(r['imdp_iteration_s']):11.3f} "
                   f"{r['imdp_sweeps']:>5}{conv:1} {r['ratio']:5.1f}x {r['ratio_per_sweep']:8.1f}x "
                   f"{r['ssr_s_mean']:6.3f} {r['imdp_s_mean']:6.3f}  {r['loadavg']}", flush=True)
@@ -371,6 +378,8 @@ def main() -> None:
                     help="only the IMDP row: linear case study, IMDP vs SSR value iteration in "
                          "one process (issue 14 target: within 10x)")
     ap.add_argument("--imdp-cells", type=int, nargs="+", default=[150])
+    ap.add_argument("--imdp-methods", nargs="+", default=["product", "dual"],
+                    help="IMDP backups to time (product, dual, sort, auto)")
     ap.add_argument("--imdp-levels", type=int, nargs="+", default=[16],
                     help="levels K of the dual backup (one row each)")
     ap.add_argument("--imdp-repeats", type=int, default=3, help="timed solves (median)")

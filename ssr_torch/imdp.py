@@ -66,6 +66,8 @@ __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_boun
 SORT_BLOCK = 1 << 22
 #: elements per gathered temporary of one contraction step
 STEP_BLOCK = 1 << 22
+#: elements up to which :meth:`IntervalKernel.dense_axis` keeps its matrix between sweeps
+DENSE_CACHE = 1 << 22
 #: rows per block of the interval evaluation of f
 BOUND_CHUNK = 1 << 15
 
@@ -87,6 +89,8 @@ class IntervalKernel:
             ``lumped``, lower = 0 ⇒ upper = 0: such slabs are in the outside state).
         out_lower, out_upper: [U·N] the outside state's interval.
         mean_lo, mean_hi: [U, N, n] the mean boxes the bounds were computed from.
+        axis_out_upper: per axis, [R_d] ō_d, an upper bound of the mass outside the window
+            along axis d (for the ``product`` backup; None: :meth:`axis_outside`'s fallback).
     """
 
     grid: Grid
@@ -101,7 +105,9 @@ class IntervalKernel:
     mean_hi: torch.Tensor
     window_mass: float = 1e-9
     lumped: bool = False
+    axis_out_upper: Optional[List[torch.Tensor]] = None
     _plan: Optional[dict] = field(default=None, repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_inputs(self) -> int:
@@ -152,6 +158,32 @@ class IntervalKernel:
             s = self.upper[d].double().sum(dim=1)[self.rows[d]]
             tot = s if tot is None else tot * s
         return self.rounding_margin * (2.0 + float(tot.max()))
+
+    @property
+    def product_margin(self) -> float:
+        """Bound on the floating-point error of :meth:`robust_columns` for values in [0, 1].
+
+        A step on axis k sums at most n_k products (a GEMM over the whole axis, or W_k
+        gathers), adds the window min or max times c = 1 − ō − ΣP (|c| ≤ 1 + σ̄_k, σ̄_k the
+        largest Σ_w P̄ of an axis-row) and takes a max: its own error is at most
+        8·(n_k + W_k + 8)·(2 + σ̄_k)·u. An error δ in its inputs moves D(min) by at most
+        (ΣP̲ + c_lo)·δ ≤ δ and D(max) by (ΣP̄ + |c_hi|)·δ ≤ (1 + 2σ̄_k)·δ. The window-box gather
+        of the axes left adds 8·(S_box + 8)·(2 + σ̄_box)·u the same way. Subtracted from every
+        backup, so rounding cannot overstate a bound.
+        """
+        u = torch.finfo(self.dtype).eps / 2.0
+        plan = self.plan()
+        total = 0.0
+        for st in plan["steps"]:
+            k = st["axis"]
+            sig = float(self.upper[k].double().sum(dim=1).max())
+            total = total * (1 + 2 * sig) + 8 * (self.grid.cells[k] + st["window"] + 8) \
+                * (2 + sig) * u
+        if plan["box"] is not None:
+            sig = math.prod(float(self.upper[d].double().sum(dim=1).max())
+                            for d in plan["box"]["axes"])
+            total = total * (1 + 2 * sig) + 8 * (plan["box"]["size"] + 8) * (2 + sig) * u
+        return total
 
     def row_successors(self, r: torch.Tensor):
         """The explicit rows r [C]: (flat cell index [C, S], P̲ [C, S], P̄ [C, S])."""
@@ -211,37 +243,8 @@ class IntervalKernel:
         T = values.reshape(*cells, 1, Lc)  # [remaining axes..., G = 1, L]
         rem = list(range(self.grid.dim))
         for st in plan["steps"]:
-            k = st["axis"]
-            pos = rem.index(k)
-            heads, cols, W = st["heads"], st["cols"], st["window"]
-            Gn = heads.shape[0]
-            if st["dense"] is not None:  # most pairs used: one GEMM over the whole axis
-                lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
-                n_k, G = T.shape[pos], T.shape[-2]
-                D = self.dense_axis(k, F is self.upper)  # [R_k, n_k]
-                full = D @ T.movedim(pos, 0).reshape(n_k, -1)  # [R_k, P·G·L]
-                P = math.prod(lead)
-                full = full.reshape(-1, P, G, Lc).transpose(0, 1).reshape(P, -1, Lc)
-                out = full if st["dense"] is True else full.index_select(1, st["dense"])
-                del full
-                rem.pop(pos)
-                T = out.reshape(*lead, Gn, Lc)
-                continue
-            T = T.movedim(pos, -3)  # [..., n_k, G, L]
-            lead = T.shape[:-3]
-            n_k, G = T.shape[-3], T.shape[-2]
-            T = T.reshape(-1, n_k * G, Lc)
-            out = T.new_empty(T.shape[0], Gn, Lc)
-            f = F[k][heads]  # [G', W]
-            step = max(1, STEP_BLOCK // max(1, T.shape[0] * Lc))
-            for s in range(0, Gn, step):
-                e = min(Gn, s + step)
-                o = out[:, s:e]
-                torch.mul(T.index_select(1, cols[s:e, 0]), f[None, s:e, 0, None], out=o)
-                for w in range(1, W):  # [P, c, L] row gathers and one fused multiply-add each
-                    o.addcmul_(T.index_select(1, cols[s:e, w]), f[None, s:e, w, None])
-            rem.pop(pos)
-            T = out.reshape(*lead, Gn, Lc)
+            T = self._step(T, st, F is self.upper, rem)
+            rem.remove(st["axis"])
         if plan["box"] is None:
             return T.reshape(-1, Lc)
         box = plan["box"]
@@ -254,6 +257,214 @@ class IntervalKernel:
             e = min(G, s + step)
             idx, fac = self._box_rows(box, F, s, e)  # [c, S]
             torch.bmm(fac[:, None, :], flat[idx], out=out[s:e, None])
+        return out
+
+    def _step(self, T: torch.Tensor, st: dict, upper: bool, rem: List[int]) -> torch.Tensor:
+        """One contraction step of :meth:`plan` along axis ``st["axis"]`` with the lower or upper
+        factors: [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
+        F = self.upper if upper else self.lower
+        k = st["axis"]
+        pos = rem.index(k)
+        Lc = T.shape[-1]
+        heads, cols, W = st["heads"], st["cols"], st["window"]
+        Gn = heads.shape[0]
+        if st["dense"] is not None:  # most pairs used: one GEMM over the whole axis
+            lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
+            n_k, G = T.shape[pos], T.shape[-2]
+            D = self.dense_axis(k, upper)  # [R_k, n_k]
+            full = D @ T.movedim(pos, 0).reshape(n_k, -1)  # [R_k, P·G·L]
+            P = math.prod(lead)
+            full = full.reshape(-1, P, G, Lc).transpose(0, 1).reshape(P, -1, Lc)
+            out = full if st["dense"] is True else full.index_select(1, st["dense"])
+            return out.reshape(*lead, Gn, Lc)
+        T = T.movedim(pos, -3)  # [..., n_k, G, L]
+        lead = T.shape[:-3]
+        n_k, G = T.shape[-3], T.shape[-2]
+        T = T.reshape(-1, n_k * G, Lc)
+        out = T.new_empty(T.shape[0], Gn, Lc)
+        f = F[k][heads]  # [G', W]
+        step = max(1, STEP_BLOCK // max(1, T.shape[0] * Lc))
+        for s in range(0, Gn, step):
+            e = min(Gn, s + step)
+            o = out[:, s:e]
+            torch.mul(T.index_select(1, cols[s:e, 0]), f[None, s:e, 0, None], out=o)
+            for w in range(1, W):  # [P, c, L] row gathers and one fused multiply-add each
+                o.addcmul_(T.index_select(1, cols[s:e, w]), f[None, s:e, w, None])
+        return out.reshape(*lead, Gn, Lc)
+
+    def axis_outside(self, d: int) -> torch.Tensor:
+        """[R_d] ō_d: an upper bound of the mass that falls outside axis-row a's window along
+        axis d (beyond the grid, in the tails, or in a lumped slab) for every mean in its
+        range: the stored bound 1 − P̲_R,d (+ lumped mass) of :func:`imdp_bounds`, else the
+        sound fallback 1 − Σ_w P̲_d (the outside mass is 1 − Σ_w p_w ≤ 1 − Σ_w P̲_w)."""
+        if self.axis_out_upper is not None:
+            return self.axis_out_upper[d]
+        low = self.lower[d].double()
+        eps = torch.finfo(torch.float64).eps
+        return (1.0 - low.sum(dim=1) + (low.shape[1] + 4) * eps).clamp_(0.0, 1.0).to(self.dtype)
+
+    def robust_columns(self, values: torch.Tensor, *, levels: int = 2,
+                       budget: Optional[int] = None) -> torch.Tensor:
+        """A lower bound of the robust expectation over the *product* ambiguity set, per
+        distinct tuple of axis-rows: [N, L] → [G, L] (row r is column ``tuple_ids[r]``).
+
+        The true successor distribution of row (n, u) is ∏_d p_d with each p_d in its axis
+        polytope P_d = {P̲_d ≤ p_d ≤ P̄_d, p_d(outside) ≤ ō_d, Σ = 1} (diagonal Σ: the axes
+        are independent given the mean, and the mean ranges over a box). Following the plan's
+        axis order, each step replaces the values along axis k by a lower bound of the 1-D
+        robust expectation min_{p ∈ P_k} Σ_w p_w x_w (the outside has value 0):
+
+            D(λ) = λ (1 − ō) + Σ_w [P̲_w (x_w − λ)⁺ − P̄_w (λ − x_w)⁺]  ≤  min_p p·x   (λ ≥ 0)
+
+        at λ = min and λ = max of x over the row's window, where D is linear:
+        D(min) = Σ P̲ x + min·(1 − ō − Σ P̲), D(max) = Σ P̄ x + max·(1 − ō − Σ P̄) (the step's
+        linear contractions, GEMM or gathers, plus a sliding-window min/max), and, with
+        ``levels`` K > 2, at K − 2 levels evenly spaced between the min and max of x along
+        the axis (per column of the step: the other axes, tuples and value vectors), two
+        contractions of (x − λ)⁺ and (λ − x)⁺ each; the optimal λ is one of the window's values,
+        so K ≥ n_k would be exact. The axes left to the plan's window-box gather are bounded
+        jointly the same way over the box (levels between the box's min and max). min over a product ≥ the nested mins (the inner minimiser may differ per outer
+        cell), so the result is below the product set's minimum, and every such product
+        distribution also lies in the joint interval polytope of :meth:`contract`, whose
+        minimum is therefore not higher than the product set's: this bound is sound, and in
+        practice tighter than the ``dual`` levels (issue 14: linear case 150², S mean 0.931
+        against 0.883 for 16 levels).
+        """
+        if levels < 2:
+            raise InputError("abstraction.imdp_levels", f"must be ≥ 2 for the product backup, "
+                             f"got {levels}")
+        plan = self.plan()
+        N, L = values.shape
+        per_col = (3 + 4 * (levels - 2)) * plan["bytes_per_column"]
+        cols = L if budget is None else max(1, min(L, int(budget) // max(1, per_col)))
+        if cols >= L:
+            return self._robust_block(values, plan, levels)
+        out = values.new_empty(plan["groups"], L)
+        for c0 in range(0, L, cols):
+            out[:, c0:c0 + cols] = self._robust_block(values[:, c0:c0 + cols], plan, levels)
+        return out
+
+    def _robust_coefficients(self, k: int) -> tuple:
+        """[R_k] c_lo = 1 − ō − Σ_w P̲ and c_hi = 1 − ō − Σ_w P̄ of axis k's rows (cached)."""
+        key = ("coef", k)
+        if key not in self._cache:
+            o = self.axis_outside(k)
+            self._cache[key] = (1.0 - o - self.lower[k].sum(dim=1),
+                                1.0 - o - self.upper[k].sum(dim=1))
+        return self._cache[key]
+
+    def _robust_step(self, T: torch.Tensor, st: dict, rem: List[int], levels: int = 2
+                     ) -> torch.Tensor:
+        """One step of :meth:`robust_columns` along axis ``st["axis"]``: max(D(min), D(max))
+        per output, [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
+        k = st["axis"]
+        pos = rem.index(k)
+        Lc, G = T.shape[-1], T.shape[-2]
+        W, heads = st["window"], st["heads"]
+        c_lo, c_hi = self._robust_coefficients(k)
+        if st["dense"] is not None:  # GEMMs over the whole axis, extremes by window start
+            lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
+            n_k, P = T.shape[pos], math.prod(lead)
+            X = T.movedim(pos, 0).reshape(n_k, -1)  # [n_k, P·G·L]
+            starts = self.starts[k]
+            R = starts.shape[0]
+            ab = self.dense_axis(k, None) @ X  # [2 R_k, P·G·L]: lower, then upper factors
+            a, b = ab[:R], ab[R:]
+            a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, starts),
+                       c_lo[:, None])
+            b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, starts),
+                       c_hi[:, None])
+            full = torch.maximum(a, b, out=a)
+            del b, ab
+            full = full.reshape(-1, P, G, Lc).transpose(0, 1).reshape(P, -1, Lc)
+            out = full if st["dense"] is True else full.index_select(1, st["dense"])
+            out = out.reshape(*lead, heads.shape[0], Lc)
+            return self._interior_levels(out, T, st, rem, levels)
+        X = T.movedim(pos, -3)
+        lead = X.shape[:-3]
+        n_k = X.shape[-3]
+        X = X.reshape(-1, n_k, G * Lc)  # [P, n_k, G·L]
+        first = st["cols"][:, 0]  # window start · G + tail, into the flattened (n_k, G)
+        lo_x = _sliding(X, W, largest=False).reshape(X.shape[0], -1, Lc).index_select(1, first)
+        hi_x = _sliding(X, W, largest=True).reshape(X.shape[0], -1, Lc).index_select(1, first)
+        del X
+        a = self._step(T, st, False, rem)
+        new_shape = a.shape
+        a = a.reshape(lo_x.shape).addcmul_(lo_x, c_lo[heads][None, :, None])
+        b = self._step(T, st, True, rem).reshape(hi_x.shape).addcmul_(hi_x,
+                                                                      c_hi[heads][None, :, None])
+        out = torch.maximum(a, b, out=a).reshape(new_shape)
+        return self._interior_levels(out, T, st, rem, levels)
+
+    def _interior_levels(self, out: torch.Tensor, T: torch.Tensor, st: dict, rem: List[int],
+                         levels: int) -> torch.Tensor:
+        """max(out, D(λ_i)) for the K − 2 levels λ_i evenly spaced (strictly) between the min
+        and max of T along the step's axis, per column; out [lead..., G', L]."""
+        if levels <= 2:
+            return out
+        k = st["axis"]
+        pos = rem.index(k)
+        Lc, G = T.shape[-1], T.shape[-2]
+        lo, hi = T.amin(dim=pos, keepdim=True), T.amax(dim=pos, keepdim=True)
+        t = torch.linspace(0.0, 1.0, levels, dtype=T.dtype, device=T.device)[1:-1]
+        lam = lo[..., None] + (hi - lo)[..., None] * t  # [..., 1 (axis k), ..., G, L, K − 2]
+        A = (T[..., None] - lam).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
+        D = self._step(A, st, False, rem)  # [lead..., G', L·(K − 2)]
+        del A
+        B = (lam - T[..., None]).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
+        D -= self._step(B, st, True, rem)
+        del B
+        heads, tails = st["heads"], st["cols"][:, 0] % G  # output g' ↔ (axis-row, tuple before)
+        lam_out = lam.squeeze(pos).reshape(-1, G, Lc * (levels - 2)).index_select(1, tails)
+        keep = (1.0 - self.axis_outside(k))[heads]
+        D = D.reshape(lam_out.shape).addcmul_(lam_out, keep[None, :, None])
+        best = D.reshape(*out.shape, levels - 2).amax(dim=-1)
+        return torch.maximum(out, best, out=out)
+
+    def _robust_block(self, values: torch.Tensor, plan: dict, levels: int) -> torch.Tensor:
+        cells = list(self.grid.cells)
+        Lc = values.shape[1]
+        T = values.reshape(*cells, 1, Lc)
+        rem = list(range(self.grid.dim))
+        for st in plan["steps"]:
+            T = self._robust_step(T, st, rem, levels)
+            rem.remove(st["axis"])
+        if plan["box"] is None:
+            return T.reshape(-1, Lc)
+        box = plan["box"]
+        flat = T.reshape(-1, Lc)
+        G = box["heads"].shape[0]
+        S = box["size"]
+        out = flat.new_empty(G, Lc)
+        outside = [self.axis_outside(d) for d in box["axes"]]
+        Ki = max(0, levels - 2)
+        t = torch.linspace(0.0, 1.0, levels, dtype=flat.dtype, device=flat.device)[1:-1]
+        step = max(1, STEP_BLOCK // max(1, S * max(Lc * (1 + 2 * Ki), 8)))
+        for s in range(0, G, step):
+            e = min(G, s + step)
+            idx, f_lo = self._box_rows(box, self.lower, s, e)  # [c, S]
+            _, f_hi = self._box_rows(box, self.upper, s, e)
+            x = flat[idx]  # [c, S, L]
+            inside = torch.ones(e - s, dtype=flat.dtype, device=flat.device)
+            for i, o in enumerate(outside):  # window-box mass ≥ ∏_d (1 − ō_d)
+                inside = inside * (1.0 - o[box["heads"][s:e, i]])
+            c_lo = (inside - f_lo.sum(dim=1))[:, None]
+            c_hi = (inside - f_hi.sum(dim=1))[:, None]
+            x_lo, x_hi = x.amin(dim=1), x.amax(dim=1)  # [c, L]
+            a = torch.bmm(f_lo[:, None, :], x)[:, 0].addcmul_(x_lo, c_lo)
+            b = torch.bmm(f_hi[:, None, :], x)[:, 0].addcmul_(x_hi, c_hi)
+            best = torch.maximum(a, b, out=a)
+            if Ki:  # interior levels between the box's min and max, per tuple
+                lam = x_lo[:, :, None] + (x_hi - x_lo)[:, :, None] * t  # [c, L, Ki]
+                A = (x[..., None] - lam[:, None]).clamp_(min=0.0).reshape(e - s, S, -1)
+                D = torch.bmm(f_lo[:, None, :], A)[:, 0]
+                del A
+                B = (lam[:, None] - x[..., None]).clamp_(min=0.0).reshape(e - s, S, -1)
+                D -= torch.bmm(f_hi[:, None, :], B)[:, 0]
+                del B
+                D = D.reshape(lam.shape).addcmul_(lam, inside[:, None, None])
+                best = torch.maximum(best, D.amax(dim=2), out=best)
+            out[s:e] = best
         return out
 
     def _box_rows(self, box: dict, F: List[torch.Tensor], s: int, e: int):
@@ -273,8 +484,21 @@ class IntervalKernel:
             fac = (fac[:, :, None] * F[d][a][:, None, :]).reshape(c, -1)
         return idx, fac
 
-    def dense_axis(self, d: int, upper: bool) -> torch.Tensor:
-        """[R_d, n_d] the factors of axis d scattered into the whole axis (zeros elsewhere)."""
+    def dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
+        """[R_d, n_d] the lower (``upper`` False) or upper factors of axis d scattered into the
+        whole axis (zeros elsewhere), or both stacked [2 R_d, n_d] (``upper`` None); cached up
+        to :data:`DENSE_CACHE` elements."""
+        key = ("dense", d, upper)
+        if key in self._cache:
+            return self._cache[key]
+        D = self._dense_axis(d, upper)
+        if D.numel() <= DENSE_CACHE:
+            self._cache[key] = D
+        return D
+
+    def _dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
+        if upper is None:  # both, stacked: [2 R_d, n_d]
+            return torch.cat([self._dense_axis(d, False), self._dense_axis(d, True)])
         F = self.upper[d] if upper else self.lower[d]
         R, W = F.shape
         out = torch.zeros(R, self.grid.cells[d], dtype=F.dtype, device=F.device)
@@ -420,6 +644,24 @@ def _step_cost(P: int, G_new: int, W: int, R: int, G: int, n: int) -> float:
     return P * G_new * W
 
 
+def _sliding(X: torch.Tensor, W: int, largest: bool) -> torch.Tensor:
+    """[P, n, C] → [P, n − W + 1, C]: the min (or max) of X[:, s:s + W] for every start s.
+
+    By doubling: the extremes of windows of width w give those of width 2w in one elementwise
+    pass, and a window of width W (w ≤ W < 2w) is the union of two of width w, so about
+    log2(W) + 1 passes (no [P, n, W, C] temporary)."""
+    n = X.shape[1]
+    pick = torch.maximum if largest else torch.minimum
+    m, w = X, 1
+    while 2 * w <= W:
+        m = pick(m[:, :m.shape[1] - w], m[:, w:])  # width 2w, length n − 2w + 1
+        w *= 2
+    if w == W:
+        return m
+    L = n - W + 1
+    return pick(m[:, :L], m[:, W - w:W - w + L])
+
+
 # ------------------------------------------------------------------------------ bounds
 
 def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_CHUNK):
@@ -513,7 +755,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     sigma = system.noise.sigma
     h = grid.width
     eps = torch.finfo(torch.float64).eps
-    rows, starts, lowers, uppers = [], [], [], []
+    rows, starts, lowers, uppers, axis_out = [], [], [], [], []
     out_lo_prod = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d max P_R,d
     out_hi_prod = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d min P_R,d
     kept_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (after lumping)
@@ -538,13 +780,19 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         low, up = _mass_bounds(edges[col], edges[col + 1], mlo[:, None], mhi[:, None],
                                float(sigma[d]), slack)
         full_hi = full_hi * up.sum(dim=1)[inv]
+        lumped_d = torch.zeros_like(mlo)
         if lump:  # lump P̲ = 0 slabs into outside
+            lumped_d = torch.where(low > 0, torch.zeros_like(up), up).sum(dim=1)
             up = torch.where(low > 0, up, torch.zeros_like(up))
         kept_hi = kept_hi * up.sum(dim=1)[inv]
         r_lo, r_hi = _mass_bounds(edges[start], edges[start + W], mlo, mhi, float(sigma[d]),
                                   slack)
         out_hi_prod = out_hi_prod * r_lo[inv]
         out_lo_prod = out_lo_prod * r_hi[inv]
+        # ō_d per axis-row: 1 − (lower bound of the window mass) + the lumped slabs, rounded up
+        tiny_d = 8 * (W + 2) * eps
+        axis_out.append(_round((1.0 - r_lo + lumped_d * (1 + tiny_d) + tiny_d).clamp(0.0, 1.0),
+                               dtype, down=False))
         rows.append(inv)
         starts.append(start)
         lowers.append(_round(low, dtype, down=True))
@@ -556,7 +804,8 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     out_hi = (1.0 - out_hi_prod + tiny + lumped).clamp(0.0, 1.0)
     return IntervalKernel(grid, np.asarray(inputs, dtype=np.float64), rows, starts, lowers,
                           uppers, _round(out_lo, dtype, True), _round(out_hi, dtype, False),
-                          lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass, lumped=lump)
+                          lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass, lumped=lump,
+                          axis_out_upper=axis_out)
 
 
 def _round(x: torch.Tensor, dtype: torch.dtype, down: bool) -> torch.Tensor:
@@ -719,12 +968,12 @@ class BackupPlan:
     """The chosen backup of an IMDP value iteration and its memory plan.
 
     Attributes:
-        method: ``sort`` or ``dual``.
-        seconds_sort, seconds_dual: rough seconds per sweep of each (cost models
-            :data:`SORT_COST`, :data:`DUAL_COST`; inf for one that does not fit).
+        method: ``sort``, ``dual`` or ``product``.
+        seconds_sort, seconds_dual, seconds_product: rough seconds per sweep of each (cost
+            models :data:`SORT_COST`, :data:`DUAL_COST`; inf for one that does not fit).
         bytes: the estimated peak of the iteration (state + the chosen backup's blocks).
         sort_cells: cells per block of the sort backup; dual_states: DFA states per block of
-            the dual backup.
+            the dual or product backup (the chosen one's).
     """
 
     method: str
@@ -733,6 +982,7 @@ class BackupPlan:
     bytes: int
     sort_cells: int
     dual_states: int
+    seconds_product: float = math.inf
 
 
 def _budget(memory_budget: Optional[int]) -> Optional[int]:
@@ -756,10 +1006,16 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
     Memory: the state (values, W, the expectations [Qa, U, N]) is fixed; the sort backup
     needs about 8 temporaries of Qa·U·S·C elements per block of C cells (C ≥ 1); the dual one
     (2K − 1 value vectors per DFA state, :meth:`IntervalKernel.plan`) needs its level vectors
-    [N, K], its outputs [G, K] and one step's intermediates per DFA state of a block.
-    Cost (per sweep): sort ∝ Qa·U·N·S (gathers, a sort, cumulative sums), dual ∝
-    (2K − 1)·Qa·(the plan's multiply-adds per vector).
+    [N, K], its outputs [G, K] and one step's intermediates per DFA state of a block; the
+    product one (:meth:`IntervalKernel.robust_columns`) per DFA state about 3 + 4(K − 2)
+    times a step's intermediates (the window extremes and the level vectors).
+    Cost (per sweep): sort ∝ Qa·U·N·S (gathers, a sort, cumulative sums), dual and product
+    ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector).
+    ``auto`` picks the cheaper of sort and product (dual only when asked for).
     """
+    if method not in ("sort", "dual", "product", "auto"):
+        raise InputError("abstraction.imdp_method",
+                         f"must be sort, dual, product or auto, got {method!r}")
     U, N, S = kernel.n_inputs, kernel.n_cells, kernel.successors_per_row
     Qa = max(1, int(active_states))
     e = 8
@@ -771,21 +1027,25 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
     sort_cells = N if room is None else min(N, room // per_cell, max(1, SORT_BLOCK // (Qa * U * S)))
     sort_s = SORT_COST * Qa * U * N * S if sort_cells >= 1 else math.inf
     sort_cells = max(1, min(N, SORT_BLOCK // max(1, Qa * U * S))) if room is None else sort_cells
-    # dual
+    # dual and product: DFA states in blocks
     K = int(levels)
-    dual_s, dual_states, per_state = math.inf, 0, 0
-    if method in ("auto", "dual"):
-        p = kernel.plan()
-        per_state = e * (2 * N * K + 2 * p["groups"] * K) + p["bytes_per_column"] * K
-        dual_states = Qa if room is None else int(min(Qa, room // max(1, per_state)))
-        if dual_states >= 1:
-            dual_s = DUAL_COST * (2 * K - 1) * Qa * p["cost"]
+    per_state = {"dual": 0, "product": 0}
+    states = {"dual": 0, "product": 0}
+    secs = {"dual": math.inf, "product": math.inf}
+    p = kernel.plan()
+    per_state["dual"] = e * (2 * N * K + 2 * p["groups"] * K) + p["bytes_per_column"] * K
+    Kp = max(2, K)
+    per_state["product"] = e * (2 * N + 4 * p["groups"]) \
+        + (3 + 4 * (Kp - 2)) * p["bytes_per_column"]
+    vectors = {"dual": 2 * K - 1, "product": 2 * Kp - 1}
+    for m in ("dual", "product"):
+        states[m] = Qa if room is None else int(min(Qa, room // max(1, per_state[m])))
+        if states[m] >= 1:
+            secs[m] = DUAL_COST * vectors[m] * Qa * p["cost"]
     if method == "auto":
-        method = "sort" if sort_s <= dual_s else "dual"
-    if method not in ("sort", "dual"):
-        raise InputError("abstraction.imdp_method", f"must be sort, dual or auto, got {method!r}")
-    fits = sort_s < math.inf if method == "sort" else dual_s < math.inf
-    need = fixed + (per_cell if method == "sort" else per_state)
+        method = "sort" if sort_s <= secs["product"] else "product"
+    fits = sort_s < math.inf if method == "sort" else secs[method] < math.inf
+    need = fixed + (per_cell if method == "sort" else per_state[method])
     if not fits:
         raise InputError("solver.memory_budget",
                          f"the IMDP iteration ({method}) needs at least {need / 2**30:.2f} GiB "
@@ -793,8 +1053,11 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
                          f"{budget / 2**30:.2f} GiB are allowed; fewer cells (grid.cells), "
                          "fewer inputs (grid.inputs_per_axis), fewer levels "
                          "(abstraction.imdp_levels) or a larger solver.memory_budget help")
-    used = fixed + (sort_cells * per_cell if method == "sort" else dual_states * per_state)
-    return BackupPlan(method, sort_s, dual_s, int(used), int(sort_cells), int(dual_states))
+    blocks = sort_cells if method == "sort" else states[method]
+    used = fixed + blocks * (per_cell if method == "sort" else per_state[method])
+    return BackupPlan(method, sort_s, secs["dual"], int(used), int(sort_cells),
+                      int(states["dual"] if method != "product" else states["product"]),
+                      secs["product"])
 
 
 def imdp_value_iteration(
@@ -813,23 +1076,42 @@ def imdp_value_iteration(
     callback: Optional[Callable[[int, float], None]] = None,
     policy: Optional[torch.Tensor] = None,
     memory_budget: Optional[int] = None,
+    refine: float = 1e-3,
 ) -> ValueIterationResult:
     """Robust value iteration over the IMDP × DFA product from V_0 = 0 (DESIGN §6, §10).
 
         W(q, j)       = min_{q' ∈ τ̄(q, j)} max(1_F(q'), V(q', j)),   W(q, outside) = 0
         V_{l+1}(q, n) = max_u clamp(min_{p ∈ P(n, u)} Σ_j p_j W(q, j) − m, 0, 1)
 
-    with P(n, u) the interval polytope of row (u, n) and m the rounding margin. The operator is
-    monotone and V_0 = 0 lies below its fixed point, so the iterates increase and each is a
-    sound lower bound; the ``dual`` backup is below the exact one, so it is sound too.
+    with P(n, u) the interval polytope of row (u, n) (``sort``, ``dual``) or the product of
+    its axis polytopes (``product``, :meth:`IntervalKernel.robust_columns`), and m the
+    rounding margin. The exact operator T is monotone and V_0 = 0 lies below its fixed point;
+    the ``dual`` and ``product`` backups B are below T (B ≤ T), and their levels follow the
+    values, so B itself need not be monotone. The iteration therefore keeps
+    V_{l+1} = max(V_l, B(V_l)) and, per state, the input of the sweep that last raised it:
+    then V_l ≤ T(V_l) ≤ T(V*) = V* by induction (each iterate is a sound lower bound), and
+    V(n) ≤ T^μ(V)(n) for the returned policy μ at every state, since the value of n came from
+    μ(n) applied to an earlier, smaller iterate (T^μ is monotone): μ is certified by V.
+
+    (The margin m > 0 gives the exact T^μ a single fixed point: two would give, on the states
+    where they differ most, a closed chain whose stationary average loses m per step; so
+    V ≤ T^μ(V) implies V ≤ T^μ's fixed point, the robust value of μ.)
+
+    The ``product`` backup starts with K = 2 levels (the window extremes: cheap, and tight
+    when the intervals are narrow against the noise); once that converges, one sweep with
+    ``levels`` shows what more levels would add, and if it raises the mean bound by more than
+    ``refine``, the iteration goes on with ``levels`` from there (linear case: not at 150²,
+    mean +4·10⁻⁴; at 40² +1·10⁻², where K = 2 alone ends at 0.28 and K = 16 at 0.92).
 
     Args:
         kernel: the :class:`IntervalKernel`.
         successors: [Q, Q, N] bool τ̄ on whole cells (:func:`imdp_successors`).
         accepting: [Q] bool.
         method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
-            ``dual`` (levels; cost ∝ levels × :meth:`IntervalKernel.plan`'s multiply-adds) or
-            ``auto`` (the cheaper of the two by :func:`plan_backup`'s cost models).
+            ``dual`` (levels; cost ∝ levels × :meth:`IntervalKernel.plan`'s multiply-adds),
+            ``product`` (per-axis robust steps, :meth:`IntervalKernel.robust_columns`; cost ≈
+            3 × the plan's multiply-adds; no levels) or ``auto`` (the cheaper of sort and
+            product by :func:`plan_backup`'s cost models).
         levels: number of levels λ of the dual backup (evenly spaced on [0, max W]).
         block: elements per temporary of the sort backup (at most; the memory plan may use
             fewer).
@@ -837,6 +1119,8 @@ def imdp_value_iteration(
             H-step bound of a controller with ``tol=0, max_iter=H``).
         memory_budget: bytes the iteration may use (None: 3/4 of the available memory); a run
             that cannot fit is refused before the iteration (:func:`plan_backup`).
+        refine: the mean raise of one ``levels`` sweep above which the ``product`` backup
+            goes on with ``levels`` (above); 0 always does, 1 never.
     Returns:
         a :class:`ValueIterationResult` with B = 1 (value [1, Q, N], policy, satisfaction
         [1, N], ...), ``memory`` None.
@@ -844,8 +1128,9 @@ def imdp_value_iteration(
     dev, dt = kernel.device, kernel.dtype
     U, N = kernel.n_inputs, kernel.n_cells
     S = kernel.successors_per_row
-    if method not in ("sort", "dual", "auto"):
-        raise InputError("abstraction.imdp_method", f"must be sort, dual or auto, got {method!r}")
+    if method not in ("sort", "dual", "product", "auto"):
+        raise InputError("abstraction.imdp_method",
+                         f"must be sort, dual, product or auto, got {method!r}")
     if levels < 1:
         raise InputError("abstraction.imdp_levels", f"must be ≥ 1, got {levels}")
     successors = successors.to(dev)
@@ -858,7 +1143,8 @@ def imdp_value_iteration(
     Qa = len(act_idx)
     bplan = plan_backup(kernel, Qa, method=method, levels=levels, memory_budget=memory_budget)
     method = bplan.method
-    margin = kernel.rounding_margin if method == "sort" else kernel.dual_margin
+    margin = {"sort": kernel.rounding_margin, "dual": kernel.dual_margin,
+              "product": kernel.product_margin}[method]
     vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
     succ_act = successors[act_idx]
@@ -905,10 +1191,26 @@ def imdp_value_iteration(
             E[q0:q1] = D.amax(dim=2)[ids].T  # [qs, U·N]
         return E.reshape(Qa, U, N)
 
-    def backup(V: torch.Tensor, with_policy: bool):
+    current = {"levels": levels}  # the product backup's levels now
+
+    def expectations_product(Wv: torch.Tensor) -> torch.Tensor:
+        """[Qa, U, N] the product-set bound of :meth:`IntervalKernel.robust_columns`, DFA
+        states in blocks of ``bplan.dual_states``."""
+        ids = kernel.tuple_ids
+        E = Wv.new_empty(Qa, U * N)
+        for q0 in range(0, Qa, bplan.dual_states):
+            q1 = min(Qa, q0 + bplan.dual_states)
+            out = kernel.robust_columns(Wv[q0:q1].T.contiguous(), levels=current["levels"])
+            for j in range(q1 - q0):  # rows in order (1-D gathers are the fast ones)
+                torch.index_select(out[:, j].contiguous(), 0, ids, out=E[q0 + j])
+        return E.reshape(Qa, U, N)
+
+    def backup(V: torch.Tensor):
         Wv = _worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
         if method == "dual":
             E = expectations_dual(Wv)
+        elif method == "product":
+            E = expectations_product(Wv)
         else:
             E = torch.empty(Qa, U, N, dtype=dt, device=dev)
             for c0 in range(0, N, cells_per_block):
@@ -922,17 +1224,39 @@ def imdp_value_iteration(
         return (best - margin).clamp_(0.0, 1.0)[None], arg[None]
 
     V = torch.zeros(1, Qa, N, dtype=dt, device=dev)
+    # the input of the sweep that last raised each state: V ≤ T^chosen(V) (see above; the
+    # margin m > 0 makes T^μ's fixed point unique, as in synthesis.robust_value_iteration)
+    chosen = (torch.zeros(1, Qa, N, dtype=torch.long, device=dev) if fixed_pol is None
+              else fixed_pol.clamp(min=0)[None].clone())
+
+    def plain(v: torch.Tensor) -> torch.Tensor:
+        best, arg = backup(v)
+        raised = best > v
+        torch.where(raised, arg, chosen, out=chosen)
+        return torch.where(raised, best, v)
+
     residuals: List[float] = []
     start = time.perf_counter()
-    V, it, converged, interrupted = _iterate(lambda v: backup(v, False)[0], V, bool(Qa), tol,
-                                             max_iter, progress, callback, residuals)
-    chosen = torch.zeros(1, Qa, N, dtype=torch.long, device=dev)
-    if Qa:
-        # μ* = argmax of T(V) at the final iterate: V ≤ T(V) = T^μ*(V), so μ* is certified by V
-        # (as in synthesis.robust_value_iteration; the margin m > 0 makes T^μ*'s fixed point
-        # unique).
-        _, chosen = backup(V, True)
-    else:
+    used_levels = None
+    if method == "product" and levels > 2 and fixed_pol is None:
+        used_levels = current["levels"] = 2
+    V, it, converged, interrupted = _iterate(plain, V, bool(Qa), tol, max_iter, progress,
+                                             callback, residuals)
+    if used_levels is not None and Qa and not interrupted and it < max_iter:
+        current["levels"] = levels  # what more levels add, from the K = 2 fixed point
+        probe = plain(V)
+        it += 1
+        residuals.append(float((probe - V).max()))
+        if float((probe - V).mean()) > refine:
+            used_levels = levels
+            V, more, converged, interrupted = _iterate(plain, probe, True, tol, max_iter - it,
+                                                       progress, callback, residuals)
+            it += more
+        else:
+            V = probe
+    elif method == "product":
+        used_levels = levels
+    if not Qa:
         converged = True
     vt[:, act_idx] = V
     pol = torch.full((1, Q, N), -1, dtype=torch.long, device=dev)
@@ -941,7 +1265,8 @@ def imdp_value_iteration(
     return ValueIterationResult(
         value=vt, policy=pol, satisfaction=sat, iterations=it,
         residual=residuals[-1] if residuals else 0.0, converged=converged,
-        interrupted=interrupted, residuals=residuals, seconds=time.perf_counter() - start)
+        interrupted=interrupted, residuals=residuals, seconds=time.perf_counter() - start,
+        levels=used_levels)
 
 
 def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,

@@ -125,8 +125,11 @@ class AbstractionOptions:
         method: the certificate: ``ssr`` (sub-simulation relations, the paper), ``imdp`` (an
             interval MDP, DESIGN §10, :mod:`ssr_torch.imdp`) or ``best`` (both; from each x0 the
             one whose bound is higher).
-        imdp_method: ``imdp``/``best``: the robust backup, ``sort`` (exact), ``dual`` (a sound
-            LP-dual bound with ``imdp_levels`` levels) or ``auto`` (sort on small grids).
+        imdp_method: ``imdp``/``best``: the robust backup, ``sort`` (exact over the joint
+            interval polytope), ``dual`` (a sound LP-dual bound with ``imdp_levels`` levels),
+            ``product`` (per-axis robust steps over the product of the axis polytopes, sound
+            and usually the tightest and fastest on large grids) or ``auto`` (the cheaper of
+            sort and product by the solver's cost model: sort on small grids).
         imdp_levels: the levels K of the ``dual`` backup.
     """
 

@@ -51,6 +51,8 @@ class ValueIterationResult:
         residuals: the residual of every sweep.
         seconds: wall time of the iteration.
         memory: the :class:`MemoryPlan` used.
+        levels: the levels of the IMDP ``product`` backup the iteration ended with (None
+            elsewhere).
     """
 
     value: torch.Tensor
@@ -63,6 +65,7 @@ class ValueIterationResult:
     residuals: List[float] = field(default_factory=list)
     seconds: float = 0.0
     memory: Optional["MemoryPlan"] = None
+    levels: Optional[int] = None
 
 
 #: cells per block of the backup on the CPU (the gathered expectations stay in cache until

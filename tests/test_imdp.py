@@ -305,7 +305,7 @@ def test_memory_plan_refuses_before_allocating():
         synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
                         memory_budget=10_000)
     p = plan_backup(k, 2, method="auto", memory_budget=2**30)
-    assert p.method in ("sort", "dual") and p.bytes <= 2**30
+    assert p.method in ("sort", "product") and p.bytes <= 2**30
 
 
 def test_lumping_is_sound_but_looser():
@@ -378,14 +378,15 @@ def test_storm_catches_a_wrong_kernel(tmp_path):
     assert np.abs(storm[: len(ours)] - ours).max() > 1e-3
 
 
-def monte_carlo(certified_for, plant, thetas, H=20, cells=12, loops=400, alpha=0.01, seed=0):
+def monte_carlo(certified_for, plant, thetas, H=20, cells=12, loops=400, alpha=0.01, seed=0,
+                method="sort"):
     """(violations, checks): Clopper–Pearson upper bounds of P(accept within H) below V_H."""
     system, grid, f, regions, ipa = certified_for
-    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-6,
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method=method, tol=1e-6,
                         max_iter=60)
     ev = imdp_value_iteration(r.kernel, r.successors, torch.tensor(r.dfa.accepting),
                               initial=r.dfa.initial, sink=r.dfa.sink, tol=0, max_iter=H,
-                              method="sort", policy=r.solution.policy)
+                              method=method, policy=r.solution.policy)
     bound = ev.satisfaction[0].numpy()
     rng = np.random.default_rng(seed)
     chosen = rng.choice(np.nonzero(bound > 0.05)[0], size=cells, replace=False)
@@ -427,3 +428,184 @@ def test_best_of_takes_the_higher_bound():
     s = ssr.solution.satisfaction[0].numpy().reshape(grid.cells)
     assert np.array_equal(b.satisfaction, np.maximum(s, imdp.satisfaction_map))
     assert np.array_equal(b.use_imdp, imdp.satisfaction_map > s)
+
+
+# ------------------------------------------------------------------ the product backup
+
+def test_sliding_extremes_against_unfold():
+    from ssr_torch.imdp import _sliding
+
+    g = torch.Generator().manual_seed(0)
+    for n in (1, 2, 3, 7, 16, 31, 150):
+        X = torch.randn(2, n, 3, generator=g, dtype=torch.float64)
+        for W in range(1, n + 1):
+            win = X.unfold(1, W, 1)  # [2, n − W + 1, 3, W]
+            assert torch.equal(_sliding(X, W, largest=False), win.amin(dim=-1)), (n, W)
+            assert torch.equal(_sliding(X, W, largest=True), win.amax(dim=-1)), (n, W)
+
+
+def axis_o_max(kernel, d, a, x):
+    """Exact 1-D robust expectations min over {P̲_d ≤ p ≤ P̄_d, 0 ≤ p_out ≤ ō_d, Σ = 1} of
+    p·x (x_out = 0) for axis-rows a [M] and window values x [L, M, W] (o_maximise)."""
+    o = kernel.axis_outside(d)[a]
+    return o_maximise(x, kernel.lower[d][a], kernel.upper[d][a], torch.zeros_like(o), o)
+
+
+def nested_exact_2d(kernel, values):
+    """The exact minimum over the *product* set, by nested 1-D O-maximisation in the plan's
+    axis order (the inner minimiser chosen per outer cell): values [N] → [U·N]."""
+    plan = kernel.plan()
+    assert plan["box"] is None and len(plan["steps"]) == 2
+    k0, k1 = plan["steps"][0]["axis"], plan["steps"][1]["axis"]
+    n = kernel.grid.cells
+    V = values.reshape(n)
+    R0 = kernel.lower[k0].shape[0]
+    W0 = kernel.lower[k0].shape[1]
+    # inner: for every axis-row a0 of k0 and every cell j1 of k1
+    a0 = torch.arange(R0).repeat_interleave(n[k1])
+    j1 = torch.arange(n[k1]).repeat(R0)
+    col = kernel.starts[k0][a0][:, None] + torch.arange(W0)
+    x = V[col, j1[:, None]] if k0 == 0 else V[j1[:, None], col]
+    inner = axis_o_max(kernel, k0, a0, x[None])[0].reshape(R0, n[k1])
+    # outer: per row, along k1 over the window of its axis-row, values inner[a0(r), ·]
+    r = torch.arange(kernel.n_inputs * kernel.n_cells)
+    b0, b1 = kernel.rows[k0][r], kernel.rows[k1][r]
+    W1 = kernel.lower[k1].shape[1]
+    col = kernel.starts[k1][b1][:, None] + torch.arange(W1)
+    return axis_o_max(kernel, k1, b1, inner[b0[:, None], col][None])[0]
+
+
+@pytest.mark.parametrize("n", [10, 24])
+def test_product_backup_below_the_product_minimum(n):
+    """robust_columns ≤ the nested exact minimum over the product set, which is ≥ the joint
+    polytope's minimum (every product distribution lies in the joint polytope); more levels
+    come close to it."""
+    system, grid, *_ , ipa = linear_case(n)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    rows = torch.arange(k.n_inputs * k.n_cells)
+    idx, lo, hi = k.row_successors(rows)
+    g = torch.Generator().manual_seed(n)
+    smooth = torch.rand(grid.cells, generator=g, dtype=torch.float64)
+    for v in (torch.rand(k.n_cells, generator=g, dtype=torch.float64),
+              (smooth.cumsum(0).cumsum(1) / smooth.sum()).reshape(-1)):  # rough and smooth
+        exact = nested_exact_2d(k, v)
+        joint = o_maximise(v[idx][None], lo, hi, k.out_lower, k.out_upper)[0]
+        assert (exact >= joint - 1e-12).all()
+        got = {}
+        for K in (2, 3, 5, 9, 17):
+            got[K] = k.robust_columns(v[:, None], levels=K)[k.tuple_ids, 0]
+            assert (got[K] <= exact + 1e-12).all(), K
+        # (one step's levels are nested, but the next step's levels follow its inputs, so
+        # more levels raise the bound on the whole, not at every row)
+        assert float(got[17].mean()) > float(got[2].mean())
+        assert float((exact - got[17]).max()) < 0.05  # 17 levels come close
+
+
+@pytest.mark.parametrize("case", [linear_case(20), vanderpol_case(16), chain3_case(),
+                                  coupled3_case(), bas_like_case()],
+                         ids=["lin20", "vdp16", "chain3", "coupled3", "bas4"])
+def test_product_backup_below_sampled_true_expectations(case):
+    """For x in the cell and θ ∈ Θ (random and vertices), the true E[v(x⁺)] (scipy normal
+    CDFs, mass off the listed successors worth 0) is never below the product bound, for the
+    plan's axis steps and its window-box gather alike."""
+    system, grid, *_ , ipa = case
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    assert product_violations(system, grid, k) == 0
+
+
+def test_product_check_catches_inflated_lower_bounds():
+    """The check above is not vacuous: lower bounds raised by 30 % claim mass the plant does
+    not have, and the bound then exceeds true expectations."""
+    system, grid, *_ , ipa = linear_case(20)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    k.lower = [(f * 1.3).clamp(max=1.0) for f in k.lower]
+    k.upper = [torch.maximum(u, l) for u, l in zip(k.upper, k.lower)]
+    assert product_violations(system, grid, k) > 0
+
+
+def product_violations(system, grid, kernel, seed=0, n_rows=30, samples=48):
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(kernel.n_inputs * kernel.n_cells, size=n_rows, replace=False)
+    idx, _, _ = kernel.row_successors(torch.as_tensor(rows))
+    bad = 0
+    for trial in range(3):
+        v = torch.as_tensor(rng.uniform(0, 1, kernel.n_cells))
+        if trial == 1:  # a sharp front, where the window extremes differ most
+            v = (torch.as_tensor(grid.centres()[:, 0].numpy()) > 0).double()
+        for K in (2, 16):
+            bound = kernel.robust_columns(v[:, None], levels=K)[kernel.tuple_ids, 0][rows]
+            probs = sampled_probabilities(system, grid, kernel, rows, samples, rng)
+            for i, (P, _) in enumerate(probs):
+                true = P @ v[idx[i]].numpy()  # [samples]
+                bad += int((true < float(bound[i]) - 1e-12).sum())
+    return bad
+
+
+def exact_policy_backup(kernel, successors, accepting, sink, value, policy):
+    """T^μ(V) with the nested exact product minimum (2-D), for checking certificates."""
+    from ssr_torch.synthesis import _worst_successor
+
+    acc = torch.as_tensor(accepting)
+    active = ~acc
+    active[sink] = False
+    act = torch.nonzero(active).flatten()
+    W = _worst_successor(successors[act], value)[0]  # [Qa, N]
+    U, N = kernel.n_inputs, kernel.n_cells
+    out = torch.empty(len(act), N, dtype=value.dtype)
+    for i in range(len(act)):
+        E = nested_exact_2d(kernel, W[i]).reshape(U, N)
+        out[i] = E.gather(0, policy[0, act[i]].clamp(min=0)[None])[0]
+    return (out - kernel.product_margin).clamp(0.0, 1.0), act
+
+
+@pytest.mark.parametrize("n", [12, 30])
+def test_product_iteration_certifies_its_policy(n):
+    """V ≤ T^μ(V) for the returned policy μ with the exact (nested) product operator — what the
+    certificate rests on, although the K-level backup is not monotone — and the bound is
+    below the exact fixed point (the sort iteration's on the joint polytope is below it too)."""
+    system, grid, f, regions, ipa = linear_case(n)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product",
+                        tol=1e-7)
+    assert r.method == "product" and r.solution.converged
+    T, act = exact_policy_backup(r.kernel, r.successors, r.dfa.accepting, r.dfa.sink,
+                                 r.solution.value, r.solution.policy)
+    V = r.solution.value[0, act]
+    assert (V <= T + 1e-12).all()
+    assert float(V.max()) > 0.5  # not vacuous
+
+
+def test_product_refines_its_levels_where_two_are_loose():
+    """On a coarse grid (intervals wide against the noise) K = 2 alone is loose and the
+    iteration goes on with ``levels``; refine = 1 keeps K = 2; both are sound (≤ the exact
+    product fixed point reached by many exact-level sweeps is not computed here, but the
+    refined map is higher)."""
+    system, grid, f, regions, ipa = linear_case(20)
+    two = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product",
+                          levels=16, tol=1e-7)
+    assert two.solution.levels == 16
+    k = two.kernel
+    only2 = imdp_value_iteration(k, two.successors, torch.tensor(two.dfa.accepting),
+                                 initial=two.dfa.initial, sink=two.dfa.sink, tol=1e-7,
+                                 method="product", levels=16, refine=1.0)
+    assert only2.levels == 2
+    assert (two.satisfaction_map.reshape(-1) >= only2.satisfaction[0].numpy() - 1e-12).all()
+    assert float(two.satisfaction_map.mean()) > float(only2.satisfaction[0].mean()) + 1e-3
+
+
+def test_monte_carlo_product_controller():
+    case = linear_case(20)
+    thetas = list(case[0].theta_set.vertices) + [np.zeros(2)]
+    violations, checks = monte_carlo(case, case[0], thetas, method="product")
+    assert checks == 60 and violations == 0
+
+
+def test_product_memory_plan_counts_the_levels():
+    system, grid, *_ , ipa = linear_case(20)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    few = plan_backup(k, 1, method="product", levels=2, memory_budget=2**30)
+    many = plan_backup(k, 1, method="product", levels=16, memory_budget=2**30)
+    assert many.bytes > few.bytes and many.seconds_product > few.seconds_product
+    with pytest.raises(InputError, match="solver.memory_budget.*product"):
+        plan_backup(k, 1, method="product", memory_budget=10_000)
+    with pytest.raises(InputError, match="imdp_method"):
+        plan_backup(k, 1, method="products")
