@@ -68,6 +68,8 @@ SORT_BLOCK = 1 << 22
 STEP_BLOCK = 1 << 22
 #: elements up to which :meth:`IntervalKernel.dense_axis` keeps its matrix between sweeps
 DENSE_CACHE = 1 << 22
+#: elements ([axis-rows, W]) per block of the Gaussian-mass bounds of :func:`imdp_bounds`
+BOUND_ELEMENTS = 1 << 22
 #: rows per block of the interval evaluation of f
 BOUND_CHUNK = 1 << 15
 
@@ -773,18 +775,30 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w
         W = int(min(nd, max(1, int((k_hi - k_lo).max()) + 1)))
         start = k_lo.clamp(min=0, max=nd - W)
-        col = start[:, None] + torch.arange(W, device=dev)
         # rounding of the edges, of the means and of Φ: absolute slack on each factor
         scale = float(edges.abs().max()) + float(torch.maximum(mlo.abs(), mhi.abs()).max())
         slack = torch.tensor(eps * (16.0 + 4.0 * scale / float(sigma[d])), dtype=torch.float64)
-        low, up = _mass_bounds(edges[col], edges[col + 1], mlo[:, None], mhi[:, None],
-                               float(sigma[d]), slack)
-        full_hi = full_hi * up.sum(dim=1)[inv]
+        R_d = mlo.shape[0]
+        low = torch.empty(R_d, W, dtype=dtype, device=dev)  # stored rounded down
+        up = torch.empty(R_d, W, dtype=dtype, device=dev)  # stored rounded up
+        up_sum = torch.empty(R_d, dtype=torch.float64, device=dev)  # Σ_w P̄ before lumping
+        kept_sum = torch.empty(R_d, dtype=torch.float64, device=dev)  # and after
         lumped_d = torch.zeros_like(mlo)
-        if lump:  # lump P̲ = 0 slabs into outside
-            lumped_d = torch.where(low > 0, torch.zeros_like(up), up).sum(dim=1)
-            up = torch.where(low > 0, up, torch.zeros_like(up))
-        kept_hi = kept_hi * up.sum(dim=1)[inv]
+        step = max(1, BOUND_ELEMENTS // W)  # axis-rows per block: the Φ temporaries stay small
+        for a0 in range(0, R_d, step):
+            a1 = min(R_d, a0 + step)
+            col = start[a0:a1, None] + torch.arange(W, device=dev)
+            lo_b, up_b = _mass_bounds(edges[col], edges[col + 1], mlo[a0:a1, None],
+                                      mhi[a0:a1, None], float(sigma[d]), slack)
+            up_sum[a0:a1] = up_b.sum(dim=1)
+            if lump:  # lump P̲ = 0 slabs into outside
+                lumped_d[a0:a1] = torch.where(lo_b > 0, torch.zeros_like(up_b), up_b).sum(dim=1)
+                up_b = torch.where(lo_b > 0, up_b, torch.zeros_like(up_b))
+            kept_sum[a0:a1] = up_b.sum(dim=1)
+            low[a0:a1] = _round(lo_b, dtype, down=True)
+            up[a0:a1] = _round(up_b, dtype, down=False)
+        full_hi = full_hi * up_sum[inv]
+        kept_hi = kept_hi * kept_sum[inv]
         r_lo, r_hi = _mass_bounds(edges[start], edges[start + W], mlo, mhi, float(sigma[d]),
                                   slack)
         out_hi_prod = out_hi_prod * r_lo[inv]
@@ -795,8 +809,8 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
                                dtype, down=False))
         rows.append(inv)
         starts.append(start)
-        lowers.append(_round(low, dtype, down=True))
-        uppers.append(_round(up, dtype, down=False))
+        lowers.append(low)
+        uppers.append(up)
     tiny = 8 * n * eps
     out_lo = (1.0 - out_lo_prod - tiny).clamp(0.0, 1.0)
     # the lumped slabs' upper mass, rounded up
