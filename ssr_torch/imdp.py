@@ -954,7 +954,9 @@ class ImdpSynthesis:
             value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
             satisfaction [1, N].
         satisfaction_map: [*grid.cells] numpy, the certified lower bound per initial cell.
-        method: the backup used (``sort`` exact O-maximisation or ``dual`` levels).
+        method: the backup used (``sort`` exact O-maximisation, ``dual`` or ``product``).
+        levels: the levels of the ``dual`` backup, or those the ``product`` iteration ended
+            with (``solution.levels``).
     """
 
     system: object
@@ -966,6 +968,7 @@ class ImdpSynthesis:
     solution: ValueIterationResult
     method: str
     seconds: Dict[str, float] = field(default_factory=dict)
+    levels: int = 16
 
     @property
     def satisfaction_map(self) -> np.ndarray:
@@ -1328,7 +1331,8 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                                levels=levels, progress=progress, callback=callback,
                                memory_budget=memory_budget)
     seconds["value_iteration"] = time.perf_counter() - t
-    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, sol, chosen, seconds)
+    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, sol, chosen, seconds,
+                         levels=sol.levels or int(levels))
 
 
 @dataclass(frozen=True)

@@ -295,7 +295,10 @@ def _imdp_summary(cfg, imdp, sol):
                "n_states": grid.n_cells, "n_inputs": len(imdp.inputs),
                "dfa_states": imdp.dfa.n_states, "iterations": sol.iterations,
                "residual": sol.residual, "converged": sol.converged,
-               "interrupted": sol.interrupted, "rounding_margin": imdp.kernel.rounding_margin,
+               "interrupted": sol.interrupted, "imdp_levels": sol.levels,
+               "rounding_margin": {"sort": imdp.kernel.rounding_margin,
+                                   "dual": imdp.kernel.dual_margin,
+                                   "product": imdp.kernel.product_margin}[imdp.method],
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": cfg.solver.dtype, "device": cfg.solver.device,
                "threads": torch.get_num_threads()}

@@ -64,9 +64,12 @@ def horizon_bound(certificate, controller, H: int) -> np.ndarray:
         return np.where(controller.use_second.numpy(), second, first)
     dfa, policy = certificate.dfa, controller.policy[None]
     if isinstance(certificate, ImdpSynthesis):
+        # the certificate's own backup (and the levels its iteration ended with)
+        levels = certificate.levels
         sol = imdp_value_iteration(certificate.kernel, certificate.successors, dfa.accepting,
                                    initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
-                                   progress=False, policy=policy)
+                                   progress=False, policy=policy, method=certificate.method,
+                                   levels=levels)
     else:
         sol = robust_value_iteration(certificate.kernel, certificate.successors,
                                      torch.tensor(dfa.accepting), certificate.delta[:1],
