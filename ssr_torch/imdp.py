@@ -1118,7 +1118,10 @@ def imdp_value_iteration(
     when the intervals are narrow against the noise); once that converges, one sweep with
     ``levels`` shows what more levels would add, and if it raises the mean bound by more than
     ``refine``, the iteration goes on with ``levels`` from there (linear case: not at 150²,
-    mean +4·10⁻⁴; at 40² +1·10⁻², where K = 2 alone ends at 0.28 and K = 16 at 0.92).
+    mean +4·10⁻⁴; at 40² +1·10⁻², where K = 2 alone ends at 0.28 and K = 16 at 0.92). K = 2
+    also hands over when it stalls (a chunk of :data:`STALL_CHUNK` sweeps that does not halve
+    the residual: max(V, B(V)) with a non-monotone B can creep for thousands of sweeps; linear
+    60²: 3184 sweeps at K = 2 alone, 401 with the hand-over).
 
     Args:
         kernel: the :class:`IntervalKernel`.
@@ -1256,23 +1259,28 @@ def imdp_value_iteration(
     start = time.perf_counter()
     used_levels = None
     if method == "product" and levels > 2 and fixed_pol is None:
+        # K = 2 until converged or stalled, then a probe sweep with ``levels``, and on with
+        # ``levels`` if it raises the mean by more than ``refine`` or K = 2 stalled
         used_levels = current["levels"] = 2
-    V, it, converged, interrupted = _iterate(plain, V, bool(Qa), tol, max_iter, progress,
-                                             callback, residuals)
-    if used_levels is not None and Qa and not interrupted and it < max_iter:
-        current["levels"] = levels  # what more levels add, from the K = 2 fixed point
-        probe = plain(V)
-        it += 1
-        residuals.append(float((probe - V).max()))
-        if float((probe - V).mean()) > refine:
+        V, it, converged, interrupted, stalled = _iterate_until_stall(
+            plain, V, bool(Qa), tol, max_iter, progress, callback, residuals)
+        if Qa and not interrupted and it < max_iter and (converged or stalled):
+            current["levels"] = levels  # what more levels add, from the K = 2 iterate
+            probe = plain(V)
+            it += 1
+            residuals.append(float((probe - V).max()))
+            if stalled or float((probe - V).mean()) > refine:
+                used_levels = levels
+                V, more, converged, interrupted = _iterate(plain, probe, True, tol, max_iter - it,
+                                                           progress, callback, residuals)
+                it += more
+            else:
+                V = probe
+    else:
+        V, it, converged, interrupted = _iterate(plain, V, bool(Qa), tol, max_iter, progress,
+                                                 callback, residuals)
+        if method == "product":
             used_levels = levels
-            V, more, converged, interrupted = _iterate(plain, probe, True, tol, max_iter - it,
-                                                       progress, callback, residuals)
-            it += more
-        else:
-            V = probe
-    elif method == "product":
-        used_levels = levels
     if not Qa:
         converged = True
     vt[:, act_idx] = V
@@ -1284,6 +1292,31 @@ def imdp_value_iteration(
         residual=residuals[-1] if residuals else 0.0, converged=converged,
         interrupted=interrupted, residuals=residuals, seconds=time.perf_counter() - start,
         levels=used_levels)
+
+
+#: sweeps per chunk of :func:`_iterate_until_stall`: a chunk whose last residual is above
+#: STALL_RATIO times its first ends the K = 2 phase of the product iteration (the
+#: level-adaptive backups are not monotone, and max(V, B(V)) can creep up by tiny steps for
+#: thousands of sweeps)
+STALL_CHUNK, STALL_RATIO = 100, 0.5
+
+
+def _iterate_until_stall(step, V, active, tol, max_iter, progress, callback, residuals):
+    """:func:`ssr_torch.synthesis._iterate` in chunks of :data:`STALL_CHUNK` sweeps, ending
+    early when a chunk does not halve the residual. Returns (V, sweeps, converged,
+    interrupted, stalled)."""
+    it, converged, interrupted = 0, not active, False
+    while active and it < max_iter:
+        first = len(residuals)
+        V, more, converged, interrupted = _iterate(step, V, True, tol,
+                                                   min(STALL_CHUNK, max_iter - it), progress,
+                                                   callback, residuals)
+        it += more
+        if converged or interrupted:
+            return V, it, converged, interrupted, False
+        if more == STALL_CHUNK and residuals[-1] > STALL_RATIO * residuals[first]:
+            return V, it, False, False, True
+    return V, it, converged, interrupted, False
 
 
 def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,

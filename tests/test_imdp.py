@@ -609,3 +609,17 @@ def test_product_memory_plan_counts_the_levels():
         plan_backup(k, 1, method="product", memory_budget=10_000)
     with pytest.raises(InputError, match="imdp_method"):
         plan_backup(k, 1, method="products")
+
+
+def test_stall_detection_hands_over():
+    """A phase whose residual does not halve within a chunk stalls; one that converges does not."""
+    from ssr_torch.imdp import STALL_CHUNK, _iterate_until_stall
+
+    creep = lambda v: v + 1e-4  # noqa: E731  (constant residual: a stall)
+    V, it, conv, intr, stalled = _iterate_until_stall(creep, torch.zeros(3), True, 1e-6, 10_000,
+                                                      False, None, [])
+    assert stalled and not conv and it == STALL_CHUNK
+    halve = lambda v: v + (1.0 - v) * 0.5  # noqa: E731  (geometric: converges)
+    V, it, conv, intr, stalled = _iterate_until_stall(halve, torch.zeros(3), True, 1e-6, 10_000,
+                                                      False, None, [])
+    assert conv and not stalled and it < STALL_CHUNK
