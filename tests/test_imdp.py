@@ -623,3 +623,22 @@ def test_stall_detection_hands_over():
     V, it, conv, intr, stalled = _iterate_until_stall(halve, torch.zeros(3), True, 1e-6, 10_000,
                                                       False, None, [])
     assert conv and not stalled and it < STALL_CHUNK
+
+
+@pytest.mark.parametrize("make", [lambda: linear_case(12), chain3_case, coupled3_case,
+                                  bas_like_case], ids=["lin12", "chain3", "coupled3", "bas4"])
+def test_product_columns_are_independent(make):
+    """Several value vectors at once (DFA states), in budget-sized chunks or not, give each
+    vector's own bound (steps, GEMMs, box and levels treat columns separately)."""
+    system, grid, *_ , ipa = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    g = torch.Generator().manual_seed(3)
+    V = torch.rand(k.n_cells, 3, generator=g, dtype=torch.float64)
+    V[:, 2] = (V[:, 2] > 0.5).double()
+    for K in (2, 5):
+        one = torch.cat([k.robust_columns(V[:, j:j + 1].contiguous(), levels=K)
+                         for j in range(3)], dim=1)
+        together = k.robust_columns(V, levels=K)
+        chunked = k.robust_columns(V, levels=K, budget=1)
+        assert torch.allclose(together, one, rtol=0, atol=1e-13)
+        assert torch.allclose(chunked, one, rtol=0, atol=1e-13)
