@@ -346,9 +346,17 @@ class IntervalKernel:
             out[:, c0:c0 + cols] = self._robust_block(values[:, c0:c0 + cols], plan, levels)
         return out
 
+    def _stamp(self, d: int) -> tuple:
+        """Identity and in-place version of axis d's factors and ō: a cached derivative of a
+        kernel whose tensors were replaced or changed is not reused."""
+        ts = [self.lower[d], self.upper[d]]
+        if self.axis_out_upper is not None:
+            ts.append(self.axis_out_upper[d])
+        return tuple((id(t), t._version) for t in ts)
+
     def _robust_coefficients(self, k: int) -> tuple:
         """[R_k] c_lo = 1 − ō − Σ_w P̲ and c_hi = 1 − ō − Σ_w P̄ of axis k's rows (cached)."""
-        key = ("coef", k)
+        key = ("coef", k) + self._stamp(k)
         if key not in self._cache:
             o = self.axis_outside(k)
             self._cache[key] = (1.0 - o - self.lower[k].sum(dim=1),
@@ -490,7 +498,7 @@ class IntervalKernel:
         """[R_d, n_d] the lower (``upper`` False) or upper factors of axis d scattered into the
         whole axis (zeros elsewhere), or both stacked [2 R_d, n_d] (``upper`` None); cached up
         to :data:`DENSE_CACHE` elements."""
-        key = ("dense", d, upper)
+        key = ("dense", d, upper) + self._stamp(d)
         if key in self._cache:
             return self._cache[key]
         D = self._dense_axis(d, upper)

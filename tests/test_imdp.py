@@ -642,3 +642,20 @@ def test_product_columns_are_independent(make):
         chunked = k.robust_columns(V, levels=K, budget=1)
         assert torch.allclose(together, one, rtol=0, atol=1e-13)
         assert torch.allclose(chunked, one, rtol=0, atol=1e-13)
+
+
+def test_product_caches_follow_a_changed_kernel():
+    """A kernel changed after its first use (here ō = 1: looser, still valid) is bounded with
+    its new factors, not cached ones (reviewer's reproducer: 0.92 against an exact 0.12)."""
+    system, grid, *_ , ipa = linear_case(10)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    v = torch.ones(k.n_cells, 1, dtype=torch.float64)
+    before = k.robust_columns(v)
+    for o in k.axis_out_upper:
+        o.fill_(1.0)  # in place
+    after = k.robust_columns(v)
+    assert float(before.max()) > 0.5 and float(after.max()) < 1e-12
+    k.lower = [f.clone() for f in k.lower]  # replaced tensors
+    k.lower[0].mul_(0.0)
+    k.axis_out_upper = None  # the fallback 1 − Σ P̲: axis 0 has nothing left
+    assert float(k.robust_columns(v).max()) < 1e-12
