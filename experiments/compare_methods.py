@@ -155,7 +155,7 @@ def worker(job: dict) -> dict:
         sol, sat = res.solution, res.satisfaction_map
         out.update(abstraction_s=total - res.seconds["value_iteration"],
                    iteration_s=res.seconds["value_iteration"], imdp_method=res.method,
-                   imdp_levels=int(cfg.abstraction.imdp_levels) if res.method == "dual" else None,
+                   imdp_levels=res.levels if res.method != "sort" else None,
                    window=list(res.kernel.window), n_inputs=len(res.inputs))
     else:
         t = time.perf_counter()

@@ -33,6 +33,11 @@ For large grids ``method="dual"`` uses LP duality instead: for any level λ,
 with equality at the optimal λ; (v − λ)⁺ and (λ − v)⁺ are value vectors on the grid, so D is two
 separable contractions per level (like the exact SSR kernel) and the max over a set of levels
 (evenly spaced on [0, max v]) is a sound lower bound of the exact backup.
+``method="product"`` (:meth:`IntervalKernel.robust_columns`) bounds the minimum over the
+product of the per-axis polytopes instead — the true transitions are products of per-axis
+masses, and every product distribution lies in the joint polytope, so this minimum is not
+below the joint one — axis by axis, each step a 1-D LP-dual bound at the window's extremes
+(and K − 2 levels between the line's extremes), as GEMMs where axis-rows are shared.
 
 Shapes: rows r = u·N + n (input-major, like the SSR kernels), N cells, U inputs, window W_d per
 axis, S = ∏_d W_d listed successors per row, Q DFA states.
