@@ -233,16 +233,9 @@ class IntervalKernel:
         vectors) are processed in chunks that fit ``budget`` bytes (None: all at once).
         """
         plan = self.plan()
-        N, L = values.shape
         F = self.lower if which == "lower" else self.upper
-        per_col = plan["bytes_per_column"]
-        cols = L if budget is None else max(1, min(L, int(budget) // max(1, per_col)))
-        if cols >= L:
-            return self._contract_block(values, F, plan)
-        out = values.new_empty(plan["groups"], L)
-        for c0 in range(0, L, cols):
-            out[:, c0:c0 + cols] = self._contract_block(values[:, c0:c0 + cols], F, plan)
-        return out
+        return _column_chunks(values, plan["groups"], plan["bytes_per_column"], budget,
+                              lambda v: self._contract_block(v, F, plan))
 
     def _contract_block(self, values: torch.Tensor, F: List[torch.Tensor], plan: dict):
         cells = list(self.grid.cells)
@@ -341,15 +334,9 @@ class IntervalKernel:
             raise InputError("abstraction.imdp_levels", f"must be ≥ 2 for the product backup, "
                              f"got {levels}")
         plan = self.plan()
-        N, L = values.shape
-        per_col = (3 + 4 * (levels - 2)) * plan["bytes_per_column"]
-        cols = L if budget is None else max(1, min(L, int(budget) // max(1, per_col)))
-        if cols >= L:
-            return self._robust_block(values, plan, levels)
-        out = values.new_empty(plan["groups"], L)
-        for c0 in range(0, L, cols):
-            out[:, c0:c0 + cols] = self._robust_block(values[:, c0:c0 + cols], plan, levels)
-        return out
+        return _column_chunks(values, plan["groups"],
+                              (3 + 4 * (levels - 2)) * plan["bytes_per_column"], budget,
+                              lambda v: self._robust_block(v, plan, levels))
 
     def _stamp(self, d: int) -> tuple:
         """Identity and in-place version of axis d's factors and ō: a cached derivative of a
@@ -657,6 +644,20 @@ def _step_cost(P: int, G_new: int, W: int, R: int, G: int, n: int) -> float:
     if _dense_step(G_new, W, R, G, n):
         return P * R * G * n / GEMM_SPEEDUP
     return P * G_new * W
+
+
+def _column_chunks(values: torch.Tensor, groups: int, per_col: int, budget: Optional[int],
+                   block: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """block(values) [N, L] → [groups, L], the L columns in chunks of ``budget`` bytes (None:
+    all at once) at ``per_col`` bytes each."""
+    L = values.shape[1]
+    cols = L if budget is None else max(1, min(L, int(budget) // max(1, per_col)))
+    if cols >= L:
+        return block(values)
+    out = values.new_empty(groups, L)
+    for c0 in range(0, L, cols):
+        out[:, c0:c0 + cols] = block(values[:, c0:c0 + cols])
+    return out
 
 
 def _sliding(X: torch.Tensor, W: int, largest: bool) -> torch.Tensor:
