@@ -1131,7 +1131,8 @@ def imdp_value_iteration(
     The ``product`` backup starts with K = 2 levels (the window extremes: cheap, and tight
     when the intervals are narrow against the noise); once that converges, one sweep with
     ``levels`` shows what more levels would add, and if it raises the mean bound by more than
-    ``refine``, the iteration goes on with ``levels`` from there (linear case: not at 150²,
+    ``refine``, the iteration goes on with ``levels`` from there, else the K = 2 iterate is
+    returned (the probe sweep counts in ``iterations``) (linear case: not at 150²,
     mean +4·10⁻⁴; at 40² +1·10⁻², where K = 2 alone ends at 0.28 and K = 16 at 0.92). K = 2
     also hands over when it stalls (a chunk of :data:`STALL_CHUNK` sweeps that does not halve
     the residual: max(V, B(V)) with a non-monotone B can creep for thousands of sweeps; linear
@@ -1280,16 +1281,17 @@ def imdp_value_iteration(
             plain, V, bool(Qa), tol, max_iter, progress, callback, residuals)
         if Qa and not interrupted and it < max_iter and (converged or stalled):
             current["levels"] = levels  # what more levels add, from the K = 2 iterate
+            saved = chosen.clone()
             probe = plain(V)
             it += 1
-            residuals.append(float((probe - V).max()))
             if stalled or float((probe - V).mean()) > refine:
                 used_levels = levels
+                residuals.append(float((probe - V).max()))
                 V, more, converged, interrupted = _iterate(plain, probe, True, tol, max_iter - it,
                                                            progress, callback, residuals)
                 it += more
-            else:
-                V = probe
+            else:  # keep the converged K = 2 iterate (its residual, its levels)
+                chosen.copy_(saved)
     else:
         V, it, converged, interrupted = _iterate(plain, V, bool(Qa), tol, max_iter, progress,
                                                  callback, residuals)
