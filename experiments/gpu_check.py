@@ -53,35 +53,31 @@ def main() -> None:
         rc |= sh([sys.executable, "experiments/benchmark.py", "--device", "cuda", "--dtype", dtype,
                   "--grids", *grids, "--storm-grids", "--converge-seconds", "20",
                   "--exact-max-rows", "4e7", "--out", str(out / f"gpu_benchmark_{dtype}.json")])
-    results = {}
-    for dev in ["cpu", "cuda"]:
-        run_dir = out / f"case_study_{dev}"
-        rc |= sh([sys.executable, "experiments/synthesize.py", f"hydra.run.dir={run_dir}",
-                  f"solver.device={dev}", "tracking.enabled=false"])
-        results[dev] = json.loads((run_dir / "result.json").read_text())
-    diff = abs(results["cpu"]["satisfaction_mean"] - results["cuda"]["satisfaction_mean"])
-    print(f"case study: satisfaction mean cpu {results['cpu']['satisfaction_mean']:.6f} "
-          f"cuda {results['cuda']['satisfaction_mean']:.6f} (|Δ| = {diff:.1e}); "
-          f"VI seconds cpu {results['cpu']['seconds']['value_iteration']:.3f} "
-          f"cuda {results['cuda']['seconds']['value_iteration']:.3f}")
-    rc |= int(diff > 1e-9)
+    rc |= cpu_against_cuda(out, "case study", "case_study", [])
     # 5. the interval-MDP route (product backup, issue 14) on the GPU against the CPU
-    imdp = {}
-    for dev in ["cpu", "cuda"]:
-        run_dir = out / f"imdp_{dev}"
-        rc |= sh([sys.executable, "experiments/synthesize.py", f"hydra.run.dir={run_dir}",
-                  f"solver.device={dev}", "tracking.enabled=false", "abstraction.method=imdp",
-                  "validate.enabled=false"])
-        imdp[dev] = json.loads((run_dir / "result.json").read_text())
-    d_imdp = abs(imdp["cpu"]["satisfaction_mean"] - imdp["cuda"]["satisfaction_mean"])
-    print(f"IMDP ({imdp['cpu'].get('imdp_method')}): satisfaction mean cpu "
-          f"{imdp['cpu']['satisfaction_mean']:.6f} cuda {imdp['cuda']['satisfaction_mean']:.6f} "
-          f"(|Δ| = {d_imdp:.1e}); VI seconds cpu {imdp['cpu']['seconds']['value_iteration']:.3f} "
-          f"cuda {imdp['cuda']['seconds']['value_iteration']:.3f}")
-    rc |= int(d_imdp > 1e-9)
+    rc |= cpu_against_cuda(out, "IMDP", "imdp", ["abstraction.method=imdp",
+                                                 "validate.enabled=false"])
     rc |= kernel_errors(out)
     rc |= float32_excess(out, [] if not args.vanderpol else ["system=vanderpol"])
     sys.exit(rc)
+
+
+def cpu_against_cuda(out: Path, name: str, stem: str, overrides: list) -> int:
+    """The linear case study (with ``overrides``) on the CPU and on CUDA: the satisfaction
+    means must agree to 1e-9; prints both and the value-iteration seconds."""
+    results, rc = {}, 0
+    for dev in ["cpu", "cuda"]:
+        run_dir = out / f"{stem}_{dev}"
+        rc |= sh([sys.executable, "experiments/synthesize.py", f"hydra.run.dir={run_dir}",
+                  f"solver.device={dev}", "tracking.enabled=false", *overrides])
+        results[dev] = json.loads((run_dir / "result.json").read_text())
+    cpu, cuda = results["cpu"], results["cuda"]
+    diff = abs(cpu["satisfaction_mean"] - cuda["satisfaction_mean"])
+    print(f"{name}: satisfaction mean cpu {cpu['satisfaction_mean']:.6f} "
+          f"cuda {cuda['satisfaction_mean']:.6f} (|Δ| = {diff:.1e}); "
+          f"VI seconds cpu {cpu['seconds']['value_iteration']:.3f} "
+          f"cuda {cuda['seconds']['value_iteration']:.3f}")
+    return rc | int(diff > 1e-9)
 
 
 def kernel_errors(out: Path, device: str = "cuda") -> int:
