@@ -273,10 +273,7 @@ class IntervalKernel:
             n_k, G = T.shape[pos], T.shape[-2]
             D = self.dense_axis(k, upper)  # [R_k, n_k]
             full = D @ T.movedim(pos, 0).reshape(n_k, -1)  # [R_k, P·G·L]
-            P = math.prod(lead)
-            full = full.reshape(-1, P, G, Lc).transpose(0, 1).reshape(P, -1, Lc)
-            out = full if st["dense"] is True else full.index_select(1, st["dense"])
-            return out.reshape(*lead, Gn, Lc)
+            return _dense_outputs(full, st, lead, G, Lc)
         T = T.movedim(pos, -3)  # [..., n_k, G, L]
         lead = T.shape[:-3]
         n_k, G = T.shape[-3], T.shape[-2]
@@ -323,12 +320,14 @@ class IntervalKernel:
         the axis (per column of the step: the other axes, tuples and value vectors), two
         contractions of (x − λ)⁺ and (λ − x)⁺ each; the optimal λ is one of the window's values,
         so K ≥ n_k would be exact. The axes left to the plan's window-box gather are bounded
-        jointly the same way over the box (levels between the box's min and max). min over a product ≥ the nested mins (the inner minimiser may differ per outer
-        cell), so the result is below the product set's minimum, and every such product
-        distribution also lies in the joint interval polytope of :meth:`contract`, whose
-        minimum is therefore not higher than the product set's: this bound is sound, and in
-        practice tighter than the ``dual`` levels (issue 14: linear case 150², S mean 0.931
-        against 0.883 for 16 levels).
+        jointly the same way over the box (levels between the box's min and max).
+
+        The min over a product is ≥ the nested mins (the inner minimiser may differ per outer
+        cell), so the result is below the product set's minimum; every product distribution
+        also lies in the joint interval polytope of :meth:`contract`, whose minimum is
+        therefore not higher than the product set's. The bound is sound, and in practice
+        tighter than the ``dual`` levels (issue 14: linear case 150², S mean 0.932 against
+        0.883 for 16 levels).
         """
         if levels < 2:
             raise InputError("abstraction.imdp_levels", f"must be ≥ 2 for the product backup, "
@@ -366,7 +365,7 @@ class IntervalKernel:
         c_lo, c_hi = self._robust_coefficients(k)
         if st["dense"] is not None:  # GEMMs over the whole axis, extremes by window start
             lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
-            n_k, P = T.shape[pos], math.prod(lead)
+            n_k = T.shape[pos]
             X = T.movedim(pos, 0).reshape(n_k, -1)  # [n_k, P·G·L]
             starts = self.starts[k]
             R = starts.shape[0]
@@ -378,10 +377,8 @@ class IntervalKernel:
                        c_hi[:, None])
             full = torch.maximum(a, b, out=a)
             del b, ab
-            full = full.reshape(-1, P, G, Lc).transpose(0, 1).reshape(P, -1, Lc)
-            out = full if st["dense"] is True else full.index_select(1, st["dense"])
-            out = out.reshape(*lead, heads.shape[0], Lc)
-            return self._interior_levels(out, T, st, rem, levels)
+            return self._interior_levels(_dense_outputs(full, st, lead, G, Lc), T, st, rem,
+                                         levels)
         X = T.movedim(pos, -3)
         lead = X.shape[:-3]
         n_k = X.shape[-3]
@@ -644,6 +641,16 @@ def _step_cost(P: int, G_new: int, W: int, R: int, G: int, n: int) -> float:
     if _dense_step(G_new, W, R, G, n):
         return P * R * G * n / GEMM_SPEEDUP
     return P * G_new * W
+
+
+def _dense_outputs(full: torch.Tensor, st: dict, lead: tuple, G: int, L: int) -> torch.Tensor:
+    """A dense step's GEMM output [R_k, P·G·L] (rows: axis-rows; columns: the other axes left,
+    the tuples so far, the value vectors) as the step's outputs [*lead, G', L] (the used
+    (axis-row, tuple) pairs, in the plan's order a·G + g)."""
+    P = math.prod(lead)
+    full = full.reshape(-1, P, G, L).transpose(0, 1).reshape(P, -1, L)
+    out = full if st["dense"] is True else full.index_select(1, st["dense"])
+    return out.reshape(*lead, st["heads"].shape[0], L)
 
 
 def _column_chunks(values: torch.Tensor, groups: int, per_col: int, budget: Optional[int],
@@ -1144,9 +1151,9 @@ def imdp_value_iteration(
         accepting: [Q] bool.
         method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
             ``dual`` (levels; cost ∝ levels × :meth:`IntervalKernel.plan`'s multiply-adds),
-            ``product`` (per-axis robust steps, :meth:`IntervalKernel.robust_columns`; cost ≈
-            3 × the plan's multiply-adds; no levels) or ``auto`` (the cheaper of sort and
-            product by :func:`plan_backup`'s cost models).
+            ``product`` (per-axis robust steps, :meth:`IntervalKernel.robust_columns`; cost
+            ≈ 3 × the plan's multiply-adds with K = 2, 2K − 1 × with ``levels``) or ``auto``
+            (the cheaper of sort and product by :func:`plan_backup`'s cost models).
         levels: number of levels λ of the dual backup (evenly spaced on [0, max W]).
         block: elements per temporary of the sort backup (at most; the memory plan may use
             fewer).
