@@ -178,7 +178,7 @@ def nd_worker(cfg: dict) -> dict:
     per_sweep = statistics.median((run(cfg["sweeps"] + 1)[0] - run(1)[0]) / cfg["sweeps"]
                                   for _ in range(3))
     # the correlations alone (conv: the axis passes), for L = the active DFA states
-    Qa = int((~acc).sum()) - (dfa.sink is not None and not dfa.accepting[dfa.sink])
+    Qa = dfa.n_active
     W = torch.rand(max(1, Qa) * ab.delta.shape[0], ab.kernel.n_cells, dtype=ab.kernel.dtype)
     ts = []
     for _ in range(4):
@@ -268,9 +268,7 @@ def imdp_worker(cfg: dict) -> dict:
                                    levels=int(conf.abstraction.imdp_levels), progress=False)
         imdp_t.append(time.perf_counter() - t)
     s_ssr, s_imdp = statistics.median(ssr_t), statistics.median(imdp_t)
-    acc = torch.tensor(dfa.accepting)
-    Qa = int((~acc).sum()) - (0 if dfa.sink is None or bool(acc[dfa.sink]) else 1)
-    method = plan_backup(kernel, Qa, method=conf.abstraction.imdp_method,
+    method = plan_backup(kernel, dfa.n_active, method=conf.abstraction.imdp_method,
                          levels=int(conf.abstraction.imdp_levels)).method  # as the solver does
     return dict(cfg, threads_used=torch.get_num_threads(), imdp_method=method,
                 window=list(kernel.window),

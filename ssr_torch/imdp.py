@@ -166,6 +166,11 @@ class IntervalKernel:
             tot = s if tot is None else tot * s
         return self.rounding_margin * (2.0 + float(tot.max()))
 
+    def margin(self, method: str) -> float:
+        """The rounding margin of the ``sort``, ``dual`` or ``product`` backup."""
+        return {"sort": lambda: self.rounding_margin, "dual": lambda: self.dual_margin,
+                "product": lambda: self.product_margin}[method]()
+
     @property
     def product_margin(self) -> float:
         """Bound on the floating-point error of :meth:`robust_columns` for values in [0, 1].
@@ -255,7 +260,7 @@ class IntervalKernel:
         step = max(1, STEP_BLOCK // max(1, S * max(Lc, 8)))
         for s in range(0, G, step):
             e = min(G, s + step)
-            idx, fac = self._box_rows(box, F, s, e)  # [c, S]
+            idx, (fac,) = self._box_rows(box, (F,), s, e)  # [c, S]
             torch.bmm(fac[:, None, :], flat[idx], out=out[s:e, None])
         return out
 
@@ -346,12 +351,13 @@ class IntervalKernel:
         return tuple((id(t), t._version) for t in ts)
 
     def _robust_coefficients(self, k: int) -> tuple:
-        """[R_k] c_lo = 1 − ō − Σ_w P̲ and c_hi = 1 − ō − Σ_w P̄ of axis k's rows (cached)."""
+        """[R_k] c_lo = 1 − ō − Σ_w P̲, c_hi = 1 − ō − Σ_w P̄ and 1 − ō of axis k's rows
+        (cached)."""
         key = ("coef", k) + self._stamp(k)
         if key not in self._cache:
-            o = self.axis_outside(k)
-            self._cache[key] = (1.0 - o - self.lower[k].sum(dim=1),
-                                1.0 - o - self.upper[k].sum(dim=1))
+            keep = 1.0 - self.axis_outside(k)
+            self._cache[key] = (keep - self.lower[k].sum(dim=1),
+                                keep - self.upper[k].sum(dim=1), keep)
         return self._cache[key]
 
     def _robust_step(self, T: torch.Tensor, st: dict, rem: List[int], levels: int = 2
@@ -362,7 +368,7 @@ class IntervalKernel:
         pos = rem.index(k)
         Lc, G = T.shape[-1], T.shape[-2]
         W, heads = st["window"], st["heads"]
-        c_lo, c_hi = self._robust_coefficients(k)
+        c_lo, c_hi, _ = self._robust_coefficients(k)
         if st["dense"] is not None:  # GEMMs over the whole axis, extremes by window start
             lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
             n_k = T.shape[pos]
@@ -415,7 +421,7 @@ class IntervalKernel:
         del B
         heads, tails = st["heads"], st["cols"][:, 0] % G  # output g' ↔ (axis-row, tuple before)
         lam_out = lam.squeeze(pos).reshape(-1, G, Lc * (levels - 2)).index_select(1, tails)
-        keep = (1.0 - self.axis_outside(k))[heads]
+        keep = self._robust_coefficients(k)[2][heads]
         D = D.reshape(lam_out.shape).addcmul_(lam_out, keep[None, :, None])
         best = D.reshape(*out.shape, levels - 2).amax(dim=-1)
         return torch.maximum(out, best, out=out)
@@ -441,8 +447,7 @@ class IntervalKernel:
         step = max(1, STEP_BLOCK // max(1, S * max(Lc * (1 + 2 * Ki), 8)))
         for s in range(0, G, step):
             e = min(G, s + step)
-            idx, f_lo = self._box_rows(box, self.lower, s, e)  # [c, S]
-            _, f_hi = self._box_rows(box, self.upper, s, e)
+            idx, (f_lo, f_hi) = self._box_rows(box, (self.lower, self.upper), s, e)  # [c, S]
             x = flat[idx]  # [c, S, L]
             inside = torch.ones(e - s, dtype=flat.dtype, device=flat.device)
             for i, o in enumerate(outside):  # window-box mass ≥ ∏_d (1 − ō_d)
@@ -466,22 +471,24 @@ class IntervalKernel:
             out[s:e] = best
         return out
 
-    def _box_rows(self, box: dict, F: List[torch.Tensor], s: int, e: int):
-        """(flat index [c, S], factor product [c, S]) of the window boxes of tuples s..e."""
+    def _box_rows(self, box: dict, Fs: Sequence[List[torch.Tensor]], s: int, e: int):
+        """(flat index [c, S], [factor product [c, S] of each of ``Fs``]) of the window boxes
+        of tuples s..e (``Fs``: e.g. (lower,) or (lower, upper))."""
         heads = box["heads"][s:e]  # [c, len(axes) + 1]: axis-rows, then the tuple index g_t
         c = heads.shape[0]
         idx = heads[:, -1:].clone()
-        fac = torch.ones(c, 1, dtype=F[0].dtype, device=F[0].device)
+        facs = [torch.ones(c, 1, dtype=F[0].dtype, device=F[0].device) for F in Fs]
         # the flat layout of T: remaining axes in order, then G_t
         G_t = box["groups_before"]
         for i, d in enumerate(box["axes"]):
             stride = G_t * math.prod(self.grid.cells[a] for a in box["axes"][i + 1:])
             a = heads[:, i]
-            W = F[d].shape[1]
+            W = Fs[0][d].shape[1]
             col = self.starts[d][a][:, None] + torch.arange(W, device=a.device)
             idx = (idx[:, :, None] + (col * stride)[:, None, :]).reshape(c, -1)
-            fac = (fac[:, :, None] * F[d][a][:, None, :]).reshape(c, -1)
-        return idx, fac
+            facs = [(f[:, :, None] * F[d][a][:, None, :]).reshape(c, -1)
+                    for f, F in zip(facs, Fs)]
+        return idx, facs
 
     def dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
         """[R_d, n_d] the lower (``upper`` False) or upper factors of axis d scattered into the
@@ -1185,8 +1192,7 @@ def imdp_value_iteration(
     Qa = len(act_idx)
     bplan = plan_backup(kernel, Qa, method=method, levels=levels, memory_budget=memory_budget)
     method = bplan.method
-    margin = {"sort": kernel.rounding_margin, "dual": kernel.dual_margin,
-              "product": kernel.product_margin}[method]
+    margin = kernel.margin(method)
     vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
     succ_act = successors[act_idx]
@@ -1379,8 +1385,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     seconds["bounds"] = time.perf_counter() - t
     t = time.perf_counter()
     acc = torch.tensor(dfa.accepting)
-    Qa = int((~acc).sum()) - (0 if dfa.sink is None or bool(acc[dfa.sink]) else 1)
-    chosen = plan_backup(kernel, Qa, method=method, levels=levels,
+    chosen = plan_backup(kernel, dfa.n_active, method=method, levels=levels,
                          memory_budget=memory_budget).method
     sol = imdp_value_iteration(kernel, succ, acc, initial=dfa.initial,
                                sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,

@@ -296,9 +296,7 @@ def _imdp_summary(cfg, imdp, sol):
                "dfa_states": imdp.dfa.n_states, "iterations": sol.iterations,
                "residual": sol.residual, "converged": sol.converged,
                "interrupted": sol.interrupted, "imdp_levels": sol.levels,
-               "rounding_margin": {"sort": imdp.kernel.rounding_margin,
-                                   "dual": imdp.kernel.dual_margin,
-                                   "product": imdp.kernel.product_margin}[imdp.method],
+               "rounding_margin": imdp.kernel.margin(imdp.method),
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": cfg.solver.dtype, "device": cfg.solver.device,
                "threads": torch.get_num_threads()}

@@ -246,6 +246,12 @@ class DFA:
         """|Σ| = 2^len(aps)."""
         return 1 << len(self.aps)
 
+    @property
+    def n_active(self) -> int:
+        """States that are neither accepting nor the sink: those a value iteration updates."""
+        sink = self.sink is not None and not self.accepting[self.sink]
+        return self.n_states - sum(self.accepting) - int(sink)
+
     def delta_tensor(self, device: Union[torch.device, str, None] = None) -> torch.Tensor:
         """τ as a LongTensor of shape [Q, 2^len(aps)] on ``device``."""
         return torch.tensor(self.delta, dtype=torch.long, device=device).reshape(

@@ -158,6 +158,9 @@ def test_state_counts(text, n_states, has_sink):
     dfa = formula_to_dfa(text)
     assert dfa.n_states == n_states
     assert (dfa.sink is not None) == has_sink
+    # the states a value iteration updates: by their definition, state by state
+    active = [q for q in range(dfa.n_states) if not dfa.accepting[q] and q != dfa.sink]
+    assert dfa.n_active == len(active)
 
 
 def test_reach_avoid_transitions():
