@@ -96,6 +96,17 @@ def paper_theta(case: str):
     return th0, (hi - lo) / 2
 
 
+def mean_quantum(case: str, cells: int, step: float) -> list:
+    """``abstraction.imdp_mean_quantum`` (cell widths per axis) of a lattice ``step`` in state
+    units on the case study's grid with ``cells`` per axis."""
+    from ssr_torch.builders import plain
+    from ssr_torch.config import compose_config
+
+    g = compose_config([f"system={CASES[case]['config']}"]).grid
+    width = (np.asarray(plain(g.hi), float) - np.asarray(plain(g.lo), float)) / cells
+    return [float(f"{v:.12g}") for v in step / width]
+
+
 def overrides(case: str, cells: int, scale: float, method: str, extra=()) -> list:
     """The hydra overrides of one configuration (``extra``: the user's ``--set``, last)."""
     _, r0 = paper_theta(case)
@@ -112,10 +123,10 @@ def worker(job: dict) -> dict:
     """One configuration in this (fresh) process; saves its map to job["map"]."""
     import torch
 
-    from ssr_torch.builders import abstraction_from_config, plain, system_from_config
+    from ssr_torch.builders import (abstraction_from_config, imdp_from_config, plain,
+                                    system_from_config)
     from ssr_torch.config import compose_config
     from ssr_torch.grid import Grid
-    from ssr_torch.imdp import synthesize_imdp
     from ssr_torch.pipeline import synthesize
     from ssr_torch.options import SolverOptions
     from ssr_torch.spec import make_regions
@@ -144,18 +155,14 @@ def worker(job: dict) -> dict:
         system = system_from_config(cfg)
         grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
         regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
-        res = synthesize_imdp(system, grid, cfg.spec.formula, regions,
-                              inputs_per_axis=plain(cfg.grid.inputs_per_axis), tol=solver.tol,
-                              max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
-                              levels=int(cfg.abstraction.imdp_levels),
-                              window_mass=solver.window_mass, dtype=solver.torch_dtype,
-                              device=solver.device, progress=False,
-                              callback=stop_when_over_budget)
+        res = imdp_from_config(cfg, system, grid, regions, solver, progress=False,
+                               callback=stop_when_over_budget)
         total = time.perf_counter() - t
         sol, sat = res.solution, res.satisfaction_map
         out.update(abstraction_s=total - res.seconds["value_iteration"],
                    iteration_s=res.seconds["value_iteration"], imdp_method=res.method,
                    imdp_levels=res.levels if res.method != "sort" else None,
+                   imdp_mean_quantum=list(res.kernel.mean_quantum),
                    window=list(res.kernel.window), n_inputs=len(res.inputs))
     else:
         t = time.perf_counter()
@@ -334,6 +341,10 @@ def main(argv=None) -> None:
                          "converged), e.g. --budget imdp=600 or --budget 900")
     ap.add_argument("--set", nargs="+", default=[], metavar="OVERRIDE",
                     help="hydra overrides added to every configuration (e.g. solver.tol=1e-4)")
+    ap.add_argument("--imdp-mean-lattice", type=float, default=None, metavar="STEP",
+                    help="widen the IMDP's mean boxes outward to a lattice of this step (state "
+                         "units, the same on every grid: abstraction.imdp_mean_quantum = STEP "
+                         "/ cell width); default: exact mean boxes")
     ap.add_argument("--in-process", action="store_true",
                     help="run every configuration in this process (quick look; peak memory is "
                          "then the whole run's)")
@@ -373,8 +384,12 @@ def main(argv=None) -> None:
                 maps = {}
                 for method in args.methods:
                     key = f"{case}_{cells}_{scale:g}_{method}"
+                    extra = list(args.set)
+                    if method == "imdp" and args.imdp_mean_lattice:
+                        extra.insert(0, f"abstraction.imdp_mean_quantum="
+                                        f"{mean_quantum(case, cells, args.imdp_mean_lattice)}")
                     job = dict(method=method,
-                               overrides=overrides(case, cells, scale, method, args.set),
+                               overrides=overrides(case, cells, scale, method, extra),
                                map=str(out / "maps" / f"{key}.npy"), threads=args.threads,
                                max_iter=args.max_iter, in_process=args.in_process,
                                memory_limit_gb=None if args.in_process else mem_limit,
@@ -425,6 +440,7 @@ def main(argv=None) -> None:
                   torch=torch.__version__, threads=args.threads or torch.get_num_threads(),
                   loadavg_start=LOAD_START, feedback=FEEDBACK, extra_overrides=args.set,
                   in_process=args.in_process, lock=args.lock, memory_limit_gb=mem_limit,
+                  imdp_mean_lattice=args.imdp_mean_lattice,
                   note="best = pointwise max of the certificates run; shares are of grid cells; "
                        "peak_mib is the worker's peak RSS (includes the interpreter + torch)",
                   rows=rows, groups=groups)

@@ -13,6 +13,7 @@ from omegaconf import OmegaConf
 
 from .errors import InputError
 from .grid import Grid
+from .imdp import synthesize_imdp
 from .models import get_model
 from .options import AbstractionOptions, SolverOptions
 from .pipeline import build_abstraction
@@ -119,6 +120,21 @@ def abstraction_from_config(cfg):
                                     solver=solver, theta_sets=theta_sets)
     abstraction.provenance = records
     return system, abstraction, regions
+
+
+def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callback=None):
+    """The interval-MDP certificate of a composed config (:func:`ssr_torch.imdp.synthesize_imdp`
+    with ``abstraction.imdp_*``, ``grid.inputs_per_axis`` and the ``solver`` options);
+    ``progress`` None: ``solver.progress``; ``callback(sweep, residual)`` after each sweep."""
+    return synthesize_imdp(system, grid, cfg.spec.formula, regions,
+                           inputs_per_axis=plain(cfg.grid.inputs_per_axis), tol=solver.tol,
+                           max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
+                           levels=int(cfg.abstraction.imdp_levels),
+                           mean_quantum=plain(cfg.abstraction.imdp_mean_quantum),
+                           window_mass=solver.window_mass, dtype=solver.torch_dtype,
+                           device=solver.device,
+                           progress=solver.progress if progress is None else progress,
+                           callback=callback, memory_budget=solver.budget_bytes)
 
 
 def theta_from_data(s, system):

@@ -56,6 +56,7 @@ import torch
 
 from . import intervals as I
 from .errors import InputError
+from .options import mean_quantum as mean_quantum_of
 from .grid import Grid, input_levels
 from .kernels import interval_mass
 from .kernels.exact import window_halfwidth
@@ -98,6 +99,8 @@ class IntervalKernel:
         mean_lo, mean_hi: [U, N, n] the mean boxes the bounds were computed from.
         axis_out_upper: per axis, [R_d] ō_d, an upper bound of the mass outside the window
             along axis d (for the ``product`` backup; None: :meth:`axis_outside`'s fallback).
+        mean_quantum: per axis, the lattice (in cell widths) the mean boxes were widened to
+            (0: exact boxes; :func:`imdp_bounds`).
     """
 
     grid: Grid
@@ -113,6 +116,7 @@ class IntervalKernel:
     window_mass: float = 1e-9
     lumped: bool = False
     axis_out_upper: Optional[List[torch.Tensor]] = None
+    mean_quantum: tuple = ()
     _plan: Optional[dict] = field(default=None, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -605,7 +609,7 @@ class IntervalKernel:
                 + tails[:, None]  # [G', W] into the flattened (n_k, G) of the step's input
             P = math.prod(cells[a] for a in rem if a != k)
             R_k = self.lower[k].shape[0]
-            dense = _dense_step(uniq.shape[0], Wd[k], R_k, G_prev, cells[k])
+            dense = _dense_step(P, uniq.shape[0], Wd[k], R_k, G_prev, cells[k])
             mem = max(mem, P * cells[k] * G_prev * 2 + P * uniq.shape[0]
                       + (P * R_k * G_prev if dense else 0))
             if dense and uniq.shape[0] == R_k * G_prev:  # every pair used, in GEMM order
@@ -635,17 +639,23 @@ class IntervalKernel:
 
 #: a GEMM multiply-add costs about this fraction of a gathered one (2-core CPU, float64)
 GEMM_SPEEDUP = 32
+#: elements per value vector up to which a step may be one GEMM over all (axis-row, tuple)
+#: pairs even where few of them are used (the outputs it computes and drops)
+DENSE_OUTPUT = 1 << 23
 
 
-def _dense_step(G_new: int, W: int, R: int, G: int, n: int) -> bool:
+def _dense_step(P: int, G_new: int, W: int, R: int, G: int, n: int) -> bool:
     """Whether a contraction step is cheaper as one GEMM over the whole axis ([R, n] times
-    [n, G], then the G_new used pairs of R·G) than as W row gathers per used pair."""
-    return R * G <= 8 * G_new and R * G * n <= GEMM_SPEEDUP * G_new * W
+    [n, P·G], then the G_new used pairs of R·G) than as W row gathers per used pair; the GEMM's
+    output (P·R·G per value vector) must be at most 8 times the used one or at most
+    :data:`DENSE_OUTPUT` elements."""
+    fits = R * G <= 8 * G_new or P * R * G <= DENSE_OUTPUT
+    return fits and R * G * n <= GEMM_SPEEDUP * G_new * W
 
 
 def _step_cost(P: int, G_new: int, W: int, R: int, G: int, n: int) -> float:
     """Multiply-adds per value vector of one step, in gathered-multiply-add units."""
-    if _dense_step(G_new, W, R, G, n):
+    if _dense_step(P, G_new, W, R, G, n):
         return P * R * G * n / GEMM_SPEEDUP
     return P * G_new * W
 
@@ -748,7 +758,8 @@ def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.T
 
 def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
                 dtype: torch.dtype = torch.float64, device=None,
-                means: Optional[tuple] = None, lump: bool = False) -> IntervalKernel:
+                means: Optional[tuple] = None, lump: bool = False,
+                mean_quantum=0.0) -> IntervalKernel:
     """The IMDP abstraction of ``system`` on ``grid`` with inputs [U, m] (DESIGN §10).
 
     Args:
@@ -765,6 +776,13 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
             Sound but loose: nature may then send that mass to the value-0 outside state
             instead of the neighbouring cells (on the integrator chain at 20³ it turns every
             bound into 0). Off by default; on for the Storm cross-checks.
+        mean_quantum: widen each mean box outward to the lattice grid.lo + k·q_d with
+            q_d = mean_quantum · h_d (a number or one per axis; 0: exact boxes). Sound, since a
+            wider mean range only widens every interval; rows whose widened boxes agree share
+            one axis-row, which makes the product backup a few GEMMs (Van der Pol 200²: one
+            K = 2 sweep 1.1 s exact, 0.1 s at 1, 0.01 s at 2) and the factors small, at the
+            price of looser bounds (Van der Pol 100²: S mean 0.770 exact, 0.721 / 0.673 /
+            0.555 at 0.5 / 1 / 2).
     Returns:
         the :class:`IntervalKernel`; the bounds are computed in float64 and stored in ``dtype``
         (lower bounds rounded down, upper bounds up).
@@ -782,6 +800,9 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     lo, hi = mean_boxes(system, grid, u) if means is None else means
     lo = lo.reshape(U * N, n).to(dev, torch.float64)
     hi = hi.reshape(U * N, n).to(dev, torch.float64)
+    quantum = mean_quantum_of(mean_quantum, n)
+    if np.any(quantum > 0):
+        lo, hi = _quantise_outward(lo, hi, grid, quantum)
     sigma = system.noise.sigma
     h = grid.width
     eps = torch.finfo(torch.float64).eps
@@ -847,7 +868,23 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     return IntervalKernel(grid, np.asarray(inputs, dtype=np.float64), rows, starts, lowers,
                           uppers, _round(out_lo, dtype, True), _round(out_hi, dtype, False),
                           lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass, lumped=lump,
-                          axis_out_upper=axis_out)
+                          axis_out_upper=axis_out, mean_quantum=tuple(float(v) for v in quantum))
+
+
+def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: np.ndarray):
+    """The mean boxes [lo, hi] [R, n] widened outward to the lattice grid.lo_d + k·q_d,
+    q_d = quantum_d · h_d (axes with quantum_d = 0 are left as they are): the smallest lattice
+    box containing each, up to one lattice step where the rounded arithmetic misplaces a
+    point; containment is checked in floating point, so the result contains the input."""
+    base = torch.as_tensor(grid.lo, dtype=torch.float64, device=lo.device)
+    q = torch.as_tensor(grid.width * quantum, dtype=torch.float64, device=lo.device)
+    on = q > 0
+    qs = torch.where(on, q, torch.ones_like(q))
+    qlo = base + torch.floor((lo - base) / qs) * qs
+    qlo = torch.where(qlo > lo, qlo - qs, qlo)
+    qhi = base + torch.ceil((hi - base) / qs) * qs
+    qhi = torch.where(qhi < hi, qhi + qs, qhi)
+    return torch.where(on, qlo, lo), torch.where(on, qhi, hi)
 
 
 def _round(x: torch.Tensor, dtype: torch.dtype, down: bool) -> torch.Tensor:
@@ -1354,12 +1391,13 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                     levels: int = 16, window_mass: float = 1e-9,
                     dtype: torch.dtype = torch.float64, device=None,
                     progress: Optional[bool] = None, callback=None,
-                    memory_budget: Optional[int] = None, lump: bool = False) -> ImdpSynthesis:
+                    memory_budget: Optional[int] = None, lump: bool = False,
+                    mean_quantum=0.0) -> ImdpSynthesis:
     """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
 
     Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
     ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device,
-    lump)
+    lump, mean_quantum)
     and :func:`imdp_value_iteration` (tol, max_iter, method, levels, progress, callback,
     memory_budget: bytes, None for 3/4 of the available memory; ``method="auto"`` picks the
     cheaper backup by :func:`plan_backup`).
@@ -1381,7 +1419,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     seconds["spec_labels"] = time.perf_counter() - t
     t = time.perf_counter()
     kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype, device=device,
-                         lump=lump)
+                         lump=lump, mean_quantum=mean_quantum)
     seconds["bounds"] = time.perf_counter() - t
     t = time.perf_counter()
     acc = torch.tensor(dfa.accepting)

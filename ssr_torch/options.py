@@ -15,7 +15,7 @@ import torch
 
 from .errors import InputError
 
-__all__ = ["SolverOptions", "AbstractionOptions", "parse_bytes"]
+__all__ = ["SolverOptions", "AbstractionOptions", "parse_bytes", "mean_quantum"]
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -105,6 +105,25 @@ def parse_bytes(text) -> Optional[int]:
 
 
 
+def mean_quantum(value, dim: Optional[int] = None) -> np.ndarray:
+    """``abstraction.imdp_mean_quantum`` as an array of finite numbers ≥ 0 (one, or one per
+    state axis; with ``dim``, broadcast to [dim])."""
+    try:
+        q = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("abstraction.imdp_mean_quantum", f"must be a number or one per state "
+                         f"axis, got {value!r}") from None
+    if q.ndim > 1 or not np.all(np.isfinite(q)) or np.any(q < 0):
+        raise InputError("abstraction.imdp_mean_quantum", f"must be finite numbers ≥ 0 (cell "
+                         f"widths; 0: exact mean boxes), got {value!r}")
+    if dim is not None:
+        if q.ndim == 1 and q.shape[0] not in (1, dim):
+            raise InputError("abstraction.imdp_mean_quantum", f"has {q.shape[0]} entries but "
+                             f"the state has {dim} axes")
+        q = np.broadcast_to(q.reshape(-1) if q.ndim else q, (dim,)).copy()
+    return q
+
+
 @dataclass(frozen=True)
 class AbstractionOptions:
     """How the grid model and its relation are built (``abstraction.*``; README: Configuration).
@@ -130,7 +149,13 @@ class AbstractionOptions:
             ``product`` (per-axis robust steps over the product of the axis polytopes, sound
             and usually the tightest and fastest on large grids) or ``auto`` (the cheaper of
             sort and product by the solver's cost model: sort on small grids).
-        imdp_levels: the levels K of the ``dual`` backup.
+        imdp_levels: the levels K of the ``dual`` backup, and of the ``product`` backup where
+            its probe sweep shows they matter (it starts with 2).
+        imdp_mean_quantum: ``imdp``/``best``: widen every mean box outward to a lattice of
+            this many cell widths (a number, or one per state axis; 0: the exact boxes). Sound
+            (a wider mean range only widens the intervals); rows then share their factors, so
+            the product backup is a few GEMMs and the bounds take little memory, but the
+            bounds are looser (README: the interval-MDP certificate).
     """
 
     eps2: Optional[float] = None
@@ -145,6 +170,7 @@ class AbstractionOptions:
     method: str = "ssr"
     imdp_method: str = "auto"
     imdp_levels: int = 16
+    imdp_mean_quantum: Any = 0.0
 
     def __post_init__(self) -> None:
         if self.method not in ("ssr", "imdp", "best"):
@@ -164,6 +190,7 @@ class AbstractionOptions:
                                  "1 leaves no abstract inputs")
         elif self.K is not None:
             raise InputError("abstraction.K", "a gain needs abstraction.interface=feedback")
+        mean_quantum(self.imdp_mean_quantum)
 
     def budget(self, half_range: np.ndarray) -> Optional[np.ndarray]:
         """[m] the part of each input's half range reserved for K(x̂ − x̃) (None: direct)."""

@@ -16,9 +16,8 @@ import torch
 from omegaconf import DictConfig
 
 from . import __version__, tracking
-from .builders import abstraction_from_config, plain, system_from_config
+from .builders import abstraction_from_config, imdp_from_config, plain, system_from_config
 from .grid import Grid
-from .imdp import synthesize_imdp
 from .diagnostics import label_warnings, limits, zero_map_warning
 from .errors import InputError
 from .pipeline import SolverOptions, synthesize
@@ -136,7 +135,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         system = system_from_config(cfg)
         grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
         regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
-        imdp = _imdp(cfg, system, grid, regions, solver)
+        imdp = imdp_from_config(cfg, system, grid, regions, solver)
         sol, seconds = imdp.solution, dict(imdp.seconds)
         summary, arrays = _imdp_summary(cfg, imdp, sol)
         controller = Controller.from_imdp(imdp, cfg.spec.formula, regions)
@@ -188,7 +187,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                      "%.4f with δ = 0, %.4f with ε = 0", summary["satisfaction_mean"],
                      summary["limits"]["mean_delta0"], summary["limits"]["mean_eps0"])
         if method == "best":  # both certificates; from each x0 the higher one (issue 14)
-            imdp = _imdp(cfg, system, grid, regions, solver)
+            imdp = imdp_from_config(cfg, system, grid, regions, solver)
             seconds.update({f"imdp_{k}": v for k, v in imdp.seconds.items()})
             s_imdp = imdp.solution.satisfaction[0].cpu().double().numpy().reshape(grid.cells)
             use_imdp = s_imdp > arrays["satisfaction"]
@@ -274,17 +273,6 @@ def _write(run_dir, cfg, summary, arrays, controller, grid, regions, residuals, 
         write_json(stage / "result.json", summary)
 
 
-def _imdp(cfg, system, grid, regions, solver):
-    """The interval-MDP certificate of the config (:func:`ssr_torch.imdp.synthesize_imdp`)."""
-    return synthesize_imdp(system, grid, cfg.spec.formula, regions,
-                           inputs_per_axis=plain(cfg.grid.inputs_per_axis), tol=solver.tol,
-                           max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
-                           levels=int(cfg.abstraction.imdp_levels),
-                           window_mass=solver.window_mass, dtype=solver.torch_dtype,
-                           device=solver.device, progress=solver.progress,
-                           memory_budget=solver.budget_bytes)
-
-
 def _imdp_summary(cfg, imdp, sol):
     """(result.json fields, arrays.npz arrays) of an IMDP run."""
     grid = imdp.grid
@@ -296,6 +284,7 @@ def _imdp_summary(cfg, imdp, sol):
                "dfa_states": imdp.dfa.n_states, "iterations": sol.iterations,
                "residual": sol.residual, "converged": sol.converged,
                "interrupted": sol.interrupted, "imdp_levels": sol.levels,
+               "imdp_mean_quantum": list(imdp.kernel.mean_quantum),
                "rounding_margin": imdp.kernel.margin(imdp.method),
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": cfg.solver.dtype, "device": cfg.solver.device,

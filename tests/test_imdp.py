@@ -131,6 +131,77 @@ def test_bounds_contain_sampled_probabilities(case, lump):
     assert float(k.lower[0].sum(dim=1).max()) > 0.3
 
 
+@pytest.mark.parametrize("case, quantum", [(vanderpol_case(30), 1.5), (coupled3_case(), [0.5, 1, 2]),
+                                           (linear_case(40), 3.0)],
+                         ids=["vdp30", "coupled3", "lin40"])
+def test_quantised_mean_boxes_contain_sampled_probabilities(case, quantum):
+    """Mean boxes widened to a lattice (abstraction.imdp_mean_quantum) still give bounds that
+    contain the true transition probabilities, and rows then share axis-rows."""
+    system, grid, _, _, ipa = case
+    inputs = input_levels(system.input_lo, system.input_hi, ipa)
+    k = imdp_bounds(system, grid, inputs, mean_quantum=quantum)
+    assert containment_violations(system, grid, k) == 0
+    exact = imdp_bounds(system, grid, inputs)
+    assert sum(f.shape[0] for f in k.lower) < sum(f.shape[0] for f in exact.lower)
+    assert k.mean_quantum == tuple(np.broadcast_to(np.asarray(quantum, float), (grid.dim,)))
+
+
+def test_quantised_boxes_are_lattice_hulls():
+    """_quantise_outward: contains the box exactly (also for points on the lattice and float
+    noise around it), lies on the lattice, is at most one step wider per side than needed,
+    and leaves axes with quantum 0 alone."""
+    from ssr_torch.imdp import _quantise_outward
+
+    grid = Grid([-3.0, -1.0], [3.0, 2.0], (7, 9))
+    q = np.array([0.7, 0.0])
+    step = torch.as_tensor(grid.width * q)
+    g = torch.Generator().manual_seed(3)
+    a = torch.rand(4000, 2, generator=g, dtype=torch.float64) * 8 - 4
+    w = torch.rand(4000, 2, generator=g, dtype=torch.float64) * 0.5
+    lattice = -3.0 + torch.randint(-10, 40, (1000,), generator=g).double() * step[0]
+    a[:1000, 0] = lattice  # exactly on the lattice (as computed) and a few ulps either side
+    a[1000:2000, 0] = torch.nextafter(lattice, torch.full_like(lattice, 9.0))
+    a[2000:3000, 0] = torch.nextafter(lattice, torch.full_like(lattice, -9.0))
+    lo, hi = a, a + w
+    qlo, qhi = _quantise_outward(lo, hi, grid, q)
+    assert (qlo <= lo).all() and (qhi >= hi).all()
+    k = (qlo[:, 0] + 3.0) / step[0]
+    assert torch.allclose(k, k.round(), atol=1e-9)
+    assert ((lo[:, 0] - qlo[:, 0]) < step[0] * (1 + 1e-9)).all()
+    assert ((qhi[:, 0] - hi[:, 0]) < step[0] * (1 + 1e-9)).all()
+    assert torch.equal(qlo[:, 1], lo[:, 1]) and torch.equal(qhi[:, 1], hi[:, 1])
+
+
+def test_containment_catches_inward_quantisation(monkeypatch):
+    """The containment check sees a lattice rounding that is not outward (to the nearest
+    lattice point: it can cut a mean box)."""
+    import ssr_torch.imdp as M
+
+    def nearest(lo, hi, grid, quantum):
+        base = torch.as_tensor(grid.lo, dtype=torch.float64)
+        qd = torch.as_tensor(grid.width * quantum, dtype=torch.float64)
+        return (base + torch.round((lo - base) / qd) * qd,
+                base + torch.round((hi - base) / qd) * qd)
+
+    system, grid, _, _, ipa = vanderpol_case(30)
+    monkeypatch.setattr(M, "_quantise_outward", nearest)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=2.0)
+    assert containment_violations(system, grid, k) > 0
+
+
+def test_mean_quantum_is_checked():
+    from ssr_torch.options import AbstractionOptions
+
+    for bad in (-1.0, [1.0, float("nan")], "coarse", [[1.0]]):
+        with pytest.raises(InputError, match="imdp_mean_quantum"):
+            AbstractionOptions(imdp_mean_quantum=bad)
+    system, grid, _, _, ipa = vanderpol_case(12)
+    with pytest.raises(InputError, match="imdp_mean_quantum.*3 entries.*2 axes"):
+        imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=[1.0, 1.0, 1.0])
+
+
 def test_containment_catches_a_smaller_theta():
     """An IMDP built for Θ = {0} does not contain the transitions of θ ∈ [−0.09, 0.09]²."""
     system, grid, *_ = linear_case(40)
@@ -223,13 +294,21 @@ def explicit_contraction(kernel, values, which):
     return (values[:, idx] * P[None]).sum(dim=-1)
 
 
-@pytest.mark.parametrize("make", [chain3_case, coupled3_case, bas_like_case, lambda: linear_case(12)],
-                         ids=["chain3", "coupled3", "bas4", "lin12"])
-def test_contraction_plans_match_explicit_rows(make):
+@pytest.mark.parametrize("make, quantum", [(chain3_case, 0), (coupled3_case, 0), (bas_like_case, 0),
+                                           (lambda: linear_case(12), 0),
+                                           (lambda: vanderpol_case(40), 1.0)],
+                         ids=["chain3", "coupled3", "bas4", "lin12", "vdp40-quantised"])
+def test_contraction_plans_match_explicit_rows(make, quantum):
     """Every split of the contraction (t axis steps, then the window-box gather of the axes
-    left) gives Σ_j P̲_j v_j and Σ_j P̄_j v_j of the explicit rows."""
+    left) gives Σ_j P̲_j v_j and Σ_j P̄_j v_j of the explicit rows (the quantised Van der Pol
+    kernel: a last step that is one GEMM over all pairs, few of them used)."""
     system, grid, _, _, ipa = make()
-    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
+    if quantum:  # the last step: a GEMM that computes > 8× the outputs it keeps
+        first, last = k.plan(split=grid.dim)["steps"]
+        pairs = k.lower[last["axis"]].shape[0] * first["heads"].shape[0]
+        assert isinstance(last["dense"], torch.Tensor) and 8 * last["heads"].shape[0] < pairs
     v = torch.rand(5, grid.n_cells, generator=torch.Generator().manual_seed(0),
                    dtype=torch.float64)
     want = {w: explicit_contraction(k, v, w) for w in ("lower", "upper")}
@@ -475,13 +554,17 @@ def nested_exact_2d(kernel, values):
     return axis_o_max(kernel, k1, b1, inner[b0[:, None], col][None])[0]
 
 
-@pytest.mark.parametrize("n", [10, 24])
-def test_product_backup_below_the_product_minimum(n):
+@pytest.mark.parametrize("case, quantum", [(linear_case(10), 0), (linear_case(24), 0),
+                                           (vanderpol_case(16), 1.0)],
+                         ids=["lin10", "lin24", "vdp16-quantised"])
+def test_product_backup_below_the_product_minimum(case, quantum):
     """robust_columns ≤ the nested exact minimum over the product set, which is ≥ the joint
     polytope's minimum (every product distribution lies in the joint polytope); more levels
     come close to it."""
-    system, grid, *_ , ipa = linear_case(n)
-    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    system, grid, *_ , ipa = case
+    n = grid.cells[0]
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
     rows = torch.arange(k.n_inputs * k.n_cells)
     idx, lo, hi = k.row_successors(rows)
     g = torch.Generator().manual_seed(n)
@@ -501,15 +584,18 @@ def test_product_backup_below_the_product_minimum(n):
         assert float((exact - got[17]).max()) < 0.05  # 17 levels come close
 
 
-@pytest.mark.parametrize("case", [linear_case(20), vanderpol_case(16), chain3_case(),
-                                  coupled3_case(), bas_like_case()],
-                         ids=["lin20", "vdp16", "chain3", "coupled3", "bas4"])
-def test_product_backup_below_sampled_true_expectations(case):
+@pytest.mark.parametrize("case, quantum", [(linear_case(20), 0), (vanderpol_case(16), 0),
+                                           (chain3_case(), 0), (coupled3_case(), 0),
+                                           (bas_like_case(), 0), (vanderpol_case(30), 1.5)],
+                         ids=["lin20", "vdp16", "chain3", "coupled3", "bas4",
+                              "vdp30-quantised"])
+def test_product_backup_below_sampled_true_expectations(case, quantum):
     """For x in the cell and θ ∈ Θ (random and vertices), the true E[v(x⁺)] (scipy normal
     CDFs, mass off the listed successors worth 0) is never below the product bound, for the
-    plan's axis steps and its window-box gather alike."""
+    plan's axis steps and its window-box gather alike (and with quantised mean boxes)."""
     system, grid, *_ , ipa = case
-    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
     assert product_violations(system, grid, k) == 0
 
 
