@@ -126,11 +126,12 @@ def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callb
     """The interval-MDP certificate of a composed config (:func:`ssr_torch.imdp.synthesize_imdp`
     with ``abstraction.imdp_*``, ``grid.inputs_per_axis`` and the ``solver`` options);
     ``progress`` None: ``solver.progress``; ``callback(sweep, residual)`` after each sweep."""
+    options = AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
     return synthesize_imdp(system, grid, cfg.spec.formula, regions,
                            inputs_per_axis=plain(cfg.grid.inputs_per_axis), tol=solver.tol,
-                           max_iter=int(solver.max_iter), method=cfg.abstraction.imdp_method,
-                           levels=int(cfg.abstraction.imdp_levels),
-                           mean_quantum=plain(cfg.abstraction.imdp_mean_quantum),
+                           max_iter=int(solver.max_iter), method=options.imdp_method,
+                           levels=int(options.imdp_levels),
+                           mean_quantum=options.imdp_mean_quantum,
                            window_mass=solver.window_mass, dtype=solver.torch_dtype,
                            device=solver.device,
                            progress=solver.progress if progress is None else progress,

@@ -90,6 +90,7 @@ BAD = [
     ("system.A=[[1.1,0],[0,1.1]]", "abstraction.eps2"),
     ("abstraction.eps2=0.01", "abstraction.eps2"),
     ("abstraction.design=simplex", "abstraction.design"),
+    ("abstraction.imdp_mean_quantum=-1", "abstraction.imdp_mean_quantum"),
 ]
 
 
@@ -333,6 +334,26 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
     assert res["best"]["share_imdp_higher"] > 0 and (tmp_path / "best" / "controller_imdp.npz").exists()
     err, _ = run_in_process(tmp_path / "bad", "abstraction.method=both")
     assert err.field == "abstraction.method"
+
+
+def test_quantised_imdp_run_from_the_config(tmp_path):
+    """abstraction.imdp_mean_quantum on Van der Pol: result.json names the lattice, the run's
+    Monte Carlo check passes; a quantum per axis of the wrong length is refused naming the
+    field, leaving no results."""
+    from ssr_torch import compose_config, run
+
+    res = run(compose_config(["system=vanderpol", "grid.cells=[24,24]", "abstraction.method=imdp",
+                              "abstraction.imdp_mean_quantum=[1,2]", "tracking.enabled=false",
+                              "solver.limits=false", "validate.enabled=true", "validate.cells=6",
+                              "validate.trajectories=200", "validate.horizon=20",
+                              "validate.random_thetas=1"]), tmp_path / "ok")
+    assert res["imdp_mean_quantum"] == [1.0, 2.0] and res["certified"]
+    assert res["validation"]["checks"] > 0 and res["validation"]["violations"] == 0
+    err, out = run_in_process(tmp_path, "system=vanderpol", "grid.cells=[12,12]",
+                              "abstraction.method=imdp", "abstraction.imdp_mean_quantum=[1,1,1]",
+                              "tracking.enabled=false", "solver.limits=false")
+    assert err is not None and err.field == "abstraction.imdp_mean_quantum", err
+    assert_no_results(out)
 
 
 def test_imdp_run_keeps_to_the_memory_budget(tmp_path):
