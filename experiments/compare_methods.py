@@ -430,8 +430,10 @@ def main(argv=None) -> None:
                 stopped = any(r["case"] == case and r["cells"] == cells and r["method"] == "imdp"
                               and r["theta_scale"] == scale and not r.get("converged", True)
                               for r in rows)
+                note = (f" (mean lattice {args.imdp_mean_lattice:g})"
+                        if args.imdp_mean_lattice else "")
                 figure(path, case, cells, scale, maps, args.set,
-                       " (iteration stopped: a lower bound)" if stopped else "")
+                       note + (" (iteration stopped: a lower bound)" if stopped else ""))
                 print(f"figure {path}")
     import torch
 

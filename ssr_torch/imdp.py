@@ -525,8 +525,9 @@ class IntervalKernel:
 
         A step contracting axis k costs P·G'·W_k multiply-adds per value vector (P the cells of
         the other axes left, G' the distinct tuples of axis-rows of the axes contracted so far,
-        which does not depend on their order; a GEMM over the whole axis where most pairs are
-        used), and the axes left after the steps are finished by one window-box gather per
+        which does not depend on their order), or one GEMM over the whole axis for all
+        (axis-row, tuple) pairs where that is cheaper and most pairs are used or its output
+        is at most :data:`DENSE_OUTPUT` (quantised mean boxes: few axis-rows), and the axes left after the steps are finished by one window-box gather per
         distinct tuple (G_final · ∏ W of the axes left). The cheapest sequence is found by
         dynamic programming over the 2^d subsets of axes. Coupled dynamics (every mean coordinate depends on
         every state coordinate) make every row its own tuple and the box gather wins; the
@@ -610,8 +611,10 @@ class IntervalKernel:
             P = math.prod(cells[a] for a in rem if a != k)
             R_k = self.lower[k].shape[0]
             dense = _dense_step(P, uniq.shape[0], Wd[k], R_k, G_prev, cells[k])
+            # a dense step holds its GEMM output and, with other axes left (P > 1), the
+            # transposed copy :func:`_dense_outputs` makes of it
             mem = max(mem, P * cells[k] * G_prev * 2 + P * uniq.shape[0]
-                      + (P * R_k * G_prev if dense else 0))
+                      + (P * R_k * G_prev * (2 if P > 1 else 1) if dense else 0))
             if dense and uniq.shape[0] == R_k * G_prev:  # every pair used, in GEMM order
                 dense = True
             elif dense:
@@ -875,16 +878,32 @@ def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: n
     """The mean boxes [lo, hi] [R, n] widened outward to the lattice grid.lo_d + k·q_d,
     q_d = quantum_d · h_d (axes with quantum_d = 0 are left as they are): the smallest lattice
     box containing each, up to one lattice step where the rounded arithmetic misplaces a
-    point; containment is checked in floating point, so the result contains the input."""
+    point. A last min/max with the input makes containment exact whatever the rounding.
+
+    Raises:
+        InputError: a lattice step too fine to be represented beside the grid's coordinates
+            (below 10³ ulps of them) or wider than the grid (every box would span it).
+    """
+    step = grid.width * quantum
+    extent = np.asarray(grid.hi, dtype=np.float64) - np.asarray(grid.lo, dtype=np.float64)
+    scale = max(float(np.abs(grid.lo).max()), float(np.abs(grid.hi).max()), 1.0)
+    tiny = 1e3 * np.finfo(np.float64).eps * scale
+    on = quantum > 0
+    if not np.all(np.isfinite(step)) or np.any(on & ((step < tiny) | (step > extent))):
+        raise InputError("abstraction.imdp_mean_quantum", f"gives a lattice step of "
+                         f"{step.tolist()} (cell widths {grid.width.tolist()}); where not 0 it "
+                         f"must lie between {tiny:.3g} (representable beside the grid's "
+                         f"coordinates) and the grid's extent {extent.tolist()}")
     base = torch.as_tensor(grid.lo, dtype=torch.float64, device=lo.device)
-    q = torch.as_tensor(grid.width * quantum, dtype=torch.float64, device=lo.device)
+    q = torch.as_tensor(step, dtype=torch.float64, device=lo.device)
     on = q > 0
     qs = torch.where(on, q, torch.ones_like(q))
     qlo = base + torch.floor((lo - base) / qs) * qs
     qlo = torch.where(qlo > lo, qlo - qs, qlo)
     qhi = base + torch.ceil((hi - base) / qs) * qs
     qhi = torch.where(qhi < hi, qhi + qs, qhi)
-    return torch.where(on, qlo, lo), torch.where(on, qhi, hi)
+    return (torch.where(on, torch.minimum(qlo, lo), lo),
+            torch.where(on, torch.maximum(qhi, hi), hi))
 
 
 def _round(x: torch.Tensor, dtype: torch.dtype, down: bool) -> torch.Tensor:

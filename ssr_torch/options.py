@@ -108,7 +108,10 @@ def parse_bytes(text) -> Optional[int]:
 def mean_quantum(value, dim: Optional[int] = None) -> np.ndarray:
     """``abstraction.imdp_mean_quantum`` as an array of finite numbers ≥ 0 (one, or one per
     state axis; with ``dim``, broadcast to [dim])."""
+    items = value if isinstance(value, (list, tuple)) else [value]
     try:
+        if any(isinstance(v, (bool, str, bytes)) for v in items):
+            raise TypeError
         q = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise InputError("abstraction.imdp_mean_quantum", f"must be a number or one per state "

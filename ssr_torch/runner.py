@@ -20,6 +20,7 @@ from .builders import abstraction_from_config, imdp_from_config, plain, system_f
 from .grid import Grid
 from .diagnostics import label_warnings, limits, zero_map_warning
 from .errors import InputError
+from .options import mean_quantum
 from .pipeline import SolverOptions, synthesize
 from .refinement import BestOfController, Controller
 from .results import staged_outputs, write_json
@@ -131,6 +132,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     if cfg.validate.enabled and int(cfg.validate.horizon) < 1:
         raise InputError("validate.horizon", f"must be a positive integer, got "
                          f"{cfg.validate.horizon}")
+    if method in ("imdp", "best"):  # before any solve: a quantum per axis of the wrong length
+        mean_quantum(plain(cfg.abstraction.imdp_mean_quantum), len(plain(cfg.grid.cells)))
     if method == "imdp":
         system = system_from_config(cfg)
         grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
@@ -195,6 +198,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                           use_imdp=use_imdp,
                           satisfaction=np.maximum(arrays["satisfaction"], s_imdp))
             summary.update(method="best", satisfaction_ssr_mean=summary["satisfaction_mean"],
+                           imdp_method=imdp.method, imdp_levels=imdp.solution.levels,
+                           imdp_mean_quantum=list(imdp.kernel.mean_quantum),
                            satisfaction_imdp_mean=float(s_imdp.mean()),
                            share_imdp_higher=float(use_imdp.mean()),
                            share_ssr_higher=float((arrays["satisfaction_ssr"] > s_imdp).mean()),

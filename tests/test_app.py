@@ -332,6 +332,7 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
         assert res[m]["method"] == m and res[m]["certified"]
         assert res[m]["validation"]["checks"] > 0 and res[m]["validation"]["violations"] == 0
     assert res["best"]["share_imdp_higher"] > 0 and (tmp_path / "best" / "controller_imdp.npz").exists()
+    assert res["best"]["imdp_mean_quantum"] == [0.0, 0.0] and res["best"]["imdp_method"]
     err, _ = run_in_process(tmp_path / "bad", "abstraction.method=both")
     assert err.field == "abstraction.method"
 
@@ -352,6 +353,21 @@ def test_quantised_imdp_run_from_the_config(tmp_path):
     err, out = run_in_process(tmp_path, "system=vanderpol", "grid.cells=[12,12]",
                               "abstraction.method=imdp", "abstraction.imdp_mean_quantum=[1,1,1]",
                               "tracking.enabled=false", "solver.limits=false")
+    assert err is not None and err.field == "abstraction.imdp_mean_quantum", err
+    assert_no_results(out)
+
+
+def test_best_refuses_a_bad_quantum_before_solving(tmp_path, monkeypatch):
+    """abstraction.method=best: a quantum per axis of the wrong length is refused before the
+    SSR solve (which would otherwise run first), naming the field."""
+    import ssr_torch.runner as runner
+
+    def no_solve(*args, **kwargs):
+        raise AssertionError("the SSR iteration ran before the check")
+
+    monkeypatch.setattr(runner, "synthesize", no_solve)
+    err, out = run_in_process(tmp_path, "grid.cells=[20,20]", "abstraction.method=best",
+                              "abstraction.imdp_mean_quantum=[1,1,1]", "tracking.enabled=false")
     assert err is not None and err.field == "abstraction.imdp_mean_quantum", err
     assert_no_results(out)
 

@@ -193,13 +193,17 @@ def test_containment_catches_inward_quantisation(monkeypatch):
 def test_mean_quantum_is_checked():
     from ssr_torch.options import AbstractionOptions
 
-    for bad in (-1.0, [1.0, float("nan")], "coarse", [[1.0]]):
+    for bad in (-1.0, [1.0, float("nan")], "coarse", "1.5", True, [1.0, False], [[1.0]]):
         with pytest.raises(InputError, match="imdp_mean_quantum"):
             AbstractionOptions(imdp_mean_quantum=bad)
     system, grid, _, _, ipa = vanderpol_case(12)
+    inputs = input_levels(system.input_lo, system.input_hi, ipa)
     with pytest.raises(InputError, match="imdp_mean_quantum.*3 entries.*2 axes"):
-        imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
-                    mean_quantum=[1.0, 1.0, 1.0])
+        imdp_bounds(system, grid, inputs, mean_quantum=[1.0, 1.0, 1.0])
+    # a lattice step wider than the grid, or too fine to be represented beside the coordinates
+    for bad in (1e308, 13.0, 1e-310, [1.0, 1e-14]):
+        with pytest.raises(InputError, match="imdp_mean_quantum.*lattice step"):
+            imdp_bounds(system, grid, inputs, mean_quantum=bad)
 
 
 def test_containment_catches_a_smaller_theta():
