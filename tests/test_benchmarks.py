@@ -345,3 +345,28 @@ def test_compare_methods_best_of_is_the_pointwise_max_and_failures_are_kept(tmp_
         assert np.all(maps[2.0, method] <= maps[1.0, method] + 1e-12)
         assert maps[2.0, method].mean() < maps[1.0, method].mean()
     assert (out / "compare_linear.png").stat().st_size > 5000
+
+
+def test_compare_methods_mean_lattice_is_the_same_step_on_every_grid(tmp_path):
+    """--imdp-mean-lattice STEP gives the IMDP rows abstraction.imdp_mean_quantum = STEP / cell
+    width (Van der Pol, [−3, 3]²: 0.03 is 1, 2, 3 cells at 200², 400², 600²), recorded in the
+    row; the SSR rows do not get it."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("compare_methods",
+                                                  root / "experiments" / "compare_methods.py")
+    cm = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cm)
+    for cells, q in ((200, 1.0), (400, 2.0), (600, 3.0)):
+        assert cm.mean_quantum("vanderpol", cells, 0.03) == pytest.approx([q, q], rel=1e-12)
+    out = tmp_path / "cmp"
+    cm.main(["--cases", "vanderpol", "--cells", "20", "--theta-scales", "1", "--methods",
+             "ssr_direct", "imdp", "--imdp-mean-lattice", "0.6", "--max-iter", "20",
+             "--set", "abstraction.eps2=1.0", "--in-process", "--out", str(out),
+             "--threads", "1"])
+    rows = {r["method"]: r for r in json.loads((out / "compare_methods.json").read_text())["rows"]}
+    assert rows["imdp"]["imdp_mean_quantum"] == pytest.approx([2.0, 2.0])
+    assert "abstraction.imdp_mean_quantum=[2.0, 2.0]" in rows["imdp"]["overrides"]
+    assert not any("imdp_mean_quantum" in o for o in rows["ssr_direct"]["overrides"])
