@@ -56,10 +56,10 @@ import torch
 
 from . import intervals as I
 from .errors import InputError
-from .options import mean_quantum as mean_quantum_of
 from .grid import Grid, input_levels
 from .kernels import interval_mass
 from .kernels.exact import window_halfwidth
+from .options import mean_quantum as mean_quantum_of
 from .spec import MAY, MUST, NONE, Box, Polytope, letter_masks, spec_dfa, successor_masks
 from .synthesis import ValueIterationResult, _iterate, _worst_successor
 
@@ -527,8 +527,8 @@ class IntervalKernel:
         the other axes left, G' the distinct tuples of axis-rows of the axes contracted so far,
         which does not depend on their order), or one GEMM over the whole axis for all
         (axis-row, tuple) pairs where that is cheaper and most pairs are used or its output
-        is at most :data:`DENSE_OUTPUT` (quantised mean boxes: few axis-rows), and the axes left after the steps are finished by one window-box gather per
-        distinct tuple (G_final · ∏ W of the axes left). The cheapest sequence is found by
+        is at most :data:`DENSE_OUTPUT` (quantised mean boxes: few axis-rows), and the axes
+        left after the steps are finished by one window-box gather per distinct tuple (G_final · ∏ W of the axes left). The cheapest sequence is found by
         dynamic programming over the 2^d subsets of axes. Coupled dynamics (every mean coordinate depends on
         every state coordinate) make every row its own tuple and the box gather wins; the
         integrator chain and BAS share axis-rows and the steps win.
@@ -888,8 +888,7 @@ def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: n
     extent = np.asarray(grid.hi, dtype=np.float64) - np.asarray(grid.lo, dtype=np.float64)
     scale = max(float(np.abs(grid.lo).max()), float(np.abs(grid.hi).max()), 1.0)
     tiny = 1e3 * np.finfo(np.float64).eps * scale
-    on = quantum > 0
-    if not np.all(np.isfinite(step)) or np.any(on & ((step < tiny) | (step > extent))):
+    if not np.all(np.isfinite(step)) or np.any((quantum > 0) & ((step < tiny) | (step > extent))):
         raise InputError("abstraction.imdp_mean_quantum", f"gives a lattice step of "
                          f"{step.tolist()} (cell widths {grid.width.tolist()}); where not 0 it "
                          f"must lie between {tiny:.3g} (representable beside the grid's "

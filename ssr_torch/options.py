@@ -123,7 +123,7 @@ def mean_quantum(value, dim: Optional[int] = None) -> np.ndarray:
         if q.ndim == 1 and q.shape[0] not in (1, dim):
             raise InputError("abstraction.imdp_mean_quantum", f"has {q.shape[0]} entries but "
                              f"the state has {dim} axes")
-        q = np.broadcast_to(q.reshape(-1) if q.ndim else q, (dim,)).copy()
+        q = np.broadcast_to(q, (dim,)).copy()
     return q
 
 

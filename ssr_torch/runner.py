@@ -198,8 +198,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                           use_imdp=use_imdp,
                           satisfaction=np.maximum(arrays["satisfaction"], s_imdp))
             summary.update(method="best", satisfaction_ssr_mean=summary["satisfaction_mean"],
-                           imdp_method=imdp.method, imdp_levels=imdp.solution.levels,
-                           imdp_mean_quantum=list(imdp.kernel.mean_quantum),
+                           **_imdp_fields(imdp),
                            satisfaction_imdp_mean=float(s_imdp.mean()),
                            share_imdp_higher=float(use_imdp.mean()),
                            share_ssr_higher=float((arrays["satisfaction_ssr"] > s_imdp).mean()),
@@ -278,18 +277,23 @@ def _write(run_dir, cfg, summary, arrays, controller, grid, regions, residuals, 
         write_json(stage / "result.json", summary)
 
 
+def _imdp_fields(imdp) -> dict:
+    """result.json fields of the IMDP certificate's own knobs (``imdp`` and ``best`` runs)."""
+    return {"imdp_method": imdp.method, "imdp_levels": imdp.solution.levels,
+            "imdp_mean_quantum": list(imdp.kernel.mean_quantum)}
+
+
 def _imdp_summary(cfg, imdp, sol):
     """(result.json fields, arrays.npz arrays) of an IMDP run."""
     grid = imdp.grid
     sat = imdp.satisfaction_map
     summary = {"version": __version__, "system": cfg.system.name, "formula": cfg.spec.formula,
-               "method": "imdp", "imdp_method": imdp.method, "certified": True,
+               "method": "imdp", **_imdp_fields(imdp), "certified": True,
                "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
                "n_states": grid.n_cells, "n_inputs": len(imdp.inputs),
                "dfa_states": imdp.dfa.n_states, "iterations": sol.iterations,
                "residual": sol.residual, "converged": sol.converged,
-               "interrupted": sol.interrupted, "imdp_levels": sol.levels,
-               "imdp_mean_quantum": list(imdp.kernel.mean_quantum),
+               "interrupted": sol.interrupted,
                "rounding_margin": imdp.kernel.margin(imdp.method),
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": cfg.solver.dtype, "device": cfg.solver.device,
