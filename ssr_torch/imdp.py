@@ -65,7 +65,7 @@ from .synthesis import ValueIterationResult, _iterate, _worst_successor
 
 __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_bounds",
            "cell_status", "imdp_successors", "o_maximise", "imdp_value_iteration",
-           "plan_backup", "BackupPlan",
+           "plan_backup", "BackupPlan", "mean_lattice",
            "synthesize_imdp", "best_of", "closed_loop"]
 
 #: rows × successors × value vectors per block of the sort backup (elements of one temporary)
@@ -528,10 +528,11 @@ class IntervalKernel:
         which does not depend on their order), or one GEMM over the whole axis for all
         (axis-row, tuple) pairs where that is cheaper and most pairs are used or its output
         is at most :data:`DENSE_OUTPUT` (quantised mean boxes: few axis-rows), and the axes
-        left after the steps are finished by one window-box gather per distinct tuple (G_final · ∏ W of the axes left). The cheapest sequence is found by
-        dynamic programming over the 2^d subsets of axes. Coupled dynamics (every mean coordinate depends on
-        every state coordinate) make every row its own tuple and the box gather wins; the
-        integrator chain and BAS share axis-rows and the steps win.
+        left after the steps are finished by one window-box gather per distinct tuple
+        (G_final · ∏ W of the axes left). The cheapest sequence is found by dynamic
+        programming over the 2^d subsets of axes. Coupled dynamics (every mean coordinate
+        depends on every state coordinate) make every row its own tuple and the box gather
+        wins; the integrator chain and BAS share axis-rows and the steps win.
 
         Args:
             split: force this many axis steps (0…d) instead of the cheapest (for tests); such
@@ -803,7 +804,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     lo, hi = mean_boxes(system, grid, u) if means is None else means
     lo = lo.reshape(U * N, n).to(dev, torch.float64)
     hi = hi.reshape(U * N, n).to(dev, torch.float64)
-    quantum = mean_quantum_of(mean_quantum, n)
+    quantum = mean_lattice(grid, mean_quantum)
     if np.any(quantum > 0):
         lo, hi = _quantise_outward(lo, hi, grid, quantum)
     sigma = system.noise.sigma
@@ -874,16 +875,15 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
                           axis_out_upper=axis_out, mean_quantum=tuple(float(v) for v in quantum))
 
 
-def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: np.ndarray):
-    """The mean boxes [lo, hi] [R, n] widened outward to the lattice grid.lo_d + k·q_d,
-    q_d = quantum_d · h_d (axes with quantum_d = 0 are left as they are): the smallest lattice
-    box containing each, up to one lattice step where the rounded arithmetic misplaces a
-    point. A last min/max with the input makes containment exact whatever the rounding.
+def mean_lattice(grid: Grid, mean_quantum) -> np.ndarray:
+    """``abstraction.imdp_mean_quantum`` checked against ``grid``: [n] cell widths per axis.
 
     Raises:
-        InputError: a lattice step too fine to be represented beside the grid's coordinates
-            (below 10³ ulps of them) or wider than the grid (every box would span it).
+        InputError: not numbers ≥ 0, the wrong number of entries, or a lattice step too fine
+            to be represented beside the grid's coordinates (below 10³ ulps of them) or wider
+            than the grid (every box would span it).
     """
+    quantum = mean_quantum_of(mean_quantum, grid.dim)
     step = grid.width * quantum
     extent = np.asarray(grid.hi, dtype=np.float64) - np.asarray(grid.lo, dtype=np.float64)
     scale = max(float(np.abs(grid.lo).max()), float(np.abs(grid.hi).max()), 1.0)
@@ -893,8 +893,17 @@ def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: n
                          f"{step.tolist()} (cell widths {grid.width.tolist()}); where not 0 it "
                          f"must lie between {tiny:.3g} (representable beside the grid's "
                          f"coordinates) and the grid's extent {extent.tolist()}")
+    return quantum
+
+
+def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: np.ndarray):
+    """The mean boxes [lo, hi] [R, n] widened outward to the lattice grid.lo_d + k·q_d,
+    q_d = quantum_d · h_d (``quantum`` from :func:`mean_lattice`; axes with quantum_d = 0 are
+    left as they are): the smallest lattice box containing each, up to one lattice step where
+    the rounded arithmetic misplaces a point. A last min/max with the input makes containment
+    exact whatever the rounding."""
     base = torch.as_tensor(grid.lo, dtype=torch.float64, device=lo.device)
-    q = torch.as_tensor(step, dtype=torch.float64, device=lo.device)
+    q = torch.as_tensor(grid.width * quantum, dtype=torch.float64, device=lo.device)
     on = q > 0
     qs = torch.where(on, q, torch.ones_like(q))
     qlo = base + torch.floor((lo - base) / qs) * qs

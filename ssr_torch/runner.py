@@ -18,9 +18,9 @@ from omegaconf import DictConfig
 from . import __version__, tracking
 from .builders import abstraction_from_config, imdp_from_config, plain, system_from_config
 from .grid import Grid
+from .imdp import mean_lattice
 from .diagnostics import label_warnings, limits, zero_map_warning
 from .errors import InputError
-from .options import mean_quantum
 from .pipeline import SolverOptions, synthesize
 from .refinement import BestOfController, Controller
 from .results import staged_outputs, write_json
@@ -132,8 +132,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     if cfg.validate.enabled and int(cfg.validate.horizon) < 1:
         raise InputError("validate.horizon", f"must be a positive integer, got "
                          f"{cfg.validate.horizon}")
-    if method in ("imdp", "best"):  # before any solve: a quantum per axis of the wrong length
-        mean_quantum(plain(cfg.abstraction.imdp_mean_quantum), len(plain(cfg.grid.cells)))
+    if method in ("imdp", "best"):  # before any solve (best: the SSR one runs first)
+        mean_lattice(Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells)),
+                     plain(cfg.abstraction.imdp_mean_quantum))
     if method == "imdp":
         system = system_from_config(cfg)
         grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))

@@ -358,18 +358,20 @@ def test_quantised_imdp_run_from_the_config(tmp_path):
 
 
 def test_best_refuses_a_bad_quantum_before_solving(tmp_path, monkeypatch):
-    """abstraction.method=best: a quantum per axis of the wrong length is refused before the
-    SSR solve (which would otherwise run first), naming the field."""
+    """abstraction.method=best: a quantum per axis of the wrong length, or one whose lattice
+    step is wider than the grid, is refused before the SSR solve (which would otherwise run
+    first), naming the field."""
     import ssr_torch.runner as runner
 
     def no_solve(*args, **kwargs):
         raise AssertionError("the SSR iteration ran before the check")
 
     monkeypatch.setattr(runner, "synthesize", no_solve)
-    err, out = run_in_process(tmp_path, "grid.cells=[20,20]", "abstraction.method=best",
-                              "abstraction.imdp_mean_quantum=[1,1,1]", "tracking.enabled=false")
-    assert err is not None and err.field == "abstraction.imdp_mean_quantum", err
-    assert_no_results(out)
+    for bad in ("[1,1,1]", "1000"):  # three entries for two axes; a step wider than the grid
+        err, out = run_in_process(tmp_path, "grid.cells=[20,20]", "abstraction.method=best",
+                                  f"abstraction.imdp_mean_quantum={bad}", "tracking.enabled=false")
+        assert err is not None and err.field == "abstraction.imdp_mean_quantum", err
+        assert_no_results(out)
 
 
 def test_imdp_run_keeps_to_the_memory_budget(tmp_path):
