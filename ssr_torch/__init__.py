@@ -12,7 +12,8 @@ from .imdp import ImdpSynthesis, best_of, synthesize_imdp
 from .models import register_model
 from .options import AbstractionOptions, SolverOptions
 from .pipeline import Abstraction, SynthesisResult, build_abstraction, synthesize
-from .refinement import Controller, Trajectories, monte_carlo_check, simulate
+from .refinement import BestOfController, Controller, Trajectories, monte_carlo_check, simulate
+from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
 from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
 from .synthesis import ValueIterationResult, robust_value_iteration
@@ -20,7 +21,7 @@ from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricS
 
 # the configuration layer imports hydra: loaded on first use, so ``import ssr_torch`` stays light
 _LAZY = {"compose_config": "config", "run": "runner", "abstraction_from_config": "builders",
-         "system_from_config": "builders"}
+         "system_from_config": "builders", "uncertainty_from_config": "builders"}
 
 
 def __getattr__(name: str):
@@ -29,6 +30,10 @@ def __getattr__(name: str):
 
         return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module 'ssr_torch' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 __all__ = [
     "__version__",
@@ -41,7 +46,9 @@ __all__ = [
     "parse", "formula_to_dfa", "DFA", "Box", "Polytope", "make_regions",
     "robust_value_iteration", "ValueIterationResult",
     "SolverOptions", "AbstractionOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize",
-    "Controller", "Trajectories", "simulate", "monte_carlo_check",
+    "Controller", "BestOfController", "Trajectories", "simulate", "monte_carlo_check",
+    "SsrCertificate", "ImdpCertificate", "BestCertificate",
     "synthesize_imdp", "ImdpSynthesis", "best_of",
     "compose_config", "run", "abstraction_from_config", "system_from_config",
+    "uncertainty_from_config",
 ]

@@ -20,8 +20,10 @@ from omegaconf import DictConfig
 
 from .config import CONF_DIR, check_overrides, register_configs
 from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
+from .interrupts import stop_on_signals, stop_requested
 from .results import write_json
 from .runner import run
+from .sweep import summarise
 
 __all__ = ["main"]
 
@@ -41,15 +43,25 @@ def _hydra_main(cfg: DictConfig) -> None:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
         if multirun:  # keep the other jobs going; the summary reports it
             write_json(run_dir / "error.json", {"error": str(err), "field": err.field})
+            if stop_requested():
+                summarise(Path(hc.sweep.dir), stopped=True)
             return
         sys.exit(EXIT_INPUT)
-    except KeyboardInterrupt:  # outside the value iteration (which stops itself and writes)
-        print("ssr-synth: interrupted; no results written", file=sys.stderr)
+    except KeyboardInterrupt:  # outside the value iteration and the check (they stop and write)
+        done = (run_dir / "result.json").exists()
+        print("ssr-synth: interrupted; " + ("the certificate written before is kept"
+                                            if done else "no results written"), file=sys.stderr)
+        if multirun:
+            summarise(Path(hc.sweep.dir), stopped=True)
         sys.exit(EXIT_INTERRUPTED)
     print(f"ssr-synth: results in {run_dir}", file=sys.stderr)
     if multirun:  # the sweep summary reports refuted and interrupted jobs
+        if stop_requested():  # Ctrl-C or SIGTERM: no further job; the summary of those done
+            summarise(Path(hc.sweep.dir), stopped=True)
         return
-    if summary.get("interrupted"):
+    if summary.get("interrupted") or summary.get("validation", {}).get("interrupted"):
+        print("ssr-synth: interrupted; the results written are sound (see result.json: "
+              "interrupted, validation.interrupted)", file=sys.stderr)
         sys.exit(EXIT_INTERRUPTED)
     if not summary.get("validation", {}).get("passed", True):
         print(f"ssr-synth: the Monte Carlo check refuted the certificate "
@@ -75,4 +87,11 @@ def main() -> None:
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
         sys.exit(EXIT_INPUT)
-    _hydra_main()
+    if {"-m", "--multirun"} & set(sys.argv[1:]):
+        # a sweep: a signal stops the job under way at its next check (the value iteration
+        # or the Monte Carlo check; hydra's own files are never cut half-written), then the
+        # sweep ends with the summary of the jobs done; a second signal stops at once
+        with stop_on_signals():
+            _hydra_main()
+    else:
+        _hydra_main()

@@ -13,14 +13,15 @@ from omegaconf import OmegaConf
 
 from .errors import InputError
 from .grid import Grid
-from .imdp import synthesize_imdp
+from .imdp import imdp_abstraction, synthesize_imdp
 from .models import get_model
 from .options import AbstractionOptions, SolverOptions
 from .pipeline import build_abstraction
 from .spec import make_regions
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
-__all__ = ["system_from_config", "abstraction_from_config", "theta_set_from_config", "plain"]
+__all__ = ["system_from_config", "uncertainty_from_config", "abstraction_from_config",
+           "imdp_from_config", "theta_set_from_config", "plain"]
 
 
 def plain(node):
@@ -93,14 +94,18 @@ def system_from_config(cfg):
         input_hi=plain(s.input_hi), C=plain(s.C), params=plain(s.params) or {}, name=spec.name)
 
 
-def abstraction_from_config(cfg):
-    """(system, abstraction, regions) of a composed config: everything before the iteration.
+def uncertainty_from_config(cfg):
+    """(system, theta_sets, records): the system and every Θ a run certifies, the one source
+    of Θ for every certificate (ssr, imdp, best) and for their Monte Carlo checks.
+
+    * ``system.theta_data``: Θ̂ learned from the data, one per ``system.theta_confidence``
+      (DESIGN §11); the system's Θ and θ0 are the first Θ̂ and its centre; records are their
+      :func:`ssr_torch.learn.confidence_record` (for result.json);
+    * ``sweep.theta_radii``: one box θ0 ± r per radius (records None);
+    * otherwise the config's Θ: theta_sets and records None.
 
     Args:
-        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
-
-    With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
-    around θ0), solved together by the batched value iteration.
+        cfg: a composed configuration.
     """
     system = system_from_config(cfg)
     radii = plain(cfg.sweep.theta_radii)
@@ -111,6 +116,19 @@ def abstraction_from_config(cfg):
             raise InputError("sweep.theta_radii", "a learned Θ (system.theta_data) batches over "
                              "system.theta_confidence instead")
         system, theta_sets, records = theta_from_data(cfg.system, system)
+    return system, theta_sets, records
+
+
+def abstraction_from_config(cfg):
+    """(system, abstraction, regions) of a composed config: everything before the iteration.
+
+    Args:
+        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
+
+    With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
+    around θ0), solved together by the batched value iteration.
+    """
+    system, theta_sets, records = uncertainty_from_config(cfg)
     grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
     regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
     solver = SolverOptions(**plain(cfg.solver))
@@ -122,18 +140,24 @@ def abstraction_from_config(cfg):
     return system, abstraction, regions
 
 
-def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callback=None):
+def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callback=None,
+                     solve: bool = True, method=None, levels=None):
     """The interval-MDP certificate of a composed config (:func:`ssr_torch.imdp.synthesize_imdp`
     with ``abstraction.imdp_*``, ``grid.inputs_per_axis`` and the ``solver`` options);
-    ``progress`` None: ``solver.progress``; ``callback(sweep, residual)`` after each sweep."""
+    ``progress`` None: ``solver.progress``; ``callback(sweep, residual)`` after each sweep.
+    ``solve=False``: the abstraction only (:func:`ssr_torch.imdp.imdp_abstraction`), with the
+    backup ``method`` and ``levels`` a saved certificate used (``ssr-validate``)."""
     options = AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
-    return synthesize_imdp(system, grid, cfg.spec.formula, regions,
-                           inputs_per_axis=plain(cfg.grid.inputs_per_axis), tol=solver.tol,
+    common = dict(inputs_per_axis=plain(cfg.grid.inputs_per_axis),
+                  mean_quantum=options.imdp_mean_quantum, window_mass=solver.window_mass,
+                  dtype=solver.torch_dtype, device=solver.device)
+    if not solve:
+        return imdp_abstraction(system, grid, cfg.spec.formula, regions, **common,
+                                method=method or options.imdp_method,
+                                levels=int(levels or options.imdp_levels))
+    return synthesize_imdp(system, grid, cfg.spec.formula, regions, **common, tol=solver.tol,
                            max_iter=int(solver.max_iter), method=options.imdp_method,
                            levels=int(options.imdp_levels),
-                           mean_quantum=options.imdp_mean_quantum,
-                           window_mass=solver.window_mass, dtype=solver.torch_dtype,
-                           device=solver.device,
                            progress=solver.progress if progress is None else progress,
                            callback=callback, memory_budget=solver.budget_bytes)
 

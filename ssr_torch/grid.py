@@ -9,8 +9,10 @@ cell; a point outside X goes to the absorbing "outside" state, index −1, whose
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
-from typing import Sequence
+from fractions import Fraction
+from typing import List, Sequence
 
 import numpy as np
 import torch
@@ -67,8 +69,18 @@ class Grid:
         return self.lo[d] + (np.arange(self.cells[d]) + 0.5) * self.width[d]
 
     def edges(self, d: int) -> np.ndarray:
-        """Cell edges along axis d, [n_d + 1]."""
-        return self.lo[d] + np.arange(self.cells[d] + 1) * self.width[d]
+        """Cell edges along axis d as floats, [n_d + 1]: lo_d + k·h_d, the ends exactly lo_d
+        and hi_d (within an ulp of :meth:`exact_edges`, which define the cells)."""
+        e = self.lo[d] + np.arange(self.cells[d] + 1) * self.width[d]
+        e[0], e[-1] = self.lo[d], self.hi[d]
+        return e
+
+    def exact_edges(self, d: int) -> List[Fraction]:
+        """The cell edges along axis d exactly, e_k = lo_d + (hi_d − lo_d)·k/n_d (rationals):
+        the cells that :meth:`locate` assigns points to and that the exact cell labels
+        (:mod:`ssr_torch.spec.cells`) are decided on."""
+        a, b, n = Fraction(float(self.lo[d])), Fraction(float(self.hi[d])), self.cells[d]
+        return [a + (b - a) * k / n for k in range(n + 1)]
 
     def centres(self, dtype=torch.float64, device=None) -> torch.Tensor:
         """All cell centres in C order, [N, d]."""
@@ -82,20 +94,31 @@ class Grid:
         Args:
             z: [..., d] points.
         Returns:
-            LongTensor [...]. Cells are half open [a, b) except the last one along each axis,
-            which is closed so that X itself is covered.
+            LongTensor [...]. Cells are half open [e_k, e_{k+1}) between the
+            :meth:`exact_edges`, except the last one along each axis, which is closed so that X
+            itself is covered; decided exactly (float64, and rational arithmetic for the points
+            within 10⁻¹² (1 + t) cell widths of an edge, t the point's index coordinate). So a point lies in the cell it is assigned
+            to, which the labels of initial states rely on
+            (:func:`ssr_torch.spec.cells.cell_status` with ``initial=True``).
         """
-        lo = torch.as_tensor(self.lo, dtype=z.dtype, device=z.device)
-        hi = torch.as_tensor(self.hi, dtype=z.dtype, device=z.device)
-        h = torch.as_tensor(self.width, dtype=z.dtype, device=z.device)
-        n = torch.as_tensor(self.cells, device=z.device)
-        idx = torch.floor((z - lo) / h).long()
-        idx = torch.minimum(idx, n - 1)  # z == hi belongs to the last cell
-        inside = ((z >= lo) & (z <= hi)).all(dim=-1)
-        strides = torch.as_tensor(
-            [int(np.prod(self.cells[d + 1:])) for d in range(self.dim)], device=z.device
-        )
-        flat = (idx.clamp(min=0) * strides).sum(dim=-1)
+        z64 = z.to(torch.float64)
+        flat = torch.zeros(z.shape[:-1], dtype=torch.long, device=z.device)
+        inside = torch.ones(z.shape[:-1], dtype=torch.bool, device=z.device)
+        for d in range(self.dim):
+            lo, hi, n = float(self.lo[d]), float(self.hi[d]), self.cells[d]
+            zd = z64[..., d]
+            t = (zd - lo) / float(self.width[d])
+            k = torch.floor(t).long()
+            # |t − t*| ≤ 3u·|t| (one rounding each of z − lo, h and the quotient)
+            near = ((t - torch.round(t)).abs() < 1e-12 * (1.0 + t.abs())) & (t > -1) & (t < n + 1)
+            if bool(near.any()):  # within rounding of an edge: decide in rationals
+                where = torch.nonzero(near, as_tuple=True)
+                a, b = Fraction(lo), Fraction(hi)
+                exact = [math.floor((Fraction(v) - a) * n / (b - a))
+                         for v in zd[where].cpu().tolist()]
+                k[where] = torch.as_tensor(exact, dtype=torch.long, device=z.device)
+            inside &= (zd >= lo) & (zd <= hi)
+            flat = flat * n + k.clamp(0, n - 1)  # z = hi belongs to the last cell
         return torch.where(inside, flat, torch.full_like(flat, -1))
 
     def rounding_vertices(self, fraction: float = 1.0) -> np.ndarray:

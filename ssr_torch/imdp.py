@@ -20,8 +20,10 @@ successors with P̲ = 0 into its fail state: exporting a kept kernel gives the l
 value, a lower bound of the kept one). Lumping is sound but loose (nature may
 send up to P̄ of a neighbour to the value-0 outside), so the solver's default keeps them.
 
-Labels are exact on cells (a cell has p only if all of it lies in p's region, lacks p only if
-its interior misses the region, otherwise both letters are possible), and δ = 0.
+Labels are exact on cells (:mod:`ssr_torch.spec.cells`: a cell has p only if all of it lies in
+p's region, lacks p only if it misses the region, otherwise both letters are possible): on open
+cells for successors, on the cells as ``Grid.locate`` assigns points for the initial state (an
+x0 on a region's edge). δ = 0.
 
 Robust backup (the adversary, nature, minimises the expectation over the interval polytope):
 O-maximisation (Givan et al.; IntervalMDP.jl): sort successors by value ascending, start from P̲
@@ -45,10 +47,10 @@ axis, S = ∏_d W_d listed successors per row, Q DFA states.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from fractions import Fraction
 from typing import Callable, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
@@ -60,13 +62,14 @@ from .grid import Grid, input_levels
 from .kernels import interval_mass
 from .kernels.exact import window_halfwidth
 from .options import mean_quantum as mean_quantum_of
-from .spec import MAY, MUST, NONE, Box, Polytope, letter_masks, spec_dfa, successor_masks
+from .spec import letter_masks, spec_dfa, successor_masks
+from .spec.cells import cell_status as spec_cell_status
 from .synthesis import ValueIterationResult, _iterate, _worst_successor
 
 __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_bounds",
-           "cell_status", "imdp_successors", "o_maximise", "imdp_value_iteration",
+           "cell_status", "imdp_successors", "initial_successors", "o_maximise", "imdp_value_iteration",
            "plan_backup", "BackupPlan", "mean_lattice",
-           "synthesize_imdp", "best_of", "closed_loop"]
+           "synthesize_imdp", "imdp_abstraction", "best_of", "closed_loop"]
 
 #: rows × successors × value vectors per block of the sort backup (elements of one temporary)
 SORT_BLOCK = 1 << 22
@@ -926,76 +929,28 @@ def _round(x: torch.Tensor, dtype: torch.dtype, down: bool) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ labels
 
-def _exact_axis_status(grid: Grid, d: int, lo: float, hi: float):
-    """Per cell of axis d: (inside, meets) of the open cell (e_k, e_{k+1}) and the closed
-    interval [lo, hi], decided in exact rational arithmetic on the cell edges."""
-    n = grid.cells[d]
-    a, b = Fraction(float(grid.lo[d])), Fraction(float(grid.hi[d]))
-    e = [a + (b - a) * k / n for k in range(n + 1)]
-    L, H = Fraction(lo), Fraction(hi)
-    inside = [e[k] >= L and e[k + 1] <= H for k in range(n)]
-    meets = [e[k] < H and e[k + 1] > L for k in range(n)]
-    return torch.tensor(inside), torch.tensor(meets)
-
-
-def cell_status(system, grid: Grid, regions: Mapping, aps: Sequence[str]) -> torch.Tensor:
-    """Status of every AP on the interior of every cell: MUST (every output of the cell lies
-    in the region), NONE (no output of the open cell does), MAY otherwise; Int8Tensor [k, N]
-    like :func:`ssr_torch.spec.ap_status`.
-
-    The open cell is used because cell boundaries are a null set: a successor x⁺ = f + w
-    lands on one with probability 0, so the IMDP's values hold for almost every trajectory,
-    and the satisfaction bound of cell n holds for initial states in its interior. Box regions
-    with y = x are decided exactly (rational arithmetic on the cell edges), so a region whose
-    bounds lie on cell edges gives one letter per cell. Otherwise (polytopes, y = Cx) the
-    affine bounds over the cell box are compared with a rounding slack (MAY near boundaries,
-    sound; NONE only when the cell misses one half-space).
-    """
-    N, n = grid.n_cells, grid.dim
-    C = np.asarray(system.C, dtype=np.float64)
-    identity = C.shape == (n, n) and np.array_equal(C, np.eye(n))
-    out = torch.full((len(aps), N), MAY, dtype=torch.int8)
-    centres = grid.centres(dtype=torch.float64)
-    half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
-    for i, name in enumerate(aps):
-        region = regions[name]
-        if isinstance(region, Box) and identity:
-            inside = torch.ones(grid.cells, dtype=torch.bool)
-            meets = torch.ones(grid.cells, dtype=torch.bool)
-            for d in range(n):
-                ins, mts = _exact_axis_status(grid, d, region.lo[d], region.hi[d])
-                shape = [1] * n
-                shape[d] = -1
-                inside = inside & ins.reshape(shape)
-                meets = meets & mts.reshape(shape)
-            inside, meets = inside.reshape(-1), meets.reshape(-1)
-        else:
-            if isinstance(region, Box):
-                p = region.dim
-                H = np.vstack([np.eye(p), -np.eye(p)])
-                b = np.concatenate([region.hi, -np.asarray(region.lo)])
-            elif isinstance(region, Polytope):
-                H, b = np.asarray(region.H), np.asarray(region.b)
-            else:
-                raise InputError(f"spec.regions.{name}", f"not a region: {type(region).__name__}")
-            G = torch.as_tensor(H @ C, dtype=torch.float64)  # rows over the state
-            bb = torch.as_tensor(b, dtype=torch.float64)
-            mid = centres @ G.T
-            rad = half @ G.abs().T
-            slack = 64 * torch.finfo(torch.float64).eps * (centres.abs() @ G.abs().T + rad
-                                                           + bb.abs() + 1.0)
-            inside = (mid + rad + slack <= bb).all(dim=1)
-            meets = ~(mid - rad - slack >= bb).any(dim=1)
-        row = out[i]
-        row[~meets] = NONE
-        row[inside] = MUST
-    return out
+def cell_status(system, grid: Grid, regions: Mapping, aps: Sequence[str], *,
+                initial: bool = False) -> torch.Tensor:
+    """Exact status of every AP on every cell, Int8Tensor [k, N]
+    (:func:`ssr_torch.spec.cells.cell_status` with the system's output map C): on open cells
+    for successors (they land on an edge with probability 0), on the cells as
+    ``Grid.locate`` assigns points (``initial``) for the initial state."""
+    return spec_cell_status(system.C, grid, regions, aps, initial=initial)
 
 
 def imdp_successors(system, grid: Grid, regions: Mapping, dfa) -> torch.Tensor:
-    """τ̄ on whole cells: [Q, Q, N] bool (q' ∈ τ̄(q, n) ⇔ some letter of cell n leads there)."""
+    """τ̄ on open cells, for successors: [Q, Q, N] bool (q' ∈ τ̄(q, n) ⇔ some letter of the
+    interior of cell n leads there)."""
     status = cell_status(system, grid, regions, dfa.aps)
     return successor_masks(dfa, letter_masks(status))
+
+
+def initial_successors(system, grid: Grid, regions: Mapping, dfa) -> torch.Tensor:
+    """τ̄(q0, ·) for the initial state: [Q, N] bool, from the letters of every point that
+    ``Grid.locate`` assigns to the cell, its edges included (an x0 on a region's edge;
+    DESIGN §10: S(x0) holds for every x0 of the cell)."""
+    status = cell_status(system, grid, regions, dfa.aps, initial=True)
+    return successor_masks(dfa, letter_masks(status))[dfa.initial]
 
 
 # ------------------------------------------------------------------------------ backups
@@ -1040,9 +995,12 @@ class ImdpSynthesis:
         system, grid: the plant and the grid.
         inputs: [U, m] the finite inputs.
         kernel: the :class:`IntervalKernel`.
-        dfa: the specification automaton; successors: [Q, Q, N] its τ̄ from the exact labels.
+        dfa: the specification automaton; successors: [Q, Q, N] its τ̄ from the exact labels
+            of open cells; initial_successors: [Q, N] τ̄(q0, ·) from those of the cells as
+            ``Grid.locate`` assigns points (edges included).
         seconds: wall-clock seconds per stage.
-        solution: a :class:`ssr_torch.synthesis.ValueIterationResult` with batch B = 1:
+        solution: a :class:`ssr_torch.synthesis.ValueIterationResult` with batch B = 1 (None
+            for the abstraction alone, :func:`imdp_abstraction`):
             value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
             satisfaction [1, N].
         satisfaction_map: [*grid.cells] numpy, the certified lower bound per initial cell.
@@ -1057,10 +1015,11 @@ class ImdpSynthesis:
     kernel: IntervalKernel
     dfa: object
     successors: torch.Tensor
-    solution: ValueIterationResult
+    solution: Optional[ValueIterationResult]
     method: str
     seconds: Dict[str, float] = field(default_factory=dict)
     levels: int = 16
+    initial_successors: Optional[torch.Tensor] = None
 
     @property
     def satisfaction_map(self) -> np.ndarray:
@@ -1186,6 +1145,7 @@ def imdp_value_iteration(
     policy: Optional[torch.Tensor] = None,
     memory_budget: Optional[int] = None,
     refine: float = 1e-3,
+    initial_successors: Optional[torch.Tensor] = None,
 ) -> ValueIterationResult:
     """Robust value iteration over the IMDP × DFA product from V_0 = 0 (DESIGN §6, §10).
 
@@ -1234,6 +1194,8 @@ def imdp_value_iteration(
             that cannot fit is refused before the iteration (:func:`plan_backup`).
         refine: the mean raise of one ``levels`` sweep above which the ``product`` backup
             goes on with ``levels`` (above); 0 always does, 1 never.
+        initial_successors: [Q, N] bool τ̄(q0, ·) for the initial letter
+            (:func:`initial_successors`, cells as located); default ``successors[initial]``.
     Returns:
         a :class:`ValueIterationResult` with B = 1 (value [1, Q, N], policy, satisfaction
         [1, N], ...), ``memory`` None.
@@ -1379,7 +1341,9 @@ def imdp_value_iteration(
     vt[:, act_idx] = V
     pol = torch.full((1, Q, N), -1, dtype=torch.long, device=dev)
     pol[:, act_idx] = chosen
-    sat = _worst_successor(successors[initial:initial + 1], vt)[:, 0]
+    first = (successors[initial] if initial_successors is None
+             else torch.as_tensor(initial_successors, device=dev).bool())
+    sat = _worst_successor(first[None], vt)[:, 0]
     return ValueIterationResult(
         value=vt, policy=pol, satisfaction=sat, iterations=it,
         residual=residuals[-1] if residuals else 0.0, converged=converged,
@@ -1437,28 +1401,51 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     Returns:
         an :class:`ImdpSynthesis`.
     """
+    ab = imdp_abstraction(system, grid, formula, regions, inputs_per_axis=inputs_per_axis,
+                          inputs=inputs, window_mass=window_mass, dtype=dtype, device=device,
+                          lump=lump, mean_quantum=mean_quantum)
+    seconds = dict(ab.seconds)
+    t = time.perf_counter()
+    dfa = ab.dfa
+    acc = torch.tensor(dfa.accepting)
+    chosen = plan_backup(ab.kernel, dfa.n_active, method=method, levels=levels,
+                         memory_budget=memory_budget).method
+    sol = imdp_value_iteration(ab.kernel, ab.successors, acc, initial=dfa.initial,
+                               sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
+                               levels=levels, progress=progress, callback=callback,
+                               memory_budget=memory_budget,
+                               initial_successors=ab.initial_successors)
+    seconds["value_iteration"] = time.perf_counter() - t
+    return dataclasses.replace(ab, solution=sol, method=chosen, seconds=seconds,
+                               levels=sol.levels or int(levels))
+
+
+def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
+                     inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
+                     window_mass: float = 1e-9, dtype: torch.dtype = torch.float64,
+                     device=None, lump: bool = False, mean_quantum=0.0,
+                     method: str = "auto", levels: int = 16) -> ImdpSynthesis:
+    """The IMDP of :func:`synthesize_imdp` without its value iteration (``solution`` None):
+    what the H-step bound of a saved controller needs (``ssr-validate``).
+
+    Args: as :func:`synthesize_imdp` (system, grid, formula, regions, inputs_per_axis,
+        inputs, window_mass, dtype, device, lump, mean_quantum); method, levels: the backup
+        the certificate was computed with (its result.json's ``imdp_method``, ``imdp_levels``).
+    """
     seconds: Dict[str, float] = {}
     t = time.perf_counter()
     dfa = spec_dfa(formula, regions)
     U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
         else np.asarray(inputs, dtype=np.float64)
     succ = imdp_successors(system, grid, regions, dfa)
+    first = initial_successors(system, grid, regions, dfa)
     seconds["spec_labels"] = time.perf_counter() - t
     t = time.perf_counter()
     kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype, device=device,
                          lump=lump, mean_quantum=mean_quantum)
     seconds["bounds"] = time.perf_counter() - t
-    t = time.perf_counter()
-    acc = torch.tensor(dfa.accepting)
-    chosen = plan_backup(kernel, dfa.n_active, method=method, levels=levels,
-                         memory_budget=memory_budget).method
-    sol = imdp_value_iteration(kernel, succ, acc, initial=dfa.initial,
-                               sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
-                               levels=levels, progress=progress, callback=callback,
-                               memory_budget=memory_budget)
-    seconds["value_iteration"] = time.perf_counter() - t
-    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, sol, chosen, seconds,
-                         levels=sol.levels or int(levels))
+    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, method, seconds,
+                         levels=int(levels), initial_successors=first)
 
 
 @dataclass(frozen=True)

@@ -187,7 +187,8 @@ def build_abstraction(
     seconds["kernel"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    status = ap_status(system.output(centres), bd.eps, regions, aps)
+    y, y_err = output_points(system, centres)
+    status = ap_status(y, bd.eps + y_err, regions, aps)
     successors = successor_masks(dfa, letter_masks(status)).to(dev)
     seconds["labels"] = time.perf_counter() - t
 
@@ -196,6 +197,27 @@ def build_abstraction(
                        delta=bd.delta.to(dev), theta_sets=theta_sets, bounds=bd.bounds,
                        feedback_gains=bd.gains, seconds=seconds, label_status=status,
                        to_grid=to_grid)
+
+
+def output_points(system, centres: torch.Tensor):
+    """(y, r): the outputs y = C x̃ [N, p] of the cell centres and a bound r on the Euclidean
+    norm of their rounding error, so that the ε-labels of the ball B_{ε + r}(y) cover the exact
+    output's ball (outward rounding: a label is never MUST or NONE by a rounding of Cx̃).
+
+    r = γ_{n+1} max_x̃ ‖|C| |x̃|‖ (each y_i is a dot product of length n, in any order of
+    summation); 0 when C = I (y = x̃ exactly).
+    """
+    y = system.output(centres)
+    C = np.asarray(system.C, dtype=np.float64)
+    if C.shape[0] == C.shape[1] and np.array_equal(C, np.eye(C.shape[0])):
+        return y, 0.0
+    u = float(np.finfo(np.float64).eps) / 2
+    k = C.shape[1] + 1
+    gamma = k * u / (1 - k * u)
+    mag = centres.to(torch.float64).abs() @ torch.as_tensor(np.abs(C), dtype=torch.float64,
+                                                            device=centres.device).T
+    r = float(torch.linalg.vector_norm(mag, dim=-1).max()) if mag.numel() else 0.0
+    return y, 2.0 * gamma * r  # ×2: the float64 evaluation of the bound itself
 
 
 def _linear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionOptions, budget,

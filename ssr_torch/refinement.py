@@ -28,6 +28,7 @@ import torch
 from . import __version__
 from .errors import InputError
 from .grid import Grid
+from .interrupts import stop_on_signals
 from .kernels.conv import snap_means
 from .similarity import relation_metric
 from .spec import Box, Polytope, formula_to_dfa, make_regions, parse
@@ -363,7 +364,7 @@ class Trajectories:
 
 
 def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tensor,
-             horizon: int, seed: int = 0) -> Trajectories:
+             horizon: int, seed: int = 0, stop: Optional[dict] = None) -> Trajectories:
     """Closed loop C × M(θ): x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), for T loops and H steps.
 
     Args:
@@ -373,6 +374,9 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
         theta: [T, k] or [k], the true parameters: only the plant sees them.
         horizon: H, the steps simulated.
         seed: of the noise.
+        stop: a flag of :func:`ssr_torch.interrupts.stop_on_signals`: when set, the
+            simulation ends after the current step (fewer than H steps, at least one: the
+            caller discards it).
     Returns:
         the :class:`Trajectories`.
     """
@@ -385,6 +389,8 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
     xs, us, qs = [x], [], [controller.q.clone()]
     accepted_at = torch.where(controller.done, 0, -1)
     for k in range(horizon):
+        if k and stop is not None and stop["set"]:
+            break
         u = controller.step(x)
         x = system.mean(x, u, th) + torch.randn(T, n, generator=gen, dtype=torch.float64) @ L.T
         controller.observe(x)
@@ -448,7 +454,18 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
         seed: of the initial points and the noise.
         inside: per θ, whether it lies in Θ (checks outside Θ are reported, not counted).
         chunk: loops simulated at once (memory).
+
+    SIGINT or SIGTERM stop it between simulation steps: the θ under way is dropped, the
+    report covers the θ completed (``interrupted: true``; the Bonferroni level stays the one
+    of every planned check, which is conservative).
     """
+    with stop_on_signals() as stop:
+        return _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells,
+                                  trajectories, alpha, seed, inside, chunk, stop)
+
+
+def _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells, trajectories,
+                       alpha, seed, inside, chunk, stop) -> dict:
     grid = controller.grid
     rng = np.random.default_rng(seed)
     positive = np.nonzero(bound_H > 0)[0]
@@ -468,8 +485,12 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
         acc = []
         for s in range(0, len(x0), chunk):
             tr = simulate(system, controller, torch.as_tensor(x0[s:s + chunk]), torch.as_tensor(th),
-                          horizon, seed=seed + 7919 * i + s)
+                          horizon, seed=seed + 7919 * i + s, stop=stop)
+            if stop["set"]:
+                break
             acc.append(tr.accepted.numpy())
+        if stop["set"]:
+            break
         succ = np.concatenate(acc).reshape(len(chosen), trajectories).sum(axis=1)
         est = succ / trajectories
         upper = clopper_pearson_upper(succ, trajectories, level)
@@ -482,7 +503,9 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
         rows.append({"theta": i, "bound": bound_H[chosen], "estimate": est, "upper": upper})
     counted = [p for p in per_theta if p["inside"]]
     return {
-        "checks": m, "violations": int(sum(p["violations"] for p in counted)),
+        "checks": len(counted) * len(chosen), "planned_checks": m,
+        "interrupted": bool(stop["set"]),
+        "violations": int(sum(p["violations"] for p in counted)),
         "worst_margin": float(min(p["worst_margin"] for p in counted)) if counted else None,
         "alpha": alpha, "horizon": horizon, "trajectories": trajectories,
         "cells": [int(c) for c in chosen], "per_theta": per_theta, "_rows": rows,

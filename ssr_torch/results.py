@@ -30,6 +30,8 @@ def staged_outputs(run_dir: Path, last: str = "result.json") -> Iterator[Path]:
         yield stage
         names = sorted(p.name for p in stage.iterdir())
         for name in sorted(names, key=lambda n: n == last):
+            if (run_dir / name).is_dir() and (stage / name).is_dir():  # a rewrite (theta_NN/)
+                shutil.rmtree(run_dir / name)
             os.replace(stage / name, run_dir / name)
     finally:
         shutil.rmtree(stage, ignore_errors=True)

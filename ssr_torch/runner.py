@@ -7,6 +7,7 @@ the run directory"). It is what a notebook calls with ``compose_config(overrides
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -16,13 +17,14 @@ import torch
 from omegaconf import DictConfig
 
 from . import __version__, tracking
-from .builders import abstraction_from_config, imdp_from_config, plain, system_from_config
+from .builders import abstraction_from_config, imdp_from_config, plain, uncertainty_from_config
+from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
 from .grid import Grid
 from .imdp import mean_lattice
 from .diagnostics import label_warnings, limits, zero_map_warning
 from .errors import InputError
 from .pipeline import SolverOptions, synthesize
-from .refinement import BestOfController, Controller
+from .refinement import BestOfController
 from .results import staged_outputs, write_json
 from .spec import make_regions, parse
 from .validate import apply_validation, validate, validation_thetas
@@ -115,16 +117,23 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """Run one synthesis from a composed config and write its results into ``run_dir``.
 
+    Every certificate is for the Θ it names: the config's Θ, a learned Θ̂
+    (``system.theta_data``, one per ``system.theta_confidence``) or one set per
+    ``sweep.theta_radii`` entry, the same sets for ``abstraction.method`` ssr, imdp and best
+    (:func:`ssr_torch.builders.uncertainty_from_config`); the Monte Carlo check of each draws
+    θ from its own set.
+
     Args:
         cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
         run_dir: where the result files go (README: Results in the run directory); written
-            atomically, nothing is left there when the run fails.
+            atomically, nothing is left there when the run fails. A str or a Path.
     Returns:
         the contents of ``result.json``.
     Raises:
         InputError: any input that cannot be used, naming its field.
     """
     t0 = time.perf_counter()
+    run_dir = Path(run_dir)
     if cfg.solver.threads is not None:
         torch.set_num_threads(int(cfg.solver.threads))
     method = cfg.abstraction.method
@@ -136,16 +145,39 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         mean_lattice(Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells)),
                      plain(cfg.abstraction.imdp_mean_quantum))
     if method == "imdp":
-        system = system_from_config(cfg)
+        system, theta_sets, records = uncertainty_from_config(cfg)
         grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
         regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
-        imdp = imdp_from_config(cfg, system, grid, regions, solver)
-        sol, seconds = imdp.solution, dict(imdp.seconds)
-        summary, arrays = _imdp_summary(cfg, imdp, sol)
-        controller = Controller.from_imdp(imdp, cfg.spec.formula, regions)
-        certificate, batch, maps, title = imdp, [], {}, f"{cfg.spec.formula}:  interval MDP"
+        sets = list(theta_sets or [system.theta_set])
+        if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
+            _check_validation_thetas(cfg.validate, system, sets)
+        per_set, certificates, seconds = [], [], {}
+        for b, th in enumerate(sets):
+            if len(sets) > 1:
+                log.info("interval MDP %d of %d (Θ ⊂ [%s, %s])", b + 1, len(sets),
+                         np.asarray(th.lo).tolist(), np.asarray(th.hi).tolist())
+            imdp = imdp_from_config(cfg, dataclasses.replace(system, theta_set=th), grid,
+                                    regions, solver)
+            for k, v in imdp.seconds.items():
+                seconds[k] = seconds.get(k, 0.0) + v
+            s_b, arr_b = _imdp_summary(cfg, imdp, imdp.solution)
+            if records:
+                s_b["theta_learned"] = records[b]
+            per_set.append((s_b, arr_b))
+            certificates.append(ImdpCertificate(imdp))
+            if imdp.solution.interrupted:  # the sets after it are not solved
+                if b + 1 < len(sets):
+                    log.warning("interrupted: the interval MDPs of the %d Θ after the %d-th are "
+                                "not solved", len(sets) - b - 1, b + 1)
+                break
+        sol = certificates[0].synthesis.solution
+        residuals = sol.residuals
+        interrupted = any(c.synthesis.solution.interrupted for c in certificates)
+        maps, title = {}, f"{cfg.spec.formula}:  interval MDP"
+        zero_of = certificates[0].synthesis
     else:
         system, abstraction, regions = abstraction_from_config(cfg)
+        records = abstraction.provenance
         grid = abstraction.grid
         log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA "
                  "states", float(abstraction.delta1[0]), abstraction.stage2.eps2,
@@ -155,100 +187,182 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                   abstraction.dfa.aps, regions, abstraction.eps):
             log.warning(msg)
         if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
-            validation_thetas(cfg.validate, system)
+            _check_validation_thetas(cfg.validate, system, abstraction.theta_sets)
         result = synthesize(abstraction, solver)
         sol = result.solution
+        residuals, interrupted = sol.residuals, sol.interrupted
         seconds = dict(result.seconds)
-        # a batched sweep is over box radii (sweep.theta_radii) or over the confidence levels
-        # of a learned Θ (system.theta_confidence=[…]); each result names its own key
-        key, levels = "theta_radius", plain(cfg.sweep.theta_radii) or []
-        if not levels and abstraction.provenance and len(abstraction.provenance) > 1:
-            key, levels = "theta_confidence", [r["confidence"] for r in abstraction.provenance]
         per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
                    for b in range(len(abstraction.theta_sets))]
-        # one result per Θ of a sweep (copies: the top-level summary gets more fields below)
-        batch = [(dict(s_, **{key: v}), arr) for v, (s_, arr) in zip(levels, per_set)]
-        summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
-        if batch:
-            summary["sweep"] = [{k: s_[k] for k in (key,) + SWEEP_KEYS} for s_, _ in batch]
-        controller = Controller.from_abstraction(abstraction, sol, cfg.spec.formula, regions)
-        certificate = abstraction
+        certificates = [SsrCertificate(abstraction, sol, b, plant=system)
+                        for b in range(len(abstraction.theta_sets))]
         # (values, figure title or None: recorded only); LTI δ are constants: no figure
         figure = abstraction.bounds is not None
-        maps = {"delta/delta1": (arrays["delta1"],
-                                 f"δ1 ({summary['delta1_method']})" if figure else None),
-                "delta/delta2": (arrays["delta2"],
+        first = per_set[0]
+        why = _not_certified(first[0])
+        if why:
+            log.warning(why)
+        maps = {"delta/delta1": (first[1]["delta1"],
+                                 f"δ1 ({first[0]['delta1_method']})" if figure else None),
+                "delta/delta2": (first[1]["delta2"],
                                  f"δ2 at ε2 = {abstraction.stage2.eps2:g}" if figure else None)}
         title = (f"{cfg.spec.formula}:  ε = {abstraction.eps:.3f}, "
-                 f"max δ = {float(arrays['delta'].max()):.4f}")
+                 f"max δ = {float(first[1]['delta'].max()):.4f}")
         if cfg.solver.limits and not sol.interrupted:
             t = time.perf_counter()
             # capped: without δ the iteration converges far slower than the certificate's
-            summary["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions,
-                                       max_iter=max(100, 3 * sol.iterations), certified=sol)
+            first[0]["limits"] = limits(abstraction, solver, abstraction.dfa.aps, regions,
+                                        max_iter=max(100, 3 * sol.iterations), certified=sol)
             seconds["limits"] = time.perf_counter() - t
-            log.info("why the bound is low (limits, not certificates): mean %.4f certified, "
-                     "%.4f with δ = 0, %.4f with ε = 0", summary["satisfaction_mean"],
-                     summary["limits"]["mean_delta0"], summary["limits"]["mean_eps0"])
-        if method == "best":  # both certificates; from each x0 the higher one (issue 14)
-            imdp = imdp_from_config(cfg, system, grid, regions, solver)
-            seconds.update({f"imdp_{k}": v for k, v in imdp.seconds.items()})
-            s_imdp = imdp.solution.satisfaction[0].cpu().double().numpy().reshape(grid.cells)
-            use_imdp = s_imdp > arrays["satisfaction"]
-            arrays.update(satisfaction_ssr=arrays["satisfaction"], satisfaction_imdp=s_imdp,
-                          use_imdp=use_imdp,
-                          satisfaction=np.maximum(arrays["satisfaction"], s_imdp))
-            summary.update(method="best", satisfaction_ssr_mean=summary["satisfaction_mean"],
-                           **_imdp_fields(imdp),
-                           satisfaction_imdp_mean=float(s_imdp.mean()),
-                           share_imdp_higher=float(use_imdp.mean()),
-                           share_ssr_higher=float((arrays["satisfaction_ssr"] > s_imdp).mean()),
-                           satisfaction_max=float(arrays["satisfaction"].max()),
-                           satisfaction_mean=float(arrays["satisfaction"].mean()))
-            _points(summary, cfg, grid, arrays["satisfaction"], abstraction.to_grid)
-            controller = BestOfController(controller, Controller.from_imdp(
-                imdp, cfg.spec.formula, regions), torch.as_tensor(use_imdp.reshape(-1)))
-            certificate = (abstraction, imdp)
+            log.info("why the bound is low (limits, not certificates): mean %.4f %s, "
+                     "%.4f with δ = 0, %.4f with ε = 0", first[0]["satisfaction_mean"],
+                     "certified" if first[0]["certified"] else "(NOT certified)",
+                     first[0]["limits"]["mean_delta0"], first[0]["limits"]["mean_eps0"])
+        zero_of = abstraction
+        if method == "best":  # both certificates, each for its own Θ; per x0 the higher one
+            for b, ssr_b in enumerate(certificates):
+                imdp = imdp_from_config(cfg, ssr_b.plant, grid, regions, solver)
+                for k, v in imdp.seconds.items():
+                    seconds[f"imdp_{k}"] = seconds.get(f"imdp_{k}", 0.0) + v
+                s_b, arr_b = per_set[b]
+                use_imdp = _best_of(cfg, s_b, arr_b, imdp, grid, abstraction.to_grid)
+                certificates[b] = BestCertificate(ssr_b, ImdpCertificate(imdp), use_imdp)
+                interrupted = interrupted or imdp.solution.interrupted
             title = f"{cfg.spec.formula}:  best of SSR and IMDP"
-            maps["maps/use_imdp"] = (use_imdp.astype(float), "IMDP's bound is higher (1)")
-    zero = zero_map_warning(float(arrays["satisfaction"].max()), certificate)
+            maps["maps/use_imdp"] = (per_set[0][1]["use_imdp"].astype(float),
+                                     "IMDP's bound is higher (1)")
+            zero_of = None
+    key, levels = _sweep_levels(cfg, records)
+    # one result per Θ of a sweep (copies: the top-level summary gets more fields below)
+    batch = [(dict(s_, **{key: v}), arr) for v, (s_, arr) in zip(levels, per_set)]
+    summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
+    controllers = [c.controller(cfg.spec.formula, regions) for c in certificates]
+    controller = controllers[0]
+    zero = zero_map_warning(float(arrays["satisfaction"].max()), zero_of)
     if zero:
         log.warning(zero)
     traj = rows = None
-    if cfg.validate.enabled:
+
+    def sweep_list():
+        if batch:
+            summary["sweep"] = [dict({k: s_.get(k) for k in (key,) + SWEEP_KEYS},
+                                     certified=s_["certified"]) for s_, _ in batch]
+
+    sweep_list()
+    if cfg.validate.enabled:  # the certificate is written first: a stopped check keeps it
+        _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, title,
+               maps, None, None, batch, seconds, t0)
         t = time.perf_counter()
-        report, rows, traj = validate(cfg.validate, system, certificate, controller)
+        report, rows, traj = validate(cfg.validate, certificates[0], controller)
         apply_validation(summary, report)
+        for b, (s_b, _) in enumerate(batch):  # every further set against its own Θ
+            if b and report.get("interrupted"):
+                break
+            if b:
+                report = validate(cfg.validate, certificates[b], controllers[b])[0]
+            apply_validation(s_b, report)
+        if report.get("interrupted"):
+            summary["validation"]["interrupted"] = True
         seconds["validation"] = time.perf_counter() - t
-    _write(run_dir, cfg, summary, arrays, controller, grid, regions, sol.residuals, title, maps,
+        sweep_list()
+    _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, title, maps,
            rows, traj, batch, seconds, t0)
-    if sol.interrupted:
+    if interrupted:
         log.warning("interrupted after %d sweeps: the stored iterate is still a sound lower bound "
                     "(converged: false)", sol.iterations)
-    log.info("S max %.4f mean %.4f after %d sweeps (residual %.2e, converged %s) in %.2f s",
-             summary["satisfaction_max"], summary["satisfaction_mean"], sol.iterations,
+    log.info("S max %.4f mean %.4f (%s) after %d sweeps (residual %.2e, converged %s) in "
+             "%.2f s", summary["satisfaction_max"], summary["satisfaction_mean"],
+             "certified" if summary["certified"] else "NOT certified", sol.iterations,
              sol.residual, sol.converged, seconds["total"])
     return summary
 
 
-def _write(run_dir, cfg, summary, arrays, controller, grid, regions, residuals, title, maps,
+def _not_certified(summary: dict) -> str:
+    """The one warning of an SSR result whose δ are estimates, naming why; "" if certified."""
+    if summary["certified"]:
+        return ""
+    how = summary.get("delta1_method")
+    return (f"NOT CERTIFIED: δ1 and δ2 are {how} estimates, not bounds, because the model's f "
+            "does not run on intervals (write it with ssr_torch.intervals operations, README "
+            "'Your own nonlinear model'); every number of this run is an estimate"
+            if how == "sampled" else
+            f"NOT CERTIFIED: δ1 is the {how} value at the cell centres "
+            "(abstraction.delta1_mode=cell gives the bound); every number of this run is an "
+            "estimate")
+
+
+def _sweep_levels(cfg, records):
+    """(result key, values) of a batched sweep: over box radii (``sweep.theta_radii``) or over
+    the confidence levels of a learned Θ (``system.theta_confidence=[…]``); none: ("", [])."""
+    radii = plain(cfg.sweep.theta_radii) or []
+    if radii:
+        return "theta_radius", radii
+    if records and len(records) > 1:
+        return "theta_confidence", [r["confidence"] for r in records]
+    return "theta_radius", []
+
+
+def _check_validation_thetas(vcfg, system, sets) -> None:
+    """Refuse bad ``validate.thetas`` before any solve: each must have Θ's dimension and lie in
+    at least one certified set (unless ``validate.allow_outside``)."""
+    validation_thetas(vcfg, system, refuse_outside=False)
+    if vcfg.thetas is None or vcfg.allow_outside:
+        return
+    sets = list(sets) or [system.theta_set]
+    for t in vcfg.thetas:
+        t = np.asarray(plain(t), dtype=float)
+        if not any(ts.contains(t) for ts in sets):
+            raise InputError("validate.thetas", f"{t.tolist()} is outside every Θ certified "
+                             "here: no certificate covers it (set validate.allow_outside=true "
+                             "to simulate anyway)")
+
+
+def _best_of(cfg, summary, arrays, imdp, grid, to_grid) -> np.ndarray:
+    """Fold an IMDP certificate into one set's SSR summary and arrays (``method=best``): the
+    per-cell maximum of the two maps; returns use_imdp [N] bool."""
+    s_imdp = imdp.solution.satisfaction[0].cpu().double().numpy().reshape(grid.cells)
+    use_imdp = s_imdp > arrays["satisfaction"]
+    arrays.update(satisfaction_ssr=arrays["satisfaction"], satisfaction_imdp=s_imdp,
+                  use_imdp=use_imdp, satisfaction=np.maximum(arrays["satisfaction"], s_imdp))
+    summary.update(method="best", satisfaction_ssr_mean=summary["satisfaction_mean"],
+                   interrupted=summary["interrupted"] or imdp.solution.interrupted,
+                   imdp_iterations=imdp.solution.iterations,
+                   imdp_residual=imdp.solution.residual, imdp_converged=imdp.solution.converged,
+                   **_imdp_fields(imdp),
+                   satisfaction_imdp_mean=float(s_imdp.mean()),
+                   share_imdp_higher=float(use_imdp.mean()),
+                   share_ssr_higher=float((arrays["satisfaction_ssr"] > s_imdp).mean()),
+                   satisfaction_max=float(arrays["satisfaction"].max()),
+                   satisfaction_mean=float(arrays["satisfaction"].mean()))
+    _points(summary, cfg, grid, arrays["satisfaction"], to_grid)
+    return use_imdp.reshape(-1)
+
+
+def _save_controller(controller, folder: Path) -> None:
+    """controller.npz (and controller_imdp.npz for the IMDP half of a best-of) in folder."""
+    if isinstance(controller, BestOfController):
+        controller.first.save(folder / "controller.npz")
+        controller.second.save(folder / "controller_imdp.npz")
+    else:
+        controller.save(folder / "controller.npz")
+
+
+def _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, title, maps,
            rows, traj, batch, seconds, t0) -> None:
     """Every result file, atomically (README: Results in the run directory)."""
+    controller = controllers[0]
     inputs = controller.first.inputs if isinstance(controller, BestOfController) \
         else controller.inputs
     with staged_outputs(run_dir) as stage:
         t = time.perf_counter()
-        if isinstance(controller, BestOfController):
-            controller.first.save(stage / "controller.npz")
-            controller.second.save(stage / "controller_imdp.npz")
-        else:
-            controller.save(stage / "controller.npz")
+        _save_controller(controller, stage)
         axes = {f"axis{d}": grid.axis(d) for d in range(grid.dim)}
         np.savez_compressed(stage / "arrays.npz", inputs=inputs.numpy(), **arrays, **axes)
         for b, (s_b, arr_b) in enumerate(batch):  # one result per Θ of the sweep
             sub = stage / f"theta_{b:02d}"
             sub.mkdir()
             np.savez_compressed(sub / "arrays.npz", inputs=inputs.numpy(), **arr_b, **axes)
+            _save_controller(controllers[b], sub)
             write_json(sub / "result.json", s_b)
         if cfg.tracking.enabled:
             ax = list(axes.values())

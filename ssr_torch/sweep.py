@@ -25,7 +25,7 @@ from hydra.experimental.callback import Callback
 
 from .errors import EXIT_INTERRUPTED, EXIT_REFUTED
 
-__all__ = ["SummaryCallback", "collect", "write_summary"]
+__all__ = ["SummaryCallback", "collect", "write_summary", "summarise"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -148,22 +148,31 @@ class SummaryCallback(Callback):
     """Writes the sweep summary at the end of a multirun; exits non-zero if a job failed."""
 
     def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
-        sweep_dir = Path(config.hydra.sweep.dir)
-        if not sweep_dir.exists():
-            return
-        rows = collect(sweep_dir)
-        write_summary(sweep_dir, rows)
-        bad = {s: [r for r in rows if r["status"] == s] for s in ("failed", "refuted",
-                                                                   "interrupted")}
-        log.info("sweep summary: %d rows, %s → %s", len(rows),
-                 ", ".join(f"{len(v)} {k}" for k, v in bad.items()), sweep_dir / "summary.csv")
-        for status, these in bad.items():
-            if these:
-                print(f"ssr-synth: {len(these)} of {len(rows)} sweep jobs {status} "
-                      f"(see {sweep_dir / 'summary.csv'})", file=sys.stderr)
-        if bad["failed"]:
-            sys.exit(1)
-        if bad["refuted"]:
-            sys.exit(EXIT_REFUTED)
-        if bad["interrupted"]:
-            sys.exit(EXIT_INTERRUPTED)
+        summarise(Path(config.hydra.sweep.dir))
+
+
+def summarise(sweep_dir: Path, stopped: bool = False) -> None:
+    """Write the summary of every job finished in ``sweep_dir`` and exit non-zero if a job
+    failed (1), was refuted (3) or interrupted (130); ``stopped``: the sweep was stopped by a
+    signal before its last job (exit 130 unless a job failed)."""
+    if not sweep_dir.exists():
+        return
+    rows = collect(sweep_dir)
+    write_summary(sweep_dir, rows)
+    bad = {s: [r for r in rows if r["status"] == s] for s in ("failed", "refuted",
+                                                               "interrupted")}
+    log.info("sweep summary: %d rows, %s → %s", len(rows),
+             ", ".join(f"{len(v)} {k}" for k, v in bad.items()), sweep_dir / "summary.csv")
+    for status, these in bad.items():
+        if these:
+            print(f"ssr-synth: {len(these)} of {len(rows)} sweep jobs {status} "
+                  f"(see {sweep_dir / 'summary.csv'})", file=sys.stderr)
+    if stopped:
+        print(f"ssr-synth: sweep interrupted after {len(rows)} rows; the summary lists the "
+              "jobs finished", file=sys.stderr)
+    if bad["failed"]:
+        sys.exit(1)
+    if bad["refuted"] and not stopped:
+        sys.exit(EXIT_REFUTED)
+    if bad["interrupted"] or stopped:
+        sys.exit(EXIT_INTERRUPTED)

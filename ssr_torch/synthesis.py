@@ -19,17 +19,15 @@ Shapes: batch B (uncertainty sets sharing one kernel, only δ differs) × DFA st
 from __future__ import annotations
 
 import math
-import signal
 import sys
-import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Iterator, List, Optional
+from typing import Callable, List, Optional
 
 import torch
 
 from .errors import InputError
+from .interrupts import stop_on_signals
 from .kernels import Kernel
 
 __all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration"]
@@ -158,11 +156,11 @@ def _worst_successor(successors: torch.Tensor, vt: torch.Tensor,
 
 def _iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback,
              residuals: list):
-    """V ← step(V) until max|ΔV| < tol, max_iter sweeps or SIGINT (Prop. 1's iteration, shared by
+    """V ← step(V) until max|ΔV| < tol, max_iter sweeps or SIGINT/SIGTERM (Prop. 1's iteration, shared by
     the SSR and IMDP solvers); appends each residual. Returns (V, sweeps, converged,
     interrupted)."""
     it, converged = 0, False
-    with _sigint_stops() as stop, _progress(max_iter, progress) as bar:
+    with stop_on_signals() as stop, _progress(max_iter, progress) as bar:
         while active and it < max_iter and not stop["set"]:
             best = step(V)
             res = float((best - V).abs_().max())
@@ -177,24 +175,6 @@ def _iterate(step, V, active: bool, tol: float, max_iter: int, progress, callbac
                 break
         interrupted = stop["set"] and not converged
     return V, it, converged, interrupted
-
-
-@contextmanager
-def _sigint_stops() -> Iterator[dict]:
-    """Turn SIGINT into a flag checked between sweeps (main thread only)."""
-    flag = {"set": False}
-    if threading.current_thread() is not threading.main_thread():
-        yield flag
-        return
-
-    def handler(signum, frame):
-        flag["set"] = True
-
-    old = signal.signal(signal.SIGINT, handler)
-    try:
-        yield flag
-    finally:
-        signal.signal(signal.SIGINT, old)
 
 
 def _progress(max_iter: int, show: Optional[bool]):

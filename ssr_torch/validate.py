@@ -19,18 +19,25 @@ import numpy as np
 import torch
 
 from .errors import EXIT_INPUT, EXIT_REFUTED, InputError
-from .imdp import ImdpSynthesis, imdp_value_iteration
-from .refinement import BestOfController, Controller, monte_carlo_check, sample_thetas, simulate
-from .synthesis import robust_value_iteration
+from .interrupts import stop_on_signals
+from .certificates import SsrCertificate
+from .refinement import Controller, monte_carlo_check, sample_thetas, simulate
 
-__all__ = ["validation_thetas", "validate", "apply_validation", "main"]
+__all__ = ["validation_thetas", "validate", "apply_validation", "saved_certificate", "main"]
 
 log = logging.getLogger("ssr_torch")
 
 
-def validation_thetas(vcfg, system):
+def validation_thetas(vcfg, system, refuse_outside: bool = True):
     """θ to test: vertices of Θ and random interior points (an ellipsoid: its axes' ends and
-    random points of its boundary), extra ones; and whether each is in Θ."""
+    random points of its boundary), extra ones; and whether each is in Θ.
+
+    Args:
+        vcfg: the ``validate`` config node.
+        system: the plant whose ``theta_set`` is the Θ of the certificate.
+        refuse_outside: refuse a ``validate.thetas`` entry outside Θ (unless
+            ``validate.allow_outside``); False: simulate it, reported but not counted.
+    """
     ts = system.theta_set
     if ts.kind == "ellipsoid":  # no vertices: the 2k ends of its axes, then boundary points
         thetas = list(sample_thetas(ts, 2 * ts.dim + int(vcfg.random_thetas), vcfg.seed))
@@ -40,7 +47,7 @@ def validation_thetas(vcfg, system):
     for t in extra:
         if t.shape != (ts.dim,):
             raise InputError("validate.thetas", f"each θ needs {ts.dim} entries, got {t.tolist()}")
-        if not ts.contains(t) and not vcfg.allow_outside:
+        if refuse_outside and not ts.contains(t) and not vcfg.allow_outside:
             raise InputError("validate.thetas", f"{t.tolist()} is outside Θ: the certificate does "
                              "not cover it (set validate.allow_outside=true to simulate anyway)")
     thetas += extra
@@ -53,53 +60,44 @@ def horizon_bound(certificate, controller, H: int) -> np.ndarray:
     optimal, time-varying one): what the closed loop is guaranteed within H steps.
 
     Args:
-        certificate: an SSR :class:`~ssr_torch.pipeline.Abstraction`, an
-            :class:`~ssr_torch.imdp.ImdpSynthesis`, or both as a pair (``abstraction.method=best``).
-        controller: its controller (a :class:`~ssr_torch.refinement.BestOfController` for a pair).
+        certificate: a certificate of :mod:`ssr_torch.certificates`.
+        controller: its controller.
         H: the horizon.
     """
-    if isinstance(controller, BestOfController):
-        first = horizon_bound(certificate[0], controller.first, H)
-        second = horizon_bound(certificate[1], controller.second, H)
-        return np.where(controller.use_second.numpy(), second, first)
-    dfa, policy = certificate.dfa, controller.policy[None]
-    if isinstance(certificate, ImdpSynthesis):
-        # the certificate's own backup (and the levels its iteration ended with)
-        levels = certificate.levels
-        sol = imdp_value_iteration(certificate.kernel, certificate.successors, dfa.accepting,
-                                   initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
-                                   progress=False, policy=policy, method=certificate.method,
-                                   levels=levels)
-    else:
-        sol = robust_value_iteration(certificate.kernel, certificate.successors,
-                                     torch.tensor(dfa.accepting), certificate.delta[:1],
-                                     initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H,
-                                     progress=False, policy=policy)
-    return sol.satisfaction[0].cpu().double().numpy()
+    return certificate.horizon_bound(controller, H)
 
 
-def validate(vcfg, system, abstraction, controller: Controller):
-    """Run the check; returns (report for result.json, rows for the plot, sample trajectories).
+def validate(vcfg, certificate, controller):
+    """Run the check at θ of the certificate's own Θ; returns (report for result.json, rows for
+    the plot, sample trajectories).
 
     Args:
         vcfg: the ``validate`` config node.
-        system: the plant M(θ).
-        abstraction: the certificate (see :func:`horizon_bound`).
+        certificate: a certificate of :mod:`ssr_torch.certificates`; the closed loops run its
+            ``plant`` at the vertices (an ellipsoid: boundary points) and random points of
+            ``plant.theta_set``, the Θ the certificate names.
         controller: its controller.
     """
     H = int(vcfg.horizon)
     if H < 1:
         raise InputError("validate.horizon", f"must be a positive integer, got {vcfg.horizon}")
-    thetas, inside = validation_thetas(vcfg, system)
-    bound_H = horizon_bound(abstraction, controller, H)
-    report = monte_carlo_check(system, controller, bound_H, thetas, horizon=H,
-                               cells=int(vcfg.cells), trajectories=int(vcfg.trajectories),
-                               alpha=float(vcfg.alpha), seed=int(vcfg.seed), inside=inside)
+    system = certificate.plant
+    thetas, inside = validation_thetas(vcfg, system, refuse_outside=False)
+    with stop_on_signals():  # one flag: a signal in the H-step iteration stops the check too
+        bound_H = horizon_bound(certificate, controller, H)
+        report = monte_carlo_check(system, controller, bound_H, thetas, horizon=H,
+                                   cells=int(vcfg.cells), trajectories=int(vcfg.trajectories),
+                                   alpha=float(vcfg.alpha), seed=int(vcfg.seed), inside=inside)
     rows = report.pop("_rows", [])
     report["passed"] = report["violations"] == 0
+    report["theta_set"] = _theta_set_record(system.theta_set)
     # a few loops from the vertex θ of the first check, to draw
     traj = None
-    if report["checks"] and vcfg.plot_trajectories:
+    if report.get("interrupted"):
+        log.warning("the Monte Carlo check was interrupted after %d of %d checks: the "
+                    "certificate stands, validation.interrupted: true", report["checks"],
+                    report.get("planned_checks", report["checks"]))
+    elif report["checks"] and vcfg.plot_trajectories:
         grid = controller.grid
         cells = np.array(report["cells"])[: int(vcfg.plot_trajectories)]
         x0 = controller.plant_state(grid.centres()[torch.as_tensor(cells)])
@@ -108,13 +106,19 @@ def validate(vcfg, system, abstraction, controller: Controller):
             traj = dataclasses.replace(traj, x=controller.grid_state(
                 traj.x.reshape(-1, grid.dim)).reshape(traj.x.shape))
     log.info("validation: %d checks, %d violations, worst margin %s (upper confidence bound − "
-             "certified bound; < 0 refutes) (H = %d, %d θ)",
-             report["checks"], report["violations"], report["worst_margin"], H, len(thetas))
+             "certified bound; < 0 refutes) (H = %d, %d θ of the certificate's %s Θ)",
+             report["checks"], report["violations"], report["worst_margin"], H, len(thetas),
+             system.theta_set.kind)
     if not report["passed"]:
         log.warning("the Monte Carlo check REFUTES the certificate: %d of %d checks violated "
                     "(confidence 1 − %g); the result is marked certified: false",
                     report["violations"], report["checks"], report["alpha"])
     return report, rows, traj
+
+
+def _theta_set_record(ts) -> dict:
+    """The Θ a check drew from, for result.json: kind and bounding box."""
+    return {"kind": ts.kind, "lo": np.asarray(ts.lo).tolist(), "hi": np.asarray(ts.hi).tolist()}
 
 
 def apply_validation(summary: dict, report: dict) -> None:
@@ -124,12 +128,62 @@ def apply_validation(summary: dict, report: dict) -> None:
         summary["certified"] = False
 
 
+def saved_certificate(cfg, result: dict, run_dir: Path):
+    """(certificate, controller) of a finished run's top level (a sweep's first Θ, theta_00),
+    rebuilt from its config without solving again: the abstraction (SSR) or the interval
+    bounds (IMDP, with the backup and levels its result.json names), and the saved
+    controller(s) (``controller.npz``, ``controller_imdp.npz`` and ``use_imdp`` for best).
+
+    Args:
+        cfg: the run's ``.hydra/config.yaml``.
+        result: its result.json.
+        run_dir: the run directory.
+    """
+    import dataclasses
+
+    from .builders import (abstraction_from_config, imdp_from_config, plain,
+                           uncertainty_from_config)
+    from .certificates import BestCertificate, ImdpCertificate
+    from .grid import Grid
+    from .options import SolverOptions
+    from .refinement import BestOfController
+    from .spec import make_regions
+
+    method = cfg.abstraction.get("method", "ssr")
+    solver = SolverOptions(**plain(cfg.solver))
+
+    def imdp_half(system):
+        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+        regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
+        ab = imdp_from_config(cfg, system, grid, regions, solver, solve=False,
+                              method=result.get("imdp_method"), levels=result.get("imdp_levels"))
+        return ImdpCertificate(ab)
+
+    if method == "imdp":
+        system, sets, _ = uncertainty_from_config(cfg)  # imports system.module first
+        plant = dataclasses.replace(system, theta_set=(sets or [system.theta_set])[0])
+        return imdp_half(plant), Controller.load(run_dir / "controller.npz")
+    system, abstraction, _ = abstraction_from_config(cfg)
+    ssr = SsrCertificate(abstraction, batch=0, plant=system)
+    first = Controller.load(run_dir / "controller.npz")
+    if method != "best":
+        return ssr, first
+    for need in ("controller_imdp.npz", "arrays.npz"):
+        if not (run_dir / need).exists():
+            raise InputError("run_dir", f"{run_dir} is not a complete best-of run: {need} is "
+                             "missing")
+    use = np.load(run_dir / "arrays.npz")["use_imdp"].reshape(-1)
+    second = Controller.load(run_dir / "controller_imdp.npz")
+    certificate = BestCertificate(ssr, imdp_half(ssr.plant), use)
+    return certificate, BestOfController(first, second, torch.as_tensor(use))
+
+
 def main(argv=None) -> None:
-    """``ssr-validate RUN_DIR``: check a finished run's certificate by Monte Carlo."""
+    """``ssr-validate RUN_DIR``: check a finished run's certificate by Monte Carlo (ssr, imdp
+    and best runs; a sweep's top level, its first Θ)."""
     from omegaconf import OmegaConf
 
     from . import tracking
-    from .builders import abstraction_from_config
     from .results import staged_outputs, write_json
 
     ap = argparse.ArgumentParser(prog="ssr-validate", description=main.__doc__)
@@ -156,12 +210,8 @@ def main(argv=None) -> None:
         if result.get("version") != __version__:
             raise InputError("run_dir", f"the run was made by ssr_torch {result.get('version')}, "
                              f"this is {__version__}: synthesize again")
-        if cfg.abstraction.get("method", "ssr") != "ssr":
-            raise InputError("abstraction.method", f"ssr-validate checks ssr runs; check a "
-                             f"{cfg.abstraction.method} run with validate.enabled=true")
-        system, abstraction, _ = abstraction_from_config(cfg)  # imports system.module first
-        controller = Controller.load(run_dir / "controller.npz")
-        report, rows, traj = validate(cfg.validate, system, abstraction, controller)
+        certificate, controller = saved_certificate(cfg, result, run_dir)
+        report, rows, traj = validate(cfg.validate, certificate, controller)
         apply_validation(result, report)
         with staged_outputs(run_dir) as stage:
             tracking.plot_validation(stage / "validation.png", rows, report)

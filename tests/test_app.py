@@ -1,6 +1,7 @@
 """The hydra app end to end (a coarse case study) and its answers to bad input."""
 
 import json
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -132,7 +133,7 @@ def test_bad_input_on_the_command_line_gives_one_line_and_exit_2(tmp_path, overr
 
 
 def test_sigint_writes_the_current_iterate(tmp_path):
-    import signal
+
     import time
 
     out = tmp_path / "run"
@@ -258,7 +259,7 @@ def test_theta_outside_needs_the_flag(tmp_path):
 
 def test_sigint_before_the_iteration_is_one_line_and_130(tmp_path):
     """Van der Pol spends seconds on interval bounds before the iteration: interrupt there."""
-    import signal
+
     import time
 
     out = tmp_path / "run"
@@ -279,18 +280,53 @@ def test_sigint_before_the_iteration_is_one_line_and_130(tmp_path):
     assert not (out / "result.json").exists()
 
 
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_during_the_check_keeps_the_certificate(tmp_path, sig):
+    """Issue 26 item 3: the certificate is written before the Monte Carlo check; SIGINT or
+    SIGTERM (``timeout``, Slurm) stops the check within seconds, records
+    validation.interrupted and exits 130."""
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), f"hydra.run.dir={out}",
+         "grid.cells=[60,60]", "abstraction.eps2=1.5", "tracking.enabled=false",
+         "solver.limits=false", "validate.enabled=true", "validate.trajectories=50000",
+         "validate.horizon=60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and not (out / "result.json").exists():
+            time.sleep(0.1)  # written before the check starts
+        first = json.loads((out / "result.json").read_text())
+        assert "validation" not in first and first["satisfaction_max"] > 0
+        time.sleep(2.0)
+        sent = time.time()
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()  # never left running (it would simulate for minutes)
+    assert time.time() - sent < 30, "the check did not stop promptly"
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    res = json.loads((out / "result.json").read_text())
+    assert res["validation"]["interrupted"] is True and res["certified"] is True
+    assert res["validation"]["checks"] < res["validation"]["planned_checks"]
+    assert res["satisfaction_max"] == first["satisfaction_max"]
+
+
 # A wrong certificate, injected: δ forced to 0 while the plant's Θ is [−1, 1]² (the check's
 # teeth in test_refinement); the run's own Monte Carlo check must refute it loudly.
 _REFUTE = """
-import dataclasses, sys, torch
+import sys, torch
 import ssr_torch.runner as runner
 from ssr_torch.app import main
 from ssr_torch.systems import ParameterSet
 real = runner.abstraction_from_config
 def wrong(cfg):
     system, ab, regions = real(cfg)
+    # a forged certificate: it claims Θ = [−1, 1]² with δ = 0 (the check draws from that Θ)
     ab.delta = torch.zeros_like(ab.delta)
-    system = dataclasses.replace(system, theta_set=ParameterSet.box([-1.0, -1.0], [1.0, 1.0]))
+    ab.theta_sets = (ParameterSet.box([-1.0, -1.0], [1.0, 1.0]),)
     return system, ab, regions
 runner.abstraction_from_config = wrong
 sys.argv = ["ssr-synth"] + sys.argv[1:]
@@ -382,3 +418,21 @@ def test_imdp_run_keeps_to_the_memory_budget(tmp_path):
                               "solver.limits=false")
     assert err is not None and err.field == "solver.memory_budget", err
     assert_no_results(out)
+
+
+def test_run_takes_a_str_and_the_face_lists_what_the_docs_use(tmp_path):
+    """Issue 26 item 8: ``ssr.run(cfg, "out/")`` as the README writes it, and the names the
+    docs use are in ``dir(ssr_torch)`` (lazy ones too) without importing hydra."""
+    import ssr_torch as ssr
+
+    out = tmp_path / "out"
+    res = ssr.run(ssr.compose_config(["grid.cells=[20,20]", "tracking.enabled=false",
+                                      "solver.limits=false"]), str(out))
+    assert json.loads((out / "result.json").read_text())["grid_cells"] == res["grid_cells"]
+    for name in ("BestOfController", "run", "compose_config", "SsrCertificate",
+                 "ImdpCertificate", "BestCertificate", "uncertainty_from_config"):
+        assert name in dir(ssr) and name in ssr.__all__, name
+    proc = subprocess.run([sys.executable, "-c", "import sys, ssr_torch; "
+                           "print('hydra' in sys.modules, 'omegaconf' in sys.modules)"],
+                          capture_output=True, text=True, check=True)
+    assert proc.stdout.split() == ["False", "False"]

@@ -19,6 +19,7 @@ from ssr_torch.pipeline import SolverOptions, build_abstraction, synthesize
 from ssr_torch.refinement import Controller, monte_carlo_check
 from ssr_torch.spec import Box, ap_status, letter_masks, make_regions, successor_masks
 from ssr_torch.systems import GaussianNoise, LinearParametricSystem, ParameterSet
+from ssr_torch.certificates import SsrCertificate
 from ssr_torch.validate import horizon_bound
 
 DIMS = [1, 3, 4]
@@ -95,7 +96,7 @@ def test_pipeline_and_monte_carlo_check_in_n_dimensions(n, backend):
     assert np.all((sat >= 0) & (sat <= 1))
     ctrl = Controller.from_abstraction(ab, sol, "safe U goal", regions)
     H = 10
-    bound = horizon_bound(ab, ctrl, H)
+    bound = horizon_bound(SsrCertificate(ab), ctrl, H)
     thetas = system.theta_set.vertices[:3]
     rep = monte_carlo_check(system, ctrl, bound, thetas, horizon=H, cells=6, trajectories=200,
                             seed=n)

@@ -12,6 +12,7 @@ from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InfeasibleError,
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, simulate
 from ssr_torch.feedback import feedback_gain_linear
 from ssr_torch.similarity import stage2_linear
+from ssr_torch.certificates import SsrCertificate
 from ssr_torch.validate import horizon_bound
 
 from cases import LINEAR_REGIONS, linear_system, vanderpol_system
@@ -224,7 +225,7 @@ def test_feedback_beats_direct_and_passes_the_monte_carlo_check(feedback_case):
     H = 20
     system = linear_system()
     thetas = np.vstack([system.theta_set.vertices, sample_thetas(system.theta_set, 2)])
-    res = monte_carlo_check(system, ctl, horizon_bound(ab, ctl, H), thetas, horizon=H,
+    res = monte_carlo_check(system, ctl, horizon_bound(SsrCertificate(ab), ctl, H), thetas, horizon=H,
                             cells=15, trajectories=300)
     assert res["checks"] == 15 * 6 and res["violations"] == 0
 
@@ -347,7 +348,7 @@ def test_vanderpol_feedback_closed_loop():
     ctl = Controller.from_abstraction(ab, sol, "p1 U p2", regions)
     H = 20
     thetas = np.vstack([s.theta_set.vertices, sample_thetas(s.theta_set, 1)])
-    res = monte_carlo_check(s, ctl, horizon_bound(ab, ctl, H), thetas, horizon=H, cells=12,
+    res = monte_carlo_check(s, ctl, horizon_bound(SsrCertificate(ab), ctl, H), thetas, horizon=H, cells=12,
                             trajectories=200)
     assert res["checks"] == 12 * 3 and res["violations"] == 0
     # along the loops: the relation and the budget hold
@@ -421,7 +422,7 @@ def test_per_input_feedback_bounds_delta1_at_the_plants_input():
     sol = synthesize(ab, solver).solution
     ctl = Controller.from_abstraction(ab, sol, "p1 U p2", regions)
     H = 20
-    res = monte_carlo_check(s, ctl, horizon_bound(ab, ctl, H), np.array([[0.0], [0.5], [1.0]]),
+    res = monte_carlo_check(s, ctl, horizon_bound(SsrCertificate(ab), ctl, H), np.array([[0.0], [0.5], [1.0]]),
                             horizon=H, cells=20, trajectories=300)
     assert res["checks"] > 0 and res["violations"] == 0
 

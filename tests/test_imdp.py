@@ -11,7 +11,7 @@ from ssr_torch.errors import InputError
 from ssr_torch.imdp import (best_of, cell_status, closed_loop, imdp_bounds, imdp_successors,
                             imdp_value_iteration, o_maximise, plan_backup, synthesize_imdp)
 from ssr_torch.spec import spec_dfa
-from ssr_torch.refinement import clopper_pearson_upper
+from ssr_torch.refinement import Controller, clopper_pearson_upper, simulate
 from ssr_torch.spec import MAY, MUST, NONE, Box, make_regions
 from ssr_torch.systems import GaussianNoise, LinearParametricSystem, ParameterSet
 
@@ -676,7 +676,8 @@ def test_product_refines_its_levels_where_two_are_loose():
     k = two.kernel
     only2 = imdp_value_iteration(k, two.successors, torch.tensor(two.dfa.accepting),
                                  initial=two.dfa.initial, sink=two.dfa.sink, tol=1e-7,
-                                 method="product", levels=16, refine=1.0)
+                                 method="product", levels=16, refine=1.0,
+                                 initial_successors=two.initial_successors)
     assert only2.levels == 2
     assert (two.satisfaction_map.reshape(-1) >= only2.satisfaction[0].numpy() - 1e-12).all()
     assert float(two.satisfaction_map.mean()) > float(only2.satisfaction[0].mean()) + 1e-3
@@ -749,3 +750,21 @@ def test_product_caches_follow_a_changed_kernel():
     k.lower[0].mul_(0.0)
     k.axis_out_upper = None  # the fallback 1 − Σ P̲: axis 0 has nothing left
     assert float(k.robust_columns(v).max()) < 1e-12
+
+
+def test_initial_state_on_a_region_edge_is_not_overstated():
+    """Issue 21 item 4: x0 = (6, 4) lies on p2's top edge, so ``!p2 U p1`` fails at t = 0 from
+    it (x0 ∈ p2, x0 ∉ p1); its cell was certified 0.485 (IMDP, 40²). The bound of the cell
+    that Grid.locate assigns x0 to must be 0, and the closed loop from x0 never succeeds."""
+    system, grid, f, regions, ipa = linear_case(40)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product")
+    x0 = torch.tensor([[6.0, 4.0]], dtype=torch.float64)
+    cell = int(grid.locate(x0)[0])
+    assert float(r.solution.satisfaction[0, cell]) == 0.0
+    ctl = Controller.from_imdp(r, f, regions)
+    tr = simulate(system, ctl, x0.expand(200, 2), torch.zeros(2), 10, seed=0)
+    assert not bool(tr.accepted.any())
+    # the interior of that cell is fine: its successors' letters are those of open cells
+    inner = torch.tensor([[6.0, 4.05]], dtype=torch.float64)
+    assert int(grid.locate(inner)[0]) == cell
+    assert float(r.solution.value[0, r.dfa.initial, cell]) > 0.3

@@ -20,6 +20,7 @@ from ssr_torch import intervals as I
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas
 from ssr_torch.similarity import delta1_linear, gamma_norm_bound, tv_gaussian
 from ssr_torch.systems import NonlinearParametricSystem
+from ssr_torch.certificates import SsrCertificate
 from ssr_torch.validate import horizon_bound
 
 from cases import linear_system, vanderpol_system
@@ -233,7 +234,7 @@ def test_pipeline_batch_of_confidence_levels_and_monte_carlo_at_theta_star():
     H = 20
     ctl = Controller.from_abstraction(ab, sol, "!p2 U p1", regions)
     thetas = np.vstack([THETA_STAR, sample_thetas(sets[0], 4, seed=0)])
-    res = monte_carlo_check(system, ctl, horizon_bound(ab, ctl, H), thetas, horizon=H,
+    res = monte_carlo_check(system, ctl, horizon_bound(SsrCertificate(ab), ctl, H), thetas, horizon=H,
                             cells=10, trajectories=200)
     assert res["violations"] == 0
 

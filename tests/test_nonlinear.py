@@ -231,3 +231,31 @@ def test_polytope_bound_is_sound_for_a_model_not_affine_in_theta():
     brute = np.max(np.abs(a * (1 - np.abs(a))))
     assert brute == pytest.approx(0.25)
     assert np.all(got.numpy() >= brute / 0.5)  # σ = 0.5
+
+
+def test_an_uncertified_run_says_so_once_on_the_console(tmp_path, caplog):
+    """Issue 26 item 5: a model on plain torch operations gets certified: false, one loud
+    warning naming why, and no 'certified' on its limits or final lines."""
+    import logging
+
+    from ssr_torch import compose_config, run
+
+    @register_model("test_sin_console", state_dim=2, input_dim=1, param_dim=1)
+    def f(x, u, th, tau=0.1):
+        return torch.stack([x[..., 0] + tau * x[..., 1],
+                            x[..., 1] + tau * (-x[..., 0] + th[..., 0] * torch.sin(x[..., 1])
+                                               ) + u[..., 0]], -1)
+
+    with caplog.at_level(logging.INFO, logger="ssr_torch"):
+        res = run(compose_config(["system=vanderpol", "system.model=test_sin_console",
+                                  "grid.cells=[40,40]", "abstraction.eps2=0.6",
+                                  "tracking.enabled=false", "solver.max_iter=50"]),
+                  tmp_path / "run")
+    assert res["certified"] is False
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    loud = [w for w in warnings if w.startswith("NOT CERTIFIED")]
+    assert len(loud) == 1 and "intervals" in loud[0]
+    infos = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO]
+    assert not any(" certified" in m and "NOT certified" not in m
+                   for m in infos if m.startswith(("why the bound", "S max")))
+    assert any("NOT certified" in m for m in infos if m.startswith("S max"))

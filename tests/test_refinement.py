@@ -12,6 +12,7 @@ from ssr_torch.models import get_model
 from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo_check,
                                   sample_thetas, simulate)
 from ssr_torch.systems import NonlinearParametricSystem
+from ssr_torch.certificates import SsrCertificate
 from ssr_torch.validate import horizon_bound
 
 from cases import LINEAR_REGIONS, linear_system
@@ -30,7 +31,7 @@ def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, r
         ab.delta = torch.zeros_like(ab.delta)
     sol = synthesize(ab, solver).solution
     ctl = Controller.from_abstraction(ab, sol, formula, regions)
-    return ab, ctl, horizon_bound(ab, ctl, horizon)
+    return ab, ctl, horizon_bound(SsrCertificate(ab), ctl, horizon)
 
 
 @pytest.fixture(scope="module")

@@ -294,3 +294,36 @@ def test_plots_return_their_figure_and_leave_the_backend_alone(tmp_path):
         "per_theta": [{"theta": [0.09, -0.09]}]})
     assert "θ = (0.09, -0.09)" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert matplotlib.get_backend() == before
+
+
+def test_ctrl_c_in_a_multirun_keeps_the_jobs_done(tmp_path):
+    """Issue 26 item 3: SIGINT during a sweep's second job stops it at its next check (the
+    value iteration), ends the sweep without a traceback, leaves no empty hydra file and
+    writes summary.csv for the jobs done; exit 130."""
+    import signal
+    import time
+
+    sweep = tmp_path / "sweep"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), "-m",
+         f"hydra.sweep.dir={sweep}", "grid.cells=[40,40]", "abstraction.eps2=2.0",
+         "solver.tol=0", "solver.max_iter=50,100000000,50",  # job 1 runs until stopped
+         "tracking.enabled=false", "solver.limits=false"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        log = sweep / "1" / "app.log"
+        while time.time() < deadline and not (log.exists() and "δ1 =" in log.read_text()):
+            time.sleep(0.2)  # the second job's value iteration has started
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        proc.kill()  # job 1 would iterate for ever
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    rows = list(csv.DictReader(open(sweep / "summary.csv")))
+    assert [(r["job"], r["status"]) for r in rows] == [("0", "ok"), ("1", "interrupted")]
+    assert not (sweep / "2").exists()
+    for f in sweep.rglob(".hydra/*.yaml"):
+        assert f.stat().st_size > 0, f
