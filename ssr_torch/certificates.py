@@ -25,7 +25,17 @@ from .imdp import ImdpSynthesis, imdp_value_iteration
 from .refinement import BestOfController, Controller
 from .synthesis import ValueIterationResult, robust_value_iteration
 
-__all__ = ["SsrCertificate", "ImdpCertificate", "BestCertificate"]
+__all__ = ["SsrCertificate", "ImdpCertificate", "BestCertificate", "same_set"]
+
+
+def same_set(a, b) -> bool:
+    """Whether two :class:`ssr_torch.systems.ParameterSet` are the same set (exactly)."""
+    if a.kind != b.kind or not (np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi)):
+        return False
+    if a.kind == "ellipsoid":
+        return (np.array_equal(a.center, b.center) and np.array_equal(a.shape, b.shape)
+                and a.radius2 == b.radius2)
+    return np.array_equal(np.unique(a.vertices, axis=0), np.unique(b.vertices, axis=0))
 
 
 @dataclass(frozen=True)
@@ -110,9 +120,7 @@ class BestCertificate:
     use_second: np.ndarray
 
     def __post_init__(self) -> None:
-        a, b = self.first.plant.theta_set, self.second.plant.theta_set
-        same = (a.kind == b.kind and np.array_equal(a.lo, b.lo) and np.array_equal(a.hi, b.hi))
-        if not same:
+        if not same_set(self.first.plant.theta_set, self.second.plant.theta_set):
             raise ValueError("BestCertificate: the two certificates name different Θ")
 
     @property

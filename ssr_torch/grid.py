@@ -47,6 +47,20 @@ class Grid:
         if np.any(hi <= lo):
             d = int(np.nonzero(hi <= lo)[0][0])
             raise InputError("grid.hi", f"entry {d} ({hi[d]:g}) must exceed grid.lo[{d}] ({lo[d]:g})")
+        # cells must be representable: a finite extent, and widths of normal floats well above
+        # the spacing of the coordinates (else points cannot be told apart by cell)
+        with np.errstate(over="ignore", invalid="ignore"):
+            extent = hi - lo
+            width = extent / np.asarray(cells, dtype=np.float64)
+        scale = np.maximum(np.abs(lo), np.abs(hi))
+        narrow = ~np.isfinite(extent) | (width < np.finfo(np.float64).tiny) | \
+            (width < 64 * np.spacing(scale))
+        if np.any(narrow):
+            d = int(np.nonzero(narrow)[0][0])
+            raise InputError("grid.cells", f"axis {d}: cells of width {width[d]:.3g} on "
+                             f"[{lo[d]:.6g}, {hi[d]:.6g}] cannot be represented in float64 (the "
+                             "extent must be finite and a cell wider than 64 ulps of its "
+                             "coordinates)")
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
         object.__setattr__(self, "cells", cells)

@@ -217,7 +217,8 @@ def output_points(system, centres: torch.Tensor):
     mag = centres.to(torch.float64).abs() @ torch.as_tensor(np.abs(C), dtype=torch.float64,
                                                             device=centres.device).T
     r = float(torch.linalg.vector_norm(mag, dim=-1).max()) if mag.numel() else 0.0
-    return y, 2.0 * gamma * r  # ×2: the float64 evaluation of the bound itself
+    # ×2: the float64 evaluation of the bound itself; + k subnormal steps: underflow
+    return y, 2.0 * gamma * r + 2 * k * float(np.finfo(np.float64).smallest_subnormal)
 
 
 def _linear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionOptions, budget,

@@ -117,8 +117,12 @@ def validate(vcfg, certificate, controller):
 
 
 def _theta_set_record(ts) -> dict:
-    """The Θ a check drew from, for result.json: kind and bounding box."""
-    return {"kind": ts.kind, "lo": np.asarray(ts.lo).tolist(), "hi": np.asarray(ts.hi).tolist()}
+    """The Θ a check drew from, for result.json: kind and bounding box (an ellipsoid also its
+    centre, shape M and r², {θ : (θ − c)ᵀ M (θ − c) ≤ r²})."""
+    out = {"kind": ts.kind, "lo": np.asarray(ts.lo).tolist(), "hi": np.asarray(ts.hi).tolist()}
+    if ts.kind == "ellipsoid":
+        out.update(center=ts.center.tolist(), shape=ts.shape.tolist(), radius2=ts.radius2)
+    return out
 
 
 def apply_validation(summary: dict, report: dict) -> None:

@@ -21,3 +21,11 @@ def dtype(request):
     not torch.cuda.is_available(), reason="no GPU"))])
 def any_device(request):
     return torch.device(request.param)
+
+
+def pytest_configure(config):
+    """Under pytest-xdist each worker gets one torch thread: the workers share the cores."""
+    import os
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)

@@ -27,6 +27,7 @@ def coarse_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_coarse_case_study_outputs(coarse_run):
     res = json.loads((coarse_run / "result.json").read_text())
     for key in ["delta1", "delta2_max", "delta_max", "eps", "grid_cells", "n_states", "n_inputs",
@@ -66,6 +67,7 @@ def test_coarse_case_study_outputs(coarse_run):
     assert (coarse_run / "satisfaction.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_recording_holds_the_satisfaction_map(coarse_run):
     from rerun.chunk import RrdReader
 
@@ -132,6 +134,7 @@ def test_bad_input_on_the_command_line_gives_one_line_and_exit_2(tmp_path, overr
     assert_no_results(out)
 
 
+@pytest.mark.slow
 def test_sigint_writes_the_current_iterate(tmp_path):
 
     import time
@@ -166,6 +169,7 @@ def vdp_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_vanderpol_coarse_outputs(vdp_run):
     res = json.loads((vdp_run / "result.json").read_text())
     assert res["system"] == "vanderpol" and res["certified"] and res["delta1_certified"]
@@ -183,6 +187,7 @@ def test_vanderpol_coarse_outputs(vdp_run):
         assert (vdp_run / name).stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_vanderpol_pointwise_mode_is_labelled_uncertified(tmp_path, vdp_run):
     proc, out = run_app(tmp_path, "system=vanderpol", "grid.cells=[60,60]", "solver.backend=exact",
                         "abstraction.delta1_mode=pointwise", "tracking.enabled=false")
@@ -217,6 +222,7 @@ def validated_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_validation_in_the_run(validated_run):
     res = json.loads((validated_run / "result.json").read_text())
     v = res["validation"]
@@ -231,6 +237,7 @@ def test_validation_in_the_run(validated_run):
     assert "/satisfaction/trajectories" in paths and "/trajectories/dfa_state/0" in paths
 
 
+@pytest.mark.slow
 def test_ssr_validate_cli(validated_run, tmp_path):
     import shutil
 
@@ -249,6 +256,7 @@ def test_ssr_validate_cli(validated_run, tmp_path):
     assert proc.stderr.strip().startswith("ssr-validate: error: run_dir:") and "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow
 def test_theta_outside_needs_the_flag(tmp_path):
     proc, out = run_app(tmp_path, "grid.cells=[100,100]", "validate.enabled=true",
                         "validate.thetas=[[0.0,0.2]]")
@@ -257,6 +265,7 @@ def test_theta_outside_needs_the_flag(tmp_path):
     assert not (out / "result.json").exists()
 
 
+@pytest.mark.slow
 def test_sigint_before_the_iteration_is_one_line_and_130(tmp_path):
     """Van der Pol spends seconds on interval bounds before the iteration: interrupt there."""
 
@@ -280,6 +289,7 @@ def test_sigint_before_the_iteration_is_one_line_and_130(tmp_path):
     assert not (out / "result.json").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
 def test_a_signal_during_the_check_keeps_the_certificate(tmp_path, sig):
     """Issue 26 item 3: the certificate is written before the Monte Carlo check; SIGINT or
@@ -334,6 +344,7 @@ main()
 """
 
 
+@pytest.mark.slow
 def test_a_refuted_certificate_exits_3_and_says_so(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
@@ -373,6 +384,7 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
     assert err.field == "abstraction.method"
 
 
+@pytest.mark.slow
 def test_quantised_imdp_run_from_the_config(tmp_path):
     """abstraction.imdp_mean_quantum on Van der Pol: result.json names the lattice, the run's
     Monte Carlo check passes; a quantum per axis of the wrong length is refused naming the

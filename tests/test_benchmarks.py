@@ -76,6 +76,7 @@ def toy(n: int, theta_radius: float = 0.05):
     return system, regions
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", DIMS)
 @pytest.mark.parametrize("backend", ["exact", "conv", "dense"])
 def test_pipeline_and_monte_carlo_check_in_n_dimensions(n, backend):

@@ -197,3 +197,14 @@ def test_ssr_validate_checks_imdp_and_best_runs_as_the_run_did(tmp_path, method)
     assert code.value.code == 0
     again = json.loads((out / "result.json").read_text())["validation"]
     assert res["validation"]["checks"] > 0 and again == res["validation"]
+
+
+def test_same_set_tells_ellipsoids_with_one_bounding_box_apart():
+    """The review: two ellipsoids with the same box are not the same Θ."""
+    from ssr_torch.certificates import same_set
+
+    a = ParameterSet.ellipsoid([0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]], 1.0)
+    b = ParameterSet.ellipsoid([0.0, 0.0], [[1.0, 0.5], [0.5, 1.0]], 0.75)
+    assert np.allclose(a.lo, b.lo) and not same_set(a, b) and same_set(a, a)
+    box = ParameterSet.box([-1.0, -1.0], [1.0, 1.0])
+    assert same_set(box, ParameterSet.box([-1.0, -1.0], [1.0, 1.0])) and not same_set(a, box)

@@ -263,6 +263,7 @@ def test_relation_and_budget_hold_along_the_loop(feedback_case, tmp_path):
     assert torch.equal(a.u, b.u) and np.allclose(back.K, ab.stage2.K)
 
 
+@pytest.mark.slow
 def test_tradeoff_script(tmp_path):
     import json
     import subprocess

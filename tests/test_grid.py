@@ -3,6 +3,7 @@
 from fractions import Fraction
 
 import numpy as np
+import pytest
 import torch
 
 from ssr_torch.grid import Grid
@@ -44,3 +45,15 @@ def test_locate_far_outside_and_non_finite():
                       [float("nan"), 0.0], [2.0 ** 60, 2.0 ** 60], [0.05, 0.05]],
                      dtype=torch.float64)
     assert grid.locate(z).tolist() == [-1] * 6 + [5 * 10 + 5]
+
+
+@pytest.mark.parametrize("lo, hi, n", [(0.0, 4.94e-322, 7), (-1.7e308, 1.7e308, 5),
+                                       (1e16, 1e16 + 64, 32)])
+def test_grids_whose_cells_cannot_be_represented_are_refused(lo, hi, n):
+    """The review's degenerate grids: a subnormal width, an extent that overflows, cells
+    narrower than 64 ulps of their coordinates."""
+    from ssr_torch.errors import InputError
+
+    with pytest.raises(InputError) as err:
+        Grid([lo], [hi], [n])
+    assert err.value.field == "grid.cells"

@@ -278,6 +278,7 @@ def test_o_maximise_against_vertex_enumeration():
         assert abs(float(got) - best) < 1e-9
 
 
+@pytest.mark.slow
 def test_dual_levels_below_exact_and_tight_with_many_levels():
     system, grid, f, regions, ipa = linear_case(20)
     exact = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",

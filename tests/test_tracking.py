@@ -54,6 +54,7 @@ def test_vanderpol_config_overrides_solver_defaults():
     assert list(cfg.grid.cells) == [600, 600] and cfg.abstraction.eps2 == 0.1
 
 
+@pytest.mark.slow
 def test_multirun_writes_a_summary_and_survives_a_failing_job(tmp_path):
     sweep = tmp_path / "sweep"
     proc = subprocess.run(
@@ -101,6 +102,7 @@ def test_sweep_summary_rows_name_the_swept_level(tmp_path):
         == ["0.9", "0.99"]
 
 
+@pytest.mark.slow
 def test_batched_sweep_in_one_run(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
@@ -130,6 +132,7 @@ def test_batched_sweep_in_one_run(tmp_path):
     assert len(verts) == 100 * 100 and len(verts[0]) == 3
 
 
+@pytest.mark.slow
 def test_paper_figures_script_quick(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "paper_figures.py"),
                            "--quick", "--out", str(tmp_path)], capture_output=True, text=True,
@@ -140,6 +143,7 @@ def test_paper_figures_script_quick(tmp_path):
         assert (tmp_path / fig).stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_parallel_sweep_jobs_share_the_cores(tmp_path):
     """hydra/launcher=local (joblib, 2 jobs): each job gets cores // 2 torch threads."""
     import os
@@ -296,6 +300,7 @@ def test_plots_return_their_figure_and_leave_the_backend_alone(tmp_path):
     assert matplotlib.get_backend() == before
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_a_multirun_keeps_the_jobs_done(tmp_path):
     """Issue 26 item 3: SIGINT during a sweep's second job stops it at its next check (the
     value iteration), ends the sweep without a traceback, leaves no empty hydra file and

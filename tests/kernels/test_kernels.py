@@ -36,6 +36,7 @@ def scipy_matrix(g, means, sigma):
     return P
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("A", [np.eye(2) * 0.9, COUPLED], ids=["diagonal", "coupled"])
 def test_dense_rows_match_scipy(A, dtype):
     g, U, means, sigma = setup(A)
@@ -102,6 +103,7 @@ def test_unknown_backend_and_dense_limit():
     assert err.value.field == "solver.window_mass"
 
 
+@pytest.mark.slow
 def test_check_catches_a_wrong_kernel():
     """The scipy comparison has teeth: a kernel built with the wrong σ fails it."""
     g, U, means, sigma = setup(np.eye(2) * 0.9)

@@ -196,3 +196,19 @@ def test_planes_near_cell_edges_found_by_the_review(lo, hi, n, b, cell, initial,
         p = [Fraction(v) for v in point]
     inside = p[0] + p[1] <= Fraction(b)
     assert st != (NONE if inside else MUST), (st, inside)
+
+
+def test_output_rounding_bound_covers_underflow():
+    """The review: subnormal entries of C (the products underflow; the relative bound is 0)."""
+    from types import SimpleNamespace
+
+    from ssr_torch.pipeline import output_points
+
+    C = np.array([[1e-310, 1e-310, 3e-310]])
+    x = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, size=(500, 3)))
+    system = SimpleNamespace(C=C, output=lambda z: z @ torch.as_tensor(C).T)
+    y, r = output_points(system, x)
+    exact = [sum(Fraction(float(c)) * Fraction(float(v)) for c, v in zip(C[0], row))
+             for row in x.tolist()]
+    err = max(abs(Fraction(float(a)) - e) for a, e in zip(y[:, 0].tolist(), exact))
+    assert err > 0 and err <= Fraction(r)
