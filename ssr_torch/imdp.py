@@ -48,6 +48,7 @@ axis, S = ∏_d W_d listed successors per row, Q DFA states.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -70,6 +71,8 @@ __all__ = ["IntervalKernel", "ImdpSynthesis", "BestOf", "mean_boxes", "imdp_boun
            "cell_status", "imdp_successors", "initial_successors", "o_maximise", "imdp_value_iteration",
            "plan_backup", "BackupPlan", "mean_lattice",
            "synthesize_imdp", "imdp_abstraction", "best_of", "closed_loop"]
+
+log = logging.getLogger("ssr_torch")
 
 #: rows × successors × value vectors per block of the sort backup (elements of one temporary)
 SORT_BLOCK = 1 << 22
@@ -1408,14 +1411,23 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     t = time.perf_counter()
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
-    chosen = plan_backup(ab.kernel, dfa.n_active, method=method, levels=levels,
-                         memory_budget=memory_budget).method
+    plan = plan_backup(ab.kernel, dfa.n_active, method=method, levels=levels,
+                       memory_budget=memory_budget)
+    chosen = plan.method
+    log.info("interval MDP: %d cells × %d inputs × %d active DFA states, windows %s (%d "
+             "successors a row); backup %s; bounds in %.1f s; value iteration starts",
+             ab.kernel.n_cells, ab.kernel.n_inputs, dfa.n_active, list(ab.kernel.window),
+             ab.kernel.successors_per_row, chosen, seconds["bounds"])
     sol = imdp_value_iteration(ab.kernel, ab.successors, acc, initial=dfa.initial,
                                sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
                                levels=levels, progress=progress, callback=callback,
                                memory_budget=memory_budget,
                                initial_successors=ab.initial_successors)
     seconds["value_iteration"] = time.perf_counter() - t
+    log.info("interval MDP: %d sweeps in %.1f s (%.3g s a sweep), residual %.2e%s",
+             sol.iterations, seconds["value_iteration"],
+             seconds["value_iteration"] / max(1, sol.iterations), sol.residual,
+             ", interrupted" if sol.interrupted else "")
     return dataclasses.replace(ab, solution=sol, method=chosen, seconds=seconds,
                                levels=sol.levels or int(levels))
 
@@ -1435,6 +1447,8 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
     seconds: Dict[str, float] = {}
     t = time.perf_counter()
     dfa = spec_dfa(formula, regions)
+    log.info("interval MDP: exact cell letters and transition bounds of %d cells",
+             grid.n_cells)
     U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
         else np.asarray(inputs, dtype=np.float64)
     succ = imdp_successors(system, grid, regions, dfa)

@@ -270,10 +270,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     if interrupted:
         log.warning("interrupted after %d sweeps: the stored iterate is still a sound lower bound "
                     "(converged: false)", sol.iterations)
+    both = (f" (SSR mean {summary['satisfaction_ssr_mean']:.4f}, IMDP mean "
+            f"{summary['satisfaction_imdp_mean']:.4f} after {summary['imdp_iterations']} sweeps, "
+            f"residual {summary['imdp_residual']:.2e})") if method == "best" else ""
     log.info("S max %.4f mean %.4f (%s) after %d sweeps (residual %.2e, converged %s) in "
-             "%.2f s", summary["satisfaction_max"], summary["satisfaction_mean"],
+             "%.2f s%s", summary["satisfaction_max"], summary["satisfaction_mean"],
              "certified" if summary["certified"] else "NOT certified", sol.iterations,
-             sol.residual, sol.converged, seconds["total"])
+             sol.residual, sol.converged, seconds["total"], both)
     return summary
 
 

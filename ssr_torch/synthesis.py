@@ -160,7 +160,7 @@ def _iterate(step, V, active: bool, tol: float, max_iter: int, progress, callbac
     the SSR and IMDP solvers); appends each residual. Returns (V, sweeps, converged,
     interrupted)."""
     it, converged = 0, False
-    with stop_on_signals() as stop, _progress(max_iter, progress) as bar:
+    with stop_on_signals() as stop, _progress(max_iter, progress, len(residuals)) as bar:
         while active and it < max_iter and not stop["set"]:
             best = step(V)
             res = float((best - V).abs_().max())
@@ -177,24 +177,39 @@ def _iterate(step, V, active: bool, tol: float, max_iter: int, progress, callbac
     return V, it, converged, interrupted
 
 
-def _progress(max_iter: int, show: Optional[bool]):
+def _progress(max_iter: int, show: Optional[bool], done: int = 0):
+    """The sweep counter; ``done`` sweeps of an iteration continued in chunks count already."""
     from tqdm.auto import tqdm  # a widget in Jupyter, text in a terminal
 
     if show is None:
         show = sys.stderr.isatty()
-    return tqdm(total=None, disable=not show, desc="value iteration", unit="sweep", leave=False)
+    return tqdm(total=None, initial=done, disable=not show, desc="value iteration",
+                unit="sweep", leave=False)
+
+
+#: sweeps over which :func:`_advance` fits the residual's decay
+DECAY_WINDOW = 50
 
 
 def _advance(bar, residuals: list, tol: float, max_iter: int) -> None:
-    """One sweep done; size the bar by the sweeps the residual's geometric decay predicts."""
+    """One sweep done; size the bar by the sweeps that the residual's geometric decay predicts,
+    fitted by least squares to log residual over the last :data:`DECAY_WINDOW` sweeps (one
+    ratio of two sweeps made the total jump)."""
     bar.update(1)
     res = residuals[-1]
     bar.set_postfix(residual=f"{res:.2e}")
-    if len(residuals) >= 2 and 0 < res < residuals[-2] and tol > 0:
-        ratio = res / residuals[-2]
-        left = math.log(tol / res) / math.log(ratio) if res > tol else 0.0
-        bar.total = min(max_iter, len(residuals) + max(0, math.ceil(left)))
-        bar.refresh()
+    window = [r for r in residuals[-DECAY_WINDOW:] if r > 0]
+    if len(window) >= 3 and res > 0 and tol > 0:
+        n = len(window)
+        xs = range(n)
+        ys = [math.log(r) for r in window]
+        mx, my = (n - 1) / 2, sum(ys) / n
+        slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
+        if slope < 0:
+            level = my + slope * (n - 1 - mx)  # the fitted log residual now
+            left = (math.log(tol) - level) / slope if level > math.log(tol) else 0.0
+            bar.total = min(max_iter, len(residuals) + max(0, math.ceil(left)))
+            bar.refresh()
 
 
 def robust_value_iteration(

@@ -283,3 +283,25 @@ def test_worst_successor_is_the_masked_min(with_start):
     got = _worst_successor(succ, vt, start=start)
     assert got.shape == (B, Qs, N) and torch.equal(got, want)
     assert bool((got[:, 1] == (start[1] if with_start else 2.0)).all())
+
+
+def test_progress_total_is_steady_and_continues_across_chunks(capsys):
+    """Issue 26 item 6: the predicted number of sweeps follows the residual's decay over a
+    window (not one noisy ratio, whose total jumped between 24 and 100), and an iteration run
+    in chunks (the IMDP's stall detection) continues its count."""
+    import math
+
+    from ssr_torch.synthesis import _advance, _progress
+
+    rng = np.random.default_rng(0)
+    want = math.log(1e-6) / math.log(0.95)  # sweeps to reach tol at a decay of 0.95
+    res, totals = [], []
+    with _progress(10_000, True) as bar:
+        for i in range(200):
+            res.append(0.95 ** i * (1 + 0.3 * rng.random()))
+            _advance(bar, res, 1e-6, 10_000)
+            totals.append(bar.total)
+    assert all(abs(t - want) < 0.1 * want for t in totals[40:]), totals[40:]
+    with _progress(10_000, True, done=200) as bar:
+        assert bar.n == 200
+    capsys.readouterr()
