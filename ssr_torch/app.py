@@ -59,7 +59,8 @@ def _hydra_main(cfg: DictConfig) -> None:
         if stop_requested():  # Ctrl-C or SIGTERM: no further job; the summary of those done
             summarise(Path(hc.sweep.dir), stopped=True)
         return
-    if summary.get("interrupted") or summary.get("validation", {}).get("interrupted"):
+    check = summary.get("validation", {})
+    if summary.get("interrupted") or check.get("interrupted") or check.get("sweep_interrupted"):
         print("ssr-synth: interrupted; the results written are sound (see result.json: "
               "interrupted, validation.interrupted)", file=sys.stderr)
         sys.exit(EXIT_INTERRUPTED)

@@ -261,8 +261,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             if b:
                 report = validate(cfg.validate, certificates[b], controllers[b])[0]
             apply_validation(s_b, report)
-        if report.get("interrupted"):
-            summary["validation"]["interrupted"] = True
+        if report.get("interrupted") and not summary["validation"].get("interrupted"):
+            # a later set's check was stopped (those after it were not run)
+            summary["validation"]["sweep_interrupted"] = True
         seconds["validation"] = time.perf_counter() - t
         sweep_list()
     _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, title, maps,
@@ -296,7 +297,7 @@ def _not_certified(summary: dict) -> str:
 
 def _sweep_levels(cfg, records):
     """(result key, values) of a batched sweep: over box radii (``sweep.theta_radii``) or over
-    the confidence levels of a learned Θ (``system.theta_confidence=[…]``); none: ("", [])."""
+    the confidence levels of a learned Θ (``system.theta_confidence=[…]``); none: no values."""
     radii = plain(cfg.sweep.theta_radii) or []
     if radii:
         return "theta_radius", radii
