@@ -188,6 +188,31 @@ def _check_key(key: str, known: Sequence[str]) -> None:
     raise InputError(key, f"unknown configuration key{hint} (README: Configuration)")
 
 
+def _groups() -> dict:
+    """The config groups of ``conf/`` (not hydra's): name → the options (file names)."""
+    root = Path(CONF_DIR)
+    return {d.name: sorted(p.stem for p in d.glob("*.yaml")) for d in root.iterdir()
+            if d.is_dir() and d.name != "hydra"}
+
+
+def _check_group(key: str, value: str) -> None:
+    """``key=value`` without a dot: ``key`` must be a config group and each value (a sweep's
+    comma list) one of its options; hydra's sweep functions (choice(…), glob(…)) pass."""
+    groups = _groups()
+    if key not in groups:
+        near = difflib.get_close_matches(key, list(groups), n=1, cutoff=0.6)
+        hint = f"; did you mean {near[0]}=…?" if near else ""
+        raise InputError(key, f"unknown configuration group or key{hint} (groups: "
+                         f"{', '.join(sorted(groups))}; README: Configuration)")
+    if "(" in value:
+        return
+    for v in (x.strip() for x in value.split(",")):
+        if v not in groups[key]:
+            near = difflib.get_close_matches(v, groups[key], n=1, cutoff=0.6)
+            hint = f"; did you mean {key}={near[0]}?" if near else ""
+            raise InputError(key, f"{v!r} is not one of {', '.join(groups[key])}{hint}")
+
+
 def check_overrides(overrides: Sequence[str]) -> List[str]:
     """Validate command-line overrides against the schema; return them as hydra should see them.
 
@@ -195,7 +220,9 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
       typo such as ``+grid.cell=…`` would otherwise run the default grid silently).
     * ``spec.regions=…`` and ``system.params=…`` (also with ``+``) replace the mapping instead
       of merging into the case study's; ``spec.regions.NAME=…`` adds or replaces one region.
-    * Group choices (``system=vanderpol``), ``hydra.*`` and flags pass through unchanged.
+    * Group choices (``system=vanderpol``) must name a group and one of its options (a typo
+      such as ``sytem=…`` or ``system=vanderpl`` gets one line and the nearest name);
+      ``hydra.*`` and flags pass through unchanged.
 
     Raises:
         InputError: naming the key and the nearest valid one.
@@ -213,8 +240,13 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
         if not eq and not key.startswith("~"):
             out.append(arg)
             continue
-        if bare.startswith("hydra") or "/" in bare or "." not in bare:
-            out.append(arg)  # hydra's own settings, config groups (system=…, hydra/launcher=…)
+        if bare.startswith("hydra") or "/" in bare:
+            out.append(arg)  # hydra's own settings and groups (hydra/launcher=…)
+            continue
+        if "." not in bare:
+            if bare in _groups() or bare not in known:  # a group (system=…): one of its files
+                _check_group(bare, value)
+            out.append(arg)
             continue
         _check_key(bare, known)
         if bare in _FREE_MAPPINGS and eq and not key.startswith("~"):

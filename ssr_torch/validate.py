@@ -202,13 +202,21 @@ def main(argv=None) -> None:
                 raise InputError("run_dir", f"{run_dir} is not a complete ssr-synth run: "
                                  f"{need.name} is missing")
         cfg = OmegaConf.load(cfg_path)
+        from .config import _check_key, _schema_keys
+
+        known = _schema_keys()
         for o in args.overrides:
             if not o.startswith("validate."):
                 raise InputError(o.split("=")[0], "only validate.* may be overridden here")
             key, _, val = o.partition("=")
+            _check_key(key, known)  # a typo such as validate.trajectoriez would be ignored
             OmegaConf.update(cfg, key, OmegaConf.create({"v": val})["v"] if val else None,
                              force_add=True)
-        result = json.loads((run_dir / "result.json").read_text())
+        try:
+            result = json.loads((run_dir / "result.json").read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise InputError("run_dir", f"{run_dir / 'result.json'} is not valid JSON ({err}): "
+                             "synthesize again") from None
         from . import __version__
 
         if result.get("version") != __version__:

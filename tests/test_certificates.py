@@ -208,3 +208,26 @@ def test_same_set_tells_ellipsoids_with_one_bounding_box_apart():
     assert np.allclose(a.lo, b.lo) and not same_set(a, b) and same_set(a, a)
     box = ParameterSet.box([-1.0, -1.0], [1.0, 1.0])
     assert same_set(box, ParameterSet.box([-1.0, -1.0], [1.0, 1.0])) and not same_set(a, box)
+
+
+def test_ssr_validate_refuses_typos_and_a_corrupted_result(tmp_path, capsys):
+    """Issue 26 (minor): ``validate.trajectoriez=10`` was ignored, a corrupted result.json gave a
+    traceback; both are one line and exit 2 now."""
+    from omegaconf import OmegaConf
+
+    from ssr_torch.validate import main
+
+    out = tmp_path / "run"
+    cfg = compose_config(["grid.cells=[20,20]", *QUIET])
+    run(cfg, out)
+    (out / ".hydra").mkdir()
+    OmegaConf.save(cfg, out / ".hydra" / "config.yaml")
+    with pytest.raises(SystemExit) as code:
+        main([str(out), "validate.trajectoriez=10"])
+    assert code.value.code == 2
+    assert "did you mean validate.trajectories" in capsys.readouterr().err
+    (out / "result.json").write_text("{not json")
+    with pytest.raises(SystemExit) as code:
+        main([str(out)])
+    err = capsys.readouterr().err
+    assert code.value.code == 2 and "not valid JSON" in err and "Traceback" not in err

@@ -56,3 +56,22 @@ def test_the_system_kind_is_explicit():
         with pytest.raises(InputError) as err:
             system_from_config(compose_config(overrides))
         assert err.value.field == field
+
+
+@pytest.mark.parametrize("override, nearest", [
+    ("sytem=vanderpol", "system=…"), ("system=vanderpl", "system=vanderpol"),
+    ("system=linear,vanderpl", "system=vanderpol")])
+def test_group_typos_are_one_line_with_the_nearest_name(override, nearest):
+    """Issue 26 (minor): a config group typo, or an option the group lacks, was hydra's
+    multi-line error and exit 1."""
+    with pytest.raises(InputError) as err:
+        check_overrides([override])
+    assert err.value.field == override.split("=")[0]
+    assert f"did you mean {nearest}" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_group_choices_that_exist_pass():
+    assert check_overrides(["system=bas4"]) == ["system=bas4"]
+    assert check_overrides(["-m", "system=linear,vanderpol"]) == ["-m", "system=linear,vanderpol"]
+    assert check_overrides(["system=choice(linear,vanderpol)"]) == \
+        ["system=choice(linear,vanderpol)"]
