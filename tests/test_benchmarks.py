@@ -305,6 +305,7 @@ def test_anaesthesia_model_is_the_published_matrices_and_certified(tmp_path):
 
 # --- SSR vs IMDP side by side (issue 14 item 4) ----------------------------------------------
 
+@pytest.mark.slow
 def test_compare_methods_best_of_is_the_pointwise_max_and_failures_are_kept(tmp_path):
     """experiments/compare_methods.py at a tiny size, in-process: the best-of mean and shares
     recomputed from the saved maps (pointwise max; every cell counted once), each map sound-
@@ -349,6 +350,7 @@ def test_compare_methods_best_of_is_the_pointwise_max_and_failures_are_kept(tmp_
     assert (out / "compare_linear.png").stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_compare_methods_mean_lattice_is_the_same_step_on_every_grid(tmp_path):
     """--imdp-mean-lattice STEP gives the IMDP rows abstraction.imdp_mean_quantum = STEP / cell
     width (Van der Pol, [−3, 3]²: 0.03 is 1, 2, 3 cells at 200², 400², 600²), recorded in the

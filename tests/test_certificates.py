@@ -171,8 +171,14 @@ def test_validate_thetas_outside_every_swept_set_is_refused(tmp_path):
 
 
 def test_best_certificate_refuses_two_different_thetas():
-    r1 = _imdp_map(["grid.cells=[20,20]"], ParameterSet.box([-0.1, -0.1], [0.1, 0.1]))
-    r2 = _imdp_map(["grid.cells=[20,20]"], ParameterSet.box([-0.2, -0.2], [0.2, 0.2]))
+    from ssr_torch.imdp import imdp_abstraction
+
+    cfg = compose_config(["grid.cells=[20,20]"])
+    grid = Grid([-10.0, -10.0], [10.0, 10.0], [20, 20])
+    regions = make_regions(plain(cfg.spec.regions), 2)
+    r1, r2 = (imdp_abstraction(dataclasses.replace(system_from_config(cfg),
+                                                   theta_set=ParameterSet.box([-r, -r], [r, r])),
+                               grid, cfg.spec.formula, regions) for r in (0.1, 0.2))
     with pytest.raises(ValueError):
         BestCertificate(ImdpCertificate(r1), ImdpCertificate(r2), np.zeros(400, bool))
 

@@ -335,6 +335,7 @@ def test_nonlinear_feedback_bounds_are_sound_and_within_budget():
     assert err.value.field == "abstraction.interface"
 
 
+@pytest.mark.slow
 def test_vanderpol_feedback_closed_loop():
     s = vanderpol_system()
     regions = make_regions({"p1": {"lo": [-3, -3], "hi": [3, 3]},

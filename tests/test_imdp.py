@@ -445,6 +445,7 @@ def test_storm_export_of_a_kept_kernel_is_a_lower_bound(tmp_path):
     assert (storm[: len(v_kept)] <= v_kept + 1e-9).all()
 
 
+@pytest.mark.slow
 def test_storm_catches_a_wrong_kernel(tmp_path):
     """Storm on the IMDP for Θ = [−0.09, 0.09]² disagrees with our iteration for Θ = {0}."""
     from ssr_torch.storm import export_imdp_drn, storm_imdp_values

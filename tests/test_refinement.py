@@ -166,6 +166,7 @@ def test_outside_its_domain_the_controller_says_so(linear_case):
     assert ctl.cell[1] == -1 and ctl.out_of_domain[1]
 
 
+@pytest.mark.slow
 def test_full_covariance_by_whitening():
     """Σ with correlation (DESIGN §2): δ1 is the closed form and the Monte Carlo check passes,
     simulated on the plant in its own coordinates x (the controller maps x to z = L⁻¹x)."""
