@@ -231,7 +231,8 @@ def imdp_worker(cfg: dict) -> dict:
     their ratio (issue 14's target: IMDP within 10× of SSR), sweeps and S means."""
     from ssr_torch.builders import abstraction_from_config, plain
     from ssr_torch.config import compose_config
-    from ssr_torch.imdp import imdp_bounds, imdp_successors, imdp_value_iteration, plan_backup
+    from ssr_torch.imdp import (imdp_bounds, imdp_successors, imdp_value_iteration, initial_successors,
+                                 plan_backup)
     from ssr_torch.grid import Grid, input_levels
     from ssr_torch.pipeline import synthesize
     from ssr_torch.options import SolverOptions
@@ -255,6 +256,7 @@ def imdp_worker(cfg: dict) -> dict:
     t = time.perf_counter()
     dfa = spec_dfa(conf.spec.formula, regions)
     succ = imdp_successors(system, grid, regions, dfa)
+    first = initial_successors(system, grid, regions, dfa)  # the letters of x0 (edges included)
     U = input_levels(system.input_lo, system.input_hi, plain(conf.grid.inputs_per_axis))
     kernel = imdp_bounds(system, grid, U, window_mass=solver.window_mass)
     imdp_build = time.perf_counter() - t
@@ -265,7 +267,8 @@ def imdp_worker(cfg: dict) -> dict:
                                    initial=dfa.initial, sink=dfa.sink, tol=solver.tol,
                                    max_iter=int(solver.max_iter),
                                    method=conf.abstraction.imdp_method,
-                                   levels=int(conf.abstraction.imdp_levels), progress=False)
+                                   levels=int(conf.abstraction.imdp_levels), progress=False,
+                                   initial_successors=first)
         imdp_t.append(time.perf_counter() - t)
     s_ssr, s_imdp = statistics.median(ssr_t), statistics.median(imdp_t)
     method = plan_backup(kernel, dfa.n_active, method=conf.abstraction.imdp_method,
