@@ -231,8 +231,8 @@ def imdp_worker(cfg: dict) -> dict:
     their ratio (issue 14's target: IMDP within 10× of SSR), sweeps and S means."""
     from ssr_torch.builders import abstraction_from_config, plain
     from ssr_torch.config import compose_config
-    from ssr_torch.imdp import (imdp_bounds, imdp_successors, imdp_value_iteration, initial_successors,
-                                 plan_backup)
+    from ssr_torch.imdp import (imdp_bounds, imdp_successors, imdp_value_iteration,
+                                 initial_successors, plan_backup)
     from ssr_torch.grid import Grid, input_levels
     from ssr_torch.pipeline import synthesize
     from ssr_torch.options import SolverOptions

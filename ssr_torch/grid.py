@@ -111,9 +111,9 @@ class Grid:
             LongTensor [...]. Cells are half open [e_k, e_{k+1}) between the
             :meth:`exact_edges`, except the last one along each axis, which is closed so that X
             itself is covered; decided exactly (float64, and rational arithmetic for the points
-            within 10⁻¹² (1 + t) cell widths of an edge, t the point's index coordinate). So a point lies in the cell it is assigned
-            to, which the labels of initial states rely on
-            (:func:`ssr_torch.spec.cells.cell_status` with ``initial=True``).
+            within 10⁻¹² (1 + t) cell widths of an edge, t the point's index coordinate). So a
+            point lies in the cell it is assigned to, which the labels of initial states rely
+            on (:func:`ssr_torch.spec.cells.cell_status` with ``initial=True``).
         """
         z64 = z.to(torch.float64)
         flat = torch.zeros(z.shape[:-1], dtype=torch.long, device=z.device)
@@ -123,7 +123,7 @@ class Grid:
             zd = z64[..., d]
             t = (zd - lo) / float(self.width[d])
             k = torch.floor(t).long()
-            # |t − t*| ≤ 3u·|t| (one rounding each of z − lo, h and the quotient)
+            # |t − t*| ≤ 4u·|t| (z − lo, hi − lo, its division by n and the quotient)
             near = ((t - torch.round(t)).abs() < 1e-12 * (1.0 + t.abs())) & (t > -1) & (t < n + 1)
             if bool(near.any()):  # within rounding of an edge: decide in rationals
                 where = torch.nonzero(near, as_tuple=True)
