@@ -21,12 +21,24 @@ from .spec import make_regions
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
 __all__ = ["system_from_config", "uncertainty_from_config", "abstraction_from_config",
-           "imdp_from_config", "theta_set_from_config", "plain"]
+           "imdp_from_config", "theta_set_from_config", "grid_from_config",
+           "regions_from_config", "plain"]
 
 
 def plain(node):
     """A config node as plain Python containers (other values unchanged)."""
     return OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else node
+
+
+def grid_from_config(cfg) -> Grid:
+    """The state grid of ``grid.lo``, ``grid.hi``, ``grid.cells``."""
+    return Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+
+
+def regions_from_config(cfg, output_dim: int) -> dict:
+    """The regions of ``spec.regions`` (name → :class:`~ssr_torch.spec.Box` or
+    :class:`~ssr_torch.spec.Polytope`) in an output space of ``output_dim``."""
+    return make_regions(plain(cfg.spec.regions) or {}, output_dim)
 
 
 def theta_set_from_config(s, radius=None) -> ParameterSet:
@@ -129,8 +141,8 @@ def abstraction_from_config(cfg):
     around θ0), solved together by the batched value iteration.
     """
     system, theta_sets, records = uncertainty_from_config(cfg)
-    grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
-    regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
+    grid = grid_from_config(cfg)
+    regions = regions_from_config(cfg, system.output_dim)
     solver = SolverOptions(**plain(cfg.solver))
     abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
                                     inputs_per_axis=plain(cfg.grid.inputs_per_axis),

@@ -17,16 +17,16 @@ import torch
 from omegaconf import DictConfig
 
 from . import __version__, tracking
-from .builders import abstraction_from_config, imdp_from_config, plain, uncertainty_from_config
+from .builders import (abstraction_from_config, grid_from_config, imdp_from_config, plain,
+                       regions_from_config, uncertainty_from_config)
 from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
-from .grid import Grid
 from .imdp import mean_lattice
 from .diagnostics import label_warnings, limits, zero_map_warning
 from .errors import InputError
 from .pipeline import SolverOptions, synthesize
 from .refinement import BestOfController
 from .results import staged_outputs, write_json
-from .spec import make_regions, parse
+from .spec import parse
 from .validate import apply_validation, validate, validation_thetas
 
 __all__ = ["run", "SWEEP_KEYS"]
@@ -142,12 +142,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         raise InputError("validate.horizon", f"must be a positive integer, got "
                          f"{cfg.validate.horizon}")
     if method in ("imdp", "best"):  # before any solve (best: the SSR one runs first)
-        mean_lattice(Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells)),
-                     plain(cfg.abstraction.imdp_mean_quantum))
+        grid = grid_from_config(cfg)
+        mean_lattice(grid, plain(cfg.abstraction.imdp_mean_quantum))
     if method == "imdp":
         system, theta_sets, records = uncertainty_from_config(cfg)
-        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
-        regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
+        regions = regions_from_config(cfg, system.output_dim)
         sets = list(theta_sets or [system.theta_set])
         if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
             _check_validation_thetas(cfg.validate, system, sets)

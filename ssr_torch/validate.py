@@ -145,21 +145,18 @@ def saved_certificate(cfg, result: dict, run_dir: Path):
     """
     import dataclasses
 
-    from .builders import (abstraction_from_config, imdp_from_config, plain,
-                           uncertainty_from_config)
+    from .builders import (abstraction_from_config, grid_from_config, imdp_from_config, plain,
+                           regions_from_config, uncertainty_from_config)
     from .certificates import BestCertificate, ImdpCertificate
-    from .grid import Grid
     from .options import SolverOptions
     from .refinement import BestOfController
-    from .spec import make_regions
 
     method = cfg.abstraction.get("method", "ssr")
     solver = SolverOptions(**plain(cfg.solver))
 
     def imdp_half(system):
-        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
-        regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
-        ab = imdp_from_config(cfg, system, grid, regions, solver, solve=False,
+        ab = imdp_from_config(cfg, system, grid_from_config(cfg),
+                              regions_from_config(cfg, system.output_dim), solver, solve=False,
                               method=result.get("imdp_method"), levels=result.get("imdp_levels"))
         return ImdpCertificate(ab)
 
@@ -202,14 +199,14 @@ def main(argv=None) -> None:
                 raise InputError("run_dir", f"{run_dir} is not a complete ssr-synth run: "
                                  f"{need.name} is missing")
         cfg = OmegaConf.load(cfg_path)
-        from .config import _check_key, _schema_keys
+        from .config import check_overrides
 
-        known = _schema_keys()
         for o in args.overrides:
             if not o.startswith("validate."):
                 raise InputError(o.split("=")[0], "only validate.* may be overridden here")
+        check_overrides(args.overrides)  # a typo such as validate.trajectoriez: its nearest key
+        for o in args.overrides:
             key, _, val = o.partition("=")
-            _check_key(key, known)  # a typo such as validate.trajectoriez would be ignored
             OmegaConf.update(cfg, key, OmegaConf.create({"v": val})["v"] if val else None,
                              force_add=True)
         try:

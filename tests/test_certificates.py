@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 
 from ssr_torch import compose_config, run
-from ssr_torch.builders import plain, system_from_config, uncertainty_from_config
+from ssr_torch.builders import (grid_from_config, regions_from_config,
+                                system_from_config, uncertainty_from_config)
 from ssr_torch.certificates import BestCertificate, ImdpCertificate
-from ssr_torch.grid import Grid
 from ssr_torch.imdp import synthesize_imdp
 from ssr_torch.learn import simulate_transitions, write_transitions
 from ssr_torch.refinement import Controller, monte_carlo_check
-from ssr_torch.spec import make_regions
 from ssr_torch.systems import ParameterSet
 
 THETA_STAR = (0.0, 2.0)  # far outside the linear case study's placeholder Θ = [−0.09, 0.09]²
@@ -42,8 +41,7 @@ def _imdp_map(overrides, theta_set):
     system = system_from_config(cfg)
     theta0 = theta_set.center if theta_set.kind == "ellipsoid" else system.theta0
     system = dataclasses.replace(system, theta_set=theta_set, theta0=theta0)
-    grid = Grid(list(cfg.grid.lo), list(cfg.grid.hi), list(cfg.grid.cells))
-    regions = make_regions(plain(cfg.spec.regions), 2)
+    grid, regions = grid_from_config(cfg), regions_from_config(cfg, 2)
     r = synthesize_imdp(system, grid, cfg.spec.formula, regions,
                         inputs_per_axis=cfg.grid.inputs_per_axis, progress=False)
     return r
@@ -54,7 +52,7 @@ def test_the_check_at_theta_star_refutes_a_certificate_for_the_wrong_theta():
     placeholder Θ = [−0.09, 0.09]², run at the true θ* = (0, 2), is refuted by Monte Carlo."""
     cfg = compose_config(["grid.cells=[40,40]"])
     r = _imdp_map(["grid.cells=[40,40]"], system_from_config(cfg).theta_set)
-    regions = make_regions(plain(cfg.spec.regions), 2)
+    regions = regions_from_config(cfg, 2)
     cert = ImdpCertificate(r)
     ctl = cert.controller(cfg.spec.formula, regions)
     bound = cert.horizon_bound(ctl, 25)
@@ -149,6 +147,7 @@ def test_ssr_sweep_checks_every_radius_against_its_own_set(tmp_path):
     radii = [0.0, 0.5]
     res = run(compose_config(["grid.cells=[100,100]", *QUIET, f"sweep.theta_radii={radii}"]
                              + CHECK), tmp_path / "ssr")
+    assert [s["theta_radius"] for s in res["sweep"]] == radii
     for b, r in enumerate(radii):
         s_b = json.loads((tmp_path / "ssr" / f"theta_{b:02d}" / "result.json").read_text())
         assert s_b["validation"]["theta_set"]["hi"] == [r, r]
@@ -174,8 +173,7 @@ def test_best_certificate_refuses_two_different_thetas():
     from ssr_torch.imdp import imdp_abstraction
 
     cfg = compose_config(["grid.cells=[20,20]"])
-    grid = Grid([-10.0, -10.0], [10.0, 10.0], [20, 20])
-    regions = make_regions(plain(cfg.spec.regions), 2)
+    grid, regions = grid_from_config(cfg), regions_from_config(cfg, 2)
     r1, r2 = (imdp_abstraction(dataclasses.replace(system_from_config(cfg),
                                                    theta_set=ParameterSet.box([-r, -r], [r, r])),
                                grid, cfg.spec.formula, regions) for r in (0.1, 0.2))
