@@ -27,7 +27,7 @@ from .pipeline import SolverOptions, synthesize
 from .refinement import BestOfController
 from .results import staged_outputs, write_json
 from .spec import parse
-from .validate import apply_validation, validate, validation_thetas
+from .validate import apply_validation, check_validation_thetas, validate
 
 __all__ = ["run", "SWEEP_KEYS"]
 
@@ -149,7 +149,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         regions = regions_from_config(cfg, system.output_dim)
         sets = list(theta_sets or [system.theta_set])
         if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
-            _check_validation_thetas(cfg.validate, system, sets)
+            check_validation_thetas(cfg.validate, system, sets)
         per_set, certificates, seconds = [], [], {}
         for b, th in enumerate(sets):
             if len(sets) > 1:
@@ -157,8 +157,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                          np.asarray(th.lo).tolist(), np.asarray(th.hi).tolist())
             imdp = imdp_from_config(cfg, dataclasses.replace(system, theta_set=th), grid,
                                     regions, solver)
-            for k, v in imdp.seconds.items():
-                seconds[k] = seconds.get(k, 0.0) + v
+            _add_seconds(seconds, imdp.seconds)
             s_b, arr_b = _imdp_summary(cfg, imdp, imdp.solution)
             if records:
                 s_b["theta_learned"] = records[b]
@@ -186,7 +185,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                   abstraction.dfa.aps, regions, abstraction.eps):
             log.warning(msg)
         if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
-            _check_validation_thetas(cfg.validate, system, abstraction.theta_sets)
+            check_validation_thetas(cfg.validate, system, abstraction.theta_sets)
         result = synthesize(abstraction, solver)
         sol = result.solution
         residuals, interrupted = sol.residuals, sol.interrupted
@@ -221,8 +220,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         if method == "best":  # both certificates, each for its own Θ; per x0 the higher one
             for b, ssr_b in enumerate(certificates):
                 imdp = imdp_from_config(cfg, ssr_b.plant, grid, regions, solver)
-                for k, v in imdp.seconds.items():
-                    seconds[f"imdp_{k}"] = seconds.get(f"imdp_{k}", 0.0) + v
+                _add_seconds(seconds, imdp.seconds, "imdp_")
                 s_b, arr_b = per_set[b]
                 use_imdp = _best_of(cfg, s_b, arr_b, imdp, grid, abstraction.to_grid)
                 certificates[b] = BestCertificate(ssr_b, ImdpCertificate(imdp), use_imdp)
@@ -305,19 +303,10 @@ def _sweep_levels(cfg, records):
     return "theta_radius", []
 
 
-def _check_validation_thetas(vcfg, system, sets) -> None:
-    """Refuse bad ``validate.thetas`` before any solve: each must have Θ's dimension and lie in
-    at least one certified set (unless ``validate.allow_outside``)."""
-    validation_thetas(vcfg, system, refuse_outside=False)
-    if vcfg.thetas is None or vcfg.allow_outside:
-        return
-    sets = list(sets) or [system.theta_set]
-    for t in vcfg.thetas:
-        t = np.asarray(plain(t), dtype=float)
-        if not any(ts.contains(t) for ts in sets):
-            raise InputError("validate.thetas", f"{t.tolist()} is outside every Θ certified "
-                             "here: no certificate covers it (set validate.allow_outside=true "
-                             "to simulate anyway)")
+def _add_seconds(total: dict, more: dict, prefix: str = "") -> None:
+    """Add one certificate's seconds per stage to the run's (a sweep sums its sets)."""
+    for k, v in more.items():
+        total[prefix + k] = total.get(prefix + k, 0.0) + v
 
 
 def _best_of(cfg, summary, arrays, imdp, grid, to_grid) -> np.ndarray:

@@ -23,7 +23,8 @@ from .interrupts import stop_on_signals
 from .certificates import SsrCertificate
 from .refinement import Controller, monte_carlo_check, sample_thetas, simulate
 
-__all__ = ["validation_thetas", "validate", "apply_validation", "saved_certificate", "main"]
+__all__ = ["validation_thetas", "check_validation_thetas", "validate", "apply_validation",
+           "saved_certificate", "main"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -53,6 +54,27 @@ def validation_thetas(vcfg, system, refuse_outside: bool = True):
     thetas += extra
     inside = [True] * (len(thetas) - len(extra)) + [bool(ts.contains(t)) for t in extra]
     return np.array(thetas, dtype=float).reshape(len(thetas), ts.dim), inside
+
+
+def check_validation_thetas(vcfg, system, sets) -> None:
+    """Refuse bad ``validate.thetas`` before any solve: each must have Θ's dimension and lie in
+    at least one of the certified ``sets`` (unless ``validate.allow_outside``).
+
+    Args:
+        vcfg: the ``validate`` config node.
+        system: the plant (its Θ when ``sets`` is empty).
+        sets: the Θ the run certifies.
+    """
+    validation_thetas(vcfg, system, refuse_outside=False)
+    if vcfg.thetas is None or vcfg.allow_outside:
+        return
+    sets = list(sets) or [system.theta_set]
+    for t in vcfg.thetas:
+        t = np.asarray(t, dtype=float)
+        if not any(ts.contains(t) for ts in sets):
+            raise InputError("validate.thetas", f"{t.tolist()} is outside every Θ certified "
+                             "here: no certificate covers it (set validate.allow_outside=true "
+                             "to simulate anyway)")
 
 
 def horizon_bound(certificate, controller, H: int) -> np.ndarray:
