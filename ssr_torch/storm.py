@@ -8,7 +8,9 @@ state labelled ``goal``, the sink or leaving the grid to ``fail``. Storm's
 with δ = 0. Labels must be exact (one letter per cell, ε = 0).
 
 Transitions come as triplets (:func:`kernel_triplets` reads them off a dense or exact kernel),
-so grids of a few thousand cells export without a dense [U, N, N] matrix.
+so grids of a few thousand cells export without a dense [U, N, N] matrix. The writers stream
+their lines (memory does not grow with the file), and :func:`estimate_export_size` bounds the
+files' bytes from the kernel's rows (:func:`kernel_row_counts`) before the product is built.
 """
 
 from __future__ import annotations
@@ -20,7 +22,14 @@ from typing import Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-__all__ = ["export_drn", "kernel_triplets", "export_imdp_drn", "storm_imdp_values"]
+__all__ = ["ProductModel", "product_model", "write_drn", "write_prism", "write_prism_files",
+           "to_stormpy", "export_drn", "kernel_triplets", "kernel_row_counts",
+           "estimate_export_size", "ExportSize", "export_imdp_drn", "storm_imdp_values"]
+
+#: the longest ``{p:.17g}`` of a float64 in (0, 1]: ``d.dddddddddddddddde-ddd`` (23 characters)
+MAX_PROB_CHARS = 23
+#: product states (DRN) or transitions (PRISM) per write of the streaming writers
+_WRITE_CHUNK = 1 << 14
 
 
 def kernel_triplets(kernel) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -40,6 +49,27 @@ def kernel_triplets(kernel) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     keep = val > 0
     rows = np.broadcast_to(np.arange(U * N)[:, None], val.shape)[keep]
     return rows // N, rows % N, idx[keep], val[keep]
+
+
+def kernel_row_counts(kernel) -> np.ndarray:
+    """[U·N] int64: how many transitions :func:`kernel_triplets` lists per row r = u·N + n.
+
+    Dense: the positive entries of each row of the matrix. Exact: the product over axes of the
+    positive entries of the row's windowed factor (the windows clipped to the grid), read off
+    the per-axis factors without forming the rows (memory U·N, not U·N·W). A product of
+    positive factors that underflows to 0 would be counted but not listed, so the count is
+    exact or (never seen in practice) an upper bound.
+    """
+    if hasattr(kernel, "matrix"):
+        return (kernel.matrix > 0).sum(dim=-1).reshape(-1).cpu().numpy().astype(np.int64)
+    if not hasattr(kernel, "row_factors"):
+        raise TypeError(f"cannot list the transitions of a {type(kernel).__name__}")
+    counts = np.ones(kernel.n_inputs * kernel.n_cells, dtype=np.int64)
+    # the row → distinct-mean index per axis that row_factors reads too
+    for F, inv in zip(kernel.factors, kernel._axis_inverses):
+        per_mean = (F > 0).sum(dim=1).cpu().numpy().astype(np.int64)  # [M_a]
+        counts *= per_mean[inv.cpu().numpy()]
+    return counts
 
 
 @dataclass(frozen=True)
@@ -128,47 +158,169 @@ def product_model(triplets, n_inputs: int, n_cells: int, successors: torch.Tenso
                         initial)
 
 
-def _labels(model: ProductModel, state: int) -> str:
-    names = [name for name, s in (("init", model.initial), ("goal", model.goal),
-                                  ("fail", model.fail)) if s == state]
+def _labels_of(goal: int, fail: int, initial: Optional[int], state: int) -> str:
+    """The label suffix of ``state`` in a DRN ``state`` line (`` init``, `` goal``, …)."""
+    names = [name for name, s in (("init", initial), ("goal", goal), ("fail", fail))
+             if s == state]
     return (" " + " ".join(names)) if names else ""
 
 
-def write_drn(path: Path, model: ProductModel, header: Sequence[str] = ()) -> None:
-    """Storm's explicit DRN format; ``header`` lines become ``//`` comments (e.g. ε and δ)."""
-    out = [f"// {line}" for line in ("product MDP exported by ssr_torch", *header)]
+def _n_choices(n_states: int, n_actions: int) -> int:
+    """Choices of a product: U per state but goal and fail, which have one each."""
+    return (n_states - 2) * n_actions + 2
+
+
+def _drn_preamble(n_states: int, n_actions: int, header: Sequence[str]) -> str:
+    """The DRN text before the first ``state`` line (header comments, one ``//`` line each:
+    a line break inside a header line becomes a space; type, sizes)."""
+    out = [f"// {' '.join(str(line).splitlines())}"
+           for line in ("product MDP exported by ssr_torch", *header)]
     out += ["@type: MDP", "@parameters", "", "@reward_models", "", "@nr_states",
-            str(model.n_states), "@nr_choices", str((model.n_states - 2) * model.n_actions + 2),
-            "@model"]
-    starts = np.searchsorted(model.src * model.n_actions + model.act,
-                             np.arange(model.n_states * model.n_actions + 1))
-    for s_ in range(model.n_states):
-        out.append(f"state {s_}{_labels(model, s_)}")
-        for a in range(model.n_actions if s_ < model.goal else 1):
-            lo, hi = starts[s_ * model.n_actions + a], starts[s_ * model.n_actions + a + 1]
-            out.append(f"\taction {a}")
-            out.extend(f"\t\t{t} : {w:.17g}" for t, w in zip(model.tgt[lo:hi], model.prob[lo:hi]))
-    Path(path).write_text("\n".join(out) + "\n")
+            str(n_states), "@nr_choices", str(_n_choices(n_states, n_actions)), "@model"]
+    return "\n".join(out) + "\n"
+
+
+def _lab_text(goal: int, fail: int, initial: Optional[int]) -> str:
+    """PRISM's ``.lab`` file: the label declarations, then the labelled states."""
+    names = ["init", "deadlock", "goal", "fail"]
+    rows = [" ".join(f'{i}="{nm}"' for i, nm in enumerate(names))]
+    by_state: dict = {}
+    for i, st in ((0, initial), (2, goal), (3, fail)):
+        if st is not None:
+            by_state.setdefault(st, []).append(str(i))
+    rows += [f"{st}: {' '.join(ids)}" for st, ids in sorted(by_state.items())]
+    return "\n".join(rows) + "\n"
+
+
+def write_drn(path: Path, model: ProductModel, header: Sequence[str] = ()) -> None:
+    """Storm's explicit DRN format (UTF-8, ``\\n`` line ends); ``header`` lines become ``//``
+    comments. The lines are streamed in chunks of states: memory stays that of the model's
+    arrays, whatever the file's size.
+    """
+    U = model.n_actions
+    starts = np.searchsorted(model.src * U + model.act, np.arange(model.n_states * U + 1))
+
+    def chunks():
+        for first in range(0, model.n_states, _WRITE_CHUNK):
+            out = []
+            for s_ in range(first, min(model.n_states, first + _WRITE_CHUNK)):
+                out.append(f"state {s_}{_labels_of(model.goal, model.fail, model.initial, s_)}\n")
+                for a in range(U if s_ < model.goal else 1):
+                    lo, hi = starts[s_ * U + a], starts[s_ * U + a + 1]
+                    out.append(f"\taction {a}\n")
+                    out.extend(f"\t\t{t} : {w:.17g}\n"
+                               for t, w in zip(model.tgt[lo:hi].tolist(),
+                                               model.prob[lo:hi].tolist()))
+            yield "".join(out)
+
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        fh.write(_drn_preamble(model.n_states, U, header))
+        fh.writelines(chunks())
 
 
 def write_prism(prefix: Path, model: ProductModel) -> Tuple[Path, Path]:
     """PRISM's explicit files ``prefix.tra`` (transitions) and ``prefix.lab`` (labels)."""
     prefix = Path(prefix)
     tra, lab = prefix.with_suffix(".tra"), prefix.with_suffix(".lab")
-    choices = (model.n_states - 2) * model.n_actions + 2
-    lines = [f"{model.n_states} {choices} {len(model.prob)}"]
-    lines += [f"{s_} {a} {t} {w:.17g}" for s_, a, t, w in
-              zip(model.src, model.act, model.tgt, model.prob)]
-    tra.write_text("\n".join(lines) + "\n")
-    names = ["init", "deadlock", "goal", "fail"]
-    rows = [" ".join(f'{i}="{nm}"' for i, nm in enumerate(names))]
-    by_state: dict = {}
-    for i, st in ((0, model.initial), (2, model.goal), (3, model.fail)):
-        if st is not None:
-            by_state.setdefault(st, []).append(str(i))
-    rows += [f"{st}: {' '.join(ids)}" for st, ids in sorted(by_state.items())]
-    lab.write_text("\n".join(rows) + "\n")
+    write_prism_files(tra, lab, model)
     return tra, lab
+
+
+def write_prism_files(tra: Path, lab: Path, model: ProductModel) -> None:
+    """PRISM's explicit files at the paths ``tra`` and ``lab`` (transitions streamed)."""
+    E = len(model.prob)
+
+    def chunks():
+        for a in range(0, E, _WRITE_CHUNK):
+            b = min(E, a + _WRITE_CHUNK)
+            yield "".join(f"{s_} {u} {t} {w:.17g}\n" for s_, u, t, w in zip(
+                model.src[a:b].tolist(), model.act[a:b].tolist(), model.tgt[a:b].tolist(),
+                model.prob[a:b].tolist()))
+
+    with open(tra, "w", encoding="utf-8", newline="") as fh:
+        fh.write(f"{model.n_states} {_n_choices(model.n_states, model.n_actions)} {E}\n")
+        fh.writelines(chunks())
+    with open(lab, "w", encoding="utf-8", newline="") as fh:
+        fh.write(_lab_text(model.goal, model.fail, model.initial))
+
+
+def _digit_sum(n: int) -> int:
+    """Σ_{s=0}^{n−1} len(str(s)): the characters of the numbers 0 … n−1."""
+    total, width, lo = 0, 1, 0
+    while lo < n:
+        hi = min(n, 10 ** width)
+        total += (hi - lo) * width
+        lo, width = hi, width + 1
+    return total
+
+
+@dataclass(frozen=True)
+class ExportSize:
+    """Bytes of an export's files, before it is built (:func:`estimate_export_size`).
+
+    ``drn``, ``tra`` bound the files' bytes from above: every line but the transition lines
+    is counted exactly; each transition line is counted at its longest (the widest state
+    index, a probability of :data:`MAX_PROB_CHARS` characters) and ``transitions`` bounds
+    their number. ``lab`` is exact.
+    """
+
+    states: int
+    choices: int
+    transitions: int
+    drn: int
+    tra: int
+    lab: int
+
+    @property
+    def total(self) -> int:
+        """The bound on all three files together."""
+        return self.drn + self.tra + self.lab
+
+
+def estimate_export_size(row_counts: np.ndarray, n_inputs: int, n_cells: int,
+                         successors: torch.Tensor, accepting, sink: Optional[int] = None,
+                         initial_cell: Optional[int] = None, initial_q: int = 0,
+                         header: Sequence[str] = ()) -> ExportSize:
+    """An upper bound on the bytes :func:`write_drn` and :func:`write_prism` write for the
+    product of a kernel whose rows list ``row_counts`` transitions (:func:`kernel_row_counts`),
+    before the product is built (memory U·N, not that of the transitions).
+
+    Each product state (q, n) under input u lists at most one line per listed successor j plus
+    one to ``fail`` (the mass the row does not list); successors entering an accepting DFA
+    state or the sink are lumped into one line, so the product has at most
+    A·Σ_r (row_counts[r] + 1) + 2 transitions (A active DFA states, plus the self-loops of goal
+    and fail). Every other line is counted exactly, each transition line at its longest (the
+    widest state index; a probability of :data:`MAX_PROB_CHARS` characters where 17 significant
+    digits take 19 to 23). The bound exceeds the files by the lumped lines and those widths.
+
+    Args:
+        row_counts: [U·N] listed transitions per kernel row r = u·N + n.
+        n_inputs, n_cells, successors, accepting, sink, initial_cell, initial_q: as
+            :func:`product_model`.
+        header: the DRN header comments, as given to :func:`write_drn`.
+    """
+    U, N = int(n_inputs), int(n_cells)
+    nxt, acc, active, pos, goal, fail = _product_states(successors, accepting, sink, N)
+    A, S = len(active), goal + 2
+    initial = None
+    if initial_cell is not None:  # as product_model numbers it
+        n0 = int(initial_cell)
+        q2 = nxt[initial_q, n0]
+        initial = goal if acc[q2] else fail if q2 == sink else int(pos[q2]) * N + n0
+    choices = _n_choices(S, U)
+    counts = np.asarray(row_counts, dtype=np.int64)
+    T = A * (int(counts.sum()) + counts.size) + 2
+    width = len(str(S - 1))
+    labels = sum(len(_labels_of(goal, fail, initial, s_))
+                 for s_ in {goal, fail, initial} - {None})
+    action_lines = (S - 2) * (9 * U + _digit_sum(U)) + 2 * 10  # "\taction a\n"
+    preamble = len(_drn_preamble(S, U, header).encode("utf-8"))
+    drn = (preamble + 7 * S + _digit_sum(S) + labels + action_lines  # "state s labels\n"
+           + T * (6 + width + MAX_PROB_CHARS))  # "\t\tt : p\n"
+    tra = (len(f"{S} {choices} {T}\n")
+           + T * (2 * width + len(str(U - 1)) + 4 + MAX_PROB_CHARS))  # "s a t p\n"
+    lab = len(_lab_text(goal, fail, initial))
+    return ExportSize(S, choices, T, drn, tra, lab)
 
 
 def to_stormpy(model: ProductModel):

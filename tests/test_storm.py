@@ -95,7 +95,8 @@ def test_ssr_export_writes_drn_and_prism_with_the_initial_state(tmp_path):
     overrides = ["grid.cells=[16,16]", "tracking.points=[[6.0,-6.0]]"]
     info = export(compose_config(overrides), tmp_path / "lin")
     text = (tmp_path / "lin.drn").read_text()
-    assert "eps = " in text.split("@type")[0] and "NOT the certificate" in text
+    assert "NOT the certificate" in text.split("@type")[0]
+    assert info["bytes"] <= info["estimate"]
     _, ab, regions = abstraction_from_config(compose_config(overrides))
     dfa, g = ab.dfa, ab.grid
     succ = successor_masks(dfa, letter_masks(ap_status(g.centres(), 0.0, regions, dfa.aps)))
@@ -122,10 +123,25 @@ def test_ssr_export_writes_drn_and_prism_with_the_initial_state(tmp_path):
     assert info["initial"] is not None
 
 
-def test_ssr_export_refuses_the_conv_backend(tmp_path):
+@pytest.mark.slow
+def test_ssr_export_of_a_nonlinear_model_without_a_valid_eps2(tmp_path):
+    """vanderpol on a 12×12 grid: the SSR route refuses its ε2 = 0.1 (below the grid's
+    rounding error), the export does not need it, and Storm's value at ``init`` is our δ = 0,
+    ε = 0 value at x0 on the same kernel."""
     from ssr_torch import InputError, compose_config
-    from ssr_torch.export import export
+    from ssr_torch.builders import abstraction_from_config
+    from ssr_torch.export import exact_successors, export, nominal_model
 
-    with pytest.raises(InputError) as err:
-        export(compose_config(["grid.cells=[16,16]", "solver.backend=conv"]), tmp_path / "x")
-    assert err.value.field == "solver.backend" and not list(tmp_path.iterdir())
+    overrides = ["system=vanderpol", "grid.cells=[12,12]", "solver.backend=exact"]
+    with pytest.raises(InputError, match="abstraction.eps2"):
+        abstraction_from_config(compose_config(overrides))
+    info = export(compose_config(overrides), tmp_path / "vdp")
+    nm = nominal_model(compose_config(overrides))
+    succ, dfa = exact_successors(nm), nm.dfa
+    res = robust_value_iteration(nm.kernel, succ, torch.tensor(dfa.accepting), torch.tensor(0.0),
+                                 initial=dfa.initial, sink=dfa.sink, tol=1e-13, max_iter=100_000)
+    cell = int(nm.grid.locate(torch.tensor([[-1.0, 1.0]]))[0])  # vanderpol's tracking.points
+    ours = float(res.satisfaction[0, cell])
+    assert 0.05 < ours < 0.999
+    assert storm_values(tmp_path / "vdp.drn", only_initial=True) == pytest.approx(ours, abs=1e-6)
+    assert info["bytes"] <= info["estimate"]
