@@ -358,22 +358,20 @@ def _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals,
             write_json(sub / "result.json", s_b)
         if cfg.tracking.enabled:
             ax = list(axes.values())
-            note = "" if summary["certified"] else "  (NOT certified)"
             sat = arrays["satisfaction"]
             sl = plain(cfg.tracking.slice)
-            tracking.plot_map(stage / cfg.tracking.figure, ax, sat, regions, title + note,
-                              slice_spec=sl)
-            for path, (values, label) in maps.items():  # rerun entity path → PNG name
-                if label is None:
-                    continue
-                name = path.rpartition("/")[2]
-                tracking.plot_map(stage / f"{name}.png", ax, values, regions, label + note,
-                                  label=name, vmax=None, cmap="magma", slice_spec=sl)
+            first = _level_text(batch[0][0]) if batch else ""  # the top level is the first Θ's
+            _write_maps(stage, cfg, ax, summary, arrays, regions, title + first, maps, sl,
+                        own=False)
+            for b, (s_b, arr_b) in enumerate(batch):  # and each Θ's maps in its own folder
+                _write_maps(stage / f"theta_{b:02d}", cfg, ax, s_b, arr_b, regions,
+                            _set_title(title, s_b) + _level_text(s_b), maps, sl, own=True)
             if rows is not None:
                 tracking.plot_validation(stage / "validation.png", rows, summary["validation"])
             if traj is not None:
+                theta, horizon = _trajectory_setting(summary)
                 tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj,
-                                           slice_spec=sl)
+                                           slice_spec=sl, theta=theta, horizon=horizon)
             tracking.write_recording(stage / cfg.tracking.rrd, sat, arrays["value"], residuals,
                                      maps={k: v for k, (v, _) in maps.items()},
                                      trajectories=traj, grid=grid, regions=regions,
@@ -382,6 +380,75 @@ def _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals,
         seconds["total"] = time.perf_counter() - t0
         summary["seconds"] = seconds
         write_json(stage / "result.json", summary)
+
+
+#: yes/no maps drawn with one colour per class: PNG name → (title, class names of 0, 1)
+_CATEGORICAL = {"use_imdp": ("which certificate gives the higher bound (ties: SSR)",
+                             ("SSR", "IMDP"))}
+
+
+def _write_maps(folder: Path, cfg, ax: list, summary: dict, arrays: dict, regions, title: str,
+                maps: dict, sl, own: bool) -> None:
+    """The map figures of one result into ``folder``: the satisfaction map
+    (``tracking.figure``) and a PNG per diagnostic map of ``maps`` that has a figure title
+    (δ1, δ2 over their own range; ``use_imdp`` in two colours, SSR / IMDP).
+
+    Args:
+        folder: the run directory's stage, or a ``theta_NN/`` folder in it.
+        cfg: the run's config (``tracking.figure``).
+        ax: the grid's cell centres per axis.
+        summary: the result of this folder (``certified``).
+        arrays: its arrays (``satisfaction``; with ``own``, the diagnostic maps by PNG name).
+        regions: the regions outlined.
+        title: the satisfaction map's title.
+        maps: rerun entity path → (values, figure title or None: recorded only), of the first Θ.
+        sl: ``tracking.slice``.
+        own: draw each diagnostic map from ``arrays`` (a Θ of a sweep: its own δ), skipping
+            one it lacks; otherwise from ``maps``.
+    """
+    note = "" if summary["certified"] else "  (NOT certified)"
+    tracking.plot_map(folder / cfg.tracking.figure, ax, arrays["satisfaction"], regions,
+                      title + note, slice_spec=sl)
+    for path, (values, label) in maps.items():  # rerun entity path → PNG name
+        name = path.rpartition("/")[2]
+        if label is None or (own and name not in arrays):
+            continue
+        values = np.asarray(arrays[name] if own else values, dtype=float)
+        if name in _CATEGORICAL:
+            text, classes = _CATEGORICAL[name]
+            tracking.plot_map(folder / f"{name}.png", ax, values, regions, text + note,
+                              label="higher bound", categories=classes, slice_spec=sl)
+        else:
+            tracking.plot_map(folder / f"{name}.png", ax, values, regions, label + note,
+                              label=name, vmax=None, cmap="magma", slice_spec=sl)
+
+
+def _set_title(title: str, summary: dict) -> str:
+    """The satisfaction map's title for one Θ of a sweep: the run's ``title`` (the first Θ's)
+    with this Θ's own max δ for SSR (ε is the same for every Θ); IMDP and best titles name no
+    per-Θ number."""
+    if summary.get("method") != "ssr":
+        return title
+    return (f"{summary['formula']}:  ε = {summary['eps']:.3f}, "
+            f"max δ = {summary['delta_max']:.4f}")
+
+
+def _level_text(summary: dict) -> str:
+    """A title line naming the Θ of one set of a sweep, e.g. ``(Θ radius 0.03)``; "" if none."""
+    if summary.get("theta_radius") is not None:
+        return f"\n(Θ radius {summary['theta_radius']:g})"
+    if summary.get("theta_confidence") is not None:
+        return f"\n(learned Θ, confidence {summary['theta_confidence']:g})"
+    return ""
+
+
+def _trajectory_setting(summary: dict) -> tuple:
+    """(θ, H) of the closed loops drawn in trajectories.png: the check
+    (:func:`ssr_torch.validate.validate`) simulates them at the first θ it checks
+    (``validation.per_theta[0]``) for ``validation.horizon`` steps; None where not recorded."""
+    report = summary.get("validation") or {}
+    per_theta = report.get("per_theta") or []
+    return (per_theta[0]["theta"] if per_theta else None), report.get("horizon")
 
 
 def _imdp_fields(imdp) -> dict:

@@ -18,7 +18,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Any, List
+from typing import Any, List, Sequence
 
 import yaml
 from hydra.experimental.callback import Callback
@@ -30,12 +30,18 @@ __all__ = ["SummaryCallback", "collect", "write_summary", "summarise"]
 log = logging.getLogger("ssr_torch")
 
 COLUMNS = ["job", "overrides", "status", "theta_radius", "theta_confidence", "grid_cells",
-           "satisfaction_at_x0",
+           "x0", "satisfaction_at_x0",
            "satisfaction_max", "satisfaction_mean", "delta_max", "eps", "converged", "iterations",
            "seconds", "error"]
 
 
+def _point_text(x: Sequence[float]) -> str:
+    """A point as summary.csv and summary.png write it, e.g. ``(6, -6)``."""
+    return "(" + ", ".join(f"{float(v):g}" for v in x) + ")"
+
+
 def _job_rows(job: Path) -> List[dict]:
+    """The summary rows of one job directory: one, or one per Θ of a batched sweep."""
     hydra_dir = job / ".hydra"
     overrides = yaml.safe_load((hydra_dir / "overrides.yaml").read_text()) or []
     cfg = yaml.safe_load((hydra_dir / "config.yaml").read_text()) or {}
@@ -63,6 +69,7 @@ def _job_rows(job: Path) -> List[dict]:
         at = r.get("satisfaction_at") or []
         rows.append(dict(base, **level, status=status,
                          grid_cells="x".join(map(str, r["grid_cells"])),
+                         x0=_point_text(at[0]["x"]) if at else None,
                          satisfaction_at_x0=at[0]["value"] if at else None,
                          satisfaction_max=r["satisfaction_max"],
                          satisfaction_mean=r["satisfaction_mean"], delta_max=r["delta_max"],
@@ -105,27 +112,57 @@ def _series(rows):
     return {g: sorted(v, key=lambda t: t[0]) for g, v in by_grid.items()}
 
 
-def _plot(path: Path, rows: List[dict]) -> None:
+#: the quantities of the first panel: row key → (legend name, line style)
+_BOUNDS = {"satisfaction_at_x0": ("at x0", "-o"), "satisfaction_max": ("max", ":^"),
+           "satisfaction_mean": ("mean", "--s")}
+
+
+def _plot(path: Path, rows: List[dict]) -> "matplotlib.figure.Figure":
+    """summary.png: the satisfaction bound (at x0, max, mean), δ (max) and ε against the swept
+    Θ level, one series per grid; returns the matplotlib Figure.
+
+    A series has the same colour in every panel (C0, C1, … in grid order); the line style names
+    the quantity. The first panel's title names x0 (the first ``tracking.points`` entry) when
+    every job has the same one; otherwise each x0 gets its own line, named in the legend.
+    """
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(14, 4))
     axes = fig.subplots(1, 3)
-    for grid, pts in _series(rows).items():
+    points = sorted({r["x0"] for r in rows if r.get("x0") is not None})
+    markers = "ovDPX*<>"
+    for k, (grid, pts) in enumerate(_series(rows).items()):
+        colour = f"C{k % 10}"
         x = [p[0] for p in pts]
-        for key, style in [("satisfaction_at_x0", "-o"), ("satisfaction_max", ":^"),
-                           ("satisfaction_mean", "--s")]:
+        for key, (name, style) in _BOUNDS.items():
+            if key == "satisfaction_at_x0":
+                for m, x0 in enumerate(points):  # one line per x0 (one x0: named in the title)
+                    sel = [p for p in pts if p[1].get("x0") == x0 and p[1].get(key) is not None]
+                    if sel:
+                        label = f"{name} {grid}" if len(points) == 1 else f"at x0 = {x0} {grid}"
+                        axes[0].plot([p[0] for p in sel], [p[1][key] for p in sel],
+                                     style[:-1] + markers[m % len(markers)], color=colour,
+                                     label=label)
+                continue
             y = [p[1][key] for p in pts]
             if all(v is not None for v in y):
-                axes[0].plot(x, y, style, label=f"{key.replace('satisfaction_', '')} {grid}")
-        axes[1].plot(x, [p[1]["delta_max"] for p in pts], "-o", label=grid)
-        axes[2].plot(x, [p[1]["eps"] for p in pts], "-o", label=grid)
-    for ax, title in zip(axes, ["satisfaction bound", "δ (max)", "ε"]):
+                axes[0].plot(x, y, style, color=colour, label=f"{name} {grid}")
+        axes[1].plot(x, [p[1]["delta_max"] for p in pts], "-o", color=colour, label=grid)
+        axes[2].plot(x, [p[1]["eps"] for p in pts], "-o", color=colour, label=grid)
+    bound = "satisfaction bound"
+    if len(points) == 1:
+        bound += f" (at x0 = {points[0]}, max, mean)"
+    elif points:
+        bound += " (at each x0 of the legend, max, mean)"
+    for ax, title in zip(axes, [bound, "δ (max)", "ε"]):
         ax.set_xlabel({"theta_radius": "Θ radius", "theta_confidence": "Θ confidence 1 − α"}
                       [_level_key(rows)])
         ax.set_title(title)
-        ax.legend(fontsize=7)
+        if ax.get_lines():
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    return fig
 
 
 def _record(path: Path, rows: List[dict]) -> None:

@@ -6,7 +6,8 @@ Entity paths of ``run.rrd``:
     ``satisfaction/raw``     the full n-D map as a tensor with dimensions named x1 … xd
     ``value/raw``            V as a tensor with dimensions q, x1 … xd
     ``value/q{k}``           V(q_k, ·) for each DFA state, colour-mapped images
-    ``delta/delta1``, ``delta/delta2``  the δ1 and δ2 maps (worst input per cell)
+    ``delta/delta1``, ``delta/delta2``  the δ1 and δ2 maps (worst input per cell), coloured
+                             over their own range (min..max), as in delta1.png / delta2.png
     ``solver/residual``      max |V_l − V_{l−1}| per sweep, time line ``iteration``
     ``satisfaction/regions`` the region outlines (line strips in image pixels), likewise
                              ``value/q{k}/regions`` and ``delta/delta{1,2}/regions``
@@ -24,11 +25,17 @@ from __future__ import annotations
 
 from pathlib import Path
 from dataclasses import dataclass
-from typing import Mapping, Optional, Sequence
+from typing import Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-__all__ = ["plot_map", "write_recording", "to_image", "make_slice", "Slice"]
+__all__ = ["plot_map", "plot_trajectories", "plot_validation", "write_recording", "to_image",
+           "make_slice", "Slice", "colour_range", "theta_text", "CATEGORY_COLOURS"]
+
+#: points between a region's box corner and its name (and the name's background box)
+LABEL_PAD = 4.0
+#: the colours of a categorical map's classes 0, 1, … (blue, orange, green, red, purple)
+CATEGORY_COLOURS = ("#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3")
 
 
 @dataclass(frozen=True)
@@ -122,14 +129,38 @@ def _extent(axes) -> list:
 
 
 def to_image(values: np.ndarray, cmap: str = "viridis", vmax: float = 1.0,
-             sl: Optional[Slice] = None) -> np.ndarray:
-    """Colour-map a map in [0, vmax] to an RGB uint8 image [n_j, n_i, 3] of its slice ``sl``
+             sl: Optional[Slice] = None, vmin: float = 0.0) -> np.ndarray:
+    """Colour-map a map in [vmin, vmax] to an RGB uint8 image [n_j, n_i, 3] of its slice ``sl``
     (default: axes 0, 1 and the central cells of the others), axis j upwards."""
     import matplotlib
 
-    scale = vmax if vmax and vmax > 0 else 1.0
-    rgba = matplotlib.colormaps[cmap](np.clip(_slice2d(values, sl) / scale, 0.0, 1.0).T[::-1])
+    scale = vmax - vmin if vmax is not None and vmax - vmin > 0 else 1.0
+    rgba = matplotlib.colormaps[cmap](
+        np.clip((_slice2d(values, sl) - vmin) / scale, 0.0, 1.0).T[::-1])
     return (rgba[..., :3] * 255).astype(np.uint8)
+
+
+def colour_range(values: np.ndarray, vmax: Optional[float] = 1.0
+                 ) -> Tuple[float, float, Optional[float]]:
+    """(vmin, vmax, constant) of a map's colour scale.
+
+    A given ``vmax`` (a bound in [0, 1]) gives [0, vmax]. ``vmax=None`` (a diagnostic map,
+    e.g. δ2 spanning 0.115–0.129) gives the range of the finite values, so that the map does not
+    look flat against a colour bar from 0. A constant map gets a small range around its value
+    (±5 % of it, at least ±0.001; not below 0 for a value ≥ 0) and ``constant`` is that value
+    (None otherwise), for the figure to say so.
+    """
+    if vmax is not None:
+        return 0.0, float(vmax), None
+    finite = np.asarray(values, dtype=float)
+    finite = finite[np.isfinite(finite)]
+    if finite.size == 0:
+        return 0.0, 1.0, None
+    lo, hi = float(finite.min()), float(finite.max())
+    if hi - lo > 1e-12 * max(1.0, abs(hi)):
+        return lo, hi, None
+    pad = max(0.05 * abs(hi), 1e-3)
+    return (max(0.0, hi - pad) if hi >= 0 else hi - pad), hi + pad, hi
 
 
 def _region_boxes(regions: Mapping, sl: Optional[Slice]):
@@ -154,17 +185,30 @@ def _region_boxes(regions: Mapping, sl: Optional[Slice]):
 
 def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None) -> None:
     """Outlines of the box regions in the slice ``sl`` (white with a dark edge, readable on
-    bright and dark maps alike), with their names when ``names``."""
+    bright and dark maps alike), with their names when ``names``.
+
+    A name sits inside the top-left corner of the part of its box within the axes' current
+    limits, a few points in from both edges, on a white background box, and is clipped to the
+    axes; a box outside the limits gets no name. (Draw the map first: its limits are used.)
+    """
     from matplotlib import patheffects
     from matplotlib.patches import Rectangle
 
     halo = [patheffects.withStroke(linewidth=2.6, foreground="black")]
+    x_lim, y_lim = sorted(ax.get_xlim()), sorted(ax.get_ylim())
     for name, lo, hi in _region_boxes(regions, sl):
         ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
                                edgecolor="white", linewidth=1.2, path_effects=halo))
-        if names:
-            ax.text(lo[0], hi[1], f" {name}", color="white", va="top", fontsize=9,
-                    path_effects=halo)
+        if not names:
+            continue
+        left, top = max(lo[0], x_lim[0]), min(hi[1], y_lim[1])  # the visible part's corner
+        if left >= min(hi[0], x_lim[1]) or top <= max(lo[1], y_lim[0]):
+            continue
+        ax.annotate(str(name), xy=(left, top), xytext=(LABEL_PAD, -LABEL_PAD),
+                    textcoords="offset points", ha="left", va="top", fontsize=8,
+                    color="black", clip_on=True, annotation_clip=False,
+                    bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="none",
+                              alpha=0.85))
 
 
 def _figure(size):
@@ -185,32 +229,60 @@ def _title(text: str, width: int = 64) -> str:
 
 def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions: Mapping,
              title: str, label: str = "satisfaction lower bound", vmax: Optional[float] = 1.0,
-             cmap: str = "viridis", slice_spec=None):
+             cmap: str = "viridis", slice_spec=None,
+             categories: Optional[Sequence[str]] = None):
     """Save a PNG of a map over the grid with a colour bar and the region outlines; returns
     the matplotlib Figure.
 
     values: [n_0, …, n_{d−1}] over the cell centres ``axes``. For d > 2 the figure is the 2-D
     slice ``slice_spec`` (``tracking.slice``: {axes: [i, j], at: [...]}, default the central
     cells), and the title names the fixed coordinates.
+
+    vmax: the colour scale is [0, vmax]; None (diagnostic maps such as δ1, δ2) takes the range
+    of the values drawn (:func:`colour_range`), and the title says when they are constant.
+    categories: a map of classes (values 0, 1, …, e.g. ``use_imdp`` with ("SSR", "IMDP")):
+    one discrete colour per class (:data:`CATEGORY_COLOURS`), the colour bar labelled with the
+    class names; ``vmax`` and ``cmap`` are then unused.
     """
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+
     fig, ax = _figure((6, 5))
-    if len(axes) >= 2:
-        sl = make_slice(axes, slice_spec)
+    sl = make_slice(axes, slice_spec) if len(axes) >= 2 else None
+    v = _slice2d(values, sl) if sl is not None else np.asarray(values, dtype=float)
+    norm, ticks = None, None
+    if categories is not None:
+        k = len(categories)
+        if not 1 <= k <= len(CATEGORY_COLOURS):
+            raise ValueError(f"categories: 1 to {len(CATEGORY_COLOURS)} class names, got {k}")
+        cmap = ListedColormap(list(CATEGORY_COLOURS[:k]))
+        norm, ticks = BoundaryNorm(np.arange(k + 1) - 0.5, k), list(range(k))
+        lo, hi, constant = -0.5, k - 0.5, None
+    else:
+        lo, hi, constant = colour_range(v, vmax)
+    if sl is not None:
         i, j = sl.axes
-        v = _slice2d(values, sl)
         ext = _extent([axes[i], axes[j]])
-        im = ax.imshow(v.T, origin="lower", extent=ext, vmin=0.0, vmax=vmax, aspect="auto",
-                       cmap=cmap, interpolation="nearest")
-        fig.colorbar(im, ax=ax, label=label)
+        scale = dict(norm=norm) if norm is not None else dict(vmin=lo, vmax=hi)
+        im = ax.imshow(np.asarray(v, dtype=float).T, origin="lower", extent=ext,
+                       aspect="auto", cmap=cmap, interpolation="nearest", **scale)
+        bar = fig.colorbar(im, ax=ax, label=label, ticks=ticks)
+        if categories is not None:
+            bar.set_ticklabels(list(categories))
+            bar.minorticks_off()
         _draw_regions(ax, regions, names=True, sl=sl)
         ax.set_xlabel(f"x{i + 1}")
         ax.set_ylabel(f"x{j + 1}")
         title += sl.suffix()
     else:
-        ax.plot(axes[0], values)
-        ax.set_ylim(0, vmax)
+        ax.plot(axes[0], v, drawstyle="steps-mid" if categories is not None else "default")
+        ax.set_ylim(lo, hi)
         ax.set_xlabel("x1")
         ax.set_ylabel(label)
+        if categories is not None:
+            ax.set_yticks(ticks, list(categories))
+    if constant is not None:
+        where = "on this slice" if len(axes) > 2 else "everywhere"
+        title += f"\n(constant map: {constant:.6g} {where})"
     ax.set_title(_title(title), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -224,7 +296,7 @@ def plot_validation(path: Path, rows, report: dict):
     thetas = [p["theta"] for p in report.get("per_theta", [])]
     for r in rows:
         th = thetas[r["theta"]] if r["theta"] < len(thetas) else r["theta"]
-        name = "θ = (" + ", ".join(f"{v:.3g}" for v in np.atleast_1d(th)) + ")"
+        name = theta_text(th)
         ax.errorbar(r["bound"], r["estimate"], yerr=[np.zeros_like(r["estimate"]),
                                                       r["upper"] - r["estimate"]],
                     fmt="o", ms=3, alpha=0.6, label=name)
@@ -244,12 +316,24 @@ def plot_validation(path: Path, rows, report: dict):
     return fig
 
 
+def theta_text(theta: Sequence[float]) -> str:
+    """θ as the figures write it, e.g. ``θ = (0.09, -0.09)``."""
+    return "θ = (" + ", ".join(f"{v:.3g}" for v in np.atleast_1d(np.asarray(theta, float))) + ")"
+
+
 def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mapping, traj,
-                      slice_spec=None):
+                      slice_spec=None, theta: Optional[Sequence[float]] = None,
+                      horizon: Optional[int] = None):
     """Closed-loop trajectories over the satisfaction map (d ≥ 2; for d > 2 over the slice
-    ``slice_spec``, trajectories projected onto its axes); returns the Figure (None for d = 1)."""
+    ``slice_spec``, trajectories projected onto its axes); returns the Figure (None for d = 1).
+
+    theta: the parameter θ of the plant that the loops ran (named in the title; None: not
+    named); horizon: their horizon H (default: the steps in ``traj``).
+    """
     if len(axes) < 2:
         return None
+    if horizon is None:
+        horizon = int(traj.x.shape[0]) - 1
     sl = make_slice(axes, slice_spec)
     i, j = sl.axes
     fig, ax = _figure((6, 5))
@@ -264,8 +348,10 @@ def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mappi
                 color="white" if traj.accepted_at[t] >= 0 else "red")
         ax.plot(x[0, t, i], x[0, t, j], "o", ms=3, color="white")
     _draw_regions(ax, regions, names=False, sl=sl)
-    title = "closed loop (white: accepted, red: not within H)"
-    ax.set_title(title + (f"\nmap{sl.suffix()}, trajectories projected" if len(axes) > 2 else ""))
+    at = f"{theta_text(theta)}, " if theta is not None else ""
+    title = f"closed loop at {at}H = {horizon}\n(white: accepted, red: not within H)"
+    ax.set_title(title + (f"\nmap{sl.suffix()}, trajectories projected" if len(axes) > 2 else ""),
+                 fontsize=10)
     ax.set_xlabel(f"x{i + 1}")
     ax.set_ylabel(f"x{j + 1}")
     fig.tight_layout()
@@ -322,6 +408,16 @@ def _outline_strips(grid, regions, sl: Optional[Slice] = None) -> tuple:
     return out, names
 
 
+def _recording_range(values: np.ndarray) -> Tuple[float, float]:
+    """The colour scale of a diagnostic map in run.rrd: a yes/no map (values 0 and 1 only,
+    e.g. ``maps/use_imdp``) keeps [0, 1]; any other its own range (:func:`colour_range`)."""
+    finite = values[np.isfinite(values)]
+    if finite.size and np.all((finite == 0) | (finite == 1)):
+        return 0.0, 1.0
+    lo, hi, _ = colour_range(values, None)
+    return lo, hi
+
+
 def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
                     residuals: Sequence[float], spawn: bool = False,
                     maps: Optional[Mapping[str, np.ndarray]] = None, trajectories=None,
@@ -364,7 +460,8 @@ def write_recording(path: Path, satisfaction: np.ndarray, value: np.ndarray,
                     maps or {}):
                 rec.log(f"{img}/regions", outlines, static=True)
     for name, m in (maps or {}).items():
-        rec.log(name, rr.Image(to_image(m, "magma", float(np.max(m)), sl=sl)), static=True)
+        lo, hi = _recording_range(_slice2d(np.asarray(m, dtype=float), sl))
+        rec.log(name, rr.Image(to_image(m, "magma", hi, sl=sl, vmin=lo)), static=True)
     for i, r in enumerate(residuals, start=1):
         rec.set_time("iteration", sequence=i)
         rec.log("solver/residual", rr.Scalars(float(r)))

@@ -448,3 +448,120 @@ def test_run_takes_a_str_and_the_face_lists_what_the_docs_use(tmp_path):
                            "print('hydra' in sys.modules, 'omegaconf' in sys.modules)"],
                           capture_output=True, text=True, check=True)
     assert proc.stdout.split() == ["False", "False"]
+
+
+# --- the run's figures (first-hour user report) ------------------------------------------------
+
+def _record_plots(monkeypatch, name: str) -> list:
+    """Record every call of ``ssr_torch.tracking.<name>`` (it still draws): a list of
+    (path, args, kwargs, returned Figure)."""
+    from ssr_torch import tracking
+
+    calls, real = [], getattr(tracking, name)
+
+    def spy(path, *args, **kwargs):
+        fig = real(path, *args, **kwargs)
+        calls.append((Path(path), args, kwargs, fig))
+        return fig
+
+    monkeypatch.setattr(tracking, name, spy)
+    return calls
+
+
+def test_a_theta_folder_gets_the_maps_of_its_own_arrays(tmp_path, monkeypatch):
+    """runner._write_maps for a theta_NN/ folder (own=True): satisfaction.png and each
+    diagnostic PNG from that set's arrays, not the first set's; a map the set lacks is
+    skipped, one recorded only (no title) is not drawn."""
+    from ssr_torch import compose_config, runner
+
+    calls = _record_plots(monkeypatch, "plot_map")
+    cfg = compose_config(["grid.cells=[6,5]"])
+    ax = [np.linspace(-1, 1, 6), np.linspace(-1, 1, 5)]
+    first = np.zeros((6, 5))
+    own = {"satisfaction": np.full((6, 5), 0.5), "delta2": np.linspace(0.1, 0.2, 30).reshape(6, 5),
+           "use_imdp": np.eye(6, 5, dtype=bool)}
+    maps = {"delta/delta1": (first, None), "delta/delta2": (first, "δ2"),
+            "maps/use_imdp": (first, "IMDP's bound is higher"), "maps/other": (first, "x")}
+    runner._write_maps(tmp_path, cfg, ax, {"certified": False}, own, {}, "S", maps, None,
+                       own=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["delta2.png", "satisfaction.png",
+                                                           "use_imdp.png"]
+    drawn = {p.stem: (args, kw, fig) for p, args, kw, fig in calls}
+    for name in ("satisfaction", "delta2", "use_imdp"):
+        np.testing.assert_array_equal(drawn[name][0][1], own[name].astype(float))
+    assert tuple(drawn["use_imdp"][1]["categories"]) == ("SSR", "IMDP")
+    assert drawn["delta2"][1]["vmax"] is None
+    assert "NOT certified" in drawn["satisfaction"][2].axes[0].get_title()
+
+
+@pytest.mark.slow
+def test_each_theta_of_a_sweep_gets_its_own_map_figure(tmp_path, monkeypatch):
+    """sweep.theta_radii: every theta_NN/ holds satisfaction.png of its own Θ (its map, its
+    max δ, its radius in the title); only the first set had figures."""
+    from ssr_torch import compose_config, run
+
+    calls = _record_plots(monkeypatch, "plot_map")
+    out = tmp_path / "run"
+    run(compose_config(["grid.cells=[30,30]", "abstraction.eps2=1.5", "solver.limits=false",
+                        "sweep.theta_radii=[0,0.09]"]), out)
+    by_folder = {p.parent.name: (args, fig) for p, args, _, fig in calls
+                 if p.name == "satisfaction.png"}
+    for b, radius in enumerate([0, 0.09]):
+        sub = out / f"theta_{b:02d}"
+        assert (sub / "satisfaction.png").stat().st_size > 1000
+        args, fig = by_folder[sub.name]
+        np.testing.assert_array_equal(args[1], np.load(sub / "arrays.npz")["satisfaction"])
+        res = json.loads((sub / "result.json").read_text())
+        title = fig.axes[0].get_title()
+        assert f"Θ radius {radius:g}" in title and f"max δ = {res['delta_max']:.4f}" in title
+    first, second = (np.load(out / f"theta_0{b}" / "arrays.npz")["satisfaction"] for b in (0, 1))
+    assert not np.array_equal(first, second)  # the sets' maps differ: each drew its own
+
+
+@pytest.mark.slow
+def test_best_of_run_draws_use_imdp_in_two_colours_per_theta(tmp_path, monkeypatch):
+    """abstraction.method=best: use_imdp.png (top level and each theta_NN/) is a two-class
+    map, SSR / IMDP, of that Θ's own use_imdp."""
+    from ssr_torch import compose_config, run
+
+    calls = _record_plots(monkeypatch, "plot_map")
+    out = tmp_path / "run"
+    run(compose_config(["grid.cells=[20,20]", "abstraction.eps2=1.5", "solver.limits=false",
+                        "abstraction.method=best", "sweep.theta_radii=[0,0.05]"]), out)
+    # (drawn into the run's staging folder, then moved: keyed by theta_NN/ and name)
+    drawn = {Path(*([p.parent.name] if p.parent.name.startswith("theta_") else []), p.name):
+             (args, kw, fig) for p, args, kw, fig in calls if p.name == "use_imdp.png"}
+    assert set(drawn) == {Path("use_imdp.png"), Path("theta_00/use_imdp.png"),
+                          Path("theta_01/use_imdp.png")}
+    for rel, (args, kw, fig) in drawn.items():
+        assert (out / rel).stat().st_size > 1000
+        assert tuple(kw["categories"]) == ("SSR", "IMDP")
+        bar = fig.axes[0].images[0].colorbar
+        assert [t.get_text() for t in bar.ax.get_yticklabels()] == ["SSR", "IMDP"]
+        own = np.load(out / rel.parent / "arrays.npz")["use_imdp"]
+        np.testing.assert_array_equal(args[1], own.astype(float))
+
+
+@pytest.mark.slow
+def test_trajectory_figure_names_the_simulated_theta_and_horizon(tmp_path, monkeypatch):
+    """trajectories.png's title names the θ and the horizon H the drawn loops were simulated
+    with (the check's simulate call, recorded)."""
+    import ssr_torch.validate as validate_module
+    from ssr_torch import compose_config, run
+
+    simulated, real = [], validate_module.simulate
+
+    def spy(system, controller, x0, theta, horizon, **kw):
+        simulated.append((np.asarray(theta, dtype=float).tolist(), int(horizon)))
+        return real(system, controller, x0, theta, horizon, **kw)
+
+    monkeypatch.setattr(validate_module, "simulate", spy)
+    calls = _record_plots(monkeypatch, "plot_trajectories")
+    run(compose_config(["grid.cells=[30,30]", "abstraction.eps2=1.5", "solver.limits=false",
+                        "validate.enabled=true", "validate.cells=4", "validate.trajectories=20",
+                        "validate.horizon=12", "validate.random_thetas=0"]), tmp_path / "run")
+    assert len(simulated) == 1 and len(calls) == 1
+    theta, horizon = simulated[0]
+    title = calls[0][3].axes[0].get_title()
+    assert "θ = (" + ", ".join(f"{v:.3g}" for v in theta) + ")" in title, title
+    assert f"H = {horizon}" in title and horizon == 12

@@ -332,3 +332,182 @@ def test_ctrl_c_in_a_multirun_keeps_the_jobs_done(tmp_path):
     assert not (sweep / "2").exists()
     for f in sweep.rglob(".hydra/*.yaml"):
         assert f.stat().st_size > 0, f
+
+
+# --- figures a user meets in the first hour ----------------------------------------------------
+
+def test_diagnostic_map_colour_bar_spans_the_values(tmp_path):
+    """delta2.png (vmax=None): the colour bar runs from the map's min to its max (it started
+    at 0, so δ2 in 0.115–0.129 looked flat); a constant map gets a small range around its
+    value and says it is constant; the 1-D plot likewise."""
+    from ssr_torch import tracking
+
+    ax = [np.linspace(-1, 1, 6), np.linspace(-1, 1, 5)]
+    v = np.linspace(0.115, 0.129, 30).reshape(6, 5)
+    fig = tracking.plot_map(tmp_path / "d.png", ax, v, {}, "δ2", label="delta2", vmax=None,
+                            cmap="magma")
+    im = fig.axes[0].images[0]
+    assert im.get_clim() == pytest.approx((0.115, 0.129))
+    assert (im.colorbar.vmin, im.colorbar.vmax) == pytest.approx((0.115, 0.129))
+    assert "constant" not in fig.axes[0].get_title()
+    fig = tracking.plot_map(tmp_path / "c.png", ax, np.full((6, 5), 0.12), {}, "δ2",
+                            vmax=None)
+    lo, hi = fig.axes[0].images[0].get_clim()
+    assert lo < 0.12 < hi and hi - lo < 0.05
+    assert "constant map: 0.12" in fig.axes[0].get_title()
+    # a bound keeps [0, vmax]; a 1-D diagnostic map gets its range on the y axis
+    fig = tracking.plot_map(tmp_path / "s.png", ax, v, {}, "S")
+    assert fig.axes[0].images[0].get_clim() == (0.0, 1.0)
+    fig = tracking.plot_map(tmp_path / "one.png", ax[:1], v[:, 0], {}, "δ2", vmax=None)
+    assert fig.axes[0].get_ylim() == pytest.approx((v[:, 0].min(), v[:, 0].max()))
+    assert tracking.colour_range(np.zeros(3), None) == (0.0, 1e-3, 0.0)
+
+
+def test_recording_draws_diagnostic_maps_over_their_range(tmp_path):
+    """run.rrd's δ images, like delta2.png, span min..max (the darkest pixel is the minimum,
+    the brightest the maximum); a yes/no map keeps [0, 1]."""
+    import matplotlib
+    from rerun.chunk import RrdReader
+
+    from ssr_torch import tracking
+    from ssr_torch.grid import Grid
+
+    g = Grid([0.0, 0.0], [6.0, 5.0], (6, 5))
+    d2 = np.linspace(0.115, 0.129, 30).reshape(6, 5)
+    yes = (np.arange(30).reshape(6, 5) % 2).astype(float)
+    tracking.write_recording(tmp_path / "r.rrd", d2, d2[None], [0.1], grid=g,
+                             maps={"delta/delta2": d2, "maps/use_imdp": yes})
+    chunks = {str(c.entity_path): c for c in RrdReader(str(tmp_path / "r.rrd")).stream()}
+    for entity, values, lo, hi in [("/delta/delta2", d2, 0.115, 0.129),
+                                   ("/maps/use_imdp", yes, 0.0, 1.0)]:
+        buf = chunks[entity].to_record_batch().column("Image:buffer").to_pylist()[0][0]
+        img = np.asarray(buf, dtype=np.uint8).reshape(5, 6, 3)
+        np.testing.assert_array_equal(img, tracking.to_image(values, "magma", hi, vmin=lo))
+    ends = (np.array(matplotlib.colormaps["magma"]([0.0, 1.0]))[:, :3] * 255).astype(np.uint8)
+    img = tracking.to_image(d2, "magma", 0.129, vmin=0.115)
+    np.testing.assert_array_equal(img[-1, 0], ends[0])  # d2[0, 0], the minimum, bottom left
+    np.testing.assert_array_equal(img[0, -1], ends[1])  # d2[5, 4], the maximum, top right
+
+
+def test_yes_no_map_is_drawn_in_two_colours_named_by_the_bar(tmp_path):
+    """use_imdp.png: two discrete colours, the colour bar's ticks SSR / IMDP (not a
+    continuous 0–1 bar)."""
+    from ssr_torch import tracking
+
+    ax = [np.linspace(-1, 1, 6), np.linspace(-1, 1, 5)]
+    use = (np.arange(30).reshape(6, 5) % 3 == 0).astype(float)
+    fig = tracking.plot_map(tmp_path / "u.png", ax, use, {}, "which", label="higher bound",
+                            categories=("SSR", "IMDP"))
+    im = fig.axes[0].images[0]
+    assert im.cmap.N == 2
+    colours = {tuple(c) for c in im.to_rgba(use.T).reshape(-1, 4)}
+    assert len(colours) == 2
+    assert tuple(im.to_rgba(np.array([[0.0]]))[0, 0]) != tuple(im.to_rgba(np.array([[1.0]]))[0, 0])
+    bar = im.colorbar
+    assert list(bar.get_ticks()) == [0, 1]
+    assert [t.get_text() for t in bar.ax.get_yticklabels()] == ["SSR", "IMDP"]
+    fig = tracking.plot_map(tmp_path / "u1.png", ax[:1], use[:, 0], {}, "which",
+                            categories=("SSR", "IMDP"))
+    assert [t.get_text() for t in fig.axes[0].get_yticklabels()] == ["SSR", "IMDP"]
+
+
+def test_trajectory_figure_names_theta_and_horizon(tmp_path):
+    """trajectories.png says at which θ and for how many steps H the loops ran."""
+    import torch
+
+    from ssr_torch import tracking
+    from ssr_torch.refinement import Trajectories
+
+    ax = [np.linspace(-1, 1, 6), np.linspace(-1, 1, 5)]
+    H, T = 7, 3
+    x = torch.zeros(H + 1, T, 2, dtype=torch.float64)
+    traj = Trajectories(x, torch.zeros(H, T, 1), torch.zeros(H + 1, T, dtype=torch.long),
+                        torch.tensor([2, -1, 5]))
+    fig = tracking.plot_trajectories(tmp_path / "t.png", ax, np.zeros((6, 5)), {}, traj,
+                                     theta=[0.09, -0.09], horizon=H)
+    title = fig.axes[0].get_title()
+    assert "θ = (0.09, -0.09)" in title and f"H = {H}" in title
+    # without them: H from the loops, no θ claimed
+    fig = tracking.plot_trajectories(tmp_path / "t.png", ax, np.zeros((6, 5)), {}, traj)
+    assert f"H = {H}" in fig.axes[0].get_title() and "θ" not in fig.axes[0].get_title()
+
+
+def test_region_names_sit_inside_their_boxes_and_the_axes(tmp_path):
+    """Each region's name lies inside its box (a few pixels from its edges, on a white
+    background) and inside the axes, also for a box that reaches past the axes; it used to
+    sit on the box's top-left corner, on the edges, and outside the axes for such a box."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.transforms import Bbox
+
+    from ssr_torch import tracking
+    from ssr_torch.spec import make_regions
+
+    ax = [np.linspace(-0.9, 0.9, 10), np.linspace(-0.9, 0.9, 10)]  # the axes span [-1, 1]²
+    regions = make_regions({"goal": {"lo": [0.0, -0.8], "hi": [0.9, 0.0]},
+                            "wide": {"lo": [-5.0, 0.2], "hi": [-0.2, 5.0]},
+                            "away": {"lo": [3.0, 3.0], "hi": [4.0, 4.0]}}, 2)
+    fig = tracking.plot_map(tmp_path / "m.png", ax, np.zeros((10, 10)), regions, "S")
+    FigureCanvasAgg(fig).draw()
+    renderer = fig.canvas.get_renderer()
+    axes = fig.axes[0]
+    frame = axes.get_window_extent(renderer)
+    texts = {t.get_text().strip(): t for t in axes.texts}
+    for name in ("goal", "wide"):
+        t = texts[name]
+        reg = regions[name]
+        lo = np.maximum(np.asarray(reg.lo, float), -1.0)
+        hi = np.minimum(np.asarray(reg.hi, float), 1.0)
+        box = Bbox(axes.transData.transform([lo, hi]))
+        patch = t.get_bbox_patch()
+        for ext in [t.get_window_extent(renderer)] + (
+                [patch.get_window_extent(renderer)] if patch is not None else []):
+            for outer in (box, frame):
+                assert ext.x0 >= outer.x0 + 1 and ext.y1 <= outer.y1 - 1, (name, ext, outer)
+                assert ext.x1 <= outer.x1 and ext.y0 >= outer.y0, (name, ext, outer)
+        assert t.get_clip_on() and patch.get_facecolor()[:3] == (1.0, 1.0, 1.0)
+    assert set(texts) == {"goal", "wide"}  # a box outside the axes gets no name
+
+
+def _fake_job(root: Path, num: int, radius: float, cells, x0, value: float) -> None:
+    """A finished multirun job directory: .hydra files and a result.json."""
+    job = root / str(num)
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "overrides.yaml").write_text(f"- system.theta_radius={radius}\n")
+    (job / ".hydra" / "config.yaml").write_text(f"system: {{theta_radius: {radius}}}\n")
+    res = {"satisfaction_max": 0.9, "satisfaction_mean": value / 2, "delta_max": radius,
+           "eps": 1.0, "converged": True, "iterations": 10, "grid_cells": list(cells),
+           "seconds": {"total": 1}, "satisfaction_at": [{"x": list(x0), "value": value}]}
+    (job / "result.json").write_text(json.dumps(res))
+
+
+def test_sweep_summary_names_x0_and_keeps_each_series_colour(tmp_path):
+    """summary.png names the x0 whose bound it plots, and a grid's series has one colour in
+    all three panels (the first panel's three lines per grid shifted the colour cycle);
+    summary.csv has the x0 column."""
+    from ssr_torch import sweep
+
+    jobs = [(0.0, (10, 10), 0.8), (0.05, (10, 10), 0.6), (0.0, (20, 20), 0.9),
+            (0.05, (20, 20), 0.7)]
+    for n, (radius, cells, value) in enumerate(jobs):
+        _fake_job(tmp_path, n, radius, cells, (6, -6), value)
+    rows = sweep.collect(tmp_path)
+    assert [r["x0"] for r in rows] == ["(6, -6)"] * 4
+    sweep.write_summary(tmp_path, rows)
+    assert [r["x0"] for r in csv.DictReader(open(tmp_path / "summary.csv"))] == ["(6, -6)"] * 4
+    fig = sweep._plot(tmp_path / "s.png", rows)
+    assert "x0 = (6, -6)" in fig.axes[0].get_title()
+    colours = {}
+    for panel in fig.axes:
+        for line in panel.get_lines():
+            grid = line.get_label().split()[-1]
+            colours.setdefault(grid, set()).add(line.get_color())
+    assert set(colours) == {"10x10", "20x20"}
+    assert all(len(c) == 1 for c in colours.values()), colours
+    assert colours["10x10"] != colours["20x20"]
+    # jobs with different x0: each x0 is named in the legend
+    other = tmp_path / "other"
+    _fake_job(other, 0, 0.0, (10, 10), (6, -6), 0.8)
+    _fake_job(other, 1, 0.05, (10, 10), (0, 0), 0.5)
+    fig = sweep._plot(other / "s.png", sweep.collect(other))
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert "at x0 = (6, -6) 10x10" in labels and "at x0 = (0, 0) 10x10" in labels
