@@ -62,6 +62,7 @@ from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import interval_mass
 from .kernels.exact import window_halfwidth
+from .memory import stage
 from .options import mean_quantum as mean_quantum_of
 from .spec import letter_masks, spec_dfa, successor_masks
 from .spec.cells import cell_status as spec_cell_status
@@ -281,7 +282,7 @@ class IntervalKernel:
         k = st["axis"]
         pos = rem.index(k)
         Lc = T.shape[-1]
-        heads, cols, W = st["heads"], st["cols"], st["window"]
+        heads, first, W = st["heads"], st["first"], st["window"]
         Gn = heads.shape[0]
         if st["dense"] is not None:  # most pairs used: one GEMM over the whole axis
             lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
@@ -294,14 +295,15 @@ class IntervalKernel:
         n_k, G = T.shape[-3], T.shape[-2]
         T = T.reshape(-1, n_k * G, Lc)
         out = T.new_empty(T.shape[0], Gn, Lc)
-        f = F[k][heads]  # [G', W]
         step = max(1, STEP_BLOCK // max(1, T.shape[0] * Lc))
         for s in range(0, Gn, step):
             e = min(Gn, s + step)
             o = out[:, s:e]
-            torch.mul(T.index_select(1, cols[s:e, 0]), f[None, s:e, 0, None], out=o)
+            f = F[k][heads[s:e]]  # [c, W]: per block, not [G', W] at once
+            col = first[s:e]  # window cell w of output g sits at first[g] + w·G
+            torch.mul(T.index_select(1, col), f[None, :, 0, None], out=o)
             for w in range(1, W):  # [P, c, L] row gathers and one fused multiply-add each
-                o.addcmul_(T.index_select(1, cols[s:e, w]), f[None, s:e, w, None])
+                o.addcmul_(T.index_select(1, col + w * G), f[None, :, w, None])
         return out.reshape(*lead, Gn, Lc)
 
     def axis_outside(self, d: int) -> torch.Tensor:
@@ -399,7 +401,7 @@ class IntervalKernel:
         lead = X.shape[:-3]
         n_k = X.shape[-3]
         X = X.reshape(-1, n_k, G * Lc)  # [P, n_k, G·L]
-        first = st["cols"][:, 0]  # window start · G + tail, into the flattened (n_k, G)
+        first = st["first"]  # window start · G + tail, into the flattened (n_k, G)
         lo_x = _sliding(X, W, largest=False).reshape(X.shape[0], -1, Lc).index_select(1, first)
         hi_x = _sliding(X, W, largest=True).reshape(X.shape[0], -1, Lc).index_select(1, first)
         del X
@@ -429,7 +431,7 @@ class IntervalKernel:
         B = (lam - T[..., None]).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
         D -= self._step(B, st, True, rem)
         del B
-        heads, tails = st["heads"], st["cols"][:, 0] % G  # output g' ↔ (axis-row, tuple before)
+        heads, tails = st["heads"], st["first"] % G  # output g' ↔ (axis-row, tuple before)
         lam_out = lam.squeeze(pos).reshape(-1, G, Lc * (levels - 2)).index_select(1, tails)
         keep = self._robust_coefficients(k)[2][heads]
         D = D.reshape(lam_out.shape).addcmul_(lam_out, keep[None, :, None])
@@ -543,7 +545,7 @@ class IntervalKernel:
         Args:
             split: force this many axis steps (0…d) instead of the cheapest (for tests); such
                 a plan is returned, not cached.
-        Returns a dict: ``steps`` (axis, heads, cols, window, dense), ``box`` (or None),
+        Returns a dict: ``steps`` (axis, heads, first, window, dense), ``box`` (or None),
         ``ids`` [U·N], ``groups``, ``cost`` (multiply-adds per value vector),
         ``bytes_per_column``.
         """
@@ -613,8 +615,9 @@ class IntervalKernel:
         rem = list(range(dim))
         for k, uniq, inv, G_prev, cost in seq[:best_t]:
             heads, tails = uniq // G_prev, uniq % G_prev
-            cols = (self.starts[k][heads][:, None] + torch.arange(Wd[k], device=dev)) * G_prev \
-                + tails[:, None]  # [G', W] into the flattened (n_k, G) of the step's input
+            # [G'] the first window cell of each output in the flattened (n_k, G) of the step's
+            # input; cell w is first + w·G (an index [G', W] would take 8·G'·W bytes)
+            first = self.starts[k][heads] * G_prev + tails
             P = math.prod(cells[a] for a in rem if a != k)
             R_k = self.lower[k].shape[0]
             dense = _dense_step(P, uniq.shape[0], Wd[k], R_k, G_prev, cells[k])
@@ -626,7 +629,7 @@ class IntervalKernel:
                 dense = True
             elif dense:
                 dense = uniq
-            steps.append({"axis": k, "heads": heads, "cols": cols, "window": Wd[k],
+            steps.append({"axis": k, "heads": heads, "first": first, "window": Wd[k],
                           "dense": dense if dense is not False else None})
             rem.remove(k)
             ids, G = inv, uniq.shape[0]
@@ -766,6 +769,16 @@ def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.T
     return low, up
 
 
+def _blocks(starts: range, desc: str):
+    """``starts`` with a progress bar on a terminal (the bounds of a large grid take minutes)."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    return tqdm(starts, desc=desc, unit="block", leave=False,
+                disable=len(starts) < 2 or not sys.stderr.isatty())
+
+
 def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
                 dtype: torch.dtype = torch.float64, device=None,
                 means: Optional[tuple] = None, lump: bool = False,
@@ -844,7 +857,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         kept_sum = torch.empty(R_d, dtype=torch.float64, device=dev)  # and after
         lumped_d = torch.zeros_like(mlo)
         step = max(1, BOUND_ELEMENTS // W)  # axis-rows per block: the Φ temporaries stay small
-        for a0 in range(0, R_d, step):
+        for a0 in _blocks(range(0, R_d, step), f"IMDP bounds, axis {d + 1} of {n}"):
             a1 = min(R_d, a0 + step)
             col = start[a0:a1, None] + torch.arange(W, device=dev)
             lo_b, up_b = _mass_bounds(edges[col], edges[col + 1], mlo[a0:a1, None],
@@ -1002,6 +1015,9 @@ class ImdpSynthesis:
             of open cells; initial_successors: [Q, N] τ̄(q0, ·) from those of the cells as
             ``Grid.locate`` assigns points (edges included).
         seconds: wall-clock seconds per stage.
+        peaks: the process's peak resident bytes at the end of each stage
+            (:func:`ssr_torch.memory.stage`).
+        plan: the value iteration's :class:`BackupPlan` (None before it ran).
         solution: a :class:`ssr_torch.synthesis.ValueIterationResult` with batch B = 1 (None
             for the abstraction alone, :func:`imdp_abstraction`):
             value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
@@ -1023,6 +1039,8 @@ class ImdpSynthesis:
     seconds: Dict[str, float] = field(default_factory=dict)
     levels: int = 16
     initial_successors: Optional[torch.Tensor] = None
+    peaks: Dict[str, int] = field(default_factory=dict)
+    plan: Optional["BackupPlan"] = None
 
     @property
     def satisfaction_map(self) -> np.ndarray:
@@ -1407,29 +1425,28 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     ab = imdp_abstraction(system, grid, formula, regions, inputs_per_axis=inputs_per_axis,
                           inputs=inputs, window_mass=window_mass, dtype=dtype, device=device,
                           lump=lump, mean_quantum=mean_quantum)
-    seconds = dict(ab.seconds)
-    t = time.perf_counter()
+    seconds, peaks = dict(ab.seconds), dict(ab.peaks)
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
     plan = plan_backup(ab.kernel, dfa.n_active, method=method, levels=levels,
                        memory_budget=memory_budget)
     chosen = plan.method
-    log.info("interval MDP: %d cells × %d inputs × %d active DFA states, windows %s (%d "
-             "successors a row); backup %s; bounds in %.1f s; value iteration starts",
-             ab.kernel.n_cells, ab.kernel.n_inputs, dfa.n_active, list(ab.kernel.window),
-             ab.kernel.successors_per_row, chosen, seconds["bounds"])
-    sol = imdp_value_iteration(ab.kernel, ab.successors, acc, initial=dfa.initial,
-                               sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
-                               levels=levels, progress=progress, callback=callback,
-                               memory_budget=memory_budget,
-                               initial_successors=ab.initial_successors)
-    seconds["value_iteration"] = time.perf_counter() - t
+    with stage("value_iteration", seconds, peaks, log,
+               f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "
+               f"{dfa.n_active} active DFA states, windows {list(ab.kernel.window)} "
+               f"({ab.kernel.successors_per_row} successors a row); backup {chosen}, "
+               f"planned {plan.bytes / 2**30:.2f} GiB"):
+        sol = imdp_value_iteration(ab.kernel, ab.successors, acc, initial=dfa.initial,
+                                   sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
+                                   levels=levels, progress=progress, callback=callback,
+                                   memory_budget=memory_budget,
+                                   initial_successors=ab.initial_successors)
     log.info("interval MDP: %d sweeps in %.1f s (%.3g s a sweep), residual %.2e%s",
              sol.iterations, seconds["value_iteration"],
              seconds["value_iteration"] / max(1, sol.iterations), sol.residual,
              ", interrupted" if sol.interrupted else "")
     return dataclasses.replace(ab, solution=sol, method=chosen, seconds=seconds,
-                               levels=sol.levels or int(levels))
+                               levels=sol.levels or int(levels), peaks=peaks, plan=plan)
 
 
 def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
@@ -1445,21 +1462,20 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
         the certificate was computed with (its result.json's ``imdp_method``, ``imdp_levels``).
     """
     seconds: Dict[str, float] = {}
-    t = time.perf_counter()
+    peaks: Dict[str, int] = {}
     dfa = spec_dfa(formula, regions)
-    log.info("interval MDP: exact cell letters and transition bounds of %d cells",
-             grid.n_cells)
     U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
         else np.asarray(inputs, dtype=np.float64)
-    succ = imdp_successors(system, grid, regions, dfa)
-    first = initial_successors(system, grid, regions, dfa)
-    seconds["spec_labels"] = time.perf_counter() - t
-    t = time.perf_counter()
-    kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype, device=device,
-                         lump=lump, mean_quantum=mean_quantum)
-    seconds["bounds"] = time.perf_counter() - t
+    with stage("spec_labels", seconds, peaks, log,
+               f"interval MDP: exact cell letters of {grid.n_cells} cells"):
+        succ = imdp_successors(system, grid, regions, dfa)
+        first = initial_successors(system, grid, regions, dfa)
+    with stage("bounds", seconds, peaks, log,
+               f"interval MDP: transition bounds of {grid.n_cells} cells × {len(U)} inputs"):
+        kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype,
+                             device=device, lump=lump, mean_quantum=mean_quantum)
     return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, method, seconds,
-                         levels=int(levels), initial_successors=first)
+                         levels=int(levels), initial_successors=first, peaks=peaks)
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Dict, Mapping, Optional, Sequence, Union
@@ -18,14 +19,17 @@ import torch
 from .coordinates import whiten, whitened_grid
 from .errors import InputError
 from .grid import Grid, input_levels
+from .memory import available_bytes, stage
 from .kernels import Kernel, available, estimate_kernel, make_kernel, options_of
 from .feedback import feedback_gain_linear, nonlinear_feedback
 from .options import AbstractionOptions, SolverOptions, parse_bytes  # noqa: F401 (re-exported)
-from .similarity import (Stage2, cell_bounds, compose, delta1_linear, relation_metric,
-                         stage2_linear, stage2_nonlinear_rho)
+from .similarity import (BOUND_CHUNK, Stage2, cell_bounds, compose, delta1_linear,
+                         relation_metric, stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, letter_masks, spec_dfa, successor_masks
-from .synthesis import ValueIterationResult, robust_value_iteration
+from .synthesis import CELL_CHUNK, ValueIterationResult, robust_value_iteration
 from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+
+log = logging.getLogger("ssr_torch")
 
 System = Union[LinearParametricSystem, NonlinearParametricSystem]
 
@@ -56,6 +60,10 @@ class Abstraction:
             of the whitened coordinates z = L⁻¹x (:mod:`ssr_torch.coordinates`); None otherwise.
         provenance: per uncertainty set, where Θ came from (the record of a Θ̂ learned from
             data, :func:`ssr_torch.learn.confidence_record`), or None.
+        estimate_bytes: the memory plan's estimate of the run's peak (:func:`estimate_bytes`),
+            the largest of ``estimate_stages`` (:func:`estimate_stages`).
+        peaks: the process's peak resident bytes at the end of each stage
+            (:func:`ssr_torch.memory.stage`).
     """
 
     system: "System"
@@ -75,13 +83,20 @@ class Abstraction:
     label_status: Optional[torch.Tensor] = None
     to_grid: Optional[np.ndarray] = None
     provenance: Optional[list] = None
+    estimate_bytes: Optional[int] = None
+    estimate_stages: Dict[str, int] = field(default_factory=dict)
+    peaks: Dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
 class SynthesisResult:
+    """An ``abstraction`` with its value iteration's ``solution``; ``seconds`` and ``peaks``
+    (peak resident bytes) per stage, those of the abstraction's stages included."""
+
     abstraction: Abstraction
     solution: ValueIterationResult
     seconds: Dict[str, float] = field(default_factory=dict)
+    peaks: Dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -155,15 +170,18 @@ def build_abstraction(
     U = input_levels(np.asarray(system.input_lo) + reserved,
                      np.asarray(system.input_hi) - reserved, inputs_per_axis)
     # the run's size; checked once before the means exist and again with the kernel's bytes
-    estimate = functools.partial(estimate_bytes, grid.n_cells, len(U), system.state_dim,
+    stages = functools.partial(estimate_stages, grid.n_cells, len(U), system.state_dim,
                                  dfa.n_states, batch=len(theta_sets),
+                                 active_states=dfa.n_active,
                                  per_input_delta=not linear and options.per_input_bounds,
                                  dtype_bytes=torch.empty((), dtype=dt).element_size(),
                                  cell_bounds=not linear)
-    _check_memory(estimate(), solver)
+    _check_memory(max(stages().values()), solver)
+    peaks: Dict[str, int] = {}
     centres = grid.centres(dtype=torch.float64, device=dev)
     u = torch.as_tensor(U, dtype=torch.float64, device=dev)
-    means = nominal_means(system, grid, centres, u)  # [U, N, n]
+    with stage("means", seconds, peaks, log, f"{len(U)} inputs × {grid.n_cells} cells"):
+        means = nominal_means(system, grid, centres, u)  # [U, N, n]
     if solver.backend not in available():
         raise InputError("solver.backend", f"unknown backend {solver.backend!r}; choose one of "
                          f"{list(available())}")
@@ -172,31 +190,35 @@ def build_abstraction(
     # the kernel's own bytes (its tables, build temporaries, one sweep's correlations), from
     # the means, before it is built
     kernel_bytes = estimate_kernel(solver.backend, grid, means, system.noise.sigma,
-                                   len(theta_sets) * dfa.n_states, dtype=dt, **knobs)
-    _check_memory(estimate(kernel=kernel_bytes), solver, kernel_bytes, solver.backend)
+                                   len(theta_sets) * dfa.n_active, dtype=dt, **knobs)
+    planned = stages(kernel=kernel_bytes)
+    need = max(planned.values())
+    _check_memory(need, solver, kernel_bytes, solver.backend)
+    log.info("memory plan: at least %.2f GiB (the %s kernel: %.2f GiB held, %.2f GiB to build, "
+             "%.2f GiB per sweep)", need / 2**30, solver.backend, kernel_bytes["static"] / 2**30,
+             kernel_bytes["build"] / 2**30, kernel_bytes["prepared"] / 2**30)
 
-    t = time.perf_counter()
     build = _linear_bounds if linear else _nonlinear_bounds
-    bd = build(system, grid, centres, u, theta_sets, options, budget, solver.snap_order)
-    seconds["stage1_stage2"] = time.perf_counter() - t
+    with stage("stage1_stage2", seconds, peaks, log,
+               "δ1 and δ2 (Thms 1–2)" + ("" if linear else " per cell")):
+        bd = build(system, grid, centres, u, theta_sets, options, budget, solver.snap_order)
 
-    t = time.perf_counter()
-    kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt, device=dev,
-                         **knobs)
-    del means  # [U, N, n] float64: not needed once the kernel holds its index
-    seconds["kernel"] = time.perf_counter() - t
+    with stage("kernel", seconds, peaks, log, f"the {solver.backend} kernel"):
+        kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt,
+                             device=dev, **knobs)
+        del means  # [U, N, n] float64: not needed once the kernel holds its index
 
-    t = time.perf_counter()
-    y, y_err = output_points(system, centres)
-    status = ap_status(y, bd.eps + y_err, regions, aps)
-    successors = successor_masks(dfa, letter_masks(status)).to(dev)
-    seconds["labels"] = time.perf_counter() - t
+    with stage("labels", seconds, peaks, log, f"{len(aps)} atoms, {dfa.n_states} DFA states"):
+        y, y_err = output_points(system, centres)
+        status = ap_status(y, bd.eps + y_err, regions, aps)
+        successors = successor_masks(dfa, letter_masks(status)).to(dev)
 
     return Abstraction(system=system, grid=grid, inputs=U, kernel=kernel, dfa=dfa,
                        successors=successors, delta1=bd.delta1, stage2=bd.stage2, eps=bd.eps,
                        delta=bd.delta.to(dev), theta_sets=theta_sets, bounds=bd.bounds,
                        feedback_gains=bd.gains, seconds=seconds, label_status=status,
-                       to_grid=to_grid)
+                       to_grid=to_grid, estimate_bytes=need, estimate_stages=planned,
+                       peaks=peaks)
 
 
 def output_points(system, centres: torch.Tensor):
@@ -300,40 +322,61 @@ def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tenso
     return means
 
 
-def _available_bytes() -> Optional[int]:
-    """The machine's available memory (Linux /proc/meminfo), or None where unknown."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
+#: bytes per row of a chunk of the interval evaluations of a nonlinear model (f and its
+#: Jacobian over a box): measured about 3 KB for Van der Pol; a model with more operations needs more
+BOUND_ROW_BYTES = 3072
 
 
-def estimate_bytes(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int, *,
-                   batch: int = 1, per_input_delta: bool = False, dtype_bytes: int = 8,
-                   kernel: Optional[Mapping[str, int]] = None, cell_bounds: bool = False) -> int:
-    """A lower estimate of a run's peak bytes, before anything large is allocated (DESIGN §6).
+def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int, *,
+                    batch: int = 1, active_states: Optional[int] = None,
+                    per_input_delta: bool = False, dtype_bytes: int = 8,
+                    kernel: Optional[Mapping[str, int]] = None,
+                    cell_bounds: bool = False) -> Dict[str, int]:
+    """Bytes each stage of a run holds at its peak, before anything large is allocated
+    (DESIGN §6); :func:`estimate_bytes` is their maximum.
 
-    Counts the nominal means [U, N, n] with one block of model temporaries, δ ([B, U, N] or
-    [B, 1, N]; with ``cell_bounds``, a nonlinear model's, also the δ1, δ2 and κ that the
-    abstraction keeps per set, each of δ's size; the interval evaluations themselves run in
-    chunks of ``similarity.BOUND_CHUNK`` rows), the iteration's state (value, policy, successors and the values of one sweep,
-    as :func:`ssr_torch.synthesis.plan_memory` counts them) and the kernel: without ``kernel``
-    only its gather index [U, N] (8 B per row, before the means exist); with ``kernel`` (from
-    :func:`ssr_torch.kernels.estimate_kernel`) its static bytes plus the larger of its build
-    temporaries and one sweep's correlations (``prepared``), which never coexist.
+    * ``means``: the nominal means [U, N, n] float64 and one block of model temporaries;
+    * ``stage1_stage2``: the means and δ ([B, U, N] or [B, 1, N]; with ``cell_bounds``, a
+      nonlinear model's, also the δ1, δ2 and κ kept per set, each of δ's size, the rows of
+      the interval evaluations and one chunk of ``similarity.BOUND_CHUNK`` rows of their
+      temporaries, :data:`BOUND_ROW_BYTES` each);
+    * ``kernel``: the means, δ and the kernel's static bytes with its build temporaries
+      (without ``kernel``, from :func:`ssr_torch.kernels.estimate_kernel`: only its gather
+      index, 8 B per row, as before the means exist);
+    * ``value_iteration``: δ, the kernel, the labels and the iteration's state, one sweep's
+      :meth:`Kernel.prepare` peak and the backup's blocks, as
+      :func:`ssr_torch.synthesis.plan_memory` counts them with every input in one block.
+
+    Args:
+        n_cells, n_inputs, state_dim, dfa_states: N, U, n, Q.
+        batch: B, the uncertainty sets solved together.
+        active_states: the DFA states iterated (neither accepting nor the sink; default Q).
+        dtype_bytes: the value dtype's size.
     """
     N, U, Q, B = int(n_cells), int(n_inputs), int(dfa_states), int(batch)
-    L = B * Q
-    means = 8 * U * N * state_dim + min(_MEANS_BLOCK_BYTES, 3 * 8 * U * N * state_dim)
-    own = (8 * U * N if kernel is None
-           else kernel["static"] + max(kernel["build"], kernel["prepared"]))
+    L = B * (Q if active_states is None else int(active_states))
+    e = int(dtype_bytes)
+    means = 8 * U * N * state_dim
+    block = min(_MEANS_BLOCK_BYTES, 3 * means)
+    static, build, prepared = ((8 * U * N, 0, 0) if kernel is None else
+                               (kernel["static"], kernel["build"], kernel["prepared"]))
     delta = 8 * B * (U if per_input_delta else 1) * N * (4 if cell_bounds else 1)
-    state = (B * Q * N + 3 * L * N + L * Q * N) * dtype_bytes + 2 * L * N * 8 + Q * Q * N
-    return means + own + delta + state
+    # the (cell, input) rows of the interval evaluations and one chunk of their temporaries
+    bounds = (16 * U * N * state_dim + BOUND_ROW_BYTES * min(U * N, BOUND_CHUNK)
+              if cell_bounds else 0)
+    labels = Q * Q * N
+    C = min(N, CELL_CHUNK)
+    state = (B * Q * N + 3 * L * N + L * Q * N) * e + 2 * L * N * 8 + B * U * N * e
+    blocks = 3 * L * C * U * e
+    return {"means": means + block,
+            "stage1_stage2": means + delta + bounds,
+            "kernel": means + delta + static + build,
+            "value_iteration": delta + labels + static + state + prepared + blocks}
+
+
+def estimate_bytes(*args, **kwargs) -> int:
+    """The run's peak bytes, the largest of :func:`estimate_stages` (same arguments)."""
+    return max(estimate_stages(*args, **kwargs).values())
 
 
 #: knobs that shrink each backend's own memory, named in the refusal
@@ -348,7 +391,7 @@ def _check_memory(estimate: int, solver: SolverOptions, kernel: Optional[Mapping
                   backend: str = "") -> None:
     """Refuse a run whose estimate exceeds the budget or the machine's available memory, with
     the estimate, the kernel's share (when known) and the knobs that help."""
-    budget, free = solver.budget_bytes, _available_bytes()
+    budget, free = solver.budget_bytes, available_bytes()
     limit, what = ((budget, f"solver.memory_budget = {budget / 2**30:.2f} GiB")
                    if budget is not None else (free, f"the {free / 2**30:.2f} GiB of memory "
                                                "available" if free else ""))
@@ -377,21 +420,22 @@ def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions()
     Returns:
         a :class:`SynthesisResult` (the value, policy and satisfaction map in ``solution``).
     """
-    t = time.perf_counter()
     dfa = abstraction.dfa
-    sol = robust_value_iteration(
-        abstraction.kernel,
-        abstraction.successors,
-        torch.tensor(dfa.accepting),
-        abstraction.delta,
-        initial=dfa.initial,
-        sink=dfa.sink,
-        tol=solver.tol,
-        max_iter=int(solver.max_iter),
-        memory_budget=solver.budget_bytes,
-        progress=solver.progress,
-        callback=callback,
-    )
-    seconds = dict(abstraction.seconds)
-    seconds["value_iteration"] = time.perf_counter() - t
-    return SynthesisResult(abstraction, sol, seconds)
+    seconds, peaks = dict(abstraction.seconds), dict(abstraction.peaks)
+    with stage("value_iteration", seconds, peaks, log,
+               f"{abstraction.grid.n_cells} cells × {len(abstraction.inputs)} inputs × "
+               f"{dfa.n_states} DFA states × {len(abstraction.theta_sets)} Θ"):
+        sol = robust_value_iteration(
+            abstraction.kernel,
+            abstraction.successors,
+            torch.tensor(dfa.accepting),
+            abstraction.delta,
+            initial=dfa.initial,
+            sink=dfa.sink,
+            tol=solver.tol,
+            max_iter=int(solver.max_iter),
+            memory_budget=solver.budget_bytes,
+            progress=solver.progress,
+            callback=callback,
+        )
+    return SynthesisResult(abstraction, sol, seconds, peaks)

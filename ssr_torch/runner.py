@@ -38,8 +38,19 @@ SWEEP_KEYS = ("delta1", "delta_max", "eps", "satisfaction_max", "satisfaction_me
               "satisfaction_at")
 
 
-def _batch_summary(cfg, abstraction, sol, solver, b: int):
-    """(result.json fields, arrays.npz arrays) of batch entry b (one uncertainty set)."""
+def _memory_fields(plan, estimate, peaks) -> dict:
+    """result.json's ``memory``: the iteration's plan, the run's estimate (DESIGN §6) and the
+    measured peak resident bytes per stage (the process's peak so far at each stage's end)."""
+    out = plan.as_dict() if plan is not None else {}
+    out["run_estimate_bytes"] = estimate  # the IMDP route: its iteration's plan
+    out["peak_resident_bytes"] = max(peaks.values()) if peaks else None
+    out["peak_resident_by_stage"] = dict(peaks or {})
+    return out
+
+
+def _batch_summary(cfg, abstraction, sol, solver, b: int, peaks=None):
+    """(result.json fields, arrays.npz arrays) of batch entry b (one uncertainty set);
+    ``peaks``: the peak resident bytes per stage (:class:`SynthesisResult`)."""
     grid = abstraction.grid
     shape = grid.cells
     sat = sol.satisfaction[b].cpu().double().numpy().reshape(shape)
@@ -85,7 +96,7 @@ def _batch_summary(cfg, abstraction, sol, solver, b: int):
         "residual": sol.residual,
         "converged": sol.converged,
         "interrupted": sol.interrupted,
-        "memory": sol.memory.as_dict(),
+        "memory": _memory_fields(sol.memory, abstraction.estimate_bytes, peaks),
         "snap": solver.snap_order,
         "snap_radius": abstraction.stage2.r_s,
         "interface": cfg.abstraction.interface,
@@ -190,7 +201,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         sol = result.solution
         residuals, interrupted = sol.residuals, sol.interrupted
         seconds = dict(result.seconds)
-        per_set = [_batch_summary(cfg, abstraction, sol, solver, b)
+        per_set = [_batch_summary(cfg, abstraction, sol, solver, b, result.peaks)
                    for b in range(len(abstraction.theta_sets))]
         certificates = [SsrCertificate(abstraction, sol, b, plant=system)
                         for b in range(len(abstraction.theta_sets))]
@@ -469,6 +480,8 @@ def _imdp_summary(cfg, imdp, sol):
                "residual": sol.residual, "converged": sol.converged,
                "interrupted": sol.interrupted,
                "rounding_margin": imdp.kernel.margin(imdp.method),
+               "memory": _memory_fields(None, None if imdp.plan is None else imdp.plan.bytes,
+                                        imdp.peaks),
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": cfg.solver.dtype, "device": cfg.solver.device,
                "threads": torch.get_num_threads()}

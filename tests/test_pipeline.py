@@ -79,7 +79,7 @@ def test_a_run_that_cannot_fit_is_refused_before_allocation(monkeypatch):
     need = float(re.search(r"at least ([0-9.]+) GiB", str(err.value)).group(1))
     assert need * 2**30 >= 9 * 5000**2 * 2 * 8 and "grid.cells" in str(err.value)
     # without a budget, the machine's available memory is the limit
-    monkeypatch.setattr(pl, "_available_bytes", lambda: 2**30)
+    monkeypatch.setattr(pl, "available_bytes", lambda: 2**30)
     with pytest.raises(InputError) as err:
         build_abstraction(linear_system(), grid, "!p2 U p1", regions)
     assert err.value.field == "grid.cells" and not called
@@ -112,11 +112,12 @@ def test_a_kernel_that_cannot_fit_is_refused_before_it_is_built(monkeypatch):
     regions = make_regions({"p": {"lo": [0.0] * 4, "hi": [0.5] * 4}}, 4)
     U = torch.tensor([[-1.0], [0.0], [1.0]], dtype=torch.float64)
     means = pl.nominal_means(sys4, grid, grid.centres(), U)
-    base = pl.estimate_bytes(grid.n_cells, 3, 4, 2)
-    k4 = estimate_kernel("conv", grid, means, sys4.noise.sigma, 2, snap=4)
-    k1 = estimate_kernel("conv", grid, means, sys4.noise.sigma, 2, snap=1)
+    k4 = estimate_kernel("conv", grid, means, sys4.noise.sigma, 1, snap=4)
+    k1 = estimate_kernel("conv", grid, means, sys4.noise.sigma, 1, snap=1)
     assert k4["prepared"] > 100 * k1["prepared"]  # 4^4 phases
-    budget = base + k4["static"] + k4["prepared"] // 2
+    args = (grid.n_cells, 3, 4, 2)
+    budget = pl.estimate_bytes(*args, active_states=1, kernel=k4) - k4["prepared"] // 2
+    assert pl.estimate_bytes(*args, active_states=1, kernel=k1) <= budget
     built = []
     real = pl.make_kernel
     monkeypatch.setattr(pl, "make_kernel", lambda *a, **kw: built.append(1) or real(*a, **kw))
@@ -127,7 +128,7 @@ def test_a_kernel_that_cannot_fit_is_refused_before_it_is_built(monkeypatch):
     assert "conv kernel" in str(err.value) and "solver.snap" in str(err.value)
     ab = build_abstraction(sys4, grid, "F p", regions, solver=SolverOptions(
         backend="conv", snap=1, memory_budget=budget))
-    assert built and ab.kernel.prepared_bytes(2) == k1["prepared"]
+    assert built and ab.kernel.prepared_bytes(1) == k1["prepared"]
 
 
 @pytest.mark.parametrize("per_input", [False, True])

@@ -28,7 +28,7 @@ from ..errors import InputError
 from ..grid import Grid
 
 __all__ = ["Kernel", "register", "make_kernel", "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
-           "unit_roundoff", "gamma", "factor_error", "compose_errors"]
+           "unit_roundoff", "gamma", "factor_error", "compose_errors", "AXIS_FACTOR_TEMPS"]
 
 #: absolute error of one float64 ``torch.special.ndtr`` evaluation, in units of u64 = 2^-53:
 #: measured ≤ 1 against mpmath on z ∈ [−40, 40] (tests/kernels/test_rounding.py) — torch's ndtr is
@@ -351,6 +351,12 @@ def interval_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     upper = torch.special.ndtr(-lo) - torch.special.ndtr(-hi)  # right tail: no cancellation
     lower = torch.special.ndtr(hi) - torch.special.ndtr(lo)
     return torch.where(lo > 0, upper, lower).clamp_(min=0.0)
+
+
+#: float64 arrays of [M, n_d + 1] that :func:`axis_factors` holds at its peak (the
+#: differences, ``ndtr``'s own temporaries, four times its output, and the two tails), some of
+#: which the heap keeps after it returns: measured 0.19 GiB for M = 32400, n_d = 60
+AXIS_FACTOR_TEMPS = 12
 
 
 def axis_factors(grid: Grid, d: int, mu: torch.Tensor, sigma: float) -> torch.Tensor:

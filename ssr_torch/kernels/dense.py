@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from . import Kernel, axis_factors, factor_error, gamma, register, unit_roundoff
+from . import AXIS_FACTOR_TEMPS, Kernel, axis_factors, factor_error, gamma, register, unit_roundoff
 
 __all__ = ["DenseKernel"]
 
@@ -45,7 +45,8 @@ class DenseKernel(Kernel):
         U, N = int(means.shape[0]), grid.n_cells
         e = torch.empty((), dtype=dtype).element_size()
         last = grid.cells[-1]
-        build = 8 * U * N * (N // last + last) + (0 if e == 8 else 8 * U * N * N)
+        build = 8 * U * N * (N // last + last) + (0 if e == 8 else 8 * U * N * N) \
+            + AXIS_FACTOR_TEMPS * 8 * U * N * (max(grid.cells) + 1)
         return dict(static=U * N * N * e, build=build, prepared=0)
 
     @property

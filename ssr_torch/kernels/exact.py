@@ -23,8 +23,8 @@ import math
 import torch
 
 from ..errors import InputError
-from . import (Kernel, axis_factors, compose_errors, factor_error, gamma, interval_mass, register,
-               take_rows, unit_roundoff)
+from . import (AXIS_FACTOR_TEMPS, Kernel, axis_factors, compose_errors, factor_error, gamma,
+               interval_mass, register, take_rows, unit_roundoff)
 
 __all__ = ["ExactKernel", "window_halfwidth"]
 
@@ -33,6 +33,71 @@ def window_halfwidth(sigma: float, h: float, tail: float) -> int:
     """Smallest w with 2Φ(−w·h/σ) ≤ tail: the mean is at least w·h from each window edge."""
     z = -float(torch.special.ndtri(torch.tensor(tail / 2.0, dtype=torch.float64)))
     return max(1, int(math.ceil(z * sigma / h)))
+
+
+def _unique_pairs(first: torch.Tensor, second: torch.Tensor, n_second: int):
+    """The distinct pairs (first[r], second[r]) in lexicographic order, as (heads, tails,
+    inverse): ``torch.unique(stack([first, second], 1), dim=0, return_inverse=True)`` unpacked.
+
+    One 1-D ``unique`` of the key first·n_second + second (0 ≤ second < n_second), which gives
+    the same order and indices as the row-wise ``unique(dim=0)`` in a tenth of its memory
+    (that one sorts rows with ~280 B of temporaries per row: 2.5 GiB for 9·10⁶ rows).
+
+    Args:
+        first, second: [R] int64, non-negative; second < n_second.
+    """
+    top = int(first.max()) + 1 if first.numel() else 1
+    if top * n_second >= 2 ** 62:  # the key would overflow: the row-wise unique
+        uniq, inv = torch.unique(torch.stack([first, second], dim=1), dim=0, return_inverse=True)
+        return uniq[:, 0], uniq[:, 1], inv
+    keys, inv = torch.unique(first * n_second + second, return_inverse=True)
+    return keys // n_second, keys % n_second, inv
+
+
+def _structure(flat: torch.Tensor):
+    """(M, G, full) of the rows ``flat`` [R, d] of means, as :class:`ExactKernel` builds them:
+    M_a distinct values per axis, G_k distinct tuples (m_k, …, m_{d−1}) per stage, and whether
+    stage k < d − 1 is one GEMM over all pairs (``full``) rather than a gather."""
+    d = flat.shape[1]
+    M, inv = [], []
+    for a in range(d):
+        vals, i = torch.unique(flat[:, a], return_inverse=True)
+        M.append(int(vals.numel()))
+        inv.append(i)
+    G = [0] * d
+    G[d - 1], ids = M[d - 1], inv[d - 1]
+    for k in range(d - 2, -1, -1):
+        heads, _, ids = _unique_pairs(inv[k], ids, G[k + 1])
+        G[k] = int(heads.numel())
+    full = [M[k] * G[k + 1] <= 8 * G[k] for k in range(d - 1)] + [False]
+    return M, G, full
+
+
+def _static_bytes(cells, M, G, full, R: int, e: int) -> int:
+    """What :class:`ExactKernel` keeps: the factors [M_a, n_a] (dtype), the row and per-axis
+    indices (8 B per row each), per stage k < d − 1 the pair index [G_k] (full) or the heads,
+    tails and gathered factors [n_k, G_k] (gather)."""
+    d = len(cells)
+    out = sum(m * n for m, n in zip(M, cells)) * e + 8 * R * (d + 1) + 8 * M[-1]
+    for k in range(d - 1):
+        out += 8 * G[k] if full[k] else 16 * G[k] + cells[k] * G[k] * e
+    return out
+
+
+def _prepare_peak(cells, M, G, full, chunk: int, L: int, e: int) -> int:
+    """Peak bytes of :meth:`ExactKernel.prepare` for L value vectors: the last axis' GEMM
+    output [L·N/n_{d−1}, M_{d−1}], then per stage k (outermost last) the input T beside the
+    full product [.., M_k, G_{k+1}] and its selection [.., G_k], or beside the output and one
+    chunk of gathered columns with its elementwise product (einsum)."""
+    lead = lambda k: L * math.prod(cells[:k])  # noqa: E731
+    peak = T = lead(len(cells) - 1) * G[-1] * e
+    for k in range(len(cells) - 2, -1, -1):
+        out = lead(k) * G[k] * e
+        extra = (lead(k) * M[k] * G[k + 1] * e if full[k]
+                 else 2 * lead(k + 1) * min(chunk, G[k]) * e)  # the chunk and its product
+        peak = max(peak, T + out + extra)
+        T = out
+    return peak
 
 
 @register("exact")
@@ -77,18 +142,22 @@ class ExactKernel(Kernel):
         ids = inverses[d - 1]
         self.heads[d - 1] = torch.arange(self.factors[d - 1].shape[0], device=self.device)
         for k in range(d - 2, -1, -1):
-            pairs = torch.stack([inverses[k], ids], dim=1)
-            uniq, ids = torch.unique(pairs, dim=0, return_inverse=True)
-            self.heads[k], self.tails[k] = uniq[:, 0], uniq[:, 1]
+            self.heads[k], self.tails[k], ids = _unique_pairs(
+                inverses[k], ids, int(self.heads[k + 1].shape[0]))
         self.row_ids = ids  # [U·N] → tuple index of stage 0
         self.stage_sizes = [int(h_.shape[0]) for h_ in self.heads]
         # Per stage k < d-1: when the product of distinct factors × distinct tails is not much
         # larger than the tuples actually used, one GEMM over all pairs beats a gather.
         self.full_product, self.gathered = [False] * d, [None] * d
+        self.pairs = [None] * d  # full-product stages: flat (head, tail) index into the GEMM
         for k in range(d - 1):
             pairs = self.factors[k].shape[0] * self.stage_sizes[k + 1]
             self.full_product[k] = pairs <= 8 * self.stage_sizes[k]
-            if not self.full_product[k]:
+            if self.full_product[k]:
+                # once here instead of two [R] temporaries in every sweep
+                self.pairs[k] = self.heads[k] * self.stage_sizes[k + 1] + self.tails[k]
+                self.heads[k] = self.tails[k] = None
+            else:
                 self.gathered[k] = self.factors[k][self.heads[k]].T.contiguous()  # [n_k, G_k]
 
     @property
@@ -118,37 +187,36 @@ class ExactKernel(Kernel):
     @classmethod
     def estimate(cls, grid, means, sigma, L, *, dtype=torch.float64, window_mass: float = 1e-9,
                  chunk: int = 1 << 16) -> dict:
-        """Bytes that the build certainly allocates, from the distinct means per axis M_a (one
-        ``unique`` per axis): static, the factors [M_a, n_a] in the dtype, the row and axis
-        indices (8 B per row and axis); build, the float64 factors with their windowed copy
-        and the (axis, tuple) pairs with their ``unique`` (about 64 B per row); prepared, the
-        first stage's GEMM output [L·N/n_last, M_last] (twice, as :meth:`prepared_bytes`).
-        The stage tuples of the later stages come on top (at most U·N each)."""
+        """Bytes of the kernel before it is built (DESIGN §6), from its exact stage structure
+        (the distinct means per axis M_a and the distinct tuples per stage G_k, found by the
+        ``unique`` calls the build makes, about 40 B per row for the estimate's duration):
+        static, as :meth:`static_bytes`; build, the constructor's temporaries beyond the static
+        part: the larger of the axis phase (the kept-mass vector and a ``unique`` of one axis,
+        32 B per row, beside the factors' temporaries, :data:`AXIS_FACTOR_TEMPS`) and the pair
+        phase (the keys and their ``unique``, 56 B per row), plus the float64 factors with
+        their windowed copy; prepared, one sweep's peak of :meth:`prepare` for L value vectors
+        (:func:`_prepare_peak`)."""
         U, N, d = (int(x) for x in means.shape)
         e = torch.empty((), dtype=dtype).element_size()
-        flat = means.reshape(-1, d)
-        M = [int(torch.unique(flat[:, a]).numel()) for a in range(d)]
-        cells = grid.cells
-        static = sum(m * n for m, n in zip(M, cells)) * e + 8 * U * N * (d + 1)
-        build = max(2 * 8 * m * n for m, n in zip(M, cells)) + 64 * U * N
-        prepared = 2 * int(L) * (N // cells[-1]) * M[-1] * e
-        return dict(static=static, build=build, prepared=prepared)
+        M, G, full = _structure(means.reshape(-1, d))
+        cells, R = grid.cells, U * N
+        factors = max(AXIS_FACTOR_TEMPS * 8 * m * (n + 1) for m, n in zip(M, cells))
+        build = max(32 * R + factors, 56 * R) + 2 * 8 * max(m * n for m, n in zip(M, cells))
+        return dict(static=_static_bytes(cells, M, G, full, R, e), build=build,
+                    prepared=_prepare_peak(cells, M, G, full, int(chunk), int(L), e))
 
     def static_bytes(self) -> int:
         n = sum(F.numel() for F in self.factors) + sum(
             g.numel() for g in self.gathered if g is not None)
-        idx = self.row_ids.numel() + sum(h.numel() for h in self.heads) + sum(
-            t.numel() for t in self.tails if t is not None)
+        idx = self.row_ids.numel() + sum(
+            t.numel() for t in (*self.heads, *self.tails, *self.pairs, *self._axis_inverses)
+            if t is not None)
         return n * self.element_size + 8 * idx
 
     def prepared_bytes(self, L: int) -> int:
-        cells = self.grid.cells
-        widest = max([self.stage_sizes[-1] * math.prod(cells[:-1])] + [
-            self.stage_sizes[k] * math.prod(cells[:k]) * (1 if self.full_product[k] else 2)
-            + (self.factors[k].shape[0] * self.stage_sizes[k + 1] * math.prod(cells[:k])
-               if self.full_product[k] else min(self.chunk, self.stage_sizes[k]) * math.prod(cells[:k + 1]))
-            for k in range(self.grid.dim - 1)])
-        return 2 * L * widest * self.element_size
+        M = [F.shape[0] for F in self.factors]
+        return _prepare_peak(self.grid.cells, M, self.stage_sizes, self.full_product,
+                             self.chunk, int(L), self.element_size)
 
     def prepare(self, values: torch.Tensor) -> torch.Tensor:
         """Contract every axis; returns [L, G_0], the expectation of each distinct row tuple."""
@@ -162,7 +230,7 @@ class ExactKernel(Kernel):
             if self.full_product[k]:
                 # [..., n_k, G_{k+1}] → [..., M_k, G_{k+1}] by one GEMM, then pick the pairs used
                 P = torch.matmul(self.factors[k], T)
-                T = P.reshape(*P.shape[:-2], -1)[..., self.heads[k] * P.shape[-1] + self.tails[k]]
+                T = P.reshape(*P.shape[:-2], -1)[..., self.pairs[k]]
                 continue
             Fk = self.gathered[k]
             G = Fk.shape[1]

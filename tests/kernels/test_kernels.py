@@ -135,3 +135,22 @@ def test_unknown_kernel_options_are_refused():
             make_kernel(name, g, means, [0.3], **{bad: 1e-6})
         assert err.value.field == f"solver.{bad}"
     make_kernel("exact", g, means, [0.3], window_mass=1e-6)  # a real option still works
+
+
+@pytest.mark.parametrize("n_second,top", [(7, 5), (3000, 3000), (2 ** 40, 2 ** 23)])
+def test_unique_pairs_is_the_row_wise_unique(n_second, top):
+    """The exact backend's stage tuples: one 1-D unique of a combined key gives the same heads,
+    tails and inverse as ``unique(dim=0)`` of the stacked pairs, also where the key would
+    overflow int64 (the last case takes the row-wise fallback)."""
+    from ssr_torch.kernels.exact import _unique_pairs
+
+    g = torch.Generator().manual_seed(n_second)
+    first = torch.randint(0, top, (5000,), generator=g)
+    second = torch.randint(0, min(n_second, 2 ** 62), (5000,), generator=g)
+    second[:100] = second[100:200]  # repeated pairs
+    first[:100] = first[100:200]
+    uniq, inv = torch.unique(torch.stack([first, second], 1), dim=0, return_inverse=True)
+    heads, tails, ids = _unique_pairs(first, second, n_second)
+    assert torch.equal(heads, uniq[:, 0]) and torch.equal(tails, uniq[:, 1])
+    assert torch.equal(ids, inv)
+    assert len(heads) < 5000  # the repeats were merged

@@ -1,0 +1,77 @@
+"""The memory plan against what a run holds (DESIGN §6): the estimate that the run checks before
+it allocates is within 25 % of the measured peak resident memory, per backend, and every stage
+logs its start."""
+
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from ssr_torch import memory
+
+ROOT = Path(__file__).resolve().parents[1]
+linux = pytest.mark.skipif(memory.peak_bytes() is None, reason="needs /proc/self/status")
+
+
+def _measure(overrides: str) -> dict:
+    sys.path.insert(0, str(ROOT / "experiments"))
+    try:
+        from memory_plan import measure
+    finally:
+        sys.path.pop(0)
+    return measure(overrides)
+
+
+@linux
+@pytest.mark.slow
+@pytest.mark.parametrize("overrides", [
+    "system=linear grid.cells=[600,600] solver.backend=exact",
+    "system=linear grid.cells=[700,700] solver.backend=conv",
+    "system=linear grid.cells=[50,50] solver.backend=dense",
+    "system=vanderpol grid.cells=[400,400]",
+])
+def test_the_estimate_is_within_a_quarter_of_the_measured_peak(overrides):
+    """Before: the exact backend's row-wise ``unique`` and the heap's kept temporaries put the
+    peak at 2.4× the estimate (linear 2000²: 11.7 GB against 4.96 GiB), while the additive
+    estimate overstated conv by 1.85×."""
+    m = _measure(overrides)
+    assert m["peak"] > 2**27, "too small to tell the plan from the interpreter's noise"
+    assert 0.75 <= m["estimate"] / m["peak"] <= 1.25, m
+
+
+@linux
+def test_peak_and_resident_bytes_are_the_processes():
+    """Allocating and touching 256 MiB raises VmRSS and VmHWM by about that much; releasing it
+    (with ``release_freed``) lowers VmRSS again but not the peak."""
+    memory.release_freed()
+    before = memory.resident_bytes()
+    x = torch.ones(2**25, dtype=torch.float64)  # 256 MiB, written
+    held = memory.resident_bytes() - before
+    assert 0.9 * 2**28 <= held <= 1.2 * 2**28
+    peak = memory.peak_bytes()
+    del x
+    memory.release_freed()
+    assert memory.resident_bytes() - before < 0.2 * 2**28
+    assert memory.peak_bytes() >= peak - 2**22  # the kernel syncs its RSS counters lazily
+
+
+def test_every_stage_logs_its_start_and_records_its_peak(caplog):
+    from cases import LINEAR_REGIONS, linear_system
+    from ssr_torch import Grid, SolverOptions, build_abstraction, make_regions
+    from ssr_torch.pipeline import synthesize
+
+    caplog.set_level(logging.INFO, logger="ssr_torch")
+    ab = build_abstraction(linear_system(), Grid([-10, -10], [10, 10], (20, 20)), "!p2 U p1",
+                           make_regions(LINEAR_REGIONS, 2))
+    res = synthesize(ab, SolverOptions(max_iter=5, progress=False))
+    started = [r.getMessage().split(":")[0] for r in caplog.records
+               if "starting" in r.getMessage()]
+    names = ["means", "stage1_stage2", "kernel", "labels", "value_iteration"]
+    assert started == [f"stage {n}" for n in names]
+    if memory.peak_bytes() is not None:
+        assert list(res.peaks) == names
+        assert all(a <= b for a, b in zip(list(res.peaks.values()), list(res.peaks.values())[1:]))
+    assert ab.estimate_bytes == max(ab.estimate_stages.values())
