@@ -3,29 +3,40 @@
 With no arguments it runs the paper's linear case study. Results go to the hydra run directory:
 ``result.json``, ``arrays.npz``, ``satisfaction.png`` and ``run.rrd`` (see README.md). The work
 is :func:`ssr_torch.runner.run`; this module only reads the command line and maps outcomes to
-exit codes.
+exit codes. ``ssr-synth --help`` describes every knob (:func:`help_text`, from the docstrings of
+the schema in :mod:`ssr_torch.config` and the options classes); ``--hydra-help`` is hydra's.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import os
+import re
+import shutil
 import sys
+import textwrap
+import typing
 from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import HydraException
 from hydra.types import RunMode
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from .config import CONF_DIR, check_overrides, register_configs
+from .config import (CONF_DIR, Config, check_overrides, compose_config, config_groups,
+                     register_configs)
 from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
 from .interrupts import stop_on_signals, stop_requested
 from .results import write_json
 from .runner import run
 from .sweep import summarise
 
-__all__ = ["main"]
+__all__ = ["main", "help_text", "field_docs"]
 
 register_configs()
 
@@ -81,13 +92,207 @@ def _share_cores(hc) -> None:
         torch.set_num_threads(max(1, cores // n_jobs))
 
 
-def main() -> None:
-    """Console entry point ``ssr-synth``."""
+#: the section headers of a docstring that document fields (Google style)
+_DOC_SECTIONS = ("Attributes:", "Args:")
+#: one entry of such a section: ``name: text`` or ``name, other: text`` (both get the text)
+_DOC_ENTRY = re.compile(r"(?P<names>\w+(?:\s*,\s*\w+)*)\s*:(?:\s+(?P<text>.*))?$")
+
+
+def field_docs(cls) -> Dict[str, str]:
+    """Field name → its description in the ``Attributes:`` (or ``Args:``) section of ``cls``'s
+    docstring, Google style: an entry ``name: text`` (``a, b: text`` documents both) with its
+    more indented continuation lines joined. Fields without an entry are absent."""
+    lines = inspect.cleandoc(cls.__doc__ or "").splitlines()
+    out: Dict[str, str] = {}
+    header: Optional[int] = None  # indentation of the section header while inside a section
+    entry: Optional[int] = None  # indentation of its entries
+    current: List[str] = []
+    for line in lines:
+        text, indent = line.strip(), len(line) - len(line.lstrip())
+        if not text:
+            continue
+        if header is not None and indent <= header:
+            header = None  # the section ends at a line no deeper than its header
+        if header is None:
+            if text in _DOC_SECTIONS:
+                header, entry, current = indent, None, []
+            continue
+        entry = indent if entry is None else entry
+        m = _DOC_ENTRY.match(text) if indent == entry else None
+        if m:
+            current = [n.strip() for n in m.group("names").split(",")]
+            for name in current:
+                out[name] = (m.group("text") or "").strip()
+        elif indent > entry:
+            for name in current:
+                out[name] = f"{out[name]} {text}".strip()
+    return out
+
+
+def _plain(text: str) -> str:
+    """reST markup of a docstring as plain text (``x`` → x, :func:`~a.b` → b)."""
+    text = re.sub(r":\w+:`(~?)([^`]+)`",
+                  lambda m: m.group(2).rsplit(".", 1)[-1] if m.group(1) else m.group(2), text)
+    return re.sub(r"\s+", " ", text.replace("``", "")).strip()
+
+
+def _first_sentence(text: str) -> str:
+    """The text up to its first full stop outside brackets (not the one of e.g., i.e., cf.)."""
+    depth = 0
+    for i, ch in enumerate(text):
+        if ch in "([{":
+            depth += 1
+        elif ch in ")]}":
+            depth = max(0, depth - 1)
+        elif (ch == "." and depth == 0 and (i + 1 == len(text) or text[i + 1].isspace())
+              and not re.search(r"\b(e\.g|i\.e|cf|vs)$", text[:i])):
+            return text[:i + 1]
+    return text
+
+
+def _summary(cls) -> str:
+    """The first paragraph of ``cls``'s docstring, as plain text."""
+    doc = inspect.cleandoc(cls.__doc__ or "")
+    return _plain(doc.split("\n\n", 1)[0])
+
+
+def _show(value: Any, limit: int) -> str:
+    """A config value as an override writes it (``[1.0,2.0]``, ``{p1:{lo:[…]}}``, ``null``),
+    cut to ``limit`` characters."""
+    def flow(v: Any) -> str:
+        if v is None:
+            return "null"
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (list, tuple)):
+            return "[" + ",".join(flow(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ",".join(f"{k}:{flow(x)}" for k, x in v.items()) + "}"
+        if isinstance(v, str):
+            return v if re.fullmatch(r"[\w.+\-/:${}]+", v) else "'" + v.replace("'", "\\'") + "'"
+        return repr(v)
+
+    text = flow(value)
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def _yaml_title(path: Path) -> str:
+    """What a config file says it is: its first comment line (not ``@package``) up to the
+    first colon or bracket, e.g. ``Van der Pol case study of the paper``."""
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if not line.startswith("#"):
+            break
+        text = line.lstrip("#").strip()
+        if text and not text.startswith("@package"):
+            return re.split(r"\s*[(:]", text, maxsplit=1)[0].rstrip(" .")
+    return ""
+
+
+def _group_choices() -> List[Tuple[str, str]]:
+    """(``group=option``, its title) for every option of ``conf/``'s groups, then hydra's
+    launchers of ``conf/hydra/launcher`` (for sweeps)."""
+    root = Path(CONF_DIR)
+    defaults = OmegaConf.load(root / "config.yaml").get("defaults", [])
+    chosen = {k: v for d in defaults if isinstance(d, DictConfig) for k, v in d.items()}
+    out = []
+    for group, options in sorted(config_groups().items()):
+        for opt in options:
+            title = _yaml_title(root / group / f"{opt}.yaml")
+            out.append((f"{group}={opt}", title + (" (the default)" if chosen.get(group) == opt
+                                                   else "")))
+    for path in sorted((root / "hydra" / "launcher").glob("*.yaml")):
+        out.append((f"hydra/launcher={path.stem}", _yaml_title(path) + " (with -m)"))
+    return out
+
+
+def _sections() -> List[Tuple[str, type]]:
+    """(name, schema class) of every section of the config, in the schema's order."""
+    hints = typing.get_type_hints(Config)
+    return [(f.name, hints[f.name]) for f in dataclasses.fields(Config)]
+
+
+def _composed(overrides: Sequence[str]) -> Tuple[Any, str]:
+    """(composed config, a note on where its values come from) for the help's values: the
+    overrides that set fields or groups (not hydra's own); the default config when they do
+    not compose for one run (e.g. a sweep's comma lists). Raises InputError as a run would."""
+    sets = [o for o in overrides if not o.startswith("-") and ("=" in o or o.startswith("~"))
+            and not o.lstrip("+~").startswith("hydra")]
+    if not sets:
+        return compose_config([]), "the default config"
     try:
-        sys.argv[1:] = check_overrides(sys.argv[1:])
+        return compose_config(sets), "the config of the overrides given"
+    except (HydraException, OmegaConfBaseException) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        return compose_config([]), f"the default config (the overrides do not compose for one " \
+                                   f"run: {first})"
+
+
+_USAGE = """\
+usage:
+  ssr-synth [overrides]           one run; results in outputs/DATE/TIME/ (result.json, …)
+  ssr-synth -m [overrides]        a sweep (multirun): one job per combination of the
+                                  comma lists, under multirun/DATE/TIME/N/
+  ssr-synth [overrides] --help    this text, with the values those overrides give
+  ssr-synth --hydra-help          hydra's own flags (--cfg job prints the composed config,
+                                  --info, -cn/-cp/-cd, …)
+
+An override section.field=value sets a field (grid.cells=[200,200]); group=option picks a
+case study (system=vanderpol: its model, specification, grid and some abstraction and solver
+choices); ~key removes a key. Unknown keys are refused with the nearest valid name. Examples:
+  ssr-synth system=vanderpol grid.cells=[300,300] validate.enabled=true
+  ssr-synth -m system.theta_radius=0,0.03,0.09 grid.cells=[100,100],[150,150]
+  ssr-synth -m hydra/launcher=local abstraction.method=ssr,imdp
+"""
+
+
+def help_text(overrides: Sequence[str] = (), width: Optional[int] = None) -> str:
+    """``ssr-synth --help``: the usage, the config groups' options and, per section of the
+    config, every field with its value and the first sentence of its documentation (from the
+    ``Attributes:`` of the schema's dataclasses in :mod:`ssr_torch.config`, which for
+    ``abstraction``/``solver`` are those of :class:`~ssr_torch.options.AbstractionOptions` and
+    :class:`~ssr_torch.options.SolverOptions`).
+
+    Args:
+        overrides: the command line; its overrides choose the values shown (composed as for a
+            run; bad ones raise :class:`InputError`).
+        width: the line width (default: the terminal's, between 60 and 100 columns).
+    """
+    width = width or min(100, max(60, shutil.get_terminal_size((80, 24)).columns))
+    cfg, source = _composed(overrides)
+    wrap = textwrap.TextWrapper(width=width, initial_indent="      ", subsequent_indent="      ",
+                                break_on_hyphens=False)
+    out = ["ssr-synth: certified controllers for stochastic systems with parameter uncertainty "
+           "θ ∈ Θ (README.md)", "", _USAGE, "config groups (group=option):"]
+    choices = _group_choices()
+    col = max(len(c) for c, _ in choices) + 2
+    out += [f"  {c:<{col}}{title}" for c, title in choices]
+    out += ["", textwrap.fill(f"fields (section.field = its value in {source}; README: "
+                              "Configuration):", width), ""]
+    for name, cls in _sections():
+        values = OmegaConf.to_container(cfg[name], resolve=False)
+        docs = field_docs(cls)
+        out.append(textwrap.fill(f"{name}: {_summary(cls)}", width, subsequent_indent="  "))
+        for f in dataclasses.fields(cls):
+            key = f"{name}.{f.name}"
+            out.append(f"  {key} = " + _show(values.get(f.name), max(12, width - len(key) - 5)))
+            desc = _first_sentence(_plain(docs.get(f.name, "")))
+            if desc:
+                out += wrap.wrap(desc)
+        out.append("")
+    return "\n".join(out)
+
+
+def main() -> None:
+    """Console entry point ``ssr-synth`` (``-h``/``--help``: :func:`help_text`)."""
+    try:
+        args = check_overrides(sys.argv[1:])
+        if {"-h", "--help"} & set(args):
+            print(help_text(sys.argv[1:]))
+            return
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
         sys.exit(EXIT_INPUT)
+    sys.argv[1:] = args
     if {"-m", "--multirun"} & set(sys.argv[1:]):
         # a sweep: a signal stops the job under way at its next check (the value iteration
         # or the Monte Carlo check; hydra's own files are never cut half-written), then the

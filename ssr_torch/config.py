@@ -1,7 +1,9 @@
 """Structured configuration of the ``ssr-synth`` hydra app (schema for ``conf/``).
 
 Each group of ``conf/`` (system, spec, grid, abstraction, solver, tracking) is typed by one
-dataclass here; hydra checks overrides against it before the run starts.
+dataclass here; hydra checks overrides against it before the run starts. Each dataclass
+documents its fields under ``Attributes:`` (``abstraction``, ``solver``: the options classes'
+docstrings): ``ssr-synth --help`` prints those descriptions (:func:`ssr_torch.app.help_text`).
 """
 
 from __future__ import annotations
@@ -18,8 +20,9 @@ from hydra.core.config_store import ConfigStore
 from .errors import InputError
 from .options import AbstractionOptions, SolverOptions
 
-__all__ = ["CONF_DIR", "compose_config", "check_overrides", "SystemConfig", "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig",
-           "TrackingConfig", "ValidateConfig", "SweepConfig", "Config", "register_configs"]
+__all__ = ["CONF_DIR", "compose_config", "check_overrides", "config_groups", "SystemConfig",
+           "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig", "TrackingConfig",
+           "ValidateConfig", "SweepConfig", "Config", "register_configs"]
 
 
 
@@ -40,43 +43,90 @@ CONF_DIR = _conf_dir()
 @dataclass
 class SystemConfig:
     """``system.kind=linear``: x⁺ = A x + B u + E θ + w, y = C x; ``system.kind=model``: the
-    registered model ``system.model``, x⁺ = f(x, u; θ) + w, y = C x."""
+    registered model ``system.model``, x⁺ = f(x, u; θ) + w, y = C x.
 
-    kind: str = "linear"  # linear: A, B, E, C | model: a registered f (system.model)
-    name: str = "linear"  # a label for results and summaries
+    Attributes:
+        kind: ``linear`` (A, B, E, C) or ``model`` (a registered f, ``system.model``).
+        name: a label for results and summaries.
+        A: linear: the state matrix [n, n].
+        B: linear: the input matrix [n, m].
+        E: linear: the parameter matrix of x⁺ = … + E θ [n, p]; null: the identity.
+        C: the output map y = C x [q, n] (regions live in y); null: the identity.
+        noise_cov: Σ, the covariance of the Gaussian noise w [n, n] (positive definite).
+        theta_lo, theta_hi: Θ as the box [theta_lo, theta_hi] ([p] each).
+        theta_vertices: Θ as the convex hull of these points [V, p] (before the box).
+        theta_H, theta_b: Θ = {θ : theta_H θ ≤ theta_b} (before the box).
+        theta0: the nominal parameter θ0 ∈ Θ the abstraction is built at [p].
+        theta_radius: Θ = θ0 ± radius (a scalar or one per axis); overrides the Θ fields above.
+        theta_data: Θ̂ learned from this transitions file (CSV/NPZ, see ``ssr-learn``); replaces
+            the Θ and θ0 above.
+        theta_confidence: with theta_data: the confidence 1 − α, or a list (a batch of Θ̂ in one
+            run).
+        theta_radius_kind: with theta_data: ``auto`` (by the file), ``chi2`` (one-step
+            transitions, exact) or ``martingale`` (trajectories).
+        theta_lambda: martingale radius: the regulariser λ > 0.
+        theta_prior_center: martingale radius: the prior centre θ_p [p]; null: zeros.
+        theta_prior_radius: martingale radius: S ≥ ‖θ* − θ_p‖₂ (required there).
+        input_lo, input_hi: the input box U = [input_lo, input_hi] ([m] each).
+        model: kind=model: the registered model's name.
+        module: kind=model: a module to import first (it registers user models).
+        params: kind=model: keyword arguments of f, a mapping (``system.params=…`` replaces it).
+    """
+
+    kind: str = "linear"
+    name: str = "linear"
     A: Any = None
     B: Any = None
-    E: Any = None  # default: identity
-    C: Any = None  # default: identity
+    E: Any = None
+    C: Any = None
     noise_cov: Any = None
-    theta_lo: Any = None  # Θ as a box [theta_lo, theta_hi] ...
+    theta_lo: Any = None
     theta_hi: Any = None
-    theta_vertices: Any = None  # ... or as the convex hull of vertices ...
-    theta_H: Any = None  # ... or as {θ : theta_H θ ≤ theta_b}
+    theta_vertices: Any = None
+    theta_H: Any = None
     theta_b: Any = None
     theta0: Any = None
-    theta_radius: Any = None  # Θ = θ0 ± radius (a scalar or per axis); overrides the others
-    theta_data: Optional[str] = None  # Θ̂ learned from this transitions file (CSV/NPZ); overrides
-    theta_confidence: Any = 0.95  # with theta_data: 1 − α, or a list (a batch of Θ̂)
-    theta_radius_kind: str = "auto"  # with theta_data: auto | chi2 | martingale
-    theta_lambda: float = 1.0  # martingale radius: the regulariser λ
-    theta_prior_center: Any = None  # martingale radius: θ_p (null: zeros)
-    theta_prior_radius: Optional[float] = None  # martingale radius: S ≥ ‖θ* − θ_p‖ (required)
+    theta_radius: Any = None
+    theta_data: Optional[str] = None
+    theta_confidence: Any = 0.95
+    theta_radius_kind: str = "auto"
+    theta_lambda: float = 1.0
+    theta_prior_center: Any = None
+    theta_prior_radius: Optional[float] = None
     input_lo: Any = None
     input_hi: Any = None
-    model: Optional[str] = None  # kind=model: the registered model's name
-    module: Optional[str] = None  # nonlinear: module to import first (registers user models)
-    params: Any = None  # nonlinear: keyword arguments of f (a mapping)
+    model: Optional[str] = None
+    module: Optional[str] = None
+    params: Any = None
 
 
 @dataclass
 class SpecConfig:
+    """The specification: a co-safe LTL formula over named regions of the output space.
+
+    Attributes:
+        formula: scLTL over the region names, e.g. ``!p2 U p1`` or ``F[<=10] goal`` (README:
+            Configuration; quote it on the command line: ``spec.formula='G[<=5] safe'``).
+        regions: name → ``{lo: [...], hi: [...]}`` (a box) or ``{H: [[...]], b: [...]}`` (a
+            polytope) in y; ``spec.regions={…}`` replaces them all, ``spec.regions.NAME={…}``
+            adds or replaces one.
+    """
+
     formula: str = "!p2 U p1"
     regions: Any = None
 
 
 @dataclass
 class GridConfig:
+    """The grid of the abstraction: cells over a box of states, levels over the input box.
+
+    Attributes:
+        lo, hi: the gridded box of states ([n] each).
+        cells: the number of cells per state axis [n].
+        inputs_per_axis: the input levels per input axis, both bounds included (a number or one
+            per axis).
+    """
+
     lo: Any = None
     hi: Any = None
     cells: Any = None
@@ -87,8 +137,10 @@ def _schema_of(options_cls, name: str):
     """A hydra schema with the fields, types and defaults of a library options class (the one
     source of those defaults; the class validates, the schema only types the config)."""
     hints = typing.get_type_hints(options_cls)
-    return dataclasses.make_dataclass(name, [(f.name, hints[f.name], field(default=f.default))
-                                             for f in dataclasses.fields(options_cls)])
+    schema = dataclasses.make_dataclass(name, [(f.name, hints[f.name], field(default=f.default))
+                                               for f in dataclasses.fields(options_cls)])
+    schema.__doc__ = options_cls.__doc__  # the fields' documentation (``ssr-synth --help``)
+    return schema
 
 
 #: ``abstraction.*`` (:class:`ssr_torch.options.AbstractionOptions`)
@@ -101,10 +153,13 @@ SolverConfig = _schema_of(SolverOptions, "SolverConfig")
 class TrackingConfig:
     """``tracking.*``: what a run records beside result.json (no yaml: these are the defaults).
 
-    enabled: write the rerun recording and the PNG figure; rrd, figure: their file names in the
-    run directory; spawn: also open a live rerun viewer (needs a display); points: initial
-    states whose certified bound result.json reports, e.g. ``[[-1, 1]]``; slice: for n > 2 the
-    2-D slice drawn, ``{axes: [i, j], at: [values of the other axes]}`` (null: the central one).
+    Attributes:
+        enabled: write the rerun recording and the PNG figure.
+        rrd, figure: the file names of the recording and the figure in the run directory.
+        spawn: also open a live rerun viewer (needs a display).
+        points: initial states whose certified bound result.json reports, e.g. ``[[-1, 1]]``.
+        slice: for n > 2 the 2-D slice drawn, ``{axes: [i, j], at: [values of the other
+            axes]}``; null: the central one.
     """
 
     enabled: bool = True
@@ -117,29 +172,49 @@ class TrackingConfig:
 
 @dataclass
 class ValidateConfig:
-    """Monte Carlo check of the certificate (DESIGN §7)."""
+    """Monte Carlo check of the certificate after synthesis (DESIGN §7).
+
+    Attributes:
+        enabled: run the check after synthesis.
+        horizon: H: the check compares P(accept within H steps) with the H-step bound.
+        random_thetas: interior θ to test in addition to the vertices of Θ.
+        thetas: extra θ to test, a list of points (outside Θ only with allow_outside).
+        allow_outside: allow ``validate.thetas`` outside Θ (reported as outside the certificate).
+        cells: initial cells (with a positive bound) per θ.
+        trajectories: closed loops per cell and θ.
+        alpha: the overall confidence 1 − α of the check (Bonferroni over all checks).
+        seed: the random seed of the check.
+        plot_trajectories: closed loops drawn in trajectories.png (from the first θ checked;
+            0: none).
+    """
 
     enabled: bool = False
-    horizon: int = 30  # H: the check compares P(accept within H steps) with the H-step bound
-    random_thetas: int = 4  # interior θ in addition to the vertices of Θ
-    thetas: Any = None  # extra θ to test (outside Θ only with allow_outside)
+    horizon: int = 30
+    random_thetas: int = 4
+    thetas: Any = None
     allow_outside: bool = False
-    cells: int = 20  # initial cells (with positive bound) per θ
-    trajectories: int = 500  # closed loops per cell and θ
-    alpha: float = 0.01  # overall confidence 1 − α (Bonferroni over all checks)
+    cells: int = 20
+    trajectories: int = 500
+    alpha: float = 0.01
     seed: int = 0
     plot_trajectories: int = 20
 
 
 @dataclass
 class SweepConfig:
-    """Uncertainty sets solved together by the batched value iteration, in one run."""
+    """Uncertainty sets solved together by the batched value iteration, in one run.
 
-    theta_radii: Any = None  # boxes θ0 ± r sharing one abstraction
+    Attributes:
+        theta_radii: radii r, e.g. ``[0,0.03,0.09]``: boxes θ0 ± r sharing one abstraction.
+    """
+
+    theta_radii: Any = None
 
 
 @dataclass
 class Config:
+    """The whole configuration: one section per group of ``conf/`` (``ssr-synth --help``)."""
+
     system: SystemConfig = field(default_factory=SystemConfig)
     spec: SpecConfig = field(default_factory=SpecConfig)
     grid: GridConfig = field(default_factory=GridConfig)
@@ -188,8 +263,9 @@ def _check_key(key: str, known: Sequence[str]) -> None:
     raise InputError(key, f"unknown configuration key{hint} (README: Configuration)")
 
 
-def _groups() -> dict:
-    """The config groups of ``conf/`` (not hydra's): name → the options (file names)."""
+def config_groups() -> dict:
+    """The config groups of ``conf/`` (not hydra's): name → its options (the file names,
+    sorted), e.g. ``{"system": ["linear", "vanderpol", …]}``."""
     root = Path(CONF_DIR)
     return {d.name: sorted(p.stem for p in d.glob("*.yaml")) for d in root.iterdir()
             if d.is_dir() and d.name != "hydra"}
@@ -198,7 +274,7 @@ def _groups() -> dict:
 def _check_group(key: str, value: str) -> None:
     """``key=value`` without a dot: ``key`` must be a config group and each value (a sweep's
     comma list) one of its options; hydra's sweep functions (choice(…), glob(…)) pass."""
-    groups = _groups()
+    groups = config_groups()
     if key not in groups:
         near = difflib.get_close_matches(key, list(groups), n=1, cutoff=0.6)
         hint = f"; did you mean {near[0]}=…?" if near else ""
@@ -244,7 +320,7 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
             out.append(arg)  # hydra's own settings and groups (hydra/launcher=…)
             continue
         if "." not in bare:
-            if bare in _groups() or bare not in known:  # a group (system=…): one of its files
+            if bare in config_groups() or bare not in known:  # a group (system=…): one of its files
                 _check_group(bare, value)
             out.append(arg)
             continue
