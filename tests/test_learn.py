@@ -1,5 +1,6 @@
 """Θ from data (DESIGN §11): estimator, confidence sets, ellipsoidal Θ, data I/O, CLI."""
 
+import argparse
 import dataclasses
 import json
 import math
@@ -12,9 +13,9 @@ from scipy.stats import chi2
 from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, ParameterSet,
                        SolverOptions, build_abstraction, make_regions, synthesize)
 from ssr_torch.errors import EXIT_INPUT
-from ssr_torch.learn import (Transitions, confidence_set, confidence_sets, fit, learn_theta, main,
-                             read_transitions, simulate_transitions, theta_set_from_record,
-                             write_transitions)
+from ssr_torch.learn import (Transitions, _parser, _split_argv, confidence_set, confidence_sets,
+                             fit, learn_theta, main, read_transitions, simulate_transitions,
+                             theta_set_from_record, write_transitions)
 from ssr_torch.models import get_model, register_model
 from ssr_torch import intervals as I
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas
@@ -316,6 +317,182 @@ def test_cli_simulate_fit_and_bad_input(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "bad.csv"), "system=vanderpol"]) == EXIT_INPUT
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "bad.csv, row 1" in err
+
+
+# ------------------------------------------------------------------ the ssr-learn command line
+
+@pytest.fixture(scope="module")
+def vdp_csv(tmp_path_factory):
+    """300 one-step transitions of the Van der Pol case study at θ* = 1.1 (CSV)."""
+    from ssr_torch.builders import system_from_config
+    from ssr_torch.config import compose_config
+
+    system = system_from_config(compose_config(["system=vanderpol"]))
+    data, _ = simulate_transitions(system, [1.1], 300, [-3, -3], [3, 3], seed=4)
+    path = tmp_path_factory.mktemp("vdp") / "d.csv"
+    write_transitions(path, data)
+    return path, system
+
+
+def _subparsers(ap):
+    """name → parser of each subcommand of an argparse parser."""
+    return next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
+def test_cli_every_option_has_help_and_the_epilog_names_the_overrides(capsys):
+    """Every argument of every subcommand has a help text, and each --help says how overrides
+    pick the system (with an example)."""
+    ap, _ = _parser()
+    subs = _subparsers(ap)
+    assert set(subs) == {"fit", "simulate"}
+    for name, sub in subs.items():
+        for action in sub._actions:
+            assert action.help and action.help.strip(), (name, action.option_strings or action.dest)
+    for argv in (["--help"], ["fit", "--help"], ["simulate", "--help"]):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        assert stop.value.code == 0
+        out = capsys.readouterr().out
+        assert "system=NAME" in out and "vanderpol" in out and "section.field=VALUE" in out
+        assert "system=vanderpol" in out.split("examples:")[1], argv
+
+
+def test_cli_split_argv_takes_overrides_anywhere(tmp_path):
+    """key=value, +key=value, ~key are overrides wherever they stand; an option's value, an
+    existing file and everything after -- are not."""
+    _, one_value = _parser()
+    odd = tmp_path / "a=b.csv"
+    odd.write_text("")
+    argv = ["fit", "d.csv", "--alpha", "0.05", "0.01", "system=vanderpol", "+grid.x=1",
+            "~spec.regions", "--out", "o=1.json", "++solver.tol=0", str(odd), "--json", "--",
+            "c=d.csv"]
+    rest, overrides = _split_argv(argv, one_value)
+    assert overrides == ["system=vanderpol", "+grid.x=1", "~spec.regions", "++solver.tol=0"]
+    assert rest == ["fit", "d.csv", "--alpha", "0.05", "0.01", "--out", "o=1.json", str(odd),
+                    "--json", "--", "c=d.csv"]
+    assert _split_argv(["fit", "--prior-center", "-1", "0.5", "system=linear", "d.csv"],
+                       one_value) == (["fit", "--prior-center", "-1", "0.5", "d.csv"],
+                                      ["system=linear"])
+
+
+@pytest.mark.parametrize("order", ["after_alpha", "before_data", "between_options"])
+def test_cli_overrides_in_any_position(vdp_csv, capsys, order):
+    """``fit DATA --alpha 0.05 0.01 system=vanderpol``: the override picks the system (p = 1)
+    instead of being read as an α (it used to be an error), in every position."""
+    path, _ = vdp_csv
+    argv = {"after_alpha": ["fit", str(path), "--alpha", "0.05", "0.01", "system=vanderpol"],
+            "before_data": ["fit", "system=vanderpol", str(path), "--alpha", "0.05", "0.01"],
+            "between_options": ["fit", "--alpha", "0.05", "0.01", "system=vanderpol",
+                                "--kind", "chi2", str(path)]}[order]
+    assert main(argv + ["--json"]) == 0
+    sets = json.loads(capsys.readouterr().out)["sets"]
+    assert [s["alpha"] for s in sets] == [0.05, 0.01]
+    assert len(sets[0]["theta_hat"]) == 1 and sets[0]["data"]["transitions"] == 300
+    # nargs="+" of --prior-center does not swallow a following override either
+    assert main(["fit", str(path), "--kind", "martingale", "--prior-radius", "2",
+                 "--prior-center", "1.0", "system=vanderpol", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["sets"][0]["radius_kind"] == "martingale"
+
+
+def test_cli_fit_prints_a_readable_summary_and_json_on_request(vdp_csv, capsys, tmp_path):
+    """By default: per level θ̂, the set's kind, centre, radius and half-widths, N; --json: the
+    record, Θ readable (no \\u escapes); --out writes the same record."""
+    path, system = vdp_csv
+    est = fit(read_transitions(path, 2, 1), system)
+    out_file = tmp_path / "theta.json"
+    assert main(["fit", str(path), "--alpha", "0.05", "0.01", "system=vanderpol",
+                 "--out", str(out_file)]) == 0
+    text = capsys.readouterr().out
+    assert not text.lstrip().startswith("{") and "\\u" not in text
+    assert "300 one-step transitions" in text and f"θ̂ = [{est.theta_hat[0]:.6g}]" in text
+    for alpha, block in zip((0.05, 0.01), text.split("confidence set Θ̂")[1:]):
+        r2 = chi2.ppf(1 - alpha, 1)
+        assert "chi2 radius, ellipsoid" in block
+        assert f"centre θ0 = [{est.theta_hat[0]:.6g}]" in block
+        assert f"radius r = {math.sqrt(r2):.6g}" in block
+        assert f"half-widths [{math.sqrt(r2 / est.M[0, 0]):.6g}]" in block
+    assert "95% confidence set" in text and "99% confidence set" in text
+    assert "ssr-synth system=vanderpol system.theta_data=" in text
+    record = json.loads(out_file.read_text(encoding="utf-8"))
+    assert [s["confidence"] for s in record["sets"]] == [0.95, 0.99]
+
+    assert main(["fit", str(path), "--json", "system=vanderpol"]) == 0
+    raw = capsys.readouterr().out
+    assert "\\u0398" not in raw and "Θ̂" in raw
+    rec = json.loads(raw)["sets"][0]
+    assert rec["theta_hat"] == pytest.approx(est.theta_hat.tolist(), rel=1e-12)
+    assert "Θ̂" in rec["certificate"]
+
+
+@pytest.mark.parametrize("extra", [[], ["--kind", "martingale", "--lam", "0.5",
+                                         "--prior-center", "0.9", "--prior-radius", "2"]])
+def test_cli_fit_suggests_an_ssr_synth_line_that_learns_the_same_sets(vdp_csv, capsys, extra):
+    """The summary's ``ssr-synth …`` line, composed as the app does, learns the same Θ̂."""
+    import shlex
+
+    from ssr_torch.builders import uncertainty_from_config
+    from ssr_torch.config import compose_config
+
+    path, _ = vdp_csv
+    assert main(["fit", str(path), "--alpha", "0.05", "0.07", "system=vanderpol", *extra]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines()
+                if ln.strip().startswith("ssr-synth "))
+    assert main(["fit", str(path), "--alpha", "0.05", "0.07", "system=vanderpol", "--json",
+                 *extra]) == 0
+    want = [theta_set_from_record(r) for r in json.loads(capsys.readouterr().out)["sets"]]
+    _, sets, records = uncertainty_from_config(compose_config(shlex.split(line)[1:]))
+    assert [r["radius_kind"] for r in records] == [("martingale" if extra else "chi2")] * 2
+    for got, ref in zip(sets, want, strict=True):
+        np.testing.assert_allclose(got.center, ref.center, rtol=1e-12)
+        assert got.radius2 == pytest.approx(ref.radius2, rel=1e-12)
+
+
+@pytest.mark.parametrize("argv, name", [
+    (["--kind", "martingale", "--prior-radius", "-1"], "--prior-radius"),
+    (["--kind", "martingale"], "--prior-radius"),
+    (["--kind", "martingale", "--prior-radius", "1", "--lam", "0"], "--lam"),
+    (["--kind", "martingale", "--prior-radius", "1", "--prior-center", "1", "2"], "--prior-center"),
+    (["--alpha", "0.05", "1.5"], "--alpha"),
+    (["--out", "{missing}/theta.json"], "--out"),
+    (["system.theta_lambda=2"], "system.theta_lambda"),
+    (["abstraction.eps2=abc"], "abstraction.eps2=abc"),
+    (["grid.cells=[1"], "grid.cells=[1"),
+])
+def test_cli_errors_name_the_option_the_user_typed(vdp_csv, capsys, tmp_path, argv, name):
+    """InputErrors from inside learn name the ssr-learn argument (--prior-radius, not
+    system.theta_prior_radius); bad overrides are named as typed: one line, exit 2."""
+    path, _ = vdp_csv
+    argv = [a.replace("{missing}", str(tmp_path / "no" / "dir")) for a in argv]
+    assert main(["fit", str(path), "system=vanderpol", *argv]) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"ssr-learn: {name}: ") and "\n" not in err, err
+    assert "Traceback" not in err
+    if name.startswith("--"):
+        assert "system.theta" not in err
+
+
+@pytest.mark.parametrize("argv, name", [
+    (["--theta-star", "1", "2", "--n", "10"], "--theta-star"),
+    (["--theta-star", "1", "--n", "0"], "--n"),
+    (["--theta-star", "1", "--n", "10", "--trajectory-length", "0"], "--trajectory-length"),
+])
+def test_cli_simulate_errors_name_the_option(tmp_path, capsys, argv, name):
+    assert main(["simulate", *argv, "--out", str(tmp_path / "d.csv"), "system=vanderpol"]) \
+        == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"ssr-learn: {name}: ") and "\n" not in err, err
+
+
+def test_cli_bad_data_names_data_and_usage_errors_are_one_line(tmp_path, capsys):
+    write_csv(tmp_path / "bad.csv", "x0,x1,u0,x0_next,x1_next", ["1,2,3,4"])
+    assert main(["fit", str(tmp_path / "bad.csv"), "system=vanderpol"]) == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ssr-learn: DATA: ") and "bad.csv, row 1" in err
+    with pytest.raises(SystemExit) as stop:
+        main(["fit", str(tmp_path / "bad.csv"), "--alph", "0.1"])
+    assert stop.value.code == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--alph" in err and "--help" in err
 
 
 def test_learn_theta_one_call_with_placeholder_theta(tmp_path):
