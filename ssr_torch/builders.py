@@ -7,6 +7,7 @@ The command-line app, ``ssr-validate``, the experiments and notebooks all build 
 from __future__ import annotations
 
 import importlib
+import logging
 
 import numpy as np
 from omegaconf import OmegaConf
@@ -23,6 +24,8 @@ from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricS
 __all__ = ["system_from_config", "uncertainty_from_config", "abstraction_from_config",
            "imdp_from_config", "theta_set_from_config", "grid_from_config",
            "regions_from_config", "plain"]
+
+log = logging.getLogger("ssr_torch")
 
 
 def plain(node):
@@ -128,7 +131,16 @@ def uncertainty_from_config(cfg):
             raise InputError("sweep.theta_radii", "a learned Θ (system.theta_data) batches over "
                              "system.theta_confidence instead")
         system, theta_sets, records = theta_from_data(cfg.system, system)
+        for r in records:
+            log.info("Θ̂ from %s (%d transitions): θ̂ = %s; the %g%% %s confidence set lies in "
+                     "[%s, %s]", r["data"]["path"], r["data"]["transitions"],
+                     _short(r["theta_hat"]), 100 * r["confidence"], r["radius_kind"],
+                     _short(r["bounding_box"]["lo"]), _short(r["bounding_box"]["hi"]))
     return system, theta_sets, records
+
+
+def _short(values) -> str:
+    return "[" + ", ".join(f"{float(v):.4g}" for v in values) + "]"
 
 
 def abstraction_from_config(cfg):

@@ -18,7 +18,7 @@ import torch
 from .spec import MUST, NONE, Box, Prop, ap_status, letter_masks, successor_masks
 from .synthesis import robust_value_iteration
 
-__all__ = ["positive_atoms", "label_warnings", "zero_map_warning", "limits"]
+__all__ = ["positive_atoms", "output_box", "label_warnings", "zero_map_warning", "limits"]
 
 _KNOBS = ("a finer grid (grid.cells), a smaller abstraction.eps2, or "
           "abstraction.interface=feedback")
@@ -49,7 +49,30 @@ def _shrunk(region, eps: float) -> str:
     return "no ε-ball around a cell centre fits inside it"
 
 
-def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float) -> List[str]:
+def output_box(C, grid) -> tuple:
+    """(lo, hi) [p] bounding y = C x over the grid's box (interval arithmetic), the part of the
+    output space that a region must meet to be labelled anywhere."""
+    C = np.asarray(C, dtype=float)
+    lo, hi = np.asarray(grid.lo, dtype=float), np.asarray(grid.hi, dtype=float)
+    pos, neg = np.clip(C, 0, None), np.clip(C, None, 0)
+    return pos @ lo + neg @ hi, pos @ hi + neg @ lo
+
+
+def _outside(region, domain) -> Optional[str]:
+    """Where a box region misses the output box ``domain`` entirely, the axis and the two
+    ranges; None if it meets it (or is not a box)."""
+    if domain is None or not isinstance(region, Box):
+        return None
+    lo, hi = np.asarray(region.lo, dtype=float), np.asarray(region.hi, dtype=float)
+    for a, (l, h, dl, dh) in enumerate(zip(lo, hi, *domain)):
+        if h < dl or l > dh:
+            return (f"axis {a}: the region spans [{l:.4g}, {h:.4g}], the grid's outputs "
+                    f"[{dl:.4g}, {dh:.4g}]")
+    return None
+
+
+def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float,
+                   domain: Optional[tuple] = None) -> List[str]:
     """Warnings for regions the ε-labels make useless (DESIGN §5), before the value iteration.
 
     Args:
@@ -58,6 +81,8 @@ def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float) -> L
         aps: the k atom names in status order.
         regions: name → region.
         eps: the ε of the labels.
+        domain: (lo, hi), the outputs the grid can produce (:func:`output_box`); a box region
+            that misses them entirely is named as such (no finer grid or smaller ε helps).
     Returns:
         one message per degenerate region: an atom that occurs un-negated but holds for certain
         in no cell (its region is swallowed by ε, has zero width or lies outside the grid), or an
@@ -67,7 +92,12 @@ def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float) -> L
     positive = positive_atoms(formula)
     for i, a in enumerate(aps):
         row = status[i]
-        if a in positive and not bool((row == MUST).any()):
+        away = _outside(regions[a], domain)
+        if a in positive and away is not None:
+            msgs.append(f"region {a!r} lies entirely outside the grid ({away}), so the bound "
+                        f"is 0 wherever {a} must hold; widen the grid (grid.lo, grid.hi) or "
+                        f"move the region (spec.regions.{a})")
+        elif a in positive and not bool((row == MUST).any()):
             msgs.append(f"region {a!r}: no grid cell lies inside it with margin ε = {eps:.4g} "
                         f"({_shrunk(regions[a], eps)}), so the bound is 0 wherever {a} must "
                         f"hold; try {_KNOBS}")

@@ -344,6 +344,9 @@ def confidence_set(est: Estimate, alpha: float, kind: str = "chi2", *, lam: floa
     if prior_radius is None or not (float(prior_radius) >= 0 and math.isfinite(float(prior_radius))):
         raise InputError("system.theta_prior_radius", "the martingale radius needs S ≥ ‖θ* − θ_p‖₂, "
                          f"a finite number ≥ 0 (got {prior_radius})")
+    if prior_center is not None and np.size(prior_center) != p:
+        raise InputError("system.theta_prior_center", f"needs {p} entr{'y' if p == 1 else 'ies'} "
+                         f"(one per parameter θ), got {np.size(prior_center)}")
     tp = np.zeros(p) if prior_center is None else np.asarray(prior_center, dtype=np.float64).reshape(p)
     V = est.M + lam * np.eye(p)
     centre = np.linalg.solve(V, est.b + lam * tp)
@@ -415,7 +418,9 @@ def simulate_transitions(system, theta_star, n: int, state_lo, state_hi, *, seed
     k, m = system.state_dim, system.input_dim
     th = torch.as_tensor(np.asarray(theta_star, dtype=np.float64).reshape(-1))
     if th.shape[0] != system.theta_set.dim:
-        raise InputError("theta_star", f"needs {system.theta_set.dim} entries, got {th.shape[0]}")
+        p = system.theta_set.dim
+        raise InputError("theta_star", f"needs {p} entr{'y' if p == 1 else 'ies'}, got "
+                         f"{th.shape[0]}")
     lo, hi = np.asarray(state_lo, dtype=float), np.asarray(state_hi, dtype=float)
     L = system.noise.chol
     ulo, uhi = system.input_lo, system.input_hi
@@ -430,6 +435,9 @@ def simulate_transitions(system, theta_star, n: int, state_lo, state_hi, *, seed
         u, xn = step(x)
         return Transitions(x, u, xn), None
     T = int(trajectory_length)
+    if T < 1:  # 0 steps per trajectory would never use up the n transitions
+        raise InputError("trajectory_length", f"must be a positive number of steps, got "
+                         f"{trajectory_length}")
     xs, us, ts = [], [], []
     left = int(n)
     while left > 0:
@@ -450,7 +458,7 @@ _CLI_NAMES = {"system.theta_data": "DATA", "system.theta_confidence": "--alpha",
               "system.theta_radius_kind": "--kind", "system.theta_lambda": "--lam",
               "system.theta_prior_center": "--prior-center",
               "system.theta_prior_radius": "--prior-radius", "theta_star": "--theta-star",
-              "n": "--n"}
+              "n": "--n", "trajectory_length": "--trajectory-length"}
 #: a hydra override: ``key=value``, ``+key=value``, ``++key=value``, ``~key``, ``~key=value``
 _OVERRIDE = re.compile(r"(?:[+~]{0,2}[A-Za-z_][\w.@/-]*=.*|~[A-Za-z_][\w.@/-]*)", re.S)
 

@@ -21,7 +21,7 @@ from .builders import (abstraction_from_config, grid_from_config, imdp_from_conf
                        regions_from_config, uncertainty_from_config)
 from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
 from .imdp import mean_lattice
-from .diagnostics import label_warnings, limits, zero_map_warning
+from .diagnostics import label_warnings, limits, output_box, zero_map_warning
 from .errors import InputError
 from .pipeline import SolverOptions, synthesize
 from .refinement import BestOfController
@@ -188,12 +188,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         system, abstraction, regions = abstraction_from_config(cfg)
         records = abstraction.provenance
         grid = abstraction.grid
-        log.info("δ1 = %.6g, ε2 = %.6g (ρ = %.4g), δ2 = %.3g; %d cells, %d inputs, %d DFA "
-                 "states", float(abstraction.delta1[0]), abstraction.stage2.eps2,
-                 abstraction.stage2.rho, abstraction.stage2.delta2, grid.n_cells,
+        most = "" if abstraction.bounds is None else "max "  # nonlinear: maps, their maxima
+        log.info("%sδ1 = %.6g, ε2 = %.6g (ρ = %.4g), %sδ2 = %.3g; %d cells, %d inputs, %d DFA "
+                 "states", most, float(abstraction.delta1[0]), abstraction.stage2.eps2,
+                 abstraction.stage2.rho, most, abstraction.stage2.delta2, grid.n_cells,
                  len(abstraction.inputs), abstraction.dfa.n_states)
         for msg in label_warnings(parse(cfg.spec.formula), abstraction.label_status,
-                                  abstraction.dfa.aps, regions, abstraction.eps):
+                                  abstraction.dfa.aps, regions, abstraction.eps,
+                                  output_box(abstraction.system.C, abstraction.grid)):
             log.warning(msg)
         if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
             check_validation_thetas(cfg.validate, system, abstraction.theta_sets)

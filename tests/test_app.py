@@ -565,3 +565,25 @@ def test_trajectory_figure_names_the_simulated_theta_and_horizon(tmp_path, monke
     title = calls[0][3].axes[0].get_title()
     assert "θ = (" + ", ".join(f"{v:.3g}" for v in theta) + ")" in title, title
     assert f"H = {horizon}" in title and horizon == 12
+
+
+def test_a_learned_theta_is_logged_with_its_confidence(tmp_path, caplog):
+    """Before, a run with system.theta_data logged neither Θ̂ nor its confidence."""
+    import logging
+
+    from ssr_torch import compose_config
+    from ssr_torch.builders import system_from_config, uncertainty_from_config
+    from ssr_torch.learn import simulate_transitions, write_transitions
+
+    system = system_from_config(compose_config([]))
+    data, _ = simulate_transitions(system, [0.03, -0.02], 200, [-10, -10], [10, 10], seed=3)
+    write_transitions(tmp_path / "d.csv", data)
+    caplog.set_level(logging.INFO, logger="ssr_torch")
+    _, sets, records = uncertainty_from_config(compose_config(
+        [f"system.theta_data={tmp_path / 'd.csv'}", "system.theta_confidence=[0.9,0.99]"]))
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Θ̂ from")]
+    assert len(lines) == 2 and "90% chi2" in lines[0] and "99% chi2" in lines[1]
+    assert "200 transitions" in lines[0] and str(tmp_path / "d.csv") in lines[0]
+    hat = ", ".join(f"{v:.4g}" for v in records[0]["theta_hat"])
+    lo = ", ".join(f"{v:.4g}" for v in sets[1].lo)
+    assert f"θ̂ = [{hat}]" in lines[0] and f"[{lo}]" in lines[1]

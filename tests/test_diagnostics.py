@@ -1,5 +1,6 @@
 """Warnings for degenerate labels and maps, and the δ = 0 / ε = 0 limits."""
 
+import numpy as np
 import pytest
 
 from ssr_torch import Grid, SolverOptions, build_abstraction, make_regions, parse, synthesize
@@ -75,3 +76,27 @@ def test_a_void_limit_reuses_the_certificate(monkeypatch):
     assert lim["converged_delta0"] and lim["mean_eps0"] > lim["mean_delta0"]
     again = limits(nominal, conv, nominal.dfa.aps, regions)  # without it: both solved
     assert len(calls) == 3 and again["mean_delta0"] == pytest.approx(lim["mean_delta0"], abs=1e-9)
+
+
+def test_a_target_entirely_outside_the_grid_is_named_as_such():
+    """Before, a goal beyond the grid got "shrunk by ε … holds no cell centre; try a finer
+    grid", which no finer grid fixes. A goal that meets the grid keeps the old message."""
+    from ssr_torch.diagnostics import output_box
+
+    grid = Grid([-10, -10], [10, 10], (40, 40))
+    far = make_regions({"p1": {"lo": [12.0, -4.0], "hi": [18.0, 0.0]},
+                        "p2": LINEAR_REGIONS["p2"]}, 2)
+    ab = build_abstraction(linear_system(), grid, "!p2 U p1", far, inputs_per_axis=3,
+                           solver=SOLVER)
+    domain = output_box(np.eye(2), grid)
+    assert np.allclose(domain[0], [-10, -10]) and np.allclose(domain[1], [10, 10])
+    msgs = label_warnings(parse("!p2 U p1"), ab.label_status, ab.dfa.aps, far, ab.eps, domain)
+    assert len(msgs) == 1 and "entirely outside the grid" in msgs[0]
+    assert "axis 0" in msgs[0] and "grid.lo" in msgs[0] and "finer" not in msgs[0]
+    ab2, regions = build((40, 40))  # swallowed by ε but inside the grid: as before
+    msgs = label_warnings(parse("!p2 U p1"), ab2.label_status, ab2.dfa.aps, regions, ab2.eps,
+                          output_box(np.eye(2), ab2.grid))
+    assert len(msgs) == 1 and "empty" in msgs[0] and "outside" not in msgs[0]
+    # y = C x: a projection's box (C = [1, -1]: y ∈ [-20, 20])
+    lo, hi = output_box(np.array([[1.0, -1.0]]), grid)
+    assert np.allclose(lo, [-20]) and np.allclose(hi, [20])

@@ -550,3 +550,23 @@ def test_theta_from_data_through_the_config(tmp_path):
     assert (s95["theta_confidence"], s99["theta_confidence"]) == (0.95, 0.99)
     assert "theta_radius" not in s95  # a learned Θ is not a box of some radius
     assert s99["delta1"] > s95["delta1"] and s99["satisfaction_mean"] <= s95["satisfaction_mean"]
+
+
+def test_library_refuses_what_would_hang_or_crash():
+    """simulate_transitions with trajectory_length=0 looped forever; a prior centre of the wrong
+    length gave a numpy traceback (also through ssr-synth's system.theta_prior_center)."""
+    from ssr_torch import compose_config
+    from ssr_torch.builders import system_from_config
+    from ssr_torch.learn import confidence_set, fit, simulate_transitions
+
+    system = system_from_config(compose_config([]))
+    with pytest.raises(InputError) as err:
+        simulate_transitions(system, [0.0, 0.0], 10, [-1, -1], [1, 1], trajectory_length=0)
+    assert err.value.field == "trajectory_length"
+    data, _ = simulate_transitions(system, [0.0, 0.0], 50, [-1, -1], [1, 1], seed=1)
+    est = fit(data, system)
+    with pytest.raises(InputError) as err:
+        confidence_set(est, 0.05, "martingale", prior_center=[0.0, 0.0, 0.0], prior_radius=1.0)
+    assert err.value.field == "system.theta_prior_center" and "needs 2 entries" in str(err.value)
+    ok = confidence_set(est, 0.05, "martingale", prior_center=[0.0, 0.0], prior_radius=1.0)
+    assert ok.dim == 2
