@@ -13,6 +13,7 @@ import dataclasses
 import inspect
 import os
 import re
+import logging
 import shutil
 import sys
 import textwrap
@@ -52,6 +53,7 @@ def _hydra_main(cfg: DictConfig) -> None:
         summary = run(cfg, run_dir)
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
+        _to_log_file(f"error: {err}")
         if multirun:  # keep the other jobs going; the summary reports it
             write_json(run_dir / "error.json", {"error": str(err), "field": err.field})
             if stop_requested():
@@ -60,8 +62,10 @@ def _hydra_main(cfg: DictConfig) -> None:
         sys.exit(EXIT_INPUT)
     except KeyboardInterrupt:  # outside the value iteration and the check (they stop and write)
         done = (run_dir / "result.json").exists()
-        print("ssr-synth: interrupted; " + ("the certificate written before is kept"
-                                            if done else "no results written"), file=sys.stderr)
+        said = "interrupted; " + ("the certificate written before is kept" if done
+                                  else "no results written")
+        print("ssr-synth: " + said, file=sys.stderr)
+        _to_log_file(said)
         if multirun:
             summarise(Path(hc.sweep.dir), stopped=True)
         sys.exit(EXIT_INTERRUPTED)
@@ -80,6 +84,14 @@ def _hydra_main(cfg: DictConfig) -> None:
               f"({summary['validation']['violations']} violations); certified: false",
               file=sys.stderr)
         sys.exit(EXIT_REFUTED)
+
+
+def _to_log_file(message: str) -> None:
+    """``message`` into the run's log file (``app.log``) only: the console has its own line."""
+    record = logging.LogRecord("ssr_torch", logging.ERROR, __file__, 0, message, None, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler):
+            handler.handle(record)
 
 
 def _share_cores(hc) -> None:

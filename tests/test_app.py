@@ -131,6 +131,8 @@ def test_bad_input_on_the_command_line_gives_one_line_and_exit_2(tmp_path, overr
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
     assert "Traceback" not in proc.stderr + proc.stdout
+    if field != "grid.cell":  # a run that got as far as its log says there why it ended
+        assert lines[0].removeprefix("ssr-synth: ") in (out / "app.log").read_text()
     assert_no_results(out)
 
 
