@@ -201,8 +201,9 @@ def test_integrator_chain_runs_and_its_bound_holds_in_closed_loop(tmp_path, n, c
     Clopper–Pearson, 0 violations)."""
     cov = (sigma ** 2 * np.eye(n)).tolist()
     extra = [] if formula is None else [f"spec.formula='{formula}'"]
-    cfg, summary, res = _run(tmp_path, [
-        f"system=integrator{n}", f"grid.cells={cells}", f"system.noise_cov={cov}",
+    cfg, summary, res = _run(tmp_path, [  # the configs' default is the IMDP: SSR asked for
+        f"system=integrator{n}", "abstraction.method=ssr", f"grid.cells={cells}",
+        f"system.noise_cov={cov}",
         f"abstraction.eps2={eps2}", "solver.backend=exact", "solver.limits=false",
         "validate.enabled=true", "validate.horizon=5", "validate.cells=6",
         "validate.trajectories=300", "validate.random_thetas=0"] + extra)
@@ -227,7 +228,8 @@ def test_integrator_chain_bound_is_bracketed_by_independent_limits():
     from ssr_torch.builders import abstraction_from_config
     from ssr_torch.pipeline import synthesize as synth
 
-    cfg = _compose(["system=integrator2", "grid.cells=[40,40]", "system.noise_cov=[[1,0],[0,1]]",
+    cfg = _compose(["system=integrator2", "abstraction.method=ssr", "grid.cells=[40,40]",
+                    "system.noise_cov=[[1,0],[0,1]]",
                     "abstraction.eps2=0.36", "solver.backend=exact", "solver.limits=false"])
     system, ab, regions = abstraction_from_config(cfg)
     centre = (slice(19, 21), slice(19, 21))  # the 4 cells around x0 = 0
@@ -295,7 +297,8 @@ def test_anaesthesia_model_is_the_published_matrices_and_certified(tmp_path):
     x, u, th = rng.uniform(0, 10, (50, 3)), rng.uniform(0, 7, (50, 1)), rng.uniform(0.8, 1.2, (50, 1))
     got = f(torch.as_tensor(x), torch.as_tensor(u), torch.as_tensor(th)).numpy()
     np.testing.assert_allclose(got, x @ A.T + th * u * B, rtol=0, atol=1e-12)
-    cfg, summary, res = _run(tmp_path, ["system=anaesthesia", "grid.cells=[10,10,10]",
+    cfg, summary, res = _run(tmp_path, ["system=anaesthesia", "abstraction.method=ssr",
+                                        "grid.cells=[10,10,10]",
                                         "abstraction.eps2=4.0", "system.theta_radius=0.2",
                                         "solver.limits=false"])
     exact = 2 * norm.cdf(0.5 * 0.2 * 7 * np.linalg.norm(B) / math.sqrt(1e-3)) - 1
