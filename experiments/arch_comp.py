@@ -36,6 +36,12 @@ PUBLISHED = {
     "anaesthesia": "StocHy ≥ 0.994 (85.8 s); AMYTISS 0.99982 (2.3 s); SReachTools 0.9999",
 }
 
+#: the SSR rows' grids and ε2 (the configs' defaults are the IMDP certificate on coarser grids
+#: since 65dcfa9, where SSR certifies 0)
+IC3 = ["grid.cells=[100,100,100]", "abstraction.eps2=0.35"]
+IC4 = ["grid.cells=[32,32,32,32]", "abstraction.eps2=1.3"]
+ANAESTHESIA = ["grid.cells=[100,100,100]", "abstraction.eps2=0.2"]
+
 #: name → (config, overrides, published key); the parametric versions add Θ
 CASES = {
     "ic2": ("integrator2", ["grid.cells=[1000,1000]", "solver.snap=3", "abstraction.eps2=0.02"],
@@ -43,14 +49,15 @@ CASES = {
     "ic2-param": ("integrator2", ["grid.cells=[1000,1000]", "solver.snap=3",
                                   "abstraction.eps2=0.02", "system.theta_radius=0.05"],
                   "integrator"),
-    "ic3": ("integrator3", [], "integrator"),
-    "ic3-param": ("integrator3", ["system.theta_radius=0.05"], "integrator"),
-    "ic4": ("integrator4", [], "integrator"),
-    "ic4-param": ("integrator4", ["system.theta_radius=0.05"], "integrator"),
+    "ic3": ("integrator3", IC3, "integrator"),
+    "ic3-param": ("integrator3", IC3 + ["system.theta_radius=0.05"], "integrator"),
+    "ic4": ("integrator4", IC4, "integrator"),
+    "ic4-param": ("integrator4", IC4 + ["system.theta_radius=0.05"], "integrator"),
     "bas4": ("bas4", [], "bas4"),
     "bas4-param": ("bas4", ["system.theta_radius=[0.1,0.1,0,0]"], "bas4"),
-    "anaesthesia": ("anaesthesia", [], "anaesthesia"),
-    "anaesthesia-param": ("anaesthesia", ["system.theta_radius=0.2"], "anaesthesia"),
+    "anaesthesia": ("anaesthesia", ANAESTHESIA, "anaesthesia"),
+    "anaesthesia-param": ("anaesthesia", ANAESTHESIA + ["system.theta_radius=0.2"],
+                          "anaesthesia"),
 }
 
 #: the IMDP route's grid per config (--imdp): the largest that ran in a few minutes and < 8 GB
@@ -170,6 +177,8 @@ def main() -> None:
             overrides = [o for o in overrides if not o.startswith(("grid.cells", "abstraction.eps2",
                                                                    "solver.snap"))]
             overrides += QUICK[config]
+        if method == "ssr":  # whatever the config's default certificate is
+            overrides.append("abstraction.method=ssr")
         spec = {"name": name, "method": method, "config": config, "overrides": overrides,
                 "out": str(Path(args.runs) / f"{name}-{method}")}
         try:

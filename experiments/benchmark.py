@@ -146,7 +146,7 @@ ND_CASES = [
     ("integrator2", [40, 40], ["abstraction.eps2=3.0"]),
     ("integrator3", [40, 40, 40], ["abstraction.eps2=3.5"]),
     ("integrator4", [40, 40, 40, 40], ["abstraction.eps2=4.0"]),
-    ("integrator3", [100, 100, 100], []),
+    ("integrator3", [100, 100, 100], ["abstraction.eps2=0.35"]),
     ("bas4", [50, 50, 20, 20], []),
 ]
 

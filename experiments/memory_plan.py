@@ -7,8 +7,8 @@ baseline (VmHWM, what ``/usr/bin/time -v`` reports), per stage.
     python experiments/memory_plan.py --json out.json
 
 The SSR route's estimate is :func:`ssr_torch.pipeline.estimate_bytes`; the IMDP route's
-(``abstraction.method=imdp``) is its iteration's plan (:func:`ssr_torch.imdp.plan_backup`),
-which does not count the transition bounds yet. Linux only (reads /proc/self/status).
+(``abstraction.method=imdp``) the larger of its transition bounds' (:func:`ssr_torch.imdp.bounds_bytes`)
+and its iteration's plan (:func:`ssr_torch.imdp.plan_backup`). Linux only (reads /proc/self/status).
 """
 
 from __future__ import annotations
@@ -43,7 +43,9 @@ if cfg.abstraction.method == "imdp":
     regions = builders.regions_from_config(cfg, system.output_dim)
     res = builders.imdp_from_config(cfg, system, grid, regions,
                                     SolverOptions(**builders.plain(cfg.solver)))
-    estimate, stages, peaks = res.plan.bytes, {"value_iteration": res.plan.bytes}, res.peaks
+    stages = {"bounds": res.estimate_bytes if res.estimate_bytes > res.plan.bytes else 0,
+              "value_iteration": res.plan.bytes}
+    estimate, peaks = res.estimate_bytes, res.peaks
 else:
     from ssr_torch.pipeline import synthesize
     system, ab, _ = builders.abstraction_from_config(cfg)

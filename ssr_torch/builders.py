@@ -178,7 +178,8 @@ def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callb
     if not solve:
         return imdp_abstraction(system, grid, cfg.spec.formula, regions, **common,
                                 method=method or options.imdp_method,
-                                levels=int(levels or options.imdp_levels))
+                                levels=int(levels or options.imdp_levels),
+                                memory_budget=solver.budget_bytes)
     return synthesize_imdp(system, grid, cfg.spec.formula, regions, **common, tol=solver.tol,
                            max_iter=int(solver.max_iter), method=options.imdp_method,
                            levels=int(options.imdp_levels),

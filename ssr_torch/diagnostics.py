@@ -117,7 +117,26 @@ def zero_map_warning(satisfaction_max: float, abstraction) -> Optional[str]:
     dmin = float(abstraction.delta.min())
     why = (f"δ ≥ {dmin:.3g} per step everywhere" if dmin >= 0.5 else
            f"no cell reaches acceptance with ε = {abstraction.eps:.4g} and δ ≥ {dmin:.3g}")
-    return f"the certified satisfaction map is 0 everywhere ({why}); try {_KNOBS}"
+    return f"the certified satisfaction map is 0 everywhere ({why}); try {_zero_knobs(abstraction)}"
+
+
+def _zero_knobs(abstraction) -> str:
+    """The knobs that can still help an all-zero SSR map: never a smaller ε2 where it already
+    sits at the grid's rounding error (such an ε2 is refused), nor the feedback interface where
+    it is in use; always the interval-MDP certificate, which needs neither ε nor δ."""
+    st = abstraction.stage2
+    knobs = ["a finer grid (grid.cells)"]
+    at_floor = st.rho <= (st.r + st.r_s) * (1.0 + 1e-6)
+    if not at_floor:
+        knobs.append("a smaller abstraction.eps2")
+    elif st.r_s > 0:
+        knobs.append("a finer solver.snap")
+    if st.K is None and abstraction.feedback_gains is None:
+        knobs.append("abstraction.interface=feedback")
+    knobs.append("the interval-MDP certificate (abstraction.method=imdp or best)")
+    floor = (f" (ε2 = {st.eps2:.4g} is already this grid's rounding error)" if at_floor
+             else "")
+    return ", ".join(knobs[:-1]) + " or " + knobs[-1] + floor
 
 
 def limits(abstraction, solver, formula_aps, regions, max_iter: Optional[int] = None,

@@ -82,7 +82,7 @@ STEP_BLOCK = 1 << 22
 #: elements up to which :meth:`IntervalKernel.dense_axis` keeps its matrix between sweeps
 DENSE_CACHE = 1 << 22
 #: elements ([axis-rows, W]) per block of the Gaussian-mass bounds of :func:`imdp_bounds`
-BOUND_ELEMENTS = 1 << 22
+BOUND_ELEMENTS = 1 << 20
 #: rows per block of the interval evaluation of f
 BOUND_CHUNK = 1 << 15
 
@@ -769,6 +769,36 @@ def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.T
     return low, up
 
 
+#: float64 numbers per (input, cell) row and state axis that :func:`imdp_bounds` holds at its
+#: peak (the mean boxes and their uniques, the window starts, the outside-mass products), and
+#: per row besides: measured 290 B a row on linear 300², 243 B on 600² (2 axes)
+BOUNDS_PER_AXIS, BOUNDS_PER_ROW = 4, 28
+#: float64 temporaries of :data:`BOUND_ELEMENTS` each that one block of :func:`_mass_bounds`
+#: holds at its peak (the edges, the three masses with ``ndtr``'s temporaries, the bounds)
+BOUND_BLOCK_TEMPS = 20
+
+
+def bounds_bytes(n_inputs: int, n_cells: int, dim: int) -> int:
+    """Estimated peak bytes of :func:`imdp_bounds` (before it allocates anything): the rows'
+    arrays and one block of window masses."""
+    return 8 * int(n_inputs) * int(n_cells) * (BOUNDS_PER_AXIS * int(dim) + BOUNDS_PER_ROW) \
+        + 8 * BOUND_BLOCK_TEMPS * BOUND_ELEMENTS
+
+
+def _check_bounds_memory(n_inputs: int, n_cells: int, dim: int,
+                         memory_budget: Optional[int]) -> int:
+    """Refuse an IMDP whose transition bounds alone exceed the budget (None: 3/4 of the
+    available memory), before they are computed; returns the estimate."""
+    need, budget = bounds_bytes(n_inputs, n_cells, dim), _budget(memory_budget)
+    if budget is not None and need > budget:
+        raise InputError("solver.memory_budget" if memory_budget is not None else "grid.cells",
+                         f"the IMDP's transition bounds need about {need / 2**30:.2f} GiB "
+                         f"({n_inputs} inputs × {n_cells} cells), more than the "
+                         f"{budget / 2**30:.2f} GiB allowed; fewer cells (grid.cells), fewer "
+                         "inputs (grid.inputs_per_axis) or a larger solver.memory_budget help")
+    return need
+
+
 def _blocks(starts: range, desc: str):
     """``starts`` with a progress bar on a terminal (the bounds of a large grid take minutes)."""
     import sys
@@ -1018,6 +1048,8 @@ class ImdpSynthesis:
         peaks: the process's peak resident bytes at the end of each stage
             (:func:`ssr_torch.memory.stage`).
         plan: the value iteration's :class:`BackupPlan` (None before it ran).
+        estimate_bytes: the route's estimated peak, the larger of the bounds'
+            (:func:`bounds_bytes`) and the iteration's plan.
         solution: a :class:`ssr_torch.synthesis.ValueIterationResult` with batch B = 1 (None
             for the abstraction alone, :func:`imdp_abstraction`):
             value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
@@ -1041,6 +1073,7 @@ class ImdpSynthesis:
     initial_successors: Optional[torch.Tensor] = None
     peaks: Dict[str, int] = field(default_factory=dict)
     plan: Optional["BackupPlan"] = None
+    estimate_bytes: Optional[int] = None
 
     @property
     def satisfaction_map(self) -> np.ndarray:
@@ -1087,17 +1120,30 @@ def _budget(memory_budget: Optional[int]) -> Optional[int]:
     return None
 
 
+def _tensor_bytes(obj) -> int:
+    """Bytes of the tensors in ``obj`` (a tensor, or dicts, lists and tuples of them; a private
+    ``_plan`` attribute is skipped: :meth:`IntervalKernel.plan` is counted once)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v) for k, v in obj.items() if k != "_plan")
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
+
+
 def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "auto",
                 levels: int = 16, memory_budget: Optional[int] = None) -> BackupPlan:
     """Choose the backup and size its blocks to ``memory_budget`` bytes (None: 3/4 of the
     available memory), or refuse before allocating anything with the estimate.
 
-    Memory: the state (values, W, the expectations [Qa, U, N]) is fixed; the sort backup
+    Memory: the state (values, W, the expectations [Qa, U, N]), the kernel and its contraction
+    plan are fixed (counted from their tensors); the sort backup
     needs about 8 temporaries of Qa·U·S·C elements per block of C cells (C ≥ 1); the dual one
     (2K − 1 value vectors per DFA state, :meth:`IntervalKernel.plan`) needs its level vectors
     [N, K], its outputs [G, K] and one step's intermediates per DFA state of a block; the
-    product one (:meth:`IntervalKernel.robust_columns`) per DFA state about 3 + 4(K − 2)
-    times a step's intermediates (the window extremes and the level vectors).
+    product one (:meth:`IntervalKernel.robust_columns`) per DFA state about max(3, K) times
+    a step's intermediates (the window extremes and the level vectors; measured).
     Cost (per sweep): sort ∝ Qa·U·N·S (gathers, a sort, cumulative sums), dual and product
     ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector).
     ``auto`` picks the cheaper of sort and product (dual only when asked for).
@@ -1108,7 +1154,9 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
     U, N, S = kernel.n_inputs, kernel.n_cells, kernel.successors_per_row
     Qa = max(1, int(active_states))
     e = 8
-    fixed = e * (4 * Qa * N + 2 * Qa * U * N) + e * (len(kernel.rows) + 2) * U * N
+    p = kernel.plan()
+    # the state and expectations, and what the kernel and its contraction plan hold
+    fixed = e * (4 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
     budget = _budget(memory_budget)
     room = None if budget is None else budget - fixed
     # sort
@@ -1121,11 +1169,17 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
     per_state = {"dual": 0, "product": 0}
     states = {"dual": 0, "product": 0}
     secs = {"dual": math.inf, "product": math.inf}
-    p = kernel.plan()
     per_state["dual"] = e * (2 * N * K + 2 * p["groups"] * K) + p["bytes_per_column"] * K
     Kp = max(2, K)
-    per_state["product"] = e * (2 * N + 4 * p["groups"]) \
-        + (3 + 4 * (Kp - 2)) * p["bytes_per_column"]
+    # A K-level sweep holds, per DFA state, three outputs of the last step per level (the two
+    # level contractions and their λ) beside its K − 2 level inputs: measured 0.27 / 0.54 GiB
+    # on linear 300² / 400² (K = 16), where this counts 0.30 / 0.53; a plan that ends in a box
+    # gather (Van der Pol) peaks at about 0.65 K times bytes_per_column (measured 200²);
+    # a K = 2 sweep at most 3 times (the window extremes).
+    last = max([int(st["heads"].shape[0]) for st in p["steps"]] or [p["groups"]])
+    levels_bytes = (max(3.0, 0.65 * Kp) * p["bytes_per_column"] if p["box"] is not None
+                    else 3 * p["bytes_per_column"] + e * (Kp - 2) * (3 * last + N))
+    per_state["product"] = e * (2 * N + 4 * p["groups"]) + int(levels_bytes)
     vectors = {"dual": 2 * K - 1, "product": 2 * Kp - 1}
     for m in ("dual", "product"):
         states[m] = Qa if room is None else int(min(Qa, room // max(1, per_state[m])))
@@ -1424,7 +1478,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     """
     ab = imdp_abstraction(system, grid, formula, regions, inputs_per_axis=inputs_per_axis,
                           inputs=inputs, window_mass=window_mass, dtype=dtype, device=device,
-                          lump=lump, mean_quantum=mean_quantum)
+                          lump=lump, mean_quantum=mean_quantum, memory_budget=memory_budget)
     seconds, peaks = dict(ab.seconds), dict(ab.peaks)
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
@@ -1446,20 +1500,25 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
              seconds["value_iteration"] / max(1, sol.iterations), sol.residual,
              ", interrupted" if sol.interrupted else "")
     return dataclasses.replace(ab, solution=sol, method=chosen, seconds=seconds,
-                               levels=sol.levels or int(levels), peaks=peaks, plan=plan)
+                               levels=sol.levels or int(levels), peaks=peaks, plan=plan,
+                               estimate_bytes=max(plan.bytes, bounds_bytes(
+                                   ab.kernel.n_inputs, ab.kernel.n_cells, grid.dim)))
 
 
 def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                      inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
                      window_mass: float = 1e-9, dtype: torch.dtype = torch.float64,
                      device=None, lump: bool = False, mean_quantum=0.0,
-                     method: str = "auto", levels: int = 16) -> ImdpSynthesis:
+                     method: str = "auto", levels: int = 16,
+                     memory_budget: Optional[int] = None) -> ImdpSynthesis:
     """The IMDP of :func:`synthesize_imdp` without its value iteration (``solution`` None):
     what the H-step bound of a saved controller needs (``ssr-validate``).
 
     Args: as :func:`synthesize_imdp` (system, grid, formula, regions, inputs_per_axis,
         inputs, window_mass, dtype, device, lump, mean_quantum); method, levels: the backup
-        the certificate was computed with (its result.json's ``imdp_method``, ``imdp_levels``).
+        the certificate was computed with (its result.json's ``imdp_method``, ``imdp_levels``);
+        memory_budget: bytes (None: 3/4 of the available memory) that the transition bounds
+        must fit, checked before they are computed.
     """
     seconds: Dict[str, float] = {}
     peaks: Dict[str, int] = {}
@@ -1470,8 +1529,10 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                f"interval MDP: exact cell letters of {grid.n_cells} cells"):
         succ = imdp_successors(system, grid, regions, dfa)
         first = initial_successors(system, grid, regions, dfa)
+    need = _check_bounds_memory(len(U), grid.n_cells, grid.dim, memory_budget)
     with stage("bounds", seconds, peaks, log,
-               f"interval MDP: transition bounds of {grid.n_cells} cells × {len(U)} inputs"):
+               f"interval MDP: transition bounds of {grid.n_cells} cells × {len(U)} inputs, "
+               f"about {need / 2**30:.2f} GiB"):
         kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype,
                              device=device, lump=lump, mean_quantum=mean_quantum)
     return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, method, seconds,

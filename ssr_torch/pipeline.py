@@ -172,7 +172,7 @@ def build_abstraction(
     # the run's size; checked once before the means exist and again with the kernel's bytes
     stages = functools.partial(estimate_stages, grid.n_cells, len(U), system.state_dim,
                                  dfa.n_states, batch=len(theta_sets),
-                                 active_states=dfa.n_active,
+                                 active_states=dfa.n_active, atoms=len(aps),
                                  per_input_delta=not linear and options.per_input_bounds,
                                  dtype_bytes=torch.empty((), dtype=dt).element_size(),
                                  cell_bounds=not linear)
@@ -322,16 +322,18 @@ def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tenso
     return means
 
 
-#: bytes per row of a chunk of the interval evaluations of a nonlinear model (f and its
-#: Jacobian over a box): measured about 3 KB for Van der Pol; a model with more operations needs more
-BOUND_ROW_BYTES = 3072
+#: bytes per row and squared state dimension of a chunk of the interval evaluations of a
+#: nonlinear model (f and its n × n Jacobian over a box): measured about 3 KB a row for Van der
+#: Pol (n = 2) and 5.5 KB for the anaesthesia model (n = 3); a model with more operations needs
+#: more
+BOUND_ROW_BYTES = 768
 
 
 def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int, *,
                     batch: int = 1, active_states: Optional[int] = None,
                     per_input_delta: bool = False, dtype_bytes: int = 8,
                     kernel: Optional[Mapping[str, int]] = None,
-                    cell_bounds: bool = False) -> Dict[str, int]:
+                    cell_bounds: bool = False, atoms: int = 0) -> Dict[str, int]:
     """Bytes each stage of a run holds at its peak, before anything large is allocated
     (DESIGN §6); :func:`estimate_bytes` is their maximum.
 
@@ -339,10 +341,12 @@ def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int
     * ``stage1_stage2``: the means and δ ([B, U, N] or [B, 1, N]; with ``cell_bounds``, a
       nonlinear model's, also the δ1, δ2 and κ kept per set, each of δ's size, the rows of
       the interval evaluations and one chunk of ``similarity.BOUND_CHUNK`` rows of their
-      temporaries, :data:`BOUND_ROW_BYTES` each);
+      temporaries, :data:`BOUND_ROW_BYTES` · n² each);
     * ``kernel``: the means, δ and the kernel's static bytes with its build temporaries
       (without ``kernel``, from :func:`ssr_torch.kernels.estimate_kernel`: only its gather
       index, 8 B per row, as before the means exist);
+    * ``labels``: δ, the kernel, the letters [2^k, N] of k atoms with their temporary, and the
+      successor masks [Q, Q, N];
     * ``value_iteration``: δ, the kernel, the labels and the iteration's state, one sweep's
       :meth:`Kernel.prepare` peak and the backup's blocks, as
       :func:`ssr_torch.synthesis.plan_memory` counts them with every input in one block.
@@ -351,6 +355,7 @@ def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int
         n_cells, n_inputs, state_dim, dfa_states: N, U, n, Q.
         batch: B, the uncertainty sets solved together.
         active_states: the DFA states iterated (neither accepting nor the sink; default Q).
+        atoms: k, the specification's atomic propositions.
         dtype_bytes: the value dtype's size.
     """
     N, U, Q, B = int(n_cells), int(n_inputs), int(dfa_states), int(batch)
@@ -362,8 +367,8 @@ def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int
                                (kernel["static"], kernel["build"], kernel["prepared"]))
     delta = 8 * B * (U if per_input_delta else 1) * N * (4 if cell_bounds else 1)
     # the (cell, input) rows of the interval evaluations and one chunk of their temporaries
-    bounds = (16 * U * N * state_dim + BOUND_ROW_BYTES * min(U * N, BOUND_CHUNK)
-              if cell_bounds else 0)
+    bounds = (16 * U * N * state_dim
+              + BOUND_ROW_BYTES * state_dim ** 2 * min(U * N, BOUND_CHUNK) if cell_bounds else 0)
     labels = Q * Q * N
     C = min(N, CELL_CHUNK)
     state = (B * Q * N + 3 * L * N + L * Q * N) * e + 2 * L * N * 8 + B * U * N * e
@@ -371,6 +376,7 @@ def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int
     return {"means": means + block,
             "stage1_stage2": means + delta + bounds,
             "kernel": means + delta + static + build,
+            "labels": delta + static + 2 * (1 << int(atoms)) * N + labels,
             "value_iteration": delta + labels + static + state + prepared + blocks}
 
 

@@ -21,6 +21,7 @@ from .builders import (abstraction_from_config, grid_from_config, imdp_from_conf
                        regions_from_config, uncertainty_from_config)
 from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
 from .imdp import mean_lattice
+from .memory import resident_bytes
 from .diagnostics import label_warnings, limits, output_box, zero_map_warning
 from .errors import InputError
 from .pipeline import SolverOptions, synthesize
@@ -39,10 +40,13 @@ SWEEP_KEYS = ("delta1", "delta_max", "eps", "satisfaction_max", "satisfaction_me
 
 
 def _memory_fields(plan, estimate, peaks) -> dict:
-    """result.json's ``memory``: the iteration's plan, the run's estimate (DESIGN §6) and the
-    measured peak resident bytes per stage (the process's peak so far at each stage's end)."""
+    """result.json's ``memory``: the iteration's plan, the run's estimate (DESIGN §6, the run's
+    own arrays) and the measured peak resident bytes per stage: the process's peak so far at
+    each stage's end, interpreter and libraries included (``resident_at_start_bytes``, set by
+    :func:`run`, is what the process held before; jobs of an in-process multirun inherit the
+    peaks of the jobs before them)."""
     out = plan.as_dict() if plan is not None else {}
-    out["run_estimate_bytes"] = estimate  # the IMDP route: its iteration's plan
+    out["run_estimate_bytes"] = estimate
     out["peak_resident_bytes"] = max(peaks.values()) if peaks else None
     out["peak_resident_by_stage"] = dict(peaks or {})
     return out
@@ -144,6 +148,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         InputError: any input that cannot be used, naming its field.
     """
     t0 = time.perf_counter()
+    start_resident = resident_bytes()
     run_dir = Path(run_dir)
     if cfg.solver.threads is not None:
         torch.set_num_threads(int(cfg.solver.threads))
@@ -245,6 +250,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     key, levels = _sweep_levels(cfg, records)
     # one result per Θ of a sweep (copies: the top-level summary gets more fields below)
     batch = [(dict(s_, **{key: v}), arr) for v, (s_, arr) in zip(levels, per_set)]
+    for s_b, _ in per_set:
+        s_b.setdefault("memory", {})["resident_at_start_bytes"] = start_resident
     summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
     controllers = [c.controller(cfg.spec.formula, regions) for c in certificates]
     controller = controllers[0]
@@ -482,8 +489,7 @@ def _imdp_summary(cfg, imdp, sol):
                "residual": sol.residual, "converged": sol.converged,
                "interrupted": sol.interrupted,
                "rounding_margin": imdp.kernel.margin(imdp.method),
-               "memory": _memory_fields(None, None if imdp.plan is None else imdp.plan.bytes,
-                                        imdp.peaks),
+               "memory": _memory_fields(None, imdp.estimate_bytes, imdp.peaks),
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": cfg.solver.dtype, "device": cfg.solver.device,
                "threads": torch.get_num_threads()}

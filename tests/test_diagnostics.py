@@ -100,3 +100,24 @@ def test_a_target_entirely_outside_the_grid_is_named_as_such():
     # y = C x: a projection's box (C = [1, -1]: y ∈ [-20, 20])
     lo, hi = output_box(np.array([[1.0, -1.0]]), grid)
     assert np.allclose(lo, [-20]) and np.allclose(hi, [20])
+
+
+def test_the_zero_map_warning_suggests_only_what_can_help():
+    """integrator2 at 20², ε2 at the grid's rounding error: before, the warning suggested a
+    smaller abstraction.eps2 (then refused) and never the interval-MDP certificate."""
+    from ssr_torch import compose_config
+    from ssr_torch.builders import abstraction_from_config
+
+    probe = compose_config(["system=integrator2", "abstraction.method=ssr", "grid.cells=[20,20]",
+                            "abstraction.eps2=100"])
+    _, ab, _ = abstraction_from_config(probe)
+    floor = (ab.stage2.r + ab.stage2.r_s) * ab.stage2.eps2 / ab.stage2.rho
+    cfg = compose_config(["system=integrator2", "abstraction.method=ssr", "grid.cells=[20,20]",
+                          f"abstraction.eps2={floor * (1 + 1e-9)!r}"])
+    _, ab, _ = abstraction_from_config(cfg)
+    msg = zero_map_warning(0.0, ab)
+    assert "smaller abstraction.eps2" not in msg and "abstraction.method=imdp" in msg
+    assert "already this grid's rounding error" in msg
+    assert "abstraction.interface=feedback" in msg  # not in use here
+    # ε2 well above the floor: a smaller one is worth trying
+    assert "smaller abstraction.eps2" in zero_map_warning(0.0, build((40, 40))[0])

@@ -14,6 +14,10 @@ from ssr_torch import memory
 
 ROOT = Path(__file__).resolve().parents[1]
 linux = pytest.mark.skipif(memory.peak_bytes() is None, reason="needs /proc/self/status")
+#: eleven goal boxes and an avoided one: 12 atoms, whose letters [2^12, N] are the labels' bytes
+GOALS = " ".join(f"+spec.regions.g{i}={{lo:[{-9 + 1.5 * i},5.0],hi:[{-8 + 1.5 * i},8.0]}}"
+                 for i in range(1, 12))
+ATOMS12 = GOALS + " spec.formula='(!p2)U(" + "|".join(f"g{i}" for i in range(1, 12)) + ")'"
 
 
 def _measure(overrides: str) -> dict:
@@ -28,15 +32,26 @@ def _measure(overrides: str) -> dict:
 @linux
 @pytest.mark.slow
 @pytest.mark.parametrize("overrides", [
-    "system=linear grid.cells=[600,600] solver.backend=exact",
+    "system=linear grid.cells=[800,800] solver.backend=exact",
     "system=linear grid.cells=[700,700] solver.backend=conv",
     "system=linear grid.cells=[50,50] solver.backend=dense",
     "system=vanderpol grid.cells=[400,400]",
+    # 3-D nonlinear (its interval Jacobian is n × n) and 12 atoms (the letters are [2^k, N])
+    "system=linear grid.cells=[300,300] solver.backend=conv " + ATOMS12,
+    "system=anaesthesia abstraction.method=ssr grid.cells=[40,40,40] grid.inputs_per_axis=4 "
+    "abstraction.eps2=0.9",
+    # the IMDP route to its K-level sweeps (a coarse tol ends the K = 2 phase early): dense
+    # contraction steps, and a plan that ends in a box gather
+    "system=linear grid.cells=[300,300] abstraction.method=imdp solver.tol=0.05 "
+    "solver.max_iter=100000",
+    "system=vanderpol grid.cells=[120,120] abstraction.method=imdp solver.tol=0.05 "
+    "solver.max_iter=100000",
 ])
 def test_the_estimate_is_within_a_quarter_of_the_measured_peak(overrides):
     """Before: the exact backend's row-wise ``unique`` and the heap's kept temporaries put the
-    peak at 2.4× the estimate (linear 2000²: 11.7 GB against 4.96 GiB), while the additive
-    estimate overstated conv by 1.85×."""
+    peak at 2.4× the estimate (linear 2000²: 11.7 GB against 4.96 GiB), the additive estimate
+    overstated conv by 1.85×, and the IMDP plan missed its [G', W] index (linear 600²: 7.1 GB
+    against 4.1 GiB) and its bounds."""
     m = _measure(overrides)
     assert m["peak"] > 2**27, "too small to tell the plan from the interpreter's noise"
     assert 0.75 <= m["estimate"] / m["peak"] <= 1.25, m
