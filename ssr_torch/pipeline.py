@@ -322,11 +322,11 @@ def nominal_means(system, grid: Grid, centres: torch.Tensor, inputs: torch.Tenso
     return means
 
 
-#: bytes per row and squared state dimension of a chunk of the interval evaluations of a
-#: nonlinear model (f and its n × n Jacobian over a box): measured about 3 KB a row for Van der
-#: Pol (n = 2) and 5.5 KB for the anaesthesia model (n = 3); a model with more operations needs
-#: more
-BOUND_ROW_BYTES = 768
+#: bytes per row of a chunk of the interval evaluations of a nonlinear model (f and its n × n
+#: Jacobian over a box), BOUND_ROW_BYTES + BOUND_ROW_BYTES_N2 · n²: measured about 3.1 KB a row
+#: for Van der Pol (n = 2) and 5.5 KB for the anaesthesia model (n = 3); a model with more
+#: operations needs more
+BOUND_ROW_BYTES, BOUND_ROW_BYTES_N2 = 1100, 500
 
 
 def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int, *,
@@ -341,7 +341,7 @@ def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int
     * ``stage1_stage2``: the means and δ ([B, U, N] or [B, 1, N]; with ``cell_bounds``, a
       nonlinear model's, also the δ1, δ2 and κ kept per set, each of δ's size, the rows of
       the interval evaluations and one chunk of ``similarity.BOUND_CHUNK`` rows of their
-      temporaries, :data:`BOUND_ROW_BYTES` · n² each);
+      temporaries, :data:`BOUND_ROW_BYTES` + :data:`BOUND_ROW_BYTES_N2` · n² each);
     * ``kernel``: the means, δ and the kernel's static bytes with its build temporaries
       (without ``kernel``, from :func:`ssr_torch.kernels.estimate_kernel`: only its gather
       index, 8 B per row, as before the means exist);
@@ -368,7 +368,8 @@ def estimate_stages(n_cells: int, n_inputs: int, state_dim: int, dfa_states: int
     delta = 8 * B * (U if per_input_delta else 1) * N * (4 if cell_bounds else 1)
     # the (cell, input) rows of the interval evaluations and one chunk of their temporaries
     bounds = (16 * U * N * state_dim
-              + BOUND_ROW_BYTES * state_dim ** 2 * min(U * N, BOUND_CHUNK) if cell_bounds else 0)
+              + (BOUND_ROW_BYTES + BOUND_ROW_BYTES_N2 * state_dim ** 2) * min(U * N, BOUND_CHUNK)
+              if cell_bounds else 0)
     labels = Q * Q * N
     C = min(N, CELL_CHUNK)
     state = (B * Q * N + 3 * L * N + L * Q * N) * e + 2 * L * N * 8 + B * U * N * e

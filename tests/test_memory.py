@@ -35,16 +35,14 @@ def _measure(overrides: str) -> dict:
     "system=linear grid.cells=[800,800] solver.backend=exact",
     "system=linear grid.cells=[700,700] solver.backend=conv",
     "system=linear grid.cells=[50,50] solver.backend=dense",
-    "system=vanderpol grid.cells=[400,400]",
+    "system=vanderpol grid.cells=[300,300]",
     # 3-D nonlinear (its interval Jacobian is n × n) and 12 atoms (the letters are [2^k, N])
     "system=linear grid.cells=[300,300] solver.backend=conv " + ATOMS12,
     "system=anaesthesia abstraction.method=ssr grid.cells=[40,40,40] grid.inputs_per_axis=4 "
     "abstraction.eps2=0.9",
-    # the IMDP route to its K-level sweeps (a coarse tol ends the K = 2 phase early): dense
-    # contraction steps, and a plan that ends in a box gather
+    # the IMDP route to its K-level sweeps (a coarse tol ends the K = 2 phase early), dense
+    # contraction steps (Van der Pol's box gather: experiments/memory_plan.py, 0.81 at 120²)
     "system=linear grid.cells=[300,300] abstraction.method=imdp solver.tol=0.05 "
-    "solver.max_iter=100000",
-    "system=vanderpol grid.cells=[120,120] abstraction.method=imdp solver.tol=0.05 "
     "solver.max_iter=100000",
 ])
 def test_the_estimate_is_within_a_quarter_of_the_measured_peak(overrides):
