@@ -123,6 +123,7 @@ def test_bad_input_is_refused_naming_the_field(tmp_path, override, field):
     assert_no_results(out)
 
 
+@pytest.mark.slow  # three subprocesses; the same inputs are refused in-process above
 @pytest.mark.parametrize("override, field", [BAD[0], BAD[7], ("grid.cell=[3,3]", "grid.cell")])
 def test_bad_input_on_the_command_line_gives_one_line_and_exit_2(tmp_path, override, field):
     proc, out = run_app(tmp_path, "grid.cells=[20,20]", override)
