@@ -28,7 +28,8 @@ from ..errors import InputError
 from ..grid import Grid
 
 __all__ = ["Kernel", "register", "make_kernel", "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
-           "unit_roundoff", "gamma", "factor_error", "compose_errors", "AXIS_FACTOR_TEMPS"]
+           "unit_roundoff", "gamma", "factor_error", "compose_errors", "AXIS_FACTOR_TEMPS",
+           "axis_factor_temporaries"]
 
 #: absolute error of one float64 ``torch.special.ndtr`` evaluation, in units of u64 = 2^-53:
 #: measured ≤ 1 against mpmath on z ∈ [−40, 40] (tests/kernels/test_rounding.py) — torch's ndtr is
@@ -353,17 +354,34 @@ def interval_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     return torch.where(lo > 0, upper, lower).clamp_(min=0.0)
 
 
-#: float64 arrays of [M, n_d + 1] that :func:`axis_factors` holds at its peak (the
-#: differences, ``ndtr``'s own temporaries, four times its output, and the two tails), some of
-#: which the heap keeps after it returns: measured 0.19 GiB for M = 32400, n_d = 60
+#: float64 arrays of one block ([rows, n_d + 1], at most :data:`AXIS_FACTOR_BLOCK` elements)
+#: that :func:`axis_factors` holds at its peak (the differences, ``ndtr``'s own temporaries,
+#: four times its output, and the two tails), some of which the heap keeps after it returns:
+#: measured 0.19 GiB for M = 32400, n_d = 60
 AXIS_FACTOR_TEMPS = 12
+#: elements per block of :func:`axis_factors` (its temporaries stay bounded on large grids)
+AXIS_FACTOR_BLOCK = 1 << 22
+
+
+def axis_factor_temporaries(rows: int, n: int) -> int:
+    """Peak bytes of :func:`axis_factors`' temporaries for ``rows`` means on an axis of n cells."""
+    return AXIS_FACTOR_TEMPS * 8 * min(int(rows) * (int(n) + 1),
+                                       max(int(n) + 1, AXIS_FACTOR_BLOCK))
 
 
 def axis_factors(grid: Grid, d: int, mu: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Per-axis factors F[i, j] = Φ((b_j − μ_i)/σ) − Φ((a_j − μ_i)/σ), [M, n_d] in float64."""
+    """Per-axis factors F[i, j] = Φ((b_j − μ_i)/σ) − Φ((a_j − μ_i)/σ), [M, n_d] in float64,
+    in blocks of rows of at most :data:`AXIS_FACTOR_BLOCK` elements (elementwise: the same
+    values as one block)."""
     edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=mu.device)
-    z = (edges[None, :] - mu.to(torch.float64)[:, None]) / sigma
-    return interval_mass(z[:, :-1], z[:, 1:])
+    mu = mu.to(torch.float64)
+    n = edges.shape[0] - 1
+    out = torch.empty(mu.shape[0], n, dtype=torch.float64, device=mu.device)
+    step = max(1, AXIS_FACTOR_BLOCK // (n + 1))
+    for s in range(0, mu.shape[0], step):
+        z = (edges[None, :] - mu[s:s + step, None]) / sigma
+        out[s:s + step] = interval_mass(z[:, :-1], z[:, 1:])
+    return out
 
 
 from . import conv, dense, exact  # noqa: E402,F401  (registers the backends)

@@ -6,7 +6,8 @@ import math
 
 import torch
 
-from . import AXIS_FACTOR_TEMPS, Kernel, axis_factors, factor_error, gamma, register, unit_roundoff
+from . import (Kernel, axis_factor_temporaries, axis_factors, factor_error, gamma, register,
+               unit_roundoff)
 
 __all__ = ["DenseKernel"]
 
@@ -46,7 +47,7 @@ class DenseKernel(Kernel):
         e = torch.empty((), dtype=dtype).element_size()
         last = grid.cells[-1]
         build = 8 * U * N * (N // last + last) + (0 if e == 8 else 8 * U * N * N) \
-            + AXIS_FACTOR_TEMPS * 8 * U * N * (max(grid.cells) + 1)
+            + axis_factor_temporaries(U * N, max(grid.cells))
         return dict(static=U * N * N * e, build=build, prepared=0)
 
     @property

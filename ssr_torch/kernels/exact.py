@@ -23,7 +23,7 @@ import math
 import torch
 
 from ..errors import InputError
-from . import (AXIS_FACTOR_TEMPS, Kernel, axis_factors, compose_errors, factor_error, gamma,
+from . import (Kernel, axis_factor_temporaries, axis_factors, compose_errors, factor_error, gamma,
                interval_mass, register, take_rows, unit_roundoff)
 
 __all__ = ["ExactKernel", "window_halfwidth"]
@@ -191,17 +191,17 @@ class ExactKernel(Kernel):
         (the distinct means per axis M_a and the distinct tuples per stage G_k, found by the
         ``unique`` calls the build makes, about 40 B per row for the estimate's duration):
         static, as :meth:`static_bytes`; build, the constructor's temporaries beyond the static
-        part: the larger of the axis phase (the kept-mass vector and a ``unique`` of one axis,
-        32 B per row, beside the factors' temporaries, :data:`AXIS_FACTOR_TEMPS`) and the pair
-        phase (the keys and their ``unique``, 56 B per row), plus the float64 factors with
-        their windowed copy; prepared, one sweep's peak of :meth:`prepare` for L value vectors
+        part: the kept-mass vector, the uniques of the axes and of the pair keys (measured
+        32 B per row at 9·10⁶ and 3.6·10⁷ rows) beside one block of the factors' temporaries
+        (:func:`axis_factor_temporaries`), plus the float64 factors with their windowed copy;
+        prepared, one sweep's peak of :meth:`prepare` for L value vectors
         (:func:`_prepare_peak`)."""
         U, N, d = (int(x) for x in means.shape)
         e = torch.empty((), dtype=dtype).element_size()
         M, G, full = _structure(means.reshape(-1, d))
         cells, R = grid.cells, U * N
-        factors = max(AXIS_FACTOR_TEMPS * 8 * m * (n + 1) for m, n in zip(M, cells))
-        build = max(32 * R + factors, 56 * R) + 2 * 8 * max(m * n for m, n in zip(M, cells))
+        factors = max(axis_factor_temporaries(m, n) for m, n in zip(M, cells))
+        build = 32 * R + factors + 2 * 8 * max(m * n for m, n in zip(M, cells))
         return dict(static=_static_bytes(cells, M, G, full, R, e), build=build,
                     prepared=_prepare_peak(cells, M, G, full, int(chunk), int(L), e))
 
