@@ -87,3 +87,12 @@ def test_wheel_installs_and_runs_the_case_study(tmp_path):
     log = proc.stdout + proc.stderr
     assert "region 'p1'" in log and "0 everywhere" in log
     assert res["satisfaction_max"] == 0 and res["limits"]["mean_eps0"] > 0
+
+
+def test_license_and_changelog_match_the_metadata():
+    """pyproject says MIT: the LICENSE file is the MIT text; the CHANGELOG names the version."""
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert meta["license"]["text"] == "MIT"
+    text = (ROOT / "LICENSE").read_text()
+    assert text.startswith("MIT License") and "WITHOUT WARRANTY OF ANY KIND" in text
+    assert meta["version"] in (ROOT / "CHANGELOG.md").read_text()
