@@ -357,8 +357,9 @@ def interval_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
 #: float64 arrays of one block ([rows, n_d + 1], at most :data:`AXIS_FACTOR_BLOCK` elements)
 #: that :func:`axis_factors` holds at its peak (the differences, ``ndtr``'s own temporaries,
 #: four times its output, and the two tails), some of which the heap keeps after it returns:
-#: measured 0.19 GiB for M = 32400, n_d = 60
-AXIS_FACTOR_TEMPS = 12
+#: 12 measured alone (0.19 GiB for M = 32400, n_d = 60); 8 fits the exact and dense builds'
+#: peaks (linear 800²–2000² exact, 60² dense), where not all of them coexist with the rest
+AXIS_FACTOR_TEMPS = 8
 #: elements per block of :func:`axis_factors` (its temporaries stay bounded on large grids)
 AXIS_FACTOR_BLOCK = 1 << 22
 

@@ -54,23 +54,38 @@ def _unique_pairs(first: torch.Tensor, second: torch.Tensor, n_second: int):
     return keys // n_second, keys % n_second, inv
 
 
-def _structure(flat: torch.Tensor):
-    """(M, G, full) of the rows ``flat`` [R, d] of means, as :class:`ExactKernel` builds them:
-    M_a distinct values per axis, G_k distinct tuples (m_k, …, m_{d−1}) per stage, and whether
-    stage k < d − 1 is one GEMM over all pairs (``full``) rather than a gather."""
+def _stages(flat: torch.Tensor):
+    """The distinct means and tuples of the rows ``flat`` [R, d] (float64): per axis a the
+    distinct values [M_a] and each row's index into them [R]; per stage k < d − 1 the distinct
+    tuples (m_k, …, m_{d−1}) as (head [G_k]: index into axis k's values, tail [G_k]: index into
+    stage k + 1's tuples), tails[d − 1] None; and each row's stage-0 tuple [R].
+    Returns (vals, inverses, heads, tails, row_ids)."""
     d = flat.shape[1]
-    M, inv = [], []
+    vals, inverses = [], []
     for a in range(d):
-        vals, i = torch.unique(flat[:, a], return_inverse=True)
-        M.append(int(vals.numel()))
-        inv.append(i)
-    G = [0] * d
-    G[d - 1], ids = M[d - 1], inv[d - 1]
+        v, i = torch.unique(flat[:, a], return_inverse=True)
+        vals.append(v)
+        inverses.append(i)
+    heads, tails = [None] * d, [None] * d
+    heads[d - 1] = torch.arange(vals[d - 1].shape[0], device=flat.device)
+    ids = inverses[d - 1]
     for k in range(d - 2, -1, -1):
-        heads, _, ids = _unique_pairs(inv[k], ids, G[k + 1])
-        G[k] = int(heads.numel())
-    full = [M[k] * G[k + 1] <= 8 * G[k] for k in range(d - 1)] + [False]
-    return M, G, full
+        heads[k], tails[k], ids = _unique_pairs(inverses[k], ids, int(heads[k + 1].shape[0]))
+    return vals, inverses, heads, tails, ids
+
+
+def _full_products(M, G) -> list:
+    """Per stage k < d − 1 whether one GEMM over all (axis value, tuple) pairs beats a gather:
+    the pairs M_k·G_{k+1} are not much more than the tuples used G_k (False for the last)."""
+    return [M[k] * G[k + 1] <= 8 * G[k] for k in range(len(M) - 1)] + [False]
+
+
+def _structure(flat: torch.Tensor):
+    """(M, G, full) of the rows ``flat`` [R, d] of means, as :class:`ExactKernel` builds them
+    (:func:`_stages`, :func:`_full_products`)."""
+    vals, _, heads, _, _ = _stages(flat)
+    M, G = [int(v.shape[0]) for v in vals], [int(h.shape[0]) for h in heads]
+    return M, G, _full_products(M, G)
 
 
 def _static_bytes(cells, M, G, full, R: int, e: int) -> int:
@@ -118,10 +133,11 @@ class ExactKernel(Kernel):
         self.halfwidth = [window_halfwidth(float(self.sigma[a]), float(h[a]), window_mass / d)
                           for a in range(d)]
 
+        values, inverses, self.heads, self.tails, self.row_ids = _stages(flat)
         kept = torch.ones(U * N, dtype=torch.float64, device=self.device)
-        self.factors, inverses = [], []
+        self.factors = []
         for a in range(d):
-            vals, inv = torch.unique(flat[:, a], return_inverse=True)
+            vals, inv = values[a], inverses[a]
             F = axis_factors(grid, a, vals, float(self.sigma[a]))  # [M_a, n_a]
             centre = torch.floor((vals - lo[a]) / h[a])
             w = self.halfwidth[a]
@@ -132,27 +148,17 @@ class ExactKernel(Kernel):
             b_edge = (lo[a] + (centre + w + 1) * h[a] - vals) / self.sigma[a]
             kept = kept * interval_mass(a_edge, b_edge)[inv]
             self.factors.append(F.to(dtype))
-            inverses.append(inv)
+        del values
         self._axis_inverses = inverses
         self.lost_mass_max = float((1.0 - kept).max().clamp(min=0.0))
         self.terms_per_row = math.prod(min(n, 2 * w + 1) for n, w in zip(grid.cells, self.halfwidth))
 
-        # distinct tuples (m_k, ..., m_{d-1}) for k = d-1 down to 0
-        self.heads, self.tails = [None] * d, [None] * d
-        ids = inverses[d - 1]
-        self.heads[d - 1] = torch.arange(self.factors[d - 1].shape[0], device=self.device)
-        for k in range(d - 2, -1, -1):
-            self.heads[k], self.tails[k], ids = _unique_pairs(
-                inverses[k], ids, int(self.heads[k + 1].shape[0]))
-        self.row_ids = ids  # [U·N] → tuple index of stage 0
+        # distinct tuples (m_k, ..., m_{d-1}) per stage; row_ids: [U·N] → tuple of stage 0
         self.stage_sizes = [int(h_.shape[0]) for h_ in self.heads]
-        # Per stage k < d-1: when the product of distinct factors × distinct tails is not much
-        # larger than the tuples actually used, one GEMM over all pairs beats a gather.
-        self.full_product, self.gathered = [False] * d, [None] * d
+        self.full_product = _full_products([F.shape[0] for F in self.factors], self.stage_sizes)
+        self.gathered = [None] * d
         self.pairs = [None] * d  # full-product stages: flat (head, tail) index into the GEMM
         for k in range(d - 1):
-            pairs = self.factors[k].shape[0] * self.stage_sizes[k + 1]
-            self.full_product[k] = pairs <= 8 * self.stage_sizes[k]
             if self.full_product[k]:
                 # once here instead of two [R] temporaries in every sweep
                 self.pairs[k] = self.heads[k] * self.stage_sizes[k + 1] + self.tails[k]
