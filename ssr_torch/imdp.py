@@ -62,7 +62,7 @@ from .errors import InputError
 from .grid import Grid, input_levels
 from .kernels import interval_mass
 from .kernels.exact import window_halfwidth
-from .memory import stage
+from .memory import available_bytes, progress_range, stage
 from .options import mean_quantum as mean_quantum_of
 from .spec import letter_masks, spec_dfa, successor_masks
 from .spec.cells import cell_status as spec_cell_status
@@ -799,16 +799,6 @@ def _check_bounds_memory(n_inputs: int, n_cells: int, dim: int,
     return need
 
 
-def _blocks(starts: range, desc: str):
-    """``starts`` with a progress bar on a terminal (the bounds of a large grid take minutes)."""
-    import sys
-
-    from tqdm.auto import tqdm
-
-    return tqdm(starts, desc=desc, unit="block", leave=False,
-                disable=len(starts) < 2 or not sys.stderr.isatty())
-
-
 def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
                 dtype: torch.dtype = torch.float64, device=None,
                 means: Optional[tuple] = None, lump: bool = False,
@@ -887,7 +877,8 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         kept_sum = torch.empty(R_d, dtype=torch.float64, device=dev)  # and after
         lumped_d = torch.zeros_like(mlo)
         step = max(1, BOUND_ELEMENTS // W)  # axis-rows per block: the Φ temporaries stay small
-        for a0 in _blocks(range(0, R_d, step), f"IMDP bounds, axis {d + 1} of {n}"):
+        for a0 in progress_range(range(0, R_d, step), f"IMDP bounds, axis {d + 1} of {n}",
+                                 "block"):
             a1 = min(R_d, a0 + step)
             col = start[a0:a1, None] + torch.arange(W, device=dev)
             lo_b, up_b = _mass_bounds(edges[col], edges[col + 1], mlo[a0:a1, None],
@@ -1108,16 +1099,11 @@ class BackupPlan:
 
 
 def _budget(memory_budget: Optional[int]) -> Optional[int]:
+    """The bytes an IMDP may use: ``memory_budget``, else 3/4 of the available memory."""
     if memory_budget is not None:
         return int(memory_budget)
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024 * 3 // 4
-    except OSError:
-        pass
-    return None
+    free = available_bytes()
+    return None if free is None else free * 3 // 4
 
 
 def _tensor_bytes(obj) -> int:

@@ -19,7 +19,8 @@ import logging
 import time
 from typing import Dict, Iterator, Optional
 
-__all__ = ["resident_bytes", "peak_bytes", "available_bytes", "release_freed", "stage"]
+__all__ = ["resident_bytes", "peak_bytes", "available_bytes", "release_freed", "stage",
+           "progress_range"]
 
 _LIBC = None
 
@@ -109,3 +110,14 @@ def stage(name: str, seconds: Optional[Dict[str, float]] = None,
         if log is not None:
             log.debug("stage %s: %.2f s, peak resident so far %s", name,
                       time.perf_counter() - t, _gib(peak))
+
+
+def progress_range(starts: range, desc: str, unit: str):
+    """``starts`` (the blocks of a long stage) with a progress bar on a terminal; plain when
+    stderr is not a terminal or there is only one block."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    return tqdm(starts, desc=desc, unit=unit, leave=False,
+                disable=len(starts) < 2 or not sys.stderr.isatty())

@@ -265,13 +265,9 @@ def _rows(centres, inputs):
 def _chunk_starts(rows: int, desc: str):
     """Start rows of the chunks of an interval evaluation, with a progress bar on a terminal
     (the interval bounds are the longest stage of a nonlinear run)."""
-    import sys
+    from .memory import progress_range
 
-    from tqdm.auto import tqdm
-
-    starts = range(0, rows, BOUND_CHUNK)
-    return tqdm(starts, desc=desc, unit="chunk", leave=False,
-                disable=len(starts) < 2 or not sys.stderr.isatty())
+    return progress_range(range(0, rows, BOUND_CHUNK), desc, "chunk")
 
 
 def _chunk(u, s: int):
