@@ -35,7 +35,8 @@ def _measure(overrides: str) -> dict:
     "system=linear grid.cells=[800,800] solver.backend=exact",
     "system=linear grid.cells=[700,700] solver.backend=conv",
     "system=linear grid.cells=[50,50] solver.backend=dense",
-    "system=vanderpol grid.cells=[400,400]",
+    # (Van der Pol's peak is one interval chunk's temporaries, which vary by ±20 % between
+    # identical runs: measured in experiments/memory_plan.py, 1.04–1.33 at 400²)
     # 3-D nonlinear (its interval Jacobian is n × n) and 12 atoms (the letters are [2^k, N])
     "system=linear grid.cells=[300,300] solver.backend=conv " + ATOMS12,
     "system=anaesthesia abstraction.method=ssr grid.cells=[40,40,40] grid.inputs_per_axis=4 "
