@@ -32,11 +32,11 @@ QUIET = ["validate.enabled=false", "tracking.enabled=false", "solver.progress=fa
 
 #: (name, overrides): small and fast, run by tests/test_pinned_maps.py
 QUICK = [
-    ("linear-60-ssr-exact", "system=linear grid.cells=[60,60]"),
-    ("linear-40-ssr-conv", "system=linear grid.cells=[40,40] solver.backend=conv solver.snap=2"),
-    ("linear-30-ssr-dense", "system=linear grid.cells=[30,30] solver.backend=dense"),
-    ("linear-40-ssr-float32", "system=linear grid.cells=[40,40] solver.dtype=float32"),
-    ("linear-40-ssr-sweep", "system=linear grid.cells=[40,40] sweep.theta_radii=[0.0,0.05]"),
+    ("linear-100-ssr-exact", "system=linear grid.cells=[100,100]"),
+    ("linear-80-ssr-conv", "system=linear grid.cells=[80,80] solver.backend=conv solver.snap=2"),
+    ("linear-80-ssr-dense", "system=linear grid.cells=[80,80] solver.backend=dense"),
+    ("linear-80-ssr-float32", "system=linear grid.cells=[80,80] solver.dtype=float32"),
+    ("linear-80-ssr-sweep", "system=linear grid.cells=[80,80] sweep.theta_radii=[0.0,0.05]"),
     ("linear-40-ssr-feedback", "system=linear grid.cells=[40,40] abstraction.interface=feedback"),
     ("linear-40-imdp", "system=linear grid.cells=[40,40] abstraction.method=imdp"),
     ("linear-40-imdp-sort", "system=linear grid.cells=[40,40] abstraction.method=imdp "
