@@ -33,8 +33,8 @@ QUIET = ["validate.enabled=false", "tracking.enabled=false", "solver.progress=fa
 #: (name, overrides): small and fast, run by tests/test_pinned_maps.py
 QUICK = [
     ("linear-100-ssr-exact", "system=linear grid.cells=[100,100]"),
-    ("linear-80-ssr-conv", "system=linear grid.cells=[80,80] solver.backend=conv solver.snap=2"),
-    ("linear-80-ssr-dense", "system=linear grid.cells=[80,80] solver.backend=dense"),
+    ("linear-100-ssr-conv", "system=linear grid.cells=[100,100] solver.backend=conv solver.snap=2"),
+    ("linear-60-ssr-dense", "system=linear grid.cells=[60,60] solver.backend=dense"),
     ("linear-80-ssr-float32", "system=linear grid.cells=[80,80] solver.dtype=float32"),
     ("linear-80-ssr-sweep", "system=linear grid.cells=[80,80] sweep.theta_radii=[0.0,0.05]"),
     ("linear-40-ssr-feedback", "system=linear grid.cells=[40,40] abstraction.interface=feedback"),
@@ -127,7 +127,12 @@ def main(argv=None) -> int:
     pinned = json.loads(PINNED.read_text()) if PINNED.exists() else {"cases": {}}
     changed = []
     for name, overrides in cases:
-        rec = pin(overrides)
+        try:
+            rec = pin(overrides)
+        except RuntimeError as err:  # the others still run; the case counts as changed
+            print(f"{name:28s} FAILED: {str(err)[-400:]}", flush=True)
+            changed.append(name)
+            continue
         rec["overrides"] = overrides
         if args.write:
             pinned["cases"][name] = rec
