@@ -40,7 +40,7 @@ QUICK = [
     ("linear-40-ssr-feedback", "system=linear grid.cells=[40,40] abstraction.interface=feedback"),
     ("linear-40-imdp", "system=linear grid.cells=[40,40] abstraction.method=imdp"),
     ("linear-40-imdp-sort", "system=linear grid.cells=[40,40] abstraction.method=imdp "
-     "abstraction.imdp_method=sort"),
+     "abstraction.imdp_method=sort solver.max_iter=100"),  # sort: minutes a 100 sweeps
     ("linear-40-imdp-dual", "system=linear grid.cells=[40,40] abstraction.method=imdp "
      "abstraction.imdp_method=dual abstraction.imdp_levels=4"),
     ("linear-40-imdp-quantum", "system=linear grid.cells=[40,40] abstraction.method=imdp "
@@ -48,9 +48,10 @@ QUICK = [
     ("linear-40-best", "system=linear grid.cells=[40,40] abstraction.method=best"),
     ("linear-40-imdp-sweep", "system=linear grid.cells=[40,40] abstraction.method=imdp "
      "sweep.theta_radii=[0.0,0.05]"),
-    ("vanderpol-40-ssr", "system=vanderpol grid.cells=[40,40]"),
+    ("vanderpol-40-ssr", "system=vanderpol grid.cells=[40,40] abstraction.eps2=0.3"),
     ("vanderpol-40-imdp", "system=vanderpol grid.cells=[40,40] abstraction.method=imdp"),
-    ("vanderpol-40-best", "system=vanderpol grid.cells=[40,40] abstraction.method=best"),
+    ("vanderpol-40-best", "system=vanderpol grid.cells=[40,40] abstraction.method=best "
+     "abstraction.eps2=0.3"),
     ("integrator2-30", "system=integrator2 grid.cells=[30,30]"),
     ("integrator3-10", "system=integrator3 grid.cells=[10,10,10]"),
     ("anaesthesia-8", "system=anaesthesia grid.cells=[8,8,8]"),
@@ -113,6 +114,14 @@ def diff(old: dict, new: dict) -> list:
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
+def _save(pinned: dict) -> None:
+    """Write the pins with the commit they were taken at."""
+    pinned["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                                      capture_output=True, text=True).stdout.strip()
+    PINNED.parent.mkdir(parents=True, exist_ok=True)
+    PINNED.write_text(json.dumps(pinned, indent=1, sort_keys=True) + "\n")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     g = ap.add_mutually_exclusive_group(required=True)
@@ -134,8 +143,9 @@ def main(argv=None) -> int:
             changed.append(name)
             continue
         rec["overrides"] = overrides
-        if args.write:
+        if args.write:  # saved after each case: a stopped run keeps the cases done
             pinned["cases"][name] = rec
+            _save(pinned)
             status = "pinned"
         else:
             old = pinned["cases"].get(name)
@@ -145,13 +155,6 @@ def main(argv=None) -> int:
                 changed.append(name)
         print(f"{name:28s} {rec['seconds']:7.1f} s  mean {rec['satisfaction_mean']:.6f}  {status}",
               flush=True)
-    if args.write:
-        import subprocess as sp
-
-        pinned["commit"] = sp.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
-                                  capture_output=True, text=True).stdout.strip()
-        PINNED.parent.mkdir(parents=True, exist_ok=True)
-        PINNED.write_text(json.dumps(pinned, indent=1, sort_keys=True) + "\n")
     if changed:
         print(f"{len(changed)} case(s) changed: {', '.join(changed)}")
         return 1

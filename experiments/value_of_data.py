@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from ssr_torch import AbstractionOptions, Grid, ParameterSet, SolverOptions, build_abstraction, \
-    make_regions, synthesize
+    make_regions
+from ssr_torch.pipeline import synthesize
 from ssr_torch.builders import plain, system_from_config
 from ssr_torch.config import compose_config
 from ssr_torch.learn import confidence_sets, fit, simulate_transitions

@@ -8,12 +8,14 @@ __version__ = "0.1.0"
 from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InfeasibleError, InputError, SsrError
 from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
-from .imdp import ImdpSynthesis, best_of, synthesize_imdp
+from .imdp import ImdpSynthesis, synthesize_imdp
 from .models import register_model
-from .options import AbstractionOptions, SolverOptions
-from .pipeline import Abstraction, SynthesisResult, build_abstraction, synthesize
+from .options import AbstractionOptions, ImdpOptions, SolverOptions
+from .pipeline import Abstraction, SynthesisResult, build_abstraction
+from .problem import Problem
 from .refinement import BestOfController, Controller, Trajectories, monte_carlo_check, simulate
-from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
+from .certificates import (IMDP, SSR, Best, BestCertificate, Certificate, ImdpCertificate,
+                           SsrCertificate, Synthesis, synthesize)
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
 from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
 from .synthesis import ValueIterationResult, robust_value_iteration
@@ -21,6 +23,7 @@ from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricS
 
 # the configuration layer imports hydra: loaded on first use, so ``import ssr_torch`` stays light
 _LAZY = {"compose_config": "config", "run": "runner", "abstraction_from_config": "builders",
+         "problem_from_config": "builders", "certificate_from_config": "builders",
          "system_from_config": "builders", "uncertainty_from_config": "builders"}
 
 
@@ -45,10 +48,13 @@ __all__ = [
     "tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose",
     "parse", "formula_to_dfa", "DFA", "Box", "Polytope", "make_regions",
     "robust_value_iteration", "ValueIterationResult",
-    "SolverOptions", "AbstractionOptions", "Abstraction", "SynthesisResult", "build_abstraction", "synthesize",
+    "Problem", "synthesize", "SSR", "IMDP", "Best", "Synthesis", "Certificate",
+    "SolverOptions", "AbstractionOptions", "ImdpOptions", "Abstraction", "SynthesisResult",
+    "build_abstraction",
     "Controller", "BestOfController", "Trajectories", "simulate", "monte_carlo_check",
     "SsrCertificate", "ImdpCertificate", "BestCertificate",
-    "synthesize_imdp", "ImdpSynthesis", "best_of",
-    "compose_config", "run", "abstraction_from_config", "system_from_config",
+    "synthesize_imdp", "ImdpSynthesis",
+    "compose_config", "run", "abstraction_from_config", "problem_from_config",
+    "certificate_from_config", "system_from_config",
     "uncertainty_from_config",
 ]

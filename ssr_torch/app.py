@@ -75,7 +75,9 @@ def _hydra_main(cfg: DictConfig) -> None:
             summarise(Path(hc.sweep.dir), stopped=True)
         return
     check = summary.get("validation", {})
-    if summary.get("interrupted") or check.get("interrupted") or check.get("sweep_interrupted"):
+    # a stop at solver.time_budget or by a callback is asked for: the run ends normally
+    signal = summary.get("interrupted") and summary.get("stopped_by", "signal") == "signal"
+    if signal or check.get("interrupted") or check.get("sweep_interrupted"):
         print("ssr-synth: interrupted; the results written are sound (see result.json: "
               "interrupted, validation.interrupted)", file=sys.stderr)
         sys.exit(EXIT_INTERRUPTED)

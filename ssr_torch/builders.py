@@ -14,15 +14,14 @@ from omegaconf import OmegaConf
 
 from .errors import InputError
 from .grid import Grid
-from .imdp import imdp_abstraction, synthesize_imdp
 from .models import get_model
-from .options import AbstractionOptions, SolverOptions
-from .pipeline import build_abstraction
+from .options import AbstractionOptions, ImdpOptions, SolverOptions
+from .problem import Problem
 from .spec import make_regions
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
-__all__ = ["system_from_config", "uncertainty_from_config", "abstraction_from_config",
-           "imdp_from_config", "theta_set_from_config", "grid_from_config",
+__all__ = ["system_from_config", "uncertainty_from_config", "problem_from_config",
+           "certificate_from_config", "abstraction_from_config", "imdp_from_config", "theta_set_from_config", "grid_from_config",
            "regions_from_config", "plain"]
 
 log = logging.getLogger("ssr_torch")
@@ -143,6 +142,37 @@ def _short(values) -> str:
     return "[" + ", ".join(f"{float(v):.4g}" for v in values) + "]"
 
 
+def problem_from_config(cfg) -> Problem:
+    """The :class:`ssr_torch.Problem` of a composed config: the system and every Θ it certifies
+    (:func:`uncertainty_from_config`), the grid, the specification and its regions, the inputs.
+
+    Args:
+        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
+    """
+    system, theta_sets, records = uncertainty_from_config(cfg)
+    grid = grid_from_config(cfg)
+    regions = regions_from_config(cfg, system.output_dim)
+    return Problem(system, grid, cfg.spec.formula, regions,
+                   inputs_per_axis=plain(cfg.grid.inputs_per_axis), theta_sets=theta_sets,
+                   provenance=records, name=cfg.system.name)
+
+
+def certificate_from_config(cfg):
+    """The certificate method of ``abstraction.method`` (ssr, imdp or best) with the config's
+    options: :class:`ssr_torch.SSR`, :class:`ssr_torch.IMDP` or :class:`ssr_torch.Best`.
+
+    Args:
+        cfg: a composed configuration (its ``abstraction`` and ``solver`` nodes are read).
+    """
+    from .certificates import IMDP, SSR, Best
+
+    solver = SolverOptions(**plain(cfg.solver))
+    options = AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
+    ssr = SSR(options, solver)
+    imdp = IMDP(ImdpOptions.from_abstraction(options), solver)
+    return {"ssr": ssr, "imdp": imdp, "best": Best(ssr, imdp)}[options.method]
+
+
 def abstraction_from_config(cfg):
     """(system, abstraction, regions) of a composed config: everything before the iteration.
 
@@ -152,39 +182,32 @@ def abstraction_from_config(cfg):
     With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
     around θ0), solved together by the batched value iteration.
     """
-    system, theta_sets, records = uncertainty_from_config(cfg)
-    grid = grid_from_config(cfg)
-    regions = regions_from_config(cfg, system.output_dim)
-    solver = SolverOptions(**plain(cfg.solver))
-    abstraction = build_abstraction(system, grid, cfg.spec.formula, regions,
-                                    inputs_per_axis=plain(cfg.grid.inputs_per_axis),
-                                    options=AbstractionOptions(**plain(cfg.abstraction)),
-                                    solver=solver, theta_sets=theta_sets)
-    abstraction.provenance = records
-    return system, abstraction, regions
+    from .certificates import SSR
+
+    problem = problem_from_config(cfg)
+    ssr = SSR(AbstractionOptions(**plain(cfg.abstraction)), SolverOptions(**plain(cfg.solver)))
+    return problem.system, ssr.abstraction(problem), problem.regions
 
 
 def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callback=None,
                      solve: bool = True, method=None, levels=None):
-    """The interval-MDP certificate of a composed config (:func:`ssr_torch.imdp.synthesize_imdp`
-    with ``abstraction.imdp_*``, ``grid.inputs_per_axis`` and the ``solver`` options);
-    ``progress`` None: ``solver.progress``; ``callback(sweep, residual)`` after each sweep.
-    ``solve=False``: the abstraction only (:func:`ssr_torch.imdp.imdp_abstraction`), with the
-    backup ``method`` and ``levels`` a saved certificate used (``ssr-validate``)."""
+    """The interval-MDP synthesis (:class:`ssr_torch.imdp.ImdpSynthesis`) of a composed config
+    for ``system``'s Θ: :meth:`ssr_torch.IMDP.solve_set` with ``abstraction.imdp_*``,
+    ``grid.inputs_per_axis`` and the ``solver`` options; ``progress`` None:
+    ``solver.progress``; ``callback(sweep, residual)`` after each sweep. ``solve=False``: the
+    abstraction only, with the backup ``method`` and ``levels`` a saved certificate used."""
+    import dataclasses
+
+    from .certificates import IMDP
+
     options = AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
-    common = dict(inputs_per_axis=plain(cfg.grid.inputs_per_axis),
-                  mean_quantum=options.imdp_mean_quantum, window_mass=solver.window_mass,
-                  dtype=solver.torch_dtype, device=solver.device)
-    if not solve:
-        return imdp_abstraction(system, grid, cfg.spec.formula, regions, **common,
-                                method=method or options.imdp_method,
-                                levels=int(levels or options.imdp_levels),
-                                memory_budget=solver.budget_bytes)
-    return synthesize_imdp(system, grid, cfg.spec.formula, regions, **common, tol=solver.tol,
-                           max_iter=int(solver.max_iter), method=options.imdp_method,
-                           levels=int(options.imdp_levels),
-                           progress=solver.progress if progress is None else progress,
-                           callback=callback, memory_budget=solver.budget_bytes)
+    if progress is not None:
+        solver = dataclasses.replace(solver, progress=progress)
+    problem = Problem(system, grid, cfg.spec.formula, regions,
+                      inputs_per_axis=plain(cfg.grid.inputs_per_axis), name=cfg.system.name)
+    imdp = IMDP(ImdpOptions.from_abstraction(options), solver)
+    return imdp.solve_set(problem, system, callback=callback, solve=solve, backup=method,
+                          levels=levels).synthesis
 
 
 def theta_from_data(s, system):

@@ -1,31 +1,42 @@
-"""Certificates for one uncertainty set Θ, behind one interface.
+"""Certificates as peers: one problem, one entry point, one protocol (DESIGN §10).
 
-A certificate names the Θ it holds for (``plant.theta_set``) and gives the controller it
-certifies and the H-step bound of that controller, which the Monte Carlo check
-(:mod:`ssr_torch.validate`) compares with closed loops of ``plant`` at θ drawn from that same
-Θ. A sweep over Θ (``sweep.theta_radii``, several confidence levels of a learned Θ̂) is one
-certificate per set: each is checked against its own Θ (README: soundness table).
+    synthesize(problem, SSR(...) | IMDP(...) | Best(...))  →  Synthesis: one certificate per Θ
 
-* :class:`SsrCertificate`: entry ``batch`` of a (batched) SSR abstraction (DESIGN §3–§6);
-* :class:`ImdpCertificate`: an interval-MDP synthesis (DESIGN §10);
-* :class:`BestCertificate`: two certificates of the same Θ and grid; from each initial cell
+Each certificate names the Θ it holds for (``plant.theta_set``) and gives its satisfaction map
+(a lower bound for every point of a cell and every θ ∈ Θ), the controller it certifies, the
+H-step bound of that controller (what the Monte Carlo check, :mod:`ssr_torch.validate`, compares
+with closed loops of ``plant`` at θ drawn from that same Θ), its ``result.json`` fields and
+``arrays.npz`` arrays. The runner, ``ssr-validate`` and the experiments use only this protocol
+(:class:`Certificate`). A sweep over Θ (several radii, the confidence levels of a learned Θ̂) is
+one certificate per set, each checked against its own Θ.
+
+* :class:`SSR` → :class:`SsrCertificate`: sub-simulation relations, the paper (DESIGN §3–§6);
+* :class:`IMDP` → :class:`ImdpCertificate`: an interval MDP (DESIGN §10);
+* :class:`Best` → :class:`BestCertificate`: both for the same Θ and grid; from each initial cell
   the one whose bound is higher runs the whole loop (DESIGN §10, last line).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import Any, Mapping, Optional
+import logging
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Dict, Optional, Protocol, Tuple, runtime_checkable
 
 import numpy as np
 import torch
 
-from .imdp import ImdpSynthesis, imdp_value_iteration
+from . import __version__
+from .imdp import ImdpSynthesis, imdp_value_iteration, mean_lattice, synthesize_imdp
+from .options import AbstractionOptions, ImdpOptions, SolverOptions
+from .problem import Problem
 from .refinement import BestOfController, Controller
 from .synthesis import ValueIterationResult, robust_value_iteration
 
-__all__ = ["SsrCertificate", "ImdpCertificate", "BestCertificate", "same_set"]
+__all__ = ["Certificate", "Synthesis", "SSR", "IMDP", "Best", "synthesize", "SsrCertificate",
+           "ImdpCertificate", "BestCertificate", "same_set", "memory_fields"]
+
+log = logging.getLogger("ssr_torch")
 
 
 def same_set(a, b) -> bool:
@@ -38,6 +49,350 @@ def same_set(a, b) -> bool:
     return np.array_equal(np.unique(a.vertices, axis=0), np.unique(b.vertices, axis=0))
 
 
+def memory_fields(plan, estimate, peaks) -> dict:
+    """result.json's ``memory``: the iteration's plan, the run's estimate (DESIGN §6, the run's
+    own arrays) and the measured peak resident bytes per stage: the process's peak so far at
+    each stage's end, interpreter and libraries included (jobs of an in-process multirun
+    inherit the peaks of the jobs before them)."""
+    out = plan.as_dict() if plan is not None else {}
+    out["run_estimate_bytes"] = estimate
+    out["peak_resident_bytes"] = max(peaks.values()) if peaks else None
+    out["peak_resident_by_stage"] = dict(peaks or {})
+    return out
+
+
+@runtime_checkable
+class Certificate(Protocol):
+    """What every certificate gives (SSR, IMDP, best of both), for one Θ.
+
+    Attributes:
+        method: ``ssr``, ``imdp`` or ``best``.
+        problem: the :class:`ssr_torch.Problem` it certifies.
+        plant: the system with the Θ this certificate holds for.
+        solution: its value iteration (best: the SSR one); ``residuals`` per sweep.
+    """
+
+    method: ClassVar[str]
+    problem: Problem
+
+    @property
+    def plant(self) -> Any: ...
+
+    @property
+    def solution(self) -> ValueIterationResult: ...
+
+    @property
+    def grid(self) -> Any:
+        """The grid of its maps (an SSR abstraction with a full Σ: over z = T x)."""
+
+    @property
+    def to_grid(self) -> Optional[np.ndarray]:
+        """[n, n] T with z = T x where its grid is over whitened coordinates, else None."""
+
+    @property
+    def satisfaction(self) -> np.ndarray:
+        """[*grid.cells] float64: the certified lower bound per initial cell."""
+
+    @property
+    def interrupted(self) -> bool: ...
+
+    def controller(self, formula: Optional[str] = None, regions=None) -> Controller:
+        """The controller it certifies (one that does not depend on θ); the problem's formula
+        and regions unless given."""
+
+    def horizon_bound(self, controller, H: int) -> np.ndarray:
+        """[N] the H-step robust value of ``controller``'s own stationary policy."""
+
+    def summary(self) -> dict:
+        """Its ``result.json`` fields."""
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        """Its ``arrays.npz`` arrays (``satisfaction``, ``value``, ``policy``, …)."""
+
+    def maps(self) -> Dict[str, tuple]:
+        """Diagnostic maps: recording path → (values [*cells], figure title or None)."""
+
+    def title(self) -> str:
+        """The satisfaction map's figure title."""
+
+    def warnings(self) -> list:
+        """Messages a user must see: an estimate called a bound, a map zero everywhere."""
+
+    def limits(self, max_iter: int) -> Optional[dict]:
+        """Why the bound is low (limits, not certificates), or None where not defined."""
+
+    def headline(self) -> str:
+        """What the run's final log line adds (best: both certificates' means), or ""."""
+
+
+@dataclass(frozen=True)
+class Synthesis:
+    """What :func:`synthesize` returns: one certificate per uncertainty set of the problem
+    (``problem.sets``; fewer when interrupted) and the seconds per stage.
+
+    Attributes:
+        certificates: the certificates, ``problem.sets`` order.
+        seconds: wall-clock seconds per stage (summed over the sets).
+    """
+
+    certificates: Tuple[Any, ...]
+    seconds: Dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.certificates)
+
+    def __iter__(self):
+        return iter(self.certificates)
+
+    def __getitem__(self, b: int):
+        return self.certificates[b]
+
+    @property
+    def interrupted(self) -> bool:
+        return any(c.interrupted for c in self.certificates)
+
+
+def _add_seconds(total: dict, more: dict, prefix: str = "") -> None:
+    """Add one certificate's seconds per stage to the total (a sweep sums its sets)."""
+    for k, v in more.items():
+        total[prefix + k] = total.get(prefix + k, 0.0) + v
+
+
+# --------------------------------------------------------------------------------------------
+# The methods: how a certificate is computed (immutable options, like a solver object)
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SSR:
+    """Sub-simulation relations, the paper's certificate (DESIGN §3–§6): the grid model M̃,
+    the relation's (ε, δ) and the robust value iteration of Prop. 1.
+
+    Attributes:
+        options: how the grid model and its relation are built (:class:`AbstractionOptions`).
+        solver: the kernel and the iteration (:class:`SolverOptions`).
+    """
+
+    options: AbstractionOptions = field(default_factory=AbstractionOptions)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "ssr"
+
+    def check(self, grid) -> None:
+        """Nothing to refuse before the build (the build checks ε2, the relation, memory)."""
+
+    def abstraction(self, problem: Problem):
+        """Stages 1 and 2, the DFA and the ε-labels (everything but the iteration)."""
+        from .pipeline import build_abstraction
+
+        ab = build_abstraction(problem.system, problem.grid, problem.formula, problem.regions,
+                               inputs_per_axis=problem.inputs_per_axis, options=self.options,
+                               solver=self.solver, theta_sets=problem.theta_sets)
+        ab.provenance = None if problem.provenance is None else list(problem.provenance)
+        return ab
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """Every Θ of ``problem`` in one batched iteration; ``callback(sweep, residual)``."""
+        from .diagnostics import label_warnings, output_box
+        from .pipeline import synthesize as iterate
+        from .spec import parse
+
+        ab = self.abstraction(problem)
+        most = "" if ab.bounds is None else "max "  # nonlinear: maps, their maxima
+        log.info("%sδ1 = %.6g, ε2 = %.6g (ρ = %.4g), %sδ2 = %.3g; %d cells, %d inputs, %d DFA "
+                 "states", most, float(ab.delta1[0]), ab.stage2.eps2, ab.stage2.rho, most,
+                 ab.stage2.delta2, ab.grid.n_cells, len(ab.inputs), ab.dfa.n_states)
+        for msg in label_warnings(parse(problem.formula), ab.label_status, ab.dfa.aps,
+                                  problem.regions, ab.eps, output_box(ab.system.C, ab.grid)):
+            log.warning(msg)
+        result = iterate(ab, self.solver, callback)
+        certs = tuple(SsrCertificate(ab, result.solution, b, problem, solver=self.solver,
+                                     options=self.options, peaks=dict(result.peaks))
+                      for b in range(len(ab.theta_sets)))
+        return Synthesis(certs, dict(result.seconds))
+
+    def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
+        """(certificate, controller) of a finished run's first Θ, without solving again: the
+        abstraction rebuilt, the saved ``controller.npz`` (``ssr-validate``)."""
+        from pathlib import Path
+
+        cert = SsrCertificate(self.abstraction(problem), None, 0, problem, solver=self.solver,
+                              options=self.options)
+        return cert, Controller.load(Path(run_dir) / "controller.npz")
+
+
+@dataclass(frozen=True)
+class IMDP:
+    """The interval-MDP certificate (DESIGN §10): transition intervals per cell pair, exact
+    labels of open cells, the robust value iteration over the interval polytope.
+
+    Attributes:
+        options: the backup, its levels and the mean lattice (:class:`ImdpOptions`).
+        solver: tol, max_iter, dtype, device, window_mass, memory budget, progress.
+    """
+
+    options: ImdpOptions = field(default_factory=ImdpOptions)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "imdp"
+
+    def check(self, grid) -> None:
+        """Refuse a mean lattice the grid cannot hold, before anything is solved."""
+        mean_lattice(grid, self.options.mean_quantum)
+
+    def solve_set(self, problem: Problem, plant, b: int = 0, *, callback=None,
+                  solve: bool = True, backup: Optional[str] = None,
+                  levels: Optional[int] = None) -> "ImdpCertificate":
+        """The certificate of one Θ (``plant.theta_set``). ``solve=False``: the abstraction
+        only, with the ``backup`` and ``levels`` a saved certificate used (``ssr-validate``)."""
+        from .imdp import imdp_abstraction
+
+        s, o = self.solver, self.options
+        common = dict(inputs_per_axis=problem.inputs_per_axis, mean_quantum=o.mean_quantum,
+                      window_mass=s.window_mass, dtype=s.torch_dtype, device=s.device)
+        if not solve:
+            synthesis = imdp_abstraction(plant, problem.grid, problem.formula, problem.regions,
+                                         **common, method=backup or o.backup,
+                                         levels=int(levels or o.levels),
+                                         memory_budget=s.budget_bytes)
+        else:
+            synthesis = synthesize_imdp(plant, problem.grid, problem.formula, problem.regions,
+                                        **common, tol=s.tol, max_iter=int(s.max_iter),
+                                        method=o.backup, levels=int(o.levels),
+                                        progress=s.progress, callback=callback,
+                                        memory_budget=s.budget_bytes,
+                                        time_budget=s.time_budget)
+        return ImdpCertificate(synthesis, b, problem, solver=s)
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """One interval MDP per Θ of ``problem``, in order; an interrupted one ends the sweep."""
+        self.check(problem.grid)
+        sets = problem.sets
+        certs, seconds = [], {}
+        for b, th in enumerate(sets):
+            if len(sets) > 1:
+                log.info("interval MDP %d of %d (Θ ⊂ [%s, %s])", b + 1, len(sets),
+                         np.asarray(th.lo).tolist(), np.asarray(th.hi).tolist())
+            c = self.solve_set(problem, dataclasses.replace(problem.system, theta_set=th), b,
+                               callback=callback)
+            _add_seconds(seconds, c.synthesis.seconds)
+            certs.append(c)
+            if c.interrupted:
+                if b + 1 < len(sets):
+                    log.warning("interrupted: the interval MDPs of the %d Θ after the %d-th are "
+                                "not solved", len(sets) - b - 1, b + 1)
+                break
+        return Synthesis(tuple(certs), seconds)
+
+    def restore(self, problem: Problem, run_dir, result: dict, plant=None) -> tuple:
+        """(certificate, controller) of a finished run's first Θ (or of ``plant``'s), without
+        solving again: the interval bounds with the backup and levels its result.json names,
+        the saved controller (``controller_imdp.npz`` as the half of a best-of run)."""
+        from pathlib import Path
+
+        cert = self.solve_set(problem, problem.plant(0) if plant is None else plant, 0,
+                              solve=False, backup=result.get("imdp_method"),
+                              levels=result.get("imdp_levels"))
+        name = "controller.npz" if plant is None else "controller_imdp.npz"
+        return cert, Controller.load(Path(run_dir) / name)
+
+
+@dataclass(frozen=True)
+class Best:
+    """Both certificates for the same Θ and grid; from each initial cell the one whose bound
+    is higher runs the whole loop (DESIGN §10, last line).
+
+    Attributes:
+        ssr: the SSR method; imdp: the interval-MDP method.
+    """
+
+    ssr: SSR = field(default_factory=SSR)
+    imdp: IMDP = field(default_factory=IMDP)
+    method: ClassVar[str] = "best"
+
+    def check(self, grid) -> None:
+        """What :meth:`IMDP.check` refuses, before the SSR half runs."""
+        self.imdp.check(grid)
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """The SSR certificates (batched over Θ), then one interval MDP per SSR certificate's
+        own Θ; per set, the higher bound per initial cell."""
+        self.check(problem.grid)
+        first = self.ssr.solve(problem, callback=callback)
+        seconds = dict(first.seconds)
+        certs = []
+        for b, c in enumerate(first):
+            second = self.imdp.solve_set(problem, c.plant, b, callback=callback)
+            _add_seconds(seconds, second.synthesis.seconds, "imdp_")
+            use = second.satisfaction > c.satisfaction
+            certs.append(BestCertificate(c, second, use.reshape(-1)))
+        return Synthesis(tuple(certs), seconds)
+
+    def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
+        """(certificate, controller) of a finished best-of run's first Θ: both halves restored
+        and the saved ``use_imdp`` map."""
+        from pathlib import Path
+
+        from .errors import InputError
+
+        run_dir = Path(run_dir)
+        for need in ("controller_imdp.npz", "arrays.npz"):
+            if not (run_dir / need).exists():
+                raise InputError("run_dir", f"{run_dir} is not a complete best-of run: {need} "
+                                 "is missing")
+        first, c1 = self.ssr.restore(problem, run_dir, result)
+        second, c2 = self.imdp.restore(problem, run_dir, result, plant=first.plant)
+        use = np.load(run_dir / "arrays.npz")["use_imdp"].reshape(-1)
+        return BestCertificate(first, second, use), BestOfController(c1, c2, torch.as_tensor(use))
+
+
+def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesis:
+    """Certify ``problem`` with one method: the one entry point for every certificate.
+
+    Args:
+        problem: a :class:`ssr_torch.Problem`.
+        certificate: :class:`SSR` (the default), :class:`IMDP` or :class:`Best`, each with its
+            options.
+        callback: ``callback(sweep, residual)`` after every sweep of every iteration; True
+            from it stops that iteration with its sound iterate (``interrupted``,
+            ``solution.stopped_by``), and an IMDP sweep over Θ there.
+    Returns:
+        a :class:`Synthesis`: one certificate per Θ of ``problem.sets``.
+    """
+    from .errors import InputError
+
+    if not isinstance(problem, Problem):
+        raise InputError("problem", f"must be an ssr_torch.Problem, got {type(problem).__name__}"
+                         " (an abstraction is iterated by ssr_torch.pipeline.synthesize)")
+    certificate = SSR() if certificate is None else certificate
+    if not isinstance(certificate, (SSR, IMDP, Best)):
+        raise InputError("certificate", f"must be ssr_torch.SSR, IMDP or Best, got "
+                         f"{type(certificate).__name__}")
+    return certificate.solve(problem, callback=callback)
+
+
+# --------------------------------------------------------------------------------------------
+# The certificates: one Θ each, the protocol of Certificate
+# --------------------------------------------------------------------------------------------
+
+def _spec(problem: Optional[Problem], formula, regions) -> tuple:
+    """(formula, regions): those given, else the problem's."""
+    if formula is None or regions is None:
+        if problem is None:
+            raise ValueError("a certificate without its problem needs the formula and regions")
+        formula = problem.formula if formula is None else formula
+        regions = problem.regions if regions is None else regions
+    return formula, regions
+
+
+def _not_certified(method: Optional[str]) -> str:
+    """The one warning of an SSR result whose δ are estimates, naming why."""
+    return (f"NOT CERTIFIED: δ1 and δ2 are {method} estimates, not bounds, because the model's f "
+            "does not run on intervals (write it with ssr_torch.intervals operations, README "
+            "'Your own nonlinear model'); every number of this run is an estimate"
+            if method == "sampled" else
+            f"NOT CERTIFIED: δ1 is the {method} value at the cell centres "
+            "(abstraction.delta1_mode=cell gives the bound); every number of this run is an "
+            "estimate")
+
+
 @dataclass(frozen=True)
 class SsrCertificate:
     """Entry ``batch`` of an SSR abstraction (one Θ of ``abstraction.theta_sets``).
@@ -46,23 +401,48 @@ class SsrCertificate:
         abstraction: the :class:`ssr_torch.pipeline.Abstraction`.
         solution: its value iteration (None: only :meth:`horizon_bound` is available).
         batch: which uncertainty set.
-        plant: the plant M(θ) in its own coordinates (a full Σ whitens only the
-            abstraction's); its Θ is replaced by ``abstraction.theta_sets[batch]``.
+        problem: the problem it certifies (None: an abstraction built by hand, whose
+            controller needs the formula and regions given).
+        solver, options: the methods' options it was computed with.
+        peaks: the peak resident bytes per stage.
     """
 
     abstraction: Any
     solution: Optional[ValueIterationResult] = None
     batch: int = 0
-    plant: Any = None
+    problem: Optional[Problem] = None
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    options: AbstractionOptions = field(default_factory=AbstractionOptions)
+    peaks: Dict[str, int] = field(default_factory=dict)
+    method: ClassVar[str] = "ssr"
 
-    def __post_init__(self) -> None:
-        plant = self.abstraction.system if self.plant is None else self.plant
+    @property
+    def plant(self):
+        """The plant M(θ) in its own coordinates (a full Σ whitens only the abstraction's),
+        with Θ = ``abstraction.theta_sets[batch]``."""
+        plant = self.abstraction.system if self.problem is None else self.problem.system
         sets = self.abstraction.theta_sets
-        if sets:
-            plant = dataclasses.replace(plant, theta_set=sets[self.batch])
-        object.__setattr__(self, "plant", plant)
+        return dataclasses.replace(plant, theta_set=sets[self.batch]) if sets else plant
 
-    def controller(self, formula: str, regions: Mapping) -> Controller:
+    @property
+    def interrupted(self) -> bool:
+        return bool(self.solution.interrupted)
+
+    @property
+    def grid(self):
+        return self.abstraction.grid
+
+    @property
+    def to_grid(self) -> Optional[np.ndarray]:
+        return self.abstraction.to_grid
+
+    @property
+    def satisfaction(self) -> np.ndarray:
+        return self.solution.satisfaction[self.batch].cpu().double().numpy().reshape(
+            self.abstraction.grid.cells)
+
+    def controller(self, formula: Optional[str] = None, regions=None) -> Controller:
+        formula, regions = _spec(self.problem, formula, regions)
         return Controller.from_abstraction(self.abstraction, self.solution, formula, regions,
                                            batch=self.batch)
 
@@ -75,23 +455,172 @@ class SsrCertificate:
                                      max_iter=H, progress=False, policy=controller.policy[None])
         return sol.satisfaction[0].cpu().double().numpy()
 
+    def _deltas(self):
+        """(δ1 map, δ2 map, certified, how δ1 was obtained) over the cells; LTI: constants."""
+        ab, shape = self.abstraction, self.abstraction.grid.cells
+        if ab.bounds is None:
+            return (np.full(shape, float(ab.delta1[self.batch])), np.full(shape, ab.stage2.delta2),
+                    True, "closed form (Thm 1)")
+        cb = ab.bounds[self.batch]  # the worst input per cell, for the maps
+        return (cb.delta1.amax(0).numpy().reshape(shape), cb.delta2.amax(0).numpy().reshape(shape),
+                cb.certified, cb.method)
+
+    def _delta(self) -> np.ndarray:
+        ab = self.abstraction
+        n_in, grid = len(ab.inputs), ab.grid
+        return np.broadcast_to(ab.delta[self.batch].cpu().double().numpy(),
+                               (n_in, grid.n_cells)).reshape(-1, *grid.cells)
+
+    def summary(self) -> dict:
+        ab, sol, b, st = self.abstraction, self.solution, self.batch, self.abstraction.stage2
+        grid, solver, opts = ab.grid, self.solver, self.options
+        sat = self.satisfaction
+        d1, d2, certified, how = self._deltas()
+        delta = self._delta()
+        out = {
+            "version": __version__,
+            "system": self.problem.name,
+            "formula": self.problem.formula,
+            "method": "ssr",
+            "certified": certified,
+            "delta1": float(d1.max()),
+            "delta1_mean": float(d1.mean()),
+            "delta1_method": how,
+            "delta1_certified": certified,
+            "delta2_max": float(d2.max()),
+            "delta2_mean": float(d2.mean()),
+            "delta2_min": float(d2.min()),
+            "delta2_certified": certified,
+            "delta_max": float(delta.max()),
+            "eps": ab.eps,
+            "eps2": st.eps2,
+            "rho": st.rho,
+            "rounding_radius": st.r,
+            "contraction": st.contraction,
+            "grid_cells": list(grid.cells),
+            "n_states": grid.n_cells,
+            "n_inputs": len(ab.inputs),
+            "dfa_states": ab.dfa.n_states,
+            "iterations": sol.iterations,
+            "residual": sol.residual,
+            "converged": sol.converged,
+            "interrupted": sol.interrupted,
+            "stopped_by": sol.stopped_by,
+            "memory": memory_fields(sol.memory, ab.estimate_bytes, self.peaks),
+            "snap": solver.snap_order,
+            "snap_radius": st.r_s,
+            "interface": opts.interface,
+            "design": opts.design if opts.interface == "feedback" else None,
+            "relation_D": None if st.D is None else st.D.tolist(),
+            "K": None if st.K is None else st.K.tolist(),
+            "feedback_max": None if st.feedback is None else st.feedback.tolist(),
+            "satisfaction_max": float(sat.max()),
+            "satisfaction_mean": float(sat.mean()),
+            "lost_mass_max": ab.kernel.lost_mass_max,
+            "rounding_margin": ab.kernel.rounding_margin,
+            "backend": solver.backend,
+            "dtype": solver.dtype,
+            "device": solver.device,
+            "threads": torch.get_num_threads(),
+        }
+        if ab.provenance:
+            out["theta_learned"] = ab.provenance[b]
+        if ab.to_grid is not None:  # a full Σ: the grid and the maps are over z = T x
+            out["grid_coordinates"] = {"z = T x, T": ab.to_grid.tolist(),
+                                       "lo": ab.grid.lo.tolist(), "hi": ab.grid.hi.tolist()}
+        return out
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        sol, b, shape = self.solution, self.batch, self.abstraction.grid.cells
+        d1, d2, _, _ = self._deltas()
+        return dict(satisfaction=self.satisfaction,
+                    value=sol.value[b].cpu().double().numpy().reshape(-1, *shape),
+                    policy=sol.policy[b].cpu().numpy().reshape(-1, *shape),
+                    delta=self._delta(), delta1=d1, delta2=d2)
+
+    def maps(self) -> Dict[str, tuple]:
+        """δ1 and δ2 over the cells; LTI δ are constants: recorded, no figure."""
+        d1, d2, _, how = self._deltas()
+        figure = self.abstraction.bounds is not None
+        return {"delta/delta1": (d1, f"δ1 ({how})" if figure else None),
+                "delta/delta2": (d2, f"δ2 at ε2 = {self.abstraction.stage2.eps2:g}"
+                                 if figure else None)}
+
+    def title(self) -> str:
+        return (f"{self.problem.formula}:  ε = {self.abstraction.eps:.3f}, "
+                f"max δ = {float(self._delta().max()):.4f}")
+
+    def warnings(self) -> list:
+        from .diagnostics import zero_map_warning
+
+        _, _, certified, how = self._deltas()
+        out = [] if certified else [_not_certified(how)]
+        zero = zero_map_warning(float(self.satisfaction.max()), self.abstraction)
+        return out + ([zero] if zero else [])
+
+    def limits(self, max_iter: int) -> Optional[dict]:
+        """The mean bound with δ = 0 and with ε = 0 (:func:`ssr_torch.diagnostics.limits`),
+        logged; capped at ``max_iter`` sweeps."""
+        from .diagnostics import limits
+
+        ab = self.abstraction
+        out = limits(ab, self.solver, ab.dfa.aps, self.problem.regions, max_iter=max_iter,
+                     certified=self.solution)
+        _, _, certified, _ = self._deltas()
+        log.info("why the bound is low (limits, not certificates): mean %.4f %s, "
+                 "%.4f with δ = 0, %.4f with ε = 0", float(self.satisfaction.mean()),
+                 "certified" if certified else "(NOT certified)", out["mean_delta0"],
+                 out["mean_eps0"])
+        return out
+
+    def headline(self) -> str:
+        return ""
+
 
 @dataclass(frozen=True)
 class ImdpCertificate:
-    """An interval-MDP synthesis.
+    """An interval-MDP synthesis for one Θ (``synthesis.system.theta_set``).
 
     Attributes:
-        synthesis: the :class:`ssr_torch.imdp.ImdpSynthesis`
-            (:func:`ssr_torch.imdp.synthesize_imdp`); its Θ is ``synthesis.system.theta_set``.
+        synthesis: the :class:`ssr_torch.imdp.ImdpSynthesis`.
+        batch: which uncertainty set of the problem.
+        problem: the problem it certifies (None: a synthesis made by hand, whose controller
+            needs the formula and regions given).
+        solver: the options it was computed with.
     """
 
     synthesis: ImdpSynthesis
+    batch: int = 0
+    problem: Optional[Problem] = None
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "imdp"
 
     @property
     def plant(self):
         return self.synthesis.system
 
-    def controller(self, formula: str, regions: Mapping) -> Controller:
+    @property
+    def solution(self) -> ValueIterationResult:
+        return self.synthesis.solution
+
+    @property
+    def interrupted(self) -> bool:
+        return bool(self.synthesis.solution.interrupted)
+
+    @property
+    def grid(self):
+        return self.synthesis.grid
+
+    @property
+    def to_grid(self) -> Optional[np.ndarray]:
+        return None
+
+    @property
+    def satisfaction(self) -> np.ndarray:
+        return self.synthesis.satisfaction_map
+
+    def controller(self, formula: Optional[str] = None, regions=None) -> Controller:
+        formula, regions = _spec(self.problem, formula, regions)
         return Controller.from_imdp(self.synthesis, formula, regions)
 
     def horizon_bound(self, controller: Controller, H: int) -> np.ndarray:
@@ -103,6 +632,55 @@ class ImdpCertificate:
                                    policy=controller.policy[None], method=s.method,
                                    levels=s.levels, initial_successors=s.initial_successors)
         return sol.satisfaction[0].cpu().double().numpy()
+
+    def fields(self) -> dict:
+        """result.json fields of its own knobs (``imdp`` and ``best`` runs)."""
+        s = self.synthesis
+        return {"imdp_method": s.method, "imdp_levels": s.solution.levels,
+                "imdp_mean_quantum": list(s.kernel.mean_quantum)}
+
+    def summary(self) -> dict:
+        s, sol = self.synthesis, self.synthesis.solution
+        grid, sat = s.grid, self.satisfaction
+        out = {"version": __version__, "system": self.problem.name,
+               "formula": self.problem.formula, "method": "imdp", **self.fields(),
+               "certified": True, "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
+               "n_states": grid.n_cells, "n_inputs": len(s.inputs),
+               "dfa_states": s.dfa.n_states, "iterations": sol.iterations,
+               "residual": sol.residual, "converged": sol.converged,
+               "interrupted": sol.interrupted, "stopped_by": sol.stopped_by,
+               "rounding_margin": s.kernel.margin(s.method),
+               "memory": memory_fields(None, s.estimate_bytes, s.peaks),
+               "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
+               "dtype": self.solver.dtype, "device": self.solver.device,
+               "threads": torch.get_num_threads()}
+        if self.problem.provenance:
+            out["theta_learned"] = self.problem.provenance[self.batch]
+        return out
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        sol, shape = self.synthesis.solution, self.synthesis.grid.cells
+        return dict(satisfaction=self.satisfaction,
+                    value=sol.value[0].cpu().double().numpy().reshape(-1, *shape),
+                    policy=sol.policy[0].cpu().numpy().reshape(-1, *shape))
+
+    def maps(self) -> Dict[str, tuple]:
+        return {}
+
+    def title(self) -> str:
+        return f"{self.problem.formula}:  interval MDP"
+
+    def warnings(self) -> list:
+        from .diagnostics import zero_map_warning
+
+        zero = zero_map_warning(float(self.satisfaction.max()))
+        return [zero] if zero else []
+
+    def limits(self, max_iter: int) -> Optional[dict]:
+        return None  # no ε, no δ: nothing to drop
+
+    def headline(self) -> str:
+        return ""
 
 
 @dataclass(frozen=True)
@@ -118,16 +696,41 @@ class BestCertificate:
     first: Any
     second: Any
     use_second: np.ndarray
+    method: ClassVar[str] = "best"
 
     def __post_init__(self) -> None:
         if not same_set(self.first.plant.theta_set, self.second.plant.theta_set):
             raise ValueError("BestCertificate: the two certificates name different Θ")
 
     @property
+    def problem(self) -> Problem:
+        return self.first.problem
+
+    @property
     def plant(self):
         return self.first.plant
 
-    def controller(self, formula: str, regions: Mapping) -> BestOfController:
+    @property
+    def solution(self) -> ValueIterationResult:
+        return self.first.solution
+
+    @property
+    def interrupted(self) -> bool:
+        return self.first.interrupted or self.second.interrupted
+
+    @property
+    def grid(self):
+        return self.first.grid
+
+    @property
+    def to_grid(self) -> Optional[np.ndarray]:
+        return self.first.to_grid
+
+    @property
+    def satisfaction(self) -> np.ndarray:
+        return np.maximum(self.first.satisfaction, self.second.satisfaction)
+
+    def controller(self, formula: Optional[str] = None, regions=None) -> BestOfController:
         return BestOfController(self.first.controller(formula, regions),
                                 self.second.controller(formula, regions),
                                 torch.as_tensor(np.asarray(self.use_second).reshape(-1)))
@@ -136,3 +739,52 @@ class BestCertificate:
         first = self.first.horizon_bound(controller.first, H)
         second = self.second.horizon_bound(controller.second, H)
         return np.where(controller.use_second.numpy(), second, first)
+
+    def summary(self) -> dict:
+        out = self.first.summary()
+        s1, s2 = self.first.satisfaction, self.second.satisfaction
+        sol2 = self.second.solution
+        use = np.asarray(self.use_second).reshape(s1.shape)
+        out.update(method="best", satisfaction_ssr_mean=out["satisfaction_mean"],
+                   interrupted=out["interrupted"] or sol2.interrupted,
+                   stopped_by=out["stopped_by"] or sol2.stopped_by,
+                   imdp_iterations=sol2.iterations, imdp_residual=sol2.residual,
+                   imdp_converged=sol2.converged, **self.second.fields(),
+                   satisfaction_imdp_mean=float(s2.mean()),
+                   share_imdp_higher=float(use.mean()),
+                   share_ssr_higher=float((s1 > s2).mean()),
+                   satisfaction_max=float(self.satisfaction.max()),
+                   satisfaction_mean=float(self.satisfaction.mean()))
+        return out
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        out = self.first.arrays()
+        s1, s2 = out["satisfaction"], self.second.satisfaction
+        out.update(satisfaction_ssr=s1, satisfaction_imdp=s2,
+                   use_imdp=np.asarray(self.use_second).reshape(s1.shape),
+                   satisfaction=np.maximum(s1, s2))
+        return out
+
+    def maps(self) -> Dict[str, tuple]:
+        use = np.asarray(self.use_second).reshape(self.first.satisfaction.shape)
+        return dict(self.first.maps(),
+                    **{"maps/use_imdp": (use.astype(float), "IMDP's bound is higher (1)")})
+
+    def title(self) -> str:
+        return f"{self.problem.formula}:  best of SSR and IMDP"
+
+    def warnings(self) -> list:
+        from .diagnostics import zero_map_warning
+
+        out = [w for w in self.first.warnings() if w.startswith("NOT CERTIFIED")]
+        zero = zero_map_warning(float(self.satisfaction.max()))
+        return out + ([zero] if zero else [])
+
+    def limits(self, max_iter: int) -> Optional[dict]:
+        return self.first.limits(max_iter)
+
+    def headline(self) -> str:
+        sol2 = self.second.solution
+        return (f"SSR mean {float(self.first.satisfaction.mean()):.4f}, IMDP mean "
+                f"{float(self.second.satisfaction.mean()):.4f} after {sol2.iterations} sweeps, "
+                f"residual {sol2.residual:.2e}")

@@ -107,11 +107,12 @@ def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float,
     return msgs
 
 
-def zero_map_warning(satisfaction_max: float, abstraction) -> Optional[str]:
-    """A message when the certified map is zero everywhere, with the likely cause."""
+def zero_map_warning(satisfaction_max: float, abstraction=None) -> Optional[str]:
+    """A message when the certified map is zero everywhere, with the likely cause: for an SSR
+    ``abstraction`` its ε and δ; without one (an interval MDP, or both) the grid and inputs."""
     if satisfaction_max > 0:
         return None
-    if not hasattr(abstraction, "delta"):  # an interval MDP (or both): no ε, no δ
+    if abstraction is None:
         return ("the certified satisfaction map is 0 everywhere; try a finer grid (grid.cells) "
                 "or more inputs (grid.inputs_per_axis)")
     dmin = float(abstraction.delta.min())

@@ -15,7 +15,7 @@ import torch
 
 from .errors import InputError
 
-__all__ = ["SolverOptions", "AbstractionOptions", "parse_bytes", "mean_quantum"]
+__all__ = ["SolverOptions", "AbstractionOptions", "ImdpOptions", "parse_bytes", "mean_quantum"]
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -37,6 +37,9 @@ class SolverOptions:
         progress: show a progress bar (None: when stderr is a terminal).
         limits: also solve with δ = 0 and with ε = 0 (``ssr_torch.diagnostics.limits``).
         threads: torch threads for the run (None: torch's default).
+        time_budget: seconds one value iteration may run (None: no limit); past them it stops
+            after the current sweep and keeps its iterate, a sound lower bound (result.json:
+            ``converged`` false, ``stopped_by`` time_budget).
     """
 
     backend: str = "exact"
@@ -51,9 +54,13 @@ class SolverOptions:
     progress: Optional[bool] = None
     limits: bool = True
     threads: Optional[int] = None
+    time_budget: Optional[float] = None
 
     def __post_init__(self) -> None:
         parse_bytes(self.memory_budget)
+        if self.time_budget is not None and not (float(self.time_budget) > 0):
+            raise InputError("solver.time_budget", f"must be a positive number of seconds or "
+                             f"null, got {self.time_budget}")
         if self.dtype not in _DTYPES:
             raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
         if not (self.tol >= 0):
@@ -201,3 +208,34 @@ class AbstractionOptions:
             return None
         return np.broadcast_to(np.asarray(self.feedback, dtype=np.float64),
                                half_range.shape) * half_range
+
+
+@dataclass(frozen=True)
+class ImdpOptions:
+    """Knobs of the interval-MDP certificate (DESIGN §10; ``abstraction.imdp_*`` in the config).
+
+    Attributes:
+        backup: the robust backup: ``sort`` (exact O-maximisation over the joint interval
+            polytope), ``dual`` (a sound LP-dual bound with ``levels`` levels), ``product``
+            (per-axis robust steps over the product of the axis polytopes: sound, usually the
+            tightest and fastest on large grids) or ``auto`` (the cheaper of sort and product
+            by the solver's cost model).
+        levels: the levels K of the ``dual`` backup, and of the ``product`` backup where its
+            probe sweep shows they matter (it starts with 2).
+        mean_quantum: widen every mean box outward to a lattice of this many cell widths (a
+            number, or one per state axis; 0: the exact boxes). Sound; rows then share their
+            factors (fewer, larger GEMMs, less memory) at the price of looser intervals.
+    """
+
+    backup: str = "auto"
+    levels: int = 16
+    mean_quantum: Any = 0.0
+
+    def __post_init__(self) -> None:
+        mean_quantum(self.mean_quantum)
+
+    @classmethod
+    def from_abstraction(cls, options: "AbstractionOptions") -> "ImdpOptions":
+        """The IMDP knobs of an :class:`AbstractionOptions` (``abstraction.imdp_*``)."""
+        return cls(backup=options.imdp_method, levels=int(options.imdp_levels),
+                   mean_quantum=options.imdp_mean_quantum)

@@ -423,7 +423,8 @@ def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions()
     Args:
         abstraction: from :func:`build_abstraction`.
         solver: tol, max_iter, memory budget and progress bar (:class:`SolverOptions`).
-        callback: called as ``callback(sweep, residual)`` after every sweep, or None.
+        callback: called as ``callback(sweep, residual)`` after every sweep, or None; True
+            from it stops the iteration with its sound iterate (as ``solver.time_budget``).
     Returns:
         a :class:`SynthesisResult` (the value, policy and satisfaction map in ``solution``).
     """
@@ -444,5 +445,6 @@ def synthesize(abstraction: Abstraction, solver: SolverOptions = SolverOptions()
             memory_budget=solver.budget_bytes,
             progress=solver.progress,
             callback=callback,
+            time_budget=solver.time_budget,
         )
     return SynthesisResult(abstraction, sol, seconds, peaks)

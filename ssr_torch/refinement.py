@@ -177,6 +177,10 @@ class Controller:
             chol=system.noise.chol, C=system.C, system_spec=system_spec(system),
             nominal=system.nominal_mean)
 
+    def save_run(self, folder: Path) -> None:
+        """Write the run directory's ``controller.npz`` into ``folder``."""
+        self.save(Path(folder) / "controller.npz")
+
     def save(self, path: Path) -> None:
         """Write ``path`` (.npz: policy, inputs, DFA table; JSON metadata inside)."""
         if self.system_spec["kind"] == "nonlinear" and self.system_spec["model"] is None:
@@ -327,6 +331,17 @@ class BestOfController:
         self.grid, self.to_grid = first.grid, first.to_grid
         self.plant_state, self.grid_state = first.plant_state, first.grid_state
         self._pick = None
+
+    @property
+    def inputs(self) -> torch.Tensor:
+        """[U, m] the first controller's finite inputs (arrays.npz's ``inputs``)."""
+        return self.first.inputs
+
+    def save_run(self, folder: Path) -> None:
+        """``controller.npz`` (the first) and ``controller_imdp.npz`` (the second) in
+        ``folder``; ``use_second`` is arrays.npz's ``use_imdp``."""
+        self.first.save(Path(folder) / "controller.npz")
+        self.second.save(Path(folder) / "controller_imdp.npz")
 
     def reset(self, x0: torch.Tensor) -> None:
         self.first.reset(x0)

@@ -62,7 +62,7 @@ def _job_rows(job: Path) -> List[dict]:
     status = "ok"
     if not (res.get("validation") or {}).get("passed", True):
         status = "refuted"
-    elif res.get("interrupted"):
+    elif res.get("interrupted") and res.get("stopped_by", "signal") == "signal":
         status = "interrupted"
     rows = []
     for level, r in entries:

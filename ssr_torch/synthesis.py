@@ -30,7 +30,8 @@ from .errors import InputError
 from .interrupts import stop_on_signals
 from .kernels import Kernel
 
-__all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration"]
+__all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration",
+           "round_up", "worst_successor", "iterate"]
 
 
 @dataclass(frozen=True)
@@ -45,12 +46,15 @@ class ValueIterationResult:
         iterations: number of Bellman sweeps done.
         residual: max |V_l − V_{l−1}| of the last sweep.
         converged: whether the residual fell below ``tol``.
-        interrupted: whether SIGINT stopped the iteration (the iterate is still sound).
+        interrupted: whether it stopped before converging and before ``max_iter``: on
+            SIGINT/SIGTERM, at the callback's request or at the time budget (the iterate is
+            still a sound lower bound).
         residuals: the residual of every sweep.
         seconds: wall time of the iteration.
         memory: the :class:`MemoryPlan` used.
         levels: the levels of the IMDP ``product`` backup the iteration ended with (None
             elsewhere).
+        stopped_by: why it stopped early: ``signal``, ``callback``, ``time_budget`` or None.
     """
 
     value: torch.Tensor
@@ -64,6 +68,7 @@ class ValueIterationResult:
     seconds: float = 0.0
     memory: Optional["MemoryPlan"] = None
     levels: Optional[int] = None
+    stopped_by: Optional[str] = None
 
 
 #: cells per block of the backup on the CPU (the gathered expectations stay in cache until
@@ -121,7 +126,7 @@ def plan_memory(kernel: Kernel, B: int, Q: int, Qa: int,
                       fixed, per_input, C)
 
 
-def _round_up(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+def round_up(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """Cast to ``dtype`` rounding upwards, so a cast never makes δ smaller (soundness)."""
     y = x.to(dtype)
     wide = torch.promote_types(x.dtype, dtype)
@@ -129,8 +134,8 @@ def _round_up(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return torch.where(low, torch.nextafter(y, torch.full_like(y, float("inf"))), y)
 
 
-def _worst_successor(successors: torch.Tensor, vt: torch.Tensor,
-                     start: Optional[torch.Tensor] = None) -> torch.Tensor:
+def worst_successor(successors: torch.Tensor, vt: torch.Tensor,
+                    start: Optional[torch.Tensor] = None) -> torch.Tensor:
     """min over q' with successors[q, q', n] of vt[b, q', n], and of ``start`` when given.
 
     A loop over the (q, q') pairs that have a successor somewhere (BAS's counter DFA: 6 of
@@ -154,27 +159,50 @@ def _worst_successor(successors: torch.Tensor, vt: torch.Tensor,
     return W
 
 
-def _iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback,
-             residuals: list):
-    """V ← step(V) until max|ΔV| < tol, max_iter sweeps or SIGINT/SIGTERM (Prop. 1's iteration, shared by
-    the SSR and IMDP solvers); appends each residual. Returns (V, sweeps, converged,
-    interrupted)."""
-    it, converged = 0, False
+def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback,
+            residuals: list, deadline: Optional[float] = None):
+    """V ← step(V) until max|ΔV| < tol or max_iter sweeps (Prop. 1's iteration, shared by the
+    SSR and IMDP solvers); appends each residual.
+
+    It stops early, after the current sweep, on SIGINT/SIGTERM (``signal``), when
+    ``callback(sweep, residual)`` returns True (``callback``; ``sweep`` counts the sweeps of
+    every phase so far, ``len(residuals)``) or once ``time.monotonic()``
+    passes ``deadline`` (``time_budget``). Every iterate is a sound lower bound, so a stopped
+    iteration keeps its last one.
+
+    Returns:
+        (V, sweeps, converged, stopped_by): ``stopped_by`` None or the reason above.
+    """
+    it, converged, stopped_by = 0, False, None
     with stop_on_signals() as stop, _progress(max_iter, progress, len(residuals)) as bar:
-        while active and it < max_iter and not stop["set"]:
+        while active and it < max_iter:
+            if stop["set"]:
+                stopped_by = "signal"
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                stopped_by = "time_budget"
+                break
             best = step(V)
             res = float((best - V).abs_().max())
             V = best
             it += 1
             residuals.append(res)
             _advance(bar, residuals, tol, max_iter)
-            if callback is not None:
-                callback(it, res)
+            asked = callback is not None and callback(len(residuals), res) is True
             if res < tol:
                 converged = True
                 break
-        interrupted = stop["set"] and not converged
-    return V, it, converged, interrupted
+            if asked:
+                stopped_by = "callback"
+                break
+        if stop["set"] and not converged:
+            stopped_by = "signal"
+    return V, it, converged, stopped_by
+
+
+def deadline_of(time_budget: Optional[float]) -> Optional[float]:
+    """The ``time.monotonic()`` past which an iteration with ``time_budget`` seconds stops."""
+    return None if time_budget is None else time.monotonic() + float(time_budget)
 
 
 def _progress(max_iter: int, show: Optional[bool], done: int = 0):
@@ -224,8 +252,9 @@ def robust_value_iteration(
     max_iter: int = 10_000,
     memory_budget: Optional[int] = None,
     progress: Optional[bool] = None,
-    callback: Optional[Callable[[int, float], None]] = None,
+    callback: Optional[Callable[[int, float], Optional[bool]]] = None,
     policy: Optional[torch.Tensor] = None,
+    time_budget: Optional[float] = None,
 ) -> ValueIterationResult:
     """Iterate the (ε, δ)-robust operator from V_0 = 0.
 
@@ -240,16 +269,19 @@ def robust_value_iteration(
             (``tol=0`` runs exactly ``max_iter`` sweeps: the max_iter-step bound V_H).
         memory_budget: bytes the iteration may use (None: no limit, all inputs at once).
         progress: show a progress bar (default: when stderr is a terminal).
-        callback: called as ``callback(l, residual)`` after every sweep.
+        callback: called as ``callback(l, residual)`` after every sweep; returning True stops
+            the iteration there (its iterate is sound: ``interrupted``, ``stopped_by``).
         policy: [B or 1, Q, N] a fixed stationary policy (input indices) to *evaluate* instead of
             maximising: V_l is then the l-step robust value of that policy (e.g. the H-step
             bound of a synthesised controller, which the Monte Carlo check compares against).
+        time_budget: seconds the iteration may run; past them it stops after the current sweep
+            with its sound iterate (None: no limit).
     """
     dev, dt = kernel.device, kernel.dtype
     Q, N, U = successors.shape[0], kernel.n_cells, kernel.n_inputs
     successors = successors.to(dev)
     accepting = accepting.to(dev).bool()
-    delta = _round_up(torch.as_tensor(delta, device=dev), dt)
+    delta = round_up(torch.as_tensor(delta, device=dev), dt)
     while delta.ndim < 3:
         delta = delta.unsqueeze(0)
     if delta.shape[1] not in (1, U) or delta.shape[2] not in (1, N):
@@ -262,14 +294,14 @@ def robust_value_iteration(
     Qa = len(act_idx)
     plan = plan_memory(kernel, B, Q, Qa, memory_budget)
     # δ + m, rounded up, broadcastable to [B, 1, U, N]; kept compact when δ is a constant
-    penalty = _round_up(delta.to(torch.float64) + kernel.rounding_margin, dt)[:, None]
+    penalty = round_up(delta.to(torch.float64) + kernel.rounding_margin, dt)[:, None]
 
     vt = torch.zeros(B, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
     V = torch.zeros(B, Qa, N, dtype=dt, device=dev)
     # W(q, ·) = min(fixed part over accepting (1) and sink (0) successors, min over active ones)
     succ_act = successors[act_idx]  # [Qa, Q, N]
-    fixed = _worst_successor(succ_act & ~active[None, :, None], vt[:1])[0]  # [Qa, N], 2 = none
+    fixed = worst_successor(succ_act & ~active[None, :, None], vt[:1])[0]  # [Qa, N], 2 = none
     active_succ = succ_act[:, act_idx]  # [Qa, Qa, N]
     residuals: List[float] = []
     start = time.perf_counter()
@@ -279,7 +311,7 @@ def robust_value_iteration(
     def backup(V: torch.Tensor, with_policy: bool):
         """T(V) (and its maximising inputs), in blocks of cells × inputs that fit the memory
         plan: the expectations of one block stay in cache between the gather and the max."""
-        W = _worst_successor(active_succ, V, start=fixed).reshape(B * Qa, N)
+        W = worst_successor(active_succ, V, start=fixed).reshape(B * Qa, N)
         prepared = kernel.prepare(W)
         best = torch.empty(B, Qa, N, dtype=dt, device=dev)
         arg_best = (torch.empty(B, Qa, N, dtype=torch.long, device=dev) if with_policy
@@ -324,9 +356,9 @@ def robust_value_iteration(
                 arg_best[..., cs] = arg
         return best, arg_best
 
-    V, it, converged, interrupted = _iterate(lambda v: backup(v, with_policy=False)[0], V,
-                                             bool(Qa), tol, max_iter, progress, callback,
-                                             residuals)
+    V, it, converged, stopped_by = iterate(lambda v: backup(v, with_policy=False)[0], V,
+                                           bool(Qa), tol, max_iter, progress, callback,
+                                           residuals, deadline_of(time_budget))
     chosen = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
     if Qa:
         # The stationary policy μ* = argmax of T(V) at the final iterate (Prop. 1); V itself is
@@ -342,9 +374,10 @@ def robust_value_iteration(
 
     pol_full = torch.full((B, Q, N), -1, dtype=torch.long, device=dev)
     pol_full[:, act_idx] = chosen
-    sat = _worst_successor(successors[initial:initial + 1], vt)[:, 0]
+    sat = worst_successor(successors[initial:initial + 1], vt)[:, 0]
     return ValueIterationResult(
         value=vt, policy=pol_full, satisfaction=sat, iterations=it,
         residual=residuals[-1] if residuals else 0.0, converged=converged,
-        interrupted=interrupted, residuals=residuals, seconds=seconds, memory=plan,
+        interrupted=stopped_by is not None, residuals=residuals, seconds=seconds, memory=plan,
+        stopped_by=stopped_by,
     )

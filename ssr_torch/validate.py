@@ -20,8 +20,7 @@ import torch
 
 from .errors import EXIT_INPUT, EXIT_REFUTED, InputError
 from .interrupts import stop_on_signals
-from .certificates import SsrCertificate
-from .refinement import Controller, monte_carlo_check, sample_thetas, simulate
+from .refinement import monte_carlo_check, sample_thetas, simulate
 
 __all__ = ["validation_thetas", "check_validation_thetas", "validate", "apply_validation",
            "saved_certificate", "main"]
@@ -165,40 +164,10 @@ def saved_certificate(cfg, result: dict, run_dir: Path):
         result: its result.json.
         run_dir: the run directory.
     """
-    import dataclasses
+    from .builders import certificate_from_config, problem_from_config
 
-    from .builders import (abstraction_from_config, grid_from_config, imdp_from_config, plain,
-                           regions_from_config, uncertainty_from_config)
-    from .certificates import BestCertificate, ImdpCertificate
-    from .options import SolverOptions
-    from .refinement import BestOfController
-
-    method = cfg.abstraction.get("method", "ssr")
-    solver = SolverOptions(**plain(cfg.solver))
-
-    def imdp_half(system):
-        ab = imdp_from_config(cfg, system, grid_from_config(cfg),
-                              regions_from_config(cfg, system.output_dim), solver, solve=False,
-                              method=result.get("imdp_method"), levels=result.get("imdp_levels"))
-        return ImdpCertificate(ab)
-
-    if method == "imdp":
-        system, sets, _ = uncertainty_from_config(cfg)  # imports system.module first
-        plant = dataclasses.replace(system, theta_set=(sets or [system.theta_set])[0])
-        return imdp_half(plant), Controller.load(run_dir / "controller.npz")
-    system, abstraction, _ = abstraction_from_config(cfg)
-    ssr = SsrCertificate(abstraction, batch=0, plant=system)
-    first = Controller.load(run_dir / "controller.npz")
-    if method != "best":
-        return ssr, first
-    for need in ("controller_imdp.npz", "arrays.npz"):
-        if not (run_dir / need).exists():
-            raise InputError("run_dir", f"{run_dir} is not a complete best-of run: {need} is "
-                             "missing")
-    use = np.load(run_dir / "arrays.npz")["use_imdp"].reshape(-1)
-    second = Controller.load(run_dir / "controller_imdp.npz")
-    certificate = BestCertificate(ssr, imdp_half(ssr.plant), use)
-    return certificate, BestOfController(first, second, torch.as_tensor(use))
+    method = certificate_from_config(cfg)
+    return method.restore(problem_from_config(cfg), run_dir, result)
 
 
 def main(argv=None) -> None:

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from ssr_torch import Grid, SolverOptions, build_abstraction, make_regions, parse, synthesize
+from ssr_torch import Grid, SolverOptions, build_abstraction, make_regions, parse
+from ssr_torch.pipeline import synthesize
 from ssr_torch.diagnostics import label_warnings, limits, positive_atoms, zero_map_warning
 
 from cases import LINEAR_REGIONS, linear_system

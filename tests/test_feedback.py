@@ -8,7 +8,8 @@ import torch
 
 from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InfeasibleError, InputError,
                        LinearParametricSystem, ParameterSet, SolverOptions, build_abstraction,
-                       make_regions, synthesize, tv_gaussian)
+                       make_regions, tv_gaussian)
+from ssr_torch.pipeline import synthesize
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, simulate
 from ssr_torch.feedback import feedback_gain_linear
 from ssr_torch.similarity import stage2_linear

@@ -11,7 +11,8 @@ import torch
 from scipy.stats import chi2
 
 from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, ParameterSet,
-                       SolverOptions, build_abstraction, make_regions, synthesize)
+                       SolverOptions, build_abstraction, make_regions)
+from ssr_torch.pipeline import synthesize
 from ssr_torch.errors import EXIT_INPUT
 from ssr_torch.learn import (Transitions, _parser, _split_argv, confidence_set, confidence_sets,
                              fit, learn_theta, main, read_transitions, simulate_transitions,

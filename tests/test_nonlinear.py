@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
-                       ParameterSet, SolverOptions, build_abstraction, input_levels, make_regions,
-                       synthesize)
+                       ParameterSet, SolverOptions, build_abstraction, input_levels, make_regions)
+from ssr_torch.pipeline import synthesize
 from ssr_torch import intervals as I
 from ssr_torch.models import get_model, register_model
 from ssr_torch.similarity import (cell_bounds, gamma_norm_bound, jacobian_norm_bound,

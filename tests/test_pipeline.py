@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, LinearParametricSystem,
-                       ParameterSet, SolverOptions, build_abstraction, delta1_linear, make_regions,
-                       synthesize)
+                       ParameterSet, SolverOptions, build_abstraction, delta1_linear, make_regions)
+from ssr_torch.pipeline import synthesize
 from ssr_torch.errors import InputError
 from ssr_torch.pipeline import parse_bytes
 

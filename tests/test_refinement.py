@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, ParameterSet,
-                       SolverOptions, build_abstraction, make_regions, synthesize)
+                       SolverOptions, build_abstraction, make_regions)
+from ssr_torch.pipeline import synthesize
 from ssr_torch.models import get_model
 from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo_check,
                                   sample_thetas, simulate)

@@ -267,7 +267,7 @@ def test_worst_successor_is_the_masked_min(with_start):
     """min over q' with successors[q, q', n] of vt[b, q', n] (and of start), against a
     brute-force masked min over the full [B, Qs, Q, N] tensor; rows without successors
     keep the "none" value 2 (or start)."""
-    from ssr_torch.synthesis import _worst_successor
+    from ssr_torch.synthesis import worst_successor
 
     gen = torch.Generator().manual_seed(0)
     B, Qs, Q, N = 3, 4, 5, 37
@@ -280,7 +280,7 @@ def test_worst_successor_is_the_masked_min(with_start):
     want = masked.amin(dim=2)
     if with_start:
         want = torch.minimum(want, start[None])
-    got = _worst_successor(succ, vt, start=start)
+    got = worst_successor(succ, vt, start=start)
     assert got.shape == (B, Qs, N) and torch.equal(got, want)
     assert bool((got[:, 1] == (start[1] if with_start else 2.0)).all())
 

@@ -42,10 +42,10 @@ import numpy as np
 import torch
 
 from ssr_torch.errors import InputError
-from ssr_torch.spec.labels import MAY, MUST, NONE
+from ssr_torch.spec.labels import MAY, MUST, NONE, letter_masks, successor_masks
 from ssr_torch.spec.regions import Box, Polytope
 
-__all__ = ["cell_status", "region_rows", "MAX_EXACT_CELLS"]
+__all__ = ["cell_status", "cell_successors", "region_rows", "MAX_EXACT_CELLS"]
 
 _U = float(np.finfo(np.float64).eps) / 2  # unit roundoff of float64
 #: cells per row decided in rational arithmetic at most; beyond, the undecided ones stay MAY
@@ -201,3 +201,22 @@ def cell_status(C, grid, regions: Mapping, aps: Sequence[str], *, initial: bool 
         row[~some.reshape(-1)] = NONE
         row[every.reshape(-1)] = MUST
     return out
+
+
+def cell_successors(C, grid, regions: Mapping, dfa, *, initial: bool = False) -> torch.Tensor:
+    """τ̄ of ``dfa`` from the exact letters of :func:`cell_status` (DESIGN §10).
+
+    Without ``initial``: on open cells, for successors, [Q, Q, N] bool (q' ∈ τ̄(q, n) ⇔ some
+    letter of the interior of cell n leads there). With ``initial``: τ̄(q0, ·) for the initial
+    state, [Q, N] bool, from the letters of every point that ``Grid.locate`` assigns to the
+    cell, its edges included (an x0 on a region's edge: S(x0) holds for every x0 of the cell).
+
+    Args:
+        C: [p, n] the output map y = Cx.
+        grid, regions: as :func:`cell_status`.
+        dfa: the specification automaton (its ``aps`` in letter-bit order).
+        initial: the initial state's τ̄(q0, ·) instead of the successors' τ̄.
+    """
+    status = cell_status(C, grid, regions, dfa.aps, initial=initial)
+    masks = successor_masks(dfa, letter_masks(status))
+    return masks[dfa.initial] if initial else masks

@@ -10,8 +10,10 @@ import pytest
 import torch
 
 from ssr_torch.grid import Grid
-from ssr_torch.spec import MAY, MUST, NONE, Box, Polytope
+from ssr_torch.spec import MAY, MUST, NONE, Box, Polytope, make_regions
 from ssr_torch.spec.cells import cell_status
+
+from cases import LINEAR_REGIONS, linear_grid, linear_system
 
 
 def _corners_and_samples(grid, cell_idx, rng, interior_only):
@@ -212,3 +214,19 @@ def test_output_rounding_bound_covers_underflow():
              for row in x.tolist()]
     err = max(abs(Fraction(float(a)) - e) for a, e in zip(y[:, 0].tolist(), exact))
     assert err > 0 and err <= Fraction(r)
+
+
+def test_exact_cell_labels():
+    system, grid = linear_system(0.09), linear_grid(10)  # h = 2: region bounds on cell edges
+    regions = make_regions(LINEAR_REGIONS, 2)
+    st = cell_status(system.C, grid, regions, ["p1"]).reshape(10, 10)
+    # p1 = [4, 10] × [−4, 0]: cells 7..9 along axis 0, 3..4 along axis 1 lie inside
+    want = torch.full((10, 10), NONE, dtype=torch.int8)
+    want[7:, 3:5] = MUST
+    assert torch.equal(st, want)
+    g2 = Grid([-10, -10], [10, 10], (15, 15))  # edges off the region bounds: partial cells
+    st2 = cell_status(system.C, g2, regions, ["p1"]).reshape(15, 15)
+    c = g2.centres().reshape(15, 15, 2)
+    inside = (c[..., 0] > 4) & (c[..., 1] < 0) & (c[..., 1] > -4)
+    assert bool((st2[~inside] != MUST).all())
+    assert int((st2 == MAY).sum()) > 0 and int((st2 == MUST).sum()) > 0

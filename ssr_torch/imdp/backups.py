@@ -1,0 +1,276 @@
+"""The robust backups of the IMDP (DESIGN §10) and their memory plan.
+
+Nature minimises the expectation over the interval polytope of a row. Three backups:
+
+* ``sort`` (:func:`o_maximise`, :func:`sort_backup`): O-maximisation (Givan et al.;
+  IntervalMDP.jl): sort successors by value ascending, start from P̲ and give the remaining mass
+  1 − ΣP̲ in that order, each up to P̄ (exact);
+* ``dual`` (:func:`dual_backup`): LP duality; for any level λ,
+
+      D(λ) = λ + Σ_j [P̲_j (v_j − λ)⁺ − P̄_j (λ − v_j)⁺]  ≤  min_{P̲ ≤ p ≤ P̄, Σp = 1} p·v,
+
+  with equality at the optimal λ; (v − λ)⁺ and (λ − v)⁺ are value vectors on the grid, so D is
+  two separable contractions per level (like the exact SSR kernel) and the max over a set of
+  levels (evenly spaced on [0, max v]) is a sound lower bound of the exact backup;
+* ``product`` (:func:`product_backup`, :meth:`IntervalKernel.robust_columns`): the minimum over
+  the product of the per-axis polytopes instead — the true transitions are products of
+  per-axis masses, and every product distribution lies in the joint polytope, so this minimum
+  is not below the joint one — axis by axis, each step a 1-D LP-dual bound at the window's
+  extremes (and K − 2 levels between the line's extremes), as GEMMs where axis-rows are shared.
+
+:func:`plan_backup` picks one (``auto``: the cheaper of sort and product) and sizes its blocks
+to the memory budget (:class:`BackupPlan`), or refuses before anything is allocated.
+
+Shapes: rows r = u·N + n, N cells, U inputs, S listed successors per row, Qa active DFA states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from ..errors import InputError
+from ..memory import available_bytes
+from .kernel import IntervalKernel
+from .plan import AxisStep, BoxGather, ContractionPlan
+
+__all__ = ["o_maximise", "sort_backup", "dual_backup", "product_backup", "BackupPlan",
+           "plan_backup", "allowed_bytes"]
+
+#: rows × successors × value vectors per block of the sort backup (elements of one temporary)
+SORT_BLOCK = 1 << 22
+
+
+def o_maximise(values: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+               out_lower: torch.Tensor, out_upper: torch.Tensor) -> torch.Tensor:
+    """min_p Σ_j p_j v_j over {P̲ ≤ p ≤ P̄, p_out ∈ [o̲, ō], Σ p = 1} with v_out = 0.
+
+    O-maximisation: start from the lower bounds, give the rest 1 − ΣP̲ − o̲ to the outside state
+    first (value 0), then to the successors by ascending value, each up to its P̄. Values must
+    be ≥ 0 (they are: values of the product).
+
+    Args:
+        values: [L, R, S]; lower, upper: [R, S]; out_lower, out_upper: [R].
+    Returns:
+        [L, R].
+    """
+    base = (values * lower).sum(dim=-1)
+    rest = (1.0 - lower.sum(dim=-1) - out_lower).clamp(min=0.0)
+    rest = (rest - (out_upper - out_lower)).clamp(min=0.0)  # what the outside cannot take
+    v, perm = torch.sort(values, dim=-1)
+    gap = (upper - lower).expand_as(values).gather(-1, perm)
+    before = torch.cumsum(gap, dim=-1) - gap
+    give = torch.minimum((rest[..., None] - before).clamp(min=0.0), gap)
+    return base + (give * v).sum(dim=-1)
+
+
+def _levels(Wv: torch.Tensor, count: int) -> torch.Tensor:
+    """[L, K] levels λ of the dual bound: K points evenly spaced on [0, max W] (λ_0 = 0).
+
+    Any λ gives a sound bound; evenly spaced levels did better than quantiles of W in
+    experiments (quantiles crowd the flat 0/1 regions)."""
+    top = Wv.amax(dim=1, keepdim=True)
+    return torch.linspace(0.0, 1.0, count, dtype=Wv.dtype, device=Wv.device)[None] * top
+
+
+
+def sort_backup(kernel: IntervalKernel, Wv: torch.Tensor, cells_per_block: int) -> torch.Tensor:
+    """[Qa, U, N] the exact robust expectations (:func:`o_maximise`) of every row for the
+    values Wv [Qa, N], ``cells_per_block`` cells (× all inputs) at a time."""
+    Qa, U, N = Wv.shape[0], kernel.n_inputs, kernel.n_cells
+    E = torch.empty(Qa, U, N, dtype=kernel.dtype, device=kernel.device)
+    for c0 in range(0, N, cells_per_block):
+        cs = slice(c0, min(N, c0 + cells_per_block))
+        E[:, :, cs] = _sort_block(kernel, Wv, cs)
+    return E
+
+
+def _sort_block(kernel: IntervalKernel, Wv: torch.Tensor, cs: slice) -> torch.Tensor:
+    """[Qa, U, C] exact robust expectations of the rows (u, n ∈ cs)."""
+    dev = kernel.device
+    Qa, U, N = Wv.shape[0], kernel.n_inputs, kernel.n_cells
+    c0, c1 = cs.start, cs.stop
+    n = torch.arange(c0, c1, device=dev)
+    r = (torch.arange(U, device=dev)[:, None] * N + n[None]).reshape(-1)
+    idx, lo, hi = kernel.row_successors(r)
+    vals = Wv[:, idx]  # [Qa, U·C, S]
+    E = o_maximise(vals, lo, hi, kernel.out_lower[r], kernel.out_upper[r])
+    return E.reshape(Qa, U, c1 - c0)
+
+
+def outside_upper_per_tuple(kernel: IntervalKernel) -> torch.Tensor:
+    """[G] the outside state's upper bound per tuple of axis-rows of :meth:`IntervalKernel.plan`
+    (equal for the rows of one tuple), for :func:`dual_backup`."""
+    out_hi_t = kernel.out_upper.new_empty(kernel.plan().groups)
+    out_hi_t[kernel.tuple_ids] = kernel.out_upper
+    return out_hi_t
+
+
+def dual_backup(kernel: IntervalKernel, Wv: torch.Tensor, levels: int, states_per_block: int,
+                out_hi_t: torch.Tensor) -> torch.Tensor:
+    """[Qa, U, N] D(λ) maximised over the levels (a lower bound of the exact backup) for the
+    values Wv [Qa, N], DFA states in blocks of ``states_per_block``; ``out_hi_t`` from
+    :func:`outside_upper_per_tuple`."""
+    Qa, U, N = Wv.shape[0], kernel.n_inputs, kernel.n_cells
+    lam_all = _levels(Wv, levels)  # [Qa, K], λ_0 = 0
+    K = lam_all.shape[1]
+    ids = kernel.tuple_ids
+    E = Wv.new_empty(Qa, U * N)
+    for q0 in range(0, Qa, states_per_block):
+        q1 = min(Qa, q0 + states_per_block)
+        qs = q1 - q0
+        WT = Wv[q0:q1].T  # [N, qs]
+        lam = lam_all[q0:q1]  # [qs, K]
+        A = (WT[:, :, None] - lam[None]).clamp_(min=0.0).reshape(N, qs * K)
+        D = kernel.contract_columns(A, "lower", budget=None).reshape(-1, qs, K)
+        del A
+        if K > 1:  # (λ − W)⁺ = 0 at λ = 0
+            B = (lam[None, :, 1:] - WT[:, :, None]).clamp_(min=0.0).reshape(N, qs * (K - 1))
+            D[:, :, 1:] -= kernel.contract_columns(B, "upper", budget=None).reshape(
+                -1, qs, K - 1)
+            del B
+            D[:, :, 1:] += lam[None, :, 1:] * (1.0 - out_hi_t)[:, None, None]
+        E[q0:q1] = D.amax(dim=2)[ids].T  # [qs, U·N]
+    return E.reshape(Qa, U, N)
+
+
+def product_backup(kernel: IntervalKernel, Wv: torch.Tensor, levels: int,
+                   states_per_block: int) -> torch.Tensor:
+    """[Qa, U, N] the product-set bound of :meth:`IntervalKernel.robust_columns` with ``levels``
+    for the values Wv [Qa, N], DFA states in blocks of ``states_per_block``."""
+    Qa, U, N = Wv.shape[0], kernel.n_inputs, kernel.n_cells
+    ids = kernel.tuple_ids
+    E = Wv.new_empty(Qa, U * N)
+    for q0 in range(0, Qa, states_per_block):
+        q1 = min(Qa, q0 + states_per_block)
+        out = kernel.robust_columns(Wv[q0:q1].T.contiguous(), levels=levels)
+        for j in range(q1 - q0):  # rows in order (1-D gathers are the fast ones)
+            torch.index_select(out[:, j].contiguous(), 0, ids, out=E[q0 + j])
+    return E.reshape(Qa, U, N)
+
+
+#: seconds per unit of :func:`plan_backup`'s cost models (measured on the loaded 2-core CPU,
+#: float64; only their ratio matters, for ``method="auto"``)
+SORT_COST, DUAL_COST = 1.0e-7, 1.2e-8
+
+
+@dataclass(frozen=True)
+class BackupPlan:
+    """The chosen backup of an IMDP value iteration and its memory plan.
+
+    Attributes:
+        method: ``sort``, ``dual`` or ``product``.
+        seconds_sort, seconds_dual, seconds_product: rough seconds per sweep of each (cost
+            models :data:`SORT_COST`, :data:`DUAL_COST`; inf for one that does not fit).
+        bytes: the estimated peak of the iteration (state + the chosen backup's blocks).
+        sort_cells: cells per block of the sort backup; dual_states: DFA states per block of
+            the dual or product backup (the chosen one's).
+    """
+
+    method: str
+    seconds_sort: float
+    seconds_dual: float
+    bytes: int
+    sort_cells: int
+    dual_states: int
+    seconds_product: float = math.inf
+
+
+def allowed_bytes(memory_budget: Optional[int]) -> Optional[int]:
+    """The bytes an IMDP may use: ``memory_budget``, else 3/4 of the available memory (None:
+    unknown). The iteration's plan (:func:`plan_backup`) and the bounds' check
+    (:func:`ssr_torch.imdp.bounds.bounds_bytes`) both keep to it."""
+    if memory_budget is not None:
+        return int(memory_budget)
+    free = available_bytes()
+    return None if free is None else free * 3 // 4
+
+
+def _tensor_bytes(obj) -> int:
+    """Bytes of the tensors in ``obj`` (a tensor, a contraction plan, or dicts, lists and tuples
+    of them; a private ``_plan`` attribute is skipped: :meth:`IntervalKernel.plan` is counted
+    once)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, (ContractionPlan, AxisStep, BoxGather)):
+        return sum(_tensor_bytes(getattr(obj, f.name)) for f in dataclasses.fields(obj))
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v) for k, v in obj.items() if k != "_plan")
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
+
+
+def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "auto",
+                levels: int = 16, memory_budget: Optional[int] = None) -> BackupPlan:
+    """Choose the backup and size its blocks to ``memory_budget`` bytes (None: 3/4 of the
+    available memory), or refuse before allocating anything with the estimate.
+
+    Memory: the state (values, W, the expectations [Qa, U, N]), the kernel and its contraction
+    plan are fixed (counted from their tensors); the sort backup
+    needs about 8 temporaries of Qa·U·S·C elements per block of C cells (C ≥ 1); the dual one
+    (2K − 1 value vectors per DFA state, :meth:`IntervalKernel.plan`) needs its level vectors
+    [N, K], its outputs [G, K] and one step's intermediates per DFA state of a block; the
+    product one (:meth:`IntervalKernel.robust_columns`) per DFA state about max(3, K) times
+    a step's intermediates (the window extremes and the level vectors; measured).
+    Cost (per sweep): sort ∝ Qa·U·N·S (gathers, a sort, cumulative sums), dual and product
+    ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector).
+    ``auto`` picks the cheaper of sort and product (dual only when asked for).
+    """
+    if method not in ("sort", "dual", "product", "auto"):
+        raise InputError("abstraction.imdp_method",
+                         f"must be sort, dual, product or auto, got {method!r}")
+    U, N, S = kernel.n_inputs, kernel.n_cells, kernel.successors_per_row
+    Qa = max(1, int(active_states))
+    e = 8
+    p = kernel.plan()
+    # the state and expectations, and what the kernel and its contraction plan hold
+    fixed = e * (4 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
+    budget = allowed_bytes(memory_budget)
+    room = None if budget is None else budget - fixed
+    # sort
+    per_cell = 8 * e * Qa * U * S
+    sort_cells = N if room is None else min(N, room // per_cell, max(1, SORT_BLOCK // (Qa * U * S)))
+    sort_s = SORT_COST * Qa * U * N * S if sort_cells >= 1 else math.inf
+    sort_cells = max(1, min(N, SORT_BLOCK // max(1, Qa * U * S))) if room is None else sort_cells
+    # dual and product: DFA states in blocks
+    K = int(levels)
+    per_state = {"dual": 0, "product": 0}
+    states = {"dual": 0, "product": 0}
+    secs = {"dual": math.inf, "product": math.inf}
+    per_state["dual"] = e * (2 * N * K + 2 * p.groups * K) + p.bytes_per_column * K
+    Kp = max(2, K)
+    # A K-level sweep holds, per DFA state, three outputs of the last step per level (the two
+    # level contractions and their λ) beside its K − 2 level inputs: measured 0.27 / 0.54 GiB
+    # on linear 300² / 400² (K = 16), where this counts 0.30 / 0.53; a plan that ends in a box
+    # gather (Van der Pol) peaks at about 0.65 K times bytes_per_column (measured 200²);
+    # a K = 2 sweep at most 3 times (the window extremes).
+    last = max([int(st.heads.shape[0]) for st in p.steps] or [p.groups])
+    levels_bytes = (max(3.0, 0.65 * Kp) * p.bytes_per_column if p.box is not None
+                    else 3 * p.bytes_per_column + e * (Kp - 2) * (3 * last + N))
+    per_state["product"] = e * (2 * N + 4 * p.groups) + int(levels_bytes)
+    vectors = {"dual": 2 * K - 1, "product": 2 * Kp - 1}
+    for m in ("dual", "product"):
+        states[m] = Qa if room is None else int(min(Qa, room // max(1, per_state[m])))
+        if states[m] >= 1:
+            secs[m] = DUAL_COST * vectors[m] * Qa * p.cost
+    if method == "auto":
+        method = "sort" if sort_s <= secs["product"] else "product"
+    fits = sort_s < math.inf if method == "sort" else secs[method] < math.inf
+    need = fixed + (per_cell if method == "sort" else per_state[method])
+    if not fits:
+        raise InputError("solver.memory_budget",
+                         f"the IMDP iteration ({method}) needs at least {need / 2**30:.2f} GiB "
+                         f"({fixed / 2**30:.2f} GiB state + one block) but "
+                         f"{budget / 2**30:.2f} GiB are allowed; fewer cells (grid.cells), "
+                         "fewer inputs (grid.inputs_per_axis), fewer levels "
+                         "(abstraction.imdp_levels) or a larger solver.memory_budget help")
+    blocks = sort_cells if method == "sort" else states[method]
+    used = fixed + blocks * (per_cell if method == "sort" else per_state[method])
+    return BackupPlan(method, sort_s, secs["dual"], int(used), int(sort_cells),
+                      int(states["dual"] if method != "product" else states["product"]),
+                      secs["product"])

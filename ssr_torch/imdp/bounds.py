@@ -1,0 +1,298 @@
+"""The transition bounds of the IMDP (DESIGN §10): mean boxes, their lattice and the interval
+kernel built from them.
+
+For every cell n, input u and successor cell j the abstraction holds sound bounds
+
+    P̲(j | n, u) ≤ P(x⁺ ∈ cell j | x, u, θ) ≤ P̄(j | n, u)    for all x ∈ cell n, θ ∈ Θ,
+
+with x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), Σ diagonal. The mean f(x, u; θ) ranges over a box
+[m̲, m̄] (:func:`mean_boxes`: interval arithmetic of :mod:`ssr_torch.intervals` over cell ×
+bounding box of Θ; exact for affine f), optionally widened outward to a lattice
+(:func:`mean_lattice`), and P = ∏_d p_d(m_d) with
+p_d(m) = Φ((b_{j,d} − m)/σ_d) − Φ((a_{j,d} − m)/σ_d). p_d is unimodal in m with its peak at the
+centre of j's interval, so over [m̲_d, m̄_d] its minimum is at an end and its maximum at the
+clamped centre; products of per-axis bounds bound the product. Per axis only a window of cells
+around the mean range is kept; everything else (the rest of the grid and the outside of X) is
+one absorbing *outside* state with value 0 and the interval [1 − P̄_R, 1 − P̲_R] ∩ [0, 1],
+where P_R is the probability of the window box R (itself bounded per axis like a cell). With
+``lump=True`` window slabs whose lower bound is 0 are lumped into the outside state as well
+(their upper mass is added to its upper bound): then every listed transition has P̲ > 0, which
+Storm's robust model checker needs, and the model solved here is the one exported by
+:func:`ssr_torch.storm.export_imdp_drn` (which folds listed successors with P̲ = 0 into its fail
+state: exporting a kept kernel gives the lumped model's value, a lower bound of the kept one).
+Lumping is sound but loose (nature may send up to P̄ of a neighbour to the value-0 outside), so
+the solver's default keeps them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .. import intervals as I
+from ..errors import InputError
+from ..grid import Grid
+from ..kernels import interval_mass
+from ..kernels.exact import window_halfwidth
+from ..memory import progress_range
+from ..options import mean_quantum as mean_quantum_of
+from ..synthesis import round_up
+from .backups import allowed_bytes
+from .kernel import IntervalKernel
+
+__all__ = ["mean_boxes", "imdp_bounds", "mean_lattice", "bounds_bytes", "check_bounds_memory"]
+
+#: elements ([axis-rows, W]) per block of the Gaussian-mass bounds of :func:`imdp_bounds`
+BOUND_ELEMENTS = 1 << 20
+#: rows per block of the interval evaluation of f
+BOUND_CHUNK = 1 << 15
+
+
+def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_CHUNK):
+    """Boxes enclosing f(cell n, u; Θ) for every input and cell: (lo, hi), each [U, N, n].
+
+    By :func:`ssr_torch.intervals.bound` over the cell box × the bounding box of Θ (sound for a
+    polytope Θ too; exact for affine f, whose variables each appear once).
+    """
+    U, N, n = inputs.shape[0], grid.n_cells, grid.dim
+    centres = grid.centres(dtype=torch.float64)
+    half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
+    th = I.Interval(torch.as_tensor(system.theta_set.lo, dtype=torch.float64),
+                    torch.as_tensor(system.theta_set.hi, dtype=torch.float64))
+    x_rows = centres[None].expand(U, N, n).reshape(U * N, n)
+    u_rows = inputs.double().cpu()[:, None].expand(U, N, -1).reshape(U * N, -1)
+    lo = torch.empty(U * N, n, dtype=torch.float64)
+    hi = torch.empty(U * N, n, dtype=torch.float64)
+    for s in range(0, U * N, chunk):
+        xs = x_rows[s:s + chunk]
+        # the cell [c − h/2, c + h/2] widened by a few ulps: c and h are rounded, the true
+        # edges are lo + k·(hi − lo)/n
+        pad = 8 * torch.finfo(torch.float64).eps * (xs.abs() + half)
+        box = I.Interval(xs - half - pad, xs + half + pad)
+        try:
+            out = I.bound(lambda x, u, t: system.mean(x, u, t), box, u_rows[s:s + chunk], th)
+        except (TypeError, NotImplementedError, AttributeError, ValueError, RuntimeError) as err:
+            raise InputError("system.model", "the IMDP abstraction needs f written with "
+                             f"ssr_torch.intervals operations (interval evaluation failed: {err})"
+                             ) from None
+        if tuple(out.shape) != (xs.shape[0], n):
+            raise InputError("system.model", f"f on intervals returned shape {tuple(out.shape)}")
+        lo[s:s + chunk], hi[s:s + chunk] = out.lo, out.hi
+    if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+        raise InputError("system.model", "f is not finite on some cell (interval bound)")
+    return lo.reshape(U, N, n), hi.reshape(U, N, n)
+
+
+def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                 sigma: float, slack: torch.Tensor):
+    """min and max over m ∈ [lo, hi] of Φ((b − m)/σ) − Φ((a − m)/σ), widened by ``slack``.
+
+    Unimodal in m with its peak at (a + b)/2: the minimum is at an end, the maximum at the
+    centre clamped to [lo, hi] (a, b [R, W] or [R]; lo, hi broadcastable).
+    """
+    def p(m):
+        return interval_mass((a - m) / sigma, (b - m) / sigma)
+
+    p_lo, p_hi = p(lo), p(hi)
+    p_c = p(torch.minimum(torch.maximum((a + b) / 2.0, lo), hi))
+    low = (torch.minimum(p_lo, p_hi) - slack).clamp_(min=0.0)
+    up = (torch.maximum(torch.maximum(p_lo, p_hi), p_c) + slack).clamp_(max=1.0)
+    return low, up
+
+
+#: float64 numbers per (input, cell) row and state axis that :func:`imdp_bounds` holds at its
+#: peak (the mean boxes and their uniques, the window starts, the outside-mass products), and
+#: per row besides: measured 290 B a row on linear 300², 243 B on 600² (2 axes)
+BOUNDS_PER_AXIS, BOUNDS_PER_ROW = 4, 28
+#: float64 temporaries of :data:`BOUND_ELEMENTS` each that one block of :func:`_mass_bounds`
+#: holds at its peak (the edges, the three masses with ``ndtr``'s temporaries, the bounds)
+BOUND_BLOCK_TEMPS = 20
+
+
+def bounds_bytes(n_inputs: int, n_cells: int, dim: int) -> int:
+    """Estimated peak bytes of :func:`imdp_bounds` (before it allocates anything): the rows'
+    arrays and one block of window masses."""
+    return 8 * int(n_inputs) * int(n_cells) * (BOUNDS_PER_AXIS * int(dim) + BOUNDS_PER_ROW) \
+        + 8 * BOUND_BLOCK_TEMPS * BOUND_ELEMENTS
+
+
+def check_bounds_memory(n_inputs: int, n_cells: int, dim: int,
+                         memory_budget: Optional[int]) -> int:
+    """Refuse an IMDP whose transition bounds alone exceed the budget (None: 3/4 of the
+    available memory), before they are computed; returns the estimate."""
+    need, budget = bounds_bytes(n_inputs, n_cells, dim), allowed_bytes(memory_budget)
+    if budget is not None and need > budget:
+        raise InputError("solver.memory_budget" if memory_budget is not None else "grid.cells",
+                         f"the IMDP's transition bounds need about {need / 2**30:.2f} GiB "
+                         f"({n_inputs} inputs × {n_cells} cells), more than the "
+                         f"{budget / 2**30:.2f} GiB allowed; fewer cells (grid.cells), fewer "
+                         "inputs (grid.inputs_per_axis) or a larger solver.memory_budget help")
+    return need
+
+
+def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
+                dtype: torch.dtype = torch.float64, device=None,
+                means: Optional[tuple] = None, lump: bool = False,
+                mean_quantum=0.0) -> IntervalKernel:
+    """The IMDP abstraction of ``system`` on ``grid`` with inputs [U, m] (DESIGN §10).
+
+    Args:
+        system: a linear or nonlinear parametric system with diagonal Σ.
+        inputs: [U, m] the finite inputs (e.g. :func:`ssr_torch.grid.input_levels`).
+        window_mass: the most Gaussian mass per axis (two tails together, split over the d
+            axes) that a window may leave out around the mean range; what it leaves out goes to
+            the outside state (sound whatever its value).
+        means: optional (lo, hi) [U, N, n] mean boxes (default :func:`mean_boxes`).
+        lump: move the window slabs whose lower bound is 0 into the outside state (their upper
+            mass is added to its upper bound), so that every listed transition has P̲ > 0, as
+            Storm's robust model checker needs (:func:`ssr_torch.storm.export_imdp_drn` folds
+            them into its fail state itself, so a kept kernel exports as the lumped one).
+            Sound but loose: nature may then send that mass to the value-0 outside state
+            instead of the neighbouring cells (on the integrator chain at 20³ it turns every
+            bound into 0). Off by default; on for the Storm cross-checks.
+        mean_quantum: widen each mean box outward to the lattice grid.lo + k·q_d with
+            q_d = mean_quantum · h_d (a number or one per axis; 0: exact boxes). Sound, since a
+            wider mean range only widens every interval; rows whose widened boxes agree share
+            one axis-row, which makes the product backup a few GEMMs (Van der Pol 200²: one
+            K = 2 sweep 1.1 s exact, 0.1 s at 1, 0.01 s at 2) and the factors small, at the
+            price of looser bounds (Van der Pol 100²: S mean 0.770 exact, 0.721 / 0.673 /
+            0.555 at 0.5 / 1 / 2).
+    Returns:
+        the :class:`IntervalKernel`; the bounds are computed in float64 and stored in ``dtype``
+        (lower bounds rounded down, upper bounds up).
+    """
+    if not system.noise.is_diagonal:
+        raise InputError("system.noise_cov", "the IMDP abstraction needs a diagonal covariance")
+    if grid.dim != system.state_dim:
+        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
+                         f"{system.state_dim}")
+    if not (0.0 < window_mass < 1.0):
+        raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    u = torch.as_tensor(np.asarray(inputs), dtype=torch.float64)
+    U, N, n = u.shape[0], grid.n_cells, grid.dim
+    lo, hi = mean_boxes(system, grid, u) if means is None else means
+    lo = lo.reshape(U * N, n).to(dev, torch.float64)
+    hi = hi.reshape(U * N, n).to(dev, torch.float64)
+    quantum = mean_lattice(grid, mean_quantum)
+    if np.any(quantum > 0):
+        lo, hi = _quantise_outward(lo, hi, grid, quantum)
+    sigma = system.noise.sigma
+    h = grid.width
+    eps = torch.finfo(torch.float64).eps
+    rows, starts, lowers, uppers, axis_out = [], [], [], [], []
+    out_lo_prod = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d max P_R,d
+    out_hi_prod = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d min P_R,d
+    kept_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (after lumping)
+    full_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (before)
+    for d in range(n):
+        # distinct (m̲_d, m̄_d) pairs: two 1-D uniques and one of the combined code (fast)
+        vlo, ilo = torch.unique(lo[:, d], return_inverse=True)
+        vhi, ihi = torch.unique(hi[:, d], return_inverse=True)
+        code, inv = torch.unique(ilo * len(vhi) + ihi, return_inverse=True)
+        mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
+        edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=dev)
+        nd = grid.cells[d]
+        w = window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n)
+        k_lo = torch.floor((mlo - grid.lo[d]) / h[d]).long() - w
+        k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w
+        W = int(min(nd, max(1, int((k_hi - k_lo).max()) + 1)))
+        start = k_lo.clamp(min=0, max=nd - W)
+        # rounding of the edges, of the means and of Φ: absolute slack on each factor
+        scale = float(edges.abs().max()) + float(torch.maximum(mlo.abs(), mhi.abs()).max())
+        slack = torch.tensor(eps * (16.0 + 4.0 * scale / float(sigma[d])), dtype=torch.float64)
+        R_d = mlo.shape[0]
+        low = torch.empty(R_d, W, dtype=dtype, device=dev)  # stored rounded down
+        up = torch.empty(R_d, W, dtype=dtype, device=dev)  # stored rounded up
+        up_sum = torch.empty(R_d, dtype=torch.float64, device=dev)  # Σ_w P̄ before lumping
+        kept_sum = torch.empty(R_d, dtype=torch.float64, device=dev)  # and after
+        lumped_d = torch.zeros_like(mlo)
+        step = max(1, BOUND_ELEMENTS // W)  # axis-rows per block: the Φ temporaries stay small
+        for a0 in progress_range(range(0, R_d, step), f"IMDP bounds, axis {d + 1} of {n}",
+                                 "block"):
+            a1 = min(R_d, a0 + step)
+            col = start[a0:a1, None] + torch.arange(W, device=dev)
+            lo_b, up_b = _mass_bounds(edges[col], edges[col + 1], mlo[a0:a1, None],
+                                      mhi[a0:a1, None], float(sigma[d]), slack)
+            up_sum[a0:a1] = up_b.sum(dim=1)
+            if lump:  # lump P̲ = 0 slabs into outside
+                lumped_d[a0:a1] = torch.where(lo_b > 0, torch.zeros_like(up_b), up_b).sum(dim=1)
+                up_b = torch.where(lo_b > 0, up_b, torch.zeros_like(up_b))
+            kept_sum[a0:a1] = up_b.sum(dim=1)
+            low[a0:a1] = _round_down(lo_b, dtype)
+            up[a0:a1] = round_up(up_b, dtype)
+        full_hi = full_hi * up_sum[inv]
+        kept_hi = kept_hi * kept_sum[inv]
+        r_lo, r_hi = _mass_bounds(edges[start], edges[start + W], mlo, mhi, float(sigma[d]),
+                                  slack)
+        out_hi_prod = out_hi_prod * r_lo[inv]
+        out_lo_prod = out_lo_prod * r_hi[inv]
+        # ō_d per axis-row: 1 − (lower bound of the window mass) + the lumped slabs, rounded up
+        tiny_d = 8 * (W + 2) * eps
+        axis_out.append(round_up((1.0 - r_lo + lumped_d * (1 + tiny_d) + tiny_d).clamp(0.0, 1.0),
+                                 dtype))
+        rows.append(inv)
+        starts.append(start)
+        lowers.append(low)
+        uppers.append(up)
+    tiny = 8 * n * eps
+    out_lo = (1.0 - out_lo_prod - tiny).clamp(0.0, 1.0)
+    # the lumped slabs' upper mass, rounded up
+    lumped = ((full_hi - kept_hi) * (1 + tiny) + tiny).clamp(min=0.0)
+    out_hi = (1.0 - out_hi_prod + tiny + lumped).clamp(0.0, 1.0)
+    return IntervalKernel(grid, np.asarray(inputs, dtype=np.float64), rows, starts, lowers,
+                          uppers, _round_down(out_lo, dtype), round_up(out_hi, dtype),
+                          lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass, lumped=lump,
+                          axis_out_upper=axis_out, mean_quantum=tuple(float(v) for v in quantum))
+
+
+def mean_lattice(grid: Grid, mean_quantum) -> np.ndarray:
+    """``abstraction.imdp_mean_quantum`` checked against ``grid``: [n] cell widths per axis.
+
+    Raises:
+        InputError: not numbers ≥ 0, the wrong number of entries, or a lattice step too fine
+            to be represented beside the grid's coordinates (below 10³ ulps of them) or wider
+            than the grid (every box would span it).
+    """
+    quantum = mean_quantum_of(mean_quantum, grid.dim)
+    step = grid.width * quantum
+    extent = np.asarray(grid.hi, dtype=np.float64) - np.asarray(grid.lo, dtype=np.float64)
+    scale = max(float(np.abs(grid.lo).max()), float(np.abs(grid.hi).max()), 1.0)
+    tiny = 1e3 * np.finfo(np.float64).eps * scale
+    if not np.all(np.isfinite(step)) or np.any((quantum > 0) & ((step < tiny) | (step > extent))):
+        raise InputError("abstraction.imdp_mean_quantum", f"gives a lattice step of "
+                         f"{step.tolist()} (cell widths {grid.width.tolist()}); where not 0 it "
+                         f"must lie between {tiny:.3g} (representable beside the grid's "
+                         f"coordinates) and the grid's extent {extent.tolist()}")
+    return quantum
+
+
+def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: np.ndarray):
+    """The mean boxes [lo, hi] [R, n] widened outward to the lattice grid.lo_d + k·q_d,
+    q_d = quantum_d · h_d (``quantum`` from :func:`mean_lattice`; axes with quantum_d = 0 are
+    left as they are): the smallest lattice box containing each, up to one lattice step where
+    the rounded arithmetic misplaces a point. A last min/max with the input makes containment
+    exact whatever the rounding."""
+    base = torch.as_tensor(grid.lo, dtype=torch.float64, device=lo.device)
+    q = torch.as_tensor(grid.width * quantum, dtype=torch.float64, device=lo.device)
+    on = q > 0
+    qs = torch.where(on, q, torch.ones_like(q))
+    qlo = base + torch.floor((lo - base) / qs) * qs
+    qlo = torch.where(qlo > lo, qlo - qs, qlo)
+    qhi = base + torch.ceil((hi - base) / qs) * qs
+    qhi = torch.where(qhi < hi, qhi + qs, qhi)
+    return (torch.where(on, torch.minimum(qlo, lo), lo),
+            torch.where(on, torch.maximum(qhi, hi), hi))
+
+
+def _round_down(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Cast to ``dtype`` rounding downwards (lower bounds): the downward twin of
+    :func:`ssr_torch.synthesis.round_up`, which rounds the upper bounds."""
+    y = x.to(dtype)
+    if dtype == x.dtype:
+        return y
+    bad = y.double() > x
+    return torch.where(bad, torch.nextafter(y, torch.full_like(y, -math.inf)), y)

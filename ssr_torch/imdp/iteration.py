@@ -1,0 +1,225 @@
+"""The robust value iteration of the IMDP × DFA product (DESIGN §6, §10).
+
+:func:`imdp_value_iteration` runs one of the backups of :mod:`ssr_torch.imdp.backups` from
+V_0 = 0 with the SSR route's loop (:func:`ssr_torch.synthesis.iterate`), keeping
+V_{l+1} = max(V_l, B(V_l)) and the input that last raised each state; the ``product`` backup
+starts with K = 2 levels and hands over to more when that converges loosely or stalls
+(:func:`_iterate_until_stall`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, List, Optional
+
+import torch
+
+from ..errors import InputError
+from ..synthesis import ValueIterationResult, deadline_of, iterate, worst_successor
+from .backups import (SORT_BLOCK, dual_backup, outside_upper_per_tuple, plan_backup,
+                      product_backup, sort_backup)
+from .kernel import IntervalKernel
+
+__all__ = ["imdp_value_iteration"]
+
+
+def imdp_value_iteration(
+    kernel: IntervalKernel,
+    successors: torch.Tensor,
+    accepting,
+    *,
+    initial: int = 0,
+    sink: Optional[int] = None,
+    tol: float = 1e-6,
+    max_iter: int = 10_000,
+    method: str = "auto",
+    levels: int = 16,
+    block: int = SORT_BLOCK,
+    progress: Optional[bool] = None,
+    callback: Optional[Callable[[int, float], Optional[bool]]] = None,
+    policy: Optional[torch.Tensor] = None,
+    memory_budget: Optional[int] = None,
+    refine: float = 1e-3,
+    initial_successors: Optional[torch.Tensor] = None,
+    time_budget: Optional[float] = None,
+) -> ValueIterationResult:
+    """Robust value iteration over the IMDP × DFA product from V_0 = 0 (DESIGN §6, §10).
+
+        W(q, j)       = min_{q' ∈ τ̄(q, j)} max(1_F(q'), V(q', j)),   W(q, outside) = 0
+        V_{l+1}(q, n) = max_u clamp(min_{p ∈ P(n, u)} Σ_j p_j W(q, j) − m, 0, 1)
+
+    with P(n, u) the interval polytope of row (u, n) (``sort``, ``dual``) or the product of
+    its axis polytopes (``product``, :meth:`IntervalKernel.robust_columns`), and m the
+    rounding margin. The exact operator T is monotone and V_0 = 0 lies below its fixed point;
+    the ``dual`` and ``product`` backups B are below T (B ≤ T), and their levels follow the
+    values, so B itself need not be monotone. The iteration therefore keeps
+    V_{l+1} = max(V_l, B(V_l)) and, per state, the input of the sweep that last raised it:
+    then V_l ≤ T(V_l) ≤ T(V*) = V* by induction (each iterate is a sound lower bound), and
+    V(n) ≤ T^μ(V)(n) for the returned policy μ at every state, since the value of n came from
+    μ(n) applied to an earlier, smaller iterate (T^μ is monotone): μ is certified by V.
+
+    (The margin m > 0 gives the exact T^μ a single fixed point: two would give, on the states
+    where they differ most, a closed chain whose stationary average loses m per step; so
+    V ≤ T^μ(V) implies V ≤ T^μ's fixed point, the robust value of μ.)
+
+    The ``product`` backup starts with K = 2 levels (the window extremes: cheap, and tight
+    when the intervals are narrow against the noise); once that converges, one sweep with
+    ``levels`` shows what more levels would add, and if it raises the mean bound by more than
+    ``refine``, the iteration goes on with ``levels`` from there, else the K = 2 iterate is
+    returned (the probe sweep counts in ``iterations``) (linear case: not at 150²,
+    mean +4·10⁻⁴; at 40² +1·10⁻², where K = 2 alone ends at 0.28 and K = 16 at 0.92). K = 2
+    also hands over when it stalls (a chunk of :data:`STALL_CHUNK` sweeps that does not halve
+    the residual: max(V, B(V)) with a non-monotone B can creep for thousands of sweeps; linear
+    60²: 3184 sweeps at K = 2 alone, 401 with the hand-over).
+
+    Args:
+        kernel: the :class:`IntervalKernel`.
+        successors: [Q, Q, N] bool τ̄ on whole cells (:func:`imdp_successors`).
+        accepting: [Q] bool.
+        method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
+            ``dual`` (levels; cost ∝ levels × :meth:`IntervalKernel.plan`'s multiply-adds),
+            ``product`` (per-axis robust steps, :meth:`IntervalKernel.robust_columns`; cost
+            ≈ 3 × the plan's multiply-adds with K = 2, 2K − 1 × with ``levels``) or ``auto``
+            (the cheaper of sort and product by :func:`plan_backup`'s cost models).
+        levels: number of levels λ of the dual backup (evenly spaced on [0, max W]).
+        block: elements per temporary of the sort backup (at most; the memory plan may use
+            fewer).
+        policy: [1 or B, Q, N] a stationary policy to evaluate instead of maximising (for the
+            H-step bound of a controller with ``tol=0, max_iter=H``).
+        memory_budget: bytes the iteration may use (None: 3/4 of the available memory); a run
+            that cannot fit is refused before the iteration (:func:`plan_backup`).
+        refine: the mean raise of one ``levels`` sweep above which the ``product`` backup
+            goes on with ``levels`` (above); 0 always does, 1 never.
+        initial_successors: [Q, N] bool τ̄(q0, ·) for the initial letter
+            (:func:`initial_successors`, cells as located); default ``successors[initial]``.
+        callback, time_budget: stop early as :func:`ssr_torch.synthesis.robust_value_iteration`
+            does (``callback(sweep, residual)`` returning True; seconds), keeping the iterate.
+    Returns:
+        a :class:`ValueIterationResult` with B = 1 (value [1, Q, N], policy, satisfaction
+        [1, N], ...), ``memory`` None.
+    """
+    dev, dt = kernel.device, kernel.dtype
+    U, N = kernel.n_inputs, kernel.n_cells
+    S = kernel.successors_per_row
+    if method not in ("sort", "dual", "product", "auto"):
+        raise InputError("abstraction.imdp_method",
+                         f"must be sort, dual, product or auto, got {method!r}")
+    if levels < 1:
+        raise InputError("abstraction.imdp_levels", f"must be ≥ 1, got {levels}")
+    successors = successors.to(dev)
+    Q = successors.shape[0]
+    accepting = torch.as_tensor(accepting, device=dev).bool()
+    active = ~accepting
+    if sink is not None:
+        active[sink] = False
+    act_idx = torch.nonzero(active).flatten()
+    Qa = len(act_idx)
+    bplan = plan_backup(kernel, Qa, method=method, levels=levels, memory_budget=memory_budget)
+    method = bplan.method
+    margin = kernel.margin(method)
+    vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
+    vt[:, accepting] = 1.0
+    succ_act = successors[act_idx]
+    fixed = worst_successor(succ_act & ~active[None, :, None], vt)[0]  # [Qa, N], 2 = none
+    active_succ = succ_act[:, act_idx]
+    fixed_pol = None if policy is None else (
+        torch.as_tensor(policy, device=dev).long()[0, act_idx])  # [Qa, N]
+    cells_per_block = max(1, min(bplan.sort_cells, block // max(1, U * S * Qa)))
+    if method == "dual":  # the outside upper bound per tuple (equal for rows of one tuple)
+        out_hi_t = outside_upper_per_tuple(kernel)
+    current = {"levels": levels}  # the product backup's levels now
+
+    def backup(V: torch.Tensor):
+        Wv = worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
+        if method == "dual":
+            E = dual_backup(kernel, Wv, levels, bplan.dual_states, out_hi_t)
+        elif method == "product":
+            E = product_backup(kernel, Wv, current["levels"], bplan.dual_states)
+        else:
+            E = sort_backup(kernel, Wv, cells_per_block)
+        if fixed_pol is not None:
+            best = E.gather(1, fixed_pol[:, None].clamp(min=0))[:, 0]
+            arg = fixed_pol
+        else:
+            best, arg = E.max(dim=1)
+        return (best - margin).clamp_(0.0, 1.0)[None], arg[None]
+
+    V = torch.zeros(1, Qa, N, dtype=dt, device=dev)
+    # the input of the sweep that last raised each state: V ≤ T^chosen(V) (see above; the
+    # margin m > 0 makes T^μ's fixed point unique, as in synthesis.robust_value_iteration)
+    chosen = (torch.zeros(1, Qa, N, dtype=torch.long, device=dev) if fixed_pol is None
+              else fixed_pol.clamp(min=0)[None].clone())
+
+    def plain(v: torch.Tensor) -> torch.Tensor:
+        best, arg = backup(v)
+        raised = best > v
+        torch.where(raised, arg, chosen, out=chosen)
+        return torch.where(raised, best, v)
+
+    residuals: List[float] = []
+    start = time.perf_counter()
+    deadline = deadline_of(time_budget)
+    used_levels = None
+    if method == "product" and levels > 2 and fixed_pol is None:
+        # K = 2 until converged or stalled, then a probe sweep with ``levels``, and on with
+        # ``levels`` if it raises the mean by more than ``refine`` or K = 2 stalled
+        used_levels = current["levels"] = 2
+        V, it, converged, stopped_by, stalled = _iterate_until_stall(
+            plain, V, bool(Qa), tol, max_iter, progress, callback, residuals, deadline)
+        if Qa and stopped_by is None and it < max_iter and (converged or stalled):
+            current["levels"] = levels  # what more levels add, from the K = 2 iterate
+            saved = chosen.clone()
+            probe = plain(V)
+            it += 1
+            if stalled or float((probe - V).mean()) > refine:
+                used_levels = levels
+                residuals.append(float((probe - V).max()))
+                V, more, converged, stopped_by = iterate(plain, probe, True, tol, max_iter - it,
+                                                         progress, callback, residuals, deadline)
+                it += more
+            else:  # keep the converged K = 2 iterate (its residual, its levels)
+                chosen.copy_(saved)
+    else:
+        V, it, converged, stopped_by = iterate(plain, V, bool(Qa), tol, max_iter, progress,
+                                               callback, residuals, deadline)
+        if method == "product":
+            used_levels = levels
+    if not Qa:
+        converged = True
+    vt[:, act_idx] = V
+    pol = torch.full((1, Q, N), -1, dtype=torch.long, device=dev)
+    pol[:, act_idx] = chosen
+    first = (successors[initial] if initial_successors is None
+             else torch.as_tensor(initial_successors, device=dev).bool())
+    sat = worst_successor(first[None], vt)[:, 0]
+    return ValueIterationResult(
+        value=vt, policy=pol, satisfaction=sat, iterations=it,
+        residual=residuals[-1] if residuals else 0.0, converged=converged,
+        interrupted=stopped_by is not None, residuals=residuals,
+        seconds=time.perf_counter() - start, levels=used_levels, stopped_by=stopped_by)
+
+
+#: sweeps per chunk of :func:`_iterate_until_stall`: a chunk whose last residual is above
+#: STALL_RATIO times its first ends the K = 2 phase of the product iteration (the
+#: level-adaptive backups are not monotone, and max(V, B(V)) can creep up by tiny steps for
+#: thousands of sweeps)
+STALL_CHUNK, STALL_RATIO = 100, 0.5
+
+
+def _iterate_until_stall(step, V, active, tol, max_iter, progress, callback, residuals,
+                         deadline=None):
+    """:func:`ssr_torch.synthesis.iterate` in chunks of :data:`STALL_CHUNK` sweeps, ending
+    early when a chunk does not halve the residual. Returns (V, sweeps, converged,
+    stopped_by, stalled)."""
+    it, converged, stopped_by = 0, not active, None
+    while active and it < max_iter:
+        first = len(residuals)
+        V, more, converged, stopped_by = iterate(step, V, True, tol,
+                                                 min(STALL_CHUNK, max_iter - it), progress,
+                                                 callback, residuals, deadline)
+        it += more
+        if converged or stopped_by is not None:
+            return V, it, converged, stopped_by, False
+        if more == STALL_CHUNK and residuals[-1] > STALL_RATIO * residuals[first]:
+            return V, it, False, None, True
+    return V, it, converged, stopped_by, False

@@ -1,0 +1,535 @@
+"""The interval kernel of the IMDP (DESIGN §10): its per-axis factors, rounding margins and the
+contractions that the backups run on them.
+
+An :class:`IntervalKernel` stores, for every row r = u·N + n (input-major, like the SSR kernels),
+P̲(j | r) and P̄(j | r) as products over the axes of windowed factors (W_d cells around the
+mean range along axis d; everything else is the outside state). Its contractions
+Σ_j P(j | r) v_j (:meth:`IntervalKernel.contract_columns`) and the product-set bound
+(:meth:`IntervalKernel.robust_columns`) follow a contraction plan (:meth:`IntervalKernel.plan`):
+axis steps over tuples of axis-rows, then a window-box gather of the axes left. The bounds that
+fill it are :func:`ssr_torch.imdp.bounds.imdp_bounds`; the backups that use it are in
+:mod:`ssr_torch.imdp.backups`.
+
+Shapes: N cells, U inputs, window W_d per axis, S = ∏_d W_d listed successors per row.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..grid import Grid
+from .plan import STEP_BLOCK, AxisStep, BoxGather, ContractionPlan, contraction_plan
+
+__all__ = ["IntervalKernel"]
+
+#: elements up to which :meth:`IntervalKernel.dense_axis` keeps its matrix between sweeps
+DENSE_CACHE = 1 << 22
+
+
+@dataclass
+class IntervalKernel:
+    """Interval transition bounds of the IMDP, stored as per-axis factors of windowed rows.
+
+    Row r = u·N + n. Along axis d, row r uses axis-row ``rows[d][r]`` (rows with the same mean
+    range share one), whose window starts at cell ``starts[d][a]`` and holds W_d cells.
+    P̲(j | r) = ∏_d lower[d][rows[d][r], j_d − starts[d][...]] for j in the window box, likewise
+    P̄ with ``upper``; every other cell and the outside of the grid form the outside state.
+
+    Attributes:
+        grid, inputs: the grid and the finite inputs [U, m].
+        rows: per axis, LongTensor [U·N] → axis-row index.
+        starts: per axis, LongTensor [R_d] first window cell of each axis-row.
+        lower, upper: per axis, [R_d, W_d] factor bounds (0 ≤ lower ≤ upper ≤ 1; with
+            ``lumped``, lower = 0 ⇒ upper = 0: such slabs are in the outside state).
+        out_lower, out_upper: [U·N] the outside state's interval.
+        mean_lo, mean_hi: [U, N, n] the mean boxes the bounds were computed from.
+        axis_out_upper: per axis, [R_d] ō_d, an upper bound of the mass outside the window
+            along axis d (for the ``product`` backup; None: :meth:`axis_outside`'s fallback).
+        mean_quantum: per axis, the lattice (in cell widths) the mean boxes were widened to
+            (0: exact boxes; :func:`~ssr_torch.imdp.bounds.imdp_bounds`).
+    """
+
+    grid: Grid
+    inputs: np.ndarray
+    rows: List[torch.Tensor]
+    starts: List[torch.Tensor]
+    lower: List[torch.Tensor]
+    upper: List[torch.Tensor]
+    out_lower: torch.Tensor
+    out_upper: torch.Tensor
+    mean_lo: torch.Tensor
+    mean_hi: torch.Tensor
+    window_mass: float = 1e-9
+    lumped: bool = False
+    axis_out_upper: Optional[List[torch.Tensor]] = None
+    mean_quantum: tuple = ()
+    _plan: Optional[ContractionPlan] = field(default=None, repr=False)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.inputs.shape[0])
+
+    @property
+    def n_cells(self) -> int:
+        return self.grid.n_cells
+
+    @property
+    def window(self) -> tuple:
+        """W_d per axis."""
+        return tuple(int(f.shape[1]) for f in self.lower)
+
+    @property
+    def successors_per_row(self) -> int:
+        """S = ∏ W_d listed successors per row (plus the outside state)."""
+        return math.prod(self.window)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.lower[0].dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.lower[0].device
+
+    @property
+    def rounding_margin(self) -> float:
+        """Bound on the floating-point error of one backup of values in [0, 1].
+
+        A backup sums about 3(S + 1) products of at most d + 1 numbers in [0, 1] (P̲·v, the
+        given mass times v, the cumulative sums of the gaps); each carries a relative error of
+        a few units of round-off u, so 8·(S + d + 2)·u bounds it generously. Subtracted from
+        every backup, so rounding cannot overstate a bound.
+        """
+        u = torch.finfo(self.dtype).eps / 2.0
+        return 8.0 * (self.successors_per_row + self.grid.dim + 2) * u
+
+    @property
+    def dual_margin(self) -> float:
+        """The rounding margin of the ``dual`` backup: D(λ) = λ + ΣP̲(v − λ)⁺ − ΣP̄(λ − v)⁺
+        adds S + 1 products of d + 1 factors whose sum is at most 1 + max_r ΣP̄ (the upper
+        bounds of a row may sum to more than 1), so the margin of :attr:`rounding_margin`
+        scales with that sum."""
+        tot = None
+        for d in range(self.grid.dim):
+            s = self.upper[d].double().sum(dim=1)[self.rows[d]]
+            tot = s if tot is None else tot * s
+        return self.rounding_margin * (2.0 + float(tot.max()))
+
+    def margin(self, method: str) -> float:
+        """The rounding margin of the ``sort``, ``dual`` or ``product`` backup."""
+        return {"sort": lambda: self.rounding_margin, "dual": lambda: self.dual_margin,
+                "product": lambda: self.product_margin}[method]()
+
+    @property
+    def product_margin(self) -> float:
+        """Bound on the floating-point error of :meth:`robust_columns` for values in [0, 1].
+
+        A step on axis k sums at most n_k products (a GEMM over the whole axis, or W_k
+        gathers), adds the window min or max times c = 1 − ō − ΣP (|c| ≤ 1 + σ̄_k, σ̄_k the
+        largest Σ_w P̄ of an axis-row) and takes a max: its own error is at most
+        8·(n_k + W_k + 8)·(2 + σ̄_k)·u. An error δ in its inputs moves D(min) by at most
+        (ΣP̲ + c_lo)·δ ≤ δ and D(max) by (ΣP̄ + |c_hi|)·δ ≤ (1 + 2σ̄_k)·δ. The window-box gather
+        of the axes left adds 8·(S_box + 8)·(2 + σ̄_box)·u the same way. Subtracted from every
+        backup, so rounding cannot overstate a bound.
+        """
+        u = torch.finfo(self.dtype).eps / 2.0
+        plan = self.plan()
+        total = 0.0
+        for st in plan.steps:
+            k = st.axis
+            sig = float(self.upper[k].double().sum(dim=1).max())
+            total = total * (1 + 2 * sig) + 8 * (self.grid.cells[k] + st.window + 8) \
+                * (2 + sig) * u
+        if plan.box is not None:
+            sig = math.prod(float(self.upper[d].double().sum(dim=1).max())
+                            for d in plan.box.axes)
+            total = total * (1 + 2 * sig) + 8 * (plan.box.size + 8) * (2 + sig) * u
+        return total
+
+    def row_successors(self, r: torch.Tensor):
+        """The explicit rows r [C]: (flat cell index [C, S], P̲ [C, S], P̄ [C, S])."""
+        cells = self.grid.cells
+        C = r.shape[0]
+        idx = torch.zeros(C, 1, dtype=torch.long, device=self.device)
+        lo = torch.ones(C, 1, dtype=self.dtype, device=self.device)
+        hi = torch.ones(C, 1, dtype=self.dtype, device=self.device)
+        for d in range(self.grid.dim):
+            a = self.rows[d][r]
+            W = self.lower[d].shape[1]
+            col = self.starts[d][a][:, None] + torch.arange(W, device=self.device)
+            idx = (idx[:, :, None] * cells[d] + col[:, None, :]).reshape(C, -1)
+            lo = (lo[:, :, None] * self.lower[d][a][:, None, :]).reshape(C, -1)
+            hi = (hi[:, :, None] * self.upper[d][a][:, None, :]).reshape(C, -1)
+        return idx, lo, hi
+
+    def contract(self, values: torch.Tensor, which: str, *,
+                 budget: Optional[int] = None) -> torch.Tensor:
+        """Σ_j P(j | r) values[l, j] for every row with P = P̲ (``lower``) or P̄ (``upper``).
+
+        Args:
+            values: [L, N]. Returns: [L, U·N].
+        """
+        return self.contract_tuples(values, which, budget=budget)[:, self.tuple_ids]
+
+    def contract_tuples(self, values: torch.Tensor, which: str, *,
+                        budget: Optional[int] = None) -> torch.Tensor:
+        """:meth:`contract` per distinct tuple of axis-rows, [L, G]; row r is column
+        ``tuple_ids[r]`` (rows with equal tuples have equal bounds)."""
+        return self.contract_columns(values.T.contiguous(), which, budget=budget).T
+
+    def contract_columns(self, values: torch.Tensor, which: str, *,
+                         budget: Optional[int] = None) -> torch.Tensor:
+        """Σ_j ∏_d F_d(j_d | r) values[j, l] per distinct tuple of axis-rows: [N, L] → [G, L].
+
+        The contraction follows :meth:`plan`: first axis by axis over tuples of axis-rows
+        (each step gathers only the W_k cells of the window, never the whole axis), then, for
+        the axes left, one gather of the window box per distinct tuple. Columns (the L value
+        vectors) are processed in chunks that fit ``budget`` bytes (None: all at once).
+        """
+        plan = self.plan()
+        F = self.lower if which == "lower" else self.upper
+        return _column_chunks(values, plan.groups, plan.bytes_per_column, budget,
+                              lambda v: self._contract_block(v, F, plan))
+
+    def _contract_block(self, values: torch.Tensor, F: List[torch.Tensor],
+                        plan: ContractionPlan):
+        cells = list(self.grid.cells)
+        Lc = values.shape[1]
+        T = values.reshape(*cells, 1, Lc)  # [remaining axes..., G = 1, L]
+        rem = list(range(self.grid.dim))
+        for st in plan.steps:
+            T = self._step(T, st, F is self.upper, rem)
+            rem.remove(st.axis)
+        if plan.box is None:
+            return T.reshape(-1, Lc)
+        box = plan.box
+        flat = T.reshape(-1, Lc)  # [∏ n_rem · G_t, L]
+        G = box.heads.shape[0]
+        S = box.size
+        out = flat.new_empty(G, Lc)
+        step = max(1, STEP_BLOCK // max(1, S * max(Lc, 8)))
+        for s in range(0, G, step):
+            e = min(G, s + step)
+            idx, (fac,) = self._box_rows(box, (F,), s, e)  # [c, S]
+            torch.bmm(fac[:, None, :], flat[idx], out=out[s:e, None])
+        return out
+
+    def _step(self, T: torch.Tensor, st: AxisStep, upper: bool, rem: List[int]) -> torch.Tensor:
+        """One contraction step of :meth:`plan` along axis ``st.axis`` with the lower or upper
+        factors: [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
+        F = self.upper if upper else self.lower
+        k = st.axis
+        pos = rem.index(k)
+        Lc = T.shape[-1]
+        heads, first, W = st.heads, st.first, st.window
+        Gn = heads.shape[0]
+        if st.gemm:  # most pairs used: one GEMM over the whole axis
+            lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
+            n_k, G = T.shape[pos], T.shape[-2]
+            D = self.dense_axis(k, upper)  # [R_k, n_k]
+            full = D @ T.movedim(pos, 0).reshape(n_k, -1)  # [R_k, P·G·L]
+            return _dense_outputs(full, st, lead, G, Lc)
+        T = T.movedim(pos, -3)  # [..., n_k, G, L]
+        lead = T.shape[:-3]
+        n_k, G = T.shape[-3], T.shape[-2]
+        T = T.reshape(-1, n_k * G, Lc)
+        out = T.new_empty(T.shape[0], Gn, Lc)
+        step = max(1, STEP_BLOCK // max(1, T.shape[0] * Lc))
+        for s in range(0, Gn, step):
+            e = min(Gn, s + step)
+            o = out[:, s:e]
+            f = F[k][heads[s:e]]  # [c, W]: per block, not [G', W] at once
+            col = first[s:e]  # window cell w of output g sits at first[g] + w·G
+            torch.mul(T.index_select(1, col), f[None, :, 0, None], out=o)
+            for w in range(1, W):  # [P, c, L] row gathers and one fused multiply-add each
+                o.addcmul_(T.index_select(1, col + w * G), f[None, :, w, None])
+        return out.reshape(*lead, Gn, Lc)
+
+    def axis_outside(self, d: int) -> torch.Tensor:
+        """[R_d] ō_d: an upper bound of the mass that falls outside axis-row a's window along
+        axis d (beyond the grid, in the tails, or in a lumped slab) for every mean in its
+        range: the stored bound 1 − P̲_R,d (+ lumped mass) of
+        :func:`~ssr_torch.imdp.bounds.imdp_bounds`, else the sound fallback 1 − Σ_w P̲_d (the outside mass is 1 − Σ_w p_w ≤ 1 − Σ_w P̲_w)."""
+        if self.axis_out_upper is not None:
+            return self.axis_out_upper[d]
+        low = self.lower[d].double()
+        eps = torch.finfo(torch.float64).eps
+        return (1.0 - low.sum(dim=1) + (low.shape[1] + 4) * eps).clamp_(0.0, 1.0).to(self.dtype)
+
+    def robust_columns(self, values: torch.Tensor, *, levels: int = 2,
+                       budget: Optional[int] = None) -> torch.Tensor:
+        """A lower bound of the robust expectation over the *product* ambiguity set, per
+        distinct tuple of axis-rows: [N, L] → [G, L] (row r is column ``tuple_ids[r]``).
+
+        The true successor distribution of row (n, u) is ∏_d p_d with each p_d in its axis
+        polytope P_d = {P̲_d ≤ p_d ≤ P̄_d, p_d(outside) ≤ ō_d, Σ = 1} (diagonal Σ: the axes
+        are independent given the mean, and the mean ranges over a box). Following the plan's
+        axis order, each step replaces the values along axis k by a lower bound of the 1-D
+        robust expectation min_{p ∈ P_k} Σ_w p_w x_w (the outside has value 0):
+
+            D(λ) = λ (1 − ō) + Σ_w [P̲_w (x_w − λ)⁺ − P̄_w (λ − x_w)⁺]  ≤  min_p p·x   (λ ≥ 0)
+
+        at λ = min and λ = max of x over the row's window, where D is linear:
+        D(min) = Σ P̲ x + min·(1 − ō − Σ P̲), D(max) = Σ P̄ x + max·(1 − ō − Σ P̄) (the step's
+        linear contractions, GEMM or gathers, plus a sliding-window min/max), and, with
+        ``levels`` K > 2, at K − 2 levels evenly spaced between the min and max of x along
+        the axis (per column of the step: the other axes, tuples and value vectors), two
+        contractions of (x − λ)⁺ and (λ − x)⁺ each; the optimal λ is one of the window's values,
+        so K ≥ n_k would be exact. The axes left to the plan's window-box gather are bounded
+        jointly the same way over the box (levels between the box's min and max).
+
+        The min over a product is ≥ the nested mins (the inner minimiser may differ per outer
+        cell), so the result is below the product set's minimum; every product distribution
+        also lies in the joint interval polytope of :meth:`contract`, whose minimum is
+        therefore not higher than the product set's. The bound is sound, and in practice
+        tighter than the ``dual`` levels (issue 14: linear case 150², S mean 0.932 against
+        0.883 for 16 levels).
+        """
+        if levels < 2:
+            raise InputError("abstraction.imdp_levels", f"must be ≥ 2 for the product backup, "
+                             f"got {levels}")
+        plan = self.plan()
+        return _column_chunks(values, plan.groups,
+                              (3 + 4 * (levels - 2)) * plan.bytes_per_column, budget,
+                              lambda v: self._robust_block(v, plan, levels))
+
+    def _stamp(self, d: int) -> tuple:
+        """Identity and in-place version of axis d's factors and ō: a cached derivative of a
+        kernel whose tensors were replaced or changed is not reused."""
+        ts = [self.lower[d], self.upper[d]]
+        if self.axis_out_upper is not None:
+            ts.append(self.axis_out_upper[d])
+        return tuple((id(t), t._version) for t in ts)
+
+    def _robust_coefficients(self, k: int) -> tuple:
+        """[R_k] c_lo = 1 − ō − Σ_w P̲, c_hi = 1 − ō − Σ_w P̄ and 1 − ō of axis k's rows
+        (cached)."""
+        key = ("coef", k) + self._stamp(k)
+        if key not in self._cache:
+            keep = 1.0 - self.axis_outside(k)
+            self._cache[key] = (keep - self.lower[k].sum(dim=1),
+                                keep - self.upper[k].sum(dim=1), keep)
+        return self._cache[key]
+
+    def _robust_step(self, T: torch.Tensor, st: AxisStep, rem: List[int], levels: int = 2
+                     ) -> torch.Tensor:
+        """One step of :meth:`robust_columns` along axis ``st.axis``: max(D(min), D(max))
+        per output, [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
+        k = st.axis
+        pos = rem.index(k)
+        Lc, G = T.shape[-1], T.shape[-2]
+        W, heads = st.window, st.heads
+        c_lo, c_hi, _ = self._robust_coefficients(k)
+        if st.gemm:  # GEMMs over the whole axis, extremes by window start
+            lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
+            n_k = T.shape[pos]
+            X = T.movedim(pos, 0).reshape(n_k, -1)  # [n_k, P·G·L]
+            starts = self.starts[k]
+            R = starts.shape[0]
+            ab = self.dense_axis(k, None) @ X  # [2 R_k, P·G·L]: lower, then upper factors
+            a, b = ab[:R], ab[R:]
+            a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, starts),
+                       c_lo[:, None])
+            b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, starts),
+                       c_hi[:, None])
+            full = torch.maximum(a, b, out=a)
+            del b, ab
+            return self._interior_levels(_dense_outputs(full, st, lead, G, Lc), T, st, rem,
+                                         levels)
+        X = T.movedim(pos, -3)
+        lead = X.shape[:-3]
+        n_k = X.shape[-3]
+        X = X.reshape(-1, n_k, G * Lc)  # [P, n_k, G·L]
+        first = st.first  # window start · G + tail, into the flattened (n_k, G)
+        lo_x = _sliding(X, W, largest=False).reshape(X.shape[0], -1, Lc).index_select(1, first)
+        hi_x = _sliding(X, W, largest=True).reshape(X.shape[0], -1, Lc).index_select(1, first)
+        del X
+        a = self._step(T, st, False, rem)
+        new_shape = a.shape
+        a = a.reshape(lo_x.shape).addcmul_(lo_x, c_lo[heads][None, :, None])
+        b = self._step(T, st, True, rem).reshape(hi_x.shape).addcmul_(hi_x,
+                                                                      c_hi[heads][None, :, None])
+        out = torch.maximum(a, b, out=a).reshape(new_shape)
+        return self._interior_levels(out, T, st, rem, levels)
+
+    def _interior_levels(self, out: torch.Tensor, T: torch.Tensor, st: AxisStep, rem: List[int],
+                         levels: int) -> torch.Tensor:
+        """max(out, D(λ_i)) for the K − 2 levels λ_i evenly spaced (strictly) between the min
+        and max of T along the step's axis, per column; out [lead..., G', L]."""
+        if levels <= 2:
+            return out
+        k = st.axis
+        pos = rem.index(k)
+        Lc, G = T.shape[-1], T.shape[-2]
+        lo, hi = T.amin(dim=pos, keepdim=True), T.amax(dim=pos, keepdim=True)
+        t = torch.linspace(0.0, 1.0, levels, dtype=T.dtype, device=T.device)[1:-1]
+        lam = lo[..., None] + (hi - lo)[..., None] * t  # [..., 1 (axis k), ..., G, L, K − 2]
+        A = (T[..., None] - lam).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
+        D = self._step(A, st, False, rem)  # [lead..., G', L·(K − 2)]
+        del A
+        B = (lam - T[..., None]).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
+        D -= self._step(B, st, True, rem)
+        del B
+        heads, tails = st.heads, st.first % G  # output g' ↔ (axis-row, tuple before)
+        lam_out = lam.squeeze(pos).reshape(-1, G, Lc * (levels - 2)).index_select(1, tails)
+        keep = self._robust_coefficients(k)[2][heads]
+        D = D.reshape(lam_out.shape).addcmul_(lam_out, keep[None, :, None])
+        best = D.reshape(*out.shape, levels - 2).amax(dim=-1)
+        return torch.maximum(out, best, out=out)
+
+    def _robust_block(self, values: torch.Tensor, plan: ContractionPlan, levels: int
+                      ) -> torch.Tensor:
+        cells = list(self.grid.cells)
+        Lc = values.shape[1]
+        T = values.reshape(*cells, 1, Lc)
+        rem = list(range(self.grid.dim))
+        for st in plan.steps:
+            T = self._robust_step(T, st, rem, levels)
+            rem.remove(st.axis)
+        if plan.box is None:
+            return T.reshape(-1, Lc)
+        box = plan.box
+        flat = T.reshape(-1, Lc)
+        G = box.heads.shape[0]
+        S = box.size
+        out = flat.new_empty(G, Lc)
+        outside = [self.axis_outside(d) for d in box.axes]
+        Ki = max(0, levels - 2)
+        t = torch.linspace(0.0, 1.0, levels, dtype=flat.dtype, device=flat.device)[1:-1]
+        step = max(1, STEP_BLOCK // max(1, S * max(Lc * (1 + 2 * Ki), 8)))
+        for s in range(0, G, step):
+            e = min(G, s + step)
+            idx, (f_lo, f_hi) = self._box_rows(box, (self.lower, self.upper), s, e)  # [c, S]
+            x = flat[idx]  # [c, S, L]
+            inside = torch.ones(e - s, dtype=flat.dtype, device=flat.device)
+            for i, o in enumerate(outside):  # window-box mass ≥ ∏_d (1 − ō_d)
+                inside = inside * (1.0 - o[box.heads[s:e, i]])
+            c_lo = (inside - f_lo.sum(dim=1))[:, None]
+            c_hi = (inside - f_hi.sum(dim=1))[:, None]
+            x_lo, x_hi = x.amin(dim=1), x.amax(dim=1)  # [c, L]
+            a = torch.bmm(f_lo[:, None, :], x)[:, 0].addcmul_(x_lo, c_lo)
+            b = torch.bmm(f_hi[:, None, :], x)[:, 0].addcmul_(x_hi, c_hi)
+            best = torch.maximum(a, b, out=a)
+            if Ki:  # interior levels between the box's min and max, per tuple
+                lam = x_lo[:, :, None] + (x_hi - x_lo)[:, :, None] * t  # [c, L, Ki]
+                A = (x[..., None] - lam[:, None]).clamp_(min=0.0).reshape(e - s, S, -1)
+                D = torch.bmm(f_lo[:, None, :], A)[:, 0]
+                del A
+                B = (lam[:, None] - x[..., None]).clamp_(min=0.0).reshape(e - s, S, -1)
+                D -= torch.bmm(f_hi[:, None, :], B)[:, 0]
+                del B
+                D = D.reshape(lam.shape).addcmul_(lam, inside[:, None, None])
+                best = torch.maximum(best, D.amax(dim=2), out=best)
+            out[s:e] = best
+        return out
+
+    def _box_rows(self, box: BoxGather, Fs: Sequence[List[torch.Tensor]], s: int, e: int):
+        """(flat index [c, S], [factor product [c, S] of each of ``Fs``]) of the window boxes
+        of tuples s..e (``Fs``: e.g. (lower,) or (lower, upper))."""
+        heads = box.heads[s:e]  # [c, len(axes) + 1]: axis-rows, then the tuple index g_t
+        c = heads.shape[0]
+        idx = heads[:, -1:].clone()
+        facs = [torch.ones(c, 1, dtype=F[0].dtype, device=F[0].device) for F in Fs]
+        # the flat layout of T: remaining axes in order, then G_t
+        G_t = box.groups_before
+        for i, d in enumerate(box.axes):
+            stride = G_t * math.prod(self.grid.cells[a] for a in box.axes[i + 1:])
+            a = heads[:, i]
+            W = Fs[0][d].shape[1]
+            col = self.starts[d][a][:, None] + torch.arange(W, device=a.device)
+            idx = (idx[:, :, None] + (col * stride)[:, None, :]).reshape(c, -1)
+            facs = [(f[:, :, None] * F[d][a][:, None, :]).reshape(c, -1)
+                    for f, F in zip(facs, Fs)]
+        return idx, facs
+
+    def dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
+        """[R_d, n_d] the lower (``upper`` False) or upper factors of axis d scattered into the
+        whole axis (zeros elsewhere), or both stacked [2 R_d, n_d] (``upper`` None); cached up
+        to :data:`DENSE_CACHE` elements."""
+        key = ("dense", d, upper) + self._stamp(d)
+        if key in self._cache:
+            return self._cache[key]
+        D = self._dense_axis(d, upper)
+        if D.numel() <= DENSE_CACHE:
+            self._cache[key] = D
+        return D
+
+    def _dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
+        if upper is None:  # both, stacked: [2 R_d, n_d]
+            return torch.cat([self._dense_axis(d, False), self._dense_axis(d, True)])
+        F = self.upper[d] if upper else self.lower[d]
+        R, W = F.shape
+        out = torch.zeros(R, self.grid.cells[d], dtype=F.dtype, device=F.device)
+        col = self.starts[d][:, None] + torch.arange(W, device=F.device)
+        return out.scatter_(1, col, F)
+
+    @property
+    def tuple_ids(self) -> torch.Tensor:
+        """[U·N] the column of each row in :meth:`contract_tuples`."""
+        return self.plan().ids
+
+    def plan(self, split: Optional[int] = None) -> ContractionPlan:
+        """The contraction order of :meth:`contract_columns` (:func:`contraction_plan`,
+        computed once, cached).
+
+        Args:
+            split: force this many axis steps (0…d) instead of the cheapest (for tests); such
+                a plan is returned, not cached.
+        """
+        if self._plan is not None and split is None:
+            return self._plan
+        plan = contraction_plan(self, split)
+        if split is None:
+            self._plan = plan
+        return plan
+
+
+def _dense_outputs(full: torch.Tensor, st: AxisStep, lead: tuple, G: int, L: int
+                   ) -> torch.Tensor:
+    """A dense step's GEMM output [R_k, P·G·L] (rows: axis-rows; columns: the other axes left,
+    the tuples so far, the value vectors) as the step's outputs [*lead, G', L] (the used
+    (axis-row, tuple) pairs, in the plan's order a·G + g)."""
+    P = math.prod(lead)
+    full = full.reshape(-1, P, G, L).transpose(0, 1).reshape(P, -1, L)
+    out = full if st.pairs is None else full.index_select(1, st.pairs)
+    return out.reshape(*lead, st.heads.shape[0], L)
+
+
+def _column_chunks(values: torch.Tensor, groups: int, per_col: int, budget: Optional[int],
+                   block: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """block(values) [N, L] → [groups, L], the L columns in chunks of ``budget`` bytes (None:
+    all at once) at ``per_col`` bytes each."""
+    L = values.shape[1]
+    cols = L if budget is None else max(1, min(L, int(budget) // max(1, per_col)))
+    if cols >= L:
+        return block(values)
+    out = values.new_empty(groups, L)
+    for c0 in range(0, L, cols):
+        out[:, c0:c0 + cols] = block(values[:, c0:c0 + cols])
+    return out
+
+
+def _sliding(X: torch.Tensor, W: int, largest: bool) -> torch.Tensor:
+    """[P, n, C] → [P, n − W + 1, C]: the min (or max) of X[:, s:s + W] for every start s.
+
+    By doubling: the extremes of windows of width w give those of width 2w in one elementwise
+    pass, and a window of width W (w ≤ W < 2w) is the union of two of width w, so about
+    log2(W) + 1 passes (no [P, n, W, C] temporary)."""
+    n = X.shape[1]
+    pick = torch.maximum if largest else torch.minimum
+    m, w = X, 1
+    while 2 * w <= W:
+        m = pick(m[:, :m.shape[1] - w], m[:, w:])  # width 2w, length n − 2w + 1
+        w *= 2
+    if w == W:
+        return m
+    L = n - W + 1
+    return pick(m[:, :L], m[:, W - w:W - w + L])
+

@@ -1,0 +1,191 @@
+"""The IMDP route's entry point (DESIGN §10): bounds, exact cell labels, DFA and robust value
+iteration in one call (:func:`synthesize_imdp`), its result (:class:`ImdpSynthesis`) and the
+abstraction alone (:func:`imdp_abstraction`). The best of an SSR and an IMDP bound per cell is
+:class:`ssr_torch.Best`.
+
+Labels are exact on cells (:mod:`ssr_torch.spec.cells`: a cell has p only if all of it lies in
+p's region, lacks p only if it misses the region, otherwise both letters are possible): on open
+cells for successors, on the cells as ``Grid.locate`` assigns points for the initial state (an
+x0 on a region's edge). δ = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Dict, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..grid import Grid, input_levels
+from ..memory import stage
+from ..spec import spec_dfa
+from ..spec.cells import cell_status as spec_cell_status
+from ..spec.cells import cell_successors
+from ..synthesis import ValueIterationResult
+from .backups import BackupPlan, plan_backup
+from .bounds import check_bounds_memory, bounds_bytes, imdp_bounds
+from .iteration import imdp_value_iteration
+from .kernel import IntervalKernel
+
+__all__ = ["ImdpSynthesis", "synthesize_imdp", "imdp_abstraction",
+           "cell_status", "imdp_successors", "initial_successors"]
+
+log = logging.getLogger("ssr_torch")
+
+
+def cell_status(system, grid: Grid, regions: Mapping, aps: Sequence[str], *,
+                initial: bool = False) -> torch.Tensor:
+    """:func:`ssr_torch.spec.cells.cell_status` with the system's output map C: the exact status
+    of every AP on every cell, Int8Tensor [k, N]."""
+    return spec_cell_status(system.C, grid, regions, aps, initial=initial)
+
+
+def imdp_successors(system, grid: Grid, regions: Mapping, dfa) -> torch.Tensor:
+    """τ̄ on open cells, for successors, [Q, Q, N] bool
+    (:func:`ssr_torch.spec.cells.cell_successors` with the system's output map C)."""
+    return cell_successors(system.C, grid, regions, dfa)
+
+
+def initial_successors(system, grid: Grid, regions: Mapping, dfa) -> torch.Tensor:
+    """τ̄(q0, ·) for the initial state, [Q, N] bool, on the cells as ``Grid.locate`` assigns
+    points (:func:`ssr_torch.spec.cells.cell_successors` with ``initial=True``)."""
+    return cell_successors(system.C, grid, regions, dfa, initial=True)
+
+
+@dataclass
+class ImdpSynthesis:
+    """The IMDP certificate: abstraction, DFA product and solution.
+
+    Attributes:
+        system, grid: the plant and the grid.
+        inputs: [U, m] the finite inputs.
+        kernel: the :class:`IntervalKernel`.
+        dfa: the specification automaton; successors: [Q, Q, N] its τ̄ from the exact labels
+            of open cells; initial_successors: [Q, N] τ̄(q0, ·) from those of the cells as
+            ``Grid.locate`` assigns points (edges included).
+        seconds: wall-clock seconds per stage.
+        peaks: the process's peak resident bytes at the end of each stage
+            (:func:`ssr_torch.memory.stage`).
+        plan: the value iteration's :class:`BackupPlan` (None before it ran).
+        estimate_bytes: the route's estimated peak, the larger of the bounds'
+            (:func:`bounds_bytes`) and the iteration's plan.
+        solution: a :class:`ssr_torch.synthesis.ValueIterationResult` with batch B = 1 (None
+            for the abstraction alone, :func:`imdp_abstraction`):
+            value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
+            satisfaction [1, N].
+        satisfaction_map: [*grid.cells] numpy, the certified lower bound per initial cell.
+        method: the backup used (``sort`` exact O-maximisation, ``dual`` or ``product``).
+        levels: the levels of the ``dual`` backup, or those the ``product`` iteration ended
+            with (``solution.levels``).
+    """
+
+    system: object
+    grid: Grid
+    inputs: np.ndarray
+    kernel: IntervalKernel
+    dfa: object
+    successors: torch.Tensor
+    solution: Optional[ValueIterationResult]
+    method: str
+    seconds: Dict[str, float] = field(default_factory=dict)
+    levels: int = 16
+    initial_successors: Optional[torch.Tensor] = None
+    peaks: Dict[str, int] = field(default_factory=dict)
+    plan: Optional[BackupPlan] = None
+    estimate_bytes: Optional[int] = None
+
+    @property
+    def satisfaction_map(self) -> np.ndarray:
+        return self.solution.satisfaction[0].cpu().double().numpy().reshape(self.grid.cells)
+
+
+def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
+                    inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
+                    tol: float = 1e-6, max_iter: int = 10_000, method: str = "auto",
+                    levels: int = 16, window_mass: float = 1e-9,
+                    dtype: torch.dtype = torch.float64, device=None,
+                    progress: Optional[bool] = None, callback=None,
+                    memory_budget: Optional[int] = None, lump: bool = False,
+                    mean_quantum=0.0, time_budget: Optional[float] = None) -> ImdpSynthesis:
+    """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
+
+    Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
+    ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device,
+    lump, mean_quantum)
+    and :func:`imdp_value_iteration` (tol, max_iter, method, levels, progress, callback,
+    time_budget, memory_budget: bytes, None for 3/4 of the available memory; ``method="auto"`` picks the
+    cheaper backup by :func:`plan_backup`).
+
+    Args:
+        system: the plant (diagonal Σ; a nonlinear f must run on intervals).
+        grid: the state grid.
+        formula: the scLTL specification.
+        regions: name → region.
+    Returns:
+        an :class:`ImdpSynthesis`.
+    """
+    ab = imdp_abstraction(system, grid, formula, regions, inputs_per_axis=inputs_per_axis,
+                          inputs=inputs, window_mass=window_mass, dtype=dtype, device=device,
+                          lump=lump, mean_quantum=mean_quantum, memory_budget=memory_budget)
+    seconds, peaks = dict(ab.seconds), dict(ab.peaks)
+    dfa = ab.dfa
+    acc = torch.tensor(dfa.accepting)
+    plan = plan_backup(ab.kernel, dfa.n_active, method=method, levels=levels,
+                       memory_budget=memory_budget)
+    chosen = plan.method
+    with stage("value_iteration", seconds, peaks, log,
+               f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "
+               f"{dfa.n_active} active DFA states, windows {list(ab.kernel.window)} "
+               f"({ab.kernel.successors_per_row} successors a row); backup {chosen}, "
+               f"planned {plan.bytes / 2**30:.2f} GiB"):
+        sol = imdp_value_iteration(ab.kernel, ab.successors, acc, initial=dfa.initial,
+                                   sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
+                                   levels=levels, progress=progress, callback=callback,
+                                   memory_budget=memory_budget, time_budget=time_budget,
+                                   initial_successors=ab.initial_successors)
+    log.info("interval MDP: %d sweeps in %.1f s (%.3g s a sweep), residual %.2e%s",
+             sol.iterations, seconds["value_iteration"],
+             seconds["value_iteration"] / max(1, sol.iterations), sol.residual,
+             ", interrupted" if sol.interrupted else "")
+    return dataclasses.replace(ab, solution=sol, method=chosen, seconds=seconds,
+                               levels=sol.levels or int(levels), peaks=peaks, plan=plan,
+                               estimate_bytes=max(plan.bytes, bounds_bytes(
+                                   ab.kernel.n_inputs, ab.kernel.n_cells, grid.dim)))
+
+
+def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
+                     inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
+                     window_mass: float = 1e-9, dtype: torch.dtype = torch.float64,
+                     device=None, lump: bool = False, mean_quantum=0.0,
+                     method: str = "auto", levels: int = 16,
+                     memory_budget: Optional[int] = None) -> ImdpSynthesis:
+    """The IMDP of :func:`synthesize_imdp` without its value iteration (``solution`` None):
+    what the H-step bound of a saved controller needs (``ssr-validate``).
+
+    Args: as :func:`synthesize_imdp` (system, grid, formula, regions, inputs_per_axis,
+        inputs, window_mass, dtype, device, lump, mean_quantum); method, levels: the backup
+        the certificate was computed with (its result.json's ``imdp_method``, ``imdp_levels``);
+        memory_budget: bytes (None: 3/4 of the available memory) that the transition bounds
+        must fit, checked before they are computed.
+    """
+    seconds: Dict[str, float] = {}
+    peaks: Dict[str, int] = {}
+    dfa = spec_dfa(formula, regions)
+    U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
+        else np.asarray(inputs, dtype=np.float64)
+    with stage("spec_labels", seconds, peaks, log,
+               f"interval MDP: exact cell letters of {grid.n_cells} cells"):
+        succ = imdp_successors(system, grid, regions, dfa)
+        first = initial_successors(system, grid, regions, dfa)
+    need = check_bounds_memory(len(U), grid.n_cells, grid.dim, memory_budget)
+    with stage("bounds", seconds, peaks, log,
+               f"interval MDP: transition bounds of {grid.n_cells} cells × {len(U)} inputs, "
+               f"about {need / 2**30:.2f} GiB"):
+        kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype,
+                             device=device, lump=lump, mean_quantum=mean_quantum)
+    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, method, seconds,
+                         levels=int(levels), initial_successors=first, peaks=peaks)

@@ -1,0 +1,77 @@
+"""What a user asks to certify, once, for every certificate (DESIGN §1).
+
+A :class:`Problem` holds the system M(θ) with its uncertainty set (or several sets solved
+together), the grid of the state space, the specification over named regions and the abstract
+inputs. :func:`ssr_torch.synthesize` takes one with a certificate method (``SSR``, ``IMDP`` or
+``Best``); ``ssr_torch.app`` builds one from a composed configuration
+(:func:`ssr_torch.builders.problem_from_config`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping, Optional, Sequence
+
+from .errors import InputError
+from .grid import Grid
+
+__all__ = ["Problem"]
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A certification problem: the same for the SSR, the interval-MDP and the best-of
+    certificate.
+
+    Attributes:
+        system: the plant, a :class:`ssr_torch.LinearParametricSystem` or
+            :class:`ssr_torch.NonlinearParametricSystem`; its ``theta_set`` is Θ unless
+            ``theta_sets`` is given.
+        grid: the :class:`ssr_torch.Grid` of the state space (mass that leaves it fails).
+        formula: the co-safe LTL specification (bounded operators included, DESIGN §5, §9).
+        regions: atom name → :class:`ssr_torch.Box` or :class:`ssr_torch.Polytope` in the
+            output space y = C x (:func:`ssr_torch.make_regions`).
+        inputs_per_axis: levels of the finite input set Ũ per input axis (one, or one per axis).
+        theta_sets: several uncertainty sets certified together (a sweep over Θ radii, the
+            confidence levels of a learned Θ̂), one certificate each; None: ``system.theta_set``.
+        provenance: per set, where Θ came from (:func:`ssr_torch.learn.confidence_record`), or
+            None; it goes into each certificate's ``summary()``.
+        name: the label of the system in results (default: the system's own name).
+    """
+
+    system: Any
+    grid: Grid
+    formula: str
+    regions: Mapping
+    inputs_per_axis: Any = 3
+    theta_sets: Optional[Sequence] = None
+    provenance: Optional[Sequence] = None
+    name: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        # the routes check the rest (grid axes, a region per atom) with the config's field names
+        if not isinstance(self.grid, Grid):
+            raise InputError("grid", f"must be an ssr_torch.Grid, got {type(self.grid).__name__}")
+        if self.theta_sets is not None:
+            object.__setattr__(self, "theta_sets", tuple(self.theta_sets))
+            if not self.theta_sets:
+                raise InputError("theta_sets", "is empty (None: the system's Θ)")
+        if self.provenance is not None and len(self.provenance) != len(self.sets):
+            raise InputError("provenance", f"has {len(self.provenance)} records for "
+                             f"{len(self.sets)} uncertainty sets")
+        if self.name is None:
+            object.__setattr__(self, "name", getattr(self.system, "name", None) or "system")
+
+    @property
+    def sets(self) -> tuple:
+        """The uncertainty sets certified, one certificate each."""
+        return tuple(self.theta_sets) if self.theta_sets is not None else (self.system.theta_set,)
+
+    def plant(self, b: int = 0):
+        """The system with Θ = ``sets[b]``: what the b-th certificate holds for, and what its
+        Monte Carlo check simulates."""
+        sets = self.sets
+        if self.theta_sets is None:
+            return self.system
+        return dataclasses.replace(self.system, theta_set=sets[b])

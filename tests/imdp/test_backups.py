@@ -1,0 +1,153 @@
+"""The robust backups and their memory plan (:mod:`ssr_torch.imdp.backups`): O-maximisation
+against an LP and vertex enumeration, the dual levels, a backup iteration against an LP per row."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import linprog
+
+from ssr_torch.grid import input_levels
+from ssr_torch.errors import InputError
+from ssr_torch.imdp import (imdp_bounds, imdp_successors, imdp_value_iteration, o_maximise,
+                            plan_backup, synthesize_imdp)
+from ssr_torch.spec import spec_dfa
+
+from imdp_cases import chain3_case, coupled3_case, linear_case
+
+
+def lp_minimum(v, lo, hi, olo, ohi):
+    c = np.concatenate([v, [0.0]])
+    res = linprog(c, A_eq=np.ones((1, len(c))), b_eq=[1.0],
+                  bounds=list(zip(np.r_[lo, olo], np.r_[hi, ohi])), method="highs")
+    assert res.status == 0
+    return res.fun
+
+
+def test_o_maximise_against_lp():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        S = int(rng.integers(1, 9))
+        p = rng.dirichlet(np.ones(S + 1))  # a feasible point: bounds around it
+        lo = np.clip(p[:-1] - rng.uniform(0, 0.3, S), 0, 1)
+        hi = np.clip(p[:-1] + rng.uniform(0, 0.3, S), 0, 1)
+        olo, ohi = max(0.0, p[-1] - rng.uniform(0, 0.2)), min(1.0, p[-1] + rng.uniform(0, 0.2))
+        v = rng.uniform(0, 1, S)
+        v[rng.uniform(size=S) < 0.2] = 0.0  # ties with the outside state
+        got = o_maximise(torch.tensor(v)[None, None], torch.tensor(lo)[None],
+                         torch.tensor(hi)[None], torch.tensor([olo]), torch.tensor([ohi]))
+        assert abs(float(got) - lp_minimum(v, lo, hi, olo, ohi)) < 1e-9
+
+
+def test_o_maximise_against_vertex_enumeration():
+    """Brute force: the minimum of a linear function over {P̲ ≤ p ≤ P̄, Σp = 1} is at a vertex,
+    where all but one coordinate sit at a bound."""
+    import itertools
+
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        S = 4
+        p = rng.dirichlet(np.ones(S + 1))
+        lo = np.clip(p - rng.uniform(0, 0.4, S + 1), 0, 1)
+        hi = np.clip(p + rng.uniform(0, 0.4, S + 1), 0, 1)
+        v = np.r_[rng.uniform(0, 1, S), 0.0]  # the last one is the outside state
+        best = np.inf
+        for free in range(S + 1):
+            others = [i for i in range(S + 1) if i != free]
+            for pick in itertools.product((0, 1), repeat=S):
+                q = np.empty(S + 1)
+                q[others] = np.where(np.array(pick) == 0, lo[others], hi[others])
+                q[free] = 1.0 - q[others].sum()
+                if lo[free] - 1e-12 <= q[free] <= hi[free] + 1e-12:
+                    best = min(best, float(q @ v))
+        got = o_maximise(torch.tensor(v[:S])[None, None], torch.tensor(lo[:S])[None],
+                         torch.tensor(hi[:S])[None], torch.tensor(lo[S:]), torch.tensor(hi[S:]))
+        assert abs(float(got) - best) < 1e-9
+
+
+@pytest.mark.slow
+def test_dual_levels_below_exact_and_tight_with_many_levels():
+    system, grid, f, regions, ipa = linear_case(20)
+    exact = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+                            tol=0, max_iter=15).satisfaction_map
+    few = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="dual",
+                          levels=4, tol=0, max_iter=15).satisfaction_map
+    many = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="dual",
+                           levels=4000, tol=0, max_iter=15).satisfaction_map
+    assert (few <= exact + 1e-12).all() and (many <= exact + 1e-12).all()
+    assert (exact - few).max() > 1e-3  # few levels do lose something
+    assert (exact - many).max() < 1e-3
+
+
+def lp_backup_iteration(kernel, succ, dfa, sweeps):
+    """Robust value iteration with an LP (scipy) per row and DFA state: independent of
+    o_maximise and of the contraction plans."""
+    acc = np.asarray(dfa.accepting)
+    active = [q for q in range(dfa.n_states) if not acc[q] and q != dfa.sink]
+    U, N = kernel.n_inputs, kernel.n_cells
+    idx, lo, hi = (t.numpy() for t in kernel.row_successors(torch.arange(U * N)))
+    olo, ohi = kernel.out_lower.numpy(), kernel.out_upper.numpy()
+    s = succ.numpy()
+    V = np.zeros((dfa.n_states, N))
+    V[acc] = 1.0
+    for _ in range(sweeps):
+        # W(q, j) = min over q' ∈ τ̄(q, j) of max(1_F(q'), V(q', j))
+        Wv = {q: np.min(np.where(s[q], np.maximum(acc[:, None], V), np.inf), axis=0)
+              for q in active}
+        new = V.copy()
+        for q in active:
+            # all-zero rows have minimum 0 (values ≥ 0); every other row is an LP
+            E = np.array([lp_minimum(Wv[q][idx[r]], lo[r], hi[r], olo[r], ohi[r])
+                          if Wv[q][idx[r]].any() else 0.0 for r in range(U * N)]).reshape(U, N)
+            new[q] = np.clip(E.max(axis=0) - kernel.rounding_margin, 0.0, 1.0)
+        V = new
+    return V
+
+
+@pytest.mark.parametrize("make, sweeps", [(lambda: chain3_case(5, cov=0.04), 1),
+                                          (lambda: coupled3_case(4), 2)],
+                         ids=["chain3", "coupled3"])
+def test_3d_backups_against_lp_iteration(make, sweeps):
+    """n = 3: the sort iteration equals an LP-per-row iteration (brute force); the dual one
+    stays below it and is close with many levels."""
+    system, grid, _, regions, ipa = make()
+    dfa = spec_dfa("G[<=2] safe", regions)
+    active = [q for q in range(dfa.n_states) if not dfa.accepting[q] and q != dfa.sink]
+    U = input_levels(system.input_lo, system.input_hi, ipa)
+    k = imdp_bounds(system, grid, U)
+    succ = imdp_successors(system, grid, regions, dfa)
+    acc = torch.tensor(dfa.accepting)
+    want = lp_backup_iteration(k, succ, dfa, sweeps)
+    sort = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
+                                max_iter=sweeps, method="sort").value[0].numpy()
+    assert want[active].max() > 0.1  # not trivial
+    assert np.abs(sort - want).max() < 1e-6  # HiGHS' feasibility tolerance is 1e-7
+    for K, close in ((4, None), (2000, 2e-3)):
+        dual = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
+                                    max_iter=sweeps, method="dual", levels=K).value[0].numpy()
+        assert (dual <= sort + 1e-12).all()
+        if close:
+            assert np.abs(dual - sort).max() < close
+
+
+def test_memory_plan_refuses_before_allocating():
+    system, grid, f, regions, ipa = chain3_case(8)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    with pytest.raises(InputError, match="solver.memory_budget.*GiB"):
+        plan_backup(k, 2, method="dual", memory_budget=10_000)
+    with pytest.raises(InputError, match="solver.memory_budget"):
+        synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+                        memory_budget=10_000)
+    p = plan_backup(k, 2, method="auto", memory_budget=2**30)
+    assert p.method in ("sort", "product") and p.bytes <= 2**30
+
+
+def test_product_memory_plan_counts_the_levels():
+    system, grid, *_ , ipa = linear_case(20)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    few = plan_backup(k, 1, method="product", levels=2, memory_budget=2**30)
+    many = plan_backup(k, 1, method="product", levels=16, memory_budget=2**30)
+    assert many.bytes > few.bytes and many.seconds_product > few.seconds_product
+    with pytest.raises(InputError, match="solver.memory_budget.*product"):
+        plan_backup(k, 1, method="product", memory_budget=10_000)
+    with pytest.raises(InputError, match="imdp_method"):
+        plan_backup(k, 1, method="products")

@@ -1,0 +1,139 @@
+"""The transition bounds of the interval MDP (DESIGN §10, :mod:`ssr_torch.imdp.bounds`): they
+contain sampled true probabilities, also with quantised mean boxes and lumping."""
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch.grid import Grid, input_levels
+from ssr_torch.errors import InputError
+from ssr_torch.imdp import imdp_bounds, synthesize_imdp
+
+from imdp_cases import (chain3_case, coupled3_case, linear_case, sampled_probabilities,
+                        vanderpol_case)
+
+
+def containment_violations(system, grid, kernel, seed=0, n_rows=40, samples=64):
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(kernel.n_inputs * kernel.n_cells, size=n_rows, replace=False)
+    _, lo, hi = kernel.row_successors(torch.as_tensor(rows))
+    bad = 0
+    for k, (P, out) in enumerate(sampled_probabilities(system, grid, kernel, rows, samples, rng)):
+        l, h = lo[k].numpy(), hi[k].numpy()
+        # with kernel.lumped, listed successors with P̲ = 0 are in the outside state (P̄ = 0)
+        gone = (l == 0) & (h == 0) if kernel.lumped else np.zeros(len(l), dtype=bool)
+        lumped = (P * gone[None]).sum(axis=1)
+        listed = np.where(gone[None], 0.0, P)
+        bad += int((listed < l[None]).sum() + (listed > h[None]).sum())
+        o = out + lumped
+        tol = 1e-13  # the test's own rounding of 1 − Σ P
+        bad += int((o < float(kernel.out_lower[rows[k]]) - tol).sum()
+                   + (o > float(kernel.out_upper[rows[k]]) + tol).sum())
+    return bad
+
+
+@pytest.mark.parametrize("case", [linear_case(10), linear_case(40), vanderpol_case(12),
+                                  vanderpol_case(30), chain3_case(), coupled3_case()],
+                         ids=["lin10", "lin40", "vdp12", "vdp30", "chain3", "coupled3"])
+@pytest.mark.parametrize("lump", [False, True], ids=["kept", "lumped"])
+def test_bounds_contain_sampled_probabilities(case, lump):
+    system, grid, _, _, ipa = case
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa), lump=lump)
+    assert containment_violations(system, grid, k) == 0
+    # the bounds are not vacuous: most listed rows have real mass bounds
+    assert float(k.lower[0].sum(dim=1).max()) > 0.3
+
+
+@pytest.mark.parametrize("case, quantum", [(vanderpol_case(30), 1.5), (coupled3_case(), [0.5, 1, 2]),
+                                           (linear_case(40), 3.0)],
+                         ids=["vdp30", "coupled3", "lin40"])
+def test_quantised_mean_boxes_contain_sampled_probabilities(case, quantum):
+    """Mean boxes widened to a lattice (abstraction.imdp_mean_quantum) still give bounds that
+    contain the true transition probabilities, and rows then share axis-rows."""
+    system, grid, _, _, ipa = case
+    inputs = input_levels(system.input_lo, system.input_hi, ipa)
+    k = imdp_bounds(system, grid, inputs, mean_quantum=quantum)
+    assert containment_violations(system, grid, k) == 0
+    exact = imdp_bounds(system, grid, inputs)
+    assert sum(f.shape[0] for f in k.lower) < sum(f.shape[0] for f in exact.lower)
+    assert k.mean_quantum == tuple(np.broadcast_to(np.asarray(quantum, float), (grid.dim,)))
+
+
+def test_quantised_boxes_are_lattice_hulls():
+    """_quantise_outward: contains the box exactly (also for points on the lattice and float
+    noise around it), lies on the lattice, is at most one step wider per side than needed,
+    and leaves axes with quantum 0 alone."""
+    from ssr_torch.imdp.bounds import _quantise_outward
+
+    grid = Grid([-3.0, -1.0], [3.0, 2.0], (7, 9))
+    q = np.array([0.7, 0.0])
+    step = torch.as_tensor(grid.width * q)
+    g = torch.Generator().manual_seed(3)
+    a = torch.rand(4000, 2, generator=g, dtype=torch.float64) * 8 - 4
+    w = torch.rand(4000, 2, generator=g, dtype=torch.float64) * 0.5
+    lattice = -3.0 + torch.randint(-10, 40, (1000,), generator=g).double() * step[0]
+    a[:1000, 0] = lattice  # exactly on the lattice (as computed) and a few ulps either side
+    a[1000:2000, 0] = torch.nextafter(lattice, torch.full_like(lattice, 9.0))
+    a[2000:3000, 0] = torch.nextafter(lattice, torch.full_like(lattice, -9.0))
+    lo, hi = a, a + w
+    qlo, qhi = _quantise_outward(lo, hi, grid, q)
+    assert (qlo <= lo).all() and (qhi >= hi).all()
+    k = (qlo[:, 0] + 3.0) / step[0]
+    assert torch.allclose(k, k.round(), atol=1e-9)
+    assert ((lo[:, 0] - qlo[:, 0]) < step[0] * (1 + 1e-9)).all()
+    assert ((qhi[:, 0] - hi[:, 0]) < step[0] * (1 + 1e-9)).all()
+    assert torch.equal(qlo[:, 1], lo[:, 1]) and torch.equal(qhi[:, 1], hi[:, 1])
+
+
+def test_containment_catches_inward_quantisation(monkeypatch):
+    """The containment check sees a lattice rounding that is not outward (to the nearest
+    lattice point: it can cut a mean box)."""
+    import ssr_torch.imdp.bounds as M
+
+    def nearest(lo, hi, grid, quantum):
+        base = torch.as_tensor(grid.lo, dtype=torch.float64)
+        qd = torch.as_tensor(grid.width * quantum, dtype=torch.float64)
+        return (base + torch.round((lo - base) / qd) * qd,
+                base + torch.round((hi - base) / qd) * qd)
+
+    system, grid, _, _, ipa = vanderpol_case(30)
+    monkeypatch.setattr(M, "_quantise_outward", nearest)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=2.0)
+    assert containment_violations(system, grid, k) > 0
+
+
+def test_mean_quantum_is_checked():
+    from ssr_torch.options import AbstractionOptions
+
+    for bad in (-1.0, [1.0, float("nan")], "coarse", "1.5", True, [1.0, False], [[1.0]]):
+        with pytest.raises(InputError, match="imdp_mean_quantum"):
+            AbstractionOptions(imdp_mean_quantum=bad)
+    system, grid, _, _, ipa = vanderpol_case(12)
+    inputs = input_levels(system.input_lo, system.input_hi, ipa)
+    with pytest.raises(InputError, match="imdp_mean_quantum.*3 entries.*2 axes"):
+        imdp_bounds(system, grid, inputs, mean_quantum=[1.0, 1.0, 1.0])
+    # a lattice step wider than the grid, or too fine to be represented beside the coordinates
+    for bad in (1e308, 13.0, 1e-310, [1.0, 1e-14]):
+        with pytest.raises(InputError, match="imdp_mean_quantum.*lattice step"):
+            imdp_bounds(system, grid, inputs, mean_quantum=bad)
+
+
+def test_containment_catches_a_smaller_theta():
+    """An IMDP built for Θ = {0} does not contain the transitions of θ ∈ [−0.09, 0.09]²."""
+    system, grid, *_ = linear_case(40)
+    small, *_ = linear_case(40, radius=0.0)
+    k = imdp_bounds(small, grid, input_levels(system.input_lo, system.input_hi, 3))
+    assert containment_violations(system, grid, k) > 0
+
+
+def test_lumping_is_sound_but_looser():
+    """Keeping the P̲ = 0 slabs (the default) gives bounds at least as high as lumping them into
+    the outside state, and much higher on a grid coarse against the noise."""
+    system, grid, _, regions, ipa = chain3_case(6, cov=0.01)  # σ = 0.1, cells 1 wide
+    kept = synthesize_imdp(system, grid, "G[<=3] safe", regions, inputs_per_axis=ipa,
+                           method="sort", tol=1e-8).satisfaction_map
+    lumped = synthesize_imdp(system, grid, "G[<=3] safe", regions, inputs_per_axis=ipa,
+                             method="sort", tol=1e-8, lump=True).satisfaction_map
+    assert (kept >= lumped - 1e-9).all()
+    assert kept.max() > 0.5 and lumped.max() < 0.1

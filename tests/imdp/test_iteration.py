@@ -1,0 +1,140 @@
+"""The robust value iteration (:mod:`ssr_torch.imdp.iteration`): the product iteration certifies
+its policy, refines its levels and hands over when it stalls; values agree with Storm."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch.imdp import imdp_value_iteration, synthesize_imdp
+
+from imdp_cases import chain3_case, coupled3_case, linear_case, nested_exact_2d, vanderpol_case
+
+requires_storm = pytest.mark.skipif(importlib.util.find_spec("stormpy") is None,
+                                    reason="stormpy is not installed")
+
+
+def exact_policy_backup(kernel, successors, accepting, sink, value, policy):
+    """T^μ(V) with the nested exact product minimum (2-D), for checking certificates."""
+    from ssr_torch.synthesis import worst_successor
+
+    acc = torch.as_tensor(accepting)
+    active = ~acc
+    active[sink] = False
+    act = torch.nonzero(active).flatten()
+    W = worst_successor(successors[act], value)[0]  # [Qa, N]
+    U, N = kernel.n_inputs, kernel.n_cells
+    out = torch.empty(len(act), N, dtype=value.dtype)
+    for i in range(len(act)):
+        E = nested_exact_2d(kernel, W[i]).reshape(U, N)
+        out[i] = E.gather(0, policy[0, act[i]].clamp(min=0)[None])[0]
+    return (out - kernel.product_margin).clamp(0.0, 1.0), act
+
+
+@pytest.mark.parametrize("n", [12, 30])
+def test_product_iteration_certifies_its_policy(n):
+    """V ≤ T^μ(V) for the returned policy μ with the exact (nested) product operator — what the
+    certificate rests on, although the K-level backup is not monotone — and the bound is
+    below the exact fixed point (the sort iteration's on the joint polytope is below it too)."""
+    system, grid, f, regions, ipa = linear_case(n)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product",
+                        tol=1e-7)
+    assert r.method == "product" and r.solution.converged
+    T, act = exact_policy_backup(r.kernel, r.successors, r.dfa.accepting, r.dfa.sink,
+                                 r.solution.value, r.solution.policy)
+    V = r.solution.value[0, act]
+    assert (V <= T + 1e-12).all()
+    assert float(V.max()) > 0.5  # not vacuous
+
+
+def test_product_refines_its_levels_where_two_are_loose():
+    """On a coarse grid (intervals wide against the noise) K = 2 alone is loose and the
+    iteration goes on with ``levels``; refine = 1 keeps K = 2; both are sound (≤ the exact
+    product fixed point reached by many exact-level sweeps is not computed here, but the
+    refined map is higher)."""
+    system, grid, f, regions, ipa = linear_case(20)
+    two = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product",
+                          levels=16, tol=1e-7)
+    assert two.solution.levels == 16
+    k = two.kernel
+    only2 = imdp_value_iteration(k, two.successors, torch.tensor(two.dfa.accepting),
+                                 initial=two.dfa.initial, sink=two.dfa.sink, tol=1e-7,
+                                 method="product", levels=16, refine=1.0,
+                                 initial_successors=two.initial_successors)
+    assert only2.levels == 2
+    assert (two.satisfaction_map.reshape(-1) >= only2.satisfaction[0].numpy() - 1e-12).all()
+    assert float(two.satisfaction_map.mean()) > float(only2.satisfaction[0].mean()) + 1e-3
+
+
+def test_stall_detection_hands_over():
+    """A phase whose residual does not halve within a chunk stalls; one that converges does not."""
+    from ssr_torch.imdp.iteration import STALL_CHUNK, _iterate_until_stall
+
+    creep = lambda v: v + 1e-4  # noqa: E731  (constant residual: a stall)
+    V, it, conv, intr, stalled = _iterate_until_stall(creep, torch.zeros(3), True, 1e-6, 10_000,
+                                                      False, None, [])
+    assert stalled and not conv and it == STALL_CHUNK
+    halve = lambda v: v + (1.0 - v) * 0.5  # noqa: E731  (geometric: converges)
+    V, it, conv, intr, stalled = _iterate_until_stall(halve, torch.zeros(3), True, 1e-6, 10_000,
+                                                      False, None, [])
+    assert conv and not stalled and it < STALL_CHUNK
+
+
+@requires_storm
+@pytest.mark.parametrize("case", [linear_case(10), vanderpol_case(12), coupled3_case(6)],
+                         ids=["lin10", "vdp12", "coupled3"])
+def test_agrees_with_storm(tmp_path, case):
+    from ssr_torch.storm import export_imdp_drn, storm_imdp_values
+
+    system, grid, f, regions, ipa = case
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+                        tol=1e-10, max_iter=100_000, lump=True)  # the export needs P̲ > 0
+    assert r.solution.converged
+    active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
+                             r.dfa.sink)
+    storm = storm_imdp_values(tmp_path / "imdp.drn")
+    ours = r.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    assert ours.max() > 0.1  # not trivial
+    assert np.abs(storm[: len(ours)] - ours).max() < 1e-6
+
+
+@requires_storm
+def test_storm_export_of_a_kept_kernel_is_a_lower_bound(tmp_path):
+    """A kernel with P̲ = 0 < P̄ successors (the solver's default, lump=False) exports with
+    those successors folded into fail: Storm's value is the lumped kernel's (sound, below the
+    kept one's), never above what the kept kernel certifies."""
+    from ssr_torch.storm import export_imdp_drn, storm_imdp_values
+
+    system, grid, _, regions, ipa = chain3_case(6, cov=0.01)  # kept ≫ lumped here
+    kw = dict(inputs_per_axis=ipa, method="sort", tol=1e-10, max_iter=100_000)
+    kept = synthesize_imdp(system, grid, "G[<=3] safe", regions, **kw)
+    lumped = synthesize_imdp(system, grid, "G[<=3] safe", regions, lump=True, **kw)
+    assert not kept.kernel.lumped and any(bool((lo == 0).any()) for lo in kept.kernel.lower)
+    active = export_imdp_drn(tmp_path / "kept.drn", kept.kernel, kept.successors,
+                             kept.dfa.accepting, kept.dfa.sink)
+    storm = storm_imdp_values(tmp_path / "kept.drn")
+    v_kept = kept.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    v_lumped = lumped.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    assert v_kept.max() > 0.5 and v_lumped.max() < 0.1  # the two kernels differ
+    assert np.abs(storm[: len(v_kept)] - v_lumped).max() < 1e-6
+    assert (storm[: len(v_kept)] <= v_kept + 1e-9).all()
+
+
+@pytest.mark.slow
+@requires_storm
+def test_storm_catches_a_wrong_kernel(tmp_path):
+    """Storm on the IMDP for Θ = [−0.09, 0.09]² disagrees with our iteration for Θ = {0}."""
+    from ssr_torch.storm import export_imdp_drn, storm_imdp_values
+
+    system, grid, f, regions, ipa = linear_case(10)
+    small, *_ = linear_case(10, radius=0.0)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10,
+                        lump=True)
+    wrong = synthesize_imdp(small, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10,
+                            lump=True)
+    active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
+                             r.dfa.sink)
+    storm = storm_imdp_values(tmp_path / "imdp.drn")
+    ours = wrong.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    assert np.abs(storm[: len(ours)] - ours).max() > 1e-3

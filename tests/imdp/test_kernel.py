@@ -1,0 +1,134 @@
+"""The interval kernel (:mod:`ssr_torch.imdp.kernel`): sliding extremes and the product-set
+bound :meth:`~ssr_torch.imdp.kernel.IntervalKernel.robust_columns` against exact and sampled
+oracles."""
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch.grid import input_levels
+from ssr_torch.imdp import imdp_bounds, o_maximise
+
+from imdp_cases import (bas_like_case, chain3_case, coupled3_case, linear_case, nested_exact_2d,
+                        sampled_probabilities, vanderpol_case)
+
+
+def test_sliding_extremes_against_unfold():
+    from ssr_torch.imdp.kernel import _sliding
+
+    g = torch.Generator().manual_seed(0)
+    for n in (1, 2, 3, 7, 16, 31, 150):
+        X = torch.randn(2, n, 3, generator=g, dtype=torch.float64)
+        for W in range(1, n + 1):
+            win = X.unfold(1, W, 1)  # [2, n − W + 1, 3, W]
+            assert torch.equal(_sliding(X, W, largest=False), win.amin(dim=-1)), (n, W)
+            assert torch.equal(_sliding(X, W, largest=True), win.amax(dim=-1)), (n, W)
+
+
+@pytest.mark.parametrize("case, quantum", [(linear_case(10), 0), (linear_case(24), 0),
+                                           (vanderpol_case(16), 1.0)],
+                         ids=["lin10", "lin24", "vdp16-quantised"])
+def test_product_backup_below_the_product_minimum(case, quantum):
+    """robust_columns ≤ the nested exact minimum over the product set, which is ≥ the joint
+    polytope's minimum (every product distribution lies in the joint polytope); more levels
+    come close to it."""
+    system, grid, *_ , ipa = case
+    n = grid.cells[0]
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
+    rows = torch.arange(k.n_inputs * k.n_cells)
+    idx, lo, hi = k.row_successors(rows)
+    g = torch.Generator().manual_seed(n)
+    smooth = torch.rand(grid.cells, generator=g, dtype=torch.float64)
+    for v in (torch.rand(k.n_cells, generator=g, dtype=torch.float64),
+              (smooth.cumsum(0).cumsum(1) / smooth.sum()).reshape(-1)):  # rough and smooth
+        exact = nested_exact_2d(k, v)
+        joint = o_maximise(v[idx][None], lo, hi, k.out_lower, k.out_upper)[0]
+        assert (exact >= joint - 1e-12).all()
+        got = {}
+        for K in (2, 3, 5, 9, 17):
+            got[K] = k.robust_columns(v[:, None], levels=K)[k.tuple_ids, 0]
+            assert (got[K] <= exact + 1e-12).all(), K
+        # (one step's levels are nested, but the next step's levels follow its inputs, so
+        # more levels raise the bound on the whole, not at every row)
+        assert float(got[17].mean()) > float(got[2].mean())
+        assert float((exact - got[17]).max()) < 0.05  # 17 levels come close
+
+
+@pytest.mark.parametrize("case, quantum", [(linear_case(20), 0), (vanderpol_case(16), 0),
+                                           (chain3_case(), 0), (coupled3_case(), 0),
+                                           (bas_like_case(), 0), (vanderpol_case(30), 1.5)],
+                         ids=["lin20", "vdp16", "chain3", "coupled3", "bas4",
+                              "vdp30-quantised"])
+def test_product_backup_below_sampled_true_expectations(case, quantum):
+    """For x in the cell and θ ∈ Θ (random and vertices), the true E[v(x⁺)] (scipy normal
+    CDFs, mass off the listed successors worth 0) is never below the product bound, for the
+    plan's axis steps and its window-box gather alike (and with quantised mean boxes)."""
+    system, grid, *_ , ipa = case
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
+    assert product_violations(system, grid, k) == 0
+
+
+def test_product_check_catches_inflated_lower_bounds():
+    """The check above is not vacuous: lower bounds raised by 30 % claim mass the plant does
+    not have, and the bound then exceeds true expectations."""
+    system, grid, *_ , ipa = linear_case(20)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    k.lower = [(f * 1.3).clamp(max=1.0) for f in k.lower]
+    k.upper = [torch.maximum(u, l) for u, l in zip(k.upper, k.lower)]
+    assert product_violations(system, grid, k) > 0
+
+
+def product_violations(system, grid, kernel, seed=0, n_rows=30, samples=48):
+    rng = np.random.default_rng(seed)
+    rows = rng.choice(kernel.n_inputs * kernel.n_cells, size=n_rows, replace=False)
+    idx, _, _ = kernel.row_successors(torch.as_tensor(rows))
+    bad = 0
+    for trial in range(3):
+        v = torch.as_tensor(rng.uniform(0, 1, kernel.n_cells))
+        if trial == 1:  # a sharp front, where the window extremes differ most
+            v = (torch.as_tensor(grid.centres()[:, 0].numpy()) > 0).double()
+        for K in (2, 16):
+            bound = kernel.robust_columns(v[:, None], levels=K)[kernel.tuple_ids, 0][rows]
+            probs = sampled_probabilities(system, grid, kernel, rows, samples, rng)
+            for i, (P, _) in enumerate(probs):
+                true = P @ v[idx[i]].numpy()  # [samples]
+                bad += int((true < float(bound[i]) - 1e-12).sum())
+    return bad
+
+
+@pytest.mark.parametrize("make", [lambda: linear_case(12), chain3_case, coupled3_case,
+                                  bas_like_case], ids=["lin12", "chain3", "coupled3", "bas4"])
+def test_product_columns_are_independent(make):
+    """Several value vectors at once (DFA states), in budget-sized chunks or not, give each
+    vector's own bound (steps, GEMMs, box and levels treat columns separately)."""
+    system, grid, *_ , ipa = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    g = torch.Generator().manual_seed(3)
+    V = torch.rand(k.n_cells, 3, generator=g, dtype=torch.float64)
+    V[:, 2] = (V[:, 2] > 0.5).double()
+    for K in (2, 5):
+        one = torch.cat([k.robust_columns(V[:, j:j + 1].contiguous(), levels=K)
+                         for j in range(3)], dim=1)
+        together = k.robust_columns(V, levels=K)
+        chunked = k.robust_columns(V, levels=K, budget=1)
+        assert torch.allclose(together, one, rtol=0, atol=1e-13)
+        assert torch.allclose(chunked, one, rtol=0, atol=1e-13)
+
+
+def test_product_caches_follow_a_changed_kernel():
+    """A kernel changed after its first use (here ō = 1: looser, still valid) is bounded with
+    its new factors, not cached ones (reviewer's reproducer: 0.92 against an exact 0.12)."""
+    system, grid, *_ , ipa = linear_case(10)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    v = torch.ones(k.n_cells, 1, dtype=torch.float64)
+    before = k.robust_columns(v)
+    for o in k.axis_out_upper:
+        o.fill_(1.0)  # in place
+    after = k.robust_columns(v)
+    assert float(before.max()) > 0.5 and float(after.max()) < 1e-12
+    k.lower = [f.clone() for f in k.lower]  # replaced tensors
+    k.lower[0].mul_(0.0)
+    k.axis_out_upper = None  # the fallback 1 − Σ P̲: axis 0 has nothing left
+    assert float(k.robust_columns(v).max()) < 1e-12

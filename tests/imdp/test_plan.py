@@ -1,0 +1,47 @@
+"""The contraction plans of the interval kernel (:mod:`ssr_torch.imdp.plan`): every split gives
+the explicit rows' sums."""
+
+import pytest
+import torch
+
+from ssr_torch.grid import input_levels
+from ssr_torch.imdp import imdp_bounds
+
+from imdp_cases import bas_like_case, chain3_case, coupled3_case, linear_case, vanderpol_case
+
+
+def explicit_contraction(kernel, values, which):
+    """Σ_j P(j | r) values[l, j] row by row from the explicit successor lists."""
+    idx, lo, hi = kernel.row_successors(torch.arange(kernel.n_inputs * kernel.n_cells))
+    P = lo if which == "lower" else hi
+    return (values[:, idx] * P[None]).sum(dim=-1)
+
+
+@pytest.mark.parametrize("make, quantum", [(chain3_case, 0), (coupled3_case, 0), (bas_like_case, 0),
+                                           (lambda: linear_case(12), 0),
+                                           (lambda: vanderpol_case(40), 1.0)],
+                         ids=["chain3", "coupled3", "bas4", "lin12", "vdp40-quantised"])
+def test_contraction_plans_match_explicit_rows(make, quantum):
+    """Every split of the contraction (t axis steps, then the window-box gather of the axes
+    left) gives Σ_j P̲_j v_j and Σ_j P̄_j v_j of the explicit rows (the quantised Van der Pol
+    kernel: a last step that is one GEMM over all pairs, few of them used)."""
+    system, grid, _, _, ipa = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
+    if quantum:  # the last step: a GEMM that computes > 8× the outputs it keeps
+        first, last = k.plan(split=grid.dim).steps
+        pairs = k.lower[last.axis].shape[0] * first.heads.shape[0]
+        assert last.gemm and isinstance(last.pairs, torch.Tensor) and 8 * last.heads.shape[0] < pairs
+    v = torch.rand(5, grid.n_cells, generator=torch.Generator().manual_seed(0),
+                   dtype=torch.float64)
+    want = {w: explicit_contraction(k, v, w) for w in ("lower", "upper")}
+    chosen = k.plan()
+    for t in range(grid.dim + 1):
+        k._plan = k.plan(split=t)
+        assert len(k._plan.steps) == t
+        for w in ("lower", "upper"):
+            got = k.contract(v, w, budget=2 * k._plan.bytes_per_column)  # column blocks
+            assert torch.allclose(got, want[w], rtol=1e-12, atol=1e-14), (t, w)
+    k._plan = chosen
+    # the check is not vacuous: the upper factors do not give the lower sums
+    assert (k.contract(v, "upper") - want["lower"]).abs().max() > 1e-3
