@@ -1,6 +1,7 @@
-# ssr-synth: certified controller synthesis. Every knob is documented in README.md.
+# ssr-synth: certified controller synthesis. Every knob: ssr-synth --help, docs/configuration.md.
 defaults:
   - base_config
+  - certificate: ssr      # ssr, imdp or best (a case study may choose another: see its file)
   - system: linear        # the case study: model, specification, grid, ε2 (and solver choices)
   - _self_
 

@@ -9,7 +9,7 @@ the published numbers (issue 12 item 3).
 
 Each case runs ``ssr_torch.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
 own process, with the Monte Carlo check enabled; an IMDP row is the same with
-``abstraction.method=imdp`` on the grid of ``IMDP_GRID``, so that its seconds (end to end, composing
+``certificate=imdp`` on the grid of ``IMDP_GRID``, so that its seconds (end to end, composing
 the config to the last result file) and its peak RSS are its own. Per case: grid, inputs, ε, δ,
 the certified maximum, the value at the named initial state (``tracking.points``), the mean
 over the cells whose centre lies in the safe set, the Monte Carlo check, seconds, peak memory,
@@ -146,7 +146,7 @@ def main() -> None:
     ap.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
     ap.add_argument("--quick", action="store_true", help="coarse grids (smoke run)")
     ap.add_argument("--imdp", action="store_true",
-                    help="also run the IMDP route (abstraction.method=imdp) on each case, on "
+                    help="also run the IMDP route (certificate=imdp) on each case, on "
                          "IMDP_GRID's grid")
     ap.add_argument("--methods", nargs="*", default=None, choices=["ssr", "imdp"],
                     help="which routes to run (default: ssr, plus imdp with --imdp)")
@@ -172,13 +172,13 @@ def main() -> None:
         if method == "imdp":
             overrides = [o for o in overrides if not o.startswith(
                 ("grid.cells", "abstraction.eps2", "solver.snap"))]
-            overrides += IMDP_GRID[config] + ["abstraction.method=imdp"]
+            overrides += IMDP_GRID[config] + ["certificate=imdp"]
         if args.quick:
             overrides = [o for o in overrides if not o.startswith(("grid.cells", "abstraction.eps2",
                                                                    "solver.snap"))]
             overrides += QUICK[config]
         if method == "ssr":  # whatever the config's default certificate is
-            overrides.append("abstraction.method=ssr")
+            overrides.append("certificate=ssr")
         spec = {"name": name, "method": method, "config": config, "overrides": overrides,
                 "out": str(Path(args.runs) / f"{name}-{method}")}
         try:

@@ -242,8 +242,8 @@ def imdp_worker(cfg: dict) -> dict:
         torch.set_num_threads(int(cfg["threads"]))
     conf = compose_config(["system=linear", f"grid.cells=[{cfg['n']},{cfg['n']}]",
                            "solver.limits=false", "tracking.enabled=false",
-                           "solver.progress=false", f"abstraction.imdp_levels={cfg['levels']}",
-                           f"abstraction.imdp_method={cfg.get('method', 'auto')}"])
+                           "solver.progress=false", f"certificate.levels={cfg['levels']}",
+                           f"certificate.backup={cfg.get('method', 'auto')}"])
     solver = SolverOptions(**plain(conf.solver))
     t = time.perf_counter()
     system, ab, regions = abstraction_from_config(conf)
@@ -266,13 +266,13 @@ def imdp_worker(cfg: dict) -> dict:
         res = imdp_value_iteration(kernel, succ, torch.tensor(dfa.accepting),
                                    initial=dfa.initial, sink=dfa.sink, tol=solver.tol,
                                    max_iter=int(solver.max_iter),
-                                   method=conf.abstraction.imdp_method,
-                                   levels=int(conf.abstraction.imdp_levels), progress=False,
+                                   method=conf.certificate.backup,
+                                   levels=int(conf.certificate.levels), progress=False,
                                    initial_successors=first)
         imdp_t.append(time.perf_counter() - t)
     s_ssr, s_imdp = statistics.median(ssr_t), statistics.median(imdp_t)
-    method = plan_backup(kernel, dfa.n_active, method=conf.abstraction.imdp_method,
-                         levels=int(conf.abstraction.imdp_levels)).method  # as the solver does
+    method = plan_backup(kernel, dfa.n_active, method=conf.certificate.backup,
+                         levels=int(conf.certificate.levels)).method  # as the solver does
     return dict(cfg, threads_used=torch.get_num_threads(), imdp_method=method,
                 window=list(kernel.window),
                 ssr_build_s=ssr_build, ssr_iteration_s=ssr_t, ssr_sweeps=ssr.solution.iterations,

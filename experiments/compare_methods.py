@@ -16,12 +16,12 @@ certificates of the same specification on the same grid, each computed in its ow
   table; Van der Pol ``solver.snap=3 abstraction.eps2=0.08 abstraction.feedback=0.15``, its
   "tighter certified maps" setting);
 - ``imdp``: the interval MDP of DESIGN §10 (:func:`ssr_torch.imdp.synthesize_imdp`, mean
-  boxes from ``ssr_torch.intervals`` over cell × Θ, the config's ``abstraction.imdp_method`` /
+  boxes from ``ssr_torch.intervals`` over cell × Θ, the config's ``certificate.backup`` /
   ``imdp_levels``).
 
 The best-of map is the pointwise maximum of the three (each is a sound lower bound for its own
 controller; choosing the controller at t = 0 from x0 certifies the maximum, DESIGN §10 last
-line; ``abstraction.method=best`` does this for one SSR interface and the IMDP). Reported per
+line; ``certificate=best`` does this for one SSR interface and the IMDP). Reported per
 configuration: mean and max of S, seconds (abstraction = everything before the iteration;
 iteration), sweeps and convergence, peak RSS; per (case, grid, Θ): the best-of mean and max and
 the share of cells where each certificate is the strictly highest. A configuration that fails
@@ -42,7 +42,6 @@ import os
 import platform
 import re
 import resource
-import signal
 import subprocess
 import sys
 import time
@@ -97,7 +96,7 @@ def paper_theta(case: str):
 
 
 def mean_quantum(case: str, cells: int, step: float) -> list:
-    """``abstraction.imdp_mean_quantum`` (cell widths per axis) of a lattice ``step`` in state
+    """``certificate.mean_quantum`` (cell widths per axis) of a lattice ``step`` in state
     units on the case study's grid with ``cells`` per axis."""
     from ssr_torch.builders import plain
     from ssr_torch.config import compose_config
@@ -142,10 +141,9 @@ def worker(job: dict) -> dict:
     budget = job.get("budget_s")
 
     def stop_when_over_budget(sweep, residual):
-        """After a sweep: past the budget, SIGINT ourselves; the solver stops after this sweep
-        and keeps the iterate (sound, ``converged`` false, ``interrupted`` true)."""
-        if budget and time.perf_counter() - t_job > budget:
-            os.kill(os.getpid(), signal.SIGINT)
+        """After a sweep: past the job's budget (its abstraction included), True stops the
+        iteration there with its sound iterate (``converged`` false, ``interrupted`` true)."""
+        return bool(budget) and time.perf_counter() - t_job > budget
 
     base_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     solver = SolverOptions(**plain(cfg.solver))
@@ -343,7 +341,7 @@ def main(argv=None) -> None:
                     help="hydra overrides added to every configuration (e.g. solver.tol=1e-4)")
     ap.add_argument("--imdp-mean-lattice", type=float, default=None, metavar="STEP",
                     help="widen the IMDP's mean boxes outward to a lattice of this step (state "
-                         "units, the same on every grid: abstraction.imdp_mean_quantum = STEP "
+                         "units, the same on every grid: certificate.mean_quantum = STEP "
                          "/ cell width); default: exact mean boxes")
     ap.add_argument("--in-process", action="store_true",
                     help="run every configuration in this process (quick look; peak memory is "
@@ -386,7 +384,7 @@ def main(argv=None) -> None:
                     key = f"{case}_{cells}_{scale:g}_{method}"
                     extra = list(args.set)
                     if method == "imdp" and args.imdp_mean_lattice:
-                        extra.insert(0, f"abstraction.imdp_mean_quantum="
+                        extra.insert(0, f"certificate.mean_quantum="
                                         f"{mean_quantum(case, cells, args.imdp_mean_lattice)}")
                     job = dict(method=method,
                                overrides=overrides(case, cells, scale, method, extra),

@@ -7,7 +7,7 @@ baseline (VmHWM, what ``/usr/bin/time -v`` reports), per stage.
     python experiments/memory_plan.py --json out.json
 
 The SSR route's estimate is :func:`ssr_torch.pipeline.estimate_bytes`; the IMDP route's
-(``abstraction.method=imdp``) the larger of its transition bounds' (:func:`ssr_torch.imdp.bounds_bytes`)
+(``certificate=imdp``) the larger of its transition bounds' (:func:`ssr_torch.imdp.bounds_bytes`)
 and its iteration's plan (:func:`ssr_torch.imdp.plan_backup`). Linux only (reads /proc/self/status).
 """
 
@@ -25,7 +25,7 @@ CASES = [
     ("linear 1000² conv", "system=linear grid.cells=[1000,1000] solver.backend=conv"),
     ("linear 60² dense", "system=linear grid.cells=[60,60] solver.backend=dense"),
     ("vanderpol 600² conv", "system=vanderpol grid.cells=[600,600]"),
-    ("linear 600² imdp", "system=linear grid.cells=[600,600] abstraction.method=imdp"),
+    ("linear 600² imdp", "system=linear grid.cells=[600,600] certificate=imdp"),
 ]
 
 _CHILD = r"""
@@ -37,7 +37,7 @@ torch.set_num_threads(2)
 cfg = config.compose_config(["solver.progress=false", "solver.max_iter=3"] + sys.argv[1:])
 memory.release_freed()
 base = memory.resident_bytes()
-if cfg.abstraction.method == "imdp":
+if cfg.certificate.method == "imdp":
     system, _, _ = builders.uncertainty_from_config(cfg)
     grid = builders.grid_from_config(cfg)
     regions = builders.regions_from_config(cfg, system.output_dim)

@@ -38,19 +38,19 @@ QUICK = [
     ("linear-80-ssr-float32", "system=linear grid.cells=[80,80] solver.dtype=float32"),
     ("linear-80-ssr-sweep", "system=linear grid.cells=[80,80] sweep.theta_radii=[0.0,0.05]"),
     ("linear-40-ssr-feedback", "system=linear grid.cells=[40,40] abstraction.interface=feedback"),
-    ("linear-40-imdp", "system=linear grid.cells=[40,40] abstraction.method=imdp"),
-    ("linear-40-imdp-sort", "system=linear grid.cells=[40,40] abstraction.method=imdp "
-     "abstraction.imdp_method=sort solver.max_iter=100"),  # sort: minutes a 100 sweeps
-    ("linear-40-imdp-dual", "system=linear grid.cells=[40,40] abstraction.method=imdp "
-     "abstraction.imdp_method=dual abstraction.imdp_levels=4"),
-    ("linear-40-imdp-quantum", "system=linear grid.cells=[40,40] abstraction.method=imdp "
-     "abstraction.imdp_mean_quantum=0.5"),
-    ("linear-40-best", "system=linear grid.cells=[40,40] abstraction.method=best"),
-    ("linear-40-imdp-sweep", "system=linear grid.cells=[40,40] abstraction.method=imdp "
+    ("linear-40-imdp", "system=linear grid.cells=[40,40] certificate=imdp"),
+    ("linear-40-imdp-sort", "system=linear grid.cells=[40,40] certificate=imdp "
+     "certificate.backup=sort solver.max_iter=100"),  # sort: minutes a 100 sweeps
+    ("linear-40-imdp-dual", "system=linear grid.cells=[40,40] certificate=imdp "
+     "certificate.backup=dual certificate.levels=4"),
+    ("linear-40-imdp-quantum", "system=linear grid.cells=[40,40] certificate=imdp "
+     "certificate.mean_quantum=0.5"),
+    ("linear-40-best", "system=linear grid.cells=[40,40] certificate=best"),
+    ("linear-40-imdp-sweep", "system=linear grid.cells=[40,40] certificate=imdp "
      "sweep.theta_radii=[0.0,0.05]"),
     ("vanderpol-40-ssr", "system=vanderpol grid.cells=[40,40] abstraction.eps2=0.3"),
-    ("vanderpol-40-imdp", "system=vanderpol grid.cells=[40,40] abstraction.method=imdp"),
-    ("vanderpol-40-best", "system=vanderpol grid.cells=[40,40] abstraction.method=best "
+    ("vanderpol-40-imdp", "system=vanderpol grid.cells=[40,40] certificate=imdp"),
+    ("vanderpol-40-best", "system=vanderpol grid.cells=[40,40] certificate=best "
      "abstraction.eps2=0.3"),
     ("integrator2-30", "system=integrator2 grid.cells=[30,30]"),
     ("integrator3-10", "system=integrator3 grid.cells=[10,10,10]"),
@@ -69,8 +69,8 @@ FULL = [
     ("integrator4-default", "system=integrator4"),
     ("anaesthesia-default", "system=anaesthesia"),
     ("bas4-default", "system=bas4"),
-    ("vanderpol-imdp-600", "system=vanderpol abstraction.method=imdp"),
-    ("linear-best-150", "system=linear abstraction.method=best"),
+    ("vanderpol-imdp-600", "system=vanderpol certificate=imdp"),
+    ("linear-best-150", "system=linear certificate=best"),
 ]
 
 _CHILD = r"""

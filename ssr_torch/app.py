@@ -255,7 +255,7 @@ case study (system=vanderpol: its model, specification, grid and some abstractio
 choices); ~key removes a key. Unknown keys are refused with the nearest valid name. Examples:
   ssr-synth system=vanderpol grid.cells=[300,300] validate.enabled=true
   ssr-synth -m system.theta_radius=0,0.03,0.09 grid.cells=[100,100],[150,150]
-  ssr-synth -m hydra/launcher=local abstraction.method=ssr,imdp
+  ssr-synth -m hydra/launcher=local certificate=ssr,imdp
 """
 
 

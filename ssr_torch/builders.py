@@ -157,20 +157,34 @@ def problem_from_config(cfg) -> Problem:
                    provenance=records, name=cfg.system.name)
 
 
+def imdp_options_from_config(cfg) -> ImdpOptions:
+    """``certificate.backup``, ``.levels`` and ``.mean_quantum`` as :class:`ImdpOptions`."""
+    c = cfg.certificate
+    return ImdpOptions(backup=c.backup, levels=c.levels, mean_quantum=plain(c.mean_quantum))
+
+
 def certificate_from_config(cfg):
-    """The certificate method of ``abstraction.method`` (ssr, imdp or best) with the config's
-    options: :class:`ssr_torch.SSR`, :class:`ssr_torch.IMDP` or :class:`ssr_torch.Best`.
+    """The method of ``certificate=ssr|imdp|best`` with the config's options:
+    :class:`ssr_torch.SSR`, :class:`ssr_torch.IMDP` or :class:`ssr_torch.Best`.
 
     Args:
-        cfg: a composed configuration (its ``abstraction`` and ``solver`` nodes are read).
+        cfg: a composed configuration (its ``certificate``, ``abstraction`` and ``solver``
+            nodes are read).
     """
     from .certificates import IMDP, SSR, Best
 
+    method = cfg.certificate.method
+    if method not in CERTIFICATES:
+        raise InputError("certificate.method", f"must be one of {', '.join(CERTIFICATES)} "
+                         f"(certificate=…), got {method!r}")
     solver = SolverOptions(**plain(cfg.solver))
-    options = AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
-    ssr = SSR(options, solver)
-    imdp = IMDP(ImdpOptions.from_abstraction(options), solver)
-    return {"ssr": ssr, "imdp": imdp, "best": Best(ssr, imdp)}[options.method]
+    ssr = SSR(AbstractionOptions(**plain(cfg.abstraction)), solver)
+    imdp = IMDP(imdp_options_from_config(cfg), solver)
+    return {"ssr": ssr, "imdp": imdp, "best": Best(ssr, imdp)}[method]
+
+
+#: the certificates of ``certificate=…`` (the files of conf/certificate/)
+CERTIFICATES = ("ssr", "imdp", "best")
 
 
 def abstraction_from_config(cfg):
@@ -192,7 +206,7 @@ def abstraction_from_config(cfg):
 def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callback=None,
                      solve: bool = True, method=None, levels=None):
     """The interval-MDP synthesis (:class:`ssr_torch.imdp.ImdpSynthesis`) of a composed config
-    for ``system``'s Θ: :meth:`ssr_torch.IMDP.solve_set` with ``abstraction.imdp_*``,
+    for ``system``'s Θ: :meth:`ssr_torch.IMDP.solve_set` with ``certificate.*``,
     ``grid.inputs_per_axis`` and the ``solver`` options; ``progress`` None:
     ``solver.progress``; ``callback(sweep, residual)`` after each sweep. ``solve=False``: the
     abstraction only, with the backup ``method`` and ``levels`` a saved certificate used."""
@@ -200,12 +214,12 @@ def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callb
 
     from .certificates import IMDP
 
-    options = AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
+    AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
     if progress is not None:
         solver = dataclasses.replace(solver, progress=progress)
     problem = Problem(system, grid, cfg.spec.formula, regions,
                       inputs_per_axis=plain(cfg.grid.inputs_per_axis), name=cfg.system.name)
-    imdp = IMDP(ImdpOptions.from_abstraction(options), solver)
+    imdp = IMDP(imdp_options_from_config(cfg), solver)
     return imdp.solve_set(problem, system, callback=callback, solve=solve, backup=method,
                           levels=levels).synthesis
 

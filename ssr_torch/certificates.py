@@ -689,7 +689,7 @@ class BestCertificate:
     higher runs the whole loop.
 
     Attributes:
-        first, second: the two certificates (SSR and IMDP in ``abstraction.method=best``).
+        first, second: the two certificates (SSR and IMDP in ``certificate=best``).
         use_second: [N] bool per initial cell: the second one's bound is higher there.
     """
 

@@ -1,7 +1,7 @@
 """Structured configuration of the ``ssr-synth`` hydra app (schema for ``conf/``).
 
-Each group of ``conf/`` (system, spec, grid, abstraction, solver, tracking) is typed by one
-dataclass here; hydra checks overrides against it before the run starts. Each dataclass
+Each section of the config (certificate, system, spec, grid, abstraction, solver, tracking,
+validate, sweep) is typed by one dataclass here; hydra checks overrides against it before the run starts. Each dataclass
 documents its fields under ``Attributes:`` (``abstraction``, ``solver``: the options classes'
 docstrings): ``ssr-synth --help`` prints those descriptions (:func:`ssr_torch.app.help_text`).
 """
@@ -18,11 +18,12 @@ from typing import Any, List, Optional, Sequence
 from hydra.core.config_store import ConfigStore
 
 from .errors import InputError
-from .options import AbstractionOptions, SolverOptions
+from .options import AbstractionOptions, ImdpOptions, SolverOptions
 
 __all__ = ["CONF_DIR", "compose_config", "check_overrides", "config_groups", "SystemConfig",
-           "SpecConfig", "GridConfig", "AbstractionConfig", "SolverConfig", "TrackingConfig",
-           "ValidateConfig", "SweepConfig", "Config", "register_configs"]
+           "SpecConfig", "GridConfig", "CertificateConfig", "AbstractionConfig", "SolverConfig",
+           "TrackingConfig", "ValidateConfig", "SweepConfig", "Config", "register_configs",
+           "RENAMED"]
 
 
 
@@ -133,14 +134,31 @@ class GridConfig:
     inputs_per_axis: Any = 3
 
 
-def _schema_of(options_cls, name: str):
+def _schema_of(options_cls, name: str, first=(), doc: Optional[str] = None):
     """A hydra schema with the fields, types and defaults of a library options class (the one
-    source of those defaults; the class validates, the schema only types the config)."""
+    source of those defaults; the class validates, the schema only types the config), after
+    the ``first`` fields (name, type, default) of the config's own."""
     hints = typing.get_type_hints(options_cls)
-    schema = dataclasses.make_dataclass(name, [(f.name, hints[f.name], field(default=f.default))
-                                               for f in dataclasses.fields(options_cls)])
-    schema.__doc__ = options_cls.__doc__  # the fields' documentation (``ssr-synth --help``)
+    fields = [(n, tp, field(default=d)) for n, tp, d in first]
+    fields += [(f.name, hints[f.name], field(default=f.default))
+               for f in dataclasses.fields(options_cls)]
+    schema = dataclasses.make_dataclass(name, fields)
+    schema.__doc__ = doc or options_cls.__doc__  # the fields' documentation (``--help``)
     return schema
+
+
+#: ``certificate.*``: the method (the group choice ``certificate=ssr|imdp|best``) and the
+#: interval-MDP knobs (:class:`ssr_torch.options.ImdpOptions`; imdp and best only)
+CertificateConfig = _schema_of(
+    ImdpOptions, "CertificateConfig", first=[("method", str, "ssr")],
+    doc="""The certificate: ``certificate=ssr`` (sub-simulation relations, the paper),
+    ``certificate=imdp`` (an interval MDP, DESIGN §10) or ``certificate=best`` (both; from each
+    x0 the one whose bound is higher), and the interval MDP's knobs.
+
+    Attributes:
+        method: ``ssr``, ``imdp`` or ``best``: set by the group choice ``certificate=…``.
+""" + ImdpOptions.__doc__.split("Attributes:\n", 1)[1].replace(
+        "        backup: the", "        backup: imdp/best: the", 1))
 
 
 #: ``abstraction.*`` (:class:`ssr_torch.options.AbstractionOptions`)
@@ -218,6 +236,7 @@ class Config:
     system: SystemConfig = field(default_factory=SystemConfig)
     spec: SpecConfig = field(default_factory=SpecConfig)
     grid: GridConfig = field(default_factory=GridConfig)
+    certificate: CertificateConfig = field(default_factory=CertificateConfig)
     abstraction: AbstractionConfig = field(default_factory=AbstractionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -233,6 +252,11 @@ def register_configs() -> None:
 #: fields whose value is a mapping the user owns: sub-keys are free, and assigning the field
 #: (``spec.regions={goal: …}``) replaces it instead of merging into the case study's
 _FREE_MAPPINGS = ("spec.regions", "system.params")
+#: override keys of earlier versions → what replaced them (refused with one line naming it)
+RENAMED = {"abstraction.method": "certificate=ssr|imdp|best",
+           "abstraction.imdp_method": "certificate.backup",
+           "abstraction.imdp_levels": "certificate.levels",
+           "abstraction.imdp_mean_quantum": "certificate.mean_quantum"}
 #: command-line flags of hydra that take a value (the value is not an override)
 _FLAGS_WITH_VALUE = {"-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir",
                      "--experimental-rerun", "-c", "--cfg", "-p", "--package", "--info"}
@@ -324,6 +348,8 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
                 _check_group(bare, value)
             out.append(arg)
             continue
+        if bare in RENAMED:
+            raise InputError(bare, f"was renamed: use {RENAMED[bare]} (docs/configuration.md)")
         _check_key(bare, known)
         if bare in _FREE_MAPPINGS and eq and not key.startswith("~"):
             out += [f"{bare}=null", f"{bare}={value}"]

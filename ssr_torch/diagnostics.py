@@ -134,7 +134,7 @@ def _zero_knobs(abstraction) -> str:
         knobs.append("a finer solver.snap")
     if st.K is None and abstraction.feedback_gains is None:
         knobs.append("abstraction.interface=feedback")
-    knobs.append("the interval-MDP certificate (abstraction.method=imdp or best)")
+    knobs.append("the interval-MDP certificate (certificate=imdp or best)")
     floor = (f" (ε2 = {st.eps2:.4g} is already this grid's rounding error)" if at_floor
              else "")
     return ", ".join(knobs[:-1]) + " or " + knobs[-1] + floor

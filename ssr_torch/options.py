@@ -113,7 +113,7 @@ def parse_bytes(text) -> Optional[int]:
 
 
 def mean_quantum(value, dim: Optional[int] = None) -> np.ndarray:
-    """``abstraction.imdp_mean_quantum`` as an array of finite numbers ≥ 0 (one, or one per
+    """``certificate.mean_quantum`` as an array of finite numbers ≥ 0 (one, or one per
     state axis; with ``dim``, broadcast to [dim])."""
     items = value if isinstance(value, (list, tuple)) else [value]
     try:
@@ -121,14 +121,14 @@ def mean_quantum(value, dim: Optional[int] = None) -> np.ndarray:
             raise TypeError
         q = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError("abstraction.imdp_mean_quantum", f"must be a number or one per state "
+        raise InputError("certificate.mean_quantum", f"must be a number or one per state "
                          f"axis, got {value!r}") from None
     if q.ndim > 1 or not np.all(np.isfinite(q)) or np.any(q < 0):
-        raise InputError("abstraction.imdp_mean_quantum", f"must be finite numbers ≥ 0 (cell "
+        raise InputError("certificate.mean_quantum", f"must be finite numbers ≥ 0 (cell "
                          f"widths; 0: exact mean boxes), got {value!r}")
     if dim is not None:
         if q.ndim == 1 and q.shape[0] not in (1, dim):
-            raise InputError("abstraction.imdp_mean_quantum", f"has {q.shape[0]} entries but "
+            raise InputError("certificate.mean_quantum", f"has {q.shape[0]} entries but "
                              f"the state has {dim} axes")
         q = np.broadcast_to(q, (dim,)).copy()
     return q
@@ -151,21 +151,6 @@ class AbstractionOptions:
             design's shape with the feedback interface).
         design: how K (and D) are chosen: ``lmi``, ``pinv`` (LTI) or ``lqr`` (nonlinear).
         lqr_weight: nonlinear feedback with ``design="lqr"``: the LQR input weight.
-        method: the certificate: ``ssr`` (sub-simulation relations, the paper), ``imdp`` (an
-            interval MDP, DESIGN §10, :mod:`ssr_torch.imdp`) or ``best`` (both; from each x0 the
-            one whose bound is higher).
-        imdp_method: ``imdp``/``best``: the robust backup, ``sort`` (exact over the joint
-            interval polytope), ``dual`` (a sound LP-dual bound with ``imdp_levels`` levels),
-            ``product`` (per-axis robust steps over the product of the axis polytopes, sound
-            and usually the tightest and fastest on large grids) or ``auto`` (the cheaper of
-            sort and product by the solver's cost model: sort on small grids).
-        imdp_levels: the levels K of the ``dual`` backup, and of the ``product`` backup where
-            its probe sweep shows they matter (it starts with 2).
-        imdp_mean_quantum: ``imdp``/``best``: widen every mean box outward to a lattice of
-            this many cell widths (a number, or one per state axis; 0: the exact boxes). Sound
-            (a wider mean range only widens the intervals); rows then share their factors, so
-            the product backup is a few GEMMs and the bounds take little memory, but the
-            bounds are looser (README: the interval-MDP certificate).
     """
 
     eps2: Optional[float] = None
@@ -177,15 +162,8 @@ class AbstractionOptions:
     relation_D: Any = None
     design: str = "lmi"
     lqr_weight: float = 1000.0
-    method: str = "ssr"
-    imdp_method: str = "auto"
-    imdp_levels: int = 16
-    imdp_mean_quantum: Any = 0.0
 
     def __post_init__(self) -> None:
-        if self.method not in ("ssr", "imdp", "best"):
-            raise InputError("abstraction.method", f"must be ssr, imdp or best, got "
-                             f"{self.method!r}")
         if self.design not in ("lmi", "pinv", "lqr"):
             raise InputError("abstraction.design", f"must be lmi, pinv (linear) or lqr "
                              f"(nonlinear), got {self.design!r}")
@@ -200,7 +178,6 @@ class AbstractionOptions:
                                  "1 leaves no abstract inputs")
         elif self.K is not None:
             raise InputError("abstraction.K", "a gain needs abstraction.interface=feedback")
-        mean_quantum(self.imdp_mean_quantum)
 
     def budget(self, half_range: np.ndarray) -> Optional[np.ndarray]:
         """[m] the part of each input's half range reserved for K(x̂ − x̃) (None: direct)."""
@@ -212,7 +189,7 @@ class AbstractionOptions:
 
 @dataclass(frozen=True)
 class ImdpOptions:
-    """Knobs of the interval-MDP certificate (DESIGN §10; ``abstraction.imdp_*`` in the config).
+    """Knobs of the interval-MDP certificate (DESIGN §10; ``certificate.*`` in the config).
 
     Attributes:
         backup: the robust backup: ``sort`` (exact O-maximisation over the joint interval
@@ -232,10 +209,14 @@ class ImdpOptions:
     mean_quantum: Any = 0.0
 
     def __post_init__(self) -> None:
+        if self.backup not in BACKUPS:
+            raise InputError("certificate.backup", f"must be one of {', '.join(BACKUPS)}, got "
+                             f"{self.backup!r}")
+        if int(self.levels) != self.levels or self.levels < 1:
+            raise InputError("certificate.levels", f"must be a positive integer, got "
+                             f"{self.levels}")
         mean_quantum(self.mean_quantum)
 
-    @classmethod
-    def from_abstraction(cls, options: "AbstractionOptions") -> "ImdpOptions":
-        """The IMDP knobs of an :class:`AbstractionOptions` (``abstraction.imdp_*``)."""
-        return cls(backup=options.imdp_method, levels=int(options.imdp_levels),
-                   mean_quantum=options.imdp_mean_quantum)
+
+#: the robust backups of the interval-MDP certificate (``certificate.backup``)
+BACKUPS = ("auto", "sort", "dual", "product")

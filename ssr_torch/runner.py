@@ -37,7 +37,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
     Every certificate is for the Θ it names: the config's Θ, a learned Θ̂
     (``system.theta_data``, one per ``system.theta_confidence``) or one set per
-    ``sweep.theta_radii`` entry, the same sets for ``abstraction.method`` ssr, imdp and best
+    ``sweep.theta_radii`` entry, the same sets for ``certificate=ssr``, ``imdp`` and ``best``
     (:func:`ssr_torch.builders.uncertainty_from_config`); the Monte Carlo check of each draws
     θ from its own set.
 

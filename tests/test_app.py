@@ -93,7 +93,7 @@ BAD = [
     ("system.A=[[1.1,0],[0,1.1]]", "abstraction.eps2"),
     ("abstraction.eps2=0.01", "abstraction.eps2"),
     ("abstraction.design=simplex", "abstraction.design"),
-    ("abstraction.imdp_mean_quantum=-1", "abstraction.imdp_mean_quantum"),
+    ("certificate.mean_quantum=-1", "certificate.mean_quantum"),
 ]
 
 
@@ -364,7 +364,7 @@ def test_a_refuted_certificate_exits_3_and_says_so(tmp_path):
 
 @pytest.mark.slow
 def test_imdp_and_best_of_both_from_the_config(tmp_path):
-    """abstraction.method=imdp and best: both pass their Monte Carlo check, and best's map is
+    """certificate=imdp and best: both pass their Monte Carlo check, and best's map is
     the pointwise maximum of the SSR and IMDP maps computed in separate runs."""
     from ssr_torch import compose_config, run
 
@@ -373,7 +373,7 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
               "solver.limits=false"]
     check = ["validate.enabled=true", "validate.cells=8", "validate.trajectories=200",
              "validate.horizon=20", "validate.random_thetas=1"]
-    res = {m: run(compose_config(common + [f"abstraction.method={m}"]
+    res = {m: run(compose_config(common + [f"certificate={m}"]
                                  + (check if m != "ssr" else [])), tmp_path / m)
            for m in ("ssr", "imdp", "best")}
     maps = {m: np.load(tmp_path / m / "arrays.npz")["satisfaction"] for m in res}
@@ -383,33 +383,33 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
         assert res[m]["validation"]["checks"] > 0 and res[m]["validation"]["violations"] == 0
     assert res["best"]["share_imdp_higher"] > 0 and (tmp_path / "best" / "controller_imdp.npz").exists()
     assert res["best"]["imdp_mean_quantum"] == [0.0, 0.0] and res["best"]["imdp_method"]
-    err, _ = run_in_process(tmp_path / "bad", "abstraction.method=both")
-    assert err.field == "abstraction.method"
+    err, _ = run_in_process(tmp_path / "bad", "certificate=both")
+    assert err.field == "certificate" and "imdp" in str(err)
 
 
 @pytest.mark.slow
 def test_quantised_imdp_run_from_the_config(tmp_path):
-    """abstraction.imdp_mean_quantum on Van der Pol: result.json names the lattice, the run's
+    """certificate.mean_quantum on Van der Pol: result.json names the lattice, the run's
     Monte Carlo check passes; a quantum per axis of the wrong length is refused naming the
     field, leaving no results."""
     from ssr_torch import compose_config, run
 
-    res = run(compose_config(["system=vanderpol", "grid.cells=[24,24]", "abstraction.method=imdp",
-                              "abstraction.imdp_mean_quantum=[1,2]", "tracking.enabled=false",
+    res = run(compose_config(["system=vanderpol", "grid.cells=[24,24]", "certificate=imdp",
+                              "certificate.mean_quantum=[1,2]", "tracking.enabled=false",
                               "solver.limits=false", "validate.enabled=true", "validate.cells=6",
                               "validate.trajectories=200", "validate.horizon=20",
                               "validate.random_thetas=1"]), tmp_path / "ok")
     assert res["imdp_mean_quantum"] == [1.0, 2.0] and res["certified"]
     assert res["validation"]["checks"] > 0 and res["validation"]["violations"] == 0
     err, out = run_in_process(tmp_path, "system=vanderpol", "grid.cells=[12,12]",
-                              "abstraction.method=imdp", "abstraction.imdp_mean_quantum=[1,1,1]",
+                              "certificate=imdp", "certificate.mean_quantum=[1,1,1]",
                               "tracking.enabled=false", "solver.limits=false")
-    assert err is not None and err.field == "abstraction.imdp_mean_quantum", err
+    assert err is not None and err.field == "certificate.mean_quantum", err
     assert_no_results(out)
 
 
 def test_best_refuses_a_bad_quantum_before_solving(tmp_path, monkeypatch):
-    """abstraction.method=best: a quantum per axis of the wrong length, or one whose lattice
+    """certificate=best: a quantum per axis of the wrong length, or one whose lattice
     step is wider than the grid, is refused before the SSR solve (which would otherwise run
     first), naming the field."""
     import ssr_torch.runner as runner
@@ -419,16 +419,16 @@ def test_best_refuses_a_bad_quantum_before_solving(tmp_path, monkeypatch):
 
     monkeypatch.setattr(runner, "synthesize", no_solve)
     for bad in ("[1,1,1]", "1000"):  # three entries for two axes; a step wider than the grid
-        err, out = run_in_process(tmp_path, "grid.cells=[20,20]", "abstraction.method=best",
-                                  f"abstraction.imdp_mean_quantum={bad}", "tracking.enabled=false")
-        assert err is not None and err.field == "abstraction.imdp_mean_quantum", err
+        err, out = run_in_process(tmp_path, "grid.cells=[20,20]", "certificate=best",
+                                  f"certificate.mean_quantum={bad}", "tracking.enabled=false")
+        assert err is not None and err.field == "certificate.mean_quantum", err
         assert_no_results(out)
 
 
 def test_imdp_run_keeps_to_the_memory_budget(tmp_path):
-    """abstraction.method=imdp plans its backup within solver.memory_budget: a budget too small
+    """certificate=imdp plans its backup within solver.memory_budget: a budget too small
     for it is refused before the iteration, naming the field, and leaves no results."""
-    err, out = run_in_process(tmp_path, "abstraction.method=imdp", "grid.cells=[20,20]",
+    err, out = run_in_process(tmp_path, "certificate=imdp", "grid.cells=[20,20]",
                               "solver.memory_budget=64KiB", "tracking.enabled=false",
                               "solver.limits=false")
     assert err is not None and err.field == "solver.memory_budget", err
@@ -523,14 +523,14 @@ def test_each_theta_of_a_sweep_gets_its_own_map_figure(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_best_of_run_draws_use_imdp_in_two_colours_per_theta(tmp_path, monkeypatch):
-    """abstraction.method=best: use_imdp.png (top level and each theta_NN/) is a two-class
+    """certificate=best: use_imdp.png (top level and each theta_NN/) is a two-class
     map, SSR / IMDP, of that Θ's own use_imdp."""
     from ssr_torch import compose_config, run
 
     calls = _record_plots(monkeypatch, "plot_map")
     out = tmp_path / "run"
     run(compose_config(["grid.cells=[20,20]", "abstraction.eps2=1.5", "solver.limits=false",
-                        "abstraction.method=best", "sweep.theta_radii=[0,0.05]"]), out)
+                        "certificate=best", "sweep.theta_radii=[0,0.05]"]), out)
     # (drawn into the run's staging folder, then moved: keyed by theta_NN/ and name)
     drawn = {Path(*([p.parent.name] if p.parent.name.startswith("theta_") else []), p.name):
              (args, kw, fig) for p, args, kw, fig in calls if p.name == "use_imdp.png"}

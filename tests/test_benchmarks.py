@@ -202,7 +202,7 @@ def test_integrator_chain_runs_and_its_bound_holds_in_closed_loop(tmp_path, n, c
     cov = (sigma ** 2 * np.eye(n)).tolist()
     extra = [] if formula is None else [f"spec.formula='{formula}'"]
     cfg, summary, res = _run(tmp_path, [  # the configs' default is the IMDP: SSR asked for
-        f"system=integrator{n}", "abstraction.method=ssr", f"grid.cells={cells}",
+        f"system=integrator{n}", "certificate=ssr", f"grid.cells={cells}",
         f"system.noise_cov={cov}",
         f"abstraction.eps2={eps2}", "solver.backend=exact", "solver.limits=false",
         "validate.enabled=true", "validate.horizon=5", "validate.cells=6",
@@ -228,7 +228,7 @@ def test_integrator_chain_bound_is_bracketed_by_independent_limits():
     from ssr_torch.builders import abstraction_from_config
     from ssr_torch.pipeline import synthesize as synth
 
-    cfg = _compose(["system=integrator2", "abstraction.method=ssr", "grid.cells=[40,40]",
+    cfg = _compose(["system=integrator2", "certificate=ssr", "grid.cells=[40,40]",
                     "system.noise_cov=[[1,0],[0,1]]",
                     "abstraction.eps2=0.36", "solver.backend=exact", "solver.limits=false"])
     system, ab, regions = abstraction_from_config(cfg)
@@ -297,7 +297,7 @@ def test_anaesthesia_model_is_the_published_matrices_and_certified(tmp_path):
     x, u, th = rng.uniform(0, 10, (50, 3)), rng.uniform(0, 7, (50, 1)), rng.uniform(0.8, 1.2, (50, 1))
     got = f(torch.as_tensor(x), torch.as_tensor(u), torch.as_tensor(th)).numpy()
     np.testing.assert_allclose(got, x @ A.T + th * u * B, rtol=0, atol=1e-12)
-    cfg, summary, res = _run(tmp_path, ["system=anaesthesia", "abstraction.method=ssr",
+    cfg, summary, res = _run(tmp_path, ["system=anaesthesia", "certificate=ssr",
                                         "grid.cells=[10,10,10]",
                                         "abstraction.eps2=4.0", "system.theta_radius=0.2",
                                         "solver.limits=false"])
@@ -355,7 +355,7 @@ def test_compare_methods_best_of_is_the_pointwise_max_and_failures_are_kept(tmp_
 
 @pytest.mark.slow
 def test_compare_methods_mean_lattice_is_the_same_step_on_every_grid(tmp_path):
-    """--imdp-mean-lattice STEP gives the IMDP rows abstraction.imdp_mean_quantum = STEP / cell
+    """--imdp-mean-lattice STEP gives the IMDP rows certificate.mean_quantum = STEP / cell
     width (Van der Pol, [−3, 3]²: 0.03 is 1, 2, 3 cells at 200², 400², 600²), recorded in the
     row; the SSR rows do not get it."""
     import importlib.util
@@ -375,5 +375,5 @@ def test_compare_methods_mean_lattice_is_the_same_step_on_every_grid(tmp_path):
              "--threads", "1"])
     rows = {r["method"]: r for r in json.loads((out / "compare_methods.json").read_text())["rows"]}
     assert rows["imdp"]["imdp_mean_quantum"] == pytest.approx([2.0, 2.0])
-    assert "abstraction.imdp_mean_quantum=[2.0, 2.0]" in rows["imdp"]["overrides"]
+    assert "certificate.mean_quantum=[2.0, 2.0]" in rows["imdp"]["overrides"]
     assert not any("imdp_mean_quantum" in o for o in rows["ssr_direct"]["overrides"])

@@ -65,7 +65,7 @@ def test_imdp_route_certifies_the_learned_theta(tmp_path, data_file):
     """Item 1: method=imdp with system.theta_data certifies Θ̂ (it names it in result.json) and
     passes its Monte Carlo check at θ* and at Θ̂'s boundary; its map is the one computed
     directly for Θ̂ and differs from the placeholder Θ's."""
-    common = ["grid.cells=[40,40]", "abstraction.method=imdp", *QUIET]
+    common = ["grid.cells=[40,40]", "certificate=imdp", *QUIET]
     learned = common + [f"system.theta_data={data_file}"]
     res = run(compose_config(learned + CHECK + [f"validate.thetas=[{list(THETA_STAR)}]"]),
               tmp_path / "learned")
@@ -89,7 +89,7 @@ def test_best_with_learned_theta_combines_the_certificates_of_that_theta(tmp_pat
     """Item 1 for method=best: the IMDP half is the one of Θ̂, not of the placeholder."""
     common = ["grid.cells=[40,40]", *QUIET, "abstraction.eps2=2.0"]
     learned = common + [f"system.theta_data={data_file}"]
-    res = run(compose_config(learned + ["abstraction.method=best"] + CHECK), tmp_path / "best")
+    res = run(compose_config(learned + ["certificate=best"] + CHECK), tmp_path / "best")
     _, sets, _ = uncertainty_from_config(compose_config(learned))
     direct = _imdp_map(common, sets[0]).satisfaction_map
     arr = np.load(tmp_path / "best" / "arrays.npz")
@@ -103,7 +103,7 @@ def test_imdp_sweep_certifies_each_radius(tmp_path):
     (item 3)."""
     radii = [0.05, 1.0]
     common = ["grid.cells=[30,30]", *QUIET]
-    res = run(compose_config(common + ["abstraction.method=imdp", f"sweep.theta_radii={radii}"]
+    res = run(compose_config(common + ["certificate=imdp", f"sweep.theta_radii={radii}"]
                              + CHECK), tmp_path / "sweep")
     assert [s["theta_radius"] for s in res["sweep"]] == radii
     for b, r in enumerate(radii):
@@ -131,7 +131,7 @@ def test_best_sweep_uses_the_imdp_of_the_swept_theta(tmp_path):
     """Item 2 (method=best, the review's reproducer at radius 2): the IMDP part is built for
     ±2, not for the config's ±0.09, and the check draws θ from ±2 (item 3)."""
     common = ["grid.cells=[30,30]", *QUIET, "abstraction.eps2=2.0"]
-    res = run(compose_config(common + ["abstraction.method=best", "sweep.theta_radii=[2.0]"]
+    res = run(compose_config(common + ["certificate=best", "sweep.theta_radii=[2.0]"]
                              + CHECK), tmp_path / "best")
     box = ParameterSet.box([-2.0, -2.0], [2.0, 2.0])
     direct = _imdp_map(common, box).satisfaction_map
@@ -162,7 +162,7 @@ def test_validate_thetas_outside_every_swept_set_is_refused(tmp_path):
     from ssr_torch.errors import InputError
 
     with pytest.raises(InputError) as err:
-        run(compose_config(["grid.cells=[30,30]", *QUIET, "abstraction.method=imdp",
+        run(compose_config(["grid.cells=[30,30]", *QUIET, "certificate=imdp",
                             "sweep.theta_radii=[0.1,0.2]", *CHECK,
                             "validate.thetas=[[0.5,0.5]]"]), tmp_path / "bad")
     assert err.value.field == "validate.thetas"
@@ -191,7 +191,7 @@ def test_ssr_validate_checks_imdp_and_best_runs_as_the_run_did(tmp_path, method)
     from ssr_torch.validate import main
 
     out = tmp_path / method
-    cfg = compose_config(["grid.cells=[24,24]", *QUIET, f"abstraction.method={method}",
+    cfg = compose_config(["grid.cells=[24,24]", *QUIET, f"certificate={method}",
                           "abstraction.eps2=2.0", *CHECK])
     res = run(cfg, out)
     (out / ".hydra").mkdir()

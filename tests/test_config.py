@@ -75,3 +75,38 @@ def test_group_choices_that_exist_pass():
     assert check_overrides(["-m", "system=linear,vanderpol"]) == ["-m", "system=linear,vanderpol"]
     assert check_overrides(["system=choice(linear,vanderpol)"]) == \
         ["system=choice(linear,vanderpol)"]
+
+
+@pytest.mark.parametrize("old, new", [
+    ("abstraction.method=imdp", "certificate=ssr|imdp|best"),
+    ("+abstraction.method=best", "certificate=ssr|imdp|best"),
+    ("abstraction.imdp_method=sort", "certificate.backup"),
+    ("abstraction.imdp_levels=4", "certificate.levels"),
+    ("abstraction.imdp_mean_quantum=0.5", "certificate.mean_quantum")])
+def test_renamed_keys_are_refused_naming_the_new_one(old, new):
+    """Issue 22 item 2: the interval MDP's knobs left ``abstraction``; an old name is one line
+    that names its replacement (not a silent default, not hydra's multi-line error)."""
+    with pytest.raises(InputError) as err:
+        check_overrides([old])
+    assert err.value.field == old.lstrip("+").split("=")[0]
+    assert f"use {new}" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_the_certificate_group_and_a_case_study_default():
+    """``certificate=…`` picks the method; a case study may default to another
+    (anaesthesia: imdp) and the command line still wins; the knobs compose beside it."""
+    from ssr_torch.builders import certificate_from_config
+    from ssr_torch.certificates import IMDP, SSR, Best
+
+    def method(*overrides):
+        return certificate_from_config(compose_config(list(overrides)))
+
+    assert type(method()) is SSR
+    assert type(method("system=anaesthesia")) is IMDP
+    assert type(method("system=anaesthesia", "certificate=ssr")) is SSR
+    best = method("certificate=best", "certificate.backup=sort", "certificate.levels=4")
+    assert type(best) is Best and best.imdp.options.backup == "sort"
+    assert best.imdp.options.levels == 4
+    with pytest.raises(InputError) as err:
+        method("certificate.backup=fastest")
+    assert err.value.field == "certificate.backup"

@@ -109,15 +109,15 @@ def test_the_zero_map_warning_suggests_only_what_can_help():
     from ssr_torch import compose_config
     from ssr_torch.builders import abstraction_from_config
 
-    probe = compose_config(["system=integrator2", "abstraction.method=ssr", "grid.cells=[20,20]",
+    probe = compose_config(["system=integrator2", "certificate=ssr", "grid.cells=[20,20]",
                             "abstraction.eps2=100"])
     _, ab, _ = abstraction_from_config(probe)
     floor = (ab.stage2.r + ab.stage2.r_s) * ab.stage2.eps2 / ab.stage2.rho
-    cfg = compose_config(["system=integrator2", "abstraction.method=ssr", "grid.cells=[20,20]",
+    cfg = compose_config(["system=integrator2", "certificate=ssr", "grid.cells=[20,20]",
                           f"abstraction.eps2={floor * (1 + 1e-9)!r}"])
     _, ab, _ = abstraction_from_config(cfg)
     msg = zero_map_warning(0.0, ab)
-    assert "smaller abstraction.eps2" not in msg and "abstraction.method=imdp" in msg
+    assert "smaller abstraction.eps2" not in msg and "certificate=imdp" in msg
     assert "already this grid's rounding error" in msg
     assert "abstraction.interface=feedback" in msg  # not in use here
     # ε2 well above the floor: a smaller one is worth trying

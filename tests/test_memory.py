@@ -39,12 +39,12 @@ def _measure(overrides: str) -> dict:
     # identical runs: measured in experiments/memory_plan.py, 1.04–1.33 at 400²)
     # 3-D nonlinear (its interval Jacobian is n × n) and 12 atoms (the letters are [2^k, N])
     "system=linear grid.cells=[300,300] solver.backend=conv " + ATOMS12,
-    pytest.param("system=anaesthesia abstraction.method=ssr grid.cells=[40,40,40] "
+    pytest.param("system=anaesthesia certificate=ssr grid.cells=[40,40,40] "
                  "grid.inputs_per_axis=4 abstraction.eps2=0.9",
                  id="anaesthesia-40^3-ssr"),
     # the IMDP route to its K-level sweeps (a coarse tol ends the K = 2 phase early), dense
     # contraction steps (Van der Pol's box gather: experiments/memory_plan.py, 0.81 at 120²)
-    "system=linear grid.cells=[300,300] abstraction.method=imdp solver.tol=0.05 "
+    "system=linear grid.cells=[300,300] certificate=imdp solver.tol=0.05 "
     "solver.max_iter=100000",
 ])
 def test_the_estimate_is_within_a_quarter_of_the_measured_peak(overrides):

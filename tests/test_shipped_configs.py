@@ -129,7 +129,7 @@ def test_shipped_config_certifies_something(tmp_path, name):
         logger.removeHandler(handler)
     res = json.loads((tmp_path / "run" / "result.json").read_text())
     assert res["certified"] is True
-    assert res["method"] == cfg.abstraction.method
+    assert res["method"] == cfg.certificate.method
     why = no_certificate(name)
     if why is None:
         assert res["satisfaction_max"] > 0, (

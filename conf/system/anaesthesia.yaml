@@ -6,12 +6,15 @@
 # 0.99982 (2.3 s), SReachTools 0.9999.
 # The registered model `anaesthesia` (ssr_torch.models) scales B by θ; Θ = {1} here (δ1 = 0).
 # Parametric version: θ ∈ [0.8, 1.2]: system.theta_radius=0.2.
-# Default certificate: the interval MDP (abstraction.method=imdp) on 20³, which certifies
+# Default certificate: the interval MDP (certificate=imdp) on 20³, which certifies
 # 0.740 at most (0.54–0.68 in the cells at x0 = (4, 5, 5)). SSR certifies 0 at every grid
 # that fits: σ = 0.0316 is below a cell (δ2 = 0.98 per step at 100³, ε2 = 0.2), and at 100³
 # the run takes > 5 min, most of it the sound per-cell interval bounds of the registered
 # model (kind: model):
-#   abstraction.method=ssr grid.cells=[100,100,100] abstraction.eps2=0.2
+#   certificate=ssr grid.cells=[100,100,100] abstraction.eps2=0.2
+defaults:
+  - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
+
 system:
   kind: model
   name: anaesthesia
@@ -33,7 +36,6 @@ grid:
   cells: [20, 20, 20]   # the IMDP's grid (12³: 0.071 at most; SSR: see the header)
   inputs_per_axis: 8
 abstraction:
-  method: imdp   # SSR certifies 0 here (see the header); `best` runs both
   eps2: 0.76     # SSR/best only: just above this grid's rounding error 0.75 (refused below)
 solver:
   backend: conv

@@ -6,11 +6,14 @@
 # is x0's label). Published: 0.9999 for every n (SReachTools, open loop, a lower bound).
 # Non-parametric here (Θ = {θ0}, δ1 = 0). Parametric version: an unknown drift θ ∈ [−0.05, 0.05]
 # on the last integrator (E = e_n): system.theta_radius=0.05.
-# Default certificate: the interval MDP (abstraction.method=imdp) on 100², which certifies
+# Default certificate: the interval MDP (certificate=imdp) on 100², which certifies
 # 1 − 10⁻¹¹ at x0 = 0. SSR certifies 0 at any grid that runs in seconds: κ = ‖A‖ > 1 and
 # σ = 0.1 is below a cell, so δ2 ≥ tv(κ(r + r_s)) per step (0.54 at 200², ε2 = 0.15, the
 # smallest ε2 accepted there); its benchmark row needs 1000² with s = 3 (README):
-#   abstraction.method=ssr grid.cells=[1000,1000] solver.snap=3 abstraction.eps2=0.02
+#   certificate=ssr grid.cells=[1000,1000] solver.snap=3 abstraction.eps2=0.02
+defaults:
+  - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
+
 system:
   kind: linear
   name: integrator2
@@ -34,7 +37,6 @@ grid:
   cells: [100, 100]   # the IMDP's grid, cells 2σ wide (200²: mean 0.624, not 0.586, in 5× the time)
   inputs_per_axis: 5
 abstraction:
-  method: imdp   # SSR certifies 0 here (see the header); `best` runs both
   # SSR/best only: κ = ‖A‖ > 1, so δ2 = 0 is out of reach; ε2 just above the rounding error
   # r + r_s of this grid (0.283 in y, conv s = 1; refused below), which minimises
   # δ2 = tv(κ(r + r_s)) (here 0.86 per step: SSR gives 0)

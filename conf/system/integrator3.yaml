@@ -6,10 +6,13 @@
 # is x0's label). Published: 0.9999 for every n (SReachTools, open loop, a lower bound).
 # Non-parametric here (Θ = {θ0}, δ1 = 0). Parametric version: an unknown drift θ ∈ [−0.05, 0.05]
 # on the last integrator (E = e_n): system.theta_radius=0.05.
-# Default certificate: the interval MDP (abstraction.method=imdp) on 30³, which certifies
+# Default certificate: the interval MDP (certificate=imdp) on 30³, which certifies
 # 1 − 5·10⁻¹¹ at x0 = 0. SSR certifies 0 at every grid that fits (κ = ‖A‖ > 1 and σ = 0.1 is
 # far below a cell: δ2 = 0.94 per step at 100³ with ε2 = 0.35, its row in the README):
-#   abstraction.method=ssr grid.cells=[100,100,100] abstraction.eps2=0.35
+#   certificate=ssr grid.cells=[100,100,100] abstraction.eps2=0.35
+defaults:
+  - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
+
 system:
   kind: linear
   name: integrator3
@@ -33,7 +36,6 @@ grid:
   cells: [30, 30, 30]   # the IMDP's grid (20³: mean 0.176 instead of 0.259 in a third of the time)
   inputs_per_axis: 5
 abstraction:
-  method: imdp   # SSR certifies 0 here (see the header); `best` runs both
   # SSR/best only: κ = ‖A‖ > 1, so δ2 = 0 is out of reach; ε2 just above the rounding error
   # r + r_s of this grid (1.155 in y, conv s = 1; refused below), which minimises
   # δ2 = tv(κ(r + r_s)) (here ≈ 1: SSR gives 0)

@@ -6,10 +6,13 @@
 # is x0's label). Published: 0.9999 for every n (SReachTools, open loop, a lower bound).
 # Non-parametric here (Θ = {θ0}, δ1 = 0). Parametric version: an unknown drift θ ∈ [−0.05, 0.05]
 # on the last integrator (E = e_n): system.theta_radius=0.05.
-# Default certificate: the interval MDP (abstraction.method=imdp) on 16⁴, which certifies
+# Default certificate: the interval MDP (certificate=imdp) on 16⁴, which certifies
 # 1 − 10⁻⁸ at x0 = 0. SSR certifies 0 at every grid that fits (κ = ‖A‖ > 1 and σ = 0.1 is far
 # below a cell: δ2 = 1 per step at 32⁴ with ε2 = 1.3, its row in the README):
-#   abstraction.method=ssr grid.cells=[32,32,32,32] abstraction.eps2=1.3
+#   certificate=ssr grid.cells=[32,32,32,32] abstraction.eps2=1.3
+defaults:
+  - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
+
 system:
   kind: linear
   name: integrator4
@@ -35,7 +38,6 @@ grid:
   cells: [16, 16, 16, 16]
   inputs_per_axis: 5
 abstraction:
-  method: imdp   # SSR certifies 0 here (see the header); `best` runs both
   # SSR/best only: κ = ‖A‖ > 1, so δ2 = 0 is out of reach; ε2 just above the rounding error
   # r + r_s of this grid (2.5 in y, conv s = 1; refused below), which minimises
   # δ2 = tv(κ(r + r_s)) (here ≈ 1: SSR gives 0)

@@ -222,7 +222,7 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
     ``auto`` picks the cheaper of sort and product (dual only when asked for).
     """
     if method not in ("sort", "dual", "product", "auto"):
-        raise InputError("abstraction.imdp_method",
+        raise InputError("certificate.backup",
                          f"must be sort, dual, product or auto, got {method!r}")
     U, N, S = kernel.n_inputs, kernel.n_cells, kernel.successors_per_row
     Qa = max(1, int(active_states))
@@ -268,7 +268,7 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
                          f"({fixed / 2**30:.2f} GiB state + one block) but "
                          f"{budget / 2**30:.2f} GiB are allowed; fewer cells (grid.cells), "
                          "fewer inputs (grid.inputs_per_axis), fewer levels "
-                         "(abstraction.imdp_levels) or a larger solver.memory_budget help")
+                         "(certificate.levels) or a larger solver.memory_budget help")
     blocks = sort_cells if method == "sort" else states[method]
     used = fixed + blocks * (per_cell if method == "sort" else per_state[method])
     return BackupPlan(method, sort_s, secs["dual"], int(used), int(sort_cells),

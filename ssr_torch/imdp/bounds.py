@@ -250,7 +250,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
 
 
 def mean_lattice(grid: Grid, mean_quantum) -> np.ndarray:
-    """``abstraction.imdp_mean_quantum`` checked against ``grid``: [n] cell widths per axis.
+    """``certificate.mean_quantum`` checked against ``grid``: [n] cell widths per axis.
 
     Raises:
         InputError: not numbers ≥ 0, the wrong number of entries, or a lattice step too fine
@@ -263,7 +263,7 @@ def mean_lattice(grid: Grid, mean_quantum) -> np.ndarray:
     scale = max(float(np.abs(grid.lo).max()), float(np.abs(grid.hi).max()), 1.0)
     tiny = 1e3 * np.finfo(np.float64).eps * scale
     if not np.all(np.isfinite(step)) or np.any((quantum > 0) & ((step < tiny) | (step > extent))):
-        raise InputError("abstraction.imdp_mean_quantum", f"gives a lattice step of "
+        raise InputError("certificate.mean_quantum", f"gives a lattice step of "
                          f"{step.tolist()} (cell widths {grid.width.tolist()}); where not 0 it "
                          f"must lie between {tiny:.3g} (representable beside the grid's "
                          f"coordinates) and the grid's extent {extent.tolist()}")

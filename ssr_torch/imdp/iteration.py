@@ -102,10 +102,10 @@ def imdp_value_iteration(
     U, N = kernel.n_inputs, kernel.n_cells
     S = kernel.successors_per_row
     if method not in ("sort", "dual", "product", "auto"):
-        raise InputError("abstraction.imdp_method",
+        raise InputError("certificate.backup",
                          f"must be sort, dual, product or auto, got {method!r}")
     if levels < 1:
-        raise InputError("abstraction.imdp_levels", f"must be ≥ 1, got {levels}")
+        raise InputError("certificate.levels", f"must be ≥ 1, got {levels}")
     successors = successors.to(dev)
     Q = successors.shape[0]
     accepting = torch.as_tensor(accepting, device=dev).bool()

@@ -293,7 +293,7 @@ class IntervalKernel:
         0.883 for 16 levels).
         """
         if levels < 2:
-            raise InputError("abstraction.imdp_levels", f"must be ≥ 2 for the product backup, "
+            raise InputError("certificate.levels", f"must be ≥ 2 for the product backup, "
                              f"got {levels}")
         plan = self.plan()
         return _column_chunks(values, plan.groups,

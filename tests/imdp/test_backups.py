@@ -149,5 +149,5 @@ def test_product_memory_plan_counts_the_levels():
     assert many.bytes > few.bytes and many.seconds_product > few.seconds_product
     with pytest.raises(InputError, match="solver.memory_budget.*product"):
         plan_backup(k, 1, method="product", memory_budget=10_000)
-    with pytest.raises(InputError, match="imdp_method"):
+    with pytest.raises(InputError, match="certificate.backup"):
         plan_backup(k, 1, method="products")

@@ -48,7 +48,7 @@ def test_bounds_contain_sampled_probabilities(case, lump):
                                            (linear_case(40), 3.0)],
                          ids=["vdp30", "coupled3", "lin40"])
 def test_quantised_mean_boxes_contain_sampled_probabilities(case, quantum):
-    """Mean boxes widened to a lattice (abstraction.imdp_mean_quantum) still give bounds that
+    """Mean boxes widened to a lattice (certificate.mean_quantum) still give bounds that
     contain the true transition probabilities, and rows then share axis-rows."""
     system, grid, _, _, ipa = case
     inputs = input_levels(system.input_lo, system.input_hi, ipa)
@@ -104,18 +104,18 @@ def test_containment_catches_inward_quantisation(monkeypatch):
 
 
 def test_mean_quantum_is_checked():
-    from ssr_torch.options import AbstractionOptions
+    from ssr_torch.options import ImdpOptions
 
     for bad in (-1.0, [1.0, float("nan")], "coarse", "1.5", True, [1.0, False], [[1.0]]):
-        with pytest.raises(InputError, match="imdp_mean_quantum"):
-            AbstractionOptions(imdp_mean_quantum=bad)
+        with pytest.raises(InputError, match="certificate.mean_quantum"):
+            ImdpOptions(mean_quantum=bad)
     system, grid, _, _, ipa = vanderpol_case(12)
     inputs = input_levels(system.input_lo, system.input_hi, ipa)
-    with pytest.raises(InputError, match="imdp_mean_quantum.*3 entries.*2 axes"):
+    with pytest.raises(InputError, match="certificate.mean_quantum.*3 entries.*2 axes"):
         imdp_bounds(system, grid, inputs, mean_quantum=[1.0, 1.0, 1.0])
     # a lattice step wider than the grid, or too fine to be represented beside the coordinates
     for bad in (1e308, 13.0, 1e-310, [1.0, 1e-14]):
-        with pytest.raises(InputError, match="imdp_mean_quantum.*lattice step"):
+        with pytest.raises(InputError, match="certificate.mean_quantum.*lattice step"):
             imdp_bounds(system, grid, inputs, mean_quantum=bad)
 
 

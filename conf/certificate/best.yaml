@@ -1,0 +1,2 @@
+# Both certificates; from each initial cell the one whose bound is higher (DESIGN §10)
+method: best

@@ -1,0 +1,2 @@
+# Sub-simulation relations: the paper's certificate (DESIGN §3–§6)
+method: ssr
