@@ -15,4 +15,4 @@ hydra:
     chdir: false
   callbacks:
     summary:
-      _target_: ssr_torch.sweep.SummaryCallback
+      _target_: ssr_torch.app.sweep.SummaryCallback

@@ -4,7 +4,7 @@ The page's hand-written prose stays as it is; the block between ``<!-- options:b
 ``<!-- options:end -->`` is replaced, at build time, by a table of the config groups' options and
 one table per config section of every field with its default and the first sentence of its
 documentation. Both come from ``ssr-synth --help`` (``help_text``), which reads them from the
-schema in ``ssr_torch.config`` and the options classes' docstrings, so the page cannot drift from
+schema in ``ssr_torch.app.config`` and the options classes' docstrings, so the page cannot drift from
 the code: a field added to an options class appears here at the next build.
 
 The pages show the repository's figures by their paths from ``docs/`` (``../figures/…``), so
@@ -22,8 +22,8 @@ from typing import Callable, Dict, List, Tuple
 
 BEGIN, END = "<!-- options:begin -->", "<!-- options:end -->"
 PAGE = "configuration.md"
-#: where ``help_text`` lives (the app module; a later layout may move it into the app package)
-HELP_MODULES = ("ssr_torch.app", "ssr_torch.app.cli")
+#: where ``help_text`` lives (the ``ssr-synth`` command of the app layer)
+HELP_MODULES = ("ssr_torch.app.synth",)
 
 
 def _help_text() -> Callable[..., str]:

@@ -7,7 +7,7 @@ the published numbers (issue 12 item 3).
     python experiments/arch_comp.py --imdp                 # also the IMDP route (about 1 h more)
     python experiments/arch_comp.py --methods imdp --cases bas4 bas4-param   # IMDP rows only
 
-Each case runs ``ssr_torch.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
+Each case runs ``ssr_torch.app.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
 own process, with the Monte Carlo check enabled; an IMDP row is the same with
 ``certificate=imdp`` on the grid of ``IMDP_GRID``, so that its seconds (end to end, composing
 the config to the last result file) and its peak RSS are its own. Per case: grid, inputs, ε, δ,
@@ -84,7 +84,7 @@ def safe_mean(run_dir: Path, cfg) -> float:
     """Mean of the certified map over the cells whose centre's output lies in ``safe``."""
     import numpy as np
 
-    from ssr_torch.builders import plain, system_from_config
+    from ssr_torch.app.builders import plain, system_from_config
     from ssr_torch.grid import Grid
 
     arr = np.load(run_dir / "arrays.npz")
@@ -99,8 +99,8 @@ def safe_mean(run_dir: Path, cfg) -> float:
 def worker(spec: dict) -> dict:
     """One case in this (fresh) process: the runner end to end, then the summary row."""
     t0 = time.perf_counter()
-    from ssr_torch.config import compose_config
-    from ssr_torch.runner import run
+    from ssr_torch.app.config import compose_config
+    from ssr_torch.app.runner import run
 
     cfg = compose_config([f"system={spec['config']}"] + spec["overrides"] + VALIDATE)
     run_dir = Path(spec["out"])

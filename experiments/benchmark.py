@@ -155,8 +155,8 @@ def nd_worker(cfg: dict) -> dict:
     """One n-D configuration in this (fresh) process: the abstraction from its config, seconds
     per sweep of its own product (DFA × grid, its δ), the full solve, peak RSS."""
     from ssr_torch import robust_value_iteration
-    from ssr_torch.builders import abstraction_from_config
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.builders import abstraction_from_config
+    from ssr_torch.app.config import compose_config
 
     t0 = time.perf_counter()
     conf = compose_config([f"system={cfg['config']}", f"grid.cells={cfg['cells']}",
@@ -229,8 +229,8 @@ def imdp_worker(cfg: dict) -> dict:
     process: the SSR value iteration and the IMDP value iteration (DESIGN §10, its config's
     backup and levels), each run ``repeats`` times from V_0 = 0 to the config's tol; medians,
     their ratio (issue 14's target: IMDP within 10× of SSR), sweeps and S means."""
-    from ssr_torch.builders import abstraction_from_config, plain
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.builders import abstraction_from_config, plain
+    from ssr_torch.app.config import compose_config
     from ssr_torch.imdp import (imdp_bounds, imdp_successors, imdp_value_iteration,
                                  initial_successors, plan_backup)
     from ssr_torch.grid import Grid, input_levels

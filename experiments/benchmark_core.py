@@ -24,8 +24,8 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
-from ssr_torch.builders import abstraction_from_config
-from ssr_torch.config import compose_config
+from ssr_torch.app.builders import abstraction_from_config
+from ssr_torch.app.config import compose_config
 from ssr_torch.pipeline import SolverOptions, synthesize
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -84,8 +84,8 @@ def _loadavg():
 
 def paper_theta(case: str):
     """(θ0, r0): the centre and half-width of the case study's Θ box (its config)."""
-    from ssr_torch.builders import plain
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.builders import plain
+    from ssr_torch.app.config import compose_config
 
     s = compose_config([f"system={CASES[case]['config']}"]).system
     lo, hi = np.asarray(plain(s.theta_lo), float), np.asarray(plain(s.theta_hi), float)
@@ -98,8 +98,8 @@ def paper_theta(case: str):
 def mean_quantum(case: str, cells: int, step: float) -> list:
     """``certificate.mean_quantum`` (cell widths per axis) of a lattice ``step`` in state
     units on the case study's grid with ``cells`` per axis."""
-    from ssr_torch.builders import plain
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.builders import plain
+    from ssr_torch.app.config import compose_config
 
     g = compose_config([f"system={CASES[case]['config']}"]).grid
     width = (np.asarray(plain(g.hi), float) - np.asarray(plain(g.lo), float)) / cells
@@ -122,9 +122,9 @@ def worker(job: dict) -> dict:
     """One configuration in this (fresh) process; saves its map to job["map"]."""
     import torch
 
-    from ssr_torch.builders import (abstraction_from_config, imdp_from_config, plain,
+    from ssr_torch.app.builders import (abstraction_from_config, imdp_from_config, plain,
                                     system_from_config)
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.config import compose_config
     from ssr_torch.grid import Grid
     from ssr_torch.pipeline import synthesize
     from ssr_torch.options import SolverOptions
@@ -254,10 +254,10 @@ def figure(path: Path, case: str, cells: int, scale: float, maps: dict, extra=()
     """SSR (higher of direct and feedback), IMDP and IMDP − SSR on the grid (object API)."""
     from matplotlib.figure import Figure
 
-    from ssr_torch.builders import plain
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.builders import plain
+    from ssr_torch.app.config import compose_config
     from ssr_torch.grid import Grid
-    from ssr_torch.tracking import _draw_regions  # the outline style of the run figures
+    from ssr_torch.app.tracking import _draw_regions  # the outline style of the run figures
     from ssr_torch.spec import make_regions
 
     cfg = compose_config(overrides(case, cells, scale, "ssr_direct", extra))

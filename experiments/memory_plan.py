@@ -31,7 +31,8 @@ CASES = [
 _CHILD = r"""
 import json, sys
 import torch
-from ssr_torch import builders, config, memory
+from ssr_torch import memory
+from ssr_torch.app import builders, config
 from ssr_torch.options import SolverOptions
 torch.set_num_threads(2)
 cfg = config.compose_config(["solver.progress=false", "solver.max_iter=3"] + sys.argv[1:])

@@ -78,7 +78,7 @@ import hashlib, json, sys, tempfile
 from pathlib import Path
 import numpy as np
 import ssr_torch
-from ssr_torch.config import compose_config
+from ssr_torch.app.config import compose_config
 cfg = compose_config(sys.argv[1:])
 with tempfile.TemporaryDirectory() as d:
     ssr_torch.run(cfg, Path(d) / "run")

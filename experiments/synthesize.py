@@ -3,7 +3,7 @@
 Same app as the ``ssr-synth`` console script; with no arguments it runs the linear case study.
 """
 
-from ssr_torch.app import main
+from ssr_torch.app.synth import main
 
 if __name__ == "__main__":
     main()

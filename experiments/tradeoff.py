@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from ssr_torch.builders import abstraction_from_config
-from ssr_torch.config import compose_config
+from ssr_torch.app.builders import abstraction_from_config
+from ssr_torch.app.config import compose_config
 from ssr_torch.errors import InputError
 from ssr_torch.pipeline import SolverOptions, synthesize
 

@@ -28,8 +28,8 @@ import torch
 from ssr_torch import AbstractionOptions, Grid, ParameterSet, SolverOptions, build_abstraction, \
     make_regions
 from ssr_torch.pipeline import synthesize
-from ssr_torch.builders import plain, system_from_config
-from ssr_torch.config import compose_config
+from ssr_torch.app.builders import plain, system_from_config
+from ssr_torch.app.config import compose_config
 from ssr_torch.learn import confidence_sets, fit, simulate_transitions
 from ssr_torch.refinement import Controller, clopper_pearson_upper, monte_carlo_check
 from ssr_torch.synthesis import robust_value_iteration

@@ -21,10 +21,12 @@ from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
 from .synthesis import ValueIterationResult, robust_value_iteration
 from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
-# the configuration layer imports hydra: loaded on first use, so ``import ssr_torch`` stays light
-_LAZY = {"compose_config": "config", "run": "runner", "abstraction_from_config": "builders",
-         "problem_from_config": "builders", "certificate_from_config": "builders",
-         "system_from_config": "builders", "uncertainty_from_config": "builders"}
+# the app layer (ssr_torch.app) imports hydra: loaded on first use, so ``import ssr_torch``
+# stays light; the library never imports it
+_LAZY = {"compose_config": "app.config", "run": "app.runner",
+         "abstraction_from_config": "app.builders", "problem_from_config": "app.builders",
+         "certificate_from_config": "app.builders", "system_from_config": "app.builders",
+         "uncertainty_from_config": "app.builders"}
 
 
 def __getattr__(name: str):

@@ -4,7 +4,7 @@
 
 Each certificate names the Θ it holds for (``plant.theta_set``) and gives its satisfaction map
 (a lower bound for every point of a cell and every θ ∈ Θ), the controller it certifies, the
-H-step bound of that controller (what the Monte Carlo check, :mod:`ssr_torch.validate`, compares
+H-step bound of that controller (what the Monte Carlo check, :mod:`ssr_torch.app.validate`, compares
 with closed loops of ``plant`` at θ drawn from that same Θ), its ``result.json`` fields and
 ``arrays.npz`` arrays. The runner, ``ssr-validate`` and the experiments use only this protocol
 (:class:`Certificate`). A sweep over Θ (several radii, the confidence levels of a learned Θ̂) is

@@ -1,6 +1,6 @@
 """Options objects of the pipeline: one immutable dataclass per config group, with its checks.
 
-These are the single source of the defaults: the hydra schema (``ssr_torch.config``) is derived
+These are the single source of the defaults: the hydra schema (``ssr_torch.app.config``) is derived
 from them, so ``solver.*`` and ``abstraction.*`` default to exactly what the library does.
 """
 

@@ -4,7 +4,7 @@ A :class:`Problem` holds the system M(θ) with its uncertainty set (or several s
 together), the grid of the state space, the specification over named regions and the abstract
 inputs. :func:`ssr_torch.synthesize` takes one with a certificate method (``SSR``, ``IMDP`` or
 ``Best``); ``ssr_torch.app`` builds one from a composed configuration
-(:func:`ssr_torch.builders.problem_from_config`).
+(:func:`ssr_torch.app.builders.problem_from_config`).
 """
 
 from __future__ import annotations

@@ -31,6 +31,7 @@ from .grid import Grid
 from .interrupts import stop_on_signals
 from .kernels.conv import snap_means
 from .similarity import relation_metric
+from .systems import sample_thetas
 from .spec import Box, Polytope, formula_to_dfa, make_regions, parse
 
 __all__ = ["Controller", "BestOfController", "Trajectories", "simulate", "clopper_pearson_upper", "sample_thetas",
@@ -423,26 +424,6 @@ def clopper_pearson_upper(successes: np.ndarray, trials: int, alpha: float) -> n
     s = np.asarray(successes)
     out = beta.ppf(1.0 - alpha, s + 1, np.maximum(trials - s, 1e-300))
     return np.where(s >= trials, 1.0, out)
-
-
-def sample_thetas(theta_set, count: int, seed: int = 0) -> np.ndarray:
-    """Random points of Θ for the Monte Carlo check, [count, k].
-
-    Polytope: interior points, Dirichlet(1) combinations of its vertices. Ellipsoid
-    {c + W z : ‖z‖ ≤ 1} (DESIGN §11): points of its boundary, where the worst θ lies — first the
-    2k ends of the principal axes c ± W e_i (the eigenvectors of M scaled), then c + W z for z
-    uniform on the unit sphere. Samples test a certificate; they never enter a bound.
-    """
-    rng = np.random.default_rng(seed)
-    if theta_set.kind == "ellipsoid":
-        k = theta_set.dim
-        w, V = np.linalg.eigh(theta_set.shape)
-        axes = np.concatenate([V.T, -V.T])[:count]  # ±eigenvectors, [≤2k, k]
-        z = rng.standard_normal((max(count - len(axes), 0), k))
-        z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-300)
-        return theta_set.center + np.concatenate([axes, z]) @ theta_set.half_axes.T
-    w = rng.dirichlet(np.ones(len(theta_set.vertices)), size=count)
-    return w @ theta_set.vertices
 
 
 def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, thetas: np.ndarray,

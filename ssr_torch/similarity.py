@@ -16,7 +16,7 @@ import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
-from .systems import LinearParametricSystem
+from .systems import LinearParametricSystem, sample_thetas
 
 __all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
            "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
@@ -364,9 +364,7 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
 
 def gamma_norm_sampled(system, x, u, half, samples: int = 16, seed: int = 0) -> torch.Tensor:
     """An estimate (not a bound) of the same sup by sampling the box and the vertices of Θ
-    (an ellipsoid: 2k + 8 points of its boundary, :func:`ssr_torch.refinement.sample_thetas`)."""
-    from .refinement import sample_thetas
-
+    (an ellipsoid: 2k + 8 points of its boundary, :func:`ssr_torch.systems.sample_thetas`)."""
     gen = torch.Generator().manual_seed(seed)
     Linv = torch.as_tensor(np.linalg.inv(system.noise.chol), dtype=torch.float64)
     h = torch.as_tensor(half, dtype=torch.float64)

@@ -19,6 +19,7 @@ import torch
 from .errors import InputError
 
 __all__ = [
+    "sample_thetas",
     "GaussianNoise",
     "ParameterSet",
     "LinearParametricSystem",
@@ -148,7 +149,7 @@ class ParameterSet:
     def vertices(self) -> np.ndarray:
         if self.shape is not None:
             raise InputError("system.theta", "an ellipsoidal Θ has no vertices (use its "
-                             "half_axes for bounds, refinement.sample_thetas for Monte Carlo)")
+                             "half_axes for bounds, sample_thetas for Monte Carlo)")
         return self._vertices
 
     @property
@@ -459,3 +460,23 @@ class NonlinearParametricSystem:
     def output(self, x: torch.Tensor) -> torch.Tensor:
         """y = C x for x [..., n], returns [..., p]."""
         return x @ torch.as_tensor(self.C, dtype=x.dtype, device=x.device).T
+
+
+def sample_thetas(theta_set, count: int, seed: int = 0) -> np.ndarray:
+    """Random points of Θ for the Monte Carlo check, [count, k].
+
+    Polytope: interior points, Dirichlet(1) combinations of its vertices. Ellipsoid
+    {c + W z : ‖z‖ ≤ 1} (DESIGN §11): points of its boundary, where the worst θ lies — first the
+    2k ends of the principal axes c ± W e_i (the eigenvectors of M scaled), then c + W z for z
+    uniform on the unit sphere. Samples test a certificate; they never enter a bound.
+    """
+    rng = np.random.default_rng(seed)
+    if theta_set.kind == "ellipsoid":
+        k = theta_set.dim
+        w, V = np.linalg.eigh(theta_set.shape)
+        axes = np.concatenate([V.T, -V.T])[:count]  # ±eigenvectors, [≤2k, k]
+        z = rng.standard_normal((max(count - len(axes), 0), k))
+        z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-300)
+        return theta_set.center + np.concatenate([axes, z]) @ theta_set.half_axes.T
+    w = rng.dirichlet(np.ones(len(theta_set.vertices)), size=count)
+    return w @ theta_set.vertices

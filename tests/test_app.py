@@ -246,14 +246,14 @@ def test_ssr_validate_cli(validated_run, tmp_path):
 
     run = tmp_path / "copy"
     shutil.copytree(validated_run, run)
-    proc = subprocess.run([sys.executable, "-m", "ssr_torch.validate", str(run),
+    proc = subprocess.run([sys.executable, "-m", "ssr_torch.app.validate", str(run),
                            "validate.trajectories=100", "validate.cells=5", "validate.horizon=10"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     res = json.loads((run / "result.json").read_text())
     assert res["validation"]["checks"] == 5 * 8 and res["validation"]["trajectories"] == 100
     (run / "controller.npz").unlink()
-    proc = subprocess.run([sys.executable, "-m", "ssr_torch.validate", str(run)],
+    proc = subprocess.run([sys.executable, "-m", "ssr_torch.app.validate", str(run)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("ssr-validate: error: run_dir:") and "Traceback" not in proc.stderr
@@ -331,8 +331,8 @@ def test_a_signal_during_the_check_keeps_the_certificate(tmp_path, sig):
 # teeth in test_refinement); the run's own Monte Carlo check must refute it loudly.
 _REFUTE = """
 import sys, torch
-import ssr_torch.runner as runner
-from ssr_torch.app import main
+import ssr_torch.app.runner as runner
+from ssr_torch.app.synth import main
 from ssr_torch.systems import ParameterSet
 real = runner.abstraction_from_config
 def wrong(cfg):
@@ -412,7 +412,7 @@ def test_best_refuses_a_bad_quantum_before_solving(tmp_path, monkeypatch):
     """certificate=best: a quantum per axis of the wrong length, or one whose lattice
     step is wider than the grid, is refused before the SSR solve (which would otherwise run
     first), naming the field."""
-    import ssr_torch.runner as runner
+    import ssr_torch.app.runner as runner
 
     def no_solve(*args, **kwargs):
         raise AssertionError("the SSR iteration ran before the check")
@@ -456,9 +456,9 @@ def test_run_takes_a_str_and_the_face_lists_what_the_docs_use(tmp_path):
 # --- the run's figures (first-hour user report) ------------------------------------------------
 
 def _record_plots(monkeypatch, name: str) -> list:
-    """Record every call of ``ssr_torch.tracking.<name>`` (it still draws): a list of
+    """Record every call of ``ssr_torch.app.tracking.<name>`` (it still draws): a list of
     (path, args, kwargs, returned Figure)."""
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
 
     calls, real = [], getattr(tracking, name)
 
@@ -475,7 +475,8 @@ def test_a_theta_folder_gets_the_maps_of_its_own_arrays(tmp_path, monkeypatch):
     """runner._write_maps for a theta_NN/ folder (own=True): satisfaction.png and each
     diagnostic PNG from that set's arrays, not the first set's; a map the set lacks is
     skipped, one recorded only (no title) is not drawn."""
-    from ssr_torch import compose_config, runner
+    from ssr_torch import compose_config
+    from ssr_torch.app import runner
 
     calls = _record_plots(monkeypatch, "plot_map")
     cfg = compose_config(["grid.cells=[6,5]"])
@@ -549,7 +550,7 @@ def test_best_of_run_draws_use_imdp_in_two_colours_per_theta(tmp_path, monkeypat
 def test_trajectory_figure_names_the_simulated_theta_and_horizon(tmp_path, monkeypatch):
     """trajectories.png's title names the θ and the horizon H the drawn loops were simulated
     with (the check's simulate call, recorded)."""
-    import ssr_torch.validate as validate_module
+    import ssr_torch.app.validate as validate_module
     from ssr_torch import compose_config, run
 
     simulated, real = [], validate_module.simulate
@@ -575,7 +576,7 @@ def test_a_learned_theta_is_logged_with_its_confidence(tmp_path, caplog):
     import logging
 
     from ssr_torch import compose_config
-    from ssr_torch.builders import system_from_config, uncertainty_from_config
+    from ssr_torch.app.builders import system_from_config, uncertainty_from_config
     from ssr_torch.learn import simulate_transitions, write_transitions
 
     system = system_from_config(compose_config([]))

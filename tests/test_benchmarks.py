@@ -20,7 +20,7 @@ from ssr_torch.refinement import Controller, monte_carlo_check
 from ssr_torch.spec import Box, ap_status, letter_masks, make_regions, successor_masks
 from ssr_torch.systems import GaussianNoise, LinearParametricSystem, ParameterSet
 from ssr_torch.certificates import SsrCertificate
-from ssr_torch.validate import horizon_bound
+from ssr_torch.app.validate import horizon_bound
 
 DIMS = [1, 3, 4]
 
@@ -154,13 +154,13 @@ def test_storm_agrees_on_a_3d_product(tmp_path):
 # --- ARCH-COMP benchmark configs (issue 12 item 3) ------------------------------------------
 
 def _compose(overrides):
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.config import compose_config
 
     return compose_config(overrides)
 
 
 def _run(tmp_path, overrides):
-    from ssr_torch.runner import run
+    from ssr_torch.app.runner import run
 
     cfg = _compose(overrides)
     summary = run(cfg, tmp_path / "run")
@@ -173,7 +173,7 @@ def test_integrator_chain_config_is_the_discretised_chain(n):
     ẋ_n = u: expm of the augmented matrix, computed independently with scipy."""
     from scipy.linalg import expm
 
-    from ssr_torch.builders import system_from_config
+    from ssr_torch.app.builders import system_from_config
 
     cfg = _compose([f"system=integrator{n}"])
     system = system_from_config(cfg)
@@ -225,7 +225,7 @@ def test_integrator_chain_bound_is_bracketed_by_independent_limits():
     with x2_5 − x2_0 ~ N(0, 5) centred (the centred normal maximises a symmetric interval);
     (b) between the δ = 0 value of the same abstraction and that value minus 5δ (each of the
     5 steps costs at most δ)."""
-    from ssr_torch.builders import abstraction_from_config
+    from ssr_torch.app.builders import abstraction_from_config
     from ssr_torch.pipeline import synthesize as synth
 
     cfg = _compose(["system=integrator2", "certificate=ssr", "grid.cells=[40,40]",
@@ -253,7 +253,7 @@ def dataclasses_replace_delta(ab, value: float):
 def test_bas_config_is_the_published_model():
     """Noise covariance Σ_w² (Σ_w a gain), Q as θ0, output (x1, x2), and a grid for x3, x4
     that holds their one-step means from the safe set with ≥ 3.5σ to spare."""
-    from ssr_torch.builders import system_from_config
+    from ssr_torch.app.builders import system_from_config
 
     cfg = _compose(["system=bas4"])
     s = system_from_config(cfg)

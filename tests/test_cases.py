@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch.builders import system_from_config
-from ssr_torch.config import compose_config
+from ssr_torch.app.builders import system_from_config
+from ssr_torch.app.config import compose_config
 from ssr_torch.systems import LinearParametricSystem, NonlinearParametricSystem
 
 from cases import (LINEAR_REGIONS, VDP_REGIONS, linear_grid, linear_system, vanderpol_grid,

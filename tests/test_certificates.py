@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ssr_torch import compose_config, run
-from ssr_torch.builders import (grid_from_config, regions_from_config,
+from ssr_torch.app.builders import (grid_from_config, regions_from_config,
                                 system_from_config, uncertainty_from_config)
 from ssr_torch.certificates import BestCertificate, ImdpCertificate
 from ssr_torch.imdp import synthesize_imdp
@@ -188,7 +188,7 @@ def test_ssr_validate_checks_imdp_and_best_runs_as_the_run_did(tmp_path, method)
     (same seeds: the same H-step bound and the same estimates)."""
     from omegaconf import OmegaConf
 
-    from ssr_torch.validate import main
+    from ssr_torch.app.validate import main
 
     out = tmp_path / method
     cfg = compose_config(["grid.cells=[24,24]", *QUIET, f"certificate={method}",
@@ -219,7 +219,7 @@ def test_ssr_validate_refuses_typos_and_a_corrupted_result(tmp_path, capsys):
     traceback; both are one line and exit 2 now."""
     from omegaconf import OmegaConf
 
-    from ssr_torch.validate import main
+    from ssr_torch.app.validate import main
 
     out = tmp_path / "run"
     cfg = compose_config(["grid.cells=[20,20]", *QUIET])

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from ssr_torch import app
-from ssr_torch.app import field_docs, help_text
-from ssr_torch.config import CONF_DIR, Config, SolverConfig
+from ssr_torch.app import synth as app
+from ssr_torch.app.synth import field_docs, help_text
+from ssr_torch.app.config import CONF_DIR, Config, SolverConfig
 from ssr_torch.errors import EXIT_INPUT
 from ssr_torch.options import AbstractionOptions, SolverOptions
 

@@ -3,8 +3,8 @@
 import pytest
 
 from ssr_torch import InputError
-from ssr_torch.builders import system_from_config
-from ssr_torch.config import check_overrides, compose_config
+from ssr_torch.app.builders import system_from_config
+from ssr_torch.app.config import check_overrides, compose_config
 from ssr_torch.systems import LinearParametricSystem, NonlinearParametricSystem
 
 GOAL = "{goal:{lo:[4,-4],hi:[10,0]}}"
@@ -95,7 +95,7 @@ def test_renamed_keys_are_refused_naming_the_new_one(old, new):
 def test_the_certificate_group_and_a_case_study_default():
     """``certificate=…`` picks the method; a case study may default to another
     (anaesthesia: imdp) and the command line still wins; the knobs compose beside it."""
-    from ssr_torch.builders import certificate_from_config
+    from ssr_torch.app.builders import certificate_from_config
     from ssr_torch.certificates import IMDP, SSR, Best
 
     def method(*overrides):

@@ -107,7 +107,7 @@ def test_the_zero_map_warning_suggests_only_what_can_help():
     """integrator2 at 20², ε2 at the grid's rounding error: before, the warning suggested a
     smaller abstraction.eps2 (then refused) and never the interval-MDP certificate."""
     from ssr_torch import compose_config
-    from ssr_torch.builders import abstraction_from_config
+    from ssr_torch.app.builders import abstraction_from_config
 
     probe = compose_config(["system=integrator2", "certificate=ssr", "grid.cells=[20,20]",
                             "abstraction.eps2=100"])

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ssr_torch import InputError, compose_config
-from ssr_torch.builders import abstraction_from_config
-from ssr_torch.export import (_max_bytes, exact_successors, export, main, nominal_model,
+from ssr_torch.app.builders import abstraction_from_config
+from ssr_torch.app.export import (_max_bytes, exact_successors, export, main, nominal_model,
                               output_paths)
 from ssr_torch.storm import (MAX_PROB_CHARS, estimate_export_size, kernel_row_counts,
                              kernel_triplets, product_model)
@@ -196,7 +196,7 @@ def test_a_failed_write_leaves_nothing_and_keeps_the_old_files(tmp_path, monkeyp
             fh.write("@type: MDP\n")
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr("ssr_torch.export.write_drn", full_disk)
+    monkeypatch.setattr("ssr_torch.app.export.write_drn", full_disk)
     with pytest.raises(InputError) as exc:
         export(compose_config(LINEAR), tmp_path / "m")
     assert exc.value.field == "OUT" and "No space left on device" in str(exc.value)

@@ -14,7 +14,7 @@ from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas, s
 from ssr_torch.feedback import feedback_gain_linear
 from ssr_torch.similarity import stage2_linear
 from ssr_torch.certificates import SsrCertificate
-from ssr_torch.validate import horizon_bound
+from ssr_torch.app.validate import horizon_bound
 
 from cases import LINEAR_REGIONS, linear_system, vanderpol_system
 

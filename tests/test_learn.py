@@ -14,16 +14,17 @@ from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, Para
                        SolverOptions, build_abstraction, make_regions)
 from ssr_torch.pipeline import synthesize
 from ssr_torch.errors import EXIT_INPUT
-from ssr_torch.learn import (Transitions, _parser, _split_argv, confidence_set, confidence_sets,
-                             fit, learn_theta, main, read_transitions, simulate_transitions,
-                             theta_set_from_record, write_transitions)
+from ssr_torch.app.learn import _parser, _split_argv, main
+from ssr_torch.learn import (Transitions, confidence_set, confidence_sets, fit, learn_theta,
+                             read_transitions, simulate_transitions, theta_set_from_record,
+                             write_transitions)
 from ssr_torch.models import get_model, register_model
 from ssr_torch import intervals as I
 from ssr_torch.refinement import Controller, monte_carlo_check, sample_thetas
 from ssr_torch.similarity import delta1_linear, gamma_norm_bound, tv_gaussian
 from ssr_torch.systems import NonlinearParametricSystem
 from ssr_torch.certificates import SsrCertificate
-from ssr_torch.validate import horizon_bound
+from ssr_torch.app.validate import horizon_bound
 
 from cases import linear_system, vanderpol_system
 
@@ -325,8 +326,8 @@ def test_cli_simulate_fit_and_bad_input(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def vdp_csv(tmp_path_factory):
     """300 one-step transitions of the Van der Pol case study at θ* = 1.1 (CSV)."""
-    from ssr_torch.builders import system_from_config
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.builders import system_from_config
+    from ssr_torch.app.config import compose_config
 
     system = system_from_config(compose_config(["system=vanderpol"]))
     data, _ = simulate_transitions(system, [1.1], 300, [-3, -3], [3, 3], seed=4)
@@ -431,8 +432,8 @@ def test_cli_fit_suggests_an_ssr_synth_line_that_learns_the_same_sets(vdp_csv, c
     """The summary's ``ssr-synth …`` line, composed as the app does, learns the same Θ̂."""
     import shlex
 
-    from ssr_torch.builders import uncertainty_from_config
-    from ssr_torch.config import compose_config
+    from ssr_torch.app.builders import uncertainty_from_config
+    from ssr_torch.app.config import compose_config
 
     path, _ = vdp_csv
     assert main(["fit", str(path), "--alpha", "0.05", "0.07", "system=vanderpol", *extra]) == 0
@@ -521,7 +522,7 @@ def test_validation_thetas_on_an_ellipsoid():
     used to read .vertices, which an ellipsoid refuses)."""
     from types import SimpleNamespace as NS
 
-    from ssr_torch.validate import validation_thetas
+    from ssr_torch.app.validate import validation_thetas
 
     ts = ellipse()
     th, inside = validation_thetas(NS(random_thetas=3, seed=0, thetas=None, allow_outside=False),
@@ -535,7 +536,7 @@ def test_theta_from_data_through_the_config(tmp_path):
     """system.theta_data + a list of confidences: one batched run whose result.json states the
     confidence and the data; the wider 0.99 set gives the larger δ1 and the lower map."""
     from ssr_torch import compose_config, run
-    from ssr_torch.builders import system_from_config
+    from ssr_torch.app.builders import system_from_config
     from ssr_torch.learn import simulate_transitions, write_transitions
 
     system = system_from_config(compose_config([]))
@@ -557,7 +558,7 @@ def test_library_refuses_what_would_hang_or_crash():
     """simulate_transitions with trajectory_length=0 looped forever; a prior centre of the wrong
     length gave a numpy traceback (also through ssr-synth's system.theta_prior_center)."""
     from ssr_torch import compose_config
-    from ssr_torch.builders import system_from_config
+    from ssr_torch.app.builders import system_from_config
     from ssr_torch.learn import confidence_set, fit, simulate_transitions
 
     system = system_from_config(compose_config([]))

@@ -68,7 +68,7 @@ def test_wheel_installs_and_runs_the_case_study(tmp_path):
     assert proc.returncode == 0, proc.stderr
     work = tmp_path / "elsewhere"
     work.mkdir()
-    proc = subprocess.run([str(py), "-c", "import ssr_torch, ssr_torch.config as c; "
+    proc = subprocess.run([str(py), "-c", "import ssr_torch, ssr_torch.app.config as c; "
                            "print(ssr_torch.__file__); print(c.CONF_DIR)"],
                           capture_output=True, text=True, cwd=work)
     assert proc.returncode == 0, proc.stderr  # e.g. torch missing, or conf/ not in the wheel

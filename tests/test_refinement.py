@@ -14,7 +14,7 @@ from ssr_torch.refinement import (Controller, clopper_pearson_upper, monte_carlo
                                   sample_thetas, simulate)
 from ssr_torch.systems import NonlinearParametricSystem
 from ssr_torch.certificates import SsrCertificate
-from ssr_torch.validate import horizon_bound
+from ssr_torch.app.validate import horizon_bound
 
 from cases import LINEAR_REGIONS, linear_system
 

@@ -114,8 +114,8 @@ def test_shipped_config_certifies_something(tmp_path, name):
     point at ε2."""
     import logging
 
-    from ssr_torch.config import compose_config
-    from ssr_torch.runner import run
+    from ssr_torch.app.config import compose_config
+    from ssr_torch.app.runner import run
 
     cfg = compose_config([f"system={name}"] + QUIET + REDUCED.get(name, []))
     records = []

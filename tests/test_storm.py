@@ -89,8 +89,8 @@ def test_ssr_export_writes_drn_and_prism_with_the_initial_state(tmp_path):
     """ssr-export of the linear case study: Storm's Pmax=? [F "goal"] at the ``init`` state, read
     from the DRN and from PRISM's explicit files, equals our δ = 0, ε = 0 value at x0."""
     from ssr_torch import compose_config
-    from ssr_torch.builders import abstraction_from_config
-    from ssr_torch.export import export
+    from ssr_torch.app.builders import abstraction_from_config
+    from ssr_torch.app.export import export
 
     overrides = ["grid.cells=[16,16]", "tracking.points=[[6.0,-6.0]]"]
     info = export(compose_config(overrides), tmp_path / "lin")
@@ -129,8 +129,8 @@ def test_ssr_export_of_a_nonlinear_model_without_a_valid_eps2(tmp_path):
     rounding error), the export does not need it, and Storm's value at ``init`` is our δ = 0,
     ε = 0 value at x0 on the same kernel."""
     from ssr_torch import InputError, compose_config
-    from ssr_torch.builders import abstraction_from_config
-    from ssr_torch.export import exact_successors, export, nominal_model
+    from ssr_torch.app.builders import abstraction_from_config
+    from ssr_torch.app.export import exact_successors, export, nominal_model
 
     overrides = ["system=vanderpol", "grid.cells=[12,12]", "solver.backend=exact"]
     with pytest.raises(InputError, match="abstraction.eps2"):

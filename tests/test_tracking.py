@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from ssr_torch.config import CONF_DIR, register_configs
+from ssr_torch.app.config import CONF_DIR, register_configs
 
 ROOT = Path(__file__).resolve().parents[1]
 register_configs()  # the schema (base_config) that conf/config.yaml builds on
@@ -43,7 +43,7 @@ def test_launchers_compose(launcher, target):
     if launcher == "slurm":
         assert cfg.hydra.launcher.timeout_min > 0 and cfg.hydra.launcher.gpus_per_node == 1
     # the callback that writes the sweep summary is registered
-    assert cfg.hydra.callbacks.summary._target_ == "ssr_torch.sweep.SummaryCallback"
+    assert cfg.hydra.callbacks.summary._target_ == "ssr_torch.app.sweep.SummaryCallback"
 
 
 def test_vanderpol_config_overrides_solver_defaults():
@@ -82,7 +82,7 @@ def test_multirun_writes_a_summary_and_survives_a_failing_job(tmp_path):
 
 def test_sweep_summary_rows_name_the_swept_level(tmp_path):
     """A learned Θ swept over confidence levels fills `theta_confidence`, not `theta_radius`."""
-    from ssr_torch.sweep import collect, write_summary
+    from ssr_torch.app.sweep import collect, write_summary
 
     job = tmp_path / "0"
     (job / ".hydra").mkdir(parents=True)
@@ -167,7 +167,7 @@ def _grid_axes(cells, lo=0.0):
 
 
 def test_slice_picks_the_requested_cells_and_names_them():
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
 
     cells = (3, 4, 5, 6)
     axes = _grid_axes(cells)
@@ -197,7 +197,7 @@ def test_slice_picks_the_requested_cells_and_names_them():
     ({"axis": [0, 1]}, "unknown key"),
 ])
 def test_bad_slice_is_refused_naming_the_field(spec, msg):
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
     from ssr_torch.errors import InputError
 
     with pytest.raises(InputError, match=msg) as err:
@@ -210,7 +210,7 @@ def test_plot_map_draws_the_slice_titled_with_its_coordinates(tmp_path, monkeypa
     matplotlib.use("Agg")
     import matplotlib.axes
 
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
     from ssr_torch.spec import make_regions
 
     seen = {}
@@ -242,7 +242,7 @@ def test_plot_map_draws_the_slice_titled_with_its_coordinates(tmp_path, monkeypa
 def test_recording_holds_the_full_tensor_with_named_dimensions(tmp_path):
     from rerun.chunk import RrdReader
 
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
     from ssr_torch.grid import Grid
     from ssr_torch.spec import make_regions
 
@@ -271,7 +271,7 @@ def test_recording_holds_the_full_tensor_with_named_dimensions(tmp_path):
 def test_validation_plot_of_a_check_with_nothing_to_check(tmp_path):
     """A zero map gives a report with only a note (no horizon, no α): the figure still draws
     (it raised KeyError: 'horizon', failing the run after the synthesis)."""
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
 
     report = {"checks": 0, "violations": 0, "worst_margin": None, "per_theta": [],
               "note": "no cell has a positive bound", "passed": True}
@@ -283,7 +283,7 @@ def test_plots_return_their_figure_and_leave_the_backend_alone(tmp_path):
     import matplotlib
     from matplotlib.figure import Figure
 
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
 
     before = matplotlib.get_backend()
     ax = [np.linspace(-1, 1, 5), np.linspace(-1, 1, 4)]
@@ -340,7 +340,7 @@ def test_diagnostic_map_colour_bar_spans_the_values(tmp_path):
     """delta2.png (vmax=None): the colour bar runs from the map's min to its max (it started
     at 0, so δ2 in 0.115–0.129 looked flat); a constant map gets a small range around its
     value and says it is constant; the 1-D plot likewise."""
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
 
     ax = [np.linspace(-1, 1, 6), np.linspace(-1, 1, 5)]
     v = np.linspace(0.115, 0.129, 30).reshape(6, 5)
@@ -369,7 +369,7 @@ def test_recording_draws_diagnostic_maps_over_their_range(tmp_path):
     import matplotlib
     from rerun.chunk import RrdReader
 
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
     from ssr_torch.grid import Grid
 
     g = Grid([0.0, 0.0], [6.0, 5.0], (6, 5))
@@ -392,7 +392,7 @@ def test_recording_draws_diagnostic_maps_over_their_range(tmp_path):
 def test_yes_no_map_is_drawn_in_two_colours_named_by_the_bar(tmp_path):
     """use_imdp.png: two discrete colours, the colour bar's ticks SSR / IMDP (not a
     continuous 0–1 bar)."""
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
 
     ax = [np.linspace(-1, 1, 6), np.linspace(-1, 1, 5)]
     use = (np.arange(30).reshape(6, 5) % 3 == 0).astype(float)
@@ -415,7 +415,7 @@ def test_trajectory_figure_names_theta_and_horizon(tmp_path):
     """trajectories.png says at which θ and for how many steps H the loops ran."""
     import torch
 
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
     from ssr_torch.refinement import Trajectories
 
     ax = [np.linspace(-1, 1, 6), np.linspace(-1, 1, 5)]
@@ -439,7 +439,7 @@ def test_region_names_sit_inside_their_boxes_and_the_axes(tmp_path):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.transforms import Bbox
 
-    from ssr_torch import tracking
+    from ssr_torch.app import tracking
     from ssr_torch.spec import make_regions
 
     ax = [np.linspace(-0.9, 0.9, 10), np.linspace(-0.9, 0.9, 10)]  # the axes span [-1, 1]²
@@ -484,7 +484,7 @@ def test_sweep_summary_names_x0_and_keeps_each_series_colour(tmp_path):
     """summary.png names the x0 whose bound it plots, and a grid's series has one colour in
     all three panels (the first panel's three lines per grid shifted the colour cycle);
     summary.csv has the x0 column."""
-    from ssr_torch import sweep
+    from ssr_torch.app import sweep
 
     jobs = [(0.0, (10, 10), 0.8), (0.05, (10, 10), 0.6), (0.0, (20, 20), 0.9),
             (0.05, (20, 20), 0.7)]

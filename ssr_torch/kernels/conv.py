@@ -34,7 +34,7 @@ from typing import List, Optional, Tuple
 import torch
 
 from ..errors import InputError
-from . import (Kernel, factor_error, gamma, interval_mass, register, take_rows,
+from .base import (Kernel, factor_error, gamma, interval_mass, register, take_rows,
                unit_roundoff)
 from .exact import window_halfwidth
 

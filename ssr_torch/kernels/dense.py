@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from . import (Kernel, axis_factor_temporaries, axis_factors, factor_error, gamma, register,
+from .base import (Kernel, axis_factor_temporaries, axis_factors, factor_error, gamma, register,
                unit_roundoff)
 
 __all__ = ["DenseKernel"]

@@ -23,7 +23,7 @@ import math
 import torch
 
 from ..errors import InputError
-from . import (Kernel, axis_factor_temporaries, axis_factors, compose_errors, factor_error, gamma,
+from .base import (Kernel, axis_factor_temporaries, axis_factors, compose_errors, factor_error, gamma,
                interval_mass, register, take_rows, unit_roundoff)
 
 __all__ = ["ExactKernel", "window_halfwidth"]

@@ -23,7 +23,7 @@ from typing import Any, List, Sequence
 import yaml
 from hydra.experimental.callback import Callback
 
-from .errors import EXIT_INTERRUPTED, EXIT_REFUTED
+from ..errors import EXIT_INTERRUPTED, EXIT_REFUTED
 
 __all__ = ["SummaryCallback", "collect", "write_summary", "summarise"]
 

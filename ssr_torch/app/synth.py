@@ -2,9 +2,9 @@
 
 With no arguments it runs the paper's linear case study. Results go to the hydra run directory:
 ``result.json``, ``arrays.npz``, ``satisfaction.png`` and ``run.rrd`` (see README.md). The work
-is :func:`ssr_torch.runner.run`; this module only reads the command line and maps outcomes to
+is :func:`ssr_torch.app.runner.run`; this module only reads the command line and maps outcomes to
 exit codes. ``ssr-synth --help`` describes every knob (:func:`help_text`, from the docstrings of
-the schema in :mod:`ssr_torch.config` and the options classes); ``--hydra-help`` is hydra's.
+the schema in :mod:`ssr_torch.app.config` and the options classes); ``--hydra-help`` is hydra's.
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ from omegaconf.errors import OmegaConfBaseException
 
 from .config import (CONF_DIR, Config, check_overrides, compose_config, config_groups,
                      register_configs)
-from .errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
-from .interrupts import stop_on_signals, stop_requested
+from ..errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
+from ..interrupts import stop_on_signals, stop_requested
 from .results import write_json
 from .runner import run
 from .sweep import summarise
@@ -262,7 +262,7 @@ choices); ~key removes a key. Unknown keys are refused with the nearest valid na
 def help_text(overrides: Sequence[str] = (), width: Optional[int] = None) -> str:
     """``ssr-synth --help``: the usage, the config groups' options and, per section of the
     config, every field with its value and the first sentence of its documentation (from the
-    ``Attributes:`` of the schema's dataclasses in :mod:`ssr_torch.config`, which for
+    ``Attributes:`` of the schema's dataclasses in :mod:`ssr_torch.app.config`, which for
     ``abstraction``/``solver`` are those of :class:`~ssr_torch.options.AbstractionOptions` and
     :class:`~ssr_torch.options.SolverOptions`).
 

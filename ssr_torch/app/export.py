@@ -34,14 +34,14 @@ import torch
 
 from .builders import grid_from_config, plain, regions_from_config, uncertainty_from_config
 from .config import compose_config
-from .coordinates import whiten, whitened_grid
-from .errors import EXIT_INPUT, EXIT_INTERRUPTED, InputError
-from .grid import Grid, input_levels
-from .kernels import Kernel, make_kernel, options_of
-from .options import AbstractionOptions, SolverOptions, parse_bytes
-from .pipeline import nominal_means
-from .spec import MAY, DFA, Box, ap_status, letter_masks, spec_dfa, successor_masks
-from .storm import (ExportSize, estimate_export_size, kernel_row_counts, kernel_triplets,
+from ..coordinates import whiten, whitened_grid
+from ..errors import EXIT_INPUT, EXIT_INTERRUPTED, InputError
+from ..grid import Grid, input_levels
+from ..kernels import Kernel, make_kernel, options_of
+from ..options import AbstractionOptions, SolverOptions, parse_bytes
+from ..pipeline import nominal_means
+from ..spec import MAY, DFA, Box, ap_status, letter_masks, spec_dfa, successor_masks
+from ..storm import (ExportSize, estimate_export_size, kernel_row_counts, kernel_triplets,
                     product_model, write_drn, write_prism_files)
 
 __all__ = ["export", "main", "NominalModel", "nominal_model", "output_paths",
@@ -297,7 +297,7 @@ def export(cfg, out, *, max_size=DEFAULT_MAX_SIZE, parents: bool = False,
     interrupt removes them).
 
     Args:
-        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
+        cfg: a composed configuration (:func:`ssr_torch.app.config.compose_config`).
         out: the output prefix (:func:`output_paths`).
         max_size: the most bytes the three files may take together (``500MB``, ``2GiB``, a
             number; None or ``none``: no limit); the bound of

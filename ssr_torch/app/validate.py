@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .errors import EXIT_INPUT, EXIT_REFUTED, InputError
-from .interrupts import stop_on_signals
-from .refinement import monte_carlo_check, sample_thetas, simulate
+from ..errors import EXIT_INPUT, EXIT_REFUTED, InputError
+from ..interrupts import stop_on_signals
+from ..refinement import monte_carlo_check, sample_thetas, simulate
 
 __all__ = ["validation_thetas", "check_validation_thetas", "validate", "apply_validation",
            "saved_certificate", "main"]
@@ -205,7 +205,7 @@ def main(argv=None) -> None:
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise InputError("run_dir", f"{run_dir / 'result.json'} is not valid JSON ({err}): "
                              "synthesize again") from None
-        from . import __version__
+        from .. import __version__
 
         if result.get("version") != __version__:
             raise InputError("run_dir", f"the run was made by ssr_torch {result.get('version')}, "

@@ -75,7 +75,7 @@ def make_slice(axes: Sequence[np.ndarray], spec=None) -> Slice:
     Raises:
         InputError: bad axes, the wrong number of ``at`` values, a value outside the grid.
     """
-    from .errors import InputError
+    from ..errors import InputError
 
     d = len(axes)
     spec = dict(spec or {})

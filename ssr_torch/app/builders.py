@@ -12,13 +12,13 @@ import logging
 import numpy as np
 from omegaconf import OmegaConf
 
-from .errors import InputError
-from .grid import Grid
-from .models import get_model
-from .options import AbstractionOptions, ImdpOptions, SolverOptions
-from .problem import Problem
-from .spec import make_regions
-from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+from ..errors import InputError
+from ..grid import Grid
+from ..models import get_model
+from ..options import AbstractionOptions, ImdpOptions, SolverOptions
+from ..problem import Problem
+from ..spec import make_regions
+from ..systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
 __all__ = ["system_from_config", "uncertainty_from_config", "problem_from_config",
            "certificate_from_config", "abstraction_from_config", "imdp_from_config", "theta_set_from_config", "grid_from_config",
@@ -147,7 +147,7 @@ def problem_from_config(cfg) -> Problem:
     (:func:`uncertainty_from_config`), the grid, the specification and its regions, the inputs.
 
     Args:
-        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
+        cfg: a composed configuration (:func:`ssr_torch.app.config.compose_config`).
     """
     system, theta_sets, records = uncertainty_from_config(cfg)
     grid = grid_from_config(cfg)
@@ -171,7 +171,7 @@ def certificate_from_config(cfg):
         cfg: a composed configuration (its ``certificate``, ``abstraction`` and ``solver``
             nodes are read).
     """
-    from .certificates import IMDP, SSR, Best
+    from ..certificates import IMDP, SSR, Best
 
     method = cfg.certificate.method
     if method not in CERTIFICATES:
@@ -191,12 +191,12 @@ def abstraction_from_config(cfg):
     """(system, abstraction, regions) of a composed config: everything before the iteration.
 
     Args:
-        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
+        cfg: a composed configuration (:func:`ssr_torch.app.config.compose_config`).
 
     With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
     around θ0), solved together by the batched value iteration.
     """
-    from .certificates import SSR
+    from ..certificates import SSR
 
     problem = problem_from_config(cfg)
     ssr = SSR(AbstractionOptions(**plain(cfg.abstraction)), SolverOptions(**plain(cfg.solver)))
@@ -212,7 +212,7 @@ def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callb
     abstraction only, with the backup ``method`` and ``levels`` a saved certificate used."""
     import dataclasses
 
-    from .certificates import IMDP
+    from ..certificates import IMDP
 
     AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
     if progress is not None:
@@ -233,7 +233,7 @@ def theta_from_data(s, system):
         s: the ``system`` config node.
         system: the system built from it (its Θ is a placeholder here).
     """
-    from .learn import learn_theta
+    from ..learn import learn_theta
 
     levels = plain(s.theta_confidence)
     levels = [levels] if np.ndim(levels) == 0 else list(levels)

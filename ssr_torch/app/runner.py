@@ -17,9 +17,9 @@ from omegaconf import DictConfig
 
 from . import tracking
 from .builders import certificate_from_config, grid_from_config, plain, problem_from_config
-from .certificates import synthesize
-from .memory import resident_bytes
-from .errors import InputError
+from ..certificates import synthesize
+from ..memory import resident_bytes
+from ..errors import InputError
 from .results import staged_outputs, write_json
 from .validate import apply_validation, check_validation_thetas, validate
 
@@ -38,11 +38,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     Every certificate is for the Θ it names: the config's Θ, a learned Θ̂
     (``system.theta_data``, one per ``system.theta_confidence``) or one set per
     ``sweep.theta_radii`` entry, the same sets for ``certificate=ssr``, ``imdp`` and ``best``
-    (:func:`ssr_torch.builders.uncertainty_from_config`); the Monte Carlo check of each draws
+    (:func:`ssr_torch.app.builders.uncertainty_from_config`); the Monte Carlo check of each draws
     θ from its own set.
 
     Args:
-        cfg: a composed configuration (:func:`ssr_torch.config.compose_config`).
+        cfg: a composed configuration (:func:`ssr_torch.app.config.compose_config`).
         run_dir: where the result files go (README: Results in the run directory); written
             atomically, nothing is left there when the run fails. A str or a Path.
     Returns:
@@ -237,7 +237,7 @@ def _level_text(summary: dict) -> str:
 
 def _trajectory_setting(summary: dict) -> tuple:
     """(θ, H) of the closed loops drawn in trajectories.png: the check
-    (:func:`ssr_torch.validate.validate`) simulates them at the first θ it checks
+    (:func:`ssr_torch.app.validate.validate`) simulates them at the first θ it checks
     (``validation.per_theta[0]``) for ``validation.horizon`` steps; None where not recorded."""
     report = summary.get("validation") or {}
     per_theta = report.get("per_theta") or []

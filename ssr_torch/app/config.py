@@ -17,8 +17,8 @@ from typing import Any, List, Optional, Sequence
 
 from hydra.core.config_store import ConfigStore
 
-from .errors import InputError
-from .options import AbstractionOptions, ImdpOptions, SolverOptions
+from ..errors import InputError
+from ..options import AbstractionOptions, ImdpOptions, SolverOptions
 
 __all__ = ["CONF_DIR", "compose_config", "check_overrides", "config_groups", "SystemConfig",
            "SpecConfig", "GridConfig", "CertificateConfig", "AbstractionConfig", "SolverConfig",
@@ -29,7 +29,7 @@ __all__ = ["CONF_DIR", "compose_config", "check_overrides", "config_groups", "Sy
 
 def _conf_dir() -> str:
     """``conf/``: inside the package in a wheel (``ssr_torch/conf``), beside it in a checkout."""
-    here = Path(__file__).resolve().parent
+    here = Path(__file__).resolve().parents[1]  # the package ssr_torch
     for cand in (here / "conf", here.parent / "conf"):
         if (cand / "config.yaml").is_file():
             return str(cand)
