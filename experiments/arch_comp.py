@@ -14,20 +14,19 @@ the config to the last result file) and its peak RSS are its own. Per case: grid
 the certified maximum, the value at the named initial state (``tracking.points``), the mean
 over the cells whose centre lies in the safe set, the Monte Carlo check, seconds, peak memory,
 and the published numbers. Prints a Markdown table and saves JSON (``--out``, default
-``figures/arch_comp.json``).
+``experiments/results/arch_comp/arch_comp.json``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared harness, also when imported
+from harness import RESULTS, ROOT, loadavg, peak_mib, print_row, run_worker  # noqa: E402
 
 #: published results (ARCH-COMP 2019/2020 stochastic category reports), quoted as given there
 PUBLISHED = {
@@ -120,7 +119,7 @@ def worker(spec: dict) -> dict:
         "mc_checks": v.get("checks"), "mc_violations": v.get("violations"),
         "seconds_run": res["seconds"]["total"], "seconds_process": wall,
         "seconds": {k: round(x, 3) for k, x in res["seconds"].items()},
-        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "peak_rss_gb": peak_mib() / 1024.0, "loadavg": loadavg(),
         "memory_estimate": res.get("memory"),
     }
     return row
@@ -151,13 +150,13 @@ def main() -> None:
     ap.add_argument("--methods", nargs="*", default=None, choices=["ssr", "imdp"],
                     help="which routes to run (default: ssr, plus imdp with --imdp)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per case")
-    ap.add_argument("--out", default=str(ROOT / "figures" / "arch_comp.json"))
+    ap.add_argument("--out", default=str(RESULTS / "arch_comp" / "arch_comp.json"))
     ap.add_argument("--runs", default=str(ROOT / "outputs" / "arch_comp"),
                     help="where each case's run directory goes")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print("ROW " + json.dumps(worker(json.loads(args.worker))))
+        print_row(worker(json.loads(args.worker)))
         return
     rows = []
     print("| case | grid (cells) | inputs | ε | δ1 + δ2 | certified max | value at x0 | "
@@ -181,14 +180,9 @@ def main() -> None:
             overrides.append("certificate=ssr")
         spec = {"name": name, "method": method, "config": config, "overrides": overrides,
                 "out": str(Path(args.runs) / f"{name}-{method}")}
-        try:
-            proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)],
-                                  capture_output=True, text=True, timeout=args.timeout)
-            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("ROW ")]
-            row = json.loads(lines[-1][4:]) if lines else {
-                "case": name, "error": (proc.stderr.strip().splitlines() or ["?"])[-1]}
-        except subprocess.TimeoutExpired:
-            row = {"case": name, "error": f"timed out after {args.timeout:.0f} s"}
+        row = run_worker(__file__, "--worker", spec, timeout=args.timeout)
+        if "failed" in row:
+            row = {"case": name, "error": row["failed"]}
         row["published"] = pub
         row.setdefault("method", method)
         rows.append(row)

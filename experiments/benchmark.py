@@ -3,8 +3,8 @@
     python experiments/benchmark.py                      # the full table (about 15 min on 2 cores)
     python experiments/benchmark.py --grids 150 600 --inputs 9 --ratios 5 45 --storm-grids 20
     python experiments/benchmark.py --device cuda --dtype float32   # what gpu_check.py runs
-    python experiments/benchmark.py --nd --out benchmark_nd.json    # n = 2, 3, 4 rows (configs)
-    python experiments/benchmark.py --imdp --out benchmark_imdp.json  # IMDP vs SSR iteration
+    python experiments/benchmark.py --nd --out experiments/results/benchmark/benchmark_nd.json  # n = 2, 3, 4
+    python experiments/benchmark.py --imdp --out experiments/results/benchmark/benchmark_imdp.json
 
 Problem: the linear case study's dynamics (x⁺ = 0.9x + 0.7u + w on [−10, 10]², `!p2 U p1`),
 with σ = ratio · h so that σ/h is the same on every grid. Each configuration runs in its own
@@ -21,7 +21,8 @@ one process (median of ``--imdp-repeats``), and their ratio (target: IMDP within
 per backup of ``--imdp-methods`` (``product``, the default one, and ``dual`` at each of
 ``--imdp-levels``).
 
-Prints a table and saves everything as JSON (``--out``, default benchmark.json).
+Prints a table and saves everything as JSON (``--out``, default
+``experiments/results/benchmark/benchmark.json``).
 """
 
 from __future__ import annotations
@@ -29,10 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import resource
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -41,7 +39,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared harness, also when imported
+from harness import RESULTS, ROOT, loadavg, peak_mib, print_row, run_worker  # noqa: E402
 
 
 def problem(n: int, inputs: int, ratio: float, backend: str, device: str, dtype: str,
@@ -68,19 +67,12 @@ def problem(n: int, inputs: int, ratio: float, backend: str, device: str, dtype:
     return k, dfa, succ, build
 
 
-def run_worker(flag: str, cfg: dict, timeout: float = None):
-    """Run this script with ``flag`` (``--worker``, ``--nd-worker``, ``--imdp-worker``) on
-    ``cfg`` in its own process (so its peak memory is its own): (row, None) from the worker's
-    last stdout line, or (None, the error's last line)."""
-    try:
-        proc = subprocess.run([sys.executable, __file__, flag, json.dumps(cfg)],
-                              capture_output=True, text=True, timeout=timeout,
-                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    except subprocess.TimeoutExpired:
-        return None, f"timed out after {timeout:.0f} s"
-    if proc.returncode != 0:
-        return None, (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
-    return json.loads(proc.stdout.strip().splitlines()[-1]), None
+def run_case(flag: str, cfg: dict, timeout: float = None):
+    """This script with ``flag`` (``--worker``, ``--nd-worker``, ``--imdp-worker``) on ``cfg``
+    in its own process (:func:`harness.run_worker`: its peak memory is its own): (row, None),
+    or (None, the one-line reason it failed)."""
+    row = run_worker(__file__, flag, cfg, timeout=timeout)
+    return (None, row["failed"]) if "failed" in row else (row, None)
 
 
 def _sync(device: str) -> None:
@@ -132,7 +124,7 @@ def worker(cfg: dict) -> dict:
     if dev.startswith("cuda"):
         peak = torch.cuda.max_memory_allocated() / 2**20
     else:
-        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        peak = peak_mib()
     return dict(cfg, build_s=build, sweep_s=per_sweep, bare_fft_s=bare,
                 overhead=None if bare is None else per_sweep / bare,
                 sweeps=res.iterations, converged=res.converged, solve_s=solve,
@@ -196,8 +188,8 @@ def nd_worker(cfg: dict) -> dict:
                 methods=getattr(ab.kernel, "methods", None), eps=ab.eps,
                 delta=float(ab.delta.max()), s_max=float(res.satisfaction.max()),
                 estimate_gb=res.memory.estimate / 2**30 if res.memory else None,
-                peak_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-                load=open("/proc/loadavg").read().split()[0])
+                peak_gb=peak_mib() / 1024.0,
+                load=(loadavg() or [None])[0])
 
 
 def nd_table(args) -> list:
@@ -210,7 +202,7 @@ def nd_table(args) -> list:
     for config, cells, overrides in picked:
         cfg = dict(config=config, cells=cells, overrides=overrides, sweeps=args.sweeps,
                    device=args.device, dtype=args.dtype)
-        r, err = run_worker("--nd-worker", cfg, timeout=args.nd_timeout)
+        r, err = run_case("--nd-worker", cfg, timeout=args.nd_timeout)
         grid = "×".join(map(str, cells))
         if err is not None:
             rows.append(dict(cfg, failed=err))
@@ -285,15 +277,8 @@ def imdp_worker(cfg: dict) -> dict:
                 ratio=s_imdp / s_ssr,
                 ratio_per_sweep=(s_imdp / max(1, res.iterations))
                 / (s_ssr / max(1, ssr.solution.iterations)),
-                peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                loadavg=_loadavg())
-
-
-def _loadavg():
-    try:
-        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
-    except OSError:
-        return None
+                peak_mib=peak_mib(),
+                loadavg=loadavg())
 
 
 def imdp_table(args) -> list:
@@ -308,7 +293,7 @@ def imdp_table(args) -> list:
             cfg = dict(n=n, method=method, levels=levels, repeats=args.imdp_repeats,
                        threads=args.imdp_threads)
             name = f"dual{levels}" if method == "dual" else method
-            r, err = run_worker("--imdp-worker", cfg)
+            r, err = run_case("--imdp-worker", cfg)
             if err is not None:
                 rows.append(dict(cfg, failed=err))
                 print(f"{n:>5}² {name:>8}   failed: {err}")
@@ -369,7 +354,7 @@ def main() -> None:
     ap.add_argument("--storm-ratio", type=float, default=1.0)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="float64")
-    ap.add_argument("--out", default="benchmark.json")
+    ap.add_argument("--out", default=str(RESULTS / "benchmark" / "benchmark.json"))
     ap.add_argument("--nd", action="store_true",
                     help="only the n-D rows (integrator chain n = 2, 3, 4 at h = 0.5; 10⁶-cell "
                          "chain n = 3 and BAS 4-D)")
@@ -391,13 +376,13 @@ def main() -> None:
     args = ap.parse_args()
 
     if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
+        print_row(worker(json.loads(args.worker)))
         return
     if args.nd_worker:
-        print(json.dumps(nd_worker(json.loads(args.nd_worker))))
+        print_row(nd_worker(json.loads(args.nd_worker)))
         return
     if args.imdp_worker:
-        print(json.dumps(imdp_worker(json.loads(args.imdp_worker))))
+        print_row(imdp_worker(json.loads(args.imdp_worker)))
         return
     if args.imdp:
         rows = imdp_table(args)
@@ -428,7 +413,7 @@ def main() -> None:
                         print(f"{backend:<7} {n:>5}² {inputs:>3} {ratio:>4g}   skipped (rows > "
                               f"{args.exact_max_rows:.0e})")
                         continue
-                    r, err = run_worker("--worker", cfg)
+                    r, err = run_case("--worker", cfg)
                     if err is not None:
                         rows.append(dict(cfg, failed=err))
                         print(f"{backend:<7} {n:>5}² {inputs:>3} {ratio:>4g}   failed: {err}")

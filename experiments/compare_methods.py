@@ -31,7 +31,7 @@ direct and feedback, IMDP, and their difference; paper's Θ, the largest grid ru
 ``--figures`` as ``compare_<case>.png``.
 
 Saves ``compare_methods.json`` and the table as ``compare_methods.md`` in ``--out`` (default
-``compare_methods/``).
+``experiments/results/compare_methods/``; the harness: ``experiments/harness.py``).
 """
 
 from __future__ import annotations
@@ -40,9 +40,6 @@ import argparse
 import json
 import os
 import platform
-import re
-import resource
-import subprocess
 import sys
 import time
 from datetime import datetime, timezone
@@ -50,7 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared harness, also when imported
+from harness import RESULTS, ROOT, limit_memory, loadavg, peak_mib, print_row, run_worker  # noqa: E402
 
 #: the case studies: config, default grids (cells per axis)
 CASES = {"linear": {"config": "linear", "cells": [150]},
@@ -72,14 +70,6 @@ def _available_gb():
     except OSError:
         pass
     return None
-
-
-def _loadavg():
-    """The 1, 5, 15-minute load averages (None where /proc is missing)."""
-    try:
-        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
-    except OSError:
-        return None
 
 
 def paper_theta(case: str):
@@ -132,9 +122,7 @@ def worker(job: dict) -> dict:
 
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
-    if job.get("memory_limit_gb"):  # an allocation past it fails with a message, no OOM kill
-        lim = int(float(job["memory_limit_gb"]) * 2**30)
-        resource.setrlimit(resource.RLIMIT_AS, (lim, lim))
+    limit_memory(job.get("memory_limit_gb"))
     extra = [f"solver.max_iter={job['max_iter']}"] if job.get("max_iter") else []
     cfg = compose_config(job["overrides"] + extra)
     t_job = time.perf_counter()
@@ -145,7 +133,7 @@ def worker(job: dict) -> dict:
         iteration there with its sound iterate (``converged`` false, ``interrupted`` true)."""
         return bool(budget) and time.perf_counter() - t_job > budget
 
-    base_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    base_mib = peak_mib()
     solver = SolverOptions(**plain(cfg.solver))
     out = {}
     if job["method"] == "imdp":
@@ -176,7 +164,7 @@ def worker(job: dict) -> dict:
     out.update(sweeps=sol.iterations, converged=bool(sol.converged), residual=sol.residual,
                interrupted=bool(sol.interrupted), budget_s=budget,
                s_mean=float(sat.mean()), s_max=float(sat.max()),
-               peak_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+               peak_mib=peak_mib(),
                baseline_mib=base_mib, threads=torch.get_num_threads())
     return out
 
@@ -188,10 +176,10 @@ def run_job(job: dict, timeout: float, lock: str = None) -> dict:
     if job.get("in_process"):  # one process for all: quick, but peak RSS is not its own
         t = time.perf_counter()
         try:
-            return dict(worker(job), wall_s=time.perf_counter() - t, loadavg=_loadavg())
+            return dict(worker(job), wall_s=time.perf_counter() - t, loadavg=loadavg())
         except Exception as err:  # kept in the table like a failed subprocess
             return {"failed": f"{type(err).__module__}.{type(err).__name__}: {err}",
-                    "wall_s": time.perf_counter() - t, "loadavg": _loadavg()}
+                    "wall_s": time.perf_counter() - t, "loadavg": loadavg()}
     if lock:
         import fcntl
 
@@ -201,27 +189,7 @@ def run_job(job: dict, timeout: float, lock: str = None) -> dict:
                 return run_job(job, timeout)
             finally:
                 fcntl.flock(fh, fcntl.LOCK_UN)
-    load = _loadavg()
-    t = time.perf_counter()
-    try:
-        proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(job)],
-                              capture_output=True, text=True, timeout=timeout,
-                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    except subprocess.TimeoutExpired:
-        return {"failed": f"timed out after {timeout:.0f} s", "wall_s": time.perf_counter() - t,
-                "loadavg": load}
-    wall = time.perf_counter() - t
-    if proc.returncode != 0:
-        lines = proc.stderr.strip().splitlines()
-        why = lines[-1] if lines else ""
-        if proc.returncode < 0:  # a signal: -9 is the kernel's OOM killer (or a user)
-            why = f"killed by signal {-proc.returncode} (-9: out of memory?) {why}".strip()
-        m = re.search(r"tried to allocate (\d+) bytes", why)
-        if m:  # the allocator's message, short: what one allocation asked past the limit
-            why = (f"out of memory: an allocation of {int(m.group(1)) / 2**30:.1f} GiB failed "
-                   f"under the {job.get('memory_limit_gb') or 0:.0f} GiB address-space limit")
-        return {"failed": why or f"exit {proc.returncode}", "wall_s": wall, "loadavg": load}
-    return dict(json.loads(proc.stdout.strip().splitlines()[-1]), wall_s=wall, loadavg=load)
+    return run_worker(__file__, "--worker", job, timeout=timeout)
 
 
 def combine(maps: dict) -> dict:
@@ -353,16 +321,17 @@ def main(argv=None) -> None:
     ap.add_argument("--lock", default=None,
                     help="run each configuration under an exclusive flock of this file "
                          "(e.g. /tmp/ssr_timing.lock on a shared machine)")
-    ap.add_argument("--out", default="compare_methods", help="directory for JSON and maps")
+    ap.add_argument("--out", default=str(RESULTS / "compare_methods"),
+                    help="directory for JSON and maps (default experiments/results/compare_methods)")
     ap.add_argument("--figures", default=None, help="directory of the figures (default --out)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
+        print_row(worker(json.loads(args.worker)))
         return
 
     global LOAD_START
-    LOAD_START = _loadavg()
+    LOAD_START = loadavg()
     budgets = {}
     for item in args.budget or []:
         key, _, val = item.rpartition("=")
@@ -444,7 +413,7 @@ def main(argv=None) -> None:
                   note="best = pointwise max of the certificates run; shares are of grid cells; "
                        "peak_mib is the worker's peak RSS (includes the interpreter + torch)",
                   rows=rows, groups=groups)
-    report["loadavg_end"] = _loadavg()
+    report["loadavg_end"] = loadavg()
     (out / "compare_methods.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "compare_methods.md").write_text(markdown(rows, groups))
     print(f"saved {out / 'compare_methods.json'} (after sweeps: + the sweeps cap, ! the budget "

@@ -385,8 +385,8 @@ def _spec(problem: Optional[Problem], formula, regions) -> tuple:
 def _not_certified(method: Optional[str]) -> str:
     """The one warning of an SSR result whose δ are estimates, naming why."""
     return (f"NOT CERTIFIED: δ1 and δ2 are {method} estimates, not bounds, because the model's f "
-            "does not run on intervals (write it with ssr_torch.intervals operations, README "
-            "'Your own nonlinear model'); every number of this run is an estimate"
+            "does not run on intervals (write it with ssr_torch.intervals operations, "
+            "docs/getting-started.md#your-own-nonlinear-model); every number of this run is an estimate"
             if method == "sampled" else
             f"NOT CERTIFIED: δ1 is the {method} value at the cell centres "
             "(abstraction.delta1_mode=cell gives the bound); every number of this run is an "

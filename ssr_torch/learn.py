@@ -59,7 +59,7 @@ __all__ = ["Transitions", "Estimate", "read_transitions", "write_transitions", "
            "fit", "learn_theta", "confidence_set", "confidence_sets", "confidence_record", "theta_set_from_record",
            "simulate_transitions", "CERTIFICATE", "FIELD"]
 
-#: the certificate's wording for README and result.json ({conf} = 1 − α, in percent)
+#: the certificate's wording for docs/learning-theta.md and result.json ({conf} = 1 − α, in percent)
 CERTIFICATE = (
     "With probability at least {conf} over the recorded data (the noise in the N transitions "
     "used to learn Θ̂), the true parameter θ* lies in Θ̂, and then for every initial state x0 "

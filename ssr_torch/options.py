@@ -22,7 +22,7 @@ _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 @dataclass(frozen=True)
 class SolverOptions:
-    """Knobs of the kernel and the robust value iteration (``solver.*``; README: Configuration).
+    """Knobs of the kernel and the robust value iteration (``solver.*``; docs/configuration.md).
 
     Attributes:
         backend: the kernel, ``exact``, ``conv`` or ``dense`` (:func:`ssr_torch.make_kernel`).
@@ -136,7 +136,7 @@ def mean_quantum(value, dim: Optional[int] = None) -> np.ndarray:
 
 @dataclass(frozen=True)
 class AbstractionOptions:
-    """How the grid model and its relation are built (``abstraction.*``; README: Configuration).
+    """How the grid model and its relation are built (``abstraction.*``; docs/configuration.md).
 
     Attributes:
         eps2: ε2 to allow (then δ2 follows); None: the smallest ε2 with δ2 = 0 (LTI only).

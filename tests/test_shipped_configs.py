@@ -8,7 +8,7 @@ smaller ε2 that was then refused. So, per file of conf/system/:
   certifies a positive bound somewhere: ``satisfaction_max > 0``;
 - a default measured slower than ``MAX_DEFAULT_SECONDS`` (25 s at load ~5) runs here on a
   smaller grid (``REDUCED``: the same certificate and knobs, only ``grid.cells``); the default
-  itself was measured (``DEFAULT_SECONDS``; README: the shipped defaults);
+  itself was measured (``DEFAULT_SECONDS``; docs/benchmarks.md: the shipped defaults);
 - a config that genuinely cannot certify anything at an affordable size says so in its header:
   a comment line ``# no certificate: <why>`` among the leading comment lines; its run must
   then give 0, and its final warning must not suggest ``abstraction.eps2``.
@@ -29,7 +29,7 @@ CONFIGS = sorted(p.stem for p in (ROOT / "conf" / "system").glob("*.yaml"))
 
 #: seconds of the default run (``ssr-synth system=NAME validate.enabled=false
 #: tracking.enabled=false solver.progress=false``), measured 2026-12-21 at commit 65dcfa9 on the
-#: 2-core CPU at load average 4.6–5.8 from other jobs (README: the shipped defaults, with each
+#: 2-core CPU at load average 4.6–5.8 from other jobs (docs/benchmarks.md: the shipped defaults, with each
 #: run's load); all but ``linear`` run here on a smaller grid
 DEFAULT_SECONDS = {
     "anaesthesia": 68.9,

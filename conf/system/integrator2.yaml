@@ -9,7 +9,7 @@
 # Default certificate: the interval MDP (certificate=imdp) on 100², which certifies
 # 1 − 10⁻¹¹ at x0 = 0. SSR certifies 0 at any grid that runs in seconds: κ = ‖A‖ > 1 and
 # σ = 0.1 is below a cell, so δ2 ≥ tv(κ(r + r_s)) per step (0.54 at 200², ε2 = 0.15, the
-# smallest ε2 accepted there); its benchmark row needs 1000² with s = 3 (README):
+# smallest ε2 accepted there); its benchmark row needs 1000² with s = 3 (docs/benchmarks.md):
 #   certificate=ssr grid.cells=[1000,1000] solver.snap=3 abstraction.eps2=0.02
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both

@@ -8,7 +8,7 @@
 # on the last integrator (E = e_n): system.theta_radius=0.05.
 # Default certificate: the interval MDP (certificate=imdp) on 30³, which certifies
 # 1 − 5·10⁻¹¹ at x0 = 0. SSR certifies 0 at every grid that fits (κ = ‖A‖ > 1 and σ = 0.1 is
-# far below a cell: δ2 = 0.94 per step at 100³ with ε2 = 0.35, its row in the README):
+# far below a cell: δ2 = 0.94 per step at 100³ with ε2 = 0.35, its row in docs/benchmarks.md):
 #   certificate=ssr grid.cells=[100,100,100] abstraction.eps2=0.35
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both

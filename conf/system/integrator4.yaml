@@ -8,7 +8,7 @@
 # on the last integrator (E = e_n): system.theta_radius=0.05.
 # Default certificate: the interval MDP (certificate=imdp) on 16⁴, which certifies
 # 1 − 10⁻⁸ at x0 = 0. SSR certifies 0 at every grid that fits (κ = ‖A‖ > 1 and σ = 0.1 is far
-# below a cell: δ2 = 1 per step at 32⁴ with ε2 = 1.3, its row in the README):
+# below a cell: δ2 = 1 per step at 32⁴ with ε2 = 1.3, its row in docs/benchmarks.md):
 #   certificate=ssr grid.cells=[32,32,32,32] abstraction.eps2=1.3
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both

@@ -106,8 +106,8 @@ class SpecConfig:
     """The specification: a co-safe LTL formula over named regions of the output space.
 
     Attributes:
-        formula: scLTL over the region names, e.g. ``!p2 U p1`` or ``F[<=10] goal`` (README:
-            Configuration; quote it on the command line: ``spec.formula='G[<=5] safe'``).
+        formula: scLTL over the region names, e.g. ``!p2 U p1`` or ``F[<=10] goal`` (docs/configuration.md;
+            quote it on the command line: ``spec.formula='G[<=5] safe'``).
         regions: name → ``{lo: [...], hi: [...]}`` (a box) or ``{H: [[...]], b: [...]}`` (a
             polytope) in y; ``spec.regions={…}`` replaces them all, ``spec.regions.NAME={…}``
             adds or replaces one.
@@ -284,7 +284,7 @@ def _check_key(key: str, known: Sequence[str]) -> None:
     siblings = {k.rpartition(".")[2]: k for k in known if k.rpartition(".")[0] == parent}
     near = difflib.get_close_matches(key.rpartition(".")[2], list(siblings), n=1, cutoff=0.6)
     hint = f"; did you mean {siblings[near[0]]}?" if near else ""
-    raise InputError(key, f"unknown configuration key{hint} (README: Configuration)")
+    raise InputError(key, f"unknown configuration key{hint} (ssr-synth --help, docs/configuration.md)")
 
 
 def config_groups() -> dict:
@@ -303,7 +303,7 @@ def _check_group(key: str, value: str) -> None:
         near = difflib.get_close_matches(key, list(groups), n=1, cutoff=0.6)
         hint = f"; did you mean {near[0]}=…?" if near else ""
         raise InputError(key, f"unknown configuration group or key{hint} (groups: "
-                         f"{', '.join(sorted(groups))}; README: Configuration)")
+                         f"{', '.join(sorted(groups))}; ssr-synth --help)")
     if "(" in value:
         return
     for v in (x.strip() for x in value.split(",")):

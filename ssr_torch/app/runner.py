@@ -1,7 +1,7 @@
 """One synthesis job from a composed configuration: the library call behind ``ssr-synth``.
 
 :func:`run` builds the abstraction, runs the value iteration, the optional Monte Carlo check and
-the diagnostics, and writes every result file atomically into a directory (README: "Results in
+the diagnostics, and writes every result file atomically into a directory (docs/results.md: "Results in
 the run directory"). It is what a notebook calls with ``compose_config(overrides)``.
 """
 
@@ -43,7 +43,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
     Args:
         cfg: a composed configuration (:func:`ssr_torch.app.config.compose_config`).
-        run_dir: where the result files go (README: Results in the run directory); written
+        run_dir: where the result files go (docs/results.md); written
             atomically, nothing is left there when the run fails. A str or a Path.
     Returns:
         the contents of ``result.json``.
@@ -145,7 +145,7 @@ def _sweep_levels(cfg, records):
 
 def _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, titles, maps,
            rows, traj, batch, seconds, t0) -> None:
-    """Every result file, atomically (README: Results in the run directory); ``titles``: the
+    """Every result file, atomically (docs/results.md); ``titles``: the
     satisfaction map's title per certificate (the top level's is the first)."""
     inputs = controllers[0].inputs
     with staged_outputs(run_dir) as stage:

@@ -1,7 +1,7 @@
 """The ``ssr-synth`` hydra app (also ``python experiments/synthesize.py``).
 
 With no arguments it runs the paper's linear case study. Results go to the hydra run directory:
-``result.json``, ``arrays.npz``, ``satisfaction.png`` and ``run.rrd`` (see README.md). The work
+``result.json``, ``arrays.npz``, ``satisfaction.png`` and ``run.rrd`` (see docs/results.md). The work
 is :func:`ssr_torch.app.runner.run`; this module only reads the command line and maps outcomes to
 exit codes. ``ssr-synth --help`` describes every knob (:func:`help_text`, from the docstrings of
 the schema in :mod:`ssr_torch.app.config` and the options classes); ``--hydra-help`` is hydra's.
@@ -276,12 +276,12 @@ def help_text(overrides: Sequence[str] = (), width: Optional[int] = None) -> str
     wrap = textwrap.TextWrapper(width=width, initial_indent="      ", subsequent_indent="      ",
                                 break_on_hyphens=False)
     out = ["ssr-synth: certified controllers for stochastic systems with parameter uncertainty "
-           "θ ∈ Θ (README.md)", "", _USAGE, "config groups (group=option):"]
+           "θ ∈ Θ (docs: docs/index.md)", "", _USAGE, "config groups (group=option):"]
     choices = _group_choices()
     col = max(len(c) for c, _ in choices) + 2
     out += [f"  {c:<{col}}{title}" for c, title in choices]
-    out += ["", textwrap.fill(f"fields (section.field = its value in {source}; README: "
-                              "Configuration):", width), ""]
+    out += ["", textwrap.fill(f"fields (section.field = its value in {source}; "
+                              "docs/configuration.md):", width), ""]
     for name, cls in _sections():
         values = OmegaConf.to_container(cfg[name], resolve=False)
         docs = field_docs(cls)
