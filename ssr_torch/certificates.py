@@ -748,6 +748,7 @@ class BestCertificate:
         out.update(method="best", satisfaction_ssr_mean=out["satisfaction_mean"],
                    interrupted=out["interrupted"] or sol2.interrupted,
                    stopped_by=out["stopped_by"] or sol2.stopped_by,
+                   converged=out["converged"] and sol2.converged,  # both halves' iterations
                    imdp_iterations=sol2.iterations, imdp_residual=sol2.residual,
                    imdp_converged=sol2.converged, **self.second.fields(),
                    satisfaction_imdp_mean=float(s2.mean()),

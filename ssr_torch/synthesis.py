@@ -171,7 +171,9 @@ def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback
     iteration keeps its last one.
 
     Returns:
-        (V, sweeps, converged, stopped_by): ``stopped_by`` None or the reason above.
+        (V, sweeps, converged, stopped_by): ``stopped_by`` None or the reason above; a
+        callback that asks to stop at the sweep that converges gives both (a caller with
+        further phases, the IMDP ``product`` backup, then stops too).
     """
     it, converged, stopped_by = 0, False, None
     with stop_on_signals() as stop, _progress(max_iter, progress, len(residuals)) as bar:
@@ -188,12 +190,11 @@ def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback
             it += 1
             residuals.append(res)
             _advance(bar, residuals, tol, max_iter)
-            asked = callback is not None and callback(len(residuals), res) is True
+            if callback is not None and callback(len(residuals), res) is True:
+                stopped_by = "callback"
             if res < tol:
                 converged = True
-                break
-            if asked:
-                stopped_by = "callback"
+            if converged or stopped_by:
                 break
         if stop["set"] and not converged:
             stopped_by = "signal"
@@ -359,6 +360,8 @@ def robust_value_iteration(
     V, it, converged, stopped_by = iterate(lambda v: backup(v, with_policy=False)[0], V,
                                            bool(Qa), tol, max_iter, progress, callback,
                                            residuals, deadline_of(time_budget))
+    if converged:
+        stopped_by = None  # converged at the sweep a callback asked to stop: nothing was cut
     chosen = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)
     if Qa:
         # The stationary policy μ* = argmax of T(V) at the final iterate (Prop. 1); V itself is

@@ -166,22 +166,32 @@ def imdp_value_iteration(
         used_levels = current["levels"] = 2
         V, it, converged, stopped_by, stalled = _iterate_until_stall(
             plain, V, bool(Qa), tol, max_iter, progress, callback, residuals, deadline)
-        if Qa and stopped_by is None and it < max_iter and (converged or stalled):
+        if stopped_by is not None:
+            converged = False  # stopped before the K = 16 probe: the iteration was cut short
+        elif Qa and it < max_iter and (converged or stalled):
             current["levels"] = levels  # what more levels add, from the K = 2 iterate
             saved = chosen.clone()
             probe = plain(V)
             it += 1
+            res = float((probe - V).max())
+            asked = callback is not None and callback(len(residuals) + 1, res) is True
             if stalled or float((probe - V).mean()) > refine:
                 used_levels = levels
-                residuals.append(float((probe - V).max()))
-                V, more, converged, stopped_by = iterate(plain, probe, True, tol, max_iter - it,
-                                                         progress, callback, residuals, deadline)
-                it += more
+                residuals.append(res)
+                if asked:
+                    V, converged, stopped_by = probe, False, "callback"
+                else:
+                    V, more, converged, stopped_by = iterate(plain, probe, True, tol,
+                                                             max_iter - it, progress, callback,
+                                                             residuals, deadline)
+                    it += more
             else:  # keep the converged K = 2 iterate (its residual, its levels)
                 chosen.copy_(saved)
     else:
         V, it, converged, stopped_by = iterate(plain, V, bool(Qa), tol, max_iter, progress,
                                                callback, residuals, deadline)
+        if converged:
+            stopped_by = None  # converged at the sweep a callback asked to stop
         if method == "product":
             used_levels = levels
     if not Qa:
