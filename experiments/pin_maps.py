@@ -69,7 +69,8 @@ FULL = [
     ("integrator4-default", "system=integrator4"),
     ("anaesthesia-default", "system=anaesthesia"),
     ("bas4-default", "system=bas4"),
-    ("vanderpol-imdp-600", "system=vanderpol certificate=imdp"),
+    ("vanderpol-imdp-600", "system=vanderpol certificate=imdp certificate.mean_quantum=1 "
+     "solver.max_iter=60"),
     ("linear-best-150", "system=linear certificate=best"),
 ]
 

@@ -460,7 +460,7 @@ class SsrCertificate:
         ab, shape = self.abstraction, self.abstraction.grid.cells
         if ab.bounds is None:
             return (np.full(shape, float(ab.delta1[self.batch])), np.full(shape, ab.stage2.delta2),
-                    True, "closed form (Thm 1)")
+                    True, "closed form (Thm 3)")
         cb = ab.bounds[self.batch]  # the worst input per cell, for the maps
         return (cb.delta1.amax(0).numpy().reshape(shape), cb.delta2.amax(0).numpy().reshape(shape),
                 cb.certified, cb.method)

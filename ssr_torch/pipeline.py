@@ -1,7 +1,7 @@
 """The whole pipeline of DESIGN §1 as one function: model, grid, spec → certified satisfaction map.
 
-    M(θ) --(Thm 1: δ1, ε1 = 0)--> M̂ --(grid: ε2, δ2)--> M̃;  scLTL → DFA;  ε-labels;
-    robust value iteration with ε = ε1 + ε2, δ = δ1 + δ2 (Thm 3, Prop. 1).
+    M(θ) --(Thm 3: δ1, ε1 = 0)--> M̂ --(grid: ε2, δ2)--> M̃;  scLTL → DFA;  ε-labels;
+    robust value iteration with ε = ε1 + ε2, δ = δ1 + δ2 (Thm 2, Prop. 1).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class Abstraction:
         kernel: expectation operator of M̃.
         dfa: the specification automaton.
         successors: [Q, Q, N] bool, τ̄(q, x̃) from the ε-inflated labels.
-        delta1: [B] δ1 per uncertainty set of the batch (Thm 1).
+        delta1: [B] δ1 per uncertainty set of the batch (Thm 3).
         delta: δ(x̃, ũ) = δ1 + δ2 used by the robust operator, broadcastable to [B, U, N]
             ([B, 1, 1] when it is a constant per uncertainty set).
         eps: ε = ε1 + ε2.
@@ -125,8 +125,8 @@ def build_abstraction(
     """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration).
 
     Args:
-        system: a :class:`LinearParametricSystem` (Thm 1, constant δ) or a
-            :class:`NonlinearParametricSystem` (Thm 2, δ per cell and input).
+        system: a :class:`LinearParametricSystem` (Thm 3, constant δ) or a
+            :class:`NonlinearParametricSystem` (Thm 4, δ per cell and input).
         grid: the box of states and its cells (for a full Σ, the box in x; the grid is then
             re-made in z = L⁻¹x, :mod:`ssr_torch.coordinates`).
         formula: the scLTL specification (DESIGN §5, §9).
@@ -200,7 +200,7 @@ def build_abstraction(
 
     build = _linear_bounds if linear else _nonlinear_bounds
     with stage("stage1_stage2", seconds, peaks, log,
-               "δ1 and δ2 (Thms 1–2)" + ("" if linear else " per cell")):
+               "δ1 and δ2 (Thms 3–4)" + ("" if linear else " per cell")):
         bd = build(system, grid, centres, u, theta_sets, options, budget, solver.snap_order)
 
     with stage("kernel", seconds, peaks, log, f"the {solver.backend} kernel"):
@@ -245,7 +245,7 @@ def output_points(system, centres: torch.Tensor):
 
 def _linear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionOptions, budget,
                    snap) -> _Bounds:
-    """Thm 1 (δ1 per set, closed form) and the LTI stage 2, with an optional feedback design."""
+    """Thm 3 (δ1 per set, closed form) and the LTI stage 2, with an optional feedback design."""
     delta1 = np.array([delta1_linear(dataclasses.replace(system, theta_set=th))
                        for th in theta_sets])
     if budget is not None and opts.K is None:
@@ -256,14 +256,14 @@ def _linear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionO
     else:
         st2 = stage2_linear(system, grid, opts.eps2, snap=snap, K=opts.K, D=opts.relation_D,
                             budget=budget)
-    eps, delta = compose(0.0, delta1, st2.eps2, st2.delta2)  # Thm 3 (ε1 = 0, Thm 1)
+    eps, delta = compose(0.0, delta1, st2.eps2, st2.delta2)  # Thm 2 (ε1 = 0, Thm 3)
     # [B, 1, 1]: δ is a constant per uncertainty set for LTI models (broadcasts to [B, U, N])
     return _Bounds(delta1, st2, eps, torch.as_tensor(delta, dtype=torch.float64).reshape(-1, 1, 1))
 
 
 def _nonlinear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionOptions, budget,
                       snap) -> _Bounds:
-    """Thm 2 per cell and input: δ1, δ2 over each cell's relation ball, by interval bounds."""
+    """Thm 4 per cell and input: δ1, δ2 over each cell's relation ball, by interval bounds."""
     Q = D = None
     fb = None
     eps2 = opts.eps2
@@ -282,7 +282,7 @@ def _nonlinear_bounds(system, grid, centres, inputs, theta_sets, opts: Abstracti
                                 B=None if fb is None else fb.B) for th in theta_sets)
     st2 = Stage2(rho, eps2, float(per_set[0].delta2.max()), r, r_s,
                  float(per_set[0].kappa.max()), D=D, feedback=None if fb is None else fb.feedback)
-    # Thm 3 per cell and set: δ = δ1 + δ2, [B, U or 1, N]; ε1 = 0 (Thm 2)
+    # Thm 2 per cell and set: δ = δ1 + δ2, [B, U or 1, N]; ε1 = 0 (Thm 4)
     delta = torch.stack([compose(0.0, cb.delta1, eps2, cb.delta2)[1] for cb in per_set])
     return _Bounds(np.array([float(cb.delta1.max()) for cb in per_set]), st2, st2.eps2, delta,
                    per_set, None if fb is None else fb.K_cells)

@@ -2,7 +2,7 @@
 
 Controller C = (μ*, state mappings, interface), batched over T closed loops:
 
-* stage 1 (Thm 1/2, relation R1 = identity): x̂_k = x_k, so the nominal state is the measured one;
+* stage 1 (Thms 3–4, relation R1 = identity): x̂_k = x_k, so the nominal state is the measured one;
 * stage 2 (relation ‖x̂ − x̃‖_M ≤ ρ, ‖v‖_M = ‖D^{1/2}L⁻¹v‖, D = I by default): with
   Δ = f0(x̂, û) − f0(x̃, ũ), c = Δ·min(1, (ρ−r−r_s)/‖Δ‖_M) and m̃ = snap(f0(x̃, ũ)) (m̃ = f0(x̃, ũ)
   without snapping), the grid state follows x̃⁺ = Π(m̃ + ŵ + Δ − c) = Π(x⁺ − c − (f0(x̃, ũ) − m̃)),

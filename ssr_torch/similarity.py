@@ -1,7 +1,7 @@
-"""ε and δ of the sub-simulation relations (paper Thms 1 and 3, DESIGN §2–§4).
+"""ε and δ of the sub-simulation relations (the paper's Theorems 2–4, DESIGN §2–§4).
 
 Stage 1 relates the parametric model M(θ) to the nominal model M̂ (θ = θ0) with ε1 = 0 and δ1;
-stage 2 relates the grid model M̃ to M̂ with ε2 and δ2; Thm 3 composes them,
+stage 2 relates the grid model M̃ to M̂ with ε2 and δ2; Thm 2 composes them,
 ε = ε1 + ε2 and δ = δ1 + δ2.
 """
 
@@ -36,7 +36,7 @@ def tv_gaussian(g):
 
 
 def delta1_linear(system: LinearParametricSystem) -> float:
-    """δ1 of Thm 1 for x⁺ = Ax + Bu + Eθ + w: sup over Θ of tv(‖E(θ − θ0)‖_Σ).
+    """δ1 of Thm 3 for x⁺ = Ax + Bu + Eθ + w: sup over Θ of tv(‖E(θ − θ0)‖_Σ).
 
     Polytope Θ: ‖E(θ − θ0)‖_Σ is convex in θ, so its sup sits at a vertex. Ellipsoid Θ =
     {c + W z : ‖z‖ ≤ 1}, W = r·M^{-1/2} (DESIGN §11): the sup is ‖L⁻¹E(c − θ0) + L⁻¹EW z‖ over
@@ -203,7 +203,7 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
 
 
 def compose(eps1: float, delta1, eps2: float, delta2):
-    """Thm 3: (ε, δ) = (ε1 + ε2, δ1 + δ2); δ may be numbers, arrays or tensors that broadcast.
+    """Thm 2: (ε, δ) = (ε1 + ε2, δ1 + δ2); δ may be numbers, arrays or tensors that broadcast.
 
     Args:
         eps1, delta1: the first relation's ε and δ (stage 1).
@@ -213,7 +213,7 @@ def compose(eps1: float, delta1, eps2: float, delta2):
 
 
 # --------------------------------------------------------------------------------------------
-# Nonlinear systems (Thm 2, DESIGN §3–§4): state-dependent δ1 and δ2 from sound box bounds.
+# Nonlinear systems (Thm 4, DESIGN §3–§4): state-dependent δ1 and δ2 from sound box bounds.
 # --------------------------------------------------------------------------------------------
 
 #: rows (cell × input pairs) per chunk of the interval evaluations
@@ -482,7 +482,7 @@ def _plant_inputs(system, u: torch.Tensor, K_cells: torch.Tensor, rho: float, Qi
 def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: float,
                 mode: str = "cell", per_input: bool = False, Q=None, K_cells=None,
                 B=None) -> CellBounds:
-    """δ1 and δ2 per (input, cell) for a nonlinear model (Thm 2 and DESIGN §4, Thm 3).
+    """δ1 and δ2 per (input, cell) for a nonlinear model (Thm 4 and DESIGN §4, Thm 2).
 
     mode ``cell`` (default, sound): bounds over the bounding box of the cell's relation ball
     {x̂ : ‖x̂ − x̃‖_Σ ≤ ρ}; ``pointwise``: δ1 at the cell centre only, as the paper's Fig. 2 —

@@ -273,7 +273,7 @@ def test_bas_config_is_the_published_model():
 
 def test_bas_runs_and_its_parametric_delta1_is_the_closed_form(tmp_path):
     """BAS 4-D end to end on a coarse grid (figures of the central slice, 4-D tensors), and the
-    parametric version's δ1 = 1 − 2Φ(−½‖L⁻¹(0.1, 0.1, 0, 0)‖) (Thm 1), computed here."""
+    parametric version's δ1 = 1 − 2Φ(−½‖L⁻¹(0.1, 0.1, 0, 0)‖) (Thm 3), computed here."""
     cfg, summary, res = _run(tmp_path, ["system=bas4", "grid.cells=[8,8,4,4]",
                                         "system.theta_radius=[0.1,0.1,0,0]",
                                         "solver.limits=false"])

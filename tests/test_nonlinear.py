@@ -1,4 +1,4 @@
-"""Nonlinear systems (Thm 2): per-cell δ1/δ2 bounds, Van der Pol, the linear special case."""
+"""Nonlinear systems (the paper's Thm 4): per-cell δ1/δ2 bounds, Van der Pol, the linear special case."""
 
 import math
 
