@@ -103,22 +103,21 @@ def overrides(case: str, cells: int, scale: float, method: str, extra=()) -> lis
     out = [f"system={CASES[case]['config']}", f"grid.cells=[{cells},{cells}]",
            f"system.theta_radius={rad}", "solver.limits=false", "tracking.enabled=false",
            "solver.progress=false"]
+    out.append("certificate=imdp" if method == "imdp" else "certificate=ssr")
     if method == "ssr_feedback":
         out += FEEDBACK[case]
     return out + list(extra)
 
 
 def worker(job: dict) -> dict:
-    """One configuration in this (fresh) process; saves its map to job["map"]."""
+    """One configuration in this (fresh) process, through the one entry point
+    (``synthesize(problem, certificate)``, the certificate of its ``certificate=…``); saves its
+    map to job["map"]."""
     import torch
 
-    from ssr_torch.app.builders import (abstraction_from_config, imdp_from_config, plain,
-                                    system_from_config)
+    from ssr_torch import synthesize
+    from ssr_torch.app.builders import certificate_from_config, problem_from_config
     from ssr_torch.app.config import compose_config
-    from ssr_torch.grid import Grid
-    from ssr_torch.pipeline import synthesize
-    from ssr_torch.options import SolverOptions
-    from ssr_torch.spec import make_regions
 
     if job.get("threads"):
         torch.set_num_threads(int(job["threads"]))
@@ -134,35 +133,24 @@ def worker(job: dict) -> dict:
         return bool(budget) and time.perf_counter() - t_job > budget
 
     base_mib = peak_mib()
-    solver = SolverOptions(**plain(cfg.solver))
-    out = {}
-    if job["method"] == "imdp":
-        t = time.perf_counter()
-        system = system_from_config(cfg)
-        grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
-        regions = make_regions(plain(cfg.spec.regions) or {}, system.output_dim)
-        res = imdp_from_config(cfg, system, grid, regions, solver, progress=False,
-                               callback=stop_when_over_budget)
-        total = time.perf_counter() - t
-        sol, sat = res.solution, res.satisfaction_map
-        out.update(abstraction_s=total - res.seconds["value_iteration"],
-                   iteration_s=res.seconds["value_iteration"], imdp_method=res.method,
-                   imdp_levels=res.levels if res.method != "sort" else None,
-                   imdp_mean_quantum=list(res.kernel.mean_quantum),
-                   window=list(res.kernel.window), n_inputs=len(res.inputs))
+    method, problem = certificate_from_config(cfg), problem_from_config(cfg)
+    t = time.perf_counter()
+    synthesis = synthesize(problem, method, callback=stop_when_over_budget)
+    total = time.perf_counter() - t
+    cert = synthesis[0]
+    s, sat = cert.summary(), cert.satisfaction
+    iteration = synthesis.seconds.get("value_iteration", 0.0)
+    out = dict(abstraction_s=total - iteration, iteration_s=iteration, n_inputs=s["n_inputs"])
+    if s["method"] == "imdp":
+        out.update({k: s[k] for k in ("imdp_method", "imdp_levels", "imdp_mean_quantum",
+                                      "imdp_window")})
+        if s["imdp_method"] == "sort":
+            out["imdp_levels"] = None
     else:
-        t = time.perf_counter()
-        _, ab, _ = abstraction_from_config(cfg)
-        t_ab = time.perf_counter() - t
-        result = synthesize(ab, solver, callback=stop_when_over_budget)
-        sol = result.solution
-        sat = sol.satisfaction[0].cpu().double().numpy().reshape(ab.grid.cells)
-        out.update(abstraction_s=t_ab, iteration_s=result.seconds["value_iteration"],
-                   eps=ab.eps, delta_max=float(ab.delta.max()), n_inputs=len(ab.inputs),
-                   backend=solver.backend, snap=solver.snap_order)
+        out.update(eps=s["eps"], delta_max=s["delta_max"], backend=s["backend"], snap=s["snap"])
     np.save(job["map"], sat)
-    out.update(sweeps=sol.iterations, converged=bool(sol.converged), residual=sol.residual,
-               interrupted=bool(sol.interrupted), budget_s=budget,
+    out.update(sweeps=s["iterations"], converged=bool(s["converged"]), residual=s["residual"],
+               interrupted=bool(s["interrupted"]), budget_s=budget,
                s_mean=float(sat.mean()), s_max=float(sat.max()),
                peak_mib=peak_mib(),
                baseline_mib=base_mib, threads=torch.get_num_threads())

@@ -637,7 +637,8 @@ class ImdpCertificate:
         """result.json fields of its own knobs (``imdp`` and ``best`` runs)."""
         s = self.synthesis
         return {"imdp_method": s.method, "imdp_levels": s.solution.levels,
-                "imdp_mean_quantum": list(s.kernel.mean_quantum)}
+                "imdp_mean_quantum": list(s.kernel.mean_quantum),
+                "imdp_window": [int(w) for w in s.kernel.window]}
 
     def summary(self) -> dict:
         s, sol = self.synthesis, self.synthesis.solution
