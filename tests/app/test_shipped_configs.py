@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = sorted(p.stem for p in (ROOT / "conf" / "system").glob("*.yaml"))
 
 #: seconds of the default run (``ssr-synth system=NAME validate.enabled=false

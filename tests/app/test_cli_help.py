@@ -15,7 +15,7 @@ from ssr_torch.app.config import CONF_DIR, Config, SolverConfig
 from ssr_torch.errors import EXIT_INPUT
 from ssr_torch.options import AbstractionOptions, SolverOptions
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _described(text: str, key: str) -> str:

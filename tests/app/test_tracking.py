@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 
 from ssr_torch.app.config import CONF_DIR, register_configs
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 register_configs()  # the schema (base_config) that conf/config.yaml builds on
 
 
