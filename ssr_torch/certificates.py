@@ -262,7 +262,9 @@ class IMDP:
         return ImdpCertificate(synthesis, b, problem, solver=s)
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:
-        """One interval MDP per Θ of ``problem``, in order; an interrupted one ends the sweep."""
+        """One interval MDP per Θ of ``problem``, in order; one stopped by a signal or by the
+        callback ends the sweep (``solver.time_budget`` holds for each iteration: the next set
+        gets its own)."""
         self.check(problem.grid)
         sets = problem.sets
         certs, seconds = [], {}
@@ -274,7 +276,7 @@ class IMDP:
                                callback=callback)
             _add_seconds(seconds, c.synthesis.seconds)
             certs.append(c)
-            if c.interrupted:
+            if c.solution.stopped_by in ("signal", "callback"):
                 if b + 1 < len(sets):
                     log.warning("interrupted: the interval MDPs of the %d Θ after the %d-th are "
                                 "not solved", len(sets) - b - 1, b + 1)
@@ -317,6 +319,9 @@ class Best:
         self.check(problem.grid)
         first = self.ssr.solve(problem, callback=callback)
         seconds = dict(first.seconds)
+        if any(c.solution.stopped_by in ("signal", "callback") for c in first):
+            # stopped by the user: the interval MDPs stop after their first (sound) sweep
+            callback = lambda sweep, residual: True  # noqa: E731
         certs = []
         for b, c in enumerate(first):
             second = self.imdp.solve_set(problem, c.plant, b, callback=callback)
@@ -380,6 +385,15 @@ def _spec(problem: Optional[Problem], formula, regions) -> tuple:
         formula = problem.formula if formula is None else formula
         regions = problem.regions if regions is None else regions
     return formula, regions
+
+
+def _first_reason(*reasons: Optional[str]) -> Optional[str]:
+    """The stop that matters most of several iterations': a signal (the user stopped the run),
+    then the callback, then the time budget; None if none stopped early."""
+    for r in ("signal", "callback", "time_budget"):
+        if r in reasons:
+            return r
+    return None
 
 
 def _not_certified(method: Optional[str]) -> str:
@@ -748,7 +762,8 @@ class BestCertificate:
         use = np.asarray(self.use_second).reshape(s1.shape)
         out.update(method="best", satisfaction_ssr_mean=out["satisfaction_mean"],
                    interrupted=out["interrupted"] or sol2.interrupted,
-                   stopped_by=out["stopped_by"] or sol2.stopped_by,
+                   stopped_by=_first_reason(out["stopped_by"], sol2.stopped_by),
+                   imdp_stopped_by=sol2.stopped_by,
                    converged=out["converged"] and sol2.converged,  # both halves' iterations
                    imdp_iterations=sol2.iterations, imdp_residual=sol2.residual,
                    imdp_converged=sol2.converged, **self.second.fields(),

@@ -396,3 +396,44 @@ def test_stopped_certificate_certifies_its_controller(stopped):
     c, _ = stopped
     long = c.horizon_bound(c.controller(), H_LONG)
     assert np.all(long >= c.satisfaction.reshape(-1) - 1e-9)
+
+
+# --------------------------------------------------------------------------------------------
+# 7. early stops across several iterations (the independent review of the stop wiring)
+# --------------------------------------------------------------------------------------------
+
+def test_a_time_budget_holds_for_each_set_of_an_imdp_sweep(problem):
+    """``solver.time_budget`` is per value iteration: an IMDP sweep over two Θ gives both
+    certificates, each stopped at its own budget (it dropped the second set once)."""
+    sets = (problem.system.theta_set, ParameterSet.box([-0.05, -0.05], [0.05, 0.05]))
+    p = dataclasses.replace(problem, theta_sets=sets)
+    syn = synthesize(p, IMDP(ImdpOptions(backup="dual", levels=4),
+                             SolverOptions(time_budget=1e-9, progress=False)))
+    assert len(syn) == 2
+    assert [c.solution.stopped_by for c in syn] == ["time_budget", "time_budget"]
+    assert [c.plant.theta_set for c in syn] == list(sets)
+
+
+def test_best_stops_both_halves_when_the_user_stops_the_first(problem):
+    """A stop asked during the SSR half ends the IMDP half after its first (sound) sweep."""
+    best = Best(SSR(AbstractionOptions(eps2=1.0), SolverOptions(progress=False)),
+                IMDP(ImdpOptions(backup="dual", levels=4), SolverOptions(progress=False)))
+    c = only(synthesize(problem, best, callback=lambda sweep, residual: sweep >= 2))
+    assert c.first.solution.iterations == 2 and c.second.solution.iterations == 1
+    assert c.summary()["stopped_by"] == "callback" and c.interrupted
+
+
+def test_the_reason_that_matters_most_is_reported():
+    """Best's ``stopped_by``: a signal in either half wins over the other's time budget (the
+    exit status follows it); the run's status reads every set of a sweep."""
+    from ssr_torch.app.results import interrupted_by_signal
+    from ssr_torch.certificates import _first_reason
+
+    assert _first_reason("time_budget", "signal") == "signal"
+    assert _first_reason(None, "time_budget") == "time_budget" and _first_reason(None) is None
+    assert interrupted_by_signal({"interrupted": True, "stopped_by": "signal"})
+    assert not interrupted_by_signal({"interrupted": True, "stopped_by": "time_budget"})
+    assert interrupted_by_signal({"interrupted": False, "stopped_by": None,
+                                  "sweep_stopped_by": [None, "signal"]})
+    assert interrupted_by_signal({"interrupted": True})  # a result.json from before stopped_by
+    assert not interrupted_by_signal({"interrupted": False})

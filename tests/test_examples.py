@@ -43,3 +43,17 @@ def test_own_model():
 
 def test_the_closed_loop_check_can_fail():
     assert not below_closed_loops(0.9, 0.5) and below_closed_loops(0.5, 0.5)
+
+
+@pytest.mark.slow
+def test_learned_theta():
+    r = load("learned_theta").main(cells=24)
+    assert r["contains"] and r["at_x0"] > 0  # Θ̂ holds θ* here (95 %, seed 0)
+    assert below_closed_loops(r["at_x0"], r["simulated"])
+
+
+@pytest.mark.slow
+def test_arch_benchmark():
+    r = load("arch_benchmark").main(cells=30)
+    assert r["method"] == "imdp" and r["at_x0"] > 0.9  # the config's certificate, not vacuous
+    assert below_closed_loops(r["at_x0"], r["simulated"])

@@ -91,6 +91,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     for s_b, _ in per_set:
         s_b.setdefault("memory", {})["resident_at_start_bytes"] = start_resident
     summary, arrays = per_set[0]  # the top level (and the controller) is the first set's
+    if len(per_set) > 1:  # why each set's iteration stopped early (a later one may have)
+        summary["sweep_stopped_by"] = [s_.get("stopped_by") for s_, _ in per_set]
     controllers = [c.controller() for c in certificates]
     controller = controllers[0]
     traj = rows = None
@@ -120,10 +122,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         sweep_list()
     _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, titles, maps,
            rows, traj, batch, seconds, t0)
-    if interrupted:
-        log.warning("stopped (%s) after %d sweeps: the stored iterate is still a sound lower "
-                    "bound (converged: false)", summary.get("stopped_by") or "interrupted",
-                    sol.iterations)
+    for b, c in enumerate(certificates):
+        if c.interrupted:
+            log.warning("%sstopped (%s) after %d sweeps: the stored iterate is still a sound "
+                        "lower bound (converged: false)",
+                        f"Θ {b + 1} of {len(certificates)}: " if len(certificates) > 1 else "",
+                        c.summary().get("stopped_by") or "interrupted", c.solution.iterations)
     both = first.headline()
     log.info("S max %.4f mean %.4f (%s) after %d sweeps (residual %.2e, converged %s) in "
              "%.2f s%s", summary["satisfaction_max"], summary["satisfaction_mean"],

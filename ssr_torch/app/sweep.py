@@ -24,6 +24,7 @@ import yaml
 from hydra.experimental.callback import Callback
 
 from ..errors import EXIT_INTERRUPTED, EXIT_REFUTED
+from .results import interrupted_by_signal
 
 __all__ = ["SummaryCallback", "collect", "write_summary", "summarise"]
 
@@ -62,7 +63,7 @@ def _job_rows(job: Path) -> List[dict]:
     status = "ok"
     if not (res.get("validation") or {}).get("passed", True):
         status = "refuted"
-    elif res.get("interrupted") and res.get("stopped_by", "signal") == "signal":
+    elif interrupted_by_signal(res):
         status = "interrupted"
     rows = []
     for level, r in entries:

@@ -33,7 +33,7 @@ from .config import (CONF_DIR, Config, check_overrides, compose_config, config_g
                      register_configs)
 from ..errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
 from ..interrupts import stop_on_signals, stop_requested
-from .results import write_json
+from .results import interrupted_by_signal, write_json
 from .runner import run
 from .sweep import summarise
 
@@ -76,7 +76,7 @@ def _hydra_main(cfg: DictConfig) -> None:
         return
     check = summary.get("validation", {})
     # a stop at solver.time_budget or by a callback is asked for: the run ends normally
-    signal = summary.get("interrupted") and summary.get("stopped_by", "signal") == "signal"
+    signal = interrupted_by_signal(summary)
     if signal or check.get("interrupted") or check.get("sweep_interrupted"):
         print("ssr-synth: interrupted; the results written are sound (see result.json: "
               "interrupted, validation.interrupted)", file=sys.stderr)
