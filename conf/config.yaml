@@ -13,6 +13,7 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+    name: app       # the run's log is app.log, whichever script started it
   callbacks:
     summary:
       _target_: ssr_torch.app.sweep.SummaryCallback
