@@ -14,8 +14,8 @@ from .options import AbstractionOptions, ImdpOptions, SolverOptions
 from .pipeline import Abstraction, SynthesisResult, build_abstraction
 from .problem import Problem
 from .refinement import BestOfController, Controller, Trajectories, monte_carlo_check, simulate
-from .certificates import (IMDP, SSR, Best, BestCertificate, Certificate, ImdpCertificate,
-                           SsrCertificate, Synthesis, synthesize)
+from .certificates import BestCertificate, Certificate, ImdpCertificate, SsrCertificate
+from .methods import IMDP, SSR, Best, Synthesis, synthesize
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
 from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
 from .synthesis import ValueIterationResult, robust_value_iteration

@@ -415,12 +415,24 @@ def test_a_time_budget_holds_for_each_set_of_an_imdp_sweep(problem):
 
 
 def test_best_stops_both_halves_when_the_user_stops_the_first(problem):
-    """A stop asked during the SSR half ends the IMDP half after its first (sound) sweep."""
+    """A signal (Ctrl-C) during the SSR half ends the IMDP half after its first (sound) sweep,
+    and the best-of certificate says it was the signal (exit status 130)."""
+    import os
+    import signal
+
+    sent = []
+
+    def ctrl_c_at_sweep_2(sweep, residual):
+        if sweep == 2 and not sent:
+            sent.append(sweep)
+            os.kill(os.getpid(), signal.SIGINT)  # caught by the iteration's handler
+
     best = Best(SSR(AbstractionOptions(eps2=1.0), SolverOptions(progress=False)),
                 IMDP(ImdpOptions(backup="dual", levels=4), SolverOptions(progress=False)))
-    c = only(synthesize(problem, best, callback=lambda sweep, residual: sweep >= 2))
-    assert c.first.solution.iterations == 2 and c.second.solution.iterations == 1
-    assert c.summary()["stopped_by"] == "callback" and c.interrupted
+    c = only(synthesize(problem, best, callback=ctrl_c_at_sweep_2))
+    assert c.first.solution.stopped_by == "signal" and c.first.solution.iterations == 2
+    assert c.second.solution.iterations == 1 and c.second.solution.stopped_by == "callback"
+    assert c.summary()["stopped_by"] == "signal" and c.interrupted
 
 
 def test_the_reason_that_matters_most_is_reported():

@@ -171,7 +171,7 @@ def certificate_from_config(cfg):
         cfg: a composed configuration (its ``certificate``, ``abstraction`` and ``solver``
             nodes are read).
     """
-    from ..certificates import IMDP, SSR, Best
+    from ..methods import IMDP, SSR, Best
 
     method = cfg.certificate.method
     if method not in CERTIFICATES:
@@ -196,7 +196,7 @@ def abstraction_from_config(cfg):
     With ``sweep.theta_radii`` the abstraction carries one uncertainty set per radius (boxes
     around θ0), solved together by the batched value iteration.
     """
-    from ..certificates import SSR
+    from ..methods import SSR
 
     problem = problem_from_config(cfg)
     ssr = SSR(AbstractionOptions(**plain(cfg.abstraction)), SolverOptions(**plain(cfg.solver)))
@@ -212,7 +212,7 @@ def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callb
     abstraction only, with the backup ``method`` and ``levels`` a saved certificate used."""
     import dataclasses
 
-    from ..certificates import IMDP
+    from ..methods import IMDP
 
     AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
     if progress is not None:

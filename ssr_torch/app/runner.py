@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from . import tracking
 from .builders import certificate_from_config, grid_from_config, plain, problem_from_config
-from ..certificates import synthesize
+from ..methods import synthesize
 from ..memory import resident_bytes
 from ..errors import InputError
 from .results import staged_outputs, write_json

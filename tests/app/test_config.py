@@ -96,7 +96,7 @@ def test_the_certificate_group_and_a_case_study_default():
     """``certificate=…`` picks the method; a case study may default to another
     (anaesthesia: imdp) and the command line still wins; the knobs compose beside it."""
     from ssr_torch.app.builders import certificate_from_config
-    from ssr_torch.certificates import IMDP, SSR, Best
+    from ssr_torch.methods import IMDP, SSR, Best
 
     def method(*overrides):
         return certificate_from_config(compose_config(list(overrides)))

@@ -331,17 +331,17 @@ def test_a_signal_during_the_check_keeps_the_certificate(tmp_path, sig):
 # teeth in test_refinement); the run's own Monte Carlo check must refute it loudly.
 _REFUTE = """
 import sys, torch
-import ssr_torch.certificates as certificates
+import ssr_torch.methods as methods
 from ssr_torch.app.synth import main
 from ssr_torch.systems import ParameterSet
-real = certificates.SSR.abstraction
+real = methods.SSR.abstraction
 def wrong(self, problem):
     ab = real(self, problem)
     # a forged certificate: it claims Θ = [−1, 1]² with δ = 0 (the check draws from that Θ)
     ab.delta = torch.zeros_like(ab.delta)
     ab.theta_sets = (ParameterSet.box([-1.0, -1.0], [1.0, 1.0]),)
     return ab
-certificates.SSR.abstraction = wrong
+methods.SSR.abstraction = wrong
 sys.argv = ["ssr-synth"] + sys.argv[1:]
 main()
 """

@@ -1,0 +1,276 @@
+"""The certificate methods and the one entry point (DESIGN §10): how a certificate is computed.
+
+    synthesize(problem, SSR(...) | IMDP(...) | Best(...))  →  Synthesis: one certificate per Θ
+
+* :class:`SSR` → :class:`~ssr_torch.certificates.SsrCertificate`: sub-simulation relations,
+  the paper (DESIGN §3–§6);
+* :class:`IMDP` → :class:`~ssr_torch.certificates.ImdpCertificate`: an interval MDP (DESIGN §10);
+* :class:`Best` → :class:`~ssr_torch.certificates.BestCertificate`: both for the same Θ and grid.
+
+Each method is an immutable options object, like a solver object of diffrax; what they return
+follows one protocol, :class:`ssr_torch.certificates.Certificate`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Dict, Optional, Tuple
+
+import numpy as np
+import torch
+
+from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
+from .imdp import mean_lattice, synthesize_imdp
+from .options import AbstractionOptions, ImdpOptions, SolverOptions
+from .problem import Problem
+from .refinement import BestOfController, Controller
+
+__all__ = ["Synthesis", "SSR", "IMDP", "Best", "synthesize"]
+
+log = logging.getLogger("ssr_torch")
+
+
+@dataclass(frozen=True)
+class Synthesis:
+    """What :func:`synthesize` returns: one certificate per uncertainty set of the problem
+    (``problem.sets``; fewer when interrupted) and the seconds per stage.
+
+    Attributes:
+        certificates: the certificates, ``problem.sets`` order.
+        seconds: wall-clock seconds per stage (summed over the sets).
+    """
+
+    certificates: Tuple[Any, ...]
+    seconds: Dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.certificates)
+
+    def __iter__(self):
+        return iter(self.certificates)
+
+    def __getitem__(self, b: int):
+        return self.certificates[b]
+
+    @property
+    def interrupted(self) -> bool:
+        return any(c.interrupted for c in self.certificates)
+
+
+def _add_seconds(total: dict, more: dict, prefix: str = "") -> None:
+    """Add one certificate's seconds per stage to the total (a sweep sums its sets)."""
+    for k, v in more.items():
+        total[prefix + k] = total.get(prefix + k, 0.0) + v
+
+
+@dataclass(frozen=True)
+class SSR:
+    """Sub-simulation relations, the paper's certificate (DESIGN §3–§6): the grid model M̃,
+    the relation's (ε, δ) and the robust value iteration of Prop. 1.
+
+    Attributes:
+        options: how the grid model and its relation are built (:class:`AbstractionOptions`).
+        solver: the kernel and the iteration (:class:`SolverOptions`).
+    """
+
+    options: AbstractionOptions = field(default_factory=AbstractionOptions)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "ssr"
+
+    def check(self, grid) -> None:
+        """Nothing to refuse before the build (the build checks ε2, the relation, memory)."""
+
+    def abstraction(self, problem: Problem):
+        """Stages 1 and 2, the DFA and the ε-labels (everything but the iteration)."""
+        from .pipeline import build_abstraction
+
+        ab = build_abstraction(problem.system, problem.grid, problem.formula, problem.regions,
+                               inputs_per_axis=problem.inputs_per_axis, options=self.options,
+                               solver=self.solver, theta_sets=problem.theta_sets)
+        ab.provenance = None if problem.provenance is None else list(problem.provenance)
+        return ab
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """Every Θ of ``problem`` in one batched iteration; ``callback(sweep, residual)``."""
+        from .diagnostics import label_warnings, output_box
+        from .pipeline import synthesize as iterate
+        from .spec import parse
+
+        ab = self.abstraction(problem)
+        most = "" if ab.bounds is None else "max "  # nonlinear: maps, their maxima
+        log.info("%sδ1 = %.6g, ε2 = %.6g (ρ = %.4g), %sδ2 = %.3g; %d cells, %d inputs, %d DFA "
+                 "states", most, float(ab.delta1[0]), ab.stage2.eps2, ab.stage2.rho, most,
+                 ab.stage2.delta2, ab.grid.n_cells, len(ab.inputs), ab.dfa.n_states)
+        for msg in label_warnings(parse(problem.formula), ab.label_status, ab.dfa.aps,
+                                  problem.regions, ab.eps, output_box(ab.system.C, ab.grid)):
+            log.warning(msg)
+        result = iterate(ab, self.solver, callback)
+        certs = tuple(SsrCertificate(ab, result.solution, b, problem, solver=self.solver,
+                                     options=self.options, peaks=dict(result.peaks))
+                      for b in range(len(ab.theta_sets)))
+        return Synthesis(certs, dict(result.seconds))
+
+    def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
+        """(certificate, controller) of a finished run's first Θ, without solving again: the
+        abstraction rebuilt, the saved ``controller.npz`` (``ssr-validate``)."""
+        from pathlib import Path
+
+        cert = SsrCertificate(self.abstraction(problem), None, 0, problem, solver=self.solver,
+                              options=self.options)
+        return cert, Controller.load(Path(run_dir) / "controller.npz")
+
+
+@dataclass(frozen=True)
+class IMDP:
+    """The interval-MDP certificate (DESIGN §10): transition intervals per cell pair, exact
+    labels of open cells, the robust value iteration over the interval polytope.
+
+    Attributes:
+        options: the backup, its levels and the mean lattice (:class:`ImdpOptions`).
+        solver: tol, max_iter, dtype, device, window_mass, memory budget, progress.
+    """
+
+    options: ImdpOptions = field(default_factory=ImdpOptions)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "imdp"
+
+    def check(self, grid) -> None:
+        """Refuse a mean lattice the grid cannot hold, before anything is solved."""
+        mean_lattice(grid, self.options.mean_quantum)
+
+    def solve_set(self, problem: Problem, plant, b: int = 0, *, callback=None,
+                  solve: bool = True, backup: Optional[str] = None,
+                  levels: Optional[int] = None) -> "ImdpCertificate":
+        """The certificate of one Θ (``plant.theta_set``). ``solve=False``: the abstraction
+        only, with the ``backup`` and ``levels`` a saved certificate used (``ssr-validate``)."""
+        from .imdp import imdp_abstraction
+
+        s, o = self.solver, self.options
+        common = dict(inputs_per_axis=problem.inputs_per_axis, mean_quantum=o.mean_quantum,
+                      window_mass=s.window_mass, dtype=s.torch_dtype, device=s.device)
+        if not solve:
+            synthesis = imdp_abstraction(plant, problem.grid, problem.formula, problem.regions,
+                                         **common, method=backup or o.backup,
+                                         levels=int(levels or o.levels),
+                                         memory_budget=s.budget_bytes)
+        else:
+            synthesis = synthesize_imdp(plant, problem.grid, problem.formula, problem.regions,
+                                        **common, tol=s.tol, max_iter=int(s.max_iter),
+                                        method=o.backup, levels=int(o.levels),
+                                        progress=s.progress, callback=callback,
+                                        memory_budget=s.budget_bytes,
+                                        time_budget=s.time_budget)
+        return ImdpCertificate(synthesis, b, problem, solver=s)
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """One interval MDP per Θ of ``problem``, in order; one stopped by a signal or by the
+        callback ends the sweep (``solver.time_budget`` holds for each iteration: the next set
+        gets its own)."""
+        self.check(problem.grid)
+        sets = problem.sets
+        certs, seconds = [], {}
+        for b, th in enumerate(sets):
+            if len(sets) > 1:
+                log.info("interval MDP %d of %d (Θ ⊂ [%s, %s])", b + 1, len(sets),
+                         np.asarray(th.lo).tolist(), np.asarray(th.hi).tolist())
+            c = self.solve_set(problem, dataclasses.replace(problem.system, theta_set=th), b,
+                               callback=callback)
+            _add_seconds(seconds, c.synthesis.seconds)
+            certs.append(c)
+            if c.solution.stopped_by in ("signal", "callback"):
+                if b + 1 < len(sets):
+                    log.warning("interrupted: the interval MDPs of the %d Θ after the %d-th are "
+                                "not solved", len(sets) - b - 1, b + 1)
+                break
+        return Synthesis(tuple(certs), seconds)
+
+    def restore(self, problem: Problem, run_dir, result: dict, plant=None) -> tuple:
+        """(certificate, controller) of a finished run's first Θ (or of ``plant``'s), without
+        solving again: the interval bounds with the backup and levels its result.json names,
+        the saved controller (``controller_imdp.npz`` as the half of a best-of run)."""
+        from pathlib import Path
+
+        cert = self.solve_set(problem, problem.plant(0) if plant is None else plant, 0,
+                              solve=False, backup=result.get("imdp_method"),
+                              levels=result.get("imdp_levels"))
+        name = "controller.npz" if plant is None else "controller_imdp.npz"
+        return cert, Controller.load(Path(run_dir) / name)
+
+
+@dataclass(frozen=True)
+class Best:
+    """Both certificates for the same Θ and grid; from each initial cell the one whose bound
+    is higher runs the whole loop (DESIGN §10, last line).
+
+    Attributes:
+        ssr: the SSR method; imdp: the interval-MDP method.
+    """
+
+    ssr: SSR = field(default_factory=SSR)
+    imdp: IMDP = field(default_factory=IMDP)
+    method: ClassVar[str] = "best"
+
+    def check(self, grid) -> None:
+        """What :meth:`IMDP.check` refuses, before the SSR half runs."""
+        self.imdp.check(grid)
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """The SSR certificates (batched over Θ), then one interval MDP per SSR certificate's
+        own Θ; per set, the higher bound per initial cell."""
+        self.check(problem.grid)
+        first = self.ssr.solve(problem, callback=callback)
+        seconds = dict(first.seconds)
+        if any(c.solution.stopped_by == "signal" for c in first):
+            # the user stopped the run: the interval MDPs stop after their first (sound) sweep
+            callback = lambda sweep, residual: True  # noqa: E731
+        certs = []
+        for b, c in enumerate(first):
+            second = self.imdp.solve_set(problem, c.plant, b, callback=callback)
+            _add_seconds(seconds, second.synthesis.seconds, "imdp_")
+            use = second.satisfaction > c.satisfaction
+            certs.append(BestCertificate(c, second, use.reshape(-1)))
+        return Synthesis(tuple(certs), seconds)
+
+    def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
+        """(certificate, controller) of a finished best-of run's first Θ: both halves restored
+        and the saved ``use_imdp`` map."""
+        from pathlib import Path
+
+        from .errors import InputError
+
+        run_dir = Path(run_dir)
+        for need in ("controller_imdp.npz", "arrays.npz"):
+            if not (run_dir / need).exists():
+                raise InputError("run_dir", f"{run_dir} is not a complete best-of run: {need} "
+                                 "is missing")
+        first, c1 = self.ssr.restore(problem, run_dir, result)
+        second, c2 = self.imdp.restore(problem, run_dir, result, plant=first.plant)
+        use = np.load(run_dir / "arrays.npz")["use_imdp"].reshape(-1)
+        return BestCertificate(first, second, use), BestOfController(c1, c2, torch.as_tensor(use))
+
+
+def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesis:
+    """Certify ``problem`` with one method: the one entry point for every certificate.
+
+    Args:
+        problem: a :class:`ssr_torch.Problem`.
+        certificate: :class:`SSR` (the default), :class:`IMDP` or :class:`Best`, each with its
+            options.
+        callback: ``callback(sweep, residual)`` after every sweep of every iteration; True
+            from it stops that iteration with its sound iterate (``interrupted``,
+            ``solution.stopped_by``), and an IMDP sweep over Θ there.
+    Returns:
+        a :class:`Synthesis`: one certificate per Θ of ``problem.sets``.
+    """
+    from .errors import InputError
+
+    if not isinstance(problem, Problem):
+        raise InputError("problem", f"must be an ssr_torch.Problem, got {type(problem).__name__}"
+                         " (an abstraction is iterated by ssr_torch.pipeline.synthesize)")
+    certificate = SSR() if certificate is None else certificate
+    if not isinstance(certificate, (SSR, IMDP, Best)):
+        raise InputError("certificate", f"must be ssr_torch.SSR, IMDP or Best, got "
+                         f"{type(certificate).__name__}")
+    return certificate.solve(problem, callback=callback)
