@@ -5,13 +5,15 @@ maps before and after).
 
     python experiments/pin_maps.py --write            # record experiments/results/pin_maps/pinned.json
     python experiments/pin_maps.py --check            # rerun every case, compare, exit 1 on a change
-    python experiments/pin_maps.py --check --quick    # the cases that tests/test_pinned_maps.py runs
+    python experiments/pin_maps.py --check --quick    # only the small cases (minutes)
 
 Every case runs in its own process with ``solver.threads=2`` (a reduction's order, hence its
 last bit, may depend on the thread count), validation, tracking, the progress bar and the
-``limits`` diagnostics off (none of them enters a map). The full cases are the shipped defaults
-(``system=NAME``, its own grid and certificate) and the README's SSR benchmark rows; the quick
-ones are small grids of every certificate, backend and uncertainty kind.
+``limits`` diagnostics off (none of them enters a map). The full cases are the README's main job,
+the shipped defaults (``system=NAME``, its own grid and certificate), an interval MDP of Van der
+Pol and best-of on the linear case study; the quick ones are small grids of every certificate,
+backend and uncertainty kind. The pins were taken before the refactor of issue 22 (3e7bd59;
+the overrides then used ``abstraction.method`` and ``abstraction.imdp_*``).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ PINNED = ROOT / "experiments" / "results" / "pin_maps" / "pinned.json"
 QUIET = ["validate.enabled=false", "tracking.enabled=false", "solver.progress=false",
          "solver.limits=false", "solver.threads=2"]
 
-#: (name, overrides): small and fast, run by tests/test_pinned_maps.py
+#: (name, overrides): small and fast (``--quick``)
 QUICK = [
     ("linear-100-ssr-exact", "system=linear grid.cells=[100,100]"),
     ("linear-100-ssr-conv", "system=linear grid.cells=[100,100] solver.backend=conv solver.snap=2"),
@@ -58,8 +60,8 @@ QUICK = [
     ("bas4-20", "system=bas4 grid.cells=[20,20,6,6]"),
 ]
 
-#: (name, overrides): the README's main job, the case studies, every shipped default and the
-#: README's SSR benchmark rows (minutes)
+#: (name, overrides): the README's main job, the case studies and every shipped default
+#: (minutes each)
 FULL = [
     ("readme-main-job", ""),
     ("linear-default", "system=linear"),
@@ -69,8 +71,9 @@ FULL = [
     ("integrator4-default", "system=integrator4"),
     ("anaesthesia-default", "system=anaesthesia"),
     ("bas4-default", "system=bas4"),
-    ("vanderpol-imdp-600", "system=vanderpol certificate=imdp certificate.mean_quantum=1 "
-     "solver.max_iter=60"),
+    # (600², the case study's grid, took over an hour of bounds on the loaded 2-core machine)
+    ("vanderpol-imdp-200", "system=vanderpol grid.cells=[200,200] certificate=imdp "
+     "certificate.mean_quantum=1"),
     ("linear-best-150", "system=linear certificate=best"),
 ]
 

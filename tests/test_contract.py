@@ -47,6 +47,10 @@ from ssr_torch.refinement import clopper_pearson_upper
 
 from cases import LINEAR_REGIONS, linear_grid, linear_system
 
+#: the whole contract runs in the full suite (its fixtures solve each method several times:
+#: about 10 s a worker); the fast tier keeps the unit tests of each piece
+pytestmark = pytest.mark.slow
+
 METHODS = ["ssr", "imdp", "best"]
 CELLS = 24
 FORMULA = "!p2 U p1"
