@@ -61,17 +61,6 @@ METHODS = ("ssr_direct", "ssr_feedback", "imdp")
 LOAD_START = None
 
 
-def _available_gb():
-    """MemAvailable of /proc/meminfo in GiB (None where it is missing)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) / 2**20
-    except OSError:
-        pass
-    return None
-
-
 def paper_theta(case: str):
     """(θ0, r0): the centre and half-width of the case study's Θ box (its config)."""
     from ssr_torch.app.builders import plain
@@ -324,7 +313,9 @@ def main(argv=None) -> None:
     for item in args.budget or []:
         key, _, val = item.rpartition("=")
         budgets[key or "*"] = float(val)
-    mem_limit = args.memory_limit_gb or (_available_gb() or 20.0) * 0.8
+    from ssr_torch.memory import available_bytes
+
+    mem_limit = args.memory_limit_gb or (available_bytes() or 20 * 2**30) / 2**30 * 0.8
     out = Path(args.out)
     (out / "maps").mkdir(parents=True, exist_ok=True)
     figdir = Path(args.figures) if args.figures else out

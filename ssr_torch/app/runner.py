@@ -68,7 +68,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     seconds = dict(synthesis.seconds)
     first = certificates[0]
     sol = first.solution
-    residuals, interrupted = sol.residuals, synthesis.interrupted
+    residuals = sol.residuals
     per_set = []
     for c in certificates:
         s_b, arr_b = c.summary(), c.arrays()
@@ -122,12 +122,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         sweep_list()
     _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, titles, maps,
            rows, traj, batch, seconds, t0)
-    for b, c in enumerate(certificates):
-        if c.interrupted:
+    for b, (s_b, _) in enumerate(per_set):
+        if s_b["interrupted"]:
             log.warning("%sstopped (%s) after %d sweeps: the stored iterate is still a sound "
                         "lower bound (converged: false)",
-                        f"Θ {b + 1} of {len(certificates)}: " if len(certificates) > 1 else "",
-                        c.summary().get("stopped_by") or "interrupted", c.solution.iterations)
+                        f"Θ {b + 1} of {len(per_set)}: " if len(per_set) > 1 else "",
+                        s_b.get("stopped_by") or "interrupted", s_b["iterations"])
     both = first.headline()
     log.info("S max %.4f mean %.4f (%s) after %d sweeps (residual %.2e, converged %s) in "
              "%.2f s%s", summary["satisfaction_max"], summary["satisfaction_mean"],

@@ -173,9 +173,10 @@ def imdp_value_iteration(
             saved = chosen.clone()
             probe = plain(V)
             it += 1
-            res = float((probe - V).max())
+            gain = probe - V
+            res = float(gain.max())
             asked = callback is not None and callback(len(residuals) + 1, res) is True
-            if stalled or float((probe - V).mean()) > refine:
+            if stalled or float(gain.mean()) > refine:
                 used_levels = levels
                 residuals.append(res)
                 if asked:
