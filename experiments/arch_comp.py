@@ -115,7 +115,7 @@ def worker(spec: dict) -> dict:
         "certified": res["certified"], "max": res["satisfaction_max"],
         "at": res["satisfaction_at"][0] if res["satisfaction_at"] else None,
         "safe_mean": safe_mean(run_dir, cfg), "iterations": res["iterations"],
-        "converged": res.get("converged"), "imdp_method": res.get("imdp_method"),
+        "converged": res.get("converged"), "imdp_backup": res.get("imdp_backup"),
         "mc_checks": v.get("checks"), "mc_violations": v.get("violations"),
         "seconds_run": res["seconds"]["total"], "seconds_process": wall,
         "seconds": {k: round(x, 3) for k, x in res["seconds"].items()},
@@ -133,7 +133,7 @@ def fmt_row(r: dict) -> str:
     at_s = f"{at['value']:.4f} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
     mc = f"{r['mc_violations']}/{r['mc_checks']}"
     grid = "×".join(map(str, r["grid"]))
-    how = f", {r['imdp_method']}" if r.get("imdp_method") else ""
+    how = f", {r['imdp_backup']}" if r.get("imdp_backup") else ""
     return (f"| {name} | {grid} ({r['cells']:.2g}{how}) | {r['inputs']} | {r['eps']:.3g} | "
             f"{r['delta1']:.3g} + {r['delta2']:.3g} | {r['max']:.4f} | {at_s} | "
             f"{r['safe_mean']:.4f} | {mc} | {r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | "

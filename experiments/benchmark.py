@@ -258,14 +258,14 @@ def imdp_worker(cfg: dict) -> dict:
         res = imdp_value_iteration(kernel, succ, torch.tensor(dfa.accepting),
                                    initial=dfa.initial, sink=dfa.sink, tol=solver.tol,
                                    max_iter=int(solver.max_iter),
-                                   method=conf.certificate.backup,
+                                   backup=conf.certificate.backup,
                                    levels=int(conf.certificate.levels), progress=False,
                                    initial_successors=first)
         imdp_t.append(time.perf_counter() - t)
     s_ssr, s_imdp = statistics.median(ssr_t), statistics.median(imdp_t)
-    method = plan_backup(kernel, dfa.n_active, method=conf.certificate.backup,
-                         levels=int(conf.certificate.levels)).method  # as the solver does
-    return dict(cfg, threads_used=torch.get_num_threads(), imdp_method=method,
+    backup = plan_backup(kernel, dfa.n_active, backup=conf.certificate.backup,
+                         levels=int(conf.certificate.levels)).backup  # as the solver does
+    return dict(cfg, threads_used=torch.get_num_threads(), imdp_backup=backup,
                 window=list(kernel.window),
                 ssr_build_s=ssr_build, ssr_iteration_s=ssr_t, ssr_sweeps=ssr.solution.iterations,
                 ssr_s_mean=float(ssr.solution.satisfaction[0].double().mean()),

@@ -131,9 +131,9 @@ def worker(job: dict) -> dict:
     iteration = synthesis.seconds.get("value_iteration", 0.0)
     out = dict(abstraction_s=total - iteration, iteration_s=iteration, n_inputs=s["n_inputs"])
     if s["method"] == "imdp":
-        out.update({k: s[k] for k in ("imdp_method", "imdp_levels", "imdp_mean_quantum",
+        out.update({k: s[k] for k in ("imdp_backup", "imdp_levels", "imdp_mean_quantum",
                                       "imdp_window")})
-        if s["imdp_method"] == "sort":
+        if s["imdp_backup"] == "sort":
             out["imdp_levels"] = None
     else:
         out.update(eps=s["eps"], delta_max=s["delta_max"], backend=s["backend"], snap=s["snap"])

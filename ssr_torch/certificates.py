@@ -396,14 +396,14 @@ class ImdpCertificate:
         s, dfa = self.synthesis, self.synthesis.dfa
         sol = imdp_value_iteration(s.kernel, s.successors, dfa.accepting, initial=dfa.initial,
                                    sink=dfa.sink, tol=0.0, max_iter=H, progress=False,
-                                   policy=controller.policy[None], method=s.method,
+                                   policy=controller.policy[None], backup=s.backup,
                                    levels=s.levels, initial_successors=s.initial_successors)
         return sol.satisfaction[0].cpu().double().numpy()
 
     def fields(self) -> dict:
         """result.json fields of its own knobs (``imdp`` and ``best`` runs)."""
         s = self.synthesis
-        return {"imdp_method": s.method, "imdp_levels": s.solution.levels,
+        return {"imdp_backup": s.backup, "imdp_levels": s.solution.levels,
                 "imdp_mean_quantum": list(s.kernel.mean_quantum),
                 "imdp_window": [int(w) for w in s.kernel.window]}
 
@@ -417,7 +417,7 @@ class ImdpCertificate:
                "dfa_states": s.dfa.n_states, "iterations": sol.iterations,
                "residual": sol.residual, "converged": sol.converged,
                "interrupted": sol.interrupted, "stopped_by": sol.stopped_by,
-               "rounding_margin": s.kernel.margin(s.method),
+               "rounding_margin": s.kernel.margin(s.backup),
                "memory": memory_fields(None, s.estimate_bytes, s.peaks),
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": self.solver.dtype, "device": self.solver.device,

@@ -152,13 +152,13 @@ class IMDP:
                       window_mass=s.window_mass, dtype=s.torch_dtype, device=s.device)
         if not solve:
             synthesis = imdp_abstraction(plant, problem.grid, problem.formula, problem.regions,
-                                         **common, method=backup or o.backup,
+                                         **common, backup=backup or o.backup,
                                          levels=int(levels or o.levels),
                                          memory_budget=s.budget_bytes)
         else:
             synthesis = synthesize_imdp(plant, problem.grid, problem.formula, problem.regions,
                                         **common, tol=s.tol, max_iter=int(s.max_iter),
-                                        method=o.backup, levels=int(o.levels),
+                                        backup=o.backup, levels=int(o.levels),
                                         progress=s.progress, callback=callback,
                                         memory_budget=s.budget_bytes,
                                         time_budget=s.time_budget)
@@ -193,7 +193,7 @@ class IMDP:
         from pathlib import Path
 
         cert = self.solve_set(problem, problem.plant(0) if plant is None else plant, 0,
-                              solve=False, backup=result.get("imdp_method"),
+                              solve=False, backup=result.get("imdp_backup", result.get("imdp_method")),
                               levels=result.get("imdp_levels"))
         name = "controller.npz" if plant is None else "controller_imdp.npz"
         return cert, Controller.load(Path(run_dir) / name)

@@ -280,7 +280,7 @@ def test_imdp_backups_stop_at_the_callback_sweep(problem, backup):
     more): a stop at sweep 3 lies in the first phase, and gives the 3-sweep map bit for bit."""
     c = only(synthesize(problem, method("imdp", backup), callback=lambda k, r: k >= 3))
     ref = only(synthesize(problem, method("imdp", backup, tol=0, max_iter=3)))
-    assert c.synthesis.method == ref.synthesis.method
+    assert c.synthesis.backup == ref.synthesis.backup
     assert c.solution.stopped_by == "callback" and c.solution.iterations == 3
     assert np.array_equal(c.satisfaction, ref.satisfaction)
 

@@ -204,12 +204,12 @@ def abstraction_from_config(cfg):
 
 
 def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callback=None,
-                     solve: bool = True, method=None, levels=None):
+                     solve: bool = True, backup=None, levels=None):
     """The interval-MDP synthesis (:class:`ssr_torch.imdp.ImdpSynthesis`) of a composed config
     for ``system``'s Θ: :meth:`ssr_torch.IMDP.solve_set` with ``certificate.*``,
     ``grid.inputs_per_axis`` and the ``solver`` options; ``progress`` None:
     ``solver.progress``; ``callback(sweep, residual)`` after each sweep. ``solve=False``: the
-    abstraction only, with the backup ``method`` and ``levels`` a saved certificate used."""
+    abstraction only, with the ``backup`` and ``levels`` a saved certificate used."""
     import dataclasses
 
     from ..methods import IMDP
@@ -220,7 +220,7 @@ def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callb
     problem = Problem(system, grid, cfg.spec.formula, regions,
                       inputs_per_axis=plain(cfg.grid.inputs_per_axis), name=cfg.system.name)
     imdp = IMDP(imdp_options_from_config(cfg), solver)
-    return imdp.solve_set(problem, system, callback=callback, solve=solve, backup=method,
+    return imdp.solve_set(problem, system, callback=callback, solve=solve, backup=backup,
                           levels=levels).synthesis
 
 

@@ -154,7 +154,7 @@ def product_backup(kernel: IntervalKernel, Wv: torch.Tensor, levels: int,
 
 
 #: seconds per unit of :func:`plan_backup`'s cost models (measured on the loaded 2-core CPU,
-#: float64; only their ratio matters, for ``method="auto"``)
+#: float64; only their ratio matters, for ``backup="auto"``)
 SORT_COST, DUAL_COST = 1.0e-7, 1.2e-8
 
 
@@ -163,7 +163,7 @@ class BackupPlan:
     """The chosen backup of an IMDP value iteration and its memory plan.
 
     Attributes:
-        method: ``sort``, ``dual`` or ``product``.
+        backup: ``sort``, ``dual`` or ``product``.
         seconds_sort, seconds_dual, seconds_product: rough seconds per sweep of each (cost
             models :data:`SORT_COST`, :data:`DUAL_COST`; inf for one that does not fit).
         bytes: the estimated peak of the iteration (state + the chosen backup's blocks).
@@ -171,7 +171,7 @@ class BackupPlan:
             the dual or product backup (the chosen one's).
     """
 
-    method: str
+    backup: str
     seconds_sort: float
     seconds_dual: float
     bytes: int
@@ -205,7 +205,7 @@ def _tensor_bytes(obj) -> int:
     return 0
 
 
-def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "auto",
+def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "auto",
                 levels: int = 16, memory_budget: Optional[int] = None) -> BackupPlan:
     """Choose the backup and size its blocks to ``memory_budget`` bytes (None: 3/4 of the
     available memory), or refuse before allocating anything with the estimate.
@@ -221,9 +221,9 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
     ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector).
     ``auto`` picks the cheaper of sort and product (dual only when asked for).
     """
-    if method not in ("sort", "dual", "product", "auto"):
+    if backup not in ("sort", "dual", "product", "auto"):
         raise InputError("certificate.backup",
-                         f"must be sort, dual, product or auto, got {method!r}")
+                         f"must be sort, dual, product or auto, got {backup!r}")
     U, N, S = kernel.n_inputs, kernel.n_cells, kernel.successors_per_row
     Qa = max(1, int(active_states))
     e = 8
@@ -258,19 +258,19 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, method: str = "au
         states[m] = Qa if room is None else int(min(Qa, room // max(1, per_state[m])))
         if states[m] >= 1:
             secs[m] = DUAL_COST * vectors[m] * Qa * p.cost
-    if method == "auto":
-        method = "sort" if sort_s <= secs["product"] else "product"
-    fits = sort_s < math.inf if method == "sort" else secs[method] < math.inf
-    need = fixed + (per_cell if method == "sort" else per_state[method])
+    if backup == "auto":
+        backup = "sort" if sort_s <= secs["product"] else "product"
+    fits = sort_s < math.inf if backup == "sort" else secs[backup] < math.inf
+    need = fixed + (per_cell if backup == "sort" else per_state[backup])
     if not fits:
         raise InputError("solver.memory_budget",
-                         f"the IMDP iteration ({method}) needs at least {need / 2**30:.2f} GiB "
+                         f"the IMDP iteration ({backup}) needs at least {need / 2**30:.2f} GiB "
                          f"({fixed / 2**30:.2f} GiB state + one block) but "
                          f"{budget / 2**30:.2f} GiB are allowed; fewer cells (grid.cells), "
                          "fewer inputs (grid.inputs_per_axis), fewer levels "
                          "(certificate.levels) or a larger solver.memory_budget help")
-    blocks = sort_cells if method == "sort" else states[method]
-    used = fixed + blocks * (per_cell if method == "sort" else per_state[method])
-    return BackupPlan(method, sort_s, secs["dual"], int(used), int(sort_cells),
-                      int(states["dual"] if method != "product" else states["product"]),
+    blocks = sort_cells if backup == "sort" else states[backup]
+    used = fixed + blocks * (per_cell if backup == "sort" else per_state[backup])
+    return BackupPlan(backup, sort_s, secs["dual"], int(used), int(sort_cells),
+                      int(states["dual"] if backup != "product" else states["product"]),
                       secs["product"])

@@ -32,7 +32,7 @@ def imdp_value_iteration(
     sink: Optional[int] = None,
     tol: float = 1e-6,
     max_iter: int = 10_000,
-    method: str = "auto",
+    backup: str = "auto",
     levels: int = 16,
     block: int = SORT_BLOCK,
     progress: Optional[bool] = None,
@@ -76,7 +76,7 @@ def imdp_value_iteration(
         kernel: the :class:`IntervalKernel`.
         successors: [Q, Q, N] bool τ̄ on whole cells (:func:`imdp_successors`).
         accepting: [Q] bool.
-        method: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
+        backup: ``sort`` (exact O-maximisation, cost ∝ U·N·S·log S per DFA state and sweep),
             ``dual`` (levels; cost ∝ levels × :meth:`IntervalKernel.plan`'s multiply-adds),
             ``product`` (per-axis robust steps, :meth:`IntervalKernel.robust_columns`; cost
             ≈ 3 × the plan's multiply-adds with K = 2, 2K − 1 × with ``levels``) or ``auto``
@@ -101,9 +101,9 @@ def imdp_value_iteration(
     dev, dt = kernel.device, kernel.dtype
     U, N = kernel.n_inputs, kernel.n_cells
     S = kernel.successors_per_row
-    if method not in ("sort", "dual", "product", "auto"):
+    if backup not in ("sort", "dual", "product", "auto"):
         raise InputError("certificate.backup",
-                         f"must be sort, dual, product or auto, got {method!r}")
+                         f"must be sort, dual, product or auto, got {backup!r}")
     if levels < 1:
         raise InputError("certificate.levels", f"must be ≥ 1, got {levels}")
     successors = successors.to(dev)
@@ -114,9 +114,9 @@ def imdp_value_iteration(
         active[sink] = False
     act_idx = torch.nonzero(active).flatten()
     Qa = len(act_idx)
-    bplan = plan_backup(kernel, Qa, method=method, levels=levels, memory_budget=memory_budget)
-    method = bplan.method
-    margin = kernel.margin(method)
+    bplan = plan_backup(kernel, Qa, backup=backup, levels=levels, memory_budget=memory_budget)
+    backup = bplan.backup
+    margin = kernel.margin(backup)
     vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
     vt[:, accepting] = 1.0
     succ_act = successors[act_idx]
@@ -125,15 +125,15 @@ def imdp_value_iteration(
     fixed_pol = None if policy is None else (
         torch.as_tensor(policy, device=dev).long()[0, act_idx])  # [Qa, N]
     cells_per_block = max(1, min(bplan.sort_cells, block // max(1, U * S * Qa)))
-    if method == "dual":  # the outside upper bound per tuple (equal for rows of one tuple)
+    if backup == "dual":  # the outside upper bound per tuple (equal for rows of one tuple)
         out_hi_t = outside_upper_per_tuple(kernel)
     current = {"levels": levels}  # the product backup's levels now
 
-    def backup(V: torch.Tensor):
+    def robust_backup(V: torch.Tensor):
         Wv = worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
-        if method == "dual":
+        if backup == "dual":
             E = dual_backup(kernel, Wv, levels, bplan.dual_states, out_hi_t)
-        elif method == "product":
+        elif backup == "product":
             E = product_backup(kernel, Wv, current["levels"], bplan.dual_states)
         else:
             E = sort_backup(kernel, Wv, cells_per_block)
@@ -151,7 +151,7 @@ def imdp_value_iteration(
               else fixed_pol.clamp(min=0)[None].clone())
 
     def plain(v: torch.Tensor) -> torch.Tensor:
-        best, arg = backup(v)
+        best, arg = robust_backup(v)
         raised = best > v
         torch.where(raised, arg, chosen, out=chosen)
         return torch.where(raised, best, v)
@@ -160,7 +160,7 @@ def imdp_value_iteration(
     start = time.perf_counter()
     deadline = deadline_of(time_budget)
     used_levels = None
-    if method == "product" and levels > 2 and fixed_pol is None:
+    if backup == "product" and levels > 2 and fixed_pol is None:
         # K = 2 until converged or stalled, then a probe sweep with ``levels``, and on with
         # ``levels`` if it raises the mean by more than ``refine`` or K = 2 stalled
         used_levels = current["levels"] = 2
@@ -193,7 +193,7 @@ def imdp_value_iteration(
                                                callback, residuals, deadline)
         if converged:
             stopped_by = None  # converged at the sweep a callback asked to stop
-        if method == "product":
+        if backup == "product":
             used_levels = levels
     if not Qa:
         converged = True

@@ -122,10 +122,10 @@ class IntervalKernel:
             tot = s if tot is None else tot * s
         return self.rounding_margin * (2.0 + float(tot.max()))
 
-    def margin(self, method: str) -> float:
+    def margin(self, backup: str) -> float:
         """The rounding margin of the ``sort``, ``dual`` or ``product`` backup."""
         return {"sort": lambda: self.rounding_margin, "dual": lambda: self.dual_margin,
-                "product": lambda: self.product_margin}[method]()
+                "product": lambda: self.product_margin}[backup]()
 
     @property
     def product_margin(self) -> float:

@@ -78,7 +78,7 @@ class ImdpSynthesis:
             value [1, Q, N], policy [1, Q, N] (input indices, −1 on accepting/sink states),
             satisfaction [1, N].
         satisfaction_map: [*grid.cells] numpy, the certified lower bound per initial cell.
-        method: the backup used (``sort`` exact O-maximisation, ``dual`` or ``product``).
+        backup: the backup used (``sort`` exact O-maximisation, ``dual`` or ``product``).
         levels: the levels of the ``dual`` backup, or those the ``product`` iteration ended
             with (``solution.levels``).
     """
@@ -90,7 +90,7 @@ class ImdpSynthesis:
     dfa: object
     successors: torch.Tensor
     solution: Optional[ValueIterationResult]
-    method: str
+    backup: str
     seconds: Dict[str, float] = field(default_factory=dict)
     levels: int = 16
     initial_successors: Optional[torch.Tensor] = None
@@ -105,7 +105,7 @@ class ImdpSynthesis:
 
 def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                     inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
-                    tol: float = 1e-6, max_iter: int = 10_000, method: str = "auto",
+                    tol: float = 1e-6, max_iter: int = 10_000, backup: str = "auto",
                     levels: int = 16, window_mass: float = 1e-9,
                     dtype: torch.dtype = torch.float64, device=None,
                     progress: Optional[bool] = None, callback=None,
@@ -116,8 +116,8 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
     ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device,
     lump, mean_quantum)
-    and :func:`imdp_value_iteration` (tol, max_iter, method, levels, progress, callback,
-    time_budget, memory_budget: bytes, None for 3/4 of the available memory; ``method="auto"`` picks the
+    and :func:`imdp_value_iteration` (tol, max_iter, backup, levels, progress, callback,
+    time_budget, memory_budget: bytes, None for 3/4 of the available memory; ``backup="auto"`` picks the
     cheaper backup by :func:`plan_backup`).
 
     Args:
@@ -134,16 +134,16 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     seconds, peaks = dict(ab.seconds), dict(ab.peaks)
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
-    plan = plan_backup(ab.kernel, dfa.n_active, method=method, levels=levels,
+    plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
                        memory_budget=memory_budget)
-    chosen = plan.method
+    chosen = plan.backup
     with stage("value_iteration", seconds, peaks, log,
                f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "
                f"{dfa.n_active} active DFA states, windows {list(ab.kernel.window)} "
                f"({ab.kernel.successors_per_row} successors a row); backup {chosen}, "
                f"planned {plan.bytes / 2**30:.2f} GiB"):
         sol = imdp_value_iteration(ab.kernel, ab.successors, acc, initial=dfa.initial,
-                                   sink=dfa.sink, tol=tol, max_iter=max_iter, method=chosen,
+                                   sink=dfa.sink, tol=tol, max_iter=max_iter, backup=chosen,
                                    levels=levels, progress=progress, callback=callback,
                                    memory_budget=memory_budget, time_budget=time_budget,
                                    initial_successors=ab.initial_successors)
@@ -151,7 +151,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
              sol.iterations, seconds["value_iteration"],
              seconds["value_iteration"] / max(1, sol.iterations), sol.residual,
              ", interrupted" if sol.interrupted else "")
-    return dataclasses.replace(ab, solution=sol, method=chosen, seconds=seconds,
+    return dataclasses.replace(ab, solution=sol, backup=chosen, seconds=seconds,
                                levels=sol.levels or int(levels), peaks=peaks, plan=plan,
                                estimate_bytes=max(plan.bytes, bounds_bytes(
                                    ab.kernel.n_inputs, ab.kernel.n_cells, grid.dim)))
@@ -161,14 +161,14 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                      inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
                      window_mass: float = 1e-9, dtype: torch.dtype = torch.float64,
                      device=None, lump: bool = False, mean_quantum=0.0,
-                     method: str = "auto", levels: int = 16,
+                     backup: str = "auto", levels: int = 16,
                      memory_budget: Optional[int] = None) -> ImdpSynthesis:
     """The IMDP of :func:`synthesize_imdp` without its value iteration (``solution`` None):
     what the H-step bound of a saved controller needs (``ssr-validate``).
 
     Args: as :func:`synthesize_imdp` (system, grid, formula, regions, inputs_per_axis,
-        inputs, window_mass, dtype, device, lump, mean_quantum); method, levels: the backup
-        the certificate was computed with (its result.json's ``imdp_method``, ``imdp_levels``);
+        inputs, window_mass, dtype, device, lump, mean_quantum); backup, levels: the backup
+        the certificate was computed with (its result.json's ``imdp_backup``, ``imdp_levels``);
         memory_budget: bytes (None: 3/4 of the available memory) that the transition bounds
         must fit, checked before they are computed.
     """
@@ -187,5 +187,5 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                f"about {need / 2**30:.2f} GiB"):
         kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype,
                              device=device, lump=lump, mean_quantum=mean_quantum)
-    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, method, seconds,
+    return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, backup, seconds,
                          levels=int(levels), initial_successors=first, peaks=peaks)

@@ -382,7 +382,7 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
         assert res[m]["method"] == m and res[m]["certified"]
         assert res[m]["validation"]["checks"] > 0 and res[m]["validation"]["violations"] == 0
     assert res["best"]["share_imdp_higher"] > 0 and (tmp_path / "best" / "controller_imdp.npz").exists()
-    assert res["best"]["imdp_mean_quantum"] == [0.0, 0.0] and res["best"]["imdp_method"]
+    assert res["best"]["imdp_mean_quantum"] == [0.0, 0.0] and res["best"]["imdp_backup"]
     err, _ = run_in_process(tmp_path / "bad", "certificate=both")
     assert err.field == "certificate" and "imdp" in str(err)
 

@@ -67,11 +67,11 @@ def test_o_maximise_against_vertex_enumeration():
 @pytest.mark.slow
 def test_dual_levels_below_exact_and_tight_with_many_levels():
     system, grid, f, regions, ipa = linear_case(20)
-    exact = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+    exact = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="sort",
                             tol=0, max_iter=15).satisfaction_map
-    few = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="dual",
+    few = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="dual",
                           levels=4, tol=0, max_iter=15).satisfaction_map
-    many = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="dual",
+    many = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="dual",
                            levels=4000, tol=0, max_iter=15).satisfaction_map
     assert (few <= exact + 1e-12).all() and (many <= exact + 1e-12).all()
     assert (exact - few).max() > 1e-3  # few levels do lose something
@@ -118,12 +118,12 @@ def test_3d_backups_against_lp_iteration(make, sweeps):
     acc = torch.tensor(dfa.accepting)
     want = lp_backup_iteration(k, succ, dfa, sweeps)
     sort = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
-                                max_iter=sweeps, method="sort").value[0].numpy()
+                                max_iter=sweeps, backup="sort").value[0].numpy()
     assert want[active].max() > 0.1  # not trivial
     assert np.abs(sort - want).max() < 1e-6  # HiGHS' feasibility tolerance is 1e-7
     for K, close in ((4, None), (2000, 2e-3)):
         dual = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
-                                    max_iter=sweeps, method="dual", levels=K).value[0].numpy()
+                                    max_iter=sweeps, backup="dual", levels=K).value[0].numpy()
         assert (dual <= sort + 1e-12).all()
         if close:
             assert np.abs(dual - sort).max() < close
@@ -133,21 +133,21 @@ def test_memory_plan_refuses_before_allocating():
     system, grid, f, regions, ipa = chain3_case(8)
     k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
     with pytest.raises(InputError, match="solver.memory_budget.*GiB"):
-        plan_backup(k, 2, method="dual", memory_budget=10_000)
+        plan_backup(k, 2, backup="dual", memory_budget=10_000)
     with pytest.raises(InputError, match="solver.memory_budget"):
-        synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+        synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="sort",
                         memory_budget=10_000)
-    p = plan_backup(k, 2, method="auto", memory_budget=2**30)
-    assert p.method in ("sort", "product") and p.bytes <= 2**30
+    p = plan_backup(k, 2, backup="auto", memory_budget=2**30)
+    assert p.backup in ("sort", "product") and p.bytes <= 2**30
 
 
 def test_product_memory_plan_counts_the_levels():
     system, grid, *_ , ipa = linear_case(20)
     k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
-    few = plan_backup(k, 1, method="product", levels=2, memory_budget=2**30)
-    many = plan_backup(k, 1, method="product", levels=16, memory_budget=2**30)
+    few = plan_backup(k, 1, backup="product", levels=2, memory_budget=2**30)
+    many = plan_backup(k, 1, backup="product", levels=16, memory_budget=2**30)
     assert many.bytes > few.bytes and many.seconds_product > few.seconds_product
     with pytest.raises(InputError, match="solver.memory_budget.*product"):
-        plan_backup(k, 1, method="product", memory_budget=10_000)
+        plan_backup(k, 1, backup="product", memory_budget=10_000)
     with pytest.raises(InputError, match="certificate.backup"):
-        plan_backup(k, 1, method="products")
+        plan_backup(k, 1, backup="products")

@@ -132,8 +132,8 @@ def test_lumping_is_sound_but_looser():
     the outside state, and much higher on a grid coarse against the noise."""
     system, grid, _, regions, ipa = chain3_case(6, cov=0.01)  # σ = 0.1, cells 1 wide
     kept = synthesize_imdp(system, grid, "G[<=3] safe", regions, inputs_per_axis=ipa,
-                           method="sort", tol=1e-8).satisfaction_map
+                           backup="sort", tol=1e-8).satisfaction_map
     lumped = synthesize_imdp(system, grid, "G[<=3] safe", regions, inputs_per_axis=ipa,
-                             method="sort", tol=1e-8, lump=True).satisfaction_map
+                             backup="sort", tol=1e-8, lump=True).satisfaction_map
     assert (kept >= lumped - 1e-9).all()
     assert kept.max() > 0.5 and lumped.max() < 0.1

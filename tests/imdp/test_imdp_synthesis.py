@@ -11,14 +11,14 @@ from imdp_cases import linear_case
 
 
 def monte_carlo(certified_for, plant, thetas, H=20, cells=12, loops=400, alpha=0.01, seed=0,
-                method="sort"):
+                backup="sort"):
     """(violations, checks): Clopper–Pearson upper bounds of P(accept within H) below V_H."""
     system, grid, f, regions, ipa = certified_for
-    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method=method, tol=1e-6,
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup=backup, tol=1e-6,
                         max_iter=60)
     ev = imdp_value_iteration(r.kernel, r.successors, torch.tensor(r.dfa.accepting),
                               initial=r.dfa.initial, sink=r.dfa.sink, tol=0, max_iter=H,
-                              method=method, policy=r.solution.policy)
+                              backup=backup, policy=r.solution.policy)
     bound = ev.satisfaction[0].numpy()
     rng = np.random.default_rng(seed)
     chosen = rng.choice(np.nonzero(bound > 0.05)[0], size=cells, replace=False)
@@ -54,7 +54,7 @@ def test_monte_carlo_catches_a_plant_outside_theta():
 def test_monte_carlo_product_controller():
     case = linear_case(20)
     thetas = list(case[0].theta_set.vertices) + [np.zeros(2)]
-    violations, checks = monte_carlo(case, case[0], thetas, method="product")
+    violations, checks = monte_carlo(case, case[0], thetas, backup="product")
     assert checks == 60 and violations == 0
 
 
@@ -87,7 +87,7 @@ def test_initial_state_on_a_region_edge_is_not_overstated():
     it (x0 ∈ p2, x0 ∉ p1); its cell was certified 0.485 (IMDP, 40²). The bound of the cell
     that Grid.locate assigns x0 to must be 0, and the closed loop from x0 never succeeds."""
     system, grid, f, regions, ipa = linear_case(40)
-    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product")
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="product")
     x0 = torch.tensor([[6.0, 4.0]], dtype=torch.float64)
     cell = int(grid.locate(x0)[0])
     assert float(r.solution.satisfaction[0, cell]) == 0.0

@@ -38,9 +38,9 @@ def test_product_iteration_certifies_its_policy(n):
     certificate rests on, although the K-level backup is not monotone — and the bound is
     below the exact fixed point (the sort iteration's on the joint polytope is below it too)."""
     system, grid, f, regions, ipa = linear_case(n)
-    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product",
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="product",
                         tol=1e-7)
-    assert r.method == "product" and r.solution.converged
+    assert r.backup == "product" and r.solution.converged
     T, act = exact_policy_backup(r.kernel, r.successors, r.dfa.accepting, r.dfa.sink,
                                  r.solution.value, r.solution.policy)
     V = r.solution.value[0, act]
@@ -54,13 +54,13 @@ def test_product_refines_its_levels_where_two_are_loose():
     product fixed point reached by many exact-level sweeps is not computed here, but the
     refined map is higher)."""
     system, grid, f, regions, ipa = linear_case(20)
-    two = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="product",
+    two = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="product",
                           levels=16, tol=1e-7)
     assert two.solution.levels == 16
     k = two.kernel
     only2 = imdp_value_iteration(k, two.successors, torch.tensor(two.dfa.accepting),
                                  initial=two.dfa.initial, sink=two.dfa.sink, tol=1e-7,
-                                 method="product", levels=16, refine=1.0,
+                                 backup="product", levels=16, refine=1.0,
                                  initial_successors=two.initial_successors)
     assert only2.levels == 2
     assert (two.satisfaction_map.reshape(-1) >= only2.satisfaction[0].numpy() - 1e-12).all()
@@ -88,7 +88,7 @@ def test_agrees_with_storm(tmp_path, case):
     from ssr_torch.storm import export_imdp_drn, storm_imdp_values
 
     system, grid, f, regions, ipa = case
-    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort",
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="sort",
                         tol=1e-10, max_iter=100_000, lump=True)  # the export needs P̲ > 0
     assert r.solution.converged
     active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
@@ -107,7 +107,7 @@ def test_storm_export_of_a_kept_kernel_is_a_lower_bound(tmp_path):
     from ssr_torch.storm import export_imdp_drn, storm_imdp_values
 
     system, grid, _, regions, ipa = chain3_case(6, cov=0.01)  # kept ≫ lumped here
-    kw = dict(inputs_per_axis=ipa, method="sort", tol=1e-10, max_iter=100_000)
+    kw = dict(inputs_per_axis=ipa, backup="sort", tol=1e-10, max_iter=100_000)
     kept = synthesize_imdp(system, grid, "G[<=3] safe", regions, **kw)
     lumped = synthesize_imdp(system, grid, "G[<=3] safe", regions, lump=True, **kw)
     assert not kept.kernel.lumped and any(bool((lo == 0).any()) for lo in kept.kernel.lower)
@@ -129,9 +129,9 @@ def test_storm_catches_a_wrong_kernel(tmp_path):
 
     system, grid, f, regions, ipa = linear_case(10)
     small, *_ = linear_case(10, radius=0.0)
-    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10,
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="sort", tol=1e-10,
                         lump=True)
-    wrong = synthesize_imdp(small, grid, f, regions, inputs_per_axis=ipa, method="sort", tol=1e-10,
+    wrong = synthesize_imdp(small, grid, f, regions, inputs_per_axis=ipa, backup="sort", tol=1e-10,
                             lump=True)
     active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
                              r.dfa.sink)
