@@ -27,9 +27,9 @@ def main(cells: int = 40) -> dict:
                                 "p2": {"lo": [4, 0], "hi": [10, 4]}}, 2)
     problem = ssr.Problem(system, grid, "!p2 U p1", regions, inputs_per_axis=3)
     # SSR pays ε (labels shrunk) and δ per step: ε2 = 1 allows δ2 > 0 on a coarse grid
-    methods = {"ssr": ssr.SSR(ssr.AbstractionOptions(eps2=1.0)),
+    methods = {"ssr": ssr.SSR(ssr.SsrOptions(eps2=1.0)),
                "imdp": ssr.IMDP(ssr.ImdpOptions(backup="product")),
-               "best": ssr.Best(ssr.SSR(ssr.AbstractionOptions(eps2=1.0)),
+               "best": ssr.Best(ssr.SSR(ssr.SsrOptions(eps2=1.0)),
                                 ssr.IMDP(ssr.ImdpOptions(backup="product")))}
     x0 = torch.tensor([[6.0, -6.0]], dtype=torch.float64)
     cell = int(grid.locate(x0)[0])

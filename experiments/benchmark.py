@@ -233,7 +233,7 @@ def imdp_worker(cfg: dict) -> dict:
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg["threads"]))
     conf = compose_config(["system=linear", f"grid.cells=[{cfg['n']},{cfg['n']}]",
-                           "solver.limits=false", "tracking.enabled=false",
+                           "run.limits=false", "tracking.enabled=false",
                            "solver.progress=false", f"certificate.levels={cfg['levels']}",
                            f"certificate.backup={cfg.get('method', 'auto')}"])
     solver = SolverOptions(**plain(conf.solver))

@@ -90,7 +90,7 @@ def overrides(case: str, cells: int, scale: float, method: str, extra=()) -> lis
     _, r0 = paper_theta(case)
     rad = [float(f"{v:.12g}") for v in scale * r0]
     out = [f"system={CASES[case]['config']}", f"grid.cells=[{cells},{cells}]",
-           f"system.theta_radius={rad}", "solver.limits=false", "tracking.enabled=false",
+           f"system.theta_radius={rad}", "run.limits=false", "tracking.enabled=false",
            "solver.progress=false"]
     out.append("certificate=imdp" if method == "imdp" else "certificate=ssr")
     if method == "ssr_feedback":

@@ -7,13 +7,14 @@ maps before and after).
     python experiments/pin_maps.py --check            # rerun every case, compare, exit 1 on a change
     python experiments/pin_maps.py --check --quick    # only the small cases (minutes)
 
-Every case runs in its own process with ``solver.threads=2`` (a reduction's order, hence its
+Every case runs in its own process with ``run.threads=2`` (a reduction's order, hence its
 last bit, may depend on the thread count), validation, tracking, the progress bar and the
 ``limits`` diagnostics off (none of them enters a map). The full cases are the README's main job,
 the shipped defaults (``system=NAME``, its own grid and certificate), an interval MDP of Van der
 Pol and best-of on the linear case study; the quick ones are small grids of every certificate,
 backend and uncertainty kind. The pins were taken before the refactor of issue 22 (3e7bd59;
-the overrides then used ``abstraction.method`` and ``abstraction.imdp_*``).
+the overrides then used ``abstraction.method`` and ``abstraction.imdp_*``, and the quiet
+settings ``solver.threads=2``, ``solver.limits=false``: the same settings as ``run.*`` now).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PINNED = ROOT / "experiments" / "results" / "pin_maps" / "pinned.json"
 QUIET = ["validate.enabled=false", "tracking.enabled=false", "solver.progress=false",
-         "solver.limits=false", "solver.threads=2"]
+         "run.limits=false", "run.threads=2"]
 
 #: (name, overrides): small and fast (``--quick``)
 QUICK = [

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ssr_torch import AbstractionOptions, Grid, ParameterSet, SolverOptions, build_abstraction, \
+from ssr_torch import SsrOptions, Grid, ParameterSet, SolverOptions, build_abstraction, \
     make_regions
 from ssr_torch.pipeline import synthesize
 from ssr_torch.app.builders import plain, system_from_config
@@ -57,7 +57,7 @@ def solve(cfg, system, grid, regions, theta_sets):
     solver = SolverOptions(**plain(cfg.solver))
     ab = build_abstraction(system, grid, cfg.spec.formula, regions,
                            inputs_per_axis=plain(cfg.grid.inputs_per_axis),
-                           options=AbstractionOptions(**plain(cfg.abstraction)), solver=solver,
+                           options=SsrOptions(**plain(cfg.abstraction)), solver=solver,
                            theta_sets=theta_sets)
     return ab, synthesize(ab, solver).solution, solver
 

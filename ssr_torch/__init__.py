@@ -10,7 +10,8 @@ from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
 from .imdp import ImdpSynthesis, synthesize_imdp
 from .models import register_model
-from .options import AbstractionOptions, ImdpOptions, SolverOptions
+from .options import SsrOptions, ImdpOptions, SolverOptions
+from .options import AbstractionOptions  # noqa: F401  the old name of SsrOptions (not in __all__)
 from .pipeline import Abstraction, SynthesisResult, build_abstraction
 from .problem import Problem
 from .refinement import BestOfController, Controller, Trajectories, monte_carlo_check, simulate
@@ -51,7 +52,7 @@ __all__ = [
     "parse", "formula_to_dfa", "DFA", "Box", "Polytope", "make_regions",
     "robust_value_iteration", "ValueIterationResult",
     "Problem", "synthesize", "SSR", "IMDP", "Best", "Synthesis", "Certificate",
-    "SolverOptions", "AbstractionOptions", "ImdpOptions", "Abstraction", "SynthesisResult",
+    "SolverOptions", "SsrOptions", "ImdpOptions", "Abstraction", "SynthesisResult",
     "build_abstraction",
     "Controller", "BestOfController", "Trajectories", "simulate", "monte_carlo_check",
     "SsrCertificate", "ImdpCertificate", "BestCertificate",

@@ -29,7 +29,7 @@ import torch
 
 from . import __version__
 from .imdp import ImdpSynthesis, imdp_value_iteration
-from .options import AbstractionOptions, SolverOptions
+from .options import SsrOptions, SolverOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
 from .synthesis import ValueIterationResult, robust_value_iteration
@@ -179,7 +179,7 @@ class SsrCertificate:
     batch: int = 0
     problem: Optional[Problem] = None
     solver: SolverOptions = field(default_factory=SolverOptions)
-    options: AbstractionOptions = field(default_factory=AbstractionOptions)
+    options: SsrOptions = field(default_factory=SsrOptions)
     peaks: Dict[str, int] = field(default_factory=dict)
     method: ClassVar[str] = "ssr"
 

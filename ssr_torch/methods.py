@@ -22,8 +22,11 @@ import numpy as np
 import torch
 
 from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
-from .imdp import mean_lattice, synthesize_imdp
-from .options import AbstractionOptions, ImdpOptions, SolverOptions
+from .errors import InputError
+from .grid import Grid, input_levels
+from .imdp import mean_boxes, mean_lattice, synthesize_imdp
+from .imdp.bounds import check_bounds_memory
+from .options import SsrOptions, ImdpOptions, SolverOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
 
@@ -71,15 +74,15 @@ class SSR:
     the relation's (ε, δ) and the robust value iteration of Prop. 1.
 
     Attributes:
-        options: how the grid model and its relation are built (:class:`AbstractionOptions`).
+        options: how the grid model and its relation are built (:class:`SsrOptions`).
         solver: the kernel and the iteration (:class:`SolverOptions`).
     """
 
-    options: AbstractionOptions = field(default_factory=AbstractionOptions)
+    options: SsrOptions = field(default_factory=SsrOptions)
     solver: SolverOptions = field(default_factory=SolverOptions)
     method: ClassVar[str] = "ssr"
 
-    def check(self, grid) -> None:
+    def check(self, problem) -> None:
         """Nothing to refuse before the build (the build checks ε2, the relation, memory)."""
 
     def abstraction(self, problem: Problem):
@@ -136,9 +139,37 @@ class IMDP:
     solver: SolverOptions = field(default_factory=SolverOptions)
     method: ClassVar[str] = "imdp"
 
-    def check(self, grid) -> None:
-        """Refuse a mean lattice the grid cannot hold, before anything is solved."""
+    def check(self, problem) -> None:
+        """Refuse, before anything is built or solved, what the interval-MDP route would refuse
+        later, with the same :class:`~ssr_torch.InputError`: a mean lattice the grid cannot
+        hold; given a :class:`Problem` (not only its :class:`~ssr_torch.Grid`) also a grid
+        whose axes are not the state's, a non-diagonal noise covariance, a window mass outside
+        (0, 1), transition bounds larger than the memory budget, and an f that does not run on
+        interval arithmetic (one evaluation on the first cell, every input, each Θ: cheap, no
+        bounds are built).
+
+        Args:
+            problem: the :class:`Problem`, or only its grid (the grid's checks alone).
+        """
+        grid = problem if isinstance(problem, Grid) else problem.grid
         mean_lattice(grid, self.options.mean_quantum)
+        if isinstance(problem, Grid):
+            return
+        system, s = problem.system, self.solver
+        if grid.dim != system.state_dim:
+            raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
+                             f"{system.state_dim}")
+        if not system.noise.is_diagonal:
+            raise InputError("system.noise_cov", "the IMDP abstraction needs a diagonal "
+                             "covariance")
+        if not (0.0 < s.window_mass < 1.0):
+            raise InputError("solver.window_mass", f"must lie in (0, 1), got {s.window_mass}")
+        inputs = input_levels(system.input_lo, system.input_hi, problem.inputs_per_axis)
+        check_bounds_memory(len(inputs), grid.n_cells, grid.dim, s.budget_bytes)
+        first = Grid(grid.lo, grid.lo + grid.width, (1,) * grid.dim)  # the first cell alone
+        u = torch.as_tensor(inputs, dtype=torch.float64)
+        for b in range(len(problem.sets)):
+            mean_boxes(problem.plant(b), first, u)
 
     def solve_set(self, problem: Problem, plant, b: int = 0, *, callback=None,
                   solve: bool = True, backup: Optional[str] = None,
@@ -168,7 +199,7 @@ class IMDP:
         """One interval MDP per Θ of ``problem``, in order; one stopped by a signal or by the
         callback ends the sweep (``solver.time_budget`` holds for each iteration: the next set
         gets its own)."""
-        self.check(problem.grid)
+        self.check(problem)
         sets = problem.sets
         certs, seconds = [], {}
         for b, th in enumerate(sets):
@@ -212,14 +243,16 @@ class Best:
     imdp: IMDP = field(default_factory=IMDP)
     method: ClassVar[str] = "best"
 
-    def check(self, grid) -> None:
-        """What :meth:`IMDP.check` refuses, before the SSR half runs."""
-        self.imdp.check(grid)
+    def check(self, problem) -> None:
+        """What :meth:`IMDP.check` refuses (``problem``: a :class:`Problem` or its grid),
+        before the SSR half runs: a problem the interval MDP cannot take fails before the
+        (possibly long) SSR solve, not after it."""
+        self.imdp.check(problem)
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:
         """The SSR certificates (batched over Θ), then one interval MDP per SSR certificate's
         own Θ; per set, the higher bound per initial cell."""
-        self.check(problem.grid)
+        self.check(problem)
         first = self.ssr.solve(problem, callback=callback)
         seconds = dict(first.seconds)
         if any(c.solution.stopped_by == "signal" for c in first):

@@ -1,7 +1,11 @@
 """Options objects of the pipeline: one immutable dataclass per config group, with its checks.
 
 These are the single source of the defaults: the hydra schema (``ssr_torch.app.config``) is derived
-from them, so ``solver.*`` and ``abstraction.*`` default to exactly what the library does.
+from them, so ``solver.*``, ``abstraction.*`` and ``certificate.*`` default to exactly what the
+library does. One options class per certificate (:class:`SsrOptions`, :class:`ImdpOptions`) beside
+the kernel and iteration options they share (:class:`SolverOptions`); how the app runs a job
+(its torch threads, the limits diagnostics: ``run.*``) is the app's own
+(``ssr_torch.app.config.RunConfig``).
 """
 
 from __future__ import annotations
@@ -15,7 +19,8 @@ import torch
 
 from .errors import InputError
 
-__all__ = ["SolverOptions", "AbstractionOptions", "ImdpOptions", "parse_bytes", "mean_quantum"]
+__all__ = ["SolverOptions", "SsrOptions", "AbstractionOptions", "ImdpOptions", "parse_bytes",
+           "mean_quantum"]
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -35,8 +40,6 @@ class SolverOptions:
         conv_method: conv: ``fft``, ``direct`` or ``auto``.
         memory_budget: e.g. ``"4GiB"``: the iteration works in chunks that fit; None: no limit.
         progress: show a progress bar (None: when stderr is a terminal).
-        limits: also solve with δ = 0 and with ε = 0 (``ssr_torch.diagnostics.limits``).
-        threads: torch threads for the run (None: torch's default).
         time_budget: seconds one value iteration may run (None: no limit); past them it stops
             after the current sweep and keeps its iterate, a sound lower bound (result.json:
             ``converged`` false, ``stopped_by`` time_budget).
@@ -52,8 +55,6 @@ class SolverOptions:
     conv_method: str = "auto"
     memory_budget: Optional[str] = None
     progress: Optional[bool] = None
-    limits: bool = True
-    threads: Optional[int] = None
     time_budget: Optional[float] = None
 
     def __post_init__(self) -> None:
@@ -65,9 +66,6 @@ class SolverOptions:
             raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
         if not (self.tol >= 0):
             raise InputError("solver.tol", f"must be ≥ 0 (0: run exactly max_iter sweeps), got {self.tol}")
-        if self.threads is not None and (int(self.threads) != self.threads or self.threads < 1):
-            raise InputError("solver.threads", f"must be a positive integer or null, got "
-                             f"{self.threads}")
         if int(self.max_iter) != self.max_iter or self.max_iter < 1:
             raise InputError("solver.max_iter", f"must be a positive integer, got {self.max_iter}")
         try:
@@ -135,8 +133,9 @@ def mean_quantum(value, dim: Optional[int] = None) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class AbstractionOptions:
-    """How the grid model and its relation are built (``abstraction.*``; docs/configuration.md).
+class SsrOptions:
+    """How the SSR certificate's grid model and its relation are built (``abstraction.*``;
+    docs/configuration.md).
 
     Attributes:
         eps2: ε2 to allow (then δ2 follows); None: the smallest ε2 with δ2 = 0 (LTI only).
@@ -185,6 +184,11 @@ class AbstractionOptions:
             return None
         return np.broadcast_to(np.asarray(self.feedback, dtype=np.float64),
                                half_range.shape) * half_range
+
+
+#: the name of :class:`SsrOptions` before the certificates' options became peers (kept so that
+#: code written for it runs unchanged; new code names :class:`SsrOptions`)
+AbstractionOptions = SsrOptions
 
 
 @dataclass(frozen=True)

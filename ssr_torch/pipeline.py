@@ -22,7 +22,8 @@ from .grid import Grid, input_levels
 from .memory import available_bytes, stage
 from .kernels import Kernel, available, estimate_kernel, make_kernel, options_of
 from .feedback import feedback_gain_linear, nonlinear_feedback
-from .options import AbstractionOptions, SolverOptions, parse_bytes  # noqa: F401 (re-exported)
+# re-exported (AbstractionOptions: the old name of SsrOptions)
+from .options import AbstractionOptions, SsrOptions, SolverOptions, parse_bytes  # noqa: F401
 from .similarity import (BOUND_CHUNK, Stage2, cell_bounds, compose, delta1_linear,
                          relation_metric, stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, letter_masks, spec_dfa, successor_masks
@@ -33,7 +34,7 @@ log = logging.getLogger("ssr_torch")
 
 System = Union[LinearParametricSystem, NonlinearParametricSystem]
 
-__all__ = ["SolverOptions", "AbstractionOptions", "Abstraction", "SynthesisResult",
+__all__ = ["SolverOptions", "SsrOptions", "Abstraction", "SynthesisResult",
            "build_abstraction", "synthesize"]
 
 @dataclass
@@ -118,7 +119,7 @@ def build_abstraction(
     regions: Mapping,
     *,
     inputs_per_axis=3,
-    options: AbstractionOptions = AbstractionOptions(),
+    options: SsrOptions = SsrOptions(),
     solver: SolverOptions = SolverOptions(),
     theta_sets: Optional[Sequence[ParameterSet]] = None,
 ) -> Abstraction:
@@ -132,7 +133,7 @@ def build_abstraction(
         formula: the scLTL specification (DESIGN §5, §9).
         regions: name → region of every atomic proposition (:func:`ssr_torch.make_regions`).
         inputs_per_axis: levels per input axis of the finite input set Ũ (both bounds included).
-        options: ε2, the interface and the bound modes (:class:`AbstractionOptions`).
+        options: ε2, the interface and the bound modes (:class:`SsrOptions`).
         solver: backend, dtype, device and the other kernel knobs (:class:`SolverOptions`).
         theta_sets: a batch of uncertainty sets (default: ``[system.theta_set]``), each holding
             θ0. The nominal model, and so the kernel, is the same for all; δ1 differs, and one
@@ -243,7 +244,7 @@ def output_points(system, centres: torch.Tensor):
     return y, 2.0 * gamma * r + 2 * k * float(np.finfo(np.float64).smallest_subnormal)
 
 
-def _linear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionOptions, budget,
+def _linear_bounds(system, grid, centres, inputs, theta_sets, opts: SsrOptions, budget,
                    snap) -> _Bounds:
     """Thm 3 (δ1 per set, closed form) and the LTI stage 2, with an optional feedback design."""
     delta1 = np.array([delta1_linear(dataclasses.replace(system, theta_set=th))
@@ -261,7 +262,7 @@ def _linear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionO
     return _Bounds(delta1, st2, eps, torch.as_tensor(delta, dtype=torch.float64).reshape(-1, 1, 1))
 
 
-def _nonlinear_bounds(system, grid, centres, inputs, theta_sets, opts: AbstractionOptions, budget,
+def _nonlinear_bounds(system, grid, centres, inputs, theta_sets, opts: SsrOptions, budget,
                       snap) -> _Bounds:
     """Thm 4 per cell and input: δ1, δ2 over each cell's relation ball, by interval bounds."""
     Q = D = None

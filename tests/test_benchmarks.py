@@ -204,7 +204,7 @@ def test_integrator_chain_runs_and_its_bound_holds_in_closed_loop(tmp_path, n, c
     cfg, summary, res = _run(tmp_path, [  # the configs' default is the IMDP: SSR asked for
         f"system=integrator{n}", "certificate=ssr", f"grid.cells={cells}",
         f"system.noise_cov={cov}",
-        f"abstraction.eps2={eps2}", "solver.backend=exact", "solver.limits=false",
+        f"abstraction.eps2={eps2}", "solver.backend=exact", "run.limits=false",
         "validate.enabled=true", "validate.horizon=5", "validate.cells=6",
         "validate.trajectories=300", "validate.random_thetas=0"] + extra)
     assert res["satisfaction_max"] > 0.05, res["satisfaction_max"]
@@ -230,7 +230,7 @@ def test_integrator_chain_bound_is_bracketed_by_independent_limits():
 
     cfg = _compose(["system=integrator2", "certificate=ssr", "grid.cells=[40,40]",
                     "system.noise_cov=[[1,0],[0,1]]",
-                    "abstraction.eps2=0.36", "solver.backend=exact", "solver.limits=false"])
+                    "abstraction.eps2=0.36", "solver.backend=exact", "run.limits=false"])
     system, ab, regions = abstraction_from_config(cfg)
     centre = (slice(19, 21), slice(19, 21))  # the 4 cells around x0 = 0
     sol = synth(ab, SolverOptions(backend="exact")).solution
@@ -276,7 +276,7 @@ def test_bas_runs_and_its_parametric_delta1_is_the_closed_form(tmp_path):
     parametric version's δ1 = 1 − 2Φ(−½‖L⁻¹(0.1, 0.1, 0, 0)‖) (Thm 3), computed here."""
     cfg, summary, res = _run(tmp_path, ["system=bas4", "grid.cells=[8,8,4,4]",
                                         "system.theta_radius=[0.1,0.1,0,0]",
-                                        "solver.limits=false"])
+                                        "run.limits=false"])
     w = np.linalg.norm([0.1 / 0.0774, 0.1 / 0.0774])
     assert res["delta1"] == pytest.approx(1 - 2 * norm.cdf(-w / 2), rel=1e-9)
     assert res["grid_cells"] == [8, 8, 4, 4] and 0 <= res["satisfaction_max"] <= 1
@@ -300,7 +300,7 @@ def test_anaesthesia_model_is_the_published_matrices_and_certified(tmp_path):
     cfg, summary, res = _run(tmp_path, ["system=anaesthesia", "certificate=ssr",
                                         "grid.cells=[10,10,10]",
                                         "abstraction.eps2=4.0", "system.theta_radius=0.2",
-                                        "solver.limits=false"])
+                                        "run.limits=false"])
     exact = 2 * norm.cdf(0.5 * 0.2 * 7 * np.linalg.norm(B) / math.sqrt(1e-3)) - 1
     # (1e-12: the reference itself is computed in float64)
     assert res["certified"] and exact * (1 - 1e-12) <= res["delta1"] <= 1.02 * exact

@@ -17,7 +17,7 @@ from ssr_torch.refinement import Controller, monte_carlo_check
 from ssr_torch.systems import ParameterSet
 
 THETA_STAR = (0.0, 2.0)  # far outside the linear case study's placeholder Θ = [−0.09, 0.09]²
-QUIET = ["tracking.enabled=false", "solver.limits=false", "solver.progress=false"]
+QUIET = ["tracking.enabled=false", "run.limits=false", "solver.progress=false"]
 CHECK = ["validate.enabled=true", "validate.cells=10", "validate.trajectories=300",
          "validate.horizon=25", "validate.random_thetas=1"]
 

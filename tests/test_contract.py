@@ -40,7 +40,7 @@ import pytest
 import torch
 
 import ssr_torch
-from ssr_torch import (IMDP, SSR, AbstractionOptions, BestOfController, Best, Controller,
+from ssr_torch import (IMDP, SSR, SsrOptions, BestOfController, Best, Controller,
                        ImdpOptions, ParameterSet, Problem, SolverOptions, make_regions,
                        simulate, synthesize)
 from ssr_torch.refinement import clopper_pearson_upper
@@ -65,8 +65,8 @@ H_LONG = 200  # the horizon bound that must reach the certified map
 
 def method(name: str, backup: str = "dual", **solver):
     """The certificate method ``name`` with ``SolverOptions(**solver)`` (tol TOL by default)."""
-    opts = SolverOptions(**{"tol": TOL, "progress": False, "limits": False, **solver})
-    ssr = SSR(AbstractionOptions(eps2=EPS2), opts)
+    opts = SolverOptions(**{"tol": TOL, "progress": False, **solver})
+    ssr = SSR(SsrOptions(eps2=EPS2), opts)
     if name == "best":  # a coarser mean lattice: from some cells the SSR controller runs
         return Best(ssr, IMDP(ImdpOptions(backup=backup, mean_quantum=BEST_QUANTUM), opts))
     return {"ssr": ssr, "imdp": IMDP(ImdpOptions(backup=backup), opts)}[name]
@@ -431,7 +431,7 @@ def test_best_stops_both_halves_when_the_user_stops_the_first(problem):
             sent.append(sweep)
             os.kill(os.getpid(), signal.SIGINT)  # caught by the iteration's handler
 
-    best = Best(SSR(AbstractionOptions(eps2=1.0), SolverOptions(progress=False)),
+    best = Best(SSR(SsrOptions(eps2=1.0), SolverOptions(progress=False)),
                 IMDP(ImdpOptions(backup="dual", levels=4), SolverOptions(progress=False)))
     c = only(synthesize(problem, best, callback=ctrl_c_at_sweep_2))
     assert c.first.solution.stopped_by == "signal" and c.first.solution.iterations == 2

@@ -51,7 +51,7 @@ def site(tmp_path_factory) -> Path:
 
 def _config_fields():
     """Every ``section.field`` of the composed config (the schema that the options classes
-    ``AbstractionOptions``, ``SolverOptions`` and the other sections' dataclasses define), and
+    ``SsrOptions``, ``SolverOptions`` and the other sections' dataclasses define), and
     the options classes' own fields under their sections."""
     import ssr_torch as ssr
     from omegaconf import OmegaConf
@@ -59,7 +59,7 @@ def _config_fields():
     cfg = OmegaConf.to_container(ssr.compose_config([]), resolve=False)
     keys = {f"{section}.{field}" for section, fields in cfg.items() if isinstance(fields, dict)
             for field in fields}
-    for section, cls in (("abstraction", ssr.AbstractionOptions), ("solver", ssr.SolverOptions)):
+    for section, cls in (("abstraction", ssr.SsrOptions), ("solver", ssr.SolverOptions)):
         keys |= {f"{section}.{f.name}" for f in dataclasses.fields(cls)}
     return keys
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InfeasibleError, InputError,
+from ssr_torch import (SsrOptions, GaussianNoise, Grid, InfeasibleError, InputError,
                        LinearParametricSystem, ParameterSet, SolverOptions, build_abstraction,
                        make_regions, tv_gaussian)
 from ssr_torch.pipeline import synthesize
@@ -101,15 +101,15 @@ def test_bad_feedback_settings():
     regions = make_regions(LINEAR_REGIONS, 2)
     with pytest.raises(InputError) as err:
         build_abstraction(s, GRID, "!p2 U p1", regions, inputs_per_axis=3,
-                          options=AbstractionOptions(interface="feedback", feedback=1.0))
+                          options=SsrOptions(interface="feedback", feedback=1.0))
     assert err.value.field == "abstraction.feedback"
     with pytest.raises(InputError) as err:
         build_abstraction(s, GRID, "!p2 U p1", regions, inputs_per_axis=3,
-                          options=AbstractionOptions(interface="feedback", feedback=0.01, K=(-np.linalg.inv(s.B) @ s.A).tolist()))
+                          options=SsrOptions(interface="feedback", feedback=0.01, K=(-np.linalg.inv(s.B) @ s.A).tolist()))
     assert err.value.field == "abstraction.K"
     with pytest.raises(InputError) as err:
         build_abstraction(s, GRID, "!p2 U p1", regions, inputs_per_axis=3,
-                          options=AbstractionOptions(K=[[-1.0, 0.0], [0.0, -1.0]]))
+                          options=SsrOptions(K=[[-1.0, 0.0], [0.0, -1.0]]))
     assert err.value.field == "abstraction.K"
 
 
@@ -198,7 +198,7 @@ def test_infeasible_convex_program_and_unknown_design():
     regions = make_regions(LINEAR_REGIONS, 2)
     with pytest.raises(InputError) as err:
         build_abstraction(linear_system(), GRID, "!p2 U p1", regions, inputs_per_axis=3,
-                          options=AbstractionOptions(interface="feedback", design="simplex"))
+                          options=SsrOptions(interface="feedback", design="simplex"))
     assert err.value.field == "abstraction.design"
     with pytest.raises(InputError) as err:
         feedback_gain_linear(linear_system(), GRID, None, [0.4, 0.4], method="lqr")
@@ -210,7 +210,7 @@ def feedback_case():
     g = Grid([-10, -10], [10, 10], (100, 100))
     regions = make_regions(LINEAR_REGIONS, 2)
     ab = build_abstraction(linear_system(), g, "!p2 U p1", regions, inputs_per_axis=3,
-                           options=AbstractionOptions(interface="feedback", feedback=0.2),
+                           options=SsrOptions(interface="feedback", feedback=0.2),
                            solver=SolverOptions())
     sol = synthesize(ab).solution
     return ab, sol, Controller.from_abstraction(ab, sol, "!p2 U p1", regions), regions
@@ -344,7 +344,7 @@ def test_vanderpol_feedback_closed_loop():
     g = Grid([-3, -3], [3, 3], (200, 200))
     solver = SolverOptions(backend="conv", snap=3)
     ab = build_abstraction(s, g, "p1 U p2", regions, inputs_per_axis=5,
-                           options=AbstractionOptions(interface="feedback", eps2=0.1),
+                           options=SsrOptions(interface="feedback", eps2=0.1),
                            solver=solver)
     assert ab.feedback_gains.shape == (g.n_cells, 1, 2)
     sol = synthesize(ab, solver).solution
@@ -413,7 +413,7 @@ def test_per_input_feedback_bounds_delta1_at_the_plants_input():
     regions = make_regions({"p1": {"lo": [-3], "hi": [1]}, "p2": {"lo": [-2.5], "hi": [-1.5]}}, 1)
     solver = SolverOptions()
     ab = build_abstraction(s, g, "p1 U p2", regions, inputs_per_axis=1,
-                           options=AbstractionOptions(per_input_bounds=True, interface="feedback", feedback=0.5, design="lqr", lqr_weight=1e-4, eps2=0.1),
+                           options=SsrOptions(per_input_bounds=True, interface="feedback", feedback=0.5, design="lqr", lqr_weight=1e-4, eps2=0.1),
                            solver=solver)
     # independently: γ = 100·θ·û² at points of each relation ball with û = ũ + K(x̂ − x̃)
     K = ab.feedback_gains[:, 0, 0].numpy()  # [N]
@@ -449,6 +449,6 @@ def test_feedback_needs_a_constant_input_matrix_beyond_the_grid():
     regions = make_regions({"p1": {"lo": [-3], "hi": [1]}, "p2": {"lo": [-2.5], "hi": [-1.5]}}, 1)
     with pytest.raises(InputError) as err:
         build_abstraction(s, g, "p1 U p2", regions, inputs_per_axis=3,
-                          options=AbstractionOptions(interface="feedback", feedback=0.3, design="lqr", eps2=0.15),
+                          options=SsrOptions(interface="feedback", feedback=0.3, design="lqr", eps2=0.15),
                           solver=SolverOptions())
     assert err.value.field == "abstraction.interface"

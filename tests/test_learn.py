@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.stats import chi2
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, ParameterSet,
+from ssr_torch import (SsrOptions, GaussianNoise, Grid, InputError, ParameterSet,
                        SolverOptions, build_abstraction, make_regions)
 from ssr_torch.pipeline import synthesize
 from ssr_torch.errors import EXIT_INPUT
@@ -226,7 +226,7 @@ def test_pipeline_batch_of_confidence_levels_and_monte_carlo_at_theta_star():
     regions = make_regions({"p1": {"lo": [4, -4], "hi": [10, 0]}, "p2": {"lo": [4, 0], "hi": [10, 4]}}, 2)
     solver = SolverOptions(backend="exact")
     ab = build_abstraction(system, Grid((-10, -10), (10, 10), (60, 60)), "!p2 U p1", regions,
-                           inputs_per_axis=3, options=AbstractionOptions(eps2=1.0), solver=solver,
+                           inputs_per_axis=3, options=SsrOptions(eps2=1.0), solver=solver,
                            theta_sets=sets)
     for b, ts in enumerate(sets):
         want = tv_gaussian(math.sqrt(ts.radius2 / (0.5 * np.linalg.eigvalsh(ts.shape).min())))
@@ -544,7 +544,7 @@ def test_theta_from_data_through_the_config(tmp_path):
     write_transitions(tmp_path / "d.csv", data)
     res = run(compose_config(["grid.cells=[60,60]", f"system.theta_data={tmp_path / 'd.csv'}",
                               "system.theta_confidence=[0.95,0.99]", "abstraction.eps2=2.0",
-                              "tracking.enabled=false", "solver.limits=false"]), tmp_path / "r")
+                              "tracking.enabled=false", "run.limits=false"]), tmp_path / "r")
     rec = res["theta_learned"]
     assert rec["confidence"] == 0.95 and rec["data"]["transitions"] == 300
     assert rec["radius_kind"] == "chi2" and len(rec["data"]["sha256"]) == 64

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
+from ssr_torch import (SsrOptions, GaussianNoise, Grid, InputError, LinearParametricSystem,
                        ParameterSet, SolverOptions, build_abstraction, input_levels, make_regions)
 from ssr_torch.pipeline import synthesize
 from ssr_torch import intervals as I
@@ -112,7 +112,7 @@ def test_linear_system_written_as_nonlinear_gives_the_same_certificate():
     out = []
     for system in (lin, nl):
         ab = build_abstraction(system, g, "!p2 U p1", regions, inputs_per_axis=3,
-                               options=AbstractionOptions(eps2=1.0), solver=solver)
+                               options=SsrOptions(eps2=1.0), solver=solver)
         out.append((ab, synthesize(ab, solver).solution))
     (a_lin, s_lin), (a_nl, s_nl) = out
     assert a_nl.bounds[0].certified
@@ -141,7 +141,7 @@ def test_bad_models_are_refused():
     g = Grid([0.25, 0], [0.75, 1], (1, 2))  # cell 0 has its centre at x1 = 0.5: division by zero
     with pytest.raises(InputError, match="not finite at cell 0") as err:
         build_abstraction(s, g, "F p", make_regions({"p": {"lo": [0, 0], "hi": [1, 1]}}, 2),
-                          inputs_per_axis=1, options=AbstractionOptions(eps2=0.9))
+                          inputs_per_axis=1, options=SsrOptions(eps2=0.9))
     assert err.value.field == "system.model"
     with pytest.raises(InputError) as err:
         vanderpol_system(theta0=1.5)
@@ -205,9 +205,9 @@ def test_delta1_over_a_polytope_is_taken_at_its_vertices():
     regions = make_regions(REGIONS, 2)
     solver = SolverOptions(tol=1e-9)
     a_lin = build_abstraction(lin, g, "!p2 U p1", regions, inputs_per_axis=3,
-                              options=AbstractionOptions(eps2=1.0), solver=solver)
+                              options=SsrOptions(eps2=1.0), solver=solver)
     a_nl = build_abstraction(nl, g, "!p2 U p1", regions, inputs_per_axis=3,
-                             options=AbstractionOptions(eps2=1.0), solver=solver)
+                             options=SsrOptions(eps2=1.0), solver=solver)
     assert a_nl.bounds[0].certified
     assert float(a_nl.bounds[0].delta1.min()) >= want  # sound
     assert torch.allclose(a_nl.delta.expand(1, 9, g.n_cells), a_lin.delta.expand(1, 9, g.n_cells),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, LinearParametricSystem,
+from ssr_torch import (SsrOptions, GaussianNoise, Grid, LinearParametricSystem,
                        ParameterSet, SolverOptions, build_abstraction, delta1_linear, make_regions)
 from ssr_torch.pipeline import synthesize
 from ssr_torch.errors import InputError
@@ -22,13 +22,13 @@ def test_batched_theta_equals_separate_runs(backend):
     radii = [0.0, 0.05, 0.15]
     sets = [ParameterSet.box([-r] * 2, [r] * 2) for r in radii]
     ab = build_abstraction(linear_system(), grid, "!p2 U p1", regions, inputs_per_axis=3,
-                           options=AbstractionOptions(eps2=0.8), theta_sets=sets,
+                           options=SsrOptions(eps2=0.8), theta_sets=sets,
                            solver=solver)
     assert ab.delta.shape == (3, 1, 1)
     batch = synthesize(ab, solver).solution
     for b, r in enumerate(radii):
         one = build_abstraction(linear_system(r), grid, "!p2 U p1", regions, inputs_per_axis=3,
-                                options=AbstractionOptions(eps2=0.8), solver=solver)
+                                options=SsrOptions(eps2=0.8), solver=solver)
         assert ab.delta1[b] == pytest.approx(delta1_linear(linear_system(r)))
         single = synthesize(one, solver).solution
         assert torch.allclose(batch.satisfaction[b], single.satisfaction[0], atol=1e-12, rtol=0)
@@ -142,7 +142,7 @@ def test_the_estimate_counts_the_cell_bounds_a_nonlinear_abstraction_keeps(per_i
     sets = [ParameterSet.box([0.9], [1.1]), ParameterSet.box([0.7], [1.3])]
     ab = build_abstraction(vanderpol_system(), grid, "p1 U p2", make_regions(VDP_REGIONS, 2),
                            inputs_per_axis=3, theta_sets=sets,
-                           options=AbstractionOptions(eps2=0.3, per_input_bounds=per_input))
+                           options=SsrOptions(eps2=0.3, per_input_bounds=per_input))
     held = ab.delta.numel() * 8 + sum(8 * (cb.delta1.numel() + cb.delta2.numel()
                                            + cb.kappa.numel()) for cb in ab.bounds)
     U, N, B = len(ab.inputs), grid.n_cells, len(sets)

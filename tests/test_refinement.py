@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ssr_torch import (AbstractionOptions, GaussianNoise, Grid, InputError, ParameterSet,
+from ssr_torch import (SsrOptions, GaussianNoise, Grid, InputError, ParameterSet,
                        SolverOptions, build_abstraction, make_regions)
 from ssr_torch.pipeline import synthesize
 from ssr_torch.models import get_model
@@ -27,7 +27,7 @@ def synth(system, cells=(80, 80), eps2=1.0, backend="exact", zero_delta=False, r
     regions = make_regions(regions, 2)
     solver = SolverOptions(backend=backend)
     ab = build_abstraction(system, g, formula, regions, inputs_per_axis=inputs,
-                           options=AbstractionOptions(eps2=eps2), solver=solver)
+                           options=SsrOptions(eps2=eps2), solver=solver)
     if zero_delta:
         ab.delta = torch.zeros_like(ab.delta)
     sol = synthesize(ab, solver).solution

@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from ..errors import InputError
 from ..grid import Grid
 from ..models import get_model
-from ..options import AbstractionOptions, ImdpOptions, SolverOptions
+from ..options import SsrOptions, ImdpOptions, SolverOptions
 from ..problem import Problem
 from ..spec import make_regions
 from ..systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
@@ -178,7 +178,7 @@ def certificate_from_config(cfg):
         raise InputError("certificate.method", f"must be one of {', '.join(CERTIFICATES)} "
                          f"(certificate=…), got {method!r}")
     solver = SolverOptions(**plain(cfg.solver))
-    ssr = SSR(AbstractionOptions(**plain(cfg.abstraction)), solver)
+    ssr = SSR(SsrOptions(**plain(cfg.abstraction)), solver)
     imdp = IMDP(imdp_options_from_config(cfg), solver)
     return {"ssr": ssr, "imdp": imdp, "best": Best(ssr, imdp)}[method]
 
@@ -199,7 +199,7 @@ def abstraction_from_config(cfg):
     from ..methods import SSR
 
     problem = problem_from_config(cfg)
-    ssr = SSR(AbstractionOptions(**plain(cfg.abstraction)), SolverOptions(**plain(cfg.solver)))
+    ssr = SSR(SsrOptions(**plain(cfg.abstraction)), SolverOptions(**plain(cfg.solver)))
     return problem.system, ssr.abstraction(problem), problem.regions
 
 
@@ -214,7 +214,7 @@ def imdp_from_config(cfg, system, grid, regions, solver, *, progress=None, callb
 
     from ..methods import IMDP
 
-    AbstractionOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
+    SsrOptions(**plain(cfg.abstraction))  # checks every abstraction.* field
     if progress is not None:
         solver = dataclasses.replace(solver, progress=progress)
     problem = Problem(system, grid, cfg.spec.formula, regions,

@@ -1,9 +1,14 @@
 """Structured configuration of the ``ssr-synth`` hydra app (schema for ``conf/``).
 
-Each section of the config (certificate, system, spec, grid, abstraction, solver, tracking,
+Each section of the config (certificate, system, spec, grid, abstraction, solver, run, tracking,
 validate, sweep) is typed by one dataclass here; hydra checks overrides against it before the run starts. Each dataclass
-documents its fields under ``Attributes:`` (``abstraction``, ``solver``: the options classes'
-docstrings): ``ssr-synth --help`` prints those descriptions (:func:`ssr_torch.app.help_text`).
+documents its fields under ``Attributes:`` (``abstraction``, ``certificate``, ``solver``: the
+options classes' docstrings): ``ssr-synth --help`` prints those descriptions
+(:func:`ssr_torch.app.synth.help_text`). ``abstraction`` and ``certificate`` are the two
+certificates' knobs (:class:`~ssr_torch.options.SsrOptions`,
+:class:`~ssr_torch.options.ImdpOptions`), ``solver`` the kernel and iteration options they share
+(:class:`~ssr_torch.options.SolverOptions`), ``run`` the app's own (:class:`RunConfig`: threads,
+the limits diagnostics), which the library never reads.
 """
 
 from __future__ import annotations
@@ -18,12 +23,12 @@ from typing import Any, List, Optional, Sequence
 from hydra.core.config_store import ConfigStore
 
 from ..errors import InputError
-from ..options import AbstractionOptions, ImdpOptions, SolverOptions
+from ..options import SsrOptions, ImdpOptions, SolverOptions
 
 __all__ = ["CONF_DIR", "compose_config", "check_overrides", "config_groups", "SystemConfig",
            "SpecConfig", "GridConfig", "CertificateConfig", "AbstractionConfig", "SolverConfig",
-           "TrackingConfig", "ValidateConfig", "SweepConfig", "Config", "register_configs",
-           "RENAMED"]
+           "RunConfig", "TrackingConfig", "ValidateConfig", "SweepConfig", "Config",
+           "register_configs", "RENAMED"]
 
 
 
@@ -161,10 +166,31 @@ CertificateConfig = _schema_of(
         "        backup: the", "        backup: imdp/best: the", 1))
 
 
-#: ``abstraction.*`` (:class:`ssr_torch.options.AbstractionOptions`)
-AbstractionConfig = _schema_of(AbstractionOptions, "AbstractionConfig")
+#: ``abstraction.*`` (:class:`ssr_torch.options.SsrOptions`)
+AbstractionConfig = _schema_of(SsrOptions, "AbstractionConfig")
 #: ``solver.*`` (:class:`ssr_torch.options.SolverOptions`)
 SolverConfig = _schema_of(SolverOptions, "SolverConfig")
+
+
+@dataclass
+class RunConfig:
+    """``run.*``: how the app runs a job, apart from the kernel and the iteration (the library
+    never reads these; :func:`ssr_torch.app.runner.run` does).
+
+    Attributes:
+        threads: torch threads for the run (None: torch's default, or in a parallel sweep the
+            job's share of the cores, cores // jobs).
+        limits: also solve with δ = 0 and with ε = 0 (``ssr_torch.diagnostics.limits``;
+            result.json's ``limits``), diagnostics, not certificates.
+    """
+
+    threads: Optional[int] = None
+    limits: bool = True
+
+    def __post_init__(self) -> None:
+        if self.threads is not None and (int(self.threads) != self.threads or self.threads < 1):
+            raise InputError("run.threads", f"must be a positive integer or null, got "
+                             f"{self.threads}")
 
 
 @dataclass
@@ -239,6 +265,7 @@ class Config:
     certificate: CertificateConfig = field(default_factory=CertificateConfig)
     abstraction: AbstractionConfig = field(default_factory=AbstractionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    run: RunConfig = field(default_factory=RunConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
@@ -256,7 +283,9 @@ _FREE_MAPPINGS = ("spec.regions", "system.params")
 RENAMED = {"abstraction.method": "certificate=ssr|imdp|best",
            "abstraction.imdp_method": "certificate.backup",
            "abstraction.imdp_levels": "certificate.levels",
-           "abstraction.imdp_mean_quantum": "certificate.mean_quantum"}
+           "abstraction.imdp_mean_quantum": "certificate.mean_quantum",
+           "solver.threads": "run.threads",
+           "solver.limits": "run.limits"}
 #: command-line flags of hydra that take a value (the value is not an override)
 _FLAGS_WITH_VALUE = {"-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir",
                      "--experimental-rerun", "-c", "--cfg", "-p", "--package", "--info"}

@@ -38,7 +38,7 @@ from ..coordinates import whiten, whitened_grid
 from ..errors import EXIT_INPUT, EXIT_INTERRUPTED, InputError
 from ..grid import Grid, input_levels
 from ..kernels import Kernel, make_kernel, options_of
-from ..options import AbstractionOptions, SolverOptions, parse_bytes
+from ..options import SsrOptions, SolverOptions, parse_bytes
 from ..pipeline import nominal_means
 from ..spec import MAY, DFA, Box, ap_status, letter_masks, spec_dfa, successor_masks
 from ..storm import (ExportSize, estimate_export_size, kernel_row_counts, kernel_triplets,
@@ -92,7 +92,7 @@ def nominal_model(cfg) -> NominalModel:
                          f"{solver.backend} backend does not hold: add solver.backend=exact (the "
                          "grid model without conv's snapping of the means, rows windowed at "
                          "solver.window_mass) or solver.backend=dense")
-    options = AbstractionOptions(**plain(cfg.abstraction))  # the interface's input reserve
+    options = SsrOptions(**plain(cfg.abstraction))  # the interface's input reserve
     system = uncertainty_from_config(cfg)[0]
     user_grid = grid = grid_from_config(cfg)
     if grid.dim != system.state_dim:

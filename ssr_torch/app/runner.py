@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 
 from . import tracking
 from .builders import certificate_from_config, grid_from_config, plain, problem_from_config
+from .config import RunConfig
 from ..methods import synthesize
 from ..memory import resident_bytes
 from ..errors import InputError
@@ -53,8 +54,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     t0 = time.perf_counter()
     start_resident = resident_bytes()
     run_dir = Path(run_dir)
-    if cfg.solver.threads is not None:
-        torch.set_num_threads(int(cfg.solver.threads))
+    how = RunConfig(**plain(cfg.run))  # run.threads, run.limits: the app's, not the library's
+    if how.threads is not None:
+        torch.set_num_threads(int(how.threads))
     certificate = certificate_from_config(cfg)
     if cfg.validate.enabled and int(cfg.validate.horizon) < 1:
         raise InputError("validate.horizon", f"must be a positive integer, got "
@@ -76,7 +78,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         per_set.append((s_b, arr_b))
     for msg in first.warnings():
         log.warning(msg)
-    if cfg.solver.limits and not sol.interrupted:
+    if how.limits and not sol.interrupted:
         t = time.perf_counter()
         # capped: without δ the iteration converges far slower than the certificate's
         lim = first.limits(max(100, 3 * sol.iterations))

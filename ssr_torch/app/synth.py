@@ -47,7 +47,7 @@ def _hydra_main(cfg: DictConfig) -> None:
     hc = HydraConfig.get()
     run_dir = Path(hc.runtime.output_dir)
     multirun = hc.mode == RunMode.MULTIRUN
-    if multirun and cfg.solver.threads is None:
+    if multirun and cfg.run.threads is None:
         _share_cores(hc)
     try:
         summary = run(cfg, run_dir)
@@ -98,7 +98,7 @@ def _to_log_file(message: str) -> None:
 
 def _share_cores(hc) -> None:
     """Parallel sweep jobs (joblib launcher): torch threads per job = cores // parallel jobs, so
-    that jobs do not oversubscribe the cores (solver.threads overrides it)."""
+    that jobs do not oversubscribe the cores (run.threads overrides it)."""
     n_jobs = (hc.launcher.get("n_jobs") if "n_jobs" in hc.launcher else None) or 1
     cores = os.cpu_count() or 1
     n_jobs = cores if n_jobs < 0 else min(n_jobs, cores)
@@ -263,8 +263,10 @@ def help_text(overrides: Sequence[str] = (), width: Optional[int] = None) -> str
     """``ssr-synth --help``: the usage, the config groups' options and, per section of the
     config, every field with its value and the first sentence of its documentation (from the
     ``Attributes:`` of the schema's dataclasses in :mod:`ssr_torch.app.config`, which for
-    ``abstraction``/``solver`` are those of :class:`~ssr_torch.options.AbstractionOptions` and
-    :class:`~ssr_torch.options.SolverOptions`).
+    ``abstraction``/``certificate``/``solver`` are those of
+    :class:`~ssr_torch.options.SsrOptions`, :class:`~ssr_torch.options.ImdpOptions` and
+    :class:`~ssr_torch.options.SolverOptions`, and for ``run`` those of
+    :class:`~ssr_torch.app.config.RunConfig`).
 
     Args:
         overrides: the command line; its overrides choose the values shown (composed as for a

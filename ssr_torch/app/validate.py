@@ -170,6 +170,26 @@ def saved_certificate(cfg, result: dict, run_dir: Path):
     return method.restore(problem_from_config(cfg), run_dir, result)
 
 
+#: fields a saved run's config may hold under their earlier place: old key → new key
+MOVED = {"solver.threads": "run.threads", "solver.limits": "run.limits"}
+
+
+def upgrade_saved_config(cfg) -> None:
+    """Move, in place, the fields of a run saved before ``run.*`` existed (its ``solver``
+    section held ``threads`` and ``limits``; neither enters the certificate) where the schema
+    has them now, so that its options classes take the config."""
+    from omegaconf import OmegaConf
+
+    for old, new in MOVED.items():
+        section, _, key = old.partition(".")
+        node = cfg.get(section)
+        if node is None or key not in node:
+            continue
+        value = node.pop(key)
+        if OmegaConf.select(cfg, new) is None:
+            OmegaConf.update(cfg, new, value, force_add=True)
+
+
 def main(argv=None) -> None:
     """``ssr-validate RUN_DIR``: check a finished run's certificate by Monte Carlo (ssr, imdp
     and best runs; a sweep's top level, its first Θ)."""
@@ -190,6 +210,7 @@ def main(argv=None) -> None:
                 raise InputError("run_dir", f"{run_dir} is not a complete ssr-synth run: "
                                  f"{need.name} is missing")
         cfg = OmegaConf.load(cfg_path)
+        upgrade_saved_config(cfg)
         from .config import check_overrides
 
         for o in args.overrides:

@@ -11,9 +11,9 @@ import pytest
 
 from ssr_torch.app import synth as app
 from ssr_torch.app.synth import field_docs, help_text
-from ssr_torch.app.config import CONF_DIR, Config, SolverConfig
+from ssr_torch.app.config import CONF_DIR, Config, RunConfig, SolverConfig
 from ssr_torch.errors import EXIT_INPUT
-from ssr_torch.options import AbstractionOptions, SolverOptions
+from ssr_torch.options import ImdpOptions, SolverOptions, SsrOptions
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -34,11 +34,12 @@ def _undocumented(text: str) -> list:
     return [key for key in keys if not _described(text, key)]
 
 
-@pytest.mark.parametrize("section, options", [("abstraction", AbstractionOptions),
-                                              ("solver", SolverOptions)])
+@pytest.mark.parametrize("section, options", [("abstraction", SsrOptions),
+                                              ("certificate", ImdpOptions),
+                                              ("solver", SolverOptions), ("run", RunConfig)])
 def test_every_field_of_the_options_classes_is_described(section, options):
-    """A new field of AbstractionOptions or SolverOptions without an entry in its docstring's
-    Attributes fails here."""
+    """A new field of SsrOptions, ImdpOptions, SolverOptions or RunConfig without an entry in
+    its docstring's Attributes fails here."""
     text = help_text()
     for f in dataclasses.fields(options):
         desc = _described(text, f"{section}.{f.name}")
@@ -56,8 +57,22 @@ def test_every_field_of_every_section_is_described():
 
 def test_the_check_catches_an_undocumented_field(monkeypatch):
     doc = SolverConfig.__doc__
-    monkeypatch.setattr(SolverConfig, "__doc__", re.sub(r"\n\s*threads:.*", "", doc))
-    assert _undocumented(help_text()) == ["solver.threads"]
+    monkeypatch.setattr(SolverConfig, "__doc__", re.sub(r"\n\s*snap:.*", "", doc))
+    assert _undocumented(help_text()) == ["solver.snap"]
+    monkeypatch.setattr(SolverConfig, "__doc__", doc)
+    doc = RunConfig.__doc__
+    monkeypatch.setattr(RunConfig, "__doc__", re.sub(r"\n\s*limits:.*(\n {12}.*)*", "", doc))
+    assert _undocumented(help_text()) == ["run.limits"]
+
+
+def test_help_documents_the_run_section():
+    """``run.*`` (threads, limits) has its own section in the help, apart from ``solver.*``,
+    which holds only the kernel and iteration options."""
+    text = help_text()
+    assert re.search(r"^run: \S", text, re.M)
+    assert "  run.threads = null\n" in text and "  run.limits = true\n" in text
+    assert "solver.threads" not in text and "solver.limits" not in text
+    assert "torch threads" in _described(text, "run.threads")
 
 
 def test_field_docs_parses_google_style_entries():

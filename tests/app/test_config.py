@@ -82,10 +82,13 @@ def test_group_choices_that_exist_pass():
     ("+abstraction.method=best", "certificate=ssr|imdp|best"),
     ("abstraction.imdp_method=sort", "certificate.backup"),
     ("abstraction.imdp_levels=4", "certificate.levels"),
-    ("abstraction.imdp_mean_quantum=0.5", "certificate.mean_quantum")])
+    ("abstraction.imdp_mean_quantum=0.5", "certificate.mean_quantum"),
+    ("solver.threads=2", "run.threads"),
+    ("+solver.limits=false", "run.limits")])
 def test_renamed_keys_are_refused_naming_the_new_one(old, new):
-    """Issue 22 item 2: the interval MDP's knobs left ``abstraction``; an old name is one line
-    that names its replacement (not a silent default, not hydra's multi-line error)."""
+    """Issue 22 item 2: the interval MDP's knobs left ``abstraction``, the app's threads and
+    limits left ``solver`` (for ``run``); an old name is one line that names its replacement
+    (not a silent default, not hydra's multi-line error)."""
     with pytest.raises(InputError) as err:
         check_overrides([old])
     assert err.value.field == old.lstrip("+").split("=")[0]
@@ -110,3 +113,54 @@ def test_the_certificate_group_and_a_case_study_default():
     with pytest.raises(InputError) as err:
         method("certificate.backup=fastest")
     assert err.value.field == "certificate.backup"
+
+
+def test_solver_holds_only_kernel_and_iteration_options_and_run_the_apps():
+    """Certificates as peers, item 1: ``solver.*`` is what the library's kernels and iterations
+    read; the app's threads and limits are ``run.*``, checked with one line naming the field."""
+    import dataclasses
+
+    from ssr_torch.app.config import RunConfig
+    from ssr_torch.options import SolverOptions
+
+    assert {f.name for f in dataclasses.fields(SolverOptions)} == {
+        "backend", "tol", "max_iter", "device", "dtype", "window_mass", "snap", "conv_method",
+        "memory_budget", "progress", "time_budget"}
+    cfg = compose_config(["run.threads=1", "run.limits=false"])
+    assert cfg.run.threads == 1 and cfg.run.limits is False
+    assert compose_config([]).run.threads is None and compose_config([]).run.limits is True
+    for bad in (0, -2):
+        with pytest.raises(InputError) as err:
+            RunConfig(threads=bad)
+        assert err.value.field == "run.threads" and "\n" not in str(err.value)
+
+
+def test_the_old_names_of_the_ssr_options_still_work():
+    """``AbstractionOptions`` is the old name of ``SsrOptions`` (an alias, not in __all__)."""
+    import ssr_torch
+    from ssr_torch.options import AbstractionOptions, SsrOptions
+    from ssr_torch.pipeline import AbstractionOptions as from_pipeline
+
+    assert AbstractionOptions is SsrOptions and from_pipeline is SsrOptions
+    assert ssr_torch.AbstractionOptions is SsrOptions
+    assert "SsrOptions" in ssr_torch.__all__ and "AbstractionOptions" not in ssr_torch.__all__
+
+
+def test_a_saved_config_with_the_old_solver_fields_still_validates():
+    """``ssr-validate`` of a run saved before ``run.*`` existed: its ``solver.threads`` and
+    ``solver.limits`` move to ``run`` (neither enters the certificate) and the options classes
+    take the config."""
+    from omegaconf import OmegaConf
+
+    from ssr_torch.app.builders import certificate_from_config
+    from ssr_torch.app.validate import upgrade_saved_config
+
+    cfg = OmegaConf.create(OmegaConf.to_container(compose_config([]), resolve=False))
+    del cfg["run"]
+    cfg.solver.threads, cfg.solver.limits = 2, False
+    upgrade_saved_config(cfg)
+    assert "threads" not in cfg.solver and "limits" not in cfg.solver
+    assert cfg.run.threads == 2 and cfg.run.limits is False
+    assert certificate_from_config(cfg).solver.backend == "exact"
+    upgrade_saved_config(cfg)  # a current config is left as it is
+    assert cfg.run.threads == 2

@@ -94,6 +94,7 @@ BAD = [
     ("abstraction.eps2=0.01", "abstraction.eps2"),
     ("abstraction.design=simplex", "abstraction.design"),
     ("certificate.mean_quantum=-1", "certificate.mean_quantum"),
+    ("run.threads=0", "run.threads"),
 ]
 
 
@@ -304,7 +305,7 @@ def test_a_signal_during_the_check_keeps_the_certificate(tmp_path, sig):
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "experiments" / "synthesize.py"), f"hydra.run.dir={out}",
          "grid.cells=[60,60]", "abstraction.eps2=1.5", "tracking.enabled=false",
-         "solver.limits=false", "validate.enabled=true", "validate.trajectories=50000",
+         "run.limits=false", "validate.enabled=true", "validate.trajectories=50000",
          "validate.horizon=60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 240
@@ -370,7 +371,7 @@ def test_imdp_and_best_of_both_from_the_config(tmp_path):
 
     common = ["grid.cells=[30,30]", "abstraction.eps2=1.5", "tracking.enabled=false",
               "solver.max_iter=60",  # a stopped iterate is still a sound bound
-              "solver.limits=false"]
+              "run.limits=false"]
     check = ["validate.enabled=true", "validate.cells=8", "validate.trajectories=200",
              "validate.horizon=20", "validate.random_thetas=1"]
     res = {m: run(compose_config(common + [f"certificate={m}"]
@@ -396,14 +397,14 @@ def test_quantised_imdp_run_from_the_config(tmp_path):
 
     res = run(compose_config(["system=vanderpol", "grid.cells=[24,24]", "certificate=imdp",
                               "certificate.mean_quantum=[1,2]", "tracking.enabled=false",
-                              "solver.limits=false", "validate.enabled=true", "validate.cells=6",
+                              "run.limits=false", "validate.enabled=true", "validate.cells=6",
                               "validate.trajectories=200", "validate.horizon=20",
                               "validate.random_thetas=1"]), tmp_path / "ok")
     assert res["imdp_mean_quantum"] == [1.0, 2.0] and res["certified"]
     assert res["validation"]["checks"] > 0 and res["validation"]["violations"] == 0
     err, out = run_in_process(tmp_path, "system=vanderpol", "grid.cells=[12,12]",
                               "certificate=imdp", "certificate.mean_quantum=[1,1,1]",
-                              "tracking.enabled=false", "solver.limits=false")
+                              "tracking.enabled=false", "run.limits=false")
     assert err is not None and err.field == "certificate.mean_quantum", err
     assert_no_results(out)
 
@@ -430,7 +431,7 @@ def test_imdp_run_keeps_to_the_memory_budget(tmp_path):
     for it is refused before the iteration, naming the field, and leaves no results."""
     err, out = run_in_process(tmp_path, "certificate=imdp", "grid.cells=[20,20]",
                               "solver.memory_budget=64KiB", "tracking.enabled=false",
-                              "solver.limits=false")
+                              "run.limits=false")
     assert err is not None and err.field == "solver.memory_budget", err
     assert_no_results(out)
 
@@ -442,7 +443,7 @@ def test_run_takes_a_str_and_the_face_lists_what_the_docs_use(tmp_path):
 
     out = tmp_path / "out"
     res = ssr.run(ssr.compose_config(["grid.cells=[20,20]", "tracking.enabled=false",
-                                      "solver.limits=false"]), str(out))
+                                      "run.limits=false"]), str(out))
     assert json.loads((out / "result.json").read_text())["grid_cells"] == res["grid_cells"]
     for name in ("BestOfController", "run", "compose_config", "SsrCertificate",
                  "ImdpCertificate", "BestCertificate", "uncertainty_from_config"):
@@ -506,7 +507,7 @@ def test_each_theta_of_a_sweep_gets_its_own_map_figure(tmp_path, monkeypatch):
 
     calls = _record_plots(monkeypatch, "plot_map")
     out = tmp_path / "run"
-    run(compose_config(["grid.cells=[30,30]", "abstraction.eps2=1.5", "solver.limits=false",
+    run(compose_config(["grid.cells=[30,30]", "abstraction.eps2=1.5", "run.limits=false",
                         "sweep.theta_radii=[0,0.09]"]), out)
     by_folder = {p.parent.name: (args, fig) for p, args, _, fig in calls
                  if p.name == "satisfaction.png"}
@@ -530,7 +531,7 @@ def test_best_of_run_draws_use_imdp_in_two_colours_per_theta(tmp_path, monkeypat
 
     calls = _record_plots(monkeypatch, "plot_map")
     out = tmp_path / "run"
-    run(compose_config(["grid.cells=[20,20]", "abstraction.eps2=1.5", "solver.limits=false",
+    run(compose_config(["grid.cells=[20,20]", "abstraction.eps2=1.5", "run.limits=false",
                         "certificate=best", "sweep.theta_radii=[0,0.05]"]), out)
     # (drawn into the run's staging folder, then moved: keyed by theta_NN/ and name)
     drawn = {Path(*([p.parent.name] if p.parent.name.startswith("theta_") else []), p.name):
@@ -561,7 +562,7 @@ def test_trajectory_figure_names_the_simulated_theta_and_horizon(tmp_path, monke
 
     monkeypatch.setattr(validate_module, "simulate", spy)
     calls = _record_plots(monkeypatch, "plot_trajectories")
-    run(compose_config(["grid.cells=[30,30]", "abstraction.eps2=1.5", "solver.limits=false",
+    run(compose_config(["grid.cells=[30,30]", "abstraction.eps2=1.5", "run.limits=false",
                         "validate.enabled=true", "validate.cells=4", "validate.trajectories=20",
                         "validate.horizon=12", "validate.random_thetas=0"]), tmp_path / "run")
     assert len(simulated) == 1 and len(calls) == 1

@@ -59,7 +59,7 @@ MAX_DEFAULT_SECONDS = 25.0
 
 #: what the test turns off: none of it enters the certificate
 QUIET = ["validate.enabled=false", "tracking.enabled=false", "solver.progress=false",
-         "solver.limits=false"]
+         "run.limits=false"]
 
 
 def header(name: str) -> list:

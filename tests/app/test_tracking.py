@@ -152,7 +152,7 @@ def test_parallel_sweep_jobs_share_the_cores(tmp_path):
     proc = subprocess.run(
         [sys.executable, str(ROOT / "experiments" / "synthesize.py"), "-m",
          "hydra/launcher=local", f"hydra.sweep.dir={sweep}", "system.theta_radius=0.0,0.09",
-         "grid.cells=[60,60]", "tracking.enabled=false", "solver.limits=false"],
+         "grid.cells=[60,60]", "tracking.enabled=false", "run.limits=false"],
         capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     threads = [json.loads((sweep / j / "result.json").read_text())["threads"] for j in "01"]
@@ -313,7 +313,7 @@ def test_ctrl_c_in_a_multirun_keeps_the_jobs_done(tmp_path):
         [sys.executable, str(ROOT / "experiments" / "synthesize.py"), "-m",
          f"hydra.sweep.dir={sweep}", "grid.cells=[40,40]", "abstraction.eps2=2.0",
          "solver.tol=0", "solver.max_iter=50,100000000,50",  # job 1 runs until stopped
-         "tracking.enabled=false", "solver.limits=false"],
+         "tracking.enabled=false", "run.limits=false"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 300

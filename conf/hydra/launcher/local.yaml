@@ -1,5 +1,5 @@
 # Parallel sweep jobs on this machine: `ssr-synth -m hydra/launcher=local ...` (joblib, one
-# process per job). Each job gets cores // n_jobs torch threads (solver.threads overrides it).
+# process per job). Each job gets cores // n_jobs torch threads (run.threads overrides it).
 defaults:
   - joblib
 
