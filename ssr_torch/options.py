@@ -196,11 +196,12 @@ class ImdpOptions:
     """Knobs of the interval-MDP certificate (DESIGN §10; ``certificate.*`` in the config).
 
     Attributes:
-        backup: the robust backup: ``sort`` (exact O-maximisation over the joint interval
-            polytope), ``dual`` (a sound LP-dual bound with ``levels`` levels), ``product``
-            (per-axis robust steps over the product of the axis polytopes: sound, usually the
-            tightest and fastest on large grids) or ``auto`` (the cheaper of sort and product
-            by the solver's cost model).
+        backup: the robust backup: ``axis`` (exact 1-D O-maximisations axis by axis over the
+            product of the axis polytopes: the tightest, at about the cost of ``product``),
+            ``sort`` (exact O-maximisation over the joint interval polytope), ``dual`` (a
+            sound LP-dual bound with ``levels`` levels), ``product`` (per-axis LP-dual steps
+            with ``levels``) or ``auto`` (``axis``, else the first of sort and product that
+            fits the memory budget).
         levels: the levels K of the ``dual`` backup, and of the ``product`` backup where its
             probe sweep shows they matter (it starts with 2).
         mean_quantum: widen every mean box outward to a lattice of this many cell widths (a
@@ -223,4 +224,4 @@ class ImdpOptions:
 
 
 #: the robust backups of the interval-MDP certificate (``certificate.backup``)
-BACKUPS = ("auto", "sort", "dual", "product")
+BACKUPS = ("auto", "axis", "sort", "dual", "product")

@@ -22,7 +22,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional
+from typing import Callable, List, Optional, Tuple
 
 import torch
 
@@ -31,7 +31,7 @@ from .interrupts import stop_on_signals
 from .kernels import Kernel
 
 __all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration",
-           "round_up", "worst_successor", "iterate"]
+           "round_up", "worst_successor", "iterate", "dfa_components", "dfa_acyclic", "iterate_components"]
 
 
 @dataclass(frozen=True)
@@ -201,6 +201,92 @@ def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback
     return V, it, converged, stopped_by
 
 
+def dfa_components(active_successors: torch.Tensor) -> List[Tuple[torch.Tensor, bool]]:
+    """The strongly connected components of the DFA among its active states, in the order
+    they are solved (DESIGN §12): each after every component it can move to, with whether it
+    has a cycle (a self-loop or two states that reach each other).
+
+    Args:
+        active_successors: [Qa, Qa, N] bool, q → q' on some cell (τ̄ restricted to the active
+            states).
+    Returns:
+        [(states LongTensor [|C|] on the input's device, cyclic)], sinks of the DFA graph first.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    adj = active_successors.any(dim=2).cpu().numpy()
+    Qa = adj.shape[0]
+    if Qa == 0:
+        return []
+    n, labels = connected_components(adj, directed=True, connection="strong")
+    members = [[q for q in range(Qa) if labels[q] == c] for c in range(n)]
+    succ = [set() for _ in range(n)]
+    for q, r in zip(*adj.nonzero()):
+        if labels[q] != labels[r]:
+            succ[labels[q]].add(int(labels[r]))
+    order, done = [], [False] * n
+
+    def visit(c):  # depth-first: a component after all it leads to (n ≤ Qa, a small graph)
+        stack = [(c, iter(sorted(succ[c])))]
+        done[c] = True
+        while stack:
+            top, it = stack[-1]
+            nxt = next((d for d in it if not done[d]), None)
+            if nxt is None:
+                order.append(top)
+                stack.pop()
+            else:
+                done[nxt] = True
+                stack.append((nxt, iter(sorted(succ[nxt]))))
+
+    for c in range(n):
+        if not done[c]:
+            visit(c)
+    dev = active_successors.device
+    return [(torch.tensor(members[c], dtype=torch.long, device=dev),
+             len(members[c]) > 1 or bool(adj[members[c][0], members[c][0]])) for c in order]
+
+
+def dfa_acyclic(successors: torch.Tensor, accepting, sink: Optional[int]) -> bool:
+    """Whether the DFA has no cycle among its active states (neither accepting nor the sink):
+    a specification of bounded operators only, solved by one backup per active state."""
+    active = ~torch.as_tensor(accepting, device=successors.device).bool()
+    if sink is not None:
+        active[sink] = False
+    idx = torch.nonzero(active).flatten()
+    comps = dfa_components(successors[idx][:, idx])
+    return bool(comps) and not any(c for _, c in comps)
+
+
+def iterate_components(step_on, V, components, tol: float, max_iter: int, progress, callback,
+                       residuals: list, deadline: Optional[float] = None):
+    """:func:`iterate` component by component of the DFA (:func:`dfa_components`, DESIGN §12):
+    ``step_on(V, states)`` backs up only ``states`` (the values of the others fixed); a
+    component without a cycle takes one backup (every state it leads to is final, so that
+    backup is its exact value: backward induction over the counters of bounded operators),
+    a cyclic one is iterated to ``tol``. The sweeps of all components share ``max_iter``, the
+    callback, the deadline and the signals. Iterates stay sound lower bounds: each backup
+    reads values that are lower bounds of their fixed point, and the backups are monotone.
+
+    Returns:
+        (V, sweeps, converged, stopped_by) as :func:`iterate`; ``converged`` when every cyclic
+        component converged and every component was reached.
+    """
+    it, converged, stopped_by = 0, True, None
+    for i, (states, cyclic) in enumerate(components):
+        if it >= max_iter:
+            return V, it, False, stopped_by
+        V, more, conv, stopped_by = iterate(lambda v, s=states: step_on(v, s), V, True,
+                                            tol if cyclic else math.inf,
+                                            max_iter - it if cyclic else 1, progress,
+                                            callback, residuals, deadline)
+        it += more
+        converged = converged and conv
+        if stopped_by is not None:  # converged only if this was the last component, done
+            return V, it, converged and i == len(components) - 1, stopped_by
+    return V, it, converged, stopped_by
+
+
 def deadline_of(time_budget: Optional[float]) -> Optional[float]:
     """The ``time.monotonic()`` past which an iteration with ``time_budget`` seconds stops."""
     return None if time_budget is None else time.monotonic() + float(time_budget)
@@ -256,6 +342,7 @@ def robust_value_iteration(
     callback: Optional[Callable[[int, float], Optional[bool]]] = None,
     policy: Optional[torch.Tensor] = None,
     time_budget: Optional[float] = None,
+    order: str = "dfa",
 ) -> ValueIterationResult:
     """Iterate the (ε, δ)-robust operator from V_0 = 0.
 
@@ -277,7 +364,14 @@ def robust_value_iteration(
             bound of a synthesised controller, which the Monte Carlo check compares against).
         time_budget: seconds the iteration may run; past them it stops after the current sweep
             with its sound iterate (None: no limit).
+        order: ``dfa`` (DESIGN §12, :func:`iterate_components`): the DFA's strongly
+            connected components in reverse topological order, one backup for each without a
+            cycle (bounded operators: backward induction, the exact finite-horizon value), the
+            cyclic ones to ``tol``; ``sweeps``: every active DFA state in every sweep. A given
+            ``policy`` (the H-step evaluation) always uses sweeps.
     """
+    if order not in ("dfa", "sweeps"):
+        raise ValueError(f"order must be dfa or sweeps, got {order!r}")
     dev, dt = kernel.device, kernel.dtype
     Q, N, U = successors.shape[0], kernel.n_cells, kernel.n_inputs
     successors = successors.to(dev)
@@ -309,13 +403,19 @@ def robust_value_iteration(
     fixed_pol = None if policy is None else (
         torch.as_tensor(policy, device=dev).long()[:, act_idx].expand(B, Qa, N))
 
-    def backup(V: torch.Tensor, with_policy: bool):
-        """T(V) (and its maximising inputs), in blocks of cells × inputs that fit the memory
-        plan: the expectations of one block stay in cache between the gather and the max."""
-        W = worst_successor(active_succ, V, start=fixed).reshape(B * Qa, N)
+    def backup(V: torch.Tensor, with_policy: bool, states: Optional[torch.Tensor] = None):
+        """T(V) (and its maximising inputs) of the DFA states ``states`` (None: all), in
+        blocks of cells × inputs that fit the memory plan: the expectations of one block stay
+        in cache between the gather and the max."""
+        if states is None:
+            Qs = Qa
+            W = worst_successor(active_succ, V, start=fixed).reshape(B * Qa, N)
+        else:
+            Qs = len(states)
+            W = worst_successor(active_succ[states], V, start=fixed[states]).reshape(B * Qs, N)
         prepared = kernel.prepare(W)
-        best = torch.empty(B, Qa, N, dtype=dt, device=dev)
-        arg_best = (torch.empty(B, Qa, N, dtype=torch.long, device=dev) if with_policy
+        best = torch.empty(B, Qs, N, dtype=dt, device=dev)
+        arg_best = (torch.empty(B, Qs, N, dtype=torch.long, device=dev) if with_policy
                     else None)
         for c0 in range(0, N, plan.cell_chunk):
             cs = slice(c0, min(N, c0 + plan.cell_chunk))
@@ -323,11 +423,11 @@ def robust_value_iteration(
             blk = arg = None
             for u0 in range(0, U, plan.input_chunk):
                 u1 = min(U, u0 + plan.input_chunk)
-                E = kernel.gather(prepared, slice(u0, u1), cs).reshape(B, Qa, u1 - u0, -1)
+                E = kernel.gather(prepared, slice(u0, u1), cs).reshape(B, Qs, u1 - u0, -1)
                 if pen.shape[2] != 1:
                     E.sub_(pen[:, :, u0:u1])
                 if fixed_pol is not None:  # evaluate the given policy: pick its input, no max
-                    fp = fixed_pol[..., cs]
+                    fp = (fixed_pol if states is None else fixed_pol[:, states])[..., cs]
                     pick = E.gather(2, (fp - u0).clamp(0, u1 - u0 - 1)[:, :, None])[:, :, 0]
                     mine = (fp >= u0) & (fp < u1)
                     if pen.shape[2] == 1:
@@ -353,13 +453,26 @@ def robust_value_iteration(
             best[..., cs] = blk.clamp_(0.0, 1.0)  # the clamp commutes with the max
             if with_policy or fixed_pol is not None:
                 if arg_best is None:
-                    arg_best = torch.empty(B, Qa, N, dtype=torch.long, device=dev)
+                    arg_best = torch.empty(B, Qs, N, dtype=torch.long, device=dev)
                 arg_best[..., cs] = arg
         return best, arg_best
 
-    V, it, converged, stopped_by = iterate(lambda v: backup(v, with_policy=False)[0], V,
-                                           bool(Qa), tol, max_iter, progress, callback,
-                                           residuals, deadline_of(time_budget))
+    def on_states(v: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        out = v.clone()
+        out[:, states] = backup(v, False, states)[0]
+        return out
+
+    # DESIGN §12: the DFA's components in order where that helps; a fixed policy's H-step
+    # evaluation keeps whole sweeps
+    comps = dfa_components(active_succ) if order == "dfa" and fixed_pol is None else []
+    if len(comps) > 1 or (len(comps) == 1 and not comps[0][1]):
+        V, it, converged, stopped_by = iterate_components(on_states, V, comps, tol, max_iter,
+                                                          progress, callback, residuals,
+                                                          deadline_of(time_budget))
+    else:
+        V, it, converged, stopped_by = iterate(lambda v: backup(v, with_policy=False)[0], V,
+                                               bool(Qa), tol, max_iter, progress, callback,
+                                               residuals, deadline_of(time_budget))
     if converged:
         stopped_by = None  # converged at the sweep a callback asked to stop: nothing was cut
     chosen = torch.zeros(B, Qa, N, dtype=torch.long, device=dev)

@@ -305,3 +305,60 @@ def test_progress_total_is_steady_and_continues_across_chunks(capsys):
     with _progress(10_000, True, done=200) as bar:
         assert bar.n == 200
     capsys.readouterr()
+
+
+def test_dfa_components_in_solving_order():
+    """A hand-made DFA graph: 0 → 1 → 2 (2 loops), 3 ↔ 4 → 0, 5 alone: every component comes
+    after those it leads to, with the right cycle flags."""
+    from ssr_torch.synthesis import dfa_components
+
+    edges = [(0, 1), (1, 2), (2, 2), (3, 4), (4, 3), (4, 0)]
+    A = torch.zeros(6, 6, 3, dtype=torch.bool)
+    for q, r in edges:
+        A[q, r, 1] = True
+    comps = dfa_components(A)
+    pos = {}
+    for i, (states, cyclic) in enumerate(comps):
+        for q in states.tolist():
+            pos[q] = i
+    assert sorted(pos) == list(range(6)) and len(comps) == 5
+    for q, r in edges:
+        assert pos[r] <= pos[q]
+    flags = {tuple(sorted(s.tolist())): c for s, c in comps}
+    assert flags == {(0,): False, (1,): False, (2,): True, (3, 4): True, (5,): False}
+
+
+@pytest.mark.parametrize("formula", ["!p2 U[<=6] p1", "G[<=5] !p2"])
+def test_dfa_order_is_backward_induction_on_bounded_specs(formula):
+    """DESIGN §12: a bounded operator's DFA is a counter without cycles, so one backup per
+    active DFA state in reverse order gives the exact finite-horizon value — the value that
+    whole sweeps reach once they have run the horizon (then nothing changes); fewer sweeps
+    of either are lower."""
+    k, dfa, succ = small_problem("exact", formula=formula)
+    acc = torch.tensor(dfa.accepting)
+    kw = dict(sink=dfa.sink, tol=1e-300)
+    dfa_run = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=1000, **kw)
+    Qa = int((~acc).sum()) - (dfa.sink is not None)
+    assert dfa_run.iterations == Qa and dfa_run.converged
+    sweeps = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=1000,
+                                    order="sweeps", **kw)
+    assert sweeps.converged and sweeps.iterations > Qa
+    assert torch.allclose(dfa_run.value, sweeps.value, atol=1e-14, rtol=0)
+    assert float(dfa_run.satisfaction.max()) > 0.3
+    short = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=Qa - 1, **kw)
+    assert not short.converged and float((dfa_run.value - short.value).max()) > 0.1
+    assert (short.value <= dfa_run.value + 1e-15).all()
+
+
+def test_dfa_order_on_a_cyclic_part_stays_below_the_fixed_point():
+    """A specification with a bounded and an unbounded part: the components in order reach
+    the fixed point of whole sweeps (both to a tight tolerance) and never exceed it."""
+    k, dfa, succ = small_problem("exact", formula="F[<=2] p1 | (!p2 U p1)")
+    acc = torch.tensor(dfa.accepting)
+    kw = dict(sink=dfa.sink, tol=1e-12, max_iter=5000)
+    a = robust_value_iteration(k, succ, acc, torch.tensor(0.01), **kw)
+    b = robust_value_iteration(k, succ, acc, torch.tensor(0.01), order="sweeps", **kw)
+    assert a.converged and b.converged
+    assert torch.allclose(a.value, b.value, atol=1e-9, rtol=0)
+    with pytest.raises(ValueError, match="order"):
+        robust_value_iteration(k, succ, acc, torch.tensor(0.01), order="gauss", **kw)

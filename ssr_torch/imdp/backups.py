@@ -1,6 +1,6 @@
 """The robust backups of the IMDP (DESIGN §10) and their memory plan.
 
-Nature minimises the expectation over the interval polytope of a row. Three backups:
+Nature minimises the expectation over the interval polytope of a row. Four backups:
 
 * ``sort`` (:func:`o_maximise`, :func:`sort_backup`): O-maximisation (Givan et al.;
   IntervalMDP.jl): sort successors by value ascending, start from P̲ and give the remaining mass
@@ -16,9 +16,13 @@ Nature minimises the expectation over the interval polytope of a row. Three back
   the product of the per-axis polytopes instead — the true transitions are products of
   per-axis masses, and every product distribution lies in the joint polytope, so this minimum
   is not below the joint one — axis by axis, each step a 1-D LP-dual bound at the window's
-  extremes (and K − 2 levels between the line's extremes), as GEMMs where axis-rows are shared.
+  extremes (and K − 2 levels between the line's extremes), as GEMMs where axis-rows are shared;
+* ``axis`` (:func:`axis_backup`, :meth:`IntervalKernel.axis_columns`): the same nesting with
+  each 1-D step exact (an O-maximisation of the window), so it is at least the ``product``
+  bound for any K, and at least the ``sort`` one where the joint outside bound is the
+  product of the axes' (issue 23).
 
-:func:`plan_backup` picks one (``auto``: the cheaper of sort and product) and sizes its blocks
+:func:`plan_backup` picks one (``auto``: the tightest that fits, ``axis`` first) and sizes its blocks
 to the memory budget (:class:`BackupPlan`), or refuses before anything is allocated.
 
 Shapes: rows r = u·N + n, N cells, U inputs, S listed successors per row, Qa active DFA states.
@@ -35,37 +39,16 @@ import torch
 
 from ..errors import InputError
 from ..memory import available_bytes
+from ..options import BACKUPS
 from .kernel import IntervalKernel
+from .omax import o_maximise
 from .plan import AxisStep, BoxGather, ContractionPlan
 
-__all__ = ["o_maximise", "sort_backup", "dual_backup", "product_backup", "BackupPlan",
-           "plan_backup", "allowed_bytes"]
+__all__ = ["o_maximise", "sort_backup", "dual_backup", "product_backup", "axis_backup",
+           "BackupPlan", "plan_backup", "allowed_bytes", "BACKUPS"]
 
 #: rows × successors × value vectors per block of the sort backup (elements of one temporary)
 SORT_BLOCK = 1 << 22
-
-
-def o_maximise(values: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
-               out_lower: torch.Tensor, out_upper: torch.Tensor) -> torch.Tensor:
-    """min_p Σ_j p_j v_j over {P̲ ≤ p ≤ P̄, p_out ∈ [o̲, ō], Σ p = 1} with v_out = 0.
-
-    O-maximisation: start from the lower bounds, give the rest 1 − ΣP̲ − o̲ to the outside state
-    first (value 0), then to the successors by ascending value, each up to its P̄. Values must
-    be ≥ 0 (they are: values of the product).
-
-    Args:
-        values: [L, R, S]; lower, upper: [R, S]; out_lower, out_upper: [R].
-    Returns:
-        [L, R].
-    """
-    base = (values * lower).sum(dim=-1)
-    rest = (1.0 - lower.sum(dim=-1) - out_lower).clamp(min=0.0)
-    rest = (rest - (out_upper - out_lower)).clamp(min=0.0)  # what the outside cannot take
-    v, perm = torch.sort(values, dim=-1)
-    gap = (upper - lower).expand_as(values).gather(-1, perm)
-    before = torch.cumsum(gap, dim=-1) - gap
-    give = torch.minimum((rest[..., None] - before).clamp(min=0.0), gap)
-    return base + (give * v).sum(dim=-1)
 
 
 def _levels(Wv: torch.Tensor, count: int) -> torch.Tensor:
@@ -153,9 +136,35 @@ def product_backup(kernel: IntervalKernel, Wv: torch.Tensor, levels: int,
     return E.reshape(Qa, U, N)
 
 
+def axis_backup(kernel: IntervalKernel, Wv: torch.Tensor, states_per_block: int) -> torch.Tensor:
+    """[Qa, U, N] the exact nested per-axis bound of :meth:`IntervalKernel.axis_columns` for
+    the values Wv [Qa, N], the larger over :meth:`IntervalKernel.axis_plans`' axis orders,
+    DFA states in blocks of ``states_per_block``."""
+    Qa, U, N = Wv.shape[0], kernel.n_inputs, kernel.n_cells
+    E = Wv.new_empty(Qa, U * N)
+    row = Wv.new_empty(U * N)
+    for q0 in range(0, Qa, states_per_block):
+        q1 = min(Qa, q0 + states_per_block)
+        X = Wv[q0:q1].T.contiguous()
+        for i, plan in enumerate(kernel.axis_plans()):  # the larger of the orders' bounds
+            out = kernel.axis_columns(X, plan=plan)
+            for j in range(q1 - q0):
+                if i == 0:
+                    torch.index_select(out[:, j].contiguous(), 0, plan.ids, out=E[q0 + j])
+                else:
+                    torch.index_select(out[:, j].contiguous(), 0, plan.ids, out=row)
+                    torch.maximum(E[q0 + j], row, out=E[q0 + j])
+    return E.reshape(Qa, U, N)
+
+
 #: seconds per unit of :func:`plan_backup`'s cost models (measured on the loaded 2-core CPU,
 #: float64; only their ratio matters, for ``backup="auto"``)
 SORT_COST, DUAL_COST = 1.0e-7, 1.2e-8
+#: seconds per window value O-maximised by the axis backup (measured 2026-12-24, 2-core CPU,
+#: float64: 2–4·10⁻⁸ on linear 40²–300², BAS 20·20·6·6, the integrator chain 30³)
+AXIS_COST = 3.0e-8
+#: the most seconds (by the model) that ``auto`` gives the axis backups of an acyclic DFA
+AXIS_SECONDS = 600.0
 
 
 @dataclass(frozen=True)
@@ -163,12 +172,12 @@ class BackupPlan:
     """The chosen backup of an IMDP value iteration and its memory plan.
 
     Attributes:
-        backup: ``sort``, ``dual`` or ``product``.
-        seconds_sort, seconds_dual, seconds_product: rough seconds per sweep of each (cost
+        backup: ``sort``, ``dual``, ``product`` or ``axis``.
+        seconds_sort, seconds_dual, seconds_product, seconds_axis: rough seconds per sweep of each (cost
             models :data:`SORT_COST`, :data:`DUAL_COST`; inf for one that does not fit).
         bytes: the estimated peak of the iteration (state + the chosen backup's blocks).
         sort_cells: cells per block of the sort backup; dual_states: DFA states per block of
-            the dual or product backup (the chosen one's).
+            the dual, product or axis backup (the chosen one's).
     """
 
     backup: str
@@ -178,6 +187,7 @@ class BackupPlan:
     sort_cells: int
     dual_states: int
     seconds_product: float = math.inf
+    seconds_axis: float = math.inf
 
 
 def allowed_bytes(memory_budget: Optional[int]) -> Optional[int]:
@@ -206,7 +216,8 @@ def _tensor_bytes(obj) -> int:
 
 
 def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "auto",
-                levels: int = 16, memory_budget: Optional[int] = None) -> BackupPlan:
+                levels: int = 16, memory_budget: Optional[int] = None,
+                acyclic: bool = False) -> BackupPlan:
     """Choose the backup and size its blocks to ``memory_budget`` bytes (None: 3/4 of the
     available memory), or refuse before allocating anything with the estimate.
 
@@ -217,17 +228,26 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     [N, K], its outputs [G, K] and one step's intermediates per DFA state of a block; the
     product one (:meth:`IntervalKernel.robust_columns`) per DFA state about max(3, K) times
     a step's intermediates (the window extremes and the level vectors; measured).
+    The axis one (:meth:`IntervalKernel.axis_columns`) per DFA state its steps' outputs and
+    blocks of gathered windows (:meth:`IntervalKernel.axis_plan`'s live tensors, 3 times).
     Cost (per sweep): sort ∝ Qa·U·N·S (gathers, a sort, cumulative sums), dual and product
-    ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector).
-    ``auto`` picks the cheaper of sort and product (dual only when asked for).
+    ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector), axis ∝ Qa·(window values per
+    vector of its steps).
+    ``auto`` (dual only when asked for): ``axis`` where the DFA has no cycle (``acyclic``:
+    bounded operators, solved by one backup per DFA state, DESIGN §12) and those backups take
+    at most :data:`AXIS_SECONDS` by the model; else the cheaper of sort and product. (On
+    cyclic specifications the exact steps cost 10–200× a K = 2 product sweep on fine grids,
+    where they add little: linear 40², 0.925 against 0.923; ``certificate.backup=axis`` asks
+    for them.)
     """
-    if backup not in ("sort", "dual", "product", "auto"):
+    if backup not in BACKUPS:
         raise InputError("certificate.backup",
-                         f"must be sort, dual, product or auto, got {backup!r}")
+                         f"must be one of {', '.join(BACKUPS)}, got {backup!r}")
     U, N, S = kernel.n_inputs, kernel.n_cells, kernel.successors_per_row
     Qa = max(1, int(active_states))
     e = 8
     p = kernel.plan()
+    aps = kernel.axis_plans()  # cached in the kernel, so counted with it below
     # the state and expectations, and what the kernel and its contraction plan hold
     fixed = e * (4 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
     budget = allowed_bytes(memory_budget)
@@ -239,9 +259,9 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     sort_cells = max(1, min(N, SORT_BLOCK // max(1, Qa * U * S))) if room is None else sort_cells
     # dual and product: DFA states in blocks
     K = int(levels)
-    per_state = {"dual": 0, "product": 0}
-    states = {"dual": 0, "product": 0}
-    secs = {"dual": math.inf, "product": math.inf}
+    per_state = {"dual": 0, "product": 0, "axis": 0}
+    states = {"dual": 0, "product": 0, "axis": 0}
+    secs = {"dual": math.inf, "product": math.inf, "axis": math.inf}
     per_state["dual"] = e * (2 * N * K + 2 * p.groups * K) + p.bytes_per_column * K
     Kp = max(2, K)
     # A K-level sweep holds, per DFA state, three outputs of the last step per level (the two
@@ -258,8 +278,17 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
         states[m] = Qa if room is None else int(min(Qa, room // max(1, per_state[m])))
         if states[m] >= 1:
             secs[m] = DUAL_COST * vectors[m] * Qa * p.cost
+    # axis: every axis an exact step (its own plan); per DFA state the step's outputs and
+    # input, and blocks of gathered windows of at most STEP_BLOCK / 4 elements
+    per_state["axis"] = max(e * (2 * N + 4 * ap.groups) + 3 * ap.bytes_per_column for ap in aps)
+    states["axis"] = Qa if room is None else int(min(Qa, room // max(1, per_state["axis"])))
+    secs["axis"] = (AXIS_COST * Qa * sum(kernel.axis_cost(ap) for ap in aps)
+                    if states["axis"] >= 1 else math.inf)
     if backup == "auto":
-        backup = "sort" if sort_s <= secs["product"] else "product"
+        if acyclic and secs["axis"] * Qa <= AXIS_SECONDS:  # a few backups: the tightest
+            backup = "axis"
+        else:
+            backup = "sort" if sort_s <= secs["product"] else "product"
     fits = sort_s < math.inf if backup == "sort" else secs[backup] < math.inf
     need = fixed + (per_cell if backup == "sort" else per_state[backup])
     if not fits:
@@ -272,5 +301,6 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     blocks = sort_cells if backup == "sort" else states[backup]
     used = fixed + blocks * (per_cell if backup == "sort" else per_state[backup])
     return BackupPlan(backup, sort_s, secs["dual"], int(used), int(sort_cells),
-                      int(states["dual"] if backup != "product" else states["product"]),
-                      secs["product"])
+                      int(states[backup] if backup in ("product", "axis") else states["dual"]),
+                      secs["product"], secs["axis"])
+

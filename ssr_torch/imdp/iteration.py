@@ -15,9 +15,10 @@ from typing import Callable, List, Optional
 import torch
 
 from ..errors import InputError
-from ..synthesis import ValueIterationResult, deadline_of, iterate, worst_successor
-from .backups import (SORT_BLOCK, dual_backup, outside_upper_per_tuple, plan_backup,
-                      product_backup, sort_backup)
+from ..synthesis import (ValueIterationResult, deadline_of, dfa_components, iterate,
+                         iterate_components, worst_successor)
+from .backups import (BACKUPS, SORT_BLOCK, axis_backup, dual_backup, outside_upper_per_tuple,
+                      plan_backup, product_backup, sort_backup)
 from .kernel import IntervalKernel
 
 __all__ = ["imdp_value_iteration"]
@@ -42,6 +43,7 @@ def imdp_value_iteration(
     refine: float = 1e-3,
     initial_successors: Optional[torch.Tensor] = None,
     time_budget: Optional[float] = None,
+    order: str = "dfa",
 ) -> ValueIterationResult:
     """Robust value iteration over the IMDP × DFA product from V_0 = 0 (DESIGN §6, §10).
 
@@ -94,6 +96,11 @@ def imdp_value_iteration(
             (:func:`initial_successors`, cells as located); default ``successors[initial]``.
         callback, time_budget: stop early as :func:`ssr_torch.synthesis.robust_value_iteration`
             does (``callback(sweep, residual)`` returning True; seconds), keeping the iterate.
+        order: ``dfa`` (DESIGN §12, :func:`~ssr_torch.synthesis.iterate_components`): the
+            DFA's strongly connected components in reverse topological order, one backup for
+            each without a cycle (bounded operators: backward induction, exact), the cyclic
+            ones to ``tol``; ``sweeps``: every active DFA state in every sweep. A given
+            ``policy`` and the ``product`` backup (its level phases) always use sweeps.
     Returns:
         a :class:`ValueIterationResult` with B = 1 (value [1, Q, N], policy, satisfaction
         [1, N], ...), ``memory`` None.
@@ -101,11 +108,13 @@ def imdp_value_iteration(
     dev, dt = kernel.device, kernel.dtype
     U, N = kernel.n_inputs, kernel.n_cells
     S = kernel.successors_per_row
-    if backup not in ("sort", "dual", "product", "auto"):
+    if backup not in BACKUPS:
         raise InputError("certificate.backup",
-                         f"must be sort, dual, product or auto, got {backup!r}")
+                         f"must be one of {', '.join(BACKUPS)}, got {backup!r}")
     if levels < 1:
         raise InputError("certificate.levels", f"must be ≥ 1, got {levels}")
+    if order not in ("dfa", "sweeps"):
+        raise ValueError(f"order must be dfa or sweeps, got {order!r}")
     successors = successors.to(dev)
     Q = successors.shape[0]
     accepting = torch.as_tensor(accepting, device=dev).bool()
@@ -114,7 +123,10 @@ def imdp_value_iteration(
         active[sink] = False
     act_idx = torch.nonzero(active).flatten()
     Qa = len(act_idx)
-    bplan = plan_backup(kernel, Qa, backup=backup, levels=levels, memory_budget=memory_budget)
+    comps = (dfa_components(successors.to(dev)[act_idx][:, act_idx])
+             if order == "dfa" and policy is None else [])
+    bplan = plan_backup(kernel, Qa, backup=backup, levels=levels, memory_budget=memory_budget,
+                        acyclic=bool(comps) and not any(c for _, c in comps))
     backup = bplan.backup
     margin = kernel.margin(backup)
     vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
@@ -129,17 +141,23 @@ def imdp_value_iteration(
         out_hi_t = outside_upper_per_tuple(kernel)
     current = {"levels": levels}  # the product backup's levels now
 
-    def robust_backup(V: torch.Tensor):
-        Wv = worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
+    def robust_backup(V: torch.Tensor, states: Optional[torch.Tensor] = None):
+        """(bound [1, Qs, N], input [1, Qs, N]) of the states ``states`` (None: all)."""
+        if states is None:
+            Wv = worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
+        else:
+            Wv = worst_successor(active_succ[states], V, start=fixed[states])[0]  # [Qs, N]
         if backup == "dual":
             E = dual_backup(kernel, Wv, levels, bplan.dual_states, out_hi_t)
         elif backup == "product":
             E = product_backup(kernel, Wv, current["levels"], bplan.dual_states)
+        elif backup == "axis":
+            E = axis_backup(kernel, Wv, bplan.dual_states)
         else:
             E = sort_backup(kernel, Wv, cells_per_block)
         if fixed_pol is not None:
             best = E.gather(1, fixed_pol[:, None].clamp(min=0))[:, 0]
-            arg = fixed_pol
+            arg = fixed_pol if states is None else fixed_pol[states]
         else:
             best, arg = E.max(dim=1)
         return (best - margin).clamp_(0.0, 1.0)[None], arg[None]
@@ -156,11 +174,30 @@ def imdp_value_iteration(
         torch.where(raised, arg, chosen, out=chosen)
         return torch.where(raised, best, v)
 
+    def on_states(v: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """:func:`plain` for the DFA states ``states`` only, the others' values fixed."""
+        best, arg = robust_backup(v, states)
+        cur = v[:, states]
+        raised = best > cur
+        chosen[:, states] = torch.where(raised, arg, chosen[:, states])
+        out = v.clone()
+        out[:, states] = torch.where(raised, best, cur)
+        return out
+
     residuals: List[float] = []
     start = time.perf_counter()
     deadline = deadline_of(time_budget)
     used_levels = None
-    if backup == "product" and levels > 2 and fixed_pol is None:
+    # DESIGN §12: the DFA's components in order where that helps (the counters of bounded
+    # operators: backward induction); a fixed policy's H-step evaluation keeps whole sweeps
+    comps = comps if backup != "product" else []
+    if len(comps) > 1 or (len(comps) == 1 and not comps[0][1]):
+        V, it, converged, stopped_by = iterate_components(on_states, V, comps, tol, max_iter,
+                                                          progress, callback, residuals,
+                                                          deadline)
+        if converged:
+            stopped_by = None
+    elif backup == "product" and levels > 2 and fixed_pol is None:
         # K = 2 until converged or stalled, then a probe sweep with ``levels``, and on with
         # ``levels`` if it raises the mean by more than ``refine`` or K = 2 stalled
         used_levels = current["levels"] = 2

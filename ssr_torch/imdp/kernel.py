@@ -24,12 +24,17 @@ import torch
 
 from ..errors import InputError
 from ..grid import Grid
+from .omax import o_maximise, o_maximise_small
 from .plan import STEP_BLOCK, AxisStep, BoxGather, ContractionPlan, contraction_plan
 
 __all__ = ["IntervalKernel"]
 
 #: elements up to which :meth:`IntervalKernel.dense_axis` keeps its matrix between sweeps
 DENSE_CACHE = 1 << 22
+#: windows up to this many cells take :func:`~ssr_torch.imdp.omax.o_maximise_small` in
+#: :meth:`IntervalKernel.axis_columns` (pairwise comparisons; 3× faster than a sort at W = 4,
+#: 2× slower at W = 12, 2-core CPU)
+SMALL_WINDOW = 8
 
 
 @dataclass
@@ -123,9 +128,31 @@ class IntervalKernel:
         return self.rounding_margin * (2.0 + float(tot.max()))
 
     def margin(self, backup: str) -> float:
-        """The rounding margin of the ``sort``, ``dual`` or ``product`` backup."""
+        """The rounding margin of the ``sort``, ``dual``, ``product`` or ``axis`` backup."""
         return {"sort": lambda: self.rounding_margin, "dual": lambda: self.dual_margin,
-                "product": lambda: self.product_margin}[backup]()
+                "product": lambda: self.product_margin,
+                "axis": lambda: self.axis_margin}[backup]()
+
+    @property
+    def axis_margin(self) -> float:
+        """Bound on the floating-point error of :meth:`axis_columns` for values in [0, 1].
+
+        A step on axis k is an O-maximisation over W_k successors: the sums Σ P̲ x and
+        Σ give·x and the cumulative sums of the gaps, 3 W_k + 2 terms of at most two factors
+        below 1 + σ̄_k (σ̄_k the largest Σ_w P̄ of an axis-row), so its own error is at most
+        8·(3 W_k + 8)·(2 + σ̄_k)·u. Its weights P̲ + give sum to at most 1 − ō ≤ 1 (plus
+        rounding), so an error δ in its inputs moves it by at most δ; 2δ is counted. Subtracted
+        from every backup, so rounding cannot overstate a bound.
+        """
+        u = torch.finfo(self.dtype).eps / 2.0
+        worst = 0.0
+        for plan in self.axis_plans():  # the backup is the larger of its orders' bounds
+            total = 0.0
+            for st in plan.steps:
+                sig = float(self.upper[st.axis].double().sum(dim=1).max())
+                total = 2.0 * total + 8 * (3 * st.window + 8) * (2 + sig) * u
+            worst = max(worst, total)
+        return worst
 
     @property
     def product_margin(self) -> float:
@@ -299,6 +326,109 @@ class IntervalKernel:
         return _column_chunks(values, plan.groups,
                               (3 + 4 * (levels - 2)) * plan.bytes_per_column, budget,
                               lambda v: self._robust_block(v, plan, levels))
+
+    def axis_plan(self) -> ContractionPlan:
+        """The plan of :meth:`axis_columns`: every axis a step (no window-box gather), in
+        :func:`contraction_plan`'s cheapest order (computed once, cached)."""
+        key = ("axis_plan",)
+        if key not in self._cache:
+            self._cache[key] = contraction_plan(self, self.grid.dim)
+        return self._cache[key]
+
+    def axis_plans(self) -> tuple:
+        """The orders the ``axis`` backup takes the larger bound of: :meth:`axis_plan`, and its
+        reverse where that costs at most as much again (:meth:`axis_cost`; in 2-D always:
+        on the linear case 20², the orders' means are 0.851 and 0.873, their maximum is higher
+        still). Nested bounds of different orders are different sound relaxations."""
+        key = ("axis_plans",)
+        if key not in self._cache:
+            first = self.axis_plan()
+            plans = [first]
+            if self.grid.dim >= 2:
+                rev = contraction_plan(self, self.grid.dim,
+                                       order=[st.axis for st in reversed(first.steps)])
+                if self.axis_cost(rev) <= 2 * self.axis_cost(first):
+                    plans.append(rev)
+            self._cache[key] = tuple(plans)
+        return self._cache[key]
+
+    def axis_cost(self, plan: ContractionPlan) -> float:
+        """Window values O-maximised per value vector by :meth:`axis_columns` with ``plan``
+        (Σ over its steps of lines × outputs × W_k)."""
+        cells = list(self.grid.cells)
+        rem, total = list(range(self.grid.dim)), 0.0
+        for st in plan.steps:
+            total += math.prod(cells[a] for a in rem if a != st.axis) * int(st.heads.shape[0]) \
+                * st.window
+            rem.remove(st.axis)
+        return total
+
+    def axis_columns(self, values: torch.Tensor, *, plan: Optional[ContractionPlan] = None,
+                     budget: Optional[int] = None) -> torch.Tensor:
+        """The exact nested per-axis robust expectation (DESIGN §10, per-axis form), per
+        distinct tuple of axis-rows: [N, L] → [G, L] (row r is column ``plan.ids[r]``; the
+        plan's axis order, default :meth:`axis_plan`).
+
+        The true successor distribution of row (n, u) is ∏_d p_d with each p_d in its axis
+        polytope P_d = {P̲_d ≤ p_d ≤ P̄_d on the window, p_d(outside) ≤ ō_d, Σ = 1}. Following
+        :meth:`axis_plan`, each step replaces the values along axis k by the exact 1-D
+        minimum min_{p ∈ P_k} Σ_w p_w x_w (the outside has value 0): an O-maximisation
+        (:func:`~ssr_torch.imdp.omax.o_maximise`) of the W_k window values of each line,
+        per (axis-row, tuple so far) output and per line of the other axes left.
+
+        Letting nature choose the inner axis' distribution separately for every outer
+        successor is a relaxation of the product set (its minimum is not above the product
+        set's), so the result is a sound lower bound of the robust expectation over the
+        product set; each product distribution lies in the joint polytope of the ``sort``
+        backup, and so do these nested ones where the joint outside bound is the product of
+        the axes' (:func:`~ssr_torch.imdp.bounds.imdp_bounds`), which makes this bound at
+        least the joint one there. It is the limit of the ``product`` backup's levels
+        (K ≥ W_k levels on the window values would be exact), at about the cost of K = 2.
+        """
+        plan = self.axis_plan() if plan is None else plan
+        return _column_chunks(values, plan.groups, 4 * plan.bytes_per_column, budget,
+                              lambda v: self._axis_block(v, plan))
+
+    def _axis_block(self, values: torch.Tensor, plan: ContractionPlan) -> torch.Tensor:
+        Lc = values.shape[1]
+        T = values.reshape(*self.grid.cells, 1, Lc)
+        rem = list(range(self.grid.dim))
+        for st in plan.steps:
+            T = self._axis_step(T, st, rem)
+            rem.remove(st.axis)
+        return T.reshape(-1, Lc)
+
+    def _axis_step(self, T: torch.Tensor, st: AxisStep, rem: List[int]) -> torch.Tensor:
+        """One exact step of :meth:`axis_columns` along axis ``st.axis``:
+        [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
+        k = st.axis
+        pos = rem.index(k)
+        Lc, G = T.shape[-1], T.shape[-2]
+        W, heads, first = st.window, st.heads, st.first
+        X = T.movedim(pos, -3)
+        lead = X.shape[:-3]
+        n_k = X.shape[-3]
+        X = X.reshape(-1, n_k * G, Lc).transpose(1, 2)  # [P, L, n_k·G]: lines last
+        Pn, Gn = X.shape[0], heads.shape[0]
+        ou = self.axis_outside(k)
+        zero = ou.new_zeros(())
+        out = X.new_empty(Pn, Lc, Gn)
+        offs = torch.arange(W, device=X.device) * G  # window cell w sits at first + w·G
+        small = W <= SMALL_WINDOW
+        step = max(1, STEP_BLOCK // max(1, 4 * Pn * Lc * W))
+        for s in range(0, Gn, step):
+            e = min(Gn, s + step)
+            h = heads[s:e]
+            if small:  # window-first [P, L, W, c]: pairwise comparisons, no sort
+                idx = (first[None, s:e] + offs[:, None]).reshape(-1)
+                x = X[:, :, idx].reshape(Pn, Lc, W, e - s)
+                out[:, :, s:e] = o_maximise_small(x, self.lower[k][h].T, self.upper[k][h].T,
+                                                  ou[h])
+            else:
+                idx = (first[s:e, None] + offs).reshape(-1)
+                x = X[:, :, idx].reshape(Pn, Lc, e - s, W)  # [P, L, c, W]
+                out[:, :, s:e] = o_maximise(x, self.lower[k][h], self.upper[k][h], zero, ou[h])
+        return out.transpose(1, 2).reshape(*lead, Gn, Lc)
 
     def _stamp(self, d: int) -> tuple:
         """Identity and in-place version of axis d's factors and ō: a cached derivative of a

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple
 
 import torch
 
@@ -86,7 +86,8 @@ class ContractionPlan:
     bytes_per_column: int
 
 
-def contraction_plan(kernel, split: Optional[int] = None) -> ContractionPlan:
+def contraction_plan(kernel, split: Optional[int] = None,
+                     order: Optional[Sequence[int]] = None) -> ContractionPlan:
     """The contraction order of :meth:`~ssr_torch.imdp.kernel.IntervalKernel.contract_columns`.
 
     A step contracting axis k costs P·G'·W_k multiply-adds per value vector (P the cells of
@@ -103,6 +104,8 @@ def contraction_plan(kernel, split: Optional[int] = None) -> ContractionPlan:
     Args:
         kernel: the :class:`~ssr_torch.imdp.kernel.IntervalKernel`.
         split: force this many axis steps (0…d) instead of the cheapest (for tests).
+        order: contract these axes by steps in this order (the rest by the box gather)
+            instead of the cheapest sequence.
     Returns:
         the :class:`ContractionPlan`.
     """
@@ -158,6 +161,12 @@ def contraction_plan(kernel, split: Optional[int] = None) -> ContractionPlan:
         path.append((m ^ prev).bit_length() - 1)
         m = prev
     path.reverse()
+    if order is not None:
+        path = [int(a) for a in order]
+        if sorted(set(path)) != sorted(path) or not all(0 <= a < dim for a in path):
+            raise ValueError(f"order must list distinct axes of 0…{dim - 1}, got {order}")
+        end = sum(1 << a for a in path)
+        best_cost = total(end)
     seq = []
     ids, G = torch.zeros(R, dtype=torch.long, device=dev), 1
     for k in path:

@@ -25,7 +25,7 @@ from ..memory import stage
 from ..spec import spec_dfa
 from ..spec.cells import cell_status as spec_cell_status
 from ..spec.cells import cell_successors
-from ..synthesis import ValueIterationResult
+from ..synthesis import ValueIterationResult, dfa_acyclic
 from .backups import BackupPlan, plan_backup
 from .bounds import check_bounds_memory, bounds_bytes, imdp_bounds
 from .iteration import imdp_value_iteration
@@ -135,7 +135,8 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
     plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
-                       memory_budget=memory_budget)
+                       memory_budget=memory_budget,
+                       acyclic=dfa_acyclic(ab.successors, dfa.accepting, dfa.sink))
     chosen = plan.backup
     with stage("value_iteration", seconds, peaks, log,
                f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "

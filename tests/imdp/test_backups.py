@@ -138,7 +138,7 @@ def test_memory_plan_refuses_before_allocating():
         synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="sort",
                         memory_budget=10_000)
     p = plan_backup(k, 2, backup="auto", memory_budget=2**30)
-    assert p.backup in ("sort", "product") and p.bytes <= 2**30
+    assert p.backup in ("axis", "sort", "product") and p.bytes <= 2**30
 
 
 def test_product_memory_plan_counts_the_levels():

@@ -2,6 +2,7 @@
 Carlo), the best of both bounds, an initial state on a region's edge."""
 
 import numpy as np
+import pytest
 import torch
 
 from ssr_torch.imdp import imdp_value_iteration, synthesize_imdp
@@ -36,10 +37,11 @@ def monte_carlo(certified_for, plant, thetas, H=20, cells=12, loops=400, alpha=0
     return violations, cells * len(thetas)
 
 
-def test_monte_carlo_linear_controller():
+@pytest.mark.parametrize("backup", ["sort", "axis"])
+def test_monte_carlo_linear_controller(backup):
     case = linear_case(20)
     thetas = list(case[0].theta_set.vertices) + [np.zeros(2)]
-    violations, checks = monte_carlo(case, case[0], thetas)
+    violations, checks = monte_carlo(case, case[0], thetas, backup=backup)
     assert checks == 60 and violations == 0
 
 

@@ -138,3 +138,24 @@ def test_storm_catches_a_wrong_kernel(tmp_path):
     storm = storm_imdp_values(tmp_path / "imdp.drn")
     ours = wrong.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
     assert np.abs(storm[: len(ours)] - ours).max() > 1e-3
+
+
+@pytest.mark.parametrize("backup", ["axis", "sort"])
+def test_dfa_order_is_backward_induction(backup):
+    """DESIGN §12 on the interval MDP: ``G[<=3] safe`` on a 4-D case is solved by one backup
+    per counter state (4), with the values whole sweeps converge to (exactly: both are the
+    finite-horizon value)."""
+    from imdp_cases import bas_like_case
+
+    system, grid, f, regions, ipa = bas_like_case()
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup=backup,
+                        tol=1e-12, progress=False)
+    Qa = int((~torch.tensor(r.dfa.accepting)).sum()) - (r.dfa.sink is not None)
+    assert r.solution.iterations == Qa == 4 and r.solution.converged
+    s = imdp_value_iteration(r.kernel, r.successors, torch.tensor(r.dfa.accepting),
+                             initial=r.dfa.initial, sink=r.dfa.sink, tol=1e-12, max_iter=100,
+                             backup=backup, order="sweeps")
+    assert s.iterations == Qa + 1 and s.converged
+    assert torch.allclose(s.value, r.solution.value, atol=1e-15, rtol=0)
+    # the nested per-axis bound is much the tighter here (4-D: the joint polytope's slack)
+    assert float(r.solution.satisfaction.max()) > {"axis": 0.5, "sort": 0.2}[backup]
