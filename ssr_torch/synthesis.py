@@ -247,15 +247,17 @@ def dfa_components(active_successors: torch.Tensor) -> List[Tuple[torch.Tensor, 
              len(members[c]) > 1 or bool(adj[members[c][0], members[c][0]])) for c in order]
 
 
-def dfa_acyclic(successors: torch.Tensor, accepting, sink: Optional[int]) -> bool:
-    """Whether the DFA has no cycle among its active states (neither accepting nor the sink):
-    a specification of bounded operators only, solved by one backup per active state."""
+def dfa_acyclic(successors: torch.Tensor, accepting, sink: Optional[int]) -> Tuple[bool, int]:
+    """(whether the DFA has no cycle among its active states, neither accepting nor the sink —
+    a specification of bounded operators only, solved by one backup per active state —, the
+    states of its largest component)."""
     active = ~torch.as_tensor(accepting, device=successors.device).bool()
     if sink is not None:
         active[sink] = False
     idx = torch.nonzero(active).flatten()
     comps = dfa_components(successors[idx][:, idx])
-    return bool(comps) and not any(c for _, c in comps)
+    return bool(comps) and not any(c for _, c in comps), max((len(c) for c, _ in comps),
+                                                              default=0)
 
 
 def iterate_components(step_on, V, components, tol: float, max_iter: int, progress, callback,
@@ -368,7 +370,8 @@ def robust_value_iteration(
             connected components in reverse topological order, one backup for each without a
             cycle (bounded operators: backward induction, the exact finite-horizon value), the
             cyclic ones to ``tol``; ``sweeps``: every active DFA state in every sweep. A given
-            ``policy`` (the H-step evaluation) always uses sweeps.
+            ``policy`` (the H-step evaluation) uses sweeps unless the DFA has no cycle and
+            ``max_iter`` ≥ the active states (then the H-step value is the value).
     """
     if order not in ("dfa", "sweeps"):
         raise ValueError(f"order must be dfa or sweeps, got {order!r}")
@@ -462,9 +465,13 @@ def robust_value_iteration(
         out[:, states] = backup(v, False, states)[0]
         return out
 
-    # DESIGN §12: the DFA's components in order where that helps; a fixed policy's H-step
-    # evaluation keeps whole sweeps
-    comps = dfa_components(active_succ) if order == "dfa" and fixed_pol is None else []
+    # DESIGN §12: the DFA's components in order where that helps. A fixed policy's H-step
+    # value takes them too where the DFA has no cycle and H ≥ Qa (every run is absorbed
+    # within Qa steps, so the H-step value is the value); otherwise whole sweeps
+    comps = dfa_components(active_succ) if order == "dfa" else []
+    if fixed_pol is not None and not (comps and not any(c for _, c in comps)
+                                      and max_iter >= Qa):
+        comps = []
     if len(comps) > 1 or (len(comps) == 1 and not comps[0][1]):
         V, it, converged, stopped_by = iterate_components(on_states, V, comps, tol, max_iter,
                                                           progress, callback, residuals,

@@ -362,3 +362,25 @@ def test_dfa_order_on_a_cyclic_part_stays_below_the_fixed_point():
     assert torch.allclose(a.value, b.value, atol=1e-9, rtol=0)
     with pytest.raises(ValueError, match="order"):
         robust_value_iteration(k, succ, acc, torch.tensor(0.01), order="gauss", **kw)
+
+
+def test_policy_evaluation_on_a_bounded_spec_takes_the_components():
+    """A fixed policy's H-step value with H ≥ the active DFA states on an acyclic DFA: the
+    components give the whole-sweeps value (every run is absorbed within Qa steps); with
+    H < Qa the sweeps are kept (the H-step value is lower)."""
+    k, dfa, succ = small_problem("exact", formula="!p2 U[<=6] p1")
+    acc = torch.tensor(dfa.accepting)
+    kw = dict(sink=dfa.sink, tol=0.0)
+    syn = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=100, **kw)
+    Qa = syn.iterations
+    for H in (Qa, Qa + 5):
+        a = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=H,
+                                   policy=syn.policy, **kw)
+        b = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=H,
+                                   policy=syn.policy, order="sweeps", **kw)
+        assert a.iterations == Qa and b.iterations == H
+        assert torch.allclose(a.value, b.value, atol=1e-14, rtol=0)
+        assert torch.allclose(a.value, syn.value, atol=1e-14, rtol=0)
+    short = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=Qa - 2,
+                                   policy=syn.policy, **kw)
+    assert short.iterations == Qa - 2 and float((syn.value - short.value).max()) > 0.05

@@ -217,7 +217,7 @@ def _tensor_bytes(obj) -> int:
 
 def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "auto",
                 levels: int = 16, memory_budget: Optional[int] = None,
-                acyclic: bool = False) -> BackupPlan:
+                acyclic: bool = False, block_states: Optional[int] = None) -> BackupPlan:
     """Choose the backup and size its blocks to ``memory_budget`` bytes (None: 3/4 of the
     available memory), or refuse before allocating anything with the estimate.
 
@@ -233,6 +233,8 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     Cost (per sweep): sort ∝ Qa·U·N·S (gathers, a sort, cumulative sums), dual and product
     ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector), axis ∝ Qa·(window values per
     vector of its steps).
+    ``block_states``: the most DFA states an axis backup holds at once (the largest DFA
+    component when they are solved in order, DESIGN §12; None: all).
     ``auto`` (dual only when asked for): ``axis`` where the DFA has no cycle (``acyclic``:
     bounded operators, solved by one backup per DFA state, DESIGN §12) and those backups take
     at most :data:`AXIS_SECONDS` by the model; else the cheaper of sort and product. (On
@@ -281,11 +283,12 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     # axis: every axis an exact step (its own plan); per DFA state the step's outputs and
     # input, and blocks of gathered windows of at most STEP_BLOCK / 4 elements
     per_state["axis"] = max(e * (2 * N + 4 * ap.groups) + 3 * ap.bytes_per_column for ap in aps)
-    states["axis"] = Qa if room is None else int(min(Qa, room // max(1, per_state["axis"])))
+    Qb = Qa if block_states is None else max(1, min(Qa, int(block_states)))
+    states["axis"] = Qb if room is None else int(min(Qb, room // max(1, per_state["axis"])))
     secs["axis"] = (AXIS_COST * Qa * sum(kernel.axis_cost(ap) for ap in aps)
                     if states["axis"] >= 1 else math.inf)
     if backup == "auto":
-        if acyclic and secs["axis"] * Qa <= AXIS_SECONDS:  # a few backups: the tightest
+        if acyclic and secs["axis"] <= AXIS_SECONDS:  # Qa backups of one state: the tightest
             backup = "axis"
         else:
             backup = "sort" if sort_s <= secs["product"] else "product"

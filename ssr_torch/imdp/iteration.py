@@ -99,8 +99,10 @@ def imdp_value_iteration(
         order: ``dfa`` (DESIGN §12, :func:`~ssr_torch.synthesis.iterate_components`): the
             DFA's strongly connected components in reverse topological order, one backup for
             each without a cycle (bounded operators: backward induction, exact), the cyclic
-            ones to ``tol``; ``sweeps``: every active DFA state in every sweep. A given
-            ``policy`` and the ``product`` backup (its level phases) always use sweeps.
+            ones to ``tol``; ``sweeps``: every active DFA state in every sweep. The
+            ``product`` backup (its level phases) always uses sweeps, and so does a given
+            ``policy`` unless the DFA has no cycle and ``max_iter`` ≥ the active states
+            (then every run is absorbed within them and the H-step value is the value).
     Returns:
         a :class:`ValueIterationResult` with B = 1 (value [1, Q, N], policy, satisfaction
         [1, N], ...), ``memory`` None.
@@ -123,10 +125,13 @@ def imdp_value_iteration(
         active[sink] = False
     act_idx = torch.nonzero(active).flatten()
     Qa = len(act_idx)
-    comps = (dfa_components(successors.to(dev)[act_idx][:, act_idx])
-             if order == "dfa" and policy is None else [])
+    comps = dfa_components(successors[act_idx][:, act_idx]) if order == "dfa" else []
+    acyclic = bool(comps) and not any(c for _, c in comps)
+    if policy is not None and not (acyclic and max_iter >= Qa):
+        comps = []  # a fixed policy's H-step value: whole sweeps (below)
     bplan = plan_backup(kernel, Qa, backup=backup, levels=levels, memory_budget=memory_budget,
-                        acyclic=bool(comps) and not any(c for _, c in comps))
+                        acyclic=acyclic,
+                        block_states=max((len(c) for c, _ in comps), default=None))
     backup = bplan.backup
     margin = kernel.margin(backup)
     vt = torch.zeros(1, Q, N, dtype=dt, device=dev)
@@ -156,8 +161,8 @@ def imdp_value_iteration(
         else:
             E = sort_backup(kernel, Wv, cells_per_block)
         if fixed_pol is not None:
-            best = E.gather(1, fixed_pol[:, None].clamp(min=0))[:, 0]
             arg = fixed_pol if states is None else fixed_pol[states]
+            best = E.gather(1, arg[:, None].clamp(min=0))[:, 0]
         else:
             best, arg = E.max(dim=1)
         return (best - margin).clamp_(0.0, 1.0)[None], arg[None]
@@ -189,7 +194,9 @@ def imdp_value_iteration(
     deadline = deadline_of(time_budget)
     used_levels = None
     # DESIGN §12: the DFA's components in order where that helps (the counters of bounded
-    # operators: backward induction); a fixed policy's H-step evaluation keeps whole sweeps
+    # operators: backward induction). A fixed policy's H-step value takes them too where the
+    # DFA has no cycle and H ≥ Qa: every run is then absorbed within Qa steps, so the H-step
+    # value is the value, which one backup per state computes; otherwise whole sweeps.
     comps = comps if backup != "product" else []
     if len(comps) > 1 or (len(comps) == 1 and not comps[0][1]):
         V, it, converged, stopped_by = iterate_components(on_states, V, comps, tol, max_iter,

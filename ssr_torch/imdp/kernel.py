@@ -328,27 +328,35 @@ class IntervalKernel:
                               lambda v: self._robust_block(v, plan, levels))
 
     def axis_plan(self) -> ContractionPlan:
-        """The plan of :meth:`axis_columns`: every axis a step (no window-box gather), in
-        :func:`contraction_plan`'s cheapest order (computed once, cached)."""
+        """The first plan of :meth:`axis_plans`: every axis a step (no window-box gather), in
+        the order of :meth:`plan` (its box's axes last), so that the axis bound is at least
+        the ``product`` one (each of its steps is a lower bound of the same exact 1-D minimum,
+        and nesting the box's axes is tighter than their joint polytope). Cached."""
         key = ("axis_plan",)
         if key not in self._cache:
-            self._cache[key] = contraction_plan(self, self.grid.dim)
+            p = self.plan()
+            order = [st.axis for st in p.steps] + list(p.box.axes if p.box is not None else ())
+            self._cache[key] = contraction_plan(self, self.grid.dim, order=order, gemm=False)
         return self._cache[key]
 
     def axis_plans(self) -> tuple:
-        """The orders the ``axis`` backup takes the larger bound of: :meth:`axis_plan`, and its
-        reverse where that costs at most as much again (:meth:`axis_cost`; in 2-D always:
-        on the linear case 20², the orders' means are 0.851 and 0.873, their maximum is higher
-        still). Nested bounds of different orders are different sound relaxations."""
+        """The orders the ``axis`` backup takes the larger bound of, per row: :meth:`axis_plan`,
+        and a second where it costs at most twice as much (:meth:`axis_cost`): the order of
+        fewest window values (:func:`contraction_plan` without GEMM steps) if that differs,
+        else the reverse (in 2-D, linear case 20²: means 0.851 and 0.873 for the two orders).
+        Nested bounds of different orders are different sound relaxations."""
         key = ("axis_plans",)
         if key not in self._cache:
             first = self.axis_plan()
             plans = [first]
             if self.grid.dim >= 2:
-                rev = contraction_plan(self, self.grid.dim,
-                                       order=[st.axis for st in reversed(first.steps)])
-                if self.axis_cost(rev) <= 2 * self.axis_cost(first):
-                    plans.append(rev)
+                mine = [st.axis for st in first.steps]
+                other = contraction_plan(self, self.grid.dim, gemm=False)
+                if [st.axis for st in other.steps] == mine:
+                    other = contraction_plan(self, self.grid.dim, gemm=False,
+                                             order=mine[::-1])
+                if self.axis_cost(other) <= 2 * self.axis_cost(first):
+                    plans.append(other)
             self._cache[key] = tuple(plans)
         return self._cache[key]
 

@@ -87,7 +87,7 @@ class ContractionPlan:
 
 
 def contraction_plan(kernel, split: Optional[int] = None,
-                     order: Optional[Sequence[int]] = None) -> ContractionPlan:
+                     order: Optional[Sequence[int]] = None, gemm: bool = True) -> ContractionPlan:
     """The contraction order of :meth:`~ssr_torch.imdp.kernel.IntervalKernel.contract_columns`.
 
     A step contracting axis k costs P·G'·W_k multiply-adds per value vector (P the cells of
@@ -106,6 +106,8 @@ def contraction_plan(kernel, split: Optional[int] = None,
         split: force this many axis steps (0…d) instead of the cheapest (for tests).
         order: contract these axes by steps in this order (the rest by the box gather)
             instead of the cheapest sequence.
+        gemm: whether a step may be one GEMM (False: every step costs its window gathers,
+            P·G'·W_k — the axis backup's O-maximisations, which have no GEMM form).
     Returns:
         the :class:`ContractionPlan`.
     """
@@ -141,8 +143,9 @@ def contraction_plan(kernel, split: Optional[int] = None,
         for k in left:
             P = math.prod(cells[a] for a in left if a != k)
             nxt = mask | 1 << k
-            c = best[mask][0] + _step_cost(P, count[nxt], Wd[k], kernel.lower[k].shape[0],
-                                           count[mask], cells[k])
+            c = best[mask][0] + (
+                _step_cost(P, count[nxt], Wd[k], kernel.lower[k].shape[0], count[mask],
+                           cells[k]) if gemm else P * count[nxt] * Wd[k])
             if nxt not in best or c < best[nxt][0]:
                 best[nxt] = (c, mask)
 

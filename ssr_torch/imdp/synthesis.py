@@ -134,9 +134,10 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     seconds, peaks = dict(ab.seconds), dict(ab.peaks)
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
+    acyclic, largest = dfa_acyclic(ab.successors, dfa.accepting, dfa.sink)
     plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
-                       memory_budget=memory_budget,
-                       acyclic=dfa_acyclic(ab.successors, dfa.accepting, dfa.sink))
+                       memory_budget=memory_budget, acyclic=acyclic,
+                       block_states=largest or None)
     chosen = plan.backup
     with stage("value_iteration", seconds, peaks, log,
                f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "

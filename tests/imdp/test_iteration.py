@@ -159,3 +159,21 @@ def test_dfa_order_is_backward_induction(backup):
     assert torch.allclose(s.value, r.solution.value, atol=1e-15, rtol=0)
     # the nested per-axis bound is much the tighter here (4-D: the joint polytope's slack)
     assert float(r.solution.satisfaction.max()) > {"axis": 0.5, "sort": 0.2}[backup]
+
+
+def test_policy_evaluation_on_a_bounded_spec_takes_the_components():
+    """The H-step value of the returned policy (H ≥ the active DFA states, acyclic DFA) by
+    components equals the whole-sweeps one and the certificate."""
+    from imdp_cases import bas_like_case
+
+    system, grid, f, regions, ipa = bas_like_case()
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="axis",
+                        tol=1e-12, progress=False)
+    args = (r.kernel, r.successors, torch.tensor(r.dfa.accepting))
+    kw = dict(initial=r.dfa.initial, sink=r.dfa.sink, tol=0.0, max_iter=6, backup="axis",
+              policy=r.solution.policy)
+    a = imdp_value_iteration(*args, **kw)
+    b = imdp_value_iteration(*args, order="sweeps", **kw)
+    assert a.iterations == 4 and b.iterations == 6
+    assert torch.allclose(a.value, b.value, atol=1e-15, rtol=0)
+    assert torch.allclose(a.satisfaction, r.solution.satisfaction, atol=1e-15, rtol=0)
