@@ -329,14 +329,19 @@ class IntervalKernel:
 
     def axis_plan(self) -> ContractionPlan:
         """The first plan of :meth:`axis_plans`: every axis a step (no window-box gather), in
-        the order of :meth:`plan` (its box's axes last), so that the axis bound is at least
-        the ``product`` one (each of its steps is a lower bound of the same exact 1-D minimum,
-        and nesting the box's axes is tighter than their joint polytope). Cached."""
+        the order of :meth:`plan`'s steps, its box's axes last (a plan that is all box: the
+        order of fewest window values), so that the axis bound is at least the ``product``
+        one (each of its steps is a lower bound of the same exact 1-D minimum, and any
+        nesting of the box's axes lies inside their joint polytope). Cached."""
         key = ("axis_plan",)
         if key not in self._cache:
             p = self.plan()
-            order = [st.axis for st in p.steps] + list(p.box.axes if p.box is not None else ())
-            self._cache[key] = contraction_plan(self, self.grid.dim, order=order, gemm=False)
+            if p.steps:
+                order = [st.axis for st in p.steps] + list(p.box.axes if p.box else ())
+                self._cache[key] = contraction_plan(self, self.grid.dim, order=order,
+                                                    gemm=False)
+            else:  # all axes in one box: any nesting of them is inside its joint polytope
+                self._cache[key] = contraction_plan(self, self.grid.dim, gemm=False)
         return self._cache[key]
 
     def axis_plans(self) -> tuple:

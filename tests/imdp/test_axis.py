@@ -47,13 +47,16 @@ def nested_lp(kernel, values, r, order):
     return float(V)
 
 
-CASES = [("lin6", linear_case(6), 0.0), ("chain3", chain3_case(4), 0.0),
-         ("coupled3", coupled3_case(3), 0.0), ("bas4", bas_like_case(), 0.0),
+CASES = [("lin6", linear_case(6), 0.0),
+         pytest.param("chain3", chain3_case(4), 0.0, marks=pytest.mark.slow),
+         ("coupled3", coupled3_case(3), 0.0),
+         pytest.param("bas4", bas_like_case(), 0.0, marks=pytest.mark.slow),
          ("lin8-quantised", linear_case(8), 0.5)]
 
 
 @pytest.mark.parametrize("small", [0, 64], ids=["sorted", "pairwise"])
-@pytest.mark.parametrize("name, case, quantum", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("name, case, quantum", CASES,
+                         ids=["lin6", "chain3", "coupled3", "bas4", "lin8-quantised"])
 def test_axis_columns_equal_nested_linear_programs(name, case, quantum, small, monkeypatch):
     """Both 1-D O-maximisations (a sort of each window; pairwise comparisons for short ones)
     against linear programs."""
