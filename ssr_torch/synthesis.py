@@ -266,26 +266,39 @@ def iterate_components(step_on, V, components, tol: float, max_iter: int, progre
     ``step_on(V, states)`` backs up only ``states`` (the values of the others fixed); a
     component without a cycle takes one backup (every state it leads to is final, so that
     backup is its exact value: backward induction over the counters of bounded operators),
-    a cyclic one is iterated to ``tol``. The sweeps of all components share ``max_iter``, the
-    callback, the deadline and the signals. Iterates stay sound lower bounds: each backup
-    reads values that are lower bounds of their fixed point, and the backups are monotone.
+    a cyclic one is iterated to ``tol``. Iterates stay sound lower bounds: each backup reads
+    values that are lower bounds of their fixed point, and the backups are monotone.
+
+    The components share ``max_iter`` (each cyclic one leaves a sweep for every component
+    after it, so that a cyclic part that does not converge does not leave the states before
+    it at 0), the callback and the signals. Past ``deadline`` a cyclic component stops and the
+    components after it take one backup each (``stopped_by`` time_budget). A signal or a
+    callback stops at once.
 
     Returns:
         (V, sweeps, converged, stopped_by) as :func:`iterate`; ``converged`` when every cyclic
         component converged and every component was reached.
     """
     it, converged, stopped_by = 0, True, None
-    for i, (states, cyclic) in enumerate(components):
-        if it >= max_iter:
-            return V, it, False, stopped_by
-        V, more, conv, stopped_by = iterate(lambda v, s=states: step_on(v, s), V, True,
-                                            tol if cyclic else math.inf,
-                                            max_iter - it if cyclic else 1, progress,
-                                            callback, residuals, deadline)
-        it += more
-        converged = converged and conv
-        if stopped_by is not None:  # converged only if this was the last component, done
-            return V, it, converged and i == len(components) - 1, stopped_by
+    last = len(components) - 1
+    with stop_on_signals() as stop:
+        for i, (states, cyclic) in enumerate(components):
+            budget = max_iter - it - (last - i)
+            if budget < 1:
+                return V, it, False, stopped_by
+            late = stopped_by == "time_budget"
+            V, more, conv, why = iterate(lambda v, s=states: step_on(v, s), V, True,
+                                         tol if cyclic and not late else math.inf,
+                                         budget if cyclic and not late else 1, progress,
+                                         callback, residuals, None if late else deadline)
+            it += more
+            if stop["set"]:  # also one that came during a one-backup component
+                return V, it, False, "signal"
+            if why == "callback":  # converged only if this was the last component, done
+                return V, it, converged and conv and i == last, why
+            if why == "time_budget":
+                stopped_by, converged = why, False
+            converged = converged and (conv or not cyclic) and not late
     return V, it, converged, stopped_by
 
 

@@ -384,3 +384,42 @@ def test_policy_evaluation_on_a_bounded_spec_takes_the_components():
     short = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=Qa - 2,
                                    policy=syn.policy, **kw)
     assert short.iterations == Qa - 2 and float((syn.value - short.value).max()) > 0.05
+
+
+def test_a_signal_during_a_one_backup_component_stops_the_iteration():
+    """Review D1: SIGINT at the first backup of a counter (one-backup components) stops there
+    (stopped_by signal) instead of being swallowed by the component's convergence."""
+    import os
+    import signal
+
+    k, dfa, succ = small_problem("exact", formula="!p2 U[<=6] p1")
+    acc = torch.tensor(dfa.accepting)
+
+    def interrupt(l, res):
+        if l == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    res = robust_value_iteration(k, succ, acc, torch.tensor(0.01), sink=dfa.sink, tol=1e-300,
+                                 max_iter=1000, callback=interrupt)
+    assert res.interrupted and res.stopped_by == "signal" and not res.converged
+    assert res.iterations == 1
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_a_cyclic_component_out_of_sweeps_leaves_one_for_each_component_before_it():
+    """Review D2: with too few sweeps for the cyclic part, the components solved after it
+    (the initial state's among them) still get a backup, so the bound at x0 is not 0; it
+    stays below the converged one."""
+    k, dfa, succ = small_problem("exact", formula="F[<=2] p1 | (!p2 U p1)")
+    acc = torch.tensor(dfa.accepting)
+    kw = dict(sink=dfa.sink, tol=1e-300)
+    short = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=12, **kw)
+    full = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=5000,
+                                  **dict(kw, tol=1e-12))
+    assert short.iterations == 12 and not short.converged
+    assert float(short.satisfaction.max()) > 0.3
+    assert (short.value <= full.value + 1e-15).all()
+    budget = robust_value_iteration(k, succ, acc, torch.tensor(0.01), max_iter=5000,
+                                    time_budget=1e-9, **kw)
+    assert budget.stopped_by == "time_budget" and not budget.converged
+    assert (budget.value <= full.value + 1e-15).all()
