@@ -369,7 +369,8 @@ def robust_value_iteration(
         initial: the DFA's initial state q0.
         sink: the rejecting trap state, if any (its value stays 0 and it is not iterated).
         tol, max_iter: stop when max |V_{l+1} − V_l| < tol or after max_iter sweeps
-            (``tol=0`` runs exactly ``max_iter`` sweeps: the max_iter-step bound V_H).
+            (``tol=0`` runs exactly ``max_iter`` sweeps; with ``order="sweeps"``, or a given
+            ``policy``, that is the max_iter-step bound V_H).
         memory_budget: bytes the iteration may use (None: no limit, all inputs at once).
         progress: show a progress bar (default: when stderr is a terminal).
         callback: called as ``callback(l, residual)`` after every sweep; returning True stops

@@ -107,8 +107,8 @@ def lp_backup_iteration(kernel, succ, dfa, sweeps):
                                           (lambda: coupled3_case(4), 2)],
                          ids=["chain3", "coupled3"])
 def test_3d_backups_against_lp_iteration(make, sweeps):
-    """n = 3: the sort iteration equals an LP-per-row iteration (brute force); the dual one
-    stays below it and is close with many levels."""
+    """n = 3: the sort iteration equals an LP-per-row iteration (brute force; whole sweeps,
+    like it); the dual one stays below it and is close with many levels."""
     system, grid, _, regions, ipa = make()
     dfa = spec_dfa("G[<=2] safe", regions)
     active = [q for q in range(dfa.n_states) if not dfa.accepting[q] and q != dfa.sink]
@@ -118,12 +118,13 @@ def test_3d_backups_against_lp_iteration(make, sweeps):
     acc = torch.tensor(dfa.accepting)
     want = lp_backup_iteration(k, succ, dfa, sweeps)
     sort = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
-                                max_iter=sweeps, backup="sort").value[0].numpy()
+                                max_iter=sweeps, backup="sort", order="sweeps").value[0].numpy()
     assert want[active].max() > 0.1  # not trivial
     assert np.abs(sort - want).max() < 1e-6  # HiGHS' feasibility tolerance is 1e-7
     for K, close in ((4, None), (2000, 2e-3)):
         dual = imdp_value_iteration(k, succ, acc, initial=dfa.initial, sink=dfa.sink, tol=0,
-                                    max_iter=sweeps, backup="dual", levels=K).value[0].numpy()
+                                    max_iter=sweeps, backup="dual", levels=K,
+                                    order="sweeps").value[0].numpy()
         assert (dual <= sort + 1e-12).all()
         if close:
             assert np.abs(dual - sort).max() < close
