@@ -31,7 +31,8 @@ from .interrupts import stop_on_signals
 from .kernels import Kernel
 
 __all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration",
-           "round_up", "worst_successor", "iterate", "dfa_components", "dfa_acyclic", "iterate_components"]
+           "round_up", "worst_successor", "iterate", "dfa_components", "dfa_acyclic",
+           "iterate_components"]
 
 
 @dataclass(frozen=True)
