@@ -32,7 +32,7 @@ from .kernels import Kernel
 
 __all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration",
            "round_up", "worst_successor", "iterate", "dfa_components", "dfa_acyclic",
-           "iterate_components"]
+           "solving_order", "iterate_components"]
 
 
 @dataclass(frozen=True)
@@ -261,6 +261,32 @@ def dfa_acyclic(successors: torch.Tensor, accepting, sink: Optional[int]) -> Tup
                                                               default=0)
 
 
+def solving_order(active_successors: torch.Tensor, order: str, *, evaluating: bool,
+                  max_iter: int) -> Tuple[List[Tuple[torch.Tensor, bool]], bool]:
+    """How a value iteration goes through the DFA (DESIGN §12), shared by both certificates.
+
+    Args:
+        active_successors: [Qa, Qa, N] bool, as :func:`dfa_components`.
+        order: ``dfa`` (components in reverse topological order) or ``sweeps``.
+        evaluating: a fixed policy's value is asked for (``max_iter`` = H steps).
+    Returns:
+        (the components for :func:`iterate_components`, or [] where the iteration is whole
+        sweeps; whether the DFA has no cycle). Whole sweeps: ``order="sweeps"``, a single
+        cyclic component (the same thing), and a fixed policy's H-step value unless the DFA
+        has no cycle and H ≥ Qa (then every run is absorbed within Qa steps, so the H-step
+        value is the value, which one backup per state computes).
+    """
+    if order not in ("dfa", "sweeps"):
+        raise ValueError(f"order must be dfa or sweeps, got {order!r}")
+    comps = dfa_components(active_successors) if order == "dfa" else []
+    acyclic = bool(comps) and not any(c for _, c in comps)
+    if evaluating and not (acyclic and max_iter >= active_successors.shape[0]):
+        comps = []
+    if len(comps) == 1 and comps[0][1]:
+        comps = []
+    return comps, acyclic
+
+
 def iterate_components(step_on, V, components, tol: float, max_iter: int, progress, callback,
                        residuals: list, deadline: Optional[float] = None):
     """:func:`iterate` component by component of the DFA (:func:`dfa_components`, DESIGN §12):
@@ -388,8 +414,6 @@ def robust_value_iteration(
             ``policy`` (the H-step evaluation) uses sweeps unless the DFA has no cycle and
             ``max_iter`` ≥ the active states (then the H-step value is the value).
     """
-    if order not in ("dfa", "sweeps"):
-        raise ValueError(f"order must be dfa or sweeps, got {order!r}")
     dev, dt = kernel.device, kernel.dtype
     Q, N, U = successors.shape[0], kernel.n_cells, kernel.n_inputs
     successors = successors.to(dev)
@@ -480,14 +504,9 @@ def robust_value_iteration(
         out[:, states] = backup(v, False, states)[0]
         return out
 
-    # DESIGN §12: the DFA's components in order where that helps. A fixed policy's H-step
-    # value takes them too where the DFA has no cycle and H ≥ Qa (every run is absorbed
-    # within Qa steps, so the H-step value is the value); otherwise whole sweeps
-    comps = dfa_components(active_succ) if order == "dfa" else []
-    if fixed_pol is not None and not (comps and not any(c for _, c in comps)
-                                      and max_iter >= Qa):
-        comps = []
-    if len(comps) > 1 or (len(comps) == 1 and not comps[0][1]):
+    comps, _ = solving_order(active_succ, order, evaluating=fixed_pol is not None,
+                             max_iter=max_iter)
+    if comps:
         V, it, converged, stopped_by = iterate_components(on_states, V, comps, tol, max_iter,
                                                           progress, callback, residuals,
                                                           deadline_of(time_budget))

@@ -170,8 +170,9 @@ def saved_certificate(cfg, result: dict, run_dir: Path):
     return method.restore(problem_from_config(cfg), run_dir, result)
 
 
-#: fields a saved run's config may hold under their earlier place: old key → new key
-MOVED = {"solver.threads": "run.threads", "solver.limits": "run.limits"}
+#: fields a saved run's config may hold under their earlier place (their new keys:
+#: :data:`ssr_torch.app.config.RENAMED`)
+MOVED = ("solver.threads", "solver.limits")
 
 
 def upgrade_saved_config(cfg) -> None:
@@ -180,7 +181,9 @@ def upgrade_saved_config(cfg) -> None:
     has them now, so that its options classes take the config."""
     from omegaconf import OmegaConf
 
-    for old, new in MOVED.items():
+    from .config import RENAMED
+
+    for old, new in ((k, RENAMED[k]) for k in MOVED):
         section, _, key = old.partition(".")
         node = cfg.get(section)
         if node is None or key not in node:

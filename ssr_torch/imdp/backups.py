@@ -125,35 +125,36 @@ def product_backup(kernel: IntervalKernel, Wv: torch.Tensor, levels: int,
                    states_per_block: int) -> torch.Tensor:
     """[Qa, U, N] the product-set bound of :meth:`IntervalKernel.robust_columns` with ``levels``
     for the values Wv [Qa, N], DFA states in blocks of ``states_per_block``."""
-    Qa, U, N = Wv.shape[0], kernel.n_inputs, kernel.n_cells
-    ids = kernel.tuple_ids
-    E = Wv.new_empty(Qa, U * N)
-    for q0 in range(0, Qa, states_per_block):
-        q1 = min(Qa, q0 + states_per_block)
-        out = kernel.robust_columns(Wv[q0:q1].T.contiguous(), levels=levels)
-        for j in range(q1 - q0):  # rows in order (1-D gathers are the fast ones)
-            torch.index_select(out[:, j].contiguous(), 0, ids, out=E[q0 + j])
-    return E.reshape(Qa, U, N)
+    return _rows_by_states(kernel, Wv, states_per_block, lambda X: [
+        (kernel.robust_columns(X, levels=levels), kernel.tuple_ids)])
 
 
 def axis_backup(kernel: IntervalKernel, Wv: torch.Tensor, states_per_block: int) -> torch.Tensor:
     """[Qa, U, N] the exact nested per-axis bound of :meth:`IntervalKernel.axis_columns` for
     the values Wv [Qa, N], the larger over :meth:`IntervalKernel.axis_plans`' axis orders,
     DFA states in blocks of ``states_per_block``."""
+    return _rows_by_states(kernel, Wv, states_per_block, lambda X: (
+        (kernel.axis_columns(X, plan=plan), plan.ids) for plan in kernel.axis_plans()))
+
+
+def _rows_by_states(kernel: IntervalKernel, Wv: torch.Tensor, states_per_block: int,
+                    bounds) -> torch.Tensor:
+    """[Qa, U, N] per row the largest of the per-tuple bounds that ``bounds(X)`` yields, each
+    (out [G, qs], ids [U·N]: each row's column), for the value columns X [N, qs] of a block of
+    DFA states (computed one after the other)."""
     Qa, U, N = Wv.shape[0], kernel.n_inputs, kernel.n_cells
     E = Wv.new_empty(Qa, U * N)
     row = Wv.new_empty(U * N)
     for q0 in range(0, Qa, states_per_block):
         q1 = min(Qa, q0 + states_per_block)
-        X = Wv[q0:q1].T.contiguous()
-        for i, plan in enumerate(kernel.axis_plans()):  # the larger of the orders' bounds
-            out = kernel.axis_columns(X, plan=plan)
-            for j in range(q1 - q0):
+        for i, (out, ids) in enumerate(bounds(Wv[q0:q1].T.contiguous())):
+            for j in range(q1 - q0):  # rows in order (1-D gathers are the fast ones)
+                col = out[:, j].contiguous()
                 if i == 0:
-                    torch.index_select(out[:, j].contiguous(), 0, plan.ids, out=E[q0 + j])
-                else:
-                    torch.index_select(out[:, j].contiguous(), 0, plan.ids, out=row)
-                    torch.maximum(E[q0 + j], row, out=E[q0 + j])
+                    torch.index_select(col, 0, ids, out=E[q0 + j])
+                else:  # another sound bound of the same rows: keep the larger
+                    torch.maximum(E[q0 + j], torch.index_select(col, 0, ids, out=row),
+                                  out=E[q0 + j])
     return E.reshape(Qa, U, N)
 
 

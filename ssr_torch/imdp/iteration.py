@@ -15,8 +15,8 @@ from typing import Callable, List, Optional
 import torch
 
 from ..errors import InputError
-from ..synthesis import (ValueIterationResult, deadline_of, dfa_components, iterate,
-                         iterate_components, worst_successor)
+from ..synthesis import (ValueIterationResult, deadline_of, iterate, iterate_components,
+                         solving_order, worst_successor)
 from .backups import (BACKUPS, SORT_BLOCK, axis_backup, dual_backup, outside_upper_per_tuple,
                       plan_backup, product_backup, sort_backup)
 from .kernel import IntervalKernel
@@ -115,8 +115,6 @@ def imdp_value_iteration(
                          f"must be one of {', '.join(BACKUPS)}, got {backup!r}")
     if levels < 1:
         raise InputError("certificate.levels", f"must be ≥ 1, got {levels}")
-    if order not in ("dfa", "sweeps"):
-        raise ValueError(f"order must be dfa or sweeps, got {order!r}")
     successors = successors.to(dev)
     Q = successors.shape[0]
     accepting = torch.as_tensor(accepting, device=dev).bool()
@@ -125,10 +123,8 @@ def imdp_value_iteration(
         active[sink] = False
     act_idx = torch.nonzero(active).flatten()
     Qa = len(act_idx)
-    comps = dfa_components(successors[act_idx][:, act_idx]) if order == "dfa" else []
-    acyclic = bool(comps) and not any(c for _, c in comps)
-    if policy is not None and not (acyclic and max_iter >= Qa):
-        comps = []  # a fixed policy's H-step value: whole sweeps (below)
+    comps, acyclic = solving_order(successors[act_idx][:, act_idx], order,
+                                   evaluating=policy is not None, max_iter=max_iter)
     bplan = plan_backup(kernel, Qa, backup=backup, levels=levels, memory_budget=memory_budget,
                         acyclic=acyclic,
                         block_states=max((len(c) for c, _ in comps), default=None))
@@ -193,12 +189,9 @@ def imdp_value_iteration(
     start = time.perf_counter()
     deadline = deadline_of(time_budget)
     used_levels = None
-    # DESIGN §12: the DFA's components in order where that helps (the counters of bounded
-    # operators: backward induction). A fixed policy's H-step value takes them too where the
-    # DFA has no cycle and H ≥ Qa: every run is then absorbed within Qa steps, so the H-step
-    # value is the value, which one backup per state computes; otherwise whole sweeps.
-    comps = comps if backup != "product" else []
-    if len(comps) > 1 or (len(comps) == 1 and not comps[0][1]):
+    # DESIGN §12 (:func:`~ssr_torch.synthesis.solving_order`); the product backup's level
+    # phases need whole sweeps
+    if comps and backup != "product":
         V, it, converged, stopped_by = iterate_components(on_states, V, comps, tol, max_iter,
                                                           progress, callback, residuals,
                                                           deadline)
