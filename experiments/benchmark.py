@@ -260,7 +260,8 @@ def imdp_worker(cfg: dict) -> dict:
                                    max_iter=int(solver.max_iter),
                                    backup=conf.certificate.backup,
                                    levels=int(conf.certificate.levels), progress=False,
-                                   initial_successors=first)
+                                   initial_successors=first,
+                                   extrapolate=bool(cfg.get("extrapolate", True)))
         imdp_t.append(time.perf_counter() - t)
     s_ssr, s_imdp = statistics.median(ssr_t), statistics.median(imdp_t)
     backup = plan_backup(kernel, dfa.n_active, backup=conf.certificate.backup,
@@ -270,6 +271,7 @@ def imdp_worker(cfg: dict) -> dict:
                 ssr_build_s=ssr_build, ssr_iteration_s=ssr_t, ssr_sweeps=ssr.solution.iterations,
                 ssr_s_mean=float(ssr.solution.satisfaction[0].double().mean()),
                 imdp_build_s=imdp_build, imdp_iteration_s=imdp_t, imdp_sweeps=res.iterations,
+                imdp_jumps=res.jumps,
                 imdp_converged=res.converged,
                 imdp_s_mean=float(res.satisfaction[0].double().mean()),
                 ssr_sweep_s=s_ssr / max(1, ssr.solution.iterations),
@@ -284,23 +286,24 @@ def imdp_worker(cfg: dict) -> dict:
 def imdp_table(args) -> list:
     """The --imdp rows: one process per (grid, backup), the SSR and IMDP iterations in it."""
     rows = []
-    runs = [(m, K) for m in args.imdp_methods
-            for K in (args.imdp_levels if m == "dual" else [args.imdp_levels[0]])]
-    print(f"{'grid':>6} {'backup':>8} {'SSR iter s':>10} {'sweeps':>6} {'IMDP iter s':>11} "
+    runs = [(m, K, e) for m in args.imdp_methods
+            for K in (args.imdp_levels if m == "dual" else [args.imdp_levels[0]])
+            for e in ([True, False] if args.imdp_plain else [True])]
+    print(f"{'grid':>6} {'backup':>13} {'SSR iter s':>10} {'sweeps':>6} {'IMDP iter s':>11} "
           f"{'sweeps':>6} {'ratio':>6} {'per sweep':>9} {'S SSR':>6} {'S IMDP':>6}  load")
     for n in args.imdp_cells:
-        for method, levels in runs:
+        for method, levels, jumps in runs:
             cfg = dict(n=n, method=method, levels=levels, repeats=args.imdp_repeats,
-                       threads=args.imdp_threads)
-            name = f"dual{levels}" if method == "dual" else method
+                       threads=args.imdp_threads, extrapolate=jumps)
+            name = (f"dual{levels}" if method == "dual" else method) + ("" if jumps else "-plain")
             r, err = run_case("--imdp-worker", cfg)
             if err is not None:
                 rows.append(dict(cfg, failed=err))
-                print(f"{n:>5}² {name:>8}   failed: {err}")
+                print(f"{n:>5}² {name:>13}   failed: {err}")
                 continue
             rows.append(r)
             conv = "" if r["imdp_converged"] else "+"
-            print(f"{n:>5}² {name:>8} {statistics.median(r['ssr_iteration_s']):10.3f} "
+            print(f"{n:>5}² {name:>13} {statistics.median(r['ssr_iteration_s']):10.3f} "
                   f"{r['ssr_sweeps']:>6} {statistics.median(r['imdp_iteration_s']):11.3f} "
                   f"{r['imdp_sweeps']:>5}{conv:1} {r['ratio']:5.1f}x {r['ratio_per_sweep']:8.1f}x "
                   f"{r['ssr_s_mean']:6.3f} {r['imdp_s_mean']:6.3f}  {r['loadavg']}", flush=True)
@@ -369,6 +372,8 @@ def main() -> None:
     ap.add_argument("--imdp-levels", type=int, nargs="+", default=[16],
                     help="levels K of the dual backup (one row each)")
     ap.add_argument("--imdp-repeats", type=int, default=3, help="timed solves (median)")
+    ap.add_argument("--imdp-plain", action="store_true",
+                    help="also time each IMDP backup without verified jumps (solver.extrapolate)")
     ap.add_argument("--imdp-threads", type=int, default=None, help="torch threads")
     ap.add_argument("--imdp-worker", help=argparse.SUPPRESS)
     ap.add_argument("--worker", help=argparse.SUPPRESS)

@@ -405,7 +405,8 @@ class ImdpCertificate:
         s = self.synthesis
         return {"imdp_backup": s.backup, "imdp_levels": s.solution.levels,
                 "imdp_mean_quantum": list(s.kernel.mean_quantum),
-                "imdp_window": [int(w) for w in s.kernel.window]}
+                "imdp_window": [int(w) for w in s.kernel.window],
+                "imdp_jumps": s.solution.jumps}
 
     def summary(self) -> dict:
         s, sol = self.synthesis, self.synthesis.solution

@@ -192,7 +192,8 @@ class IMDP:
                                         backup=o.backup, levels=int(o.levels),
                                         progress=s.progress, callback=callback,
                                         memory_budget=s.budget_bytes,
-                                        time_budget=s.time_budget)
+                                        time_budget=s.time_budget,
+                                        extrapolate=s.extrapolate)
         return ImdpCertificate(synthesis, b, problem, solver=s)
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:

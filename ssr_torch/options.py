@@ -43,6 +43,9 @@ class SolverOptions:
         time_budget: seconds one value iteration may run (None: no limit); past them it stops
             after the current sweep and keeps its iterate, a sound lower bound (result.json:
             ``converged`` false, ``stopped_by`` time_budget).
+        extrapolate: the interval MDP's value iteration jumps ahead along the residual's
+            geometric decay on cyclic parts of the DFA where one backup verifies the jump
+            (sound: :class:`ssr_torch.extrapolation.Extrapolation`); False: plain sweeps.
     """
 
     backend: str = "exact"
@@ -56,9 +59,13 @@ class SolverOptions:
     memory_budget: Optional[str] = None
     progress: Optional[bool] = None
     time_budget: Optional[float] = None
+    extrapolate: bool = True
 
     def __post_init__(self) -> None:
         parse_bytes(self.memory_budget)
+        if not isinstance(self.extrapolate, bool):
+            raise InputError("solver.extrapolate", f"must be true or false, got "
+                             f"{self.extrapolate!r}")
         if self.time_budget is not None and not (float(self.time_budget) > 0):
             raise InputError("solver.time_budget", f"must be a positive number of seconds or "
                              f"null, got {self.time_budget}")

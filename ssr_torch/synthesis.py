@@ -56,6 +56,10 @@ class ValueIterationResult:
         levels: the levels of the IMDP ``product`` backup the iteration ended with (None
             elsewhere).
         stopped_by: why it stopped early: ``signal``, ``callback``, ``time_budget`` or None.
+        jumps: the verified extrapolations it took, the ones that failed their check and the
+            checks tried twice (each failure or retry one backup more),
+            ``{"taken": …, "failed": …, "retried": …}``; None where off
+            (:class:`ssr_torch.extrapolation.Extrapolation`).
     """
 
     value: torch.Tensor
@@ -70,6 +74,7 @@ class ValueIterationResult:
     memory: Optional["MemoryPlan"] = None
     levels: Optional[int] = None
     stopped_by: Optional[str] = None
+    jumps: Optional[dict] = None
 
 
 #: cells per block of the backup on the CPU (the gathered expectations stay in cache until
@@ -163,7 +168,9 @@ def worst_successor(successors: torch.Tensor, vt: torch.Tensor,
 def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback,
             residuals: list, deadline: Optional[float] = None):
     """V ← step(V) until max|ΔV| < tol or max_iter sweeps (Prop. 1's iteration, shared by the
-    SSR and IMDP solvers); appends each residual.
+    SSR and IMDP solvers); appends each residual. A step may return (V', residual): after a
+    verified jump W (:mod:`ssr_torch.extrapolation`) the residual is the sweep's change from W,
+    not from V.
 
     It stops early, after the current sweep, on SIGINT/SIGTERM (``signal``), when
     ``callback(sweep, residual)`` returns True (``callback``; ``sweep`` counts the sweeps of
@@ -186,7 +193,10 @@ def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback
                 stopped_by = "time_budget"
                 break
             best = step(V)
-            res = float((best - V).abs_().max())
+            if isinstance(best, tuple):  # a verified jump: the change from the jump's W
+                best, res = best
+            else:
+                res = float((best - V).abs_().max())
             V = best
             it += 1
             residuals.append(res)

@@ -252,7 +252,9 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     p = kernel.plan()
     aps = kernel.axis_plans()  # cached in the kernel, so counted with it below
     # the state and expectations, and what the kernel and its contraction plan hold
-    fixed = e * (4 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
+    # the state: values, W, the expectations [Qa, U, N], and the verified jumps' history
+    # and candidate (:mod:`ssr_torch.extrapolation`: four more value tensors)
+    fixed = e * (8 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
     budget = allowed_bytes(memory_budget)
     room = None if budget is None else budget - fixed
     # sort

@@ -15,6 +15,7 @@ from typing import Callable, List, Optional
 import torch
 
 from ..errors import InputError
+from ..extrapolation import Extrapolation
 from ..synthesis import (ValueIterationResult, deadline_of, iterate, iterate_components,
                          solving_order, worst_successor)
 from .backups import (BACKUPS, SORT_BLOCK, axis_backup, dual_backup, outside_upper_per_tuple,
@@ -44,6 +45,7 @@ def imdp_value_iteration(
     initial_successors: Optional[torch.Tensor] = None,
     time_budget: Optional[float] = None,
     order: str = "dfa",
+    extrapolate: bool = True,
 ) -> ValueIterationResult:
     """Robust value iteration over the IMDP × DFA product from V_0 = 0 (DESIGN §6, §10).
 
@@ -96,6 +98,10 @@ def imdp_value_iteration(
             (:func:`initial_successors`, cells as located); default ``successors[initial]``.
         callback, time_budget: stop early as :func:`ssr_torch.synthesis.robust_value_iteration`
             does (``callback(sweep, residual)`` returning True; seconds), keeping the iterate.
+        extrapolate: on cyclic parts (``tol`` > 0, no ``policy``), jump ahead along the
+            residual's geometric decay where one backup verifies the jump
+            (:class:`ssr_torch.extrapolation.Extrapolation`: W ≤ B(W) − m, so W lies below the
+            fixed point); False: plain sweeps only.
         order: ``dfa`` (DESIGN §12, :func:`~ssr_torch.synthesis.iterate_components`): the
             DFA's strongly connected components in reverse topological order, one backup for
             each without a cycle (bounded operators: backward induction, exact), the cyclic
@@ -169,21 +175,51 @@ def imdp_value_iteration(
     chosen = (torch.zeros(1, Qa, N, dtype=torch.long, device=dev) if fixed_pol is None
               else fixed_pol.clamp(min=0)[None].clone())
 
-    def plain(v: torch.Tensor) -> torch.Tensor:
-        best, arg = robust_backup(v)
-        raised = best > v
-        torch.where(raised, arg, chosen, out=chosen)
-        return torch.where(raised, best, v)
+    # verified jumps on cyclic parts (DESIGN §12, :mod:`ssr_torch.extrapolation`): not for a
+    # fixed policy's H-step value or a run of exactly max_iter sweeps
+    jumper = (Extrapolation(margin) if extrapolate and fixed_pol is None and tol > 0
+              and margin > 0 else None)
 
-    def on_states(v: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        """:func:`plain` for the DFA states ``states`` only, the others' values fixed."""
+    def backed_up(v: torch.Tensor, states: Optional[torch.Tensor] = None,
+                  cur: Optional[torch.Tensor] = None):
+        """(base, bound, input) of one sweep over ``states`` (None: all; ``cur`` v's values
+        on them): base is ``cur`` (the same tensor), or a verified jump W above it, and
+        bound its backup."""
+        if cur is None:
+            cur = v if states is None else v[:, states]
+
+        def at(w):
+            if states is None:
+                return robust_backup(w)
+            vw = v.clone()
+            vw[:, states] = w
+            return robust_backup(vw, states)
+
+        if jumper is not None:
+            got = jumper.attempt(cur, at, states)
+            if got is not None:
+                return got
         best, arg = robust_backup(v, states)
+        if jumper is not None:
+            jumper.record(cur, torch.maximum(cur, best), states)
+        return cur, best, arg
+
+    def plain(v: torch.Tensor):
+        base, best, arg = backed_up(v)
+        raised = best > base
+        torch.where(raised, arg, chosen, out=chosen)
+        out = torch.where(raised, best, base)
+        return out if base is v else (out, float((out - base).max()))
+
+    def on_states(v: torch.Tensor, states: torch.Tensor):
+        """:func:`plain` for the DFA states ``states`` only, the others' values fixed."""
         cur = v[:, states]
-        raised = best > cur
+        base, best, arg = backed_up(v, states, cur)
+        raised = best > base
         chosen[:, states] = torch.where(raised, arg, chosen[:, states])
         out = v.clone()
-        out[:, states] = torch.where(raised, best, cur)
-        return out
+        out[:, states] = torch.where(raised, best, base)
+        return out if base is cur else (out, float((out[:, states] - base).max()))
 
     residuals: List[float] = []
     start = time.perf_counter()
@@ -207,6 +243,8 @@ def imdp_value_iteration(
             converged = False  # stopped before the K = 16 probe: the iteration was cut short
         elif Qa and it < max_iter and (converged or stalled):
             current["levels"] = levels  # what more levels add, from the K = 2 iterate
+            if jumper is not None:
+                jumper.restart()  # the probe measures the levels' gain: no jump in it
             saved = chosen.clone()
             probe = plain(V)
             it += 1
@@ -244,7 +282,9 @@ def imdp_value_iteration(
         value=vt, policy=pol, satisfaction=sat, iterations=it,
         residual=residuals[-1] if residuals else 0.0, converged=converged,
         interrupted=stopped_by is not None, residuals=residuals,
-        seconds=time.perf_counter() - start, levels=used_levels, stopped_by=stopped_by)
+        seconds=time.perf_counter() - start, levels=used_levels, stopped_by=stopped_by,
+        jumps=None if jumper is None else {"taken": jumper.jumps, "failed": jumper.failed,
+                                           "retried": jumper.retries})
 
 
 #: sweeps per chunk of :func:`_iterate_until_stall`: a chunk whose last residual is above

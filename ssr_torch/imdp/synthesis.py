@@ -110,15 +110,16 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                     dtype: torch.dtype = torch.float64, device=None,
                     progress: Optional[bool] = None, callback=None,
                     memory_budget: Optional[int] = None, lump: bool = False,
-                    mean_quantum=0.0, time_budget: Optional[float] = None) -> ImdpSynthesis:
+                    mean_quantum=0.0, time_budget: Optional[float] = None,
+                    extrapolate: bool = True) -> ImdpSynthesis:
     """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
 
     Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
     ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device,
     lump, mean_quantum)
     and :func:`imdp_value_iteration` (tol, max_iter, backup, levels, progress, callback,
-    time_budget, memory_budget: bytes, None for 3/4 of the available memory; ``backup="auto"`` picks the
-    cheaper backup by :func:`plan_backup`).
+    time_budget, extrapolate, memory_budget: bytes, None for 3/4 of the available memory;
+    ``backup="auto"`` picks the cheaper backup by :func:`plan_backup`).
 
     Args:
         system: the plant (diagonal Σ; a nonlinear f must run on intervals).
@@ -148,10 +149,14 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                                    sink=dfa.sink, tol=tol, max_iter=max_iter, backup=chosen,
                                    levels=levels, progress=progress, callback=callback,
                                    memory_budget=memory_budget, time_budget=time_budget,
-                                   initial_successors=ab.initial_successors)
-    log.info("interval MDP: %d sweeps in %.1f s (%.3g s a sweep), residual %.2e%s",
+                                   initial_successors=ab.initial_successors,
+                                   extrapolate=extrapolate)
+    jumps = sol.jumps or {}
+    log.info("interval MDP: %d sweeps in %.1f s (%.3g s a sweep), residual %.2e%s%s",
              sol.iterations, seconds["value_iteration"],
              seconds["value_iteration"] / max(1, sol.iterations), sol.residual,
+             f", {jumps['taken']} verified jumps ({jumps['failed']} failed)"
+             if jumps.get("taken") or jumps.get("failed") else "",
              ", interrupted" if sol.interrupted else "")
     return dataclasses.replace(ab, solution=sol, backup=chosen, seconds=seconds,
                                levels=sol.levels or int(levels), peaks=peaks, plan=plan,

@@ -125,7 +125,7 @@ def test_solver_holds_only_kernel_and_iteration_options_and_run_the_apps():
 
     assert {f.name for f in dataclasses.fields(SolverOptions)} == {
         "backend", "tol", "max_iter", "device", "dtype", "window_mass", "snap", "conv_method",
-        "memory_budget", "progress", "time_budget"}
+        "memory_budget", "progress", "time_budget", "extrapolate"}
     cfg = compose_config(["run.threads=1", "run.limits=false"])
     assert cfg.run.threads == 1 and cfg.run.limits is False
     assert compose_config([]).run.threads is None and compose_config([]).run.limits is True

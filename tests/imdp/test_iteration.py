@@ -1,6 +1,7 @@
 """The robust value iteration (:mod:`ssr_torch.imdp.iteration`): the product iteration certifies
 its policy, refines its levels and hands over when it stalls; values agree with Storm."""
 
+import functools
 import importlib.util
 
 import numpy as np
@@ -21,7 +22,8 @@ def exact_policy_backup(kernel, successors, accepting, sink, value, policy):
 
     acc = torch.as_tensor(accepting)
     active = ~acc
-    active[sink] = False
+    if sink is not None:
+        active[sink] = False
     act = torch.nonzero(active).flatten()
     W = worst_successor(successors[act], value)[0]  # [Qa, N]
     U, N = kernel.n_inputs, kernel.n_cells
@@ -177,3 +179,87 @@ def test_policy_evaluation_on_a_bounded_spec_takes_the_components():
     assert a.iterations == 4 and b.iterations == 6
     assert torch.allclose(a.value, b.value, atol=1e-15, rtol=0)
     assert torch.allclose(a.satisfaction, r.solution.satisfaction, atol=1e-15, rtol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Verified jumps on cyclic parts (solver.extrapolate, :mod:`ssr_torch.extrapolation`)
+# --------------------------------------------------------------------------------------------
+
+@requires_storm
+@pytest.mark.parametrize("case", [pytest.param(linear_case(10), marks=pytest.mark.slow),
+                                  vanderpol_case(12)], ids=["lin10", "vdp12"])
+def test_jumps_stay_below_storm(tmp_path, case):
+    """With jumps, the sort iteration (the joint polytope, Storm's model) stays ≤ Storm's
+    robust value in every state and reaches it; the jumps were taken."""
+    from ssr_torch.storm import export_imdp_drn, storm_imdp_values
+
+    system, grid, f, regions, ipa = case
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="sort",
+                        tol=1e-10, max_iter=100_000, lump=True, extrapolate=True)
+    assert r.solution.jumps["taken"] >= 1
+    active = export_imdp_drn(tmp_path / "imdp.drn", r.kernel, r.successors, r.dfa.accepting,
+                             r.dfa.sink)
+    storm = storm_imdp_values(tmp_path / "imdp.drn")
+    ours = r.solution.value[0, torch.as_tensor(active)].reshape(-1).numpy()
+    assert ours.max() > 0.1
+    assert (ours <= storm[: len(ours)] + 1e-9).all()
+    assert np.abs(storm[: len(ours)] - ours).max() < 1e-6
+
+
+@functools.lru_cache(maxsize=None)
+def _linear20_axis(tol: float, extrapolate: bool, order: str):
+    system, grid, f, regions, ipa = linear_case(20)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="axis",
+                        tol=tol, extrapolate=extrapolate, max_iter=20_000)
+    if order == "sweeps":  # the same kernel through whole sweeps
+        r.solution = imdp_value_iteration(r.kernel, r.successors, r.dfa.accepting,
+                                          initial=r.dfa.initial, sink=r.dfa.sink, tol=tol,
+                                          backup="axis", order="sweeps",
+                                          extrapolate=extrapolate, max_iter=20_000)
+    return r
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("order", ["dfa", "sweeps"])
+def test_jumps_cut_sweeps_and_stay_below_the_fixed_point(order):
+    """Linear 20², axis backup (about 2 350 sweeps to tol 1e-7 without jumps): with jumps far
+    fewer backups (those of failed checks counted) reach at least the same bound, and no
+    state exceeds the plain iteration run to 1e-12 (a lower bound just below the fixed
+    point); both through the DFA components and whole sweeps."""
+    jumped = _linear20_axis(1e-7, True, order)
+    plain = _linear20_axis(1e-7, False, "dfa")
+    deep = _linear20_axis(1e-12, False, "dfa")
+    j, p, d = (x.solution.value[0] for x in (jumped, plain, deep))
+    info = jumped.solution.jumps
+    assert info["taken"] >= 5 and plain.solution.jumps is None and deep.solution.converged
+    assert jumped.solution.iterations + info["failed"] + info["retried"] \
+        < 0.5 * plain.solution.iterations
+    assert float((j - d).max()) <= 1e-10
+    assert float((p - j).max()) <= 1e-6
+    assert float(j.max()) > 0.5
+
+
+def test_jumps_keep_the_policy_certified():
+    """After jumps, V ≤ T^μ(V) for the returned policy with the exact nested product operator
+    (what the controller's certificate rests on)."""
+    system, grid, f, regions, ipa = linear_case(30)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="product",
+                        levels=2, tol=1e-8)
+    assert r.solution.jumps["taken"] >= 1
+    T, act = exact_policy_backup(r.kernel, r.successors, r.dfa.accepting, r.dfa.sink,
+                                 r.solution.value, r.solution.policy)
+    V = r.solution.value[0, act]
+    assert (V <= T + 1e-12).all() and float(V.max()) > 0.5
+
+
+def test_no_jumps_for_a_fixed_policy_or_exact_sweeps():
+    """A fixed policy's H-step value and a run of exactly max_iter sweeps (tol = 0) take no
+    jumps: their values are defined by the sweeps."""
+    system, grid, f, regions, ipa = linear_case(10)
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="axis", tol=0.0,
+                        max_iter=40)
+    assert r.solution.jumps is None and r.solution.iterations == 40
+    ev = imdp_value_iteration(r.kernel, r.successors, r.dfa.accepting, initial=r.dfa.initial,
+                              sink=r.dfa.sink, tol=1e-9, max_iter=200, backup="axis",
+                              policy=r.solution.policy)
+    assert ev.jumps is None
