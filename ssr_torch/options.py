@@ -207,8 +207,8 @@ class ImdpOptions:
             product of the axis polytopes: the tightest, at about the cost of ``product``),
             ``sort`` (exact O-maximisation over the joint interval polytope), ``dual`` (a
             sound LP-dual bound with ``levels`` levels), ``product`` (per-axis LP-dual steps
-            with ``levels``) or ``auto`` (``axis``, else the first of sort and product that
-            fits the memory budget).
+            with ``levels``) or ``auto`` (``axis`` where the DFA has no cycle and its backups
+            are affordable by the solver's cost model, else the cheaper of sort and product).
         levels: the levels K of the ``dual`` backup, and of the ``product`` backup where its
             probe sweep shows they matter (it starts with 2).
         mean_quantum: widen every mean box outward to a lattice of this many cell widths (a

@@ -267,8 +267,12 @@ def dfa_acyclic(successors: torch.Tensor, accepting, sink: Optional[int]) -> Tup
         active[sink] = False
     idx = torch.nonzero(active).flatten()
     comps = dfa_components(successors[idx][:, idx])
-    return bool(comps) and not any(c for _, c in comps), max((len(c) for c, _ in comps),
-                                                              default=0)
+    return _no_cycle(comps), max((len(c) for c, _ in comps), default=0)
+
+
+def _no_cycle(components) -> bool:
+    """Whether the DFA of these components (:func:`dfa_components`) has any and no cycle."""
+    return bool(components) and not any(c for _, c in components)
 
 
 def solving_order(active_successors: torch.Tensor, order: str, *, evaluating: bool,
@@ -289,7 +293,7 @@ def solving_order(active_successors: torch.Tensor, order: str, *, evaluating: bo
     if order not in ("dfa", "sweeps"):
         raise ValueError(f"order must be dfa or sweeps, got {order!r}")
     comps = dfa_components(active_successors) if order == "dfa" else []
-    acyclic = bool(comps) and not any(c for _, c in comps)
+    acyclic = _no_cycle(comps)
     if evaluating and not (acyclic and max_iter >= active_successors.shape[0]):
         comps = []
     if len(comps) == 1 and comps[0][1]:
@@ -459,12 +463,10 @@ def robust_value_iteration(
         """T(V) (and its maximising inputs) of the DFA states ``states`` (None: all), in
         blocks of cells × inputs that fit the memory plan: the expectations of one block stay
         in cache between the gather and the max."""
-        if states is None:
-            Qs = Qa
-            W = worst_successor(active_succ, V, start=fixed).reshape(B * Qa, N)
-        else:
-            Qs = len(states)
-            W = worst_successor(active_succ[states], V, start=fixed[states]).reshape(B * Qs, N)
+        sel = slice(None) if states is None else states
+        W = worst_successor(active_succ[sel], V, start=fixed[sel])
+        Qs = W.shape[1]
+        W = W.reshape(B * Qs, N)
         prepared = kernel.prepare(W)
         best = torch.empty(B, Qs, N, dtype=dt, device=dev)
         arg_best = (torch.empty(B, Qs, N, dtype=torch.long, device=dev) if with_policy
@@ -479,7 +481,7 @@ def robust_value_iteration(
                 if pen.shape[2] != 1:
                     E.sub_(pen[:, :, u0:u1])
                 if fixed_pol is not None:  # evaluate the given policy: pick its input, no max
-                    fp = (fixed_pol if states is None else fixed_pol[:, states])[..., cs]
+                    fp = fixed_pol[:, sel][..., cs]
                     pick = E.gather(2, (fp - u0).clamp(0, u1 - u0 - 1)[:, :, None])[:, :, 0]
                     mine = (fp >= u0) & (fp < u1)
                     if pen.shape[2] == 1:

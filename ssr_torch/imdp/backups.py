@@ -22,8 +22,9 @@ Nature minimises the expectation over the interval polytope of a row. Four backu
   bound for any K, and at least the ``sort`` one where the joint outside bound is the
   product of the axes' (issue 23).
 
-:func:`plan_backup` picks one (``auto``: the tightest that fits, ``axis`` first) and sizes its blocks
-to the memory budget (:class:`BackupPlan`), or refuses before anything is allocated.
+:func:`plan_backup` picks one (``auto``: ``axis`` where the DFA has no cycle and its backups
+are affordable, else the cheaper of sort and product) and sizes its blocks to the memory budget
+(:class:`BackupPlan`), or refuses before anything is allocated.
 
 Shapes: rows r = u·N + n, N cells, U inputs, S listed successors per row, Qa active DFA states.
 """

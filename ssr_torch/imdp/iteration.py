@@ -150,10 +150,8 @@ def imdp_value_iteration(
 
     def robust_backup(V: torch.Tensor, states: Optional[torch.Tensor] = None):
         """(bound [1, Qs, N], input [1, Qs, N]) of the states ``states`` (None: all)."""
-        if states is None:
-            Wv = worst_successor(active_succ, V, start=fixed)[0]  # [Qa, N]
-        else:
-            Wv = worst_successor(active_succ[states], V, start=fixed[states])[0]  # [Qs, N]
+        sel = slice(None) if states is None else states
+        Wv = worst_successor(active_succ[sel], V, start=fixed[sel])[0]  # [Qs, N]
         if backup == "dual":
             E = dual_backup(kernel, Wv, levels, bplan.dual_states, out_hi_t)
         elif backup == "product":
@@ -180,13 +178,10 @@ def imdp_value_iteration(
     jumper = (Extrapolation(margin) if extrapolate and fixed_pol is None and tol > 0
               and margin > 0 else None)
 
-    def backed_up(v: torch.Tensor, states: Optional[torch.Tensor] = None,
-                  cur: Optional[torch.Tensor] = None):
+    def backed_up(v: torch.Tensor, states: Optional[torch.Tensor], cur: torch.Tensor):
         """(base, bound, input) of one sweep over ``states`` (None: all; ``cur`` v's values
         on them): base is ``cur`` (the same tensor), or a verified jump W above it, and
         bound its backup."""
-        if cur is None:
-            cur = v if states is None else v[:, states]
 
         def at(w):
             if states is None:
@@ -205,7 +200,7 @@ def imdp_value_iteration(
         return cur, best, arg
 
     def plain(v: torch.Tensor):
-        base, best, arg = backed_up(v)
+        base, best, arg = backed_up(v, None, v)
         raised = best > base
         torch.where(raised, arg, chosen, out=chosen)
         out = torch.where(raised, best, base)
