@@ -6,6 +6,7 @@ The command-line app, ``ssr-validate``, the experiments and notebooks all build 
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
 
@@ -135,7 +136,50 @@ def uncertainty_from_config(cfg):
                      "[%s, %s]", r["data"]["path"], r["data"]["transitions"],
                      _short(r["theta_hat"]), 100 * r["confidence"], r["radius_kind"],
                      _short(r["bounding_box"]["lo"]), _short(r["bounding_box"]["hi"]))
-    return system, theta_sets, records
+    return inputs_within(system, cfg.grid), theta_sets, records
+
+
+def inputs_within(system, g):
+    """``system`` with its input box narrowed to ``grid.input_lo`` … ``grid.input_hi`` (each
+    None: the system's own bound): the box the finite inputs Ũ are spread over. A controller
+    whose inputs lie in a sub-box of U is a controller of the system, so every certificate
+    stays sound for the system's U; denser levels where the inputs are used can raise the
+    bound (BAS, DESIGN §10).
+
+    Raises:
+        InputError: ``grid.input_lo``/``input_hi`` of the wrong length, not finite, or outside
+            the system's input box, or lo above hi.
+    """
+    lo, hi = plain(g.input_lo), plain(g.input_hi)
+    if lo is None and hi is None:
+        return system
+    m = len(system.input_lo)
+    box = {}
+    for key, val, own in (("input_lo", lo, system.input_lo), ("input_hi", hi, system.input_hi)):
+        if val is None:
+            box[key] = np.asarray(own, dtype=np.float64)
+            continue
+        try:
+            v = np.asarray(val, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError(f"grid.{key}", f"must be {m} numbers, got {val!r}") from None
+        if v.shape != (m,) or not np.all(np.isfinite(v)):
+            raise InputError(f"grid.{key}", f"must be {m} finite numbers (the input's "
+                             f"dimension), got {val!r}")
+        box[key] = v
+    ulo, uhi = np.asarray(system.input_lo, dtype=np.float64), np.asarray(system.input_hi,
+                                                                         dtype=np.float64)
+    for key in ("input_lo", "input_hi"):
+        bad = (box[key] < ulo) | (box[key] > uhi)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"grid.{key}", f"entry {i} ({box[key][i]:g}) lies outside the "
+                             f"system's input box [{ulo[i]:g}, {uhi[i]:g}] (system.input_lo, "
+                             "system.input_hi): the inputs must be ones the plant accepts")
+    if (box["input_lo"] > box["input_hi"]).any():
+        i = int(np.argmax(box["input_lo"] > box["input_hi"]))
+        raise InputError("grid.input_lo", f"entry {i} exceeds grid.input_hi")
+    return dataclasses.replace(system, **box)
 
 
 def _short(values) -> str:

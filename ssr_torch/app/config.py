@@ -131,12 +131,16 @@ class GridConfig:
         cells: the number of cells per state axis [n].
         inputs_per_axis: the input levels per input axis, both bounds included (a number or one
             per axis).
+        input_lo, input_hi: the box the levels span ([m] each; None: the system's input box):
+            a sub-box of U where the inputs are used (every certificate stays sound for U).
     """
 
     lo: Any = None
     hi: Any = None
     cells: Any = None
     inputs_per_axis: Any = 3
+    input_lo: Any = None
+    input_hi: Any = None
 
 
 def _schema_of(options_cls, name: str, first=(), doc: Optional[str] = None):

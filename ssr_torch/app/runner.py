@@ -75,6 +75,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     for c in certificates:
         s_b, arr_b = c.summary(), c.arrays()
         _points(s_b, cfg, c.grid, arr_b["satisfaction"], c.to_grid)
+        # the box the finite inputs span (grid.input_lo/hi, else the system's U)
+        s_b["input_box"] = {"lo": [float(v) for v in problem.system.input_lo],
+                            "hi": [float(v) for v in problem.system.input_hi]}
         per_set.append((s_b, arr_b))
     for msg in first.warnings():
         log.warning(msg)

@@ -148,23 +148,43 @@ def imdp_value_iteration(
         out_hi_t = outside_upper_per_tuple(kernel)
     current = {"levels": levels}  # the product backup's levels now
 
+    def expectations(k: IntervalKernel, Wv: torch.Tensor) -> torch.Tensor:
+        """[Qs, U_k, N] the chosen backup's robust expectations of k's rows for Wv [Qs, N]."""
+        if backup == "dual":
+            return dual_backup(k, Wv, levels, bplan.dual_states,
+                               out_hi_t if k is kernel else outside_upper_per_tuple(k))
+        if backup == "product":
+            return product_backup(k, Wv, current["levels"], bplan.dual_states)
+        if backup == "axis":
+            return axis_backup(k, Wv, bplan.dual_states)
+        return sort_backup(k, Wv, cells_per_block)
+
+    # a fixed policy's backups read only its rows (N per DFA state instead of U·N): one
+    # kernel of them per state (IntervalKernel.for_policy), kept between sweeps while they
+    # hold no more rows than the kernel itself (Qa ≤ U)
+    policy_kernels: dict = {}
+
+    def policy_expectation(q: int, Wv: torch.Tensor) -> torch.Tensor:
+        """[N] the backup of active DFA state q under the fixed policy (Wv [1, N])."""
+        k = policy_kernels.get(q)
+        if k is None:
+            k = kernel.for_policy(fixed_pol[q].clamp(min=0))
+            if Qa <= U:
+                policy_kernels[q] = k
+        return expectations(k, Wv)[0, 0]
+
     def robust_backup(V: torch.Tensor, states: Optional[torch.Tensor] = None):
         """(bound [1, Qs, N], input [1, Qs, N]) of the states ``states`` (None: all)."""
         sel = slice(None) if states is None else states
         Wv = worst_successor(active_succ[sel], V, start=fixed[sel])[0]  # [Qs, N]
-        if backup == "dual":
-            E = dual_backup(kernel, Wv, levels, bplan.dual_states, out_hi_t)
-        elif backup == "product":
-            E = product_backup(kernel, Wv, current["levels"], bplan.dual_states)
-        elif backup == "axis":
-            E = axis_backup(kernel, Wv, bplan.dual_states)
-        else:
-            E = sort_backup(kernel, Wv, cells_per_block)
         if fixed_pol is not None:
-            arg = fixed_pol if states is None else fixed_pol[states]
-            best = E.gather(1, arg[:, None].clamp(min=0))[:, 0]
+            arg = fixed_pol[sel]
+            qs = range(Qa) if states is None else states.tolist()
+            best = Wv.new_empty(Wv.shape)
+            for i, q in enumerate(qs):
+                best[i] = policy_expectation(q, Wv[i:i + 1])
         else:
-            best, arg = E.max(dim=1)
+            best, arg = expectations(kernel, Wv).max(dim=1)
         return (best - margin).clamp_(0.0, 1.0)[None], arg[None]
 
     V = torch.zeros(1, Qa, N, dtype=dt, device=dev)

@@ -613,6 +613,42 @@ class IntervalKernel:
         col = self.starts[d][:, None] + torch.arange(W, device=F.device)
         return out.scatter_(1, col, F)
 
+    def for_policy(self, inputs: torch.Tensor) -> "IntervalKernel":
+        """The kernel of one row per cell, row inputs[n]·N + n (a stationary policy's rows):
+        one input, the same factor tables (shared, not copied), and contraction plans in this
+        kernel's axis orders, so that every backup of it equals this kernel's on those rows
+        (up to rounding; the per-tuple bounds depend only on a row's axis-rows and the order).
+
+        A fixed policy's value (the Monte Carlo check's H-step bound) then backs up N rows
+        instead of U·N.
+
+        Args:
+            inputs: LongTensor [N], input indices 0…U − 1.
+        """
+        U, N = self.n_inputs, self.n_cells
+        inputs = torch.as_tensor(inputs, device=self.device).long()
+        if inputs.shape != (N,) or bool(((inputs < 0) | (inputs >= U)).any()):
+            raise ValueError(f"inputs must be [{N}] indices in 0…{U - 1}")
+        r = inputs * N + torch.arange(N, device=self.device)
+        n = self.grid.dim
+        sub = IntervalKernel(
+            self.grid, self.inputs[:1], [rw[r] for rw in self.rows], self.starts, self.lower,
+            self.upper, self.out_lower[r], self.out_upper[r],
+            self.mean_lo.reshape(U * N, n)[r.to(self.mean_lo.device)].reshape(1, N, n),
+            self.mean_hi.reshape(U * N, n)[r.to(self.mean_hi.device)].reshape(1, N, n),
+            self.window_mass, lumped=self.lumped, axis_out_upper=self.axis_out_upper,
+            mean_quantum=self.mean_quantum)
+        # the derivatives of the shared factor tables (dense axes, coefficients) carry over
+        sub._cache.update({k: v for k, v in self._cache.items() if k[0] in ("dense", "coef")})
+        sub._plan = contraction_plan(sub, self.grid.dim,
+                                     order=[st.axis for st in self.plan().steps])
+        plans = tuple(contraction_plan(sub, self.grid.dim, gemm=False,
+                                       order=[st.axis for st in p.steps])
+                      for p in self.axis_plans())
+        sub._cache[("axis_plan",)] = plans[0]
+        sub._cache[("axis_plans",)] = plans
+        return sub
+
     @property
     def tuple_ids(self) -> torch.Tensor:
         """[U·N] the column of each row in :meth:`contract_tuples`."""

@@ -164,3 +164,29 @@ def test_a_saved_config_with_the_old_solver_fields_still_validates():
     assert certificate_from_config(cfg).solver.backend == "exact"
     upgrade_saved_config(cfg)  # a current config is left as it is
     assert cfg.run.threads == 2
+
+
+def test_the_input_box_of_the_levels_narrows_the_system_and_is_checked():
+    """``grid.input_lo``/``input_hi`` spread the finite inputs over a sub-box of U (each bound
+    on its own); a box outside U, of the wrong length or upside down is refused by field."""
+    import numpy as np
+
+    from ssr_torch.app.builders import uncertainty_from_config
+    from ssr_torch.grid import input_levels
+
+    base = uncertainty_from_config(compose_config(["system=bas4"]))[0]
+    assert base.input_lo.tolist() == [15.0] and base.input_hi.tolist() == [22.0]
+    s = uncertainty_from_config(compose_config(["system=bas4", "grid.input_lo=[17.5]",
+                                                "grid.input_hi=[20.5]"]))[0]
+    assert s.input_lo.tolist() == [17.5] and s.input_hi.tolist() == [20.5]
+    assert np.allclose(input_levels(s.input_lo, s.input_hi, 4).ravel(), [17.5, 18.5, 19.5, 20.5])
+    half = uncertainty_from_config(compose_config(["system=bas4", "grid.input_hi=[19]"]))[0]
+    assert half.input_lo.tolist() == [15.0] and half.input_hi.tolist() == [19.0]
+    for overrides, field in [(["grid.input_lo=[14]"], "grid.input_lo"),
+                             (["grid.input_hi=[23]"], "grid.input_hi"),
+                             (["grid.input_lo=[16,17]"], "grid.input_lo"),
+                             (["grid.input_lo=[20]", "grid.input_hi=[18]"], "grid.input_lo"),
+                             (["grid.input_hi=[nan]"], "grid.input_hi")]:
+        with pytest.raises(InputError) as err:
+            uncertainty_from_config(compose_config(["system=bas4"] + overrides))
+        assert err.value.field == field, overrides

@@ -263,3 +263,46 @@ def test_no_jumps_for_a_fixed_policy_or_exact_sweeps():
                               sink=r.dfa.sink, tol=1e-9, max_iter=200, backup="axis",
                               policy=r.solution.policy)
     assert ev.jumps is None
+
+
+@pytest.mark.parametrize("case, backup, H", [(linear_case(10), "product", 12),
+                                             (linear_case(10), "sort", 12),
+                                             (chain3_case(), "axis", 8)],
+                         ids=["linear-product", "linear-sort", "chain3-axis"])
+def test_policy_value_reads_only_the_policy_rows(case, backup, H):
+    """The H-step value of a fixed policy (the Monte Carlo check's bound), which backs up the
+    policy's N rows per DFA state, equals an independent H-sweep iteration that backs up all
+    U·N rows with the whole kernel and takes the policy's; and a different policy's value
+    differs (the check can fail)."""
+    from ssr_torch.imdp.backups import product_backup, sort_backup, axis_backup
+    from ssr_torch.synthesis import worst_successor
+
+    system, grid, f, regions, ipa = case
+    r = synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup=backup,
+                        progress=False)
+    k, dfa = r.kernel, r.dfa
+    acc = torch.tensor(dfa.accepting)
+    kw = dict(initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H, backup=backup,
+              levels=r.solution.levels or 16, order="sweeps")
+    ev = imdp_value_iteration(k, r.successors, acc, policy=r.solution.policy, **kw)
+    # the reference: whole-kernel backups, the policy's input gathered, H sweeps
+    active = ~acc
+    if dfa.sink is not None:
+        active[dfa.sink] = False
+    act = torch.nonzero(active).flatten()
+    vt = torch.zeros(1, *r.successors.shape[1:], dtype=torch.float64)
+    vt[:, acc] = 1.0
+    mu = r.solution.policy[0, act].clamp(min=0)
+    m = k.margin(backup)
+    for _ in range(H):
+        W = worst_successor(r.successors[act], vt)[0]
+        E = {"product": lambda: product_backup(k, W, kw["levels"], len(act)),
+             "sort": lambda: sort_backup(k, W, 64),
+             "axis": lambda: axis_backup(k, W, len(act))}[backup]()
+        B = (E.gather(1, mu[:, None])[:, 0] - m).clamp(0.0, 1.0)
+        vt[0, act] = torch.maximum(vt[0, act], B)
+    assert torch.allclose(ev.value, vt, atol=1e-12, rtol=0)
+    assert float(vt[0, act].max()) > 0.05
+    worse = imdp_value_iteration(k, r.successors, acc,
+                                 policy=(r.solution.policy + 1) % k.n_inputs, **kw)
+    assert float((ev.value - worse.value).abs().max()) > 1e-3

@@ -132,3 +132,57 @@ def test_product_caches_follow_a_changed_kernel():
     k.lower[0].mul_(0.0)
     k.axis_out_upper = None  # the fallback 1 − Σ P̲: axis 0 has nothing left
     assert float(k.robust_columns(v).max()) < 1e-12
+
+
+# --------------------------------------------------------------------------------------------
+# A policy's rows (IntervalKernel.for_policy): the fixed policy's H-step value reads N rows
+# --------------------------------------------------------------------------------------------
+
+def _policy_cases():
+    from imdp_cases import bas_like_case, vanderpol_case
+    return [("linear", linear_case(10), 0.0), ("chain3", chain3_case(), 0.0),
+            ("coupled3", coupled3_case(), 0.0), ("bas_like", bas_like_case(), 0.0),
+            ("vdp_lattice", vanderpol_case(12), 1.0)]
+
+
+@pytest.mark.parametrize("name, case, quantum", _policy_cases(), ids=lambda v: v
+                         if isinstance(v, str) else "")
+def test_policy_rows_back_up_as_the_whole_kernel(name, case, quantum):
+    """Every backup of ``for_policy(μ)`` equals the whole kernel's backup at μ's rows (a
+    gather of the [Qa, U, N] expectations), for random values and a random policy; the
+    policy kernel holds N rows, not U·N."""
+    from ssr_torch.imdp.backups import (axis_backup, dual_backup, outside_upper_per_tuple,
+                                        product_backup, sort_backup)
+
+    system, grid, _, _, ipa = case
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
+    g = torch.Generator().manual_seed(3)
+    U, N = k.n_inputs, k.n_cells
+    mu = torch.randint(0, U, (N,), generator=g)
+    sub = k.for_policy(mu)
+    assert sub.n_inputs == 1 and sub.rows[0].shape == (N,)
+    Wv = torch.rand(2, N, generator=g, dtype=torch.float64)
+    runs = {"sort": lambda kk: sort_backup(kk, Wv, 64),
+            "dual": lambda kk: dual_backup(kk, Wv, 4, 2, outside_upper_per_tuple(kk)),
+            "product2": lambda kk: product_backup(kk, Wv, 2, 2),
+            "product6": lambda kk: product_backup(kk, Wv, 6, 2),
+            "axis": lambda kk: axis_backup(kk, Wv, 2)}
+    for label, run in runs.items():
+        full = run(k).gather(1, mu.expand(2, 1, N))[:, 0]
+        mine = run(sub)[:, 0]
+        assert torch.allclose(mine, full, atol=1e-13, rtol=0), (name, label)
+    # the check can fail: another policy's rows differ
+    other = k.for_policy((mu + 1) % U)
+    assert not torch.allclose(axis_backup(other, Wv, 2)[:, 0],
+                              axis_backup(k, Wv, 2).gather(1, mu.expand(2, 1, N))[:, 0],
+                              atol=1e-6, rtol=0)
+
+
+def test_policy_rows_refuse_a_wrong_policy():
+    system, grid, _, _, ipa = linear_case(10)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    with pytest.raises(ValueError, match="indices"):
+        k.for_policy(torch.full((k.n_cells,), k.n_inputs))
+    with pytest.raises(ValueError, match="indices"):
+        k.for_policy(torch.zeros(k.n_cells - 1, dtype=torch.long))
