@@ -30,7 +30,8 @@ from harness import RESULTS, ROOT, loadavg, peak_mib, print_row, run_worker  # n
 
 #: published results (ARCH-COMP 2019/2020 stochastic category reports), quoted as given there
 PUBLISHED = {
-    "integrator": "SReachTools 0.9999 (open loop, a lower bound), 5.1 s (n = 2) – 12.0 s (n = 7)",
+    "integrator": "SReachTools 0.9999 (open loop, a lower bound), 5.1 s (n = 2) – 12.0 s (n = 7); "
+                  "share of the slice certified ≥ 0.8: 0.629 / 0.596 / 0.587 (n = 2 / 3 / 4)",
     "bas4": "StocHy ≥ 0.99 (0.43 s); AMYTISS 0.99 (0.16 s); SReachTools 0.9978",
     "anaesthesia": "StocHy ≥ 0.994 (85.8 s); AMYTISS 0.99982 (2.3 s); SReachTools 0.9999",
 }
@@ -65,7 +66,8 @@ CASES = {
 IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
              "integrator3": ["grid.cells=[30,30,30]"],
              "integrator4": ["grid.cells=[18,18,18,18]"],
-             "bas4": ["grid.cells=[16,16,4,4]"],
+             "bas4": ["grid.cells=[60,60,9,9]", "grid.input_lo=[17.5]", "grid.input_hi=[20.5]",
+                      "certificate.axis_orders=1"],
              "anaesthesia": ["grid.cells=[20,20,20]"]}
 
 #: --quick: coarse grids (a smoke run of the script)
@@ -95,6 +97,38 @@ def safe_mean(run_dir: Path, cfg) -> float:
     return float(sat[inside].mean())
 
 
+def slice_share(run_dir: Path, cfg, level: float = 0.8) -> float:
+    """The share of the (x1, x2) slice through 0 of the other coordinates certified ≥ ``level``
+    (the integrator chain's metric in the field's reports, SReachTools' 0.629 / 0.596 / 0.587):
+    along every other axis the cells whose closed interval holds 0, the smaller bound where
+    0 is on an edge (two cells), over the cells of the slice whose centre lies in ``safe``."""
+    import numpy as np
+    import torch
+
+    from ssr_torch.app.builders import plain, system_from_config
+    from ssr_torch.grid import Grid
+
+    grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+    sat = np.load(run_dir / "arrays.npz")["satisfaction"].reshape(grid.cells)
+    lo, w = np.asarray(grid.lo, dtype=float), np.asarray(grid.width, dtype=float)
+    sl = sat
+    for d in range(grid.dim - 1, 1, -1):
+        k = (0.0 - lo[d]) / w[d]
+        holds = sorted({int(np.floor(k)), int(np.ceil(k)) - 1} if float(k).is_integer()
+                       else {int(np.floor(k))})
+        holds = [c for c in holds if 0 <= c < grid.cells[d]]
+        if not holds:
+            raise ValueError(f"axis {d} of the grid does not hold 0")
+        sl = np.take(sl, holds, axis=d).min(axis=d)
+    centres = grid.centres().numpy().reshape(*grid.cells, grid.dim)
+    c2 = centres[(slice(None), slice(None)) + (0,) * (grid.dim - 2)].copy()  # [n1, n2, d]
+    c2[..., 2:] = 0.0
+    y = system_from_config(cfg).output(torch.as_tensor(c2.reshape(-1, grid.dim))).numpy()
+    reg = plain(cfg.spec.regions)["safe"]
+    inside = np.all((y >= np.asarray(reg["lo"])) & (y <= np.asarray(reg["hi"])), axis=1)
+    return float((sl.reshape(-1)[inside] >= level).mean())
+
+
 def worker(spec: dict) -> dict:
     """One case in this (fresh) process: the runner end to end, then the summary row."""
     t0 = time.perf_counter()
@@ -115,6 +149,8 @@ def worker(spec: dict) -> dict:
         "certified": res["certified"], "max": res["satisfaction_max"],
         "at": res["satisfaction_at"][0] if res["satisfaction_at"] else None,
         "safe_mean": safe_mean(run_dir, cfg), "iterations": res["iterations"],
+        "slice_share": (slice_share(run_dir, cfg) if spec["config"].startswith("integrator")
+                        else None),
         "converged": res.get("converged"), "imdp_backup": res.get("imdp_backup"),
         "mc_checks": v.get("checks"), "mc_violations": v.get("violations"),
         "seconds_run": res["seconds"]["total"], "seconds_process": wall,
@@ -134,9 +170,11 @@ def fmt_row(r: dict) -> str:
     mc = f"{r['mc_violations']}/{r['mc_checks']}"
     grid = "×".join(map(str, r["grid"]))
     how = f", {r['imdp_backup']}" if r.get("imdp_backup") else ""
+    share = (f" (slice ≥ 0.8: {r['slice_share']:.3f})" if r.get("slice_share") is not None
+             else "")
     return (f"| {name} | {grid} ({r['cells']:.2g}{how}) | {r['inputs']} | {r['eps']:.3g} | "
             f"{r['delta1']:.3g} + {r['delta2']:.3g} | {r['max']:.4f} | {at_s} | "
-            f"{r['safe_mean']:.4f} | {mc} | {r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | "
+            f"{r['safe_mean']:.4f}{share} | {mc} | {r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | "
             f"{r['peak_rss_gb']:.2f} | {PUBLISHED[r['published']]} |")
 
 

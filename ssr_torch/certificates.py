@@ -405,6 +405,7 @@ class ImdpCertificate:
         s = self.synthesis
         return {"imdp_backup": s.backup, "imdp_levels": s.solution.levels,
                 "imdp_mean_quantum": list(s.kernel.mean_quantum),
+                "imdp_axis_orders": s.kernel.axis_orders,
                 "imdp_window": [int(w) for w in s.kernel.window],
                 "imdp_jumps": s.solution.jumps}
 

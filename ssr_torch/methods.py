@@ -180,7 +180,8 @@ class IMDP:
 
         s, o = self.solver, self.options
         common = dict(inputs_per_axis=problem.inputs_per_axis, mean_quantum=o.mean_quantum,
-                      window_mass=s.window_mass, dtype=s.torch_dtype, device=s.device)
+                      window_mass=s.window_mass, dtype=s.torch_dtype, device=s.device,
+                      axis_orders=o.axis_orders)
         if not solve:
             synthesis = imdp_abstraction(plant, problem.grid, problem.formula, problem.regions,
                                          **common, backup=backup or o.backup,

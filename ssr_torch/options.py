@@ -214,11 +214,16 @@ class ImdpOptions:
         mean_quantum: widen every mean box outward to a lattice of this many cell widths (a
             number, or one per state axis; 0: the exact boxes). Sound; rows then share their
             factors (fewer, larger GEMMs, less memory) at the price of looser intervals.
+        axis_orders: the axis orders the ``axis`` backup takes the larger bound of: 2 (the
+            contraction plan's and a second one, :meth:`IntervalKernel.axis_plans`; at least
+            the ``product`` bound) or 1 (only the order of fewest window values: the cheapest,
+            as sound, possibly looser).
     """
 
     backup: str = "auto"
     levels: int = 16
     mean_quantum: Any = 0.0
+    axis_orders: int = 2
 
     def __post_init__(self) -> None:
         if self.backup not in BACKUPS:
@@ -228,6 +233,9 @@ class ImdpOptions:
             raise InputError("certificate.levels", f"must be a positive integer, got "
                              f"{self.levels}")
         mean_quantum(self.mean_quantum)
+        if self.axis_orders not in (1, 2) or isinstance(self.axis_orders, bool):
+            raise InputError("certificate.axis_orders", f"must be 1 or 2, got "
+                             f"{self.axis_orders!r}")
 
 
 #: the robust backups of the interval-MDP certificate (``certificate.backup``)

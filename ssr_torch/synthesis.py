@@ -166,7 +166,7 @@ def worst_successor(successors: torch.Tensor, vt: torch.Tensor,
 
 
 def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback,
-            residuals: list, deadline: Optional[float] = None):
+            residuals: list, deadline: Optional[float] = None, desc: str = "value iteration"):
     """V ← step(V) until max|ΔV| < tol or max_iter sweeps (Prop. 1's iteration, shared by the
     SSR and IMDP solvers); appends each residual. A step may return (V', residual): after a
     verified jump W (:mod:`ssr_torch.extrapolation`) the residual is the sweep's change from W,
@@ -176,7 +176,7 @@ def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback
     ``callback(sweep, residual)`` returns True (``callback``; ``sweep`` counts the sweeps of
     every phase so far, ``len(residuals)``) or once ``time.monotonic()``
     passes ``deadline`` (``time_budget``). Every iterate is a sound lower bound, so a stopped
-    iteration keeps its last one.
+    iteration keeps its last one. ``desc`` names the progress bar.
 
     Returns:
         (V, sweeps, converged, stopped_by): ``stopped_by`` None or the reason above; a
@@ -184,7 +184,7 @@ def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback
         further phases, the IMDP ``product`` backup, then stops too).
     """
     it, converged, stopped_by = 0, False, None
-    with stop_on_signals() as stop, _progress(max_iter, progress, len(residuals)) as bar:
+    with stop_on_signals() as stop, _progress(max_iter, progress, len(residuals), desc) as bar:
         while active and it < max_iter:
             if stop["set"]:
                 stopped_by = "signal"
@@ -331,7 +331,9 @@ def iterate_components(step_on, V, components, tol: float, max_iter: int, progre
             V, more, conv, why = iterate(lambda v, s=states: step_on(v, s), V, True,
                                          tol if cyclic and not late else math.inf,
                                          budget if cyclic and not late else 1, progress,
-                                         callback, residuals, None if late else deadline)
+                                         callback, residuals, None if late else deadline,
+                                         f"value iteration, DFA component {i + 1} of "
+                                         f"{last + 1}" + ("" if cyclic else " (one backup)"))
             it += more
             if stop["set"]:  # also one that came during a one-backup component
                 return V, it, False, "signal"
@@ -348,13 +350,14 @@ def deadline_of(time_budget: Optional[float]) -> Optional[float]:
     return None if time_budget is None else time.monotonic() + float(time_budget)
 
 
-def _progress(max_iter: int, show: Optional[bool], done: int = 0):
+def _progress(max_iter: int, show: Optional[bool], done: int = 0,
+              desc: str = "value iteration"):
     """The sweep counter; ``done`` sweeps of an iteration continued in chunks count already."""
     from tqdm.auto import tqdm  # a widget in Jupyter, text in a terminal
 
     if show is None:
         show = sys.stderr.isatty()
-    return tqdm(total=None, initial=done, disable=not show, desc="value iteration",
+    return tqdm(total=None, initial=done, disable=not show, desc=desc,
                 unit="sweep", leave=False)
 
 
@@ -370,7 +373,7 @@ def _advance(bar, residuals: list, tol: float, max_iter: int) -> None:
     res = residuals[-1]
     bar.set_postfix(residual=f"{res:.2e}")
     window = [r for r in residuals[-DECAY_WINDOW:] if r > 0]
-    if len(window) >= 3 and res > 0 and tol > 0:
+    if len(window) >= 3 and res > 0 and 0 < tol < math.inf:
         n = len(window)
         xs = range(n)
         ys = [math.log(r) for r in window]

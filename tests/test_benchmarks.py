@@ -377,3 +377,25 @@ def test_compare_methods_mean_lattice_is_the_same_step_on_every_grid(tmp_path):
     assert rows["imdp"]["imdp_mean_quantum"] == pytest.approx([2.0, 2.0])
     assert "certificate.mean_quantum=[2.0, 2.0]" in rows["imdp"]["overrides"]
     assert not any("imdp_mean_quantum" in o for o in rows["ssr_direct"]["overrides"])
+
+
+def test_the_integrator_slice_share_takes_both_cells_on_an_edge(tmp_path):
+    """``experiments/arch_comp.py``'s slice metric (share of the (x1, x2) slice through 0 of
+    x3 certified ≥ 0.8) against a hand count: 0 is an edge of x3's cells on 4 cells, so both
+    neighbours hold it and the smaller bound counts; on 5 cells one cell holds it."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "arch_comp.py"
+    spec = importlib.util.spec_from_file_location("arch_comp_under_test", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    for n3, holds in ((4, [1, 2]), (5, [2])):
+        cfg = _compose(["system=integrator3", f"grid.cells=[6,6,{n3}]"])
+        sat = rng.uniform(0.6, 1.0, (6, 6, n3))
+        np.savez(tmp_path / "arrays.npz", satisfaction=sat.reshape(-1))
+        want = float((sat[:, :, holds].min(axis=2) >= 0.8).mean())
+        assert mod.slice_share(tmp_path, cfg) == pytest.approx(want, abs=1e-15)
+        if len(holds) == 2:  # one neighbour alone is a different (too kind) count
+            assert want != pytest.approx(float((sat[:, :, 2] >= 0.8).mean()), abs=1e-9)

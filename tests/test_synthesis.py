@@ -307,6 +307,26 @@ def test_progress_total_is_steady_and_continues_across_chunks(capsys):
     capsys.readouterr()
 
 
+def test_the_progress_bar_names_each_dfa_component(capsys):
+    """A bar per DFA component, named by its place and whether it is one backup (a counter
+    state) or iterated, and the one-backup bar keeps no fitted total."""
+    from ssr_torch.synthesis import iterate_components
+
+    comps = [(torch.tensor([0]), False), (torch.tensor([1]), True)]
+
+    def step_on(V, states):
+        W = V.clone()
+        W[states] = 0.5 * W[states] + 0.5
+        return W
+
+    V, sweeps, conv, why = iterate_components(step_on, torch.zeros(2), comps, 1e-3, 100, True,
+                                              None, [])
+    err = capsys.readouterr().err
+    assert "DFA component 1 of 2 (one backup)" in err
+    assert "DFA component 2 of 2" in err and "2 of 2 (one backup)" not in err
+    assert conv and why is None and sweeps == 1 + 10 and float(V[0]) == 0.5
+
+
 def test_dfa_components_in_solving_order():
     """A hand-made DFA graph: 0 → 1 → 2 (2 loops), 3 ↔ 4 → 0, 5 alone: every component comes
     after those it leads to, with the right cycle flags."""

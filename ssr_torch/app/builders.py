@@ -202,9 +202,11 @@ def problem_from_config(cfg) -> Problem:
 
 
 def imdp_options_from_config(cfg) -> ImdpOptions:
-    """``certificate.backup``, ``.levels`` and ``.mean_quantum`` as :class:`ImdpOptions`."""
+    """``certificate.backup``, ``.levels``, ``.mean_quantum`` and ``.axis_orders`` as
+    :class:`ImdpOptions`."""
     c = cfg.certificate
-    return ImdpOptions(backup=c.backup, levels=c.levels, mean_quantum=plain(c.mean_quantum))
+    return ImdpOptions(backup=c.backup, levels=c.levels, mean_quantum=plain(c.mean_quantum),
+                       axis_orders=c.axis_orders)
 
 
 def certificate_from_config(cfg):

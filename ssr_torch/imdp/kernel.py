@@ -58,6 +58,8 @@ class IntervalKernel:
             along axis d (for the ``product`` backup; None: :meth:`axis_outside`'s fallback).
         mean_quantum: per axis, the lattice (in cell widths) the mean boxes were widened to
             (0: exact boxes; :func:`~ssr_torch.imdp.bounds.imdp_bounds`).
+        axis_orders: how many axis orders the ``axis`` backup takes the larger bound of
+            (:meth:`axis_plans`: 2, or 1 for the cheapest alone).
     """
 
     grid: Grid
@@ -74,6 +76,7 @@ class IntervalKernel:
     lumped: bool = False
     axis_out_upper: Optional[List[torch.Tensor]] = None
     mean_quantum: tuple = ()
+    axis_orders: int = 2
     _plan: Optional[ContractionPlan] = field(default=None, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -349,8 +352,12 @@ class IntervalKernel:
         and a second where it costs at most twice as much (:meth:`axis_cost`): the order of
         fewest window values (:func:`contraction_plan` without GEMM steps) if that differs,
         else the reverse (in 2-D, linear case 20²: means 0.851 and 0.873 for the two orders).
-        Nested bounds of different orders are different sound relaxations."""
+        Nested bounds of different orders are different sound relaxations. With
+        ``axis_orders`` = 1 only the order of fewest window values (sound too; it need not
+        reach the ``product`` bound)."""
         key = ("axis_plans",)
+        if key not in self._cache and self.axis_orders == 1:
+            self._cache[key] = (contraction_plan(self, self.grid.dim, gemm=False),)
         if key not in self._cache:
             first = self.axis_plan()
             plans = [first]
@@ -637,7 +644,7 @@ class IntervalKernel:
             self.mean_lo.reshape(U * N, n)[r.to(self.mean_lo.device)].reshape(1, N, n),
             self.mean_hi.reshape(U * N, n)[r.to(self.mean_hi.device)].reshape(1, N, n),
             self.window_mass, lumped=self.lumped, axis_out_upper=self.axis_out_upper,
-            mean_quantum=self.mean_quantum)
+            mean_quantum=self.mean_quantum, axis_orders=self.axis_orders)
         # the derivatives of the shared factor tables (dense axes, coefficients) carry over
         sub._cache.update({k: v for k, v in self._cache.items() if k[0] in ("dense", "coef")})
         sub._plan = contraction_plan(sub, self.grid.dim,

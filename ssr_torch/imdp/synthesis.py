@@ -111,12 +111,12 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                     progress: Optional[bool] = None, callback=None,
                     memory_budget: Optional[int] = None, lump: bool = False,
                     mean_quantum=0.0, time_budget: Optional[float] = None,
-                    extrapolate: bool = True) -> ImdpSynthesis:
+                    extrapolate: bool = True, axis_orders: int = 2) -> ImdpSynthesis:
     """The whole IMDP route: bounds, exact cell labels, DFA, robust value iteration.
 
     Inputs are ``input_levels(system.input_lo, system.input_hi, inputs_per_axis)`` unless given
     ([U, m]); the other arguments are those of :func:`imdp_bounds` (window_mass, dtype, device,
-    lump, mean_quantum)
+    lump, mean_quantum), ``axis_orders`` the kernel's (:meth:`IntervalKernel.axis_plans`)
     and :func:`imdp_value_iteration` (tol, max_iter, backup, levels, progress, callback,
     time_budget, extrapolate, memory_budget: bytes, None for 3/4 of the available memory;
     ``backup="auto"`` picks the cheaper backup by :func:`plan_backup`).
@@ -131,7 +131,8 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     """
     ab = imdp_abstraction(system, grid, formula, regions, inputs_per_axis=inputs_per_axis,
                           inputs=inputs, window_mass=window_mass, dtype=dtype, device=device,
-                          lump=lump, mean_quantum=mean_quantum, memory_budget=memory_budget)
+                          lump=lump, mean_quantum=mean_quantum, memory_budget=memory_budget,
+                          axis_orders=axis_orders)
     seconds, peaks = dict(ab.seconds), dict(ab.peaks)
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
@@ -169,12 +170,12 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                      window_mass: float = 1e-9, dtype: torch.dtype = torch.float64,
                      device=None, lump: bool = False, mean_quantum=0.0,
                      backup: str = "auto", levels: int = 16,
-                     memory_budget: Optional[int] = None) -> ImdpSynthesis:
+                     memory_budget: Optional[int] = None, axis_orders: int = 2) -> ImdpSynthesis:
     """The IMDP of :func:`synthesize_imdp` without its value iteration (``solution`` None):
     what the H-step bound of a saved controller needs (``ssr-validate``).
 
     Args: as :func:`synthesize_imdp` (system, grid, formula, regions, inputs_per_axis,
-        inputs, window_mass, dtype, device, lump, mean_quantum); backup, levels: the backup
+        inputs, window_mass, dtype, device, lump, mean_quantum, axis_orders); backup, levels: the backup
         the certificate was computed with (its result.json's ``imdp_backup``, ``imdp_levels``);
         memory_budget: bytes (None: 3/4 of the available memory) that the transition bounds
         must fit, checked before they are computed.
@@ -194,5 +195,6 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                f"about {need / 2**30:.2f} GiB"):
         kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype,
                              device=device, lump=lump, mean_quantum=mean_quantum)
+    kernel.axis_orders = int(axis_orders)
     return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, backup, seconds,
                          levels=int(levels), initial_successors=first, peaks=peaks)

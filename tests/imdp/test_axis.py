@@ -164,3 +164,58 @@ def test_auto_takes_axis_on_bounded_specifications():
     for b in ("sort", "product"):
         assert (maps["auto"].solution.satisfaction >= maps[b].solution.satisfaction
                 - 1e-9).all(), b
+
+
+@pytest.mark.parametrize("case", [linear_case(6), coupled3_case(3)], ids=["lin6", "coupled3"])
+def test_one_axis_order_is_the_cheapest_and_a_sound_nested_bound(case):
+    """``axis_orders=1``: one plan, the order of fewest window values (no costlier than either
+    of the two orders' plans), equal to the nested linear programs of its order, at most the
+    two orders' bound, and at most Σ_j P(j) v_j for sampled true transitions; the LPs of
+    another order are a check that fails on it."""
+    system, grid, *_ = case
+    both = kernel_of(case)
+    one = kernel_of(case)
+    one.axis_orders = 1
+    (plan,) = one.axis_plans()
+    assert len(both.axis_plans()) == 2
+    assert all(one.axis_cost(plan) <= both.axis_cost(p) for p in both.axis_plans())
+    g = torch.Generator().manual_seed(4)
+    values = torch.rand(one.n_cells, 1, dtype=torch.float64, generator=g)
+    out = one.axis_columns(values, plan=plan)[plan.ids, 0]
+    two = torch.stack([both.axis_columns(values, plan=p)[p.ids, 0]
+                       for p in both.axis_plans()]).max(dim=0).values
+    assert (out <= two + 1e-12).all()
+    order = [st.axis for st in plan.steps]
+    other = [st.axis for st in next(p for p in both.axis_plans()
+                                    if [st.axis for st in p.steps] != order).steps]
+    wrong = []
+    for r in range(0, one.n_inputs * one.n_cells, 29):
+        assert abs(float(out[r]) - nested_lp(one, values[:, 0], r, order)) <= 1e-9, r
+        wrong.append(abs(float(out[r]) - nested_lp(one, values[:, 0], r, other)))
+    assert max(wrong) > 1e-6
+    rng = np.random.default_rng(1)
+    rows = rng.choice(one.n_inputs * one.n_cells, size=15, replace=False)
+    idx, _, _ = one.row_successors(torch.as_tensor(rows))
+    for i, (P, _) in enumerate(sampled_probabilities(system, grid, one, rows, 30, rng)):
+        assert (P @ values[idx[i], 0].numpy() >= float(out[rows[i]]) - 1e-12).all()
+
+
+def test_one_axis_order_through_the_synthesis_and_its_options():
+    """``axis_orders=1`` reaches the kernel of :func:`synthesize_imdp` (and its policy
+    kernels), its certificate lies below the two orders' in every cell (both sound nested
+    bounds), and ``certificate.axis_orders`` other than 1 or 2 is refused by field."""
+    from ssr_torch.errors import InputError
+    from ssr_torch.options import ImdpOptions
+
+    system, grid, f, regions, ipa = bas_like_case()
+    kw = dict(inputs_per_axis=ipa, tol=1e-9, progress=False, backup="axis")
+    r1 = synthesize_imdp(system, grid, f, regions, axis_orders=1, **kw)
+    r2 = synthesize_imdp(system, grid, f, regions, **kw)
+    assert r1.kernel.axis_orders == 1 and len(r1.kernel.axis_plans()) == 1
+    pol = r1.solution.policy[0, 0].clamp(min=0)
+    assert len(r1.kernel.for_policy(pol).axis_plans()) == 1
+    S1, S2 = r1.solution.satisfaction[0], r2.solution.satisfaction[0]
+    assert (S1 <= S2 + 1e-12).all() and float(S1.max()) > 0.5
+    for bad in (0, 3, True, 1.5):
+        with pytest.raises(InputError, match="certificate.axis_orders"):
+            ImdpOptions(axis_orders=bad)
