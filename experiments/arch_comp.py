@@ -110,13 +110,10 @@ def slice_share(run_dir: Path, cfg, level: float = 0.8) -> float:
 
     grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
     sat = np.load(run_dir / "arrays.npz")["satisfaction"].reshape(grid.cells)
-    lo, w = np.asarray(grid.lo, dtype=float), np.asarray(grid.width, dtype=float)
     sl = sat
     for d in range(grid.dim - 1, 1, -1):
-        k = (0.0 - lo[d]) / w[d]
-        holds = sorted({int(np.floor(k)), int(np.ceil(k)) - 1} if float(k).is_integer()
-                       else {int(np.floor(k))})
-        holds = [c for c in holds if 0 <= c < grid.cells[d]]
+        e = grid.exact_edges(d)  # exact rationals: an edge at 0 is found as one
+        holds = [c for c in range(grid.cells[d]) if e[c] <= 0 <= e[c + 1]]
         if not holds:
             raise ValueError(f"axis {d} of the grid does not hold 0")
         sl = np.take(sl, holds, axis=d).min(axis=d)

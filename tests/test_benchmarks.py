@@ -391,8 +391,11 @@ def test_the_integrator_slice_share_takes_both_cells_on_an_edge(tmp_path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     rng = np.random.default_rng(0)
-    for n3, holds in ((4, [1, 2]), (5, [2])):
-        cfg = _compose(["system=integrator3", f"grid.cells=[6,6,{n3}]"])
+    # [−0.3, 0.7] in 10 cells: in floats (0 + 0.3)/0.1 is 2.9999999999999996, but the exact
+    # edge 3 lies at −5.6·10⁻¹⁸, so 0 is inside cell 3 alone (as Grid.locate has it)
+    for n3, holds, box in ((4, [1, 2], []), (5, [2], []),
+                           (10, [3], ["grid.lo=[-10,-10,-0.3]", "grid.hi=[10,10,0.7]"])):
+        cfg = _compose(["system=integrator3", f"grid.cells=[6,6,{n3}]"] + box)
         sat = rng.uniform(0.6, 1.0, (6, 6, n3))
         np.savez(tmp_path / "arrays.npz", satisfaction=sat.reshape(-1))
         want = float((sat[:, :, holds].min(axis=2) >= 0.8).mean())

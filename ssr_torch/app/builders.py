@@ -159,13 +159,17 @@ def inputs_within(system, g):
         if val is None:
             box[key] = np.asarray(own, dtype=np.float64)
             continue
+        what = f"must be a list of {m} finite number{'s' if m != 1 else ''} (the input's " \
+               f"dimension), got {val!r}"
+        items = val if isinstance(val, (list, tuple)) else [val]
+        if any(isinstance(x, (bool, list, tuple, dict)) for x in items):
+            raise InputError(f"grid.{key}", what)
         try:
-            v = np.asarray(val, dtype=np.float64).reshape(-1)
+            v = np.asarray(items, dtype=np.float64)
         except (TypeError, ValueError):
-            raise InputError(f"grid.{key}", f"must be {m} numbers, got {val!r}") from None
+            raise InputError(f"grid.{key}", what) from None
         if v.shape != (m,) or not np.all(np.isfinite(v)):
-            raise InputError(f"grid.{key}", f"must be {m} finite numbers (the input's "
-                             f"dimension), got {val!r}")
+            raise InputError(f"grid.{key}", what)
         box[key] = v
     ulo, uhi = np.asarray(system.input_lo, dtype=np.float64), np.asarray(system.input_hi,
                                                                          dtype=np.float64)

@@ -24,6 +24,11 @@ from .kernel import IntervalKernel
 
 __all__ = ["imdp_value_iteration"]
 
+#: a fixed policy is backed up by its rows alone (:meth:`IntervalKernel.for_policy`, one
+#: kernel per active DFA state) while Qa ≤ POLICY_ROWS·U, i.e. while those kernels' per-row
+#: tensors are at most POLICY_ROWS times the kernel's
+POLICY_ROWS = 4
+
 
 def imdp_value_iteration(
     kernel: IntervalKernel,
@@ -160,29 +165,31 @@ def imdp_value_iteration(
         return sort_backup(k, Wv, cells_per_block)
 
     # a fixed policy's backups read only its rows (N per DFA state instead of U·N): one
-    # kernel of them per state (IntervalKernel.for_policy), kept between sweeps while they
-    # hold no more rows than the kernel itself (Qa ≤ U)
+    # kernel of them per state (IntervalKernel.for_policy), built once, where their per-row
+    # tensors (Qa·N rows) are at most POLICY_ROWS times the kernel's (U·N); with more DFA
+    # states the whole kernel's backup and a gather, as without a policy
     policy_kernels: dict = {}
+    by_rows = fixed_pol is not None and Qa <= POLICY_ROWS * U
 
     def policy_expectation(q: int, Wv: torch.Tensor) -> torch.Tensor:
         """[N] the backup of active DFA state q under the fixed policy (Wv [1, N])."""
-        k = policy_kernels.get(q)
-        if k is None:
-            k = kernel.for_policy(fixed_pol[q].clamp(min=0))
-            if Qa <= U:
-                policy_kernels[q] = k
-        return expectations(k, Wv)[0, 0]
+        if q not in policy_kernels:
+            policy_kernels[q] = kernel.for_policy(fixed_pol[q].clamp(min=0))
+        return expectations(policy_kernels[q], Wv)[0, 0]
 
     def robust_backup(V: torch.Tensor, states: Optional[torch.Tensor] = None):
         """(bound [1, Qs, N], input [1, Qs, N]) of the states ``states`` (None: all)."""
         sel = slice(None) if states is None else states
         Wv = worst_successor(active_succ[sel], V, start=fixed[sel])[0]  # [Qs, N]
-        if fixed_pol is not None:
+        if by_rows:
             arg = fixed_pol[sel]
             qs = range(Qa) if states is None else states.tolist()
             best = Wv.new_empty(Wv.shape)
             for i, q in enumerate(qs):
                 best[i] = policy_expectation(q, Wv[i:i + 1])
+        elif fixed_pol is not None:
+            arg = fixed_pol[sel]
+            best = expectations(kernel, Wv).gather(1, arg[:, None].clamp(min=0))[:, 0]
         else:
             best, arg = expectations(kernel, Wv).max(dim=1)
         return (best - margin).clamp_(0.0, 1.0)[None], arg[None]

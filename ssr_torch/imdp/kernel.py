@@ -652,7 +652,10 @@ class IntervalKernel:
         plans = tuple(contraction_plan(sub, self.grid.dim, gemm=False,
                                        order=[st.axis for st in p.steps])
                       for p in self.axis_plans())
-        sub._cache[("axis_plan",)] = plans[0]
+        first = [st.axis for st in self.axis_plan().steps]
+        sub._cache[("axis_plan",)] = next(
+            (p for p in plans if [st.axis for st in p.steps] == first), None) or \
+            contraction_plan(sub, self.grid.dim, gemm=False, order=first)
         sub._cache[("axis_plans",)] = plans
         return sub
 

@@ -187,7 +187,8 @@ def contraction_plan(kernel, split: Optional[int] = None,
         first = kernel.starts[k][heads] * G_prev + tails
         P = math.prod(cells[a] for a in rem if a != k)
         R_k = kernel.lower[k].shape[0]
-        dense = _dense_step(P, uniq.shape[0], Wd[k], R_k, G_prev, cells[k])
+        # (the axis backup's plans, gemm=False, have no GEMM steps: none to hold)
+        dense = gemm and _dense_step(P, uniq.shape[0], Wd[k], R_k, G_prev, cells[k])
         # a dense step holds its GEMM output and, with other axes left (P > 1), the
         # transposed copy :func:`_dense_outputs` makes of it
         mem = max(mem, P * cells[k] * G_prev * 2 + P * uniq.shape[0]

@@ -186,7 +186,9 @@ def test_the_input_box_of_the_levels_narrows_the_system_and_is_checked():
                              (["grid.input_hi=[23]"], "grid.input_hi"),
                              (["grid.input_lo=[16,17]"], "grid.input_lo"),
                              (["grid.input_lo=[20]", "grid.input_hi=[18]"], "grid.input_lo"),
-                             (["grid.input_hi=[nan]"], "grid.input_hi")]:
+                             (["grid.input_hi=[nan]"], "grid.input_hi"),
+                             (["grid.input_lo=[[17.5]]"], "grid.input_lo"),
+                             (["grid.input_hi=[true]"], "grid.input_hi")]:
         with pytest.raises(InputError) as err:
             uncertainty_from_config(compose_config(["system=bas4"] + overrides))
         assert err.value.field == field, overrides

@@ -269,7 +269,7 @@ def test_no_jumps_for_a_fixed_policy_or_exact_sweeps():
                                              (linear_case(10), "sort", 12),
                                              (chain3_case(), "axis", 8)],
                          ids=["linear-product", "linear-sort", "chain3-axis"])
-def test_policy_value_reads_only_the_policy_rows(case, backup, H):
+def test_policy_value_reads_only_the_policy_rows(case, backup, H, monkeypatch):
     """The H-step value of a fixed policy (the Monte Carlo check's bound), which backs up the
     policy's N rows per DFA state, equals an independent H-sweep iteration that backs up all
     U·N rows with the whole kernel and takes the policy's; and a different policy's value
@@ -303,6 +303,13 @@ def test_policy_value_reads_only_the_policy_rows(case, backup, H):
         vt[0, act] = torch.maximum(vt[0, act], B)
     assert torch.allclose(ev.value, vt, atol=1e-12, rtol=0)
     assert float(vt[0, act].max()) > 0.05
+    # more DFA states than POLICY_ROWS·U: the whole kernel's backup and a gather, the same
+    import ssr_torch.imdp.iteration as it
+
+    monkeypatch.setattr(it, "POLICY_ROWS", 0)
+    whole = imdp_value_iteration(k, r.successors, acc, policy=r.solution.policy, **kw)
+    assert torch.allclose(whole.value, vt, atol=1e-12, rtol=0)
+    monkeypatch.undo()
     worse = imdp_value_iteration(k, r.successors, acc,
                                  policy=(r.solution.policy + 1) % k.n_inputs, **kw)
     assert float((ev.value - worse.value).abs().max()) > 1e-3

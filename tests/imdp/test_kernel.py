@@ -177,6 +177,14 @@ def test_policy_rows_back_up_as_the_whole_kernel(name, case, quantum):
     assert not torch.allclose(axis_backup(other, Wv, 2)[:, 0],
                               axis_backup(k, Wv, 2).gather(1, mu.expand(2, 1, N))[:, 0],
                               atol=1e-6, rtol=0)
+    # one axis order: the policy kernel keeps it, and the parent's first plan as axis_plan
+    k.axis_orders, k._cache = 1, {}
+    one = k.for_policy(mu)
+    assert len(one.axis_plans()) == 1 and one.axis_orders == 1
+    assert [st.axis for st in one.axis_plan().steps] == [st.axis for st in k.axis_plan().steps]
+    assert torch.allclose(axis_backup(one, Wv, 2)[:, 0],
+                          axis_backup(k, Wv, 2).gather(1, mu.expand(2, 1, N))[:, 0],
+                          atol=1e-13, rtol=0), name
 
 
 def test_policy_rows_refuse_a_wrong_policy():

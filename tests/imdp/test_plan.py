@@ -45,3 +45,32 @@ def test_contraction_plans_match_explicit_rows(make, quantum):
     k._plan = chosen
     # the check is not vacuous: the upper factors do not give the lower sums
     assert (k.contract(v, "upper") - want["lower"]).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("make", [bas_like_case, chain3_case, lambda: linear_case(12)],
+                         ids=["bas4", "chain3", "lin12"])
+def test_a_plan_without_gemm_counts_no_gemm_output(make):
+    """The axis backup's plans (``gemm=False``) have no GEMM step, and their bytes per value
+    vector are those of the gathered steps alone, recounted here from the distinct tuples of
+    axis-rows (P·n_k·G·2 + P·G' per step; the GEMM plan of the same kernel holds more)."""
+    import math
+
+    from ssr_torch.imdp.plan import STEP_BLOCK, contraction_plan
+
+    system, grid, _, _, ipa = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    p = contraction_plan(k, grid.dim, gemm=False)
+    assert p.box is None and not any(st.gemm for st in p.steps)
+    cells, rem, done, mem = list(grid.cells), list(range(grid.dim)), [], k.n_cells
+    for st in p.steps:
+        before = (torch.unique(torch.stack([k.rows[a] for a in done], 1), dim=0).shape[0]
+                  if done else 1)
+        done.append(st.axis)
+        after = torch.unique(torch.stack([k.rows[a] for a in done], 1), dim=0).shape[0]
+        P = math.prod(cells[a] for a in rem if a != st.axis)
+        mem = max(mem, P * cells[st.axis] * before * 2 + P * after)
+        rem.remove(st.axis)
+    assert p.bytes_per_column == 8 * (mem + STEP_BLOCK // 64)
+    with_gemm = contraction_plan(k, grid.dim, order=[st.axis for st in p.steps])
+    if any(st.gemm for st in with_gemm.steps):
+        assert with_gemm.bytes_per_column > p.bytes_per_column
