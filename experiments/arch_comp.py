@@ -64,8 +64,11 @@ CASES = {
 #: on the loaded 2-core CPU (its cost grows with cells × window, DESIGN §10; the SSR grids
 #: above are out of its reach)
 IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
-             "integrator3": ["grid.cells=[30,30,30]"],
-             "integrator4": ["grid.cells=[18,18,18,18]"],
+             # x3 (x4) only where runs from the slice through 0 go in 5 steps, 0 inside a cell
+             "integrator3": ["grid.cells=[300,300,31]", "grid.lo=[-10,-10,-2]",
+                             "grid.hi=[10,10,2]"],
+             "integrator4": ["grid.cells=[110,110,13,13]", "grid.lo=[-10,-10,-1.3,-1.3]",
+                             "grid.hi=[10,10,1.3,1.3]"],
              "bas4": ["grid.cells=[60,60,9,9]", "grid.input_lo=[17.5]", "grid.input_hi=[20.5]",
                       "certificate.axis_orders=1"],
              "anaesthesia": ["grid.cells=[20,20,20]"]}

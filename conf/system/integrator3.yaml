@@ -10,6 +10,10 @@
 # 1 − 5·10⁻¹¹ at x0 = 0. SSR certifies 0 at every grid that fits (κ = ‖A‖ > 1 and σ = 0.1 is
 # far below a cell: δ2 = 0.94 per step at 100³ with ε2 = 0.35, its row in docs/benchmarks.md):
 #   certificate=ssr grid.cells=[100,100,100] abstraction.eps2=0.35
+# The field's metric (the share of the (x1, x2) slice through x3 = 0 certified ≥ 0.8,
+# SReachTools 0.596): 0.572 in 1.5 min, 7.6 GB with a grid that covers x3 only where runs from
+# the slice go in 5 steps (leaving it counts as failure) and puts 0 inside a cell:
+#   grid.cells=[300,300,31] grid.lo=[-10,-10,-2] grid.hi=[10,10,2]
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
 

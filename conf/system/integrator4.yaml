@@ -10,6 +10,10 @@
 # 1 − 10⁻⁸ at x0 = 0. SSR certifies 0 at every grid that fits (κ = ‖A‖ > 1 and σ = 0.1 is far
 # below a cell: δ2 = 1 per step at 32⁴ with ε2 = 1.3, its row in docs/benchmarks.md):
 #   certificate=ssr grid.cells=[32,32,32,32] abstraction.eps2=1.3
+# The field's metric (the share of the (x1, x2) slice through x3 = x4 = 0 certified ≥ 0.8,
+# SReachTools 0.587): 0.507 in 2 min, 5.7 GB with a grid that covers x3, x4 only where runs
+# from the slice go in 5 steps (leaving it counts as failure) and puts 0 inside a cell:
+#   grid.cells=[110,110,13,13] grid.lo=[-10,-10,-1.3,-1.3] grid.hi=[10,10,1.3,1.3]
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
 

@@ -124,17 +124,17 @@ def contraction_plan(kernel, split: Optional[int] = None,
             G = uniq.shape[0]
         return G, ids
 
-    G_final, final_ids = tuples(range(dim))
-    # one row per final tuple: its axis-rows
-    first = torch.full((G_final,), R, dtype=torch.long, device=dev)
-    first.scatter_reduce_(0, final_ids, torch.arange(R, device=dev), reduce="amin")
-    final = torch.stack([kernel.rows[a][first] for a in range(dim)], dim=1)  # [G_final, d]
-    # the distinct tuples of axis-rows of every subset of axes (the order of the steps
-    # does not change them), then the cheapest path over the subsets (dynamic programming)
-    count = {0: 1}
-    for mask in range(1, 1 << dim):
-        axes = [a for a in range(dim) if mask >> a & 1]
-        count[mask] = tuples(axes)[0] if len(axes) > 1 else int(kernel.lower[axes[0]].shape[0])
+    # the distinct tuples of axis-rows of every subset of axes (the order of the steps does
+    # not change them) and of all axes, with one row per final tuple: the kernel's, whatever
+    # the order asked for (cached in it), then the cheapest path (dynamic programming)
+    key = ("tuple_counts",)
+    if key not in kernel._cache:
+        G_final, final_ids = tuples(range(dim))
+        first = torch.full((G_final,), R, dtype=torch.long, device=dev)
+        first.scatter_reduce_(0, final_ids, torch.arange(R, device=dev), reduce="amin")
+        final = torch.stack([kernel.rows[a][first] for a in range(dim)], dim=1)  # [G_final, d]
+        kernel._cache[key] = (_subset_counts(kernel), G_final, final_ids, final)
+    count, G_final, final_ids, final = kernel._cache[key]
     best = {0: (0.0, None)}  # mask → (cost, previous mask)
     for mask in sorted(range(1 << dim), key=lambda m: bin(m).count("1")):
         if mask not in best:
@@ -211,6 +211,30 @@ def contraction_plan(kernel, split: Optional[int] = None,
         ids, G = final_ids, G_final
     return ContractionPlan(steps=tuple(steps), box=box, ids=ids, groups=G, cost=best_cost,
                            bytes_per_column=8 * (mem + STEP_BLOCK // 64))
+
+
+def _subset_counts(kernel) -> dict:
+    """mask → the distinct tuples of axis-rows on the axes of the mask (a single axis: its
+    axis-rows R_d), each subset from its prefix (the subset without its last axis) by one
+    1-D unique of pair codes: 2^d − d − 1 uniques over U·N rows, the inverses of at most d
+    subsets alive at once (depth-first)."""
+    dim = kernel.grid.dim
+    count = {0: 1}
+
+    def visit(mask: int, ids, G: int, start: int) -> None:
+        for a in range(start, dim):
+            m = mask | 1 << a
+            if ids is None:  # a single axis: its axis-rows are the codes
+                sub_ids, sub_G = kernel.rows[a], int(kernel.lower[a].shape[0])
+            else:
+                uniq, sub_ids = torch.unique(kernel.rows[a] * G + ids, return_inverse=True)
+                sub_G = int(uniq.shape[0])
+            count[m] = sub_G
+            if a + 1 < dim:
+                visit(m, sub_ids, sub_G, a + 1)
+
+    visit(0, None, 1, 0)
+    return count
 
 
 #: a GEMM multiply-add costs about this fraction of a gathered one (2-core CPU, float64)

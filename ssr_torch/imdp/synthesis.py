@@ -137,9 +137,14 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
     acyclic, largest = dfa_acyclic(ab.successors, dfa.accepting, dfa.sink)
-    plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
-                       memory_budget=memory_budget, acyclic=acyclic,
-                       block_states=largest or None)
+    # the contraction plans count the distinct tuples of axis-rows of every subset of axes
+    # (unique over U·N rows each): seconds to a minute on 10⁶–10⁷ rows
+    with stage("plan", seconds, peaks, log,
+               f"interval MDP: contraction plans of {ab.kernel.n_inputs * ab.kernel.n_cells} "
+               "rows"):
+        plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
+                           memory_budget=memory_budget, acyclic=acyclic,
+                           block_states=largest or None)
     chosen = plan.backup
     with stage("value_iteration", seconds, peaks, log,
                f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "

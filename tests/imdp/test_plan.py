@@ -74,3 +74,23 @@ def test_a_plan_without_gemm_counts_no_gemm_output(make):
     with_gemm = contraction_plan(k, grid.dim, order=[st.axis for st in p.steps])
     if any(st.gemm for st in with_gemm.steps):
         assert with_gemm.bytes_per_column > p.bytes_per_column
+
+
+@pytest.mark.parametrize("make", [bas_like_case, chain3_case, coupled3_case],
+                         ids=["bas4", "chain3", "coupled3"])
+def test_subset_counts_are_the_distinct_tuples(make):
+    """The plan's distinct tuples of axis-rows per subset of axes (computed depth-first, each
+    subset from its prefix) against a unique over the stacked rows of that subset."""
+    from ssr_torch.imdp.plan import _subset_counts
+
+    system, grid, _, _, ipa = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    count = _subset_counts(k)
+    assert sorted(count) == list(range(1 << grid.dim))
+    for mask in range(1, 1 << grid.dim):
+        axes = [a for a in range(grid.dim) if mask >> a & 1]
+        if len(axes) == 1:
+            assert count[mask] == k.lower[axes[0]].shape[0]
+        else:
+            want = torch.unique(torch.stack([k.rows[a] for a in axes], 1), dim=0).shape[0]
+            assert count[mask] == want, axes
