@@ -64,11 +64,12 @@ CASES = {
 #: on the loaded 2-core CPU (its cost grows with cells × window, DESIGN §10; the SSR grids
 #: above are out of its reach)
 IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
-             # x3 (x4) only where runs from the slice through 0 go in 5 steps, 0 inside a cell
-             "integrator3": ["grid.cells=[300,300,31]", "grid.lo=[-10,-10,-2]",
-                             "grid.hi=[10,10,2]"],
-             "integrator4": ["grid.cells=[110,110,13,13]", "grid.lo=[-10,-10,-1.3,-1.3]",
-                             "grid.hi=[10,10,1.3,1.3]"],
+             # x3 (x4) only where runs from the slice through 0 go in 5 steps, 0 inside a
+             # cell, mean boxes on a lattice of 1 % of a cell (rows share their factors)
+             "integrator3": ["grid.cells=[300,300,41]", "grid.lo=[-10,-10,-1.6]",
+                             "grid.hi=[10,10,1.6]", "certificate.mean_quantum=0.01"],
+             "integrator4": ["grid.cells=[130,130,15,15]", "grid.lo=[-10,-10,-1.5,-1.5]",
+                             "grid.hi=[10,10,1.5,1.5]", "certificate.mean_quantum=0.01"],
              "bas4": ["grid.cells=[60,60,9,9]", "grid.input_lo=[17.5]", "grid.input_hi=[20.5]",
                       "certificate.axis_orders=1"],
              "anaesthesia": ["grid.cells=[20,20,20]"]}

@@ -11,9 +11,11 @@
 # far below a cell: δ2 = 0.94 per step at 100³ with ε2 = 0.35, its row in docs/benchmarks.md):
 #   certificate=ssr grid.cells=[100,100,100] abstraction.eps2=0.35
 # The field's metric (the share of the (x1, x2) slice through x3 = 0 certified ≥ 0.8,
-# SReachTools 0.596): 0.572 in 1.5 min, 7.6 GB with a grid that covers x3 only where runs from
-# the slice go in 5 steps (leaving it counts as failure) and puts 0 inside a cell:
-#   grid.cells=[300,300,31] grid.lo=[-10,-10,-2] grid.hi=[10,10,2]
+# SReachTools 0.596): 0.577 in 1.7 min, 5.8 GB with a grid that covers x3 only where runs from
+# the slice go in 5 steps (leaving it counts as failure), puts 0 inside a cell, and mean boxes
+# widened by 1 % of a cell so that rows share their factors:
+#   grid.cells=[300,300,41] grid.lo=[-10,-10,-1.6] grid.hi=[10,10,1.6]
+#   certificate.mean_quantum=0.01
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
 

@@ -11,9 +11,11 @@
 # below a cell: δ2 = 1 per step at 32⁴ with ε2 = 1.3, its row in docs/benchmarks.md):
 #   certificate=ssr grid.cells=[32,32,32,32] abstraction.eps2=1.3
 # The field's metric (the share of the (x1, x2) slice through x3 = x4 = 0 certified ≥ 0.8,
-# SReachTools 0.587): 0.507 in 2 min, 5.7 GB with a grid that covers x3, x4 only where runs
-# from the slice go in 5 steps (leaving it counts as failure) and puts 0 inside a cell:
-#   grid.cells=[110,110,13,13] grid.lo=[-10,-10,-1.3,-1.3] grid.hi=[10,10,1.3,1.3]
+# SReachTools 0.587): 0.519 in 2 min, 6.7 GB with a grid that covers x3, x4 only where runs
+# from the slice go in 5 steps (leaving it counts as failure), puts 0 inside a cell, and mean
+# boxes widened by 1 % of a cell so that rows share their factors:
+#   grid.cells=[130,130,15,15] grid.lo=[-10,-10,-1.5,-1.5] grid.hi=[10,10,1.5,1.5]
+#   certificate.mean_quantum=0.01
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
 
