@@ -71,7 +71,7 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
              "integrator4": ["grid.cells=[130,130,15,15]", "grid.lo=[-10,-10,-1.5,-1.5]",
                              "grid.hi=[10,10,1.5,1.5]", "certificate.mean_quantum=0.01"],
              "bas4": ["grid.cells=[60,60,9,9]", "grid.input_lo=[17.5]", "grid.input_hi=[20.5]",
-                      "certificate.axis_orders=1"],
+                      "certificate.axis_orders=1", "certificate.mean_quantum=0.01"],
              "anaesthesia": ["grid.cells=[20,20,20]"]}
 
 #: --quick: coarse grids (a smoke run of the script)

@@ -7,9 +7,10 @@
 # AMYTISS 0.99 (0.16 s), SReachTools 0.9978.
 # The constant Q enters as E θ with E = I and θ0 = Q; Θ = {Q} here (δ1 = 0). Parametric version:
 # the zone offsets Q1, Q2 unknown within ±0.1: system.theta_radius=[0.1,0.1,0,0].
-# The interval MDP certifies 0.9914 at (20, 20, 33, 33) in about 2 min (docs/benchmarks.md):
+# The interval MDP certifies 0.9913 at (20, 20, 33, 33) in about 1 min (docs/benchmarks.md):
 #   certificate=imdp grid.cells=[60,60,9,9] grid.input_lo=[17.5] grid.input_hi=[20.5]
-#   certificate.axis_orders=1
+#   certificate.axis_orders=1 certificate.mean_quantum=0.01
+# (grid.cells=[80,80,12,12]: 0.9934 in 4 min).
 # (8 input levels where a safe controller uses them: 18.4 and 19.4 hold x1, x2 at 20).
 # x3, x4 are not constrained but must be gridded: [31, 35]² holds their one-step means from the
 # safe set (x3: 32.53–33.53, x4: 32.22–33.82) with ≥ 3.5σ to spare; leaving the grid counts as
