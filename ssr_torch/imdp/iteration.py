@@ -25,9 +25,11 @@ from .kernel import IntervalKernel
 __all__ = ["imdp_value_iteration"]
 
 #: a fixed policy is backed up by its rows alone (:meth:`IntervalKernel.for_policy`, one
-#: kernel per active DFA state) while Qa ≤ POLICY_ROWS·U, i.e. while those kernels' per-row
-#: tensors are at most POLICY_ROWS times the kernel's
-POLICY_ROWS = 4
+#: kernel per active DFA state, kept) while Qa ≤ POLICY_ROWS·U, i.e. while those kernels'
+#: per-row tensors and plans are at most POLICY_ROWS times the kernel's (at 4 the Monte Carlo
+#: check of the integrator chain 300·300·41, Qa = 6, U = 5, peaked at 10.4 GB, the iteration
+#: at 5.8)
+POLICY_ROWS = 1
 
 
 def imdp_value_iteration(
@@ -174,7 +176,7 @@ def imdp_value_iteration(
     def policy_expectation(q: int, Wv: torch.Tensor) -> torch.Tensor:
         """[N] the backup of active DFA state q under the fixed policy (Wv [1, N])."""
         if q not in policy_kernels:
-            policy_kernels[q] = kernel.for_policy(fixed_pol[q].clamp(min=0))
+            policy_kernels[q] = kernel.for_policy(fixed_pol[q].clamp(min=0), backup)
         return expectations(policy_kernels[q], Wv)[0, 0]
 
     def robust_backup(V: torch.Tensor, states: Optional[torch.Tensor] = None):

@@ -53,7 +53,8 @@ class IntervalKernel:
         lower, upper: per axis, [R_d, W_d] factor bounds (0 ≤ lower ≤ upper ≤ 1; with
             ``lumped``, lower = 0 ⇒ upper = 0: such slabs are in the outside state).
         out_lower, out_upper: [U·N] the outside state's interval.
-        mean_lo, mean_hi: [U, N, n] the mean boxes the bounds were computed from.
+        mean_lo, mean_hi: [U, N, n] the mean boxes the bounds were computed from (None in a
+            policy's kernel, :meth:`for_policy`).
         axis_out_upper: per axis, [R_d] ō_d, an upper bound of the mass outside the window
             along axis d (for the ``product`` backup; None: :meth:`axis_outside`'s fallback).
         mean_quantum: per axis, the lattice (in cell widths) the mean boxes were widened to
@@ -70,8 +71,8 @@ class IntervalKernel:
     upper: List[torch.Tensor]
     out_lower: torch.Tensor
     out_upper: torch.Tensor
-    mean_lo: torch.Tensor
-    mean_hi: torch.Tensor
+    mean_lo: Optional[torch.Tensor]
+    mean_hi: Optional[torch.Tensor]
     window_mass: float = 1e-9
     lumped: bool = False
     axis_out_upper: Optional[List[torch.Tensor]] = None
@@ -620,35 +621,39 @@ class IntervalKernel:
         col = self.starts[d][:, None] + torch.arange(W, device=F.device)
         return out.scatter_(1, col, F)
 
-    def for_policy(self, inputs: torch.Tensor) -> "IntervalKernel":
+    def for_policy(self, inputs: torch.Tensor, backup: Optional[str] = None
+                   ) -> "IntervalKernel":
         """The kernel of one row per cell, row inputs[n]·N + n (a stationary policy's rows):
         one input, the same factor tables (shared, not copied), and contraction plans in this
         kernel's axis orders, so that every backup of it equals this kernel's on those rows
         (up to rounding; the per-tuple bounds depend only on a row's axis-rows and the order).
+        It keeps no mean boxes (``mean_lo``, ``mean_hi`` None).
 
         A fixed policy's value (the Monte Carlo check's H-step bound) then backs up N rows
         instead of U·N.
 
         Args:
             inputs: LongTensor [N], input indices 0…U − 1.
+            backup: the backup it will run (``axis``: only the axis plans are made; ``sort``,
+                ``dual``, ``product``: only :meth:`plan`'s); None: all.
         """
         U, N = self.n_inputs, self.n_cells
         inputs = torch.as_tensor(inputs, device=self.device).long()
         if inputs.shape != (N,) or bool(((inputs < 0) | (inputs >= U)).any()):
             raise ValueError(f"inputs must be [{N}] indices in 0…{U - 1}")
         r = inputs * N + torch.arange(N, device=self.device)
-        n = self.grid.dim
         sub = IntervalKernel(
             self.grid, self.inputs[:1], [rw[r] for rw in self.rows], self.starts, self.lower,
-            self.upper, self.out_lower[r], self.out_upper[r],
-            self.mean_lo.reshape(U * N, n)[r.to(self.mean_lo.device)].reshape(1, N, n),
-            self.mean_hi.reshape(U * N, n)[r.to(self.mean_hi.device)].reshape(1, N, n),
+            self.upper, self.out_lower[r], self.out_upper[r], None, None,
             self.window_mass, lumped=self.lumped, axis_out_upper=self.axis_out_upper,
             mean_quantum=self.mean_quantum, axis_orders=self.axis_orders)
         # the derivatives of the shared factor tables (dense axes, coefficients) carry over
         sub._cache.update({k: v for k, v in self._cache.items() if k[0] in ("dense", "coef")})
-        sub._plan = contraction_plan(sub, self.grid.dim,
-                                     order=[st.axis for st in self.plan().steps])
+        if backup != "axis":
+            sub._plan = contraction_plan(sub, self.grid.dim,
+                                         order=[st.axis for st in self.plan().steps])
+        if backup not in (None, "axis"):
+            return sub
         plans = tuple(contraction_plan(sub, self.grid.dim, gemm=False,
                                        order=[st.axis for st in p.steps])
                       for p in self.axis_plans())

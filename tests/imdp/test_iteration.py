@@ -284,6 +284,9 @@ def test_policy_value_reads_only_the_policy_rows(case, backup, H, monkeypatch):
     acc = torch.tensor(dfa.accepting)
     kw = dict(initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=H, backup=backup,
               levels=r.solution.levels or 16, order="sweeps")
+    import ssr_torch.imdp.iteration as it
+
+    monkeypatch.setattr(it, "POLICY_ROWS", 100)  # the policy's rows, whatever Qa / U
     ev = imdp_value_iteration(k, r.successors, acc, policy=r.solution.policy, **kw)
     # the reference: whole-kernel backups, the policy's input gathered, H sweeps
     active = ~acc
@@ -304,8 +307,6 @@ def test_policy_value_reads_only_the_policy_rows(case, backup, H, monkeypatch):
     assert torch.allclose(ev.value, vt, atol=1e-12, rtol=0)
     assert float(vt[0, act].max()) > 0.05
     # more DFA states than POLICY_ROWS·U: the whole kernel's backup and a gather, the same
-    import ssr_torch.imdp.iteration as it
-
     monkeypatch.setattr(it, "POLICY_ROWS", 0)
     whole = imdp_value_iteration(k, r.successors, acc, policy=r.solution.policy, **kw)
     assert torch.allclose(whole.value, vt, atol=1e-12, rtol=0)

@@ -177,6 +177,15 @@ def test_policy_rows_back_up_as_the_whole_kernel(name, case, quantum):
     assert not torch.allclose(axis_backup(other, Wv, 2)[:, 0],
                               axis_backup(k, Wv, 2).gather(1, mu.expand(2, 1, N))[:, 0],
                               atol=1e-6, rtol=0)
+    # made for one backup: only its plans, the same numbers; no mean boxes kept
+    only = k.for_policy(mu, "axis")
+    assert only._plan is None and only.mean_lo is None and only.mean_hi is None
+    assert torch.allclose(axis_backup(only, Wv, 2)[:, 0], runs["axis"](k).gather(
+        1, mu.expand(2, 1, N))[:, 0], atol=1e-13, rtol=0), name
+    prod = k.for_policy(mu, "product")
+    assert ("axis_plans",) not in prod._cache and prod._plan is not None
+    assert torch.allclose(product_backup(prod, Wv, 6, 2)[:, 0], runs["product6"](k).gather(
+        1, mu.expand(2, 1, N))[:, 0], atol=1e-13, rtol=0), name
     # one axis order: the policy kernel keeps it, and the parent's first plan as axis_plan
     k.axis_orders, k._cache = 1, {}
     one = k.for_policy(mu)
