@@ -239,10 +239,10 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     component when they are solved in order, DESIGN §12; None: all).
     ``auto`` (dual only when asked for): ``axis`` where the DFA has no cycle (``acyclic``:
     bounded operators, solved by one backup per DFA state, DESIGN §12) and those backups take
-    at most :data:`AXIS_SECONDS` by the model; else the cheaper of sort and product. (On
-    cyclic specifications the exact steps cost 10–200× a K = 2 product sweep on fine grids,
-    where they add little: linear 40², 0.925 against 0.923; ``certificate.backup=axis`` asks
-    for them.)
+    at most :data:`AXIS_SECONDS` by the model or less than both others; else the cheaper of
+    sort and product. (On cyclic specifications the exact steps cost 10–200× a K = 2 product
+    sweep on fine grids, where they add little: linear 40², 0.925 against 0.923;
+    ``certificate.backup=axis`` asks for them.)
     """
     if backup not in BACKUPS:
         raise InputError("certificate.backup",
@@ -292,7 +292,9 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     secs["axis"] = (AXIS_COST * Qa * sum(kernel.axis_cost(ap) for ap in aps)
                     if states["axis"] >= 1 else math.inf)
     if backup == "auto":
-        if acyclic and secs["axis"] <= AXIS_SECONDS:  # Qa backups of one state: the tightest
+        # Qa backups of one state: the tightest, taken within the cap, and beyond it where
+        # the others are slower still (sort then costs more and certifies less)
+        if acyclic and secs["axis"] <= max(AXIS_SECONDS, min(sort_s, secs["product"])):
             backup = "axis"
         else:
             backup = "sort" if sort_s <= secs["product"] else "product"

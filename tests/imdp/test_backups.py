@@ -12,7 +12,7 @@ from ssr_torch.imdp import (imdp_bounds, imdp_successors, imdp_value_iteration, 
                             plan_backup, synthesize_imdp)
 from ssr_torch.spec import spec_dfa
 
-from imdp_cases import chain3_case, coupled3_case, linear_case
+from imdp_cases import bas_like_case, chain3_case, coupled3_case, linear_case
 
 
 def lp_minimum(v, lo, hi, olo, ohi):
@@ -152,3 +152,23 @@ def test_product_memory_plan_counts_the_levels():
         plan_backup(k, 1, backup="product", memory_budget=10_000)
     with pytest.raises(InputError, match="certificate.backup"):
         plan_backup(k, 1, backup="products")
+
+
+@pytest.mark.parametrize("make", [chain3_case, bas_like_case, lambda: linear_case(12)],
+                         ids=["chain3", "bas4", "lin12"])
+def test_auto_beyond_the_axis_cap_takes_the_cheapest(make, monkeypatch):
+    """On an acyclic DFA past :data:`AXIS_SECONDS`, ``auto`` keeps the axis backup where the
+    model has it cheaper than sort and product (the chain: it is also the tightest), and
+    takes the cheaper of those otherwise (BAS-like, linear); within the cap it is axis."""
+    import ssr_torch.imdp.backups as B
+
+    system, grid, *_, ipa = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    assert plan_backup(k, 4, backup="auto", acyclic=True).backup == "axis"
+    monkeypatch.setattr(B, "AXIS_SECONDS", 0.0)
+    p = plan_backup(k, 4, backup="auto", acyclic=True)
+    others = min(p.seconds_sort, p.seconds_product)
+    want = "axis" if p.seconds_axis <= others else (
+        "sort" if p.seconds_sort <= p.seconds_product else "product")
+    assert p.backup == want
+    assert plan_backup(k, 4, backup="auto", acyclic=False).backup in ("sort", "product")
