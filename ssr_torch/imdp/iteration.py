@@ -183,17 +183,15 @@ def imdp_value_iteration(
         """(bound [1, Qs, N], input [1, Qs, N]) of the states ``states`` (None: all)."""
         sel = slice(None) if states is None else states
         Wv = worst_successor(active_succ[sel], V, start=fixed[sel])[0]  # [Qs, N]
-        if by_rows:
+        if fixed_pol is None:
+            best, arg = expectations(kernel, Wv).max(dim=1)
+        elif by_rows:  # one row kernel per DFA state (a Python loop over states, not cells)
             arg = fixed_pol[sel]
-            qs = range(Qa) if states is None else states.tolist()
-            best = Wv.new_empty(Wv.shape)
-            for i, q in enumerate(qs):
-                best[i] = policy_expectation(q, Wv[i:i + 1])
-        elif fixed_pol is not None:
+            best = torch.cat([policy_expectation(q, Wv[i:i + 1])[None] for i, q in
+                              enumerate(range(Qa) if states is None else states.tolist())])
+        else:
             arg = fixed_pol[sel]
             best = expectations(kernel, Wv).gather(1, arg[:, None].clamp(min=0))[:, 0]
-        else:
-            best, arg = expectations(kernel, Wv).max(dim=1)
         return (best - margin).clamp_(0.0, 1.0)[None], arg[None]
 
     V = torch.zeros(1, Qa, N, dtype=dt, device=dev)

@@ -654,14 +654,16 @@ class IntervalKernel:
                                          order=[st.axis for st in self.plan().steps])
         if backup not in (None, "axis"):
             return sub
-        plans = tuple(contraction_plan(sub, self.grid.dim, gemm=False,
-                                       order=[st.axis for st in p.steps])
-                      for p in self.axis_plans())
-        first = [st.axis for st in self.axis_plan().steps]
-        sub._cache[("axis_plan",)] = next(
-            (p for p in plans if [st.axis for st in p.steps] == first), None) or \
-            contraction_plan(sub, self.grid.dim, gemm=False, order=first)
-        sub._cache[("axis_plans",)] = plans
+        made: dict = {}  # axis order → the sub-kernel's plan in it, each made once
+
+        def in_order(p: ContractionPlan) -> ContractionPlan:
+            order = tuple(st.axis for st in p.steps)
+            if order not in made:
+                made[order] = contraction_plan(sub, self.grid.dim, gemm=False, order=order)
+            return made[order]
+
+        sub._cache[("axis_plans",)] = tuple(in_order(p) for p in self.axis_plans())
+        sub._cache[("axis_plan",)] = in_order(self.axis_plan())
         return sub
 
     @property

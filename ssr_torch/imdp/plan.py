@@ -115,25 +115,17 @@ def contraction_plan(kernel, split: Optional[int] = None,
     dev = kernel.device
     Wd = [int(f.shape[1]) for f in kernel.lower]
     R = kernel.n_inputs * kernel.n_cells
-    def tuples(axes):
-        """(distinct count, inverse [U·N]) of the tuples of axis-rows on ``axes`` (1-D
-        uniques of pair codes, faster than a unique over rows)."""
-        ids, G = torch.zeros(R, dtype=torch.long, device=dev), 1
-        for a in axes:
-            uniq, ids = torch.unique(kernel.rows[a] * G + ids, return_inverse=True)
-            G = uniq.shape[0]
-        return G, ids
-
     # the distinct tuples of axis-rows of every subset of axes (the order of the steps does
     # not change them) and of all axes, with one row per final tuple: the kernel's, whatever
     # the order asked for (cached in it), then the cheapest path (dynamic programming)
     key = ("tuple_counts",)
     if key not in kernel._cache:
-        G_final, final_ids = tuples(range(dim))
+        count, final_ids = _subset_counts(kernel)
+        G_final = int(final_ids.max()) + 1 if R else 0
         first = torch.full((G_final,), R, dtype=torch.long, device=dev)
         first.scatter_reduce_(0, final_ids, torch.arange(R, device=dev), reduce="amin")
         final = torch.stack([kernel.rows[a][first] for a in range(dim)], dim=1)  # [G_final, d]
-        kernel._cache[key] = (_subset_counts(kernel), G_final, final_ids, final)
+        kernel._cache[key] = (count, G_final, final_ids, final)
     count, G_final, final_ids, final = kernel._cache[key]
     best = {0: (0.0, None)}  # mask → (cost, previous mask)
     for mask in sorted(range(1 << dim), key=lambda m: bin(m).count("1")):
@@ -213,13 +205,16 @@ def contraction_plan(kernel, split: Optional[int] = None,
                            bytes_per_column=8 * (mem + STEP_BLOCK // 64))
 
 
-def _subset_counts(kernel) -> dict:
-    """mask → the distinct tuples of axis-rows on the axes of the mask (a single axis: its
-    axis-rows R_d), each subset from its prefix (the subset without its last axis) by one
-    1-D unique of pair codes: 2^d − d − 1 uniques over U·N rows, the inverses of at most d
+def _subset_counts(kernel) -> tuple:
+    """(mask → the distinct tuples of axis-rows on the axes of the mask (a single axis: its
+    axis-rows R_d), [U·N] each row's tuple of all axes, numbered 0…G − 1): each subset from
+    its prefix (the subset without its last axis) by one 1-D unique of pair codes (faster
+    than a unique over rows), 2^d − d − 1 of them over U·N rows, the inverses of at most d
     subsets alive at once (depth-first)."""
     dim = kernel.grid.dim
     count = {0: 1}
+    every = (1 << dim) - 1
+    final = {}
 
     def visit(mask: int, ids, G: int, start: int) -> None:
         for a in range(start, dim):
@@ -230,11 +225,15 @@ def _subset_counts(kernel) -> dict:
                 uniq, sub_ids = torch.unique(kernel.rows[a] * G + ids, return_inverse=True)
                 sub_G = int(uniq.shape[0])
             count[m] = sub_G
+            if m == every:
+                final["ids"] = sub_ids
             if a + 1 < dim:
                 visit(m, sub_ids, sub_G, a + 1)
 
     visit(0, None, 1, 0)
-    return count
+    if dim == 1:  # the axis-rows used, numbered densely
+        final["ids"] = torch.unique(final["ids"], return_inverse=True)[1]
+    return count, final["ids"]
 
 
 #: a GEMM multiply-add costs about this fraction of a gathered one (2-core CPU, float64)

@@ -85,7 +85,12 @@ def test_subset_counts_are_the_distinct_tuples(make):
 
     system, grid, _, _, ipa = make()
     k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
-    count = _subset_counts(k)
+    count, final_ids = _subset_counts(k)
+    every = torch.stack(k.rows, 1)
+    want_ids = torch.unique(every, dim=0, return_inverse=True)[1]
+    # the same partition of the rows (numbered in another order)
+    pairs = torch.unique(torch.stack([final_ids, want_ids], 1), dim=0)
+    assert pairs.shape[0] == int(final_ids.max()) + 1 == int(want_ids.max()) + 1
     assert sorted(count) == list(range(1 << grid.dim))
     for mask in range(1, 1 << grid.dim):
         axes = [a for a in range(grid.dim) if mask >> a & 1]
