@@ -22,6 +22,7 @@ nav:
   - Export to Storm and PRISM: storm-export.md
   - GPU: gpu.md
   - Benchmarks: benchmarks.md
+  - ARCH-COMP table: arch-comp.md
   - Design: design.md
   - API reference: api.md
 hooks:

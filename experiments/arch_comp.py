@@ -1,20 +1,28 @@
-"""ARCH-COMP stochastic benchmarks (integrator chain, building automation, anaesthesia) against
-the published numbers (issue 12 item 3).
+"""ARCH-COMP stochastic benchmarks, every row the package can pose, against the published numbers
+(issues 12, 23, 24).
 
     python experiments/arch_comp.py                        # every case (about 10–15 min, 2 cores)
     python experiments/arch_comp.py --cases ic2 bas4       # some of them
     python experiments/arch_comp.py --quick                # coarse grids (a smoke run, ~1 min)
     python experiments/arch_comp.py --imdp                 # also the IMDP route (about 1 h more)
     python experiments/arch_comp.py --methods imdp --cases bas4 bas4-param   # IMDP rows only
+    python experiments/arch_comp.py --all                  # every case × ssr, imdp, best
+    python experiments/arch_comp.py --table-only           # docs/arch-comp.md from the JSON
 
 Each case runs ``ssr_torch.app.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
 own process, with the Monte Carlo check enabled; an IMDP row is the same with
 ``certificate=imdp`` on the grid of ``IMDP_GRID``, so that its seconds (end to end, composing
 the config to the last result file) and its peak RSS are its own. Per case: grid, inputs, ε, δ,
 the certified maximum, the value at the named initial state (``tracking.points``), the mean
-over the cells whose centre lies in the safe set, the Monte Carlo check, seconds, peak memory,
-and the published numbers. Prints a Markdown table and saves JSON (``--out``, default
-``experiments/results/arch_comp/arch_comp.json``).
+over the cells whose centre lies in the safe set (over the grid where the specification has no
+``safe`` region), the slice metric of the integrator chain, the Monte Carlo check, seconds, peak
+memory, the load, the commit, the reading of the benchmark's definition it follows and the
+published numbers. A ``best`` row is ``certificate=best`` on the IMDP row's grid. A row still
+running after ``--timeout`` seconds is asked to stop (SIGTERM: it keeps the sound iterate it
+has, marked "stopped at the time limit"); one that does not answer within ``--grace`` more
+seconds keeps its failure reason. Prints a Markdown table, saves JSON (``--out``, default
+``experiments/results/arch_comp/arch_comp.json``, merged row by row with the saved one) and
+writes the docs' table ``docs/arch-comp.md`` from the merged JSON (``--table``).
 """
 
 from __future__ import annotations
@@ -24,9 +32,13 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared harness, also when imported
 from harness import RESULTS, ROOT, loadavg, peak_mib, print_row, run_worker  # noqa: E402
+
+#: the docs page the table goes to (generated: edit this script, not the page)
+TABLE = ROOT / "docs" / "arch-comp.md"
 
 #: published results (ARCH-COMP 2019/2020 stochastic category reports), quoted as given there
 PUBLISHED = {
@@ -34,6 +46,34 @@ PUBLISHED = {
                   "share of the slice certified ≥ 0.8: 0.629 / 0.596 / 0.587 (n = 2 / 3 / 4)",
     "bas4": "StocHy ≥ 0.99 (0.43 s); AMYTISS 0.99 (0.16 s); SReachTools 0.9978",
     "anaesthesia": "StocHy ≥ 0.994 (85.8 s); AMYTISS 0.99982 (2.3 s); SReachTools 0.9999",
+    "patrol_robot": "none published (IntervalMDPAbstractions.jl poses it on 40² cells, 21² "
+                    "inputs, horizon 10; IMPaCT 2025 a variant)",
+    "package_delivery": "none published (IMPaCT 2025 and SySCoRe pose variants)",
+    "vanderpol_arch": "none published (IntervalMDPAbstractions.jl poses a variant on 50² cells)",
+}
+
+#: the sources of PUBLISHED
+SOURCES = {
+    "integrator": "ARCH-COMP19 stochastic report, Tables 8–10",
+    "bas4": "ARCH-COMP19 stochastic report, Tables 8–10",
+    "anaesthesia": "ARCH-COMP19 stochastic report, Tables 8–10",
+    "patrol_robot": "ArchCompStochasticModels.jl `patrol_robot.jl`",
+    "package_delivery": "ArchCompStochasticModels.jl `package_delivery.jl`",
+    "vanderpol_arch": "ArchCompStochasticModels.jl `van_der_pol.jl`",
+}
+
+#: the reading of each benchmark's definition the config follows (its header has the details)
+READINGS = {
+    "integrator": "covariance 0.01 I, τ = 0.1, N = 5, safe [−10, 10]ⁿ, target [−8, 8]ⁿ "
+                  "(ARCH-COMP19)",
+    "bas4": "Σ_w a gain, σ = 0.0774 on the zones (ARCH-COMP19, SReachTools, SySCoRe)",
+    "anaesthesia": "covariance 10⁻³ I, safe [1, 6] × [0, 10]², N = 10 (ARCH-COMP19)",
+    "patrol_robot": "ArchComp: variance 0.75, θ = 10, u ∈ [−1, 1]², target [5, 7]², avoid "
+                    "[−2, 2]², infinite horizon",
+    "package_delivery": "ArchComp: A = diag(0.9, 0.8), B = 1.4 I, variance 0.2; U = [−1, 1]² "
+                        "(IMPaCT, SySCoRe)",
+    "vanderpol_arch": "ArchComp's controlled Gaussian: +u on x2, variance 0.2, a U b; u ∈ "
+                      "[−1, 1]",
 }
 
 #: the SSR rows' grids and ε2 (the configs' defaults are the IMDP certificate on coarser grids
@@ -41,6 +81,9 @@ PUBLISHED = {
 IC3 = ["grid.cells=[100,100,100]", "abstraction.eps2=0.35"]
 IC4 = ["grid.cells=[32,32,32,32]", "abstraction.eps2=1.3"]
 ANAESTHESIA = ["grid.cells=[100,100,100]", "abstraction.eps2=0.2"]
+PATROL = ["grid.cells=[400,400]", "abstraction.eps2=0.08"]
+PACKAGE = ["grid.cells=[480,480]", "abstraction.eps2=0.05"]
+VDP_ARCH = ["grid.cells=[500,500]", "abstraction.eps2=0.1"]
 
 #: name → (config, overrides, published key); the parametric versions add Θ
 CASES = {
@@ -58,6 +101,16 @@ CASES = {
     "anaesthesia": ("anaesthesia", ANAESTHESIA, "anaesthesia"),
     "anaesthesia-param": ("anaesthesia", ANAESTHESIA + ["system.theta_radius=0.2"],
                           "anaesthesia"),
+    # issue 24: the rows of the 2025 scripts (no certified value published)
+    "patrol-reach": ("patrol_robot", PATROL + ["spec.formula='F target'"], "patrol_robot"),
+    "patrol-ra": ("patrol_robot", PATROL, "patrol_robot"),
+    "patrol-ra-param": ("patrol_robot", PATROL + ["system.theta_radius=1"], "patrol_robot"),
+    "package": ("package_delivery", PACKAGE, "package_delivery"),
+    "package-param": ("package_delivery", PACKAGE + ["system.theta_radius=0.05"],
+                      "package_delivery"),
+    "vdp-arch": ("vanderpol_arch", VDP_ARCH, "vanderpol_arch"),
+    "vdp-arch-param": ("vanderpol_arch", VDP_ARCH + ["system.theta_radius=0.3"],
+                       "vanderpol_arch"),
 }
 
 #: the IMDP route's grid per config (--imdp): the largest that ran in a few minutes and < 8 GB
@@ -72,21 +125,29 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
                              "grid.hi=[10,10,1.5,1.5]", "certificate.mean_quantum=0.01"],
              "bas4": ["grid.cells=[60,60,9,9]", "grid.input_lo=[17.5]", "grid.input_hi=[20.5]",
                       "certificate.axis_orders=1", "certificate.mean_quantum=0.01"],
-             "anaesthesia": ["grid.cells=[20,20,20]"]}
+             "anaesthesia": ["grid.cells=[20,20,20]"],
+             "patrol_robot": ["grid.cells=[40,40]"],
+             "package_delivery": ["grid.cells=[48,48]"],
+             "vanderpol_arch": ["grid.cells=[200,200]", "certificate.mean_quantum=0.5"]}
 
 #: --quick: coarse grids (a smoke run of the script)
 QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
          "integrator3": ["grid.cells=[20,20,20]", "abstraction.eps2=1.8"],
          "integrator4": ["grid.cells=[8,8,8,8]", "abstraction.eps2=5.0"],
          "bas4": ["grid.cells=[16,16,4,4]"], "anaesthesia": ["grid.cells=[20,20,20]",
-                                                           "abstraction.eps2=0.8"]}
+                                                           "abstraction.eps2=0.8"],
+         "patrol_robot": ["grid.cells=[20,20]", "grid.inputs_per_axis=5",
+                          "abstraction.eps2=1.5"],
+         "package_delivery": ["grid.cells=[24,24]", "abstraction.eps2=0.75"],
+         "vanderpol_arch": ["grid.cells=[60,60]", "abstraction.eps2=0.25"]}
 
 VALIDATE = ["validate.enabled=true", "validate.horizon=11", "validate.cells=20",
             "validate.trajectories=500", "validate.random_thetas=2"]
 
 
 def safe_mean(run_dir: Path, cfg) -> float:
-    """Mean of the certified map over the cells whose centre's output lies in ``safe``."""
+    """Mean of the certified map over the cells whose centre's output lies in ``safe`` (over
+    every cell where the specification has no region of that name)."""
     import numpy as np
 
     from ssr_torch.app.builders import plain, system_from_config
@@ -96,7 +157,9 @@ def safe_mean(run_dir: Path, cfg) -> float:
     sat = arr["satisfaction"].reshape(-1)
     grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
     y = system_from_config(cfg).output(grid.centres()).numpy()
-    reg = plain(cfg.spec.regions)["safe"]
+    reg = plain(cfg.spec.regions).get("safe")
+    if reg is None:
+        return float(sat.mean())
     inside = np.all((y >= np.asarray(reg["lo"])) & (y <= np.asarray(reg["hi"])), axis=1)
     return float(sat[inside].mean())
 
@@ -135,10 +198,12 @@ def worker(spec: dict) -> dict:
     t0 = time.perf_counter()
     from ssr_torch.app.config import compose_config
     from ssr_torch.app.runner import run
+    from ssr_torch.interrupts import stop_on_signals
 
     cfg = compose_config([f"system={spec['config']}"] + spec["overrides"] + VALIDATE)
     run_dir = Path(spec["out"])
-    res = run(cfg, run_dir)
+    with stop_on_signals():  # the parent's SIGTERM at the time limit: keep the sound iterate
+        res = run(cfg, run_dir)
     wall = time.perf_counter() - t0
     v = res.get("validation", {})
     row = {
@@ -152,31 +217,120 @@ def worker(spec: dict) -> dict:
         "safe_mean": safe_mean(run_dir, cfg), "iterations": res["iterations"],
         "slice_share": (slice_share(run_dir, cfg) if spec["config"].startswith("integrator")
                         else None),
-        "converged": res.get("converged"), "imdp_backup": res.get("imdp_backup"),
+        "mean_over": "safe" if "safe" in cfg.spec.regions else "grid",
+        "converged": res.get("converged"), "interrupted": bool(res.get("interrupted")),
+        "stopped_by": res.get("stopped_by"),
+        "imdp_backup": res.get("imdp_backup"),
         "mc_checks": v.get("checks"), "mc_violations": v.get("violations"),
         "seconds_run": res["seconds"]["total"], "seconds_process": wall,
         "seconds": {k: round(x, 3) for k, x in res["seconds"].items()},
         "peak_rss_gb": peak_mib() / 1024.0, "loadavg": loadavg(),
         "memory_estimate": res.get("memory"),
+        "date": time.strftime("%Y-%m-%d"), "commit": spec.get("commit"),
     }
     return row
 
 
+HEADER = ("| case (route) | grid (cells, backup) | inputs | ε | δ1 + δ2 | value at x0 | "
+          "mean (slice metric) | MC violations/checks | seconds end to end (in run) | "
+          "peak RSS GB | load | measured |")
+
+#: the benchmarks' titles in the docs' table, by PUBLISHED key
+TITLES = {"integrator": "Integrator chain", "bas4": "Building automation 4-D (CS1BAS)",
+          "anaesthesia": "Anaesthesia 3-D", "patrol_robot": "Patrol robot",
+          "package_delivery": "Package delivery", "vanderpol_arch": "Van der Pol, controlled"}
+
+
 def fmt_row(r: dict) -> str:
-    name = f"{r['case']} ({r.get('method', 'ssr')})"
+    """One row of the Markdown table (``HEADER``'s columns)."""
+    name = f"{r['case']} ({r.get('method') or 'ssr'})"
+    when = f"{r.get('date') or 'before 2026-12-24'}, {r.get('commit') or '—'}"
     if "error" in r:
-        return f"| {name} | — | failed: {r['error'][:200]} |"
+        secs = f"{r['wall_s']:.0f}" if r.get("wall_s") else "—"
+        return (f"| {name} | failed: {r['error'][:200]} | | | | | | | {secs} | | {_load(r)} | "
+                f"{when} |")
     at = r["at"]
     at_s = f"{at['value']:.4f} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
-    mc = f"{r['mc_violations']}/{r['mc_checks']}"
+    if r.get("timed_out") or r.get("stopped_by") == "signal":
+        at_s += " (stopped at the time limit, not converged: a sound lower bound)"
+    elif r.get("converged") is False:
+        at_s += f" (not converged: {r.get('stopped_by') or 'iteration cap'})"
+    mc = f"{r['mc_violations']}/{r['mc_checks']}" if r.get("mc_checks") else "— (no cell > 0)"
     grid = "×".join(map(str, r["grid"]))
     how = f", {r['imdp_backup']}" if r.get("imdp_backup") else ""
     share = (f" (slice ≥ 0.8: {r['slice_share']:.3f})" if r.get("slice_share") is not None
              else "")
-    return (f"| {name} | {grid} ({r['cells']:.2g}{how}) | {r['inputs']} | {r['eps']:.3g} | "
-            f"{r['delta1']:.3g} + {r['delta2']:.3g} | {r['max']:.4f} | {at_s} | "
-            f"{r['safe_mean']:.4f}{share} | {mc} | {r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | "
-            f"{r['peak_rss_gb']:.2f} | {PUBLISHED[r['published']]} |")
+    over = " over X" if r.get("mean_over") == "grid" else ""
+    return (f"| {name} | {grid} ({r['cells']:.2g}{how}) | {r['inputs']} | "
+            f"{r['eps']:.3g} | {r['delta1']:.3g} + {r['delta2']:.3g} | {at_s} | "
+            f"{r['safe_mean']:.4f}{over}{share} | {mc} | "
+            f"{r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | {r['peak_rss_gb']:.2f} | "
+            f"{_load(r)} | {when} |")
+
+
+def _load(r: dict) -> str:
+    load = r.get("loadavg")
+    return f"{load[0]:.1f}" if load else "—"
+
+
+def write_table(rows: list, path: Path) -> None:
+    """The docs page of the table: every saved row, one table per benchmark with its reading
+    and its published numbers, generated."""
+    order = {k: i for i, k in enumerate(CASES)}
+    meth = {"ssr": 0, "imdp": 1, "best": 2}
+    rows = sorted(rows, key=lambda r: (order.get(r["case"], len(order)),
+                                       meth.get(r.get("method") or "ssr", 3)))
+    lines = [
+        "# ARCH-COMP table",
+        "",
+        "<!-- generated by experiments/arch_comp.py from "
+        "experiments/results/arch_comp/arch_comp.json: edit the script, not this page -->",
+        "",
+        "Every ARCH-COMP stochastic benchmark the package poses, by route (`ssr`: the paper's "
+        "relations; `imdp`: the interval MDP; `best`: both on the IMDP row's grid, the higher "
+        "per cell), each row run end to end by `python experiments/arch_comp.py` (the config "
+        "composed to the last result file, one process per row, the Monte Carlo check of the "
+        "closed loop included: 20 cells, 500 closed loops each, H = 11, the vertices of Θ and "
+        "2 random θ) on the 2-core CPU, float64, under a time limit (a row stopped there keeps "
+        "its sound iterate and says so). *value at x0* is the certified lower bound at the "
+        "benchmark's initial state (`tracking.points`); *mean* is the certified map's mean over "
+        "the cells whose centre lies in the safe set (over X where the specification has none); "
+        "the slice metric is the integrator chain's (the share of the slice through 0 of the "
+        "other coordinates certified ≥ 0.8, as the field reports it). *load* is the 1-minute "
+        "load average at the row's start (the machine is shared: times vary 1.3–5× with load); "
+        "*measured* the date and commit (`+changes`: the working tree differed from it in "
+        "`ssr_torch/`, `conf/` or the script). Each benchmark's *reading* is the definition "
+        "followed where the tools disagree; the config's header (`conf/system/*.yaml`) has "
+        "the details, the overrides of each row are in the JSON. Rows that failed keep their "
+        "reason. [Benchmarks](benchmarks.md) discusses the numbers; published numbers are "
+        "quoted from their sources, on their machines.",
+    ]
+    groups: Dict[str, list] = {}
+    for r in rows:
+        groups.setdefault(r["published"], []).append(r)
+    for key, rs in groups.items():
+        configs = sorted({r.get("config") for r in rs if r.get("config")})
+        lines += ["", f"## {TITLES.get(key, key)}", "",
+                  f"Reading: {READINGS[key]}; config{'s' if len(configs) > 1 else ''} "
+                  + ", ".join(f"`{c}`" for c in configs) + ".",
+                  "", f"Published: {PUBLISHED[key]} ({SOURCES[key]}).", "",
+                  HEADER, "| --- " * HEADER.count(" | ") + "| --- |"]
+        lines += [fmt_row(r) for r in rs]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _commit() -> str:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                             capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--",
+                                "ssr_torch", "conf", "experiments/arch_comp.py"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return out.stdout.strip() + ("+changes" if dirty else "") if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def main() -> None:
@@ -186,10 +340,20 @@ def main() -> None:
     ap.add_argument("--imdp", action="store_true",
                     help="also run the IMDP route (certificate=imdp) on each case, on "
                          "IMDP_GRID's grid")
-    ap.add_argument("--methods", nargs="*", default=None, choices=["ssr", "imdp"],
-                    help="which routes to run (default: ssr, plus imdp with --imdp)")
-    ap.add_argument("--timeout", type=float, default=900.0, help="seconds per case")
+    ap.add_argument("--all", action="store_true", help="every route: ssr, imdp and best")
+    ap.add_argument("--methods", nargs="*", default=None, choices=["ssr", "imdp", "best"],
+                    help="which routes to run (default: ssr, plus imdp with --imdp; best is "
+                         "certificate=best on the IMDP row's grid)")
+    ap.add_argument("--timeout", type=float, default=600.0,
+                    help="seconds per row before it is asked to stop (it keeps its sound "
+                         "iterate)")
+    ap.add_argument("--grace", type=float, default=120.0,
+                    help="seconds a row asked to stop has to write its result")
     ap.add_argument("--out", default=str(RESULTS / "arch_comp" / "arch_comp.json"))
+    ap.add_argument("--table", default=str(TABLE),
+                    help="the docs page written from the merged JSON ('' for none)")
+    ap.add_argument("--table-only", action="store_true",
+                    help="only write --table from the saved --out")
     ap.add_argument("--runs", default=str(ROOT / "outputs" / "arch_comp"),
                     help="where each case's run directory goes")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -197,20 +361,25 @@ def main() -> None:
     if args.worker:
         print_row(worker(json.loads(args.worker)))
         return
+    out = Path(args.out)
+    if args.table_only:
+        write_table(json.loads(out.read_text())["rows"], Path(args.table))
+        print(f"wrote {args.table}")
+        return
     rows = []
-    print("| case | grid (cells) | inputs | ε | δ1 + δ2 | certified max | value at x0 | "
-          "mean over safe set | MC violations/checks | seconds end to end (in run) | "
-          "peak RSS GB | published |")
-    print("| --- " * 12 + "|")
-    methods = args.methods or (["ssr", "imdp"] if args.imdp else ["ssr"])
+    print(HEADER)
+    print("| --- " * HEADER.count(" | ") + "| --- |")
+    methods = args.methods or (["ssr", "imdp", "best"] if args.all else
+                               ["ssr", "imdp"] if args.imdp else ["ssr"])
+    commit = _commit()
     for name in args.cases:
       for method in methods:
         config, overrides, pub = CASES[name]
         overrides = list(overrides)
-        if method == "imdp":
+        if method in ("imdp", "best"):
             overrides = [o for o in overrides if not o.startswith(
                 ("grid.cells", "abstraction.eps2", "solver.snap"))]
-            overrides += IMDP_GRID[config] + ["certificate=imdp"]
+            overrides += IMDP_GRID[config] + [f"certificate={method}"]
         if args.quick:
             overrides = [o for o in overrides if not o.startswith(("grid.cells", "abstraction.eps2",
                                                                    "solver.snap"))]
@@ -218,23 +387,28 @@ def main() -> None:
         if method == "ssr":  # whatever the config's default certificate is
             overrides.append("certificate=ssr")
         spec = {"name": name, "method": method, "config": config, "overrides": overrides,
-                "out": str(Path(args.runs) / f"{name}-{method}")}
-        row = run_worker(__file__, "--worker", spec, timeout=args.timeout)
+                "out": str(Path(args.runs) / f"{name}-{method}"), "commit": commit}
+        row = run_worker(__file__, "--worker", spec, timeout=args.timeout, grace=args.grace)
         if "failed" in row:
-            row = {"case": name, "error": row["failed"]}
+            row = {"case": name, "error": row["failed"], "wall_s": row.get("wall_s"),
+                   "loadavg": row.get("loadavg"), "date": time.strftime("%Y-%m-%d"),
+                   "commit": commit, "config": config, "overrides": overrides}
         row["published"] = pub
         row.setdefault("method", method)
         rows.append(row)
         print(fmt_row(row), flush=True)
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     # merge: a row replaces the saved row of the same case and method, the others stay
     old = json.loads(out.read_text())["rows"] if out.exists() and not args.quick else []
-    key = lambda r: (r["case"], r.get("method", "ssr"))  # noqa: E731
+    key = lambda r: (r["case"], r.get("method") or "ssr")  # noqa: E731
     new = {key(r) for r in rows}
     merged = [r for r in old if key(r) not in new] + rows
-    out.write_text(json.dumps({"rows": merged, "published": PUBLISHED}, indent=1))
+    out.write_text(json.dumps({"rows": merged, "published": PUBLISHED, "sources": SOURCES,
+                               "readings": READINGS}, indent=1))
     print(f"saved {args.out}")
+    if args.table and not args.quick:
+        write_table(merged, Path(args.table))
+        print(f"wrote {args.table}")
 
 
 if __name__ == "__main__":

@@ -63,29 +63,51 @@ def print_row(row: dict) -> None:
     print(ROW + json.dumps(row), flush=True)
 
 
-def run_worker(script, flag: str, job: dict, *, timeout: Optional[float] = None) -> dict:
+def run_worker(script, flag: str, job: dict, *, timeout: Optional[float] = None,
+               grace: Optional[float] = None) -> dict:
     """``python script flag JSON(job)`` in a fresh process (``PYTHONPATH`` = the repository):
     the row it printed with :func:`print_row`, or ``{"failed": reason}`` (the last line of its
     stderr; a signal, -9 the kernel's OOM killer; an allocation refused under
-    :func:`limit_memory`; a timeout), with ``wall_s`` and the ``loadavg`` at its start."""
+    :func:`limit_memory`; a timeout), with ``wall_s`` and the ``loadavg`` at its start.
+
+    With ``grace``, a worker still running after ``timeout`` seconds gets SIGTERM (the runner
+    stops its value iteration there and writes the sound iterate it has, ``interrupted`` in
+    result.json) and ``grace`` seconds more to print its row, which then carries
+    ``timed_out: True``; without it, or past the grace, it is killed and the row is a failure."""
     load, t = loadavg(), time.perf_counter()
+    proc = subprocess.Popen([sys.executable, str(script), flag, json.dumps(job)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    timed_out = False
     try:
-        proc = subprocess.run([sys.executable, str(script), flag, json.dumps(job)],
-                              capture_output=True, text=True, timeout=timeout,
-                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        return {"failed": f"timed out after {timeout:.0f} s", "wall_s": time.perf_counter() - t,
-                "loadavg": load}
+        timed_out = True
+        if grace:
+            proc.terminate()
+            try:
+                out, err = proc.communicate(timeout=grace)
+            except subprocess.TimeoutExpired:
+                grace = None
+        if not grace:
+            proc.kill()
+            proc.communicate()
+            return {"failed": f"timed out after {timeout:.0f} s",
+                    "wall_s": time.perf_counter() - t, "loadavg": load}
     wall = time.perf_counter() - t
-    rows = [ln[len(ROW):] for ln in proc.stdout.splitlines() if ln.startswith(ROW)]
-    if proc.returncode != 0 or not rows:
-        lines = proc.stderr.strip().splitlines()
+    rows = [ln[len(ROW):] for ln in out.splitlines() if ln.startswith(ROW)]
+    if proc.returncode != 0 and not (timed_out and rows) or not rows:
+        lines = err.strip().splitlines()
         why = lines[-1] if lines else ""
-        if proc.returncode < 0:
+        if timed_out:
+            why = f"timed out after {timeout:.0f} s, no result within {grace:.0f} s more"
+        elif proc.returncode < 0:
             why = f"killed by signal {-proc.returncode} (-9: out of memory?) {why}".strip()
         m = re.search(r"tried to allocate (\d+) bytes", why)
         if m:  # the allocator's message, short: what one allocation asked past the limit
             why = (f"out of memory: an allocation of {int(m.group(1)) / 2**30:.1f} GiB failed "
                    f"under the {job.get('memory_limit_gb') or 0:.0f} GiB address-space limit")
         return {"failed": why or f"exit {proc.returncode}", "wall_s": wall, "loadavg": load}
+    if timed_out:
+        return dict(json.loads(rows[-1]), wall_s=wall, loadavg=load, timed_out=True)
     return dict(json.loads(rows[-1]), wall_s=wall, loadavg=load)

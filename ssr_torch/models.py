@@ -145,3 +145,30 @@ def anaesthesia(x, u, theta):
     A, B = ANAESTHESIA_A, ANAESTHESIA_B
     return I.stack([A[i][0] * x0 + A[i][1] * x1 + A[i][2] * x2 + B[i] * tu for i in range(3)],
                    dim=-1)
+
+
+def _patrol_robot_f0(x, u):
+    """The patrol robot's θ-free part f0 = x, [..., 2]."""
+    return x
+
+
+def _patrol_robot_G(x, u):
+    """The patrol robot's ∂f/∂θ = u1 (cos u2, sin u2)ᵀ, [..., 2, 1]."""
+    return I.stack([u[..., 0] * I.cos(u[..., 1]), u[..., 0] * I.sin(u[..., 1])], dim=-1)[..., None]
+
+
+@register_model("patrol_robot", state_dim=2, input_dim=2, param_dim=1,
+                theta_linear=(_patrol_robot_f0, _patrol_robot_G))
+def patrol_robot(x, u, theta):
+    """The patrol robot of ARCH-COMP's 2025 scripts (ArchCompStochasticModels.jl,
+    ``reduced_patrol_robot``), its control strength θ unknown:
+
+        x⁺ = x + θ u1 (cos u2, sin u2),   u ∈ [−1, 1]²  (u1 a speed, u2 a heading in radians),
+
+    θ = 10 is the published model. The input enters nonlinearly, so the interval arithmetic of
+    the model bounds it per input box as well as per cell (DESIGN §3).
+    Shapes: x [..., 2], u [..., 2], θ [..., 1] → [..., 2].
+    """
+    step = theta[..., 0] * u[..., 0]
+    return I.stack([x[..., 0] + step * I.cos(u[..., 1]), x[..., 1] + step * I.sin(u[..., 1])],
+                   dim=-1)

@@ -402,3 +402,88 @@ def test_the_integrator_slice_share_takes_both_cells_on_an_edge(tmp_path):
         assert mod.slice_share(tmp_path, cfg) == pytest.approx(want, abs=1e-15)
         if len(holds) == 2:  # one neighbour alone is a different (too kind) count
             assert want != pytest.approx(float((sat[:, :, 2] >= 0.8).mean()), abs=1e-9)
+
+
+# --- the 2025 scripts' rows (issue 24): patrol robot, package delivery, Van der Pol ---------
+
+def test_patrol_robot_model_is_the_published_map_and_bounded_over_input_boxes():
+    """The registered ``patrol_robot`` equals x + θ u1 (cos u2, sin u2) (numpy) at random
+    points, its declared (f0, G) rebuild it, and its interval evaluation over random boxes of
+    x, u and θ holds every sampled point of them (the input enters through cos/sin: the IMDP's
+    mean boxes and SSR's δ1 rest on this enclosure)."""
+    from ssr_torch import intervals as I
+    from ssr_torch.models import get_model
+
+    spec = get_model("patrol_robot")
+    assert (spec.state_dim, spec.input_dim, spec.param_dim) == (2, 2, 1)
+    rng = np.random.default_rng(1)
+    x, u = rng.uniform(-10, 10, (200, 2)), rng.uniform(-1, 1, (200, 2))
+    th = rng.uniform(9, 11, (200, 1))
+    want = x + th * u[:, :1] * np.stack([np.cos(u[:, 1]), np.sin(u[:, 1])], -1)
+    X, U, T = (torch.as_tensor(a) for a in (x, u, th))
+    np.testing.assert_allclose(spec.fn(X, U, T).numpy(), want, rtol=0, atol=1e-12)
+    f0, G = spec.theta_linear
+    np.testing.assert_allclose((f0(X, U) + (G(X, U) @ T[..., None])[..., 0]).numpy(), want,
+                               rtol=0, atol=1e-12)
+    lo = [rng.uniform(a, b - w, (50, k)) for a, b, w, k in ((-10, 10, 2, 2), (-1, 1, 0.5, 2),
+                                                           (9, 11, 0.5, 1))]
+    wid = [rng.uniform(0, w, (50, k)) for w, k in ((2, 2), (0.5, 2), (0.5, 1))]
+    box = I.bound(spec.fn, *[(torch.as_tensor(a), torch.as_tensor(a + w))
+                             for a, w in zip(lo, wid)])
+    for _ in range(20):
+        s = [a + w * rng.uniform(0, 1, a.shape) for a, w in zip(lo, wid)]
+        y = spec.fn(*(torch.as_tensor(v) for v in s))
+        assert bool(((box.lo <= y) & (y <= box.hi)).all())
+
+
+def test_package_delivery_and_robot_configs_are_the_archcomp_definitions():
+    """The configs rebuild ArchComp's definitions: package delivery's A, B, variance 0.2 and
+    regions with the pick-up-and-deliver DFA (3 states, accepting only after p1 then p3 without
+    p2 between); the robot's variance 0.75, θ = 10, target and avoid; the ArchComp Van der
+    Pol's variance 0.2 and a U b."""
+    from ssr_torch.app.builders import system_from_config
+
+    cfg = _compose(["system=package_delivery"])
+    s = system_from_config(cfg)
+    np.testing.assert_array_equal(s.A, np.diag([0.9, 0.8]))
+    np.testing.assert_array_equal(s.B, 1.4 * np.eye(2))
+    np.testing.assert_allclose(s.noise.cov, 0.2 * np.eye(2), rtol=0, atol=0)
+    dfa = formula_to_dfa(parse(cfg.spec.formula))
+    assert dfa.n_states == 3
+    aps = list(dfa.aps)
+
+    def run(word):
+        q = dfa.initial
+        for letter in word:
+            q = dfa.delta[q][sum(1 << aps.index(a) for a in letter)]
+        return dfa.accepting[q]
+
+    assert run([{"p1"}, set(), {"p3"}]) and not run([{"p3"}]) and not run([{"p1"}, {"p2"}, {"p3"}])
+    assert run([{"p1"}, {"p2"}, {"p1"}, {"p3"}])
+    reg = cfg.spec.regions
+    assert list(reg.p3.lo) == [-4.0, -4.0] and list(reg.p3.hi) == [-2.0, -3.0]
+    r = system_from_config(_compose(["system=patrol_robot"]))
+    np.testing.assert_allclose(r.noise.cov, 0.75 * np.eye(2), rtol=0, atol=0)
+    assert r.theta0.tolist() == [10.0]
+    v = _compose(["system=vanderpol_arch"])
+    assert v.spec.formula == "a U b" and list(v.spec.regions.b.lo) == [-1.2, -2.9]
+    np.testing.assert_allclose(system_from_config(v).noise.cov, 0.2 * np.eye(2), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("config, overrides", [
+    ("patrol_robot", ["grid.cells=[20,20]", "grid.inputs_per_axis=5",
+                      "system.theta_radius=1"]),
+    ("package_delivery", ["grid.cells=[24,24]", "system.theta_radius=0.05"]),
+])
+def test_archcomp_2025_rows_certify_and_their_bounds_hold_in_closed_loop(tmp_path, config,
+                                                                          overrides):
+    """The IMDP route on coarse grids of the robot (the input through cos/sin, Θ = [9, 11]) and
+    of package delivery (a drift in [−0.05, 0.05]²): a positive bound, and the refined
+    controller's closed loops from the cells, at Θ's vertices, bound it from above (Monte
+    Carlo, Clopper–Pearson, 0 violations)."""
+    cfg, summary, res = _run(tmp_path, [f"system={config}", "run.limits=false",
+                                        "validate.enabled=true", "validate.horizon=12",
+                                        "validate.cells=8", "validate.trajectories=300",
+                                        "validate.random_thetas=0"] + overrides)
+    assert res["satisfaction_max"] > 0.5, res["satisfaction_max"]
+    assert res["validation"]["violations"] == 0 and res["validation"]["checks"] > 0

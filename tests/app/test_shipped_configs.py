@@ -39,6 +39,10 @@ DEFAULT_SECONDS = {
     "integrator4": 168.9,
     "linear": 20.9,
     "vanderpol": 202.0,
+    # issue 24, measured 2026-12-24 at commit 8d8db0b + the configs, load 1.5–1.8
+    "package_delivery": 25.1,
+    "patrol_robot": 5.3,
+    "vanderpol_arch": 59.4,
 }
 
 #: defaults over 25 s: the same config on a smaller grid (nothing else changed), each the
@@ -51,6 +55,8 @@ REDUCED = {
     "integrator3": ["grid.cells=[14,14,14]"],  # 16 s, max 0.94
     "integrator4": ["grid.cells=[10,10,10,10]"],  # 43 s, max 0.21
     "vanderpol": ["grid.cells=[100,100]"],  # 13 s, max 1
+    "package_delivery": ["grid.cells=[24,24]"],  # 23 s at load 1.1, max 1
+    "vanderpol_arch": ["grid.cells=[60,60]"],  # 18 s at load 1.8, max 1 (40²: 0)
 }
 
 #: a default measured slower than this (at load ~5: the idle machine is several times faster)
