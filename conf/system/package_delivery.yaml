@@ -39,7 +39,7 @@ grid:
   cells: [48, 48]   # cells 0.25 wide (IMPaCT's grid step is 0.5)
   inputs_per_axis: 5
 abstraction:
-  eps2: 0.2
+  eps2: 0.36   # SSR/best only: just above the default grid's rounding error 0.354 (refused below)
 solver:
   backend: conv
 tracking:
