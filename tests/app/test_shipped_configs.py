@@ -146,3 +146,30 @@ def test_shipped_config_certifies_something(tmp_path, name):
         assert res["satisfaction_max"] == 0, f"{name} declares '{why}' but certifies something"
         warnings = [r.getMessage() for r in records if r.levelno >= logging.WARNING]
         assert warnings and not any("abstraction.eps2" in w for w in warnings[-1:])
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_shipped_config_runs_ssr_and_best_on_its_default_grid(name):
+    """``certificate=ssr`` or ``best`` on a config's own grid is not refused: its
+    ``abstraction.eps2`` is at least the grid's rounding error r + r_s in the output
+    (stage 2, DESIGN §3: the check the pipeline makes before any kernel; package_delivery's
+    0.2 at 48² was refused, 0.354 needed). ε2 = null (the δ2 = 0 search of LTI models) is
+    not checked here."""
+    from ssr_torch.app.builders import plain, problem_from_config
+    from ssr_torch.options import SolverOptions
+    from ssr_torch.similarity import relation_metric, stage2_nonlinear_rho
+
+    cfg = compose_config_quiet([f"system={name}", "certificate=ssr"])
+    if cfg.abstraction.eps2 is None:
+        pytest.skip("ε2 = null: the δ2 = 0 search")
+    problem = problem_from_config(cfg)
+    D = plain(cfg.abstraction.relation_D)
+    Q = None if D is None else relation_metric(problem.system.noise.chol, D)[0]
+    snap = SolverOptions(backend=cfg.solver.backend, snap=cfg.solver.snap).snap_order
+    stage2_nonlinear_rho(problem.system, problem.grid, cfg.abstraction.eps2, Q=Q, snap=snap)
+
+
+def compose_config_quiet(overrides):
+    from ssr_torch.app.config import compose_config
+
+    return compose_config(overrides + QUIET)
