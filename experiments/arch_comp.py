@@ -125,7 +125,7 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
                              "grid.hi=[10,10,1.5,1.5]", "certificate.mean_quantum=0.01"],
              "bas4": ["grid.cells=[60,60,9,9]", "grid.input_lo=[17.5]", "grid.input_hi=[20.5]",
                       "certificate.axis_orders=1", "certificate.mean_quantum=0.01"],
-             "anaesthesia": ["grid.cells=[20,20,20]"],
+             "anaesthesia": ["grid.cells=[30,30,30]"],
              "patrol_robot": ["grid.cells=[40,40]"],
              "package_delivery": ["grid.cells=[48,48]"],
              "vanderpol_arch": ["grid.cells=[200,200]", "certificate.mean_quantum=0.5"]}
@@ -250,7 +250,7 @@ def fmt_row(r: dict) -> str:
         return (f"| {name} | failed: {r['error'][:200]} | | | | | | | {secs} | | {_load(r)} | "
                 f"{when} |")
     at = r["at"]
-    at_s = f"{at['value']:.4f} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
+    at_s = f"{_prob(at['value'])} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
     if r.get("timed_out") or r.get("stopped_by") == "signal":
         at_s += " (stopped at the time limit, not converged: a sound lower bound)"
     elif r.get("converged") is False:
@@ -263,9 +263,15 @@ def fmt_row(r: dict) -> str:
     over = " over X" if r.get("mean_over") == "grid" else ""
     return (f"| {name} | {grid} ({r['cells']:.2g}{how}) | {r['inputs']} | "
             f"{r['eps']:.3g} | {r['delta1']:.3g} + {r['delta2']:.3g} | {at_s} | "
-            f"{r['safe_mean']:.4f}{over}{share} | {mc} | "
+            f"{_prob(r['safe_mean'])}{over}{share} | {mc} | "
             f"{r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | {r['peak_rss_gb']:.2f} | "
             f"{_load(r)} | {when} |")
+
+
+def _prob(p: float) -> str:
+    """A probability to 4 decimals, or 1 − (1 − p) to one digit where that would read 1.0000
+    (a certified 1 − 6·10⁻⁶ is not 1)."""
+    return f"{p:.4f}" if p < 0.99995 else ("1" if p >= 1 else f"1 − {1 - p:.1e}")
 
 
 def _load(r: dict) -> str:

@@ -6,8 +6,10 @@
 # 0.99982 (2.3 s), SReachTools 0.9999.
 # The registered model `anaesthesia` (ssr_torch.models) scales B by θ; Θ = {1} here (δ1 = 0).
 # Parametric version: θ ∈ [0.8, 1.2]: system.theta_radius=0.2.
-# Default certificate: the interval MDP (certificate=imdp) on 20³, which certifies
-# 0.740 at most (0.54–0.68 in the cells at x0 = (4, 5, 5)). SSR certifies 0 at every grid
+# Default certificate: the interval MDP (certificate=imdp) on 20³, which certifies 0.992
+# at x0 = (4, 5, 5) in 11 s (the axis backup of the bounded specification, DESIGN §10, §12;
+# it was 0.680 with the iterated product backup); grid.cells=[30,30,30]: 1 − 2·10⁻¹¹ at x0
+# in 108 s on one thread (experiments/arch_comp.py's IMDP row). SSR certifies 0 at every grid
 # that fits: σ = 0.0316 is below a cell (δ2 = 0.98 per step at 100³, ε2 = 0.2), and at 100³
 # the run takes > 5 min, most of it the sound per-cell interval bounds of the registered
 # model (kind: model):
