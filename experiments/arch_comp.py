@@ -21,8 +21,9 @@ published numbers. A ``best`` row is ``certificate=best`` on the IMDP row's grid
 running after ``--timeout`` seconds is asked to stop (SIGTERM: it keeps the sound iterate it
 has, marked "stopped at the time limit"); one that does not answer within ``--grace`` more
 seconds keeps its failure reason. Prints a Markdown table, saves JSON (``--out``, default
-``experiments/results/arch_comp/arch_comp.json``, merged row by row with the saved one) and
-writes the docs' table ``docs/arch-comp.md`` from the merged JSON (``--table``).
+``experiments/results/arch_comp/arch_comp.json``, merged row by row with the saved one;
+``--quick`` writes ``arch_comp_quick.json`` instead) and writes the docs' table
+``docs/arch-comp.md`` from the merged JSON (``--table``; not with ``--quick``).
 """
 
 from __future__ import annotations
@@ -222,6 +223,7 @@ def worker(spec: dict) -> dict:
         "stopped_by": res.get("stopped_by"),
         "imdp_backup": res.get("imdp_backup"),
         "mc_checks": v.get("checks"), "mc_violations": v.get("violations"),
+        "mc_interrupted": bool(v.get("interrupted")),
         "seconds_run": res["seconds"]["total"], "seconds_process": wall,
         "seconds": {k: round(x, 3) for k, x in res["seconds"].items()},
         "peak_rss_gb": peak_mib() / 1024.0, "loadavg": loadavg(),
@@ -247,15 +249,17 @@ def fmt_row(r: dict) -> str:
     when = f"{r.get('date') or 'before 2026-12-24'}, {r.get('commit') or '—'}"
     if "error" in r:
         secs = f"{r['wall_s']:.0f}" if r.get("wall_s") else "—"
-        return (f"| {name} | failed: {r['error'][:200]} | | | | | | | {secs} | | {_load(r)} | "
-                f"{when} |")
+        why = " ".join(str(r["error"]).split()).replace("|", "\\|")[:200]
+        return (f"| {name} | failed: {why} | | | | | | | {secs} | | {_load(r)} | {when} |")
     at = r["at"]
     at_s = f"{_prob(at['value'])} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
-    if r.get("timed_out") or r.get("stopped_by") == "signal":
+    if (r.get("timed_out") or r.get("stopped_by") == "signal") and not r.get("converged"):
         at_s += " (stopped at the time limit, not converged: a sound lower bound)"
     elif r.get("converged") is False:
         at_s += f" (not converged: {r.get('stopped_by') or 'iteration cap'})"
     mc = f"{r['mc_violations']}/{r['mc_checks']}" if r.get("mc_checks") else "— (no cell > 0)"
+    if r.get("mc_interrupted"):
+        mc = f"{r.get('mc_violations') or 0}/{r.get('mc_checks') or 0}, stopped at the time limit"
     grid = "×".join(map(str, r["grid"]))
     how = f", {r['imdp_backup']}" if r.get("imdp_backup") else ""
     share = (f" (slice ≥ 0.8: {r['slice_share']:.3f})" if r.get("slice_share") is not None
@@ -355,7 +359,9 @@ def main() -> None:
                          "iterate)")
     ap.add_argument("--grace", type=float, default=120.0,
                     help="seconds a row asked to stop has to write its result")
-    ap.add_argument("--out", default=str(RESULTS / "arch_comp" / "arch_comp.json"))
+    ap.add_argument("--out", default=None,
+                    help="the JSON (default experiments/results/arch_comp/arch_comp.json; "
+                         "with --quick arch_comp_quick.json, not merged)")
     ap.add_argument("--table", default=str(TABLE),
                     help="the docs page written from the merged JSON ('' for none)")
     ap.add_argument("--table-only", action="store_true",
@@ -367,7 +373,8 @@ def main() -> None:
     if args.worker:
         print_row(worker(json.loads(args.worker)))
         return
-    out = Path(args.out)
+    out = Path(args.out or RESULTS / "arch_comp" / ("arch_comp_quick.json" if args.quick
+                                                     else "arch_comp.json"))
     if args.table_only:
         write_table(json.loads(out.read_text())["rows"], Path(args.table))
         print(f"wrote {args.table}")
@@ -411,7 +418,7 @@ def main() -> None:
     merged = [r for r in old if key(r) not in new] + rows
     out.write_text(json.dumps({"rows": merged, "published": PUBLISHED, "sources": SOURCES,
                                "readings": READINGS}, indent=1))
-    print(f"saved {args.out}")
+    print(f"saved {out}")
     if args.table and not args.quick:
         write_table(merged, Path(args.table))
         print(f"wrote {args.table}")

@@ -82,17 +82,19 @@ def run_worker(script, flag: str, job: dict, *, timeout: Optional[float] = None,
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        timed_out = True
+        timed_out, answered = True, False
         if grace:
             proc.terminate()
             try:
                 out, err = proc.communicate(timeout=grace)
+                answered = True
             except subprocess.TimeoutExpired:
-                grace = None
-        if not grace:
+                pass
+        if not answered:
             proc.kill()
             proc.communicate()
-            return {"failed": f"timed out after {timeout:.0f} s",
+            why = f" and did not stop within {grace:.0f} s more (killed)" if grace else ""
+            return {"failed": f"timed out after {timeout:.0f} s{why}",
                     "wall_s": time.perf_counter() - t, "loadavg": load}
     wall = time.perf_counter() - t
     rows = [ln[len(ROW):] for ln in out.splitlines() if ln.startswith(ROW)]
@@ -100,7 +102,8 @@ def run_worker(script, flag: str, job: dict, *, timeout: Optional[float] = None,
         lines = err.strip().splitlines()
         why = lines[-1] if lines else ""
         if timed_out:
-            why = f"timed out after {timeout:.0f} s, no result within {grace:.0f} s more"
+            why = (f"timed out after {timeout:.0f} s and stopped without a result "
+                   f"({why or f'exit {proc.returncode}'})")
         elif proc.returncode < 0:
             why = f"killed by signal {-proc.returncode} (-9: out of memory?) {why}".strip()
         m = re.search(r"tried to allocate (\d+) bytes", why)

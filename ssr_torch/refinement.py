@@ -465,6 +465,9 @@ def _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells, traj
     grid = controller.grid
     rng = np.random.default_rng(seed)
     positive = np.nonzero(bound_H > 0)[0]
+    if stop["set"]:  # the H-step bound was cut short (its zeros say nothing): no check ran
+        return {"checks": 0, "violations": 0, "worst_margin": None, "per_theta": [],
+                "interrupted": True, "note": "interrupted before the first check"}
     if len(positive) == 0:
         return {"checks": 0, "violations": 0, "worst_margin": None, "per_theta": [],
                 "note": "no cell has a positive bound"}

@@ -8,6 +8,7 @@ computation (the published matrices rebuilt from their definitions, Monte Carlo 
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -487,3 +488,75 @@ def test_archcomp_2025_rows_certify_and_their_bounds_hold_in_closed_loop(tmp_pat
                                         "validate.random_thetas=0"] + overrides)
     assert res["satisfaction_max"] > 0.5, res["satisfaction_max"]
     assert res["validation"]["violations"] == 0 and res["validation"]["checks"] > 0
+
+
+def _experiment(name):
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[1] / "experiments"
+    sys.path.insert(0, str(folder))
+    try:
+        spec = importlib.util.spec_from_file_location(f"{name}_under_test", folder / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(folder))
+    return mod
+
+
+def test_a_row_past_its_time_limit_is_asked_to_stop_and_keeps_what_it_wrote(tmp_path):
+    """``harness.run_worker`` (issue 24 item 2): past ``timeout`` a worker gets SIGTERM; one
+    that answers with its row keeps it (``timed_out``), one that dies says so, one that ignores
+    the signal is killed after ``grace``; without a grace it is killed at once."""
+    harness = _experiment("harness")
+    fake = tmp_path / "fake.py"
+    fake.write_text(
+        "import json, signal, sys, time\n"
+        "mode = json.loads(sys.argv[2])\n"
+        "if mode == 'ignore':\n    signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+        "if mode == 'row':\n"
+        "    def stop(*_):\n        print('ROW ' + json.dumps({'value': 0.5})); sys.exit(0)\n"
+        "    signal.signal(signal.SIGTERM, stop)\n"
+        "if mode == 'now':\n    print('ROW ' + json.dumps({'value': 1.0})); sys.exit(0)\n"
+        "time.sleep(60)\n")
+    assert harness.run_worker(fake, "--w", "now", timeout=30, grace=5)["value"] == 1.0
+    row = harness.run_worker(fake, "--w", "row", timeout=1, grace=10)
+    assert row["value"] == 0.5 and row["timed_out"] is True
+    died = harness.run_worker(fake, "--w", "die", timeout=1, grace=10)
+    assert "stopped without a result" in died["failed"] and died["wall_s"] < 8
+    ignored = harness.run_worker(fake, "--w", "ignore", timeout=1, grace=1)
+    assert "did not stop within 1 s more" in ignored["failed"] and ignored["wall_s"] < 8
+    assert harness.run_worker(fake, "--w", "row", timeout=1)["failed"] == "timed out after 1 s"
+
+
+def test_the_arch_comp_table_keeps_failures_and_old_rows_readable(tmp_path):
+    """``arch_comp.write_table``: one table per benchmark with its reading and published
+    numbers; a failed row's reason is one table cell (a '|' or a newline in it would break the
+    Markdown table), rows from before the date/commit/load fields say so, a certified
+    1 − 6·10⁻⁶ is not printed as 1.0000, and a row stopped at the time limit is marked."""
+    mod = _experiment("arch_comp")
+    base = {"grid": [4, 4], "cells": 16, "inputs": 5, "eps": 0.0, "delta1": 0.0, "delta2": 0.0,
+            "safe_mean": 0.5, "mc_checks": 10, "mc_violations": 0, "seconds_process": 2.0,
+            "seconds_run": 1.0, "peak_rss_gb": 0.1, "published": "patrol_robot",
+            "config": "patrol_robot"}
+    rows = [dict(base, case="patrol-ra", method="imdp", at={"x": [0, 0], "value": 1 - 6e-6},
+                 date="2026-12-24", commit="abc1234", loadavg=[1.5, 1, 1], converged=True),
+            dict(base, case="patrol-reach", at={"x": [0, 0], "value": 0.25}),
+            dict(base, case="patrol-ra-param", method="imdp", at={"x": [0, 0], "value": 0.3},
+                 timed_out=True, converged=False, stopped_by="signal"),
+            {"case": "patrol-ra", "method": "ssr", "published": "patrol_robot",
+             "error": "InputError: a | b\nsecond line", "wall_s": 3.0}]
+    out = tmp_path / "t.md"
+    mod.write_table(rows, out)
+    text = out.read_text()
+    lines = [ln for ln in text.splitlines() if ln.startswith("| patrol")]
+    assert len(lines) == 4 and text.count("## Patrol robot") == 1
+    cols = mod.HEADER.count(" | ") + 1
+    for ln in lines:  # every row has the header's columns ('\|' is not a separator)
+        assert len(re.split(r"(?<!\\)\|", ln)) == cols + 2, ln
+    assert "1 − 6.0e-06 at (0, 0)" in text and "1.0000" not in text
+    assert "failed: InputError: a \\| b second line" in text
+    assert "before 2026-12-24, —" in text and "| 1.5 | 2026-12-24, abc1234 |" in text
+    assert "stopped at the time limit" in text

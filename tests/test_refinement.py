@@ -53,6 +53,30 @@ def test_linear_closed_loop_has_no_violations(linear_case):
     assert res["violations"] == 0 and res["worst_margin"] >= 0
 
 
+def test_a_check_stopped_before_it_starts_says_so(linear_case):
+    """A signal that cut the H-step bound short leaves zeros that say nothing: the check
+    reports ``interrupted`` with 0 checks, not "no cell has a positive bound" (which read as a
+    passed check; found by the review of issue 24's time-limited rows). Without the signal
+    the same zeros give the note."""
+    import os
+    import signal
+
+    from ssr_torch.interrupts import stop_on_signals
+
+    ab, ctl, bound = linear_case
+    system = linear_system()
+    zeros = np.zeros_like(bound)
+    with stop_on_signals():
+        os.kill(os.getpid(), signal.SIGTERM)
+        res = monte_carlo_check(system, ctl, zeros, thetas_of(system), horizon=H, cells=5,
+                                trajectories=10)
+    assert res["interrupted"] is True and res["checks"] == 0
+    assert "positive" not in res["note"]
+    res = monte_carlo_check(system, ctl, zeros, thetas_of(system), horizon=H, cells=5,
+                            trajectories=10)
+    assert not res.get("interrupted") and res["note"] == "no cell has a positive bound"
+
+
 def test_relation_is_kept_along_the_closed_loop(linear_case):
     ab, ctl, _ = linear_case
     system = linear_system()
