@@ -474,7 +474,9 @@ def test_package_delivery_and_robot_configs_are_the_archcomp_definitions():
 @pytest.mark.parametrize("config, overrides", [
     ("patrol_robot", ["grid.cells=[20,20]", "grid.inputs_per_axis=5",
                       "system.theta_radius=1"]),
-    ("package_delivery", ["grid.cells=[24,24]", "system.theta_radius=0.05"]),
+    # 24 s (≈ 5000 sweeps of the cyclic F(p1 ∧ (¬p2 U p3))): the slow tier
+    pytest.param("package_delivery", ["grid.cells=[24,24]", "system.theta_radius=0.05"],
+                 marks=pytest.mark.slow),
 ])
 def test_archcomp_2025_rows_certify_and_their_bounds_hold_in_closed_loop(tmp_path, config,
                                                                           overrides):
