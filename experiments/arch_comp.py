@@ -44,7 +44,8 @@ TABLE = ROOT / "docs" / "arch-comp.md"
 #: published results (ARCH-COMP 2019/2020 stochastic category reports), quoted as given there
 PUBLISHED = {
     "integrator": "SReachTools 0.9999 (open loop, a lower bound), 5.1 s (n = 2) – 12.0 s (n = 7); "
-                  "share of the slice certified ≥ 0.8: 0.629 / 0.596 / 0.587 (n = 2 / 3 / 4)",
+                  "share of the slice certified ≥ 0.8: 0.629 / 0.596 / 0.587 / 0.586 "
+                  "(n = 2 / 3 / 4 / 5)",
     "bas4": "StocHy ≥ 0.99 (0.43 s); AMYTISS 0.99 (0.16 s); SReachTools 0.9978",
     "anaesthesia": "StocHy ≥ 0.994 (85.8 s); AMYTISS 0.99982 (2.3 s); SReachTools 0.9999",
     "patrol_robot": "none published (IntervalMDPAbstractions.jl poses it on 40² cells, 21² "
@@ -81,6 +82,8 @@ READINGS = {
 #: since 65dcfa9, where SSR certifies 0)
 IC3 = ["grid.cells=[100,100,100]", "abstraction.eps2=0.35"]
 IC4 = ["grid.cells=[32,32,32,32]", "abstraction.eps2=1.3"]
+IC5 = ["grid.cells=[16,16,16,16,16]", "grid.lo=[-10,-10,-10,-10,-10]",
+       "grid.hi=[10,10,10,10,10]", "abstraction.eps2=14"]
 ANAESTHESIA = ["grid.cells=[100,100,100]", "abstraction.eps2=0.2"]
 PATROL = ["grid.cells=[400,400]", "abstraction.eps2=0.08"]
 PACKAGE = ["grid.cells=[480,480]", "abstraction.eps2=0.05"]
@@ -97,6 +100,8 @@ CASES = {
     "ic3-param": ("integrator3", IC3 + ["system.theta_radius=0.05"], "integrator"),
     "ic4": ("integrator4", IC4, "integrator"),
     "ic4-param": ("integrator4", IC4 + ["system.theta_radius=0.05"], "integrator"),
+    "ic5": ("integrator5", IC5, "integrator"),
+    "ic5-param": ("integrator5", IC5 + ["system.theta_radius=0.05"], "integrator"),
     "bas4": ("bas4", [], "bas4"),
     "bas4-param": ("bas4", ["system.theta_radius=[0.1,0.1,0,0]"], "bas4"),
     "anaesthesia": ("anaesthesia", ANAESTHESIA, "anaesthesia"),
@@ -124,6 +129,8 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
                              "grid.hi=[10,10,1.6]", "certificate.mean_quantum=0.01"],
              "integrator4": ["grid.cells=[130,130,15,15]", "grid.lo=[-10,-10,-1.5,-1.5]",
                              "grid.hi=[10,10,1.5,1.5]", "certificate.mean_quantum=0.01"],
+             "integrator5": ["grid.cells=[40,40,11,11,11]", "grid.lo=[-10,-10,-1.5,-1.5,-1.5]",
+                             "grid.hi=[10,10,1.5,1.5,1.5]"],
              "bas4": ["grid.cells=[60,60,9,9]", "grid.input_lo=[17.5]", "grid.input_hi=[20.5]",
                       "certificate.axis_orders=1", "certificate.mean_quantum=0.01"],
              "anaesthesia": ["grid.cells=[30,30,30]"],
@@ -135,6 +142,8 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
 QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
          "integrator3": ["grid.cells=[20,20,20]", "abstraction.eps2=1.8"],
          "integrator4": ["grid.cells=[8,8,8,8]", "abstraction.eps2=5.0"],
+         "integrator5": ["grid.cells=[40,40,7,7,7]", "grid.lo=[-10,-10,-1.5,-1.5,-1.5]",
+                         "grid.hi=[10,10,1.5,1.5,1.5]", "abstraction.eps2=2.6"],
          "bas4": ["grid.cells=[16,16,4,4]"], "anaesthesia": ["grid.cells=[20,20,20]",
                                                            "abstraction.eps2=0.8"],
          "patrol_robot": ["grid.cells=[20,20]", "grid.inputs_per_axis=5",

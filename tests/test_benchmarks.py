@@ -168,7 +168,7 @@ def _run(tmp_path, overrides):
     return cfg, summary, json.loads((tmp_path / "run" / "result.json").read_text())
 
 
-@pytest.mark.parametrize("n", [2, 3, 4])
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
 def test_integrator_chain_config_is_the_discretised_chain(n):
     """A and B of integrator{n}.yaml are the exact sampling (τ = 0.1) of ẋ_i = x_{i+1},
     ẋ_n = u: expm of the augmented matrix, computed independently with scipy."""

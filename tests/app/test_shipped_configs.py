@@ -40,6 +40,7 @@ DEFAULT_SECONDS = {
     "linear": 20.9,
     "vanderpol": 202.0,
     # issue 24, measured 2026-12-24 at commit 8d8db0b + the configs, load 1.5–1.8
+    "integrator5": 23.7,  # 2026-12-24, commit 25b1b3e + the config, load 1.3
     "package_delivery": 25.1,
     "patrol_robot": 5.3,
     "vanderpol_arch": 59.4,
