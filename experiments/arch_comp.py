@@ -1,12 +1,12 @@
 """ARCH-COMP stochastic benchmarks, every row the package can pose, against the published numbers
 (issues 12, 23, 24).
 
-    python experiments/arch_comp.py                        # every case (about 10–15 min, 2 cores)
+    python experiments/arch_comp.py                        # every case, SSR (about 20 min, 2 cores)
     python experiments/arch_comp.py --cases ic2 bas4       # some of them
     python experiments/arch_comp.py --quick                # coarse grids (a smoke run, ~1 min)
     python experiments/arch_comp.py --imdp                 # also the IMDP route (about 1 h more)
     python experiments/arch_comp.py --methods imdp --cases bas4 bas4-param   # IMDP rows only
-    python experiments/arch_comp.py --all                  # every case × ssr, imdp, best
+    python experiments/arch_comp.py --all                  # every case × ssr, imdp, best (~2 h)
     python experiments/arch_comp.py --table-only           # docs/arch-comp.md from the JSON
 
 Each case runs ``ssr_torch.app.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
