@@ -339,6 +339,14 @@ def write_table(rows: list, path: Path) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def _without(overrides: list, replacing: list) -> list:
+    """``overrides`` without the SSR row's grid and ε2 and without any key ``replacing``
+    sets (the IMDP's or --quick's grid), so that each key is given once."""
+    keys = {"grid.cells", "abstraction.eps2", "solver.snap"} | {o.split("=")[0]
+                                                               for o in replacing}
+    return [o for o in overrides if o.split("=")[0] not in keys]
+
+
 def _commit() -> str:
     import subprocess
 
@@ -400,13 +408,10 @@ def main() -> None:
         config, overrides, pub = CASES[name]
         overrides = list(overrides)
         if method in ("imdp", "best"):
-            overrides = [o for o in overrides if not o.startswith(
-                ("grid.cells", "abstraction.eps2", "solver.snap"))]
-            overrides += IMDP_GRID[config] + [f"certificate={method}"]
+            overrides = _without(overrides, IMDP_GRID[config]) + IMDP_GRID[config] + [
+                f"certificate={method}"]
         if args.quick:
-            overrides = [o for o in overrides if not o.startswith(("grid.cells", "abstraction.eps2",
-                                                                   "solver.snap"))]
-            overrides += QUICK[config]
+            overrides = _without(overrides, QUICK[config]) + QUICK[config]
         if method == "ssr":  # whatever the config's default certificate is
             overrides.append("certificate=ssr")
         spec = {"name": name, "method": method, "config": config, "overrides": overrides,

@@ -10,7 +10,8 @@
 # Default certificate: the interval MDP on a grid that covers x3, x4, x5 only on [−1.5, 1.5],
 # where runs from the slice go in 5 steps (leaving the grid counts as failure), with mean
 # boxes on a lattice of 1 % of a cell: 40·40·7·7·7 certifies 0.213 at x0 = 0 (22 s; cells
-# 4.3σ wide in x3..x5); 40·40·11·11·11 0.973 at x0 and a slice share of 0.354 (96 s, 4.3 GB):
+# 4.3σ wide in x3..x5); 40·40·11·11·11 0.973 at x0 and a slice share of 0.354 (96 s, 4.3 GB;
+# 127 s with experiments/arch_comp.py's Monte Carlo check):
 #   grid.cells=[40,40,11,11,11]
 # Both stay below the published numbers: a 5-D grid fine enough costs more than 8 GB here
 # (60·60·11·11·11, 4.8·10⁶ cells, about 10 GB by the 40² run's memory). SSR certifies 0

@@ -12,7 +12,7 @@
 # specification G a ∧ G F b) is not posable: the package has Gaussian noise and co-safe
 # specifications only. No certified value is published.
 # Default: the IMDP on 100² (0.488 at x0 = (−1, 1), 53 s, 610 sweeps; exact mean boxes,
-# mean_quantum=null: 0.619 in 302 s). The finer row of experiments/arch_comp.py:
+# certificate.mean_quantum=0: 0.619 in 302 s). The finer row of experiments/arch_comp.py:
 #   grid.cells=[200,200] certificate.mean_quantum=0.5    (0.836 at x0, 374 s, 691 sweeps)
 # The far side of the oscillator reaches b only after many steps: hundreds of sweeps.
 # The registered model is the paper's `vanderpol` (θ scales the damping); parametric version

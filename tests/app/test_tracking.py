@@ -511,3 +511,25 @@ def test_sweep_summary_names_x0_and_keeps_each_series_colour(tmp_path):
     fig = sweep._plot(other / "s.png", sweep.collect(other))
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert "at x0 = (6, -6) 10x10" in labels and "at x0 = (0, 0) 10x10" in labels
+
+
+def test_a_job_whose_check_was_interrupted_is_not_ok_in_the_summary(tmp_path):
+    """A job whose Monte Carlo check a signal stopped (``validation.interrupted``, the value
+    iteration converged) is ``interrupted`` in summary.csv, not ``ok`` (it read as a completed
+    check; found by the review of issue 24); the same job without the flag is ``ok``."""
+    from ssr_torch.app.sweep import _job_rows
+
+    job = tmp_path / "0"
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "overrides.yaml").write_text("- grid.cells=[20,20]\n")
+    (job / ".hydra" / "config.yaml").write_text("system: {theta_radius: null}\n")
+    res = {"grid_cells": [20, 20], "satisfaction_at": [], "satisfaction_max": 0.9,
+           "satisfaction_mean": 0.5, "certified": True, "converged": True, "delta_max": 0.0,
+           "eps": 0.0, "iterations": 5, "seconds": {"total": 1.0},
+           "validation": {"checks": 0, "violations": 0, "passed": True, "interrupted": True,
+                          "note": "interrupted before the first check"}}
+    (job / "result.json").write_text(json.dumps(res))
+    assert [r["status"] for r in _job_rows(job)] == ["interrupted"]
+    res["validation"].pop("interrupted")
+    (job / "result.json").write_text(json.dumps(res))
+    assert [r["status"] for r in _job_rows(job)] == ["ok"]
