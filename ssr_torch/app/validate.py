@@ -114,10 +114,13 @@ def validate(vcfg, certificate, controller):
     report["theta_set"] = _theta_set_record(system.theta_set)
     # a few loops from the vertex θ of the first check, to draw
     traj = None
-    if report.get("interrupted"):
+    if report.get("interrupted") and "planned_checks" not in report:
+        log.warning("the Monte Carlo check was interrupted before its first check: the "
+                    "certificate stands, validation.interrupted: true")
+    elif report.get("interrupted"):
         log.warning("the Monte Carlo check was interrupted after %d of %d checks: the "
                     "certificate stands, validation.interrupted: true", report["checks"],
-                    report.get("planned_checks", report["checks"]))
+                    report["planned_checks"])
     elif report["checks"] and vcfg.plot_trajectories:
         grid = controller.grid
         cells = np.array(report["cells"])[: int(vcfg.plot_trajectories)]
