@@ -98,7 +98,7 @@ def run_worker(script, flag: str, job: dict, *, timeout: Optional[float] = None,
                     "wall_s": time.perf_counter() - t, "loadavg": load}
     wall = time.perf_counter() - t
     rows = [ln[len(ROW):] for ln in out.splitlines() if ln.startswith(ROW)]
-    if proc.returncode != 0 and not (timed_out and rows) or not rows:
+    if not rows or (proc.returncode != 0 and not timed_out):
         lines = err.strip().splitlines()
         why = lines[-1] if lines else ""
         if timed_out:
@@ -111,6 +111,5 @@ def run_worker(script, flag: str, job: dict, *, timeout: Optional[float] = None,
             why = (f"out of memory: an allocation of {int(m.group(1)) / 2**30:.1f} GiB failed "
                    f"under the {job.get('memory_limit_gb') or 0:.0f} GiB address-space limit")
         return {"failed": why or f"exit {proc.returncode}", "wall_s": wall, "loadavg": load}
-    if timed_out:
-        return dict(json.loads(rows[-1]), wall_s=wall, loadavg=load, timed_out=True)
-    return dict(json.loads(rows[-1]), wall_s=wall, loadavg=load)
+    row = dict(json.loads(rows[-1]), wall_s=wall, loadavg=load)
+    return dict(row, timed_out=True) if timed_out else row

@@ -316,14 +316,7 @@ def test_compare_methods_best_of_is_the_pointwise_max_and_failures_are_kept(tmp_
     looking (in [0, 1], S = 1 somewhere), a larger Θ never raises a bound (pointwise: the
     same kernel with a larger δ1 / wider intervals; the iterates are monotone in both), and a
     bad Θ scale kept as a failed row naming its field instead of silently dropped."""
-    import importlib.util
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("compare_methods",
-                                                  root / "experiments" / "compare_methods.py")
-    cm = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cm)
+    cm = _experiment("compare_methods")
     out = tmp_path / "cmp"
     # ε2 = 1 (δ2 > 0) so that the SSR map is not 0 on a 24² grid; 40 sweeps cap the IMDP's
     # slow convergence on a coarse grid (a stopped iterate is still a lower bound)
@@ -359,14 +352,7 @@ def test_compare_methods_mean_lattice_is_the_same_step_on_every_grid(tmp_path):
     """--imdp-mean-lattice STEP gives the IMDP rows certificate.mean_quantum = STEP / cell
     width (Van der Pol, [−3, 3]²: 0.03 is 1, 2, 3 cells at 200², 400², 600²), recorded in the
     row; the SSR rows do not get it."""
-    import importlib.util
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("compare_methods",
-                                                  root / "experiments" / "compare_methods.py")
-    cm = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cm)
+    cm = _experiment("compare_methods")
     for cells, q in ((200, 1.0), (400, 2.0), (600, 3.0)):
         assert cm.mean_quantum("vanderpol", cells, 0.03) == pytest.approx([q, q], rel=1e-12)
     out = tmp_path / "cmp"
@@ -384,13 +370,7 @@ def test_the_integrator_slice_share_takes_both_cells_on_an_edge(tmp_path):
     """``experiments/arch_comp.py``'s slice metric (share of the (x1, x2) slice through 0 of
     x3 certified ≥ 0.8) against a hand count: 0 is an edge of x3's cells on 4 cells, so both
     neighbours hold it and the smaller bound counts; on 5 cells one cell holds it."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "arch_comp.py"
-    spec = importlib.util.spec_from_file_location("arch_comp_under_test", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _experiment("arch_comp")
     rng = np.random.default_rng(0)
     # [−0.3, 0.7] in 10 cells: in floats (0 + 0.3)/0.1 is 2.9999999999999996, but the exact
     # edge 3 lies at −5.6·10⁻¹⁸, so 0 is inside cell 3 alone (as Grid.locate has it)

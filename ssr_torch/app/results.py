@@ -19,12 +19,14 @@ __all__ = ["staged_outputs", "write_json", "interrupted_by_signal"]
 
 def interrupted_by_signal(result: dict) -> bool:
     """Whether a run's ``result.json`` says a signal (Ctrl-C, SIGTERM) stopped one of its value
-    iterations, of any Θ of a sweep (exit status 130); a stop at ``solver.time_budget`` or by a
-    callback was asked for and is not an interruption. Results from before ``stopped_by``
-    existed: ``interrupted`` alone."""
+    iterations, of any Θ of a sweep, or its Monte Carlo check (exit status 130); a stop at
+    ``solver.time_budget`` or by a callback was asked for and is not an interruption. Results
+    from before ``stopped_by`` existed: ``interrupted`` alone."""
     reasons = [result.get("stopped_by", "signal" if result.get("interrupted") else None)]
     reasons += result.get("sweep_stopped_by") or []
-    return "signal" in reasons
+    check = result.get("validation") or {}
+    return "signal" in reasons or bool(check.get("interrupted") or
+                                       check.get("sweep_interrupted"))
 
 
 def write_json(path: Path, data) -> None:

@@ -63,8 +63,8 @@ def _job_rows(job: Path) -> List[dict]:
     status = "ok"
     if not (res.get("validation") or {}).get("passed", True):
         status = "refuted"
-    elif interrupted_by_signal(res) or (res.get("validation") or {}).get("interrupted"):
-        status = "interrupted"  # the value iteration or the Monte Carlo check (exit 130 alone)
+    elif interrupted_by_signal(res):
+        status = "interrupted"
     rows = []
     for level, r in entries:
         at = r.get("satisfaction_at") or []

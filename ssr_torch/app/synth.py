@@ -74,10 +74,8 @@ def _hydra_main(cfg: DictConfig) -> None:
         if stop_requested():  # Ctrl-C or SIGTERM: no further job; the summary of those done
             summarise(Path(hc.sweep.dir), stopped=True)
         return
-    check = summary.get("validation", {})
     # a stop at solver.time_budget or by a callback is asked for: the run ends normally
-    signal = interrupted_by_signal(summary)
-    if signal or check.get("interrupted") or check.get("sweep_interrupted"):
+    if interrupted_by_signal(summary):
         print("ssr-synth: interrupted; the results written are sound (see result.json: "
               "interrupted, validation.interrupted)", file=sys.stderr)
         sys.exit(EXIT_INTERRUPTED)

@@ -157,20 +157,21 @@ def test_shipped_config_runs_ssr_and_best_on_its_default_grid(name):
     0.2 at 48² was refused, 0.354 needed). ε2 = null (the δ2 = 0 search of LTI models) is
     not checked here."""
     from ssr_torch.app.builders import plain, problem_from_config
+    from ssr_torch.app.config import compose_config
+    from ssr_torch.errors import InputError
     from ssr_torch.options import SolverOptions
     from ssr_torch.similarity import relation_metric, stage2_nonlinear_rho
 
-    cfg = compose_config_quiet([f"system={name}", "certificate=ssr"])
+    cfg = compose_config([f"system={name}", "certificate=ssr"] + QUIET)
     if cfg.abstraction.eps2 is None:
         pytest.skip("ε2 = null: the δ2 = 0 search")
     problem = problem_from_config(cfg)
     D = plain(cfg.abstraction.relation_D)
     Q = None if D is None else relation_metric(problem.system.noise.chol, D)[0]
     snap = SolverOptions(backend=cfg.solver.backend, snap=cfg.solver.snap).snap_order
-    stage2_nonlinear_rho(problem.system, problem.grid, cfg.abstraction.eps2, Q=Q, snap=snap)
-
-
-def compose_config_quiet(overrides):
-    from ssr_torch.app.config import compose_config
-
-    return compose_config(overrides + QUIET)
+    try:
+        radii = stage2_nonlinear_rho(problem.system, problem.grid, cfg.abstraction.eps2, Q=Q,
+                                     snap=snap)
+    except InputError as err:
+        pytest.fail(f"conf/system/{name}.yaml: certificate=ssr is refused on its grid: {err}")
+    assert radii.eps2 == cfg.abstraction.eps2 and radii.rho >= radii.r + radii.r_s
