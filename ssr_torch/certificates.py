@@ -186,7 +186,10 @@ class SsrCertificate:
     @property
     def plant(self):
         """The plant M(θ) in its own coordinates (a full Σ whitens only the abstraction's),
-        with Θ = ``abstraction.theta_sets[batch]``."""
+        with Θ = ``abstraction.theta_sets[batch]``; a reduced-order problem's n-dimensional
+        plant (DESIGN §13)."""
+        if self.problem is not None and self.problem.reduction is not None:
+            return self.problem.plant()
         plant = self.abstraction.system if self.problem is None else self.problem.system
         sets = self.abstraction.theta_sets
         return dataclasses.replace(plant, theta_set=sets[self.batch]) if sets else plant
@@ -210,8 +213,13 @@ class SsrCertificate:
 
     def controller(self, formula: Optional[str] = None, regions=None) -> Controller:
         formula, regions = _spec(self.problem, formula, regions)
-        return Controller.from_abstraction(self.abstraction, self.solution, formula, regions,
-                                           batch=self.batch)
+        inner = Controller.from_abstraction(self.abstraction, self.solution, formula, regions,
+                                            batch=self.batch)
+        if self.problem is not None and self.problem.reduction is not None:
+            from .reduction import ReducedController
+
+            return ReducedController(inner, self.problem.reduction)
+        return inner
 
     def horizon_bound(self, controller: Controller, H: int) -> np.ndarray:
         """[N] the H-step robust value of the controller's own stationary policy."""
@@ -292,6 +300,10 @@ class SsrCertificate:
         }
         if ab.provenance:
             out["theta_learned"] = ab.provenance[b]
+        if self.problem is not None and self.problem.reduction is not None:
+            red = self.problem.reduction  # ε and δ above include its ε_r, δ_r (Thm 2)
+            out["reduction"] = red.record()
+            out["eps_reduction"], out["delta_reduction"] = red.eps, red.delta
         if ab.to_grid is not None:  # a full Σ: the grid and the maps are over z = T x
             out["grid_coordinates"] = {"z = T x, T": ab.to_grid.tolist(),
                                        "lo": ab.grid.lo.tolist(), "hi": ab.grid.hi.tolist()}

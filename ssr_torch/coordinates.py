@@ -1,8 +1,8 @@
 """The whitening change of coordinates for a full noise covariance (DESIGN §2).
 
-With Σ = L Lᵀ (Cholesky) and z = T x, T = L⁻¹, the linear model x⁺ = Ax + Bu + Eθ + w becomes
+With Σ = L Lᵀ (Cholesky) and z = T x, T = L⁻¹, the linear model x⁺ = Ax + Bu + Eθ + c + w becomes
 
-    z⁺ = (L⁻¹AL) z + (L⁻¹B) u + (L⁻¹E) θ + L⁻¹w,   L⁻¹w ~ N(0, I),   y = (CL) z,
+    z⁺ = (L⁻¹AL) z + (L⁻¹B) u + (L⁻¹E) θ + L⁻¹c + L⁻¹w,   L⁻¹w ~ N(0, I),   y = (CL) z,
 
 a model with diagonal (identity) noise that the grid kernels handle natively. The output y, and
 so the regions and the output metric of ε, are unchanged: only the state is re-coordinated. The
@@ -35,7 +35,8 @@ def whiten(system) -> tuple:
     z_system = LinearParametricSystem(
         A=T @ system.A @ L, B=T @ system.B, E=T @ system.E, C=system.C @ L,
         noise=GaussianNoise(np.eye(system.state_dim)), theta_set=system.theta_set,
-        theta0=system.theta0, input_lo=system.input_lo, input_hi=system.input_hi)
+        theta0=system.theta0, input_lo=system.input_lo, input_hi=system.input_hi,
+        offset=T @ system.offset)
     return z_system, T
 
 

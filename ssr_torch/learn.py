@@ -230,11 +230,12 @@ def write_transitions(path, data: Transitions, trajectory_t: Optional[np.ndarray
 
 def theta_linear_form(system) -> Tuple[Callable, Callable]:
     """(f0, G) with f(x, u; θ) = f0(x, u) + G(x, u) θ, on tensors x [N, n], u [N, m] →
-    [N, n] and [N, n, p]. Linear systems: f0 = Ax + Bu, G = E. Models: their registered
+    [N, n] and [N, n, p]. Linear systems: f0 = Ax + Bu + c, G = E. Models: their registered
     ``theta_linear`` (:mod:`ssr_torch.models`), else an :class:`InputError`."""
     if isinstance(system, LinearParametricSystem):
-        A, B, E = (torch.as_tensor(a, dtype=torch.float64) for a in (system.A, system.B, system.E))
-        return (lambda x, u: x @ A.T + u @ B.T,
+        A, B, E, c = (torch.as_tensor(a, dtype=torch.float64)
+                      for a in (system.A, system.B, system.E, system.offset))
+        return (lambda x, u: x @ A.T + u @ B.T + c,
                 lambda x, u: E.expand(x.shape[0], *E.shape))
     from .models import get_model
 

@@ -89,10 +89,21 @@ class SSR:
         """Stages 1 and 2, the DFA and the ε-labels (everything but the iteration)."""
         from .pipeline import build_abstraction
 
+        red = problem.reduction
         ab = build_abstraction(problem.system, problem.grid, problem.formula, problem.regions,
                                inputs_per_axis=problem.inputs_per_axis, options=self.options,
-                               solver=self.solver, theta_sets=problem.theta_sets)
+                               solver=self.solver, theta_sets=problem.theta_sets,
+                               prior=None if red is None else (red.eps, red.delta))
         ab.provenance = None if problem.provenance is None else list(problem.provenance)
+        if red is not None:
+            from .reduction import covers, reach_box
+
+            need = reach_box(ab.system, ab.grid, ab.to_grid, ab.stage2)
+            if self.options.interface != "direct" or not covers(red.reach, need):
+                raise InputError("abstraction.reduce_to", "the reduced-order relation was built "
+                                 "for reduced states in a box that the stage-2 relation leaves "
+                                 "(or for another interface): build it with "
+                                 "ssr_torch.reduction.reduce_for(plant, k, grid, options, snap)")
         return ab
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:
@@ -122,7 +133,12 @@ class SSR:
 
         cert = SsrCertificate(self.abstraction(problem), None, 0, problem, solver=self.solver,
                               options=self.options)
-        return cert, Controller.load(Path(run_dir) / "controller.npz")
+        controller = Controller.load(Path(run_dir) / "controller.npz")
+        if problem.reduction is not None:
+            from .reduction import ReducedController
+
+            controller = ReducedController(controller, problem.reduction)
+        return cert, controller
 
 
 @dataclass(frozen=True)
@@ -155,6 +171,9 @@ class IMDP:
         mean_lattice(grid, self.options.mean_quantum)
         if isinstance(problem, Grid):
             return
+        if problem.reduction is not None:
+            raise InputError("certificate.method", "a reduced-order relation (DESIGN §13) is "
+                             "an SSR certificate: the interval MDP grids the plant itself")
         system, s = problem.system, self.solver
         if grid.dim != system.state_dim:
             raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "

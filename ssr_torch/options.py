@@ -157,6 +157,18 @@ class SsrOptions:
             design's shape with the feedback interface).
         design: how K (and D) are chosen: ``lmi``, ``pinv`` (LTI) or ``lqr`` (nonlinear).
         lqr_weight: nonlinear feedback with ``design="lqr"``: the LQR input weight.
+        reduce_to: a linear plant of dimension n certified through a reduced model of this
+            dimension k < n (DESIGN §13; the grid then has k axes, the first ones the outputs);
+            None: the plant itself is gridded.
+        reduce_delta: with reduce_to: δ_r, the per-step probability that the plant's noise
+            leaves the truncation ball that the reduced-order relation is invariant for.
+        reduce_weight: with reduce_to: the LQR input weight of the error feedback K of the
+            interface u = û + Q(x̂ − x̂_r) + K e (smaller: a smaller ε_r, more of U for K e).
+        reduce_balance_weight: with reduce_to: the LQR input weight of the loop that is
+            balanced and truncated (null: the open loop).
+        reduce_input_ref: with reduce_to: the input u_r of the equilibrium the reduced model
+            is built around (null: the centre of the input box); the reduced inputs Û are
+            centred there.
     """
 
     eps2: Optional[float] = None
@@ -168,6 +180,11 @@ class SsrOptions:
     relation_D: Any = None
     design: str = "lmi"
     lqr_weight: float = 1000.0
+    reduce_to: Optional[int] = None
+    reduce_delta: float = 1e-5
+    reduce_weight: float = 0.001
+    reduce_balance_weight: Optional[float] = 0.3
+    reduce_input_ref: Any = None
 
     def __post_init__(self) -> None:
         if self.design not in ("lmi", "pinv", "lqr"):
@@ -184,6 +201,11 @@ class SsrOptions:
                                  "1 leaves no abstract inputs")
         elif self.K is not None:
             raise InputError("abstraction.K", "a gain needs abstraction.interface=feedback")
+        if self.reduce_to is not None and (isinstance(self.reduce_to, bool)
+                                           or int(self.reduce_to) != self.reduce_to
+                                           or self.reduce_to < 1):
+            raise InputError("abstraction.reduce_to", f"must be a positive integer (the reduced "
+                             f"dimension) or null, got {self.reduce_to!r}")
 
     def budget(self, half_range: np.ndarray) -> Optional[np.ndarray]:
         """[m] the part of each input's half range reserved for K(x̂ − x̃) (None: direct)."""

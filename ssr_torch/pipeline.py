@@ -122,6 +122,7 @@ def build_abstraction(
     options: SsrOptions = SsrOptions(),
     solver: SolverOptions = SolverOptions(),
     theta_sets: Optional[Sequence[ParameterSet]] = None,
+    prior: Optional[tuple] = None,
 ) -> Abstraction:
     """Stages 1 and 2, the DFA and the ε-labels (everything but the value iteration).
 
@@ -138,6 +139,8 @@ def build_abstraction(
         theta_sets: a batch of uncertainty sets (default: ``[system.theta_set]``), each holding
             θ0. The nominal model, and so the kernel, is the same for all; δ1 differs, and one
             value iteration solves them all (δ has shape [B, U, N]).
+        prior: (ε_r, δ_r) of a relation in front of stage 1 (a reduced-order model's,
+            DESIGN §13): Thm 2 adds them to ε and δ (labels and the robust operator).
     Returns:
         the :class:`Abstraction`.
     Raises:
@@ -203,6 +206,8 @@ def build_abstraction(
     with stage("stage1_stage2", seconds, peaks, log,
                "δ1 and δ2 (Thms 3–4)" + ("" if linear else " per cell")):
         bd = build(system, grid, centres, u, theta_sets, options, budget, solver.snap_order)
+    if prior is not None:  # Thm 2 once more: the plant's relation to this (reduced) model
+        bd = dataclasses.replace(bd, eps=bd.eps + float(prior[0]), delta=bd.delta + float(prior[1]))
 
     with stage("kernel", seconds, peaks, log, f"the {solver.backend} kernel"):
         kernel = make_kernel(solver.backend, grid, means, system.noise.sigma, dtype=dt,

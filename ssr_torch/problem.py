@@ -38,6 +38,9 @@ class Problem:
         provenance: per set, where Θ came from (:func:`ssr_torch.learn.confidence_record`), or
             None; it goes into each certificate's ``summary()``.
         name: the label of the system in results (default: the system's own name).
+        reduction: a :class:`ssr_torch.reduction.ReducedOrder` (DESIGN §13): then ``system``
+            is its reduced model, the one that is gridded, and :meth:`plant` the
+            n-dimensional plant the certificate holds for (SSR only).
     """
 
     system: Any
@@ -48,6 +51,7 @@ class Problem:
     theta_sets: Optional[Sequence] = None
     provenance: Optional[Sequence] = None
     name: Optional[str] = None
+    reduction: Optional[Any] = None
 
     def __post_init__(self) -> None:
         # the routes check the rest (grid axes, a region per atom) with the config's field names
@@ -61,7 +65,11 @@ class Problem:
             raise InputError("provenance", f"has {len(self.provenance)} records for "
                              f"{len(self.sets)} uncertainty sets")
         if self.name is None:
-            object.__setattr__(self, "name", getattr(self.system, "name", None) or "system")
+            src = self.system if self.reduction is None else self.reduction.plant
+            object.__setattr__(self, "name", getattr(src, "name", None) or "system")
+        if self.reduction is not None and self.theta_sets is not None:
+            raise InputError("theta_sets", "a reduced-order problem certifies one Θ (its "
+                             "relation's ε depends on Θ)")
 
     @property
     def sets(self) -> tuple:
@@ -72,6 +80,8 @@ class Problem:
         """The system with Θ = ``sets[b]``: what the b-th certificate holds for, and what its
         Monte Carlo check simulates."""
         sets = self.sets
+        if self.reduction is not None:
+            return self.reduction.plant
         if self.theta_sets is None:
             return self.system
         return dataclasses.replace(self.system, theta_set=sets[b])

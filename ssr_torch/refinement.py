@@ -54,7 +54,8 @@ def system_spec(system) -> dict:
 
     if isinstance(system, LinearParametricSystem):
         return {"kind": "linear", "A": system.A.tolist(), "B": system.B.tolist(),
-                "E": system.E.tolist(), "C": system.C.tolist(), "theta0": system.theta0.tolist()}
+                "E": system.E.tolist(), "C": system.C.tolist(), "theta0": system.theta0.tolist(),
+                "offset": system.offset.tolist()}
     from .models import name_of
 
     return {"kind": "nonlinear", "model": name_of(system.f), "params": dict(system.params),
@@ -66,7 +67,7 @@ def nominal_from_spec(spec: dict):
     theta0 = torch.as_tensor(spec["theta0"], dtype=torch.float64)
     if spec["kind"] == "linear":
         A, B, E = (torch.as_tensor(spec[k], dtype=torch.float64) for k in ("A", "B", "E"))
-        c = E @ theta0
+        c = E @ theta0 + torch.as_tensor(spec.get("offset", 0.0), dtype=torch.float64)
         return lambda x, u: x @ A.to(x).T + u @ B.to(x).T + c.to(x)
     from .models import get_model
 
@@ -400,7 +401,7 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
     x = torch.as_tensor(x0, dtype=torch.float64)
     T, n = x.shape
     th = torch.as_tensor(theta, dtype=torch.float64).expand(T, -1)
-    L = torch.as_tensor(system.noise.chol, dtype=torch.float64)
+    L = torch.as_tensor(system.noise.chol, dtype=torch.float64)  # [n, q]: q = n but for a gain
     controller.reset(x)
     xs, us, qs = [x], [], [controller.q.clone()]
     accepted_at = torch.where(controller.done, 0, -1)
@@ -408,7 +409,8 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
         if k and stop is not None and stop["set"]:
             break
         u = controller.step(x)
-        x = system.mean(x, u, th) + torch.randn(T, n, generator=gen, dtype=torch.float64) @ L.T
+        x = system.mean(x, u, th) + torch.randn(T, L.shape[1], generator=gen,
+                                                dtype=torch.float64) @ L.T
         controller.observe(x)
         xs.append(x)
         us.append(u)

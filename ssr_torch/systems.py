@@ -299,13 +299,15 @@ class ParameterSet:
 
 @dataclass(frozen=True)
 class LinearParametricSystem:
-    """x⁺ = A x + B u + E θ + w,  y = C x,  w ~ N(0, Σ),  θ ∈ Θ,  u ∈ [u_lo, u_hi].
+    """x⁺ = A x + B u + E θ + c + w,  y = C x,  w ~ N(0, Σ),  θ ∈ Θ,  u ∈ [u_lo, u_hi].
 
     Shapes: A [n, n], B [n, m], E [n, k] (default I, then k = n), C [p, n] (default I),
-    θ0 [k], input bounds [m]. The nominal model (stage 1) uses θ0 (paper eq. (lti_nom)).
+    θ0 [k], input bounds [m], c [n] (default 0). The nominal model (stage 1) uses θ0 (paper
+    eq. (lti_nom)).
 
     Args:
         A, B, E, C: the matrices above.
+        offset: the constant c (a reduced model's, DESIGN §13; None: 0).
         noise: the :class:`GaussianNoise` w ~ N(0, Σ).
         theta_set: Θ (:class:`ParameterSet`); theta0: the nominal θ0 ∈ Θ.
         input_lo, input_hi: the input box U.
@@ -320,6 +322,7 @@ class LinearParametricSystem:
     input_hi: np.ndarray
     E: Optional[np.ndarray] = None
     C: Optional[np.ndarray] = None
+    offset: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         A = as_matrix(self.A, "system.A")
@@ -343,7 +346,9 @@ class LinearParametricSystem:
         bad = np.nonzero(ulo > uhi)[0]
         if bad.size:
             raise InputError("system.input_lo", f"entry {int(bad[0])} exceeds system.input_hi")
-        for k, v in dict(A=A, B=B, E=E, C=C, theta0=theta0, input_lo=ulo, input_hi=uhi).items():
+        offset = np.zeros(n) if self.offset is None else as_vector(self.offset, "system.offset", n)
+        for k, v in dict(A=A, B=B, E=E, C=C, theta0=theta0, input_lo=ulo, input_hi=uhi,
+                         offset=offset).items():
             object.__setattr__(self, k, v)
 
     @property
@@ -362,7 +367,7 @@ class LinearParametricSystem:
         """f(x, u; θ0) for x [..., n] and u [..., m] (broadcast), returns [..., n]."""
         A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
         B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
-        c = torch.as_tensor(self.E @ self.theta0, dtype=x.dtype, device=x.device)
+        c = torch.as_tensor(self.E @ self.theta0 + self.offset, dtype=x.dtype, device=x.device)
         return x @ A.T + u @ B.T + c
 
     def mean(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
@@ -370,7 +375,8 @@ class LinearParametricSystem:
         A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
         B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
         E = torch.as_tensor(self.E, dtype=x.dtype, device=x.device)
-        return x @ A.T + u @ B.T + theta @ E.T
+        c = torch.as_tensor(self.offset, dtype=x.dtype, device=x.device)
+        return x @ A.T + u @ B.T + theta @ E.T + c
 
     def output(self, x: torch.Tensor) -> torch.Tensor:
         """y = C x for x [..., n], returns [..., p]."""

@@ -22,6 +22,7 @@ from ..spec import make_regions
 from ..systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
 __all__ = ["system_from_config", "uncertainty_from_config", "problem_from_config",
+           "reduction_from_config",
            "certificate_from_config", "abstraction_from_config", "imdp_from_config", "theta_set_from_config", "grid_from_config",
            "regions_from_config", "plain"]
 
@@ -80,7 +81,17 @@ def system_from_config(cfg):
     if s.kind not in ("linear", "model"):
         raise InputError("system.kind", f"must be linear (A, B, E, C) or model (a registered f, "
                          f"system.model), got {s.kind!r}")
-    required = ["noise_cov", "theta0", "input_lo", "input_hi"]
+    reduce = cfg.abstraction.reduce_to is not None
+    if reduce and s.kind != "linear":
+        raise InputError("abstraction.reduce_to", "reduced-order relations are for linear "
+                         "plants (system.kind=linear)")
+    if s.noise_gain is not None:
+        if not reduce:
+            raise InputError("system.noise_gain", "a noise gain (whose covariance may be "
+                             "singular) is for abstraction.reduce_to; otherwise give "
+                             "system.noise_cov")
+    required = ["theta0", "input_lo", "input_hi"] + ([] if s.noise_gain is not None
+                                                     else ["noise_cov"])
     required = (["A", "B"] if s.kind == "linear" else ["model"]) + required
     for key in required:
         if s[key] is None:
@@ -90,8 +101,26 @@ def system_from_config(cfg):
             if s[key] is not None:
                 raise InputError(f"system.{key}", "is for system.kind=linear; a model's dynamics "
                                  "are its registered f")
-    noise = GaussianNoise(plain(s.noise_cov))
     theta = theta_set_from_config(s)
+    if reduce:  # the n-dimensional plant of a reduced-order run (DESIGN §13)
+        from ..reduction import FullOrderPlant, NoiseGain
+
+        if s.noise_gain is None:
+            noise = GaussianNoise(plain(s.noise_cov))
+        else:  # w = G v, v ~ N(0, noise_cov) (N(0, I) without it): the factor G·chol
+            noise = NoiseGain(plain(s.noise_gain))
+            if s.noise_cov is not None:
+                cov = GaussianNoise(plain(s.noise_cov))
+                if cov.dim != noise.chol.shape[1]:
+                    raise InputError("system.noise_cov", f"with system.noise_gain it is the "
+                                     f"covariance of v in w = G v: {noise.chol.shape[1]}x"
+                                     f"{noise.chol.shape[1]}, got {cov.dim}x{cov.dim}")
+                noise = NoiseGain(noise.chol @ cov.chol)
+        return FullOrderPlant(A=plain(s.A), B=plain(s.B), E=plain(s.E), C=plain(s.C),
+                              noise=noise, theta_set=theta, theta0=plain(s.theta0),
+                              input_lo=plain(s.input_lo), input_hi=plain(s.input_hi),
+                              name=s.name)
+    noise = GaussianNoise(plain(s.noise_cov))
     if s.kind == "linear":
         return LinearParametricSystem(
             A=plain(s.A), B=plain(s.B), E=plain(s.E), C=plain(s.C), noise=noise,
@@ -124,6 +153,16 @@ def uncertainty_from_config(cfg):
     """
     system = system_from_config(cfg)
     radii = plain(cfg.sweep.theta_radii)
+    if cfg.abstraction.reduce_to is not None:
+        # ε_r depends on Θ (its offsets enter the error dynamics): one Θ per run
+        if radii:
+            raise InputError("sweep.theta_radii", "is not available with abstraction.reduce_to "
+                             "(the reduced-order relation's ε depends on Θ): run one job per "
+                             "radius, ssr-synth -m system.theta_radius=…")
+        if cfg.system.theta_data:
+            raise InputError("system.theta_data", "is not available with "
+                             "abstraction.reduce_to yet")
+        return system, None, None  # grid.input_lo/hi are the reduced inputs' box
     theta_sets = None if not radii else [theta_set_from_config(cfg.system, r) for r in radii]
     records = None
     if cfg.system.theta_data:
@@ -199,10 +238,40 @@ def problem_from_config(cfg) -> Problem:
     """
     system, theta_sets, records = uncertainty_from_config(cfg)
     grid = grid_from_config(cfg)
+    reduction = None
+    if cfg.abstraction.reduce_to is not None:
+        reduction = reduction_from_config(cfg, system, grid)
+        system = reduction.reduced
     regions = regions_from_config(cfg, system.output_dim)
     return Problem(system, grid, cfg.spec.formula, regions,
                    inputs_per_axis=plain(cfg.grid.inputs_per_axis), theta_sets=theta_sets,
-                   provenance=records, name=cfg.system.name)
+                   provenance=records, name=cfg.system.name, reduction=reduction)
+
+
+def reduction_from_config(cfg, plant, grid):
+    """The :class:`ssr_torch.reduction.ReducedOrder` of ``abstraction.reduce_*`` for the
+    n-dimensional ``plant`` and the reduced model's ``grid`` (DESIGN §13); ``grid.input_lo``
+    and ``grid.input_hi`` (if given) are the reduced inputs' box Û."""
+    from ..reduction import reduce_for
+
+    a, g = cfg.abstraction, cfg.grid
+    lo, hi = plain(g.input_lo), plain(g.input_hi)
+    if (lo is None) != (hi is None):
+        raise InputError("grid.input_lo", "with abstraction.reduce_to give both grid.input_lo "
+                         "and grid.input_hi (the reduced inputs' box) or neither")
+    box = None
+    if lo is not None:
+        m = plant.input_dim
+        box = tuple(np.asarray(v if isinstance(v, (list, tuple)) else [v], dtype=np.float64)
+                    for v in (lo, hi))
+        if any(b.shape != (m,) or not np.all(np.isfinite(b)) for b in box):
+            raise InputError("grid.input_lo", f"must be lists of {m} finite numbers")
+    return reduce_for(plant, int(a.reduce_to), grid, SsrOptions(**plain(a)),
+                      SolverOptions(**plain(cfg.solver)).snap_order, delta=float(a.reduce_delta),
+                      weight=float(a.reduce_weight),
+                      balance_weight=None if a.reduce_balance_weight is None
+                      else float(a.reduce_balance_weight),
+                      u_ref=plain(a.reduce_input_ref), input_box=box)
 
 
 def imdp_options_from_config(cfg) -> ImdpOptions:
@@ -227,6 +296,9 @@ def certificate_from_config(cfg):
     if method not in CERTIFICATES:
         raise InputError("certificate.method", f"must be one of {', '.join(CERTIFICATES)} "
                          f"(certificate=…), got {method!r}")
+    if cfg.abstraction.reduce_to is not None and method != "ssr":
+        raise InputError("certificate.method", "abstraction.reduce_to (a reduced-order "
+                         "relation, DESIGN §13) is an SSR certificate: use certificate=ssr")
     solver = SolverOptions(**plain(cfg.solver))
     ssr = SSR(SsrOptions(**plain(cfg.abstraction)), solver)
     imdp = IMDP(imdp_options_from_config(cfg), solver)

@@ -59,6 +59,9 @@ class SystemConfig:
         E: linear: the parameter matrix of x⁺ = … + E θ [n, p]; null: the identity.
         C: the output map y = C x [q, n] (regions live in y); null: the identity.
         noise_cov: Σ, the covariance of the Gaussian noise w [n, n] (positive definite).
+        noise_gain: w = G v with this G [n, q] and v ~ N(0, noise_cov) (N(0, I) when
+            noise_cov is null; noise_cov is then q × q): a covariance of w that may be
+            singular (only with abstraction.reduce_to, DESIGN §13).
         theta_lo, theta_hi: Θ as the box [theta_lo, theta_hi] ([p] each).
         theta_vertices: Θ as the convex hull of these points [V, p] (before the box).
         theta_H, theta_b: Θ = {θ : theta_H θ ≤ theta_b} (before the box).
@@ -86,6 +89,7 @@ class SystemConfig:
     E: Any = None
     C: Any = None
     noise_cov: Any = None
+    noise_gain: Any = None
     theta_lo: Any = None
     theta_hi: Any = None
     theta_vertices: Any = None

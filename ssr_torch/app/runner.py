@@ -74,7 +74,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     per_set = []
     for c in certificates:
         s_b, arr_b = c.summary(), c.arrays()
-        _points(s_b, cfg, c.grid, arr_b["satisfaction"], c.to_grid)
+        _points(s_b, cfg, c.grid, arr_b["satisfaction"], c.to_grid, problem.reduction)
         # the box the finite inputs span (grid.input_lo/hi, else the system's U)
         s_b["input_box"] = {"lo": [float(v) for v in problem.system.input_lo],
                             "hi": [float(v) for v in problem.system.input_hi]}
@@ -253,11 +253,15 @@ def _trajectory_setting(summary: dict) -> tuple:
     return (per_theta[0]["theta"] if per_theta else None), report.get("horizon")
 
 
-def _points(summary, cfg, grid, sat, to_grid) -> None:
-    """``satisfaction_at``: the bound at each ``tracking.points`` (given in x)."""
+def _points(summary, cfg, grid, sat, to_grid, reduction=None) -> None:
+    """``satisfaction_at``: the bound at each ``tracking.points`` (given in x; with a
+    reduced-order relation, plant states: the bound of the reduced state related to each,
+    DESIGN §13)."""
     at = []
     for p in plain(cfg.tracking.points) or []:
         z = np.asarray([p], dtype=float)
+        if reduction is not None:
+            z = reduction.related_point(p)[None]
         if to_grid is not None and z.shape[1] == grid.dim:  # full Σ: z = T x
             z = z @ to_grid.T
         cell = int(grid.locate(torch.as_tensor(z, dtype=torch.float64))[0]) \

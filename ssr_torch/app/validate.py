@@ -128,7 +128,7 @@ def validate(vcfg, certificate, controller):
         traj = simulate(system, controller, x0, torch.as_tensor(thetas[0]), H, seed=vcfg.seed)
         if controller.to_grid is not None:  # drawn over the grid's coordinates
             traj = dataclasses.replace(traj, x=controller.grid_state(
-                traj.x.reshape(-1, grid.dim)).reshape(traj.x.shape))
+                traj.x.reshape(-1, traj.x.shape[-1])).reshape(*traj.x.shape[:-1], grid.dim))
     log.info("validation: %d checks, %d violations, worst margin %s (upper confidence bound − "
              "certified bound; < 0 refutes) (H = %d, %d θ of the certificate's %s Θ)",
              report["checks"], report["violations"], report["worst_margin"], H, len(thetas),

@@ -1,0 +1,282 @@
+"""Reduced-order relations (DESIGN §13, ssr_torch.reduction): each bound against an independent
+computation, and each check shown catching a wrong input.
+
+* the interface's equations AP + BQ = PÂ, CP = Ĉ and the balanced truncation's W V = I;
+* δ_r's radius against the χ² closed form of two degrees of freedom;
+* the invariant ellipsoid against brute-force sampling of M E(X) ⊕ E(S) (and a shrunk X fails);
+* ε_r = sup ‖C e‖ against boundary samples (tight);
+* the relation on the plant itself: x and x̂ stepped by the plant and the controller's state
+  mapping (not the error formula) from related pairs on the relation's boundary, with θ at Θ's
+  vertices, û over Û and x̂ over the reach: related again whenever ‖v‖ ≤ r_v (a larger noise
+  breaks it), and the per-step break rate from the boundary is at most δ_r (Clopper–Pearson; a
+  noise 4× the model's is caught);
+* the full 7-D closed loop of BAS 7-D against its certificate (Monte Carlo), and a plant the
+  certificate does not cover (a zone-1 offset outside Θ) refuted by the same check;
+* the errors of bad configurations.
+"""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import beta
+
+from ssr_torch.app.builders import (certificate_from_config, problem_from_config,
+                                    system_from_config)
+from ssr_torch.app.config import compose_config
+from ssr_torch.errors import InputError
+from ssr_torch.grid import Grid
+from ssr_torch.reduction import (FullOrderPlant, NoiseGain, ReducedController,
+                                 balanced_truncation, interface_projection, invariant_ellipsoid,
+                                 reduce_linear, truncation_radius)
+from ssr_torch.refinement import monte_carlo_check
+from ssr_torch.systems import LinearParametricSystem, GaussianNoise, ParameterSet
+
+
+def bas7(*overrides):
+    return compose_config(["system=bas7", *overrides])
+
+
+@pytest.fixture(scope="module")
+def reduced_bas7():
+    """The shipped BAS 7-D problem and its reduction (with the zone-1 offset uncertain, so that
+    θ enters both δ1 and the error's bounded terms)."""
+    cfg = bas7("system.theta_radius=[0.001,0,0,0,0,0,0]")
+    return problem_from_config(cfg)
+
+
+def test_truncation_and_projection_solve_their_equations():
+    plant = system_from_config(bas7())
+    A, B, C, G = plant.A, plant.B, plant.C, plant.noise.chol
+    V, W, hsv = balanced_truncation(A, np.hstack([B, G]), C, 2)
+    assert np.allclose(W @ V, np.eye(2), atol=1e-9)
+    assert np.all(np.diff(hsv) <= 1e-15)  # sorted, largest first
+    Ah, Ch = W @ A @ V, C @ V
+    P, Q, R, cres = interface_projection(A, B, C, Ah, Ch)
+    assert np.abs(A @ P + B @ Q - P @ Ah).max() < 1e-12 and np.abs(R).max() < 1e-12
+    assert cres < 1e-12  # m = p = 1: CP = Ĉ exactly
+    with pytest.raises(Exception, match="not stable"):
+        balanced_truncation(np.eye(2) * 1.01, np.eye(2), np.eye(2), 1)
+
+
+def test_truncation_radius_matches_the_two_dof_closed_form():
+    for delta in (1e-2, 1e-5, 1e-9):  # P(χ²_2 > r²) = exp(−r²/2)
+        assert truncation_radius(delta, 2) == pytest.approx(math.sqrt(-2 * math.log(delta)),
+                                                            rel=1e-9)
+    assert truncation_radius(1e-5, 6) > truncation_radius(1e-5, 2)
+
+
+def _boundary(X, count, rng):
+    """Points on the boundary of E(X) = {X^{1/2} z : ‖z‖ ≤ 1}, [count, n]."""
+    z = rng.standard_normal((count, X.shape[0]))
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    return z @ np.linalg.cholesky(X).T
+
+
+def test_invariant_ellipsoid_holds_its_image_by_brute_force():
+    rng = np.random.default_rng(0)
+    M = np.array([[0.9, 0.3, 0.0], [-0.1, 0.8, 0.2], [0.0, 0.05, 0.95]])
+    g = rng.standard_normal((3, 2))
+    S = g @ g.T * 0.01  # singular: a 2-D disturbance in 3-D
+    C = np.array([[1.0, 0.0, 0.0]])
+    X, lam = invariant_ellipsoid(M, S, C)
+    Xi = np.linalg.inv(X)
+    e = _boundary(X, 20000, rng)
+    w = rng.standard_normal((20000, 2))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)  # z on the boundary of E(S) = g·0.1·ball
+    nxt = e @ M.T + 0.1 * w @ g.T
+    assert np.einsum("ti,ij,tj->t", nxt, Xi, nxt).max() <= 1 + 1e-9
+    # a wrong (smaller) ellipsoid does not hold its image: the same check fails
+    Xs = 0.5 * X
+    e = _boundary(Xs, 20000, rng)
+    nxt = e @ M.T + 0.1 * w @ g.T
+    assert np.einsum("ti,ij,tj->t", nxt, np.linalg.inv(Xs), nxt).max() > 1
+
+
+def test_output_bound_is_the_sup_over_the_relation(reduced_bas7):
+    red = reduced_bas7.reduction
+    e = _boundary(red.X, 50000, np.random.default_rng(1))
+    out = np.abs(e @ red.plant.C.T).max()
+    assert out <= red.eps * (1 + 1e-9)
+    assert out >= 0.98 * red.eps  # tight (the sampled sup; CP − Ĉ = 0 here)
+
+
+def _step_pairs(red, v, rng, theta):
+    """From related pairs with e on the relation's boundary: (x⁺, x̂⁺) after one step of the
+    plant and of the controller's state mapping, with û uniform in Û, x̂ in the reach, θ given
+    and the plant's noise v [T, q]."""
+    T = v.shape[0]
+    lo, hi = red.reach
+    xh = lo + (hi - lo) * rng.uniform(size=(T, red.dim))
+    e = _boundary(red.X, T, rng)
+    x = red.x_ref + (xh - red.xr_ref) @ red.P.T + e
+    ulo, uhi = red.reduced.input_lo, red.reduced.input_hi
+    uh = ulo + (uhi - ulo) * rng.uniform(size=(T, len(ulo)))
+    u = uh + (xh - red.xr_ref) @ red.Q.T + e @ red.K.T
+    assert np.all(u >= red.plant.input_lo - 1e-9) and np.all(u <= red.plant.input_hi + 1e-9)
+    p = red.plant
+    x_next = x @ p.A.T + u @ p.B.T + theta @ p.E.T + v @ p.noise.chol.T
+    r = red.reduced  # the mapping of ReducedController.observe, written out
+    innov = x_next - x @ p.A.T - u @ p.B.T - p.theta0 @ p.E.T
+    xh_next = xh @ r.A.T + uh @ r.B.T + r.theta0 @ r.E.T + r.offset + innov @ red.H.T
+    return x_next, xh_next
+
+
+def _vertices(theta_set):
+    return np.array(list(itertools.product(*zip(theta_set.lo, theta_set.hi))))
+
+
+def test_relation_is_invariant_while_the_noise_is_in_its_ball(reduced_bas7):
+    red = reduced_bas7.reduction
+    rng = np.random.default_rng(2)
+    q = red.plant.noise.chol.shape[1]
+    for theta in _vertices(red.plant.theta_set):
+        v = rng.standard_normal((4000, q))
+        v *= red.noise_radius / np.linalg.norm(v, axis=1, keepdims=True)  # the worst radius
+        x1, xh1 = _step_pairs(red, v, rng, theta)
+        assert red.relation_value(x1, xh1).max() <= 1 + 1e-9
+    # a noise beyond the ball (a wrong δ_r would allow it) breaks the relation
+    v = rng.standard_normal((4000, q))
+    v *= 3 * red.noise_radius / np.linalg.norm(v, axis=1, keepdims=True)
+    x1, xh1 = _step_pairs(red, v, rng, red.plant.theta0)
+    assert red.relation_value(x1, xh1).max() > 1
+
+
+def test_relation_breaks_at_most_delta_per_step():
+    """From the boundary with the model's Gaussian v, the break rate's Clopper–Pearson lower
+    bound stays below δ_r = 0.05 (measured: no break in 40 000; the ball's worst case is far
+    from the typical step); with v 4× the model's it does not (measured 10.5 %: caught)."""
+    plant = system_from_config(bas7())
+    grid = Grid([19.5, -12.0], [20.5, 12.0], [10, 10])
+    red = reduce_linear(plant, 2, grid, delta=0.05, u_ref=[17.585175411925384])
+    rng = np.random.default_rng(3)
+    T, q = 40000, plant.noise.chol.shape[1]
+
+    def lower(scale):
+        x1, xh1 = _step_pairs(red, scale * rng.standard_normal((T, q)), rng, plant.theta0)
+        k = int((red.relation_value(x1, xh1) > 1).sum())
+        return beta.ppf(1e-3, k, T - k + 1) if k else 0.0
+
+    assert lower(1.0) <= red.delta
+    assert lower(4.0) > red.delta
+
+
+def test_reduced_model_with_offset_whitens_and_saves(tmp_path):
+    """The reduced model's constant ĉ: in the mean, in whitened coordinates, in controller files."""
+    sys_ = LinearParametricSystem(A=[[0.5, 0.1], [0.0, 0.4]], B=[[1.0], [0.5]],
+                                  noise=GaussianNoise([[0.2, 0.05], [0.05, 0.1]]),
+                                  theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
+                                  E=[[1.0], [0.0]], input_lo=[-1.0], input_hi=[1.0],
+                                  offset=[0.3, -0.2])
+    x = torch.tensor([[1.0, 2.0]], dtype=torch.float64)
+    u = torch.tensor([[0.5]], dtype=torch.float64)
+    want = np.array([0.5 + 0.2 + 0.5 + 0.3, 0.8 + 0.25 - 0.2])
+    assert np.allclose(sys_.nominal_mean(x, u).numpy()[0], want)
+    assert np.allclose(sys_.mean(x, u, torch.zeros(1, 1, dtype=torch.float64)).numpy()[0], want)
+    from ssr_torch.coordinates import whiten
+    from ssr_torch.refinement import nominal_from_spec, system_spec
+
+    z_sys, T = whiten(sys_)
+    z = x @ torch.as_tensor(T).T
+    assert np.allclose(z_sys.nominal_mean(z, u).numpy()[0], T @ want)
+    f0 = nominal_from_spec(system_spec(sys_))
+    assert np.allclose(f0(x, u).numpy()[0], want)
+
+
+@pytest.fixture(scope="module")
+def solved_bas7():
+    cfg = bas7("solver.progress=false")
+    problem = problem_from_config(cfg)
+    from ssr_torch.methods import synthesize
+
+    return problem, synthesize(problem, certificate_from_config(cfg))[0]
+
+
+def test_bas7_certifies_its_initial_state_and_the_7d_loop_agrees(solved_bas7):
+    problem, cert = solved_bas7
+    red = problem.reduction
+    x0 = np.array(compose_config(["system=bas7"]).tracking.points[0], dtype=float)
+    cell = int(cert.grid.locate(torch.as_tensor(red.related_point(x0)[None]))[0])
+    assert cert.satisfaction.reshape(-1)[cell] >= 0.99  # issue 25's target
+    ctl = cert.controller()
+    assert isinstance(ctl, ReducedController)
+    bound = cert.horizon_bound(ctl, 7)
+    plant = problem.plant()
+    report = monte_carlo_check(plant, ctl, bound, plant.theta0[None], horizon=7, cells=10,
+                               trajectories=400, seed=4)
+    assert report["checks"] == 10 and report["violations"] == 0
+    # the loops stayed in their relation and never needed the clip inside the domain
+    x = ctl.plant_state(cert.grid.centres()[torch.as_tensor(report["cells"])])
+    ctl.reset(x)
+    for _ in range(6):
+        u = ctl.step(x)
+        assert not bool(ctl.clipped.any())
+        x = plant.mean(x, u, torch.as_tensor(plant.theta0)) + \
+            torch.randn(x.shape[0], plant.noise.chol.shape[1], dtype=torch.float64) @ \
+            torch.as_tensor(plant.noise.chol).T
+        ctl.observe(x)
+        assert float(ctl.relation.max()) <= 1.0
+
+
+def test_the_check_refutes_a_plant_outside_the_certificate(solved_bas7):
+    """The same Monte Carlo check on a plant the certificate does not cover (x1's offset
+    0.1 °C per step above θ0, counted as if inside Θ) finds the violations (measured 9 of 10).
+    Any controller keeps BAS 7-D safe for 6 steps inside Θ (the loop is slow, its noise
+    small), so this, with the relation tests above, is what shows the check can fail."""
+    problem, cert = solved_bas7
+    ctl = cert.controller()
+    bound = cert.horizon_bound(ctl, 7)
+    plant = problem.plant()
+    theta = plant.theta0.copy()
+    theta[0] += 0.1
+    report = monte_carlo_check(plant, ctl, bound, theta[None], horizon=7, cells=10,
+                               trajectories=400, seed=4)
+    assert report["violations"] >= 5
+
+
+@pytest.mark.parametrize("overrides, field", [
+    (["system=bas4", "system.noise_gain=[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
+      "system.noise_cov=null"], "system.noise_gain"),  # a gain needs reduce_to
+    (["system=bas7", "certificate=imdp"], "certificate.method"),
+    (["system=bas7", "abstraction.reduce_to=7"], "abstraction.reduce_to"),
+    (["system=bas7", "abstraction.reduce_to=0"], "abstraction.reduce_to"),
+    (["system=bas7", "grid.cells=[10,10,10]", "grid.lo=[19.5,-1,-1]", "grid.hi=[20.5,1,1]"],
+     "grid.cells"),
+    (["system=bas7", "sweep.theta_radii=[0,0.001]"], "sweep.theta_radii"),
+    (["system=bas7", "abstraction.interface=feedback"], "abstraction.interface"),
+    (["system=bas7", "abstraction.reduce_delta=0"], "abstraction.reduce_delta"),
+    (["system=bas7", "abstraction.reduce_input_ref=[30.0]"], "abstraction.reduce_input_ref"),
+    (["system=bas7", "grid.input_lo=[15.0]", "grid.input_hi=[20.17]"], "grid.input_lo"),
+    (["system=bas7", "system.noise_cov=[[1,0],[0,1]]"], "system.noise_cov"),
+    (["system=vanderpol", "abstraction.reduce_to=1"], "abstraction.reduce_to"),
+])
+def test_bad_configurations_name_their_field(overrides, field):
+    with pytest.raises(InputError) as err:
+        cfg = compose_config(overrides)
+        certificate_from_config(cfg)
+        problem_from_config(cfg)
+    assert err.value.field == field
+
+
+def test_a_plant_state_off_the_relation_is_refused(reduced_bas7):
+    red = reduced_bas7.reduction
+    x0 = red.x_ref.copy()
+    assert red.related_point(x0) == pytest.approx(red.xr_ref)
+    # an error e the reduced states cannot absorb (X⁻¹-orthogonal to range P), of norm² 4
+    Xi = np.linalg.inv(red.X)
+    e = _boundary(red.X, 1, np.random.default_rng(5))[0]
+    e -= red.P @ np.linalg.solve(red.P.T @ Xi @ red.P, red.P.T @ Xi @ e)
+    e *= 2 / math.sqrt(e @ Xi @ e)
+    assert red.relation_value(x0 + e, red.reduced_state(x0 + e)) == pytest.approx(4)
+    with pytest.raises(InputError, match="not related"):
+        red.related_point(x0 + e)
+    assert red.related_point(x0 + e / 4) is not None  # norm² 1/4: related
+
+
+def test_noise_gain_plant_checks_its_shape():
+    with pytest.raises(InputError, match="system.noise_gain"):
+        FullOrderPlant(A=np.eye(2) * 0.5, B=[[1.0], [0.0]], noise=NoiseGain(np.ones((3, 1))),
+                       theta_set=ParameterSet.box([0.0, 0.0], [0.0, 0.0]), theta0=[0.0, 0.0],
+                       input_lo=[-1.0], input_hi=[1.0])
