@@ -18,6 +18,7 @@ nav:
   - Results: results.md
   - Certificates: certificates.md
   - Feedback interface: feedback.md
+  - Reduced-order relations: reduced-order.md
   - Θ learned from data: learning-theta.md
   - Export to Storm and PRISM: storm-export.md
   - GPU: gpu.md

@@ -52,6 +52,8 @@ PUBLISHED = {
                     "inputs, horizon 10; IMPaCT 2025 a variant)",
     "package_delivery": "none published (IMPaCT 2025 and SySCoRe pose variants)",
     "vanderpol_arch": "none published (IntervalMDPAbstractions.jl poses a variant on 50² cells)",
+    "bas7": "(ε, δ)-abstraction with truncated noise > 0.9994 (0.51 s); SReachTools 0.9999 "
+            "(open loop); IMPaCT: 107 163 states, 92 GB, 3.5 h for the bounds alone",
 }
 
 #: the sources of PUBLISHED
@@ -62,6 +64,7 @@ SOURCES = {
     "patrol_robot": "ArchCompStochasticModels.jl `patrol_robot.jl`",
     "package_delivery": "ArchCompStochasticModels.jl `package_delivery.jl`",
     "vanderpol_arch": "ArchCompStochasticModels.jl `van_der_pol.jl`",
+    "bas7": "ARCH-COMP19 stochastic report, Table 10; ARCH-COMP20 SReachTools; IMPaCT 2025",
 }
 
 #: the reading of each benchmark's definition the config follows (its header has the details)
@@ -76,6 +79,9 @@ READINGS = {
                         "(IMPaCT, SySCoRe)",
     "vanderpol_arch": "ArchComp's controlled Gaussian: +u on x2, variance 0.2, a U b; u ∈ "
                       "[−1, 1]",
+    "bas7": "ARCH-COMP19 CS2BAS, ArchComp's w ~ N(μ, diag(1, 1, 100, 100, 5, 5)) through B_w "
+            "(rank 4), safe x1 ∈ [19.5, 20.5], N = 6, u ∈ [15, 22]; x0 the equilibrium with "
+            "x1 = 20; certified through a 2-D reduced model (DESIGN §13)",
 }
 
 #: the SSR rows' grids and ε2 (the configs' defaults are the IMDP certificate on coarser grids
@@ -88,6 +94,16 @@ ANAESTHESIA = ["grid.cells=[100,100,100]", "abstraction.eps2=0.2"]
 PATROL = ["grid.cells=[400,400]", "abstraction.eps2=0.08"]
 PACKAGE = ["grid.cells=[480,480]", "abstraction.eps2=0.05"]
 VDP_ARCH = ["grid.cells=[500,500]", "abstraction.eps2=0.1"]
+#: BAS 4-D through a 2-D reduced model (issue 25): the zones' temperatures as its state
+BAS4_REDUCED = ["abstraction.reduce_to=2", "abstraction.reduce_input_ref=[18.4]",
+                "grid.lo=[19.5,19.5]", "grid.hi=[20.5,20.5]", "grid.cells=[200,200]",
+                "abstraction.relation_D=null", "solver.backend=conv", "tracking.slice=null"]
+
+#: (config or case, method) the route cannot pose, with the reason (a row without a run)
+NOT_POSABLE = {
+    "reduce_to": "a reduced-order relation is an SSR certificate: the interval MDP grids the "
+                 "plant itself (BAS 7-D: ≈ 17·10⁹ cells by the ARCH-COMP19 report)",
+}
 
 #: name → (config, overrides, published key); the parametric versions add Θ
 CASES = {
@@ -117,6 +133,10 @@ CASES = {
     "vdp-arch": ("vanderpol_arch", VDP_ARCH, "vanderpol_arch"),
     "vdp-arch-param": ("vanderpol_arch", VDP_ARCH + ["system.theta_radius=0.3"],
                        "vanderpol_arch"),
+    # issue 25: reduced-order relations (SSR only)
+    "bas4-reduced": ("bas4", BAS4_REDUCED, "bas4"),
+    "bas7": ("bas7", [], "bas7"),
+    "bas7-param": ("bas7", ["system.theta_radius=[0.0001,0,0,0,0,0,0]"], "bas7"),
 }
 
 #: the IMDP route's grid per config (--imdp): the largest that ran in a few minutes and < 8 GB
@@ -151,6 +171,9 @@ QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
          "package_delivery": ["grid.cells=[24,24]", "abstraction.eps2=0.75"],
          "vanderpol_arch": ["grid.cells=[60,60]", "abstraction.eps2=0.25"]}
 
+#: --quick for the reduced-order rows (their grids are the reduced model's)
+QUICK_REDUCED = {"bas4": ["grid.cells=[50,50]"], "bas7": ["grid.cells=[100,20]"]}
+
 VALIDATE = ["validate.enabled=true", "validate.horizon=11", "validate.cells=20",
             "validate.trajectories=500", "validate.random_thetas=2"]
 
@@ -166,7 +189,12 @@ def safe_mean(run_dir: Path, cfg) -> float:
     arr = np.load(run_dir / "arrays.npz")
     sat = arr["satisfaction"].reshape(-1)
     grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
-    y = system_from_config(cfg).output(grid.centres()).numpy()
+    if cfg.abstraction.reduce_to is not None:  # the grid is the reduced model's
+        from ssr_torch.app.builders import problem_from_config
+
+        y = problem_from_config(cfg).system.output(grid.centres()).numpy()
+    else:
+        y = system_from_config(cfg).output(grid.centres()).numpy()
     reg = plain(cfg.spec.regions).get("safe")
     if reg is None:
         return float(sat.mean())
@@ -222,6 +250,7 @@ def worker(spec: dict) -> dict:
         "grid": res["grid_cells"], "cells": res["n_states"], "inputs": res["n_inputs"],
         "eps": res["eps"], "delta1": res.get("delta1", 0.0),
         "delta2": res.get("delta2_max", 0.0), "delta": res["delta_max"],
+        "eps_r": res.get("eps_reduction"), "delta_r": res.get("delta_reduction"),
         "certified": res["certified"], "max": res["satisfaction_max"],
         "at": res["satisfaction_at"][0] if res["satisfaction_at"] else None,
         "safe_mean": safe_mean(run_dir, cfg), "iterations": res["iterations"],
@@ -248,6 +277,7 @@ HEADER = ("| case (route) | grid (cells, backup) | inputs | ε | δ1 + δ2 | val
 
 #: the benchmarks' titles in the docs' table, by PUBLISHED key
 TITLES = {"integrator": "Integrator chain", "bas4": "Building automation 4-D (CS1BAS)",
+          "bas7": "Building automation 7-D (CS2BAS)",
           "anaesthesia": "Anaesthesia 3-D", "patrol_robot": "Patrol robot",
           "package_delivery": "Package delivery", "vanderpol_arch": "Van der Pol, controlled"}
 
@@ -259,7 +289,9 @@ def fmt_row(r: dict) -> str:
     if "error" in r:
         secs = f"{r['wall_s']:.0f}" if r.get("wall_s") else "—"
         why = " ".join(str(r["error"]).split()).replace("|", "\\|")[:200]
-        return (f"| {name} | failed: {why} | | | | | | | {secs} | | {_load(r)} | {when} |")
+        if not why.startswith("not posable"):
+            why = f"failed: {why}"
+        return (f"| {name} | {why} | | | | | | | {secs} | | {_load(r)} | {when} |")
     at = r["at"]
     at_s = f"{_prob(at['value'])} at {tuple(round(v, 2) for v in at['x'])}" if at else "—"
     if (r.get("timed_out") or r.get("stopped_by") == "signal") and not r.get("converged"):
@@ -274,8 +306,13 @@ def fmt_row(r: dict) -> str:
     share = (f" (slice ≥ 0.8: {r['slice_share']:.3f})" if r.get("slice_share") is not None
              else "")
     over = " over X" if r.get("mean_over") == "grid" else ""
+    eps = f"{r['eps']:.3g}"
+    delta = f"{r['delta1']:.3g} + {r['delta2']:.3g}"
+    if r.get("delta_r") is not None:  # a reduced-order relation's share (DESIGN §13)
+        eps += f" (ε_r {r['eps_r']:.2g})"
+        delta += f" + δ_r {r['delta_r']:.2g}"
     return (f"| {name} | {grid} ({r['cells']:.2g}{how}) | {r['inputs']} | "
-            f"{r['eps']:.3g} | {r['delta1']:.3g} + {r['delta2']:.3g} | {at_s} | "
+            f"{eps} | {delta} | {at_s} | "
             f"{_prob(r['safe_mean'])}{over}{share} | {mc} | "
             f"{r['seconds_process']:.1f} ({r['seconds_run']:.1f}) | {r['peak_rss_gb']:.2f} | "
             f"{_load(r)} | {when} |")
@@ -407,11 +444,24 @@ def main() -> None:
       for method in methods:
         config, overrides, pub = CASES[name]
         overrides = list(overrides)
+        reduced = config == "bas7" or any(o.startswith("abstraction.reduce_to=")
+                                          for o in overrides)
+        if method in ("imdp", "best") and reduced:
+            if config != "bas7":  # the benchmark has its own imdp/best rows (the full plant)
+                continue
+            row = {"case": name, "method": method, "error": "not posable: "
+                   + NOT_POSABLE["reduce_to"], "date": time.strftime("%Y-%m-%d"),
+                   "commit": commit, "config": config, "overrides": overrides,
+                   "published": pub}
+            rows.append(row)
+            print(fmt_row(row), flush=True)
+            continue
         if method in ("imdp", "best"):
             overrides = _without(overrides, IMDP_GRID[config]) + IMDP_GRID[config] + [
                 f"certificate={method}"]
         if args.quick:
-            overrides = _without(overrides, QUICK[config]) + QUICK[config]
+            quick = QUICK_REDUCED[config] if reduced else QUICK[config]
+            overrides = _without(overrides, quick) + quick
         if method == "ssr":  # whatever the config's default certificate is
             overrides.append("certificate=ssr")
         spec = {"name": name, "method": method, "config": config, "overrides": overrides,

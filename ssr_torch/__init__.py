@@ -15,6 +15,7 @@ from .options import AbstractionOptions  # noqa: F401  the old name of SsrOption
 from .pipeline import Abstraction, SynthesisResult, build_abstraction
 from .problem import Problem
 from .refinement import BestOfController, Controller, Trajectories, monte_carlo_check, simulate
+from .reduction import FullOrderPlant, NoiseGain, ReducedController, ReducedOrder, reduce_for
 from .certificates import BestCertificate, Certificate, ImdpCertificate, SsrCertificate
 from .methods import IMDP, SSR, Best, Synthesis, synthesize
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
@@ -57,6 +58,7 @@ __all__ = [
     "Controller", "BestOfController", "Trajectories", "simulate", "monte_carlo_check",
     "SsrCertificate", "ImdpCertificate", "BestCertificate",
     "synthesize_imdp", "ImdpSynthesis",
+    "FullOrderPlant", "NoiseGain", "ReducedOrder", "ReducedController", "reduce_for",
     "compose_config", "run", "abstraction_from_config", "problem_from_config",
     "certificate_from_config", "system_from_config",
     "uncertainty_from_config",

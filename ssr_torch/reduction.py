@@ -633,6 +633,10 @@ class ReducedController:
 
     It has the interface :func:`ssr_torch.refinement.simulate` and
     :func:`ssr_torch.refinement.monte_carlo_check` use.
+
+    Args:
+        inner: the grid controller of the reduced model (:class:`~ssr_torch.Controller`).
+        reduction: the :class:`ReducedOrder` it was certified with.
     """
 
     def __init__(self, inner, reduction: ReducedOrder) -> None:
