@@ -67,9 +67,15 @@ class Problem:
         if self.name is None:
             src = self.system if self.reduction is None else self.reduction.plant
             object.__setattr__(self, "name", getattr(src, "name", None) or "system")
-        if self.reduction is not None and self.theta_sets is not None:
-            raise InputError("theta_sets", "a reduced-order problem certifies one Θ (its "
-                             "relation's ε depends on Θ)")
+        if self.reduction is not None:
+            if self.theta_sets is not None:
+                raise InputError("theta_sets", "a reduced-order problem certifies one Θ (its "
+                                 "relation's ε depends on Θ)")
+            if self.system is not self.reduction.reduced:
+                # the relation's ε_r, δ_r and budget hold for that model (its Θ, Û) only
+                raise InputError("system", "with a reduction, the system must be "
+                                 "reduction.reduced itself (the model the relation was built "
+                                 "for: its Θ, input box and noise)")
 
     @property
     def sets(self) -> tuple:

@@ -37,7 +37,8 @@ import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
-from .systems import GaussianNoise, LinearParametricSystem, ParameterSet, as_matrix, as_vector
+from .systems import (GaussianNoise, LinearDynamics, LinearParametricSystem, ParameterSet,
+                      as_matrix, as_vector)
 
 __all__ = ["NoiseGain", "FullOrderPlant", "ReducedOrder", "ReducedController", "reduce_linear",
            "reduce_for", "reach_box",
@@ -76,8 +77,8 @@ class NoiseGain:
 
 
 @dataclass(frozen=True)
-class FullOrderPlant:
-    """x⁺ = A x + B u + E θ + G v,  y = C x,  v ~ N(0, I_q),  θ ∈ Θ,  u ∈ [u_lo, u_hi].
+class FullOrderPlant(LinearDynamics):
+    """x⁺ = A x + B u + E θ + c + G v,  y = C x,  v ~ N(0, I_q),  θ ∈ Θ,  u ∈ [u_lo, u_hi].
 
     The plant of a reduced-order run (DESIGN §13): what the Monte Carlo check simulates. Its
     noise may be singular (BAS 7-D: rank 4 in 7 dimensions), so it is not gridded itself.
@@ -88,6 +89,7 @@ class FullOrderPlant:
         theta_set, theta0: Θ and the nominal θ0 ∈ Θ.
         input_lo, input_hi: the input box U.
         name: a label.
+        offset: the constant c (None: 0).
     """
 
     A: np.ndarray
@@ -100,6 +102,7 @@ class FullOrderPlant:
     E: Optional[np.ndarray] = None
     C: Optional[np.ndarray] = None
     name: str = "linear"
+    offset: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         # the same checks (and messages) as a LinearParametricSystem with a unit noise
@@ -107,40 +110,14 @@ class FullOrderPlant:
         ref = LinearParametricSystem(A=self.A, B=self.B, E=self.E, C=self.C,
                                      noise=GaussianNoise(np.eye(n)), theta_set=self.theta_set,
                                      theta0=self.theta0, input_lo=self.input_lo,
-                                     input_hi=self.input_hi)
+                                     input_hi=self.input_hi, offset=self.offset)
         noise = self.noise if isinstance(self.noise, NoiseGain) else NoiseGain(self.noise.chol)
         if noise.dim != n:
             raise InputError("system.noise_gain", f"must have {n} rows (the state's dimension), "
                              f"got {noise.dim}")
-        for k in ("A", "B", "E", "C", "theta0", "input_lo", "input_hi"):
+        for k in ("A", "B", "E", "C", "theta0", "input_lo", "input_hi", "offset"):
             object.__setattr__(self, k, getattr(ref, k))
         object.__setattr__(self, "noise", noise)
-
-    @property
-    def state_dim(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def input_dim(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def output_dim(self) -> int:
-        return self.C.shape[0]
-
-    def mean(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        """f(x, u; θ) = Ax + Bu + Eθ for x [..., n], u [..., m], θ [..., p], returns [..., n]."""
-        t = dict(dtype=x.dtype, device=x.device)
-        return (x @ torch.as_tensor(self.A, **t).T + u @ torch.as_tensor(self.B, **t).T
-                + theta @ torch.as_tensor(self.E, **t).T)
-
-    def nominal_mean(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """f(x, u; θ0), [..., n]."""
-        return self.mean(x, u, torch.as_tensor(self.theta0, dtype=x.dtype, device=x.device))
-
-    def output(self, x: torch.Tensor) -> torch.Tensor:
-        """y = C x, [..., o]."""
-        return x @ torch.as_tensor(self.C, dtype=x.dtype, device=x.device).T
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,7 +259,8 @@ class ReducedOrder:
             the reduced state x̂_r with Ĉ x̂_r = C x_r.
         X: [n, n] the relation eᵀ X⁻¹ e ≤ 1.
         eps: ε_r = sup ‖C e‖ over the relation.
-        delta: δ_r per step, P(‖v‖ > noise_radius) for v ~ N(0, I_q).
+        delta: δ_r per step, P(‖v‖ > noise_radius) for v ~ N(0, I_q) (plus the total
+            variation of the rounding-level correlations dropped from Σ̂, about 10⁻¹⁴).
         noise_radius: r_v; lam: the S-procedure's λ.
         feedback_max: [m] sup |K e| over the relation; reference_max: [m] sup |Q ξ̂| over
             the grid box.
@@ -444,9 +422,6 @@ def reduce_linear(plant: FullOrderPlant, k: int, grid: Grid, *, delta: float = 1
     if np.any(u_ref < ulo) or np.any(u_ref > uhi):
         raise InputError("abstraction.reduce_input_ref", f"{u_ref.tolist()} lies outside the "
                          "input box")
-    if input_box is not None and not np.allclose(u_ref, (blo + bhi) / 2, rtol=0, atol=1e-12):
-        raise InputError("grid.input_lo", "the reduced input box must be centred at "
-                         "abstraction.reduce_input_ref (the equilibrium's input)")
     # 1. the loop and the balanced truncation
     Qc = C.T @ C + 1e-6 * np.eye(n)
     K = -dlqr(A, B, Qc, float(weight) * np.eye(m))
@@ -467,11 +442,14 @@ def reduce_linear(plant: FullOrderPlant, k: int, grid: Grid, *, delta: float = 1
     R = R @ Ti
     Ch = np.round(Ch, 12)  # exactly [I_p 0] up to rounding: the labels read the first p axes
     I = np.eye(n)
-    try:
-        x_ref = np.linalg.solve(I - A, B @ u_ref + E @ plant.theta0)
-    except np.linalg.LinAlgError:
-        raise InfeasibleError("abstraction.reduce_to", "the plant has no equilibrium "
-                              "(I − A singular)") from None
+    # an equilibrium at (u_r, θ0): (I − A) x_r = B u_r + E θ0 + c (least squares: I − A may be
+    # singular, an integrator, and still hold one)
+    rhs = B @ u_ref + E @ plant.theta0 + plant.offset
+    x_ref = np.linalg.lstsq(I - A, rhs, rcond=None)[0]
+    if np.abs((I - A) @ x_ref - rhs).max() > 1e-9 * max(1.0, float(np.abs(rhs).max())):
+        raise InfeasibleError("abstraction.reduce_input_ref", f"the plant has no equilibrium "
+                              f"at u_r = {u_ref.tolist()} (I − A is singular and B u_r + E θ0 + c "
+                              "is not in its range): choose another reduce_input_ref")
     xr_ref = np.concatenate([C @ x_ref, np.zeros(k - o)])
     Eh = H @ E
     offset = xr_ref - Ah @ xr_ref - Bh @ u_ref - Eh @ plant.theta0
@@ -545,20 +523,28 @@ def reduce_linear(plant: FullOrderPlant, k: int, grid: Grid, *, delta: float = 1
     Cres = C @ P - Ch
     eps = (float(np.sqrt(np.max(np.linalg.eigvalsh(C @ X @ C.T))))
            + float(np.linalg.norm(Cres, axis=0) @ xi_half)) * (1 + 1e-9)
-    Sr = H @ G @ G.T @ H.T
-    Sr = (Sr + Sr.T) / 2
-    d = np.sqrt(np.diag(Sr))
+    S_true = H @ G @ G.T @ H.T
+    S_true = (S_true + S_true.T) / 2
+    d = np.sqrt(np.diag(S_true))
     # the coordinates make Σ̂ block-diagonal (output block, unit block) up to rounding: the
     # rounding-level correlations (relative 10⁻¹⁴) are dropped, so a diagonal Σ̂ stays diagonal
-    # and the grid is not re-made in whitened coordinates
+    # and the grid is not re-made in whitened coordinates; the reduced model then has the noise
+    # N(0, Sr) where x̂ gets N(0, S_true), and their total variation is charged to δ_r:
+    # TV ≤ 3/2 ‖S^{-1/2} Sr S^{-1/2} − I‖_F (Devroye, Mehrabian, Reddad 2018, Thm 1.1)
+    Sr = S_true.copy()
     Sr[np.abs(Sr) < 1e-14 * np.outer(d, d)] = 0.0
+    Li = np.linalg.inv(np.linalg.cholesky(S_true))
+    tv_noise = 0.0 if np.array_equal(Sr, S_true) else \
+        1.5 * float(np.linalg.norm(Li @ Sr @ Li.T - np.eye(k), "fro")) * (1 + 1e-6) + 1e-300
+    box_lo, box_hi = (blo, bhi) if input_box is not None else (u_ref - b, u_ref + b)
     reduced = LinearParametricSystem(
         A=Ah, B=Bh, E=Eh, C=Ch, noise=GaussianNoise(Sr),
-        theta_set=plant.theta_set, theta0=plant.theta0, input_lo=u_ref - b, input_hi=u_ref + b,
+        theta_set=plant.theta_set, theta0=plant.theta0, input_lo=box_lo, input_hi=box_hi,
         offset=offset)
     return ReducedOrder(plant=plant, reduced=reduced, reach=(box[0].copy(), box[1].copy()),
                         P=P, Q=Q, K=K, H=H, x_ref=x_ref,
-                        xr_ref=xr_ref, u_ref=u_ref, X=X, eps=eps, delta=float(delta),
+                        xr_ref=xr_ref, u_ref=u_ref, X=X, eps=eps,
+                        delta=float(delta) + tv_noise,
                         noise_radius=r_v, lam=lam, feedback_max=fb, reference_max=reference,
                         hankel=hsv, residual=float(np.max(np.abs(R))) if R.size else 0.0,
                         output_residual=float(np.max(np.abs(Cres))))
@@ -625,7 +611,7 @@ class ReducedController:
 
     At each step it reads the plant's x, applies u = û + Q (x̂ − x̂_r) + K e with û the grid
     controller's input for x̂, then maps the observed x⁺ to
-    x̂⁺ = Â x̂ + B̂ û + Ê θ0 + ĉ + H (x⁺ − A x − B u − E θ0) (the reduced model's own noise
+    x̂⁺ = Â x̂ + B̂ û + Ê θ0 + ĉ + H (x⁺ − f(x, u; θ0)) (the reduced model's own noise
     H G v, and Ê(θ − θ0) of its parametric model), which the grid controller's stage-2 coupling
     then reads. The DFA reads the plant's output C x. Inside the certified domain u lies in U
     by the budget of :func:`reduce_linear`; outside it (the grid state left the grid, or the
@@ -644,9 +630,6 @@ class ReducedController:
         r, t = reduction, dict(dtype=torch.float64)
         self.grid, self.inputs, self.policy = inner.grid, inner.inputs, inner.policy
         self.to_grid = r.H  # not None: trajectories are drawn in the grid's coordinates
-        self._A, self._B, self._E = (torch.as_tensor(v, **t) for v in (r.plant.A, r.plant.B,
-                                                                       r.plant.E))
-        self._th0 = torch.as_tensor(r.plant.theta0, **t)
         self._C = torch.as_tensor(r.plant.C, **t)
         self._P, self._Q, self._K, self._H = (torch.as_tensor(v, **t) for v in (r.P, r.Q, r.K, r.H))
         self._xr, self._xhr, self._ur = (torch.as_tensor(v, **t) for v in (r.x_ref, r.xr_ref,
@@ -685,6 +668,12 @@ class ReducedController:
             i = int(np.argmax(value))
             raise InputError("x0", f"initial state {x0[i].tolist()} is not related to a reduced "
                              f"state (relation norm² {value[i]:.4g} > 1)")
+        cell = self.inner.grid.locate(self.inner.grid_state(xh))
+        if bool((cell < 0).any()):
+            i = int(torch.nonzero(cell < 0)[0])
+            raise InputError("x0", f"initial state {x0[i].tolist()}: its reduced state "
+                             f"{xh[i].tolist()} (the one closest in the relation's norm) is "
+                             "outside the reduced grid")
         self.inner.reset(xh)
         self.inner.q = self.inner.dfa_delta[self.inner.initial, self._letters(x0)]
         self.xh, self._pending = xh, False
@@ -709,7 +698,7 @@ class ReducedController:
             raise RuntimeError("observe() follows a step()")
         x_next = torch.as_tensor(x_next, dtype=torch.float64)
         # the plant's innovation G v + E(θ − θ0), mapped into the reduced model
-        innov = x_next - self._x @ self._A.T - self._u @ self._B.T - self._th0 @ self._E.T
+        innov = x_next - self.reduction.plant.nominal_mean(self._x, self._u)
         xh_next = self._mean(self.xh, self._uh) + innov @ self._H.T
         q = self.inner.q
         self.inner.observe(xh_next)

@@ -467,14 +467,16 @@ def _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells, traj
     grid = controller.grid
     rng = np.random.default_rng(seed)
     positive = np.nonzero(bound_H > 0)[0]
+    inside = [True] * len(thetas) if inside is None else list(inside)
     if stop["set"]:  # the H-step bound was cut short (its zeros say nothing): no check ran
-        return {"checks": 0, "violations": 0, "worst_margin": None, "per_theta": [],
-                "interrupted": True, "note": "interrupted before the first check"}
+        planned = int(sum(inside)) * cells  # the plan: its cells per θ (the bound was cut)
+        return {"checks": 0, "planned_checks": planned, "violations": 0, "worst_margin": None,
+                "per_theta": [], "interrupted": True,
+                "note": "interrupted before the first check"}
     if len(positive) == 0:
         return {"checks": 0, "violations": 0, "worst_margin": None, "per_theta": [],
                 "note": "no cell has a positive bound"}
     chosen = rng.choice(positive, size=min(cells, len(positive)), replace=False)
-    inside = [True] * len(thetas) if inside is None else list(inside)
     m = int(sum(inside)) * len(chosen)
     level = alpha / max(m, 1)
     centres = grid.centres().numpy()[chosen]

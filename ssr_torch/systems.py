@@ -297,8 +297,46 @@ class ParameterSet:
         return res.status == 0
 
 
+class LinearDynamics:
+    """f(x, u; θ) = A x + B u + E θ + c and y = C x, for a class with the fields A, B, E, C,
+    θ0 (``theta0``) and c (``offset``): :class:`LinearParametricSystem` and the plant of a
+    reduced-order run (:class:`ssr_torch.reduction.FullOrderPlant`)."""
+
+    @property
+    def state_dim(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def input_dim(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def output_dim(self) -> int:
+        return self.C.shape[0]
+
+    def nominal_mean(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """f(x, u; θ0) for x [..., n] and u [..., m] (broadcast), returns [..., n]."""
+        A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
+        B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
+        c = torch.as_tensor(self.E @ self.theta0 + self.offset, dtype=x.dtype, device=x.device)
+        return x @ A.T + u @ B.T + c
+
+    def mean(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+        """f(x, u; θ) for x [..., n], u [..., m], θ [..., k] (broadcast), returns [..., n]."""
+        A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
+        B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
+        E = torch.as_tensor(self.E, dtype=x.dtype, device=x.device)
+        c = torch.as_tensor(self.offset, dtype=x.dtype, device=x.device)
+        return x @ A.T + u @ B.T + theta @ E.T + c
+
+    def output(self, x: torch.Tensor) -> torch.Tensor:
+        """y = C x for x [..., n], returns [..., p]."""
+        return x @ torch.as_tensor(self.C, dtype=x.dtype, device=x.device).T
+
+
+
 @dataclass(frozen=True)
-class LinearParametricSystem:
+class LinearParametricSystem(LinearDynamics):
     """x⁺ = A x + B u + E θ + c + w,  y = C x,  w ~ N(0, Σ),  θ ∈ Θ,  u ∈ [u_lo, u_hi].
 
     Shapes: A [n, n], B [n, m], E [n, k] (default I, then k = n), C [p, n] (default I),
@@ -350,37 +388,6 @@ class LinearParametricSystem:
         for k, v in dict(A=A, B=B, E=E, C=C, theta0=theta0, input_lo=ulo, input_hi=uhi,
                          offset=offset).items():
             object.__setattr__(self, k, v)
-
-    @property
-    def state_dim(self) -> int:
-        return self.A.shape[0]
-
-    @property
-    def input_dim(self) -> int:
-        return self.B.shape[1]
-
-    @property
-    def output_dim(self) -> int:
-        return self.C.shape[0]
-
-    def nominal_mean(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """f(x, u; θ0) for x [..., n] and u [..., m] (broadcast), returns [..., n]."""
-        A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
-        B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
-        c = torch.as_tensor(self.E @ self.theta0 + self.offset, dtype=x.dtype, device=x.device)
-        return x @ A.T + u @ B.T + c
-
-    def mean(self, x: torch.Tensor, u: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-        """f(x, u; θ) for x [..., n], u [..., m], θ [..., k] (broadcast), returns [..., n]."""
-        A = torch.as_tensor(self.A, dtype=x.dtype, device=x.device)
-        B = torch.as_tensor(self.B, dtype=x.dtype, device=x.device)
-        E = torch.as_tensor(self.E, dtype=x.dtype, device=x.device)
-        c = torch.as_tensor(self.offset, dtype=x.dtype, device=x.device)
-        return x @ A.T + u @ B.T + theta @ E.T + c
-
-    def output(self, x: torch.Tensor) -> torch.Tensor:
-        """y = C x for x [..., n], returns [..., p]."""
-        return x @ torch.as_tensor(self.C, dtype=x.dtype, device=x.device).T
 
 
 def box_vertices(lo: Sequence[float], hi: Sequence[float]) -> np.ndarray:

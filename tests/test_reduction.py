@@ -26,7 +26,7 @@ from scipy.stats import beta
 from ssr_torch.app.builders import (certificate_from_config, problem_from_config,
                                     system_from_config)
 from ssr_torch.app.config import compose_config
-from ssr_torch.errors import InputError
+from ssr_torch.errors import InfeasibleError, InputError
 from ssr_torch.grid import Grid
 from ssr_torch.reduction import (FullOrderPlant, NoiseGain, ReducedController,
                                  balanced_truncation, interface_projection, invariant_ellipsoid,
@@ -117,9 +117,9 @@ def _step_pairs(red, v, rng, theta):
     u = uh + (xh - red.xr_ref) @ red.Q.T + e @ red.K.T
     assert np.all(u >= red.plant.input_lo - 1e-9) and np.all(u <= red.plant.input_hi + 1e-9)
     p = red.plant
-    x_next = x @ p.A.T + u @ p.B.T + theta @ p.E.T + v @ p.noise.chol.T
+    x_next = x @ p.A.T + u @ p.B.T + theta @ p.E.T + p.offset + v @ p.noise.chol.T
     r = red.reduced  # the mapping of ReducedController.observe, written out
-    innov = x_next - x @ p.A.T - u @ p.B.T - p.theta0 @ p.E.T
+    innov = x_next - x @ p.A.T - u @ p.B.T - p.theta0 @ p.E.T - p.offset
     xh_next = xh @ r.A.T + uh @ r.B.T + r.theta0 @ r.E.T + r.offset + innov @ red.H.T
     return x_next, xh_next
 
@@ -280,3 +280,92 @@ def test_noise_gain_plant_checks_its_shape():
         FullOrderPlant(A=np.eye(2) * 0.5, B=[[1.0], [0.0]], noise=NoiseGain(np.ones((3, 1))),
                        theta_set=ParameterSet.box([0.0, 0.0], [0.0, 0.0]), theta0=[0.0, 0.0],
                        input_lo=[-1.0], input_hi=[1.0])
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_a_small_plant_with_offset_and_theta_agrees_with_its_monte_carlo(k):
+    """A 3-D plant with a constant offset, a full-rank noise and an uncertain parameter,
+    through k = 1 and 2 (library path, reduce_for): the bound is far from trivial (max 0.27 /
+    0.52 measured) and the 3-D closed loop at Θ's vertices and centre never falls below it."""
+    from ssr_torch import SSR, Problem, SolverOptions, SsrOptions, make_regions
+    from ssr_torch.reduction import reduce_for
+
+    plant = FullOrderPlant(A=[[0.9, 0.05, 0.0], [0.0, 0.7, 0.1], [0.02, 0.0, 0.5]],
+                           B=[[0.1], [0.05], [0.0]], C=[[1.0, 0.0, 0.0]], E=[[1.0], [0.0], [0.0]],
+                           noise=NoiseGain(np.diag([0.05, 0.02, 0.1])),
+                           theta_set=ParameterSet.box([-0.002], [0.002]), theta0=[0.0],
+                           input_lo=[-3.0], input_hi=[3.0], offset=[0.1, -0.05, 0.02])
+    grid = Grid([-0.6] + [-6.0] * (k - 1), [0.6] + [6.0] * (k - 1), [300] + [40] * (k - 1))
+    options = SsrOptions(eps2=0.1)
+    red = reduce_for(plant, k, grid, options, snap=1, delta=1e-4)
+    assert red.eps < 0.05 and red.reach[0][0] < grid.lo[0]  # the stage-2 reach is counted
+    regions = make_regions({"safe": {"lo": [-0.6], "hi": [0.6]}}, 1)
+    problem = Problem(red.reduced, grid, "G[<=20] safe", regions, inputs_per_axis=7,
+                      reduction=red)
+    cert = SSR(options, SolverOptions(backend="conv", progress=False)).solve(problem)[0]
+    ctl = cert.controller()
+    bound = cert.horizon_bound(ctl, 21)
+    assert 0.1 < bound.max() < 0.9
+    report = monte_carlo_check(problem.plant(), ctl, bound, np.array([[-0.002], [0.002], [0.0]]),
+                               horizon=21, cells=20, trajectories=1000, seed=1)
+    assert report["checks"] == 60 and report["violations"] == 0
+
+
+def test_a_reduction_built_for_too_small_a_reach_is_refused():
+    """reduce_linear without the stage-2 reach (the grid's box only) is refused by the SSR
+    certificate: its budget would not cover the reduced states a run can visit."""
+    from ssr_torch import SSR, Problem, SsrOptions, make_regions
+
+    cfg = bas7()
+    plant = system_from_config(cfg)
+    grid = Grid([19.5, -12.0], [20.5, 12.0], [100, 20])
+    red = reduce_linear(plant, 2, grid, u_ref=[17.585175411925384])
+    problem = Problem(red.reduced, grid, "G[<=6] safe",
+                      make_regions({"safe": {"lo": [19.5], "hi": [20.5]}}, 1), reduction=red)
+    with pytest.raises(InputError, match="reduce_for"):
+        SSR(SsrOptions()).abstraction(problem)
+
+
+def test_the_problem_must_grid_the_reduction_s_own_model(reduced_bas7):
+    """A Problem whose system is not reduction.reduced (here: a wider input box and Θ = {θ0})
+    would certify what the relation never assumed: refused (found by the review)."""
+    import dataclasses
+
+    from ssr_torch import Problem
+
+    red = reduced_bas7.reduction
+    other = dataclasses.replace(red.reduced, input_lo=red.plant.input_lo,
+                                input_hi=red.plant.input_hi)
+    with pytest.raises(InputError, match="reduction.reduced"):
+        Problem(other, reduced_bas7.grid, "G[<=6] safe", reduced_bas7.regions, reduction=red)
+
+
+def test_an_integrator_with_an_equilibrium_reduces():
+    """I − A singular (an integrator) with B u_r + E θ0 + c in its range: accepted (the review
+    found it refused); out of its range: refused, naming reduce_input_ref."""
+    plant = FullOrderPlant(A=[[1.0, 0.1, 0.0], [0.0, 0.9, 0.1], [0.0, 0.0, 0.5]],
+                           B=[[0.0], [0.1], [1.0]], C=[[1.0, 0.0, 0.0]],
+                           noise=NoiseGain(np.diag([0.01, 0.01, 0.01])),
+                           theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
+                           E=[[0.0], [0.0], [0.0]], input_lo=[-1.0], input_hi=[1.0])
+    grid = Grid([-1.0, -3.0], [1.0, 3.0], [20, 20])
+    red = reduce_linear(plant, 2, grid, u_ref=[0.0], balance_weight=1.0)
+    assert np.allclose(red.x_ref, 0.0)
+    with pytest.raises(InfeasibleError, match="reduce_input_ref"):
+        reduce_linear(plant, 2, grid, u_ref=[0.5], balance_weight=1.0)
+
+
+def test_a_reduced_input_box_off_centre_is_checked_not_refused():
+    cfg = bas7("grid.input_lo=[17.3]", "grid.input_hi=[17.87]")
+    red = problem_from_config(cfg).reduction
+    assert red.reduced.input_lo[0] == 17.3 and red.reduced.input_hi[0] == 17.87
+    u = [17.3 - red.feedback_max[0] - red.reference_max[0],
+         17.87 + red.feedback_max[0] + red.reference_max[0]]
+    assert 15.0 <= u[0] and u[1] <= 22.0
+
+
+def test_a_slice_that_is_not_a_mapping_is_refused():
+    from ssr_torch.app.tracking import make_slice
+
+    with pytest.raises(InputError, match="tracking.slice"):
+        make_slice([np.arange(3.0), np.arange(3.0)], [0])

@@ -267,7 +267,9 @@ def _points(summary, cfg, grid, sat, to_grid, reduction=None) -> None:
         cell = int(grid.locate(torch.as_tensor(z, dtype=torch.float64))[0]) \
             if z.shape[1] == grid.dim else -1
         if cell < 0:
-            raise InputError("tracking.points", f"{p} is not a point of the grid domain")
+            where = "" if reduction is None else f" (its reduced state {z[0].tolist()} is " \
+                "outside the reduced grid)"
+            raise InputError("tracking.points", f"{p} is not a point of the grid domain{where}")
         at.append({"x": list(map(float, p)), "value": float(sat.reshape(-1)[cell])})
     summary["satisfaction_at"] = at
 

@@ -78,6 +78,9 @@ def make_slice(axes: Sequence[np.ndarray], spec=None) -> Slice:
     from ..errors import InputError
 
     d = len(axes)
+    if spec is not None and not isinstance(spec, Mapping):
+        raise InputError("tracking.slice", f"must be a mapping {{axes: [i, j], at: [values of "
+                         f"the other axes]}} or null, got {spec!r}")
     spec = dict(spec or {})
     unknown = set(spec) - {"axes", "at"}
     if unknown:

@@ -114,7 +114,7 @@ def validate(vcfg, certificate, controller):
     report["theta_set"] = _theta_set_record(system.theta_set)
     # a few loops from the vertex θ of the first check, to draw
     traj = None
-    if report.get("interrupted") and "planned_checks" not in report:
+    if report.get("interrupted") and not report["checks"]:
         log.warning("the Monte Carlo check was interrupted before its first check: the "
                     "certificate stands, validation.interrupted: true")
     elif report.get("interrupted"):
