@@ -377,12 +377,12 @@ def reduce_linear(plant: FullOrderPlant, k: int, grid: Grid, *, delta: float = 1
     3. Coordinates with Ĉ = [I_p 0] (:func:`_output_coordinates`), the equilibrium (x_r, u_r)
        at θ0 and x̂_r = (C x_r, 0).
     4. The relation: E(X) invariant for the error dynamics with v truncated to ‖v‖ ≤ r_v
-       (δ_r = ``delta``), û within Û, θ within Θ's bounding box and ξ̂ within the grid box;
+       (δ_r = ``delta``), û within Û, θ within Θ's bounding box and ξ̂ within the reach;
        the input box Û around u_r is the largest that keeps u = û + Qξ̂ + Ke inside U.
 
     Args:
         plant: the n-dimensional plant; k: the reduced dimension (p ≤ k < n).
-        grid: the reduced model's grid (its box bounds ξ̂ in the interface's budget).
+        grid: the reduced model's grid (its box is the default reach).
         delta: δ_r, the per-step probability that the truncated noise breaks the relation.
         weight: the LQR input weight of K (smaller: a stiffer error loop, a smaller ε_r).
         balance_weight: the LQR input weight of the loop that is balanced (None: the open
