@@ -135,8 +135,9 @@ class SSR:
                               options=self.options)
         controller = Controller.load(Path(run_dir) / "controller.npz")
         if problem.reduction is not None:
-            from .reduction import ReducedController
+            from .reduction import ReducedController, check_saved
 
+            check_saved(problem.reduction, Path(run_dir) / "reduction.json")
             controller = ReducedController(controller, problem.reduction)
         return cert, controller
 

@@ -263,7 +263,7 @@ class ReducedOrder:
             variation of the rounding-level correlations dropped from Σ̂, about 10⁻¹⁴).
         noise_radius: r_v; lam: the S-procedure's λ.
         feedback_max: [m] sup |K e| over the relation; reference_max: [m] sup |Q ξ̂| over
-            the grid box.
+            the reach.
         reach: (lo, hi), the box of reduced states x̂ the relation's bounds assumed (ξ̂ in
             Q ξ̂ and R ξ̂); a certificate needs it to hold every x̂ the stage-2 relation lets a
             grid state reach (:func:`reach_box`).
@@ -343,6 +343,30 @@ class ReducedOrder:
                 "H": self.H.tolist(), "A": self.reduced.A.tolist(), "B": self.reduced.B.tolist(),
                 "E": self.reduced.E.tolist(), "offset": self.reduced.offset.tolist(),
                 "noise_cov": self.reduced.noise.cov.tolist()}
+
+
+def check_saved(reduction: ReducedOrder, path: Path) -> None:
+    """Refuse a saved run whose ``reduction.json`` differs from ``reduction`` (rebuilt from the
+    config): its controller was certified with that relation, not this one.
+
+    Raises:
+        InputError: the file is missing or a number differs (relative 10⁻⁹).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError("run_dir", f"{path.parent} has no reduction.json: its controller "
+                         "cannot be paired with a reduced-order relation")
+    saved = json.loads(path.read_text(encoding="utf-8"))
+    now = reduction.record()
+    for key, value in now.items():
+        old = saved.get(key)
+        same = (old == value if isinstance(value, (str, dict)) or value is None else
+                old is not None and np.shape(old) == np.shape(value)
+                and np.allclose(old, value, rtol=1e-9, atol=1e-300))
+        if not same:
+            raise InputError("run_dir", f"the reduced-order relation rebuilt from the config "
+                             f"differs from the run's reduction.json in {key!r}: the config or "
+                             "the package changed since the run")
 
 
 def _segments(M: np.ndarray, half: np.ndarray) -> list:
@@ -472,15 +496,19 @@ def reduce_linear(plant: FullOrderPlant, k: int, grid: Grid, *, delta: float = 1
         X, lam = invariant_ellipsoid(M, S, C)
         return X, lam, np.sqrt(np.einsum("mi,ij,mj->m", K, X, K)) * (1 + 1e-9)
 
-    if input_box is not None:
-        b = (bhi - blo) / 2
-        X, lam, fb = relation(b)
-        over = b + fb + reference - half_u
+    if input_box is not None:  # Û given: it need not be centred at u_r
+        # û − u_r ranges over [blo − u_r, bhi − u_r] ⊂ ±h: the error's input term with h
+        h = np.maximum(np.abs(blo - u_ref), np.abs(bhi - u_ref))
+        X, lam, fb = relation(h)
+        # u = û + Q ξ̂ + K e inside U on both sides, for every û in [blo, bhi]
+        over = np.maximum(bhi + fb + reference - uhi, ulo - (blo - fb - reference))
         if np.any(over > 0):
             i = int(np.argmax(over))
-            raise InputError("grid.input_lo", f"input axis {i}: Û's half width {b[i]:.4g} + "
-                             f"|K e| ≤ {fb[i]:.4g} + |Q ξ̂| ≤ {reference[i]:.4g} exceed the "
-                             f"{half_u[i]:.4g} left in U around u_ref: narrow grid.input_lo/hi")
+            raise InputError("grid.input_lo", f"input axis {i}: Û = [{blo[i]:.6g}, "
+                             f"{bhi[i]:.6g}] with |K e| ≤ {fb[i]:.4g} over the relation and "
+                             f"|Q ξ̂| ≤ {reference[i]:.4g} over the reach leaves U = "
+                             f"[{ulo[i]:g}, {uhi[i]:g}] by {over[i]:.4g}: narrow "
+                             "grid.input_lo/hi")
     else:
         # the largest Û = u_r ± s·(room) with Û + |K e| + |Q ξ̂| inside U (|K e| grows with Û:
         # bisection on s)
@@ -488,9 +516,10 @@ def reduce_linear(plant: FullOrderPlant, k: int, grid: Grid, *, delta: float = 1
         if np.any(room <= 0):
             i = int(np.argmin(room))
             raise InfeasibleError("abstraction.reduce_to", f"input axis {i}: |Q ξ̂| reaches "
-                                  f"{reference[i]:.4g} over the grid box, all of the "
-                                  f"{half_u[i]:.4g} U leaves around u_r (a smaller grid box, or a "
-                                  "larger abstraction.reduce_balance_weight)")
+                                  f"{reference[i]:.4g} over the reach (the grid box grown by "
+                                  f"the stage-2 relation), all of the {half_u[i]:.4g} U leaves "
+                                  "on the nearer side of u_r (a smaller grid box, or a larger "
+                                  "abstraction.reduce_balance_weight)")
 
         def fits(s):
             X, lam, fb = relation(s * room)
@@ -502,9 +531,10 @@ def reduce_linear(plant: FullOrderPlant, k: int, grid: Grid, *, delta: float = 1
             i = int(np.argmax(fb + reference - half_u))
             raise InfeasibleError("abstraction.reduce_to", f"input axis {i}: |K e| reaches "
                                   f"{fb[i]:.4g} over the relation and |Q ξ̂| {reference[i]:.4g} "
-                                  f"over the grid box, above the {half_u[i]:.4g} U leaves around "
-                                  "u_r: no input is left for the reduced model (a larger "
-                                  "abstraction.reduce_weight or reduce_delta, a smaller grid box)")
+                                  f"over the reach, above the {half_u[i]:.4g} U leaves on the "
+                                  "nearer side of u_r: no input is left for the reduced model (a "
+                                  "larger abstraction.reduce_weight or reduce_delta, a smaller "
+                                  "grid box)")
         lo_s, hi_s = 1e-3, 1.0
         ok1, top = fits(1.0)
         if ok1:
@@ -575,7 +605,8 @@ def covers(reach: tuple, need: tuple) -> bool:
     return bool(np.all(np.asarray(reach[0]) <= need[0]) and np.all(np.asarray(reach[1]) >= need[1]))
 
 
-def reduce_for(plant: FullOrderPlant, k: int, grid: Grid, options, snap=None, **kwargs) -> ReducedOrder:
+def reduce_for(plant: FullOrderPlant, k: int, grid: Grid, options, snap=None,
+               **kwargs) -> ReducedOrder:
     """:func:`reduce_linear` with ``reach`` from the stage-2 relation of its own reduced model
     on ``grid`` (two passes: the reduced model's dynamics and noise do not depend on ``reach``,
     so its stage 2 is the same in both).

@@ -15,6 +15,7 @@ computation, and each check shown catching a wrong input.
 * the errors of bad configurations.
 """
 
+import dataclasses
 import itertools
 import math
 
@@ -103,25 +104,62 @@ def test_output_bound_is_the_sup_over_the_relation(reduced_bas7):
     assert out >= 0.98 * red.eps  # tight (the sampled sup; CP − Ĉ = 0 here)
 
 
-def _step_pairs(red, v, rng, theta):
-    """From related pairs with e on the relation's boundary: (x⁺, x̂⁺) after one step of the
-    plant and of the controller's state mapping, with û uniform in Û, x̂ in the reach, θ given
-    and the plant's noise v [T, q]."""
-    T = v.shape[0]
-    lo, hi = red.reach
-    xh = lo + (hi - lo) * rng.uniform(size=(T, red.dim))
-    e = _boundary(red.X, T, rng)
-    x = red.x_ref + (xh - red.xr_ref) @ red.P.T + e
-    ulo, uhi = red.reduced.input_lo, red.reduced.input_hi
-    uh = ulo + (uhi - ulo) * rng.uniform(size=(T, len(ulo)))
+def _step(red, x, xh, uh, v, theta):
+    """(x⁺, x̂⁺, u): one step of the plant and of the controller's state mapping (the
+    mapping of ReducedController.observe, written out) from (x, x̂) with the grid's input û,
+    θ and the plant's noise v (rows); u is checked to lie in U."""
+    e = red.error(x, xh)
     u = uh + (xh - red.xr_ref) @ red.Q.T + e @ red.K.T
     assert np.all(u >= red.plant.input_lo - 1e-9) and np.all(u <= red.plant.input_hi + 1e-9)
-    p = red.plant
+    p, r = red.plant, red.reduced
     x_next = x @ p.A.T + u @ p.B.T + theta @ p.E.T + p.offset + v @ p.noise.chol.T
-    r = red.reduced  # the mapping of ReducedController.observe, written out
     innov = x_next - x @ p.A.T - u @ p.B.T - p.theta0 @ p.E.T - p.offset
     xh_next = xh @ r.A.T + uh @ r.B.T + r.theta0 @ r.E.T + r.offset + innov @ red.H.T
     return x_next, xh_next
+
+
+def _step_pairs(red, v, rng, theta):
+    """From related pairs with e on the relation's boundary: (x⁺, x̂⁺) after one step, with û
+    uniform in Û, x̂ in the reach, θ given and the plant's noise v [T, q]."""
+    T = v.shape[0]
+    lo, hi = red.reach
+    xh = lo + (hi - lo) * rng.uniform(size=(T, red.dim))
+    x = red.x_ref + (xh - red.xr_ref) @ red.P.T + _boundary(red.X, T, rng)
+    ulo, uhi = red.reduced.input_lo, red.reduced.input_hi
+    uh = ulo + (uhi - ulo) * rng.uniform(size=(T, len(ulo)))
+    return _step(red, x, xh, uh, v, theta)
+
+
+def _worst_case(red, theta, restarts=64, rounds=60, seed=0):
+    """The largest next relation value found by ascent over the relation's boundary (e), the
+    noise ball (v), Û's and the reach's corners and θ: each round aims e and v at the
+    direction X⁻¹e⁺ of the current next error (the error formula only steers the search; the
+    value is that of :func:`_step`, the plant and the mapping)."""
+    rng = np.random.default_rng(seed)
+    Xi, L = np.linalg.inv(red.X), np.linalg.cholesky(red.X)
+    p, G = red.plant, red.plant.noise.chol
+    M = p.A + p.B @ red.K
+    N = (np.eye(p.state_dim) - red.P @ red.H) @ G
+    corners = lambda lo, hi: np.array(list(itertools.product(*zip(lo, hi))))  # noqa: E731
+    best = 0.0
+    for uh in corners(red.reduced.input_lo, red.reduced.input_hi):
+        for xh in corners(*red.reach):
+            y = rng.standard_normal((restarts, p.state_dim))
+            y /= np.linalg.norm(y, axis=1, keepdims=True)
+            w = rng.standard_normal((restarts, G.shape[1]))
+            w /= np.linalg.norm(w, axis=1, keepdims=True)
+            for _ in range(rounds):
+                e = y @ L.T
+                x = red.x_ref + (xh - red.xr_ref) @ red.P.T + e
+                xn, xhn = _step(red, x, np.tile(xh, (restarts, 1)),
+                                np.tile(uh, (restarts, 1)), red.noise_radius * w, theta)
+                g = red.error(xn, xhn) @ Xi  # the ascent direction X⁻¹ e⁺
+                y = g @ M @ L
+                y /= np.linalg.norm(y, axis=1, keepdims=True)
+                w = g @ N
+                w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-300)
+            best = max(best, float(red.relation_value(xn, xhn).max()))
+    return best
 
 
 def _vertices(theta_set):
@@ -142,6 +180,15 @@ def test_relation_is_invariant_while_the_noise_is_in_its_ball(reduced_bas7):
     v *= 3 * red.noise_radius / np.linalg.norm(v, axis=1, keepdims=True)
     x1, xh1 = _step_pairs(red, v, rng, red.plant.theta0)
     assert red.relation_value(x1, xh1).max() > 1
+
+
+def test_relation_holds_its_worst_case_found_by_ascent(reduced_bas7):
+    """The largest next relation value that ascent finds over the boundary, the noise ball,
+    Û's ends, the reach's corners and Θ's vertices stays ≤ 1, and is near 1 (the relation is
+    tight); an off-centre Û checked with the centred test broke it (1.00005, the review)."""
+    red = reduced_bas7.reduction
+    worst = max(_worst_case(red, th) for th in _vertices(red.plant.theta_set))
+    assert 0.99 < worst <= 1 + 1e-9
 
 
 def test_relation_breaks_at_most_delta_per_step():
@@ -355,13 +402,55 @@ def test_an_integrator_with_an_equilibrium_reduces():
         reduce_linear(plant, 2, grid, u_ref=[0.5], balance_weight=1.0)
 
 
-def test_a_reduced_input_box_off_centre_is_checked_not_refused():
-    cfg = bas7("grid.input_lo=[17.3]", "grid.input_hi=[17.87]")
+@pytest.mark.parametrize("box", [(17.2, 17.5), (17.585175411925384, 18.2)])
+def test_a_reduced_input_box_off_centre_keeps_the_relation(box):
+    """A given Û not centred at u_r = 17.585 (the review found the centred test applied to it,
+    and certificates whose relation was not invariant): û at either end of Û, e on the
+    relation's boundary, ‖v‖ = r_v: related again, and u inside U."""
+    cfg = bas7(f"grid.input_lo=[{box[0]}]", f"grid.input_hi=[{box[1]}]")
     red = problem_from_config(cfg).reduction
-    assert red.reduced.input_lo[0] == 17.3 and red.reduced.input_hi[0] == 17.87
-    u = [17.3 - red.feedback_max[0] - red.reference_max[0],
-         17.87 + red.feedback_max[0] + red.reference_max[0]]
-    assert 15.0 <= u[0] and u[1] <= 22.0
+    assert (red.reduced.input_lo[0], red.reduced.input_hi[0]) == box
+    rng = np.random.default_rng(6)
+    q = red.plant.noise.chol.shape[1]
+    for end in box:
+        fixed = dataclasses.replace(red, reduced=dataclasses.replace(
+            red.reduced, input_lo=np.array([end]), input_hi=np.array([end])))
+        v = rng.standard_normal((4000, q))
+        v *= red.noise_radius / np.linalg.norm(v, axis=1, keepdims=True)
+        x1, xh1 = _step_pairs(fixed, v, rng, red.plant.theta0)  # asserts u ∈ U
+        assert red.relation_value(x1, xh1).max() <= 1 + 1e-9
+    assert _worst_case(red, red.plant.theta0, restarts=16, rounds=40) <= 1 + 1e-9
+
+
+def test_a_reduced_input_box_too_near_the_edge_of_u_is_refused():
+    """Û = [15.5, 16]: û + Q ξ̂ + K e would reach 13.4 < 15 inside the certified domain."""
+    with pytest.raises(InputError, match="leaves U") as err:
+        problem_from_config(bas7("grid.input_lo=[15.5]", "grid.input_hi=[16.0]"))
+    assert err.value.field == "grid.input_lo"
+
+
+def test_a_run_whose_saved_reduction_differs_is_refused(tmp_path):
+    """ssr-validate's restore rebuilds the reduction from the config and compares it with the
+    run's reduction.json: a changed relation is refused, the unchanged one accepted."""
+    import json
+
+    from ssr_torch.app.runner import run
+    from ssr_torch.methods import SSR
+    from ssr_torch.options import SsrOptions
+
+    cfg = bas7("grid.cells=[200,30]", "tracking.enabled=false", "validate.enabled=false",
+               "solver.progress=false", "run.limits=false")
+    result = run(cfg, tmp_path / "run")
+    problem = problem_from_config(cfg)
+    ssr = SSR(SsrOptions(**dict(cfg.abstraction)), certificate_from_config(cfg).solver)
+    _, ctl = ssr.restore(problem, tmp_path / "run", result)
+    assert isinstance(ctl, ReducedController)
+    path = tmp_path / "run" / "reduction.json"
+    rec = json.loads(path.read_text())
+    rec["eps"] *= 0.5
+    path.write_text(json.dumps(rec))
+    with pytest.raises(InputError, match="'eps'"):
+        ssr.restore(problem, tmp_path / "run", result)
 
 
 def test_a_slice_that_is_not_a_mapping_is_refused():
