@@ -187,7 +187,8 @@ def test_relation_holds_its_worst_case_found_by_ascent(reduced_bas7):
     Û's ends, the reach's corners and Θ's vertices stays ≤ 1, and is near 1 (the relation is
     tight); an off-centre Û checked with the centred test broke it (1.00005, the review)."""
     red = reduced_bas7.reduction
-    worst = max(_worst_case(red, th) for th in _vertices(red.plant.theta_set))
+    worst = max(_worst_case(red, th, restarts=16, rounds=40)
+                for th in _vertices(red.plant.theta_set))
     assert 0.99 < worst <= 1 + 1e-9
 
 
