@@ -459,3 +459,17 @@ def test_a_slice_that_is_not_a_mapping_is_refused():
 
     with pytest.raises(InputError, match="tracking.slice"):
         make_slice([np.arange(3.0), np.arange(3.0)], [0])
+
+
+@pytest.mark.slow
+def test_the_export_writes_the_reduced_model_s_grid_model(tmp_path):
+    """ssr-export of a reduced config: the reduced model's grid model, x0 (a plant state) as
+    its reduced state's cell (it said the grid had 2 axes for a 7-D state)."""
+    from ssr_torch.app.export import export, nominal_model
+
+    cfg = bas7("grid.cells=[300,40]", "solver.backend=exact", "grid.inputs_per_axis=3",
+               "spec.formula='G[<=1] safe'")
+    nm = nominal_model(cfg)
+    assert nm.system.state_dim == 2 and nm.reduction is not None
+    with pytest.raises(InputError, match="max-size"):
+        export(cfg, tmp_path / "m.drn", max_size="1MB")

@@ -65,6 +65,8 @@ class NominalModel:
         kernel: the exact or dense kernel of f0(x̃, ũ) (θ = θ0, the nominal model).
         dfa: the specification automaton; regions: name → region.
         to_grid: [n, n] T with z = T x for a full Σ, else None.
+        reduction: the reduced-order relation whose reduced model this is (DESIGN §13), or
+            None; ``tracking.points`` are then plant states, mapped to reduced states.
     """
 
     system: object
@@ -75,12 +77,14 @@ class NominalModel:
     dfa: DFA
     regions: Mapping
     to_grid: Optional[np.ndarray]
+    reduction: Optional[object] = None
 
 
 def nominal_model(cfg) -> NominalModel:
     """The grid model M̃ of a composed config as :func:`ssr_torch.build_abstraction` builds it
     (same system, Θ̂-centred θ0 of ``system.theta_data``, whitening, inputs and kernel), but
-    without δ1, ε2, δ2: nothing here reads ``abstraction.eps2``.
+    without δ1, ε2, δ2: nothing here reads ``abstraction.eps2``. With
+    ``abstraction.reduce_to`` it is the reduced model's grid model (without ε_r, δ_r either).
 
     Raises:
         InputError: a backend other than exact or dense (checked first, before any work), or
@@ -93,7 +97,14 @@ def nominal_model(cfg) -> NominalModel:
                          "grid model without conv's snapping of the means, rows windowed at "
                          "solver.window_mass) or solver.backend=dense")
     options = SsrOptions(**plain(cfg.abstraction))  # the interface's input reserve
-    system = uncertainty_from_config(cfg)[0]
+    reduction = None
+    if cfg.abstraction.reduce_to is not None:  # the reduced model's grid model (DESIGN §13)
+        from .builders import problem_from_config
+
+        reduction = problem_from_config(cfg).reduction
+        system = reduction.reduced
+    else:
+        system = uncertainty_from_config(cfg)[0]
     user_grid = grid = grid_from_config(cfg)
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
@@ -116,7 +127,8 @@ def nominal_model(cfg) -> NominalModel:
              if k in options_of(solver.backend)}
     kernel = make_kernel(solver.backend, grid, means, system.noise.sigma,
                          dtype=solver.torch_dtype, device=dev, **knobs)
-    return NominalModel(system, grid, user_grid, inputs, kernel, dfa, regions, to_grid)
+    return NominalModel(system, grid, user_grid, inputs, kernel, dfa, regions, to_grid,
+                        reduction)
 
 
 def _fmt(values) -> str:
@@ -323,6 +335,8 @@ def export(cfg, out, *, max_size=DEFAULT_MAX_SIZE, parents: bool = False,
     grid, dfa, k = nm.grid, nm.dfa, nm.kernel
     points = plain(cfg.tracking.points) or [((nm.user_grid.lo + nm.user_grid.hi) / 2).tolist()]
     x0 = np.asarray(points[0], dtype=np.float64).reshape(-1)
+    if nm.reduction is not None and cfg.tracking.points:  # a plant state: its reduced state
+        x0 = nm.reduction.related_point(x0)
     if x0.shape[0] != grid.dim:
         raise InputError("tracking.points", f"{points[0]} has {x0.shape[0]} entries but the "
                          f"state has {grid.dim}")
