@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
-import scipy.linalg as sla
 import torch
 
 from .errors import InfeasibleError, InputError
@@ -126,6 +125,8 @@ class FullOrderPlant(LinearDynamics):
 
 def dlqr(A: np.ndarray, B: np.ndarray, Qc: np.ndarray, R: np.ndarray) -> np.ndarray:
     """The discrete LQR gain F of u = −F x for x⁺ = Ax + Bu, cost xᵀQc x + uᵀR u, [m, n]."""
+    import scipy.linalg as sla  # here: ``import ssr_torch`` stays light
+
     S = sla.solve_discrete_are(A, B, Qc, R)
     return np.linalg.solve(R + B.T @ S @ B, B.T @ S @ A)
 
@@ -141,6 +142,8 @@ def balanced_truncation(A: np.ndarray, B: np.ndarray, C: np.ndarray, k: int) -> 
         raise InfeasibleError("abstraction.reduce_balance_weight", "the loop balanced for the "
                               "reduction is not stable (give a positive weight: an LQR loop)")
     n = A.shape[0]
+    import scipy.linalg as sla
+
     Wc = sla.solve_discrete_lyapunov(A, B @ B.T)
     Wo = sla.solve_discrete_lyapunov(A.T, C.T @ C)
     # the Gramians are PSD; a jitter far below their scale keeps Cholesky defined
@@ -208,6 +211,8 @@ def invariant_ellipsoid(M: np.ndarray, S: np.ndarray, C: np.ndarray,
     Raises:
         InfeasibleError: M not stable, or no λ passes the check.
     """
+    import scipy.linalg as sla
+
     n = M.shape[0]
     rho = float(np.max(np.abs(np.linalg.eigvals(M))))
     if rho >= 1:
@@ -379,6 +384,8 @@ def _output_coordinates(Ch: np.ndarray, Sh: np.ndarray) -> np.ndarray:
     others are uncorrelated with them under the reduced noise Σ̂ and have unit variance."""
     p, k = Ch.shape
     L = np.linalg.cholesky(Sh)
+    import scipy.linalg as sla
+
     rest = sla.null_space(Ch @ L).T  # [k − p, k], orthonormal rows ⟂ (C L)ᵀ
     T = np.vstack([Ch, rest @ np.linalg.inv(L)])
     if np.linalg.matrix_rank(T) < k:
