@@ -334,7 +334,8 @@ class SsrCertificate:
 
         _, _, certified, how = self._deltas()
         out = [] if certified else [_not_certified(how)]
-        zero = zero_map_warning(float(self.satisfaction.max()), self.abstraction)
+        reduced = self.problem is not None and self.problem.reduction is not None
+        zero = zero_map_warning(float(self.satisfaction.max()), self.abstraction, reduced)
         return out + ([zero] if zero else [])
 
     def limits(self, max_iter: int) -> Optional[dict]:

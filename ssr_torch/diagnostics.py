@@ -22,6 +22,10 @@ __all__ = ["positive_atoms", "output_box", "label_warnings", "zero_map_warning",
 
 _KNOBS = ("a finer grid (grid.cells), a smaller abstraction.eps2, or "
           "abstraction.interface=feedback")
+#: the same for a reduced-order run (DESIGN §13): its grid's interface is direct, and its ε has
+#: the relation's ε_r (the feedback interface and the interval MDP are refused there)
+_REDUCED_KNOBS = ("a finer grid (grid.cells), a smaller abstraction.eps2, or a smaller ε_r "
+                  "(abstraction.reduce_weight, abstraction.reduce_to)")
 
 
 def positive_atoms(formula) -> set:
@@ -72,7 +76,7 @@ def _outside(region, domain) -> Optional[str]:
 
 
 def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float,
-                   domain: Optional[tuple] = None) -> List[str]:
+                   domain: Optional[tuple] = None, reduced: bool = False) -> List[str]:
     """Warnings for regions the ε-labels make useless (DESIGN §5), before the value iteration.
 
     Args:
@@ -83,6 +87,7 @@ def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float,
         eps: the ε of the labels.
         domain: (lo, hi), the outputs the grid can produce (:func:`output_box`); a box region
             that misses them entirely is named as such (no finer grid or smaller ε helps).
+        reduced: a reduced-order run (DESIGN §13): the knobs suggested are those it takes.
     Returns:
         one message per degenerate region: an atom that occurs un-negated but holds for certain
         in no cell (its region is swallowed by ε, has zero width or lies outside the grid), or an
@@ -100,16 +105,19 @@ def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float,
         elif a in positive and not bool((row == MUST).any()):
             msgs.append(f"region {a!r}: no grid cell lies inside it with margin ε = {eps:.4g} "
                         f"({_shrunk(regions[a], eps)}), so the bound is 0 wherever {a} must "
-                        f"hold; try {_KNOBS}")
+                        f"hold; try {_REDUCED_KNOBS if reduced else _KNOBS}")
         if a not in positive and not bool((row == NONE).any()):
             msgs.append(f"region {a!r}: every grid cell lies within ε = {eps:.4g} of it, so "
-                        f"!{a} holds for certain nowhere; try {_KNOBS}")
+                        f"!{a} holds for certain nowhere; try "
+                        f"{_REDUCED_KNOBS if reduced else _KNOBS}")
     return msgs
 
 
-def zero_map_warning(satisfaction_max: float, abstraction=None) -> Optional[str]:
+def zero_map_warning(satisfaction_max: float, abstraction=None,
+                     reduced: bool = False) -> Optional[str]:
     """A message when the certified map is zero everywhere, with the likely cause: for an SSR
-    ``abstraction`` its ε and δ; without one (an interval MDP, or both) the grid and inputs."""
+    ``abstraction`` its ε and δ; without one (an interval MDP, or both) the grid and inputs.
+    ``reduced``: a reduced-order run (DESIGN §13), whose knobs differ."""
     if satisfaction_max > 0:
         return None
     if abstraction is None:
@@ -118,13 +126,15 @@ def zero_map_warning(satisfaction_max: float, abstraction=None) -> Optional[str]
     dmin = float(abstraction.delta.min())
     why = (f"δ ≥ {dmin:.3g} per step everywhere" if dmin >= 0.5 else
            f"no cell reaches acceptance with ε = {abstraction.eps:.4g} and δ ≥ {dmin:.3g}")
-    return f"the certified satisfaction map is 0 everywhere ({why}); try {_zero_knobs(abstraction)}"
+    return (f"the certified satisfaction map is 0 everywhere ({why}); try "
+            f"{_zero_knobs(abstraction, reduced)}")
 
 
-def _zero_knobs(abstraction) -> str:
+def _zero_knobs(abstraction, reduced: bool = False) -> str:
     """The knobs that can still help an all-zero SSR map: never a smaller ε2 where it already
     sits at the grid's rounding error (such an ε2 is refused), nor the feedback interface where
-    it is in use; always the interval-MDP certificate, which needs neither ε nor δ."""
+    it is in use; always the interval-MDP certificate, which needs neither ε nor δ. A
+    reduced-order run takes neither of the last two: its relation's knobs instead."""
     st = abstraction.stage2
     knobs = ["a finer grid (grid.cells)"]
     at_floor = st.rho <= (st.r + st.r_s) * (1.0 + 1e-6)
@@ -132,9 +142,12 @@ def _zero_knobs(abstraction) -> str:
         knobs.append("a smaller abstraction.eps2")
     elif st.r_s > 0:
         knobs.append("a finer solver.snap")
-    if st.K is None and abstraction.feedback_gains is None:
-        knobs.append("abstraction.interface=feedback")
-    knobs.append("the interval-MDP certificate (certificate=imdp or best)")
+    if reduced:
+        knobs.append("a smaller ε_r or δ_r (abstraction.reduce_weight, reduce_delta, reduce_to)")
+    else:
+        if st.K is None and abstraction.feedback_gains is None:
+            knobs.append("abstraction.interface=feedback")
+        knobs.append("the interval-MDP certificate (certificate=imdp or best)")
     floor = (f" (ε2 = {st.eps2:.4g} is already this grid's rounding error)" if at_floor
              else "")
     return ", ".join(knobs[:-1]) + " or " + knobs[-1] + floor

@@ -118,7 +118,8 @@ class SSR:
                  "states", most, float(ab.delta1[0]), ab.stage2.eps2, ab.stage2.rho, most,
                  ab.stage2.delta2, ab.grid.n_cells, len(ab.inputs), ab.dfa.n_states)
         for msg in label_warnings(parse(problem.formula), ab.label_status, ab.dfa.aps,
-                                  problem.regions, ab.eps, output_box(ab.system.C, ab.grid)):
+                                  problem.regions, ab.eps, output_box(ab.system.C, ab.grid),
+                                  reduced=problem.reduction is not None):
             log.warning(msg)
         result = iterate(ab, self.solver, callback)
         certs = tuple(SsrCertificate(ab, result.solution, b, problem, solver=self.solver,

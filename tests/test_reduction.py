@@ -430,6 +430,7 @@ def test_a_reduced_input_box_too_near_the_edge_of_u_is_refused():
     assert err.value.field == "grid.input_lo"
 
 
+@pytest.mark.slow
 def test_a_run_whose_saved_reduction_differs_is_refused(tmp_path):
     """ssr-validate's restore rebuilds the reduction from the config and compares it with the
     run's reduction.json: a changed relation is refused, the unchanged one accepted."""
