@@ -474,3 +474,18 @@ def test_the_export_writes_the_reduced_model_s_grid_model(tmp_path):
     assert nm.system.state_dim == 2 and nm.reduction is not None
     with pytest.raises(InputError, match="max-size"):
         export(cfg, tmp_path / "m.drn", max_size="1MB")
+
+
+def test_a_reduced_run_s_warnings_suggest_the_knobs_it_takes():
+    """The feedback interface and the interval MDP are refused with a reduction: its
+    all-zero warning suggests the relation's knobs instead (the third review)."""
+    from types import SimpleNamespace
+
+    from ssr_torch.diagnostics import zero_map_warning
+
+    ab = SimpleNamespace(delta=torch.tensor([1e-5]), eps=0.64, feedback_gains=None,
+                         stage2=SimpleNamespace(rho=1.0, r=0.5, r_s=0.0, K=None, eps2=0.02))
+    plain, reduced = zero_map_warning(0.0, ab), zero_map_warning(0.0, ab, reduced=True)
+    assert "certificate=imdp" in plain and "interface=feedback" in plain
+    assert "certificate=imdp" not in reduced and "interface=feedback" not in reduced
+    assert "reduce_weight" in reduced
