@@ -21,7 +21,7 @@ from .errors import InputError
 from .grid import Grid
 from .systems import GaussianNoise, LinearParametricSystem
 
-__all__ = ["whiten", "whitened_grid"]
+__all__ = ["whiten", "whitened_grid", "grid_coordinates"]
 
 
 def whiten(system) -> tuple:
@@ -45,3 +45,12 @@ def whitened_grid(grid: Grid, T: np.ndarray) -> Grid:
     corners = np.array(list(itertools.product(*zip(grid.lo, grid.hi))), dtype=np.float64)
     z = corners @ T.T
     return Grid(z.min(0), z.max(0), grid.cells)
+
+
+def grid_coordinates(system, grid: Grid) -> tuple:
+    """(system, grid, T) in the coordinates the grid lives in: z = T x with T = L⁻¹ and the
+    whitened grid for a full Σ, else the inputs unchanged and T = None (DESIGN §2)."""
+    if system.noise.is_diagonal:
+        return system, grid, None
+    z_system, T = whiten(system)
+    return z_system, whitened_grid(grid, T), T

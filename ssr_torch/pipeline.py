@@ -16,7 +16,7 @@ from typing import Dict, Mapping, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from .coordinates import whiten, whitened_grid
+from .coordinates import grid_coordinates
 from .errors import InputError
 from .grid import Grid, input_levels
 from .memory import available_bytes, stage
@@ -150,10 +150,8 @@ def build_abstraction(
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")
-    to_grid = None
-    if not system.noise.is_diagonal:  # the grid and the model live in z = L⁻¹x (DESIGN §2)
-        system, to_grid = whiten(system)
-        grid = whitened_grid(grid, to_grid)
+    # for a full Σ the grid and the model live in z = L⁻¹x (DESIGN §2)
+    system, grid, to_grid = grid_coordinates(system, grid)
     dev, dt = torch.device(solver.device), solver.torch_dtype
     theta_sets = tuple(theta_sets) if theta_sets else (system.theta_set,)
     for b, th in enumerate(theta_sets):

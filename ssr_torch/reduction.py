@@ -24,10 +24,10 @@ S-procedure, with a truncated noise ball instead of their box.
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -36,8 +36,9 @@ import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
+from .refinement import output_letters
 from .systems import (GaussianNoise, LinearDynamics, LinearParametricSystem, ParameterSet,
-                      as_matrix, as_vector)
+                      as_matrix, as_vector, box_vertices)
 
 __all__ = ["NoiseGain", "FullOrderPlant", "ReducedOrder", "ReducedController", "reduce_linear",
            "reduce_for", "reach_box",
@@ -307,16 +308,38 @@ class ReducedOrder:
         x, xh = np.asarray(x, dtype=np.float64), np.asarray(xh, dtype=np.float64)
         return x - self.x_ref - (xh - self.xr_ref) @ self.P.T
 
+    @cached_property
+    def _X_inv(self) -> np.ndarray:
+        return np.linalg.inv(self.X)
+
+    @cached_property
+    def _to_reduced(self) -> np.ndarray:
+        """[k, n] the X⁻¹-weighted left inverse of P (the error's least-norm projection)."""
+        Xi = self._X_inv
+        return np.linalg.solve(self.P.T @ Xi @ self.P, self.P.T @ Xi)
+
     def relation_value(self, x, xh) -> np.ndarray:
         """eᵀ X⁻¹ e (≤ 1: related), [...]."""
         e = self.error(x, xh)
-        return np.einsum("...i,ij,...j->...", e, np.linalg.inv(self.X), e)
+        return np.einsum("...i,ij,...j->...", e, self._X_inv, e)
 
     def reduced_state(self, x) -> np.ndarray:
         """x̂ minimising the relation's norm of e for the plant state x [..., n], [..., k]."""
-        Xi = np.linalg.inv(self.X)
-        Pm = np.linalg.solve(self.P.T @ Xi @ self.P, self.P.T @ Xi)  # [k, n]
-        return self.xr_ref + (np.asarray(x, dtype=np.float64) - self.x_ref) @ Pm.T
+        return self.xr_ref + (np.asarray(x, dtype=np.float64) - self.x_ref) @ self._to_reduced.T
+
+    def related_states(self, x, field_name: str) -> np.ndarray:
+        """The reduced states [T, k] of plant states x [T, n], refusing (``field_name``) the
+        first one the relation does not cover."""
+        x = np.asarray(x, dtype=np.float64)
+        xh = self.reduced_state(x)
+        value = self.relation_value(x, xh)
+        if np.any(value > 1.0):
+            i = int(np.argmax(value))
+            raise InputError(field_name, f"{x[i].tolist()} is not related to any reduced state "
+                             f"(its error has relation norm² {value[i]:.4g} > 1): the "
+                             "certificate covers the plant states x_r + P(x̂ − x̂_r) + e with "
+                             "eᵀX⁻¹e ≤ 1")
+        return xh
 
     def full_state(self, xh) -> np.ndarray:
         """x = x_r + P (x̂ − x̂_r) (e = 0) for x̂ [..., k], [..., n]."""
@@ -325,13 +348,7 @@ class ReducedOrder:
     def related_point(self, x, field_name: str = "tracking.points") -> np.ndarray:
         """The reduced state of a plant state x [n], refusing one the relation does not cover."""
         x = as_vector(x, field_name, self.plant.state_dim)
-        xh = self.reduced_state(x)
-        value = float(self.relation_value(x, xh))
-        if value > 1.0:
-            raise InputError(field_name, f"{x.tolist()} is not related to any reduced state "
-                             f"(its error has relation norm² {value:.4g} > 1): the certificate "
-                             "covers the plant states x_r + P(x̂ − x̂_r) + e with eᵀX⁻¹e ≤ 1")
-        return xh
+        return self.related_states(x[None], field_name)[0]
 
     def record(self) -> dict:
         """The reduction's numbers for result.json."""
@@ -601,7 +618,7 @@ def reach_box(grid_system, grid: Grid, to_grid, stage2) -> tuple:
     _, Qinv = relation_metric(np.asarray(grid_system.noise.chol), stage2.D)
     half = stage2.rho * np.linalg.norm(Ti @ grid_system.noise.chol @ Qinv, axis=1)
     clo, chi = grid.lo + grid.width / 2, grid.hi - grid.width / 2
-    corners = np.array(list(itertools.product(*zip(clo, chi))), dtype=np.float64) @ Ti.T
+    corners = box_vertices(clo, chi) @ Ti.T
     lo, hi = corners.min(0) - half, corners.max(0) + half
     pad = 1e-12 * (np.abs(lo) + np.abs(hi) + 1.0)  # outward: the products above round
     return lo - pad, hi + pad
@@ -625,17 +642,14 @@ def reduce_for(plant: FullOrderPlant, k: int, grid: Grid, options, snap=None,
         snap: the kernel's snapping order (:attr:`SolverOptions.snap_order`).
         kwargs: the other arguments of :func:`reduce_linear`.
     """
-    from .coordinates import whiten, whitened_grid
+    from .coordinates import grid_coordinates
     from .similarity import stage2_linear
 
     if options.interface != "direct":
         raise InputError("abstraction.interface", "with abstraction.reduce_to the grid's "
                          "interface is direct (û = ũ; the plant's feedback is K e)")
     first = reduce_linear(plant, k, grid, **kwargs)
-    sys_, g, T = first.reduced, grid, None
-    if not sys_.noise.is_diagonal:
-        sys_, T = whiten(sys_)
-        g = whitened_grid(grid, T)
+    sys_, g, T = grid_coordinates(first.reduced, grid)
     st2 = stage2_linear(sys_, g, options.eps2, snap=snap, D=options.relation_D)
     return reduce_linear(plant, k, grid, reach=reach_box(sys_, g, T, st2), **kwargs)
 
@@ -670,8 +684,7 @@ class ReducedController:
         self.to_grid = r.H  # not None: trajectories are drawn in the grid's coordinates
         self._C = torch.as_tensor(r.plant.C, **t)
         self._P, self._Q, self._K, self._H = (torch.as_tensor(v, **t) for v in (r.P, r.Q, r.K, r.H))
-        self._xr, self._xhr, self._ur = (torch.as_tensor(v, **t) for v in (r.x_ref, r.xr_ref,
-                                                                          r.u_ref))
+        self._xr, self._xhr = (torch.as_tensor(v, **t) for v in (r.x_ref, r.xr_ref))
         self._mean = r.reduced.nominal_mean  # x̂'s model, in x̂ (the inner may whiten)
         self._ulo = torch.as_tensor(r.plant.input_lo, **t)
         self._uhi = torch.as_tensor(r.plant.input_hi, **t)
@@ -689,23 +702,15 @@ class ReducedController:
         return torch.as_tensor(self.reduction.full_state(xh.numpy()))
 
     def _letters(self, x: torch.Tensor) -> torch.Tensor:
-        y = x @ self._C.T
-        out = torch.zeros(x.shape[0], dtype=torch.long)
-        for i, name in enumerate(self.inner.aps):
-            out |= self.inner.regions[name].contains(y).long() << i
-        return out
+        """The letter of the plant's output C x (the DFA reads the plant, DESIGN §7)."""
+        return output_letters(x @ self._C.T, self.inner.aps, self.inner.regions)
 
     def reset(self, x0) -> None:
         x0 = torch.as_tensor(x0, dtype=torch.float64)
         if x0.ndim != 2 or x0.shape[1] != self.reduction.plant.state_dim:
             raise InputError("x0", f"must be [T, {self.reduction.plant.state_dim}], got "
                              f"{tuple(x0.shape)}")
-        xh = torch.as_tensor(self.reduction.reduced_state(x0.numpy()))
-        value = self.reduction.relation_value(x0.numpy(), xh.numpy())
-        if np.any(value > 1.0):
-            i = int(np.argmax(value))
-            raise InputError("x0", f"initial state {x0[i].tolist()} is not related to a reduced "
-                             f"state (relation norm² {value[i]:.4g} > 1)")
+        xh = torch.as_tensor(self.reduction.related_states(x0.numpy(), "x0"))
         cell = self.inner.grid.locate(self.inner.grid_state(xh))
         if bool((cell < 0).any()):
             i = int(torch.nonzero(cell < 0)[0])

@@ -75,6 +75,14 @@ def nominal_from_spec(spec: dict):
     return lambda x, u: fn(x, u, theta0.to(x).expand(*x.shape[:-1], -1), **params)
 
 
+def output_letters(y: torch.Tensor, aps, regions) -> torch.Tensor:
+    """Letter (bitmask over ``aps``, atom i at bit i) of each output y [T, p], [T]."""
+    out = torch.zeros(y.shape[0], dtype=torch.long)
+    for i, name in enumerate(aps):
+        out |= regions[name].contains(y).long() << i
+    return out
+
+
 @dataclass
 class Controller:
     """The refined controller of a synthesis result, for T closed loops at once.
@@ -241,11 +249,7 @@ class Controller:
     # ------------------------------------------------------------------ running
     def letters(self, x: torch.Tensor) -> torch.Tensor:
         """Letter (bitmask over ``aps``) of the real output y = Cx, [T]."""
-        y = x @ self._C.T
-        out = torch.zeros(x.shape[0], dtype=torch.long)
-        for i, name in enumerate(self.aps):
-            out |= self.regions[name].contains(y).long() << i
-        return out
+        return output_letters(x @ self._C.T, self.aps, self.regions)
 
     def reset(self, x0: torch.Tensor) -> None:
         """Start T closed loops at x0 [T, n] (inside the grid: x̃0 = Π(x0), x̂0 = x0)."""

@@ -16,7 +16,6 @@ computation, and each check shown catching a wrong input.
 """
 
 import dataclasses
-import itertools
 import math
 
 import numpy as np
@@ -33,7 +32,7 @@ from ssr_torch.reduction import (FullOrderPlant, NoiseGain, ReducedController,
                                  balanced_truncation, interface_projection, invariant_ellipsoid,
                                  reduce_linear, truncation_radius)
 from ssr_torch.refinement import monte_carlo_check
-from ssr_torch.systems import LinearParametricSystem, GaussianNoise, ParameterSet
+from ssr_torch.systems import LinearParametricSystem, GaussianNoise, ParameterSet, box_vertices
 
 
 def bas7(*overrides):
@@ -140,10 +139,9 @@ def _worst_case(red, theta, restarts=64, rounds=60, seed=0):
     p, G = red.plant, red.plant.noise.chol
     M = p.A + p.B @ red.K
     N = (np.eye(p.state_dim) - red.P @ red.H) @ G
-    corners = lambda lo, hi: np.array(list(itertools.product(*zip(lo, hi))))  # noqa: E731
     best = 0.0
-    for uh in corners(red.reduced.input_lo, red.reduced.input_hi):
-        for xh in corners(*red.reach):
+    for uh in box_vertices(red.reduced.input_lo, red.reduced.input_hi):
+        for xh in box_vertices(*red.reach):
             y = rng.standard_normal((restarts, p.state_dim))
             y /= np.linalg.norm(y, axis=1, keepdims=True)
             w = rng.standard_normal((restarts, G.shape[1]))
@@ -163,7 +161,7 @@ def _worst_case(red, theta, restarts=64, rounds=60, seed=0):
 
 
 def _vertices(theta_set):
-    return np.array(list(itertools.product(*zip(theta_set.lo, theta_set.hi))))
+    return box_vertices(theta_set.lo, theta_set.hi)
 
 
 def test_relation_is_invariant_while_the_noise_is_in_its_ball(reduced_bas7):

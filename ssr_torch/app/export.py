@@ -34,7 +34,7 @@ import torch
 
 from .builders import grid_from_config, plain, regions_from_config, uncertainty_from_config
 from .config import compose_config
-from ..coordinates import whiten, whitened_grid
+from ..coordinates import grid_coordinates
 from ..errors import EXIT_INPUT, EXIT_INTERRUPTED, InputError
 from ..grid import Grid, input_levels
 from ..kernels import Kernel, make_kernel, options_of
@@ -109,10 +109,7 @@ def nominal_model(cfg) -> NominalModel:
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")
-    to_grid = None
-    if not system.noise.is_diagonal:  # as build_abstraction: grid and model in z = L⁻¹x
-        system, to_grid = whiten(system)
-        grid = whitened_grid(grid, to_grid)
+    system, grid, to_grid = grid_coordinates(system, grid)  # as build_abstraction
     regions = regions_from_config(cfg, system.output_dim)
     dfa = spec_dfa(cfg.spec.formula, regions)
     lo, hi = np.asarray(system.input_lo), np.asarray(system.input_hi)
