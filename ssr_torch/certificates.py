@@ -377,7 +377,9 @@ class ImdpCertificate:
 
     @property
     def plant(self):
-        return self.synthesis.system
+        """The plant in its own coordinates x (a full Σ whitens only the interval MDP's)."""
+        s = self.synthesis
+        return s.system if s.plant is None else s.plant
 
     @property
     def solution(self) -> ValueIterationResult:
@@ -393,7 +395,7 @@ class ImdpCertificate:
 
     @property
     def to_grid(self) -> Optional[np.ndarray]:
-        return None
+        return self.synthesis.to_grid
 
     @property
     def satisfaction(self) -> np.ndarray:
@@ -439,6 +441,9 @@ class ImdpCertificate:
                "threads": torch.get_num_threads()}
         if self.problem.provenance:
             out["theta_learned"] = self.problem.provenance[self.batch]
+        if s.to_grid is not None:  # a full Σ: the grid and the maps are over z = T x
+            out["grid_coordinates"] = {"z = T x, T": s.to_grid.tolist(),
+                                       "lo": grid.lo.tolist(), "hi": grid.hi.tolist()}
         return out
 
     def arrays(self) -> Dict[str, np.ndarray]:

@@ -22,10 +22,12 @@ import numpy as np
 import torch
 
 from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
+from .coordinates import grid_coordinates
 from .errors import InputError
 from .grid import Grid, input_levels
 from .imdp import mean_boxes, mean_lattice, synthesize_imdp
 from .imdp.bounds import check_bounds_memory
+from .imdp.synthesis import check_noise
 from .options import SsrOptions, ImdpOptions, SolverOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
@@ -161,7 +163,8 @@ class IMDP:
         """Refuse, before anything is built or solved, what the interval-MDP route would refuse
         later, with the same :class:`~ssr_torch.InputError`: a mean lattice the grid cannot
         hold; given a :class:`Problem` (not only its :class:`~ssr_torch.Grid`) also a grid
-        whose axes are not the state's, a non-diagonal noise covariance, a window mass outside
+        whose axes are not the state's, a noise through a singular gain, a full covariance of
+        a nonlinear model (a linear one is whitened, DESIGN §2), a window mass outside
         (0, 1), transition bounds larger than the memory budget, and an f that does not run on
         interval arithmetic (one evaluation on the first cell, every input, each Θ: cheap, no
         bounds are built).
@@ -180,9 +183,8 @@ class IMDP:
         if grid.dim != system.state_dim:
             raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                              f"{system.state_dim}")
-        if not system.noise.is_diagonal:
-            raise InputError("system.noise_cov", "the IMDP abstraction needs a diagonal "
-                             "covariance")
+        check_noise(system)
+        grid_coordinates(system, grid)  # a full Σ: a linear model is whitened, others refused
         if not (0.0 < s.window_mass < 1.0):
             raise InputError("solver.window_mass", f"must lie in (0, 1), got {s.window_mass}")
         inputs = input_levels(system.input_lo, system.input_hi, problem.inputs_per_axis)

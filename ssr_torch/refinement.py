@@ -177,7 +177,8 @@ class Controller:
     @staticmethod
     def from_imdp(result, formula: str, regions: Mapping) -> "Controller":
         """The controller of an IMDP certificate (:func:`ssr_torch.imdp.synthesize_imdp`): the
-        grid state is the cell holding x (ρ = r = r_s = 0, no snapping) and û = ũ."""
+        grid state is the cell holding x (z = T x for a full Σ; ρ = r = r_s = 0, no snapping)
+        and û = ũ."""
         dfa, system = result.dfa, result.system
         return Controller(
             grid=result.grid, inputs=torch.as_tensor(result.inputs, dtype=torch.float64),
@@ -185,7 +186,7 @@ class Controller:
             accepting=torch.tensor(dfa.accepting), initial=dfa.initial, aps=tuple(dfa.aps),
             regions=dict(regions), formula=formula, rho=0.0, r=0.0, r_s=0.0, snap=None,
             chol=system.noise.chol, C=system.C, system_spec=system_spec(system),
-            nominal=system.nominal_mean)
+            nominal=system.nominal_mean, to_grid=getattr(result, "to_grid", None))
 
     def save_run(self, folder: Path) -> None:
         """Write the run directory's ``controller.npz`` into ``folder``."""

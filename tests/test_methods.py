@@ -38,6 +38,14 @@ def plain_torch_model() -> NonlinearParametricSystem:
                                      ParameterSet.box([0.9], [1.1]), [1.0], [-1.0], [1.0])
 
 
+def noise_gain() -> LinearParametricSystem:
+    """The linear case study with w = G v, G G^T singular: the interval MDP cannot whiten it
+    (a full Σ is whitened: tests/imdp/test_full_covariance.py)."""
+    import dataclasses
+
+    return dataclasses.replace(linear(), noise=ssr.NoiseGain(np.array([[0.7], [0.7]])))
+
+
 def problem(system, **kw) -> Problem:
     return Problem(system, GRID, "!p2 U p1", make_regions(REGIONS, 2), **kw)
 
@@ -52,7 +60,7 @@ def no_ssr_half(monkeypatch):
 
 
 @pytest.mark.parametrize("case, field, words", [
-    ("full covariance", "system.noise_cov", "diagonal covariance"),
+    ("noise gain", "system.noise_gain", "positive definite"),
     ("plain torch model", "system.model", "ssr_torch.intervals operations"),
     ("memory budget", "solver.memory_budget", "transition bounds"),
     ("window mass", "solver.window_mass", "(0, 1)"),
@@ -61,7 +69,7 @@ def test_best_refuses_what_the_imdp_half_would_before_the_ssr_half(no_ssr_half, 
                                                                     words):
     solver = {"memory budget": SolverOptions(memory_budget="64KiB"),
               "window mass": SolverOptions(window_mass=1.0)}.get(case, QUICK)
-    system = {"full covariance": linear(((0.5, 0.2), (0.2, 0.5))),
+    system = {"noise gain": noise_gain(),
               "plain torch model": plain_torch_model()}.get(case, linear())
     best = Best(SSR(SsrOptions(eps2=2.0), solver), IMDP(solver=solver))
     with pytest.raises(InputError) as err:
@@ -73,11 +81,10 @@ def test_best_refuses_what_the_imdp_half_would_before_the_ssr_half(no_ssr_half, 
     assert str(direct.value) == str(err.value)
 
 
-@pytest.mark.parametrize("case", ["full covariance", "plain torch model"])
+@pytest.mark.parametrize("case", ["noise gain", "plain torch model"])
 def test_the_check_gives_the_error_the_imdp_route_gives(case):
     """The same field and message as the interval-MDP route itself (bounds.py) raises."""
-    system = linear(((0.5, 0.2), (0.2, 0.5))) if case == "full covariance" \
-        else plain_torch_model()
+    system = noise_gain() if case == "noise gain" else plain_torch_model()
     with pytest.raises(InputError) as late:
         synthesize_imdp(system, GRID, "!p2 U p1", make_regions(REGIONS, 2), max_iter=1,
                         progress=False)

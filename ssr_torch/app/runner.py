@@ -110,7 +110,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     sweep_list()
     if cfg.validate.enabled:  # the certificate is written first: a stopped check keeps it
         _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, titles,
-               maps, None, None, batch, seconds, t0)
+               maps, None, None, batch, seconds, t0, first.to_grid)
         t = time.perf_counter()
         report, rows, traj = validate(cfg.validate, certificates[0], controller)
         apply_validation(summary, report)
@@ -126,7 +126,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         seconds["validation"] = time.perf_counter() - t
         sweep_list()
     _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, titles, maps,
-           rows, traj, batch, seconds, t0)
+           rows, traj, batch, seconds, t0, first.to_grid)
     for b, (s_b, _) in enumerate(per_set):
         if s_b["interrupted"]:
             log.warning("%sstopped (%s) after %d sweeps: the stored iterate is still a sound "
@@ -153,9 +153,10 @@ def _sweep_levels(cfg, records):
 
 
 def _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals, titles, maps,
-           rows, traj, batch, seconds, t0) -> None:
+           rows, traj, batch, seconds, t0, to_grid=None) -> None:
     """Every result file, atomically (docs/results.md); ``titles``: the
-    satisfaction map's title per certificate (the top level's is the first)."""
+    satisfaction map's title per certificate (the top level's is the first); ``to_grid``:
+    the certificate's T where its grid is over z = T x (the figures say so)."""
     inputs = controllers[0].inputs
     with staged_outputs(run_dir) as stage:
         t = time.perf_counter()
@@ -174,16 +175,17 @@ def _write(run_dir, cfg, summary, arrays, controllers, grid, regions, residuals,
             sl = plain(cfg.tracking.slice)
             first = _level_text(batch[0][0]) if batch else ""  # the top level is the first Θ's
             _write_maps(stage, cfg, ax, summary, arrays, regions, titles[0] + first, maps, sl,
-                        own=False)
+                        own=False, to_grid=to_grid)
             for b, (s_b, arr_b) in enumerate(batch):  # and each Θ's maps in its own folder
                 _write_maps(stage / f"theta_{b:02d}", cfg, ax, s_b, arr_b, regions,
-                            titles[b] + _level_text(s_b), maps, sl, own=True)
+                            titles[b] + _level_text(s_b), maps, sl, own=True, to_grid=to_grid)
             if rows is not None:
                 tracking.plot_validation(stage / "validation.png", rows, summary["validation"])
             if traj is not None:
                 theta, horizon = _trajectory_setting(summary)
                 tracking.plot_trajectories(stage / "trajectories.png", ax, sat, regions, traj,
-                                           slice_spec=sl, theta=theta, horizon=horizon)
+                                           slice_spec=sl, theta=theta, horizon=horizon,
+                                           to_grid=to_grid)
             tracking.write_recording(stage / cfg.tracking.rrd, sat, arrays["value"], residuals,
                                      maps={k: v for k, (v, _) in maps.items()},
                                      trajectories=traj, grid=grid, regions=regions,
@@ -200,7 +202,7 @@ _CATEGORICAL = {"use_imdp": ("which certificate gives the higher bound (ties: SS
 
 
 def _write_maps(folder: Path, cfg, ax: list, summary: dict, arrays: dict, regions, title: str,
-                maps: dict, sl, own: bool) -> None:
+                maps: dict, sl, own: bool, to_grid=None) -> None:
     """The map figures of one result into ``folder``: the satisfaction map
     (``tracking.figure``) and a PNG per diagnostic map of ``maps`` that has a figure title
     (δ1, δ2 over their own range; ``use_imdp`` in two colours, SSR / IMDP).
@@ -217,10 +219,11 @@ def _write_maps(folder: Path, cfg, ax: list, summary: dict, arrays: dict, region
         sl: ``tracking.slice``.
         own: draw each diagnostic map from ``arrays`` (a Θ of a sweep: its own δ), skipping
             one it lacks; otherwise from ``maps``.
+        to_grid: T where the maps are over z = T x (:func:`ssr_torch.app.tracking.plot_map`).
     """
     note = "" if summary["certified"] else "  (NOT certified)"
     tracking.plot_map(folder / cfg.tracking.figure, ax, arrays["satisfaction"], regions,
-                      title + note, slice_spec=sl)
+                      title + note, slice_spec=sl, to_grid=to_grid)
     for path, (values, label) in maps.items():  # rerun entity path → PNG name
         name = path.rpartition("/")[2]
         if label is None or (own and name not in arrays):
@@ -229,10 +232,12 @@ def _write_maps(folder: Path, cfg, ax: list, summary: dict, arrays: dict, region
         if name in _CATEGORICAL:
             text, classes = _CATEGORICAL[name]
             tracking.plot_map(folder / f"{name}.png", ax, values, regions, text + note,
-                              label="higher bound", categories=classes, slice_spec=sl)
+                              label="higher bound", categories=classes, slice_spec=sl,
+                              to_grid=to_grid)
         else:
             tracking.plot_map(folder / f"{name}.png", ax, values, regions, label + note,
-                              label=name, vmax=None, cmap="magma", slice_spec=sl)
+                              label=name, vmax=None, cmap="magma", slice_spec=sl,
+                              to_grid=to_grid)
 
 
 def _level_text(summary: dict) -> str:

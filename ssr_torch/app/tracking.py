@@ -186,7 +186,8 @@ def _region_boxes(regions: Mapping, sl: Optional[Slice]):
         yield name, lo[[i, j]], hi[[i, j]]
 
 
-def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None) -> None:
+def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None,
+                  to_grid: Optional[np.ndarray] = None) -> None:
     """Outlines of the box regions in the slice ``sl`` (white with a dark edge, readable on
     bright and dark maps alike), with their names when ``names``.
 
@@ -195,10 +196,27 @@ def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None)
     axes; a box outside the limits gets no name. (Draw the map first: its limits are used.)
     """
     from matplotlib import patheffects
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Polygon, Rectangle
 
     halo = [patheffects.withStroke(linewidth=2.6, foreground="black")]
     x_lim, y_lim = sorted(ax.get_xlim()), sorted(ax.get_ylim())
+    if to_grid is not None:  # a map over z = T x (full Σ): the regions' images T·B, 2-D only
+        T = np.asarray(to_grid, dtype=float)
+        if T.shape != (2, 2):
+            return
+        for name, lo, hi in _region_boxes(regions, None):
+            corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]],
+                                [lo[0], hi[1]]]) @ T.T
+            ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="white",
+                                 linewidth=1.2, path_effects=halo))
+            top = corners[np.argmax(corners[:, 1])]
+            if names and x_lim[0] <= top[0] <= x_lim[1] and y_lim[0] <= top[1] <= y_lim[1]:
+                ax.annotate(str(name), xy=tuple(top), xytext=(0, LABEL_PAD),
+                            textcoords="offset points", ha="center", va="bottom", fontsize=8,
+                            color="black", clip_on=True, annotation_clip=False,
+                            bbox=dict(boxstyle="round,pad=0.2", facecolor="white",
+                                      edgecolor="none", alpha=0.85))
+        return
     for name, lo, hi in _region_boxes(regions, sl):
         ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
                                edgecolor="white", linewidth=1.2, path_effects=halo))
@@ -212,6 +230,16 @@ def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None)
                     color="black", clip_on=True, annotation_clip=False,
                     bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="none",
                               alpha=0.85))
+
+
+def _coordinate(to_grid) -> str:
+    """The letter of the drawn coordinates: z over a whitened grid, else x."""
+    return "x" if to_grid is None else "z"
+
+
+def _whitened_note(to_grid) -> str:
+    """The title line of a map over whitened coordinates (empty otherwise)."""
+    return "" if to_grid is None else "\n(over z = T x, T = L⁻¹ of the full Σ)"
 
 
 def _figure(size):
@@ -233,7 +261,7 @@ def _title(text: str, width: int = 64) -> str:
 def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions: Mapping,
              title: str, label: str = "satisfaction lower bound", vmax: Optional[float] = 1.0,
              cmap: str = "viridis", slice_spec=None,
-             categories: Optional[Sequence[str]] = None):
+             categories: Optional[Sequence[str]] = None, to_grid: Optional[np.ndarray] = None):
     """Save a PNG of a map over the grid with a colour bar and the region outlines; returns
     the matplotlib Figure.
 
@@ -246,6 +274,9 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
     categories: a map of classes (values 0, 1, …, e.g. ``use_imdp`` with ("SSR", "IMDP")):
     one discrete colour per class (:data:`CATEGORY_COLOURS`), the colour bar labelled with the
     class names; ``vmax`` and ``cmap`` are then unused.
+    to_grid: [n, n] T where the grid is over z = T x (a full Σ, DESIGN §2): the axes are
+    labelled z, the title says so, and the regions are drawn as their images T·B (2-D states;
+    none for more axes).
     """
     from matplotlib.colors import BoundaryNorm, ListedColormap
 
@@ -272,10 +303,10 @@ def plot_map(path: Path, axes: Sequence[np.ndarray], values: np.ndarray, regions
         if categories is not None:
             bar.set_ticklabels(list(categories))
             bar.minorticks_off()
-        _draw_regions(ax, regions, names=True, sl=sl)
-        ax.set_xlabel(f"x{i + 1}")
-        ax.set_ylabel(f"x{j + 1}")
-        title += sl.suffix()
+        _draw_regions(ax, regions, names=True, sl=sl, to_grid=to_grid)
+        ax.set_xlabel(f"{_coordinate(to_grid)}{i + 1}")
+        ax.set_ylabel(f"{_coordinate(to_grid)}{j + 1}")
+        title += sl.suffix() + _whitened_note(to_grid)
     else:
         ax.plot(axes[0], v, drawstyle="steps-mid" if categories is not None else "default")
         ax.set_ylim(lo, hi)
@@ -326,12 +357,13 @@ def theta_text(theta: Sequence[float]) -> str:
 
 def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mapping, traj,
                       slice_spec=None, theta: Optional[Sequence[float]] = None,
-                      horizon: Optional[int] = None):
+                      horizon: Optional[int] = None, to_grid: Optional[np.ndarray] = None):
     """Closed-loop trajectories over the satisfaction map (d ≥ 2; for d > 2 over the slice
     ``slice_spec``, trajectories projected onto its axes); returns the Figure (None for d = 1).
 
     theta: the parameter θ of the plant that the loops ran (named in the title; None: not
-    named); horizon: their horizon H (default: the steps in ``traj``).
+    named); horizon: their horizon H (default: the steps in ``traj``); to_grid: as
+    :func:`plot_map` (the trajectories are then given in z).
     """
     if len(axes) < 2:
         return None
@@ -350,13 +382,13 @@ def plot_trajectories(path: Path, axes, satisfaction: np.ndarray, regions: Mappi
         ax.plot(x[: end + 1, t, i], x[: end + 1, t, j], "-", lw=0.8,
                 color="white" if traj.accepted_at[t] >= 0 else "red")
         ax.plot(x[0, t, i], x[0, t, j], "o", ms=3, color="white")
-    _draw_regions(ax, regions, names=False, sl=sl)
+    _draw_regions(ax, regions, names=False, sl=sl, to_grid=to_grid)
     at = f"{theta_text(theta)}, " if theta is not None else ""
     title = f"closed loop at {at}H = {horizon}\n(white: accepted, red: not within H)"
-    ax.set_title(title + (f"\nmap{sl.suffix()}, trajectories projected" if len(axes) > 2 else ""),
-                 fontsize=10)
-    ax.set_xlabel(f"x{i + 1}")
-    ax.set_ylabel(f"x{j + 1}")
+    ax.set_title(title + (f"\nmap{sl.suffix()}, trajectories projected" if len(axes) > 2 else "")
+                 + _whitened_note(to_grid), fontsize=10)
+    ax.set_xlabel(f"{_coordinate(to_grid)}{i + 1}")
+    ax.set_ylabel(f"{_coordinate(to_grid)}{j + 1}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     return fig

@@ -165,7 +165,8 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         (lower bounds rounded down, upper bounds up).
     """
     if not system.noise.is_diagonal:
-        raise InputError("system.noise_cov", "the IMDP abstraction needs a diagonal covariance")
+        raise InputError("system.noise_cov", "the IMDP bounds need a diagonal covariance "
+                         "(synthesize_imdp builds those of a full Σ in z = L⁻¹x)")
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")

@@ -7,6 +7,12 @@ Labels are exact on cells (:mod:`ssr_torch.spec.cells`: a cell has p only if all
 p's region, lacks p only if it misses the region, otherwise both letters are possible): on open
 cells for successors, on the cells as ``Grid.locate`` assigns points for the initial state (an
 x0 on a region's edge). δ = 0.
+
+A full noise covariance Σ = L Lᵀ (linear models) is handled as on the SSR route (DESIGN §2,
+:func:`ssr_torch.coordinates.grid_coordinates`): the interval MDP is built for z = L⁻¹x, whose
+noise N(0, I) has independent axes (the per-axis bounds of DESIGN §10 need that), on the
+bounding box of L⁻¹X with the grid's cells, and its labels read y = (CL) z; the controller maps
+the plant's x to z itself.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from typing import Dict, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
+from ..coordinates import grid_coordinates
 from ..errors import InputError
 from ..grid import Grid, input_levels
 from ..memory import stage
@@ -61,7 +68,8 @@ class ImdpSynthesis:
     """The IMDP certificate: abstraction, DFA product and solution.
 
     Attributes:
-        system, grid: the plant and the grid.
+        system, grid: the model and the grid the interval MDP is built on (for a full Σ, in
+            z = T x: :attr:`to_grid`).
         inputs: [U, m] the finite inputs.
         kernel: the :class:`IntervalKernel`.
         dfa: the specification automaton; successors: [Q, Q, N] its τ̄ from the exact labels
@@ -81,6 +89,9 @@ class ImdpSynthesis:
         backup: the backup used (``sort`` exact O-maximisation, ``dual`` or ``product``).
         levels: the levels of the ``dual`` backup, or those the ``product`` iteration ended
             with (``solution.levels``).
+        to_grid: [n, n] T with z = T x (T = L⁻¹) where Σ is full, else None.
+        plant: the system in its own coordinates x (``system`` itself where ``to_grid`` is
+            None).
     """
 
     system: object
@@ -97,6 +108,8 @@ class ImdpSynthesis:
     peaks: Dict[str, int] = field(default_factory=dict)
     plan: Optional[BackupPlan] = None
     estimate_bytes: Optional[int] = None
+    to_grid: Optional[np.ndarray] = None
+    plant: object = None
 
     @property
     def satisfaction_map(self) -> np.ndarray:
@@ -122,7 +135,8 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     ``backup="auto"`` picks the cheaper backup by :func:`plan_backup`).
 
     Args:
-        system: the plant (diagonal Σ; a nonlinear f must run on intervals).
+        system: the plant (a nonlinear f must run on intervals; a full Σ needs a linear
+            model: its interval MDP is built in z = L⁻¹x).
         grid: the state grid.
         formula: the scLTL specification.
         regions: name → region.
@@ -145,6 +159,14 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
         plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
                            memory_budget=memory_budget, acyclic=acyclic,
                            block_states=largest or None)
+        if backup == "auto" and ab.to_grid is not None and plan.backup == "product" \
+                and plan.seconds_axis <= plan.seconds_product:
+            # in z = L⁻¹x the inputs and Θ enter every axis, and the K = 2 product iteration
+            # creeps (linear case study, Σ = [[0.5, 0.3], [0.3, 0.5]], 100²: 1950 sweeps,
+            # 175 s, against 171 exact per-axis sweeps, 16 s, and a higher bound)
+            plan = plan_backup(ab.kernel, dfa.n_active, backup="axis", levels=levels,
+                               memory_budget=memory_budget, acyclic=acyclic,
+                               block_states=largest or None)
     chosen = plan.backup
     with stage("value_iteration", seconds, peaks, log,
                f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "
@@ -190,6 +212,9 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
     dfa = spec_dfa(formula, regions)
     U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
         else np.asarray(inputs, dtype=np.float64)
+    plant = system
+    check_noise(system)
+    system, grid, to_grid = grid_coordinates(system, grid)  # a full Σ: z = L⁻¹x (DESIGN §2)
     with stage("spec_labels", seconds, peaks, log,
                f"interval MDP: exact cell letters of {grid.n_cells} cells"):
         succ = imdp_successors(system, grid, regions, dfa)
@@ -202,4 +227,17 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                              device=device, lump=lump, mean_quantum=mean_quantum)
     kernel.axis_orders = int(axis_orders)
     return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, backup, seconds,
-                         levels=int(levels), initial_successors=first, peaks=peaks)
+                         levels=int(levels), initial_successors=first, peaks=peaks,
+                         to_grid=to_grid, plant=plant)
+
+
+def check_noise(system) -> None:
+    """Refuse a noise the interval MDP cannot bound: w = G v with a gain G whose covariance
+    G Gᵀ is singular (its whitening L⁻¹ does not exist), with the field to change."""
+    from ..systems import GaussianNoise
+
+    if not isinstance(system.noise, GaussianNoise):
+        raise InputError("system.noise_gain", "the interval MDP needs a noise covariance Σ "
+                         "that is positive definite (it bounds each axis of z = L⁻¹x, "
+                         "Σ = L Lᵀ); a noise through a gain is taken by the SSR route "
+                         "(certificate=ssr, and abstraction.reduce_to for a singular G Gᵀ)")

@@ -468,6 +468,36 @@ def test_region_names_sit_inside_their_boxes_and_the_axes(tmp_path):
     assert set(texts) == {"goal", "wide"}  # a box outside the axes gets no name
 
 
+def test_maps_over_whitened_coordinates_say_so_and_draw_the_regions_images(tmp_path):
+    """A map over z = T x (a full Σ): axes z1, z2, a title line naming T, each box region
+    drawn as its image T·B (a parallelogram, not the box itself); with 3 state axes no region
+    is drawn (a slice of T·B is not a box of the slice's axes). Without T, boxes and x."""
+    from matplotlib.patches import Polygon, Rectangle
+
+    from ssr_torch.app import tracking
+    from ssr_torch.spec import make_regions
+
+    T = np.linalg.inv(np.linalg.cholesky(np.array([[0.5, 0.3], [0.3, 0.5]])))
+    ax = [np.linspace(-14, 14, 20), np.linspace(-28, 28, 20)]
+    regions = make_regions({"p1": {"lo": [4.0, -4.0], "hi": [10.0, 0.0]}}, 2)
+    fig = tracking.plot_map(tmp_path / "z.png", ax, np.zeros((20, 20)), regions, "S",
+                            to_grid=T)
+    a = fig.axes[0]
+    assert (a.get_xlabel(), a.get_ylabel()) == ("z1", "z2") and "z = T x" in a.get_title()
+    polys = [p for p in a.patches if isinstance(p, Polygon)]
+    assert len(polys) == 1 and not [p for p in a.patches if isinstance(p, Rectangle)]
+    want = np.array([[4.0, -4.0], [10.0, -4.0], [10.0, 0.0], [4.0, 0.0]]) @ T.T
+    assert np.allclose(polys[0].get_xy()[:4], want)
+    plain_fig = tracking.plot_map(tmp_path / "x.png", ax, np.zeros((20, 20)), regions, "S")
+    b = plain_fig.axes[0]
+    assert b.get_xlabel() == "x1" and [p for p in b.patches if isinstance(p, Rectangle)]
+    ax3 = ax + [np.linspace(-1, 1, 3)]
+    regions3 = make_regions({"p1": {"lo": [4.0, -4.0, -1.0], "hi": [10.0, 0.0, 1.0]}}, 3)
+    fig3 = tracking.plot_map(tmp_path / "z3.png", ax3, np.zeros((20, 20, 3)), regions3, "S",
+                             to_grid=np.eye(3))
+    assert not fig3.axes[0].patches and fig3.axes[0].get_xlabel() == "z1"
+
+
 def _fake_job(root: Path, num: int, radius: float, cells, x0, value: float) -> None:
     """A finished multirun job directory: .hydra files and a result.json."""
     job = root / str(num)

@@ -1,0 +1,123 @@
+"""The interval MDP with a full noise covariance (DESIGN §2, §10): built in z = L⁻¹x, where the
+noise N(0, I) has independent axes, on the bounding box of L⁻¹X, its labels on y = (CL) z, and
+a controller that reads the plant's x.
+
+The checks: on a diagonal Σ ≠ I, the whitened route (forced) reproduces the direct one cell by
+cell, an independent computation of the same certificate (labels read through the wrong map
+differ); with a full Σ the closed loop of the plant in x keeps the bound (Monte Carlo, the
+Clopper–Pearson upper bound at level α), a plant with a stronger noise refutes it, and best-of
+runs both halves on the same whitened grid; what cannot be whitened is refused by name."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from cases import LINEAR_REGIONS, linear_system
+from ssr_torch import (IMDP, SSR, Best, Grid, InputError, NoiseGain, Problem, SolverOptions,
+                       SsrOptions, make_regions, synthesize)
+from ssr_torch.coordinates import whiten, whitened_grid
+from ssr_torch.imdp import synthesize_imdp
+from ssr_torch.refinement import monte_carlo_check
+from ssr_torch.systems import GaussianNoise, box_vertices
+
+FULL = [[0.5, 0.3], [0.3, 0.5]]
+GRID = Grid([-10.0, -10.0], [10.0, 10.0], (20, 20))
+REGIONS = make_regions(LINEAR_REGIONS, 2)
+SOLVER = SolverOptions(tol=1e-6, max_iter=3000, progress=False)
+
+
+def _imdp(system, grid, **kw):
+    return synthesize_imdp(system, grid, "!p2 U p1", REGIONS, progress=False, tol=1e-7,
+                           max_iter=5000, extrapolate=False, backup="axis", **kw)
+
+
+def test_whitened_route_reproduces_the_direct_one_on_a_diagonal_sigma():
+    """Σ = diag(0.5, 2): the interval MDP of z = L⁻¹x on the scaled grid (its labels through
+    y = (CL) z) gives the direct interval MDP's bounds cell by cell; reading z's labels as if
+    z were x (C = I) does not."""
+    system = linear_system(cov=[0.5, 2.0])
+    grid = Grid([-10.0, -10.0], [10.0, 10.0], (12, 12))
+    direct = _imdp(system, grid)
+    assert direct.to_grid is None  # a diagonal Σ is handled natively
+    z_system, T = whiten(system)
+    z_grid = whitened_grid(grid, T)
+    assert np.allclose(z_grid.lo, [-10 / np.sqrt(0.5), -10 / np.sqrt(2.0)])
+    whitened = _imdp(z_system, z_grid)
+    a, b = direct.satisfaction_map, whitened.satisfaction_map
+    assert a.max() > 0.9 and a.min() < 0.1  # a map with something to compare
+    assert np.abs(a - b).max() < 1e-6, np.abs(a - b).max()
+    wrong = _imdp(dataclasses.replace(z_system, C=np.eye(2)), z_grid)
+    assert np.abs(a - wrong.satisfaction_map).max() > 0.1
+
+
+@pytest.fixture(scope="module")
+def full_sigma():
+    system = linear_system(cov=FULL)
+    problem = Problem(system, GRID, "!p2 U p1", REGIONS)
+    return problem, synthesize(problem, IMDP(solver=SOLVER))[0]
+
+
+def test_a_full_sigma_is_whitened(full_sigma):
+    """The certificate's grid is the bounding box of L⁻¹X with the same cells, its plant the
+    system in x, and result.json says which coordinates the maps are over."""
+    problem, cert = full_sigma
+    L = np.linalg.cholesky(np.asarray(FULL))
+    T = np.linalg.inv(L)
+    assert np.allclose(cert.to_grid, T)
+    corners = box_vertices(GRID.lo, GRID.hi) @ T.T
+    assert np.allclose(cert.grid.lo, corners.min(0)) and np.allclose(cert.grid.hi, corners.max(0))
+    assert cert.grid.cells == GRID.cells
+    assert np.allclose(cert.plant.noise.cov, FULL) and np.allclose(cert.plant.B, problem.system.B)
+    assert cert.synthesis.system.noise.is_diagonal  # the interval MDP's own model: Σ = I
+    summary = cert.summary()
+    assert np.allclose(summary["grid_coordinates"]["z = T x, T"], T)
+    assert summary["satisfaction_max"] > 0.99
+
+
+def test_the_closed_loop_of_the_plant_keeps_the_bound(full_sigma):
+    """The controller reads the plant's x (z = T x itself); over Θ's vertices and its centre no
+    check refutes the H-step bound, while a bound of 1 is refuted (the check's power here;
+    the coordinates themselves are checked against the direct route above)."""
+    problem, cert = full_sigma
+    ctrl = cert.controller()
+    assert np.allclose(ctrl.to_grid, cert.to_grid)
+    H = 20
+    bound = cert.horizon_bound(ctrl, H)
+    thetas = np.vstack([box_vertices(problem.system.theta_set.lo, problem.system.theta_set.hi),
+                        np.zeros((1, 2))])
+    rep = monte_carlo_check(cert.plant, ctrl, bound, thetas, horizon=H, cells=12,
+                            trajectories=400, seed=3)
+    assert rep["checks"] > 0 and rep["violations"] == 0, rep
+    high = np.where(bound > 0, 1.0, 0.0)
+    bad = monte_carlo_check(cert.plant, ctrl, high, thetas, horizon=H, cells=12,
+                            trajectories=400, seed=3)
+    assert bad["violations"] > 0, bad
+
+
+def test_best_of_runs_both_halves_on_the_whitened_grid(full_sigma):
+    problem, cert = full_sigma
+    out = synthesize(problem, Best(SSR(SsrOptions(eps2=2.0), SOLVER), IMDP(solver=SOLVER)))[0]
+    assert np.allclose(out.first.to_grid, cert.to_grid)
+    assert np.allclose(out.second.to_grid, cert.to_grid)
+    assert out.satisfaction.shape == GRID.cells
+    assert np.array_equal(out.satisfaction,
+                          np.maximum(out.first.satisfaction, out.second.satisfaction))
+    assert np.allclose(out.second.satisfaction, cert.satisfaction)
+
+
+def test_what_cannot_be_whitened_is_refused_by_name():
+    """A noise through a gain (its covariance may be singular) and a full Σ of a nonlinear
+    model: one-line errors naming the field, from the check and from the route alike."""
+    from cases import vanderpol_system
+
+    gain = dataclasses.replace(linear_system(), noise=NoiseGain(np.array([[1.0], [0.5]])))
+    vdp = dataclasses.replace(vanderpol_system(), noise=GaussianNoise(np.asarray(FULL)))
+    for system, field in ((gain, "system.noise_gain"), (vdp, "system.noise_cov")):
+        with pytest.raises(InputError) as early:
+            IMDP().check(Problem(system, GRID, "!p2 U p1", REGIONS))
+        with pytest.raises(InputError) as late:
+            synthesize_imdp(system, GRID, "!p2 U p1", REGIONS, max_iter=1, progress=False)
+        assert early.value.field == late.value.field == field
+        assert str(early.value) == str(late.value) and "\n" not in str(early.value)
