@@ -21,7 +21,8 @@ from .methods import IMDP, SSR, Best, Synthesis, synthesize
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
 from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
 from .synthesis import ValueIterationResult, robust_value_iteration
-from .systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+from .systems import (GaussianNoise, LinearParametricSystem, NonlinearParametricSystem,
+                      ParameterSet, UniformNoise)
 
 # the app layer (ssr_torch.app) imports hydra: loaded on first use, so ``import ssr_torch``
 # stays light; the library never imports it
@@ -45,7 +46,7 @@ def __dir__():
 __all__ = [
     "__version__",
     "SsrError", "InputError", "InfeasibleError", "EXIT_INPUT", "EXIT_REFUTED", "EXIT_INTERRUPTED",
-    "GaussianNoise", "ParameterSet", "LinearParametricSystem", "NonlinearParametricSystem",
+    "GaussianNoise", "UniformNoise", "ParameterSet", "LinearParametricSystem", "NonlinearParametricSystem",
     "register_model",
     "Grid", "input_levels",
     "Kernel", "make_kernel",

@@ -31,6 +31,7 @@ from .imdp.synthesis import check_noise
 from .options import SsrOptions, ImdpOptions, SolverOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
+from .systems import require_gaussian
 
 __all__ = ["Synthesis", "SSR", "IMDP", "Best", "synthesize"]
 
@@ -85,7 +86,11 @@ class SSR:
     method: ClassVar[str] = "ssr"
 
     def check(self, problem) -> None:
-        """Nothing to refuse before the build (the build checks ε2, the relation, memory)."""
+        """Refuse a noise the relations cannot take (uniform, DESIGN §10's family) before
+        anything is built; the build checks ε2, the relation and memory."""
+        if isinstance(problem, Problem):
+            require_gaussian(problem.system.noise, "the SSR route (the paper's relations, "
+                             "Thms 1–4)")
 
     def abstraction(self, problem: Problem):
         """Stages 1 and 2, the DFA and the ε-labels (everything but the iteration)."""
@@ -269,9 +274,10 @@ class Best:
     method: ClassVar[str] = "best"
 
     def check(self, problem) -> None:
-        """What :meth:`IMDP.check` refuses (``problem``: a :class:`Problem` or its grid),
-        before the SSR half runs: a problem the interval MDP cannot take fails before the
-        (possibly long) SSR solve, not after it."""
+        """What :meth:`SSR.check` and :meth:`IMDP.check` refuse (``problem``: a
+        :class:`Problem` or its grid), before the SSR half runs: a problem the interval MDP
+        cannot take fails before the (possibly long) SSR solve, not after it."""
+        self.ssr.check(problem)
         self.imdp.check(problem)
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:

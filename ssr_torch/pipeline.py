@@ -28,7 +28,8 @@ from .similarity import (BOUND_CHUNK, Stage2, cell_bounds, compose, delta1_linea
                          relation_metric, stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, letter_masks, spec_dfa, successor_masks
 from .synthesis import CELL_CHUNK, ValueIterationResult, robust_value_iteration
-from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+from .systems import (LinearParametricSystem, NonlinearParametricSystem, ParameterSet,
+                      require_gaussian)
 
 log = logging.getLogger("ssr_torch")
 
@@ -147,6 +148,7 @@ def build_abstraction(
         InputError: naming the field of any input that cannot be used.
     """
     seconds: Dict[str, float] = {}
+    require_gaussian(system.noise, "the SSR route (the paper's relations, Thms 1–4)")
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")

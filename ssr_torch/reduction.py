@@ -75,6 +75,11 @@ class NoiseGain:
     def cov(self) -> np.ndarray:
         return self.chol @ self.chol.T
 
+    def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """``count`` draws of w = G v, [count, n] float64 (a simulation's)."""
+        G = torch.as_tensor(self.chol, dtype=torch.float64)
+        return torch.randn(count, G.shape[1], generator=generator, dtype=torch.float64) @ G.T
+
 
 @dataclass(frozen=True)
 class FullOrderPlant(LinearDynamics):

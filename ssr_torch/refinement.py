@@ -185,8 +185,9 @@ class Controller:
             policy=result.solution.policy[0].cpu(), dfa_delta=dfa.delta_tensor().cpu(),
             accepting=torch.tensor(dfa.accepting), initial=dfa.initial, aps=tuple(dfa.aps),
             regions=dict(regions), formula=formula, rho=0.0, r=0.0, r_s=0.0, snap=None,
-            chol=system.noise.chol, C=system.C, system_spec=system_spec(system),
-            nominal=system.nominal_mean, to_grid=getattr(result, "to_grid", None))
+            chol=getattr(system.noise, "chol", np.eye(system.state_dim)), C=system.C,
+            system_spec=system_spec(system), nominal=system.nominal_mean,
+            to_grid=getattr(result, "to_grid", None))
 
     def save_run(self, folder: Path) -> None:
         """Write the run directory's ``controller.npz`` into ``folder``."""
@@ -406,7 +407,6 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
     x = torch.as_tensor(x0, dtype=torch.float64)
     T, n = x.shape
     th = torch.as_tensor(theta, dtype=torch.float64).expand(T, -1)
-    L = torch.as_tensor(system.noise.chol, dtype=torch.float64)  # [n, q]: q = n but for a gain
     controller.reset(x)
     xs, us, qs = [x], [], [controller.q.clone()]
     accepted_at = torch.where(controller.done, 0, -1)
@@ -414,8 +414,7 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
         if k and stop is not None and stop["set"]:
             break
         u = controller.step(x)
-        x = system.mean(x, u, th) + torch.randn(T, L.shape[1], generator=gen,
-                                                dtype=torch.float64) @ L.T
+        x = system.mean(x, u, th) + system.noise.sample(T, gen)
         controller.observe(x)
         xs.append(x)
         us.append(u)

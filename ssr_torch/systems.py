@@ -3,7 +3,8 @@
 The paper (Sec. IV-A, eq. (lti_uncertain)) writes the linear model as x⁺ = Ax + Bu + w + θ;
 this module allows a general input matrix E for θ (x⁺ = Ax + Bu + Eθ + w, E = I by default).
 Noise is w ~ N(0, Σ) with Σ = L Lᵀ; every δ is computed in the whitened norm ‖v‖_Σ = ‖L⁻¹v‖₂
-(DESIGN §2).
+(DESIGN §2). :class:`UniformNoise` (independent axes, w_d ~ U[−r_d, r_d]) is the bounded
+family: the interval MDP bounds it (DESIGN §10); the SSR relations need Gaussian noise.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from .errors import InputError
 __all__ = [
     "sample_thetas",
     "GaussianNoise",
+    "UniformNoise",
     "ParameterSet",
     "LinearParametricSystem",
     "NonlinearParametricSystem",
@@ -110,6 +112,68 @@ class GaussianNoise:
     def norm(self, v: np.ndarray) -> np.ndarray:
         """Whitened norm ‖L⁻¹v‖₂ over the last axis, [...]."""
         return np.linalg.norm(self.whiten(v), axis=-1)
+
+    def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """``count`` draws of w, [count, n] float64 (a simulation's; never a bound's)."""
+        L = torch.as_tensor(self.chol, dtype=torch.float64)
+        return torch.randn(count, L.shape[1], generator=generator, dtype=torch.float64) @ L.T
+
+
+@dataclass(frozen=True)
+class UniformNoise:
+    """Additive noise with independent axes, w_d ~ U[−r_d, r_d] (a bounded disturbance).
+
+    The interval MDP bounds each axis' mass exactly like a Gaussian one (the mass of a cell is
+    unimodal in the mean, DESIGN §10), with windows that hold the whole support; the SSR
+    relations (Thms 1–4) are for Gaussian noise and refuse it.
+
+    Attributes:
+        radius: r [n], every entry positive.
+    """
+
+    radius: np.ndarray
+
+    def __post_init__(self) -> None:
+        r = as_vector(self.radius, "system.noise_radius")
+        if not np.all(r > 0):
+            raise InputError("system.noise_radius", f"every radius must be positive, got "
+                             f"{r.tolist()}")
+        object.__setattr__(self, "radius", r)
+
+    @property
+    def dim(self) -> int:
+        return self.radius.shape[0]
+
+    @property
+    def is_diagonal(self) -> bool:
+        return True  # independent axes
+
+    @property
+    def cov(self) -> np.ndarray:
+        """The covariance diag(r²/3) (a moment, for reports; no bound uses it)."""
+        return np.diag(self.radius ** 2 / 3.0)
+
+    def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """``count`` draws of w, [count, n] float64 (a simulation's; never a bound's)."""
+        r = torch.as_tensor(self.radius, dtype=torch.float64)
+        u = torch.rand(count, self.dim, generator=generator, dtype=torch.float64)
+        return (2.0 * u - 1.0) * r
+
+
+def noise_field(noise) -> str:
+    """The config field a noise comes from (for errors): noise_radius, noise_gain, noise_cov."""
+    if isinstance(noise, UniformNoise):
+        return "system.noise_radius"
+    return "system.noise_cov" if isinstance(noise, GaussianNoise) else "system.noise_gain"
+
+
+def require_gaussian(noise, what: str) -> None:
+    """Refuse a noise that is not Gaussian where ``what`` (a method) needs one, naming the
+    field and the route that takes it."""
+    if isinstance(noise, UniformNoise):
+        raise InputError("system.noise_radius", f"{what} needs Gaussian noise "
+                         "(system.noise_cov); a uniform noise is taken by the interval MDP "
+                         "(certificate=imdp)")
 
 
 @dataclass(frozen=True)
@@ -371,8 +435,8 @@ class LinearParametricSystem(LinearDynamics):
         E = np.eye(n) if self.E is None else as_matrix(self.E, "system.E", (n, None))
         C = np.eye(n) if self.C is None else as_matrix(self.C, "system.C", (None, n))
         if self.noise.dim != n:
-            raise InputError("system.noise_cov", f"must be {n}x{n} to match system.A, got "
-                             f"{self.noise.dim}x{self.noise.dim}")
+            raise InputError(noise_field(self.noise), f"must be {n}-dimensional to match "
+                             f"system.A, got {self.noise.dim}")
         if self.theta_set.dim != E.shape[1]:
             raise InputError("system.theta_lo", f"Θ has dimension {self.theta_set.dim}, but system.E "
                              f"takes {E.shape[1]} parameters")
@@ -429,8 +493,8 @@ class NonlinearParametricSystem:
     def __post_init__(self) -> None:
         n, m = int(self.state_dim), int(self.input_dim)
         if self.noise.dim != n:
-            raise InputError("system.noise_cov", f"must be {n}x{n} for a {n}-state model, got "
-                             f"{self.noise.dim}x{self.noise.dim}")
+            raise InputError(noise_field(self.noise), f"must be {n}-dimensional for a "
+                             f"{n}-state model, got {self.noise.dim}")
         C = np.eye(n) if self.C is None else as_matrix(self.C, "system.C", (None, n))
         theta0 = as_vector(self.theta0, "system.theta0", self.theta_set.dim)
         if not self.theta_set.contains(theta0):

@@ -19,7 +19,8 @@ from ..models import get_model
 from ..options import SsrOptions, ImdpOptions, SolverOptions
 from ..problem import Problem
 from ..spec import make_regions
-from ..systems import GaussianNoise, LinearParametricSystem, NonlinearParametricSystem, ParameterSet
+from ..systems import (GaussianNoise, LinearParametricSystem, NonlinearParametricSystem,
+                       ParameterSet, UniformNoise)
 
 __all__ = ["system_from_config", "uncertainty_from_config", "problem_from_config",
            "reduction_from_config",
@@ -90,7 +91,20 @@ def system_from_config(cfg):
             raise InputError("system.noise_gain", "a noise gain (whose covariance may be "
                              "singular) is for abstraction.reduce_to; otherwise give "
                              "system.noise_cov")
-    required = ["theta0", "input_lo", "input_hi"] + ([] if s.noise_gain is not None
+    uniform = s.noise_radius is not None
+    if uniform:
+        for key, why in (("noise_cov", "a uniform noise replaces the Gaussian one: also give "
+                                       "system.noise_cov=null"),
+                         ("noise_gain", "a uniform noise has no gain")):
+            if s[key] is not None:
+                raise InputError(f"system.{key}", why)
+        if reduce:
+            raise InputError("system.noise_radius", "reduced-order relations (DESIGN §13) "
+                             "need Gaussian noise (system.noise_cov)")
+        if s.theta_data is not None:
+            raise InputError("system.noise_radius", "Θ learned from data (system.theta_data) "
+                             "needs Gaussian noise (system.noise_cov)")
+    required = ["theta0", "input_lo", "input_hi"] + ([] if s.noise_gain is not None or uniform
                                                      else ["noise_cov"])
     required = (["A", "B"] if s.kind == "linear" else ["model"]) + required
     for key in required:
@@ -120,7 +134,7 @@ def system_from_config(cfg):
                               noise=noise, theta_set=theta, theta0=plain(s.theta0),
                               input_lo=plain(s.input_lo), input_hi=plain(s.input_hi),
                               name=s.name)
-    noise = GaussianNoise(plain(s.noise_cov))
+    noise = UniformNoise(plain(s.noise_radius)) if uniform else GaussianNoise(plain(s.noise_cov))
     if s.kind == "linear":
         return LinearParametricSystem(
             A=plain(s.A), B=plain(s.B), E=plain(s.E), C=plain(s.C), noise=noise,

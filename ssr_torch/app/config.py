@@ -62,6 +62,9 @@ class SystemConfig:
         noise_gain: w = G v with this G [n, q] and v ~ N(0, noise_cov) (N(0, I) when
             noise_cov is null; noise_cov is then q × q): a covariance of w that may be
             singular (only with abstraction.reduce_to, DESIGN §13).
+        noise_radius: a uniform noise instead, w_d ~ U[−r_d, r_d] with independent axes [n]
+            (every r_d > 0; noise_cov must then be null): the interval MDP takes it
+            (certificate=imdp); the SSR relations need Gaussian noise.
         theta_lo, theta_hi: Θ as the box [theta_lo, theta_hi] ([p] each).
         theta_vertices: Θ as the convex hull of these points [V, p] (before the box).
         theta_H, theta_b: Θ = {θ : theta_H θ ≤ theta_b} (before the box).
@@ -90,6 +93,7 @@ class SystemConfig:
     C: Any = None
     noise_cov: Any = None
     noise_gain: Any = None
+    noise_radius: Any = None
     theta_lo: Any = None
     theta_hi: Any = None
     theta_vertices: Any = None

@@ -41,6 +41,7 @@ from ..kernels import Kernel, make_kernel, options_of
 from ..options import SsrOptions, SolverOptions, parse_bytes
 from ..pipeline import nominal_means
 from ..spec import MAY, DFA, Box, ap_status, letter_masks, spec_dfa, successor_masks
+from ..systems import require_gaussian
 from ..storm import (ExportSize, estimate_export_size, kernel_row_counts, kernel_triplets,
                     product_model, write_drn, write_prism_files)
 
@@ -105,6 +106,7 @@ def nominal_model(cfg) -> NominalModel:
         system = reduction.reduced
     else:
         system = uncertainty_from_config(cfg)[0]
+    require_gaussian(system.noise, "the SSR grid model")
     user_grid = grid = grid_from_config(cfg)
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "

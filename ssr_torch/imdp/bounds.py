@@ -5,7 +5,8 @@ For every cell n, input u and successor cell j the abstraction holds sound bound
 
     P̲(j | n, u) ≤ P(x⁺ ∈ cell j | x, u, θ) ≤ P̄(j | n, u)    for all x ∈ cell n, θ ∈ Θ,
 
-with x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), Σ diagonal. The mean f(x, u; θ) ranges over a box
+with x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), Σ diagonal (or w uniform on a box, independent axes:
+U[−r_d, r_d], with F_d its CDF in place of Φ). The mean f(x, u; θ) ranges over a box
 [m̲, m̄] (:func:`mean_boxes`: interval arithmetic of :mod:`ssr_torch.intervals` over cell ×
 bounding box of Θ; exact for affine f), optionally widened outward to a lattice
 (:func:`mean_lattice`), and P = ∏_d p_d(m_d) with
@@ -39,6 +40,7 @@ from ..kernels import interval_mass
 from ..kernels.exact import window_halfwidth
 from ..memory import progress_range
 from ..options import mean_quantum as mean_quantum_of
+from ..systems import UniformNoise
 from ..synthesis import round_up
 from .backups import allowed_bytes
 from .kernel import IntervalKernel
@@ -86,15 +88,24 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     return lo.reshape(U, N, n), hi.reshape(U, N, n)
 
 
-def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
-                 sigma: float, slack: torch.Tensor):
-    """min and max over m ∈ [lo, hi] of Φ((b − m)/σ) − Φ((a − m)/σ), widened by ``slack``.
+def uniform_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """F(hi) − F(lo) elementwise for the CDF F(t) = clamp((t + 1)/2, 0, 1) of U[−1, 1]."""
+    return ((hi + 1.0) / 2.0).clamp(0.0, 1.0) - ((lo + 1.0) / 2.0).clamp(0.0, 1.0)
 
-    Unimodal in m with its peak at (a + b)/2: the minimum is at an end, the maximum at the
-    centre clamped to [lo, hi] (a, b [R, W] or [R]; lo, hi broadcastable).
+
+def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                 sigma: float, slack: torch.Tensor, uniform: bool = False):
+    """min and max over m ∈ [lo, hi] of Φ((b − m)/σ) − Φ((a − m)/σ) (``uniform``: of the mass
+    of [a, b] under U[m − σ, m + σ], σ the radius), widened by ``slack``.
+
+    Unimodal in m with its peak at (a + b)/2 (for the uniform noise a trapezoid, symmetric
+    about it): the minimum is at an end, the maximum at the centre clamped to [lo, hi]
+    (a, b [R, W] or [R]; lo, hi broadcastable).
     """
+    mass = uniform_mass if uniform else interval_mass
+
     def p(m):
-        return interval_mass((a - m) / sigma, (b - m) / sigma)
+        return mass((a - m) / sigma, (b - m) / sigma)
 
     p_lo, p_hi = p(lo), p(hi)
     p_c = p(torch.minimum(torch.maximum((a + b) / 2.0, lo), hi))
@@ -140,11 +151,13 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     """The IMDP abstraction of ``system`` on ``grid`` with inputs [U, m] (DESIGN §10).
 
     Args:
-        system: a linear or nonlinear parametric system with diagonal Σ.
+        system: a linear or nonlinear parametric system with diagonal Σ or a
+            :class:`~ssr_torch.systems.UniformNoise`.
         inputs: [U, m] the finite inputs (e.g. :func:`ssr_torch.grid.input_levels`).
         window_mass: the most Gaussian mass per axis (two tails together, split over the d
             axes) that a window may leave out around the mean range; what it leaves out goes to
-            the outside state (sound whatever its value).
+            the outside state (sound whatever its value). A uniform noise's windows hold its
+            whole support instead.
         means: optional (lo, hi) [U, N, n] mean boxes (default :func:`mean_boxes`).
         lump: move the window slabs whose lower bound is 0 into the outside state (their upper
             mass is added to its upper bound), so that every listed transition has P̲ > 0, as
@@ -164,7 +177,9 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         the :class:`IntervalKernel`; the bounds are computed in float64 and stored in ``dtype``
         (lower bounds rounded down, upper bounds up).
     """
-    if not system.noise.is_diagonal:
+    noise = system.noise
+    uniform = isinstance(noise, UniformNoise)
+    if not noise.is_diagonal:
         raise InputError("system.noise_cov", "the IMDP bounds need a diagonal covariance "
                          "(synthesize_imdp builds those of a full Σ in z = L⁻¹x)")
     if grid.dim != system.state_dim:
@@ -181,7 +196,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     quantum = mean_lattice(grid, mean_quantum)
     if np.any(quantum > 0):
         lo, hi = _quantise_outward(lo, hi, grid, quantum)
-    sigma = system.noise.sigma
+    sigma = noise.radius if uniform else noise.sigma  # the per-axis scale (radius: uniform)
     h = grid.width
     eps = torch.finfo(torch.float64).eps
     rows, starts, lowers, uppers, axis_out = [], [], [], [], []
@@ -197,7 +212,9 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
         edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=dev)
         nd = grid.cells[d]
-        w = window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n)
+        # a uniform noise's window holds its whole support [m̲ − r, m̄ + r] (one cell spare)
+        w = (int(math.ceil(float(sigma[d]) / float(h[d]))) + 1 if uniform
+             else window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n))
         k_lo = torch.floor((mlo - grid.lo[d]) / h[d]).long() - w
         k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w
         W = int(min(nd, max(1, int((k_hi - k_lo).max()) + 1)))
@@ -217,7 +234,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
             a1 = min(R_d, a0 + step)
             col = start[a0:a1, None] + torch.arange(W, device=dev)
             lo_b, up_b = _mass_bounds(edges[col], edges[col + 1], mlo[a0:a1, None],
-                                      mhi[a0:a1, None], float(sigma[d]), slack)
+                                      mhi[a0:a1, None], float(sigma[d]), slack, uniform)
             up_sum[a0:a1] = up_b.sum(dim=1)
             if lump:  # lump P̲ = 0 slabs into outside
                 lumped_d[a0:a1] = torch.where(lo_b > 0, torch.zeros_like(up_b), up_b).sum(dim=1)
@@ -228,7 +245,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         full_hi = full_hi * up_sum[inv]
         kept_hi = kept_hi * kept_sum[inv]
         r_lo, r_hi = _mass_bounds(edges[start], edges[start + W], mlo, mhi, float(sigma[d]),
-                                  slack)
+                                  slack, uniform)
         out_hi_prod = out_hi_prod * r_lo[inv]
         out_lo_prod = out_lo_prod * r_hi[inv]
         # ō_d per axis-row: 1 − (lower bound of the window mass) + the lumped slabs, rounded up

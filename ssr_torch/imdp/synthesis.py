@@ -234,9 +234,9 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
 def check_noise(system) -> None:
     """Refuse a noise the interval MDP cannot bound: w = G v with a gain G whose covariance
     G Gᵀ is singular (its whitening L⁻¹ does not exist), with the field to change."""
-    from ..systems import GaussianNoise
+    from ..systems import GaussianNoise, UniformNoise
 
-    if not isinstance(system.noise, GaussianNoise):
+    if not isinstance(system.noise, (GaussianNoise, UniformNoise)):
         raise InputError("system.noise_gain", "the interval MDP needs a noise covariance Σ "
                          "that is positive definite (it bounds each axis of z = L⁻¹x, "
                          "Σ = L Lᵀ); a noise through a gain is taken by the SSR route "
