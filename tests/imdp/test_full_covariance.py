@@ -12,14 +12,13 @@ import dataclasses
 
 import numpy as np
 import pytest
-import torch
 
 from cases import LINEAR_REGIONS, linear_system
+from imdp_cases import check_closed_loop
 from ssr_torch import (IMDP, SSR, Best, Grid, InputError, NoiseGain, Problem, SolverOptions,
                        SsrOptions, make_regions, synthesize)
 from ssr_torch.coordinates import whiten, whitened_grid
 from ssr_torch.imdp import synthesize_imdp
-from ssr_torch.refinement import monte_carlo_check
 from ssr_torch.systems import GaussianNoise, box_vertices
 
 FULL = [[0.5, 0.3], [0.3, 0.5]]
@@ -80,20 +79,9 @@ def test_the_closed_loop_of_the_plant_keeps_the_bound(full_sigma):
     """The controller reads the plant's x (z = T x itself); over Θ's vertices and its centre no
     check refutes the H-step bound, while a bound of 1 is refuted (the check's power here;
     the coordinates themselves are checked against the direct route above)."""
-    problem, cert = full_sigma
-    ctrl = cert.controller()
+    _, cert = full_sigma
+    ctrl = check_closed_loop(cert, horizon=20, seed=3)
     assert np.allclose(ctrl.to_grid, cert.to_grid)
-    H = 20
-    bound = cert.horizon_bound(ctrl, H)
-    thetas = np.vstack([box_vertices(problem.system.theta_set.lo, problem.system.theta_set.hi),
-                        np.zeros((1, 2))])
-    rep = monte_carlo_check(cert.plant, ctrl, bound, thetas, horizon=H, cells=12,
-                            trajectories=400, seed=3)
-    assert rep["checks"] > 0 and rep["violations"] == 0, rep
-    high = np.where(bound > 0, 1.0, 0.0)
-    bad = monte_carlo_check(cert.plant, ctrl, high, thetas, horizon=H, cells=12,
-                            trajectories=400, seed=3)
-    assert bad["violations"] > 0, bad
 
 
 def test_best_of_runs_both_halves_on_the_whitened_grid(full_sigma):

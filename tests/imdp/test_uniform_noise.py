@@ -10,13 +10,12 @@ import pytest
 import torch
 
 from cases import LINEAR_REGIONS, linear_system
+from imdp_cases import check_closed_loop
 from ssr_torch import (IMDP, SSR, Best, Grid, InputError, Problem, SolverOptions, UniformNoise,
                        make_regions, synthesize)
 from ssr_torch.imdp import synthesize_imdp
 from ssr_torch.imdp.bounds import _mass_bounds, uniform_mass
 from ssr_torch.kernels import interval_mass
-from ssr_torch.refinement import monte_carlo_check
-from ssr_torch.systems import box_vertices
 
 
 def _exact_mass(a, b, m, r):
@@ -119,18 +118,7 @@ def test_the_closed_loop_keeps_the_bound_and_a_bound_of_one_is_refuted():
     problem = _uniform_problem()
     cert = synthesize(problem, IMDP(solver=SolverOptions(progress=False)))[0]
     assert cert.summary()["satisfaction_max"] == pytest.approx(1.0)
-    ctrl = cert.controller()
-    H = 30
-    bound = cert.horizon_bound(ctrl, H)
-    ts = problem.system.theta_set
-    thetas = np.vstack([box_vertices(ts.lo, ts.hi), np.zeros((1, 2))])
-    rep = monte_carlo_check(cert.plant, ctrl, bound, thetas, horizon=H, cells=12,
-                            trajectories=400, seed=5)
-    assert rep["checks"] > 0 and rep["violations"] == 0, rep
-    high = np.where(bound > 0, 1.0, 0.0)
-    bad = monte_carlo_check(cert.plant, ctrl, high, thetas, horizon=H, cells=12,
-                            trajectories=400, seed=5)
-    assert bad["violations"] > 0, bad
+    check_closed_loop(cert, horizon=30, seed=5)
 
 
 def test_samples_lie_in_the_box_with_the_uniform_variance():
