@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 from .errors import EXIT_INPUT, InputError
-from .systems import LinearParametricSystem, ParameterSet
+from .systems import LinearParametricSystem, ParameterSet, require_gaussian
 
 __all__ = ["Transitions", "Estimate", "read_transitions", "write_transitions", "theta_linear_form",
            "fit", "learn_theta", "confidence_set", "confidence_sets", "confidence_record", "theta_set_from_record",
@@ -276,6 +276,7 @@ def fit(data: Transitions, system, field: str = FIELD) -> Estimate:
     file) data of the wrong dimensions, fewer scalar equations N·n than parameters p, and a
     singular design (M not positive definite: θ is not identifiable from these transitions).
     """
+    require_gaussian(system.noise, "learning Θ (generalised least squares with Σ)")
     n, m = system.state_dim, system.input_dim
     src = data.source
     if data.x.shape[1:] != (n,) or data.u.shape[1:] != (m,) or data.x_next.shape != data.x.shape:
@@ -414,6 +415,7 @@ def simulate_transitions(system, theta_star, n: int, state_lo, state_hi, *, seed
     state_hi]; returns (Transitions, t [rows]) whose rows are the visited states (write them
     with ``write_transitions(path, data, t)``). Shapes: theta_star [p], state bounds [n].
     """
+    require_gaussian(system.noise, "learning Θ (its transitions are drawn with Σ)")
     if int(n) < 1:
         raise InputError("n", f"must be a positive number of transitions, got {n}")
     rng = np.random.default_rng(seed)

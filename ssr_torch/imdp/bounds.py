@@ -213,7 +213,7 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=dev)
         nd = grid.cells[d]
         # a uniform noise's window holds its whole support [m̲ − r, m̄ + r] (one cell spare)
-        w = (int(math.ceil(float(sigma[d]) / float(h[d]))) + 1 if uniform
+        w = (int(min(nd, math.ceil(float(sigma[d]) / float(h[d])) + 1)) if uniform
              else window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n))
         k_lo = torch.floor((mlo - grid.lo[d]) / h[d]).long() - w
         k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w

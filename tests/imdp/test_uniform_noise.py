@@ -167,3 +167,24 @@ def test_the_config_takes_one_noise_and_names_the_conflict(extra, field):
     ok = system_from_config(compose_config(["system=linear", "system.noise_radius=[1,2]",
                                             "system.noise_cov=null"]))
     assert isinstance(ok.noise, UniformNoise) and np.allclose(ok.noise.radius, [1, 2])
+
+
+def test_learning_refuses_a_uniform_noise_and_a_huge_radius_spans_the_axis():
+    """ssr-learn's library calls name the field (they were tracebacks); a radius far beyond
+    the grid gives windows of the whole axis (the half-width used to overflow int64) and all
+    mass outside: the bound of every cell is 0."""
+    from ssr_torch import learn
+    from ssr_torch.imdp.bounds import imdp_bounds
+
+    system = _one_step_system(1.0)
+    for call in (lambda: learn.simulate_transitions(system, [0.0, 0.0], 10, [-1, -1], [1, 1]),
+                 lambda: learn.fit(learn.Transitions(np.zeros((3, 2)), np.zeros((3, 2)),
+                                                     np.zeros((3, 2)), "x.csv"), system)):
+        with pytest.raises(InputError) as err:
+            call()
+        assert err.value.field == "system.noise_radius"
+    huge = _one_step_system(1e300)
+    grid = Grid([-4.0, -4.0], [4.0, 4.0], (8, 8))
+    k = imdp_bounds(huge, grid, np.zeros((1, 2)))
+    assert list(k.window) == [8, 8]
+    assert float(k.out_lower.min()) > 0.99 and float(k.upper[0].max()) < 1e-12
