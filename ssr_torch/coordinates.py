@@ -21,7 +21,7 @@ from .errors import InputError
 from .grid import Grid
 from .systems import GaussianNoise, LinearParametricSystem
 
-__all__ = ["whiten", "whitened_grid", "grid_coordinates"]
+__all__ = ["whiten", "whitened_grid", "grid_coordinates", "output_rounding"]
 
 
 def whiten(system) -> tuple:
@@ -41,7 +41,10 @@ def whiten(system) -> tuple:
 
 
 def whitened_grid(grid: Grid, T: np.ndarray) -> Grid:
-    """The bounding box of T·X (X = the grid's box), with the grid's cells per axis."""
+    """The bounding box of T·X (X = the grid's box), with the grid's cells per axis. (Not
+    widened: its edges stay the images of X's where L is triangular, aligned with the regions'
+    edges there; :meth:`ssr_torch.refinement.Controller.reset` takes an x0 whose rounded z
+    falls outside by rounding.)"""
     corners = np.array(list(itertools.product(*zip(grid.lo, grid.hi))), dtype=np.float64)
     z = corners @ T.T
     return Grid(z.min(0), z.max(0), grid.cells)
@@ -54,3 +57,23 @@ def grid_coordinates(system, grid: Grid) -> tuple:
         return system, grid, None
     z_system, T = whiten(system)
     return z_system, whitened_grid(grid, T), T
+
+
+def output_rounding(C: np.ndarray, z_C: np.ndarray, T: np.ndarray, z_grid: Grid) -> np.ndarray:
+    """[p] e_k ≥ |(C x)_k − (z_C · fl(T x))_k| for every plant state x whose z = fl(T x) lies in
+    ``z_grid``: what rounding lets the whitened labels (on y = z_C z, z_C = fl(C L)) differ from
+    the plant's output y = C x (DESIGN §10: the interval MDP widens the initial labels by it
+    and charges successors that land that close to a region's edge).
+
+    |z_C fl(Tx) − Cx| ≤ |z_C| γ_n |T| |x| + |z_C T − C| |x|, with |z_C T − C| bounded from its
+    float64 value plus its own rounding, and |x| ≤ |L| |z|max (x = T⁻¹ z, T⁻¹ ≈ L) widened by
+    10 %; γ_n = n u / (1 − n u).
+    """
+    C, z_C, T = (np.asarray(a, dtype=np.float64) for a in (C, z_C, T))
+    n = T.shape[0]
+    u = np.finfo(np.float64).eps / 2
+    g = n * u / (1 - n * u)
+    zmax = np.maximum(np.abs(z_grid.lo), np.abs(z_grid.hi))
+    xmax = 1.1 * (np.abs(np.linalg.inv(T)) @ zmax)
+    D = np.abs(z_C @ T - C) + 2 * g * (np.abs(z_C) @ np.abs(T)) + u * np.abs(C)
+    return np.abs(z_C) @ (g * (np.abs(T) @ xmax)) + D @ xmax

@@ -60,6 +60,8 @@ class Abstraction:
         label_status: [k, N] int8 status (NONE/MAY/MUST) of each atom of ``dfa.aps`` per cell.
         to_grid: [n, n] T with z = T x when Σ is full: then ``system`` and ``grid`` are those
             of the whitened coordinates z = L⁻¹x (:mod:`ssr_torch.coordinates`); None otherwise.
+        plant_C: with ``to_grid``, the plant's own output map C (y = C x; the controller
+            reads its letters from the plant's x with it), else None.
         provenance: per uncertainty set, where Θ came from (the record of a Θ̂ learned from
             data, :func:`ssr_torch.learn.confidence_record`), or None.
         estimate_bytes: the memory plan's estimate of the run's peak (:func:`estimate_bytes`),
@@ -88,6 +90,7 @@ class Abstraction:
     estimate_bytes: Optional[int] = None
     estimate_stages: Dict[str, int] = field(default_factory=dict)
     peaks: Dict[str, int] = field(default_factory=dict)
+    plant_C: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -153,6 +156,7 @@ def build_abstraction(
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")
     # for a full Σ the grid and the model live in z = L⁻¹x (DESIGN §2)
+    plant_C = np.asarray(system.C, dtype=np.float64)
     system, grid, to_grid = grid_coordinates(system, grid)
     dev, dt = torch.device(solver.device), solver.torch_dtype
     theta_sets = tuple(theta_sets) if theta_sets else (system.theta_set,)
@@ -224,7 +228,7 @@ def build_abstraction(
                        delta=bd.delta.to(dev), theta_sets=theta_sets, bounds=bd.bounds,
                        feedback_gains=bd.gains, seconds=seconds, label_status=status,
                        to_grid=to_grid, estimate_bytes=need, estimate_stages=planned,
-                       peaks=peaks)
+                       peaks=peaks, plant_C=None if to_grid is None else plant_C)
 
 
 def output_points(system, centres: torch.Tensor):

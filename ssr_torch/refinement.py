@@ -94,7 +94,8 @@ class Controller:
     dfa_delta [Q, 2^k], accepting [Q], initial (the DFA's initial state), aps, regions, formula,
     rho, r, r_s, snap, chol (L), C, system_spec, nominal (f0(x, u), built from system_spec when
     None), K (feedback gain or None), D (relation shape or None), K_cells ([N, m, n] a gain per
-    cell, nonlinear feedback), to_grid ([n, n] T with z = T x for a full Σ, or None).
+    cell, nonlinear feedback), to_grid ([n, n] T with z = T x for a full Σ, or None), plant_C
+    (with to_grid: the plant's own C, whose y = C x gives the letters; None otherwise).
     Attributes (state, after ``reset``): x [T, n] (= x̂), cell [T] (grid state, −1 outside),
     q [T] (DFA state), k (steps taken), relation [T] (‖x̂ − x̃‖_Σ, always ≤ ρ),
     out_of_domain [T] bool (after ``step``: the loops that got ``fallback_input``).
@@ -127,6 +128,9 @@ class Controller:
     D: Optional[np.ndarray] = None  # relation shape in whitened coordinates; None: the ball
     K_cells: Optional[np.ndarray] = None  # [N, m, n] a gain per grid cell (nonlinear feedback)
     to_grid: Optional[np.ndarray] = None  # [n, n] T: the grid's coordinates z = T x (full Σ)
+    # with to_grid: the plant's own output map; the letters are those of y = plant_C·x, read
+    # from the plant's x (C is then the grid coordinates' C L, which rounding makes differ)
+    plant_C: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         if self.nominal is None:
@@ -139,6 +143,8 @@ class Controller:
         self._centres = self.grid.centres()
         self._C = torch.as_tensor(self.C, dtype=torch.float64)
         self._T = None if self.to_grid is None else torch.as_tensor(np.asarray(self.to_grid),
+                                                                      dtype=torch.float64)
+        self._Cp = None if self.plant_C is None else torch.as_tensor(np.asarray(self.plant_C),
                                                                       dtype=torch.float64)
         # applied where there is no certified action (see ``out_of_domain``): the centre of the
         # abstract input box, with no feedback term
@@ -172,7 +178,8 @@ class Controller:
             system_spec=system_spec(abstraction.system), nominal=abstraction.system.nominal_mean,
             K=st2.K, D=st2.D,
             K_cells=None if abstraction.feedback_gains is None else
-            abstraction.feedback_gains.cpu().numpy(), to_grid=abstraction.to_grid)
+            abstraction.feedback_gains.cpu().numpy(), to_grid=abstraction.to_grid,
+            plant_C=getattr(abstraction, "plant_C", None))
 
     @staticmethod
     def from_imdp(result, formula: str, regions: Mapping) -> "Controller":
@@ -187,7 +194,8 @@ class Controller:
             regions=dict(regions), formula=formula, rho=0.0, r=0.0, r_s=0.0, snap=None,
             chol=getattr(system.noise, "chol", np.eye(system.state_dim)), C=system.C,
             system_spec=system_spec(system), nominal=system.nominal_mean,
-            to_grid=getattr(result, "to_grid", None))
+            to_grid=getattr(result, "to_grid", None),
+            plant_C=None if getattr(result, "to_grid", None) is None else result.plant.C)
 
     def save_run(self, folder: Path) -> None:
         """Write the run directory's ``controller.npz`` into ``folder``."""
@@ -209,6 +217,7 @@ class Controller:
             "K": None if self.K is None else np.asarray(self.K).tolist(),
             "D": None if self.D is None else np.asarray(self.D).tolist(),
             "to_grid": None if self.to_grid is None else np.asarray(self.to_grid).tolist(),
+            "plant_C": None if self.plant_C is None else np.asarray(self.plant_C).tolist(),
         }
         extra = {} if self.K_cells is None else {"K_cells": np.asarray(self.K_cells)}
         with open(path, "wb") as fh:
@@ -246,24 +255,45 @@ class Controller:
             system_spec=meta["system"], K=None if meta["K"] is None else np.asarray(meta["K"]),
             D=None if meta["D"] is None else np.asarray(meta["D"]),
             K_cells=data["K_cells"] if "K_cells" in data.files else None,
-            to_grid=None if meta.get("to_grid") is None else np.asarray(meta["to_grid"]))
+            to_grid=None if meta.get("to_grid") is None else np.asarray(meta["to_grid"]),
+            plant_C=None if meta.get("plant_C") is None else np.asarray(meta["plant_C"]))
 
     # ------------------------------------------------------------------ running
     def letters(self, x: torch.Tensor) -> torch.Tensor:
-        """Letter (bitmask over ``aps``) of the real output y = Cx, [T]."""
+        """Letter (bitmask over ``aps``) of the real output y = Cx, [T], for states x in the
+        grid's coordinates (see :meth:`plant_letters`)."""
         return output_letters(x @ self._C.T, self.aps, self.regions)
+
+    def plant_letters(self, x: torch.Tensor) -> torch.Tensor:
+        """Letters [T] of the plant's states x [T, n] (its own coordinates): y = plant_C·x on
+        a whitened grid (exact where the user's C is: a point on a region's edge keeps its
+        letter), else :meth:`letters`."""
+        x = torch.as_tensor(x, dtype=torch.float64)
+        if self._Cp is None:
+            return self.letters(self.grid_state(x))
+        return output_letters(x @ self._Cp.T, self.aps, self.regions)
 
     def reset(self, x0: torch.Tensor) -> None:
         """Start T closed loops at x0 [T, n] (inside the grid: x̃0 = Π(x0), x̂0 = x0)."""
+        x_plant = torch.as_tensor(x0, dtype=torch.float64)
         x0 = self.grid_state(x0)
         if x0.ndim != 2 or x0.shape[1] != self.grid.dim:
             raise InputError("x0", f"must be [T, {self.grid.dim}], got {tuple(x0.shape)}")
         cell = self.grid.locate(x0)
+        if self._T is not None and bool((cell < 0).any()):
+            # z = T x rounds differently here and in the grid's corners (numpy): an x0 of X
+            # whose z lies outside by rounding is in the grid (its exact z is)
+            lo = torch.as_tensor(self.grid.lo, dtype=torch.float64)
+            hi = torch.as_tensor(self.grid.hi, dtype=torch.float64)
+            tol = 64 * torch.finfo(torch.float64).eps * (torch.maximum(lo.abs(), hi.abs()) + 1)
+            near = ((x0 >= lo - tol) & (x0 <= hi + tol)).all(dim=1)
+            cell = torch.where((cell < 0) & near,
+                               self.grid.locate(torch.minimum(torch.maximum(x0, lo), hi)), cell)
         if bool((cell < 0).any()):
             i = int(torch.nonzero(cell < 0)[0])
             raise InputError("x0", f"initial state {x0[i].tolist()} is outside the grid domain")
         self.x, self.cell, self.k = x0.clone(), cell, 0
-        self.q = self.dfa_delta[self.initial, self.letters(x0)]
+        self.q = self.dfa_delta[self.initial, self.plant_letters(x_plant)]
         self._pending = False
 
     def observe(self, x_next: torch.Tensor) -> None:
@@ -271,6 +301,7 @@ class Controller:
         coupling; DFA on the real label). ``step`` calls it itself when it was not called."""
         if not self._pending:
             raise RuntimeError("observe() follows a step()")
+        letter = self.plant_letters(x_next)
         x_next = self.grid_state(x_next)
         inside = self.cell >= 0
         xt = self._centres[self.cell.clamp(min=0)]
@@ -284,7 +315,7 @@ class Controller:
         cell = self.grid.locate(target)
         self.cell = torch.where(inside, cell, torch.full_like(cell, -1))
         self.x = x_next.clone()
-        self.q = self.dfa_delta[self.q, self.letters(x_next)]
+        self.q = self.dfa_delta[self.q, letter]
         self.k += 1
         self._pending = False
 

@@ -87,6 +87,12 @@ class GaussianNoise:
             chol = np.linalg.cholesky(cov)
         except np.linalg.LinAlgError:
             raise InputError("system.noise_cov", "must be positive definite") from None
+        eig = np.linalg.eigvalsh(cov)
+        if not eig.min() > 1e-12 * eig.max():  # Cholesky succeeds on rounding: L_nn ≈ 1e-8
+            raise InputError("system.noise_cov", f"must be positive definite: its smallest "
+                             f"eigenvalue {eig.min():.3g} is at most 1e-12 of its largest "
+                             f"{eig.max():.3g} (singular up to rounding); a noise that is "
+                             "singular is system.noise_gain with abstraction.reduce_to")
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "chol", chol)
 

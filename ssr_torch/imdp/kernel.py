@@ -61,6 +61,10 @@ class IntervalKernel:
             (0: exact boxes; :func:`~ssr_torch.imdp.bounds.imdp_bounds`).
         axis_orders: how many axis orders the ``axis`` backup takes the larger bound of
             (:meth:`axis_plans`: 2, or 1 for the cheapest alone).
+        label_margin: per backup, the most probability with which a successor's letter may
+            differ from the plant's (a whitened grid's rounding,
+            :func:`~ssr_torch.imdp.synthesis.label_sliver_mass`; 0 otherwise), added to every
+            backup's :meth:`margin`: such a step counts as failure.
     """
 
     grid: Grid
@@ -78,6 +82,7 @@ class IntervalKernel:
     axis_out_upper: Optional[List[torch.Tensor]] = None
     mean_quantum: tuple = ()
     axis_orders: int = 2
+    label_margin: float = 0.0
     _plan: Optional[ContractionPlan] = field(default=None, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -132,10 +137,11 @@ class IntervalKernel:
         return self.rounding_margin * (2.0 + float(tot.max()))
 
     def margin(self, backup: str) -> float:
-        """The rounding margin of the ``sort``, ``dual``, ``product`` or ``axis`` backup."""
+        """The rounding margin of the ``sort``, ``dual``, ``product`` or ``axis`` backup, plus
+        :attr:`label_margin`."""
         return {"sort": lambda: self.rounding_margin, "dual": lambda: self.dual_margin,
                 "product": lambda: self.product_margin,
-                "axis": lambda: self.axis_margin}[backup]()
+                "axis": lambda: self.axis_margin}[backup]() + float(self.label_margin)
 
     @property
     def axis_margin(self) -> float:
@@ -646,7 +652,8 @@ class IntervalKernel:
             self.grid, self.inputs[:1], [rw[r] for rw in self.rows], self.starts, self.lower,
             self.upper, self.out_lower[r], self.out_upper[r], None, None,
             self.window_mass, lumped=self.lumped, axis_out_upper=self.axis_out_upper,
-            mean_quantum=self.mean_quantum, axis_orders=self.axis_orders)
+            mean_quantum=self.mean_quantum, axis_orders=self.axis_orders,
+            label_margin=self.label_margin)
         # the derivatives of the shared factor tables (dense axes, coefficients) carry over
         sub._cache.update({k: v for k, v in self._cache.items() if k[0] in ("dense", "coef")})
         if backup != "axis":

@@ -25,7 +25,7 @@ from typing import Dict, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
-from ..coordinates import grid_coordinates
+from ..coordinates import grid_coordinates, output_rounding
 from ..errors import InputError
 from ..grid import Grid, input_levels
 from ..memory import stage
@@ -57,10 +57,31 @@ def imdp_successors(system, grid: Grid, regions: Mapping, dfa) -> torch.Tensor:
     return cell_successors(system.C, grid, regions, dfa)
 
 
-def initial_successors(system, grid: Grid, regions: Mapping, dfa) -> torch.Tensor:
+def initial_successors(system, grid: Grid, regions: Mapping, dfa, slack=None) -> torch.Tensor:
     """τ̄(q0, ·) for the initial state, [Q, N] bool, on the cells as ``Grid.locate`` assigns
-    points (:func:`ssr_torch.spec.cells.cell_successors` with ``initial=True``)."""
-    return cell_successors(system.C, grid, regions, dfa, initial=True)
+    points (:func:`ssr_torch.spec.cells.cell_successors` with ``initial=True``; ``slack``
+    the whitened grid's output rounding, :func:`ssr_torch.coordinates.output_rounding`)."""
+    return cell_successors(system.C, grid, regions, dfa, initial=True, slack=slack)
+
+
+def label_sliver_mass(C_z: np.ndarray, regions: Mapping, aps: Sequence[str],
+                      slack: np.ndarray) -> float:
+    """An upper bound on the probability, per step, that a successor's letter on the whitened
+    grid differs from the plant's: x⁺ lands within the rounding ``slack`` of a region row's
+    plane. In z the noise is N(0, I), so g·z⁺ has density at most 1/(√(2π)‖g‖) and a slab of
+    half-width s around its plane has mass ≤ 2s/(√(2π)‖g‖); summed over the rows of every
+    region an AP names (s twice the row's rounding, as :func:`cell_status` widens)."""
+    from ..spec.cells import region_rows
+
+    total = 0.0
+    for name in aps:
+        for g, _, Hi in region_rows(regions[name], C_z, name, with_h=True):
+            norm = float(np.sqrt(sum(float(v) ** 2 for v in g)))
+            if norm == 0.0:
+                continue  # a constant row: no plane to straddle
+            s = 2.0 * sum(abs(float(h)) * float(e) for h, e in zip(Hi, slack))
+            total += 2.0 * s / (np.sqrt(2.0 * np.pi) * norm)
+    return 2.0 * total
 
 
 @dataclass
@@ -215,10 +236,12 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
     plant = system
     check_noise(system)
     system, grid, to_grid = grid_coordinates(system, grid)  # a full Σ: z = L⁻¹x (DESIGN §2)
+    # rounding lets y = (CL) z differ from the plant's y = C x by up to this (0 unwhitened)
+    slack = None if to_grid is None else output_rounding(plant.C, system.C, to_grid, grid)
     with stage("spec_labels", seconds, peaks, log,
                f"interval MDP: exact cell letters of {grid.n_cells} cells"):
         succ = imdp_successors(system, grid, regions, dfa)
-        first = initial_successors(system, grid, regions, dfa)
+        first = initial_successors(system, grid, regions, dfa, slack)
     need = check_bounds_memory(len(U), grid.n_cells, grid.dim, memory_budget)
     with stage("bounds", seconds, peaks, log,
                f"interval MDP: transition bounds of {grid.n_cells} cells × {len(U)} inputs, "
@@ -226,6 +249,8 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
         kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype,
                              device=device, lump=lump, mean_quantum=mean_quantum)
     kernel.axis_orders = int(axis_orders)
+    if slack is not None:  # successors within the rounding of an edge: charged as failure
+        kernel.label_margin = label_sliver_mass(system.C, regions, dfa.aps, slack)
     return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, backup, seconds,
                          levels=int(levels), initial_successors=first, peaks=peaks,
                          to_grid=to_grid, plant=plant)

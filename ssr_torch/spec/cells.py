@@ -52,15 +52,16 @@ _U = float(np.finfo(np.float64).eps) / 2  # unit roundoff of float64
 MAX_EXACT_CELLS = 200_000
 
 
-def region_rows(region, C: np.ndarray, name: str = "") -> List[Tuple[List[Fraction], Fraction]]:
+def region_rows(region, C: np.ndarray, name: str = "", with_h: bool = False) -> List[tuple]:
     """The rows (g, β) of ``region`` pulled back through y = Cx: g = H_i C exactly.
 
     Args:
         region: a :class:`Box` or :class:`Polytope` of output dimension p.
         C: [p, n] the output map.
+        with_h: also give each row's H_i [p] (Fractions) in output space.
     Returns:
-        a list of (g [n] Fractions, β Fraction); rows with g = 0 are kept (they hold
-        everywhere or nowhere).
+        a list of (g [n] Fractions, β Fraction) (with ``with_h``: (g, β, H_i)); rows with
+        g = 0 are kept (they hold everywhere or nowhere).
     """
     C = np.asarray(C, dtype=np.float64)
     p, n = C.shape
@@ -80,7 +81,7 @@ def region_rows(region, C: np.ndarray, name: str = "") -> List[Tuple[List[Fracti
     rows = []
     for Hi, bi in zip(H, b):
         g = [sum((Hi[k] * Cf[k][j] for k in range(p)), Fraction(0)) for j in range(n)]
-        rows.append((g, bi))
+        rows.append((g, bi, Hi) if with_h else (g, bi))
     return rows
 
 
@@ -155,8 +156,8 @@ def _general_row(grid, edges, g: List[Fraction], beta: Fraction, closed: bool):
     return every, some
 
 
-def cell_status(C, grid, regions: Mapping, aps: Sequence[str], *, initial: bool = False
-                ) -> torch.Tensor:
+def cell_status(C, grid, regions: Mapping, aps: Sequence[str], *, initial: bool = False,
+                slack=None) -> torch.Tensor:
     """Status (NONE/MAY/MUST) of every AP on every cell, Int8Tensor [k, N], like
     :func:`ssr_torch.spec.ap_status` (module doc: exact; open cells, or as located).
 
@@ -167,6 +168,11 @@ def cell_status(C, grid, regions: Mapping, aps: Sequence[str], *, initial: bool 
         aps: AP names in letter-bit order (``dfa.aps``).
         initial: decide for initial states, on the cells as ``Grid.locate`` assigns points,
             instead of on open cells (successors).
+        slack: [p] a bound e_k on |y_k − (Cx)_k| between the true output y of a state and the
+            C of these cells' coordinates (a whitened grid's rounding,
+            :func:`ssr_torch.coordinates.output_rounding`), or None (exact): a row H_i y ≤ b_i
+            then holds on the whole cell only if H_i C x ≤ b_i − Σ_k |H_ik| e_k there, and may
+            hold somewhere if H_i C x ≤ b_i + Σ_k |H_ik| e_k somewhere.
     """
     N, n = grid.n_cells, grid.dim
     C = np.asarray(C, dtype=np.float64)
@@ -179,31 +185,43 @@ def cell_status(C, grid, regions: Mapping, aps: Sequence[str], *, initial: bool 
             raise InputError("spec.regions", f"no region for atomic proposition {name!r}")
         every = torch.ones(grid.cells, dtype=torch.bool)
         some = torch.ones(grid.cells, dtype=torch.bool)
-        for g, beta in region_rows(regions[name], C, name):
+        for g, beta, Hi in region_rows(regions[name], C, name, with_h=True):
+            s = Fraction(0) if slack is None else Fraction(float(
+                sum(abs(float(h)) * float(e) for h, e in zip(Hi, slack)))) * 2
             axes = [d for d in range(n) if g[d] != 0]
             if not axes:  # 0 ≤ β everywhere or nowhere
-                if beta < 0:
+                if beta - s < 0:
                     every[...] = False
+                if beta + s < 0:
                     some[...] = False
                 continue
-            if len(axes) == 1:
-                d = axes[0]
-                ev, so = _axis_row(edges[d], g[d], beta, initial)
-                shape = [1] * n
-                shape[d] = -1
-                every &= ev.reshape(shape)
-                some &= so.reshape(shape)
-            else:
-                ev, so = _general_row(grid, edges, g, beta, initial)
-                every &= ev.reshape(grid.cells)
-                some &= so.reshape(grid.cells)
+            for bound, keep in ((beta - s, "every"), (beta + s, "some")):
+                if s == 0 and keep == "some":
+                    break  # exact: one evaluation gives both
+                if len(axes) == 1:
+                    d = axes[0]
+                    ev, so = _axis_row(edges[d], g[d], bound, initial)
+                    shape = [1] * n
+                    shape[d] = -1
+                    ev, so = ev.reshape(shape), so.reshape(shape)
+                else:
+                    ev, so = _general_row(grid, edges, g, bound, initial)
+                    ev, so = ev.reshape(grid.cells), so.reshape(grid.cells)
+                if s == 0:
+                    every &= ev
+                    some &= so
+                elif keep == "every":
+                    every &= ev
+                else:
+                    some &= so
         row = out[i]
         row[~some.reshape(-1)] = NONE
         row[every.reshape(-1)] = MUST
     return out
 
 
-def cell_successors(C, grid, regions: Mapping, dfa, *, initial: bool = False) -> torch.Tensor:
+def cell_successors(C, grid, regions: Mapping, dfa, *, initial: bool = False,
+                    slack=None) -> torch.Tensor:
     """τ̄ of ``dfa`` from the exact letters of :func:`cell_status` (DESIGN §10).
 
     Without ``initial``: on open cells, for successors, [Q, Q, N] bool (q' ∈ τ̄(q, n) ⇔ some
@@ -216,7 +234,8 @@ def cell_successors(C, grid, regions: Mapping, dfa, *, initial: bool = False) ->
         grid, regions: as :func:`cell_status`.
         dfa: the specification automaton (its ``aps`` in letter-bit order).
         initial: the initial state's τ̄(q0, ·) instead of the successors' τ̄.
+        slack: as :func:`cell_status`.
     """
-    status = cell_status(C, grid, regions, dfa.aps, initial=initial)
+    status = cell_status(C, grid, regions, dfa.aps, initial=initial, slack=slack)
     masks = successor_masks(dfa, letter_masks(status))
     return masks[dfa.initial] if initial else masks

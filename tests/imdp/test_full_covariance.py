@@ -19,6 +19,7 @@ from ssr_torch import (IMDP, SSR, Best, Grid, InputError, NoiseGain, Problem, So
                        SsrOptions, make_regions, synthesize)
 from ssr_torch.coordinates import whiten, whitened_grid
 from ssr_torch.imdp import synthesize_imdp
+from ssr_torch.refinement import Controller
 from ssr_torch.systems import GaussianNoise, box_vertices
 
 FULL = [[0.5, 0.3], [0.3, 0.5]]
@@ -102,6 +103,9 @@ def test_what_cannot_be_whitened_is_refused_by_name():
 
     gain = dataclasses.replace(linear_system(), noise=NoiseGain(np.array([[1.0], [0.5]])))
     vdp = dataclasses.replace(vanderpol_system(), noise=GaussianNoise(np.asarray(FULL)))
+    with pytest.raises(InputError) as singular:  # Cholesky succeeds on rounding there
+        GaussianNoise(np.array([[0.5, 0.5], [0.5, 0.5]]))
+    assert singular.value.field == "system.noise_cov" and "singular" in str(singular.value)
     for system, field in ((gain, "system.noise_gain"), (vdp, "system.noise_cov")):
         with pytest.raises(InputError) as early:
             IMDP().check(Problem(system, GRID, "!p2 U p1", REGIONS))
@@ -109,3 +113,63 @@ def test_what_cannot_be_whitened_is_refused_by_name():
             synthesize_imdp(system, GRID, "!p2 U p1", REGIONS, max_iter=1, progress=False)
         assert early.value.field == late.value.field == field
         assert str(early.value) == str(late.value) and "\n" not in str(early.value)
+
+
+def test_points_on_a_region_edge_keep_their_letter_through_the_whitening():
+    """G[<=5] !p2 fails at once from any point of p2's closed box, its edges included: the
+    certified value of the cell such a point lands in (z = T x, rounded) is 0 and the
+    controller's first letter has p2 (a review found 0.82 certified at (4, 2): the rounded
+    y = (CL) z put the point just outside the edge x1 = 4)."""
+    cov = [[0.7, 0.2], [0.2, 0.5]]
+    system = linear_system(cov=cov)
+    res = synthesize_imdp(system, GRID, "G[<=5] !p2", REGIONS, progress=False)
+    T = res.to_grid
+    rng = np.random.default_rng(1)
+    t = rng.uniform(0, 1, 60)
+    edge = np.concatenate([np.stack([np.full(15, 4.0), 4 * t[:15]], 1),   # x1 = 4
+                           np.stack([np.full(15, 10.0), 4 * t[15:30]], 1),
+                           np.stack([4 + 6 * t[30:45], np.zeros(15)], 1),  # x2 = 0
+                           np.stack([4 + 6 * t[45:], np.full(15, 4.0)], 1),
+                           [[4.0, 2.0], [4.0, 3.72], [4.0, 0.0], [10.0, 4.0]]])
+    import torch as _t
+
+    cells = res.grid.locate(_t.as_tensor(edge) @ _t.as_tensor(T).T)
+    assert bool((cells >= 0).all())
+    assert np.all(res.satisfaction_map.reshape(-1)[cells.numpy()] == 0.0)
+    ctrl = Controller.from_imdp(res, "G[<=5] !p2", REGIONS)
+    ctrl.reset(_t.as_tensor(edge))
+    assert bool((ctrl.q == res.dfa.sink).all())  # the letter of y = C x itself
+    inside = synthesize_imdp(system, GRID, "G[<=5] !p2", REGIONS, progress=False)
+    assert inside.kernel.label_margin > 0 and inside.kernel.label_margin < 1e-9
+
+
+def test_the_output_rounding_bound_holds_and_corners_of_x_are_in_the_grid():
+    """|C x − (CL)·fl(T x)| ≤ output_rounding at sampled states of the z-grid (with the
+    controller's own torch products), and every corner of X maps into the whitened grid
+    (a review found 6.5 % of random cases refusing one)."""
+    import torch as _t
+
+    from ssr_torch.coordinates import output_rounding
+
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        A = rng.normal(size=(2, 2))
+        cov = A @ A.T + 0.05 * np.eye(2)
+        cov = (cov + cov.T) / 2
+        lo = rng.uniform(-15, -1, 2)
+        grid = Grid(lo, lo + rng.uniform(2, 20, 2), (9, 7))
+        system = linear_system(cov=cov)
+        z_system, T = whiten(system)
+        zg = whitened_grid(grid, T)
+        e = output_rounding(system.C, z_system.C, T, zg)
+        ctrl_T = _t.as_tensor(T)
+        corners = _t.as_tensor(box_vertices(grid.lo, grid.hi))
+        res = synthesize_imdp(system, grid, "!p2 U p1", REGIONS, progress=False, max_iter=1)
+        assert np.array_equal(res.grid.lo, zg.lo) and np.array_equal(res.grid.hi, zg.hi)
+        ctrl = Controller.from_imdp(res, "!p2 U p1", REGIONS)
+        ctrl.reset(corners)  # no corner refused
+        assert bool((ctrl.cell >= 0).all())
+        x = _t.as_tensor(rng.uniform(grid.lo, grid.hi, (500, 2)))
+        y = (x @ ctrl_T.T) @ _t.as_tensor(z_system.C).T
+        err = (y - x @ _t.as_tensor(system.C).T).abs().max(0).values.numpy()
+        assert np.all(err <= e) and np.all(e < 1e-12)
