@@ -183,8 +183,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
         if backup == "auto" and ab.to_grid is not None and plan.backup == "product" \
                 and plan.seconds_axis <= plan.seconds_product:
             # in z = L⁻¹x the inputs and Θ enter every axis, and the K = 2 product iteration
-            # creeps (linear case study, Σ = [[0.5, 0.3], [0.3, 0.5]], 100²: 1950 sweeps,
-            # 175 s, against 171 exact per-axis sweeps, 16 s, and a higher bound)
+            # creeps (docs/configuration.md: 1950 sweeps against the exact steps' 171)
             plan = plan_backup(ab.kernel, dfa.n_active, backup="axis", levels=levels,
                                memory_budget=memory_budget, acyclic=acyclic,
                                block_states=largest or None)
