@@ -36,7 +36,7 @@ import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
-from .refinement import output_letters
+from .refinement import state_letters
 from .systems import (GaussianNoise, LinearDynamics, LinearParametricSystem, ParameterSet,
                       as_matrix, as_vector, box_vertices)
 
@@ -688,6 +688,7 @@ class ReducedController:
         self.grid, self.inputs, self.policy = inner.grid, inner.inputs, inner.policy
         self.to_grid = r.H  # not None: trajectories are drawn in the grid's coordinates
         self._C = torch.as_tensor(r.plant.C, **t)
+        self._rows: dict = {}  # the regions' rows on the plant (state_letters' cache)
         self._P, self._Q, self._K, self._H = (torch.as_tensor(v, **t) for v in (r.P, r.Q, r.K, r.H))
         self._xr, self._xhr = (torch.as_tensor(v, **t) for v in (r.x_ref, r.xr_ref))
         self._mean = r.reduced.nominal_mean  # x̂'s model, in x̂ (the inner may whiten)
@@ -708,7 +709,7 @@ class ReducedController:
 
     def _letters(self, x: torch.Tensor) -> torch.Tensor:
         """The letter of the plant's output C x (the DFA reads the plant, DESIGN §7)."""
-        return output_letters(x @ self._C.T, self.inner.aps, self.inner.regions)
+        return state_letters(x, self._C, self.inner.aps, self.inner.regions, self._rows)
 
     def reset(self, x0) -> None:
         x0 = torch.as_tensor(x0, dtype=torch.float64)

@@ -83,6 +83,48 @@ def output_letters(y: torch.Tensor, aps, regions) -> torch.Tensor:
     return out
 
 
+def state_letters(x: torch.Tensor, C: torch.Tensor, aps, regions, rows: dict) -> torch.Tensor:
+    """Letters [T] of the exact outputs y = C x of states x [T, n]: those of fl(C x), except
+    for the states within the rounding of a region row's plane, decided again in rational
+    arithmetic on x and C (a point on a region's edge keeps its letter whatever C is).
+
+    ``rows``: a cache, AP name → :func:`ssr_torch.spec.cells.region_rows` of its region."""
+    from fractions import Fraction
+
+    from .spec.cells import region_rows
+
+    x = torch.as_tensor(x, dtype=torch.float64)
+    out = output_letters(x @ C.T, aps, regions)
+    n = x.shape[1]
+    u = torch.finfo(torch.float64).eps / 2
+    near = torch.zeros(x.shape[0], dtype=torch.bool)
+    for name in aps:
+        if name not in rows:
+            try:
+                rows[name] = region_rows(regions[name], C.numpy(), name)
+            except (OverflowError, ValueError):  # an unbounded side: its float test stands
+                rows[name] = None
+        if rows[name] is None:
+            continue
+        for g, beta in rows[name]:
+            gf = torch.tensor([float(v) for v in g], dtype=torch.float64)
+            # |fl(H fl(C x)) − H C x| ≤ γ (|H||C||x|) + the rounding of g and β: widened ×8
+            tol = 8 * (n + C.shape[0] + 4) * u * (x.abs() @ gf.abs() + abs(float(beta)) + 1e-300)
+            near |= (x @ gf - float(beta)).abs() <= tol
+    near &= torch.isfinite(x).all(dim=1)
+    for t in torch.nonzero(near).flatten().tolist():
+        xf = [Fraction(float(v)) for v in x[t]]
+        letter = int(out[t])
+        for i, name in enumerate(aps):
+            if rows[name] is None:
+                continue
+            inside = all(sum((gd * xd for gd, xd in zip(g, xf)), Fraction(0)) <= beta
+                         for g, beta in rows[name])
+            letter = letter | (1 << i) if inside else letter & ~(1 << i)
+        out[t] = letter
+    return out
+
+
 @dataclass
 class Controller:
     """The refined controller of a synthesis result, for T closed loops at once.
@@ -146,6 +188,7 @@ class Controller:
                                                                       dtype=torch.float64)
         self._Cp = None if self.plant_C is None else torch.as_tensor(np.asarray(self.plant_C),
                                                                       dtype=torch.float64)
+        self._rows, self._rows_plant = {}, {}  # the regions' rows (state_letters' cache)
         # applied where there is no certified action (see ``out_of_domain``): the centre of the
         # abstract input box, with no feedback term
         self.fallback_input = (self.inputs.amin(0) + self.inputs.amax(0)) / 2
@@ -262,7 +305,7 @@ class Controller:
     def letters(self, x: torch.Tensor) -> torch.Tensor:
         """Letter (bitmask over ``aps``) of the real output y = Cx, [T], for states x in the
         grid's coordinates (see :meth:`plant_letters`)."""
-        return output_letters(x @ self._C.T, self.aps, self.regions)
+        return state_letters(x, self._C, self.aps, self.regions, self._rows)
 
     def plant_letters(self, x: torch.Tensor) -> torch.Tensor:
         """Letters [T] of the plant's states x [T, n] (its own coordinates): y = plant_C·x on
@@ -271,7 +314,7 @@ class Controller:
         x = torch.as_tensor(x, dtype=torch.float64)
         if self._Cp is None:
             return self.letters(self.grid_state(x))
-        return output_letters(x @ self._Cp.T, self.aps, self.regions)
+        return state_letters(x, self._Cp, self.aps, self.regions, self._rows_plant)
 
     def reset(self, x0: torch.Tensor) -> None:
         """Start T closed loops at x0 [T, n] (inside the grid: x̃0 = Π(x0), x̂0 = x0)."""
@@ -285,13 +328,17 @@ class Controller:
             # whose z lies outside by rounding is in the grid (its exact z is)
             lo = torch.as_tensor(self.grid.lo, dtype=torch.float64)
             hi = torch.as_tensor(self.grid.hi, dtype=torch.float64)
-            tol = 64 * torch.finfo(torch.float64).eps * (torch.maximum(lo.abs(), hi.abs()) + 1)
+            # both roundings of T x are within n u |T| |x| of the exact one (and the corners'
+            # of the grid's extent)
+            tol = 64 * torch.finfo(torch.float64).eps * (
+                x_plant.abs() @ self._T.abs().T + torch.maximum(lo.abs(), hi.abs()) + 1)
             near = ((x0 >= lo - tol) & (x0 <= hi + tol)).all(dim=1)
             cell = torch.where((cell < 0) & near,
                                self.grid.locate(torch.minimum(torch.maximum(x0, lo), hi)), cell)
         if bool((cell < 0).any()):
             i = int(torch.nonzero(cell < 0)[0])
-            raise InputError("x0", f"initial state {x0[i].tolist()} is outside the grid domain")
+            raise InputError("x0", f"initial state {x_plant[i].tolist()} is outside the grid "
+                             "domain")
         self.x, self.cell, self.k = x0.clone(), cell, 0
         self.q = self.dfa_delta[self.initial, self.plant_letters(x_plant)]
         self._pending = False
@@ -385,7 +432,7 @@ class BestOfController:
     def reset(self, x0: torch.Tensor) -> None:
         self.first.reset(x0)
         self.second.reset(x0)
-        self._pick = self.use_second[self.grid.locate(self.first.grid_state(x0)).clamp(min=0)]
+        self._pick = self.use_second[self.first.cell]  # the cell reset located (and took)
 
     def step(self, x: torch.Tensor) -> torch.Tensor:
         return torch.where(self._pick[:, None], self.second.step(x), self.first.step(x))

@@ -151,13 +151,19 @@ def test_the_output_rounding_bound_holds_and_corners_of_x_are_in_the_grid():
 
     from ssr_torch.coordinates import output_rounding
 
+    from ssr_torch.refinement import BestOfController
+
     rng = np.random.default_rng(2)
+    cases = []
     for _ in range(40):
         A = rng.normal(size=(2, 2))
         cov = A @ A.T + 0.05 * np.eye(2)
-        cov = (cov + cov.T) / 2
         lo = rng.uniform(-15, -1, 2)
-        grid = Grid(lo, lo + rng.uniform(2, 20, 2), (9, 7))
+        cases.append(((cov + cov.T) / 2, Grid(lo, lo + rng.uniform(2, 20, 2), (9, 7))))
+    # strong correlation far from 0: |T||x| ≫ |z| (a review found (1000, 1001) refused)
+    cases.append((np.array([[1.0, 0.999], [0.999, 1.0]]),
+                  Grid([1000.0, 1000.0], [1001.0, 1001.0], (9, 7))))
+    for cov, grid in cases:
         system = linear_system(cov=cov)
         z_system, T = whiten(system)
         zg = whitened_grid(grid, T)
@@ -169,7 +175,40 @@ def test_the_output_rounding_bound_holds_and_corners_of_x_are_in_the_grid():
         ctrl = Controller.from_imdp(res, "!p2 U p1", REGIONS)
         ctrl.reset(corners)  # no corner refused
         assert bool((ctrl.cell >= 0).all())
+        use = _t.arange(grid.n_cells) > 0  # best-of picks by the cell reset took (not cell 0)
+        best = BestOfController(ctrl, ctrl, use)
+        best.reset(corners)
+        assert bool((best._pick == use[ctrl.cell]).all())
         x = _t.as_tensor(rng.uniform(grid.lo, grid.hi, (500, 2)))
         y = (x @ ctrl_T.T) @ _t.as_tensor(z_system.C).T
         err = (y - x @ _t.as_tensor(system.C).T).abs().max(0).values.numpy()
-        assert np.all(err <= e) and np.all(e < 1e-12)
+        assert np.all(err <= e) and np.all(e < 1e-9)
+
+
+def test_letters_of_a_general_output_map_are_exact_on_region_edges():
+    """y = C x with C = [[1, 0.3], [0.1, 1]]: a state whose exact y1 is 4 − 3·10⁻¹⁶ is outside
+    p1 = [4, 10] × [−4, 0] though fl(C x) puts it on the edge (a review found the controller
+    accepting there at step 0); states whose exact y is on the edge are inside. Checked
+    against rational arithmetic at states near p1's edges."""
+    from fractions import Fraction
+
+    import torch as _t
+
+    from ssr_torch.refinement import output_letters, state_letters
+
+    C = _t.tensor([[1.0, 0.3], [0.1, 1.0]], dtype=_t.float64)
+    box = make_regions({"p1": {"lo": [4.0, -4.0], "hi": [10.0, 0.0]}}, 2)
+    x = _t.tensor([[5.016976484442755, -3.389921614809184]], dtype=_t.float64)
+    assert output_letters(x @ C.T, ("p1",), box).tolist() == [1]  # the rounded output
+    assert state_letters(x, C, ("p1",), box, {}).tolist() == [0]
+    rng = np.random.default_rng(4)
+    x2 = rng.uniform(-4.0, 0.0, 400)
+    x1 = (4.0 - 0.3 * x2) + rng.integers(-3, 4, 400) * 1e-15  # y1 within ulps of 4
+    pts = _t.as_tensor(np.stack([x1, x2], 1))
+    got = state_letters(pts, C, ("p1",), box, {})
+    Cf = [[Fraction(float(v)) for v in row] for row in C.tolist()]
+    for k in range(len(pts)):
+        xf = [Fraction(float(v)) for v in pts[k]]
+        y = [sum(Cf[i][j] * xf[j] for j in range(2)) for i in range(2)]
+        want = int(4 <= y[0] <= 10 and -4 <= y[1] <= 0)
+        assert int(got[k]) == want, (k, pts[k])
