@@ -101,15 +101,18 @@ def state_letters(x: torch.Tensor, C: torch.Tensor, aps, regions, rows: dict) ->
     for name in aps:
         if name not in rows:
             try:
-                rows[name] = region_rows(regions[name], C.numpy(), name)
+                rows[name] = region_rows(regions[name], C.numpy(), name, with_h=True)
             except (OverflowError, ValueError):  # an unbounded side: its float test stands
                 rows[name] = None
         if rows[name] is None:
             continue
-        for g, beta in rows[name]:
+        for g, beta, Hi in rows[name]:
             gf = torch.tensor([float(v) for v in g], dtype=torch.float64)
-            # |fl(H fl(C x)) − H C x| ≤ γ (|H||C||x|) + the rounding of g and β: widened ×8
-            tol = 8 * (n + C.shape[0] + 4) * u * (x.abs() @ gf.abs() + abs(float(beta)) + 1e-300)
+            hc = torch.tensor([abs(float(v)) for v in Hi], dtype=torch.float64) @ C.abs()
+            # |H fl(C x) − H C x| ≤ γ |H||C||x| (the test's own comparison is exact for a
+            # box; a polytope's adds the rounding of H y and b): widened ×8
+            tol = 8 * (n + C.shape[0] + 4) * u * (x.abs() @ (hc + gf.abs()) + abs(float(beta))
+                                                  + 1e-300)
             near |= (x @ gf - float(beta)).abs() <= tol
     near &= torch.isfinite(x).all(dim=1)
     for t in torch.nonzero(near).flatten().tolist():
@@ -119,7 +122,7 @@ def state_letters(x: torch.Tensor, C: torch.Tensor, aps, regions, rows: dict) ->
             if rows[name] is None:
                 continue
             inside = all(sum((gd * xd for gd, xd in zip(g, xf)), Fraction(0)) <= beta
-                         for g, beta in rows[name])
+                         for g, beta, _ in rows[name])
             letter = letter | (1 << i) if inside else letter & ~(1 << i)
         out[t] = letter
     return out
