@@ -46,7 +46,8 @@ def __dir__():
 __all__ = [
     "__version__",
     "SsrError", "InputError", "InfeasibleError", "EXIT_INPUT", "EXIT_REFUTED", "EXIT_INTERRUPTED",
-    "GaussianNoise", "UniformNoise", "ParameterSet", "LinearParametricSystem", "NonlinearParametricSystem",
+    "GaussianNoise", "UniformNoise", "ParameterSet", "LinearParametricSystem",
+    "NonlinearParametricSystem",
     "register_model",
     "Grid", "input_levels",
     "Kernel", "make_kernel",

@@ -21,7 +21,7 @@ from .errors import InputError
 from .grid import Grid
 from .systems import GaussianNoise, LinearParametricSystem
 
-__all__ = ["whiten", "whitened_grid", "grid_coordinates", "output_rounding"]
+__all__ = ["whiten", "whitened_grid", "grid_coordinates", "output_rounding", "locate_rounded"]
 
 
 def whiten(system) -> tuple:
@@ -77,3 +77,25 @@ def output_rounding(C: np.ndarray, z_C: np.ndarray, T: np.ndarray, z_grid: Grid)
     xmax = 1.1 * (np.abs(np.linalg.inv(T)) @ zmax)
     D = np.abs(z_C @ T - C) + 2 * g * (np.abs(z_C) @ np.abs(T)) + u * np.abs(C)
     return np.abs(z_C) @ (g * (np.abs(T) @ xmax)) + D @ xmax
+
+
+def locate_rounded(grid: Grid, z, x, T):
+    """The cells [B] of z = fl(T x) [B, n] on a whitened ``grid``, taking the points that lie
+    outside by rounding only (within 64 ulps of n·|T||x| and of the grid's extent: the exact
+    T x of a point of X is in the grid, whichever order computed the corners and z) into the
+    nearest cell; −1 for the others."""
+    import torch
+
+    z = torch.as_tensor(z, dtype=torch.float64)
+    cell = grid.locate(z)
+    if not bool((cell < 0).any()):
+        return cell
+    lo = torch.as_tensor(grid.lo, dtype=torch.float64)
+    hi = torch.as_tensor(grid.hi, dtype=torch.float64)
+    x = torch.as_tensor(x, dtype=torch.float64)
+    Ta = torch.as_tensor(np.abs(np.asarray(T, dtype=np.float64)))
+    tol = 64 * torch.finfo(torch.float64).eps * (x.abs() @ Ta.T
+                                                 + torch.maximum(lo.abs(), hi.abs()) + 1)
+    near = ((z >= lo - tol) & (z <= hi + tol)).all(dim=1)
+    return torch.where((cell < 0) & near, grid.locate(torch.minimum(torch.maximum(z, lo), hi)),
+                       cell)

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from . import __version__
+from .coordinates import locate_rounded
 from .errors import InputError
 from .grid import Grid
 from .interrupts import stop_on_signals
@@ -325,19 +326,10 @@ class Controller:
         x0 = self.grid_state(x0)
         if x0.ndim != 2 or x0.shape[1] != self.grid.dim:
             raise InputError("x0", f"must be [T, {self.grid.dim}], got {tuple(x0.shape)}")
-        cell = self.grid.locate(x0)
-        if self._T is not None and bool((cell < 0).any()):
-            # z = T x rounds differently here and in the grid's corners (numpy): an x0 of X
-            # whose z lies outside by rounding is in the grid (its exact z is)
-            lo = torch.as_tensor(self.grid.lo, dtype=torch.float64)
-            hi = torch.as_tensor(self.grid.hi, dtype=torch.float64)
-            # both roundings of T x are within n u |T| |x| of the exact one (and the corners'
-            # of the grid's extent)
-            tol = 64 * torch.finfo(torch.float64).eps * (
-                x_plant.abs() @ self._T.abs().T + torch.maximum(lo.abs(), hi.abs()) + 1)
-            near = ((x0 >= lo - tol) & (x0 <= hi + tol)).all(dim=1)
-            cell = torch.where((cell < 0) & near,
-                               self.grid.locate(torch.minimum(torch.maximum(x0, lo), hi)), cell)
+        # z = T x rounds differently here and in the grid's corners (numpy): an x0 of X whose
+        # z lies outside by rounding is in the grid (its exact z is)
+        cell = (self.grid.locate(x0) if self._T is None
+                else locate_rounded(self.grid, x0, x_plant, self.to_grid))
         if bool((cell < 0).any()):
             i = int(torch.nonzero(cell < 0)[0])
             raise InputError("x0", f"initial state {x_plant[i].tolist()} is outside the grid "

@@ -20,6 +20,7 @@ from .builders import certificate_from_config, grid_from_config, plain, problem_
 from .config import RunConfig
 from ..methods import synthesize
 from ..memory import resident_bytes
+from ..coordinates import locate_rounded
 from ..errors import InputError
 from .results import staged_outputs, write_json
 from .validate import apply_validation, check_validation_thetas, validate
@@ -267,10 +268,15 @@ def _points(summary, cfg, grid, sat, to_grid, reduction=None) -> None:
         z = np.asarray([p], dtype=float)
         if reduction is not None:
             z = reduction.related_point(p)[None]
-        if to_grid is not None and z.shape[1] == grid.dim:  # full Σ: z = T x
-            z = z @ to_grid.T
-        cell = int(grid.locate(torch.as_tensor(z, dtype=torch.float64))[0]) \
-            if z.shape[1] == grid.dim else -1
+        z = torch.as_tensor(z, dtype=torch.float64)
+        if z.shape[1] != grid.dim:
+            cell = -1
+        elif to_grid is not None:  # full Σ: z = T x, rounded and located as the controller does
+            x = z
+            z = z @ torch.as_tensor(np.asarray(to_grid), dtype=torch.float64).T
+            cell = int(locate_rounded(grid, z, x, to_grid)[0])
+        else:
+            cell = int(grid.locate(z)[0])
         if cell < 0:
             where = "" if reduction is None else f" (its reduced state {z[0].tolist()} is " \
                 "outside the reduced grid)"

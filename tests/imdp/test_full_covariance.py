@@ -212,3 +212,31 @@ def test_letters_of_a_general_output_map_are_exact_on_region_edges():
         y = [sum(Cf[i][j] * xf[j] for j in range(2)) for i in range(2)]
         want = int(4 <= y[0] <= 10 and -4 <= y[1] <= 0)
         assert int(got[k]) == want, (k, pts[k])
+
+
+def test_tracking_points_are_located_as_the_controller_locates_them(full_sigma):
+    """satisfaction_at reports the value of the cell the controller's reset takes, also for
+    points whose z falls on a z-cell edge (a review found numpy's and torch's rounding put
+    170 of 5058 such points in neighbouring cells, reporting up to 0.54 more)."""
+    import torch as _t
+
+    from ssr_torch.app.config import compose_config
+    from ssr_torch.app.runner import _points
+
+    _, cert = full_sigma
+    grid, T = cert.grid, cert.to_grid
+    rng = np.random.default_rng(5)
+    edges = [np.asarray(grid.edges(d)) for d in range(2)]
+    on0 = np.stack([rng.choice(edges[0][1:-1], 600), rng.uniform(grid.lo[1], grid.hi[1], 600)], 1)
+    on1 = np.stack([rng.uniform(grid.lo[0], grid.hi[0], 600), rng.choice(edges[1][1:-1], 600)], 1)
+    z = np.concatenate([on0, on1])
+    x = np.linalg.solve(T, z.T).T
+    x = x[((x >= GRID.lo) & (x <= GRID.hi)).all(1)]
+    pts = [[float(a), float(b)] for a, b in x]
+    cfg = compose_config(["system=linear", f"tracking.points={pts}"])
+    summary = {}
+    _points(summary, cfg, grid, cert.satisfaction, T)
+    ctrl = cert.controller()
+    ctrl.reset(_t.as_tensor(x))
+    want = cert.satisfaction.reshape(-1)[ctrl.cell.numpy()]
+    assert np.array_equal([p["value"] for p in summary["satisfaction_at"]], want)
