@@ -89,7 +89,9 @@ def state_letters(x: torch.Tensor, C: torch.Tensor, aps, regions, rows: dict) ->
     for the states within the rounding of a region row's plane, decided again in rational
     arithmetic on x and C (a point on a region's edge keeps its letter whatever C is).
 
-    ``rows``: a cache, AP name → :func:`ssr_torch.spec.cells.region_rows` of its region."""
+    ``rows``: a cache, AP name → its region's rows (g, β, H_i) of
+    :func:`ssr_torch.spec.cells.region_rows` with g and |H_i||C| as float tensors (None for an
+    unbounded region)."""
     from fractions import Fraction
 
     from .spec.cells import region_rows
@@ -102,14 +104,14 @@ def state_letters(x: torch.Tensor, C: torch.Tensor, aps, regions, rows: dict) ->
     for name in aps:
         if name not in rows:
             try:
-                rows[name] = region_rows(regions[name], C.numpy(), name, with_h=True)
+                rows[name] = [(g, beta, torch.tensor([float(v) for v in g], dtype=torch.float64),
+                               torch.tensor([abs(float(v)) for v in Hi],
+                                            dtype=torch.float64) @ C.abs())
+                              for g, beta, Hi in region_rows(regions[name], C.numpy(), name,
+                                                             with_h=True)]
             except (OverflowError, ValueError):  # an unbounded side: its float test stands
                 rows[name] = None
-        if rows[name] is None:
-            continue
-        for g, beta, Hi in rows[name]:
-            gf = torch.tensor([float(v) for v in g], dtype=torch.float64)
-            hc = torch.tensor([abs(float(v)) for v in Hi], dtype=torch.float64) @ C.abs()
+        for _, beta, gf, hc in rows[name] or ():
             # |H fl(C x) − H C x| ≤ γ |H||C||x| (the test's own comparison is exact for a
             # box; a polytope's adds the rounding of H y and b): widened ×8
             tol = 8 * (n + C.shape[0] + 4) * u * (x.abs() @ (hc + gf.abs()) + abs(float(beta))
@@ -123,7 +125,7 @@ def state_letters(x: torch.Tensor, C: torch.Tensor, aps, regions, rows: dict) ->
             if rows[name] is None:
                 continue
             inside = all(sum((gd * xd for gd, xd in zip(g, xf)), Fraction(0)) <= beta
-                         for g, beta, _ in rows[name])
+                         for g, beta, _, _ in rows[name])
             letter = letter | (1 << i) if inside else letter & ~(1 << i)
         out[t] = letter
     return out

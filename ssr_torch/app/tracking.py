@@ -198,8 +198,16 @@ def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None,
     from matplotlib import patheffects
     from matplotlib.patches import Polygon, Rectangle
 
-    halo = [patheffects.withStroke(linewidth=2.6, foreground="black")]
+    outline = dict(fill=False, edgecolor="white", linewidth=1.2,
+                   path_effects=[patheffects.withStroke(linewidth=2.6, foreground="black")])
     x_lim, y_lim = sorted(ax.get_xlim()), sorted(ax.get_ylim())
+
+    def label(name, xy, offset, ha, va):  # the name on a white box, clipped to the axes
+        ax.annotate(str(name), xy=xy, xytext=offset, textcoords="offset points", ha=ha,
+                    va=va, fontsize=8, color="black", clip_on=True, annotation_clip=False,
+                    bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="none",
+                              alpha=0.85))
+
     if to_grid is not None:  # a map over z = T x (full Σ): the regions' images T·B, 2-D only
         T = np.asarray(to_grid, dtype=float)
         if T.shape != (2, 2):
@@ -207,29 +215,19 @@ def _draw_regions(ax, regions: Mapping, names: bool, sl: Optional[Slice] = None,
         for name, lo, hi in _region_boxes(regions, None):
             corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]],
                                 [lo[0], hi[1]]]) @ T.T
-            ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="white",
-                                 linewidth=1.2, path_effects=halo))
+            ax.add_patch(Polygon(corners, closed=True, **outline))
             top = corners[np.argmax(corners[:, 1])]
             if names and x_lim[0] <= top[0] <= x_lim[1] and y_lim[0] <= top[1] <= y_lim[1]:
-                ax.annotate(str(name), xy=tuple(top), xytext=(0, LABEL_PAD),
-                            textcoords="offset points", ha="center", va="bottom", fontsize=8,
-                            color="black", clip_on=True, annotation_clip=False,
-                            bbox=dict(boxstyle="round,pad=0.2", facecolor="white",
-                                      edgecolor="none", alpha=0.85))
+                label(name, tuple(top), (0, LABEL_PAD), "center", "bottom")
         return
     for name, lo, hi in _region_boxes(regions, sl):
-        ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], fill=False,
-                               edgecolor="white", linewidth=1.2, path_effects=halo))
+        ax.add_patch(Rectangle((lo[0], lo[1]), hi[0] - lo[0], hi[1] - lo[1], **outline))
         if not names:
             continue
         left, top = max(lo[0], x_lim[0]), min(hi[1], y_lim[1])  # the visible part's corner
         if left >= min(hi[0], x_lim[1]) or top <= max(lo[1], y_lim[0]):
             continue
-        ax.annotate(str(name), xy=(left, top), xytext=(LABEL_PAD, -LABEL_PAD),
-                    textcoords="offset points", ha="left", va="top", fontsize=8,
-                    color="black", clip_on=True, annotation_clip=False,
-                    bbox=dict(boxstyle="round,pad=0.2", facecolor="white", edgecolor="none",
-                              alpha=0.85))
+        label(name, (left, top), (LABEL_PAD, -LABEL_PAD), "left", "top")
 
 
 def _coordinate(to_grid) -> str:

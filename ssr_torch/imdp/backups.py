@@ -219,7 +219,8 @@ def _tensor_bytes(obj) -> int:
 
 def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "auto",
                 levels: int = 16, memory_budget: Optional[int] = None,
-                acyclic: bool = False, block_states: Optional[int] = None) -> BackupPlan:
+                acyclic: bool = False, block_states: Optional[int] = None,
+                whitened: bool = False) -> BackupPlan:
     """Choose the backup and size its blocks to ``memory_budget`` bytes (None: 3/4 of the
     available memory), or refuse before allocating anything with the estimate.
 
@@ -236,7 +237,11 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     ∝ (2K − 1)·Qa·(the plan's multiply-adds per vector), axis ∝ Qa·(window values per
     vector of its steps).
     ``block_states``: the most DFA states an axis backup holds at once (the largest DFA
-    component when they are solved in order, DESIGN §12; None: all).
+    component when they are solved in order, DESIGN §12; None: all). ``whitened``: the kernel
+    is that of z = L⁻¹x (a full Σ), where the inputs and Θ enter every axis and the K = 2
+    product iteration creeps (docs/configuration.md: 1950 sweeps against the exact steps'
+    171): ``auto`` then takes the axis backup also where its sweep costs no more than a
+    K-level product sweep by the models.
     ``auto`` (dual only when asked for): ``axis`` where the DFA has no cycle (``acyclic``:
     bounded operators, solved by one backup per DFA state, DESIGN §12) and those backups take
     at most :data:`AXIS_SECONDS` by the model or less than both others; else the cheaper of
@@ -298,6 +303,8 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
             backup = "axis"
         else:
             backup = "sort" if sort_s <= secs["product"] else "product"
+            if backup == "product" and whitened and secs["axis"] <= secs["product"]:
+                backup = "axis"
     fits = sort_s < math.inf if backup == "sort" else secs[backup] < math.inf
     need = fixed + (per_cell if backup == "sort" else per_state[backup])
     if not fits:

@@ -31,8 +31,9 @@ from ..grid import Grid, input_levels
 from ..memory import stage
 from ..spec import spec_dfa
 from ..spec.cells import cell_status as spec_cell_status
-from ..spec.cells import cell_successors
+from ..spec.cells import cell_successors, region_rows, row_slack
 from ..synthesis import ValueIterationResult, dfa_acyclic
+from ..systems import GaussianNoise, UniformNoise
 from .backups import BackupPlan, plan_backup
 from .bounds import check_bounds_memory, bounds_bytes, imdp_bounds
 from .iteration import imdp_value_iteration
@@ -71,16 +72,13 @@ def label_sliver_mass(C_z: np.ndarray, regions: Mapping, aps: Sequence[str],
     plane. In z the noise is N(0, I), so g·z⁺ has density at most 1/(√(2π)‖g‖) and a slab of
     half-width s around its plane has mass ≤ 2s/(√(2π)‖g‖); summed over the rows of every
     region an AP names (s twice the row's rounding, as :func:`cell_status` widens)."""
-    from ..spec.cells import region_rows
-
     total = 0.0
     for name in aps:
         for g, _, Hi in region_rows(regions[name], C_z, name, with_h=True):
             norm = float(np.sqrt(sum(float(v) ** 2 for v in g)))
             if norm == 0.0:
                 continue  # a constant row: no plane to straddle
-            s = 2.0 * sum(abs(float(h)) * float(e) for h, e in zip(Hi, slack))
-            total += 2.0 * s / (np.sqrt(2.0 * np.pi) * norm)
+            total += 2.0 * row_slack(Hi, slack) / (np.sqrt(2.0 * np.pi) * norm)
     return 2.0 * total
 
 
@@ -179,14 +177,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                "rows"):
         plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
                            memory_budget=memory_budget, acyclic=acyclic,
-                           block_states=largest or None)
-        if backup == "auto" and ab.to_grid is not None and plan.backup == "product" \
-                and plan.seconds_axis <= plan.seconds_product:
-            # in z = L⁻¹x the inputs and Θ enter every axis, and the K = 2 product iteration
-            # creeps (docs/configuration.md: 1950 sweeps against the exact steps' 171)
-            plan = plan_backup(ab.kernel, dfa.n_active, backup="axis", levels=levels,
-                               memory_budget=memory_budget, acyclic=acyclic,
-                               block_states=largest or None)
+                           block_states=largest or None, whitened=ab.to_grid is not None)
     chosen = plan.backup
     with stage("value_iteration", seconds, peaks, log,
                f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "
@@ -258,8 +249,6 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
 def check_noise(system) -> None:
     """Refuse a noise the interval MDP cannot bound: w = G v with a gain G whose covariance
     G Gᵀ is singular (its whitening L⁻¹ does not exist), with the field to change."""
-    from ..systems import GaussianNoise, UniformNoise
-
     if not isinstance(system.noise, (GaussianNoise, UniformNoise)):
         raise InputError("system.noise_gain", "the interval MDP needs a noise covariance Σ "
                          "that is positive definite (it bounds each axis of z = L⁻¹x, "

@@ -36,7 +36,7 @@ leaves open (those within a few ulps of the row's plane) are decided in rational
 from __future__ import annotations
 
 from fractions import Fraction
-from typing import List, Mapping, Sequence, Tuple
+from typing import List, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -45,7 +45,7 @@ from ssr_torch.errors import InputError
 from ssr_torch.spec.labels import MAY, MUST, NONE, letter_masks, successor_masks
 from ssr_torch.spec.regions import Box, Polytope
 
-__all__ = ["cell_status", "cell_successors", "region_rows", "MAX_EXACT_CELLS"]
+__all__ = ["cell_status", "cell_successors", "region_rows", "row_slack", "MAX_EXACT_CELLS"]
 
 _U = float(np.finfo(np.float64).eps) / 2  # unit roundoff of float64
 #: cells per row decided in rational arithmetic at most; beyond, the undecided ones stay MAY
@@ -83,6 +83,12 @@ def region_rows(region, C: np.ndarray, name: str = "", with_h: bool = False) -> 
         g = [sum((Hi[k] * Cf[k][j] for k in range(p)), Fraction(0)) for j in range(n)]
         rows.append((g, bi, Hi) if with_h else (g, bi))
     return rows
+
+
+def row_slack(Hi, slack) -> float:
+    """2·Σ_k |H_ik| e_k: how far a region row H_i y ≤ b_i is widened for an output known to
+    within e_k per coordinate (:func:`cell_status`'s ``slack``; twice, for safety)."""
+    return 2.0 * sum(abs(float(h)) * float(e) for h, e in zip(Hi, slack))
 
 
 def _axis_row(edges: List[Fraction], g: Fraction, beta: Fraction, initial: bool):
@@ -186,8 +192,7 @@ def cell_status(C, grid, regions: Mapping, aps: Sequence[str], *, initial: bool 
         every = torch.ones(grid.cells, dtype=torch.bool)
         some = torch.ones(grid.cells, dtype=torch.bool)
         for g, beta, Hi in region_rows(regions[name], C, name, with_h=True):
-            s = Fraction(0) if slack is None else Fraction(float(
-                sum(abs(float(h)) * float(e) for h, e in zip(Hi, slack)))) * 2
+            s = Fraction(0) if slack is None else Fraction(row_slack(Hi, slack))
             axes = [d for d in range(n) if g[d] != 0]
             if not axes:  # 0 ≤ β everywhere or nowhere
                 if beta - s < 0:
@@ -195,25 +200,23 @@ def cell_status(C, grid, regions: Mapping, aps: Sequence[str], *, initial: bool 
                 if beta + s < 0:
                     some[...] = False
                 continue
-            for bound, keep in ((beta - s, "every"), (beta + s, "some")):
-                if s == 0 and keep == "some":
-                    break  # exact: one evaluation gives both
+
+            def decide(bound):  # (all, some) per cell for the row g·x ≤ bound
                 if len(axes) == 1:
                     d = axes[0]
-                    ev, so = _axis_row(edges[d], g[d], bound, initial)
                     shape = [1] * n
                     shape[d] = -1
-                    ev, so = ev.reshape(shape), so.reshape(shape)
-                else:
-                    ev, so = _general_row(grid, edges, g, bound, initial)
-                    ev, so = ev.reshape(grid.cells), so.reshape(grid.cells)
-                if s == 0:
-                    every &= ev
-                    some &= so
-                elif keep == "every":
-                    every &= ev
-                else:
-                    some &= so
+                    ev, so = _axis_row(edges[d], g[d], bound, initial)
+                    return ev.reshape(shape), so.reshape(shape)
+                ev, so = _general_row(grid, edges, g, bound, initial)
+                return ev.reshape(grid.cells), so.reshape(grid.cells)
+
+            if s:  # the whole cell within b − s, some point within b + s
+                ev, so = decide(beta - s)[0], decide(beta + s)[1]
+            else:
+                ev, so = decide(beta)
+            every &= ev
+            some &= so
         row = out[i]
         row[~some.reshape(-1)] = NONE
         row[every.reshape(-1)] = MUST
