@@ -31,7 +31,6 @@ from .imdp.synthesis import check_noise
 from .options import SsrOptions, ImdpOptions, SolverOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
-from .systems import require_gaussian
 
 __all__ = ["Synthesis", "SSR", "IMDP", "Best", "synthesize"]
 
@@ -86,11 +85,8 @@ class SSR:
     method: ClassVar[str] = "ssr"
 
     def check(self, problem) -> None:
-        """Refuse a noise the relations cannot take (uniform, DESIGN §10's family) before
-        anything is built; the build checks ε2, the relation and memory."""
-        if isinstance(problem, Problem):
-            require_gaussian(problem.system.noise, "the SSR route (the paper's relations, "
-                             "Thms 1–4)")
+        """Nothing to refuse before the build: both noise families are taken (DESIGN §2) and
+        the build checks ε2, the relation and memory."""
 
     def abstraction(self, problem: Problem):
         """Stages 1 and 2, the DFA and the ε-labels (everything but the iteration)."""

@@ -38,7 +38,7 @@ from .errors import InfeasibleError, InputError
 from .grid import Grid
 from .refinement import state_letters
 from .systems import (GaussianNoise, LinearDynamics, LinearParametricSystem, ParameterSet,
-                      as_matrix, as_vector, box_vertices)
+                      as_matrix, as_vector, box_vertices, require_gaussian)
 
 __all__ = ["NoiseGain", "FullOrderPlant", "ReducedOrder", "ReducedController", "reduce_linear",
            "reduce_for", "reach_box",
@@ -116,6 +116,8 @@ class FullOrderPlant(LinearDynamics):
                                      noise=GaussianNoise(np.eye(n)), theta_set=self.theta_set,
                                      theta0=self.theta0, input_lo=self.input_lo,
                                      input_hi=self.input_hi, offset=self.offset)
+        # a uniform noise's chol is the relations' scale diag(r), not a Gaussian factor
+        require_gaussian(self.noise, "a reduced-order plant (DESIGN §13)")
         noise = self.noise if isinstance(self.noise, NoiseGain) else NoiseGain(self.noise.chol)
         if noise.dim != n:
             raise InputError("system.noise_gain", f"must have {n} rows (the state's dimension), "

@@ -16,7 +16,7 @@ import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
-from .systems import LinearParametricSystem, sample_thetas
+from .systems import LinearParametricSystem, UniformNoise, sample_thetas, tv_ball_gaussian
 
 __all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
            "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
@@ -27,29 +27,37 @@ def tv_gaussian(g):
     """Total-variation distance of N(m1, Σ) and N(m2, Σ) with g = ‖m1 − m2‖_Σ.
 
     tv(g) = 1 − 2Φ(−g/2) = erf(g / (2√2)) (paper eq. (global_delta)). Works on floats and arrays.
+    A noise's own :meth:`tv_ball` (Gaussian: this; uniform: the boxes' overlap) is what the
+    relations use.
     """
-    g = np.asarray(g, dtype=np.float64)
-    if g.ndim == 0:
-        return math.erf(float(g) / (2.0 * math.sqrt(2.0)))
-    # torch's erf (already loaded) rather than scipy.special, whose import costs ~0.3 s
-    return torch.special.erf(torch.from_numpy(g / (2.0 * math.sqrt(2.0)))).numpy()
+    return tv_ball_gaussian(g)
 
 
 def delta1_linear(system: LinearParametricSystem) -> float:
-    """δ1 of Thm 3 for x⁺ = Ax + Bu + Eθ + w: sup over Θ of tv(‖E(θ − θ0)‖_Σ).
+    """δ1 of Thm 3 for x⁺ = Ax + Bu + Eθ + w: sup over Θ of tv(w, w + E(θ − θ0)).
 
-    Polytope Θ: ‖E(θ − θ0)‖_Σ is convex in θ, so its sup sits at a vertex. Ellipsoid Θ =
-    {c + W z : ‖z‖ ≤ 1}, W = r·M^{-1/2} (DESIGN §11): the sup is ‖L⁻¹E(c − θ0) + L⁻¹EW z‖ over
-    the unit ball, exactly r·‖L⁻¹E M^{-1/2}‖₂ when θ0 = c and at most ‖L⁻¹E(c − θ0)‖ + that
-    otherwise (triangle inequality); a relative 1e-9 covers the rounding of M^{-1/2} and the SVD.
+    The noise's total variation of a shift (:meth:`GaussianNoise.tv_shift`: a function of
+    ‖L⁻¹s‖ increasing and convex in s; :meth:`UniformNoise.tv_shift`: quasi-convex in s) peaks
+    at a vertex of a polytope Θ. Ellipsoid Θ = {c + W z : ‖z‖ ≤ 1}, W = r·M^{-1/2} (DESIGN §11):
+    the sup of ‖L⁻¹E(θ − θ0)‖ is ‖L⁻¹E(c − θ0) + L⁻¹EW z‖ over the unit ball, exactly
+    r·‖L⁻¹E M^{-1/2}‖₂ when θ0 = c and at most ‖L⁻¹E(c − θ0)‖ + that otherwise (triangle
+    inequality; a relative 1e-9 covers the rounding of M^{-1/2} and the SVD), and
+    :meth:`tv_ball` of it bounds δ1; a uniform noise also takes the per-axis bound
+    |E_d(θ − θ0)| ≤ |E_d(c − θ0)| + ‖W E_dᵀ‖ (tv_shift grows with every |s_d|), the smaller.
 
-    Args: system: the LTI model (its E, Σ, Θ and θ0). Returns δ1 as a float.
+    Args: system: the LTI model (its E, noise, Θ and θ0). Returns δ1 as a float.
     """
-    ts = system.theta_set
+    ts, noise = system.theta_set, system.noise
     if ts.kind == "ellipsoid":
-        return float(tv_gaussian(ellipsoid_shift_norm(system.E, system.noise.chol, ts, system.theta0)))
+        tv = noise.tv_ball(ellipsoid_shift_norm(system.E, noise.chol, ts, system.theta0))
+        if isinstance(noise, UniformNoise):
+            E = np.asarray(system.E, dtype=np.float64)
+            off = np.abs(E @ (ts.center - np.asarray(system.theta0, dtype=np.float64)))
+            per_axis = (off + np.linalg.norm(E @ ts.half_axes, axis=1)) * (1 + 1e-9)
+            tv = min(tv, float(noise.tv_shift(per_axis)))
+        return float(tv)
     shifts = (ts.vertices - system.theta0) @ system.E.T  # [V, n]
-    return float(np.max(tv_gaussian(system.noise.norm(shifts))))
+    return float(np.max(noise.tv_shift(shifts)))
 
 
 def ellipsoid_shift_norm(E: np.ndarray, chol: np.ndarray, theta_set, theta0) -> float:
@@ -155,6 +163,8 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
         δ2 = tv(‖D^{-1/2}‖₂ · max(0, κρ − (ρ − r − r_s))).
 
     D = I and K = None give the plain ball and interface: δ2 = tv(max(0, κρ − (ρ − r − r_s))).
+    tv(g) is the noise's sup of the total variation over shifts with ‖L⁻¹γ‖ ≤ g
+    (:meth:`~ssr_torch.systems.GaussianNoise.tv_ball`; for a uniform noise the boxes' one).
 
     Args:
         system: the LTI model; grid: its grid.
@@ -189,7 +199,7 @@ def stage2_linear(system: LinearParametricSystem, grid: Grid, eps2: Optional[flo
         rho, delta2 = need / (1.0 - kappa), 0.0
     else:
         rho, eps2 = _rho_from_eps2(eps2, out_gain, need)
-        delta2 = tv_gaussian(qinv * max(0.0, kappa * rho - (rho - need)))
+        delta2 = float(system.noise.tv_ball(qinv * max(0.0, kappa * rho - (rho - need))))
     feedback = None if K is None else rho * gains
     if feedback is not None and budget is not None:
         budget = np.asarray(budget, dtype=np.float64)
@@ -541,7 +551,7 @@ def cell_bounds(system, grid: Grid, centres, inputs, rho: float, r: float, r_s: 
         if per_input:
             kappa, g = kappa.expand(U, N).reshape(-1), g.expand(U, N).reshape(-1)
         method, certified = "sampled", False
-    delta1 = torch.as_tensor(tv_gaussian(g.numpy())).reshape(rows, N)
+    delta1 = torch.as_tensor(system.noise.tv_ball(g.numpy())).reshape(rows, N)
     mismatch = qinv_norm * torch.clamp(kappa * rho - (rho - r - r_s), min=0.0)
-    delta2 = torch.as_tensor(tv_gaussian(mismatch.numpy())).reshape(rows, N)
+    delta2 = torch.as_tensor(system.noise.tv_ball(mismatch.numpy())).reshape(rows, N)
     return CellBounds(delta1, delta2, kappa.reshape(rows, N), certified, method)

@@ -4,7 +4,8 @@ The paper (Sec. IV-A, eq. (lti_uncertain)) writes the linear model as x⁺ = Ax 
 this module allows a general input matrix E for θ (x⁺ = Ax + Bu + Eθ + w, E = I by default).
 Noise is w ~ N(0, Σ) with Σ = L Lᵀ; every δ is computed in the whitened norm ‖v‖_Σ = ‖L⁻¹v‖₂
 (DESIGN §2). :class:`UniformNoise` (independent axes, w_d ~ U[−r_d, r_d]) is the bounded
-family: the interval MDP bounds it (DESIGN §10); the SSR relations need Gaussian noise.
+family: the interval MDP bounds it (DESIGN §10) and the SSR relations take it with its own total
+variation of shifted boxes (DESIGN §2, L = diag(r)).
 """
 
 from __future__ import annotations
@@ -119,6 +120,16 @@ class GaussianNoise:
         """Whitened norm ‖L⁻¹v‖₂ over the last axis, [...]."""
         return np.linalg.norm(self.whiten(v), axis=-1)
 
+    def tv_shift(self, s) -> np.ndarray:
+        """Total variation of w and w + s for shifts s [..., n]: tv(‖L⁻¹s‖₂), [...]
+        (:func:`tv_ball`)."""
+        return tv_ball_gaussian(self.norm(s))
+
+    def tv_ball(self, g):
+        """sup of the total variation of w and w + s over ‖L⁻¹s‖₂ ≤ g: erf(g / (2√2)) (paper
+        eq. (global_delta)); floats or arrays."""
+        return tv_ball_gaussian(g)
+
     def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
         """``count`` draws of w, [count, n] float64 (a simulation's; never a bound's)."""
         L = torch.as_tensor(self.chol, dtype=torch.float64)
@@ -130,14 +141,18 @@ class UniformNoise:
     """Additive noise with independent axes, w_d ~ U[−r_d, r_d] (a bounded disturbance).
 
     The interval MDP bounds each axis' mass exactly like a Gaussian one (the mass of a cell is
-    unimodal in the mean, DESIGN §10), with windows that hold the whole support; the SSR
-    relations (Thms 1–4) are for Gaussian noise and refuse it.
+    unimodal in the mean, DESIGN §10), with windows that hold the whole support. The SSR
+    relations (Thms 1–4) measure shifts in ‖L⁻¹s‖₂ with L = diag(r) (v = L⁻¹w is uniform on
+    [−1, 1]ⁿ) and bound δ with the total variation of two shifted boxes (:meth:`tv_shift`,
+    :meth:`tv_ball`, DESIGN §2).
 
     Attributes:
         radius: r [n], every entry positive.
+        chol: L = diag(r) [n, n], the scale of the relations' metric (not a covariance factor).
     """
 
     radius: np.ndarray
+    chol: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         r = as_vector(self.radius, "system.noise_radius")
@@ -145,6 +160,43 @@ class UniformNoise:
             raise InputError("system.noise_radius", f"every radius must be positive, got "
                              f"{r.tolist()}")
         object.__setattr__(self, "radius", r)
+        object.__setattr__(self, "chol", np.diag(r))
+
+    def whiten(self, v: np.ndarray) -> np.ndarray:
+        """L⁻¹ v = v / r for v of shape [..., n]."""
+        return np.asarray(v, dtype=np.float64) / self.radius
+
+    def norm(self, v: np.ndarray) -> np.ndarray:
+        """‖L⁻¹v‖₂ over the last axis, [...]."""
+        return np.linalg.norm(self.whiten(v), axis=-1)
+
+    def tv_shift(self, s) -> np.ndarray:
+        """Total variation of w and w + s for shifts s [..., n]: one minus the overlap of the
+        two boxes, 1 − ∏_d (1 − |s_d| / (2 r_d))⁺, [...], raised by :func:`_tv_margin` (the
+        float64 evaluation errs by less) so that a bound stays a bound.
+
+        It is quasi-convex in s (the overlap is a product of concave factors, so log-concave):
+        its sup over a polytope of shifts sits at a vertex (Thm 3's δ1).
+        """
+        a = np.clip(np.abs(np.asarray(s, dtype=np.float64)) / (2.0 * self.radius), 0.0, 1.0)
+        tv = 1.0 - np.prod(1.0 - a, axis=-1)
+        return np.minimum(1.0, tv + _tv_margin(self.dim))
+
+    def tv_ball(self, g):
+        """sup of :meth:`tv_shift` over ‖L⁻¹s‖₂ ≤ g, floats or arrays.
+
+        With a_d = |s_d| / (2r_d), Σ a_d² ≤ g²/4 and tv = 1 − ∏(1 − a_d). For g ≤ 1 every
+        a_d ≤ ½, where t ↦ log(1 − √t) is convex, so by Jensen the product is least at equal
+        a_d = g / (2√n): tv ≤ 1 − (1 − g/(2√n))ⁿ, attained. For g > 1 the union bound
+        tv ≤ Σ a_d ≤ √n·g/2 (capped at 1). Rounded up like :meth:`tv_shift`.
+        """
+        n = self.dim
+        g = np.maximum(np.asarray(g, dtype=np.float64), 0.0)
+        a = np.minimum(g / (2.0 * math.sqrt(n)), 1.0)
+        small = 1.0 - (1.0 - a) ** n
+        tv = np.where(g <= 1.0, small, np.minimum(1.0, math.sqrt(n) * g / 2.0))
+        tv = np.minimum(1.0, tv + _tv_margin(n))
+        return float(tv) if tv.ndim == 0 else tv
 
     @property
     def dim(self) -> int:
@@ -164,6 +216,29 @@ class UniformNoise:
         r = torch.as_tensor(self.radius, dtype=torch.float64)
         u = torch.rand(count, self.dim, generator=generator, dtype=torch.float64)
         return (2.0 * u - 1.0) * r
+
+
+def _tv_margin(n: int) -> float:
+    """(4n + 8)·u64: above the absolute rounding error of 1 − ∏_d (1 − a_d) in float64 (each
+    a_d ∈ [0, 1] off by ≤ 2u relative, each 1 − a_d by ≤ 3u absolute, the product of n factors
+    in [0, 1] by ≤ 3nu + nu, the last subtraction by u; ``power`` by a few u more)."""
+    return (4 * n + 8) * float(np.finfo(np.float64).eps) / 2
+
+
+def tv_ball_gaussian(g):
+    """Total-variation distance of N(m1, Σ) and N(m2, Σ) with g = ‖m1 − m2‖_Σ:
+    tv(g) = 1 − 2Φ(−g/2) = erf(g / (2√2)) (paper eq. (global_delta)); floats and arrays."""
+    g = np.asarray(g, dtype=np.float64)
+    if g.ndim == 0:
+        return math.erf(float(g) / (2.0 * math.sqrt(2.0)))
+    # torch's erf (already loaded) rather than scipy.special, whose import costs ~0.3 s
+    return torch.special.erf(torch.from_numpy(g / (2.0 * math.sqrt(2.0)))).numpy()
+
+
+def kernel_noise(noise):
+    """What a grid model's kernel takes for ``noise`` (:func:`ssr_torch.kernels.axis_noise`):
+    a uniform noise itself, else the per-axis standard deviations σ [n] (Σ diagonal here)."""
+    return noise if isinstance(noise, UniformNoise) else noise.sigma
 
 
 def noise_field(noise) -> str:

@@ -74,3 +74,22 @@ def vanderpol_system(theta=(0.7, 1.3), theta0: float = 1.0, *,
 def vanderpol_grid(n: int = 600) -> Grid:
     """The Van der Pol case study's grid, [−3, 3]² with n × n cells."""
     return Grid([-3, -3], [3, 3], (n, n))
+
+
+def check_closed_loop(cert, horizon, seed=0, cells=12, trajectories=400):
+    """The Monte Carlo check of a certificate's controller on its plant (x coordinates) over
+    Θ's box vertices and centre: no check refutes the H-step bound, and a claimed bound of 1
+    on the same cells is refuted (the check has the power to fail here)."""
+    from ssr_torch.refinement import monte_carlo_check
+    from ssr_torch.systems import box_vertices
+
+    ctrl = cert.controller()
+    bound = cert.horizon_bound(ctrl, horizon)
+    ts = cert.plant.theta_set
+    thetas = np.vstack([box_vertices(ts.lo, ts.hi), 0.5 * (ts.lo + ts.hi)[None]])
+    kw = dict(horizon=horizon, cells=cells, trajectories=trajectories, seed=seed)
+    rep = monte_carlo_check(cert.plant, ctrl, bound, thetas, **kw)
+    assert rep["checks"] > 0 and rep["violations"] == 0, rep
+    bad = monte_carlo_check(cert.plant, ctrl, np.where(bound > 0, 1.0, 0.0), thetas, **kw)
+    assert bad["violations"] > 0, bad
+    return ctrl

@@ -63,8 +63,8 @@ class SystemConfig:
             noise_cov is null; noise_cov is then q × q): a covariance of w that may be
             singular (only with abstraction.reduce_to, DESIGN §13).
         noise_radius: a uniform noise instead, w_d ~ U[−r_d, r_d] with independent axes [n]
-            (every r_d > 0; noise_cov must then be null): the interval MDP takes it
-            (certificate=imdp); the SSR relations need Gaussian noise.
+            (every r_d > 0; noise_cov must then be null): both certificates take it
+            (DESIGN §2, §10); reduce_to and theta_data need Gaussian noise.
         theta_lo, theta_hi: Θ as the box [theta_lo, theta_hi] ([p] each).
         theta_vertices: Θ as the convex hull of these points [V, p] (before the box).
         theta_H, theta_b: Θ = {θ : theta_H θ ≤ theta_b} (before the box).

@@ -36,7 +36,7 @@ import torch
 from .. import intervals as I
 from ..errors import InputError
 from ..grid import Grid
-from ..kernels import interval_mass
+from ..kernels.base import interval_mass, uniform_mass
 from ..kernels.exact import window_halfwidth
 from ..memory import progress_range
 from ..options import mean_quantum as mean_quantum_of
@@ -86,11 +86,6 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
         raise InputError("system.model", "f is not finite on some cell (interval bound)")
     return lo.reshape(U, N, n), hi.reshape(U, N, n)
-
-
-def uniform_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """F(hi) − F(lo) elementwise for the CDF F(t) = clamp((t + 1)/2, 0, 1) of U[−1, 1]."""
-    return ((hi + 1.0) / 2.0).clamp(0.0, 1.0) - ((lo + 1.0) / 2.0).clamp(0.0, 1.0)
 
 
 def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,

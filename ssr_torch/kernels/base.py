@@ -9,6 +9,7 @@ import math
 import inspect
 from abc import ABC, abstractmethod
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Callable, Dict, Iterable, Iterator, Type
 
 import numpy as np
@@ -17,7 +18,7 @@ import torch
 from ..errors import InputError
 from ..grid import Grid
 
-__all__ = ["Kernel", "register", "make_kernel", "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
+__all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "register", "make_kernel", "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
            "unit_roundoff", "gamma", "factor_error", "compose_errors", "AXIS_FACTOR_TEMPS",
            "axis_factor_temporaries"]
 
@@ -141,13 +142,55 @@ def available() -> tuple:
     return tuple(sorted(_REGISTRY))
 
 
+@dataclass(frozen=True)
+class AxisNoise:
+    """The grid model's noise, independent per axis: w_d = scale_d · v_d with v_d ~ N(0, 1)
+    (Gaussian: scale = σ) or v_d ~ U[−1, 1] (``uniform``: scale = the radius r).
+
+    Attributes: scale [d] float64, every entry positive; uniform: the family.
+    """
+
+    scale: np.ndarray
+    uniform: bool = False
+
+    def __getitem__(self, a: int) -> float:
+        return float(self.scale[a])
+
+    def __len__(self) -> int:
+        return len(self.scale)
+
+    def mass(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        """P(lo ≤ v ≤ hi) elementwise for the standardised v (lo ≤ hi): :func:`interval_mass`
+        or :func:`uniform_mass`; both err by at most :func:`factor_error`'s share per edge."""
+        return uniform_mass(lo, hi) if self.uniform else interval_mass(lo, hi)
+
+
+def axis_noise(noise) -> AxisNoise:
+    """The :class:`AxisNoise` of per-axis standard deviations σ [d] (a Gaussian noise; what
+    kernels took before uniform noise), of an :class:`AxisNoise`, of a
+    :class:`~ssr_torch.systems.GaussianNoise` with a diagonal Σ, or of a
+    :class:`~ssr_torch.systems.UniformNoise`."""
+    if isinstance(noise, AxisNoise):
+        return noise
+    radius = getattr(noise, "radius", None)
+    if radius is not None:
+        return AxisNoise(np.asarray(radius, dtype=np.float64), True)
+    if hasattr(noise, "cov"):
+        if not noise.is_diagonal:
+            raise ValueError("a kernel's noise has independent axes: whiten a full Σ first "
+                             "(ssr_torch.coordinates.grid_coordinates)")
+        return AxisNoise(np.asarray(noise.sigma, dtype=np.float64))
+    return AxisNoise(np.asarray(noise, dtype=np.float64))
+
+
 class Kernel(ABC):
     """Expectation operator of the gridded nominal model.
 
     Args:
         grid: the state grid (N cells, dimension d).
         means: nominal successor means f0(x̃_n, ũ_u), [U, N, d] (float64 recommended).
-        sigma: per-axis noise standard deviations, [d].
+        sigma: per-axis noise standard deviations [d] (Gaussian), or an :class:`AxisNoise`
+            (:func:`axis_noise`: a uniform noise's radii).
         dtype, device: where the value tensors live.
 
     Attributes:
@@ -176,7 +219,8 @@ class Kernel(ABC):
         if means.ndim != 3 or means.shape[1] != grid.n_cells or means.shape[2] != grid.dim:
             raise ValueError(f"means must be [U, {grid.n_cells}, {grid.dim}], got {tuple(means.shape)}")
         self.grid = grid
-        self.sigma = np.asarray(sigma, dtype=np.float64)
+        self.noise = axis_noise(sigma)
+        self.sigma = self.noise.scale  # per-axis scale: σ, or the radius of a uniform noise
         self.dtype = dtype
         self.device = torch.device(device) if device is not None else means.device
         self.n_inputs = int(means.shape[0])
@@ -316,8 +360,7 @@ def estimate_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, L: int,
     same arguments (``device`` is accepted and ignored)."""
     _check_options(name, kwargs)
     kwargs = {k: v for k, v in kwargs.items() if k != "device"}
-    return _REGISTRY[name].estimate(grid, means, np.asarray(sigma, dtype=np.float64), int(L),
-                                    **kwargs)
+    return _REGISTRY[name].estimate(grid, means, axis_noise(sigma), int(L), **kwargs)
 
 
 def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> Kernel:
@@ -327,7 +370,7 @@ def make_kernel(name: str, grid: Grid, means: torch.Tensor, sigma, **kwargs) -> 
         name: ``exact``, ``conv``, ``dense`` or another registered backend.
         grid: the state grid (N cells).
         means: [U, N, d] nominal successor means f0(x̃_n, ũ_u).
-        sigma: [d] per-axis noise standard deviations.
+        sigma: [d] per-axis noise standard deviations, or an :class:`AxisNoise`.
         kwargs: ``dtype``, ``device`` and the backend's own options (:func:`options_of`);
             an option the backend does not take is refused, not ignored.
     """
@@ -342,6 +385,15 @@ def interval_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     upper = torch.special.ndtr(-lo) - torch.special.ndtr(-hi)  # right tail: no cancellation
     lower = torch.special.ndtr(hi) - torch.special.ndtr(lo)
     return torch.where(lo > 0, upper, lower).clamp_(min=0.0)
+
+
+def uniform_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """F(hi) − F(lo) elementwise for the CDF of U[−1, 1] (lo ≤ hi): (clamp(hi) − clamp(lo))/2
+    with clamp to [−1, 1]. The clamp is exact and 1-Lipschitz, so an edge z computed with
+    |ẑ − z| ≤ 2u|z| moves the mass by ≤ u·(1 + 2u) (only |z| ≲ 1 matters), and the difference
+    rounds by u relative: a row of k factors errs by ≤ (k + 1)·(1 + 2u)·u + u in ℓ1, below
+    :func:`factor_error` (k). The shared per-axis bounds of the interval MDP use it too."""
+    return ((hi.clamp(-1.0, 1.0) - lo.clamp(-1.0, 1.0)) * 0.5).clamp_(min=0.0)
 
 
 #: float64 arrays of one block ([rows, n_d + 1], at most :data:`AXIS_FACTOR_BLOCK` elements)
@@ -360,10 +412,13 @@ def axis_factor_temporaries(rows: int, n: int) -> int:
                                        max(int(n) + 1, AXIS_FACTOR_BLOCK))
 
 
-def axis_factors(grid: Grid, d: int, mu: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Per-axis factors F[i, j] = Φ((b_j − μ_i)/σ) − Φ((a_j − μ_i)/σ), [M, n_d] in float64,
+def axis_factors(grid: Grid, d: int, mu: torch.Tensor, sigma: float,
+                 uniform: bool = False) -> torch.Tensor:
+    """Per-axis factors F[i, j] = Φ((b_j − μ_i)/σ) − Φ((a_j − μ_i)/σ), [M, n_d] in float64
+    (``uniform``: the mass of [a_j, b_j] under U[μ_i − σ, μ_i + σ], :func:`uniform_mass`),
     in blocks of rows of at most :data:`AXIS_FACTOR_BLOCK` elements (elementwise: the same
     values as one block)."""
+    mass = uniform_mass if uniform else interval_mass
     edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=mu.device)
     mu = mu.to(torch.float64)
     n = edges.shape[0] - 1
@@ -371,5 +426,5 @@ def axis_factors(grid: Grid, d: int, mu: torch.Tensor, sigma: float) -> torch.Te
     step = max(1, AXIS_FACTOR_BLOCK // (n + 1))
     for s in range(0, mu.shape[0], step):
         z = (edges[None, :] - mu[s:s + step, None]) / sigma
-        out[s:s + step] = interval_mass(z[:, :-1], z[:, 1:])
+        out[s:s + step] = mass(z[:, :-1], z[:, 1:])
     return out

@@ -4,7 +4,9 @@ DESIGN §4: the mean m = f0(x̃, ũ) is first rounded to the lattice c_0 + k·h/
 cell 0). Write k = s·j + φ with phase φ ∈ {0, …, s−1}: the snapped mean sits φh/s beyond the
 centre of cell j, so the per-axis probability of landing in cell j + δ depends only on (δ, φ):
 
-    K_φ[δ] = Φ((δh + h/2 − φh/s)/σ) − Φ((δh − h/2 − φh/s)/σ),   |δ| ≤ w.
+    K_φ[δ] = Φ((δh + h/2 − φh/s)/σ) − Φ((δh − h/2 − φh/s)/σ),   |δ| ≤ w
+
+(a uniform noise: the overlap of its support with that cell, :func:`uniform_taps`).
 
 E[V(x̃⁺) | x̃, ũ] is then the correlation C_φ(j) = Σ_δ ∏_d K_{φ_d}[δ_d] V(j + δ) of V with one of
 s^d separable kernels, read at the snapped index j of the row. Each sweep computes the C_φ
@@ -29,16 +31,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import List, Optional, Tuple
 
 import torch
 
 from ..errors import InputError
-from .base import (Kernel, factor_error, gamma, interval_mass, register, take_rows,
-               unit_roundoff)
+from .base import (Kernel, axis_noise, factor_error, gamma, interval_mass, register,
+                   take_rows, unit_roundoff)
 from .exact import window_halfwidth
 
-__all__ = ["ConvKernel", "snap_means", "fft_error", "ConvLayout", "conv_layout"]
+__all__ = ["ConvKernel", "snap_means", "fft_error", "ConvLayout", "conv_layout", "uniform_taps"]
 
 #: rows (input × cell pairs) per chunk when building the gather index
 INDEX_CHUNK = 1 << 19
@@ -100,6 +103,24 @@ def snap_means(grid, means: torch.Tensor, snap: int) -> tuple:
     j = torch.div(k, snap, rounding_mode="floor")
     phase = k - snap * j
     return c0 + k.to(torch.float64) * (h / snap), j, phase
+
+
+def uniform_taps(w: int, s: int, h: float, r: float) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The taps K_φ[δ] of a uniform noise U[−r, r] (|δ| ≤ w, φ < s) and each phase's window
+    mass, float64 [s, 2w + 1] and [s], from exact rational arithmetic: K_φ[δ] is the length of
+    [(δ − ½ − φ/s)h, (δ + ½ − φ/s)h] ∩ [−r, r] over 2r, rounded once to nearest (each tap off
+    by ≤ u relative, so a row's ℓ1 error is below :func:`factor_error`). Computing the cell
+    offsets in floats instead would err relative to their size, not to the overlap's."""
+    H, R = Fraction(h), Fraction(r)
+    taps, window = [], []
+    for phi in range(s):
+        row = []
+        for delta in range(-w, w + 1):
+            a = (delta - Fraction(1, 2) - Fraction(phi, s)) * H
+            row.append(max(Fraction(0), min(a + H, R) - max(a, -R)) / (2 * R))
+        taps.append([float(t) for t in row])
+        window.append(float(sum(row)))
+    return (torch.tensor(taps, dtype=torch.float64), torch.tensor(window, dtype=torch.float64))
 
 
 def _fast_length(n: int) -> int:
@@ -180,7 +201,8 @@ def conv_layout(grid, means: torch.Tensor, sigma, *, snap: int = 1, window_mass:
     U, N, d = means.shape
     h = grid.width
     # +1: the snapped mean may sit up to h(s−1)/s beyond the centre of its cell
-    halfwidth = [window_halfwidth(float(sigma[a]), float(h[a]), window_mass / d) + 1
+    noise = axis_noise(sigma)
+    halfwidth = [window_halfwidth(noise[a], float(h[a]), window_mass / d, noise.uniform) + 1
                  for a in range(d)]
     padded = [n + 2 * w for n, w in zip(grid.cells, halfwidth)]
     flat = means.reshape(-1, d)
@@ -217,7 +239,7 @@ class ConvKernel(Kernel):
     def __init__(self, grid, means, sigma, *, dtype=torch.float64, device=None, snap: int = 1,
                  window_mass: float = 1e-9, method: str = "auto") -> None:
         super().__init__(grid, means, sigma, dtype=dtype, device=device)
-        lay = conv_layout(grid, means, self.sigma, snap=snap, window_mass=window_mass,
+        lay = conv_layout(grid, means, self.noise, snap=snap, window_mass=window_mass,
                           method=method)
         self.layout = lay
         self.snap = s = lay.snap
@@ -234,12 +256,16 @@ class ConvKernel(Kernel):
         for a in range(d):
             w, sig, n = self.halfwidth[a], float(self.sigma[a]), grid.cells[a]
             r0, R = lay.start[a], lay.extent[a]
-            delta = torch.arange(-w, w + 1, dtype=torch.float64, device=self.device)
-            phi = torch.arange(s, dtype=torch.float64, device=self.device)[:, None]
-            lo_z = (delta * h[a] - h[a] / 2 - phi * h[a] / s) / sig
-            K = interval_mass(lo_z, lo_z + h[a] / sig)  # [s, 2w+1]
-            window = interval_mass((-w * h[a] - h[a] / 2 - phi[:, 0] * h[a] / s) / sig,
-                                   (w * h[a] + h[a] / 2 - phi[:, 0] * h[a] / s) / sig)
+            if self.noise.uniform:
+                K, window = uniform_taps(w, s, float(h[a]), sig)
+                K, window = K.to(self.device), window.to(self.device)
+            else:
+                delta = torch.arange(-w, w + 1, dtype=torch.float64, device=self.device)
+                phi = torch.arange(s, dtype=torch.float64, device=self.device)[:, None]
+                lo_z = (delta * h[a] - h[a] / 2 - phi * h[a] / s) / sig
+                K = interval_mass(lo_z, lo_z + h[a] / sig)  # [s, 2w+1]
+                window = interval_mass((-w * h[a] - h[a] / 2 - phi[:, 0] * h[a] / s) / sig,
+                                       (w * h[a] + h[a] / 2 - phi[:, 0] * h[a] / s) / sig)
             kept *= float(window.min())
             Kd = K.to(dtype)
             self.taps.append(Kd)

@@ -33,7 +33,8 @@ class DenseKernel(Kernel):
         flat = means.reshape(U * N, d).to(self.device)
         P = torch.ones(U * N, 1, dtype=torch.float64, device=self.device)
         for ax in range(d):
-            F = axis_factors(grid, ax, flat[:, ax], float(self.sigma[ax]))  # [UN, n_ax]
+            F = axis_factors(grid, ax, flat[:, ax], float(self.sigma[ax]),
+                             self.noise.uniform)  # [UN, n_ax]
             P = (P[:, :, None] * F[:, None, :]).reshape(U * N, -1)
         self.matrix = P.reshape(U, N, N).to(dtype)
         self.terms_per_row = N

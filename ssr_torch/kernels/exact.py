@@ -1,4 +1,5 @@
-"""The exact backend: per-axis Gaussian CDF differences over a window around each mean.
+"""The exact backend: per-axis Gaussian CDF differences over a window around each mean (a
+uniform noise: the exact overlaps of its support with the cells, over a window holding it).
 
 Rows r = (u, n) of the kernel are separable: P(j | r) = ∏_d F_d[r, j_d] (DESIGN §4). The factor
 of axis d depends only on the mean's component m_d(r), so rows are deduplicated per axis and the
@@ -24,13 +25,20 @@ import torch
 
 from ..errors import InputError
 from .base import (Kernel, axis_factor_temporaries, axis_factors, compose_errors, factor_error, gamma,
-               interval_mass, register, take_rows, unit_roundoff)
+               register, take_rows, unit_roundoff)
 
 __all__ = ["ExactKernel", "window_halfwidth"]
 
 
-def window_halfwidth(sigma: float, h: float, tail: float) -> int:
-    """Smallest w with 2Φ(−w·h/σ) ≤ tail: the mean is at least w·h from each window edge."""
+def window_halfwidth(sigma: float, h: float, tail: float, uniform: bool = False) -> int:
+    """Smallest w with 2Φ(−w·h/σ) ≤ tail: the mean is at least w·h from each window edge.
+
+    ``uniform`` (σ the radius r): ⌈r/h⌉ + 1, a window around the mean's cell that holds the
+    whole support [m − r, m + r] (⌈r/h⌉ cells each side; one more for the rounding of the
+    mean's cell), so nothing is lost.
+    """
+    if uniform:
+        return max(1, int(math.ceil(sigma / h))) + 1
     z = -float(torch.special.ndtri(torch.tensor(tail / 2.0, dtype=torch.float64)))
     return max(1, int(math.ceil(z * sigma / h)))
 
@@ -130,7 +138,8 @@ class ExactKernel(Kernel):
         flat = means.reshape(U * N, d).to(self.device, torch.float64)
         h = grid.width
         lo = torch.as_tensor(grid.lo, dtype=torch.float64, device=self.device)
-        self.halfwidth = [window_halfwidth(float(self.sigma[a]), float(h[a]), window_mass / d)
+        uni = self.noise.uniform
+        self.halfwidth = [window_halfwidth(float(self.sigma[a]), float(h[a]), window_mass / d, uni)
                           for a in range(d)]
 
         values, inverses, self.heads, self.tails, self.row_ids = _stages(flat)
@@ -138,7 +147,7 @@ class ExactKernel(Kernel):
         self.factors = []
         for a in range(d):
             vals, inv = values[a], inverses[a]
-            F = axis_factors(grid, a, vals, float(self.sigma[a]))  # [M_a, n_a]
+            F = axis_factors(grid, a, vals, float(self.sigma[a]), uni)  # [M_a, n_a]
             centre = torch.floor((vals - lo[a]) / h[a])
             w = self.halfwidth[a]
             j = torch.arange(grid.cells[a], device=self.device, dtype=torch.float64)
@@ -146,7 +155,7 @@ class ExactKernel(Kernel):
             # mass kept by the window (unclipped by the grid) for the lost-mass report
             a_edge = (lo[a] + (centre - w) * h[a] - vals) / self.sigma[a]
             b_edge = (lo[a] + (centre + w + 1) * h[a] - vals) / self.sigma[a]
-            kept = kept * interval_mass(a_edge, b_edge)[inv]
+            kept = kept * self.noise.mass(a_edge, b_edge)[inv]
             self.factors.append(F.to(dtype))
         del values
         self._axis_inverses = inverses

@@ -13,8 +13,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cases import LINEAR_REGIONS, linear_system
-from imdp_cases import check_closed_loop
+from cases import LINEAR_REGIONS, check_closed_loop, linear_system
 from ssr_torch import (IMDP, SSR, Best, Grid, InputError, NoiseGain, Problem, SolverOptions,
                        SsrOptions, make_regions, synthesize)
 from ssr_torch.coordinates import whiten, whitened_grid

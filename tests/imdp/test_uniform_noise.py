@@ -1,7 +1,7 @@
 """The uniform noise family (w_d ~ U[−r_d, r_d], independent axes) on the interval-MDP route
 (DESIGN §10): per-axis mass bounds against dense sampling of the mean, a one-step certificate
 against the exact minimum over the cell and Θ, the closed loop by Monte Carlo, and what the
-SSR route and the config refuse."""
+reduced-order plant and the config refuse (the SSR relations: tests/test_uniform_relations.py)."""
 
 import dataclasses
 
@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from cases import LINEAR_REGIONS, linear_system
-from imdp_cases import check_closed_loop
+from cases import LINEAR_REGIONS, check_closed_loop, linear_system
 from ssr_torch import (IMDP, SSR, Best, Grid, InputError, Problem, SolverOptions, UniformNoise,
                        make_regions, synthesize)
 from ssr_torch.imdp import synthesize_imdp
@@ -137,14 +136,18 @@ def test_a_bad_radius_is_refused_by_name(radius, words):
     assert err.value.field == "system.noise_radius" and words in str(err.value)
 
 
-def test_the_ssr_route_refuses_a_uniform_noise_before_it_builds():
-    """SSR's relations are for Gaussian noise: SSR, and Best before its SSR half, refuse it;
-    so does a system whose noise has the wrong dimension."""
-    problem = _uniform_problem()
-    for method in (SSR(), Best()):
-        with pytest.raises(InputError) as err:
-            synthesize(problem, method)
-        assert err.value.field == "system.noise_radius" and "Gaussian" in str(err.value)
+def test_a_reduced_order_plant_refuses_a_uniform_noise_by_name():
+    """Reduced-order relations (DESIGN §13) are Gaussian: a plant with a uniform noise is refused
+    (its chol is the relations' scale diag(r), which a Gaussian gain would misread); so is a
+    noise of the wrong dimension."""
+    from ssr_torch.reduction import FullOrderPlant
+
+    base = linear_system()
+    with pytest.raises(InputError) as err:
+        FullOrderPlant(A=base.A, B=base.B, noise=UniformNoise([1.0, 1.0]),
+                       theta_set=base.theta_set, theta0=base.theta0, input_lo=base.input_lo,
+                       input_hi=base.input_hi)
+    assert err.value.field == "system.noise_radius" and "Gaussian" in str(err.value)
     with pytest.raises(InputError) as dim:
         dataclasses.replace(linear_system(), noise=UniformNoise([1.0, 1.0, 1.0]))
     assert dim.value.field == "system.noise_radius"
