@@ -115,10 +115,12 @@ def _exact_rows(grid, means, radius, snapped=None):
     return P
 
 
-@pytest.mark.parametrize("backend, knobs", [("exact", {}), ("dense", {}),
-                                            ("conv", dict(snap=1, method="direct")),
-                                            ("conv", dict(snap=3, method="direct")),
-                                            ("conv", dict(snap=2, method="fft"))])
+@pytest.mark.parametrize("backend, knobs", [
+    ("exact", {}), ("dense", {}), ("conv", dict(snap=1, method="direct")),
+    ("conv", dict(snap=3, method="direct")), ("conv", dict(snap=2, method="fft")),
+    ("exact", dict(dtype=torch.float32)), ("dense", dict(dtype=torch.float32)),
+    ("conv", dict(snap=2, method="direct", dtype=torch.float32)),
+    ("conv", dict(snap=3, method="fft", dtype=torch.float32))])
 def test_kernels_hold_the_exact_uniform_cell_masses(backend, knobs):
     """Every backend's expectation of random values is the exact rational kernel's within its
     own rounding bound, nothing is lost to windows, and a support that leaves the grid loses
@@ -134,13 +136,16 @@ def test_kernels_hold_the_exact_uniform_cell_masses(backend, knobs):
         _, j, phi = snap_means(grid, means, knobs["snap"])
         snapped = (j.numpy(), phi.numpy(), knobs["snap"])
     P = _exact_rows(grid, means.numpy(), radius, snapped)
-    V = torch.as_tensor(rng.uniform(0, 1, (3, grid.n_cells)))
-    got = K.expect(V).numpy()
+    # the values as the kernel holds them (float32: rounded once)
+    V = torch.as_tensor(rng.uniform(0, 1, (3, grid.n_cells))).to(K.dtype).double()
+    got = K.expect(V).double().numpy()
     want = np.einsum("unj,lj->lun", P, V.numpy())
     assert np.abs(got - want).max() <= K.expectation_error + 1e-15, np.abs(got - want).max()
-    ones = K.expect(torch.ones(1, grid.n_cells, dtype=torch.float64)).numpy()[0]
-    assert np.allclose(ones, P.sum(-1), atol=1e-14) and ones.min() < 0.9 and ones.max() > 0.999
-    gauss = make_kernel(backend, grid, means, radius / math.sqrt(3), **knobs).expect(V).numpy()
+    ones = K.expect(torch.ones(1, grid.n_cells, dtype=torch.float64)).double().numpy()[0]
+    assert np.abs(ones - P.sum(-1)).max() <= K.expectation_error + 1e-15
+    assert ones.min() < 0.9 and ones.max() > 0.999
+    gauss = make_kernel(backend, grid, means, radius / math.sqrt(3), **knobs).expect(V)
+    gauss = gauss.double().numpy()
     assert np.abs(gauss - got).max() > 0.01
 
 
