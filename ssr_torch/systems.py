@@ -180,7 +180,8 @@ class UniformNoise:
         """
         a = np.clip(np.abs(np.asarray(s, dtype=np.float64)) / (2.0 * self.radius), 0.0, 1.0)
         tv = 1.0 - np.prod(1.0 - a, axis=-1)
-        return np.minimum(1.0, tv + _tv_margin(self.dim))
+        # a zero shift is exact (0); any other gets the margin (a tiny a_d may round 1 − a_d to 1)
+        return np.where(np.any(a > 0, axis=-1), np.minimum(1.0, tv + _tv_margin(self.dim)), 0.0)
 
     def tv_ball(self, g):
         """sup of :meth:`tv_shift` over ‖L⁻¹s‖₂ ≤ g, floats or arrays.
@@ -188,14 +189,14 @@ class UniformNoise:
         With a_d = |s_d| / (2r_d), Σ a_d² ≤ g²/4 and tv = 1 − ∏(1 − a_d). For g ≤ 1 every
         a_d ≤ ½, where t ↦ log(1 − √t) is convex, so by Jensen the product is least at equal
         a_d = g / (2√n): tv ≤ 1 − (1 − g/(2√n))ⁿ, attained. For g > 1 the union bound
-        tv ≤ Σ a_d ≤ √n·g/2 (capped at 1). Rounded up like :meth:`tv_shift`.
+        tv ≤ Σ a_d ≤ √n·g/2 (capped at 1). Rounded up like :meth:`tv_shift` (g = 0 gives 0).
         """
         n = self.dim
         g = np.maximum(np.asarray(g, dtype=np.float64), 0.0)
         a = np.minimum(g / (2.0 * math.sqrt(n)), 1.0)
         small = 1.0 - (1.0 - a) ** n
         tv = np.where(g <= 1.0, small, np.minimum(1.0, math.sqrt(n) * g / 2.0))
-        tv = np.minimum(1.0, tv + _tv_margin(n))
+        tv = np.where(g > 0, np.minimum(1.0, tv + _tv_margin(n)), 0.0)
         return float(tv) if tv.ndim == 0 else tv
 
     @property
@@ -253,8 +254,8 @@ def require_gaussian(noise, what: str) -> None:
     field and the route that takes it."""
     if isinstance(noise, UniformNoise):
         raise InputError("system.noise_radius", f"{what} needs Gaussian noise "
-                         "(system.noise_cov); a uniform noise is taken by the interval MDP "
-                         "(certificate=imdp)")
+                         "(system.noise_cov); a uniform noise is taken by the grid routes "
+                         "themselves (certificate=ssr, imdp or best)")
 
 
 @dataclass(frozen=True)

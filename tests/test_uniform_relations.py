@@ -231,3 +231,30 @@ def test_nonlinear_delta1_bounds_the_sampled_tv_per_cell():
     gauss = dataclasses.replace(system, noise=GaussianNoise(np.diag([0.4, 0.6]) ** 2))
     assert not np.allclose(cell_bounds(gauss, grid, centres, u, rho, 0.1, 0.0,
                                        per_input=True).delta1.numpy(), cb.delta1.numpy())
+
+
+@pytest.mark.parametrize("uniform", [True, False])
+@pytest.mark.parametrize("backend", ["exact", "dense"])
+def test_the_rounding_bound_covers_the_float_cell_edges(backend, uniform):
+    """Far from the origin with a tiny noise the float edges lo + k·h (3.8e-14 off the exact
+    cells Π uses, on [1000, 1001]) move a factor by 2e-5: within the kernel's rounding bound
+    (kernels.edge_error; it was 40 × outside at r = 0.2). The mass of cell 1 from a mean on
+    its float lower edge, against exact rationals on the exact edges."""
+    from scipy.stats import norm
+
+    grid = Grid([1000.0], [1001.0], (3,))
+    edges = grid.exact_edges(0)
+    m = float(grid.edges(0)[1])
+    scale = 1e-9
+    noise = UniformNoise([scale]) if uniform else np.array([scale])
+    K = make_kernel(backend, grid, torch.tensor([[[m]] * 3], dtype=torch.float64), noise)
+    V = torch.zeros(1, 3, dtype=torch.float64)
+    V[0, 1] = 1.0
+    got = float(K.expect(V)[0, 0, 0])
+    M, R = Fraction(m), Fraction(scale)
+    if uniform:
+        exact = float(max(Fraction(0), min(edges[2], M + R) - max(edges[1], M - R)) / (2 * R))
+    else:  # the upper edge is far: Φ((e_1 − m)/σ) alone, in long double through scipy
+        exact = float(norm.sf(float((edges[1] - M) / R)))
+    assert abs(got - exact) > 1e-6  # the float edge is off (what the bound must cover)
+    assert abs(got - exact) <= K.expectation_error, (abs(got - exact), K.expectation_error)

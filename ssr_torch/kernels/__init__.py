@@ -16,11 +16,12 @@ solvers. Add one by subclassing :class:`Kernel` and decorating it with :func:`re
 """
 
 from . import conv, dense, exact  # noqa: F401  (the backends register themselves)
-from .base import (Kernel, AxisNoise, axis_noise, uniform_mass, register, make_kernel, estimate_kernel, options_of,
-                   available, axis_factors, full_fp32, unit_roundoff, gamma,
+from .base import (Kernel, AxisNoise, axis_noise, uniform_mass, register, make_kernel,
+                   estimate_kernel, options_of, available, axis_factors, full_fp32,
+                   unit_roundoff, gamma,
                    factor_error, compose_errors, AXIS_FACTOR_TEMPS,
                    axis_factor_temporaries, interval_mass, NDTR_ERROR_ULPS)
 
-__all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "register", "make_kernel", "estimate_kernel", "options_of", "available",
-           "axis_factors", "full_fp32", "unit_roundoff", "gamma", "factor_error",
+__all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "register", "make_kernel",
+           "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32", "unit_roundoff", "gamma", "factor_error",
            "compose_errors", "AXIS_FACTOR_TEMPS", "axis_factor_temporaries"]

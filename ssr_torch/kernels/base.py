@@ -18,8 +18,9 @@ import torch
 from ..errors import InputError
 from ..grid import Grid
 
-__all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "register", "make_kernel", "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
-           "unit_roundoff", "gamma", "factor_error", "compose_errors", "AXIS_FACTOR_TEMPS",
+__all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "register", "make_kernel",
+           "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
+           "unit_roundoff", "gamma", "factor_error", "edge_error", "compose_errors", "AXIS_FACTOR_TEMPS",
            "axis_factor_temporaries"]
 
 #: absolute error of one float64 ``torch.special.ndtr`` evaluation, in units of u64 = 2^-53:
@@ -108,6 +109,17 @@ def factor_error(k: int) -> float:
     """
     u64 = unit_roundoff(torch.float64)
     return (2.0 * NDTR_ERROR_ULPS * k + 1.0) * u64
+
+
+def edge_error(grid: Grid, d: int, scale: float, uniform: bool = False) -> float:
+    """Bound on the mass one cell edge of axis d moves in a factor computed on the float edges
+    lo + k·h (:meth:`Grid.edges`) instead of the exact lo + (hi − lo)·k/n that define the cells
+    (:meth:`Grid.exact_edges`, where Π puts a point): |Δe| ≤ 5u·(|lo| + |hi|) (h, k·h and the
+    sum each rounded), and the standardised mass has density ≤ 1/√(2π) (Gaussian) or ½
+    (uniform) per unit of z = e/σ. A row of k factors has k + 1 edges."""
+    u = unit_roundoff(torch.float64)
+    de = 5.0 * u * (abs(float(grid.lo[d])) + abs(float(grid.hi[d])))
+    return (0.5 if uniform else 0.3989422804014327) * de / float(scale)
 
 
 def compose_errors(stages: Iterable[float]) -> float:

@@ -6,8 +6,8 @@ import math
 
 import torch
 
-from .base import (Kernel, axis_factor_temporaries, axis_factors, factor_error, gamma, register,
-               unit_roundoff)
+from .base import (Kernel, axis_factor_temporaries, axis_factors, edge_error, factor_error, gamma,
+                   register, unit_roundoff)
 
 __all__ = ["DenseKernel"]
 
@@ -56,13 +56,15 @@ class DenseKernel(Kernel):
         """Rounding bound of ``einsum(P, v)`` with P built as ∏_d F_d in float64 (DESIGN §6).
 
         A row of float64 factors of axis d errs by e_d = ``factor_error(n_d)`` in ℓ1 (no window:
-        all n_d computed); the product over axes adds d − 1 float64 roundings and the cast one
+        all n_d computed), plus :func:`edge_error` for each of its n_d + 1 float edges; the product over axes adds d − 1 float64 roundings and the cast one
         rounding of the dtype, so Σ_j |P̂_j − P_j| ≤ e_P = ∏_d (1 + e_d)·(1 + u64)^{d−1}·(1 + u) − 1
         (u = 0 for float64). The sum of N non-negative products then errs by ≤ γ_N·(1 + e_P).
         """
         u, u64 = unit_roundoff(self.dtype), unit_roundoff(torch.float64)
         d = self.grid.dim
-        e_P = math.prod(1.0 + factor_error(n) for n in self.grid.cells) * (1.0 + u64) ** (d - 1)
+        e_P = math.prod(1.0 + factor_error(n) + (n + 1) * edge_error(self.grid, a, self.sigma[a],
+                                                                     self.noise.uniform)
+                        for a, n in enumerate(self.grid.cells)) * (1.0 + u64) ** (d - 1)
         e_P = e_P * (1.0 + (0.0 if self.dtype == torch.float64 else u)) - 1.0
         return e_P + gamma(self.n_cells, u) * (1.0 + e_P)
 

@@ -24,8 +24,8 @@ import math
 import torch
 
 from ..errors import InputError
-from .base import (Kernel, axis_factor_temporaries, axis_factors, compose_errors, factor_error, gamma,
-               register, take_rows, unit_roundoff)
+from .base import (Kernel, axis_factor_temporaries, axis_factors, compose_errors, edge_error,
+                   factor_error, gamma, register, take_rows, unit_roundoff)
 
 __all__ = ["ExactKernel", "window_halfwidth"]
 
@@ -187,14 +187,17 @@ class ExactKernel(Kernel):
         differs from the exact one by e_a ≤ factor_error(k_a) + u·(1 + factor_error(k_a)) in
         ℓ1, so ‖F̂ row‖₁ ≤ 1 + e_a. Stage a thus errs by s_a·(1 + E_{a−1}) with
         s_a = γ_{k_a}·(1 + e_a) + e_a, and :func:`compose_errors` chains the d stages. The
-        gather (``take``) and the selection of the used (head, tail) pairs are exact.
+        gather (``take``) and the selection of the used (head, tail) pairs are exact. The
+        factors are computed on float edges: each of a row's k_a + 1 edges adds
+        :func:`edge_error` to e_a.
         """
         u = unit_roundoff(self.dtype)
         cast = 0.0 if self.dtype == torch.float64 else u
         stages = []
-        for n, w in zip(self.grid.cells, self.halfwidth):
+        for a, (n, w) in enumerate(zip(self.grid.cells, self.halfwidth)):
             k = min(n, 2 * w + 1)
-            e = factor_error(k)
+            e = factor_error(k) + (k + 1) * edge_error(self.grid, a, self.sigma[a],
+                                                       self.noise.uniform)
             e = e + cast * (1.0 + e)
             stages.append(gamma(k, u) * (1.0 + e) + e)
         return compose_errors(stages)
