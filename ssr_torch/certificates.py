@@ -14,7 +14,9 @@ one certificate per set, each checked against its own Θ.
 * :class:`SSR` → :class:`SsrCertificate`: sub-simulation relations, the paper (DESIGN §3–§6);
 * :class:`IMDP` → :class:`ImdpCertificate`: an interval MDP (DESIGN §10);
 * :class:`Best` → :class:`BestCertificate`: both for the same Θ and grid; from each initial cell
-  the one whose bound is higher runs the whole loop (DESIGN §10, last line).
+  the one whose bound is higher runs the whole loop (DESIGN §10, last line);
+* :class:`Recurrence` → :class:`RecurrenceCertificate`: G a ∧ G F b under a bounded noise,
+  almost surely (DESIGN §14).
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ from .problem import Problem
 from .refinement import BestOfController, Controller
 from .synthesis import ValueIterationResult, robust_value_iteration
 
-__all__ = ["Certificate", "SsrCertificate", "ImdpCertificate", "BestCertificate", "same_set",
-           "memory_fields"]
+__all__ = ["Certificate", "SsrCertificate", "ImdpCertificate", "BestCertificate",
+           "RecurrenceCertificate", "same_set", "memory_fields"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -578,3 +580,117 @@ class BestCertificate:
         return (f"SSR mean {float(self.first.satisfaction.mean()):.4f}, IMDP mean "
                 f"{float(self.second.satisfaction.mean()):.4f} after {sol2.iterations} sweeps, "
                 f"residual {sol2.residual:.2e}")
+
+
+@dataclass(frozen=True)
+class RecurrenceCertificate:
+    """An almost-sure recurrence certificate of G a ∧ G F b for one Θ (DESIGN §14): P = 1 from
+    every point of the cells W, for every θ ∈ Θ; 0 claimed elsewhere.
+
+    Attributes:
+        result: the :class:`ssr_torch.recurrence.RecurrenceResult`.
+        spec: the parsed specification; inputs: [U, m] the finite inputs.
+        batch: which uncertainty set; problem: the problem it certifies; plant: the system
+        with that Θ (``problem.plant(batch)``); solver: the options it was computed with.
+        solution: the fixpoint's record as a :class:`ValueIterationResult` (value = the map,
+            iterations = the outer rounds, converged: a fixpoint is exact).
+    """
+
+    result: Any
+    spec: Any
+    inputs: np.ndarray
+    batch: int
+    problem: Problem
+    plant: Any
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "recurrence"
+
+    @property
+    def solution(self) -> ValueIterationResult:
+        sat = self.result.win.to(torch.float64)[None]
+        return ValueIterationResult(value=sat[:, None], policy=self.result.policy[None, None],
+                                    satisfaction=sat, iterations=self.result.iterations,
+                                    residual=0.0, converged=True, residuals=[],
+                                    seconds=self.result.seconds)
+
+    @property
+    def interrupted(self) -> bool:
+        return False
+
+    @property
+    def grid(self):
+        return self.problem.grid
+
+    @property
+    def to_grid(self) -> Optional[np.ndarray]:
+        return None
+
+    @property
+    def satisfaction(self) -> np.ndarray:
+        return self.result.win.to(torch.float64).numpy().reshape(self.grid.cells)
+
+    def controller(self, formula: Optional[str] = None, regions=None):
+        from .recurrence import RecurrenceController
+
+        return RecurrenceController(self.grid, torch.as_tensor(self.inputs), self.result.policy,
+                                    self.result.win, self.spec.text)
+
+    def horizon_bound(self, controller, H: int) -> np.ndarray:
+        """[N] 1 on W: every H-step prefix of a loop from W stays in W (and a), surely."""
+        return self.result.win.to(torch.float64).numpy()
+
+    def check_closed_loop(self, controller, thetas: np.ndarray, inside, *, horizon: int,
+                          cells: int, trajectories: int, seed: int = 0) -> dict:
+        """The Monte Carlo check of this certificate's own claim at ``thetas`` [M, k]
+        (:func:`ssr_torch.recurrence.recurrence_check`: no loop from W may leave it), in place
+        of the H-step bound check of the DFA certificates (:func:`ssr_torch.app.validate.validate`
+        calls it)."""
+        from .recurrence import recurrence_check
+
+        return recurrence_check(self.plant, controller, self.result, self.problem.regions,
+                                self.spec, thetas, horizon=horizon, cells=cells,
+                                trajectories=trajectories, seed=seed, inside=inside)
+
+    def summary(self) -> dict:
+        r, grid, sat = self.result, self.grid, self.satisfaction
+        ranks = r.rank[r.win]
+        out = {"version": __version__, "system": self.problem.name,
+               "formula": self.problem.formula, "method": "recurrence", "certified": True,
+               "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
+               "n_states": grid.n_cells, "n_inputs": len(self.inputs), "dfa_states": 0,
+               "iterations": r.iterations, "residual": 0.0, "converged": True,
+               "interrupted": False, "stopped_by": None,
+               "recurrence": {"cells_in_W": int(r.win.sum()), "cells_safe": int(r.safe.sum()),
+                              "cells_recur": int(r.recur.sum()),
+                              "max_rank": int(ranks.max()) if ranks.numel() else None,
+                              "claim": "P(G a & G F b) = 1 from every point of W, every θ ∈ Θ"},
+               "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
+               "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
+        if self.problem.provenance:
+            out["theta_learned"] = self.problem.provenance[self.batch]
+        return out
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        shape = self.grid.cells
+        return dict(satisfaction=self.satisfaction,
+                    value=self.satisfaction.reshape(1, *shape),
+                    policy=self.result.policy.numpy().reshape(1, *shape),
+                    rank=self.result.rank.numpy().reshape(shape))
+
+    def maps(self) -> Dict[str, tuple]:
+        return {}
+
+    def title(self) -> str:
+        return f"{self.problem.formula}:  almost-sure recurrence (1 on W)"
+
+    def warnings(self) -> list:
+        from .diagnostics import zero_map_warning
+
+        zero = zero_map_warning(float(self.satisfaction.max()))
+        return [zero] if zero else []
+
+    def limits(self, max_iter: int) -> Optional[dict]:
+        return None
+
+    def headline(self) -> str:
+        return ""

@@ -5,7 +5,9 @@
 * :class:`SSR` → :class:`~ssr_torch.certificates.SsrCertificate`: sub-simulation relations,
   the paper (DESIGN §3–§6);
 * :class:`IMDP` → :class:`~ssr_torch.certificates.ImdpCertificate`: an interval MDP (DESIGN §10);
-* :class:`Best` → :class:`~ssr_torch.certificates.BestCertificate`: both for the same Θ and grid.
+* :class:`Best` → :class:`~ssr_torch.certificates.BestCertificate`: both for the same Θ and grid;
+* :class:`Recurrence` → :class:`~ssr_torch.certificates.RecurrenceCertificate`: G a ∧ G F b
+  under a bounded noise, almost surely (DESIGN §14).
 
 Each method is an immutable options object, like a solver object of diffrax; what they return
 follows one protocol, :class:`ssr_torch.certificates.Certificate`.
@@ -21,7 +23,8 @@ from typing import Any, ClassVar, Dict, Optional, Tuple
 import numpy as np
 import torch
 
-from .certificates import BestCertificate, ImdpCertificate, SsrCertificate
+from .certificates import (BestCertificate, ImdpCertificate, RecurrenceCertificate,
+                           SsrCertificate)
 from .coordinates import grid_coordinates
 from .errors import InputError
 from .grid import Grid, input_levels
@@ -32,7 +35,7 @@ from .options import SsrOptions, ImdpOptions, SolverOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
 
-__all__ = ["Synthesis", "SSR", "IMDP", "Best", "synthesize"]
+__all__ = ["Synthesis", "SSR", "IMDP", "Best", "Recurrence", "synthesize"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -311,6 +314,76 @@ class Best:
         return BestCertificate(first, second, use), BestOfController(c1, c2, torch.as_tensor(use))
 
 
+@dataclass(frozen=True)
+class Recurrence:
+    """Almost-sure recurrence, G a ∧ G F b, under a noise with bounded support (DESIGN §14):
+    the largest set W of cells kept surely inside a by some input, from each of whose cells
+    positive-probability steps reach b; P = 1 on W for every θ ∈ Θ.
+
+    Attributes:
+        solver: memory_budget (the successor ranges; the other fields are not used).
+    """
+
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "recurrence"
+
+    def check(self, problem) -> None:
+        """Refuse, before anything is built, what the fixpoint cannot take: a formula that is
+        not G a & G F b, a noise without bounded support, a reduced-order problem, a grid whose
+        axes are not the state's (``problem``: a :class:`Problem` or only its grid)."""
+        from .recurrence import parse_recurrence
+        from .systems import UniformNoise
+
+        if isinstance(problem, Grid):
+            return
+        spec = parse_recurrence(problem.formula)
+        if spec is None:
+            raise InputError("spec.formula", f"{problem.formula!r}: certificate=recurrence "
+                             "certifies G a & G F b (a, b propositional over the regions); a "
+                             "co-safe specification is for certificate=ssr, imdp or best")
+        if problem.reduction is not None:
+            raise InputError("certificate.method", "a reduced-order relation (DESIGN §13) is an "
+                             "SSR certificate")
+        system = problem.system
+        if problem.grid.dim != system.state_dim:
+            raise InputError("grid.cells", f"has {problem.grid.dim} axes but the state has "
+                             f"dimension {system.state_dim}")
+        if not isinstance(system.noise, UniformNoise):
+            raise InputError("system.noise_cov", f"{problem.formula!r} is certified under a "
+                             "noise with bounded support (system.noise_radius, with "
+                             "system.noise_cov=null): a Gaussian noise leaves every bounded "
+                             "set with positive probability")
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """One fixpoint per Θ of ``problem`` (``callback`` is not called: a fixpoint has no
+        sweeps to stop between)."""
+        import time
+
+        from .recurrence import almost_sure_recurrence, parse_recurrence
+
+        self.check(problem)
+        spec = parse_recurrence(problem.formula)
+        inputs = input_levels(problem.system.input_lo, problem.system.input_hi,
+                              problem.inputs_per_axis)
+        certs, t = [], time.perf_counter()
+        for b in range(len(problem.sets)):
+            plant = problem.plant(b)
+            result = almost_sure_recurrence(plant, problem.grid, spec, problem.regions, inputs,
+                                            memory_budget=self.solver.budget_bytes)
+            log.info("recurrence: W has %d of %d cells (%d where a holds, %d where b does), "
+                     "%d rounds, largest rank %d, %.1f s", int(result.win.sum()),
+                     problem.grid.n_cells, int(result.safe.sum()), int(result.recur.sum()),
+                     result.iterations, int(result.rank.max()), result.seconds)
+            certs.append(RecurrenceCertificate(result, spec, inputs, b, problem, plant,
+                                               solver=self.solver))
+        return Synthesis(tuple(certs), {"recurrence": time.perf_counter() - t})
+
+    def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
+        """Not kept: ``ssr-validate`` reruns the fixpoint (seconds) instead of reading it."""
+        cert = self.solve(problem)[0]
+        return cert, cert.controller()
+
+
 def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesis:
     """Certify ``problem`` with one method: the one entry point for every certificate.
 
@@ -330,7 +403,7 @@ def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesi
         raise InputError("problem", f"must be an ssr_torch.Problem, got {type(problem).__name__}"
                          " (an abstraction is iterated by ssr_torch.pipeline.synthesize)")
     certificate = SSR() if certificate is None else certificate
-    if not isinstance(certificate, (SSR, IMDP, Best)):
-        raise InputError("certificate", f"must be ssr_torch.SSR, IMDP or Best, got "
-                         f"{type(certificate).__name__}")
+    if not isinstance(certificate, (SSR, IMDP, Best, Recurrence)):
+        raise InputError("certificate", f"must be ssr_torch.SSR, IMDP, Best or Recurrence, "
+                         f"got {type(certificate).__name__}")
     return certificate.solve(problem, callback=callback)

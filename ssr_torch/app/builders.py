@@ -297,14 +297,15 @@ def imdp_options_from_config(cfg) -> ImdpOptions:
 
 
 def certificate_from_config(cfg):
-    """The method of ``certificate=ssr|imdp|best`` with the config's options:
-    :class:`ssr_torch.SSR`, :class:`ssr_torch.IMDP` or :class:`ssr_torch.Best`.
+    """The method of ``certificate=ssr|imdp|best|recurrence`` with the config's options:
+    :class:`ssr_torch.SSR`, :class:`ssr_torch.IMDP`, :class:`ssr_torch.Best` or
+    :class:`ssr_torch.Recurrence`.
 
     Args:
         cfg: a composed configuration (its ``certificate``, ``abstraction`` and ``solver``
             nodes are read).
     """
-    from ..methods import IMDP, SSR, Best
+    from ..methods import IMDP, SSR, Best, Recurrence
 
     method = cfg.certificate.method
     if method not in CERTIFICATES:
@@ -316,11 +317,12 @@ def certificate_from_config(cfg):
     solver = SolverOptions(**plain(cfg.solver))
     ssr = SSR(SsrOptions(**plain(cfg.abstraction)), solver)
     imdp = IMDP(imdp_options_from_config(cfg), solver)
-    return {"ssr": ssr, "imdp": imdp, "best": Best(ssr, imdp)}[method]
+    return {"ssr": ssr, "imdp": imdp, "best": Best(ssr, imdp),
+            "recurrence": Recurrence(solver)}[method]
 
 
 #: the certificates of ``certificate=…`` (the files of conf/certificate/)
-CERTIFICATES = ("ssr", "imdp", "best")
+CERTIFICATES = ("ssr", "imdp", "best", "recurrence")
 
 
 def abstraction_from_config(cfg):

@@ -102,6 +102,21 @@ def validate(vcfg, certificate, controller):
     H = int(vcfg.horizon)
     if H < 1:
         raise InputError("validate.horizon", f"must be a positive integer, got {vcfg.horizon}")
+    if hasattr(certificate, "check_closed_loop"):  # a certificate with its own claim's check
+        thetas, inside = validation_thetas(vcfg, certificate.plant, refuse_outside=False)
+        report = certificate.check_closed_loop(controller, thetas, inside, horizon=H,
+                                               cells=int(vcfg.cells),
+                                               trajectories=int(vcfg.trajectories),
+                                               seed=int(vcfg.seed))
+        report["passed"] = report["violations"] == 0
+        report["theta_set"] = _theta_set_record(certificate.plant.theta_set)
+        log.info("validation: %d checks, %d violations (%s; H = %d)", report["checks"],
+                 report["violations"], report.get("claim", ""), H)
+        if not report["passed"]:
+            log.warning("the Monte Carlo check REFUTES the certificate: %d of %d checks "
+                        "violated; the result is marked certified: false",
+                        report["violations"], report["checks"])
+        return report, None, None
     system = certificate.plant
     thetas, inside = validation_thetas(vcfg, system, refuse_outside=False)
     with stop_on_signals():  # one flag: a signal in the H-step iteration stops the check too

@@ -366,7 +366,8 @@ class _Parser:
             self.i += 1
             k = self.bound(t, upto=t.kind != "X")
             if t.kind == "G" and k is None:
-                raise self.fail(_REFUSED["G"] + " (a bounded G[<=k] is)", t.col)
+                raise self.fail(_REFUSED["G"] + " (a bounded G[<=k] is; G a & G F b under a "
+                                "bounded noise: certificate=recurrence)", t.col)
             arg = self.parse_unary()
             if k == 0:
                 return arg

@@ -45,6 +45,7 @@ DEFAULT_SECONDS = {
     "patrol_robot": 5.3,
     "vanderpol_arch": 59.4,
     "bas7": 3.0,  # issue 25, 2026-12-24, commit 4df3034 + the reduction, load 1.0
+    "vanderpol_2020": 11.1,  # issue 24, 2026-12-24, commit 58311b4 + recurrence, load 1.4
 }
 
 #: defaults over 25 s: the same config on a smaller grid (nothing else changed), each the
