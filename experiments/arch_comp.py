@@ -52,6 +52,7 @@ PUBLISHED = {
                     "inputs, horizon 10; IMPaCT 2025 a variant)",
     "package_delivery": "none published (IMPaCT 2025 and SySCoRe pose variants)",
     "vanderpol_arch": "none published (IntervalMDPAbstractions.jl poses a variant on 50² cells)",
+    "vanderpol_2020": "none published (ARCH-COMP20: SReachTools, AMYTISS ran variants)",
     "bas7": "(ε, δ)-abstraction with truncated noise > 0.9994 (0.51 s); SReachTools 0.9999 "
             "(open loop); IMPaCT: 107 163 states, 92 GB, 3.5 h for the bounds alone",
 }
@@ -64,6 +65,7 @@ SOURCES = {
     "patrol_robot": "ArchCompStochasticModels.jl `patrol_robot.jl`",
     "package_delivery": "ArchCompStochasticModels.jl `package_delivery.jl`",
     "vanderpol_arch": "ArchCompStochasticModels.jl `van_der_pol.jl`",
+    "vanderpol_2020": "ArchCompStochasticModels.jl `van_der_pol.jl` (the 2020 docstring)",
     "bas7": "ARCH-COMP19 stochastic report, Table 10; ARCH-COMP20 SReachTools; IMPaCT 2025",
 }
 
@@ -79,6 +81,9 @@ READINGS = {
                         "(IMPaCT, SySCoRe)",
     "vanderpol_arch": "ArchComp's controlled Gaussian: +u on x2, variance 0.2, a U b; u ∈ "
                       "[−1, 1]",
+    "vanderpol_2020": "ARCH-COMP20: uncontrolled, τ = 0.1, uniform noise ±0.02, G a ∧ G F b, "
+                      "a = [−5, 5]², b = [−1.2, −0.9] × [−2.9, −2.0]; almost-sure recurrence "
+                      "(DESIGN §14): 1 on W, 0 elsewhere",
     "bas7": "ARCH-COMP19 CS2BAS, ArchComp's w ~ N(μ, diag(1, 1, 100, 100, 5, 5)) through B_w "
             "(rank 4), safe x1 ∈ [19.5, 20.5], N = 6, u ∈ [15, 22]; x0 the equilibrium with "
             "x1 = 20; certified through a 2-D reduced model (DESIGN §13)",
@@ -133,6 +138,10 @@ CASES = {
     "vdp-arch": ("vanderpol_arch", VDP_ARCH, "vanderpol_arch"),
     "vdp-arch-param": ("vanderpol_arch", VDP_ARCH + ["system.theta_radius=0.3"],
                        "vanderpol_arch"),
+    # G a & G F b: certificate=recurrence alone (ONLY)
+    "vdp-2020": ("vanderpol_2020", [], "vanderpol_2020"),
+    "vdp-2020-param": ("vanderpol_2020", ["system.theta_lo=[0.99]", "system.theta_hi=[1.01]"],
+                       "vanderpol_2020"),
     # issue 25: reduced-order relations (SSR only)
     "bas4-reduced": ("bas4", BAS4_REDUCED, "bas4"),
     "bas7": ("bas7", [], "bas7"),
@@ -169,7 +178,11 @@ QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
          "patrol_robot": ["grid.cells=[20,20]", "grid.inputs_per_axis=5",
                           "abstraction.eps2=1.5"],
          "package_delivery": ["grid.cells=[24,24]", "abstraction.eps2=0.75"],
-         "vanderpol_arch": ["grid.cells=[60,60]", "abstraction.eps2=0.25"]}
+         "vanderpol_arch": ["grid.cells=[60,60]", "abstraction.eps2=0.25"],
+         "vanderpol_2020": []}
+
+#: configs whose specification one certificate alone poses (its row replaces the methods')
+ONLY = {"vanderpol_2020": "recurrence"}
 
 #: --quick for the reduced-order rows (their grids are the reduced model's)
 QUICK_REDUCED = {"bas4": ["grid.cells=[50,50]"], "bas7": ["grid.cells=[100,20]"]}
@@ -279,7 +292,8 @@ HEADER = ("| case (route) | grid (cells, backup) | inputs | ε | δ1 + δ2 | val
 TITLES = {"integrator": "Integrator chain", "bas4": "Building automation 4-D (CS1BAS)",
           "bas7": "Building automation 7-D (CS2BAS)",
           "anaesthesia": "Anaesthesia 3-D", "patrol_robot": "Patrol robot",
-          "package_delivery": "Package delivery", "vanderpol_arch": "Van der Pol, controlled"}
+          "package_delivery": "Package delivery", "vanderpol_arch": "Van der Pol, controlled",
+          "vanderpol_2020": "Van der Pol 2020, G a ∧ G F b"}
 
 
 def fmt_row(r: dict) -> str:
@@ -444,6 +458,10 @@ def main() -> None:
       for method in methods:
         config, overrides, pub = CASES[name]
         overrides = list(overrides)
+        if config in ONLY:  # one row, with its own certificate
+            if method != methods[0]:
+                continue
+            method = ONLY[config]
         reduced = config == "bas7" or any(o.startswith("abstraction.reduce_to=")
                                           for o in overrides)
         if method in ("imdp", "best") and reduced:

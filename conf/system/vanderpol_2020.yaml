@@ -4,7 +4,8 @@
 # x2⁺ = x2 + τ((1 − x1²) x2 − x1) + w2, τ = 0.1, w uniform on [−0.02, 0.02]², the Büchi
 # specification G a ∧ G F b with a = [−5, 5]², b = [−1.2, −0.9] × [−2.9, −2.0].
 # Definition choices: the registered `vanderpol` model with θ = 1 (its damping; a parametric
-# version: system.theta_lo=[0.9] system.theta_hi=[1.1]) and no input (u ∈ [0, 0], one level);
+# version: system.theta_lo=[0.99] system.theta_hi=[1.01], W 28 % of a; ±0.02 leaves W empty)
+# and no input (u ∈ [0, 0], one level);
 # X = a (mass that leaves a fails). AMYTISS 2020 used τ = 0.05. No certified value is
 # published. The certificate is qualitative (DESIGN §14): P = 1 on the cells W, 0 elsewhere;
 # cells must be small against the noise (the certain-support box (m̄ − r, m̲ + r) of a cell is

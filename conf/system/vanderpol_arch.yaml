@@ -9,8 +9,7 @@
 # SySCoRe's. ArchComp's grid-free X is read as a (mass leaving it fails). IntervalMDPAbstractions
 # uses X = [−4, 4]² and SySCoRe's target [−1.4, −0.7] × [−2.9, −2]; IMPaCT 2025's `VP.cpp`
 # is uncontrolled (σ² = 0.04). The 2020 uniform-noise variant (radius 0.02, the Büchi
-# specification G a ∧ G F b) is not posable: its noise is (system.noise_cov=null
-# system.noise_radius=[0.02,0.02], both certificates), its specification is not co-safe.
+# specification G a ∧ G F b) is conf/system/vanderpol_2020.yaml (certificate=recurrence).
 # No certified value is published.
 # Default: the IMDP on 100² (0.488 at x0 = (−1, 1), 53 s, 610 sweeps; exact mean boxes,
 # certificate.mean_quantum=0: 0.619 in 302 s). The finer row of experiments/arch_comp.py:

@@ -164,16 +164,18 @@ def _schema_of(options_cls, name: str, first=(), doc: Optional[str] = None):
     return schema
 
 
-#: ``certificate.*``: the method (the group choice ``certificate=ssr|imdp|best``) and the
+#: ``certificate.*``: the method (the group choice ``certificate=ssr|imdp|best|recurrence``) and the
 #: interval-MDP knobs (:class:`ssr_torch.options.ImdpOptions`; imdp and best only)
 CertificateConfig = _schema_of(
     ImdpOptions, "CertificateConfig", first=[("method", str, "ssr")],
     doc="""The certificate: ``certificate=ssr`` (sub-simulation relations, the paper),
-    ``certificate=imdp`` (an interval MDP, DESIGN §10) or ``certificate=best`` (both; from each
-    x0 the one whose bound is higher), and the interval MDP's knobs.
+    ``certificate=imdp`` (an interval MDP, DESIGN §10), ``certificate=best`` (both; from each
+    x0 the one whose bound is higher) or ``certificate=recurrence`` (G a & G F b under a
+    bounded noise, almost surely, DESIGN §14), and the interval MDP's knobs.
 
     Attributes:
-        method: ``ssr``, ``imdp`` or ``best``: set by the group choice ``certificate=…``.
+        method: ``ssr``, ``imdp``, ``best`` or ``recurrence``: set by the group choice
+            ``certificate=…``.
 """ + ImdpOptions.__doc__.split("Attributes:\n", 1)[1].replace(
         "        backup: the", "        backup: imdp/best: the", 1))
 
