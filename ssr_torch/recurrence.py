@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import re
 import time
 from dataclasses import dataclass
@@ -46,10 +47,13 @@ from .spec.labels import MUST
 from .systems import UniformNoise
 
 __all__ = ["RecurrenceSpec", "parse_recurrence", "RecurrenceResult", "almost_sure_recurrence",
-           "RecurrenceController", "recurrence_check", "successor_ranges"]
+           "RecurrenceController", "recurrence_check", "successor_ranges", "recurrence_bytes"]
+
+log = logging.getLogger("ssr_torch")
 
 FIELD = "spec.formula"
 _FRAGMENT = re.compile(r"^\s*G\s*(?P<a>.+?)\s*&\s*G\s*F\s*(?P<b>.+?)\s*$")
+_SWAPPED = re.compile(r"^\s*G\s*F\s*(?P<b>.+?)\s*&\s*G\s*(?P<a>.+?)\s*$")
 #: padding of the successor index ranges, in cell widths (above the float rounding of the
 #: index coordinates t = (x − lo)/h, ≈ 4u·|t| for |t| < 10⁶), plus 8u (|lo| + |hi|)/h
 INDEX_PAD = 1e-9
@@ -98,12 +102,12 @@ def _propositional(f, text: str):
 
 
 def parse_recurrence(formula: str) -> Optional[RecurrenceSpec]:
-    """The :class:`RecurrenceSpec` of ``G a & G F b`` (a, b propositional, parentheses allowed),
-    or None when ``formula`` does not have that form.
+    """The :class:`RecurrenceSpec` of ``G a & G F b`` or ``G F b & G a`` (a, b propositional,
+    parentheses allowed), or None when ``formula`` does not have that form.
 
     Raises: InputError (spec.formula) when it has the form but a or b is not propositional.
     """
-    m = _FRAGMENT.match(formula or "")
+    m = _FRAGMENT.match(formula or "") or _SWAPPED.match(formula or "")
     if m is None:
         return None
     parts = []
@@ -247,7 +251,7 @@ def almost_sure_recurrence(system, grid: Grid, spec: RecurrenceSpec, regions: Ma
         if name not in regions:
             raise InputError("spec.regions", f"no region for atomic proposition {name!r}")
     U, N, n = len(inputs), grid.n_cells, grid.dim
-    need = U * N * (4 * n * 8 + 2) + 8 * 4 * N
+    need = recurrence_bytes(U, N, n)
     if memory_budget is not None and need > memory_budget:
         raise InputError("grid.cells", f"the successor ranges need {need / 2**30:.2f} GiB, above "
                          f"solver.memory_budget ({memory_budget / 2**30:.2f} GiB)")
@@ -289,10 +293,21 @@ def almost_sure_recurrence(system, grid: Grid, spec: RecurrenceSpec, regions: Ma
             rank[new] = k
             policy[new] = cand[:, new].to(torch.int8).argmax(0)
             P = P | new
+        log.info("recurrence round %d: %d cells kept surely, %d reach b (largest rank %d)",
+                 rounds, int(Z.sum()), int(P.sum()), k)
         if torch.equal(P, Z):
             break
         Z = P
     return RecurrenceResult(Z, policy, rank, safe, recur, rounds, time.perf_counter() - t0)
+
+
+def recurrence_bytes(n_inputs: int, n_cells: int, dim: int) -> int:
+    """Peak bytes of :func:`almost_sure_recurrence` before it allocates: per (input, cell) row
+    the mean boxes and the four float index coordinates (6 × n float64), the four int64 index
+    ranges (4 × n), a summed-area gather per corner (2ⁿ int64) and the flags; per cell the
+    table, the masks, ranks and policy."""
+    return int(n_inputs) * int(n_cells) * (80 * int(dim) + 8 * 2 ** int(dim) + 16) \
+        + 48 * int(n_cells)
 
 
 class RecurrenceController:

@@ -218,3 +218,25 @@ def test_the_cli_writes_the_recurrence_result(tmp_path):
     assert out["method"] == "recurrence" and out["recurrence"]["cells_in_W"] == 0
     assert out["satisfaction_max"] == 0.0 and out["validation"]["checks"] == 0
     assert (tmp_path / "controller.npz").exists() and (tmp_path / "result.json").exists()
+
+
+def test_successor_ranges_over_the_memory_budget_are_refused_before_they_exist():
+    from ssr_torch import SolverOptions
+    from ssr_torch.recurrence import recurrence_bytes
+
+    problem = dataclasses.replace(_uniform_line_problem("G safe & G F goal"),
+                                  grid=Grid([-2.0], [2.0], (100_000,)))
+    need = recurrence_bytes(3, 100_000, 1)
+    with pytest.raises(InputError) as err:
+        synthesize(problem, Recurrence(SolverOptions(memory_budget=str(need // 2))))
+    assert err.value.field == "grid.cells" and "memory_budget" in str(err.value)
+
+
+@pytest.mark.parametrize("formula, safe, recur", [
+    ("G a & G F b", "a", "b"), ("G F b & G a", "a", "b"),
+    ("G (a & c) & G F (b | d)", "a & c", "b | d"), ("F b", None, None), ("G a", None, None)])
+def test_the_fragment_is_recognised_in_either_order(formula, safe, recur):
+    spec = parse_recurrence(formula)
+    assert (spec is None) == (safe is None)
+    if spec is not None:
+        assert (str(spec.safe), str(spec.recur)) == (safe, recur)
