@@ -663,7 +663,8 @@ class RecurrenceCertificate:
                "recurrence": {"cells_in_W": int(r.win.sum()), "cells_safe": int(r.safe.sum()),
                               "cells_recur": int(r.recur.sum()),
                               "max_rank": int(ranks.max()) if ranks.numel() else None,
-                              "claim": "P(G a & G F b) = 1 from every point of W, every θ ∈ Θ"},
+                              "claim": f"P(G ({self.spec.safe}) & G F ({self.spec.recur})) = 1 "
+                                       "from every point of W, every θ ∈ Θ"},
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
         if self.problem.provenance:

@@ -29,7 +29,6 @@ from __future__ import annotations
 import itertools
 import json
 import logging
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +41,7 @@ from . import __version__
 from .errors import InputError
 from .grid import Grid
 from .spec.cells import cell_status
-from .spec.formula import And, Const, Or, Prop, parse
+from .spec.formula import TRUE, And, Const, Globally, NotProp, Or, Prop, Until, parse_ltl
 from .spec.labels import MUST
 from .systems import UniformNoise
 
@@ -52,8 +51,6 @@ __all__ = ["RecurrenceSpec", "parse_recurrence", "RecurrenceResult", "almost_sur
 log = logging.getLogger("ssr_torch")
 
 FIELD = "spec.formula"
-_FRAGMENT = re.compile(r"^\s*G\s*(?P<a>.+?)\s*&\s*G\s*F\s*(?P<b>.+?)\s*$")
-_SWAPPED = re.compile(r"^\s*G\s*F\s*(?P<b>.+?)\s*&\s*G\s*(?P<a>.+?)\s*$")
 #: padding of the successor index ranges, in cell widths (above the float rounding of the
 #: index coordinates t = (x − lo)/h, ≈ 4u·|t| for |t| < 10⁶), plus 8u (|lo| + |hi|)/h
 INDEX_PAD = 1e-9
@@ -96,31 +93,35 @@ def _propositional(f, text: str):
         for a in f.args:
             _propositional(a, text)
         return f
-    what = "a negated atom" if type(f).__name__ == "NotProp" else f"the operator in {f}"
+    what = "a negated atom" if isinstance(f, NotProp) else f"the temporal formula {f}"
     raise InputError(FIELD, f"{text!r}: G a & G F b needs a and b propositional over the regions "
                      f"without negation (give a complement as its own region); found {what}")
 
 
 def parse_recurrence(formula: str) -> Optional[RecurrenceSpec]:
-    """The :class:`RecurrenceSpec` of ``G a & G F b`` or ``G F b & G a`` (a, b propositional,
-    parentheses allowed), or None when ``formula`` does not have that form.
+    """The :class:`RecurrenceSpec` of a formula whose tree (the package's grammar,
+    :func:`ssr_torch.spec.formula.parse_ltl`: unary operators bind tighter than &, & tighter
+    than |) is exactly G a ∧ G F b, in either order (a, b propositional, parenthesised when
+    compound), or None for any other formula (``G a & G F b & c`` is a third conjunct, not
+    G F (b ∧ c)).
 
-    Raises: InputError (spec.formula) when it has the form but a or b is not propositional.
+    Raises: InputError (spec.formula) when the formula does not parse, or has that form with
+    an a or b that is not propositional and positive.
     """
-    m = _FRAGMENT.match(formula or "") or _SWAPPED.match(formula or "")
-    if m is None:
+    tree = parse_ltl(formula)
+    if not (isinstance(tree, And) and len(tree.args) == 2
+            and all(isinstance(g, Globally) and g.bound is None for g in tree.args)):
         return None
-    parts = []
-    for key in ("a", "b"):
-        part = m.group(key)
-        try:
-            parts.append(_propositional(parse(part), formula))
-        except InputError as err:
-            if err.field != FIELD or "propositional" in str(err):
-                raise
-            raise InputError(FIELD, f"{formula!r}: {part!r} is not a propositional formula "
-                             f"({err})") from None
-    return RecurrenceSpec(parts[0], parts[1], formula)
+    inner = [g.arg for g in tree.args]
+    recur = [k for k, f in enumerate(inner)
+             if isinstance(f, Until) and f.bound is None and f.left == TRUE]
+    if len(recur) == 2:
+        raise InputError(FIELD, f"{formula!r}: two recurrences (G F b & G F c, generalised "
+                         "Büchi) are not certified; one G a & G F b is")
+    if not recur:
+        return None
+    b, a = inner[recur[0]].right, inner[1 - recur[0]]
+    return RecurrenceSpec(_propositional(a, formula), _propositional(b, formula), formula)
 
 
 def _must(f, status: torch.Tensor, aps: Tuple[str, ...]) -> torch.Tensor:
@@ -238,7 +239,8 @@ def almost_sure_recurrence(system, grid: Grid, spec: RecurrenceSpec, regions: Ma
         grid: the grid (mass that may leave it fails).
         spec: the parsed specification; regions: atom → region (in y = C x).
         inputs: [U, m] the finite inputs.
-        memory_budget: bytes the successor ranges may take (refused above).
+        memory_budget: bytes the fixpoint may take (:func:`recurrence_bytes`; None: 3/4 of the
+            available memory), refused above before anything is allocated.
     Raises:
         InputError: a noise without bounded support, a missing region, ranges over budget.
     """
@@ -250,11 +252,15 @@ def almost_sure_recurrence(system, grid: Grid, spec: RecurrenceSpec, regions: Ma
     for name in spec.aps:
         if name not in regions:
             raise InputError("spec.regions", f"no region for atomic proposition {name!r}")
+    from .imdp.backups import allowed_bytes
+
     U, N, n = len(inputs), grid.n_cells, grid.dim
-    need = recurrence_bytes(U, N, n)
-    if memory_budget is not None and need > memory_budget:
-        raise InputError("grid.cells", f"the successor ranges need {need / 2**30:.2f} GiB, above "
-                         f"solver.memory_budget ({memory_budget / 2**30:.2f} GiB)")
+    need, budget = recurrence_bytes(U, N, n), allowed_bytes(memory_budget)
+    if budget is not None and need > budget:
+        raise InputError("solver.memory_budget" if memory_budget is not None else "grid.cells",
+                         f"the recurrence fixpoint needs about {need / 2**30:.2f} GiB ({U} "
+                         f"inputs × {N} cells), more than the {budget / 2**30:.2f} GiB allowed; "
+                         "fewer cells (grid.cells) or inputs, or a larger solver.memory_budget")
     status = cell_status(system.C, grid, regions, spec.aps)
     safe = _must(spec.safe, status, spec.aps)
     recur = _must(spec.recur, status, spec.aps) & safe

@@ -188,6 +188,11 @@ def _uniform_line_problem(formula, noise=None):
 
 @pytest.mark.parametrize("formula, noise, field, words", [
     ("F goal", None, "spec.formula", "certifies G a & G F b"),
+    # the grammar's tree, not the text: a third conjunct, a disjunction, an atom named Fgoal
+    ("G safe & G F goal & c", None, "spec.formula", "certifies G a & G F b"),
+    ("G safe & G F goal | c", None, "spec.formula", "certifies G a & G F b"),
+    ("G safe & G Fgoal", None, "spec.formula", "certifies G a & G F b"),
+    ("G F goal & G F c", None, "spec.formula", "two recurrences"),
     ("G !c & G F goal", None, "spec.formula", "negated atom"),
     ("G (safe U c) & G F goal", None, "spec.formula", "propositional"),
     ("G safe & G F missing", None, "spec.regions", "missing"),
@@ -229,7 +234,7 @@ def test_successor_ranges_over_the_memory_budget_are_refused_before_they_exist()
     need = recurrence_bytes(3, 100_000, 1)
     with pytest.raises(InputError) as err:
         synthesize(problem, Recurrence(SolverOptions(memory_budget=str(need // 2))))
-    assert err.value.field == "grid.cells" and "memory_budget" in str(err.value)
+    assert err.value.field == "solver.memory_budget" and "grid.cells" in str(err.value)
 
 
 @pytest.mark.parametrize("formula, safe, recur", [
@@ -240,3 +245,39 @@ def test_the_fragment_is_recognised_in_either_order(formula, safe, recur):
     assert (spec is None) == (safe is None)
     if spec is not None:
         assert (str(spec.safe), str(spec.recur)) == (safe, recur)
+
+
+@pytest.mark.parametrize("key", ["trajectories", "cells", "horizon"])
+def test_a_check_that_would_simulate_nothing_is_refused_before_the_run(key, tmp_path):
+    from ssr_torch.app.config import compose_config
+    from ssr_torch.app.runner import run
+
+    cfg = compose_config(["system=vanderpol_2020", "grid.cells=[100,100]",
+                          "validate.enabled=true", f"validate.{key}=0"])
+    with pytest.raises(InputError) as err:
+        run(cfg, tmp_path / "run")
+    assert err.value.field == f"validate.{key}" and not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_ssr_validate_rechecks_a_recurrence_run(tmp_path):
+    """ssr-validate on a finished ssr-synth recurrence run (it crashed on the check's missing
+    rows): the fixpoint is rerun, the check passes and result.json keeps its validation."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "run"
+    synth = Path(__file__).resolve().parents[1] / "experiments" / "synthesize.py"
+    proc = subprocess.run([sys.executable, str(synth), "system=vanderpol_2020",
+                           "tracking.enabled=false", f"hydra.run.dir={out}"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "ssr_torch.app.validate", str(out),
+                           "validate.horizon=50", "validate.cells=5", "validate.trajectories=50"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads((out / "result.json").read_text())
+    v = res["validation"]
+    assert v["passed"] and v["checks"] == 5 * len(v["per_theta"]) > 0

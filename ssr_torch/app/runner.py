@@ -23,7 +23,7 @@ from ..memory import resident_bytes
 from ..coordinates import locate_rounded
 from ..errors import InputError
 from .results import staged_outputs, write_json
-from .validate import apply_validation, check_validation_thetas, validate
+from .validate import apply_validation, check_counts, check_validation_thetas, validate
 
 __all__ = ["run", "SWEEP_KEYS"]
 
@@ -59,9 +59,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     if how.threads is not None:
         torch.set_num_threads(int(how.threads))
     certificate = certificate_from_config(cfg)
-    if cfg.validate.enabled and int(cfg.validate.horizon) < 1:
-        raise InputError("validate.horizon", f"must be a positive integer, got "
-                         f"{cfg.validate.horizon}")
+    if cfg.validate.enabled:
+        check_counts(cfg.validate)  # before any solve
     certificate.check(grid_from_config(cfg))  # before any solve (best: the SSR one runs first)
     problem = problem_from_config(cfg)
     if cfg.validate.enabled:  # refuse bad validate.thetas before the long part

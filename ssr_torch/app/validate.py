@@ -88,6 +88,19 @@ def horizon_bound(certificate, controller, H: int) -> np.ndarray:
     return certificate.horizon_bound(controller, H)
 
 
+def check_counts(vcfg) -> None:
+    """Refuse a check that would simulate nothing: validate.horizon, cells and trajectories
+    must be positive integers (a check of 0 loops passed, writing NaN shares)."""
+    for key in ("horizon", "cells", "trajectories"):
+        value = getattr(vcfg, key)
+        try:  # ssr-validate's overrides arrive as text
+            whole = not isinstance(value, bool) and float(value) == int(float(value))
+        except (TypeError, ValueError):
+            whole = False
+        if not whole or int(float(value)) < 1:
+            raise InputError(f"validate.{key}", f"must be a positive integer, got {value!r}")
+
+
 def validate(vcfg, certificate, controller):
     """Run the check at θ of the certificate's own Θ; returns (report for result.json, rows for
     the plot, sample trajectories).
@@ -99,9 +112,8 @@ def validate(vcfg, certificate, controller):
             ``plant.theta_set``, the Θ the certificate names.
         controller: its controller.
     """
+    check_counts(vcfg)
     H = int(vcfg.horizon)
-    if H < 1:
-        raise InputError("validate.horizon", f"must be a positive integer, got {vcfg.horizon}")
     if hasattr(certificate, "check_closed_loop"):  # a certificate with its own claim's check
         thetas, inside = validation_thetas(vcfg, certificate.plant, refuse_outside=False)
         report = certificate.check_closed_loop(controller, thetas, inside, horizon=H,
@@ -256,7 +268,8 @@ def main(argv=None) -> None:
         report, rows, traj = validate(cfg.validate, certificate, controller)
         apply_validation(result, report)
         with staged_outputs(run_dir) as stage:
-            tracking.plot_validation(stage / "validation.png", rows, report)
+            if rows is not None:  # a recurrence certificate's check has no rows to draw
+                tracking.plot_validation(stage / "validation.png", rows, report)
             write_json(stage / "result.json", result)
     except InputError as err:
         print(f"ssr-validate: error: {err}", file=sys.stderr)

@@ -54,6 +54,7 @@ __all__ = [
     "KEYWORDS",
     "MAX_BOUND",
     "parse",
+    "parse_ltl",
     "atoms",
     "is_ap_name",
 ]
@@ -158,12 +159,15 @@ class Next:
 
 @dataclass(frozen=True)
 class Globally:
-    """``G[<=bound] arg``: arg holds at positions i, i+1, …, i+bound (bounded, so co-safe)."""
+    """``G[<=bound] arg``: arg holds at positions i, i+1, …, i+bound (bounded, so co-safe);
+    ``bound`` None (unbounded, not co-safe) only from :func:`parse_ltl`."""
 
     arg: "Formula"
-    bound: int
+    bound: Optional[int]
 
     def __str__(self) -> str:
+        if self.bound is None:
+            return f"G {_wrap(self.arg, 3)}"
         return f"G[<={self.bound}] {_wrap(self.arg, 3)}"
 
 
@@ -241,10 +245,11 @@ class _Tok:
 
 
 class _Parser:
-    def __init__(self, text: str) -> None:
+    def __init__(self, text: str, unbounded_g: bool = False) -> None:
         self.text = text
         self.toks = self._tokenise(text)
         self.i = 0
+        self.unbounded_g = unbounded_g
 
     def fail(self, what: str, col: int) -> InputError:
         return InputError(FIELD, f"{what} at column {col} in {self.text!r}")
@@ -365,10 +370,12 @@ class _Parser:
         if t.kind in ("X", "F", "G"):
             self.i += 1
             k = self.bound(t, upto=t.kind != "X")
-            if t.kind == "G" and k is None:
+            if t.kind == "G" and k is None and not self.unbounded_g:
                 raise self.fail(_REFUSED["G"] + " (a bounded G[<=k] is; G a & G F b under a "
                                 "bounded noise: certificate=recurrence)", t.col)
             arg = self.parse_unary()
+            if t.kind == "G" and k is None:
+                return Globally(arg, None)
             if k == 0:
                 return arg
             if t.kind == "X":
@@ -406,3 +413,12 @@ def parse(text: str) -> Formula:
     if not isinstance(text, str):
         raise InputError(FIELD, f"a formula must be a string, got {type(text).__name__}")
     return _Parser(text).parse()
+
+
+def parse_ltl(text: str) -> Formula:
+    """Parse with the grammar of :func:`parse` and unbounded G besides (``Globally`` with bound
+    None): the tree the recurrence fragment G a ∧ G F b is read from (DESIGN §14). Not for the
+    DFA routes, which take co-safe formulas only."""
+    if not isinstance(text, str):
+        raise InputError(FIELD, f"a formula must be a string, got {type(text).__name__}")
+    return _Parser(text, unbounded_g=True).parse()
