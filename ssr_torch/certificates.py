@@ -585,7 +585,7 @@ class BestCertificate:
 @dataclass(frozen=True)
 class RecurrenceCertificate:
     """An almost-sure recurrence certificate of G a ∧ G F b for one Θ (DESIGN §14): P = 1 from
-    every point of the cells W, for every θ ∈ Θ; 0 claimed elsewhere.
+    every point located in a cell of W (``Grid.locate``), for every θ ∈ Θ; 0 claimed elsewhere.
 
     Attributes:
         result: the :class:`ssr_torch.recurrence.RecurrenceResult`.
@@ -664,7 +664,7 @@ class RecurrenceCertificate:
                               "cells_recur": int(r.recur.sum()),
                               "max_rank": int(ranks.max()) if ranks.numel() else None,
                               "claim": f"P(G ({self.spec.safe}) & G F ({self.spec.recur})) = 1 "
-                                       "from every point of W, every θ ∈ Θ"},
+                                       "from every x0 located in W, every θ ∈ Θ"},
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
                "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
         if self.problem.provenance:

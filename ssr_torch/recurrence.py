@@ -20,8 +20,11 @@ lies in b, a positive successor of lower rank (the rank: steps of a positive pat
 Under u*, every trajectory from W stays in W ⊆ a forever, and from every state of W it reaches
 b within R (the largest rank) steps with probability at least p_min^R > 0, whatever θ ∈ Θ: by
 the Markov property it visits b infinitely often with probability 1 (the chance of avoiding b
-for k·R steps is at most (1 − p_min^R)^k). So P(G a ∧ G F b) = 1 from every x0 in a cell of W,
-for every θ ∈ Θ; elsewhere the certificate claims 0 (sound, not tight).
+for k·R steps is at most (1 − p_min^R)^k). So P(G a ∧ G F b) = 1 from every x0 that
+:meth:`~ssr_torch.grid.Grid.locate` puts in a cell of W (half-open cells: a point on W's upper
+edge belongs to the next cell, whose value is read there), for every θ ∈ Θ; the states after
+x0 are covered whichever cell they are located in, since every closed cell a successor can
+touch lies in W. Elsewhere the certificate claims 0 (sound, not tight).
 """
 
 from __future__ import annotations
@@ -212,7 +215,7 @@ class RecurrenceResult:
     """What :func:`almost_sure_recurrence` certifies.
 
     Attributes:
-        win: [N] bool, the cells W (P(G a ∧ G F b) = 1 from every point of each).
+        win: [N] bool, the cells W (P(G a ∧ G F b) = 1 from every point located in each).
         policy: [N] input index u*(c) on W, −1 elsewhere.
         rank: [N] the steps of c's positive path to b under u* (0 on b ∩ W, −1 off W).
         safe, recur: [N] bool, the cells where a (b) holds at every point.

@@ -286,6 +286,10 @@ class Controller:
             meta = json.loads(str(data["meta"]))
         except Exception as err:
             raise InputError("controller", f"{path} is not a controller file ({err})") from None
+        if str(meta.get("format", "")).startswith("ssr_torch.recurrence_controller"):
+            raise InputError("controller", f"{path} is a recurrence certificate's controller "
+                             "(u* per cell of W): ssr-validate reruns its fixpoint; "
+                             "Controller.load reads the DFA certificates' controllers")
         if meta.get("format") != CONTROLLER_FORMAT or meta.get("version") != __version__:
             raise InputError("controller", f"{path} was written by ssr_torch {meta.get('version')} "
                              f"(format {meta.get('format')}); this is {__version__} "

@@ -281,3 +281,37 @@ def test_ssr_validate_rechecks_a_recurrence_run(tmp_path):
     res = json.loads((out / "result.json").read_text())
     v = res["validation"]
     assert v["passed"] and v["checks"] == 5 * len(v["per_theta"]) > 0
+
+
+@pytest.mark.parametrize("key, value, ok", [
+    ("trajectories", "50", True), ("trajectories", " 7 ", True), ("trajectories", "1e3", False),
+    ("trajectories", "2.0", False), ("trajectories", "inf", False), ("cells", "0", False),
+    ("horizon", True, False), ("random_thetas", "0", True), ("random_thetas", "-1", False),
+    ("seed", "abc", False), ("alpha", "abc", False), ("alpha", "1.5", False),
+    ("alpha", "0.05", True)])
+def test_check_counts_takes_integers_as_text_and_names_the_rest(key, value, ok):
+    """ssr-validate's overrides arrive as text: integers as text pass, anything the check
+    could not run with (1e3, 2.0, inf crashed it after the check) is refused by name."""
+    from types import SimpleNamespace
+
+    from ssr_torch.app.validate import check_counts
+
+    vcfg = SimpleNamespace(horizon=10, cells=5, trajectories=100, random_thetas=2, seed=0,
+                           alpha=0.01)
+    setattr(vcfg, key, value)
+    if ok:
+        check_counts(vcfg)
+    else:
+        with pytest.raises(InputError) as err:
+            check_counts(vcfg)
+        assert err.value.field == f"validate.{key}"
+
+
+def test_an_unbounded_g_has_no_dfa_and_says_so():
+    from ssr_torch.spec import formula_to_dfa
+    from ssr_torch.spec.formula import parse_ltl
+
+    for text in ("G a", "F G a", "a U G b"):
+        with pytest.raises(InputError) as err:
+            formula_to_dfa(parse_ltl(text))
+        assert err.value.field == "spec.formula" and "certificate=recurrence" in str(err.value)

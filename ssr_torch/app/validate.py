@@ -88,17 +88,41 @@ def horizon_bound(certificate, controller, H: int) -> np.ndarray:
     return certificate.horizon_bound(controller, H)
 
 
+def _integer(value):
+    """``value`` as an int when it is one or the text of one (ssr-validate's overrides arrive
+    as text), else None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    try:
+        return int(str(value).strip())
+    except ValueError:
+        return None
+
+
 def check_counts(vcfg) -> None:
-    """Refuse a check that would simulate nothing: validate.horizon, cells and trajectories
-    must be positive integers (a check of 0 loops passed, writing NaN shares)."""
-    for key in ("horizon", "cells", "trajectories"):
-        value = getattr(vcfg, key)
-        try:  # ssr-validate's overrides arrive as text
-            whole = not isinstance(value, bool) and float(value) == int(float(value))
-        except (TypeError, ValueError):
-            whole = False
-        if not whole or int(float(value)) < 1:
-            raise InputError(f"validate.{key}", f"must be a positive integer, got {value!r}")
+    """Refuse, before anything runs, a check that would simulate nothing or could not run:
+    validate.horizon, cells and trajectories positive integers (a check of 0 loops passed,
+    writing NaN shares), random_thetas a non-negative integer, seed an integer, alpha in
+    (0, 1)."""
+    for key, least in (("horizon", 1), ("cells", 1), ("trajectories", 1), ("random_thetas", 0),
+                       ("seed", None)):
+        value = getattr(vcfg, key, None)
+        if value is None and key in ("random_thetas", "seed"):
+            continue
+        n = _integer(value)
+        if n is None or (least is not None and n < least):
+            what = "an integer" if least is None else (
+                "a positive integer" if least == 1 else "a non-negative integer")
+            raise InputError(f"validate.{key}", f"must be {what}, got {value!r}")
+    alpha = getattr(vcfg, "alpha", None)
+    try:
+        ok = alpha is not None and 0.0 < float(alpha) < 1.0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError("validate.alpha", f"must be a number in (0, 1), got {alpha!r}")
 
 
 def validate(vcfg, certificate, controller):
@@ -264,6 +288,7 @@ def main(argv=None) -> None:
         if result.get("version") != __version__:
             raise InputError("run_dir", f"the run was made by ssr_torch {result.get('version')}, "
                              f"this is {__version__}: synthesize again")
+        check_counts(cfg.validate)  # before the certificate is rebuilt (a fixpoint reruns)
         certificate, controller = saved_certificate(cfg, result, run_dir)
         report, rows, traj = validate(cfg.validate, certificate, controller)
         apply_validation(result, report)

@@ -427,6 +427,18 @@ def _minimise(rows: list[list[int]], accepting: list[bool], trap: list[bool]) ->
     return [order[b] for b in block]
 
 
+def _refuse_unbounded(f) -> None:
+    """A tree of :func:`~ssr_torch.spec.formula.parse_ltl` with an unbounded G has no DFA."""
+    if isinstance(f, Globally) and f.bound is None:
+        raise InputError("spec.formula", f"{f}: G (globally) is not co-safe: no DFA (G a & G F b "
+                         "under a bounded noise: certificate=recurrence)")
+    for child in getattr(f, "args", ()) or ():
+        _refuse_unbounded(child)
+    for name in ("arg", "left", "right"):
+        if hasattr(f, name):
+            _refuse_unbounded(getattr(f, name))
+
+
 def formula_to_dfa(formula: Union[Formula, str], aps: Optional[Sequence[str]] = None) -> DFA:
     """Translate an scLTL formula (or its text) to a :class:`DFA` over 2^aps (DESIGN §5).
 
@@ -440,6 +452,7 @@ def formula_to_dfa(formula: Union[Formula, str], aps: Optional[Sequence[str]] = 
     """
     if isinstance(formula, str):
         formula = parse(formula)
+    _refuse_unbounded(formula)
     aps = _check_aps(formula, aps)
     used = atoms(formula)
     states, rows = _explore(normalise(formula), used)
