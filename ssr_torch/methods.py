@@ -379,8 +379,11 @@ class Recurrence:
         return Synthesis(tuple(certs), {"recurrence": time.perf_counter() - t})
 
     def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
-        """Not kept: ``ssr-validate`` reruns the fixpoint (seconds) instead of reading it."""
-        cert = self.solve(problem)[0]
+        """(certificate, controller) of a finished run's first Θ: not kept, ``ssr-validate``
+        reruns its fixpoint (seconds) instead of reading it."""
+        first = dataclasses.replace(problem, theta_sets=problem.sets[:1], provenance=None
+                                    if problem.provenance is None else problem.provenance[:1])
+        cert = self.solve(first)[0]
         return cert, cert.controller()
 
 
