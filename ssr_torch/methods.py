@@ -331,8 +331,7 @@ class Recurrence:
         """Refuse, before anything is built, what the fixpoint cannot take: a formula that is
         not G a & G F b, a noise without bounded support, a reduced-order problem, a grid whose
         axes are not the state's (``problem``: a :class:`Problem` or only its grid)."""
-        from .recurrence import parse_recurrence
-        from .systems import UniformNoise
+        from .recurrence import parse_recurrence, require_bounded
 
         if isinstance(problem, Grid):
             return
@@ -348,11 +347,7 @@ class Recurrence:
         if problem.grid.dim != system.state_dim:
             raise InputError("grid.cells", f"has {problem.grid.dim} axes but the state has "
                              f"dimension {system.state_dim}")
-        if not isinstance(system.noise, UniformNoise):
-            raise InputError("system.noise_cov", f"{problem.formula!r} is certified under a "
-                             "noise with bounded support (system.noise_radius, with "
-                             "system.noise_cov=null): a Gaussian noise leaves every bounded "
-                             "set with positive probability")
+        require_bounded(system.noise, problem.formula)
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:
         """One fixpoint per Θ of ``problem`` (``callback`` is not called: a fixpoint has no

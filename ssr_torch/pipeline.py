@@ -28,8 +28,7 @@ from .similarity import (BOUND_CHUNK, Stage2, cell_bounds, compose, delta1_linea
                          relation_metric, stage2_linear, stage2_nonlinear_rho)
 from .spec import DFA, ap_status, letter_masks, spec_dfa, successor_masks
 from .synthesis import CELL_CHUNK, ValueIterationResult, robust_value_iteration
-from .systems import (LinearParametricSystem, NonlinearParametricSystem, ParameterSet,
-                      kernel_noise)
+from .systems import LinearParametricSystem, NonlinearParametricSystem, ParameterSet
 
 log = logging.getLogger("ssr_torch")
 
@@ -196,7 +195,7 @@ def build_abstraction(
     knobs = {k: v for k, v in knobs.items() if k in options_of(solver.backend)}
     # the kernel's own bytes (its tables, build temporaries, one sweep's correlations), from
     # the means, before it is built
-    kernel_bytes = estimate_kernel(solver.backend, grid, means, kernel_noise(system.noise),
+    kernel_bytes = estimate_kernel(solver.backend, grid, means, system.noise,
                                    len(theta_sets) * dfa.n_active, dtype=dt, **knobs)
     planned = stages(kernel=kernel_bytes)
     need = max(planned.values())
@@ -213,7 +212,7 @@ def build_abstraction(
         bd = dataclasses.replace(bd, eps=bd.eps + float(prior[0]), delta=bd.delta + float(prior[1]))
 
     with stage("kernel", seconds, peaks, log, f"the {solver.backend} kernel"):
-        kernel = make_kernel(solver.backend, grid, means, kernel_noise(system.noise), dtype=dt,
+        kernel = make_kernel(solver.backend, grid, means, system.noise, dtype=dt,
                              device=dev, **knobs)
         del means  # [U, N, n] float64: not needed once the kernel holds its index
 

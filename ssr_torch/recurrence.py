@@ -49,7 +49,8 @@ from .spec.labels import MUST
 from .systems import UniformNoise
 
 __all__ = ["RecurrenceSpec", "parse_recurrence", "RecurrenceResult", "almost_sure_recurrence",
-           "RecurrenceController", "recurrence_check", "successor_ranges", "recurrence_bytes"]
+           "RecurrenceController", "recurrence_check", "successor_ranges", "recurrence_bytes",
+           "require_bounded"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -127,18 +128,32 @@ def parse_recurrence(formula: str) -> Optional[RecurrenceSpec]:
     return RecurrenceSpec(_propositional(a, formula), _propositional(b, formula), formula)
 
 
-def _must(f, status: torch.Tensor, aps: Tuple[str, ...]) -> torch.Tensor:
-    """[N] bool: cells on which ``f`` holds at every point (regions are closed, so the open
-    cell's MUST is the closed cell's)."""
+def require_bounded(noise, formula: str) -> None:
+    """Refuse a noise without bounded support (the certificate needs sure successors)."""
+    if not isinstance(noise, UniformNoise):
+        raise InputError("system.noise_cov", f"{formula!r} is certified under a noise with "
+                         "bounded support (system.noise_radius, with system.noise_cov=null): "
+                         "a Gaussian noise leaves every bounded set with positive probability")
+
+
+def _evaluate(f, atom, shape) -> torch.Tensor:
+    """The positive propositional ``f`` as a bool tensor of ``shape``, an atom's value being
+    ``atom(name)`` (monotone in the atoms, so a sound per-atom value is sound for f)."""
     if isinstance(f, Const):
-        return torch.full((status.shape[1],), bool(f.value), dtype=torch.bool)
+        return torch.full(shape, bool(f.value), dtype=torch.bool)
     if isinstance(f, Prop):
-        return status[aps.index(f.name)] == MUST
-    parts = [_must(a, status, aps) for a in f.args]
-    out = parts[0].clone()
+        return atom(f.name)
+    parts = [_evaluate(a, atom, shape) for a in f.args]
+    out = parts[0]
     for p in parts[1:]:
         out = out & p if isinstance(f, And) else out | p
     return out
+
+
+def _must(f, status: torch.Tensor, aps: Tuple[str, ...]) -> torch.Tensor:
+    """[N] bool: cells on which ``f`` holds at every point (regions are closed, so the open
+    cell's MUST is the closed cell's)."""
+    return _evaluate(f, lambda name: status[aps.index(name)] == MUST, (status.shape[1],))
 
 
 @dataclass(frozen=True)
@@ -248,10 +263,7 @@ def almost_sure_recurrence(system, grid: Grid, spec: RecurrenceSpec, regions: Ma
         InputError: a noise without bounded support, a missing region, ranges over budget.
     """
     t0 = time.perf_counter()
-    if not isinstance(system.noise, UniformNoise):
-        raise InputError("system.noise_cov", f"{spec.text!r} is certified under a noise with "
-                         "bounded support (system.noise_radius, with system.noise_cov=null): "
-                         "a Gaussian noise leaves every bounded set with positive probability")
+    require_bounded(system.noise, spec.text)
     for name in spec.aps:
         if name not in regions:
             raise InputError("spec.regions", f"no region for atomic proposition {name!r}")
@@ -427,13 +439,5 @@ def recurrence_check(system, controller: RecurrenceController, result: Recurrenc
 
 def _holds(f, y: torch.Tensor, regions: Mapping) -> torch.Tensor:
     """Whether the propositional ``f`` holds at outputs y [..., p] (regions closed)."""
-    if isinstance(f, Const):
-        return torch.full(y.shape[:-1], bool(f.value), dtype=torch.bool)
-    if isinstance(f, Prop):
-        return regions[f.name].contains(y)
-    parts = [_holds(a, y, regions) for a in f.args]
-    out = parts[0]
-    for p in parts[1:]:
-        out = out & p if isinstance(f, And) else out | p
-    return out
+    return _evaluate(f, lambda name: regions[name].contains(y), y.shape[:-1])
 

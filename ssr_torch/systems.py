@@ -236,12 +236,6 @@ def tv_ball_gaussian(g):
     return torch.special.erf(torch.from_numpy(g / (2.0 * math.sqrt(2.0)))).numpy()
 
 
-def kernel_noise(noise):
-    """What a grid model's kernel takes for ``noise`` (:func:`ssr_torch.kernels.axis_noise`):
-    a uniform noise itself, else the per-axis standard deviations σ [n] (Σ diagonal here)."""
-    return noise if isinstance(noise, UniformNoise) else noise.sigma
-
-
 def noise_field(noise) -> str:
     """The config field a noise comes from (for errors): noise_radius, noise_gain, noise_cov."""
     if isinstance(noise, UniformNoise):

@@ -41,7 +41,6 @@ from ..kernels import Kernel, make_kernel, options_of
 from ..options import SsrOptions, SolverOptions, parse_bytes
 from ..pipeline import nominal_means
 from ..spec import MAY, DFA, Box, ap_status, letter_masks, spec_dfa, successor_masks
-from ..systems import kernel_noise
 from ..storm import (ExportSize, estimate_export_size, kernel_row_counts, kernel_triplets,
                     product_model, write_drn, write_prism_files)
 
@@ -123,7 +122,7 @@ def nominal_model(cfg) -> NominalModel:
                           torch.as_tensor(inputs, dtype=torch.float64, device=dev))
     knobs = {k: v for k, v in dict(window_mass=solver.window_mass).items()
              if k in options_of(solver.backend)}
-    kernel = make_kernel(solver.backend, grid, means, kernel_noise(system.noise),
+    kernel = make_kernel(solver.backend, grid, means, system.noise,
                          dtype=solver.torch_dtype, device=dev, **knobs)
     return NominalModel(system, grid, user_grid, inputs, kernel, dfa, regions, to_grid,
                         reduction)

@@ -36,11 +36,10 @@ import torch
 from .. import intervals as I
 from ..errors import InputError
 from ..grid import Grid
-from ..kernels.base import interval_mass, uniform_mass
+from ..kernels.base import axis_noise, standard_mass
 from ..kernels.exact import window_halfwidth
 from ..memory import progress_range
 from ..options import mean_quantum as mean_quantum_of
-from ..systems import UniformNoise
 from ..synthesis import round_up
 from .backups import allowed_bytes
 from .kernel import IntervalKernel
@@ -97,7 +96,7 @@ def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.T
     about it): the minimum is at an end, the maximum at the centre clamped to [lo, hi]
     (a, b [R, W] or [R]; lo, hi broadcastable).
     """
-    mass = uniform_mass if uniform else interval_mass
+    mass = standard_mass(uniform)
 
     def p(m):
         return mass((a - m) / sigma, (b - m) / sigma)
@@ -173,7 +172,6 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         (lower bounds rounded down, upper bounds up).
     """
     noise = system.noise
-    uniform = isinstance(noise, UniformNoise)
     if not noise.is_diagonal:
         raise InputError("system.noise_cov", "the IMDP bounds need a diagonal covariance "
                          "(synthesize_imdp builds those of a full Σ in z = L⁻¹x)")
@@ -191,7 +189,8 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     quantum = mean_lattice(grid, mean_quantum)
     if np.any(quantum > 0):
         lo, hi = _quantise_outward(lo, hi, grid, quantum)
-    sigma = noise.radius if uniform else noise.sigma  # the per-axis scale (radius: uniform)
+    axes = axis_noise(noise)  # the per-axis scale (σ, or a uniform noise's radius)
+    sigma, uniform = axes.scale, axes.uniform
     h = grid.width
     eps = torch.finfo(torch.float64).eps
     rows, starts, lowers, uppers, axis_out = [], [], [], [], []
@@ -207,9 +206,9 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
         mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
         edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=dev)
         nd = grid.cells[d]
-        # a uniform noise's window holds its whole support [m̲ − r, m̄ + r] (one cell spare)
-        w = (int(min(nd, math.ceil(float(sigma[d]) / float(h[d])) + 1)) if uniform
-             else window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n))
+        # a uniform noise's window holds its whole support [m̲ − r, m̄ + r] (one cell spare),
+        # capped at the axis (a huge radius)
+        w = min(nd, window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n, uniform))
         k_lo = torch.floor((mlo - grid.lo[d]) / h[d]).long() - w
         k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w
         W = int(min(nd, max(1, int((k_hi - k_lo).max()) + 1)))

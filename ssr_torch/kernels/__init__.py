@@ -23,5 +23,6 @@ from .base import (Kernel, AxisNoise, axis_noise, uniform_mass, register, make_k
                    axis_factor_temporaries, interval_mass, NDTR_ERROR_ULPS)
 
 __all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "register", "make_kernel",
-           "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32", "unit_roundoff", "gamma", "factor_error",
-           "compose_errors", "AXIS_FACTOR_TEMPS", "axis_factor_temporaries"]
+           "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
+           "unit_roundoff", "gamma", "factor_error", "compose_errors", "AXIS_FACTOR_TEMPS",
+           "axis_factor_temporaries"]

@@ -18,10 +18,10 @@ import torch
 from ..errors import InputError
 from ..grid import Grid
 
-__all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "register", "make_kernel",
-           "estimate_kernel", "options_of", "available", "axis_factors", "full_fp32",
-           "unit_roundoff", "gamma", "factor_error", "edge_error", "compose_errors", "AXIS_FACTOR_TEMPS",
-           "axis_factor_temporaries"]
+__all__ = ["Kernel", "AxisNoise", "axis_noise", "uniform_mass", "standard_mass", "register",
+           "make_kernel", "estimate_kernel", "options_of", "available", "axis_factors",
+           "full_fp32", "unit_roundoff", "gamma", "factor_error", "edge_error", "compose_errors",
+           "AXIS_FACTOR_TEMPS", "axis_factor_temporaries"]
 
 #: absolute error of one float64 ``torch.special.ndtr`` evaluation, in units of u64 = 2^-53:
 #: measured ≤ 1 against mpmath on z ∈ [−40, 40] (tests/kernels/test_rounding.py) — torch's ndtr is
@@ -172,9 +172,8 @@ class AxisNoise:
         return len(self.scale)
 
     def mass(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        """P(lo ≤ v ≤ hi) elementwise for the standardised v (lo ≤ hi): :func:`interval_mass`
-        or :func:`uniform_mass`; both err by at most :func:`factor_error`'s share per edge."""
-        return uniform_mass(lo, hi) if self.uniform else interval_mass(lo, hi)
+        """P(lo ≤ v ≤ hi) elementwise for the standardised v (lo ≤ hi): :func:`standard_mass`."""
+        return standard_mass(self.uniform)(lo, hi)
 
 
 def axis_noise(noise) -> AxisNoise:
@@ -408,6 +407,13 @@ def uniform_mass(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
     return ((hi.clamp(-1.0, 1.0) - lo.clamp(-1.0, 1.0)) * 0.5).clamp_(min=0.0)
 
 
+def standard_mass(uniform: bool = False) -> Callable:
+    """P(lo ≤ v ≤ hi) of the standardised noise, elementwise: :func:`interval_mass` (v ~ N(0, 1))
+    or :func:`uniform_mass` (v ~ U[−1, 1]); both err by at most :func:`factor_error`'s share
+    per edge."""
+    return uniform_mass if uniform else interval_mass
+
+
 #: float64 arrays of one block ([rows, n_d + 1], at most :data:`AXIS_FACTOR_BLOCK` elements)
 #: that :func:`axis_factors` holds at its peak (the differences, ``ndtr``'s own temporaries,
 #: four times its output, and the two tails), some of which the heap keeps after it returns:
@@ -430,7 +436,7 @@ def axis_factors(grid: Grid, d: int, mu: torch.Tensor, sigma: float,
     (``uniform``: the mass of [a_j, b_j] under U[μ_i − σ, μ_i + σ], :func:`uniform_mass`),
     in blocks of rows of at most :data:`AXIS_FACTOR_BLOCK` elements (elementwise: the same
     values as one block)."""
-    mass = uniform_mass if uniform else interval_mass
+    mass = standard_mass(uniform)
     edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=mu.device)
     mu = mu.to(torch.float64)
     n = edges.shape[0] - 1

@@ -56,8 +56,8 @@ class DenseKernel(Kernel):
         """Rounding bound of ``einsum(P, v)`` with P built as ∏_d F_d in float64 (DESIGN §6).
 
         A row of float64 factors of axis d errs by e_d = ``factor_error(n_d)`` in ℓ1 (no window:
-        all n_d computed), plus :func:`edge_error` for each of its n_d + 1 float edges; the product over axes adds d − 1 float64 roundings and the cast one
-        rounding of the dtype, so Σ_j |P̂_j − P_j| ≤ e_P = ∏_d (1 + e_d)·(1 + u64)^{d−1}·(1 + u) − 1
+        all n_d computed), plus :func:`edge_error` for each of its n_d + 1 float edges; the
+        product over axes adds d − 1 float64 roundings and the cast one rounding of the dtype, so Σ_j |P̂_j − P_j| ≤ e_P = ∏_d (1 + e_d)·(1 + u64)^{d−1}·(1 + u) − 1
         (u = 0 for float64). The sum of N non-negative products then errs by ≤ γ_N·(1 + e_P).
         """
         u, u64 = unit_roundoff(self.dtype), unit_roundoff(torch.float64)

@@ -13,8 +13,8 @@ from cases import LINEAR_REGIONS, check_closed_loop, linear_system
 from ssr_torch import (IMDP, SSR, Best, Grid, InputError, Problem, SolverOptions, UniformNoise,
                        make_regions, synthesize)
 from ssr_torch.imdp import synthesize_imdp
-from ssr_torch.imdp.bounds import _mass_bounds, uniform_mass
-from ssr_torch.kernels import interval_mass
+from ssr_torch.imdp.bounds import _mass_bounds
+from ssr_torch.kernels import interval_mass, uniform_mass
 
 
 def _exact_mass(a, b, m, r):
