@@ -10,15 +10,15 @@ from .grid import Grid, input_levels
 from .kernels import Kernel, make_kernel
 from .imdp import ImdpSynthesis, synthesize_imdp
 from .models import register_model
-from .options import SsrOptions, ImdpOptions, SolverOptions
+from .options import ImdpOptions, OpenLoopOptions, SolverOptions, SsrOptions
 from .options import AbstractionOptions  # noqa: F401  the old name of SsrOptions (not in __all__)
 from .pipeline import Abstraction, SynthesisResult, build_abstraction
 from .problem import Problem
 from .refinement import BestOfController, Controller, Trajectories, monte_carlo_check, simulate
 from .reduction import FullOrderPlant, NoiseGain, ReducedController, ReducedOrder, reduce_for
-from .certificates import (BestCertificate, Certificate, ImdpCertificate, RecurrenceCertificate,
-                           SsrCertificate)
-from .methods import IMDP, SSR, Best, Recurrence, Synthesis, synthesize
+from .certificates import (BestCertificate, Certificate, ImdpCertificate, OpenLoopCertificate,
+                           RecurrenceCertificate, SsrCertificate)
+from .methods import IMDP, SSR, Best, OpenLoop, Recurrence, Synthesis, synthesize
 from .similarity import Stage2, compose, delta1_linear, stage2_linear, tv_gaussian
 from .spec import DFA, Box, Polytope, formula_to_dfa, make_regions, parse
 from .synthesis import ValueIterationResult, robust_value_iteration
@@ -55,11 +55,13 @@ __all__ = [
     "tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose",
     "parse", "formula_to_dfa", "DFA", "Box", "Polytope", "make_regions",
     "robust_value_iteration", "ValueIterationResult",
-    "Problem", "synthesize", "SSR", "IMDP", "Best", "Recurrence", "Synthesis", "Certificate",
-    "SolverOptions", "SsrOptions", "ImdpOptions", "Abstraction", "SynthesisResult",
+    "Problem", "synthesize", "SSR", "IMDP", "Best", "Recurrence", "OpenLoop", "Synthesis",
+    "Certificate", "SolverOptions", "SsrOptions", "ImdpOptions", "OpenLoopOptions",
+    "Abstraction", "SynthesisResult",
     "build_abstraction",
     "Controller", "BestOfController", "Trajectories", "simulate", "monte_carlo_check",
     "SsrCertificate", "ImdpCertificate", "BestCertificate", "RecurrenceCertificate",
+    "OpenLoopCertificate",
     "synthesize_imdp", "ImdpSynthesis",
     "FullOrderPlant", "NoiseGain", "ReducedOrder", "ReducedController", "reduce_for",
     "compose_config", "run", "abstraction_from_config", "problem_from_config",

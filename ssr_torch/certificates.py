@@ -16,7 +16,9 @@ one certificate per set, each checked against its own Θ.
 * :class:`Best` → :class:`BestCertificate`: both for the same Θ and grid; from each initial cell
   the one whose bound is higher runs the whole loop (DESIGN §10, last line);
 * :class:`Recurrence` → :class:`RecurrenceCertificate`: G a ∧ G F b under a bounded noise,
-  almost surely (DESIGN §14).
+  almost surely (DESIGN §14);
+* :class:`OpenLoop` → :class:`OpenLoopCertificate`: timed atoms of a linear Gaussian plant, an
+  input sequence per initial cell, Boole's bound (DESIGN §15).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from .refinement import BestOfController, Controller
 from .synthesis import ValueIterationResult, robust_value_iteration
 
 __all__ = ["Certificate", "SsrCertificate", "ImdpCertificate", "BestCertificate",
-           "RecurrenceCertificate", "same_set", "memory_fields"]
+           "RecurrenceCertificate", "OpenLoopCertificate", "same_set", "memory_fields"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -640,11 +642,12 @@ class RecurrenceCertificate:
         return self.result.win.to(torch.float64).numpy()
 
     def check_closed_loop(self, controller, thetas: np.ndarray, inside, *, horizon: int,
-                          cells: int, trajectories: int, seed: int = 0) -> dict:
+                          cells: int, trajectories: int, seed: int = 0,
+                          alpha: float = 0.01) -> dict:
         """The Monte Carlo check of this certificate's own claim at ``thetas`` [M, k]
-        (:func:`ssr_torch.recurrence.recurrence_check`: no loop from W may leave it), in place
-        of the H-step bound check of the DFA certificates (:func:`ssr_torch.app.validate.validate`
-        calls it)."""
+        (:func:`ssr_torch.recurrence.recurrence_check`: no loop from W may leave it, so
+        ``alpha`` is not used), in place of the H-step bound check of the DFA certificates
+        (:func:`ssr_torch.app.validate.validate` calls it)."""
         from .recurrence import recurrence_check
 
         return recurrence_check(self.plant, controller, self.result, self.problem.regions,
@@ -683,6 +686,122 @@ class RecurrenceCertificate:
 
     def title(self) -> str:
         return f"{self.problem.formula}:  almost-sure recurrence (1 on W)"
+
+    def warnings(self) -> list:
+        from .diagnostics import zero_map_warning
+
+        zero = zero_map_warning(float(self.satisfaction.max()))
+        return [zero] if zero else []
+
+    def limits(self, max_iter: int) -> Optional[dict]:
+        return None
+
+    def headline(self) -> str:
+        return ""
+
+
+@dataclass(frozen=True)
+class OpenLoopCertificate:
+    """An open-loop chance certificate of a conjunction of timed atoms for one Θ (DESIGN §15):
+    from every point of a cell, under that cell's input sequence, P(every timed atom holds) ≥
+    the cell's bound, for every θ ∈ Θ.
+
+    Attributes:
+        result: the :class:`ssr_torch.openloop.OpenLoopResult`.
+        spec: the :class:`ssr_torch.openloop.TimedSpec`.
+        batch: which uncertainty set; problem: the problem it certifies; plant: the system
+        with that Θ (``problem.plant(batch)``); options, solver: what it was computed with.
+        solution: its record as a :class:`ValueIterationResult` (value = the map, iterations
+            = the descent steps, converged: the bound is final whatever the descent reached).
+    """
+
+    result: Any
+    spec: Any
+    batch: int
+    problem: Problem
+    plant: Any
+    options: Any = None
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "openloop"
+
+    @property
+    def solution(self) -> ValueIterationResult:
+        sat = self.result.value[None]
+        return ValueIterationResult(value=sat[:, None],
+                                    policy=torch.zeros_like(sat, dtype=torch.long)[:, None],
+                                    satisfaction=sat, iterations=self.result.steps,
+                                    residual=0.0, converged=True, residuals=[],
+                                    seconds=self.result.seconds)
+
+    @property
+    def interrupted(self) -> bool:
+        return False
+
+    @property
+    def grid(self):
+        return self.problem.grid
+
+    @property
+    def to_grid(self) -> Optional[np.ndarray]:
+        return None
+
+    @property
+    def satisfaction(self) -> np.ndarray:
+        return self.result.value.numpy().reshape(self.grid.cells)
+
+    def controller(self, formula: Optional[str] = None, regions=None):
+        from .openloop import OpenLoopController
+
+        return OpenLoopController(self.grid, self.result.inputs, self.result.value,
+                                  self.spec.text, self.plant.input_lo, self.plant.input_hi)
+
+    def horizon_bound(self, controller, H: int) -> np.ndarray:
+        """[N] the cells' bounds (the specification is decided at its last timed atom)."""
+        return self.result.value.numpy()
+
+    def check_closed_loop(self, controller, thetas: np.ndarray, inside, *, horizon: int,
+                          cells: int, trajectories: int, seed: int = 0,
+                          alpha: float = 0.01) -> dict:
+        """The Monte Carlo check of this certificate's claim at ``thetas`` [M, k]
+        (:func:`ssr_torch.openloop.open_loop_check`; it simulates the specification's N steps,
+        not ``horizon``)."""
+        from .openloop import open_loop_check
+
+        return open_loop_check(self.plant, controller, self.result, self.problem.regions,
+                               self.spec, thetas, cells=cells, trajectories=trajectories,
+                               alpha=alpha, seed=seed, inside=inside)
+
+    def summary(self) -> dict:
+        r, grid, sat = self.result, self.grid, self.satisfaction
+        out = {"version": __version__, "system": self.problem.name,
+               "formula": self.problem.formula, "method": "openloop", "certified": True,
+               "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
+               "n_states": grid.n_cells, "n_inputs": "continuous", "dfa_states": 0,
+               "iterations": r.steps, "residual": 0.0, "converged": True,
+               "interrupted": False, "stopped_by": None,
+               "openloop": {"horizon": self.spec.horizon, "timed_rows": r.rows.count,
+                            "ascent_steps": r.steps,
+                            "cells_x0_in_initial_atoms": int(r.initial_ok.sum()),
+                            "claim": "P(every timed atom holds) ≥ the cell's bound from every "
+                                     "x0 of the cell under its input sequence, every θ ∈ Θ "
+                                     "(Boole's inequality over the timed rows)"},
+               "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
+               "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
+        if self.problem.provenance:
+            out["theta_learned"] = self.problem.provenance[self.batch]
+        return out
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        shape = self.grid.cells
+        return dict(satisfaction=self.satisfaction,
+                    value=self.satisfaction.reshape(1, *shape),
+                    policy=np.zeros((1, *shape), dtype=np.int64))
+
+    def maps(self) -> Dict[str, tuple]:
+        return {}
+
+    def title(self) -> str:
+        return f"{self.problem.formula}:  open-loop chance bound (Boole)"
 
     def warnings(self) -> list:
         from .diagnostics import zero_map_warning

@@ -7,7 +7,9 @@
 * :class:`IMDP` → :class:`~ssr_torch.certificates.ImdpCertificate`: an interval MDP (DESIGN §10);
 * :class:`Best` → :class:`~ssr_torch.certificates.BestCertificate`: both for the same Θ and grid;
 * :class:`Recurrence` → :class:`~ssr_torch.certificates.RecurrenceCertificate`: G a ∧ G F b
-  under a bounded noise, almost surely (DESIGN §14).
+  under a bounded noise, almost surely (DESIGN §14);
+* :class:`OpenLoop` → :class:`~ssr_torch.certificates.OpenLoopCertificate`: timed atoms of a
+  linear Gaussian plant, an input sequence per initial cell (DESIGN §15).
 
 Each method is an immutable options object, like a solver object of diffrax; what they return
 follows one protocol, :class:`ssr_torch.certificates.Certificate`.
@@ -23,19 +25,19 @@ from typing import Any, ClassVar, Dict, Optional, Tuple
 import numpy as np
 import torch
 
-from .certificates import (BestCertificate, ImdpCertificate, RecurrenceCertificate,
-                           SsrCertificate)
+from .certificates import (BestCertificate, ImdpCertificate, OpenLoopCertificate,
+                           RecurrenceCertificate, SsrCertificate)
 from .coordinates import grid_coordinates
 from .errors import InputError
 from .grid import Grid, input_levels
 from .imdp import mean_boxes, mean_lattice, synthesize_imdp
 from .imdp.bounds import check_bounds_memory
 from .imdp.synthesis import check_noise
-from .options import SsrOptions, ImdpOptions, SolverOptions
+from .options import ImdpOptions, OpenLoopOptions, SolverOptions, SsrOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
 
-__all__ = ["Synthesis", "SSR", "IMDP", "Best", "Recurrence", "synthesize"]
+__all__ = ["Synthesis", "SSR", "IMDP", "Best", "Recurrence", "OpenLoop", "synthesize"]
 
 log = logging.getLogger("ssr_torch")
 
@@ -382,13 +384,76 @@ class Recurrence:
         return cert, cert.controller()
 
 
+@dataclass(frozen=True)
+class OpenLoop:
+    """Open-loop chance bounds (DESIGN §15): for a linear plant with a Gaussian noise and a
+    specification that is a conjunction of timed atoms (&, X, X[k], G[<=k] over positive
+    atoms), per initial cell an input sequence and Boole's bound 1 − Σ_rows sup Φ(…), for
+    every point of the cell and every θ ∈ Θ.
+
+    Attributes:
+        options: ascent_steps (the descent that chooses the sequences).
+        solver: memory_budget (cells per chunk; the other fields are not used).
+    """
+
+    options: OpenLoopOptions = field(default_factory=OpenLoopOptions)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    method: ClassVar[str] = "openloop"
+
+    def check(self, problem) -> None:
+        """Refuse, before anything is built, what the bound cannot take: a formula outside the
+        fragment, a plant that is not linear or a noise that is not Gaussian, a reduced-order
+        problem, a grid whose axes are not the state's (``problem``: a :class:`Problem` or
+        only its grid)."""
+        from .openloop import parse_timed, require_linear_gaussian
+
+        if isinstance(problem, Grid):
+            return
+        parse_timed(problem.formula)
+        if problem.reduction is not None:
+            raise InputError("certificate.method", "a reduced-order relation (DESIGN §13) is an "
+                             "SSR certificate")
+        require_linear_gaussian(problem.system, problem.grid)
+
+    def solve(self, problem: Problem, *, callback=None) -> Synthesis:
+        """One bound per Θ of ``problem`` (``callback`` is not called: there are no sweeps)."""
+        import time
+
+        from .openloop import open_loop_bound, parse_timed
+
+        self.check(problem)
+        spec = parse_timed(problem.formula)
+        certs, t = [], time.perf_counter()
+        for b in range(len(problem.sets)):
+            plant = problem.plant(b)
+            result = open_loop_bound(plant, problem.grid, spec, problem.regions,
+                                     steps=self.options.ascent_steps,
+                                     memory_budget=self.solver.budget_bytes,
+                                     progress=self.solver.progress is not False)
+            log.info("open loop: %d timed rows over N = %d steps, %d descent steps per cell: "
+                     "max %.6g, mean %.4f, %.1f s", result.rows.count, spec.horizon,
+                     result.steps, float(result.value.max()), float(result.value.mean()),
+                     result.seconds)
+            certs.append(OpenLoopCertificate(result, spec, b, problem, plant,
+                                             options=self.options, solver=self.solver))
+        return Synthesis(tuple(certs), {"openloop": time.perf_counter() - t})
+
+    def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
+        """(certificate, controller) of a finished run's first Θ: recomputed (seconds), not
+        read back."""
+        first = dataclasses.replace(problem, theta_sets=problem.sets[:1], provenance=None
+                                    if problem.provenance is None else problem.provenance[:1])
+        cert = self.solve(first)[0]
+        return cert, cert.controller()
+
+
 def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesis:
     """Certify ``problem`` with one method: the one entry point for every certificate.
 
     Args:
         problem: a :class:`ssr_torch.Problem`.
-        certificate: :class:`SSR` (the default), :class:`IMDP` or :class:`Best`, each with its
-            options.
+        certificate: :class:`SSR` (the default), :class:`IMDP`, :class:`Best`,
+            :class:`Recurrence` or :class:`OpenLoop`, each with its options.
         callback: ``callback(sweep, residual)`` after every sweep of every iteration; True
             from it stops that iteration with its sound iterate (``interrupted``,
             ``solution.stopped_by``), and an IMDP sweep over Θ there.
@@ -401,7 +466,8 @@ def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesi
         raise InputError("problem", f"must be an ssr_torch.Problem, got {type(problem).__name__}"
                          " (an abstraction is iterated by ssr_torch.pipeline.synthesize)")
     certificate = SSR() if certificate is None else certificate
-    if not isinstance(certificate, (SSR, IMDP, Best, Recurrence)):
-        raise InputError("certificate", f"must be ssr_torch.SSR, IMDP, Best or Recurrence, "
+    if not isinstance(certificate, (SSR, IMDP, Best, Recurrence, OpenLoop)):
+        raise InputError("certificate", f"must be ssr_torch.SSR, IMDP, Best, Recurrence or "
+                         f"OpenLoop, "
                          f"got {type(certificate).__name__}")
     return certificate.solve(problem, callback=callback)

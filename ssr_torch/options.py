@@ -19,8 +19,8 @@ import torch
 
 from .errors import InputError
 
-__all__ = ["SolverOptions", "SsrOptions", "AbstractionOptions", "ImdpOptions", "parse_bytes",
-           "mean_quantum"]
+__all__ = ["SolverOptions", "SsrOptions", "AbstractionOptions", "ImdpOptions", "OpenLoopOptions",
+           "parse_bytes", "mean_quantum"]
 
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -258,6 +258,24 @@ class ImdpOptions:
         if self.axis_orders not in (1, 2) or isinstance(self.axis_orders, bool):
             raise InputError("certificate.axis_orders", f"must be 1 or 2, got "
                              f"{self.axis_orders!r}")
+
+
+@dataclass(frozen=True)
+class OpenLoopOptions:
+    """Knobs of the open-loop chance certificate (DESIGN §15; ``certificate.*``).
+
+    Attributes:
+        ascent_steps: openloop: the projected descent steps that choose each cell's input
+            sequence (any sequence gives a sound bound; more steps, a tighter one).
+    """
+
+    ascent_steps: int = 200
+
+    def __post_init__(self) -> None:
+        if isinstance(self.ascent_steps, bool) or int(self.ascent_steps) != self.ascent_steps \
+                or self.ascent_steps < 0:
+            raise InputError("certificate.ascent_steps", f"must be a non-negative integer, got "
+                             f"{self.ascent_steps!r}")
 
 
 #: the robust backups of the interval-MDP certificate (``certificate.backup``)

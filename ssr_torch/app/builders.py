@@ -16,7 +16,7 @@ from omegaconf import OmegaConf
 from ..errors import InputError
 from ..grid import Grid
 from ..models import get_model
-from ..options import SsrOptions, ImdpOptions, SolverOptions
+from ..options import ImdpOptions, OpenLoopOptions, SolverOptions, SsrOptions
 from ..problem import Problem
 from ..spec import make_regions
 from ..systems import (GaussianNoise, LinearParametricSystem, NonlinearParametricSystem,
@@ -297,15 +297,15 @@ def imdp_options_from_config(cfg) -> ImdpOptions:
 
 
 def certificate_from_config(cfg):
-    """The method of ``certificate=ssr|imdp|best|recurrence`` with the config's options:
-    :class:`ssr_torch.SSR`, :class:`ssr_torch.IMDP`, :class:`ssr_torch.Best` or
-    :class:`ssr_torch.Recurrence`.
+    """The method of ``certificate=ssr|imdp|best|recurrence|openloop`` with the config's
+    options: :class:`ssr_torch.SSR`, :class:`ssr_torch.IMDP`, :class:`ssr_torch.Best`,
+    :class:`ssr_torch.Recurrence` or :class:`ssr_torch.OpenLoop`.
 
     Args:
         cfg: a composed configuration (its ``certificate``, ``abstraction`` and ``solver``
             nodes are read).
     """
-    from ..methods import IMDP, SSR, Best, Recurrence
+    from ..methods import IMDP, SSR, Best, OpenLoop, Recurrence
 
     method = cfg.certificate.method
     if method not in CERTIFICATES:
@@ -317,12 +317,14 @@ def certificate_from_config(cfg):
     solver = SolverOptions(**plain(cfg.solver))
     ssr = SSR(SsrOptions(**plain(cfg.abstraction)), solver)
     imdp = IMDP(imdp_options_from_config(cfg), solver)
+    if method == "openloop":
+        return OpenLoop(OpenLoopOptions(ascent_steps=cfg.certificate.ascent_steps), solver)
     return {"ssr": ssr, "imdp": imdp, "best": Best(ssr, imdp),
             "recurrence": Recurrence(solver)}[method]
 
 
 #: the certificates of ``certificate=…`` (the files of conf/certificate/)
-CERTIFICATES = ("ssr", "imdp", "best", "recurrence")
+CERTIFICATES = ("ssr", "imdp", "best", "recurrence", "openloop")
 
 
 def abstraction_from_config(cfg):

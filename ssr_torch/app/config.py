@@ -23,7 +23,7 @@ from typing import Any, List, Optional, Sequence
 from hydra.core.config_store import ConfigStore
 
 from ..errors import InputError
-from ..options import SsrOptions, ImdpOptions, SolverOptions
+from ..options import ImdpOptions, OpenLoopOptions, SolverOptions, SsrOptions
 
 __all__ = ["CONF_DIR", "compose_config", "check_overrides", "config_groups", "SystemConfig",
            "SpecConfig", "GridConfig", "CertificateConfig", "AbstractionConfig", "SolverConfig",
@@ -164,19 +164,24 @@ def _schema_of(options_cls, name: str, first=(), doc: Optional[str] = None):
     return schema
 
 
-#: ``certificate.*``: the method (the group choice ``certificate=ssr|imdp|best|recurrence``) and the
-#: interval-MDP knobs (:class:`ssr_torch.options.ImdpOptions`; imdp and best only)
+#: ``certificate.*``: the method (the group choice ``certificate=ssr|imdp|best|recurrence|openloop``),
+#: the open-loop knob (:class:`ssr_torch.options.OpenLoopOptions`) and the interval-MDP knobs
+#: (:class:`ssr_torch.options.ImdpOptions`; imdp and best only)
 CertificateConfig = _schema_of(
-    ImdpOptions, "CertificateConfig", first=[("method", str, "ssr")],
+    ImdpOptions, "CertificateConfig",
+    first=[("method", str, "ssr"), ("ascent_steps", int, OpenLoopOptions.ascent_steps)],
     doc="""The certificate: ``certificate=ssr`` (sub-simulation relations, the paper),
     ``certificate=imdp`` (an interval MDP, DESIGN §10), ``certificate=best`` (both; from each
-    x0 the one whose bound is higher) or ``certificate=recurrence`` (G a & G F b under a
-    bounded noise, almost surely, DESIGN §14), and the interval MDP's knobs.
+    x0 the one whose bound is higher), ``certificate=recurrence`` (G a & G F b under a
+    bounded noise, almost surely, DESIGN §14) or ``certificate=openloop`` (timed atoms of a
+    linear Gaussian plant, open loop, DESIGN §15), and the knobs of the interval MDP and the
+    open-loop bound.
 
     Attributes:
-        method: ``ssr``, ``imdp``, ``best`` or ``recurrence``: set by the group choice
-            ``certificate=…``.
-""" + ImdpOptions.__doc__.split("Attributes:\n", 1)[1].replace(
+        method: ``ssr``, ``imdp``, ``best``, ``recurrence`` or ``openloop``: set by the group
+            choice ``certificate=…``.
+""" + OpenLoopOptions.__doc__.split("Attributes:\n", 1)[1].rstrip() + "\n"
+    + ImdpOptions.__doc__.split("Attributes:\n", 1)[1].replace(
         "        backup: the", "        backup: imdp/best: the", 1))
 
 

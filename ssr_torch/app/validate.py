@@ -143,11 +143,11 @@ def validate(vcfg, certificate, controller):
         report = certificate.check_closed_loop(controller, thetas, inside, horizon=H,
                                                cells=int(vcfg.cells),
                                                trajectories=int(vcfg.trajectories),
-                                               seed=int(vcfg.seed))
+                                               seed=int(vcfg.seed), alpha=float(vcfg.alpha))
         report["passed"] = report["violations"] == 0
         report["theta_set"] = _theta_set_record(certificate.plant.theta_set)
         log.info("validation: %d checks, %d violations (%s; H = %d)", report["checks"],
-                 report["violations"], report.get("claim", ""), H)
+                 report["violations"], report.get("claim", ""), report.get("horizon", H))
         if not report["passed"]:
             log.warning("the Monte Carlo check REFUTES the certificate: %d of %d checks "
                         "violated; the result is marked certified: false",

@@ -46,6 +46,9 @@ DEFAULT_SECONDS = {
     "vanderpol_arch": 59.4,
     "bas7": 3.0,  # issue 25, 2026-12-24, commit 4df3034 + the reduction, load 1.0
     "vanderpol_2020": 11.1,  # issue 24, 2026-12-24, commit 58311b4 + recurrence, load 1.4
+    # issue 24, the open-loop bound on the slice, 2026-12-24, commit d7b0aea + openloop, load 1.0
+    "integrator6": 12.4,
+    "integrator7": 13.3,
 }
 
 #: defaults over 25 s: the same config on a smaller grid (nothing else changed), each the

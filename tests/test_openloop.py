@@ -1,0 +1,301 @@
+"""Open-loop chance bounds (DESIGN §15): the fragment, the bound against closed forms, an
+independent evaluation at the cells' corners and Θ's vertices, Monte Carlo of the true plant
+with a confidence bound, the Monte Carlo check's power, the chain benchmarks and the refusals."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ssr_torch import (GaussianNoise, Grid, InputError, LinearParametricSystem, OpenLoop,
+                       ParameterSet, Problem, UniformNoise, make_regions, synthesize)
+from ssr_torch.openloop import (PHI_MARGIN, TINY, OpenLoopResult, chance_rows,
+                                open_loop_bound, open_loop_check, parse_timed, risk_bound)
+
+
+def _phi(z: float) -> float:
+    """Φ from the C library's erfc (independent of torch's ndtr)."""
+    return 0.5 * math.erfc(-z / math.sqrt(2.0))
+
+
+def _chain(n, tau=0.1, theta=(0.0, 0.0), cov=0.01):
+    A = np.array([[tau ** (j - i) / math.factorial(j - i) if j >= i else 0.0 for j in range(n)]
+                  for i in range(n)])
+    B = np.array([[tau ** (n - i) / math.factorial(n - i)] for i in range(n)])
+    E = np.zeros((n, 1))
+    E[-1, 0] = 1.0
+    return LinearParametricSystem(A=A, B=B, E=E, noise=GaussianNoise(cov * np.eye(n)),
+                                  theta_set=ParameterSet.box([theta[0]], [theta[1]]),
+                                  theta0=[sum(theta) / 2], input_lo=[-1.0], input_hi=[1.0])
+
+
+def _chain_regions(n):
+    return make_regions({"safe": {"lo": [-10.0] * n, "hi": [10.0] * n},
+                         "target": {"lo": [-8.0] * n, "hi": [8.0] * n}}, n)
+
+
+CHAIN = "G[<=4] safe & X[5] target"
+
+
+# -- the fragment --------------------------------------------------------------------------
+
+
+def test_timed_atoms_of_the_fragment():
+    s = parse_timed(CHAIN)
+    assert s.atoms == (("safe",),) * 5 + (("target",),) and s.horizon == 5
+    s = parse_timed("a & X (b & X[2] G[<=1] (a & c)) & true")
+    assert s.atoms == (("a",), ("b",), (), ("a", "c"), ("a", "c"))
+    assert parse_timed("G[<=0] a & X a").atoms == (("a",), ("a",))
+
+
+@pytest.mark.parametrize("formula, words", [
+    ("F[<=3] a", "F/U"), ("a U[<=2] b", "F/U"), ("X a | X b", "disjunction"),
+    ("X !a", "not convex"), ("a & false", "cannot hold"), ("true", "asks nothing"),
+    ("a", "only x0"), ("G a", "not co-safe")])
+def test_fragment_refusals_name_the_reason(formula, words):
+    with pytest.raises(InputError) as err:
+        parse_timed(formula)
+    assert err.value.field == "spec.formula" and words in str(err.value)
+
+
+# -- the bound against closed forms --------------------------------------------------------
+
+
+def _line(a=0.95, b=0.4, theta=(-0.05, 0.08), sigma=0.3):
+    return LinearParametricSystem(A=[[a]], B=[[b]], noise=GaussianNoise([[sigma ** 2]]),
+                                  theta_set=ParameterSet.box([theta[0]], [theta[1]]),
+                                  theta0=[0.0], input_lo=[-1.0], input_hi=[1.0])
+
+
+def test_one_step_bound_is_the_exact_worst_case_boole_bound():
+    """X target on a line: the bound of a cell is 1 − Φ((μ̄ − hi)/σ) − Φ((lo − μ̲')/σ) with
+    μ̄ (μ̲') the mean's sup over the cell × Θ of each side (Boole); for the cell's own u it
+    is below the exact P(x1 ∈ target) at the cell's ends and Θ's vertices, and it is the
+    brute-force best over u to 1e-5."""
+    a, b, th, sig = 0.95, 0.4, (-0.05, 0.08), 0.3
+    system = _line(a, b, th, sig)
+    grid = Grid([-3.0], [3.0], (24,))
+    regions = make_regions({"target": {"lo": [-0.5], "hi": [0.7]}}, 1)
+    res = open_loop_bound(system, grid, parse_timed("X target"), regions, progress=False)
+    edges = grid.edges(0)
+    us = np.linspace(-1, 1, 20001)
+    for j in range(grid.n_cells):
+        xl, xh = edges[j], edges[j + 1]
+        u = float(res.inputs[j, 0, 0])
+        worst = min(_phi((0.7 - (a * x + b * u + t)) / sig) - _phi((-0.5 - (a * x + b * u + t))
+                                                                     / sig)
+                    for x in (xl, xh) for t in th)
+        assert res.value[j] <= worst + 1e-15
+        from scipy.special import ndtr
+
+        boole = 1 - ndtr((a * xh + b * us + th[1] - 0.7) / sig) \
+            - ndtr((-0.5 - a * xl - b * us - th[0]) / sig)
+        assert float(res.value[j]) == pytest.approx(max(0.0, boole.max()), abs=1e-5)
+
+
+def _corner_risk(system, spec, regions, lo, hi, U):
+    """max over the box corners × Θ's vertices of Boole's sum at the inputs U [N, m], in
+    plain numpy from the plant's matrices (apart from the package's rational rows)."""
+    A, B, E, C = system.A, system.B, system.E, system.C
+    cov, n = system.noise.cov, system.A.shape[0]
+    worst = 0.0
+    corners = np.array(np.meshgrid(*[[l_, h_] for l_, h_ in zip(lo, hi)],
+                                   indexing="ij")).reshape(n, -1).T
+    for x0 in corners:
+        for th in system.theta_set.vertices:
+            total, x, S = 0.0, x0.copy(), np.zeros((n, n))
+            for k in range(1, spec.horizon + 1):
+                x = A @ x + B @ U[k - 1] + E @ th + system.offset
+                S = A @ S @ A.T + cov
+                for name in spec.atoms[k]:
+                    r = regions[name]
+                    y, Sy = C @ x, C @ S @ C.T
+                    sd = np.sqrt(np.diag(Sy))
+                    total += sum(_phi((y[i] - r.hi[i]) / sd[i]) + _phi((r.lo[i] - y[i]) / sd[i])
+                                 for i in range(len(y)))
+            worst = max(worst, total)
+    return worst
+
+
+@pytest.mark.parametrize("theta", [(0.0, 0.0), (-0.05, 0.05)])
+def test_chain_bound_below_the_corner_evaluation(theta):
+    """n = 3 chain, each cell of a coarse grid: the bound is at most 1 − (Boole's sum at the
+    worst corner and vertex), evaluated independently, and within the cell-wise sup of it."""
+    n = 3
+    system = _chain(n, theta=theta)
+    grid = Grid([-10.0, -10.0, -1.0], [10.0, 10.0, 1.0], (9, 7, 2))
+    regions = _chain_regions(n)
+    spec = parse_timed(CHAIN)
+    res = open_loop_bound(system, grid, spec, regions, progress=False)
+    sub = np.array(np.unravel_index(np.arange(grid.n_cells), grid.cells)).T
+    checked = 0
+    for j in range(grid.n_cells):
+        lo = np.array([grid.edges(d)[sub[j, d]] for d in range(n)])
+        hi = np.array([grid.edges(d)[sub[j, d] + 1] for d in range(n)])
+        risk = _corner_risk(system, spec, regions, lo, hi, res.inputs[j].numpy())
+        v = float(res.value[j])
+        assert v <= max(0.0, 1.0 - risk) + 1e-15, (j, v, 1 - risk)
+        checked += v > 0.05
+    assert checked >= 10  # the bound is not trivially 0
+
+
+@pytest.mark.slow
+def test_bound_below_monte_carlo_of_the_true_plant():
+    """P(every timed atom) of the plant, from corners and interior points of cells with a
+    positive bound, under the cell's inputs and θ at Θ's vertices: 10⁵ loops each, the
+    (1 − 10⁻⁴) Clopper–Pearson upper bound never below the certified bound."""
+    from ssr_torch.refinement import clopper_pearson_upper, simulate
+
+    n = 2
+    system = _chain(n, theta=(-0.05, 0.05))
+    grid = Grid([-10.0, -10.0], [10.0, 10.0], (40, 40))
+    regions = _chain_regions(n)
+    spec = parse_timed(CHAIN)
+    res = open_loop_bound(system, grid, spec, regions, progress=False)
+    ctrl = synthesize(Problem(system, grid, CHAIN, regions), OpenLoop())[0].controller()
+    v = res.value
+    cells = torch.nonzero((v > 0.3) & (v < 0.97)).reshape(-1)[::11][:6]
+    assert len(cells) >= 4
+    T = 100_000
+    for c in cells.tolist()[:4]:
+        lo = np.array([grid.edges(d)[i] for d, i in enumerate(np.unravel_index(c, grid.cells))])
+        for corner in (lo, lo + grid.width * (1 - 1e-9), lo + grid.width * [0.3, 0.8]):
+            for th in system.theta_set.vertices:
+                x0 = torch.as_tensor(np.tile(corner, (T, 1)))
+                tr = simulate(system, ctrl, x0, torch.as_tensor(th), spec.horizon, seed=c)
+                ok = torch.ones(T, dtype=torch.bool)
+                for k, names in enumerate(spec.atoms):
+                    for name in names:
+                        ok &= regions[name].contains(tr.x[k])
+                upper = clopper_pearson_upper(np.array([int(ok.sum())]), T, 1e-4)[0]
+                assert upper >= float(v[c]), (c, corner, th, upper, float(v[c]))
+
+
+def test_phi_margin_bounds_the_float_tail():
+    """Φ as the bound evaluates it, raised by its margins, is above Φ in 40-digit arithmetic
+    from z = −40 to 8 (torch's ndtr, (1 + erf)/2, is 0 at z = −8.4 where Φ = 2.6·10⁻¹⁷: the
+    bound must not use it)."""
+    mpmath = pytest.importorskip("mpmath")
+    from ssr_torch.openloop import _phi as phi
+
+    mpmath.mp.dps = 40
+    z = torch.cat([torch.linspace(-40.0, 8.0, 6001, dtype=torch.float64),
+                   torch.tensor([-37.5, -37.0, -8.38, -1e-300, 0.0])])
+    ours = phi(z) * (1 + PHI_MARGIN) + TINY
+    for t, o in zip(z.tolist(), ours.tolist()):
+        assert mpmath.mpf(o) >= mpmath.ncdf(mpmath.mpf(t)), t
+    assert float(torch.special.ndtr(torch.tensor(-8.4, dtype=torch.float64))) == 0.0
+
+
+def test_rows_are_exact_and_rounded_outward():
+    system = _chain(2, theta=(-0.05, 0.05))
+    rows = chance_rows(system, parse_timed(CHAIN), _chain_regions(2))
+    assert rows.count == 5 * 4 and not rows.never
+    assert bool((rows.s_lo <= rows.s_hi).all()) and bool((rows.s_lo > 0).all())
+    # x_1's first coordinate: variance 0.01, its θ term is 0 at k = 1 (θ enters x2 first)
+    first = int(torch.nonzero(rows.time == 1)[0])
+    assert float(rows.s_lo[first]) ** 2 <= 0.01 <= float(rows.s_hi[first]) ** 2
+    # d of the x2 rows at k = 5: Σ_{i<5} (A^i)_22 · θ̄ = 5 · 0.05, rounded up
+    k5 = torch.nonzero(rows.time == 5).reshape(-1)
+    x2 = [int(r) for r in k5 if rows.a[r, 1] != 0 and rows.a[r, 0] == 0]
+    assert x2 and all(float(rows.d[r]) >= 0.25 for r in x2)
+
+
+def test_initial_atoms_decide_the_cell():
+    """x0 is not random: a cell that leaves ``safe`` at t = 0 gets 0, whatever follows."""
+    system = _line(theta=(0.0, 0.0))
+    grid = Grid([-1.0], [1.0], (4,))
+    regions = make_regions({"safe": {"lo": [-0.6], "hi": [1.0]}, "t": {"lo": [-5.0],
+                                                                      "hi": [5.0]}}, 1)
+    res = open_loop_bound(system, grid, parse_timed("safe & X t"), regions, progress=False)
+    assert float(res.value[0]) == 0.0 and bool((res.value[1:] > 0.9).all())
+
+
+# -- the check, the app, the benchmark -----------------------------------------------------
+
+
+def test_check_refutes_an_inflated_bound():
+    n = 2
+    system = _chain(n)
+    grid = Grid([-10.0, -10.0], [10.0, 10.0], (30, 30))
+    regions = _chain_regions(n)
+    cert = synthesize(Problem(system, grid, CHAIN, regions), OpenLoop())[0]
+    ctrl = cert.controller()
+    thetas = system.theta_set.vertices
+    ok = cert.check_closed_loop(ctrl, thetas, None, horizon=5, cells=20, trajectories=2000)
+    assert ok["checks"] == 20 and ok["violations"] == 0
+    res = cert.result
+    # a bound that claims a quarter of the true failure probability (as one that dropped
+    # three of Boole's four terms would)
+    fake = OpenLoopResult(torch.where(res.value > 0, 1 - (1 - res.value) / 4, 0.0),
+                          res.inputs, res.rows, res.initial_ok, res.steps, res.seconds)
+    bad = open_loop_check(system, ctrl, fake, regions, cert.spec, thetas, cells=20,
+                          trajectories=2000)
+    assert bad["violations"] >= 5
+
+
+def test_chain_slice_shares_above_sreachtools():
+    """The integrator chain (ARCH-COMP19 reading) on the (x1, x2) slice through 0 of the other
+    coordinates, 200² cells: the share certified ≥ 0.8 is above SReachTools' 0.629 / 0.596 /
+    0.587 / 0.586 (n = 2 … 5), and x0 = 0 is certified ≥ 0.9999."""
+    published = {2: 0.629, 3: 0.596, 4: 0.587, 5: 0.586}
+    for n, share in published.items():
+        e = 1e-6
+        grid = Grid([-10.0, -10.0] + [-e] * (n - 2), [10.0, 10.0] + [e] * (n - 2),
+                    (200, 200) + (1,) * (n - 2))
+        res = open_loop_bound(_chain(n), grid, parse_timed(CHAIN), _chain_regions(n),
+                              progress=False)
+        assert float((res.value >= 0.8).double().mean()) > share
+        assert float(res.value[grid.locate(torch.zeros(1, n))]) >= 0.9999
+
+
+def test_refusals_name_the_field():
+    regions = make_regions({"target": {"lo": [-0.5], "hi": [0.7]}}, 1)
+    grid = Grid([-1.0], [1.0], (4,))
+    uniform = LinearParametricSystem(A=[[0.9]], B=[[1.0]], noise=UniformNoise([0.2]),
+                                     theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
+                                     input_lo=[-1.0], input_hi=[1.0])
+    with pytest.raises(InputError) as err:
+        synthesize(Problem(uniform, grid, "X target", regions), OpenLoop())
+    assert err.value.field == "system.noise_radius"
+    with pytest.raises(InputError) as err:
+        synthesize(Problem(_line(), grid, "F[<=2] target", regions), OpenLoop())
+    assert err.value.field == "spec.formula"
+    from ssr_torch.options import OpenLoopOptions
+
+    with pytest.raises(InputError) as err:
+        OpenLoopOptions(ascent_steps=-1)
+    assert err.value.field == "certificate.ascent_steps"
+
+
+def test_app_runs_and_validates(tmp_path):
+    from ssr_torch.app.config import compose_config
+    from ssr_torch.app.runner import run
+
+    cfg = compose_config(["system=integrator3", "certificate=openloop",
+                          "grid.cells=[60,60,1]", "grid.lo=[-10,-10,-1e-6]",
+                          "grid.hi=[10,10,1e-6]", "validate.enabled=true",
+                          "validate.trajectories=400", "tracking.enabled=false"])
+    res = run(cfg, tmp_path / "run")
+    assert res["method"] == "openloop" and res["certified"]
+    assert res["validation"]["checks"] > 0 and res["validation"]["violations"] == 0
+    assert res["satisfaction_at"][0]["value"] >= 0.9999
+    arr = np.load(tmp_path / "run" / "arrays.npz")
+    assert arr["inputs"].shape == (60 * 60, 5, 1)
+
+
+@pytest.mark.slow
+def test_app_refuses_a_nonlinear_system_and_a_reduction(tmp_path):
+    import subprocess
+    import sys
+
+    for args, field in ((["system=vanderpol", "certificate=openloop", "spec.formula='X[3] p2'"],
+                         "system.kind"),
+                        (["system=bas7", "certificate=openloop"], "certificate.method")):
+        cli = "import sys; from ssr_torch.app.synth import main; sys.argv[0] = 'ssr-synth'; main()"
+        out = subprocess.run([sys.executable, "-c", cli, *args,
+                              f"hydra.run.dir={tmp_path / field}"], capture_output=True,
+                             text=True, timeout=300)
+        assert out.returncode != 0 and field in out.stderr and "Traceback" not in out.stderr
+        assert not (tmp_path / field / "result.json").exists()
