@@ -6,7 +6,8 @@
     python experiments/arch_comp.py --quick                # coarse grids (a smoke run, ~1 min)
     python experiments/arch_comp.py --imdp                 # also the IMDP route (about 1 h more)
     python experiments/arch_comp.py --methods imdp --cases bas4 bas4-param   # IMDP rows only
-    python experiments/arch_comp.py --all                  # every case × ssr, imdp, best (~2 h)
+    python experiments/arch_comp.py --all                  # every case × every route (~2 h)
+    python experiments/arch_comp.py --methods openloop     # the open-loop rows (a few minutes)
     python experiments/arch_comp.py --table-only           # docs/arch-comp.md from the JSON
 
 Each case runs ``ssr_torch.app.runner.run`` on its ``conf/system/*.yaml`` (plus overrides) in its
@@ -17,7 +18,9 @@ the certified maximum, the value at the named initial state (``tracking.points``
 over the cells whose centre lies in the safe set (over the grid where the specification has no
 ``safe`` region), the slice metric of the integrator chain, the Monte Carlo check, seconds, peak
 memory, the load, the commit, the reading of the benchmark's definition it follows and the
-published numbers. A ``best`` row is ``certificate=best`` on the IMDP row's grid. A row still
+published numbers. A ``best`` row is ``certificate=best`` on the IMDP row's grid; an
+``openloop`` row (linear Gaussian plants with timed specifications only) is
+``certificate=openloop`` on ``OPENLOOP_GRID``'s cells (the chain's slice, BAS's x0). A row still
 running after ``--timeout`` seconds is asked to stop (SIGTERM: it keeps the sound iterate it
 has, marked "stopped at the time limit"); one that does not answer within ``--grace`` more
 seconds keeps its failure reason. Prints a Markdown table, saves JSON (``--out``, default
@@ -123,6 +126,11 @@ CASES = {
     "ic4-param": ("integrator4", IC4 + ["system.theta_radius=0.05"], "integrator"),
     "ic5": ("integrator5", IC5, "integrator"),
     "ic5-param": ("integrator5", IC5 + ["system.theta_radius=0.05"], "integrator"),
+    # 6-D, 7-D: the open-loop bound alone (ONLY)
+    "ic6": ("integrator6", [], "integrator"),
+    "ic6-param": ("integrator6", ["system.theta_radius=0.05"], "integrator"),
+    "ic7": ("integrator7", [], "integrator"),
+    "ic7-param": ("integrator7", ["system.theta_radius=0.05"], "integrator"),
     "bas4": ("bas4", [], "bas4"),
     "bas4-param": ("bas4", ["system.theta_radius=[0.1,0.1,0,0]"], "bas4"),
     "anaesthesia": ("anaesthesia", ANAESTHESIA, "anaesthesia"),
@@ -167,6 +175,18 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
              "package_delivery": ["grid.cells=[48,48]"],
              "vanderpol_arch": ["grid.cells=[200,200]", "certificate.mean_quantum=0.5"]}
 
+#: the open-loop route's cells per config (DESIGN §15: the cells are initial states only, so a
+#: grid can hold just what is reported): the chain's (x1, x2) slice through 0, one cell of
+#: width 2·10⁻⁶ around 0 on every other axis; BAS 4-D: one cell of width 2·10⁻⁶ around x0
+_SLICE = {n: [f"grid.cells=[400,400{',1' * (n - 2)}]",
+              f"grid.lo=[-10,-10{',-1e-6' * (n - 2)}]", f"grid.hi=[10,10{',1e-6' * (n - 2)}]"]
+          for n in range(2, 8)}
+OPENLOOP_GRID = {f"integrator{n}": _SLICE[n] for n in range(2, 8)}
+OPENLOOP_GRID["bas4"] = ["grid.cells=[1,1,1,1]",
+                         "grid.lo=[19.999999,19.999999,32.999999,32.999999]",
+                         "grid.hi=[20.000001,20.000001,33.000001,33.000001]",
+                         "tracking.slice=null"]
+
 #: --quick: coarse grids (a smoke run of the script)
 QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
          "integrator3": ["grid.cells=[20,20,20]", "abstraction.eps2=1.8"],
@@ -179,10 +199,11 @@ QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
                           "abstraction.eps2=1.5"],
          "package_delivery": ["grid.cells=[24,24]", "abstraction.eps2=0.75"],
          "vanderpol_arch": ["grid.cells=[60,60]", "abstraction.eps2=0.25"],
-         "vanderpol_2020": []}
+         "vanderpol_2020": [], "integrator6": [], "integrator7": []}
 
-#: configs whose specification one certificate alone poses (its row replaces the methods')
-ONLY = {"vanderpol_2020": "recurrence"}
+#: configs whose specification (or size) one certificate alone poses (its row replaces the
+#: methods')
+ONLY = {"vanderpol_2020": "recurrence", "integrator6": "openloop", "integrator7": "openloop"}
 
 #: --quick for the reduced-order rows (their grids are the reduced model's)
 QUICK_REDUCED = {"bas4": ["grid.cells=[50,50]"], "bas7": ["grid.cells=[100,20]"]}
@@ -347,7 +368,7 @@ def write_table(rows: list, path: Path) -> None:
     """The docs page of the table: every saved row, one table per benchmark with its reading
     and its published numbers, generated."""
     order = {k: i for i, k in enumerate(CASES)}
-    meth = {"ssr": 0, "imdp": 1, "best": 2}
+    meth = {"ssr": 0, "imdp": 1, "best": 2, "openloop": 3}
     rows = sorted(rows, key=lambda r: (order.get(r["case"], len(order)),
                                        meth.get(r.get("method") or "ssr", 3)))
     lines = [
@@ -358,7 +379,9 @@ def write_table(rows: list, path: Path) -> None:
         "",
         "Every ARCH-COMP stochastic benchmark the package poses, by route (`ssr`: the paper's "
         "relations; `imdp`: the interval MDP; `best`: both on the IMDP row's grid, the higher "
-        "per cell), each row run end to end by `python experiments/arch_comp.py` (the config "
+        "per cell; `openloop`: an input sequence per initial cell and Boole's bound, for linear "
+        "Gaussian plants with timed specifications, DESIGN §15, its cells only the reported "
+        "initial states; `recurrence`: G a ∧ G F b almost surely, DESIGN §14), each row run end to end by `python experiments/arch_comp.py` (the config "
         "composed to the last result file, one process per row, the Monte Carlo check of the "
         "closed loop included: 20 cells, 500 closed loops each, H = 11, the vertices of Θ and "
         "2 random θ) on the 2-core CPU, float64, under a time limit (a row stopped there keeps "
@@ -419,10 +442,13 @@ def main() -> None:
     ap.add_argument("--imdp", action="store_true",
                     help="also run the IMDP route (certificate=imdp) on each case, on "
                          "IMDP_GRID's grid")
-    ap.add_argument("--all", action="store_true", help="every route: ssr, imdp and best")
-    ap.add_argument("--methods", nargs="*", default=None, choices=["ssr", "imdp", "best"],
+    ap.add_argument("--all", action="store_true",
+                    help="every route: ssr, imdp, best and openloop")
+    ap.add_argument("--methods", nargs="*", default=None,
+                    choices=["ssr", "imdp", "best", "openloop"],
                     help="which routes to run (default: ssr, plus imdp with --imdp; best is "
-                         "certificate=best on the IMDP row's grid)")
+                         "certificate=best on the IMDP row's grid; openloop only on the "
+                         "configs of OPENLOOP_GRID)")
     ap.add_argument("--timeout", type=float, default=600.0,
                     help="seconds per row before it is asked to stop (it keeps its sound "
                          "iterate)")
@@ -451,7 +477,7 @@ def main() -> None:
     rows = []
     print(HEADER)
     print("| --- " * HEADER.count(" | ") + "| --- |")
-    methods = args.methods or (["ssr", "imdp", "best"] if args.all else
+    methods = args.methods or (["ssr", "imdp", "best", "openloop"] if args.all else
                                ["ssr", "imdp"] if args.imdp else ["ssr"])
     commit = _commit()
     for name in args.cases:
@@ -474,9 +500,14 @@ def main() -> None:
             rows.append(row)
             print(fmt_row(row), flush=True)
             continue
+        if method == "openloop" and (config not in OPENLOOP_GRID or reduced):
+            continue  # not a linear Gaussian plant with a timed specification (or reduced)
         if method in ("imdp", "best"):
             overrides = _without(overrides, IMDP_GRID[config]) + IMDP_GRID[config] + [
                 f"certificate={method}"]
+        if method == "openloop":
+            overrides = _without(overrides, OPENLOOP_GRID[config]) + OPENLOOP_GRID[config] + [
+                "certificate=openloop"]
         if args.quick:
             quick = QUICK_REDUCED[config] if reduced else QUICK[config]
             overrides = _without(overrides, quick) + quick

@@ -11,7 +11,7 @@ import torch
 from ssr_torch import (GaussianNoise, Grid, InputError, LinearParametricSystem, OpenLoop,
                        ParameterSet, Problem, UniformNoise, make_regions, synthesize)
 from ssr_torch.openloop import (PHI_MARGIN, TINY, OpenLoopResult, chance_rows,
-                                open_loop_bound, open_loop_check, parse_timed, risk_bound)
+                                open_loop_bound, open_loop_check, parse_timed)
 
 
 def _phi(z: float) -> float:

@@ -11,6 +11,9 @@
 # σ = 0.1 is below a cell, so δ2 ≥ tv(κ(r + r_s)) per step (0.54 at 200², ε2 = 0.15, the
 # smallest ε2 accepted there); its benchmark row needs 1000² with s = 3 (docs/benchmarks.md):
 #   certificate=ssr grid.cells=[1000,1000] solver.snap=3 abstraction.eps2=0.02
+# The slice through 0, above SReachTools' share, by the open-loop bound (DESIGN §15): 0.635 ≥ 0.8
+# in 10 s, 1 − 1.1·10⁻¹⁶ at x0 (cells are initial states only; one thin cell on x3…):
+#   certificate=openloop grid.cells=[400,400] grid.lo=[-10,-10] grid.hi=[10,10]
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
 

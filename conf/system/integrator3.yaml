@@ -16,6 +16,9 @@
 # widened by 1 % of a cell so that rows share their factors:
 #   grid.cells=[300,300,41] grid.lo=[-10,-10,-1.6] grid.hi=[10,10,1.6]
 #   certificate.mean_quantum=0.01
+# The slice through 0, above SReachTools' share, by the open-loop bound (DESIGN §15): 0.601 ≥ 0.8
+# in 10 s, 1 − 1.1·10⁻¹⁶ at x0 (cells are initial states only; one thin cell on x3…):
+#   certificate=openloop grid.cells=[400,400,1] grid.lo=[-10,-10,-1e-6] grid.hi=[10,10,1e-6]
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
 

@@ -18,6 +18,9 @@
 # (κ = ‖A‖ > 1, σ far below a cell):
 #   certificate=ssr grid.cells=[16,16,16,16,16] grid.lo=[-10,-10,-10,-10,-10]
 #   grid.hi=[10,10,10,10,10] abstraction.eps2=14
+# The slice through 0, above SReachTools' share, by the open-loop bound (DESIGN §15): 0.592 ≥ 0.8
+# in 10 s, 1 − 1.1·10⁻¹⁶ at x0 (cells are initial states only; one thin cell on x3…):
+#   certificate=openloop grid.cells=[400,400,1,1,1] grid.lo=[-10,-10,-1e-6,-1e-6,-1e-6] grid.hi=[10,10,1e-6,1e-6,1e-6]
 defaults:
   - override /certificate: imdp   # SSR certifies 0 here (see the header); best runs both
 
