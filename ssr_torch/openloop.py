@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 import time
 from dataclasses import dataclass
 from fractions import Fraction
@@ -164,22 +165,38 @@ def _dot(a: list, b: list) -> Fraction:
 
 
 def _up(q: Fraction) -> float:
-    f = float(q)
+    """The least float ≥ q (inf above the float range)."""
+    try:
+        f = float(q)
+    except OverflowError:
+        return math.inf if q > 0 else -sys.float_info.max
     return f if Fraction(f) >= q else math.nextafter(f, math.inf)
 
 
 def _down(q: Fraction) -> float:
-    f = float(q)
-    return f if Fraction(f) <= q else math.nextafter(f, -math.inf)
+    """The largest float ≤ q (−inf below the float range)."""
+    return -_up(-q)
+
+
+def _nearest(q: Fraction, k: int) -> float:
+    """float(q) for a coefficient of x_k, or a clear error where it leaves the float range."""
+    try:
+        return float(q)
+    except OverflowError:
+        raise InputError("system.A", f"a coefficient of x_{k} (g A^i B or g A^k) overflows "
+                         "float64: the plant grows too fast over this horizon; shorten the "
+                         "specification's horizon") from None
 
 
 def _sqrt_bounds(q: Fraction) -> Tuple[float, float]:
-    lo = hi = math.sqrt(float(q))
-    while lo > 0 and Fraction(lo) ** 2 > q:
-        lo = math.nextafter(lo, 0.0)
-    while Fraction(hi) ** 2 < q:
-        hi = math.nextafter(hi, math.inf)
-    return lo, hi
+    """Floats [s̲, s̄] with s̲ ≤ √q ≤ s̄, from an integer square root (exact for every q ≥ 0,
+    subnormal and huge ones included)."""
+    if q <= 0:
+        return 0.0, 0.0
+    a, b = q.numerator, q.denominator
+    k = max(0, 64 + b.bit_length() - (a.bit_length() - b.bit_length()) // 2)
+    r = math.isqrt(a * b * 4 ** k)  # r ≤ √(ab)·2^k < r + 1
+    return _down(Fraction(r, b * 2 ** k)), _up(Fraction(r + 1, b * 2 ** k))
 
 
 def _support(theta_set, e: list) -> Fraction:
@@ -204,6 +221,8 @@ class ChanceRows:
         a: [R, n] float64 (nearest to the exact rationals).
         b: [R, N, m] the coefficients of u_0 … u_{N−1} (0 for j ≥ k).
         d: [R] sup over Θ of the θ and offset terms, rounded up.
+        dmag: [R] the magnitude of those terms (|e|·max|θ| + |Σ w_i|·|c|), for the rounding
+            bound.
         beta: [R] β rounded down.
         s_lo, s_hi: [R] bounds on the standard deviation of g·x_k.
         never: some row has g = 0 and β < 0 (an atom that holds nowhere): the bound is 0.
@@ -214,6 +233,7 @@ class ChanceRows:
     a: torch.Tensor
     b: torch.Tensor
     d: torch.Tensor
+    dmag: torch.Tensor
     beta: torch.Tensor
     s_lo: torch.Tensor
     s_hi: torch.Tensor
@@ -233,7 +253,7 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
     Sig = _frac_matrix(system.noise.cov)
     c = [Fraction(float(v)) for v in system.offset]
     n, m, N = len(A), len(B[0]), spec.horizon
-    times, a_, b_, d_, beta_, slo, shi = [], [], [], [], [], [], []
+    times, a_, b_, d_, dmag_, beta_, slo, shi = [], [], [], [], [], [], [], []
     never = False
     for k in range(1, N + 1):
         for name in spec.atoms[k]:
@@ -249,14 +269,22 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
                 csum = [sum((w[i][j] for i in range(k)), Fraction(0)) for j in range(n)]
                 b = np.zeros((N, m))
                 for j in range(k):
-                    b[j] = [float(q) for q in _vec_mat(w[k - 1 - j], B)]
-                d = _support(system.theta_set, _vec_mat(csum, E)) + _dot(csum, c)
+                    b[j] = [_nearest(q, k) for q in _vec_mat(w[k - 1 - j], B)]
+                e = _vec_mat(csum, E)
+                d = _support(system.theta_set, e) + _dot(csum, c)
+                # |e|·|θ| + |csum|·|c|: d may cancel, while a polytope's float vertices are
+                # only within ulps of the set its halfspaces define
+                mag = sum((abs(ei) * max(abs(Fraction(float(lo))), abs(Fraction(float(hi))))
+                           for ei, lo, hi in zip(e, system.theta_set.lo, system.theta_set.hi)),
+                          Fraction(0)) + sum((abs(x) * abs(y) for x, y in zip(csum, c)),
+                                             Fraction(0))
                 s2 = sum((_dot(_vec_mat(w[i], Sig), w[i]) for i in range(k)), Fraction(0))
                 lo, hi = _sqrt_bounds(s2)
                 times.append(k)
-                a_.append([float(q) for q in w[k]])
+                a_.append([_nearest(q, k) for q in w[k]])
                 b_.append(b)
                 d_.append(_up(d))
+                dmag_.append(_up(mag))
                 beta_.append(_down(beta))
                 slo.append(lo)
                 shi.append(hi)
@@ -264,7 +292,8 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
     return ChanceRows(torch.tensor(times, dtype=torch.long),
                       torch.tensor(np.reshape(a_, (-1, n)), **f64),
                       torch.tensor(np.reshape(b_, (-1, N, m)), **f64),
-                      torch.tensor(d_, **f64), torch.tensor(beta_, **f64),
+                      torch.tensor(d_, **f64), torch.tensor(dmag_, **f64),
+                      torch.tensor(beta_, **f64),
                       torch.tensor(slo, **f64), torch.tensor(shi, **f64), bool(never),
                       spec.atoms[0])
 
@@ -285,7 +314,8 @@ def risk_bound(rows: ChanceRows, lo: torch.Tensor, hi: torch.Tensor, U: torch.Te
                ) -> torch.Tensor:
     """[C] a sound upper bound of Σ_rows sup_{x0 ∈ cell, θ ∈ Θ} P(g·x_k > β) under the input
     sequences U [C, N, m] from the cells [lo, hi] ([C, n] each, already padded): the float
-    evaluation's rounding is bounded by γ·Σ|terms| (γ = 4 (n + N m + 4) u), the quotient and Φ
+    evaluation's rounding is bounded by γ·Σ|terms| (γ = 4 (n + N m + 4) u; the θ and offset
+    terms by their magnitude before they cancel), the quotient and Φ
     rounded up (module doc)."""
     n = rows.a.shape[1]
     N, m = rows.b.shape[1], rows.b.shape[2]
@@ -293,7 +323,7 @@ def risk_bound(rows: ChanceRows, lo: torch.Tensor, hi: torch.Tensor, U: torch.Te
     sup, mag = _cell_sup(rows.a, lo, hi)
     bu = torch.einsum("rjm,cjm->cr", rows.b, U)
     bmag = torch.einsum("rjm,cjm->cr", rows.b.abs(), U.abs())
-    tol = gamma * (mag + bmag + rows.d.abs() + rows.beta.abs()) + TINY
+    tol = gamma * (mag + bmag + rows.d.abs() + rows.dmag + rows.beta.abs()) + TINY
     num = sup + bu + rows.d + tol - rows.beta
     z = torch.where(num <= 0, num / rows.s_hi, num / rows.s_lo)
     z = z + 2 * _U * z.abs()

@@ -82,8 +82,13 @@ class GaussianNoise:
         n = cov.shape[0]
         if cov.shape != (n, n):
             raise InputError("system.noise_cov", f"must be square, got shape {cov.shape}")
-        if not np.allclose(cov, cov.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(cov).max())):
-            raise InputError("system.noise_cov", "must be symmetric")
+        # relative to Σ's own scale (an absolute 1e-12 let [[1e-12, 1e-12], [0, 1e-12]] pass);
+        # then symmetrised, so that every bound (Σ) and the simulation (its Cholesky factor,
+        # which reads one triangle) describe the same noise
+        if not np.allclose(cov, cov.T, rtol=0.0, atol=1e-12 * np.abs(cov).max()):
+            raise InputError("system.noise_cov", "must be symmetric (|Σ_ij − Σ_ji| at most "
+                             "1e-12 of its largest entry)")
+        cov = (cov + cov.T) / 2
         try:
             chol = np.linalg.cholesky(cov)
         except np.linalg.LinAlgError:

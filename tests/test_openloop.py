@@ -299,3 +299,42 @@ def test_app_refuses_a_nonlinear_system_and_a_reduction(tmp_path):
                              text=True, timeout=300)
         assert out.returncode != 0 and field in out.stderr and "Traceback" not in out.stderr
         assert not (tmp_path / field / "result.json").exists()
+
+
+# -- found by review: inputs at the edges of the float range -------------------------------
+
+
+def test_a_covariance_is_symmetric_to_its_own_scale_and_symmetrised():
+    """[[1e-12, 1e-12], [0, 1e-12]] passed an absolute 1e-12 test; the bound read Σ's
+    symmetric part while the simulation's Cholesky factor read one triangle (0.9986 certified
+    where the plant gives 0.9831)."""
+    with pytest.raises(InputError) as err:
+        GaussianNoise([[1e-12, 1e-12], [0.0, 1e-12]])
+    assert err.value.field == "system.noise_cov"
+    g = GaussianNoise([[1.0, 1e-12], [0.0, 1e-11]])  # within 1e-12 of max|Σ|: symmetrised
+    assert np.array_equal(g.cov, g.cov.T)
+    assert np.allclose(g.chol @ g.chol.T, g.cov, rtol=1e-12, atol=0)
+
+
+def test_sqrt_bounds_bracket_exactly_from_subnormal_to_huge():
+    from fractions import Fraction
+
+    from ssr_torch.openloop import _sqrt_bounds
+
+    for q in (Fraction(0), Fraction(10) ** -640, Fraction(1, 3) * Fraction(10) ** -320,
+              Fraction(2), Fraction(10) ** 400, Fraction(7, 10) ** 3):
+        lo, hi = _sqrt_bounds(q)  # an ulp-by-ulp search hung on the small ones
+        assert Fraction(lo) ** 2 <= q and (hi == math.inf or Fraction(hi) ** 2 >= q)
+        if 0 < q < 10 ** 300 and q > Fraction(10) ** -600:
+            assert hi <= math.nextafter(math.nextafter(lo, math.inf), math.inf) or lo == 0
+
+
+def test_a_plant_that_overflows_the_floats_is_refused_by_name():
+    system = LinearParametricSystem(A=[[1e100]], B=[[1.0]], noise=GaussianNoise([[1.0]]),
+                                    theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
+                                    input_lo=[-1.0], input_hi=[1.0])
+    regions = make_regions({"a": {"lo": [-1.0], "hi": [1.0]}}, 1)
+    with pytest.raises(InputError) as err:
+        open_loop_bound(system, Grid([-1.0], [1.0], (2,)), parse_timed("X[4] a"), regions,
+                        progress=False)
+    assert err.value.field == "system.A"
