@@ -304,9 +304,11 @@ def _phi(z: torch.Tensor) -> torch.Tensor:
 
 
 def _cell_sup(a: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> tuple:
-    """sup over the boxes [lo, hi] ([C, n]) of a·x for rows a [R, n]: ([C, R], Σ|a||x| [C, R])."""
-    sup = torch.maximum(lo[:, None, :] * a, hi[:, None, :] * a).sum(-1)
-    mag = (a.abs() * torch.maximum(lo.abs(), hi.abs())[:, None, :]).sum(-1)
+    """sup over the boxes [lo, hi] ([C, n]) of a·x for rows a [R, n]: ([C, R], Σ|a||x| [C, R]),
+    as products with the rows' positive and negative parts (a dot product of n terms in any
+    summation order is within n·u·Σ|terms|, which the rounding bound covers)."""
+    sup = hi @ a.clamp(min=0).T + lo @ a.clamp(max=0).T
+    mag = torch.maximum(lo.abs(), hi.abs()) @ a.abs().T
     return sup, mag
 
 
@@ -430,7 +432,8 @@ def open_loop_bound(system, grid: Grid, spec: TimedSpec, regions: Mapping, *,
     value = torch.zeros(Nc, dtype=torch.float64)
     inputs = ((ulo + uhi) / 2).expand(Nc, N, m).clone()
     budget = int(memory_budget) if memory_budget else 1 << 30
-    per_cell = 8 * (12 * max(rows.count, 1) + 8 * N * m + 4 * grid.dim)
+    # the descent's and the bound's [C, R] temporaries (about 14), U and its gradients
+    per_cell = 8 * (14 * max(rows.count, 1) + 8 * N * m + 4 * grid.dim)
     chunk = max(1, min(Nc, budget // per_cell))
     todo = torch.nonzero(initial_ok).reshape(-1) if not rows.never else \
         torch.zeros(0, dtype=torch.long)
