@@ -269,6 +269,7 @@ def test_refusals_name_the_field():
     assert err.value.field == "certificate.ascent_steps"
 
 
+@pytest.mark.slow
 def test_app_runs_and_validates(tmp_path):
     from ssr_torch.app.config import compose_config
     from ssr_torch.app.runner import run
@@ -283,6 +284,20 @@ def test_app_runs_and_validates(tmp_path):
     assert res["satisfaction_at"][0]["value"] >= 0.9999
     arr = np.load(tmp_path / "run" / "arrays.npz")
     assert arr["inputs"].shape == (60 * 60, 5, 1)
+    # ssr-validate recomputes the bound from the run's config and checks it again
+    import json
+
+    from omegaconf import OmegaConf
+
+    from ssr_torch.app.validate import main as validate_main
+
+    (tmp_path / "run" / ".hydra").mkdir()  # what hydra's app writes beside the results
+    OmegaConf.save(cfg, tmp_path / "run" / ".hydra" / "config.yaml")
+    with pytest.raises(SystemExit) as done:
+        validate_main([str(tmp_path / "run"), "validate.trajectories=300"])
+    assert done.value.code == 0
+    again = json.loads((tmp_path / "run" / "result.json").read_text())["validation"]
+    assert again["checks"] > 0 and again["violations"] == 0 and again["trajectories"] == 300
 
 
 @pytest.mark.slow
