@@ -584,8 +584,56 @@ class BestCertificate:
                 f"residual {sol2.residual:.2e}")
 
 
+class _OneShot:
+    """What the certificates computed in one pass (no value iteration to stop or to run without
+    δ) share: never interrupted, the problem's own grid, no diagnostic maps, no limits, a
+    warning when the map is 0 everywhere."""
+
+    @property
+    def interrupted(self) -> bool:
+        return False
+
+    @property
+    def grid(self):
+        return self.problem.grid
+
+    @property
+    def to_grid(self) -> Optional[np.ndarray]:
+        return None
+
+    def maps(self) -> Dict[str, tuple]:
+        return {}
+
+    def warnings(self) -> list:
+        from .diagnostics import zero_map_warning
+
+        zero = zero_map_warning(float(self.satisfaction.max()))
+        return [zero] if zero else []
+
+    def limits(self, max_iter: int) -> Optional[dict]:
+        return None
+
+    def headline(self) -> str:
+        return ""
+
+    def _summary(self, n_inputs, iterations: int, **own) -> dict:
+        """``result.json``'s fields: the common ones, then ``own`` (the method's record)."""
+        grid, sat = self.grid, self.satisfaction
+        out = {"version": __version__, "system": self.problem.name,
+               "formula": self.problem.formula, "method": self.method, "certified": True,
+               "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
+               "n_states": grid.n_cells, "n_inputs": n_inputs, "dfa_states": 0,
+               "iterations": iterations, "residual": 0.0, "converged": True,
+               "interrupted": False, "stopped_by": None, **own,
+               "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
+               "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
+        if self.problem.provenance:
+            out["theta_learned"] = self.problem.provenance[self.batch]
+        return out
+
+
 @dataclass(frozen=True)
-class RecurrenceCertificate:
+class RecurrenceCertificate(_OneShot):
     """An almost-sure recurrence certificate of G a ∧ G F b for one Θ (DESIGN §14): P = 1 from
     every point located in a cell of W (``Grid.locate``), for every θ ∈ Θ; 0 claimed elsewhere.
 
@@ -616,18 +664,6 @@ class RecurrenceCertificate:
                                     seconds=self.result.seconds)
 
     @property
-    def interrupted(self) -> bool:
-        return False
-
-    @property
-    def grid(self):
-        return self.problem.grid
-
-    @property
-    def to_grid(self) -> Optional[np.ndarray]:
-        return None
-
-    @property
     def satisfaction(self) -> np.ndarray:
         return self.result.win.to(torch.float64).numpy().reshape(self.grid.cells)
 
@@ -655,24 +691,14 @@ class RecurrenceCertificate:
                                 trajectories=trajectories, seed=seed, inside=inside)
 
     def summary(self) -> dict:
-        r, grid, sat = self.result, self.grid, self.satisfaction
+        r = self.result
         ranks = r.rank[r.win]
-        out = {"version": __version__, "system": self.problem.name,
-               "formula": self.problem.formula, "method": "recurrence", "certified": True,
-               "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
-               "n_states": grid.n_cells, "n_inputs": len(self.inputs), "dfa_states": 0,
-               "iterations": r.iterations, "residual": 0.0, "converged": True,
-               "interrupted": False, "stopped_by": None,
-               "recurrence": {"cells_in_W": int(r.win.sum()), "cells_safe": int(r.safe.sum()),
-                              "cells_recur": int(r.recur.sum()),
-                              "max_rank": int(ranks.max()) if ranks.numel() else None,
-                              "claim": f"P(G ({self.spec.safe}) & G F ({self.spec.recur})) = 1 "
-                                       "from every x0 located in W, every θ ∈ Θ"},
-               "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
-               "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
-        if self.problem.provenance:
-            out["theta_learned"] = self.problem.provenance[self.batch]
-        return out
+        return self._summary(len(self.inputs), r.iterations, recurrence={
+            "cells_in_W": int(r.win.sum()), "cells_safe": int(r.safe.sum()),
+            "cells_recur": int(r.recur.sum()),
+            "max_rank": int(ranks.max()) if ranks.numel() else None,
+            "claim": f"P(G ({self.spec.safe}) & G F ({self.spec.recur})) = 1 from every x0 "
+                     "located in W, every θ ∈ Θ"})
 
     def arrays(self) -> Dict[str, np.ndarray]:
         shape = self.grid.cells
@@ -681,27 +707,13 @@ class RecurrenceCertificate:
                     policy=self.result.policy.numpy().reshape(1, *shape),
                     rank=self.result.rank.numpy().reshape(shape))
 
-    def maps(self) -> Dict[str, tuple]:
-        return {}
-
     def title(self) -> str:
         return f"{self.problem.formula}:  almost-sure recurrence (1 on W)"
 
-    def warnings(self) -> list:
-        from .diagnostics import zero_map_warning
-
-        zero = zero_map_warning(float(self.satisfaction.max()))
-        return [zero] if zero else []
-
-    def limits(self, max_iter: int) -> Optional[dict]:
-        return None
-
-    def headline(self) -> str:
-        return ""
 
 
 @dataclass(frozen=True)
-class OpenLoopCertificate:
+class OpenLoopCertificate(_OneShot):
     """An open-loop chance certificate of a conjunction of timed atoms for one Θ (DESIGN §15):
     from every point of a cell, under that cell's input sequence, P(every timed atom holds) ≥
     the cell's bound, for every θ ∈ Θ.
@@ -734,18 +746,6 @@ class OpenLoopCertificate:
                                     seconds=self.result.seconds)
 
     @property
-    def interrupted(self) -> bool:
-        return False
-
-    @property
-    def grid(self):
-        return self.problem.grid
-
-    @property
-    def to_grid(self) -> Optional[np.ndarray]:
-        return None
-
-    @property
     def satisfaction(self) -> np.ndarray:
         return self.result.value.numpy().reshape(self.grid.cells)
 
@@ -772,24 +772,13 @@ class OpenLoopCertificate:
                                alpha=alpha, seed=seed, inside=inside)
 
     def summary(self) -> dict:
-        r, grid, sat = self.result, self.grid, self.satisfaction
-        out = {"version": __version__, "system": self.problem.name,
-               "formula": self.problem.formula, "method": "openloop", "certified": True,
-               "delta_max": 0.0, "eps": 0.0, "grid_cells": list(grid.cells),
-               "n_states": grid.n_cells, "n_inputs": "continuous", "dfa_states": 0,
-               "iterations": r.steps, "residual": 0.0, "converged": True,
-               "interrupted": False, "stopped_by": None,
-               "openloop": {"horizon": self.spec.horizon, "timed_rows": r.rows.count,
-                            "ascent_steps": r.steps,
-                            "cells_x0_in_initial_atoms": int(r.initial_ok.sum()),
-                            "claim": "P(every timed atom holds) ≥ the cell's bound from every "
-                                     "x0 of the cell under its input sequence, every θ ∈ Θ "
-                                     "(Boole's inequality over the timed rows)"},
-               "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
-               "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
-        if self.problem.provenance:
-            out["theta_learned"] = self.problem.provenance[self.batch]
-        return out
+        r = self.result
+        return self._summary("continuous", r.steps, openloop={
+            "horizon": self.spec.horizon, "timed_rows": r.rows.count, "ascent_steps": r.steps,
+            "cells_x0_in_initial_atoms": int(r.initial_ok.sum()),
+            "claim": "P(every timed atom holds) ≥ the cell's bound from every x0 of the cell "
+                     "under its input sequence, every θ ∈ Θ (Boole's inequality over the timed "
+                     "rows)"})
 
     def arrays(self) -> Dict[str, np.ndarray]:
         shape = self.grid.cells
@@ -797,20 +786,5 @@ class OpenLoopCertificate:
                     value=self.satisfaction.reshape(1, *shape),
                     policy=np.zeros((1, *shape), dtype=np.int64))
 
-    def maps(self) -> Dict[str, tuple]:
-        return {}
-
     def title(self) -> str:
         return f"{self.problem.formula}:  open-loop chance bound (Boole)"
-
-    def warnings(self) -> list:
-        from .diagnostics import zero_map_warning
-
-        zero = zero_map_warning(float(self.satisfaction.max()))
-        return [zero] if zero else []
-
-    def limits(self, max_iter: int) -> Optional[dict]:
-        return None
-
-    def headline(self) -> str:
-        return ""

@@ -135,6 +135,25 @@ class Grid:
             flat = flat * n + k.clamp(0, n - 1)  # z = hi belongs to the last cell
         return torch.where(inside, flat, torch.full_like(flat, -1))
 
+    def as_dict(self) -> dict:
+        """lo, hi and cells as lists (what a saved controller records of its grid)."""
+        return {"lo": self.lo.tolist(), "hi": self.hi.tolist(), "cells": list(self.cells)}
+
+    def locate_initial(self, x0) -> torch.Tensor:
+        """:meth:`locate` for the initial states x0 [T, d] of closed loops: an InputError on
+        ``x0`` for a wrong shape or a state outside the grid (a controller has no input for
+        it), else the cells [T]."""
+        from .errors import InputError
+
+        x0 = torch.as_tensor(x0, dtype=torch.float64)
+        if x0.ndim != 2 or x0.shape[1] != self.dim:
+            raise InputError("x0", f"must be [T, {self.dim}], got {tuple(x0.shape)}")
+        cell = self.locate(x0)
+        if bool((cell < 0).any()):
+            i = int(torch.nonzero(cell < 0)[0])
+            raise InputError("x0", f"initial state {x0[i].tolist()} is outside the grid domain")
+        return cell
+
     def rounding_vertices(self, fraction: float = 1.0) -> np.ndarray:
         """Corners of the rounding-error box [−f·h/2, f·h/2]^d, [2^d, d].
 

@@ -482,14 +482,8 @@ class OpenLoopController:
     plant_state = grid_state
 
     def reset(self, x0: torch.Tensor) -> None:
-        x0 = torch.as_tensor(x0, dtype=torch.float64)
-        if x0.ndim != 2 or x0.shape[1] != self.grid.dim:
-            raise InputError("x0", f"must be [T, {self.grid.dim}], got {tuple(x0.shape)}")
-        self.cell = self.grid.locate(x0)
-        if bool((self.cell < 0).any()):
-            i = int(torch.nonzero(self.cell < 0)[0])
-            raise InputError("x0", f"initial state {x0[i].tolist()} is outside the grid domain")
-        self.q = torch.zeros(len(x0), dtype=torch.long)
+        self.cell = self.grid.locate_initial(x0)
+        self.q = torch.zeros(len(self.cell), dtype=torch.long)
         self.t = 0
 
     def step(self, x: torch.Tensor) -> torch.Tensor:
@@ -508,9 +502,7 @@ class OpenLoopController:
     def save_run(self, folder: Path) -> None:
         """``controller.npz``: the input sequence of every cell and the bound."""
         meta = {"format": "ssr_torch.openloop_controller/1", "version": __version__,
-                "formula": self.formula, "grid": {"lo": self.grid.lo.tolist(),
-                                                  "hi": self.grid.hi.tolist(),
-                                                  "cells": list(self.grid.cells)}}
+                "formula": self.formula, "grid": self.grid.as_dict()}
         with open(Path(folder) / "controller.npz", "wb") as fh:
             np.savez_compressed(fh, inputs=self.inputs.numpy(), value=self.value.numpy(),
                                 meta=np.array(json.dumps(meta)))

@@ -355,14 +355,8 @@ class RecurrenceController:
     plant_state = grid_state
 
     def reset(self, x0: torch.Tensor) -> None:
-        x0 = torch.as_tensor(x0, dtype=torch.float64)
-        if x0.ndim != 2 or x0.shape[1] != self.grid.dim:
-            raise InputError("x0", f"must be [T, {self.grid.dim}], got {tuple(x0.shape)}")
-        self.cell = self.grid.locate(x0)
-        if bool((self.cell < 0).any()):
-            i = int(torch.nonzero(self.cell < 0)[0])
-            raise InputError("x0", f"initial state {x0[i].tolist()} is outside the grid domain")
-        self.q = torch.zeros(len(x0), dtype=torch.long)
+        self.cell = self.grid.locate_initial(x0)
+        self.q = torch.zeros(len(self.cell), dtype=torch.long)
 
     def step(self, x: torch.Tensor) -> torch.Tensor:
         self.cell = self.grid.locate(torch.as_tensor(x, dtype=torch.float64))
@@ -381,9 +375,7 @@ class RecurrenceController:
     def save_run(self, folder: Path) -> None:
         """``controller.npz``: the policy over the grid, the inputs and W."""
         meta = {"format": "ssr_torch.recurrence_controller/1", "version": __version__,
-                "formula": self.formula, "grid": {"lo": self.grid.lo.tolist(),
-                                                  "hi": self.grid.hi.tolist(),
-                                                  "cells": list(self.grid.cells)}}
+                "formula": self.formula, "grid": self.grid.as_dict()}
         with open(Path(folder) / "controller.npz", "wb") as fh:
             np.savez_compressed(fh, policy=self.policy.numpy(), inputs=self.inputs.numpy(),
                                 win=self.win.numpy(), meta=np.array(json.dumps(meta)))
