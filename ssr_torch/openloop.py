@@ -35,7 +35,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import sys
 import time
 from dataclasses import dataclass
 from fractions import Fraction
@@ -48,6 +47,7 @@ import torch
 from . import __version__
 from .errors import InputError
 from .grid import Grid
+from .rational import down, sqrt_bounds, up
 from .spec.cells import cell_status, region_rows
 from .spec.formula import And, Const, Globally, Next, NotProp, Or, Prop, Until, parse
 from .spec.labels import MUST
@@ -164,20 +164,6 @@ def _dot(a: list, b: list) -> Fraction:
     return sum((x * y for x, y in zip(a, b)), Fraction(0))
 
 
-def _up(q: Fraction) -> float:
-    """The least float ≥ q (inf above the float range)."""
-    try:
-        f = float(q)
-    except OverflowError:
-        return math.inf if q > 0 else -sys.float_info.max
-    return f if Fraction(f) >= q else math.nextafter(f, math.inf)
-
-
-def _down(q: Fraction) -> float:
-    """The largest float ≤ q (−inf below the float range)."""
-    return -_up(-q)
-
-
 def _nearest(q: Fraction, k: int) -> float:
     """float(q) for a coefficient of x_k, or a clear error where it leaves the float range."""
     try:
@@ -186,17 +172,6 @@ def _nearest(q: Fraction, k: int) -> float:
         raise InputError("system.A", f"a coefficient of x_{k} (g A^i B or g A^k) overflows "
                          "float64: the plant grows too fast over this horizon; shorten the "
                          "specification's horizon") from None
-
-
-def _sqrt_bounds(q: Fraction) -> Tuple[float, float]:
-    """Floats [s̲, s̄] with s̲ ≤ √q ≤ s̄, from an integer square root (exact for every q ≥ 0,
-    subnormal and huge ones included)."""
-    if q <= 0:
-        return 0.0, 0.0
-    a, b = q.numerator, q.denominator
-    k = max(0, 64 + b.bit_length() - (a.bit_length() - b.bit_length()) // 2)
-    r = math.isqrt(a * b * 4 ** k)  # r ≤ √(ab)·2^k < r + 1
-    return _down(Fraction(r, b * 2 ** k)), _up(Fraction(r + 1, b * 2 ** k))
 
 
 def _support(theta_set, e: list) -> Fraction:
@@ -279,13 +254,13 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
                           Fraction(0)) + sum((abs(x) * abs(y) for x, y in zip(csum, c)),
                                              Fraction(0))
                 s2 = sum((_dot(_vec_mat(w[i], Sig), w[i]) for i in range(k)), Fraction(0))
-                lo, hi = _sqrt_bounds(s2)
+                lo, hi = sqrt_bounds(s2)
                 times.append(k)
                 a_.append([_nearest(q, k) for q in w[k]])
                 b_.append(b)
-                d_.append(_up(d))
-                dmag_.append(_up(mag))
-                beta_.append(_down(beta))
+                d_.append(up(d))
+                dmag_.append(up(mag))
+                beta_.append(down(beta))
                 slo.append(lo)
                 shi.append(hi)
     f64 = dict(dtype=torch.float64)

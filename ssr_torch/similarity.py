@@ -16,7 +16,8 @@ import torch
 
 from .errors import InfeasibleError, InputError
 from .grid import Grid
-from .systems import LinearParametricSystem, UniformNoise, sample_thetas, tv_ball_gaussian
+from .systems import (HALF_AXES_MARGIN, LinearParametricSystem, UniformNoise, sample_thetas,
+                      tv_ball_gaussian)
 
 __all__ = ["tv_gaussian", "delta1_linear", "Stage2", "stage2_linear", "compose", "rounding_radius",
            "CellBounds", "cell_bounds", "stage2_nonlinear_rho", "relation_halfwidth",
@@ -53,7 +54,8 @@ def delta1_linear(system: LinearParametricSystem) -> float:
         if isinstance(noise, UniformNoise):
             E = np.asarray(system.E, dtype=np.float64)
             off = np.abs(E @ (ts.center - np.asarray(system.theta0, dtype=np.float64)))
-            per_axis = (off + np.linalg.norm(E @ ts.half_axes, axis=1)) * (1 + 1e-9)
+            per_axis = (off + np.linalg.norm(E @ ts.half_axes, axis=1)) \
+                * (1 + HALF_AXES_MARGIN)
             tv = min(tv, float(noise.tv_shift(per_axis)))
         return float(tv)
     shifts = (ts.vertices - system.theta0) @ system.E.T  # [V, n]
@@ -68,7 +70,7 @@ def ellipsoid_shift_norm(E: np.ndarray, chol: np.ndarray, theta_set, theta0) -> 
     """
     LE = np.linalg.solve(chol, E)  # L⁻¹E [n, k]
     off = float(np.linalg.norm(LE @ (theta_set.center - np.asarray(theta0, dtype=np.float64))))
-    return (off + float(np.linalg.norm(LE @ theta_set.half_axes, 2))) * (1 + 1e-9)
+    return (off + float(np.linalg.norm(LE @ theta_set.half_axes, 2))) * (1 + HALF_AXES_MARGIN)
 
 
 @dataclass(frozen=True)
@@ -363,8 +365,9 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
         if ts.kind == "ellipsoid":
             LJ = whiten(J.mT).mT  # L⁻¹J, [r, n, k]
             centre = I.norm_upper(I.matmul_const(off[None], LJ)[..., 0])  # ‖L⁻¹J(c − θ0)‖
-            # + sup ‖L⁻¹JW‖₂; the relative 1e-9 covers the rounding of W = r·M^{-1/2}
-            verts = (centre + I.spectral_norm_upper(I.matmul_const(W, LJ))) * (1 + 1e-9)
+            # + sup ‖L⁻¹JW‖₂; HALF_AXES_MARGIN covers the rounding of W = r·M^{-1/2}
+            verts = (centre + I.spectral_norm_upper(I.matmul_const(W, LJ))) \
+                * (1 + HALF_AXES_MARGIN)
         else:
             per_v = (J.unsqueeze(-3) * dv[:, None, :]).sum(-1)  # [r, V, n]
             verts = I.norm_upper(whiten(per_v)).amax(-1)  # [r]

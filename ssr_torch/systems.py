@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from fractions import Fraction
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -257,6 +258,70 @@ def require_gaussian(noise, what: str) -> None:
                          "themselves (certificate=ssr, imdp or best)")
 
 
+def _ellipsoid_box(c: np.ndarray, M: np.ndarray, r2: float) -> tuple:
+    """The bounding box c ± r·√diag(M⁻¹) of {θ : (θ − c)ᵀ M (θ − c) ≤ r²}, exact in rationals
+    and rounded outward."""
+    from .rational import down, fractions, sqrt_bounds, up
+
+    k = len(c)
+    Mf = fractions(M)
+    R2 = Fraction(float(r2))
+    lo, hi = np.empty(k), np.empty(k)
+    for d in range(k):
+        col = _rational_solve(Mf, [Fraction(int(i == d)) for i in range(k)])
+        half = Fraction(sqrt_bounds(R2 * col[d])[1])
+        lo[d], hi[d] = down(Fraction(float(c[d])) - half), up(Fraction(float(c[d])) + half)
+    return lo, hi
+
+
+def _rational_solve(A, b):
+    from .rational import solve
+
+    x = solve(A, b)
+    if x is None:
+        raise InputError("system.theta_shape", "is singular")
+    return x
+
+
+def _halfspace_vertices(H: np.ndarray, b: np.ndarray, name: str) -> tuple:
+    """(vertices [V, k], lo, hi) of the bounded {θ : Hθ ≤ b} for the given floats, sound: every
+    vertex solved and tested in rational arithmetic, then each replaced by the corners of its
+    outward float rounding (so that their hull contains the set), lo/hi rounded outward."""
+    from .rational import down, fractions, solve, up
+
+    m, k = H.shape
+    combos = math.comb(m, k)
+    if combos > MAX_VERTEX_SUBSETS:
+        raise InputError(f"{name}_H", f"{m} rows in {k} dimensions ({combos} row subsets) are "
+                         "too many to enumerate vertices exactly; give Θ by "
+                         "system.theta_vertices")
+    Hf, bf = fractions(H), fractions(b)[0]
+    exact = set()
+    for rows in itertools.combinations(range(m), k):
+        v = solve([Hf[i] for i in rows], [bf[i] for i in rows])
+        if v is None:
+            continue
+        if all(sum((h * x for h, x in zip(Hf[j], v)), Fraction(0)) <= bf[j] for j in range(m)):
+            exact.add(tuple(v))
+    if not exact:
+        raise InputError(f"{name}_H", "no vertex of Θ = {θ : Hθ ≤ b} was found")
+    corners = set()
+    for v in exact:
+        choices = [sorted({down(x), up(x)}) for x in v]
+        corners.update(itertools.product(*choices))
+    verts = np.array(sorted(corners), dtype=np.float64)
+    lo = np.array([min(down(v[d]) for v in exact) for d in range(k)])
+    hi = np.array([max(up(v[d]) for v in exact) for d in range(k)])
+    return verts, lo, hi
+
+
+#: the most k-row subsets of a halfspace Θ whose vertices are solved exactly
+MAX_VERTEX_SUBSETS = 50_000
+#: the relative margin of bounds through an ellipsoid's float half axes W = r·M^{-1/2}
+#: (eigh's relative error is about cond(M)·u, cond(M) ≤ 1e8 by ParameterSet.ellipsoid)
+HALF_AXES_MARGIN = 1e-6
+
+
 @dataclass(frozen=True)
 class ParameterSet:
     """A bounded convex set Θ ⊂ R^k: a polytope stored by its vertices, or an ellipsoid.
@@ -308,8 +373,10 @@ class ParameterSet:
     @staticmethod
     def ellipsoid(center, M, radius2, name: str = "system.theta") -> "ParameterSet":
         """Θ = {θ : (θ − c)ᵀ M (θ − c) ≤ r²} with c [k], M [k, k] symmetric positive definite,
-        r² = ``radius2`` ≥ 0 (DESIGN §11). Its bounding box c ± r·√diag(M⁻¹) is widened by a
-        relative 1e-9 (and one ulp) so that it soundly contains Θ despite rounding."""
+        r² = ``radius2`` ≥ 0 (DESIGN §11), M's eigenvalues within a ratio of 1e8 (the float
+        half axes' relative error is then far below their 1e-6 margin). Its bounding box
+        c ± r·√diag(M⁻¹) is computed in rational arithmetic and rounded outward (a float
+        inverse missed a half axis by 8 of 678 893 at a ratio of 1e12)."""
         c = as_vector(center, f"{name}_center")
         M = as_matrix(M, f"{name}_shape", (len(c), len(c)))
         if not np.allclose(M, M.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(M).max())):
@@ -322,9 +389,11 @@ class ParameterSet:
         r2 = float(radius2)
         if not math.isfinite(r2) or r2 < 0:
             raise InputError(f"{name}_radius2", f"must be finite and ≥ 0, got {radius2}")
-        half = np.sqrt(r2 * np.diag(np.linalg.inv(M))) * (1 + 1e-9)
-        lo = np.nextafter(c - half, -np.inf)
-        hi = np.nextafter(c + half, np.inf)
+        if w.max() > 1e8 * w.min():
+            raise InputError(f"{name}_shape", f"is too ill-conditioned for sound float bounds: "
+                             f"its eigenvalues span [{w.min():.3g}, {w.max():.3g}] (a ratio "
+                             "above 1e8); rescale θ's coordinates or give Θ as a box")
+        lo, hi = _ellipsoid_box(c, M, r2)
         return ParameterSet(None, lo, hi, False, c, M, r2)
 
     @staticmethod
@@ -350,12 +419,12 @@ class ParameterSet:
     def from_halfspaces(H, b, name: str = "system.theta") -> "ParameterSet":
         """Θ = {θ : Hθ ≤ b}; its vertices are enumerated (small k only).
 
-        Scale invariant: rows are normalised and θ is mapped to the LP bounding box's unit
-        coordinates before the k-row subsystems are solved, so a row's scale or an axis's
-        length does not decide which vertices survive. Works for lower-dimensional Θ too (a
-        point, a segment: every vertex of a bounded polyhedron is the solution of k linearly
-        independent active rows). The result is checked: the vertices' bounding box must equal
-        the LP bounding box; lo/hi are the outward union of both.
+        LPs on the normalised rows refuse an empty or unbounded Θ. The vertices are then solved
+        in rational arithmetic from every k-row subset of the given floats and kept where every
+        row holds exactly (lower-dimensional Θ too: every vertex of a bounded polyhedron is the
+        solution of k linearly independent active rows); each is stored as the corners of its
+        outward float rounding, so that the hull of the stored vertices contains Θ (float
+        solves missed a sliver's vertex by far more than the bounds' rounding margins).
         """
         from scipy.optimize import linprog  # imported on use: it is slow to import
 
@@ -363,6 +432,7 @@ class ParameterSet:
         b = as_vector(b, f"{name}_b", H.shape[0])
         k = H.shape[1]
         norms = np.linalg.norm(H, axis=1)
+        H0, b0 = H[norms > 0], b[norms > 0]  # the set as given (zero rows hold or are refused)
         if np.any((norms == 0) & (b < 0)):
             raise InputError(f"{name}_H", "Hθ ≤ b has no solution: Θ is empty (a zero row with b < 0)")
         keep = norms > 0
@@ -397,30 +467,8 @@ class ParameterSet:
             Hp, bp = H * s, b - H @ c
             n2 = np.linalg.norm(Hp, axis=1)
             Hp, bp = Hp / n2[:, None], bp / n2
-        lo_p, hi_p = lp_box(Hp, bp)
-        combos = np.array(list(itertools.combinations(range(Hp.shape[0]), k)))
-        if len(combos) > 2_000_000:
-            raise InputError(f"{name}_H", f"{Hp.shape[0]} rows in {k} dimensions are too many "
-                             "to enumerate vertices; give Θ by system.theta_vertices")
-        A, rhs = Hp[combos], bp[combos]  # [C, k, k], [C, k]
-        sv = np.linalg.svd(A, compute_uv=False)
-        cond = sv[:, 0] / np.maximum(sv[:, -1], 1e-300)
-        ok = cond < 1e10
-        V = np.linalg.solve(A[ok], rhs[ok][..., None])[..., 0]
-        # a solve's error grows with its condition number: accept slight violations (outwards)
-        tol = (1e-9 + 1e-14 * cond[ok])[:, None]
-        V = V[np.all(V @ Hp.T <= bp + tol, axis=1)]
-        if len(V) == 0:
-            raise InputError(f"{name}_H", "no vertex of Θ = {θ : Hθ ≤ b} was found")
-        # the same vertex from several row sets: merge copies closer than 1e-12 (unit coords)
-        close = np.abs(V[:, None] - V[None]).max(-1) <= 1e-12
-        V = V[~np.tril(close, -1).any(1)]
-        if (np.abs(V.min(0) - lo_p).max() > 1e-6 or np.abs(V.max(0) - hi_p).max() > 1e-6):
-            raise InputError(f"{name}_H", "the enumerated vertices do not span Θ's bounding box "
-                             "(ill-conditioned rows?); give Θ by system.theta_vertices")
-        verts = c + s * V
-        lo = np.minimum(verts.min(0), c + s * lo_p)
-        hi = np.maximum(verts.max(0), c + s * hi_p)
+        # the LPs above refuse an empty or unbounded Θ; the vertices themselves are exact
+        verts, lo, hi = _halfspace_vertices(H0, b0, name)
         return ParameterSet(verts, lo, hi, False)
 
     def contains(self, theta, tol: float = 1e-9) -> bool:

@@ -157,7 +157,8 @@ def test_delta1_linear_ellipsoid_closed_form_and_dense_boundary():
         # independent closed form for E = I, Σ = σ²I: √c / (σ √λ_min(M))
         if E is None:
             want = math.sqrt(5.99 / (0.5 * np.linalg.eigvalsh(ts.shape).min()))
-            assert d1 == pytest.approx(tv_gaussian(want), rel=1e-8)
+            # above it by at most the half axes' margin (systems.HALF_AXES_MARGIN)
+            assert tv_gaussian(want) <= d1 <= tv_gaussian(want * (1 + 2e-6))
     # θ0 off the centre: a triangle bound, still above every boundary point
     sys_ = dataclasses.replace(linear_system(theta_set=ts), theta0=ts.center + np.array([0.005, 0.0]))
     pts = sample_thetas(ts, 20000, seed=1)
@@ -209,7 +210,8 @@ def test_gamma_norm_bound_ellipsoid_exact_for_constant_G():
     g = gamma_norm_bound(sys_, x, torch.zeros(3, 2, dtype=torch.float64), np.array([0.1, 0.1]))
     W = ts.half_axes
     want = np.linalg.norm(np.linalg.solve(sys_.noise.chol, W), 2)
-    np.testing.assert_allclose(g.numpy(), want, rtol=1e-6)
+    # above it by the half axes' margin (systems.HALF_AXES_MARGIN) and the interval rounding
+    assert np.all(g.numpy() >= want) and np.all(g.numpy() <= want * (1 + 2e-6))
 
 
 # ------------------------------------------------------------------ pipeline with learned Θ
@@ -229,8 +231,9 @@ def test_pipeline_batch_of_confidence_levels_and_monte_carlo_at_theta_star():
                            inputs_per_axis=3, options=SsrOptions(eps2=1.0), solver=solver,
                            theta_sets=sets)
     for b, ts in enumerate(sets):
-        want = tv_gaussian(math.sqrt(ts.radius2 / (0.5 * np.linalg.eigvalsh(ts.shape).min())))
-        assert ab.delta1[b] == pytest.approx(want, rel=1e-8)
+        g = math.sqrt(ts.radius2 / (0.5 * np.linalg.eigvalsh(ts.shape).min()))
+        # above the closed form by at most the half axes' margin (systems.HALF_AXES_MARGIN)
+        assert tv_gaussian(g) <= ab.delta1[b] <= tv_gaussian(g * (1 + 2e-6))
     sol = synthesize(ab, solver).solution
     sat = sol.satisfaction.cpu().numpy()
     assert np.all(sat[1] <= sat[0] + 1e-12) and sat[0].max() > 0.5

@@ -334,11 +334,11 @@ def test_a_covariance_is_symmetric_to_its_own_scale_and_symmetrised():
 def test_sqrt_bounds_bracket_exactly_from_subnormal_to_huge():
     from fractions import Fraction
 
-    from ssr_torch.openloop import _sqrt_bounds
+    from ssr_torch.rational import sqrt_bounds
 
     for q in (Fraction(0), Fraction(10) ** -640, Fraction(1, 3) * Fraction(10) ** -320,
               Fraction(2), Fraction(10) ** 400, Fraction(7, 10) ** 3):
-        lo, hi = _sqrt_bounds(q)  # an ulp-by-ulp search hung on the small ones
+        lo, hi = sqrt_bounds(q)  # an ulp-by-ulp search hung on the small ones
         assert Fraction(lo) ** 2 <= q and (hi == math.inf or Fraction(hi) ** 2 >= q)
         if 0 < q < 10 ** 300 and q > Fraction(10) ** -600:
             assert hi <= math.nextafter(math.nextafter(lo, math.inf), math.inf) or lo == 0

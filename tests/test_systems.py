@@ -117,3 +117,92 @@ def test_halfspace_point_and_segment():
     P = ParameterSet.from_halfspaces([[1, -1], [-1, 1], [1, 0], [-1, 0]], [0, 0, 1, 1])
     assert sorted(map(tuple, P.vertices.round(12))) == [(-1, -1), (1, 1)]
     assert P.contains([0.5, 0.5]) and not P.contains([0.5, 0.4])
+
+
+# -- Θ's bounds in rational arithmetic (found by review: float inverses and solves fell short) --
+
+
+def _exact_support(H, b, e):
+    """max e·θ over {Hθ ≤ b} by exact vertex enumeration, written apart from the package."""
+    import itertools
+    from fractions import Fraction as F
+
+    Hf = [[F(float(v)) for v in row] for row in H]
+    bf = [F(float(v)) for v in b]
+    ef = [F(float(v)) for v in e]
+    k, best = len(e), None
+    for rows in itertools.combinations(range(len(Hf)), k):
+        a = [Hf[i][:] + [bf[i]] for i in rows]
+        for c in range(k):  # Gauss–Jordan on the k × (k + 1) block
+            p = next((r for r in range(c, k) if a[r][c] != 0), None)
+            if p is None:
+                break
+            a[c], a[p] = a[p], a[c]
+            for r in range(k):
+                if r != c and a[r][c] != 0:
+                    f = a[r][c] / a[c][c]
+                    a[r] = [x - f * y for x, y in zip(a[r], a[c])]
+        else:
+            v = [a[i][k] / a[i][i] for i in range(k)]
+            if all(sum(h * x for h, x in zip(Hf[j], v)) <= bf[j] for j in range(len(Hf))):
+                s = sum(x * y for x, y in zip(ef, v))
+                best = s if best is None or s > best else best
+    return best
+
+
+def test_halfspace_vertices_contain_the_set_exactly():
+    """A sliver triangle whose float vertex solve missed a vertex (the support fell 10⁻⁸ short,
+    far beyond the bounds' margins): every direction's support over the stored vertices is at
+    least the exact support of {Hθ ≤ b}, and lo/hi contain it."""
+    from fractions import Fraction as F
+
+    H = [[-2.7954907160046005, 0.9231666468755044], [3.0404336825995415e-09, 9.206901019354063e-09],
+         [2.795490712964167, -0.9231666560824054]]
+    b = [14.314268057440295, -3.757733231115086e-08, -14.314267991318328]
+    ts = ParameterSet.from_halfspaces(H, b)
+    rng = np.random.default_rng(3)
+    dirs = np.vstack([np.eye(2), -np.eye(2), rng.standard_normal((40, 2))])
+    for e in dirs:
+        want = _exact_support(H, b, e)
+        got = max(sum(F(float(x)) * F(float(y)) for x, y in zip(e, v)) for v in ts.vertices)
+        assert got >= want, e
+    for d in range(2):
+        e = np.eye(2)[d]
+        assert F(float(ts.hi[d])) >= _exact_support(H, b, e)
+        assert -F(float(ts.lo[d])) >= _exact_support(H, b, -e)
+
+
+def test_ellipsoid_box_contains_the_set_exactly_and_ill_conditioned_shapes_are_refused():
+    from fractions import Fraction as F
+
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        k = int(rng.integers(2, 4))
+        Q, _ = np.linalg.qr(rng.standard_normal((k, k)))
+        w = np.exp(rng.uniform(0, np.log(1e7), k))
+        M = (Q * w) @ Q.T
+        ts = ParameterSet.ellipsoid(rng.uniform(-1, 1, k), M, 10 ** rng.uniform(-2, 2))
+        Mf = [[F(float(v)) for v in row] for row in ts.shape]
+        for d in range(k):  # (M⁻¹)_dd exactly: solve M x = e_d by Cramer's rule on 2×2 / 3×3
+            inv_dd = _inverse_diag(Mf, d)
+            half2 = F(float(ts.radius2)) * inv_dd
+            c = F(float(ts.center[d]))
+            assert (F(float(ts.hi[d])) - c) ** 2 >= half2
+            assert (c - F(float(ts.lo[d]))) ** 2 >= half2
+    Q, _ = np.linalg.qr(rng.standard_normal((2, 2)))
+    with pytest.raises(InputError) as err:  # eigenvalues 1 and 1.5e-12: a box 8 short before
+        ParameterSet.ellipsoid([0.0, 0.0], (Q * [1.0, 1.5e-12]) @ Q.T, 1.0)
+    assert "ill-conditioned" in str(err.value)
+
+
+def _inverse_diag(M, d):
+    """(M⁻¹)_dd of a 2×2 or 3×3 Fraction matrix by cofactors."""
+    k = len(M)
+    if k == 2:
+        det = M[0][0] * M[1][1] - M[0][1] * M[1][0]
+        return M[1 - d][1 - d] / det
+    det = (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1])
+           - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
+           + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]))
+    i, j = [x for x in range(3) if x != d]
+    return (M[i][i] * M[j][j] - M[i][j] * M[j][i]) / det
