@@ -247,8 +247,8 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
                     b[j] = [_nearest(q, k) for q in _vec_mat(w[k - 1 - j], B)]
                 e = _vec_mat(csum, E)
                 d = _support(system.theta_set, e) + _dot(csum, c)
-                # |e|·|θ| + |csum|·|c|: d may cancel, while a polytope's float vertices are
-                # only within ulps of the set its halfspaces define
+                # |e|·|θ| + |csum|·|c|: the θ and offset terms may cancel in d, while the
+                # float evaluation's error follows their magnitude
                 mag = sum((abs(ei) * max(abs(Fraction(float(lo))), abs(Fraction(float(hi))))
                            for ei, lo, hi in zip(e, system.theta_set.lo, system.theta_set.hi)),
                           Fraction(0)) + sum((abs(x) * abs(y) for x, y in zip(csum, c)),
