@@ -67,9 +67,10 @@ _U = float(np.finfo(np.float64).eps) / 2
 #: z = −37.5, where the float result is subnormal)
 PHI_MARGIN = 1e-10
 TINY = 1e-300
-#: a cell's edges are widened by this fraction of |lo| + |hi| + h per axis (float edges lie
-#: within an ulp of the exact ones; Grid.locate's rounding is far below it)
-EDGE_PAD = 1e-12
+#: a cell's float edges lo + k·h are widened by this fraction of |lo| + |hi| + h per axis
+#: (16u): they lie within 4u (|lo| + |hi|) of the exact edges Grid.locate decides with (h
+#: rounded once, k·h and lo + k·h once each); 10⁻¹² made cells of 2·10⁻⁸ at 10⁶ vacuous
+EDGE_PAD = 16 * _U
 #: the descent stops a cell whose step is below this fraction of the input box, or whose
 #: smooth risk is below SATURATED
 MIN_STEP = 1e-4

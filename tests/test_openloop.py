@@ -353,3 +353,34 @@ def test_a_plant_that_overflows_the_floats_is_refused_by_name():
         open_loop_bound(system, Grid([-1.0], [1.0], (2,)), parse_timed("X[4] a"), regions,
                         progress=False)
     assert err.value.field == "system.A"
+
+
+def test_tiny_cells_at_large_coordinates_against_the_exact_edges():
+    """Cells of 2·10⁻⁸ at 10⁶, σ = 10⁻⁸ (90 u·|x|): the bound of every cell is at most the exact
+    worst case over the cell between its exact edges (mpmath), and not vacuous (a padding of
+    10⁻¹² (|lo| + |hi|) = 2·10⁻⁶ per edge gave 0 everywhere; the float evaluation's own
+    rounding bound, 5·10⁻⁹ here, is what remains)."""
+    mpmath = pytest.importorskip("mpmath")
+    from fractions import Fraction as F
+
+    mpmath.mp.dps = 50
+    sig = 1e-8
+    system = LinearParametricSystem(A=[[1.0]], B=[[0.0]], noise=GaussianNoise([[sig ** 2]]),
+                                    theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
+                                    input_lo=[0.0], input_hi=[0.0])
+    lo, hi, n = 1e6, 1e6 + 8e-8, 4
+    grid = Grid([lo], [hi], (n,))
+    L, R = lo - 6e-8, hi + 6e-8
+    regions = make_regions({"a": {"lo": [L], "hi": [R]}}, 1)
+    res = open_loop_bound(system, grid, parse_timed("X a"), regions, progress=False)
+    edges = grid.exact_edges(0)
+
+    def mp(q):
+        q = F(q)
+        return mpmath.mpf(q.numerator) / q.denominator
+
+    for j in range(n):
+        worst = min(mpmath.ncdf((mp(R) - mp(e)) / sig) - mpmath.ncdf((mp(L) - mp(e)) / sig)
+                    for e in (edges[j], edges[j + 1]))
+        assert mpmath.mpf(float(res.value[j])) <= worst
+        assert float(res.value[j]) > 0.9
