@@ -384,3 +384,40 @@ def test_tiny_cells_at_large_coordinates_against_the_exact_edges():
                     for e in (edges[j], edges[j + 1]))
         assert mpmath.mpf(float(res.value[j])) <= worst
         assert float(res.value[j]) > 0.9
+
+
+def test_the_certificate_protocol_and_a_sweep_over_theta(tmp_path):
+    """The protocol of tests/test_contract.py's item 1 for the open loop (its iteration items
+    do not apply): a ssr_torch.Certificate whose map has the grid's shape and values in [0, 1],
+    result.json's common keys matching the map, arrays.npz's map, each Θ of a sweep its own
+    plant and a map no higher for a larger Θ; the saved controller's sequences."""
+    from ssr_torch import Certificate
+
+    from test_contract import COMMON_KEYS
+
+    n = 2
+    grid = Grid([-10.0, -10.0], [10.0, 10.0], (20, 20))
+    sets = [ParameterSet.box([-r], [r]) for r in (0.0, 0.05)]
+    problem = Problem(_chain(n), grid, CHAIN, _chain_regions(n), theta_sets=sets)
+    certs = list(synthesize(problem, OpenLoop()))
+    assert len(certs) == 2
+    for cert, ts in zip(certs, sets):
+        assert isinstance(cert, Certificate) and cert.plant.theta_set is ts
+        sat = cert.satisfaction
+        assert sat.shape == grid.cells and sat.min() >= 0 and sat.max() <= 1
+        s = cert.summary()
+        assert COMMON_KEYS <= set(s) and s["method"] == "openloop"
+        assert s["satisfaction_max"] == float(sat.max())
+        assert s["satisfaction_mean"] == pytest.approx(float(sat.mean()), rel=1e-12)
+        np.testing.assert_array_equal(cert.arrays()["satisfaction"], sat)
+        assert not cert.interrupted and cert.warnings() == []
+    assert np.all(certs[1].satisfaction <= certs[0].satisfaction)
+    assert certs[1].satisfaction.mean() < certs[0].satisfaction.mean()
+    ctrl = certs[0].controller()
+    ctrl.save_run(tmp_path)
+    saved = np.load(tmp_path / "controller.npz")
+    np.testing.assert_array_equal(saved["inputs"], certs[0].result.inputs.numpy())
+    ctrl.reset(torch.tensor([[0.1, -0.2], [3.0, 4.0]], dtype=torch.float64))
+    u0 = ctrl.step(None)
+    cells = grid.locate(torch.tensor([[0.1, -0.2], [3.0, 4.0]], dtype=torch.float64))
+    torch.testing.assert_close(u0, certs[0].result.inputs[cells, 0])
