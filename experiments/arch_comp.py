@@ -126,11 +126,13 @@ CASES = {
     "ic4-param": ("integrator4", IC4 + ["system.theta_radius=0.05"], "integrator"),
     "ic5": ("integrator5", IC5, "integrator"),
     "ic5-param": ("integrator5", IC5 + ["system.theta_radius=0.05"], "integrator"),
-    # 6-D, 7-D: the open-loop bound alone (ONLY)
+    # 6-D … 20-D: the open-loop bound alone (ONLY)
     "ic6": ("integrator6", [], "integrator"),
     "ic6-param": ("integrator6", ["system.theta_radius=0.05"], "integrator"),
     "ic7": ("integrator7", [], "integrator"),
     "ic7-param": ("integrator7", ["system.theta_radius=0.05"], "integrator"),
+    "ic10": ("integrator10", [], "integrator"),
+    "ic20": ("integrator20", [], "integrator"),
     "bas4": ("bas4", [], "bas4"),
     "bas4-param": ("bas4", ["system.theta_radius=[0.1,0.1,0,0]"], "bas4"),
     "anaesthesia": ("anaesthesia", ANAESTHESIA, "anaesthesia"),
@@ -178,10 +180,11 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
 #: the open-loop route's cells per config (DESIGN §15: the cells are initial states only, so a
 #: grid can hold just what is reported): the chain's (x1, x2) slice through 0, one cell of
 #: width 2·10⁻⁶ around 0 on every other axis; BAS 4-D: one cell of width 2·10⁻⁶ around x0
+CHAINS = (2, 3, 4, 5, 6, 7, 10, 20)
 _SLICE = {n: [f"grid.cells=[400,400{',1' * (n - 2)}]",
               f"grid.lo=[-10,-10{',-1e-6' * (n - 2)}]", f"grid.hi=[10,10{',1e-6' * (n - 2)}]"]
-          for n in range(2, 8)}
-OPENLOOP_GRID = {f"integrator{n}": _SLICE[n] for n in range(2, 8)}
+          for n in CHAINS}
+OPENLOOP_GRID = {f"integrator{n}": _SLICE[n] for n in CHAINS}
 OPENLOOP_GRID["bas4"] = ["grid.cells=[1,1,1,1]",
                          "grid.lo=[19.999999,19.999999,32.999999,32.999999]",
                          "grid.hi=[20.000001,20.000001,33.000001,33.000001]",
@@ -199,11 +202,13 @@ QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
                           "abstraction.eps2=1.5"],
          "package_delivery": ["grid.cells=[24,24]", "abstraction.eps2=0.75"],
          "vanderpol_arch": ["grid.cells=[60,60]", "abstraction.eps2=0.25"],
-         "vanderpol_2020": [], "integrator6": [], "integrator7": []}
+         "vanderpol_2020": [], "integrator6": [], "integrator7": [], "integrator10": [],
+         "integrator20": []}
 
 #: configs whose specification (or size) one certificate alone poses (its row replaces the
 #: methods')
-ONLY = {"vanderpol_2020": "recurrence", "integrator6": "openloop", "integrator7": "openloop"}
+ONLY = {"vanderpol_2020": "recurrence", "integrator6": "openloop", "integrator7": "openloop",
+        "integrator10": "openloop", "integrator20": "openloop"}
 
 #: --quick for the reduced-order rows (their grids are the reduced model's)
 QUICK_REDUCED = {"bas4": ["grid.cells=[50,50]"], "bas7": ["grid.cells=[100,20]"]}

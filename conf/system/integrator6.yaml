@@ -4,8 +4,9 @@
 # w ~ N(0, 0.01 I) (0.01 is the covariance: σ = 0.1 per axis), u ∈ [−1, 1].
 # Reach-avoid with a terminal time: x_0..x_4 ∈ [−10, 10]^6 and x_5 ∈ [−8, 8]^6 (the first letter
 # is x0's label). Published: 0.9999 (SReachTools, open loop, a lower bound; 12.0 s at n = 7).
-# A and B hold the floats nearest to τ^k/k!. Non-parametric here (Θ = {θ0}, δ1 = 0). Parametric version: an unknown drift θ ∈ [−0.05, 0.05]
-# on the last integrator (E = e_n): system.theta_radius=0.05.
+# A and B hold the floats nearest to τ^k/k!. Non-parametric here (Θ = {θ0}, δ1 = 0).
+# Parametric version: an unknown drift θ ∈ [−0.05, 0.05] on the last integrator (E = e_n):
+# system.theta_radius=0.05.
 # Default certificate: the open-loop chance bound (certificate=openloop, DESIGN §15), on the
 # (x1, x2) slice through 0 of the other coordinates: the cells are 400² over x1, x2 and one
 # cell [−10⁻⁶, 10⁻⁶] on each other axis, which holds the slice (the bound is for every point

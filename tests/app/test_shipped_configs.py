@@ -49,6 +49,8 @@ DEFAULT_SECONDS = {
     # issue 24, the open-loop bound on the slice, 2026-12-24, commit d7b0aea + openloop, load 1.0
     "integrator6": 12.4,
     "integrator7": 13.3,
+    "integrator10": 12.7,  # 2026-12-24, commit 668de8d + the config, load 1.4
+    "integrator20": 24.2,
 }
 
 #: defaults over 25 s: the same config on a smaller grid (nothing else changed), each the
@@ -63,6 +65,9 @@ REDUCED = {
     "vanderpol": ["grid.cells=[100,100]"],  # 13 s, max 1
     "package_delivery": ["grid.cells=[24,24]"],  # 23 s at load 1.1, max 1
     "vanderpol_arch": ["grid.cells=[60,60]"],  # 18 s at load 1.8, max 1 (40²: 0)
+    # the open loop's slice (cells only where reported): fewer cells, the same rows
+    "integrator10": ["grid.cells=[100,100,1,1,1,1,1,1,1,1]"],
+    "integrator20": ["grid.cells=[100,100" + ",1" * 18 + "]"],
 }
 
 #: a default measured slower than this (at load ~5: the idle machine is several times faster)
