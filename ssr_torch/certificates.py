@@ -616,7 +616,7 @@ class _OneShot:
     def headline(self) -> str:
         return ""
 
-    def _summary(self, n_inputs, iterations: int, **own) -> dict:
+    def _summary(self, n_inputs, iterations: int, device: str = "cpu", **own) -> dict:
         """``result.json``'s fields: the common ones, then ``own`` (the method's record)."""
         grid, sat = self.grid, self.satisfaction
         out = {"version": __version__, "system": self.problem.name,
@@ -626,7 +626,7 @@ class _OneShot:
                "iterations": iterations, "residual": 0.0, "converged": True,
                "interrupted": False, "stopped_by": None, **own,
                "satisfaction_max": float(sat.max()), "satisfaction_mean": float(sat.mean()),
-               "dtype": "float64", "device": "cpu", "threads": torch.get_num_threads()}
+               "dtype": "float64", "device": device, "threads": torch.get_num_threads()}
         if self.problem.provenance:
             out["theta_learned"] = self.problem.provenance[self.batch]
         return out
@@ -773,7 +773,7 @@ class OpenLoopCertificate(_OneShot):
 
     def summary(self) -> dict:
         r = self.result
-        return self._summary("continuous", r.steps, openloop={
+        return self._summary("continuous", r.steps, device=str(self.solver.device), openloop={
             "horizon": self.spec.horizon, "timed_rows": r.rows.count, "ascent_steps": r.steps,
             "cells_x0_in_initial_atoms": int(r.initial_ok.sum()),
             "claim": "P(every timed atom holds) ≥ the cell's bound from every x0 of the cell "

@@ -393,7 +393,8 @@ class OpenLoop:
 
     Attributes:
         options: ascent_steps (the descent that chooses the sequences).
-        solver: memory_budget (cells per chunk; the other fields are not used).
+        solver: memory_budget (cells per chunk) and device (float64 whatever solver.dtype
+            says; the other fields are not used).
     """
 
     options: OpenLoopOptions = field(default_factory=OpenLoopOptions)
@@ -429,7 +430,8 @@ class OpenLoop:
             result = open_loop_bound(plant, problem.grid, spec, problem.regions,
                                      steps=self.options.ascent_steps,
                                      memory_budget=self.solver.budget_bytes,
-                                     progress=self.solver.progress is not False)
+                                     progress=self.solver.progress is not False,
+                                     device=self.solver.device)
             log.info("open loop: %d timed rows over N = %d steps, %d descent steps per cell: "
                      "max %.6g, mean %.4f, %.1f s", result.rows.count, spec.horizon,
                      result.steps, float(result.value.max()), float(result.value.mean()),

@@ -32,6 +32,7 @@ judged on the continuous state, nothing is gridded after t = 0).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -220,6 +221,12 @@ class ChanceRows:
     def count(self) -> int:
         return int(self.time.numel())
 
+    def to(self, device) -> "ChanceRows":
+        """The same rows with their tensors on ``device``."""
+        return dataclasses.replace(self, **{f.name: getattr(self, f.name).to(device)
+                                            for f in dataclasses.fields(self)
+                                            if isinstance(getattr(self, f.name), torch.Tensor)})
+
 
 def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
     """The rows of ``spec`` on ``system`` (a :class:`LinearParametricSystem` with a Gaussian
@@ -330,8 +337,8 @@ def _descend(rows: ChanceRows, sup: torch.Tensor, ulo: torch.Tensor, uhi: torch.
     width = (uhi - ulo).clamp_min(0)
     U = ((ulo + uhi) / 2).expand(C, N, m).clone()
     S, g = _smooth(rows, sup, U)
-    eta = torch.full((C, 1, 1), 0.5, dtype=torch.float64)
-    live = torch.arange(C)
+    eta = torch.full((C, 1, 1), 0.5, dtype=torch.float64, device=sup.device)
+    live = torch.arange(C, device=sup.device)
     for _ in range(steps):
         keep = (eta[:, 0, 0] >= MIN_STEP) & (S >= SATURATED)
         if not bool(keep.all()):
@@ -389,24 +396,26 @@ def _cell_boxes(grid: Grid, idx: torch.Tensor) -> tuple:
 
 def open_loop_bound(system, grid: Grid, spec: TimedSpec, regions: Mapping, *,
                     steps: int = 200, memory_budget: Optional[int] = None,
-                    progress: bool = True) -> OpenLoopResult:
+                    progress: bool = True, device="cpu") -> OpenLoopResult:
     """The certified open-loop bound of ``spec`` from every cell of ``grid``, for every θ of
     ``system.theta_set`` (module doc), in chunks of cells that fit ``memory_budget`` bytes
-    (default 1 GiB)."""
+    (default 1 GiB), the descent and the bound on ``device`` (float64 always: the rounding
+    bound is float64's); the result's tensors are on the CPU."""
     t0 = time.perf_counter()
     require_linear_gaussian(system, grid)
-    rows = chance_rows(system, spec, regions)
+    dev = torch.device(device)
+    rows = chance_rows(system, spec, regions).to(dev)
     Nc = grid.n_cells
     N, m = spec.horizon, system.input_dim
-    ulo = torch.as_tensor(np.asarray(system.input_lo, dtype=np.float64))
-    uhi = torch.as_tensor(np.asarray(system.input_hi, dtype=np.float64))
+    ulo = torch.as_tensor(np.asarray(system.input_lo, dtype=np.float64), device=dev)
+    uhi = torch.as_tensor(np.asarray(system.input_hi, dtype=np.float64), device=dev)
     if rows.initial:
         status = cell_status(system.C, grid, regions, rows.initial, initial=True)
         initial_ok = (status == MUST).all(0)
     else:
         initial_ok = torch.ones(Nc, dtype=torch.bool)
     value = torch.zeros(Nc, dtype=torch.float64)
-    inputs = ((ulo + uhi) / 2).expand(Nc, N, m).clone()
+    inputs = ((ulo + uhi) / 2).cpu().expand(Nc, N, m).clone()
     budget = int(memory_budget) if memory_budget else 1 << 30
     # the descent's and the bound's [C, R] temporaries (about 14), U and its gradients
     per_cell = 8 * (14 * max(rows.count, 1) + 8 * N * m + 4 * grid.dim)
@@ -421,11 +430,12 @@ def open_loop_bound(system, grid: Grid, spec: TimedSpec, regions: Mapping, *,
         it = progress_range(starts, "open-loop bound", "chunk")
     for s in it:
         idx = todo[s:s + chunk]
-        lo, hi = _cell_boxes(grid, idx)
+        lo, hi = (t.to(dev) for t in _cell_boxes(grid, idx))
         if rows.count:
             sup = _cell_sup(rows.a, lo, hi)[0]
             U = _descend(rows, sup, ulo, uhi, int(steps))
-            risk = risk_bound(rows, lo, hi, U)
+            risk = risk_bound(rows, lo, hi, U).cpu()
+            U = U.cpu()
         else:
             U = inputs[idx]
             risk = torch.zeros(len(idx), dtype=torch.float64)

@@ -421,3 +421,18 @@ def test_the_certificate_protocol_and_a_sweep_over_theta(tmp_path):
     u0 = ctrl.step(None)
     cells = grid.locate(torch.tensor([[0.1, -0.2], [3.0, 4.0]], dtype=torch.float64))
     torch.testing.assert_close(u0, certs[0].result.inputs[cells, 0])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_open_loop_on_cuda_matches_the_cpu():
+    """The descent and the bound on the GPU (float64): the same bound as on the CPU up to what
+    the summation order changes in the descent's accepted steps (both sound); results on the
+    CPU."""
+    n = 3
+    e = 1e-6
+    grid = Grid([-10.0, -10.0, -e], [10.0, 10.0, e], (60, 60, 1))
+    args = (_chain(n), grid, parse_timed(CHAIN), _chain_regions(n))
+    cpu = open_loop_bound(*args, progress=False)
+    cuda = open_loop_bound(*args, progress=False, device="cuda")
+    assert cuda.value.device.type == "cpu" and cuda.inputs.device.type == "cpu"
+    torch.testing.assert_close(cuda.value, cpu.value, rtol=0, atol=1e-6)
