@@ -315,3 +315,30 @@ def test_an_unbounded_g_has_no_dfa_and_says_so():
         with pytest.raises(InputError) as err:
             formula_to_dfa(parse_ltl(text))
         assert err.value.field == "spec.formula" and "certificate=recurrence" in str(err.value)
+
+
+def test_the_certificate_protocol_and_the_saved_controller(tmp_path):
+    """The protocol of tests/test_contract.py's item 1 for recurrence (its iteration items do
+    not apply): a ssr_torch.Certificate whose map is W (0/1) on the grid, result.json's common
+    keys matching it, arrays.npz's map and ranks, the saved controller's policy and W."""
+    from ssr_torch import Certificate
+
+    from test_contract import COMMON_KEYS
+
+    system, grid = _line(a=0.9, r=0.23)
+    regions = make_regions({"safe": {"lo": [-1.9], "hi": [1.7]}, "goal": {"lo": [0.4], "hi": [0.9]}}, 1)
+    cert = synthesize(Problem(system, grid, "G safe & G F goal", regions), Recurrence())[0]
+    assert isinstance(cert, Certificate) and cert.plant.theta_set is system.theta_set
+    sat = cert.satisfaction
+    assert sat.shape == grid.cells and set(np.unique(sat)) <= {0.0, 1.0} and sat.max() == 1
+    s = cert.summary()
+    assert COMMON_KEYS <= set(s) and s["method"] == "recurrence"
+    assert s["recurrence"]["cells_in_W"] == int(sat.sum())
+    assert s["satisfaction_mean"] == pytest.approx(float(sat.mean()), rel=1e-12)
+    arr = cert.arrays()
+    np.testing.assert_array_equal(arr["satisfaction"], sat)
+    assert arr["rank"].shape == grid.cells and not cert.interrupted and cert.warnings() == []
+    cert.controller().save_run(tmp_path)
+    saved = np.load(tmp_path / "controller.npz")
+    np.testing.assert_array_equal(saved["win"], cert.result.win.numpy())
+    np.testing.assert_array_equal(saved["policy"], cert.result.policy.numpy())
