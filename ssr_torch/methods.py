@@ -316,6 +316,26 @@ class Best:
         return BestCertificate(first, second, use), BestOfController(c1, c2, torch.as_tensor(use))
 
 
+def _check_one_pass(problem) -> None:
+    """What the one-pass certificates refuse alike: a reduced-order problem, a grid whose axes
+    are not the state's."""
+    if problem.reduction is not None:
+        raise InputError("certificate.method", "a reduced-order relation (DESIGN §13) is an "
+                         "SSR certificate")
+    if problem.grid.dim != problem.system.state_dim:
+        raise InputError("grid.cells", f"has {problem.grid.dim} axes but the state has "
+                         f"dimension {problem.system.state_dim}")
+
+
+def _restore_first(method, problem: Problem) -> tuple:
+    """(certificate, controller) of a one-pass method for ``problem``'s first Θ, recomputed
+    (seconds) instead of read back."""
+    first = dataclasses.replace(problem, theta_sets=problem.sets[:1], provenance=None
+                                if problem.provenance is None else problem.provenance[:1])
+    cert = method.solve(first)[0]
+    return cert, cert.controller()
+
+
 @dataclass(frozen=True)
 class Recurrence:
     """Almost-sure recurrence, G a ∧ G F b, under a noise with bounded support (DESIGN §14):
@@ -342,14 +362,8 @@ class Recurrence:
             raise InputError("spec.formula", f"{problem.formula!r}: certificate=recurrence "
                              "certifies G a & G F b (a, b propositional over the regions); a "
                              "co-safe specification is for certificate=ssr, imdp or best")
-        if problem.reduction is not None:
-            raise InputError("certificate.method", "a reduced-order relation (DESIGN §13) is an "
-                             "SSR certificate")
-        system = problem.system
-        if problem.grid.dim != system.state_dim:
-            raise InputError("grid.cells", f"has {problem.grid.dim} axes but the state has "
-                             f"dimension {system.state_dim}")
-        require_bounded(system.noise, problem.formula)
+        _check_one_pass(problem)
+        require_bounded(problem.system.noise, problem.formula)
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:
         """One fixpoint per Θ of ``problem`` (``callback`` is not called: a fixpoint has no
@@ -378,10 +392,7 @@ class Recurrence:
     def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
         """(certificate, controller) of a finished run's first Θ: not kept, ``ssr-validate``
         reruns its fixpoint (seconds) instead of reading it."""
-        first = dataclasses.replace(problem, theta_sets=problem.sets[:1], provenance=None
-                                    if problem.provenance is None else problem.provenance[:1])
-        cert = self.solve(first)[0]
-        return cert, cert.controller()
+        return _restore_first(self, problem)
 
 
 @dataclass(frozen=True)
@@ -411,10 +422,8 @@ class OpenLoop:
         if isinstance(problem, Grid):
             return
         parse_timed(problem.formula)
-        if problem.reduction is not None:
-            raise InputError("certificate.method", "a reduced-order relation (DESIGN §13) is an "
-                             "SSR certificate")
-        require_linear_gaussian(problem.system, problem.grid)
+        _check_one_pass(problem)
+        require_linear_gaussian(problem.system)
 
     def solve(self, problem: Problem, *, callback=None) -> Synthesis:
         """One bound per Θ of ``problem`` (``callback`` is not called: there are no sweeps)."""
@@ -443,10 +452,7 @@ class OpenLoop:
     def restore(self, problem: Problem, run_dir, result: dict) -> tuple:
         """(certificate, controller) of a finished run's first Θ: recomputed (seconds), not
         read back."""
-        first = dataclasses.replace(problem, theta_sets=problem.sets[:1], provenance=None
-                                    if problem.provenance is None else problem.provenance[:1])
-        cert = self.solve(first)[0]
-        return cert, cert.controller()
+        return _restore_first(self, problem)
 
 
 def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesis:

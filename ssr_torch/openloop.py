@@ -33,7 +33,6 @@ judged on the continuous state, nothing is gridded after t = 0).
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import time
@@ -45,10 +44,10 @@ from typing import Mapping, Optional, Tuple
 import numpy as np
 import torch
 
-from . import __version__
 from .errors import InputError
 from .grid import Grid
-from .rational import down, sqrt_bounds, up
+from .rational import dot, down, fractions, sqrt_bounds, up, vec_mat
+from .refinement import GridStateController
 from .spec.cells import cell_status, region_rows
 from .spec.formula import And, Const, Globally, Next, NotProp, Or, Prop, Until, parse
 from .spec.labels import MUST
@@ -153,19 +152,6 @@ def require_linear_gaussian(system, grid: Optional[Grid] = None) -> None:
                          f"{system.state_dim}")
 
 
-def _frac_matrix(M) -> list:
-    M = np.atleast_2d(np.asarray(M, dtype=np.float64))
-    return [[Fraction(float(v)) for v in row] for row in M]
-
-
-def _vec_mat(v: list, M: list) -> list:
-    return [sum((v[i] * M[i][j] for i in range(len(v))), Fraction(0)) for j in range(len(M[0]))]
-
-
-def _dot(a: list, b: list) -> Fraction:
-    return sum((x * y for x, y in zip(a, b)), Fraction(0))
-
-
 def _nearest(q: Fraction, k: int) -> float:
     """float(q) for a coefficient of x_k, or a clear error where it leaves the float range."""
     try:
@@ -176,6 +162,21 @@ def _nearest(q: Fraction, k: int) -> float:
                          "specification's horizon") from None
 
 
+def _row_powers(g: list, beta: Fraction, A: list, Sig: list, N: int) -> tuple:
+    """(g, β, w, wsum, qsum) of one region row: w_i = g A^i (i ≤ N) and the prefix sums
+    wsum[k] = Σ_{i<k} w_i, qsum[k] = Σ_{i<k} w_i Σ w_iᵀ (= s_k²), exact; computed once per row,
+    whatever the times it is asked at."""
+    w = [list(g)]
+    for _ in range(N):
+        w.append(vec_mat(w[-1], A))
+    n = len(g)
+    wsum, qsum = [[Fraction(0)] * n], [Fraction(0)]
+    for i in range(N):
+        wsum.append([x + y for x, y in zip(wsum[-1], w[i])])
+        qsum.append(qsum[-1] + dot(vec_mat(w[i], Sig), w[i]))
+    return g, beta, w, wsum, qsum
+
+
 def _support(theta_set, e: list) -> Fraction:
     """sup over θ ∈ Θ of e·θ, exactly (a polytope: its vertices; an ellipsoid: its bounding
     box, rounded outwards — sound, not tight)."""
@@ -184,7 +185,7 @@ def _support(theta_set, e: list) -> Fraction:
     if theta_set.kind == "ellipsoid" or theta_set.is_box:
         return sum((max(ei * Fraction(float(lo)), ei * Fraction(float(hi)))
                     for ei, lo, hi in zip(e, theta_set.lo, theta_set.hi)), Fraction(0))
-    return max(_dot(e, [Fraction(float(v)) for v in vert]) for vert in theta_set.vertices)
+    return max(dot(e, [Fraction(float(v)) for v in vert]) for vert in theta_set.vertices)
 
 
 @dataclass(frozen=True)
@@ -232,37 +233,37 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
     """The rows of ``spec`` on ``system`` (a :class:`LinearParametricSystem` with a Gaussian
     noise and its Θ), their coefficients exact in rational arithmetic and rounded once."""
     require_linear_gaussian(system)
-    A, B, E = _frac_matrix(system.A), _frac_matrix(system.B), _frac_matrix(system.E)
-    Sig = _frac_matrix(system.noise.cov)
+    A, B, E = fractions(system.A), fractions(system.B), fractions(system.E)
+    Sig = fractions(system.noise.cov)
     c = [Fraction(float(v)) for v in system.offset]
     n, m, N = len(A), len(B[0]), spec.horizon
     times, a_, b_, d_, dmag_, beta_, slo, shi = [], [], [], [], [], [], [], []
     never = False
+    powers: dict = {}  # atom → its rows' _row_powers, once whatever the times asked
     for k in range(1, N + 1):
         for name in spec.atoms[k]:
             if name not in regions:
                 raise InputError("spec.regions", f"no region for atomic proposition {name!r}")
-            for g, beta in region_rows(regions[name], system.C, name):
+            if name not in powers:
+                powers[name] = [_row_powers(g, beta, A, Sig, N)
+                                for g, beta in region_rows(regions[name], system.C, name)]
+            for g, beta, w, wsum, qsum in powers[name]:
                 if not any(g):  # 0 ≤ β everywhere or nowhere
                     never |= beta < 0
                     continue
-                w = [list(g)]  # w_i = g A^i, i = 0 … k
-                for _ in range(k):
-                    w.append(_vec_mat(w[-1], A))
-                csum = [sum((w[i][j] for i in range(k)), Fraction(0)) for j in range(n)]
+                csum = wsum[k]
                 b = np.zeros((N, m))
                 for j in range(k):
-                    b[j] = [_nearest(q, k) for q in _vec_mat(w[k - 1 - j], B)]
-                e = _vec_mat(csum, E)
-                d = _support(system.theta_set, e) + _dot(csum, c)
+                    b[j] = [_nearest(q, k) for q in vec_mat(w[k - 1 - j], B)]
+                e = vec_mat(csum, E)
+                d = _support(system.theta_set, e) + dot(csum, c)
                 # |e|·|θ| + |csum|·|c|: the θ and offset terms may cancel in d, while the
                 # float evaluation's error follows their magnitude
                 mag = sum((abs(ei) * max(abs(Fraction(float(lo))), abs(Fraction(float(hi))))
                            for ei, lo, hi in zip(e, system.theta_set.lo, system.theta_set.hi)),
                           Fraction(0)) + sum((abs(x) * abs(y) for x, y in zip(csum, c)),
                                              Fraction(0))
-                s2 = sum((_dot(_vec_mat(w[i], Sig), w[i]) for i in range(k)), Fraction(0))
-                lo, hi = sqrt_bounds(s2)
+                lo, hi = sqrt_bounds(qsum[k])
                 times.append(k)
                 a_.append([_nearest(q, k) for q in w[k]])
                 b_.append(b)
@@ -381,13 +382,14 @@ class OpenLoopResult:
     seconds: float
 
 
-def _cell_boxes(grid: Grid, idx: torch.Tensor) -> tuple:
-    """([C, n], [C, n]) the padded boxes of the flat cells ``idx``."""
-    sub = np.unravel_index(idx.numpy(), grid.cells)
+def _cell_boxes(grid: Grid, idx, padded: bool = True) -> tuple:
+    """([C, n], [C, n]) the boxes of the flat cells ``idx`` between their float edges, widened
+    by :data:`EDGE_PAD` unless ``padded`` is False."""
+    sub = np.unravel_index(np.asarray(idx), grid.cells)
     lo, hi = [], []
     for d in range(grid.dim):
         e = grid.edges(d)
-        pad = EDGE_PAD * (abs(grid.lo[d]) + abs(grid.hi[d]) + grid.width[d])
+        pad = EDGE_PAD * (abs(grid.lo[d]) + abs(grid.hi[d]) + grid.width[d]) if padded else 0.0
         lo.append(e[sub[d]] - pad)
         hi.append(e[sub[d] + 1] + pad)
     return (torch.as_tensor(np.stack(lo, -1), dtype=torch.float64),
@@ -446,30 +448,23 @@ def open_loop_bound(system, grid: Grid, spec: TimedSpec, regions: Mapping, *,
                           time.perf_counter() - t0)
 
 
-class OpenLoopController:
-    """The open-loop inputs of an :class:`OpenLoopResult` for T closed loops (the protocol of
-    :class:`ssr_torch.refinement.Controller` that simulation uses): u_k = U[cell of x0, k] for
-    k < N, the centre of the input box after (the specification is decided at N).
-    ``done`` is never true (the check judges the timed atoms itself).
+class OpenLoopController(GridStateController):
+    """The open-loop inputs of an :class:`OpenLoopResult` for T closed loops: u_k = U[cell of
+    x0, k] for k < N, the centre of the input box after (the specification is decided at N).
     """
 
-    to_grid = None
+    format = "ssr_torch.openloop_controller/1"
 
     def __init__(self, grid: Grid, inputs: torch.Tensor, value: torch.Tensor, formula: str,
                  input_lo, input_hi) -> None:
-        self.grid, self.inputs, self.value, self.formula = grid, inputs, value, formula
+        super().__init__(grid, formula)
+        self.inputs, self.value = inputs, value
         self.fallback_input = torch.as_tensor((np.asarray(input_lo, dtype=np.float64)
                                                + np.asarray(input_hi, dtype=np.float64)) / 2)
-        self.cell = self.q = self.t = None
-
-    def grid_state(self, x) -> torch.Tensor:
-        return torch.as_tensor(x, dtype=torch.float64)
-
-    plant_state = grid_state
+        self.t = None
 
     def reset(self, x0: torch.Tensor) -> None:
-        self.cell = self.grid.locate_initial(x0)
-        self.q = torch.zeros(len(self.cell), dtype=torch.long)
+        super().reset(x0)
         self.t = 0
 
     def step(self, x: torch.Tensor) -> torch.Tensor:
@@ -478,20 +473,9 @@ class OpenLoopController:
             return self.fallback_input.expand(len(self.cell), -1)
         return self.inputs[self.cell, t]
 
-    def observe(self, x_next: torch.Tensor) -> None:
-        pass
-
-    @property
-    def done(self) -> torch.Tensor:
-        return torch.zeros(len(self.cell), dtype=torch.bool)
-
     def save_run(self, folder: Path) -> None:
         """``controller.npz``: the input sequence of every cell and the bound."""
-        meta = {"format": "ssr_torch.openloop_controller/1", "version": __version__,
-                "formula": self.formula, "grid": self.grid.as_dict()}
-        with open(Path(folder) / "controller.npz", "wb") as fh:
-            np.savez_compressed(fh, inputs=self.inputs.numpy(), value=self.value.numpy(),
-                                meta=np.array(json.dumps(meta)))
+        self._save(folder, inputs=self.inputs.numpy(), value=self.value.numpy())
 
 
 def _holds_all(names, y: torch.Tensor, regions: Mapping) -> torch.Tensor:
@@ -530,8 +514,7 @@ def open_loop_check(system, controller: OpenLoopController, result: OpenLoopResu
     rest = np.setdiff1d(pos.numpy(), first)
     chosen = np.concatenate([first, spread(torch.as_tensor(rest), cells - len(first))])
     # points of the cells themselves (not their padding), from their float lower edges
-    lo = np.array([[grid.edges(d)[i] for d, i in enumerate(np.unravel_index(c, grid.cells))]
-                   for c in chosen])
+    lo = _cell_boxes(grid, chosen, padded=False)[0].numpy()
     N = spec.horizon
     per_theta, worst, bad_total = [], None, 0
     for i, th in enumerate(np.atleast_2d(thetas)):

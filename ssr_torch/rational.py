@@ -13,7 +13,7 @@ import sys
 from fractions import Fraction
 from typing import List, Optional, Sequence, Tuple
 
-__all__ = ["up", "down", "sqrt_bounds", "fractions", "solve"]
+__all__ = ["up", "down", "sqrt_bounds", "fractions", "dot", "vec_mat", "solve"]
 
 
 def up(q: Fraction) -> float:
@@ -45,6 +45,16 @@ def fractions(M) -> List[List[Fraction]]:
     """A float matrix (or vector, as one row) as exact Fractions."""
     rows = M if hasattr(M, "__len__") and len(M) and hasattr(M[0], "__len__") else [M]
     return [[Fraction(float(v)) for v in row] for row in rows]
+
+
+def dot(a: Sequence[Fraction], b: Sequence[Fraction]) -> Fraction:
+    """a·b exactly."""
+    return sum((x * y for x, y in zip(a, b)), Fraction(0))
+
+
+def vec_mat(v: Sequence[Fraction], M: Sequence[Sequence[Fraction]]) -> List[Fraction]:
+    """The row vector v M exactly."""
+    return [sum((v[i] * M[i][j] for i in range(len(v))), Fraction(0)) for j in range(len(M[0]))]
 
 
 def solve(A: Sequence[Sequence[Fraction]], b: Sequence[Fraction]) -> Optional[List[Fraction]]:

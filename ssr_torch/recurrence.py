@@ -30,7 +30,6 @@ touch lies in W. Elsewhere the certificate claims 0 (sound, not tight).
 from __future__ import annotations
 
 import itertools
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -40,9 +39,9 @@ from typing import Mapping, Optional, Tuple
 import numpy as np
 import torch
 
-from . import __version__
 from .errors import InputError
 from .grid import Grid
+from .refinement import GridStateController
 from .spec.cells import cell_status
 from .spec.formula import TRUE, And, Const, Globally, NotProp, Or, Prop, Until, parse_ltl
 from .spec.labels import MUST
@@ -331,32 +330,22 @@ def recurrence_bytes(n_inputs: int, n_cells: int, dim: int) -> int:
         + 48 * int(n_cells)
 
 
-class RecurrenceController:
-    """u*(c) of a :class:`RecurrenceResult` for T closed loops (the protocol of
-    :class:`ssr_torch.refinement.Controller` that simulation and the check use).
-
-    ``reset(x0)``, then ``u = step(x)`` and ``observe(x_next)`` each step; ``done`` is never
-    true (the task has no end), ``out_of_domain`` flags loops whose cell is not in W (they get
-    the centre of the input box; never from W under the certificate).
+class RecurrenceController(GridStateController):
+    """u*(c) of a :class:`RecurrenceResult` for T closed loops: ``step(x)`` reads the policy of
+    x's cell, ``observe(x_next)`` locates the next one; ``out_of_domain`` flags loops whose
+    cell is not in W (they get the centre of the input box; never from W under the
+    certificate).
     """
 
-    to_grid = None
+    format = "ssr_torch.recurrence_controller/1"
 
     def __init__(self, grid: Grid, inputs: torch.Tensor, policy: torch.Tensor, win: torch.Tensor,
                  formula: str) -> None:
-        self.grid, self.inputs = grid, torch.as_tensor(inputs, dtype=torch.float64)
-        self.policy, self.win, self.formula = policy, win, formula
+        super().__init__(grid, formula)
+        self.inputs = torch.as_tensor(inputs, dtype=torch.float64)
+        self.policy, self.win = policy, win
         self.fallback_input = (self.inputs.amin(0) + self.inputs.amax(0)) / 2
-        self.cell = self.q = self.out_of_domain = None
-
-    def grid_state(self, x) -> torch.Tensor:
-        return torch.as_tensor(x, dtype=torch.float64)
-
-    plant_state = grid_state
-
-    def reset(self, x0: torch.Tensor) -> None:
-        self.cell = self.grid.locate_initial(x0)
-        self.q = torch.zeros(len(self.cell), dtype=torch.long)
+        self.out_of_domain = None
 
     def step(self, x: torch.Tensor) -> torch.Tensor:
         self.cell = self.grid.locate(torch.as_tensor(x, dtype=torch.float64))
@@ -368,17 +357,10 @@ class RecurrenceController:
     def observe(self, x_next: torch.Tensor) -> None:
         self.cell = self.grid.locate(torch.as_tensor(x_next, dtype=torch.float64))
 
-    @property
-    def done(self) -> torch.Tensor:
-        return torch.zeros(len(self.cell), dtype=torch.bool)
-
     def save_run(self, folder: Path) -> None:
         """``controller.npz``: the policy over the grid, the inputs and W."""
-        meta = {"format": "ssr_torch.recurrence_controller/1", "version": __version__,
-                "formula": self.formula, "grid": self.grid.as_dict()}
-        with open(Path(folder) / "controller.npz", "wb") as fh:
-            np.savez_compressed(fh, policy=self.policy.numpy(), inputs=self.inputs.numpy(),
-                                win=self.win.numpy(), meta=np.array(json.dumps(meta)))
+        self._save(folder, policy=self.policy.numpy(), inputs=self.inputs.numpy(),
+                   win=self.win.numpy())
 
 
 def recurrence_check(system, controller: RecurrenceController, result: RecurrenceResult,

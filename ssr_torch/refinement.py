@@ -451,6 +451,46 @@ class BestOfController:
         return torch.where(self._pick, self.second.done, self.first.done)
 
 
+class GridStateController:
+    """What the one-pass certificates' controllers share (recurrence, the open loop): the plant's
+    own coordinates on ``grid`` (no whitening), the cells of x0 at ``reset``, no task end (they
+    judge their claims themselves), a ``controller.npz`` with the grid and the formula. The
+    protocol :func:`simulate` uses; subclasses give ``step`` (and ``observe`` where they track
+    the state's cell)."""
+
+    to_grid = None
+    #: ``controller.npz``'s format tag
+    format: str = ""
+
+    def __init__(self, grid: Grid, formula: str) -> None:
+        self.grid, self.formula = grid, formula
+        self.cell = self.q = None
+
+    def grid_state(self, x) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=torch.float64)
+
+    plant_state = grid_state
+
+    def reset(self, x0: torch.Tensor) -> None:
+        self.cell = self.grid.locate_initial(x0)
+        self.q = torch.zeros(len(self.cell), dtype=torch.long)
+
+    def observe(self, x_next: torch.Tensor) -> None:
+        pass
+
+    @property
+    def done(self) -> torch.Tensor:
+        return torch.zeros(len(self.cell), dtype=torch.bool)
+
+    def _save(self, folder: Path, **arrays: np.ndarray) -> None:
+        """``controller.npz`` in ``folder``: ``arrays`` and the meta (format, version, formula,
+        grid)."""
+        meta = {"format": self.format, "version": __version__, "formula": self.formula,
+                "grid": self.grid.as_dict()}
+        with open(Path(folder) / "controller.npz", "wb") as fh:
+            np.savez_compressed(fh, **arrays, meta=np.array(json.dumps(meta)))
+
+
 @dataclass(frozen=True)
 class Trajectories:
     """x [H+1, T, n], u [H, T, m], q [H+1, T], accepted_at [T] (first k with q_k accepting, −1)."""

@@ -261,33 +261,26 @@ def require_gaussian(noise, what: str) -> None:
 def _ellipsoid_box(c: np.ndarray, M: np.ndarray, r2: float) -> tuple:
     """The bounding box c ± r·√diag(M⁻¹) of {θ : (θ − c)ᵀ M (θ − c) ≤ r²}, exact in rationals
     and rounded outward."""
-    from .rational import down, fractions, sqrt_bounds, up
+    from .rational import down, fractions, solve, sqrt_bounds, up
 
     k = len(c)
     Mf = fractions(M)
     R2 = Fraction(float(r2))
     lo, hi = np.empty(k), np.empty(k)
     for d in range(k):
-        col = _rational_solve(Mf, [Fraction(int(i == d)) for i in range(k)])
+        col = solve(Mf, [Fraction(int(i == d)) for i in range(k)])  # column d of M⁻¹
+        if col is None:
+            raise InputError("system.theta_shape", "is singular")
         half = Fraction(sqrt_bounds(R2 * col[d])[1])
         lo[d], hi[d] = down(Fraction(float(c[d])) - half), up(Fraction(float(c[d])) + half)
     return lo, hi
-
-
-def _rational_solve(A, b):
-    from .rational import solve
-
-    x = solve(A, b)
-    if x is None:
-        raise InputError("system.theta_shape", "is singular")
-    return x
 
 
 def _halfspace_vertices(H: np.ndarray, b: np.ndarray, name: str) -> tuple:
     """(vertices [V, k], lo, hi) of the bounded {θ : Hθ ≤ b} for the given floats, sound: every
     vertex solved and tested in rational arithmetic, then each replaced by the corners of its
     outward float rounding (so that their hull contains the set), lo/hi rounded outward."""
-    from .rational import down, fractions, solve, up
+    from .rational import dot, down, fractions, solve, up
 
     m, k = H.shape
     combos = math.comb(m, k)
@@ -301,7 +294,7 @@ def _halfspace_vertices(H: np.ndarray, b: np.ndarray, name: str) -> tuple:
         v = solve([Hf[i] for i in rows], [bf[i] for i in rows])
         if v is None:
             continue
-        if all(sum((h * x for h, x in zip(Hf[j], v)), Fraction(0)) <= bf[j] for j in range(m)):
+        if all(dot(Hf[j], v) <= bf[j] for j in range(m)):
             exact.add(tuple(v))
     if not exact:
         raise InputError(f"{name}_H", "no vertex of Θ = {θ : Hθ ≤ b} was found")
