@@ -49,7 +49,9 @@ PUBLISHED = {
     "integrator": "SReachTools 0.9999 (open loop, a lower bound), 5.1 s (n = 2) – 12.0 s (n = 7); "
                   "share of the slice certified ≥ 0.8: 0.629 / 0.596 / 0.587 / 0.586 "
                   "(n = 2 / 3 / 4 / 5)",
-    "bas4": "StocHy ≥ 0.99 (0.43 s); AMYTISS 0.99 (0.16 s); SReachTools 0.9978",
+    "bas4": "StocHy ≥ 0.99 (0.43 s); AMYTISS 0.99 (0.16 s); SReachTools 0.9978 (open loop, "
+            "2.4 s: the largest lower bound on the slice x3 = x4 = 20 of the initial states, "
+            "and 0.969 of that slice certified ≥ 0.8: case bas4-slice)",
     "anaesthesia": "StocHy ≥ 0.994 (85.8 s); AMYTISS 0.99982 (2.3 s); SReachTools 0.9999",
     "patrol_robot": "none published (IntervalMDPAbstractions.jl poses it on 40² cells, 21² "
                     "inputs, horizon 10; IMPaCT 2025 a variant)",
@@ -63,7 +65,8 @@ PUBLISHED = {
 #: the sources of PUBLISHED
 SOURCES = {
     "integrator": "ARCH-COMP19 stochastic report, Tables 8–10",
-    "bas4": "ARCH-COMP19 stochastic report, Tables 8–10",
+    "bas4": "ARCH-COMP19 stochastic report, Tables 8–10; SReachTools: ARCH-COMP20, "
+            "`sreachtools/ARCH2020` `code/buildingAutomationSystem4D.m` and its results table",
     "anaesthesia": "ARCH-COMP19 stochastic report, Tables 8–10",
     "patrol_robot": "ArchCompStochasticModels.jl `patrol_robot.jl`",
     "package_delivery": "ArchCompStochasticModels.jl `package_delivery.jl`",
@@ -134,6 +137,8 @@ CASES = {
     "ic10": ("integrator10", [], "integrator"),
     "ic20": ("integrator20", [], "integrator"),
     "bas4": ("bas4", [], "bas4"),
+    # SReachTools' metric (ARCH-COMP20): initial states on the slice x3 = x4 = 20, open loop
+    "bas4-slice": ("bas4", [], "bas4"),
     "bas4-param": ("bas4", ["system.theta_radius=[0.1,0.1,0,0]"], "bas4"),
     "anaesthesia": ("anaesthesia", ANAESTHESIA, "anaesthesia"),
     "anaesthesia-param": ("anaesthesia", ANAESTHESIA + ["system.theta_radius=0.2"],
@@ -177,9 +182,11 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
              "package_delivery": ["grid.cells=[48,48]"],
              "vanderpol_arch": ["grid.cells=[200,200]", "certificate.mean_quantum=0.5"]}
 
-#: the open-loop route's cells per config (DESIGN §15: the cells are initial states only, so a
-#: grid can hold just what is reported): the chain's (x1, x2) slice through 0, one cell of
-#: width 2·10⁻⁶ around 0 on every other axis; BAS 4-D: one cell of width 2·10⁻⁶ around x0
+#: the open-loop route's cells per case or config (DESIGN §15: the cells are initial states
+#: only, so a grid can hold just what is reported): the chain's (x1, x2) slice through 0, one
+#: cell of width 2·10⁻⁶ around 0 on every other axis; BAS 4-D: one cell of width 2·10⁻⁶ around
+#: x0, and SReachTools' slice x3 = x4 = 20 (x1, x2 over the safe box, one cell of width 2·10⁻⁶
+#: around 20 on x3, x4)
 CHAINS = (2, 3, 4, 5, 6, 7, 10, 20)
 _SLICE = {n: [f"grid.cells=[400,400{',1' * (n - 2)}]",
               f"grid.lo=[-10,-10{',-1e-6' * (n - 2)}]", f"grid.hi=[10,10{',1e-6' * (n - 2)}]"]
@@ -189,6 +196,14 @@ OPENLOOP_GRID["bas4"] = ["grid.cells=[1,1,1,1]",
                          "grid.lo=[19.999999,19.999999,32.999999,32.999999]",
                          "grid.hi=[20.000001,20.000001,33.000001,33.000001]",
                          "tracking.slice=null"]
+OPENLOOP_GRID["bas4-slice"] = ["grid.cells=[400,400,1,1]",
+                               "grid.lo=[19.5,19.5,19.999999,19.999999]",
+                               "grid.hi=[20.5,20.5,20.000001,20.000001]",
+                               "tracking.points=[[20.0,20.0,20.0,20.0]]", "tracking.slice=null"]
+
+#: the cases with a slice metric: the other coordinates' value on it (the chain: 0; BAS 4-D:
+#: SReachTools' x3 = x4 = 20)
+SLICE_AT = {**{f"integrator{n}": (0.0,) * (n - 2) for n in CHAINS}, "bas4-slice": (20.0, 20.0)}
 
 #: --quick: coarse grids (a smoke run of the script)
 QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
@@ -205,9 +220,10 @@ QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
          "vanderpol_2020": [], "integrator6": [], "integrator7": [], "integrator10": [],
          "integrator20": []}
 
-#: configs whose specification (or size) one certificate alone poses (its row replaces the
-#: methods')
-ONLY = {"vanderpol_2020": "recurrence", "integrator6": "openloop", "integrator7": "openloop",
+#: cases or configs whose specification, slice or size one certificate alone poses (its row
+#: replaces the methods')
+ONLY = {"bas4-slice": "openloop", "vanderpol_2020": "recurrence", "integrator6": "openloop",
+        "integrator7": "openloop",
         "integrator10": "openloop", "integrator20": "openloop"}
 
 #: --quick for the reduced-order rows (their grids are the reduced model's)
@@ -241,11 +257,15 @@ def safe_mean(run_dir: Path, cfg) -> float:
     return float(sat[inside].mean())
 
 
-def slice_share(run_dir: Path, cfg, level: float = 0.8) -> float:
-    """The share of the (x1, x2) slice through 0 of the other coordinates certified ≥ ``level``
-    (the integrator chain's metric in the field's reports, SReachTools' 0.629 / 0.596 / 0.587):
-    along every other axis the cells whose closed interval holds 0, the smaller bound where
-    0 is on an edge (two cells), over the cells of the slice whose centre lies in ``safe``."""
+def slice_metrics(run_dir: Path, cfg, at, level: float = 0.8) -> tuple:
+    """On the (x1, x2) slice where every other coordinate d ≥ 2 equals ``at[d − 2]``: the share
+    certified ≥ ``level`` and the largest certified bound (the field's metrics: SReachTools'
+    0.629 / 0.596 / 0.587 for the chain through 0, 0.969 and 0.9978 for BAS 4-D at
+    x3 = x4 = 20). Along every other axis the cells whose closed interval holds the value, the
+    smaller bound where it is on an edge (two cells); over the cells of the slice whose centre
+    (with the other coordinates at ``at``) lies in ``safe``."""
+    from fractions import Fraction
+
     import numpy as np
     import torch
 
@@ -253,21 +273,25 @@ def slice_share(run_dir: Path, cfg, level: float = 0.8) -> float:
     from ssr_torch.grid import Grid
 
     grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
+    if len(at) != grid.dim - 2:
+        raise ValueError(f"the slice needs {grid.dim - 2} values, got {len(at)}")
     sat = np.load(run_dir / "arrays.npz")["satisfaction"].reshape(grid.cells)
     sl = sat
     for d in range(grid.dim - 1, 1, -1):
-        e = grid.exact_edges(d)  # exact rationals: an edge at 0 is found as one
-        holds = [c for c in range(grid.cells[d]) if e[c] <= 0 <= e[c + 1]]
+        e = grid.exact_edges(d)  # exact rationals: a value on an edge is found as one
+        a = Fraction(at[d - 2])
+        holds = [c for c in range(grid.cells[d]) if e[c] <= a <= e[c + 1]]
         if not holds:
-            raise ValueError(f"axis {d} of the grid does not hold 0")
+            raise ValueError(f"axis {d} of the grid does not hold {at[d - 2]}")
         sl = np.take(sl, holds, axis=d).min(axis=d)
     centres = grid.centres().numpy().reshape(*grid.cells, grid.dim)
     c2 = centres[(slice(None), slice(None)) + (0,) * (grid.dim - 2)].copy()  # [n1, n2, d]
-    c2[..., 2:] = 0.0
+    c2[..., 2:] = np.asarray(at, dtype=float)
     y = system_from_config(cfg).output(torch.as_tensor(c2.reshape(-1, grid.dim))).numpy()
     reg = plain(cfg.spec.regions)["safe"]
     inside = np.all((y >= np.asarray(reg["lo"])) & (y <= np.asarray(reg["hi"])), axis=1)
-    return float((sl.reshape(-1)[inside] >= level).mean())
+    on = sl.reshape(-1)[inside]
+    return float((on >= level).mean()), float(on.max())
 
 
 def worker(spec: dict) -> dict:
@@ -293,8 +317,7 @@ def worker(spec: dict) -> dict:
         "certified": res["certified"], "max": res["satisfaction_max"],
         "at": res["satisfaction_at"][0] if res["satisfaction_at"] else None,
         "safe_mean": safe_mean(run_dir, cfg), "iterations": res["iterations"],
-        "slice_share": (slice_share(run_dir, cfg) if spec["config"].startswith("integrator")
-                        else None),
+        "slice_share": None, "slice_max": None,
         "mean_over": "safe" if "safe" in cfg.spec.regions else "grid",
         "converged": res.get("converged"), "interrupted": bool(res.get("interrupted")),
         "stopped_by": res.get("stopped_by"),
@@ -307,6 +330,9 @@ def worker(spec: dict) -> dict:
         "memory_estimate": res.get("memory"),
         "date": time.strftime("%Y-%m-%d"), "commit": spec.get("commit"),
     }
+    at = SLICE_AT.get(spec["name"], SLICE_AT.get(spec["config"]))
+    if at is not None:
+        row["slice_share"], row["slice_max"] = slice_metrics(run_dir, cfg, at)
     return row
 
 
@@ -343,8 +369,11 @@ def fmt_row(r: dict) -> str:
         mc = f"{r.get('mc_violations') or 0}/{r.get('mc_checks') or 0}, stopped at the time limit"
     grid = "×".join(map(str, r["grid"]))
     how = f", {r['imdp_backup']}" if r.get("imdp_backup") else ""
-    share = (f" (slice ≥ 0.8: {r['slice_share']:.3f})" if r.get("slice_share") is not None
+    share = (f" (slice ≥ 0.8: {r['slice_share']:.3f}" if r.get("slice_share") is not None
              else "")
+    if share and r["case"] in SLICE_AT:  # a slice whose largest bound the field reports
+        share += f"; largest {_prob(r['slice_max'])}"
+    share += ")" if share else ""
     over = " over X" if r.get("mean_over") == "grid" else ""
     eps = f"{r['eps']:.3g}"
     delta = f"{r['delta1']:.3g} + {r['delta2']:.3g}"
@@ -393,8 +422,10 @@ def write_table(rows: list, path: Path) -> None:
         "its sound iterate and says so). *value at x0* is the certified lower bound at the "
         "benchmark's initial state (`tracking.points`); *mean* is the certified map's mean over "
         "the cells whose centre lies in the safe set (over X where the specification has none); "
-        "the slice metric is the integrator chain's (the share of the slice through 0 of the "
-        "other coordinates certified ≥ 0.8, as the field reports it). *load* is the 1-minute "
+        "the slice metric is the share of a 2-D slice of initial states certified ≥ 0.8, as "
+        "the field reports it (the integrator chain: (x1, x2) through 0 of the other "
+        "coordinates; BAS 4-D: SReachTools' (x1, x2) at x3 = x4 = 20, with the largest bound "
+        "on it). *load* is the 1-minute "
         "load average at the row's start (the machine is shared: times vary 1.3–5× with load); "
         "*measured* the date and commit (`+changes`: the working tree differed from it in "
         "`ssr_torch/`, `conf/` or the script; `(saved with)`: a row from before this field, with "
@@ -489,10 +520,11 @@ def main() -> None:
       for method in methods:
         config, overrides, pub = CASES[name]
         overrides = list(overrides)
-        if config in ONLY:  # one row, with its own certificate
+        only = ONLY.get(name, ONLY.get(config))
+        if only:  # one row, with its own certificate
             if method != methods[0]:
                 continue
-            method = ONLY[config]
+            method = only
         reduced = config == "bas7" or any(o.startswith("abstraction.reduce_to=")
                                           for o in overrides)
         if method in ("imdp", "best") and reduced:
@@ -505,14 +537,14 @@ def main() -> None:
             rows.append(row)
             print(fmt_row(row), flush=True)
             continue
-        if method == "openloop" and (config not in OPENLOOP_GRID or reduced):
+        ol_grid = OPENLOOP_GRID.get(name, OPENLOOP_GRID.get(config))
+        if method == "openloop" and (ol_grid is None or reduced):
             continue  # not a linear Gaussian plant with a timed specification (or reduced)
         if method in ("imdp", "best"):
             overrides = _without(overrides, IMDP_GRID[config]) + IMDP_GRID[config] + [
                 f"certificate={method}"]
         if method == "openloop":
-            overrides = _without(overrides, OPENLOOP_GRID[config]) + OPENLOOP_GRID[config] + [
-                "certificate=openloop"]
+            overrides = _without(overrides, ol_grid) + ol_grid + ["certificate=openloop"]
         if args.quick:
             quick = QUICK_REDUCED[config] if reduced else QUICK[config]
             overrides = _without(overrides, quick) + quick

@@ -366,10 +366,11 @@ def test_compare_methods_mean_lattice_is_the_same_step_on_every_grid(tmp_path):
     assert not any("imdp_mean_quantum" in o for o in rows["ssr_direct"]["overrides"])
 
 
-def test_the_integrator_slice_share_takes_both_cells_on_an_edge(tmp_path):
-    """``experiments/arch_comp.py``'s slice metric (share of the (x1, x2) slice through 0 of
-    x3 certified ≥ 0.8) against a hand count: 0 is an edge of x3's cells on 4 cells, so both
-    neighbours hold it and the smaller bound counts; on 5 cells one cell holds it."""
+def test_the_slice_metrics_take_both_cells_on_an_edge(tmp_path):
+    """``experiments/arch_comp.py``'s slice metrics (the share of the (x1, x2) slice certified
+    ≥ 0.8 and its largest bound) against a hand count: the chain's slice through 0 of x3 (0 an
+    edge of x3's cells on 4 cells, so both neighbours hold it and the smaller bound counts; on 5
+    cells one cell holds it) and BAS 4-D's at x3 = x4 = 20 (an edge of both axes on 4 cells)."""
     mod = _experiment("arch_comp")
     rng = np.random.default_rng(0)
     # [−0.3, 0.7] in 10 cells: in floats (0 + 0.3)/0.1 is 2.9999999999999996, but the exact
@@ -379,10 +380,24 @@ def test_the_integrator_slice_share_takes_both_cells_on_an_edge(tmp_path):
         cfg = _compose(["system=integrator3", f"grid.cells=[6,6,{n3}]"] + box)
         sat = rng.uniform(0.6, 1.0, (6, 6, n3))
         np.savez(tmp_path / "arrays.npz", satisfaction=sat.reshape(-1))
-        want = float((sat[:, :, holds].min(axis=2) >= 0.8).mean())
-        assert mod.slice_share(tmp_path, cfg) == pytest.approx(want, abs=1e-15)
+        on = sat[:, :, holds].min(axis=2)
+        share, top = mod.slice_metrics(tmp_path, cfg, (0.0,))
+        assert share == pytest.approx(float((on >= 0.8).mean()), abs=1e-15)
+        assert top == on.max()
         if len(holds) == 2:  # one neighbour alone is a different (too kind) count
-            assert want != pytest.approx(float((sat[:, :, 2] >= 0.8).mean()), abs=1e-9)
+            assert share != pytest.approx(float((sat[:, :, 2] >= 0.8).mean()), abs=1e-9)
+    # BAS 4-D: x1, x2 over [19, 21] in 8 cells (the outer quarter on each side outside the
+    # safe [19.5, 20.5]: not counted), x3, x4 over [19, 21] in 4 cells (20 an edge: cells 1, 2)
+    cfg = _compose(["system=bas4", "grid.cells=[8,8,4,4]", "grid.lo=[19,19,19,19]",
+                    "grid.hi=[21,21,21,21]"])
+    sat = rng.uniform(0.6, 1.0, (8, 8, 4, 4))
+    np.savez(tmp_path / "arrays.npz", satisfaction=sat.reshape(-1))
+    on = sat[2:6, 2:6][:, :, 1:3, 1:3].min(axis=(2, 3))
+    share, top = mod.slice_metrics(tmp_path, cfg, (20.0, 20.0))
+    assert share == pytest.approx(float((on >= 0.8).mean()), abs=1e-15)
+    assert top == on.max()
+    with pytest.raises(ValueError, match="does not hold 33"):
+        mod.slice_metrics(tmp_path, cfg, (20.0, 33.0))
 
 
 # --- the 2025 scripts' rows (issue 24): patrol robot, package delivery, Van der Pol ---------

@@ -250,6 +250,38 @@ def test_chain_slice_shares_above_sreachtools():
         assert float(res.value[grid.locate(torch.zeros(1, n))]) >= 0.9999
 
 
+def _bas4():
+    """BAS 4-D as SReachTools poses it (ARCH-COMP20, ``buildingAutomationSystem4D.m``): the
+    offset Q and the gain Σ_w = diag(0.0774, 0.0774, 0.3872, 0.3098) on N(0, I)."""
+    A = np.array([[0.6682, 0.0, 0.02632, 0.0], [0.0, 0.6830, 0.0, 0.02096],
+                  [1.0005, 0.0, -0.000499, 0.0], [0.0, 0.8004, 0.0, 0.1996]])
+    q = [3.3378, 2.9272, 13.0207, 10.4166]
+    return LinearParametricSystem(
+        A=A, B=np.array([[0.1320], [0.1402], [0.0], [0.0]]), E=np.eye(4),
+        C=np.eye(4)[:2], noise=GaussianNoise(np.diag([0.0774, 0.0774, 0.3872, 0.3098]) ** 2),
+        theta_set=ParameterSet.box(q, q), theta0=q, input_lo=[15.0], input_hi=[22.0])
+
+
+def test_bas4_slice_above_sreachtools():
+    """BAS 4-D, ``G[<=6] safe`` from the slice x3 = x4 = 20 of the initial states, 100² cells
+    over the safe (x1, x2): the largest certified bound is at least SReachTools' 0.9978 and the
+    share certified ≥ 0.8 at least its 0.969 (both open loop, ARCH-COMP20); the best cell's
+    bound is below Boole's sum at its corners under its own inputs, evaluated independently."""
+    system, e = _bas4(), 1e-6
+    grid = Grid([19.5, 19.5, 20 - e, 20 - e], [20.5, 20.5, 20 + e, 20 + e], (100, 100, 1, 1))
+    regions = make_regions({"safe": {"lo": [19.5, 19.5], "hi": [20.5, 20.5]}}, 2)
+    spec = parse_timed("G[<=6] safe")
+    res = open_loop_bound(system, grid, spec, regions, progress=False)
+    j = int(res.value.argmax())
+    assert float(res.value[j]) >= 0.9978
+    assert float((res.value >= 0.8).double().mean()) >= 0.969
+    sub = np.unravel_index(j, grid.cells)
+    lo = np.array([grid.edges(d)[sub[d]] for d in range(4)])
+    hi = np.array([grid.edges(d)[sub[d] + 1] for d in range(4)])
+    risk = _corner_risk(system, spec, regions, lo, hi, res.inputs[j].numpy())
+    assert float(res.value[j]) <= 1.0 - risk + 1e-15
+
+
 def test_refusals_name_the_field():
     regions = make_regions({"target": {"lo": [-0.5], "hi": [0.7]}}, 1)
     grid = Grid([-1.0], [1.0], (4,))

@@ -4,7 +4,12 @@
 # Σ_w² (Σ_w is a gain, not a covariance). x1, x2 zone temperatures, x3, x4 radiator/wall
 # temperatures; u ∈ [15, 22] the supply air temperature. Safety: (x1, x2) ∈ [19.5, 20.5]² at
 # steps 0..6 (6 transitions; the first letter is x0's label). Published: StocHy ≥ 0.99 (0.43 s),
-# AMYTISS 0.99 (0.16 s), SReachTools 0.9978.
+# AMYTISS 0.99 (0.16 s), SReachTools 0.9978: the largest open-loop bound over the slice
+# x3 = x4 = 20 of the initial states, 0.969 of that slice ≥ 0.8 (ARCH-COMP20); the open loop
+# certifies 0.9979 and 0.992 there (docs/benchmarks.md):
+#   certificate=openloop grid.cells=[400,400,1,1] grid.lo=[19.5,19.5,19.999999,19.999999]
+#   grid.hi=[20.5,20.5,20.000001,20.000001] 'tracking.points=[[20,20,20,20]]'
+#   tracking.slice=null
 # The constant Q enters as E θ with E = I and θ0 = Q; Θ = {Q} here (δ1 = 0). Parametric version:
 # the zone offsets Q1, Q2 unknown within ±0.1: system.theta_radius=[0.1,0.1,0,0].
 # The interval MDP certifies 0.9913 at (20, 20, 33, 33) in about 1 min (docs/benchmarks.md):
