@@ -18,7 +18,8 @@ import torch
 from .spec import MUST, NONE, Box, Prop, ap_status, letter_masks, successor_masks
 from .synthesis import robust_value_iteration
 
-__all__ = ["positive_atoms", "output_box", "label_warnings", "zero_map_warning", "limits"]
+__all__ = ["positive_atoms", "output_box", "label_warnings", "zero_map_warning",
+           "first_letter_warning", "limits"]
 
 _KNOBS = ("a finer grid (grid.cells), a smaller abstraction.eps2, or "
           "abstraction.interface=feedback")
@@ -128,6 +129,24 @@ def zero_map_warning(satisfaction_max: float, abstraction=None,
            f"no cell reaches acceptance with ε = {abstraction.eps:.4g} and δ ≥ {dmin:.3g}")
     return (f"the certified satisfaction map is 0 everywhere ({why}); try "
             f"{_zero_knobs(abstraction, reduced)}")
+
+
+def first_letter_warning(satisfaction: np.ndarray, decided: np.ndarray) -> Optional[str]:
+    """A message when the certified map is positive only on cells whose first letter already
+    satisfies the specification (``decided`` [N] bool: every DFA state the cell's label can
+    lead to from q0 is accepting), though some cell is not decided so: no transition then earned
+    any value, which is a degenerate abstraction rather than a property of the plant (the
+    interval MDP under a bounded noise whose cells' successor means spread wider than the noise,
+    so that no successor has a positive lower bound). ``satisfaction`` [N]."""
+    satisfaction, decided = np.asarray(satisfaction).reshape(-1), np.asarray(decided, bool)
+    if decided.all() or satisfaction[~decided].max(initial=0.0) > 0:
+        return None
+    return (f"the certified satisfaction map is positive only on the {int(decided.sum())} "
+            "cells whose first letter satisfies the specification: no transition from the "
+            f"other {int((~decided).sum())} cells earned a positive bound (each successor's "
+            "lower probability is 0; with a bounded noise, a cell whose one-step means spread "
+            "wider than the noise's support has none); try a finer grid (grid.cells) or more "
+            "inputs (grid.inputs_per_axis)")
 
 
 def _zero_knobs(abstraction, reduced: bool = False) -> str:

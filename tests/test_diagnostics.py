@@ -122,3 +122,37 @@ def test_the_zero_map_warning_suggests_only_what_can_help():
     assert "abstraction.interface=feedback" in msg  # not in use here
     # ε2 well above the floor: a smaller one is worth trying
     assert "smaller abstraction.eps2" in zero_map_warning(0.0, build((40, 40))[0])
+
+
+def _uniform_reach(cells):
+    """x⁺ = 2 x + u + w, w ~ U[−0.05, 0.05], u ∈ {−0.3, 0, 0.3}, F p with p = [−0.2, 0.2],
+    certified by the interval MDP on ``cells`` cells of [−2, 2] (a cell of width h has means
+    spread over 2h: a successor has a positive lower probability only if 2h < h + 2r)."""
+    from ssr_torch import (IMDP, LinearParametricSystem, ParameterSet, Problem, UniformNoise,
+                           synthesize as solve)
+
+    system = LinearParametricSystem(A=[[2.0]], B=[[1.0]], noise=UniformNoise([0.05]),
+                                    theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
+                                    input_lo=[-0.3], input_hi=[0.3])
+    regions = make_regions({"p": {"lo": [-0.2], "hi": [0.2]}}, 1)
+    problem = Problem(system, Grid([-2.0], [2.0], (cells,)), "F p", regions, inputs_per_axis=3)
+    return solve(problem, IMDP(solver=SolverOptions(progress=False)))[0]
+
+
+def test_a_map_positive_only_at_the_first_letter_is_named():
+    """A bounded noise on cells wider than it: the interval MDP's successors all have lower
+    probability 0, so only the target's own cells are certified (> 0) and the warning says why;
+    on cells narrower than the noise, transitions earn value and there is no warning."""
+    from ssr_torch.diagnostics import first_letter_warning
+
+    coarse = _uniform_reach(20)  # cells 0.2 wide: means spread 0.4 > h + 2r = 0.3
+    sat = coarse.satisfaction.reshape(-1)
+    assert sat.max() > 0 and (sat > 0).sum() <= 2  # the cells inside p alone
+    (msg,) = coarse.warnings()
+    assert "first letter" in msg and "grid.cells" in msg
+    fine = _uniform_reach(400)
+    assert (fine.satisfaction > 0).sum() > 60 and fine.warnings() == []
+    # the rule itself: one undecided cell with a positive bound silences it
+    assert first_letter_warning(np.array([1.0, 0.0, 0.0]), np.array([True, False, False]))
+    assert first_letter_warning(np.array([1.0, 0.2, 0.0]), np.array([True, False, False])) is None
+    assert first_letter_warning(np.array([1.0, 1.0]), np.array([True, True])) is None
