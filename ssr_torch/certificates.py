@@ -613,18 +613,10 @@ class _OneShot:
         return {}
 
     def warnings(self) -> list:
-        from .diagnostics import first_letter_warning, zero_map_warning
+        from .diagnostics import zero_map_warning
 
         zero = zero_map_warning(float(self.satisfaction.max()))
-        if zero:
-            return [zero]
-        s = self.synthesis
-        first = (s.initial_successors if s.initial_successors is not None
-                 else s.successors[s.dfa.initial])  # [Q, N] τ̄(q0, ·)
-        acc = s.dfa.accepting_tensor(first.device)
-        decided = (~first.bool() | acc[:, None]).all(0).cpu().numpy()  # [N]
-        msg = first_letter_warning(self.satisfaction.reshape(-1), decided)
-        return [msg] if msg else []
+        return [zero] if zero else []
 
     def limits(self, max_iter: int) -> Optional[dict]:
         return None
