@@ -52,7 +52,13 @@ PUBLISHED = {
     "bas4": "StocHy ≥ 0.99 (0.43 s); AMYTISS 0.99 (0.16 s); SReachTools 0.9978 (open loop, "
             "2.4 s: the largest lower bound on the slice x3 = x4 = 20 of the initial states, "
             "and 0.969 of that slice certified ≥ 0.8: case bas4-slice)",
-    "anaesthesia": "StocHy ≥ 0.994 (85.8 s); AMYTISS 0.99982 (2.3 s); SReachTools 0.9999",
+    "anaesthesia": "none for this reading (the 2019 report's tools read the noise otherwise: "
+                   "StocHy ≥ 0.994, 85.8 s, with G = 5 I; AMYTISS 0.99982, 2.3 s, with "
+                   "covariance 0.2 I and another B; SReachTools 0.9999 through B, the next "
+                   "table)",
+    "anaesthesia_input_noise": "SReachTools 0.9999 (open loop, the largest lower bound over "
+                               "the safe set, 7.9 s) and 0.704 of the safe set certified "
+                               "≥ 0.99 (the volume of its polytope)",
     "patrol_robot": "none published (IntervalMDPAbstractions.jl poses it on 40² cells, 21² "
                     "inputs, horizon 10; IMPaCT 2025 a variant)",
     "package_delivery": "none published (IMPaCT 2025 and SySCoRe pose variants)",
@@ -67,7 +73,10 @@ SOURCES = {
     "integrator": "ARCH-COMP19 stochastic report, Tables 8–10",
     "bas4": "ARCH-COMP19 stochastic report, Tables 8–10; SReachTools: ARCH-COMP20, "
             "`sreachtools/ARCH2020` `code/buildingAutomationSystem4D.m` and its results table",
-    "anaesthesia": "ARCH-COMP19 stochastic report, Tables 8–10",
+    "anaesthesia": "ARCH-COMP19 stochastic report, Tables 8–10; natchi92/stochy "
+                   "`Main_ARCH.cpp`; pFaces-AMYTISS `examples/arch20_artifact`",
+    "anaesthesia_input_noise": "ARCH-COMP20, `sreachtools/ARCH2020` "
+                               "`code/automatedAnesthesiaDelivery3D.m` and its results table",
     "patrol_robot": "ArchCompStochasticModels.jl `patrol_robot.jl`",
     "package_delivery": "ArchCompStochasticModels.jl `package_delivery.jl`",
     "vanderpol_arch": "ArchCompStochasticModels.jl `van_der_pol.jl`",
@@ -80,7 +89,12 @@ READINGS = {
     "integrator": "covariance 0.01 I, τ = 0.1, N = 5, safe [−10, 10]ⁿ, target [−8, 8]ⁿ "
                   "(ARCH-COMP19)",
     "bas4": "Σ_w a gain, σ = 0.0774 on the zones (ARCH-COMP19, SReachTools, SySCoRe)",
-    "anaesthesia": "covariance 10⁻³ I, safe [1, 6] × [0, 10]², N = 10 (ARCH-COMP19)",
+    "anaesthesia": "covariance 10⁻³ I (ArchComp's 2025 \"fully automated\" variant), safe "
+                   "[1, 6] × [0, 10]², N = 10 (ARCH-COMP19's set and horizon)",
+    "anaesthesia_input_noise": "ARCH-COMP19 as SReachTools poses it: x⁺ = A x + B (u + v), "
+                               "v ~ N(0, 5) (the rank-1 covariance 5 B Bᵀ), safe [1, 6] × "
+                               "[0, 10]², N = 10; the open loop alone (a singular noise is "
+                               "never gridded)",
     "patrol_robot": "ArchComp: variance 0.75, θ = 10, u ∈ [−1, 1]², target [5, 7]², avoid "
                     "[−2, 2]², infinite horizon",
     "package_delivery": "ArchComp: A = diag(0.9, 0.8), B = 1.4 I, variance 0.2; U = [−1, 1]² "
@@ -143,6 +157,8 @@ CASES = {
     "anaesthesia": ("anaesthesia", ANAESTHESIA, "anaesthesia"),
     "anaesthesia-param": ("anaesthesia", ANAESTHESIA + ["system.theta_radius=0.2"],
                           "anaesthesia"),
+    # SReachTools' reading: the noise through B (rank 1), the open loop alone (ONLY)
+    "anaesthesia-input": ("anaesthesia_input_noise", [], "anaesthesia_input_noise"),
     # issue 24: the rows of the 2025 scripts (no certified value published)
     "patrol-reach": ("patrol_robot", PATROL + ["spec.formula='F target'"], "patrol_robot"),
     "patrol-ra": ("patrol_robot", PATROL, "patrol_robot"),
@@ -196,6 +212,7 @@ OPENLOOP_GRID["bas4"] = ["grid.cells=[1,1,1,1]",
                          "grid.lo=[19.999999,19.999999,32.999999,32.999999]",
                          "grid.hi=[20.000001,20.000001,33.000001,33.000001]",
                          "tracking.slice=null"]
+OPENLOOP_GRID["anaesthesia_input_noise"] = []  # its config's: the safe box, 50·100·100
 OPENLOOP_GRID["bas4-slice"] = ["grid.cells=[400,400,1,1]",
                                "grid.lo=[19.5,19.5,19.999999,19.999999]",
                                "grid.hi=[20.5,20.5,20.000001,20.000001]",
@@ -204,6 +221,10 @@ OPENLOOP_GRID["bas4-slice"] = ["grid.cells=[400,400,1,1]",
 #: the cases with a slice metric: the other coordinates' value on it (the chain: 0; BAS 4-D:
 #: SReachTools' x3 = x4 = 20)
 SLICE_AT = {**{f"integrator{n}": (0.0,) * (n - 2) for n in CHAINS}, "bas4-slice": (20.0, 20.0)}
+
+#: the cases whose metric is the share of the safe set certified ≥ a level (SReachTools' volume
+#: ratio for anaesthesia at 0.99), with that level
+SET_SHARE = {"anaesthesia_input_noise": 0.99}
 
 #: --quick: coarse grids (a smoke run of the script)
 QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
@@ -217,12 +238,14 @@ QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
                           "abstraction.eps2=1.5"],
          "package_delivery": ["grid.cells=[24,24]", "abstraction.eps2=0.75"],
          "vanderpol_arch": ["grid.cells=[60,60]", "abstraction.eps2=0.25"],
-         "vanderpol_2020": [], "integrator6": [], "integrator7": [], "integrator10": [],
+         "vanderpol_2020": [], "anaesthesia_input_noise": ["grid.cells=[10,20,20]"],
+         "integrator6": [], "integrator7": [], "integrator10": [],
          "integrator20": []}
 
 #: cases or configs whose specification, slice or size one certificate alone poses (its row
 #: replaces the methods')
-ONLY = {"bas4-slice": "openloop", "vanderpol_2020": "recurrence", "integrator6": "openloop",
+ONLY = {"bas4-slice": "openloop", "anaesthesia_input_noise": "openloop",
+        "vanderpol_2020": "recurrence", "integrator6": "openloop",
         "integrator7": "openloop",
         "integrator10": "openloop", "integrator20": "openloop"}
 
@@ -233,16 +256,15 @@ VALIDATE = ["validate.enabled=true", "validate.horizon=11", "validate.cells=20",
             "validate.trajectories=500", "validate.random_thetas=2"]
 
 
-def safe_mean(run_dir: Path, cfg) -> float:
-    """Mean of the certified map over the cells whose centre's output lies in ``safe`` (over
-    every cell where the specification has no region of that name)."""
+def _safe_cells(run_dir: Path, cfg):
+    """(the certified map [N], [N] bool: the cell's centre's output lies in ``safe``; every cell
+    where the specification has no region of that name)."""
     import numpy as np
 
     from ssr_torch.app.builders import plain, system_from_config
     from ssr_torch.grid import Grid
 
-    arr = np.load(run_dir / "arrays.npz")
-    sat = arr["satisfaction"].reshape(-1)
+    sat = np.load(run_dir / "arrays.npz")["satisfaction"].reshape(-1)
     grid = Grid(plain(cfg.grid.lo), plain(cfg.grid.hi), plain(cfg.grid.cells))
     if cfg.abstraction.reduce_to is not None:  # the grid is the reduced model's
         from ssr_torch.app.builders import problem_from_config
@@ -252,8 +274,21 @@ def safe_mean(run_dir: Path, cfg) -> float:
         y = system_from_config(cfg).output(grid.centres()).numpy()
     reg = plain(cfg.spec.regions).get("safe")
     if reg is None:
-        return float(sat.mean())
-    inside = np.all((y >= np.asarray(reg["lo"])) & (y <= np.asarray(reg["hi"])), axis=1)
+        return sat, np.ones(len(sat), dtype=bool)
+    return sat, np.all((y >= np.asarray(reg["lo"])) & (y <= np.asarray(reg["hi"])), axis=1)
+
+
+def set_metrics(run_dir: Path, cfg, level: float) -> tuple:
+    """(the share of the cells whose centre lies in ``safe`` certified ≥ ``level``, the largest
+    bound among them): SReachTools' volume ratio of its underapproximation to the safe set."""
+    sat, inside = _safe_cells(run_dir, cfg)
+    return float((sat[inside] >= level).mean()), float(sat[inside].max())
+
+
+def safe_mean(run_dir: Path, cfg) -> float:
+    """Mean of the certified map over the cells whose centre's output lies in ``safe`` (over
+    every cell where the specification has no region of that name)."""
+    sat, inside = _safe_cells(run_dir, cfg)
     return float(sat[inside].mean())
 
 
@@ -333,6 +368,10 @@ def worker(spec: dict) -> dict:
     at = SLICE_AT.get(spec["name"], SLICE_AT.get(spec["config"]))
     if at is not None:
         row["slice_share"], row["slice_max"] = slice_metrics(run_dir, cfg, at)
+    level = SET_SHARE.get(spec["config"])
+    if level is not None:
+        row["set_level"] = level
+        row["set_share"], row["slice_max"] = set_metrics(run_dir, cfg, level)
     return row
 
 
@@ -343,7 +382,9 @@ HEADER = ("| case (route) | grid (cells, backup) | inputs | ε | δ1 + δ2 | val
 #: the benchmarks' titles in the docs' table, by PUBLISHED key
 TITLES = {"integrator": "Integrator chain", "bas4": "Building automation 4-D (CS1BAS)",
           "bas7": "Building automation 7-D (CS2BAS)",
-          "anaesthesia": "Anaesthesia 3-D", "patrol_robot": "Patrol robot",
+          "anaesthesia": "Anaesthesia 3-D",
+          "anaesthesia_input_noise": "Anaesthesia 3-D, the noise through B (SReachTools)",
+          "patrol_robot": "Patrol robot",
           "package_delivery": "Package delivery", "vanderpol_arch": "Van der Pol, controlled",
           "vanderpol_2020": "Van der Pol 2020, G a ∧ G F b"}
 
@@ -373,6 +414,9 @@ def fmt_row(r: dict) -> str:
              else "")
     if share and r["case"] in SLICE_AT:  # a slice whose largest bound the field reports
         share += f"; largest {_prob(r['slice_max'])}"
+    if r.get("set_share") is not None:
+        share = (f" (safe set ≥ {r['set_level']:g}: {r['set_share']:.3f}; largest "
+                 f"{_prob(r['slice_max'])}")
     share += ")" if share else ""
     over = " over X" if r.get("mean_over") == "grid" else ""
     eps = f"{r['eps']:.3g}"
@@ -425,7 +469,8 @@ def write_table(rows: list, path: Path) -> None:
         "the slice metric is the share of a 2-D slice of initial states certified ≥ 0.8, as "
         "the field reports it (the integrator chain: (x1, x2) through 0 of the other "
         "coordinates; BAS 4-D: SReachTools' (x1, x2) at x3 = x4 = 20, with the largest bound "
-        "on it). *load* is the 1-minute "
+        "on it; anaesthesia through B: the share of the safe set certified ≥ 0.99 and the "
+        "largest bound, SReachTools' volume ratio). *load* is the 1-minute "
         "load average at the row's start (the machine is shared: times vary 1.3–5× with load); "
         "*measured* the date and commit (`+changes`: the working tree differed from it in "
         "`ssr_torch/`, `conf/` or the script; `(saved with)`: a row from before this field, with "

@@ -139,11 +139,14 @@ def parse_timed(formula: str) -> TimedSpec:
 
 def require_linear_gaussian(system, grid: Optional[Grid] = None) -> None:
     """Refuse by name a plant the open-loop bound does not take: not linear, a noise that is
-    not Gaussian, a grid whose axes are not the state's."""
-    if not isinstance(system, LinearParametricSystem):
+    not Gaussian (a covariance Σ, or a gain w = G v whose G V Gᵀ may be singular), a grid whose
+    axes are not the state's."""
+    from .reduction import FullOrderPlant, NoiseGain
+
+    if not isinstance(system, (LinearParametricSystem, FullOrderPlant)):
         raise InputError("system.kind", "certificate=openloop needs a linear system "
                          "(x⁺ = A x + B u + E θ + c + w): the means must be affine in x0, U and θ")
-    if not isinstance(system.noise, GaussianNoise):
+    if not isinstance(system.noise, (GaussianNoise, NoiseGain)):
         raise InputError("system.noise_radius", "certificate=openloop needs a Gaussian noise "
                          "(its bound is the Gaussian tail Φ); a uniform noise is for "
                          "certificate=imdp, ssr or recurrence")
@@ -234,7 +237,10 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
     noise and its Θ), their coefficients exact in rational arithmetic and rounded once."""
     require_linear_gaussian(system)
     A, B, E = fractions(system.A), fractions(system.B), fractions(system.E)
-    Sig = fractions(system.noise.cov)
+    # Σ as the user gave it: a covariance, or G V Gᵀ of a gain (which may be singular: a row
+    # without noise at time k then has s_k = 0 and is decided by its mean, risk_bound)
+    noise = system.noise
+    Sig = noise.exact_cov() if hasattr(noise, "exact_cov") else fractions(noise.cov)
     c = [Fraction(float(v)) for v in system.offset]
     n, m, N = len(A), len(B[0]), spec.horizon
     times, a_, b_, d_, dmag_, beta_, slo, shi = [], [], [], [], [], [], [], []
@@ -313,6 +319,9 @@ def risk_bound(rows: ChanceRows, lo: torch.Tensor, hi: torch.Tensor, U: torch.Te
     num = sup + bu + rows.d + tol - rows.beta
     z = torch.where(num <= 0, num / rows.s_hi, num / rows.s_lo)
     z = z + 2 * _U * z.abs()
+    # s_k = 0 (a singular noise gain): g·x_k is its mean, the row fails surely where num > 0
+    # (z = +∞ above) and never where num ≤ 0 (0/0 there)
+    z = torch.where((num <= 0) & (rows.s_hi == 0), torch.full_like(z, -math.inf), z)
     p = _phi(z) * (1 + PHI_MARGIN) + TINY
     R = rows.count
     return p.sum(-1) * (1 + 2 * (R + 2) * _U)
@@ -320,10 +329,11 @@ def risk_bound(rows: ChanceRows, lo: torch.Tensor, hi: torch.Tensor, U: torch.Te
 
 def _smooth(rows: ChanceRows, sup: torch.Tensor, U: torch.Tensor) -> tuple:
     """(S [C], ∂S/∂U [C, N, m]) of the descent's objective Σ Φ((sup + b·U + d − β)/s)."""
-    s = (rows.s_lo + rows.s_hi) / 2
+    s = ((rows.s_lo + rows.s_hi) / 2).clamp(min=1e-300)  # s_k = 0: a step, no gradient
     z = (sup + torch.einsum("rjm,cjm->cr", rows.b, U) + rows.d - rows.beta) / s
     S = _phi(z).sum(-1)
-    dens = torch.exp(-0.5 * z * z) / (math.sqrt(2 * math.pi) * s)
+    dens = torch.where(rows.s_hi > 0, torch.exp(-0.5 * z * z) / (math.sqrt(2 * math.pi) * s),
+                       torch.zeros_like(z))
     return S, torch.einsum("cr,rjm->cjm", dens, rows.b)
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+from fractions import Fraction
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -57,15 +58,46 @@ class NoiseGain:
     Attributes:
         chol: G [n, q] (the name of :class:`GaussianNoise`'s factor: what a simulation
             multiplies q standard normals by).
+        given: (G, V) as the user gave them where v ~ N(0, V) and ``chol`` is the float
+            product G·chol(V) (:meth:`exact_cov` is then G V Gᵀ in rationals); None: G = chol,
+            V = I.
     """
 
     chol: np.ndarray
+    given: Optional[tuple] = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         G = as_matrix(self.chol, "system.noise_gain")
         if not np.all(np.isfinite(G)):
             raise InputError("system.noise_gain", "must be finite")
         object.__setattr__(self, "chol", G)
+
+    @classmethod
+    def of(cls, gain, cov=None) -> "NoiseGain":
+        """w = G v with v ~ N(0, V) (``cov`` V [q, q], a :class:`GaussianNoise`'s checks; None:
+        I_q): the factor G·chol(V) for simulations, G and V kept for :meth:`exact_cov`."""
+        G = cls(gain).chol
+        if cov is None:
+            return cls(G)
+        V = GaussianNoise(cov)
+        if V.dim != G.shape[1]:
+            raise InputError("system.noise_cov", f"with system.noise_gain it is the covariance "
+                             f"of v in w = G v: {G.shape[1]}x{G.shape[1]}, got {V.dim}x{V.dim}")
+        return cls(G @ V.chol, given=(G, V.cov))
+
+    def exact_cov(self) -> list:
+        """Σ = G V Gᵀ [n, n] in exact rationals of the floats given (G Gᵀ of ``chol`` without
+        ``given``): the covariance the user's plant has, not its float product."""
+        from .rational import fractions
+
+        G, V = (self.chol, None) if self.given is None else self.given
+        Gq = fractions(G)
+        if V is None:
+            return [[sum((a * b for a, b in zip(r, c)), Fraction(0)) for c in Gq] for r in Gq]
+        Vq = fractions(V)
+        GV = [[sum((r[k] * Vq[k][j] for k in range(len(Vq))), Fraction(0))
+               for j in range(len(Vq))] for r in Gq]
+        return [[sum((a * b for a, b in zip(r, c)), Fraction(0)) for c in Gq] for r in GV]
 
     @property
     def dim(self) -> int:

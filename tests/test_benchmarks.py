@@ -398,6 +398,15 @@ def test_the_slice_metrics_take_both_cells_on_an_edge(tmp_path):
     assert top == on.max()
     with pytest.raises(ValueError, match="does not hold 33"):
         mod.slice_metrics(tmp_path, cfg, (20.0, 33.0))
+    # the share of the safe set (anaesthesia through B, SReachTools' volume ratio): x1 over
+    # [0, 7] in 7 cells, the first and last centres (0.5, 6.5) outside the safe [1, 6]
+    cfg = _compose(["system=anaesthesia_input_noise", "grid.cells=[7,4,4]",
+                    "grid.lo=[0,0,0]", "grid.hi=[7,10,10]"])
+    sat = rng.uniform(0.97, 1.0, (7, 4, 4))
+    np.savez(tmp_path / "arrays.npz", satisfaction=sat.reshape(-1))
+    share, top = mod.set_metrics(tmp_path, cfg, 0.99)
+    assert share == pytest.approx(float((sat[1:6] >= 0.99).mean()), abs=1e-15)
+    assert top == sat[1:6].max()
 
 
 # --- the 2025 scripts' rows (issue 24): patrol robot, package delivery, Van der Pol ---------

@@ -282,6 +282,46 @@ def test_bas4_slice_above_sreachtools():
     assert float(res.value[j]) <= 1.0 - risk + 1e-15
 
 
+def test_a_noise_through_a_gain_with_a_noiseless_direction():
+    """w = G v with G = (0.3, 0)ᵀ, v ~ N(0, 2): x2 has no noise (s = 0 for its rows), so each
+    cell's x2-rows are decided by the mean alone. ``X a`` from cells of [−2, 2]², x2⁺ = x2 + θ,
+    θ ∈ [−0.1, 0.1]: every bound is below the exact probability at the cell's corners × Θ's
+    vertices, 0 where some corner leaves a's x2-band surely (or touches its edge: the cells are
+    padded outward), positive where none comes near it; Σ is
+    G V Gᵀ exactly (not the float product of the factor)."""
+    from fractions import Fraction as F
+
+    from ssr_torch import FullOrderPlant, NoiseGain
+
+    noise = NoiseGain.of([[0.3], [0.0]], [[2.0]])
+    assert noise.exact_cov() == [[F(0.3) * F(0.3) * 2, 0], [0, 0]]
+    assert noise.exact_cov() != [[F(float(noise.chol[0, 0])) ** 2, 0], [0, 0]]  # not the float
+    system = FullOrderPlant(A=np.eye(2), B=[[1.0], [0.0]], E=[[0.0], [1.0]], noise=noise,
+                            theta_set=ParameterSet.box([-0.1], [0.1]), theta0=[0.0],
+                            input_lo=[-0.5], input_hi=[0.5])
+    grid = Grid([-2.0, -2.0], [2.0, 2.0], (8, 40))
+    regions = make_regions({"a": {"lo": [-1.0, -1.0], "hi": [1.0, 1.0]}}, 2)
+    res = open_loop_bound(system, grid, parse_timed("X a"), regions, progress=False)
+    sig = 0.3 * math.sqrt(2.0)
+    sub = np.array(np.unravel_index(np.arange(grid.n_cells), grid.cells)).T
+    surely_in = surely_out = 0
+    for j in range(grid.n_cells):
+        x1 = grid.edges(0)[sub[j, 0]:sub[j, 0] + 2]
+        x2 = grid.edges(1)[sub[j, 1]:sub[j, 1] + 2]
+        u = float(res.inputs[j, 0, 0])
+        exact = min((_phi((1 - a - u) / sig) - _phi((-1 - a - u) / sig))
+                    * float(abs(b + t) <= 1.0) for a in x1 for b in x2 for t in (-0.1, 0.1))
+        v = float(res.value[j])
+        assert v <= exact + 1e-15, (j, v, exact)
+        if max(abs(x2[0]), abs(x2[1])) + 0.1 > 1.0:
+            assert v == 0.0
+            surely_out += 1
+        elif max(abs(x2[0]), abs(x2[1])) + 0.1 < 0.999 and max(abs(x1[0]), abs(x1[1])) < 1.5:
+            assert v > 0.3
+            surely_in += 1
+    assert surely_in >= 50 and surely_out >= 50
+
+
 def test_refusals_name_the_field():
     regions = make_regions({"target": {"lo": [-0.5], "hi": [0.7]}}, 1)
     grid = Grid([-1.0], [1.0], (4,))
@@ -330,6 +370,42 @@ def test_app_runs_and_validates(tmp_path):
     assert done.value.code == 0
     again = json.loads((tmp_path / "run" / "result.json").read_text())["validation"]
     assert again["checks"] > 0 and again["violations"] == 0 and again["trajectories"] == 300
+
+
+def test_anaesthesia_through_b_against_sreachtools(tmp_path):
+    """``system=anaesthesia_input_noise`` (SReachTools' reading: the noise B v, v ~ N(0, 5),
+    rank 1) runs end to end on 10·20·20 initial cells with its check: 0.9999 at (4, 5, 5) and
+    more than SReachTools' 0.704 of the safe set ≥ 0.99, below the corner evaluation of
+    Boole's sum with Σ = 5 B Bᵀ (numpy); the routes that grid the noise refuse the gain by name."""
+    from ssr_torch import InputError
+    from ssr_torch.app.builders import problem_from_config
+    from ssr_torch.app.config import compose_config
+    from ssr_torch.app.runner import run
+
+    over = ["system=anaesthesia_input_noise", "grid.cells=[10,20,20]"]
+    cfg = compose_config(over + ["validate.enabled=true", "validate.trajectories=300",
+                                 "tracking.enabled=false"])
+    res = run(cfg, tmp_path / "run")
+    assert res["validation"]["checks"] > 0 and res["validation"]["violations"] == 0
+    assert res["satisfaction_at"][0]["value"] >= 0.9999
+    arr = np.load(tmp_path / "run" / "arrays.npz")
+    sat = arr["satisfaction"].reshape(-1)
+    assert (sat >= 0.99).mean() > 0.704
+    system = problem_from_config(cfg).system
+    B = np.array([[0.01883], [0.0002], [0.00001]])
+    np.testing.assert_allclose(system.noise.cov, 5 * B @ B.T, rtol=1e-14)
+    grid = problem_from_config(cfg).grid
+    regions = make_regions({"safe": {"lo": [1.0, 0.0, 0.0], "hi": [6.0, 10.0, 10.0]}}, 3)
+    spec = parse_timed("G[<=10] safe")
+    for j in np.random.default_rng(0).choice(grid.n_cells, 25, replace=False):
+        sub = np.unravel_index(j, grid.cells)
+        lo = np.array([grid.edges(d)[sub[d]] for d in range(3)])
+        hi = np.array([grid.edges(d)[sub[d] + 1] for d in range(3)])
+        risk = _corner_risk(system, spec, regions, lo, hi, arr["inputs"][j])
+        assert sat[j] <= max(0.0, 1.0 - risk) + 1e-12
+    for method in ("ssr", "imdp", "best"):
+        with pytest.raises(InputError, match="system.noise_gain"):
+            problem_from_config(compose_config(over + [f"certificate={method}"]))
 
 
 @pytest.mark.slow

@@ -86,11 +86,15 @@ def system_from_config(cfg):
     if reduce and s.kind != "linear":
         raise InputError("abstraction.reduce_to", "reduced-order relations are for linear "
                          "plants (system.kind=linear)")
+    openloop = cfg.certificate.method == "openloop"
     if s.noise_gain is not None:
-        if not reduce:
+        if not (reduce or openloop):
             raise InputError("system.noise_gain", "a noise gain (whose covariance may be "
-                             "singular) is for abstraction.reduce_to; otherwise give "
-                             "system.noise_cov")
+                             "singular) is for abstraction.reduce_to or certificate=openloop; "
+                             "otherwise give system.noise_cov")
+        if s.kind != "linear":
+            raise InputError("system.noise_gain", "a noise gain is for linear plants "
+                             "(system.kind=linear)")
     uniform = s.noise_radius is not None
     if uniform:
         for key, why in (("noise_cov", "a uniform noise replaces the Gaussian one: also give "
@@ -116,20 +120,16 @@ def system_from_config(cfg):
                 raise InputError(f"system.{key}", "is for system.kind=linear; a model's dynamics "
                                  "are its registered f")
     theta = theta_set_from_config(s)
-    if reduce:  # the n-dimensional plant of a reduced-order run (DESIGN §13)
+    if reduce or s.noise_gain is not None:
+        # the n-dimensional plant of a reduced-order run (DESIGN §13), or an open-loop one
+        # whose noise enters through a gain (DESIGN §15)
         from ..reduction import FullOrderPlant, NoiseGain
 
         if s.noise_gain is None:
             noise = GaussianNoise(plain(s.noise_cov))
         else:  # w = G v, v ~ N(0, noise_cov) (N(0, I) without it): the factor G·chol
-            noise = NoiseGain(plain(s.noise_gain))
-            if s.noise_cov is not None:
-                cov = GaussianNoise(plain(s.noise_cov))
-                if cov.dim != noise.chol.shape[1]:
-                    raise InputError("system.noise_cov", f"with system.noise_gain it is the "
-                                     f"covariance of v in w = G v: {noise.chol.shape[1]}x"
-                                     f"{noise.chol.shape[1]}, got {cov.dim}x{cov.dim}")
-                noise = NoiseGain(noise.chol @ cov.chol)
+            noise = NoiseGain.of(plain(s.noise_gain),
+                                 None if s.noise_cov is None else plain(s.noise_cov))
         return FullOrderPlant(A=plain(s.A), B=plain(s.B), E=plain(s.E), C=plain(s.C),
                               noise=noise, theta_set=theta, theta0=plain(s.theta0),
                               input_lo=plain(s.input_lo), input_hi=plain(s.input_hi),

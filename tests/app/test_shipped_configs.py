@@ -51,6 +51,8 @@ DEFAULT_SECONDS = {
     "integrator7": 13.3,
     "integrator10": 12.7,  # 2026-12-24, commit 668de8d + the config, load 1.4
     "integrator20": 24.2,
+    # issue 24, SReachTools' anaesthesia, 2026-12-24, commit 57d616e + the gain, load 0.7
+    "anaesthesia_input_noise": 14.7,
 }
 
 #: defaults over 25 s: the same config on a smaller grid (nothing else changed), each the
