@@ -90,13 +90,25 @@ class SSR:
     method: ClassVar[str] = "ssr"
 
     def check(self, problem) -> None:
-        """Nothing to refuse before the build: both noise families are taken (DESIGN §2) and
-        the build checks ε2, the relation and memory."""
+        """Refuse a plant given by its noise gain (:class:`~ssr_torch.FullOrderPlant`: its
+        covariance may be singular, and SSR grids the plant's own noise) unless it is a
+        reduced-order run's plant; otherwise both noise families are taken (DESIGN §2) and the
+        build checks ε2, the relation and memory. Given only a :class:`Grid`, nothing."""
+        from .reduction import FullOrderPlant
+
+        if isinstance(problem, Grid):
+            return
+        if isinstance(problem.system, FullOrderPlant):
+            raise InputError("system.noise_gain", "SSR grids a plant with its own noise "
+                             "covariance (a LinearParametricSystem); a plant given by its noise "
+                             "gain (FullOrderPlant) is for certificate=openloop, or for SSR "
+                             "through a reduced-order relation (abstraction.reduce_to)")
 
     def abstraction(self, problem: Problem):
         """Stages 1 and 2, the DFA and the ε-labels (everything but the iteration)."""
         from .pipeline import build_abstraction
 
+        self.check(problem)
         red = problem.reduction
         ab = build_abstraction(problem.system, problem.grid, problem.formula, problem.regions,
                                inputs_per_axis=problem.inputs_per_axis, options=self.options,

@@ -318,7 +318,7 @@ def risk_bound(rows: ChanceRows, lo: torch.Tensor, hi: torch.Tensor, U: torch.Te
     tol = gamma * (mag + bmag + rows.d.abs() + rows.dmag + rows.beta.abs()) + TINY
     num = sup + bu + rows.d + tol - rows.beta
     z = torch.where(num <= 0, num / rows.s_hi, num / rows.s_lo)
-    z = z + 2 * _U * z.abs()
+    z = torch.where(torch.isfinite(z), z + 2 * _U * z.abs(), z)  # ±∞ (s tiny) stays
     # s_k = 0 (a singular noise gain): g·x_k is its mean, the row fails surely where num > 0
     # (z = +∞ above) and never where num ≤ 0 (0/0 there)
     z = torch.where((num <= 0) & (rows.s_hi == 0), torch.full_like(z, -math.inf), z)
@@ -446,7 +446,9 @@ def open_loop_bound(system, grid: Grid, spec: TimedSpec, regions: Mapping, *,
         if rows.count:
             sup = _cell_sup(rows.a, lo, hi)[0]
             U = _descend(rows, sup, ulo, uhi, int(steps))
-            risk = risk_bound(rows, lo, hi, U).cpu()
+            U = torch.where(torch.isnan(U), (ulo + uhi) / 2, U)
+            # a NaN would be no bound at all: such a cell is certified 0 (never expected)
+            risk = torch.nan_to_num(risk_bound(rows, lo, hi, U), nan=math.inf).cpu()
             U = U.cpu()
         else:
             U = inputs[idx]

@@ -150,7 +150,10 @@ class FullOrderPlant(LinearDynamics):
                                      input_hi=self.input_hi, offset=self.offset)
         # a uniform noise's chol is the relations' scale diag(r), not a Gaussian factor
         require_gaussian(self.noise, "a reduced-order plant (DESIGN §13)")
-        noise = self.noise if isinstance(self.noise, NoiseGain) else NoiseGain(self.noise.chol)
+        # a covariance Σ keeps Σ itself for exact_cov (the open loop's Σ), the factor L for
+        # the simulation and the relations
+        noise = (self.noise if isinstance(self.noise, NoiseGain)
+                 else NoiseGain.of(np.eye(n), self.noise.cov))
         if noise.dim != n:
             raise InputError("system.noise_gain", f"must have {n} rows (the state's dimension), "
                              f"got {noise.dim}")

@@ -322,6 +322,48 @@ def test_a_noise_through_a_gain_with_a_noiseless_direction():
     assert surely_in >= 50 and surely_out >= 50
 
 
+def test_a_plant_of_a_reduced_run_keeps_its_covariance_and_tiny_gains_stay_finite():
+    """Three defects an independent review found on the gain path: (1) a FullOrderPlant given a
+    covariance Σ of eigenvalue ratio 1.5·10⁻¹² kept only its float Cholesky factor L, and
+    L Lᵀ ≠ Σ over-claimed 0.99865033 where the exact probability is 0.99865005 (one row:
+    Boole is exact); (2) a gain of 10⁻³¹⁰ overflowed z to −∞ and the rounding step made it
+    NaN, reported as certified; (3) SSR on such a plant raised an AttributeError."""
+    from ssr_torch import SSR, FullOrderPlant, NoiseGain
+
+    mpmath = pytest.importorskip("mpmath")
+    ang = 2.117240632933267
+    R = np.array([[math.cos(ang), -math.sin(ang)], [math.sin(ang), math.cos(ang)]])
+    cov = R @ np.diag([1.0, 1.5e-12]) @ R.T
+    noise = GaussianNoise((cov + cov.T) / 2)
+    v = R[:, 1]
+    var = float(v @ noise.cov @ v)
+    regions = make_regions({"a": {"H": [v.tolist()], "b": [3 * math.sqrt(var)]}}, 2)  # v·x ≤ 3σ
+    kw = dict(A=np.zeros((2, 2)), B=np.zeros((2, 1)), E=np.zeros((2, 1)), noise=noise,
+              theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0], input_lo=[0.0],
+              input_hi=[0.0])
+    grid = Grid([-1.0, -1.0], [1.0, 1.0], (1, 1))
+    mpmath.mp.dps = 40
+    from fractions import Fraction as F
+
+    vq = [F(x) for x in v]
+    s2 = sum(vq[i] * F(noise.cov[i][j]) * vq[j] for i in range(2) for j in range(2))
+    exact = mpmath.ncdf(mpmath.mpf(3 * math.sqrt(var)) / mpmath.sqrt(
+        mpmath.mpf(s2.numerator) / s2.denominator))
+    for plant in (LinearParametricSystem(**kw), FullOrderPlant(**kw)):
+        value = float(open_loop_bound(plant, grid, parse_timed("X a"), regions,
+                                      progress=False).value[0])
+        assert mpmath.mpf(value) <= exact and value > 0.998
+    tiny = FullOrderPlant(A=[[1.0]], B=[[1.0]], noise=NoiseGain.of([[1e-310]], [[1.0]]),
+                          theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
+                          input_lo=[-0.1], input_hi=[0.1])
+    line = make_regions({"a": {"lo": [-1.0], "hi": [1.0]}}, 1)
+    val = open_loop_bound(tiny, Grid([-0.5], [0.5], (2,)), parse_timed("X a"), line,
+                          progress=False).value
+    assert torch.isfinite(val).all() and float(val.min()) > 0.999
+    with pytest.raises(InputError, match="system.noise_gain"):
+        synthesize(Problem(tiny, Grid([-0.5], [0.5], (4,)), "F a", line), SSR())
+
+
 def test_refusals_name_the_field():
     regions = make_regions({"target": {"lo": [-0.5], "hi": [0.7]}}, 1)
     grid = Grid([-1.0], [1.0], (4,))
