@@ -100,7 +100,9 @@ READINGS = {
     "package_delivery": "ArchComp: A = diag(0.9, 0.8), B = 1.4 I, variance 0.2; U = [−1, 1]² "
                         "(IMPaCT, SySCoRe)",
     "vanderpol_arch": "ArchComp's controlled Gaussian: +u on x2, variance 0.2, a U b; u ∈ "
-                      "[−1, 1]",
+                      "[−1, 1]; vdp-arch-uniform: the same with the 2020 uniform noise ±0.02 "
+                      "(ArchComp's 2020 controlled form multiplies the noise by u and leaves U "
+                      "unbounded: not posed)",
     "vanderpol_2020": "ARCH-COMP20: uncontrolled, τ = 0.1, uniform noise ±0.02, G a ∧ G F b, "
                       "a = [−5, 5]², b = [−1.2, −0.9] × [−2.9, −2.0]; almost-sure recurrence "
                       "(DESIGN §14): 1 on W, 0 elsewhere",
@@ -169,6 +171,10 @@ CASES = {
     "vdp-arch": ("vanderpol_arch", VDP_ARCH, "vanderpol_arch"),
     "vdp-arch-param": ("vanderpol_arch", VDP_ARCH + ["system.theta_radius=0.3"],
                        "vanderpol_arch"),
+    # the 2020 uniform noise ±0.02 on the controlled form (+u on x2): the interval MDP alone
+    "vdp-arch-uniform": ("vanderpol_arch", ["system.noise_cov=null",
+                                            "system.noise_radius=[0.02,0.02]"],
+                         "vanderpol_arch"),
     # G a & G F b: certificate=recurrence alone (ONLY)
     "vdp-2020": ("vanderpol_2020", [], "vanderpol_2020"),
     "vdp-2020-param": ("vanderpol_2020", ["system.theta_lo=[0.99]", "system.theta_hi=[1.01]"],
@@ -197,6 +203,10 @@ IMDP_GRID = {"integrator2": ["grid.cells=[200,200]"],
              "patrol_robot": ["grid.cells=[40,40]"],
              "package_delivery": ["grid.cells=[48,48]"],
              "vanderpol_arch": ["grid.cells=[200,200]", "certificate.mean_quantum=0.5"]}
+
+#: cells small against the uniform noise (2r = 0.04: a mean spread wider than a cell plus 2r
+#: bounds no successor from below; 100² certifies only b itself)
+IMDP_GRID["vdp-arch-uniform"] = ["grid.cells=[400,400]"]
 
 #: the open-loop route's cells per case or config (DESIGN §15: the cells are initial states
 #: only, so a grid can hold just what is reported): the chain's (x1, x2) slice through 0, one
@@ -245,6 +255,8 @@ QUICK = {"integrator2": ["grid.cells=[100,100]", "abstraction.eps2=0.3"],
 #: cases or configs whose specification, slice or size one certificate alone poses (its row
 #: replaces the methods')
 ONLY = {"bas4-slice": "openloop", "anaesthesia_input_noise": "openloop",
+        # SSR's δ under a uniform noise of radius 0.02 is 1 at any ε2 above 0.04
+        "vdp-arch-uniform": "imdp",
         "vanderpol_2020": "recurrence", "integrator6": "openloop",
         "integrator7": "openloop",
         "integrator10": "openloop", "integrator20": "openloop"}
@@ -586,8 +598,8 @@ def main() -> None:
         if method == "openloop" and (ol_grid is None or reduced):
             continue  # not a linear Gaussian plant with a timed specification (or reduced)
         if method in ("imdp", "best"):
-            overrides = _without(overrides, IMDP_GRID[config]) + IMDP_GRID[config] + [
-                f"certificate={method}"]
+            grid = IMDP_GRID.get(name, IMDP_GRID[config])
+            overrides = _without(overrides, grid) + grid + [f"certificate={method}"]
         if method == "openloop":
             overrides = _without(overrides, ol_grid) + ol_grid + ["certificate=openloop"]
         if args.quick:

@@ -10,6 +10,11 @@
 # uses X = [−4, 4]² and SySCoRe's target [−1.4, −0.7] × [−2.9, −2]; IMPaCT 2025's `VP.cpp`
 # is uncontrolled (σ² = 0.04). The 2020 uniform-noise variant (radius 0.02, the Büchi
 # specification G a ∧ G F b) is conf/system/vanderpol_2020.yaml (certificate=recurrence).
+# This controlled form with the 2020 uniform noise instead (ArchComp's 2020 controlled model
+# multiplies the noise by u, x2⁺ = … + u w, and leaves U unbounded: not posed):
+#   system.noise_cov=null system.noise_radius=[0.02,0.02] grid.cells=[400,400]
+# (1 − 8.5·10⁻¹¹ at x0, mean 0.968, 71 sweeps, 49 s with the check; on 100² the cells'
+# one-step means spread wider than the noise and only b is certified, with a warning).
 # No certified value is published.
 # Default: the IMDP on 100² (0.488 at x0 = (−1, 1), 53 s, 610 sweeps; exact mean boxes,
 # certificate.mean_quantum=0: 0.619 in 302 s). The finer row of experiments/arch_comp.py:
