@@ -13,7 +13,7 @@
 # This controlled form with the 2020 uniform noise instead (ArchComp's 2020 controlled model
 # multiplies the noise by u, x2⁺ = … + u w, and leaves U unbounded: not posed):
 #   system.noise_cov=null system.noise_radius=[0.02,0.02] grid.cells=[400,400]
-# (1 − 8.5·10⁻¹¹ at x0, mean 0.968, 71 sweeps, 49 s with the check; on 100² the cells'
+# (1 − 8.5·10⁻¹¹ at x0, mean 0.968, 71 sweeps, 42 s with the check; on 100² the cells'
 # one-step means spread wider than the noise and only b is certified, with a warning).
 # No certified value is published.
 # Default: the IMDP on 100² (0.488 at x0 = (−1, 1), 53 s, 610 sweeps; exact mean boxes,
