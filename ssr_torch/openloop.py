@@ -234,7 +234,8 @@ class ChanceRows:
 
 def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
     """The rows of ``spec`` on ``system`` (a :class:`LinearParametricSystem` with a Gaussian
-    noise and its Θ), their coefficients exact in rational arithmetic and rounded once."""
+    noise, or a :class:`~ssr_torch.FullOrderPlant` whose noise is a gain, and its Θ), their
+    coefficients exact in rational arithmetic and rounded once."""
     require_linear_gaussian(system)
     A, B, E = fractions(system.A), fractions(system.B), fractions(system.E)
     # Σ as the user gave it: a covariance, or G V Gᵀ of a gain (which may be singular: a row
