@@ -512,6 +512,7 @@ def _experiment(name):
     return mod
 
 
+@pytest.mark.slow  # 3–5 s: the fast tier's budget (90 s)
 def test_a_row_past_its_time_limit_is_asked_to_stop_and_keeps_what_it_wrote(tmp_path):
     """``harness.run_worker`` (issue 24 item 2): past ``timeout`` a worker gets SIGTERM; one
     that answers with its row keeps it (``timed_out``), one that dies says so, one that ignores

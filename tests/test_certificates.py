@@ -61,6 +61,7 @@ def test_the_check_at_theta_star_refutes_a_certificate_for_the_wrong_theta():
     assert rep["violations"] > 0
 
 
+@pytest.mark.slow  # 3–5 s: the fast tier's budget (90 s)
 def test_imdp_route_certifies_the_learned_theta(tmp_path, data_file):
     """Item 1: method=imdp with system.theta_data certifies Θ̂ (it names it in result.json) and
     passes its Monte Carlo check at θ* and at Θ̂'s boundary; its map is the one computed
@@ -97,6 +98,7 @@ def test_best_with_learned_theta_combines_the_certificates_of_that_theta(tmp_pat
     assert res["theta_learned"]["radius_kind"] == "chi2" and res["validation"]["passed"]
 
 
+@pytest.mark.slow  # 3–5 s: the fast tier's budget (90 s)
 def test_imdp_sweep_certifies_each_radius(tmp_path):
     """Item 2 (method=imdp): one certificate per swept radius, each equal to the IMDP computed
     directly for that box, each with its own files and a check at that box's vertices
@@ -142,6 +144,7 @@ def test_best_sweep_uses_the_imdp_of_the_swept_theta(tmp_path):
     assert res["validation"]["passed"] and res["sweep"][0]["theta_radius"] == 2.0
 
 
+@pytest.mark.slow  # 3–5 s: the fast tier's budget (90 s)
 def test_ssr_sweep_checks_every_radius_against_its_own_set(tmp_path):
     """Item 3 on the SSR route: before, every swept map was checked at the config's Θ."""
     radii = [0.0, 0.5]

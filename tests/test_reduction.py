@@ -180,6 +180,7 @@ def test_relation_is_invariant_while_the_noise_is_in_its_ball(reduced_bas7):
     assert red.relation_value(x1, xh1).max() > 1
 
 
+@pytest.mark.slow  # 3–5 s: the fast tier's budget (90 s)
 def test_relation_holds_its_worst_case_found_by_ascent(reduced_bas7):
     """The largest next relation value that ascent finds over the boundary, the noise ball,
     Û's ends, the reach's corners and Θ's vertices stays ≤ 1, and is near 1 (the relation is

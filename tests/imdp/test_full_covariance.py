@@ -32,6 +32,7 @@ def _imdp(system, grid, **kw):
                            max_iter=5000, extrapolate=False, backup="axis", **kw)
 
 
+@pytest.mark.slow  # 3–5 s: the fast tier's budget (90 s)
 def test_whitened_route_reproduces_the_direct_one_on_a_diagonal_sigma():
     """Σ = diag(0.5, 2): the interval MDP of z = L⁻¹x on the scaled grid (its labels through
     y = (CL) z) gives the direct interval MDP's bounds cell by cell; reading z's labels as if
