@@ -65,6 +65,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     problem = problem_from_config(cfg)
     if cfg.validate.enabled:  # refuse bad validate.thetas before the long part
         check_validation_thetas(cfg.validate, problem.system, problem.sets)
+    _check_points(cfg, problem, certificate)  # before the long part, where it can be decided
     synthesis = synthesize(problem, certificate)
     certificates = list(synthesis)
     seconds = dict(synthesis.seconds)
@@ -256,6 +257,21 @@ def _trajectory_setting(summary: dict) -> tuple:
     report = summary.get("validation") or {}
     per_theta = report.get("per_theta") or []
     return (per_theta[0]["theta"] if per_theta else None), report.get("horizon")
+
+
+def _check_points(cfg, problem, certificate) -> None:
+    """Refuse a ``tracking.points`` entry outside the grid before anything is solved, where the
+    certificate's grid is the problem's own (no reduced-order relation, no whitened grid of a
+    full Σ: :func:`_points` decides those after the solve, on the certificate's grid)."""
+    whitened = certificate.method in ("ssr", "imdp", "best") and \
+        not getattr(problem.system.noise, "is_diagonal", True)
+    if problem.reduction is not None or whitened:
+        return
+    grid = problem.grid
+    for p in plain(cfg.tracking.points) or []:
+        z = torch.as_tensor(np.asarray([p], dtype=float), dtype=torch.float64)
+        if z.ndim != 2 or z.shape[1] != grid.dim or int(grid.locate(z)[0]) < 0:
+            raise InputError("tracking.points", f"{p} is not a point of the grid domain")
 
 
 def _points(summary, cfg, grid, sat, to_grid, reduction=None) -> None:

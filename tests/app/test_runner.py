@@ -124,6 +124,24 @@ def test_bad_input_is_refused_naming_the_field(tmp_path, override, field):
     assert_no_results(out)
 
 
+@pytest.mark.parametrize("extra", [["system=linear"], ["system=bas4", "certificate=openloop",
+                                                       "grid.cells=[2,2,1,1]"]])
+def test_a_tracking_point_outside_the_grid_is_refused_before_the_solve(tmp_path, monkeypatch,
+                                                                       extra):
+    """``tracking.points`` outside the grid's box is refused before anything is solved (the
+    certificate's grid is the problem's here): nothing written, and synthesize never called."""
+    import ssr_torch.app.runner as runner
+
+    def never(*a, **k):
+        raise AssertionError("solved before refusing the point")
+
+    monkeypatch.setattr(runner, "synthesize", never)
+    far = "[[60,60]]" if extra == ["system=linear"] else "[[20,20,50,50]]"
+    err, out = run_in_process(tmp_path, *extra, f"tracking.points={far}")
+    assert err is not None and err.field == "tracking.points" and "grid domain" in str(err)
+    assert_no_results(out)
+
+
 @pytest.mark.slow  # three subprocesses; the same inputs are refused in-process above
 @pytest.mark.parametrize("override, field", [BAD[0], BAD[7], ("grid.cell=[3,3]", "grid.cell")])
 def test_bad_input_on_the_command_line_gives_one_line_and_exit_2(tmp_path, override, field):
