@@ -246,7 +246,7 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     bounded operators, solved by one backup per DFA state, DESIGN §12) and those backups take
     at most :data:`AXIS_SECONDS` by the model or less than both others; else the cheaper of
     sort and product. (On cyclic specifications the exact steps cost 10–200× a K = 2 product
-    sweep on fine grids, where they add little: linear 40², 0.925 against 0.923;
+    sweep on fine grids, where they add little: linear 40², 0.922 against 0.919;
     ``certificate.backup=axis`` asks for them.)
     """
     if backup not in BACKUPS:

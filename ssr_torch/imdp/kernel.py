@@ -358,7 +358,8 @@ class IntervalKernel:
         """The orders the ``axis`` backup takes the larger bound of, per row: :meth:`axis_plan`,
         and a second where it costs at most twice as much (:meth:`axis_cost`): the order of
         fewest window values (:func:`contraction_plan` without GEMM steps) if that differs,
-        else the reverse (in 2-D, linear case 20²: means 0.851 and 0.873 for the two orders).
+        else the reverse (in 2-D, linear case 20²: mean 0.846 with the order of fewest window
+        values alone, 0.871 with both).
         Nested bounds of different orders are different sound relaxations. With
         ``axis_orders`` = 1 only the order of fewest window values (sound too; it need not
         reach the ``product`` bound)."""
