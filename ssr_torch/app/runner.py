@@ -75,6 +75,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     per_set = []
     for c in certificates:
         s_b, arr_b = c.summary(), c.arrays()
+        if not np.isfinite(arr_b["satisfaction"]).all():  # never written as a certificate
+            raise InputError("system", "the certified map holds NaN or infinite values: a "
+                             "numerical failure, most likely magnitudes at the ends of the "
+                             "float range in the model, its noise or Θ; nothing is written")
         _points(s_b, cfg, c.grid, arr_b["satisfaction"], c.to_grid, problem.reduction)
         # the box the finite inputs span (grid.input_lo/hi, else the system's U)
         s_b["input_box"] = {"lo": [float(v) for v in problem.system.input_lo],

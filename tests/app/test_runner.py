@@ -142,6 +142,26 @@ def test_a_tracking_point_outside_the_grid_is_refused_before_the_solve(tmp_path,
     assert_no_results(out)
 
 
+def test_a_map_with_nan_is_never_written_as_a_certificate(tmp_path, monkeypatch):
+    """A certificate whose map holds a NaN (a numerical failure) ends the run with an error
+    naming it and writes nothing (it was written as certified)."""
+    from ssr_torch.certificates import OpenLoopCertificate
+
+    real = OpenLoopCertificate.arrays
+
+    def broken(self):
+        out = real(self)
+        out["satisfaction"] = out["satisfaction"].copy()
+        out["satisfaction"].reshape(-1)[0] = np.nan
+        return out
+
+    monkeypatch.setattr(OpenLoopCertificate, "arrays", broken)
+    err, out = run_in_process(tmp_path, "system=integrator2", "certificate=openloop",
+                              "grid.cells=[4,4]", "tracking.enabled=false")
+    assert err is not None and err.field == "system" and "NaN" in str(err)
+    assert_no_results(out)
+
+
 @pytest.mark.slow  # three subprocesses; the same inputs are refused in-process above
 @pytest.mark.parametrize("override, field", [BAD[0], BAD[7], ("grid.cell=[3,3]", "grid.cell")])
 def test_bad_input_on_the_command_line_gives_one_line_and_exit_2(tmp_path, override, field):
