@@ -309,6 +309,16 @@ def runs_on_intervals(system) -> bool:
     return isinstance(out, I.Interval) and tuple(out.shape) == (1, n)
 
 
+def _outward_box(x: torch.Tensor, half: torch.Tensor):
+    """The interval box x ± half [R, n], widened by a few ulps so that it holds the exact one:
+    x − half and x + half are rounded, and ``half`` (:func:`relation_halfwidth`, a float norm of
+    n terms) is within about n ulps of its exact value."""
+    from . import intervals as I
+
+    pad = 4 * torch.finfo(torch.float64).eps * (x.abs() + x.shape[-1] * half.abs())
+    return I.Interval(x - half - pad, x + half + pad)
+
+
 def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     """Sound upper bound of sup ‖L⁻¹γ(x', u', θ)‖₂ over x' ∈ x ± half, θ ∈ Θ (the polytope,
     not only its bounding box; DESIGN §3) and u' = u (points [R, m]), u' ∈ u (an Interval
@@ -356,7 +366,7 @@ def gamma_norm_bound(system, x, u, half) -> torch.Tensor:
     out = torch.empty(x.shape[0], dtype=torch.float64)
     for s in _chunk_starts(x.shape[0], "δ1 bounds"):
         xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
-        box = I.Interval(xs - h, xs + h) if float(h.abs().max()) > 0 else xs
+        box = _outward_box(xs, h) if float(h.abs().max()) > 0 else xs
         J = I.jacobian_bound(f_theta, seg, box, us)  # [r, n, k] over the boxes × hull(Θ, θ0)
         mv = (J * (th - th0).unsqueeze(-2)).sum(-1)  # [r, n]
         naive = I.bound(f_theta, th, box, us) - I.bound(f_theta, th0, box, us)
@@ -410,7 +420,7 @@ def jacobian_norm_bound(system, x, u, half, Q=None, BK=None) -> torch.Tensor:
     out = torch.empty(x.shape[0], dtype=torch.float64)
     for s in _chunk_starts(x.shape[0], "δ2 bounds"):
         xs, us = x[s:s + BOUND_CHUNK].double(), _chunk(u, s)
-        J = I.jacobian_bound(f0, I.Interval(xs - h, xs + h), us)  # [r, n, n]
+        J = I.jacobian_bound(f0, _outward_box(xs, h), us)  # [r, n, n]
         if BK is not None:
             J = J + BK[s:s + BOUND_CHUNK].double()
         JL = I.matmul_const(L.T, J)  # (J L Q⁻¹)_{ij}

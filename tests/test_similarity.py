@@ -120,3 +120,26 @@ def test_stage2_errors():
     with pytest.raises(InputError, match="rounding") as err:
         stage2_linear(s, g, 0.05)
     assert err.value.field == "abstraction.eps2"
+
+
+def test_the_cell_boxes_of_the_nonlinear_bounds_hold_the_exact_boxes():
+    """The boxes x ± half over which δ1 and κ are bounded (``similarity._outward_box``) hold
+    the exact real boxes, though x − half and x + half are rounded (plain float subtraction
+    falls inside them about half the time)."""
+    from fractions import Fraction as F
+
+    import torch
+
+    from ssr_torch.similarity import _outward_box
+
+    rng = np.random.default_rng(3)
+    x = torch.as_tensor(rng.uniform(-1e3, 1e3, (2000, 2)) * 10.0 ** rng.integers(-3, 3, (2000, 2)))
+    h = torch.as_tensor(rng.uniform(1e-6, 1.0, 2))
+    box = _outward_box(x, h)
+    plain_inside = 0
+    for i in range(x.shape[0]):
+        for d in range(2):
+            lo, hi = F(float(x[i, d])) - F(float(h[d])), F(float(x[i, d])) + F(float(h[d]))
+            assert F(float(box.lo[i, d])) <= lo and F(float(box.hi[i, d])) >= hi
+            plain_inside += F(float(x[i, d] - h[d])) > lo
+    assert plain_inside > 100  # the unpadded box misses the exact one often

@@ -61,6 +61,7 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     U, N, n = inputs.shape[0], grid.n_cells, grid.dim
     centres = grid.centres(dtype=torch.float64)
     half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
+    span = torch.as_tensor(np.abs(grid.lo) + np.abs(grid.hi), dtype=torch.float64)
     th = I.Interval(torch.as_tensor(system.theta_set.lo, dtype=torch.float64),
                     torch.as_tensor(system.theta_set.hi, dtype=torch.float64))
     x_rows = centres[None].expand(U, N, n).reshape(U * N, n)
@@ -70,8 +71,9 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     for s in range(0, U * N, chunk):
         xs = x_rows[s:s + chunk]
         # the cell [c − h/2, c + h/2] widened by a few ulps: c and h are rounded, the true
-        # edges are lo + k·(hi − lo)/n
-        pad = 8 * torch.finfo(torch.float64).eps * (xs.abs() + half)
+        # edges are lo + k·(hi − lo)/n, and c's rounding follows |lo| + |hi| (not |c|: near
+        # 0 a pad of |c| + h/2 missed the exact cell by 7·10⁻¹⁶ on [−5, 5]²)
+        pad = 8 * torch.finfo(torch.float64).eps * (xs.abs() + half + span)
         box = I.Interval(xs - half - pad, xs + half + pad)
         try:
             out = I.bound(lambda x, u, t: system.mean(x, u, t), box, u_rows[s:s + chunk], th)
