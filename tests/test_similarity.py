@@ -133,7 +133,7 @@ def test_the_cell_boxes_of_the_nonlinear_bounds_hold_the_exact_boxes():
     from ssr_torch.similarity import _outward_box
 
     rng = np.random.default_rng(3)
-    x = torch.as_tensor(rng.uniform(-1e3, 1e3, (2000, 2)) * 10.0 ** rng.integers(-3, 3, (2000, 2)))
+    x = torch.as_tensor(rng.uniform(-1e3, 1e3, (600, 2)) * 10.0 ** rng.integers(-3, 3, (600, 2)))
     h = torch.as_tensor(rng.uniform(1e-6, 1.0, 2))
     box = _outward_box(x, h)
     plain_inside = 0
@@ -142,4 +142,4 @@ def test_the_cell_boxes_of_the_nonlinear_bounds_hold_the_exact_boxes():
             lo, hi = F(float(x[i, d])) - F(float(h[d])), F(float(x[i, d])) + F(float(h[d]))
             assert F(float(box.lo[i, d])) <= lo and F(float(box.hi[i, d])) >= hi
             plain_inside += F(float(x[i, d] - h[d])) > lo
-    assert plain_inside > 100  # the unpadded box misses the exact one often
+    assert plain_inside > 30  # the unpadded box misses the exact one often

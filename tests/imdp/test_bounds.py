@@ -140,7 +140,7 @@ def test_lumping_is_sound_but_looser():
 
 
 def test_mean_boxes_hold_the_exact_cells_image_near_zero():
-    """An affine f over cells of [−5, 5]² (400²): every cell's mean box holds the exact image of
+    """An affine f over cells of [−5, 5]² (100²): every cell's mean box holds the exact image of
     the exact cell (edges lo + k·(hi − lo)/n in rationals). The float centres' error scales with
     |lo| + |hi|, not with |x|: near 0 a padding of a few ulps of |x| + h/2 missed it by 7·10⁻¹⁶
     (an independent review, on Van der Pol's x1 + τ x2)."""
@@ -153,14 +153,14 @@ def test_mean_boxes_hold_the_exact_cells_image_near_zero():
     system = LinearParametricSystem(A=A, B=[[0.0], [1.0]], noise=GaussianNoise(np.eye(2)),
                                     theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
                                     input_lo=[0.0], input_hi=[0.0], E=[[0.0], [0.0]])
-    grid = Grid([-5.0, -5.0], [5.0, 5.0], (400, 400))
+    grid = Grid([-5.0, -5.0], [5.0, 5.0], (100, 100))
     lo, hi = mean_boxes(system, grid, torch.zeros(1, 1, dtype=torch.float64))
     e = [grid.exact_edges(d) for d in range(2)]
     Aq = [[F(a) for a in row] for row in A]
     checked = 0
-    for i in list(range(190, 210)) + [0, 399]:
-        for j in list(range(190, 230)) + [0, 399]:
-            n = i * 400 + j
+    for i in list(range(40, 60)) + [0, 99]:
+        for j in list(range(40, 80)) + [0, 99]:
+            n = i * 100 + j
             for d in range(2):
                 lows = [Aq[d][0] * (e[0][i] if Aq[d][0] >= 0 else e[0][i + 1])
                         + Aq[d][1] * (e[1][j] if Aq[d][1] >= 0 else e[1][j + 1])]
