@@ -55,8 +55,9 @@ BOUND_CHUNK = 1 << 15
 def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_CHUNK):
     """Boxes enclosing f(cell n, u; Θ) for every input and cell: (lo, hi), each [U, N, n].
 
-    By :func:`ssr_torch.intervals.bound` over the cell box × the bounding box of Θ (sound for a
-    polytope Θ too; exact for affine f, whose variables each appear once).
+    By :func:`ssr_torch.intervals.bound` over the cell box, padded by a few ulps of
+    |c| + h/2 + |lo| + |hi| to hold the exact cell, × the bounding box of Θ (sound for a polytope
+    Θ too; tight up to that padding for affine f, whose variables each appear once).
     """
     U, N, n = inputs.shape[0], grid.n_cells, grid.dim
     centres = grid.centres(dtype=torch.float64)
