@@ -180,15 +180,24 @@ def _row_powers(g: list, beta: Fraction, A: list, Sig: list, N: int) -> tuple:
     return g, beta, w, wsum, qsum
 
 
-def _support(theta_set, e: list) -> Fraction:
-    """sup over θ ∈ Θ of e·θ, exactly (a polytope: its vertices; an ellipsoid: its bounding
-    box, rounded outwards — sound, not tight)."""
+def _theta_fractions(theta_set) -> tuple:
+    """(lo, hi, vertices or None, max(|lo|, |hi|)) of Θ as exact Fractions, once per
+    :func:`chance_rows` (vertices None for a box or an ellipsoid: its bounding box is used)."""
+    lo, hi = fractions(theta_set.lo)[0], fractions(theta_set.hi)[0]
+    box = theta_set.kind == "ellipsoid" or theta_set.is_box
+    verts = None if box else fractions(theta_set.vertices)
+    return lo, hi, verts, [max(abs(a), abs(b)) for a, b in zip(lo, hi)]
+
+
+def _support(theta_q: tuple, e: list) -> Fraction:
+    """sup over θ ∈ Θ of e·θ, exactly (``theta_q`` from :func:`_theta_fractions`; a polytope:
+    its vertices; an ellipsoid: its bounding box, rounded outwards — sound, not tight)."""
     if not any(e):
         return Fraction(0)
-    if theta_set.kind == "ellipsoid" or theta_set.is_box:
-        return sum((max(ei * Fraction(float(lo)), ei * Fraction(float(hi)))
-                    for ei, lo, hi in zip(e, theta_set.lo, theta_set.hi)), Fraction(0))
-    return max(dot(e, [Fraction(float(v)) for v in vert]) for vert in theta_set.vertices)
+    lo, hi, verts, _ = theta_q
+    if verts is None:
+        return sum((max(ei * a, ei * b) for ei, a, b in zip(e, lo, hi)), Fraction(0))
+    return max(dot(e, v) for v in verts)
 
 
 @dataclass(frozen=True)
@@ -243,6 +252,7 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
     noise = system.noise
     Sig = noise.exact_cov() if hasattr(noise, "exact_cov") else fractions(noise.cov)
     c = [Fraction(float(v)) for v in system.offset]
+    theta_q = _theta_fractions(system.theta_set)
     n, m, N = len(A), len(B[0]), spec.horizon
     times, a_, b_, d_, dmag_, beta_, slo, shi = [], [], [], [], [], [], [], []
     never = False
@@ -263,13 +273,11 @@ def chance_rows(system, spec: TimedSpec, regions: Mapping) -> ChanceRows:
                 for j in range(k):
                     b[j] = [_nearest(q, k) for q in vec_mat(w[k - 1 - j], B)]
                 e = vec_mat(csum, E)
-                d = _support(system.theta_set, e) + dot(csum, c)
+                d = _support(theta_q, e) + dot(csum, c)
                 # |e|·|θ| + |csum|·|c|: the θ and offset terms may cancel in d, while the
                 # float evaluation's error follows their magnitude
-                mag = sum((abs(ei) * max(abs(Fraction(float(lo))), abs(Fraction(float(hi))))
-                           for ei, lo, hi in zip(e, system.theta_set.lo, system.theta_set.hi)),
-                          Fraction(0)) + sum((abs(x) * abs(y) for x, y in zip(csum, c)),
-                                             Fraction(0))
+                mag = dot([abs(x) for x in e], theta_q[3]) \
+                    + dot([abs(x) for x in csum], [abs(y) for y in c])
                 lo, hi = sqrt_bounds(qsum[k])
                 times.append(k)
                 a_.append([_nearest(q, k) for q in w[k]])

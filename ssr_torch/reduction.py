@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import math
-from fractions import Fraction
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -88,16 +87,12 @@ class NoiseGain:
     def exact_cov(self) -> list:
         """Σ = G V Gᵀ [n, n] in exact rationals of the floats given (G Gᵀ of ``chol`` without
         ``given``): the covariance the user's plant has, not its float product."""
-        from .rational import fractions
+        from .rational import dot, fractions, vec_mat
 
         G, V = (self.chol, None) if self.given is None else self.given
         Gq = fractions(G)
-        if V is None:
-            return [[sum((a * b for a, b in zip(r, c)), Fraction(0)) for c in Gq] for r in Gq]
-        Vq = fractions(V)
-        GV = [[sum((r[k] * Vq[k][j] for k in range(len(Vq))), Fraction(0))
-               for j in range(len(Vq))] for r in Gq]
-        return [[sum((a * b for a, b in zip(r, c)), Fraction(0)) for c in Gq] for r in GV]
+        GV = Gq if V is None else [vec_mat(r, fractions(V)) for r in Gq]  # rows of G V
+        return [[dot(r, c) for c in Gq] for r in GV]
 
     @property
     def dim(self) -> int:

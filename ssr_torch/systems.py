@@ -449,18 +449,15 @@ class ParameterSet:
 
         if H.shape[0] < k:
             raise InputError(f"{name}_H", "Hθ ≤ b is unbounded: Θ must be bounded")
-        # unit coordinates φ of the LP box: θ = c + s·φ (s > 0 even on a degenerate axis);
-        # twice, as HiGHS' absolute tolerances only fit once the coordinates are well scaled
-        c, s, Hp, bp = np.zeros(k), np.ones(k), H, b
-        for _ in range(2):
-            lo_p, hi_p = lp_box(Hp, bp)
-            lo, hi = c + s * lo_p, c + s * hi_p
-            c = (lo + hi) / 2
-            s = np.maximum((hi - lo) / 2, 1e-9 * max(1.0, float(np.abs(c).max())) + 1e-300)
-            Hp, bp = H * s, b - H @ c
-            n2 = np.linalg.norm(Hp, axis=1)
-            Hp, bp = Hp / n2[:, None], bp / n2
-        # the LPs above refuse an empty or unbounded Θ; the vertices themselves are exact
+        # the LPs refuse an empty or unbounded Θ: once on the normalised rows, once more in the
+        # unit coordinates φ of that box, θ = c + s·φ (s > 0 even on a degenerate axis), where
+        # HiGHS' absolute tolerances fit; the vertices themselves are exact
+        lo, hi = lp_box(H, b)
+        c = (lo + hi) / 2
+        s = np.maximum((hi - lo) / 2, 1e-9 * max(1.0, float(np.abs(c).max())) + 1e-300)
+        Hp, bp = H * s, b - H @ c
+        n2 = np.linalg.norm(Hp, axis=1)
+        lp_box(Hp / n2[:, None], bp / n2)
         verts, lo, hi = _halfspace_vertices(H0, b0, name)
         return ParameterSet(verts, lo, hi, False)
 

@@ -275,7 +275,12 @@ def _check_points(cfg, problem, certificate) -> None:
     for p in plain(cfg.tracking.points) or []:
         z = torch.as_tensor(np.asarray([p], dtype=float), dtype=torch.float64)
         if z.ndim != 2 or z.shape[1] != grid.dim or int(grid.locate(z)[0]) < 0:
-            raise InputError("tracking.points", f"{p} is not a point of the grid domain")
+            raise _off_grid(p)
+
+
+def _off_grid(p, where: str = "") -> InputError:
+    """The error for a ``tracking.points`` entry ``p`` outside the grid's domain."""
+    return InputError("tracking.points", f"{p} is not a point of the grid domain{where}")
 
 
 def _points(summary, cfg, grid, sat, to_grid, reduction=None) -> None:
@@ -299,7 +304,7 @@ def _points(summary, cfg, grid, sat, to_grid, reduction=None) -> None:
         if cell < 0:
             where = "" if reduction is None else f" (its reduced state {z[0].tolist()} is " \
                 "outside the reduced grid)"
-            raise InputError("tracking.points", f"{p} is not a point of the grid domain{where}")
+            raise _off_grid(p, where)
         at.append({"x": list(map(float, p)), "value": float(sat.reshape(-1)[cell])})
     summary["satisfaction_at"] = at
 
