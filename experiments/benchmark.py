@@ -17,7 +17,8 @@ same abstraction (ε = 0, δ = 0 labels and operator) solved by us (exact backen
 
 ``--imdp``: the interval-MDP row of issue 14 — the linear case study (conf/system/linear.yaml,
 150² by default), its SSR value iteration and its IMDP value iteration (DESIGN §10) timed in
-one process (median of ``--imdp-repeats``), and their ratio (target: IMDP within 10×); one row
+one process, alternating (median of ``--imdp-repeats`` each), and their ratio (the median of
+the pairs'; target: IMDP within 10×); one row
 per backup of ``--imdp-methods`` (``product``, the default one, and ``dual`` at each of
 ``--imdp-levels``).
 
@@ -240,10 +241,6 @@ def imdp_worker(cfg: dict) -> dict:
     t = time.perf_counter()
     system, ab, regions = abstraction_from_config(conf)
     ssr_build = time.perf_counter() - t
-    ssr_t, ssr = [], None
-    for _ in range(cfg["repeats"]):
-        ssr = synthesize(ab, solver)
-        ssr_t.append(ssr.seconds["value_iteration"])
     grid = Grid(plain(conf.grid.lo), plain(conf.grid.hi), plain(conf.grid.cells))
     t = time.perf_counter()
     dfa = spec_dfa(conf.spec.formula, regions)
@@ -252,8 +249,12 @@ def imdp_worker(cfg: dict) -> dict:
     U = input_levels(system.input_lo, system.input_hi, plain(conf.grid.inputs_per_axis))
     kernel = imdp_bounds(system, grid, U, window_mass=solver.window_mass)
     imdp_build = time.perf_counter() - t
-    imdp_t, res = [], None
+    # SSR and IMDP alternate, so that both see the same phases of a shared machine (its
+    # speed moves by 1.3–2× within a minute); the ratio is the median of the pairs' ratios
+    ssr_t, imdp_t, ssr, res = [], [], None, None
     for _ in range(cfg["repeats"]):
+        ssr = synthesize(ab, solver)
+        ssr_t.append(ssr.seconds["value_iteration"])
         t = time.perf_counter()
         res = imdp_value_iteration(kernel, succ, torch.tensor(dfa.accepting),
                                    initial=dfa.initial, sink=dfa.sink, tol=solver.tol,
@@ -276,7 +277,8 @@ def imdp_worker(cfg: dict) -> dict:
                 imdp_s_mean=float(res.satisfaction[0].double().mean()),
                 ssr_sweep_s=s_ssr / max(1, ssr.solution.iterations),
                 imdp_sweep_s=s_imdp / max(1, res.iterations),
-                ratio=s_imdp / s_ssr,
+                ratio=statistics.median(i / s for i, s in zip(imdp_t, ssr_t)),
+                ratio_of_medians=s_imdp / s_ssr,
                 ratio_per_sweep=(s_imdp / max(1, res.iterations))
                 / (s_ssr / max(1, ssr.solution.iterations)),
                 peak_mib=peak_mib(),

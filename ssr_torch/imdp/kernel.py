@@ -31,6 +31,11 @@ __all__ = ["IntervalKernel"]
 
 #: elements up to which :meth:`IntervalKernel.dense_axis` keeps its matrix between sweeps
 DENSE_CACHE = 1 << 22
+#: the runs of axis-rows :meth:`IntervalKernel.axis_matmul` tries (rows per band)
+BAND_ROWS = (32, 64, 128, 256)
+#: a GEMM call's fixed cost in multiply-adds (about 25 µs on the 2-core CPU, float64: the
+#: measured time of small band products beyond their multiply-adds at the dense rate)
+GEMM_CALL_MACS = 1_000_000
 #: windows up to this many cells take :func:`~ssr_torch.imdp.omax.o_maximise_small` in
 #: :meth:`IntervalKernel.axis_columns` (pairwise comparisons; 3× faster than a sort at W = 4,
 #: 2× slower at W = 12, 2-core CPU)
@@ -270,8 +275,8 @@ class IntervalKernel:
         if st.gemm:  # most pairs used: one GEMM over the whole axis
             lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
             n_k, G = T.shape[pos], T.shape[-2]
-            D = self.dense_axis(k, upper)  # [R_k, n_k]
-            full = D @ T.movedim(pos, 0).reshape(n_k, -1)  # [R_k, P·G·L]
+            X = T.movedim(pos, 0).reshape(n_k, -1).contiguous()  # [n_k, P·G·L]
+            full = self.axis_matmul(k, upper, X)  # [R_k, P·G·L]
             return _dense_outputs(full, st, lead, G, Lc)
         T = T.movedim(pos, -3)  # [..., n_k, G, L]
         lead = T.shape[:-3]
@@ -488,17 +493,34 @@ class IntervalKernel:
         if st.gemm:  # GEMMs over the whole axis, extremes by window start
             lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
             n_k = T.shape[pos]
-            X = T.movedim(pos, 0).reshape(n_k, -1)  # [n_k, P·G·L]
+            # contiguous: the previous step's outputs are often a transposed view, and the
+            # window extremes and their row gathers are several times slower on one
+            X = T.movedim(pos, 0).reshape(n_k, -1).contiguous()  # [n_k, P·G·L]
             starts = self.starts[k]
             R = starts.shape[0]
-            ab = self.dense_axis(k, None) @ X  # [2 R_k, P·G·L]: lower, then upper factors
-            a, b = ab[:R], ab[R:]
-            a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, starts),
-                       c_lo[:, None])
-            b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, starts),
-                       c_hi[:, None])
-            full = torch.maximum(a, b, out=a)
-            del b, ab
+            pair = self._band_pairs(k, X.shape[1])
+            if pair is None:
+                ab = self.axis_matmul(k, None, X)  # [2 R_k, P·G·L]: lower, then upper factors
+                a, b = ab[:R], ab[R:]
+                a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, starts),
+                           c_lo[:, None])
+                b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, starts),
+                           c_hi[:, None])
+                full = torch.maximum(a, b, out=a)
+                del b, ab
+            else:  # bands of rows, lower and upper factors stacked: [bands, 2, rows, M]
+                blocks, s_pad, lo_pad, hi_pad = pair
+                nb, size, M = len(blocks), s_pad.shape[0] // len(blocks), X.shape[1]
+                ab = X.new_empty(nb, 2, size, M)
+                for i, (c0, c1, B) in enumerate(blocks):
+                    torch.matmul(B, X[c0:c1], out=ab[i].view(2 * size, M))
+                a, b = ab[:, 0], ab[:, 1]
+                a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, s_pad)
+                           .view(nb, size, M), lo_pad)
+                b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, s_pad)
+                           .view(nb, size, M), hi_pad)
+                full = torch.maximum(a, b).view(nb * size, M)[:R]
+                del a, b, ab
             return self._interior_levels(_dense_outputs(full, st, lead, G, Lc), T, st, rem,
                                          levels)
         X = T.movedim(pos, -3)
@@ -619,6 +641,113 @@ class IntervalKernel:
             self._cache[key] = D
         return D
 
+    def axis_matmul(self, d: int, upper: Optional[bool], X: torch.Tensor) -> torch.Tensor:
+        """:meth:`dense_axis` (d, ``upper``) @ X for X [n_d, M]: [R_d, M] (or [2 R_d, M]).
+
+        Where the dense matrix is cached, in bands: runs of consecutive axis-rows, each
+        multiplied with only the rows of X between its first window start and its last window
+        end (the other columns of the band are zeros), when that saves more multiply-adds
+        than the extra calls cost (:data:`GEMM_CALL_MACS`). The sums are over fewer zero
+        terms, within the n_d terms that :meth:`product_margin` allows for. Linear 150²
+        (windows of 70 of 150 cells): bands of 64 rows do 54 % of the dense product's
+        multiply-adds."""
+        D = self.dense_axis(d, upper)
+        M = X.shape[1]
+        stamp = self._stamp(d)
+        key = ("band_size", d, M) + stamp
+        if key not in self._cache:
+            best = None
+            if ("dense", d, upper) + stamp in self._cache:  # bands only of a cached D
+                R, n = self.starts[d].shape[0], self.grid.cells[d]
+                cost = R * n * M + GEMM_CALL_MACS  # the dense product's (per half)
+                for size in BAND_ROWS:
+                    if size >= R:
+                        break
+                    runs = self._band_runs(d, size)
+                    c = sum((r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in runs) * M \
+                        + len(runs) * GEMM_CALL_MACS
+                    if c < 0.9 * cost:
+                        best, cost = size, c
+            self._cache[key] = best
+        best = self._cache[key]
+        if best is None:
+            return D @ X
+        blocks = self._band_blocks(d, upper, best)
+        out = X.new_empty(D.shape[0], M)
+        for (r0, r1, c0, c1), B in blocks:
+            torch.matmul(B, X[c0:c1], out=out[r0:r1])
+        return out
+
+    def _band_pairs(self, d: int, M: int) -> Optional[tuple]:
+        """The product step's bands for M columns (cached), or None where the dense product
+        is cheaper: (blocks [(c0, c1, [2·rows, c1 − c0])], each a run of :meth:`_band_runs`
+        with its lower factors over its upper ones and zero rows padding the last run to the
+        others' length; the window starts [bands·rows] and c_lo, c_hi [bands, rows, 1] of
+        :meth:`_robust_coefficients`, padded alike)."""
+        stamp = self._stamp(d)
+        key = ("band_pairs", d, M) + stamp
+        if key in self._cache:
+            return self._cache[key]
+        R, n = self.starts[d].shape[0], self.grid.cells[d]
+        best, cost = None, 2 * R * n * M + GEMM_CALL_MACS
+        if 2 * R * n <= DENSE_CACHE:  # as dense_axis: kept between sweeps
+            for size in BAND_ROWS:
+                if size >= R:
+                    break
+                runs = self._band_runs(d, size)
+                c = sum(2 * size * (c1 - c0) for _, _, c0, c1 in runs) * M \
+                    + len(runs) * GEMM_CALL_MACS
+                if c < 0.9 * cost:
+                    best, cost = size, c
+        if best is None:
+            self._cache[key] = None
+            return None
+        runs = self._band_runs(d, best)
+        lo, hi = self._dense_axis(d, False), self._dense_axis(d, True)
+        blocks = []
+        for r0, r1, c0, c1 in runs:
+            B = lo.new_zeros(2, best, c1 - c0)
+            B[0, :r1 - r0] = lo[r0:r1, c0:c1]
+            B[1, :r1 - r0] = hi[r0:r1, c0:c1]
+            blocks.append((c0, c1, B.view(2 * best, c1 - c0)))
+        pad = len(runs) * best - R
+        s = self.starts[d]
+        s_pad = torch.cat([s, s[-1:].expand(pad)])
+        c_lo, c_hi, _ = self._robust_coefficients(d)
+        shape = (len(runs), best, 1)
+        lo_pad = torch.cat([c_lo, c_lo.new_zeros(pad)]).view(shape)
+        hi_pad = torch.cat([c_hi, c_hi.new_zeros(pad)]).view(shape)
+        self._cache[key] = (blocks, s_pad, lo_pad, hi_pad)
+        return self._cache[key]
+
+    def _band_runs(self, d: int, size: int) -> list:
+        """[(r0, r1, c0, c1)]: axis-rows r0…r1 − 1 of axis d (runs of ``size``) and the
+        columns c0…c1 − 1 their windows cover (cached)."""
+        key = ("bands", d, size)
+        if key not in self._cache:
+            s = self.starts[d].tolist()
+            W, n = int(self.lower[d].shape[1]), self.grid.cells[d]
+            runs = []
+            for r0 in range(0, len(s), size):
+                r1 = min(len(s), r0 + size)
+                runs.append((r0, r1, min(s[r0:r1]), min(n, max(s[r0:r1]) + W)))
+            self._cache[key] = runs
+        return self._cache[key]
+
+    def _band_blocks(self, d: int, upper: Optional[bool], size: int) -> list:
+        """[((r0, r1, c0, c1), block)] of :meth:`_band_runs`, each block the contiguous
+        [r1 − r0, c1 − c0] part of :meth:`dense_axis` (both halves of a stacked one; cached
+        with it)."""
+        key = ("band_blocks", d, upper, size) + self._stamp(d)
+        if key not in self._cache:
+            D = self.dense_axis(d, upper)
+            R = self.starts[d].shape[0]
+            runs = self._band_runs(d, size)
+            offsets = (0,) if upper is not None else (0, R)
+            self._cache[key] = [((o + r0, o + r1, c0, c1), D[o + r0:o + r1, c0:c1].contiguous())
+                                for o in offsets for r0, r1, c0, c1 in runs]
+        return self._cache[key]
+
     def _dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
         if upper is None:  # both, stacked: [2 R_d, n_d]
             return torch.cat([self._dense_axis(d, False), self._dense_axis(d, True)])
@@ -655,8 +784,10 @@ class IntervalKernel:
             self.window_mass, lumped=self.lumped, axis_out_upper=self.axis_out_upper,
             mean_quantum=self.mean_quantum, axis_orders=self.axis_orders,
             label_margin=self.label_margin)
-        # the derivatives of the shared factor tables (dense axes, coefficients) carry over
-        sub._cache.update({k: v for k, v in self._cache.items() if k[0] in ("dense", "coef")})
+        # the derivatives of the shared factor tables (dense axes and their bands,
+        # coefficients) carry over
+        sub._cache.update({k: v for k, v in self._cache.items()
+                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size")})
         if backup != "axis":
             sub._plan = contraction_plan(sub, self.grid.dim,
                                          order=[st.axis for st in self.plan().steps])

@@ -117,6 +117,38 @@ def test_product_columns_are_independent(make):
         assert torch.allclose(chunked, one, rtol=0, atol=1e-13)
 
 
+def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
+    """axis_matmul's bands (runs of axis-rows times the columns their windows cover) give the
+    dense factor matrix's product to rounding, and so do the product backup's bounds built on
+    its stacked bands; a band one column short (the last window cell left out) is caught."""
+    import ssr_torch.imdp.kernel as km
+
+    system, grid, *_ , ipa = linear_case(60)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    g = torch.Generator().manual_seed(5)
+    X = torch.rand(60, 2000, generator=g, dtype=torch.float64)
+    for d in range(2):
+        for upper in (False, True, None):
+            dense = k.dense_axis(d, upper) @ X
+            assert torch.allclose(k.axis_matmul(d, upper, X), dense, rtol=0, atol=1e-13)
+        used = [v for key, v in k._cache.items() if key[:3] == ("band_size", d, 2000)]
+        assert used and used[0] is not None  # bands were taken, not the dense product
+    V = torch.rand(k.n_cells, 16, generator=g, dtype=torch.float64)
+    banded = k.robust_columns(V, levels=2)
+    # the product step's stacked bands (lower over upper factors, the last run padded)
+    assert any(v is not None for key, v in k._cache.items() if key[0] == "band_pairs")
+    monkeypatch.setattr(km, "BAND_ROWS", ())
+    plain = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    assert torch.allclose(banded, plain.robust_columns(V, levels=2), rtol=0, atol=1e-13)
+    # the check can fail: bands that drop each run's last window column
+    monkeypatch.setattr(km, "BAND_ROWS", (32,))
+    short = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    runs = short._band_runs(0, 32)
+    short._cache[("bands", 0, 32)] = [(r0, r1, c0, c1 - 1) for r0, r1, c0, c1 in runs]
+    assert not torch.allclose(short.axis_matmul(0, None, X), k.dense_axis(0, None) @ X,
+                              rtol=0, atol=1e-6)
+
+
 def test_product_caches_follow_a_changed_kernel():
     """A kernel changed after its first use (here ō = 1: looser, still valid) is bounded with
     its new factors, not cached ones (reviewer's reproducer: 0.92 against an exact 0.12)."""
