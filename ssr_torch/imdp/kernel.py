@@ -464,9 +464,9 @@ class IntervalKernel:
         return out.transpose(1, 2).reshape(*lead, Gn, Lc)
 
     def _stamp(self, d: int) -> tuple:
-        """Identity and in-place version of axis d's factors and ō: a cached derivative of a
-        kernel whose tensors were replaced or changed is not reused."""
-        ts = [self.lower[d], self.upper[d]]
+        """Identity and in-place version of axis d's factors, window starts and ō: a cached
+        derivative of a kernel whose tensors were replaced or changed is not reused."""
+        ts = [self.lower[d], self.upper[d], self.starts[d]]
         if self.axis_out_upper is not None:
             ts.append(self.axis_out_upper[d])
         return tuple((id(t), t._version) for t in ts)
@@ -685,23 +685,32 @@ class IntervalKernel:
         others' length; the window starts [bands·rows] and c_lo, c_hi [bands, rows, 1] of
         :meth:`_robust_coefficients`, padded alike)."""
         stamp = self._stamp(d)
-        key = ("band_pairs", d, M) + stamp
-        if key in self._cache:
-            return self._cache[key]
-        R, n = self.starts[d].shape[0], self.grid.cells[d]
-        best, cost = None, 2 * R * n * M + GEMM_CALL_MACS
-        if 2 * R * n <= DENSE_CACHE:  # as dense_axis: kept between sweeps
-            for size in BAND_ROWS:
-                if size >= R:
-                    break
-                runs = self._band_runs(d, size)
-                c = sum(2 * size * (c1 - c0) for _, _, c0, c1 in runs) * M \
-                    + len(runs) * GEMM_CALL_MACS
-                if c < 0.9 * cost:
-                    best, cost = size, c
+        key = ("band_pair_size", d, M) + stamp
+        if key not in self._cache:
+            R, n = self.starts[d].shape[0], self.grid.cells[d]
+            best, cost = None, 2 * R * n * M + GEMM_CALL_MACS
+            if 2 * R * n <= DENSE_CACHE:  # as dense_axis: kept between sweeps
+                for size in BAND_ROWS:
+                    if size >= R:
+                        break
+                    runs = self._band_runs(d, size)
+                    c = sum(2 * size * (c1 - c0) for _, _, c0, c1 in runs) * M \
+                        + len(runs) * GEMM_CALL_MACS
+                    if c < 0.9 * cost:
+                        best, cost = size, c
+            self._cache[key] = best
+        best = self._cache[key]
         if best is None:
-            self._cache[key] = None
             return None
+        key = ("band_pairs", d, best) + stamp  # one copy per band size, whatever M
+        if key not in self._cache:
+            self._cache[key] = self._make_band_pairs(d, best)
+        return self._cache[key]
+
+    def _make_band_pairs(self, d: int, best: int) -> tuple:
+        """The blocks, starts and coefficients of :meth:`_band_pairs` for bands of ``best``
+        rows."""
+        R = self.starts[d].shape[0]
         runs = self._band_runs(d, best)
         lo, hi = self._dense_axis(d, False), self._dense_axis(d, True)
         blocks = []
@@ -717,13 +726,12 @@ class IntervalKernel:
         shape = (len(runs), best, 1)
         lo_pad = torch.cat([c_lo, c_lo.new_zeros(pad)]).view(shape)
         hi_pad = torch.cat([c_hi, c_hi.new_zeros(pad)]).view(shape)
-        self._cache[key] = (blocks, s_pad, lo_pad, hi_pad)
-        return self._cache[key]
+        return blocks, s_pad, lo_pad, hi_pad
 
     def _band_runs(self, d: int, size: int) -> list:
         """[(r0, r1, c0, c1)]: axis-rows r0…r1 − 1 of axis d (runs of ``size``) and the
         columns c0…c1 − 1 their windows cover (cached)."""
-        key = ("bands", d, size)
+        key = ("bands", d, size) + self._stamp(d)  # the starts and W it was made from
         if key not in self._cache:
             s = self.starts[d].tolist()
             W, n = int(self.lower[d].shape[1]), self.grid.cells[d]
@@ -787,7 +795,8 @@ class IntervalKernel:
         # the derivatives of the shared factor tables (dense axes and their bands,
         # coefficients) carry over
         sub._cache.update({k: v for k, v in self._cache.items()
-                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size")})
+                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size",
+                        "band_pairs", "band_pair_size")})
         if backup != "axis":
             sub._plan = contraction_plan(sub, self.grid.dim,
                                          order=[st.axis for st in self.plan().steps])

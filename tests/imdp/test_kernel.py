@@ -144,7 +144,8 @@ def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
     monkeypatch.setattr(km, "BAND_ROWS", (32,))
     short = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
     runs = short._band_runs(0, 32)
-    short._cache[("bands", 0, 32)] = [(r0, r1, c0, c1 - 1) for r0, r1, c0, c1 in runs]
+    key = next(key for key in short._cache if key[:3] == ("bands", 0, 32))
+    short._cache[key] = [(r0, r1, c0, c1 - 1) for r0, r1, c0, c1 in runs]
     assert not torch.allclose(short.axis_matmul(0, None, X), k.dense_axis(0, None) @ X,
                               rtol=0, atol=1e-6)
 
