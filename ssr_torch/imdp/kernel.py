@@ -644,32 +644,14 @@ class IntervalKernel:
     def axis_matmul(self, d: int, upper: Optional[bool], X: torch.Tensor) -> torch.Tensor:
         """:meth:`dense_axis` (d, ``upper``) @ X for X [n_d, M]: [R_d, M] (or [2 R_d, M]).
 
-        Where the dense matrix is cached, in bands: runs of consecutive axis-rows, each
-        multiplied with only the rows of X between its first window start and its last window
-        end (the other columns of the band are zeros), when that saves more multiply-adds
-        than the extra calls cost (:data:`GEMM_CALL_MACS`). The sums are over fewer zero
-        terms, within the n_d terms that :meth:`product_margin` allows for. Linear 150²
-        (windows of 70 of 150 cells): bands of 64 rows do 54 % of the dense product's
-        multiply-adds."""
+        Where the dense matrix is kept, in bands (:meth:`_band_size`): runs of consecutive
+        axis-rows, each multiplied with only the rows of X between its first window start and
+        its last window end (the other columns of the band are zeros). The sums are over
+        fewer zero terms, within the n_d terms that :meth:`product_margin` allows for."""
         D = self.dense_axis(d, upper)
         M = X.shape[1]
-        stamp = self._stamp(d)
-        key = ("band_size", d, M) + stamp
-        if key not in self._cache:
-            best = None
-            if ("dense", d, upper) + stamp in self._cache:  # bands only of a cached D
-                R, n = self.starts[d].shape[0], self.grid.cells[d]
-                cost = R * n * M + GEMM_CALL_MACS  # the dense product's (per half)
-                for size in BAND_ROWS:
-                    if size >= R:
-                        break
-                    runs = self._band_runs(d, size)
-                    c = sum((r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in runs) * M \
-                        + len(runs) * GEMM_CALL_MACS
-                    if c < 0.9 * cost:
-                        best, cost = size, c
-            self._cache[key] = best
-        best = self._cache[key]
+        halves = 1 if upper is not None else 2
+        best = self._band_size(d, M, rows=halves, calls=halves)
         if best is None:
             return D @ X
         blocks = self._band_blocks(d, upper, best)
@@ -684,27 +666,33 @@ class IntervalKernel:
         with its lower factors over its upper ones and zero rows padding the last run to the
         others' length; the window starts [bands·rows] and c_lo, c_hi [bands, rows, 1] of
         :meth:`_robust_coefficients`, padded alike)."""
-        stamp = self._stamp(d)
-        key = ("band_pair_size", d, M) + stamp
+        best = self._band_size(d, M, rows=2, calls=1)
+        if best is None:
+            return None
+        key = ("band_pairs", d, best) + self._stamp(d)  # one copy per band size, whatever M
+        if key not in self._cache:
+            self._cache[key] = self._make_band_pairs(d, best)
+        return self._cache[key]
+
+    def _band_size(self, d: int, M: int, *, rows: int, calls: int) -> Optional[int]:
+        """The rows per band (one of :data:`BAND_ROWS`) for products of ``rows`` stacked
+        factor matrices of axis d with M columns, ``calls`` products per band (cached); None
+        where no band size costs less than 0.9 of the dense product (multiply-adds, plus
+        :data:`GEMM_CALL_MACS` a call) or the dense matrix is not kept between sweeps."""
+        key = ("band_size", d, M, rows, calls) + self._stamp(d)
         if key not in self._cache:
             R, n = self.starts[d].shape[0], self.grid.cells[d]
-            best, cost = None, 2 * R * n * M + GEMM_CALL_MACS
-            if 2 * R * n <= DENSE_CACHE:  # as dense_axis: kept between sweeps
+            best, cost = None, rows * R * n * M + GEMM_CALL_MACS
+            if rows * R * n <= DENSE_CACHE:  # as dense_axis: kept between sweeps
                 for size in BAND_ROWS:
                     if size >= R:
                         break
                     runs = self._band_runs(d, size)
-                    c = sum(2 * size * (c1 - c0) for _, _, c0, c1 in runs) * M \
-                        + len(runs) * GEMM_CALL_MACS
+                    c = rows * size * M * sum(c1 - c0 for _, _, c0, c1 in runs) \
+                        + calls * len(runs) * GEMM_CALL_MACS
                     if c < 0.9 * cost:
                         best, cost = size, c
             self._cache[key] = best
-        best = self._cache[key]
-        if best is None:
-            return None
-        key = ("band_pairs", d, best) + stamp  # one copy per band size, whatever M
-        if key not in self._cache:
-            self._cache[key] = self._make_band_pairs(d, best)
         return self._cache[key]
 
     def _make_band_pairs(self, d: int, best: int) -> tuple:
@@ -795,8 +783,7 @@ class IntervalKernel:
         # the derivatives of the shared factor tables (dense axes and their bands,
         # coefficients) carry over
         sub._cache.update({k: v for k, v in self._cache.items()
-                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size",
-                        "band_pairs", "band_pair_size")})
+                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size", "band_pairs")})
         if backup != "axis":
             sub._plan = contraction_plan(sub, self.grid.dim,
                                          order=[st.axis for st in self.plan().steps])
