@@ -41,7 +41,8 @@ import torch
 from ..errors import InputError
 from ..memory import available_bytes
 from ..options import BACKUPS
-from .kernel import DENSE_CACHE, IntervalKernel
+from .bands import DENSE_CACHE
+from .kernel import IntervalKernel
 from .omax import o_maximise
 from .plan import AxisStep, BoxGather, ContractionPlan
 
@@ -261,7 +262,7 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     # the state: values, W, the expectations [Qa, U, N], and the verified jumps' history
     # and candidate (:mod:`ssr_torch.extrapolation`: four more value tensors)
     fixed = e * (8 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
-    # the dense factor matrices of GEMM steps and their bands (IntervalKernel.axis_matmul),
+    # the dense factor matrices of GEMM steps and their bands (ssr_torch.imdp.bands),
     # made at the first sweep: at most three times the dense matrix, where it is kept
     for st in p.steps:
         dense = 2 * int(kernel.starts[st.axis].shape[0]) * kernel.grid.cells[st.axis]

@@ -24,18 +24,13 @@ import torch
 
 from ..errors import InputError
 from ..grid import Grid
+from . import bands
+from .bands import DENSE_CACHE
 from .omax import o_maximise, o_maximise_small
 from .plan import STEP_BLOCK, AxisStep, BoxGather, ContractionPlan, contraction_plan
 
 __all__ = ["IntervalKernel"]
 
-#: elements up to which :meth:`IntervalKernel.dense_axis` keeps its matrix between sweeps
-DENSE_CACHE = 1 << 22
-#: the runs of axis-rows :meth:`IntervalKernel.axis_matmul` tries (rows per band)
-BAND_ROWS = (32, 64, 128, 256)
-#: a GEMM call's fixed cost in multiply-adds (about 25 µs on the 2-core CPU, float64: the
-#: measured time of small band products beyond their multiply-adds at the dense rate)
-GEMM_CALL_MACS = 1_000_000
 #: windows up to this many cells take :func:`~ssr_torch.imdp.omax.o_maximise_small` in
 #: :meth:`IntervalKernel.axis_columns` (pairwise comparisons; 3× faster than a sort at W = 4,
 #: 2× slower at W = 12, 2-core CPU)
@@ -498,7 +493,7 @@ class IntervalKernel:
             X = T.movedim(pos, 0).reshape(n_k, -1).contiguous()  # [n_k, P·G·L]
             starts = self.starts[k]
             R = starts.shape[0]
-            pair = self._band_pairs(k, X.shape[1])
+            pair = bands.band_pairs(self, k, X.shape[1])
             if pair is None:
                 ab = self.axis_matmul(k, None, X)  # [2 R_k, P·G·L]: lower, then upper factors
                 a, b = ab[:R], ab[R:]
@@ -642,107 +637,9 @@ class IntervalKernel:
         return D
 
     def axis_matmul(self, d: int, upper: Optional[bool], X: torch.Tensor) -> torch.Tensor:
-        """:meth:`dense_axis` (d, ``upper``) @ X for X [n_d, M]: [R_d, M] (or [2 R_d, M]).
-
-        Where the dense matrix is kept, in bands (:meth:`_band_size`): runs of consecutive
-        axis-rows, each multiplied with only the rows of X between its first window start and
-        its last window end (the other columns of the band are zeros). The sums are over
-        fewer zero terms, within the n_d terms that :meth:`product_margin` allows for."""
-        D = self.dense_axis(d, upper)
-        M = X.shape[1]
-        halves = 1 if upper is not None else 2
-        best = self._band_size(d, M, rows=halves, calls=halves)
-        if best is None:
-            return D @ X
-        blocks = self._band_blocks(d, upper, best)
-        out = X.new_empty(D.shape[0], M)
-        for (r0, r1, c0, c1), B in blocks:
-            torch.matmul(B, X[c0:c1], out=out[r0:r1])
-        return out
-
-    def _band_pairs(self, d: int, M: int) -> Optional[tuple]:
-        """The product step's bands for M columns (cached), or None where the dense product
-        is cheaper: (blocks [(c0, c1, [2·rows, c1 − c0])], each a run of :meth:`_band_runs`
-        with its lower factors over its upper ones and zero rows padding the last run to the
-        others' length; the window starts [bands·rows] and c_lo, c_hi [bands, rows, 1] of
-        :meth:`_robust_coefficients`, padded alike)."""
-        best = self._band_size(d, M, rows=2, calls=1)
-        if best is None:
-            return None
-        key = ("band_pairs", d, best) + self._stamp(d)  # one copy per band size, whatever M
-        if key not in self._cache:
-            self._cache[key] = self._make_band_pairs(d, best)
-        return self._cache[key]
-
-    def _band_size(self, d: int, M: int, *, rows: int, calls: int) -> Optional[int]:
-        """The rows per band (one of :data:`BAND_ROWS`) for products of ``rows`` stacked
-        factor matrices of axis d with M columns, ``calls`` products per band (cached); None
-        where no band size costs less than 0.9 of the dense product (multiply-adds, plus
-        :data:`GEMM_CALL_MACS` a call) or the dense matrix is not kept between sweeps."""
-        key = ("band_size", d, M, rows, calls) + self._stamp(d)
-        if key not in self._cache:
-            R, n = self.starts[d].shape[0], self.grid.cells[d]
-            best, cost = None, rows * R * n * M + GEMM_CALL_MACS
-            if rows * R * n <= DENSE_CACHE:  # as dense_axis: kept between sweeps
-                for size in BAND_ROWS:
-                    if size >= R:
-                        break
-                    runs = self._band_runs(d, size)
-                    c = rows * size * M * sum(c1 - c0 for _, _, c0, c1 in runs) \
-                        + calls * len(runs) * GEMM_CALL_MACS
-                    if c < 0.9 * cost:
-                        best, cost = size, c
-            self._cache[key] = best
-        return self._cache[key]
-
-    def _make_band_pairs(self, d: int, best: int) -> tuple:
-        """The blocks, starts and coefficients of :meth:`_band_pairs` for bands of ``best``
-        rows."""
-        R = self.starts[d].shape[0]
-        runs = self._band_runs(d, best)
-        lo, hi = self._dense_axis(d, False), self._dense_axis(d, True)
-        blocks = []
-        for r0, r1, c0, c1 in runs:
-            B = lo.new_zeros(2, best, c1 - c0)
-            B[0, :r1 - r0] = lo[r0:r1, c0:c1]
-            B[1, :r1 - r0] = hi[r0:r1, c0:c1]
-            blocks.append((c0, c1, B.view(2 * best, c1 - c0)))
-        pad = len(runs) * best - R
-        s = self.starts[d]
-        s_pad = torch.cat([s, s[-1:].expand(pad)])
-        c_lo, c_hi, _ = self._robust_coefficients(d)
-        shape = (len(runs), best, 1)
-        lo_pad = torch.cat([c_lo, c_lo.new_zeros(pad)]).view(shape)
-        hi_pad = torch.cat([c_hi, c_hi.new_zeros(pad)]).view(shape)
-        return blocks, s_pad, lo_pad, hi_pad
-
-    def _band_runs(self, d: int, size: int) -> list:
-        """[(r0, r1, c0, c1)]: axis-rows r0…r1 − 1 of axis d (runs of ``size``) and the
-        columns c0…c1 − 1 their windows cover (cached)."""
-        key = ("bands", d, size) + self._stamp(d)  # the starts and W it was made from
-        if key not in self._cache:
-            s = self.starts[d].tolist()
-            W, n = int(self.lower[d].shape[1]), self.grid.cells[d]
-            runs = []
-            for r0 in range(0, len(s), size):
-                r1 = min(len(s), r0 + size)
-                runs.append((r0, r1, min(s[r0:r1]), min(n, max(s[r0:r1]) + W)))
-            self._cache[key] = runs
-        return self._cache[key]
-
-    def _band_blocks(self, d: int, upper: Optional[bool], size: int) -> list:
-        """[((r0, r1, c0, c1), block)] of :meth:`_band_runs`, each block the contiguous
-        [r1 − r0, c1 − c0] part of :meth:`dense_axis` (both halves of a stacked one; cached
-        with it)."""
-        key = ("band_blocks", d, upper, size) + self._stamp(d)
-        if key not in self._cache:
-            D = self.dense_axis(d, upper)
-            R = self.starts[d].shape[0]
-            runs = self._band_runs(d, size)
-            offsets = (0,) if upper is not None else (0, R)
-            self._cache[key] = [((o + r0, o + r1, c0, c1), D[o + r0:o + r1, c0:c1].contiguous())
-                                for o in offsets for r0, r1, c0, c1 in runs]
-        return self._cache[key]
+        """:meth:`dense_axis` (d, ``upper``) @ X for X [n_d, M]: [R_d, M] (or [2 R_d, M]), in
+        bands of axis-rows where that is cheaper (:func:`ssr_torch.imdp.bands.axis_matmul`)."""
+        return bands.axis_matmul(self, d, upper, X)
 
     def _dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
         if upper is None:  # both, stacked: [2 R_d, n_d]
@@ -783,7 +680,8 @@ class IntervalKernel:
         # the derivatives of the shared factor tables (dense axes and their bands,
         # coefficients) carry over
         sub._cache.update({k: v for k, v in self._cache.items()
-                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size", "band_pairs")})
+                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size",
+                                       "band_pairs")})
         if backup != "axis":
             sub._plan = contraction_plan(sub, self.grid.dim,
                                          order=[st.axis for st in self.plan().steps])

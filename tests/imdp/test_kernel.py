@@ -121,7 +121,7 @@ def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
     """axis_matmul's bands (runs of axis-rows times the columns their windows cover) give the
     dense factor matrix's product to rounding, and so do the product backup's bounds built on
     its stacked bands; a band one column short (the last window cell left out) is caught."""
-    import ssr_torch.imdp.kernel as km
+    import ssr_torch.imdp.bands as km
 
     system, grid, *_ , ipa = linear_case(60)
     k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
@@ -143,7 +143,7 @@ def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
     # the check can fail: bands that drop each run's last window column
     monkeypatch.setattr(km, "BAND_ROWS", (32,))
     short = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
-    runs = short._band_runs(0, 32)
+    runs = km.band_runs(short, 0, 32)
     key = next(key for key in short._cache if key[:3] == ("bands", 0, 32))
     short._cache[key] = [(r0, r1, c0, c1 - 1) for r0, r1, c0, c1 in runs]
     assert not torch.allclose(short.axis_matmul(0, None, X), k.dense_axis(0, None) @ X,

@@ -1,0 +1,142 @@
+"""Banded products of an interval kernel's per-axis factor matrices (DESIGN §10).
+
+A GEMM step of the contractions and of the ``product`` backup multiplies the factor matrix of
+an axis, [R_d, n_d] with each axis-row's window of W_d cells and zeros elsewhere, by the value
+columns [n_d, M]. Axis-rows come in the order of their window starts, so runs of consecutive
+rows (a band) need only the columns between their first start and their last window end: the
+products write straight into their rows, and the sums skip exact zeros only (they stay within
+the n_d terms the rounding margins allow for). A cost model (multiply-adds plus a fixed cost a
+call) picks the rows per band, or the dense product. The product backup stacks each band's
+lower factors over its upper ones (one product per band, :func:`band_pairs`).
+
+Everything is cached in the kernel's cache under its stamp (factors, starts, ō), like the
+dense matrices.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+
+__all__ = ["axis_matmul", "band_pairs", "band_size", "band_runs", "band_blocks", "BAND_ROWS",
+           "GEMM_CALL_MACS", "DENSE_CACHE"]
+
+#: elements up to which :meth:`~ssr_torch.imdp.kernel.IntervalKernel.dense_axis` keeps its
+#: matrix between sweeps (and bands are made of it)
+DENSE_CACHE = 1 << 22
+#: the runs of axis-rows the bands try (rows per band)
+BAND_ROWS = (32, 64, 128, 256)
+#: a GEMM call's fixed cost in multiply-adds (about 25 µs on the 2-core CPU, float64: the
+#: measured time of small band products beyond their multiply-adds at the dense rate)
+GEMM_CALL_MACS = 1_000_000
+
+
+def axis_matmul(kernel, d: int, upper: Optional[bool], X: torch.Tensor) -> torch.Tensor:
+    """The kernel's dense factor matrix of axis d (``upper``: False, True, None for both
+    stacked) times X [n_d, M]: [R_d, M] (or [2 R_d, M]).
+
+    Where the dense matrix is kept, in bands (:func:`band_size`): runs of consecutive
+    axis-rows, each multiplied with only the rows of X between its first window start and
+    its last window end (the other columns of the band are zeros)."""
+    D = kernel.dense_axis(d, upper)
+    M = X.shape[1]
+    halves = 1 if upper is not None else 2
+    best = band_size(kernel, d, M, rows=halves, calls=halves)
+    if best is None:
+        return D @ X
+    blocks = band_blocks(kernel, d, upper, best)
+    out = X.new_empty(D.shape[0], M)
+    for (r0, r1, c0, c1), B in blocks:
+        torch.matmul(B, X[c0:c1], out=out[r0:r1])
+    return out
+
+
+def band_pairs(kernel, d: int, M: int) -> Optional[tuple]:
+    """The product step's bands for M columns (cached), or None where the dense product
+    is cheaper: (blocks [(c0, c1, [2·rows, c1 − c0])], each a run of :func:`band_runs`
+    with its lower factors over its upper ones and zero rows padding the last run to the
+    others' length; the window starts [bands·rows] and c_lo, c_hi [bands, rows, 1] of
+    the kernel's ``_robust_coefficients``, padded alike)."""
+    best = band_size(kernel, d, M, rows=2, calls=1)
+    if best is None:
+        return None
+    key = ("band_pairs", d, best) + kernel._stamp(d)  # one copy per band size, whatever M
+    if key not in kernel._cache:
+        kernel._cache[key] = _make_band_pairs(kernel, d, best)
+    return kernel._cache[key]
+
+
+def band_size(kernel, d: int, M: int, *, rows: int, calls: int) -> Optional[int]:
+    """The rows per band (one of :data:`BAND_ROWS`) for products of ``rows`` stacked
+    factor matrices of axis d with M columns, ``calls`` products per band (cached); None
+    where no band size costs less than 0.9 of the dense product (multiply-adds, plus
+    :data:`GEMM_CALL_MACS` a call) or the dense matrix is not kept between sweeps."""
+    key = ("band_size", d, M, rows, calls) + kernel._stamp(d)
+    if key not in kernel._cache:
+        R, n = kernel.starts[d].shape[0], kernel.grid.cells[d]
+        best, cost = None, rows * R * n * M + GEMM_CALL_MACS
+        if rows * R * n <= DENSE_CACHE:  # as dense_axis: kept between sweeps
+            for size in BAND_ROWS:
+                if size >= R:
+                    break
+                runs = band_runs(kernel, d, size)
+                c = rows * size * M * sum(c1 - c0 for _, _, c0, c1 in runs) \
+                    + calls * len(runs) * GEMM_CALL_MACS
+                if c < 0.9 * cost:
+                    best, cost = size, c
+        kernel._cache[key] = best
+    return kernel._cache[key]
+
+
+def _make_band_pairs(kernel, d: int, best: int) -> tuple:
+    """The blocks, starts and coefficients of :func:`band_pairs` for bands of ``best``
+    rows."""
+    R = kernel.starts[d].shape[0]
+    runs = band_runs(kernel, d, best)
+    lo, hi = kernel._dense_axis(d, False), kernel._dense_axis(d, True)
+    blocks = []
+    for r0, r1, c0, c1 in runs:
+        B = lo.new_zeros(2, best, c1 - c0)
+        B[0, :r1 - r0] = lo[r0:r1, c0:c1]
+        B[1, :r1 - r0] = hi[r0:r1, c0:c1]
+        blocks.append((c0, c1, B.view(2 * best, c1 - c0)))
+    pad = len(runs) * best - R
+    s = kernel.starts[d]
+    s_pad = torch.cat([s, s[-1:].expand(pad)])
+    c_lo, c_hi, _ = kernel._robust_coefficients(d)
+    shape = (len(runs), best, 1)
+    lo_pad = torch.cat([c_lo, c_lo.new_zeros(pad)]).view(shape)
+    hi_pad = torch.cat([c_hi, c_hi.new_zeros(pad)]).view(shape)
+    return blocks, s_pad, lo_pad, hi_pad
+
+
+def band_runs(kernel, d: int, size: int) -> list:
+    """[(r0, r1, c0, c1)]: axis-rows r0…r1 − 1 of axis d (runs of ``size``) and the
+    columns c0…c1 − 1 their windows cover (cached)."""
+    key = ("bands", d, size) + kernel._stamp(d)  # the starts and W it was made from
+    if key not in kernel._cache:
+        s = kernel.starts[d].tolist()
+        W, n = int(kernel.lower[d].shape[1]), kernel.grid.cells[d]
+        runs = []
+        for r0 in range(0, len(s), size):
+            r1 = min(len(s), r0 + size)
+            runs.append((r0, r1, min(s[r0:r1]), min(n, max(s[r0:r1]) + W)))
+        kernel._cache[key] = runs
+    return kernel._cache[key]
+
+
+def band_blocks(kernel, d: int, upper: Optional[bool], size: int) -> list:
+    """[((r0, r1, c0, c1), block)] of :func:`band_runs`, each block the contiguous
+    [r1 − r0, c1 − c0] part of the dense factor matrix (both halves of a stacked one;
+    cached with it)."""
+    key = ("band_blocks", d, upper, size) + kernel._stamp(d)
+    if key not in kernel._cache:
+        D = kernel.dense_axis(d, upper)
+        R = kernel.starts[d].shape[0]
+        runs = band_runs(kernel, d, size)
+        offsets = (0,) if upper is not None else (0, R)
+        kernel._cache[key] = [((o + r0, o + r1, c0, c1),
+                               D[o + r0:o + r1, c0:c1].contiguous())
+                              for o in offsets for r0, r1, c0, c1 in runs]
+    return kernel._cache[key]
