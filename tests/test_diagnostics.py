@@ -46,6 +46,7 @@ def test_no_warning_for_a_healthy_case():
     assert len(msgs) == 1 and "!p2" in msgs[0]
 
 
+@pytest.mark.slow
 def test_limits_against_independent_runs():
     conv = SolverOptions(backend="conv", snap=3)  # any backend; this one is fast
     ab, regions = build((150, 150), solver=conv)
@@ -59,6 +60,7 @@ def test_limits_against_independent_runs():
     assert lim["mean_delta0"] > certified + 0.01 and lim["mean_eps0"] > certified + 0.01
 
 
+@pytest.mark.slow
 def test_a_void_limit_reuses_the_certificate(monkeypatch):
     """With δ = 0 already (Θ = {θ0}), the δ = 0 limit is the certificate's mean, not a second
     solve of the same problem; the ε = 0 limit is still solved."""

@@ -81,6 +81,7 @@ def test_chi2_coverage_500_repetitions_at_N100():
         assert 1 - alpha - 3 * se <= hits / 500 <= 1 - alpha + 3 * se + 1 / 500, (alpha, hits)
 
 
+@pytest.mark.slow
 def test_martingale_coverage_on_trajectories_and_chi2_refused():
     """Trajectory data (regressors depend on past noise): the martingale set covers θ* in ≥ 1 − α
     of 200 repetitions; the χ² radius is refused."""

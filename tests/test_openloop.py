@@ -235,6 +235,7 @@ def test_check_refutes_an_inflated_bound():
     assert bad["violations"] >= 5
 
 
+@pytest.mark.slow
 def test_chain_slice_shares_above_sreachtools():
     """The integrator chain (ARCH-COMP19 reading) on the (x1, x2) slice through 0 of the other
     coordinates, 200² cells: the share certified ≥ 0.8 is above SReachTools' 0.629 / 0.596 /

@@ -19,7 +19,8 @@ def explicit_contraction(kernel, values, which):
 
 @pytest.mark.parametrize("make, quantum", [(chain3_case, 0), (coupled3_case, 0), (bas_like_case, 0),
                                            (lambda: linear_case(12), 0),
-                                           (lambda: vanderpol_case(40), 1.0)],
+                                           pytest.param(lambda: vanderpol_case(40), 1.0,
+                                                        marks=pytest.mark.slow)],
                          ids=["chain3", "coupled3", "bas4", "lin12", "vdp40-quantised"])
 def test_contraction_plans_match_explicit_rows(make, quantum):
     """Every split of the contraction (t axis steps, then the window-box gather of the axes
