@@ -270,7 +270,7 @@ class IntervalKernel:
         if st.gemm:  # most pairs used: one GEMM over the whole axis
             lead = tuple(T.shape[i] for i in range(len(rem)) if i != pos)
             n_k, G = T.shape[pos], T.shape[-2]
-            X = T.movedim(pos, 0).reshape(n_k, -1).contiguous()  # [n_k, P·G·L]
+            X = T.movedim(pos, 0).reshape(n_k, -1)  # [n_k, P·G·L] (a view where it can be)
             full = self.axis_matmul(k, upper, X)  # [R_k, P·G·L]
             return _dense_outputs(full, st, lead, G, Lc)
         T = T.movedim(pos, -3)  # [..., n_k, G, L]

@@ -131,6 +131,8 @@ def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
         for upper in (False, True, None):
             dense = k.dense_axis(d, upper) @ X
             assert torch.allclose(k.axis_matmul(d, upper, X), dense, rtol=0, atol=1e-13)
+            Xt = X.T.contiguous().T  # the same values in a transposed layout
+            assert torch.allclose(k.axis_matmul(d, upper, Xt), dense, rtol=0, atol=1e-13)
         used = [v for key, v in k._cache.items() if key[:3] == ("band_size", d, 2000)]
         assert used and used[0] is not None  # bands were taken, not the dense product
     V = torch.rand(k.n_cells, 16, generator=g, dtype=torch.float64)
