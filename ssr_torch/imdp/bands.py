@@ -19,8 +19,8 @@ from typing import Optional
 
 import torch
 
-__all__ = ["axis_matmul", "band_pairs", "band_size", "band_runs", "band_blocks", "BAND_ROWS",
-           "GEMM_CALL_MACS", "DENSE_CACHE"]
+__all__ = ["axis_matmul", "stacked_product", "band_pairs", "band_size", "band_runs",
+           "band_blocks", "BAND_ROWS", "GEMM_CALL_MACS", "DENSE_CACHE", "CACHE_KEYS"]
 
 #: elements up to which :meth:`~ssr_torch.imdp.kernel.IntervalKernel.dense_axis` keeps its
 #: matrix between sweeps (and bands are made of it)
@@ -30,6 +30,9 @@ BAND_ROWS = (32, 64, 128, 256)
 #: a GEMM call's fixed cost in multiply-adds (about 25 µs on the 2-core CPU, float64: the
 #: measured time of small band products beyond their multiply-adds at the dense rate)
 GEMM_CALL_MACS = 1_000_000
+#: the first items of the kernel cache's keys this module writes (they depend only on the
+#: factor tables, so a policy's kernel sharing them may keep them)
+CACHE_KEYS = ("bands", "band_blocks", "band_size", "band_pairs")
 
 
 def axis_matmul(kernel, d: int, upper: Optional[bool], X: torch.Tensor) -> torch.Tensor:
@@ -65,6 +68,27 @@ def band_pairs(kernel, d: int, M: int) -> Optional[tuple]:
     if key not in kernel._cache:
         kernel._cache[key] = _make_band_pairs(kernel, d, best)
     return kernel._cache[key]
+
+
+def stacked_product(kernel, d: int, X: torch.Tensor) -> tuple:
+    """The product step's factor products for X [n_d, M]: (ab [bands, 2, rows, M], each
+    band's lower factors times X over its upper ones; the window starts [bands·rows] and
+    c_lo, c_hi [bands, rows, 1] of the kernel's ``_robust_coefficients``, padded as the
+    bands are), in the bands of :func:`band_pairs`, or as one band of every row (the dense
+    stacked matrix) where those do not pay."""
+    M = X.shape[1]
+    pair = band_pairs(kernel, d, M)
+    if pair is None:
+        R = kernel.starts[d].shape[0]
+        c_lo, c_hi, _ = kernel._robust_coefficients(d)
+        ab = (kernel.dense_axis(d, None) @ X).view(1, 2, R, M)
+        return ab, kernel.starts[d], c_lo.view(1, R, 1), c_hi.view(1, R, 1)
+    blocks, s_pad, lo_pad, hi_pad = pair
+    nb, size = len(blocks), s_pad.shape[0] // len(blocks)
+    ab = X.new_empty(nb, 2, size, M)
+    for i, (c0, c1, B) in enumerate(blocks):
+        torch.matmul(B, X[c0:c1], out=ab[i].view(2 * size, M))
+    return ab, s_pad, lo_pad, hi_pad
 
 
 def band_size(kernel, d: int, M: int, *, rows: int, calls: int) -> Optional[int]:

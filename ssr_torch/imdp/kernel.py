@@ -491,31 +491,18 @@ class IntervalKernel:
             # contiguous: the previous step's outputs are often a transposed view, and the
             # window extremes and their row gathers are several times slower on one
             X = T.movedim(pos, 0).reshape(n_k, -1).contiguous()  # [n_k, P·G·L]
-            starts = self.starts[k]
-            R = starts.shape[0]
-            pair = bands.band_pairs(self, k, X.shape[1])
-            if pair is None:
-                ab = self.axis_matmul(k, None, X)  # [2 R_k, P·G·L]: lower, then upper factors
-                a, b = ab[:R], ab[R:]
-                a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, starts),
-                           c_lo[:, None])
-                b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, starts),
-                           c_hi[:, None])
-                full = torch.maximum(a, b, out=a)
-                del b, ab
-            else:  # bands of rows, lower and upper factors stacked: [bands, 2, rows, M]
-                blocks, s_pad, lo_pad, hi_pad = pair
-                nb, size, M = len(blocks), s_pad.shape[0] // len(blocks), X.shape[1]
-                ab = X.new_empty(nb, 2, size, M)
-                for i, (c0, c1, B) in enumerate(blocks):
-                    torch.matmul(B, X[c0:c1], out=ab[i].view(2 * size, M))
-                a, b = ab[:, 0], ab[:, 1]
-                a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, s_pad)
-                           .view(nb, size, M), lo_pad)
-                b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, s_pad)
-                           .view(nb, size, M), hi_pad)
-                full = torch.maximum(a, b).view(nb * size, M)[:R]
-                del a, b, ab
+            # [bands, 2, rows, P·G·L]: lower then upper factors, one band where dense
+            ab, s_pad, lo_pad, hi_pad = bands.stacked_product(self, k, X)
+            nb, _, size, M = ab.shape
+            a, b = ab[:, 0], ab[:, 1]
+            a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, s_pad)
+                       .view(nb, size, M), lo_pad)
+            b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, s_pad)
+                       .view(nb, size, M), hi_pad)
+            torch.maximum(a, b, out=a)
+            # a view of ab for one band; the padded rows cut (a copy) for several
+            full = a.reshape(nb * size, M)[:self.starts[k].shape[0]]
+            del a, b, ab
             return self._interior_levels(_dense_outputs(full, st, lead, G, Lc), T, st, rem,
                                          levels)
         X = T.movedim(pos, -3)
@@ -680,8 +667,7 @@ class IntervalKernel:
         # the derivatives of the shared factor tables (dense axes and their bands,
         # coefficients) carry over
         sub._cache.update({k: v for k, v in self._cache.items()
-                           if k[0] in ("dense", "coef", "bands", "band_blocks", "band_size",
-                                       "band_pairs")})
+                           if k[0] in ("dense", "coef") + bands.CACHE_KEYS})
         if backup != "axis":
             sub._plan = contraction_plan(sub, self.grid.dim,
                                          order=[st.axis for st in self.plan().steps])
