@@ -41,6 +41,7 @@ from ..kernels.exact import window_halfwidth
 from ..memory import progress_range
 from ..options import mean_quantum as mean_quantum_of
 from ..synthesis import round_up
+from ..systems import LinearDynamics
 from .backups import allowed_bytes
 from .kernel import IntervalKernel
 
@@ -59,6 +60,8 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     |c| + h/2 + |lo| + |hi| to hold the exact cell, × the bounding box of Θ (sound for a polytope
     Θ too; tight up to that padding for affine f, whose variables each appear once).
     """
+    if _is_affine(system):
+        return _affine_mean_boxes(system, grid, inputs)
     U, N, n = inputs.shape[0], grid.n_cells, grid.dim
     centres = grid.centres(dtype=torch.float64)
     half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
@@ -88,6 +91,65 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
         raise InputError("system.model", "f is not finite on some cell (interval bound)")
     return lo.reshape(U, N, n), hi.reshape(U, N, n)
+
+
+def _is_affine(system) -> bool:
+    """f = A x + B u + E θ + c (:class:`~ssr_torch.systems.LinearDynamics`, its mean not
+    overridden): :func:`mean_boxes` then takes :func:`_affine_mean_boxes`."""
+    return isinstance(system, LinearDynamics) and type(system).mean is LinearDynamics.mean
+
+
+def _gamma(k: int) -> float:
+    """γ_k = k·u / (1 − k·u), u = 2⁻⁵³: a float64 sum of k products errs by at most γ_k times
+    the sum of their magnitudes, in any order of summation, with or without FMA."""
+    u = 2.0 ** -53
+    return k * u / (1.0 - k * u)
+
+
+def _affine_mean_boxes(system, grid: Grid, inputs: torch.Tensor):
+    """:func:`mean_boxes` of an affine f = A x + B u + E θ + c in closed form, (lo, hi) each
+    [U, N, n]: over the padded cell box c ± r (r = h/2 + the pad of :func:`mean_boxes`) and
+    Θ's bounding box θ_c ± r_θ the range is A c + B u + E θ_c + c ± (|A| r + |E| r_θ) exactly
+    (every variable appears once), here evaluated in float64 and widened by an a-priori bound
+    of its rounding, 2·γ_{K+3}·(|A||c| + |B||u| + |E||θ_c| + |c| + |A| r + |E| r_θ) with K
+    the terms of one sum, then an ulp outward. A, B, E, c, u and the centres are floats, taken
+    as exact (as the interval evaluation takes them). A few GEMMs instead of the error-free
+    products of :mod:`ssr_torch.intervals`: 10.4 s → well under a second on 6·10⁶ rows."""
+    f64 = torch.float64
+    A, B, E = (torch.as_tensor(np.asarray(m, dtype=np.float64)) for m in
+               (system.A, system.B, system.E))
+    c = torch.as_tensor(np.asarray(system.offset, dtype=np.float64))
+    U, N, n = inputs.shape[0], grid.n_cells, grid.dim
+    xs = grid.centres(dtype=f64)
+    half = torch.as_tensor(grid.width / 2.0, dtype=f64)
+    span = torch.as_tensor(np.abs(grid.lo) + np.abs(grid.hi), dtype=f64)
+    inf = torch.tensor(math.inf, dtype=f64)
+    up = lambda t: torch.nextafter(t, inf)  # noqa: E731
+    # the interval path's box, xs ± (half + pad); r ≥ half + pad exactly (rounded up twice)
+    pad = 8 * torch.finfo(f64).eps * (xs.abs() + half + span)
+    r = up(up(half + pad))
+    t_lo = torch.as_tensor(np.asarray(system.theta_set.lo, dtype=np.float64))
+    t_hi = torch.as_tensor(np.asarray(system.theta_set.hi, dtype=np.float64))
+    t_c = (t_lo + t_hi) / 2.0
+    r_t = up(torch.maximum(up(t_hi - t_c), up(t_c - t_lo)))  # [t_c ± r_t] ⊇ [t_lo, t_hi]
+    u = inputs.double().cpu()
+    K = n + u.shape[1] + t_c.shape[0] + 1  # terms of one output's sum
+    gain = 2.0 * _gamma(K + 3)
+    tiny = 8.0 * (K + 3) * 2.0 ** -1074  # products below the normal range err absolutely
+    centre_x, size_x = xs @ A.T, xs.abs() @ A.abs().T  # [N, n]
+    radius = r @ A.abs().T + (r_t @ E.abs().T)[None]  # [N, n]
+    centre_u = u @ B.T + (t_c @ E.T + c)[None]  # [U, n]
+    size_u = u.abs() @ B.abs().T + (t_c.abs() @ E.abs().T + c.abs())[None]
+    lo = torch.empty(U, N, n, dtype=f64)
+    hi = torch.empty(U, N, n, dtype=f64)
+    for k in range(U):
+        m = centre_x + centre_u[k]
+        err = (size_x + size_u[k] + radius) * gain + tiny
+        lo[k] = torch.nextafter(m - radius - err, -inf)
+        hi[k] = torch.nextafter(m + radius + err, inf)
+    if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
+        raise InputError("system.model", "f is not finite on some cell (interval bound)")
+    return lo, hi
 
 
 def _mass_bounds(a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,

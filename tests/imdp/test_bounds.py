@@ -139,7 +139,8 @@ def test_lumping_is_sound_but_looser():
     assert kept.max() > 0.5 and lumped.max() < 0.1
 
 
-def test_mean_boxes_hold_the_exact_cells_image_near_zero():
+@pytest.mark.parametrize("path", ["affine", "intervals"])
+def test_mean_boxes_hold_the_exact_cells_image_near_zero(path, monkeypatch):
     """An affine f over cells of [−5, 5]² (100²): every cell's mean box holds the exact image of
     the exact cell (edges lo + k·(hi − lo)/n in rationals). The float centres' error scales with
     |lo| + |hi|, not with |x|: near 0 a padding of a few ulps of |x| + h/2 missed it by 7·10⁻¹⁶
@@ -147,8 +148,11 @@ def test_mean_boxes_hold_the_exact_cells_image_near_zero():
     from fractions import Fraction as F
 
     from ssr_torch import GaussianNoise, LinearParametricSystem, ParameterSet
+    from ssr_torch.imdp import bounds
     from ssr_torch.imdp.bounds import mean_boxes
 
+    if path == "intervals":  # the interval evaluation that nonlinear models take
+        monkeypatch.setattr(bounds, "_is_affine", lambda system: False)
     A = [[1.0, 0.1], [0.0, 1.0]]
     system = LinearParametricSystem(A=A, B=[[0.0], [1.0]], noise=GaussianNoise(np.eye(2)),
                                     theta_set=ParameterSet.box([0.0], [0.0]), theta0=[0.0],
@@ -170,3 +174,76 @@ def test_mean_boxes_hold_the_exact_cells_image_near_zero():
                 assert F(float(hi[0, n, d])) >= highs[0], (i, j, d)
                 checked += 1
     assert checked == 2 * 22 * 42
+
+
+def _affine_system(seed: int):
+    """A coupled affine plant with negative and mixed entries, an offset and a lopsided Θ."""
+    from ssr_torch import GaussianNoise, LinearParametricSystem, ParameterSet
+
+    rng = np.random.default_rng(seed)
+    A = rng.uniform(-1.3, 1.3, (3, 3))
+    A[0, 2] = 0.0  # a zero entry: its term must still be handled
+    return LinearParametricSystem(
+        A=A, B=rng.uniform(-0.8, 0.8, (3, 2)), noise=GaussianNoise(np.eye(3)),
+        theta_set=ParameterSet.box([-0.3, 0.05], [0.1, 0.45]), theta0=[0.0, 0.2],
+        E=rng.uniform(-1.0, 1.0, (3, 2)), offset=rng.uniform(-2.0, 2.0, 3),
+        input_lo=[-1.0, -0.5], input_hi=[1.0, 0.5])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_affine_mean_boxes_hold_the_exact_range(seed):
+    """The closed-form boxes of an affine f (:func:`~ssr_torch.imdp.bounds._affine_mean_boxes`)
+    hold the exact range of A x + B u + E θ + c over the exact cell (edges in rationals) and Θ's
+    box, computed in rationals from the extreme corners, and are wider by at most 5·10⁻¹³ (the
+cell pad of :func:`~ssr_torch.imdp.bounds.mean_boxes`, a few ulps of |lo| + |hi|, times |A|): on
+    a grid with awkward edges, every input level, 300 cells each. It fails on an inward box
+    (radius h/2, no rounding term); h/2 alone with the rounding term kept fails the near-zero
+    check above."""
+    from fractions import Fraction as F
+
+    from ssr_torch.imdp import bounds
+
+    system = _affine_system(seed)
+    assert bounds._is_affine(system)
+    grid = Grid([-3.3, -7.1, 0.7], [4.9, 2.3, 1.9], (17, 23, 5))
+    u = torch.as_tensor(input_levels(system.input_lo, system.input_hi, 3), dtype=torch.float64)
+    lo, hi = bounds.mean_boxes(system, grid, u)
+    e = [grid.exact_edges(d) for d in range(3)]
+    t_lo, t_hi = system.theta_set.lo, system.theta_set.hi
+    rng = np.random.default_rng(seed)
+    cells = rng.choice(grid.n_cells, size=300, replace=False)
+    idx = np.stack(np.unravel_index(cells, grid.cells), axis=1)
+    worst = 0.0
+    for k in range(u.shape[0]):
+        for n, ijk in zip(cells, idx):
+            for d in range(3):
+                fixed = sum(F(float(system.B[d, j])) * F(float(u[k, j])) for j in range(2)) \
+                    + F(float(system.offset[d]))
+                low = high = fixed
+                for j in range(3):
+                    a, (e0, e1) = F(float(system.A[d, j])), (e[j][ijk[j]], e[j][ijk[j] + 1])
+                    low += a * (e0 if a >= 0 else e1)
+                    high += a * (e1 if a >= 0 else e0)
+                for j in range(2):
+                    a, (e0, e1) = F(float(system.E[d, j])), (F(float(t_lo[j])), F(float(t_hi[j])))
+                    low += a * (e0 if a >= 0 else e1)
+                    high += a * (e1 if a >= 0 else e0)
+                b_lo, b_hi = F(float(lo[k, n, d])), F(float(hi[k, n, d]))
+                assert b_lo <= low and b_hi >= high, (k, n, d)
+                worst = max(worst, float((b_hi - b_lo) - (high - low)))
+    assert worst < 5e-13
+
+
+def test_affine_mean_boxes_agree_with_the_interval_evaluation(monkeypatch):
+    """The closed form and the interval evaluation of the same affine plant give boxes within
+    5·10⁻¹⁴ of each other (the closed form's rounding term is a few ulps wide)."""
+    from ssr_torch.imdp import bounds
+
+    system = _affine_system(2)
+    grid = Grid([-2.0, -2.0, -1.0], [2.0, 2.0, 1.0], (9, 8, 7))
+    u = torch.as_tensor(input_levels(system.input_lo, system.input_hi, 2), dtype=torch.float64)
+    lo, hi = bounds.mean_boxes(system, grid, u)
+    monkeypatch.setattr(bounds, "_is_affine", lambda s: False)
+    lo0, hi0 = bounds.mean_boxes(system, grid, u)
+    assert float((lo - lo0).abs().max()) < 5e-14 and float((hi - hi0).abs().max()) < 5e-14
+    assert not torch.equal(lo, lo0)  # the two paths were both taken
