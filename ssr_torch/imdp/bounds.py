@@ -7,9 +7,9 @@ For every cell n, input u and successor cell j the abstraction holds sound bound
 
 with x⁺ = f(x, u; θ) + w, w ~ N(0, Σ), Σ diagonal (or w uniform on a box, independent axes:
 U[−r_d, r_d], with F_d its CDF in place of Φ). The mean f(x, u; θ) ranges over a box
-[m̲, m̄] (:func:`mean_boxes`: interval arithmetic of :mod:`ssr_torch.intervals` over cell ×
-bounding box of Θ; exact for affine f), optionally widened outward to a lattice
-(:func:`mean_lattice`), and P = ∏_d p_d(m_d) with
+[m̲, m̄] (:func:`mean_boxes`: over cell × bounding box of Θ, in closed form for affine f,
+else by the interval arithmetic of :mod:`ssr_torch.intervals`), optionally widened outward to
+a lattice (:func:`mean_lattice`), and P = ∏_d p_d(m_d) with
 p_d(m) = Φ((b_{j,d} − m)/σ_d) − Φ((a_{j,d} − m)/σ_d). p_d is unimodal in m with its peak at the
 centre of j's interval, so over [m̲_d, m̄_d] its minimum is at an end and its maximum at the
 clamped centre; products of per-axis bounds bound the product. Per axis only a window of cells
@@ -28,7 +28,8 @@ the solver's default keeps them.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from dataclasses import dataclass
+from typing import List, Optional
 
 import numpy as np
 import torch
@@ -45,7 +46,8 @@ from ..systems import LinearDynamics
 from .backups import allowed_bytes
 from .kernel import IntervalKernel
 
-__all__ = ["mean_boxes", "imdp_bounds", "mean_lattice", "bounds_bytes", "check_bounds_memory"]
+__all__ = ["mean_boxes", "imdp_bounds", "mean_lattice", "bounds_bytes", "check_bounds_memory",
+           "KernelLayout", "kernel_layout", "planning_kernel", "adopt_plans"]
 
 #: elements ([axis-rows, W]) per block of the Gaussian-mass bounds of :func:`imdp_bounds`
 BOUND_ELEMENTS = 1 << 20
@@ -56,12 +58,19 @@ BOUND_CHUNK = 1 << 15
 def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_CHUNK):
     """Boxes enclosing f(cell n, u; Θ) for every input and cell: (lo, hi), each [U, N, n].
 
-    By :func:`ssr_torch.intervals.bound` over the cell box, padded by a few ulps of
-    |c| + h/2 + |lo| + |hi| to hold the exact cell, × the bounding box of Θ (sound for a polytope
-    Θ too; tight up to that padding for affine f, whose variables each appear once).
+    Over the cell box, padded by a few ulps of |c| + h/2 + |lo| + |hi| to hold the exact cell,
+    × the bounding box of Θ (sound for a polytope Θ too): an affine f in closed form
+    (:func:`_affine_mean_boxes`), any other f by :func:`ssr_torch.intervals.bound` in rows of
+    ``chunk`` (tight up to the padding where every variable appears once). ``inputs`` [U, m].
     """
+    inputs = torch.as_tensor(inputs)
+    if inputs.dim() != 2 or inputs.shape[1] != system.input_dim:
+        raise InputError("inputs", f"must be [U, {system.input_dim}] (one input a row), got "
+                         f"shape {tuple(inputs.shape)}")
     if _is_affine(system):
-        return _affine_mean_boxes(system, grid, inputs)
+        boxes = _affine_mean_boxes(system, grid, inputs)
+        if boxes is not None:
+            return boxes
     U, N, n = inputs.shape[0], grid.n_cells, grid.dim
     centres = grid.centres(dtype=torch.float64)
     half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
@@ -95,8 +104,10 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
 
 def _is_affine(system) -> bool:
     """f = A x + B u + E θ + c (:class:`~ssr_torch.systems.LinearDynamics`, its mean not
-    overridden): :func:`mean_boxes` then takes :func:`_affine_mean_boxes`."""
-    return isinstance(system, LinearDynamics) and type(system).mean is LinearDynamics.mean
+    overridden, on the class or the instance): :func:`mean_boxes` then takes
+    :func:`_affine_mean_boxes`."""
+    return (isinstance(system, LinearDynamics) and type(system).mean is LinearDynamics.mean
+            and "mean" not in getattr(system, "__dict__", {}))
 
 
 def _gamma(k: int) -> float:
@@ -108,13 +119,15 @@ def _gamma(k: int) -> float:
 
 def _affine_mean_boxes(system, grid: Grid, inputs: torch.Tensor):
     """:func:`mean_boxes` of an affine f = A x + B u + E θ + c in closed form, (lo, hi) each
-    [U, N, n]: over the padded cell box c ± r (r = h/2 + the pad of :func:`mean_boxes`) and
-    Θ's bounding box θ_c ± r_θ the range is A c + B u + E θ_c + c ± (|A| r + |E| r_θ) exactly
-    (every variable appears once), here evaluated in float64 and widened by an a-priori bound
-    of its rounding, 2·γ_{K+3}·(|A||c| + |B||u| + |E||θ_c| + |c| + |A| r + |E| r_θ) with K
-    the terms of one sum, then an ulp outward. A, B, E, c, u and the centres are floats, taken
-    as exact (as the interval evaluation takes them). A few GEMMs instead of the error-free
-    products of :mod:`ssr_torch.intervals`: 10.4 s → well under a second on 6·10⁶ rows."""
+    [U, N, n], or None where it overflows (the interval evaluation then takes the case): over
+    the padded cell box c ± r (r = h/2 + the pad of :func:`mean_boxes`) and Θ's bounding box
+    θ_c ± r_θ the range is A c + B u + E θ_c + c ± (|A| r + |E| r_θ) exactly (every variable
+    appears once), here evaluated in float64 and widened by an a-priori bound of its rounding,
+    2·γ_{K+3}·(|A||c| + |B||u| + |E||θ_c| + |c| + |A| r + |E| r_θ) with K the terms of one
+    sum, then an ulp outward (DESIGN §10). A, B, E, c, u and the centres are floats, taken as
+    exact (as the interval evaluation takes them); the bound assumes IEEE float64 sums,
+    fused or not, without flush-to-zero (which the package never sets). A few GEMMs instead of
+    the error-free products of :mod:`ssr_torch.intervals` (docs/benchmarks.md)."""
     f64 = torch.float64
     A, B, E = (torch.as_tensor(np.asarray(m, dtype=np.float64)) for m in
                (system.A, system.B, system.E))
@@ -130,7 +143,7 @@ def _affine_mean_boxes(system, grid: Grid, inputs: torch.Tensor):
     r = up(up(half + pad))
     t_lo = torch.as_tensor(np.asarray(system.theta_set.lo, dtype=np.float64))
     t_hi = torch.as_tensor(np.asarray(system.theta_set.hi, dtype=np.float64))
-    t_c = (t_lo + t_hi) / 2.0
+    t_c = t_lo / 2.0 + t_hi / 2.0  # halves first: no overflow
     r_t = up(torch.maximum(up(t_hi - t_c), up(t_c - t_lo)))  # [t_c ± r_t] ⊇ [t_lo, t_hi]
     u = inputs.double().cpu()
     K = n + u.shape[1] + t_c.shape[0] + 1  # terms of one output's sum
@@ -148,7 +161,7 @@ def _affine_mean_boxes(system, grid: Grid, inputs: torch.Tensor):
         lo[k] = torch.nextafter(m - radius - err, -inf)
         hi[k] = torch.nextafter(m + radius + err, inf)
     if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
-        raise InputError("system.model", "f is not finite on some cell (interval bound)")
+        return None  # a magnitude sum or the rounding term overflowed
     return lo, hi
 
 
@@ -203,10 +216,127 @@ def check_bounds_memory(n_inputs: int, n_cells: int, dim: int,
     return need
 
 
+@dataclass(frozen=True, eq=False)
+class KernelLayout:
+    """What :func:`imdp_bounds` fixes before it computes a mass (DESIGN §10): the mean boxes
+    and, per axis, the axis-row of every (input, cell) row, the windows' starts and width and
+    the axis-rows' mean ranges. It is all that :func:`~ssr_torch.imdp.backups.plan_backup`
+    reads (:func:`planning_kernel`), so a value iteration that cannot fit is refused before the
+    masses are computed.
+
+    Attributes:
+        inputs: [U, m] the finite inputs.
+        lo, hi: [U·N, n] the mean boxes (on the lattice of ``quantum`` where it is > 0).
+        quantum: [n] the lattice in cell widths (0: exact boxes).
+        rows: per axis, LongTensor [U·N] → axis-row.
+        starts: per axis, LongTensor [R_d] the first window cell of each axis-row.
+        windows: per axis, W_d.
+        mean_lo, mean_hi: per axis, [R_d] each axis-row's mean range.
+        window_mass: the Gaussian mass per axis the windows may leave out.
+    """
+
+    inputs: np.ndarray
+    lo: torch.Tensor
+    hi: torch.Tensor
+    quantum: np.ndarray
+    rows: List[torch.Tensor]
+    starts: List[torch.Tensor]
+    windows: List[int]
+    mean_lo: List[torch.Tensor]
+    mean_hi: List[torch.Tensor]
+    window_mass: float
+
+
+def kernel_layout(system, grid: Grid, inputs, *, window_mass: float = 1e-9, device=None,
+                  means: Optional[tuple] = None, mean_quantum=0.0) -> KernelLayout:
+    """The :class:`KernelLayout` of :func:`imdp_bounds` (arguments as there): the mean boxes
+    (:func:`mean_boxes`, then the lattice) and per axis the distinct (m̲_d, m̄_d) pairs, each an
+    axis-row whose window holds the cells within the noise's reach of its mean range."""
+    noise = system.noise
+    if not noise.is_diagonal:
+        raise InputError("system.noise_cov", "the IMDP bounds need a diagonal covariance "
+                         "(synthesize_imdp builds those of a full Σ in z = L⁻¹x)")
+    if grid.dim != system.state_dim:
+        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
+                         f"{system.state_dim}")
+    if not (0.0 < window_mass < 1.0):
+        raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    u = torch.as_tensor(np.asarray(inputs), dtype=torch.float64)
+    U, N, n = u.shape[0], grid.n_cells, grid.dim
+    lo, hi = mean_boxes(system, grid, u) if means is None else means
+    lo = lo.reshape(U * N, n).to(dev, torch.float64)
+    hi = hi.reshape(U * N, n).to(dev, torch.float64)
+    quantum = mean_lattice(grid, mean_quantum)
+    if np.any(quantum > 0):
+        lo, hi = _quantise_outward(lo, hi, grid, quantum)
+    axes = axis_noise(noise)
+    sigma, uniform = axes.scale, axes.uniform
+    h = grid.width
+    rows, starts, windows, m_lo, m_hi = [], [], [], [], []
+    for d in range(n):
+        # distinct (m̲_d, m̄_d) pairs: two 1-D uniques and one of the combined code (fast)
+        vlo, ilo = torch.unique(lo[:, d], return_inverse=True)
+        vhi, ihi = torch.unique(hi[:, d], return_inverse=True)
+        code, inv = torch.unique(ilo * len(vhi) + ihi, return_inverse=True)
+        mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
+        nd = grid.cells[d]
+        # a uniform noise's window holds its whole support [m̲ − r, m̄ + r] (one cell spare),
+        # capped at the axis (a huge radius)
+        w = min(nd, window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n, uniform))
+        k_lo = torch.floor((mlo - grid.lo[d]) / h[d]).long() - w
+        k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w
+        W = int(min(nd, max(1, int((k_hi - k_lo).max()) + 1)))
+        rows.append(inv)
+        starts.append(k_lo.clamp(min=0, max=nd - W))
+        windows.append(W)
+        m_lo.append(mlo)
+        m_hi.append(mhi)
+    return KernelLayout(np.asarray(inputs, dtype=np.float64), lo, hi, quantum, rows, starts,
+                        windows, m_lo, m_hi, float(window_mass))
+
+
+def planning_kernel(layout: KernelLayout, grid: Grid, *, dtype: torch.dtype = torch.float64,
+                    lump: bool = False, axis_orders: int = 2) -> IntervalKernel:
+    """An :class:`IntervalKernel` of ``layout`` whose factors and outside bounds are zeros of
+    their shapes that hold no memory (stride-0 views of one element): what
+    :func:`~ssr_torch.imdp.backups.plan_backup` needs (shapes, window starts, axis-rows; it
+    counts tensors by their shapes) before :func:`imdp_bounds` computes the masses. Not a
+    kernel to back anything up with. Its contraction plans carry over to the kernel of the
+    same layout (:func:`adopt_plans`)."""
+    dev = layout.lo.device
+    zero = torch.zeros((), dtype=dtype, device=dev)
+    UN = layout.lo.shape[0]
+    U, n = layout.inputs.shape[0], grid.dim
+    factors = [zero.expand(int(s.shape[0]), W) for s, W in zip(layout.starts, layout.windows)]
+    return IntervalKernel(grid, layout.inputs, layout.rows, layout.starts, factors, factors,
+                          zero.expand(UN), zero.expand(UN), layout.lo.reshape(U, -1, n),
+                          layout.hi.reshape(U, -1, n), layout.window_mass, lumped=lump,
+                          axis_out_upper=[zero.expand(int(s.shape[0])) for s in layout.starts],
+                          mean_quantum=tuple(float(v) for v in layout.quantum),
+                          axis_orders=axis_orders)
+
+
+#: the kernel cache's keys that depend on the rows, starts and windows alone (the tuples of
+#: axis-rows and the contraction plans of :func:`~ssr_torch.imdp.plan.contraction_plan`)
+LAYOUT_KEYS = (("tuple_counts",), ("axis_plan",), ("axis_plans",))
+
+
+def adopt_plans(kernel: IntervalKernel, planned: IntervalKernel) -> None:
+    """Give ``kernel`` the contraction plans and tuple counts that ``planned`` (its
+    :func:`planning_kernel`, same layout and axis orders) has made, instead of remaking
+    them (tens of seconds on 10⁷ rows)."""
+    if planned._plan is not None:
+        kernel._plan = planned._plan
+    for key in LAYOUT_KEYS:
+        if key in planned._cache:
+            kernel._cache[key] = planned._cache[key]
+
+
 def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
                 dtype: torch.dtype = torch.float64, device=None,
                 means: Optional[tuple] = None, lump: bool = False,
-                mean_quantum=0.0) -> IntervalKernel:
+                mean_quantum=0.0, layout: Optional[KernelLayout] = None) -> IntervalKernel:
     """The IMDP abstraction of ``system`` on ``grid`` with inputs [U, m] (DESIGN §10).
 
     Args:
@@ -232,31 +362,20 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
             K = 2 sweep 1.1 s exact, 0.1 s at 1, 0.01 s at 2) and the factors small, at the
             price of looser bounds (Van der Pol 100²: S mean 0.770 exact, 0.721 / 0.673 /
             0.555 at 0.5 / 1 / 2).
+        layout: the :func:`kernel_layout` of these arguments, when made already (then
+            ``window_mass``, ``device``, ``means`` and ``mean_quantum`` are its).
     Returns:
         the :class:`IntervalKernel`; the bounds are computed in float64 and stored in ``dtype``
         (lower bounds rounded down, upper bounds up).
     """
-    noise = system.noise
-    if not noise.is_diagonal:
-        raise InputError("system.noise_cov", "the IMDP bounds need a diagonal covariance "
-                         "(synthesize_imdp builds those of a full Σ in z = L⁻¹x)")
-    if grid.dim != system.state_dim:
-        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
-                         f"{system.state_dim}")
-    if not (0.0 < window_mass < 1.0):
-        raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
-    dev = torch.device(device) if device is not None else torch.device("cpu")
-    u = torch.as_tensor(np.asarray(inputs), dtype=torch.float64)
-    U, N, n = u.shape[0], grid.n_cells, grid.dim
-    lo, hi = mean_boxes(system, grid, u) if means is None else means
-    lo = lo.reshape(U * N, n).to(dev, torch.float64)
-    hi = hi.reshape(U * N, n).to(dev, torch.float64)
-    quantum = mean_lattice(grid, mean_quantum)
-    if np.any(quantum > 0):
-        lo, hi = _quantise_outward(lo, hi, grid, quantum)
-    axes = axis_noise(noise)  # the per-axis scale (σ, or a uniform noise's radius)
+    if layout is None:
+        layout = kernel_layout(system, grid, inputs, window_mass=window_mass, device=device,
+                               means=means, mean_quantum=mean_quantum)
+    dev = layout.lo.device
+    U, N, n = layout.inputs.shape[0], grid.n_cells, grid.dim
+    lo, hi, quantum = layout.lo, layout.hi, layout.quantum
+    axes = axis_noise(system.noise)  # the per-axis scale (σ, or a uniform noise's radius)
     sigma, uniform = axes.scale, axes.uniform
-    h = grid.width
     eps = torch.finfo(torch.float64).eps
     rows, starts, lowers, uppers, axis_out = [], [], [], [], []
     out_lo_prod = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d max P_R,d
@@ -264,20 +383,9 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     kept_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (after lumping)
     full_hi = torch.ones(U * N, dtype=torch.float64, device=dev)  # ∏_d Σ upper (before)
     for d in range(n):
-        # distinct (m̲_d, m̄_d) pairs: two 1-D uniques and one of the combined code (fast)
-        vlo, ilo = torch.unique(lo[:, d], return_inverse=True)
-        vhi, ihi = torch.unique(hi[:, d], return_inverse=True)
-        code, inv = torch.unique(ilo * len(vhi) + ihi, return_inverse=True)
-        mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
+        inv, start, W = layout.rows[d], layout.starts[d], layout.windows[d]
+        mlo, mhi = layout.mean_lo[d], layout.mean_hi[d]
         edges = torch.as_tensor(grid.edges(d), dtype=torch.float64, device=dev)
-        nd = grid.cells[d]
-        # a uniform noise's window holds its whole support [m̲ − r, m̄ + r] (one cell spare),
-        # capped at the axis (a huge radius)
-        w = min(nd, window_halfwidth(float(sigma[d]), float(h[d]), window_mass / n, uniform))
-        k_lo = torch.floor((mlo - grid.lo[d]) / h[d]).long() - w
-        k_hi = torch.floor((mhi - grid.lo[d]) / h[d]).long() + w
-        W = int(min(nd, max(1, int((k_hi - k_lo).max()) + 1)))
-        start = k_lo.clamp(min=0, max=nd - W)
         # rounding of the edges, of the means and of Φ: absolute slack on each factor
         scale = float(edges.abs().max()) + float(torch.maximum(mlo.abs(), mhi.abs()).max())
         slack = torch.tensor(eps * (16.0 + 4.0 * scale / float(sigma[d])), dtype=torch.float64)
@@ -320,9 +428,9 @@ def imdp_bounds(system, grid: Grid, inputs, *, window_mass: float = 1e-9,
     # the lumped slabs' upper mass, rounded up
     lumped = ((full_hi - kept_hi) * (1 + tiny) + tiny).clamp(min=0.0)
     out_hi = (1.0 - out_hi_prod + tiny + lumped).clamp(0.0, 1.0)
-    return IntervalKernel(grid, np.asarray(inputs, dtype=np.float64), rows, starts, lowers,
+    return IntervalKernel(grid, layout.inputs, rows, starts, lowers,
                           uppers, _round_down(out_lo, dtype), round_up(out_hi, dtype),
-                          lo.reshape(U, N, n), hi.reshape(U, N, n), window_mass, lumped=lump,
+                          lo.reshape(U, N, n), hi.reshape(U, N, n), layout.window_mass, lumped=lump,
                           axis_out_upper=axis_out, mean_quantum=tuple(float(v) for v in quantum))
 
 

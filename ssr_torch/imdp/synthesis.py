@@ -34,8 +34,9 @@ from ..spec.cells import cell_status as spec_cell_status
 from ..spec.cells import cell_successors, region_rows, row_slack
 from ..synthesis import ValueIterationResult, dfa_acyclic
 from ..systems import GaussianNoise, UniformNoise
-from .backups import BackupPlan, plan_backup
-from .bounds import check_bounds_memory, bounds_bytes, imdp_bounds
+from .backups import BackupPlan, allowed_bytes, plan_backup
+from .bounds import (adopt_plans, bounds_bytes, check_bounds_memory, imdp_bounds,
+                     kernel_layout, planning_kernel)
 from .iteration import imdp_value_iteration
 from .kernel import IntervalKernel
 
@@ -162,22 +163,19 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     Returns:
         an :class:`ImdpSynthesis`.
     """
+    # one budget for the whole run (None: 3/4 of the memory available now), so that the bounds
+    # it plans for are not counted again as memory gone when the iteration is planned
+    budget = allowed_bytes(memory_budget)
     ab = imdp_abstraction(system, grid, formula, regions, inputs_per_axis=inputs_per_axis,
                           inputs=inputs, window_mass=window_mass, dtype=dtype, device=device,
-                          lump=lump, mean_quantum=mean_quantum, memory_budget=memory_budget,
-                          axis_orders=axis_orders)
+                          lump=lump, mean_quantum=mean_quantum, memory_budget=budget,
+                          axis_orders=axis_orders, backup=backup, levels=levels,
+                          plan_iteration=True)
     seconds, peaks = dict(ab.seconds), dict(ab.peaks)
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
-    acyclic, largest = dfa_acyclic(ab.successors, dfa.accepting, dfa.sink)
-    # the contraction plans count the distinct tuples of axis-rows of every subset of axes
-    # (unique over U·N rows each): seconds to a minute on 10⁶–10⁷ rows
-    with stage("plan", seconds, peaks, log,
-               f"interval MDP: contraction plans of {ab.kernel.n_inputs * ab.kernel.n_cells} "
-               "rows"):
-        plan = plan_backup(ab.kernel, dfa.n_active, backup=backup, levels=levels,
-                           memory_budget=memory_budget, acyclic=acyclic,
-                           block_states=largest or None, whitened=ab.to_grid is not None)
+    # as planned before the bounds (imdp_abstraction), now on the kernel (its plans adopted)
+    plan = _plan(ab.kernel, dfa, ab.successors, ab.to_grid is not None, backup, levels, budget)
     chosen = plan.backup
     with stage("value_iteration", seconds, peaks, log,
                f"interval MDP: {ab.kernel.n_cells} cells × {ab.kernel.n_inputs} inputs × "
@@ -187,7 +185,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
         sol = imdp_value_iteration(ab.kernel, ab.successors, acc, initial=dfa.initial,
                                    sink=dfa.sink, tol=tol, max_iter=max_iter, backup=chosen,
                                    levels=levels, progress=progress, callback=callback,
-                                   memory_budget=memory_budget, time_budget=time_budget,
+                                   memory_budget=budget, time_budget=time_budget,
                                    initial_successors=ab.initial_successors,
                                    extrapolate=extrapolate)
     jumps = sol.jumps or {}
@@ -208,15 +206,19 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                      window_mass: float = 1e-9, dtype: torch.dtype = torch.float64,
                      device=None, lump: bool = False, mean_quantum=0.0,
                      backup: str = "auto", levels: int = 16,
-                     memory_budget: Optional[int] = None, axis_orders: int = 2) -> ImdpSynthesis:
+                     memory_budget: Optional[int] = None, axis_orders: int = 2,
+                     plan_iteration: bool = False) -> ImdpSynthesis:
     """The IMDP of :func:`synthesize_imdp` without its value iteration (``solution`` None):
     what the H-step bound of a saved controller needs (``ssr-validate``).
 
     Args: as :func:`synthesize_imdp` (system, grid, formula, regions, inputs_per_axis,
         inputs, window_mass, dtype, device, lump, mean_quantum, axis_orders); backup, levels: the backup
-        the certificate was computed with (its result.json's ``imdp_backup``, ``imdp_levels``);
-        memory_budget: bytes (None: 3/4 of the available memory) that the transition bounds
-        must fit, checked before they are computed.
+        the certificate was computed with (its result.json's ``imdp_backup``, ``imdp_levels``),
+        or the one to plan; memory_budget: bytes (None: 3/4 of the available memory) that the
+        transition bounds must fit, checked before they are computed; plan_iteration: also
+        plan the value iteration (:func:`plan_backup`, ``plan``) from the kernel's layout,
+        between the mean boxes and the masses, so that a run it refuses is refused before
+        the masses are computed.
     """
     seconds: Dict[str, float] = {}
     peaks: Dict[str, int] = {}
@@ -233,17 +235,45 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
         succ = imdp_successors(system, grid, regions, dfa)
         first = initial_successors(system, grid, regions, dfa, slack)
     need = check_bounds_memory(len(U), grid.n_cells, grid.dim, memory_budget)
+    with stage("layout", seconds, peaks, log,
+               f"interval MDP: mean boxes and windows of {grid.n_cells} cells × {len(U)} "
+               "inputs"):
+        layout = kernel_layout(system, grid, U, window_mass=window_mass, device=device,
+                               mean_quantum=mean_quantum)
+    plan = None
+    if plan_iteration:
+        # the contraction plans count the distinct tuples of axis-rows of every subset of axes
+        # (unique over U·N rows each): seconds to a minute on 10⁶–10⁷ rows
+        planned = planning_kernel(layout, grid, dtype=dtype, lump=lump,
+                                  axis_orders=int(axis_orders))
+        with stage("plan", seconds, peaks, log,
+                   f"interval MDP: contraction plans of {len(U) * grid.n_cells} rows"):
+            plan = _plan(planned, dfa, succ, to_grid is not None, backup, levels,
+                         memory_budget)
     with stage("bounds", seconds, peaks, log,
                f"interval MDP: transition bounds of {grid.n_cells} cells × {len(U)} inputs, "
                f"about {need / 2**30:.2f} GiB"):
-        kernel = imdp_bounds(system, grid, U, window_mass=window_mass, dtype=dtype,
-                             device=device, lump=lump, mean_quantum=mean_quantum)
+        kernel = imdp_bounds(system, grid, U, dtype=dtype, lump=lump, layout=layout)
+    del layout
     kernel.axis_orders = int(axis_orders)
+    if plan_iteration:
+        adopt_plans(kernel, planned)
+        del planned
     if slack is not None:  # successors within the rounding of an edge: charged as failure
         kernel.label_margin = label_sliver_mass(system.C, regions, dfa.aps, slack)
     return ImdpSynthesis(system, grid, U, kernel, dfa, succ, None, backup, seconds,
                          levels=int(levels), initial_successors=first, peaks=peaks,
-                         to_grid=to_grid, plant=plant)
+                         to_grid=to_grid, plant=plant, plan=plan)
+
+
+def _plan(kernel: IntervalKernel, dfa, successors: torch.Tensor, whitened: bool, backup: str,
+          levels: int, memory_budget: Optional[int]) -> BackupPlan:
+    """:func:`plan_backup` of ``kernel`` for the product with ``dfa`` (τ̄ ``successors``; the
+    order of its components, DESIGN §12), or the refusal."""
+    acyclic, largest = dfa_acyclic(successors, dfa.accepting, dfa.sink)
+    return plan_backup(kernel, dfa.n_active, backup=backup, levels=levels,
+                       memory_budget=memory_budget, acyclic=acyclic,
+                       block_states=largest or None, whitened=whitened)
 
 
 def check_noise(system) -> None:

@@ -142,6 +142,48 @@ def test_memory_plan_refuses_before_allocating():
     assert p.backup in ("axis", "sort", "product") and p.bytes <= 2**30
 
 
+def test_iteration_is_refused_before_the_masses(monkeypatch):
+    """A run whose bounds fit the budget but whose value iteration does not is refused after
+    the kernel's layout and the plan, before a mass is computed (issue 23: the integrator
+    chain at 400·400·31 was refused after 92 s of bounds). Linear 20² with 4 000 levels:
+    the bounds' estimate is 0.17 GiB, the iteration's at least 0.33."""
+    from ssr_torch.imdp import synthesis as syn
+
+    system, grid, f, regions, ipa = linear_case(20)
+
+    def no_masses(*args, **kwargs):
+        raise AssertionError("the masses were computed before the refusal")
+
+    monkeypatch.setattr(syn, "imdp_bounds", no_masses)
+    with pytest.raises(InputError, match="solver.memory_budget.*IMDP iteration"):
+        synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="product",
+                        levels=4000, memory_budget=250 * 2**20)
+
+
+def test_the_plan_made_before_the_masses_is_the_kernels():
+    """The plan made on the layout (:func:`~ssr_torch.imdp.bounds.planning_kernel`) is the one
+    a kernel with its masses gets: the same backup, bytes, blocks and contraction steps."""
+    from ssr_torch.imdp.bounds import adopt_plans, kernel_layout, planning_kernel
+
+    system, grid, f, regions, ipa = chain3_case(8)
+    u = input_levels(system.input_lo, system.input_hi, ipa)
+    layout = kernel_layout(system, grid, u)
+    planned = planning_kernel(layout, grid)
+    assert all(t.untyped_storage().nbytes() <= 8 for t in planned.lower + planned.upper)
+    fresh = imdp_bounds(system, grid, u)
+    for backup in ("auto", "product", "sort", "axis"):
+        a = plan_backup(planned, 2, backup=backup, memory_budget=2**30)
+        b = plan_backup(fresh, 2, backup=backup, memory_budget=2**30)
+        assert (a.backup, a.bytes, a.sort_cells, a.dual_states) == \
+            (b.backup, b.bytes, b.sort_cells, b.dual_states)
+    kernel = imdp_bounds(system, grid, u, layout=layout)
+    adopt_plans(kernel, planned)
+    assert kernel.plan() is planned.plan()
+    for s1, s2 in zip(kernel.plan().steps, fresh.plan().steps):
+        assert s1.axis == s2.axis and torch.equal(s1.heads, s2.heads)
+    assert torch.equal(kernel.lower[0], fresh.lower[0])
+
+
 def test_product_memory_plan_counts_the_levels():
     system, grid, *_ , ipa = linear_case(20)
     k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))

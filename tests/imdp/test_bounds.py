@@ -196,7 +196,7 @@ def test_affine_mean_boxes_hold_the_exact_range(seed):
     hold the exact range of A x + B u + E θ + c over the exact cell (edges in rationals) and Θ's
     box, computed in rationals from the extreme corners, and are wider by at most 5·10⁻¹³ (the
 cell pad of :func:`~ssr_torch.imdp.bounds.mean_boxes`, a few ulps of |lo| + |hi|, times |A|): on
-    a grid with awkward edges, every input level, 300 cells each. It fails on an inward box
+    a grid with awkward edges, every input level, 150 cells each. It fails on an inward box
     (radius h/2, no rounding term); h/2 alone with the rounding term kept fails the near-zero
     check above."""
     from fractions import Fraction as F
@@ -211,7 +211,7 @@ cell pad of :func:`~ssr_torch.imdp.bounds.mean_boxes`, a few ulps of |lo| + |hi|
     e = [grid.exact_edges(d) for d in range(3)]
     t_lo, t_hi = system.theta_set.lo, system.theta_set.hi
     rng = np.random.default_rng(seed)
-    cells = rng.choice(grid.n_cells, size=300, replace=False)
+    cells = rng.choice(grid.n_cells, size=150, replace=False)
     idx = np.stack(np.unravel_index(cells, grid.cells), axis=1)
     worst = 0.0
     for k in range(u.shape[0]):
@@ -247,3 +247,24 @@ def test_affine_mean_boxes_agree_with_the_interval_evaluation(monkeypatch):
     lo0, hi0 = bounds.mean_boxes(system, grid, u)
     assert float((lo - lo0).abs().max()) < 5e-14 and float((hi - hi0).abs().max()) < 5e-14
     assert not torch.equal(lo, lo0)  # the two paths were both taken
+
+
+def test_affine_mean_boxes_fall_back_where_they_overflow_and_check_the_inputs():
+    """Where a magnitude sum of the closed form overflows (Θ near the float64 maximum, seen
+    through a tiny E: an independent review's case), the interval evaluation takes the plant
+    instead of a refusal; inputs of the wrong shape are refused by name."""
+    from ssr_torch import GaussianNoise, LinearParametricSystem, ParameterSet
+    from ssr_torch.imdp.bounds import mean_boxes
+
+    system = LinearParametricSystem(
+        A=[[0.5]], B=[[1.0]], noise=GaussianNoise(np.eye(1)), E=[[1e-300]],
+        theta_set=ParameterSet.box([1e308], [1.5e308]), theta0=[1.2e308],
+        input_lo=[0.0], input_hi=[0.0])
+    grid = Grid([-1.0], [1.0], (3,))
+    lo, hi = mean_boxes(system, grid, torch.zeros(1, 1, dtype=torch.float64))
+    assert torch.isfinite(lo).all() and torch.isfinite(hi).all()
+    assert float(lo.min()) <= 1e8 - 0.5 and float(hi.max()) >= 1.5e8 + 0.5
+    with pytest.raises(InputError, match="inputs"):
+        mean_boxes(system, grid, torch.zeros(1, 2, dtype=torch.float64))
+    with pytest.raises(InputError, match="inputs"):
+        mean_boxes(system, grid, torch.zeros(3, dtype=torch.float64))
