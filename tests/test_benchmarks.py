@@ -476,8 +476,9 @@ def test_package_delivery_and_robot_configs_are_the_archcomp_definitions():
 
 
 @pytest.mark.parametrize("config, overrides", [
-    ("patrol_robot", ["grid.cells=[20,20]", "grid.inputs_per_axis=5",
-                      "system.theta_radius=1"]),
+    # 4 s: the slow tier (the fast one stays under 90 s)
+    pytest.param("patrol_robot", ["grid.cells=[20,20]", "grid.inputs_per_axis=5",
+                                  "system.theta_radius=1"], marks=pytest.mark.slow),
     # 24 s (≈ 5000 sweeps of the cyclic F(p1 ∧ (¬p2 U p3))): the slow tier
     pytest.param("package_delivery", ["grid.cells=[24,24]", "system.theta_radius=0.05"],
                  marks=pytest.mark.slow),

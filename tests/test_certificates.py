@@ -184,7 +184,9 @@ def test_best_certificate_refuses_two_different_thetas():
         BestCertificate(ImdpCertificate(r1), ImdpCertificate(r2), np.zeros(400, bool))
 
 
-@pytest.mark.parametrize("method", ["imdp", pytest.param("best", marks=pytest.mark.slow)])
+# 3 s and more: the slow tier (the fast one stays under 90 s)
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["imdp", "best"])
 def test_ssr_validate_checks_imdp_and_best_runs_as_the_run_did(tmp_path, method):
     """Issue 26 item 7: ``ssr-validate RUN`` rebuilds the certificate from the run's config and
     saved controller(s) without solving again, and reproduces the run's own check exactly

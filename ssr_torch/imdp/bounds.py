@@ -275,11 +275,16 @@ def kernel_layout(system, grid: Grid, inputs, *, window_mass: float = 1e-9, devi
     h = grid.width
     rows, starts, windows, m_lo, m_hi = [], [], [], [], []
     for d in range(n):
-        # distinct (m̲_d, m̄_d) pairs: two 1-D uniques and one of the combined code (fast)
-        vlo, ilo = torch.unique(lo[:, d], return_inverse=True)
-        vhi, ihi = torch.unique(hi[:, d], return_inverse=True)
-        code, inv = torch.unique(ilo * len(vhi) + ihi, return_inverse=True)
-        mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
+        found = _lattice_rows(lo[:, d], hi[:, d], float(grid.lo[d]),
+                              float(grid.width[d] * quantum[d])) if quantum[d] > 0 else None
+        if found is None:
+            # distinct (m̲_d, m̄_d) pairs: two 1-D uniques and one of the combined code
+            vlo, ilo = torch.unique(lo[:, d], return_inverse=True)
+            vhi, ihi = torch.unique(hi[:, d], return_inverse=True)
+            code, inv = torch.unique(ilo * len(vhi) + ihi, return_inverse=True)
+            mlo, mhi = vlo[code // len(vhi)], vhi[code % len(vhi)]
+        else:
+            inv, mlo, mhi = found
         nd = grid.cells[d]
         # a uniform noise's window holds its whole support [m̲ − r, m̄ + r] (one cell spare),
         # capped at the axis (a huge radius)
@@ -294,6 +299,37 @@ def kernel_layout(system, grid: Grid, inputs, *, window_mass: float = 1e-9, devi
         m_hi.append(mhi)
     return KernelLayout(np.asarray(inputs, dtype=np.float64), lo, hi, quantum, rows, starts,
                         windows, m_lo, m_hi, float(window_mass))
+
+
+#: the most codes (lattice positions × box widths) :func:`_lattice_rows` marks, as a multiple
+#: of the rows (beyond it the sorting uniques are cheaper)
+LATTICE_CODES = 4
+
+
+def _lattice_rows(lo: torch.Tensor, hi: torch.Tensor, base: float, step: float):
+    """The distinct boxes of one axis on the lattice base + k·step (:func:`_quantise_outward`),
+    as :func:`kernel_layout`'s uniques give them but without a sort: (inverse [R], m̲ [R_d],
+    m̄ [R_d]) in the order of (m̲, m̄), from the boxes' integer codes (k̲, k̄ − k̲) marked in a
+    mask of at most :data:`LATTICE_CODES`·R entries; None where that is more. Boxes with one
+    code share an axis-row with their hull (the same lattice box, computed once as
+    base + k·step and once as a step below: an ulp apart)."""
+    k_lo = torch.round((lo - base) / step).long()
+    k_hi = torch.round((hi - base) / step).long()
+    if not lo.numel():
+        return None
+    width = k_hi - k_lo
+    k0, D = int(k_lo.min()), int(width.max()) + 1
+    size = (int(k_lo.max()) - k0 + 1) * D
+    if size > LATTICE_CODES * lo.numel() + (1 << 16):
+        return None
+    code = (k_lo - k0) * D + width
+    seen = torch.zeros(size, dtype=torch.bool, device=lo.device)
+    seen[code] = True
+    codes = torch.nonzero(seen).flatten()
+    inv = torch.searchsorted(codes, code)
+    m_lo = torch.full((codes.shape[0],), math.inf, dtype=lo.dtype, device=lo.device)
+    m_hi = torch.full((codes.shape[0],), -math.inf, dtype=lo.dtype, device=lo.device)
+    return inv, m_lo.scatter_reduce_(0, inv, lo, "amin"), m_hi.scatter_reduce_(0, inv, hi, "amax")
 
 
 def planning_kernel(layout: KernelLayout, grid: Grid, *, dtype: torch.dtype = torch.float64,

@@ -268,3 +268,43 @@ def test_affine_mean_boxes_fall_back_where_they_overflow_and_check_the_inputs():
         mean_boxes(system, grid, torch.zeros(1, 2, dtype=torch.float64))
     with pytest.raises(InputError, match="inputs"):
         mean_boxes(system, grid, torch.zeros(3, dtype=torch.float64))
+
+
+def test_lattice_rows_group_the_boxes_as_the_uniques_do(monkeypatch):
+    """:func:`~ssr_torch.imdp.bounds._lattice_rows` gives every lattice box its axis-row by
+    integer codes: the same groups (boxes of one lattice box, one of them an ulp off), hulls
+    and (m̲, m̄) order as a dictionary of the exact lattice indices, and on real kernels
+    (the integrator chain, BAS, Van der Pol on their lattices) the same kernel, bit for bit,
+    as the sorting uniques; a code range beyond the cap falls back to those."""
+    from ssr_torch.imdp import bounds
+
+    rng = np.random.default_rng(3)
+    base, step = -1.7, 0.013
+    k = rng.integers(-40, 400, size=5000)
+    w = rng.integers(0, 9, size=5000)
+    lo = torch.as_tensor(base + k * step)
+    hi = torch.as_tensor(base + (k + w) * step)
+    off = torch.as_tensor(rng.random(5000) < 0.1)
+    lo = torch.where(off, torch.nextafter(lo, torch.tensor(-np.inf, dtype=torch.float64)), lo)
+    inv, m_lo, m_hi = bounds._lattice_rows(lo, hi, base, step)
+    groups = {}
+    for i, key in enumerate(zip(k.tolist(), (k + w).tolist())):
+        groups.setdefault(key, []).append(i)
+    assert m_lo.shape[0] == len(groups)
+    for j, (key, members) in enumerate(sorted(groups.items())):
+        assert set(torch.nonzero(inv == j).flatten().tolist()) == set(members)
+        assert float(m_lo[j]) == float(lo[members].min())
+        assert float(m_hi[j]) == float(hi[members].max())
+    assert bounds._lattice_rows(torch.tensor([0.0, 1e6]), torch.tensor([0.0, 1e6]), 0.0,
+                                1e-3) is None  # 10⁹ codes for two boxes
+    for make, quantum in ((chain3_case, 0.01), (lambda: vanderpol_case(30), 0.5)):
+        system, grid, _, _, ipa = make()
+        u = input_levels(system.input_lo, system.input_hi, ipa)
+        k1 = imdp_bounds(system, grid, u, mean_quantum=quantum)
+        with monkeypatch.context() as m:
+            m.setattr(bounds, "_lattice_rows", lambda *a: None)
+            k0 = imdp_bounds(system, grid, u, mean_quantum=quantum)
+        for a, b in zip(k1.rows + k1.starts + k1.lower + k1.upper,
+                        k0.rows + k0.starts + k0.lower + k0.upper):
+            assert torch.equal(a, b)
+        assert torch.equal(k1.out_lower, k0.out_lower) and torch.equal(k1.out_upper, k0.out_upper)
