@@ -168,9 +168,9 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
     budget = allowed_bytes(memory_budget)
     ab = imdp_abstraction(system, grid, formula, regions, inputs_per_axis=inputs_per_axis,
                           inputs=inputs, window_mass=window_mass, dtype=dtype, device=device,
-                          lump=lump, mean_quantum=mean_quantum, memory_budget=budget,
+                          lump=lump, mean_quantum=mean_quantum, memory_budget=memory_budget,
                           axis_orders=axis_orders, backup=backup, levels=levels,
-                          plan_iteration=True)
+                          plan_iteration=True, run_budget=budget)
     seconds, peaks = dict(ab.seconds), dict(ab.peaks)
     dfa = ab.dfa
     acc = torch.tensor(dfa.accepting)
@@ -207,7 +207,8 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                      device=None, lump: bool = False, mean_quantum=0.0,
                      backup: str = "auto", levels: int = 16,
                      memory_budget: Optional[int] = None, axis_orders: int = 2,
-                     plan_iteration: bool = False) -> ImdpSynthesis:
+                     plan_iteration: bool = False,
+                     run_budget: Optional[int] = None) -> ImdpSynthesis:
     """The IMDP of :func:`synthesize_imdp` without its value iteration (``solution`` None):
     what the H-step bound of a saved controller needs (``ssr-validate``).
 
@@ -218,7 +219,8 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
         transition bounds must fit, checked before they are computed; plan_iteration: also
         plan the value iteration (:func:`plan_backup`, ``plan``) from the kernel's layout,
         between the mean boxes and the masses, so that a run it refuses is refused before
-        the masses are computed.
+        the masses are computed; run_budget: the bytes that plan keeps to (the whole run's,
+        fixed at its start; None: ``memory_budget``, else 3/4 of the memory available now).
     """
     seconds: Dict[str, float] = {}
     peaks: Dict[str, int] = {}
@@ -249,7 +251,7 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
         with stage("plan", seconds, peaks, log,
                    f"interval MDP: contraction plans of {len(U) * grid.n_cells} rows"):
             plan = _plan(planned, dfa, succ, to_grid is not None, backup, levels,
-                         memory_budget)
+                         allowed_bytes(memory_budget) if run_budget is None else run_budget)
     with stage("bounds", seconds, peaks, log,
                f"interval MDP: transition bounds of {grid.n_cells} cells × {len(U)} inputs, "
                f"about {need / 2**30:.2f} GiB"):
