@@ -64,6 +64,9 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     ``chunk`` (tight up to the padding where every variable appears once). ``inputs`` [U, m].
     """
     inputs = torch.as_tensor(inputs)
+    if grid.dim != system.state_dim:
+        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
+                         f"{system.state_dim}")
     if inputs.dim() != 2 or inputs.shape[1] != system.input_dim:
         raise InputError("inputs", f"must be [U, {system.input_dim}] (one input a row), got "
                          f"shape {tuple(inputs.shape)}")
@@ -312,11 +315,15 @@ def _lattice_rows(lo: torch.Tensor, hi: torch.Tensor, base: float, step: float):
     m̄ [R_d]) in the order of (m̲, m̄), from the boxes' integer codes (k̲, k̄ − k̲) marked in a
     mask of at most :data:`LATTICE_CODES`·R entries; None where that is more. Boxes with one
     code share an axis-row with their hull (the same lattice box, computed once as
-    base + k·step and once as a step below: an ulp apart)."""
-    k_lo = torch.round((lo - base) / step).long()
-    k_hi = torch.round((hi - base) / step).long()
+    base + k·step and once as a step below: an ulp apart). Lattice positions beyond 2⁵² steps
+    (means far off a fine lattice, where its points are not floats) take the uniques too."""
     if not lo.numel():
         return None
+    t_lo, t_hi = (lo - base) / step, (hi - base) / step
+    if not bool(torch.isfinite(t_lo).all() and torch.isfinite(t_hi).all()) or \
+            max(float(t_lo.abs().max()), float(t_hi.abs().max())) > 2.0 ** 52:
+        return None
+    k_lo, k_hi = torch.round(t_lo).long(), torch.round(t_hi).long()
     width = k_hi - k_lo
     k0, D = int(k_lo.min()), int(width.max()) + 1
     size = (int(k_lo.max()) - k0 + 1) * D

@@ -268,6 +268,9 @@ def test_affine_mean_boxes_fall_back_where_they_overflow_and_check_the_inputs():
         mean_boxes(system, grid, torch.zeros(1, 2, dtype=torch.float64))
     with pytest.raises(InputError, match="inputs"):
         mean_boxes(system, grid, torch.zeros(3, dtype=torch.float64))
+    with pytest.raises(InputError, match="grid.cells"):
+        mean_boxes(system, Grid([-1.0, -1.0], [1.0, 1.0], (3, 3)),
+                   torch.zeros(1, 1, dtype=torch.float64))
 
 
 def test_lattice_rows_group_the_boxes_as_the_uniques_do(monkeypatch):
@@ -297,6 +300,15 @@ def test_lattice_rows_group_the_boxes_as_the_uniques_do(monkeypatch):
         assert float(m_hi[j]) == float(hi[members].max())
     assert bounds._lattice_rows(torch.tensor([0.0, 1e6]), torch.tensor([0.0, 1e6]), 0.0,
                                 1e-3) is None  # 10⁹ codes for two boxes
+    # positions beyond 2⁵² steps (an independent review: int64 codes wrapped, a crash)
+    assert bounds._lattice_rows(torch.tensor([-1e7, 0.0]), torch.tensor([0.5, 0.5]), -1.0,
+                                5e-13) is None
+    from ssr_torch import GaussianNoise, LinearParametricSystem, ParameterSet
+    far = LinearParametricSystem(A=[[0.5]], B=[[1.0]], noise=GaussianNoise(np.eye(1)),
+                                 E=[[1.0]], theta_set=ParameterSet.box([-1e7], [0.0]),
+                                 theta0=[0.0], input_lo=[0.0], input_hi=[0.0])
+    line = Grid([-1.0], [1.0], (4,))
+    assert imdp_bounds(far, line, np.zeros((1, 1)), mean_quantum=1e-12).lower[0].shape[0] == 4
     for make, quantum in ((chain3_case, 0.01), (lambda: vanderpol_case(30), 0.5)):
         system, grid, _, _, ipa = make()
         u = input_levels(system.input_lo, system.input_hi, ipa)
