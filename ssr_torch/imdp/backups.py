@@ -40,7 +40,7 @@ import torch
 
 from ..errors import InputError
 from ..memory import available_bytes
-from ..options import BACKUPS
+from ..options import BACKUPS, parse_bytes
 from .bands import DENSE_CACHE
 from .kernel import IntervalKernel
 from .omax import o_maximise
@@ -198,7 +198,7 @@ def allowed_bytes(memory_budget: Optional[int]) -> Optional[int]:
     unknown). The iteration's plan (:func:`plan_backup`) and the bounds' check
     (:func:`ssr_torch.imdp.bounds.bounds_bytes`) both keep to it."""
     if memory_budget is not None:
-        return int(memory_budget)
+        return parse_bytes(memory_budget)  # a size such as 4GiB or a number of bytes, > 0
     free = available_bytes()
     return None if free is None else free * 3 // 4
 

@@ -67,9 +67,9 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     if grid.dim != system.state_dim:
         raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
                          f"{system.state_dim}")
-    if inputs.dim() != 2 or inputs.shape[1] != system.input_dim:
-        raise InputError("inputs", f"must be [U, {system.input_dim}] (one input a row), got "
-                         f"shape {tuple(inputs.shape)}")
+    if inputs.dim() != 2 or inputs.shape[1] != system.input_dim or not inputs.shape[0]:
+        raise InputError("inputs", f"must be [U, {system.input_dim}] (one input a row, U ≥ 1), "
+                         f"got shape {tuple(inputs.shape)}")
     if _is_affine(system):
         boxes = _affine_mean_boxes(system, grid, inputs)
         if boxes is not None:

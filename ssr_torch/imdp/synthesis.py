@@ -222,6 +222,8 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
         the masses are computed; run_budget: the bytes that plan keeps to (the whole run's,
         fixed at its start; None: ``memory_budget``, else 3/4 of the memory available now).
     """
+    if isinstance(axis_orders, bool) or axis_orders not in (1, 2):
+        raise InputError("certificate.axis_orders", f"must be 1 or 2, got {axis_orders!r}")
     seconds: Dict[str, float] = {}
     peaks: Dict[str, int] = {}
     dfa = spec_dfa(formula, regions)

@@ -160,6 +160,22 @@ def test_iteration_is_refused_before_the_masses(monkeypatch):
                         levels=4000, memory_budget=250 * 2**20)
 
 
+def test_the_python_api_names_a_bad_budget_axis_order_or_input_set():
+    """``synthesize_imdp`` called from Python (not through the config) refuses by field a
+    memory budget that is not a size, an axis order other than 1 or 2 and an empty input
+    set (an independent review: a ValueError, silence and a RuntimeError before)."""
+    system, grid, f, regions, ipa = linear_case(6)
+    with pytest.raises(InputError, match="solver.memory_budget"):
+        synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, memory_budget="lots")
+    for bad in (0, 3, 1.7, True):
+        with pytest.raises(InputError, match="certificate.axis_orders"):
+            synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, axis_orders=bad)
+    with pytest.raises(InputError, match="inputs"):
+        synthesize_imdp(system, grid, f, regions, inputs=np.zeros((0, 2)))
+    assert synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa,
+                           memory_budget="1GiB", max_iter=3).solution is not None
+
+
 def test_the_plan_made_before_the_masses_is_the_kernels():
     """The plan made on the layout (:func:`~ssr_torch.imdp.bounds.planning_kernel`) is the one
     a kernel with its masses gets: the same backup, bytes, blocks and contraction steps."""
