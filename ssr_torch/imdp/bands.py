@@ -140,13 +140,14 @@ def band_runs(kernel, d: int, size: int) -> list:
     columns c0…c1 − 1 their windows cover (cached)."""
     key = ("bands", d, size) + kernel._stamp(d)  # the starts and W it was made from
     if key not in kernel._cache:
-        s = kernel.starts[d].tolist()
-        W, n = int(kernel.lower[d].shape[1]), kernel.grid.cells[d]
-        runs = []
-        for r0 in range(0, len(s), size):
-            r1 = min(len(s), r0 + size)
-            runs.append((r0, r1, min(s[r0:r1]), min(n, max(s[r0:r1]) + W)))
-        kernel._cache[key] = runs
+        s = kernel.starts[d]
+        R, W, n = s.shape[0], int(kernel.lower[d].shape[1]), kernel.grid.cells[d]
+        nb = -(-R // size)
+        runs_s = torch.cat([s, s[-1:].expand(nb * size - R)]).view(nb, size)  # last run padded
+        c0 = runs_s.amin(dim=1).tolist()
+        c1 = (runs_s.amax(dim=1) + W).clamp(max=n).tolist()
+        kernel._cache[key] = [(r0, min(R, r0 + size), a, b)
+                              for r0, a, b in zip(range(0, R, size), c0, c1)]
     return kernel._cache[key]
 
 

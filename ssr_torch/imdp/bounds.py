@@ -64,9 +64,7 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     ``chunk`` (tight up to the padding where every variable appears once). ``inputs`` [U, m].
     """
     inputs = torch.as_tensor(inputs)
-    if grid.dim != system.state_dim:
-        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
-                         f"{system.state_dim}")
+    _check_grid(system, grid)
     if inputs.dim() != 2 or inputs.shape[1] != system.input_dim or not inputs.shape[0]:
         raise InputError("inputs", f"must be [U, {system.input_dim}] (one input a row, U ≥ 1), "
                          f"got shape {tuple(inputs.shape)}")
@@ -77,7 +75,6 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     U, N, n = inputs.shape[0], grid.n_cells, grid.dim
     centres = grid.centres(dtype=torch.float64)
     half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
-    span = torch.as_tensor(np.abs(grid.lo) + np.abs(grid.hi), dtype=torch.float64)
     th = I.Interval(torch.as_tensor(system.theta_set.lo, dtype=torch.float64),
                     torch.as_tensor(system.theta_set.hi, dtype=torch.float64))
     x_rows = centres[None].expand(U, N, n).reshape(U * N, n)
@@ -86,10 +83,7 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     hi = torch.empty(U * N, n, dtype=torch.float64)
     for s in range(0, U * N, chunk):
         xs = x_rows[s:s + chunk]
-        # the cell [c − h/2, c + h/2] widened by a few ulps: c and h are rounded, the true
-        # edges are lo + k·(hi − lo)/n, and c's rounding follows |lo| + |hi| (not |c|: near
-        # 0 a pad of |c| + h/2 missed the exact cell by 7·10⁻¹⁶ on [−5, 5]²)
-        pad = 8 * torch.finfo(torch.float64).eps * (xs.abs() + half + span)
+        pad = _cell_pad(grid, xs)
         box = I.Interval(xs - half - pad, xs + half + pad)
         try:
             out = I.bound(lambda x, u, t: system.mean(x, u, t), box, u_rows[s:s + chunk], th)
@@ -103,6 +97,23 @@ def mean_boxes(system, grid: Grid, inputs: torch.Tensor, *, chunk: int = BOUND_C
     if not bool(torch.isfinite(lo).all() and torch.isfinite(hi).all()):
         raise InputError("system.model", "f is not finite on some cell (interval bound)")
     return lo.reshape(U, N, n), hi.reshape(U, N, n)
+
+
+def _check_grid(system, grid: Grid) -> None:
+    """Refuse a grid whose dimension is not the state's, by name."""
+    if grid.dim != system.state_dim:
+        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
+                         f"{system.state_dim}")
+
+
+def _cell_pad(grid: Grid, xs: torch.Tensor) -> torch.Tensor:
+    """[..., n] the few ulps by which :func:`mean_boxes` widens the float cell c ± h/2 around
+    the centres ``xs`` to hold the exact cell: c and h are rounded, the true edges are
+    lo + k·(hi − lo)/n, and c's rounding follows |lo| + |hi| (not |c|: near 0 a pad of
+    |c| + h/2 missed the exact cell by 7·10⁻¹⁶ on [−5, 5]²)."""
+    half = torch.as_tensor(grid.width / 2.0, dtype=torch.float64)
+    span = torch.as_tensor(np.abs(grid.lo) + np.abs(grid.hi), dtype=torch.float64)
+    return 8 * torch.finfo(torch.float64).eps * (xs.abs() + half + span)
 
 
 def _is_affine(system) -> bool:
@@ -138,12 +149,10 @@ def _affine_mean_boxes(system, grid: Grid, inputs: torch.Tensor):
     U, N, n = inputs.shape[0], grid.n_cells, grid.dim
     xs = grid.centres(dtype=f64)
     half = torch.as_tensor(grid.width / 2.0, dtype=f64)
-    span = torch.as_tensor(np.abs(grid.lo) + np.abs(grid.hi), dtype=f64)
     inf = torch.tensor(math.inf, dtype=f64)
     up = lambda t: torch.nextafter(t, inf)  # noqa: E731
     # the interval path's box, xs ± (half + pad); r ≥ half + pad exactly (rounded up twice)
-    pad = 8 * torch.finfo(f64).eps * (xs.abs() + half + span)
-    r = up(up(half + pad))
+    r = up(up(half + _cell_pad(grid, xs)))
     t_lo = torch.as_tensor(np.asarray(system.theta_set.lo, dtype=np.float64))
     t_hi = torch.as_tensor(np.asarray(system.theta_set.hi, dtype=np.float64))
     t_c = t_lo / 2.0 + t_hi / 2.0  # halves first: no overflow
@@ -259,9 +268,7 @@ def kernel_layout(system, grid: Grid, inputs, *, window_mass: float = 1e-9, devi
     if not noise.is_diagonal:
         raise InputError("system.noise_cov", "the IMDP bounds need a diagonal covariance "
                          "(synthesize_imdp builds those of a full Σ in z = L⁻¹x)")
-    if grid.dim != system.state_dim:
-        raise InputError("grid.cells", f"has {grid.dim} axes but the state has dimension "
-                         f"{system.state_dim}")
+    _check_grid(system, grid)
     if not (0.0 < window_mass < 1.0):
         raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
     dev = torch.device(device) if device is not None else torch.device("cpu")
