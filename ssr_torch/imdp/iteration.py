@@ -24,11 +24,12 @@ from .kernel import IntervalKernel
 
 __all__ = ["imdp_value_iteration"]
 
-#: a fixed policy is backed up by its rows alone (:meth:`IntervalKernel.for_policy`, one
-#: kernel per active DFA state, kept) while Qa ≤ POLICY_ROWS·U, i.e. while those kernels'
+#: a fixed policy's repeated sweeps back up its rows alone (:meth:`IntervalKernel.for_policy`,
+#: one kernel per active DFA state, kept) while Qa ≤ POLICY_ROWS·U, i.e. while those kernels'
 #: per-row tensors and plans are at most POLICY_ROWS times the kernel's (at 4 the Monte Carlo
 #: check of the integrator chain 300·300·41, Qa = 6, U = 5, peaked at 10.4 GB, the iteration
-#: at 5.8)
+#: at 5.8); one backup per DFA state (no cycle) reads its rows alone whatever Qa, through a
+#: kernel built for it and dropped
 POLICY_ROWS = 1
 
 
@@ -167,17 +168,25 @@ def imdp_value_iteration(
         return sort_backup(k, Wv, cells_per_block)
 
     # a fixed policy's backups read only its rows (N per DFA state instead of U·N): one
-    # kernel of them per state (IntervalKernel.for_policy), built once, where their per-row
-    # tensors (Qa·N rows) are at most POLICY_ROWS times the kernel's (U·N); with more DFA
-    # states the whole kernel's backup and a gather, as without a policy
+    # kernel of them per state (IntervalKernel.for_policy). Where every DFA state takes one
+    # backup (no cycle, components in order, not the ``product`` backup's sweeps: the H-step
+    # value is the value), each is built for its backup and dropped, so that one exists at a
+    # time whatever Qa; else they are kept between sweeps where their per-row tensors (Qa·N
+    # rows) are at most POLICY_ROWS times the kernel's (U·N), and with more DFA states the
+    # whole kernel's backup and a gather, as without a policy
     policy_kernels: dict = {}
-    by_rows = fixed_pol is not None and Qa <= POLICY_ROWS * U
+    once = fixed_pol is not None and bool(comps) and acyclic and backup != "product"
+    keep = fixed_pol is not None and not once and Qa <= POLICY_ROWS * U
+    by_rows = once or keep
 
     def policy_expectation(q: int, Wv: torch.Tensor) -> torch.Tensor:
         """[N] the backup of active DFA state q under the fixed policy (Wv [1, N])."""
-        if q not in policy_kernels:
-            policy_kernels[q] = kernel.for_policy(fixed_pol[q].clamp(min=0), backup)
-        return expectations(policy_kernels[q], Wv)[0, 0]
+        k = policy_kernels.get(q)
+        if k is None:
+            k = kernel.for_policy(fixed_pol[q].clamp(min=0), backup)
+            if keep:
+                policy_kernels[q] = k
+        return expectations(k, Wv)[0, 0]
 
     def robust_backup(V: torch.Tensor, states: Optional[torch.Tensor] = None):
         """(bound [1, Qs, N], input [1, Qs, N]) of the states ``states`` (None: all)."""

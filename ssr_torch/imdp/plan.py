@@ -213,27 +213,31 @@ def _subset_counts(kernel) -> tuple:
     subsets alive at once (depth-first)."""
     dim = kernel.grid.dim
     count = {0: 1}
-    every = (1 << dim) - 1
-    final = {}
-
-    def visit(mask: int, ids, G: int, start: int) -> None:
-        for a in range(start, dim):
-            m = mask | 1 << a
-            if ids is None:  # a single axis: its axis-rows are the codes
-                sub_ids, sub_G = kernel.rows[a], int(kernel.lower[a].shape[0])
-            else:
-                uniq, sub_ids = torch.unique(kernel.rows[a] * G + ids, return_inverse=True)
-                sub_G = int(uniq.shape[0])
-            count[m] = sub_G
-            if m == every:
-                final["ids"] = sub_ids
-            if a + 1 < dim:
-                visit(m, sub_ids, sub_G, a + 1)
-
-    visit(0, None, 1, 0)
+    final: dict = {}
+    _visit_subsets(kernel, count, final, 0, None, 1, 0)
     if dim == 1:  # the axis-rows used, numbered densely
         final["ids"] = torch.unique(final["ids"], return_inverse=True)[1]
     return count, final["ids"]
+
+
+def _visit_subsets(kernel, count: dict, final: dict, mask: int, ids, G: int, start: int) -> None:
+    """The depth-first walk of :func:`_subset_counts` below ``mask`` (its tuple ids ``ids``, G
+    of them; None for the empty mask), adding the axes from ``start`` on. A module function,
+    not a recursive closure: that is a reference cycle, which kept the kernel (a policy's,
+    dropped after one backup) alive until the cyclic collector ran."""
+    dim = kernel.grid.dim
+    for a in range(start, dim):
+        m = mask | 1 << a
+        if ids is None:  # a single axis: its axis-rows are the codes
+            sub_ids, sub_G = kernel.rows[a], int(kernel.lower[a].shape[0])
+        else:
+            uniq, sub_ids = torch.unique(kernel.rows[a] * G + ids, return_inverse=True)
+            sub_G = int(uniq.shape[0])
+        count[m] = sub_G
+        if m == (1 << dim) - 1:
+            final["ids"] = sub_ids
+        if a + 1 < dim:
+            _visit_subsets(kernel, count, final, m, sub_ids, sub_G, a + 1)
 
 
 #: a GEMM multiply-add costs about this fraction of a gathered one (2-core CPU, float64)

@@ -314,3 +314,43 @@ def test_policy_value_reads_only_the_policy_rows(case, backup, H, monkeypatch):
     worse = imdp_value_iteration(k, r.successors, acc,
                                  policy=(r.solution.policy + 1) % k.n_inputs, **kw)
     assert float((ev.value - worse.value).abs().max()) > 1e-3
+
+
+def test_policy_value_without_a_cycle_builds_one_policy_kernel_at_a_time(monkeypatch):
+    """On a DFA without a cycle a fixed policy's H-step value takes one backup per DFA state:
+    each backs up only the policy's N rows, through a policy kernel built for it and dropped
+    before the next is built, whatever Qa / U; the value equals H sweeps of whole-kernel
+    backups with the policy's inputs gathered (fails on the code before: no policy kernel
+    was built with more DFA states than POLICY_ROWS·U; and with the recursive closure of the
+    plan's tuple counts, a reference cycle, each stayed alive)."""
+    import weakref
+
+    import ssr_torch.imdp.iteration as it
+    from ssr_torch.imdp.kernel import IntervalKernel
+
+    system, grid, _, regions, ipa = chain3_case()
+    r = synthesize_imdp(system, grid, "G[<=3] safe", regions, inputs_per_axis=ipa,
+                        backup="axis", progress=False)
+    k, dfa = r.kernel, r.dfa
+    acc = torch.tensor(dfa.accepting)
+    Qa = int((~acc).sum()) - (dfa.sink is not None)
+    assert Qa > 1
+    kw = dict(initial=dfa.initial, sink=dfa.sink, tol=0.0, max_iter=8, backup="axis",
+              policy=r.solution.policy, progress=False)
+    monkeypatch.setattr(it, "POLICY_ROWS", 0)  # more DFA states than POLICY_ROWS·U
+    built = []
+    make = IntervalKernel.for_policy
+
+    def spy(self, *a, **kw_):
+        assert all(ref() is None for ref in built), "a policy kernel outlived its backup"
+        sub = make(self, *a, **kw_)
+        built.append(weakref.ref(sub))
+        return sub
+
+    monkeypatch.setattr(IntervalKernel, "for_policy", spy)
+    ev = imdp_value_iteration(k, r.successors, acc, **kw)
+    assert len(built) == Qa
+    whole = imdp_value_iteration(k, r.successors, acc, order="sweeps", **kw)
+    assert len(built) == Qa  # H sweeps: the whole kernel's backups
+    assert torch.allclose(ev.value, whole.value, atol=1e-12, rtol=0)
+    assert float(ev.satisfaction.max()) > 0.05
