@@ -47,7 +47,7 @@ from .omax import o_maximise
 from .plan import AxisStep, BoxGather, ContractionPlan
 
 __all__ = ["o_maximise", "sort_backup", "dual_backup", "product_backup", "axis_backup",
-           "BackupPlan", "plan_backup", "allowed_bytes", "BACKUPS"]
+           "BackupPlan", "plan_backup", "allowed_bytes", "policy_kernel_bytes", "BACKUPS"]
 
 #: rows × successors × value vectors per block of the sort backup (elements of one temporary)
 SORT_BLOCK = 1 << 22
@@ -216,6 +216,17 @@ def _tensor_bytes(obj) -> int:
     if isinstance(obj, (list, tuple)):
         return sum(_tensor_bytes(v) for v in obj)
     return 0
+
+
+def policy_kernel_bytes(kernel: IntervalKernel, backup: str) -> int:
+    """An upper estimate of the bytes :meth:`IntervalKernel.for_policy` (``backup``) allocates:
+    1/U of the kernel's per-row tensors (axis-rows, outside bounds), and at most the tuple
+    counts and the ``backup``'s contraction plans of the kernel (a policy's rows have no more
+    distinct tuples)."""
+    per_row = _tensor_bytes(kernel.rows) + _tensor_bytes([kernel.out_lower, kernel.out_upper])
+    plans = kernel.axis_plans() if backup == "axis" else kernel.plan()
+    return (per_row // max(1, kernel.n_inputs) + _tensor_bytes(plans)
+            + _tensor_bytes(kernel._cache.get(("tuple_counts",))))
 
 
 def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "auto",

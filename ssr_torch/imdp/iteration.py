@@ -18,8 +18,9 @@ from ..errors import InputError
 from ..extrapolation import Extrapolation
 from ..synthesis import (ValueIterationResult, deadline_of, iterate, iterate_components,
                          solving_order, worst_successor)
-from .backups import (BACKUPS, SORT_BLOCK, axis_backup, dual_backup, outside_upper_per_tuple,
-                      plan_backup, product_backup, sort_backup)
+from .backups import (BACKUPS, SORT_BLOCK, allowed_bytes, axis_backup, dual_backup,
+                      outside_upper_per_tuple, plan_backup, policy_kernel_bytes, product_backup,
+                      sort_backup)
 from .kernel import IntervalKernel
 
 __all__ = ["imdp_value_iteration"]
@@ -171,11 +172,15 @@ def imdp_value_iteration(
     # kernel of them per state (IntervalKernel.for_policy). Where every DFA state takes one
     # backup (no cycle, components in order, not the ``product`` backup's sweeps: the H-step
     # value is the value), each is built for its backup and dropped, so that one exists at a
-    # time whatever Qa; else they are kept between sweeps where their per-row tensors (Qa·N
-    # rows) are at most POLICY_ROWS times the kernel's (U·N), and with more DFA states the
-    # whole kernel's backup and a gather, as without a policy
+    # time whatever Qa, if one fits the memory budget beside the plan; else they are kept
+    # between sweeps where their per-row tensors (Qa·N rows) are at most POLICY_ROWS times the
+    # kernel's (U·N), and with more DFA states the whole kernel's backup and a gather, as
+    # without a policy
     policy_kernels: dict = {}
     once = fixed_pol is not None and bool(comps) and acyclic and backup != "product"
+    if once:
+        budget = allowed_bytes(memory_budget)
+        once = budget is None or bplan.bytes + policy_kernel_bytes(kernel, backup) <= budget
     keep = fixed_pol is not None and not once and Qa <= POLICY_ROWS * U
     by_rows = once or keep
 

@@ -354,3 +354,15 @@ def test_policy_value_without_a_cycle_builds_one_policy_kernel_at_a_time(monkeyp
     assert len(built) == Qa  # H sweeps: the whole kernel's backups
     assert torch.allclose(ev.value, whole.value, atol=1e-12, rtol=0)
     assert float(ev.satisfaction.max()) > 0.05
+    # a memory budget that holds the iteration's plan but not a policy kernel beside it: the
+    # whole kernel's backups, the same value
+    from ssr_torch.imdp.backups import plan_backup, policy_kernel_bytes
+
+    plan = plan_backup(k, Qa, backup="axis", memory_budget=1 << 40, acyclic=True,
+                       block_states=1)
+    tight = plan.bytes + policy_kernel_bytes(k, "axis") // 2
+    assert plan_backup(k, Qa, backup="axis", memory_budget=tight, acyclic=True,
+                       block_states=1).bytes <= tight
+    fallback = imdp_value_iteration(k, r.successors, acc, memory_budget=tight, **kw)
+    assert len(built) == Qa
+    assert torch.allclose(fallback.value, whole.value, atol=1e-12, rtol=0)
