@@ -572,9 +572,9 @@ def main() -> None:
     print("| --- " * HEADER.count(" | ") + "| --- |")
     methods = args.methods or (["ssr", "imdp", "best", "openloop"] if args.all else
                                ["ssr", "imdp"] if args.imdp else ["ssr"])
-    commit = _commit()
     for name in args.cases:
       for method in methods:
+        commit = _commit()  # per row: each row's process imports the code as it is now
         config, overrides, pub = CASES[name]
         overrides = list(overrides)
         only = ONLY.get(name, ONLY.get(config))

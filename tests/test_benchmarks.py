@@ -539,6 +539,23 @@ def test_a_row_past_its_time_limit_is_asked_to_stop_and_keeps_what_it_wrote(tmp_
     assert harness.run_worker(fake, "--w", "row", timeout=1)["failed"] == "timed out after 1 s"
 
 
+def test_the_arch_comp_rows_carry_the_commit_at_their_own_start(tmp_path, monkeypatch):
+    """``arch_comp.main`` stamps each row with the commit when that row starts (each row's
+    process imports the code as it is then; a commit landing while the script runs showed the
+    older one on every later row)."""
+    mod = _experiment("arch_comp")
+    stamps = iter(["c1", "c2", "c3"])
+    monkeypatch.setattr(mod, "_commit", lambda: next(stamps))
+    monkeypatch.setattr(mod, "run_worker",
+                        lambda *a, **k: {"failed": "stubbed worker", "wall_s": 1.0})
+    out = tmp_path / "rows.json"
+    monkeypatch.setattr("sys.argv", ["arch_comp.py", "--cases", "ic2", "ic3", "--methods", "ssr",
+                                     "--out", str(out), "--table", ""])
+    mod.main()
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["case"], r["commit"]) for r in rows] == [("ic2", "c1"), ("ic3", "c2")]
+
+
 def test_the_arch_comp_table_keeps_failures_and_old_rows_readable(tmp_path):
     """``arch_comp.write_table``: one table per benchmark with its reading and published
     numbers; a failed row's reason is one table cell (a '|' or a newline in it would break the
