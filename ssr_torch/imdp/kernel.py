@@ -682,7 +682,11 @@ class IntervalKernel:
             return made[order]
 
         sub._cache[("axis_plans",)] = tuple(in_order(p) for p in self.axis_plans())
-        sub._cache[("axis_plan",)] = in_order(self.axis_plan())
+        if backup is None or self.axis_orders != 1 or ("axis_plan",) in self._cache:
+            sub._cache[("axis_plan",)] = in_order(self.axis_plan())
+        # else the axis backup reads axis_plans alone: neither kernel makes an axis_plan (this
+        # one's, of U·N rows, would need its plan() too); the policy kernel's, if asked for,
+        # is in its own plan's order (any order is a sound nesting)
         return sub
 
     @property

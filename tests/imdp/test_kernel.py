@@ -231,6 +231,70 @@ def test_policy_rows_back_up_as_the_whole_kernel(name, case, quantum):
                           atol=1e-13, rtol=0), name
 
 
+def _storages(obj, out: dict) -> dict:
+    """{storage pointer: bytes} of every tensor reachable through plans, dicts and lists."""
+    import dataclasses
+
+    if isinstance(obj, torch.Tensor):
+        out[obj.untyped_storage().data_ptr()] = obj.untyped_storage().nbytes()
+    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        for f in dataclasses.fields(obj):
+            _storages(getattr(obj, f.name), out)
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            _storages(v, out)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            _storages(v, out)
+    return out
+
+
+def _held(k) -> dict:
+    return _storages([k.rows, k.starts, k.lower, k.upper, k.out_lower, k.out_upper, k.mean_lo,
+                      k.mean_hi, k.axis_out_upper, k._plan, k._cache], {})
+
+
+def _one_input_case():
+    """2-D, 13 × 7 cells, one input, mean boxes on a lattice: the axis order of fewest window
+    values is not the ``plan``'s (an independent review's case)."""
+    from ssr_torch.grid import Grid
+    from ssr_torch.systems import GaussianNoise, LinearParametricSystem, ParameterSet
+
+    A = np.array([[0.899, 0.171], [0.011, 0.681]])
+    s = LinearParametricSystem(A, np.ones((2, 1)) * 0.3, GaussianNoise(np.diag([0.276, 0.052])),
+                               ParameterSet.box([-0.05] * 2, [0.05] * 2), [0.0] * 2, [-1.0],
+                               [1.0])
+    return s, Grid([-2, -2], [2, 2], (13, 7)), 1, 0.1
+
+
+@pytest.mark.parametrize("make", [lambda: _one_input_case(),
+                                  lambda: (*linear_case(10)[:2], 3, 0.0),
+                                  lambda: (*linear_case(10)[:2], 1, 0.0),
+                                  lambda: (*chain3_case()[:2], 1, 0.0),
+                                  lambda: (*bas_like_case()[:2], 1, 0.0)])
+@pytest.mark.parametrize("orders", [1, 2])
+@pytest.mark.parametrize("backup", ["axis", "sort", "dual", "product"])
+def test_policy_kernel_bytes_bound_what_for_policy_allocates(make, orders, backup):
+    """``policy_kernel_bytes`` is at least the bytes of the tensors a policy kernel allocates
+    (storages it does not share with its kernel), and making one adds nothing to its kernel:
+    with one axis order neither makes an ``axis_plan`` (the axis backup does not read it)."""
+    from ssr_torch.imdp.backups import policy_kernel_bytes
+
+    system, grid, ipa, quantum = make()
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa),
+                    mean_quantum=quantum)
+    k.axis_orders = orders
+    estimate = policy_kernel_bytes(k, backup)  # makes the kernel's plans the backup reads
+    before = _held(k)
+    mu = torch.randint(0, k.n_inputs, (k.n_cells,), generator=torch.Generator().manual_seed(1))
+    sub = k.for_policy(mu, backup)
+    assert _held(k) == before  # nothing new in the kernel
+    mine = sum(b for p, b in _held(sub).items() if p not in before)
+    assert 0 < mine <= estimate, (mine, estimate)
+    if backup == "axis" and orders == 1:
+        assert ("axis_plan",) not in k._cache and ("axis_plan",) not in sub._cache
+
+
 def test_policy_rows_refuse_a_wrong_policy():
     system, grid, _, _, ipa = linear_case(10)
     k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
