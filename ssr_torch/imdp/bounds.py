@@ -259,6 +259,10 @@ class KernelLayout:
     window_mass: float
 
 
+#: rows of mean boxes widened to the lattice at a time (:func:`_quantise_outward`)
+QUANTISE_ROWS = 1 << 16
+
+
 def kernel_layout(system, grid: Grid, inputs, *, window_mass: float = 1e-9, device=None,
                   means: Optional[tuple] = None, mean_quantum=0.0) -> KernelLayout:
     """The :class:`KernelLayout` of :func:`imdp_bounds` (arguments as there): the mean boxes
@@ -505,22 +509,28 @@ def mean_lattice(grid: Grid, mean_quantum) -> np.ndarray:
     return quantum
 
 
-def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: np.ndarray):
+def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: np.ndarray,
+                      chunk: int = QUANTISE_ROWS):
     """The mean boxes [lo, hi] [R, n] widened outward to the lattice grid.lo_d + k·q_d,
     q_d = quantum_d · h_d (``quantum`` from :func:`mean_lattice`; axes with quantum_d = 0 are
     left as they are): the smallest lattice box containing each, up to one lattice step where
     the rounded arithmetic misplaces a point. A last min/max with the input makes containment
-    exact whatever the rounding."""
+    exact whatever the rounding. New tensors, computed ``chunk`` rows at a time."""
     base = torch.as_tensor(grid.lo, dtype=torch.float64, device=lo.device)
     q = torch.as_tensor(grid.width * quantum, dtype=torch.float64, device=lo.device)
     on = q > 0
     qs = torch.where(on, q, torch.ones_like(q))
-    qlo = base + torch.floor((lo - base) / qs) * qs
-    qlo = torch.where(qlo > lo, qlo - qs, qlo)
-    qhi = base + torch.ceil((hi - base) / qs) * qs
-    qhi = torch.where(qhi < hi, qhi + qs, qhi)
-    return (torch.where(on, torch.minimum(qlo, lo), lo),
-            torch.where(on, torch.maximum(qhi, hi), hi))
+    out_lo, out_hi = torch.empty_like(lo), torch.empty_like(hi)
+    # in chunks: on 10⁷ rows the full-size temporaries (page faults) cost 6× the arithmetic
+    for s in range(0, lo.shape[0], chunk):
+        l, h = lo[s:s + chunk], hi[s:s + chunk]
+        qlo = torch.floor((l - base) / qs).mul_(qs).add_(base)
+        qlo = torch.where(qlo > l, qlo - qs, qlo)
+        torch.where(on, torch.minimum(qlo, l), l, out=out_lo[s:s + chunk])
+        qhi = torch.ceil((h - base) / qs).mul_(qs).add_(base)
+        qhi = torch.where(qhi < h, qhi + qs, qhi)
+        torch.where(on, torch.maximum(qhi, h), h, out=out_hi[s:s + chunk])
+    return out_lo, out_hi
 
 
 def _round_down(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

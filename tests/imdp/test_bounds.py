@@ -62,7 +62,8 @@ def test_quantised_mean_boxes_contain_sampled_probabilities(case, quantum):
 def test_quantised_boxes_are_lattice_hulls():
     """_quantise_outward: contains the box exactly (also for points on the lattice and float
     noise around it), lies on the lattice, is at most one step wider per side than needed,
-    and leaves axes with quantum 0 alone."""
+    and leaves axes with quantum 0 alone; in chunks of rows (7: the last one short) the same
+    tensors as in one."""
     from ssr_torch.imdp.bounds import _quantise_outward
 
     grid = Grid([-3.0, -1.0], [3.0, 2.0], (7, 9))
@@ -76,7 +77,9 @@ def test_quantised_boxes_are_lattice_hulls():
     a[1000:2000, 0] = torch.nextafter(lattice, torch.full_like(lattice, 9.0))
     a[2000:3000, 0] = torch.nextafter(lattice, torch.full_like(lattice, -9.0))
     lo, hi = a, a + w
-    qlo, qhi = _quantise_outward(lo, hi, grid, q)
+    qlo, qhi = _quantise_outward(lo, hi, grid, q, chunk=1 << 20)
+    clo, chi = _quantise_outward(lo, hi, grid, q, chunk=7)
+    assert torch.equal(clo, qlo) and torch.equal(chi, qhi)
     assert (qlo <= lo).all() and (qhi >= hi).all()
     k = (qlo[:, 0] + 3.0) / step[0]
     assert torch.allclose(k, k.round(), atol=1e-9)
