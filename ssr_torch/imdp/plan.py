@@ -20,6 +20,24 @@ __all__ = ["AxisStep", "BoxGather", "ContractionPlan", "contraction_plan"]
 
 #: elements per gathered temporary of one contraction step
 STEP_BLOCK = 1 << 22
+#: codes in [0, size) are numbered by a presence table (9 bytes an entry) instead of a sort
+#: where size ≤ DENSE_CODES · their number + 2²⁰ (:func:`unique_codes`)
+DENSE_CODES = 2
+
+
+def unique_codes(code: torch.Tensor, size: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``torch.unique(code, return_inverse=True)`` of integer codes in [0, ``size``): the
+    sorted distinct codes and each code's index among them, the same tensors. Where ``size``
+    is at most :data:`DENSE_CODES` times the codes (plus 2²⁰), by a table of the codes
+    present and its running count, O(codes + size) (on 1.9·10⁷ codes about a fifth of the
+    sort's time); else by the sort."""
+    if size > DENSE_CODES * code.numel() + (1 << 20):
+        return torch.unique(code, return_inverse=True)
+    present = torch.zeros(size, dtype=torch.bool, device=code.device)
+    present[code] = True
+    rank = torch.cumsum(present, 0)
+    rank -= 1
+    return present.nonzero()[:, 0].to(code.dtype), rank[code]
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,7 +183,7 @@ def contraction_plan(kernel, split: Optional[int] = None,
     seq = []
     ids, G = torch.zeros(R, dtype=torch.long, device=dev), 1
     for k in path:
-        uniq, inv = torch.unique(kernel.rows[k] * G + ids, return_inverse=True)
+        uniq, inv = unique_codes(kernel.rows[k] * G + ids, int(kernel.lower[k].shape[0]) * G)
         seq.append((k, uniq, inv, G, None))
         ids, G = inv, uniq.shape[0]
     best_t = len(path)
@@ -216,7 +234,7 @@ def _subset_counts(kernel) -> tuple:
     final: dict = {}
     _visit_subsets(kernel, count, final, 0, None, 1, 0)
     if dim == 1:  # the axis-rows used, numbered densely
-        final["ids"] = torch.unique(final["ids"], return_inverse=True)[1]
+        final["ids"] = unique_codes(final["ids"], int(kernel.lower[0].shape[0]))[1]
     return count, final["ids"]
 
 
@@ -231,7 +249,8 @@ def _visit_subsets(kernel, count: dict, final: dict, mask: int, ids, G: int, sta
         if ids is None:  # a single axis: its axis-rows are the codes
             sub_ids, sub_G = kernel.rows[a], int(kernel.lower[a].shape[0])
         else:
-            uniq, sub_ids = torch.unique(kernel.rows[a] * G + ids, return_inverse=True)
+            uniq, sub_ids = unique_codes(kernel.rows[a] * G + ids,
+                                         int(kernel.lower[a].shape[0]) * G)
             sub_G = int(uniq.shape[0])
         count[m] = sub_G
         if m == (1 << dim) - 1:

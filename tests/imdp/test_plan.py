@@ -100,3 +100,56 @@ def test_subset_counts_are_the_distinct_tuples(make):
         else:
             want = torch.unique(torch.stack([k.rows[a] for a in axes], 1), dim=0).shape[0]
             assert count[mask] == want, axes
+
+
+@pytest.mark.parametrize("n, size", [(0, 4), (1, 1), (7, 3), (2000, 64), (2000, 1 << 21),
+                                     (5000, 5000), (3, (1 << 20) + 50)])
+def test_unique_codes_is_torch_unique(n, size):
+    """unique_codes gives torch.unique's sorted values and inverse (same dtypes), on the table
+    where the codes' range is small and by the sort where it is not, int64 and int32 codes."""
+    from ssr_torch.imdp.plan import unique_codes
+
+    g = torch.Generator().manual_seed(n + size)
+    for dtype in (torch.int64, torch.int32):
+        code = torch.randint(0, size, (n,), generator=g).to(dtype)
+        want, got = torch.unique(code, return_inverse=True), unique_codes(code, size)
+        for w, v in zip(want, got):
+            assert w.dtype == v.dtype and torch.equal(w, v), (n, size, dtype)
+
+
+@pytest.mark.parametrize("make, quantum", [(chain3_case, 0), (coupled3_case, 0),
+                                           (bas_like_case, 0), (lambda: vanderpol_case(12), 1.0)],
+                         ids=["chain3", "coupled3", "bas4", "vdp12-quantised"])
+def test_plans_are_the_same_by_table_or_sort(monkeypatch, make, quantum):
+    """The tuple counts and every plan's tensors are the same whether unique_codes numbers the
+    codes by its table or by torch.unique's sort (DENSE_CODES so low that it always sorts)."""
+    import dataclasses
+
+    import ssr_torch.imdp.plan as P
+
+    system, grid, _, _, ipa = make()
+    U = input_levels(system.input_lo, system.input_hi, ipa)
+
+    def plans():
+        k = imdp_bounds(system, grid, U, mean_quantum=quantum)
+        return [P._subset_counts(k), k.plan(),
+                *k.axis_plans()]
+
+    def flat(obj):
+        if isinstance(obj, torch.Tensor):
+            return [obj]
+        if dataclasses.is_dataclass(obj):
+            return [x for f in dataclasses.fields(obj) for x in flat(getattr(obj, f.name))]
+        if isinstance(obj, (list, tuple)):
+            return [x for v in obj for x in flat(v)]
+        if isinstance(obj, dict):
+            return [x for key in sorted(obj) for x in flat((key, obj[key]))]
+        return [obj]
+
+    table = flat(plans())
+    monkeypatch.setattr(P, "DENSE_CODES", -(1 << 40))
+    sort = flat(plans())
+    assert len(table) == len(sort) and len(table) > 10
+    for a, b in zip(table, sort):
+        assert (torch.equal(a, b) and a.dtype == b.dtype) if isinstance(a, torch.Tensor) \
+            else a == b
