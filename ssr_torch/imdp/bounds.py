@@ -521,7 +521,7 @@ def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: n
     on = q > 0
     qs = torch.where(on, q, torch.ones_like(q))
     out_lo, out_hi = torch.empty_like(lo), torch.empty_like(hi)
-    # in chunks: on 10⁷ rows the full-size temporaries (page faults) cost 6× the arithmetic
+    # in chunks: full-size temporaries of 10⁷ rows spend most of their time in page faults
     for s in range(0, lo.shape[0], chunk):
         l, h = lo[s:s + chunk], hi[s:s + chunk]
         qlo = torch.floor((l - base) / qs).mul_(qs).add_(base)

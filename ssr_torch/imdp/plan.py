@@ -29,8 +29,8 @@ def unique_codes(code: torch.Tensor, size: int) -> Tuple[torch.Tensor, torch.Ten
     """``torch.unique(code, return_inverse=True)`` of integer codes in [0, ``size``): the
     sorted distinct codes and each code's index among them, the same tensors. Where ``size``
     is at most :data:`DENSE_CODES` times the codes (plus 2²⁰), by a table of the codes
-    present and its running count, O(codes + size) (on 1.9·10⁷ codes about a fifth of the
-    sort's time); else by the sort."""
+    present and its running count, O(codes + size) instead of a sort (docs/benchmarks.md);
+    else by the sort."""
     if size > DENSE_CODES * code.numel() + (1 << 20):
         return torch.unique(code, return_inverse=True)
     present = torch.zeros(size, dtype=torch.bool, device=code.device)
