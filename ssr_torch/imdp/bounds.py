@@ -516,6 +516,8 @@ def _quantise_outward(lo: torch.Tensor, hi: torch.Tensor, grid: Grid, quantum: n
     left as they are): the smallest lattice box containing each, up to one lattice step where
     the rounded arithmetic misplaces a point. A last min/max with the input makes containment
     exact whatever the rounding. New tensors, computed ``chunk`` rows at a time."""
+    if chunk < 1:
+        raise ValueError(f"chunk must be a positive number of rows, got {chunk}")
     base = torch.as_tensor(grid.lo, dtype=torch.float64, device=lo.device)
     q = torch.as_tensor(grid.width * quantum, dtype=torch.float64, device=lo.device)
     on = q > 0

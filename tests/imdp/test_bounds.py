@@ -80,6 +80,9 @@ def test_quantised_boxes_are_lattice_hulls():
     qlo, qhi = _quantise_outward(lo, hi, grid, q, chunk=1 << 20)
     clo, chi = _quantise_outward(lo, hi, grid, q, chunk=7)
     assert torch.equal(clo, qlo) and torch.equal(chi, qhi)
+    for bad in (0, -3):
+        with pytest.raises(ValueError, match="chunk"):
+            _quantise_outward(lo, hi, grid, q, chunk=bad)
     assert (qlo <= lo).all() and (qhi >= hi).all()
     k = (qlo[:, 0] + 3.0) / step[0]
     assert torch.allclose(k, k.round(), atol=1e-9)
