@@ -267,7 +267,7 @@ def _one_input_case():
     return s, Grid([-2, -2], [2, 2], (13, 7)), 1, 0.1
 
 
-@pytest.mark.parametrize("make", [lambda: _one_input_case(),
+@pytest.mark.parametrize("make", [_one_input_case,
                                   lambda: (*linear_case(10)[:2], 3, 0.0),
                                   lambda: (*linear_case(10)[:2], 1, 0.0),
                                   lambda: (*chain3_case()[:2], 1, 0.0),

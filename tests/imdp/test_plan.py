@@ -132,8 +132,7 @@ def test_plans_are_the_same_by_table_or_sort(monkeypatch, make, quantum):
 
     def plans():
         k = imdp_bounds(system, grid, U, mean_quantum=quantum)
-        return [P._subset_counts(k), k.plan(),
-                *k.axis_plans()]
+        return [P._subset_counts(k), k.plan(), *k.axis_plans()]
 
     def flat(obj):
         if isinstance(obj, torch.Tensor):
