@@ -1,5 +1,7 @@
 """Cases and oracles shared by the interval-MDP tests (DESIGN §10)."""
 
+import dataclasses
+
 import numpy as np
 import torch
 from scipy.stats import norm
@@ -114,3 +116,17 @@ def nested_exact_2d(kernel, values):
     W1 = kernel.lower[k1].shape[1]
     col = kernel.starts[k1][b1][:, None] + torch.arange(W1)
     return axis_o_max(kernel, k1, b1, inner[b0[:, None], col][None])[0]
+
+
+def leaves(obj) -> list:
+    """Every leaf (tensor or other value) of plans (dataclasses), dicts (their keys too, in
+    insertion order), lists and tuples, depth first."""
+    if isinstance(obj, torch.Tensor):
+        return [obj]
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return [x for f in dataclasses.fields(obj) for x in leaves(getattr(obj, f.name))]
+    if isinstance(obj, dict):
+        return [x for item in obj.items() for x in leaves(item)]
+    if isinstance(obj, (list, tuple)):
+        return [x for v in obj for x in leaves(v)]
+    return [obj]

@@ -9,8 +9,8 @@ import torch
 from ssr_torch.grid import input_levels
 from ssr_torch.imdp import imdp_bounds, o_maximise
 
-from imdp_cases import (bas_like_case, chain3_case, coupled3_case, linear_case, nested_exact_2d,
-                        sampled_probabilities, vanderpol_case)
+from imdp_cases import (bas_like_case, chain3_case, coupled3_case, leaves, linear_case,
+                        nested_exact_2d, sampled_probabilities, vanderpol_case)
 
 
 def test_sliding_extremes_against_unfold():
@@ -231,27 +231,12 @@ def test_policy_rows_back_up_as_the_whole_kernel(name, case, quantum):
                           atol=1e-13, rtol=0), name
 
 
-def _storages(obj, out: dict) -> dict:
-    """{storage pointer: bytes} of every tensor reachable through plans, dicts and lists."""
-    import dataclasses
-
-    if isinstance(obj, torch.Tensor):
-        out[obj.untyped_storage().data_ptr()] = obj.untyped_storage().nbytes()
-    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        for f in dataclasses.fields(obj):
-            _storages(getattr(obj, f.name), out)
-    elif isinstance(obj, dict):
-        for v in obj.values():
-            _storages(v, out)
-    elif isinstance(obj, (list, tuple)):
-        for v in obj:
-            _storages(v, out)
-    return out
-
-
 def _held(k) -> dict:
-    return _storages([k.rows, k.starts, k.lower, k.upper, k.out_lower, k.out_upper, k.mean_lo,
-                      k.mean_hi, k.axis_out_upper, k._plan, k._cache], {})
+    """{storage pointer: bytes} of every tensor the kernel holds (factors, plans, caches)."""
+    return {t.untyped_storage().data_ptr(): t.untyped_storage().nbytes()
+            for t in leaves([k.rows, k.starts, k.lower, k.upper, k.out_lower, k.out_upper,
+                             k.mean_lo, k.mean_hi, k.axis_out_upper, k._plan, k._cache])
+            if isinstance(t, torch.Tensor)}
 
 
 def _one_input_case():

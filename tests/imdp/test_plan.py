@@ -7,7 +7,8 @@ import torch
 from ssr_torch.grid import input_levels
 from ssr_torch.imdp import imdp_bounds
 
-from imdp_cases import bas_like_case, chain3_case, coupled3_case, linear_case, vanderpol_case
+from imdp_cases import (bas_like_case, chain3_case, coupled3_case, leaves, linear_case,
+                        vanderpol_case)
 
 
 def explicit_contraction(kernel, values, which):
@@ -123,8 +124,6 @@ def test_unique_codes_is_torch_unique(n, size):
 def test_plans_are_the_same_by_table_or_sort(monkeypatch, make, quantum):
     """The tuple counts and every plan's tensors are the same whether unique_codes numbers the
     codes by its table or by torch.unique's sort (DENSE_CODES so low that it always sorts)."""
-    import dataclasses
-
     import ssr_torch.imdp.plan as P
 
     system, grid, _, _, ipa = make()
@@ -132,22 +131,11 @@ def test_plans_are_the_same_by_table_or_sort(monkeypatch, make, quantum):
 
     def plans():
         k = imdp_bounds(system, grid, U, mean_quantum=quantum)
-        return [P._subset_counts(k), k.plan(), *k.axis_plans()]
+        return leaves([P._subset_counts(k), k.plan(), *k.axis_plans()])
 
-    def flat(obj):
-        if isinstance(obj, torch.Tensor):
-            return [obj]
-        if dataclasses.is_dataclass(obj):
-            return [x for f in dataclasses.fields(obj) for x in flat(getattr(obj, f.name))]
-        if isinstance(obj, (list, tuple)):
-            return [x for v in obj for x in flat(v)]
-        if isinstance(obj, dict):
-            return [x for key in sorted(obj) for x in flat((key, obj[key]))]
-        return [obj]
-
-    table = flat(plans())
+    table = plans()
     monkeypatch.setattr(P, "DENSE_CODES", -(1 << 40))
-    sort = flat(plans())
+    sort = plans()
     assert len(table) == len(sort) and len(table) > 10
     for a, b in zip(table, sort):
         assert (torch.equal(a, b) and a.dtype == b.dtype) if isinstance(a, torch.Tensor) \
