@@ -42,7 +42,7 @@ from ..errors import InputError
 from ..memory import available_bytes
 from ..options import BACKUPS, parse_bytes
 from .bands import DENSE_CACHE
-from .kernel import IntervalKernel
+from .kernel import DIFF_LEVELS, IntervalKernel
 from .omax import o_maximise
 from .plan import AxisStep, BoxGather, ContractionPlan
 
@@ -274,11 +274,12 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     # and candidate (:mod:`ssr_torch.extrapolation`: four more value tensors)
     fixed = e * (8 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
     # the dense factor matrices of GEMM steps and their bands (ssr_torch.imdp.bands),
-    # made at the first sweep: at most three times the dense matrix, where it is kept
+    # made at the first sweep: at most three times the dense matrix, where it is kept, and
+    # with DIFF_LEVELS levels or more P̲ − P̄ (half of it) and its bands
     for st in p.steps:
         dense = 2 * int(kernel.starts[st.axis].shape[0]) * kernel.grid.cells[st.axis]
         if st.gemm and dense <= DENSE_CACHE:
-            fixed += 3 * e * dense
+            fixed += (4 if levels >= DIFF_LEVELS else 3) * e * dense
     budget = allowed_bytes(memory_budget)
     room = None if budget is None else budget - fixed
     # sort

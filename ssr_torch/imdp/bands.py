@@ -35,9 +35,9 @@ GEMM_CALL_MACS = 1_000_000
 CACHE_KEYS = ("bands", "band_blocks", "band_size", "band_pairs")
 
 
-def axis_matmul(kernel, d: int, upper: Optional[bool], X: torch.Tensor) -> torch.Tensor:
-    """The kernel's dense factor matrix of axis d (``upper``: False, True, None for both
-    stacked) times X [n_d, M]: [R_d, M] (or [2 R_d, M]).
+def axis_matmul(kernel, d: int, upper, X: torch.Tensor) -> torch.Tensor:
+    """The kernel's dense factor matrix of axis d (``upper``: False, True, "diff" for
+    P̲ − P̄, None for both stacked) times X [n_d, M]: [R_d, M] (or [2 R_d, M]).
 
     Where the dense matrix is kept, in bands (:func:`band_size`): runs of consecutive
     axis-rows, each multiplied with only the rows of X between its first window start and
@@ -151,7 +151,7 @@ def band_runs(kernel, d: int, size: int) -> list:
     return kernel._cache[key]
 
 
-def band_blocks(kernel, d: int, upper: Optional[bool], size: int) -> list:
+def band_blocks(kernel, d: int, upper, size: int) -> list:
     """[((r0, r1, c0, c1), block)] of :func:`band_runs`, each block the contiguous
     [r1 − r0, c1 − c0] part of the dense factor matrix (both halves of a stacked one;
     cached with it)."""

@@ -35,6 +35,11 @@ __all__ = ["IntervalKernel"]
 #: :meth:`IntervalKernel.axis_columns` (pairwise comparisons; 3× faster than a sort at W = 4,
 #: 2× slower at W = 12, 2-core CPU)
 SMALL_WINDOW = 8
+#: from this many levels on, the product backup's interior levels take one contraction each
+#: with P̲ − P̄ beside a copy of Σ P̄ x (:meth:`IntervalKernel._interior_levels`); with one
+#: interior level its two contractions cost less than the copy (linear 150², Van der Pol
+#: 200²: 1.2× at K = 3, 0.6× at K = 16)
+DIFF_LEVELS = 4
 
 
 @dataclass
@@ -258,11 +263,12 @@ class IntervalKernel:
             torch.bmm(fac[:, None, :], flat[idx], out=out[s:e, None])
         return out
 
-    def _step(self, T: torch.Tensor, st: AxisStep, upper: bool, rem: List[int]) -> torch.Tensor:
-        """One contraction step of :meth:`plan` along axis ``st.axis`` with the lower or upper
-        factors: [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
-        F = self.upper if upper else self.lower
+    def _step(self, T: torch.Tensor, st: AxisStep, upper, rem: List[int]) -> torch.Tensor:
+        """One contraction step of :meth:`plan` along axis ``st.axis`` with the lower
+        (``upper`` False) or upper (True) factors, or their difference P̲ − P̄ ("diff"):
+        [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
         k = st.axis
+        Fk = self._diff_table(k) if upper == "diff" else (self.upper if upper else self.lower)[k]
         pos = rem.index(k)
         Lc = T.shape[-1]
         heads, first, W = st.heads, st.first, st.window
@@ -282,7 +288,7 @@ class IntervalKernel:
         for s in range(0, Gn, step):
             e = min(Gn, s + step)
             o = out[:, s:e]
-            f = F[k][heads[s:e]]  # [c, W]: per block, not [G', W] at once
+            f = Fk[heads[s:e]]  # [c, W]: per block, not [G', W] at once
             col = first[s:e]  # window cell w of output g sits at first[g] + w·G
             torch.mul(T.index_select(1, col), f[None, :, 0, None], out=o)
             for w in range(1, W):  # [P, c, L] row gathers and one fused multiply-add each
@@ -476,6 +482,13 @@ class IntervalKernel:
                                 keep - self.upper[k].sum(dim=1), keep)
         return self._cache[key]
 
+    def _diff_table(self, k: int) -> torch.Tensor:
+        """[R_k, W_k] P̲ − P̄ of axis k's factors (cached; ≤ 0, |·| ≤ P̄)."""
+        key = ("coef", "diff", k) + self._stamp(k)
+        if key not in self._cache:
+            self._cache[key] = self.lower[k] - self.upper[k]
+        return self._cache[key]
+
     def _robust_step(self, T: torch.Tensor, st: AxisStep, rem: List[int], levels: int = 2
                      ) -> torch.Tensor:
         """One step of :meth:`robust_columns` along axis ``st.axis``: max(D(min), D(max))
@@ -495,6 +508,9 @@ class IntervalKernel:
             ab, s_pad, lo_pad, hi_pad = bands.stacked_product(self, k, X)
             nb, _, size, M = ab.shape
             a, b = ab[:, 0], ab[:, 1]
+            # Σ P̄ x, copied for the interior levels before the extremes go into b
+            up = (b.clone().reshape(nb * size, M)[:self.starts[k].shape[0]]
+                  if levels >= DIFF_LEVELS else None)
             a.addcmul_(_sliding(X[None], W, largest=False)[0].index_select(0, s_pad)
                        .view(nb, size, M), lo_pad)
             b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, s_pad)
@@ -504,7 +520,8 @@ class IntervalKernel:
             full = a.reshape(nb * size, M)[:self.starts[k].shape[0]]
             del a, b, ab
             return self._interior_levels(_dense_outputs(full, st, lead, G, Lc), T, st, rem,
-                                         levels)
+                                         levels, up if up is None else
+                                         _dense_outputs(up, st, lead, G, Lc))
         X = T.movedim(pos, -3)
         lead = X.shape[:-3]
         n_k = X.shape[-3]
@@ -516,15 +533,23 @@ class IntervalKernel:
         a = self._step(T, st, False, rem)
         new_shape = a.shape
         a = a.reshape(lo_x.shape).addcmul_(lo_x, c_lo[heads][None, :, None])
-        b = self._step(T, st, True, rem).reshape(hi_x.shape).addcmul_(hi_x,
-                                                                      c_hi[heads][None, :, None])
+        b = self._step(T, st, True, rem)
+        up = b.clone() if levels >= DIFF_LEVELS else None  # Σ P̄ x, for the interior levels
+        b = b.reshape(hi_x.shape).addcmul_(hi_x, c_hi[heads][None, :, None])
         out = torch.maximum(a, b, out=a).reshape(new_shape)
-        return self._interior_levels(out, T, st, rem, levels)
+        return self._interior_levels(out, T, st, rem, levels, up)
 
     def _interior_levels(self, out: torch.Tensor, T: torch.Tensor, st: AxisStep, rem: List[int],
-                         levels: int) -> torch.Tensor:
+                         levels: int, up: Optional[torch.Tensor]) -> torch.Tensor:
         """max(out, D(λ_i)) for the K − 2 levels λ_i evenly spaced (strictly) between the min
-        and max of T along the step's axis, per column; out [lead..., G', L]."""
+        and max of T along the step's axis, per column; out [lead..., G', L].
+
+        D(λ) = λ(1 − ō) + Σ P̲ (x − λ)⁺ − Σ P̄ (λ − x)⁺: two contractions a level, or, given
+        ``up`` (the step's Σ P̄ x, like out; from :data:`DIFF_LEVELS` levels on), the same
+        function as Σ (P̲ − P̄)(x − λ)⁺ + Σ P̄ x + λ (1 − ō − Σ P̄) ((λ − x)⁺ = (x − λ)⁺ −
+        (x − λ)), one contraction a level; its rounding stays within
+        :attr:`product_margin`'s term for the step (sums of n_k products whose weights
+        |P̲ − P̄| and P̄ sum to at most σ̄_k each)."""
         if levels <= 2:
             return out
         k = st.axis
@@ -534,16 +559,20 @@ class IntervalKernel:
         t = torch.linspace(0.0, 1.0, levels, dtype=T.dtype, device=T.device)[1:-1]
         lam = lo[..., None] + (hi - lo)[..., None] * t  # [..., 1 (axis k), ..., G, L, K − 2]
         A = (T[..., None] - lam).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
-        D = self._step(A, st, False, rem)  # [lead..., G', L·(K − 2)]
+        D = self._step(A, st, False if up is None else "diff", rem)  # [lead..., G', L·(K − 2)]
         del A
-        B = (lam - T[..., None]).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
-        D -= self._step(B, st, True, rem)
-        del B
+        if up is None:
+            B = (lam - T[..., None]).clamp_(min=0.0).reshape(*T.shape[:-1], -1)
+            D -= self._step(B, st, True, rem)
+            del B
         heads, tails = st.heads, st.first % G  # output g' ↔ (axis-row, tuple before)
         lam_out = lam.squeeze(pos).reshape(-1, G, Lc * (levels - 2)).index_select(1, tails)
-        keep = self._robust_coefficients(k)[2][heads]
-        D = D.reshape(lam_out.shape).addcmul_(lam_out, keep[None, :, None])
-        best = D.reshape(*out.shape, levels - 2).amax(dim=-1)
+        weight = self._robust_coefficients(k)[2 if up is None else 1][heads]  # 1 − ō (− Σ P̄)
+        D = D.reshape(lam_out.shape).addcmul_(lam_out, weight[None, :, None])
+        D = D.reshape(*out.shape, levels - 2)
+        if up is not None:
+            D += up[..., None]
+        best = D.amax(dim=-1)
         return torch.maximum(out, best, out=out)
 
     def _robust_block(self, values: torch.Tensor, plan: ContractionPlan, levels: int
@@ -577,17 +606,23 @@ class IntervalKernel:
             c_hi = (inside - f_hi.sum(dim=1))[:, None]
             x_lo, x_hi = x.amin(dim=1), x.amax(dim=1)  # [c, L]
             a = torch.bmm(f_lo[:, None, :], x)[:, 0].addcmul_(x_lo, c_lo)
-            b = torch.bmm(f_hi[:, None, :], x)[:, 0].addcmul_(x_hi, c_hi)
+            diff = Ki >= DIFF_LEVELS - 2  # interior levels as in _interior_levels
+            up = torch.bmm(f_hi[:, None, :], x)[:, 0]  # Σ P̄ x [c, L]
+            b = (up.clone() if diff else up).addcmul_(x_hi, c_hi)
             best = torch.maximum(a, b, out=a)
             if Ki:  # interior levels between the box's min and max, per tuple
                 lam = x_lo[:, :, None] + (x_hi - x_lo)[:, :, None] * t  # [c, L, Ki]
                 A = (x[..., None] - lam[:, None]).clamp_(min=0.0).reshape(e - s, S, -1)
-                D = torch.bmm(f_lo[:, None, :], A)[:, 0]
+                D = torch.bmm((f_lo - f_hi if diff else f_lo)[:, None, :], A)[:, 0]
                 del A
-                B = (lam[:, None] - x[..., None]).clamp_(min=0.0).reshape(e - s, S, -1)
-                D -= torch.bmm(f_hi[:, None, :], B)[:, 0]
-                del B
-                D = D.reshape(lam.shape).addcmul_(lam, inside[:, None, None])
+                if not diff:
+                    B = (lam[:, None] - x[..., None]).clamp_(min=0.0).reshape(e - s, S, -1)
+                    D -= torch.bmm(f_hi[:, None, :], B)[:, 0]
+                    del B
+                weight = c_hi if diff else inside[:, None]  # 1 − ō (− Σ P̄)
+                D = D.reshape(lam.shape).addcmul_(lam, weight[..., None])
+                if diff:
+                    D += up[:, :, None]
                 best = torch.maximum(best, D.amax(dim=2), out=best)
             out[s:e] = best
         return out
@@ -611,10 +646,10 @@ class IntervalKernel:
                     for f, F in zip(facs, Fs)]
         return idx, facs
 
-    def dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
+    def dense_axis(self, d: int, upper) -> torch.Tensor:
         """[R_d, n_d] the lower (``upper`` False) or upper factors of axis d scattered into the
-        whole axis (zeros elsewhere), or both stacked [2 R_d, n_d] (``upper`` None); cached up
-        to :data:`DENSE_CACHE` elements."""
+        whole axis (zeros elsewhere), their difference P̲ − P̄ (``upper`` "diff"), or both
+        stacked [2 R_d, n_d] (``upper`` None); cached up to :data:`DENSE_CACHE` elements."""
         key = ("dense", d, upper) + self._stamp(d)
         if key in self._cache:
             return self._cache[key]
@@ -623,15 +658,15 @@ class IntervalKernel:
             self._cache[key] = D
         return D
 
-    def axis_matmul(self, d: int, upper: Optional[bool], X: torch.Tensor) -> torch.Tensor:
+    def axis_matmul(self, d: int, upper, X: torch.Tensor) -> torch.Tensor:
         """:meth:`dense_axis` (d, ``upper``) @ X for X [n_d, M]: [R_d, M] (or [2 R_d, M]), in
         bands of axis-rows where that is cheaper (:func:`ssr_torch.imdp.bands.axis_matmul`)."""
         return bands.axis_matmul(self, d, upper, X)
 
-    def _dense_axis(self, d: int, upper: Optional[bool]) -> torch.Tensor:
+    def _dense_axis(self, d: int, upper) -> torch.Tensor:
         if upper is None:  # both, stacked: [2 R_d, n_d]
             return torch.cat([self._dense_axis(d, False), self._dense_axis(d, True)])
-        F = self.upper[d] if upper else self.lower[d]
+        F = self._diff_table(d) if upper == "diff" else (self.upper if upper else self.lower)[d]
         R, W = F.shape
         out = torch.zeros(R, self.grid.cells[d], dtype=F.dtype, device=F.device)
         col = self.starts[d][:, None] + torch.arange(W, device=F.device)

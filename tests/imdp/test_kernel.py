@@ -117,6 +117,45 @@ def test_product_columns_are_independent(make):
         assert torch.allclose(chunked, one, rtol=0, atol=1e-13)
 
 
+@pytest.mark.parametrize("gemm", [True, False], ids=["plan", "gathers"])
+@pytest.mark.parametrize("make", [lambda: linear_case(12), chain3_case, coupled3_case,
+                                  bas_like_case, lambda: vanderpol_case(16)],
+                         ids=["lin12", "chain3", "coupled3", "bas4", "vdp16"])
+def test_interior_levels_by_the_difference(make, gemm, monkeypatch):
+    """From DIFF_LEVELS levels on, each interior level is one contraction with P̲ − P̄ beside
+    Σ P̄ x (D(λ) = Σ (P̲ − P̄)(x − λ)⁺ + Σ P̄ x + λ(1 − ō − Σ P̄)) instead of two: the same
+    bounds to rounding on GEMM steps (the plans), gather steps and window-box gathers (the
+    plans of chain3, coupled3, vdp16); the check catches the identity without its − P̄."""
+    import ssr_torch.imdp.kernel as km
+    from ssr_torch.imdp.plan import contraction_plan
+
+    system, grid, *_ , ipa = make()
+    U = input_levels(system.input_lo, system.input_hi, ipa)
+    g = torch.Generator().manual_seed(7)
+    V = torch.rand(grid.n_cells, 2, generator=g, dtype=torch.float64)
+    V[:, 1] = (V[:, 1] > 0.6).double()
+
+    def bounds(K):
+        k = imdp_bounds(system, grid, U)
+        if not gemm:
+            k._plan = contraction_plan(k, grid.dim, gemm=False)
+            assert not any(st.gemm for st in k.plan().steps)
+        return k.robust_columns(V, levels=K), k
+
+    for K in (4, 9):
+        new, k = bounds(K)
+        assert any(key[:2] == ("coef", "diff") for key in k._cache)  # the difference taken
+        with monkeypatch.context() as m:
+            m.setattr(km, "DIFF_LEVELS", 10**9)
+            old, k = bounds(K)
+            assert not any(key[:2] == ("coef", "diff") for key in k._cache)
+            m.setattr(km, "DIFF_LEVELS", 4)
+            m.setattr(km.IntervalKernel, "_diff_table", lambda self, d: self.lower[d])
+            wrong, _ = bounds(K)
+        assert torch.allclose(new, old, rtol=0, atol=1e-14), K
+        assert not torch.allclose(wrong, old, rtol=0, atol=1e-6), K
+
+
 def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
     """axis_matmul's bands (runs of axis-rows times the columns their windows cover) give the
     dense factor matrix's product to rounding, and so do the product backup's bounds built on
@@ -128,7 +167,9 @@ def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
     g = torch.Generator().manual_seed(5)
     X = torch.rand(60, 2000, generator=g, dtype=torch.float64)
     for d in range(2):
-        for upper in (False, True, None):
+        assert torch.equal(k.dense_axis(d, "diff"),
+                           k.dense_axis(d, False) - k.dense_axis(d, True))
+        for upper in (False, True, None, "diff"):
             dense = k.dense_axis(d, upper) @ X
             assert torch.allclose(k.axis_matmul(d, upper, X), dense, rtol=0, atol=1e-13)
             Xt = X.T.contiguous().T  # the same values in a transposed layout
