@@ -15,7 +15,7 @@ dense matrices.
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Union
 
 import torch
 
@@ -35,7 +35,8 @@ GEMM_CALL_MACS = 1_000_000
 CACHE_KEYS = ("bands", "band_blocks", "band_size", "band_pairs")
 
 
-def axis_matmul(kernel, d: int, upper, X: torch.Tensor) -> torch.Tensor:
+def axis_matmul(kernel, d: int, upper: Union[bool, str, None], X: torch.Tensor
+                ) -> torch.Tensor:
     """The kernel's dense factor matrix of axis d (``upper``: False, True, "diff" for
     P̲ − P̄, None for both stacked) times X [n_d, M]: [R_d, M] (or [2 R_d, M]).
 
@@ -151,7 +152,7 @@ def band_runs(kernel, d: int, size: int) -> list:
     return kernel._cache[key]
 
 
-def band_blocks(kernel, d: int, upper, size: int) -> list:
+def band_blocks(kernel, d: int, upper: Union[bool, str, None], size: int) -> list:
     """[((r0, r1, c0, c1), block)] of :func:`band_runs`, each block the contiguous
     [r1 − r0, c1 − c0] part of the dense factor matrix (both halves of a stacked one;
     cached with it)."""

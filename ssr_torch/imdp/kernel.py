@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional, Sequence
+from typing import Callable, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -263,7 +263,8 @@ class IntervalKernel:
             torch.bmm(fac[:, None, :], flat[idx], out=out[s:e, None])
         return out
 
-    def _step(self, T: torch.Tensor, st: AxisStep, upper, rem: List[int]) -> torch.Tensor:
+    def _step(self, T: torch.Tensor, st: AxisStep, upper: Union[bool, str],
+              rem: List[int]) -> torch.Tensor:
         """One contraction step of :meth:`plan` along axis ``st.axis`` with the lower
         (``upper`` False) or upper (True) factors, or their difference P̲ − P̄ ("diff"):
         [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
@@ -646,7 +647,7 @@ class IntervalKernel:
                     for f, F in zip(facs, Fs)]
         return idx, facs
 
-    def dense_axis(self, d: int, upper) -> torch.Tensor:
+    def dense_axis(self, d: int, upper: Union[bool, str, None]) -> torch.Tensor:
         """[R_d, n_d] the lower (``upper`` False) or upper factors of axis d scattered into the
         whole axis (zeros elsewhere), their difference P̲ − P̄ (``upper`` "diff"), or both
         stacked [2 R_d, n_d] (``upper`` None); cached up to :data:`DENSE_CACHE` elements."""
@@ -658,12 +659,13 @@ class IntervalKernel:
             self._cache[key] = D
         return D
 
-    def axis_matmul(self, d: int, upper, X: torch.Tensor) -> torch.Tensor:
+    def axis_matmul(self, d: int, upper: Union[bool, str, None], X: torch.Tensor
+                    ) -> torch.Tensor:
         """:meth:`dense_axis` (d, ``upper``) @ X for X [n_d, M]: [R_d, M] (or [2 R_d, M]), in
         bands of axis-rows where that is cheaper (:func:`ssr_torch.imdp.bands.axis_matmul`)."""
         return bands.axis_matmul(self, d, upper, X)
 
-    def _dense_axis(self, d: int, upper) -> torch.Tensor:
+    def _dense_axis(self, d: int, upper: Union[bool, str, None]) -> torch.Tensor:
         if upper is None:  # both, stacked: [2 R_d, n_d]
             return torch.cat([self._dense_axis(d, False), self._dense_axis(d, True)])
         F = self._diff_table(d) if upper == "diff" else (self.upper if upper else self.lower)[d]
