@@ -275,11 +275,13 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     fixed = e * (8 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
     # the dense factor matrices of GEMM steps and their bands (ssr_torch.imdp.bands),
     # made at the first sweep: at most three times the dense matrix, where it is kept, and
-    # with DIFF_LEVELS levels or more P̲ − P̄ (half of it) and its bands
+    # with DIFF_LEVELS levels or more P̲ − P̄ (half of it) and its bands, and its tables
+    diff = levels >= DIFF_LEVELS
     for st in p.steps:
         dense = 2 * int(kernel.starts[st.axis].shape[0]) * kernel.grid.cells[st.axis]
         if st.gemm and dense <= DENSE_CACHE:
-            fixed += (4 if levels >= DIFF_LEVELS else 3) * e * dense
+            fixed += (4 if diff else 3) * e * dense
+    fixed += diff * sum(t.numel() * t.element_size() for t in kernel.lower)
     budget = allowed_bytes(memory_budget)
     room = None if budget is None else budget - fixed
     # sort

@@ -15,12 +15,15 @@ dense matrices.
 
 from __future__ import annotations
 
+import itertools
+import uuid
 from typing import Optional, Union
 
 import torch
 
 __all__ = ["axis_matmul", "stacked_product", "band_pairs", "band_size", "band_runs",
-           "band_blocks", "BAND_ROWS", "GEMM_CALL_MACS", "DENSE_CACHE", "CACHE_KEYS"]
+           "band_blocks", "tensor_uid", "BAND_ROWS", "GEMM_CALL_MACS", "DENSE_CACHE",
+           "CACHE_KEYS"]
 
 #: elements up to which :meth:`~ssr_torch.imdp.kernel.IntervalKernel.dense_axis` keeps its
 #: matrix between sweeps (and bands are made of it)
@@ -33,6 +36,19 @@ GEMM_CALL_MACS = 1_000_000
 #: the first items of the kernel cache's keys this module writes (they depend only on the
 #: factor tables, so a policy's kernel sharing them may keep them)
 CACHE_KEYS = ("bands", "band_blocks", "band_size", "band_pairs")
+
+_UIDS = itertools.count()
+_PROCESS = uuid.uuid4().hex  # a tensor pickled by another process keeps that one's numbers
+
+
+def tensor_uid(t: torch.Tensor) -> tuple:
+    """A number of the tensor's own for the kernels' cache stamps, given once and kept on it:
+    unlike id(), which a new tensor takes over once the old one is freed (an ō replaced by
+    a looser one then met the former's cached coefficients: 1.0 bounded where 0 holds)."""
+    uid = getattr(t, "_ssr_uid", None)
+    if uid is None:
+        uid = t._ssr_uid = (_PROCESS, next(_UIDS))
+    return uid
 
 
 def axis_matmul(kernel, d: int, upper: Union[bool, str, None], X: torch.Tensor

@@ -466,12 +466,13 @@ class IntervalKernel:
         return out.transpose(1, 2).reshape(*lead, Gn, Lc)
 
     def _stamp(self, d: int) -> tuple:
-        """Identity and in-place version of axis d's factors, window starts and ō: a cached
-        derivative of a kernel whose tensors were replaced or changed is not reused."""
+        """Identity (:func:`~ssr_torch.imdp.bands.tensor_uid`) and in-place version of axis
+        d's factors, window starts and ō: a cached derivative of a kernel whose tensors were
+        replaced or changed is not reused."""
         ts = [self.lower[d], self.upper[d], self.starts[d]]
         if self.axis_out_upper is not None:
             ts.append(self.axis_out_upper[d])
-        return tuple((id(t), t._version) for t in ts)
+        return tuple((bands.tensor_uid(t), t._version) for t in ts)
 
     def _robust_coefficients(self, k: int) -> tuple:
         """[R_k] c_lo = 1 − ō − Σ_w P̲, c_hi = 1 − ō − Σ_w P̄ and 1 − ō of axis k's rows

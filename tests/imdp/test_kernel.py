@@ -193,6 +193,32 @@ def test_banded_axis_products_equal_the_dense_ones(monkeypatch):
                               rtol=0, atol=1e-6)
 
 
+def test_cache_stamps_survive_a_reused_id():
+    """A tensor that replaces a freed one at the same id() (CPython reuses them) is still a new
+    tensor to the kernel's caches (an independent review's reproducer: ō set to 1 after a first
+    use was bounded with the former ō's coefficients, 1.0 where 0 holds)."""
+    from ssr_torch.imdp.bands import tensor_uid
+
+    uids, ids = set(), set()
+    for _ in range(20):
+        t = torch.ones(3)
+        ids.add(id(t))
+        uids.add(tensor_uid(t))
+        del t
+    assert len(uids) == 20 and len(ids) < 20  # ids were reused, the stamps' numbers not
+    system, grid, *_ , ipa = linear_case(10)
+    k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
+    v = torch.ones(k.n_cells, 1, dtype=torch.float64)
+    assert float(k.robust_columns(v).max()) > 0.5
+    reused = []
+    for d in range(grid.dim):
+        n, before = k.axis_out_upper[d].shape[0], id(k.axis_out_upper[d])
+        k.axis_out_upper[d] = None
+        k.axis_out_upper[d] = torch.ones(n, dtype=torch.float64)  # nothing stays in a window
+        reused.append(id(k.axis_out_upper[d]) == before)
+    assert float(k.robust_columns(v).max()) < 1e-12, reused
+
+
 def test_product_caches_follow_a_changed_kernel():
     """A kernel changed after its first use (here ō = 1: looser, still valid) is bounded with
     its new factors, not cached ones (reviewer's reproducer: 0.92 against an exact 0.12)."""
