@@ -275,12 +275,18 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     fixed = e * (8 * Qa * N + 2 * Qa * U * N) + _tensor_bytes(vars(kernel)) + _tensor_bytes(p)
     # the dense factor matrices of GEMM steps and their bands (ssr_torch.imdp.bands),
     # made at the first sweep: at most three times the dense matrix, where it is kept, and
-    # with DIFF_LEVELS levels or more P̲ − P̄ (half of it) and its bands, and its tables
+    # with DIFF_LEVELS levels or more P̲ − P̄ (half of it) and its bands, and its tables;
+    # where the stacked matrix is not kept, it is built for every backup (its two halves,
+    # their scatter index, the pair and the GEMM's packed copy: four times it, measured 3.7×
+    # on a 1-D axis of 1000 cells and 3000 axis-rows) beside the halves or differences kept
+    # for the levels
     diff = levels >= DIFF_LEVELS
     for st in p.steps:
         dense = 2 * int(kernel.starts[st.axis].shape[0]) * kernel.grid.cells[st.axis]
         if st.gemm and dense <= DENSE_CACHE:
             fixed += (4 if diff else 3) * e * dense
+        elif st.gemm:
+            fixed += (4 + 2 * (levels > 2)) * e * dense
     fixed += diff * sum(t.numel() * t.element_size() for t in kernel.lower)
     budget = allowed_bytes(memory_budget)
     room = None if budget is None else budget - fixed

@@ -1,6 +1,10 @@
 """The robust backups and their memory plan (:mod:`ssr_torch.imdp.backups`): O-maximisation
 against an LP and vertex enumeration, the dual levels, a backup iteration against an LP per row."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -210,6 +214,45 @@ def test_product_memory_plan_counts_the_levels():
         plan_backup(k, 1, backup="product", memory_budget=10_000)
     with pytest.raises(InputError, match="certificate.backup"):
         plan_backup(k, 1, backup="products")
+
+
+_PEAK = """
+import sys, numpy as np, torch
+torch.set_num_threads(1)
+from ssr_torch.grid import Grid, input_levels
+from ssr_torch.imdp import imdp_bounds, plan_backup
+from ssr_torch.imdp.bands import DENSE_CACHE
+from ssr_torch.systems import GaussianNoise, LinearParametricSystem, ParameterSet
+s = LinearParametricSystem(np.array([[0.9]]), np.array([[0.5]]), GaussianNoise(0.2 * np.eye(1)),
+                           ParameterSet.box([-0.05], [0.05]), [0.0], [-1.0], [1.0])
+k = imdp_bounds(s, Grid([-3.0], [3.0], (1000,)), input_levels(s.input_lo, s.input_hi, 3))
+assert 2 * k.starts[0].shape[0] * 1000 > DENSE_CACHE  # the stacked matrix is not kept
+K = int(sys.argv[1])
+est = plan_backup(k, 2, backup="product", levels=K).bytes
+V = torch.rand(k.n_cells, 2, dtype=torch.float64)
+rss = lambda key: next(int(l.split()[1]) * 1024 for l in open("/proc/self/status")
+                       if l.startswith(key))
+open("/proc/self/clear_refs", "w").write("5")  # the high-water mark from here
+base, resident = rss("VmRSS:"), sum(t.numel() * t.element_size() for t in k.lower + k.upper)
+for _ in range(2):
+    k.robust_columns(V, levels=K)
+print(est, resident + rss("VmHWM:") - base)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists("/proc/self/clear_refs"), reason="Linux /proc only")
+@pytest.mark.parametrize("levels", [2, 16])
+def test_product_estimate_bounds_the_peak_beyond_the_dense_cache(levels):
+    """The iteration's estimate bounds a product backup's measured peak (the factor tables plus
+    the resident-set high-water mark of a fresh process) also where the stacked dense factor
+    matrix exceeds DENSE_CACHE and is built for every backup (1-D, 1000 cells, 3000
+    axis-rows; an independent review: 3.8× the estimate before it counted that build)."""
+    out = subprocess.run([sys.executable, "-c", _PEAK, str(levels)], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    est, peak = map(int, out.stdout.split())
+    assert peak <= est, (peak / 2**20, est / 2**20)
 
 
 @pytest.mark.parametrize("make", [chain3_case, bas_like_case, lambda: linear_case(12)],
