@@ -269,7 +269,7 @@ class IntervalKernel:
         (``upper`` False) or upper (True) factors, or their difference P̲ − P̄ ("diff"):
         [remaining axes..., G, L] → [remaining axes but this one..., G', L]."""
         k = st.axis
-        Fk = self._diff_table(k) if upper == "diff" else (self.upper if upper else self.lower)[k]
+        Fk = self._table(k, upper)
         pos = rem.index(k)
         Lc = T.shape[-1]
         heads, first, W = st.heads, st.first, st.window
@@ -484,8 +484,11 @@ class IntervalKernel:
                                 keep - self.upper[k].sum(dim=1), keep)
         return self._cache[key]
 
-    def _diff_table(self, k: int) -> torch.Tensor:
-        """[R_k, W_k] P̲ − P̄ of axis k's factors (cached; ≤ 0, |·| ≤ P̄)."""
+    def _table(self, k: int, upper: Union[bool, str]) -> torch.Tensor:
+        """[R_k, W_k] axis k's lower (``upper`` False) or upper (True) factors, or P̲ − P̄
+        ("diff"; cached, ≤ 0, |·| ≤ P̄)."""
+        if upper != "diff":
+            return (self.upper if upper else self.lower)[k]
         key = ("coef", "diff", k) + self._stamp(k)
         if key not in self._cache:
             self._cache[key] = self.lower[k] - self.upper[k]
@@ -669,7 +672,7 @@ class IntervalKernel:
     def _dense_axis(self, d: int, upper: Union[bool, str, None]) -> torch.Tensor:
         if upper is None:  # both, stacked: [2 R_d, n_d]
             return torch.cat([self._dense_axis(d, False), self._dense_axis(d, True)])
-        F = self._diff_table(d) if upper == "diff" else (self.upper if upper else self.lower)[d]
+        F = self._table(d, upper)
         R, W = F.shape
         out = torch.zeros(R, self.grid.cells[d], dtype=F.dtype, device=F.device)
         col = self.starts[d][:, None] + torch.arange(W, device=F.device)

@@ -40,6 +40,12 @@ def unique_codes(code: torch.Tensor, size: int) -> Tuple[torch.Tensor, torch.Ten
     return present.nonzero()[:, 0].to(code.dtype), rank[code]
 
 
+def _joined(kernel, a: int, ids: torch.Tensor, G: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The distinct (axis-row of axis a, tuple among G) pairs of the rows, coded a·G + tuple,
+    and each row's index among them (:func:`unique_codes`)."""
+    return unique_codes(kernel.rows[a] * G + ids, int(kernel.lower[a].shape[0]) * G)
+
+
 @dataclass(frozen=True, eq=False)
 class AxisStep:
     """One step of a plan: contract axis ``axis`` for every (axis-row, tuple so far) pair used.
@@ -183,7 +189,7 @@ def contraction_plan(kernel, split: Optional[int] = None,
     seq = []
     ids, G = torch.zeros(R, dtype=torch.long, device=dev), 1
     for k in path:
-        uniq, inv = unique_codes(kernel.rows[k] * G + ids, int(kernel.lower[k].shape[0]) * G)
+        uniq, inv = _joined(kernel, k, ids, G)
         seq.append((k, uniq, inv, G, None))
         ids, G = inv, uniq.shape[0]
     best_t = len(path)
@@ -249,8 +255,7 @@ def _visit_subsets(kernel, count: dict, final: dict, mask: int, ids, G: int, sta
         if ids is None:  # a single axis: its axis-rows are the codes
             sub_ids, sub_G = kernel.rows[a], int(kernel.lower[a].shape[0])
         else:
-            uniq, sub_ids = unique_codes(kernel.rows[a] * G + ids,
-                                         int(kernel.lower[a].shape[0]) * G)
+            uniq, sub_ids = _joined(kernel, a, ids, G)
             sub_G = int(uniq.shape[0])
         count[m] = sub_G
         if m == (1 << dim) - 1:

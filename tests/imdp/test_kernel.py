@@ -150,7 +150,9 @@ def test_interior_levels_by_the_difference(make, gemm, monkeypatch):
             old, k = bounds(K)
             assert not any(key[:2] == ("coef", "diff") for key in k._cache)
             m.setattr(km, "DIFF_LEVELS", 4)
-            m.setattr(km.IntervalKernel, "_diff_table", lambda self, d: self.lower[d])
+            table = km.IntervalKernel._table
+            m.setattr(km.IntervalKernel, "_table",  # "diff" gives P̲: the − P̄ dropped
+                      lambda self, d, upper: table(self, d, False if upper == "diff" else upper))
             wrong, _ = bounds(K)
         assert torch.allclose(new, old, rtol=0, atol=1e-14), K
         assert not torch.allclose(wrong, old, rtol=0, atol=1e-6), K
