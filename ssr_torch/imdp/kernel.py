@@ -520,9 +520,8 @@ class IntervalKernel:
                        .view(nb, size, M), lo_pad)
             b.addcmul_(_sliding(X[None], W, largest=True)[0].index_select(0, s_pad)
                        .view(nb, size, M), hi_pad)
-            torch.maximum(a, b, out=a)
-            # a view of ab for one band; the padded rows cut (a copy) for several
-            full = a.reshape(nb * size, M)[:self.starts[k].shape[0]]
+            # a new contiguous tensor: its rows, the padded ones cut, are a view
+            full = torch.maximum(a, b).view(nb * size, M)[:self.starts[k].shape[0]]
             del a, b, ab
             return self._interior_levels(_dense_outputs(full, st, lead, G, Lc), T, st, rem,
                                          levels, up if up is None else
