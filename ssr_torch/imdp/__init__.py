@@ -10,6 +10,8 @@ value iteration lets nature pick the worst distribution inside them. One module 
   typed :class:`AxisStep` and :class:`BoxGather` stages);
 * :mod:`~ssr_torch.imdp.bands`: their GEMM steps in bands of axis-rows (only the columns the
   windows cover);
+* :mod:`~ssr_torch.imdp.boxes`: their window-box gather (the axes the steps leave, jointly
+  per tuple of axis-rows);
 * :mod:`~ssr_torch.imdp.bounds`: the mean boxes, their lattice and the transition bounds
   (:func:`imdp_bounds`);
 * :mod:`~ssr_torch.imdp.backups`: the ``sort`` (O-maximisation), ``dual`` and ``product``

@@ -17,17 +17,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, List, Optional, Sequence, Union
+from typing import Callable, List, Optional, Union
 
 import numpy as np
 import torch
 
 from ..errors import InputError
 from ..grid import Grid
-from . import bands
+from . import bands, boxes
 from .bands import DENSE_CACHE
 from .omax import o_maximise, o_maximise_small
-from .plan import STEP_BLOCK, AxisStep, BoxGather, ContractionPlan, contraction_plan
+from .plan import STEP_BLOCK, AxisStep, ContractionPlan, contraction_plan
 
 __all__ = ["IntervalKernel"]
 
@@ -251,17 +251,7 @@ class IntervalKernel:
             rem.remove(st.axis)
         if plan.box is None:
             return T.reshape(-1, Lc)
-        box = plan.box
-        flat = T.reshape(-1, Lc)  # [∏ n_rem · G_t, L]
-        G = box.heads.shape[0]
-        S = box.size
-        out = flat.new_empty(G, Lc)
-        step = max(1, STEP_BLOCK // max(1, S * max(Lc, 8)))
-        for s in range(0, G, step):
-            e = min(G, s + step)
-            idx, (fac,) = self._box_rows(box, (F,), s, e)  # [c, S]
-            torch.bmm(fac[:, None, :], flat[idx], out=out[s:e, None])
-        return out
+        return boxes.box_contract(self, T.reshape(-1, Lc), plan.box, F)
 
     def _step(self, T: torch.Tensor, st: AxisStep, upper: Union[bool, str],
               rem: List[int]) -> torch.Tensor:
@@ -590,65 +580,9 @@ class IntervalKernel:
             rem.remove(st.axis)
         if plan.box is None:
             return T.reshape(-1, Lc)
-        box = plan.box
-        flat = T.reshape(-1, Lc)
-        G = box.heads.shape[0]
-        S = box.size
-        out = flat.new_empty(G, Lc)
-        outside = [self.axis_outside(d) for d in box.axes]
-        Ki = max(0, levels - 2)
-        t = torch.linspace(0.0, 1.0, levels, dtype=flat.dtype, device=flat.device)[1:-1]
-        step = max(1, STEP_BLOCK // max(1, S * max(Lc * (1 + 2 * Ki), 8)))
-        for s in range(0, G, step):
-            e = min(G, s + step)
-            idx, (f_lo, f_hi) = self._box_rows(box, (self.lower, self.upper), s, e)  # [c, S]
-            x = flat[idx]  # [c, S, L]
-            inside = torch.ones(e - s, dtype=flat.dtype, device=flat.device)
-            for i, o in enumerate(outside):  # window-box mass ≥ ∏_d (1 − ō_d)
-                inside = inside * (1.0 - o[box.heads[s:e, i]])
-            c_lo = (inside - f_lo.sum(dim=1))[:, None]
-            c_hi = (inside - f_hi.sum(dim=1))[:, None]
-            x_lo, x_hi = x.amin(dim=1), x.amax(dim=1)  # [c, L]
-            a = torch.bmm(f_lo[:, None, :], x)[:, 0].addcmul_(x_lo, c_lo)
-            diff = Ki >= DIFF_LEVELS - 2  # interior levels as in _interior_levels
-            up = torch.bmm(f_hi[:, None, :], x)[:, 0]  # Σ P̄ x [c, L]
-            b = (up.clone() if diff else up).addcmul_(x_hi, c_hi)
-            best = torch.maximum(a, b, out=a)
-            if Ki:  # interior levels between the box's min and max, per tuple
-                lam = x_lo[:, :, None] + (x_hi - x_lo)[:, :, None] * t  # [c, L, Ki]
-                A = (x[..., None] - lam[:, None]).clamp_(min=0.0).reshape(e - s, S, -1)
-                D = torch.bmm((f_lo - f_hi if diff else f_lo)[:, None, :], A)[:, 0]
-                del A
-                if not diff:
-                    B = (lam[:, None] - x[..., None]).clamp_(min=0.0).reshape(e - s, S, -1)
-                    D -= torch.bmm(f_hi[:, None, :], B)[:, 0]
-                    del B
-                weight = c_hi if diff else inside[:, None]  # 1 − ō (− Σ P̄)
-                D = D.reshape(lam.shape).addcmul_(lam, weight[..., None])
-                if diff:
-                    D += up[:, :, None]
-                best = torch.maximum(best, D.amax(dim=2), out=best)
-            out[s:e] = best
-        return out
-
-    def _box_rows(self, box: BoxGather, Fs: Sequence[List[torch.Tensor]], s: int, e: int):
-        """(flat index [c, S], [factor product [c, S] of each of ``Fs``]) of the window boxes
-        of tuples s..e (``Fs``: e.g. (lower,) or (lower, upper))."""
-        heads = box.heads[s:e]  # [c, len(axes) + 1]: axis-rows, then the tuple index g_t
-        c = heads.shape[0]
-        idx = heads[:, -1:].clone()
-        facs = [torch.ones(c, 1, dtype=F[0].dtype, device=F[0].device) for F in Fs]
-        # the flat layout of T: remaining axes in order, then G_t
-        G_t = box.groups_before
-        for i, d in enumerate(box.axes):
-            stride = G_t * math.prod(self.grid.cells[a] for a in box.axes[i + 1:])
-            a = heads[:, i]
-            W = Fs[0][d].shape[1]
-            col = self.starts[d][a][:, None] + torch.arange(W, device=a.device)
-            idx = (idx[:, :, None] + (col * stride)[:, None, :]).reshape(c, -1)
-            facs = [(f[:, :, None] * F[d][a][:, None, :]).reshape(c, -1)
-                    for f, F in zip(facs, Fs)]
-        return idx, facs
+        # interior levels as in _interior_levels: by the difference from DIFF_LEVELS on
+        return boxes.box_robust(self, T.reshape(-1, Lc), plan.box, levels,
+                                diff=levels >= DIFF_LEVELS)
 
     def dense_axis(self, d: int, upper: Union[bool, str, None]) -> torch.Tensor:
         """[R_d, n_d] the lower (``upper`` False) or upper factors of axis d scattered into the
