@@ -174,8 +174,13 @@ def input_levels(lo: Sequence[float], hi: Sequence[float], per_axis) -> np.ndarr
     """
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
-    levels = np.broadcast_to(np.atleast_1d(np.asarray(per_axis)), lo.shape)
-    if any(int(k) != k or k < 1 for k in levels):
+    levels = np.atleast_1d(np.asarray(per_axis, dtype=object))
+    if levels.ndim != 1 or levels.shape[0] not in (1, lo.shape[0]):
+        raise InputError("grid.inputs_per_axis", f"must be a number or one per input axis "
+                         f"({lo.shape[0]}), got {per_axis}")
+    levels = np.broadcast_to(levels, lo.shape)
+    if not all(isinstance(k, (int, float, np.integer, np.floating)) and not isinstance(k, bool)
+               and math.isfinite(k) and k >= 1 and int(k) == k for k in levels):
         raise InputError("grid.inputs_per_axis", f"must be positive integers, got {per_axis}")
     axes = [
         np.array([(l + h) / 2.0]) if int(k) == 1 else np.linspace(l, h, int(k))

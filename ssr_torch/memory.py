@@ -20,7 +20,7 @@ import time
 from typing import Dict, Iterator, Optional
 
 __all__ = ["resident_bytes", "peak_bytes", "available_bytes", "release_freed", "stage",
-           "progress_range"]
+           "progress_range", "size_text"]
 
 _LIBC = None
 
@@ -74,6 +74,17 @@ def release_freed() -> None:
             _LIBC = False  # not glibc (musl, macOS)
     if _LIBC:
         _LIBC.malloc_trim(0)
+
+
+def size_text(n: float) -> str:
+    """A size in bytes for a message, in the unit that shows it (``512 B``, ``1.5 KiB``,
+    ``3.2 MiB``, ``1.86 GiB``): a budget of a few KiB is not "0.00 GiB"."""
+    if n < 1024:
+        return f"{int(n)} B"
+    for unit, scale, digits in (("KiB", 2**10, 1), ("MiB", 2**20, 1)):
+        if round(n / scale, digits) < 1024:
+            return f"{n / scale:.{digits}f} {unit}"
+    return f"{n / 2**30:.2f} GiB"
 
 
 def _gib(n: Optional[int]) -> str:

@@ -19,7 +19,7 @@ import torch
 from .coordinates import grid_coordinates
 from .errors import InputError
 from .grid import Grid, input_levels
-from .memory import available_bytes, stage
+from .memory import available_bytes, size_text, stage
 from .kernels import Kernel, available, estimate_kernel, make_kernel, options_of
 from .feedback import feedback_gain_linear, nonlinear_feedback
 # re-exported (AbstractionOptions: the old name of SsrOptions)
@@ -407,18 +407,18 @@ def _check_memory(estimate: int, solver: SolverOptions, kernel: Optional[Mapping
     """Refuse a run whose estimate exceeds the budget or the machine's available memory, with
     the estimate, the kernel's share (when known) and the knobs that help."""
     budget, free = solver.budget_bytes, available_bytes()
-    limit, what = ((budget, f"solver.memory_budget = {budget / 2**30:.2f} GiB")
-                   if budget is not None else (free, f"the {free / 2**30:.2f} GiB of memory "
+    limit, what = ((budget, f"solver.memory_budget = {size_text(budget)}")
+                   if budget is not None else (free, f"the {size_text(free)} of memory "
                                                "available" if free else ""))
     if limit is not None and estimate > limit:
         share, knobs = "", ""
         if kernel is not None:
-            share = (f" (the {backend} kernel: {kernel['static'] / 2**30:.2f} GiB held, "
-                     f"{kernel['build'] / 2**30:.2f} GiB to build, "
-                     f"{kernel['prepared'] / 2**30:.2f} GiB per sweep)")
+            share = (f" (the {backend} kernel: {size_text(kernel['static'])} held, "
+                     f"{size_text(kernel['build'])} to build, "
+                     f"{size_text(kernel['prepared'])} per sweep)")
             knobs = f"{_KERNEL_KNOBS[backend]}, " if backend in _KERNEL_KNOBS else ""
         raise InputError("solver.memory_budget" if budget is not None else "grid.cells",
-                         f"the run needs at least {estimate / 2**30:.2f} GiB{share}, more than "
+                         f"the run needs at least {size_text(estimate)}{share}, more than "
                          f"{what}; fewer cells (grid.cells), fewer inputs "
                          f"(grid.inputs_per_axis), {knobs}solver.dtype=float32 or a larger "
                          "solver.memory_budget help")

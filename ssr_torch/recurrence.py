@@ -41,6 +41,7 @@ import torch
 
 from .errors import InputError
 from .grid import Grid
+from .memory import size_text
 from .refinement import GridStateController
 from .spec.cells import cell_status
 from .spec.formula import TRUE, And, Const, Globally, NotProp, Or, Prop, Until, parse_ltl
@@ -272,8 +273,8 @@ def almost_sure_recurrence(system, grid: Grid, spec: RecurrenceSpec, regions: Ma
     need, budget = recurrence_bytes(U, N, n), allowed_bytes(memory_budget)
     if budget is not None and need > budget:
         raise InputError("solver.memory_budget" if memory_budget is not None else "grid.cells",
-                         f"the recurrence fixpoint needs about {need / 2**30:.2f} GiB ({U} "
-                         f"inputs × {N} cells), more than the {budget / 2**30:.2f} GiB allowed; "
+                         f"the recurrence fixpoint needs about {size_text(need)} ({U} "
+                         f"inputs × {N} cells), more than the {size_text(budget)} allowed; "
                          "fewer cells (grid.cells) or inputs, or a larger solver.memory_budget")
     status = cell_status(system.C, grid, regions, spec.aps)
     safe = _must(spec.safe, status, spec.aps)

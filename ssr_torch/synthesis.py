@@ -29,6 +29,7 @@ import torch
 from .errors import InputError
 from .interrupts import stop_on_signals
 from .kernels import Kernel
+from .memory import size_text
 
 __all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration",
            "round_up", "worst_successor", "iterate", "dfa_components", "dfa_acyclic",
@@ -123,9 +124,9 @@ def plan_memory(kernel: Kernel, B: int, Q: int, Qa: int,
             need = fixed + per_input
             raise InputError(
                 "solver.memory_budget",
-                f"the run needs at least {need / 2**20:.1f} MiB ({fixed / 2**20:.1f} MiB fixed + "
-                f"{per_input / 2**20:.1f} MiB per input chunk of one input) but the budget is "
-                f"{budget / 2**20:.1f} MiB; raise solver.memory_budget, coarsen grid.cells, "
+                f"the run needs at least {size_text(need)} ({size_text(fixed)} fixed + "
+                f"{size_text(per_input)} per input chunk of one input) but the budget is "
+                f"{size_text(budget)}; raise solver.memory_budget, coarsen grid.cells, "
                 "use float32 or batch fewer Θ",
             )
     return MemoryPlan(None if budget is None else int(budget), fixed + chunk * per_input, chunk,

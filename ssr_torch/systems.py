@@ -557,8 +557,9 @@ class LinearParametricSystem(LinearDynamics):
             raise InputError(noise_field(self.noise), f"must be {n}-dimensional to match "
                              f"system.A, got {self.noise.dim}")
         if self.theta_set.dim != E.shape[1]:
-            raise InputError("system.theta_lo", f"Θ has dimension {self.theta_set.dim}, but system.E "
-                             f"takes {E.shape[1]} parameters")
+            raise InputError("system.theta", f"Θ has dimension {self.theta_set.dim} (its "
+                             f"theta_radius, theta_vertices, theta_H/theta_b or theta_lo/"
+                             f"theta_hi), but system.E takes {E.shape[1]} parameters")
         theta0 = as_vector(self.theta0, "system.theta0", E.shape[1])
         if not self.theta_set.contains(theta0):
             raise InputError("system.theta0", f"{theta0.tolist()} is outside Θ")
@@ -622,6 +623,9 @@ class NonlinearParametricSystem:
         uhi = as_vector(self.input_hi, "system.input_hi", m)
         if np.any(ulo > uhi):
             raise InputError("system.input_lo", f"entry {int(np.argmax(ulo > uhi))} exceeds system.input_hi")
+        if not isinstance(self.params, Mapping):
+            raise InputError("system.params", f"must be a mapping of the model's keyword "
+                             f"arguments ({{name: value, …}}), got {self.params!r}")
         for k, v in dict(C=C, theta0=theta0, input_lo=ulo, input_hi=uhi, params=dict(self.params),
                          state_dim=n, input_dim=m).items():
             object.__setattr__(self, k, v)

@@ -461,8 +461,8 @@ def test_cli_fit_suggests_an_ssr_synth_line_that_learns_the_same_sets(vdp_csv, c
     (["--alpha", "0.05", "1.5"], "--alpha"),
     (["--out", "{missing}/theta.json"], "--out"),
     (["system.theta_lambda=2"], "system.theta_lambda"),
-    (["abstraction.eps2=abc"], "abstraction.eps2=abc"),
-    (["grid.cells=[1"], "grid.cells=[1"),
+    (["abstraction.eps2=abc"], "abstraction.eps2"),  # the schema's check names the key
+    (["grid.cells=[1"], "grid.cells"),
 ])
 def test_cli_errors_name_the_option_the_user_typed(vdp_csv, capsys, tmp_path, argv, name):
     """InputErrors from inside learn name the ssr-learn argument (--prior-radius, not

@@ -196,10 +196,14 @@ def test_memory_budget_too_small_is_a_clear_error():
     from ssr_torch import InputError
 
     k, dfa, succ = small_problem("exact")
-    with pytest.raises(InputError, match="MiB") as err:
+    with pytest.raises(InputError, match="KiB.* the budget is 1000 B") as err:  # not 0.0 MiB
         robust_value_iteration(k, succ, torch.tensor(dfa.accepting), torch.tensor(0.0),
                                sink=dfa.sink, memory_budget=1000)
     assert err.value.field == "solver.memory_budget"
+    from ssr_torch.memory import size_text
+
+    assert [size_text(n) for n in (1023, 1024, 2**20 - 1, 2**20, 3 * 2**30)] == [
+        "1023 B", "1.0 KiB", "1.0 MiB", "1.0 MiB", "3.00 GiB"]
 
 
 def test_memory_estimate_linear_in_cells_not_inputs():

@@ -61,7 +61,8 @@ class SystemConfig:
         noise_cov: Σ, the covariance of the Gaussian noise w [n, n] (positive definite).
         noise_gain: w = G v with this G [n, q] and v ~ N(0, noise_cov) (N(0, I) when
             noise_cov is null; noise_cov is then q × q): a covariance of w that may be
-            singular (only with abstraction.reduce_to, DESIGN §13).
+            singular (only with abstraction.reduce_to, DESIGN §13, or certificate=openloop,
+            DESIGN §15).
         noise_radius: a uniform noise instead, w_d ~ U[−r_d, r_d] with independent axes [n]
             (every r_d > 0; noise_cov must then be null): both certificates take it
             (DESIGN §2, §10); reduce_to and theta_data need Gaussian noise.
@@ -120,10 +121,12 @@ class SpecConfig:
 
     Attributes:
         formula: scLTL over the region names, e.g. ``!p2 U p1`` or ``F[<=10] goal`` (docs/configuration.md;
-            quote it on the command line: ``spec.formula='G[<=5] safe'``).
+            on the command line, quote the whole override and the formula inside it:
+            ``"spec.formula='G[<=5] safe'"``).
         regions: name → ``{lo: [...], hi: [...]}`` (a box) or ``{H: [[...]], b: [...]}`` (a
             polytope) in y; ``spec.regions={…}`` replaces them all, ``spec.regions.NAME={…}``
-            adds or replaces one.
+            adds or replaces one (a box by a polytope too), ``spec.regions.NAME.lo=[…]`` sets
+            one bound of it.
     """
 
     formula: str = "!p2 U p1"
@@ -335,6 +338,49 @@ def _check_key(key: str, known: Sequence[str]) -> None:
     raise InputError(key, f"unknown configuration key{hint} (ssr-synth --help, docs/configuration.md)")
 
 
+def _check_value(arg: str, key: str) -> None:
+    """The value of ``arg`` (``key=value``, a sweep's comma list or range included) as hydra
+    parses it, checked against the schema's type of a ``section.field`` key, so that hydra's
+    own refusals (``solver.tol=abc``, exit 1 without the one-line error) are an
+    :class:`InputError` naming the field; a boolean field takes true/false (or 1/0), not 2.
+    Entries of the free mappings and fields typed ``Any`` are the library's to check."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        ov = OverridesParser.create().parse_override(arg.lstrip("+"))
+    except HydraException:
+        value = arg.partition("=")[2]
+        hint = (f"quote the override and the text inside it: \"{key}='G[<=5] safe'\""
+                if key == "spec.formula" else "a list is [a,b], a mapping {k:v}; quote text "
+                f"with spaces or brackets inside the quoted override: \"{key}='…'\"")
+        raise InputError(key, f"hydra cannot parse the value {value!r}: {hint} "
+                         f"(docs/configuration.md)") from None
+    section, _, name = key.partition(".")
+    cls = typing.get_type_hints(Config).get(section)
+    if cls is None or "." in name or name not in {f.name for f in dataclasses.fields(cls)}:
+        return
+    hint = typing.get_type_hints(cls)[name]
+    if hint is Any:
+        return
+    try:
+        values = list(ov.sweep_iterator()) if ov.is_sweep_override() else [ov.value()]
+    except (HydraException, TypeError, ValueError):
+        return  # a sweep function hydra expands itself
+    node = OmegaConf.structured(cls)
+    boolean = hint in (bool, Optional[bool])
+    for v in values:
+        if boolean and not isinstance(v, bool) and isinstance(v, (int, float)) \
+                and v not in (0, 1):
+            raise InputError(key, f"must be true or false, got {v!r}")
+        try:
+            setattr(node, name, v)
+        except OmegaConfBaseException as err:
+            raise InputError(key, str(err).strip().splitlines()[0]) from None
+
+
 def config_groups() -> dict:
     """The config groups of ``conf/`` (not hydra's): name → its options (the file names,
     sorted), e.g. ``{"system": ["linear", "vanderpol", …]}``."""
@@ -367,7 +413,9 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
     * Unknown keys are refused with the nearest valid name, with or without hydra's ``+`` (a
       typo such as ``+grid.cell=…`` would otherwise run the default grid silently).
     * ``spec.regions=…`` and ``system.params=…`` (also with ``+``) replace the mapping instead
-      of merging into the case study's; ``spec.regions.NAME=…`` adds or replaces one region.
+      of merging into the case study's; ``spec.regions.NAME=…`` adds or replaces one region
+      (a polytope ``{H: …, b: …}`` in place of a box too), ``spec.regions.NAME.lo=…`` sets
+      one key of it.
     * Group choices (``system=vanderpol``) must name a group and one of its options (a typo
       such as ``sytem=…`` or ``system=vanderpl`` gets one line and the nearest name);
       ``hydra.*`` and flags pass through unchanged.
@@ -399,10 +447,14 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
         if bare in RENAMED:
             raise InputError(bare, f"was renamed: use {RENAMED[bare]} (docs/configuration.md)")
         _check_key(bare, known)
+        if eq and not key.startswith("~"):
+            _check_value(arg, bare)
         if bare in _FREE_MAPPINGS and eq and not key.startswith("~"):
             out += [f"{bare}=null", f"{bare}={value}"]
+        elif any(bare.rpartition(".")[0] == m for m in _FREE_MAPPINGS) and eq:
+            out += [f"++{bare}=null", f"++{bare}={value}"]  # one entry: added or replaced
         elif any(bare.startswith(m + ".") for m in _FREE_MAPPINGS) and eq:
-            out.append(f"++{bare}={value}")  # one entry of the mapping: add or replace it
+            out.append(f"++{bare}={value}")  # a key inside an entry: set, the others kept
         else:
             out.append(arg)
     return out

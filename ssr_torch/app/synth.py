@@ -296,6 +296,39 @@ def help_text(overrides: Sequence[str] = (), width: Optional[int] = None) -> str
     return "\n".join(out)
 
 
+#: the output directories of a run and of a sweep when no override names them (conf/config.yaml)
+_OUTPUT_DIRS = {"hydra.run.dir": "outputs", "hydra.sweep.dir": "multirun"}
+#: hydra's flags after which no job runs (nothing is written)
+_NO_JOB = {"--cfg", "-c", "--info", "-i", "--hydra-help", "--shell-completion", "-sc"}
+
+
+def _check_output_dir(args: Sequence[str]) -> None:
+    """Create the part of the run's (``-m``: the sweep's) output directory before its first
+    interpolation (``outputs/`` for ``outputs/${now:…}``; all of a fixed ``hydra.run.dir``),
+    so that one that cannot be made is an error naming the field, not hydra's stack trace.
+
+    Raises:
+        InputError: ``hydra.run.dir`` (``hydra.sweep.dir``) and why it cannot be created.
+    """
+    if _NO_JOB & set(args):
+        return  # hydra prints something and runs nothing
+    key = "hydra.sweep.dir" if {"-m", "--multirun"} & set(args) else "hydra.run.dir"
+    value = _OUTPUT_DIRS[key]
+    for arg in args:
+        name, eq, given = arg.partition("=")
+        if eq and name.lstrip("+") == key:
+            value = given
+    fixed = value.split("$", 1)[0]
+    if "$" in value:  # the directories before the one an interpolation names
+        fixed = fixed.rpartition("/")[0]
+    if not fixed.strip():
+        return
+    try:
+        Path(fixed).mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(key, f"cannot create {value!r}: {err.strerror or err}") from None
+
+
 def main() -> None:
     """Console entry point ``ssr-synth`` (``-h``/``--help``: :func:`help_text`)."""
     try:
@@ -307,6 +340,11 @@ def main() -> None:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
         sys.exit(EXIT_INPUT)
     sys.argv[1:] = args
+    try:
+        _check_output_dir(args)
+    except InputError as err:
+        print(f"ssr-synth: error: {err}", file=sys.stderr)
+        sys.exit(EXIT_INPUT)
     if {"-m", "--multirun"} & set(sys.argv[1:]):
         # a sweep: a signal stops the job under way at its next check (the value iteration
         # or the Monte Carlo check; hydra's own files are never cut half-written), then the
@@ -315,3 +353,7 @@ def main() -> None:
             _hydra_main()
     else:
         _hydra_main()
+
+
+if __name__ == "__main__":
+    main()

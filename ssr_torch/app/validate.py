@@ -262,6 +262,9 @@ def main(argv=None) -> None:
     run_dir = args.run_dir
     try:
         cfg_path = run_dir / ".hydra" / "config.yaml"
+        if not run_dir.is_dir():
+            raise InputError("run_dir", f"{run_dir} is not a directory (an ssr-synth run's "
+                             f"output directory, e.g. outputs/DATE/TIME)")
         for need in (cfg_path, run_dir / "result.json", run_dir / "controller.npz"):
             if not need.exists():
                 raise InputError("run_dir", f"{run_dir} is not a complete ssr-synth run: "

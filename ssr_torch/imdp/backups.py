@@ -39,7 +39,7 @@ from typing import Optional
 import torch
 
 from ..errors import InputError
-from ..memory import available_bytes
+from ..memory import available_bytes, size_text
 from ..options import BACKUPS, parse_bytes
 from .bands import DENSE_CACHE
 from .kernel import DIFF_LEVELS, IntervalKernel
@@ -336,9 +336,9 @@ def plan_backup(kernel: IntervalKernel, active_states: int, *, backup: str = "au
     need = fixed + (per_cell if backup == "sort" else per_state[backup])
     if not fits:
         raise InputError("solver.memory_budget",
-                         f"the IMDP iteration ({backup}) needs at least {need / 2**30:.2f} GiB "
-                         f"({fixed / 2**30:.2f} GiB state + one block) but "
-                         f"{budget / 2**30:.2f} GiB are allowed; fewer cells (grid.cells), "
+                         f"the IMDP iteration ({backup}) needs at least {size_text(need)} "
+                         f"({size_text(fixed)} state + one block) but "
+                         f"{size_text(budget)} are allowed; fewer cells (grid.cells), "
                          "fewer inputs (grid.inputs_per_axis), fewer levels "
                          "(certificate.levels) or a larger solver.memory_budget help")
     blocks = sort_cells if backup == "sort" else states[backup]

@@ -39,7 +39,7 @@ from ..errors import InputError
 from ..grid import Grid
 from ..kernels.base import axis_noise, standard_mass
 from ..kernels.exact import window_halfwidth
-from ..memory import progress_range
+from ..memory import progress_range, size_text
 from ..options import mean_quantum as mean_quantum_of
 from ..synthesis import round_up
 from ..systems import LinearDynamics
@@ -221,9 +221,9 @@ def check_bounds_memory(n_inputs: int, n_cells: int, dim: int,
     need, budget = bounds_bytes(n_inputs, n_cells, dim), allowed_bytes(memory_budget)
     if budget is not None and need > budget:
         raise InputError("solver.memory_budget" if memory_budget is not None else "grid.cells",
-                         f"the IMDP's transition bounds need about {need / 2**30:.2f} GiB "
+                         f"the IMDP's transition bounds need about {size_text(need)} "
                          f"({n_inputs} inputs × {n_cells} cells), more than the "
-                         f"{budget / 2**30:.2f} GiB allowed; fewer cells (grid.cells), fewer "
+                         f"{size_text(budget)} allowed; fewer cells (grid.cells), fewer "
                          "inputs (grid.inputs_per_axis) or a larger solver.memory_budget help")
     return need
 

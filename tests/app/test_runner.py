@@ -124,6 +124,60 @@ def test_bad_input_is_refused_naming_the_field(tmp_path, override, field):
     assert_no_results(out)
 
 
+#: bad inputs that once ended in a stack trace or hydra's own message (a user-journey review)
+BAD_MORE = [
+    (["grid.inputs_per_axis=[3,3,3]"], "grid.inputs_per_axis"),  # one more than the inputs
+    (["system=vanderpol", "system.params=notamapping"], "system.params"),
+    (["system.theta_vertices=[[0.1,0,0],[0,0.1,0]]"], "system.theta"),  # Θ 3-D, E 2 columns
+    (["solver.tol=abc"], "solver.tol"),
+    (["solver.snap=1.5"], "solver.snap"),
+    (["validate.enabled=maybe"], "validate.enabled"),
+    (["solver.extrapolate=2"], "solver.extrapolate"),
+    (["spec.formula=G[<=5] safe"], "spec.formula"),  # what the shell leaves of 'G[<=5] safe'
+]
+
+
+@pytest.mark.parametrize("overrides, field", BAD_MORE, ids=[b[1] for b in BAD_MORE])
+def test_more_bad_input_is_refused_naming_the_field(tmp_path, overrides, field):
+    err, out = run_in_process(tmp_path, "grid.cells=[20,20]", *overrides)
+    assert err is not None and err.field == field, err
+    assert "\n" not in str(err)
+    assert_no_results(out)
+
+
+def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_path):
+    """A value of the wrong type, also inside a sweep's comma list, and an output directory
+    that cannot be created: one line naming the field, exit 2, no stack trace, no job run
+    and no sweep directory (hydra's own refusals exit 1 with its text or a trace)."""
+    sweep = tmp_path / "sweep"
+    (tmp_path / "file").write_text("")
+    for extra, field in ((["solver.tol=abc"], "solver.tol"),
+                         (["-m", "solver.tol=1e-6,abc", f"hydra.sweep.dir={sweep}"],
+                          "solver.tol"),
+                         ([f"hydra.run.dir={tmp_path / 'file' / 'run'}"], "hydra.run.dir")):
+        proc, out = run_app(tmp_path, "grid.cells=[20,20]", *extra)
+        lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+        assert proc.returncode == 2 and len(lines) == 1, (extra, proc.stderr)
+        assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
+        assert "Traceback" not in proc.stderr + proc.stdout
+        assert not out.exists() and not sweep.exists()
+
+
+def test_one_region_is_replaced_and_one_bound_set():
+    """``spec.regions.NAME={H, b}`` replaces a box region by a polytope (it merged into the
+    box: a region with lo, hi, H and b, refused); ``spec.regions.NAME.lo=…`` keeps its hi."""
+    from omegaconf import OmegaConf
+
+    from ssr_torch import compose_config
+
+    poly = {"H": [[1, 0], [-1, 0], [0, 1], [0, -1]], "b": [10, -4, 0, 4]}
+    regions = OmegaConf.to_container(compose_config(
+        ["spec.regions.p1={H:[[1,0],[-1,0],[0,1],[0,-1]],b:[10,-4,0,4]}"]).spec.regions)
+    assert regions["p1"] == poly and set(regions["p2"]) == {"lo", "hi"}
+    regions = OmegaConf.to_container(compose_config(["spec.regions.p1.lo=[5,-4]"]).spec.regions)
+    assert regions["p1"]["lo"] == [5, -4] and regions["p1"]["hi"] == [10.0, 0.0]
+
+
 @pytest.mark.parametrize("extra", [["system=linear"], ["system=bas4", "certificate=openloop",
                                                        "grid.cells=[2,2,1,1]"]])
 def test_a_tracking_point_outside_the_grid_is_refused_before_the_solve(tmp_path, monkeypatch,

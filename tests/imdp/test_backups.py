@@ -137,7 +137,8 @@ def test_3d_backups_against_lp_iteration(make, sweeps):
 def test_memory_plan_refuses_before_allocating():
     system, grid, f, regions, ipa = chain3_case(8)
     k = imdp_bounds(system, grid, input_levels(system.input_lo, system.input_hi, ipa))
-    with pytest.raises(InputError, match="solver.memory_budget.*GiB"):
+    # the sizes in the unit that shows them (it said "0.00 GiB are allowed")
+    with pytest.raises(InputError, match=r"solver.memory_budget.*MiB.* 9.8 KiB are allowed"):
         plan_backup(k, 2, backup="dual", memory_budget=10_000)
     with pytest.raises(InputError, match="solver.memory_budget"):
         synthesize_imdp(system, grid, f, regions, inputs_per_axis=ipa, backup="sort",
