@@ -104,6 +104,9 @@ def stage(name: str, seconds: Optional[Dict[str, float]] = None,
             peak so far: a stage whose value exceeds the previous stage's set the new peak).
         log: the logger for the two lines (debug level at the end); None: no lines.
         detail: appended to the start line (sizes, the estimate).
+
+    A KeyboardInterrupt that ends the stage carries its name (``err.stage``, the innermost
+    stage's), so that the app can say where a run was stopped.
     """
     if log is not None:
         log.info("stage %s: starting%s (resident %s)", name, f", {detail}" if detail else "",
@@ -111,6 +114,10 @@ def stage(name: str, seconds: Optional[Dict[str, float]] = None,
     t = time.perf_counter()
     try:
         yield
+    except KeyboardInterrupt as err:  # the innermost stage under way, for the app's message
+        if getattr(err, "stage", None) is None:
+            err.stage = name
+        raise
     finally:
         release_freed()
         if seconds is not None:

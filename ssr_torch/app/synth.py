@@ -60,10 +60,12 @@ def _hydra_main(cfg: DictConfig) -> None:
                 summarise(Path(hc.sweep.dir), stopped=True)
             return
         sys.exit(EXIT_INPUT)
-    except KeyboardInterrupt:  # outside the value iteration and the check (they stop and write)
+    except KeyboardInterrupt as err:  # outside the sweeps and the check (they stop and write)
         done = (run_dir / "result.json").exists()
-        said = "interrupted; " + ("the certificate written before is kept" if done
-                                  else "no results written")
+        where = getattr(err, "stage", None)
+        said = (f"interrupted{f' in stage {where}' if where else ''}"
+                f"{' (before an iterate to write)' if where == 'value_iteration' else ''}; "
+                + ("the certificate written before is kept" if done else "no results written"))
         print("ssr-synth: " + said, file=sys.stderr)
         _to_log_file(said)
         if multirun:

@@ -684,3 +684,23 @@ def test_a_learned_theta_is_logged_with_its_confidence(tmp_path, caplog):
     hat = ", ".join(f"{v:.4g}" for v in records[0]["theta_hat"])
     lo = ", ".join(f"{v:.4g}" for v in sets[1].lo)
     assert f"θ̂ = [{hat}]" in lines[0] and f"[{lo}]" in lines[1]
+
+
+def test_ctrl_c_before_the_first_sweep_names_the_stage(tmp_path):
+    """Ctrl-C in the value iteration's stage before it has an iterate (here: its set-up)
+    exits 130 saying so, not "interrupted" after the log's "stage value_iteration:
+    starting" as if the iterate were lost (a user-journey review); nothing is written."""
+    out = tmp_path / "run"
+    code = ("import sys, ssr_torch.pipeline as p\n"
+            "def stop(*a, **k):\n    raise KeyboardInterrupt\n"
+            "p.robust_value_iteration = stop\n"
+            "from ssr_torch.app.synth import main\n"
+            f"sys.argv = ['ssr-synth', 'hydra.run.dir={out}', 'grid.cells=[20,20]', "
+            "'tracking.enabled=false']\nmain()\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 130, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last == ("ssr-synth: interrupted in stage value_iteration (before an iterate to "
+                    "write); no results written"), last
+    assert_no_results(out)
