@@ -227,7 +227,7 @@ def test_ssr_validate_refuses_typos_and_a_corrupted_result(tmp_path, capsys):
     from ssr_torch.app.validate import main
 
     out = tmp_path / "run"
-    cfg = compose_config(["grid.cells=[20,20]", *QUIET])
+    cfg = compose_config(["grid.cells=[20,20]", "certificate=imdp", *QUIET])
     run(cfg, out)
     (out / ".hydra").mkdir()
     OmegaConf.save(cfg, out / ".hydra" / "config.yaml")
@@ -235,6 +235,17 @@ def test_ssr_validate_refuses_typos_and_a_corrupted_result(tmp_path, capsys):
         main([str(out), "validate.trajectoriez=10"])
     assert code.value.code == 2
     assert "did you mean validate.trajectories" in capsys.readouterr().err
+    # values as ssr-synth reads them: a list of θ and 1_0 (both reached numpy as text before)
+    with pytest.raises(SystemExit) as code:
+        main([str(out), "validate.thetas=[[0.0,0.0]]", "validate.seed=1_0",
+              "validate.trajectories='20'", "validate.cells=3"])
+    assert code.value.code == 0, capsys.readouterr().err
+    thetas = [t["theta"] for t in json.loads((out / "result.json").read_text())
+              ["validation"].get("per_theta", [])]
+    assert [0.0, 0.0] in thetas, thetas
+    with pytest.raises(SystemExit) as code:
+        main([str(out), "validate.trajectories=50,60"])
+    assert code.value.code == 2 and "not a sweep" in capsys.readouterr().err
     (out / "result.json").write_text("{not json")
     with pytest.raises(SystemExit) as code:
         main([str(out)])

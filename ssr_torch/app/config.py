@@ -28,7 +28,7 @@ from ..options import ImdpOptions, OpenLoopOptions, SolverOptions, SsrOptions
 __all__ = ["CONF_DIR", "compose_config", "check_overrides", "config_groups", "SystemConfig",
            "SpecConfig", "GridConfig", "CertificateConfig", "AbstractionConfig", "SolverConfig",
            "RunConfig", "TrackingConfig", "ValidateConfig", "SweepConfig", "Config",
-           "register_configs", "RENAMED"]
+           "register_configs", "RENAMED", "override_value"]
 
 
 
@@ -338,12 +338,13 @@ def _check_key(key: str, known: Sequence[str]) -> None:
     raise InputError(key, f"unknown configuration key{hint} (ssr-synth --help, docs/configuration.md)")
 
 
-def _check_value(arg: str, key: str) -> None:
+def _check_value(arg: str, key: str) -> Optional[list]:
     """The value of ``arg`` (``key=value``, a sweep's comma list or range included) as hydra
     parses it, checked against the schema's type of a ``section.field`` key, so that hydra's
     own refusals (``solver.tol=abc``, exit 1 without the one-line error) are an
     :class:`InputError` naming the field; a boolean field takes true/false (or 1/0), not 2.
-    Entries of the free mappings and fields typed ``Any`` are the library's to check."""
+    Entries of the free mappings and fields typed ``Any`` are the library's to check.
+    Returns the values as the schema holds them (None where it does not type them)."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
     from omegaconf import OmegaConf
@@ -361,16 +362,17 @@ def _check_value(arg: str, key: str) -> None:
     section, _, name = key.partition(".")
     cls = typing.get_type_hints(Config).get(section)
     if cls is None or "." in name or name not in {f.name for f in dataclasses.fields(cls)}:
-        return
+        return None
     hint = typing.get_type_hints(cls)[name]
     if hint is Any:
-        return
+        return None
     try:
         values = list(ov.sweep_iterator()) if ov.is_sweep_override() else [ov.value()]
     except (HydraException, TypeError, ValueError):
-        return  # a sweep function hydra expands itself
+        return None  # a sweep function hydra expands itself
     node = OmegaConf.structured(cls)
     boolean = hint in (bool, Optional[bool])
+    typed = []
     for v in values:
         if boolean and not isinstance(v, bool) and isinstance(v, (int, float)) \
                 and v not in (0, 1):
@@ -379,6 +381,32 @@ def _check_value(arg: str, key: str) -> None:
             setattr(node, name, v)
         except OmegaConfBaseException as err:
             raise InputError(key, str(err).strip().splitlines()[0]) from None
+        typed.append(node[name])
+    return typed
+
+
+def override_value(arg: str) -> Any:
+    """The value of one ``key=value`` override as hydra reads it for a run (quotes removed,
+    ``1_0`` an int, ``[[1.0]]`` a list) and the schema types it (``'100'`` an int for an int
+    field), for the tools that apply overrides themselves (``ssr-validate``); a sweep is
+    refused.
+
+    Raises:
+        InputError: the key, for a value hydra cannot read or a sweep.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    key = arg.partition("=")[0].lstrip("+~")
+    try:
+        ov = OverridesParser.create().parse_override(arg)
+    except HydraException:
+        _check_value(arg, key)  # its one-line refusal with the quoting hint
+        raise
+    if ov.is_sweep_override():
+        raise InputError(key, "takes one value here, not a sweep")
+    typed = _check_value(arg, key)
+    return ov.value() if typed is None else typed[0]
 
 
 def config_groups() -> dict:
@@ -449,10 +477,11 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
         _check_key(bare, known)
         if eq and not key.startswith("~"):
             _check_value(arg, bare)
-        if bare in _FREE_MAPPINGS and eq and not key.startswith("~"):
-            out += [f"{bare}=null", f"{bare}={value}"]
-        elif any(bare.rpartition(".")[0] == m for m in _FREE_MAPPINGS) and eq:
-            out += [f"++{bare}=null", f"++{bare}={value}"]  # one entry: added or replaced
+        # the mapping, or one entry of it, replaced: set to null, then to the value, under two
+        # keys ("++k" and "k"), since a sweep keeps one override per key
+        if (bare in _FREE_MAPPINGS or any(bare.rpartition(".")[0] == m for m in _FREE_MAPPINGS)) \
+                and eq and not key.startswith("~"):
+            out += [f"++{bare}=null", f"{bare}={value}"]
         elif any(bare.startswith(m + ".") for m in _FREE_MAPPINGS) and eq:
             out.append(f"++{bare}={value}")  # a key inside an entry: set, the others kept
         else:

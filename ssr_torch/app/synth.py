@@ -298,37 +298,47 @@ def help_text(overrides: Sequence[str] = (), width: Optional[int] = None) -> str
     return "\n".join(out)
 
 
-#: the output directories of a run and of a sweep when no override names them (conf/config.yaml)
-_OUTPUT_DIRS = {"hydra.run.dir": "outputs", "hydra.sweep.dir": "multirun"}
-#: hydra's flags after which no job runs (nothing is written)
-_NO_JOB = {"--cfg", "-c", "--info", "-i", "--hydra-help", "--shell-completion", "-sc"}
-
-
 def _check_output_dir(args: Sequence[str]) -> None:
-    """Create the part of the run's (``-m``: the sweep's) output directory before its first
-    interpolation (``outputs/`` for ``outputs/${now:…}``; all of a fixed ``hydra.run.dir``),
-    so that one that cannot be made is an error naming the field, not hydra's stack trace.
+    """An output directory named on the command line (``hydra.run.dir``; ``hydra.sweep.dir``
+    for a sweep) that cannot be created is an error naming the field, not hydra's stack trace
+    from its mkdir: the nearest existing directory above the part before its first
+    interpolation must be a directory in which one can be made (tried with a temporary one,
+    removed at once; nothing is left behind). Directories from the config files are hydra's.
 
     Raises:
         InputError: ``hydra.run.dir`` (``hydra.sweep.dir``) and why it cannot be created.
     """
-    if _NO_JOB & set(args):
-        return  # hydra prints something and runs nothing
-    key = "hydra.sweep.dir" if {"-m", "--multirun"} & set(args) else "hydra.run.dir"
-    value = _OUTPUT_DIRS[key]
-    for arg in args:
-        name, eq, given = arg.partition("=")
-        if eq and name.lstrip("+") == key:
-            value = given
-    fixed = value.split("$", 1)[0]
-    if "$" in value:  # the directories before the one an interpolation names
+    import tempfile
+
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    sweep = bool({"-m", "--multirun"} & set(args)) or any(
+        a.lstrip("+").replace(" ", "") == "hydra.mode=MULTIRUN" for a in args)
+    key = "hydra.sweep.dir" if sweep else "hydra.run.dir"
+    given = [a for a in args if a.partition("=")[0].lstrip("+") == key and "=" in a]
+    if not given:
+        return
+    try:  # the value as hydra reads it: quotes and escapes removed
+        value = OverridesParser.create().parse_override(given[-1].lstrip("+")).value()
+    except HydraException:
+        return  # hydra's own message
+    if not isinstance(value, str):
+        return
+    fixed = value.split("${", 1)[0]
+    if "${" in value:  # the directories before the one an interpolation names
         fixed = fixed.rpartition("/")[0]
     if not fixed.strip():
         return
+    base = Path(fixed).absolute()
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise InputError(key, f"cannot create {value!r}: {base} is not a directory")
     try:
-        Path(fixed).mkdir(parents=True, exist_ok=True)
+        os.rmdir(tempfile.mkdtemp(dir=base, prefix=".ssr-check-"))
     except OSError as err:
-        raise InputError(key, f"cannot create {value!r}: {err.strerror or err}") from None
+        raise InputError(key, f"cannot create {value!r}: {err.strerror or err} "
+                         f"(in {base})") from None
 
 
 def main() -> None:

@@ -271,15 +271,14 @@ def main(argv=None) -> None:
                                  f"{need.name} is missing")
         cfg = OmegaConf.load(cfg_path)
         upgrade_saved_config(cfg)
-        from .config import check_overrides
+        from .config import check_overrides, override_value
 
         for o in args.overrides:
             if not o.startswith("validate."):
                 raise InputError(o.split("=")[0], "only validate.* may be overridden here")
         check_overrides(args.overrides)  # a typo such as validate.trajectoriez: its nearest key
-        for o in args.overrides:
-            key, _, val = o.partition("=")
-            OmegaConf.update(cfg, key, OmegaConf.create({"v": val})["v"] if val else None,
+        for o in args.overrides:  # the values as ssr-synth reads them (hydra's parser)
+            OmegaConf.update(cfg, o.partition("=")[0].lstrip("+"), override_value(o),
                              force_add=True)
         try:
             result = json.loads((run_dir / "result.json").read_text())

@@ -163,6 +163,53 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
         assert not out.exists() and not sweep.exists()
 
 
+def test_the_output_directory_check_leaves_nothing_behind(tmp_path, monkeypatch):
+    """The check of a named output directory creates nothing (a review: it made outputs/ in
+    the working directory, and quoted names as typed, quotes included); a directory from the
+    config files is not checked at all; an uncreatable one is refused."""
+    from ssr_torch import InputError
+    from ssr_torch.app.synth import _check_output_dir
+
+    monkeypatch.chdir(tmp_path)
+    _check_output_dir([f"hydra.run.dir='{tmp_path}/a b/c'", "grid.cells=[20,20]"])
+    _check_output_dir([])
+    _check_output_dir(["-m", f"hydra.sweep.dir={tmp_path}/s/${{now:%H}}"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    (tmp_path / "file").write_text("")
+    for args in ([f"hydra.run.dir={tmp_path}/file/x"],
+                 ["hydra.mode=MULTIRUN", f"hydra.sweep.dir={tmp_path}/file/x_${{now:%H}}"]):
+        with pytest.raises(InputError) as err:
+            _check_output_dir(args)
+        assert err.value.field == args[-1].partition("=")[0] and "not a directory" in str(err)
+
+
+def test_a_region_replaced_in_a_sweep_is_replaced_in_every_job():
+    """A sweep keeps one override per key, so the replacement's null and value go under two
+    (``++k=null``, ``k=value``): every job gets the region as given (the review: under -m the
+    null was dropped and the polytope merged into the box)."""
+    from hydra import compose, initialize_config_dir
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    from ssr_torch.app.config import CONF_DIR, check_overrides, register_configs
+
+    args = check_overrides(["spec.regions.p1={H:[[1,0],[-1,0]],b:[10,-4]},{lo:[5,-4],hi:[9,0]}"])
+    jobs = BasicSweeper.split_arguments(OverridesParser.create().parse_overrides(args), None)[0]
+    assert len(jobs) == 2
+    register_configs()
+    got = []
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        for job in jobs:
+            got.append(OmegaConf.to_container(compose("config", overrides=job).spec.regions)["p1"])
+        whole = check_overrides(["spec.regions={p1:{lo:[4,-4],hi:[10,0]},p3:{lo:[0,0],hi:[1,1]}}"])
+        jobs = BasicSweeper.split_arguments(OverridesParser.create().parse_overrides(whole),
+                                            None)[0]
+        assert [sorted(OmegaConf.to_container(compose("config", overrides=j).spec.regions))
+                for j in jobs] == [["p1", "p3"]]
+    assert got == [{"H": [[1, 0], [-1, 0]], "b": [10, -4]}, {"lo": [5, -4], "hi": [9, 0]}]
+
+
 def test_one_region_is_replaced_and_one_bound_set():
     """``spec.regions.NAME={H, b}`` replaces a box region by a polytope (it merged into the
     box: a region with lo, hi, H and b, refused); ``spec.regions.NAME.lo=…`` keeps its hi."""
