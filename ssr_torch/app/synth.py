@@ -341,6 +341,41 @@ def _check_output_dir(args: Sequence[str]) -> None:
                          f"(in {base})") from None
 
 
+#: hydra's flags that choose other config files than the package's (no pre-composition then)
+_OTHER_CONFIGS = ("-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir")
+
+
+def _check_composes(argv: Sequence[str]) -> None:
+    """Compose a single run's config once before hydra does, so that what hydra would refuse
+    after :func:`~ssr_torch.app.config.check_overrides` (a mapping for a list,
+    ``~solver.tol``, ``+solver.tol=…`` for a key that exists, a comma list without ``-m``) is
+    one line naming the key and exit 2 instead of hydra's text and exit 1. Not for sweeps
+    (hydra composes each job) nor other config files (``-cn``, ``-cp``, ``-cd``).
+
+    Raises:
+        InputError: the key (or ``overrides``) and hydra's reason on one line.
+    """
+    if {"-m", "--multirun"} & set(argv) or any(
+            a.split("=")[0] in _OTHER_CONFIGS for a in argv if a.startswith("-")):
+        return
+    sets = [a for a in argv if not a.startswith("-") and ("=" in a or a.startswith("~"))
+            and not a.lstrip("+~").startswith("hydra")]
+    if any(a.lstrip("+").replace(" ", "") == "hydra.mode=MULTIRUN" for a in argv):
+        return
+    try:
+        compose_config(sets)
+    except (HydraException, OmegaConfBaseException) as err:
+        text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
+        cause = err.__cause__
+        key = getattr(cause, "full_key", None)
+        if not key:
+            m = re.search(r"(?:override|argument|at) '?([~+]*[\w.]+)", text)
+            key = m.group(1).lstrip("~+") if m else "overrides"
+        if cause is not None and str(cause).strip():
+            text += ": " + str(cause).strip().splitlines()[0]
+        raise InputError(key, text or type(err).__name__) from None
+
+
 def main() -> None:
     """Console entry point ``ssr-synth`` (``-h``/``--help``: :func:`help_text`)."""
     try:
@@ -351,8 +386,10 @@ def main() -> None:
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
         sys.exit(EXIT_INPUT)
+    user = sys.argv[1:]
     sys.argv[1:] = args
     try:
+        _check_composes(user)
         _check_output_dir(args)
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)

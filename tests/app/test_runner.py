@@ -154,7 +154,9 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
     for extra, field in ((["solver.tol=abc"], "solver.tol"),
                          (["-m", "solver.tol=1e-6,abc", f"hydra.sweep.dir={sweep}"],
                           "solver.tol"),
-                         ([f"hydra.run.dir={tmp_path / 'file' / 'run'}"], "hydra.run.dir")):
+                         ([f"hydra.run.dir={tmp_path / 'file' / 'run'}"], "hydra.run.dir"),
+                         (["grid.lo={a:1}"], "grid.lo"),  # composed once before hydra
+                         (["~solver.tol"], "solver.tol")):
         proc, out = run_app(tmp_path, "grid.cells=[20,20]", *extra)
         lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
         assert proc.returncode == 2 and len(lines) == 1, (extra, proc.stderr)
