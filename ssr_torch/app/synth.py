@@ -298,6 +298,12 @@ def help_text(overrides: Sequence[str] = (), width: Optional[int] = None) -> str
     return "\n".join(out)
 
 
+def _is_sweep(args: Sequence[str]) -> bool:
+    """Whether the command line asks for a sweep (``-m``, ``--multirun``, hydra.mode=MULTIRUN)."""
+    return bool({"-m", "--multirun"} & set(args)) or any(
+        a.lstrip("+").replace(" ", "") == "hydra.mode=MULTIRUN" for a in args)
+
+
 def _check_output_dir(args: Sequence[str]) -> None:
     """An output directory named on the command line (``hydra.run.dir``; ``hydra.sweep.dir``
     for a sweep) that cannot be created is an error naming the field, not hydra's stack trace
@@ -312,9 +318,7 @@ def _check_output_dir(args: Sequence[str]) -> None:
 
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    sweep = bool({"-m", "--multirun"} & set(args)) or any(
-        a.lstrip("+").replace(" ", "") == "hydra.mode=MULTIRUN" for a in args)
-    key = "hydra.sweep.dir" if sweep else "hydra.run.dir"
+    key = "hydra.sweep.dir" if _is_sweep(args) else "hydra.run.dir"
     given = [a for a in args if a.partition("=")[0].lstrip("+") == key and "=" in a]
     if not given:
         return
@@ -355,13 +359,11 @@ def _check_composes(argv: Sequence[str]) -> None:
     Raises:
         InputError: the key (or ``overrides``) and hydra's reason on one line.
     """
-    if {"-m", "--multirun"} & set(argv) or any(
-            a.split("=")[0] in _OTHER_CONFIGS for a in argv if a.startswith("-")):
+    if _is_sweep(argv) or any(a.split("=")[0] in _OTHER_CONFIGS
+                              for a in argv if a.startswith("-")):
         return
     sets = [a for a in argv if not a.startswith("-") and ("=" in a or a.startswith("~"))
             and not a.lstrip("+~").startswith("hydra")]
-    if any(a.lstrip("+").replace(" ", "") == "hydra.mode=MULTIRUN" for a in argv):
-        return
     try:
         compose_config(sets)
     except (HydraException, OmegaConfBaseException) as err:
