@@ -381,7 +381,7 @@ def _check_value(arg: str, key: str) -> Optional[list]:
             setattr(node, name, v)
         except OmegaConfBaseException as err:
             raise InputError(key, str(err).strip().splitlines()[0]) from None
-        typed.append(node[name])
+        typed.append(OmegaConf.to_container(node, resolve=False)[name])  # ${…} kept as text
     return typed
 
 

@@ -352,8 +352,9 @@ _OTHER_CONFIGS = ("-cn", "--config-name", "-cp", "--config-path", "-cd", "--conf
 def _check_composes(argv: Sequence[str]) -> None:
     """Compose a single run's config once before hydra does, so that what hydra would refuse
     after :func:`~ssr_torch.app.config.check_overrides` (a mapping for a list,
-    ``~solver.tol``, ``+solver.tol=…`` for a key that exists, a comma list without ``-m``) is
-    one line naming the key and exit 2 instead of hydra's text and exit 1. Not for sweeps
+    ``~solver.tol``, ``+solver.tol=…`` for a key that exists, a comma list without ``-m``)
+    and an interpolation that does not resolve (``${nope}``, text for a number) are one line
+    naming the key and exit 2 instead of hydra's text (exit 1) or a stack trace. Not for sweeps
     (hydra composes each job) nor other config files (``-cn``, ``-cp``, ``-cd``).
 
     Raises:
@@ -365,7 +366,13 @@ def _check_composes(argv: Sequence[str]) -> None:
     sets = [a for a in argv if not a.startswith("-") and ("=" in a or a.startswith("~"))
             and not a.lstrip("+~").startswith("hydra")]
     try:
-        compose_config(sets)
+        cfg = compose_config(sets)
+        try:  # interpolations as the run will read them (hydra's own resolve only in a run)
+            OmegaConf.to_container(cfg, resolve=True)
+        except OmegaConfBaseException as err:
+            if "HydraConfig was not set" not in str(err):
+                raise InputError(getattr(err, "full_key", None) or "overrides",
+                                 str(err).strip().splitlines()[0]) from None
     except (HydraException, OmegaConfBaseException) as err:
         text = " ".join(line.strip() for line in str(err).splitlines() if line.strip())
         cause = err.__cause__

@@ -156,13 +156,26 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
                           "solver.tol"),
                          ([f"hydra.run.dir={tmp_path / 'file' / 'run'}"], "hydra.run.dir"),
                          (["grid.lo={a:1}"], "grid.lo"),  # composed once before hydra
-                         (["~solver.tol"], "solver.tol")):
+                         (["~solver.tol"], "solver.tol"),
+                         (["solver.tol=${nope}"], "solver.tol")):  # resolved once too
         proc, out = run_app(tmp_path, "grid.cells=[20,20]", *extra)
         lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
         assert proc.returncode == 2 and len(lines) == 1, (extra, proc.stderr)
         assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
         assert "Traceback" not in proc.stderr + proc.stdout
         assert not out.exists() and not sweep.exists()
+
+
+def test_interpolations_pass_the_value_checks_unresolved():
+    """The schema's type check of a value keeps an interpolation as text (resolving it in the
+    section alone raised InterpolationKeyError: a stack trace for a valid line)."""
+    from ssr_torch import compose_config
+    from ssr_torch.app.config import override_value
+
+    cfg = compose_config(["solver.tol=${solver.window_mass}", "validate.horizon=${validate.cells}"])
+    assert cfg.solver.tol == cfg.solver.window_mass and cfg.validate.horizon == cfg.validate.cells
+    assert override_value("validate.horizon=${validate.cells}") == "${validate.cells}"
+    assert override_value("validate.trajectories='100'") == 100
 
 
 def test_the_output_directory_check_leaves_nothing_behind(tmp_path, monkeypatch):
