@@ -145,11 +145,16 @@ def test_more_bad_input_is_refused_naming_the_field(tmp_path, overrides, field):
     assert_no_results(out)
 
 
-def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_path):
-    """A value of the wrong type, also inside a sweep's comma list, and an output directory
-    that cannot be created: one line naming the field, exit 2, no stack trace, no job run
-    and no sweep directory (hydra's own refusals exit 1 with its text or a trace)."""
-    sweep = tmp_path / "sweep"
+def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_path, capsys,
+                                                                         monkeypatch):
+    """A value of the wrong type, also inside a sweep's comma list, an output directory that
+    cannot be created, and what only composing shows: one line naming the field, exit 2, no
+    job run and no run or sweep directory (hydra's own refusals exit 1 with its text or a
+    trace). ssr-synth's main() in this process (the checks run before hydra); one command
+    line in a subprocess for the console as a user sees it."""
+    from ssr_torch.app import synth
+
+    sweep, out = tmp_path / "sweep", tmp_path / "run"
     (tmp_path / "file").write_text("")
     for extra, field in ((["solver.tol=abc"], "solver.tol"),
                          (["-m", "solver.tol=1e-6,abc", f"hydra.sweep.dir={sweep}"],
@@ -158,12 +163,20 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
                          (["grid.lo={a:1}"], "grid.lo"),  # composed once before hydra
                          (["~solver.tol"], "solver.tol"),
                          (["solver.tol=${nope}"], "solver.tol")):  # resolved once too
-        proc, out = run_app(tmp_path, "grid.cells=[20,20]", *extra)
-        lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
-        assert proc.returncode == 2 and len(lines) == 1, (extra, proc.stderr)
+        monkeypatch.setattr(sys, "argv", ["ssr-synth", f"hydra.run.dir={out}",
+                                          "grid.cells=[20,20]", *extra])
+        with pytest.raises(SystemExit) as code:
+            synth.main()
+        err = capsys.readouterr().err
+        lines = [l for l in err.strip().splitlines() if l.strip()]
+        assert code.value.code == 2 and len(lines) == 1, (extra, err)
         assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
-        assert "Traceback" not in proc.stderr + proc.stdout
         assert not out.exists() and not sweep.exists()
+    proc, out = run_app(tmp_path, "grid.cells=[20,20]", "-m", "solver.tol=1e-6,abc",
+                        f"hydra.sweep.dir={sweep}")
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert proc.returncode == 2 and lines == [lines[0]] and "Traceback" not in proc.stderr
+    assert lines[0].startswith("ssr-synth: error: solver.tol:") and not sweep.exists()
 
 
 def test_interpolations_pass_the_value_checks_unresolved():
