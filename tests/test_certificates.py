@@ -246,6 +246,9 @@ def test_ssr_validate_refuses_typos_and_a_corrupted_result(tmp_path, capsys):
     with pytest.raises(SystemExit) as code:
         main([str(out), "validate.trajectories=50,60"])
     assert code.value.code == 2 and "not a sweep" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as code:  # it was a stack trace
+        main([str(out), "validate.horizon=${nope}"])
+    assert code.value.code == 2 and "validate.horizon: " in capsys.readouterr().err
     (out / "result.json").write_text("{not json")
     with pytest.raises(SystemExit) as code:
         main([str(out)])

@@ -310,7 +310,8 @@ RENAMED = {"abstraction.method": "certificate=ssr|imdp|best",
            "solver.limits": "run.limits"}
 #: command-line flags of hydra that take a value (the value is not an override)
 _FLAGS_WITH_VALUE = {"-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir",
-                     "--experimental-rerun", "-c", "--cfg", "-p", "--package", "--info"}
+                     "--experimental-rerun", "-c", "--cfg", "-p", "--package", "--info",
+                     "-sc", "--shell-completion"}
 
 
 def _schema_keys(cls=None, prefix: str = "") -> List[str]:

@@ -347,6 +347,11 @@ def _check_output_dir(args: Sequence[str]) -> None:
 
 #: hydra's flags that choose other config files than the package's (no pre-composition then)
 _OTHER_CONFIGS = ("-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir")
+#: hydra's flags that print and run nothing (it prints an unresolved config as it is)
+_PRINT_ONLY = ("-c", "--cfg", "-i", "--info", "-sc", "--shell-completion")
+#: where hydra's composition errors name the key: quoted and dotted, or a group's name
+_ERROR_KEY = re.compile(r"Multiple values for (\w+)|'[~+]*([A-Za-z_]\w*\.[\w.]+)"
+                        r"|(?:override|argument) [~+]*([A-Za-z_]\w*\.[\w.]+)")
 
 
 def _check_composes(argv: Sequence[str]) -> None:
@@ -360,7 +365,7 @@ def _check_composes(argv: Sequence[str]) -> None:
     Raises:
         InputError: the key (or ``overrides``) and hydra's reason on one line.
     """
-    if _is_sweep(argv) or any(a.split("=")[0] in _OTHER_CONFIGS
+    if _is_sweep(argv) or any(a.split("=")[0] in _OTHER_CONFIGS + _PRINT_ONLY
                               for a in argv if a.startswith("-")):
         return
     sets = [a for a in argv if not a.startswith("-") and ("=" in a or a.startswith("~"))
@@ -378,8 +383,8 @@ def _check_composes(argv: Sequence[str]) -> None:
         cause = err.__cause__
         key = getattr(cause, "full_key", None)
         if not key:
-            m = re.search(r"(?:override|argument|at) '?([~+]*[\w.]+)", text)
-            key = m.group(1).lstrip("~+") if m else "overrides"
+            m = _ERROR_KEY.search(text)
+            key = next((g for g in m.groups() if g), "overrides") if m else "overrides"
         if cause is not None and str(cause).strip():
             text += ": " + str(cause).strip().splitlines()[0]
         raise InputError(key, text or type(err).__name__) from None

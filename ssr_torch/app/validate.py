@@ -251,6 +251,7 @@ def main(argv=None) -> None:
     """``ssr-validate RUN_DIR``: check a finished run's certificate by Monte Carlo (ssr, imdp
     and best runs; a sweep's top level, its first Θ)."""
     from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
 
     from . import tracking
     from .results import staged_outputs, write_json
@@ -280,6 +281,11 @@ def main(argv=None) -> None:
         for o in args.overrides:  # the values as ssr-synth reads them (hydra's parser)
             OmegaConf.update(cfg, o.partition("=")[0].lstrip("+"), override_value(o),
                              force_add=True)
+        try:  # an interpolation that does not resolve here: one line, not a stack trace
+            OmegaConf.to_container(cfg.validate, resolve=True)
+        except OmegaConfBaseException as err:
+            raise InputError(f"validate.{getattr(err, 'key', None) or ''}".rstrip("."),
+                             str(err).strip().splitlines()[0]) from None
         try:
             result = json.loads((run_dir / "result.json").read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as err:

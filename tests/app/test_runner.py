@@ -162,7 +162,9 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
                          ([f"hydra.run.dir={tmp_path / 'file' / 'run'}"], "hydra.run.dir"),
                          (["grid.lo={a:1}"], "grid.lo"),  # composed once before hydra
                          (["~solver.tol"], "solver.tol"),
-                         (["solver.tol=${nope}"], "solver.tol")):  # resolved once too
+                         (["solver.tol=${nope}"], "solver.tol"),  # resolved once too
+                         (["+system=vanderpol"], "system"),  # the key from hydra's message
+                         (["solver.tol=range(1,4)"], "solver.tol")):
         monkeypatch.setattr(sys, "argv", ["ssr-synth", f"hydra.run.dir={out}",
                                           "grid.cells=[20,20]", *extra])
         with pytest.raises(SystemExit) as code:
@@ -172,6 +174,7 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
         assert code.value.code == 2 and len(lines) == 1, (extra, err)
         assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
         assert not out.exists() and not sweep.exists()
+    synth._check_composes(["--cfg", "job", "solver.tol=${nope}"])  # hydra prints it as is
     proc, out = run_app(tmp_path, "grid.cells=[20,20]", "-m", "solver.tol=1e-6,abc",
                         f"hydra.sweep.dir={sweep}")
     lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
