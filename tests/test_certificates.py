@@ -235,9 +235,10 @@ def test_ssr_validate_refuses_typos_and_a_corrupted_result(tmp_path, capsys):
         main([str(out), "validate.trajectoriez=10"])
     assert code.value.code == 2
     assert "did you mean validate.trajectories" in capsys.readouterr().err
-    # values as ssr-synth reads them: a list of θ and 1_0 (both reached numpy as text before)
+    # values as ssr-synth reads them: a list of θ and '20' (reached numpy as text before),
+    # hydra's ${now:…} (an unsupported interpolation here before)
     with pytest.raises(SystemExit) as code:
-        main([str(out), "validate.thetas=[[0.0,0.0]]", "validate.seed=1_0",
+        main([str(out), "validate.thetas=[[0.0,0.0]]", "validate.seed=${now:%S}",
               "validate.trajectories='20'", "validate.cells=3"])
     assert code.value.code == 0, capsys.readouterr().err
     thetas = [t["theta"] for t in json.loads((out / "result.json").read_text())

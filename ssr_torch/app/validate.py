@@ -281,8 +281,15 @@ def main(argv=None) -> None:
         for o in args.overrides:  # the values as ssr-synth reads them (hydra's parser)
             OmegaConf.update(cfg, o.partition("=")[0].lstrip("+"), override_value(o),
                              force_add=True)
-        try:  # an interpolation that does not resolve here: one line, not a stack trace
-            OmegaConf.to_container(cfg.validate, resolve=True)
+        from hydra.core.utils import setup_globals
+
+        setup_globals()  # hydra's resolvers (${now:…}), as in an ssr-synth run
+        from .config import ValidateConfig
+
+        try:  # resolved and typed as in a run (${now:%S} is text until the schema's int);
+            # one that does not resolve or fit: one line, not a stack trace
+            cfg.validate = OmegaConf.merge(OmegaConf.structured(ValidateConfig),
+                                           OmegaConf.to_container(cfg.validate, resolve=True))
         except OmegaConfBaseException as err:
             raise InputError(f"validate.{getattr(err, 'key', None) or ''}".rstrip("."),
                              str(err).strip().splitlines()[0]) from None
