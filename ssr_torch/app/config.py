@@ -339,20 +339,17 @@ def _check_key(key: str, known: Sequence[str]) -> None:
     raise InputError(key, f"unknown configuration key{hint} (ssr-synth --help, docs/configuration.md)")
 
 
-def _check_value(arg: str, key: str) -> Optional[list]:
-    """The value of ``arg`` (``key=value``, a sweep's comma list or range included) as hydra
-    parses it, checked against the schema's type of a ``section.field`` key, so that hydra's
-    own refusals (``solver.tol=abc``, exit 1 without the one-line error) are an
-    :class:`InputError` naming the field; a boolean field takes true/false (or 1/0), not 2.
-    Entries of the free mappings and fields typed ``Any`` are the library's to check.
-    Returns the values as the schema holds them (None where it does not type them)."""
+def _parsed(arg: str, key: str):
+    """``arg`` (``key=value``) parsed as hydra parses it (a ``+`` prefix dropped).
+
+    Raises:
+        InputError: ``key``, for a value hydra cannot read, with the quoting that helps.
+    """
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
 
     try:
-        ov = OverridesParser.create().parse_override(arg.lstrip("+"))
+        return OverridesParser.create().parse_override(arg.lstrip("+"))
     except HydraException:
         value = arg.partition("=")[2]
         hint = (f"quote the override and the text inside it: \"{key}='G[<=5] safe'\""
@@ -360,6 +357,19 @@ def _check_value(arg: str, key: str) -> Optional[list]:
                 f"with spaces or brackets inside the quoted override: \"{key}='…'\"")
         raise InputError(key, f"hydra cannot parse the value {value!r}: {hint} "
                          f"(docs/configuration.md)") from None
+
+
+def _typed_values(ov, key: str) -> Optional[list]:
+    """The values of the parsed override ``ov`` (a sweep's comma list or range included) as
+    the schema holds a ``section.field`` key, so that hydra's own refusals
+    (``solver.tol=abc``, exit 1 without the one-line error) are an :class:`InputError` naming
+    the field; a boolean field takes true/false (or 1/0), not 2. None where the schema does
+    not type the key (entries of the free mappings, fields typed ``Any``: the library's to
+    check) or hydra expands a sweep function itself."""
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
     section, _, name = key.partition(".")
     cls = typing.get_type_hints(Config).get(section)
     if cls is None or "." in name or name not in {f.name for f in dataclasses.fields(cls)}:
@@ -370,7 +380,7 @@ def _check_value(arg: str, key: str) -> Optional[list]:
     try:
         values = list(ov.sweep_iterator()) if ov.is_sweep_override() else [ov.value()]
     except (HydraException, TypeError, ValueError):
-        return None  # a sweep function hydra expands itself
+        return None
     node = OmegaConf.structured(cls)
     boolean = hint in (bool, Optional[bool])
     typed = []
@@ -395,18 +405,11 @@ def override_value(arg: str) -> Any:
     Raises:
         InputError: the key, for a value hydra cannot read or a sweep.
     """
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
     key = arg.partition("=")[0].lstrip("+~")
-    try:
-        ov = OverridesParser.create().parse_override(arg)
-    except HydraException:
-        _check_value(arg, key)  # its one-line refusal with the quoting hint
-        raise
+    ov = _parsed(arg, key)
     if ov.is_sweep_override():
         raise InputError(key, "takes one value here, not a sweep")
-    typed = _check_value(arg, key)
+    typed = _typed_values(ov, key)
     return ov.value() if typed is None else typed[0]
 
 
@@ -476,12 +479,13 @@ def check_overrides(overrides: Sequence[str]) -> List[str]:
         if bare in RENAMED:
             raise InputError(bare, f"was renamed: use {RENAMED[bare]} (docs/configuration.md)")
         _check_key(bare, known)
-        if eq and not key.startswith("~"):
-            _check_value(arg, bare)
+        assigns = bool(eq) and not key.startswith("~")
+        if assigns:
+            _typed_values(_parsed(arg, bare), bare)
         # the mapping, or one entry of it, replaced: set to null, then to the value, under two
         # keys ("++k" and "k"), since a sweep keeps one override per key
-        if (bare in _FREE_MAPPINGS or any(bare.rpartition(".")[0] == m for m in _FREE_MAPPINGS)) \
-                and eq and not key.startswith("~"):
+        if assigns and (bare in _FREE_MAPPINGS
+                        or any(bare.rpartition(".")[0] == m for m in _FREE_MAPPINGS)):
             out += [f"++{bare}=null", f"{bare}={value}"]
         elif any(bare.startswith(m + ".") for m in _FREE_MAPPINGS) and eq:
             out.append(f"++{bare}={value}")  # a key inside an entry: set, the others kept

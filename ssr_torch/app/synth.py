@@ -225,12 +225,17 @@ def _sections() -> List[Tuple[str, type]]:
     return [(f.name, hints[f.name]) for f in dataclasses.fields(Config)]
 
 
+def _field_overrides(args: Sequence[str]) -> List[str]:
+    """The overrides of a command line that set fields or groups (not flags, not hydra's)."""
+    return [a for a in args if not a.startswith("-") and ("=" in a or a.startswith("~"))
+            and not a.lstrip("+~").startswith("hydra")]
+
+
 def _composed(overrides: Sequence[str]) -> Tuple[Any, str]:
     """(composed config, a note on where its values come from) for the help's values: the
     overrides that set fields or groups (not hydra's own); the default config when they do
     not compose for one run (e.g. a sweep's comma lists). Raises InputError as a run would."""
-    sets = [o for o in overrides if not o.startswith("-") and ("=" in o or o.startswith("~"))
-            and not o.lstrip("+~").startswith("hydra")]
+    sets = _field_overrides(overrides)
     if not sets:
         return compose_config([]), "the default config"
     try:
@@ -368,10 +373,8 @@ def _check_composes(argv: Sequence[str]) -> None:
     if _is_sweep(argv) or any(a.split("=")[0] in _OTHER_CONFIGS + _PRINT_ONLY
                               for a in argv if a.startswith("-")):
         return
-    sets = [a for a in argv if not a.startswith("-") and ("=" in a or a.startswith("~"))
-            and not a.lstrip("+~").startswith("hydra")]
     try:
-        cfg = compose_config(sets)
+        cfg = compose_config(_field_overrides(argv))
         try:  # interpolations as the run will read them (hydra's own resolve only in a run)
             OmegaConf.to_container(cfg, resolve=True)
         except OmegaConfBaseException as err:

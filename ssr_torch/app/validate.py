@@ -272,7 +272,9 @@ def main(argv=None) -> None:
                                  f"{need.name} is missing")
         cfg = OmegaConf.load(cfg_path)
         upgrade_saved_config(cfg)
-        from .config import check_overrides, override_value
+        from hydra.core.utils import setup_globals
+
+        from .config import ValidateConfig, check_overrides, override_value
 
         for o in args.overrides:
             if not o.startswith("validate."):
@@ -281,11 +283,7 @@ def main(argv=None) -> None:
         for o in args.overrides:  # the values as ssr-synth reads them (hydra's parser)
             OmegaConf.update(cfg, o.partition("=")[0].lstrip("+"), override_value(o),
                              force_add=True)
-        from hydra.core.utils import setup_globals
-
         setup_globals()  # hydra's resolvers (${now:…}), as in an ssr-synth run
-        from .config import ValidateConfig
-
         try:  # resolved and typed as in a run (${now:%S} is text until the schema's int);
             # one that does not resolve or fit: one line, not a stack trace
             cfg.validate = OmegaConf.merge(OmegaConf.structured(ValidateConfig),

@@ -69,7 +69,6 @@ def box_robust(kernel, flat: torch.Tensor, box: BoxGather, levels: int, *, diff:
     out = flat.new_empty(G, Lc)
     outside = [kernel.axis_outside(d) for d in box.axes]
     Ki = max(0, levels - 2)
-    diff = diff and Ki > 0
     t = torch.linspace(0.0, 1.0, levels, dtype=flat.dtype, device=flat.device)[1:-1]
     step = max(1, STEP_BLOCK // max(1, S * max(Lc * (1 + 2 * Ki), 8)))
     for s in range(0, G, step):
