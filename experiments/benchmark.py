@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared harness, also when imported
-from harness import RESULTS, ROOT, loadavg, peak_mib, print_row, run_worker  # noqa: E402
+from harness import RESULTS, loadavg, peak_mib, print_row, run_worker  # noqa: E402
 
 
 def problem(n: int, inputs: int, ratio: float, backend: str, device: str, dtype: str,

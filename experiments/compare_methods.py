@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared harness, also when imported
-from harness import RESULTS, ROOT, limit_memory, loadavg, peak_mib, print_row, run_worker  # noqa: E402
+from harness import RESULTS, limit_memory, loadavg, peak_mib, print_row, run_worker  # noqa: E402
 
 #: the case studies: config, default grids (cells per axis)
 CASES = {"linear": {"config": "linear", "cells": [150]},

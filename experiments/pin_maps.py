@@ -20,7 +20,6 @@ settings ``solver.threads=2``, ``solver.limits=false``: the same settings as ``r
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import subprocess
 import sys

@@ -38,13 +38,8 @@ increasing by 1 and restarting at 0 for a new trajectory (the last row's u is un
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
 import math
-import re
-import shlex
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
@@ -52,7 +47,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
-from .errors import EXIT_INPUT, InputError
+from .errors import InputError
 from .systems import LinearParametricSystem, ParameterSet, require_gaussian
 
 __all__ = ["Transitions", "Estimate", "read_transitions", "write_transitions", "theta_linear_form",

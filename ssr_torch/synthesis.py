@@ -155,7 +155,7 @@ def worst_successor(successors: torch.Tensor, vt: torch.Tensor,
     Returns:
         [B, Qs, N].
     """
-    B, (Qs, Q, N) = vt.shape[0], successors.shape
+    B, (Qs, _, N) = vt.shape[0], successors.shape
     W = (torch.full((B, Qs, N), 2.0, dtype=vt.dtype, device=vt.device) if start is None
          else start.expand(B, Qs, N).clone())
     used = successors.any(dim=2).cpu()  # [Qs, Q]

@@ -3,7 +3,6 @@ it allocates is within 25 % of the measured peak resident memory, per backend, a
 logs its start."""
 
 import logging
-import subprocess
 import sys
 from pathlib import Path
 

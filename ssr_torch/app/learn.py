@@ -5,23 +5,20 @@ the mathematics is :mod:`ssr_torch.learn`).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import re
 import shlex
 import sys
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
-import torch
 
 from ..errors import EXIT_INPUT, InputError
-from ..learn import (CERTIFICATE, FIELD, Estimate, Transitions, confidence_record,
-                     confidence_set, confidence_sets, fit, read_transitions,
-                     simulate_transitions, theta_set_from_record, write_transitions)
-from ..systems import LinearParametricSystem, ParameterSet
+from ..learn import (Estimate, Transitions, confidence_record, confidence_set, fit,
+                     read_transitions, simulate_transitions, write_transitions)
+from ..systems import ParameterSet
 
 __all__ = ["main"]
 

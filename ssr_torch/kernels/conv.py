@@ -413,7 +413,7 @@ class ConvKernel(Kernel):
             else:
                 Y = T @ X.reshape(A, n, Bt)  # [A, s·R, Bt] (T broadcast over A)
             return Y.reshape(*lead, s * R, *tail)
-        L, w, r0 = self.nfft[a], self.layout.halfwidth[a], self.layout.start[a]
+        L, r0 = self.nfft[a], self.layout.start[a]
         lines = X.reshape(A, n, Bt).transpose(1, 2).reshape(A * Bt, n)  # a copy unless Bt = 1
         out = X.new_empty(A * Bt, s, R)
         per_line = (L // 2 + 1) * 16 * (1 + s) + s * L * 8 + n * 8  # x − ½, X̂, X̂·Ĝ, y
@@ -429,7 +429,7 @@ class ConvKernel(Kernel):
     def prepare(self, values: torch.Tensor) -> torch.Tensor:
         """All s^d correlations C_φ on the computed ranges, flattened, plus a zero slot:
         [L, ∏_a s·R_a + 1]."""
-        L, d = values.shape[0], self.grid.dim
+        L = values.shape[0]
         X = values.reshape(L, *self.grid.cells)
         for a in self.layout.order:
             X = self._axis_pass(X, a)

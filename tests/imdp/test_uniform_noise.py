@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cases import LINEAR_REGIONS, check_closed_loop, linear_system
-from ssr_torch import (IMDP, SSR, Best, Grid, InputError, Problem, SolverOptions, UniformNoise,
+from ssr_torch import (IMDP, Grid, InputError, Problem, SolverOptions, UniformNoise,
                        make_regions, synthesize)
 from ssr_torch.imdp import synthesize_imdp
 from ssr_torch.imdp.bounds import _mass_bounds
