@@ -354,6 +354,58 @@ def _check_output_dir(args: Sequence[str]) -> None:
 _OTHER_CONFIGS = ("-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir")
 #: hydra's flags that print and run nothing (it prints an unresolved config as it is)
 _PRINT_ONLY = ("-c", "--cfg", "-i", "--info", "-sc", "--shell-completion")
+
+
+def _flag_values(argv: Sequence[str], names: Tuple[str, ...]) -> List[str]:
+    """The values given to any of the flags ``names`` (``-cn X`` or ``-cn=X``), in order."""
+    out, it = [], iter(argv)
+    for a in it:
+        flag, eq, value = a.partition("=")
+        if flag in names:
+            out.append(value if eq else next(it, ""))
+    return out
+
+
+def _check_config_flags(argv: Sequence[str]) -> None:
+    """``-cp``, ``-cd`` and ``-cn`` name a directory and a config that exist, checked before
+    hydra, so that a typo is one line naming the flag and exit 2 (hydra: its text, the whole
+    search path for a config name, exit 1). A relative ``-cp`` is a module beside this one
+    to hydra (``-cp cfgs`` looks for ``ssr_torch.app.cfgs``), which the message says.
+
+    Raises:
+        InputError: the flag and the reason.
+    """
+    here = Path(__file__).resolve().parent
+    primary = [Path(CONF_DIR)]
+    for value in _flag_values(argv, ("-cp", "--config-path")):
+        if value.startswith("pkg://"):
+            primary = []  # a module: hydra finds it or says so
+            continue
+        path = Path(value[len("file://"):] if value.startswith("file://") else value)
+        if not path.is_absolute():
+            if not (here / path).is_dir():
+                raise InputError("--config-path", f"{value!r} is relative, which hydra reads as "
+                                 f"the module 'ssr_torch.app.{value.strip('/').replace('/', '.')}'"
+                                 "; give an absolute path, or add a directory with -cd DIR")
+            path = here / path
+        if not path.is_dir():
+            raise InputError("--config-path", f"no directory {str(path)!r}")
+        primary = [path]
+    extra = []
+    for value in _flag_values(argv, ("-cd", "--config-dir")):
+        if not Path(value).expanduser().is_dir():
+            raise InputError("--config-dir", f"no directory {value!r}")
+        extra.append(Path(value).expanduser())
+    for value in _flag_values(argv, ("-cn", "--config-name")):
+        name = value[:-len(".yaml")] if value.endswith(".yaml") else value
+        dirs = primary + extra
+        if not dirs or any((d / f"{name}.yaml").is_file() for d in dirs):
+            continue
+        there = sorted(p.stem for d in dirs for p in d.glob("*.yaml"))
+        raise InputError("--config-name", f"no config {value!r} in "
+                         f"{', '.join(str(d) for d in dirs)} (there: {', '.join(there) or 'none'})")
+
+
 #: where hydra's composition errors name the key: quoted and dotted, or a group's name
 _ERROR_KEY = re.compile(r"Multiple values for (\w+)|'[~+]*([A-Za-z_]\w*\.[\w.]+)"
                         r"|(?:override|argument) [~+]*([A-Za-z_]\w*\.[\w.]+)")
@@ -406,6 +458,7 @@ def main() -> None:
     user = sys.argv[1:]
     sys.argv[1:] = args
     try:
+        _check_config_flags(user)
         _check_composes(user)
         _check_output_dir(args)
     except InputError as err:

@@ -182,6 +182,33 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
     assert lines[0].startswith("ssr-synth: error: solver.tol:") and not sweep.exists()
 
 
+def test_config_flags_that_name_nothing_are_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    """-cn, -cp and -cd naming a config or directory that does not exist: one line naming the
+    flag, exit 2, before hydra (which printed its search path, exit 1); a relative -cp is
+    explained (hydra reads it as a module); configs that exist pass the check."""
+    from ssr_torch.app import synth
+
+    out = tmp_path / "run"
+    for extra, flag, why in ((["-cn", "nosuch"], "--config-name", "no config 'nosuch'"),
+                             (["--config-name=nosuch"], "--config-name", "no config 'nosuch'"),
+                             (["-cp", str(tmp_path / "none")], "--config-path", "no directory"),
+                             (["-cp", "cfgs"], "--config-path", "ssr_torch.app.cfgs"),
+                             (["-cd", str(tmp_path / "none")], "--config-dir", "no directory")):
+        monkeypatch.setattr(sys, "argv", ["ssr-synth", f"hydra.run.dir={out}", *extra])
+        with pytest.raises(SystemExit) as code:
+            synth.main()
+        lines = [l for l in capsys.readouterr().err.strip().splitlines() if l.strip()]
+        assert code.value.code == 2 and len(lines) == 1, (extra, lines)
+        assert lines[0].startswith(f"ssr-synth: error: {flag}:") and why in lines[0], lines[0]
+        assert not out.exists()
+    mine = tmp_path / "cfgs"
+    mine.mkdir()
+    (mine / "other.yaml").write_text("defaults:\n  - config\n")
+    for ok in (["-cn", "config"], ["-cn", "config.yaml"], ["-cd", str(mine), "-cn", "other"],
+               ["-cp", str(mine), "-cn", "other"], ["--config-path=pkg://elsewhere"]):
+        synth._check_config_flags(ok)
+
+
 def test_interpolations_pass_the_value_checks_unresolved():
     """The schema's type check of a value keeps an interpolation as text (resolving it in the
     section alone raised InterpolationKeyError: a stack trace for a valid line)."""
