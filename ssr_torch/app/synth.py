@@ -376,10 +376,10 @@ def _check_config_flags(argv: Sequence[str]) -> None:
         InputError: the flag and the reason.
     """
     here = Path(__file__).resolve().parent
-    primary = [Path(CONF_DIR)]
+    primary: Optional[List[Path]] = [Path(CONF_DIR)]
     for value in _flag_values(argv, ("-cp", "--config-path")):
         if value.startswith("pkg://"):
-            primary = []  # a module: hydra finds it or says so
+            primary = None  # a module: hydra finds the config in it or says so
             continue
         path = Path(value[len("file://"):] if value.startswith("file://") else value)
         if not path.is_absolute():
@@ -398,12 +398,12 @@ def _check_config_flags(argv: Sequence[str]) -> None:
         extra.append(Path(value).expanduser())
     for value in _flag_values(argv, ("-cn", "--config-name")):
         name = value[:-len(".yaml")] if value.endswith(".yaml") else value
-        dirs = primary + extra
-        if not dirs or any((d / f"{name}.yaml").is_file() for d in dirs):
+        dirs = primary + extra if primary is not None else []
+        if primary is None or any((d / f"{name}.yaml").is_file() for d in dirs):
             continue
         there = sorted(p.stem for d in dirs for p in d.glob("*.yaml"))
         raise InputError("--config-name", f"no config {value!r} in "
-                         f"{', '.join(str(d) for d in dirs)} (there: {', '.join(there) or 'none'})")
+                         f"{', '.join(map(str, dirs))} (there: {', '.join(there) or 'none'})")
 
 
 #: where hydra's composition errors name the key: quoted and dotted, or a group's name

@@ -205,7 +205,8 @@ def test_config_flags_that_name_nothing_are_one_line_and_exit_2(tmp_path, capsys
     mine.mkdir()
     (mine / "other.yaml").write_text("defaults:\n  - config\n")
     for ok in (["-cn", "config"], ["-cn", "config.yaml"], ["-cd", str(mine), "-cn", "other"],
-               ["-cp", str(mine), "-cn", "other"], ["--config-path=pkg://elsewhere"]):
+               ["-cp", str(mine), "-cn", "other"], ["--config-path=pkg://elsewhere"],
+               ["-cp", "pkg://elsewhere", "-cd", str(mine), "-cn", "config"]):
         synth._check_config_flags(ok)
 
 
