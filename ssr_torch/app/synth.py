@@ -23,14 +23,15 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import hydra
 import torch
+from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import HydraException
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .config import (CONF_DIR, Config, check_overrides, compose_config, config_groups,
-                     register_configs)
+from .config import (CONF_DIR, Config, _FLAGS_WITH_VALUE, check_overrides, compose_config,
+                     config_groups, register_configs)
 from ..errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_REFUTED, InputError
 from ..interrupts import stop_on_signals, stop_requested
 from .results import interrupted_by_signal, write_json
@@ -356,54 +357,85 @@ _OTHER_CONFIGS = ("-cn", "--config-name", "-cp", "--config-path", "-cd", "--conf
 _PRINT_ONLY = ("-c", "--cfg", "-i", "--info", "-sc", "--shell-completion")
 
 
-def _flag_values(argv: Sequence[str], names: Tuple[str, ...]) -> List[str]:
-    """The values given to any of the flags ``names`` (``-cn X`` or ``-cn=X``), in order."""
-    out, it = [], iter(argv)
+def _flag_value(argv: Sequence[str], names: Tuple[str, ...]) -> Optional[str]:
+    """The value hydra takes for the flag ``names`` (``-cn X`` or ``-cn=X``; given twice, the
+    last, as argparse keeps), or None where it is not given."""
+    out, it = None, iter(argv)
     for a in it:
         flag, eq, value = a.partition("=")
         if flag in names:
-            out.append(value if eq else next(it, ""))
+            out = value if eq else next(it, "")
     return out
+
+
+#: the flags where :func:`_check_config_flags` leaves the config files to hydra: they print
+#: hydra's help or a completion script, whatever config is named
+_NO_CONFIG = ("--hydra-help", "-sc", "--shell-completion")
 
 
 def _check_config_flags(argv: Sequence[str]) -> None:
     """``-cp``, ``-cd`` and ``-cn`` name a directory and a config that exist, checked before
     hydra, so that a typo is one line naming the flag and exit 2 (hydra: its text, the whole
-    search path for a config name, exit 1). A relative ``-cp`` is a module beside this one
-    to hydra (``-cp cfgs`` looks for ``ssr_torch.app.cfgs``), which the message says.
+    search path for a config name, exit 1). Each flag's last value counts, as for hydra; the
+    config store's entries (the schema ``base_config``) count as configs. A relative ``-cp``
+    that is no directory beside ``ssr_torch.app`` (where hydra looks for it, as a module when
+    run as ``ssr-synth``) is refused with that said. Not checked: a ``-cp pkg://…`` module,
+    and lines with a dash argument hydra's parser decides (``-cdDIR``, an abbreviation), or
+    ``--hydra-help``/``-sc``.
 
     Raises:
         InputError: the flag and the reason.
     """
+    known = set(_FLAGS_WITH_VALUE) | set(_OTHER_CONFIGS + _PRINT_ONLY + _NO_CONFIG) | {
+        "-m", "--multirun", "-h", "--help", "-r", "--run", "--version", "--resolve"}
+    skip = False
+    for a in argv:
+        if skip or not a.startswith("-"):
+            skip = False
+            continue
+        flag = a.partition("=")[0]
+        if flag not in known or flag in _NO_CONFIG:
+            return  # hydra's parser decides (or prints without a config)
+        skip = flag == a and flag in _FLAGS_WITH_VALUE
     here = Path(__file__).resolve().parent
-    primary: Optional[List[Path]] = [Path(CONF_DIR)]
-    for value in _flag_values(argv, ("-cp", "--config-path")):
+    primary: Optional[Path] = Path(CONF_DIR)
+    value = _flag_value(argv, ("-cp", "--config-path"))
+    if value is not None:
+        if not value:
+            raise InputError("--config-path", "no directory given")
+        path = Path(value)
         if value.startswith("pkg://"):
             primary = None  # a module: hydra finds the config in it or says so
-            continue
-        path = Path(value[len("file://"):] if value.startswith("file://") else value)
-        if not path.is_absolute():
+        elif not path.is_absolute():
             if not (here / path).is_dir():
-                raise InputError("--config-path", f"{value!r} is relative, which hydra reads as "
-                                 f"the module 'ssr_torch.app.{value.strip('/').replace('/', '.')}'"
-                                 "; give an absolute path, or add a directory with -cd DIR")
-            path = here / path
-        if not path.is_dir():
-            raise InputError("--config-path", f"no directory {str(path)!r}")
-        primary = [path]
-    extra = []
-    for value in _flag_values(argv, ("-cd", "--config-dir")):
-        if not Path(value).expanduser().is_dir():
+                raise InputError("--config-path", f"{value!r} is not an absolute path, and "
+                                 "hydra looks for a relative one beside ssr_torch.app (as a "
+                                 "module there when run as ssr-synth); give an absolute path, "
+                                 "or add a directory with -cd DIR")
+            primary = (here / path).resolve()
+        elif not path.is_dir():
+            raise InputError("--config-path", f"no directory {value!r}"
+                             + (" (a file: -cn names the config)" if path.exists() else ""))
+        else:
+            primary = path
+    dirs = [] if primary is None else [primary]
+    value = _flag_value(argv, ("-cd", "--config-dir"))
+    if value is not None:
+        if not value or not Path(value).is_dir():
             raise InputError("--config-dir", f"no directory {value!r}")
-        extra.append(Path(value).expanduser())
-    for value in _flag_values(argv, ("-cn", "--config-name")):
-        name = value[:-len(".yaml")] if value.endswith(".yaml") else value
-        dirs = primary + extra if primary is not None else []
-        if primary is None or any((d / f"{name}.yaml").is_file() for d in dirs):
-            continue
-        there = sorted(p.stem for d in dirs for p in d.glob("*.yaml"))
-        raise InputError("--config-name", f"no config {value!r} in "
-                         f"{', '.join(map(str, dirs))} (there: {', '.join(there) or 'none'})")
+        dirs.append(Path(value))
+    value = _flag_value(argv, ("-cn", "--config-name"))
+    if value == "":
+        raise InputError("--config-name", "no config name given")
+    name = "config" if value is None else value
+    name = name[:-len(".yaml")] if name.endswith(".yaml") else name
+    stored = f"{name}.yaml" in ConfigStore.instance().repo
+    if primary is None or stored or any((d / f"{name}.yaml").is_file() for d in dirs):
+        return
+    there = sorted(p.stem for d in dirs for p in d.glob("*.yaml"))
+    flag = "--config-name" if value is not None else "--config-path"
+    raise InputError(flag, f"no config {name!r} in {', '.join(map(str, dirs))} "
+                     f"(there: {', '.join(there) or 'none'})")
 
 
 #: where hydra's composition errors name the key: quoted and dotted, or a group's name

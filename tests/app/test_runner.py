@@ -185,15 +185,21 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
 def test_config_flags_that_name_nothing_are_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
     """-cn, -cp and -cd naming a config or directory that does not exist: one line naming the
     flag, exit 2, before hydra (which printed its search path, exit 1); a relative -cp is
-    explained (hydra reads it as a module); configs that exist pass the check."""
+    explained (hydra reads it as a module); configs that exist pass the check, each flag's
+    last value counting as for hydra (a review: earlier values were checked too), the schema
+    in the config store included."""
+    from ssr_torch import InputError
     from ssr_torch.app import synth
 
     out = tmp_path / "run"
     for extra, flag, why in ((["-cn", "nosuch"], "--config-name", "no config 'nosuch'"),
                              (["--config-name=nosuch"], "--config-name", "no config 'nosuch'"),
                              (["-cp", str(tmp_path / "none")], "--config-path", "no directory"),
-                             (["-cp", "cfgs"], "--config-path", "ssr_torch.app.cfgs"),
-                             (["-cd", str(tmp_path / "none")], "--config-dir", "no directory")):
+                             (["-cp", "cfgs"], "--config-path", "beside ssr_torch.app"),
+                             (["-cd", str(tmp_path / "none")], "--config-dir", "no directory"),
+                             (["-cn"], "--config-name", "no config name given"),
+                             (["-cp", str(tmp_path)], "--config-path", "no config 'config'"),
+                             (["-cn", "config", "-cn", "nosuch"], "--config-name", "'nosuch'")):
         monkeypatch.setattr(sys, "argv", ["ssr-synth", f"hydra.run.dir={out}", *extra])
         with pytest.raises(SystemExit) as code:
             synth.main()
@@ -206,8 +212,14 @@ def test_config_flags_that_name_nothing_are_one_line_and_exit_2(tmp_path, capsys
     (mine / "other.yaml").write_text("defaults:\n  - config\n")
     for ok in (["-cn", "config"], ["-cn", "config.yaml"], ["-cd", str(mine), "-cn", "other"],
                ["-cp", str(mine), "-cn", "other"], ["--config-path=pkg://elsewhere"],
-               ["-cp", "pkg://elsewhere", "-cd", str(mine), "-cn", "config"]):
+               ["-cp", "pkg://elsewhere", "-cd", str(mine), "-cn", "config"],
+               ["-cn", "nosuch", "-cn", "config"], ["-cd", str(tmp_path / "none"), "-cd",
+                                                    str(mine), "-cn", "other"],
+               ["-cn", "base_config", "--cfg", "job"], ["--hydra-help", "-cn", "nosuch"],
+               ["-cdnone", "-cn", "nosuch"]):  # hydra's parser decides the last two
         synth._check_config_flags(ok)
+    with pytest.raises(InputError, match="config-name"):  # hydra reads the last -cd only
+        synth._check_config_flags(["-cd", str(mine), "-cd", str(tmp_path), "-cn", "other"])
 
 
 def test_interpolations_pass_the_value_checks_unresolved():
