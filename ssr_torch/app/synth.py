@@ -438,6 +438,32 @@ def _check_config_flags(argv: Sequence[str]) -> None:
                      f"(there: {', '.join(there) or 'none'})")
 
 
+#: hydra's run modes, of which a command line may give one (hydra raised a ValueError)
+_MODES = (("-r", "--run"), ("-m", "--multirun"), ("-c", "--cfg"), ("-i", "--info"),
+          ("-sc", "--shell-completion"))
+
+
+def _check_modes(argv: Sequence[str]) -> None:
+    """At most one of hydra's run modes (``-m`` with ``--cfg`` was a stack trace).
+
+    Raises:
+        InputError: ``flags``, naming the modes given.
+    """
+    skip, given = False, []
+    for a in argv:
+        if skip or not a.startswith("-"):
+            skip = False
+            continue
+        flag = a.partition("=")[0]
+        skip = flag == a and flag in _FLAGS_WITH_VALUE
+        for names in _MODES:
+            if flag in names and names[1] not in given:
+                given.append(names[1])
+    if len(given) > 1:
+        raise InputError("flags", f"{' and '.join(given)} together: hydra runs one of --run, "
+                         "--multirun, --cfg, --info and --shell-completion at a time")
+
+
 #: where hydra's composition errors name the key: quoted and dotted, or a group's name
 _ERROR_KEY = re.compile(r"Multiple values for (\w+)|'[~+]*([A-Za-z_]\w*\.[\w.]+)"
                         r"|(?:override|argument) [~+]*([A-Za-z_]\w*\.[\w.]+)")
@@ -490,6 +516,7 @@ def main() -> None:
     user = sys.argv[1:]
     sys.argv[1:] = args
     try:
+        _check_modes(user)
         _check_config_flags(user)
         _check_composes(user)
         _check_output_dir(args)

@@ -187,7 +187,8 @@ def test_config_flags_that_name_nothing_are_one_line_and_exit_2(tmp_path, capsys
     flag, exit 2, before hydra (which printed its search path, exit 1); a relative -cp is
     explained (hydra reads it as a module); configs that exist pass the check, each flag's
     last value counting as for hydra (a review: earlier values were checked too), the schema
-    in the config store included."""
+    in the config store included. Two run modes at once (-m --cfg job) were hydra's ValueError
+    and a stack trace."""
     from ssr_torch import InputError
     from ssr_torch.app import synth
 
@@ -199,7 +200,8 @@ def test_config_flags_that_name_nothing_are_one_line_and_exit_2(tmp_path, capsys
                              (["-cd", str(tmp_path / "none")], "--config-dir", "no directory"),
                              (["-cn"], "--config-name", "no config name given"),
                              (["-cp", str(tmp_path)], "--config-path", "no config 'config'"),
-                             (["-cn", "config", "-cn", "nosuch"], "--config-name", "'nosuch'")):
+                             (["-cn", "config", "-cn", "nosuch"], "--config-name", "'nosuch'"),
+                             (["-m", "--cfg", "job"], "flags", "--multirun and --cfg")):
         monkeypatch.setattr(sys, "argv", ["ssr-synth", f"hydra.run.dir={out}", *extra])
         with pytest.raises(SystemExit) as code:
             synth.main()
