@@ -357,6 +357,20 @@ _OTHER_CONFIGS = ("-cn", "--config-name", "-cp", "--config-path", "-cd", "--conf
 _PRINT_ONLY = ("-c", "--cfg", "-i", "--info", "-sc", "--shell-completion")
 
 
+def _flags(argv: Sequence[str]) -> List[str]:
+    """The dash arguments of a command line, each as its flag (``-cn=X`` → ``-cn``), in order;
+    the value after a flag that takes one (``-cn X``) is skipped."""
+    out, skip = [], False
+    for a in argv:
+        if skip or not a.startswith("-"):
+            skip = False
+            continue
+        flag = a.partition("=")[0]
+        out.append(flag)
+        skip = flag == a and flag in _FLAGS_WITH_VALUE
+    return out
+
+
 def _flag_value(argv: Sequence[str], names: Tuple[str, ...]) -> Optional[str]:
     """The value hydra takes for the flag ``names`` (``-cn X`` or ``-cn=X``; given twice, the
     last, as argparse keeps), or None where it is not given."""
@@ -386,17 +400,10 @@ def _check_config_flags(argv: Sequence[str]) -> None:
     Raises:
         InputError: the flag and the reason.
     """
-    known = set(_FLAGS_WITH_VALUE) | set(_OTHER_CONFIGS + _PRINT_ONLY + _NO_CONFIG) | {
+    known = set(_FLAGS_WITH_VALUE) | set(_OTHER_CONFIGS + _PRINT_ONLY) | {
         "-m", "--multirun", "-h", "--help", "-r", "--run", "--version", "--resolve"}
-    skip = False
-    for a in argv:
-        if skip or not a.startswith("-"):
-            skip = False
-            continue
-        flag = a.partition("=")[0]
-        if flag not in known or flag in _NO_CONFIG:
-            return  # hydra's parser decides (or prints without a config)
-        skip = flag == a and flag in _FLAGS_WITH_VALUE
+    if any(f not in known or f in _NO_CONFIG for f in _flags(argv)):
+        return  # hydra's parser decides (or prints without a config)
     here = Path(__file__).resolve().parent
     primary: Optional[Path] = Path(CONF_DIR)
     value = _flag_value(argv, ("-cp", "--config-path"))
@@ -449,16 +456,8 @@ def _check_modes(argv: Sequence[str]) -> None:
     Raises:
         InputError: ``flags``, naming the modes given.
     """
-    skip, given = False, []
-    for a in argv:
-        if skip or not a.startswith("-"):
-            skip = False
-            continue
-        flag = a.partition("=")[0]
-        skip = flag == a and flag in _FLAGS_WITH_VALUE
-        for names in _MODES:
-            if flag in names and names[1] not in given:
-                given.append(names[1])
+    given = list(dict.fromkeys(names[1] for flag in _flags(argv) for names in _MODES
+                               if flag in names))
     if len(given) > 1:
         raise InputError("flags", f"{' and '.join(given)} together: hydra runs one of --run, "
                          "--multirun, --cfg, --info and --shell-completion at a time")
@@ -480,8 +479,7 @@ def _check_composes(argv: Sequence[str]) -> None:
     Raises:
         InputError: the key (or ``overrides``) and hydra's reason on one line.
     """
-    if _is_sweep(argv) or any(a.split("=")[0] in _OTHER_CONFIGS + _PRINT_ONLY
-                              for a in argv if a.startswith("-")):
+    if _is_sweep(argv) or any(f in _OTHER_CONFIGS + _PRINT_ONLY for f in _flags(argv)):
         return
     try:
         cfg = compose_config(_field_overrides(argv))
