@@ -21,6 +21,10 @@ from pathlib import Path
 from typing import Any, List, Optional, Sequence
 
 from hydra.core.config_store import ConfigStore
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from ..errors import InputError
 from ..options import ImdpOptions, OpenLoopOptions, SolverOptions, SsrOptions
@@ -345,9 +349,6 @@ def _parsed(arg: str, key: str):
     Raises:
         InputError: ``key``, for a value hydra cannot read, with the quoting that helps.
     """
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
     try:
         return OverridesParser.create().parse_override(arg.lstrip("+"))
     except HydraException:
@@ -366,10 +367,6 @@ def _typed_values(ov, key: str) -> Optional[list]:
     the field; a boolean field takes true/false (or 1/0), not 2. None where the schema does
     not type the key (entries of the free mappings, fields typed ``Any``: the library's to
     check) or hydra expands a sweep function itself."""
-    from hydra.errors import HydraException
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
     section, _, name = key.partition(".")
     cls = typing.get_type_hints(Config).get(section)
     if cls is None or "." in name or name not in {f.name for f in dataclasses.fields(cls)}:
