@@ -124,6 +124,17 @@ def test_bad_input_is_refused_naming_the_field(tmp_path, override, field):
     assert_no_results(out)
 
 
+def synth_exit(monkeypatch, capsys, *argv):
+    """ssr-synth's main() in this process on ``argv``, which must exit: (exit code, the
+    non-empty lines it wrote to stderr)."""
+    from ssr_torch.app import synth
+
+    monkeypatch.setattr(sys, "argv", ["ssr-synth", *argv])
+    with pytest.raises(SystemExit) as code:
+        synth.main()
+    return code.value.code, [l for l in capsys.readouterr().err.strip().splitlines() if l.strip()]
+
+
 #: bad inputs that once ended in a stack trace or hydra's own message (a user-journey review)
 BAD_MORE = [
     (["grid.inputs_per_axis=[3,3,3]"], "grid.inputs_per_axis"),  # one more than the inputs
@@ -165,13 +176,9 @@ def test_values_hydra_would_refuse_are_one_line_and_exit_2_before_any_job(tmp_pa
                          (["solver.tol=${nope}"], "solver.tol"),  # resolved once too
                          (["+system=vanderpol"], "system"),  # the key from hydra's message
                          (["solver.tol=range(1,4)"], "solver.tol")):
-        monkeypatch.setattr(sys, "argv", ["ssr-synth", f"hydra.run.dir={out}",
-                                          "grid.cells=[20,20]", *extra])
-        with pytest.raises(SystemExit) as code:
-            synth.main()
-        err = capsys.readouterr().err
-        lines = [l for l in err.strip().splitlines() if l.strip()]
-        assert code.value.code == 2 and len(lines) == 1, (extra, err)
+        code, lines = synth_exit(monkeypatch, capsys, f"hydra.run.dir={out}",
+                                 "grid.cells=[20,20]", *extra)
+        assert code == 2 and len(lines) == 1, (extra, lines)
         assert lines[0].startswith(f"ssr-synth: error: {field}:"), lines[0]
         assert not out.exists() and not sweep.exists()
     synth._check_composes(["--cfg", "job", "solver.tol=${nope}"])  # hydra prints it as is
@@ -202,11 +209,8 @@ def test_config_flags_that_name_nothing_are_one_line_and_exit_2(tmp_path, capsys
                              (["-cp", str(tmp_path)], "--config-path", "no config 'config'"),
                              (["-cn", "config", "-cn", "nosuch"], "--config-name", "'nosuch'"),
                              (["-m", "--cfg", "job"], "flags", "--multirun and --cfg")):
-        monkeypatch.setattr(sys, "argv", ["ssr-synth", f"hydra.run.dir={out}", *extra])
-        with pytest.raises(SystemExit) as code:
-            synth.main()
-        lines = [l for l in capsys.readouterr().err.strip().splitlines() if l.strip()]
-        assert code.value.code == 2 and len(lines) == 1, (extra, lines)
+        code, lines = synth_exit(monkeypatch, capsys, f"hydra.run.dir={out}", *extra)
+        assert code == 2 and len(lines) == 1, (extra, lines)
         assert lines[0].startswith(f"ssr-synth: error: {flag}:") and why in lines[0], lines[0]
         assert not out.exists()
     mine = tmp_path / "cfgs"
