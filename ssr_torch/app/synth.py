@@ -521,7 +521,7 @@ def main() -> None:
     except InputError as err:
         print(f"ssr-synth: error: {err}", file=sys.stderr)
         sys.exit(EXIT_INPUT)
-    if {"-m", "--multirun"} & set(sys.argv[1:]):
+    if _is_sweep(sys.argv[1:]):
         # a sweep: a signal stops the job under way at its next check (the value iteration
         # or the Monte Carlo check; hydra's own files are never cut half-written), then the
         # sweep ends with the summary of the jobs done; a second signal stops at once

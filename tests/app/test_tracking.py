@@ -301,16 +301,18 @@ def test_plots_return_their_figure_and_leave_the_backend_alone(tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_in_a_multirun_keeps_the_jobs_done(tmp_path):
+@pytest.mark.parametrize("mode", ["-m", "hydra.mode=MULTIRUN"])
+def test_ctrl_c_in_a_multirun_keeps_the_jobs_done(tmp_path, mode):
     """Issue 26 item 3: SIGINT during a sweep's second job stops it at its next check (the
     value iteration), ends the sweep without a traceback, leaves no empty hydra file and
-    writes summary.csv for the jobs done; exit 130."""
+    writes summary.csv for the jobs done; exit 130. A sweep asked for by
+    ``hydra.mode=MULTIRUN`` as by ``-m`` (it ended in a KeyboardInterrupt traceback)."""
     import signal
     import time
 
     sweep = tmp_path / "sweep"
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), "-m",
+        [sys.executable, str(ROOT / "experiments" / "synthesize.py"), mode,
          f"hydra.sweep.dir={sweep}", "grid.cells=[40,40]", "abstraction.eps2=2.0",
          "solver.tol=0", "solver.max_iter=50,100000000,50",  # job 1 runs until stopped
          "tracking.enabled=false", "run.limits=false"],
