@@ -26,12 +26,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Dict, Optional, Protocol, runtime_checkable
+from typing import Any, ClassVar, Dict, Mapping, Optional, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from . import __version__
+from .errors import InputError
 from .imdp import ImdpSynthesis, imdp_value_iteration
 from .options import SsrOptions, SolverOptions
 from .problem import Problem
@@ -135,13 +136,48 @@ class Certificate(Protocol):
 # --------------------------------------------------------------------------------------------
 
 def _spec(problem: Optional[Problem], formula, regions) -> tuple:
-    """(formula, regions): those given, else the problem's."""
-    if formula is None or regions is None:
-        if problem is None:
-            raise ValueError("a certificate without its problem needs the formula and regions")
-        formula = problem.formula if formula is None else formula
-        regions = problem.regions if regions is None else regions
-    return formula, regions
+    """(formula, regions): those given, else the problem's. Given ones must be the problem's
+    (the controller runs the certificate's policy on the problem's automaton and letters:
+    another formula or other regions would run it on a task it was not computed for, and a
+    saved controller would be refused on loading)."""
+    if problem is None:
+        if formula is None or regions is None:
+            raise InputError("formula", "a certificate without its problem needs the formula "
+                             "and regions")
+        return formula, regions
+    if formula is not None and formula != problem.formula:
+        from .spec import spec_dfa
+
+        ours, theirs = spec_dfa(problem.formula, problem.regions), spec_dfa(formula,
+                                                                           problem.regions)
+        if ours.aps != theirs.aps or not torch.equal(ours.delta_tensor(),
+                                                      theirs.delta_tensor()):
+            raise InputError("formula", f"{formula!r} is not the problem's specification "
+                             f"({problem.formula!r}): the controller is the certificate's, "
+                             "for that one")
+    if regions is not None and regions is not problem.regions:
+        from .spec import make_regions
+
+        if not isinstance(regions, Mapping):
+            raise InputError("regions", f"must be a mapping name → region, got "
+                             f"{type(regions).__name__}")
+        given = make_regions(regions, problem.system.output_dim)
+        if given != dict(problem.regions):
+            raise InputError("regions", "are not the problem's regions: the controller is the "
+                             "certificate's, for those")
+    return problem.formula, problem.regions
+
+
+def _unconverged(solution: Optional[ValueIterationResult], solver: SolverOptions) -> list:
+    """[a warning] where the value iteration used all of ``solver.max_iter`` sweeps before its
+    residual fell below ``solver.tol``; none where it converged, was stopped (the run reports
+    that) or ran exactly max_iter sweeps as asked (tol = 0)."""
+    if solution is None or solution.converged or solution.interrupted or not solver.tol > 0:
+        return []
+    return [f"not converged: the value iteration ended after {solution.iterations} sweeps "
+            f"(solver.max_iter) at residual {solution.residual:.2e}, above solver.tol = "
+            f"{solver.tol:g}; the map is a sound lower bound but may be well below the "
+            "converged one (a larger solver.max_iter tightens it)"]
 
 
 def _first_reason(*reasons: Optional[str]) -> Optional[str]:
@@ -340,7 +376,7 @@ class SsrCertificate:
         out = [] if certified else [_not_certified(how)]
         reduced = self.problem is not None and self.problem.reduction is not None
         zero = zero_map_warning(float(self.satisfaction.max()), self.abstraction, reduced)
-        return out + ([zero] if zero else [])
+        return out + ([zero] if zero else []) + _unconverged(self.solution, self.solver)
 
     def limits(self, max_iter: int) -> Optional[dict]:
         """The mean bound with δ = 0 and with ε = 0 (:func:`ssr_torch.diagnostics.limits`),
@@ -465,16 +501,17 @@ class ImdpCertificate:
     def warnings(self) -> list:
         from .diagnostics import first_letter_warning, zero_map_warning
 
+        late = _unconverged(self.solution, self.solver)
         zero = zero_map_warning(float(self.satisfaction.max()))
         if zero:
-            return [zero]
+            return [zero] + late
         s = self.synthesis
         first = (s.initial_successors if s.initial_successors is not None
                  else s.successors[s.dfa.initial])  # [Q, N] τ̄(q0, ·)
         acc = s.dfa.accepting_tensor(first.device)
         decided = (~first.bool() | acc[:, None]).all(0).cpu().numpy()  # [N]
         msg = first_letter_warning(self.satisfaction.reshape(-1), decided)
-        return [msg] if msg else []
+        return ([msg] if msg else []) + late
 
     def limits(self, max_iter: int) -> Optional[dict]:
         return None  # no ε, no δ: nothing to drop
@@ -580,7 +617,9 @@ class BestCertificate:
 
         out = [w for w in self.first.warnings() if w.startswith("NOT CERTIFIED")]
         zero = zero_map_warning(float(self.satisfaction.max()))
-        return out + ([zero] if zero else [])
+        late = [f"{name}: {w}" for name, c in (("SSR", self.first), ("IMDP", self.second))
+                for w in _unconverged(c.solution, c.solver)]
+        return out + ([zero] if zero else []) + late
 
     def limits(self, max_iter: int) -> Optional[dict]:
         return self.first.limits(max_iter)

@@ -32,6 +32,13 @@ class Grid:
     cells: tuple
 
     def __post_init__(self) -> None:
+        for name in ("lo", "hi", "cells"):  # torch tensors as their values (np.size of one is
+            value = getattr(self, name)      # its .size method)
+            if isinstance(value, torch.Tensor):
+                object.__setattr__(self, name, value.detach().cpu().numpy())
+        if any(isinstance(c, (bool, np.bool_)) for c in np.atleast_1d(np.asarray(self.cells,
+                                                                              dtype=object))):
+            raise InputError("grid.cells", f"must be positive integers, got {self.cells!r}")
         try:
             raw = np.atleast_1d(np.asarray(self.cells, dtype=np.float64))
         except (TypeError, ValueError):
@@ -115,6 +122,12 @@ class Grid:
             point lies in the cell it is assigned to, which the labels of initial states rely
             on (:func:`ssr_torch.spec.cells.cell_status` with ``initial=True``).
         """
+        z = torch.as_tensor(z)
+        if z.ndim < 1 or z.shape[-1] != self.dim:
+            from .errors import InputError
+
+            raise InputError("z", f"must be points [..., {self.dim}] of the grid's space, got "
+                             f"{list(z.shape)}")
         z64 = z.to(torch.float64)
         flat = torch.zeros(z.shape[:-1], dtype=torch.long, device=z.device)
         inside = torch.ones(z.shape[:-1], dtype=torch.bool, device=z.device)
@@ -172,8 +185,14 @@ def input_levels(lo: Sequence[float], hi: Sequence[float], per_axis) -> np.ndarr
     Returns:
         [U, m] inputs in C order (last input axis fastest).
     """
-    lo = np.asarray(lo, dtype=np.float64)
-    hi = np.asarray(hi, dtype=np.float64)
+    lo = np.atleast_1d(np.asarray(lo, dtype=np.float64))
+    hi = np.atleast_1d(np.asarray(hi, dtype=np.float64))
+    if lo.ndim != 1 or lo.shape != hi.shape:
+        raise InputError("system.input_hi", f"must have one entry per input axis like "
+                         f"system.input_lo ({lo.size}), got {hi.size}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(hi < lo):
+        raise InputError("system.input_hi", f"the input box must be finite with input_lo ≤ "
+                         f"input_hi, got [{lo.tolist()}, {hi.tolist()}]")
     levels = np.atleast_1d(np.asarray(per_axis, dtype=object))
     if levels.ndim != 1 or levels.shape[0] not in (1, lo.shape[0]):
         raise InputError("grid.inputs_per_axis", f"must be a number or one per input axis "
@@ -181,7 +200,7 @@ def input_levels(lo: Sequence[float], hi: Sequence[float], per_axis) -> np.ndarr
     levels = np.broadcast_to(levels, lo.shape)
     if not all(isinstance(k, (int, float, np.integer, np.floating)) and not isinstance(k, bool)
                and math.isfinite(k) and k >= 1 and int(k) == k for k in levels):
-        raise InputError("grid.inputs_per_axis", f"must be positive integers, got {per_axis}")
+        raise InputError("grid.inputs_per_axis", f"must be positive integers, got {per_axis!r}")
     axes = [
         np.array([(l + h) / 2.0]) if int(k) == 1 else np.linspace(l, h, int(k))
         for l, h, k in zip(lo, hi, levels)

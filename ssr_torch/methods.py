@@ -36,6 +36,7 @@ from .imdp.synthesis import check_noise
 from .options import ImdpOptions, OpenLoopOptions, SolverOptions, SsrOptions
 from .problem import Problem
 from .refinement import BestOfController, Controller
+from .validation import expect
 
 __all__ = ["Synthesis", "SSR", "IMDP", "Best", "Recurrence", "OpenLoop", "synthesize"]
 
@@ -89,6 +90,11 @@ class SSR:
     solver: SolverOptions = field(default_factory=SolverOptions)
     method: ClassVar[str] = "ssr"
 
+    def __post_init__(self) -> None:
+        expect("SSR.options", self.options, SsrOptions, "ssr_torch.SsrOptions (SSR(options, "
+               "solver): the relation's options first, then the SolverOptions)")
+        expect("SSR.solver", self.solver, SolverOptions)
+
     def check(self, problem) -> None:
         """Refuse a plant given by its noise gain (:class:`~ssr_torch.FullOrderPlant`: its
         covariance may be singular, and SSR grids the plant's own noise) unless it is a
@@ -98,6 +104,12 @@ class SSR:
 
         if isinstance(problem, Grid):
             return
+        if self.options.reduce_to is not None and problem.reduction is None:
+            # the config path turns reduce_to into Problem.reduction; here it would be ignored
+            raise InputError("abstraction.reduce_to", "is read where a config becomes a "
+                             "Problem (ssr_torch.problem_from_config); in Python, give "
+                             "Problem(reduction=ssr_torch.reduce_for(plant, k, grid, options, "
+                             "snap)) and the reduced system")
         if isinstance(problem.system, FullOrderPlant):
             raise InputError("system.noise_gain", "SSR grids a plant with its own noise "
                              "covariance (a LinearParametricSystem); a plant given by its noise "
@@ -176,6 +188,11 @@ class IMDP:
     options: ImdpOptions = field(default_factory=ImdpOptions)
     solver: SolverOptions = field(default_factory=SolverOptions)
     method: ClassVar[str] = "imdp"
+
+    def __post_init__(self) -> None:
+        expect("IMDP.options", self.options, ImdpOptions, "ssr_torch.ImdpOptions (IMDP(options, "
+               "solver): the certificate's options first, then the SolverOptions)")
+        expect("IMDP.solver", self.solver, SolverOptions)
 
     def check(self, problem) -> None:
         """Refuse, before anything is built or solved, what the interval-MDP route would refuse
@@ -286,6 +303,11 @@ class Best:
     imdp: IMDP = field(default_factory=IMDP)
     method: ClassVar[str] = "best"
 
+    def __post_init__(self) -> None:
+        expect("Best.ssr", self.ssr, SSR, "ssr_torch.SSR (Best(ssr, imdp): the SSR method "
+               "first, then the IMDP one)")
+        expect("Best.imdp", self.imdp, IMDP)
+
     def check(self, problem) -> None:
         """What :meth:`SSR.check` and :meth:`IMDP.check` refuse (``problem``: a
         :class:`Problem` or its grid), before the SSR half runs: a problem the interval MDP
@@ -361,6 +383,9 @@ class Recurrence:
     solver: SolverOptions = field(default_factory=SolverOptions)
     method: ClassVar[str] = "recurrence"
 
+    def __post_init__(self) -> None:
+        expect("Recurrence.solver", self.solver, SolverOptions)
+
     def check(self, problem) -> None:
         """Refuse, before anything is built, what the fixpoint cannot take: a formula that is
         not G a & G F b, a noise without bounded support, a reduced-order problem, a grid whose
@@ -424,6 +449,12 @@ class OpenLoop:
     solver: SolverOptions = field(default_factory=SolverOptions)
     method: ClassVar[str] = "openloop"
 
+    def __post_init__(self) -> None:
+        expect("OpenLoop.options", self.options, OpenLoopOptions, "ssr_torch.OpenLoopOptions "
+               "(OpenLoop(options, solver): the certificate's options first, then the "
+               "SolverOptions)")
+        expect("OpenLoop.solver", self.solver, SolverOptions)
+
     def check(self, problem) -> None:
         """Refuse, before anything is built, what the bound cannot take: a formula outside the
         fragment, a plant that is not linear or a noise that is not Gaussian, a reduced-order
@@ -486,6 +517,9 @@ def synthesize(problem: Problem, certificate=None, *, callback=None) -> Synthesi
         raise InputError("problem", f"must be an ssr_torch.Problem, got {type(problem).__name__}"
                          " (an abstraction is iterated by ssr_torch.pipeline.synthesize)")
     certificate = SSR() if certificate is None else certificate
+    if callback is not None and not callable(callback):
+        raise InputError("callback", f"must be callable as callback(sweep, residual) or None, "
+                         f"got {type(callback).__name__}")
     if not isinstance(certificate, (SSR, IMDP, Best, Recurrence, OpenLoop)):
         raise InputError("certificate", f"must be ssr_torch.SSR, IMDP, Best, Recurrence or "
                          f"OpenLoop, "

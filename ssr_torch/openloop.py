@@ -516,7 +516,7 @@ def open_loop_check(system, controller: OpenLoopController, result: OpenLoopResu
     rest over all positive bounds), N steps of the true
     plant, every timed atom judged on the states; a check is violated when the one-sided
     (1 − α) Clopper–Pearson upper bound of the success rate is below the cell's bound."""
-    from .refinement import clopper_pearson_upper, simulate
+    from .refinement import clopper_pearson_upper, run_loops
 
     grid, value = controller.grid, result.value
     rng = np.random.default_rng(seed)
@@ -542,8 +542,8 @@ def open_loop_check(system, controller: OpenLoopController, result: OpenLoopResu
         x0 = lo[:, None, :] + rng.uniform(0.0, 1.0, (len(chosen), trajectories, grid.dim)) \
             * grid.width
         x0 = np.minimum(x0, (lo + grid.width * (1 - 1e-12))[:, None, :])
-        tr = simulate(system, controller, torch.as_tensor(x0.reshape(-1, grid.dim)),
-                      torch.as_tensor(th), N, seed=seed + 7919 * i)
+        tr = run_loops(system, controller, torch.as_tensor(x0.reshape(-1, grid.dim)),
+                       torch.as_tensor(th), N, seed=seed + 7919 * i)
         y = system.output(tr.x)  # [N + 1, T, p]
         ok = torch.ones(y.shape[1], dtype=torch.bool)
         for k, names in enumerate(spec.atoms):

@@ -18,11 +18,10 @@ import numpy as np
 import torch
 
 from .errors import InputError
+from .validation import _DTYPES, device_of, number
 
 __all__ = ["SolverOptions", "SsrOptions", "AbstractionOptions", "ImdpOptions", "OpenLoopOptions",
            "parse_bytes", "mean_quantum"]
-
-_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 
 @dataclass(frozen=True)
@@ -66,21 +65,24 @@ class SolverOptions:
         if not isinstance(self.extrapolate, bool):
             raise InputError("solver.extrapolate", f"must be true or false, got "
                              f"{self.extrapolate!r}")
-        if self.time_budget is not None and not (float(self.time_budget) > 0):
-            raise InputError("solver.time_budget", f"must be a positive number of seconds or "
-                             f"null, got {self.time_budget}")
-        if self.dtype not in _DTYPES:
+        if self.time_budget is not None:
+            number("solver.time_budget", self.time_budget, lo=0.0, lo_open=True)
+        if not isinstance(self.dtype, str) or self.dtype not in _DTYPES:
             raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
-        if not (self.tol >= 0):
-            raise InputError("solver.tol", f"must be ≥ 0 (0: run exactly max_iter sweeps), got {self.tol}")
-        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
-            raise InputError("solver.max_iter", f"must be a positive integer, got {self.max_iter}")
-        try:
-            dev = torch.device(self.device)
-        except RuntimeError:
-            raise InputError("solver.device", f"unknown device {self.device!r}") from None
-        if dev.type == "cuda" and not torch.cuda.is_available():
-            raise InputError("solver.device", "CUDA was asked for but no GPU is available")
+        # a residual is at most 1 (values lie in [0, 1]), so a tol of 1 or more stops at once
+        number("solver.tol", self.tol, lo=0.0, hi=1.0, hi_open=True)
+        number("solver.max_iter", self.max_iter, integer=True, lo=1)
+        number("solver.window_mass", self.window_mass, lo=0.0, hi=1.0, lo_open=True,
+               hi_open=True)
+        number("solver.snap", self.snap, integer=True, lo=1)
+        for name in ("backend", "conv_method"):
+            if not isinstance(getattr(self, name), str):
+                raise InputError(f"solver.{name}", f"must be text, got "
+                                 f"{type(getattr(self, name)).__name__}")
+        if self.progress is not None and not isinstance(self.progress, bool):
+            raise InputError("solver.progress", f"must be true, false or null, got "
+                             f"{self.progress!r}")
+        device_of("solver.device", self.device)
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -187,6 +189,18 @@ class SsrOptions:
     reduce_input_ref: Any = None
 
     def __post_init__(self) -> None:
+        if self.eps2 is not None:
+            number("abstraction.eps2", self.eps2, lo=0.0, lo_open=True)
+        if not isinstance(self.per_input_bounds, bool):
+            raise InputError("abstraction.per_input_bounds", f"must be true or false, got "
+                             f"{self.per_input_bounds!r}")
+        number("abstraction.lqr_weight", self.lqr_weight, lo=0.0, lo_open=True)
+        number("abstraction.reduce_delta", self.reduce_delta, lo=0.0, hi=1.0, lo_open=True,
+               hi_open=True)
+        number("abstraction.reduce_weight", self.reduce_weight, lo=0.0, lo_open=True)
+        if self.reduce_balance_weight is not None:
+            number("abstraction.reduce_balance_weight", self.reduce_balance_weight, lo=0.0,
+                   lo_open=True)
         if self.design not in ("lmi", "pinv", "lqr"):
             raise InputError("abstraction.design", f"must be lmi, pinv (linear) or lqr "
                              f"(nonlinear), got {self.design!r}")
@@ -194,8 +208,12 @@ class SsrOptions:
             raise InputError("abstraction.interface", f"must be direct or feedback, got "
                              f"{self.interface!r}")
         if self.interface == "feedback":
-            frac = np.asarray(self.feedback, dtype=np.float64)
-            if np.any(frac <= 0) or np.any(frac >= 1):
+            try:
+                frac = np.asarray(self.feedback, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError("abstraction.feedback", f"must be a number or one per input "
+                                 f"axis, got {self.feedback!r}") from None
+            if frac.ndim > 1 or np.any(np.isnan(frac)) or np.any(frac <= 0) or np.any(frac >= 1):
                 raise InputError("abstraction.feedback", f"must lie strictly between 0 and 1 "
                                  f"(a fraction of each input's half range), got {self.feedback}: "
                                  "1 leaves no abstract inputs")
@@ -251,9 +269,7 @@ class ImdpOptions:
         if self.backup not in BACKUPS:
             raise InputError("certificate.backup", f"must be one of {', '.join(BACKUPS)}, got "
                              f"{self.backup!r}")
-        if int(self.levels) != self.levels or self.levels < 1:
-            raise InputError("certificate.levels", f"must be a positive integer, got "
-                             f"{self.levels}")
+        number("certificate.levels", self.levels, integer=True, lo=1)
         mean_quantum(self.mean_quantum)
         if self.axis_orders not in (1, 2) or isinstance(self.axis_orders, bool):
             raise InputError("certificate.axis_orders", f"must be 1 or 2, got "
@@ -272,10 +288,7 @@ class OpenLoopOptions:
     ascent_steps: int = 200
 
     def __post_init__(self) -> None:
-        if isinstance(self.ascent_steps, bool) or int(self.ascent_steps) != self.ascent_steps \
-                or self.ascent_steps < 0:
-            raise InputError("certificate.ascent_steps", f"must be a non-negative integer, got "
-                             f"{self.ascent_steps!r}")
+        number("certificate.ascent_steps", self.ascent_steps, integer=True, lo=0)
 
 
 #: the robust backups of the interval-MDP certificate (``certificate.backup``)

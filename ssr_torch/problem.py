@@ -15,6 +15,7 @@ from typing import Any, Mapping, Optional, Sequence
 
 from .errors import InputError
 from .grid import Grid
+from .validation import expect
 
 __all__ = ["Problem"]
 
@@ -55,12 +56,41 @@ class Problem:
 
     def __post_init__(self) -> None:
         # the routes check the rest (grid axes, a region per atom) with the config's field names
+        from .reduction import ReducedOrder
+        from .spec.regions import Box, Polytope, make_regions
+        from .systems import LinearDynamics, NonlinearParametricSystem, ParameterSet
+
+        expect("system", self.system, (LinearDynamics, NonlinearParametricSystem),
+               "an ssr_torch.LinearParametricSystem or NonlinearParametricSystem")
         if not isinstance(self.grid, Grid):
             raise InputError("grid", f"must be an ssr_torch.Grid, got {type(self.grid).__name__}")
+        if not isinstance(self.formula, str):
+            raise InputError("spec.formula", f"must be text, got {type(self.formula).__name__}")
+        if not isinstance(self.regions, Mapping):
+            raise InputError("spec.regions", f"must be a mapping name → region, got "
+                             f"{type(self.regions).__name__}")
+        if not all(isinstance(r, (Box, Polytope)) for r in self.regions.values()):
+            # {lo, hi} or {H, b} as the config writes them: made into regions here, as
+            # make_regions does (anything else is refused there, naming the region)
+            object.__setattr__(self, "regions", {
+                k: r if isinstance(r, (Box, Polytope)) else
+                make_regions({k: r}, self.system.output_dim)[k]
+                for k, r in self.regions.items()})
         if self.theta_sets is not None:
+            if isinstance(self.theta_sets, ParameterSet) or not isinstance(
+                    self.theta_sets, (list, tuple)):
+                raise InputError("theta_sets", f"must be a list of ssr_torch.ParameterSet (or "
+                                 f"None: the system's Θ), got {type(self.theta_sets).__name__}")
             object.__setattr__(self, "theta_sets", tuple(self.theta_sets))
             if not self.theta_sets:
                 raise InputError("theta_sets", "is empty (None: the system's Θ)")
+            for i, ts in enumerate(self.theta_sets):
+                expect(f"theta_sets[{i}]", ts, ParameterSet)
+        if self.provenance is not None and not isinstance(self.provenance, (list, tuple)):
+            raise InputError("provenance", f"must be a list of records, one per uncertainty "
+                             f"set, or None, got {type(self.provenance).__name__}")
+        if self.reduction is not None:
+            expect("reduction", self.reduction, ReducedOrder)
         if self.provenance is not None and len(self.provenance) != len(self.sets):
             raise InputError("provenance", f"has {len(self.provenance)} records for "
                              f"{len(self.sets)} uncertainty sets")

@@ -374,7 +374,7 @@ def recurrence_check(system, controller: RecurrenceController, result: Recurrenc
     that (cell, θ) check, no statistics needed). Also reported, not checked (a finite run
     cannot refute "infinitely often"): the share of loops that visit b in the second half.
     """
-    from .refinement import simulate
+    from .refinement import run_loops
 
     grid, win = controller.grid, result.win
     rng = np.random.default_rng(seed)
@@ -390,8 +390,8 @@ def recurrence_check(system, controller: RecurrenceController, result: Recurrenc
     for i, th in enumerate(np.atleast_2d(thetas)):
         x0 = centres[:, None, :] + rng.uniform(-0.5, 0.5, (len(chosen), trajectories,
                                                           grid.dim)) * grid.width
-        tr = simulate(system, controller, torch.as_tensor(x0.reshape(-1, grid.dim)),
-                      torch.as_tensor(th), horizon, seed=seed + 7919 * i)
+        tr = run_loops(system, controller, torch.as_tensor(x0.reshape(-1, grid.dim)),
+                       torch.as_tensor(th), horizon, seed=seed + 7919 * i)
         xs = tr.x  # [H + 1, T, n]
         located = grid.locate(xs)
         stays = ((located >= 0) & win[located.clamp(min=0)]).all(0)  # [T]

@@ -18,6 +18,7 @@ compares the empirical satisfaction with the H-step bound V_H.
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Sequence
@@ -33,6 +34,7 @@ from .interrupts import stop_on_signals
 from .kernels.conv import snap_means
 from .similarity import relation_metric
 from .systems import sample_thetas
+from .validation import number
 from .spec import Box, Polytope, formula_to_dfa, make_regions, parse
 
 __all__ = ["Controller", "BestOfController", "Trajectories", "simulate", "clopper_pearson_upper", "sample_thetas",
@@ -269,7 +271,12 @@ class Controller:
             "plant_C": None if self.plant_C is None else np.asarray(self.plant_C).tolist(),
         }
         extra = {} if self.K_cells is None else {"K_cells": np.asarray(self.K_cells)}
-        with open(path, "wb") as fh:
+        try:
+            fh = open(path, "wb")
+        except OSError as err:
+            raise InputError("path", f"cannot write the controller to {path}: "
+                             f"{err.strerror}") from None
+        with fh:
             np.savez_compressed(fh, policy=self.policy.numpy(), inputs=self.inputs.numpy(),
                                 dfa_delta=self.dfa_delta.numpy(),
                                 accepting=self.accepting.numpy(), meta=np.array(json.dumps(meta)),
@@ -294,22 +301,37 @@ class Controller:
             raise InputError("controller", f"{path} was written by ssr_torch {meta.get('version')} "
                              f"(format {meta.get('format')}); this is {__version__} "
                              f"(format {CONTROLLER_FORMAT}): synthesize again")
-        dfa = formula_to_dfa(parse(meta["formula"]), meta["aps"])
-        if not np.array_equal(dfa.delta_tensor().numpy(), data["dfa_delta"]):
-            raise InputError("controller", "the stored automaton does not match its formula")
-        g = meta["grid"]
-        return Controller(
-            grid=Grid(g["lo"], g["hi"], g["cells"]), inputs=torch.as_tensor(data["inputs"]),
-            policy=torch.as_tensor(data["policy"]), dfa_delta=torch.as_tensor(data["dfa_delta"]),
-            accepting=torch.as_tensor(data["accepting"]), initial=meta["initial"],
-            aps=tuple(meta["aps"]), regions=make_regions(meta["regions"], len(meta["C"])),
-            formula=meta["formula"], rho=meta["rho"], r=meta["r"], r_s=meta["r_s"],
-            snap=meta["snap"], chol=np.asarray(meta["chol"]), C=np.asarray(meta["C"]),
-            system_spec=meta["system"], K=None if meta["K"] is None else np.asarray(meta["K"]),
-            D=None if meta["D"] is None else np.asarray(meta["D"]),
-            K_cells=data["K_cells"] if "K_cells" in data.files else None,
-            to_grid=None if meta.get("to_grid") is None else np.asarray(meta["to_grid"]),
-            plant_C=None if meta.get("plant_C") is None else np.asarray(meta["plant_C"]))
+        try:
+            dfa = formula_to_dfa(parse(meta["formula"]), meta["aps"])
+            if not np.array_equal(dfa.delta_tensor().numpy(), data["dfa_delta"]):
+                raise InputError("controller", "the stored automaton does not match its formula")
+            g = meta["grid"]
+            ctrl = Controller(
+                grid=Grid(g["lo"], g["hi"], g["cells"]), inputs=torch.as_tensor(data["inputs"]),
+                policy=torch.as_tensor(data["policy"]), dfa_delta=torch.as_tensor(data["dfa_delta"]),
+                accepting=torch.as_tensor(data["accepting"]), initial=meta["initial"],
+                aps=tuple(meta["aps"]), regions=make_regions(meta["regions"], len(meta["C"])),
+                formula=meta["formula"], rho=meta["rho"], r=meta["r"], r_s=meta["r_s"],
+                snap=meta["snap"], chol=np.asarray(meta["chol"]), C=np.asarray(meta["C"]),
+                system_spec=meta["system"], K=None if meta["K"] is None else np.asarray(meta["K"]),
+                D=None if meta["D"] is None else np.asarray(meta["D"]),
+                K_cells=data["K_cells"] if "K_cells" in data.files else None,
+                to_grid=None if meta.get("to_grid") is None else np.asarray(meta["to_grid"]),
+                plant_C=None if meta.get("plant_C") is None else np.asarray(meta["plant_C"]))
+        except InputError as err:  # a field of the file: say that the file is at fault
+            if err.field == "controller":
+                raise
+            raise InputError("controller", f"{path}: {err}") from None
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise InputError("controller", f"{path} is an incomplete or damaged controller "
+                             f"file ({err})") from None
+        Q, N, U = int(ctrl.dfa_delta.shape[0]), ctrl.grid.n_cells, int(ctrl.inputs.shape[0])
+        pol = ctrl.policy
+        if tuple(pol.shape) != (Q, N) or pol.dtype.is_floating_point or \
+                bool(((pol < -1) | (pol >= U)).any()):
+            raise InputError("controller", f"{path}: its policy is not [{Q}, {N}] input indices "
+                             f"in −1…{U - 1} (a damaged file)")
+        return ctrl
 
     # ------------------------------------------------------------------ running
     def letters(self, x: torch.Tensor) -> torch.Tensor:
@@ -522,10 +544,38 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
     Returns:
         the :class:`Trajectories`.
     """
-    gen = torch.Generator().manual_seed(int(seed))
+    _check_loop(system, controller)
+    horizon = number("horizon", horizon, integer=True, lo=1)
+    seed = number("seed", seed, integer=True, lo=0)
     x = torch.as_tensor(x0, dtype=torch.float64)
+    if x.ndim != 2 or x.shape[0] < 1:
+        raise InputError("x0", f"must be [T, n] initial states (one row per loop), got "
+                         f"{list(x.shape)}")
     T, n = x.shape
-    th = torch.as_tensor(theta, dtype=torch.float64).expand(T, -1)
+    th = _thetas("theta", system, theta)
+    if th.shape[0] not in (1, T):
+        raise InputError("theta", f"must be [k] or [T, k] with T = {T} loops, got "
+                         f"{list(th.shape)}")
+    outside = [t for t in th.numpy() if not system.theta_set.contains(t, tol=THETA_SLACK)]
+    if outside:
+        warnings.warn(f"θ = {outside[0].tolist()} lies outside the system's Θ: the "
+                      "certificate says nothing about these loops", stacklevel=2)
+    return run_loops(system, controller, x, th, horizon, seed, stop)
+
+
+#: how far a θ given to :func:`simulate` or :func:`monte_carlo_check` may lie outside Θ and
+#: still count as inside (a float32 0.09 is 0.0900000036)
+THETA_SLACK = 1e-6
+
+
+def run_loops(system, controller, x: torch.Tensor, theta: torch.Tensor, horizon: int,
+              seed: int = 0, stop: Optional[dict] = None) -> Trajectories:
+    """:func:`simulate` without its checks (x [T, n] float64, θ [1 or T, k]), for the Monte
+    Carlo checks, which also simulate θ outside Θ on purpose (reported, not counted)."""
+    gen = torch.Generator().manual_seed(int(seed))
+    x = torch.as_tensor(x, dtype=torch.float64)
+    T = x.shape[0]
+    th = torch.as_tensor(theta, dtype=torch.float64).reshape(-1, theta.shape[-1]).expand(T, -1)
     controller.reset(x)
     xs, us, qs = [x], [], [controller.q.clone()]
     accepted_at = torch.where(controller.done, 0, -1)
@@ -580,9 +630,58 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
     report covers the θ completed (``interrupted: true``; the Bonferroni level stays the one
     of every planned check, which is conservative).
     """
+    _check_loop(system, controller)
+    bound_H = np.asarray(bound_H.cpu() if isinstance(bound_H, torch.Tensor) else bound_H,
+                         dtype=np.float64) if bound_H is not None else None
+    N = controller.grid.n_cells
+    if bound_H is None or bound_H.shape != (N,) or not np.all((bound_H >= 0) & (bound_H <= 1)):
+        raise InputError("bound_H", f"must be the H-step bound per cell, [{N}] values in "
+                         f"[0, 1] (Certificate.horizon_bound), got "
+                         f"{None if bound_H is None else list(bound_H.shape)}")
+    th = _thetas("thetas", system, thetas).numpy()
+    horizon = number("horizon", horizon, integer=True, lo=1)
+    cells = number("cells", cells, integer=True, lo=1)
+    trajectories = number("trajectories", trajectories, integer=True, lo=1)
+    chunk = number("chunk", chunk, integer=True, lo=1)
+    seed = number("seed", seed, integer=True, lo=0)
+    number("alpha", alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    if inside is None:  # a θ outside Θ is reported, not counted against the certificate
+        inside = [bool(system.theta_set.contains(t, tol=THETA_SLACK)) for t in th]
+    elif len(list(inside)) != len(th):
+        raise InputError("inside", f"must hold one flag per θ ({len(th)}), got "
+                         f"{len(list(inside))}")
     with stop_on_signals() as stop:
-        return _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells,
+        return _monte_carlo_check(system, controller, bound_H, th, horizon, cells,
                                   trajectories, alpha, seed, inside, chunk, stop)
+
+
+def _check_loop(system, controller) -> None:
+    """Refuse a closed loop without a plant or a controller (a certificate given for its
+    controller is the likely slip)."""
+    if not all(hasattr(system, a) for a in ("mean", "noise", "theta_set")):
+        raise InputError("system", f"must be the plant (an ssr_torch system), got "
+                         f"{type(system).__name__}")
+    if not all(hasattr(controller, a) for a in ("reset", "step", "grid")):
+        hint = (" (a certificate: pass certificate.controller())"
+                if hasattr(controller, "controller") else "")
+        raise InputError("controller", f"must be a controller with reset and step, got "
+                         f"{type(controller).__name__}{hint}")
+
+
+def _thetas(field: str, system, theta) -> torch.Tensor:
+    """θ given as [k] or [M, k], checked against the system's parameter dimension: [M, k]."""
+    try:
+        th = torch.as_tensor(np.asarray(theta.cpu() if isinstance(theta, torch.Tensor)
+                                        else theta, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise InputError(field, f"must be parameters θ [k] or [M, k], got "
+                         f"{type(theta).__name__}") from None
+    k = system.theta_set.dim
+    th = th.reshape(1, -1) if th.ndim == 1 else th
+    if th.ndim != 2 or th.shape[1] != k or th.shape[0] < 1 or not bool(th.isfinite().all()):
+        raise InputError(field, f"must be finite parameters θ [{k}] or [M, {k}], got "
+                         f"{list(th.shape)}")
+    return th
 
 
 def _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells, trajectories,
@@ -590,7 +689,7 @@ def _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells, traj
     grid = controller.grid
     rng = np.random.default_rng(seed)
     positive = np.nonzero(bound_H > 0)[0]
-    inside = [True] * len(thetas) if inside is None else list(inside)
+    inside = list(inside)
     if stop["set"]:  # the H-step bound was cut short (its zeros say nothing): no check ran
         planned = int(sum(inside)) * cells  # the plan: its cells per θ (the bound was cut)
         return {"checks": 0, "planned_checks": planned, "violations": 0, "worst_margin": None,
@@ -610,8 +709,8 @@ def _monte_carlo_check(system, controller, bound_H, thetas, horizon, cells, traj
         x0 = controller.plant_state(x0.reshape(-1, grid.dim)).numpy()
         acc = []
         for s in range(0, len(x0), chunk):
-            tr = simulate(system, controller, torch.as_tensor(x0[s:s + chunk]), torch.as_tensor(th),
-                          horizon, seed=seed + 7919 * i + s, stop=stop)
+            tr = run_loops(system, controller, torch.as_tensor(x0[s:s + chunk]),
+                           torch.as_tensor(th), horizon, seed=seed + 7919 * i + s, stop=stop)
             if stop["set"]:
                 break
             acc.append(tr.accepted.numpy())

@@ -19,6 +19,7 @@ Shapes: batch B (uncertainty sets sharing one kernel, only δ differs) × DFA st
 from __future__ import annotations
 
 import math
+import numbers
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,7 +33,7 @@ from .kernels import Kernel
 from .memory import size_text
 
 __all__ = ["ValueIterationResult", "MemoryPlan", "plan_memory", "robust_value_iteration",
-           "round_up", "worst_successor", "iterate", "dfa_components", "dfa_acyclic",
+           "round_up", "worst_successor", "iterate", "check_product", "dfa_components", "dfa_acyclic",
            "solving_order", "iterate_components"]
 
 
@@ -166,6 +167,30 @@ def worst_successor(successors: torch.Tensor, vt: torch.Tensor,
     return W
 
 
+def check_product(successors, accepting, N: int, initial: int, sink: Optional[int]):
+    """The DFA part of a value iteration's input checked (:func:`robust_value_iteration`,
+    :func:`ssr_torch.imdp.imdp_value_iteration`): successors [Q, Q, N] bool, accepting [Q]
+    bool, the initial state and the sink among the Q states. Returns (successors,
+    accepting) as bool tensors."""
+    if not isinstance(successors, torch.Tensor) or successors.dtype != torch.bool or \
+            successors.ndim != 3 or successors.shape[0] != successors.shape[1] or \
+            successors.shape[2] != N:
+        raise InputError("successors", f"must be a bool tensor [Q, Q, {N}], got "
+                         f"{getattr(successors, 'dtype', type(successors).__name__)} "
+                         f"{tuple(getattr(successors, 'shape', ()))}")
+    Q = successors.shape[0]
+    acc = torch.as_tensor(accepting)
+    if acc.shape != (Q,) or acc.dtype not in (torch.bool, torch.uint8):
+        raise InputError("accepting", f"must be a bool tensor [{Q}], got {acc.dtype} "
+                         f"{tuple(acc.shape)}")
+    for name, q in (("initial", initial), ("sink", sink)):
+        if q is None and name == "sink":
+            continue
+        if isinstance(q, bool) or not isinstance(q, numbers.Integral) or not 0 <= q < Q:
+            raise InputError(name, f"must be a DFA state in 0…{Q - 1}, got {q!r}")
+    return successors, acc.bool()
+
+
 def iterate(step, V, active: bool, tol: float, max_iter: int, progress, callback,
             residuals: list, deadline: Optional[float] = None, desc: str = "value iteration"):
     """V ← step(V) until max|ΔV| < tol or max_iter sweeps (Prop. 1's iteration, shared by the
@@ -292,7 +317,7 @@ def solving_order(active_successors: torch.Tensor, order: str, *, evaluating: bo
         value is the value, which one backup per state computes).
     """
     if order not in ("dfa", "sweeps"):
-        raise ValueError(f"order must be dfa or sweeps, got {order!r}")
+        raise InputError("order", f"must be dfa or sweeps, got {order!r}")
     comps = dfa_components(active_successors) if order == "dfa" else []
     acyclic = _no_cycle(comps)
     if evaluating and not (acyclic and max_iter >= active_successors.shape[0]):
@@ -434,13 +459,28 @@ def robust_value_iteration(
     """
     dev, dt = kernel.device, kernel.dtype
     Q, N, U = successors.shape[0], kernel.n_cells, kernel.n_inputs
+    successors, accepting = check_product(successors, accepting, N, initial, sink)
     successors = successors.to(dev)
-    accepting = accepting.to(dev).bool()
-    delta = round_up(torch.as_tensor(delta, device=dev), dt)
+    accepting = accepting.to(dev)
+    delta = torch.as_tensor(delta, dtype=torch.float64)
+    # δ is subtracted from every backup: a negative one would raise the bound above the truth
+    # (one above 1 only makes it 0)
+    if delta.numel() == 0 or not bool((delta >= 0).all()):
+        raise InputError("delta", "must be ≥ 0 (a probability subtracted from every backup), "
+                         "got " + ("an empty tensor" if delta.numel() == 0 else
+                                   "nan" if bool(delta.isnan().any()) else
+                                   f"values down to {float(delta.min()):.3g}"))
+    delta = round_up(delta.to(dev), dt)
     while delta.ndim < 3:
         delta = delta.unsqueeze(0)
-    if delta.shape[1] not in (1, U) or delta.shape[2] not in (1, N):
-        raise ValueError(f"delta must broadcast to [B, {U}, {N}], got {tuple(delta.shape)}")
+    if delta.ndim != 3 or delta.shape[1] not in (1, U) or delta.shape[2] not in (1, N):
+        raise InputError("delta", f"must broadcast to [B, {U}, {N}], got {tuple(delta.shape)}")
+    if policy is not None:
+        pol = torch.as_tensor(policy)
+        if pol.dtype.is_floating_point or pol.dtype == torch.bool or pol.ndim != 3 or \
+                pol.shape[1:] != (Q, N) or bool(((pol < -1) | (pol >= U)).any()):
+            raise InputError("policy", f"must be [B or 1, {Q}, {N}] input indices in −1…{U - 1}, "
+                             f"got {pol.dtype} {tuple(pol.shape)}")
     B = delta.shape[0]
     active = ~accepting
     if sink is not None:

@@ -56,9 +56,14 @@ def test_the_check_at_theta_star_refutes_a_certificate_for_the_wrong_theta():
     cert = ImdpCertificate(r)
     ctl = cert.controller(cfg.spec.formula, regions)
     bound = cert.horizon_bound(ctl, 25)
+    # θ* lies outside the placeholder Θ, so it counts only when asked to (by default a θ
+    # outside Θ is reported, not counted)
+    rep = monte_carlo_check(r.system, ctl, bound, np.array([THETA_STAR]), horizon=25, cells=20,
+                            trajectories=300, alpha=0.001, seed=1, inside=[True])
+    assert rep["violations"] > 0
     rep = monte_carlo_check(r.system, ctl, bound, np.array([THETA_STAR]), horizon=25, cells=20,
                             trajectories=300, alpha=0.001, seed=1)
-    assert rep["violations"] > 0
+    assert rep["checks"] == 0 and not rep["per_theta"][0]["inside"]
 
 
 @pytest.mark.slow  # 3–5 s: the fast tier's budget (90 s)

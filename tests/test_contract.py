@@ -329,7 +329,8 @@ def test_closed_loop_check_catches_a_theta_outside(cert, problem):
     cells = some_cells(problem, cert, bound)
     far = np.array([[-2.0, -2.0]])
     assert not cert.plant.theta_set.contains(far[0])
-    refuted = refuted_cells(cert.plant, ctl, bound, cells, far)
+    with pytest.warns(UserWarning, match="outside the system's Θ"):  # simulate says so
+        refuted = refuted_cells(cert.plant, ctl, bound, cells, far)
     if cert.method == "best":
         use = np.asarray(cert.use_second).reshape(-1)[cells]
         assert refuted[use].any() and refuted[~use].any()

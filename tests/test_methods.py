@@ -63,12 +63,10 @@ def no_ssr_half(monkeypatch):
     ("noise gain", "system.noise_gain", "positive definite"),
     ("plain torch model", "system.model", "ssr_torch.intervals operations"),
     ("memory budget", "solver.memory_budget", "transition bounds"),
-    ("window mass", "solver.window_mass", "(0, 1)"),
 ])
 def test_best_refuses_what_the_imdp_half_would_before_the_ssr_half(no_ssr_half, case, field,
                                                                     words):
-    solver = {"memory budget": SolverOptions(memory_budget="64KiB"),
-              "window mass": SolverOptions(window_mass=1.0)}.get(case, QUICK)
+    solver = {"memory budget": SolverOptions(memory_budget="64KiB")}.get(case, QUICK)
     system = {"noise gain": noise_gain(),
               "plain torch model": plain_torch_model()}.get(case, linear())
     best = Best(SSR(SsrOptions(eps2=2.0), solver), IMDP(solver=solver))

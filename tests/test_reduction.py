@@ -279,7 +279,7 @@ def test_the_check_refutes_a_plant_outside_the_certificate(solved_bas7):
     theta = plant.theta0.copy()
     theta[0] += 0.1
     report = monte_carlo_check(plant, ctl, bound, theta[None], horizon=7, cells=10,
-                               trajectories=400, seed=4)
+                               trajectories=400, seed=4, inside=[True])
     assert report["violations"] >= 5
 
 

@@ -16,8 +16,8 @@ import torch
 
 from ..errors import InputError
 from ..extrapolation import Extrapolation
-from ..synthesis import (ValueIterationResult, deadline_of, iterate, iterate_components,
-                         solving_order, worst_successor)
+from ..synthesis import (ValueIterationResult, check_product, deadline_of, iterate,
+                         iterate_components, solving_order, worst_successor)
 from .backups import (BACKUPS, SORT_BLOCK, allowed_bytes, axis_backup, dual_backup,
                       outside_upper_per_tuple, plan_backup, policy_kernel_bytes, product_backup,
                       sort_backup)
@@ -130,9 +130,10 @@ def imdp_value_iteration(
                          f"must be one of {', '.join(BACKUPS)}, got {backup!r}")
     if levels < 1:
         raise InputError("certificate.levels", f"must be ≥ 1, got {levels}")
+    successors, accepting = check_product(successors, accepting, N, initial, sink)
     successors = successors.to(dev)
     Q = successors.shape[0]
-    accepting = torch.as_tensor(accepting, device=dev).bool()
+    accepting = accepting.to(dev)
     active = ~accepting
     if sink is not None:
         active[sink] = False

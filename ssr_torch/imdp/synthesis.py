@@ -34,6 +34,7 @@ from ..spec.cells import cell_status as spec_cell_status
 from ..spec.cells import cell_successors, region_rows, row_slack
 from ..synthesis import ValueIterationResult, dfa_acyclic
 from ..systems import GaussianNoise, UniformNoise
+from ..validation import device_of, dtype_of, number
 from .backups import BackupPlan, allowed_bytes, plan_backup
 from .bounds import (adopt_plans, bounds_bytes, check_bounds_memory, imdp_bounds,
                      kernel_layout, planning_kernel)
@@ -201,6 +202,26 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
                                    ab.kernel.n_inputs, ab.kernel.n_cells, grid.dim)))
 
 
+def _given_inputs(system, inputs) -> np.ndarray:
+    """[U, m] the given finite inputs, refused unless finite and inside the system's input
+    box (the controller applies them; a certificate for inputs outside U would not hold for
+    the plant as posed)."""
+    try:
+        U = np.asarray(inputs, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("inputs", f"must be an [U, m] array of numbers, got "
+                         f"{type(inputs).__name__}") from None
+    lo = np.asarray(system.input_lo, dtype=np.float64)
+    hi = np.asarray(system.input_hi, dtype=np.float64)
+    if U.ndim != 2 or U.shape[0] < 1 or U.shape[1] != lo.size:
+        raise InputError("inputs", f"must be [U, {lo.size}] (one row per input), got "
+                         f"{list(U.shape)}")
+    if not np.all(np.isfinite(U)) or np.any(U < lo) or np.any(U > hi):
+        raise InputError("inputs", f"every input must lie in the system's input box "
+                         f"[{lo.tolist()}, {hi.tolist()}]")
+    return U
+
+
 def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
                      inputs_per_axis=3, inputs: Optional[np.ndarray] = None,
                      window_mass: float = 1e-9, dtype: torch.dtype = torch.float64,
@@ -224,11 +245,15 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
     """
     if isinstance(axis_orders, bool) or axis_orders not in (1, 2):
         raise InputError("certificate.axis_orders", f"must be 1 or 2, got {axis_orders!r}")
+    dtype = dtype_of("solver.dtype", dtype)
+    if device is not None:
+        device_of("solver.device", device)
+    number("solver.window_mass", window_mass, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     seconds: Dict[str, float] = {}
     peaks: Dict[str, int] = {}
     dfa = spec_dfa(formula, regions)
     U = input_levels(system.input_lo, system.input_hi, inputs_per_axis) if inputs is None \
-        else np.asarray(inputs, dtype=np.float64)
+        else _given_inputs(system, inputs)
     plant = system
     check_noise(system)
     system, grid, to_grid = grid_coordinates(system, grid)  # a full Σ: z = L⁻¹x (DESIGN §2)

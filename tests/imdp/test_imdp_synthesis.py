@@ -1,6 +1,8 @@
 """The IMDP route (:mod:`ssr_torch.imdp.synthesis`): its controllers in closed loop (Monte
 Carlo), the best of both bounds, an initial state on a region's edge."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -29,8 +31,10 @@ def monte_carlo(certified_for, plant, thetas, H=20, cells=12, loops=400, alpha=0
     ctl = Controller.from_imdp(r, f, regions)
     for i, th in enumerate(thetas):
         x0 = (centres[:, None] + rng.uniform(-0.5, 0.5, (cells, loops, 2)) * grid.width)
-        tr = simulate(plant, ctl, torch.as_tensor(x0.reshape(-1, 2)), torch.as_tensor(th), H,
-                      seed=seed + i)
+        with warnings.catch_warnings():  # θ outside Θ on purpose (the check must fail)
+            warnings.filterwarnings("ignore", "θ = .* lies outside")
+            tr = simulate(plant, ctl, torch.as_tensor(x0.reshape(-1, 2)), torch.as_tensor(th),
+                          H, seed=seed + i)
         acc = tr.accepted.reshape(cells, loops).numpy()
         upper = clopper_pearson_upper(acc.sum(axis=1), loops, level)
         violations += int((upper < bound[chosen]).sum())
