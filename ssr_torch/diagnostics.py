@@ -63,6 +63,21 @@ def output_box(C, grid) -> tuple:
     return pos @ lo + neg @ hi, pos @ hi + neg @ lo
 
 
+def _outside_message(a: str, away: str) -> str:
+    return (f"region {a!r} lies entirely outside the grid ({away}), so the bound is 0 wherever "
+            f"{a} must hold; widen the grid (grid.lo, grid.hi) or move the region "
+            f"(spec.regions.{a})")
+
+
+def outside_warnings(formula, regions, C, grid) -> List[str]:
+    """:func:`label_warnings`' first kind for the certificates without ε-labels (the interval
+    MDP): each box region of an atom that must hold somewhere (``formula`` parsed) and that
+    lies entirely outside the outputs y = C x of the ``grid``."""
+    domain = output_box(C, grid)
+    return [_outside_message(a, away) for a in sorted(positive_atoms(formula))
+            if a in regions and (away := _outside(regions[a], domain)) is not None]
+
+
 def _outside(region, domain) -> Optional[str]:
     """Where a box region misses the output box ``domain`` entirely, the axis and the two
     ranges; None if it meets it (or is not a box)."""
@@ -100,9 +115,7 @@ def label_warnings(formula, status: torch.Tensor, aps, regions, eps: float,
         row = status[i]
         away = _outside(regions[a], domain)
         if a in positive and away is not None:
-            msgs.append(f"region {a!r} lies entirely outside the grid ({away}), so the bound "
-                        f"is 0 wherever {a} must hold; widen the grid (grid.lo, grid.hi) or "
-                        f"move the region (spec.regions.{a})")
+            msgs.append(_outside_message(a, away))
         elif a in positive and not bool((row == MUST).any()):
             msgs.append(f"region {a!r}: no grid cell lies inside it with margin ε = {eps:.4g} "
                         f"({_shrunk(regions[a], eps)}), so the bound is 0 wherever {a} must "

@@ -259,7 +259,13 @@ class IMDP:
         """One interval MDP per Θ of ``problem``, in order; one stopped by a signal or by the
         callback ends the sweep (``solver.time_budget`` holds for each iteration: the next set
         gets its own)."""
+        from .diagnostics import outside_warnings
+        from .spec import parse
+
         self.check(problem)
+        gridded, grid, _ = grid_coordinates(problem.system, problem.grid)  # z = L⁻¹x (full Σ)
+        for msg in outside_warnings(parse(problem.formula), problem.regions, gridded.C, grid):
+            log.warning(msg)
         sets = problem.sets
         certs, seconds = [], {}
         for b, th in enumerate(sets):
@@ -409,8 +415,14 @@ class Recurrence:
 
         from .recurrence import almost_sure_recurrence, parse_recurrence
 
+        from .diagnostics import outside_warnings
+        from .spec.formula import parse_ltl
+
         self.check(problem)
         spec = parse_recurrence(problem.formula)
+        for msg in outside_warnings(parse_ltl(problem.formula), problem.regions,
+                                    problem.system.C, problem.grid):
+            log.warning(msg)
         inputs = input_levels(problem.system.input_lo, problem.system.input_hi,
                               problem.inputs_per_axis)
         certs, t = [], time.perf_counter()

@@ -342,3 +342,17 @@ def test_the_certificate_protocol_and_the_saved_controller(tmp_path):
     saved = np.load(tmp_path / "controller.npz")
     np.testing.assert_array_equal(saved["win"], cert.result.win.numpy())
     np.testing.assert_array_equal(saved["policy"], cert.result.policy.numpy())
+
+
+def test_a_goal_outside_the_grid_is_named(caplog):
+    """As the SSR route names it (the fixpoint gave an empty W and nothing said why)."""
+    import logging
+
+    system, grid = _line(a=0.9, r=0.23)
+    regions = make_regions({"safe": {"lo": [-1.9], "hi": [1.7]},
+                            "goal": {"lo": [40.0], "hi": [50.0]}}, 1)
+    with caplog.at_level(logging.WARNING, logger="ssr_torch"):
+        cert = synthesize(Problem(system, grid, "G safe & G F goal", regions), Recurrence())[0]
+    assert cert.satisfaction.max() == 0
+    assert any("region 'goal' lies entirely outside the grid" in r.getMessage()
+               for r in caplog.records)

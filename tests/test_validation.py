@@ -263,3 +263,22 @@ def test_ssr_refuses_reduce_to_without_a_reduction(case):
     problem, _, _ = case
     _refused("abstraction.reduce_to", lambda: ssr.synthesize(
         problem, ssr.SSR(ssr.SsrOptions(eps2=1.0, reduce_to=1), QUICK)), "reduce_for")
+
+
+def test_interval_mdp_names_a_region_outside_the_grid(caplog):
+    """The SSR route named it; the interval MDP returned a zero map and advised a finer grid."""
+    import logging
+
+    system, grid = _system(), ssr.Grid([-10, -10], [10, 10], (12, 12))
+    far = dict(REG, p1={"lo": [40, 40], "hi": [50, 50]})
+    problem = ssr.Problem(system, grid, "!p2 U p1", ssr.make_regions(far, 2))
+    with caplog.at_level(logging.WARNING, logger="ssr_torch"):
+        cert = ssr.synthesize(problem, ssr.IMDP(solver=QUICK))[0]
+    assert float(cert.satisfaction.max()) == 0.0
+    assert any("region 'p1' lies entirely outside the grid" in r.getMessage()
+               for r in caplog.records), [r.getMessage() for r in caplog.records]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="ssr_torch"):
+        ssr.synthesize(ssr.Problem(system, grid, "!p2 U p1", ssr.make_regions(REG, 2)),
+                       ssr.IMDP(solver=QUICK))
+    assert not any("outside the grid" in r.getMessage() for r in caplog.records)
