@@ -77,16 +77,21 @@ class Problem:
                 make_regions({k: r}, self.system.output_dim)[k]
                 for k, r in self.regions.items()})
         if self.theta_sets is not None:
-            if isinstance(self.theta_sets, ParameterSet) or not isinstance(
-                    self.theta_sets, (list, tuple)):
+            try:
+                if isinstance(self.theta_sets, (ParameterSet, str)):
+                    raise TypeError
+                sets = tuple(self.theta_sets)
+            except TypeError:
                 raise InputError("theta_sets", f"must be a list of ssr_torch.ParameterSet (or "
-                                 f"None: the system's Θ), got {type(self.theta_sets).__name__}")
-            object.__setattr__(self, "theta_sets", tuple(self.theta_sets))
+                                 f"None: the system's Θ), got {type(self.theta_sets).__name__}"
+                                 ) from None
+            object.__setattr__(self, "theta_sets", sets)
             if not self.theta_sets:
                 raise InputError("theta_sets", "is empty (None: the system's Θ)")
             for i, ts in enumerate(self.theta_sets):
                 expect(f"theta_sets[{i}]", ts, ParameterSet)
-        if self.provenance is not None and not isinstance(self.provenance, (list, tuple)):
+        if self.provenance is not None and (isinstance(self.provenance, (str, Mapping))
+                                            or not hasattr(self.provenance, "__len__")):
             raise InputError("provenance", f"must be a list of records, one per uncertainty "
                              f"set, or None, got {type(self.provenance).__name__}")
         if self.reduction is not None:
