@@ -156,15 +156,22 @@ def _spec(problem: Optional[Problem], formula, regions) -> tuple:
                              f"({problem.formula!r}): the controller is the certificate's, "
                              "for that one")
     if regions is not None and regions is not problem.regions:
-        from .spec import make_regions
+        from .spec import make_regions, spec_dfa
 
+        if type(regions).__module__.startswith("omegaconf"):  # cfg.spec.regions
+            from omegaconf import OmegaConf
+
+            regions = OmegaConf.to_container(regions, resolve=True)
         if not isinstance(regions, Mapping):
             raise InputError("regions", f"must be a mapping name → region, got "
                              f"{type(regions).__name__}")
         given = make_regions(regions, problem.system.output_dim)
-        if given != dict(problem.regions):
-            raise InputError("regions", "are not the problem's regions: the controller is the "
-                             "certificate's, for those")
+        # the atoms of the specification must have the problem's regions (others are unused)
+        for a in spec_dfa(problem.formula, problem.regions).aps:
+            if given.get(a) != problem.regions[a]:
+                raise InputError(f"regions.{a}", "is not the problem's region "
+                                 f"({'missing' if a not in given else 'another one'}): the "
+                                 "controller is the certificate's, for the problem's regions")
     return problem.formula, problem.regions
 
 
@@ -178,6 +185,28 @@ def _unconverged(solution: Optional[ValueIterationResult], solver: SolverOptions
             f"(solver.max_iter) at residual {solution.residual:.2e}, above solver.tol = "
             f"{solver.tol:g}; the map is a sound lower bound but may be well below the "
             "converged one (a larger solver.max_iter tightens it)"]
+
+
+def _zero_map(zero: Optional[str], problem: Optional[Problem], C, grid) -> list:
+    """The zero-map warning, or in its place the regions of atoms that must hold and lie
+    entirely outside the grid (:func:`~ssr_torch.diagnostics.outside_warnings`: then no finer
+    grid helps)."""
+    if not zero:
+        return []
+    if problem is not None:
+        from .diagnostics import outside_warnings
+        from .errors import InputError as _Refused
+        from .spec import parse
+        from .spec.formula import parse_ltl
+
+        try:
+            tree = parse(problem.formula)
+        except _Refused:  # G a ∧ G F b (recurrence) is not co-safe
+            tree = parse_ltl(problem.formula)
+        away = outside_warnings(tree, problem.regions, C, grid)
+        if away:
+            return away
+    return [zero]
 
 
 def _first_reason(*reasons: Optional[str]) -> Optional[str]:
@@ -376,7 +405,9 @@ class SsrCertificate:
         out = [] if certified else [_not_certified(how)]
         reduced = self.problem is not None and self.problem.reduction is not None
         zero = zero_map_warning(float(self.satisfaction.max()), self.abstraction, reduced)
-        return out + ([zero] if zero else []) + _unconverged(self.solution, self.solver)
+        ab = self.abstraction
+        return (out + _zero_map(zero, self.problem, ab.system.C, ab.grid)
+                + _unconverged(self.solution, self.solver))
 
     def limits(self, max_iter: int) -> Optional[dict]:
         """The mean bound with δ = 0 and with ε = 0 (:func:`ssr_torch.diagnostics.limits`),
@@ -502,10 +533,10 @@ class ImdpCertificate:
         from .diagnostics import first_letter_warning, zero_map_warning
 
         late = _unconverged(self.solution, self.solver)
+        s = self.synthesis
         zero = zero_map_warning(float(self.satisfaction.max()))
         if zero:
-            return [zero] + late
-        s = self.synthesis
+            return _zero_map(zero, self.problem, s.system.C, s.grid) + late
         first = (s.initial_successors if s.initial_successors is not None
                  else s.successors[s.dfa.initial])  # [Q, N] τ̄(q0, ·)
         acc = s.dfa.accepting_tensor(first.device)
@@ -655,7 +686,7 @@ class _OneShot:
         from .diagnostics import zero_map_warning
 
         zero = zero_map_warning(float(self.satisfaction.max()))
-        return [zero] if zero else []
+        return _zero_map(zero, self.problem, self.problem.system.C, self.problem.grid)
 
     def limits(self, max_iter: int) -> Optional[dict]:
         return None

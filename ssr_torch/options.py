@@ -10,6 +10,7 @@ the kernel and iteration options they share (:class:`SolverOptions`); how the ap
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 from typing import Any, Optional
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 
 from .errors import InputError
-from .validation import _DTYPES, device_of, number
+from .validation import _DTYPES, device_of, dtype_name, number
 
 __all__ = ["SolverOptions", "SsrOptions", "AbstractionOptions", "ImdpOptions", "OpenLoopOptions",
            "parse_bytes", "mean_quantum"]
@@ -65,16 +66,18 @@ class SolverOptions:
         if not isinstance(self.extrapolate, bool):
             raise InputError("solver.extrapolate", f"must be true or false, got "
                              f"{self.extrapolate!r}")
+        put = functools.partial(object.__setattr__, self)  # plain numbers kept (result.json)
         if self.time_budget is not None:
-            number("solver.time_budget", self.time_budget, lo=0.0, lo_open=True)
-        if not isinstance(self.dtype, str) or self.dtype not in _DTYPES:
-            raise InputError("solver.dtype", f"must be one of {list(_DTYPES)}, got {self.dtype!r}")
+            put("time_budget", number("solver.time_budget", self.time_budget, lo=0.0,
+                                      lo_open=True))
+        # a torch dtype or device is kept as its text (result.json writes the options)
+        object.__setattr__(self, "dtype", dtype_name("solver.dtype", self.dtype))
         # a residual is at most 1 (values lie in [0, 1]), so a tol of 1 or more stops at once
-        number("solver.tol", self.tol, lo=0.0, hi=1.0, hi_open=True)
-        number("solver.max_iter", self.max_iter, integer=True, lo=1)
-        number("solver.window_mass", self.window_mass, lo=0.0, hi=1.0, lo_open=True,
-               hi_open=True)
-        number("solver.snap", self.snap, integer=True, lo=1)
+        put("tol", number("solver.tol", self.tol, lo=0.0, hi=1.0, hi_open=True))
+        put("max_iter", number("solver.max_iter", self.max_iter, integer=True, lo=1))
+        put("window_mass", number("solver.window_mass", self.window_mass, lo=0.0, hi=1.0,
+                                  lo_open=True, hi_open=True))
+        put("snap", number("solver.snap", self.snap, integer=True, lo=1))
         for name in ("backend", "conv_method"):
             if not isinstance(getattr(self, name), str):
                 raise InputError(f"solver.{name}", f"must be text, got "
@@ -83,6 +86,8 @@ class SolverOptions:
             raise InputError("solver.progress", f"must be true, false or null, got "
                              f"{self.progress!r}")
         device_of("solver.device", self.device)
+        if isinstance(self.device, torch.device):
+            object.__setattr__(self, "device", str(self.device))
 
     @property
     def torch_dtype(self) -> torch.dtype:

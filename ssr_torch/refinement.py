@@ -546,7 +546,7 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
     """
     _check_loop(system, controller)
     horizon = number("horizon", horizon, integer=True, lo=1)
-    seed = number("seed", seed, integer=True, lo=0)
+    seed = number("seed", seed, integer=True)
     x = torch.as_tensor(x0, dtype=torch.float64)
     if x.ndim != 2 or x.shape[0] < 1:
         raise InputError("x0", f"must be [T, n] initial states (one row per loop), got "
@@ -556,16 +556,42 @@ def simulate(system, controller: Controller, x0: torch.Tensor, theta: torch.Tens
     if th.shape[0] not in (1, T):
         raise InputError("theta", f"must be [k] or [T, k] with T = {T} loops, got "
                          f"{list(th.shape)}")
-    outside = [t for t in th.numpy() if not system.theta_set.contains(t, tol=THETA_SLACK)]
-    if outside:
-        warnings.warn(f"θ = {outside[0].tolist()} lies outside the system's Θ: the "
+    outside = _outside_theta(system.theta_set, th.numpy())
+    if outside is not None:
+        warnings.warn(f"θ = {outside.tolist()} lies outside the Θ of the system passed (for a "
+                      "certificate of one Θ among several, pass certificate.plant): the "
                       "certificate says nothing about these loops", stacklevel=2)
     return run_loops(system, controller, x, th, horizon, seed, stop)
 
 
-#: how far a θ given to :func:`simulate` or :func:`monte_carlo_check` may lie outside Θ and
-#: still count as inside (a float32 0.09 is 0.0900000036)
+def _inside_theta(theta_set, theta: np.ndarray) -> bool:
+    """θ [k] in Θ up to :data:`THETA_SLACK` relative to its size (a float32 40.1 is
+    40.0999985)."""
+    return bool(theta_set.contains(theta, tol=THETA_SLACK * max(1.0, float(np.abs(theta).max(
+        initial=0.0)))))
+
+
+def _outside_theta(theta_set, thetas: np.ndarray) -> Optional[np.ndarray]:
+    """A row of θ [M, k] outside Θ, or None: rows outside Θ's bounding box at once, then an
+    exact test of up to :data:`THETA_ROWS` distinct rows (a polytope's is an LP each; per-loop
+    parameters are not all tested)."""
+    slack = THETA_SLACK * np.maximum(1.0, np.abs(thetas).max(axis=1, keepdims=True))
+    box = (thetas < np.asarray(theta_set.lo) - slack) | (thetas > np.asarray(theta_set.hi) + slack)
+    if box.any():
+        return thetas[np.nonzero(box.any(axis=1))[0][0]]
+    if theta_set.is_box:
+        return None
+    for t in np.unique(thetas, axis=0)[:THETA_ROWS]:
+        if not _inside_theta(theta_set, t):
+            return t
+    return None
+
+
+#: how far a θ given to :func:`simulate` or :func:`monte_carlo_check` may lie outside Θ, relative
+#: to max(1, |θ|), and still count as inside (a float32 0.09 is 0.0900000036)
 THETA_SLACK = 1e-6
+#: the distinct θ rows :func:`simulate` tests exactly against a Θ that is not a box
+THETA_ROWS = 64
 
 
 def run_loops(system, controller, x: torch.Tensor, theta: torch.Tensor, horizon: int,
@@ -631,14 +657,23 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
     of every planned check, which is conservative).
     """
     _check_loop(system, controller)
-    bound_H = np.asarray(bound_H.cpu() if isinstance(bound_H, torch.Tensor) else bound_H,
-                         dtype=np.float64) if bound_H is not None else None
     N = controller.grid.n_cells
-    if bound_H is None or bound_H.shape != (N,) or not np.all((bound_H >= 0) & (bound_H <= 1)):
+    try:
+        bound_H = np.asarray(bound_H.cpu() if isinstance(bound_H, torch.Tensor) else bound_H,
+                             dtype=np.float64)
+    except (TypeError, ValueError):
         raise InputError("bound_H", f"must be the H-step bound per cell, [{N}] values in "
                          f"[0, 1] (Certificate.horizon_bound), got "
-                         f"{None if bound_H is None else list(bound_H.shape)}")
-    th = _thetas("thetas", system, thetas).numpy()
+                         f"{type(bound_H).__name__}") from None
+    if bound_H.shape != (N,):
+        hint = " (a map over the grid: .reshape(-1))" if bound_H.size == N else ""
+        raise InputError("bound_H", f"must be the H-step bound per cell, [{N}] values "
+                         f"(Certificate.horizon_bound), got {list(bound_H.shape)}{hint}")
+    if not np.all((bound_H >= 0) & (bound_H <= 1)):
+        raise InputError("bound_H", f"must lie in [0, 1], got values in "
+                         f"[{np.nanmin(bound_H):.9g}, {np.nanmax(bound_H):.9g}]"
+                         + (" and nan" if np.isnan(bound_H).any() else ""))
+    th = _thetas("thetas", system, thetas, empty=True).numpy()
     horizon = number("horizon", horizon, integer=True, lo=1)
     cells = number("cells", cells, integer=True, lo=1)
     trajectories = number("trajectories", trajectories, integer=True, lo=1)
@@ -646,10 +681,17 @@ def monte_carlo_check(system, controller: Controller, bound_H: np.ndarray, theta
     seed = number("seed", seed, integer=True, lo=0)
     number("alpha", alpha, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     if inside is None:  # a θ outside Θ is reported, not counted against the certificate
-        inside = [bool(system.theta_set.contains(t, tol=THETA_SLACK)) for t in th]
-    elif len(list(inside)) != len(th):
-        raise InputError("inside", f"must hold one flag per θ ({len(th)}), got "
-                         f"{len(list(inside))}")
+        inside = [_inside_theta(system.theta_set, t) for t in th]
+        if not all(inside):
+            warnings.warn(f"{len(inside) - sum(inside)} of the {len(inside)} θ lie outside the "
+                          "Θ of the system passed: reported, not counted against the "
+                          "certificate (inside=[...] counts them; for a certificate of one Θ "
+                          "among several, pass certificate.plant)", stacklevel=2)
+    else:
+        inside = [bool(f) for f in inside]
+        if len(inside) != len(th):
+            raise InputError("inside", f"must hold one flag per θ ({len(th)}), got "
+                             f"{len(inside)}")
     with stop_on_signals() as stop:
         return _monte_carlo_check(system, controller, bound_H, th, horizon, cells,
                                   trajectories, alpha, seed, inside, chunk, stop)
@@ -668,8 +710,9 @@ def _check_loop(system, controller) -> None:
                          f"{type(controller).__name__}{hint}")
 
 
-def _thetas(field: str, system, theta) -> torch.Tensor:
-    """θ given as [k] or [M, k], checked against the system's parameter dimension: [M, k]."""
+def _thetas(field: str, system, theta, empty: bool = False) -> torch.Tensor:
+    """θ given as [k] or [M, k] (a number where k = 1), checked against the system's parameter
+    dimension: [M, k] (M = 0 only where ``empty``)."""
     try:
         th = torch.as_tensor(np.asarray(theta.cpu() if isinstance(theta, torch.Tensor)
                                         else theta, dtype=np.float64))
@@ -677,8 +720,9 @@ def _thetas(field: str, system, theta) -> torch.Tensor:
         raise InputError(field, f"must be parameters θ [k] or [M, k], got "
                          f"{type(theta).__name__}") from None
     k = system.theta_set.dim
-    th = th.reshape(1, -1) if th.ndim == 1 else th
-    if th.ndim != 2 or th.shape[1] != k or th.shape[0] < 1 or not bool(th.isfinite().all()):
+    th = th.reshape(1, -1) if th.ndim == 1 or (th.ndim == 0 and k == 1) else th
+    if th.ndim != 2 or th.shape[1] != k or th.shape[0] < (0 if empty else 1) or \
+            not bool(th.isfinite().all()):
         raise InputError(field, f"must be finite parameters θ [{k}] or [M, {k}], got "
                          f"{list(th.shape)}")
     return th

@@ -13,11 +13,12 @@ import math
 import numbers
 from typing import Optional
 
+import numpy as np
 import torch
 
 from .errors import InputError
 
-__all__ = ["expect", "number", "device_of", "dtype_of"]
+__all__ = ["expect", "number", "device_of", "dtype_of", "dtype_name"]
 
 
 def _shown(value) -> str:
@@ -42,7 +43,10 @@ def number(field: str, value, *, integer: bool = False, lo: Optional[float] = No
     text, not a bool, not NaN) within [lo, hi] (an end open where ``lo_open``/``hi_open``;
     None: unbounded). Returns the number."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.dtype.is_complex:
+        if isinstance(value, (torch.Tensor, np.ndarray)) and value.ndim == 0 and \
+                value.dtype not in (torch.bool, np.bool_) and not (
+                    value.dtype.is_complex if isinstance(value, torch.Tensor)
+                    else np.iscomplexobj(value)):
             value = value.item()
         else:
             kind = "an integer" if integer else "a number"
@@ -81,6 +85,12 @@ def device_of(field: str, device) -> torch.device:
 
 #: the floating-point types the kernels and their rounding margins are written for
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def dtype_name(field: str, dtype) -> str:
+    """``dtype`` as the text ``float32`` or ``float64`` (:func:`dtype_of`'s refusals)."""
+    dt = dtype_of(field, dtype)
+    return next(k for k, v in _DTYPES.items() if v == dt)
 
 
 def dtype_of(field: str, dtype) -> torch.dtype:

@@ -329,7 +329,7 @@ def test_closed_loop_check_catches_a_theta_outside(cert, problem):
     cells = some_cells(problem, cert, bound)
     far = np.array([[-2.0, -2.0]])
     assert not cert.plant.theta_set.contains(far[0])
-    with pytest.warns(UserWarning, match="outside the system's Θ"):  # simulate says so
+    with pytest.warns(UserWarning, match="outside the Θ"):  # simulate says so
         refuted = refuted_cells(cert.plant, ctl, bound, cells, far)
     if cert.method == "best":
         use = np.asarray(cert.use_second).reshape(-1)[cells]

@@ -5,6 +5,7 @@ inputs outside U were certified, a wrong-length bound refuted a certificate)."""
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -127,8 +128,14 @@ def test_controller_is_for_the_problems_specification(case):
     assert cert.controller("(!p2) U p1", REG).formula == problem.formula
     _refused("formula", lambda: cert.controller("F p1"), "not the problem's specification")
     _refused("spec.formula", lambda: cert.controller("F ("))
-    _refused("regions", lambda: cert.controller(None, {"p1": problem.regions["p2"],
-                                                      "p2": problem.regions["p1"]}))
+    _refused("regions.p1", lambda: cert.controller(None, {"p1": problem.regions["p2"],
+                                                         "p2": problem.regions["p1"]}))
+    # regions as the config holds them (an OmegaConf mapping), and unused ones beside them
+    from omegaconf import OmegaConf
+
+    extra = dict(REG, unused={"lo": [0, 0], "hi": [1, 1]})
+    assert cert.controller(None, OmegaConf.create(extra)).regions == dict(problem.regions)
+    _refused("regions.p2", lambda: cert.controller(None, {"p1": REG["p1"]}), "missing")
 
 
 def test_simulate_checks_its_arguments_and_warns_outside_theta(case):
@@ -147,7 +154,7 @@ def test_simulate_checks_its_arguments_and_warns_outside_theta(case):
     _refused("seed", lambda: ssr.simulate(system, ctl, x0, th, 5, seed="abc"))
     _refused("controller", lambda: ssr.simulate(system, cert, x0, th, 5),
              "certificate.controller()")
-    with pytest.warns(UserWarning, match="outside the system's Θ"):
+    with pytest.warns(UserWarning, match="outside the Θ of the system passed"):
         ssr.simulate(system, ctl, x0, torch.tensor([5., 5.]), horizon=2)
 
 
@@ -170,7 +177,8 @@ def test_monte_carlo_check_checks_its_arguments(case):
     _refused("inside", lambda: ssr.monte_carlo_check(system, ctl, bound, T, inside=[True, False],
                                                      **kw))
     # a θ outside Θ is reported, not counted against the certificate (unless said inside)
-    out = ssr.monte_carlo_check(system, ctl, bound, np.array([[5., 5.]]), **kw)
+    with pytest.warns(UserWarning, match="not counted"):
+        out = ssr.monte_carlo_check(system, ctl, bound, np.array([[5., 5.]]), **kw)
     assert out["checks"] == 0 and out["per_theta"][0]["inside"] is False
     counted = ssr.monte_carlo_check(system, ctl, bound, np.array([[5., 5.]]), inside=[True], **kw)
     assert counted["checks"] == 5
@@ -282,3 +290,40 @@ def test_interval_mdp_names_a_region_outside_the_grid(caplog):
         ssr.synthesize(ssr.Problem(system, grid, "!p2 U p1", ssr.make_regions(REG, 2)),
                        ssr.IMDP(solver=QUICK))
     assert not any("outside the grid" in r.getMessage() for r in caplog.records)
+
+
+def test_warnings_name_the_region_outside_the_grid_not_a_finer_grid():
+    system, grid = _system(), ssr.Grid([-10, -10], [10, 10], (12, 12))
+    far = ssr.make_regions(dict(REG, p1={"lo": [40, 40], "hi": [50, 50]}), 2)
+    problem = ssr.Problem(system, grid, "!p2 U p1", far)
+    for method in (ssr.IMDP(solver=QUICK), ssr.SSR(ssr.SsrOptions(eps2=2.0), QUICK)):
+        w = ssr.synthesize(problem, method)[0].warnings()
+        assert any("region 'p1' lies entirely outside the grid" in m for m in w), w
+        assert not any("finer grid" in m for m in w), w
+
+
+def test_monte_carlo_check_of_one_theta_among_several(case):
+    """θ of a sweep's second Θ, judged against the system passed: the certificate's plant
+    counts them; the problem's system (another Θ) reports them, with a warning."""
+    problem, _, _ = case
+    sets = [ssr.ParameterSet.box([-r, -r], [r, r]) for r in (0.0, 0.2)]
+    multi = ssr.Problem(problem.system, problem.grid, problem.formula, problem.regions,
+                        theta_sets=sets)
+    c = ssr.synthesize(multi, ssr.IMDP(solver=QUICK))[1]
+    ctl = c.controller()
+    bound = c.horizon_bound(ctl, 5)
+    kw = dict(horizon=5, cells=2, trajectories=10)
+    assert ssr.monte_carlo_check(c.plant, ctl, bound, sets[1].vertices, **kw)["checks"] == 8
+    with pytest.warns(UserWarning, match="certificate.plant"):
+        r = ssr.monte_carlo_check(problem.system, ctl, bound, sets[1].vertices, **kw)
+    assert r["checks"] == 0 and not any(t["inside"] for t in r["per_theta"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ssr.simulate(c.plant, ctl, torch.zeros(3, 2), sets[1].vertices[0], horizon=2)
+        # a float32 θ on the boundary of a single-point Θ far from 0
+        far = ssr.ParameterSet.box([40.1, 40.1], [40.1, 40.1])
+        plant = dataclasses.replace(c.plant, theta_set=far, theta0=[40.1, 40.1])
+        ssr.simulate(plant, ctl, torch.zeros(3, 2), torch.tensor([40.1, 40.1]), horizon=1)
+    gen = ssr.monte_carlo_check(c.plant, ctl, bound, sets[1].vertices,
+                                inside=(True for _ in range(4)), **kw)
+    assert gen["checks"] == 8
