@@ -156,7 +156,8 @@ def _spec(problem: Optional[Problem], formula, regions) -> tuple:
                              f"({problem.formula!r}): the controller is the certificate's, "
                              "for that one")
     if regions is not None and regions is not problem.regions:
-        from .spec import make_regions, spec_dfa
+        from .spec import make_regions, parse
+        from .spec.formula import atoms
 
         if type(regions).__module__.startswith("omegaconf"):  # cfg.spec.regions
             from omegaconf import OmegaConf
@@ -167,7 +168,7 @@ def _spec(problem: Optional[Problem], formula, regions) -> tuple:
                              f"{type(regions).__name__}")
         given = make_regions(regions, problem.system.output_dim)
         # the atoms of the specification must have the problem's regions (others are unused)
-        for a in spec_dfa(problem.formula, problem.regions).aps:
+        for a in sorted(atoms(parse(problem.formula))):
             if given.get(a) != problem.regions[a]:
                 raise InputError(f"regions.{a}", "is not the problem's region "
                                  f"({'missing' if a not in given else 'another one'}): the "
