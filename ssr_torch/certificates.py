@@ -196,13 +196,12 @@ def _zero_map(zero: Optional[str], problem: Optional[Problem], C, grid) -> list:
         return []
     if problem is not None:
         from .diagnostics import outside_warnings
-        from .errors import InputError as _Refused
         from .spec import parse
         from .spec.formula import parse_ltl
 
         try:
             tree = parse(problem.formula)
-        except _Refused:  # G a ∧ G F b (recurrence) is not co-safe
+        except InputError:  # G a ∧ G F b (recurrence) is not co-safe
             tree = parse_ltl(problem.formula)
         away = outside_warnings(tree, problem.regions, C, grid)
         if away:

@@ -61,8 +61,9 @@ def test_the_check_at_theta_star_refutes_a_certificate_for_the_wrong_theta():
     rep = monte_carlo_check(r.system, ctl, bound, np.array([THETA_STAR]), horizon=25, cells=20,
                             trajectories=300, alpha=0.001, seed=1, inside=[True])
     assert rep["violations"] > 0
-    rep = monte_carlo_check(r.system, ctl, bound, np.array([THETA_STAR]), horizon=25, cells=20,
-                            trajectories=300, alpha=0.001, seed=1)
+    with pytest.warns(UserWarning, match="not counted"):
+        rep = monte_carlo_check(r.system, ctl, bound, np.array([THETA_STAR]), horizon=25,
+                                cells=20, trajectories=300, alpha=0.001, seed=1)
     assert rep["checks"] == 0 and not rep["per_theta"][0]["inside"]
 
 
