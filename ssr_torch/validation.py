@@ -63,7 +63,9 @@ def number(field: str, value, *, integer: bool = False, lo: Optional[float] = No
         right = "" if hi is None else f"{'<' if hi_open else '≤'} {hi:g}"
         raise InputError(field, f"must be {' and '.join(s for s in (left, right) if s)}, "
                          f"got {value}")
-    return int(round(x)) if integer else x
+    if integer:  # an int as given (a float's round trip would change one above 2⁵³)
+        return int(value) if isinstance(value, numbers.Integral) else int(round(x))
+    return x
 
 
 def device_of(field: str, device) -> torch.device:

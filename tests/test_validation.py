@@ -71,6 +71,8 @@ def test_options_refuse_wrong_types_and_ranges(make, field, words):
 def test_number_helper_bounds_and_types():
     assert number("f", 3, integer=True, lo=1) == 3 and isinstance(number("f", 2.0), float)
     assert number("f", torch.tensor(0.5), lo=0, hi=1) == 0.5
+    assert number("seed", 2**60 + 1, integer=True) == 2**60 + 1  # not through a float
+    assert number("f", np.array(7), integer=True) == 7 and number("f", np.int64(3)) == 3.0
     for bad in ("3", True, float("nan"), [1.0], None):
         with pytest.raises(InputError):
             number("f", bad)
