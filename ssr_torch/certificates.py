@@ -650,7 +650,8 @@ class BestCertificate:
         zero = zero_map_warning(float(self.satisfaction.max()))
         late = [f"{name}: {w}" for name, c in (("SSR", self.first), ("IMDP", self.second))
                 for w in _unconverged(c.solution, c.solver)]
-        return out + ([zero] if zero else []) + late
+        s = self.second.synthesis
+        return out + _zero_map(zero, self.problem, s.system.C, s.grid) + late
 
     def limits(self, max_iter: int) -> Optional[dict]:
         return self.first.limits(max_iter)

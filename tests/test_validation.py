@@ -298,7 +298,8 @@ def test_warnings_name_the_region_outside_the_grid_not_a_finer_grid():
     system, grid = _system(), ssr.Grid([-10, -10], [10, 10], (12, 12))
     far = ssr.make_regions(dict(REG, p1={"lo": [40, 40], "hi": [50, 50]}), 2)
     problem = ssr.Problem(system, grid, "!p2 U p1", far)
-    for method in (ssr.IMDP(solver=QUICK), ssr.SSR(ssr.SsrOptions(eps2=2.0), QUICK)):
+    for method in (ssr.IMDP(solver=QUICK), ssr.SSR(ssr.SsrOptions(eps2=2.0), QUICK),
+                   ssr.Best(ssr.SSR(ssr.SsrOptions(eps2=2.0), QUICK), ssr.IMDP(solver=QUICK))):
         w = ssr.synthesize(problem, method)[0].warnings()
         assert any("region 'p1' lies entirely outside the grid" in m for m in w), w
         assert not any("finer grid" in m for m in w), w
