@@ -167,11 +167,13 @@ def worst_successor(successors: torch.Tensor, vt: torch.Tensor,
     return W
 
 
-def check_product(successors, accepting, N: int, initial: int, sink: Optional[int]):
+def check_product(successors, accepting, N: int, initial: int, sink: Optional[int],
+                  policy=None, U: int = 0):
     """The DFA part of a value iteration's input checked (:func:`robust_value_iteration`,
     :func:`ssr_torch.imdp.imdp_value_iteration`): successors [Q, Q, N] bool, accepting [Q]
-    bool, the initial state and the sink among the Q states. Returns (successors,
-    accepting) as bool tensors."""
+    bool, the initial state and the sink among the Q states, and a ``policy`` to evaluate
+    [B or 1, Q, N] of input indices −1…U − 1. Returns (successors, accepting) as bool
+    tensors."""
     if not isinstance(successors, torch.Tensor) or successors.dtype != torch.bool or \
             successors.ndim != 3 or successors.shape[0] != successors.shape[1] or \
             successors.shape[2] != N:
@@ -188,6 +190,12 @@ def check_product(successors, accepting, N: int, initial: int, sink: Optional[in
             continue
         if isinstance(q, bool) or not isinstance(q, numbers.Integral) or not 0 <= q < Q:
             raise InputError(name, f"must be a DFA state in 0…{Q - 1}, got {q!r}")
+    if policy is not None:
+        pol = torch.as_tensor(policy)
+        if pol.dtype.is_floating_point or pol.dtype == torch.bool or pol.ndim != 3 or \
+                pol.shape[1:] != (Q, N) or bool(((pol < -1) | (pol >= U)).any()):
+            raise InputError("policy", f"must be [B or 1, {Q}, {N}] input indices in −1…{U - 1}, "
+                             f"got {pol.dtype} {tuple(pol.shape)}")
     return successors, acc.bool()
 
 
@@ -459,7 +467,7 @@ def robust_value_iteration(
     """
     dev, dt = kernel.device, kernel.dtype
     Q, N, U = successors.shape[0], kernel.n_cells, kernel.n_inputs
-    successors, accepting = check_product(successors, accepting, N, initial, sink)
+    successors, accepting = check_product(successors, accepting, N, initial, sink, policy, U)
     successors = successors.to(dev)
     accepting = accepting.to(dev)
     delta = torch.as_tensor(delta, dtype=torch.float64)
@@ -475,12 +483,6 @@ def robust_value_iteration(
         delta = delta.unsqueeze(0)
     if delta.ndim != 3 or delta.shape[1] not in (1, U) or delta.shape[2] not in (1, N):
         raise InputError("delta", f"must broadcast to [B, {U}, {N}], got {tuple(delta.shape)}")
-    if policy is not None:
-        pol = torch.as_tensor(policy)
-        if pol.dtype.is_floating_point or pol.dtype == torch.bool or pol.ndim != 3 or \
-                pol.shape[1:] != (Q, N) or bool(((pol < -1) | (pol >= U)).any()):
-            raise InputError("policy", f"must be [B or 1, {Q}, {N}] input indices in −1…{U - 1}, "
-                             f"got {pol.dtype} {tuple(pol.shape)}")
     B = delta.shape[0]
     active = ~accepting
     if sink is not None:

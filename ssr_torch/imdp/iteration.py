@@ -130,7 +130,7 @@ def imdp_value_iteration(
                          f"must be one of {', '.join(BACKUPS)}, got {backup!r}")
     if levels < 1:
         raise InputError("certificate.levels", f"must be ≥ 1, got {levels}")
-    successors, accepting = check_product(successors, accepting, N, initial, sink)
+    successors, accepting = check_product(successors, accepting, N, initial, sink, policy, U)
     successors = successors.to(dev)
     Q = successors.shape[0]
     accepting = accepting.to(dev)
