@@ -10,6 +10,7 @@ inputs. :func:`ssr_torch.synthesize` takes one with a certificate method (``SSR`
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional, Sequence
 
@@ -62,43 +63,38 @@ class Problem:
 
         expect("system", self.system, (LinearDynamics, NonlinearParametricSystem),
                "an ssr_torch.LinearParametricSystem or NonlinearParametricSystem")
-        if not isinstance(self.grid, Grid):
-            raise InputError("grid", f"must be an ssr_torch.Grid, got {type(self.grid).__name__}")
+        expect("grid", self.grid, Grid)
         if not isinstance(self.formula, str):
             raise InputError("spec.formula", f"must be text, got {type(self.formula).__name__}")
         if not isinstance(self.regions, Mapping):
             raise InputError("spec.regions", f"must be a mapping name → region, got "
                              f"{type(self.regions).__name__}")
         if not all(isinstance(r, (Box, Polytope)) for r in self.regions.values()):
-            # {lo, hi} or {H, b} as the config writes them: made into regions here, as
-            # make_regions does (anything else is refused there, naming the region)
-            object.__setattr__(self, "regions", {
-                k: r if isinstance(r, (Box, Polytope)) else
-                make_regions({k: r}, self.system.output_dim)[k]
-                for k, r in self.regions.items()})
+            # {lo, hi} or {H, b} as the config writes them: made into regions here (make_regions
+            # keeps region objects and refuses anything else, naming the region)
+            object.__setattr__(self, "regions", make_regions(self.regions,
+                                                             self.system.output_dim))
         if self.theta_sets is not None:
-            try:
-                if isinstance(self.theta_sets, (ParameterSet, str)):
-                    raise TypeError
-                sets = tuple(self.theta_sets)
-            except TypeError:
+            if isinstance(self.theta_sets, (ParameterSet, str)) or \
+                    not isinstance(self.theta_sets, Iterable):
                 raise InputError("theta_sets", f"must be a list of ssr_torch.ParameterSet (or "
-                                 f"None: the system's Θ), got {type(self.theta_sets).__name__}"
-                                 ) from None
-            object.__setattr__(self, "theta_sets", sets)
+                                 f"None: the system's Θ), got {type(self.theta_sets).__name__}")
+            object.__setattr__(self, "theta_sets", tuple(self.theta_sets))
             if not self.theta_sets:
                 raise InputError("theta_sets", "is empty (None: the system's Θ)")
             for i, ts in enumerate(self.theta_sets):
                 expect(f"theta_sets[{i}]", ts, ParameterSet)
-        if self.provenance is not None and (isinstance(self.provenance, (str, Mapping))
-                                            or not hasattr(self.provenance, "__len__")):
-            raise InputError("provenance", f"must be a list of records, one per uncertainty "
-                             f"set, or None, got {type(self.provenance).__name__}")
+        if self.provenance is not None:
+            if isinstance(self.provenance, (str, Mapping)) or not hasattr(self.provenance,
+                                                                          "__len__"):
+                raise InputError("provenance", f"must be a list of records, one per "
+                                 f"uncertainty set, or None, got "
+                                 f"{type(self.provenance).__name__}")
+            if len(self.provenance) != len(self.sets):
+                raise InputError("provenance", f"has {len(self.provenance)} records for "
+                                 f"{len(self.sets)} uncertainty sets")
         if self.reduction is not None:
             expect("reduction", self.reduction, ReducedOrder)
-        if self.provenance is not None and len(self.provenance) != len(self.sets):
-            raise InputError("provenance", f"has {len(self.provenance)} records for "
-                             f"{len(self.sets)} uncertainty sets")
         if self.name is None:
             src = self.system if self.reduction is None else self.reduction.plant
             object.__setattr__(self, "name", getattr(src, "name", None) or "system")
