@@ -124,8 +124,6 @@ class Grid:
         """
         z = torch.as_tensor(z)
         if z.ndim < 1 or z.shape[-1] != self.dim:
-            from .errors import InputError
-
             raise InputError("z", f"must be points [..., {self.dim}] of the grid's space, got "
                              f"{list(z.shape)}")
         z64 = z.to(torch.float64)

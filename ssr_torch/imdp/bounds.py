@@ -36,6 +36,7 @@ import torch
 
 from .. import intervals as I
 from ..errors import InputError
+from ..validation import number
 from ..grid import Grid
 from ..kernels.base import axis_noise, standard_mass
 from ..kernels.exact import window_halfwidth
@@ -273,8 +274,7 @@ def kernel_layout(system, grid: Grid, inputs, *, window_mass: float = 1e-9, devi
         raise InputError("system.noise_cov", "the IMDP bounds need a diagonal covariance "
                          "(synthesize_imdp builds those of a full Σ in z = L⁻¹x)")
     _check_grid(system, grid)
-    if not (0.0 < window_mass < 1.0):
-        raise InputError("solver.window_mass", f"must lie in (0, 1), got {window_mass}")
+    number("solver.window_mass", window_mass, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     dev = torch.device(device) if device is not None else torch.device("cpu")
     u = torch.as_tensor(np.asarray(inputs), dtype=torch.float64)
     U, N, n = u.shape[0], grid.n_cells, grid.dim

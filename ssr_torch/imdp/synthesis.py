@@ -34,7 +34,7 @@ from ..spec.cells import cell_status as spec_cell_status
 from ..spec.cells import cell_successors, region_rows, row_slack
 from ..synthesis import ValueIterationResult, dfa_acyclic
 from ..systems import GaussianNoise, UniformNoise
-from ..validation import device_of, dtype_of, number
+from ..validation import device_of, dtype_of
 from .backups import BackupPlan, allowed_bytes, plan_backup
 from .bounds import (adopt_plans, bounds_bytes, check_bounds_memory, imdp_bounds,
                      kernel_layout, planning_kernel)
@@ -205,7 +205,7 @@ def synthesize_imdp(system, grid: Grid, formula: str, regions: Mapping, *,
 def _given_inputs(system, inputs) -> np.ndarray:
     """[U, m] the given finite inputs, refused unless finite and inside the system's input
     box (the controller applies them; a certificate for inputs outside U would not hold for
-    the plant as posed)."""
+    the plant as posed). Their shape is :func:`~ssr_torch.imdp.bounds.mean_boxes`' to check."""
     try:
         U = np.asarray(inputs, dtype=np.float64)
     except (TypeError, ValueError):
@@ -213,10 +213,8 @@ def _given_inputs(system, inputs) -> np.ndarray:
                          f"{type(inputs).__name__}") from None
     lo = np.asarray(system.input_lo, dtype=np.float64)
     hi = np.asarray(system.input_hi, dtype=np.float64)
-    if U.ndim != 2 or U.shape[0] < 1 or U.shape[1] != lo.size:
-        raise InputError("inputs", f"must be [U, {lo.size}] (one row per input), got "
-                         f"{list(U.shape)}")
-    if not np.all(np.isfinite(U)) or np.any(U < lo) or np.any(U > hi):
+    if U.ndim == 2 and U.shape[1] == lo.size and (
+            not np.all(np.isfinite(U)) or np.any(U < lo) or np.any(U > hi)):
         raise InputError("inputs", f"every input must lie in the system's input box "
                          f"[{lo.tolist()}, {hi.tolist()}]")
     return U
@@ -248,7 +246,6 @@ def imdp_abstraction(system, grid: Grid, formula: str, regions: Mapping, *,
     dtype = dtype_of("solver.dtype", dtype)
     if device is not None:
         device_of("solver.device", device)
-    number("solver.window_mass", window_mass, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     seconds: Dict[str, float] = {}
     peaks: Dict[str, int] = {}
     dfa = spec_dfa(formula, regions)
