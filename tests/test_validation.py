@@ -37,7 +37,8 @@ def case():
     return problem, cert, cert.controller()
 
 
-def _refused(field, call, words=""):
+def assert_refused(field, call, words=""):
+    """Assert that ``call()`` raises one InputError, on ``field``, one line, with ``words``."""
     with pytest.raises(InputError) as err:
         call()
     assert err.value.field == field and words in str(err.value), str(err.value)
@@ -65,7 +66,7 @@ def _refused(field, call, words=""):
     (lambda: ssr.Grid([0, 0], [1, 1], (True, True)), "grid.cells", "(True, True)"),
 ])
 def test_options_refuse_wrong_types_and_ranges(make, field, words):
-    _refused(field, make, words)
+    assert_refused(field, make, words)
 
 
 def test_number_helper_bounds_and_types():
@@ -99,19 +100,19 @@ def test_grid_takes_torch_tensors():
     (lambda: ssr.OpenLoop(ssr.SsrOptions(), QUICK), "OpenLoop.options", "OpenLoopOptions"),
 ])
 def test_methods_refuse_options_of_the_wrong_class(make, field, words):
-    _refused(field, make, words)
+    assert_refused(field, make, words)
 
 
 def test_problem_checks_its_parts_and_takes_region_specs():
     system, grid = _system(), ssr.Grid([-10, -10], [10, 10], (20, 20))
-    _refused("system", lambda: ssr.Problem("linear", grid, "F p1", REG), "LinearParametricSystem")
-    _refused("spec.regions.p1", lambda: ssr.Problem(system, grid, "F p1", {"p1": 5}), "lo/hi")
-    _refused("spec.regions", lambda: ssr.Problem(system, grid, "F p1", [1, 2]), "mapping")
-    _refused("theta_sets", lambda: ssr.Problem(system, grid, "F p1", REG,
+    assert_refused("system", lambda: ssr.Problem("linear", grid, "F p1", REG), "LinearParametricSystem")
+    assert_refused("spec.regions.p1", lambda: ssr.Problem(system, grid, "F p1", {"p1": 5}), "lo/hi")
+    assert_refused("spec.regions", lambda: ssr.Problem(system, grid, "F p1", [1, 2]), "mapping")
+    assert_refused("theta_sets", lambda: ssr.Problem(system, grid, "F p1", REG,
                                                theta_sets=system.theta_set), "a list")
-    _refused("theta_sets[0]", lambda: ssr.Problem(system, grid, "F p1", REG,
+    assert_refused("theta_sets[0]", lambda: ssr.Problem(system, grid, "F p1", REG,
                                                   theta_sets=[[-.1, .1]]), "ParameterSet")
-    _refused("reduction", lambda: ssr.Problem(system, grid, "F p1", REG, reduction="abc"))
+    assert_refused("reduction", lambda: ssr.Problem(system, grid, "F p1", REG, reduction="abc"))
     # {lo, hi} as the config writes them: the regions make_regions makes (SSR crashed on them)
     raw = ssr.Problem(system, grid, "!p2 U p1", REG)
     assert raw.regions == ssr.make_regions(REG, 2)
@@ -119,7 +120,7 @@ def test_problem_checks_its_parts_and_takes_region_specs():
 
 def test_synthesize_refuses_a_callback_that_is_not_callable(case):
     problem, _, _ = case
-    _refused("callback", lambda: ssr.synthesize(problem, ssr.SSR(ssr.SsrOptions(eps2=1.0),
+    assert_refused("callback", lambda: ssr.synthesize(problem, ssr.SSR(ssr.SsrOptions(eps2=1.0),
                                                                  QUICK), callback=5))
 
 
@@ -128,16 +129,16 @@ def test_controller_is_for_the_problems_specification(case):
     saved controller of another formula was refused on loading); the same ones pass."""
     problem, cert, _ = case
     assert cert.controller("(!p2) U p1", REG).formula == problem.formula
-    _refused("formula", lambda: cert.controller("F p1"), "not the problem's specification")
-    _refused("spec.formula", lambda: cert.controller("F ("))
-    _refused("regions.p1", lambda: cert.controller(None, {"p1": problem.regions["p2"],
+    assert_refused("formula", lambda: cert.controller("F p1"), "not the problem's specification")
+    assert_refused("spec.formula", lambda: cert.controller("F ("))
+    assert_refused("regions.p1", lambda: cert.controller(None, {"p1": problem.regions["p2"],
                                                          "p2": problem.regions["p1"]}))
     # regions as the config holds them (an OmegaConf mapping), and unused ones beside them
     from omegaconf import OmegaConf
 
     extra = dict(REG, unused={"lo": [0, 0], "hi": [1, 1]})
     assert cert.controller(None, OmegaConf.create(extra)).regions == dict(problem.regions)
-    _refused("regions.p2", lambda: cert.controller(None, {"p1": REG["p1"]}), "missing")
+    assert_refused("regions.p2", lambda: cert.controller(None, {"p1": REG["p1"]}), "missing")
 
 
 def test_simulate_checks_its_arguments_and_warns_outside_theta(case):
@@ -149,12 +150,12 @@ def test_simulate_checks_its_arguments_and_warns_outside_theta(case):
         warnings.simplefilter("error")
         tr = ssr.simulate(system, ctl, x0, th, horizon=5)
     assert tr.x.shape == (6, 10, 2)
-    _refused("x0", lambda: ssr.simulate(system, ctl, torch.tensor([6., -6.]), th, 5))
-    _refused("theta", lambda: ssr.simulate(system, ctl, x0, torch.tensor([0.]), 5))
-    _refused("theta", lambda: ssr.simulate(system, ctl, x0, torch.zeros(3, 2), 5), "T = 10")
-    _refused("horizon", lambda: ssr.simulate(system, ctl, x0, th, horizon=0))
-    _refused("seed", lambda: ssr.simulate(system, ctl, x0, th, 5, seed="abc"))
-    _refused("controller", lambda: ssr.simulate(system, cert, x0, th, 5),
+    assert_refused("x0", lambda: ssr.simulate(system, ctl, torch.tensor([6., -6.]), th, 5))
+    assert_refused("theta", lambda: ssr.simulate(system, ctl, x0, torch.tensor([0.]), 5))
+    assert_refused("theta", lambda: ssr.simulate(system, ctl, x0, torch.zeros(3, 2), 5), "T = 10")
+    assert_refused("horizon", lambda: ssr.simulate(system, ctl, x0, th, horizon=0))
+    assert_refused("seed", lambda: ssr.simulate(system, ctl, x0, th, 5, seed="abc"))
+    assert_refused("controller", lambda: ssr.simulate(system, cert, x0, th, 5),
              "certificate.controller()")
     with pytest.warns(UserWarning, match="outside the Θ of the system passed"):
         ssr.simulate(system, ctl, x0, torch.tensor([5., 5.]), horizon=2)
@@ -169,14 +170,14 @@ def test_monte_carlo_check_checks_its_arguments(case):
     assert ok["checks"] == 5 and ok["violations"] == 0
     kw = dict(horizon=10, cells=5, trajectories=20)
     # a bound of the wrong length was read as cells 0…6 and reported violations
-    _refused("bound_H", lambda: ssr.monte_carlo_check(system, ctl, np.ones(7), T, **kw), "[400]")
-    _refused("bound_H", lambda: ssr.monte_carlo_check(system, ctl, cert.satisfaction, T, **kw))
-    _refused("thetas", lambda: ssr.monte_carlo_check(system, ctl, bound, np.zeros((1, 3)), **kw))
+    assert_refused("bound_H", lambda: ssr.monte_carlo_check(system, ctl, np.ones(7), T, **kw), "[400]")
+    assert_refused("bound_H", lambda: ssr.monte_carlo_check(system, ctl, cert.satisfaction, T, **kw))
+    assert_refused("thetas", lambda: ssr.monte_carlo_check(system, ctl, bound, np.zeros((1, 3)), **kw))
     for name, value in (("trajectories", 0), ("cells", 0), ("horizon", 0), ("chunk", 0),
                         ("alpha", 2.0), ("alpha", 0.0)):
-        _refused(name, lambda: ssr.monte_carlo_check(system, ctl, bound, T,
+        assert_refused(name, lambda: ssr.monte_carlo_check(system, ctl, bound, T,
                                                      **dict(kw, **{name: value})))
-    _refused("inside", lambda: ssr.monte_carlo_check(system, ctl, bound, T, inside=[True, False],
+    assert_refused("inside", lambda: ssr.monte_carlo_check(system, ctl, bound, T, inside=[True, False],
                                                      **kw))
     # a θ outside Θ is reported, not counted against the certificate (unless said inside)
     with pytest.warns(UserWarning, match="not counted"):
@@ -195,16 +196,16 @@ def test_value_iteration_refuses_a_negative_delta_and_bad_states(case):
     ok = robust_value_iteration(ab.kernel, ab.successors, acc, ab.delta, max_iter=5)
     assert float(ok.satisfaction.mean()) < 0.5  # (1 everywhere with δ = −0.5)
     for delta in (torch.tensor(-0.5), torch.tensor(float("nan"))):
-        _refused("delta", lambda: robust_value_iteration(ab.kernel, ab.successors, acc, delta,
+        assert_refused("delta", lambda: robust_value_iteration(ab.kernel, ab.successors, acc, delta,
                                                          max_iter=5), "≥ 0")
-    _refused("initial", lambda: robust_value_iteration(ab.kernel, ab.successors, acc, ab.delta,
+    assert_refused("initial", lambda: robust_value_iteration(ab.kernel, ab.successors, acc, ab.delta,
                                                        initial=99))
-    _refused("policy", lambda: robust_value_iteration(
+    assert_refused("policy", lambda: robust_value_iteration(
         ab.kernel, ab.successors, acc, ab.delta, max_iter=5,
         policy=torch.full((1, ab.successors.shape[0], 400), 99)))
-    _refused("order", lambda: robust_value_iteration(ab.kernel, ab.successors, acc, ab.delta,
+    assert_refused("order", lambda: robust_value_iteration(ab.kernel, ab.successors, acc, ab.delta,
                                                      order="xyz"))
-    _refused("successors", lambda: robust_value_iteration(ab.kernel, ab.successors.double(),
+    assert_refused("successors", lambda: robust_value_iteration(ab.kernel, ab.successors.double(),
                                                           acc, ab.delta))
 
 
@@ -214,11 +215,11 @@ def test_interval_mdp_refuses_inputs_outside_u_and_other_dtypes(case):
     problem, _, _ = case
     args = (problem.system, problem.grid, problem.formula, problem.regions)
     kw = dict(max_iter=5, progress=False)
-    _refused("inputs", lambda: ssr.synthesize_imdp(*args, inputs=np.array([[5., 5.]]), **kw),
+    assert_refused("inputs", lambda: ssr.synthesize_imdp(*args, inputs=np.array([[5., 5.]]), **kw),
              "input box")
-    _refused("inputs", lambda: ssr.synthesize_imdp(*args, inputs=np.array([1., 1.]), **kw))
-    _refused("solver.dtype", lambda: ssr.synthesize_imdp(*args, dtype=torch.float16, **kw))
-    _refused("solver.device", lambda: ssr.synthesize_imdp(*args, device="nonsense", **kw))
+    assert_refused("inputs", lambda: ssr.synthesize_imdp(*args, inputs=np.array([1., 1.]), **kw))
+    assert_refused("solver.dtype", lambda: ssr.synthesize_imdp(*args, dtype=torch.float16, **kw))
+    assert_refused("solver.device", lambda: ssr.synthesize_imdp(*args, device="nonsense", **kw))
     r = ssr.synthesize_imdp(*args, inputs=np.array([[1., -1.], [-1., 1.]]), dtype="float32", **kw)
     assert r.kernel.dtype == torch.float32 and r.inputs.shape == (2, 2)
 
@@ -245,8 +246,8 @@ def test_controller_files_damaged_or_unwritable(case, tmp_path):
     good = tmp_path / "c.npz"
     ctl.save(good)
     assert ssr.Controller.load(good).policy.shape == ctl.policy.shape
-    _refused("path", lambda: ctl.save(tmp_path / "nodir" / "x" / "c.npz"), "cannot write")
-    _refused("path", lambda: ctl.save(tmp_path), "cannot write")
+    assert_refused("path", lambda: ctl.save(tmp_path / "nodir" / "x" / "c.npz"), "cannot write")
+    assert_refused("path", lambda: ctl.save(tmp_path), "cannot write")
     import json
     data = dict(np.load(good, allow_pickle=False))
     meta = json.loads(str(data["meta"]))
@@ -259,19 +260,19 @@ def test_controller_files_damaged_or_unwritable(case, tmp_path):
         d["meta"] = np.array(json.dumps(m))
         bad = tmp_path / f"{label}.npz"
         np.savez_compressed(bad, **d)
-        _refused("controller", lambda: ssr.Controller.load(bad), str(bad))
+        assert_refused("controller", lambda: ssr.Controller.load(bad), str(bad))
 
 
 def test_grid_locate_refuses_points_of_another_dimension():
     g = ssr.Grid([0, 0], [1, 1], (4, 4))
     assert g.locate(np.array([[0.1, 0.9]])).tolist() == [3]  # numpy points too
-    _refused("z", lambda: g.locate(torch.zeros(1, 3)), "[..., 2]")
+    assert_refused("z", lambda: g.locate(torch.zeros(1, 3)), "[..., 2]")
 
 
 def test_ssr_refuses_reduce_to_without_a_reduction(case):
     """reduce_to in the Python API was ignored and the full-order certificate returned."""
     problem, _, _ = case
-    _refused("abstraction.reduce_to", lambda: ssr.synthesize(
+    assert_refused("abstraction.reduce_to", lambda: ssr.synthesize(
         problem, ssr.SSR(ssr.SsrOptions(eps2=1.0, reduce_to=1), QUICK)), "reduce_for")
 
 
